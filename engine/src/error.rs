@@ -1,0 +1,112 @@
+//! The engine's error type.
+//!
+//! One small enum with structured fields (wgpu-hal style): every variant names
+//! the thing that failed so a CLI can print it as one line. `vk::Result`s are
+//! mapped by the functions in [`crate::vk::conv`], named for the codes they
+//! accept.
+
+use ash::vk;
+
+/// Result alias used across the engine.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("cannot load the Vulkan loader (libvulkan.so.1): {reason}")]
+    Loader { reason: String },
+
+    #[error("{call} failed: {result:?}")]
+    Vk {
+        call: &'static str,
+        result: vk::Result,
+    },
+
+    #[error("{call}: out of {} memory", if *.host { "host" } else { "device" })]
+    OutOfMemory { call: &'static str, host: bool },
+
+    #[error("{call}: the Vulkan device was lost")]
+    DeviceLost { call: &'static str },
+
+    #[error("{call}: timed out after {millis} ms")]
+    Timeout { call: &'static str, millis: u64 },
+
+    #[error("no usable Vulkan device: {reason}")]
+    NoDevice { reason: String },
+
+    #[error("device selector `{selector}` matches no device; available: {available}")]
+    DeviceNotFound { selector: String, available: String },
+
+    #[error("device `{device}` lacks required feature `{feature}`")]
+    MissingFeature {
+        device: String,
+        feature: &'static str,
+    },
+
+    #[error("device `{device}` has no queue family with compute support")]
+    NoComputeQueue { device: String },
+
+    #[error(
+        "validation layer `{layer}` requested but not installed (install vulkan-validationlayers)"
+    )]
+    NoValidationLayer { layer: String },
+
+    #[error("allocating `{name}` ({bytes} bytes): {reason}")]
+    Alloc {
+        name: String,
+        bytes: u64,
+        reason: String,
+    },
+
+    #[error("shader `{shader}`: {reason}")]
+    Shader { shader: String, reason: String },
+
+    #[error("pipeline `{pipeline}`: host and shader disagree: {reason}")]
+    InterfaceMismatch { pipeline: String, reason: String },
+
+    #[error("tensor `{name}`: {reason}")]
+    Tensor { name: String, reason: String },
+
+    #[error("graph `{graph}`, node `{node}`: {reason}")]
+    Graph {
+        graph: String,
+        node: String,
+        reason: String,
+    },
+
+    #[error("budget `{what}` exceeded: needs {needed}, budget {budget}")]
+    Budget {
+        what: String,
+        needed: u64,
+        budget: u64,
+    },
+
+    #[error("{what}: {reason}")]
+    Invalid { what: String, reason: String },
+
+    #[error("I/O on `{path}`: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+
+    #[error("model: {0}")]
+    Model(#[from] crate::model::ModelError),
+}
+
+impl Error {
+    /// Shorthand for [`Error::Invalid`].
+    pub fn invalid(what: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::Invalid {
+            what: what.into(),
+            reason: reason.into(),
+        }
+    }
+
+    pub(crate) fn tensor(name: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::Tensor {
+            name: name.into(),
+            reason: reason.into(),
+        }
+    }
+}

@@ -1,0 +1,12 @@
+//! cvrecon-engine: CVRecon inference on raw Vulkan.
+//!
+//! * [`vk`]: the Vulkan core (context, tensors, reflected pipelines, recorded graphs).
+//! * [`ops`]: GPU ops, each with a CPU f32 twin.
+//! * [`model`]: the engine model file (written by `cvrecon-convert`).
+
+pub mod error;
+pub mod model;
+pub mod ops;
+pub mod vk;
+
+pub use error::{Error, Result};

@@ -1,0 +1,90 @@
+//! GPU ops. One op = one shader in `shaders/`, one host wrapper and CPU f32
+//! twin in a file named like it here, and one test in `tests/gpu/`. Shaders
+//! are registered in one place, [`registry`].
+//!
+//! Each wrapper declares its tolerance against the CPU twin beside it
+//! (`TOLERANCE`), as a bound on |gpu − cpu| relative to the twin's RMS.
+
+pub mod registry;
+
+pub mod axpy;
+pub mod compact;
+pub mod copy;
+pub mod indirect;
+pub mod reduce;
+pub mod scale;
+
+use crate::error::Result;
+use crate::vk::{Access, Context, Pipeline, PipelineDesc, SpecValue};
+use registry::OpShader;
+use std::sync::Arc;
+
+/// The pipeline of `shader` for the context's storage mode, with host-side
+/// declarations checked against the shader's reflection.
+pub(crate) fn pipeline<P>(
+    ctx: &Arc<Context>,
+    shader: &OpShader,
+    bindings: &[Access],
+    spec: &[(u32, SpecValue)],
+) -> Result<Arc<Pipeline>> {
+    ctx.pipeline(&PipelineDesc {
+        shader: shader.source(ctx.storage()),
+        spec,
+        push_bytes: std::mem::size_of::<P>(),
+        bindings,
+    })
+}
+
+/// Relative error summary of `got` against `want`: (max |d|, mean |d|) / RMS(want).
+pub fn rel_error(got: &[f32], want: &[f32]) -> (f64, f64) {
+    let n = want.len().max(1) as f64;
+    let rms = (want.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>() / n)
+        .sqrt()
+        .max(1e-30);
+    let mut max = 0f64;
+    let mut sum = 0f64;
+    for (g, w) in got.iter().zip(want) {
+        let d = (f64::from(*g) - f64::from(*w)).abs();
+        let d = if d.is_nan() { f64::INFINITY } else { d };
+        max = max.max(d);
+        sum += d;
+    }
+    if got.len() != want.len() {
+        return (f64::INFINITY, f64::INFINITY);
+    }
+    (max / rms, sum / n / rms)
+}
+
+/// Rounds through f16, as FP16 storage does.
+pub fn round_f16(v: f32) -> f32 {
+    half::f16::from_f32(v).to_f32()
+}
+
+/// Checks that an activation tensor has the storage dtype of the context.
+pub(crate) fn check_storage(ctx: &Context, t: &crate::vk::Tensor) -> Result<()> {
+    let want = match ctx.storage() {
+        crate::vk::StorageMode::F16 => crate::vk::DType::F16,
+        crate::vk::StorageMode::F32 => crate::vk::DType::F32,
+    };
+    if t.dtype() != want {
+        return Err(crate::error::Error::tensor(
+            t.name(),
+            format!(
+                "is {}, the engine's storage mode needs {}",
+                t.dtype().name(),
+                want.name()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+pub(crate) fn check_numel(t: &crate::vk::Tensor, n: usize) -> Result<()> {
+    if t.numel() != n {
+        return Err(crate::error::Error::tensor(
+            t.name(),
+            format!("has {} elements, expected {n}", t.numel()),
+        ));
+    }
+    Ok(())
+}

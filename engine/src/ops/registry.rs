@@ -1,0 +1,51 @@
+//! The one place that registers shaders. Every shader is compiled at build
+//! time (vk-shader-macros, shaderc built from source) twice: FP16 storage and
+//! FP32 storage (`-DSTORAGE_F32`). Debug info is stripped: naga's SPIR-V
+//! front end (used for reflection) rejects `OpLine` between type declarations.
+
+use crate::vk::{ShaderSource, StorageMode};
+
+/// A shader in both storage variants.
+#[derive(Clone, Copy, Debug)]
+pub struct OpShader {
+    pub name: &'static str,
+    f16: &'static [u32],
+    f32: &'static [u32],
+}
+
+impl OpShader {
+    pub fn source(&self, mode: StorageMode) -> ShaderSource {
+        ShaderSource {
+            name: self.name,
+            spirv: match mode {
+                StorageMode::F16 => self.f16,
+                StorageMode::F32 => self.f32,
+            },
+        }
+    }
+}
+
+macro_rules! register {
+    ($( $id:ident => $path:tt $(, define $def:tt)? ;)*) => {
+        $(
+            pub const $id: OpShader = OpShader {
+                name: stringify!($id),
+                f16: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_2 $(, define: $def "1")?),
+                f32: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_2, define: STORAGE_F32 "1" $(, define: $def "1")?),
+            };
+        )*
+        /// Every registered shader (used by tests that reflect them all).
+        pub const ALL: &[OpShader] = &[$($id),*];
+    };
+}
+
+register! {
+    AXPY => "../shaders/axpy.comp";
+    REDUCE_SUM => "../shaders/reduce_sum.comp";
+    REDUCE_SUM_F32 => "../shaders/reduce_sum.comp", define INPUT_F32;
+    SCALE_BY_SUM => "../shaders/scale_by_sum.comp";
+    COMPACT_POSITIVE => "../shaders/compact_positive.comp";
+    INDIRECT_ARGS => "../shaders/indirect_args.comp";
+    GATHER_SCALE => "../shaders/gather_scale.comp";
+    COPY_VEC4 => "../shaders/copy_vec4.comp";
+}

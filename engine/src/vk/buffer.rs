@@ -1,0 +1,539 @@
+//! Buffers, typed tensors and host-visible parameter buffers.
+
+use super::context::Context;
+use super::conv::map_oom;
+use crate::error::{Error, Result};
+use ash::vk;
+use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme};
+use gpu_allocator::MemoryLocation;
+use half::f16;
+use std::sync::Arc;
+
+/// Element type of a tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DType {
+    F16,
+    F32,
+    I32,
+    U32,
+    U8,
+}
+
+impl DType {
+    pub fn size(self) -> usize {
+        match self {
+            DType::F16 => 2,
+            DType::F32 | DType::I32 | DType::U32 => 4,
+            DType::U8 => 1,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            DType::F16 => "f16",
+            DType::F32 => "f32",
+            DType::I32 => "i32",
+            DType::U32 => "u32",
+            DType::U8 => "u8",
+        }
+    }
+    fn is_float(self) -> bool {
+        matches!(self, DType::F16 | DType::F32)
+    }
+}
+
+/// What a buffer is used for (every buffer is a storage buffer and a
+/// transfer source/destination).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BufferUsage {
+    /// Also usable as indirect dispatch arguments.
+    pub indirect: bool,
+}
+
+impl BufferUsage {
+    pub const STORAGE: BufferUsage = BufferUsage { indirect: false };
+    pub const INDIRECT: BufferUsage = BufferUsage { indirect: true };
+    fn flags(self) -> vk::BufferUsageFlags {
+        let mut f = vk::BufferUsageFlags::STORAGE_BUFFER
+            | vk::BufferUsageFlags::TRANSFER_SRC
+            | vk::BufferUsageFlags::TRANSFER_DST;
+        if self.indirect {
+            f |= vk::BufferUsageFlags::INDIRECT_BUFFER;
+        }
+        f
+    }
+}
+
+/// A buffer with its allocation but no reference to the context; owners
+/// destroy it explicitly. Used for the context's own staging buffers.
+pub(crate) struct RawBuffer {
+    pub raw: vk::Buffer,
+    pub size: u64,
+    allocation: Option<Allocation>,
+    name: String,
+}
+
+impl RawBuffer {
+    pub fn new(
+        ctx: &Context,
+        name: &str,
+        size: u64,
+        usage: vk::BufferUsageFlags,
+        location: MemoryLocation,
+    ) -> Result<RawBuffer> {
+        // Zero-sized buffers are invalid in Vulkan; round up so empty tensors work.
+        let size = size.max(4).next_multiple_of(4);
+        let info = vk::BufferCreateInfo::default()
+            .size(size)
+            .usage(usage)
+            .sharing_mode(vk::SharingMode::EXCLUSIVE);
+        // SAFETY: valid device and create info.
+        let raw =
+            unsafe { ctx.device.create_buffer(&info, None) }.map_err(map_oom("vkCreateBuffer"))?;
+        // SAFETY: `raw` was just created on this device.
+        let requirements = unsafe { ctx.device.get_buffer_memory_requirements(raw) };
+        let alloc = ctx.allocator().allocate(&AllocationCreateDesc {
+            name,
+            requirements,
+            location,
+            linear: true,
+            allocation_scheme: AllocationScheme::GpuAllocatorManaged,
+        });
+        let allocation = match alloc {
+            Ok(a) => a,
+            Err(e) => {
+                // SAFETY: the buffer has no memory bound and is unused.
+                unsafe { ctx.device.destroy_buffer(raw, None) };
+                return Err(Error::Alloc {
+                    name: name.to_string(),
+                    bytes: size,
+                    reason: e.to_string(),
+                });
+            }
+        };
+        // SAFETY: memory and offset come from the allocator for these requirements.
+        let bound = unsafe {
+            ctx.device
+                .bind_buffer_memory(raw, allocation.memory(), allocation.offset())
+        };
+        if let Err(e) = bound {
+            // SAFETY: unused buffer; allocation returned to the allocator.
+            unsafe { ctx.device.destroy_buffer(raw, None) };
+            let _ = ctx.allocator().free(allocation);
+            return Err(map_oom("vkBindBufferMemory")(e));
+        }
+        ctx.name(raw, name);
+        ctx.mem.add(allocation.size());
+        Ok(RawBuffer {
+            raw,
+            size,
+            allocation: Some(allocation),
+            name: name.to_string(),
+        })
+    }
+
+    pub fn destroy(mut self, ctx: &Context) {
+        // SAFETY: callers guarantee no pending GPU work uses the buffer.
+        unsafe { ctx.device.destroy_buffer(self.raw, None) };
+        if let Some(a) = self.allocation.take() {
+            ctx.mem.sub(a.size());
+            if let Err(e) = ctx.allocator().free(a) {
+                log::error!("freeing `{}`: {e}", self.name);
+            }
+        }
+    }
+
+    fn mapped(&self) -> Result<&[u8]> {
+        self.allocation
+            .as_ref()
+            .and_then(|a| a.mapped_slice())
+            .ok_or_else(|| Error::tensor(&self.name, "buffer is not host-visible"))
+    }
+
+    pub fn write(&self, offset: usize, data: &[u8]) -> Result<()> {
+        let ptr = self
+            .allocation
+            .as_ref()
+            .and_then(|a| a.mapped_ptr())
+            .ok_or_else(|| Error::tensor(&self.name, "buffer is not host-visible"))?;
+        if offset + data.len() > self.size as usize {
+            return Err(Error::tensor(&self.name, "write out of bounds"));
+        }
+        // SAFETY: the mapping is persistent and at least `size` bytes long
+        // (bounds checked above); no Rust reference to the mapped bytes is
+        // live during the copy, and callers guarantee the GPU is not using
+        // the range (see ParamBuffer::write and Context::upload_raw).
+        unsafe {
+            std::ptr::copy_nonoverlapping(
+                data.as_ptr(),
+                (ptr.as_ptr() as *mut u8).add(offset),
+                data.len(),
+            )
+        };
+        Ok(())
+    }
+
+    pub fn read(&self, offset: usize, out: &mut [u8]) -> Result<()> {
+        let slice = self.mapped()?;
+        let src = slice
+            .get(offset..offset + out.len())
+            .ok_or_else(|| Error::tensor(&self.name, "read out of bounds"))?;
+        out.copy_from_slice(src);
+        Ok(())
+    }
+}
+
+/// A device buffer owned by the engine. Destroyed on drop.
+pub struct Buffer {
+    ctx: Arc<Context>,
+    inner: Option<RawBuffer>,
+    host_visible: bool,
+    usage: BufferUsage,
+}
+
+impl Buffer {
+    /// A device-local storage buffer of `bytes` bytes.
+    pub fn new(ctx: &Arc<Context>, name: &str, bytes: u64, usage: BufferUsage) -> Result<Buffer> {
+        let inner = RawBuffer::new(ctx, name, bytes, usage.flags(), MemoryLocation::GpuOnly)?;
+        ctx.track(1);
+        Ok(Buffer {
+            ctx: ctx.clone(),
+            inner: Some(inner),
+            host_visible: false,
+            usage,
+        })
+    }
+
+    fn host(ctx: &Arc<Context>, name: &str, bytes: u64, usage: BufferUsage) -> Result<Buffer> {
+        let inner = RawBuffer::new(ctx, name, bytes, usage.flags(), MemoryLocation::CpuToGpu)?;
+        ctx.track(1);
+        Ok(Buffer {
+            ctx: ctx.clone(),
+            inner: Some(inner),
+            host_visible: true,
+            usage,
+        })
+    }
+
+    fn inner(&self) -> &RawBuffer {
+        // Invariant: `inner` is Some until drop.
+        match &self.inner {
+            Some(b) => b,
+            None => unreachable!("buffer used after drop"),
+        }
+    }
+
+    pub fn raw(&self) -> vk::Buffer {
+        self.inner().raw
+    }
+    pub fn size(&self) -> u64 {
+        self.inner().size
+    }
+    pub fn name(&self) -> &str {
+        &self.inner().name
+    }
+    /// Whether it can hold indirect dispatch arguments.
+    pub fn is_indirect(&self) -> bool {
+        self.usage.indirect
+    }
+    pub fn context(&self) -> &Arc<Context> {
+        &self.ctx
+    }
+
+    /// Writes bytes at `offset` (through staging unless host-visible).
+    pub fn write_bytes(&self, offset: u64, data: &[u8]) -> Result<()> {
+        if offset + data.len() as u64 > self.size() {
+            return Err(Error::tensor(
+                self.name(),
+                format!(
+                    "write of {} bytes at {offset} exceeds size {}",
+                    data.len(),
+                    self.size()
+                ),
+            ));
+        }
+        if self.host_visible {
+            return self.inner().write(offset as usize, data);
+        }
+        self.ctx.upload_raw(self.raw(), offset, data)
+    }
+
+    /// Reads `len` bytes at `offset`.
+    pub fn read_bytes(&self, offset: u64, len: usize) -> Result<Vec<u8>> {
+        if offset + len as u64 > self.size() {
+            return Err(Error::tensor(
+                self.name(),
+                format!(
+                    "read of {len} bytes at {offset} exceeds size {}",
+                    self.size()
+                ),
+            ));
+        }
+        if self.host_visible {
+            let mut out = vec![0u8; len];
+            self.inner().read(offset as usize, &mut out)?;
+            return Ok(out);
+        }
+        self.ctx.download_raw(self.raw(), offset, len)
+    }
+
+    /// Fills the buffer with a 32-bit pattern (through staging).
+    pub fn fill_u32(&self, value: u32) -> Result<()> {
+        let words = (self.size() / 4) as usize;
+        self.write_bytes(0, bytemuck::cast_slice(&vec![value; words]))
+    }
+}
+
+impl Drop for Buffer {
+    fn drop(&mut self) {
+        if let Some(b) = self.inner.take() {
+            b.destroy(&self.ctx);
+            self.ctx.track(-1);
+        }
+    }
+}
+
+/// A named, shaped, typed view of a device buffer.
+#[derive(Clone)]
+pub struct Tensor {
+    buf: Arc<Buffer>,
+    shape: Vec<usize>,
+    dtype: DType,
+    name: String,
+}
+
+impl Tensor {
+    /// A new zero-initialised device tensor.
+    pub fn new(ctx: &Arc<Context>, name: &str, shape: &[usize], dtype: DType) -> Result<Tensor> {
+        Self::with_usage(ctx, name, shape, dtype, BufferUsage::STORAGE)
+    }
+
+    pub fn with_usage(
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        usage: BufferUsage,
+    ) -> Result<Tensor> {
+        let numel = checked_numel(name, shape)?;
+        let bytes = (numel as u64)
+            .checked_mul(dtype.size() as u64)
+            .ok_or_else(|| Error::tensor(name, "size overflows"))?;
+        let max = ctx.info().max_storage_buffer_range as u64;
+        if bytes > max {
+            return Err(Error::tensor(
+                name,
+                format!("{bytes} bytes exceed the device's maxStorageBufferRange ({max})"),
+            ));
+        }
+        let buf = Buffer::new(ctx, name, bytes, usage)?;
+        buf.fill_u32(0)?;
+        Ok(Tensor {
+            buf: Arc::new(buf),
+            shape: shape.to_vec(),
+            dtype,
+            name: name.to_string(),
+        })
+    }
+
+    /// A tensor of the engine's activation dtype (F16, or F32 in FP32 mode).
+    pub fn activation(ctx: &Arc<Context>, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let dtype = match ctx.storage() {
+            super::StorageMode::F16 => DType::F16,
+            super::StorageMode::F32 => DType::F32,
+        };
+        Self::new(ctx, name, shape, dtype)
+    }
+
+    /// Uploads f32 values, converting to the tensor's float dtype.
+    pub fn from_f32(
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        data: &[f32],
+    ) -> Result<Tensor> {
+        let t = Self::new(ctx, name, shape, dtype)?;
+        t.write_f32(data)?;
+        Ok(t)
+    }
+
+    pub fn from_u32(
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: &[usize],
+        data: &[u32],
+    ) -> Result<Tensor> {
+        let t = Self::new(ctx, name, shape, DType::U32)?;
+        t.write_pod(data)?;
+        Ok(t)
+    }
+
+    pub fn from_i32(
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: &[usize],
+        data: &[i32],
+    ) -> Result<Tensor> {
+        let t = Self::new(ctx, name, shape, DType::I32)?;
+        t.write_pod(data)?;
+        Ok(t)
+    }
+
+    pub fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn bytes(&self) -> u64 {
+        (self.numel() * self.dtype.size()) as u64
+    }
+    pub fn buffer(&self) -> &Arc<Buffer> {
+        &self.buf
+    }
+
+    fn check_len(&self, n: usize) -> Result<()> {
+        if n != self.numel() {
+            return Err(Error::tensor(
+                &self.name,
+                format!(
+                    "expected {} elements (shape {:?}), got {n}",
+                    self.numel(),
+                    self.shape
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Writes f32 values, converting to F16 with `half` where needed.
+    pub fn write_f32(&self, data: &[f32]) -> Result<()> {
+        self.check_len(data.len())?;
+        match self.dtype {
+            DType::F32 => self.buf.write_bytes(0, bytemuck::cast_slice(data)),
+            DType::F16 => {
+                let mut h = vec![f16::ZERO; data.len()];
+                half::slice::HalfFloatSliceExt::convert_from_f32_slice(&mut h[..], data);
+                self.buf.write_bytes(0, bytemuck::cast_slice(&h))
+            }
+            d => Err(Error::tensor(
+                &self.name,
+                format!("write_f32 on a {} tensor", d.name()),
+            )),
+        }
+    }
+
+    /// Reads the tensor as f32 (F16 is widened).
+    pub fn read_f32(&self) -> Result<Vec<f32>> {
+        let bytes = self.buf.read_bytes(0, self.bytes() as usize)?;
+        match self.dtype {
+            DType::F32 => Ok(bytemuck::pod_collect_to_vec(&bytes)),
+            DType::F16 => {
+                let h: Vec<f16> = bytemuck::pod_collect_to_vec(&bytes);
+                let mut out = vec![0f32; h.len()];
+                half::slice::HalfFloatSliceExt::convert_to_f32_slice(&h[..], &mut out);
+                Ok(out)
+            }
+            DType::I32 => Ok(bytemuck::pod_collect_to_vec::<u8, i32>(&bytes)
+                .into_iter()
+                .map(|v| v as f32)
+                .collect()),
+            DType::U32 => Ok(bytemuck::pod_collect_to_vec::<u8, u32>(&bytes)
+                .into_iter()
+                .map(|v| v as f32)
+                .collect()),
+            DType::U8 => Ok(bytes.into_iter().map(f32::from).collect()),
+        }
+    }
+
+    /// Writes raw elements of the tensor's own type.
+    pub fn write_pod<T: bytemuck::Pod>(&self, data: &[T]) -> Result<()> {
+        if std::mem::size_of::<T>() != self.dtype.size() {
+            return Err(Error::tensor(
+                &self.name,
+                format!(
+                    "element size {} does not match {}",
+                    std::mem::size_of::<T>(),
+                    self.dtype.name()
+                ),
+            ));
+        }
+        self.check_len(data.len())?;
+        self.buf.write_bytes(0, bytemuck::cast_slice(data))
+    }
+
+    /// Reads raw elements of the tensor's own type.
+    pub fn read_pod<T: bytemuck::Pod>(&self) -> Result<Vec<T>> {
+        if std::mem::size_of::<T>() != self.dtype.size() {
+            return Err(Error::tensor(
+                &self.name,
+                format!(
+                    "element size {} does not match {}",
+                    std::mem::size_of::<T>(),
+                    self.dtype.name()
+                ),
+            ));
+        }
+        let bytes = self.buf.read_bytes(0, self.bytes() as usize)?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    /// Same buffer, another shape of the same element count.
+    pub fn reshaped(&self, shape: &[usize]) -> Result<Tensor> {
+        let n = checked_numel(&self.name, shape)?;
+        self.check_len(n)?;
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            ..self.clone()
+        })
+    }
+
+    pub fn is_float(&self) -> bool {
+        self.dtype.is_float()
+    }
+}
+
+fn checked_numel(name: &str, shape: &[usize]) -> Result<usize> {
+    shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| Error::tensor(name, format!("shape {shape:?} overflows")))
+}
+
+/// A host-visible buffer for values that change per submit (poses, counts).
+/// Written directly by the host; writes become visible to the next submit.
+pub struct ParamBuffer {
+    buf: Arc<Buffer>,
+}
+
+impl ParamBuffer {
+    pub fn new(ctx: &Arc<Context>, name: &str, bytes: u64) -> Result<ParamBuffer> {
+        Ok(ParamBuffer {
+            buf: Arc::new(Buffer::host(ctx, name, bytes, BufferUsage::STORAGE)?),
+        })
+    }
+
+    /// Writes a POD value (or slice) at `offset`. The caller must not write
+    /// while a submission that reads this buffer is in flight; graphs wait for
+    /// their previous submission before returning from `submit`/`run`.
+    pub fn write<T: bytemuck::Pod>(&self, offset: u64, value: &[T]) -> Result<()> {
+        self.buf.write_bytes(offset, bytemuck::cast_slice(value))
+    }
+
+    pub fn read<T: bytemuck::Pod>(&self, offset: u64, count: usize) -> Result<Vec<T>> {
+        let bytes = self
+            .buf
+            .read_bytes(offset, count * std::mem::size_of::<T>())?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    pub fn buffer(&self) -> &Arc<Buffer> {
+        &self.buf
+    }
+}

@@ -1,0 +1,1130 @@
+//! Instance, validation, physical-device choice, logical device, allocator
+//! and the reusable staging area.
+
+use super::buffer::RawBuffer;
+use super::conv::{self, map_create, map_oom, map_oom_lost};
+use super::pipeline::{Pipeline, PipelineKey};
+use crate::error::{Error, Result};
+use ash::vk;
+use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
+use gpu_allocator::{AllocationSizes, AllocatorDebugSettings, MemoryLocation};
+use std::collections::HashMap;
+use std::ffi::{c_void, CStr, CString};
+use std::mem::ManuallyDrop;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+
+const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
+/// Staging chunks never exceed this; larger transfers are split.
+const STAGING_MAX: u64 = 64 << 20;
+/// How long a blocking wait on a fence may take before it is reported.
+pub(crate) const FENCE_TIMEOUT_NS: u64 = 600_000_000_000;
+
+/// Which device to use: an index into [`enumerate_devices`] or a substring of its name.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum DeviceSelector {
+    Index(usize),
+    Name(String),
+}
+
+impl std::str::FromStr for DeviceSelector {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        Ok(match s.parse::<usize>() {
+            Ok(i) => DeviceSelector::Index(i),
+            Err(_) => DeviceSelector::Name(s.to_string()),
+        })
+    }
+}
+
+impl std::fmt::Display for DeviceSelector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DeviceSelector::Index(i) => write!(f, "#{i}"),
+            DeviceSelector::Name(n) => write!(f, "\"{n}\""),
+        }
+    }
+}
+
+/// Activation/weight storage precision of the whole engine.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum StorageMode {
+    /// FP16 buffers, f32 accumulation (the default).
+    #[default]
+    F16,
+    /// FP32 buffers everywhere, for tight parity runs.
+    F32,
+}
+
+/// Device features the engine knows about.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Feature {
+    StorageBuffer16BitAccess,
+    ShaderFloat16,
+    ShaderInt8,
+    StorageBuffer8BitAccess,
+    ShaderInt64,
+    Timestamps,
+}
+
+impl Feature {
+    pub const ALL: [Feature; 6] = [
+        Feature::StorageBuffer16BitAccess,
+        Feature::ShaderFloat16,
+        Feature::ShaderInt8,
+        Feature::StorageBuffer8BitAccess,
+        Feature::ShaderInt64,
+        Feature::Timestamps,
+    ];
+
+    /// The Vulkan spelling of the feature.
+    pub fn vk_name(self) -> &'static str {
+        match self {
+            Feature::StorageBuffer16BitAccess => "storageBuffer16BitAccess",
+            Feature::ShaderFloat16 => "shaderFloat16",
+            Feature::ShaderInt8 => "shaderInt8",
+            Feature::StorageBuffer8BitAccess => "storageBuffer8BitAccess",
+            Feature::ShaderInt64 => "shaderInt64",
+            Feature::Timestamps => "timestampComputeAndGraphics",
+        }
+    }
+
+    pub fn from_vk_name(s: &str) -> Option<Feature> {
+        Feature::ALL.into_iter().find(|f| f.vk_name() == s)
+    }
+}
+
+/// Options for [`Context::new`]. [`ContextOptions::from_env`] reads the
+/// environment switches documented in the README.
+#[derive(Clone, Debug, Default)]
+pub struct ContextOptions {
+    /// Enable `VK_LAYER_KHRONOS_validation` and collect its messages.
+    pub validation: bool,
+    /// Also enable synchronization validation (checks the derived barriers).
+    pub sync_validation: bool,
+    pub device: Option<DeviceSelector>,
+    /// Extra features that must be present (beyond storageBuffer16BitAccess).
+    pub require: Vec<Feature>,
+    /// Features to treat as absent even if the device has them (tests, and the
+    /// switches that turn fast paths off).
+    pub mask: Vec<Feature>,
+    pub storage: StorageMode,
+    /// On-disk `VkPipelineCache`; off unless set.
+    pub pipeline_cache: Option<PathBuf>,
+}
+
+impl ContextOptions {
+    /// `CVRECON_VALIDATION=1|sync`, `CVRECON_DEVICE=<index|name>`,
+    /// `CVRECON_FP32=1`, `CVRECON_NO_FP16_ARITH=1`, `CVRECON_PIPELINE_CACHE=<file>`.
+    pub fn from_env() -> Self {
+        let flag = |k: &str| {
+            std::env::var(k)
+                .map(|v| !v.is_empty() && v != "0")
+                .unwrap_or(false)
+        };
+        let validation_var = std::env::var("CVRECON_VALIDATION").unwrap_or_default();
+        let mut o = ContextOptions {
+            validation: flag("CVRECON_VALIDATION"),
+            sync_validation: validation_var == "sync",
+            device: std::env::var("CVRECON_DEVICE")
+                .ok()
+                .filter(|s| !s.is_empty())
+                .and_then(|s| s.parse().ok()),
+            storage: if flag("CVRECON_FP32") {
+                StorageMode::F32
+            } else {
+                StorageMode::F16
+            },
+            pipeline_cache: std::env::var_os("CVRECON_PIPELINE_CACHE").map(PathBuf::from),
+            ..Default::default()
+        };
+        if flag("CVRECON_NO_FP16_ARITH") {
+            o.mask.push(Feature::ShaderFloat16);
+        }
+        o
+    }
+}
+
+/// What a physical device offers, as `cvrecon devices` prints it.
+#[derive(Clone, Debug)]
+pub struct DeviceInfo {
+    pub index: usize,
+    pub name: String,
+    pub device_type: &'static str,
+    pub api_version: (u32, u32, u32),
+    pub driver: String,
+    pub device_local_bytes: u64,
+    pub host_visible_bytes: u64,
+    pub storage_buffer_16bit: bool,
+    pub shader_float16: bool,
+    pub shader_int8: bool,
+    pub storage_buffer_8bit: bool,
+    pub shader_int64: bool,
+    pub subgroup_size: u32,
+    pub max_storage_buffer_range: u32,
+    pub max_workgroup_invocations: u32,
+    pub max_workgroup_size: [u32; 3],
+    pub max_workgroup_count: [u32; 3],
+    pub max_shared_memory: u32,
+    pub max_push_constants: u32,
+    pub min_storage_buffer_offset_alignment: u64,
+    pub timestamp_period_ns: f32,
+    pub timestamps: bool,
+    pub compute_queue_family: Option<u32>,
+    rank: u32,
+}
+
+impl DeviceInfo {
+    pub fn has(&self, f: Feature) -> bool {
+        match f {
+            Feature::StorageBuffer16BitAccess => self.storage_buffer_16bit,
+            Feature::ShaderFloat16 => self.shader_float16,
+            Feature::ShaderInt8 => self.shader_int8,
+            Feature::StorageBuffer8BitAccess => self.storage_buffer_8bit,
+            Feature::ShaderInt64 => self.shader_int64,
+            Feature::Timestamps => self.timestamps,
+        }
+    }
+}
+
+/// Messages of the validation layer (and other debug-utils sources of
+/// severity warning or error). Tests fail on any.
+#[derive(Debug, Default)]
+pub struct ValidationLog {
+    messages: Mutex<Vec<String>>,
+}
+
+impl ValidationLog {
+    fn lock(&self) -> MutexGuard<'_, Vec<String>> {
+        self.messages.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    pub fn push(&self, m: String) {
+        self.lock().push(m);
+    }
+    pub fn take(&self) -> Vec<String> {
+        std::mem::take(&mut *self.lock())
+    }
+    pub fn snapshot(&self) -> Vec<String> {
+        self.lock().clone()
+    }
+    pub fn len(&self) -> usize {
+        self.lock().len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+unsafe extern "system" fn debug_callback(
+    severity: vk::DebugUtilsMessageSeverityFlagsEXT,
+    types: vk::DebugUtilsMessageTypeFlagsEXT,
+    data: *const vk::DebugUtilsMessengerCallbackDataEXT<'_>,
+    user: *mut c_void,
+) -> vk::Bool32 {
+    // SAFETY: the loader passes a valid callback-data pointer for the duration
+    // of the call; `user` is the `Arc<ValidationLog>` leaked in `Context::new`,
+    // reclaimed only after the messenger and instance are destroyed.
+    let (msg, log) = unsafe {
+        let msg = if data.is_null() || (*data).p_message.is_null() {
+            String::from("<no message>")
+        } else {
+            CStr::from_ptr((*data).p_message)
+                .to_string_lossy()
+                .into_owned()
+        };
+        (msg, &*(user as *const ValidationLog))
+    };
+    let line = format!("[{severity:?} {types:?}] {msg}");
+    if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR) {
+        log::error!("{line}");
+    } else {
+        log::warn!("{line}");
+    }
+    log.push(line);
+    vk::FALSE
+}
+
+fn cstr_field(raw: &[std::ffi::c_char]) -> String {
+    let bytes: Vec<u8> = raw
+        .iter()
+        .take_while(|&&c| c != 0)
+        .map(|&c| c as u8)
+        .collect();
+    String::from_utf8_lossy(&bytes).into_owned()
+}
+
+fn load_entry() -> Result<ash::Entry> {
+    // SAFETY: loading the system Vulkan loader; it is kept alive by `Context`.
+    unsafe { ash::Entry::load() }.map_err(|e| Error::Loader {
+        reason: e.to_string(),
+    })
+}
+
+struct InstanceBits {
+    entry: ash::Entry,
+    instance: ash::Instance,
+    debug: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
+    log: Arc<ValidationLog>,
+    log_ptr: *const ValidationLog,
+}
+
+fn create_instance(opts: &ContextOptions) -> Result<InstanceBits> {
+    let entry = load_entry()?;
+    // SAFETY: plain enumeration calls on a loaded entry.
+    let layers = unsafe { entry.enumerate_instance_layer_properties() }
+        .map_err(map_oom("vkEnumerateInstanceLayerProperties"))?;
+    let have_validation = layers
+        .iter()
+        .any(|l| cstr_field(&l.layer_name) == VALIDATION_LAYER.to_string_lossy());
+    if opts.validation && !have_validation {
+        return Err(Error::NoValidationLayer {
+            layer: VALIDATION_LAYER.to_string_lossy().into_owned(),
+        });
+    }
+    // SAFETY: as above.
+    let exts = unsafe { entry.enumerate_instance_extension_properties(None) }
+        .map_err(map_oom("vkEnumerateInstanceExtensionProperties"))?;
+    let has_ext = |name: &CStr| {
+        exts.iter()
+            .any(|e| cstr_field(&e.extension_name) == name.to_string_lossy())
+    };
+    let debug_utils = has_ext(ash::ext::debug_utils::NAME);
+    let mut ext_names = Vec::new();
+    if debug_utils {
+        ext_names.push(ash::ext::debug_utils::NAME.as_ptr());
+    }
+    let mut layer_names = Vec::new();
+    let mut validation_features = false;
+    if opts.validation {
+        layer_names.push(VALIDATION_LAYER.as_ptr());
+        // SAFETY: enumeration for a layer we know is present.
+        let lexts =
+            unsafe { entry.enumerate_instance_extension_properties(Some(VALIDATION_LAYER)) }
+                .map_err(map_oom("vkEnumerateInstanceExtensionProperties"))?;
+        validation_features = lexts.iter().any(|e| {
+            cstr_field(&e.extension_name) == ash::ext::validation_features::NAME.to_string_lossy()
+        });
+        if validation_features && opts.sync_validation {
+            ext_names.push(ash::ext::validation_features::NAME.as_ptr());
+        }
+    }
+
+    let app_name = c"cvrecon";
+    let app = vk::ApplicationInfo::default()
+        .application_name(app_name)
+        .engine_name(app_name)
+        .api_version(vk::API_VERSION_1_2);
+
+    let log = Arc::new(ValidationLog::default());
+    let log_ptr = Arc::into_raw(log.clone());
+    let mut messenger_info = vk::DebugUtilsMessengerCreateInfoEXT::default()
+        .message_severity(
+            vk::DebugUtilsMessageSeverityFlagsEXT::WARNING
+                | vk::DebugUtilsMessageSeverityFlagsEXT::ERROR,
+        )
+        .message_type(
+            vk::DebugUtilsMessageTypeFlagsEXT::GENERAL
+                | vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
+                | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
+        )
+        .pfn_user_callback(Some(debug_callback))
+        .user_data(log_ptr as *mut c_void);
+    let enables = [vk::ValidationFeatureEnableEXT::SYNCHRONIZATION_VALIDATION];
+    let mut vfeatures = vk::ValidationFeaturesEXT::default().enabled_validation_features(&enables);
+
+    let mut info = vk::InstanceCreateInfo::default()
+        .application_info(&app)
+        .enabled_layer_names(&layer_names)
+        .enabled_extension_names(&ext_names);
+    if debug_utils {
+        info = info.push_next(&mut messenger_info);
+    }
+    if opts.validation && opts.sync_validation && validation_features {
+        info = info.push_next(&mut vfeatures);
+    }
+    // SAFETY: all pointers in `info` outlive the call.
+    let instance = match unsafe { entry.create_instance(&info, None) } {
+        Ok(i) => i,
+        Err(e) => {
+            // SAFETY: no instance holds the pointer any more.
+            drop(unsafe { Arc::from_raw(log_ptr) });
+            return Err(map_create("vkCreateInstance")(e));
+        }
+    };
+    let debug = if debug_utils {
+        let loader = ash::ext::debug_utils::Instance::new(&entry, &instance);
+        let mi = vk::DebugUtilsMessengerCreateInfoEXT {
+            p_next: std::ptr::null(),
+            ..messenger_info
+        };
+        // SAFETY: valid instance and create info.
+        match unsafe { loader.create_debug_utils_messenger(&mi, None) } {
+            Ok(m) => Some((loader, m)),
+            Err(e) => {
+                // SAFETY: nothing else uses the instance yet.
+                unsafe { instance.destroy_instance(None) };
+                // SAFETY: the instance holding the pointer is gone.
+                drop(unsafe { Arc::from_raw(log_ptr) });
+                return Err(map_oom("vkCreateDebugUtilsMessengerEXT")(e));
+            }
+        }
+    } else {
+        None
+    };
+    Ok(InstanceBits {
+        entry,
+        instance,
+        debug,
+        log,
+        log_ptr,
+    })
+}
+
+fn destroy_instance(bits: InstanceBits) {
+    // SAFETY: called once, after every child object has been destroyed.
+    unsafe {
+        if let Some((loader, m)) = &bits.debug {
+            loader.destroy_debug_utils_messenger(*m, None);
+        }
+        bits.instance.destroy_instance(None);
+        drop(Arc::from_raw(bits.log_ptr));
+    }
+    drop(bits.entry);
+}
+
+fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> DeviceInfo {
+    // SAFETY: `pd` was enumerated from `instance`; the query structs are
+    // default-initialised and chained correctly.
+    unsafe {
+        let props = instance.get_physical_device_properties(pd);
+        let mut subgroup = vk::PhysicalDeviceSubgroupProperties::default();
+        let mut driver = vk::PhysicalDeviceDriverProperties::default();
+        let mut props2 = vk::PhysicalDeviceProperties2::default()
+            .push_next(&mut subgroup)
+            .push_next(&mut driver);
+        let api = props.api_version;
+        let has12 = vk::api_version_major(api) > 1 || vk::api_version_minor(api) >= 2;
+        if has12 {
+            instance.get_physical_device_properties2(pd, &mut props2);
+        }
+        let mut f11 = vk::PhysicalDeviceVulkan11Features::default();
+        let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
+        let mut f2 = vk::PhysicalDeviceFeatures2::default()
+            .push_next(&mut f11)
+            .push_next(&mut f12);
+        if has12 {
+            instance.get_physical_device_features2(pd, &mut f2);
+        }
+        let base = f2.features;
+        let mem = instance.get_physical_device_memory_properties(pd);
+        let mut device_local = 0;
+        let mut host_visible = 0;
+        for (i, heap) in mem.memory_heaps_as_slice().iter().enumerate() {
+            if heap.flags.contains(vk::MemoryHeapFlags::DEVICE_LOCAL) {
+                device_local += heap.size;
+            }
+            let visible = mem.memory_types_as_slice().iter().any(|t| {
+                t.heap_index as usize == i
+                    && t.property_flags
+                        .contains(vk::MemoryPropertyFlags::HOST_VISIBLE)
+            });
+            if visible {
+                host_visible += heap.size;
+            }
+        }
+        let families = instance.get_physical_device_queue_family_properties(pd);
+        let compute = families
+            .iter()
+            .position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE))
+            .map(|i| i as u32);
+        let ts_bits = compute
+            .map(|i| families[i as usize].timestamp_valid_bits)
+            .unwrap_or(0);
+        let l = props.limits;
+        let (ty, rank) = conv::device_type(props.device_type);
+        DeviceInfo {
+            index,
+            name: cstr_field(&props.device_name),
+            device_type: ty,
+            api_version: (
+                vk::api_version_major(api),
+                vk::api_version_minor(api),
+                vk::api_version_patch(api),
+            ),
+            driver: format!(
+                "{} {}",
+                cstr_field(&driver.driver_name),
+                cstr_field(&driver.driver_info)
+            )
+            .trim()
+            .to_string(),
+            device_local_bytes: device_local,
+            host_visible_bytes: host_visible,
+            storage_buffer_16bit: has12 && f11.storage_buffer16_bit_access == vk::TRUE,
+            shader_float16: has12 && f12.shader_float16 == vk::TRUE,
+            shader_int8: has12 && f12.shader_int8 == vk::TRUE,
+            storage_buffer_8bit: has12 && f12.storage_buffer8_bit_access == vk::TRUE,
+            shader_int64: base.shader_int64 == vk::TRUE,
+            subgroup_size: subgroup.subgroup_size,
+            max_storage_buffer_range: l.max_storage_buffer_range,
+            max_workgroup_invocations: l.max_compute_work_group_invocations,
+            max_workgroup_size: l.max_compute_work_group_size,
+            max_workgroup_count: l.max_compute_work_group_count,
+            max_shared_memory: l.max_compute_shared_memory_size,
+            max_push_constants: l.max_push_constants_size,
+            min_storage_buffer_offset_alignment: l.min_storage_buffer_offset_alignment,
+            timestamp_period_ns: l.timestamp_period,
+            timestamps: ts_bits > 0 && l.timestamp_compute_and_graphics == vk::TRUE,
+            compute_queue_family: compute,
+            rank: if has12 { rank } else { rank + 100 },
+        }
+    }
+}
+
+/// Lists the Vulkan devices (creates a short-lived instance).
+pub fn enumerate_devices() -> Result<Vec<DeviceInfo>> {
+    let bits = create_instance(&ContextOptions::default())?;
+    // SAFETY: valid instance.
+    let pds = unsafe { bits.instance.enumerate_physical_devices() };
+    let out = pds.map(|pds| {
+        pds.iter()
+            .enumerate()
+            .map(|(i, pd)| describe(&bits.instance, *pd, i))
+            .collect()
+    });
+    destroy_instance(bits);
+    out.map_err(map_oom("vkEnumeratePhysicalDevices"))
+}
+
+/// Host-side bookkeeping of device memory, for `cvrecon bench` and budgets.
+#[derive(Debug, Default)]
+pub(crate) struct MemStats {
+    pub live: AtomicU64,
+    pub peak: AtomicU64,
+}
+
+impl MemStats {
+    pub fn add(&self, bytes: u64) {
+        let now = self.live.fetch_add(bytes, Ordering::Relaxed) + bytes;
+        self.peak.fetch_max(now, Ordering::Relaxed);
+    }
+    pub fn sub(&self, bytes: u64) {
+        self.live.fetch_sub(bytes, Ordering::Relaxed);
+    }
+}
+
+/// The reusable staging area and one-shot command buffer for transfers.
+struct Transfer {
+    pool: vk::CommandPool,
+    cmd: vk::CommandBuffer,
+    fence: vk::Fence,
+    upload: Option<RawBuffer>,
+    download: Option<RawBuffer>,
+}
+
+/// The device, its queue and allocator. Shared as `Arc<Context>`.
+pub struct Context {
+    inst: ManuallyDrop<InstanceBits>,
+    debug_device: Option<ash::ext::debug_utils::Device>,
+    pub(crate) device: ash::Device,
+    queue: Mutex<vk::Queue>,
+    pub(crate) queue_family: u32,
+    allocator: ManuallyDrop<Mutex<Allocator>>,
+    pub(crate) pipeline_cache: vk::PipelineCache,
+    cache_path: Option<PathBuf>,
+    transfer: Mutex<Transfer>,
+    pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
+    pub(crate) mem: MemStats,
+    live_objects: AtomicI64,
+    info: DeviceInfo,
+    storage: StorageMode,
+    fp16_arith: bool,
+    timestamps: bool,
+}
+
+impl Context {
+    /// Creates the instance, picks a device and creates the logical device.
+    pub fn new(opts: &ContextOptions) -> Result<Arc<Context>> {
+        let bits = create_instance(opts)?;
+        match Self::with_instance(bits, opts) {
+            Ok(ctx) => Ok(ctx),
+            Err((bits, e)) => {
+                if let Some(bits) = bits {
+                    destroy_instance(bits);
+                }
+                Err(e)
+            }
+        }
+    }
+
+    fn with_instance(
+        bits: InstanceBits,
+        opts: &ContextOptions,
+    ) -> std::result::Result<Arc<Context>, (Option<InstanceBits>, Error)> {
+        // SAFETY: valid instance.
+        let pds = match unsafe { bits.instance.enumerate_physical_devices() } {
+            Ok(p) => p,
+            Err(e) => return Err((Some(bits), map_oom("vkEnumeratePhysicalDevices")(e))),
+        };
+        let infos: Vec<DeviceInfo> = pds
+            .iter()
+            .enumerate()
+            .map(|(i, pd)| describe(&bits.instance, *pd, i))
+            .collect();
+        let chosen = match choose_device(&infos, opts) {
+            Ok(i) => i,
+            Err(e) => return Err((Some(bits), e)),
+        };
+        let mut info = infos[chosen].clone();
+        for m in &opts.mask {
+            match m {
+                Feature::StorageBuffer16BitAccess => info.storage_buffer_16bit = false,
+                Feature::ShaderFloat16 => info.shader_float16 = false,
+                Feature::ShaderInt8 => info.shader_int8 = false,
+                Feature::StorageBuffer8BitAccess => info.storage_buffer_8bit = false,
+                Feature::ShaderInt64 => info.shader_int64 = false,
+                Feature::Timestamps => info.timestamps = false,
+            }
+        }
+        if let Err(e) = check_required(&info, opts) {
+            return Err((Some(bits), e));
+        }
+        let pd = pds[chosen];
+        let Some(family) = info.compute_queue_family else {
+            return Err((Some(bits), Error::NoComputeQueue { device: info.name }));
+        };
+        let prio = [1.0f32];
+        let qinfo = [vk::DeviceQueueCreateInfo::default()
+            .queue_family_index(family)
+            .queue_priorities(&prio)];
+        let mut f11 =
+            vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(true);
+        let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
+            .shader_float16(info.shader_float16)
+            .shader_int8(info.shader_int8)
+            .storage_buffer8_bit_access(info.storage_buffer_8bit);
+        let base = vk::PhysicalDeviceFeatures::default().shader_int64(info.shader_int64);
+        let mut f2 = vk::PhysicalDeviceFeatures2::default()
+            .features(base)
+            .push_next(&mut f11)
+            .push_next(&mut f12);
+        let dinfo = vk::DeviceCreateInfo::default()
+            .queue_create_infos(&qinfo)
+            .push_next(&mut f2);
+        // SAFETY: `pd` belongs to this instance; the create info is valid.
+        let device = match unsafe { bits.instance.create_device(pd, &dinfo, None) } {
+            Ok(d) => d,
+            Err(e) => return Err((Some(bits), map_create("vkCreateDevice")(e))),
+        };
+        // SAFETY: family/index 0 were requested above.
+        let queue = unsafe { device.get_device_queue(family, 0) };
+        let debug_device = bits
+            .debug
+            .as_ref()
+            .map(|_| ash::ext::debug_utils::Device::new(&bits.instance, &device));
+        let allocator = Allocator::new(&AllocatorCreateDesc {
+            instance: bits.instance.clone(),
+            device: device.clone(),
+            physical_device: pd,
+            debug_settings: {
+                // Leaks are checked by tests through `allocator_report`.
+                let mut d = AllocatorDebugSettings::default();
+                d.log_leaks_on_shutdown = false;
+                d
+            },
+            buffer_device_address: false,
+            allocation_sizes: AllocationSizes::default(),
+        });
+        let allocator = match allocator {
+            Ok(a) => a,
+            Err(e) => {
+                // SAFETY: nothing was created on the device yet.
+                unsafe { device.destroy_device(None) };
+                return Err((
+                    Some(bits),
+                    Error::Alloc {
+                        name: "allocator".into(),
+                        bytes: 0,
+                        reason: e.to_string(),
+                    },
+                ));
+            }
+        };
+        let cache_data = opts
+            .pipeline_cache
+            .as_ref()
+            .and_then(|p| std::fs::read(p).ok())
+            .unwrap_or_default();
+        let fp16_arith = info.shader_float16;
+        let timestamps = info.timestamps;
+        let mut ctx = Context {
+            inst: ManuallyDrop::new(bits),
+            debug_device,
+            device,
+            queue: Mutex::new(queue),
+            queue_family: family,
+            allocator: ManuallyDrop::new(Mutex::new(allocator)),
+            pipeline_cache: vk::PipelineCache::null(),
+            cache_path: opts.pipeline_cache.clone(),
+            transfer: Mutex::new(Transfer {
+                pool: vk::CommandPool::null(),
+                cmd: vk::CommandBuffer::null(),
+                fence: vk::Fence::null(),
+                upload: None,
+                download: None,
+            }),
+            pipelines: Mutex::new(HashMap::new()),
+            mem: MemStats::default(),
+            live_objects: AtomicI64::new(0),
+            info,
+            storage: opts.storage,
+            fp16_arith,
+            timestamps,
+        };
+        // From here on `Drop for Context` cleans up whatever was created.
+        if let Err(e) = ctx.init_objects(&cache_data) {
+            // Dropping the context destroys what it created, instance included.
+            drop(ctx);
+            return Err((None, e));
+        }
+        Ok(Arc::new(ctx))
+    }
+
+    fn init_objects(&mut self, cache_data: &[u8]) -> Result<()> {
+        let pc_info = vk::PipelineCacheCreateInfo::default().initial_data(cache_data);
+        // SAFETY: valid device; a stale or foreign cache blob is rejected by the
+        // driver's header check and treated as empty.
+        self.pipeline_cache = match unsafe { self.device.create_pipeline_cache(&pc_info, None) } {
+            Ok(c) => c,
+            Err(_) => {
+                let empty = vk::PipelineCacheCreateInfo::default();
+                // SAFETY: as above, with no initial data.
+                unsafe { self.device.create_pipeline_cache(&empty, None) }
+                    .map_err(map_oom("vkCreatePipelineCache"))?
+            }
+        };
+        self.name(self.pipeline_cache, "cvrecon.pipeline_cache");
+        let t = self.transfer.get_mut().unwrap_or_else(|p| p.into_inner());
+        let pool_info = vk::CommandPoolCreateInfo::default()
+            .queue_family_index(self.queue_family)
+            .flags(vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER);
+        // SAFETY: valid device and family.
+        t.pool = unsafe { self.device.create_command_pool(&pool_info, None) }
+            .map_err(map_oom("vkCreateCommandPool"))?;
+        let alloc = vk::CommandBufferAllocateInfo::default()
+            .command_pool(t.pool)
+            .command_buffer_count(1)
+            .level(vk::CommandBufferLevel::PRIMARY);
+        // SAFETY: the pool was just created.
+        t.cmd = unsafe { self.device.allocate_command_buffers(&alloc) }
+            .map_err(map_oom("vkAllocateCommandBuffers"))?[0];
+        // SAFETY: valid device.
+        t.fence = unsafe {
+            self.device
+                .create_fence(&vk::FenceCreateInfo::default(), None)
+        }
+        .map_err(map_oom("vkCreateFence"))?;
+        let (pool, cmd, fence) = (t.pool, t.cmd, t.fence);
+        self.name(pool, "cvrecon.transfer.pool");
+        self.name(cmd, "cvrecon.transfer.cmd");
+        self.name(fence, "cvrecon.transfer.fence");
+        Ok(())
+    }
+
+    /// The raw `ash` device: an escape hatch for advanced users and for the
+    /// tests that prove validation messages are caught. Objects created
+    /// through it are the caller's to destroy.
+    pub fn ash_device(&self) -> &ash::Device {
+        &self.device
+    }
+
+    /// The chosen device.
+    pub fn info(&self) -> &DeviceInfo {
+        &self.info
+    }
+    pub fn storage(&self) -> StorageMode {
+        self.storage
+    }
+    /// Whether FP16 arithmetic (shaderFloat16) is enabled and not switched off.
+    pub fn fp16_arith(&self) -> bool {
+        self.fp16_arith
+    }
+    pub fn timestamps(&self) -> bool {
+        self.timestamps
+    }
+    /// Messages collected from the validation layer so far.
+    pub fn validation_log(&self) -> Arc<ValidationLog> {
+        self.inst.log.clone()
+    }
+    /// Bytes of device memory held by live engine buffers, and the peak.
+    pub fn memory_bytes(&self) -> (u64, u64) {
+        (
+            self.mem.live.load(Ordering::Relaxed),
+            self.mem.peak.load(Ordering::Relaxed),
+        )
+    }
+    /// Resets the peak to the current live figure.
+    pub fn reset_peak(&self) {
+        self.mem
+            .peak
+            .store(self.mem.live.load(Ordering::Relaxed), Ordering::Relaxed);
+    }
+    /// Vulkan objects created by engine wrappers and not yet destroyed
+    /// (excluding the context's own).
+    pub fn live_objects(&self) -> i64 {
+        self.live_objects.load(Ordering::Relaxed)
+    }
+    pub(crate) fn track(&self, delta: i64) {
+        self.live_objects.fetch_add(delta, Ordering::Relaxed);
+    }
+    /// gpu-allocator's report of live allocations (see [`Context::release_staging`]).
+    pub fn allocator_report(&self) -> gpu_allocator::AllocatorReport {
+        self.allocator().generate_report()
+    }
+    pub(crate) fn allocator(&self) -> MutexGuard<'_, Allocator> {
+        self.allocator.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    pub(crate) fn queue(&self) -> MutexGuard<'_, vk::Queue> {
+        self.queue.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    pub(crate) fn pipelines(&self) -> MutexGuard<'_, HashMap<PipelineKey, Arc<Pipeline>>> {
+        self.pipelines.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    pub(crate) fn debug_device(&self) -> Option<&ash::ext::debug_utils::Device> {
+        self.debug_device.as_ref()
+    }
+
+    /// Labels a Vulkan object for debuggers and validation messages.
+    pub(crate) fn name<H: vk::Handle>(&self, handle: H, name: &str) {
+        let Some(d) = &self.debug_device else { return };
+        let Ok(cname) = CString::new(name.replace('\0', " ")) else {
+            return;
+        };
+        let info = vk::DebugUtilsObjectNameInfoEXT::default()
+            .object_handle(handle)
+            .object_name(&cname);
+        // SAFETY: the handle belongs to this device; naming is best effort.
+        let _ = unsafe { d.set_debug_utils_object_name(&info) };
+    }
+
+    /// Frees the staging buffers (they are re-created on demand), so that a
+    /// leak check sees only the caller's allocations.
+    pub fn release_staging(&self) -> Result<()> {
+        let mut t = self.transfer.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(b) = t.upload.take() {
+            b.destroy(self);
+        }
+        if let Some(b) = t.download.take() {
+            b.destroy(self);
+        }
+        Ok(())
+    }
+
+    /// Copies `data` into `dst` at `offset` through the staging area. Blocks
+    /// until the copy is complete. Ordered after all earlier GPU work on the
+    /// buffer and before all later work.
+    pub(crate) fn upload_raw(&self, dst: vk::Buffer, offset: u64, data: &[u8]) -> Result<()> {
+        let mut t = self.transfer.lock().unwrap_or_else(|p| p.into_inner());
+        let mut done = 0usize;
+        while done < data.len() {
+            let chunk = ((data.len() - done) as u64).min(STAGING_MAX) as usize;
+            let staging = self.staging(&mut t, true, chunk as u64)?;
+            staging.write(0, &data[done..done + chunk])?;
+            let src = staging.raw;
+            let region = vk::BufferCopy {
+                src_offset: 0,
+                dst_offset: offset + done as u64,
+                size: chunk as u64,
+            };
+            self.one_shot(&t, |cmd| {
+                // SAFETY: recording into the transfer command buffer.
+                unsafe { self.device.cmd_copy_buffer(cmd, src, dst, &[region]) }
+            })?;
+            done += chunk;
+        }
+        Ok(())
+    }
+
+    /// Reads `len` bytes of `src` at `offset` through the staging area.
+    pub(crate) fn download_raw(&self, src: vk::Buffer, offset: u64, len: usize) -> Result<Vec<u8>> {
+        let mut t = self.transfer.lock().unwrap_or_else(|p| p.into_inner());
+        let mut out = vec![0u8; len];
+        let mut done = 0usize;
+        while done < len {
+            let chunk = ((len - done) as u64).min(STAGING_MAX) as usize;
+            let dst = self.staging(&mut t, false, chunk as u64)?.raw;
+            let region = vk::BufferCopy {
+                src_offset: offset + done as u64,
+                dst_offset: 0,
+                size: chunk as u64,
+            };
+            self.one_shot(&t, |cmd| {
+                // SAFETY: recording into the transfer command buffer.
+                unsafe { self.device.cmd_copy_buffer(cmd, src, dst, &[region]) }
+            })?;
+            let staging = self.staging(&mut t, false, chunk as u64)?;
+            staging.read(0, &mut out[done..done + chunk])?;
+            done += chunk;
+        }
+        Ok(out)
+    }
+
+    fn staging<'t>(&self, t: &'t mut Transfer, upload: bool, bytes: u64) -> Result<&'t RawBuffer> {
+        let slot = if upload {
+            &mut t.upload
+        } else {
+            &mut t.download
+        };
+        let big_enough = slot.as_ref().is_some_and(|b| b.size >= bytes);
+        if !big_enough {
+            if let Some(old) = slot.take() {
+                old.destroy(self);
+            }
+            let size = bytes
+                .next_power_of_two()
+                .clamp(1 << 16, STAGING_MAX.max(bytes));
+            let (name, loc, usage) = if upload {
+                (
+                    "cvrecon.staging.upload",
+                    MemoryLocation::CpuToGpu,
+                    vk::BufferUsageFlags::TRANSFER_SRC,
+                )
+            } else {
+                (
+                    "cvrecon.staging.download",
+                    MemoryLocation::GpuToCpu,
+                    vk::BufferUsageFlags::TRANSFER_DST,
+                )
+            };
+            *slot = Some(RawBuffer::new(self, name, size, usage, loc)?);
+        }
+        slot.as_ref()
+            .ok_or_else(|| Error::invalid("staging", "missing"))
+    }
+
+    /// Records `f` between full memory barriers (so transfers are ordered
+    /// against all other queue work), submits and waits.
+    fn one_shot(&self, t: &Transfer, f: impl FnOnce(vk::CommandBuffer)) -> Result<()> {
+        let cmd = t.cmd;
+        let full = vk::MemoryBarrier::default()
+            .src_access_mask(vk::AccessFlags::MEMORY_WRITE)
+            .dst_access_mask(vk::AccessFlags::MEMORY_READ | vk::AccessFlags::MEMORY_WRITE);
+        let to_host = vk::MemoryBarrier::default()
+            .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
+            .dst_access_mask(vk::AccessFlags::HOST_READ);
+        // SAFETY: the transfer command buffer is only used under the
+        // `transfer` lock and is idle (we wait on its fence below).
+        unsafe {
+            self.device
+                .reset_command_buffer(cmd, vk::CommandBufferResetFlags::empty())
+                .map_err(map_oom("vkResetCommandBuffer"))?;
+            let begin = vk::CommandBufferBeginInfo::default()
+                .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
+            self.device
+                .begin_command_buffer(cmd, &begin)
+                .map_err(map_oom("vkBeginCommandBuffer"))?;
+            self.device.cmd_pipeline_barrier(
+                cmd,
+                vk::PipelineStageFlags::ALL_COMMANDS,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::DependencyFlags::empty(),
+                &[full],
+                &[],
+                &[],
+            );
+            f(cmd);
+            self.device.cmd_pipeline_barrier(
+                cmd,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::PipelineStageFlags::ALL_COMMANDS,
+                vk::DependencyFlags::empty(),
+                &[full],
+                &[],
+                &[],
+            );
+            self.device.cmd_pipeline_barrier(
+                cmd,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::PipelineStageFlags::HOST,
+                vk::DependencyFlags::empty(),
+                &[to_host],
+                &[],
+                &[],
+            );
+            self.device
+                .end_command_buffer(cmd)
+                .map_err(map_oom("vkEndCommandBuffer"))?;
+        }
+        self.submit_and_wait(cmd, t.fence, "transfer")
+    }
+
+    /// Submits one command buffer and blocks on `fence`.
+    pub(crate) fn submit_and_wait(
+        &self,
+        cmd: vk::CommandBuffer,
+        fence: vk::Fence,
+        what: &str,
+    ) -> Result<()> {
+        self.submit(cmd, fence)?;
+        self.wait(fence, what)
+    }
+
+    pub(crate) fn submit(&self, cmd: vk::CommandBuffer, fence: vk::Fence) -> Result<()> {
+        let cmds = [cmd];
+        let submit = vk::SubmitInfo::default().command_buffers(&cmds);
+        let queue = self.queue();
+        // SAFETY: the fence is unsignalled and the command buffer is executable
+        // and not pending (callers wait before resubmitting).
+        unsafe { self.device.queue_submit(*queue, &[submit], fence) }
+            .map_err(map_oom_lost("vkQueueSubmit"))
+    }
+
+    pub(crate) fn wait(&self, fence: vk::Fence, _what: &str) -> Result<()> {
+        // SAFETY: the fence belongs to this device.
+        unsafe {
+            match self
+                .device
+                .wait_for_fences(&[fence], true, FENCE_TIMEOUT_NS)
+            {
+                Ok(()) => {}
+                Err(vk::Result::TIMEOUT) => {
+                    return Err(Error::Timeout {
+                        call: "vkWaitForFences",
+                        millis: FENCE_TIMEOUT_NS / 1_000_000,
+                    })
+                }
+                Err(e) => return Err(map_oom_lost("vkWaitForFences")(e)),
+            }
+            self.device
+                .reset_fences(&[fence])
+                .map_err(map_oom("vkResetFences"))
+        }
+    }
+}
+
+fn choose_device(infos: &[DeviceInfo], opts: &ContextOptions) -> Result<usize> {
+    let available = || {
+        infos
+            .iter()
+            .map(|d| format!("#{} {} ({})", d.index, d.name, d.device_type))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    if infos.is_empty() {
+        return Err(Error::NoDevice {
+            reason:
+                "the Vulkan loader reports no physical device (is mesa-vulkan-drivers installed?)"
+                    .into(),
+        });
+    }
+    match &opts.device {
+        Some(DeviceSelector::Index(i)) => {
+            infos
+                .iter()
+                .position(|d| d.index == *i)
+                .ok_or_else(|| Error::DeviceNotFound {
+                    selector: format!("#{i}"),
+                    available: available(),
+                })
+        }
+        Some(DeviceSelector::Name(n)) => {
+            let needle = n.to_lowercase();
+            infos
+                .iter()
+                .position(|d| d.name.to_lowercase().contains(&needle))
+                .ok_or_else(|| Error::DeviceNotFound {
+                    selector: format!("\"{n}\""),
+                    available: available(),
+                })
+        }
+        None => {
+            let mut order: Vec<usize> = (0..infos.len()).collect();
+            order.sort_by_key(|&i| (infos[i].rank, i));
+            // Prefer the best-ranked device that meets the requirements; if
+            // none does, report the best one's missing feature.
+            order
+                .iter()
+                .copied()
+                .find(|&i| check_required(&infos[i], opts).is_ok())
+                .or(order.first().copied())
+                .ok_or_else(|| Error::NoDevice {
+                    reason: "no device".into(),
+                })
+        }
+    }
+}
+
+fn check_required(info: &DeviceInfo, opts: &ContextOptions) -> Result<()> {
+    if info.api_version.0 == 1 && info.api_version.1 < 2 {
+        return Err(Error::NoDevice {
+            reason: format!(
+                "`{}` supports Vulkan {}.{}, the engine needs 1.2",
+                info.name, info.api_version.0, info.api_version.1
+            ),
+        });
+    }
+    if info.compute_queue_family.is_none() {
+        return Err(Error::NoComputeQueue {
+            device: info.name.clone(),
+        });
+    }
+    let masked = |f: Feature| opts.mask.contains(&f);
+    let required =
+        std::iter::once(Feature::StorageBuffer16BitAccess).chain(opts.require.iter().copied());
+    for f in required {
+        if !info.has(f) || masked(f) {
+            return Err(Error::MissingFeature {
+                device: info.name.clone(),
+                feature: f.vk_name(),
+            });
+        }
+    }
+    Ok(())
+}
+
+impl Drop for Context {
+    fn drop(&mut self) {
+        // SAFETY: the context is the last owner of everything below: every
+        // other wrapper holds an Arc<Context>, so none is alive. Objects are
+        // destroyed children-first, the device before the instance.
+        unsafe {
+            let _ = self.device.device_wait_idle();
+            for (_, p) in self
+                .pipelines
+                .get_mut()
+                .unwrap_or_else(|p| p.into_inner())
+                .drain()
+            {
+                p.destroy(&self.device);
+            }
+            let t = self.transfer.get_mut().unwrap_or_else(|p| p.into_inner());
+            let (up, down) = (t.upload.take(), t.download.take());
+            let (pool, fence) = (t.pool, t.fence);
+            for b in [up, down].into_iter().flatten() {
+                b.destroy(self);
+            }
+            if fence != vk::Fence::null() {
+                self.device.destroy_fence(fence, None);
+            }
+            if pool != vk::CommandPool::null() {
+                self.device.destroy_command_pool(pool, None);
+            }
+            if self.pipeline_cache != vk::PipelineCache::null() {
+                if let Some(path) = &self.cache_path {
+                    if let Ok(data) = self.device.get_pipeline_cache_data(self.pipeline_cache) {
+                        let tmp = path.with_extension("tmp");
+                        if std::fs::write(&tmp, &data).is_ok() {
+                            let _ = std::fs::rename(&tmp, path);
+                        }
+                    }
+                }
+                self.device
+                    .destroy_pipeline_cache(self.pipeline_cache, None);
+            }
+            ManuallyDrop::drop(&mut self.allocator);
+            self.device.destroy_device(None);
+            destroy_instance(ManuallyDrop::take(&mut self.inst));
+        }
+    }
+}

@@ -1,0 +1,30 @@
+//! The Vulkan core: instance and device ([`Context`]), buffers and tensors,
+//! reflected compute pipelines and recorded command graphs.
+//!
+//! Ownership follows piet-gpu-hal: every object that owns a Vulkan handle
+//! holds an `Arc<Context>` and destroys its handle in `Drop`; a submitted
+//! graph keeps everything it references alive until its fence has signalled.
+
+pub mod buffer;
+pub mod context;
+pub(crate) mod conv;
+pub mod graph;
+pub mod pipeline;
+pub mod shader;
+
+pub use buffer::{Buffer, BufferUsage, DType, ParamBuffer, Tensor};
+pub use context::{
+    enumerate_devices, Context, ContextOptions, DeviceInfo, DeviceSelector, Feature, StorageMode,
+    ValidationLog,
+};
+pub use graph::{Binding, CompiledGraph, Dispatch, Graph, NodeTiming};
+pub use pipeline::{Pipeline, PipelineDesc, SpecValue};
+pub use shader::{Reflection, ShaderSource};
+
+/// How a graph node uses a buffer; barriers are derived from these.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Access {
+    Read,
+    Write,
+    ReadWrite,
+}

@@ -1,0 +1,271 @@
+//! Compute pipelines built from reflected shaders, cached per context.
+
+use super::context::Context;
+use super::conv::map_oom;
+use super::shader::{Reflection, ShaderSource, SpecType};
+use super::Access;
+use crate::error::{Error, Result};
+use ash::vk;
+use std::sync::Arc;
+
+/// A specialization-constant value.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum SpecValue {
+    U32(u32),
+    I32(i32),
+    F32(f32),
+    Bool(bool),
+}
+
+impl SpecValue {
+    fn ty(self) -> SpecType {
+        match self {
+            SpecValue::U32(_) => SpecType::U32,
+            SpecValue::I32(_) => SpecType::I32,
+            SpecValue::F32(_) => SpecType::F32,
+            SpecValue::Bool(_) => SpecType::Bool,
+        }
+    }
+    fn bits(self) -> u32 {
+        match self {
+            SpecValue::U32(v) => v,
+            SpecValue::I32(v) => v as u32,
+            SpecValue::F32(v) => v.to_bits(),
+            SpecValue::Bool(v) => u32::from(v),
+        }
+    }
+}
+
+/// What the host side declares about a pipeline; checked against the
+/// shader's reflection at creation.
+#[derive(Clone, Debug)]
+pub struct PipelineDesc<'a> {
+    pub shader: ShaderSource,
+    /// (constant id, value)
+    pub spec: &'a [(u32, SpecValue)],
+    /// `size_of` the host push-constant struct (0 if none).
+    pub push_bytes: usize,
+    /// The access of bindings 0, 1, 2, ... in order.
+    pub bindings: &'a [Access],
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub(crate) struct PipelineKey {
+    shader: &'static str,
+    spirv_ptr: usize,
+    spec: Vec<(u32, u32)>,
+}
+
+/// A compute pipeline with its layouts and reflection.
+#[derive(Debug)]
+pub struct Pipeline {
+    pub(crate) raw: vk::Pipeline,
+    pub(crate) layout: vk::PipelineLayout,
+    pub(crate) set_layout: vk::DescriptorSetLayout,
+    reflection: Reflection,
+    label: String,
+}
+
+impl Pipeline {
+    pub fn reflection(&self) -> &Reflection {
+        &self.reflection
+    }
+    pub fn label(&self) -> &str {
+        &self.label
+    }
+    pub fn workgroup_size(&self) -> [u32; 3] {
+        self.reflection.workgroup_size
+    }
+    /// Declared access of each binding, in binding order.
+    pub fn accesses(&self) -> Vec<Access> {
+        self.reflection.bindings.iter().map(|b| b.access).collect()
+    }
+    pub fn push_bytes(&self) -> u32 {
+        self.reflection.push_constant_bytes
+    }
+
+    /// # Safety
+    /// Called once by the context on teardown; no command buffer using the
+    /// pipeline may be pending.
+    pub(crate) unsafe fn destroy(&self, device: &ash::Device) {
+        // SAFETY: per the function contract.
+        unsafe {
+            device.destroy_pipeline(self.raw, None);
+            device.destroy_pipeline_layout(self.layout, None);
+            device.destroy_descriptor_set_layout(self.set_layout, None);
+        }
+    }
+}
+
+fn check_interface(desc: &PipelineDesc<'_>, r: &Reflection, label: &str) -> Result<()> {
+    let mismatch = |reason: String| Error::InterfaceMismatch {
+        pipeline: label.to_string(),
+        reason,
+    };
+    if desc.push_bytes as u32 != r.push_constant_bytes {
+        return Err(mismatch(format!(
+            "push constants: host struct is {} bytes, shader block is {} bytes",
+            desc.push_bytes, r.push_constant_bytes
+        )));
+    }
+    if desc.bindings.len() != r.bindings.len() {
+        return Err(mismatch(format!(
+            "host declares {} bindings, shader has {}",
+            desc.bindings.len(),
+            r.bindings.len()
+        )));
+    }
+    for (i, (host, shader)) in desc.bindings.iter().zip(&r.bindings).enumerate() {
+        if shader.binding != i as u32 {
+            return Err(mismatch(format!(
+                "shader bindings must be 0..{}; found binding {}",
+                r.bindings.len(),
+                shader.binding
+            )));
+        }
+        if *host != shader.access {
+            return Err(mismatch(format!(
+                "binding {i}: host declares {host:?}, shader qualifiers say {:?}",
+                shader.access
+            )));
+        }
+    }
+    for (id, v) in desc.spec {
+        match r.spec_constants.iter().find(|(sid, _)| sid == id) {
+            None => {
+                return Err(mismatch(format!(
+                    "specialization constant {id} does not exist in the shader"
+                )))
+            }
+            Some((_, ty)) if *ty != v.ty() => {
+                return Err(mismatch(format!(
+                    "specialization constant {id}: shader type {ty:?}, host value {v:?}"
+                )))
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+impl Context {
+    /// Returns the pipeline for `desc`, creating and caching it on first use.
+    pub fn pipeline(self: &Arc<Self>, desc: &PipelineDesc<'_>) -> Result<Arc<Pipeline>> {
+        let key = PipelineKey {
+            shader: desc.shader.name,
+            spirv_ptr: desc.shader.spirv.as_ptr() as usize,
+            spec: desc.spec.iter().map(|(i, v)| (*i, v.bits())).collect(),
+        };
+        if let Some(p) = self.pipelines().get(&key) {
+            return Ok(p.clone());
+        }
+        let p = Arc::new(self.create_pipeline(desc)?);
+        self.pipelines().insert(key, p.clone());
+        Ok(p)
+    }
+
+    fn create_pipeline(&self, desc: &PipelineDesc<'_>) -> Result<Pipeline> {
+        let reflection = Reflection::of(&desc.shader)?;
+        let label = if desc.spec.is_empty() {
+            desc.shader.name.to_string()
+        } else {
+            let s: Vec<String> = desc
+                .spec
+                .iter()
+                .map(|(i, v)| format!("{i}={v:?}"))
+                .collect();
+            format!("{}[{}]", desc.shader.name, s.join(","))
+        };
+        check_interface(desc, &reflection, &label)?;
+        let device = &self.device;
+        let bindings: Vec<vk::DescriptorSetLayoutBinding> = reflection
+            .bindings
+            .iter()
+            .map(|b| {
+                vk::DescriptorSetLayoutBinding::default()
+                    .binding(b.binding)
+                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
+                    .descriptor_count(1)
+                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
+            })
+            .collect();
+        let set_info = vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings);
+        // SAFETY: valid device and create infos throughout; every handle made
+        // here is destroyed on the error paths or owned by the returned value.
+        unsafe {
+            let set_layout = device
+                .create_descriptor_set_layout(&set_info, None)
+                .map_err(map_oom("vkCreateDescriptorSetLayout"))?;
+            self.name(set_layout, &format!("{label}.set_layout"));
+            let ranges = [vk::PushConstantRange::default()
+                .stage_flags(vk::ShaderStageFlags::COMPUTE)
+                .offset(0)
+                .size(reflection.push_constant_bytes)];
+            let set_layouts = [set_layout];
+            let mut layout_info = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
+            if reflection.push_constant_bytes > 0 {
+                layout_info = layout_info.push_constant_ranges(&ranges);
+            }
+            let layout = match device.create_pipeline_layout(&layout_info, None) {
+                Ok(l) => l,
+                Err(e) => {
+                    device.destroy_descriptor_set_layout(set_layout, None);
+                    return Err(map_oom("vkCreatePipelineLayout")(e));
+                }
+            };
+            self.name(layout, &format!("{label}.layout"));
+            let module_info = vk::ShaderModuleCreateInfo::default().code(desc.shader.spirv);
+            let module = match device.create_shader_module(&module_info, None) {
+                Ok(m) => m,
+                Err(e) => {
+                    device.destroy_pipeline_layout(layout, None);
+                    device.destroy_descriptor_set_layout(set_layout, None);
+                    return Err(map_oom("vkCreateShaderModule")(e));
+                }
+            };
+            self.name(module, &format!("{label}.module"));
+            let entries: Vec<vk::SpecializationMapEntry> = desc
+                .spec
+                .iter()
+                .enumerate()
+                .map(|(i, (id, _))| vk::SpecializationMapEntry {
+                    constant_id: *id,
+                    offset: (i * 4) as u32,
+                    size: 4,
+                })
+                .collect();
+            let data: Vec<u32> = desc.spec.iter().map(|(_, v)| v.bits()).collect();
+            let spec_info = vk::SpecializationInfo::default()
+                .map_entries(&entries)
+                .data(bytemuck::cast_slice(&data));
+            let mut stage = vk::PipelineShaderStageCreateInfo::default()
+                .stage(vk::ShaderStageFlags::COMPUTE)
+                .module(module)
+                .name(c"main");
+            if !desc.spec.is_empty() {
+                stage = stage.specialization_info(&spec_info);
+            }
+            let info = [vk::ComputePipelineCreateInfo::default()
+                .stage(stage)
+                .layout(layout)];
+            let result = device.create_compute_pipelines(self.pipeline_cache, &info, None);
+            device.destroy_shader_module(module, None);
+            let raw = match result {
+                Ok(p) => p[0],
+                Err((_, e)) => {
+                    device.destroy_pipeline_layout(layout, None);
+                    device.destroy_descriptor_set_layout(set_layout, None);
+                    return Err(map_oom("vkCreateComputePipelines")(e));
+                }
+            };
+            self.name(raw, &label);
+            Ok(Pipeline {
+                raw,
+                layout,
+                set_layout,
+                reflection,
+                label,
+            })
+        }
+    }
+}

@@ -1,0 +1,35 @@
+#version 450
+// Partial sums: workgroup g writes the f32 sum of its grid-strided elements
+// to out[g]. Run once over the data, then once with one workgroup over the
+// partials (INPUT_F32) to get the total in out[0].
+#include "common.glsl"
+layout(local_size_x = 256) in;
+#ifdef INPUT_F32
+layout(std430, binding = 0) readonly buffer X { float x[]; };
+#else
+layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
+#endif
+layout(std430, binding = 1) writeonly buffer O { float o[]; };
+layout(push_constant) uniform Push { uint n; } p;
+
+shared float partial[256];
+
+void main() {
+    uint lid = gl_LocalInvocationID.x;
+    uint stride = gl_NumWorkGroups.x * 256u;
+    float acc = 0.0;
+    for (uint i = gl_GlobalInvocationID.x; i < p.n; i += stride) {
+        acc += float(x[i]);
+    }
+    partial[lid] = acc;
+    barrier();
+    for (uint s = 128u; s > 0u; s >>= 1) {
+        if (lid < s) {
+            partial[lid] += partial[lid + s];
+        }
+        barrier();
+    }
+    if (lid == 0u) {
+        o[gl_WorkGroupID.x] = partial[0];
+    }
+}

@@ -1,0 +1,409 @@
+//! Vulkan core: graphs, round trips, indirect dispatch, teardown, errors.
+
+use crate::common::*;
+use cvrecon_engine::ops::{self, axpy, compact, indirect, reduce, scale};
+use cvrecon_engine::vk::{
+    Context, ContextOptions, DType, Feature, Graph, ParamBuffer, StorageMode, Tensor,
+};
+use cvrecon_engine::Error;
+
+fn chain(storage: StorageMode) {
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    let n = 10_007; // not a multiple of the workgroup size
+    let mut r = rng(1);
+    let x = Tensor::activation(ctx, "x", &[n]).unwrap();
+    let y = Tensor::activation(ctx, "y", &[n]).unwrap();
+    let z = Tensor::activation(ctx, "z", &[n]).unwrap();
+    let out = Tensor::activation(ctx, "out", &[n]).unwrap();
+    let partials = Tensor::new(ctx, "partials", &[reduce::MAX_PARTIALS], DType::F32).unwrap();
+    let total = Tensor::new(ctx, "total", &[1], DType::F32).unwrap();
+    let (a, s) = (1.5f32, 100.0f32);
+    let mut g = Graph::new("chain");
+    axpy::record(&mut g, ctx, "axpy", a, &x, &y, &z).unwrap();
+    reduce::record(&mut g, ctx, "sum", &z, &partials, &total).unwrap();
+    scale::record(&mut g, ctx, "normalise", &z, &total, s, &out).unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    // axpy -> partial -> final -> scale: each depends on the previous one.
+    assert_eq!(cg.barrier_count(), 3, "one barrier per dependent node");
+
+    let round = |v: Vec<f32>| -> Vec<f32> {
+        match storage {
+            StorageMode::F16 => v.into_iter().map(ops::round_f16).collect(),
+            StorageMode::F32 => v,
+        }
+    };
+    for submit in 0..3 {
+        let xs = round(random_vec(&mut r, n, 0.0, 1.0));
+        let ys = round(random_vec(&mut r, n, 0.0, 1.0));
+        x.write_f32(&xs).unwrap();
+        y.write_f32(&ys).unwrap();
+        cg.run().unwrap();
+        let z_ref = round(axpy::reference(a, &xs, &ys));
+        let t_ref = reduce::reference(&z_ref);
+        let o_ref = scale::reference(&z_ref, t_ref, s);
+        check_close(
+            &format!("chain[{storage:?}] axpy #{submit}"),
+            &z.read_f32().unwrap(),
+            &z_ref,
+            axpy::TOLERANCE,
+            axpy::TOLERANCE,
+        );
+        let t = total.read_f32().unwrap()[0];
+        let rel = ((t - t_ref) / t_ref).abs() as f64;
+        println!("chain[{storage:?}] sum #{submit}: gpu {t} cpu {t_ref} rel {rel:.2e}");
+        assert!(rel <= reduce::TOLERANCE);
+        check_close(
+            &format!("chain[{storage:?}] scale #{submit}"),
+            &out.read_f32().unwrap(),
+            &o_ref,
+            scale::TOLERANCE,
+            scale::TOLERANCE,
+        );
+    }
+    let timings = cg.timings().unwrap();
+    if ctx.timestamps() {
+        let t = timings.expect("timestamps");
+        assert_eq!(t.len(), 4);
+        assert!(t.iter().all(|n| n.nanos >= 0.0));
+        println!("node timings: {t:?}");
+    }
+}
+
+#[test]
+fn graph_of_dependent_dispatches_fp16() {
+    chain(StorageMode::F16);
+}
+
+#[test]
+fn graph_of_dependent_dispatches_fp32() {
+    chain(StorageMode::F32);
+}
+
+#[test]
+fn independent_nodes_share_no_barrier() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let t: Vec<Tensor> = (0..4)
+        .map(|i| Tensor::activation(ctx, &format!("t{i}"), &[1000]).unwrap())
+        .collect();
+    let mut g = Graph::new("independent");
+    axpy::record(&mut g, ctx, "a", 1.0, &t[0], &t[0], &t[1]).unwrap();
+    axpy::record(&mut g, ctx, "b", 1.0, &t[0], &t[0], &t[2]).unwrap();
+    axpy::record(&mut g, ctx, "c", 1.0, &t[1], &t[2], &t[3]).unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    assert_eq!(
+        cg.barrier_count(),
+        1,
+        "a and b are independent; c depends on both"
+    );
+    t[0].write_f32(&vec![1.0; 1000]).unwrap();
+    cg.run().unwrap();
+    assert!(t[3]
+        .read_f32()
+        .unwrap()
+        .iter()
+        .all(|v| (*v - 4.0).abs() < 1e-3));
+}
+
+#[test]
+fn round_trips() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let mut r = rng(2);
+    for n in [1usize, 7, 1023, 65537] {
+        let v = random_vec(&mut r, n, -100.0, 100.0);
+        let t32 = Tensor::from_f32(ctx, "rt32", &[n], DType::F32, &v).unwrap();
+        assert_eq!(t32.read_f32().unwrap(), v, "f32 round trip n={n}");
+        let t16 = Tensor::from_f32(ctx, "rt16", &[n], DType::F16, &v).unwrap();
+        let back = t16.read_f32().unwrap();
+        let want: Vec<f32> = v.iter().map(|x| ops::round_f16(*x)).collect();
+        assert_eq!(
+            back, want,
+            "f16 round trip n={n} must equal half's rounding"
+        );
+        let worst = v
+            .iter()
+            .zip(&back)
+            .map(|(a, b)| ((a - b) / a.abs().max(1e-3)).abs())
+            .fold(0f32, f32::max);
+        assert!(worst <= 1.0 / 1024.0, "f16 relative error {worst}");
+        let iv: Vec<i32> = (0..n as i32).map(|i| i * 7 - 3).collect();
+        let ti = Tensor::from_i32(ctx, "rti", &[n], &iv).unwrap();
+        assert_eq!(ti.read_pod::<i32>().unwrap(), iv);
+    }
+    // parameter buffers are host-visible and written directly
+    let p = ParamBuffer::new(ctx, "params", 64).unwrap();
+    p.write(8, &[1.0f32, 2.0, 3.0]).unwrap();
+    assert_eq!(p.read::<f32>(8, 3).unwrap(), vec![1.0, 2.0, 3.0]);
+    // wrong sizes are errors, not panics
+    let t = Tensor::new(ctx, "small", &[4], DType::F32).unwrap();
+    assert!(matches!(t.write_f32(&[1.0; 5]), Err(Error::Tensor { .. })));
+    assert!(matches!(t.read_pod::<u16>(), Err(Error::Tensor { .. })));
+}
+
+#[test]
+fn indirect_dispatch_sized_by_gpu() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let n = 5_003;
+    let mut r = rng(3);
+    let x = Tensor::activation(ctx, "x", &[n]).unwrap();
+    let count = Tensor::new(ctx, "count", &[1], DType::U32).unwrap();
+    let idx = Tensor::new(ctx, "idx", &[n], DType::U32).unwrap();
+    let y = Tensor::activation(ctx, "y", &[n]).unwrap();
+    let groups = Tensor::new(ctx, "groups", &[1], DType::U32).unwrap();
+    let args = indirect::args_buffer(ctx, "args").unwrap();
+    let wg = compact::gather_group_size(ctx).unwrap();
+    let mut g = Graph::new("indirect");
+    compact::record_compact(&mut g, ctx, "compact", &x, &count, &idx).unwrap();
+    let d = indirect::record(&mut g, ctx, "args", &count, 0, wg, &args).unwrap();
+    compact::record_gather(&mut g, ctx, "gather", &count, &idx, &x, 3.0, &y, &groups, d).unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    for (submit, frac) in [0.5f32, 0.05, 0.95].into_iter().enumerate() {
+        let xs: Vec<f32> = (0..n)
+            .map(|_| {
+                if r.random::<f32>() < frac {
+                    r.random_range(0.1..2.0)
+                } else {
+                    -1.0
+                }
+            })
+            .collect();
+        let xs: Vec<f32> = xs.into_iter().map(ops::round_f16).collect();
+        x.write_f32(&xs).unwrap();
+        cg.run().unwrap();
+        let want = compact::reference(&xs, 3.0);
+        let c = count.read_pod::<u32>().unwrap()[0] as usize;
+        assert_eq!(c, want.len(), "count #{submit}");
+        let gr = groups.read_pod::<u32>().unwrap()[0];
+        assert_eq!(
+            gr,
+            indirect::reference(c as u32, wg)[0],
+            "indirect workgroup count #{submit}"
+        );
+        let mut got = y.read_f32().unwrap()[..c].to_vec();
+        got.sort_by(f32::total_cmp);
+        let want16: Vec<f32> = want.into_iter().map(ops::round_f16).collect();
+        check_close(
+            &format!("indirect gather #{submit} (count {c}, {gr} groups)"),
+            &got,
+            &want16,
+            compact::TOLERANCE,
+            compact::TOLERANCE,
+        );
+    }
+}
+
+use rand::Rng;
+
+#[test]
+fn teardown_leaks_nothing() {
+    let gpu = Gpu::new();
+    let ctx = gpu.ctx.clone();
+    let log = ctx.validation_log();
+    let baseline = ctx.live_objects();
+    {
+        let x = Tensor::activation(&ctx, "x", &[777]).unwrap();
+        let y = Tensor::activation(&ctx, "y", &[777]).unwrap();
+        let z = Tensor::activation(&ctx, "z", &[777]).unwrap();
+        let mut g = Graph::new("leak");
+        axpy::record(&mut g, &ctx, "axpy", 2.0, &x, &y, &z).unwrap();
+        let mut cg = g.compile(&ctx).unwrap();
+        cg.run().unwrap();
+        assert!(ctx.live_objects() > baseline);
+        assert!(!ctx.allocator_report().allocations.is_empty());
+    }
+    ctx.release_staging().unwrap();
+    assert_eq!(ctx.live_objects(), baseline, "wrapper objects left alive");
+    let report = ctx.allocator_report();
+    assert!(
+        report.allocations.is_empty(),
+        "gpu-allocator reports live allocations: {:?}",
+        report.allocations
+    );
+    assert_eq!(ctx.memory_bytes().0, 0);
+    // Destroy the device and instance; the validation layer reports any
+    // object still alive at vkDestroyDevice into the (still open) log.
+    drop(gpu);
+    assert_eq!(Arc::strong_count(&ctx), 1);
+    drop(ctx);
+    let msgs = log.take();
+    assert!(msgs.is_empty(), "teardown messages: {msgs:?}");
+}
+
+use std::sync::Arc;
+
+#[test]
+fn missing_feature_is_a_readable_error() {
+    let mut o = options(StorageMode::F16);
+    o.require = vec![Feature::ShaderFloat16];
+    o.mask = vec![Feature::ShaderFloat16];
+    let err = Context::new(&o).err().expect("must fail");
+    let text = err.to_string();
+    println!("{text}");
+    assert!(matches!(
+        err,
+        Error::MissingFeature {
+            feature: "shaderFloat16",
+            ..
+        }
+    ));
+    assert!(
+        text.contains("lacks required feature `shaderFloat16`"),
+        "{text}"
+    );
+    // the required storage feature itself
+    let mut o = options(StorageMode::F16);
+    o.mask = vec![Feature::StorageBuffer16BitAccess];
+    let err = Context::new(&o).err().expect("must fail");
+    assert!(
+        err.to_string().contains("storageBuffer16BitAccess"),
+        "{err}"
+    );
+    // a device selector that matches nothing
+    let mut o = ContextOptions::default();
+    o.device = Some("no-such-gpu".parse().unwrap());
+    let err = Context::new(&o).err().expect("must fail");
+    assert!(matches!(err, Error::DeviceNotFound { .. }), "{err}");
+}
+
+#[test]
+fn host_shader_mismatch_is_an_error() {
+    use cvrecon_engine::ops::registry;
+    use cvrecon_engine::vk::{Access, PipelineDesc};
+    let gpu = Gpu::new();
+    let src = registry::AXPY.source(gpu.ctx.storage());
+    let bad_push = PipelineDesc {
+        shader: src,
+        spec: &[],
+        push_bytes: 12,
+        bindings: &[Access::Read, Access::Read, Access::Write],
+    };
+    let e = gpu
+        .ctx
+        .pipeline(&bad_push)
+        .err()
+        .expect("push size mismatch");
+    assert!(e.to_string().contains("push constants"), "{e}");
+    let bad_access = PipelineDesc {
+        shader: src,
+        spec: &[],
+        push_bytes: 8,
+        bindings: &[Access::Read, Access::Write, Access::Write],
+    };
+    let e = gpu
+        .ctx
+        .pipeline(&bad_access)
+        .err()
+        .expect("access mismatch");
+    assert!(e.to_string().contains("binding 1"), "{e}");
+    let bad_count = PipelineDesc {
+        shader: src,
+        spec: &[],
+        push_bytes: 8,
+        bindings: &[Access::Read],
+    };
+    assert!(gpu.ctx.pipeline(&bad_count).is_err());
+}
+
+#[test]
+fn every_registered_shader_reflects() {
+    use cvrecon_engine::ops::registry;
+    use cvrecon_engine::vk::Reflection;
+    for s in registry::ALL {
+        for mode in [StorageMode::F16, StorageMode::F32] {
+            let r = Reflection::of(&s.source(mode)).unwrap_or_else(|e| panic!("{}: {e}", s.name));
+            assert!(r.workgroup_size.iter().all(|&w| w > 0), "{}", s.name);
+            assert!(!r.bindings.is_empty(), "{}", s.name);
+        }
+    }
+}
+
+#[test]
+fn validation_messages_are_caught() {
+    // The harness must be able to fail: a zero-sized buffer is invalid usage.
+    let gpu = Gpu::new();
+    let info = ash::vk::BufferCreateInfo::default()
+        .size(0)
+        .usage(ash::vk::BufferUsageFlags::STORAGE_BUFFER);
+    let d = gpu.ctx.ash_device();
+    // SAFETY: deliberately invalid create info (size 0); the driver still
+    // returns a handle or an error, and we destroy whatever it returns.
+    if let Ok(b) = unsafe { d.create_buffer(&info, None) } {
+        unsafe { d.destroy_buffer(b, None) };
+    }
+    let msgs = gpu.ctx.validation_log().take();
+    assert!(
+        msgs.iter()
+            .any(|m| m.contains("VUID-VkBufferCreateInfo-size")),
+        "{msgs:?}"
+    );
+}
+
+#[test]
+fn specialization_constants_and_bandwidth_kernel() {
+    use cvrecon_engine::ops::copy;
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let n = 4 * 3001;
+    let v = random_vec(&mut rng(5), n, -4.0, 4.0);
+    let x = Tensor::from_f32(ctx, "x", &[n], DType::F16, &v).unwrap();
+    for items in [1, 4] {
+        let y = Tensor::activation(ctx, "y", &[n]).unwrap();
+        let mut g = Graph::new("copy");
+        copy::record(&mut g, ctx, "copy", &x, &y, items).unwrap();
+        g.compile(ctx).unwrap().run().unwrap();
+        assert_eq!(
+            y.read_f32().unwrap(),
+            x.read_f32().unwrap(),
+            "ITEMS={items}"
+        );
+    }
+}
+
+#[test]
+fn pipeline_cache_round_trip() {
+    use cvrecon_engine::ops::copy;
+    let dir = std::env::temp_dir().join(format!("cvrecon-pc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("pipelines.bin");
+    for round in 0..2 {
+        let mut o = options(StorageMode::F16);
+        o.pipeline_cache = Some(path.clone());
+        let ctx = Context::new(&o).unwrap();
+        let log = ctx.validation_log();
+        let x = Tensor::activation(&ctx, "x", &[16]).unwrap();
+        let y = Tensor::activation(&ctx, "y", &[16]).unwrap();
+        let mut g = Graph::new("pc");
+        copy::record(&mut g, &ctx, "copy", &x, &y, 1).unwrap();
+        g.compile(&ctx).unwrap().run().unwrap();
+        drop((x, y));
+        drop(ctx);
+        assert!(log.is_empty(), "round {round}: {:?}", log.take());
+        let len = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+        assert!(len > 0, "cache file written in round {round}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn sync_validation_sees_missing_barriers() {
+    // Without the derived barriers, axpy -> axpy on the same buffer is a
+    // read-after-write hazard that synchronization validation reports; with
+    // them (every other test) it is clean.
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let t: Vec<Tensor> = (0..3)
+        .map(|i| Tensor::activation(ctx, &format!("t{i}"), &[512]).unwrap())
+        .collect();
+    let mut g = Graph::new("no-barriers").without_derived_barriers();
+    axpy::record(&mut g, ctx, "first", 1.0, &t[0], &t[0], &t[1]).unwrap();
+    axpy::record(&mut g, ctx, "second", 1.0, &t[1], &t[1], &t[2]).unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    let msgs = ctx.validation_log().take();
+    assert!(
+        msgs.iter().any(|m| m.contains("SYNC-HAZARD")),
+        "expected a sync hazard, got {msgs:?}"
+    );
+}

@@ -1,0 +1,5 @@
+//! GPU tests: one binary (one link) for all of them. Every test runs on
+//! lavapipe (or the device chosen by CVRECON_DEVICE) with validation on.
+
+mod common;
+mod core;

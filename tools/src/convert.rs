@@ -1,0 +1,509 @@
+//! Checkpoint → [`HostModel`]: config inference, validation, layout changes and BN folding.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+
+use cvrecon_engine::model::{
+    layer_tensors, layers, Derived, DerivedValues, HostModel, HostTensor, Layer, LayerOp, Level,
+    ModelConfig, Provenance, StorageDtype, BN_EPS,
+};
+
+use crate::checkpoint::{Checkpoint, SourceTensor, TensorData};
+use crate::plan::{plan, Disposition, ElementClass, PlannedEntry};
+use crate::ConvertError;
+
+/// Name and version written into [`Provenance::converter`].
+pub const CONVERTER: &str = concat!("cvrecon-convert ", env!("CARGO_PKG_VERSION"));
+
+/// Absolute tolerance for derived float buffers (they are exact formulas evaluated in f32).
+pub const DERIVED_TOLERANCE: f32 = 1e-6;
+
+/// The result of a conversion: the model and what happened to every state-dict entry.
+#[derive(Clone, Debug)]
+pub struct Conversion {
+    /// The converted, validated model (f32 values, not yet rounded to the storage dtype).
+    pub model: HostModel,
+    /// Every expected entry that was present, with its fate.
+    pub entries: Vec<PlannedEntry>,
+}
+
+impl Conversion {
+    /// Entry names per disposition.
+    pub fn by_disposition(&self) -> BTreeMap<Disposition, Vec<&str>> {
+        let mut map: BTreeMap<Disposition, Vec<&str>> = BTreeMap::new();
+        for e in &self.entries {
+            map.entry(e.disposition).or_default().push(&e.name);
+        }
+        map
+    }
+}
+
+/// Checks that several entries agree on one hyper-parameter.
+struct Agree {
+    quantity: &'static str,
+    source: String,
+    value: usize,
+}
+
+impl Agree {
+    fn new(quantity: &'static str, source: impl Into<String>, value: usize) -> Self {
+        Agree {
+            quantity,
+            source: source.into(),
+            value,
+        }
+    }
+
+    fn check(&self, source: impl Into<String>, value: usize) -> Result<(), ConvertError> {
+        if value == self.value {
+            return Ok(());
+        }
+        Err(ConvertError::Inconsistent {
+            quantity: self.quantity,
+            first: self.source.clone(),
+            first_value: self.value,
+            second: source.into(),
+            second_value: value,
+        })
+    }
+}
+
+/// Dimension `axis` of entry `name`, which must have rank `rank`.
+fn dim(
+    ckpt: &Checkpoint,
+    quantity: &'static str,
+    name: &str,
+    rank: usize,
+    axis: usize,
+) -> Result<usize, ConvertError> {
+    let shape = ckpt.shape(name)?;
+    match shape.get(axis) {
+        Some(&d) if shape.len() == rank => Ok(d),
+        _ => Err(ConvertError::Unrecognised {
+            quantity,
+            name: name.into(),
+            shape: shape.to_vec(),
+            reason: format!("expected a rank-{rank} tensor"),
+        }),
+    }
+}
+
+/// `a − b`, or an [`ConvertError::Unrecognised`] naming `name` when it would be negative.
+fn minus(
+    ckpt: &Checkpoint,
+    quantity: &'static str,
+    name: &str,
+    a: usize,
+    b: usize,
+    min: usize,
+) -> Result<usize, ConvertError> {
+    match a.checked_sub(b) {
+        Some(v) if v >= min => Ok(v),
+        _ => Err(ConvertError::Unrecognised {
+            quantity,
+            name: name.into(),
+            shape: ckpt.shape(name)?.to_vec(),
+            reason: format!("{a} leaves less than {min} after removing {b}"),
+        }),
+    }
+}
+
+/// `a / b` when exact.
+fn divide(
+    ckpt: &Checkpoint,
+    quantity: &'static str,
+    name: &str,
+    a: usize,
+    b: usize,
+) -> Result<usize, ConvertError> {
+    if b != 0 && a % b == 0 {
+        return Ok(a / b);
+    }
+    Err(ConvertError::Unrecognised {
+        quantity,
+        name: name.into(),
+        shape: ckpt.shape(name)?.to_vec(),
+        reason: format!("{a} is not a multiple of {b}"),
+    })
+}
+
+/// Infers the [`ModelConfig`] from the state-dict shapes (and recorded hyper-parameters), and
+/// cross-checks D and C across every entry that depends on them.
+pub fn infer_config(ckpt: &Checkpoint, dtype: StorageDtype) -> Result<ModelConfig, ConvertError> {
+    let mut cha = [0; 3];
+    let mut base = [0; 3];
+    for level in Level::ALL {
+        let i = level.index();
+        let name = format!("view_embedders.{level}.conv.0.weight");
+        cha[i] = dim(ckpt, "feature channels", &name, 4, 0)?;
+        let with_view = dim(ckpt, "feature channels", &name, 4, 1)?;
+        Agree::new("feature channels + 27", name.clone(), cha[i] + 27)
+            .check(format!("{name} (input width)"), with_view)?;
+        let stem = format!("cnns3d.{level}.stem.0.kernel");
+        base[i] = dim(ckpt, "UNet base width", &stem, 3, 2)?;
+    }
+
+    let f_name = "matching_encoder.net.8.weight";
+    let f = dim(ckpt, "F", f_name, 4, 0)?;
+
+    let c_name = "cost_volume.mlp.net.4.weight";
+    let c = dim(ckpt, "C", c_name, 2, 0)?;
+    let c_check = Agree::new("C", c_name, c);
+    c_check.check("cost_volume.mlp.net.4.bias", dim(ckpt, "C", "cost_volume.mlp.net.4.bias", 1, 0)?)?;
+
+    let w_name = "cost_volume.mlp.net.0.weight";
+    let width = dim(ckpt, "K", w_name, 2, 1)?;
+    let k = divide(ckpt, "K", w_name, minus(ckpt, "K", w_name, width, f + 4, 1)?, f + 10)?;
+
+    let d_name = "cv_global_encoder.coarse.0.weight";
+    let d_out = dim(ckpt, "D", d_name, 4, 0)?;
+    let d = minus(ckpt, "D", d_name, d_out, cha[0], 1)?;
+    let d_check = Agree::new("D", d_name, d);
+    for level in Level::ALL {
+        let cha = cha[level.index()];
+        let gw = format!("cv_global_encoder.{level}.0.weight");
+        for axis in [0, 1] {
+            let v = dim(ckpt, "D", &gw, 4, axis)?;
+            d_check.check(format!("{gw} (dim {axis})"), minus(ckpt, "D", &gw, v, cha, 1)?)?;
+        }
+        for p in ["weight", "bias", "running_mean", "running_var"] {
+            let bn = format!("cv_global_encoder.{level}.1.{p}");
+            let v = dim(ckpt, "D", &bn, 1, 0)?;
+            d_check.check(bn.clone(), minus(ckpt, "D", &bn, v, cha, 1)?)?;
+        }
+        let uw = format!("unshared_conv.{level}.weight");
+        let cin = dim(ckpt, "C", &uw, 4, 1)?;
+        c_check.check(format!("{uw} (dim 1)"), minus(ckpt, "C", &uw, cin, cha, 1)?)?;
+        let rows = dim(ckpt, "D", &uw, 4, 0)?;
+        d_check.check(format!("{uw} (dim 0)"), divide(ckpt, "D", &uw, rows, c)?)?;
+        let ub = format!("unshared_conv.{level}.bias");
+        let n = dim(ckpt, "D", &ub, 1, 0)?;
+        d_check.check(ub.clone(), divide(ckpt, "D", &ub, n, c)?)?;
+        let dm = format!("mv_fusion.{level}.depth_mlp.weight");
+        let inp = dim(ckpt, "D", &dm, 2, 1)?;
+        d_check.check(format!("{dm} (dim 1)"), minus(ckpt, "D", &dm, inp, c + 1, 1)?)?;
+    }
+
+    let layers = count_encoder_layers(ckpt);
+    let hyper = &ckpt.hyper;
+    let recorded = [
+        ("D", hyper.depth_planes, "hyper_parameters num_depth_bins", &d_check),
+        ("C", hyper.cv_channels, "hyper_parameters cv_channels", &c_check),
+    ];
+    for (_, value, what, check) in recorded {
+        if let Some(v) = value {
+            check.check(what, v)?;
+        }
+    }
+    if let Some(v) = hyper.attn_layers {
+        Agree::new(
+            "attention layers",
+            "mv_fusion.coarse.transformer.encoder_layers.*",
+            layers,
+        )
+        .check("hyper_parameters attn_layers", v)?;
+    }
+
+    let config = ModelConfig {
+        depth_planes: d,
+        cv_channels: c,
+        source_views: k,
+        matching_channels: f,
+        attn_heads: hyper.attn_heads.unwrap_or(ModelConfig::DEFAULT_ATTN_HEADS),
+        attn_layers: layers,
+        feature_channels: cha,
+        unet_base: base,
+        depth_range: ModelConfig::DEPTH_RANGE,
+        pixel_mean: ModelConfig::PIXEL_MEAN,
+        pixel_std: ModelConfig::PIXEL_STD,
+        voxel_sizes: ModelConfig::VOXEL_SIZES,
+        dtype,
+        provenance: Provenance {
+            source_file: ckpt.file_name(),
+            source_sha256: ckpt.sha256.clone(),
+            converter: CONVERTER.to_string(),
+        },
+    };
+    config.validate()?;
+    Ok(config)
+}
+
+/// Number of `mv_fusion.coarse.transformer.encoder_layers.<i>` indices (max + 1).
+fn count_encoder_layers(ckpt: &Checkpoint) -> usize {
+    let prefix = "mv_fusion.coarse.transformer.encoder_layers.";
+    ckpt.entries
+        .keys()
+        .filter_map(|k| k.strip_prefix(prefix)?.split('.').next()?.parse::<usize>().ok())
+        .max()
+        .map_or(0, |m| m + 1)
+}
+
+/// Converts a checkpoint: infers the config, checks every entry, transforms the layers.
+pub fn convert(ckpt: &Checkpoint, dtype: StorageDtype) -> Result<Conversion, ConvertError> {
+    let config = infer_config(ckpt, dtype)?;
+    let entries = check_entries(ckpt, &config)?;
+    let mut tensors = BTreeMap::new();
+    for layer in layers(&config) {
+        let values = convert_layer(ckpt, &config, &layer)?;
+        let specs = layer_tensors(&layer);
+        if specs.len() != values.len() {
+            return Err(ConvertError::BadEntry {
+                name: layer.name.clone(),
+                reason: format!(
+                    "internal: {} tensors produced for {} specs",
+                    values.len(),
+                    specs.len()
+                ),
+            });
+        }
+        for (spec, data) in specs.into_iter().zip(values) {
+            if let Some(index) = data.iter().position(|v| !v.is_finite()) {
+                return Err(ConvertError::NonFinite {
+                    name: spec.name,
+                    index,
+                });
+            }
+            let tensor = HostTensor {
+                shape: spec.shape,
+                data,
+                kind: spec.kind,
+            };
+            tensors.insert(spec.name, tensor);
+        }
+    }
+    let model = HostModel::new(config, tensors)?;
+    Ok(Conversion { model, entries })
+}
+
+/// Checks presence, element type and shape of every planned entry, and that nothing else is in
+/// the state dict. Returns the entries present.
+fn check_entries(ckpt: &Checkpoint, config: &ModelConfig) -> Result<Vec<PlannedEntry>, ConvertError> {
+    let planned = plan(config);
+    let mut present = Vec::with_capacity(planned.len());
+    for p in planned {
+        let Some(t) = ckpt.entries.get(&p.name) else {
+            if p.optional {
+                continue;
+            }
+            return Err(ConvertError::MissingTensor { name: p.name });
+        };
+        let float = t.dtype.is_float();
+        match (p.element, float) {
+            (ElementClass::Float, false) => {
+                return Err(ConvertError::DType {
+                    name: p.name,
+                    expected: "a float tensor",
+                    found: t.dtype.name().into(),
+                })
+            }
+            (ElementClass::Int, true) => {
+                return Err(ConvertError::DType {
+                    name: p.name,
+                    expected: "an integer tensor",
+                    found: t.dtype.name().into(),
+                })
+            }
+            _ => {}
+        }
+        if p.disposition != Disposition::Derived && t.shape != p.shape {
+            return Err(ConvertError::ShapeMismatch {
+                name: p.name,
+                expected: p.shape,
+                found: t.shape.clone(),
+            });
+        }
+        if let TensorData::Float(v) = &t.data {
+            if p.disposition != Disposition::Ignored {
+                if let Some(index) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(ConvertError::NonFinite {
+                        name: p.name,
+                        index,
+                    });
+                }
+            }
+        }
+        present.push(p);
+    }
+    if present.len() != ckpt.entries.len() {
+        let known: std::collections::HashSet<&str> = present.iter().map(|p| p.name.as_str()).collect();
+        if let Some(name) = ckpt.entries.keys().find(|k| !known.contains(k.as_str())) {
+            return Err(ConvertError::UnknownEntry { name: name.clone() });
+        }
+    }
+    Ok(present)
+}
+
+/// Checks a derived buffer against its formula.
+fn verify_derived(ckpt: &Checkpoint, config: &ModelConfig, d: Derived) -> Result<(), ConvertError> {
+    let name = d.name();
+    let t = ckpt.entry(name)?;
+    let mismatch = |reason: String| ConvertError::DerivedMismatch {
+        name: name.into(),
+        reason,
+    };
+    let shape = d.shape(config);
+    if t.shape != shape {
+        return Err(mismatch(format!(
+            "shape {:?}, the formula for this config gives {shape:?}",
+            t.shape
+        )));
+    }
+    let first_difference = match (d.values(config), &t.data) {
+        (DerivedValues::Int(want), TensorData::Int(found)) => want
+            .iter()
+            .zip(found)
+            .position(|(w, f)| w != f)
+            .map(|i| (i, found[i].to_string(), want[i].to_string())),
+        (DerivedValues::Float(want), TensorData::Float(found)) => want
+            .iter()
+            .zip(found)
+            .position(|(w, f)| (w - f).abs() > DERIVED_TOLERANCE)
+            .map(|i| (i, found[i].to_string(), want[i].to_string())),
+        _ => return Err(mismatch(format!("wrong element type {}", t.dtype.name()))),
+    };
+    if let Some((i, found, want)) = first_difference {
+        return Err(mismatch(format!("element {i} is {found}, expected {want}")));
+    }
+    Ok(())
+}
+
+/// `[rows, cols]` → `[cols, rows]`.
+fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut out = vec![0.0; data.len()];
+    for (r, row) in data.chunks_exact(cols).take(rows).enumerate() {
+        for (c, v) in row.iter().enumerate() {
+            out[c * rows + r] = *v;
+        }
+    }
+    out
+}
+
+/// BN scale γ/√(σ²+ε) and shift β − μ·scale, in f64.
+fn bn_affine(ckpt: &Checkpoint, bn: &str) -> Result<(Vec<f64>, Vec<f64>), ConvertError> {
+    let get = |p: &str| ckpt.floats(&format!("{bn}.{p}"));
+    let (gamma, beta, mean, var) = (get("weight")?, get("bias")?, get("running_mean")?, get("running_var")?);
+    let scale: Vec<f64> = gamma
+        .iter()
+        .zip(var)
+        .map(|(&g, &v)| f64::from(g) / (f64::from(v) + BN_EPS).sqrt())
+        .collect();
+    let shift = beta
+        .iter()
+        .zip(mean)
+        .zip(&scale)
+        .map(|((&b, &m), &s)| f64::from(b) - f64::from(m) * s)
+        .collect();
+    Ok((scale, shift))
+}
+
+/// Folds BN `bn` into a weight stored `[rows, cout]` (cout fastest) and its optional bias.
+fn fold(
+    ckpt: &Checkpoint,
+    bn: &str,
+    weight: &mut [f32],
+    bias: Option<&[f32]>,
+) -> Result<Vec<f32>, ConvertError> {
+    let (scale, shift) = bn_affine(ckpt, bn)?;
+    for row in weight.chunks_exact_mut(scale.len()) {
+        for (w, s) in row.iter_mut().zip(&scale) {
+            *w = (f64::from(*w) * s) as f32;
+        }
+    }
+    Ok(scale
+        .iter()
+        .zip(&shift)
+        .enumerate()
+        .map(|(i, (s, t))| {
+            let b = bias.and_then(|b| b.get(i)).map_or(0.0, |&b| f64::from(b));
+            (t + b * s) as f32
+        })
+        .collect())
+}
+
+/// The stored tensors of `layer`, in [`layer_tensors`] order.
+fn convert_layer(
+    ckpt: &Checkpoint,
+    config: &ModelConfig,
+    layer: &Layer,
+) -> Result<Vec<Vec<f32>>, ConvertError> {
+    let n = &layer.name;
+    // (weight laid out [rows, cout], its own bias)
+    let (mut weight, bias) = match layer.op {
+        LayerOp::Conv2d { cout, bias, .. } => {
+            let w = ckpt.floats(&format!("{n}.weight"))?;
+            let b = bias.then(|| ckpt.floats(&format!("{n}.bias"))).transpose()?;
+            (transpose(w, cout, w.len() / cout.max(1)), b)
+        }
+        LayerOp::Linear {
+            out,
+            inp,
+            weight,
+            bias,
+        } => {
+            let w = ckpt.floats(&format!("{n}.{weight}"))?;
+            let b = bias.map(|b| ckpt.floats(&format!("{n}.{b}"))).transpose()?;
+            (transpose(w, out, inp), b)
+        }
+        LayerOp::Sparse { .. } => (ckpt.floats(&format!("{n}.kernel"))?.to_vec(), None),
+        LayerOp::BatchNorm { .. } => {
+            let (scale, shift) = bn_affine(ckpt, n)?;
+            let f32s = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect();
+            return Ok(vec![f32s(scale), f32s(shift)]);
+        }
+        LayerOp::LayerNorm { .. } => {
+            return ["weight", "bias"]
+                .iter()
+                .map(|p| ckpt.floats(&format!("{n}.{p}")).map(<[f32]>::to_vec))
+                .collect();
+        }
+        LayerOp::Derived(d) => {
+            verify_derived(ckpt, config, d)?;
+            return Ok(Vec::new());
+        }
+    };
+    let bias = match &layer.folded_bn {
+        Some(bn) => Some(fold(ckpt, bn, &mut weight, bias)?),
+        None => bias.map(<[f32]>::to_vec),
+    };
+    Ok(std::iter::once(weight).chain(bias).collect())
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory, then a rename.
+/// On any error the temporary file is removed and `path` is untouched.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ConvertError> {
+    let io = |source: std::io::Error| ConvertError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let mut tmp = tempfile::Builder::new()
+        .prefix(".cvrecon-convert-")
+        .suffix(".tmp")
+        .tempfile_in(dir)
+        .map_err(io)?;
+    tmp.write_all(bytes).map_err(io)?;
+    tmp.as_file().sync_all().map_err(io)?;
+    tmp.persist(path).map_err(|e| io(e.error))?;
+    Ok(())
+}
+
+/// Reads `input`, converts it and writes the model file `output` (atomically).
+pub fn convert_file(input: &Path, output: &Path, dtype: StorageDtype) -> Result<Conversion, ConvertError> {
+    let ckpt = Checkpoint::open(input)?;
+    let conversion = convert(&ckpt, dtype)?;
+    let bytes = conversion.model.to_bytes()?;
+    write_atomic(output, &bytes)?;
+    Ok(conversion)
+}
+
+/// Number of float elements of a source tensor (0 for integer entries).
+pub fn float_len(t: &SourceTensor) -> usize {
+    match &t.data {
+        TensorData::Float(v) => v.len(),
+        TensorData::Int(_) => 0,
+    }
+}
