@@ -5,8 +5,10 @@
 //! * [`model`]: the engine model file (written by `cvrecon-convert`).
 
 pub mod error;
+pub mod golden;
 pub mod model;
 pub mod ops;
 pub mod vk;
+pub mod weights;
 
 pub use error::{Error, Result};

@@ -1,4 +1,5 @@
 //! Test harness: every GPU test runs on a context with the validation layer
+#![allow(dead_code)]
 //! (and synchronization validation) on; any message fails the test.
 
 use cvrecon_engine::vk::{Context, ContextOptions, StorageMode, ValidationLog};
@@ -58,4 +59,37 @@ pub fn check_close(what: &str, got: &[f32], want: &[f32], max_tol: f64, mean_tol
         max <= max_tol && mean <= mean_tol,
         "{what}: max {max:.3e} (tol {max_tol:.1e}), mean {mean:.3e} (tol {mean_tol:.1e})"
     );
+}
+
+/// The shared fixtures folder (`$CVRECON_SHARED` or `../shared`), or None
+/// (the caller prints that it skips).
+pub fn shared() -> Option<std::path::PathBuf> {
+    let d = cvrecon_engine::golden::shared_dir(std::path::Path::new(env!("CARGO_MANIFEST_DIR")));
+    if d.is_none() {
+        println!("SKIPPED: no shared fixtures folder (set CVRECON_SHARED)");
+    }
+    d
+}
+
+/// `fixtures/case-a/golden.safetensors`, loaded once per test binary.
+pub fn case_a_golden() -> Option<&'static cvrecon_engine::golden::Golden> {
+    static G: std::sync::OnceLock<Option<cvrecon_engine::golden::Golden>> = std::sync::OnceLock::new();
+    G.get_or_init(|| {
+        let p = shared()?.join("fixtures/case-a/golden.safetensors");
+        Some(cvrecon_engine::golden::Golden::open(p).expect("golden.safetensors"))
+    })
+    .as_ref()
+}
+
+/// The case-a checkpoint converted in memory (values kept in f32; the
+/// engine rounds to its storage dtype at upload). Converted once per binary.
+pub fn case_a_model() -> Option<&'static cvrecon_engine::model::HostModel> {
+    static M: std::sync::OnceLock<Option<cvrecon_engine::model::HostModel>> = std::sync::OnceLock::new();
+    M.get_or_init(|| {
+        let p = shared()?.join("fixtures/case-a/model.ckpt");
+        let ckpt = cvrecon_tools::Checkpoint::open(&p).expect("open model.ckpt");
+        let conv = cvrecon_tools::convert(&ckpt, cvrecon_engine::model::StorageDtype::F32).expect("convert model.ckpt");
+        Some(conv.model)
+    })
+    .as_ref()
 }

@@ -427,7 +427,11 @@ fn read_torch_zip(
         reason,
     };
     let mut zip = ZipArchive::new(Cursor::new(bytes)).map_err(|e| corrupt(None, e.to_string()))?;
-    let names: Vec<String> = zip.file_names().map(str::to_string).collect();
+    let names = zip
+        .file_names()
+        .map(|n| n.map(|n| n.into_owned()))
+        .collect::<Result<Vec<String>, _>>()
+        .map_err(|e| corrupt(None, e.to_string()))?;
     let pickles: Vec<&String> = names
         .iter()
         .filter(|n| {
