@@ -6,6 +6,7 @@
 
 pub mod error;
 pub mod golden;
+pub mod layout;
 pub mod model;
 pub mod ops;
 pub mod vk;

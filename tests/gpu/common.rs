@@ -1,6 +1,6 @@
 //! Test harness: every GPU test runs on a context with the validation layer
-#![allow(dead_code)]
 //! (and synchronization validation) on; any message fails the test.
+#![allow(dead_code)]
 
 use cvrecon_engine::vk::{Context, ContextOptions, StorageMode, ValidationLog};
 use rand::{Rng, SeedableRng};

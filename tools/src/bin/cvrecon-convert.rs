@@ -1,6 +1,7 @@
 //! `cvrecon-convert`: checkpoint → engine model file, and inspection of either.
 
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -55,8 +56,8 @@ fn run(cli: Cli) -> Result<(), ConvertError> {
             let config = conversion.model.config();
             let counts = conversion.by_disposition();
             let count = |d| counts.get(&d).map_or(0, Vec::len);
-            println!(
-                "wrote {} (D={} C={} K={}, {} tensors, {}): {} entries used, {} folded, {} derived, {} ignored",
+            emit(&format!(
+                "wrote {} (D={} C={} K={}, {} tensors, {}): {} entries used, {} folded, {} derived, {} ignored\n",
                 output.display(),
                 config.depth_planes,
                 config.cv_channels,
@@ -67,7 +68,7 @@ fn run(cli: Cli) -> Result<(), ConvertError> {
                 count(Disposition::Folded),
                 count(Disposition::Derived),
                 count(Disposition::Ignored),
-            );
+            ))?;
         }
         Command::Inspect {
             file,
@@ -75,20 +76,34 @@ fn run(cli: Cli) -> Result<(), ConvertError> {
             verbose,
         } => {
             let report = inspect(&file)?;
-            if json {
-                let text = serde_json::to_string_pretty(&report).map_err(|e| {
-                    ConvertError::Io {
-                        path: file.clone(),
-                        source: std::io::Error::other(e),
-                    }
-                })?;
-                println!("{text}");
+            let text = if json {
+                let mut text = serde_json::to_string_pretty(&report)
+                    .map_err(|e| stdout_error(std::io::Error::other(e)))?;
+                text.push('\n');
+                text
             } else {
-                print!("{}", report.to_text(verbose));
-            }
+                report.to_text(verbose)
+            };
+            emit(&text)?;
         }
     }
     Ok(())
+}
+
+fn stdout_error(source: std::io::Error) -> ConvertError {
+    ConvertError::Io {
+        path: Path::new("<stdout>").to_path_buf(),
+        source,
+    }
+}
+
+/// Writes to stdout; a closed pipe (`| head`) is not an error.
+fn emit(text: &str) -> Result<(), ConvertError> {
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(stdout_error(e)),
+        _ => Ok(()),
+    }
 }
 
 fn main() -> ExitCode {
