@@ -2,4 +2,5 @@
 //! lavapipe (or the device chosen by CVRECON_DEVICE) with validation on.
 
 mod common;
+mod conv2d;
 mod core;

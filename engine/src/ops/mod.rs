@@ -9,6 +9,7 @@ pub mod registry;
 
 pub mod axpy;
 pub mod compact;
+pub mod conv2d;
 pub mod copy;
 pub mod indirect;
 pub mod reduce;

@@ -48,4 +48,6 @@ register! {
     INDIRECT_ARGS => "../shaders/indirect_args.comp";
     GATHER_SCALE => "../shaders/gather_scale.comp";
     COPY_VEC4 => "../shaders/copy_vec4.comp";
+    CONV2D => "../shaders/conv2d.comp";
+    DWCONV2D => "../shaders/dwconv2d.comp";
 }

@@ -1,0 +1,486 @@
+//! 2D convolution: dense, grouped and depthwise (shaders/conv2d.comp,
+//! shaders/dwconv2d.comp), with padding zero/replicate/reflect (asymmetric
+//! allowed), optional bias, a fused prologue (per-input-channel affine then
+//! activation, for pre-activation BN → ReLU → conv and for InstanceNorm →
+//! LeakyReLU → conv) and a fused epilogue `act(conv + bias + residual)`.
+//! Folded-BN scale lives in the weights and its shift in the bias (the
+//! converter folds them), so BN never takes a pass of its own.
+//!
+//! Inputs, outputs and residuals are `[C, H, W]` channel slices of possibly
+//! larger tensors ([`Slice`]), so a concatenation is written in place by its
+//! producers.
+
+use super::{check_storage, pipeline, registry};
+use crate::error::{Error, Result};
+use crate::vk::{Access, Context, DType, Dispatch, Graph, SpecValue, Tensor};
+use std::sync::Arc;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Padding {
+    Zeros,
+    Replicate,
+    Reflect,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Act {
+    None,
+    Relu,
+    Leaky(f32),
+}
+
+impl Act {
+    fn code(self) -> (u32, f32) {
+        match self {
+            Act::None => (0, 0.0),
+            Act::Relu => (1, 0.0),
+            Act::Leaky(s) => (2, s),
+        }
+    }
+    pub fn apply(self, v: f32) -> f32 {
+        match self {
+            Act::None => v,
+            Act::Relu => v.max(0.0),
+            Act::Leaky(s) => {
+                if v >= 0.0 {
+                    v
+                } else {
+                    v * s
+                }
+            }
+        }
+    }
+}
+
+/// Shape of a convolution.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Conv2dShape {
+    pub cin: usize,
+    pub cout: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    /// (top, left, bottom, right)
+    pub pad: [usize; 4],
+    pub groups: usize,
+    pub padding: Padding,
+    pub act: Act,
+}
+
+impl Conv2dShape {
+    /// A k×k conv with symmetric padding k/2 (PyTorch `padding=k//2`).
+    pub fn same(cin: usize, cout: usize, k: usize, stride: usize) -> Conv2dShape {
+        Conv2dShape {
+            cin,
+            cout,
+            kh: k,
+            kw: k,
+            stride,
+            pad: [k / 2; 4],
+            groups: 1,
+            padding: Padding::Zeros,
+            act: Act::None,
+        }
+    }
+    pub fn groups(mut self, g: usize) -> Self {
+        self.groups = g;
+        self
+    }
+    pub fn act(mut self, a: Act) -> Self {
+        self.act = a;
+        self
+    }
+    pub fn padding(mut self, p: Padding) -> Self {
+        self.padding = p;
+        self
+    }
+    pub fn pad(mut self, pad: [usize; 4]) -> Self {
+        self.pad = pad;
+        self
+    }
+    /// Output (H, W) for an input of (H, W).
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        let oh = (h + self.pad[0] + self.pad[2]).saturating_sub(self.kh) / self.stride + 1;
+        let ow = (w + self.pad[1] + self.pad[3]).saturating_sub(self.kw) / self.stride + 1;
+        (oh, ow)
+    }
+    /// Rows of the stored weight matrix `[K, cout]`.
+    pub fn k_rows(&self) -> usize {
+        self.cin / self.groups * self.kh * self.kw
+    }
+    /// Multiply-adds ×2 for an input of (H, W) (BASELINES.md's FLOP rule).
+    pub fn flops(&self, h: usize, w: usize) -> u64 {
+        let (oh, ow) = self.out_size(h, w);
+        2 * (self.cout * self.k_rows() * oh * ow) as u64
+    }
+    fn depthwise(&self) -> bool {
+        self.groups == self.cin && self.groups == self.cout && self.groups > 1
+    }
+}
+
+/// A channel slice `[offset, offset + channels)` of a `[C_total, H, W]` tensor.
+#[derive(Clone, Copy)]
+pub struct Slice<'a> {
+    pub tensor: &'a Tensor,
+    pub offset: usize,
+    pub channels: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
+impl<'a> Slice<'a> {
+    /// The whole `[C, H, W]` tensor.
+    pub fn all(t: &'a Tensor) -> Result<Slice<'a>> {
+        match *t.shape() {
+            [c, h, w] => Ok(Slice {
+                tensor: t,
+                offset: 0,
+                channels: c,
+                h,
+                w,
+            }),
+            _ => Err(Error::tensor(
+                t.name(),
+                format!("expected [C, H, W], got {:?}", t.shape()),
+            )),
+        }
+    }
+    /// Channels `[offset, offset + channels)` of a `[C, H, W]` tensor.
+    pub fn channels(t: &'a Tensor, offset: usize, channels: usize) -> Result<Slice<'a>> {
+        let s = Self::all(t)?;
+        if offset + channels > s.channels {
+            return Err(Error::tensor(
+                t.name(),
+                format!(
+                    "channel slice {offset}..{} outside {} channels",
+                    offset + channels,
+                    s.channels
+                ),
+            ));
+        }
+        Ok(Slice {
+            offset,
+            channels,
+            ..s
+        })
+    }
+}
+
+/// Weights on the device: `[K, cout]` in storage dtype, optional f32 bias.
+pub struct Conv2dWeights {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+/// Per-input-channel affine `[scale(cin) | shift(cin)]` (f32) then `act`.
+pub struct Prologue {
+    pub affine: Tensor,
+    pub act: Act,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ConvPush {
+    pub cin_g: u32,
+    pub hin: u32,
+    pub win: u32,
+    pub in_coff: u32,
+    pub cout_g: u32,
+    pub hout: u32,
+    pub wout: u32,
+    pub out_coff: u32,
+    pub res_coff: u32,
+    pub kh: u32,
+    pub kw: u32,
+    pub stride: u32,
+    pub pad_t: u32,
+    pub pad_l: u32,
+    pub pad_mode: u32,
+    pub act: u32,
+    pub pro_act: u32,
+    pub flags: u32,
+    pub groups: u32,
+    pub cout_total_w: u32,
+    pub slope: f32,
+    pub pro_slope: f32,
+    pub _pad: [u32; 2],
+}
+const _: () = assert!(std::mem::size_of::<ConvPush>() == 96);
+
+/// FP16 storage rounds inputs, weights and the output (f32 accumulation):
+/// relative to the output RMS the error stays below ~4e-3 max / 1e-3 mean
+/// for K up to a few thousand; FP32 storage is ~1e-6.
+pub const TOLERANCE_F16: (f64, f64) = (1e-2, 2e-3);
+pub const TOLERANCE_F32: (f64, f64) = (1e-4, 1e-5);
+
+const ACCESS: [Access; 6] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+];
+const F_BIAS: u32 = 1;
+const F_RESIDUAL: u32 = 2;
+const F_PROLOGUE: u32 = 4;
+
+/// Output channels per workgroup (spec constant 0); `CVRECON_CONV_TC` overrides (tuning).
+fn tile_channels(default: u32) -> u32 {
+    std::env::var("CVRECON_CONV_TC")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .filter(|v| (1..=16).contains(v))
+        .unwrap_or(default)
+}
+
+/// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`.
+#[allow(clippy::too_many_arguments)]
+pub fn record(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    s: &Conv2dShape,
+    weights: &Conv2dWeights,
+    input: Slice<'_>,
+    prologue: Option<&Prologue>,
+    residual: Option<Slice<'_>>,
+    output: Slice<'_>,
+) -> Result<()> {
+    let bad = |what: &str, reason: String| Error::Graph {
+        graph: "conv2d".into(),
+        node: format!("{label} ({what})"),
+        reason,
+    };
+    check_storage(ctx, input.tensor)?;
+    check_storage(ctx, output.tensor)?;
+    check_storage(ctx, &weights.weight)?;
+    if s.groups == 0 || s.cin % s.groups != 0 || s.cout % s.groups != 0 || s.stride == 0 {
+        return Err(bad(
+            "shape",
+            format!("{s:?}: channels must divide by groups"),
+        ));
+    }
+    if input.channels != s.cin {
+        return Err(bad(
+            "input",
+            format!("{} channels, conv expects {}", input.channels, s.cin),
+        ));
+    }
+    let (oh, ow) = s.out_size(input.h, input.w);
+    if output.channels != s.cout || output.h != oh || output.w != ow {
+        return Err(bad(
+            "output",
+            format!(
+                "[{}, {}, {}] given, conv produces [{}, {oh}, {ow}]",
+                output.channels, output.h, output.w, s.cout
+            ),
+        ));
+    }
+    if weights.weight.shape() != [s.k_rows(), s.cout] {
+        return Err(bad(
+            "weight",
+            format!(
+                "shape {:?}, expected [{}, {}]",
+                weights.weight.shape(),
+                s.k_rows(),
+                s.cout
+            ),
+        ));
+    }
+    if let Some(b) = &weights.bias {
+        if b.dtype() != DType::F32 || b.numel() != s.cout {
+            return Err(bad("bias", format!("needs {} f32 values", s.cout)));
+        }
+    }
+    if let Some(pr) = prologue {
+        if pr.affine.dtype() != DType::F32 || pr.affine.numel() != 2 * s.cin {
+            return Err(bad("prologue", format!("needs 2×{} f32 values", s.cin)));
+        }
+    }
+    if let Some(r) = &residual {
+        check_storage(ctx, r.tensor)?;
+        if r.channels != s.cout || r.h != oh || r.w != ow {
+            return Err(bad("residual", "must match the output shape".into()));
+        }
+    }
+    let (act, slope) = s.act.code();
+    let (pro_act, pro_slope) = prologue.map(|p| p.act.code()).unwrap_or((0, 0.0));
+    let mut flags = 0;
+    if weights.bias.is_some() {
+        flags |= F_BIAS;
+    }
+    if residual.is_some() {
+        flags |= F_RESIDUAL;
+    }
+    if prologue.is_some() {
+        flags |= F_PROLOGUE;
+    }
+    let push = ConvPush {
+        cin_g: (s.cin / s.groups) as u32,
+        hin: input.h as u32,
+        win: input.w as u32,
+        in_coff: input.offset as u32,
+        cout_g: (s.cout / s.groups) as u32,
+        hout: oh as u32,
+        wout: ow as u32,
+        out_coff: output.offset as u32,
+        res_coff: residual.map(|r| r.offset as u32).unwrap_or(0),
+        kh: s.kh as u32,
+        kw: s.kw as u32,
+        stride: s.stride as u32,
+        pad_t: s.pad[0] as u32,
+        pad_l: s.pad[1] as u32,
+        pad_mode: match s.padding {
+            Padding::Zeros => 0,
+            Padding::Replicate => 1,
+            Padding::Reflect => 2,
+        },
+        act,
+        pro_act,
+        flags,
+        groups: s.groups as u32,
+        cout_total_w: s.cout as u32,
+        slope,
+        pro_slope,
+        _pad: [0; 2],
+    };
+    // Unused optional bindings alias the input (read-only, never read).
+    let bias = weights.bias.as_ref().unwrap_or(input.tensor);
+    let pro = prologue.map(|p| &p.affine).unwrap_or(input.tensor);
+    let res = residual.map(|r| r.tensor).unwrap_or(input.tensor);
+    let bindings = [
+        input.tensor.into(),
+        (&weights.weight).into(),
+        bias.into(),
+        pro.into(),
+        res.into(),
+        output.tensor.into(),
+    ];
+    let pixels = (oh * ow) as u64;
+    if s.depthwise() {
+        if s.kh * s.kw > 49 {
+            return Err(bad("shape", "depthwise kernels are limited to 7×7".into()));
+        }
+        let tc = tile_channels(8);
+        let p = pipeline::<ConvPush>(
+            ctx,
+            &registry::DWCONV2D,
+            &ACCESS,
+            &[(0, SpecValue::U32(tc))],
+        )?;
+        let wg = u64::from(p.workgroup_size()[0]);
+        let gx = pixels.div_ceil(wg) as u32;
+        let gy = s.cout.div_ceil(tc as usize) as u32;
+        g.dispatch(label, &p, &bindings, &push, Dispatch::Fixed([gx, gy, 1]))?;
+    } else {
+        let tc = tile_channels(16).min((s.cout / s.groups).max(1) as u32);
+        // Small channel counts (e.g. the D-group RCCV conv) use a narrower tile.
+        let tc = if tc > 8 {
+            16
+        } else if tc > 4 {
+            8
+        } else if tc > 2 {
+            4
+        } else {
+            tc.max(1)
+        };
+        let p = pipeline::<ConvPush>(
+            ctx,
+            &registry::CONV2D,
+            &ACCESS,
+            &[(0, SpecValue::U32(tc)), (1, SpecValue::U32(64))],
+        )?;
+        let wg = u64::from(p.workgroup_size()[0]);
+        let gx = pixels.div_ceil(wg) as u32;
+        let gy = (s.cout / s.groups).div_ceil(tc as usize) as u32;
+        g.dispatch(
+            label,
+            &p,
+            &bindings,
+            &push,
+            Dispatch::Fixed([gx, gy, s.groups as u32]),
+        )?;
+    }
+    Ok(())
+}
+
+/// Host-side weights for the CPU twin.
+pub struct HostConv<'a> {
+    /// `[K, cout]`
+    pub weight: &'a [f32],
+    pub bias: Option<&'a [f32]>,
+    /// `[scale(cin) | shift(cin)]` and activation.
+    pub prologue: Option<(&'a [f32], Act)>,
+}
+
+/// CPU f32 twin. `input` is `[cin, h, w]`, `residual` `[cout, oh, ow]`.
+pub fn reference(
+    s: &Conv2dShape,
+    wts: &HostConv<'_>,
+    input: &[f32],
+    h: usize,
+    w: usize,
+    residual: Option<&[f32]>,
+) -> Vec<f32> {
+    let (oh, ow) = s.out_size(h, w);
+    let cin_g = s.cin / s.groups;
+    let cout_g = s.cout / s.groups;
+    let pad_idx = |i: isize, n: usize| -> Option<usize> {
+        if i >= 0 && (i as usize) < n {
+            return Some(i as usize);
+        }
+        match s.padding {
+            Padding::Zeros => None,
+            Padding::Replicate => Some(i.clamp(0, n as isize - 1) as usize),
+            Padding::Reflect => {
+                let r = if i < 0 { -i } else { 2 * n as isize - 2 - i };
+                Some(r.clamp(0, n as isize - 1) as usize)
+            }
+        }
+    };
+    let pre: Vec<f32> = match wts.prologue {
+        None => input.to_vec(),
+        Some((aff, act)) => input
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                let c = i / (h * w);
+                act.apply(v * aff[c] + aff[s.cin + c])
+            })
+            .collect(),
+    };
+    let mut out = vec![0f32; s.cout * oh * ow];
+    for co in 0..s.cout {
+        let g = co / cout_g;
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let mut acc = 0f64;
+                for ci in 0..cin_g {
+                    let c = g * cin_g + ci;
+                    for ky in 0..s.kh {
+                        let iy = (oy * s.stride + ky) as isize - s.pad[0] as isize;
+                        let Some(y) = pad_idx(iy, h) else { continue };
+                        for kx in 0..s.kw {
+                            let ix = (ox * s.stride + kx) as isize - s.pad[1] as isize;
+                            let Some(x) = pad_idx(ix, w) else { continue };
+                            let k = (ci * s.kh + ky) * s.kw + kx;
+                            acc += f64::from(pre[(c * h + y) * w + x])
+                                * f64::from(wts.weight[k * s.cout + co]);
+                        }
+                    }
+                }
+                let mut v = acc as f32;
+                if let Some(b) = wts.bias {
+                    v += b[co];
+                }
+                let o = (co * oh + oy) * ow + ox;
+                if let Some(r) = residual {
+                    v += r[o];
+                }
+                out[o] = s.act.apply(v);
+            }
+        }
+    }
+    out
+}

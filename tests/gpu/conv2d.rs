@@ -1,0 +1,243 @@
+//! conv2d / depthwise conv against the CPU twin, on awkward sizes.
+
+use crate::common::*;
+use cvrecon_engine::ops::conv2d::{
+    self, Act, Conv2dShape, Conv2dWeights, HostConv, Padding, Prologue, Slice,
+};
+use cvrecon_engine::ops::round_f16;
+use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
+
+struct Case {
+    name: &'static str,
+    s: Conv2dShape,
+    h: usize,
+    w: usize,
+    bias: bool,
+    residual: bool,
+    prologue: Option<Act>,
+    /// (input total channels, input offset, output total channels, output offset)
+    slices: Option<(usize, usize, usize, usize)>,
+}
+
+fn run(storage: StorageMode, c: &Case, seed: u64) {
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    let mut r = rng(seed);
+    let s = &c.s;
+    let (oh, ow) = s.out_size(c.h, c.w);
+    let q = |v: Vec<f32>| -> Vec<f32> {
+        match storage {
+            StorageMode::F16 => v.into_iter().map(round_f16).collect(),
+            StorageMode::F32 => v,
+        }
+    };
+    let (in_tot, in_off, out_tot, out_off) = c.slices.unwrap_or((s.cin, 0, s.cout, 0));
+    let x_all = q(random_vec(&mut r, in_tot * c.h * c.w, -1.0, 1.0));
+    let x = x_all[in_off * c.h * c.w..(in_off + s.cin) * c.h * c.w].to_vec();
+    let scale = (1.0 / (s.k_rows() as f32)).sqrt() * 1.7;
+    let wts = q(random_vec(&mut r, s.k_rows() * s.cout, -scale, scale));
+    let bias = random_vec(&mut r, s.cout, -0.5, 0.5);
+    let res = q(random_vec(&mut r, s.cout * oh * ow, -1.0, 1.0));
+    let mut aff = random_vec(&mut r, s.cin, 0.5, 1.5);
+    aff.extend(random_vec(&mut r, s.cin, -0.3, 0.3));
+    let want = conv2d::reference(
+        s,
+        &HostConv {
+            weight: &wts,
+            bias: c.bias.then_some(&bias[..]),
+            prologue: c.prologue.map(|a| (&aff[..], a)),
+        },
+        &x,
+        c.h,
+        c.w,
+        c.residual.then_some(&res[..]),
+    );
+    let dt = match storage {
+        StorageMode::F16 => DType::F16,
+        StorageMode::F32 => DType::F32,
+    };
+    let tin = Tensor::from_f32(ctx, "in", &[in_tot, c.h, c.w], dt, &x_all).unwrap();
+    let tw = Conv2dWeights {
+        weight: Tensor::from_f32(ctx, "w", &[s.k_rows(), s.cout], dt, &wts).unwrap(),
+        bias: c
+            .bias
+            .then(|| Tensor::from_f32(ctx, "b", &[s.cout], DType::F32, &bias).unwrap()),
+    };
+    let pro = c.prologue.map(|a| Prologue {
+        affine: Tensor::from_f32(ctx, "aff", &[2 * s.cin], DType::F32, &aff).unwrap(),
+        act: a,
+    });
+    let tres = Tensor::from_f32(ctx, "res", &[s.cout, oh, ow], dt, &res).unwrap();
+    let tout = Tensor::activation(ctx, "out", &[out_tot, oh, ow]).unwrap();
+    let mut g = Graph::new(c.name);
+    conv2d::record(
+        &mut g,
+        ctx,
+        c.name,
+        s,
+        &tw,
+        Slice::channels(&tin, in_off, s.cin).unwrap(),
+        pro.as_ref(),
+        c.residual.then(|| Slice::all(&tres).unwrap()),
+        Slice::channels(&tout, out_off, s.cout).unwrap(),
+    )
+    .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    let all = tout.read_f32().unwrap();
+    let got = &all[out_off * oh * ow..(out_off + s.cout) * oh * ow];
+    let (mx, mn) = match storage {
+        StorageMode::F16 => conv2d::TOLERANCE_F16,
+        StorageMode::F32 => conv2d::TOLERANCE_F32,
+    };
+    check_close(
+        &format!("conv2d[{storage:?}] {}", c.name),
+        got,
+        &want,
+        mx,
+        mn,
+    );
+    if c.slices.is_some() {
+        // channels outside the output slice stay untouched (zero)
+        let outside = all
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i < out_off * oh * ow || *i >= (out_off + s.cout) * oh * ow);
+        assert!(
+            outside.into_iter().all(|(_, v)| *v == 0.0),
+            "{}: wrote outside its slice",
+            c.name
+        );
+    }
+}
+
+fn cases() -> Vec<Case> {
+    vec![
+        Case {
+            name: "3x3 s1 bias relu residual",
+            s: Conv2dShape::same(5, 19, 3, 1).act(Act::Relu),
+            h: 13,
+            w: 17,
+            bias: true,
+            residual: true,
+            prologue: None,
+            slices: None,
+        },
+        Case {
+            name: "7x7 s2 pad3 (stem)",
+            s: Conv2dShape::same(3, 20, 7, 2).act(Act::Relu),
+            h: 23,
+            w: 31,
+            bias: true,
+            residual: false,
+            prologue: None,
+            slices: None,
+        },
+        Case {
+            name: "3x3 s2 replicate, prologue leaky",
+            s: Conv2dShape::same(9, 6, 3, 2).padding(Padding::Replicate),
+            h: 15,
+            w: 22,
+            bias: true,
+            residual: false,
+            prologue: Some(Act::Leaky(0.2)),
+            slices: None,
+        },
+        Case {
+            name: "4x4 s2 reflect asym depthwise (blur pool)",
+            s: Conv2dShape::same(10, 10, 4, 2)
+                .groups(10)
+                .padding(Padding::Reflect)
+                .pad([1, 1, 2, 2]),
+            h: 19,
+            w: 25,
+            bias: false,
+            residual: false,
+            prologue: None,
+            slices: None,
+        },
+        Case {
+            name: "5x5 s2 depthwise relu",
+            s: Conv2dShape::same(24, 24, 5, 2).groups(24).act(Act::Relu),
+            h: 17,
+            w: 21,
+            bias: true,
+            residual: false,
+            prologue: None,
+            slices: None,
+        },
+        Case {
+            name: "3x3 groups=4",
+            s: Conv2dShape::same(12, 8, 3, 1)
+                .groups(4)
+                .act(Act::Leaky(0.01)),
+            h: 11,
+            w: 9,
+            bias: true,
+            residual: false,
+            prologue: None,
+            slices: None,
+        },
+        Case {
+            name: "1x1 slices, prologue relu",
+            s: Conv2dShape::same(40, 23, 1, 1),
+            h: 9,
+            w: 14,
+            bias: false,
+            residual: true,
+            prologue: Some(Act::Relu),
+            slices: Some((47, 3, 30, 5)),
+        },
+        Case {
+            name: "3x3 K>64 (multi-tile) cout 37",
+            s: Conv2dShape::same(29, 37, 3, 1),
+            h: 10,
+            w: 7,
+            bias: true,
+            residual: false,
+            prologue: None,
+            slices: None,
+        },
+    ]
+}
+
+#[test]
+fn conv2d_fp16_matches_cpu_twin() {
+    for (i, c) in cases().iter().enumerate() {
+        run(StorageMode::F16, c, 100 + i as u64);
+    }
+}
+
+#[test]
+fn conv2d_fp32_matches_cpu_twin() {
+    for (i, c) in cases().iter().enumerate() {
+        run(StorageMode::F32, c, 200 + i as u64);
+    }
+}
+
+#[test]
+fn conv2d_rejects_bad_shapes() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let s = Conv2dShape::same(4, 8, 3, 1);
+    let x = Tensor::activation(ctx, "x", &[4, 8, 8]).unwrap();
+    let wrong = Tensor::activation(ctx, "y", &[8, 7, 8]).unwrap();
+    let w = Conv2dWeights {
+        weight: Tensor::activation(ctx, "w", &[36, 8]).unwrap(),
+        bias: None,
+    };
+    let mut g = Graph::new("bad");
+    let e = conv2d::record(
+        &mut g,
+        ctx,
+        "bad",
+        &s,
+        &w,
+        Slice::all(&x).unwrap(),
+        None,
+        None,
+        Slice::all(&wrong).unwrap(),
+    )
+    .err()
+    .expect("shape error");
+    assert!(e.to_string().contains("conv produces [8, 8, 8]"), "{e}");
+}
