@@ -11,9 +11,14 @@ pub mod axpy;
 pub mod compact;
 pub mod conv2d;
 pub mod copy;
+pub mod image;
+pub mod norm;
+pub mod pool;
 pub mod indirect;
 pub mod reduce;
+pub mod resize;
 pub mod scale;
+pub mod view_encoding;
 
 use crate::error::Result;
 use crate::vk::{Access, Context, Pipeline, PipelineDesc, SpecValue};

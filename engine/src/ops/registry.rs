@@ -50,4 +50,10 @@ register! {
     COPY_VEC4 => "../shaders/copy_vec4.comp";
     CONV2D => "../shaders/conv2d.comp";
     DWCONV2D => "../shaders/dwconv2d.comp";
+    MAXPOOL2 => "../shaders/maxpool2.comp";
+    CHANNEL_STATS => "../shaders/channel_stats.comp";
+    CHANNEL_AFFINE => "../shaders/channel_affine.comp";
+    UPSAMPLE2X => "../shaders/upsample2x.comp";
+    NORMALIZE_IMAGE => "../shaders/normalize_image.comp";
+    VIEW_ENCODING => "../shaders/view_encoding.comp";
 }

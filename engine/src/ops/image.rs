@@ -1,0 +1,76 @@
+//! Image upload with normalisation on the GPU (shaders/normalize_image.comp):
+//! RGB8 (packed RGBA8 words) → `[3, H, W]` of `(v − mean) / std`.
+
+use super::{check_storage, pipeline, registry};
+use crate::error::{Error, Result};
+use crate::vk::{Access, Context, DType, Dispatch, Graph, Tensor};
+use std::sync::Arc;
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct NormPush {
+    pub hw: u32,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<NormPush>() == 32);
+
+/// ScanNet statistics in 0–255 units (MODEL.md §0.3).
+pub const MEAN: [f32; 3] = [127.71, 114.66, 99.32];
+pub const STD: [f32; 3] = [75.31, 73.53, 71.66];
+
+const ACCESS: [Access; 2] = [Access::Read, Access::Write];
+
+/// Packs RGB8 bytes into one u32 per pixel for upload.
+pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
+    rgb.chunks_exact(3)
+        .map(|p| u32::from(p[0]) | u32::from(p[1]) << 8 | u32::from(p[2]) << 16)
+        .collect()
+}
+
+/// `rgba` u32 `[H·W]` → `y` `[3, H, W]`.
+pub fn record(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    rgba: &Tensor,
+    y: &Tensor,
+) -> Result<()> {
+    check_storage(ctx, y)?;
+    let [3, h, w] = *y.shape() else {
+        return Err(Error::tensor(y.name(), "expected [3, H, W]"));
+    };
+    if rgba.dtype() != DType::U32 || rgba.numel() != h * w {
+        return Err(Error::tensor(
+            rgba.name(),
+            format!("needs {} packed u32 pixels", h * w),
+        ));
+    }
+    let p = pipeline::<NormPush>(ctx, &registry::NORMALIZE_IMAGE, &ACCESS, &[])?;
+    let push = NormPush {
+        hw: (h * w) as u32,
+        mean: MEAN,
+        std: STD,
+        _pad: 0,
+    };
+    g.dispatch(
+        label,
+        &p,
+        &[rgba.into(), y.into()],
+        &push,
+        Dispatch::cover((h * w) as u64, p.workgroup_size()[0]),
+    )?;
+    Ok(())
+}
+
+/// CPU twin.
+pub fn reference(rgb: &[u8], h: usize, w: usize) -> Vec<f32> {
+    let mut out = vec![0f32; 3 * h * w];
+    for i in 0..h * w {
+        for c in 0..3 {
+            out[c * h * w + i] = (f32::from(rgb[3 * i + c]) - MEAN[c]) / STD[c];
+        }
+    }
+    out
+}

@@ -1,0 +1,140 @@
+//! The small dense ops of the 2D front end against their CPU twins.
+
+use crate::common::*;
+use cvrecon_engine::ops::conv2d::Act;
+use cvrecon_engine::ops::{image, norm, pool, resize, round_f16, view_encoding};
+use cvrecon_engine::vk::{DType, Graph, ParamBuffer, Tensor};
+
+fn q(v: Vec<f32>) -> Vec<f32> {
+    v.into_iter().map(round_f16).collect()
+}
+
+#[test]
+fn maxpool_upsample_image() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let mut r = rng(11);
+    let (c, h, w) = (5, 13, 21);
+    let xs = q(random_vec(&mut r, c * h * w, -2.0, 2.0));
+    let x = Tensor::from_f32(ctx, "x", &[c, h, w], DType::F16, &xs).unwrap();
+    let mp = Tensor::activation(ctx, "mp", &[c, h - 1, w - 1]).unwrap();
+    let up = Tensor::activation(ctx, "up", &[c, 2 * h, 2 * w]).unwrap();
+    let (ih, iw) = (7, 9);
+    let rgb: Vec<u8> = (0..ih * iw * 3)
+        .map(|_| rand::Rng::random::<u8>(&mut r))
+        .collect();
+    let packed = Tensor::from_u32(ctx, "rgba", &[ih * iw], &image::pack_rgb(&rgb)).unwrap();
+    let img = Tensor::activation(ctx, "img", &[3, ih, iw]).unwrap();
+    let mut g = Graph::new("small-ops");
+    pool::record_max2(&mut g, ctx, "maxpool", &x, &mp).unwrap();
+    resize::record_up2(&mut g, ctx, "up2", &x, &up).unwrap();
+    image::record(&mut g, ctx, "normalize", &packed, &img).unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    check_close(
+        "maxpool2",
+        &mp.read_f32().unwrap(),
+        &pool::reference_max2(&xs, c, h, w),
+        1e-6,
+        1e-6,
+    );
+    let (mx, mn) = resize::TOLERANCE_F16;
+    check_close(
+        "upsample2x",
+        &up.read_f32().unwrap(),
+        &resize::reference_up2(&xs, c, h, w),
+        mx,
+        mn,
+    );
+    check_close(
+        "normalize_image",
+        &img.read_f32().unwrap(),
+        &image::reference(&rgb, ih, iw),
+        2e-3,
+        5e-4,
+    );
+}
+
+#[test]
+fn instance_norm_stats_and_affine() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let mut r = rng(12);
+    let (c, h, w) = (7, 19, 23);
+    // offset mean to exercise the two-pass variance
+    let xs = q(random_vec(&mut r, c * h * w, 3.0, 5.0));
+    let x = Tensor::from_f32(ctx, "x", &[c, h, w], DType::F16, &xs).unwrap();
+    let aff = Tensor::new(ctx, "aff", &[2 * c], DType::F32).unwrap();
+    let slots = ParamBuffer::new(ctx, "slots", 16).unwrap();
+    slots.write(0, &[0u32, 2, 0, 0]).unwrap();
+    let y = Tensor::activation(ctx, "y", &[3, c, h, w]).unwrap();
+    let mut g = Graph::new("instnorm");
+    norm::record_stats(&mut g, ctx, "stats", &x, &aff).unwrap();
+    norm::record_affine(
+        &mut g,
+        ctx,
+        "affine",
+        &x,
+        &aff,
+        Act::Leaky(0.2),
+        slots.buffer(),
+        1,
+        &y,
+    )
+    .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    let got = y.read_f32().unwrap();
+    let n = c * h * w;
+    let (mx, mn) = norm::TOLERANCE_F16;
+    check_close(
+        "instance norm + leaky into slot 2",
+        &got[2 * n..3 * n],
+        &norm::reference_instance_norm(&xs, c, h * w, Act::Leaky(0.2)),
+        mx,
+        mn,
+    );
+    assert!(
+        got[..2 * n].iter().all(|v| *v == 0.0),
+        "other slots untouched"
+    );
+}
+
+#[test]
+fn view_encoding_matches_twin() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let k = [[577.87, 0.0, 319.5], [0.0, 577.87, 239.5], [0.0, 0.0, 1.0]];
+    let a: f64 = 0.3;
+    let pose = [
+        [a.cos(), 0.0, a.sin(), 1.0],
+        [0.0, 1.0, 0.0, 2.0],
+        [-a.sin(), 0.0, a.cos(), 0.5],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    let m = view_encoding::ray_matrix(&pose, &k, 1.0 / 8.0);
+    let mats = ParamBuffer::new(ctx, "mats", 96).unwrap();
+    mats.write(48, &m).unwrap();
+    let (h, w, ctot, coff) = (11, 17, 40, 9);
+    let y = Tensor::activation(ctx, "y", &[ctot, h, w]).unwrap();
+    let mut g = Graph::new("view-enc");
+    view_encoding::record(&mut g, ctx, "enc", mats.buffer(), 1, &y, coff).unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    let got = y.read_f32().unwrap();
+    let mut want = Vec::new();
+    let mut sel = Vec::new();
+    for ch in 0..view_encoding::CHANNELS {
+        for v in 0..h {
+            for u in 0..w {
+                want.push(view_encoding::reference(&m, u, v)[ch]);
+                sel.push(got[((coff + ch) * h + v) * w + u]);
+            }
+        }
+    }
+    let (mx, mn) = view_encoding::TOLERANCE_F16;
+    check_close("view encoding", &sel, &want, mx, mn);
+    let outside: f32 = got[..coff * h * w]
+        .iter()
+        .chain(&got[(coff + 27) * h * w..])
+        .map(|v| v.abs())
+        .sum();
+    assert_eq!(outside, 0.0);
+}
