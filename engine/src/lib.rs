@@ -3,12 +3,16 @@
 //! * [`vk`]: the Vulkan core (context, tensors, reflected pipelines, recorded graphs).
 //! * [`ops`]: GPU ops, each with a CPU f32 twin.
 //! * [`model`]: the engine model file (written by `cvrecon-convert`).
+//! * [`scene`]: scene input, validation, keyframes, sources, grid and pose data.
 
 pub mod error;
+pub mod frontend;
 pub mod golden;
 pub mod layout;
 pub mod model;
 pub mod ops;
+pub mod scene;
+pub mod sparse;
 pub mod vk;
 pub mod weights;
 

@@ -5,3 +5,5 @@ mod common;
 mod conv2d;
 mod core;
 mod dense_ops;
+mod frontend;
+mod sparse;

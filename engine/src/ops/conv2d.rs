@@ -484,3 +484,28 @@ pub fn reference(
     }
     out
 }
+
+impl Conv2dWeights {
+    /// Loads `<prefix>.weight` (`[K, cout]`) and, if present, `<prefix>.bias`
+    /// from a converted model; the weight in storage dtype, the bias in f32.
+    pub fn load(ctx: &Arc<Context>, model: &crate::model::HostModel, prefix: &str, s: &Conv2dShape) -> Result<Conv2dWeights> {
+        let weight = crate::weights::upload(ctx, model, &format!("{prefix}.weight"), &[s.k_rows(), s.cout])?;
+        let bias_name = format!("{prefix}.bias");
+        let bias = match model.tensor(&bias_name) {
+            Some(_) => Some(crate::weights::upload_f32(ctx, model, &bias_name, &[s.cout])?),
+            None => None,
+        };
+        Ok(Conv2dWeights { weight, bias })
+    }
+}
+
+impl Prologue {
+    /// `[scale | shift]` of the unfolded BatchNorm `<bn>.scale` / `<bn>.shift`, then `act`.
+    pub fn from_bn(ctx: &Arc<Context>, model: &crate::model::HostModel, bn: &str, channels: usize, act: Act) -> Result<Prologue> {
+        let scale = model.get(&format!("{bn}.scale"), &[channels])?;
+        let shift = model.get(&format!("{bn}.shift"), &[channels])?;
+        let mut v = scale.data.clone();
+        v.extend_from_slice(&shift.data);
+        Ok(Prologue { affine: Tensor::from_f32(ctx, &format!("{bn}.affine"), &[2 * channels], DType::F32, &v)?, act })
+    }
+}

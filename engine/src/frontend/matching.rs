@@ -1,0 +1,321 @@
+//! Matching encoder (MODEL.md §1): antialiased ResNet-18 stem → `[16, H/8, W/8]`.
+
+use crate::error::Result;
+use crate::model::HostModel;
+use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Padding, Prologue, Slice};
+use crate::ops::{image, norm, pool};
+use crate::vk::{CompiledGraph, Context, DType, Graph, ParamBuffer, Tensor};
+use std::sync::Arc;
+
+const P: &str = "matching_encoder.net";
+
+/// The encoder for one image size. Its output is a scene-wide cache of
+/// `slots` feature maps `[slots, 16, H/8, W/8]`: each frame is encoded once,
+/// into the slot chosen per submit, and every keyframe that uses it as a
+/// source reads it from there.
+pub struct MatchingEncoder {
+    ctx: Arc<Context>,
+    height: usize,
+    width: usize,
+    rgba: Tensor,
+    slot: ParamBuffer,
+    output: Tensor,
+    t: Tensors,
+    w: Weights,
+    graph: Option<CompiledGraph>,
+}
+
+struct Tensors {
+    img: Tensor,
+    c0: Tensor,
+    mp: Tensor,
+    blur: Tensor,
+    b: [Tensor; 4],
+    c5: Tensor,
+    in1: Tensor,
+    c8: Tensor,
+    in2: Tensor,
+}
+
+struct Weights {
+    conv0: (Conv2dShape, Conv2dWeights),
+    blur: (Conv2dShape, Conv2dWeights),
+    blocks: Vec<(Conv2dShape, Conv2dWeights)>,
+    conv5: (Conv2dShape, Conv2dWeights),
+    conv8: (Conv2dShape, Conv2dWeights),
+}
+
+impl MatchingEncoder {
+    pub fn new(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        height: usize,
+        width: usize,
+        slots: usize,
+    ) -> Result<MatchingEncoder> {
+        super::check_size(height, width)?;
+        let f = model.config().matching_channels;
+        let act = |name: &str, shape: &[usize]| {
+            Tensor::activation(ctx, &format!("matching.{name}"), shape)
+        };
+        let (h2, w2) = (height / 2, width / 2);
+        let (h4, w4) = (height / 4, width / 4);
+        let s0 = Conv2dShape::same(3, 64, 7, 2).act(Act::Relu);
+        // BlurPool: reflect pad (1 before, 2 after), depthwise 4×4 stride 2.
+        let sb = Conv2dShape::same(64, 64, 4, 2)
+            .groups(64)
+            .padding(Padding::Reflect)
+            .pad([1, 1, 2, 2]);
+        let s3 = Conv2dShape::same(64, 64, 3, 1).act(Act::Relu);
+        let s5 = Conv2dShape::same(64, 128, 1, 1);
+        let s8 = Conv2dShape::same(128, f, 3, 2).padding(Padding::Replicate);
+        let blur_w = blur_filter(64);
+        let mut blocks = Vec::new();
+        for b in 0..2 {
+            for conv in ["conv1", "conv2"] {
+                blocks.push((
+                    s3,
+                    Conv2dWeights::load(ctx, model, &format!("{P}.4.{b}.{conv}"), &s3)?,
+                ));
+            }
+        }
+        let w = Weights {
+            conv0: (s0, Conv2dWeights::load(ctx, model, &format!("{P}.0"), &s0)?),
+            blur: (
+                sb,
+                Conv2dWeights {
+                    weight: Tensor::from_f32(
+                        ctx,
+                        "matching.blur_filter",
+                        &[16, 64],
+                        storage_dtype(ctx),
+                        &blur_w,
+                    )?,
+                    bias: None,
+                },
+            ),
+            blocks,
+            conv5: (s5, Conv2dWeights::load(ctx, model, &format!("{P}.5"), &s5)?),
+            conv8: (s8, Conv2dWeights::load(ctx, model, &format!("{P}.8"), &s8)?),
+        };
+        let t = Tensors {
+            img: act("image", &[3, height, width])?,
+            c0: act("conv0", &[64, h2, w2])?,
+            mp: act("maxpool", &[64, h2 - 1, w2 - 1])?,
+            blur: act("blurpool", &[64, h4, w4])?,
+            b: [
+                act("block0.a", &[64, h4, w4])?,
+                act("block0.b", &[64, h4, w4])?,
+                act("block1.a", &[64, h4, w4])?,
+                act("block1.b", &[64, h4, w4])?,
+            ],
+            c5: act("conv5", &[128, h4, w4])?,
+            in1: Tensor::new(ctx, "matching.instnorm1", &[256], DType::F32)?,
+            c8: act("conv8", &[f, height / 8, width / 8])?,
+            in2: Tensor::new(ctx, "matching.instnorm2", &[2 * f], DType::F32)?,
+        };
+        let enc = MatchingEncoder {
+            ctx: ctx.clone(),
+            height,
+            width,
+            rgba: Tensor::new(ctx, "matching.rgba", &[height * width], DType::U32)?,
+            slot: ParamBuffer::new(ctx, "matching.slot", 16)?,
+            output: act("features", &[slots.max(1), f, height / 8, width / 8])?,
+            t,
+            w,
+            graph: None,
+        };
+        Ok(enc)
+    }
+
+    /// The feature cache `[slots, 16, H/8, W/8]`.
+    pub fn output(&self) -> &Tensor {
+        &self.output
+    }
+
+    /// FLOPs per frame (BASELINES.md rule: 2·MACs of every conv).
+    pub fn flops(&self) -> u64 {
+        let (h, w) = (self.height, self.width);
+        let w_ = &self.w;
+        let (h2, w2, h4, w4) = (h / 2, w / 2, h / 4, w / 4);
+        w_.conv0.0.flops(h, w)
+            + w_.blur.0.flops(h2 - 1, w2 - 1)
+            + w_.blocks.iter().map(|(s, _)| s.flops(h4, w4)).sum::<u64>()
+            + w_.conv5.0.flops(h4, w4)
+            + w_.conv8.0.flops(h4, w4)
+    }
+
+    /// Appends the encoder to `g`: reads the image uploaded with
+    /// [`MatchingEncoder::set_image`], writes slot [`MatchingEncoder::set_slot`].
+    pub fn record(&self, g: &mut Graph) -> Result<()> {
+        let ctx = &self.ctx;
+        let t = &self.t;
+        let w = &self.w;
+        let sl = Slice::all;
+        image::record(g, ctx, "matching.normalize", &self.rgba, &t.img)?;
+        conv2d::record(
+            g,
+            ctx,
+            "matching.conv0",
+            &w.conv0.0,
+            &w.conv0.1,
+            sl(&t.img)?,
+            None,
+            None,
+            sl(&t.c0)?,
+        )?;
+        pool::record_max2(g, ctx, "matching.maxpool", &t.c0, &t.mp)?;
+        conv2d::record(
+            g,
+            ctx,
+            "matching.blurpool",
+            &w.blur.0,
+            &w.blur.1,
+            sl(&t.mp)?,
+            None,
+            None,
+            sl(&t.blur)?,
+        )?;
+        // BasicBlock ×2: y = ReLU(x + BN2(conv(ReLU(BN1(conv(x)))))), BN folded.
+        let res_act = Conv2dShape {
+            act: Act::Relu,
+            ..w.blocks[1].0
+        };
+        let ins = [&t.blur, &t.b[1]];
+        for b in 0..2 {
+            let (x, mid, out) = (ins[b], &t.b[2 * b], &t.b[2 * b + 1]);
+            conv2d::record(
+                g,
+                ctx,
+                &format!("matching.block{b}.conv1"),
+                &w.blocks[2 * b].0,
+                &w.blocks[2 * b].1,
+                sl(x)?,
+                None,
+                None,
+                sl(mid)?,
+            )?;
+            conv2d::record(
+                g,
+                ctx,
+                &format!("matching.block{b}.conv2"),
+                &res_act,
+                &w.blocks[2 * b + 1].1,
+                sl(mid)?,
+                None,
+                Some(sl(x)?),
+                sl(out)?,
+            )?;
+        }
+        conv2d::record(
+            g,
+            ctx,
+            "matching.conv5",
+            &w.conv5.0,
+            &w.conv5.1,
+            sl(&t.b[3])?,
+            None,
+            None,
+            sl(&t.c5)?,
+        )?;
+        norm::record_stats(g, ctx, "matching.instnorm1", &t.c5, &t.in1)?;
+        // InstanceNorm + LeakyReLU(0.2) fused into conv8's prologue.
+        let pro = Prologue {
+            affine: t.in1.clone(),
+            act: Act::Leaky(0.2),
+        };
+        conv2d::record(
+            g,
+            ctx,
+            "matching.conv8",
+            &w.conv8.0,
+            &w.conv8.1,
+            sl(&t.c5)?,
+            Some(&pro),
+            None,
+            sl(&t.c8)?,
+        )?;
+        norm::record_stats(g, ctx, "matching.instnorm2", &t.c8, &t.in2)?;
+        norm::record_affine(
+            g,
+            ctx,
+            "matching.out",
+            &t.c8,
+            &t.in2,
+            Act::None,
+            self.slot.buffer(),
+            0,
+            &self.output,
+        )?;
+        Ok(())
+    }
+
+    /// Uploads an RGB8 image (H·W·3 bytes).
+    pub fn set_image(&self, rgb: &[u8]) -> Result<()> {
+        if rgb.len() != self.height * self.width * 3 {
+            return Err(crate::Error::invalid(
+                "matching encoder image",
+                format!(
+                    "{} bytes, expected {}",
+                    rgb.len(),
+                    self.height * self.width * 3
+                ),
+            ));
+        }
+        self.rgba.write_pod(&image::pack_rgb(rgb))
+    }
+
+    /// Chooses the output slot of the next submit.
+    pub fn set_slot(&self, slot: u32) -> Result<()> {
+        let n = self.output.shape()[0] as u32;
+        if slot >= n {
+            return Err(crate::Error::invalid(
+                "matching encoder slot",
+                format!("{slot} >= {n} slots"),
+            ));
+        }
+        self.slot.write(0, &[slot])
+    }
+
+    /// Encodes one image into `slot` with the encoder's own recorded graph.
+    pub fn encode(&mut self, rgb: &[u8], slot: u32) -> Result<()> {
+        if self.graph.is_none() {
+            let mut g = Graph::new("matching_encoder");
+            self.record(&mut g)?;
+            self.graph = Some(g.compile(&self.ctx)?);
+        }
+        self.set_image(rgb)?;
+        self.set_slot(slot)?;
+        match &mut self.graph {
+            Some(g) => g.run(),
+            None => Ok(()),
+        }
+    }
+
+    /// Per-node GPU times of the last `encode`.
+    pub fn timings(&self) -> Result<Option<Vec<crate::vk::NodeTiming>>> {
+        match &self.graph {
+            Some(g) => g.timings(),
+            None => Ok(None),
+        }
+    }
+}
+
+fn storage_dtype(ctx: &Context) -> DType {
+    match ctx.storage() {
+        crate::vk::StorageMode::F16 => DType::F16,
+        crate::vk::StorageMode::F32 => DType::F32,
+    }
+}
+
+/// BlurPool filter a·aᵀ/64, a = [1, 3, 3, 1], for every channel, as `[16, C]`.
+pub(crate) fn blur_filter(channels: usize) -> Vec<f32> {
+    let a = [1.0f32, 3.0, 3.0, 1.0];
+    let mut w = Vec::with_capacity(16 * channels);
+    for ky in 0..4 {
+        for kx in 0..4 {
+            w.extend(std::iter::repeat_n(a[ky] * a[kx] / 64.0, channels));
+        }
+    }
+    w
+}
