@@ -112,26 +112,24 @@ impl SourceDtype {
     }
 
     /// Decodes one little-endian element.
+    /// Decodes one little-endian element (missing trailing bytes read as zero).
     fn decode(self, b: &[u8]) -> Element {
-        let arr = |n: usize| -> [u8; 8] {
-            let mut a = [0u8; 8];
-            a[..n].copy_from_slice(&b[..n]);
-            a
-        };
+        let mut a = [0u8; 8];
+        for (dst, src) in a.iter_mut().zip(b.iter().take(self.size())) {
+            *dst = *src;
+        }
+        let [a0, a1, a2, a3, ..] = a;
+        let (two, four) = ([a0, a1], [a0, a1, a2, a3]);
         match self {
-            SourceDtype::F64 => Element::Float(f64::from_le_bytes(arr(8)) as f32),
-            SourceDtype::F32 => {
-                Element::Float(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            }
-            SourceDtype::F16 => Element::Float(half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
-            SourceDtype::BF16 => {
-                Element::Float(half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
-            }
-            SourceDtype::I64 => Element::Int(i64::from_le_bytes(arr(8))),
-            SourceDtype::I32 => Element::Int(i64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))),
-            SourceDtype::I16 => Element::Int(i64::from(i16::from_le_bytes([b[0], b[1]]))),
-            SourceDtype::I8 => Element::Int(i64::from(b[0] as i8)),
-            SourceDtype::U8 | SourceDtype::Bool => Element::Int(i64::from(b[0])),
+            SourceDtype::F64 => Element::Float(f64::from_le_bytes(a) as f32),
+            SourceDtype::F32 => Element::Float(f32::from_le_bytes(four)),
+            SourceDtype::F16 => Element::Float(half::f16::from_le_bytes(two).to_f32()),
+            SourceDtype::BF16 => Element::Float(half::bf16::from_le_bytes(two).to_f32()),
+            SourceDtype::I64 => Element::Int(i64::from_le_bytes(a)),
+            SourceDtype::I32 => Element::Int(i64::from(i32::from_le_bytes(four))),
+            SourceDtype::I16 => Element::Int(i64::from(i16::from_le_bytes(two))),
+            SourceDtype::I8 => Element::Int(i64::from(i8::from_le_bytes([a0]))),
+            SourceDtype::U8 | SourceDtype::Bool => Element::Int(i64::from(a0)),
         }
     }
 }
@@ -167,7 +165,11 @@ impl SourceTensor {
         self.shape.iter().product()
     }
 
-    fn from_elements(dtype: SourceDtype, shape: Vec<usize>, elements: impl Iterator<Item = Element>) -> Self {
+    fn from_elements(
+        dtype: SourceDtype,
+        shape: Vec<usize>,
+        elements: impl Iterator<Item = Element>,
+    ) -> Self {
         let data = if dtype.is_float() {
             TensorData::Float(
                 elements
@@ -493,8 +495,9 @@ fn read_torch_zip(
         .items(state_dict)
         .ok_or_else(|| ConvertError::NotACheckpoint {
             path: path.to_path_buf(),
-            reason: "data.pkl holds no state dict (neither a dict nor a dict with a state_dict key)"
-                .into(),
+            reason:
+                "data.pkl holds no state dict (neither a dict nor a dict with a state_dict key)"
+                    .into(),
         })?;
 
     let mut storages: HashMap<String, Vec<u8>> = HashMap::new();
@@ -552,7 +555,10 @@ fn tensor_ref(p: &Pickle, id: Id, depth: usize) -> Result<TensorRef, String> {
         None => return Err("not a tensor".into()),
     }
     let [storage, offset, size, stride, ..] = args else {
-        return Err(format!("_rebuild_tensor_v2 has {} arguments, needs 4", args.len()));
+        return Err(format!(
+            "_rebuild_tensor_v2 has {} arguments, needs 4",
+            args.len()
+        ));
     };
     let Value::PersistentId(pid) = p.value(*storage) else {
         return Err("tensor storage is not a persistent id".into());
@@ -628,7 +634,8 @@ fn gather(storage: &[u8], r: &TensorRef) -> Result<SourceTensor, String> {
         }
     }
     let size = r.dtype.size();
-    let element = |i: usize| r.dtype.decode(&storage[i * size..(i + 1) * size]);
+    // In bounds: every index is < storage_numel, and storage_numel·size ≤ storage.len().
+    let element = |i: usize| r.dtype.decode(storage.get(i * size..).unwrap_or_default());
     let contiguous = {
         let mut expect = 1;
         r.shape.iter().zip(&r.stride).rev().all(|(&d, &s)| {
@@ -638,11 +645,20 @@ fn gather(storage: &[u8], r: &TensorRef) -> Result<SourceTensor, String> {
         })
     };
     let tensor = if contiguous {
-        SourceTensor::from_elements(r.dtype, r.shape.clone(), (r.offset..r.offset + numel).map(element))
+        SourceTensor::from_elements(
+            r.dtype,
+            r.shape.clone(),
+            (r.offset..r.offset + numel).map(element),
+        )
     } else {
         let mut index = vec![0usize; r.shape.len()];
         let offsets = (0..numel).map(|_| {
-            let at = r.offset + index.iter().zip(&r.stride).map(|(i, s)| i * s).sum::<usize>();
+            let at = r.offset
+                + index
+                    .iter()
+                    .zip(&r.stride)
+                    .map(|(i, s)| i * s)
+                    .sum::<usize>();
             for axis in (0..index.len()).rev() {
                 index[axis] += 1;
                 if index[axis] < r.shape[axis] {

@@ -6,11 +6,11 @@ use std::path::Path;
 
 use cvrecon_engine::model::{
     layer_tensors, layers, Derived, DerivedValues, HostModel, HostTensor, Layer, LayerOp, Level,
-    ModelConfig, Provenance, StorageDtype, BN_EPS,
+    ModelConfig, Provenance, StorageDtype, BN_EPS, VIEW_ENCODING_CHANNELS,
 };
 
-use crate::checkpoint::{Checkpoint, SourceTensor, TensorData};
-use crate::plan::{plan, Disposition, ElementClass, PlannedEntry};
+use crate::checkpoint::{Checkpoint, TensorData};
+use crate::plan::{plan, Disposition, ElementClass, PlannedEntry, BN_PARAMS};
 use crate::ConvertError;
 
 /// Name and version written into [`Provenance::converter`].
@@ -39,170 +39,215 @@ impl Conversion {
     }
 }
 
-/// Checks that several entries agree on one hyper-parameter.
-struct Agree {
-    quantity: &'static str,
-    source: String,
-    value: usize,
+/// How a hyper-parameter follows from one dimension d of an entry: `(d − minus) / over`,
+/// which must be exact and at least 1.
+#[derive(Clone, Copy)]
+struct Rel {
+    minus: usize,
+    over: usize,
 }
 
-impl Agree {
-    fn new(quantity: &'static str, source: impl Into<String>, value: usize) -> Self {
-        Agree {
-            quantity,
-            source: source.into(),
-            value,
-        }
+impl Rel {
+    const IS: Rel = Rel { minus: 0, over: 1 };
+
+    fn minus(minus: usize) -> Rel {
+        Rel { minus, over: 1 }
     }
 
-    fn check(&self, source: impl Into<String>, value: usize) -> Result<(), ConvertError> {
-        if value == self.value {
-            return Ok(());
-        }
-        Err(ConvertError::Inconsistent {
-            quantity: self.quantity,
-            first: self.source.clone(),
-            first_value: self.value,
-            second: source.into(),
-            second_value: value,
-        })
+    fn over(over: usize) -> Rel {
+        Rel { minus: 0, over }
     }
 }
 
-/// Dimension `axis` of entry `name`, which must have rank `rank`.
-fn dim(
-    ckpt: &Checkpoint,
-    quantity: &'static str,
-    name: &str,
+/// One reading of a hyper-parameter off a state-dict shape: `rel(shape[axis])`, with the
+/// entry required to have rank `rank`.
+struct Obs<'a> {
+    name: String,
     rank: usize,
     axis: usize,
-) -> Result<usize, ConvertError> {
-    let shape = ckpt.shape(name)?;
-    match shape.get(axis) {
-        Some(&d) if shape.len() == rank => Ok(d),
-        _ => Err(ConvertError::Unrecognised {
+    rel: Rel,
+    ckpt: &'a Checkpoint,
+}
+
+impl Obs<'_> {
+    fn value(&self, quantity: &'static str) -> Result<usize, ConvertError> {
+        let shape = self.ckpt.shape(&self.name)?;
+        let fail = |reason: String| ConvertError::Unrecognised {
             quantity,
-            name: name.into(),
+            name: self.name.clone(),
             shape: shape.to_vec(),
-            reason: format!("expected a rank-{rank} tensor"),
-        }),
+            reason,
+        };
+        let d = match shape.get(self.axis) {
+            Some(&d) if shape.len() == self.rank => d,
+            _ => return Err(fail(format!("expected a rank-{} tensor", self.rank))),
+        };
+        let Rel { minus, over } = self.rel;
+        match d.checked_sub(minus) {
+            Some(r) if r >= over && over > 0 && r % over == 0 => Ok(r / over),
+            _ => Err(fail(format!(
+                "dimension {} is {d}, not {minus} + {over}·n with n ≥ 1",
+                self.axis
+            ))),
+        }
+    }
+
+    /// How the entry is named in an [`ConvertError::Inconsistent`] message.
+    fn label(&self) -> String {
+        if self.rank > 1 {
+            format!("{} (dim {})", self.name, self.axis)
+        } else {
+            self.name.clone()
+        }
     }
 }
 
-/// `a − b`, or an [`ConvertError::Unrecognised`] naming `name` when it would be negative.
-fn minus(
-    ckpt: &Checkpoint,
-    quantity: &'static str,
-    name: &str,
-    a: usize,
-    b: usize,
-    min: usize,
-) -> Result<usize, ConvertError> {
-    match a.checked_sub(b) {
-        Some(v) if v >= min => Ok(v),
-        _ => Err(ConvertError::Unrecognised {
+/// Reads `quantity` off the first observation and checks that all the others agree.
+fn agree(quantity: &'static str, obs: &[Obs<'_>]) -> Result<usize, ConvertError> {
+    let Some((first, rest)) = obs.split_first() else {
+        return Err(ConvertError::BadEntry {
+            name: quantity.into(),
+            reason: "internal: no observation".into(),
+        });
+    };
+    let value = first.value(quantity)?;
+    for o in rest {
+        check_agrees(
             quantity,
-            name: name.into(),
-            shape: ckpt.shape(name)?.to_vec(),
-            reason: format!("{a} leaves less than {min} after removing {b}"),
-        }),
+            &first.label(),
+            value,
+            &o.label(),
+            o.value(quantity)?,
+        )?;
     }
+    Ok(value)
 }
 
-/// `a / b` when exact.
-fn divide(
-    ckpt: &Checkpoint,
+fn check_agrees(
     quantity: &'static str,
-    name: &str,
-    a: usize,
-    b: usize,
-) -> Result<usize, ConvertError> {
-    if b != 0 && a % b == 0 {
-        return Ok(a / b);
+    first: &str,
+    first_value: usize,
+    second: &str,
+    second_value: usize,
+) -> Result<(), ConvertError> {
+    if first_value == second_value {
+        return Ok(());
     }
-    Err(ConvertError::Unrecognised {
+    Err(ConvertError::Inconsistent {
         quantity,
-        name: name.into(),
-        shape: ckpt.shape(name)?.to_vec(),
-        reason: format!("{a} is not a multiple of {b}"),
+        first: first.into(),
+        first_value,
+        second: second.into(),
+        second_value,
     })
 }
 
 /// Infers the [`ModelConfig`] from the state-dict shapes (and recorded hyper-parameters), and
-/// cross-checks D and C across every entry that depends on them.
+/// cross-checks D and C across every entry that depends on them
+/// (`cost_volume.mlp.net.4`, `cv_global_encoder.*`, `unshared_conv.*`, `depth_mlp`).
 pub fn infer_config(ckpt: &Checkpoint, dtype: StorageDtype) -> Result<ModelConfig, ConvertError> {
+    let obs = |name: String, rank: usize, axis: usize, rel: Rel| Obs {
+        name,
+        rank,
+        axis,
+        rel,
+        ckpt,
+    };
     let mut cha = [0; 3];
     let mut base = [0; 3];
     for level in Level::ALL {
-        let i = level.index();
-        let name = format!("view_embedders.{level}.conv.0.weight");
-        cha[i] = dim(ckpt, "feature channels", &name, 4, 0)?;
-        let with_view = dim(ckpt, "feature channels", &name, 4, 1)?;
-        Agree::new("feature channels + 27", name.clone(), cha[i] + 27)
-            .check(format!("{name} (input width)"), with_view)?;
+        let view = format!("view_embedders.{level}.conv.0.weight");
+        cha[level.index()] = obs(view.clone(), 4, 0, Rel::IS).value("feature channels")?;
+        agree(
+            "feature channels",
+            &[
+                obs(view.clone(), 4, 0, Rel::IS),
+                obs(view, 4, 1, Rel::minus(VIEW_ENCODING_CHANNELS)),
+            ],
+        )?;
         let stem = format!("cnns3d.{level}.stem.0.kernel");
-        base[i] = dim(ckpt, "UNet base width", &stem, 3, 2)?;
+        base[level.index()] = obs(stem, 3, 2, Rel::IS).value("UNet base width")?;
     }
+    let f = obs("matching_encoder.net.8.weight".into(), 4, 0, Rel::IS).value("F")?;
 
-    let f_name = "matching_encoder.net.8.weight";
-    let f = dim(ckpt, "F", f_name, 4, 0)?;
-
-    let c_name = "cost_volume.mlp.net.4.weight";
-    let c = dim(ckpt, "C", c_name, 2, 0)?;
-    let c_check = Agree::new("C", c_name, c);
-    c_check.check("cost_volume.mlp.net.4.bias", dim(ckpt, "C", "cost_volume.mlp.net.4.bias", 1, 0)?)?;
-
-    let w_name = "cost_volume.mlp.net.0.weight";
-    let width = dim(ckpt, "K", w_name, 2, 1)?;
-    let k = divide(ckpt, "K", w_name, minus(ckpt, "K", w_name, width, f + 4, 1)?, f + 10)?;
-
-    let d_name = "cv_global_encoder.coarse.0.weight";
-    let d_out = dim(ckpt, "D", d_name, 4, 0)?;
-    let d = minus(ckpt, "D", d_name, d_out, cha[0], 1)?;
-    let d_check = Agree::new("D", d_name, d);
+    let mut c_obs = vec![
+        obs("cost_volume.mlp.net.4.weight".into(), 2, 0, Rel::IS),
+        obs("cost_volume.mlp.net.4.bias".into(), 1, 0, Rel::IS),
+    ];
     for level in Level::ALL {
         let cha = cha[level.index()];
-        let gw = format!("cv_global_encoder.{level}.0.weight");
-        for axis in [0, 1] {
-            let v = dim(ckpt, "D", &gw, 4, axis)?;
-            d_check.check(format!("{gw} (dim {axis})"), minus(ckpt, "D", &gw, v, cha, 1)?)?;
-        }
-        for p in ["weight", "bias", "running_mean", "running_var"] {
-            let bn = format!("cv_global_encoder.{level}.1.{p}");
-            let v = dim(ckpt, "D", &bn, 1, 0)?;
-            d_check.check(bn.clone(), minus(ckpt, "D", &bn, v, cha, 1)?)?;
-        }
-        let uw = format!("unshared_conv.{level}.weight");
-        let cin = dim(ckpt, "C", &uw, 4, 1)?;
-        c_check.check(format!("{uw} (dim 1)"), minus(ckpt, "C", &uw, cin, cha, 1)?)?;
-        let rows = dim(ckpt, "D", &uw, 4, 0)?;
-        d_check.check(format!("{uw} (dim 0)"), divide(ckpt, "D", &uw, rows, c)?)?;
-        let ub = format!("unshared_conv.{level}.bias");
-        let n = dim(ckpt, "D", &ub, 1, 0)?;
-        d_check.check(ub.clone(), divide(ckpt, "D", &ub, n, c)?)?;
-        let dm = format!("mv_fusion.{level}.depth_mlp.weight");
-        let inp = dim(ckpt, "D", &dm, 2, 1)?;
-        d_check.check(format!("{dm} (dim 1)"), minus(ckpt, "D", &dm, inp, c + 1, 1)?)?;
+        c_obs.push(obs(
+            format!("unshared_conv.{level}.weight"),
+            4,
+            1,
+            Rel::minus(cha),
+        ));
     }
+    let c = agree("C", &c_obs)?;
+
+    let mut d_obs = Vec::new();
+    for level in Level::ALL {
+        let cha = cha[level.index()];
+        let encoder = format!("cv_global_encoder.{level}");
+        for axis in [0, 1] {
+            d_obs.push(obs(format!("{encoder}.0.weight"), 4, axis, Rel::minus(cha)));
+        }
+        for p in BN_PARAMS {
+            d_obs.push(obs(format!("{encoder}.1.{p}"), 1, 0, Rel::minus(cha)));
+        }
+        d_obs.push(obs(
+            format!("unshared_conv.{level}.weight"),
+            4,
+            0,
+            Rel::over(c),
+        ));
+        d_obs.push(obs(
+            format!("unshared_conv.{level}.bias"),
+            1,
+            0,
+            Rel::over(c),
+        ));
+        let depth_mlp = format!("mv_fusion.{level}.depth_mlp.weight");
+        d_obs.push(obs(depth_mlp, 2, 1, Rel::minus(c + 1)));
+    }
+    let d = agree("D", &d_obs)?;
+
+    // The MLP input width is F + 4 + (F + 10)·K.
+    let width = Rel {
+        minus: f + 4,
+        over: f + 10,
+    };
+    let k = obs("cost_volume.mlp.net.0.weight".into(), 2, 1, width).value("K")?;
 
     let layers = count_encoder_layers(ckpt);
     let hyper = &ckpt.hyper;
     let recorded = [
-        ("D", hyper.depth_planes, "hyper_parameters num_depth_bins", &d_check),
-        ("C", hyper.cv_channels, "hyper_parameters cv_channels", &c_check),
-    ];
-    for (_, value, what, check) in recorded {
-        if let Some(v) = value {
-            check.check(what, v)?;
-        }
-    }
-    if let Some(v) = hyper.attn_layers {
-        Agree::new(
+        (
+            "D",
+            d_obs[0].label(),
+            d,
+            hyper.depth_planes,
+            "hyper_parameters num_depth_bins",
+        ),
+        (
+            "C",
+            c_obs[0].label(),
+            c,
+            hyper.cv_channels,
+            "hyper_parameters cv_channels",
+        ),
+        (
             "attention layers",
-            "mv_fusion.coarse.transformer.encoder_layers.*",
+            "mv_fusion.coarse.transformer.encoder_layers.*".to_string(),
             layers,
-        )
-        .check("hyper_parameters attn_layers", v)?;
+            hyper.attn_layers,
+            "hyper_parameters attn_layers",
+        ),
+    ];
+    for (quantity, source, value, recorded, what) in recorded {
+        if let Some(v) = recorded {
+            check_agrees(quantity, &source, value, what, v)?;
+        }
     }
 
     let config = ModelConfig {
@@ -234,7 +279,13 @@ fn count_encoder_layers(ckpt: &Checkpoint) -> usize {
     let prefix = "mv_fusion.coarse.transformer.encoder_layers.";
     ckpt.entries
         .keys()
-        .filter_map(|k| k.strip_prefix(prefix)?.split('.').next()?.parse::<usize>().ok())
+        .filter_map(|k| {
+            k.strip_prefix(prefix)?
+                .split('.')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        })
         .max()
         .map_or(0, |m| m + 1)
 }
@@ -278,7 +329,10 @@ pub fn convert(ckpt: &Checkpoint, dtype: StorageDtype) -> Result<Conversion, Con
 
 /// Checks presence, element type and shape of every planned entry, and that nothing else is in
 /// the state dict. Returns the entries present.
-fn check_entries(ckpt: &Checkpoint, config: &ModelConfig) -> Result<Vec<PlannedEntry>, ConvertError> {
+fn check_entries(
+    ckpt: &Checkpoint,
+    config: &ModelConfig,
+) -> Result<Vec<PlannedEntry>, ConvertError> {
     let planned = plan(config);
     let mut present = Vec::with_capacity(planned.len());
     for p in planned {
@@ -326,7 +380,8 @@ fn check_entries(ckpt: &Checkpoint, config: &ModelConfig) -> Result<Vec<PlannedE
         present.push(p);
     }
     if present.len() != ckpt.entries.len() {
-        let known: std::collections::HashSet<&str> = present.iter().map(|p| p.name.as_str()).collect();
+        let known: std::collections::HashSet<&str> =
+            present.iter().map(|p| p.name.as_str()).collect();
         if let Some(name) = ckpt.entries.keys().find(|k| !known.contains(k.as_str())) {
             return Err(ConvertError::UnknownEntry { name: name.clone() });
         }
@@ -382,7 +437,12 @@ fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 /// BN scale γ/√(σ²+ε) and shift β − μ·scale, in f64.
 fn bn_affine(ckpt: &Checkpoint, bn: &str) -> Result<(Vec<f64>, Vec<f64>), ConvertError> {
     let get = |p: &str| ckpt.floats(&format!("{bn}.{p}"));
-    let (gamma, beta, mean, var) = (get("weight")?, get("bias")?, get("running_mean")?, get("running_var")?);
+    let (gamma, beta, mean, var) = (
+        get("weight")?,
+        get("bias")?,
+        get("running_mean")?,
+        get("running_var")?,
+    );
     let scale: Vec<f64> = gamma
         .iter()
         .zip(var)
@@ -432,7 +492,9 @@ fn convert_layer(
     let (mut weight, bias) = match layer.op {
         LayerOp::Conv2d { cout, bias, .. } => {
             let w = ckpt.floats(&format!("{n}.weight"))?;
-            let b = bias.then(|| ckpt.floats(&format!("{n}.bias"))).transpose()?;
+            let b = bias
+                .then(|| ckpt.floats(&format!("{n}.bias")))
+                .transpose()?;
             (transpose(w, cout, w.len() / cout.max(1)), b)
         }
         LayerOp::Linear {
@@ -496,18 +558,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ConvertError> {
 }
 
 /// Reads `input`, converts it and writes the model file `output` (atomically).
-pub fn convert_file(input: &Path, output: &Path, dtype: StorageDtype) -> Result<Conversion, ConvertError> {
+pub fn convert_file(
+    input: &Path,
+    output: &Path,
+    dtype: StorageDtype,
+) -> Result<Conversion, ConvertError> {
     let ckpt = Checkpoint::open(input)?;
     let conversion = convert(&ckpt, dtype)?;
     let bytes = conversion.model.to_bytes()?;
     write_atomic(output, &bytes)?;
     Ok(conversion)
-}
-
-/// Number of float elements of a source tensor (0 for integer entries).
-pub fn float_len(t: &SourceTensor) -> usize {
-    match &t.data {
-        TensorData::Float(v) => v.len(),
-        TensorData::Int(_) => 0,
-    }
 }

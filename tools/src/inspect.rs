@@ -3,10 +3,10 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use cvrecon_engine::model::{expected_tensors, HostModel, ModelConfig};
+use cvrecon_engine::model::{expected_tensors, is_model_file, HostModel, ModelConfig};
 use serde::Serialize;
 
-use crate::checkpoint::{read_file, sha256_hex, sniff, Checkpoint, Sniffed};
+use crate::checkpoint::{read_file, sha256_hex, Checkpoint};
 use crate::convert::convert;
 use crate::plan::{plan, Disposition, EntryRole, PlannedEntry};
 use crate::ConvertError;
@@ -105,12 +105,7 @@ pub fn inspect(path: &Path) -> Result<Report, ConvertError> {
     let file = path.display().to_string();
     let sha256 = sha256_hex(&bytes);
     let file_bytes = bytes.len() as u64;
-    let is_model = sniff(&bytes) == Sniffed::Safetensors
-        && safetensors::SafeTensors::read_metadata(&bytes)
-            .ok()
-            .and_then(|(_, m)| m.metadata().as_ref().map(|m| m.contains_key(cvrecon_engine::model::FORMAT_KEY)))
-            .unwrap_or(false);
-    if is_model {
+    if is_model_file(&bytes) {
         let model = HostModel::from_bytes(&bytes)?;
         let config = model.config().clone();
         // A model file no longer holds the state dict; its entries follow from the config.
@@ -127,7 +122,10 @@ pub fn inspect(path: &Path) -> Result<Report, ConvertError> {
             .collect();
         return Ok(Report {
             file,
-            format: format!("cvrecon model file ({})", cvrecon_engine::model::FORMAT_VERSION),
+            format: format!(
+                "cvrecon model file ({})",
+                cvrecon_engine::model::FORMAT_VERSION
+            ),
             file_bytes,
             sha256,
             counts: counts(&config, &planned),
@@ -145,7 +143,10 @@ pub fn inspect(path: &Path) -> Result<Report, ConvertError> {
         .map(|e| EntryReport {
             name: e.name.clone(),
             shape: e.shape.clone(),
-            dtype: ckpt.entries.get(&e.name).map(|t| t.dtype.name().to_string()),
+            dtype: ckpt
+                .entries
+                .get(&e.name)
+                .map(|t| t.dtype.name().to_string()),
             disposition: e.disposition,
             into: e.into.clone(),
         })
@@ -168,7 +169,11 @@ impl Report {
         use std::fmt::Write;
         let mut s = String::new();
         let c = &self.config;
-        let _ = writeln!(s, "file      {} ({}, {} bytes)", self.file, self.format, self.file_bytes);
+        let _ = writeln!(
+            s,
+            "file      {} ({}, {} bytes)",
+            self.file, self.format, self.file_bytes
+        );
         let _ = writeln!(s, "sha256    {}", self.sha256);
         let _ = writeln!(
             s,
@@ -205,7 +210,11 @@ impl Report {
             "stored    {} tensors, {} elements, {} bytes of {} data",
             n.stored_tensors, n.stored_elements, n.stored_bytes, c.dtype
         );
-        for d in [Disposition::Folded, Disposition::Derived, Disposition::Ignored] {
+        for d in [
+            Disposition::Folded,
+            Disposition::Derived,
+            Disposition::Ignored,
+        ] {
             let names: Vec<&str> = self
                 .entries
                 .iter()
@@ -215,7 +224,12 @@ impl Report {
             if verbose {
                 let _ = writeln!(s, "{} ({}):", d.name(), names.len());
                 for e in self.entries.iter().filter(|e| e.disposition == d) {
-                    let _ = writeln!(s, "  {} {:?} -> {}", e.name, e.shape, e.into.join(", "));
+                    let into = if e.into.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" -> {}", e.into.join(", "))
+                    };
+                    let _ = writeln!(s, "  {} {:?}{into}", e.name, e.shape);
                 }
             } else if d == Disposition::Derived {
                 let _ = writeln!(s, "derived   {}", names.join(", "));
@@ -224,7 +238,11 @@ impl Report {
         if verbose {
             let _ = writeln!(s, "tensors ({}):", self.tensors.len());
             for t in &self.tensors {
-                let _ = writeln!(s, "  {} {:?} (source {:?})", t.name, t.shape, t.source_shape);
+                let _ = writeln!(
+                    s,
+                    "  {} {:?} (source {:?})",
+                    t.name, t.shape, t.source_shape
+                );
             }
         }
         s

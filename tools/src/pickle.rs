@@ -50,7 +50,10 @@ pub enum Value {
     Dict(Vec<(Id, Id)>),
     Set(Vec<Id>),
     /// A `GLOBAL` / `STACK_GLOBAL` reference (never resolved).
-    Global { module: String, name: String },
+    Global {
+        module: String,
+        name: String,
+    },
     /// The result of calling `callable(*args)` (`REDUCE`, `NEWOBJ`), with any items and state
     /// the pickle added to it afterwards.
     Object {
@@ -605,7 +608,9 @@ mod tests {
             Ok(pk) => pk,
             Err(e) => panic!("{e}"),
         };
-        let a = pk.get(pk.root(), "a").map(|id| pk.seq(id).map(<[Id]>::to_vec));
+        let a = pk
+            .get(pk.root(), "a")
+            .map(|id| pk.seq(id).map(<[Id]>::to_vec));
         let ints: Vec<i64> = a
             .flatten()
             .unwrap_or_default()

@@ -102,7 +102,12 @@ fn entry(
 }
 
 /// The entries of a BatchNorm module `bn` with `channels` channels.
-fn bn_entries(bn: &str, channels: usize, disposition: Disposition, into: &[String]) -> Vec<PlannedEntry> {
+fn bn_entries(
+    bn: &str,
+    channels: usize,
+    disposition: Disposition,
+    into: &[String],
+) -> Vec<PlannedEntry> {
     let mut v: Vec<PlannedEntry> = BN_PARAMS
         .iter()
         .map(|p| {
@@ -111,7 +116,13 @@ fn bn_entries(bn: &str, channels: usize, disposition: Disposition, into: &[Strin
             } else {
                 EntryRole::Parameter
             };
-            entry(format!("{bn}.{p}"), vec![channels], role, disposition, into.to_vec())
+            entry(
+                format!("{bn}.{p}"),
+                vec![channels],
+                role,
+                disposition,
+                into.to_vec(),
+            )
         })
         .collect();
     v.push(PlannedEntry {

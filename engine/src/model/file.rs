@@ -253,6 +253,17 @@ impl<'a> ModelPath<'a> {
     }
 }
 
+/// Whether `bytes` look like a model file of any version: a safetensors header whose
+/// `__metadata__` has a [`FORMAT_KEY`]. [`HostModel::from_bytes`] says whether it can be read.
+pub fn is_model_file(bytes: &[u8]) -> bool {
+    SafeTensors::read_metadata(bytes).is_ok_and(|(_, header)| {
+        header
+            .metadata()
+            .as_ref()
+            .is_some_and(|m| m.contains_key(FORMAT_KEY))
+    })
+}
+
 /// Reads the format version and config out of the safetensors `__metadata__`.
 fn parse_metadata(meta: &HashMap<String, String>) -> Result<ModelConfig, ModelError> {
     let format = meta

@@ -46,7 +46,8 @@ mod layers;
 pub use config::{Level, ModelConfig, Provenance, StorageDtype, MAX_DIM};
 pub use error::ModelError;
 pub use file::{
-    HostModel, HostTensor, ModelPath, CONFIG_KEY, FILE_EXTENSION, FORMAT_KEY, FORMAT_VERSION,
+    is_model_file, HostModel, HostTensor, ModelPath, CONFIG_KEY, FILE_EXTENSION, FORMAT_KEY,
+    FORMAT_VERSION,
 };
 pub use layers::{
     expected_tensors, layer_tensors, layers, sparse_shape, Derived, DerivedValues, Layer, LayerOp,
