@@ -92,6 +92,9 @@ pub enum Error {
 
     #[error("model: {0}")]
     Model(#[from] crate::model::ModelError),
+
+    #[error("scene: {0}")]
+    Scene(#[from] crate::scene::SceneError),
 }
 
 impl Error {
