@@ -14,4 +14,9 @@
 #define STORE_T4 f16vec4
 #endif
 
+// SPEC_LOCALS: never combine a specialization constant with another constant
+// in an expression (`SPEC == 0u`, `A * B`): glslang emits OpSpecConstantOp,
+// which naga's SPIR-V front end (our reflection) rejects. Copy the constant
+// into a variable first; the driver still folds it after specialization.
+
 #define DIV_UP(a, b) (((a) + (b) - 1u) / (b))

@@ -32,15 +32,15 @@ layout(push_constant) uniform Push {
     uint stride;
     uint pad_t;
     uint pad_l;
-    uint pad_mode;
+    uint pad_mode;   // mirrors the PAD_MODE specialisation constant
     uint act;        // epilogue activation
-    uint pro_act;    // prologue activation
+    uint pro_act;    // mirrors PROLOGUE - 1
     uint flags;
     uint groups;
     uint cout_total_w; // columns of the weight matrix (= groups * cout_g)
     float slope;     // LeakyReLU slope of the epilogue
     float pro_slope; // LeakyReLU slope of the prologue
-    uint _pad0;
+    uint cb;         // input channels per shared-memory stage (conv2d)
     uint _pad1;
 } p;
 
@@ -57,27 +57,38 @@ float activate(float v, uint a, float slope) {
     return v;
 }
 
-// Index along one axis after padding; returns -1 for a zero-padded tap.
-int pad_index(int i, uint n) {
-    if (i >= 0 && i < int(n)) return i;
-    if (p.pad_mode == PAD_ZERO) return -1;
-    if (p.pad_mode == PAD_REPLICATE) return clamp(i, 0, int(n) - 1);
-    // reflect without repeating the edge: -1 -> 1, n -> n - 2
-    int r = i < 0 ? -i : 2 * int(n) - 2 - i;
-    return clamp(r, 0, int(n) - 1);
+// Specialisation constants shared by both convolution shaders (ids 1 and 2;
+// id 0 is each shader's channel tile). They remove the per-tap branches of
+// the padding mode and the prologue from the inner loops.
+layout(constant_id = 1) const uint PAD_MODE_SPEC = 0u;  // PAD_ZERO / PAD_REPLICATE / PAD_REFLECT
+layout(constant_id = 2) const uint PROLOGUE_SPEC = 0u;  // 0 none, else 1 + activation code
+// Read through globals initialised in main (see SPEC_LOCALS in common.glsl).
+uint PAD_MODE;
+uint PROLOGUE;
+#define CONV_SPEC_INIT() { PAD_MODE = PAD_MODE_SPEC; PROLOGUE = PROLOGUE_SPEC; }
+
+// Resolves a tap at (iy, ix) to an element offset inside a channel plane and a
+// validity factor (0 for a zero-padded tap), branch-free for zero padding.
+uint tap_offset(int iy, int ix, out float valid) {
+    int h = int(p.hin), w = int(p.win);
+    if (PAD_MODE == PAD_ZERO) {
+        bool inside = iy >= 0 && iy < h && ix >= 0 && ix < w;
+        valid = inside ? 1.0 : 0.0;
+        return uint(clamp(iy, 0, h - 1) * w + clamp(ix, 0, w - 1));
+    }
+    valid = 1.0;
+    if (PAD_MODE == PAD_REFLECT) {
+        iy = iy < 0 ? -iy : (iy >= h ? 2 * h - 2 - iy : iy);
+        ix = ix < 0 ? -ix : (ix >= w ? 2 * w - 2 - ix : ix);
+    }
+    return uint(clamp(iy, 0, h - 1) * w + clamp(ix, 0, w - 1));
 }
 
-// Input value of channel c (relative to the input slice, all groups) at (iy, ix).
-float load_in(uint c, int iy, int ix) {
-    int y = pad_index(iy, p.hin);
-    int xx = pad_index(ix, p.win);
-    if (y < 0 || xx < 0) return 0.0;
-    float v = float(x[(p.in_coff + c) * p.hin * p.win + uint(y) * p.win + uint(xx)]);
-    if ((p.flags & F_PROLOGUE) != 0u) {
-        uint cin = p.cin_g * p.groups;
-        v = activate(v * pro[c] + pro[cin + c], p.pro_act, p.pro_slope);
-    }
-    return v;
+// The prologue applied to a loaded input value of channel c (all groups).
+float prologue(float v, uint c) {
+    if (PROLOGUE == 0u) return v;
+    uint cin = p.cin_g * p.groups;
+    return activate(v * pro[c] + pro[cin + c], PROLOGUE - 1u, p.pro_slope);
 }
 
 // y = act(acc + bias + residual) for output channel co (all groups) at pixel pix.

@@ -241,3 +241,62 @@ fn conv2d_rejects_bad_shapes() {
     .expect("shape error");
     assert!(e.to_string().contains("conv produces [8, 8, 8]"), "{e}");
 }
+
+/// One conv of the matching encoder (64→64 3×3 at 120×160), timed on the GPU
+/// (`cargo test --test gpu conv2d_bench -- --ignored --nocapture`;
+/// CVRECON_CONV_TC picks the channel tile).
+#[test]
+#[ignore]
+fn conv2d_bench() {
+    use cvrecon_engine::vk::{Context, ContextOptions};
+    let ctx = Context::new(&ContextOptions::from_env()).unwrap();
+    let (h, w) = (120, 160);
+    for (name, s) in [
+        ("3x3 64->64", Conv2dShape::same(64, 64, 3, 1).act(Act::Relu)),
+        ("1x1 64->128", Conv2dShape::same(64, 128, 1, 1)),
+        ("dw 5x5 120", Conv2dShape::same(120, 120, 5, 1).groups(120)),
+    ] {
+        let x = Tensor::activation(&ctx, "x", &[s.cin, h, w]).unwrap();
+        let (oh, ow) = s.out_size(h, w);
+        let y = Tensor::activation(&ctx, "y", &[s.cout, oh, ow]).unwrap();
+        let wts = Conv2dWeights {
+            weight: Tensor::activation(&ctx, "w", &[s.k_rows(), s.cout]).unwrap(),
+            bias: None,
+        };
+        let mut g = Graph::new("bench");
+        for i in 0..3 {
+            conv2d::record(
+                &mut g,
+                &ctx,
+                &format!("conv{i}"),
+                &s,
+                &wts,
+                Slice::all(&x).unwrap(),
+                None,
+                None,
+                Slice::all(&y).unwrap(),
+            )
+            .unwrap();
+        }
+        let mut cg = g.compile(&ctx).unwrap();
+        cg.run().unwrap();
+        cg.run().unwrap();
+        let t = cg.timings().unwrap().unwrap();
+        let best = t.iter().map(|n| n.nanos).fold(f64::INFINITY, f64::min);
+        let gf = s.flops(h, w) as f64 / best;
+        println!(
+            "{name}: {:.2} ms, {gf:.2} GFLOP/s (TC env {:?})",
+            best / 1e6,
+            std::env::var("CVRECON_CONV_TC").ok()
+        );
+    }
+}
+
+#[test]
+#[ignore]
+fn fma_peak_bench() {
+    use cvrecon_engine::vk::{Context, ContextOptions};
+    let ctx = Context::new(&ContextOptions::from_env()).unwrap();
+    let gf = cvrecon_engine::ops::peak::measure(&ctx, 256, 2000).unwrap();
+    println!("FMA peak: {gf:?} GFLOP/s");
+}

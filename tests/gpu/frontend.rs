@@ -114,3 +114,42 @@ fn frontend_rejects_sizes_not_multiple_of_32() {
     assert!(e.to_string().contains("multiples of 32"), "{e}");
     assert!(FeaturePyramid::new(&gpu.ctx, model, 100, 640).is_err());
 }
+
+/// Timing of the two stages at 640×480 without validation (run with
+/// `cargo test --test gpu frontend_bench -- --ignored --nocapture`).
+#[test]
+#[ignore]
+fn frontend_bench() {
+    use cvrecon_engine::vk::{Context, ContextOptions};
+    let (Some(shared), Some(model)) = (shared(), case_a_model()) else { return };
+    let ctx = Context::new(&ContextOptions::from_env()).unwrap();
+    let fr = case_a_frame(&shared, 3);
+    let mut enc = MatchingEncoder::new(&ctx, model, 480, 640, 1).unwrap();
+    let mut pyr = FeaturePyramid::new(&ctx, model, 480, 640).unwrap();
+    let k = case_a_k(&shared);
+    for (name, flops) in [("matching", enc.flops()), ("pyramid", pyr.flops())] {
+        let mut ms = Vec::new();
+        let mut nodes = None;
+        for _ in 0..5 {
+            let t = std::time::Instant::now();
+            if name == "matching" {
+                enc.encode(&fr.rgb, 0).unwrap();
+                nodes = enc.timings().unwrap();
+            } else {
+                pyr.run(&fr.rgb, &fr.pose, &k).unwrap();
+                nodes = pyr.timings().unwrap();
+            }
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        ms.sort_by(f64::total_cmp);
+        let gpu_ms: f64 = nodes.as_ref().map(|n| n.iter().map(|x| x.nanos).sum::<f64>() / 1e6).unwrap_or(0.0);
+        println!("{name}: median wall {:.1} ms, gpu {:.1} ms, {:.2} GFLOP, {:.1} GFLOP/s", ms[2], gpu_ms, flops as f64 / 1e9, flops as f64 / 1e9 / (gpu_ms / 1e3));
+        if let Some(n) = nodes {
+            let mut v: Vec<_> = n.into_iter().collect();
+            v.sort_by(|a, b| b.nanos.total_cmp(&a.nanos));
+            for x in v.iter().take(8) {
+                println!("    {:>8.2} ms  {}", x.nanos / 1e6, x.label);
+            }
+        }
+    }
+}

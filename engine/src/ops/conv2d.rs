@@ -203,7 +203,9 @@ pub struct ConvPush {
     pub cout_total_w: u32,
     pub slope: f32,
     pub pro_slope: f32,
-    pub _pad: [u32; 2],
+    /// Input channels per shared-memory stage of conv2d.comp.
+    pub cb: u32,
+    pub _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<ConvPush>() == 96);
 
@@ -224,6 +226,10 @@ const ACCESS: [Access; 6] = [
 const F_BIAS: u32 = 1;
 const F_RESIDUAL: u32 = 2;
 const F_PROLOGUE: u32 = 4;
+/// Floats of conv2d.comp's shared weight tile (`WS_MAX`).
+const WS_MAX: u32 = 6144;
+/// Output pixels per invocation of conv2d.comp (pix and pix + 64).
+const PIXELS_PER_INVOCATION: u64 = 2;
 
 /// Output channels per workgroup (spec constant 0); `CVRECON_CONV_TC` overrides (tuning).
 fn tile_channels(default: u32) -> u32 {
@@ -316,7 +322,7 @@ pub fn record(
     if prologue.is_some() {
         flags |= F_PROLOGUE;
     }
-    let push = ConvPush {
+    let mut push = ConvPush {
         cin_g: (s.cin / s.groups) as u32,
         hin: input.h as u32,
         win: input.w as u32,
@@ -343,7 +349,8 @@ pub fn record(
         cout_total_w: s.cout as u32,
         slope,
         pro_slope,
-        _pad: [0; 2],
+        cb: 0,
+        _pad: 0,
     };
     // Unused optional bindings alias the input (read-only, never read).
     let bias = weights.bias.as_ref().unwrap_or(input.tensor);
@@ -358,23 +365,21 @@ pub fn record(
         output.tensor.into(),
     ];
     let pixels = (oh * ow) as u64;
+    let pad_spec = SpecValue::U32(push.pad_mode);
+    let pro_spec = SpecValue::U32(if prologue.is_some() { 1 + pro_act } else { 0 });
     if s.depthwise() {
         if s.kh * s.kw > 49 {
             return Err(bad("shape", "depthwise kernels are limited to 7×7".into()));
         }
         let tc = tile_channels(8);
-        let p = pipeline::<ConvPush>(
-            ctx,
-            &registry::DWCONV2D,
-            &ACCESS,
-            &[(0, SpecValue::U32(tc))],
-        )?;
+        let spec = [(0, SpecValue::U32(tc)), (1, pad_spec), (2, pro_spec)];
+        let p = pipeline::<ConvPush>(ctx, &registry::DWCONV2D, &ACCESS, &spec)?;
         let wg = u64::from(p.workgroup_size()[0]);
         let gx = pixels.div_ceil(wg) as u32;
         let gy = s.cout.div_ceil(tc as usize) as u32;
         g.dispatch(label, &p, &bindings, &push, Dispatch::Fixed([gx, gy, 1]))?;
     } else {
-        let tc = tile_channels(16).min((s.cout / s.groups).max(1) as u32);
+        let tc = tile_channels(8).min((s.cout / s.groups).max(1) as u32);
         // Small channel counts (e.g. the D-group RCCV conv) use a narrower tile.
         let tc = if tc > 8 {
             16
@@ -385,13 +390,22 @@ pub fn record(
         } else {
             tc.max(1)
         };
-        let p = pipeline::<ConvPush>(
-            ctx,
-            &registry::CONV2D,
-            &ACCESS,
-            &[(0, SpecValue::U32(tc)), (1, SpecValue::U32(64))],
-        )?;
-        let wg = u64::from(p.workgroup_size()[0]);
+        let taps = (s.kh * s.kw) as u32;
+        // Input channels per stage: the weight tile (cb·taps·tc floats) must fit WS_MAX.
+        push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
+        if taps * tc > WS_MAX {
+            return Err(bad(
+                "shape",
+                format!(
+                    "kernel {}x{} too large for the shared weight tile",
+                    s.kh, s.kw
+                ),
+            ));
+        }
+        let spec = [(0, SpecValue::U32(tc)), (1, pad_spec), (2, pro_spec)];
+        let p = pipeline::<ConvPush>(ctx, &registry::CONV2D, &ACCESS, &spec)?;
+        // Each invocation computes PIXELS_PER_INVOCATION pixels.
+        let wg = u64::from(p.workgroup_size()[0]) * PIXELS_PER_INVOCATION;
         let gx = pixels.div_ceil(wg) as u32;
         let gy = (s.cout / s.groups).div_ceil(tc as usize) as u32;
         g.dispatch(
@@ -488,11 +502,26 @@ pub fn reference(
 impl Conv2dWeights {
     /// Loads `<prefix>.weight` (`[K, cout]`) and, if present, `<prefix>.bias`
     /// from a converted model; the weight in storage dtype, the bias in f32.
-    pub fn load(ctx: &Arc<Context>, model: &crate::model::HostModel, prefix: &str, s: &Conv2dShape) -> Result<Conv2dWeights> {
-        let weight = crate::weights::upload(ctx, model, &format!("{prefix}.weight"), &[s.k_rows(), s.cout])?;
+    pub fn load(
+        ctx: &Arc<Context>,
+        model: &crate::model::HostModel,
+        prefix: &str,
+        s: &Conv2dShape,
+    ) -> Result<Conv2dWeights> {
+        let weight = crate::weights::upload(
+            ctx,
+            model,
+            &format!("{prefix}.weight"),
+            &[s.k_rows(), s.cout],
+        )?;
         let bias_name = format!("{prefix}.bias");
         let bias = match model.tensor(&bias_name) {
-            Some(_) => Some(crate::weights::upload_f32(ctx, model, &bias_name, &[s.cout])?),
+            Some(_) => Some(crate::weights::upload_f32(
+                ctx,
+                model,
+                &bias_name,
+                &[s.cout],
+            )?),
             None => None,
         };
         Ok(Conv2dWeights { weight, bias })
@@ -501,11 +530,26 @@ impl Conv2dWeights {
 
 impl Prologue {
     /// `[scale | shift]` of the unfolded BatchNorm `<bn>.scale` / `<bn>.shift`, then `act`.
-    pub fn from_bn(ctx: &Arc<Context>, model: &crate::model::HostModel, bn: &str, channels: usize, act: Act) -> Result<Prologue> {
+    pub fn from_bn(
+        ctx: &Arc<Context>,
+        model: &crate::model::HostModel,
+        bn: &str,
+        channels: usize,
+        act: Act,
+    ) -> Result<Prologue> {
         let scale = model.get(&format!("{bn}.scale"), &[channels])?;
         let shift = model.get(&format!("{bn}.shift"), &[channels])?;
         let mut v = scale.data.clone();
         v.extend_from_slice(&shift.data);
-        Ok(Prologue { affine: Tensor::from_f32(ctx, &format!("{bn}.affine"), &[2 * channels], DType::F32, &v)?, act })
+        Ok(Prologue {
+            affine: Tensor::from_f32(
+                ctx,
+                &format!("{bn}.affine"),
+                &[2 * channels],
+                DType::F32,
+                &v,
+            )?,
+            act,
+        })
     }
 }

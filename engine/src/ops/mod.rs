@@ -13,6 +13,7 @@ pub mod conv2d;
 pub mod copy;
 pub mod image;
 pub mod norm;
+pub mod peak;
 pub mod pool;
 pub mod indirect;
 pub mod reduce;

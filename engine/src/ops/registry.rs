@@ -48,6 +48,19 @@ register! {
     INDIRECT_ARGS => "../shaders/indirect_args.comp";
     GATHER_SCALE => "../shaders/gather_scale.comp";
     COPY_VEC4 => "../shaders/copy_vec4.comp";
+    SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
+    SPARSE_ARGS => "../shaders/sparse_args.comp";
+    SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";
+    SPARSE_DOWN_MARK => "../shaders/sparse_down_mark.comp";
+    SPARSE_DOWN_COORDS => "../shaders/sparse_down_coords.comp";
+    SPARSE_DOWN_MAP => "../shaders/sparse_down_map.comp";
+    SPARSE_KMAP3 => "../shaders/sparse_kmap3.comp";
+    SPARSE_SCAN_REDUCE => "../shaders/sparse_scan_reduce.comp";
+    SPARSE_SCAN_APPLY => "../shaders/sparse_scan_apply.comp";
+    SPARSE_CONV => "../shaders/sparse_conv.comp";
+    SPARSE_LOGIT => "../shaders/sparse_logit.comp";
+    SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";
+    SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp";
     CONV2D => "../shaders/conv2d.comp";
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";
@@ -56,4 +69,5 @@ register! {
     UPSAMPLE2X => "../shaders/upsample2x.comp";
     NORMALIZE_IMAGE => "../shaders/normalize_image.comp";
     VIEW_ENCODING => "../shaders/view_encoding.comp";
+    FMA_PEAK => "../shaders/fma_peak.comp";
 }
