@@ -1,7 +1,11 @@
 //! `cvrecon`: the command-line front end of the engine.
 
+mod bench;
+mod common;
+mod parity;
+
 use clap::{Parser, Subcommand};
-use cvrecon_engine::vk::{enumerate_devices, DeviceInfo};
+use cvrecon_engine::vk::{enumerate_devices, Context, ContextOptions, DeviceInfo};
 use std::process::ExitCode;
 
 #[derive(Parser)]
@@ -11,6 +15,15 @@ use std::process::ExitCode;
     about = "CVRecon 3D reconstruction on Vulkan"
 )]
 struct Cli {
+    /// Device: index or name substring (see `cvrecon devices`); overrides CVRECON_DEVICE.
+    #[arg(long, global = true)]
+    device: Option<String>,
+    /// Turn the Vulkan validation layer on (CVRECON_VALIDATION=1 does too).
+    #[arg(long, global = true)]
+    validation: bool,
+    /// FP32 storage for the whole engine (FP16 is the default).
+    #[arg(long, global = true)]
+    fp32: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -20,6 +33,32 @@ enum Command {
     /// List Vulkan devices and the capabilities the engine uses.
     Devices {
         /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Per-stage latency: GPU timestamps and wall times (median, p90).
+    Bench {
+        #[command(flatten)]
+        scene: common::SceneArgs,
+        /// Stages to run (default: all). Repeat or comma-separate.
+        #[arg(long, value_delimiter = ',')]
+        stage: Vec<String>,
+        /// Timed iterations per stage (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        iters: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Compare every stage with a golden file (fixtures' golden.safetensors).
+    Parity {
+        #[command(flatten)]
+        scene: common::SceneArgs,
+        /// The scene (same as the positional SCENE).
+        #[arg(long = "scene", value_name = "DIR")]
+        scene_dir: Option<std::path::PathBuf>,
+        /// The golden tensors.
+        #[arg(long)]
+        golden: std::path::PathBuf,
         #[arg(long)]
         json: bool,
     },
@@ -116,10 +155,47 @@ fn devices(json: bool) -> Result<(), cvrecon_engine::Error> {
     Ok(())
 }
 
+fn context(cli: &Cli) -> cvrecon_engine::Result<std::sync::Arc<Context>> {
+    let mut o = ContextOptions::from_env();
+    if let Some(d) = &cli.device {
+        o.device = d.parse().ok();
+    }
+    o.validation |= cli.validation;
+    if cli.fp32 {
+        o.storage = cvrecon_engine::vk::StorageMode::F32;
+    }
+    Context::new(&o)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command {
-        Command::Devices { json } => devices(json),
+    let result = match &cli.command {
+        Command::Devices { json } => devices(*json),
+        Command::Bench {
+            scene,
+            stage,
+            iters,
+            json,
+        } => context(&cli).and_then(|ctx| bench::run(&ctx, scene, stage, *iters, *json)),
+        Command::Parity {
+            scene,
+            scene_dir,
+            golden,
+            json,
+        } => match context(&cli).and_then(|ctx| {
+            let mut scene = scene.clone();
+            if scene_dir.is_some() {
+                scene.scene = scene_dir.clone();
+            }
+            parity::run(&ctx, &scene, golden, *json)
+        }) {
+            Ok(true) => Ok(()),
+            Ok(false) => {
+                eprintln!("cvrecon: parity failed");
+                return ExitCode::FAILURE;
+            }
+            Err(e) => Err(e),
+        },
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -20,6 +20,7 @@
 
 pub mod checkpoint;
 pub mod convert;
+pub mod demo;
 mod error;
 pub mod inspect;
 pub mod pickle;

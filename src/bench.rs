@@ -1,0 +1,195 @@
+//! `cvrecon bench`: per-stage GPU timestamps and wall times.
+
+use crate::common::{load_model, load_scene_or_demo, SceneArgs};
+use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
+use cvrecon_engine::vk::{Context, NodeTiming};
+use cvrecon_engine::{Error, Result};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Stages `cvrecon bench --stage` knows.
+pub const STAGES: &[&str] = &["matching", "pyramid"];
+
+/// PyTorch CPU reference (BASELINES.md, 2 threads, 640×480), ms.
+fn baseline_ms(stage: &str) -> Option<f64> {
+    match stage {
+        "matching" => Some(131.7),
+        "pyramid" => Some(115.0),
+        _ => None,
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct StageResult {
+    pub stage: String,
+    pub wall_ms: Vec<f64>,
+    pub gpu_ms: Vec<f64>,
+    pub gflop: f64,
+    pub top_nodes: Vec<NodeTiming>,
+}
+
+fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+fn gpu_total(t: Option<Vec<NodeTiming>>) -> (f64, Vec<NodeTiming>) {
+    let t = t.unwrap_or_default();
+    (t.iter().map(|n| n.nanos).sum::<f64>() / 1e6, t)
+}
+
+fn time_stage(
+    stage: &str,
+    iters: usize,
+    mut run: impl FnMut() -> Result<Option<Vec<NodeTiming>>>,
+    gflop: f64,
+) -> Result<StageResult> {
+    // one warm-up (pipeline creation, first-touch of memory)
+    run()?;
+    let mut r = StageResult {
+        stage: stage.into(),
+        wall_ms: vec![],
+        gpu_ms: vec![],
+        gflop,
+        top_nodes: vec![],
+    };
+    for _ in 0..iters.max(1) {
+        let t0 = Instant::now();
+        let nodes = run()?;
+        r.wall_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        let (ms, mut nodes) = gpu_total(nodes);
+        r.gpu_ms.push(ms);
+        nodes.sort_by(|a, b| b.nanos.total_cmp(&a.nanos));
+        nodes.truncate(5);
+        r.top_nodes = nodes;
+    }
+    Ok(r)
+}
+
+pub fn run(
+    ctx: &Arc<Context>,
+    args: &SceneArgs,
+    stages: &[String],
+    iters: usize,
+    json: bool,
+) -> Result<()> {
+    let model = load_model(args.model.as_deref())?;
+    let scene = load_scene_or_demo(args)?;
+    let (h, w) = (scene.height as usize, scene.width as usize);
+    let frame = scene.frames.len() / 2;
+    let rgb = scene.load_rgb(frame)?;
+    let pose = scene.frames[frame].pose;
+    let k = scene.intrinsics_f64();
+    let wanted: Vec<&str> = if stages.is_empty() {
+        STAGES.to_vec()
+    } else {
+        stages.iter().map(|s| s.as_str()).collect()
+    };
+    let mut results = Vec::new();
+    for stage in wanted {
+        let r = match stage {
+            "matching" => {
+                let mut enc = MatchingEncoder::new(ctx, &model, h, w, 1)?;
+                let gflop = enc.flops() as f64 / 1e9;
+                time_stage(
+                    stage,
+                    iters,
+                    || {
+                        enc.encode(&rgb, 0)?;
+                        enc.timings()
+                    },
+                    gflop,
+                )?
+            }
+            "pyramid" => {
+                let mut pyr = FeaturePyramid::new(ctx, &model, h, w)?;
+                let gflop = pyr.flops() as f64 / 1e9;
+                time_stage(
+                    stage,
+                    iters,
+                    || {
+                        pyr.run(&rgb, &pose, &k)?;
+                        pyr.timings()
+                    },
+                    gflop,
+                )?
+            }
+            other => {
+                return Err(Error::invalid(
+                    format!("--stage {other}"),
+                    format!("unknown stage; known: {}", STAGES.join(", ")),
+                ));
+            }
+        };
+        results.push(r);
+    }
+    let (live, peak) = ctx.memory_bytes();
+    let dev = ctx.info().name.clone();
+    if json {
+        let v: Vec<serde_json::Value> = results
+            .iter()
+            .map(|r| {
+                let gpu_med = quantile(&r.gpu_ms, 0.5);
+                serde_json::json!({
+                    "stage": r.stage,
+                    "wall_ms_median": quantile(&r.wall_ms, 0.5),
+                    "wall_ms_p90": quantile(&r.wall_ms, 0.9),
+                    "gpu_ms_median": gpu_med,
+                    "gpu_ms_p90": quantile(&r.gpu_ms, 0.9),
+                    "gflop": r.gflop,
+                    "gflop_per_s": r.gflop / (gpu_med / 1e3),
+                    "pytorch_cpu_ms": baseline_ms(&r.stage),
+                    "speedup_vs_pytorch_cpu": baseline_ms(&r.stage).map(|b| b / quantile(&r.wall_ms, 0.5)),
+                })
+            })
+            .collect();
+        let out = serde_json::json!({ "device": dev, "image": [w, h], "iters": iters, "stages": v, "device_memory_live_bytes": live, "device_memory_peak_bytes": peak });
+        println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
+        return Ok(());
+    }
+    println!("device: {dev}; image {w}x{h}; {iters} timed iterations after 1 warm-up");
+    println!(
+        "{:<12} {:>10} {:>10} {:>10} {:>10} {:>8} {:>9} {:>11} {:>8}",
+        "stage",
+        "wall med",
+        "wall p90",
+        "gpu med",
+        "gpu p90",
+        "GFLOP",
+        "GFLOP/s",
+        "PyTorch CPU",
+        "ratio"
+    );
+    for r in &results {
+        let gpu_med = quantile(&r.gpu_ms, 0.5);
+        let wall = quantile(&r.wall_ms, 0.5);
+        let base = baseline_ms(&r.stage);
+        println!(
+            "{:<12} {:>8.1}ms {:>8.1}ms {:>8.1}ms {:>8.1}ms {:>8.2} {:>9.2} {:>11} {:>8}",
+            r.stage,
+            wall,
+            quantile(&r.wall_ms, 0.9),
+            gpu_med,
+            quantile(&r.gpu_ms, 0.9),
+            r.gflop,
+            r.gflop / (gpu_med / 1e3),
+            base.map(|b| format!("{b:.1}ms"))
+                .unwrap_or_else(|| "-".into()),
+            base.map(|b| format!("{:.2}x", b / wall))
+                .unwrap_or_else(|| "-".into()),
+        );
+        for n in &r.top_nodes {
+            println!("    {:>9.2} ms  {}", n.nanos / 1e6, n.label);
+        }
+    }
+    println!(
+        "device memory: {:.1} MiB live, {:.1} MiB peak",
+        live as f64 / 1048576.0,
+        peak as f64 / 1048576.0
+    );
+    Ok(())
+}

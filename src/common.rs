@@ -1,0 +1,77 @@
+//! Shared CLI plumbing: model and scene loading.
+
+use cvrecon_engine::model::{HostModel, StorageDtype};
+use cvrecon_engine::scene::{LoadOptions, Scene};
+use cvrecon_engine::{Error, Result};
+use std::path::{Path, PathBuf};
+
+/// Scene and model arguments shared by the subcommands.
+#[derive(clap::Args, Debug, Clone)]
+pub struct SceneArgs {
+    /// Scene: a scene.json (or its folder), a ScanNet export or an ios_logger
+    /// capture. Without it, the embedded synthetic demo room.
+    pub scene: Option<PathBuf>,
+    /// Model: a converted `.cvrm` file or a Lightning `.ckpt` (converted on
+    /// the fly). Without it, the embedded seeded (untrained) reduced model.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Resize every frame to WxH (multiples of 32), scaling the intrinsics.
+    #[arg(long, value_parser = parse_size)]
+    pub resize: Option<(u32, u32)>,
+}
+
+fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("`{s}`: expected WxH, e.g. 640x480"))?;
+    let w = w.parse().map_err(|_| format!("`{s}`: bad width"))?;
+    let h = h.parse().map_err(|_| format!("`{s}`: bad height"))?;
+    Ok((w, h))
+}
+
+/// Loads a model file, converting a checkpoint in memory if needed.
+pub fn load_model(path: Option<&Path>) -> Result<HostModel> {
+    let Some(path) = path else {
+        return cvrecon_tools::demo::seeded_model(
+            cvrecon_tools::demo::DEFAULT_MODEL_SEED,
+            StorageDtype::F32,
+        );
+    };
+    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    if cvrecon_engine::model::is_model_file(&bytes) {
+        return Ok(HostModel::from_bytes(&bytes)?);
+    }
+    let ckpt = cvrecon_tools::Checkpoint::from_bytes(path, &bytes)
+        .map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
+    let conv = cvrecon_tools::convert(&ckpt, StorageDtype::F32)
+        .map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
+    Ok(conv.model)
+}
+
+/// Loads the scene, or renders the embedded demo room into a cache folder.
+pub fn load_scene_or_demo(args: &SceneArgs) -> Result<Scene> {
+    let opts = LoadOptions {
+        resize: args.resize,
+        ..Default::default()
+    };
+    match &args.scene {
+        Some(p) => Ok(Scene::load(p, &opts)?),
+        None => {
+            // Rendered once per version and seed into a cache folder.
+            let dir = std::env::temp_dir().join(format!(
+                "cvrecon-demo-{}-{}",
+                env!("CARGO_PKG_VERSION"),
+                cvrecon_tools::demo::DEFAULT_SCENE_SEED
+            ));
+            let json = dir.join("scene.json");
+            if !json.is_file() {
+                let demo = cvrecon_tools::demo::render_scene(&Default::default())?;
+                cvrecon_tools::demo::write_scene(&dir, &demo)?;
+            }
+            Ok(Scene::load(&json, &opts)?)
+        }
+    }
+}
