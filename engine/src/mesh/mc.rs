@@ -1,0 +1,806 @@
+//! Marching cubes on the GPU (shaders/mc_*.comp) and its CPU twin; the
+//! semantics and the pipeline are described in the [`crate::mesh`] docs.
+
+use super::tables::{self, case_table, edge_axis, edge_corners};
+use super::Mesh;
+use crate::error::{Error, Result};
+use crate::ops::{check_storage, indirect, pipeline, registry};
+use crate::vk::{
+    Access, Binding, Buffer, Context, DType, Dispatch, Graph, Pipeline, SpecValue, Tensor,
+};
+use std::sync::Arc;
+
+/// Buffer sizes of a [`MarchingCubes`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MeshBudget {
+    /// Largest dense volume (nx·ny·nz grid points) a recording may use.
+    pub max_points: usize,
+    /// Vertex capacity; more is reported as [`Error::Budget`].
+    pub max_vertices: usize,
+    /// Face capacity; more is reported as [`Error::Budget`].
+    pub max_faces: usize,
+}
+
+impl MeshBudget {
+    /// A budget for volumes up to `dims`.
+    pub fn for_dims(dims: [u32; 3], max_vertices: usize, max_faces: usize) -> MeshBudget {
+        MeshBudget {
+            max_points: dims.iter().map(|&d| d as usize).product(),
+            max_vertices,
+            max_faces,
+        }
+    }
+
+    /// Active-point capacity: an active point owns a vertex or a triangle, so
+    /// within the vertex and face budgets there are at most their sum.
+    pub fn max_active(&self) -> usize {
+        (self.max_vertices + self.max_faces)
+            .min(self.max_points)
+            .max(1)
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ArgsPush {
+    pub per_group: u32,
+    pub count_index: u32,
+    pub cap: u32,
+}
+const _: () = assert!(std::mem::size_of::<ArgsPush>() == 12);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ScatterPush {
+    pub nx: u32,
+    pub ny: u32,
+    pub nz: u32,
+    pub cap: u32,
+    pub stride: u32,
+}
+const _: () = assert!(std::mem::size_of::<ScatterPush>() == 20);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ClassifyPush {
+    pub nx: u32,
+    pub ny: u32,
+    pub nz: u32,
+    pub n: u32,
+}
+const _: () = assert!(std::mem::size_of::<ClassifyPush>() == 16);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ReducePush {
+    pub n: u32,
+    pub n_blocks: u32,
+}
+const _: () = assert!(std::mem::size_of::<ReducePush>() == 8);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BlocksPush {
+    pub n_blocks: u32,
+    pub max_verts: u32,
+    pub max_faces: u32,
+    pub max_active: u32,
+}
+const _: () = assert!(std::mem::size_of::<BlocksPush>() == 16);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct CompactPush {
+    pub n: u32,
+    pub n_blocks: u32,
+    pub max_active: u32,
+}
+const _: () = assert!(std::mem::size_of::<CompactPush>() == 12);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct VertsPush {
+    pub nx: u32,
+    pub ny: u32,
+    pub nz: u32,
+    pub max_active: u32,
+    pub max_verts: u32,
+    pub origin: [f32; 3],
+    pub voxel_size: f32,
+}
+const _: () = assert!(std::mem::size_of::<VertsPush>() == 36);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FacesPush {
+    pub nx: u32,
+    pub ny: u32,
+    pub nz: u32,
+    pub max_active: u32,
+    pub max_faces: u32,
+}
+const _: () = assert!(std::mem::size_of::<FacesPush>() == 20);
+
+/// GPU vs CPU twin: counts and faces are exact; vertex coordinates agree to
+/// f32 rounding of `origin + size·(p + t)` and of the GPU division (this
+/// bound is on max |gpu − cpu| relative to the RMS of the coordinates).
+pub const TOLERANCE: f64 = 2e-6;
+
+const ARGS_ACCESS: [Access; 2] = [Access::Read, Access::Write];
+const SCATTER_ACCESS: [Access; 5] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::ReadWrite,
+];
+const CLASSIFY_ACCESS: [Access; 3] = [Access::Read, Access::Read, Access::Write];
+const REDUCE_ACCESS: [Access; 2] = [Access::Read, Access::Write];
+const BLOCKS_ACCESS: [Access; 3] = [Access::Read, Access::Write, Access::Write];
+const COMPACT_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Write, Access::Write];
+const VERTS_ACCESS: [Access; 6] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+];
+const FACES_ACCESS: [Access; 6] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+];
+
+/// Items per thread of the scan passes (specialization constant 0).
+const SCAN_ITEMS: u32 = 4;
+
+/// Counter words written by `mc_scan_blocks`: active points, vertices,
+/// faces, overflow flags.
+const COUNTERS: usize = 4;
+/// Status words written by `mc_scatter`: coordinate flags, max coordinate + 1
+/// per axis of the out-of-box voxels, raw voxel count (see the shader).
+const STATUS: usize = 8;
+
+/// The canonical f32 NaN the volume is filled with.
+const NAN_BITS: u32 = 0x7fc0_0000;
+
+struct Recorded {
+    dims: [u32; 3],
+    cap: u32,
+}
+
+struct Pipelines {
+    args: Arc<Pipeline>,
+    scatter: Arc<Pipeline>,
+    classify: Arc<Pipeline>,
+    reduce: Arc<Pipeline>,
+    blocks: Arc<Pipeline>,
+    compact: Arc<Pipeline>,
+    verts: Arc<Pipeline>,
+    faces: Arc<Pipeline>,
+}
+
+/// GPU marching cubes with buffers sized by a [`MeshBudget`].
+pub struct MarchingCubes {
+    ctx: Arc<Context>,
+    budget: MeshBudget,
+    p: Pipelines,
+    volume: Tensor,
+    code: Tensor,
+    vbase: Tensor,
+    blocks: Tensor,
+    offs: Tensor,
+    active: Tensor,
+    vertices: Tensor,
+    faces: Tensor,
+    table: Tensor,
+    counters: Tensor,
+    status: Tensor,
+    args: [Arc<Buffer>; 3],
+    recorded: Option<Recorded>,
+}
+
+fn to_u32(what: &str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::invalid(what, format!("{v} does not fit in 32 bits")))
+}
+
+/// A 2D grid of `groups` workgroups (the shaders linearise it).
+fn grid(groups: u64) -> Result<Dispatch> {
+    let groups = groups.max(1);
+    let gy = groups.div_ceil(65535);
+    if gy > 65535 {
+        return Err(Error::invalid(
+            "marching cubes dispatch",
+            format!("{groups} workgroups exceed 65535²"),
+        ));
+    }
+    Ok(Dispatch::Fixed([groups.div_ceil(gy) as u32, gy as u32, 1]))
+}
+
+impl MarchingCubes {
+    pub fn new(ctx: &Arc<Context>, budget: MeshBudget) -> Result<MarchingCubes> {
+        let items = [(0, SpecValue::U32(SCAN_ITEMS))];
+        let p = Pipelines {
+            args: pipeline::<ArgsPush>(ctx, &registry::MC_ARGS, &ARGS_ACCESS, &[])?,
+            scatter: pipeline::<ScatterPush>(ctx, &registry::MC_SCATTER, &SCATTER_ACCESS, &[])?,
+            classify: pipeline::<ClassifyPush>(ctx, &registry::MC_CLASSIFY, &CLASSIFY_ACCESS, &[])?,
+            reduce: pipeline::<ReducePush>(ctx, &registry::MC_SCAN_REDUCE, &REDUCE_ACCESS, &items)?,
+            blocks: pipeline::<BlocksPush>(ctx, &registry::MC_SCAN_BLOCKS, &BLOCKS_ACCESS, &[])?,
+            compact: pipeline::<CompactPush>(ctx, &registry::MC_COMPACT, &COMPACT_ACCESS, &items)?,
+            verts: pipeline::<VertsPush>(ctx, &registry::MC_EMIT_VERTS, &VERTS_ACCESS, &[])?,
+            faces: pipeline::<FacesPush>(ctx, &registry::MC_EMIT_FACES, &FACES_ACCESS, &[])?,
+        };
+        let points = budget.max_points.max(1);
+        to_u32("mesh budget max_points", points)?;
+        to_u32("mesh budget max_vertices", budget.max_vertices)?;
+        to_u32("mesh budget max_faces", budget.max_faces)?;
+        let block = p.reduce.workgroup_size()[0] as usize * SCAN_ITEMS as usize;
+        let n_blocks = points.div_ceil(block);
+        let table_words = case_table().gpu_words();
+        let table = Tensor::from_u32(ctx, "mc.table", &[table_words.len()], &table_words)?;
+        Ok(MarchingCubes {
+            volume: Tensor::new(ctx, "mc.volume", &[points], DType::F32)?,
+            code: Tensor::new(ctx, "mc.code", &[points], DType::U32)?,
+            vbase: Tensor::new(ctx, "mc.vbase", &[points], DType::U32)?,
+            blocks: Tensor::new(ctx, "mc.blocks", &[n_blocks, 4], DType::U32)?,
+            offs: Tensor::new(ctx, "mc.block_offsets", &[n_blocks, 4], DType::U32)?,
+            active: Tensor::new(ctx, "mc.active", &[budget.max_active(), 2], DType::U32)?,
+            vertices: Tensor::new(
+                ctx,
+                "mc.vertices",
+                &[budget.max_vertices.max(1), 3],
+                DType::F32,
+            )?,
+            faces: Tensor::new(ctx, "mc.faces", &[budget.max_faces.max(1), 3], DType::U32)?,
+            table,
+            counters: Tensor::new(ctx, "mc.counters", &[COUNTERS], DType::U32)?,
+            status: Tensor::new(ctx, "mc.status", &[STATUS], DType::U32)?,
+            args: [
+                indirect::args_buffer(ctx, "mc.scatter_args")?,
+                indirect::args_buffer(ctx, "mc.verts_args")?,
+                indirect::args_buffer(ctx, "mc.faces_args")?,
+            ],
+            ctx: ctx.clone(),
+            budget,
+            p,
+            recorded: None,
+        })
+    }
+
+    pub fn budget(&self) -> MeshBudget {
+        self.budget
+    }
+
+    /// Records the whole pipeline into `g`.
+    ///
+    /// * `coords`: I32 (or U32) `[cap, 3]` or `[cap, 4]` (x, y, z[, batch]) fine
+    ///   voxel coordinates, ≥ 0 and inside `dims` (others are skipped and
+    ///   reported by [`MarchingCubes::read_mesh`]);
+    /// * `tsdf`: storage dtype, `cap` values (`[cap]` or `[cap, 1]`);
+    /// * `count`: U32 tensor, element 0 = number of live rows (GPU-written);
+    /// * `dims`: the dense volume (reference: max index + 1 per axis), at most
+    ///   the budget's `max_points` grid points;
+    /// * world vertex = `origin + voxel_size · index`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &mut self,
+        g: &mut Graph,
+        coords: &Tensor,
+        tsdf: &Tensor,
+        count: &Tensor,
+        dims: [u32; 3],
+        origin: [f32; 3],
+        voxel_size: f32,
+    ) -> Result<()> {
+        let s = coords.shape();
+        if !matches!(coords.dtype(), DType::I32 | DType::U32)
+            || s.len() != 2
+            || !(s[1] == 3 || s[1] == 4)
+        {
+            return Err(Error::tensor(
+                coords.name(),
+                format!(
+                    "voxel coordinates must be i32 [N, 3] or [N, 4]; got {} {s:?}",
+                    coords.dtype().name()
+                ),
+            ));
+        }
+        let cap = s[0];
+        check_storage(&self.ctx, tsdf)?;
+        if tsdf.numel() < cap {
+            return Err(Error::tensor(
+                tsdf.name(),
+                format!("has {} values for {cap} voxels", tsdf.numel()),
+            ));
+        }
+        if count.dtype() != DType::U32 || count.numel() < 1 {
+            return Err(Error::tensor(
+                count.name(),
+                "the voxel count must be a u32 tensor",
+            ));
+        }
+        if dims.contains(&0) {
+            return Err(Error::invalid(
+                "marching cubes dims",
+                format!("{dims:?} has a zero extent"),
+            ));
+        }
+        let points: u64 = dims.iter().map(|&d| u64::from(d)).product();
+        if points > self.budget.max_points as u64 {
+            return Err(Error::Budget {
+                what: format!("marching-cubes volume points (dims {dims:?})"),
+                needed: points,
+                budget: self.budget.max_points as u64,
+            });
+        }
+        if !(voxel_size.is_finite() && voxel_size > 0.0) || origin.iter().any(|o| !o.is_finite()) {
+            return Err(Error::invalid(
+                "marching cubes",
+                format!("origin {origin:?} / voxel size {voxel_size} must be finite, size > 0"),
+            ));
+        }
+        let n = points as u32;
+        let cap32 = to_u32("marching-cubes voxel capacity", cap)?;
+        let [nx, ny, nz] = dims;
+        let vol_bytes = points * 4;
+        let block = self.p.reduce.workgroup_size()[0] * SCAN_ITEMS;
+        let n_blocks = n.div_ceil(block).max(1);
+        let blk_bytes = u64::from(n_blocks) * 16;
+        let max_active = self.budget.max_active() as u32;
+        let max_verts = self.budget.max_vertices as u32;
+        let max_faces = self.budget.max_faces as u32;
+        let vol = Binding::range(self.volume.buffer(), 0, vol_bytes);
+        let code = Binding::range(self.code.buffer(), 0, vol_bytes);
+        let args_at = |i: usize| Binding::whole(&self.args[i]);
+        let indirect = |i: usize| Dispatch::Indirect {
+            buffer: self.args[i].clone(),
+            offset: 0,
+        };
+
+        g.fill("mc.zero_status", (&self.status).into(), 0)?;
+        g.fill("mc.fill_nan", vol.clone(), NAN_BITS)?;
+
+        let wg_scatter = self.p.scatter.workgroup_size()[0];
+        g.dispatch(
+            "mc.scatter_args",
+            &self.p.args,
+            &[count.into(), args_at(0)],
+            &ArgsPush {
+                per_group: wg_scatter,
+                count_index: 0,
+                cap: cap32,
+            },
+            Dispatch::Fixed([1, 1, 1]),
+        )?;
+        g.dispatch(
+            "mc.scatter",
+            &self.p.scatter,
+            &[
+                count.into(),
+                coords.into(),
+                tsdf.into(),
+                vol.clone(),
+                (&self.status).into(),
+            ],
+            &ScatterPush {
+                nx,
+                ny,
+                nz,
+                cap: cap32,
+                stride: s[1] as u32,
+            },
+            indirect(0),
+        )?;
+        let wg_classify = self.p.classify.workgroup_size()[0];
+        g.dispatch(
+            "mc.classify",
+            &self.p.classify,
+            &[vol.clone(), (&self.table).into(), code.clone()],
+            &ClassifyPush { nx, ny, nz, n },
+            grid(u64::from(n.div_ceil(wg_classify)))?,
+        )?;
+        g.dispatch(
+            "mc.scan_reduce",
+            &self.p.reduce,
+            &[
+                code.clone(),
+                Binding::range(self.blocks.buffer(), 0, blk_bytes),
+            ],
+            &ReducePush { n, n_blocks },
+            grid(u64::from(n_blocks))?,
+        )?;
+        g.dispatch(
+            "mc.scan_blocks",
+            &self.p.blocks,
+            &[
+                Binding::range(self.blocks.buffer(), 0, blk_bytes),
+                Binding::range(self.offs.buffer(), 0, blk_bytes),
+                (&self.counters).into(),
+            ],
+            &BlocksPush {
+                n_blocks,
+                max_verts,
+                max_faces,
+                max_active,
+            },
+            Dispatch::Fixed([1, 1, 1]),
+        )?;
+        g.dispatch(
+            "mc.compact",
+            &self.p.compact,
+            &[
+                code.clone(),
+                Binding::range(self.offs.buffer(), 0, blk_bytes),
+                (&self.active).into(),
+                Binding::range(self.vbase.buffer(), 0, vol_bytes),
+            ],
+            &CompactPush {
+                n,
+                n_blocks,
+                max_active,
+            },
+            grid(u64::from(n_blocks))?,
+        )?;
+        let totals = Binding::from(&self.counters);
+        let wg_verts = self.p.verts.workgroup_size()[0];
+        let wg_faces = self.p.faces.workgroup_size()[0];
+        for (i, (label, wg)) in [
+            (1, ("mc.verts_args", wg_verts)),
+            (2, ("mc.faces_args", wg_faces)),
+        ] {
+            g.dispatch(
+                label,
+                &self.p.args,
+                &[totals.clone(), args_at(i)],
+                &ArgsPush {
+                    per_group: wg,
+                    count_index: 0,
+                    cap: max_active,
+                },
+                Dispatch::Fixed([1, 1, 1]),
+            )?;
+        }
+        g.dispatch(
+            "mc.emit_verts",
+            &self.p.verts,
+            &[
+                totals.clone(),
+                (&self.active).into(),
+                code.clone(),
+                Binding::range(self.vbase.buffer(), 0, vol_bytes),
+                vol,
+                (&self.vertices).into(),
+            ],
+            &VertsPush {
+                nx,
+                ny,
+                nz,
+                max_active,
+                max_verts,
+                origin,
+                voxel_size,
+            },
+            indirect(1),
+        )?;
+        g.dispatch(
+            "mc.emit_faces",
+            &self.p.faces,
+            &[
+                totals,
+                (&self.active).into(),
+                code,
+                Binding::range(self.vbase.buffer(), 0, vol_bytes),
+                (&self.table).into(),
+                (&self.faces).into(),
+            ],
+            &FacesPush {
+                nx,
+                ny,
+                nz,
+                max_active,
+                max_faces,
+            },
+            indirect(2),
+        )?;
+        self.recorded = Some(Recorded { dims, cap: cap32 });
+        Ok(())
+    }
+
+    fn recorded(&self) -> Result<&Recorded> {
+        self.recorded
+            .as_ref()
+            .ok_or_else(|| Error::invalid("marching cubes", "read before record"))
+    }
+
+    /// The counts of the last run: (vertices, faces), after the checks of
+    /// [`MarchingCubes::read_mesh`].
+    pub fn counts(&self) -> Result<(usize, usize)> {
+        let rec = self.recorded()?;
+        let c = self.counters.read_pod::<u32>()?;
+        let s = self.status.read_pod::<u32>()?;
+        if s[0] & 2 != 0 {
+            return Err(Error::invalid(
+                "marching-cubes voxels",
+                "a voxel coordinate is negative",
+            ));
+        }
+        if s[0] & 1 != 0 {
+            for (axis, name) in ["x", "y", "z"].iter().enumerate() {
+                if s[1 + axis] > rec.dims[axis] {
+                    return Err(Error::Budget {
+                        what: format!("marching-cubes volume extent along {name}"),
+                        needed: u64::from(s[1 + axis]),
+                        budget: u64::from(rec.dims[axis]),
+                    });
+                }
+            }
+        }
+        if s[0] & 4 != 0 {
+            return Err(Error::Budget {
+                what: "marching-cubes voxels (coordinate rows)".into(),
+                needed: u64::from(s[4]),
+                budget: u64::from(rec.cap),
+            });
+        }
+        let flags = c[3];
+        if flags & 1 != 0 {
+            return Err(Error::Budget {
+                what: "mesh vertices".into(),
+                needed: u64::from(c[1]),
+                budget: self.budget.max_vertices as u64,
+            });
+        }
+        if flags & 2 != 0 {
+            return Err(Error::Budget {
+                what: "mesh faces".into(),
+                needed: u64::from(c[2]),
+                budget: self.budget.max_faces as u64,
+            });
+        }
+        if flags & 4 != 0 {
+            return Err(Error::Budget {
+                what: "marching-cubes active points".into(),
+                needed: u64::from(c[0]),
+                budget: self.budget.max_active() as u64,
+            });
+        }
+        Ok((c[1] as usize, c[2] as usize))
+    }
+
+    /// Reads the mesh of the last run (counts, overflow checks, then only the
+    /// used part of the vertex and face buffers).
+    pub fn read_mesh(&self) -> Result<Mesh> {
+        let (nv, nf) = self.counts()?;
+        let vb = self.vertices.buffer().read_bytes(0, nv * 12)?;
+        let fb = self.faces.buffer().read_bytes(0, nf * 12)?;
+        Ok(Mesh {
+            vertices: bytemuck::pod_collect_to_vec(&vb),
+            faces: bytemuck::pod_collect_to_vec(&fb),
+        })
+    }
+
+    /// The dense TSDF volume T of the last run (`[nx, ny, nz]`, x slowest,
+    /// NaN where no voxel), e.g. for [`super::write_tsdf`].
+    pub fn read_volume(&self) -> Result<Vec<f32>> {
+        let rec = self.recorded()?;
+        let n: usize = rec.dims.iter().map(|&d| d as usize).product();
+        let b = self.volume.buffer().read_bytes(0, n * 4)?;
+        Ok(bytemuck::pod_collect_to_vec(&b))
+    }
+
+    /// The GPU output buffers (vertices f32 `[max_vertices, 3]`, faces u32
+    /// `[max_faces, 3]`) and the counters (element 1 = vertices, 2 = faces,
+    /// unclamped; 3 = overflow flags),
+    /// for consumers that stay on the GPU.
+    pub fn outputs(&self) -> (&Tensor, &Tensor, &Tensor) {
+        (&self.vertices, &self.faces, &self.counters)
+    }
+}
+
+// ---------------------------------------------------------------------------
+// CPU twin
+// ---------------------------------------------------------------------------
+
+fn finite(v: f32) -> bool {
+    !v.is_nan()
+}
+
+fn inside(t: f32) -> bool {
+    -t > 0.0
+}
+
+/// The per-point code of `mc_classify` (layout in shaders/mc_common.glsl).
+fn classify(vol: &[f32], dims: [usize; 3], lin: usize, words: &[u32]) -> u32 {
+    let [nx, ny, nz] = dims;
+    let st = [ny * nz, nz, 1];
+    let pt = [lin / (ny * nz), (lin / nz) % ny, lin % nz];
+    let processed = |c: [usize; 3]| {
+        c[0] + 1 < nx
+            && c[1] + 1 < ny
+            && c[2] + 1 < nz
+            && finite(vol[((c[0] + 1) * ny + c[1] + 1) * nz + c[2] + 1])
+    };
+    let t0 = vol[lin];
+    let mut code = 0u32;
+    for a in 0..3 {
+        if !finite(t0) || pt[a] + 1 >= dims[a] {
+            continue;
+        }
+        let t1 = vol[lin + st[a]];
+        if !finite(t1) || inside(t0) == inside(t1) {
+            continue;
+        }
+        let [u, v] = tables::OTHER_AXES[a];
+        let any = (0..4).any(|d| {
+            let (du, dv) = (d & 1, d >> 1);
+            if pt[u] < du || pt[v] < dv {
+                return false;
+            }
+            let mut c = pt;
+            c[u] -= du;
+            c[v] -= dv;
+            processed(c)
+        });
+        if any {
+            code |= 1 << a;
+        }
+    }
+    if processed(pt) {
+        let mut cs = 0u32;
+        let mut fin = 0u32;
+        for k in 0..8 {
+            let o = tables::corner_offset(k);
+            let t = vol[lin + o[0] as usize * st[0] + o[1] as usize * st[1] + o[2] as usize];
+            if inside(t) {
+                cs |= 1 << k;
+            }
+            if finite(t) {
+                fin |= 1 << k;
+            }
+        }
+        let emitted = valid_triangles(cs as usize, fin, words).count() as u32;
+        code |= (cs << 3) | (emitted << 11) | (fin << 16);
+    }
+    code
+}
+
+/// The case's triangles (GPU table layout) whose edges all have finite corners.
+fn valid_triangles(case: usize, fin: u32, words: &[u32]) -> impl Iterator<Item = [usize; 3]> + '_ {
+    let base = case * tables::GPU_WORDS_PER_CASE;
+    let nt = (words[base] & 255) as usize;
+    (0..nt).filter_map(move |t| {
+        let mut tri = [0usize; 3];
+        for (j, e) in tri.iter_mut().enumerate() {
+            let n = 3 * t + j;
+            *e = ((words[base + 1 + n / 8] >> (4 * (n % 8))) & 15) as usize;
+            let (lo, hi) = edge_corners(*e);
+            if (fin >> lo) & 1 == 0 || (fin >> hi) & 1 == 0 {
+                return None;
+            }
+        }
+        Some(tri)
+    })
+}
+
+/// CPU twin on a dense volume T (`[nx, ny, nz]`, x slowest, NaN = undefined).
+/// Same output (order included) as [`MarchingCubes`].
+pub fn marching_cubes_volume_cpu(
+    volume: &[f32],
+    dims: [u32; 3],
+    origin: [f32; 3],
+    voxel_size: f32,
+) -> Result<Mesh> {
+    let d = dims.map(|v| v as usize);
+    let n: usize = d.iter().product();
+    if volume.len() != n {
+        return Err(Error::invalid(
+            "marching cubes volume",
+            format!("{} values for dims {dims:?}", volume.len()),
+        ));
+    }
+    let words = case_table().gpu_words();
+    let codes: Vec<u32> = (0..n).map(|lin| classify(volume, d, lin, &words)).collect();
+    let mut vbase = vec![0u32; n];
+    let mut nv = 0u32;
+    for (lin, &c) in codes.iter().enumerate() {
+        vbase[lin] = nv;
+        nv += (c & 7).count_ones();
+    }
+    let st = [d[1] * d[2], d[2], 1];
+    let mut mesh = Mesh::default();
+    for (lin, &c) in codes.iter().enumerate() {
+        let pt = [lin / (d[1] * d[2]), (lin / d[2]) % d[1], lin % d[2]];
+        let v0 = volume[lin].abs();
+        for a in 0..3 {
+            if c & (1 << a) == 0 {
+                continue;
+            }
+            let v1 = volume[lin + st[a]].abs();
+            let mut q = pt.map(|x| x as f32);
+            q[a] += v0 / (v0 + v1);
+            mesh.vertices
+                .push([0, 1, 2].map(|i| origin[i] + voxel_size * q[i]));
+        }
+    }
+    for (lin, &c) in codes.iter().enumerate() {
+        if (c >> 11) & 31 == 0 {
+            continue;
+        }
+        let case = ((c >> 3) & 255) as usize;
+        let fin = (c >> 16) & 255;
+        for tri in valid_triangles(case, fin, &words) {
+            mesh.faces.push(tri.map(|e| {
+                let (lo, _) = edge_corners(e);
+                let a = edge_axis(e);
+                let o = tables::corner_offset(lo);
+                let owner = lin + o[0] as usize * st[0] + o[1] as usize * st[1] + o[2] as usize;
+                vbase[owner] + (codes[owner] & ((1 << a) - 1)).count_ones()
+            }));
+        }
+    }
+    Ok(mesh)
+}
+
+/// Scatters sparse voxels into the dense volume T (NaN elsewhere), with the
+/// GPU's coordinate checks.
+pub fn dense_volume(coords: &[[i32; 3]], tsdf: &[f32], dims: [u32; 3]) -> Result<Vec<f32>> {
+    if coords.len() != tsdf.len() {
+        return Err(Error::invalid(
+            "marching cubes voxels",
+            format!(
+                "{} coordinates for {} TSDF values",
+                coords.len(),
+                tsdf.len()
+            ),
+        ));
+    }
+    let d = dims.map(|v| v as usize);
+    let mut vol = vec![f32::NAN; d.iter().product()];
+    for (c, &t) in coords.iter().zip(tsdf) {
+        if c.iter().any(|&v| v < 0) {
+            return Err(Error::invalid(
+                "marching-cubes voxels",
+                "a voxel coordinate is negative",
+            ));
+        }
+        for (axis, name) in ["x", "y", "z"].iter().enumerate() {
+            if c[axis] as u32 >= dims[axis] {
+                let needed = coords.iter().map(|c| c[axis] as i64 + 1).max().unwrap_or(0);
+                return Err(Error::Budget {
+                    what: format!("marching-cubes volume extent along {name}"),
+                    needed: needed as u64,
+                    budget: u64::from(dims[axis]),
+                });
+            }
+        }
+        vol[(c[0] as usize * d[1] + c[1] as usize) * d[2] + c[2] as usize] = t;
+    }
+    Ok(vol)
+}
+
+/// CPU twin of [`MarchingCubes`] on sparse voxels.
+pub fn marching_cubes_cpu(
+    coords: &[[i32; 3]],
+    tsdf: &[f32],
+    dims: [u32; 3],
+    origin: [f32; 3],
+    voxel_size: f32,
+) -> Result<Mesh> {
+    let vol = dense_volume(coords, tsdf, dims)?;
+    marching_cubes_volume_cpu(&vol, dims, origin, voxel_size)
+}
+
+/// Dims of the reference's dense volume: max coordinate + 1 per axis.
+pub fn bounding_dims(coords: &[[i32; 3]]) -> [u32; 3] {
+    let mut d = [0u32; 3];
+    for c in coords {
+        for a in 0..3 {
+            d[a] = d[a].max(c[a].max(-1).wrapping_add(1) as u32);
+        }
+    }
+    d
+}

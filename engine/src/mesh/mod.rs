@@ -1,0 +1,90 @@
+//! TSDF → triangle mesh (MODEL.md §7.8, fixtures/README.md §3 "Mesh"): GPU
+//! marching cubes with GPU compaction and indirect dispatch, its CPU twin,
+//! and the output files (binary PLY, TSDF volume dump).
+//!
+//! # Semantics (scikit-image 0.18 `measure.marching_cubes`, Lewiner, on −T)
+//!
+//! Input: a sparse set of fine voxels, integer coords (x, y, z) ≥ 0 and a
+//! TSDF value each (`1.05·tanh(logit)`). The dense volume T has the caller's
+//! `dims` (the reference uses max index + 1 per axis), NaN where no voxel is.
+//! The reference runs on −T at level 0 with mask = ¬isnan(T):
+//!
+//! * a corner is *inside* iff −T > 0 (T < 0; NaN counts as outside);
+//! * the cell with minimum corner (i, j, k) is processed iff T[i+1, j+1, k+1]
+//!   is finite (scikit-image tests the mask at the cell's *far* corner only,
+//!   so a processed cell may still have NaN corners);
+//! * a vertex lies on each sign-changing edge of a processed cell, at
+//!   t = |v₀| / (|v₀| + |v₁|) from the low corner (v = −T); an edge with a
+//!   NaN corner gives a NaN vertex in the reference, which is dropped there
+//!   together with every face using it, so here such edges give no vertex
+//!   and such triangles are not emitted: vertex set = sign-changing edges
+//!   with two finite corners that belong to at least one processed cell;
+//! * vertex (a₀, a₁, a₂) is in index units of (x, y, z); world vertex =
+//!   `voxel_size · a + origin` (0.04 m in the reference);
+//! * face winding as `gradient_direction = "descent"`: the right-hand normal
+//!   `(b − a) × (c − a)` points to increasing −T (into T < 0).
+//!
+//! **Difference from Lewiner.** The triangulation is classic marching cubes
+//! with a procedurally generated table and a fixed face ambiguity rule
+//! (inside corners separated; [`tables`]). Lewiner resolves ambiguous faces
+//! and cell interiors with tests on the values and adds an interior vertex
+//! for some of them (about 0.4 % of the case-a vertices, which a TSDF dense
+//! enough to matter never has on a grid edge). So this vertex set is exactly
+//! the reference's grid-edge vertices; the reference's interior vertices are
+//! missing, and faces differ only inside ambiguous cells (face counts differ
+//! slightly; an empty surface gives an empty mesh where scikit-image raises).
+//!
+//! # GPU pipeline ([`MarchingCubes`]; all in one recorded graph, no readback)
+//!
+//! 1. fill the dense f32 volume with NaN; `mc_scatter` writes the voxels
+//!    (indirect, sized from the GPU voxel count; out-of-box coordinates are
+//!    flagged);
+//! 2. `mc_classify`: per grid point, the vertex edges it *owns* (an edge
+//!    belongs to its low corner, so an edge shared by 4 cells is emitted
+//!    once) and, at a processed cell's minimum corner, its case, finite mask
+//!    and triangle count;
+//! 3. exclusive prefix sums of (active point, vertices, triangles) in three
+//!    passes (`mc_scan_reduce`, `mc_scan_blocks`, `mc_compact`) compacting the
+//!    active points in order; `mc_scan_blocks` also writes the totals and the
+//!    budget-overflow flags;
+//! 4. `mc_emit_verts` and `mc_emit_faces` over the active points, dispatched
+//!    indirectly with arguments written by the GPU (`mc_args`).
+//!
+//! The output order is deterministic (points in order lin = (x·ny + y)·nz + z,
+//! vertices in axis order, triangles in table order) and the CPU twin
+//! [`marching_cubes_cpu`] produces the same order, so counts and faces match
+//! exactly. After the submit, [`MarchingCubes::read_mesh`] reads the counts,
+//! turns overflows into [`crate::Error::Budget`] and reads the buffers back.
+//!
+//! ```ignore
+//! let mc = MarchingCubes::new(&ctx, MeshBudget { max_points, max_vertices, max_faces })?;
+//! let mut g = Graph::new("mesh");
+//! mc.record(&mut g, &coords, &tsdf, &count, dims, origin, 0.04)?;
+//! let mut cg = g.compile(&ctx)?;
+//! cg.run()?;
+//! let mesh = mc.read_mesh()?;
+//! write_ply("scene.ply", &mesh, true)?;
+//! ```
+//!
+//! # Output
+//!
+//! [`write_ply`]: binary little-endian PLY (float x, y, z; optional float
+//! nx, ny, nz from area-weighted face normals; faces as uchar count + int
+//! indices), written to a temporary file in the target folder and renamed,
+//! so a failed write never leaves a partial file. [`write_tsdf`]: the dense
+//! TSDF volume (with NaN) as safetensors (`tsdf` f32 `[nx, ny, nz]`, `origin`
+//! f32 `[3]`, `voxel_size` f32 `[1]`), for a `--tsdf` option.
+
+pub mod mc;
+pub mod ply;
+pub mod tables;
+
+pub use mc::{marching_cubes_cpu, marching_cubes_volume_cpu, MarchingCubes, MeshBudget};
+pub use ply::{read_ply, vertex_normals, write_ply, write_tsdf};
+
+/// A triangle mesh: world-space vertices and vertex-index triangles.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Mesh {
+    pub vertices: Vec<[f32; 3]>,
+    pub faces: Vec<[u32; 3]>,
+}

@@ -1,0 +1,53 @@
+#version 450
+// Emits the vertices of the active points (indirect, grid-stride): for each
+// owned edge (axis order x, y, z) the zero of -T interpolated linearly
+// between the two corners, t = |v0| / (|v0| + |v1|) (scikit-image's
+// 1/(eps + |v|) weighting, eps -> 0), in world units origin + size * index.
+#include "mc_common.glsl"
+layout(local_size_x = 256) in;
+layout(std430, binding = 0) readonly buffer T { uint totals[]; };
+layout(std430, binding = 1) readonly buffer A { uvec2 act[]; };
+layout(std430, binding = 2) readonly buffer Code { uint code[]; };
+layout(std430, binding = 3) readonly buffer VB { uint vbase[]; };
+layout(std430, binding = 4) readonly buffer V { float vol[]; };
+layout(std430, binding = 5) writeonly buffer Out { float verts[]; };
+layout(push_constant) uniform Push {
+    uint nx;
+    uint ny;
+    uint nz;
+    uint max_active;
+    uint max_verts;
+    float ox;
+    float oy;
+    float oz;
+    float voxel_size;
+} p;
+
+void main() {
+    uint n = min(totals[0], p.max_active);
+    uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
+    uvec3 strides = uvec3(p.ny * p.nz, p.nz, 1u);
+    vec3 origin = vec3(p.ox, p.oy, p.oz);
+    for (uint i = gl_GlobalInvocationID.x; i < n; i += step) {
+        uint lin = act[i].x;
+        uint c = code[lin];
+        uint vb = vbase[lin];
+        vec3 pt = vec3(uvec3(lin / (p.ny * p.nz), (lin / p.nz) % p.ny, lin % p.nz));
+        float v0 = abs(vol[lin]);
+        for (uint a = 0u; a < 3u; a++) {
+            if ((c & (1u << a)) == 0u) {
+                continue;
+            }
+            float v1 = abs(vol[lin + strides[a]]);
+            vec3 q = pt;
+            q[a] += v0 / (v0 + v1);
+            if (vb < p.max_verts) {
+                vec3 w = origin + p.voxel_size * q;
+                verts[3u * vb] = w.x;
+                verts[3u * vb + 1u] = w.y;
+                verts[3u * vb + 2u] = w.z;
+            }
+            vb++;
+        }
+    }
+}

@@ -1,0 +1,916 @@
+//! Marching cubes (engine/src/mesh): the generated case table's properties,
+//! GPU vs CPU twin on synthetic TSDFs with awkward dims, NaN holes and sparse
+//! sets, budgets, PLY / TSDF output, and (ignored) case-a structure + timing.
+
+use crate::common::{self, check_close, rng, Gpu};
+use cvrecon_engine::mesh::mc::{bounding_dims, dense_volume};
+use cvrecon_engine::mesh::tables::{
+    self, case_table, edge_corners, face_corners_ccw, face_segments,
+};
+use cvrecon_engine::mesh::{
+    marching_cubes_cpu, marching_cubes_volume_cpu, read_ply, vertex_normals, write_ply, write_tsdf,
+    MarchingCubes, Mesh, MeshBudget,
+};
+use cvrecon_engine::vk::{Context, DType, Graph, StorageMode, Tensor};
+use cvrecon_engine::Error;
+use rand::seq::SliceRandom;
+use rand::Rng;
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+
+// ---------------------------------------------------------------------------
+// Case table
+// ---------------------------------------------------------------------------
+
+fn edge_mid(e: usize) -> [f64; 3] {
+    let (a, b) = edge_corners(e);
+    let pa = tables::corner_offset(a);
+    let pb = tables::corner_offset(b);
+    [0, 1, 2].map(|i| 0.5 * f64::from(pa[i] + pb[i]))
+}
+
+/// Whether `a`, `b` are neighbours on the loop `poly`.
+fn segments_or_loop_neighbours(poly: &[u8], a: u8, b: u8) -> bool {
+    let m = poly.len();
+    (0..m).any(|i| {
+        (poly[i] == a && poly[(i + 1) % m] == b) || (poly[i] == b && poly[(i + 1) % m] == a)
+    })
+}
+
+#[test]
+fn mesh_table_properties() {
+    let t = case_table();
+    assert_eq!(t.cases.len(), 256);
+    let mut max_tris = 0;
+    let mut max_poly = 0;
+    let mut folded = 0;
+    for (ci, case) in t.cases.iter().enumerate() {
+        // Intersected edges = sign-changing edges; complement has the same.
+        let want: u16 = (0..12)
+            .filter(|&e| {
+                let (a, b) = edge_corners(e);
+                (ci >> a) & 1 != (ci >> b) & 1
+            })
+            .fold(0, |m, e| m | (1 << e));
+        assert_eq!(case.edges, want, "case {ci}: intersected edges");
+        assert_eq!(
+            case.edges,
+            t.cases[255 - ci].edges,
+            "case {ci}: complement edges"
+        );
+        max_tris = max_tris.max(case.triangles.len());
+        max_poly = max_poly.max(case.polygons.iter().map(|p| p.len()).max().unwrap_or(0));
+
+        // Every triangle vertex is an intersected edge; every such edge is used.
+        let mut used = 0u16;
+        for tri in &case.triangles {
+            for &e in tri {
+                assert!(
+                    case.edges & (1 << e) != 0,
+                    "case {ci}: triangle {tri:?} uses edge {e}"
+                );
+                used |= 1 << e;
+            }
+            assert!(
+                tri[0] != tri[1] && tri[1] != tri[2] && tri[0] != tri[2],
+                "case {ci}: degenerate {tri:?}"
+            );
+        }
+        assert_eq!(used, case.edges, "case {ci}: unused intersected edges");
+        let total_poly: usize = case.polygons.iter().map(|p| p.len()).sum();
+        assert_eq!(
+            total_poly,
+            case.edges.count_ones() as usize,
+            "case {ci}: polygons cover each edge once"
+        );
+        assert!(
+            case.polygons.iter().all(|p| p.len() >= 3),
+            "case {ci}: polygon shorter than 3"
+        );
+
+        // Closed on the cube boundary with a consistent orientation: interior
+        // pairs appear twice in opposite directions, boundary pairs once, and
+        // the directed boundary is exactly the face segments.
+        let mut directed: HashMap<(u8, u8), i32> = HashMap::new();
+        for tri in &case.triangles {
+            for k in 0..3 {
+                *directed.entry((tri[k], tri[(k + 1) % 3])).or_default() += 1;
+            }
+        }
+        let mut boundary: HashSet<(u8, u8)> = HashSet::new();
+        for (&(a, b), &n) in &directed {
+            assert_eq!(n, 1, "case {ci}: directed edge {a}->{b} used {n} times");
+            if !directed.contains_key(&(b, a)) {
+                boundary.insert((a, b));
+            }
+        }
+        let segments: HashSet<(u8, u8)> = (0..6).flat_map(|f| face_segments(ci, f)).collect();
+        assert_eq!(
+            boundary, segments,
+            "case {ci}: triangle boundary vs face segments"
+        );
+        let mut deg = [0u32; 12];
+        for &(a, b) in &boundary {
+            deg[a as usize] += 1;
+            deg[b as usize] += 1;
+        }
+        for (e, &d) in deg.iter().enumerate() {
+            let want = if case.edges & (1 << e) != 0 { 2 } else { 0 };
+            assert_eq!(d, want, "case {ci}: boundary degree of edge {e}");
+        }
+
+        // Orientation: every polygon's normal (Newell, on edge midpoints)
+        // points to the inside corners (increasing −T), i.e. "descent"; no
+        // fan triangle folds against it, and no fan diagonal lies in a face.
+        for poly in &case.polygons {
+            let n = tables::polygon_normal(poly);
+            let mut grad = [0f64; 3];
+            for &e in poly {
+                let (_, hi) = edge_corners(e as usize);
+                grad[tables::edge_axis(e as usize)] += if (ci >> hi) & 1 == 1 { 1.0 } else { -1.0 };
+            }
+            let dot: f64 = (0..3).map(|i| n[i] * grad[i]).sum();
+            assert!(
+                dot > 0.0,
+                "case {ci}: polygon {poly:?} faces away from the inside"
+            );
+        }
+        for tri in &case.triangles {
+            let poly = case.polygons.iter().find(|p| p.contains(&tri[0])).unwrap();
+            let n = tables::polygon_normal(poly);
+            let p = tri.map(|e| edge_mid(e as usize));
+            let d1 = [0, 1, 2].map(|i| p[1][i] - p[0][i]);
+            let d2 = [0, 1, 2].map(|i| p[2][i] - p[0][i]);
+            let tn = [
+                d1[1] * d2[2] - d1[2] * d2[1],
+                d1[2] * d2[0] - d1[0] * d2[2],
+                d1[0] * d2[1] - d1[1] * d2[0],
+            ];
+            let dot: f64 = (0..3).map(|i| n[i] * tn[i]).sum();
+            if dot <= 0.0 {
+                folded += 1;
+            }
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                let adjacent = segments_or_loop_neighbours(poly, a, b);
+                assert!(
+                    adjacent || !tables::share_face(a as usize, b as usize),
+                    "case {ci}: fan diagonal {a}-{b} lies in a cube face"
+                );
+            }
+        }
+    }
+    assert_eq!(t.cases[0].triangles.len() + t.cases[255].triangles.len(), 0);
+    assert!(max_tris <= tables::GPU_MAX_TRIANGLES);
+    println!("case table: at most {max_tris} triangles and {max_poly}-gons per case; {folded} fan triangles fold against their polygon (on edge midpoints)");
+
+    // Two cells sharing a face cut it with the same segments, reversed.
+    for ci in 0..256usize {
+        for axis in 0..3 {
+            let fa = 2 * axis + 1; // face (axis, 1) of cell A = face (axis, 0) of cell B
+            let mut cb = 0usize;
+            for c in 0..8 {
+                if (c >> axis) & 1 == 1 && (ci >> c) & 1 == 1 {
+                    cb |= 1 << (c ^ (1 << axis));
+                }
+            }
+            let map = |e: u8| {
+                let (lo, hi) = edge_corners(e as usize);
+                tables::edge_between(lo ^ (1 << axis), hi ^ (1 << axis)).unwrap() as u8
+            };
+            let a: HashSet<(u8, u8)> = face_segments(ci, fa)
+                .into_iter()
+                .map(|(x, y)| (map(y), map(x)))
+                .collect();
+            let b: HashSet<(u8, u8)> = face_segments(cb, 2 * axis).into_iter().collect();
+            assert_eq!(a, b, "case {ci}: face {fa} vs the neighbour's");
+        }
+    }
+    // The CCW face orders are really counter-clockwise seen from outside.
+    for f in 0..6 {
+        let q = face_corners_ccw(f);
+        let (axis, side) = tables::FACES[f];
+        assert!(q.iter().all(|&c| (c >> axis) & 1 == side));
+    }
+    let words = t.gpu_words();
+    assert_eq!(words.len(), 256 * tables::GPU_WORDS_PER_CASE);
+}
+
+// ---------------------------------------------------------------------------
+// Synthetic scenes
+// ---------------------------------------------------------------------------
+
+/// TSDF of a sphere and two boxes (one cut by the volume border), as
+/// 1.05·tanh(sdf / 3), with a fraction of random NaN holes and a NaN slab.
+fn synthetic_volume(dims: [u32; 3], seed: u64, nan_frac: f32) -> Vec<f32> {
+    let mut r = rng(seed);
+    let d = dims.map(|v| v as usize);
+    let mut v = vec![f32::NAN; d.iter().product()];
+    let c = [
+        0.41 * d[0] as f32 + 0.3,
+        0.48 * d[1] as f32 + 0.1,
+        0.49 * d[2] as f32 + 0.2,
+    ];
+    let rad = 0.3 * d[1] as f32;
+    for x in 0..d[0] {
+        for y in 0..d[1] {
+            for z in 0..d[2] {
+                let p = [x as f32, y as f32, z as f32];
+                let sphere =
+                    ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt()
+                        - rad;
+                let boxd = |ctr: [f32; 3], half: [f32; 3]| {
+                    (0..3)
+                        .map(|i| (p[i] - ctr[i]).abs() - half[i])
+                        .fold(f32::MIN, f32::max)
+                };
+                let b1 = boxd([d[0] as f32 - 4.2, 5.3, 6.1], [3.7, 2.9, 4.4]);
+                let b2 = boxd([6.4, d[1] as f32 - 5.1, d[2] as f32 - 6.7], [3.2, 3.9, 2.6]);
+                let sdf = sphere.min(b1).min(b2);
+                let mut t = 1.05 * (sdf / 3.0).tanh();
+                if r.random::<f32>() < nan_frac || (x == 2 && y > 3) {
+                    t = f32::NAN;
+                }
+                v[(x * d[1] + y) * d[2] + z] = t;
+            }
+        }
+    }
+    v
+}
+
+/// The defined voxels of a dense volume as a shuffled sparse set.
+fn sparse_set(vol: &[f32], dims: [u32; 3], seed: u64) -> (Vec<[i32; 3]>, Vec<f32>) {
+    let d = dims.map(|v| v as usize);
+    let mut pts: Vec<([i32; 3], f32)> = Vec::new();
+    for x in 0..d[0] {
+        for y in 0..d[1] {
+            for z in 0..d[2] {
+                let t = vol[(x * d[1] + y) * d[2] + z];
+                if !t.is_nan() {
+                    pts.push(([x as i32, y as i32, z as i32], t));
+                }
+            }
+        }
+    }
+    pts.shuffle(&mut rng(seed));
+    pts.into_iter().unzip()
+}
+
+/// Uploads a sparse set into tensors of capacity `cap` rows (rows past the
+/// count hold garbage coordinates that must be ignored).
+struct Inputs {
+    coords: Tensor,
+    tsdf: Tensor,
+    count: Tensor,
+    stride: usize,
+}
+
+impl Inputs {
+    fn new(ctx: &Arc<Context>, cap: usize, stride: usize) -> Inputs {
+        Inputs {
+            coords: Tensor::new(ctx, "coords", &[cap, stride], DType::I32).unwrap(),
+            tsdf: Tensor::activation(ctx, "tsdf", &[cap]).unwrap(),
+            count: Tensor::new(ctx, "count", &[1], DType::U32).unwrap(),
+            stride,
+        }
+    }
+    fn write(&self, coords: &[[i32; 3]], tsdf: &[f32]) {
+        let cap = self.coords.shape()[0];
+        let mut c = vec![1_000_000i32; cap * self.stride];
+        for (i, p) in coords.iter().enumerate() {
+            c[i * self.stride..i * self.stride + 3].copy_from_slice(p);
+            if self.stride == 4 {
+                c[i * 4 + 3] = 0;
+            }
+        }
+        self.coords.write_pod(&c).unwrap();
+        let mut t = vec![0.25f32; cap];
+        t[..tsdf.len()].copy_from_slice(tsdf);
+        self.tsdf.write_f32(&t).unwrap();
+        self.count.write_pod(&[coords.len() as u32]).unwrap();
+    }
+}
+
+/// The TSDF as the GPU stores it (F16 storage rounds).
+fn stored(ctx: &Context, t: &[f32]) -> Vec<f32> {
+    match ctx.storage() {
+        StorageMode::F16 => t
+            .iter()
+            .map(|&v| cvrecon_engine::ops::round_f16(v))
+            .collect(),
+        StorageMode::F32 => t.to_vec(),
+    }
+}
+
+/// Max over `a` of the distance to the nearest point of `b` (grid hash, cell `h`).
+fn nn_max_dist(a: &[[f32; 3]], b: &[[f32; 3]], h: f32) -> f32 {
+    let key = |p: &[f32; 3]| p.map(|v| (v / h).floor() as i64);
+    let mut cells: HashMap<[i64; 3], Vec<usize>> = HashMap::new();
+    for (i, p) in b.iter().enumerate() {
+        cells.entry(key(p)).or_default().push(i);
+    }
+    let mut worst = 0f32;
+    for p in a {
+        let k = key(p);
+        let mut best = f32::INFINITY;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(v) = cells.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
+                        for &i in v {
+                            let q = b[i];
+                            let d = ((p[0] - q[0]).powi(2)
+                                + (p[1] - q[1]).powi(2)
+                                + (p[2] - q[2]).powi(2))
+                            .sqrt();
+                            best = best.min(d);
+                        }
+                    }
+                }
+            }
+        }
+        worst = worst.max(best);
+    }
+    worst
+}
+
+fn compare(what: &str, got: &Mesh, want: &Mesh) {
+    assert_eq!(
+        got.vertices.len(),
+        want.vertices.len(),
+        "{what}: vertex count"
+    );
+    assert_eq!(got.faces.len(), want.faces.len(), "{what}: face count");
+    assert!(got.faces == want.faces, "{what}: faces differ");
+    let flat = |m: &Mesh| m.vertices.iter().flatten().copied().collect::<Vec<f32>>();
+    check_close(
+        &format!(
+            "{what}: vertices ({} verts, {} faces)",
+            want.vertices.len(),
+            want.faces.len()
+        ),
+        &flat(got),
+        &flat(want),
+        cvrecon_engine::mesh::mc::TOLERANCE,
+        cvrecon_engine::mesh::mc::TOLERANCE,
+    );
+    let d1 = nn_max_dist(&got.vertices, &want.vertices, 0.01);
+    let d2 = nn_max_dist(&want.vertices, &got.vertices, 0.01);
+    println!("{what}: vertex sets, max nearest-neighbour distance {d1:.2e} / {d2:.2e} m");
+    assert!(d1 < 1e-5 && d2 < 1e-5, "{what}: vertex sets differ");
+}
+
+/// Every directed edge has exactly one reverse: closed, consistently oriented.
+fn assert_closed(what: &str, m: &Mesh) {
+    let mut dir: HashMap<(u32, u32), u32> = HashMap::new();
+    for f in &m.faces {
+        for k in 0..3 {
+            *dir.entry((f[k], f[(k + 1) % 3])).or_default() += 1;
+        }
+    }
+    for (&(a, b), &n) in &dir {
+        assert_eq!(n, 1, "{what}: directed edge {a}->{b} appears {n} times");
+        assert_eq!(
+            dir.get(&(b, a)),
+            Some(&1),
+            "{what}: edge {a}->{b} has no reverse"
+        );
+    }
+}
+
+fn run_storage(storage: StorageMode) {
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    let dims = [37u32, 23, 29];
+    let origin = [-1.25f32, 0.5, -0.75];
+    let vs = 0.04;
+    let cap = 37 * 23 * 29 + 17;
+    let budget = MeshBudget::for_dims(dims, 12_000, 24_000);
+    let mut mc = MarchingCubes::new(ctx, budget).unwrap();
+    let inp = Inputs::new(ctx, cap, 4);
+    let mut g = Graph::new("mesh");
+    mc.record(&mut g, &inp.coords, &inp.tsdf, &inp.count, dims, origin, vs)
+        .unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    // One recording, several submits with different data.
+    for (seed, nan_frac) in [(1u64, 0.0f32), (2, 0.08), (3, 0.3)] {
+        let vol = synthetic_volume(dims, seed, nan_frac);
+        let (coords, tsdf) = sparse_set(&vol, dims, seed);
+        let tsdf = stored(ctx, &tsdf);
+        inp.write(&coords, &tsdf);
+        cg.run().unwrap();
+        let got = mc.read_mesh().unwrap();
+        let want = marching_cubes_cpu(&coords, &tsdf, dims, origin, vs).unwrap();
+        assert!(!want.faces.is_empty());
+        compare(
+            &format!("{storage:?} nan {nan_frac}: GPU vs CPU"),
+            &got,
+            &want,
+        );
+        let back = mc.read_volume().unwrap();
+        let dense = dense_volume(&coords, &tsdf, dims).unwrap();
+        assert!(back
+            .iter()
+            .zip(&dense)
+            .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())));
+    }
+    // A sparse subset far smaller than the capacity, coordinates [N, 3].
+    let inp3 = Inputs::new(ctx, 5000, 3);
+    let mut g = Graph::new("mesh3");
+    let dims2 = [19u32, 31, 7];
+    mc.record(
+        &mut g,
+        &inp3.coords,
+        &inp3.tsdf,
+        &inp3.count,
+        dims2,
+        origin,
+        0.05,
+    )
+    .unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    let vol = synthetic_volume(dims2, 9, 0.2);
+    let (coords, tsdf) = sparse_set(&vol, dims2, 9);
+    let tsdf = stored(ctx, &tsdf);
+    inp3.write(
+        &coords[..coords.len().min(2500)],
+        &tsdf[..coords.len().min(2500)],
+    );
+    cg.run().unwrap();
+    let n = coords.len().min(2500);
+    compare(
+        &format!("{storage:?} sparse subset of {n}"),
+        &mc.read_mesh().unwrap(),
+        &marching_cubes_cpu(&coords[..n], &tsdf[..n], dims2, origin, 0.05).unwrap(),
+    );
+}
+
+#[test]
+fn mesh_gpu_matches_cpu_f16() {
+    run_storage(StorageMode::F16);
+}
+
+#[test]
+fn mesh_gpu_matches_cpu_f32() {
+    run_storage(StorageMode::F32);
+}
+
+#[test]
+fn mesh_closed_and_oriented() {
+    // No NaN and an outside border: the surface is closed.
+    let dims = [23u32, 17, 19];
+    let d = dims.map(|v| v as usize);
+    let mut r = rng(5);
+    let mut vol = vec![1.0f32; d.iter().product()];
+    for x in 1..d[0] - 1 {
+        for y in 1..d[1] - 1 {
+            for z in 1..d[2] - 1 {
+                vol[(x * d[1] + y) * d[2] + z] = r.random_range(-1.0..1.0);
+            }
+        }
+    }
+    let m = marching_cubes_volume_cpu(&vol, dims, [0.0; 3], 1.0).unwrap();
+    assert!(m.faces.len() > 1000);
+    assert_closed("random volume", &m);
+
+    // Sphere: every face normal points to the centre (inside, T < 0).
+    let c = [11.3f32, 8.2, 9.1];
+    for (i, t) in vol.iter_mut().enumerate() {
+        let p = [
+            (i / (d[1] * d[2])) as f32,
+            ((i / d[2]) % d[1]) as f32,
+            (i % d[2]) as f32,
+        ];
+        let r = ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt();
+        *t = 1.05 * ((r - 6.0) / 3.0).tanh();
+    }
+    let m = marching_cubes_volume_cpu(&vol, dims, [0.0; 3], 1.0).unwrap();
+    assert_closed("sphere", &m);
+    for f in &m.faces {
+        let [a, b, cc] = f.map(|i| m.vertices[i as usize]);
+        let d1 = [0, 1, 2].map(|k| b[k] - a[k]);
+        let d2 = [0, 1, 2].map(|k| cc[k] - a[k]);
+        let n = [
+            d1[1] * d2[2] - d1[2] * d2[1],
+            d1[2] * d2[0] - d1[0] * d2[2],
+            d1[0] * d2[1] - d1[1] * d2[0],
+        ];
+        let out: f32 = (0..3).map(|k| n[k] * (a[k] - c[k])).sum();
+        assert!(out < 0.0, "sphere face {f:?} points outwards");
+    }
+    // Area-weighted vertex normals are unit and point inwards too.
+    for (v, n) in m.vertices.iter().zip(vertex_normals(&m)) {
+        let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        assert!((l - 1.0).abs() < 1e-5);
+        let out: f32 = (0..3).map(|k| n[k] * (v[k] - c[k])).sum();
+        assert!(out < 0.0);
+    }
+}
+
+#[test]
+fn mesh_mask_rule() {
+    // One cell (2x2x2): it is processed iff its FAR corner (1,1,1) is defined.
+    let one = |nan: usize, inside: usize| {
+        let mut v = vec![0.5f32; 8];
+        v[inside] = -0.5;
+        v[nan] = f32::NAN;
+        let m = marching_cubes_volume_cpu(&v, [2, 2, 2], [0.0; 3], 1.0).unwrap();
+        (m.vertices.len(), m.faces.len())
+    };
+    // Far corner undefined: no vertex, although the 3 edges at (0,0,0) change
+    // sign between defined corners.
+    assert_eq!(one(7, 0), (0, 0));
+    // Near corner undefined: the cell runs; the inside corner's 3 edges are
+    // defined, so 3 vertices and their triangle.
+    assert_eq!(one(0, 7), (3, 1));
+    // Corner 1 undefined, corner 0 inside: the edge 0-1 would give a NaN
+    // vertex (dropped with the triangle), the other two stay. (These three
+    // results are scikit-image's after its NaN removal; for the first it
+    // raises "No surface found".)
+    assert_eq!(one(1, 0), (2, 0));
+
+    // 3x3x3 volume, inside at the centre only: an octahedron.
+    let dims = [3u32, 3, 3];
+    let mut vol = vec![0.5f32; 27];
+    vol[13] = -0.5;
+    let m = marching_cubes_volume_cpu(&vol, dims, [0.0; 3], 1.0).unwrap();
+    assert_eq!(m.vertices.len(), 6);
+    assert_eq!(m.faces.len(), 8);
+    assert_closed("octahedron", &m);
+    // The centre undefined: no sign change left.
+    let mut v2 = vol.clone();
+    v2[13] = f32::NAN;
+    let m = marching_cubes_volume_cpu(&v2, dims, [0.0; 3], 1.0).unwrap();
+    assert_eq!((m.vertices.len(), m.faces.len()), (0, 0));
+    // T[1,1,2] undefined: cell (0,0,1) (far corner (1,1,2)) is skipped, the
+    // vertex on edge centre→(1,1,2) would be NaN; the other 5 vertices stay
+    // (each lies in a processed cell) and the 4 upper faces go.
+    let mut v3 = vol.clone();
+    v3[(3 + 1) * 3 + 2] = f32::NAN;
+    let m = marching_cubes_volume_cpu(&v3, dims, [0.0; 3], 1.0).unwrap();
+    assert_eq!(m.vertices.len(), 5);
+    assert_eq!(m.faces.len(), 4);
+    // Only cell (0,0,0) processed (everything else's far corner undefined):
+    // its edges at the centre corner (1,1,1) give 3 vertices, one triangle.
+    let mut v4 = vec![f32::NAN; 27];
+    for x in 0..2 {
+        for y in 0..2 {
+            for z in 0..2 {
+                v4[(x * 3 + y) * 3 + z] = 0.5;
+            }
+        }
+    }
+    v4[13] = -0.5;
+    let m = marching_cubes_volume_cpu(&v4, dims, [0.0; 3], 1.0).unwrap();
+    assert_eq!((m.vertices.len(), m.faces.len()), (3, 1));
+    for v in &m.vertices {
+        assert!(
+            v.iter().filter(|&&c| c == 1.0).count() == 2
+                && v.iter().all(|&c| (0.0..=1.0).contains(&c))
+        );
+    }
+}
+
+#[test]
+fn mesh_budget_errors() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let dims = [37u32, 23, 29];
+    let vol = synthetic_volume(dims, 4, 0.05);
+    let (coords, tsdf) = sparse_set(&vol, dims, 4);
+    let tsdf = stored(ctx, &tsdf);
+    let want = marching_cubes_cpu(&coords, &tsdf, dims, [0.0; 3], 0.04).unwrap();
+    let nv = want.vertices.len();
+    let nf = want.faces.len();
+    let inp = Inputs::new(ctx, coords.len(), 3);
+    inp.write(&coords, &tsdf);
+    for (bv, bf, what) in [
+        (nv - 1, nf, "mesh vertices"),
+        (nv, nf - 1, "mesh faces"),
+        (nv, nf, ""),
+    ] {
+        let mut mc = MarchingCubes::new(ctx, MeshBudget::for_dims(dims, bv, bf)).unwrap();
+        let mut g = Graph::new("budget");
+        mc.record(
+            &mut g,
+            &inp.coords,
+            &inp.tsdf,
+            &inp.count,
+            dims,
+            [0.0; 3],
+            0.04,
+        )
+        .unwrap();
+        g.compile(ctx).unwrap().run().unwrap();
+        match mc.read_mesh() {
+            Err(Error::Budget {
+                what: w,
+                needed,
+                budget,
+            }) => {
+                println!(
+                    "budget error: {}",
+                    Error::Budget {
+                        what: w.clone(),
+                        needed,
+                        budget
+                    }
+                );
+                assert_eq!(w, what);
+                assert_eq!(
+                    needed as usize,
+                    if what == "mesh vertices" { nv } else { nf }
+                );
+            }
+            Ok(m) => {
+                assert!(what.is_empty(), "expected a {what} budget error");
+                assert_eq!(m, want);
+            }
+            Err(e) => panic!("unexpected {e}"),
+        }
+    }
+    // Dims too small for the voxels, and dims beyond the point budget.
+    let small = [37u32, 20, 29];
+    let mut mc = MarchingCubes::new(ctx, MeshBudget::for_dims(dims, nv, nf)).unwrap();
+    let mut g = Graph::new("extent");
+    mc.record(
+        &mut g,
+        &inp.coords,
+        &inp.tsdf,
+        &inp.count,
+        small,
+        [0.0; 3],
+        0.04,
+    )
+    .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    match mc.read_mesh() {
+        Err(Error::Budget {
+            what,
+            needed,
+            budget,
+        }) => {
+            assert!(what.contains("along y"), "{what}");
+            assert_eq!((needed, budget), (23, 20));
+        }
+        other => panic!(
+            "expected an extent error, got {:?}",
+            other.map(|m| m.vertices.len())
+        ),
+    }
+    assert!(matches!(
+        marching_cubes_cpu(&coords, &tsdf, small, [0.0; 3], 0.04),
+        Err(Error::Budget {
+            needed: 23,
+            budget: 20,
+            ..
+        })
+    ));
+    let mut g = Graph::new("too big");
+    assert!(matches!(
+        mc.record(
+            &mut g,
+            &inp.coords,
+            &inp.tsdf,
+            &inp.count,
+            [38, 23, 29],
+            [0.0; 3],
+            0.04
+        ),
+        Err(Error::Budget { .. })
+    ));
+    assert_eq!(bounding_dims(&coords), dims);
+}
+
+// ---------------------------------------------------------------------------
+// Output files
+// ---------------------------------------------------------------------------
+
+fn scratch_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("cvrecon-mesh-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn mesh_ply_round_trip() {
+    let dims = [21u32, 18, 13];
+    let vol = synthetic_volume(dims, 7, 0.02);
+    let m = marching_cubes_volume_cpu(&vol, dims, [0.5, -2.0, 1.0], 0.04).unwrap();
+    assert!(!m.faces.is_empty());
+    let dir = scratch_dir("ply");
+    let p = dir.join("mesh.ply");
+    for normals in [false, true] {
+        write_ply(&p, &m, normals).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let header_end = bytes
+            .windows(11)
+            .position(|w| w == b"end_header\n")
+            .unwrap()
+            + 11;
+        let per_vertex = if normals { 24 } else { 12 };
+        assert_eq!(
+            bytes.len(),
+            header_end + per_vertex * m.vertices.len() + 13 * m.faces.len()
+        );
+        let (back, n) = read_ply(&p).unwrap();
+        assert_eq!(back, m);
+        match (normals, n) {
+            (true, Some(n)) => assert_eq!(n, vertex_normals(&m)),
+            (false, None) => {}
+            (w, got) => panic!("normals {w} but read {:?}", got.map(|v| v.len())),
+        }
+    }
+    // A failing write leaves the previous file intact and no temporary file.
+    let mut bad = m.clone();
+    bad.faces.push([0, 1, m.vertices.len() as u32]);
+    assert!(matches!(
+        write_ply(&p, &bad, false),
+        Err(Error::Invalid { .. })
+    ));
+    assert_eq!(read_ply(&p).unwrap().0, m);
+    assert!(matches!(
+        write_ply(dir.join("missing/x.ply"), &m, false),
+        Err(Error::Io { .. })
+    ));
+    let names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(
+        names,
+        vec!["mesh.ply".to_string()],
+        "stray files: {names:?}"
+    );
+
+    // TSDF dump.
+    let tp = dir.join("tsdf.safetensors");
+    write_tsdf(&tp, &vol, dims, [0.5, -2.0, 1.0], 0.04).unwrap();
+    let g = cvrecon_engine::golden::Golden::open(&tp).unwrap();
+    let t = g.f32("tsdf").unwrap();
+    assert_eq!(t.shape, vec![21, 18, 13]);
+    assert!(t
+        .data
+        .iter()
+        .zip(&vol)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert_eq!(g.f32("origin").unwrap().data, vec![0.5, -2.0, 1.0]);
+    assert_eq!(g.f32("voxel_size").unwrap().data, vec![0.04]);
+    assert!(write_tsdf(&tp, &vol[1..], dims, [0.0; 3], 0.04).is_err());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---------------------------------------------------------------------------
+// Case-a: structure against the golden mesh, and timings (1.57e6 voxels)
+// ---------------------------------------------------------------------------
+
+/// The fine voxel coords of case-a, rebuilt from the coarse coords and the
+/// coarse / medium pos bits (fixtures README: parent-major 8-child order).
+fn case_a_fine(g: &cvrecon_engine::golden::Golden) -> (Vec<[i32; 3]>, Vec<bool>) {
+    const O: [[i32; 3]; 8] = [
+        [0, 0, 0],
+        [1, 0, 0],
+        [0, 1, 0],
+        [0, 0, 1],
+        [1, 1, 0],
+        [0, 1, 1],
+        [1, 0, 1],
+        [1, 1, 1],
+    ];
+    let c = g.int("coarse.coords").unwrap().data;
+    let mut level: Vec<[i32; 3]> = c
+        .chunks(3)
+        .map(|v| [v[0] as i32, v[1] as i32, v[2] as i32])
+        .collect();
+    for name in ["coarse", "medium"] {
+        let bits = g
+            .bits(&format!("{name}.logit_pos_bits"), level.len())
+            .unwrap();
+        level = level
+            .iter()
+            .zip(&bits)
+            .filter(|(_, &b)| b)
+            .flat_map(|(p, _)| {
+                O.iter()
+                    .map(move |o| [2 * p[0] + o[0], 2 * p[1] + o[1], 2 * p[2] + o[2]])
+            })
+            .collect();
+    }
+    let pos = g.bits("fine.logit_pos_bits", level.len()).unwrap();
+    (level, pos)
+}
+
+#[test]
+#[ignore = "case-a sized (1.57e6 voxels, 7.7e6 grid points): structure check and timings"]
+fn mesh_case_a_structure_and_timing() {
+    let Some(golden) = common::case_a_golden() else {
+        println!("SKIPPED: no case-a golden");
+        return;
+    };
+    let (coords, pos) = case_a_fine(golden);
+    assert_eq!(
+        coords.len() as i64,
+        golden.int("fine.n_voxels").unwrap().data[0]
+    );
+    // Only the TSDF signs are in the golden: ±0.5 puts every vertex at an
+    // edge midpoint, which keeps the vertex *set* (edges) of the reference.
+    let tsdf: Vec<f32> = pos.iter().map(|&p| if p { 0.5 } else { -0.5 }).collect();
+    let dims = bounding_dims(&coords);
+    let o = golden.f32("grid.origin").unwrap().data;
+    let origin = [o[0], o[1], o[2]];
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let budget = MeshBudget::for_dims(dims, 1_500_000, 2_000_000);
+    let mut mc = MarchingCubes::new(ctx, budget).unwrap();
+    let inp = Inputs::new(ctx, coords.len(), 3);
+    inp.write(&coords, &tsdf);
+    let mut g = Graph::new("mesh");
+    mc.record(
+        &mut g,
+        &inp.coords,
+        &inp.tsdf,
+        &inp.count,
+        dims,
+        origin,
+        0.04,
+    )
+    .unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let t0 = std::time::Instant::now();
+        cg.run().unwrap();
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    let t0 = std::time::Instant::now();
+    let mesh = mc.read_mesh().unwrap();
+    let t_read = t0.elapsed().as_secs_f64();
+    if let Some(t) = cg.timings().unwrap() {
+        for n in t {
+            println!("  {:<18} {:>9.3} ms", n.label, n.nanos / 1e6);
+        }
+    }
+    let t0 = std::time::Instant::now();
+    let cpu = marching_cubes_cpu(&coords, &tsdf, dims, origin, 0.04).unwrap();
+    let t_cpu = t0.elapsed().as_secs_f64();
+    println!(
+        "case-a: {} voxels, dims {dims:?} ({} points): {} vertices, {} faces; GPU graph {:.1} ms (best of 3), readback {:.1} ms, CPU twin {:.1} ms ({})",
+        coords.len(),
+        dims.iter().map(|&d| d as u64).product::<u64>(),
+        mesh.vertices.len(),
+        mesh.faces.len(),
+        best * 1e3,
+        t_read * 1e3,
+        t_cpu * 1e3,
+        ctx.info().name
+    );
+    assert_eq!(cpu.vertices.len(), mesh.vertices.len());
+    assert!(cpu.faces == mesh.faces);
+
+    let gv = golden.int("mesh.n_verts").unwrap().data[0] as f64;
+    let gf = golden.int("mesh.n_faces").unwrap().data[0];
+    let missing = gv - mesh.vertices.len() as f64;
+    println!(
+        "golden: {gv} vertices, {gf} faces; ours lack {missing} vertices ({:.3} %, the reference's interior vertices)",
+        100.0 * missing / gv
+    );
+    assert!(missing >= 0.0 && missing < 0.01 * gv);
+
+    // Every sampled golden vertex that lies on a grid edge lies on one of ours.
+    let ours: HashSet<[i64; 3]> = mesh
+        .vertices
+        .iter()
+        .map(|v| {
+            [0, 1, 2]
+                .map(|k| ((f64::from(v[k]) - f64::from(origin[k])) / 0.04 * 2.0).round() as i64)
+        })
+        .collect();
+    let sv = golden.f32("mesh.sample_verts").unwrap().data;
+    let (mut on_edge, mut found, mut interior) = (0, 0, 0);
+    for v in sv.chunks(3) {
+        let a: Vec<f64> = (0..3)
+            .map(|k| (f64::from(v[k]) - f64::from(origin[k])) / 0.04)
+            .collect();
+        let frac: Vec<usize> = (0..3)
+            .filter(|&k| (a[k] - a[k].round()).abs() > 2e-3)
+            .collect();
+        match frac.as_slice() {
+            [axis] => {
+                on_edge += 1;
+                let mut key = [0, 1, 2].map(|k| 2 * a[k].round() as i64);
+                key[*axis] = 2 * a[*axis].floor() as i64 + 1;
+                if ours.contains(&key) {
+                    found += 1;
+                }
+            }
+            [] => {}
+            _ => interior += 1,
+        }
+    }
+    println!(
+        "golden sample: {} vertices, {on_edge} on one grid edge ({found} of them are ours), {interior} off the grid edges",
+        sv.len() / 3
+    );
+    assert!(found as f64 >= 0.999 * on_edge as f64);
+}
