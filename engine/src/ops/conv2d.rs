@@ -228,8 +228,8 @@ const F_RESIDUAL: u32 = 2;
 const F_PROLOGUE: u32 = 4;
 /// Floats of conv2d.comp's shared weight tile (`WS_MAX`).
 const WS_MAX: u32 = 6144;
-/// Output pixels per invocation of conv2d.comp (pix and pix + 64).
-const PIXELS_PER_INVOCATION: u64 = 2;
+/// Output pixels per invocation of conv2d.comp (pix + 64·j, j < 4).
+const PIXELS_PER_INVOCATION: u64 = 4;
 
 /// Output channels per workgroup (spec constant 0); `CVRECON_CONV_TC` overrides (tuning).
 fn tile_channels(default: u32) -> u32 {
@@ -379,30 +379,15 @@ pub fn record(
         let gy = s.cout.div_ceil(tc as usize) as u32;
         g.dispatch(label, &p, &bindings, &push, Dispatch::Fixed([gx, gy, 1]))?;
     } else {
-        let tc = tile_channels(8).min((s.cout / s.groups).max(1) as u32);
-        // Small channel counts (e.g. the D-group RCCV conv) use a narrower tile.
-        let tc = if tc > 8 {
-            16
-        } else if tc > 4 {
-            8
-        } else if tc > 2 {
-            4
-        } else {
-            tc.max(1)
-        };
+        // conv2d.comp computes 8 output channels per workgroup.
+        let tc = 8u32;
         let taps = (s.kh * s.kw) as u32;
-        // Input channels per stage: the weight tile (cb·taps·tc floats) must fit WS_MAX.
-        push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
+        // Input channels per stage: the weight tile (cb·taps·8 floats) must fit WS_MAX.
         if taps * tc > WS_MAX {
-            return Err(bad(
-                "shape",
-                format!(
-                    "kernel {}x{} too large for the shared weight tile",
-                    s.kh, s.kw
-                ),
-            ));
+            return Err(bad("shape", format!("kernel {}x{} too large for the shared weight tile", s.kh, s.kw)));
         }
-        let spec = [(0, SpecValue::U32(tc)), (1, pad_spec), (2, pro_spec)];
+        push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
+        let spec = [(1, pad_spec), (2, pro_spec)];
         let p = pipeline::<ConvPush>(ctx, &registry::CONV2D, &ACCESS, &spec)?;
         // Each invocation computes PIXELS_PER_INVOCATION pixels.
         let wg = u64::from(p.workgroup_size()[0]) * PIXELS_PER_INVOCATION;
