@@ -1,0 +1,503 @@
+//! Sparse convolution over a kernel map (shaders/sparse_conv.comp) and the
+//! 1-channel output layer (shaders/sparse_logit.comp).
+//!
+//! `out[j] = act(Σ_k x[src(j,k)]·W[k] + bias + res[j])` with W `[K, cin, cout]`
+//! (torchsparse layout, no transpose), the folded-BN shift as `bias` (f32),
+//! an optional residual slice and ReLU, FP16 or FP32 storage and f32
+//! accumulation. Inputs, outputs and residuals are column slices
+//! ([`Slice`]), so `torchsparse.cat` is two producers writing disjoint
+//! columns of one buffer (no copy pass).
+//!
+//! # Why implicit GEMM (measured on lavapipe: Mesa 22.3 llvmpipe, 2 shared cores)
+//!
+//! Implicit GEMM: one dispatch per conv; an invocation owns a register tile
+//! of TM = 8 output rows × 8 output channels and walks the K offsets,
+//! gathering the input rows its map names (shaders/sparse_conv.comp).
+//! Gather-GEMM-scatter runs 3 dispatches per offset (gather the offset's
+//! input rows, a dense GEMM with W[k], scatter-add into f32 accumulators)
+//! over compacted per-offset pair lists.
+//!
+//! Measured on the most expensive conv of the coarse UNet (`up2.1.0.net.0`,
+//! k3 at stride 1, 128 → 96 channels, the 5551 sparse-a coarse voxels,
+//! 118 089 map pairs = 21.3 of 27 offsets per voxel, 2.90 GFLOP useful), FP16
+//! storage, best of 3; two runs, each next to a register-only FMA kernel
+//! (the machine is shared, so only same-run numbers compare):
+//!
+//! | variant | run A (FMA peak 54 GFLOP/s) | run B (peak 27 GFLOP/s) |
+//! |---|---|---|
+//! | implicit GEMM, 8 rows × 8 channels per invocation (chosen) | 277 ms, 10.5 GFLOP/s | 502 ms, 5.8 GFLOP/s |
+//! | gather-GEMM-scatter, 27 × 3 dispatches, pair lists given for free | 302 ms (gather 30, GEMM 248, scatter 25) | 524 ms (48 + 435 + 41) |
+//! | implicit GEMM, lanes across channels, 8 rows per workgroup (first version) | — | 859 ms, 3.4 GFLOP/s |
+//!
+//! On lavapipe every buffer load inside a loop is a per-lane loop costing
+//! ~10–40 FMAs, so the kernel is load-bound and the register tile is what
+//! matters; the waste of implicit GEMM (offsets without input still cost
+//! their loads when a neighbouring row of the tile has one) is smaller than
+//! gather-GEMM-scatter's extra passes over memory, before even counting the
+//! per-offset pair compaction and the f32 epilogue pass it also needs.
+
+use super::{Recorder, NONE};
+use crate::error::{Error, Result};
+use crate::model::HostModel;
+use crate::ops::{check_storage, pipeline, registry};
+use crate::vk::{Access, Context, DType, SpecValue, Tensor};
+use std::sync::Arc;
+
+/// Output rows per invocation (the `TM` specialization constant; see the module docs).
+pub const DEFAULT_TILE: u32 = 8;
+
+/// Largest tile (`TM_MAX` in the shader).
+pub const MAX_TILE: u32 = 8;
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ConvPush {
+    pub count_index: u32,
+    pub kvol: u32,
+    pub cin: u32,
+    pub cout: u32,
+    pub x_stride: u32,
+    pub x_col: u32,
+    pub out_stride: u32,
+    pub out_col: u32,
+    pub res_stride: u32,
+    pub res_col: u32,
+    pub flags: u32,
+}
+const _: () = assert!(std::mem::size_of::<ConvPush>() == 44);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct LogitPush {
+    pub count_index: u32,
+    pub channels: u32,
+    pub f_stride: u32,
+    pub f_col: u32,
+    pub out_stride: u32,
+    pub out_col: u32,
+}
+const _: () = assert!(std::mem::size_of::<LogitPush>() == 24);
+
+/// One conv against the CPU twin: f32 accumulation in another order plus one
+/// FP16 rounding of the output (2⁻¹¹ relative) and of the residual.
+pub const TOLERANCE: f64 = 4e-3;
+
+const CONV_ACCESS: [Access; 7] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+];
+const LOGIT_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
+
+const F_RELU: u32 = 1;
+const F_RES: u32 = 2;
+const F_BIAS: u32 = 4;
+
+/// Columns `[col, col + channels)` of every row of a row-major `[rows, stride]` tensor.
+#[derive(Clone, Copy)]
+pub struct Slice<'a> {
+    pub t: &'a Tensor,
+    pub stride: usize,
+    pub col: usize,
+}
+
+impl<'a> Slice<'a> {
+    /// The whole rows of a `[rows, C]` tensor.
+    pub fn whole(t: &'a Tensor) -> Slice<'a> {
+        let stride = t.shape().get(1).copied().unwrap_or(1);
+        Slice { t, stride, col: 0 }
+    }
+    pub fn cols(t: &'a Tensor, col: usize) -> Slice<'a> {
+        Slice {
+            col,
+            ..Self::whole(t)
+        }
+    }
+    fn check(
+        &self,
+        ctx: &Context,
+        what: &str,
+        rows: usize,
+        channels: usize,
+        vec4: bool,
+    ) -> Result<()> {
+        check_storage(ctx, self.t)?;
+        if self.col + channels > self.stride || rows * self.stride > self.t.numel() {
+            return Err(Error::tensor(
+                self.t.name(),
+                format!(
+                    "{what}: columns {}..{} of stride {} for {rows} rows exceed {} elements",
+                    self.col,
+                    self.col + channels,
+                    self.stride,
+                    self.t.numel()
+                ),
+            ));
+        }
+        if vec4 && (self.stride % 4 != 0 || self.col % 4 != 0) {
+            return Err(Error::tensor(
+                self.t.name(),
+                format!(
+                    "{what}: stride {} and column {} must be multiples of 4",
+                    self.stride, self.col
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Which input row feeds output row j at offset k.
+#[derive(Clone, Copy)]
+pub enum MapRef<'a> {
+    /// `map[j·kvol + k]` ([`NONE`] = none).
+    Table { map: &'a Tensor, kvol: usize },
+    /// Row j itself (1×1 convs).
+    Identity,
+    /// `map[2j]` at the one offset `map[2j + 1]` (transposed k2 s2 conv).
+    Single(&'a Tensor),
+}
+
+/// A conv's weights on the device: W `[kvol, cin, cout]` in storage dtype,
+/// bias (folded BN) `[cout]` in f32.
+pub struct ConvWeights {
+    pub w: Tensor,
+    pub bias: Option<Tensor>,
+    pub kvol: usize,
+    pub cin: usize,
+    pub cout: usize,
+}
+
+impl ConvWeights {
+    /// `<name>.kernel` (and `<name>.bias` when `bias`) from the model.
+    pub fn upload(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        name: &str,
+        kvol: usize,
+        cin: usize,
+        cout: usize,
+        bias: bool,
+    ) -> Result<ConvWeights> {
+        let shape = crate::model::sparse_shape(kvol, cin, cout);
+        let w = crate::weights::upload(ctx, model, &format!("{name}.kernel"), &shape)?;
+        let bias = if bias {
+            Some(crate::weights::upload_f32(
+                ctx,
+                model,
+                &format!("{name}.bias"),
+                &[cout],
+            )?)
+        } else {
+            None
+        };
+        Ok(ConvWeights {
+            w,
+            bias,
+            kvol,
+            cin,
+            cout,
+        })
+    }
+
+    /// From host values (tests).
+    pub fn from_host(
+        ctx: &Arc<Context>,
+        name: &str,
+        w: &[f32],
+        bias: Option<&[f32]>,
+        kvol: usize,
+        cin: usize,
+        cout: usize,
+    ) -> Result<ConvWeights> {
+        let dtype = match ctx.storage() {
+            crate::vk::StorageMode::F16 => DType::F16,
+            crate::vk::StorageMode::F32 => DType::F32,
+        };
+        let w = Tensor::from_f32(ctx, name, &[kvol * cin * cout], dtype, w)?;
+        let bias = match bias {
+            Some(b) => Some(Tensor::from_f32(
+                ctx,
+                &format!("{name}.bias"),
+                &[cout],
+                DType::F32,
+                b,
+            )?),
+            None => None,
+        };
+        Ok(ConvWeights {
+            w,
+            bias,
+            kvol,
+            cin,
+            cout,
+        })
+    }
+}
+
+/// Records one conv over rows `j < min(count[count_index], cap)`.
+#[allow(clippy::too_many_arguments)]
+pub fn record(
+    r: &mut Recorder<'_>,
+    name: &str,
+    count: &Tensor,
+    count_index: u32,
+    cap: u32,
+    map: MapRef<'_>,
+    x: Slice<'_>,
+    w: &ConvWeights,
+    res: Option<Slice<'_>>,
+    relu: bool,
+    out: Slice<'_>,
+    tile: u32,
+) -> Result<()> {
+    let ctx = r.ctx.clone();
+    if w.cout % 4 != 0 || w.cin == 0 {
+        return Err(Error::invalid(
+            name,
+            format!(
+                "cout {} must be a multiple of 4 (cin {} ≥ 1)",
+                w.cout, w.cin
+            ),
+        ));
+    }
+    let rows = cap as usize;
+    // Input rows are only bounded by the map; require the output's row count.
+    x.check(&ctx, "input", 1, w.cin, false)?;
+    out.check(&ctx, "output", rows, w.cout, true)?;
+    if let Some(res) = &res {
+        res.check(&ctx, "residual", rows, w.cout, true)?;
+    }
+    let (mode, map_t, kvol) = match map {
+        MapRef::Table { map, kvol } => {
+            if map.numel() < rows * kvol {
+                return Err(Error::tensor(
+                    map.name(),
+                    format!("needs ≥ {} entries", rows * kvol),
+                ));
+            }
+            (0u32, map, kvol)
+        }
+        MapRef::Identity => (1, &w.w, 1),
+        MapRef::Single(map) => {
+            if map.numel() < rows * 2 {
+                return Err(Error::tensor(
+                    map.name(),
+                    format!("needs ≥ {} entries", rows * 2),
+                ));
+            }
+            (2, map, w.kvol)
+        }
+    };
+    if kvol != w.kvol {
+        return Err(Error::invalid(
+            name,
+            format!("map has {kvol} offsets, weights {}", w.kvol),
+        ));
+    }
+    if mode != 1 && map_t.dtype() != DType::U32 {
+        return Err(Error::tensor(map_t.name(), "kernel maps are u32"));
+    }
+    let mut flags = mode << 8;
+    if relu {
+        flags |= F_RELU;
+    }
+    if res.is_some() {
+        flags |= F_RES;
+    }
+    if w.bias.is_some() {
+        flags |= F_BIAS;
+    }
+    let tile = tile.clamp(1, MAX_TILE);
+    // Four output channels per vec4; two vec4s per invocation when they fit.
+    let tn4: u32 = if w.cout % 8 == 0 { 2 } else { 1 };
+    let x_vec4 = w.cin % 4 == 0 && x.stride % 4 == 0 && x.col % 4 == 0;
+    let shader = if x_vec4 {
+        &registry::SPARSE_CONV
+    } else {
+        &registry::SPARSE_CONV_XS
+    };
+    let spec = [(0, SpecValue::U32(tile)), (1, SpecValue::U32(tn4))];
+    let p = pipeline::<ConvPush>(&ctx, shader, &CONV_ACCESS, &spec)?;
+    let lanes = p.workgroup_size()[0];
+    let z = w.cout as u32 / (4 * tn4);
+    let d = r.indirect_z(count, count_index, cap, lanes * tile, 1, 1, z)?;
+    let bias = w.bias.as_ref().unwrap_or(&w.w);
+    let res_t = res.map(|s| s.t).unwrap_or(&w.w);
+    let label = r.label(name);
+    r.g.dispatch(
+        &label,
+        &p,
+        &[
+            count.into(),
+            map_t.into(),
+            x.t.into(),
+            (&w.w).into(),
+            bias.into(),
+            res_t.into(),
+            out.t.into(),
+        ],
+        &ConvPush {
+            count_index,
+            kvol: kvol as u32,
+            cin: w.cin as u32,
+            cout: w.cout as u32,
+            x_stride: x.stride as u32,
+            x_col: x.col as u32,
+            out_stride: out.stride as u32,
+            out_col: out.col as u32,
+            res_stride: res.map(|s| s.stride as u32).unwrap_or(0),
+            res_col: res.map(|s| s.col as u32).unwrap_or(0),
+            flags,
+        },
+        d,
+    )?;
+    Ok(())
+}
+
+/// Records `out[j] = f[j] · w` (one output channel, no bias) for
+/// `j < min(count[count_index], cap)`; `w` holds `channels` values.
+#[allow(clippy::too_many_arguments)]
+pub fn record_logit(
+    r: &mut Recorder<'_>,
+    name: &str,
+    count: &Tensor,
+    count_index: u32,
+    cap: u32,
+    f: Slice<'_>,
+    channels: usize,
+    w: &Tensor,
+    out: Slice<'_>,
+) -> Result<()> {
+    let ctx = r.ctx.clone();
+    f.check(&ctx, "features", cap as usize, channels, false)?;
+    out.check(&ctx, "logits", cap as usize, 1, false)?;
+    check_storage(&ctx, w)?;
+    if w.numel() < channels {
+        return Err(Error::tensor(w.name(), format!("needs {channels} weights")));
+    }
+    let p = pipeline::<LogitPush>(&ctx, &registry::SPARSE_LOGIT, &LOGIT_ACCESS, &[])?;
+    let d = r.indirect(count, count_index, cap, 1, 1, p.workgroup_size()[0])?;
+    let label = r.label(name);
+    r.g.dispatch(
+        &label,
+        &p,
+        &[count.into(), f.t.into(), w.into(), out.t.into()],
+        &LogitPush {
+            count_index,
+            channels: channels as u32,
+            f_stride: f.stride as u32,
+            f_col: f.col as u32,
+            out_stride: out.stride as u32,
+            out_col: out.col as u32,
+        },
+        d,
+    )?;
+    Ok(())
+}
+
+/// A host column slice (CPU twins).
+#[derive(Clone, Copy)]
+pub struct HostSlice<'a> {
+    pub data: &'a [f32],
+    pub stride: usize,
+    pub col: usize,
+}
+
+impl<'a> HostSlice<'a> {
+    pub fn whole(data: &'a [f32], channels: usize) -> HostSlice<'a> {
+        HostSlice {
+            data,
+            stride: channels,
+            col: 0,
+        }
+    }
+    fn row(&self, r: usize, channels: usize) -> &'a [f32] {
+        let b = r * self.stride + self.col;
+        &self.data[b..b + channels]
+    }
+}
+
+/// A host kernel map (CPU twins).
+#[derive(Clone, Copy)]
+pub enum HostMap<'a> {
+    Table { map: &'a [u32], kvol: usize },
+    Identity,
+    Single(&'a [[u32; 2]]),
+}
+
+impl HostMap<'_> {
+    fn src(&self, j: usize, k: usize) -> u32 {
+        match self {
+            HostMap::Table { map, kvol } => map[j * kvol + k],
+            HostMap::Identity => j as u32,
+            HostMap::Single(m) => {
+                if m[j][1] as usize == k {
+                    m[j][0]
+                } else {
+                    NONE
+                }
+            }
+        }
+    }
+}
+
+/// CPU twin (f32): torchsparse's CPU order, zero then offsets 0..K−1, each
+/// offset's product summed on its own. Returns `[n_out, cout]`.
+#[allow(clippy::too_many_arguments)]
+pub fn reference(
+    n_out: usize,
+    map: HostMap<'_>,
+    x: HostSlice<'_>,
+    w: &[f32],
+    kvol: usize,
+    cin: usize,
+    cout: usize,
+    bias: Option<&[f32]>,
+    res: Option<HostSlice<'_>>,
+    relu: bool,
+) -> Vec<f32> {
+    let mut out = vec![0f32; n_out * cout];
+    let mut part = vec![0f32; cout];
+    for j in 0..n_out {
+        let acc = &mut out[j * cout..(j + 1) * cout];
+        for k in 0..kvol {
+            let s = map.src(j, k);
+            if s == NONE {
+                continue;
+            }
+            part.iter_mut().for_each(|v| *v = 0.0);
+            let xr = x.row(s as usize, cin);
+            let wk = &w[k * cin * cout..(k + 1) * cin * cout];
+            for (c, &xv) in xr.iter().enumerate() {
+                for (p, &wv) in part.iter_mut().zip(&wk[c * cout..(c + 1) * cout]) {
+                    *p += xv * wv;
+                }
+            }
+            acc.iter_mut().zip(&part).for_each(|(a, p)| *a += p);
+        }
+        if let Some(b) = bias {
+            acc.iter_mut().zip(b).for_each(|(a, b)| *a += b);
+        }
+        if let Some(res) = &res {
+            acc.iter_mut()
+                .zip(res.row(j, cout))
+                .for_each(|(a, r)| *a += r);
+        }
+        if relu {
+            acc.iter_mut().for_each(|a| *a = a.max(0.0));
+        }
+    }
+    out
+}
+
+/// CPU twin of the output layer: `[n]`.
+pub fn reference_logit(f: HostSlice<'_>, n: usize, channels: usize, w: &[f32]) -> Vec<f32> {
+    (0..n)
+        .map(|j| f.row(j, channels).iter().zip(w).map(|(a, b)| a * b).sum())
+        .collect()
+}

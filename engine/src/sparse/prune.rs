@@ -1,0 +1,369 @@
+//! Pruning and 8-child upsampling between levels (MODEL.md §6.7)
+//! (shaders/sparse_prune_flags.comp, shaders/sparse_upsample.comp).
+//!
+//! Survivors are the rows with logit > 0, or (teacher forcing) the rows a
+//! caller-supplied mask marks. Their ranks come from an order-preserving GPU
+//! prefix sum over the survivor flags, so input order is kept; survivor r
+//! writes children `8r + o`, o in the order (0,0,0), (1,0,0), (0,1,0),
+//! (0,0,1), (1,1,0), (0,1,1), (1,0,1), (1,1,1) (parent-major), at `2c + o`,
+//! each with a copy of the parent's UNet features and logit, into the next
+//! level's input columns. The child count `8·S` is written to the next
+//! level's voxel-count tensor on the GPU (clamped to the budget; an overrun
+//! is reported by [`Pruner::check`]).
+
+use super::scan::{self, ScanLen};
+use super::{check_coords, check_count, Coord, IndirectPool, Recorder};
+use crate::error::{Error, Result};
+use crate::ops::{check_storage, pipeline, registry};
+use crate::vk::{Access, Context, DType, Graph, Tensor};
+use std::sync::Arc;
+
+/// Children of a voxel, in the upsampler's order.
+pub const CHILDREN: [Coord; 8] = [
+    [0, 0, 0],
+    [1, 0, 0],
+    [0, 1, 0],
+    [0, 0, 1],
+    [1, 1, 0],
+    [0, 1, 1],
+    [1, 0, 1],
+    [1, 1, 1],
+];
+
+/// Copies and integer ops: exact.
+pub const TOLERANCE: f64 = 0.0;
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FlagsPush {
+    pub count_index: u32,
+    pub l_stride: u32,
+    pub l_col: u32,
+    pub use_mask: u32,
+}
+const _: () = assert!(std::mem::size_of::<FlagsPush>() == 16);
+const FLAGS_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct UpsamplePush {
+    pub count_index: u32,
+    pub cap_out: u32,
+    pub channels: u32,
+    pub f_stride: u32,
+    pub f_col: u32,
+    pub l_stride: u32,
+    pub l_col: u32,
+    pub o_stride: u32,
+    pub o_fcol: u32,
+    pub o_lcol: u32,
+}
+const _: () = assert!(std::mem::size_of::<UpsamplePush>() == 40);
+const UPSAMPLE_ACCESS: [Access; 8] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+];
+
+// Status words.
+const ST_IN: u32 = 0; // raw input count
+const ST_OUT: u32 = 1; // raw child count 8·S
+const ST_SURVIVORS: u32 = 2;
+
+/// The level being pruned (all GPU tensors of the producing [`super::SparseUnet`]).
+pub struct PruneSource<'a> {
+    pub coords: &'a Tensor,
+    pub n_voxels: &'a Tensor,
+    /// `[≥ cap_in, channels]`.
+    pub features: &'a Tensor,
+    /// `[≥ cap_in]` or `[≥ cap_in, 1]`.
+    pub logits: &'a Tensor,
+}
+
+/// Where the children go: the next level's coordinates, count and input.
+pub struct UpsampleDest<'a> {
+    pub coords: &'a Tensor,
+    pub n_voxels: &'a Tensor,
+    /// `[≥ cap_out, C]` (the next level's UNet input).
+    pub features: &'a Tensor,
+    /// First column of the copied features.
+    pub feature_col: usize,
+    /// Column of the copied logit.
+    pub logit_col: usize,
+}
+
+/// Which voxels survive.
+#[derive(Clone, Copy)]
+pub enum Survivors<'a> {
+    /// logit > 0 (the model's own decision).
+    Logits,
+    /// Teacher forcing: u32 `[≥ cap_in]`, nonzero = keep.
+    Mask(&'a Tensor),
+}
+
+/// Pruning + upsampling scratch for one level transition.
+pub struct Pruner {
+    ctx: Arc<Context>,
+    channels: usize,
+    cap_in: usize,
+    cap_out: usize,
+    counts: Tensor,
+    flags: Tensor,
+    rank: Tensor,
+    sums: Tensor,
+    totals: Tensor,
+    status: Tensor,
+    args: IndirectPool,
+}
+
+impl Pruner {
+    /// For `channels` feature columns, at most `cap_in` parents and `cap_out` children.
+    pub fn new(
+        ctx: &Arc<Context>,
+        channels: usize,
+        cap_in: usize,
+        cap_out: usize,
+    ) -> Result<Pruner> {
+        let u = |name: &str, n: usize| {
+            Tensor::new(ctx, &format!("prune.{name}"), &[n.max(1)], DType::U32)
+        };
+        Ok(Pruner {
+            ctx: ctx.clone(),
+            channels,
+            cap_in,
+            cap_out,
+            counts: u("counts", 4)?,
+            flags: u("flags", cap_in)?,
+            rank: u("rank", cap_in)?,
+            sums: u("sums", scan::sums_len(cap_in))?,
+            totals: u("totals", 4)?,
+            status: u("status", 4)?,
+            args: IndirectPool::new(ctx, "prune.indirect", 8)?,
+        })
+    }
+
+    /// Records pruning and upsampling (`label` prefixes the node labels).
+    pub fn record(
+        &self,
+        g: &mut Graph,
+        label: &str,
+        src: &PruneSource<'_>,
+        survivors: Survivors<'_>,
+        dst: &UpsampleDest<'_>,
+    ) -> Result<()> {
+        let ctx = &self.ctx;
+        let (ci, co) = (self.cap_in as u32, self.cap_out as u32);
+        check_coords(src.coords, self.cap_in)?;
+        check_coords(dst.coords, self.cap_out)?;
+        check_count(src.n_voxels)?;
+        check_count(dst.n_voxels)?;
+        for t in [src.features, src.logits, dst.features] {
+            check_storage(ctx, t)?;
+        }
+        let fs = src.features.shape().get(1).copied().unwrap_or(1);
+        let ls = src.logits.shape().get(1).copied().unwrap_or(1);
+        let os = dst.features.shape().get(1).copied().unwrap_or(1);
+        if fs < self.channels
+            || src.features.numel() < self.cap_in * fs
+            || src.logits.numel() < self.cap_in * ls
+            || dst.feature_col + self.channels > os
+            || dst.logit_col >= os
+            || dst.features.numel() < self.cap_out * os
+        {
+            return Err(Error::invalid(
+                label,
+                format!(
+                    "features {:?} / logits {:?} / destination {:?} (cols {}+{}, {}) do not fit capacities {} → {}",
+                    src.features.shape(),
+                    src.logits.shape(),
+                    dst.features.shape(),
+                    dst.feature_col,
+                    self.channels,
+                    dst.logit_col,
+                    self.cap_in,
+                    self.cap_out
+                ),
+            ));
+        }
+        let (mask, use_mask) = match survivors {
+            Survivors::Logits => (&self.rank, 0),
+            Survivors::Mask(m) => {
+                if m.dtype() != DType::U32 || m.numel() < self.cap_in {
+                    return Err(Error::tensor(
+                        m.name(),
+                        format!("a survivor mask is u32 [≥ {}]", self.cap_in),
+                    ));
+                }
+                (m, 1)
+            }
+        };
+        let mut r = Recorder::new(g, ctx, &self.args, label);
+        let r = &mut r;
+        r.fill("status.clear", &self.status, 0)?;
+        r.clamp(
+            "count",
+            src.n_voxels,
+            0,
+            &self.counts,
+            0,
+            1,
+            ci,
+            &self.status,
+            ST_IN,
+        )?;
+        let fp = pipeline::<FlagsPush>(ctx, &registry::SPARSE_PRUNE_FLAGS, &FLAGS_ACCESS, &[])?;
+        let d = r.indirect(&self.counts, 0, ci, 1, 1, fp.workgroup_size()[0])?;
+        let l = r.label("flags");
+        r.g.dispatch(
+            &l,
+            &fp,
+            &[
+                (&self.counts).into(),
+                src.logits.into(),
+                mask.into(),
+                (&self.flags).into(),
+            ],
+            &FlagsPush {
+                count_index: 0,
+                l_stride: ls as u32,
+                l_col: 0,
+                use_mask,
+            },
+            d,
+        )?;
+        scan::record(
+            r,
+            "rank",
+            &self.flags,
+            ScanLen::Gpu {
+                count: &self.counts,
+                index: 0,
+                cap: ci,
+            },
+            false,
+            &self.sums,
+            &self.rank,
+            &self.totals,
+            0,
+        )?;
+        r.clamp(
+            "survivors",
+            &self.totals,
+            0,
+            &self.counts,
+            1,
+            1,
+            ci,
+            &self.status,
+            ST_SURVIVORS,
+        )?;
+        r.clamp(
+            "children",
+            &self.totals,
+            0,
+            dst.n_voxels,
+            0,
+            8,
+            co,
+            &self.status,
+            ST_OUT,
+        )?;
+        let up = pipeline::<UpsamplePush>(ctx, &registry::SPARSE_UPSAMPLE, &UPSAMPLE_ACCESS, &[])?;
+        let d = r.indirect(&self.counts, 0, ci, 1, 8, up.workgroup_size()[0])?;
+        let l = r.label("upsample");
+        r.g.dispatch(
+            &l,
+            &up,
+            &[
+                (&self.counts).into(),
+                (&self.flags).into(),
+                (&self.rank).into(),
+                src.coords.into(),
+                src.features.into(),
+                src.logits.into(),
+                dst.coords.into(),
+                dst.features.into(),
+            ],
+            &UpsamplePush {
+                count_index: 0,
+                cap_out: co,
+                channels: self.channels as u32,
+                f_stride: fs as u32,
+                f_col: 0,
+                l_stride: ls as u32,
+                l_col: 0,
+                o_stride: os as u32,
+                o_fcol: dst.feature_col as u32,
+                o_lcol: dst.logit_col as u32,
+            },
+            d,
+        )?;
+        Ok(())
+    }
+
+    /// Survivors of the last completed submit.
+    pub fn survivors(&self) -> Result<u32> {
+        Ok(self.status.read_pod::<u32>()?[ST_SURVIVORS as usize])
+    }
+
+    /// After the submit: a parent count over `cap_in` or a child count over
+    /// `cap_out` is [`Error::Budget`]; no survivor at all is
+    /// [`Error::Invalid`] (the reference stops there, MODEL.md Appendix A.25).
+    pub fn check(&self) -> Result<()> {
+        let st: Vec<u32> = self.status.read_pod()?;
+        if st[ST_IN as usize] as usize > self.cap_in {
+            return Err(Error::Budget {
+                what: "pruner input voxels".into(),
+                needed: u64::from(st[ST_IN as usize]),
+                budget: self.cap_in as u64,
+            });
+        }
+        if st[ST_OUT as usize] as usize > self.cap_out {
+            return Err(Error::Budget {
+                what: "upsampled voxels (8 per survivor) of the next level".into(),
+                needed: u64::from(st[ST_OUT as usize]),
+                budget: self.cap_out as u64,
+            });
+        }
+        if st[ST_SURVIVORS as usize] == 0 && st[ST_IN as usize] > 0 {
+            return Err(Error::invalid(
+                "pruning",
+                "no voxel survived (logit > 0 nowhere)",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// CPU twin: (child coordinates, child features `[8S, channels]`, child logits).
+pub fn reference(
+    coords: &[Coord],
+    features: &[f32],
+    channels: usize,
+    logits: &[f32],
+    keep: Option<&[bool]>,
+) -> (Vec<Coord>, Vec<f32>, Vec<f32>) {
+    let mut c = Vec::new();
+    let mut f = Vec::new();
+    let mut l = Vec::new();
+    for (i, p) in coords.iter().enumerate() {
+        let k = match keep {
+            Some(m) => m[i],
+            None => logits[i] > 0.0,
+        };
+        if !k {
+            continue;
+        }
+        for o in CHILDREN {
+            c.push([2 * p[0] + o[0], 2 * p[1] + o[1], 2 * p[2] + o[2]]);
+            f.extend_from_slice(&features[i * channels..(i + 1) * channels]);
+            l.push(logits[i]);
+        }
+    }
+    (c, f, l)
+}

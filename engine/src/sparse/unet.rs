@@ -1,0 +1,912 @@
+//! The SPVCNN UNet of one level (MODEL.md §6.6) and its 1×1 output layer
+//! (§6.7), recorded into a graph with every count on the GPU.
+//!
+//! Per level: three tensor strides (1, 2, 4), one hash table and one k3 map
+//! per stride, one k2 map (+ its transposed mirror) per stride step; all
+//! built once per record and shared by every conv that uses them.
+//! `torchsparse.cat` is by columns: the stem writes x0 into columns
+//! `[cs4, cs4 + cs0)` of the ts-1 concat buffer and `up2.0` writes y4 into
+//! columns `[0, cs4)`; likewise x1 / y3 at ts 2.
+
+use super::conv::{self, ConvWeights, HostMap, HostSlice, MapRef, Slice};
+use super::hash::{HashTable, InsertStatus};
+use super::kmap::{self, DownOutput, Downsample};
+use super::{
+    check_coords, check_count, check_rows, Coord, IndirectPool, Recorder, SparseBudget, STRIDES,
+};
+use crate::error::{Error, Result};
+use crate::model::{HostModel, Level};
+use crate::vk::{Context, DType, Graph, Tensor};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+// Status words (u32) written by the GPU, read by `check`.
+const ST_COUNT: u32 = 0; // raw voxel count at stride s: ST_COUNT + s
+const ST_OVERFLOW: u32 = 3; // failed hash inserts at stride s: ST_OVERFLOW + s
+const ST_INVALID: u32 = 6; // coordinates outside the grid or with batch != 0
+const ST_DUPLICATE: u32 = 7; // repeated coordinates
+const STATUS_LEN: usize = 8;
+
+/// Channel widths cs = [b, 2b, 4b, 3b, 3b].
+pub fn widths(base: usize) -> [usize; 5] {
+    [base, 2 * base, 4 * base, 3 * base, 3 * base]
+}
+
+/// Per-stride scratch features.
+struct Scratch {
+    /// Block-internal (after net.0), shortcut (downsample.0) and two block outputs.
+    h: Tensor,
+    ds: Tensor,
+    ra: Tensor,
+    rb: Option<Tensor>,
+    /// Output of the stride-2 conv that enters this stride (ts 2, 4).
+    a: Option<Tensor>,
+    /// Width of h, ds, ra, rb.
+    width: usize,
+}
+
+/// The UNet of one level on the device (weights, maps and scratch sized by
+/// a [`SparseBudget`]). Record it once into a graph and resubmit.
+pub struct SparseUnet {
+    ctx: Arc<Context>,
+    level: Level,
+    budget: SparseBudget,
+    cin: usize,
+    cs: [usize; 5],
+    tile: u32,
+    convs: HashMap<String, ConvWeights>,
+    logit_w: Tensor,
+    counts: Tensor,
+    totals: Tensor,
+    status: Tensor,
+    args: IndirectPool,
+    tables: [HashTable; 3],
+    nbr: [Tensor; 3],
+    coords2: Tensor,
+    coords4: Tensor,
+    down: [Downsample; 2],
+    dmap: [Tensor; 2],
+    parent: [Tensor; 2],
+    cat0: Tensor,
+    cat1: Tensor,
+    scratch: [Scratch; 3],
+}
+
+impl SparseUnet {
+    /// Uploads `cnns3d.<level>.*` and `output_layers.<level>.kernel` and
+    /// allocates everything for `budget`.
+    pub fn new(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        level: Level,
+        budget: &SparseBudget,
+    ) -> Result<SparseUnet> {
+        Self::with_tile(ctx, model, level, budget, conv::DEFAULT_TILE)
+    }
+
+    /// As [`SparseUnet::new`] with `tile` output rows per conv workgroup.
+    pub fn with_tile(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        level: Level,
+        budget: &SparseBudget,
+        tile: u32,
+    ) -> Result<SparseUnet> {
+        budget.validate()?;
+        let cfg = model.config();
+        let cin = cfg.unet_in_channels(level);
+        let cs = widths(cfg.base(level));
+        let lv = level.name();
+        let caps = budget.max_voxels;
+        let mut convs = HashMap::new();
+        let p = format!("cnns3d.{lv}");
+        let mut add = |name: String, kvol: usize, a: usize, b: usize| -> Result<()> {
+            let w = ConvWeights::upload(ctx, model, &format!("{p}.{name}"), kvol, a, b, true)?;
+            convs.insert(name, w);
+            Ok(())
+        };
+        add("stem.0".into(), 27, cin, cs[0])?;
+        let block = |add: &mut dyn FnMut(String, usize, usize, usize) -> Result<()>,
+                     name: &str,
+                     a: usize,
+                     b: usize|
+         -> Result<()> {
+            add(format!("{name}.net.0"), 27, a, b)?;
+            add(format!("{name}.net.3"), 27, b, b)?;
+            if a != b {
+                add(format!("{name}.downsample.0"), 1, a, b)?;
+            }
+            Ok(())
+        };
+        add("stage1.0.net.0".into(), 8, cs[0], cs[0])?;
+        block(&mut add, "stage1.1", cs[0], cs[1])?;
+        block(&mut add, "stage1.2", cs[1], cs[1])?;
+        add("stage2.0.net.0".into(), 8, cs[1], cs[1])?;
+        block(&mut add, "stage2.1", cs[1], cs[2])?;
+        block(&mut add, "stage2.2", cs[2], cs[2])?;
+        add("up1.0.net.0".into(), 8, cs[2], cs[3])?;
+        block(&mut add, "up1.1.0", cs[3] + cs[1], cs[3])?;
+        block(&mut add, "up1.1.1", cs[3], cs[3])?;
+        add("up2.0.net.0".into(), 8, cs[3], cs[4])?;
+        block(&mut add, "up2.1.0", cs[4] + cs[0], cs[4])?;
+        block(&mut add, "up2.1.1", cs[4], cs[4])?;
+        let logit_w = crate::weights::upload(
+            ctx,
+            model,
+            &format!("output_layers.{lv}.kernel"),
+            &[cs[4], 1],
+        )?;
+
+        let u32t = |name: &str, n: usize| {
+            Tensor::new(ctx, &format!("{lv}.{name}"), &[n.max(1)], DType::U32)
+        };
+        let act = |name: &str, rows: usize, cols: usize| {
+            Tensor::activation(ctx, &format!("{lv}.{name}"), &[rows, cols])
+        };
+        let coords_t = |name: &str, rows: usize| {
+            Tensor::new(ctx, &format!("{lv}.{name}"), &[rows, 4], DType::I32)
+        };
+        let tables = [0, 1, 2].map(|s| {
+            HashTable::new(
+                ctx,
+                &format!("{lv}.hash.ts{}", STRIDES[s]),
+                budget.hash_slots[s],
+                budget.grid_dims,
+            )
+        });
+        let [t0, t1, t2] = tables;
+        let nbr = [0, 1, 2].map(|s| u32t(&format!("k3.ts{}", STRIDES[s]), caps[s] * 27));
+        let [n0, n1, n2] = nbr;
+        let scratch = |s: usize, width: usize, rb: bool, a: Option<usize>| -> Result<Scratch> {
+            let ts = STRIDES[s];
+            Ok(Scratch {
+                h: act(&format!("h.ts{ts}"), caps[s], width)?,
+                ds: act(&format!("ds.ts{ts}"), caps[s], width)?,
+                ra: act(&format!("ra.ts{ts}"), caps[s], width)?,
+                rb: if rb {
+                    Some(act(&format!("rb.ts{ts}"), caps[s], width)?)
+                } else {
+                    None
+                },
+                a: match a {
+                    Some(c) => Some(act(&format!("a.ts{ts}"), caps[s], c)?),
+                    None => None,
+                },
+                width,
+            })
+        };
+        Ok(SparseUnet {
+            ctx: ctx.clone(),
+            level,
+            budget: budget.clone(),
+            cin,
+            cs,
+            tile,
+            convs,
+            logit_w,
+            counts: u32t("counts", 4)?,
+            totals: u32t("totals", 4)?,
+            status: u32t("status", STATUS_LEN)?,
+            args: IndirectPool::new(ctx, &format!("{lv}.indirect"), 48)?,
+            tables: [t0?, t1?, t2?],
+            nbr: [n0?, n1?, n2?],
+            coords2: coords_t("coords.ts2", caps[1])?,
+            coords4: coords_t("coords.ts4", caps[2])?,
+            down: [
+                Downsample::new(ctx, &format!("{lv}.down.ts1"), budget.grid_dims, 1)?,
+                Downsample::new(ctx, &format!("{lv}.down.ts2"), budget.grid_dims, 2)?,
+            ],
+            dmap: [u32t("k2.ts1", caps[1] * 8)?, u32t("k2.ts2", caps[2] * 8)?],
+            parent: [
+                u32t("parent.ts1", caps[0] * 2)?,
+                u32t("parent.ts2", caps[1] * 2)?,
+            ],
+            cat0: act("cat.ts1", caps[0], cs[4] + cs[0])?,
+            cat1: act("cat.ts2", caps[1], cs[3] + cs[1])?,
+            scratch: [
+                scratch(0, cs[4], false, None)?,
+                scratch(1, cs[1].max(cs[3]), true, Some(cs[0]))?,
+                scratch(2, cs[2], true, Some(cs[1]))?,
+            ],
+        })
+    }
+
+    pub fn level(&self) -> Level {
+        self.level
+    }
+    pub fn in_channels(&self) -> usize {
+        self.cin
+    }
+    /// 3b: the UNet's output width.
+    pub fn out_channels(&self) -> usize {
+        self.cs[4]
+    }
+    pub fn budget(&self) -> &SparseBudget {
+        &self.budget
+    }
+
+    fn w(&self, name: &str) -> Result<&ConvWeights> {
+        self.convs.get(name).ok_or_else(|| {
+            Error::invalid(
+                format!("cnns3d.{}", self.level.name()),
+                format!("no conv `{name}`"),
+            )
+        })
+    }
+
+    /// Records the UNet and the output layer for the `n_voxels[0]` rows of
+    /// `coords` (`[≥ cap, 4]` i32) and `input` (`[≥ cap, in_channels]`):
+    /// `output` (`[≥ cap, 3b]`) and `logits` (`[≥ cap]` or `[≥ cap, 1]`),
+    /// in input row order. `n_voxels` (u32) may be written by an earlier node
+    /// of the same graph. Call [`SparseUnet::check`] after the submit.
+    pub fn record(
+        &self,
+        g: &mut Graph,
+        coords: &Tensor,
+        n_voxels: &Tensor,
+        input: &Tensor,
+        output: &Tensor,
+        logits: &Tensor,
+    ) -> Result<()> {
+        let ctx = &self.ctx;
+        let caps = self.budget.max_voxels.map(|c| c as u32);
+        let cs = self.cs;
+        check_coords(coords, caps[0] as usize)?;
+        check_count(n_voxels)?;
+        check_rows(ctx, input, caps[0] as usize, self.cin)?;
+        check_rows(ctx, output, caps[0] as usize, cs[4])?;
+        check_rows(ctx, logits, caps[0] as usize, 1)?;
+        let mut r = Recorder::new(g, ctx, &self.args, self.level.name());
+        let r = &mut r;
+        let counts = &self.counts;
+        r.fill("map.status.clear", &self.status, 0)?;
+        r.clamp(
+            "map.ts1.count",
+            n_voxels,
+            0,
+            counts,
+            0,
+            1,
+            caps[0],
+            &self.status,
+            ST_COUNT,
+        )?;
+        self.tables[0].record_clear(r, "map.ts1.hash.clear")?;
+        self.tables[0].record_insert(
+            r,
+            "map.ts1.hash.insert",
+            coords,
+            counts,
+            0,
+            caps[0],
+            &self.status,
+            InsertStatus {
+                overflow: ST_OVERFLOW,
+                invalid: ST_INVALID,
+                duplicate: ST_DUPLICATE,
+            },
+        )?;
+        kmap::record_kmap3(
+            r,
+            "map.ts1.k3",
+            coords,
+            counts,
+            0,
+            caps[0],
+            1,
+            &self.tables[0],
+            &self.nbr[0],
+        )?;
+
+        // stem → x0 in cat0[:, cs4..]
+        let x0 = Slice {
+            t: &self.cat0,
+            stride: cs[4] + cs[0],
+            col: cs[4],
+        };
+        let k3 = |s: usize| MapRef::Table {
+            map: &self.nbr[s],
+            kvol: 27,
+        };
+        self.conv(
+            r,
+            "stem.0",
+            0,
+            k3(0),
+            Slice {
+                t: input,
+                stride: self.cin,
+                col: 0,
+            },
+            None,
+            true,
+            x0,
+        )?;
+
+        // ts 1 → 2
+        self.down[0].record(
+            r,
+            "map.ts1to2",
+            coords,
+            counts,
+            0,
+            caps[0],
+            &DownOutput {
+                coords: &self.coords2,
+                count: counts,
+                count_index: 1,
+                cap: caps[1],
+                table: &self.tables[1],
+                dmap: &self.dmap[0],
+                parent: &self.parent[0],
+                totals: &self.totals,
+                total_index: 0,
+                status: &self.status,
+                st_count: ST_COUNT + 1,
+                st_overflow: ST_OVERFLOW + 1,
+            },
+        )?;
+        kmap::record_kmap3(
+            r,
+            "map.ts2.k3",
+            &self.coords2,
+            counts,
+            1,
+            caps[1],
+            2,
+            &self.tables[1],
+            &self.nbr[1],
+        )?;
+        let s2 = &self.scratch[1];
+        let a2 =
+            s2.a.as_ref()
+                .map(Slice::whole)
+                .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
+        self.conv(
+            r,
+            "stage1.0.net.0",
+            1,
+            MapRef::Table {
+                map: &self.dmap[0],
+                kvol: 8,
+            },
+            x0,
+            None,
+            true,
+            a2,
+        )?;
+        let ra2 = Slice {
+            t: &s2.ra,
+            stride: cs[1],
+            col: 0,
+        };
+        self.block(r, "stage1.1", 1, a2, cs[0], cs[1], ra2)?;
+        let x1 = Slice {
+            t: &self.cat1,
+            stride: cs[3] + cs[1],
+            col: cs[3],
+        };
+        self.block(r, "stage1.2", 1, ra2, cs[1], cs[1], x1)?;
+
+        // ts 2 → 4
+        self.down[1].record(
+            r,
+            "map.ts2to4",
+            &self.coords2,
+            counts,
+            1,
+            caps[1],
+            &DownOutput {
+                coords: &self.coords4,
+                count: counts,
+                count_index: 2,
+                cap: caps[2],
+                table: &self.tables[2],
+                dmap: &self.dmap[1],
+                parent: &self.parent[1],
+                totals: &self.totals,
+                total_index: 1,
+                status: &self.status,
+                st_count: ST_COUNT + 2,
+                st_overflow: ST_OVERFLOW + 2,
+            },
+        )?;
+        kmap::record_kmap3(
+            r,
+            "map.ts4.k3",
+            &self.coords4,
+            counts,
+            2,
+            caps[2],
+            4,
+            &self.tables[2],
+            &self.nbr[2],
+        )?;
+        let s4 = &self.scratch[2];
+        let a4 =
+            s4.a.as_ref()
+                .map(Slice::whole)
+                .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
+        self.conv(
+            r,
+            "stage2.0.net.0",
+            2,
+            MapRef::Table {
+                map: &self.dmap[1],
+                kvol: 8,
+            },
+            x1,
+            None,
+            true,
+            a4,
+        )?;
+        let ra4 = Slice::whole(&s4.ra);
+        let rb4 = s4
+            .rb
+            .as_ref()
+            .map(Slice::whole)
+            .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
+        self.block(r, "stage2.1", 2, a4, cs[1], cs[2], ra4)?;
+        self.block(r, "stage2.2", 2, ra4, cs[2], cs[2], rb4)?;
+
+        // up1: transposed ts 4 → 2 into cat1[:, ..cs3], then two blocks
+        let y3 = Slice {
+            t: &self.cat1,
+            stride: cs[3] + cs[1],
+            col: 0,
+        };
+        self.conv(
+            r,
+            "up1.0.net.0",
+            1,
+            MapRef::Single(&self.parent[1]),
+            rb4,
+            None,
+            true,
+            y3,
+        )?;
+        let cat1 = Slice {
+            t: &self.cat1,
+            stride: cs[3] + cs[1],
+            col: 0,
+        };
+        let ra2 = Slice {
+            t: &s2.ra,
+            stride: cs[3],
+            col: 0,
+        };
+        let rb2 = s2
+            .rb
+            .as_ref()
+            .map(|t| Slice {
+                t,
+                stride: cs[3],
+                col: 0,
+            })
+            .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
+        self.block(r, "up1.1.0", 1, cat1, cs[3] + cs[1], cs[3], ra2)?;
+        self.block(r, "up1.1.1", 1, ra2, cs[3], cs[3], rb2)?;
+
+        // up2: transposed ts 2 → 1 into cat0[:, ..cs4], then two blocks
+        let y4 = Slice {
+            t: &self.cat0,
+            stride: cs[4] + cs[0],
+            col: 0,
+        };
+        self.conv(
+            r,
+            "up2.0.net.0",
+            0,
+            MapRef::Single(&self.parent[0]),
+            rb2,
+            None,
+            true,
+            y4,
+        )?;
+        let cat0 = Slice {
+            t: &self.cat0,
+            stride: cs[4] + cs[0],
+            col: 0,
+        };
+        let ra1 = Slice::whole(&self.scratch[0].ra);
+        self.block(r, "up2.1.0", 0, cat0, cs[4] + cs[0], cs[4], ra1)?;
+        let out = Slice {
+            t: output,
+            stride: cs[4],
+            col: 0,
+        };
+        self.block(r, "up2.1.1", 0, ra1, cs[4], cs[4], out)?;
+
+        let lstride = logits.shape().get(1).copied().unwrap_or(1);
+        conv::record_logit(
+            r,
+            "logit",
+            counts,
+            0,
+            caps[0],
+            out,
+            cs[4],
+            &self.logit_w,
+            Slice {
+                t: logits,
+                stride: lstride,
+                col: 0,
+            },
+        )?;
+        Ok(())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn conv(
+        &self,
+        r: &mut Recorder<'_>,
+        name: &str,
+        s: usize,
+        map: MapRef<'_>,
+        x: Slice<'_>,
+        res: Option<Slice<'_>>,
+        relu: bool,
+        out: Slice<'_>,
+    ) -> Result<()> {
+        let w = self.w(name)?;
+        let cap = self.budget.max_voxels[s] as u32;
+        conv::record(
+            r,
+            &format!("conv.{name}"),
+            &self.counts,
+            s as u32,
+            cap,
+            map,
+            x,
+            w,
+            res,
+            relu,
+            out,
+            self.tile,
+        )
+    }
+
+    /// ResBlock(a → b) at stride index s: ReLU(BN(conv3(ReLU(BN(conv3(x))))) + shortcut).
+    #[allow(clippy::too_many_arguments)]
+    fn block(
+        &self,
+        r: &mut Recorder<'_>,
+        name: &str,
+        s: usize,
+        x: Slice<'_>,
+        a: usize,
+        b: usize,
+        out: Slice<'_>,
+    ) -> Result<()> {
+        let sc = &self.scratch[s];
+        if b > sc.width {
+            return Err(Error::invalid(name, "scratch too narrow"));
+        }
+        let k3 = MapRef::Table {
+            map: &self.nbr[s],
+            kvol: 27,
+        };
+        let h = Slice {
+            t: &sc.h,
+            stride: b,
+            col: 0,
+        };
+        self.conv(r, &format!("{name}.net.0"), s, k3, x, None, true, h)?;
+        let shortcut = if a != b {
+            let ds = Slice {
+                t: &sc.ds,
+                stride: b,
+                col: 0,
+            };
+            self.conv(
+                r,
+                &format!("{name}.downsample.0"),
+                s,
+                MapRef::Identity,
+                x,
+                None,
+                false,
+                ds,
+            )?;
+            ds
+        } else {
+            x
+        };
+        self.conv(
+            r,
+            &format!("{name}.net.3"),
+            s,
+            k3,
+            h,
+            Some(shortcut),
+            true,
+            out,
+        )
+    }
+
+    /// Reads the GPU status of the last completed submit: voxel counts over
+    /// the budget and hash-table overflows are [`Error::Budget`]; coordinates
+    /// outside the grid (or with batch ≠ 0) and repeated coordinates are
+    /// [`Error::Invalid`].
+    pub fn check(&self) -> Result<()> {
+        let st: Vec<u32> = self.status.read_pod()?;
+        let lv = self.level.name();
+        if st[ST_INVALID as usize] > 0 {
+            return Err(Error::invalid(
+                format!("sparse {lv} coordinates"),
+                format!(
+                    "{} rows lie outside the grid {:?} or have batch ≠ 0",
+                    st[ST_INVALID as usize], self.budget.grid_dims
+                ),
+            ));
+        }
+        for s in 0..3 {
+            let raw = st[ST_COUNT as usize + s];
+            let cap = self.budget.max_voxels[s];
+            if raw as usize > cap {
+                return Err(Error::Budget {
+                    what: format!("sparse {lv} voxels at tensor stride {}", STRIDES[s]),
+                    needed: u64::from(raw),
+                    budget: cap as u64,
+                });
+            }
+        }
+        for s in 0..3 {
+            let failed = st[ST_OVERFLOW as usize + s];
+            if failed > 0 {
+                let keys = st[ST_COUNT as usize + s] as usize;
+                return Err(Error::Budget {
+                    what: format!(
+                        "sparse {lv} hash slots at tensor stride {} ({failed} of {keys} inserts failed)",
+                        STRIDES[s]
+                    ),
+                    needed: SparseBudget::slots_for(keys) as u64,
+                    budget: self.budget.hash_slots[s] as u64,
+                });
+            }
+        }
+        if st[ST_DUPLICATE as usize] > 0 {
+            return Err(Error::invalid(
+                format!("sparse {lv} coordinates"),
+                format!(
+                    "{} rows repeat an earlier coordinate",
+                    st[ST_DUPLICATE as usize]
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Voxel counts at tensor strides 1, 2, 4 of the last completed submit
+    /// (unclamped; a readback for tests and reports).
+    pub fn counts(&self) -> Result<[u32; 3]> {
+        let st: Vec<u32> = self.status.read_pod()?;
+        Ok([st[0], st[1], st[2]])
+    }
+}
+
+/// Output of the CPU twin.
+pub struct Reference {
+    /// `[n, 3b]`.
+    pub features: Vec<f32>,
+    /// `[n]`.
+    pub logits: Vec<f32>,
+    /// Voxels at tensor strides 1, 2, 4.
+    pub counts: [usize; 3],
+}
+
+/// CPU twin of [`SparseUnet`] (f32, torchsparse 1.4 CPU semantics). With
+/// `round`, every stored activation is rounded like FP16 storage.
+pub fn reference(
+    model: &HostModel,
+    level: Level,
+    coords: &[Coord],
+    input: &[f32],
+    round: Option<fn(f32) -> f32>,
+) -> Result<Reference> {
+    let cfg = model.config();
+    let cin = cfg.unet_in_channels(level);
+    let cs = widths(cfg.base(level));
+    let lv = level.name();
+    let n = coords.len();
+    if input.len() != n * cin {
+        return Err(Error::invalid(
+            "sparse reference",
+            format!("input has {} values, expected {n}·{cin}", input.len()),
+        ));
+    }
+    let rnd = |mut v: Vec<f32>| {
+        if let Some(f) = round {
+            v.iter_mut().for_each(|x| *x = f(*x));
+        }
+        v
+    };
+    let wt = |name: &str, kvol: usize, a: usize, b: usize| -> Result<(Vec<f32>, Vec<f32>)> {
+        let p = format!("cnns3d.{lv}.{name}");
+        let w = model.get(
+            &format!("{p}.kernel"),
+            &crate::model::sparse_shape(kvol, a, b),
+        )?;
+        let bias = model.get(&format!("{p}.bias"), &[b])?;
+        let w = rnd(w.data.clone());
+        Ok((w, bias.data.clone()))
+    };
+    let conv = |name: &str,
+                n_out: usize,
+                map: HostMap<'_>,
+                x: HostSlice<'_>,
+                kvol: usize,
+                a: usize,
+                b: usize,
+                res: Option<HostSlice<'_>>,
+                relu: bool|
+     -> Result<Vec<f32>> {
+        let (w, bias) = wt(name, kvol, a, b)?;
+        Ok(rnd(conv::reference(
+            n_out,
+            map,
+            x,
+            &w,
+            kvol,
+            a,
+            b,
+            Some(&bias),
+            res,
+            relu,
+        )))
+    };
+    let block = |name: &str,
+                 n_out: usize,
+                 nbr: &[u32],
+                 x: &[f32],
+                 a: usize,
+                 b: usize|
+     -> Result<Vec<f32>> {
+        let k3 = HostMap::Table { map: nbr, kvol: 27 };
+        let xs = HostSlice::whole(x, a);
+        let h = conv(
+            &format!("{name}.net.0"),
+            n_out,
+            k3,
+            xs,
+            27,
+            a,
+            b,
+            None,
+            true,
+        )?;
+        let ds;
+        let shortcut = if a != b {
+            ds = conv(
+                &format!("{name}.downsample.0"),
+                n_out,
+                HostMap::Identity,
+                xs,
+                1,
+                a,
+                b,
+                None,
+                false,
+            )?;
+            HostSlice::whole(&ds, b)
+        } else {
+            xs
+        };
+        conv(
+            &format!("{name}.net.3"),
+            n_out,
+            k3,
+            HostSlice::whole(&h, b),
+            27,
+            b,
+            b,
+            Some(shortcut),
+            true,
+        )
+    };
+    let cat = |a: &[f32], ca: usize, b: &[f32], cb: usize, rows: usize| -> Vec<f32> {
+        let mut v = Vec::with_capacity(rows * (ca + cb));
+        for r in 0..rows {
+            v.extend_from_slice(&a[r * ca..(r + 1) * ca]);
+            v.extend_from_slice(&b[r * cb..(r + 1) * cb]);
+        }
+        v
+    };
+    let input = rnd(input.to_vec());
+    let nbr1 = kmap::reference_kmap3(coords, 1);
+    let x0 = conv(
+        "stem.0",
+        n,
+        HostMap::Table {
+            map: &nbr1,
+            kvol: 27,
+        },
+        HostSlice::whole(&input, cin),
+        27,
+        cin,
+        cs[0],
+        None,
+        true,
+    )?;
+    let d1 = kmap::reference_down(coords, 1);
+    let n2 = d1.coords.len();
+    let nbr2 = kmap::reference_kmap3(&d1.coords, 2);
+    let a2 = conv(
+        "stage1.0.net.0",
+        n2,
+        HostMap::Table {
+            map: &d1.dmap,
+            kvol: 8,
+        },
+        HostSlice::whole(&x0, cs[0]),
+        8,
+        cs[0],
+        cs[0],
+        None,
+        true,
+    )?;
+    let b11 = block("stage1.1", n2, &nbr2, &a2, cs[0], cs[1])?;
+    let x1 = block("stage1.2", n2, &nbr2, &b11, cs[1], cs[1])?;
+    let d2 = kmap::reference_down(&d1.coords, 2);
+    let n4 = d2.coords.len();
+    let nbr4 = kmap::reference_kmap3(&d2.coords, 4);
+    let a4 = conv(
+        "stage2.0.net.0",
+        n4,
+        HostMap::Table {
+            map: &d2.dmap,
+            kvol: 8,
+        },
+        HostSlice::whole(&x1, cs[1]),
+        8,
+        cs[1],
+        cs[1],
+        None,
+        true,
+    )?;
+    let b21 = block("stage2.1", n4, &nbr4, &a4, cs[1], cs[2])?;
+    let x2 = block("stage2.2", n4, &nbr4, &b21, cs[2], cs[2])?;
+    let y3 = conv(
+        "up1.0.net.0",
+        n2,
+        HostMap::Single(&d2.parent),
+        HostSlice::whole(&x2, cs[2]),
+        8,
+        cs[2],
+        cs[3],
+        None,
+        true,
+    )?;
+    let c1 = cat(&y3, cs[3], &x1, cs[1], n2);
+    let u10 = block("up1.1.0", n2, &nbr2, &c1, cs[3] + cs[1], cs[3])?;
+    let u11 = block("up1.1.1", n2, &nbr2, &u10, cs[3], cs[3])?;
+    let y4 = conv(
+        "up2.0.net.0",
+        n,
+        HostMap::Single(&d1.parent),
+        HostSlice::whole(&u11, cs[3]),
+        8,
+        cs[3],
+        cs[4],
+        None,
+        true,
+    )?;
+    let c0 = cat(&y4, cs[4], &x0, cs[0], n);
+    let u20 = block("up2.1.0", n, &nbr1, &c0, cs[4] + cs[0], cs[4])?;
+    let features = block("up2.1.1", n, &nbr1, &u20, cs[4], cs[4])?;
+    let lw = rnd(model
+        .get(&format!("output_layers.{lv}.kernel"), &[cs[4], 1])?
+        .data
+        .clone());
+    let logits = rnd(conv::reference_logit(
+        HostSlice::whole(&features, cs[4]),
+        n,
+        cs[4],
+        &lw,
+    ));
+    Ok(Reference {
+        features,
+        logits,
+        counts: [n, n2, n4],
+    })
+}

@@ -1,0 +1,166 @@
+#version 450
+// Sparse convolution as an implicit GEMM over a kernel map, with the
+// folded-BN bias, residual add and ReLU fused:
+//   out[j] = act( sum_k x[src(j, k)] . W[k] + bias + res[j] ),  j < n.
+// W is [kvol, cin, cout] (torchsparse layout); f32 accumulation, storage in
+// STORE_T. Per offset the partial product is summed on its own, then added
+// (torchsparse's CPU order: offsets 0..kvol-1 in turn).
+//
+// Work split (tuned on lavapipe, where every buffer load inside a loop is a
+// per-lane loop and so costs far more than an FMA): each invocation owns TM
+// consecutive output rows x 4*TN4 output channels as a register tile; a
+// workgroup owns 64*TM rows (x, y: SP_WG) and the channel tile
+// gl_WorkGroupID.z. Per 4 input channels it loads TM gathered input vec4s
+// and 4*TN4 weight vec4s (the same for the whole workgroup) for 16*TM*TN4
+// FMAs (implicit GEMM beat gather-GEMM-scatter and a lanes-across-channels
+// layout on lavapipe; the numbers are in engine/src/sparse/conv.rs).
+// X_SCALAR: inputs whose stride, column or cin is not a multiple of 4 (the
+// 137- / 73-channel UNet inputs) are read one channel at a time.
+//
+// Map modes (flags >> 8):
+//   0 table:    src(j, k) = map[j * kvol + k] (SP_NONE = no input)
+//   1 identity: src(j, 0) = j (1x1 convs)
+//   2 single:   map[2j] = src, map[2j + 1] = the one offset k with an input
+//               (the transposed k2 s2 conv, from the down conv's map)
+// x, out and res are column slices: element c of row r is at
+// r * stride + col + c (concatenation by offsets).
+#include "common.glsl"
+#include "sparse_common.glsl"
+layout(local_size_x = 64) in;
+// Register tile (<= TM_MAX, TN4_MAX: arrays have literal sizes because the
+// SPIR-V reflection takes no spec-constant array lengths).
+layout(constant_id = 0) const uint TM = 8;
+layout(constant_id = 1) const uint TN4 = 2;
+#define TM_MAX 8
+#define TN4_MAX 2
+layout(std430, binding = 0) readonly buffer C { uint count[]; };
+layout(std430, binding = 1) readonly buffer M { uint map[]; };
+#ifdef X_SCALAR
+layout(std430, binding = 2) readonly buffer X { STORE_T x[]; };
+#else
+layout(std430, binding = 2) readonly buffer X { STORE_T4 x4[]; };
+#endif
+layout(std430, binding = 3) readonly buffer W { STORE_T4 w[]; };
+layout(std430, binding = 4) readonly buffer B { vec4 bias[]; };
+layout(std430, binding = 5) readonly buffer R { STORE_T4 res[]; };
+layout(std430, binding = 6) writeonly buffer O { STORE_T4 outv[]; };
+layout(push_constant) uniform Push {
+    uint count_index;
+    uint kvol;
+    uint cin;
+    uint cout;
+    uint x_stride;
+    uint x_col;
+    uint out_stride;
+    uint out_col;
+    uint res_stride;
+    uint res_col;
+    uint flags;
+} p;
+
+#define F_RELU 1u
+#define F_RES 2u
+#define F_BIAS 4u
+
+void main() {
+    uint n = count[p.count_index];
+    uint j0 = (SP_WG * 64u + gl_LocalInvocationID.x) * TM;
+    if (j0 >= n) {
+        return; // no barriers in this shader
+    }
+    uint o40 = gl_WorkGroupID.z * TN4;
+    uint cout4 = p.cout / 4u;
+    uint mode = p.flags >> 8;
+    vec4 acc[TM_MAX][TN4_MAX];
+    for (uint m = 0u; m < TM; ++m) {
+        for (uint t = 0u; t < TN4; ++t) {
+            acc[m][t] = vec4(0.0);
+        }
+    }
+    for (uint k = 0u; k < p.kvol; ++k) {
+        uint xb[TM_MAX];
+        bool ok[TM_MAX];
+        bool any_ok = false;
+        for (uint m = 0u; m < TM; ++m) {
+            uint j = j0 + m;
+            uint s = SP_NONE;
+            if (j < n) {
+                if (mode == 0u) {
+                    s = map[j * p.kvol + k];
+                } else if (mode == 1u) {
+                    s = j;
+                } else if (map[2u * j + 1u] == k) {
+                    s = map[2u * j];
+                }
+            }
+            ok[m] = s != SP_NONE;
+            any_ok = any_ok || ok[m];
+            xb[m] = (ok[m] ? s : 0u) * p.x_stride + p.x_col;
+        }
+        if (!any_ok) {
+            continue;
+        }
+        vec4 part[TM_MAX][TN4_MAX];
+        for (uint m = 0u; m < TM; ++m) {
+            for (uint t = 0u; t < TN4; ++t) {
+                part[m][t] = vec4(0.0);
+            }
+        }
+        uint wb = k * p.cin * cout4 + o40;
+#ifdef X_SCALAR
+        for (uint c = 0u; c < p.cin; ++c) {
+            float xs[TM_MAX];
+            for (uint m = 0u; m < TM; ++m) {
+                xs[m] = float(x[xb[m] + c]);
+            }
+            for (uint t = 0u; t < TN4; ++t) {
+                vec4 wv = vec4(w[wb + c * cout4 + t]);
+                for (uint m = 0u; m < TM; ++m) {
+                    part[m][t] += xs[m] * wv;
+                }
+            }
+        }
+#else
+        for (uint c = 0u; c < p.cin; c += 4u) {
+            vec4 xv[TM_MAX];
+            for (uint m = 0u; m < TM; ++m) {
+                xv[m] = vec4(x4[(xb[m] + c) / 4u]);
+            }
+            for (uint q = 0u; q < 4u; ++q) {
+                for (uint t = 0u; t < TN4; ++t) {
+                    vec4 wv = vec4(w[wb + (c + q) * cout4 + t]);
+                    for (uint m = 0u; m < TM; ++m) {
+                        part[m][t] += xv[m][q] * wv;
+                    }
+                }
+            }
+        }
+#endif
+        for (uint m = 0u; m < TM; ++m) {
+            if (ok[m]) {
+                for (uint t = 0u; t < TN4; ++t) {
+                    acc[m][t] += part[m][t];
+                }
+            }
+        }
+    }
+    for (uint m = 0u; m < TM; ++m) {
+        uint j = j0 + m;
+        if (j < n) {
+            for (uint t = 0u; t < TN4; ++t) {
+                uint o4 = o40 + t;
+                vec4 v = acc[m][t];
+                if ((p.flags & F_BIAS) != 0u) {
+                    v += bias[o4];
+                }
+                if ((p.flags & F_RES) != 0u) {
+                    v += vec4(res[(j * p.res_stride + p.res_col) / 4u + o4]);
+                }
+                if ((p.flags & F_RELU) != 0u) {
+                    v = max(v, vec4(0.0));
+                }
+                outv[(j * p.out_stride + p.out_col) / 4u + o4] = STORE_T4(v);
+            }
+        }
+    }
+}

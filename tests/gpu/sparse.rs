@@ -1,0 +1,1145 @@
+//! The sparse 3D engine: hash table, kernel maps, prefix sum, sparse conv,
+//! pruning/upsampling against their CPU twins (awkward sizes), the UNet
+//! against the torchsparse goldens of sparse-a (FP16 and FP32 storage),
+//! budget errors, three levels in one graph, and the benchmark
+//! (`cargo test --test gpu sparse_bench -- --ignored --nocapture`).
+
+use crate::common::*;
+use cvrecon_engine::golden::Golden;
+use cvrecon_engine::model::Level;
+use cvrecon_engine::ops::round_f16;
+use cvrecon_engine::sparse::conv::{self, ConvWeights, HostMap, HostSlice, MapRef};
+use cvrecon_engine::sparse::hash::{self, CpuTable, HashTable, InsertStatus};
+use cvrecon_engine::sparse::kmap::{self, DownOutput, Downsample};
+use cvrecon_engine::sparse::scan::{self, ScanLen};
+use cvrecon_engine::sparse::{
+    prune, unet, Coord, IndirectPool, PruneSource, Pruner, Recorder, Slice, SparseBudget,
+    SparseUnet, Survivors, UpsampleDest, NONE,
+};
+use cvrecon_engine::vk::{Context, DType, Graph, StorageMode, Tensor};
+use cvrecon_engine::Error;
+use rand::seq::SliceRandom;
+use rand::Rng;
+use std::collections::HashSet;
+use std::sync::Arc;
+
+/// A noisy thick spherical shell with holes (like sparse-a), shuffled.
+fn shell(r: &mut impl Rng, radius: f32, thick: f32, centre: [f32; 3]) -> Vec<Coord> {
+    let mut set = HashSet::new();
+    let lo = |c: f32| (c - radius - thick - 1.0).floor().max(0.0) as i32;
+    let hi = |c: f32| (c + radius + thick + 1.0).ceil() as i32;
+    for x in lo(centre[0])..=hi(centre[0]) {
+        for y in lo(centre[1])..=hi(centre[1]) {
+            for z in lo(centre[2])..=hi(centre[2]) {
+                let d = ((x as f32 - centre[0]).powi(2)
+                    + (y as f32 - centre[1]).powi(2)
+                    + (z as f32 - centre[2]).powi(2))
+                .sqrt();
+                let noise: f32 = r.random_range(-1.0..1.0);
+                let hole = ((x / 7 + y / 5 + z / 6) % 5) == 0;
+                if (d - radius).abs() < thick * 0.5 + noise && !hole {
+                    set.insert([x, y, z]);
+                }
+            }
+        }
+    }
+    let mut v: Vec<Coord> = set.into_iter().collect();
+    v.sort();
+    v.shuffle(r);
+    v
+}
+
+fn grid_of(coords: &[Coord], pad: u32) -> [u32; 3] {
+    let mut g = [1u32; 3];
+    for c in coords {
+        for a in 0..3 {
+            g[a] = g[a].max(c[a] as u32 + 1 + pad);
+        }
+    }
+    g
+}
+
+/// Coordinates as an i32 `[cap, 4]` tensor (rows past the set are zero).
+fn coords_tensor(ctx: &Arc<Context>, name: &str, coords: &[Coord], cap: usize) -> Tensor {
+    let mut v = vec![0i32; cap * 4];
+    for (i, c) in coords.iter().enumerate() {
+        v[4 * i..4 * i + 3].copy_from_slice(c);
+    }
+    Tensor::from_i32(ctx, name, &[cap, 4], &v).unwrap()
+}
+
+fn count_tensor(ctx: &Arc<Context>, name: &str, n: usize) -> Tensor {
+    Tensor::from_u32(ctx, name, &[1], &[n as u32]).unwrap()
+}
+
+fn read_coords(t: &Tensor, n: usize) -> Vec<Coord> {
+    let v: Vec<i32> = t.read_pod().unwrap();
+    (0..n)
+        .map(|i| [v[4 * i], v[4 * i + 1], v[4 * i + 2]])
+        .collect()
+}
+
+fn q(storage: StorageMode, v: Vec<f32>) -> Vec<f32> {
+    match storage {
+        StorageMode::F16 => v.into_iter().map(round_f16).collect(),
+        StorageMode::F32 => v,
+    }
+}
+
+#[test]
+fn sparse_scan_matches_twin() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let mut r = rng(11);
+    let cap = 10_007usize;
+    let pool = IndirectPool::new(ctx, "pool", 8).unwrap();
+    let data: Vec<u32> = (0..cap).map(|_| r.random_range(0..5u32)).collect();
+    let words: Vec<u32> = (0..3001).map(|_| r.random::<u32>()).collect();
+    let d = Tensor::from_u32(ctx, "data", &[cap], &data).unwrap();
+    let w = Tensor::from_u32(ctx, "words", &[words.len()], &words).unwrap();
+    let out = Tensor::new(ctx, "out", &[cap], DType::U32).unwrap();
+    let wout = Tensor::new(ctx, "wout", &[words.len()], DType::U32).unwrap();
+    let sums = Tensor::new(ctx, "sums", &[scan::sums_len(cap)], DType::U32).unwrap();
+    let wsums = Tensor::new(ctx, "wsums", &[scan::sums_len(words.len())], DType::U32).unwrap();
+    let totals = Tensor::new(ctx, "totals", &[2], DType::U32).unwrap();
+    let count = Tensor::new(ctx, "count", &[1], DType::U32).unwrap();
+    let mut g = Graph::new("scan");
+    {
+        let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
+        let len = ScanLen::Gpu {
+            count: &count,
+            index: 0,
+            cap: cap as u32,
+        };
+        scan::record(&mut rec, "values", &d, len, false, &sums, &out, &totals, 0).unwrap();
+        scan::record(
+            &mut rec,
+            "bits",
+            &w,
+            ScanLen::Fixed(words.len() as u32),
+            true,
+            &wsums,
+            &wout,
+            &totals,
+            1,
+        )
+        .unwrap();
+    }
+    let mut cg = g.compile(ctx).unwrap();
+    for n in [cap, 1, 0, 1024, 1025, 5000] {
+        count.write_pod(&[n as u32]).unwrap();
+        cg.run().unwrap();
+        let (want, total) = scan::reference(&data[..n], false);
+        let got: Vec<u32> = out.read_pod().unwrap();
+        assert_eq!(&got[..n], &want[..], "exclusive scan of {n} items");
+        let t: Vec<u32> = totals.read_pod().unwrap();
+        assert_eq!(t[0], total, "scan total of {n} items");
+        let (wwant, wtotal) = scan::reference(&words, true);
+        assert_eq!(wout.read_pod::<u32>().unwrap(), wwant, "popcount scan");
+        assert_eq!(t[1], wtotal);
+        println!(
+            "scan: n = {n}, total {total} exact; popcount scan of {} words exact",
+            words.len()
+        );
+    }
+}
+
+/// Hash insert + k3 queries at stride 1, down-sampling to stride 2 and the
+/// stride-2 k3 map, against the CPU twins (integers: exact).
+#[test]
+fn sparse_hash_kmap_downsample_match_twins() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let mut r = rng(5);
+    let coords = shell(&mut r, 13.3, 3.0, [17.5, 15.2, 16.1]);
+    let n = coords.len();
+    let cap = n + 13;
+    let dims = grid_of(&coords, 3);
+    println!("kmap: {n} voxels in grid {dims:?}");
+    let ct = coords_tensor(ctx, "coords", &coords, cap);
+    let nt = count_tensor(ctx, "n", n);
+    let counts = Tensor::new(ctx, "counts", &[4], DType::U32).unwrap();
+    let totals = Tensor::new(ctx, "totals", &[4], DType::U32).unwrap();
+    let status = Tensor::new(ctx, "status", &[8], DType::U32).unwrap();
+    let slots = SparseBudget::slots_for(cap);
+    let t1 = HashTable::new(ctx, "t1", slots, dims).unwrap();
+    let t2 = HashTable::new(ctx, "t2", slots, dims).unwrap();
+    let nbr1 = Tensor::new(ctx, "nbr1", &[cap * 27], DType::U32).unwrap();
+    let nbr2 = Tensor::new(ctx, "nbr2", &[cap * 27], DType::U32).unwrap();
+    let c2 = Tensor::new(ctx, "c2", &[cap, 4], DType::I32).unwrap();
+    let dmap = Tensor::new(ctx, "dmap", &[cap * 8], DType::U32).unwrap();
+    let parent = Tensor::new(ctx, "parent", &[cap * 2], DType::U32).unwrap();
+    let down = Downsample::new(ctx, "down", dims, 1).unwrap();
+    let pool = IndirectPool::new(ctx, "pool", 16).unwrap();
+    let mut g = Graph::new("kmap");
+    {
+        let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
+        let c = cap as u32;
+        rec.clamp("count", &nt, 0, &counts, 0, 1, c, &status, 0)
+            .unwrap();
+        t1.record_clear(&mut rec, "clear").unwrap();
+        let st = InsertStatus {
+            overflow: 3,
+            invalid: 6,
+            duplicate: 7,
+        };
+        t1.record_insert(&mut rec, "insert", &ct, &counts, 0, c, &status, st)
+            .unwrap();
+        kmap::record_kmap3(&mut rec, "k3.ts1", &ct, &counts, 0, c, 1, &t1, &nbr1).unwrap();
+        let out = DownOutput {
+            coords: &c2,
+            count: &counts,
+            count_index: 1,
+            cap: c,
+            table: &t2,
+            dmap: &dmap,
+            parent: &parent,
+            totals: &totals,
+            total_index: 0,
+            status: &status,
+            st_count: 1,
+            st_overflow: 4,
+        };
+        down.record(&mut rec, "down", &ct, &counts, 0, c, &out)
+            .unwrap();
+        kmap::record_kmap3(&mut rec, "k3.ts2", &c2, &counts, 1, c, 2, &t2, &nbr2).unwrap();
+    }
+    let mut cg = g.compile(ctx).unwrap();
+    for submit in 0..2 {
+        cg.run().unwrap();
+        let st: Vec<u32> = status.read_pod().unwrap();
+        assert_eq!(
+            &st[3..8],
+            &[0, 0, 0, 0, 0],
+            "no overflow / invalid / duplicate"
+        );
+        let want1 = kmap::reference_kmap3(&coords, 1);
+        let got1: Vec<u32> = nbr1.read_pod().unwrap();
+        assert_eq!(
+            &got1[..n * 27],
+            &want1[..],
+            "k3 map at ts 1 (submit {submit})"
+        );
+        // the GPU table is a valid table for the CPU twin's probing
+        let table = CpuTable::from_words(t1.table.read_pod().unwrap());
+        assert_eq!(table.len(), n);
+        for (i, c) in coords.iter().enumerate() {
+            assert_eq!(table.lookup(hash::key(*c, dims)), i as u32);
+        }
+        let d = kmap::reference_down(&coords, 1);
+        let n2 = d.coords.len();
+        assert_eq!(st[1] as usize, n2, "stride-2 count");
+        assert_eq!(counts.read_pod::<u32>().unwrap()[1] as usize, n2);
+        assert_eq!(
+            read_coords(&c2, n2),
+            d.coords,
+            "down-sampled coords, sorted like torch.unique"
+        );
+        let got_d: Vec<u32> = dmap.read_pod().unwrap();
+        assert_eq!(&got_d[..n2 * 8], &d.dmap[..], "k2 map");
+        let got_p: Vec<u32> = parent.read_pod().unwrap();
+        let want_p: Vec<u32> = d.parent.iter().flatten().copied().collect();
+        assert_eq!(&got_p[..n * 2], &want_p[..], "transposed map");
+        let want2 = kmap::reference_kmap3(&d.coords, 2);
+        let got2: Vec<u32> = nbr2.read_pod().unwrap();
+        assert_eq!(&got2[..n2 * 27], &want2[..], "k3 map at ts 2");
+        let filled = want1.iter().filter(|v| **v != NONE).count();
+        println!(
+            "kmap submit {submit}: ts1 {n} voxels ({:.1} neighbours each), ts2 {n2} voxels: all maps exact",
+            filled as f64 / n as f64
+        );
+    }
+}
+
+struct ConvCase {
+    name: &'static str,
+    mode: u8, // 0 table (k3), 1 identity, 2 single (transposed)
+    cin: usize,
+    cout: usize,
+    bias: bool,
+    res: bool,
+    relu: bool,
+    /// (input stride, input col, output stride, output col)
+    slices: (usize, usize, usize, usize),
+}
+
+fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64) {
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    let mut r = rng(seed);
+    let coords = shell(&mut r, 9.7, 2.5, [12.0, 11.0, 12.5]);
+    let d = kmap::reference_down(&coords, 1);
+    let (n_out, n_in) = match c.mode {
+        2 => (coords.len(), d.coords.len()),
+        _ => (coords.len(), coords.len()),
+    };
+    let kvol = match c.mode {
+        0 => 27,
+        1 => 1,
+        _ => 8,
+    };
+    let nbr = kmap::reference_kmap3(&coords, 1);
+    let parent: Vec<u32> = d.parent.iter().flatten().copied().collect();
+    let (xs, xc, os, oc) = c.slices;
+    let cap = n_out + 5;
+    let x_all = q(storage, random_vec(&mut r, n_in.max(cap) * xs, -1.0, 1.0));
+    let scale = (1.0 / (kvol * c.cin) as f32).sqrt() * 1.7;
+    let w = q(
+        storage,
+        random_vec(&mut r, kvol * c.cin * c.cout, -scale, scale),
+    );
+    let bias = random_vec(&mut r, c.cout, -0.5, 0.5);
+    let res = q(storage, random_vec(&mut r, cap * c.cout, -1.0, 1.0));
+    let xt = Tensor::activation(ctx, "x", &[n_in.max(cap), xs]).unwrap();
+    xt.write_f32(&x_all).unwrap();
+    let rt = Tensor::activation(ctx, "res", &[cap, c.cout]).unwrap();
+    rt.write_f32(&res).unwrap();
+    let ot = Tensor::activation(ctx, "out", &[cap, os]).unwrap();
+    // maps cover the capacity; rows past n_out are never read
+    let mut nbr_cap = nbr.clone();
+    nbr_cap.resize(cap * 27, NONE);
+    let mut parent_cap = parent.clone();
+    parent_cap.resize(cap * 2, NONE);
+    let mt = match c.mode {
+        0 => Tensor::from_u32(ctx, "map", &[nbr_cap.len()], &nbr_cap).unwrap(),
+        _ => Tensor::from_u32(ctx, "map", &[parent_cap.len()], &parent_cap).unwrap(),
+    };
+    let wt = ConvWeights::from_host(
+        ctx,
+        "w",
+        &w,
+        c.bias.then_some(&bias[..]),
+        kvol,
+        c.cin,
+        c.cout,
+    )
+    .unwrap();
+    let count = count_tensor(ctx, "n", n_out);
+    let pool = IndirectPool::new(ctx, "pool", 4).unwrap();
+    let map = match c.mode {
+        0 => MapRef::Table { map: &mt, kvol: 27 },
+        1 => MapRef::Identity,
+        _ => MapRef::Single(&mt),
+    };
+    for tile in [conv::DEFAULT_TILE, 3] {
+        let mut g = Graph::new("conv");
+        {
+            let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
+            conv::record(
+                &mut rec,
+                c.name,
+                &count,
+                0,
+                cap as u32,
+                map,
+                Slice {
+                    t: &xt,
+                    stride: xs,
+                    col: xc,
+                },
+                &wt,
+                c.res.then_some(Slice::whole(&rt)),
+                c.relu,
+                Slice {
+                    t: &ot,
+                    stride: os,
+                    col: oc,
+                },
+                tile,
+            )
+            .unwrap();
+        }
+        g.compile(ctx).unwrap().run().unwrap();
+        let hmap = match c.mode {
+            0 => HostMap::Table {
+                map: &nbr,
+                kvol: 27,
+            },
+            1 => HostMap::Identity,
+            _ => HostMap::Single(&d.parent),
+        };
+        let want = conv::reference(
+            n_out,
+            hmap,
+            HostSlice {
+                data: &x_all,
+                stride: xs,
+                col: xc,
+            },
+            &w,
+            kvol,
+            c.cin,
+            c.cout,
+            c.bias.then_some(&bias[..]),
+            c.res.then_some(HostSlice::whole(&res, c.cout)),
+            c.relu,
+        );
+        let got_all = ot.read_f32().unwrap();
+        let got: Vec<f32> = (0..n_out)
+            .flat_map(|j| got_all[j * os + oc..j * os + oc + c.cout].to_vec())
+            .collect();
+        check_close(
+            &format!(
+                "sparse conv {} [{storage:?}] tile {tile} ({n_out} rows, {}→{})",
+                c.name, c.cin, c.cout
+            ),
+            &got,
+            &want,
+            conv::TOLERANCE,
+            conv::TOLERANCE,
+        );
+    }
+}
+
+const CONV_CASES: [ConvCase; 3] = [
+    ConvCase {
+        name: "k3_bias_res_relu_slices",
+        mode: 0,
+        cin: 13,
+        cout: 20,
+        bias: true,
+        res: true,
+        relu: true,
+        slices: (17, 3, 28, 8),
+    },
+    ConvCase {
+        name: "k1_identity",
+        mode: 1,
+        cin: 37,
+        cout: 8,
+        bias: true,
+        res: false,
+        relu: false,
+        slices: (37, 0, 8, 0),
+    },
+    ConvCase {
+        name: "k2_transposed_relu",
+        mode: 2,
+        cin: 24,
+        cout: 12,
+        bias: false,
+        res: false,
+        relu: true,
+        slices: (29, 5, 16, 4),
+    },
+];
+
+#[test]
+fn sparse_conv_matches_twin_fp16() {
+    for (i, c) in CONV_CASES.iter().enumerate() {
+        conv_case(StorageMode::F16, c, 100 + i as u64);
+    }
+}
+
+#[test]
+fn sparse_conv_matches_twin_fp32() {
+    for (i, c) in CONV_CASES.iter().enumerate() {
+        conv_case(StorageMode::F32, c, 200 + i as u64);
+    }
+}
+
+/// Pruning (GPU decision and teacher-forced) and 8-child upsampling against
+/// the CPU twin: copies, so exact; plus the child-budget error.
+#[test]
+fn sparse_prune_upsample_matches_twin() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let mut r = rng(21);
+    let n = 3001usize;
+    let cap_in = n + 7;
+    let ch = 12usize;
+    let (os, fcol, lcol) = (21usize, 0usize, 20usize);
+    let coords: Vec<Coord> = (0..n)
+        .map(|_| {
+            [
+                r.random_range(0..40),
+                r.random_range(0..40),
+                r.random_range(0..40),
+            ]
+        })
+        .collect();
+    let feats = q(StorageMode::F16, random_vec(&mut r, cap_in * ch, -1.0, 1.0));
+    let logits = q(StorageMode::F16, random_vec(&mut r, cap_in, -1.0, 1.0));
+    let keep: Vec<bool> = (0..cap_in).map(|_| r.random_range(0..3) == 0).collect();
+    let mask: Vec<u32> = keep.iter().map(|k| u32::from(*k)).collect();
+    let ct = coords_tensor(ctx, "coords", &coords, cap_in);
+    let nt = count_tensor(ctx, "n", n);
+    let ft = Tensor::activation(ctx, "f", &[cap_in, ch]).unwrap();
+    ft.write_f32(&feats).unwrap();
+    let lt = Tensor::activation(ctx, "l", &[cap_in]).unwrap();
+    lt.write_f32(&logits).unwrap();
+    let mt = Tensor::from_u32(ctx, "mask", &[cap_in], &mask).unwrap();
+    for (forced, cap_out) in [(false, 8 * n), (true, 8 * n + 3), (false, 64)] {
+        let c2 = Tensor::new(ctx, "c2", &[cap_out, 4], DType::I32).unwrap();
+        let n2 = Tensor::new(ctx, "n2", &[1], DType::U32).unwrap();
+        let f2 = Tensor::activation(ctx, "f2", &[cap_out, os]).unwrap();
+        let pr = Pruner::new(ctx, ch, cap_in, cap_out).unwrap();
+        let mut g = Graph::new("prune");
+        let surv = if forced {
+            Survivors::Mask(&mt)
+        } else {
+            Survivors::Logits
+        };
+        pr.record(
+            &mut g,
+            "prune",
+            &PruneSource {
+                coords: &ct,
+                n_voxels: &nt,
+                features: &ft,
+                logits: &lt,
+            },
+            surv,
+            &UpsampleDest {
+                coords: &c2,
+                n_voxels: &n2,
+                features: &f2,
+                feature_col: fcol,
+                logit_col: lcol,
+            },
+        )
+        .unwrap();
+        g.compile(ctx).unwrap().run().unwrap();
+        let (wc, wf, wl) = prune::reference(
+            &coords,
+            &feats[..n * ch],
+            ch,
+            &logits[..n],
+            forced.then_some(&keep[..n]),
+        );
+        let m = wc.len();
+        if cap_out < m {
+            match pr.check() {
+                Err(Error::Budget { needed, budget, .. }) => {
+                    assert_eq!((needed as usize, budget as usize), (m, cap_out));
+                    println!("prune: {m} children over a budget of {cap_out}: Error::Budget, as expected");
+                }
+                other => panic!("expected Error::Budget, got {other:?}"),
+            }
+            assert_eq!(
+                n2.read_pod::<u32>().unwrap()[0] as usize,
+                cap_out,
+                "count clamped"
+            );
+            continue;
+        }
+        pr.check().unwrap();
+        assert_eq!(pr.survivors().unwrap() as usize, m / 8);
+        assert_eq!(n2.read_pod::<u32>().unwrap()[0] as usize, m);
+        assert_eq!(
+            read_coords(&c2, m),
+            wc,
+            "child coordinates (forced {forced})"
+        );
+        let got = f2.read_f32().unwrap();
+        let gf: Vec<f32> = (0..m)
+            .flat_map(|j| got[j * os + fcol..j * os + fcol + ch].to_vec())
+            .collect();
+        let gl: Vec<f32> = (0..m).map(|j| got[j * os + lcol]).collect();
+        assert_eq!(gf, wf, "child features");
+        assert_eq!(gl, wl, "child logits");
+        println!(
+            "prune (forced {forced}): {} of {n} survive, {m} children: exact",
+            m / 8
+        );
+    }
+}
+
+fn sparse_a() -> Option<Golden> {
+    let p = shared()?.join("fixtures/sparse-a.safetensors");
+    if !p.exists() {
+        println!("SKIPPED: no sparse-a.safetensors");
+        return None;
+    }
+    Some(Golden::open(p).unwrap())
+}
+
+struct LevelSet {
+    coords: Vec<Coord>,
+    input: Vec<f32>,
+    features: Vec<f32>,
+    logits: Vec<f32>,
+}
+
+fn level_set(g: &Golden, level: Level) -> LevelSet {
+    let l = level.name();
+    let c = g.int(&format!("{l}.coords")).unwrap();
+    let coords = c
+        .data
+        .chunks(3)
+        .map(|v| [v[0] as i32, v[1] as i32, v[2] as i32])
+        .collect();
+    LevelSet {
+        coords,
+        input: g.f32(&format!("{l}.input")).unwrap().data,
+        features: g.f32(&format!("{l}.features")).unwrap().data,
+        logits: g.f32(&format!("{l}.logits")).unwrap().data,
+    }
+}
+
+fn rms(v: &[f32]) -> f64 {
+    (v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>() / v.len().max(1) as f64).sqrt()
+}
+
+/// Signs of logits agree wherever |logit| > 1e-2·RMS.
+fn check_signs(what: &str, got: &[f32], want: &[f32]) {
+    let thr = 1e-2 * rms(want);
+    let mut checked = 0;
+    let mut bad = 0;
+    for (g, w) in got.iter().zip(want) {
+        if f64::from(w.abs()) > thr {
+            checked += 1;
+            if (*g > 0.0) != (*w > 0.0) {
+                bad += 1;
+            }
+        }
+    }
+    let flips_all = got
+        .iter()
+        .zip(want)
+        .filter(|(g, w)| (**g > 0.0) != (**w > 0.0))
+        .count();
+    println!("{what}: logit signs agree on {checked}/{} voxels with |logit| > 1e-2·RMS ({bad} disagree; {flips_all} flips overall)", want.len());
+    assert_eq!(bad, 0, "{what}: {bad} sign flips above threshold");
+}
+
+/// The CPU twin against torchsparse (a check of the semantics themselves).
+#[test]
+fn sparse_cpu_twin_matches_torchsparse() {
+    let (Some(g), Some(model)) = (sparse_a(), case_a_model()) else {
+        println!("SKIPPED: sparse-a fixture or case-a model missing");
+        return;
+    };
+    for level in Level::ALL {
+        let s = level_set(&g, level);
+        let out = unet::reference(model, level, &s.coords, &s.input, None).unwrap();
+        println!(
+            "cpu twin {}: counts at ts 1/2/4 = {:?}",
+            level.name(),
+            out.counts
+        );
+        check_close(
+            &format!("cpu twin {} features", level.name()),
+            &out.features,
+            &s.features,
+            1e-4,
+            1e-5,
+        );
+        check_close(
+            &format!("cpu twin {} logits", level.name()),
+            &out.logits,
+            &s.logits,
+            1e-4,
+            1e-5,
+        );
+        check_signs(
+            &format!("cpu twin {}", level.name()),
+            &out.logits,
+            &s.logits,
+        );
+    }
+}
+
+fn parity(storage: StorageMode) {
+    let (Some(g), Some(model)) = (sparse_a(), case_a_model()) else {
+        println!("SKIPPED: sparse-a fixture or case-a model missing");
+        return;
+    };
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    for level in Level::ALL {
+        let s = level_set(&g, level);
+        let n = s.coords.len();
+        let cap = n + 17;
+        let budget = SparseBudget::new(cap, grid_of(&s.coords, 5));
+        let unet = SparseUnet::new(ctx, model, level, &budget).unwrap();
+        let cin = unet.in_channels();
+        let cout = unet.out_channels();
+        let ct = coords_tensor(ctx, "coords", &s.coords, cap);
+        let nt = count_tensor(ctx, "n", n);
+        let it = Tensor::activation(ctx, "input", &[cap, cin]).unwrap();
+        let mut inp = s.input.clone();
+        inp.resize(cap * cin, 0.0);
+        it.write_f32(&inp).unwrap();
+        let ot = Tensor::activation(ctx, "features", &[cap, cout]).unwrap();
+        let lt = Tensor::activation(ctx, "logits", &[cap]).unwrap();
+        let mut gr = Graph::new(&format!("unet.{}", level.name()));
+        unet.record(&mut gr, &ct, &nt, &it, &ot, &lt).unwrap();
+        let mut cg = gr.compile(ctx).unwrap();
+        cg.run().unwrap();
+        unet.check().unwrap();
+        let f = ot.read_f32().unwrap();
+        let l = lt.read_f32().unwrap();
+        let name = format!("sparse-a {} [{storage:?}]", level.name());
+        println!(
+            "{name}: {n} voxels, counts at ts 1/2/4 = {:?}, {} nodes",
+            unet.counts().unwrap(),
+            cg.node_count()
+        );
+        check_close(
+            &format!("{name} features"),
+            &f[..n * cout],
+            &s.features,
+            5e-2,
+            5e-3,
+        );
+        check_close(&format!("{name} logits"), &l[..n], &s.logits, 5e-2, 5e-3);
+        check_signs(&name, &l[..n], &s.logits);
+    }
+}
+
+#[test]
+fn sparse_unet_parity_fp16() {
+    parity(StorageMode::F16);
+}
+
+#[test]
+fn sparse_unet_parity_fp32() {
+    parity(StorageMode::F32);
+}
+
+/// Budget overruns, a too-small hash table and bad coordinates are clear
+/// errors after the submit; nothing is written out of bounds (validation on).
+#[test]
+fn sparse_budget_errors_are_reported() {
+    let Some(model) = case_a_model() else {
+        println!("SKIPPED: case-a model missing");
+        return;
+    };
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let mut r = rng(9);
+    let coords = shell(&mut r, 8.2, 2.0, [10.0, 10.0, 10.0]);
+    let n = coords.len();
+    let dims = grid_of(&coords, 1);
+    let run =
+        |budget: &SparseBudget, coords: &[Coord], n_claim: usize| -> cvrecon_engine::Result<()> {
+            let cap = budget.max_voxels[0];
+            let unet = SparseUnet::new(ctx, model, Level::Fine, budget)?;
+            let ct = coords_tensor(ctx, "coords", &coords[..coords.len().min(cap)], cap);
+            let nt = count_tensor(ctx, "n", n_claim);
+            let it = Tensor::activation(ctx, "input", &[cap, unet.in_channels()])?;
+            let ot = Tensor::activation(ctx, "out", &[cap, unet.out_channels()])?;
+            let lt = Tensor::activation(ctx, "logits", &[cap])?;
+            let mut g = Graph::new("budget");
+            unet.record(&mut g, &ct, &nt, &it, &ot, &lt)?;
+            g.compile(ctx)?.run()?;
+            unet.check()
+        };
+    // fits
+    run(&SparseBudget::new(n, dims), &coords, n).unwrap();
+    // the GPU count exceeds the stride-1 capacity
+    match run(&SparseBudget::new(n - 100, dims), &coords, n) {
+        Err(e @ Error::Budget { .. }) => println!("over capacity: {e}"),
+        other => panic!("expected Error::Budget, got {other:?}"),
+    }
+    // stride-2 capacity too small
+    let mut b = SparseBudget::new(n, dims);
+    b.max_voxels[1] = 50;
+    match run(&b, &coords, n) {
+        Err(e @ Error::Budget { .. }) => println!("stride 2 over capacity: {e}"),
+        other => panic!("expected Error::Budget, got {other:?}"),
+    }
+    // hash table too small
+    let mut b = SparseBudget::new(n, dims);
+    b.hash_slots[0] = 256;
+    match run(&b, &coords, n) {
+        Err(e @ Error::Budget { .. }) => println!("hash overflow: {e}"),
+        other => panic!("expected Error::Budget, got {other:?}"),
+    }
+    // a coordinate outside the grid
+    let mut bad = coords.clone();
+    bad[7] = [dims[0] as i32, 0, 0];
+    match run(&SparseBudget::new(n, dims), &bad, n) {
+        Err(e @ Error::Invalid { .. }) => println!("outside the grid: {e}"),
+        other => panic!("expected Error::Invalid, got {other:?}"),
+    }
+    // a grid too large for u32 keys is refused up front
+    match SparseBudget::new(10, [70_000, 70_000, 2]).validate() {
+        Err(e @ Error::Budget { .. }) => println!("grid too large: {e}"),
+        other => panic!("expected Error::Budget, got {other:?}"),
+    }
+}
+
+/// Coarse → prune → medium → prune → fine in ONE recorded graph, one submit,
+/// no host readback between levels: the coarse→medium survivors are the
+/// GPU's own logit > 0 decision, medium→fine is teacher-forced with the CPU
+/// twin's survivor set. Checked level by level against the CPU twin chain
+/// (FP32 storage, fused columns left at zero).
+#[test]
+fn sparse_three_levels_in_one_graph() {
+    let Some(model) = case_a_model() else {
+        println!("SKIPPED: case-a model missing");
+        return;
+    };
+    let gpu = Gpu::with_storage(StorageMode::F32);
+    let ctx = &gpu.ctx;
+    let cfg = model.config();
+    let mut r = rng(77);
+    let coords_c = shell(&mut r, 7.3, 2.2, [11.0, 10.0, 9.0]);
+    let nc = coords_c.len();
+    let input_c = random_vec(&mut r, nc * cfg.unet_in_channels(Level::Coarse), -1.5, 1.5);
+
+    // CPU chain
+    let mut cpu_coords = vec![coords_c.clone()];
+    let mut cpu_in = vec![input_c.clone()];
+    let mut cpu_out = Vec::new();
+    for (li, level) in Level::ALL.into_iter().enumerate() {
+        let o = unet::reference(model, level, &cpu_coords[li], &cpu_in[li], None).unwrap();
+        if li < 2 {
+            let next = Level::ALL[li + 1];
+            let cin = cfg.unet_in_channels(next);
+            let ch = cfg.unet_out_channels(level);
+            let (c, f, l) = prune::reference(&cpu_coords[li], &o.features, ch, &o.logits, None);
+            let mut inp = vec![0f32; c.len() * cin];
+            for j in 0..c.len() {
+                inp[j * cin..j * cin + ch].copy_from_slice(&f[j * ch..(j + 1) * ch]);
+                inp[j * cin + cin - 1] = l[j];
+            }
+            cpu_coords.push(c);
+            cpu_in.push(inp);
+        }
+        cpu_out.push(o);
+    }
+    let counts: Vec<usize> = cpu_coords.iter().map(|c| c.len()).collect();
+    println!("three levels: voxels {counts:?}");
+
+    // GPU: budgets with slack, grids doubling per level
+    let g0 = grid_of(&coords_c, 2);
+    let grids = [g0, g0.map(|d| 2 * d), g0.map(|d| 4 * d)];
+    let caps = [nc + 3, counts[1] + 40, counts[2] + 80];
+    let mut unets = Vec::new();
+    let mut coords_t = Vec::new();
+    let mut n_t = Vec::new();
+    let mut in_t = Vec::new();
+    let mut out_t = Vec::new();
+    let mut logit_t = Vec::new();
+    for (li, level) in Level::ALL.into_iter().enumerate() {
+        let budget = SparseBudget::new(caps[li], grids[li]);
+        let u = SparseUnet::new(ctx, model, level, &budget).unwrap();
+        let name = level.name();
+        coords_t.push(if li == 0 {
+            coords_tensor(ctx, "coords.coarse", &coords_c, caps[0])
+        } else {
+            Tensor::new(ctx, &format!("coords.{name}"), &[caps[li], 4], DType::I32).unwrap()
+        });
+        n_t.push(if li == 0 {
+            count_tensor(ctx, "n.coarse", nc)
+        } else {
+            Tensor::new(ctx, &format!("n.{name}"), &[1], DType::U32).unwrap()
+        });
+        let it =
+            Tensor::activation(ctx, &format!("in.{name}"), &[caps[li], u.in_channels()]).unwrap();
+        if li == 0 {
+            let mut v = input_c.clone();
+            v.resize(caps[0] * u.in_channels(), 0.0);
+            it.write_f32(&v).unwrap();
+        }
+        in_t.push(it);
+        out_t.push(
+            Tensor::activation(ctx, &format!("out.{name}"), &[caps[li], u.out_channels()]).unwrap(),
+        );
+        logit_t.push(Tensor::activation(ctx, &format!("logit.{name}"), &[caps[li]]).unwrap());
+        unets.push(u);
+    }
+    let mut keep_m: Vec<u32> = cpu_out[1]
+        .logits
+        .iter()
+        .map(|l| u32::from(*l > 0.0))
+        .collect();
+    keep_m.resize(caps[1], 0);
+    let mask_m = Tensor::from_u32(ctx, "keep.medium", &[caps[1]], &keep_m).unwrap();
+    let pruners = [
+        Pruner::new(ctx, unets[0].out_channels(), caps[0], caps[1]).unwrap(),
+        Pruner::new(ctx, unets[1].out_channels(), caps[1], caps[2]).unwrap(),
+    ];
+    let mut g = Graph::new("three levels");
+    for li in 0..3 {
+        unets[li]
+            .record(
+                &mut g,
+                &coords_t[li],
+                &n_t[li],
+                &in_t[li],
+                &out_t[li],
+                &logit_t[li],
+            )
+            .unwrap();
+        if li < 2 {
+            let surv = if li == 0 {
+                Survivors::Logits
+            } else {
+                Survivors::Mask(&mask_m)
+            };
+            pruners[li]
+                .record(
+                    &mut g,
+                    &format!("{}.prune", Level::ALL[li].name()),
+                    &PruneSource {
+                        coords: &coords_t[li],
+                        n_voxels: &n_t[li],
+                        features: &out_t[li],
+                        logits: &logit_t[li],
+                    },
+                    surv,
+                    &UpsampleDest {
+                        coords: &coords_t[li + 1],
+                        n_voxels: &n_t[li + 1],
+                        features: &in_t[li + 1],
+                        feature_col: 0,
+                        logit_col: unets[li + 1].in_channels() - 1,
+                    },
+                )
+                .unwrap();
+        }
+    }
+    let mut cg = g.compile(ctx).unwrap();
+    println!(
+        "three levels: one graph of {} nodes, {} barriers",
+        cg.node_count(),
+        cg.barrier_count()
+    );
+    cg.run().unwrap();
+    for li in 0..3 {
+        unets[li].check().unwrap();
+        if li < 2 {
+            pruners[li].check().unwrap();
+        }
+        let n = counts[li];
+        let name = Level::ALL[li].name();
+        assert_eq!(
+            n_t[li].read_pod::<u32>().unwrap()[0] as usize,
+            n,
+            "{name} voxel count"
+        );
+        assert_eq!(
+            read_coords(&coords_t[li], n),
+            cpu_coords[li],
+            "{name} coordinates"
+        );
+        let ch = unets[li].out_channels();
+        let f = out_t[li].read_f32().unwrap();
+        let l = logit_t[li].read_f32().unwrap();
+        check_close(
+            &format!("three levels {name} features"),
+            &f[..n * ch],
+            &cpu_out[li].features,
+            1e-4,
+            1e-5,
+        );
+        check_close(
+            &format!("three levels {name} logits"),
+            &l[..n],
+            &cpu_out[li].logits,
+            1e-4,
+            1e-5,
+        );
+    }
+    if let Some(t) = cg.timings().unwrap() {
+        for lv in Level::ALL {
+            let (m, c, o) = cvrecon_engine::sparse::timing_split(&t, lv.name());
+            println!(
+                "three levels {}: maps {m:.2} ms, convs {c:.2} ms, other {o:.2} ms",
+                lv.name()
+            );
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Benchmark: `cargo test --test gpu sparse_bench -- --ignored --nocapture`.
+
+/// torchsparse 1.4 CPU (BASELINES.md §6): (voxels, ms) per level.
+const BASELINE_MS: [(usize, f64); 3] = [(5551, 446.6), (5315, 253.1), (11803, 315.5)];
+
+struct Timed {
+    ms: f64,
+    map_ms: f64,
+    conv_ms: f64,
+    other_ms: f64,
+    top: Vec<(String, f64)>,
+}
+
+/// Median wall time of `runs` submits of one level's UNet (+ output layer)
+/// and the per-node GPU time split of the last one.
+fn time_level(
+    ctx: &Arc<Context>,
+    model: &cvrecon_engine::model::HostModel,
+    level: Level,
+    coords: &[Coord],
+    input: &[f32],
+    tile: u32,
+    runs: usize,
+) -> Timed {
+    let n = coords.len();
+    let budget = SparseBudget::new(n, grid_of(coords, 2));
+    let unet = SparseUnet::with_tile(ctx, model, level, &budget, tile).unwrap();
+    let ct = coords_tensor(ctx, "coords", coords, n);
+    let nt = count_tensor(ctx, "n", n);
+    let it = Tensor::activation(ctx, "input", &[n, unet.in_channels()]).unwrap();
+    it.write_f32(input).unwrap();
+    let ot = Tensor::activation(ctx, "features", &[n, unet.out_channels()]).unwrap();
+    let lt = Tensor::activation(ctx, "logits", &[n]).unwrap();
+    let mut g = Graph::new("bench");
+    unet.record(&mut g, &ct, &nt, &it, &ot, &lt).unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    cg.run().unwrap(); // warm-up (pipeline JIT)
+    unet.check().unwrap();
+    let mut ms: Vec<f64> = (0..runs)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            cg.run().unwrap();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    let t = cg.timings().unwrap().unwrap_or_default();
+    let (map_ms, conv_ms, other_ms) = cvrecon_engine::sparse::timing_split(&t, level.name());
+    let mut top: Vec<(String, f64)> = t
+        .iter()
+        .map(|n| (n.label.clone(), n.nanos * 1e-6))
+        .collect();
+    top.sort_by(|a, b| b.1.total_cmp(&a.1));
+    top.truncate(6);
+    Timed {
+        ms: ms[ms.len() / 2],
+        map_ms,
+        conv_ms,
+        other_ms,
+        top,
+    }
+}
+
+/// Useful multiply-adds of one level (valid map pairs × cin × cout), from the CPU maps.
+fn level_macs(cfg: &cvrecon_engine::model::ModelConfig, level: Level, coords: &[Coord]) -> f64 {
+    let cs = unet::widths(cfg.base(level));
+    let cin = cfg.unet_in_channels(level) as f64;
+    let pairs3 = |c: &[Coord], ts: i32| {
+        kmap::reference_kmap3(c, ts)
+            .iter()
+            .filter(|v| **v != NONE)
+            .count() as f64
+    };
+    let d1 = kmap::reference_down(coords, 1);
+    let d2 = kmap::reference_down(&d1.coords, 2);
+    let (n1, n2) = (coords.len() as f64, d1.coords.len() as f64);
+    let (p1, p2, p4) = (
+        pairs3(coords, 1),
+        pairs3(&d1.coords, 2),
+        pairs3(&d2.coords, 4),
+    );
+    let c = |v: usize| v as f64;
+    let block = |p: f64, n: f64, a: f64, b: f64| {
+        p * a * b + p * b * b + if a != b { n * a * b } else { 0.0 }
+    };
+    p1 * cin * c(cs[0])
+        + n1 * c(cs[0]) * c(cs[0])
+        + block(p2, n2, c(cs[0]), c(cs[1]))
+        + block(p2, n2, c(cs[1]), c(cs[1]))
+        + n2 * c(cs[1]) * c(cs[1])
+        + block(p4, 0.0, c(cs[1]), c(cs[2]))
+        + d2.coords.len() as f64 * c(cs[1]) * c(cs[2])
+        + block(p4, 0.0, c(cs[2]), c(cs[2]))
+        + n2 * c(cs[2]) * c(cs[3])
+        + block(p2, n2, c(cs[3] + cs[1]), c(cs[3]))
+        + block(p2, n2, c(cs[3]), c(cs[3]))
+        + n1 * c(cs[3]) * c(cs[4])
+        + block(p1, n1, c(cs[4] + cs[0]), c(cs[4]))
+        + block(p1, n1, c(cs[4]), c(cs[4]))
+        + n1 * c(cs[4])
+}
+
+#[test]
+#[ignore]
+fn sparse_bench() {
+    let (Some(g), Some(model)) = (sparse_a(), case_a_model()) else {
+        println!("SKIPPED: sparse-a fixture or case-a model missing");
+        return;
+    };
+    let ctx = Context::new(&cvrecon_engine::vk::ContextOptions::from_env()).unwrap();
+    let cfg = model.config();
+    let peak = || {
+        cvrecon_engine::ops::peak::measure(&ctx, 256, 2000)
+            .unwrap()
+            .unwrap_or(f64::NAN)
+    };
+    println!(
+        "device: {} ({:?} storage, timestamps {}), FMA peak {:.1} GFLOP/s",
+        ctx.info().name,
+        ctx.storage(),
+        ctx.timestamps(),
+        peak()
+    );
+    let tiles: Vec<u32> = std::env::var("SPARSE_TILES")
+        .ok()
+        .map(|s| s.split(',').filter_map(|v| v.parse().ok()).collect())
+        .unwrap_or_else(|| vec![conv::DEFAULT_TILE]);
+    for (li, level) in Level::ALL.into_iter().enumerate() {
+        let s = level_set(&g, level);
+        let n = s.coords.len();
+        let macs = level_macs(cfg, level, &s.coords);
+        for &tile in &tiles {
+            let t = time_level(&ctx, model, level, &s.coords, &s.input, tile, 5);
+            let (bn, bms) = BASELINE_MS[li];
+            assert_eq!(bn, n);
+            println!(
+                "sparse-a {:6}: {n} voxels, tile {tile}: {:.1} ms = {:.3e} vox/s (torchsparse CPU {bms} ms = {:.3e} vox/s, {:.2}x); GPU time: maps {:.1} ms, convs {:.1} ms, other {:.1} ms; {:.2} GMAC useful, {:.2} GFLOP/s in convs",
+                level.name(),
+                t.ms,
+                n as f64 / t.ms * 1e3,
+                n as f64 / bms * 1e3,
+                bms / t.ms,
+                t.map_ms,
+                t.conv_ms,
+                t.other_ms,
+                macs * 1e-9,
+                2.0 * macs / (t.conv_ms * 1e-3) * 1e-9,
+            );
+            for (l, ms) in &t.top {
+                println!("    {l}: {ms:.2} ms");
+            }
+        }
+    }
+    println!("FMA peak after the levels: {:.1} GFLOP/s", peak());
+    // Scaling: noisy shells of growing radius, the level chosen by SPARSE_SCALE_LEVEL (default fine).
+    let level = match std::env::var("SPARSE_SCALE_LEVEL").as_deref() {
+        Ok("coarse") => Level::Coarse,
+        Ok("medium") => Level::Medium,
+        _ => Level::Fine,
+    };
+    let targets: Vec<f64> = std::env::var("SPARSE_SCALE")
+        .ok()
+        .map(|s| s.split(',').filter_map(|v| v.parse().ok()).collect())
+        .unwrap_or_else(|| vec![1e4, 3e4, 1e5, 3e5, 8e5]);
+    let mut r = rng(3);
+    for target in targets {
+        // a shell of thickness 4 has ≈ 0.85·4π·R²·4 voxels (holes, noise)
+        let radius = (target / (0.85 * 4.0 * std::f64::consts::PI * 4.0)).sqrt() as f32;
+        let c = radius + 8.0;
+        let coords = shell(&mut r, radius, 4.0, [c, c * 0.9, c * 1.1]);
+        let n = coords.len();
+        let input = random_vec(&mut r, n * cfg.unet_in_channels(level), -1.0, 1.0);
+        let runs = if n < 200_000 { 3 } else { 1 };
+        let t = time_level(
+            &ctx,
+            model,
+            level,
+            &coords,
+            &input,
+            conv::DEFAULT_TILE,
+            runs,
+        );
+        let macs = level_macs(cfg, level, &coords);
+        println!(
+            "scaling {}: {n} voxels: {:.1} ms = {:.3e} vox/s; GPU maps {:.1} ms, convs {:.1} ms, other {:.1} ms; {:.2} GFLOP/s in convs; FMA peak now {:.1} GFLOP/s",
+            level.name(),
+            t.ms,
+            n as f64 / t.ms * 1e3,
+            t.map_ms,
+            t.conv_ms,
+            t.other_ms,
+            2.0 * macs / (t.conv_ms * 1e-3) * 1e-9,
+            peak()
+        );
+    }
+}
