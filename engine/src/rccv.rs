@@ -1,0 +1,403 @@
+//! Ray-contextual compensated cost volume (MODEL.md §4) per level, written
+//! into the scene-wide compact layout of [`crate::layout`].
+//!
+//! Per level ℓ (h, w, cha) and keyframe slot v:
+//!
+//! 1. `rccv_cat` (shaders/rccv_cat.comp): the last CV channel over the D
+//!    planes, nearest-resized (§4.1), into channels `[0, D)` of `cat`
+//!    `[D + cha, h, w]`; the 2D feature F_ℓ is copied into `[D, D + cha)`.
+//! 2. Ray compensation: `cv_global_encoder[ℓ]` = conv2d 3×3 (BN folded) +
+//!    LeakyReLU 0.2 → `G` `[D + cha, h, w]`: F_cr = G[0:D], F'_ℓ = G[D:].
+//! 3. Contextual compensation, the D-group conv of §4.3, split by linearity:
+//!    its F'_ℓ part is the same for every group, so it is one dense conv2d
+//!    `cha → D·C` over `G[D:]` (the first `cha·9` rows of the grouped weight,
+//!    which are exactly a dense conv's weight in the converter's layout);
+//!    the CV part (C inputs per group) and the bias are added by
+//!    `rccv_pack` (shaders/rccv_pack.comp), which also writes F_cr and ctx
+//!    into the compact layout at the slot read from a parameter buffer.
+//!
+//! One recording serves every keyframe: only the slot, the CV and the 2D
+//! features change between submits.
+
+use crate::error::{Error, Result};
+use crate::layout;
+use crate::model::{HostModel, Level};
+use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
+use crate::ops::{check_storage, pipeline, registry};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Tensor};
+use std::sync::Arc;
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RccvPush {
+    pub d: u32,
+    pub c: u32,
+    pub h: u32,
+    pub w: u32,
+    pub cv_h: u32,
+    pub cv_w: u32,
+    pub _pad: [u32; 2],
+}
+const _: () = assert!(std::mem::size_of::<RccvPush>() == 32);
+
+const CAT_ACCESS: [Access; 2] = [Access::Read, Access::Write];
+const PACK_ACCESS: [Access; 8] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+];
+
+/// Tolerance vs the golden (the issue's): max abs ≤ 5e-2·RMS, mean ≤ 5e-3·RMS.
+pub const TOLERANCE: (f64, f64) = (5e-2, 5e-3);
+
+struct LevelStage {
+    level: Level,
+    h: usize,
+    w: usize,
+    cha: usize,
+    cat: Tensor,
+    genc: Tensor,
+    yf: Tensor,
+    enc: (Conv2dShape, Conv2dWeights),
+    fconv: (Conv2dShape, Conv2dWeights),
+    wcv: Tensor,
+    bias: Tensor,
+    ray: Tensor,
+    ctx_out: Tensor,
+}
+
+/// The RCCV of all three levels, for up to `views` keyframe slots.
+pub struct RccvStage {
+    ctx: Arc<Context>,
+    d: usize,
+    c: usize,
+    cv_h: usize,
+    cv_w: usize,
+    views: usize,
+    slot: ParamBuffer,
+    levels: Vec<LevelStage>,
+}
+
+impl RccvStage {
+    /// `sizes[l]` = (h, w) of level l's 2D features (30×40, 60×80, 120×160
+    /// at 640×480); `(cv_h, cv_w)` the cost volume's size (60×80).
+    pub fn new(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        views: usize,
+        cv_size: (usize, usize),
+        sizes: [(usize, usize); 3],
+    ) -> Result<RccvStage> {
+        let cfg = model.config();
+        let (d, c) = (cfg.depth_planes, cfg.cv_channels);
+        let mut levels = Vec::new();
+        for (li, level) in Level::ALL.into_iter().enumerate() {
+            let (h, w) = sizes[li];
+            let cha = cfg.cha(level);
+            let name = level.name();
+            let enc_shape = Conv2dShape::same(d + cha, d + cha, 3, 1).act(Act::Leaky(0.2));
+            let enc = Conv2dWeights::load(
+                ctx,
+                model,
+                &format!("cv_global_encoder.{name}.0"),
+                &enc_shape,
+            )?;
+            // Split the grouped weight [(cha + C)·9, D·C] into its F' rows and CV rows.
+            let wname = format!("unshared_conv.{name}.weight");
+            let wt = model.get(&wname, &[(cha + c) * 9, d * c])?;
+            let split = cha * 9 * d * c;
+            let f_shape = Conv2dShape::same(cha, d * c, 3, 1);
+            let storage = match ctx.storage() {
+                crate::vk::StorageMode::F16 => DType::F16,
+                crate::vk::StorageMode::F32 => DType::F32,
+            };
+            let fconv = Conv2dWeights {
+                weight: Tensor::from_f32(
+                    ctx,
+                    &format!("{wname}[F']"),
+                    &[cha * 9, d * c],
+                    storage,
+                    &wt.data[..split],
+                )?,
+                bias: None,
+            };
+            let wcv = Tensor::from_f32(
+                ctx,
+                &format!("{wname}[CV]"),
+                &[c * 9, d * c],
+                DType::F32,
+                &wt.data[split..],
+            )?;
+            let bias = crate::weights::upload_f32(
+                ctx,
+                model,
+                &format!("unshared_conv.{name}.bias"),
+                &[d * c],
+            )?;
+            let act = |n: &str, shape: &[usize]| {
+                Tensor::activation(ctx, &format!("rccv.{name}.{n}"), shape)
+            };
+            levels.push(LevelStage {
+                level,
+                h,
+                w,
+                cha,
+                cat: act("cat", &[d + cha, h, w])?,
+                genc: act("global", &[d + cha, h, w])?,
+                yf: act("ctx_feature_part", &[d * c, h, w])?,
+                enc: (enc_shape, enc),
+                fconv: (f_shape, fconv),
+                wcv,
+                bias,
+                ray: act("ray", &[views, h, w, d])?,
+                ctx_out: act("ctx", &[views, d, h, w, c])?,
+            });
+        }
+        Ok(RccvStage {
+            ctx: ctx.clone(),
+            d,
+            c,
+            cv_h: cv_size.0,
+            cv_w: cv_size.1,
+            views,
+            slot: ParamBuffer::new(ctx, "rccv.slot", 16)?,
+            levels,
+        })
+    }
+
+    /// Scene-wide ray feature `[V][h][w][D]` of a level.
+    pub fn ray(&self, level: Level) -> &Tensor {
+        &self.levels[level.index()].ray
+    }
+    /// Scene-wide contextual part `[V][D][h][w][C]` of a level.
+    pub fn ctx(&self, level: Level) -> &Tensor {
+        &self.levels[level.index()].ctx_out
+    }
+    /// Device bytes per keyframe of a level: (ray, ctx).
+    pub fn bytes_per_keyframe(&self, level: Level) -> (usize, usize) {
+        let l = &self.levels[level.index()];
+        layout::rccv_bytes(l.h, l.w, self.d, self.c, l.ray.dtype().size())
+    }
+
+    /// FLOPs per keyframe, all levels (BASELINES.md §4 rule).
+    pub fn flops(&self) -> u64 {
+        self.levels
+            .iter()
+            .map(|l| {
+                let hw = (l.h * l.w) as u64;
+                let (d, c, cha) = (self.d as u64, self.c as u64, l.cha as u64);
+                2 * hw * 9 * ((d + cha) * (d + cha) + c * d * (cha + c))
+            })
+            .sum()
+    }
+
+    /// Chooses the keyframe slot written by the next submit.
+    pub fn set_slot(&self, v: u32) -> Result<()> {
+        if v as usize >= self.views {
+            return Err(Error::invalid(
+                "RCCV slot",
+                format!("{v} >= {} keyframe slots", self.views),
+            ));
+        }
+        self.slot.write(0, &[v])
+    }
+
+    /// Appends the three levels: `cv` is the keyframe's cost volume
+    /// `[C, D, cv_h, cv_w]`, `features[l]` its 2D feature F_ℓ `[cha, h, w]`.
+    pub fn record(&self, g: &mut Graph, cv: &Tensor, features: [&Tensor; 3]) -> Result<()> {
+        let ctx = &self.ctx;
+        check_storage(ctx, cv)?;
+        if cv.numel() != self.c * self.d * self.cv_h * self.cv_w {
+            return Err(Error::tensor(
+                cv.name(),
+                format!(
+                    "expected [{}, {}, {}, {}]",
+                    self.c, self.d, self.cv_h, self.cv_w
+                ),
+            ));
+        }
+        let cat_p = pipeline::<RccvPush>(ctx, &registry::RCCV_CAT, &CAT_ACCESS, &[])?;
+        let pack_p = pipeline::<RccvPush>(ctx, &registry::RCCV_PACK, &PACK_ACCESS, &[])?;
+        for (l, f) in self.levels.iter().zip(features) {
+            check_storage(ctx, f)?;
+            if f.shape() != [l.cha, l.h, l.w] {
+                return Err(Error::tensor(
+                    f.name(),
+                    format!("expected [{}, {}, {}]", l.cha, l.h, l.w),
+                ));
+            }
+            let name = l.level.name();
+            let hw = l.h * l.w;
+            let elem = f.dtype().size() as u64;
+            let push = RccvPush {
+                d: self.d as u32,
+                c: self.c as u32,
+                h: l.h as u32,
+                w: l.w as u32,
+                cv_h: self.cv_h as u32,
+                cv_w: self.cv_w as u32,
+                _pad: [0; 2],
+            };
+            let planes = Binding::range(l.cat.buffer(), 0, (self.d * hw) as u64 * elem);
+            g.dispatch(
+                &format!("rccv.{name}.cat"),
+                &cat_p,
+                &[cv.into(), planes],
+                &push,
+                Dispatch::cover((self.d * hw) as u64, cat_p.workgroup_size()[0]),
+            )?;
+            let feat_dst = Binding::range(
+                l.cat.buffer(),
+                (self.d * hw) as u64 * elem,
+                (l.cha * hw) as u64 * elem,
+            );
+            g.copy(
+                &format!("rccv.{name}.feature"),
+                Binding::range(f.buffer(), 0, (l.cha * hw) as u64 * elem),
+                feat_dst,
+            )?;
+            conv2d::record(
+                g,
+                ctx,
+                &format!("rccv.{name}.global_encoder"),
+                &l.enc.0,
+                &l.enc.1,
+                Slice::all(&l.cat)?,
+                None,
+                None,
+                Slice::all(&l.genc)?,
+            )?;
+            conv2d::record(
+                g,
+                ctx,
+                &format!("rccv.{name}.unshared_conv"),
+                &l.fconv.0,
+                &l.fconv.1,
+                Slice::channels(&l.genc, self.d, l.cha)?,
+                None,
+                None,
+                Slice::all(&l.yf)?,
+            )?;
+            let slot = Binding::range(self.slot.buffer(), 0, 4);
+            let ray = Binding::from(&l.ray);
+            let ctx_b = Binding::from(&l.ctx_out);
+            g.dispatch(
+                &format!("rccv.{name}.pack"),
+                &pack_p,
+                &[
+                    (&l.genc).into(),
+                    (&l.yf).into(),
+                    cv.into(),
+                    (&l.wcv).into(),
+                    (&l.bias).into(),
+                    slot,
+                    ray,
+                    ctx_b,
+                ],
+                &push,
+                Dispatch::cover(hw as u64, pack_p.workgroup_size()[0]),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// CPU twin of one level (f32): the resize, both convs and the layout, for
+/// tests. `cv` `[C, D, cv_h, cv_w]`, `feat` `[cha, h, w]`; returns
+/// (F_cr as `[h][w][D]`, ctx as `[D][h][w][C]`).
+#[allow(clippy::too_many_arguments)]
+pub fn reference(
+    model: &HostModel,
+    level: Level,
+    cv: &[f32],
+    cv_size: (usize, usize),
+    feat: &[f32],
+    h: usize,
+    w: usize,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let cfg = model.config();
+    let (d, c, cha) = (cfg.depth_planes, cfg.cv_channels, cfg.cha(level));
+    let name = level.name();
+    let (ch, cw) = cv_size;
+    let hw = h * w;
+    let sy = |y: usize| ((y as f32 * (ch as f32 / h as f32)).floor() as usize).min(ch - 1);
+    let sx = |x: usize| ((x as f32 * (cw as f32 / w as f32)).floor() as usize).min(cw - 1);
+    // resized CV [C, D, h, w]
+    let mut cvr = vec![0f32; c * d * hw];
+    for q in 0..c * d {
+        for y in 0..h {
+            for x in 0..w {
+                cvr[q * hw + y * w + x] = cv[q * ch * cw + sy(y) * cw + sx(x)];
+            }
+        }
+    }
+    let mut cat = cvr[(c - 1) * d * hw..c * d * hw].to_vec();
+    cat.extend_from_slice(feat);
+    let enc_shape = Conv2dShape::same(d + cha, d + cha, 3, 1).act(Act::Leaky(0.2));
+    let ew = model.get(
+        &format!("cv_global_encoder.{name}.0.weight"),
+        &[(d + cha) * 9, d + cha],
+    )?;
+    let eb = model.get(&format!("cv_global_encoder.{name}.0.bias"), &[d + cha])?;
+    let genc = conv2d::reference(
+        &enc_shape,
+        &conv2d::HostConv {
+            weight: &ew.data,
+            bias: Some(&eb.data),
+            prologue: None,
+        },
+        &cat,
+        h,
+        w,
+        None,
+    );
+    // grouped conv input per group g: [F' (cha), CV_l[:, g] (C)]
+    let uw = model.get(
+        &format!("unshared_conv.{name}.weight"),
+        &[(cha + c) * 9, d * c],
+    )?;
+    let ub = model.get(&format!("unshared_conv.{name}.bias"), &[d * c])?;
+    let mut xin = vec![0f32; d * (cha + c) * hw];
+    for g in 0..d {
+        let base = g * (cha + c) * hw;
+        xin[base..base + cha * hw].copy_from_slice(&genc[d * hw..(d + cha) * hw]);
+        for q in 0..c {
+            let src = (q * d + g) * hw;
+            xin[base + (cha + q) * hw..base + (cha + q + 1) * hw]
+                .copy_from_slice(&cvr[src..src + hw]);
+        }
+    }
+    let gshape = Conv2dShape::same(d * (cha + c), d * c, 3, 1).groups(d);
+    let y = conv2d::reference(
+        &gshape,
+        &conv2d::HostConv {
+            weight: &uw.data,
+            bias: Some(&ub.data),
+            prologue: None,
+        },
+        &xin,
+        h,
+        w,
+        None,
+    );
+    let mut ray = vec![0f32; hw * d];
+    let mut ctx = vec![0f32; d * hw * c];
+    for p in 0..hw {
+        for dd in 0..d {
+            ray[p * d + dd] = genc[dd * hw + p];
+        }
+    }
+    for g in 0..d {
+        for p in 0..hw {
+            for cc in 0..c {
+                ctx[(g * hw + p) * c + cc] = y[(g * c + cc) * hw + p];
+            }
+        }
+    }
+    Ok((ray, ctx))
+}

@@ -1,0 +1,153 @@
+//! RCCV (MODEL.md §4): parity with the case-a goldens of keyframe 0 from the
+//! golden cost volume and 2D features, and the CPU twin on odd sizes.
+
+use crate::common::*;
+use cvrecon_engine::model::Level;
+use cvrecon_engine::rccv::{self, RccvStage};
+use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
+
+const SIZES: [(usize, usize); 3] = [(30, 40), (60, 80), (120, 160)];
+
+fn storage_dtype(s: StorageMode) -> DType {
+    match s {
+        StorageMode::F16 => DType::F16,
+        StorageMode::F32 => DType::F32,
+    }
+}
+
+fn parity(storage: StorageMode) {
+    let (Some(golden), Some(model)) = (case_a_golden(), case_a_model()) else {
+        return;
+    };
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    let (d, c) = (model.config().depth_planes, model.config().cv_channels);
+    let dt = storage_dtype(storage);
+    let cv = golden.f32("cost_volume.kf0").unwrap().data;
+    let cv_t = Tensor::from_f32(ctx, "cv", &[c, d, 60, 80], dt, &cv).unwrap();
+    let feats: Vec<Tensor> = Level::ALL
+        .iter()
+        .zip(SIZES)
+        .map(|(l, (h, w))| {
+            let f = golden
+                .f32(&format!("feats2d.{}.kf0", l.name()))
+                .unwrap()
+                .data;
+            Tensor::from_f32(ctx, l.name(), &[model.config().cha(*l), h, w], dt, &f).unwrap()
+        })
+        .collect();
+    let stage = RccvStage::new(ctx, model, 3, (60, 80), SIZES).unwrap();
+    stage.set_slot(1).unwrap();
+    let mut g = Graph::new("rccv");
+    stage
+        .record(&mut g, &cv_t, [&feats[0], &feats[1], &feats[2]])
+        .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    for (l, (h, w)) in Level::ALL.into_iter().zip(SIZES) {
+        let hw = h * w;
+        let ray = stage.ray(l).read_f32().unwrap();
+        let ray = &ray[hw * d..2 * hw * d]; // slot 1
+        let want = golden
+            .f32(&format!("rccv.{}.ray.kf0", l.name()))
+            .unwrap()
+            .data; // [D, h, w]
+        let got: Vec<f32> = (0..d * hw).map(|i| ray[(i % hw) * d + i / hw]).collect();
+        let (mx, mn) = rccv::TOLERANCE;
+        check_close(
+            &format!("[{storage:?}] rccv.{}.ray.kf0", l.name()),
+            &got,
+            &want,
+            mx,
+            mn,
+        );
+        let cx = stage.ctx(l).read_f32().unwrap();
+        let cx = &cx[d * hw * c..2 * d * hw * c];
+        let want = golden
+            .f32(&format!("rccv.{}.ctx.kf0", l.name()))
+            .unwrap()
+            .data; // [C, D, h, w]
+        let got: Vec<f32> = (0..c * d * hw)
+            .map(|i| {
+                let (q, r) = (i / (d * hw), i % (d * hw));
+                let (g_, p) = (r / hw, r % hw);
+                cx[(g_ * hw + p) * c + q]
+            })
+            .collect();
+        check_close(
+            &format!("[{storage:?}] rccv.{}.ctx.kf0", l.name()),
+            &got,
+            &want,
+            mx,
+            mn,
+        );
+        let (rb, cb) = stage.bytes_per_keyframe(l);
+        println!("rccv.{}: {rb} B ray + {cb} B ctx per keyframe", l.name());
+    }
+}
+
+#[test]
+fn rccv_parity_fp16() {
+    parity(StorageMode::F16);
+}
+
+#[test]
+fn rccv_parity_fp32() {
+    parity(StorageMode::F32);
+}
+
+#[test]
+fn rccv_matches_cpu_twin_on_odd_sizes() {
+    let Some(model) = case_a_model() else { return };
+    let gpu = Gpu::with_storage(StorageMode::F32);
+    let ctx = &gpu.ctx;
+    let (d, c) = (model.config().depth_planes, model.config().cv_channels);
+    let sizes = [(13, 17), (27, 37), (50, 71)];
+    let cv_size = (23, 31);
+    let mut r = rng(77);
+    let cv = random_vec(&mut r, c * d * cv_size.0 * cv_size.1, -1.0, 1.0);
+    let cv_t = Tensor::from_f32(ctx, "cv", &[c, d, cv_size.0, cv_size.1], DType::F32, &cv).unwrap();
+    let feats: Vec<Vec<f32>> = Level::ALL
+        .iter()
+        .zip(sizes)
+        .map(|(l, (h, w))| random_vec(&mut r, model.config().cha(*l) * h * w, -1.0, 1.0))
+        .collect();
+    let ft: Vec<Tensor> = Level::ALL
+        .iter()
+        .zip(sizes)
+        .zip(&feats)
+        .map(|((l, (h, w)), f)| {
+            Tensor::from_f32(
+                ctx,
+                l.name(),
+                &[model.config().cha(*l), h, w],
+                DType::F32,
+                f,
+            )
+            .unwrap()
+        })
+        .collect();
+    let stage = RccvStage::new(ctx, model, 1, cv_size, sizes).unwrap();
+    stage.set_slot(0).unwrap();
+    let mut g = Graph::new("rccv-twin");
+    stage
+        .record(&mut g, &cv_t, [&ft[0], &ft[1], &ft[2]])
+        .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    for ((l, (h, w)), f) in Level::ALL.into_iter().zip(sizes).zip(&feats) {
+        let (ray, cx) = rccv::reference(model, l, &cv, cv_size, f, h, w).unwrap();
+        check_close(
+            &format!("rccv twin {} ray", l.name()),
+            &stage.ray(l).read_f32().unwrap(),
+            &ray,
+            1e-4,
+            1e-5,
+        );
+        check_close(
+            &format!("rccv twin {} ctx", l.name()),
+            &stage.ctx(l).read_f32().unwrap(),
+            &cx,
+            1e-4,
+            1e-5,
+        );
+    }
+}
