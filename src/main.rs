@@ -3,6 +3,7 @@
 mod bench;
 mod common;
 mod parity;
+mod reconstruct;
 
 use clap::{Parser, Subcommand};
 use cvrecon_engine::vk::{enumerate_devices, Context, ContextOptions, DeviceInfo};
@@ -35,6 +36,17 @@ enum Command {
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+    },
+    /// Reconstruct a scene into a mesh (without arguments: the embedded demo).
+    Reconstruct {
+        #[command(flatten)]
+        scene: common::SceneArgs,
+        /// Output mesh (binary PLY).
+        #[arg(short, long, default_value = "cvrecon.ply")]
+        output: std::path::PathBuf,
+        /// Reconstruct only the first N coarse tiles (3.84 x 3.84 x 1.92 m each).
+        #[arg(long)]
+        tiles: Option<usize>,
     },
     /// Per-stage latency: GPU timestamps and wall times (median, p90).
     Bench {
@@ -171,6 +183,11 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Devices { json } => devices(*json),
+        Command::Reconstruct {
+            scene,
+            output,
+            tiles,
+        } => context(&cli).and_then(|ctx| reconstruct::run(&ctx, scene, output, *tiles)),
         Command::Bench {
             scene,
             stage,

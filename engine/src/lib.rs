@@ -5,12 +5,17 @@
 //! * [`model`]: the engine model file (written by `cvrecon-convert`).
 //! * [`scene`]: scene input, validation, keyframes, sources, grid and pose data.
 
+pub mod cost_volume;
 pub mod error;
 pub mod frontend;
+pub mod fusion;
 pub mod golden;
 pub mod layout;
+pub mod mesh;
 pub mod model;
 pub mod ops;
+pub mod pipeline;
+pub mod rccv;
 pub mod scene;
 pub mod sparse;
 pub mod vk;

@@ -4,6 +4,10 @@
 mod common;
 mod conv2d;
 mod core;
+mod cost_volume;
 mod dense_ops;
 mod frontend;
+mod mesh;
+mod rccv;
 mod sparse;
+mod fusion;

@@ -48,6 +48,11 @@ register! {
     INDIRECT_ARGS => "../shaders/indirect_args.comp";
     GATHER_SCALE => "../shaders/gather_scale.comp";
     COPY_VEC4 => "../shaders/copy_vec4.comp";
+    FUSION_SAMPLE => "../shaders/fusion_sample.comp";
+    FUSION_COUNT => "../shaders/fusion_count.comp";
+    FUSION_SCAN => "../shaders/fusion_scan.comp";
+    FUSION_PLACE => "../shaders/fusion_place.comp";
+    FUSION_TILE => "../shaders/fusion_tile.comp";
     SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
     SPARSE_ARGS => "../shaders/sparse_args.comp";
     SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";
@@ -58,6 +63,7 @@ register! {
     SPARSE_SCAN_REDUCE => "../shaders/sparse_scan_reduce.comp";
     SPARSE_SCAN_APPLY => "../shaders/sparse_scan_apply.comp";
     SPARSE_CONV => "../shaders/sparse_conv.comp";
+    SPARSE_CONV_XS => "../shaders/sparse_conv.comp", define X_SCALAR;
     SPARSE_LOGIT => "../shaders/sparse_logit.comp";
     SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";
     SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp";
@@ -70,4 +76,19 @@ register! {
     NORMALIZE_IMAGE => "../shaders/normalize_image.comp";
     VIEW_ENCODING => "../shaders/view_encoding.comp";
     FMA_PEAK => "../shaders/fma_peak.comp";
+    RCCV_CAT => "../shaders/rccv_cat.comp";
+    RCCV_PACK => "../shaders/rccv_pack.comp";
+    TSDF => "../shaders/tsdf.comp";
+    CV_PACK => "../shaders/cv_pack.comp";
+    CV_BASE => "../shaders/cv_base.comp";
+    CV_MLP => "../shaders/cv_mlp.comp";
+    CV_MLP_NO64 => "../shaders/cv_mlp.comp", define NO_INT64;
+    MC_ARGS => "../shaders/mc_args.comp";
+    MC_SCATTER => "../shaders/mc_scatter.comp";
+    MC_CLASSIFY => "../shaders/mc_classify.comp";
+    MC_SCAN_REDUCE => "../shaders/mc_scan_reduce.comp";
+    MC_SCAN_BLOCKS => "../shaders/mc_scan_blocks.comp";
+    MC_COMPACT => "../shaders/mc_compact.comp";
+    MC_EMIT_VERTS => "../shaders/mc_emit_verts.comp";
+    MC_EMIT_FACES => "../shaders/mc_emit_faces.comp";
 }

@@ -1,0 +1,881 @@
+//! Voxel sampling and multi-view fusion (MODEL.md §5): joins the per-keyframe
+//! RCCVs to the sparse UNet.
+//!
+//! # Data
+//!
+//! * Voxels: an `I32` coordinate tensor `[cap, 3]` or `[cap, 4]` (x, y, z[,
+//!   batch]) in level voxel units, and a `U32` count tensor whose element
+//!   `count_index` is N (written by the GPU; rows ≥ N are ignored). Voxel
+//!   centre = index·voxel size + origin, in f32 (§5.1; coarse positions of the
+//!   reference use a float64 formula per tile, up to 1 ulp apart: it flips no
+//!   visibility on case-a).
+//! * Views: a [`ViewParams`] parameter buffer, written per submit: origin,
+//!   voxel size, view count and one row-major 4×4 P = K4_s·T_w2c per
+//!   keyframe slot ([`view_matrix`] builds it exactly like the reference).
+//!   At most [`MAX_VIEWS`] keyframes per scene.
+//! * RCCVs ([`Rccv`]): the engine's compact FP16 layout of
+//!   [`crate::layout`]: ray `[V][h][w][D]`, ctx `[V][D][h][w][C]`, read
+//!   directly; no dense 5D volume is ever built. φ[0:D] =
+//!   bilinear(F_cr)·W_z (§5.5, last paragraph).
+//! * Output ([`UnetSlot`]): the fused feature (after the level LayerNorm) is
+//!   written into columns `[col_offset, col_offset + cha)` of row `i` of the
+//!   UNet input (`dst[i·row_stride + col_offset + c]`, storage dtype), next to
+//!   the upsampled previous-level features and logit (§5.11). No concat pass.
+//!
+//! # Kernels
+//!
+//! * [`Fusion::record`] records four dispatches, all sized on the GPU:
+//!   1. `fusion_count.comp`: per voxel the number of views that see it; a
+//!      voxel no view sees is finished here (its fused feature is the
+//!      LayerNorm bias β, §5.9); per 256-voxel block the row and voxel sums.
+//!   2. `fusion_scan.comp` (one workgroup): block offsets, totals, the tile
+//!      count and the tiles' indirect dispatch arguments.
+//!   3. `fusion_place.comp`: the list of seen voxels in order, with the
+//!      first row of each (exclusive prefix sums of the counts).
+//!   4. `fusion_tile.comp`: the whole of §5.1–5.9, one tile per workgroup.
+//!      Tile t takes the seen voxels whose first row lies in
+//!      `[t·T, (t+1)·T)`, T = 8·RB − max_views, so it never exceeds 8·RB rows.
+//!
+//!   A tile workgroup is one subgroup of 8 lanes (the device must have
+//!   subgroups of ≥ 8 with basic, ballot and arithmetic operations). It packs
+//!   the *visible* (voxel, view) rows of whole voxels into up to 8·RB rows
+//!   held in registers: invisible views can attend only to themselves and get
+//!   pooling weight e^(−9000) = 0, so neither the output nor any visible row
+//!   depends on them, and skipping them is exact. The n × cha sequence never
+//!   goes to memory. Why one bounded tile per workgroup: lavapipe (Mesa 22.3
+//!   gallivm) silently ends all loops of an invocation after 65535 loop
+//!   iterations in total, so a workgroup must not walk an unbounded voxel
+//!   range; inner loops are unrolled by 4 or 8 for the same reason. Linear layers broadcast 32
+//!   weight columns per vec4 load across the lanes and feed each one to RB
+//!   rows per lane (on lavapipe a memory load costs about as much as 30
+//!   FMAs, so this blocking is what the speed comes from); the LayerNorms in
+//!   front of the attention and MLP blocks are folded into the following
+//!   linear layers, and 1/√(head dim) into Q. Attention runs per voxel
+//!   across lanes with subgroup broadcasts; pooling uses subgroup sums.
+//! * `fusion_sample.comp` ([`record_sample`]): the projection / visibility /
+//!   sampling pieces on their own, per voxel over all views: visible-view
+//!   counts, and optionally every pair's (g, z, visible) and φ. For tests,
+//!   parity and debugging.
+//!
+//! CPU twins: [`reference`] (every piece, and the full fusion over all views
+//! with masks, from the unmodified weights).
+//!
+//! The masked-mean fusion of attention-free models (§5.10) is omitted:
+//! [`Fusion::new`] returns [`Error::Invalid`] for `attn_heads = 0` (the
+//! released code cannot run it with the RCCV either).
+//!
+//! ```ignore
+//! let fusion = Fusion::new(&ctx, &model, Level::Medium, n_keyframes)?;
+//! let views = ViewParams::new(&ctx, "medium.views", n_keyframes)?;
+//! views.write(origin, 0.08, &mats)?;            // per submit
+//! fusion.record(&mut g, "medium.fusion",
+//!     &Voxels { coords: &coords_m, count: &n_m, count_index: 0 },
+//!     &views, &Rccv { ray: &ray_m, ctx: &ctx_m },
+//!     &UnetSlot { dst: &input_m, row_stride: 137, col_offset: 96 })?;
+//! ```
+
+pub mod reference;
+
+use crate::error::{Error, Result};
+use crate::model::{HostModel, Level};
+use crate::ops::{check_storage, indirect, pipeline, registry};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
+use std::sync::Arc;
+
+pub use reference::{view_matrix, FusionWeights, Projection};
+
+/// Most keyframes a scene may use (tile rows hold a whole voxel).
+pub const MAX_VIEWS: usize = 64;
+/// Largest supported 2D feature width cha (register sections of the kernel).
+pub const MAX_CHA: usize = 96;
+/// Largest supported D + C + 1 (depth-MLP input).
+pub const MAX_MLP_INPUT: usize = 96;
+/// Default row slots per tile (8·RB rows).
+pub const DEFAULT_SLOTS: u32 = 16;
+
+/// Fused output against [`reference::fuse`] in FP16 storage, relative to the
+/// twin's RMS (max, mean): weights, RCCVs and the output are rounded to FP16.
+pub const TOLERANCE_F16: (f64, f64) = (5e-2, 5e-3);
+/// The same in FP32 storage (only summation order and folding differ).
+pub const TOLERANCE_F32: (f64, f64) = (2e-3, 2e-4);
+/// Sampled φ against [`reference::sample`] on the same (rounded) RCCV values.
+pub const SAMPLE_TOLERANCE: f64 = 1e-4;
+
+/// Feature-map scale of a level (1/16, 1/8, 1/4).
+pub fn level_scale(level: Level) -> f32 {
+    match level {
+        Level::Coarse => 1.0 / 16.0,
+        Level::Medium => 1.0 / 8.0,
+        Level::Fine => 1.0 / 4.0,
+    }
+}
+
+/// Sizes of one level's RCCV.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RccvDims {
+    pub h: usize,
+    pub w: usize,
+    pub depth: usize,
+    pub cv_channels: usize,
+}
+
+/// Words of the [`ViewParams`] header before the matrices.
+const HEADER_WORDS: usize = 8;
+
+/// Per-submit scene parameters of one level: origin, voxel size and one P
+/// matrix per keyframe slot (the slot order of the RCCV tensors).
+///
+/// Layout (u32 words, floats as bits): `[0..3)` origin, `[3]` voxel size,
+/// `[4]` view count, `[8 + 16v .. 8 + 16v + 16)` row-major P of view v.
+pub struct ViewParams {
+    buf: ParamBuffer,
+    max_views: usize,
+}
+
+impl ViewParams {
+    pub fn new(ctx: &Arc<Context>, name: &str, max_views: usize) -> Result<ViewParams> {
+        check_views(max_views)?;
+        let words = HEADER_WORDS + 16 * max_views;
+        Ok(ViewParams {
+            buf: ParamBuffer::new(ctx, name, (words * 4) as u64)?,
+            max_views,
+        })
+    }
+
+    /// Writes the values the next submit reads. At most `max_views` matrices.
+    pub fn write(&self, origin: [f32; 3], voxel_size: f32, mats: &[[f32; 16]]) -> Result<()> {
+        if mats.len() > self.max_views {
+            return Err(Error::invalid(
+                "fusion views",
+                format!(
+                    "{} keyframes exceed the {} this ViewParams was made for (at most {MAX_VIEWS})",
+                    mats.len(),
+                    self.max_views
+                ),
+            ));
+        }
+        let mut words = vec![0u32; HEADER_WORDS + 16 * mats.len()];
+        for a in 0..3 {
+            words[a] = origin[a].to_bits();
+        }
+        words[3] = voxel_size.to_bits();
+        words[4] = mats.len() as u32;
+        for (v, m) in mats.iter().enumerate() {
+            for (i, x) in m.iter().enumerate() {
+                words[HEADER_WORDS + 16 * v + i] = x.to_bits();
+            }
+        }
+        self.buf.write(0, &words)
+    }
+
+    pub fn max_views(&self) -> usize {
+        self.max_views
+    }
+    pub fn buffer(&self) -> &ParamBuffer {
+        &self.buf
+    }
+}
+
+fn check_views(n: usize) -> Result<()> {
+    if n == 0 || n > MAX_VIEWS {
+        return Err(Error::invalid(
+            "fusion",
+            format!("{n} keyframes per scene: the fusion supports 1..={MAX_VIEWS}"),
+        ));
+    }
+    Ok(())
+}
+
+/// The voxels of a level: coordinates and their GPU-side count.
+pub struct Voxels<'a> {
+    /// `I32 [cap, 3]` or `[cap, 4]`.
+    pub coords: &'a Tensor,
+    /// `U32`; element `count_index` is the voxel count.
+    pub count: &'a Tensor,
+    pub count_index: u32,
+}
+
+/// One level's RCCVs of all keyframe slots (engine/src/layout.rs).
+pub struct Rccv<'a> {
+    /// `[V, h, w, D]`, storage dtype.
+    pub ray: &'a Tensor,
+    /// `[V, D, h, w, C]`, storage dtype.
+    pub ctx: &'a Tensor,
+}
+
+/// Where the fused features go: columns `[col_offset, col_offset + cha)` of
+/// the UNet input rows.
+pub struct UnetSlot<'a> {
+    pub dst: &'a Tensor,
+    pub row_stride: u32,
+    pub col_offset: u32,
+}
+
+/// Optional per-pair outputs of [`record_sample`]: `geo` `F32 [cap, V, 5]`
+/// = (g_x, g_y, g_z, z, visible), `phi` `F32 [cap, V, D + C]`.
+pub struct SamplePairs<'a> {
+    pub geo: &'a Tensor,
+    pub phi: &'a Tensor,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct SamplePush {
+    pub count_index: u32,
+    pub coord_stride: u32,
+    pub cap: u32,
+    pub h: u32,
+    pub w: u32,
+    pub depth: u32,
+    pub cvc: u32,
+    pub want_pairs: u32,
+    pub view_stride: u32,
+}
+const _: () = assert!(std::mem::size_of::<SamplePush>() == 36);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct CountPush {
+    pub count_index: u32,
+    pub coord_stride: u32,
+    pub cap: u32,
+    pub h: u32,
+    pub w: u32,
+    pub depth: u32,
+    pub cvc: u32,
+    pub max_views: u32,
+    pub cha: u32,
+    pub beta: u32,
+    pub dst_stride: u32,
+    pub dst_col: u32,
+    pub nb: u32,
+}
+const _: () = assert!(std::mem::size_of::<CountPush>() == 52);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ScanPush {
+    pub count_index: u32,
+    pub cap: u32,
+    pub nb: u32,
+    pub tile_rows: u32,
+}
+const _: () = assert!(std::mem::size_of::<ScanPush>() == 16);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct PlacePush {
+    pub count_index: u32,
+    pub cap: u32,
+    pub nb: u32,
+}
+const _: () = assert!(std::mem::size_of::<PlacePush>() == 12);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct TilePush {
+    pub coord_stride: u32,
+    pub h: u32,
+    pub w: u32,
+    pub depth: u32,
+    pub cvc: u32,
+    pub cha: u32,
+    pub heads: u32,
+    pub n_steps: u32,
+    pub dst_stride: u32,
+    pub dst_col: u32,
+    pub ln4: u32,
+    pub max_views: u32,
+    pub tile_rows: u32,
+}
+const _: () = assert!(std::mem::size_of::<TilePush>() == 52);
+
+const SAMPLE_ACCESS: [Access; 8] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+    Access::Write,
+];
+const COUNT_ACCESS: [Access; 7] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+    Access::Write,
+];
+const SCAN_ACCESS: [Access; 6] = [
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+    Access::Write,
+    Access::Write,
+];
+const PLACE_ACCESS: [Access; 5] = [Access::Read, Access::Read, Access::Read, Access::Write, Access::Write];
+const TILE_ACCESS: [Access; 11] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+];
+/// Voxels per workgroup of the planning passes (fusion_count / fusion_place).
+const PLAN_BLOCK: u32 = 256;
+
+/// Checks coordinates and count; returns (cap, coordinate row stride).
+fn check_voxels(v: &Voxels<'_>) -> Result<(u32, u32)> {
+    let s = v.coords.shape();
+    if v.coords.dtype() != DType::I32 || s.len() != 2 || !(s[1] == 3 || s[1] == 4) {
+        return Err(Error::tensor(
+            v.coords.name(),
+            format!("voxel coordinates must be I32 [cap, 3|4], got {:?} {}", s, v.coords.dtype().name()),
+        ));
+    }
+    if v.count.dtype() != DType::U32 || v.count.numel() <= v.count_index as usize {
+        return Err(Error::tensor(
+            v.count.name(),
+            format!("voxel count must be U32 with an element {}", v.count_index),
+        ));
+    }
+    Ok((s[0] as u32, s[1] as u32))
+}
+
+/// Checks the RCCV tensors; returns their sizes and view slot count.
+fn check_rccv(ctx: &Context, r: &Rccv<'_>) -> Result<(RccvDims, usize)> {
+    check_storage(ctx, r.ray)?;
+    check_storage(ctx, r.ctx)?;
+    let (rs, cs) = (r.ray.shape(), r.ctx.shape());
+    if rs.len() != 4 || cs.len() != 5 {
+        return Err(Error::tensor(
+            r.ray.name(),
+            format!("RCCV ray must be [V, h, w, D] and ctx [V, D, h, w, C]; got {rs:?} and {cs:?}"),
+        ));
+    }
+    let dims = RccvDims {
+        h: rs[1],
+        w: rs[2],
+        depth: rs[3],
+        cv_channels: cs[4],
+    };
+    if cs[0] != rs[0] || cs[1] != dims.depth || cs[2] != dims.h || cs[3] != dims.w {
+        return Err(Error::tensor(
+            r.ctx.name(),
+            format!("RCCV ctx {cs:?} does not match ray {rs:?} ([V, D, h, w, C] vs [V, h, w, D])"),
+        ));
+    }
+    if dims.h < 2 || dims.w < 2 || dims.depth < 2 {
+        return Err(Error::tensor(r.ray.name(), "RCCV needs h, w, D >= 2"));
+    }
+    Ok((dims, rs[0]))
+}
+
+/// Records the projection / visibility / sampling pieces (`fusion_sample.comp`):
+/// `vis_count` (`U32 [cap]`) receives each voxel's visible-view count and, with
+/// `pairs`, every (voxel, view)'s projection and φ. Views beyond the RCCV slot
+/// count are not read.
+#[allow(clippy::too_many_arguments)]
+pub fn record_sample(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    voxels: &Voxels<'_>,
+    views: &ViewParams,
+    rccv: &Rccv<'_>,
+    vis_count: &Tensor,
+    pairs: Option<&SamplePairs<'_>>,
+) -> Result<()> {
+    let (cap, coord_stride) = check_voxels(voxels)?;
+    let (dims, slots) = check_rccv(ctx, rccv)?;
+    let view_stride = views.max_views().min(slots) as u32;
+    if vis_count.dtype() != DType::U32 || vis_count.numel() < cap as usize {
+        return Err(Error::tensor(vis_count.name(), format!("must be U32 [>= {cap}]")));
+    }
+    let nc = dims.depth + dims.cv_channels;
+    let (geo, phi) = match pairs {
+        Some(pp) => {
+            let pairs_n = cap as usize * view_stride as usize;
+            if pp.geo.dtype() != DType::F32 || pp.geo.numel() < pairs_n * 5 {
+                return Err(Error::tensor(pp.geo.name(), format!("must be F32 [{cap}, {view_stride}, 5]")));
+            }
+            if pp.phi.dtype() != DType::F32 || pp.phi.numel() < pairs_n * nc {
+                return Err(Error::tensor(pp.phi.name(), format!("must be F32 [{cap}, {view_stride}, {nc}]")));
+            }
+            (Binding::from(pp.geo), Binding::from(pp.phi))
+        }
+        // Never written when want_pairs = 0, but every binding needs a buffer.
+        None => (Binding::from(vis_count), Binding::from(vis_count)),
+    };
+    let p = pipeline::<SamplePush>(ctx, &registry::FUSION_SAMPLE, &SAMPLE_ACCESS, &[])?;
+    let wg = p.workgroup_size()[0];
+    let args = indirect::args_buffer(ctx, &format!("{label}.args"))?;
+    let d = indirect::record(g, ctx, &format!("{label}.args"), voxels.count, voxels.count_index, wg, &args)?;
+    let push = SamplePush {
+        count_index: voxels.count_index,
+        coord_stride,
+        cap,
+        h: dims.h as u32,
+        w: dims.w as u32,
+        depth: dims.depth as u32,
+        cvc: dims.cv_channels as u32,
+        want_pairs: u32::from(pairs.is_some()),
+        view_stride,
+    };
+    let bindings = [
+        voxels.count.into(),
+        voxels.coords.into(),
+        Binding::whole(views.buffer().buffer()),
+        rccv.ray.into(),
+        rccv.ctx.into(),
+        vis_count.into(),
+        geo,
+        phi,
+    ];
+    g.dispatch(label, &p, &bindings, &push, d)?;
+    Ok(())
+}
+
+/// Packed device form of one level's fusion weights.
+struct Packed {
+    /// Linear weights `[in, out_pad]` per step, storage dtype on upload.
+    weights: Vec<f32>,
+    /// Biases `[out_pad]` per step, then the level LayerNorm γ, β (f32).
+    biases: Vec<f32>,
+    program: Vec<u32>,
+    n_steps: u32,
+    ln4: u32,
+    /// Depth-MLP input width D + C + 1, padded to a multiple of 8.
+    nin: usize,
+    cha: usize,
+}
+
+const STEP_WORDS: usize = 12;
+const STEP_LINEAR: u32 = 0;
+const STEP_STATS: u32 = 1;
+const STEP_ATTN: u32 = 2;
+const MODE_STORE: u32 = 0;
+const MODE_ACC: u32 = 1;
+const MODE_RELU: u32 = 2;
+/// Register sections of fusion_tile.comp (floats within a row slot).
+const OFF_X: u32 = 0;
+const OFF_H: u32 = 96;
+const OFF_T: u32 = 192;
+/// Output columns per microkernel block (weights are padded to it).
+const OB: usize = 4;
+
+impl Packed {
+    /// A linear step; `class` selects the kernel's compile-time input width
+    /// (0: [`Packed::nin`], 1: cha, 2: 2·cha) that `inp` is padded to.
+    #[allow(clippy::too_many_arguments)]
+    fn linear(&mut self, w: &[f32], b: &[f32], inp: usize, out: usize, class: u32, src: u32, norm: bool, dst: u32, mode: u32) {
+        let out_pad = out.div_ceil(OB) * OB;
+        // Padded weight rows are zero (their inputs are finite register values).
+        let in_pad = [self.nin, self.cha, 2 * self.cha][class as usize];
+        let w4 = (self.weights.len() / 4) as u32;
+        for i in 0..in_pad {
+            for o in 0..out_pad {
+                self.weights.push(if i < inp && o < out { w[i * out + o] } else { 0.0 });
+            }
+        }
+        let b4 = (self.biases.len() / 4) as u32;
+        for o in 0..out_pad {
+            self.biases.push(if o < out { b[o] } else { 0.0 });
+        }
+        let step = [
+            STEP_LINEAR,
+            src,
+            u32::from(norm),
+            in_pad as u32,
+            w4,
+            out_pad as u32,
+            out as u32,
+            b4,
+            dst,
+            mode,
+            class,
+            0,
+        ];
+        self.program.extend_from_slice(&step);
+        self.n_steps += 1;
+    }
+
+    fn step(&mut self, kind: u32) {
+        let mut s = [0u32; STEP_WORDS];
+        s[0] = kind;
+        self.program.extend_from_slice(&s);
+        self.n_steps += 1;
+    }
+}
+
+/// Folds a preceding LayerNorm's affine (γ, β) into a linear layer:
+/// W' = diag(γ)·W, b' = b + β·W (both `[in, out]`).
+fn fold_norm(w: &[f32], b: &[f32], gamma: &[f32], beta: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let out = b.len();
+    let mut w2 = w.to_vec();
+    let mut b2: Vec<f64> = b.iter().map(|v| f64::from(*v)).collect();
+    for (i, (gi, bi)) in gamma.iter().zip(beta).enumerate() {
+        for o in 0..out {
+            w2[i * out + o] = w[i * out + o] * gi;
+            b2[o] += f64::from(*bi) * f64::from(w[i * out + o]);
+        }
+    }
+    (w2, b2.into_iter().map(|v| v as f32).collect())
+}
+
+fn pack(wts: &FusionWeights) -> Packed {
+    let cha = wts.cha;
+    let mut pk = Packed {
+        weights: Vec::new(),
+        biases: Vec::new(),
+        program: Vec::new(),
+        n_steps: 0,
+        ln4: 0,
+        nin: (wts.sample_width + 1).div_ceil(8) * 8,
+        cha,
+    };
+    let nin = wts.sample_width + 1;
+    pk.linear(&wts.depth_mlp.0, &wts.depth_mlp.1, nin, cha, 0, OFF_X, false, OFF_H, MODE_STORE);
+    let scale = 1.0 / ((cha / wts.heads) as f32).sqrt();
+    for l in &wts.layers {
+        pk.step(STEP_STATS);
+        let (mut w, mut b) = fold_norm(&l.in_proj.0, &l.in_proj.1, &l.norm1.0, &l.norm1.1);
+        // Q columns [0, cha) carry the attention scale.
+        for i in 0..cha {
+            for o in 0..cha {
+                w[i * 3 * cha + o] *= scale;
+            }
+        }
+        for v in b.iter_mut().take(cha) {
+            *v *= scale;
+        }
+        pk.linear(&w, &b, cha, 3 * cha, 1, OFF_H, true, OFF_T, MODE_STORE);
+        pk.step(STEP_ATTN);
+        pk.linear(&l.out_proj.0, &l.out_proj.1, cha, cha, 1, OFF_X, false, OFF_H, MODE_ACC);
+        pk.step(STEP_STATS);
+        let (w, b) = fold_norm(&l.fc1.0, &l.fc1.1, &l.norm2.0, &l.norm2.1);
+        pk.linear(&w, &b, cha, 2 * cha, 1, OFF_H, true, OFF_T, MODE_RELU);
+        pk.linear(&l.fc2.0, &l.fc2.1, 2 * cha, cha, 2, OFF_T, false, OFF_H, MODE_ACC);
+    }
+    pk.linear(&wts.proj_tsdf.0, &wts.proj_tsdf.1, cha, 1, 1, OFF_H, false, OFF_T, MODE_STORE);
+    pk.ln4 = (pk.biases.len() / 4) as u32;
+    pk.biases.extend_from_slice(&wts.norm.0);
+    pk.biases.extend_from_slice(&wts.norm.1);
+    while pk.biases.len() % 4 != 0 {
+        pk.biases.push(0.0);
+    }
+    pk
+}
+
+/// The fusion stage of one level: weights on the device and the fused kernel.
+pub struct Fusion {
+    ctx: Arc<Context>,
+    level: Level,
+    cha: usize,
+    heads: usize,
+    depth: usize,
+    cv_channels: usize,
+    max_views: usize,
+    slots: u32,
+    nin: u32,
+    n_steps: u32,
+    ln4: u32,
+    weights: Tensor,
+    biases: Tensor,
+    program: Tensor,
+}
+
+impl Fusion {
+    /// Uploads `mv_fusion.{level}.*` and `layer_norms.{level}.*` for scenes of
+    /// up to `max_views` keyframes (≤ [`MAX_VIEWS`]).
+    pub fn new(ctx: &Arc<Context>, model: &HostModel, level: Level, max_views: usize) -> Result<Fusion> {
+        Self::with_slots(ctx, model, level, max_views, DEFAULT_SLOTS)
+    }
+
+    /// As [`Fusion::new`] with `slots` row slots per tile (tiles of 8·slots
+    /// rows; 4, 8, 12 or 16, and 8·slots > max_views). Smaller tiles waste
+    /// less on sparse scenes and planning granularity, larger ones less on
+    /// per-tile overheads.
+    pub fn with_slots(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        level: Level,
+        max_views: usize,
+        slots: u32,
+    ) -> Result<Fusion> {
+        check_views(max_views)?;
+        let cfg = model.config();
+        if cfg.attn_heads == 0 {
+            return Err(reference::mean_mode_error());
+        }
+        let wts = FusionWeights::from_model(model, level)?;
+        let (cha, d, c) = (wts.cha, cfg.depth_planes, cfg.cv_channels);
+        let bad = |reason: String| Err(Error::invalid(format!("fusion ({level})"), reason));
+        if cha > MAX_CHA || cha % 8 != 0 {
+            return bad(format!("cha = {cha}: the kernel supports multiples of 8 up to {MAX_CHA}"));
+        }
+        if d + c + 1 > MAX_MLP_INPUT || d % 4 != 0 {
+            return bad(format!(
+                "D = {d}, C = {c}: the kernel needs D a multiple of 4 and D + C + 1 <= {MAX_MLP_INPUT}"
+            ));
+        }
+        if cha % cfg.attn_heads != 0 || (cha / cfg.attn_heads) % 4 != 0 {
+            return bad(format!(
+                "{} heads on cha = {cha}: the kernel needs a head width that is a multiple of 4",
+                cfg.attn_heads
+            ));
+        }
+        if !(4..=16).contains(&slots) || slots % 4 != 0 || (8 * slots as usize) <= max_views {
+            return bad(format!(
+                "{slots} row slots per tile: need 4, 8, 12 or 16, and 8·slots > {max_views} keyframes"
+            ));
+        }
+        if ctx.info().subgroup_size < 8 {
+            return bad(format!(
+                "the fused kernel needs subgroups of at least 8 lanes; device has {}",
+                ctx.info().subgroup_size
+            ));
+        }
+        let pk = pack(&wts);
+        let storage = match ctx.storage() {
+            crate::vk::StorageMode::F16 => DType::F16,
+            crate::vk::StorageMode::F32 => DType::F32,
+        };
+        let weights = Tensor::from_f32(ctx, &format!("fusion.{level}.weights"), &[pk.weights.len()], storage, &pk.weights)?;
+        let biases = Tensor::from_f32(ctx, &format!("fusion.{level}.biases"), &[pk.biases.len()], DType::F32, &pk.biases)?;
+        let program = Tensor::from_u32(ctx, &format!("fusion.{level}.program"), &[pk.program.len()], &pk.program)?;
+        let f = Fusion {
+            ctx: ctx.clone(),
+            level,
+            cha,
+            heads: cfg.attn_heads,
+            depth: d,
+            cv_channels: c,
+            max_views,
+            slots,
+            nin: pk.nin as u32,
+            n_steps: pk.n_steps,
+            ln4: pk.ln4,
+            weights,
+            biases,
+            program,
+        };
+        // Create (and check) the pipeline now, not at the first record.
+        f.pipeline()?;
+        Ok(f)
+    }
+
+    fn pipeline(&self) -> Result<Arc<crate::vk::Pipeline>> {
+        pipeline::<TilePush>(
+            &self.ctx,
+            &registry::FUSION_TILE,
+            &TILE_ACCESS,
+            &[
+                (0, SpecValue::U32(self.slots)),
+                (1, SpecValue::U32(self.nin)),
+                (2, SpecValue::U32(self.cha as u32)),
+                (3, SpecValue::U32(2 * self.cha as u32)),
+            ],
+        )
+    }
+
+    pub fn level(&self) -> Level {
+        self.level
+    }
+    /// Width of the fused feature (cha).
+    pub fn channels(&self) -> usize {
+        self.cha
+    }
+    pub fn max_views(&self) -> usize {
+        self.max_views
+    }
+
+    /// Records the fusion of the voxels into `out`. `views` must have been
+    /// made for at most `max_views` keyframes; `rccv` holds at least as many
+    /// keyframe slots as `views` will announce.
+    pub fn record(
+        &self,
+        g: &mut Graph,
+        label: &str,
+        voxels: &Voxels<'_>,
+        views: &ViewParams,
+        rccv: &Rccv<'_>,
+        out: &UnetSlot<'_>,
+    ) -> Result<()> {
+        let ctx = &self.ctx;
+        let (cap, coord_stride) = check_voxels(voxels)?;
+        let (dims, slots) = check_rccv(ctx, rccv)?;
+        if dims.depth != self.depth || dims.cv_channels != self.cv_channels {
+            return Err(Error::tensor(
+                rccv.ray.name(),
+                format!(
+                    "RCCV has D = {}, C = {}; the model has D = {}, C = {}",
+                    dims.depth, dims.cv_channels, self.depth, self.cv_channels
+                ),
+            ));
+        }
+        if views.max_views() > self.max_views || views.max_views() > slots {
+            return Err(Error::invalid(
+                label.to_string(),
+                format!(
+                    "ViewParams for {} keyframes, but the fusion was built for {} and the RCCVs hold {slots}",
+                    views.max_views(),
+                    self.max_views
+                ),
+            ));
+        }
+        check_storage(ctx, out.dst)?;
+        let stride = out.row_stride as usize;
+        if out.col_offset as usize + self.cha > stride || out.dst.numel() < cap as usize * stride {
+            return Err(Error::tensor(
+                out.dst.name(),
+                format!(
+                    "UNet input slot [{}, {}) of rows of {stride} for {cap} voxels does not fit {} elements",
+                    out.col_offset,
+                    out.col_offset as usize + self.cha,
+                    out.dst.numel()
+                ),
+            ));
+        }
+        let nb = cap.div_ceil(PLAN_BLOCK).max(1);
+        let u32t = |name: &str, n: usize| Tensor::new(ctx, &format!("{label}.{name}"), &[n.max(1)], DType::U32);
+        let cnt = u32t("visible", cap as usize)?;
+        let blocks = u32t("blocks", 2 * nb as usize)?;
+        let offsets = u32t("offsets", 2 * nb as usize)?;
+        let meta = u32t("meta", 4)?;
+        let list = u32t("list", cap as usize)?;
+        let starts = u32t("starts", cap as usize + 1)?;
+        let tile_args = indirect::args_buffer(ctx, &format!("{label}.tile_args"))?;
+        let plan_args = indirect::args_buffer(ctx, &format!("{label}.plan_args"))?;
+        let max_views = views.max_views() as u32;
+        let tile_rows = 8 * self.slots - max_views;
+
+        let params = Binding::whole(views.buffer().buffer());
+        let plan = indirect::record(
+            g,
+            ctx,
+            &format!("{label}.plan_args"),
+            voxels.count,
+            voxels.count_index,
+            PLAN_BLOCK,
+            &plan_args,
+        )?;
+        let pc = pipeline::<CountPush>(ctx, &registry::FUSION_COUNT, &COUNT_ACCESS, &[])?;
+        g.dispatch(
+            &format!("{label}.count"),
+            &pc,
+            &[
+                voxels.count.into(),
+                voxels.coords.into(),
+                params.clone(),
+                (&self.biases).into(),
+                (&cnt).into(),
+                (&blocks).into(),
+                out.dst.into(),
+            ],
+            &CountPush {
+                count_index: voxels.count_index,
+                coord_stride,
+                cap,
+                h: dims.h as u32,
+                w: dims.w as u32,
+                depth: dims.depth as u32,
+                cvc: dims.cv_channels as u32,
+                max_views,
+                cha: self.cha as u32,
+                beta: 4 * self.ln4 + self.cha as u32,
+                dst_stride: out.row_stride,
+                dst_col: out.col_offset,
+                nb,
+            },
+            plan.clone(),
+        )?;
+        let ps = pipeline::<ScanPush>(ctx, &registry::FUSION_SCAN, &SCAN_ACCESS, &[])?;
+        g.dispatch(
+            &format!("{label}.scan"),
+            &ps,
+            &[
+                voxels.count.into(),
+                (&blocks).into(),
+                (&offsets).into(),
+                (&meta).into(),
+                Binding::range(&tile_args, 0, 12),
+                (&starts).into(),
+            ],
+            &ScanPush {
+                count_index: voxels.count_index,
+                cap,
+                nb,
+                tile_rows,
+            },
+            Dispatch::Fixed([1, 1, 1]),
+        )?;
+        let pp = pipeline::<PlacePush>(ctx, &registry::FUSION_PLACE, &PLACE_ACCESS, &[])?;
+        g.dispatch(
+            &format!("{label}.place"),
+            &pp,
+            &[
+                voxels.count.into(),
+                (&cnt).into(),
+                (&offsets).into(),
+                (&list).into(),
+                (&starts).into(),
+            ],
+            &PlacePush {
+                count_index: voxels.count_index,
+                cap,
+                nb,
+            },
+            plan,
+        )?;
+        let p = self.pipeline()?;
+        let push = TilePush {
+            coord_stride,
+            h: dims.h as u32,
+            w: dims.w as u32,
+            depth: dims.depth as u32,
+            cvc: dims.cv_channels as u32,
+            cha: self.cha as u32,
+            heads: self.heads as u32,
+            n_steps: std::env::var("FZ_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(self.n_steps), // FZHACK
+            dst_stride: out.row_stride,
+            dst_col: out.col_offset,
+            ln4: self.ln4,
+            max_views,
+            tile_rows,
+        };
+        g.dispatch(
+            &format!("{label}.tiles"),
+            &p,
+            &[
+                (&meta).into(),
+                (&list).into(),
+                (&starts).into(),
+                voxels.coords.into(),
+                params,
+                rccv.ray.into(),
+                rccv.ctx.into(),
+                (&self.weights).into(),
+                (&self.biases).into(),
+                (&self.program).into(),
+                out.dst.into(),
+            ],
+            &push,
+            Dispatch::Indirect {
+                buffer: tile_args,
+                offset: 0,
+            },
+        )?;
+        Ok(())
+    }
+}

@@ -1,0 +1,74 @@
+#version 450
+// Fusion planning, pass 1 of 3 (see engine/src/fusion/mod.rs): per voxel
+// the number of views that see it (MODEL.md §5.3), per 256-voxel block the
+// sums of rows (visible pairs) and of voxels with at least one row. A voxel
+// no view sees gets its fused feature right here: pooling gives 0, and the
+// level LayerNorm of 0 is its bias beta (§5.9).
+#include "common.glsl"
+
+layout(local_size_x = 256) in;
+
+layout(std430, binding = 0) readonly buffer Count { uint count[]; };
+layout(std430, binding = 1) readonly buffer Coords { int coords[]; };
+layout(std430, binding = 2) readonly buffer Params { uint params[]; };
+layout(std430, binding = 3) readonly buffer Bias { float bias[]; };
+layout(std430, binding = 4) writeonly buffer Cnt { uint cnt[]; };
+layout(std430, binding = 5) writeonly buffer Blocks { uint blocks[]; }; // [2 * NB]: rows, voxels
+layout(std430, binding = 6) writeonly buffer Dst { STORE_T dst[]; };
+
+layout(push_constant) uniform Push {
+    uint count_index;
+    uint coord_stride;
+    uint cap;
+    uint h;
+    uint w;
+    uint depth;
+    uint cvc;
+    uint max_views;
+    uint cha;
+    uint beta;       // float index of the LayerNorm beta in Bias
+    uint dst_stride;
+    uint dst_col;
+    uint nb;         // block count of the capacity (offset of the voxel sums)
+} p;
+
+#include "fusion_common.glsl"
+
+shared uint s_rows[256];
+shared uint s_vox[256];
+
+void main() {
+    uint i = gl_GlobalInvocationID.x;
+    uint l = gl_LocalInvocationID.x;
+    uint n = min(count[p.count_index], p.cap);
+    uint seen = 0u;
+    if (i < n) {
+        ivec3 idx = ivec3(coords[i * p.coord_stride], coords[i * p.coord_stride + 1u],
+                          coords[i * p.coord_stride + 2u]);
+        vec3 pos = voxel_position(idx);
+        uint views = min(params[FP_VIEWS], p.max_views);
+        for (uint v = 0u; v < views; v++) {
+            vec4 g;
+            seen += project(pos, v, g) ? 1u : 0u;
+        }
+        cnt[i] = seen;
+        if (seen == 0u) {
+            uint row = i * p.dst_stride + p.dst_col;
+            for (uint c = 0u; c < p.cha; c++) dst[row + c] = STORE_T(bias[p.beta + c]);
+        }
+    }
+    s_rows[l] = seen;
+    s_vox[l] = seen > 0u ? 1u : 0u;
+    barrier();
+    for (uint s = 128u; s > 0u; s >>= 1) {
+        if (l < s) {
+            s_rows[l] += s_rows[l + s];
+            s_vox[l] += s_vox[l + s];
+        }
+        barrier();
+    }
+    if (l == 0u && gl_WorkGroupID.x < p.nb) {
+        blocks[gl_WorkGroupID.x] = s_rows[0];
+        blocks[p.nb + gl_WorkGroupID.x] = s_vox[0];
+    }
+}

@@ -1,0 +1,68 @@
+#version 450
+// Fusion planning, pass 2 of 3: exclusive scan of the block sums (one
+// workgroup), the totals, and the tile count with its indirect dispatch
+// arguments. Tile t takes the voxels whose first row lies in
+// [t * tile_rows, (t + 1) * tile_rows); tile_rows = 8 * RB - max_views, so a
+// tile never holds more than 8 * RB rows.
+
+layout(local_size_x = 256) in;
+
+layout(std430, binding = 0) readonly buffer Count { uint count[]; };
+layout(std430, binding = 1) readonly buffer Blocks { uint blocks[]; };
+layout(std430, binding = 2) writeonly buffer Offsets { uint offsets[]; }; // [2 * NB]
+layout(std430, binding = 3) writeonly buffer Meta { uint meta[]; };       // voxels with rows, rows, tiles
+layout(std430, binding = 4) writeonly buffer Args { uint args[]; };
+layout(std430, binding = 5) writeonly buffer Starts { uint starts[]; };  // row start per listed voxel
+
+layout(push_constant) uniform Push {
+    uint count_index;
+    uint cap;
+    uint nb;
+    uint tile_rows;
+} p;
+
+shared uint s_rows[256];
+shared uint s_vox[256];
+
+void main() {
+    uint l = gl_LocalInvocationID.x;
+    uint n = min(count[p.count_index], p.cap);
+    uint nblocks = (n + 255u) / 256u;
+    uint per = (nblocks + 255u) / 256u;
+    uint b0 = min(l * per, nblocks), b1 = min(b0 + per, nblocks);
+    uint r = 0u, v = 0u;
+    for (uint b = b0; b < b1; b++) {
+        r += blocks[b];
+        v += blocks[p.nb + b];
+    }
+    s_rows[l] = r;
+    s_vox[l] = v;
+    barrier();
+    if (l == 0u) {
+        uint ar = 0u, av = 0u;
+        for (uint k = 0u; k < 256u; k++) {
+            uint tr = s_rows[k], tv = s_vox[k];
+            s_rows[k] = ar;
+            s_vox[k] = av;
+            ar += tr;
+            av += tv;
+        }
+        uint tiles = (ar + p.tile_rows - 1u) / p.tile_rows;
+        meta[0] = av;
+        meta[1] = ar;
+        meta[2] = tiles;
+        args[0] = max(tiles, 1u);
+        args[1] = 1u;
+        args[2] = 1u;
+        starts[av] = ar; // sentinel: the end of the last voxel's rows
+    }
+    barrier();
+    r = s_rows[l];
+    v = s_vox[l];
+    for (uint b = b0; b < b1; b++) {
+        offsets[b] = r;
+        offsets[p.nb + b] = v;
+        r += blocks[b];
+        v += blocks[p.nb + b];
+    }
+}

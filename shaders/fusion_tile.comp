@@ -1,0 +1,422 @@
+#version 450
+// Multi-view fusion of MODEL.md §5 in one kernel: voxel projection and
+// visibility, RCCV sampling, depth MLP, the pre-norm transformer encoder
+// layers, softmax pooling and the level's LayerNorm, written straight into
+// the UNet input slot. The (voxel, view) sequence never leaves registers.
+//
+// Layout (see engine/src/fusion/mod.rs for the why):
+// * A workgroup is one subgroup of 8 lanes and one tile: the voxels whose
+//   first row lies in [t * tile_rows, (t + 1) * tile_rows) of the plan
+//   (fusion_count / fusion_scan / fusion_place). A tile packs the *visible*
+//   (voxel, view) rows of whole voxels densely: row r lives in lane r % 8,
+//   slot r / 8 (RB slots, up to 8·RB rows). Invisible views are skipped
+//   entirely: they can attend only to themselves and have pooling weight 0,
+//   so no visible row and no output depends on them (exact, §5.7–5.8).
+// * Lavapipe (gallivm) ends every loop of an invocation once all loops
+//   together have run 65535 iterations, silently. Hence one bounded tile per
+//   workgroup, and inner loops unrolled by 4 or 8 (worst case ~55k).
+// * Each lane keeps its rows' activations in a private array R
+//   (RS floats per slot: sections X/O, H, T below).
+// * Linear layers: a register-blocked microkernel (linear_step below); f32
+//   accumulation.
+// * The step list (program buffer) sequences linear / LayerNorm-statistics /
+//   attention steps so each piece of code exists once.
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_arithmetic : require
+#extension GL_EXT_control_flow_attributes : require
+#include "common.glsl"
+
+layout(local_size_x = 8) in;
+// Row slots per tile (a multiple of 4, at most RB_MAX; 8 * RB > views).
+layout(constant_id = 0) const uint RB = 16;
+// Linear input widths: depth-MLP input D + C + 1 padded to a multiple of 8,
+// cha and 2 cha (separate constants: naga cannot reflect spec-constant
+// arithmetic).
+layout(constant_id = 1) const uint NIN = 40;
+layout(constant_id = 2) const uint CHA = 80;
+layout(constant_id = 3) const uint CHA2 = 160;
+
+#define RB_MAX 16
+#define MAX_IN 192       // widest linear input (2 cha)
+#define RS 480u          // private floats per row slot
+#define OFF_X 0u         // depth-MLP input [D + C + 1]; later the attention output O
+#define OFF_H 96u        // residual stream [cha]
+#define OFF_T 192u       // Q|K|V [3 cha], MLP hidden [2 cha], pooling logit [1]
+#define MAX_ROWS 128
+#define MAX_VOX 128
+#define KEY_WIN 17       // key slots a query slot can see (voxel of <= 64 rows, both sides)
+
+#define STEP_LINEAR 0u
+#define STEP_STATS 1u
+#define STEP_ATTN 2u
+#define MODE_STORE 0u
+#define MODE_ACC 1u
+#define MODE_RELU 2u
+#define STEP_WORDS 12u
+// Ballot bit counts are done with bitCount on .x (naga cannot reflect
+// OpGroupNonUniformBallotBitCount; the 8 lanes are bits 0..7).
+
+layout(std430, binding = 0) readonly buffer Meta { uint meta[]; };      // listed voxels, rows, tiles
+layout(std430, binding = 1) readonly buffer List { uint list[]; };      // voxel index per listed voxel
+layout(std430, binding = 2) readonly buffer Starts { uint starts[]; };  // first row per listed voxel
+layout(std430, binding = 3) readonly buffer Coords { int coords[]; };
+layout(std430, binding = 4) readonly buffer Params { uint params[]; };
+layout(std430, binding = 5) readonly buffer Ray { STORE_T4 ray4[]; };
+layout(std430, binding = 6) readonly buffer Ctx { STORE_T cvx[]; };
+layout(std430, binding = 7) readonly buffer Weights { STORE_T4 wt[]; };
+layout(std430, binding = 8) readonly buffer Bias { vec4 bias[]; };
+layout(std430, binding = 9) readonly buffer Prog { uint prog[]; };
+layout(std430, binding = 10) writeonly buffer Dst { STORE_T dst[]; };
+
+layout(push_constant) uniform Push {
+    uint coord_stride;
+    uint h;
+    uint w;
+    uint depth;
+    uint cvc;
+    uint cha;
+    uint heads;
+    uint n_steps;
+    uint dst_stride;
+    uint dst_col;
+    uint ln4;        // vec4 offset of the final LayerNorm gamma, beta in Bias
+    uint max_views;
+    uint tile_rows;
+} p;
+
+#include "fusion_common.glsl"
+
+shared uint sh_row_view[MAX_ROWS];
+shared vec4 sh_row_geo[MAX_ROWS];  // (g_x, g_y, g_z, z)
+shared uint sh_row_vox[MAX_ROWS];
+shared uint sh_vox_start[MAX_VOX + 1];
+shared uint sh_vox_id[MAX_VOX];
+
+float R[RB_MAX * RS];
+uint rvs[RB_MAX];
+uint rve[RB_MAX];
+float mu[RB_MAX];
+float rsd[RB_MAX];
+
+// Linear layer y = x·W + b over every row slot (§5.6, §5.7). W is
+// [in, out_pad] (out_pad a multiple of 4); IN is a compile-time input width
+// so the input loop unrolls and the 4 x 4 accumulators (4 slots x 4 output
+// columns, per lane) stay in registers. Per 8 inputs the lanes load one
+// vec4 of W each (rows i0 + lane) and broadcast it, so every loaded weight
+// feeds 4 slots; the slots' inputs are gathered once per slot group.
+#define LINEAR_FN(NAME, IN)                                                      \
+void NAME(uint s) {                                                              \
+    uint src = prog[s + 1u];                                                     \
+    bool norm = prog[s + 2u] != 0u;                                              \
+    uint w4 = prog[s + 4u];                                                      \
+    uint out_pad = prog[s + 5u];                                                 \
+    uint out_n = prog[s + 6u];                                                   \
+    uint b4 = prog[s + 7u];                                                      \
+    uint dsto = prog[s + 8u];                                                    \
+    uint mode = prog[s + 9u];                                                    \
+    uint lane = gl_SubgroupInvocationID;                                         \
+    uint wstride = out_pad / 4u;                                                 \
+    for (uint g = 0u; g < RB; g += 4u) {                                         \
+        float xa[4][MAX_IN];                                                     \
+        [[unroll]] for (uint j = 0u; j < 4u; j++) {                              \
+            uint b = g + j;                                                      \
+            float m = norm ? mu[b] : 0.0;                                        \
+            float sd = norm ? rsd[b] : 1.0;                                      \
+            [[unroll]] for (uint i = 0u; i < IN; i++)                            \
+                xa[j][i] = (R[b * RS + src + i] - m) * sd;                       \
+        }                                                                        \
+        for (uint o4 = 0u; o4 < wstride; o4++) {                                 \
+            vec4 a0 = vec4(0.0), a1 = vec4(0.0), a2 = vec4(0.0), a3 = vec4(0.0); \
+            [[unroll]] for (uint i0 = 0u; i0 < IN; i0 += 8u) {                   \
+                vec4 wl = vec4(wt[w4 + (i0 + lane) * wstride + o4]);             \
+                [[unroll]] for (uint k = 0u; k < 8u; k++) {                      \
+                    vec4 wb = subgroupBroadcast(wl, k);                          \
+                    a0 += xa[0][i0 + k] * wb;                                    \
+                    a1 += xa[1][i0 + k] * wb;                                    \
+                    a2 += xa[2][i0 + k] * wb;                                    \
+                    a3 += xa[3][i0 + k] * wb;                                    \
+                }                                                                \
+            }                                                                    \
+            vec4 bb = bias[b4 + o4];                                             \
+            mat4 acc = mat4(a0 + bb, a1 + bb, a2 + bb, a3 + bb);                 \
+            [[unroll]] for (uint j = 0u; j < 4u; j++) {                          \
+                [[unroll]] for (uint q = 0u; q < 4u; q++) {                      \
+                    uint oc = 4u * o4 + q;                                       \
+                    uint at = (g + j) * RS + dsto + oc;                          \
+                    float v = acc[j][q];                                         \
+                    if (mode == MODE_ACC) v += R[at];                            \
+                    if (mode == MODE_RELU) v = max(v, 0.0);                      \
+                    if (oc < out_n) R[at] = v;                                   \
+                }                                                                \
+            }                                                                    \
+        }                                                                        \
+    }                                                                            \
+}
+
+LINEAR_FN(linear_nin, NIN)
+LINEAR_FN(linear_cha, CHA)
+LINEAR_FN(linear_cha2, CHA2)
+
+void linear_step(uint s) {
+    uint cls = prog[s + 10u];
+    if (cls == 0u) linear_nin(s);
+    else if (cls == 1u) linear_cha(s);
+    else linear_cha2(s);
+}
+
+// LayerNorm statistics of the residual stream of every slot (eps 1e-5).
+void stats_step() {
+    float inv_n = 1.0 / float(p.cha);
+    for (uint b = 0u; b < RB; b++) {
+        float sum = 0.0;
+        for (uint c0 = 0u; c0 < p.cha; c0 += 8u)
+            [[unroll]] for (uint q = 0u; q < 8u; q++) sum += R[b * RS + OFF_H + c0 + q];
+        float mean = sum * inv_n;
+        float sq = 0.0;
+        for (uint c0 = 0u; c0 < p.cha; c0 += 8u) {
+            [[unroll]] for (uint q = 0u; q < 8u; q++) {
+                float d = R[b * RS + OFF_H + c0 + q] - mean;
+                sq += d * d;
+            }
+        }
+        mu[b] = mean;
+        rsd[b] = inversesqrt(sq * inv_n + 1e-5);
+    }
+}
+
+// Masked multi-head attention within each voxel (§5.7). Q is pre-scaled by
+// 1/sqrt(head dim) (folded into the weights). Output -> section O.
+void attention_step(uint nrows, uint nslots) {
+    uint lane = gl_SubgroupInvocationID;
+    uint cha = p.cha;
+    uint dh = cha / p.heads;
+    uint qo = OFF_T, ko = OFF_T + cha, vo = OFF_T + 2u * cha;
+    float S[KEY_WIN * 8];
+    for (uint b = 0u; b < nslots; b++) {
+        bool valid = b * 8u + lane < nrows;
+        uint vs = valid ? rvs[b] : 0u;
+        uint ve = valid ? rve[b] : 0u;
+        uint kb0 = subgroupMin(valid ? vs / 8u : 0xffffffffu);
+        uint kb1 = subgroupMax(valid ? (ve + 7u) / 8u : 0u);
+        for (uint hd = 0u; hd < p.heads; hd++) {
+            uint c0 = hd * dh, c1 = c0 + dh;
+            float m = NEG_FLT_MAX;
+            for (uint kb = kb0; kb < kb1; kb++) {
+                float sc[8];
+                [[unroll]] for (uint l = 0u; l < 8u; l++) sc[l] = 0.0;
+                for (uint c4 = c0; c4 < c1; c4 += 4u) {
+                    [[unroll]] for (uint q = 0u; q < 4u; q++) {
+                        float qc = R[b * RS + qo + c4 + q];
+                        float kc = R[kb * RS + ko + c4 + q];
+                        [[unroll]] for (uint l = 0u; l < 8u; l++) sc[l] += qc * subgroupBroadcast(kc, l);
+                    }
+                }
+                [[unroll]] for (uint l = 0u; l < 8u; l++) {
+                    uint j = kb * 8u + l;
+                    float v = (j >= vs && j < ve) ? sc[l] : NEG_FLT_MAX;
+                    S[(kb - kb0) * 8u + l] = v;
+                    m = max(m, v);
+                }
+            }
+            float sum = 0.0;
+            for (uint kb = kb0; kb < kb1; kb++) {
+                [[unroll]] for (uint l = 0u; l < 8u; l++) {
+                    uint t = (kb - kb0) * 8u + l;
+                    float e = S[t] == NEG_FLT_MAX ? 0.0 : exp(S[t] - m);
+                    S[t] = e;
+                    sum += e;
+                }
+            }
+            float inv = sum > 0.0 ? 1.0 / sum : 0.0;
+            for (uint c4 = c0; c4 < c1; c4 += 4u)
+                [[unroll]] for (uint q = 0u; q < 4u; q++) R[b * RS + OFF_X + c4 + q] = 0.0;
+            for (uint kb = kb0; kb < kb1; kb++) {
+                float pw[8];
+                [[unroll]] for (uint l = 0u; l < 8u; l++) pw[l] = S[(kb - kb0) * 8u + l] * inv;
+                for (uint c4 = c0; c4 < c1; c4 += 4u) {
+                    [[unroll]] for (uint q = 0u; q < 4u; q++) {
+                        float vc = R[kb * RS + vo + c4 + q];
+                        float a = 0.0;
+                        [[unroll]] for (uint l = 0u; l < 8u; l++) a += pw[l] * subgroupBroadcast(vc, l);
+                        R[b * RS + OFF_X + c4 + q] += a;
+                    }
+                }
+            }
+        }
+    }
+}
+
+// Samples row r's RCCV into section X of slot b (§5.5–5.6).
+void sample_row(uint b, uint r) {
+    uint v = sh_row_view[r];
+    vec4 g = sh_row_geo[r];
+    Taps k = make_taps(g);
+    float wz = k.wz0 + k.wz1;
+    uint d4n = p.depth / 4u;
+    for (uint d4 = 0u; d4 < d4n; d4++) {
+        vec4 acc = vec4(0.0);
+        [[unroll]] for (int a = 0; a < 2; a++) {
+            int y = k.y0 + a;
+            float wy = a == 0 ? k.wy0 : k.wy1;
+            [[unroll]] for (int e = 0; e < 2; e++) {
+                int x = k.x0 + e;
+                float wx = e == 0 ? k.wx0 : k.wx1;
+                if (y >= 0 && y < int(p.h) && x >= 0 && x < int(p.w))
+                    acc += (wy * wx) * vec4(ray4[ray_at(v, y, x) / 4u + d4]);
+            }
+        }
+        acc *= wz;
+        R[b * RS + OFF_X + 4u * d4] = acc.x;
+        R[b * RS + OFF_X + 4u * d4 + 1u] = acc.y;
+        R[b * RS + OFF_X + 4u * d4 + 2u] = acc.z;
+        R[b * RS + OFF_X + 4u * d4 + 3u] = acc.w;
+    }
+    for (uint c = 0u; c < p.cvc; c++) {
+        float acc = 0.0;
+        [[unroll]] for (int e = 0; e < 2; e++) {
+            int z = k.z0 + e;
+            float wzz = e == 0 ? k.wz0 : k.wz1;
+            [[unroll]] for (int a = 0; a < 2; a++) {
+                int y = k.y0 + a;
+                float wy = a == 0 ? k.wy0 : k.wy1;
+                [[unroll]] for (int f = 0; f < 2; f++) {
+                    int x = k.x0 + f;
+                    float wx = f == 0 ? k.wx0 : k.wx1;
+                    if (z >= 0 && z < int(p.depth) && y >= 0 && y < int(p.h) && x >= 0 && x < int(p.w))
+                        acc += wzz * wy * wx * float(cvx[ctx_at(v, z, y, x) + c]);
+                }
+            }
+        }
+        R[b * RS + OFF_X + p.depth + c] = acc;
+    }
+    R[b * RS + OFF_X + p.depth + p.cvc] = depth_feature(g.w);
+}
+
+// Softmax pooling with the extra zero slot (§5.8), the level LayerNorm
+// (§5.9), and the store into the UNet input row (§5.11).
+void pool_and_store(uint nvox) {
+    uint lane = gl_SubgroupInvocationID;
+    uint cha = p.cha;
+    float A[17];
+    float P[96];
+    for (uint u = 0u; u < nvox; u++) {
+        uint vs = sh_vox_start[u], ve = sh_vox_start[u + 1u];
+        uint kb0 = vs / 8u, kb1 = (ve + 7u) / 8u;
+        float m = 0.0;
+        for (uint kb = kb0; kb < kb1; kb++) {
+            uint j = kb * 8u + lane;
+            bool ok = j >= vs && j < ve;
+            m = max(m, subgroupMax(ok ? R[kb * RS + OFF_T] : NEG_FLT_MAX));
+        }
+        float sum = exp(-m);
+        for (uint kb = kb0; kb < kb1; kb++) {
+            uint j = kb * 8u + lane;
+            bool ok = j >= vs && j < ve;
+            float e = ok ? exp(R[kb * RS + OFF_T] - m) : 0.0;
+            A[kb - kb0] = e;
+            sum += subgroupAdd(e);
+        }
+        float inv = 1.0 / sum;
+        float mean = 0.0;
+        for (uint c4 = 0u; c4 < cha; c4 += 4u) {
+            vec4 a = vec4(0.0);
+            for (uint kb = kb0; kb < kb1; kb++) {
+                [[unroll]] for (uint q = 0u; q < 4u; q++) a[q] += A[kb - kb0] * R[kb * RS + OFF_H + c4 + q];
+            }
+            [[unroll]] for (uint q = 0u; q < 4u; q++) {
+                float pc = subgroupAdd(a[q]) * inv;
+                P[c4 + q] = pc;
+                mean += pc;
+            }
+        }
+        mean /= float(cha);
+        float sq = 0.0;
+        for (uint c0 = 0u; c0 < cha; c0 += 8u) {
+            [[unroll]] for (uint q = 0u; q < 8u; q++) {
+                float d = P[c0 + q] - mean;
+                sq += d * d;
+            }
+        }
+        float rstd = inversesqrt(sq / float(cha) + 1e-5);
+        uint row = sh_vox_id[u] * p.dst_stride + p.dst_col;
+        uint nb = cha / 4u;
+        for (uint c = lane; c < cha; c += 8u) {
+            float gm = bias[p.ln4 + c / 4u][c % 4u];
+            float bt = bias[p.ln4 + nb + c / 4u][c % 4u];
+            dst[row + c] = STORE_T((P[c] - mean) * rstd * gm + bt);
+        }
+    }
+}
+
+void main() {
+    uint lane = gl_SubgroupInvocationID;
+    uint t = gl_WorkGroupID.x;
+    if (t >= meta[2]) return;
+    uint listed = meta[0];
+    // Listed voxels whose first row lies in [lo, hi): two lower bounds.
+    uint lo = t * p.tile_rows, hi = lo + p.tile_rows;
+    uint k0 = 0u, k1 = 0u;
+    {
+        uint a = 0u, b = listed;
+        while (a < b) { uint m = (a + b) / 2u; if (starts[m] < lo) a = m + 1u; else b = m; }
+        k0 = a;
+        b = listed;
+        while (a < b) { uint m = (a + b) / 2u; if (starts[m] < hi) a = m + 1u; else b = m; }
+        k1 = a;
+    }
+    uint views = min(params[FP_VIEWS], p.max_views);
+    // Section X must be finite for every slot: padded linear inputs read it.
+    for (uint b = 0u; b < RB; b++)
+        [[unroll]] for (uint i = 0u; i < OFF_H; i++) R[b * RS + i] = 0.0;
+    // Assemble the tile: the visible views of each voxel, in voxel order.
+    uint nrows = 0u, nvox = 0u;
+    for (uint k = k0; k < k1; k++) {
+        uint vi = list[k];
+        ivec3 idx = ivec3(coords[vi * p.coord_stride], coords[vi * p.coord_stride + 1u],
+                          coords[vi * p.coord_stride + 2u]);
+        vec3 pos = voxel_position(idx);
+        uint base = nrows;
+        for (uint vg = 0u; vg < views; vg += 8u) {
+            vec4 g;
+            bool vis = vg + lane < views && project(pos, vg + lane, g);
+            uvec4 bal = subgroupBallot(vis);
+            if (vis) {
+                uint r = base + bitCount(bal.x & ((1u << lane) - 1u));
+                sh_row_view[r] = vg + lane;
+                sh_row_geo[r] = g;
+                sh_row_vox[r] = nvox;
+            }
+            base += bitCount(bal.x);
+        }
+        if (lane == 0u) {
+            sh_vox_start[nvox] = nrows;
+            sh_vox_id[nvox] = vi;
+        }
+        nrows = base;
+        nvox += 1u;
+    }
+    if (lane == 0u) sh_vox_start[nvox] = nrows;
+    barrier();
+    uint nslots = (nrows + 7u) / 8u;
+    for (uint b = 0u; b < nslots; b++) {
+        uint r = b * 8u + lane;
+        if (r < nrows) {
+            uint u = sh_row_vox[r];
+            rvs[b] = sh_vox_start[u];
+            rve[b] = sh_vox_start[u + 1u];
+            sample_row(b, r);
+        } else {
+            rvs[b] = 0u;
+            rve[b] = 0u;
+        }
+    }
+    for (uint s = 0u; s < p.n_steps; s++) {
+        uint at = s * STEP_WORDS;
+        uint kind = prog[at];
+        if (kind == STEP_LINEAR) linear_step(at);
+        else if (kind == STEP_STATS) stats_step();
+        else attention_step(nrows, nslots);
+    }
+    pool_and_store(nvox);
+}

@@ -1,0 +1,831 @@
+//! Voxel projection, RCCV sampling and multi-view fusion (MODEL.md §5):
+//! GPU kernels against their CPU twins on random data, visibility counts
+//! against the case-a goldens, the (ignored) case-a fusion parity and the
+//! (ignored) benchmark.
+
+use crate::common::*;
+use cvrecon_engine::fusion::{
+    self, reference, FusionWeights, Rccv, RccvDims, SamplePairs, UnetSlot, ViewParams, Voxels,
+};
+use cvrecon_engine::model::{
+    expected_tensors, HostModel, HostTensor, Level, ModelConfig, Provenance, StorageDtype, TensorKind,
+};
+use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
+use rand::Rng;
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+/// A full random model for `config` (every tensor of the layer table).
+fn random_model(config: ModelConfig, seed: u64) -> HostModel {
+    let mut r = rng(seed);
+    let mut tensors = BTreeMap::new();
+    for spec in expected_tensors(&config) {
+        let n = spec.numel();
+        let (lo, hi) = match spec.kind {
+            TensorKind::LinearWeight { inp, .. } => {
+                let b = (3.0 / inp as f32).sqrt();
+                (-b, b)
+            }
+            TensorKind::NormWeight => (0.8, 1.2),
+            TensorKind::NormBias | TensorKind::Bias => (-0.1, 0.1),
+            _ => (-0.05, 0.05),
+        };
+        let data = random_vec(&mut r, n, lo, hi);
+        tensors.insert(
+            spec.name.clone(),
+            HostTensor {
+                shape: spec.shape.clone(),
+                data,
+                kind: spec.kind,
+            },
+        );
+    }
+    HostModel::new(config, tensors).expect("random model")
+}
+
+fn config(d: usize, c: usize, cha: [usize; 3]) -> ModelConfig {
+    ModelConfig {
+        depth_planes: d,
+        cv_channels: c,
+        source_views: 7,
+        matching_channels: 16,
+        attn_heads: 2,
+        attn_layers: 2,
+        feature_channels: cha,
+        unet_base: [8, 8, 8],
+        depth_range: ModelConfig::DEPTH_RANGE,
+        pixel_mean: ModelConfig::PIXEL_MEAN,
+        pixel_std: ModelConfig::PIXEL_STD,
+        voxel_sizes: ModelConfig::VOXEL_SIZES,
+        dtype: StorageDtype::F32,
+        provenance: Provenance {
+            source_file: "random".into(),
+            source_sha256: "0".repeat(64),
+            converter: "tests/gpu/fusion.rs".into(),
+        },
+    }
+}
+
+fn storage_dtype(mode: StorageMode) -> DType {
+    match mode {
+        StorageMode::F16 => DType::F16,
+        StorageMode::F32 => DType::F32,
+    }
+}
+
+/// A random scene: `n` voxels in and around a box seen by `views` cameras
+/// (one camera sits inside the box, so voxels behind it exist; some voxels
+/// lie outside every frustum), and random RCCVs.
+struct Scene {
+    coords: Vec<[i32; 3]>,
+    voxel_size: f32,
+    origin: [f32; 3],
+    mats: Vec<[f32; 16]>,
+    dims: RccvDims,
+    ray: Vec<f32>,
+    ctx: Vec<f32>,
+}
+
+fn look_at(eye: [f64; 3], target: [f64; 3]) -> [[f32; 4]; 4] {
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let norm = |a: [f64; 3]| {
+        let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+        [a[0] / l, a[1] / l, a[2] / l]
+    };
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    };
+    let z = norm(sub(target, eye));
+    let x = norm(cross(z, [0.0, 0.0, 1.0]));
+    let y = cross(z, x);
+    let mut m = [[0f32; 4]; 4];
+    for r in 0..3 {
+        m[r] = [x[r] as f32, y[r] as f32, z[r] as f32, eye[r] as f32];
+    }
+    m[3] = [0.0, 0.0, 0.0, 1.0];
+    m
+}
+
+fn random_scene(seed: u64, n: usize, views: usize, dims: RccvDims) -> Scene {
+    let mut r = rng(seed);
+    let (h, w) = (dims.h, dims.w);
+    // Full-resolution intrinsics whose 1/4 scaling gives an h x w map.
+    let k = [
+        [4.0 * 0.9 * w as f32, 0.0, 4.0 * (w as f32 - 1.0) / 2.0],
+        [0.0, 4.0 * 0.9 * w as f32, 4.0 * (h as f32 - 1.0) / 2.0],
+        [0.0, 0.0, 1.0],
+    ];
+    let mut mats = Vec::new();
+    for v in 0..views {
+        let eye = if v == 0 {
+            [0.2, -0.1, 0.3] // inside the box: many voxels behind it
+        } else {
+            let a = r.random_range(0.0..std::f64::consts::TAU);
+            let d = r.random_range(1.8..3.5);
+            [d * a.cos(), d * a.sin(), r.random_range(-0.5..1.5)]
+        };
+        let target = [r.random_range(-0.3..0.3), r.random_range(-0.3..0.3), r.random_range(-0.3..0.3)];
+        let m = reference::view_matrix(k, look_at(eye, target), Level::Fine).expect("pose");
+        mats.push(m);
+    }
+    let coords = (0..n)
+        .map(|_| {
+            if r.random::<f32>() < 0.15 {
+                // far outside every frustum
+                [r.random_range(60..90), r.random_range(-90..-60), r.random_range(0..10)]
+            } else {
+                [r.random_range(-4..24), r.random_range(-4..24), r.random_range(-4..24)]
+            }
+        })
+        .collect();
+    let ray = random_vec(&mut r, views * h * w * dims.depth, -1.0, 1.0);
+    let ctx = random_vec(&mut r, views * dims.depth * h * w * dims.cv_channels, -1.0, 1.0);
+    Scene {
+        coords,
+        voxel_size: 0.1,
+        origin: [-1.0, -1.0, -1.0],
+        mats,
+        dims,
+        ray,
+        ctx,
+    }
+}
+
+/// Device copies of a scene; the RCCV values are read back (FP16-rounded
+/// in FP16 storage) so the CPU twins see exactly what the GPU reads.
+struct DeviceScene {
+    coords: Tensor,
+    count: Tensor,
+    views: ViewParams,
+    ray: Tensor,
+    ctx: Tensor,
+    ray_host: Vec<f32>,
+    ctx_host: Vec<f32>,
+}
+
+fn upload(ctx: &Arc<cvrecon_engine::vk::Context>, s: &Scene, coord_cols: usize) -> DeviceScene {
+    let n = s.coords.len();
+    let d = s.dims;
+    let v = s.mats.len();
+    let flat: Vec<i32> = s
+        .coords
+        .iter()
+        .flat_map(|c| {
+            let mut row = c.to_vec();
+            row.resize(coord_cols, 0);
+            row
+        })
+        .collect();
+    let coords = Tensor::from_i32(ctx, "coords", &[n, coord_cols], &flat).unwrap();
+    let count = Tensor::from_u32(ctx, "count", &[2], &[7, n as u32]).unwrap();
+    let views = ViewParams::new(ctx, "views", v).unwrap();
+    views.write(s.origin, s.voxel_size, &s.mats).unwrap();
+    let st = storage_dtype(ctx.storage());
+    let ray = Tensor::from_f32(ctx, "ray", &[v, d.h, d.w, d.depth], st, &s.ray).unwrap();
+    let cvx = Tensor::from_f32(ctx, "ctx", &[v, d.depth, d.h, d.w, d.cv_channels], st, &s.ctx).unwrap();
+    let ray_host = ray.read_f32().unwrap();
+    let ctx_host = cvx.read_f32().unwrap();
+    DeviceScene {
+        coords,
+        count,
+        views,
+        ray,
+        ctx: cvx,
+        ray_host,
+        ctx_host,
+    }
+}
+
+fn sample_pieces(storage: StorageMode) {
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    let dims = RccvDims {
+        h: 11,
+        w: 15,
+        depth: 8,
+        cv_channels: 3,
+    };
+    let (n, nv) = (1000, 5);
+    let s = random_scene(11, n, nv, dims);
+    let ds = upload(ctx, &s, 4);
+    let nc = dims.depth + dims.cv_channels;
+    let vis = Tensor::new(ctx, "vis", &[n], DType::U32).unwrap();
+    let geo = Tensor::new(ctx, "geo", &[n, nv, 5], DType::F32).unwrap();
+    let phi = Tensor::new(ctx, "phi", &[n, nv, nc], DType::F32).unwrap();
+    let mut g = Graph::new("fusion.sample");
+    fusion::record_sample(
+        &mut g,
+        ctx,
+        "sample",
+        &Voxels {
+            coords: &ds.coords,
+            count: &ds.count,
+            count_index: 1,
+        },
+        &ds.views,
+        &Rccv {
+            ray: &ds.ray,
+            ctx: &ds.ctx,
+        },
+        &vis,
+        Some(&SamplePairs { geo: &geo, phi: &phi }),
+    )
+    .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    let vis_gpu = vis.read_pod::<u32>().unwrap();
+    let geo_gpu = geo.read_f32().unwrap();
+    let phi_gpu = phi.read_f32().unwrap();
+
+    let (mut want_phi, mut got_phi) = (Vec::new(), Vec::new());
+    let (mut want_g, mut got_g) = (Vec::new(), Vec::new());
+    let (mut behind, mut none_visible, mut visible_pairs, mut vis_mismatch) = (0, 0, 0, 0);
+    for (i, c) in s.coords.iter().enumerate() {
+        let pos = reference::voxel_position(*c, s.voxel_size, s.origin);
+        let mut seen = 0;
+        for v in 0..nv {
+            let pr = reference::project(pos, &s.mats[v], dims.h, dims.w);
+            let pair = i * nv + v;
+            let gv = &geo_gpu[pair * 5..pair * 5 + 5];
+            if pr.z <= 0.0 {
+                behind += 1;
+                assert_eq!(gv[2], if pr.z == 0.0 { f32::MIN } else { -1.0 }, "log-depth behind the camera");
+            }
+            if (gv[4] == 1.0) != pr.visible {
+                vis_mismatch += 1;
+                // Only a projection exactly on the image border may flip.
+                let edge = pr.g[0].abs().max(pr.g[1].abs());
+                assert!((edge - 1.0).abs() < 1e-5, "visibility differs away from the border: {pr:?} vs {gv:?}");
+            }
+            seen += u32::from(pr.visible);
+            visible_pairs += usize::from(pr.visible);
+            for a in 0..3 {
+                if pr.g[a].is_finite() && pr.g[a].abs() < 1e6 {
+                    want_g.push(pr.g[a]);
+                    got_g.push(gv[a]);
+                }
+            }
+            if pr.z.is_finite() {
+                want_g.push(pr.z);
+                got_g.push(gv[3]);
+            }
+            let want = reference::sample(&ds.ray_host, &ds.ctx_host, v, pr.g, dims);
+            want_phi.extend_from_slice(&want);
+            got_phi.extend_from_slice(&phi_gpu[pair * nc..(pair + 1) * nc]);
+        }
+        none_visible += usize::from(seen == 0);
+        if vis_mismatch == 0 {
+            assert_eq!(vis_gpu[i], seen, "visible count of voxel {i}");
+        }
+    }
+    println!(
+        "sample[{storage:?}]: {n} voxels x {nv} views: {visible_pairs} visible pairs, {behind} behind a camera, \
+         {none_visible} voxels seen by no view, {vis_mismatch} border flips"
+    );
+    assert!(behind > 100 && none_visible > 100 && visible_pairs > 1000, "the scene must exercise every case");
+    check_close(&format!("projection[{storage:?}] g, z"), &got_g, &want_g, 1e-5, 1e-6);
+    check_close(
+        &format!("sample[{storage:?}] phi"),
+        &got_phi,
+        &want_phi,
+        fusion::SAMPLE_TOLERANCE,
+        fusion::SAMPLE_TOLERANCE,
+    );
+}
+
+#[test]
+fn fusion_projection_and_sampling_fp16() {
+    sample_pieces(StorageMode::F16);
+}
+
+#[test]
+fn fusion_projection_and_sampling_fp32() {
+    sample_pieces(StorageMode::F32);
+}
+
+/// The fused kernel against the CPU twin (every view, masks, raw weights).
+struct FusedCase {
+    storage: StorageMode,
+    slots: u32,
+    level: Level,
+    coord_cols: usize,
+    n: usize,
+    views: usize,
+    d: usize,
+    c: usize,
+    cha: [usize; 3],
+}
+
+fn fused_vs_twin(fc: FusedCase) {
+    let FusedCase { storage, slots, level, coord_cols, n, views: nv, d, c, cha } = fc;
+    let ev = |k: &str, v: usize| std::env::var(k).ok().and_then(|x| x.parse().ok()).unwrap_or(v); // FZHACK
+    let (slots, nv, d, c, n) = (ev("FZ_RB", slots as usize) as u32, ev("FZ_V", nv), ev("FZ_DD", d), ev("FZ_C", c), ev("FZ_N", n)); // FZHACK
+    let cha = [ev("FZ_CHA", cha[0]), cha[1], cha[2]]; // FZHACK
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    let model = random_model(config(d, c, cha), 5);
+    let dims = RccvDims {
+        h: 11,
+        w: 15,
+        depth: d,
+        cv_channels: c,
+    };
+    let s = random_scene(12, n, nv, dims);
+    let ds = upload(ctx, &s, coord_cols);
+    let f = fusion::Fusion::with_slots(ctx, &model, level, nv, slots).unwrap();
+    let cha = f.channels();
+    // UNet-input-like destination: rows of cha + 13, the fused slot at column 9.
+    let (stride, col) = (cha + 13, 9usize);
+    let sentinel = 7.25f32;
+    let dst = Tensor::from_f32(ctx, "dst", &[n, stride], storage_dtype(storage), &vec![sentinel; n * stride]).unwrap();
+    let mut g = Graph::new("fusion.tile");
+    f.record(
+        &mut g,
+        "fusion",
+        &Voxels {
+            coords: &ds.coords,
+            count: &ds.count,
+            count_index: 1,
+        },
+        &ds.views,
+        &Rccv {
+            ray: &ds.ray,
+            ctx: &ds.ctx,
+        },
+        &UnetSlot {
+            dst: &dst,
+            row_stride: stride as u32,
+            col_offset: col as u32,
+        },
+    )
+    .unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    let t = std::time::Instant::now();
+    cg.run().unwrap();
+    println!("fused[{storage:?}, {level}, RB={slots}]: first run (with JIT) {:.1} s", t.elapsed().as_secs_f64());
+    let out = dst.read_f32().unwrap();
+    let wts = FusionWeights::from_model(&model, level).unwrap();
+    let (counts, want) = reference::fuse(&wts, &s.coords, s.voxel_size, s.origin, &s.mats, &ds.ray_host, &ds.ctx_host, dims);
+    let mut got = Vec::with_capacity(n * cha);
+    for i in 0..n {
+        let row = &out[i * stride..(i + 1) * stride];
+        got.extend_from_slice(&row[col..col + cha]);
+        assert!(
+            row[..col].iter().chain(&row[col + cha..]).all(|v| *v == sentinel),
+            "row {i}: columns outside the fused slot were written"
+        );
+    }
+    let hist = (0..=nv).map(|k| counts.iter().filter(|c| **c as usize == k).count()).collect::<Vec<_>>();
+    println!("fused[{storage:?}, {level}]: visible-view histogram {hist:?}");
+    assert!(hist[0] > 0 && hist[nv] > 0, "need unseen and fully seen voxels: {hist:?}");
+    if std::env::var("FZ_DEBUG").is_ok() { // FZHACK
+        let mut bad = 0;
+        for i in 0..n {
+            let e = (0..cha).map(|c| (got[i*cha+c]-want[i*cha+c]).abs()).fold(0f32, f32::max);
+            if e > 1e-2 { bad += 1; if bad < 12 { println!("voxel {i}: vis {} err {e:.3e} got {:?} want {:?}", counts[i], &got[i*cha..i*cha+3], &want[i*cha..i*cha+3]); } }
+        }
+        println!("bad voxels: {bad} / {n}");
+    }
+    let tol = match storage {
+        StorageMode::F16 => fusion::TOLERANCE_F16,
+        StorageMode::F32 => fusion::TOLERANCE_F32,
+    };
+    check_close(&format!("fused[{storage:?}, {level}, cha {cha}]"), &got, &want, tol.0, tol.1);
+}
+
+/// 1000 voxels x 5 views, D=8, C=3, cha=24, tiles of 4 slots.
+fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
+    FusedCase {
+        storage,
+        slots: 4,
+        level: Level::Coarse,
+        coord_cols,
+        n: 1000,
+        views: 5,
+        d: 8,
+        c: 3,
+        cha: [24, 16, 24],
+    }
+}
+
+#[test]
+fn fusion_fused_fp32() {
+    fused_vs_twin(small(StorageMode::F32, 3));
+}
+
+#[test]
+fn fusion_fused_fp16() {
+    fused_vs_twin(small(StorageMode::F16, 4));
+}
+
+/// The production tile (16 slots) with 20 views, cha = 80 and several
+/// voxels per tile, D=32, C=1.
+#[test]
+fn fusion_fused_wide_fp16() {
+    fused_vs_twin(FusedCase {
+        storage: StorageMode::F16,
+        slots: fusion::DEFAULT_SLOTS,
+        level: Level::Coarse,
+        coord_cols: 4,
+        n: 300,
+        views: 20,
+        d: 32,
+        c: 1,
+        cha: [80, 40, 24],
+    });
+}
+
+#[test]
+fn fusion_errors_are_typed() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let model = random_model(config(8, 3, [24, 16, 24]), 5);
+    let e = fusion::Fusion::new(ctx, &model, Level::Coarse, 65).err().expect("65 views");
+    assert!(e.to_string().contains("1..=64"), "{e}");
+    let views = ViewParams::new(ctx, "v", 3).unwrap();
+    let e = views.write([0.0; 3], 0.1, &[[0.0; 16]; 4]).err().expect("too many matrices");
+    assert!(e.to_string().contains("4 keyframes"), "{e}");
+    let e = fusion::Fusion::with_slots(ctx, &model, Level::Coarse, 20, 2).err().expect("slots too few");
+    assert!(e.to_string().contains("row slots"), "{e}");
+}
+
+// ---------------------------------------------------------------------------
+// case-a goldens
+
+/// Intrinsics and keyframe poses of case-a, read from scene.json directly.
+struct CaseA {
+    k: [[f32; 3]; 3],
+    poses: Vec<[[f32; 4]; 4]>,
+    origin: [f32; 3],
+}
+
+fn case_a(gold: &cvrecon_engine::golden::Golden) -> Option<CaseA> {
+    let path = shared()?.join("fixtures/case-a/scene.json");
+    let text = std::fs::read_to_string(&path).expect("scene.json");
+    let json: serde_json::Value = serde_json::from_str(&text).expect("scene.json is JSON");
+    let num = |v: &serde_json::Value| v.as_f64().expect("a number") as f32;
+    let kj = &json["intrinsics"]["K"];
+    let k = [0, 1, 2].map(|r| [0, 1, 2].map(|c| num(&kj[r][c])));
+    let frames = json["frames"].as_array().expect("frames");
+    let poses = gold
+        .int("keyframes")
+        .unwrap()
+        .data
+        .iter()
+        .map(|&f| {
+            let p = &frames[f as usize]["pose_cam_to_world"];
+            [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| num(&p[r][c])))
+        })
+        .collect();
+    let o = gold.f32("grid.origin").unwrap().data;
+    Some(CaseA {
+        k,
+        poses,
+        origin: [o[0], o[1], o[2]],
+    })
+}
+
+/// The 8 children of every kept voxel, parent-major (MODEL.md §6.7).
+fn children(parents: &[[i32; 3]], kept: &[bool]) -> Vec<[i32; 3]> {
+    const OFF: [[i32; 3]; 8] = [
+        [0, 0, 0],
+        [1, 0, 0],
+        [0, 1, 0],
+        [0, 0, 1],
+        [1, 1, 0],
+        [0, 1, 1],
+        [1, 0, 1],
+        [1, 1, 1],
+    ];
+    let mut out = Vec::new();
+    for (p, k) in parents.iter().zip(kept) {
+        if *k {
+            for o in OFF {
+                out.push([2 * p[0] + o[0], 2 * p[1] + o[1], 2 * p[2] + o[2]]);
+            }
+        }
+    }
+    out
+}
+
+/// Voxel coordinates of a case-a level in the goldens' order.
+fn case_a_coords(gold: &cvrecon_engine::golden::Golden, level: Level) -> Vec<[i32; 3]> {
+    let coarse: Vec<[i32; 3]> = gold
+        .int("coarse.coords")
+        .unwrap()
+        .data
+        .chunks(3)
+        .map(|c| [c[0] as i32, c[1] as i32, c[2] as i32])
+        .collect();
+    if level == Level::Coarse {
+        return coarse;
+    }
+    let bits = gold.bits("coarse.logit_pos_bits", coarse.len()).unwrap();
+    let medium = children(&coarse, &bits);
+    if level == Level::Medium {
+        return medium;
+    }
+    let bits = gold.bits("medium.logit_pos_bits", medium.len()).unwrap();
+    children(&medium, &bits)
+}
+
+fn level_hw(level: Level) -> (usize, usize) {
+    match level {
+        Level::Coarse => (30, 40),
+        Level::Medium => (60, 80),
+        Level::Fine => (120, 160),
+    }
+}
+
+fn coords_tensor(ctx: &Arc<cvrecon_engine::vk::Context>, c: &[[i32; 3]]) -> Tensor {
+    let flat: Vec<i32> = c.iter().flat_map(|v| v.to_vec()).collect();
+    Tensor::from_i32(ctx, "coords", &[c.len(), 3], &flat).unwrap()
+}
+
+/// Visibility depends only on geometry: compare the GPU's per-voxel visible
+/// view counts with `fused.{coarse,medium}.visible_count` exactly.
+#[test]
+fn fusion_visible_counts_case_a() {
+    let Some(gold) = case_a_golden() else {
+        println!("SKIPPED: no case-a goldens");
+        return;
+    };
+    let Some(scene) = case_a(gold) else { return };
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let nv = scene.poses.len();
+    for level in [Level::Coarse, Level::Medium] {
+        let coords = case_a_coords(gold, level);
+        let n = coords.len();
+        let want = gold.int(&format!("fused.{level}.visible_count")).unwrap().data;
+        assert_eq!(want.len(), n, "{level} voxel count");
+        let (h, w) = level_hw(level);
+        let mats: Vec<[f32; 16]> = scene
+            .poses
+            .iter()
+            .map(|p| reference::view_matrix(scene.k, *p, level).unwrap())
+            .collect();
+        let views = ViewParams::new(ctx, "views", nv).unwrap();
+        let voxel = ModelConfig::VOXEL_SIZES[level.index()];
+        views.write(scene.origin, voxel, &mats).unwrap();
+        // Geometry only: a minimal RCCV of the level's map size (never read).
+        let ray = Tensor::activation(ctx, "ray", &[nv, h, w, 4]).unwrap();
+        let cvx = Tensor::activation(ctx, "ctx", &[nv, 4, h, w, 1]).unwrap();
+        let ct = coords_tensor(ctx, &coords);
+        let count = Tensor::from_u32(ctx, "count", &[1], &[n as u32]).unwrap();
+        let vis = Tensor::new(ctx, "vis", &[n], DType::U32).unwrap();
+        let mut g = Graph::new("fusion.visibility");
+        fusion::record_sample(
+            &mut g,
+            ctx,
+            "visibility",
+            &Voxels {
+                coords: &ct,
+                count: &count,
+                count_index: 0,
+            },
+            &views,
+            &Rccv { ray: &ray, ctx: &cvx },
+            &vis,
+            None,
+        )
+        .unwrap();
+        g.compile(ctx).unwrap().run().unwrap();
+        let got = vis.read_pod::<u32>().unwrap();
+        let bad: Vec<usize> = (0..n).filter(|&i| i64::from(got[i]) != want[i]).collect();
+        let seen = got.iter().filter(|c| **c > 0).count();
+        println!(
+            "case-a {level}: {n} voxels, {seen} seen by >= 1 view ({:.1} %), {} visible-count mismatches{}",
+            100.0 * seen as f64 / n as f64,
+            bad.len(),
+            bad.first()
+                .map(|&i| format!(" (first: voxel {i} {:?}: gpu {} golden {})", coords[i], got[i], want[i]))
+                .unwrap_or_default()
+        );
+        assert!(bad.is_empty(), "{level}: {} visible-count mismatches", bad.len());
+    }
+}
+
+/// What the parity test needs from the engine's RCCV producer: the level's
+/// RCCVs of all case-a keyframes (in `keyframes` order), as device tensors
+/// in the fusion layout (ray `[11, h, w, D]`, ctx `[11, D, h, w, C]`, storage
+/// dtype), made on the given context.
+pub type RccvProducer<'a> = dyn Fn(&Arc<cvrecon_engine::vk::Context>, Level) -> (Tensor, Tensor) + 'a;
+
+/// Full-fusion parity on case-a: fused features at `fused.<level>.sample_idx`
+/// against `fused.<level>.sample` (max abs <= 5e-2·RMS, mean abs <= 5e-3·RMS).
+pub fn case_a_fusion_parity(storage: StorageMode, produce: &RccvProducer<'_>) {
+    let (Some(gold), Some(model)) = (case_a_golden(), case_a_model()) else {
+        println!("SKIPPED: no case-a fixtures");
+        return;
+    };
+    let Some(scene) = case_a(gold) else { return };
+    let gpu = Gpu::with_storage(storage);
+    let ctx = &gpu.ctx;
+    let nv = scene.poses.len();
+    for level in Level::ALL {
+        let coords = case_a_coords(gold, level);
+        let n = coords.len();
+        let mats: Vec<[f32; 16]> = scene
+            .poses
+            .iter()
+            .map(|p| reference::view_matrix(scene.k, *p, level).unwrap())
+            .collect();
+        let views = ViewParams::new(ctx, "views", nv).unwrap();
+        views.write(scene.origin, ModelConfig::VOXEL_SIZES[level.index()], &mats).unwrap();
+        let (ray, cvx) = produce(ctx, level);
+        let f = fusion::Fusion::new(ctx, model, level, nv).unwrap();
+        let cha = f.channels();
+        let ct = coords_tensor(ctx, &coords);
+        let count = Tensor::from_u32(ctx, "count", &[1], &[n as u32]).unwrap();
+        let dst = Tensor::activation(ctx, "fused", &[n, cha]).unwrap();
+        let mut g = Graph::new("fusion.parity");
+        f.record(
+            &mut g,
+            "fusion",
+            &Voxels {
+                coords: &ct,
+                count: &count,
+                count_index: 0,
+            },
+            &views,
+            &Rccv { ray: &ray, ctx: &cvx },
+            &UnetSlot {
+                dst: &dst,
+                row_stride: cha as u32,
+                col_offset: 0,
+            },
+        )
+        .unwrap();
+        let t = std::time::Instant::now();
+        g.compile(ctx).unwrap().run().unwrap();
+        println!("case-a {level}: {n} voxels fused in {:.1} s", t.elapsed().as_secs_f64());
+        let out = dst.read_f32().unwrap();
+        let idx = gold.int(&format!("fused.{level}.sample_idx")).unwrap().data;
+        let want = gold.f32(&format!("fused.{level}.sample")).unwrap().data;
+        let got: Vec<f32> = idx
+            .iter()
+            .flat_map(|&i| out[i as usize * cha..(i as usize + 1) * cha].to_vec())
+            .collect();
+        check_close(&format!("case-a fused.{level}.sample [{storage:?}]"), &got, &want, 5e-2, 5e-3);
+    }
+}
+
+#[test]
+#[ignore = "needs the engine's RCCV producer (cost volume + RCCV stages) for all 11 case-a keyframes"]
+fn fusion_parity_case_a() {
+    case_a_fusion_parity(StorageMode::F16, &|_ctx, level| {
+        panic!("no engine RCCV producer yet for {level}: connect it here (see RccvProducer)")
+    });
+}
+
+// ---------------------------------------------------------------------------
+// benchmark
+
+/// Voxel-view pairs per second of the fused kernel, N = 8192 voxels x V = 20
+/// views per level, D=32 C=1 and D=64 C=7, like BASELINES.md §5.
+/// `cargo test --test gpu fusion_bench -- --ignored --nocapture`
+#[test]
+#[ignore = "benchmark"]
+fn fusion_bench() {
+    // BASELINES.md §5, total pairs/s of the PyTorch CPU reference.
+    let baseline = |d: usize, level: Level| match (d, level) {
+        (32, Level::Coarse) => 1.21e5,
+        (32, Level::Medium) => 1.46e5,
+        (32, Level::Fine) => 1.35e5,
+        (_, Level::Coarse) => 6.7e4,
+        (_, Level::Medium) => 6.96e4,
+        (_, Level::Fine) => 7.1e4,
+    };
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let (n, nv) = (8192usize, 20usize);
+    let only: Option<usize> = std::env::var("FZ_D").ok().and_then(|v| v.parse().ok()); // FZHACK
+    for (d, c) in [(32usize, 1usize), (64, 7)] {
+        if only.is_some_and(|o| o != d) { continue; } // FZHACK
+        let model = match (d, case_a_model()) {
+            (32, Some(m)) => m.clone(),
+            _ => random_model(config(d, c, [80, 40, 24]), 9),
+        };
+        for level in Level::ALL {
+            let (h, w) = level_hw(level);
+            let dims = RccvDims {
+                h,
+                w,
+                depth: d,
+                cv_channels: c,
+            };
+            let ctx_bytes = nv * d * h * w * c * storage_dtype(ctx.storage()).size();
+            if ctx_bytes as u64 > u64::from(ctx.info().max_storage_buffer_range) {
+                println!(
+                    "fusion_bench D={d} C={c} {level}: SKIPPED: the ctx RCCV of {nv} keyframes is {} MiB, more than \
+                     one storage binding may hold on this device ({} MiB)",
+                    ctx_bytes >> 20,
+                    ctx.info().max_storage_buffer_range >> 20
+                );
+                continue;
+            }
+            let s = bench_scene(n, nv, dims);
+            let ds = upload(ctx, &s, 4);
+            let f = fusion::Fusion::new(ctx, &model, level, nv).unwrap();
+            let cha = f.channels();
+            let dst = Tensor::activation(ctx, "dst", &[n, cha]).unwrap();
+            let vis = Tensor::new(ctx, "vis", &[n], DType::U32).unwrap();
+            let mut g = Graph::new("fusion.bench");
+            let vox = Voxels {
+                coords: &ds.coords,
+                count: &ds.count,
+                count_index: 1,
+            };
+            let rccv = Rccv {
+                ray: &ds.ray,
+                ctx: &ds.ctx,
+            };
+            f.record(
+                &mut g,
+                "fusion",
+                &vox,
+                &ds.views,
+                &rccv,
+                &UnetSlot {
+                    dst: &dst,
+                    row_stride: cha as u32,
+                    col_offset: 0,
+                },
+            )
+            .unwrap();
+            let mut cg = g.compile(ctx).unwrap();
+            let t = std::time::Instant::now();
+            cg.run().unwrap();
+            let first = t.elapsed().as_secs_f64();
+            let mut best = f64::MAX;
+            let cpu0 = process_cpu_seconds();
+            for _ in 0..3 {
+                let t = std::time::Instant::now();
+                cg.run().unwrap();
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            let cpu = process_cpu_seconds().zip(cpu0).map(|(b, a)| (b - a) / 3.0);
+            // Visible share of the pairs (from the sampling kernel).
+            let mut gv = Graph::new("fusion.bench.vis");
+            fusion::record_sample(&mut gv, ctx, "vis", &vox, &ds.views, &rccv, &vis, None).unwrap();
+            gv.compile(ctx).unwrap().run().unwrap();
+            let visible: u64 = vis.read_pod::<u32>().unwrap().iter().map(|v| u64::from(*v)).sum();
+            let pairs = (n * nv) as f64;
+            let rate = pairs / best;
+            println!(
+                "fusion_bench D={d} C={c} {level} (cha {cha}): {n} voxels x {nv} views, {:.0} % visible: \
+                 {:.1} ms, {rate:.3e} pairs/s ({:.3e} visible pairs/s), {:.2}x the PyTorch CPU total {:.3e} \
+                 (first run incl. JIT {first:.1} s; {} CPU per run)",
+                100.0 * visible as f64 / pairs,
+                best * 1e3,
+                visible as f64 / best,
+                rate / baseline(d, level),
+                baseline(d, level),
+                cpu.map(|c| format!("{:.0} ms", c * 1e3)).unwrap_or_else(|| "?".into()),
+            );
+        }
+    }
+}
+
+/// CPU time of this process (all threads, lavapipe's included), where the
+/// OS tells it (Linux); wall time is noisy on a shared machine.
+fn process_cpu_seconds() -> Option<f64> {
+    let st = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let rest = st.get(st.rfind(')')? + 2..)?;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// A benchmark scene: voxels in a 3 m box 2.6 m in front of 20 cameras on
+/// an arc, about 80 % of the (voxel, view) pairs visible.
+fn bench_scene(n: usize, views: usize, dims: RccvDims) -> Scene {
+    let mut r = rng(77);
+    let (h, w) = (dims.h as f32, dims.w as f32);
+    let k = [
+        [4.0 * 0.9 * w, 0.0, 4.0 * (w - 1.0) / 2.0],
+        [0.0, 4.0 * 0.9 * w, 4.0 * (h - 1.0) / 2.0],
+        [0.0, 0.0, 1.0],
+    ];
+    let mats = (0..views)
+        .map(|v| {
+            let a = -0.6 + 1.2 * v as f64 / (views - 1) as f64;
+            let eye = [2.6 * a.cos(), 2.6 * a.sin(), 0.3];
+            reference::view_matrix(k, look_at(eye, [0.0, 0.0, 0.0]), Level::Fine).unwrap()
+        })
+        .collect();
+    let coords = (0..n)
+        .map(|_| [r.random_range(0..30), r.random_range(0..30), r.random_range(0..18)])
+        .collect();
+    let ray = random_vec(&mut r, views * dims.h * dims.w * dims.depth, -1.0, 1.0);
+    let ctx = random_vec(&mut r, views * dims.depth * dims.h * dims.w * dims.cv_channels, -1.0, 1.0);
+    Scene {
+        coords,
+        voxel_size: 0.1,
+        origin: [-1.5, -1.5, -0.9],
+        mats,
+        dims,
+        ray,
+        ctx,
+    }
+}
