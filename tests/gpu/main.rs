@@ -8,6 +8,7 @@ mod cost_volume;
 mod dense_ops;
 mod frontend;
 mod mesh;
+mod pipeline;
 mod rccv;
 mod sparse;
 mod fusion;

@@ -1,0 +1,53 @@
+//! End to end on the embedded demo room (small: 320×256, 10 frames, one
+//! coarse tile), with validation on: scene → mesh, and the level bookkeeping.
+
+use crate::common::*;
+use cvrecon_engine::mesh::{read_ply, write_ply};
+use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
+use cvrecon_engine::scene::{LoadOptions, Scene};
+use cvrecon_tools::demo::{self, DemoOptions};
+
+#[test]
+fn demo_scene_to_mesh_one_tile() {
+    let dir = std::env::temp_dir().join(format!("cvrecon-e2e-{}", std::process::id()));
+    let demo_scene = demo::render_scene(&DemoOptions { frames: 10, ..DemoOptions::with_size(320, 256) }).unwrap();
+    let json = demo::write_scene(&dir, &demo_scene).unwrap();
+    let scene = Scene::load(&json, &LoadOptions::default()).unwrap();
+    let model = demo::seeded_model(demo::DEFAULT_MODEL_SEED, cvrecon_engine::model::StorageDtype::F32).unwrap();
+    let gpu = Gpu::new();
+    let opts = ReconstructOptions { max_tiles: Some(1), ..Default::default() };
+    let t = std::time::Instant::now();
+    let rec = reconstruct(&gpu.ctx, &model, &scene, &opts, &mut |_, _, _| {}).unwrap();
+    println!("e2e demo (320x256, 1 tile): {:.1} s, keyframes {:?}", t.elapsed().as_secs_f64(), rec.keyframes);
+    for (s, ms) in &rec.stage_ms {
+        println!("    {ms:>9.1} ms  {s}");
+    }
+    assert!(rec.keyframes.len() >= 2);
+    assert_eq!(rec.levels.len(), 3);
+    assert_eq!(rec.levels[0].coords.len(), 24 * 24 * 12, "one coarse tile");
+    for l in 0..2 {
+        let kept = rec.levels[l].logits.iter().filter(|v| **v > 0.0).count();
+        assert_eq!(rec.levels[l + 1].coords.len(), 8 * kept, "level {l}: 8 children per survivor");
+        // children are 2·parent + offset, parent-major
+        let kept_coords: Vec<[i32; 3]> = rec.levels[l].coords.iter().zip(&rec.levels[l].logits).filter(|(_, v)| **v > 0.0).map(|(c, _)| *c).collect();
+        for (i, c) in rec.levels[l + 1].coords.iter().enumerate().step_by(97) {
+            let p = kept_coords[i / 8];
+            assert!((0..3).all(|a| c[a] >> 1 == p[a]), "child {c:?} of parent {p:?}");
+        }
+    }
+    for r in &rec.levels {
+        assert!(r.logits.iter().all(|v| v.is_finite()));
+        assert!(r.fused.iter().all(|v| v.is_finite()));
+        assert_eq!(r.fused.len(), r.coords.len() * r.cha);
+    }
+    assert!(rec.mesh.vertices.iter().all(|v| v.iter().all(|x| x.is_finite())));
+    assert!(rec.mesh.faces.iter().all(|f| f.iter().all(|&i| (i as usize) < rec.mesh.vertices.len())));
+    let ply = dir.join("demo.ply");
+    write_ply(&ply, &rec.mesh, true).unwrap();
+    let (back, normals) = read_ply(&ply).unwrap();
+    assert_eq!(back.vertices.len(), rec.mesh.vertices.len());
+    assert_eq!(back.faces, rec.mesh.faces);
+    assert!(normals.is_some());
+    println!("mesh: {} vertices, {} faces; peak device memory {:.1} MiB", rec.mesh.vertices.len(), rec.mesh.faces.len(), rec.peak_device_bytes as f64 / 1048576.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
