@@ -71,6 +71,10 @@ enum Command {
         /// The golden tensors.
         #[arg(long)]
         golden: std::path::PathBuf,
+        /// Run the voxel levels on the first N coarse tiles only (a prefix of
+        /// the golden voxel orders; logits, TSDF and mesh need the full grid).
+        #[arg(long)]
+        tiles: Option<usize>,
         #[arg(long)]
         json: bool,
     },
@@ -198,13 +202,14 @@ fn main() -> ExitCode {
             scene,
             scene_dir,
             golden,
+            tiles,
             json,
         } => match context(&cli).and_then(|ctx| {
             let mut scene = scene.clone();
             if scene_dir.is_some() {
                 scene.scene = scene_dir.clone();
             }
-            parity::run(&ctx, &scene, golden, *json)
+            parity::run(&ctx, &scene, golden, *tiles, *json)
         }) {
             Ok(true) => Ok(()),
             Ok(false) => {
