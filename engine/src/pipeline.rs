@@ -80,13 +80,6 @@ struct TsdfPush {
 }
 const _: () = assert!(std::mem::size_of::<TsdfPush>() == 16);
 
-fn storage(ctx: &Context) -> DType {
-    match ctx.storage() {
-        crate::vk::StorageMode::F16 => DType::F16,
-        crate::vk::StorageMode::F32 => DType::F32,
-    }
-}
-
 /// Progress callback: (stage, done, total).
 pub type Progress<'a> = &'a mut dyn FnMut(&str, usize, usize);
 
@@ -230,7 +223,7 @@ pub fn reconstruct(
     let n_c = coarse.len();
     // lavapipe's maxStorageBufferRange bounds every tensor.
     let range = u64::from(ctx.info().max_storage_buffer_range);
-    let elem = storage(ctx).size() as u64;
+    let elem = ctx.storage().dtype().size() as u64;
     let fit = |ch: usize| (range / (ch as u64 * elem)).min(u64::from(u32::MAX)) as usize;
     let caps = opts.max_voxels.unwrap_or([
         n_c,

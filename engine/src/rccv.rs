@@ -112,10 +112,7 @@ impl RccvStage {
             let wt = model.get(&wname, &[(cha + c) * 9, d * c])?;
             let split = cha * 9 * d * c;
             let f_shape = Conv2dShape::same(cha, d * c, 3, 1);
-            let storage = match ctx.storage() {
-                crate::vk::StorageMode::F16 => DType::F16,
-                crate::vk::StorageMode::F32 => DType::F32,
-            };
+            let storage = ctx.storage().dtype();
             let fconv = Conv2dWeights {
                 weight: Tensor::from_f32(
                     ctx,

@@ -9,11 +9,7 @@ use std::sync::Arc;
 /// path and expected vs found shape) as a tensor of the engine's storage dtype.
 pub fn upload(ctx: &Arc<Context>, model: &HostModel, name: &str, shape: &[usize]) -> Result<Tensor> {
     let t = model.get(name, shape)?;
-    let dtype = match ctx.storage() {
-        crate::vk::StorageMode::F16 => crate::vk::DType::F16,
-        crate::vk::StorageMode::F32 => crate::vk::DType::F32,
-    };
-    Tensor::from_f32(ctx, name, shape, dtype, &t.data)
+    Tensor::from_f32(ctx, name, shape, ctx.storage().dtype(), &t.data)
 }
 
 /// Uploads `name` as f32 whatever the storage mode (for small per-channel

@@ -52,10 +52,7 @@ fn run(storage: StorageMode, c: &Case, seed: u64) {
         c.w,
         c.residual.then_some(&res[..]),
     );
-    let dt = match storage {
-        StorageMode::F16 => DType::F16,
-        StorageMode::F32 => DType::F32,
-    };
+    let dt = storage.dtype();
     let tin = Tensor::from_f32(ctx, "in", &[in_tot, c.h, c.w], dt, &x_all).unwrap();
     let tw = Conv2dWeights {
         weight: Tensor::from_f32(ctx, "w", &[s.k_rows(), s.cout], dt, &wts).unwrap(),

@@ -51,3 +51,42 @@ fn demo_scene_to_mesh_one_tile() {
     println!("mesh: {} vertices, {} faces; peak device memory {:.1} MiB", rec.mesh.vertices.len(), rec.mesh.faces.len(), rec.peak_device_bytes as f64 / 1048576.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// case-a, teacher-forced (golden keyframes, sources and survivor sets), the
+/// first coarse tile: the engine's own matching features, cost volume, RCCV
+/// and fusion reproduce the golden fused samples at all three levels (the
+/// crop keeps a prefix of the golden voxel orders; UNet outputs near the
+/// crop border differ, so logits are compared by `cvrecon parity` on the full grid).
+#[test]
+fn case_a_teacher_forced_one_tile() {
+    use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
+    let (Some(shared), Some(golden), Some(model)) = (shared(), case_a_golden(), case_a_model()) else { return };
+    let scene = Scene::load(&shared.join("fixtures/case-a/scene.json"), &LoadOptions::default()).unwrap();
+    let keyframes: Vec<usize> = golden.int("keyframes").unwrap().data.iter().map(|v| *v as usize).collect();
+    let src = golden.int("sources").unwrap().data;
+    let sources: Vec<[usize; 7]> = src.chunks(7).map(|c| std::array::from_fn(|i| c[i] as usize)).collect();
+    let n = |name: &str| golden.int(name).unwrap().data[0] as usize;
+    let survivors = [golden.bits("coarse.logit_pos_bits", n("coarse.n_voxels")).unwrap(), golden.bits("medium.logit_pos_bits", n("medium.n_voxels")).unwrap()];
+    let gpu = Gpu::new();
+    let opts = ReconstructOptions { keyframes: Some(keyframes), sources: Some(sources), max_tiles: Some(1), survivors: Some(survivors), ..Default::default() };
+    let rec = reconstruct(&gpu.ctx, model, &scene, &opts, &mut |_, _, _| {}).unwrap();
+    for (li, level) in ["coarse", "medium", "fine"].into_iter().enumerate() {
+        let r = &rec.levels[li];
+        let idx = golden.int(&format!("fused.{level}.sample_idx")).unwrap().data;
+        let want_all = golden.f32(&format!("fused.{level}.sample")).unwrap().data;
+        let (mut got, mut want) = (Vec::new(), Vec::new());
+        for (j, &i) in idx.iter().enumerate() {
+            let i = i as usize;
+            if i < r.coords.len() {
+                got.extend_from_slice(&r.fused[i * r.cha..(i + 1) * r.cha]);
+                want.extend_from_slice(&want_all[j * r.cha..(j + 1) * r.cha]);
+                if li > 0 {
+                    let sc = golden.int(&format!("{level}.sample_coords")).unwrap().data;
+                    assert_eq!(r.coords[i].map(i64::from), [sc[3 * j], sc[3 * j + 1], sc[3 * j + 2]], "{level} voxel {i}");
+                }
+            }
+        }
+        assert!(got.len() >= 10 * r.cha, "{level}: too few samples in the crop ({})", got.len() / r.cha);
+        check_close(&format!("case-a fused.{level}.sample ({} samples, teacher-forced, 1 tile)", got.len() / r.cha), &got, &want, 5e-2, 5e-3);
+    }
+}

@@ -8,13 +8,6 @@ use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
 
 const SIZES: [(usize, usize); 3] = [(30, 40), (60, 80), (120, 160)];
 
-fn storage_dtype(s: StorageMode) -> DType {
-    match s {
-        StorageMode::F16 => DType::F16,
-        StorageMode::F32 => DType::F32,
-    }
-}
-
 fn parity(storage: StorageMode) {
     let (Some(golden), Some(model)) = (case_a_golden(), case_a_model()) else {
         return;
@@ -22,7 +15,7 @@ fn parity(storage: StorageMode) {
     let gpu = Gpu::with_storage(storage);
     let ctx = &gpu.ctx;
     let (d, c) = (model.config().depth_planes, model.config().cv_channels);
-    let dt = storage_dtype(storage);
+    let dt = storage.dtype();
     let cv = golden.f32("cost_volume.kf0").unwrap().data;
     let cv_t = Tensor::from_f32(ctx, "cv", &[c, d, 60, 80], dt, &cv).unwrap();
     let feats: Vec<Tensor> = Level::ALL

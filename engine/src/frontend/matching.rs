@@ -88,7 +88,7 @@ impl MatchingEncoder {
                         ctx,
                         "matching.blur_filter",
                         &[16, 64],
-                        storage_dtype(ctx),
+                        ctx.storage().dtype(),
                         &blur_w,
                     )?,
                     bias: None,
@@ -298,13 +298,6 @@ impl MatchingEncoder {
             Some(g) => g.timings(),
             None => Ok(None),
         }
-    }
-}
-
-fn storage_dtype(ctx: &Context) -> DType {
-    match ctx.storage() {
-        crate::vk::StorageMode::F16 => DType::F16,
-        crate::vk::StorageMode::F32 => DType::F32,
     }
 }
 

@@ -69,10 +69,7 @@ pub fn round_f16(v: f32) -> f32 {
 
 /// Checks that an activation tensor has the storage dtype of the context.
 pub(crate) fn check_storage(ctx: &Context, t: &crate::vk::Tensor) -> Result<()> {
-    let want = match ctx.storage() {
-        crate::vk::StorageMode::F16 => crate::vk::DType::F16,
-        crate::vk::StorageMode::F32 => crate::vk::DType::F32,
-    };
+    let want = ctx.storage().dtype();
     if t.dtype() != want {
         return Err(crate::error::Error::tensor(
             t.name(),

@@ -337,11 +337,7 @@ impl Tensor {
 
     /// A tensor of the engine's activation dtype (F16, or F32 in FP32 mode).
     pub fn activation(ctx: &Arc<Context>, name: &str, shape: &[usize]) -> Result<Tensor> {
-        let dtype = match ctx.storage() {
-            super::StorageMode::F16 => DType::F16,
-            super::StorageMode::F32 => DType::F32,
-        };
-        Self::new(ctx, name, shape, dtype)
+        Self::new(ctx, name, shape, ctx.storage().dtype())
     }
 
     /// Uploads f32 values, converting to the tensor's float dtype.

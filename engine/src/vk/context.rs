@@ -57,6 +57,16 @@ pub enum StorageMode {
     F32,
 }
 
+impl StorageMode {
+    /// The tensor dtype of activations and weights in this mode.
+    pub fn dtype(self) -> super::DType {
+        match self {
+            StorageMode::F16 => super::DType::F16,
+            StorageMode::F32 => super::DType::F32,
+        }
+    }
+}
+
 /// Device features the engine knows about.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Feature {
