@@ -1,20 +1,30 @@
 //! `cvrecon bench`: per-stage GPU timestamps and wall times.
 
 use crate::common::{load_model, load_scene_or_demo, SceneArgs};
+use cvrecon_engine::cost_volume::{
+    depth_planes, CostVolume, CostVolumeConfig, CvParams, CvWeights,
+};
 use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
+use cvrecon_engine::model::Level;
+use cvrecon_engine::rccv::RccvStage;
+use cvrecon_engine::vk::{Binding, Graph, Tensor};
 use cvrecon_engine::vk::{Context, NodeTiming};
 use cvrecon_engine::{Error, Result};
 use std::sync::Arc;
 use std::time::Instant;
 
 /// Stages `cvrecon bench --stage` knows.
-pub const STAGES: &[&str] = &["matching", "pyramid"];
+pub const STAGES: &[&str] = &["matching", "pyramid", "cost_volume", "rccv"];
 
 /// PyTorch CPU reference (BASELINES.md, 2 threads, 640×480), ms.
-fn baseline_ms(stage: &str) -> Option<f64> {
-    match stage {
-        "matching" => Some(131.7),
-        "pyramid" => Some(115.0),
+fn baseline_ms(stage: &str, released: bool) -> Option<f64> {
+    match (stage, released) {
+        ("matching", _) => Some(131.7),
+        ("pyramid", _) => Some(115.0),
+        ("cost_volume", false) => Some(1649.1),
+        ("cost_volume", true) => Some(3157.9),
+        ("rccv", false) => Some(167.6),
+        ("rccv", true) => Some(501.2),
         _ => None,
     }
 }
@@ -118,6 +128,86 @@ pub fn run(
                     gflop,
                 )?
             }
+            "cost_volume" | "rccv" => {
+                // The keyframe and the 7 frames before it (wrapping) as sources.
+                let n = scene.frames.len();
+                let mut enc = MatchingEncoder::new(ctx, &model, h, w, 8)?;
+                let ids: Vec<usize> = (0..8).map(|j| (frame + n - j) % n).collect();
+                for (slot, &f) in ids.iter().enumerate() {
+                    enc.encode(&scene.load_rgb(f)?, slot as u32)?;
+                }
+                let cfg = model.config();
+                let srcs: [usize; 7] = std::array::from_fn(|j| ids[j + 1]);
+                let kp = cvrecon_engine::scene::keyframe_params(&scene, frame, Some(&srcs))?;
+                let (ch, cw) = (h / 8, w / 8);
+                let cv = CostVolume::new(
+                    ctx,
+                    CostVolumeConfig {
+                        h: ch,
+                        w: cw,
+                        depth_planes: cfg.depth_planes,
+                        frames: 8,
+                    },
+                    &CvWeights::from_model(&model)?,
+                )?;
+                cv.set_params(&CvParams::from_keyframe(
+                    &kp,
+                    std::array::from_fn(|j| j as u32),
+                    &depth_planes(cfg.depth_planes, 0.25, 5.0),
+                )?)?;
+                let out = Tensor::activation(
+                    ctx,
+                    "bench.cv",
+                    &[cfg.cv_channels, cfg.depth_planes, ch, cw],
+                )?;
+                let mut g = Graph::new("bench.cost_volume");
+                cv.record(&mut g, enc.output(), Binding::from(&out))?;
+                let mut cvg = g.compile(ctx)?;
+                if stage == "cost_volume" {
+                    let gflop = cv.flops() as f64 / 1e9;
+                    time_stage(
+                        stage,
+                        iters,
+                        || {
+                            cvg.run()?;
+                            cvg.timings()
+                        },
+                        gflop,
+                    )?
+                } else {
+                    cvg.run()?;
+                    let mut pyr = FeaturePyramid::new(ctx, &model, h, w)?;
+                    pyr.run(&rgb, &pose, &k)?;
+                    let rccv = RccvStage::new(
+                        ctx,
+                        &model,
+                        1,
+                        (ch, cw),
+                        [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)],
+                    )?;
+                    let mut g = Graph::new("bench.rccv");
+                    rccv.record(
+                        &mut g,
+                        &out,
+                        [
+                            pyr.features(Level::Coarse),
+                            pyr.features(Level::Medium),
+                            pyr.features(Level::Fine),
+                        ],
+                    )?;
+                    let mut rg = g.compile(ctx)?;
+                    let gflop = rccv.flops() as f64 / 1e9;
+                    time_stage(
+                        stage,
+                        iters,
+                        || {
+                            rg.run()?;
+                            rg.timings()
+                        },
+                        gflop,
+                    )?
+                }
+            }
             other => {
                 return Err(Error::invalid(
                     format!("--stage {other}"),
@@ -127,6 +217,7 @@ pub fn run(
         };
         results.push(r);
     }
+    let released = model.config().depth_planes == 64;
     let (live, peak) = ctx.memory_bytes();
     let dev = ctx.info().name.clone();
     if json {
@@ -142,8 +233,8 @@ pub fn run(
                     "gpu_ms_p90": quantile(&r.gpu_ms, 0.9),
                     "gflop": r.gflop,
                     "gflop_per_s": r.gflop / (gpu_med / 1e3),
-                    "pytorch_cpu_ms": baseline_ms(&r.stage),
-                    "speedup_vs_pytorch_cpu": baseline_ms(&r.stage).map(|b| b / quantile(&r.wall_ms, 0.5)),
+                    "pytorch_cpu_ms": baseline_ms(&r.stage, released),
+                    "speedup_vs_pytorch_cpu": baseline_ms(&r.stage, released).map(|b| b / quantile(&r.wall_ms, 0.5)),
                 })
             })
             .collect();
@@ -167,7 +258,7 @@ pub fn run(
     for r in &results {
         let gpu_med = quantile(&r.gpu_ms, 0.5);
         let wall = quantile(&r.wall_ms, 0.5);
-        let base = baseline_ms(&r.stage);
+        let base = baseline_ms(&r.stage, released);
         println!(
             "{:<12} {:>8.1}ms {:>8.1}ms {:>8.1}ms {:>8.1}ms {:>8.2} {:>9.2} {:>11} {:>8}",
             r.stage,

@@ -202,7 +202,18 @@ fn nearby_sources() -> [[[f64; 4]; 4]; SOURCES] {
 
 fn twin_case(storage: StorageMode, h: usize, w: usize, d: usize, c: usize, seed: u64) {
     let gpu = Gpu::with_storage(storage);
-    let ctx = &gpu.ctx;
+    twin_on(&gpu.ctx, storage, h, w, d, c, seed);
+}
+
+fn twin_on(
+    ctx: &Arc<Context>,
+    storage: StorageMode,
+    h: usize,
+    w: usize,
+    d: usize,
+    c: usize,
+    seed: u64,
+) {
     let mut r = rng(seed);
     let s = synthetic(&mut r, h, w, d, nearby_sources());
     let wts = random_weights(&mut r, c);
@@ -231,6 +242,18 @@ fn twin_case(storage: StorageMode, h: usize, w: usize, d: usize, c: usize, seed:
 #[test]
 fn cost_volume_twin_48x64_fp16() {
     twin_case(StorageMode::F16, 48, 64, 8, 1, 11);
+}
+
+/// The fallback without shaderInt64 (two 128-bit shared accesses per 16 values).
+#[test]
+fn cost_volume_twin_without_int64_fp16() {
+    let mut opts = options(StorageMode::F16);
+    opts.mask.push(cvrecon_engine::vk::Feature::ShaderInt64);
+    let ctx = Context::new(&opts).unwrap();
+    let log = ctx.validation_log();
+    twin_on(&ctx, StorageMode::F16, 24, 40, 8, 2, 15);
+    let msgs = log.take();
+    assert!(msgs.is_empty(), "validation: {msgs:?}");
 }
 
 #[test]

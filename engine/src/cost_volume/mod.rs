@@ -24,11 +24,19 @@
 //!
 //! # Why this shape (lavapipe)
 //!
-//! llvmpipe runs 8 invocations as one SIMD vector, but a buffer or shared
-//! load with a non-constant offset becomes a per-lane scalar loop, and it
-//! has no FMA. So the kernels (a) keep the MLP weights in registers (loaded
-//! once per workgroup), (b) move activations 8 values per load (packed
-//! halves), and (c) unroll everything textually with constant indices.
+//! llvmpipe (Mesa 22.3) runs 8 invocations as one SIMD vector, but a buffer
+//! or shared load whose offset is not a compile-time constant outside all
+//! control flow becomes a per-lane scalar loop (~100+ cycles per access),
+//! subgroup broadcasts are loops too, a dynamically indexed local array is
+//! per-lane scalar code, and `fma` is split into mul + add. So cv_mlp
+//! (a) gives each invocation 16 of the 128 output channels and keeps their
+//! weight columns (≈4.7k floats) in registers for the whole workgroup,
+//! (b) moves activations through shared memory 16 halves per access
+//! (`u64vec4`; two `uvec4` without shaderInt64), each access feeding 256
+//! multiply-adds, and (c) is unrolled textually (macros with constant
+//! indices; spirv-opt's unroller is quadratic in memory on loops this big).
+//! The first submit JIT-compiles cv_mlp in ~1–2 minutes on 2 cores; Mesa's
+//! shader cache keeps it for later runs.
 //!
 //! # Degenerate poses
 //!

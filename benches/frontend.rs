@@ -1,0 +1,82 @@
+//! 2D front end and cost-volume benchmarks at 640×480 on the seeded reduced
+//! model (issues 4 and 5): matching encoder per frame, pyramid per keyframe,
+//! cost volume and RCCV per keyframe.
+//!
+//! `cargo bench --profile dev --bench frontend` reuses the test build.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use cvrecon_engine::cost_volume::{CostVolume, CostVolumeConfig, CvWeights};
+use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
+use cvrecon_engine::model::{Level, StorageDtype};
+use cvrecon_engine::rccv::RccvStage;
+use cvrecon_engine::vk::{Binding, Context, ContextOptions, Graph, Tensor};
+
+fn stages(c: &mut Criterion) {
+    let ctx = match Context::new(&ContextOptions::from_env()) {
+        Ok(c) => c,
+        Err(e) => panic!("no Vulkan device: {e}"),
+    };
+    let model = cvrecon_tools::demo::seeded_model(0, StorageDtype::F32).expect("seeded model");
+    let (h, w) = (480, 640);
+    let rgb: Vec<u8> = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let mut g = c.benchmark_group("frontend_640x480");
+    g.sample_size(10)
+        .measurement_time(std::time::Duration::from_secs(20));
+    let mut enc = MatchingEncoder::new(&ctx, &model, h, w, 8).expect("encoder");
+    g.bench_function("matching_encoder_per_frame", |b| {
+        b.iter(|| enc.encode(&rgb, 0).expect("encode"))
+    });
+    let mut pyr = FeaturePyramid::new(&ctx, &model, h, w).expect("pyramid");
+    let pose = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    let k = [[577.87, 0.0, 319.5], [0.0, 577.87, 239.5], [0.0, 0.0, 1.0]];
+    g.bench_function("pyramid_per_keyframe", |b| {
+        b.iter(|| pyr.run(&rgb, &pose, &k).expect("pyramid"))
+    });
+    let cfg = model.config();
+    let cv = CostVolume::new(
+        &ctx,
+        CostVolumeConfig {
+            h: 60,
+            w: 80,
+            depth_planes: cfg.depth_planes,
+            frames: 8,
+        },
+        &CvWeights::from_model(&model).expect("cv weights"),
+    )
+    .expect("cv");
+    let out = Tensor::activation(&ctx, "cv", &[cfg.cv_channels, cfg.depth_planes, 60, 80])
+        .expect("cv out");
+    let mut gr = Graph::new("cv");
+    cv.record(&mut gr, enc.output(), Binding::from(&out))
+        .expect("record cv");
+    let mut cg = gr.compile(&ctx).expect("compile");
+    g.bench_function("cost_volume_32x1_per_keyframe", |b| {
+        b.iter(|| cg.run().expect("cv"))
+    });
+    let rccv =
+        RccvStage::new(&ctx, &model, 1, (60, 80), [(30, 40), (60, 80), (120, 160)]).expect("rccv");
+    let mut gr = Graph::new("rccv");
+    rccv.record(
+        &mut gr,
+        &out,
+        [
+            pyr.features(Level::Coarse),
+            pyr.features(Level::Medium),
+            pyr.features(Level::Fine),
+        ],
+    )
+    .expect("record rccv");
+    let mut rg = gr.compile(&ctx).expect("compile");
+    g.bench_function("rccv_3_levels_32x1_per_keyframe", |b| {
+        b.iter(|| rg.run().expect("rccv"))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, stages);
+criterion_main!(benches);
