@@ -30,7 +30,9 @@ fn small_graph(ctx: &Arc<Context>, t: &[Tensor]) -> Graph {
 
 fn submit_overhead(c: &mut Criterion) {
     let ctx = ctx();
-    let t: Vec<Tensor> = (0..4).map(|i| Tensor::activation(&ctx, &format!("t{i}"), &[1024]).expect("tensor")).collect();
+    let t: Vec<Tensor> = (0..4)
+        .map(|i| Tensor::activation(&ctx, &format!("t{i}"), &[1024]).expect("tensor"))
+        .collect();
     let mut group = c.benchmark_group("submit_16_dispatches");
     let mut recorded = small_graph(&ctx, &t).compile(&ctx).expect("compile");
     group.bench_function("recorded_once", |b| b.iter(|| recorded.run().expect("run")));
@@ -55,7 +57,9 @@ fn bandwidth(c: &mut Criterion) {
         let mut cg = g.compile(&ctx).expect("compile");
         // read + write
         group.throughput(Throughput::Bytes(2 * (mib as u64) << 20));
-        group.bench_with_input(BenchmarkId::new("gpu_fp16_copy", mib), &mib, |b, _| b.iter(|| cg.run().expect("run")));
+        group.bench_with_input(BenchmarkId::new("gpu_fp16_copy", mib), &mib, |b, _| {
+            b.iter(|| cg.run().expect("run"))
+        });
         let src = vec![1u8; mib << 20];
         let mut dst = vec![0u8; mib << 20];
         group.bench_with_input(BenchmarkId::new("host_memcpy", mib), &mib, |b, _| {

@@ -28,17 +28,15 @@
 #include "common.glsl"
 
 layout(local_size_x = 8) in;
-// Row slots per tile (a multiple of 4, at most RB_MAX; 8 * RB > views).
+// Row slots per tile (8 or 16; 8 * RB > views).
 layout(constant_id = 0) const uint RB = 16;
-// Linear input widths: depth-MLP input D + C + 1 padded to a multiple of 8,
-// cha and 2 cha (separate constants: naga cannot reflect spec-constant
-// arithmetic).
+// Linear input widths: the depth-MLP input D + C + 1 padded to a multiple
+// of 8, and cha (the 2 cha input of fc2 runs as two cha halves).
 layout(constant_id = 1) const uint NIN = 40;
 layout(constant_id = 2) const uint CHA = 80;
-layout(constant_id = 3) const uint CHA2 = 160;
 
 #define RB_MAX 16
-#define MAX_IN 192       // widest linear input (2 cha)
+#define MAX_IN 96        // widest linear input
 #define RS 480u          // private floats per row slot
 #define OFF_X 0u         // depth-MLP input [D + C + 1]; later the attention output O
 #define OFF_H 96u        // residual stream [cha]
@@ -64,8 +62,8 @@ layout(std430, binding = 3) readonly buffer Coords { int coords[]; };
 layout(std430, binding = 4) readonly buffer Params { uint params[]; };
 layout(std430, binding = 5) readonly buffer Ray { STORE_T4 ray4[]; };
 layout(std430, binding = 6) readonly buffer Ctx { STORE_T cvx[]; };
-layout(std430, binding = 7) readonly buffer Weights { STORE_T4 wt[]; };
-layout(std430, binding = 8) readonly buffer Bias { vec4 bias[]; };
+layout(std430, binding = 7) readonly buffer Weights { STORE_T wt[]; };
+layout(std430, binding = 8) readonly buffer Bias { float bias[]; };
 layout(std430, binding = 9) readonly buffer Prog { uint prog[]; };
 layout(std430, binding = 10) writeonly buffer Dst { STORE_T dst[]; };
 
@@ -80,7 +78,7 @@ layout(push_constant) uniform Push {
     uint n_steps;
     uint dst_stride;
     uint dst_col;
-    uint ln4;        // vec4 offset of the final LayerNorm gamma, beta in Bias
+    uint ln;         // float offset of the final LayerNorm gamma, then beta, in Bias
     uint max_views;
     uint tile_rows;
 } p;
@@ -94,61 +92,57 @@ shared uint sh_vox_start[MAX_VOX + 1];
 shared uint sh_vox_id[MAX_VOX];
 
 float R[RB_MAX * RS];
+uint used_slots; // slots holding rows, rounded up to the 8-slot groups of the linear kernel
 uint rvs[RB_MAX];
 uint rve[RB_MAX];
 float mu[RB_MAX];
 float rsd[RB_MAX];
 
-// Linear layer y = x·W + b over every row slot (§5.6, §5.7). W is
-// [in, out_pad] (out_pad a multiple of 4); IN is a compile-time input width
-// so the input loop unrolls and the 4 x 4 accumulators (4 slots x 4 output
-// columns, per lane) stay in registers. Per 8 inputs the lanes load one
-// vec4 of W each (rows i0 + lane) and broadcast it, so every loaded weight
-// feeds 4 slots; the slots' inputs are gathered once per slot group.
+// Linear layer y = x·W + b over every row slot (§5.6, §5.7). W is stored
+// transposed, [out][IN]; IN is a compile-time input width, so the input loop
+// unrolls, the 8 slots' inputs and the 8 accumulators stay in registers.
+// Per 8 inputs the lanes load one weight each (row o, inputs i0 + lane) and
+// broadcast it: every loaded weight feeds 8 slots. (On lavapipe each memory
+// load and each broadcast costs about as much as 10-30 FMAs; this blocking
+// measured fastest among the variants that compile in seconds.)
 #define LINEAR_FN(NAME, IN)                                                      \
 void NAME(uint s) {                                                              \
     uint src = prog[s + 1u];                                                     \
     bool norm = prog[s + 2u] != 0u;                                              \
-    uint w4 = prog[s + 4u];                                                      \
-    uint out_pad = prog[s + 5u];                                                 \
+    uint wo = prog[s + 4u];                                                      \
     uint out_n = prog[s + 6u];                                                   \
-    uint b4 = prog[s + 7u];                                                      \
+    uint bo = prog[s + 7u];                                                      \
     uint dsto = prog[s + 8u];                                                    \
     uint mode = prog[s + 9u];                                                    \
     uint lane = gl_SubgroupInvocationID;                                         \
-    uint wstride = out_pad / 4u;                                                 \
-    for (uint g = 0u; g < RB; g += 4u) {                                         \
-        float xa[4][MAX_IN];                                                     \
-        [[unroll]] for (uint j = 0u; j < 4u; j++) {                              \
+    for (uint g = 0u; g < used_slots; g += 8u) {                                 \
+        float xa[8][MAX_IN];                                                     \
+        [[unroll]] for (uint j = 0u; j < 8u; j++) {                              \
             uint b = g + j;                                                      \
             float m = norm ? mu[b] : 0.0;                                        \
             float sd = norm ? rsd[b] : 1.0;                                      \
             [[unroll]] for (uint i = 0u; i < IN; i++)                            \
                 xa[j][i] = (R[b * RS + src + i] - m) * sd;                       \
         }                                                                        \
-        for (uint o4 = 0u; o4 < wstride; o4++) {                                 \
-            vec4 a0 = vec4(0.0), a1 = vec4(0.0), a2 = vec4(0.0), a3 = vec4(0.0); \
+        for (uint o = 0u; o < out_n; o++) {                                      \
+            float a[8];                                                          \
+            [[unroll]] for (uint j = 0u; j < 8u; j++) a[j] = 0.0;                \
+            uint wr = wo + o * IN + lane;                                        \
             [[unroll]] for (uint i0 = 0u; i0 < IN; i0 += 8u) {                   \
-                vec4 wl = vec4(wt[w4 + (i0 + lane) * wstride + o4]);             \
+                float wl = float(wt[wr + i0]);                                   \
                 [[unroll]] for (uint k = 0u; k < 8u; k++) {                      \
-                    vec4 wb = subgroupBroadcast(wl, k);                          \
-                    a0 += xa[0][i0 + k] * wb;                                    \
-                    a1 += xa[1][i0 + k] * wb;                                    \
-                    a2 += xa[2][i0 + k] * wb;                                    \
-                    a3 += xa[3][i0 + k] * wb;                                    \
+                    float wb = subgroupBroadcast(wl, k);                         \
+                    [[unroll]] for (uint j = 0u; j < 8u; j++)                    \
+                        a[j] += xa[j][i0 + k] * wb;                              \
                 }                                                                \
             }                                                                    \
-            vec4 bb = bias[b4 + o4];                                             \
-            mat4 acc = mat4(a0 + bb, a1 + bb, a2 + bb, a3 + bb);                 \
-            [[unroll]] for (uint j = 0u; j < 4u; j++) {                          \
-                [[unroll]] for (uint q = 0u; q < 4u; q++) {                      \
-                    uint oc = 4u * o4 + q;                                       \
-                    uint at = (g + j) * RS + dsto + oc;                          \
-                    float v = acc[j][q];                                         \
-                    if (mode == MODE_ACC) v += R[at];                            \
-                    if (mode == MODE_RELU) v = max(v, 0.0);                      \
-                    if (oc < out_n) R[at] = v;                                   \
-                }                                                                \
+            float bb = bias[bo + o];                                             \
+            [[unroll]] for (uint j = 0u; j < 8u; j++) {                          \
+                uint at = (g + j) * RS + dsto + o;                               \
+                float v = a[j] + bb;                                             \
+                if (mode == MODE_ACC) v += R[at];                                \
+                if (mode == MODE_RELU) v = max(v, 0.0);                          \
+                R[at] = v;                                                       \
             }                                                                    \
         }                                                                        \
     }                                                                            \
@@ -156,19 +150,16 @@ void NAME(uint s) {                                                             
 
 LINEAR_FN(linear_nin, NIN)
 LINEAR_FN(linear_cha, CHA)
-LINEAR_FN(linear_cha2, CHA2)
 
 void linear_step(uint s) {
-    uint cls = prog[s + 10u];
-    if (cls == 0u) linear_nin(s);
-    else if (cls == 1u) linear_cha(s);
-    else linear_cha2(s);
+    if (prog[s + 10u] == 0u) linear_nin(s);
+    else linear_cha(s);
 }
 
 // LayerNorm statistics of the residual stream of every slot (eps 1e-5).
 void stats_step() {
     float inv_n = 1.0 / float(p.cha);
-    for (uint b = 0u; b < RB; b++) {
+    for (uint b = 0u; b < used_slots; b++) {
         float sum = 0.0;
         for (uint c0 = 0u; c0 < p.cha; c0 += 8u)
             [[unroll]] for (uint q = 0u; q < 8u; q++) sum += R[b * RS + OFF_H + c0 + q];
@@ -340,10 +331,9 @@ void pool_and_store(uint nvox) {
         }
         float rstd = inversesqrt(sq / float(cha) + 1e-5);
         uint row = sh_vox_id[u] * p.dst_stride + p.dst_col;
-        uint nb = cha / 4u;
         for (uint c = lane; c < cha; c += 8u) {
-            float gm = bias[p.ln4 + c / 4u][c % 4u];
-            float bt = bias[p.ln4 + nb + c / 4u][c % 4u];
+            float gm = bias[p.ln + c];
+            float bt = bias[p.ln + cha + c];
             dst[row + c] = STORE_T((P[c] - mean) * rstd * gm + bt);
         }
     }
@@ -399,6 +389,7 @@ void main() {
     if (lane == 0u) sh_vox_start[nvox] = nrows;
     barrier();
     uint nslots = (nrows + 7u) / 8u;
+    used_slots = min(RB, (nslots + 7u) / 8u * 8u);
     for (uint b = 0u; b < nslots; b++) {
         uint r = b * 8u + lane;
         if (r < nrows) {

@@ -25,21 +25,31 @@ impl Golden {
             path: path.display().to_string(),
             source,
         })?;
-        SafeTensors::deserialize(&bytes).map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
+        SafeTensors::deserialize(&bytes)
+            .map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
         Ok(Golden { path, bytes })
     }
 
     fn st(&self) -> Result<SafeTensors<'_>> {
-        SafeTensors::deserialize(&self.bytes).map_err(|e| Error::invalid(self.path.display().to_string(), e.to_string()))
+        SafeTensors::deserialize(&self.bytes)
+            .map_err(|e| Error::invalid(self.path.display().to_string(), e.to_string()))
     }
 
     fn missing(&self, name: &str, reason: &str) -> Error {
-        Error::invalid(format!("{}: `{name}`", self.path.display()), reason.to_string())
+        Error::invalid(
+            format!("{}: `{name}`", self.path.display()),
+            reason.to_string(),
+        )
     }
 
     /// Tensor names, sorted.
     pub fn names(&self) -> Result<Vec<String>> {
-        let mut v: Vec<String> = self.st()?.names().into_iter().map(|s| s.to_string()).collect();
+        let mut v: Vec<String> = self
+            .st()?
+            .names()
+            .into_iter()
+            .map(|s| s.to_string())
+            .collect();
         v.sort();
         Ok(v)
     }
@@ -57,41 +67,68 @@ impl Golden {
     /// A float tensor (F32, F16 or F64) as f32.
     pub fn f32(&self, name: &str) -> Result<GoldenTensor<f32>> {
         let st = self.st()?;
-        let t = st.tensor(name).map_err(|_| self.missing(name, "no such tensor"))?;
+        let t = st
+            .tensor(name)
+            .map_err(|_| self.missing(name, "no such tensor"))?;
         let b = t.data();
         let data = match t.dtype() {
             Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(b),
-            Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(b).into_iter().map(|v| v as f32).collect(),
-            Dtype::F16 => bytemuck::pod_collect_to_vec::<u8, half::f16>(b).into_iter().map(f32::from).collect(),
+            Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(b)
+                .into_iter()
+                .map(|v| v as f32)
+                .collect(),
+            Dtype::F16 => bytemuck::pod_collect_to_vec::<u8, half::f16>(b)
+                .into_iter()
+                .map(f32::from)
+                .collect(),
             d => return Err(self.missing(name, &format!("dtype {d:?} is not a float type"))),
         };
-        Ok(GoldenTensor { shape: t.shape().to_vec(), data })
+        Ok(GoldenTensor {
+            shape: t.shape().to_vec(),
+            data,
+        })
     }
 
     /// A float tensor as f64 (for checksums stored in F64).
     pub fn f64(&self, name: &str) -> Result<GoldenTensor<f64>> {
         let st = self.st()?;
-        let t = st.tensor(name).map_err(|_| self.missing(name, "no such tensor"))?;
+        let t = st
+            .tensor(name)
+            .map_err(|_| self.missing(name, "no such tensor"))?;
         let data = match t.dtype() {
             Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(t.data()),
-            Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(t.data()).into_iter().map(f64::from).collect(),
+            Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(t.data())
+                .into_iter()
+                .map(f64::from)
+                .collect(),
             d => return Err(self.missing(name, &format!("dtype {d:?} is not f32/f64"))),
         };
-        Ok(GoldenTensor { shape: t.shape().to_vec(), data })
+        Ok(GoldenTensor {
+            shape: t.shape().to_vec(),
+            data,
+        })
     }
 
     /// An integer tensor (I32, I64, U8) as i64.
     pub fn int(&self, name: &str) -> Result<GoldenTensor<i64>> {
         let st = self.st()?;
-        let t = st.tensor(name).map_err(|_| self.missing(name, "no such tensor"))?;
+        let t = st
+            .tensor(name)
+            .map_err(|_| self.missing(name, "no such tensor"))?;
         let b = t.data();
         let data = match t.dtype() {
-            Dtype::I32 => bytemuck::pod_collect_to_vec::<u8, i32>(b).into_iter().map(i64::from).collect(),
+            Dtype::I32 => bytemuck::pod_collect_to_vec::<u8, i32>(b)
+                .into_iter()
+                .map(i64::from)
+                .collect(),
             Dtype::I64 => bytemuck::pod_collect_to_vec::<u8, i64>(b),
             Dtype::U8 => b.iter().map(|v| i64::from(*v)).collect(),
             d => return Err(self.missing(name, &format!("dtype {d:?} is not an integer type"))),
         };
-        Ok(GoldenTensor { shape: t.shape().to_vec(), data })
+        Ok(GoldenTensor {
+            shape: t.shape().to_vec(),
+            data,
+        })
     }
 
     /// Unpacks a `np.packbits(..., bitorder='little')` tensor into `n` booleans.
@@ -100,7 +137,9 @@ impl Golden {
         if packed.len() * 8 < n {
             return Err(self.missing(name, &format!("holds {} bits, need {n}", packed.len() * 8)));
         }
-        Ok((0..n).map(|i| (packed[i / 8] >> (i % 8)) & 1 == 1).collect())
+        Ok((0..n)
+            .map(|i| (packed[i / 8] >> (i % 8)) & 1 == 1)
+            .collect())
     }
 }
 

@@ -21,19 +21,43 @@
 
 /// Element index of F_cr(view, y, x, plane-independent channel d).
 #[inline]
-pub fn ray_index(v: usize, y: usize, x: usize, d: usize, h: usize, w: usize, depth: usize) -> usize {
+pub fn ray_index(
+    v: usize,
+    y: usize,
+    x: usize,
+    d: usize,
+    h: usize,
+    w: usize,
+    depth: usize,
+) -> usize {
     ((v * h + y) * w + x) * depth + d
 }
 
 /// Element index of ctx(view, plane g, y, x, channel c).
 #[inline]
 #[allow(clippy::too_many_arguments)]
-pub fn ctx_index(v: usize, g: usize, y: usize, x: usize, c: usize, h: usize, w: usize, depth: usize, cv_channels: usize) -> usize {
+pub fn ctx_index(
+    v: usize,
+    g: usize,
+    y: usize,
+    x: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    depth: usize,
+    cv_channels: usize,
+) -> usize {
     (((v * depth + g) * h + y) * w + x) * cv_channels + c
 }
 
 /// Bytes of one keyframe's RCCV at a level in a storage of `elem` bytes: (ray, ctx).
-pub fn rccv_bytes(h: usize, w: usize, depth: usize, cv_channels: usize, elem: usize) -> (usize, usize) {
+pub fn rccv_bytes(
+    h: usize,
+    w: usize,
+    depth: usize,
+    cv_channels: usize,
+    elem: usize,
+) -> (usize, usize) {
     (h * w * depth * elem, depth * h * w * cv_channels * elem)
 }
 

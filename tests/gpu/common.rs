@@ -73,7 +73,8 @@ pub fn shared() -> Option<std::path::PathBuf> {
 
 /// `fixtures/case-a/golden.safetensors`, loaded once per test binary.
 pub fn case_a_golden() -> Option<&'static cvrecon_engine::golden::Golden> {
-    static G: std::sync::OnceLock<Option<cvrecon_engine::golden::Golden>> = std::sync::OnceLock::new();
+    static G: std::sync::OnceLock<Option<cvrecon_engine::golden::Golden>> =
+        std::sync::OnceLock::new();
     G.get_or_init(|| {
         let p = shared()?.join("fixtures/case-a/golden.safetensors");
         Some(cvrecon_engine::golden::Golden::open(p).expect("golden.safetensors"))
@@ -84,11 +85,13 @@ pub fn case_a_golden() -> Option<&'static cvrecon_engine::golden::Golden> {
 /// The case-a checkpoint converted in memory (values kept in f32; the
 /// engine rounds to its storage dtype at upload). Converted once per binary.
 pub fn case_a_model() -> Option<&'static cvrecon_engine::model::HostModel> {
-    static M: std::sync::OnceLock<Option<cvrecon_engine::model::HostModel>> = std::sync::OnceLock::new();
+    static M: std::sync::OnceLock<Option<cvrecon_engine::model::HostModel>> =
+        std::sync::OnceLock::new();
     M.get_or_init(|| {
         let p = shared()?.join("fixtures/case-a/model.ckpt");
         let ckpt = cvrecon_tools::Checkpoint::open(&p).expect("open model.ckpt");
-        let conv = cvrecon_tools::convert(&ckpt, cvrecon_engine::model::StorageDtype::F32).expect("convert model.ckpt");
+        let conv = cvrecon_tools::convert(&ckpt, cvrecon_engine::model::StorageDtype::F32)
+            .expect("convert model.ckpt");
         Some(conv.model)
     })
     .as_ref()

@@ -121,7 +121,9 @@ fn frontend_rejects_sizes_not_multiple_of_32() {
 #[ignore]
 fn frontend_bench() {
     use cvrecon_engine::vk::{Context, ContextOptions};
-    let (Some(shared), Some(model)) = (shared(), case_a_model()) else { return };
+    let (Some(shared), Some(model)) = (shared(), case_a_model()) else {
+        return;
+    };
     let ctx = Context::new(&ContextOptions::from_env()).unwrap();
     let fr = case_a_frame(&shared, 3);
     let mut enc = MatchingEncoder::new(&ctx, model, 480, 640, 1).unwrap();
@@ -142,8 +144,17 @@ fn frontend_bench() {
             ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
         ms.sort_by(f64::total_cmp);
-        let gpu_ms: f64 = nodes.as_ref().map(|n| n.iter().map(|x| x.nanos).sum::<f64>() / 1e6).unwrap_or(0.0);
-        println!("{name}: median wall {:.1} ms, gpu {:.1} ms, {:.2} GFLOP, {:.1} GFLOP/s", ms[2], gpu_ms, flops as f64 / 1e9, flops as f64 / 1e9 / (gpu_ms / 1e3));
+        let gpu_ms: f64 = nodes
+            .as_ref()
+            .map(|n| n.iter().map(|x| x.nanos).sum::<f64>() / 1e6)
+            .unwrap_or(0.0);
+        println!(
+            "{name}: median wall {:.1} ms, gpu {:.1} ms, {:.2} GFLOP, {:.1} GFLOP/s",
+            ms[2],
+            gpu_ms,
+            flops as f64 / 1e9,
+            flops as f64 / 1e9 / (gpu_ms / 1e3)
+        );
         if let Some(n) = nodes {
             let mut v: Vec<_> = n.into_iter().collect();
             v.sort_by(|a, b| b.nanos.total_cmp(&a.nanos));

@@ -8,7 +8,8 @@ use cvrecon_engine::fusion::{
     self, reference, FusionWeights, Rccv, RccvDims, SamplePairs, UnetSlot, ViewParams, Voxels,
 };
 use cvrecon_engine::model::{
-    expected_tensors, HostModel, HostTensor, Level, ModelConfig, Provenance, StorageDtype, TensorKind,
+    expected_tensors, HostModel, HostTensor, Level, ModelConfig, Provenance, StorageDtype,
+    TensorKind,
 };
 use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
 use rand::Rng;
@@ -93,7 +94,11 @@ fn look_at(eye: [f64; 3], target: [f64; 3]) -> [[f32; 4]; 4] {
         [a[0] / l, a[1] / l, a[2] / l]
     };
     let cross = |a: [f64; 3], b: [f64; 3]| {
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
     };
     let z = norm(sub(target, eye));
     let x = norm(cross(z, [0.0, 0.0, 1.0]));
@@ -124,7 +129,11 @@ fn random_scene(seed: u64, n: usize, views: usize, dims: RccvDims) -> Scene {
             let d = r.random_range(1.8..3.5);
             [d * a.cos(), d * a.sin(), r.random_range(-0.5..1.5)]
         };
-        let target = [r.random_range(-0.3..0.3), r.random_range(-0.3..0.3), r.random_range(-0.3..0.3)];
+        let target = [
+            r.random_range(-0.3..0.3),
+            r.random_range(-0.3..0.3),
+            r.random_range(-0.3..0.3),
+        ];
         let m = reference::view_matrix(k, look_at(eye, target), Level::Fine).expect("pose");
         mats.push(m);
     }
@@ -132,14 +141,27 @@ fn random_scene(seed: u64, n: usize, views: usize, dims: RccvDims) -> Scene {
         .map(|_| {
             if r.random::<f32>() < 0.15 {
                 // far outside every frustum
-                [r.random_range(60..90), r.random_range(-90..-60), r.random_range(0..10)]
+                [
+                    r.random_range(60..90),
+                    r.random_range(-90..-60),
+                    r.random_range(0..10),
+                ]
             } else {
-                [r.random_range(-4..24), r.random_range(-4..24), r.random_range(-4..24)]
+                [
+                    r.random_range(-4..24),
+                    r.random_range(-4..24),
+                    r.random_range(-4..24),
+                ]
             }
         })
         .collect();
     let ray = random_vec(&mut r, views * h * w * dims.depth, -1.0, 1.0);
-    let ctx = random_vec(&mut r, views * dims.depth * h * w * dims.cv_channels, -1.0, 1.0);
+    let ctx = random_vec(
+        &mut r,
+        views * dims.depth * h * w * dims.cv_channels,
+        -1.0,
+        1.0,
+    );
     Scene {
         coords,
         voxel_size: 0.1,
@@ -182,7 +204,14 @@ fn upload(ctx: &Arc<cvrecon_engine::vk::Context>, s: &Scene, coord_cols: usize) 
     views.write(s.origin, s.voxel_size, &s.mats).unwrap();
     let st = storage_dtype(ctx.storage());
     let ray = Tensor::from_f32(ctx, "ray", &[v, d.h, d.w, d.depth], st, &s.ray).unwrap();
-    let cvx = Tensor::from_f32(ctx, "ctx", &[v, d.depth, d.h, d.w, d.cv_channels], st, &s.ctx).unwrap();
+    let cvx = Tensor::from_f32(
+        ctx,
+        "ctx",
+        &[v, d.depth, d.h, d.w, d.cv_channels],
+        st,
+        &s.ctx,
+    )
+    .unwrap();
     let ray_host = ray.read_f32().unwrap();
     let ctx_host = cvx.read_f32().unwrap();
     DeviceScene {
@@ -228,7 +257,10 @@ fn sample_pieces(storage: StorageMode) {
             ctx: &ds.ctx,
         },
         &vis,
-        Some(&SamplePairs { geo: &geo, phi: &phi }),
+        Some(&SamplePairs {
+            geo: &geo,
+            phi: &phi,
+        }),
     )
     .unwrap();
     g.compile(ctx).unwrap().run().unwrap();
@@ -248,20 +280,27 @@ fn sample_pieces(storage: StorageMode) {
             let gv = &geo_gpu[pair * 5..pair * 5 + 5];
             if pr.z <= 0.0 {
                 behind += 1;
-                assert_eq!(gv[2], if pr.z == 0.0 { f32::MIN } else { -1.0 }, "log-depth behind the camera");
+                assert_eq!(
+                    gv[2],
+                    if pr.z == 0.0 { f32::MIN } else { -1.0 },
+                    "log-depth behind the camera"
+                );
             }
             if (gv[4] == 1.0) != pr.visible {
                 vis_mismatch += 1;
                 // Only a projection exactly on the image border may flip.
                 let edge = pr.g[0].abs().max(pr.g[1].abs());
-                assert!((edge - 1.0).abs() < 1e-5, "visibility differs away from the border: {pr:?} vs {gv:?}");
+                assert!(
+                    (edge - 1.0).abs() < 1e-5,
+                    "visibility differs away from the border: {pr:?} vs {gv:?}"
+                );
             }
             seen += u32::from(pr.visible);
             visible_pairs += usize::from(pr.visible);
-            for a in 0..3 {
-                if pr.g[a].is_finite() && pr.g[a].abs() < 1e6 {
-                    want_g.push(pr.g[a]);
-                    got_g.push(gv[a]);
+            for (want, got) in pr.g.iter().zip(gv) {
+                if want.is_finite() && want.abs() < 1e6 {
+                    want_g.push(*want);
+                    got_g.push(*got);
                 }
             }
             if pr.z.is_finite() {
@@ -281,8 +320,17 @@ fn sample_pieces(storage: StorageMode) {
         "sample[{storage:?}]: {n} voxels x {nv} views: {visible_pairs} visible pairs, {behind} behind a camera, \
          {none_visible} voxels seen by no view, {vis_mismatch} border flips"
     );
-    assert!(behind > 100 && none_visible > 100 && visible_pairs > 1000, "the scene must exercise every case");
-    check_close(&format!("projection[{storage:?}] g, z"), &got_g, &want_g, 1e-5, 1e-6);
+    assert!(
+        behind > 100 && none_visible > 100 && visible_pairs > 1000,
+        "the scene must exercise every case"
+    );
+    check_close(
+        &format!("projection[{storage:?}] g, z"),
+        &got_g,
+        &want_g,
+        1e-5,
+        1e-6,
+    );
     check_close(
         &format!("sample[{storage:?}] phi"),
         &got_phi,
@@ -313,16 +361,28 @@ struct FusedCase {
     d: usize,
     c: usize,
     cha: [usize; 3],
+    /// Use these weights instead of a random model of (d, c, cha).
+    model: Option<&'static HostModel>,
 }
 
 fn fused_vs_twin(fc: FusedCase) {
-    let FusedCase { storage, slots, level, coord_cols, n, views: nv, d, c, cha } = fc;
-    let ev = |k: &str, v: usize| std::env::var(k).ok().and_then(|x| x.parse().ok()).unwrap_or(v); // FZHACK
-    let (slots, nv, d, c, n) = (ev("FZ_RB", slots as usize) as u32, ev("FZ_V", nv), ev("FZ_DD", d), ev("FZ_C", c), ev("FZ_N", n)); // FZHACK
-    let cha = [ev("FZ_CHA", cha[0]), cha[1], cha[2]]; // FZHACK
+    let FusedCase {
+        storage,
+        slots,
+        level,
+        coord_cols,
+        n,
+        views: nv,
+        d,
+        c,
+        cha,
+        model: fixed,
+    } = fc;
     let gpu = Gpu::with_storage(storage);
     let ctx = &gpu.ctx;
-    let model = random_model(config(d, c, cha), 5);
+    let model = fixed
+        .cloned()
+        .unwrap_or_else(|| random_model(config(d, c, cha), 5));
     let dims = RccvDims {
         h: 11,
         w: 15,
@@ -336,7 +396,14 @@ fn fused_vs_twin(fc: FusedCase) {
     // UNet-input-like destination: rows of cha + 13, the fused slot at column 9.
     let (stride, col) = (cha + 13, 9usize);
     let sentinel = 7.25f32;
-    let dst = Tensor::from_f32(ctx, "dst", &[n, stride], storage_dtype(storage), &vec![sentinel; n * stride]).unwrap();
+    let dst = Tensor::from_f32(
+        ctx,
+        "dst",
+        &[n, stride],
+        storage_dtype(storage),
+        &vec![sentinel; n * stride],
+    )
+    .unwrap();
     let mut g = Graph::new("fusion.tile");
     f.record(
         &mut g,
@@ -361,42 +428,60 @@ fn fused_vs_twin(fc: FusedCase) {
     let mut cg = g.compile(ctx).unwrap();
     let t = std::time::Instant::now();
     cg.run().unwrap();
-    println!("fused[{storage:?}, {level}, RB={slots}]: first run (with JIT) {:.1} s", t.elapsed().as_secs_f64());
+    println!(
+        "fused[{storage:?}, {level}, RB={slots}]: first run (with JIT) {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
     let out = dst.read_f32().unwrap();
     let wts = FusionWeights::from_model(&model, level).unwrap();
-    let (counts, want) = reference::fuse(&wts, &s.coords, s.voxel_size, s.origin, &s.mats, &ds.ray_host, &ds.ctx_host, dims);
+    let (counts, want) = reference::fuse(
+        &wts,
+        &s.coords,
+        s.voxel_size,
+        s.origin,
+        &s.mats,
+        &ds.ray_host,
+        &ds.ctx_host,
+        dims,
+    );
     let mut got = Vec::with_capacity(n * cha);
     for i in 0..n {
         let row = &out[i * stride..(i + 1) * stride];
         got.extend_from_slice(&row[col..col + cha]);
         assert!(
-            row[..col].iter().chain(&row[col + cha..]).all(|v| *v == sentinel),
+            row[..col]
+                .iter()
+                .chain(&row[col + cha..])
+                .all(|v| *v == sentinel),
             "row {i}: columns outside the fused slot were written"
         );
     }
-    let hist = (0..=nv).map(|k| counts.iter().filter(|c| **c as usize == k).count()).collect::<Vec<_>>();
+    let hist = (0..=nv)
+        .map(|k| counts.iter().filter(|c| **c as usize == k).count())
+        .collect::<Vec<_>>();
     println!("fused[{storage:?}, {level}]: visible-view histogram {hist:?}");
-    assert!(hist[0] > 0 && hist[nv] > 0, "need unseen and fully seen voxels: {hist:?}");
-    if std::env::var("FZ_DEBUG").is_ok() { // FZHACK
-        let mut bad = 0;
-        for i in 0..n {
-            let e = (0..cha).map(|c| (got[i*cha+c]-want[i*cha+c]).abs()).fold(0f32, f32::max);
-            if e > 1e-2 { bad += 1; if bad < 12 { println!("voxel {i}: vis {} err {e:.3e} got {:?} want {:?}", counts[i], &got[i*cha..i*cha+3], &want[i*cha..i*cha+3]); } }
-        }
-        println!("bad voxels: {bad} / {n}");
-    }
+    assert!(
+        hist[0] > 0 && hist[nv] > 0,
+        "need unseen and fully seen voxels: {hist:?}"
+    );
     let tol = match storage {
         StorageMode::F16 => fusion::TOLERANCE_F16,
         StorageMode::F32 => fusion::TOLERANCE_F32,
     };
-    check_close(&format!("fused[{storage:?}, {level}, cha {cha}]"), &got, &want, tol.0, tol.1);
+    check_close(
+        &format!("fused[{storage:?}, {level}, cha {cha}]"),
+        &got,
+        &want,
+        tol.0,
+        tol.1,
+    );
 }
 
-/// 1000 voxels x 5 views, D=8, C=3, cha=24, tiles of 4 slots.
+/// 1000 voxels x 5 views, D=8, C=3, cha=24, tiles of 8 slots.
 fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
     FusedCase {
         storage,
-        slots: 4,
+        slots: 8,
         level: Level::Coarse,
         coord_cols,
         n: 1000,
@@ -404,6 +489,7 @@ fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
         d: 8,
         c: 3,
         cha: [24, 16, 24],
+        model: None,
     }
 }
 
@@ -431,6 +517,29 @@ fn fusion_fused_wide_fp16() {
         d: 32,
         c: 1,
         cha: [80, 40, 24],
+        model: None,
+    });
+}
+
+/// The case-a checkpoint's medium weights (D=32, C=1, cha 40) on random
+/// RCCVs and 11 views, FP32 storage.
+#[test]
+fn fusion_fused_case_a_weights() {
+    let Some(model) = case_a_model() else {
+        println!("SKIPPED: no case-a model");
+        return;
+    };
+    fused_vs_twin(FusedCase {
+        storage: StorageMode::F32,
+        slots: fusion::DEFAULT_SLOTS,
+        level: Level::Medium,
+        coord_cols: 3,
+        n: 400,
+        views: 11,
+        d: 32,
+        c: 1,
+        cha: [80, 40, 24],
+        model: Some(model),
     });
 }
 
@@ -439,12 +548,18 @@ fn fusion_errors_are_typed() {
     let gpu = Gpu::new();
     let ctx = &gpu.ctx;
     let model = random_model(config(8, 3, [24, 16, 24]), 5);
-    let e = fusion::Fusion::new(ctx, &model, Level::Coarse, 65).err().expect("65 views");
+    let e = fusion::Fusion::new(ctx, &model, Level::Coarse, 65)
+        .err()
+        .expect("65 views");
     assert!(e.to_string().contains("1..=64"), "{e}");
     let views = ViewParams::new(ctx, "v", 3).unwrap();
-    let e = views.write([0.0; 3], 0.1, &[[0.0; 16]; 4]).err().expect("too many matrices");
+    let e = views
+        .write([0.0; 3], 0.1, &[[0.0; 16]; 4])
+        .expect_err("too many matrices");
     assert!(e.to_string().contains("4 keyframes"), "{e}");
-    let e = fusion::Fusion::with_slots(ctx, &model, Level::Coarse, 20, 2).err().expect("slots too few");
+    let e = fusion::Fusion::with_slots(ctx, &model, Level::Coarse, 20, 2)
+        .err()
+        .expect("slots too few");
     assert!(e.to_string().contains("row slots"), "{e}");
 }
 
@@ -556,7 +671,10 @@ fn fusion_visible_counts_case_a() {
     for level in [Level::Coarse, Level::Medium] {
         let coords = case_a_coords(gold, level);
         let n = coords.len();
-        let want = gold.int(&format!("fused.{level}.visible_count")).unwrap().data;
+        let want = gold
+            .int(&format!("fused.{level}.visible_count"))
+            .unwrap()
+            .data;
         assert_eq!(want.len(), n, "{level} voxel count");
         let (h, w) = level_hw(level);
         let mats: Vec<[f32; 16]> = scene
@@ -584,7 +702,10 @@ fn fusion_visible_counts_case_a() {
                 count_index: 0,
             },
             &views,
-            &Rccv { ray: &ray, ctx: &cvx },
+            &Rccv {
+                ray: &ray,
+                ctx: &cvx,
+            },
             &vis,
             None,
         )
@@ -601,7 +722,11 @@ fn fusion_visible_counts_case_a() {
                 .map(|&i| format!(" (first: voxel {i} {:?}: gpu {} golden {})", coords[i], got[i], want[i]))
                 .unwrap_or_default()
         );
-        assert!(bad.is_empty(), "{level}: {} visible-count mismatches", bad.len());
+        assert!(
+            bad.is_empty(),
+            "{level}: {} visible-count mismatches",
+            bad.len()
+        );
     }
 }
 
@@ -609,7 +734,8 @@ fn fusion_visible_counts_case_a() {
 /// RCCVs of all case-a keyframes (in `keyframes` order), as device tensors
 /// in the fusion layout (ray `[11, h, w, D]`, ctx `[11, D, h, w, C]`, storage
 /// dtype), made on the given context.
-pub type RccvProducer<'a> = dyn Fn(&Arc<cvrecon_engine::vk::Context>, Level) -> (Tensor, Tensor) + 'a;
+pub type RccvProducer<'a> =
+    dyn Fn(&Arc<cvrecon_engine::vk::Context>, Level) -> (Tensor, Tensor) + 'a;
 
 /// Full-fusion parity on case-a: fused features at `fused.<level>.sample_idx`
 /// against `fused.<level>.sample` (max abs <= 5e-2·RMS, mean abs <= 5e-3·RMS).
@@ -631,7 +757,9 @@ pub fn case_a_fusion_parity(storage: StorageMode, produce: &RccvProducer<'_>) {
             .map(|p| reference::view_matrix(scene.k, *p, level).unwrap())
             .collect();
         let views = ViewParams::new(ctx, "views", nv).unwrap();
-        views.write(scene.origin, ModelConfig::VOXEL_SIZES[level.index()], &mats).unwrap();
+        views
+            .write(scene.origin, ModelConfig::VOXEL_SIZES[level.index()], &mats)
+            .unwrap();
         let (ray, cvx) = produce(ctx, level);
         let f = fusion::Fusion::new(ctx, model, level, nv).unwrap();
         let cha = f.channels();
@@ -648,7 +776,10 @@ pub fn case_a_fusion_parity(storage: StorageMode, produce: &RccvProducer<'_>) {
                 count_index: 0,
             },
             &views,
-            &Rccv { ray: &ray, ctx: &cvx },
+            &Rccv {
+                ray: &ray,
+                ctx: &cvx,
+            },
             &UnetSlot {
                 dst: &dst,
                 row_stride: cha as u32,
@@ -658,7 +789,10 @@ pub fn case_a_fusion_parity(storage: StorageMode, produce: &RccvProducer<'_>) {
         .unwrap();
         let t = std::time::Instant::now();
         g.compile(ctx).unwrap().run().unwrap();
-        println!("case-a {level}: {n} voxels fused in {:.1} s", t.elapsed().as_secs_f64());
+        println!(
+            "case-a {level}: {n} voxels fused in {:.1} s",
+            t.elapsed().as_secs_f64()
+        );
         let out = dst.read_f32().unwrap();
         let idx = gold.int(&format!("fused.{level}.sample_idx")).unwrap().data;
         let want = gold.f32(&format!("fused.{level}.sample")).unwrap().data;
@@ -666,7 +800,13 @@ pub fn case_a_fusion_parity(storage: StorageMode, produce: &RccvProducer<'_>) {
             .iter()
             .flat_map(|&i| out[i as usize * cha..(i as usize + 1) * cha].to_vec())
             .collect();
-        check_close(&format!("case-a fused.{level}.sample [{storage:?}]"), &got, &want, 5e-2, 5e-3);
+        check_close(
+            &format!("case-a fused.{level}.sample [{storage:?}]"),
+            &got,
+            &want,
+            5e-2,
+            5e-3,
+        );
     }
 }
 
@@ -699,9 +839,7 @@ fn fusion_bench() {
     let gpu = Gpu::new();
     let ctx = &gpu.ctx;
     let (n, nv) = (8192usize, 20usize);
-    let only: Option<usize> = std::env::var("FZ_D").ok().and_then(|v| v.parse().ok()); // FZHACK
     for (d, c) in [(32usize, 1usize), (64, 7)] {
-        if only.is_some_and(|o| o != d) { continue; } // FZHACK
         let model = match (d, case_a_model()) {
             (32, Some(m)) => m.clone(),
             _ => random_model(config(d, c, [80, 40, 24]), 9),
@@ -769,7 +907,12 @@ fn fusion_bench() {
             let mut gv = Graph::new("fusion.bench.vis");
             fusion::record_sample(&mut gv, ctx, "vis", &vox, &ds.views, &rccv, &vis, None).unwrap();
             gv.compile(ctx).unwrap().run().unwrap();
-            let visible: u64 = vis.read_pod::<u32>().unwrap().iter().map(|v| u64::from(*v)).sum();
+            let visible: u64 = vis
+                .read_pod::<u32>()
+                .unwrap()
+                .iter()
+                .map(|v| u64::from(*v))
+                .sum();
             let pairs = (n * nv) as f64;
             let rate = pairs / best;
             println!(
@@ -815,10 +958,21 @@ fn bench_scene(n: usize, views: usize, dims: RccvDims) -> Scene {
         })
         .collect();
     let coords = (0..n)
-        .map(|_| [r.random_range(0..30), r.random_range(0..30), r.random_range(0..18)])
+        .map(|_| {
+            [
+                r.random_range(0..30),
+                r.random_range(0..30),
+                r.random_range(0..18),
+            ]
+        })
         .collect();
     let ray = random_vec(&mut r, views * dims.h * dims.w * dims.depth, -1.0, 1.0);
-    let ctx = random_vec(&mut r, views * dims.depth * dims.h * dims.w * dims.cv_channels, -1.0, 1.0);
+    let ctx = random_vec(
+        &mut r,
+        views * dims.depth * dims.h * dims.w * dims.cv_channels,
+        -1.0,
+        1.0,
+    );
     Scene {
         coords,
         voxel_size: 0.1,

@@ -10,15 +10,30 @@ use cvrecon_tools::demo::{self, DemoOptions};
 #[test]
 fn demo_scene_to_mesh_one_tile() {
     let dir = std::env::temp_dir().join(format!("cvrecon-e2e-{}", std::process::id()));
-    let demo_scene = demo::render_scene(&DemoOptions { frames: 10, ..DemoOptions::with_size(320, 256) }).unwrap();
+    let demo_scene = demo::render_scene(&DemoOptions {
+        frames: 10,
+        ..DemoOptions::with_size(320, 256)
+    })
+    .unwrap();
     let json = demo::write_scene(&dir, &demo_scene).unwrap();
     let scene = Scene::load(&json, &LoadOptions::default()).unwrap();
-    let model = demo::seeded_model(demo::DEFAULT_MODEL_SEED, cvrecon_engine::model::StorageDtype::F32).unwrap();
+    let model = demo::seeded_model(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+    )
+    .unwrap();
     let gpu = Gpu::new();
-    let opts = ReconstructOptions { max_tiles: Some(1), ..Default::default() };
+    let opts = ReconstructOptions {
+        max_tiles: Some(1),
+        ..Default::default()
+    };
     let t = std::time::Instant::now();
     let rec = reconstruct(&gpu.ctx, &model, &scene, &opts, &mut |_, _, _| {}).unwrap();
-    println!("e2e demo (320x256, 1 tile): {:.1} s, keyframes {:?}", t.elapsed().as_secs_f64(), rec.keyframes);
+    println!(
+        "e2e demo (320x256, 1 tile): {:.1} s, keyframes {:?}",
+        t.elapsed().as_secs_f64(),
+        rec.keyframes
+    );
     for (s, ms) in &rec.stage_ms {
         println!("    {ms:>9.1} ms  {s}");
     }
@@ -27,12 +42,25 @@ fn demo_scene_to_mesh_one_tile() {
     assert_eq!(rec.levels[0].coords.len(), 24 * 24 * 12, "one coarse tile");
     for l in 0..2 {
         let kept = rec.levels[l].logits.iter().filter(|v| **v > 0.0).count();
-        assert_eq!(rec.levels[l + 1].coords.len(), 8 * kept, "level {l}: 8 children per survivor");
+        assert_eq!(
+            rec.levels[l + 1].coords.len(),
+            8 * kept,
+            "level {l}: 8 children per survivor"
+        );
         // children are 2·parent + offset, parent-major
-        let kept_coords: Vec<[i32; 3]> = rec.levels[l].coords.iter().zip(&rec.levels[l].logits).filter(|(_, v)| **v > 0.0).map(|(c, _)| *c).collect();
+        let kept_coords: Vec<[i32; 3]> = rec.levels[l]
+            .coords
+            .iter()
+            .zip(&rec.levels[l].logits)
+            .filter(|(_, v)| **v > 0.0)
+            .map(|(c, _)| *c)
+            .collect();
         for (i, c) in rec.levels[l + 1].coords.iter().enumerate().step_by(97) {
             let p = kept_coords[i / 8];
-            assert!((0..3).all(|a| c[a] >> 1 == p[a]), "child {c:?} of parent {p:?}");
+            assert!(
+                (0..3).all(|a| c[a] >> 1 == p[a]),
+                "child {c:?} of parent {p:?}"
+            );
         }
     }
     for r in &rec.levels {
@@ -40,15 +68,28 @@ fn demo_scene_to_mesh_one_tile() {
         assert!(r.fused.iter().all(|v| v.is_finite()));
         assert_eq!(r.fused.len(), r.coords.len() * r.cha);
     }
-    assert!(rec.mesh.vertices.iter().all(|v| v.iter().all(|x| x.is_finite())));
-    assert!(rec.mesh.faces.iter().all(|f| f.iter().all(|&i| (i as usize) < rec.mesh.vertices.len())));
+    assert!(rec
+        .mesh
+        .vertices
+        .iter()
+        .all(|v| v.iter().all(|x| x.is_finite())));
+    assert!(rec
+        .mesh
+        .faces
+        .iter()
+        .all(|f| f.iter().all(|&i| (i as usize) < rec.mesh.vertices.len())));
     let ply = dir.join("demo.ply");
     write_ply(&ply, &rec.mesh, true).unwrap();
     let (back, normals) = read_ply(&ply).unwrap();
     assert_eq!(back.vertices.len(), rec.mesh.vertices.len());
     assert_eq!(back.faces, rec.mesh.faces);
     assert!(normals.is_some());
-    println!("mesh: {} vertices, {} faces; peak device memory {:.1} MiB", rec.mesh.vertices.len(), rec.mesh.faces.len(), rec.peak_device_bytes as f64 / 1048576.0);
+    println!(
+        "mesh: {} vertices, {} faces; peak device memory {:.1} MiB",
+        rec.mesh.vertices.len(),
+        rec.mesh.faces.len(),
+        rec.peak_device_bytes as f64 / 1048576.0
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -60,19 +101,51 @@ fn demo_scene_to_mesh_one_tile() {
 #[test]
 fn case_a_teacher_forced_one_tile() {
     use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
-    let (Some(shared), Some(golden), Some(model)) = (shared(), case_a_golden(), case_a_model()) else { return };
-    let scene = Scene::load(&shared.join("fixtures/case-a/scene.json"), &LoadOptions::default()).unwrap();
-    let keyframes: Vec<usize> = golden.int("keyframes").unwrap().data.iter().map(|v| *v as usize).collect();
+    let (Some(shared), Some(golden), Some(model)) = (shared(), case_a_golden(), case_a_model())
+    else {
+        return;
+    };
+    let scene = Scene::load(
+        &shared.join("fixtures/case-a/scene.json"),
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let keyframes: Vec<usize> = golden
+        .int("keyframes")
+        .unwrap()
+        .data
+        .iter()
+        .map(|v| *v as usize)
+        .collect();
     let src = golden.int("sources").unwrap().data;
-    let sources: Vec<[usize; 7]> = src.chunks(7).map(|c| std::array::from_fn(|i| c[i] as usize)).collect();
+    let sources: Vec<[usize; 7]> = src
+        .chunks(7)
+        .map(|c| std::array::from_fn(|i| c[i] as usize))
+        .collect();
     let n = |name: &str| golden.int(name).unwrap().data[0] as usize;
-    let survivors = [golden.bits("coarse.logit_pos_bits", n("coarse.n_voxels")).unwrap(), golden.bits("medium.logit_pos_bits", n("medium.n_voxels")).unwrap()];
+    let survivors = [
+        golden
+            .bits("coarse.logit_pos_bits", n("coarse.n_voxels"))
+            .unwrap(),
+        golden
+            .bits("medium.logit_pos_bits", n("medium.n_voxels"))
+            .unwrap(),
+    ];
     let gpu = Gpu::new();
-    let opts = ReconstructOptions { keyframes: Some(keyframes), sources: Some(sources), max_tiles: Some(1), survivors: Some(survivors), ..Default::default() };
+    let opts = ReconstructOptions {
+        keyframes: Some(keyframes),
+        sources: Some(sources),
+        max_tiles: Some(1),
+        survivors: Some(survivors),
+        ..Default::default()
+    };
     let rec = reconstruct(&gpu.ctx, model, &scene, &opts, &mut |_, _, _| {}).unwrap();
     for (li, level) in ["coarse", "medium", "fine"].into_iter().enumerate() {
         let r = &rec.levels[li];
-        let idx = golden.int(&format!("fused.{level}.sample_idx")).unwrap().data;
+        let idx = golden
+            .int(&format!("fused.{level}.sample_idx"))
+            .unwrap()
+            .data;
         let want_all = golden.f32(&format!("fused.{level}.sample")).unwrap().data;
         let (mut got, mut want) = (Vec::new(), Vec::new());
         for (j, &i) in idx.iter().enumerate() {
@@ -82,11 +155,28 @@ fn case_a_teacher_forced_one_tile() {
                 want.extend_from_slice(&want_all[j * r.cha..(j + 1) * r.cha]);
                 if li > 0 {
                     let sc = golden.int(&format!("{level}.sample_coords")).unwrap().data;
-                    assert_eq!(r.coords[i].map(i64::from), [sc[3 * j], sc[3 * j + 1], sc[3 * j + 2]], "{level} voxel {i}");
+                    assert_eq!(
+                        r.coords[i].map(i64::from),
+                        [sc[3 * j], sc[3 * j + 1], sc[3 * j + 2]],
+                        "{level} voxel {i}"
+                    );
                 }
             }
         }
-        assert!(got.len() >= 10 * r.cha, "{level}: too few samples in the crop ({})", got.len() / r.cha);
-        check_close(&format!("case-a fused.{level}.sample ({} samples, teacher-forced, 1 tile)", got.len() / r.cha), &got, &want, 5e-2, 5e-3);
+        assert!(
+            got.len() >= 10 * r.cha,
+            "{level}: too few samples in the crop ({})",
+            got.len() / r.cha
+        );
+        check_close(
+            &format!(
+                "case-a fused.{level}.sample ({} samples, teacher-forced, 1 tile)",
+                got.len() / r.cha
+            ),
+            &got,
+            &want,
+            5e-2,
+            5e-3,
+        );
     }
 }

@@ -15,7 +15,7 @@
 //!   At most [`MAX_VIEWS`] keyframes per scene.
 //! * RCCVs ([`Rccv`]): the engine's compact FP16 layout of
 //!   [`crate::layout`]: ray `[V][h][w][D]`, ctx `[V][D][h][w][C]`, read
-//!   directly; no dense 5D volume is ever built. φ[0:D] =
+//!   directly; no dense 5D volume is ever built. φ\[0:D\] =
 //!   bilinear(F_cr)·W_z (§5.5, last paragraph).
 //! * Output ([`UnetSlot`]): the fused feature (after the level LayerNorm) is
 //!   written into columns `[col_offset, col_offset + cha)` of row `i` of the
@@ -42,22 +42,37 @@
 //!   held in registers: invisible views can attend only to themselves and get
 //!   pooling weight e^(−9000) = 0, so neither the output nor any visible row
 //!   depends on them, and skipping them is exact. The n × cha sequence never
-//!   goes to memory. Why one bounded tile per workgroup: lavapipe (Mesa 22.3
-//!   gallivm) silently ends all loops of an invocation after 65535 loop
-//!   iterations in total, so a workgroup must not walk an unbounded voxel
-//!   range; inner loops are unrolled by 4 or 8 for the same reason. Linear layers broadcast 32
-//!   weight columns per vec4 load across the lanes and feed each one to RB
-//!   rows per lane (on lavapipe a memory load costs about as much as 30
-//!   FMAs, so this blocking is what the speed comes from); the LayerNorms in
-//!   front of the attention and MLP blocks are folded into the following
-//!   linear layers, and 1/√(head dim) into Q. Attention runs per voxel
+//!   goes to memory. The LayerNorms in front of the attention and MLP
+//!   blocks are folded into the following linear layers, 1/√(head dim) into
+//!   Q, and fc2's 2·cha input runs as two cha halves. Linear layers are a
+//!   register-blocked microkernel: 8 row slots × 1 output column per lane,
+//!   the input loop unrolled (compile-time widths D+C+1 padded to 8, and
+//!   cha); per 8 inputs each lane loads one weight and the subgroup
+//!   broadcasts it, so every load feeds 8 slots. Attention runs per voxel
 //!   across lanes with subgroup broadcasts; pooling uses subgroup sums.
+//!
+//! # Lavapipe (Mesa 22.3) notes, measured
+//!
+//! * gallivm ends *all* loops of an invocation once they have run 65535
+//!   iterations together, silently (the results are then garbage). Hence
+//!   one bounded tile per workgroup (planned on the GPU) and inner loops
+//!   unrolled by 4 or 8; the worst case stays near 55k iterations.
+//! * Every SSBO or shared-memory load is a per-lane loop (~10 cycles per
+//!   lane and component, even at a uniform address) and a subgroup
+//!   broadcast costs ~12 cycles, against ~0.5 per FMA: the linear layers
+//!   run at ~16 GFLOP per CPU-second. Uniform buffers (scalar loads at
+//!   uniform offsets in gallivm) would remove most of it, but the core's
+//!   reflection does not accept them yet.
+//! * The JIT of `fusion_tile` takes 5–15 s per (storage mode, RB, D+C, cha).
+//! * maxStorageBufferRange is 128 MiB: the ctx RCCV of D=64, C=7 at the
+//!   fine level is 18.8 MiB per keyframe, so one binding holds at most 7.
+
 //! * `fusion_sample.comp` ([`record_sample`]): the projection / visibility /
 //!   sampling pieces on their own, per voxel over all views: visible-view
 //!   counts, and optionally every pair's (g, z, visible) and φ. For tests,
 //!   parity and debugging.
 //!
-//! CPU twins: [`reference`] (every piece, and the full fusion over all views
+//! CPU twins: [`mod@reference`] (every piece, and the full fusion over all views
 //! with masks, from the unmodified weights).
 //!
 //! The masked-mean fusion of attention-free models (§5.10) is omitted:
@@ -94,9 +109,11 @@ pub const MAX_MLP_INPUT: usize = 96;
 pub const DEFAULT_SLOTS: u32 = 16;
 
 /// Fused output against [`reference::fuse`] in FP16 storage, relative to the
-/// twin's RMS (max, mean): weights, RCCVs and the output are rounded to FP16.
+/// twin's RMS (max, mean): weights, RCCVs and the output are rounded to FP16
+/// (measured: 3.8e-3 / 3.8e-4 at cha 24, 2.8e-3 / 3.5e-4 at cha 80).
 pub const TOLERANCE_F16: (f64, f64) = (5e-2, 5e-3);
-/// The same in FP32 storage (only summation order and folding differ).
+/// The same in FP32 storage, where only summation order and the folding
+/// differ (measured: up to 8.7e-6 / 7.3e-7).
 pub const TOLERANCE_F32: (f64, f64) = (2e-3, 2e-4);
 /// Sampled φ against [`reference::sample`] on the same (rounded) RCCV values.
 pub const SAMPLE_TOLERANCE: f64 = 1e-4;
@@ -284,7 +301,7 @@ pub struct TilePush {
     pub n_steps: u32,
     pub dst_stride: u32,
     pub dst_col: u32,
-    pub ln4: u32,
+    pub ln: u32,
     pub max_views: u32,
     pub tile_rows: u32,
 }
@@ -317,7 +334,13 @@ const SCAN_ACCESS: [Access; 6] = [
     Access::Write,
     Access::Write,
 ];
-const PLACE_ACCESS: [Access; 5] = [Access::Read, Access::Read, Access::Read, Access::Write, Access::Write];
+const PLACE_ACCESS: [Access; 5] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+];
 const TILE_ACCESS: [Access; 11] = [
     Access::Read,
     Access::Read,
@@ -340,7 +363,11 @@ fn check_voxels(v: &Voxels<'_>) -> Result<(u32, u32)> {
     if v.coords.dtype() != DType::I32 || s.len() != 2 || !(s[1] == 3 || s[1] == 4) {
         return Err(Error::tensor(
             v.coords.name(),
-            format!("voxel coordinates must be I32 [cap, 3|4], got {:?} {}", s, v.coords.dtype().name()),
+            format!(
+                "voxel coordinates must be I32 [cap, 3|4], got {:?} {}",
+                s,
+                v.coords.dtype().name()
+            ),
         ));
     }
     if v.count.dtype() != DType::U32 || v.count.numel() <= v.count_index as usize {
@@ -400,17 +427,26 @@ pub fn record_sample(
     let (dims, slots) = check_rccv(ctx, rccv)?;
     let view_stride = views.max_views().min(slots) as u32;
     if vis_count.dtype() != DType::U32 || vis_count.numel() < cap as usize {
-        return Err(Error::tensor(vis_count.name(), format!("must be U32 [>= {cap}]")));
+        return Err(Error::tensor(
+            vis_count.name(),
+            format!("must be U32 [>= {cap}]"),
+        ));
     }
     let nc = dims.depth + dims.cv_channels;
     let (geo, phi) = match pairs {
         Some(pp) => {
             let pairs_n = cap as usize * view_stride as usize;
             if pp.geo.dtype() != DType::F32 || pp.geo.numel() < pairs_n * 5 {
-                return Err(Error::tensor(pp.geo.name(), format!("must be F32 [{cap}, {view_stride}, 5]")));
+                return Err(Error::tensor(
+                    pp.geo.name(),
+                    format!("must be F32 [{cap}, {view_stride}, 5]"),
+                ));
             }
             if pp.phi.dtype() != DType::F32 || pp.phi.numel() < pairs_n * nc {
-                return Err(Error::tensor(pp.phi.name(), format!("must be F32 [{cap}, {view_stride}, {nc}]")));
+                return Err(Error::tensor(
+                    pp.phi.name(),
+                    format!("must be F32 [{cap}, {view_stride}, {nc}]"),
+                ));
             }
             (Binding::from(pp.geo), Binding::from(pp.phi))
         }
@@ -420,7 +456,15 @@ pub fn record_sample(
     let p = pipeline::<SamplePush>(ctx, &registry::FUSION_SAMPLE, &SAMPLE_ACCESS, &[])?;
     let wg = p.workgroup_size()[0];
     let args = indirect::args_buffer(ctx, &format!("{label}.args"))?;
-    let d = indirect::record(g, ctx, &format!("{label}.args"), voxels.count, voxels.count_index, wg, &args)?;
+    let d = indirect::record(
+        g,
+        ctx,
+        &format!("{label}.args"),
+        voxels.count,
+        voxels.count_index,
+        wg,
+        &args,
+    )?;
     let push = SamplePush {
         count_index: voxels.count_index,
         coord_stride,
@@ -448,13 +492,14 @@ pub fn record_sample(
 
 /// Packed device form of one level's fusion weights.
 struct Packed {
-    /// Linear weights `[in, out_pad]` per step, storage dtype on upload.
+    /// Linear weights `[out][width]` per step, storage dtype on upload.
     weights: Vec<f32>,
-    /// Biases `[out_pad]` per step, then the level LayerNorm γ, β (f32).
+    /// Biases `[out]` per step, then the level LayerNorm γ, β (f32).
     biases: Vec<f32>,
     program: Vec<u32>,
     n_steps: u32,
-    ln4: u32,
+    /// Float offset of the level LayerNorm γ (then β) in `biases`.
+    ln: u32,
     /// Depth-MLP input width D + C + 1, padded to a multiple of 8.
     nin: usize,
     cha: usize,
@@ -471,36 +516,44 @@ const MODE_RELU: u32 = 2;
 const OFF_X: u32 = 0;
 const OFF_H: u32 = 96;
 const OFF_T: u32 = 192;
-/// Output columns per microkernel block (weights are padded to it).
-const OB: usize = 4;
 
 impl Packed {
-    /// A linear step; `class` selects the kernel's compile-time input width
-    /// (0: [`Packed::nin`], 1: cha, 2: 2·cha) that `inp` is padded to.
+    /// A linear step (`w` is `[inp, out]`, as stored in the model). `class`
+    /// selects the kernel's compile-time input width (0: [`Packed::nin`],
+    /// 1: cha) that `inp` is padded to; the kernel reads W transposed,
+    /// `[out][width]`, padded with zeros (their inputs are finite registers).
     #[allow(clippy::too_many_arguments)]
-    fn linear(&mut self, w: &[f32], b: &[f32], inp: usize, out: usize, class: u32, src: u32, norm: bool, dst: u32, mode: u32) {
-        let out_pad = out.div_ceil(OB) * OB;
-        // Padded weight rows are zero (their inputs are finite register values).
-        let in_pad = [self.nin, self.cha, 2 * self.cha][class as usize];
-        let w4 = (self.weights.len() / 4) as u32;
-        for i in 0..in_pad {
-            for o in 0..out_pad {
-                self.weights.push(if i < inp && o < out { w[i * out + o] } else { 0.0 });
+    fn linear(
+        &mut self,
+        w: &[f32],
+        b: &[f32],
+        inp: usize,
+        out: usize,
+        class: u32,
+        src: u32,
+        norm: bool,
+        dst: u32,
+        mode: u32,
+    ) {
+        let width = if class == 0 { self.nin } else { self.cha };
+        let w_off = self.weights.len() as u32;
+        for o in 0..out {
+            for i in 0..width {
+                self.weights
+                    .push(if i < inp { w[i * out + o] } else { 0.0 });
             }
         }
-        let b4 = (self.biases.len() / 4) as u32;
-        for o in 0..out_pad {
-            self.biases.push(if o < out { b[o] } else { 0.0 });
-        }
+        let b_off = self.biases.len() as u32;
+        self.biases.extend_from_slice(&b[..out]);
         let step = [
             STEP_LINEAR,
             src,
             u32::from(norm),
-            in_pad as u32,
-            w4,
-            out_pad as u32,
+            width as u32,
+            w_off,
+            0,
             out as u32,
-            b4,
+            b_off,
             dst,
             mode,
             class,
@@ -540,12 +593,22 @@ fn pack(wts: &FusionWeights) -> Packed {
         biases: Vec::new(),
         program: Vec::new(),
         n_steps: 0,
-        ln4: 0,
+        ln: 0,
         nin: (wts.sample_width + 1).div_ceil(8) * 8,
         cha,
     };
     let nin = wts.sample_width + 1;
-    pk.linear(&wts.depth_mlp.0, &wts.depth_mlp.1, nin, cha, 0, OFF_X, false, OFF_H, MODE_STORE);
+    pk.linear(
+        &wts.depth_mlp.0,
+        &wts.depth_mlp.1,
+        nin,
+        cha,
+        0,
+        OFF_X,
+        false,
+        OFF_H,
+        MODE_STORE,
+    );
     let scale = 1.0 / ((cha / wts.heads) as f32).sqrt();
     for l in &wts.layers {
         pk.step(STEP_STATS);
@@ -561,19 +624,49 @@ fn pack(wts: &FusionWeights) -> Packed {
         }
         pk.linear(&w, &b, cha, 3 * cha, 1, OFF_H, true, OFF_T, MODE_STORE);
         pk.step(STEP_ATTN);
-        pk.linear(&l.out_proj.0, &l.out_proj.1, cha, cha, 1, OFF_X, false, OFF_H, MODE_ACC);
+        pk.linear(
+            &l.out_proj.0,
+            &l.out_proj.1,
+            cha,
+            cha,
+            1,
+            OFF_X,
+            false,
+            OFF_H,
+            MODE_ACC,
+        );
         pk.step(STEP_STATS);
         let (w, b) = fold_norm(&l.fc1.0, &l.fc1.1, &l.norm2.0, &l.norm2.1);
         pk.linear(&w, &b, cha, 2 * cha, 1, OFF_H, true, OFF_T, MODE_RELU);
-        pk.linear(&l.fc2.0, &l.fc2.1, 2 * cha, cha, 2, OFF_T, false, OFF_H, MODE_ACC);
+        // fc2 (2·cha inputs) as two cha halves accumulating into H.
+        let (lo, hi) = l.fc2.0.split_at(cha * cha);
+        pk.linear(lo, &l.fc2.1, cha, cha, 1, OFF_T, false, OFF_H, MODE_ACC);
+        pk.linear(
+            hi,
+            &vec![0.0; cha],
+            cha,
+            cha,
+            1,
+            OFF_T + cha as u32,
+            false,
+            OFF_H,
+            MODE_ACC,
+        );
     }
-    pk.linear(&wts.proj_tsdf.0, &wts.proj_tsdf.1, cha, 1, 1, OFF_H, false, OFF_T, MODE_STORE);
-    pk.ln4 = (pk.biases.len() / 4) as u32;
+    pk.linear(
+        &wts.proj_tsdf.0,
+        &wts.proj_tsdf.1,
+        cha,
+        1,
+        1,
+        OFF_H,
+        false,
+        OFF_T,
+        MODE_STORE,
+    );
+    pk.ln = pk.biases.len() as u32;
     pk.biases.extend_from_slice(&wts.norm.0);
     pk.biases.extend_from_slice(&wts.norm.1);
-    while pk.biases.len() % 4 != 0 {
-        pk.biases.push(0.0);
-    }
     pk
 }
 
@@ -589,7 +682,7 @@ pub struct Fusion {
     slots: u32,
     nin: u32,
     n_steps: u32,
-    ln4: u32,
+    ln: u32,
     weights: Tensor,
     biases: Tensor,
     program: Tensor,
@@ -598,12 +691,17 @@ pub struct Fusion {
 impl Fusion {
     /// Uploads `mv_fusion.{level}.*` and `layer_norms.{level}.*` for scenes of
     /// up to `max_views` keyframes (≤ [`MAX_VIEWS`]).
-    pub fn new(ctx: &Arc<Context>, model: &HostModel, level: Level, max_views: usize) -> Result<Fusion> {
+    pub fn new(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        level: Level,
+        max_views: usize,
+    ) -> Result<Fusion> {
         Self::with_slots(ctx, model, level, max_views, DEFAULT_SLOTS)
     }
 
     /// As [`Fusion::new`] with `slots` row slots per tile (tiles of 8·slots
-    /// rows; 4, 8, 12 or 16, and 8·slots > max_views). Smaller tiles waste
+    /// rows; 8 or 16, and 8·slots > max_views). Smaller tiles waste
     /// less on sparse scenes and planning granularity, larger ones less on
     /// per-tile overheads.
     pub fn with_slots(
@@ -622,7 +720,9 @@ impl Fusion {
         let (cha, d, c) = (wts.cha, cfg.depth_planes, cfg.cv_channels);
         let bad = |reason: String| Err(Error::invalid(format!("fusion ({level})"), reason));
         if cha > MAX_CHA || cha % 8 != 0 {
-            return bad(format!("cha = {cha}: the kernel supports multiples of 8 up to {MAX_CHA}"));
+            return bad(format!(
+                "cha = {cha}: the kernel supports multiples of 8 up to {MAX_CHA}"
+            ));
         }
         if d + c + 1 > MAX_MLP_INPUT || d % 4 != 0 {
             return bad(format!(
@@ -635,9 +735,9 @@ impl Fusion {
                 cfg.attn_heads
             ));
         }
-        if !(4..=16).contains(&slots) || slots % 4 != 0 || (8 * slots as usize) <= max_views {
+        if !(slots == 8 || slots == 16) || (8 * slots as usize) <= max_views {
             return bad(format!(
-                "{slots} row slots per tile: need 4, 8, 12 or 16, and 8·slots > {max_views} keyframes"
+                "{slots} row slots per tile: need 8 or 16, and 8·slots > {max_views} keyframes"
             ));
         }
         if ctx.info().subgroup_size < 8 {
@@ -651,9 +751,26 @@ impl Fusion {
             crate::vk::StorageMode::F16 => DType::F16,
             crate::vk::StorageMode::F32 => DType::F32,
         };
-        let weights = Tensor::from_f32(ctx, &format!("fusion.{level}.weights"), &[pk.weights.len()], storage, &pk.weights)?;
-        let biases = Tensor::from_f32(ctx, &format!("fusion.{level}.biases"), &[pk.biases.len()], DType::F32, &pk.biases)?;
-        let program = Tensor::from_u32(ctx, &format!("fusion.{level}.program"), &[pk.program.len()], &pk.program)?;
+        let weights = Tensor::from_f32(
+            ctx,
+            &format!("fusion.{level}.weights"),
+            &[pk.weights.len()],
+            storage,
+            &pk.weights,
+        )?;
+        let biases = Tensor::from_f32(
+            ctx,
+            &format!("fusion.{level}.biases"),
+            &[pk.biases.len()],
+            DType::F32,
+            &pk.biases,
+        )?;
+        let program = Tensor::from_u32(
+            ctx,
+            &format!("fusion.{level}.program"),
+            &[pk.program.len()],
+            &pk.program,
+        )?;
         let f = Fusion {
             ctx: ctx.clone(),
             level,
@@ -665,7 +782,7 @@ impl Fusion {
             slots,
             nin: pk.nin as u32,
             n_steps: pk.n_steps,
-            ln4: pk.ln4,
+            ln: pk.ln,
             weights,
             biases,
             program,
@@ -684,7 +801,6 @@ impl Fusion {
                 (0, SpecValue::U32(self.slots)),
                 (1, SpecValue::U32(self.nin)),
                 (2, SpecValue::U32(self.cha as u32)),
-                (3, SpecValue::U32(2 * self.cha as u32)),
             ],
         )
     }
@@ -748,7 +864,9 @@ impl Fusion {
             ));
         }
         let nb = cap.div_ceil(PLAN_BLOCK).max(1);
-        let u32t = |name: &str, n: usize| Tensor::new(ctx, &format!("{label}.{name}"), &[n.max(1)], DType::U32);
+        let u32t = |name: &str, n: usize| {
+            Tensor::new(ctx, &format!("{label}.{name}"), &[n.max(1)], DType::U32)
+        };
         let cnt = u32t("visible", cap as usize)?;
         let blocks = u32t("blocks", 2 * nb as usize)?;
         let offsets = u32t("offsets", 2 * nb as usize)?;
@@ -793,7 +911,7 @@ impl Fusion {
                 cvc: dims.cv_channels as u32,
                 max_views,
                 cha: self.cha as u32,
-                beta: 4 * self.ln4 + self.cha as u32,
+                beta: self.ln + self.cha as u32,
                 dst_stride: out.row_stride,
                 dst_col: out.col_offset,
                 nb,
@@ -847,10 +965,10 @@ impl Fusion {
             cvc: dims.cv_channels as u32,
             cha: self.cha as u32,
             heads: self.heads as u32,
-            n_steps: std::env::var("FZ_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(self.n_steps), // FZHACK
+            n_steps: self.n_steps,
             dst_stride: out.row_stride,
             dst_col: out.col_offset,
-            ln4: self.ln4,
+            ln: self.ln,
             max_views,
             tile_rows,
         };

@@ -32,7 +32,8 @@ pub fn voxel_position(idx: [i32; 3], voxel_size: f32, origin: [f32; 3]) -> [f32;
 /// Projects `pos` with the row-major 4×4 `m` (P = K4_s·T_w2c) at a feature
 /// map of `h`×`w` (§5.2–5.4).
 pub fn project(pos: [f32; 3], m: &[f32; 16], h: usize, w: usize) -> Projection {
-    let row = |r: usize| m[4 * r] * pos[0] + m[4 * r + 1] * pos[1] + m[4 * r + 2] * pos[2] + m[4 * r + 3];
+    let row =
+        |r: usize| m[4 * r] * pos[0] + m[4 * r + 1] * pos[1] + m[4 * r + 2] * pos[2] + m[4 * r + 3];
     let (xt, yt, zt) = (row(0), row(1), row(2));
     let norm = |t: f32, n: usize| {
         let g = 2.0 * (t / zt) / (n - 1) as f32 - 1.0;
@@ -61,7 +62,8 @@ pub fn project(pos: [f32; 3], m: &[f32; 16], h: usize, w: usize) -> Projection {
 /// Lower corner index and the two corner weights along one axis, 0 for
 /// corners outside `[0, n)` (zero padding) and for non-finite positions.
 fn axis(t: f32, n: usize) -> (i64, f32, f32) {
-    if !(t.abs() < 1.0e8) {
+    // Non-finite or far outside: no corner is in range (NaN compares false).
+    if t.is_nan() || t.abs() >= 1.0e8 {
         return (-2, 0.0, 0.0);
     }
     let f = t.floor();
@@ -77,7 +79,7 @@ fn axis(t: f32, n: usize) -> (i64, f32, f32) {
 
 /// Trilinear sample φ [D + C] of view `v` of the compact RCCV (§5.5) at `g`:
 /// `ray` is `[V][h][w][D]`, `ctx` `[V][D][h][w][C]` (engine/src/layout.rs).
-/// The ray part uses the plane-constant shortcut φ[0:D] = bilinear(F_cr)·W_z.
+/// The ray part uses the plane-constant shortcut φ\[0:D\] = bilinear(F_cr)·W_z.
 pub fn sample(ray: &[f32], ctx: &[f32], v: usize, g: [f32; 3], dims: RccvDims) -> Vec<f32> {
     let RccvDims {
         h,
@@ -95,7 +97,7 @@ pub fn sample(ray: &[f32], ctx: &[f32], v: usize, g: [f32; 3], dims: RccvDims) -
     let ok = |i: i64, n: usize| i >= 0 && i < n as i64;
     let mut out = vec![0f32; depth + cvc];
     let wz = wz0 + wz1;
-    for d in 0..depth {
+    for (d, od) in out.iter_mut().enumerate().take(depth) {
         let mut acc = 0f32;
         for &(y, wy) in &ys {
             for &(x, wx) in &xs {
@@ -105,7 +107,7 @@ pub fn sample(ray: &[f32], ctx: &[f32], v: usize, g: [f32; 3], dims: RccvDims) -
                 }
             }
         }
-        out[d] = acc * wz;
+        *od = acc * wz;
     }
     for c in 0..cvc {
         let mut acc = 0f32;
@@ -165,7 +167,12 @@ impl FusionWeights {
             Ok(model.get(&name, shape)?.data.clone())
         };
         let p = format!("mv_fusion.{level}");
-        let pair = |prefix: &str, wname: &str, bname: &str, inp: usize, out: usize| -> Result<(Vec<f32>, Vec<f32>)> {
+        let pair = |prefix: &str,
+                    wname: &str,
+                    bname: &str,
+                    inp: usize,
+                    out: usize|
+         -> Result<(Vec<f32>, Vec<f32>)> {
             Ok((
                 get(format!("{prefix}.{wname}"), &[inp, out])?,
                 get(format!("{prefix}.{bname}"), &[out])?,
@@ -183,7 +190,13 @@ impl FusionWeights {
             layers.push(LayerWeights {
                 norm1: ln(format!("{q}.norm1"))?,
                 norm2: ln(format!("{q}.norm2"))?,
-                in_proj: pair(&format!("{q}.attn"), "in_proj_weight", "in_proj_bias", cha, 3 * cha)?,
+                in_proj: pair(
+                    &format!("{q}.attn"),
+                    "in_proj_weight",
+                    "in_proj_bias",
+                    cha,
+                    3 * cha,
+                )?,
                 out_proj: pair(&format!("{q}.attn.out_proj"), "weight", "bias", cha, cha)?,
                 fc1: pair(&format!("{q}.mlp.fc1"), "weight", "bias", cha, 2 * cha)?,
                 fc2: pair(&format!("{q}.mlp.fc2"), "weight", "bias", 2 * cha, cha)?,
@@ -238,7 +251,11 @@ pub fn layer_norm(x: &[f32], g: &[f32], b: &[f32]) -> Vec<f32> {
         let mean = row.iter().sum::<f32>() / c as f32;
         let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / c as f32;
         let rstd = 1.0 / (var + 1e-5).sqrt();
-        y.extend(row.iter().enumerate().map(|(i, v)| (v - mean) * rstd * g[i] + b[i]));
+        y.extend(
+            row.iter()
+                .enumerate()
+                .map(|(i, v)| (v - mean) * rstd * g[i] + b[i]),
+        );
     }
     y
 }
@@ -267,7 +284,8 @@ pub fn fuse_voxel(wts: &FusionWeights, phi: &[Vec<f32>], z: &[f32], visible: &[b
                 let mut s = vec![f32::NEG_INFINITY; n];
                 for (j, sj) in s.iter_mut().enumerate() {
                     if visible[j] || i == j {
-                        let k = &qkv[j * 3 * cha + cha + hd * dh..j * 3 * cha + cha + (hd + 1) * dh];
+                        let k =
+                            &qkv[j * 3 * cha + cha + hd * dh..j * 3 * cha + cha + (hd + 1) * dh];
                         *sj = q.iter().zip(k).map(|(a, b)| a * b).sum::<f32>() * scale;
                     }
                 }
@@ -275,7 +293,8 @@ pub fn fuse_voxel(wts: &FusionWeights, phi: &[Vec<f32>], z: &[f32], visible: &[b
                 let e: Vec<f32> = s.iter().map(|v| (v - m).exp()).collect();
                 let sum: f32 = e.iter().sum();
                 for (j, ej) in e.iter().enumerate() {
-                    let vv = &qkv[j * 3 * cha + 2 * cha + hd * dh..j * 3 * cha + 2 * cha + (hd + 1) * dh];
+                    let vv = &qkv
+                        [j * 3 * cha + 2 * cha + hd * dh..j * 3 * cha + 2 * cha + (hd + 1) * dh];
                     for c in 0..dh {
                         att[i * cha + hd * dh + c] += ej / sum * vv[c];
                     }
@@ -298,7 +317,9 @@ pub fn fuse_voxel(wts: &FusionWeights, phi: &[Vec<f32>], z: &[f32], visible: &[b
     }
     let lam = linear(&hs, cha, &wts.proj_tsdf.0, &wts.proj_tsdf.1);
     // Softmax over the n views (invisible: −9000) and one extra zero slot.
-    let wv: Vec<f32> = (0..n).map(|v| if visible[v] { lam[v] } else { -9000.0 }).collect();
+    let wv: Vec<f32> = (0..n)
+        .map(|v| if visible[v] { lam[v] } else { -9000.0 })
+        .collect();
     let m = wv.iter().cloned().fold(0f32, f32::max);
     let e: Vec<f32> = wv.iter().map(|v| (v - m).exp()).collect();
     let sum = e.iter().sum::<f32>() + (-m).exp();
@@ -328,8 +349,15 @@ pub fn fuse(
     let mut out = Vec::with_capacity(coords.len() * wts.cha);
     for idx in coords {
         let pos = voxel_position(*idx, voxel_size, origin);
-        let pr: Vec<Projection> = mats.iter().map(|m| project(pos, m, dims.h, dims.w)).collect();
-        let phi: Vec<Vec<f32>> = pr.iter().enumerate().map(|(v, q)| sample(ray, ctx, v, q.g, dims)).collect();
+        let pr: Vec<Projection> = mats
+            .iter()
+            .map(|m| project(pos, m, dims.h, dims.w))
+            .collect();
+        let phi: Vec<Vec<f32>> = pr
+            .iter()
+            .enumerate()
+            .map(|(v, q)| sample(ray, ctx, v, q.g, dims))
+            .collect();
         let z: Vec<f32> = pr.iter().map(|q| q.z).collect();
         let vis: Vec<bool> = pr.iter().map(|q| q.visible).collect();
         counts.push(vis.iter().filter(|v| **v).count() as u32);
@@ -350,7 +378,13 @@ pub fn view_matrix(k: [[f32; 3]; 3], pose_c2w: [[f32; 4]; 4], level: Level) -> R
     let mut k4 = [[0f32; 4]; 4];
     for (r, row) in k4.iter_mut().enumerate() {
         for (c, v) in row.iter_mut().enumerate() {
-            *v = if r < 3 && c < 3 { k[r][c] } else if r == c { 1.0 } else { 0.0 };
+            *v = if r < 3 && c < 3 {
+                k[r][c]
+            } else if r == c {
+                1.0
+            } else {
+                0.0
+            };
             if r < 2 {
                 *v *= s;
             }

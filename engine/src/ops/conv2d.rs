@@ -384,7 +384,13 @@ pub fn record(
         let taps = (s.kh * s.kw) as u32;
         // Input channels per stage: the weight tile (cb·taps·8 floats) must fit WS_MAX.
         if taps * tc > WS_MAX {
-            return Err(bad("shape", format!("kernel {}x{} too large for the shared weight tile", s.kh, s.kw)));
+            return Err(bad(
+                "shape",
+                format!(
+                    "kernel {}x{} too large for the shared weight tile",
+                    s.kh, s.kw
+                ),
+            ));
         }
         push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
         let spec = [(1, pad_spec), (2, pro_spec)];
