@@ -252,17 +252,13 @@ impl MatchingEncoder {
 
     /// Uploads an RGB8 image (H·W·3 bytes).
     pub fn set_image(&self, rgb: &[u8]) -> Result<()> {
-        if rgb.len() != self.height * self.width * 3 {
-            return Err(crate::Error::invalid(
-                "matching encoder image",
-                format!(
-                    "{} bytes, expected {}",
-                    rgb.len(),
-                    self.height * self.width * 3
-                ),
-            ));
-        }
-        self.rgba.write_pod(&image::pack_rgb(rgb))
+        super::upload_rgb(
+            &self.rgba,
+            self.height,
+            self.width,
+            rgb,
+            "matching encoder image",
+        )
     }
 
     /// Chooses the output slot of the next submit.

@@ -24,3 +24,24 @@ pub fn check_size(height: usize, width: usize) -> Result<()> {
     }
     Ok(())
 }
+
+/// Uploads an RGB8 image (H·W·3 bytes) as packed RGBA words into `rgba`.
+pub(crate) fn upload_rgb(
+    rgba: &crate::vk::Tensor,
+    height: usize,
+    width: usize,
+    rgb: &[u8],
+    what: &str,
+) -> Result<()> {
+    if rgb.len() != height * width * 3 {
+        return Err(Error::invalid(
+            what,
+            format!(
+                "{} bytes, expected {} ({width}x{height} RGB8)",
+                rgb.len(),
+                height * width * 3
+            ),
+        ));
+    }
+    rgba.write_pod(&crate::ops::image::pack_rgb(rgb))
+}

@@ -326,17 +326,7 @@ impl FeaturePyramid {
 
     /// Uploads an RGB8 image (H·W·3 bytes).
     pub fn set_image(&self, rgb: &[u8]) -> Result<()> {
-        if rgb.len() != self.height * self.width * 3 {
-            return Err(crate::Error::invalid(
-                "pyramid image",
-                format!(
-                    "{} bytes, expected {}",
-                    rgb.len(),
-                    self.height * self.width * 3
-                ),
-            ));
-        }
-        self.rgba.write_pod(&image::pack_rgb(rgb))
+        super::upload_rgb(&self.rgba, self.height, self.width, rgb, "pyramid image")
     }
 
     /// Writes the view-ray matrices of a keyframe (cam-to-world pose, full-res K).
