@@ -9,6 +9,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use std::path::Path;
 use std::sync::Arc;
 
+/// Tiles the embedded demo reconstructs by default.
+const DEMO_TILES: usize = 2;
+
 pub fn run(
     ctx: &Arc<Context>,
     args: &SceneArgs,
@@ -34,6 +37,15 @@ pub fn run(
         }
         bar.set_position(done as u64 + 1);
     };
+    // The embedded default (demo scene, seeded weights) keeps most voxels at
+    // every level (untrained logits), so its full grid would exceed lavapipe's
+    // 128 MiB storage buffers at the fine level; it reconstructs the first
+    // DEMO_TILES tiles unless --tiles says otherwise.
+    let embedded = args.scene.is_none() && args.model.is_none();
+    let max_tiles = max_tiles.or(embedded.then_some(DEMO_TILES));
+    if embedded && max_tiles == Some(DEMO_TILES) {
+        eprintln!("note: the embedded demo reconstructs its first {DEMO_TILES} tiles (pass --tiles N for more)");
+    }
     let opts = ReconstructOptions {
         max_tiles,
         ..Default::default()
