@@ -35,6 +35,13 @@ impl Golden {
             .map_err(|e| Error::invalid(self.path.display().to_string(), e.to_string()))
     }
 
+    /// The named tensor, or an error naming the file and the tensor.
+    fn view(&self, name: &str) -> Result<safetensors::tensor::TensorView<'_>> {
+        self.st()?
+            .tensor(name)
+            .map_err(|_| self.missing(name, "no such tensor"))
+    }
+
     fn missing(&self, name: &str, reason: &str) -> Error {
         Error::invalid(
             format!("{}: `{name}`", self.path.display()),
@@ -55,7 +62,7 @@ impl Golden {
     }
 
     pub fn has(&self, name: &str) -> bool {
-        self.st().map(|s| s.tensor(name).is_ok()).unwrap_or(false)
+        self.view(name).is_ok()
     }
 
     /// Metadata value of the file header.
@@ -66,10 +73,7 @@ impl Golden {
 
     /// A float tensor (F32, F16 or F64) as f32.
     pub fn f32(&self, name: &str) -> Result<GoldenTensor<f32>> {
-        let st = self.st()?;
-        let t = st
-            .tensor(name)
-            .map_err(|_| self.missing(name, "no such tensor"))?;
+        let t = self.view(name)?;
         let b = t.data();
         let data = match t.dtype() {
             Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(b),
@@ -91,10 +95,7 @@ impl Golden {
 
     /// A float tensor as f64 (for checksums stored in F64).
     pub fn f64(&self, name: &str) -> Result<GoldenTensor<f64>> {
-        let st = self.st()?;
-        let t = st
-            .tensor(name)
-            .map_err(|_| self.missing(name, "no such tensor"))?;
+        let t = self.view(name)?;
         let data = match t.dtype() {
             Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(t.data()),
             Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(t.data())
@@ -111,10 +112,7 @@ impl Golden {
 
     /// An integer tensor (I32, I64, U8) as i64.
     pub fn int(&self, name: &str) -> Result<GoldenTensor<i64>> {
-        let st = self.st()?;
-        let t = st
-            .tensor(name)
-            .map_err(|_| self.missing(name, "no such tensor"))?;
+        let t = self.view(name)?;
         let b = t.data();
         let data = match t.dtype() {
             Dtype::I32 => bytemuck::pod_collect_to_vec::<u8, i32>(b)

@@ -62,9 +62,7 @@ impl FeaturePyramid {
                        residual: Option<Tensor>,
                        out: Option<(Tensor, usize)>|
          -> Result<Tensor> {
-            let [_, h, w] = *input.shape() else {
-                return Err(crate::Error::tensor(input.name(), "expected [C, H, W]"));
-            };
+            let (_, h, w) = crate::ops::chw(input)?;
             let (oh, ow) = shape.out_size(h, w);
             let (output, out_slice) = match out {
                 Some((t, off)) => (t, Some(off)),

@@ -131,19 +131,14 @@ pub struct Slice<'a> {
 impl<'a> Slice<'a> {
     /// The whole `[C, H, W]` tensor.
     pub fn all(t: &'a Tensor) -> Result<Slice<'a>> {
-        match *t.shape() {
-            [c, h, w] => Ok(Slice {
-                tensor: t,
-                offset: 0,
-                channels: c,
-                h,
-                w,
-            }),
-            _ => Err(Error::tensor(
-                t.name(),
-                format!("expected [C, H, W], got {:?}", t.shape()),
-            )),
-        }
+        let (c, h, w) = super::chw(t)?;
+        Ok(Slice {
+            tensor: t,
+            offset: 0,
+            channels: c,
+            h,
+            w,
+        })
     }
     /// Channels `[offset, offset + channels)` of a `[C, H, W]` tensor.
     pub fn channels(t: &'a Tensor, offset: usize, channels: usize) -> Result<Slice<'a>> {

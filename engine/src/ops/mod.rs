@@ -92,3 +92,70 @@ pub(crate) fn check_numel(t: &crate::vk::Tensor, n: usize) -> Result<()> {
     }
     Ok(())
 }
+
+/// The `(C, H, W)` of a `[C, H, W]` tensor, or an error naming it.
+pub(crate) fn chw(t: &crate::vk::Tensor) -> Result<(usize, usize, usize)> {
+    match *t.shape() {
+        [c, h, w] => Ok((c, h, w)),
+        _ => Err(crate::error::Error::tensor(
+            t.name(),
+            format!("expected [C, H, W], got {:?}", t.shape()),
+        )),
+    }
+}
+
+/// Push block of the per-element `[C, H, W]` → `[C, H', W']` maps
+/// (maxpool2.comp, upsample2x.comp): the input's sizes.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ChwPush {
+    pub c: u32,
+    pub h: u32,
+    pub w: u32,
+    pub _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<ChwPush>() == 16);
+
+/// Records an elementwise map from `x` `[C, H, W]` to `y` of shape
+/// `out(C, H, W)` (checked), one invocation per output element.
+pub(crate) fn record_chw_map(
+    g: &mut crate::vk::Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    shader: &OpShader,
+    x: &crate::vk::Tensor,
+    y: &crate::vk::Tensor,
+    out: impl Fn(usize, usize, usize) -> Option<[usize; 3]>,
+) -> Result<()> {
+    check_storage(ctx, x)?;
+    check_storage(ctx, y)?;
+    let (c, h, w) = chw(x)?;
+    let want = out(c, h, w).ok_or_else(|| {
+        crate::error::Error::tensor(
+            x.name(),
+            format!("[{c}, {h}, {w}] is too small for {label}"),
+        )
+    })?;
+    if y.shape() != want {
+        return Err(crate::error::Error::tensor(
+            y.name(),
+            format!("expected {want:?}, got {:?}", y.shape()),
+        ));
+    }
+    let p = pipeline::<ChwPush>(ctx, shader, &[Access::Read, Access::Write], &[])?;
+    let push = ChwPush {
+        c: c as u32,
+        h: h as u32,
+        w: w as u32,
+        _pad: 0,
+    };
+    let wg = p.workgroup_size()[0];
+    g.dispatch(
+        label,
+        &p,
+        &[x.into(), y.into()],
+        &push,
+        crate::vk::Dispatch::cover(y.numel() as u64, wg),
+    )?;
+    Ok(())
+}

@@ -52,9 +52,7 @@ pub fn record_stats(
     affine: &Tensor,
 ) -> Result<()> {
     check_storage(ctx, x)?;
-    let [c, h, w] = *x.shape() else {
-        return Err(Error::tensor(x.name(), "expected [C, H, W]"));
-    };
+    let (c, h, w) = super::chw(x)?;
     if affine.dtype() != DType::F32 || affine.numel() != 2 * c {
         return Err(Error::tensor(
             affine.name(),
@@ -94,9 +92,7 @@ pub fn record_affine(
 ) -> Result<()> {
     check_storage(ctx, x)?;
     check_storage(ctx, y)?;
-    let [c, h, w] = *x.shape() else {
-        return Err(Error::tensor(x.name(), "expected [C, H, W]"));
-    };
+    let (c, h, w) = super::chw(x)?;
     if y.numel() % x.numel() != 0 {
         return Err(Error::tensor(
             y.name(),

@@ -1,24 +1,12 @@
 //! Bilinear ×2 upsampling, align_corners = False (shaders/upsample2x.comp).
 
-use super::{check_storage, pipeline, registry};
-use crate::error::{Error, Result};
-use crate::vk::{Access, Context, Dispatch, Graph, Tensor};
+use super::{record_chw_map, registry};
+use crate::error::Result;
+use crate::vk::{Context, Graph, Tensor};
 use std::sync::Arc;
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct UpPush {
-    pub c: u32,
-    pub h: u32,
-    pub w: u32,
-    pub _pad: u32,
-}
-const _: () = assert!(std::mem::size_of::<UpPush>() == 16);
 
 /// Interpolation weights are exact; one FP16 output rounding.
 pub const TOLERANCE_F16: (f64, f64) = (2e-3, 5e-4);
-
-const ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
 /// `x` `[C, H, W]` → `y` `[C, 2H, 2W]`.
 pub fn record_up2(
@@ -28,32 +16,9 @@ pub fn record_up2(
     x: &Tensor,
     y: &Tensor,
 ) -> Result<()> {
-    check_storage(ctx, x)?;
-    check_storage(ctx, y)?;
-    let [c, h, w] = *x.shape() else {
-        return Err(Error::tensor(x.name(), "expected [C, H, W]"));
-    };
-    if y.shape() != [c, 2 * h, 2 * w] {
-        return Err(Error::tensor(
-            y.name(),
-            format!("expected [{c}, {}, {}]", 2 * h, 2 * w),
-        ));
-    }
-    let p = pipeline::<UpPush>(ctx, &registry::UPSAMPLE2X, &ACCESS, &[])?;
-    let push = UpPush {
-        c: c as u32,
-        h: h as u32,
-        w: w as u32,
-        _pad: 0,
-    };
-    g.dispatch(
-        label,
-        &p,
-        &[x.into(), y.into()],
-        &push,
-        Dispatch::cover(y.numel() as u64, p.workgroup_size()[0]),
-    )?;
-    Ok(())
+    record_chw_map(g, ctx, label, &registry::UPSAMPLE2X, x, y, |c, h, w| {
+        Some([c, 2 * h, 2 * w])
+    })
 }
 
 /// CPU twin (MODEL.md §3.3 formula).

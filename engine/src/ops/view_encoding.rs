@@ -59,9 +59,7 @@ pub fn record(
     coff: usize,
 ) -> Result<()> {
     check_storage(ctx, y)?;
-    let [ctot, h, w] = *y.shape() else {
-        return Err(Error::tensor(y.name(), "expected [C, H, W]"));
-    };
+    let (ctot, h, w) = super::chw(y)?;
     if coff + CHANNELS > ctot {
         return Err(Error::tensor(
             y.name(),
