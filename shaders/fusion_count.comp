@@ -14,7 +14,10 @@ layout(std430, binding = 2) readonly buffer Params { uint params[]; };
 layout(std430, binding = 3) readonly buffer Bias { float bias[]; };
 layout(std430, binding = 4) writeonly buffer Cnt { uint cnt[]; };
 layout(std430, binding = 5) writeonly buffer Blocks { uint blocks[]; }; // [2 * NB]: rows, voxels
-layout(std430, binding = 6) writeonly buffer Dst { STORE_T dst[]; };
+// -DSEGMENTED: the UNet input may be column-blocked (shaders/seg.glsl).
+#include "seg.glsl"
+SEG_BUFFER(writeonly, STORE_T, dst, 6)
+SEG_STORER(STORE_T, float, dst)
 
 layout(push_constant) uniform Push {
     uint count_index;
@@ -53,8 +56,11 @@ void main() {
         }
         cnt[i] = seen;
         if (seen == 0u) {
-            uint row = i * p.dst_stride + p.dst_col;
-            for (uint c = 0u; c < p.cha; c++) dst[row + c] = STORE_T(bias[p.beta + c]);
+            for (uint c = 0u; c < p.cha; c++) {
+                uint dc = p.dst_col + c;
+                dst_st(seg_block(dc, p.dst_stride), seg_index(i, dc, p.dst_stride),
+                       bias[p.beta + c]);
+            }
         }
     }
     s_rows[l] = seen;

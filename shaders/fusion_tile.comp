@@ -65,7 +65,11 @@ layout(std430, binding = 6) readonly buffer Ctx { STORE_T cvx[]; };
 layout(std430, binding = 7) readonly buffer Weights { STORE_T wt[]; };
 layout(std430, binding = 8) readonly buffer Bias { float bias[]; };
 layout(std430, binding = 9) readonly buffer Prog { uint prog[]; };
-layout(std430, binding = 10) writeonly buffer Dst { STORE_T dst[]; };
+// -DSEGMENTED: the UNet input may be column-blocked (shaders/seg.glsl;
+// dst_stride is then the block width).
+#include "seg.glsl"
+SEG_BUFFER(writeonly, STORE_T, dst, 10)
+SEG_STORER(STORE_T, float, dst)
 
 layout(push_constant) uniform Push {
     uint coord_stride;
@@ -330,11 +334,13 @@ void pool_and_store(uint nvox) {
             }
         }
         float rstd = inversesqrt(sq / float(cha) + 1e-5);
-        uint row = sh_vox_id[u] * p.dst_stride + p.dst_col;
+        uint row = sh_vox_id[u];
         for (uint c = lane; c < cha; c += 8u) {
             float gm = bias[p.ln + c];
             float bt = bias[p.ln + cha + c];
-            dst[row + c] = STORE_T((P[c] - mean) * rstd * gm + bt);
+            uint dc = p.dst_col + c;
+            dst_st(seg_block(dc, p.dst_stride), seg_index(row, dc, p.dst_stride),
+                   (P[c] - mean) * rstd * gm + bt);
         }
     }
 }

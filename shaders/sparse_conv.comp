@@ -23,9 +23,12 @@
 //   2 single:   map[2j] = src, map[2j + 1] = the one offset k with an input
 //               (the transposed k2 s2 conv, from the down conv's map)
 // x, out and res are column slices: element c of row r is at
-// r * stride + col + c (concatenation by offsets).
+// r * stride + col + c (concatenation by offsets). Built with -DSEGMENTED,
+// map, x, res and out may be column-blocked (shaders/seg.glsl): then the
+// strides are the block widths and the channel loop walks block by block.
 #include "common.glsl"
 #include "sparse_common.glsl"
+#include "seg.glsl"
 layout(local_size_x = 64) in;
 // Register tile (<= TM_MAX, TN4_MAX: arrays have literal sizes because the
 // SPIR-V reflection takes no spec-constant array lengths).
@@ -33,17 +36,26 @@ layout(constant_id = 0) const uint TM = 8;
 layout(constant_id = 1) const uint TN4 = 2;
 #define TM_MAX 8
 #define TN4_MAX 2
+#define B_MAP 1
+#define B_X (B_MAP + SEG_N)
+#define B_W (B_X + SEG_N)
+#define B_BIAS (B_W + 1)
+#define B_RES (B_BIAS + 1)
+#define B_OUT (B_RES + SEG_N)
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
-layout(std430, binding = 1) readonly buffer M { uint map[]; };
+SEG_BUFFER(readonly, uint, map, B_MAP)
+SEG_LOADER(uint, map)
 #ifdef X_SCALAR
-layout(std430, binding = 2) readonly buffer X { STORE_T x[]; };
+SEG_BUFFER(readonly, STORE_T, x, B_X)
 #else
-layout(std430, binding = 2) readonly buffer X { STORE_T4 x4[]; };
+SEG_BUFFER(readonly, STORE_T4, x, B_X)
 #endif
-layout(std430, binding = 3) readonly buffer W { STORE_T4 w[]; };
-layout(std430, binding = 4) readonly buffer B { vec4 bias[]; };
-layout(std430, binding = 5) readonly buffer R { STORE_T4 res[]; };
-layout(std430, binding = 6) writeonly buffer O { STORE_T4 outv[]; };
+layout(std430, binding = B_W) readonly buffer W { STORE_T4 w[]; };
+layout(std430, binding = B_BIAS) readonly buffer B { vec4 bias[]; };
+SEG_BUFFER(readonly, STORE_T4, res, B_RES)
+SEG_LOADER(vec4, res)
+SEG_BUFFER(writeonly, STORE_T4, outv, B_OUT)
+SEG_STORER(STORE_T4, vec4, outv)
 layout(push_constant) uniform Push {
     uint count_index;
     uint kvol;
@@ -56,11 +68,46 @@ layout(push_constant) uniform Push {
     uint res_stride;
     uint res_col;
     uint flags;
+    uint map_stride;
 } p;
 
 #define F_RELU 1u
 #define F_RES 2u
 #define F_BIAS 4u
+
+// Channels [c0, c1) of one block of x: rb[m] + c indexes channel c of the
+// tile's row m inside buffer BUF.
+#ifdef X_SCALAR
+#define X_BLOCK(BUF)                                                           \
+    for (uint c = c0; c < c1; ++c) {                                           \
+        float xs[TM_MAX];                                                      \
+        for (uint m = 0u; m < TM; ++m) {                                       \
+            xs[m] = float(BUF[rb[m] + c]);                                     \
+        }                                                                      \
+        for (uint t = 0u; t < TN4; ++t) {                                      \
+            vec4 wv = vec4(w[wb + c * cout4 + t]);                             \
+            for (uint m = 0u; m < TM; ++m) {                                   \
+                part[m][t] += xs[m] * wv;                                      \
+            }                                                                  \
+        }                                                                      \
+    }
+#else
+#define X_BLOCK(BUF)                                                           \
+    for (uint c = c0; c < c1; c += 4u) {                                       \
+        vec4 xv[TM_MAX];                                                       \
+        for (uint m = 0u; m < TM; ++m) {                                       \
+            xv[m] = vec4(BUF[(rb[m] + c) / 4u]);                               \
+        }                                                                      \
+        for (uint q = 0u; q < 4u; ++q) {                                       \
+            for (uint t = 0u; t < TN4; ++t) {                                  \
+                vec4 wv = vec4(w[wb + (c + q) * cout4 + t]);                   \
+                for (uint m = 0u; m < TM; ++m) {                               \
+                    part[m][t] += xv[m][q] * wv;                               \
+                }                                                              \
+            }                                                                  \
+        }                                                                      \
+    }
+#endif
 
 void main() {
     uint n = count[p.count_index];
@@ -78,24 +125,25 @@ void main() {
         }
     }
     for (uint k = 0u; k < p.kvol; ++k) {
-        uint xb[TM_MAX];
+        uint xr[TM_MAX];
         bool ok[TM_MAX];
         bool any_ok = false;
+        uint mb = seg_block(k, p.map_stride);
         for (uint m = 0u; m < TM; ++m) {
             uint j = j0 + m;
             uint s = SP_NONE;
             if (j < n) {
                 if (mode == 0u) {
-                    s = map[j * p.kvol + k];
+                    s = map_ld(mb, seg_index(j, k, p.map_stride));
                 } else if (mode == 1u) {
                     s = j;
-                } else if (map[2u * j + 1u] == k) {
-                    s = map[2u * j];
+                } else if (map_ld(0u, 2u * j + 1u) == k) {
+                    s = map_ld(0u, 2u * j);
                 }
             }
             ok[m] = s != SP_NONE;
             any_ok = any_ok || ok[m];
-            xb[m] = (ok[m] ? s : 0u) * p.x_stride + p.x_col;
+            xr[m] = ok[m] ? s : 0u;
         }
         if (!any_ok) {
             continue;
@@ -107,35 +155,31 @@ void main() {
             }
         }
         uint wb = k * p.cin * cout4 + o40;
-#ifdef X_SCALAR
-        for (uint c = 0u; c < p.cin; ++c) {
-            float xs[TM_MAX];
+        // One pass per column block of x (one pass for an ordinary tensor).
+        for (uint c0 = 0u; c0 < p.cin;) {
+            uint cc = p.x_col + c0;
+            uint xb = seg_block(cc, p.x_stride);
+            uint lc = cc - xb * p.x_stride;
+            uint c1 = min(p.cin, c0 + (p.x_stride - lc));
+            uint rb[TM_MAX];
             for (uint m = 0u; m < TM; ++m) {
-                xs[m] = float(x[xb[m] + c]);
+                rb[m] = xr[m] * p.x_stride + lc - c0;
             }
-            for (uint t = 0u; t < TN4; ++t) {
-                vec4 wv = vec4(w[wb + c * cout4 + t]);
-                for (uint m = 0u; m < TM; ++m) {
-                    part[m][t] += xs[m] * wv;
-                }
+#ifdef SEGMENTED
+            if (xb == 0u) {
+                X_BLOCK(x0)
+            } else if (xb == 1u) {
+                X_BLOCK(x1)
+            } else if (xb == 2u) {
+                X_BLOCK(x2)
+            } else {
+                X_BLOCK(x3)
             }
-        }
 #else
-        for (uint c = 0u; c < p.cin; c += 4u) {
-            vec4 xv[TM_MAX];
-            for (uint m = 0u; m < TM; ++m) {
-                xv[m] = vec4(x4[(xb[m] + c) / 4u]);
-            }
-            for (uint q = 0u; q < 4u; ++q) {
-                for (uint t = 0u; t < TN4; ++t) {
-                    vec4 wv = vec4(w[wb + (c + q) * cout4 + t]);
-                    for (uint m = 0u; m < TM; ++m) {
-                        part[m][t] += xv[m][q] * wv;
-                    }
-                }
-            }
-        }
+            X_BLOCK(x0)
 #endif
+            c0 = c1;
+        }
         for (uint m = 0u; m < TM; ++m) {
             if (ok[m]) {
                 for (uint t = 0u; t < TN4; ++t) {
@@ -144,22 +188,26 @@ void main() {
             }
         }
     }
-    for (uint m = 0u; m < TM; ++m) {
-        uint j = j0 + m;
-        if (j < n) {
-            for (uint t = 0u; t < TN4; ++t) {
-                uint o4 = o40 + t;
+    for (uint t = 0u; t < TN4; ++t) {
+        uint o4 = o40 + t;
+        uint oc = p.out_col + 4u * o4;
+        uint ob = seg_block(oc, p.out_stride);
+        uint rc = p.res_col + 4u * o4;
+        uint rbk = seg_block(rc, p.res_stride);
+        for (uint m = 0u; m < TM; ++m) {
+            uint j = j0 + m;
+            if (j < n) {
                 vec4 v = acc[m][t];
                 if ((p.flags & F_BIAS) != 0u) {
                     v += bias[o4];
                 }
                 if ((p.flags & F_RES) != 0u) {
-                    v += vec4(res[(j * p.res_stride + p.res_col) / 4u + o4]);
+                    v += (res_ld(rbk, seg_index(j, rc, p.res_stride) / 4u));
                 }
                 if ((p.flags & F_RELU) != 0u) {
                     v = max(v, vec4(0.0));
                 }
-                outv[(j * p.out_stride + p.out_col) / 4u + o4] = STORE_T4(v);
+                outv_st(ob, seg_index(j, oc, p.out_stride) / 4u, v);
             }
         }
     }

@@ -2,12 +2,16 @@
 // Submanifold 3x3x3 kernel map at tensor stride ts: nbr[j * 27 + k] = row of
 // coords[j] + ts * (dx, dy, dz), k = 9 (dz + 1) + 3 (dy + 1) + (dx + 1)
 // (torchsparse's order, x fastest), or SP_NONE. One thread per (j, k).
+// -DSEGMENTED: nbr may be column-blocked (shaders/seg.glsl; row stride
+// nbr_stride).
 #include "sparse_common.glsl"
+#include "seg.glsl"
 layout(local_size_x = 64) in;
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) readonly buffer P { ivec4 coords[]; };
 layout(std430, binding = 2) readonly buffer T { uint table[]; };
-layout(std430, binding = 3) writeonly buffer N { uint nbr[]; };
+SEG_BUFFER(writeonly, uint, nbr, 3)
+SEG_STORER(uint, uint, nbr)
 layout(push_constant) uniform Push {
     uint count_index;
     uint ts;
@@ -15,6 +19,7 @@ layout(push_constant) uniform Push {
     uint dims_y;
     uint dims_z;
     uint mask;
+    uint nbr_stride;
 } p;
 #include "sparse_hash.glsl"
 
@@ -33,5 +38,5 @@ void main() {
         uvec3 dims = uvec3(p.dims_x, p.dims_y, p.dims_z);
         r = sp_inside(q, dims) ? sp_lookup(sp_key(q, dims), p.mask) : SP_NONE;
     }
-    nbr[t] = r;
+    nbr_st(seg_block(k, p.nbr_stride), seg_index(j, k, p.nbr_stride), r);
 }

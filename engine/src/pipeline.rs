@@ -221,10 +221,15 @@ pub fn reconstruct(
         grid.coarse_dims[2] as u32,
     ];
     let n_c = coarse.len();
-    // lavapipe's maxStorageBufferRange bounds every tensor.
-    let range = u64::from(ctx.info().max_storage_buffer_range);
+    // One descriptor covers at most `binding_limit` bytes (lavapipe: 128 MiB);
+    // row tensors past it are split into at most MAX_BLOCKS column blocks
+    // (`Tensor::rows`), which bounds the rows of the widest (the UNet input).
+    let range = ctx.binding_limit();
     let elem = ctx.storage().dtype().size() as u64;
-    let fit = |ch: usize| (range / (ch as u64 * elem)).min(u64::from(u32::MAX)) as usize;
+    let fit = |ch: usize| {
+        let width = ch.div_ceil(crate::vk::MAX_BLOCKS).next_multiple_of(4) as u64;
+        (range / (width * elem)).min(u64::from(u32::MAX)) as usize
+    };
     let caps = opts.max_voxels.unwrap_or([
         n_c,
         (8 * n_c).min(fit(cfg.unet_in_channels(Level::Medium))),
@@ -262,10 +267,11 @@ pub fn reconstruct(
     let mut pruners = Vec::new();
     let mut fusions = Vec::new();
     let mut views = Vec::new();
-    let mut input = Tensor::activation(
+    let mut input = Tensor::activation_rows(
         ctx,
         "coarse.input",
-        &[caps[0], cfg.unet_in_channels(Level::Coarse)],
+        caps[0],
+        cfg.unet_in_channels(Level::Coarse),
     )?;
     let mut masks = Vec::new();
     for (li, level) in Level::ALL.into_iter().enumerate() {
@@ -300,9 +306,17 @@ pub fn reconstruct(
             },
         )?;
         let dims = [dims_c[0] << li, dims_c[1] << li, dims_c[2] << li];
-        let budget = SparseBudget::new(caps[li], dims);
+        // Medium and fine voxels come in 2×2×2 blocks of children, so their
+        // stride-2 (and stride-4) counts are exactly 1/8 (at most 1/8) of
+        // the level's; the dense coarse grid takes the general bound.
+        let budget = if li == 0 {
+            SparseBudget::new(caps[li], dims)
+        } else {
+            let c8 = caps[li].div_ceil(8);
+            SparseBudget::with_strides([caps[li], c8, c8], dims)
+        };
         let unet = SparseUnet::new(ctx, model, level, &budget)?;
-        let feats = Tensor::activation(ctx, &format!("{name}.features"), &[caps[li], out_ch])?;
+        let feats = Tensor::activation_rows(ctx, &format!("{name}.features"), caps[li], out_ch)?;
         let logits = Tensor::activation(ctx, &format!("{name}.logits"), &[caps[li]])?;
         unet.record(&mut g, &coords, &count, &input, &feats, &logits)?;
         level_t.push((
@@ -324,10 +338,11 @@ pub fn reconstruct(
                 DType::I32,
             )?;
             let ncount = Tensor::new(ctx, &format!("{}.count", next.name()), &[1], DType::U32)?;
-            let ninput = Tensor::activation(
+            let ninput = Tensor::activation_rows(
                 ctx,
                 &format!("{}.input", next.name()),
-                &[caps[li + 1], next_in],
+                caps[li + 1],
+                next_in,
             )?;
             let pr = Pruner::new(ctx, out_ch, caps[li], caps[li + 1])?;
             let mask = match &opts.survivors {

@@ -25,7 +25,19 @@ impl Gpu {
     }
 
     pub fn with_storage(storage: StorageMode) -> Gpu {
-        let ctx = match Context::new(&options(storage)) {
+        Self::with_options(&options(storage))
+    }
+
+    /// A context whose descriptors cover at most `limit` bytes, so that row
+    /// tensors above it are column-blocked (`Tensor::rows`) on small inputs.
+    pub fn with_binding_limit(storage: StorageMode, limit: u64) -> Gpu {
+        let mut o = options(storage);
+        o.binding_limit = Some(limit);
+        Self::with_options(&o)
+    }
+
+    pub fn with_options(o: &ContextOptions) -> Gpu {
+        let ctx = match Context::new(o) {
             Ok(c) => c,
             Err(e) => panic!("creating the test context: {e}"),
         };

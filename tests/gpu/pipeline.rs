@@ -131,7 +131,11 @@ fn case_a_teacher_forced_one_tile() {
             .bits("medium.logit_pos_bits", n("medium.n_voxels"))
             .unwrap(),
     ];
-    let gpu = Gpu::new();
+    // Descriptors of at most 9 MiB: the medium (55 296 × 137) and fine
+    // (221 184 × 73) UNet inputs, the fine kernel maps and concats are
+    // column-blocked (2–4 blocks), so fusion, upsampling, kernel maps, convs
+    // and the output layer run their `SEGMENTED` builds here.
+    let gpu = Gpu::with_binding_limit(cvrecon_engine::vk::StorageMode::F16, 9 << 20);
     let opts = ReconstructOptions {
         keyframes: Some(keyframes),
         sources: Some(sources),

@@ -640,28 +640,48 @@ fn sparse_cpu_twin_matches_torchsparse() {
     }
 }
 
-fn parity(storage: StorageMode) {
+/// `blocked`: every row tensor wider than ¼ of the widest (the UNet input or
+/// the stride-2 concat, 5b) is column-blocked, so the `SEGMENTED` shader
+/// builds run (2–4 blocks per tensor, block widths that cut the 8-channel
+/// output tiles and the 73/137-channel scalar inputs at awkward places).
+fn parity(storage: StorageMode, blocked: bool) {
     let (Some(g), Some(model)) = (sparse_a(), case_a_model()) else {
         println!("SKIPPED: sparse-a fixture or case-a model missing");
         return;
     };
-    let gpu = Gpu::with_storage(storage);
-    let ctx = &gpu.ctx;
     for level in Level::ALL {
         let s = level_set(&g, level);
         let n = s.coords.len();
         let cap = n + 17;
+        let cfg = model.config();
+        let elem = storage.dtype().size() as u64;
+        let widest = cfg.unet_in_channels(level).max(5 * cfg.base(level));
+        let width = widest
+            .div_ceil(cvrecon_engine::vk::MAX_BLOCKS)
+            .next_multiple_of(4) as u64;
+        let gpu = if blocked {
+            Gpu::with_binding_limit(storage, cap as u64 * elem * width)
+        } else {
+            Gpu::with_storage(storage)
+        };
+        let ctx = &gpu.ctx;
         let budget = SparseBudget::new(cap, grid_of(&s.coords, 5));
         let unet = SparseUnet::new(ctx, model, level, &budget).unwrap();
         let cin = unet.in_channels();
         let cout = unet.out_channels();
         let ct = coords_tensor(ctx, "coords", &s.coords, cap);
         let nt = count_tensor(ctx, "n", n);
-        let it = Tensor::activation(ctx, "input", &[cap, cin]).unwrap();
+        let it = Tensor::activation_rows(ctx, "input", cap, cin).unwrap();
+        assert_eq!(
+            it.blocks().is_some(),
+            blocked,
+            "input blocks {:?}",
+            it.blocks()
+        );
         let mut inp = s.input.clone();
         inp.resize(cap * cin, 0.0);
         it.write_f32(&inp).unwrap();
-        let ot = Tensor::activation(ctx, "features", &[cap, cout]).unwrap();
+        let ot = Tensor::activation_rows(ctx, "features", cap, cout).unwrap();
         let lt = Tensor::activation(ctx, "logits", &[cap]).unwrap();
         let mut gr = Graph::new(&format!("unet.{}", level.name()));
         unet.record(&mut gr, &ct, &nt, &it, &ot, &lt).unwrap();
@@ -670,7 +690,14 @@ fn parity(storage: StorageMode) {
         unet.check().unwrap();
         let f = ot.read_f32().unwrap();
         let l = lt.read_f32().unwrap();
-        let name = format!("sparse-a {} [{storage:?}]", level.name());
+        let name = format!(
+            "sparse-a {} [{storage:?}{}]",
+            level.name(),
+            match it.blocks() {
+                Some(b) => format!(", input in {} blocks of {} columns", b.count, b.width),
+                None => String::new(),
+            }
+        );
         println!(
             "{name}: {n} voxels, counts at ts 1/2/4 = {:?}, {} nodes",
             unet.counts().unwrap(),
@@ -690,12 +717,22 @@ fn parity(storage: StorageMode) {
 
 #[test]
 fn sparse_unet_parity_fp16() {
-    parity(StorageMode::F16);
+    parity(StorageMode::F16, false);
 }
 
 #[test]
 fn sparse_unet_parity_fp32() {
-    parity(StorageMode::F32);
+    parity(StorageMode::F32, false);
+}
+
+#[test]
+fn sparse_unet_parity_column_blocked_fp16() {
+    parity(StorageMode::F16, true);
+}
+
+#[test]
+fn sparse_unet_parity_column_blocked_fp32() {
+    parity(StorageMode::F32, true);
 }
 
 /// Budget overruns, a too-small hash table and bad coordinates are clear

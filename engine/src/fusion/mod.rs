@@ -93,7 +93,7 @@ pub mod reference;
 
 use crate::error::{Error, Result};
 use crate::model::{HostModel, Level};
-use crate::ops::{check_storage, indirect, pipeline, registry};
+use crate::ops::{check_storage, expand_bindings, indirect, pipeline, registry, Bind};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
 
@@ -317,15 +317,6 @@ const SAMPLE_ACCESS: [Access; 8] = [
     Access::Write,
     Access::Write,
 ];
-const COUNT_ACCESS: [Access; 7] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-    Access::Write,
-];
 const SCAN_ACCESS: [Access; 6] = [
     Access::Read,
     Access::Read,
@@ -339,19 +330,6 @@ const PLACE_ACCESS: [Access; 5] = [
     Access::Read,
     Access::Read,
     Access::Write,
-    Access::Write,
-];
-const TILE_ACCESS: [Access; 11] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
     Access::Write,
 ];
 /// Voxels per workgroup of the planning passes (fusion_count / fusion_place).
@@ -788,15 +766,21 @@ impl Fusion {
             program,
         };
         // Create (and check) the pipeline now, not at the first record.
-        f.pipeline()?;
+        let mut access = vec![Access::Read; 10];
+        access.push(Access::Write);
+        f.pipeline(false, &access)?;
         Ok(f)
     }
 
-    fn pipeline(&self) -> Result<Arc<crate::vk::Pipeline>> {
+    fn pipeline(&self, segmented: bool, access: &[Access]) -> Result<Arc<crate::vk::Pipeline>> {
         pipeline::<TilePush>(
             &self.ctx,
-            &registry::FUSION_TILE,
-            &TILE_ACCESS,
+            if segmented {
+                &registry::FUSION_TILE_SEG
+            } else {
+                &registry::FUSION_TILE
+            },
+            access,
             &[
                 (0, SpecValue::U32(self.slots)),
                 (1, SpecValue::U32(self.nin)),
@@ -852,6 +836,21 @@ impl Fusion {
         }
         check_storage(ctx, out.dst)?;
         let stride = out.row_stride as usize;
+        // A column-blocked input is addressed by block width (shaders/seg.glsl).
+        let dst_stride = match out.dst.blocks() {
+            Some(b) if out.dst.shape()[1] == stride => b.width as u32,
+            Some(_) => {
+                return Err(Error::tensor(
+                    out.dst.name(),
+                    format!(
+                        "a column-blocked UNet input {:?} needs row_stride {}",
+                        out.dst.shape(),
+                        out.dst.shape()[1]
+                    ),
+                ))
+            }
+            None => out.row_stride,
+        };
         if out.col_offset as usize + self.cha > stride || out.dst.numel() < cap as usize * stride {
             return Err(Error::tensor(
                 out.dst.name(),
@@ -888,19 +887,29 @@ impl Fusion {
             PLAN_BLOCK,
             &plan_args,
         )?;
-        let pc = pipeline::<CountPush>(ctx, &registry::FUSION_COUNT, &COUNT_ACCESS, &[])?;
+        let (segmented, count_bindings, count_access) = expand_bindings(&[
+            Bind::One(voxels.count, Access::Read),
+            Bind::One(voxels.coords, Access::Read),
+            Bind::Raw(params.clone(), Access::Read),
+            Bind::One(&self.biases, Access::Read),
+            Bind::One(&cnt, Access::Write),
+            Bind::One(&blocks, Access::Write),
+            Bind::Blocks(out.dst, Access::Write),
+        ]);
+        let pc = pipeline::<CountPush>(
+            ctx,
+            if segmented {
+                &registry::FUSION_COUNT_SEG
+            } else {
+                &registry::FUSION_COUNT
+            },
+            &count_access,
+            &[],
+        )?;
         g.dispatch(
             &format!("{label}.count"),
             &pc,
-            &[
-                voxels.count.into(),
-                voxels.coords.into(),
-                params.clone(),
-                (&self.biases).into(),
-                (&cnt).into(),
-                (&blocks).into(),
-                out.dst.into(),
-            ],
+            &count_bindings,
             &CountPush {
                 count_index: voxels.count_index,
                 coord_stride,
@@ -912,7 +921,7 @@ impl Fusion {
                 max_views,
                 cha: self.cha as u32,
                 beta: self.ln + self.cha as u32,
-                dst_stride: out.row_stride,
+                dst_stride,
                 dst_col: out.col_offset,
                 nb,
             },
@@ -956,7 +965,20 @@ impl Fusion {
             },
             plan,
         )?;
-        let p = self.pipeline()?;
+        let (segmented, tile_bindings, tile_access) = expand_bindings(&[
+            Bind::One(&meta, Access::Read),
+            Bind::One(&list, Access::Read),
+            Bind::One(&starts, Access::Read),
+            Bind::One(voxels.coords, Access::Read),
+            Bind::Raw(params, Access::Read),
+            Bind::One(rccv.ray, Access::Read),
+            Bind::One(rccv.ctx, Access::Read),
+            Bind::One(&self.weights, Access::Read),
+            Bind::One(&self.biases, Access::Read),
+            Bind::One(&self.program, Access::Read),
+            Bind::Blocks(out.dst, Access::Write),
+        ]);
+        let p = self.pipeline(segmented, &tile_access)?;
         let push = TilePush {
             coord_stride,
             h: dims.h as u32,
@@ -966,7 +988,7 @@ impl Fusion {
             cha: self.cha as u32,
             heads: self.heads as u32,
             n_steps: self.n_steps,
-            dst_stride: out.row_stride,
+            dst_stride,
             dst_col: out.col_offset,
             ln: self.ln,
             max_views,
@@ -975,19 +997,7 @@ impl Fusion {
         g.dispatch(
             &format!("{label}.tiles"),
             &p,
-            &[
-                (&meta).into(),
-                (&list).into(),
-                (&starts).into(),
-                voxels.coords.into(),
-                params,
-                rccv.ray.into(),
-                rccv.ctx.into(),
-                (&self.weights).into(),
-                (&self.biases).into(),
-                (&self.program).into(),
-                out.dst.into(),
-            ],
+            &tile_bindings,
             &push,
             Dispatch::Indirect {
                 buffer: tile_args,

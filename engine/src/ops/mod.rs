@@ -22,7 +22,7 @@ pub mod scale;
 pub mod view_encoding;
 
 use crate::error::Result;
-use crate::vk::{Access, Context, Pipeline, PipelineDesc, SpecValue};
+use crate::vk::{Access, Binding, Context, Pipeline, PipelineDesc, SpecValue, Tensor};
 use registry::OpShader;
 use std::sync::Arc;
 
@@ -40,6 +40,46 @@ pub(crate) fn pipeline<P>(
         push_bytes: std::mem::size_of::<P>(),
         bindings,
     })
+}
+
+/// One shader binding of a kernel with a `SEGMENTED` build
+/// (shaders/seg.glsl): `Blocks` tensors take [`crate::vk::MAX_BLOCKS`]
+/// bindings there and one in the plain build.
+pub(crate) enum Bind<'a> {
+    One(&'a Tensor, Access),
+    Blocks(&'a Tensor, Access),
+    Raw(Binding, Access),
+}
+
+/// Whether any `Blocks` binding holds a column-blocked tensor (then the
+/// `SEGMENTED` build must run), and the bindings and accesses for that build.
+pub(crate) fn expand_bindings(binds: &[Bind<'_>]) -> (bool, Vec<Binding>, Vec<Access>) {
+    let segmented = binds
+        .iter()
+        .any(|b| matches!(b, Bind::Blocks(t, _) if t.blocks().is_some()));
+    let mut bindings = Vec::new();
+    let mut access = Vec::new();
+    for b in binds {
+        match b {
+            Bind::Raw(b, a) => {
+                bindings.push(b.clone());
+                access.push(*a);
+            }
+            Bind::One(t, a) => {
+                bindings.push((*t).into());
+                access.push(*a);
+            }
+            Bind::Blocks(t, a) if segmented => {
+                bindings.extend(t.block_bindings());
+                access.extend([*a; crate::vk::MAX_BLOCKS]);
+            }
+            Bind::Blocks(t, a) => {
+                bindings.push((*t).into());
+                access.push(*a);
+            }
+        }
+    }
+    (segmented, bindings, access)
 }
 
 /// Relative error summary of `got` against `want`: (max |d|, mean |d|) / RMS(want).

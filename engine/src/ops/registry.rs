@@ -26,12 +26,12 @@ impl OpShader {
 }
 
 macro_rules! register {
-    ($( $id:ident => $path:tt $(, define $def:tt)? ;)*) => {
+    ($( $id:ident => $path:tt $(, define $def:tt)* ;)*) => {
         $(
             pub const $id: OpShader = OpShader {
                 name: stringify!($id),
-                f16: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_2 $(, define: $def "1")?),
-                f32: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_2, define: STORAGE_F32 "1" $(, define: $def "1")?),
+                f16: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_2 $(, define: $def "1")*),
+                f32: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_2, define: STORAGE_F32 "1" $(, define: $def "1")*),
             };
         )*
         /// Every registered shader (used by tests that reflect them all).
@@ -50,9 +50,11 @@ register! {
     COPY_VEC4 => "../shaders/copy_vec4.comp";
     FUSION_SAMPLE => "../shaders/fusion_sample.comp";
     FUSION_COUNT => "../shaders/fusion_count.comp";
+    FUSION_COUNT_SEG => "../shaders/fusion_count.comp", define SEGMENTED;
     FUSION_SCAN => "../shaders/fusion_scan.comp";
     FUSION_PLACE => "../shaders/fusion_place.comp";
     FUSION_TILE => "../shaders/fusion_tile.comp";
+    FUSION_TILE_SEG => "../shaders/fusion_tile.comp", define SEGMENTED;
     SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
     SPARSE_ARGS => "../shaders/sparse_args.comp";
     SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";
@@ -60,13 +62,20 @@ register! {
     SPARSE_DOWN_COORDS => "../shaders/sparse_down_coords.comp";
     SPARSE_DOWN_MAP => "../shaders/sparse_down_map.comp";
     SPARSE_KMAP3 => "../shaders/sparse_kmap3.comp";
+    SPARSE_KMAP3_SEG => "../shaders/sparse_kmap3.comp", define SEGMENTED;
     SPARSE_SCAN_REDUCE => "../shaders/sparse_scan_reduce.comp";
     SPARSE_SCAN_APPLY => "../shaders/sparse_scan_apply.comp";
     SPARSE_CONV => "../shaders/sparse_conv.comp";
     SPARSE_CONV_XS => "../shaders/sparse_conv.comp", define X_SCALAR;
+    // Column-blocked variants (shaders/seg.glsl) for tensors larger than one
+    // descriptor; chosen per dispatch only when a bound tensor has blocks.
+    SPARSE_CONV_SEG => "../shaders/sparse_conv.comp", define SEGMENTED;
+    SPARSE_CONV_XS_SEG => "../shaders/sparse_conv.comp", define X_SCALAR, define SEGMENTED;
     SPARSE_LOGIT => "../shaders/sparse_logit.comp";
+    SPARSE_LOGIT_SEG => "../shaders/sparse_logit.comp", define SEGMENTED;
     SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";
     SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp";
+    SPARSE_UPSAMPLE_SEG => "../shaders/sparse_upsample.comp", define SEGMENTED;
     CONV2D => "../shaders/conv2d.comp";
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";

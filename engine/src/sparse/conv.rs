@@ -39,7 +39,7 @@
 use super::{Recorder, NONE};
 use crate::error::{Error, Result};
 use crate::model::HostModel;
-use crate::ops::{check_storage, pipeline, registry};
+use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Access, Context, DType, SpecValue, Tensor};
 use std::sync::Arc;
 
@@ -63,8 +63,10 @@ pub struct ConvPush {
     pub res_stride: u32,
     pub res_col: u32,
     pub flags: u32,
+    /// Row stride of the kernel map (its block width when column-blocked).
+    pub map_stride: u32,
 }
-const _: () = assert!(std::mem::size_of::<ConvPush>() == 44);
+const _: () = assert!(std::mem::size_of::<ConvPush>() == 48);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -81,17 +83,6 @@ const _: () = assert!(std::mem::size_of::<LogitPush>() == 24);
 /// One conv against the CPU twin: f32 accumulation in another order plus one
 /// FP16 rounding of the output (2⁻¹¹ relative) and of the residual.
 pub const TOLERANCE: f64 = 4e-3;
-
-const CONV_ACCESS: [Access; 7] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-];
-const LOGIT_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
 
 const F_RELU: u32 = 1;
 const F_RES: u32 = 2;
@@ -117,6 +108,12 @@ impl<'a> Slice<'a> {
             ..Self::whole(t)
         }
     }
+    /// The row stride the shader indexes with: the block width of a
+    /// column-blocked tensor (shaders/seg.glsl), else `stride`.
+    pub fn phys_stride(&self) -> usize {
+        self.t.blocks().map_or(self.stride, |b| b.width)
+    }
+
     fn check(
         &self,
         ctx: &Context,
@@ -126,6 +123,28 @@ impl<'a> Slice<'a> {
         vec4: bool,
     ) -> Result<()> {
         check_storage(ctx, self.t)?;
+        if let Some(b) = self.t.blocks() {
+            let shape = self.t.shape();
+            if self.stride != shape[1] || rows > shape[0] || self.col + channels > shape[1] {
+                return Err(Error::tensor(
+                    self.t.name(),
+                    format!(
+                        "{what}: a column-blocked {shape:?} tensor is only used with its own \
+                         stride (got stride {}, columns {}..{}, {rows} rows)",
+                        self.stride,
+                        self.col,
+                        self.col + channels
+                    ),
+                ));
+            }
+            if vec4 && (self.col % 4 != 0 || b.width % 4 != 0) {
+                return Err(Error::tensor(
+                    self.t.name(),
+                    format!("{what}: column {} must be a multiple of 4", self.col),
+                ));
+            }
+            return Ok(());
+        }
         if self.col + channels > self.stride || rows * self.stride > self.t.numel() {
             return Err(Error::tensor(
                 self.t.name(),
@@ -280,6 +299,12 @@ pub fn record(
                     format!("needs ≥ {} entries", rows * kvol),
                 ));
             }
+            if map.blocks().is_some() && map.shape()[1] != kvol {
+                return Err(Error::tensor(
+                    map.name(),
+                    format!("a column-blocked map must be [rows, {kvol}]"),
+                ));
+            }
             (0u32, map, kvol)
         }
         MapRef::Identity => (1, &w.w, 1),
@@ -312,47 +337,67 @@ pub fn record(
     if w.bias.is_some() {
         flags |= F_BIAS;
     }
+    let map_stride = match (mode, map_t.blocks()) {
+        (0, Some(b)) => b.width,
+        (0, None) => kvol,
+        (_, Some(_)) => {
+            return Err(Error::tensor(
+                map_t.name(),
+                "only a k-offset table map may be column-blocked",
+            ))
+        }
+        _ => 1,
+    };
     let tile = tile.clamp(1, MAX_TILE);
     // Four output channels per vec4; two vec4s per invocation when they fit.
     let tn4: u32 = if w.cout % 8 == 0 { 2 } else { 1 };
-    let x_vec4 = w.cin % 4 == 0 && x.stride % 4 == 0 && x.col % 4 == 0;
-    let shader = if x_vec4 {
-        &registry::SPARSE_CONV
-    } else {
-        &registry::SPARSE_CONV_XS
+    let x_vec4 = w.cin % 4 == 0 && x.phys_stride() % 4 == 0 && x.col % 4 == 0;
+    let bias = w.bias.as_ref().unwrap_or(&w.w);
+    let res_t = res.map(|s| s.t).unwrap_or(&w.w);
+    let (segmented, bindings, access) = expand_bindings(&[
+        Bind::One(count, Access::Read),
+        Bind::Blocks(map_t, Access::Read),
+        Bind::Blocks(x.t, Access::Read),
+        Bind::One(&w.w, Access::Read),
+        Bind::One(bias, Access::Read),
+        Bind::Blocks(res_t, Access::Read),
+        Bind::Blocks(out.t, Access::Write),
+    ]);
+    let shader = match (x_vec4, segmented) {
+        (true, false) => &registry::SPARSE_CONV,
+        (false, false) => &registry::SPARSE_CONV_XS,
+        (true, true) => &registry::SPARSE_CONV_SEG,
+        (false, true) => &registry::SPARSE_CONV_XS_SEG,
     };
     let spec = [(0, SpecValue::U32(tile)), (1, SpecValue::U32(tn4))];
-    let p = pipeline::<ConvPush>(&ctx, shader, &CONV_ACCESS, &spec)?;
+    let p = pipeline::<ConvPush>(&ctx, shader, &access, &spec)?;
     let lanes = p.workgroup_size()[0];
     let z = w.cout as u32 / (4 * tn4);
     let d = r.indirect_z(count, count_index, cap, lanes * tile, 1, 1, z)?;
-    let bias = w.bias.as_ref().unwrap_or(&w.w);
-    let res_t = res.map(|s| s.t).unwrap_or(&w.w);
     let label = r.label(name);
+    // Without a residual the res binding is a stand-in that is never read
+    // (F_RES off); its stride only has to be non-zero.
+    let (res_stride, res_col) = match res {
+        Some(s) => (s.phys_stride(), s.col),
+        None => (1, 0),
+    };
     r.g.dispatch(
         &label,
         &p,
-        &[
-            count.into(),
-            map_t.into(),
-            x.t.into(),
-            (&w.w).into(),
-            bias.into(),
-            res_t.into(),
-            out.t.into(),
-        ],
+        &bindings,
         &ConvPush {
             count_index,
             kvol: kvol as u32,
             cin: w.cin as u32,
             cout: w.cout as u32,
-            x_stride: x.stride as u32,
+            x_stride: x.phys_stride() as u32,
             x_col: x.col as u32,
-            out_stride: out.stride as u32,
+            out_stride: out.phys_stride() as u32,
             out_col: out.col as u32,
-            res_stride: res.map(|s| s.stride as u32).unwrap_or(0),
-            res_col: res.map(|s| s.col as u32).unwrap_or(0),
+            res_stride: res_stride as u32,
+            res_col: res_col as u32,
             flags,
+            map_stride: map_stride as u32,
         },
         d,
     )?;
@@ -380,17 +425,34 @@ pub fn record_logit(
     if w.numel() < channels {
         return Err(Error::tensor(w.name(), format!("needs {channels} weights")));
     }
-    let p = pipeline::<LogitPush>(&ctx, &registry::SPARSE_LOGIT, &LOGIT_ACCESS, &[])?;
+    let (segmented, bindings, access) = expand_bindings(&[
+        Bind::One(count, Access::Read),
+        Bind::Blocks(f.t, Access::Read),
+        Bind::One(w, Access::Read),
+        Bind::One(out.t, Access::Write),
+    ]);
+    let shader = if segmented {
+        &registry::SPARSE_LOGIT_SEG
+    } else {
+        &registry::SPARSE_LOGIT
+    };
+    if out.t.blocks().is_some() {
+        return Err(Error::tensor(
+            out.t.name(),
+            "logits cannot be column-blocked",
+        ));
+    }
+    let p = pipeline::<LogitPush>(&ctx, shader, &access, &[])?;
     let d = r.indirect(count, count_index, cap, 1, 1, p.workgroup_size()[0])?;
     let label = r.label(name);
     r.g.dispatch(
         &label,
         &p,
-        &[count.into(), f.t.into(), w.into(), out.t.into()],
+        &bindings,
         &LogitPush {
             count_index,
             channels: channels as u32,
-            f_stride: f.stride as u32,
+            f_stride: f.phys_stride() as u32,
             f_col: f.col as u32,
             out_stride: out.stride as u32,
             out_col: out.col as u32,

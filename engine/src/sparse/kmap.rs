@@ -20,7 +20,7 @@ use super::hash::HashTable;
 use super::scan::{self, ScanLen};
 use super::{check_coords, fixed_groups, Coord, Recorder, NONE};
 use crate::error::{Error, Result};
-use crate::ops::{pipeline, registry};
+use crate::ops::{expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Access, Context, DType, Tensor};
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -35,9 +35,10 @@ pub struct Kmap3Push {
     pub ts: u32,
     pub dims: [u32; 3],
     pub mask: u32,
+    /// Row stride of `nbr` (27, or its block width when column-blocked).
+    pub nbr_stride: u32,
 }
-const _: () = assert!(std::mem::size_of::<Kmap3Push>() == 24);
-const KMAP3_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
+const _: () = assert!(std::mem::size_of::<Kmap3Push>() == 28);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -108,23 +109,40 @@ pub fn record_kmap3(
             format!("needs ≥ {} u32", cap as usize * 27),
         ));
     }
-    let p = pipeline::<Kmap3Push>(&r.ctx, &registry::SPARSE_KMAP3, &KMAP3_ACCESS, &[])?;
+    let nbr_stride = match nbr.blocks() {
+        Some(b) if nbr.shape()[1] == 27 => b.width,
+        Some(_) => {
+            return Err(Error::tensor(
+                nbr.name(),
+                "a column-blocked kernel map must be [rows, 27]",
+            ))
+        }
+        None => 27,
+    };
+    let (segmented, bindings, access) = expand_bindings(&[
+        Bind::One(count, Access::Read),
+        Bind::One(coords, Access::Read),
+        Bind::One(&table.table, Access::Read),
+        Bind::Blocks(nbr, Access::Write),
+    ]);
+    let shader = if segmented {
+        &registry::SPARSE_KMAP3_SEG
+    } else {
+        &registry::SPARSE_KMAP3
+    };
+    let p = pipeline::<Kmap3Push>(&r.ctx, shader, &access, &[])?;
     let d = r.indirect(count, count_index, cap, 1, 27, p.workgroup_size()[0])?;
     let label = r.label(name);
     r.g.dispatch(
         &label,
         &p,
-        &[
-            count.into(),
-            coords.into(),
-            (&table.table).into(),
-            nbr.into(),
-        ],
+        &bindings,
         &Kmap3Push {
             count_index,
             ts,
             dims: table.dims,
             mask: table.mask(),
+            nbr_stride: nbr_stride as u32,
         },
         d,
     )?;

@@ -14,7 +14,7 @@
 use super::scan::{self, ScanLen};
 use super::{check_coords, check_count, Coord, IndirectPool, Recorder};
 use crate::error::{Error, Result};
-use crate::ops::{check_storage, pipeline, registry};
+use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Access, Context, DType, Graph, Tensor};
 use std::sync::Arc;
 
@@ -59,16 +59,6 @@ pub struct UpsamplePush {
     pub o_lcol: u32,
 }
 const _: () = assert!(std::mem::size_of::<UpsamplePush>() == 40);
-const UPSAMPLE_ACCESS: [Access; 8] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-];
 
 // Status words.
 const ST_IN: u32 = 0; // raw input count
@@ -273,31 +263,38 @@ impl Pruner {
             &self.status,
             ST_OUT,
         )?;
-        let up = pipeline::<UpsamplePush>(ctx, &registry::SPARSE_UPSAMPLE, &UPSAMPLE_ACCESS, &[])?;
+        let (segmented, bindings, access) = expand_bindings(&[
+            Bind::One(&self.counts, Access::Read),
+            Bind::One(&self.flags, Access::Read),
+            Bind::One(&self.rank, Access::Read),
+            Bind::One(src.coords, Access::Read),
+            Bind::Blocks(src.features, Access::Read),
+            Bind::One(src.logits, Access::Read),
+            Bind::One(dst.coords, Access::Write),
+            Bind::Blocks(dst.features, Access::Write),
+        ]);
+        let shader = if segmented {
+            &registry::SPARSE_UPSAMPLE_SEG
+        } else {
+            &registry::SPARSE_UPSAMPLE
+        };
+        let phys = |t: &Tensor, logical: usize| t.blocks().map_or(logical, |b| b.width) as u32;
+        let up = pipeline::<UpsamplePush>(ctx, shader, &access, &[])?;
         let d = r.indirect(&self.counts, 0, ci, 1, 8, up.workgroup_size()[0])?;
         let l = r.label("upsample");
         r.g.dispatch(
             &l,
             &up,
-            &[
-                (&self.counts).into(),
-                (&self.flags).into(),
-                (&self.rank).into(),
-                src.coords.into(),
-                src.features.into(),
-                src.logits.into(),
-                dst.coords.into(),
-                dst.features.into(),
-            ],
+            &bindings,
             &UpsamplePush {
                 count_index: 0,
                 cap_out: co,
                 channels: self.channels as u32,
-                f_stride: fs as u32,
+                f_stride: phys(src.features, fs),
                 f_col: 0,
                 l_stride: ls as u32,
                 l_col: 0,
-                o_stride: os as u32,
+                o_stride: phys(dst.features, os),
                 o_fcol: dst.feature_col as u32,
                 o_lcol: dst.logit_col as u32,
             },

@@ -140,8 +140,10 @@ impl SparseUnet {
         let u32t = |name: &str, n: usize| {
             Tensor::new(ctx, &format!("{lv}.{name}"), &[n.max(1)], DType::U32)
         };
+        // Row tensors may exceed one descriptor at the fine level
+        // (column-blocked, see `Tensor::rows`).
         let act = |name: &str, rows: usize, cols: usize| {
-            Tensor::activation(ctx, &format!("{lv}.{name}"), &[rows, cols])
+            Tensor::activation_rows(ctx, &format!("{lv}.{name}"), rows, cols)
         };
         let coords_t = |name: &str, rows: usize| {
             Tensor::new(ctx, &format!("{lv}.{name}"), &[rows, 4], DType::I32)
@@ -155,7 +157,15 @@ impl SparseUnet {
             )
         });
         let [t0, t1, t2] = tables;
-        let nbr = [0, 1, 2].map(|s| u32t(&format!("k3.ts{}", STRIDES[s]), caps[s] * 27));
+        let nbr = [0, 1, 2].map(|s| {
+            Tensor::rows(
+                ctx,
+                &format!("{lv}.k3.ts{}", STRIDES[s]),
+                caps[s],
+                27,
+                DType::U32,
+            )
+        });
         let [n0, n1, n2] = nbr;
         let scratch = |s: usize, width: usize, rb: bool, a: Option<usize>| -> Result<Scratch> {
             let ts = STRIDES[s];
@@ -377,7 +387,7 @@ impl SparseUnet {
         )?;
         let ra2 = Slice {
             t: &s2.ra,
-            stride: cs[1],
+            stride: s2.width,
             col: 0,
         };
         self.block(r, "stage1.1", 1, a2, cs[0], cs[1], ra2)?;
@@ -472,7 +482,7 @@ impl SparseUnet {
         };
         let ra2 = Slice {
             t: &s2.ra,
-            stride: cs[3],
+            stride: s2.width,
             col: 0,
         };
         let rb2 = s2
@@ -480,7 +490,7 @@ impl SparseUnet {
             .as_ref()
             .map(|t| Slice {
                 t,
-                stride: cs[3],
+                stride: s2.width,
                 col: 0,
             })
             .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
@@ -586,16 +596,17 @@ impl SparseUnet {
             map: &self.nbr[s],
             kvol: 27,
         };
+        // Scratch rows are `width` wide; this block uses the first b columns.
         let h = Slice {
             t: &sc.h,
-            stride: b,
+            stride: sc.width,
             col: 0,
         };
         self.conv(r, &format!("{name}.net.0"), s, k3, x, None, true, h)?;
         let shortcut = if a != b {
             let ds = Slice {
                 t: &sc.ds,
-                stride: b,
+                stride: sc.width,
                 col: 0,
             };
             self.conv(

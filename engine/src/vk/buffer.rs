@@ -292,6 +292,27 @@ impl Drop for Buffer {
     }
 }
 
+/// Most column blocks a [`Tensor::rows`] tensor may have: the block-aware
+/// shaders (`SEGMENTED` variants, shaders/seg.glsl) take this many bindings
+/// per such tensor.
+pub const MAX_BLOCKS: usize = 4;
+
+/// The column blocks of a `[rows, cols]` tensor that is larger than one
+/// storage-buffer descriptor may cover (lavapipe's maxStorageBufferRange is
+/// 128 MiB; the case-a fine level needs 230 MB for its UNet input alone).
+/// Block `b` holds columns `[b·width, (b+1)·width)` of every row, row-major
+/// with row stride `width`, at byte `b·stride_bytes` of the buffer; each block
+/// is bound as its own descriptor. Element (r, c) is in block `c / width` at
+/// index `r·width + c % width`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Blocks {
+    /// Columns per block, a multiple of 4 (so no vec4 straddles two blocks).
+    pub width: usize,
+    pub count: usize,
+    /// Bytes from one block to the next (a multiple of 256).
+    pub stride_bytes: u64,
+}
+
 /// A named, shaped, typed view of a device buffer.
 #[derive(Clone)]
 pub struct Tensor {
@@ -299,6 +320,7 @@ pub struct Tensor {
     shape: Vec<usize>,
     dtype: DType,
     name: String,
+    blocks: Option<Blocks>,
 }
 
 impl Tensor {
@@ -332,7 +354,146 @@ impl Tensor {
             shape: shape.to_vec(),
             dtype,
             name: name.to_string(),
+            blocks: None,
         })
+    }
+
+    /// A zeroed `[rows, cols]` tensor that may exceed one descriptor's range
+    /// ([`Context::binding_limit`]): then it is stored as up to
+    /// [`MAX_BLOCKS`] column [`Blocks`], and only the block-aware shader
+    /// variants take it. A tensor that fits is an ordinary one.
+    pub fn rows(
+        ctx: &Arc<Context>,
+        name: &str,
+        rows: usize,
+        cols: usize,
+        dtype: DType,
+    ) -> Result<Tensor> {
+        let rows = rows.max(1);
+        let elem = dtype.size() as u64;
+        let limit = ctx.binding_limit();
+        let bytes = (rows as u64)
+            .checked_mul(cols as u64 * elem)
+            .ok_or_else(|| Error::tensor(name, "size overflows"))?;
+        if bytes <= limit {
+            return Self::new(ctx, name, &[rows, cols], dtype);
+        }
+        let per_col = rows as u64 * elem;
+        let width = ((limit / per_col) as usize) / 4 * 4;
+        let count = if width == 0 {
+            usize::MAX
+        } else {
+            cols.div_ceil(width)
+        };
+        if count > MAX_BLOCKS {
+            // The fewest rows that would fit: MAX_BLOCKS blocks of at least
+            // ceil(cols / MAX_BLOCKS) columns (rounded up to 4).
+            let min_width = cols.div_ceil(MAX_BLOCKS).next_multiple_of(4) as u64;
+            return Err(Error::Budget {
+                what: format!(
+                    "rows of `{name}` ({cols} columns of {}, at most {MAX_BLOCKS} blocks of {limit} bytes)",
+                    dtype.name()
+                ),
+                needed: rows as u64,
+                budget: limit / (min_width * elem),
+            });
+        }
+        let stride_bytes = (per_col * width as u64).next_multiple_of(256);
+        let buf = Buffer::new(ctx, name, stride_bytes * count as u64, BufferUsage::STORAGE)?;
+        buf.fill_u32(0)?;
+        Ok(Tensor {
+            buf: Arc::new(buf),
+            shape: vec![rows, cols],
+            dtype,
+            name: name.to_string(),
+            blocks: Some(Blocks {
+                width,
+                count,
+                stride_bytes,
+            }),
+        })
+    }
+
+    /// [`Tensor::rows`] in the engine's activation dtype.
+    pub fn activation_rows(
+        ctx: &Arc<Context>,
+        name: &str,
+        rows: usize,
+        cols: usize,
+    ) -> Result<Tensor> {
+        Self::rows(ctx, name, rows, cols, ctx.storage().dtype())
+    }
+
+    /// The column blocks, or `None` for an ordinary tensor.
+    pub fn blocks(&self) -> Option<Blocks> {
+        self.blocks
+    }
+
+    /// [`MAX_BLOCKS`] bindings for a block-aware shader: the blocks in order,
+    /// the last repeated; an ordinary tensor is bound whole every time.
+    pub fn block_bindings(&self) -> [super::Binding; MAX_BLOCKS] {
+        match self.blocks {
+            None => std::array::from_fn(|_| self.into()),
+            Some(b) => {
+                let rows = self.shape.first().copied().unwrap_or(1) as u64;
+                let len = (rows * b.width as u64 * self.dtype.size() as u64).next_multiple_of(4);
+                std::array::from_fn(|i| {
+                    let i = i.min(b.count - 1) as u64;
+                    super::Binding::range(&self.buf, i * b.stride_bytes, len)
+                })
+            }
+        }
+    }
+
+    /// Byte offset of element `i` of the logical row-major layout.
+    fn element_offset(&self, i: usize) -> u64 {
+        let elem = self.dtype.size() as u64;
+        match self.blocks {
+            None => i as u64 * elem,
+            Some(b) => {
+                let cols = self.shape.get(1).copied().unwrap_or(1);
+                let (r, c) = (i / cols, i % cols);
+                let blk = c / b.width;
+                blk as u64 * b.stride_bytes + (r * b.width + c - blk * b.width) as u64 * elem
+            }
+        }
+    }
+
+    /// The raw bytes of the logical layout (blocks gathered back into rows).
+    fn read_logical(&self) -> Result<Vec<u8>> {
+        let raw = self.buf.read_bytes(0, self.raw_bytes() as usize)?;
+        if self.blocks.is_none() {
+            return Ok(raw);
+        }
+        let elem = self.dtype.size();
+        let mut out = vec![0u8; self.numel() * elem];
+        for (i, dst) in out.chunks_exact_mut(elem).enumerate() {
+            let o = self.element_offset(i) as usize;
+            dst.copy_from_slice(&raw[o..o + elem]);
+        }
+        Ok(out)
+    }
+
+    /// Writes bytes of the logical layout (scattered into blocks).
+    fn write_logical(&self, data: &[u8]) -> Result<()> {
+        if self.blocks.is_none() {
+            return self.buf.write_bytes(0, data);
+        }
+        let elem = self.dtype.size();
+        let mut raw = vec![0u8; self.buf.size() as usize];
+        for (i, src) in data.chunks_exact(elem).enumerate() {
+            let o = self.element_offset(i) as usize;
+            raw[o..o + elem].copy_from_slice(src);
+        }
+        self.buf.write_bytes(0, &raw)
+    }
+
+    /// Bytes a whole-buffer view covers: the logical size, or every block.
+    fn raw_bytes(&self) -> u64 {
+        match self.blocks {
+            None => self.bytes(),
+            Some(_) => self.buf.size(),
+        }
     }
 
     /// A tensor of the engine's activation dtype (F16, or F32 in FP32 mode).
@@ -412,11 +573,11 @@ impl Tensor {
     pub fn write_f32(&self, data: &[f32]) -> Result<()> {
         self.check_len(data.len())?;
         match self.dtype {
-            DType::F32 => self.buf.write_bytes(0, bytemuck::cast_slice(data)),
+            DType::F32 => self.write_logical(bytemuck::cast_slice(data)),
             DType::F16 => {
                 let mut h = vec![f16::ZERO; data.len()];
                 half::slice::HalfFloatSliceExt::convert_from_f32_slice(&mut h[..], data);
-                self.buf.write_bytes(0, bytemuck::cast_slice(&h))
+                self.write_logical(bytemuck::cast_slice(&h))
             }
             d => Err(Error::tensor(
                 &self.name,
@@ -427,7 +588,7 @@ impl Tensor {
 
     /// Reads the tensor as f32 (F16 is widened).
     pub fn read_f32(&self) -> Result<Vec<f32>> {
-        let bytes = self.buf.read_bytes(0, self.bytes() as usize)?;
+        let bytes = self.read_logical()?;
         match self.dtype {
             DType::F32 => Ok(bytemuck::pod_collect_to_vec(&bytes)),
             DType::F16 => {
@@ -461,7 +622,7 @@ impl Tensor {
             ));
         }
         self.check_len(data.len())?;
-        self.buf.write_bytes(0, bytemuck::cast_slice(data))
+        self.write_logical(bytemuck::cast_slice(data))
     }
 
     /// Reads raw elements of the tensor's own type.
@@ -476,7 +637,7 @@ impl Tensor {
                 ),
             ));
         }
-        let bytes = self.buf.read_bytes(0, self.bytes() as usize)?;
+        let bytes = self.read_logical()?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
 
@@ -484,6 +645,12 @@ impl Tensor {
     pub fn reshaped(&self, shape: &[usize]) -> Result<Tensor> {
         let n = checked_numel(&self.name, shape)?;
         self.check_len(n)?;
+        if self.blocks.is_some() {
+            return Err(Error::tensor(
+                &self.name,
+                "a column-blocked tensor cannot be reshaped",
+            ));
+        }
         Ok(Tensor {
             shape: shape.to_vec(),
             ..self.clone()

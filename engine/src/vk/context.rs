@@ -122,11 +122,17 @@ pub struct ContextOptions {
     pub storage: StorageMode,
     /// On-disk `VkPipelineCache`; off unless set.
     pub pipeline_cache: Option<PathBuf>,
+    /// Treat bindings above this many bytes as too large for one descriptor
+    /// (below the device's maxStorageBufferRange), so that the column-blocked
+    /// path of [`crate::vk::Tensor::rows`] runs on small inputs (tests,
+    /// `CVRECON_BINDING_LIMIT=<bytes>`).
+    pub binding_limit: Option<u64>,
 }
 
 impl ContextOptions {
     /// `CVRECON_VALIDATION=1|sync`, `CVRECON_DEVICE=<index|name>`,
-    /// `CVRECON_FP32=1`, `CVRECON_NO_FP16_ARITH=1`, `CVRECON_PIPELINE_CACHE=<file>`.
+    /// `CVRECON_FP32=1`, `CVRECON_NO_FP16_ARITH=1`, `CVRECON_PIPELINE_CACHE=<file>`,
+    /// `CVRECON_BINDING_LIMIT=<bytes>`.
     pub fn from_env() -> Self {
         let flag = |k: &str| {
             std::env::var(k)
@@ -147,6 +153,9 @@ impl ContextOptions {
                 StorageMode::F16
             },
             pipeline_cache: std::env::var_os("CVRECON_PIPELINE_CACHE").map(PathBuf::from),
+            binding_limit: std::env::var("CVRECON_BINDING_LIMIT")
+                .ok()
+                .and_then(|s| s.parse().ok()),
             ..Default::default()
         };
         if flag("CVRECON_NO_FP16_ARITH") {
@@ -549,6 +558,7 @@ pub struct Context {
     live_objects: AtomicI64,
     info: DeviceInfo,
     storage: StorageMode,
+    binding_limit: Option<u64>,
     fp16_arith: bool,
     timestamps: bool,
 }
@@ -689,6 +699,7 @@ impl Context {
             live_objects: AtomicI64::new(0),
             info,
             storage: opts.storage,
+            binding_limit: opts.binding_limit,
             fp16_arith,
             timestamps,
         };
@@ -755,6 +766,13 @@ impl Context {
     }
     pub fn storage(&self) -> StorageMode {
         self.storage
+    }
+    /// The largest range one storage-buffer descriptor may cover: the
+    /// device's maxStorageBufferRange, or less when
+    /// [`ContextOptions::binding_limit`] says so.
+    pub fn binding_limit(&self) -> u64 {
+        let dev = u64::from(self.info.max_storage_buffer_range);
+        self.binding_limit.map_or(dev, |l| l.clamp(256, dev))
     }
     /// Whether FP16 arithmetic (shaderFloat16) is enabled and not switched off.
     pub fn fp16_arith(&self) -> bool {

@@ -52,6 +52,11 @@ impl Binding {
 
 impl From<&Tensor> for Binding {
     fn from(t: &Tensor) -> Binding {
+        if t.blocks().is_some() {
+            // Larger than one descriptor: `dispatch` rejects it unless the
+            // shader takes `block_bindings()`.
+            return Binding::whole(t.buffer());
+        }
         Binding {
             buffer: t.buffer().clone(),
             offset: 0,
@@ -202,6 +207,18 @@ impl Graph {
             ));
         }
         for (i, b) in bindings.iter().enumerate() {
+            let max = u64::from(b.buffer.context().info().max_storage_buffer_range);
+            if b.bytes() > max {
+                return Err(self.err(
+                    label,
+                    format!(
+                        "binding {i} (`{}`): {} bytes exceed maxStorageBufferRange ({max}); \
+                         a column-blocked tensor needs a block-aware shader",
+                        b.buffer.name(),
+                        b.bytes(),
+                    ),
+                ));
+            }
             if b.offset + b.bytes() > b.buffer.size() || b.bytes() == 0 {
                 return Err(self.err(
                     label,

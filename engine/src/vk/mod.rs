@@ -12,7 +12,7 @@ pub mod graph;
 pub mod pipeline;
 pub mod shader;
 
-pub use buffer::{Buffer, BufferUsage, DType, ParamBuffer, Tensor};
+pub use buffer::{Blocks, Buffer, BufferUsage, DType, ParamBuffer, Tensor, MAX_BLOCKS};
 pub use context::{
     enumerate_devices, Context, ContextOptions, DeviceInfo, DeviceSelector, Feature, StorageMode,
     ValidationLog,
