@@ -14,7 +14,79 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// Stages `cvrecon bench --stage` knows.
-pub const STAGES: &[&str] = &["matching", "pyramid", "cost_volume", "rccv"];
+pub const STAGES: &[&str] = &["matching", "pyramid", "cost_volume", "rccv", "scene"];
+
+/// BASELINES.md §7: the reference's whole case-a run (D = 32, C = 1), seconds.
+const SCENE_BASELINE_S: &[(&str, f64)] = &[
+    ("matching encoder", 19.1),
+    ("2D features + cost volumes + RCCV", 20.1),
+    ("coarse (fusion + UNet)", 27.0),
+    ("medium (fusion + UNet)", 48.7),
+    ("fine (fusion + UNet)", 110.2),
+    ("TSDF + marching cubes", 1.4),
+    ("total", 229.5),
+];
+
+/// The whole scene once (as BASELINES.md §7 times it: a single run), with
+/// the voxel levels split by the GPU timestamps of their nodes.
+fn scene_stage(
+    ctx: &Arc<Context>,
+    model: &cvrecon_engine::model::HostModel,
+    scene: &cvrecon_engine::scene::Scene,
+    max_tiles: Option<usize>,
+) -> Result<Vec<(String, f64)>> {
+    use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
+    let opts = ReconstructOptions {
+        max_tiles,
+        ..Default::default()
+    };
+    let t0 = Instant::now();
+    let rec = reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {})?;
+    let total = t0.elapsed().as_secs_f64();
+    let mut rows: Vec<(String, f64)> = Vec::new();
+    for (name, ms) in &rec.stage_ms {
+        if !name.starts_with("levels") {
+            rows.push((format!("wall: {name}"), ms / 1e3));
+        }
+    }
+    // GPU time of the level graph by level and part.
+    let mut parts: Vec<(String, f64)> = Vec::new();
+    for n in &rec.level_nodes {
+        let mut it = n.label.split('.');
+        let first = it.next().unwrap_or("");
+        let second = it.next().unwrap_or("");
+        let key = match (first, second) {
+            ("coarse" | "medium" | "fine", "fusion") => format!("gpu: {first} fusion"),
+            ("coarse" | "medium" | "fine", "prune") => format!("gpu: {first} pruning + upsampling"),
+            ("fine", "tsdf") => "gpu: fine TSDF".to_string(),
+            ("coarse" | "medium" | "fine", _) => format!("gpu: {first} UNet"),
+            _ => "gpu: marching cubes".to_string(),
+        };
+        match parts.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => *v += n.nanos / 1e9,
+            None => parts.push((key, n.nanos / 1e9)),
+        }
+    }
+    rows.extend(parts);
+    for (name, ms) in &rec.stage_ms {
+        if name.starts_with("levels") {
+            rows.push((format!("wall: {name}"), ms / 1e3));
+        }
+    }
+    let v: Vec<usize> = rec.levels.iter().map(|l| l.coords.len()).collect();
+    rows.push((
+        format!(
+            "wall: total ({} / {} / {} voxels, {} vertices, peak {:.0} MiB)",
+            v.first().copied().unwrap_or(0),
+            v.get(1).copied().unwrap_or(0),
+            v.get(2).copied().unwrap_or(0),
+            rec.mesh.vertices.len(),
+            rec.peak_device_bytes as f64 / 1048576.0
+        ),
+        total,
+    ));
+    Ok(rows)
+}
 
 /// PyTorch CPU reference (BASELINES.md, 2 threads, 640×480), ms.
 fn baseline_ms(stage: &str, released: bool) -> Option<f64> {
@@ -100,8 +172,18 @@ pub fn run(
         stages.iter().map(|s| s.as_str()).collect()
     };
     let mut results = Vec::new();
+    let mut scene_rows = None;
     for stage in wanted {
         let r = match stage {
+            "scene" => {
+                // The embedded demo keeps to the tiles `reconstruct` uses.
+                let tiles = args
+                    .scene
+                    .is_none()
+                    .then_some(crate::reconstruct::DEMO_TILES);
+                scene_rows = Some(scene_stage(ctx, &model, &scene, tiles)?);
+                continue;
+            }
             "matching" => {
                 let mut enc = MatchingEncoder::new(ctx, &model, h, w, 1)?;
                 let gflop = enc.flops() as f64 / 1e9;
@@ -238,7 +320,12 @@ pub fn run(
                 })
             })
             .collect();
-        let out = serde_json::json!({ "device": dev, "image": [w, h], "iters": iters, "stages": v, "device_memory_live_bytes": live, "device_memory_peak_bytes": peak });
+        let scene_v: Vec<serde_json::Value> = scene_rows
+            .iter()
+            .flatten()
+            .map(|(k, s)| serde_json::json!({ "part": k, "seconds": s }))
+            .collect();
+        let out = serde_json::json!({ "device": dev, "image": [w, h], "iters": iters, "stages": v, "scene": scene_v, "scene_pytorch_cpu_s": SCENE_BASELINE_S.iter().map(|(k, s)| serde_json::json!({"part": k, "seconds": s})).collect::<Vec<_>>(), "device_memory_live_bytes": live, "device_memory_peak_bytes": peak });
         println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
         return Ok(());
     }
@@ -275,6 +362,16 @@ pub fn run(
         );
         for n in &r.top_nodes {
             println!("    {:>9.2} ms  {}", n.nanos / 1e6, n.label);
+        }
+    }
+    if let Some(rows) = &scene_rows {
+        println!("whole scene, one run (seconds):");
+        for (k, v) in rows {
+            println!("    {v:>9.2} s  {k}");
+        }
+        println!("PyTorch CPU, whole case-a (BASELINES.md §7, seconds):");
+        for (k, v) in SCENE_BASELINE_S {
+            println!("    {v:>9.2} s  {k}");
         }
     }
     println!(

@@ -75,6 +75,10 @@ enum Command {
         /// the golden voxel orders; logits, TSDF and mesh need the full grid).
         #[arg(long)]
         tiles: Option<usize>,
+        /// teacher: each level gets the golden survivors; free: the engine
+        /// prunes by its own logits (sets compared, flips classified).
+        #[arg(long, value_enum, default_value = "both")]
+        mode: parity::Mode,
         #[arg(long)]
         json: bool,
     },
@@ -183,6 +187,27 @@ fn context(cli: &Cli) -> cvrecon_engine::Result<std::sync::Arc<Context>> {
     Context::new(&o)
 }
 
+/// Runs `f` on a new context; with the validation layer on, any message it
+/// logged turns the run into an error (so `--validation` runs can gate CI).
+fn with_context<T>(
+    cli: &Cli,
+    f: impl FnOnce(&std::sync::Arc<Context>) -> cvrecon_engine::Result<T>,
+) -> cvrecon_engine::Result<T> {
+    let ctx = context(cli)?;
+    let out = f(&ctx)?;
+    let msgs = ctx.validation_log().take();
+    if let Some(first) = msgs.first() {
+        for m in &msgs {
+            eprintln!("validation: {m}");
+        }
+        return Err(cvrecon_engine::Error::invalid(
+            "validation layer",
+            format!("{} message(s); the first: {first}", msgs.len()),
+        ));
+    }
+    Ok(out)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
@@ -191,25 +216,26 @@ fn main() -> ExitCode {
             scene,
             output,
             tiles,
-        } => context(&cli).and_then(|ctx| reconstruct::run(&ctx, scene, output, *tiles)),
+        } => with_context(&cli, |ctx| reconstruct::run(ctx, scene, output, *tiles)),
         Command::Bench {
             scene,
             stage,
             iters,
             json,
-        } => context(&cli).and_then(|ctx| bench::run(&ctx, scene, stage, *iters, *json)),
+        } => with_context(&cli, |ctx| bench::run(ctx, scene, stage, *iters, *json)),
         Command::Parity {
             scene,
             scene_dir,
             golden,
             tiles,
+            mode,
             json,
-        } => match context(&cli).and_then(|ctx| {
+        } => match with_context(&cli, |ctx| {
             let mut scene = scene.clone();
             if scene_dir.is_some() {
                 scene.scene = scene_dir.clone();
             }
-            parity::run(&ctx, &scene, golden, *tiles, *json)
+            parity::run(ctx, &scene, golden, *tiles, *mode, *json)
         }) {
             Ok(true) => Ok(()),
             Ok(false) => {

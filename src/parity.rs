@@ -45,6 +45,7 @@ pub fn run(
     args: &SceneArgs,
     golden_path: &Path,
     tiles: Option<usize>,
+    mode: Mode,
     json: bool,
 ) -> Result<bool> {
     let scene_path = args
@@ -109,7 +110,16 @@ pub fn run(
             }
         }
     }
-    levels(ctx, &scene, &model, &golden, &keyframes, tiles, &mut rows)?;
+    let modes: &[Mode] = match mode {
+        Mode::Both => &[Mode::Teacher, Mode::Free],
+        Mode::Teacher => &[Mode::Teacher],
+        Mode::Free => &[Mode::Free],
+    };
+    for &m in modes {
+        levels(
+            ctx, &scene, &model, &golden, &keyframes, tiles, m, &mut rows,
+        )?;
+    }
     let all_pass = rows.iter().all(|r| r.pass);
     if json {
         let v = serde_json::json!({ "device": ctx.info().name, "storage": format!("{:?}", ctx.storage()), "rows": rows, "pass": all_pass });
@@ -135,8 +145,107 @@ pub fn run(
     Ok(all_pass)
 }
 
-/// Teacher-forced levels: the golden keyframes, sources and survivor sets;
-/// fused samples (and, without a crop, logits, TSDF signs and the mesh).
+/// How the voxel levels are run against the golden.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Mode {
+    /// Each level is fed the golden survivor set (`logit_pos_bits`), so every
+    /// stage is judged on its own.
+    Teacher,
+    /// The engine prunes by its own logits; voxel sets are compared as sets and
+    /// every sign flip is classified by the golden |logit|.
+    Free,
+    /// Both, one after the other.
+    Both,
+}
+
+/// The children of `parents[i]` for every `keep[i]`, in the reference order
+/// (fixtures README, "Medium / fine order"; shaders/sparse_upsample.comp).
+fn children(parents: &[[i32; 3]], keep: &[bool]) -> Vec<[i32; 3]> {
+    const CHILD: [[i32; 3]; 8] = [
+        [0, 0, 0],
+        [1, 0, 0],
+        [0, 1, 0],
+        [0, 0, 1],
+        [1, 1, 0],
+        [0, 1, 1],
+        [1, 0, 1],
+        [1, 1, 1],
+    ];
+    let mut out = Vec::with_capacity(8 * keep.iter().filter(|k| **k).count());
+    for (p, _) in parents.iter().zip(keep).filter(|(_, k)| **k) {
+        for o in CHILD {
+            out.push([2 * p[0] + o[0], 2 * p[1] + o[1], 2 * p[2] + o[2]]);
+        }
+    }
+    out
+}
+
+/// Sign flips between `got` and the golden `want` logits, binned by the
+/// golden |logit| (the bins of the fixtures README's level statistics).
+fn flip_bins(pairs: impl Iterator<Item = (f32, f32)>) -> (usize, [usize; 4]) {
+    let mut bins = [0usize; 4];
+    let mut n = 0;
+    for (g, w) in pairs {
+        if (g > 0.0) != (w > 0.0) {
+            n += 1;
+            let a = w.abs();
+            bins[if a < 1e-5 {
+                0
+            } else if a < 1e-4 {
+                1
+            } else if a < 1e-3 {
+                2
+            } else {
+                3
+            }] += 1;
+        }
+    }
+    (n, bins)
+}
+
+/// Golden voxel sets of the three levels, rebuilt from the coarse coords and
+/// the pos bits (the golden stores medium and fine coords only as samples).
+struct GoldenLevels {
+    coords: [Vec<[i32; 3]>; 3],
+    pos: [Vec<bool>; 3],
+}
+
+impl GoldenLevels {
+    fn load(golden: &Golden) -> Result<GoldenLevels> {
+        let n = |name: &str| -> Result<usize> { Ok(golden.int(name)?.data[0] as usize) };
+        let coarse: Vec<[i32; 3]> = golden
+            .int("coarse.coords")?
+            .data
+            .chunks(3)
+            .map(|c| [c[0] as i32, c[1] as i32, c[2] as i32])
+            .collect();
+        let pc = golden.bits("coarse.logit_pos_bits", coarse.len())?;
+        let medium = children(&coarse, &pc);
+        if medium.len() != n("medium.n_voxels")? {
+            return Err(Error::invalid(
+                "golden medium.n_voxels",
+                format!("children of the coarse survivors give {}", medium.len()),
+            ));
+        }
+        let pm = golden.bits("medium.logit_pos_bits", medium.len())?;
+        let fine = children(&medium, &pm);
+        if fine.len() != n("fine.n_voxels")? {
+            return Err(Error::invalid(
+                "golden fine.n_voxels",
+                format!("children of the medium survivors give {}", fine.len()),
+            ));
+        }
+        let pf = golden.bits("fine.logit_pos_bits", fine.len())?;
+        Ok(GoldenLevels {
+            coords: [coarse, medium, fine],
+            pos: [pc, pm, pf],
+        })
+    }
+}
+
+/// The voxel levels (fused samples, coordinates, voxel sets, logits, fine
+/// TSDF signs, mesh) in `mode`, on the golden keyframes and sources.
+#[allow(clippy::too_many_arguments)]
 fn levels(
     ctx: &Arc<Context>,
     scene: &Scene,
@@ -144,155 +253,249 @@ fn levels(
     golden: &Golden,
     keyframes: &[usize],
     tiles: Option<usize>,
+    mode: Mode,
     rows: &mut Vec<Row>,
 ) -> Result<()> {
     use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
+    use std::collections::HashMap;
     if !golden.has("coarse.logit_pos_bits") {
         return Ok(());
     }
+    let gl = GoldenLevels::load(golden)?;
     let src = golden.int("sources")?.data;
     let sources: Vec<[usize; 7]> = src
         .chunks(7)
         .map(|c| std::array::from_fn(|i| c[i] as usize))
         .collect();
-    let n = |name: &str| -> Result<usize> { Ok(golden.int(name)?.data[0] as usize) };
-    let survivors = [
-        golden.bits("coarse.logit_pos_bits", n("coarse.n_voxels")?)?,
-        golden.bits("medium.logit_pos_bits", n("medium.n_voxels")?)?,
-    ];
+    let teacher = mode == Mode::Teacher;
+    let tag = if teacher { "tf" } else { "free" };
+    let n_tiles = golden.int("tiles.origin_ind")?.shape[0];
+    let cropped = tiles.is_some_and(|t| t < n_tiles);
+    // Capacities from the golden counts (exact when teacher-forced, 3 % + 256
+    // of slack when free-running): keeps the fine level at its real size.
+    let caps = if cropped {
+        None
+    } else {
+        let slack = |n: usize| if teacher { n } else { n + n / 33 + 256 };
+        Some([
+            gl.coords[0].len(),
+            slack(gl.coords[1].len()),
+            slack(gl.coords[2].len()),
+        ])
+    };
     let opts = ReconstructOptions {
         keyframes: Some(keyframes.to_vec()),
         sources: Some(sources),
         max_tiles: tiles,
-        survivors: Some(survivors),
+        survivors: teacher.then(|| [gl.pos[0].clone(), gl.pos[1].clone()]),
+        max_voxels: caps,
         ..Default::default()
     };
+    let t0 = std::time::Instant::now();
     let rec = reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {})?;
-    let n_tiles = golden.int("tiles.origin_ind")?.shape[0];
-    let cropped = tiles.is_some_and(|t| t < n_tiles);
+    eprintln!(
+        "parity [{tag}]: reconstruction took {:.1} s, peak device memory {:.0} MiB",
+        t0.elapsed().as_secs_f64(),
+        rec.peak_device_bytes as f64 / (1 << 20) as f64
+    );
     for (li, level) in ["coarse", "medium", "fine"].into_iter().enumerate() {
         let r = &rec.levels[li];
+        let cha = r.cha;
+        // Engine row of each golden voxel (orders differ when free-running).
+        let index: HashMap<[i32; 3], usize> =
+            r.coords.iter().enumerate().map(|(i, c)| (*c, i)).collect();
+        let gcoords = &gl.coords[li];
         let idx = golden.int(&format!("fused.{level}.sample_idx"))?.data;
         let want_all = golden.f32(&format!("fused.{level}.sample"))?.data;
-        let cha = r.cha;
         let (mut got, mut want) = (Vec::new(), Vec::new());
         for (j, &i) in idx.iter().enumerate() {
-            let i = i as usize;
-            if i < r.coords.len() {
-                got.extend_from_slice(&r.fused[i * cha..(i + 1) * cha]);
+            let Some(gc) = gcoords.get(i as usize) else {
+                continue;
+            };
+            if let Some(&e) = index.get(gc) {
+                got.extend_from_slice(&r.fused[e * cha..(e + 1) * cha]);
                 want.extend_from_slice(&want_all[j * cha..(j + 1) * cha]);
             }
         }
-        let mut rw = row(&format!("fused.{level}.sample"), &got, &want);
+        let mut rw = row(&format!("fused.{level}.sample [{tag}]"), &got, &want);
         rw.note = format!(
-            "{} of {} samples (teacher-forced{})",
+            "{} of {} samples{}",
             got.len() / cha.max(1),
             idx.len(),
-            if cropped { ", cropped" } else { "" }
+            if cropped { " (cropped)" } else { "" }
         );
         rows.push(rw);
         if li > 0 {
+            // The golden's sampled coordinates against the rebuilt sets.
             let sc = golden.int(&format!("{level}.sample_coords"))?.data;
-            let mut bad = 0usize;
-            let mut seen = 0usize;
-            for (j, &i) in idx.iter().enumerate() {
-                if let Some(c) = r.coords.get(i as usize) {
-                    seen += 1;
-                    if (0..3).any(|a| i64::from(c[a]) != sc[3 * j + a]) {
-                        bad += 1;
-                    }
+            let bad = idx
+                .iter()
+                .enumerate()
+                .filter(|(j, &i)| {
+                    gcoords
+                        .get(i as usize)
+                        .is_none_or(|c| (0..3).any(|a| i64::from(c[a]) != sc[3 * j + a]))
+                })
+                .count();
+            if teacher {
+                let differ = idx
+                    .iter()
+                    .filter(|&&i| {
+                        let i = i as usize;
+                        i < r.coords.len() && gcoords.get(i) != Some(&r.coords[i])
+                    })
+                    .count();
+                rows.push(Row {
+                    stage: format!("{level}.coords [{tag}]"),
+                    max_abs_rel: differ as f64,
+                    mean_abs_rel: 0.0,
+                    rms: 0.0,
+                    pass: differ == 0 && bad == 0,
+                    note: format!(
+                        "{differ} of {} sampled voxels in another order; {bad} golden samples off the rebuilt set",
+                        idx.len()
+                    ),
+                });
+            }
+        }
+        if cropped {
+            continue;
+        }
+        // Voxel sets.
+        let common = gcoords.iter().filter(|c| index.contains_key(*c)).count();
+        let sym = (gcoords.len() - common) + (r.coords.len() - common);
+        let frac = sym as f64 / gcoords.len().max(1) as f64;
+        rows.push(Row {
+            stage: format!("{level}.voxels [{tag}]"),
+            max_abs_rel: frac,
+            mean_abs_rel: 0.0,
+            rms: 0.0,
+            pass: frac <= 0.005,
+            note: format!(
+                "{} engine vs {} golden voxels; symmetric difference {sym} ({:.3} %)",
+                r.coords.len(),
+                gcoords.len(),
+                100.0 * frac
+            ),
+        });
+        // Logits (full golden for coarse and medium) on the intersection.
+        if li < 2 {
+            let want_l = golden.f32(&format!("{level}.logits"))?.data;
+            let (mut g, mut w) = (Vec::new(), Vec::new());
+            for (gi, c) in gcoords.iter().enumerate() {
+                if let Some(&e) = index.get(c) {
+                    g.push(r.logits[e]);
+                    w.push(want_l[gi]);
                 }
             }
-            rows.push(Row {
-                stage: format!("{level}.coords"),
-                max_abs_rel: bad as f64,
-                mean_abs_rel: 0.0,
-                rms: 0.0,
-                pass: bad == 0,
-                note: format!("{bad} of {seen} sampled coordinates differ"),
-            });
-        }
-        if !cropped && li < 2 {
-            let want = golden.f32(&format!("{level}.logits"))?.data;
-            let mut rw = row(&format!("{level}.logits"), &r.logits, &want);
+            let mut rw = row(&format!("{level}.logits [{tag}]"), &g, &w);
             let rms = rw.rms;
-            let flips = r
-                .logits
+            let (flips, bins) = flip_bins(g.iter().copied().zip(w.iter().copied()));
+            let big = g
                 .iter()
-                .zip(&want)
-                .filter(|(a, b)| (**a > 0.0) != (**b > 0.0) && b.abs() as f64 > 1e-2 * rms)
+                .zip(&w)
+                .filter(|(a, b)| (**a > 0.0) != (**b > 0.0) && f64::from(b.abs()) > 1e-2 * rms)
                 .count();
-            rw.note = format!("{flips} sign flips with |golden| > 1e-2 RMS");
-            rw.pass &= flips == 0;
+            rw.note = format!(
+                "{flips} sign flips on {} voxels: |golden| < 1e-5: {}, < 1e-4: {}, < 1e-3: {}, ≥ 1e-3: {}; {big} above 1e-2·RMS",
+                g.len(),
+                bins[0],
+                bins[1],
+                bins[2],
+                bins[3]
+            );
+            rw.pass &= big == 0;
             rows.push(rw);
         }
     }
-    if !cropped {
-        let idx = golden.int("fused.fine.sample_idx")?.data;
-        let want = golden.f32("fine.sample_tsdf")?.data;
-        let r = &rec.levels[2];
-        let got: Vec<f32> = idx
-            .iter()
-            .map(|&i| 1.05 * r.logits.get(i as usize).copied().unwrap_or(f32::NAN).tanh())
-            .collect();
-        let agree = got
-            .iter()
-            .zip(&want)
-            .filter(|(a, b)| (**a > 0.0) == (**b > 0.0))
-            .count();
-        let mut rw = row("fine.sample_tsdf", &got, &want);
-        rw.note = format!(
-            "sign agreement {:.2} %",
-            100.0 * agree as f64 / want.len().max(1) as f64
-        );
-        rows.push(rw);
-        let verts = golden.f32("mesh.sample_verts")?.data;
-        let n_golden = golden.int("mesh.n_verts")?.data[0];
-        let mut close = 0usize;
-        let mine = &rec.mesh.vertices;
-        // brute-force nearest neighbour on a voxel hash of our vertices
-        let mut hash: std::collections::HashMap<[i64; 3], Vec<[f32; 3]>> =
-            std::collections::HashMap::new();
-        for v in mine {
-            hash.entry(v.map(|x| (x / 0.04).floor() as i64))
-                .or_default()
-                .push(*v);
+    if cropped {
+        return Ok(());
+    }
+    // Fine TSDF: signs on the whole intersection (pos bits), values on the samples.
+    let r = &rec.levels[2];
+    let index: HashMap<[i32; 3], usize> =
+        r.coords.iter().enumerate().map(|(i, c)| (*c, i)).collect();
+    let (mut common, mut agree) = (0usize, 0usize);
+    for (c, &p) in gl.coords[2].iter().zip(&gl.pos[2]) {
+        if let Some(&e) = index.get(c) {
+            common += 1;
+            agree += usize::from((r.logits[e] > 0.0) == p);
         }
-        for s in verts.chunks(3) {
-            let k = [s[0], s[1], s[2]].map(|x| (x / 0.04).floor() as i64);
-            let mut best = f32::INFINITY;
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for dz in -1..=1 {
-                        if let Some(list) = hash.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
-                            for v in list {
-                                best = best.min(
-                                    ((v[0] - s[0]).powi(2)
-                                        + (v[1] - s[1]).powi(2)
-                                        + (v[2] - s[2]).powi(2))
-                                    .sqrt(),
-                                );
-                            }
-                        }
+    }
+    let share = agree as f64 / common.max(1) as f64;
+    rows.push(Row {
+        stage: format!("fine.tsdf_sign [{tag}]"),
+        max_abs_rel: 1.0 - share,
+        mean_abs_rel: 0.0,
+        rms: 0.0,
+        pass: share >= 0.999,
+        note: format!(
+            "signs agree on {agree} of {common} common voxels ({:.3} %)",
+            100.0 * share
+        ),
+    });
+    let idx = golden.int("fused.fine.sample_idx")?.data;
+    let want_t = golden.f32("fine.sample_tsdf")?.data;
+    let (mut got, mut want) = (Vec::new(), Vec::new());
+    for (j, &i) in idx.iter().enumerate() {
+        if let Some(&e) = gl.coords[2].get(i as usize).and_then(|c| index.get(c)) {
+            got.push(1.05 * r.logits[e].tanh());
+            want.push(want_t[j]);
+        }
+    }
+    let mut rw = row(&format!("fine.sample_tsdf [{tag}]"), &got, &want);
+    rw.note = format!("{} of {} samples", got.len(), idx.len());
+    rows.push(rw);
+    rows.push(mesh_row(golden, &rec.mesh.vertices, tag)?);
+    Ok(())
+}
+
+/// Share of the golden's sampled mesh vertices within 2 mm of an engine vertex.
+fn mesh_row(golden: &Golden, mine: &[[f32; 3]], tag: &str) -> Result<Row> {
+    let verts = golden.f32("mesh.sample_verts")?.data;
+    let n_golden = golden.int("mesh.n_verts")?.data[0];
+    // nearest neighbour on a 4 cm voxel hash of our vertices
+    let mut hash: std::collections::HashMap<[i64; 3], Vec<[f32; 3]>> =
+        std::collections::HashMap::new();
+    for v in mine {
+        hash.entry(v.map(|x| (x / 0.04).floor() as i64))
+            .or_default()
+            .push(*v);
+    }
+    let mut close = 0usize;
+    for s in verts.chunks(3) {
+        let k = [s[0], s[1], s[2]].map(|x| (x / 0.04).floor() as i64);
+        let mut best = f32::INFINITY;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    for v in hash
+                        .get(&[k[0] + dx, k[1] + dy, k[2] + dz])
+                        .into_iter()
+                        .flatten()
+                    {
+                        best = best.min(
+                            ((v[0] - s[0]).powi(2) + (v[1] - s[1]).powi(2) + (v[2] - s[2]).powi(2))
+                                .sqrt(),
+                        );
                     }
                 }
             }
-            close += usize::from(best <= 0.002);
         }
-        let frac = close as f64 / (verts.len() / 3).max(1) as f64;
-        rows.push(Row {
-            stage: "mesh.verts".into(),
-            max_abs_rel: 1.0 - frac,
-            mean_abs_rel: 0.0,
-            rms: 0.0,
-            pass: frac >= 0.99,
-            note: format!(
-                "{:.2} % of sampled golden vertices within 2 mm; {} vs {} vertices",
-                100.0 * frac,
-                mine.len(),
-                n_golden
-            ),
-        });
+        close += usize::from(best <= 0.002);
     }
-    Ok(())
+    let frac = close as f64 / (verts.len() / 3).max(1) as f64;
+    Ok(Row {
+        stage: format!("mesh.verts [{tag}]"),
+        max_abs_rel: 1.0 - frac,
+        mean_abs_rel: 0.0,
+        rms: 0.0,
+        pass: frac >= 0.99,
+        note: format!(
+            "{:.2} % of sampled golden vertices within 2 mm; {} vs {} vertices",
+            100.0 * frac,
+            mine.len(),
+            n_golden
+        ),
+    })
 }

@@ -10,7 +10,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// Tiles the embedded demo reconstructs by default.
-const DEMO_TILES: usize = 2;
+pub const DEMO_TILES: usize = 2;
 
 pub fn run(
     ctx: &Arc<Context>,

@@ -1,6 +1,7 @@
 //! GPU tests: one binary (one link) for all of them. Every test runs on
 //! lavapipe (or the device chosen by CVRECON_DEVICE) with validation on.
 
+mod cli;
 mod common;
 mod conv2d;
 mod core;
