@@ -159,18 +159,9 @@ pub enum Mode {
 }
 
 /// The children of `parents[i]` for every `keep[i]`, in the reference order
-/// (fixtures README, "Medium / fine order"; shaders/sparse_upsample.comp).
+/// (fixtures README, "Medium / fine order"; the engine's upsampler order).
 fn children(parents: &[[i32; 3]], keep: &[bool]) -> Vec<[i32; 3]> {
-    const CHILD: [[i32; 3]; 8] = [
-        [0, 0, 0],
-        [1, 0, 0],
-        [0, 1, 0],
-        [0, 0, 1],
-        [1, 1, 0],
-        [0, 1, 1],
-        [1, 0, 1],
-        [1, 1, 1],
-    ];
+    use cvrecon_engine::sparse::prune::CHILDREN as CHILD;
     let mut out = Vec::with_capacity(8 * keep.iter().filter(|k| **k).count());
     for (p, _) in parents.iter().zip(keep).filter(|(_, k)| **k) {
         for o in CHILD {

@@ -308,9 +308,18 @@ pub fn reconstruct(
         let dims = [dims_c[0] << li, dims_c[1] << li, dims_c[2] << li];
         // Medium and fine voxels come in 2×2×2 blocks of children, so their
         // stride-2 (and stride-4) counts are exactly 1/8 (at most 1/8) of
-        // the level's; the dense coarse grid takes the general bound.
+        // the level's; the coarse voxels are on the host and counted exactly.
         let budget = if li == 0 {
-            SparseBudget::new(caps[li], dims)
+            // The coarse voxels are known here: count their stride-2 and
+            // stride-4 cells exactly.
+            let cells = |s: i32| {
+                coarse
+                    .iter()
+                    .map(|c| [c[0].div_euclid(s), c[1].div_euclid(s), c[2].div_euclid(s)])
+                    .collect::<std::collections::HashSet<_>>()
+                    .len()
+            };
+            SparseBudget::with_strides([caps[0], cells(2), cells(4)], dims)
         } else {
             let c8 = caps[li].div_ceil(8);
             SparseBudget::with_strides([caps[li], c8, c8], dims)
