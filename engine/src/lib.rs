@@ -7,6 +7,7 @@
 
 pub mod cost_volume;
 pub mod error;
+pub mod fragment;
 pub mod frontend;
 pub mod fusion;
 pub mod golden;
@@ -15,9 +16,11 @@ pub mod mesh;
 pub mod model;
 pub mod ops;
 pub mod pipeline;
+pub mod preview;
 pub mod rccv;
 pub mod scene;
 pub mod sparse;
+pub mod sparse_tsdf;
 pub mod vk;
 pub mod weights;
 

@@ -46,6 +46,13 @@ pub struct ReconstructOptions {
     pub survivors: Option<[Vec<bool>; 2]>,
     /// Mesh budget (vertices, faces).
     pub max_mesh: Option<(usize, usize)>,
+    /// Read back each keyframe's cost volume and return its depth argmax
+    /// ([`Reconstruction::depth_argmax`], for depth previews).
+    pub depth_argmax: bool,
+    /// Device-memory budget (bytes) for the run: an allocation that would
+    /// exceed it fails with [`Error::Budget`] naming the tensor (see
+    /// [`Context::set_memory_budget`]).
+    pub max_device_bytes: Option<u64>,
 }
 
 /// One level's results, read back after the submit.
@@ -70,6 +77,14 @@ pub struct Reconstruction {
     pub level_nodes: Vec<NodeTiming>,
     pub grid_origin: [f32; 3],
     pub peak_device_bytes: u64,
+    /// The fine TSDF (`1.05·tanh(logit)`, as the GPU stored it), one value
+    /// per `levels[2].coords` voxel.
+    pub fine_tsdf: Vec<f32>,
+    /// Fine voxel size (m).
+    pub fine_voxel_size: f32,
+    /// Per keyframe (in order) its cost volume's depth argmax, when
+    /// [`ReconstructOptions::depth_argmax`] asks for it.
+    pub depth_argmax: Vec<crate::preview::DepthArgmax>,
 }
 
 #[repr(C)]
@@ -96,6 +111,7 @@ pub fn reconstruct(
     let (h, w) = (scene.height as usize, scene.width as usize);
     crate::frontend::check_size(h, w)?;
     let t0 = Instant::now();
+    let _budget = ctx.memory_budget_scope(opts.max_device_bytes);
 
     // 1. Keyframes, sources, grid.
     let (keyframes, sources): (Vec<usize>, Vec<Option<[usize; 7]>>) =
@@ -206,6 +222,15 @@ pub fn reconstruct(
         pyr.set_pose(&scene.frames[f].pose, &k)?;
         rccv.set_slot(v as u32)?;
         kg.run()?;
+        if opts.depth_argmax {
+            // Host readback (see crate::preview for why not a GPU op).
+            let shape = [cfg.cv_channels, cfg.depth_planes, ch, cw];
+            out.depth_argmax.push(crate::preview::DepthArgmax::from_cv(
+                f,
+                &cv_out.read_f32()?,
+                shape,
+            )?);
+        }
     }
     drop(kg);
     out.stage_ms.push((
@@ -435,6 +460,10 @@ pub fn reconstruct(
         });
     }
     out.mesh = mc.read_mesh()?;
+    let n_fine = out.levels[2].coords.len();
+    out.fine_tsdf = tsdf.read_f32()?;
+    out.fine_tsdf.truncate(n_fine);
+    out.fine_voxel_size = voxel[2];
     out.peak_device_bytes = ctx.memory_bytes().1;
     drop(keep);
     Ok(out)

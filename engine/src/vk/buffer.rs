@@ -82,6 +82,7 @@ impl RawBuffer {
     ) -> Result<RawBuffer> {
         // Zero-sized buffers are invalid in Vulkan; round up so empty tensors work.
         let size = size.max(4).next_multiple_of(4);
+        ctx.mem.check(name, size)?;
         let info = vk::BufferCreateInfo::default()
             .size(size)
             .usage(usage)

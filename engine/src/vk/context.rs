@@ -512,15 +512,43 @@ pub fn enumerate_devices() -> Result<Vec<DeviceInfo>> {
 pub(crate) struct MemStats {
     pub live: AtomicU64,
     pub peak: AtomicU64,
+    /// Budget on `live` in bytes (0 = none); see [`Context::set_memory_budget`].
+    pub budget: AtomicU64,
 }
 
 impl MemStats {
+    /// Fails with [`Error::Budget`] naming the buffer when allocating `bytes`
+    /// more would take the live figure over the budget.
+    pub fn check(&self, name: &str, bytes: u64) -> Result<()> {
+        let budget = self.budget.load(Ordering::Relaxed);
+        let needed = self.live.load(Ordering::Relaxed).saturating_add(bytes);
+        if budget != 0 && needed > budget {
+            return Err(Error::Budget {
+                what: format!("device memory (allocating `{name}`, {bytes} bytes)"),
+                needed,
+                budget,
+            });
+        }
+        Ok(())
+    }
     pub fn add(&self, bytes: u64) {
         let now = self.live.fetch_add(bytes, Ordering::Relaxed) + bytes;
         self.peak.fetch_max(now, Ordering::Relaxed);
     }
     pub fn sub(&self, bytes: u64) {
         self.live.fetch_sub(bytes, Ordering::Relaxed);
+    }
+}
+
+/// Restores the previous memory budget on drop ([`Context::memory_budget_scope`]).
+pub struct MemoryBudgetScope<'a> {
+    ctx: &'a Context,
+    prev: Option<u64>,
+}
+
+impl Drop for MemoryBudgetScope<'_> {
+    fn drop(&mut self) {
+        self.ctx.set_memory_budget(self.prev);
     }
 }
 
@@ -773,6 +801,31 @@ impl Context {
             self.mem.live.load(Ordering::Relaxed),
             self.mem.peak.load(Ordering::Relaxed),
         )
+    }
+    /// Sets a budget on the device memory held by engine buffers (the
+    /// figure of [`Context::memory_bytes`], staging included): an allocation
+    /// that would exceed it fails with [`Error::Budget`] naming the buffer,
+    /// before anything is allocated. `None` removes it. Returns the previous one.
+    pub fn set_memory_budget(&self, bytes: Option<u64>) -> Option<u64> {
+        let prev = self
+            .mem
+            .budget
+            .swap(bytes.map_or(0, |b| b.max(1)), Ordering::Relaxed);
+        (prev != 0).then_some(prev)
+    }
+    /// The budget set by [`Context::set_memory_budget`].
+    pub fn memory_budget(&self) -> Option<u64> {
+        let b = self.mem.budget.load(Ordering::Relaxed);
+        (b != 0).then_some(b)
+    }
+    /// Sets the budget until the returned guard drops (then restores the
+    /// previous one); `None` leaves the current budget alone.
+    pub fn memory_budget_scope(&self, bytes: Option<u64>) -> MemoryBudgetScope<'_> {
+        let prev = match bytes {
+            Some(b) => self.set_memory_budget(Some(b)),
+            None => self.memory_budget(),
+        };
+        MemoryBudgetScope { ctx: self, prev }
     }
     /// Resets the peak to the current live figure.
     pub fn reset_peak(&self) {

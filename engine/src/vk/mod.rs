@@ -14,8 +14,8 @@ pub mod shader;
 
 pub use buffer::{Buffer, BufferUsage, DType, ParamBuffer, Tensor};
 pub use context::{
-    enumerate_devices, Context, ContextOptions, DeviceInfo, DeviceSelector, Feature, StorageMode,
-    ValidationLog,
+    enumerate_devices, Context, ContextOptions, DeviceInfo, DeviceSelector, Feature,
+    MemoryBudgetScope, StorageMode, ValidationLog,
 };
 pub use graph::{Binding, CompiledGraph, Dispatch, Graph, NodeTiming};
 pub use pipeline::{Pipeline, PipelineDesc, SpecValue};

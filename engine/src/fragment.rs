@@ -1,0 +1,434 @@
+//! Incremental reconstruction for AR (`cvrecon reconstruct --fragment N`).
+//!
+//! The scene's keyframes (§7.4) arrive in order; every `every` new keyframes
+//! the pipeline reconstructs a *fragment* from the window of the `window`
+//! most recent keyframes, and the fragment's fine TSDF is integrated into a
+//! global sparse TSDF by weighted running average:
+//!
+//! `T(x) ← (W(x)·T(x) + w·t(x)) / (W(x) + w)`, `W(x) ← W(x) + w`
+//!
+//! for every fine voxel x of the fragment (value t, weight w = 1 here), kept
+//! as a sum and a weight in f64 so the average is order-independent up to
+//! rounding. Voxels share the scene grid ([`crate::scene::SceneGrid`] is
+//! computed from the whole scene, so every fragment's fine indices agree).
+//! The global TSDF can be meshed at any time ([`GlobalTsdf::mesh`]): it is
+//! densified over its bounding box (NaN where unknown) and run through the
+//! GPU marching cubes the pipeline uses.
+//!
+//! First version: the global map is a `HashMap` on the host (one entry per
+//! fine voxel, ~40 B each with the hashing overhead); integration costs
+//! milliseconds next to the seconds a fragment takes on lavapipe. A GPU
+//! hash (the sparse module's) is the next step for large scenes.
+
+use crate::error::{Error, Result};
+use crate::mesh::{marching_cubes_volume_cpu, MarchingCubes, Mesh, MeshBudget};
+use crate::model::HostModel;
+use crate::pipeline::{reconstruct, Progress, ReconstructOptions, Reconstruction};
+use crate::scene::{self, KeyframeOptions, Scene, SourceOptions, SourceTuples};
+use crate::sparse_tsdf::SparseTsdf;
+use crate::vk::{Context, Graph, Tensor};
+use std::collections::HashMap;
+use std::ops::Range;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The global sparse TSDF: fine voxel → (weighted sum, weight).
+#[derive(Clone, Debug)]
+pub struct GlobalTsdf {
+    origin: [f32; 3],
+    voxel_size: f32,
+    map: HashMap<[i32; 3], (f64, f64)>,
+}
+
+impl GlobalTsdf {
+    /// An empty TSDF on the grid with `origin` (world position of index 0)
+    /// and `voxel_size`.
+    pub fn new(origin: [f32; 3], voxel_size: f32) -> GlobalTsdf {
+        GlobalTsdf {
+            origin,
+            voxel_size,
+            map: HashMap::new(),
+        }
+    }
+
+    pub fn origin(&self) -> [f32; 3] {
+        self.origin
+    }
+    pub fn voxel_size(&self) -> f32 {
+        self.voxel_size
+    }
+    /// Voxels observed so far.
+    pub fn len(&self) -> usize {
+        self.map.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.map.is_empty()
+    }
+
+    /// Integrates one fragment (its voxels on the grid with `origin`) with
+    /// weight `weight` per voxel. Fails, changing nothing, on mismatched
+    /// lengths, another grid, a non-finite value or a non-positive weight.
+    pub fn integrate(
+        &mut self,
+        coords: &[[i32; 3]],
+        tsdf: &[f32],
+        origin: [f32; 3],
+        weight: f32,
+    ) -> Result<()> {
+        let what = "fragment TSDF";
+        if coords.len() != tsdf.len() {
+            return Err(Error::invalid(
+                what,
+                format!("{} coordinates for {} values", coords.len(), tsdf.len()),
+            ));
+        }
+        if (0..3).any(|a| (origin[a] - self.origin[a]).abs() > 1e-5) {
+            return Err(Error::invalid(
+                what,
+                format!(
+                    "grid origin {origin:?} differs from the global TSDF's {:?}",
+                    self.origin
+                ),
+            ));
+        }
+        if !(weight.is_finite() && weight > 0.0) {
+            return Err(Error::invalid(what, format!("weight {weight} is not > 0")));
+        }
+        if let Some(i) = tsdf.iter().position(|v| !v.is_finite()) {
+            return Err(Error::invalid(
+                what,
+                format!("voxel {:?} has TSDF {}", coords[i], tsdf[i]),
+            ));
+        }
+        let w = f64::from(weight);
+        for (c, &t) in coords.iter().zip(tsdf) {
+            let e = self.map.entry(*c).or_insert((0.0, 0.0));
+            e.0 += w * f64::from(t);
+            e.1 += w;
+        }
+        Ok(())
+    }
+
+    /// The running average and weight at a voxel.
+    pub fn get(&self, c: [i32; 3]) -> Option<(f32, f32)> {
+        self.map.get(&c).map(|&(s, w)| ((s / w) as f32, w as f32))
+    }
+
+    /// All voxels in coordinate order (x, then y, then z), with weights.
+    pub fn to_sparse(&self) -> SparseTsdf {
+        let mut keys: Vec<[i32; 3]> = self.map.keys().copied().collect();
+        keys.sort_unstable();
+        let mut tsdf = Vec::with_capacity(keys.len());
+        let mut weight = Vec::with_capacity(keys.len());
+        for k in &keys {
+            let (s, w) = self.map[k];
+            tsdf.push((s / w) as f32);
+            weight.push(w as f32);
+        }
+        SparseTsdf {
+            coords: keys,
+            tsdf,
+            weight: Some(weight),
+            origin: self.origin,
+            voxel_size: self.voxel_size,
+        }
+    }
+
+    /// Bounding box: (minimum coordinate, dims), None when empty.
+    pub fn bounds(&self) -> Option<([i32; 3], [u32; 3])> {
+        let mut it = self.map.keys();
+        let first = *it.next()?;
+        let (mut lo, mut hi) = (first, first);
+        for c in it {
+            for a in 0..3 {
+                lo[a] = lo[a].min(c[a]);
+                hi[a] = hi[a].max(c[a]);
+            }
+        }
+        Some((lo, [0, 1, 2].map(|a| (hi[a] - lo[a]) as u32 + 1)))
+    }
+
+    /// Voxels shifted to the bounding box (coords ≥ 0), the box's dims and
+    /// world origin; None when empty.
+    fn shifted(&self) -> Option<(SparseTsdf, [u32; 3])> {
+        let (lo, dims) = self.bounds()?;
+        let mut s = self.to_sparse();
+        for c in &mut s.coords {
+            *c = [c[0] - lo[0], c[1] - lo[1], c[2] - lo[2]];
+        }
+        s.origin = [0, 1, 2].map(|a| self.origin[a] + self.voxel_size * lo[a] as f32);
+        Some((s, dims))
+    }
+
+    /// The dense volume over the bounding box (x slowest, NaN = unknown),
+    /// its dims and the world position of its index 0.
+    pub fn dense(&self) -> Result<(Vec<f32>, [u32; 3], [f32; 3])> {
+        let Some((s, dims)) = self.shifted() else {
+            return Ok((Vec::new(), [0; 3], self.origin));
+        };
+        let vol = crate::mesh::mc::dense_volume(&s.coords, &s.tsdf, dims)?;
+        Ok((vol, dims, s.origin))
+    }
+
+    /// Meshes the current TSDF with the GPU marching cubes (MODEL.md §7.8
+    /// semantics; world vertices). An empty TSDF gives an empty mesh.
+    pub fn mesh(&self, ctx: &Arc<Context>) -> Result<Mesh> {
+        let Some((s, dims)) = self.shifted() else {
+            return Ok(Mesh::default());
+        };
+        let n = s.coords.len();
+        let rows: Vec<i32> = s.coords.iter().flatten().copied().collect();
+        let coords = Tensor::from_i32(ctx, "fragment.mesh.coords", &[n, 3], &rows)?;
+        let tsdf = Tensor::from_f32(
+            ctx,
+            "fragment.mesh.tsdf",
+            &[n],
+            ctx.storage().dtype(),
+            &s.tsdf,
+        )?;
+        let count = Tensor::from_u32(ctx, "fragment.mesh.count", &[1], &[n as u32])?;
+        // Each voxel owns at most 3 edges (vertices) and its cell at most 5
+        // triangles; the pipeline's budget (n, 2n) is ample on real surfaces.
+        let mut mc = MarchingCubes::new(ctx, MeshBudget::for_dims(dims, 3 * n, 5 * n))?;
+        let mut g = Graph::new("fragment.mesh");
+        mc.record(&mut g, &coords, &tsdf, &count, dims, s.origin, s.voxel_size)?;
+        let mut cg = g.compile(ctx)?;
+        cg.run()?;
+        mc.read_mesh()
+    }
+
+    /// CPU twin of [`GlobalTsdf::mesh`] (values as the GPU stores them are
+    /// the caller's concern: FP16 storage rounds the TSDF).
+    pub fn mesh_cpu(&self) -> Result<Mesh> {
+        let (vol, dims, origin) = self.dense()?;
+        if vol.is_empty() {
+            return Ok(Mesh::default());
+        }
+        marching_cubes_volume_cpu(&vol, dims, origin, self.voxel_size)
+    }
+}
+
+/// Fragment schedule.
+#[derive(Clone, Copy, Debug)]
+pub struct FragmentOptions {
+    /// A fragment every this many new keyframes (≥ 1).
+    pub every: usize,
+    /// Keyframes per fragment: the most recent ones (≥ 2, the pipeline's
+    /// minimum).
+    pub window: usize,
+}
+
+impl FragmentOptions {
+    /// `every` new keyframes, window `window` (default: `every`, at least 2).
+    pub fn new(every: usize, window: Option<usize>) -> FragmentOptions {
+        FragmentOptions {
+            every,
+            window: window.unwrap_or(every.max(2)),
+        }
+    }
+}
+
+/// The keyframe ranges (into the scene's keyframe list) of the fragments:
+/// fragment k ends after keyframe `min(every·(k+1), n)` and spans the
+/// `window` keyframes before that. A window with fewer than 2 keyframes
+/// (the first ones, when `every` = 1) is left to the next fragment.
+pub fn fragment_windows(n: usize, o: &FragmentOptions) -> Result<Vec<Range<usize>>> {
+    if o.every == 0 {
+        return Err(Error::invalid("--fragment", "must be at least 1 keyframe"));
+    }
+    if o.window < 2 {
+        return Err(Error::invalid(
+            "--window",
+            format!("{} keyframe(s); a fragment needs at least 2", o.window),
+        ));
+    }
+    let mut out = Vec::new();
+    let mut end = 0;
+    while end < n {
+        end = (end + o.every).min(n);
+        let start = end.saturating_sub(o.window);
+        if end - start >= 2 {
+            out.push(start..end);
+        }
+    }
+    if out.is_empty() {
+        return Err(Error::invalid(
+            "fragments",
+            format!("the scene has {n} keyframe(s); a fragment needs at least 2"),
+        ));
+    }
+    Ok(out)
+}
+
+/// One fragment's figures.
+#[derive(Clone, Debug, Default)]
+pub struct FragmentReport {
+    /// 0-based fragment number, and how many there are.
+    pub index: usize,
+    pub count: usize,
+    /// The window's keyframes (frame indices).
+    pub keyframes: Vec<usize>,
+    /// Fine voxels of this fragment, voxels of the global TSDF after it.
+    pub fine_voxels: usize,
+    pub global_voxels: usize,
+    /// Wall times (ms): the pipeline run, the integration, both.
+    pub pipeline_ms: f64,
+    pub integrate_ms: f64,
+    pub total_ms: f64,
+    /// The pipeline's own stage times.
+    pub stage_ms: Vec<(String, f64)>,
+    pub peak_device_bytes: u64,
+}
+
+/// What [`reconstruct_fragments`] returns.
+#[derive(Debug)]
+pub struct FragmentRun {
+    pub global: GlobalTsdf,
+    /// The scene's keyframes (all fragments).
+    pub keyframes: Vec<usize>,
+    pub reports: Vec<FragmentReport>,
+    /// The last fragment's reconstruction.
+    pub last: Reconstruction,
+}
+
+/// Callback after each fragment's integration (the global TSDF may be meshed
+/// there); an error stops the run.
+pub type OnFragment<'a> = &'a mut dyn FnMut(&FragmentReport, &GlobalTsdf) -> Result<()>;
+
+/// Reconstructs `scene` fragment by fragment (see the module docs). `base`
+/// supplies every option but the keyframes and sources (its `keyframes`, if
+/// any, replace the §7.4 selection of the scene's keyframes).
+pub fn reconstruct_fragments(
+    ctx: &Arc<Context>,
+    model: &HostModel,
+    scene: &Scene,
+    base: &ReconstructOptions,
+    frag: &FragmentOptions,
+    progress: Progress<'_>,
+    on_fragment: OnFragment<'_>,
+) -> Result<FragmentRun> {
+    let tuples = SourceTuples::generate(scene, &SourceOptions::default());
+    let keyframes = scene::select_keyframes(
+        scene,
+        &tuples,
+        &KeyframeOptions {
+            keyframes: base.keyframes.clone(),
+            ..Default::default()
+        },
+    )?;
+    let windows = fragment_windows(keyframes.len(), frag)?;
+    let grid = scene::SceneGrid::new(scene);
+    let mut global = GlobalTsdf::new(grid.origin_f32(), 0.04);
+    let mut reports = Vec::with_capacity(windows.len());
+    let mut last = Reconstruction::default();
+    for (i, r) in windows.iter().enumerate() {
+        let t = Instant::now();
+        let opts = ReconstructOptions {
+            keyframes: Some(keyframes[r.clone()].to_vec()),
+            sources: None,
+            ..base.clone()
+        };
+        let rec = reconstruct(ctx, model, scene, &opts, &mut *progress)?;
+        let pipeline_ms = t.elapsed().as_secs_f64() * 1e3;
+        let ti = Instant::now();
+        let fine = rec
+            .levels
+            .get(2)
+            .ok_or_else(|| Error::invalid("fragment", "the pipeline returned no fine level"))?;
+        global.integrate(&fine.coords, &rec.fine_tsdf, rec.grid_origin, 1.0)?;
+        let integrate_ms = ti.elapsed().as_secs_f64() * 1e3;
+        let report = FragmentReport {
+            index: i,
+            count: windows.len(),
+            keyframes: rec.keyframes.clone(),
+            fine_voxels: fine.coords.len(),
+            global_voxels: global.len(),
+            pipeline_ms,
+            integrate_ms,
+            total_ms: t.elapsed().as_secs_f64() * 1e3,
+            stage_ms: rec.stage_ms.clone(),
+            peak_device_bytes: rec.peak_device_bytes,
+        };
+        on_fragment(&report, &global)?;
+        reports.push(report);
+        last = rec;
+    }
+    Ok(FragmentRun {
+        global,
+        keyframes,
+        reports,
+        last,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn running_average_of_two_overlapping_fragments() {
+        let o = [1.0, -2.0, 0.5];
+        let mut g = GlobalTsdf::new(o, 0.04);
+        // fragment A: three voxels; fragment B overlaps two of them
+        g.integrate(
+            &[[0, 0, 0], [1, 0, 0], [2, 0, 0]],
+            &[0.5, -0.25, 1.0],
+            o,
+            1.0,
+        )
+        .unwrap();
+        g.integrate(
+            &[[1, 0, 0], [2, 0, 0], [3, 1, 0]],
+            &[0.75, -1.0, 0.125],
+            o,
+            1.0,
+        )
+        .unwrap();
+        assert_eq!(g.len(), 4);
+        assert_eq!(g.get([0, 0, 0]), Some((0.5, 1.0)));
+        assert_eq!(g.get([1, 0, 0]), Some((0.25, 2.0)));
+        assert_eq!(g.get([2, 0, 0]), Some((0.0, 2.0)));
+        assert_eq!(g.get([3, 1, 0]), Some((0.125, 1.0)));
+        // a third, heavier observation: (2·0.25 + 2·1.0) / 4 = 0.625
+        g.integrate(&[[1, 0, 0]], &[1.0], o, 2.0).unwrap();
+        assert_eq!(g.get([1, 0, 0]), Some((0.625, 4.0)));
+        let s = g.to_sparse();
+        assert_eq!(s.coords, vec![[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 1, 0]]);
+        assert_eq!(s.tsdf, vec![0.5, 0.625, 0.0, 0.125]);
+        assert_eq!(s.weight, Some(vec![1.0, 4.0, 2.0, 1.0]));
+        assert_eq!(g.bounds(), Some(([0, 0, 0], [4, 2, 1])));
+        // errors change nothing
+        assert!(g.integrate(&[[9, 9, 9]], &[0.0, 1.0], o, 1.0).is_err());
+        assert!(g.integrate(&[[9, 9, 9]], &[f32::NAN], o, 1.0).is_err());
+        assert!(g.integrate(&[[9, 9, 9]], &[0.0], [0.0; 3], 1.0).is_err());
+        assert!(g.integrate(&[[9, 9, 9]], &[0.0], o, 0.0).is_err());
+        assert_eq!(g.len(), 4);
+    }
+
+    #[test]
+    fn dense_volume_over_the_bounds() {
+        let o = [0.0; 3];
+        let mut g = GlobalTsdf::new(o, 0.5);
+        g.integrate(&[[2, 3, 4], [3, 3, 5]], &[-0.5, 0.5], o, 1.0)
+            .unwrap();
+        let (vol, dims, origin) = g.dense().unwrap();
+        assert_eq!(dims, [2, 1, 2]);
+        assert_eq!(origin, [1.0, 1.5, 2.0]);
+        assert_eq!(vol[0], -0.5);
+        assert_eq!(vol[3], 0.5);
+        assert!(vol[1].is_nan() && vol[2].is_nan());
+        assert!(GlobalTsdf::new(o, 0.5).mesh_cpu().unwrap().faces.is_empty());
+    }
+
+    #[test]
+    fn windows() {
+        let w = |n, every, window| fragment_windows(n, &FragmentOptions::new(every, window));
+        assert_eq!(w(5, 2, None).unwrap(), vec![0..2, 2..4, 3..5]);
+        assert_eq!(w(5, 2, Some(3)).unwrap(), vec![0..2, 1..4, 2..5]);
+        assert_eq!(w(3, 1, None).unwrap(), vec![0..2, 1..3]);
+        assert_eq!(w(4, 10, None).unwrap(), vec![0..4]);
+        assert!(w(4, 0, None).is_err());
+        assert!(w(4, 2, Some(1)).is_err());
+        assert!(w(1, 1, None).is_err());
+    }
+}
