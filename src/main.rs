@@ -41,12 +41,8 @@ enum Command {
     Reconstruct {
         #[command(flatten)]
         scene: common::SceneArgs,
-        /// Output mesh (binary PLY).
-        #[arg(short, long, default_value = "cvrecon.ply")]
-        output: std::path::PathBuf,
-        /// Reconstruct only the first N coarse tiles (3.84 x 3.84 x 1.92 m each).
-        #[arg(long)]
-        tiles: Option<usize>,
+        #[command(flatten)]
+        args: reconstruct::Args,
     },
     /// Per-stage latency: GPU timestamps and wall times (median, p90).
     Bench {
@@ -187,11 +183,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Devices { json } => devices(*json),
-        Command::Reconstruct {
-            scene,
-            output,
-            tiles,
-        } => context(&cli).and_then(|ctx| reconstruct::run(&ctx, scene, output, *tiles)),
+        Command::Reconstruct { scene, args } => {
+            context(&cli).and_then(|ctx| reconstruct::run(&ctx, scene, args))
+        }
         Command::Bench {
             scene,
             stage,

@@ -1,33 +1,153 @@
-//! `cvrecon reconstruct`: scene in, mesh out.
+//! `cvrecon reconstruct`: scene in, mesh out (and optionally the sparse
+//! TSDF, depth previews, an incremental fragment mode and a memory budget).
+//!
+//! Outputs are checked before any work starts and written only after the
+//! reconstruction succeeded, each atomically (temporary file + rename), so a
+//! failed run leaves no partial file.
 
 use crate::common::{load_model, load_scene_or_demo, SceneArgs};
-use cvrecon_engine::mesh::write_ply;
-use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
+use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions};
+use cvrecon_engine::mesh::{write_ply, Mesh};
+use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions, Reconstruction};
+use cvrecon_engine::preview::{preview_name, DepthArgmax};
+use cvrecon_engine::sparse_tsdf::SparseTsdf;
 use cvrecon_engine::vk::Context;
-use cvrecon_engine::Result;
+use cvrecon_engine::{Error, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::Path;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// Tiles the embedded demo reconstructs by default.
 const DEMO_TILES: usize = 2;
 
-pub fn run(
-    ctx: &Arc<Context>,
-    args: &SceneArgs,
-    output: &Path,
-    max_tiles: Option<usize>,
-) -> Result<()> {
-    let model = load_model(args.model.as_deref())?;
-    if args.model.is_none() {
-        eprintln!("note: no --model given: using the embedded seeded, UNTRAINED reduced model (32 x 1). It exercises the whole pipeline and gives real latencies, not a real reconstruction.");
+/// `reconstruct`'s own options.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// Output mesh (binary PLY).
+    #[arg(short, long, default_value = "cvrecon.ply")]
+    pub output: PathBuf,
+    /// Reconstruct only the first N coarse tiles (3.84 x 3.84 x 1.92 m each).
+    #[arg(long)]
+    pub tiles: Option<usize>,
+    /// Also write the fine sparse TSDF as safetensors: coords i32 [N,3],
+    /// tsdf f32 [N] (+ weight f32 [N] with --fragment), origin, voxel_size.
+    #[arg(long, value_name = "FILE")]
+    pub tsdf: Option<PathBuf>,
+    /// Write a depth preview PNG per keyframe into DIR (created if needed):
+    /// the argmax of the keyframe's cost volume over its depth planes,
+    /// turbo colours (blue near, red far), at the cost volume's size (1/8).
+    #[arg(long, value_name = "DIR")]
+    pub depth_preview: Option<PathBuf>,
+    /// Incremental (AR) mode: reconstruct a fragment every N new keyframes
+    /// from the window of recent keyframes, integrate its fine TSDF into a
+    /// global TSDF (weighted running average) and mesh that at the end;
+    /// prints the latency of each fragment.
+    #[arg(long, value_name = "N")]
+    pub fragment: Option<usize>,
+    /// Keyframes per fragment with --fragment (default: N, at least 2).
+    #[arg(long, value_name = "K", requires = "fragment")]
+    pub window: Option<usize>,
+    /// Device-memory budget in MiB: the run fails with an error naming the
+    /// tensor before any allocation that would exceed it.
+    #[arg(long, value_name = "MIB")]
+    pub max_device_memory: Option<u64>,
+}
+
+/// An output file must go into an existing folder and must not be a folder.
+fn check_output_file(flag: &str, p: &Path) -> Result<()> {
+    let what = format!("{flag} {}", p.display());
+    if p.as_os_str().is_empty() {
+        return Err(Error::invalid(what, "empty path"));
     }
-    let scene = load_scene_or_demo(args)?;
+    if p.is_dir() {
+        return Err(Error::invalid(what, "is a folder, expected a file"));
+    }
+    let parent = match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if !parent.is_dir() {
+        return Err(Error::invalid(
+            what,
+            format!("folder `{}` does not exist", parent.display()),
+        ));
+    }
+    Ok(())
+}
+
+fn check_args(a: &Args) -> Result<()> {
+    check_output_file("--output", &a.output)?;
+    if let Some(t) = &a.tsdf {
+        check_output_file("--tsdf", t)?;
+        if t == &a.output {
+            return Err(Error::invalid(
+                format!("--tsdf {}", t.display()),
+                "is the same file as --output",
+            ));
+        }
+    }
+    if let Some(d) = &a.depth_preview {
+        if d.exists() && !d.is_dir() {
+            return Err(Error::invalid(
+                format!("--depth-preview {}", d.display()),
+                "exists and is not a folder",
+            ));
+        }
+    }
+    if a.tiles == Some(0) {
+        return Err(Error::invalid("--tiles", "must be at least 1"));
+    }
+    if a.max_device_memory == Some(0) {
+        return Err(Error::invalid(
+            "--max-device-memory",
+            "must be at least 1 MiB",
+        ));
+    }
+    if let Some(n) = a.fragment {
+        // the same checks the engine makes, before the scene is loaded
+        FragmentOptions::new(n, a.window).validate()?;
+    }
+    Ok(())
+}
+
+fn progress_bar() -> ProgressBar {
     let bar = ProgressBar::new(1);
     bar.set_style(
         ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
+    bar
+}
+
+/// Writes the depth previews into `dir` (one PNG per keyframe).
+fn write_previews(dir: &Path, previews: &BTreeMap<usize, DepthArgmax>) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|source| Error::Io {
+        path: dir.display().to_string(),
+        source,
+    })?;
+    for a in previews.values() {
+        a.write_png(dir.join(preview_name(a.frame)))?;
+    }
+    println!(
+        "depth previews: {} PNGs ({}x{}) -> {}",
+        previews.len(),
+        previews.values().next().map_or(0, |a| a.w),
+        previews.values().next().map_or(0, |a| a.h),
+        dir.display()
+    );
+    Ok(())
+}
+
+pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
+    check_args(a)?;
+    let _budget = ctx.memory_budget_scope(a.max_device_memory.map(|m| m.saturating_mul(1 << 20)));
+    let model = load_model(args.model.as_deref())?;
+    if args.model.is_none() {
+        eprintln!("note: no --model given: using the embedded seeded, UNTRAINED reduced model (32 x 1). It exercises the whole pipeline and gives real latencies, not a real reconstruction.");
+    }
+    let scene = load_scene_or_demo(args)?;
+    let bar = progress_bar();
     let mut last = String::new();
     let mut progress = |stage: &str, done: usize, total: usize| {
         if stage != last {
@@ -42,35 +162,172 @@ pub fn run(
     // 128 MiB storage buffers at the fine level; it reconstructs the first
     // DEMO_TILES tiles unless --tiles says otherwise.
     let embedded = args.scene.is_none() && args.model.is_none();
-    let max_tiles = max_tiles.or(embedded.then_some(DEMO_TILES));
-    if embedded && max_tiles == Some(DEMO_TILES) {
+    let max_tiles = a.tiles.or(embedded.then_some(DEMO_TILES));
+    if embedded && a.tiles.is_none() {
         eprintln!("note: the embedded demo reconstructs its first {DEMO_TILES} tiles (pass --tiles N for more)");
     }
     let opts = ReconstructOptions {
         max_tiles,
+        depth_argmax: a.depth_preview.is_some(),
         ..Default::default()
     };
-    let rec = reconstruct(ctx, &model, &scene, &opts, &mut progress)?;
+    let result = match a.fragment {
+        None => single(ctx, &model, &scene, &opts, a, &mut progress, &bar),
+        Some(n) => fragments(ctx, &model, &scene, &opts, a, n, &mut progress, &bar),
+    };
     bar.finish_and_clear();
-    write_ply(output, &rec.mesh, true)?;
-    println!("device: {}", ctx.info().name);
-    println!("keyframes: {} {:?}", rec.keyframes.len(), rec.keyframes);
+    // Name the flag in a budget error of ours.
+    match (result, a.max_device_memory) {
+        (
+            Err(Error::Budget {
+                what,
+                needed,
+                budget,
+            }),
+            Some(m),
+        ) if what.starts_with("device memory") => Err(Error::Budget {
+            what: format!("{what}; --max-device-memory {m} MiB"),
+            needed,
+            budget,
+        }),
+        (r, _) => r,
+    }
+}
+
+fn print_mesh(mesh: &Mesh, output: &Path) {
+    println!(
+        "mesh: {} vertices, {} triangles -> {}",
+        mesh.vertices.len(),
+        mesh.faces.len(),
+        output.display()
+    );
+}
+
+fn print_levels(rec: &Reconstruction) {
     for (l, r) in ["coarse", "medium", "fine"].iter().zip(&rec.levels) {
         let kept = r.logits.iter().filter(|v| **v > 0.0).count();
         println!("{l:>7}: {} voxels, {kept} with logit > 0", r.coords.len());
     }
-    println!(
-        "mesh: {} vertices, {} triangles -> {}",
-        rec.mesh.vertices.len(),
-        rec.mesh.faces.len(),
-        output.display()
-    );
+}
+
+fn single(
+    ctx: &Arc<Context>,
+    model: &cvrecon_engine::model::HostModel,
+    scene: &cvrecon_engine::scene::Scene,
+    opts: &ReconstructOptions,
+    a: &Args,
+    progress: &mut dyn FnMut(&str, usize, usize),
+    bar: &ProgressBar,
+) -> Result<()> {
+    let rec = reconstruct(ctx, model, scene, opts, progress)?;
+    bar.finish_and_clear();
+    write_ply(&a.output, &rec.mesh, true)?;
+    println!("device: {}", ctx.info().name);
+    println!("keyframes: {} {:?}", rec.keyframes.len(), rec.keyframes);
+    print_levels(&rec);
+    print_mesh(&rec.mesh, &a.output);
+    if let Some(p) = &a.tsdf {
+        let fine = rec
+            .levels
+            .get(2)
+            .map(|l| l.coords.clone())
+            .unwrap_or_default();
+        let n = fine.len();
+        SparseTsdf {
+            coords: fine,
+            tsdf: rec.fine_tsdf.clone(),
+            weight: None,
+            origin: rec.grid_origin,
+            voxel_size: rec.fine_voxel_size,
+        }
+        .write(p)?;
+        println!("fine TSDF: {n} voxels -> {}", p.display());
+    }
+    if let Some(d) = &a.depth_preview {
+        let previews = rec
+            .depth_argmax
+            .iter()
+            .map(|x| (x.frame, x.clone()))
+            .collect();
+        write_previews(d, &previews)?;
+    }
     for (s, ms) in &rec.stage_ms {
         println!("{:>10.1} ms  {s}", ms);
     }
     println!(
         "peak device memory: {:.1} MiB",
         rec.peak_device_bytes as f64 / 1048576.0
+    );
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fragments(
+    ctx: &Arc<Context>,
+    model: &cvrecon_engine::model::HostModel,
+    scene: &cvrecon_engine::scene::Scene,
+    opts: &ReconstructOptions,
+    a: &Args,
+    every: usize,
+    progress: &mut dyn FnMut(&str, usize, usize),
+    bar: &ProgressBar,
+) -> Result<()> {
+    let fo = FragmentOptions::new(every, a.window);
+    let mut on_fragment = |r: &cvrecon_engine::fragment::FragmentReport,
+                           _: &cvrecon_engine::fragment::GlobalTsdf| {
+        bar.suspend(|| {
+            println!(
+                "fragment {}/{}: keyframes {:?}: {} fine voxels, global {}; {:.0} ms (pipeline {:.0} ms + integrate {:.1} ms)",
+                r.index + 1,
+                r.count,
+                r.keyframes,
+                r.fine_voxels,
+                r.global_voxels,
+                r.total_ms,
+                r.pipeline_ms,
+                r.integrate_ms
+            )
+        });
+        Ok(())
+    };
+    let run = reconstruct_fragments(ctx, model, scene, opts, &fo, progress, &mut on_fragment)?;
+    let t = std::time::Instant::now();
+    let mesh = run.global.mesh(ctx)?;
+    let mesh_ms = t.elapsed().as_secs_f64() * 1e3;
+    bar.finish_and_clear();
+    write_ply(&a.output, &mesh, true)?;
+    println!("device: {}", ctx.info().name);
+    println!(
+        "keyframes: {} {:?}; {} fragments (every {} keyframes, window {})",
+        run.keyframes.len(),
+        run.keyframes,
+        run.reports.len(),
+        fo.every,
+        fo.window
+    );
+    println!("global TSDF: {} fine voxels", run.global.len());
+    print_mesh(&mesh, &a.output);
+    println!("{mesh_ms:>10.1} ms  global mesh (densify + marching cubes)");
+    let lat: Vec<f64> = run.reports.iter().map(|r| r.total_ms).collect();
+    let mean = lat.iter().sum::<f64>() / lat.len().max(1) as f64;
+    let max = lat.iter().copied().fold(0.0, f64::max);
+    println!("per-fragment latency: mean {mean:.0} ms, max {max:.0} ms");
+    if let Some(p) = &a.tsdf {
+        run.global.to_sparse().write(p)?;
+        println!("global TSDF -> {}", p.display());
+    }
+    if let Some(d) = &a.depth_preview {
+        write_previews(d, &run.depth_argmax)?;
+    }
+    println!(
+        "peak device memory: {:.1} MiB",
+        run.reports
+            .iter()
+            .map(|r| r.peak_device_bytes)
+            .max()
+            .unwrap_or(0)
+            .max(ctx.memory_bytes().1) as f64
+            / 1048576.0
     );
     Ok(())
 }

@@ -24,10 +24,11 @@ use crate::error::{Error, Result};
 use crate::mesh::{marching_cubes_volume_cpu, MarchingCubes, Mesh, MeshBudget};
 use crate::model::HostModel;
 use crate::pipeline::{reconstruct, Progress, ReconstructOptions, Reconstruction};
+use crate::preview::DepthArgmax;
 use crate::scene::{self, KeyframeOptions, Scene, SourceOptions, SourceTuples};
 use crate::sparse_tsdf::SparseTsdf;
 use crate::vk::{Context, Graph, Tensor};
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
 use std::sync::Arc;
 use std::time::Instant;
@@ -226,6 +227,20 @@ impl FragmentOptions {
             window: window.unwrap_or(every.max(2)),
         }
     }
+
+    /// `every` ≥ 1 and `window` ≥ 2.
+    pub fn validate(&self) -> Result<()> {
+        if self.every == 0 {
+            return Err(Error::invalid("--fragment", "must be at least 1 keyframe"));
+        }
+        if self.window < 2 {
+            return Err(Error::invalid(
+                "--window",
+                format!("{} keyframe(s); a fragment needs at least 2", self.window),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// The keyframe ranges (into the scene's keyframe list) of the fragments:
@@ -233,15 +248,7 @@ impl FragmentOptions {
 /// `window` keyframes before that. A window with fewer than 2 keyframes
 /// (the first ones, when `every` = 1) is left to the next fragment.
 pub fn fragment_windows(n: usize, o: &FragmentOptions) -> Result<Vec<Range<usize>>> {
-    if o.every == 0 {
-        return Err(Error::invalid("--fragment", "must be at least 1 keyframe"));
-    }
-    if o.window < 2 {
-        return Err(Error::invalid(
-            "--window",
-            format!("{} keyframe(s); a fragment needs at least 2", o.window),
-        ));
-    }
+    o.validate()?;
     let mut out = Vec::new();
     let mut end = 0;
     while end < n {
@@ -289,6 +296,9 @@ pub struct FragmentRun {
     pub reports: Vec<FragmentReport>,
     /// The last fragment's reconstruction.
     pub last: Reconstruction,
+    /// Per keyframe the depth argmax of the newest fragment that had it
+    /// (when [`ReconstructOptions::depth_argmax`] asks for it).
+    pub depth_argmax: BTreeMap<usize, DepthArgmax>,
 }
 
 /// Callback after each fragment's integration (the global TSDF may be meshed
@@ -321,6 +331,7 @@ pub fn reconstruct_fragments(
     let mut global = GlobalTsdf::new(grid.origin_f32(), 0.04);
     let mut reports = Vec::with_capacity(windows.len());
     let mut last = Reconstruction::default();
+    let mut depth_argmax = BTreeMap::new();
     for (i, r) in windows.iter().enumerate() {
         let t = Instant::now();
         let opts = ReconstructOptions {
@@ -351,6 +362,9 @@ pub fn reconstruct_fragments(
         };
         on_fragment(&report, &global)?;
         reports.push(report);
+        for a in &rec.depth_argmax {
+            depth_argmax.insert(a.frame, a.clone());
+        }
         last = rec;
     }
     Ok(FragmentRun {
@@ -358,6 +372,7 @@ pub fn reconstruct_fragments(
         keyframes,
         reports,
         last,
+        depth_argmax,
     })
 }
 

@@ -6,6 +6,7 @@ mod conv2d;
 mod core;
 mod cost_volume;
 mod dense_ops;
+mod fragment;
 mod frontend;
 mod fusion;
 mod mesh;

@@ -524,7 +524,7 @@ impl MemStats {
         let needed = self.live.load(Ordering::Relaxed).saturating_add(bytes);
         if budget != 0 && needed > budget {
             return Err(Error::Budget {
-                what: format!("device memory (allocating `{name}`, {bytes} bytes)"),
+                what: format!("device memory: tensor {name} ({bytes} bytes)"),
                 needed,
                 budget,
             });
