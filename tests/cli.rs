@@ -1,0 +1,164 @@
+//! `cvrecon reconstruct` as a process: bad inputs and a too-small device
+//! memory budget give a clear one-line error naming the thing, a non-zero
+//! exit, no panic and no output file (partial or not). Everything here fails
+//! before the network runs, so it is quick on lavapipe.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cvrecon-cli-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Runs `cvrecon reconstruct ARGS`; returns (exit success, stderr).
+fn reconstruct(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_cvrecon"))
+        .arg("reconstruct")
+        .args(args)
+        .output()
+        .expect("running cvrecon");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    println!("cvrecon reconstruct {}\n{stderr}", args.join(" "));
+    (out.status.success(), stderr)
+}
+
+fn files_in(d: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+fn assert_clean_failure(ok: bool, stderr: &str, names: &[&str]) {
+    assert!(!ok, "must fail");
+    assert!(!stderr.contains("panicked"), "no panic: {stderr}");
+    let line = stderr
+        .lines()
+        .find(|l| l.starts_with("cvrecon: error:"))
+        .unwrap_or_else(|| panic!("no error line in: {stderr}"));
+    for n in names {
+        assert!(line.contains(n), "`{line}` should name `{n}`");
+    }
+}
+
+#[test]
+fn tiny_device_memory_budget_fails_without_output() {
+    let d = temp_dir("budget");
+    let out = d.join("out.ply");
+    let tsdf = d.join("out.safetensors");
+    let prev = d.join("previews");
+    let (ok, err) = reconstruct(&[
+        "-o",
+        out.to_str().unwrap(),
+        "--tsdf",
+        tsdf.to_str().unwrap(),
+        "--depth-preview",
+        prev.to_str().unwrap(),
+        "--max-device-memory",
+        "1",
+    ]);
+    assert_clean_failure(
+        ok,
+        &err,
+        &[
+            "budget",
+            "device memory: tensor",
+            "--max-device-memory 1 MiB",
+        ],
+    );
+    assert_eq!(
+        files_in(&d),
+        Vec::<String>::new(),
+        "no output, no temporary file"
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn bad_inputs_are_named() {
+    let d = temp_dir("bad");
+    let out = d.join("out.ply");
+    let o = out.to_str().unwrap();
+    let missing = d.join("no-such-scene");
+    let garbage = d.join("scene.json");
+    std::fs::write(&garbage, "{ not json").unwrap();
+    let sub = d.join("sub");
+    std::fs::create_dir_all(&sub).unwrap();
+    let cases: Vec<(Vec<String>, Vec<String>)> = vec![
+        (
+            vec![missing.display().to_string(), "-o".into(), o.into()],
+            vec![missing.display().to_string()],
+        ),
+        (
+            vec![garbage.display().to_string(), "-o".into(), o.into()],
+            vec!["scene.json".into()],
+        ),
+        (
+            vec!["-o".into(), d.join("nope/out.ply").display().to_string()],
+            vec!["--output".into(), "nope".into()],
+        ),
+        (
+            vec!["-o".into(), sub.display().to_string()],
+            vec!["--output".into(), "folder".into()],
+        ),
+        (
+            vec!["-o".into(), o.into(), "--tsdf".into(), o.into()],
+            vec!["--tsdf".into(), "same file".into()],
+        ),
+        (
+            vec![
+                "-o".into(),
+                o.into(),
+                "--depth-preview".into(),
+                garbage.display().to_string(),
+            ],
+            vec!["--depth-preview".into(), "not a folder".into()],
+        ),
+        (
+            vec!["-o".into(), o.into(), "--fragment".into(), "0".into()],
+            vec!["--fragment".into()],
+        ),
+        (
+            vec![
+                "-o".into(),
+                o.into(),
+                "--fragment".into(),
+                "1".into(),
+                "--window".into(),
+                "1".into(),
+            ],
+            vec!["--window".into(), "at least 2".into()],
+        ),
+        (
+            vec!["-o".into(), o.into(), "--tiles".into(), "0".into()],
+            vec!["--tiles".into()],
+        ),
+        (
+            vec![
+                "-o".into(),
+                o.into(),
+                "--max-device-memory".into(),
+                "0".into(),
+            ],
+            vec!["--max-device-memory".into()],
+        ),
+    ];
+    for (args, names) in &cases {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        let n: Vec<&str> = names.iter().map(String::as_str).collect();
+        let (ok, err) = reconstruct(&a);
+        assert_clean_failure(ok, &err, &n);
+        assert!(!out.exists(), "no output for {args:?}");
+    }
+    // Only the inputs this test made remain.
+    assert_eq!(
+        files_in(&d),
+        vec!["scene.json".to_string(), "sub".to_string()]
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
