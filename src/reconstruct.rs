@@ -286,7 +286,13 @@ fn fragments(
                 r.total_ms,
                 r.pipeline_ms,
                 r.integrate_ms
-            )
+            );
+            let stages: Vec<String> = r
+                .stage_ms
+                .iter()
+                .map(|(s, ms)| format!("{s} {ms:.0} ms"))
+                .collect();
+            println!("    {}", stages.join(", "));
         });
         Ok(())
     };
