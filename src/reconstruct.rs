@@ -48,6 +48,10 @@ pub struct Args {
     /// Keyframes per fragment with --fragment (default: N, at least 2).
     #[arg(long, value_name = "K", requires = "fragment")]
     pub window: Option<usize>,
+    /// With --fragment: after each fragment also mesh the global TSDF and
+    /// write it to DIR/fragment_NNN.ply (created if needed), with its latency.
+    #[arg(long, value_name = "DIR", requires = "fragment")]
+    pub fragment_meshes: Option<PathBuf>,
     /// Device-memory budget in MiB: the run fails with an error naming the
     /// tensor before any allocation that would exceed it.
     #[arg(long, value_name = "MIB")]
@@ -91,6 +95,14 @@ fn check_args(a: &Args) -> Result<()> {
         if d.exists() && !d.is_dir() {
             return Err(Error::invalid(
                 format!("--depth-preview {}", d.display()),
+                "exists and is not a folder",
+            ));
+        }
+    }
+    if let Some(d) = &a.fragment_meshes {
+        if d.exists() && !d.is_dir() {
+            return Err(Error::invalid(
+                format!("--fragment-meshes {}", d.display()),
                 "exists and is not a folder",
             ));
         }
@@ -274,7 +286,7 @@ fn fragments(
 ) -> Result<()> {
     let fo = FragmentOptions::new(every, a.window);
     let mut on_fragment = |r: &cvrecon_engine::fragment::FragmentReport,
-                           _: &cvrecon_engine::fragment::GlobalTsdf| {
+                           g: &cvrecon_engine::fragment::GlobalTsdf| {
         bar.suspend(|| {
             println!(
                 "fragment {}/{}: keyframes {:?}: {} fine voxels, global {}; {:.0} ms (pipeline {:.0} ms + integrate {:.1} ms)",
@@ -294,6 +306,27 @@ fn fragments(
                 .collect();
             println!("    {}", stages.join(", "));
         });
+        if let Some(d) = &a.fragment_meshes {
+            // Each file is complete (atomic); a later failure keeps the
+            // earlier fragments' meshes, as an AR client would.
+            std::fs::create_dir_all(d).map_err(|source| Error::Io {
+                path: d.display().to_string(),
+                source,
+            })?;
+            let t = std::time::Instant::now();
+            let mesh = g.mesh(ctx)?;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let p = d.join(format!("fragment_{:03}.ply", r.index + 1));
+            write_ply(&p, &mesh, true)?;
+            bar.suspend(|| {
+                println!(
+                    "    global mesh: {} vertices, {} triangles in {ms:.0} ms -> {}",
+                    mesh.vertices.len(),
+                    mesh.faces.len(),
+                    p.display()
+                )
+            });
+        }
         Ok(())
     };
     let run = reconstruct_fragments(ctx, model, scene, opts, &fo, progress, &mut on_fragment)?;

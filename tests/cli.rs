@@ -120,6 +120,17 @@ fn bad_inputs_are_named() {
             vec!["--depth-preview".into(), "not a folder".into()],
         ),
         (
+            vec![
+                "-o".into(),
+                o.into(),
+                "--fragment".into(),
+                "2".into(),
+                "--fragment-meshes".into(),
+                garbage.display().to_string(),
+            ],
+            vec!["--fragment-meshes".into(), "not a folder".into()],
+        ),
+        (
             vec!["-o".into(), o.into(), "--fragment".into(), "0".into()],
             vec!["--fragment".into()],
         ),

@@ -184,6 +184,23 @@ mod tests {
         let p = dir.join("a.safetensors");
         t.write(&p).unwrap();
         assert_eq!(SparseTsdf::read(&p).unwrap(), t);
+        // plain safetensors readers see the documented layout
+        let bytes = std::fs::read(&p).unwrap();
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let meta = meta.metadata().clone().unwrap();
+        assert_eq!(meta["format"], FORMAT);
+        assert_eq!(meta["voxel_size"], "0.04");
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let c = st.tensor("coords").unwrap();
+        assert_eq!(
+            (c.dtype(), c.shape()),
+            (safetensors::Dtype::I32, &[3, 3][..])
+        );
+        let c: Vec<i32> = bytemuck::pod_collect_to_vec(c.data());
+        assert_eq!(c, [0, 1, 2, 3, 4, 5, -1, 7, 9]);
+        let v = st.tensor("tsdf").unwrap();
+        assert_eq!((v.dtype(), v.shape()), (safetensors::Dtype::F32, &[3][..]));
+        assert!(st.tensor("weight").is_err());
         t.weight = Some(vec![1.0, 2.0, 3.0]);
         t.write(&p).unwrap();
         assert_eq!(SparseTsdf::read(&p).unwrap(), t);
