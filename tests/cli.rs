@@ -173,3 +173,50 @@ fn bad_inputs_are_named() {
     );
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// The success path on a small run (the embedded demo at 320x256, one tile):
+/// mesh, sparse TSDF and depth previews are written, complete and readable.
+#[test]
+fn reconstruct_writes_mesh_tsdf_and_previews() {
+    let d = temp_dir("ok");
+    let out = d.join("room.ply");
+    let tsdf = d.join("fine.safetensors");
+    let prev = d.join("previews");
+    let res = Command::new(env!("CARGO_BIN_EXE_cvrecon"))
+        .args(["reconstruct", "--resize", "320x256", "--tiles", "1", "-o"])
+        .arg(&out)
+        .arg("--tsdf")
+        .arg(&tsdf)
+        .arg("--depth-preview")
+        .arg(&prev)
+        .output()
+        .expect("running cvrecon");
+    let stdout = String::from_utf8_lossy(&res.stdout).into_owned();
+    println!("{stdout}{}", String::from_utf8_lossy(&res.stderr));
+    assert!(res.status.success());
+    let (mesh, normals) = cvrecon_engine::mesh::read_ply(&out).unwrap();
+    assert!(normals.is_some());
+    assert!(stdout.contains(&format!("{} triangles", mesh.faces.len())));
+    let t = cvrecon_engine::sparse_tsdf::SparseTsdf::read(&tsdf).unwrap();
+    assert!(stdout.contains(&format!("fine: {} voxels", t.coords.len())));
+    assert_eq!(t.tsdf.len(), t.coords.len());
+    assert!(t.tsdf.iter().all(|v| v.abs() <= 1.051));
+    assert!((t.voxel_size - 0.04).abs() < 1e-7);
+    let kf_line = stdout
+        .lines()
+        .find(|l| l.starts_with("keyframes:"))
+        .unwrap();
+    let n_kf: usize = kf_line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    let pngs = files_in(&prev);
+    assert_eq!(pngs.len(), n_kf, "{pngs:?}");
+    for p in &pngs {
+        let img = image::open(prev.join(p)).unwrap();
+        assert_eq!((img.width(), img.height()), (320 / 8, 256 / 8));
+    }
+    assert_eq!(
+        files_in(&d),
+        vec!["fine.safetensors", "previews", "room.ply"],
+        "no temporary files"
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
