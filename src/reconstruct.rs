@@ -202,6 +202,14 @@ pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
             needed,
             budget,
         }),
+        (Err(Error::Invalid { what, reason }), _)
+            if what == "keyframes" && a.fragment.is_none() && reason.contains("at most") =>
+        {
+            Err(Error::Invalid {
+                what,
+                reason: format!("{reason} (--fragment N reconstructs it in windows)"),
+            })
+        }
         (r, _) => r,
     }
 }
@@ -289,7 +297,7 @@ fn fragments(
                            g: &cvrecon_engine::fragment::GlobalTsdf| {
         bar.suspend(|| {
             println!(
-                "fragment {}/{}: keyframes {:?}: {} fine voxels, global {}; {:.0} ms (pipeline {:.0} ms + integrate {:.1} ms)",
+                "fragment {}/{}: keyframes {:?}: {} fine voxels, global {}; {:.0} ms (pipeline {:.0} ms + integrate {:.1} ms), peak device memory {:.1} MiB",
                 r.index + 1,
                 r.count,
                 r.keyframes,
@@ -297,7 +305,8 @@ fn fragments(
                 r.global_voxels,
                 r.total_ms,
                 r.pipeline_ms,
-                r.integrate_ms
+                r.integrate_ms,
+                r.peak_device_bytes as f64 / 1048576.0
             );
             let stages: Vec<String> = r
                 .stage_ms

@@ -284,6 +284,8 @@ pub struct FragmentReport {
     pub total_ms: f64,
     /// The pipeline's own stage times.
     pub stage_ms: Vec<(String, f64)>,
+    /// Peak device memory during this fragment ([`Context::reset_peak`]
+    /// before each one).
     pub peak_device_bytes: u64,
 }
 
@@ -333,6 +335,8 @@ pub fn reconstruct_fragments(
     let mut last = Reconstruction::default();
     let mut depth_argmax = BTreeMap::new();
     for (i, r) in windows.iter().enumerate() {
+        // per-fragment peak (the caller's overall peak is the max of them)
+        ctx.reset_peak();
         let t = Instant::now();
         let opts = ReconstructOptions {
             keyframes: Some(keyframes[r.clone()].to_vec()),

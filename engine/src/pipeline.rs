@@ -460,7 +460,7 @@ pub fn reconstruct(
         });
     }
     out.mesh = mc.read_mesh()?;
-    let n_fine = out.levels[2].coords.len();
+    let n_fine = out.levels.get(2).map_or(0, |l| l.coords.len());
     out.fine_tsdf = tsdf.read_f32()?;
     out.fine_tsdf.truncate(n_fine);
     out.fine_voxel_size = voxel[2];
