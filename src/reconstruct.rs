@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// Tiles the embedded demo reconstructs by default.
-const DEMO_TILES: usize = 2;
+pub const DEMO_TILES: usize = 2;
 
 /// `reconstruct`'s own options.
 #[derive(clap::Args, Debug, Clone)]
