@@ -40,6 +40,19 @@ fn memory_budget_names_the_tensor_before_allocating() {
         }
         assert_eq!(ctx.memory_bytes().0, live, "nothing was allocated");
     }
+    {
+        // the tensor fits, its (larger) staging upload does not: the error
+        // names the staging buffer and the tensor it was for
+        let (live, _) = ctx.memory_bytes();
+        let _scope = ctx.memory_budget_scope(Some(live + (256 + 4) * 1024));
+        match Tensor::new(ctx, "budget.staged", &[1 << 16], DType::F32) {
+            Err(Error::Budget { what, .. }) => {
+                assert!(what.contains("cvrecon.staging.upload"), "{what}");
+                assert!(what.contains("budget.staged"), "{what}");
+            }
+            other => panic!("expected a budget error, got {:?}", other.map(|_| ())),
+        }
+    }
     assert_eq!(ctx.memory_budget(), None, "the scope restores no budget");
     Tensor::new(ctx, "budget.big", &[1 << 20], DType::F32).unwrap();
 }

@@ -183,6 +183,22 @@ impl RawBuffer {
     }
 }
 
+/// A budget error of a staging buffer names the tensor it was for.
+fn staging_for(e: Error, verb: &str, name: &str) -> Error {
+    match e {
+        Error::Budget {
+            what,
+            needed,
+            budget,
+        } if what.contains("cvrecon.staging.") => Error::Budget {
+            what: format!("{what}, {verb} {name}"),
+            needed,
+            budget,
+        },
+        e => e,
+    }
+}
+
 /// A device buffer owned by the engine. Destroyed on drop.
 pub struct Buffer {
     ctx: Arc<Context>,
@@ -255,7 +271,9 @@ impl Buffer {
         if self.host_visible {
             return self.inner().write(offset as usize, data);
         }
-        self.ctx.upload_raw(self.raw(), offset, data)
+        self.ctx
+            .upload_raw(self.raw(), offset, data)
+            .map_err(|e| staging_for(e, "uploading", self.name()))
     }
 
     /// Reads `len` bytes at `offset`.
@@ -274,7 +292,9 @@ impl Buffer {
             self.inner().read(offset as usize, &mut out)?;
             return Ok(out);
         }
-        self.ctx.download_raw(self.raw(), offset, len)
+        self.ctx
+            .download_raw(self.raw(), offset, len)
+            .map_err(|e| staging_for(e, "reading back", self.name()))
     }
 
     /// Fills the buffer with a 32-bit pattern (through staging).
