@@ -196,6 +196,15 @@ pub fn reconstruct(
     let mut g = Graph::new("keyframe");
     pyr.record(&mut g)?;
     cv.record(&mut g, enc.output(), Binding::from(&cv_out))?;
+    // Depth preview: the argmax over the planes on the GPU (crate::preview).
+    let argmax = match opts.depth_argmax {
+        true => {
+            let t = Tensor::new(ctx, "pipeline.depth_argmax", &[ch, cw], DType::U32)?;
+            crate::ops::cv_argmax::record(&mut g, ctx, "keyframe.depth_argmax", &cv_out, &t)?;
+            Some(t)
+        }
+        false => None,
+    };
     rccv.record(
         &mut g,
         &cv_out,
@@ -222,14 +231,14 @@ pub fn reconstruct(
         pyr.set_pose(&scene.frames[f].pose, &k)?;
         rccv.set_slot(v as u32)?;
         kg.run()?;
-        if opts.depth_argmax {
-            // Host readback (see crate::preview for why not a GPU op).
-            let shape = [cfg.cv_channels, cfg.depth_planes, ch, cw];
-            out.depth_argmax.push(crate::preview::DepthArgmax::from_cv(
-                f,
-                &cv_out.read_f32()?,
-                shape,
-            )?);
+        if let Some(t) = &argmax {
+            out.depth_argmax.push(crate::preview::DepthArgmax {
+                frame: f,
+                h: ch,
+                w: cw,
+                planes: cfg.depth_planes,
+                index: t.read_pod()?,
+            });
         }
     }
     drop(kg);

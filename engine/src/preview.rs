@@ -7,13 +7,12 @@
 //! (§4.2; the only channel of the C = 1 configurations). Per pixel the plane
 //! with the largest score wins (the first one on ties; NaN never wins).
 //!
-//! **Host, not GPU.** The argmax runs on the host on the read-back CV: the
-//! CV of one keyframe is small (C·D·h·w values, 300 KiB at 640×480 for
-//! D32C1; the read-back costs well under a millisecond next to the seconds a
-//! keyframe takes on lavapipe), it is only read when a preview is asked
-//! for, and a GPU op would need F16/F32 storage variants, a registry entry,
-//! a host wrapper and a readback of its own anyway — more code for no
-//! measurable gain.
+//! **On the GPU.** The pipeline records [`crate::ops::cv_argmax`] (one tiny
+//! shader, both storage modes through `STORE_T`) into the keyframe graph
+//! when a preview is asked for, so only the `[h, w]` plane indices are read
+//! back per keyframe instead of the `[C, D, h, w]` volume (4 MiB at 640×480
+//! for D64C7). [`argmax_planes`] is its CPU twin and
+//! [`DepthArgmax::from_cv`] the host path for a CV already on the host.
 //!
 //! Colours: the plane index `i / (D − 1)` (log depth, as the planes are
 //! log-spaced) through Google's turbo colormap (polynomial approximation):

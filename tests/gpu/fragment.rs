@@ -10,7 +10,7 @@ use cvrecon_engine::pipeline::ReconstructOptions;
 use cvrecon_engine::preview::preview_name;
 use cvrecon_engine::scene::{self, KeyframeOptions, LoadOptions, Scene, SourceOptions};
 use cvrecon_engine::sparse_tsdf::SparseTsdf;
-use cvrecon_engine::vk::{DType, Tensor};
+use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
 use cvrecon_tools::demo::{self, DemoOptions};
 use std::collections::HashMap;
@@ -55,6 +55,45 @@ fn memory_budget_names_the_tensor_before_allocating() {
     }
     assert_eq!(ctx.memory_budget(), None, "the scope restores no budget");
     Tensor::new(ctx, "budget.big", &[1 << 20], DType::F32).unwrap();
+}
+
+/// The GPU depth argmax equals its CPU twin on a known cost volume (random
+/// scores, planted ties and a NaN), in both storage modes.
+#[test]
+fn depth_argmax_matches_the_cpu_twin() {
+    for storage in [StorageMode::F16, StorageMode::F32] {
+        let gpu = Gpu::with_storage(storage);
+        let ctx = &gpu.ctx;
+        let (c, d, h, w) = (3, 32, 13, 21);
+        let n = h * w;
+        let mut cv = random_vec(&mut rng(7), c * d * n, -2.0, 2.0);
+        let last = (c - 1) * d * n;
+        // ties: pixel 5 has the same maximum at planes 3 and 9; pixel 6 a
+        // NaN at plane 0 above everything else; channel 0 peaks elsewhere
+        cv[last + 3 * n + 5] = 10.0;
+        cv[last + 9 * n + 5] = 10.0;
+        cv[last + 6] = f32::NAN;
+        cv[7] = 100.0;
+        let t = Tensor::from_f32(ctx, "test.cv", &[c, d, h, w], storage.dtype(), &cv).unwrap();
+        let out = Tensor::new(ctx, "test.argmax", &[h, w], DType::U32).unwrap();
+        let mut g = Graph::new("argmax");
+        cvrecon_engine::ops::cv_argmax::record(&mut g, ctx, "argmax", &t, &out).unwrap();
+        g.compile(ctx).unwrap().run().unwrap();
+        let got: Vec<u32> = out.read_pod().unwrap();
+        // the twin on the values as stored (FP16 rounds them)
+        let stored = t.read_f32().unwrap();
+        let want = cvrecon_engine::preview::argmax_planes(&stored[last..], d, n);
+        assert_eq!(got, want, "{storage:?}");
+        assert_eq!(got[5], 3, "first plane on ties");
+        assert_ne!(got[6], 0, "NaN never wins");
+        let host = cvrecon_engine::preview::DepthArgmax::from_cv(0, &stored, [c, d, h, w]).unwrap();
+        assert_eq!(host.index, got);
+        // shape errors name the tensor
+        let bad = Tensor::new(ctx, "test.bad", &[h * w + 1], DType::U32).unwrap();
+        let e = cvrecon_engine::ops::cv_argmax::record(&mut Graph::new("x"), ctx, "x", &t, &bad)
+            .unwrap_err();
+        assert!(e.to_string().contains("test.bad"), "{e}");
+    }
 }
 
 fn close_meshes(what: &str, got: &Mesh, want: &Mesh, tol: f32) {

@@ -11,6 +11,7 @@ pub mod axpy;
 pub mod compact;
 pub mod conv2d;
 pub mod copy;
+pub mod cv_argmax;
 pub mod image;
 pub mod indirect;
 pub mod norm;

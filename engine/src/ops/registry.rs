@@ -88,6 +88,7 @@ register! {
     RCCV_CAT => "../shaders/rccv_cat.comp";
     RCCV_PACK => "../shaders/rccv_pack.comp";
     TSDF => "../shaders/tsdf.comp";
+    CV_ARGMAX => "../shaders/cv_argmax.comp";
     CV_PACK => "../shaders/cv_pack.comp";
     CV_BASE => "../shaders/cv_base.comp";
     CV_MLP => "../shaders/cv_mlp.comp";
