@@ -730,93 +730,9 @@ fn fusion_visible_counts_case_a() {
     }
 }
 
-/// What the parity test needs from the engine's RCCV producer: the level's
-/// RCCVs of all case-a keyframes (in `keyframes` order), as device tensors
-/// in the fusion layout (ray `[11, h, w, D]`, ctx `[11, D, h, w, C]`, storage
-/// dtype), made on the given context.
-pub type RccvProducer<'a> =
-    dyn Fn(&Arc<cvrecon_engine::vk::Context>, Level) -> (Tensor, Tensor) + 'a;
-
-/// Full-fusion parity on case-a: fused features at `fused.<level>.sample_idx`
-/// against `fused.<level>.sample` (max abs <= 5e-2·RMS, mean abs <= 5e-3·RMS).
-pub fn case_a_fusion_parity(storage: StorageMode, produce: &RccvProducer<'_>) {
-    let (Some(gold), Some(model)) = (case_a_golden(), case_a_model()) else {
-        println!("SKIPPED: no case-a fixtures");
-        return;
-    };
-    let Some(scene) = case_a(gold) else { return };
-    let gpu = Gpu::with_storage(storage);
-    let ctx = &gpu.ctx;
-    let nv = scene.poses.len();
-    for level in Level::ALL {
-        let coords = case_a_coords(gold, level);
-        let n = coords.len();
-        let mats: Vec<[f32; 16]> = scene
-            .poses
-            .iter()
-            .map(|p| reference::view_matrix(scene.k, *p, level).unwrap())
-            .collect();
-        let views = ViewParams::new(ctx, "views", nv).unwrap();
-        views
-            .write(scene.origin, ModelConfig::VOXEL_SIZES[level.index()], &mats)
-            .unwrap();
-        let (ray, cvx) = produce(ctx, level);
-        let f = fusion::Fusion::new(ctx, model, level, nv).unwrap();
-        let cha = f.channels();
-        let ct = coords_tensor(ctx, &coords);
-        let count = Tensor::from_u32(ctx, "count", &[1], &[n as u32]).unwrap();
-        let dst = Tensor::activation(ctx, "fused", &[n, cha]).unwrap();
-        let mut g = Graph::new("fusion.parity");
-        f.record(
-            &mut g,
-            "fusion",
-            &Voxels {
-                coords: &ct,
-                count: &count,
-                count_index: 0,
-            },
-            &views,
-            &Rccv {
-                ray: &ray,
-                ctx: &cvx,
-            },
-            &UnetSlot {
-                dst: &dst,
-                row_stride: cha as u32,
-                col_offset: 0,
-            },
-        )
-        .unwrap();
-        let t = std::time::Instant::now();
-        g.compile(ctx).unwrap().run().unwrap();
-        println!(
-            "case-a {level}: {n} voxels fused in {:.1} s",
-            t.elapsed().as_secs_f64()
-        );
-        let out = dst.read_f32().unwrap();
-        let idx = gold.int(&format!("fused.{level}.sample_idx")).unwrap().data;
-        let want = gold.f32(&format!("fused.{level}.sample")).unwrap().data;
-        let got: Vec<f32> = idx
-            .iter()
-            .flat_map(|&i| out[i as usize * cha..(i as usize + 1) * cha].to_vec())
-            .collect();
-        check_close(
-            &format!("case-a fused.{level}.sample [{storage:?}]"),
-            &got,
-            &want,
-            5e-2,
-            5e-3,
-        );
-    }
-}
-
-#[test]
-#[ignore = "needs the engine's RCCV producer (cost volume + RCCV stages) for all 11 case-a keyframes"]
-fn fusion_parity_case_a() {
-    case_a_fusion_parity(StorageMode::F16, &|_ctx, level| {
-        panic!("no engine RCCV producer yet for {level}: connect it here (see RccvProducer)")
-    });
-}
+// Full-fusion parity on the whole case-a grid, fed by the engine's own
+// matching → cost volume → RCCV, is `cli::case_a_parity_full_grid_*`
+// (`cvrecon parity`: the fused samples of all three levels).
 
 // ---------------------------------------------------------------------------
 // benchmark
