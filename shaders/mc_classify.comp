@@ -9,6 +9,9 @@
 // give a NaN vertex, which the reference drops) and at least one of the (up
 // to 4) cells containing it is processed. A triangle is emitted iff its 3
 // edges have finite corners (the reference drops faces with NaN vertices).
+// Lewiner's tests (mc_common.glsl) decide the cells with an interior vertex
+// and the (case 13) cells that emit nothing, whose edges then need another
+// processed cell.
 #include "mc_common.glsl"
 layout(local_size_x = 256) in;
 layout(std430, binding = 0) readonly buffer V { float vol[]; };
@@ -27,6 +30,40 @@ bool processed(uvec3 c) {
         return false;
     }
     return mc_finite(vol[((c.x + 1u) * p.ny + c.y + 1u) * p.nz + c.z + 1u]);
+}
+
+// Reads a cell's corners: values v = -T, case and finite mask.
+void corners(uint lin, out float v[8], out uint cs, out uint fin) {
+    cs = 0u;
+    fin = 0u;
+    for (uint k = 0u; k < 8u; k++) {
+        uint idx = lin + (k & 1u) * p.ny * p.nz + ((k >> 1) & 1u) * p.nz + (k >> 2);
+        float t = vol[idx];
+        v[k] = -t;
+        if (mc_inside(t)) {
+            cs |= 1u << k;
+        }
+        if (mc_finite(t)) {
+            fin |= 1u << k;
+        }
+    }
+}
+
+// A processed cell contributes its edges unless Lewiner emits nothing there
+// (case 13 only).
+bool emits(uvec3 c) {
+    if (!processed(c)) {
+        return false;
+    }
+    float v[8];
+    uint cs;
+    uint fin;
+    corners((c.x * p.ny + c.y) * p.nz + c.z, v, cs, fin);
+    uint w9 = tab[cs * MC_WORDS_PER_CASE + 9u];
+    if (((w9 >> 16) & 7u) != 4u) {
+        return true;
+    }
+    return mc_lewiner(cs, fin, v, w9) != 2u;
 }
 
 void main() {
@@ -62,7 +99,7 @@ void main() {
             uvec3 cell = pt;
             cell[u] -= du;
             cell[v] -= dv;
-            any_cell = any_cell || processed(cell);
+            any_cell = any_cell || emits(cell);
         }
         if (any_cell) {
             c |= 1u << a;
@@ -71,21 +108,19 @@ void main() {
 
     // The cell at this minimum corner.
     if (processed(pt)) {
-        uint cs = 0u;
-        uint fin = 0u;
-        for (uint k = 0u; k < 8u; k++) {
-            uint idx = lin + (k & 1u) * strides.x + ((k >> 1) & 1u) * strides.y + (k >> 2) * strides.z;
-            float t = vol[idx];
-            if (mc_inside(t)) {
-                cs |= 1u << k;
-            }
-            if (mc_finite(t)) {
-                fin |= 1u << k;
-            }
-        }
+        float v[8];
+        uint cs;
+        uint fin;
+        corners(lin, v, cs, fin);
         uint base = cs * MC_WORDS_PER_CASE;
-        uint nt = tab[base] & 255u;
+        uint tiling = mc_lewiner(cs, fin, v, tab[base + 9u]);
+        uint nt = tiling == 0u ? tab[base] & 255u : 0u;
         uint emitted = 0u;
+        if (tiling == 1u) {
+            // Fan around the interior vertex: one triangle per edge.
+            emitted = uint(bitCount((tab[base] >> 8) & 4095u));
+            c |= MC_INTERIOR;
+        }
         for (uint t = 0u; t < nt; t++) {
             bool ok = true;
             for (uint j = 0u; j < 3u; j++) {

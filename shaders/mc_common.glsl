@@ -10,9 +10,22 @@
 //   bits  3..11  cell case (bit c = corner c inside, T < 0), 0 if not processed
 //   bits 11..16  number of emitted triangles of the cell
 //   bits 16..24  finite mask of the cell's 8 corners
+//   bit  24      the cell has Lewiner's interior vertex (owned by the point,
+//                after its edge vertices; the cell's triangles are then a fan
+//                around it, one per intersected edge)
+// Case table: MC_WORDS_PER_CASE words per case (CaseTable::gpu_words).
 #include "common.glsl"
 
-#define MC_WORDS_PER_CASE 8u
+#define MC_WORDS_PER_CASE 10u
+#define MC_INTERIOR (1u << 24)
+
+// scikit-image's FLT_EPSILON (np.spacing(1.0)).
+const float MC_EPS = 2.220446049250313e-16;
+// Corner A of Lewiner's face test per face 2 * axis + side
+// (tables::face_a_corner).
+const uint MC_FACE_A[6] = uint[6](0u, 1u, 0u, 6u, 2u, 4u);
+// Our corner numbers in Lewiner's corner order (tables::LEWINER_CORNER).
+const uint MC_LEWINER_CORNER[8] = uint[8](0u, 4u, 6u, 2u, 1u, 5u, 7u, 3u);
 
 // Not NaN (compared on the bits, immune to fast-math folding of isnan).
 bool mc_finite(float v) {
@@ -42,5 +55,115 @@ uint mc_group() {
 uint mc_active(uint code) {
     return ((code & 7u) != 0u || ((code >> 11) & 31u) != 0u) ? 1u : 0u;
 }
-uint mc_nverts(uint code) { return uint(bitCount(code & 7u)); }
+uint mc_nverts(uint code) { return uint(bitCount(code & 7u)) + ((code >> 24) & 1u); }
+
+// Lewiner's face test (tables::face_test) on face f of corner values v = -T:
+// positive: the inside corners are joined across the face (saddle >= 0, a
+// degenerate |A*C - B*D| < eps counts as joined); otherwise the outside
+// ones are (degenerate: not). A NaN corner gives false.
+bool mc_face_test(float v[8], uint f, bool positive) {
+    uint ax = f >> 1;
+    uint a = MC_FACE_A[f];
+    uint c = a ^ (1u << mc_other0(ax)) ^ (1u << mc_other1(ax));
+    uint b = a ^ (1u << mc_other0(ax));
+    uint d = c ^ (1u << mc_other0(ax));
+    float va = v[a];
+    float vb = v[b];
+    float vc = v[c];
+    float vd = v[d];
+    if (!(mc_finite(va) && mc_finite(vb) && mc_finite(vc) && mc_finite(vd))) {
+        return false;
+    }
+    precise float x = va * vc - vb * vd;
+    if (x > -MC_EPS && x < MC_EPS) {
+        return positive;
+    }
+    precise float s = (positive ? va : -va) * x;
+    return s >= 0.0;
+}
+
+// Lewiner's interior test of case 6 (tables::case6_interior_test).
+bool mc_case6_interior(float v[8], uint start, uint axis, bool minority_inside) {
+    uint e = start ^ (1u << axis);
+    precise float t = v[start] / (v[start] - v[e] + MC_EPS);
+    uint p = mc_other0(axis);
+    uint q = mc_other1(axis);
+    uint count = 0u;
+    for (uint m = 1u; m < 4u; m++) {
+        uint s2 = start ^ ((m & 1u) << p) ^ ((m >> 1) << q);
+        uint e2 = s2 ^ (1u << axis);
+        precise float val = v[s2] + (v[e2] - v[s2]) * t;
+        if (val >= 0.0) {
+            count++;
+        }
+    }
+    return count <= 1u ? minority_inside : !minority_inside;
+}
+
+bool mc_opposite(uint m) {
+    return (m & 3u) == 3u || (m & 12u) == 12u || (m & 48u) == 48u;
+}
+
+// Case 13 from the joined faces (tables::case13_tiling): 0 plain,
+// 1 interior vertex, 2 empty.
+uint mc_case13(uint cs, uint j) {
+    uint n = uint(bitCount(j));
+    if (n == 2u) {
+        return mc_opposite(j) ? 2u : 1u;
+    }
+    if (n == 4u) {
+        return mc_opposite(~j & 63u) ? 2u : 1u;
+    }
+    if (n == 3u) {
+        if (mc_opposite(j)) {
+            return 2u;
+        }
+        uint corner = ((j >> 1) & 1u) | (((j >> 3) & 1u) << 1) | (((j >> 5) & 1u) << 2);
+        return ((cs >> corner) & 1u) != 0u ? 1u : 0u;
+    }
+    return 0u;
+}
+
+// Lewiner's tiling class of a processed cell (tables::lewiner_tiling):
+// 0 plain, 1 interior vertex (needs all corners finite), 2 empty. w9 = word
+// 9 of the case's table entry.
+uint mc_lewiner(uint cs, uint fin, float v[8], uint w9) {
+    uint kind = (w9 >> 16) & 7u;
+    if (kind == 0u) {
+        return 0u;
+    }
+    bool minority = ((w9 >> 19) & 1u) != 0u;
+    uint amb = (w9 >> 25) & 63u;
+    uint t = 0u;
+    if (kind == 1u) {
+        uint f = uint(findLSB(amb));
+        if (!mc_face_test(v, f, minority) && !mc_case6_interior(v, (w9 >> 20) & 7u, (w9 >> 23) & 3u, minority)) {
+            t = 1u;
+        }
+    } else if (kind == 2u) {
+        uint n = 0u;
+        for (uint f = 0u; f < 6u; f++) {
+            if (((amb >> f) & 1u) != 0u && mc_face_test(v, f, minority)) {
+                n++;
+            }
+        }
+        t = n == 2u ? 1u : 0u;
+    } else if (kind == 3u) {
+        uint f0 = uint(findLSB(amb));
+        uint f1 = uint(findMSB(amb));
+        t = mc_face_test(v, f0, true) != mc_face_test(v, f1, true) ? 1u : 0u;
+    } else {
+        uint j = 0u;
+        for (uint f = 0u; f < 6u; f++) {
+            if (mc_face_test(v, f, true)) {
+                j |= 1u << f;
+            }
+        }
+        t = mc_case13(cs, j);
+    }
+    if (t == 1u && fin != 255u) {
+        t = 0u;
+    }
+    return t;
+}
 uint mc_ntris(uint code) { return (code >> 11) & 31u; }

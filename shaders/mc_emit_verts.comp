@@ -2,7 +2,10 @@
 // Emits the vertices of the active points (indirect, grid-stride): for each
 // owned edge (axis order x, y, z) the zero of -T interpolated linearly
 // between the two corners, t = |v0| / (|v0| + |v1|) (scikit-image's
-// 1/(eps + |v|) weighting, eps -> 0), in world units origin + size * index.
+// 1/(eps + |v|) weighting, eps -> 0), in world units origin + size * index;
+// then, if the point's cell has Lewiner's interior vertex, scikit-image's
+// centre of mass of the 8 corners with weights 1 / (eps + |v|), summed in
+// Lewiner's corner order (tables::interior_vertex).
 #include "mc_common.glsl"
 layout(local_size_x = 256) in;
 layout(std430, binding = 0) readonly buffer T { uint totals[]; };
@@ -48,6 +51,24 @@ void main() {
                 verts[3u * vb + 2u] = w.z;
             }
             vb++;
+        }
+        if ((c & MC_INTERIOR) != 0u) {
+            vec3 f = vec3(0.0);
+            float ff = 0.0;
+            for (uint i = 0u; i < 8u; i++) {
+                uint k = MC_LEWINER_CORNER[i];
+                uint idx = lin + (k & 1u) * strides.x + ((k >> 1) & 1u) * strides.y + (k >> 2) * strides.z;
+                precise float w = 1.0 / (MC_EPS + abs(vol[idx]));
+                ff += w;
+                f += vec3(uvec3(k & 1u, (k >> 1) & 1u, k >> 2)) * w;
+            }
+            vec3 q = pt + f / ff;
+            if (vb < p.max_verts) {
+                vec3 w = origin + p.voxel_size * q;
+                verts[3u * vb] = w.x;
+                verts[3u * vb + 1u] = w.y;
+                verts[3u * vb + 2u] = w.z;
+            }
         }
     }
 }

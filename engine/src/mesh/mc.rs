@@ -1,7 +1,10 @@
 //! Marching cubes on the GPU (shaders/mc_*.comp) and its CPU twin; the
 //! semantics and the pipeline are described in the [`crate::mesh`] docs.
 
-use super::tables::{self, case_table, edge_axis, edge_corners};
+use super::tables::{
+    self, case_table, edge_axis, edge_corners, interior_vertex, lewiner_table, lewiner_tiling,
+    Real, Tiling,
+};
 use super::Mesh;
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, indirect, pipeline, registry};
@@ -613,16 +616,65 @@ fn inside(t: f32) -> bool {
     -t > 0.0
 }
 
-/// The per-point code of `mc_classify` (layout in shaders/mc_common.glsl).
-fn classify(vol: &[f32], dims: [usize; 3], lin: usize, words: &[u32]) -> u32 {
+/// A processed cell: case, finite mask of its corners and Lewiner tiling.
+#[derive(Clone, Copy)]
+struct Cell {
+    case: u32,
+    fin: u32,
+    tiling: Tiling,
+}
+
+/// Code bit of a point whose cell has the interior vertex (mc_common.glsl).
+const CODE_INTERIOR: u32 = 1 << 24;
+
+fn point_of(lin: usize, dims: [usize; 3]) -> [usize; 3] {
+    let [_, ny, nz] = dims;
+    [lin / (ny * nz), (lin / nz) % ny, lin % nz]
+}
+
+/// The cell at minimum corner `lin` if it is processed (far corner finite).
+fn cell_at<F: Real>(vol: &[f32], dims: [usize; 3], lin: usize) -> Option<Cell> {
     let [nx, ny, nz] = dims;
     let st = [ny * nz, nz, 1];
-    let pt = [lin / (ny * nz), (lin / nz) % ny, lin % nz];
-    let processed = |c: [usize; 3]| {
-        c[0] + 1 < nx
-            && c[1] + 1 < ny
-            && c[2] + 1 < nz
-            && finite(vol[((c[0] + 1) * ny + c[1] + 1) * nz + c[2] + 1])
+    let pt = point_of(lin, dims);
+    if pt[0] + 1 >= nx
+        || pt[1] + 1 >= ny
+        || pt[2] + 1 >= nz
+        || !finite(vol[lin + st[0] + st[1] + st[2]])
+    {
+        return None;
+    }
+    let mut case = 0u32;
+    let mut fin = 0u32;
+    let mut v = [F::ZERO; 8];
+    for (k, vk) in v.iter_mut().enumerate() {
+        let o = tables::corner_offset(k);
+        let t = vol[lin + o[0] as usize * st[0] + o[1] as usize * st[1] + o[2] as usize];
+        if inside(t) {
+            case |= 1 << k;
+        }
+        if finite(t) {
+            fin |= 1 << k;
+        }
+        *vk = F::of(-t);
+    }
+    let tiling = lewiner_tiling(case as usize, &v);
+    Some(Cell { case, fin, tiling })
+}
+
+/// The per-point code of `mc_classify` (layout in shaders/mc_common.glsl).
+fn classify(
+    vol: &[f32],
+    dims: [usize; 3],
+    lin: usize,
+    cells: &[Option<Cell>],
+    words: &[u32],
+) -> u32 {
+    let st = [dims[1] * dims[2], dims[2], 1];
+    let pt = point_of(lin, dims);
+    // A cell contributes its edges unless Lewiner emits nothing there.
+    let emits = |c: [usize; 3]| {
+        cells[c[0] * st[0] + c[1] * st[1] + c[2]].is_some_and(|c| c.tiling != Tiling::Empty)
     };
     let t0 = vol[lin];
     let mut code = 0u32;
@@ -643,29 +695,30 @@ fn classify(vol: &[f32], dims: [usize; 3], lin: usize, words: &[u32]) -> u32 {
             let mut c = pt;
             c[u] -= du;
             c[v] -= dv;
-            processed(c)
+            emits(c)
         });
         if any {
             code |= 1 << a;
         }
     }
-    if processed(pt) {
-        let mut cs = 0u32;
-        let mut fin = 0u32;
-        for k in 0..8 {
-            let o = tables::corner_offset(k);
-            let t = vol[lin + o[0] as usize * st[0] + o[1] as usize * st[1] + o[2] as usize];
-            if inside(t) {
-                cs |= 1 << k;
+    if let Some(c) = cells[lin] {
+        let emitted = match c.tiling {
+            Tiling::Empty => 0,
+            Tiling::Interior => {
+                code |= CODE_INTERIOR;
+                case_table().cases[c.case as usize].edges.count_ones()
             }
-            if finite(t) {
-                fin |= 1 << k;
-            }
-        }
-        let emitted = valid_triangles(cs as usize, fin, words).count() as u32;
-        code |= (cs << 3) | (emitted << 11) | (fin << 16);
+            Tiling::Plain => valid_triangles(c.case as usize, c.fin, words).count() as u32,
+        };
+        code |= (c.case << 3) | (emitted << 11) | (c.fin << 16);
     }
     code
+}
+
+/// Vertices emitted by the point with this code (owned edges, then the
+/// interior vertex of its cell).
+fn code_verts(c: u32) -> u32 {
+    (c & 7).count_ones() + (c >> 24 & 1)
 }
 
 /// The case's triangles (GPU table layout) whose edges all have finite corners.
@@ -686,9 +739,44 @@ fn valid_triangles(case: usize, fin: u32, words: &[u32]) -> impl Iterator<Item =
     })
 }
 
+/// Arithmetic of the CPU twin's Lewiner tests and vertex positions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// f32, as the GPU (the twin of [`MarchingCubes`]).
+    #[default]
+    F32,
+    /// f64, as scikit-image (which reads the f32 volume into doubles).
+    F64,
+}
+
 /// CPU twin on a dense volume T (`[nx, ny, nz]`, x slowest, NaN = undefined).
 /// Same output (order included) as [`MarchingCubes`].
 pub fn marching_cubes_volume_cpu(
+    volume: &[f32],
+    dims: [u32; 3],
+    origin: [f32; 3],
+    voxel_size: f32,
+) -> Result<Mesh> {
+    marching_cubes_volume_cpu_with(volume, dims, origin, voxel_size, Precision::F32)
+}
+
+/// [`marching_cubes_volume_cpu`] in a chosen [`Precision`] (F64 follows the
+/// reference's doubles; it may differ from the GPU in near-tie decisions and
+/// in the last bits of positions).
+pub fn marching_cubes_volume_cpu_with(
+    volume: &[f32],
+    dims: [u32; 3],
+    origin: [f32; 3],
+    voxel_size: f32,
+    precision: Precision,
+) -> Result<Mesh> {
+    match precision {
+        Precision::F32 => mc_volume::<f32>(volume, dims, origin, voxel_size),
+        Precision::F64 => mc_volume::<f64>(volume, dims, origin, voxel_size),
+    }
+}
+
+fn mc_volume<F: Real>(
     volume: &[f32],
     dims: [u32; 3],
     origin: [f32; 3],
@@ -703,46 +791,105 @@ pub fn marching_cubes_volume_cpu(
         ));
     }
     let words = case_table().gpu_words();
-    let codes: Vec<u32> = (0..n).map(|lin| classify(volume, d, lin, &words)).collect();
+    let cells: Vec<Option<Cell>> = (0..n).map(|lin| cell_at::<F>(volume, d, lin)).collect();
+    let codes: Vec<u32> = (0..n)
+        .map(|lin| classify(volume, d, lin, &cells, &words))
+        .collect();
     let mut vbase = vec![0u32; n];
     let mut nv = 0u32;
     for (lin, &c) in codes.iter().enumerate() {
         vbase[lin] = nv;
-        nv += (c & 7).count_ones();
+        nv += code_verts(c);
     }
     let st = [d[1] * d[2], d[2], 1];
+    let world = |q: [F; 3]| {
+        let q = q.map(|x| x.to_f32());
+        [0, 1, 2].map(|i| origin[i] + voxel_size * q[i])
+    };
+    let corners = |lin: usize| {
+        let mut v = [F::ZERO; 8];
+        for (k, vk) in v.iter_mut().enumerate() {
+            let o = tables::corner_offset(k);
+            *vk =
+                F::of(-volume[lin + o[0] as usize * st[0] + o[1] as usize * st[1] + o[2] as usize]);
+        }
+        v
+    };
     let mut mesh = Mesh::default();
     for (lin, &c) in codes.iter().enumerate() {
-        let pt = [lin / (d[1] * d[2]), (lin / d[2]) % d[1], lin % d[2]];
-        let v0 = volume[lin].abs();
+        let pt = point_of(lin, d).map(|x| F::of(x as f32));
+        let v0 = F::of(volume[lin]).abs();
         for a in 0..3 {
             if c & (1 << a) == 0 {
                 continue;
             }
-            let v1 = volume[lin + st[a]].abs();
-            let mut q = pt.map(|x| x as f32);
-            q[a] += v0 / (v0 + v1);
-            mesh.vertices
-                .push([0, 1, 2].map(|i| origin[i] + voxel_size * q[i]));
+            let v1 = F::of(volume[lin + st[a]]).abs();
+            let mut q = pt;
+            q[a] = q[a] + v0 / (v0 + v1);
+            mesh.vertices.push(world(q));
+        }
+        if c & CODE_INTERIOR != 0 {
+            let o = interior_vertex(&corners(lin));
+            mesh.vertices.push(world([0, 1, 2].map(|i| pt[i] + o[i])));
         }
     }
+    let edge_vertex = |lin: usize, e: usize| {
+        let (lo, _) = edge_corners(e);
+        let a = edge_axis(e);
+        let o = tables::corner_offset(lo);
+        let owner = lin + o[0] as usize * st[0] + o[1] as usize * st[1] + o[2] as usize;
+        vbase[owner] + (codes[owner] & ((1 << a) - 1)).count_ones()
+    };
     for (lin, &c) in codes.iter().enumerate() {
         if (c >> 11) & 31 == 0 {
             continue;
         }
         let case = ((c >> 3) & 255) as usize;
+        if c & CODE_INTERIOR != 0 {
+            // Fan around the interior vertex over the boundary loops.
+            let centre = vbase[lin] + (c & 7).count_ones();
+            let next = tables::polygon_next(&case_table().cases[case]);
+            for (e, &nx) in next.iter().enumerate() {
+                if nx != u8::MAX {
+                    mesh.faces
+                        .push([edge_vertex(lin, e), edge_vertex(lin, nx as usize), centre]);
+                }
+            }
+            continue;
+        }
         let fin = (c >> 16) & 255;
         for tri in valid_triangles(case, fin, &words) {
-            mesh.faces.push(tri.map(|e| {
-                let (lo, _) = edge_corners(e);
-                let a = edge_axis(e);
-                let o = tables::corner_offset(lo);
-                let owner = lin + o[0] as usize * st[0] + o[1] as usize * st[1] + o[2] as usize;
-                vbase[owner] + (codes[owner] & ((1 << a) - 1)).count_ones()
-            }));
+            mesh.faces.push(tri.map(|e| edge_vertex(lin, e)));
         }
     }
     Ok(mesh)
+}
+
+/// Number of processed cells per Lewiner tiling class (plain, interior
+/// vertex, empty) and per [`tables::LewinerKind`] with all corners finite,
+/// for reports: `(tilings, kinds)`.
+pub fn lewiner_census(
+    volume: &[f32],
+    dims: [u32; 3],
+    precision: Precision,
+) -> ([usize; 3], [usize; 5]) {
+    let d = dims.map(|v| v as usize);
+    let n: usize = d.iter().product();
+    let mut tilings = [0usize; 3];
+    let mut kinds = [0usize; 5];
+    for lin in 0..n.min(volume.len()) {
+        let c = match precision {
+            Precision::F32 => cell_at::<f32>(volume, d, lin),
+            Precision::F64 => cell_at::<f64>(volume, d, lin),
+        };
+        if let Some(c) = c {
+            tilings[c.tiling as usize] += 1;
+            if c.fin == 255 {
+                kinds[lewiner_table()[c.case as usize].kind as usize] += 1;
+            }
+        }
+    }
+    (tilings, kinds)
 }
 
 /// Scatters sparse voxels into the dense volume T (NaN elsewhere), with the
@@ -803,4 +950,221 @@ pub fn bounding_dims(coords: &[[i32; 3]]) -> [u32; 3] {
         }
     }
     d
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A single 2×2×2 cell with corner values v = −T (our corner order).
+    fn cell(v: [f32; 8]) -> Vec<f32> {
+        let mut vol = vec![0f32; 8];
+        for (k, &x) in v.iter().enumerate() {
+            let o = tables::corner_offset(k);
+            vol[(o[0] * 2 + o[1]) as usize * 2 + o[2] as usize] = -x;
+        }
+        vol
+    }
+
+    fn both(vol: &[f32], dims: [u32; 3]) -> Mesh {
+        let a = marching_cubes_volume_cpu(vol, dims, [0.0; 3], 1.0).unwrap();
+        let b = marching_cubes_volume_cpu_with(vol, dims, [0.0; 3], 1.0, Precision::F64).unwrap();
+        assert_eq!(a.vertices.len(), b.vertices.len());
+        assert_eq!(a.faces, b.faces);
+        a
+    }
+
+    fn off_grid(m: &Mesh) -> Vec<[f32; 3]> {
+        m.vertices
+            .iter()
+            .copied()
+            .filter(|p| p.iter().filter(|x| (*x - x.round()).abs() > 1e-6).count() >= 2)
+            .collect()
+    }
+
+    fn close(a: [f32; 3], b: [f64; 3]) -> bool {
+        (0..3).all(|k| (f64::from(a[k]) - b[k]).abs() < 1e-6)
+    }
+
+    #[test]
+    fn mesh_lewiner_case10() {
+        // Case 10: inside corners 0, 1, 6, 7 (two opposite x edges); the
+        // ambiguous faces are x = 0 (inside 0, 6) and x = 1 (inside 1, 7).
+        // Face x = 0: 0.8·0.8 − 0.2·0.2 > 0, inside joined. Face x = 1 with
+        // the magnitudes swapped: 0.2·0.2 − 0.8·0.8 < 0, separated. The tests
+        // disagree: tiling 10.2, 8 edge vertices + 1 interior vertex, which
+        // is the centre of mass with weights 1/|v|: per axis, half the weight
+        // (5 + 1.25 of 25) sits at 1, so (0.5, 0.5, 0.5).
+        let (hi, lo) = (0.8f32, 0.2f32);
+        let v = [hi, lo, -lo, -hi, -lo, -hi, hi, lo];
+        assert_eq!(
+            lewiner_table()[0b1100_0011].kind,
+            tables::LewinerKind::TwoFaces
+        );
+        let m = both(&cell(v), [2, 2, 2]);
+        assert_eq!(m.vertices.len(), 9);
+        let g = off_grid(&m);
+        assert_eq!(g.len(), 1);
+        assert!(close(g[0], [0.5, 0.5, 0.5]), "{g:?}");
+        // The fan: one triangle per intersected edge, all using the centre.
+        // Vertex order: point 0's own edges (y, z), then its cell's centre.
+        assert_eq!(m.faces.len(), 8);
+        assert!(close(m.vertices[2], [0.5, 0.5, 0.5]));
+        assert!(m.faces.iter().all(|f| f[2] == 2));
+        // Both faces joined (10.1.1'), or both separated (10.1.1 / 10.1.2,
+        // whose tunnel has no interior vertex): edge vertices only.
+        for v in [
+            [hi, hi, -lo, -lo, -lo, -lo, hi, hi],
+            [lo, lo, -hi, -hi, -hi, -hi, lo, lo],
+        ] {
+            let m = both(&cell(v), [2, 2, 2]);
+            assert_eq!(m.vertices.len(), 8);
+            assert!(off_grid(&m).is_empty());
+        }
+    }
+
+    #[test]
+    fn mesh_lewiner_case13() {
+        // Case 13: inside corners 0, 3, 5, 6 (a tetrahedron); every face is
+        // ambiguous, 12 edge vertices.
+        let c13 = (1 << 0) | (1 << 3) | (1 << 5) | (1 << 6);
+        assert_eq!(lewiner_table()[c13].kind, tables::LewinerKind::Case13);
+        let vals = |inside: [f32; 4], outside: f32| {
+            let mut v = [-outside; 8];
+            for (c, x) in [0, 3, 5, 6].into_iter().zip(inside) {
+                v[c] = x;
+            }
+            v
+        };
+        // Inside corner 0 strong: the 3 faces around it are joined
+        // (0.9·0.3 − 0.25 > 0), the others not (0.09 − 0.25 < 0): 13.4,
+        // interior vertex. Weights 1/|v|: 1/0.9 at corner 0, 1/0.3 at 3, 5,
+        // 6, 2 at the outside corners (sum 1/0.9 + 10 + 8): along each axis
+        // two inside corners (3, 5 or 6) and two outside ones at 1.
+        let v = vals([0.9, 0.3, 0.3, 0.3], 0.5);
+        let m = both(&cell(v), [2, 2, 2]);
+        assert_eq!(m.vertices.len(), 13);
+        let ff = 1.0 / 0.9 + 3.0 / 0.3 + 4.0 / 0.5;
+        let x = (2.0 / 0.3 + 2.0 / 0.5) / ff;
+        assert!(close(off_grid(&m)[0], [x, x, x]), "{:?}", off_grid(&m));
+        // Inside corners 3, 5, 6 strong: the 3 faces around the OUTSIDE
+        // corner 7 are joined (0.49 − 0.25 > 0), those around 0 are not
+        // (0.21 − 0.25 < 0): 13.5, no interior vertex.
+        let m = both(&cell(vals([0.3, 0.7, 0.7, 0.7], 0.5)), [2, 2, 2]);
+        assert_eq!(m.vertices.len(), 12);
+        // Two adjacent faces joined (x = 1 and y = 1, sharing corner 3):
+        // 0.9·0.4 > 0.25 there, 0.4·0.4, 0.2·0.4 and 0.2·0.9 < 0.25 on the
+        // other four: 13.3, interior vertex.
+        let m = both(&cell(vals([0.2, 0.9, 0.4, 0.4], 0.5)), [2, 2, 2]);
+        assert_eq!(m.vertices.len(), 13);
+        // All magnitudes equal: every face degenerate, counted joined:
+        // 13.1', no interior vertex (the sign-only volume's situation).
+        let m = both(&cell(vals([0.5; 4], 0.5)), [2, 2, 2]);
+        assert_eq!(m.vertices.len(), 12);
+        // Impossible sets emit nothing (only reachable through degenerate
+        // face tests): the decision itself.
+        assert_eq!(tables::case13_tiling(c13, 0b00_0011), Tiling::Empty);
+        assert_eq!(tables::case13_tiling(c13, 0b11_1100), Tiling::Empty);
+        assert_eq!(tables::case13_tiling(c13, 0b01_0011), Tiling::Empty);
+    }
+
+    #[test]
+    fn mesh_lewiner_case7() {
+        // Case 7: inside corners 1, 2, 4 (pairwise diagonal on the faces
+        // z = 0, y = 0, x = 0, each with outside corner 0 and the fourth).
+        // A face joins the inside corners iff v_a·v_c > v_0·v_d there.
+        // Corner 0 weak (−0.1) and corner 7 strong: faces around corner 0
+        // all joined: 7.4 (no interior vertex). Make face x = 0 (corners 0,
+        // 2, 4, 6) separated via a strong corner 6: exactly two joined, 7.3
+        // with the interior vertex.
+        let c7 = (1 << 1) | (1 << 2) | (1 << 4);
+        assert_eq!(lewiner_table()[c7].kind, tables::LewinerKind::Case7);
+        let base = [-0.1f32, 0.5, 0.5, -0.5, 0.5, -0.5, -0.5, -0.5];
+        let m = both(&cell(base), [2, 2, 2]);
+        assert_eq!(m.vertices.len(), 9);
+        assert!(off_grid(&m).is_empty());
+        let mut v = base;
+        v[6] = -0.9; // face x = 0: 0.5·0.5 − 0.1·0.9 > 0 still joined
+        v[0] = -0.4; // now 0.25 − 0.36 < 0 on x = 0; 0.25 − 0.2 > 0 on y = 0, z = 0
+        let m = both(&cell(v), [2, 2, 2]);
+        assert_eq!(m.vertices.len(), 10);
+        assert_eq!(off_grid(&m).len(), 1);
+    }
+
+    #[test]
+    fn mesh_lewiner_kinds() {
+        // Kinds per (inside count, ambiguous faces), and the counts of
+        // cases per kind (Lewiner: case 6: 48, 7: 16, 10 + 12: 6 + 24, 13: 2).
+        let t = lewiner_table();
+        let mut n = [0usize; 5];
+        for c in t {
+            n[c.kind as usize] += 1;
+        }
+        assert_eq!(n, [256 - 48 - 16 - 30 - 2, 48, 16, 30, 2]);
+        for f in 0..6 {
+            let a = tables::face_a_corner(f);
+            let (axis, side) = tables::FACES[f];
+            assert_eq!((a >> axis) & 1, side);
+        }
+        // Case 6's interior test never contradicts its face test in exact
+        // arithmetic (the slice through the reference edge's zero sees the
+        // face's saddle sign), so 6.1.2 does not occur on generic data.
+        let mut r = 12345u64;
+        let mut rnd = || {
+            r = r
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((r >> 33) as f64 / (1u64 << 31) as f64) as f32
+        };
+        for ci in 0..256 {
+            if t[ci].kind != tables::LewinerKind::Case6 {
+                continue;
+            }
+            for _ in 0..200 {
+                let v: [f64; 8] = std::array::from_fn(|k| {
+                    let m = f64::from(rnd()) + 1e-3;
+                    if (ci >> k) & 1 == 1 {
+                        m
+                    } else {
+                        -m
+                    }
+                });
+                assert_eq!(lewiner_tiling(ci, &v), Tiling::Plain);
+            }
+        }
+    }
+
+    /// Developer cross-check against scikit-image (not run by default; no
+    /// Python here): for each `*.vol` in `$CVRECON_MC_XCHECK` (3 × u32 dims,
+    /// then f32 T in `[x, y, z]` order) writes `*.mesh` (u32 vertex and face
+    /// counts, f32 vertices, u32 faces) from the f64 twin.
+    #[test]
+    #[ignore = "needs $CVRECON_MC_XCHECK"]
+    fn mesh_xcheck_dump() {
+        let Ok(dir) = std::env::var("CVRECON_MC_XCHECK") else {
+            return;
+        };
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_none_or(|x| x != "vol") {
+                continue;
+            }
+            let b = std::fs::read(&p).unwrap();
+            let dims: [u32; 3] = std::array::from_fn(|i| {
+                u32::from_le_bytes(b[4 * i..4 * i + 4].try_into().unwrap())
+            });
+            let vol: Vec<f32> = b[12..]
+                .chunks(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect();
+            let m =
+                marching_cubes_volume_cpu_with(&vol, dims, [0.0; 3], 1.0, Precision::F64).unwrap();
+            let mut out = Vec::new();
+            out.extend((m.vertices.len() as u32).to_le_bytes());
+            out.extend((m.faces.len() as u32).to_le_bytes());
+            out.extend(bytemuck::cast_slice::<[f32; 3], u8>(&m.vertices));
+            out.extend(bytemuck::cast_slice::<[u32; 3], u8>(&m.faces));
+            std::fs::write(p.with_extension("mesh"), out).unwrap();
+        }
+    }
 }

@@ -79,7 +79,10 @@ pub mod mc;
 pub mod ply;
 pub mod tables;
 
-pub use mc::{marching_cubes_cpu, marching_cubes_volume_cpu, MarchingCubes, MeshBudget};
+pub use mc::{
+    lewiner_census, marching_cubes_cpu, marching_cubes_volume_cpu, marching_cubes_volume_cpu_with,
+    MarchingCubes, MeshBudget, Precision,
+};
 pub use ply::{read_ply, vertex_normals, write_ply, write_tsdf};
 
 /// A triangle mesh: world-space vertices and vertex-index triangles.

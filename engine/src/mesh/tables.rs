@@ -36,8 +36,24 @@
 //!    `−T`, decreasing TSDF), which is scikit-image's winding for
 //!    `gradient_direction = "descent"` on `−T`.
 //!
-//! This is classic marching cubes with a fixed face rule; it does not add
-//! Lewiner's interior vertex for ambiguous cells (see the `mesh` module docs).
+//! This is classic marching cubes with a fixed face rule. On top of it,
+//! [`lewiner_table`] classifies every case for Lewiner's ambiguity
+//! resolution (see "Lewiner" below and the `mesh` module docs): the cells
+//! where Lewiner's tiling has its interior vertex get a fan around that
+//! vertex over the same boundary polygons (so the mesh stays watertight).
+//!
+//! # Lewiner
+//!
+//! Lewiner, Lopes, Vieira, Tavares (2003), as implemented by scikit-image
+//! (`_marching_cubes_lewiner_cy.pyx`), picks one of several tilings per case
+//! with face tests (the sign of the bilinear saddle of an ambiguous face)
+//! and, for some cases, an interior test. Only tilings 6.1.2, 7.3, 10.2,
+//! 12.2, 13.3 and 13.4 (and their complements) use the interior vertex; the
+//! case-13 face-test combinations that Lewiner's sub-configuration table
+//! marks impossible emit nothing. Which tests a case needs follows from its
+//! sign pattern (count of inside corners and of ambiguous faces), derived
+//! here; the one coordinate-dependent choice (case 6's reference edge) is
+//! described at [`case6_reference_edge`].
 
 use std::sync::OnceLock;
 
@@ -287,10 +303,23 @@ pub fn case_table() -> &'static CaseTable {
 }
 
 /// u32 words per case in [`CaseTable::gpu_words`].
-pub const GPU_WORDS_PER_CASE: usize = 8;
+pub const GPU_WORDS_PER_CASE: usize = 10;
 
-/// Most triangles a case can hold in the GPU layout (7 words of 8 nibbles).
-pub const GPU_MAX_TRIANGLES: usize = (GPU_WORDS_PER_CASE - 1) * 8 / 3;
+/// Most triangles a case can hold in the GPU layout (words 1..8, 8 nibbles
+/// each).
+pub const GPU_MAX_TRIANGLES: usize = 7 * 8 / 3;
+
+/// Loop successor of each intersected edge (the polygon order), `u8::MAX`
+/// for the others.
+pub fn polygon_next(c: &Case) -> [u8; 12] {
+    let mut next = [u8::MAX; 12];
+    for p in &c.polygons {
+        for i in 0..p.len() {
+            next[p[i] as usize] = p[(i + 1) % p.len()];
+        }
+    }
+    next
+}
 
 impl CaseTable {
     /// Largest triangle count of any case.
@@ -303,9 +332,13 @@ impl CaseTable {
     }
 
     /// The GPU layout: per case [`GPU_WORDS_PER_CASE`] words; word 0 = triangle
-    /// count (bits 0..8) | intersected-edge mask << 8; then the triangles' edge
-    /// indices, one nibble each (nibble `n` in word `1 + n / 8`, bits
-    /// `4 (n % 8)`), triangle `t` vertex `j` at nibble `3t + j`.
+    /// count (bits 0..8) | intersected-edge mask << 8; words 1..8: the
+    /// triangles' edge indices, one nibble each (nibble `n` in word
+    /// `1 + n / 8`, bits `4 (n % 8)`), triangle `t` vertex `j` at nibble
+    /// `3t + j`; words 8, 9: the loop successor of edge `e` ([`polygon_next`])
+    /// at nibble `e` (word `8 + e / 8`), and in word 9 the Lewiner data
+    /// ([`LewinerCase`]): bits 16..19 kind, 19 minority inside, 20..23
+    /// reference start corner, 23..25 reference axis, 25..31 ambiguous faces.
     pub fn gpu_words(&self) -> Vec<u32> {
         let mut w = vec![0u32; 256 * GPU_WORDS_PER_CASE];
         for (ci, c) in self.cases.iter().enumerate() {
@@ -318,7 +351,421 @@ impl CaseTable {
                     w[base + 1 + n / 8] |= u32::from(e) << (4 * (n % 8));
                 }
             }
+            for (e, &nx) in polygon_next(c).iter().enumerate() {
+                w[base + 8 + e / 8] |= u32::from(nx & 15) << (4 * (e % 8));
+            }
+            let l = &lewiner_table()[ci];
+            w[base + 9] |= (l.kind as u32) << 16
+                | u32::from(l.minority_inside) << 19
+                | u32::from(l.ref_start) << 20
+                | u32::from(l.ref_axis) << 23
+                | u32::from(l.ambiguous) << 25;
         }
         w
     }
+}
+
+// ---------------------------------------------------------------------------
+// Lewiner's ambiguity resolution
+// ---------------------------------------------------------------------------
+
+/// Lewiner's corner numbering (x, y, z offsets in *its* axes, where its x is
+/// our z and its z is our x: scikit-image walks the array `[x, y, z]` with
+/// its z on the first index), mapped to our corner numbers.
+pub const LEWINER_CORNER: [usize; 8] = {
+    const L: [[usize; 3]; 8] = [
+        [0, 0, 0],
+        [1, 0, 0],
+        [1, 1, 0],
+        [0, 1, 0],
+        [0, 0, 1],
+        [1, 0, 1],
+        [1, 1, 1],
+        [0, 1, 1],
+    ];
+    let mut m = [0usize; 8];
+    let mut i = 0;
+    while i < 8 {
+        // Lewiner (x, y, z) = our (z, y, x).
+        m[i] = L[i][2] | (L[i][1] << 1) | (L[i][0] << 2);
+        i += 1;
+    }
+    m
+};
+
+/// Lewiner's faces (1-based in its code) as its corners (A, B, C, D): the
+/// face test reads A·(A·C − B·D), so A and its diagonal C matter.
+const LEWINER_FACES: [[usize; 4]; 6] = [
+    [0, 4, 5, 1],
+    [1, 5, 6, 2],
+    [2, 6, 7, 3],
+    [3, 7, 4, 0],
+    [0, 3, 2, 1],
+    [4, 7, 6, 5],
+];
+
+/// Lewiner's edges (corner pairs, in its numbering); the first corner is
+/// where its interior test starts interpolating.
+const LEWINER_EDGES: [[usize; 2]; 12] = [
+    [0, 1],
+    [1, 2],
+    [2, 3],
+    [3, 0],
+    [4, 5],
+    [5, 6],
+    [6, 7],
+    [7, 4],
+    [0, 4],
+    [1, 5],
+    [2, 6],
+    [3, 7],
+];
+
+/// For each of our faces (index into [`FACES`]), the corner Lewiner's face
+/// test calls A (our numbering).
+pub fn face_a_corner(face: usize) -> usize {
+    let (axis, side) = FACES[face];
+    LEWINER_FACES
+        .iter()
+        .map(|f| f.map(|c| LEWINER_CORNER[c]))
+        .find(|q| q.iter().all(|&c| (c >> axis) & 1 == side))
+        .map(|q| q[0])
+        .unwrap_or(0)
+}
+
+/// The diagonal corner of `c` on face `face` (flip the two in-face axes).
+pub fn face_diagonal(face: usize, c: usize) -> usize {
+    let (axis, _) = FACES[face];
+    let [u, v] = OTHER_AXES[axis];
+    c ^ (1 << u) ^ (1 << v)
+}
+
+/// The start corner of our edge between corners `a` and `b` in Lewiner's
+/// edge orientation.
+pub fn lewiner_edge_start(a: usize, b: usize) -> usize {
+    LEWINER_EDGES
+        .iter()
+        .map(|e| e.map(|c| LEWINER_CORNER[c]))
+        .find(|e| (e[0] == a && e[1] == b) || (e[0] == b && e[1] == a))
+        .map(|e| e[0])
+        .unwrap_or(a.min(b))
+}
+
+/// Which Lewiner decision a case needs for the vertex set and the cell's
+/// emptiness (the other tests only change triangles inside the cell).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LewinerKind {
+    /// No decision changes the vertex set (cases 0–5, 8, 9, 11, 14).
+    Plain = 0,
+    /// Case 6 (3 corners of one sign: an edge pair and a lone corner, one
+    /// ambiguous face): face test, then the interior test; 6.1.2 has the
+    /// interior vertex.
+    Case6 = 1,
+    /// Case 7 (3 corners, pairwise diagonal on 3 ambiguous faces): exactly
+    /// two faces "joined" gives 7.3, with the interior vertex.
+    Case7 = 2,
+    /// Cases 10 and 12 (4 inside, 2 ambiguous faces): the two face tests
+    /// disagree gives 10.2 / 12.2, with the interior vertex.
+    TwoFaces = 3,
+    /// Case 13 (4 inside on a tetrahedron, 6 ambiguous faces): see
+    /// [`case13_tiling`].
+    Case13 = 4,
+}
+
+/// One case's Lewiner data.
+#[derive(Clone, Copy, Debug)]
+pub struct LewinerCase {
+    pub kind: LewinerKind,
+    /// Bit f set iff face f (index into [`FACES`]) is ambiguous: two
+    /// diagonal corners inside, the other two outside.
+    pub ambiguous: u8,
+    /// Cases 6 and 7: the 3-corner sign class is the inside one (Lewiner's
+    /// tests then have a positive sign; for the complements, negative).
+    pub minority_inside: bool,
+    /// Case 6: start corner and axis of the reference edge.
+    pub ref_start: u8,
+    pub ref_axis: u8,
+}
+
+/// Face `f` of `case` is ambiguous.
+pub fn face_ambiguous(case: usize, face: usize) -> bool {
+    let q = face_corners_ccw(face);
+    let s = q.map(|c| (case >> c) & 1);
+    s[0] == s[2] && s[1] == s[3] && s[0] != s[1]
+}
+
+fn adjacent(a: usize, b: usize) -> bool {
+    (a ^ b).count_ones() == 1
+}
+
+/// Case 6's reference edge for the interior test: from the lone corner L
+/// along `axis`, oriented as Lewiner's edge. Lewiner's table (test6) takes
+/// one of the two edges from L inside the ambiguous face; the choice is not
+/// invariant under rotations (the two are mirror images), so it is stated
+/// here as the rule read off that table (checked against scikit-image on
+/// all 48 configurations): along our x unless the pair's edge is along x;
+/// then along y if the pair's (y, z) offsets are equal, else along z.
+pub fn case6_reference_edge(lone: usize, pair: [usize; 2]) -> (usize, usize) {
+    let pair_axis = (pair[0] ^ pair[1]).trailing_zeros() as usize;
+    let axis = if pair_axis != 0 {
+        0
+    } else if (pair[0] >> 1) & 1 == (pair[0] >> 2) & 1 {
+        1
+    } else {
+        2
+    };
+    let other = lone ^ (1 << axis);
+    (lewiner_edge_start(lone, other), axis)
+}
+
+fn build_lewiner(case: usize) -> LewinerCase {
+    let n = (case as u32).count_ones();
+    let ambiguous = (0..6)
+        .filter(|&f| face_ambiguous(case, f))
+        .fold(0u8, |m, f| m | (1 << f));
+    let na = ambiguous.count_ones();
+    let mut lc = LewinerCase {
+        kind: LewinerKind::Plain,
+        ambiguous,
+        minority_inside: n < 4,
+        ref_start: 0,
+        ref_axis: 0,
+    };
+    match (n, na) {
+        (3 | 5, 1) => {
+            lc.kind = LewinerKind::Case6;
+            let bit = usize::from(n == 3);
+            let m: Vec<usize> = (0..8).filter(|&c| (case >> c) & 1 == bit).collect();
+            let lone = m
+                .iter()
+                .copied()
+                .find(|&c| m.iter().all(|&o| !adjacent(c, o)))
+                .unwrap_or(0);
+            let pair: Vec<usize> = m.iter().copied().filter(|&c| c != lone).collect();
+            let (start, axis) = case6_reference_edge(lone, [pair[0], pair[1]]);
+            lc.ref_start = start as u8;
+            lc.ref_axis = axis as u8;
+        }
+        (3 | 5, 3) => lc.kind = LewinerKind::Case7,
+        (4, 2) => lc.kind = LewinerKind::TwoFaces,
+        (4, 6) => lc.kind = LewinerKind::Case13,
+        _ => {}
+    }
+    lc
+}
+
+/// The Lewiner data of all 256 cases, built once.
+pub fn lewiner_table() -> &'static [LewinerCase] {
+    static T: OnceLock<Vec<LewinerCase>> = OnceLock::new();
+    T.get_or_init(|| (0..256).map(build_lewiner).collect())
+}
+
+/// What Lewiner's tiling of a cell amounts to for the vertex set.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Tiling {
+    /// Edge vertices only.
+    Plain,
+    /// Edge vertices plus the interior vertex.
+    Interior,
+    /// Nothing (case 13 face tests that Lewiner's table marks impossible).
+    Empty,
+}
+
+/// Case 13 from the set `joined` of faces (bits over [`FACES`]) whose inside
+/// corners the face test joins: 2 adjacent joined faces (13.3), 4 whose two
+/// unjoined are adjacent (13.3 complement) or 3 around an *inside* corner
+/// (13.4) have the interior vertex; 3 around an outside corner (13.5) or
+/// 0, 1, 5, 6 faces do not; sets with an opposite pair of joined faces (2,
+/// 3) or of unjoined faces (4) are impossible for Lewiner and emit nothing.
+pub fn case13_tiling(case: usize, joined: u8) -> Tiling {
+    let opposite = |m: u8| (0..3).any(|a| (m >> (2 * a)) & 3 == 3);
+    match joined.count_ones() {
+        2 if opposite(joined) => Tiling::Empty,
+        4 if opposite(!joined & 63) => Tiling::Empty,
+        2 | 4 => Tiling::Interior,
+        3 if opposite(joined) => Tiling::Empty,
+        3 => {
+            // One face per axis: the corner they share.
+            let corner = (0..3).fold(0usize, |c, a| {
+                c | ((((joined >> (2 * a + 1)) & 1) as usize) << a)
+            });
+            if (case >> corner) & 1 == 1 {
+                Tiling::Interior
+            } else {
+                Tiling::Plain
+            }
+        }
+        _ => Tiling::Plain,
+    }
+}
+
+/// The arithmetic of Lewiner's tests, in the precision of the caller (f64:
+/// scikit-image; f32: the GPU).
+pub trait Real:
+    Copy
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::Neg<Output = Self>
+{
+    const ZERO: Self;
+    const ONE: Self;
+    /// scikit-image's `FLT_EPSILON` (which is `np.spacing(1.0)`, 2.2e-16).
+    const EPS: Self;
+    fn of(v: f32) -> Self;
+    fn abs(self) -> Self;
+    fn is_nan(self) -> bool;
+    fn to_f32(self) -> f32;
+}
+
+impl Real for f32 {
+    const ZERO: f32 = 0.0;
+    const ONE: f32 = 1.0;
+    const EPS: f32 = f64::EPSILON as f32;
+    fn of(v: f32) -> f32 {
+        v
+    }
+    fn abs(self) -> f32 {
+        f32::abs(self)
+    }
+    fn is_nan(self) -> bool {
+        f32::is_nan(self)
+    }
+    fn to_f32(self) -> f32 {
+        self
+    }
+}
+
+impl Real for f64 {
+    const ZERO: f64 = 0.0;
+    const ONE: f64 = 1.0;
+    const EPS: f64 = f64::EPSILON;
+    fn of(v: f32) -> f64 {
+        f64::from(v)
+    }
+    fn abs(self) -> f64 {
+        f64::abs(self)
+    }
+    fn is_nan(self) -> bool {
+        f64::is_nan(self)
+    }
+    fn to_f32(self) -> f32 {
+        self as f32
+    }
+}
+
+/// Lewiner's face test on face `face` for corner values `v` (= −T, our
+/// corner order): with `positive`, true iff the inside corners are joined
+/// across the face (saddle ≥ 0; a degenerate |A·C − B·D| < ε counts as
+/// joined); without, true iff the outside ones are (degenerate: false).
+/// NaN gives false either way, as in scikit-image.
+pub fn face_test<F: Real>(v: &[F; 8], face: usize, positive: bool) -> bool {
+    let a = face_a_corner(face);
+    let c = face_diagonal(face, a);
+    let (u, w) = {
+        let (axis, _) = FACES[face];
+        let [u, _] = OTHER_AXES[axis];
+        (a ^ (1 << u), c ^ (1 << u))
+    };
+    let x = v[a] * v[c] - v[u] * v[w];
+    if x > -F::EPS && x < F::EPS {
+        return positive;
+    }
+    let s = if positive { v[a] } else { -v[a] };
+    s * x >= F::ZERO
+}
+
+/// Lewiner's interior test for case 6 on the reference edge (start corner,
+/// axis): on the slice through the zero of the reference edge, count the
+/// other three parallel edges' interpolated values that are ≥ 0; at most
+/// one gives the sign of the minority class ("true": tiling 6.1.1), more
+/// the opposite (6.1.2, interior vertex).
+pub fn case6_interior_test<F: Real>(v: &[F; 8], lc: &LewinerCase) -> bool {
+    let s = lc.ref_start as usize;
+    let axis = lc.ref_axis as usize;
+    let e = s ^ (1 << axis);
+    let t = v[s] / (v[s] - v[e] + F::EPS);
+    let [p, q] = OTHER_AXES[axis];
+    let mut count = 0;
+    for m in 1..4usize {
+        let s2 = s ^ ((m & 1) << p) ^ ((m >> 1) << q);
+        let e2 = s2 ^ (1 << axis);
+        if v[s2] + (v[e2] - v[s2]) * t >= F::ZERO {
+            count += 1;
+        }
+    }
+    if count <= 1 {
+        lc.minority_inside
+    } else {
+        !lc.minority_inside
+    }
+}
+
+/// Lewiner's tiling class of a processed cell of case `case` with corner
+/// values `v` (= −T; NaN allowed). The interior vertex needs all 8 corners
+/// finite (otherwise the reference's is NaN and dropped, with its faces).
+pub fn lewiner_tiling<F: Real>(case: usize, v: &[F; 8]) -> Tiling {
+    let lc = &lewiner_table()[case];
+    let faces = || (0..6).filter(move |&f| (lc.ambiguous >> f) & 1 == 1);
+    let t = match lc.kind {
+        LewinerKind::Plain => Tiling::Plain,
+        LewinerKind::Case6 => {
+            let f = faces().next().unwrap_or(0);
+            if face_test(v, f, lc.minority_inside) || case6_interior_test(v, lc) {
+                Tiling::Plain
+            } else {
+                Tiling::Interior
+            }
+        }
+        LewinerKind::Case7 => {
+            let n = faces()
+                .filter(|&f| face_test(v, f, lc.minority_inside))
+                .count();
+            if n == 2 {
+                Tiling::Interior
+            } else {
+                Tiling::Plain
+            }
+        }
+        LewinerKind::TwoFaces => {
+            let mut it = faces();
+            let (f0, f1) = (it.next().unwrap_or(0), it.next().unwrap_or(0));
+            if face_test(v, f0, true) != face_test(v, f1, true) {
+                Tiling::Interior
+            } else {
+                Tiling::Plain
+            }
+        }
+        LewinerKind::Case13 => {
+            let joined = faces()
+                .filter(|&f| face_test(v, f, true))
+                .fold(0u8, |m, f| m | (1 << f));
+            case13_tiling(case, joined)
+        }
+    };
+    if t == Tiling::Interior && v.iter().any(|x| x.is_nan()) {
+        Tiling::Plain
+    } else {
+        t
+    }
+}
+
+/// The interior vertex of a cell (offsets from its minimum corner):
+/// scikit-image's centre of mass of the corners with weights 1 / (ε + |v|),
+/// summed in Lewiner's corner order.
+pub fn interior_vertex<F: Real>(v: &[F; 8]) -> [F; 3] {
+    let mut f = [F::ZERO; 3];
+    let mut ff = F::ZERO;
+    for &c in &LEWINER_CORNER {
+        let w = F::ONE / (F::EPS + v[c].abs());
+        ff = ff + w;
+        for (a, fa) in f.iter_mut().enumerate() {
+            if (c >> a) & 1 == 1 {
+                *fa = *fa + w;
+            }
+        }
+    }
+    f.map(|x| x / ff)
 }
