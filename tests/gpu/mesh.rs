@@ -8,8 +8,8 @@ use cvrecon_engine::mesh::tables::{
     self, case_table, edge_corners, face_corners_ccw, face_segments,
 };
 use cvrecon_engine::mesh::{
-    marching_cubes_cpu, marching_cubes_volume_cpu, read_ply, vertex_normals, write_ply, write_tsdf,
-    MarchingCubes, Mesh, MeshBudget,
+    lewiner_census, marching_cubes_cpu, marching_cubes_volume_cpu, marching_cubes_volume_cpu_with,
+    read_ply, vertex_normals, write_ply, write_tsdf, MarchingCubes, Mesh, MeshBudget, Precision,
 };
 use cvrecon_engine::vk::{Context, DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
@@ -453,6 +453,130 @@ fn mesh_gpu_matches_cpu_f16() {
 #[test]
 fn mesh_gpu_matches_cpu_f32() {
     run_storage(StorageMode::F32);
+}
+
+/// Vertices with two or more non-integer coordinates (index units): not on
+/// a grid edge, i.e. Lewiner's interior vertices.
+fn interior_count(m: &Mesh, origin: [f32; 3], vs: f32) -> usize {
+    m.vertices
+        .iter()
+        .filter(|p| {
+            (0..3)
+                .filter(|&k| {
+                    let a = f64::from(p[k] - origin[k]) / f64::from(vs);
+                    (a - a.round()).abs() > 1e-3
+                })
+                .count()
+                >= 2
+        })
+        .count()
+}
+
+#[test]
+fn mesh_lewiner_interior_gpu_matches_cpu() {
+    // Random corner values (many ambiguous cells, so many of Lewiner's
+    // interior vertices and some case-13 cells) with NaN holes, awkward
+    // dims; GPU vs the f32 twin exactly (counts, faces), and the f64 twin
+    // (scikit-image's precision) must agree on the vertex count.
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let dims = [13u32, 11, 17];
+    let d = dims.map(|v| v as usize);
+    let origin = [0.5f32, -1.0, 0.25];
+    let vs = 0.04;
+    let mut r = rng(21);
+    let budget = MeshBudget::for_dims(dims, 20_000, 40_000);
+    let mut mc = MarchingCubes::new(ctx, budget).unwrap();
+    let inp = Inputs::new(ctx, d.iter().product(), 3);
+    let mut g = Graph::new("mesh_lewiner");
+    mc.record(&mut g, &inp.coords, &inp.tsdf, &inp.count, dims, origin, vs)
+        .unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    for nan_frac in [0.0f32, 0.12] {
+        let vol: Vec<f32> = (0..d.iter().product::<usize>())
+            .map(|_| {
+                if r.random::<f32>() < nan_frac {
+                    f32::NAN
+                } else {
+                    r.random_range(-1.0f32..1.0)
+                }
+            })
+            .collect();
+        let (coords, tsdf) = sparse_set(&vol, dims, 3);
+        let tsdf = stored(ctx, &tsdf);
+        inp.write(&coords, &tsdf);
+        cg.run().unwrap();
+        let got = mc.read_mesh().unwrap();
+        let want = marching_cubes_cpu(&coords, &tsdf, dims, origin, vs).unwrap();
+        compare(&format!("random, nan {nan_frac}: GPU vs CPU"), &got, &want);
+        let dense = dense_volume(&coords, &tsdf, dims).unwrap();
+        let f64_twin =
+            marching_cubes_volume_cpu_with(&dense, dims, origin, vs, Precision::F64).unwrap();
+        let (tilings, kinds) = lewiner_census(&dense, dims, Precision::F32);
+        let interior = interior_count(&got, origin, vs);
+        println!(
+            "random, nan {nan_frac}: {} vertices ({interior} interior), {} faces; cells plain / interior / empty {tilings:?}; finite cells per kind (plain, 6, 7, 10+12, 13) {kinds:?}",
+            got.vertices.len(),
+            got.faces.len()
+        );
+        assert_eq!(interior, tilings[1]);
+        assert!(interior > 50, "too few interior vertices to test them");
+        assert_eq!(f64_twin.vertices.len(), want.vertices.len());
+    }
+}
+
+#[test]
+fn mesh_lewiner_empty_case13() {
+    // A case-13 cell (inside corners 0, 3, 5, 6) whose face tests Lewiner's
+    // table marks impossible: it emits nothing, so only the edges it shares
+    // with a processed neighbour get vertices. Cell A (z = 0..1): the z = 0
+    // face has values ~1e-8, so |A·C − B·D| = 0.75e-16 < ε and it counts as
+    // joined; z = 1 is joined too (0.9·0.9 > 0.5·0.5); the four side faces
+    // are separated (e.g. x = 0: 0.5e-8·0.9 < 1e-8·0.5): two opposite joined
+    // faces, impossible. Cell B (z = 1..2) has the top layer outside: it
+    // shares A's z = 1 face (4 intersected edges) and adds the 2 vertical
+    // edges from its inside corners: 6 vertices (classic MC: 14).
+    let gpu = Gpu::with_storage(StorageMode::F32);
+    let ctx = &gpu.ctx;
+    let dims = [2u32, 2, 3];
+    let (ai, bo) = (0.5e-8f32, 1e-8f32);
+    // v = −T per corner of cell A (our numbering: bit 0 x, bit 1 y, bit 2 z).
+    let v = [ai, -bo, -bo, ai, -0.5, 0.9, 0.9, -0.5];
+    let mut vol = vec![-0.7f32; 12]; // T; the top layer (z = 2): outside
+    for (k, &x) in v.iter().enumerate() {
+        let (cx, cy, cz) = (k & 1, (k >> 1) & 1, k >> 2);
+        vol[(cx * 2 + cy) * 3 + cz] = -x;
+    }
+    for x in 0..2 {
+        for y in 0..2 {
+            vol[(x * 2 + y) * 3 + 2] = 0.7;
+        }
+    }
+    let want = marching_cubes_volume_cpu(&vol, dims, [0.0; 3], 1.0).unwrap();
+    assert_eq!(want.vertices.len(), 6);
+    let f64_twin =
+        marching_cubes_volume_cpu_with(&vol, dims, [0.0; 3], 1.0, Precision::F64).unwrap();
+    assert_eq!(f64_twin, want);
+    let (tilings, _) = lewiner_census(&vol, dims, Precision::F32);
+    assert_eq!(tilings, [1, 0, 1]);
+    let (coords, tsdf) = sparse_set(&vol, dims, 5);
+    let budget = MeshBudget::for_dims(dims, 64, 64);
+    let mut mc = MarchingCubes::new(ctx, budget).unwrap();
+    let inp = Inputs::new(ctx, coords.len(), 3);
+    inp.write(&coords, &tsdf);
+    let mut g = Graph::new("mesh_empty13");
+    mc.record(
+        &mut g,
+        &inp.coords,
+        &inp.tsdf,
+        &inp.count,
+        dims,
+        [0.0; 3],
+        1.0,
+    )
+    .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    compare("empty case 13", &mc.read_mesh().unwrap(), &want);
 }
 
 #[test]
