@@ -1,27 +1,40 @@
 #version 450
-// Classifies every grid point: the vertex edges it owns and, if it is the
-// minimum corner of a processed cell, the cell's case, corner finite mask and
-// emitted-triangle count (code layout in mc_common.glsl).
+// Classifies the grid points, in three specializations (MODE):
+//
+// 0: every grid point: the vertex edges it owns and, if it is the minimum
+//    corner of a processed cell, the cell's case, corner finite mask and
+//    classic triangle count (code layout in mc_common.glsl); the processed
+//    cells whose case needs Lewiner's tests are appended to a list.
+// 1: the listed cells (grid-stride, indirect): Lewiner's tests; a cell with
+//    the interior vertex gets MC_INTERIOR and its fan's triangle count, one
+//    that emits nothing (case 13) MC_EMPTY and no triangles.
+// 2: the listed empty cells: each of their edges keeps its vertex only if
+//    another processed, non-empty cell contains it.
+//
+// The tests run apart from mode 0 because lavapipe executes both sides of
+// every branch under a mask: inline they would cost every grid point.
 //
 // scikit-image rules (Lewiner, on -T, mask = !isnan(T)): the cell with
 // minimum corner c is processed iff T[c + (1,1,1)] is finite. An edge gets a
 // vertex iff its corners differ in sign, both are finite (a NaN corner would
 // give a NaN vertex, which the reference drops) and at least one of the (up
-// to 4) cells containing it is processed. A triangle is emitted iff its 3
-// edges have finite corners (the reference drops faces with NaN vertices).
-// Lewiner's tests (mc_common.glsl) decide the cells with an interior vertex
-// and the (case 13) cells that emit nothing, whose edges then need another
-// processed cell.
+// to 4) cells containing it is processed and not empty. A triangle is
+// emitted iff its 3 edges have finite corners (the reference drops faces
+// with NaN vertices).
 #include "mc_common.glsl"
 layout(local_size_x = 256) in;
+layout(constant_id = 0) const uint MODE = 0u;
 layout(std430, binding = 0) readonly buffer V { float vol[]; };
 layout(std430, binding = 1) readonly buffer Tab { uint tab[]; };
-layout(std430, binding = 2) writeonly buffer Code { uint code[]; };
+layout(std430, binding = 2) buffer Code { uint code[]; };
+layout(std430, binding = 3) buffer L { uint list[]; };
+layout(std430, binding = 4) buffer LC { uint lcount[]; };
 layout(push_constant) uniform Push {
     uint nx;
     uint ny;
     uint nz;
     uint n;
+    uint cap;
 } p;
 
 bool processed(uvec3 c) {
@@ -32,45 +45,11 @@ bool processed(uvec3 c) {
     return mc_finite(vol[((c.x + 1u) * p.ny + c.y + 1u) * p.nz + c.z + 1u]);
 }
 
-// Reads a cell's corners: values v = -T, case and finite mask.
-void corners(uint lin, out float v[8], out uint cs, out uint fin) {
-    cs = 0u;
-    fin = 0u;
-    for (uint k = 0u; k < 8u; k++) {
-        uint idx = lin + (k & 1u) * p.ny * p.nz + ((k >> 1) & 1u) * p.nz + (k >> 2);
-        float t = vol[idx];
-        v[k] = -t;
-        if (mc_inside(t)) {
-            cs |= 1u << k;
-        }
-        if (mc_finite(t)) {
-            fin |= 1u << k;
-        }
-    }
+uint corner_index(uint lin, uint k) {
+    return lin + (k & 1u) * p.ny * p.nz + ((k >> 1) & 1u) * p.nz + (k >> 2);
 }
 
-// A processed cell contributes its edges unless Lewiner emits nothing there
-// (case 13 only).
-bool emits(uvec3 c) {
-    if (!processed(c)) {
-        return false;
-    }
-    float v[8];
-    uint cs;
-    uint fin;
-    corners((c.x * p.ny + c.y) * p.nz + c.z, v, cs, fin);
-    uint w9 = tab[cs * MC_WORDS_PER_CASE + 9u];
-    if (((w9 >> 16) & 7u) != 4u) {
-        return true;
-    }
-    return mc_lewiner(cs, fin, v, w9) != 2u;
-}
-
-void main() {
-    uint lin = mc_group() * gl_WorkGroupSize.x + gl_LocalInvocationID.x;
-    if (lin >= p.n) {
-        return;
-    }
+void classify(uint lin) {
     uvec3 dims = uvec3(p.nx, p.ny, p.nz);
     uvec3 pt = uvec3(lin / (p.ny * p.nz), (lin / p.nz) % p.ny, lin % p.nz);
     uvec3 strides = uvec3(p.ny * p.nz, p.nz, 1u);
@@ -99,7 +78,7 @@ void main() {
             uvec3 cell = pt;
             cell[u] -= du;
             cell[v] -= dv;
-            any_cell = any_cell || emits(cell);
+            any_cell = any_cell || processed(cell);
         }
         if (any_cell) {
             c |= 1u << a;
@@ -108,19 +87,20 @@ void main() {
 
     // The cell at this minimum corner.
     if (processed(pt)) {
-        float v[8];
-        uint cs;
-        uint fin;
-        corners(lin, v, cs, fin);
-        uint base = cs * MC_WORDS_PER_CASE;
-        uint tiling = mc_lewiner(cs, fin, v, tab[base + 9u]);
-        uint nt = tiling == 0u ? tab[base] & 255u : 0u;
-        uint emitted = 0u;
-        if (tiling == 1u) {
-            // Fan around the interior vertex: one triangle per edge.
-            emitted = uint(bitCount((tab[base] >> 8) & 4095u));
-            c |= MC_INTERIOR;
+        uint cs = 0u;
+        uint fin = 0u;
+        for (uint k = 0u; k < 8u; k++) {
+            float t = vol[corner_index(lin, k)];
+            if (mc_inside(t)) {
+                cs |= 1u << k;
+            }
+            if (mc_finite(t)) {
+                fin |= 1u << k;
+            }
         }
+        uint base = cs * MC_WORDS_PER_CASE;
+        uint nt = tab[base] & 255u;
+        uint emitted = 0u;
         for (uint t = 0u; t < nt; t++) {
             bool ok = true;
             for (uint j = 0u; j < 3u; j++) {
@@ -133,6 +113,87 @@ void main() {
             emitted += ok ? 1u : 0u;
         }
         c |= (cs << 3) | (emitted << 11) | (fin << 16);
+        if (mc_lewiner_kind(tab[base + MC_LEWINER_WORD]) != 0u) {
+            uint slot = atomicAdd(lcount[0], 1u);
+            if (slot < p.cap) {
+                list[slot] = lin;
+            }
+        }
     }
     code[lin] = c;
+}
+
+void decide(uint lin) {
+    uint c = code[lin];
+    uint cs = (c >> 3) & 255u;
+    uint fin = (c >> 16) & 255u;
+    float v[8];
+    for (uint k = 0u; k < 8u; k++) {
+        v[k] = -vol[corner_index(lin, k)];
+    }
+    uint w = tab[cs * MC_WORDS_PER_CASE + MC_LEWINER_WORD];
+    uint t = mc_lewiner(cs, fin, v, w);
+    if (t == 1u) {
+        code[lin] = (c & ~(31u << 11)) | (((w >> 16) & 31u) << 11) | MC_INTERIOR;
+    } else if (t == 2u) {
+        code[lin] = (c & ~(31u << 11)) | MC_EMPTY;
+    }
+}
+
+void fix_edges(uint lin) {
+    uint c = code[lin];
+    if ((c & MC_EMPTY) == 0u) {
+        return;
+    }
+    uint cs = (c >> 3) & 255u;
+    uint fin = (c >> 16) & 255u;
+    uvec3 pt = uvec3(lin / (p.ny * p.nz), (lin / p.nz) % p.ny, lin % p.nz);
+    uint edges = (tab[cs * MC_WORDS_PER_CASE] >> 8) & 4095u;
+    for (uint e = 0u; e < 12u; e++) {
+        uint a = e >> 2;
+        uint lo = mc_edge_lo(e);
+        uint hi = lo | (1u << a);
+        if (((edges >> e) & 1u) == 0u || ((fin >> lo) & 1u) == 0u || ((fin >> hi) & 1u) == 0u) {
+            continue;
+        }
+        uvec3 owner = pt + uvec3(lo & 1u, (lo >> 1) & 1u, lo >> 2);
+        uint u = mc_other0(a);
+        uint v = mc_other1(a);
+        bool keep = false;
+        for (uint d = 0u; d < 4u; d++) {
+            uint du = d & 1u;
+            uint dv = d >> 1;
+            if (owner[u] < du || owner[v] < dv) {
+                continue;
+            }
+            uvec3 cell = owner;
+            cell[u] -= du;
+            cell[v] -= dv;
+            uint cl = (cell.x * p.ny + cell.y) * p.nz + cell.z;
+            keep = keep || (processed(cell) && (code[cl] & MC_EMPTY) == 0u);
+        }
+        if (!keep) {
+            atomicAnd(code[(owner.x * p.ny + owner.y) * p.nz + owner.z], ~(1u << a));
+        }
+    }
+}
+
+void main() {
+    uint mode = MODE;
+    if (mode == 0u) {
+        uint lin = mc_group() * gl_WorkGroupSize.x + gl_LocalInvocationID.x;
+        if (lin < p.n) {
+            classify(lin);
+        }
+        return;
+    }
+    uint n = min(lcount[0], p.cap);
+    uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
+    for (uint i = gl_GlobalInvocationID.x; i < n; i += step) {
+        if (mode == 1u) {
+            decide(list[i]);
+        } else {
+            fix_edges(list[i]);
+        }
+    }
 }

@@ -11,13 +11,19 @@
 //   bits 11..16  number of emitted triangles of the cell
 //   bits 16..24  finite mask of the cell's 8 corners
 //   bit  24      the cell has Lewiner's interior vertex (owned by the point,
-//                after its edge vertices; the cell's triangles are then a fan
-//                around it, one per intersected edge)
-// Case table: MC_WORDS_PER_CASE words per case (CaseTable::gpu_words).
+//                after its edge vertices; the cell's triangles are then the
+//                table's fan around it, one per intersected edge)
+//   bit  25      Lewiner emits nothing in the cell (case 13)
+// Case table: MC_WORDS_PER_CASE words per case (CaseTable::gpu_words): word
+// 0 count | edges << 8, words 1.. classic triangles, word MC_LEWINER_WORD
+// the Lewiner data, words MC_FAN_WORD.. the fan (edge 12 = the centre).
 #include "common.glsl"
 
-#define MC_WORDS_PER_CASE 10u
+#define MC_WORDS_PER_CASE 16u
+#define MC_LEWINER_WORD 8u
+#define MC_FAN_WORD 9u
 #define MC_INTERIOR (1u << 24)
+#define MC_EMPTY (1u << 25)
 
 // scikit-image's FLT_EPSILON (np.spacing(1.0)).
 const float MC_EPS = 2.220446049250313e-16;
@@ -56,6 +62,7 @@ uint mc_active(uint code) {
     return ((code & 7u) != 0u || ((code >> 11) & 31u) != 0u) ? 1u : 0u;
 }
 uint mc_nverts(uint code) { return uint(bitCount(code & 7u)) + ((code >> 24) & 1u); }
+uint mc_ntris(uint code) { return (code >> 11) & 31u; }
 
 // Lewiner's face test (tables::face_test) on face f of corner values v = -T:
 // positive: the inside corners are joined across the face (saddle >= 0, a
@@ -125,19 +132,18 @@ uint mc_case13(uint cs, uint j) {
 }
 
 // Lewiner's tiling class of a processed cell (tables::lewiner_tiling):
-// 0 plain, 1 interior vertex (needs all corners finite), 2 empty. w9 = word
-// 9 of the case's table entry.
-uint mc_lewiner(uint cs, uint fin, float v[8], uint w9) {
-    uint kind = (w9 >> 16) & 7u;
-    if (kind == 0u) {
-        return 0u;
-    }
-    bool minority = ((w9 >> 19) & 1u) != 0u;
-    uint amb = (w9 >> 25) & 63u;
+// 0 plain, 1 interior vertex (needs all corners finite), 2 empty. w = word
+// MC_LEWINER_WORD of the case's table entry.
+uint mc_lewiner_kind(uint w) { return w & 7u; }
+
+uint mc_lewiner(uint cs, uint fin, float v[8], uint w) {
+    uint kind = mc_lewiner_kind(w);
+    bool minority = ((w >> 3) & 1u) != 0u;
+    uint amb = (w >> 9) & 63u;
     uint t = 0u;
     if (kind == 1u) {
         uint f = uint(findLSB(amb));
-        if (!mc_face_test(v, f, minority) && !mc_case6_interior(v, (w9 >> 20) & 7u, (w9 >> 23) & 3u, minority)) {
+        if (!mc_face_test(v, f, minority) && !mc_case6_interior(v, (w >> 4) & 7u, (w >> 7) & 3u, minority)) {
             t = 1u;
         }
     } else if (kind == 2u) {
@@ -152,7 +158,7 @@ uint mc_lewiner(uint cs, uint fin, float v[8], uint w9) {
         uint f0 = uint(findLSB(amb));
         uint f1 = uint(findMSB(amb));
         t = mc_face_test(v, f0, true) != mc_face_test(v, f1, true) ? 1u : 0u;
-    } else {
+    } else if (kind == 4u) {
         uint j = 0u;
         for (uint f = 0u; f < 6u; f++) {
             if (mc_face_test(v, f, true)) {
@@ -166,4 +172,3 @@ uint mc_lewiner(uint cs, uint fin, float v[8], uint w9) {
     }
     return t;
 }
-uint mc_ntris(uint code) { return (code >> 11) & 31u; }

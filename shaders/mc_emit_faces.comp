@@ -19,14 +19,6 @@ layout(push_constant) uniform Push {
     uint max_faces;
 } p;
 
-// Index of the vertex on edge e of the cell at point lin.
-uint edge_vertex(uint lin, uint e, uvec3 strides) {
-    uint a = e >> 2;
-    uint lo = mc_edge_lo(e);
-    uint owner = lin + (lo & 1u) * strides.x + ((lo >> 1) & 1u) * strides.y + (lo >> 2) * strides.z;
-    return vbase[owner] + uint(bitCount(code[owner] & ((1u << a) - 1u)));
-}
-
 void main() {
     uint n = min(totals[0], p.max_active);
     uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
@@ -42,32 +34,22 @@ void main() {
         uint cs = (c >> 3) & 255u;
         uint fin = (c >> 16) & 255u;
         uint base = cs * MC_WORDS_PER_CASE;
-        if ((c & MC_INTERIOR) != 0u) {
-            // Fan around the interior vertex (all corners finite): edge e,
-            // its loop successor, the centre, for the edges in order.
-            uint centre = vbase[lin] + uint(bitCount(c & 7u));
-            uint edges = (tab[base] >> 8) & 4095u;
-            for (uint e = 0u; e < 12u; e++) {
-                if (((edges >> e) & 1u) == 0u) {
-                    continue;
-                }
-                uint nx = (tab[base + 8u + (e >> 3)] >> (4u * (e & 7u))) & 15u;
-                if (tb < p.max_faces) {
-                    faces[3u * tb] = edge_vertex(lin, e, strides);
-                    faces[3u * tb + 1u] = edge_vertex(lin, nx, strides);
-                    faces[3u * tb + 2u] = centre;
-                }
-                tb++;
-            }
-            continue;
-        }
-        uint nt = tab[base] & 255u;
+        // The classic triangles, or the fan around the interior vertex
+        // (edge 12 = the centre, owned by this point after its edges).
+        bool fan = (c & MC_INTERIOR) != 0u;
+        uint first = fan ? MC_FAN_WORD : 1u;
+        uint nt = fan ? (tab[base + MC_LEWINER_WORD] >> 16) & 31u : tab[base] & 255u;
+        uint centre = vbase[lin] + uint(bitCount(c & 7u));
         for (uint t = 0u; t < nt; t++) {
             uint idx[3];
             bool ok = true;
             for (uint j = 0u; j < 3u; j++) {
                 uint k = 3u * t + j;
-                uint edge = (tab[base + 1u + k / 8u] >> (4u * (k % 8u))) & 15u;
+                uint edge = (tab[base + first + k / 8u] >> (4u * (k % 8u))) & 15u;
+                if (edge >= 12u) {
+                    idx[j] = centre;
+                    continue;
+                }
                 uint a = edge >> 2;
                 uint lo = mc_edge_lo(edge);
                 uint hi = lo | (1u << a);

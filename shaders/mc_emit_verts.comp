@@ -1,15 +1,23 @@
 #version 450
-// Emits the vertices of the active points (indirect, grid-stride): for each
-// owned edge (axis order x, y, z) the zero of -T interpolated linearly
-// between the two corners, t = |v0| / (|v0| + |v1|) (scikit-image's
-// 1/(eps + |v|) weighting, eps -> 0), in world units origin + size * index;
-// then, if the point's cell has Lewiner's interior vertex, scikit-image's
-// centre of mass of the 8 corners with weights 1 / (eps + |v|), summed in
-// Lewiner's corner order (tables::interior_vertex).
+// Emits vertices (indirect, grid-stride), in two specializations (MODE):
+//
+// 0: over the active points: for each owned edge (axis order x, y, z) the
+//    zero of -T interpolated linearly between the two corners,
+//    t = |v0| / (|v0| + |v1|) (scikit-image's 1/(eps + |v|) weighting,
+//    eps -> 0);
+// 1: over the Lewiner list (mc_classify), the cells with the interior
+//    vertex: scikit-image's centre of mass of the 8 corners with weights
+//    1 / (eps + |v|), summed in Lewiner's corner order
+//    (tables::interior_vertex), at index vbase + owned edges.
+//
+// In world units origin + size * index. Binding 0 holds the count (active
+// points / list length) at element 0, binding 1 the items (active points as
+// (point, first triangle) pairs / listed points).
 #include "mc_common.glsl"
 layout(local_size_x = 256) in;
+layout(constant_id = 0) const uint MODE = 0u;
 layout(std430, binding = 0) readonly buffer T { uint totals[]; };
-layout(std430, binding = 1) readonly buffer A { uvec2 act[]; };
+layout(std430, binding = 1) readonly buffer A { uint items[]; };
 layout(std430, binding = 2) readonly buffer Code { uint code[]; };
 layout(std430, binding = 3) readonly buffer VB { uint vbase[]; };
 layout(std430, binding = 4) readonly buffer V { float vol[]; };
@@ -26,49 +34,48 @@ layout(push_constant) uniform Push {
     float voxel_size;
 } p;
 
+void put(uint vb, vec3 q) {
+    if (vb < p.max_verts) {
+        vec3 w = vec3(p.ox, p.oy, p.oz) + p.voxel_size * q;
+        verts[3u * vb] = w.x;
+        verts[3u * vb + 1u] = w.y;
+        verts[3u * vb + 2u] = w.z;
+    }
+}
+
 void main() {
+    uint mode = MODE;
     uint n = min(totals[0], p.max_active);
     uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
     uvec3 strides = uvec3(p.ny * p.nz, p.nz, 1u);
-    vec3 origin = vec3(p.ox, p.oy, p.oz);
     for (uint i = gl_GlobalInvocationID.x; i < n; i += step) {
-        uint lin = act[i].x;
+        uint lin = mode == 0u ? items[2u * i] : items[i];
         uint c = code[lin];
         uint vb = vbase[lin];
         vec3 pt = vec3(uvec3(lin / (p.ny * p.nz), (lin / p.nz) % p.ny, lin % p.nz));
-        float v0 = abs(vol[lin]);
-        for (uint a = 0u; a < 3u; a++) {
-            if ((c & (1u << a)) == 0u) {
-                continue;
+        if (mode == 0u) {
+            float v0 = abs(vol[lin]);
+            for (uint a = 0u; a < 3u; a++) {
+                if ((c & (1u << a)) == 0u) {
+                    continue;
+                }
+                float v1 = abs(vol[lin + strides[a]]);
+                vec3 q = pt;
+                q[a] += v0 / (v0 + v1);
+                put(vb, q);
+                vb++;
             }
-            float v1 = abs(vol[lin + strides[a]]);
-            vec3 q = pt;
-            q[a] += v0 / (v0 + v1);
-            if (vb < p.max_verts) {
-                vec3 w = origin + p.voxel_size * q;
-                verts[3u * vb] = w.x;
-                verts[3u * vb + 1u] = w.y;
-                verts[3u * vb + 2u] = w.z;
-            }
-            vb++;
-        }
-        if ((c & MC_INTERIOR) != 0u) {
+        } else if ((c & MC_INTERIOR) != 0u) {
             vec3 f = vec3(0.0);
             float ff = 0.0;
-            for (uint i = 0u; i < 8u; i++) {
-                uint k = MC_LEWINER_CORNER[i];
+            for (uint j = 0u; j < 8u; j++) {
+                uint k = MC_LEWINER_CORNER[j];
                 uint idx = lin + (k & 1u) * strides.x + ((k >> 1) & 1u) * strides.y + (k >> 2) * strides.z;
                 precise float w = 1.0 / (MC_EPS + abs(vol[idx]));
                 ff += w;
                 f += vec3(uvec3(k & 1u, (k >> 1) & 1u, k >> 2)) * w;
             }
-            vec3 q = pt + f / ff;
-            if (vb < p.max_verts) {
-                vec3 w = origin + p.voxel_size * q;
-                verts[3u * vb] = w.x;
-                verts[3u * vb + 1u] = w.y;
-                verts[3u * vb + 2u] = w.z;
-            }
+            put(vb + uint(bitCount(c & 7u)), pt + f / ff);
         }
     }
 }

@@ -1037,4 +1037,59 @@ fn mesh_case_a_structure_and_timing() {
         sv.len() / 3
     );
     assert!(found as f64 >= 0.999 * on_edge as f64);
+
+    // Lewiner on the sign-only volume: every ambiguous face is degenerate
+    // (A·C = B·D), which Lewiner counts as joined, so no cell gets the
+    // interior vertex; the real decisions need the TSDF values, which the
+    // golden does not have. What the signs do fix: the interior vertices
+    // can only be in finite cells of cases 7, 10, 12, 13 (6.1.2 never
+    // happens), and every off-grid golden sample must lie in such a cell.
+    let vol = mc.read_volume().unwrap();
+    let (tilings, kinds) = lewiner_census(&vol, dims, Precision::F32);
+    let capable = kinds[2] + kinds[3] + kinds[4];
+    println!(
+        "Lewiner on the signs: processed cells plain / interior / empty {tilings:?}; finite cells per kind (plain, case 6, 7, 10+12, 13) {kinds:?}: at most {capable} interior vertices possible, the golden has {missing} more vertices than our edge set"
+    );
+    assert_eq!(tilings[1], 0);
+    assert!(capable as f64 >= missing);
+    let d = dims.map(|v| v as usize);
+    let lt = tables::lewiner_table();
+    let (mut in_capable, mut off) = (0, 0);
+    for v in sv.chunks(3) {
+        let a: Vec<f64> = (0..3)
+            .map(|k| (f64::from(v[k]) - f64::from(origin[k])) / 0.04)
+            .collect();
+        if (0..3)
+            .filter(|&k| (a[k] - a[k].round()).abs() > 2e-3)
+            .count()
+            < 2
+        {
+            continue;
+        }
+        off += 1;
+        let c: Vec<usize> = a.iter().map(|x| x.floor() as usize).collect();
+        let (mut case, mut fin) = (0usize, 0u32);
+        for k in 0..8 {
+            let o = tables::corner_offset(k);
+            let t = vol[((c[0] + o[0] as usize) * d[1] + c[1] + o[1] as usize) * d[2]
+                + c[2]
+                + o[2] as usize];
+            if t < 0.0 {
+                case |= 1 << k;
+            }
+            if !t.is_nan() {
+                fin |= 1 << k;
+            }
+        }
+        let kind = lt[case].kind as usize;
+        if fin == 255 && (2..=4).contains(&kind) {
+            in_capable += 1;
+        }
+    }
+    println!(
+        "golden sample: {in_capable} of its {off} off-grid vertices lie in finite case 7/10/12/13 cells; estimated interior share {:.3} % (sample) vs {:.3} % (counts)",
+        100.0 * off as f64 / (sv.len() / 3) as f64,
+        100.0 * missing / gv
+    );
+    assert_eq!(in_capable, off);
 }

@@ -70,8 +70,10 @@ pub struct ClassifyPush {
     pub ny: u32,
     pub nz: u32,
     pub n: u32,
+    /// Capacity of the Lewiner cell list.
+    pub cap: u32,
 }
-const _: () = assert!(std::mem::size_of::<ClassifyPush>() == 16);
+const _: () = assert!(std::mem::size_of::<ClassifyPush>() == 20);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -137,7 +139,15 @@ const SCATTER_ACCESS: [Access; 5] = [
     Access::Write,
     Access::ReadWrite,
 ];
-const CLASSIFY_ACCESS: [Access; 3] = [Access::Read, Access::Read, Access::Write];
+/// mc_classify (every MODE: 0 classify, 1 Lewiner tests, 2 edges of empty
+/// cells): volume, table, codes, Lewiner list, list count.
+const CLASSIFY_ACCESS: [Access; 5] = [
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+    Access::ReadWrite,
+    Access::ReadWrite,
+];
 const REDUCE_ACCESS: [Access; 2] = [Access::Read, Access::Write];
 const BLOCKS_ACCESS: [Access; 3] = [Access::Read, Access::Write, Access::Write];
 const COMPACT_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Write, Access::Write];
@@ -179,11 +189,13 @@ struct Recorded {
 struct Pipelines {
     args: Arc<Pipeline>,
     scatter: Arc<Pipeline>,
-    classify: Arc<Pipeline>,
+    /// mc_classify specialized per MODE.
+    classify: [Arc<Pipeline>; 3],
     reduce: Arc<Pipeline>,
     blocks: Arc<Pipeline>,
     compact: Arc<Pipeline>,
-    verts: Arc<Pipeline>,
+    /// mc_emit_verts: edge vertices, interior vertices.
+    verts: [Arc<Pipeline>; 2],
     faces: Arc<Pipeline>,
 }
 
@@ -203,7 +215,11 @@ pub struct MarchingCubes {
     table: Tensor,
     counters: Tensor,
     status: Tensor,
-    args: [Arc<Buffer>; 3],
+    /// Processed cells whose case needs Lewiner's tests (points), and their
+    /// count (element 0, unclamped).
+    lewiner_cells: Tensor,
+    lewiner_count: Tensor,
+    args: [Arc<Buffer>; 4],
     recorded: Option<Recorded>,
 }
 
@@ -227,14 +243,20 @@ fn grid(groups: u64) -> Result<Dispatch> {
 impl MarchingCubes {
     pub fn new(ctx: &Arc<Context>, budget: MeshBudget) -> Result<MarchingCubes> {
         let items = [(0, SpecValue::U32(SCAN_ITEMS))];
+        let mode = |m: u32| [(0, SpecValue::U32(m))];
+        let classify = |m: u32| {
+            pipeline::<ClassifyPush>(ctx, &registry::MC_CLASSIFY, &CLASSIFY_ACCESS, &mode(m))
+        };
+        let verts =
+            |m: u32| pipeline::<VertsPush>(ctx, &registry::MC_EMIT_VERTS, &VERTS_ACCESS, &mode(m));
         let p = Pipelines {
             args: pipeline::<ArgsPush>(ctx, &registry::MC_ARGS, &ARGS_ACCESS, &[])?,
             scatter: pipeline::<ScatterPush>(ctx, &registry::MC_SCATTER, &SCATTER_ACCESS, &[])?,
-            classify: pipeline::<ClassifyPush>(ctx, &registry::MC_CLASSIFY, &CLASSIFY_ACCESS, &[])?,
+            classify: [classify(0)?, classify(1)?, classify(2)?],
             reduce: pipeline::<ReducePush>(ctx, &registry::MC_SCAN_REDUCE, &REDUCE_ACCESS, &items)?,
             blocks: pipeline::<BlocksPush>(ctx, &registry::MC_SCAN_BLOCKS, &BLOCKS_ACCESS, &[])?,
             compact: pipeline::<CompactPush>(ctx, &registry::MC_COMPACT, &COMPACT_ACCESS, &items)?,
-            verts: pipeline::<VertsPush>(ctx, &registry::MC_EMIT_VERTS, &VERTS_ACCESS, &[])?,
+            verts: [verts(0)?, verts(1)?],
             faces: pipeline::<FacesPush>(ctx, &registry::MC_EMIT_FACES, &FACES_ACCESS, &[])?,
         };
         let points = budget.max_points.max(1);
@@ -262,10 +284,18 @@ impl MarchingCubes {
             table,
             counters: Tensor::new(ctx, "mc.counters", &[COUNTERS], DType::U32)?,
             status: Tensor::new(ctx, "mc.status", &[STATUS], DType::U32)?,
+            lewiner_cells: Tensor::new(
+                ctx,
+                "mc.lewiner_cells",
+                &[budget.max_active()],
+                DType::U32,
+            )?,
+            lewiner_count: Tensor::new(ctx, "mc.lewiner_count", &[4], DType::U32)?,
             args: [
                 indirect::args_buffer(ctx, "mc.scatter_args")?,
                 indirect::args_buffer(ctx, "mc.verts_args")?,
                 indirect::args_buffer(ctx, "mc.faces_args")?,
+                indirect::args_buffer(ctx, "mc.lewiner_args")?,
             ],
             ctx: ctx.clone(),
             budget,
@@ -365,6 +395,7 @@ impl MarchingCubes {
         };
 
         g.fill("mc.zero_status", (&self.status).into(), 0)?;
+        g.fill("mc.zero_lewiner_count", (&self.lewiner_count).into(), 0)?;
         g.fill("mc.fill_nan", vol.clone(), NAN_BITS)?;
 
         let wg_scatter = self.p.scatter.workgroup_size()[0];
@@ -398,14 +429,48 @@ impl MarchingCubes {
             },
             indirect(0),
         )?;
-        let wg_classify = self.p.classify.workgroup_size()[0];
+        let wg_classify = self.p.classify[0].workgroup_size()[0];
+        let classify_push = ClassifyPush {
+            nx,
+            ny,
+            nz,
+            n,
+            cap: max_active,
+        };
+        let classify_bind = [
+            vol.clone(),
+            (&self.table).into(),
+            code.clone(),
+            (&self.lewiner_cells).into(),
+            (&self.lewiner_count).into(),
+        ];
         g.dispatch(
             "mc.classify",
-            &self.p.classify,
-            &[vol.clone(), (&self.table).into(), code.clone()],
-            &ClassifyPush { nx, ny, nz, n },
+            &self.p.classify[0],
+            &classify_bind,
+            &classify_push,
             grid(u64::from(n.div_ceil(wg_classify)))?,
         )?;
+        g.dispatch(
+            "mc.lewiner_args",
+            &self.p.args,
+            &[(&self.lewiner_count).into(), args_at(3)],
+            &ArgsPush {
+                per_group: wg_classify,
+                count_index: 0,
+                cap: max_active,
+            },
+            Dispatch::Fixed([1, 1, 1]),
+        )?;
+        for (m, label) in [(1, "mc.lewiner_tests"), (2, "mc.lewiner_empty_edges")] {
+            g.dispatch(
+                label,
+                &self.p.classify[m],
+                &classify_bind,
+                &classify_push,
+                indirect(3),
+            )?;
+        }
         g.dispatch(
             "mc.scan_reduce",
             &self.p.reduce,
@@ -449,7 +514,7 @@ impl MarchingCubes {
             grid(u64::from(n_blocks))?,
         )?;
         let totals = Binding::from(&self.counters);
-        let wg_verts = self.p.verts.workgroup_size()[0];
+        let wg_verts = self.p.verts[0].workgroup_size()[0];
         let wg_faces = self.p.faces.workgroup_size()[0];
         for (i, (label, wg)) in [
             (1, ("mc.verts_args", wg_verts)),
@@ -467,27 +532,42 @@ impl MarchingCubes {
                 Dispatch::Fixed([1, 1, 1]),
             )?;
         }
+        let verts_push = VertsPush {
+            nx,
+            ny,
+            nz,
+            max_active,
+            max_verts,
+            origin,
+            voxel_size,
+        };
         g.dispatch(
             "mc.emit_verts",
-            &self.p.verts,
+            &self.p.verts[0],
             &[
                 totals.clone(),
                 (&self.active).into(),
                 code.clone(),
                 Binding::range(self.vbase.buffer(), 0, vol_bytes),
+                vol.clone(),
+                (&self.vertices).into(),
+            ],
+            &verts_push,
+            indirect(1),
+        )?;
+        g.dispatch(
+            "mc.emit_interior_verts",
+            &self.p.verts[1],
+            &[
+                (&self.lewiner_count).into(),
+                (&self.lewiner_cells).into(),
+                code.clone(),
+                Binding::range(self.vbase.buffer(), 0, vol_bytes),
                 vol,
                 (&self.vertices).into(),
             ],
-            &VertsPush {
-                nx,
-                ny,
-                nz,
-                max_active,
-                max_verts,
-                origin,
-                voxel_size,
-            },
-            indirect(1),
+            &verts_push,
+            indirect(3),
         )?;
         g.dispatch(
             "mc.emit_faces",
@@ -547,6 +627,14 @@ impl MarchingCubes {
                 what: "marching-cubes voxels (coordinate rows)".into(),
                 needed: u64::from(s[4]),
                 budget: u64::from(rec.cap),
+            });
+        }
+        let lc = self.lewiner_count.read_pod::<u32>()?;
+        if lc[0] as usize > self.budget.max_active() {
+            return Err(Error::Budget {
+                what: "marching-cubes cells needing Lewiner's tests".into(),
+                needed: u64::from(lc[0]),
+                budget: self.budget.max_active() as u64,
             });
         }
         let flags = c[3];
@@ -706,9 +794,9 @@ fn classify(
             Tiling::Empty => 0,
             Tiling::Interior => {
                 code |= CODE_INTERIOR;
-                case_table().cases[c.case as usize].edges.count_ones()
+                valid_triangles(c.case as usize, c.fin, true, words).count() as u32
             }
-            Tiling::Plain => valid_triangles(c.case as usize, c.fin, words).count() as u32,
+            Tiling::Plain => valid_triangles(c.case as usize, c.fin, false, words).count() as u32,
         };
         code |= (c.case << 3) | (emitted << 11) | (c.fin << 16);
     }
@@ -721,15 +809,32 @@ fn code_verts(c: u32) -> u32 {
     (c & 7).count_ones() + (c >> 24 & 1)
 }
 
-/// The case's triangles (GPU table layout) whose edges all have finite corners.
-fn valid_triangles(case: usize, fin: u32, words: &[u32]) -> impl Iterator<Item = [usize; 3]> + '_ {
+/// The case's triangles (GPU table layout) whose edges all have finite
+/// corners: the classic ones, or with `fan` those around the interior
+/// vertex (edge index [`tables::CENTRE`]; all corners are finite then).
+fn valid_triangles(
+    case: usize,
+    fin: u32,
+    fan: bool,
+    words: &[u32],
+) -> impl Iterator<Item = [usize; 3]> + '_ {
     let base = case * tables::GPU_WORDS_PER_CASE;
-    let nt = (words[base] & 255) as usize;
+    let (first, nt) = if fan {
+        (
+            tables::GPU_FAN_WORD,
+            ((words[base + tables::GPU_LEWINER_WORD] >> 16) & 31) as usize,
+        )
+    } else {
+        (tables::GPU_TRIS_WORD, (words[base] & 255) as usize)
+    };
     (0..nt).filter_map(move |t| {
         let mut tri = [0usize; 3];
         for (j, e) in tri.iter_mut().enumerate() {
             let n = 3 * t + j;
-            *e = ((words[base + 1 + n / 8] >> (4 * (n % 8))) & 15) as usize;
+            *e = ((words[base + first + n / 8] >> (4 * (n % 8))) & 15) as usize;
+            if *e == usize::from(tables::CENTRE) {
+                continue;
+            }
             let (lo, hi) = edge_corners(*e);
             if (fin >> lo) & 1 == 0 || (fin >> hi) & 1 == 0 {
                 return None;
@@ -845,21 +950,16 @@ fn mc_volume<F: Real>(
             continue;
         }
         let case = ((c >> 3) & 255) as usize;
-        if c & CODE_INTERIOR != 0 {
-            // Fan around the interior vertex over the boundary loops.
-            let centre = vbase[lin] + (c & 7).count_ones();
-            let next = tables::polygon_next(&case_table().cases[case]);
-            for (e, &nx) in next.iter().enumerate() {
-                if nx != u8::MAX {
-                    mesh.faces
-                        .push([edge_vertex(lin, e), edge_vertex(lin, nx as usize), centre]);
-                }
-            }
-            continue;
-        }
         let fin = (c >> 16) & 255;
-        for tri in valid_triangles(case, fin, &words) {
-            mesh.faces.push(tri.map(|e| edge_vertex(lin, e)));
+        let centre = vbase[lin] + (c & 7).count_ones();
+        for tri in valid_triangles(case, fin, c & CODE_INTERIOR != 0, &words) {
+            mesh.faces.push(tri.map(|e| {
+                if e == usize::from(tables::CENTRE) {
+                    centre
+                } else {
+                    edge_vertex(lin, e)
+                }
+            }));
         }
     }
     Ok(mesh)

@@ -303,11 +303,20 @@ pub fn case_table() -> &'static CaseTable {
 }
 
 /// u32 words per case in [`CaseTable::gpu_words`].
-pub const GPU_WORDS_PER_CASE: usize = 10;
+pub const GPU_WORDS_PER_CASE: usize = 16;
 
 /// Most triangles a case can hold in the GPU layout (words 1..8, 8 nibbles
 /// each).
 pub const GPU_MAX_TRIANGLES: usize = 7 * 8 / 3;
+
+/// First word of the classic triangles, of the Lewiner data and of the fan
+/// triangles in a case's GPU entry.
+pub const GPU_TRIS_WORD: usize = 1;
+pub const GPU_LEWINER_WORD: usize = 8;
+pub const GPU_FAN_WORD: usize = 9;
+
+/// Edge index standing for the cell's interior vertex in fan triangles.
+pub const CENTRE: u8 = 12;
 
 /// Loop successor of each intersected edge (the polygon order), `u8::MAX`
 /// for the others.
@@ -319,6 +328,17 @@ pub fn polygon_next(c: &Case) -> [u8; 12] {
         }
     }
     next
+}
+
+/// The fan of a case around the interior vertex: (e, successor, [`CENTRE`])
+/// for every intersected edge e in increasing order.
+pub fn fan_triangles(c: &Case) -> Vec<[u8; 3]> {
+    polygon_next(c)
+        .iter()
+        .enumerate()
+        .filter(|(_, &n)| n != u8::MAX)
+        .map(|(e, &n)| [e as u8, n, CENTRE])
+        .collect()
 }
 
 impl CaseTable {
@@ -335,31 +355,39 @@ impl CaseTable {
     /// count (bits 0..8) | intersected-edge mask << 8; words 1..8: the
     /// triangles' edge indices, one nibble each (nibble `n` in word
     /// `1 + n / 8`, bits `4 (n % 8)`), triangle `t` vertex `j` at nibble
-    /// `3t + j`; words 8, 9: the loop successor of edge `e` ([`polygon_next`])
-    /// at nibble `e` (word `8 + e / 8`), and in word 9 the Lewiner data
-    /// ([`LewinerCase`]): bits 16..19 kind, 19 minority inside, 20..23
-    /// reference start corner, 23..25 reference axis, 25..31 ambiguous faces.
+    /// `3t + j`; word 8: the Lewiner data ([`LewinerCase`]): bits 0..3 kind,
+    /// 3 minority inside, 4..7 reference start corner, 7..9 reference axis,
+    /// 9..15 ambiguous faces, 16..21 number of fan triangles; words 9..14:
+    /// the fan around the interior vertex in the same nibble layout, one
+    /// triangle (e, loop successor of e, [`CENTRE`]) per intersected edge e
+    /// in increasing order (oriented as the loop, like the classic fan).
     pub fn gpu_words(&self) -> Vec<u32> {
         let mut w = vec![0u32; 256 * GPU_WORDS_PER_CASE];
         for (ci, c) in self.cases.iter().enumerate() {
             let base = ci * GPU_WORDS_PER_CASE;
             let nt = c.triangles.len().min(GPU_MAX_TRIANGLES);
             w[base] = nt as u32 | (u32::from(c.edges) << 8);
+            let mut put = |first: usize, n: usize, e: u8| {
+                w[base + first + n / 8] |= u32::from(e) << (4 * (n % 8));
+            };
             for (t, tri) in c.triangles.iter().take(nt).enumerate() {
                 for (j, &e) in tri.iter().enumerate() {
-                    let n = 3 * t + j;
-                    w[base + 1 + n / 8] |= u32::from(e) << (4 * (n % 8));
+                    put(GPU_TRIS_WORD, 3 * t + j, e);
                 }
             }
-            for (e, &nx) in polygon_next(c).iter().enumerate() {
-                w[base + 8 + e / 8] |= u32::from(nx & 15) << (4 * (e % 8));
+            let fan = fan_triangles(c);
+            for (t, tri) in fan.iter().enumerate() {
+                for (j, &e) in tri.iter().enumerate() {
+                    put(GPU_FAN_WORD, 3 * t + j, e);
+                }
             }
             let l = &lewiner_table()[ci];
-            w[base + 9] |= (l.kind as u32) << 16
-                | u32::from(l.minority_inside) << 19
-                | u32::from(l.ref_start) << 20
-                | u32::from(l.ref_axis) << 23
-                | u32::from(l.ambiguous) << 25;
+            w[base + GPU_LEWINER_WORD] = (l.kind as u32)
+                | u32::from(l.minority_inside) << 3
+                | u32::from(l.ref_start) << 4
+                | u32::from(l.ref_axis) << 7
+                | u32::from(l.ambiguous) << 9
+                | (fan.len() as u32) << 16;
         }
         w
     }
