@@ -1002,17 +1002,24 @@ fn mesh_case_a_structure_and_timing() {
     assert!(missing >= 0.0 && missing < 0.01 * gv);
 
     // Every sampled golden vertex that lies on a grid edge lies on one of ours.
-    let ours: HashSet<[i64; 3]> = mesh
+    let ours: HashMap<[i64; 3], usize> = mesh
         .vertices
         .iter()
-        .map(|v| {
-            [0, 1, 2]
-                .map(|k| ((f64::from(v[k]) - f64::from(origin[k])) / 0.04 * 2.0).round() as i64)
+        .enumerate()
+        .map(|(i, v)| {
+            (
+                [0, 1, 2].map(|k| {
+                    ((f64::from(v[k]) - f64::from(origin[k])) / 0.04 * 2.0).round() as i64
+                }),
+                i,
+            )
         })
         .collect();
+    let sidx = golden.int("mesh.sample_vert_idx").unwrap().data;
+    let mut order: Vec<(i64, usize)> = Vec::new();
     let sv = golden.f32("mesh.sample_verts").unwrap().data;
     let (mut on_edge, mut found, mut interior) = (0, 0, 0);
-    for v in sv.chunks(3) {
+    for (j, v) in sv.chunks(3).enumerate() {
         let a: Vec<f64> = (0..3)
             .map(|k| (f64::from(v[k]) - f64::from(origin[k])) / 0.04)
             .collect();
@@ -1024,8 +1031,9 @@ fn mesh_case_a_structure_and_timing() {
                 on_edge += 1;
                 let mut key = [0, 1, 2].map(|k| 2 * a[k].round() as i64);
                 key[*axis] = 2 * a[*axis].floor() as i64 + 1;
-                if ours.contains(&key) {
+                if let Some(&i) = ours.get(&key) {
                     found += 1;
+                    order.push((sidx[j], i));
                 }
             }
             [] => {}
@@ -1037,6 +1045,20 @@ fn mesh_case_a_structure_and_timing() {
         sv.len() / 3
     );
     assert!(found as f64 >= 0.999 * on_edge as f64);
+    // Vertex order: scikit-image numbers a vertex when the first cell (in
+    // the same cell order) uses it, in Lewiner's tiling order; ours by
+    // owning grid point. Compare the indices of the matched samples.
+    order.sort();
+    let inversions = order.windows(2).filter(|w| w[1].1 < w[0].1).count();
+    let mut diffs: Vec<i64> = order.iter().map(|&(g, o)| (g - o as i64).abs()).collect();
+    diffs.sort();
+    let same = diffs.iter().filter(|&&d| d == 0).count();
+    println!(
+        "vertex order vs the golden's (matched samples, sorted by golden index): {inversions} of {} neighbours out of order; |index difference| median {}, max {}; {same} equal",
+        order.len().saturating_sub(1),
+        diffs.get(diffs.len() / 2).copied().unwrap_or(0),
+        diffs.last().copied().unwrap_or(0)
+    );
 
     // Lewiner on the sign-only volume: every ambiguous face is degenerate
     // (A·C = B·D), which Lewiner counts as joined, so no cell gets the

@@ -24,15 +24,24 @@
 //! * face winding as `gradient_direction = "descent"`: the right-hand normal
 //!   `(b − a) × (c − a)` points to increasing −T (into T < 0).
 //!
-//! **Difference from Lewiner.** The triangulation is classic marching cubes
-//! with a procedurally generated table and a fixed face ambiguity rule
-//! (inside corners separated; [`tables`]). Lewiner resolves ambiguous faces
-//! and cell interiors with tests on the values and adds an interior vertex
-//! for some of them (about 0.4 % of the case-a vertices, which a TSDF dense
-//! enough to matter never has on a grid edge). So this vertex set is exactly
-//! the reference's grid-edge vertices; the reference's interior vertices are
-//! missing, and faces differ only inside ambiguous cells (face counts differ
-//! slightly; an empty surface gives an empty mesh where scikit-image raises).
+//! **Lewiner's vertex set.** A processed cell whose case is ambiguous gets
+//! Lewiner's tests ([`tables::lewiner_tiling`], the decisions of
+//! scikit-image's implementation): cases 7, 10, 12 and 13 by face tests
+//! (the sign of A·C − B·D on an ambiguous face, degenerate counted as
+//! joined), case 6 also by its interior test. Tilings 7.3, 10.2, 12.2, 13.3
+//! and 13.4 (and complements) add Lewiner's interior vertex, at the centre
+//! of mass of the 8 corners with weights 1 / (ε + |v|) (ε = 2.2e-16), and
+//! only when all 8 corners are finite (otherwise the reference's is NaN and
+//! dropped); case-13 face-test sets that Lewiner's table marks impossible
+//! emit nothing, so their edges get a vertex only from a neighbouring cell.
+//! With that the vertex set equals scikit-image's (checked against it on
+//! random volumes with NaN holes; f64 twin = the reference's precision, f32
+//! twin = the GPU's). **Triangles**: classic marching cubes with a fixed face
+//! rule (inside corners separated), and in the cells with the interior
+//! vertex a fan around it over the same boundary loops (watertight); Lewiner
+//! resolves the faces by their tests, so face counts differ (~2 % on random
+//! volumes). **Order**: ours is by owning grid point (below); scikit-image's
+//! is by the first cell that uses a vertex, in Lewiner's tiling order.
 //!
 //! # GPU pipeline ([`MarchingCubes`]; all in one recorded graph, no readback)
 //!
@@ -42,16 +51,22 @@
 //! 2. `mc_classify`: per grid point, the vertex edges it *owns* (an edge
 //!    belongs to its low corner, so an edge shared by 4 cells is emitted
 //!    once) and, at a processed cell's minimum corner, its case, finite mask
-//!    and triangle count;
+//!    and triangle count; the cells whose case needs Lewiner's tests go to a
+//!    list, and two more specializations of the shader run the tests on it
+//!    (interior vertex: one more vertex for the point, the fan's triangle
+//!    count; empty: no triangles, and its edges re-checked) — apart, since
+//!    lavapipe executes every branch of a shader under a mask;
 //! 3. exclusive prefix sums of (active point, vertices, triangles) in three
 //!    passes (`mc_scan_reduce`, `mc_scan_blocks`, `mc_compact`) compacting the
 //!    active points in order; `mc_scan_blocks` also writes the totals and the
 //!    budget-overflow flags;
 //! 4. `mc_emit_verts` and `mc_emit_faces` over the active points, dispatched
-//!    indirectly with arguments written by the GPU (`mc_args`).
+//!    indirectly with arguments written by the GPU (`mc_args`); the interior
+//!    vertices by `mc_emit_verts` over the Lewiner list.
 //!
 //! The output order is deterministic (points in order lin = (x·ny + y)·nz + z,
-//! vertices in axis order, triangles in table order) and the CPU twin
+//! vertices in axis order then the cell's interior vertex, triangles in
+//! table order) and the CPU twin
 //! [`marching_cubes_cpu`] produces the same order, so counts and faces match
 //! exactly. After the submit, [`MarchingCubes::read_mesh`] reads the counts,
 //! turns overflows into [`crate::Error::Budget`] and reads the buffers back.
