@@ -4,10 +4,11 @@
 // 0: every grid point: the vertex edges it owns and, if it is the minimum
 //    corner of a processed cell, the cell's case, corner finite mask and
 //    classic triangle count (code layout in mc_common.glsl); the processed
-//    cells whose case needs Lewiner's tests are appended to a list.
-// 1: the listed cells (grid-stride, indirect): Lewiner's tests; a cell with
-//    the interior vertex gets MC_INTERIOR and its fan's triangle count, one
-//    that emits nothing (case 13) MC_EMPTY and no triangles.
+//    cells whose case has an ambiguous face are appended to a list.
+// 1: the listed cells (grid-stride, indirect): Lewiner's tests; the joined
+//    faces select the case's variant; a cell with the interior vertex gets
+//    MC_INTERIOR, one that emits nothing (case 13) MC_EMPTY; the triangle
+//    count is the variant's (without NaN vertices).
 // 2: the listed empty cells: each of their edges keeps its vertex only if
 //    another processed, non-empty cell contains it.
 //
@@ -36,6 +37,18 @@ layout(push_constant) uniform Push {
     uint n;
     uint cap;
 } p;
+
+// First word and count of a cell's triangles: the classic ones, or its
+// variant's (plain or with the interior vertex).
+uvec2 mc_triangles(uint cs, uint c) {
+    uint base = cs * MC_WORDS_PER_CASE;
+    uint vw = tab[base + MC_VARIANT_WORD];
+    if (vw == 0xffffffffu) {
+        return uvec2(base + 1u, tab[base] & 255u);
+    }
+    uint vb = mc_variant_base(c, vw);
+    return (c & MC_INTERIOR) != 0u ? uvec2(vb + 6u, (tab[vb] >> 8) & 255u) : uvec2(vb + 1u, tab[vb] & 255u);
+}
 
 bool processed(uvec3 c) {
     // c < dims - 1 on every axis and the far corner defined.
@@ -113,7 +126,7 @@ void classify(uint lin) {
             emitted += ok ? 1u : 0u;
         }
         c |= (cs << 3) | (emitted << 11) | (fin << 16);
-        if (mc_lewiner_kind(tab[base + MC_LEWINER_WORD]) != 0u) {
+        if (((tab[base + MC_LEWINER_WORD] >> 9) & 63u) != 0u) {
             uint slot = atomicAdd(lcount[0], 1u);
             if (slot < p.cap) {
                 list[slot] = lin;
@@ -131,13 +144,34 @@ void decide(uint lin) {
     for (uint k = 0u; k < 8u; k++) {
         v[k] = -vol[corner_index(lin, k)];
     }
-    uint w = tab[cs * MC_WORDS_PER_CASE + MC_LEWINER_WORD];
+    uint base = cs * MC_WORDS_PER_CASE;
+    uint w = tab[base + MC_LEWINER_WORD];
     uint t = mc_lewiner(cs, fin, v, w);
-    if (t == 1u) {
-        code[lin] = (c & ~(31u << 11)) | (((w >> 16) & 31u) << 11) | MC_INTERIOR;
-    } else if (t == 2u) {
-        code[lin] = (c & ~(31u << 11)) | MC_EMPTY;
+    c = (c & ~(31u << 11)) | (mc_lewiner_joined(cs, v, (w >> 9) & 63u) << MC_JOINED_SHIFT);
+    if (t == 2u) {
+        code[lin] = c | MC_EMPTY;
+        return;
     }
+    if (t == 1u) {
+        c |= MC_INTERIOR;
+    }
+    uvec2 src = mc_triangles(cs, c);
+    uint nt = src.y;
+    uint emitted = 0u;
+    for (uint i = 0u; i < nt; i++) {
+        bool ok = true;
+        for (uint j = 0u; j < 3u; j++) {
+            uint k = 3u * i + j;
+            uint e = (tab[src.x + k / 8u] >> (4u * (k % 8u))) & 15u;
+            if (e < 12u) {
+                uint lo = mc_edge_lo(e);
+                uint hi = lo | (1u << (e >> 2));
+                ok = ok && ((fin >> lo) & 1u) != 0u && ((fin >> hi) & 1u) != 0u;
+            }
+        }
+        emitted += ok ? 1u : 0u;
+    }
+    code[lin] = c | (emitted << 11);
 }
 
 void fix_edges(uint lin) {

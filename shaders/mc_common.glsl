@@ -14,16 +14,24 @@
 //                after its edge vertices; the cell's triangles are then the
 //                table's fan around it, one per intersected edge)
 //   bit  25      Lewiner emits nothing in the cell (case 13)
-// Case table: MC_WORDS_PER_CASE words per case (CaseTable::gpu_words): word
+//   bits 26..32  cells with an ambiguous face: the faces Lewiner joins
+//                (bit i = the i-th ambiguous face), which select the case's
+//                variant in the table
+// Case table (CaseTable::gpu_words): MC_WORDS_PER_CASE words per case: word
 // 0 count | edges << 8, words 1.. classic triangles, word MC_LEWINER_WORD
-// the Lewiner data, words MC_FAN_WORD.. the fan (edge 12 = the centre).
+// the Lewiner data, word MC_VARIANT_WORD the first variant (or ~0); then
+// MC_WORDS_PER_VARIANT words per variant: word 0 plain count | interior
+// count << 8, words 1.. plain triangles, words 6.. interior triangles
+// (edge 12 = the centre).
 #include "common.glsl"
 
 #define MC_WORDS_PER_CASE 16u
 #define MC_LEWINER_WORD 8u
-#define MC_FAN_WORD 9u
+#define MC_VARIANT_WORD 9u
+#define MC_WORDS_PER_VARIANT 12u
 #define MC_INTERIOR (1u << 24)
 #define MC_EMPTY (1u << 25)
+#define MC_JOINED_SHIFT 26u
 
 // scikit-image's FLT_EPSILON (np.spacing(1.0)).
 const float MC_EPS = 2.220446049250313e-16;
@@ -129,6 +137,29 @@ uint mc_case13(uint cs, uint j) {
         return ((cs >> corner) & 1u) != 0u ? 1u : 0u;
     }
     return 0u;
+}
+
+// The ambiguous faces (mask amb) whose inside corners Lewiner joins,
+// compressed (tables::lewiner_joined, tables::compress_joined).
+uint mc_lewiner_joined(uint cs, float v[8], uint amb) {
+    bool positive = bitCount(cs) <= 4;
+    uint j = 0u;
+    uint i = 0u;
+    for (uint f = 0u; f < 6u; f++) {
+        if (((amb >> f) & 1u) != 0u) {
+            if (mc_face_test(v, f, positive) == positive) {
+                j |= 1u << i;
+            }
+            i++;
+        }
+    }
+    return j;
+}
+
+// First word of a cell's variant entry (vw = its case's MC_VARIANT_WORD);
+// the shaders with the table pick their triangles with it (mc_triangles).
+uint mc_variant_base(uint c, uint vw) {
+    return 256u * MC_WORDS_PER_CASE + (vw + (c >> MC_JOINED_SHIFT)) * MC_WORDS_PER_VARIANT;
 }
 
 // Lewiner's tiling class of a processed cell (tables::lewiner_tiling):

@@ -19,6 +19,18 @@ layout(push_constant) uniform Push {
     uint max_faces;
 } p;
 
+// First word and count of a cell's triangles: the classic ones, or its
+// variant's (plain or with the interior vertex).
+uvec2 mc_triangles(uint cs, uint c) {
+    uint base = cs * MC_WORDS_PER_CASE;
+    uint vw = tab[base + MC_VARIANT_WORD];
+    if (vw == 0xffffffffu) {
+        return uvec2(base + 1u, tab[base] & 255u);
+    }
+    uint vb = mc_variant_base(c, vw);
+    return (c & MC_INTERIOR) != 0u ? uvec2(vb + 6u, (tab[vb] >> 8) & 255u) : uvec2(vb + 1u, tab[vb] & 255u);
+}
+
 void main() {
     uint n = min(totals[0], p.max_active);
     uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
@@ -34,18 +46,19 @@ void main() {
         uint cs = (c >> 3) & 255u;
         uint fin = (c >> 16) & 255u;
         uint base = cs * MC_WORDS_PER_CASE;
-        // The classic triangles, or the fan around the interior vertex
-        // (edge 12 = the centre, owned by this point after its edges).
-        bool fan = (c & MC_INTERIOR) != 0u;
-        uint first = fan ? MC_FAN_WORD : 1u;
-        uint nt = fan ? (tab[base + MC_LEWINER_WORD] >> 16) & 31u : tab[base] & 255u;
+        // The classic triangles, or the case's variant for the faces Lewiner
+        // joins, plain or around the interior vertex (edge 12 = the centre,
+        // owned by this point after its edges).
+        uvec2 src = mc_triangles(cs, c);
+        uint first = src.x;
+        uint nt = src.y;
         uint centre = vbase[lin] + uint(bitCount(c & 7u));
         for (uint t = 0u; t < nt; t++) {
             uint idx[3];
             bool ok = true;
             for (uint j = 0u; j < 3u; j++) {
                 uint k = 3u * t + j;
-                uint edge = (tab[base + first + k / 8u] >> (4u * (k % 8u))) & 15u;
+                uint edge = (tab[first + k / 8u] >> (4u * (k % 8u))) & 15u;
                 if (edge >= 12u) {
                     idx[j] = centre;
                     continue;

@@ -192,8 +192,72 @@ fn mesh_table_properties() {
         let (axis, side) = tables::FACES[f];
         assert!(q.iter().all(|&c| (c >> axis) & 1 == side));
     }
+    // Lewiner variants: with either decision on an ambiguous face, two
+    // cells sharing it still cut it with the same segments, reversed (the
+    // decision depends only on the face's values); every variant uses each
+    // intersected edge once and fans its loops.
+    for ci in 0..256usize {
+        for axis in 0..3 {
+            let fa = 2 * axis + 1;
+            if !tables::face_ambiguous(ci, fa) {
+                continue;
+            }
+            let mut cb = 0usize;
+            for c in 0..8 {
+                if (c >> axis) & 1 == 1 && (ci >> c) & 1 == 1 {
+                    cb |= 1 << (c ^ (1 << axis));
+                }
+            }
+            let map = |e: u8| {
+                let (lo, hi) = edge_corners(e as usize);
+                tables::edge_between(lo ^ (1 << axis), hi ^ (1 << axis)).unwrap() as u8
+            };
+            let a: HashSet<(u8, u8)> = tables::face_segments_rule(ci, fa, true)
+                .into_iter()
+                .map(|(x, y)| (map(y), map(x)))
+                .collect();
+            let b: HashSet<(u8, u8)> = tables::face_segments_rule(cb, 2 * axis, true)
+                .into_iter()
+                .collect();
+            assert_eq!(a, b, "case {ci}: joined face {fa} vs the neighbour's");
+        }
+    }
+    let (first, variants) = tables::variant_table();
+    let mut nvar = 0;
+    for ci in 0..256usize {
+        let amb = tables::lewiner_table()[ci].ambiguous;
+        if amb == 0 {
+            assert_eq!(first[ci], u32::MAX);
+            continue;
+        }
+        for j in 0..(1u8 << amb.count_ones()) {
+            let v = &variants[first[ci] as usize + j as usize];
+            let c = tables::build_case_joined(ci, tables::spread_joined(amb, j));
+            let used: HashSet<u8> = c.polygons.iter().flatten().copied().collect();
+            assert_eq!(
+                used.len(),
+                t.cases[ci].edges.count_ones() as usize,
+                "case {ci}/{j}"
+            );
+            let m: usize = c.polygons.iter().map(|p| p.len()).sum();
+            assert_eq!(v.plain.len(), m - 2 * c.polygons.len(), "case {ci}/{j}");
+            let big = c.polygons.iter().map(|p| p.len()).max().unwrap_or(0);
+            assert_eq!(v.interior.len(), v.plain.len() + 2, "case {ci}/{j}");
+            assert_eq!(
+                v.interior.iter().filter(|t| t[2] == tables::CENTRE).count(),
+                big
+            );
+            assert!(v.plain.len() <= 12 && v.interior.len() <= 13);
+            nvar += 1;
+        }
+    }
+    assert_eq!(nvar, variants.len());
+    println!("Lewiner variants: {nvar}");
     let words = t.gpu_words();
-    assert_eq!(words.len(), 256 * tables::GPU_WORDS_PER_CASE);
+    assert_eq!(
+        words.len(),
+        256 * tables::GPU_WORDS_PER_CASE + nvar * tables::GPU_WORDS_PER_VARIANT
+    );
 }
 
 // ---------------------------------------------------------------------------

@@ -710,10 +710,14 @@ struct Cell {
     case: u32,
     fin: u32,
     tiling: Tiling,
+    /// Lewiner's joined ambiguous faces, compressed (bit i = i-th one).
+    joined: u32,
 }
 
 /// Code bit of a point whose cell has the interior vertex (mc_common.glsl).
 const CODE_INTERIOR: u32 = 1 << 24;
+/// Code bits of the compressed joined ambiguous faces (mc_common.glsl).
+const CODE_JOINED_SHIFT: u32 = 26;
 
 fn point_of(lin: usize, dims: [usize; 3]) -> [usize; 3] {
     let [_, ny, nz] = dims;
@@ -747,7 +751,17 @@ fn cell_at<F: Real>(vol: &[f32], dims: [usize; 3], lin: usize) -> Option<Cell> {
         *vk = F::of(-t);
     }
     let tiling = lewiner_tiling(case as usize, &v);
-    Some(Cell { case, fin, tiling })
+    let amb = lewiner_table()[case as usize].ambiguous;
+    let joined = u32::from(tables::compress_joined(
+        amb,
+        tables::lewiner_joined(case as usize, &v),
+    ));
+    Some(Cell {
+        case,
+        fin,
+        tiling,
+        joined,
+    })
 }
 
 /// The per-point code of `mc_classify` (layout in shaders/mc_common.glsl).
@@ -790,13 +804,13 @@ fn classify(
         }
     }
     if let Some(c) = cells[lin] {
+        code |= c.joined << CODE_JOINED_SHIFT;
+        if c.tiling == Tiling::Interior {
+            code |= CODE_INTERIOR;
+        }
         let emitted = match c.tiling {
             Tiling::Empty => 0,
-            Tiling::Interior => {
-                code |= CODE_INTERIOR;
-                valid_triangles(c.case as usize, c.fin, true, words).count() as u32
-            }
-            Tiling::Plain => valid_triangles(c.case as usize, c.fin, false, words).count() as u32,
+            _ => valid_triangles(c.case as usize, c.fin, code, words).count() as u32,
         };
         code |= (c.case << 3) | (emitted << 11) | (c.fin << 16);
     }
@@ -809,29 +823,34 @@ fn code_verts(c: u32) -> u32 {
     (c & 7).count_ones() + (c >> 24 & 1)
 }
 
-/// The case's triangles (GPU table layout) whose edges all have finite
-/// corners: the classic ones, or with `fan` those around the interior
-/// vertex (edge index [`tables::CENTRE`]; all corners are finite then).
+/// The cell's triangles (GPU table layout) whose edges all have finite
+/// corners: the classic ones, or for a case with an ambiguous face its
+/// variant for the joined faces in `code`, with the interior vertex (edge
+/// index [`tables::CENTRE`]; all corners are finite then) if `code` says so.
 fn valid_triangles(
     case: usize,
     fin: u32,
-    fan: bool,
+    code: u32,
     words: &[u32],
 ) -> impl Iterator<Item = [usize; 3]> + '_ {
     let base = case * tables::GPU_WORDS_PER_CASE;
-    let (first, nt) = if fan {
-        (
-            tables::GPU_FAN_WORD,
-            ((words[base + tables::GPU_LEWINER_WORD] >> 16) & 31) as usize,
-        )
+    let vi = words[base + tables::GPU_VARIANT_WORD];
+    let (first, nt) = if vi == u32::MAX {
+        (base + tables::GPU_TRIS_WORD, (words[base] & 255) as usize)
     } else {
-        (tables::GPU_TRIS_WORD, (words[base] & 255) as usize)
+        let vb = 256 * tables::GPU_WORDS_PER_CASE
+            + (vi + (code >> CODE_JOINED_SHIFT)) as usize * tables::GPU_WORDS_PER_VARIANT;
+        if code & CODE_INTERIOR != 0 {
+            (vb + 6, ((words[vb] >> 8) & 255) as usize)
+        } else {
+            (vb + 1, (words[vb] & 255) as usize)
+        }
     };
     (0..nt).filter_map(move |t| {
         let mut tri = [0usize; 3];
         for (j, e) in tri.iter_mut().enumerate() {
             let n = 3 * t + j;
-            *e = ((words[base + first + n / 8] >> (4 * (n % 8))) & 15) as usize;
+            *e = ((words[first + n / 8] >> (4 * (n % 8))) & 15) as usize;
             if *e == usize::from(tables::CENTRE) {
                 continue;
             }
@@ -952,7 +971,7 @@ fn mc_volume<F: Real>(
         let case = ((c >> 3) & 255) as usize;
         let fin = (c >> 16) & 255;
         let centre = vbase[lin] + (c & 7).count_ones();
-        for tri in valid_triangles(case, fin, c & CODE_INTERIOR != 0, &words) {
+        for tri in valid_triangles(case, fin, c, &words) {
             mesh.faces.push(tri.map(|e| {
                 if e == usize::from(tables::CENTRE) {
                     centre

@@ -243,6 +243,27 @@ fn fan_apex(poly: &[u8]) -> usize {
 }
 
 fn build_case(case: usize) -> Case {
+    build_case_joined(case, 0)
+}
+
+/// The segments of face `face`: the classic rule, or with `join` (an
+/// ambiguous face whose inside corners Lewiner's face test joins) the
+/// reversed segments of the complement, which cut off the two outside
+/// corners with the inside still on the left.
+pub fn face_segments_rule(case: usize, face: usize, join: bool) -> Vec<(u8, u8)> {
+    if join && face_ambiguous(case, face) {
+        face_segments(255 - case, face)
+            .into_iter()
+            .map(|(a, b)| (b, a))
+            .collect()
+    } else {
+        face_segments(case, face)
+    }
+}
+
+/// A case's polygons and classic-style triangles with the ambiguous faces
+/// in `joined` (bits over [`FACES`]) resolved as joined.
+pub fn build_case_joined(case: usize, joined: u8) -> Case {
     let mut edges = 0u16;
     for e in 0..12 {
         let (a, b) = edge_corners(e);
@@ -252,7 +273,7 @@ fn build_case(case: usize) -> Case {
     }
     let mut next = [u8::MAX; 12];
     for face in 0..6 {
-        for (from, to) in face_segments(case, face) {
+        for (from, to) in face_segments_rule(case, face, (joined >> face) & 1 == 1) {
             next[from as usize] = to;
         }
     }
@@ -309,14 +330,95 @@ pub const GPU_WORDS_PER_CASE: usize = 16;
 /// each).
 pub const GPU_MAX_TRIANGLES: usize = 7 * 8 / 3;
 
-/// First word of the classic triangles, of the Lewiner data and of the fan
-/// triangles in a case's GPU entry.
+/// First word of the classic triangles and of the Lewiner data in a case's
+/// GPU entry.
 pub const GPU_TRIS_WORD: usize = 1;
 pub const GPU_LEWINER_WORD: usize = 8;
-pub const GPU_FAN_WORD: usize = 9;
 
 /// Edge index standing for the cell's interior vertex in fan triangles.
 pub const CENTRE: u8 = 12;
+
+/// u32 words per variant in [`CaseTable::gpu_words`] (after the 256 cases).
+pub const GPU_WORDS_PER_VARIANT: usize = 12;
+
+/// Word of a case's entry holding the index of its first variant
+/// (`u32::MAX` for cases without an ambiguous face).
+pub const GPU_VARIANT_WORD: usize = 9;
+
+/// A case resolved by Lewiner's face tests: the triangles with the
+/// ambiguous faces in a given joined subset, without and with the interior
+/// vertex.
+#[derive(Clone, Debug, Default)]
+pub struct Variant {
+    /// Fan triangles of the polygons (as the classic table).
+    pub plain: Vec<[u8; 3]>,
+    /// The largest polygon fanned around [`CENTRE`], the others as `plain`
+    /// (Lewiner's 7.3, 10.2, 12.2, 13.3, 13.4 have the interior vertex on
+    /// the one polygon that joined faces merge).
+    pub interior: Vec<[u8; 3]>,
+}
+
+/// Spreads the compressed joined bits `j` (bit i = the i-th ambiguous face)
+/// over the faces of the mask `amb`.
+pub fn spread_joined(amb: u8, j: u8) -> u8 {
+    let mut out = 0u8;
+    let mut i = 0;
+    for f in 0..6 {
+        if (amb >> f) & 1 == 1 {
+            if (j >> i) & 1 == 1 {
+                out |= 1 << f;
+            }
+            i += 1;
+        }
+    }
+    out
+}
+
+fn build_variant(case: usize, joined: u8) -> Variant {
+    let c = build_case_joined(case, joined);
+    let big = (0..c.polygons.len())
+        .max_by_key(|&i| (c.polygons[i].len(), usize::MAX - i))
+        .unwrap_or(0);
+    let mut interior = Vec::new();
+    for (pi, p) in c.polygons.iter().enumerate() {
+        let m = p.len();
+        if pi == big {
+            for i in 0..m {
+                interior.push([p[i], p[(i + 1) % m], CENTRE]);
+            }
+        } else {
+            let apex = fan_apex(p);
+            for i in 1..m.saturating_sub(1) {
+                interior.push([p[apex], p[(apex + i) % m], p[(apex + i + 1) % m]]);
+            }
+        }
+    }
+    Variant {
+        plain: c.triangles,
+        interior,
+    }
+}
+
+/// All variants: for each case with k ambiguous faces, 2^k entries indexed
+/// by the compressed joined bits; `(first variant per case, variants)`.
+pub fn variant_table() -> &'static (Vec<u32>, Vec<Variant>) {
+    static T: OnceLock<(Vec<u32>, Vec<Variant>)> = OnceLock::new();
+    T.get_or_init(|| {
+        let mut first = vec![u32::MAX; 256];
+        let mut vs = Vec::new();
+        for (case, f) in first.iter_mut().enumerate() {
+            let amb = lewiner_table()[case].ambiguous;
+            if amb == 0 {
+                continue;
+            }
+            *f = vs.len() as u32;
+            for j in 0..(1u8 << amb.count_ones()) {
+                vs.push(build_variant(case, spread_joined(amb, j)));
+            }
+        }
+        (first, vs)
+    })
+}
 
 /// Loop successor of each intersected edge (the polygon order), `u8::MAX`
 /// for the others.
@@ -328,17 +430,6 @@ pub fn polygon_next(c: &Case) -> [u8; 12] {
         }
     }
     next
-}
-
-/// The fan of a case around the interior vertex: (e, successor, [`CENTRE`])
-/// for every intersected edge e in increasing order.
-pub fn fan_triangles(c: &Case) -> Vec<[u8; 3]> {
-    polygon_next(c)
-        .iter()
-        .enumerate()
-        .filter(|(_, &n)| n != u8::MAX)
-        .map(|(e, &n)| [e as u8, n, CENTRE])
-        .collect()
 }
 
 impl CaseTable {
@@ -357,10 +448,11 @@ impl CaseTable {
     /// `1 + n / 8`, bits `4 (n % 8)`), triangle `t` vertex `j` at nibble
     /// `3t + j`; word 8: the Lewiner data ([`LewinerCase`]): bits 0..3 kind,
     /// 3 minority inside, 4..7 reference start corner, 7..9 reference axis,
-    /// 9..15 ambiguous faces, 16..21 number of fan triangles; words 9..14:
-    /// the fan around the interior vertex in the same nibble layout, one
-    /// triangle (e, loop successor of e, [`CENTRE`]) per intersected edge e
-    /// in increasing order (oriented as the loop, like the classic fan).
+    /// 9..15 ambiguous faces; word 9: the case's first [`Variant`] or
+    /// `u32::MAX`. Then the variants, [`GPU_WORDS_PER_VARIANT`] words each:
+    /// word 0 = plain count | interior count << 8, words 1..6 the plain
+    /// triangles, words 6..11 the interior ones (same nibble layout, edge
+    /// [`CENTRE`] = the interior vertex).
     pub fn gpu_words(&self) -> Vec<u32> {
         let mut w = vec![0u32; 256 * GPU_WORDS_PER_CASE];
         for (ci, c) in self.cases.iter().enumerate() {
@@ -375,19 +467,26 @@ impl CaseTable {
                     put(GPU_TRIS_WORD, 3 * t + j, e);
                 }
             }
-            let fan = fan_triangles(c);
-            for (t, tri) in fan.iter().enumerate() {
-                for (j, &e) in tri.iter().enumerate() {
-                    put(GPU_FAN_WORD, 3 * t + j, e);
-                }
-            }
             let l = &lewiner_table()[ci];
             w[base + GPU_LEWINER_WORD] = (l.kind as u32)
                 | u32::from(l.minority_inside) << 3
                 | u32::from(l.ref_start) << 4
                 | u32::from(l.ref_axis) << 7
-                | u32::from(l.ambiguous) << 9
-                | (fan.len() as u32) << 16;
+                | u32::from(l.ambiguous) << 9;
+            w[base + GPU_VARIANT_WORD] = variant_table().0[ci];
+        }
+        for v in &variant_table().1 {
+            let mut e = vec![0u32; GPU_WORDS_PER_VARIANT];
+            e[0] = v.plain.len() as u32 | (v.interior.len() as u32) << 8;
+            for (first, tris) in [(1, &v.plain), (6, &v.interior)] {
+                for (t, tri) in tris.iter().enumerate() {
+                    for (j, &x) in tri.iter().enumerate() {
+                        let n = 3 * t + j;
+                        e[first + n / 8] |= u32::from(x) << (4 * (n % 8));
+                    }
+                }
+            }
+            w.extend(e);
         }
         w
     }
@@ -729,6 +828,35 @@ pub fn case6_interior_test<F: Real>(v: &[F; 8], lc: &LewinerCase) -> bool {
     } else {
         !lc.minority_inside
     }
+}
+
+/// The faces (bits over [`FACES`], only ambiguous ones) whose inside
+/// corners Lewiner's tiling joins: the face test with the case's polarity
+/// (inside for cases 3, 6, 7 with fewer than 4 inside corners and for 4
+/// inside; otherwise the test is on the outside corners, and joined inside
+/// = not joined outside, so degenerate and NaN faces count as joined there).
+pub fn lewiner_joined<F: Real>(case: usize, v: &[F; 8]) -> u8 {
+    let lc = &lewiner_table()[case];
+    let positive = (case as u32).count_ones() <= 4;
+    (0..6)
+        .filter(|&f| (lc.ambiguous >> f) & 1 == 1)
+        .filter(|&f| face_test(v, f, positive) == positive)
+        .fold(0u8, |m, f| m | (1 << f))
+}
+
+/// The compressed form of a joined-faces mask (bit i = i-th ambiguous face).
+pub fn compress_joined(amb: u8, joined: u8) -> u8 {
+    let mut out = 0u8;
+    let mut i = 0;
+    for f in 0..6 {
+        if (amb >> f) & 1 == 1 {
+            if (joined >> f) & 1 == 1 {
+                out |= 1 << i;
+            }
+            i += 1;
+        }
+    }
+    out
 }
 
 /// Lewiner's tiling class of a processed cell of case `case` with corner
