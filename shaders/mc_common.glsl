@@ -97,10 +97,13 @@ bool mc_face_test(float v[8], uint f, bool positive) {
     return s >= 0.0;
 }
 
-// Lewiner's interior test of case 6 (tables::case6_interior_test).
+// Lewiner's interior test of case 6 (tables::case6_interior_test), with
+// the effect of scikit-image's double-precision eps at exact ties.
 bool mc_case6_interior(float v[8], uint start, uint axis, bool minority_inside) {
     uint e = start ^ (1u << axis);
-    precise float t = v[start] / (v[start] - v[e] + MC_EPS);
+    precise float d = v[start] - v[e];
+    precise float t = v[start] / (d + MC_EPS);
+    bool perturbed = abs(d) < 2.0;
     uint p = mc_other0(axis);
     uint q = mc_other1(axis);
     uint count = 0u;
@@ -108,7 +111,9 @@ bool mc_case6_interior(float v[8], uint start, uint axis, bool minority_inside) 
         uint s2 = start ^ ((m & 1u) << p) ^ ((m >> 1) << q);
         uint e2 = s2 ^ (1u << axis);
         precise float val = v[s2] + (v[e2] - v[s2]) * t;
-        if (val >= 0.0) {
+        precise float tie = (v[e2] - v[s2]) * v[start];
+        bool nonneg = (perturbed && val == 0.0) ? tie <= 0.0 : val >= 0.0;
+        if (nonneg) {
             count++;
         }
     }

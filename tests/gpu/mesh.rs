@@ -1056,11 +1056,26 @@ fn mesh_case_a_structure_and_timing() {
     assert_eq!(cpu.vertices.len(), mesh.vertices.len());
     assert!(cpu.faces == mesh.faces);
 
+    // The sign-only volume (±0.5) is a tie everywhere: its ambiguous faces
+    // are degenerate, and in case 6 with 5 inside corners scikit-image's ε
+    // turns the interior test into 6.1.2 (an interior vertex at the cell
+    // centre). scikit-image 0.26 on this very volume (marching_cubes(−T, 0,
+    // mask = ¬isnan T), NaN vertices dropped; computed offline) gives
+    // 1042697 vertices, 13622 of them interior: the whole vertex set must
+    // match, interior vertices included.
+    let n_interior = interior_count(&mesh, origin, 0.04);
+    println!(
+        "sign-only volume: {} vertices ({n_interior} interior, {} on grid edges); scikit-image on it: 1042697 (13622 interior)",
+        mesh.vertices.len(),
+        mesh.vertices.len() - n_interior
+    );
+    assert_eq!(mesh.vertices.len(), 1_042_697);
+    assert_eq!(n_interior, 13_622);
     let gv = golden.int("mesh.n_verts").unwrap().data[0] as f64;
     let gf = golden.int("mesh.n_faces").unwrap().data[0];
-    let missing = gv - mesh.vertices.len() as f64;
+    let missing = gv - (mesh.vertices.len() - n_interior) as f64;
     println!(
-        "golden: {gv} vertices, {gf} faces; ours lack {missing} vertices ({:.3} %, the reference's interior vertices)",
+        "golden (real TSDF): {gv} vertices, {gf} faces: {missing} more than our grid-edge vertices ({:.3} %), i.e. its interior vertices",
         100.0 * missing / gv
     );
     assert!(missing >= 0.0 && missing < 0.01 * gv);
@@ -1124,19 +1139,17 @@ fn mesh_case_a_structure_and_timing() {
         diffs.last().copied().unwrap_or(0)
     );
 
-    // Lewiner on the sign-only volume: every ambiguous face is degenerate
-    // (A·C = B·D), which Lewiner counts as joined, so no cell gets the
-    // interior vertex; the real decisions need the TSDF values, which the
-    // golden does not have. What the signs do fix: the interior vertices
-    // can only be in finite cells of cases 7, 10, 12, 13 (6.1.2 never
-    // happens), and every off-grid golden sample must lie in such a cell.
+    // The real decisions need the TSDF values, which the golden does not
+    // have. What the signs do fix: with real (tie-free) values the interior
+    // vertices can only be in finite cells of cases 7, 10, 12, 13 (6.1.2
+    // needs a tie), and every off-grid golden sample must lie in such a cell.
     let vol = mc.read_volume().unwrap();
     let (tilings, kinds) = lewiner_census(&vol, dims, Precision::F32);
     let capable = kinds[2] + kinds[3] + kinds[4];
     println!(
         "Lewiner on the signs: processed cells plain / interior / empty {tilings:?}; finite cells per kind (plain, case 6, 7, 10+12, 13) {kinds:?}: at most {capable} interior vertices possible, the golden has {missing} more vertices than our edge set"
     );
-    assert_eq!(tilings[1], 0);
+    assert_eq!(tilings[1], n_interior);
     assert!(capable as f64 >= missing);
     let d = dims.map(|v| v as usize);
     let lt = tables::lewiner_table();

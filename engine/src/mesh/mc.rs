@@ -1227,7 +1227,8 @@ mod tests {
         }
         // Case 6's interior test never contradicts its face test in exact
         // arithmetic (the slice through the reference edge's zero sees the
-        // face's saddle sign), so 6.1.2 does not occur on generic data.
+        // face's saddle sign), so 6.1.2 does not occur on generic data
+        // (only at exact ties: mesh_lewiner_case6_tie).
         let mut r = 12345u64;
         let mut rnd = || {
             r = r
@@ -1251,6 +1252,37 @@ mod tests {
                 assert_eq!(lewiner_tiling(ci, &v), Tiling::Plain);
             }
         }
+    }
+
+    #[test]
+    fn mesh_lewiner_case6_tie() {
+        // Case 6 with 5 inside corners (outside: the pair 0, 1 and the lone
+        // corner 6) and every |v| = 0.5: the face test is degenerate, which
+        // for this polarity means "not joined", and on the reference edge
+        // t = 0.5 / (1 + ε) is just below 0.5, so the other values on the
+        // slice are −0.5 + t < 0 or 0.5 − t > 0 and only two of them are ≥ 0:
+        // tiling 6.1.2 with the interior vertex at the centre (scikit-image
+        // gives 13622 of these on case-a's sign-only volume). Both twins agree.
+        let ci = 255 - ((1 << 0) | (1 << 1) | (1 << 6));
+        assert_eq!(lewiner_table()[ci].kind, tables::LewinerKind::Case6);
+        let v: [f32; 8] = std::array::from_fn(|k| if (ci >> k) & 1 == 1 { 0.5 } else { -0.5 });
+        let m = both(&cell(v), [2, 2, 2]);
+        assert_eq!(off_grid(&m).len(), 1);
+        assert!(close(off_grid(&m)[0], [0.5, 0.5, 0.5]));
+        // Corner 7 (not on the ambiguous face x = 0) at 0.7: still the tie,
+        // interior vertex at (3·2 + 1/0.7) / (7·2 + 1/0.7) = 0.48148 per
+        // axis; corner 2 (on that face) at 0.7: no tie, 6.1.1, 7 vertices
+        // (both as scikit-image 0.26).
+        let mut v2 = v;
+        v2[7] = 0.7;
+        let m = both(&cell(v2), [2, 2, 2]);
+        let x = (6.0 + 1.0 / 0.7) / (14.0 + 1.0 / 0.7);
+        assert!(close(off_grid(&m)[0], [x, x, x]), "{:?}", off_grid(&m));
+        let mut v3 = v;
+        v3[2] = 0.7;
+        let m = both(&cell(v3), [2, 2, 2]);
+        assert!(off_grid(&m).is_empty());
+        assert_eq!(m.vertices.len(), 7);
     }
 
     /// Developer cross-check against scikit-image (not run by default; no

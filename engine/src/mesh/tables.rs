@@ -741,6 +741,10 @@ pub trait Real:
     const ONE: Self;
     /// scikit-image's `FLT_EPSILON` (which is `np.spacing(1.0)`, 2.2e-16).
     const EPS: Self;
+    /// The type absorbs `EPS` in `x + EPS` for |x| ~ 1, so where scikit-image's
+    /// doubles depend on it (case 6's interior test at exact ties) the
+    /// effect is emulated.
+    const EMULATE_EPS: bool;
     fn of(v: f32) -> Self;
     fn abs(self) -> Self;
     fn is_nan(self) -> bool;
@@ -751,6 +755,7 @@ impl Real for f32 {
     const ZERO: f32 = 0.0;
     const ONE: f32 = 1.0;
     const EPS: f32 = f64::EPSILON as f32;
+    const EMULATE_EPS: bool = true;
     fn of(v: f32) -> f32 {
         v
     }
@@ -769,6 +774,7 @@ impl Real for f64 {
     const ZERO: f64 = 0.0;
     const ONE: f64 = 1.0;
     const EPS: f64 = f64::EPSILON;
+    const EMULATE_EPS: bool = false;
     fn of(v: f32) -> f64 {
         f64::from(v)
     }
@@ -808,18 +814,32 @@ pub fn face_test<F: Real>(v: &[F; 8], face: usize, positive: bool) -> bool {
 /// axis): on the slice through the zero of the reference edge, count the
 /// other three parallel edges' interpolated values that are ≥ 0; at most
 /// one gives the sign of the minority class ("true": tiling 6.1.1), more
-/// the opposite (6.1.2, interior vertex).
+/// the opposite (6.1.2, interior vertex). In exact arithmetic this repeats
+/// the face test, so it only matters at exact ties (e.g. a TSDF of ±c),
+/// where scikit-image's `t = v_s / (v_s − v_e + ε)` is perturbed by ε: a
+/// value that is exactly 0 then has the sign of −(v_e2 − v_s2)·v_s, which
+/// is what [`Real::EMULATE_EPS`] types use (for |v_s − v_e| < 2, where the
+/// doubles do not absorb ε).
 pub fn case6_interior_test<F: Real>(v: &[F; 8], lc: &LewinerCase) -> bool {
     let s = lc.ref_start as usize;
     let axis = lc.ref_axis as usize;
     let e = s ^ (1 << axis);
-    let t = v[s] / (v[s] - v[e] + F::EPS);
+    let d = v[s] - v[e];
+    let t = v[s] / (d + F::EPS);
+    let two = F::ONE + F::ONE;
+    let perturbed = F::EMULATE_EPS && d.abs() < two;
     let [p, q] = OTHER_AXES[axis];
     let mut count = 0;
     for m in 1..4usize {
         let s2 = s ^ ((m & 1) << p) ^ ((m >> 1) << q);
         let e2 = s2 ^ (1 << axis);
-        if v[s2] + (v[e2] - v[s2]) * t >= F::ZERO {
+        let val = v[s2] + (v[e2] - v[s2]) * t;
+        let nonneg = if perturbed && val == F::ZERO {
+            (v[e2] - v[s2]) * v[s] <= F::ZERO
+        } else {
+            val >= F::ZERO
+        };
+        if nonneg {
             count += 1;
         }
     }
