@@ -1236,8 +1236,8 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             ((r >> 33) as f64 / (1u64 << 31) as f64) as f32
         };
-        for ci in 0..256 {
-            if t[ci].kind != tables::LewinerKind::Case6 {
+        for (ci, lc) in t.iter().enumerate() {
+            if lc.kind != tables::LewinerKind::Case6 {
                 continue;
             }
             for _ in 0..200 {
