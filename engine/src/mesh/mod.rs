@@ -24,24 +24,35 @@
 //! * face winding as `gradient_direction = "descent"`: the right-hand normal
 //!   `(b − a) × (c − a)` points to increasing −T (into T < 0).
 //!
-//! **Lewiner's vertex set.** A processed cell whose case is ambiguous gets
-//! Lewiner's tests ([`tables::lewiner_tiling`], the decisions of
-//! scikit-image's implementation): cases 7, 10, 12 and 13 by face tests
-//! (the sign of A·C − B·D on an ambiguous face, degenerate counted as
-//! joined), case 6 also by its interior test. Tilings 7.3, 10.2, 12.2, 13.3
+//! **Lewiner's vertex set.** A processed cell whose case has an ambiguous
+//! face gets Lewiner's tests ([`tables::lewiner_tiling`], the decisions of
+//! scikit-image's implementation): the face test (the sign of A·C − B·D on
+//! the face, with the case's polarity; degenerate counts as joined inside)
+//! and, in case 6, the interior test. Tilings 6.1.2, 7.3, 10.2, 12.2, 13.3
 //! and 13.4 (and complements) add Lewiner's interior vertex, at the centre
 //! of mass of the 8 corners with weights 1 / (ε + |v|) (ε = 2.2e-16), and
 //! only when all 8 corners are finite (otherwise the reference's is NaN and
 //! dropped); case-13 face-test sets that Lewiner's table marks impossible
 //! emit nothing, so their edges get a vertex only from a neighbouring cell.
-//! With that the vertex set equals scikit-image's (checked against it on
-//! random volumes with NaN holes; f64 twin = the reference's precision, f32
-//! twin = the GPU's). **Triangles**: classic marching cubes with a fixed face
-//! rule (inside corners separated), and in the cells with the interior
-//! vertex a fan around it over the same boundary loops (watertight); Lewiner
-//! resolves the faces by their tests, so face counts differ (~2 % on random
-//! volumes). **Order**: ours is by owning grid point (below); scikit-image's
-//! is by the first cell that uses a vertex, in Lewiner's tiling order.
+//! 6.1.2 needs an exact tie (a TSDF of ±c), where the reference's doubles
+//! feel ε; the f32 paths emulate that. With that the vertex set equals
+//! scikit-image's: on random volumes with NaN holes, and on case-a's
+//! sign-only volume (1 042 697 vertices, 13 622 interior). f64 twin = the
+//! reference's precision, f32 twin = the GPU's (they can differ only in
+//! near-ties of the tests and in the last bits of positions).
+//!
+//! **Triangles.** Each ambiguous face is cut as Lewiner's test decides
+//! (inside corners joined or separated; the same on both cells sharing the
+//! face), giving one of 520 case variants ([`tables::variant_table`]); its
+//! loops are fan-triangulated, and with the interior vertex the loop that
+//! the joined faces merge is fanned around it. Per cell this has Lewiner's
+//! topology and triangle count except the tunnel tilings (4.2, 6.1.2's
+//! tube, 7.4.2, 10.1.2, 12.1.2, 13.5.2), which are left as separate loops,
+//! and the triangles themselves differ (so do the survivors next to NaN
+//! corners): face counts −0.9 % (random, no NaN), +2.9 % (with NaN holes),
+//! −5.5 % on the case-a sign volume (its ties make 6.1.2 tubes).
+//! **Order**: ours is by owning grid point (below); scikit-image's is by
+//! the first cell that uses a vertex, in Lewiner's tiling order.
 //!
 //! # GPU pipeline ([`MarchingCubes`]; all in one recorded graph, no readback)
 //!

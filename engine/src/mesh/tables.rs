@@ -38,9 +38,10 @@
 //!
 //! This is classic marching cubes with a fixed face rule. On top of it,
 //! [`lewiner_table`] classifies every case for Lewiner's ambiguity
-//! resolution (see "Lewiner" below and the `mesh` module docs): the cells
-//! where Lewiner's tiling has its interior vertex get a fan around that
-//! vertex over the same boundary polygons (so the mesh stays watertight).
+//! resolution (see "Lewiner" below and the `mesh` module docs), and
+//! [`variant_table`] rebuilds the cases with ambiguous faces for every
+//! joined / separated decision of those faces (steps 2–4 with the face rule
+//! of the decision), with and without the interior vertex.
 //!
 //! # Lewiner
 //!
