@@ -126,7 +126,8 @@ void classify(uint lin) {
             emitted += ok ? 1u : 0u;
         }
         c |= (cs << 3) | (emitted << 11) | (fin << 16);
-        if (((tab[base + MC_LEWINER_WORD] >> 9) & 63u) != 0u) {
+        // An ambiguous face, or case 4.
+        if ((tab[base + MC_LEWINER_WORD] & ((63u << 9) | 7u)) != 0u) {
             uint slot = atomicAdd(lcount[0], 1u);
             if (slot < p.cap) {
                 list[slot] = lin;
@@ -147,7 +148,11 @@ void decide(uint lin) {
     uint base = cs * MC_WORDS_PER_CASE;
     uint w = tab[base + MC_LEWINER_WORD];
     uint t = mc_lewiner(cs, fin, v, w);
-    c = (c & ~(31u << 11)) | (mc_lewiner_joined(cs, v, (w >> 9) & 63u) << MC_JOINED_SHIFT);
+    // The variant: joined ambiguous faces, or for case 4 the tube.
+    uint j = mc_lewiner_kind(w) == 5u
+        ? (mc_case4_interior(v, bitCount(cs) < 4) ? 0u : 1u)
+        : mc_lewiner_joined(cs, v, (w >> 9) & 63u);
+    c = (c & ~(31u << 11)) | (j << MC_JOINED_SHIFT);
     if (t == 2u) {
         code[lin] = c | MC_EMPTY;
         return;

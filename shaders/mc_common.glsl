@@ -120,6 +120,50 @@ bool mc_case6_interior(float v[8], uint start, uint axis, bool minority_inside) 
     return count <= 1u ? minority_inside : !minority_inside;
 }
 
+// Lewiner's interior test of case 4 (tables::case4_interior_test): true for
+// 4.1, false for the tube 4.2.
+bool mc_case4_interior(float v[8], bool positive) {
+    float v0 = v[MC_LEWINER_CORNER[0]];
+    float v1 = v[MC_LEWINER_CORNER[1]];
+    float v2 = v[MC_LEWINER_CORNER[2]];
+    float v3 = v[MC_LEWINER_CORNER[3]];
+    float v4 = v[MC_LEWINER_CORNER[4]];
+    float v5 = v[MC_LEWINER_CORNER[5]];
+    float v6 = v[MC_LEWINER_CORNER[6]];
+    float v7 = v[MC_LEWINER_CORNER[7]];
+    // A NaN corner makes every value below NaN: scikit-image then returns
+    // the positive branch.
+    bool finite = true;
+    for (uint k = 0u; k < 8u; k++) {
+        finite = finite && mc_finite(v[k]);
+    }
+    if (!finite) {
+        return positive;
+    }
+    precise float a = (v4 - v0) * (v6 - v2) - (v7 - v3) * (v5 - v1);
+    precise float b = v2 * (v4 - v0) + v0 * (v6 - v2) - v1 * (v7 - v3) - v3 * (v5 - v1);
+    precise float t = -b / (2.0 * a + MC_EPS);
+    if (t < 0.0 || t > 1.0) {
+        return positive;
+    }
+    precise float at = v0 + (v4 - v0) * t;
+    precise float bt = v3 + (v7 - v3) * t;
+    precise float ct = v2 + (v6 - v2) * t;
+    precise float dt = v1 + (v5 - v1) * t;
+    uint test = (at >= 0.0 ? 1u : 0u) | (bt >= 0.0 ? 2u : 0u) | (ct >= 0.0 ? 4u : 0u) | (dt >= 0.0 ? 8u : 0u);
+    precise float x = at * ct - bt * dt;
+    if (test == 5u) {
+        return x < MC_EPS && positive;
+    }
+    if (test == 10u) {
+        return x >= MC_EPS && positive;
+    }
+    if (test == 7u || test == 11u || test == 13u || test == 14u || test == 15u) {
+        return !positive;
+    }
+    return positive;
+}
+
 bool mc_opposite(uint m) {
     return (m & 3u) == 3u || (m & 12u) == 12u || (m & 48u) == 48u;
 }

@@ -226,6 +226,29 @@ fn mesh_table_properties() {
     let mut nvar = 0;
     for ci in 0..256usize {
         let amb = tables::lewiner_table()[ci].ambiguous;
+        if tables::lewiner_table()[ci].kind == tables::LewinerKind::Case4 {
+            // 4.1 (the classic two triangles) and the 6-triangle tube 4.2,
+            // which keeps each loop edge once, in its direction.
+            let (v41, v42) = (
+                &variants[first[ci] as usize],
+                &variants[first[ci] as usize + 1],
+            );
+            assert_eq!(v41.plain, t.cases[ci].triangles);
+            assert_eq!(v42.plain.len(), 6);
+            for p in &t.cases[ci].polygons {
+                for i in 0..p.len() {
+                    let (a, b) = (p[i], p[(i + 1) % p.len()]);
+                    let n = v42
+                        .plain
+                        .iter()
+                        .filter(|tr| (0..3).any(|k| tr[k] == a && tr[(k + 1) % 3] == b))
+                        .count();
+                    assert_eq!(n, 1, "case {ci}: tube edge {a}->{b}");
+                }
+            }
+            nvar += 2;
+            continue;
+        }
         if amb == 0 {
             assert_eq!(first[ci], u32::MAX);
             continue;
@@ -579,7 +602,7 @@ fn mesh_lewiner_interior_gpu_matches_cpu() {
         let (tilings, kinds) = lewiner_census(&dense, dims, Precision::F32);
         let interior = interior_count(&got, origin, vs);
         println!(
-            "random, nan {nan_frac}: {} vertices ({interior} interior), {} faces; cells plain / interior / empty {tilings:?}; finite cells per kind (plain, 6, 7, 10+12, 13) {kinds:?}",
+            "random, nan {nan_frac}: {} vertices ({interior} interior), {} faces; cells plain / interior / empty {tilings:?}; finite cells per kind (plain, 6, 7, 10+12, 13, 4) {kinds:?}",
             got.vertices.len(),
             got.faces.len()
         );
@@ -1147,7 +1170,7 @@ fn mesh_case_a_structure_and_timing() {
     let (tilings, kinds) = lewiner_census(&vol, dims, Precision::F32);
     let capable = kinds[2] + kinds[3] + kinds[4];
     println!(
-        "Lewiner on the signs: processed cells plain / interior / empty {tilings:?}; finite cells per kind (plain, case 6, 7, 10+12, 13) {kinds:?}: at most {capable} interior vertices possible, the golden has {missing} more vertices than our edge set"
+        "Lewiner on the signs: processed cells plain / interior / empty {tilings:?}; finite cells per kind (plain, case 6, 7, 10+12, 13, 4) {kinds:?}: at most {capable} interior vertices possible, the golden has {missing} more vertices than our edge set"
     );
     assert_eq!(tilings[1], n_interior);
     assert!(capable as f64 >= missing);

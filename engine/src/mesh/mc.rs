@@ -751,11 +751,16 @@ fn cell_at<F: Real>(vol: &[f32], dims: [usize; 3], lin: usize) -> Option<Cell> {
         *vk = F::of(-t);
     }
     let tiling = lewiner_tiling(case as usize, &v);
-    let amb = lewiner_table()[case as usize].ambiguous;
-    let joined = u32::from(tables::compress_joined(
-        amb,
-        tables::lewiner_joined(case as usize, &v),
-    ));
+    let lc = &lewiner_table()[case as usize];
+    // The variant: joined ambiguous faces, or for case 4 the tube.
+    let joined = if lc.kind == tables::LewinerKind::Case4 {
+        u32::from(tables::case4_tunnel(case as usize, &v))
+    } else {
+        u32::from(tables::compress_joined(
+            lc.ambiguous,
+            tables::lewiner_joined(case as usize, &v),
+        ))
+    };
     Some(Cell {
         case,
         fin,
@@ -991,11 +996,11 @@ pub fn lewiner_census(
     volume: &[f32],
     dims: [u32; 3],
     precision: Precision,
-) -> ([usize; 3], [usize; 5]) {
+) -> ([usize; 3], [usize; 6]) {
     let d = dims.map(|v| v as usize);
     let n: usize = d.iter().product();
     let mut tilings = [0usize; 3];
-    let mut kinds = [0usize; 5];
+    let mut kinds = [0usize; 6];
     for lin in 0..n.min(volume.len()) {
         let c = match precision {
             Precision::F32 => cell_at::<f32>(volume, d, lin),
@@ -1215,11 +1220,11 @@ mod tests {
         // Kinds per (inside count, ambiguous faces), and the counts of
         // cases per kind (Lewiner: case 6: 48, 7: 16, 10 + 12: 6 + 24, 13: 2).
         let t = lewiner_table();
-        let mut n = [0usize; 5];
+        let mut n = [0usize; 6];
         for c in t {
             n[c.kind as usize] += 1;
         }
-        assert_eq!(n, [256 - 48 - 16 - 30 - 2, 48, 16, 30, 2]);
+        assert_eq!(n, [256 - 48 - 16 - 30 - 2 - 8, 48, 16, 30, 2, 8]);
         for f in 0..6 {
             let a = tables::face_a_corner(f);
             let (axis, side) = tables::FACES[f];
@@ -1283,6 +1288,28 @@ mod tests {
         let m = both(&cell(v3), [2, 2, 2]);
         assert!(off_grid(&m).is_empty());
         assert_eq!(m.vertices.len(), 7);
+    }
+
+    #[test]
+    fn mesh_lewiner_case4_tube() {
+        // Case 4: inside corners 0 and 7 (a body diagonal), 6 edge vertices.
+        // Strong inside values (0.9 against −0.1): Lewiner's interior test
+        // finds them connected through the cell, tiling 4.2, a tube of 6
+        // triangles; weak ones (0.1 against −0.9, or 0.5 against −0.3): 4.1,
+        // two triangles (face counts as scikit-image 0.26 gives them).
+        let c4 = (1 << 0) | (1 << 7);
+        assert_eq!(lewiner_table()[c4].kind, tables::LewinerKind::Case4);
+        for (inside, outside, faces) in [(0.9f32, 0.1f32, 6), (0.1, 0.9, 2), (0.5, 0.3, 2)] {
+            let mut v = [-outside; 8];
+            v[0] = inside;
+            v[7] = inside;
+            let m = both(&cell(v), [2, 2, 2]);
+            assert_eq!(
+                (m.vertices.len(), m.faces.len()),
+                (6, faces),
+                "{inside} / {outside}"
+            );
+        }
     }
 
     /// Developer cross-check against scikit-image (not run by default; no

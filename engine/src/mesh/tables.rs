@@ -409,6 +409,17 @@ pub fn variant_table() -> &'static (Vec<u32>, Vec<Variant>) {
         let mut vs = Vec::new();
         for (case, f) in first.iter_mut().enumerate() {
             let amb = lewiner_table()[case].ambiguous;
+            if lewiner_table()[case].kind == LewinerKind::Case4 {
+                // Variant 0: 4.1, variant 1: the tube 4.2.
+                *f = vs.len() as u32;
+                vs.push(build_variant(case, 0));
+                let tube = case4_tube(&case_table().cases[case]);
+                vs.push(Variant {
+                    plain: tube.clone(),
+                    interior: tube,
+                });
+                continue;
+            }
             if amb == 0 {
                 continue;
             }
@@ -419,6 +430,67 @@ pub fn variant_table() -> &'static (Vec<u32>, Vec<Variant>) {
         }
         (first, vs)
     })
+}
+
+/// Lewiner's tiling 4.2 built from case 4's two 3-edge loops (around the
+/// two corners on a body diagonal): a band of 6 triangles. Around the
+/// diagonal the loops' vertices alternate, and between two consecutive
+/// vertices of one loop (edges along axes α, β) lies the other loop's edge
+/// along the third axis; each loop step (in its own direction, so the
+/// boundary and the neighbours' faces are unchanged) makes one triangle
+/// with it.
+pub fn case4_tube(c: &Case) -> Vec<[u8; 3]> {
+    let mut tris = Vec::new();
+    if c.polygons.len() != 2 {
+        return c.triangles.clone();
+    }
+    for (k, l) in c.polygons.iter().enumerate() {
+        let other = &c.polygons[1 - k];
+        for i in 0..l.len() {
+            let (e1, e2) = (l[i], l[(i + 1) % l.len()]);
+            let third = 3 - edge_axis(e1 as usize) - edge_axis(e2 as usize);
+            if let Some(&m) = other.iter().find(|&&m| edge_axis(m as usize) == third) {
+                tris.push([e1, e2, m]);
+            }
+        }
+    }
+    tris
+}
+
+/// Lewiner's interior test of case 4 as scikit-image computes it (along
+/// its z, our x): true for 4.1, false for the tube 4.2. `positive`: the two
+/// diagonal corners are the inside ones.
+pub fn case4_interior_test<F: Real>(v: &[F; 8], positive: bool) -> bool {
+    let l = |i: usize| v[LEWINER_CORNER[i]];
+    let (v0, v1, v2, v3, v4, v5, v6, v7) = (l(0), l(1), l(2), l(3), l(4), l(5), l(6), l(7));
+    let two = F::ONE + F::ONE;
+    let a = (v4 - v0) * (v6 - v2) - (v7 - v3) * (v5 - v1);
+    let b = v2 * (v4 - v0) + v0 * (v6 - v2) - v1 * (v7 - v3) - v3 * (v5 - v1);
+    let t = -b / (two * a + F::EPS);
+    if t < F::ZERO || t > F::ONE {
+        return positive;
+    }
+    let at = v0 + (v4 - v0) * t;
+    let bt = v3 + (v7 - v3) * t;
+    let ct = v2 + (v6 - v2) * t;
+    let dt = v1 + (v5 - v1) * t;
+    let test = usize::from(at >= F::ZERO)
+        | usize::from(bt >= F::ZERO) << 1
+        | usize::from(ct >= F::ZERO) << 2
+        | usize::from(dt >= F::ZERO) << 3;
+    // scikit-image's Cython returns 0 (false) where the C original would
+    // fall through to `s < 0` (tests 5 and 10 with the other saddle sign).
+    match test {
+        5 => at * ct - bt * dt < F::EPS && positive,
+        10 => at * ct - bt * dt >= F::EPS && positive,
+        7 | 11 | 13 | 14 | 15 => !positive,
+        _ => positive,
+    }
+}
+
+/// Case 4: whether Lewiner's tiling is the tube 4.2.
+pub fn case4_tunnel<F: Real>(case: usize, v: &[F; 8]) -> bool {
+    !case4_interior_test(v, (case as u32).count_ones() < 4)
 }
 
 /// Loop successor of each intersected edge (the polygon order), `u8::MAX`
@@ -598,6 +670,10 @@ pub enum LewinerKind {
     /// Case 13 (4 inside on a tetrahedron, 6 ambiguous faces): see
     /// [`case13_tiling`].
     Case13 = 4,
+    /// Case 4 (2 corners of one sign on a body diagonal): Lewiner's
+    /// interior test picks 4.1 (two loops) or 4.2 (a tube joining them;
+    /// [`case4_tunnel`]); no vertex changes.
+    Case4 = 5,
 }
 
 /// One case's Lewiner data.
@@ -677,6 +753,13 @@ fn build_lewiner(case: usize) -> LewinerCase {
         (3 | 5, 3) => lc.kind = LewinerKind::Case7,
         (4, 2) => lc.kind = LewinerKind::TwoFaces,
         (4, 6) => lc.kind = LewinerKind::Case13,
+        (2 | 6, 0) => {
+            let bit = usize::from(n == 2);
+            let m: Vec<usize> = (0..8).filter(|&c| (case >> c) & 1 == bit).collect();
+            if m[0] ^ m[1] == 7 {
+                lc.kind = LewinerKind::Case4;
+            }
+        }
         _ => {}
     }
     lc
@@ -915,6 +998,7 @@ pub fn lewiner_tiling<F: Real>(case: usize, v: &[F; 8]) -> Tiling {
                 Tiling::Plain
             }
         }
+        LewinerKind::Case4 => Tiling::Plain,
         LewinerKind::Case13 => {
             let joined = faces()
                 .filter(|&f| face_test(v, f, true))
