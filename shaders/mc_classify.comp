@@ -147,12 +147,9 @@ void decide(uint lin) {
     }
     uint base = cs * MC_WORDS_PER_CASE;
     uint w = tab[base + MC_LEWINER_WORD];
-    uint t = mc_lewiner(cs, fin, v, w);
-    // The variant: joined ambiguous faces, or for case 4 the tube.
-    uint j = mc_lewiner_kind(w) == 5u
-        ? (mc_case4_interior(v, bitCount(cs) < 4) ? 0u : 1u)
-        : mc_lewiner_joined(cs, v, (w >> 9) & 63u);
-    c = (c & ~(31u << 11)) | (j << MC_JOINED_SHIFT);
+    uvec2 tj = mc_lewiner(cs, fin, v, w);
+    uint t = tj.x;
+    c = (c & ~(31u << 11)) | (tj.y << MC_JOINED_SHIFT);
     if (t == 2u) {
         code[lin] = c | MC_EMPTY;
         return;

@@ -188,17 +188,31 @@ uint mc_case13(uint cs, uint j) {
     return 0u;
 }
 
-// The ambiguous faces (mask amb) whose inside corners Lewiner joins,
-// compressed (tables::lewiner_joined, tables::compress_joined).
-uint mc_lewiner_joined(uint cs, float v[8], uint amb) {
-    bool positive = bitCount(cs) <= 4;
+// Lewiner's face tests on all 6 faces at once: bit f of .x = the test with
+// positive sign (inside joined), of .y = with negative sign (outside
+// joined); see mc_face_test. Computed once: lavapipe would run every branch.
+uvec2 mc_face_masks(float v[8]) {
+    uint pm = 0u;
+    uint nm = 0u;
+    for (uint f = 0u; f < 6u; f++) {
+        if (mc_face_test(v, f, true)) {
+            pm |= 1u << f;
+        }
+        if (mc_face_test(v, f, false)) {
+            nm |= 1u << f;
+        }
+    }
+    return uvec2(pm, nm);
+}
+
+// Compresses a face mask to the ambiguous faces amb (bit i = i-th one;
+// tables::compress_joined).
+uint mc_compress(uint m, uint amb) {
     uint j = 0u;
     uint i = 0u;
     for (uint f = 0u; f < 6u; f++) {
         if (((amb >> f) & 1u) != 0u) {
-            if (mc_face_test(v, f, positive) == positive) {
-                j |= 1u << i;
-            }
+            j |= ((m >> f) & 1u) << i;
             i++;
         }
     }
@@ -211,44 +225,38 @@ uint mc_variant_base(uint c, uint vw) {
     return 256u * MC_WORDS_PER_CASE + (vw + (c >> MC_JOINED_SHIFT)) * MC_WORDS_PER_VARIANT;
 }
 
-// Lewiner's tiling class of a processed cell (tables::lewiner_tiling):
-// 0 plain, 1 interior vertex (needs all corners finite), 2 empty. w = word
+// Lewiner's decisions for a processed cell (tables::lewiner_tiling,
+// tables::lewiner_joined, tables::case4_tunnel): .x the tiling class (0
+// plain, 1 interior vertex, needing all corners finite, 2 empty), .y the
+// variant (compressed joined faces; case 4: 1 for the tube). w = word
 // MC_LEWINER_WORD of the case's table entry.
 uint mc_lewiner_kind(uint w) { return w & 7u; }
 
-uint mc_lewiner(uint cs, uint fin, float v[8], uint w) {
+uvec2 mc_lewiner(uint cs, uint fin, float v[8], uint w) {
     uint kind = mc_lewiner_kind(w);
     bool minority = ((w >> 3) & 1u) != 0u;
     uint amb = (w >> 9) & 63u;
+    uvec2 fm = mc_face_masks(v);
+    uint mm = (minority ? fm.x : fm.y) & amb;
     uint t = 0u;
     if (kind == 1u) {
-        uint f = uint(findLSB(amb));
-        if (!mc_face_test(v, f, minority) && !mc_case6_interior(v, (w >> 4) & 7u, (w >> 7) & 3u, minority)) {
+        if (mm == 0u && !mc_case6_interior(v, (w >> 4) & 7u, (w >> 7) & 3u, minority)) {
             t = 1u;
         }
     } else if (kind == 2u) {
-        uint n = 0u;
-        for (uint f = 0u; f < 6u; f++) {
-            if (((amb >> f) & 1u) != 0u && mc_face_test(v, f, minority)) {
-                n++;
-            }
-        }
-        t = n == 2u ? 1u : 0u;
+        t = bitCount(mm) == 2 ? 1u : 0u;
     } else if (kind == 3u) {
-        uint f0 = uint(findLSB(amb));
-        uint f1 = uint(findMSB(amb));
-        t = mc_face_test(v, f0, true) != mc_face_test(v, f1, true) ? 1u : 0u;
+        t = bitCount(fm.x & amb) == 1 ? 1u : 0u;
     } else if (kind == 4u) {
-        uint j = 0u;
-        for (uint f = 0u; f < 6u; f++) {
-            if (mc_face_test(v, f, true)) {
-                j |= 1u << f;
-            }
-        }
-        t = mc_case13(cs, j);
+        t = mc_case13(cs, fm.x & amb);
     }
     if (t == 1u && fin != 255u) {
         t = 0u;
     }
-    return t;
+    bool positive = bitCount(cs) <= 4;
+    uint j = mc_compress(positive ? fm.x : ~fm.y & 63u, amb);
+    if (kind == 5u) {
+        j = mc_case4_interior(v, bitCount(cs) < 4) ? 0u : 1u;
+    }
+    return uvec2(t, j);
 }
