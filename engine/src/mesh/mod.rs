@@ -43,14 +43,16 @@
 //!
 //! **Triangles.** Each ambiguous face is cut as Lewiner's test decides
 //! (inside corners joined or separated; the same on both cells sharing the
-//! face), giving one of 520 case variants ([`tables::variant_table`]); its
+//! face), giving one of the case variants ([`tables::variant_table`]); its
 //! loops are fan-triangulated, and with the interior vertex the loop that
-//! the joined faces merge is fanned around it. Per cell this has Lewiner's
-//! topology and triangle count except the tunnel tilings (4.2, 6.1.2's
-//! tube, 7.4.2, 10.1.2, 12.1.2, 13.5.2), which are left as separate loops,
-//! and the triangles themselves differ (so do the survivors next to NaN
-//! corners): face counts −0.9 % (random, no NaN), +2.9 % (with NaN holes),
-//! −5.5 % on the case-a sign volume (its ties make 6.1.2 tubes).
+//! the joined faces merge is fanned around it; case 4 takes Lewiner's
+//! interior test and its tube 4.2. Per cell this has Lewiner's topology and
+//! triangle count except the other tunnel tilings (6.1.2's tube, 7.4.2,
+//! 10.1.2, 12.1.2, 13.5.2: left as separate loops); the triangles
+//! themselves differ, and so do the survivors next to NaN corners. Face
+//! counts against scikit-image: equal to −0.03 % on random volumes without
+//! NaN, +2 to +3 % with 15–20 % NaN holes, −5.6 % on case-a's sign-only
+//! volume (its ties make many 6.1.2 tubes).
 //! **Order**: ours is by owning grid point (below); scikit-image's is by
 //! the first cell that uses a vertex, in Lewiner's tiling order.
 //!
@@ -64,9 +66,9 @@
 //!    once) and, at a processed cell's minimum corner, its case, finite mask
 //!    and triangle count; the cells whose case needs Lewiner's tests go to a
 //!    list, and two more specializations of the shader run the tests on it
-//!    (interior vertex: one more vertex for the point, the fan's triangle
-//!    count; empty: no triangles, and its edges re-checked) — apart, since
-//!    lavapipe executes every branch of a shader under a mask;
+//!    (the variant and its triangle count; interior vertex: one more vertex
+//!    for the point; empty: no triangles, and its edges re-checked) — apart,
+//!    since lavapipe executes every branch of a shader under a mask;
 //! 3. exclusive prefix sums of (active point, vertices, triangles) in three
 //!    passes (`mc_scan_reduce`, `mc_scan_blocks`, `mc_compact`) compacting the
 //!    active points in order; `mc_scan_blocks` also writes the totals and the
