@@ -255,8 +255,14 @@ uvec2 mc_lewiner(uint cs, uint fin, float v[8], uint w) {
     }
     bool positive = bitCount(cs) <= 4;
     uint j = mc_compress(positive ? fm.x : ~fm.y & 63u, amb);
+    // Case 4: the tube 4.2; case 10 (opposite ambiguous faces) with both
+    // faces separated: the tube 10.1.2 (variant 4), by case 4's test.
+    bool c10 = kind == 3u && (amb == 3u || amb == 12u || amb == 48u) && (fm.x & amb) == 0u;
+    bool interior4 = mc_case4_interior(v, kind == 5u ? bitCount(cs) < 4 : true);
     if (kind == 5u) {
-        j = mc_case4_interior(v, bitCount(cs) < 4) ? 0u : 1u;
+        j = interior4 ? 0u : 1u;
+    } else if (c10 && !interior4) {
+        j = 4u;
     }
     return uvec2(t, j);
 }

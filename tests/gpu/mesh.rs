@@ -253,6 +253,23 @@ fn mesh_table_properties() {
             assert_eq!(first[ci], u32::MAX);
             continue;
         }
+        if tables::is_case10(ci) {
+            // 10.1.2: an 8-triangle tube keeping each loop edge once.
+            let tube = &variants[first[ci] as usize + 4];
+            assert_eq!(tube.plain.len(), 8);
+            for p in &t.cases[ci].polygons {
+                for i in 0..p.len() {
+                    let (a, b) = (p[i], p[(i + 1) % p.len()]);
+                    let n = tube
+                        .plain
+                        .iter()
+                        .filter(|tr| (0..3).any(|k| tr[k] == a && tr[(k + 1) % 3] == b))
+                        .count();
+                    assert_eq!(n, 1, "case {ci}: tube edge {a}->{b}");
+                }
+            }
+            nvar += 1;
+        }
         for j in 0..(1u8 << amb.count_ones()) {
             let v = &variants[first[ci] as usize + j as usize];
             let c = tables::build_case_joined(ci, tables::spread_joined(amb, j));

@@ -755,6 +755,8 @@ fn cell_at<F: Real>(vol: &[f32], dims: [usize; 3], lin: usize) -> Option<Cell> {
     // The variant: joined ambiguous faces, or for case 4 the tube.
     let joined = if lc.kind == tables::LewinerKind::Case4 {
         u32::from(tables::case4_tunnel(case as usize, &v))
+    } else if tables::case10_tunnel(case as usize, &v) {
+        4
     } else {
         u32::from(tables::compress_joined(
             lc.ambiguous,
@@ -1309,6 +1311,30 @@ mod tests {
                 (6, faces),
                 "{inside} / {outside}"
             );
+        }
+    }
+
+    #[test]
+    fn mesh_lewiner_case10_tube() {
+        // Case 10 (inside 0, 1, 6, 7; ambiguous faces x = 0 and x = 1).
+        // Values from a random search against scikit-image 0.26, which
+        // gives tiling 10.1.2 (both faces separated, e.g. x = 0: 0.19·0.37
+        // < 0.12·0.97; case 4's test along x finds the tunnel): a tube of 8
+        // triangles, no interior vertex. Raising corner 7 to 0.8 joins the
+        // face x = 1 (0.97·0.8 > 0.17·0.95): 10.2, 9 vertices, 8 faces.
+        let ci = (1 << 0) | (1 << 1) | (1 << 6) | (1 << 7);
+        assert!(tables::is_case10(ci));
+        for (v, nv, nf) in [
+            (
+                [0.19f32, 0.97, -0.12, -0.17, -0.97, -0.95, 0.37, 0.15],
+                8,
+                8,
+            ),
+            ([0.25, 0.69, -0.76, -0.67, -0.29, -0.21, 0.73, 0.13], 8, 8),
+            ([0.19, 0.97, -0.12, -0.17, -0.97, -0.95, 0.37, 0.8], 9, 8),
+        ] {
+            let m = both(&cell(v), [2, 2, 2]);
+            assert_eq!((m.vertices.len(), m.faces.len()), (nv, nf), "{v:?}");
         }
     }
 

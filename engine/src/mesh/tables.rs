@@ -427,6 +427,14 @@ pub fn variant_table() -> &'static (Vec<u32>, Vec<Variant>) {
             for j in 0..(1u8 << amb.count_ones()) {
                 vs.push(build_variant(case, spread_joined(amb, j)));
             }
+            if is_case10(case) {
+                // Variant 4: the tube 10.1.2 (both faces separated).
+                let tube = case10_tube(&case_table().cases[case], amb);
+                vs.push(Variant {
+                    plain: tube.clone(),
+                    interior: tube,
+                });
+            }
         }
         (first, vs)
     })
@@ -455,6 +463,55 @@ pub fn case4_tube(c: &Case) -> Vec<[u8; 3]> {
         }
     }
     tris
+}
+
+/// Case 10: 4 inside corners on two diagonally opposite parallel edges,
+/// whose two ambiguous faces are opposite.
+pub fn is_case10(case: usize) -> bool {
+    let l = &lewiner_table()[case];
+    l.kind == LewinerKind::TwoFaces && (0..3).any(|a| l.ambiguous == 3 << (2 * a))
+}
+
+/// Lewiner's tiling 10.1.2 built from case 10's two 4-edge loops (around the
+/// two inside edges, along the ambiguous faces' axis α): a band of 4 quads,
+/// 8 triangles. A loop vertex on an edge along β at α-side X faces the
+/// other loop's vertex along the third axis at the same side; each loop
+/// step a → a' makes (a, a', â) and (a', â', â) with â the facing vertex
+/// (the other loop runs the opposite way, so both loops keep their
+/// direction and the neighbours' faces are unchanged).
+pub fn case10_tube(c: &Case, amb: u8) -> Vec<[u8; 3]> {
+    if c.polygons.len() != 2 {
+        return c.triangles.clone();
+    }
+    let alpha = (amb.trailing_zeros() / 2) as usize;
+    let side = |e: u8| (edge_corners(e as usize).0 >> alpha) & 1;
+    let mut tris = Vec::new();
+    let (a, b) = (&c.polygons[0], &c.polygons[1]);
+    let facing = |e: u8| {
+        let third = 3 - alpha - edge_axis(e as usize);
+        b.iter()
+            .copied()
+            .find(|&m| edge_axis(m as usize) == third && side(m) == side(e))
+    };
+    for i in 0..a.len() {
+        let (e1, e2) = (a[i], a[(i + 1) % a.len()]);
+        if let (Some(f1), Some(f2)) = (facing(e1), facing(e2)) {
+            tris.push([e1, e2, f1]);
+            tris.push([e2, f2, f1]);
+        }
+    }
+    tris
+}
+
+/// Case 10: whether Lewiner's tiling is the tube 10.1.2 (both faces
+/// separated, then case 4's interior test with a positive sign).
+pub fn case10_tunnel<F: Real>(case: usize, v: &[F; 8]) -> bool {
+    let amb = lewiner_table()[case].ambiguous;
+    is_case10(case)
+        && (0..6)
+            .filter(|&f| (amb >> f) & 1 == 1)
+            .all(|f| !face_test(v, f, true))
+        && !case4_interior_test(v, true)
 }
 
 /// Lewiner's interior test of case 4 as scikit-image computes it (along
