@@ -45,14 +45,15 @@
 //! (inside corners joined or separated; the same on both cells sharing the
 //! face), giving one of the case variants ([`tables::variant_table`]); its
 //! loops are fan-triangulated, and with the interior vertex the loop that
-//! the joined faces merge is fanned around it; case 4 takes Lewiner's
-//! interior test and its tube 4.2. Per cell this has Lewiner's topology and
-//! triangle count except the other tunnel tilings (6.1.2's tube, 7.4.2,
-//! 10.1.2, 12.1.2, 13.5.2: left as separate loops); the triangles
-//! themselves differ, and so do the survivors next to NaN corners. Face
-//! counts against scikit-image: equal to −0.03 % on random volumes without
-//! NaN, +2 to +3 % with 15–20 % NaN holes, −5.6 % on case-a's sign-only
-//! volume (its ties make many 6.1.2 tubes).
+//! the joined faces merge is fanned around it; cases 4 and 10 take
+//! Lewiner's interior test and their tubes 4.2 and 10.1.2. Per cell this
+//! has Lewiner's topology and triangle count except the remaining tunnel
+//! tilings (7.4.2, 12.1.2, 13.5.2, and 6.1.2 which needs exact ties): left
+//! as separate loops. The triangles themselves differ (Lewiner's diagonals
+//! are table data), and so do the survivors next to NaN corners. Face
+//! counts against scikit-image: equal on random volumes without NaN (29 581
+//! faces over 60 volumes), +2 to +3 % with 15–20 % NaN holes, −5.6 % on
+//! case-a's sign-only volume (its ties make 13 622 6.1.2 tubes).
 //! **Order**: ours is by owning grid point (below); scikit-image's is by
 //! the first cell that uses a vertex, in Lewiner's tiling order.
 //!
