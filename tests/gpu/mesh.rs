@@ -8,8 +8,8 @@ use cvrecon_engine::mesh::tables::{
     self, case_table, edge_corners, face_corners_ccw, face_segments,
 };
 use cvrecon_engine::mesh::{
-    marching_cubes_cpu, marching_cubes_volume_cpu, read_ply, vertex_normals, write_ply, write_tsdf,
-    MarchingCubes, Mesh, MeshBudget,
+    lewiner_census, marching_cubes_cpu, marching_cubes_volume_cpu, marching_cubes_volume_cpu_with,
+    read_ply, vertex_normals, write_ply, write_tsdf, MarchingCubes, Mesh, MeshBudget, Precision,
 };
 use cvrecon_engine::vk::{Context, DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
@@ -192,8 +192,112 @@ fn mesh_table_properties() {
         let (axis, side) = tables::FACES[f];
         assert!(q.iter().all(|&c| (c >> axis) & 1 == side));
     }
+    // Lewiner variants: with either decision on an ambiguous face, two
+    // cells sharing it still cut it with the same segments, reversed (the
+    // decision depends only on the face's values); every variant uses each
+    // intersected edge once and fans its loops.
+    for ci in 0..256usize {
+        for axis in 0..3 {
+            let fa = 2 * axis + 1;
+            if !tables::face_ambiguous(ci, fa) {
+                continue;
+            }
+            let mut cb = 0usize;
+            for c in 0..8 {
+                if (c >> axis) & 1 == 1 && (ci >> c) & 1 == 1 {
+                    cb |= 1 << (c ^ (1 << axis));
+                }
+            }
+            let map = |e: u8| {
+                let (lo, hi) = edge_corners(e as usize);
+                tables::edge_between(lo ^ (1 << axis), hi ^ (1 << axis)).unwrap() as u8
+            };
+            let a: HashSet<(u8, u8)> = tables::face_segments_rule(ci, fa, true)
+                .into_iter()
+                .map(|(x, y)| (map(y), map(x)))
+                .collect();
+            let b: HashSet<(u8, u8)> = tables::face_segments_rule(cb, 2 * axis, true)
+                .into_iter()
+                .collect();
+            assert_eq!(a, b, "case {ci}: joined face {fa} vs the neighbour's");
+        }
+    }
+    let (first, variants) = tables::variant_table();
+    let mut nvar = 0;
+    for ci in 0..256usize {
+        let amb = tables::lewiner_table()[ci].ambiguous;
+        if tables::lewiner_table()[ci].kind == tables::LewinerKind::Case4 {
+            // 4.1 (the classic two triangles) and the 6-triangle tube 4.2,
+            // which keeps each loop edge once, in its direction.
+            let (v41, v42) = (
+                &variants[first[ci] as usize],
+                &variants[first[ci] as usize + 1],
+            );
+            assert_eq!(v41.plain, t.cases[ci].triangles);
+            assert_eq!(v42.plain.len(), 6);
+            for p in &t.cases[ci].polygons {
+                for i in 0..p.len() {
+                    let (a, b) = (p[i], p[(i + 1) % p.len()]);
+                    let n = v42
+                        .plain
+                        .iter()
+                        .filter(|tr| (0..3).any(|k| tr[k] == a && tr[(k + 1) % 3] == b))
+                        .count();
+                    assert_eq!(n, 1, "case {ci}: tube edge {a}->{b}");
+                }
+            }
+            nvar += 2;
+            continue;
+        }
+        if amb == 0 {
+            assert_eq!(first[ci], u32::MAX);
+            continue;
+        }
+        if tables::is_case10(ci) {
+            // 10.1.2: an 8-triangle tube keeping each loop edge once.
+            let tube = &variants[first[ci] as usize + 4];
+            assert_eq!(tube.plain.len(), 8);
+            for p in &t.cases[ci].polygons {
+                for i in 0..p.len() {
+                    let (a, b) = (p[i], p[(i + 1) % p.len()]);
+                    let n = tube
+                        .plain
+                        .iter()
+                        .filter(|tr| (0..3).any(|k| tr[k] == a && tr[(k + 1) % 3] == b))
+                        .count();
+                    assert_eq!(n, 1, "case {ci}: tube edge {a}->{b}");
+                }
+            }
+            nvar += 1;
+        }
+        for j in 0..(1u8 << amb.count_ones()) {
+            let v = &variants[first[ci] as usize + j as usize];
+            let c = tables::build_case_joined(ci, tables::spread_joined(amb, j));
+            let used: HashSet<u8> = c.polygons.iter().flatten().copied().collect();
+            assert_eq!(
+                used.len(),
+                t.cases[ci].edges.count_ones() as usize,
+                "case {ci}/{j}"
+            );
+            let m: usize = c.polygons.iter().map(|p| p.len()).sum();
+            assert_eq!(v.plain.len(), m - 2 * c.polygons.len(), "case {ci}/{j}");
+            let big = c.polygons.iter().map(|p| p.len()).max().unwrap_or(0);
+            assert_eq!(v.interior.len(), v.plain.len() + 2, "case {ci}/{j}");
+            assert_eq!(
+                v.interior.iter().filter(|t| t[2] == tables::CENTRE).count(),
+                big
+            );
+            assert!(v.plain.len() <= 12 && v.interior.len() <= 13);
+            nvar += 1;
+        }
+    }
+    assert_eq!(nvar, variants.len());
+    println!("Lewiner variants: {nvar}");
     let words = t.gpu_words();
-    assert_eq!(words.len(), 256 * tables::GPU_WORDS_PER_CASE);
+    assert_eq!(
+        words.len(),
+        256 * tables::GPU_WORDS_PER_CASE + nvar * tables::GPU_WORDS_PER_VARIANT
+    );
 }
 
 // ---------------------------------------------------------------------------
@@ -453,6 +557,130 @@ fn mesh_gpu_matches_cpu_f16() {
 #[test]
 fn mesh_gpu_matches_cpu_f32() {
     run_storage(StorageMode::F32);
+}
+
+/// Vertices with two or more non-integer coordinates (index units): not on
+/// a grid edge, i.e. Lewiner's interior vertices.
+fn interior_count(m: &Mesh, origin: [f32; 3], vs: f32) -> usize {
+    m.vertices
+        .iter()
+        .filter(|p| {
+            (0..3)
+                .filter(|&k| {
+                    let a = f64::from(p[k] - origin[k]) / f64::from(vs);
+                    (a - a.round()).abs() > 1e-3
+                })
+                .count()
+                >= 2
+        })
+        .count()
+}
+
+#[test]
+fn mesh_lewiner_interior_gpu_matches_cpu() {
+    // Random corner values (many ambiguous cells, so many of Lewiner's
+    // interior vertices and some case-13 cells) with NaN holes, awkward
+    // dims; GPU vs the f32 twin exactly (counts, faces), and the f64 twin
+    // (scikit-image's precision) must agree on the vertex count.
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let dims = [13u32, 11, 17];
+    let d = dims.map(|v| v as usize);
+    let origin = [0.5f32, -1.0, 0.25];
+    let vs = 0.04;
+    let mut r = rng(21);
+    let budget = MeshBudget::for_dims(dims, 20_000, 40_000);
+    let mut mc = MarchingCubes::new(ctx, budget).unwrap();
+    let inp = Inputs::new(ctx, d.iter().product(), 3);
+    let mut g = Graph::new("mesh_lewiner");
+    mc.record(&mut g, &inp.coords, &inp.tsdf, &inp.count, dims, origin, vs)
+        .unwrap();
+    let mut cg = g.compile(ctx).unwrap();
+    for nan_frac in [0.0f32, 0.12] {
+        let vol: Vec<f32> = (0..d.iter().product::<usize>())
+            .map(|_| {
+                if r.random::<f32>() < nan_frac {
+                    f32::NAN
+                } else {
+                    r.random_range(-1.0f32..1.0)
+                }
+            })
+            .collect();
+        let (coords, tsdf) = sparse_set(&vol, dims, 3);
+        let tsdf = stored(ctx, &tsdf);
+        inp.write(&coords, &tsdf);
+        cg.run().unwrap();
+        let got = mc.read_mesh().unwrap();
+        let want = marching_cubes_cpu(&coords, &tsdf, dims, origin, vs).unwrap();
+        compare(&format!("random, nan {nan_frac}: GPU vs CPU"), &got, &want);
+        let dense = dense_volume(&coords, &tsdf, dims).unwrap();
+        let f64_twin =
+            marching_cubes_volume_cpu_with(&dense, dims, origin, vs, Precision::F64).unwrap();
+        let (tilings, kinds) = lewiner_census(&dense, dims, Precision::F32);
+        let interior = interior_count(&got, origin, vs);
+        println!(
+            "random, nan {nan_frac}: {} vertices ({interior} interior), {} faces; cells plain / interior / empty {tilings:?}; finite cells per kind (plain, 6, 7, 10+12, 13, 4) {kinds:?}",
+            got.vertices.len(),
+            got.faces.len()
+        );
+        assert_eq!(interior, tilings[1]);
+        assert!(interior > 50, "too few interior vertices to test them");
+        assert_eq!(f64_twin.vertices.len(), want.vertices.len());
+    }
+}
+
+#[test]
+fn mesh_lewiner_empty_case13() {
+    // A case-13 cell (inside corners 0, 3, 5, 6) whose face tests Lewiner's
+    // table marks impossible: it emits nothing, so only the edges it shares
+    // with a processed neighbour get vertices. Cell A (z = 0..1): the z = 0
+    // face has values ~1e-8, so |A·C − B·D| = 0.75e-16 < ε and it counts as
+    // joined; z = 1 is joined too (0.9·0.9 > 0.5·0.5); the four side faces
+    // are separated (e.g. x = 0: 0.5e-8·0.9 < 1e-8·0.5): two opposite joined
+    // faces, impossible. Cell B (z = 1..2) has the top layer outside: it
+    // shares A's z = 1 face (4 intersected edges) and adds the 2 vertical
+    // edges from its inside corners: 6 vertices (classic MC: 14).
+    let gpu = Gpu::with_storage(StorageMode::F32);
+    let ctx = &gpu.ctx;
+    let dims = [2u32, 2, 3];
+    let (ai, bo) = (0.5e-8f32, 1e-8f32);
+    // v = −T per corner of cell A (our numbering: bit 0 x, bit 1 y, bit 2 z).
+    let v = [ai, -bo, -bo, ai, -0.5, 0.9, 0.9, -0.5];
+    let mut vol = vec![-0.7f32; 12]; // T; the top layer (z = 2): outside
+    for (k, &x) in v.iter().enumerate() {
+        let (cx, cy, cz) = (k & 1, (k >> 1) & 1, k >> 2);
+        vol[(cx * 2 + cy) * 3 + cz] = -x;
+    }
+    for x in 0..2 {
+        for y in 0..2 {
+            vol[(x * 2 + y) * 3 + 2] = 0.7;
+        }
+    }
+    let want = marching_cubes_volume_cpu(&vol, dims, [0.0; 3], 1.0).unwrap();
+    assert_eq!(want.vertices.len(), 6);
+    let f64_twin =
+        marching_cubes_volume_cpu_with(&vol, dims, [0.0; 3], 1.0, Precision::F64).unwrap();
+    assert_eq!(f64_twin, want);
+    let (tilings, _) = lewiner_census(&vol, dims, Precision::F32);
+    assert_eq!(tilings, [1, 0, 1]);
+    let (coords, tsdf) = sparse_set(&vol, dims, 5);
+    let budget = MeshBudget::for_dims(dims, 64, 64);
+    let mut mc = MarchingCubes::new(ctx, budget).unwrap();
+    let inp = Inputs::new(ctx, coords.len(), 3);
+    inp.write(&coords, &tsdf);
+    let mut g = Graph::new("mesh_empty13");
+    mc.record(
+        &mut g,
+        &inp.coords,
+        &inp.tsdf,
+        &inp.count,
+        dims,
+        [0.0; 3],
+        1.0,
+    )
+    .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    compare("empty case 13", &mc.read_mesh().unwrap(), &want);
 }
 
 #[test]
@@ -868,27 +1096,49 @@ fn mesh_case_a_structure_and_timing() {
     assert_eq!(cpu.vertices.len(), mesh.vertices.len());
     assert!(cpu.faces == mesh.faces);
 
+    // The sign-only volume (±0.5) is a tie everywhere: its ambiguous faces
+    // are degenerate, and in case 6 with 5 inside corners scikit-image's ε
+    // turns the interior test into 6.1.2 (an interior vertex at the cell
+    // centre). scikit-image 0.26 on this very volume (marching_cubes(−T, 0,
+    // mask = ¬isnan T), NaN vertices dropped; computed offline) gives
+    // 1042697 vertices, 13622 of them interior: the whole vertex set must
+    // match, interior vertices included.
+    let n_interior = interior_count(&mesh, origin, 0.04);
+    println!(
+        "sign-only volume: {} vertices ({n_interior} interior, {} on grid edges); scikit-image on it: 1042697 (13622 interior)",
+        mesh.vertices.len(),
+        mesh.vertices.len() - n_interior
+    );
+    assert_eq!(mesh.vertices.len(), 1_042_697);
+    assert_eq!(n_interior, 13_622);
     let gv = golden.int("mesh.n_verts").unwrap().data[0] as f64;
     let gf = golden.int("mesh.n_faces").unwrap().data[0];
-    let missing = gv - mesh.vertices.len() as f64;
+    let missing = gv - (mesh.vertices.len() - n_interior) as f64;
     println!(
-        "golden: {gv} vertices, {gf} faces; ours lack {missing} vertices ({:.3} %, the reference's interior vertices)",
+        "golden (real TSDF): {gv} vertices, {gf} faces: {missing} more than our grid-edge vertices ({:.3} %), i.e. its interior vertices",
         100.0 * missing / gv
     );
     assert!(missing >= 0.0 && missing < 0.01 * gv);
 
     // Every sampled golden vertex that lies on a grid edge lies on one of ours.
-    let ours: HashSet<[i64; 3]> = mesh
+    let ours: HashMap<[i64; 3], usize> = mesh
         .vertices
         .iter()
-        .map(|v| {
-            [0, 1, 2]
-                .map(|k| ((f64::from(v[k]) - f64::from(origin[k])) / 0.04 * 2.0).round() as i64)
+        .enumerate()
+        .map(|(i, v)| {
+            (
+                [0, 1, 2].map(|k| {
+                    ((f64::from(v[k]) - f64::from(origin[k])) / 0.04 * 2.0).round() as i64
+                }),
+                i,
+            )
         })
         .collect();
+    let sidx = golden.int("mesh.sample_vert_idx").unwrap().data;
+    let mut order: Vec<(i64, usize)> = Vec::new();
     let sv = golden.f32("mesh.sample_verts").unwrap().data;
     let (mut on_edge, mut found, mut interior) = (0, 0, 0);
-    for v in sv.chunks(3) {
+    for (j, v) in sv.chunks(3).enumerate() {
         let a: Vec<f64> = (0..3)
             .map(|k| (f64::from(v[k]) - f64::from(origin[k])) / 0.04)
             .collect();
@@ -900,8 +1150,9 @@ fn mesh_case_a_structure_and_timing() {
                 on_edge += 1;
                 let mut key = [0, 1, 2].map(|k| 2 * a[k].round() as i64);
                 key[*axis] = 2 * a[*axis].floor() as i64 + 1;
-                if ours.contains(&key) {
+                if let Some(&i) = ours.get(&key) {
                     found += 1;
+                    order.push((sidx[j], i));
                 }
             }
             [] => {}
@@ -913,4 +1164,71 @@ fn mesh_case_a_structure_and_timing() {
         sv.len() / 3
     );
     assert!(found as f64 >= 0.999 * on_edge as f64);
+    // Vertex order: scikit-image numbers a vertex when the first cell (in
+    // the same cell order) uses it, in Lewiner's tiling order; ours by
+    // owning grid point. Compare the indices of the matched samples.
+    order.sort();
+    let inversions = order.windows(2).filter(|w| w[1].1 < w[0].1).count();
+    let mut diffs: Vec<i64> = order.iter().map(|&(g, o)| (g - o as i64).abs()).collect();
+    diffs.sort();
+    let same = diffs.iter().filter(|&&d| d == 0).count();
+    println!(
+        "vertex order vs the golden's (matched samples, sorted by golden index): {inversions} of {} neighbours out of order; |index difference| median {}, max {}; {same} equal",
+        order.len().saturating_sub(1),
+        diffs.get(diffs.len() / 2).copied().unwrap_or(0),
+        diffs.last().copied().unwrap_or(0)
+    );
+
+    // The real decisions need the TSDF values, which the golden does not
+    // have. What the signs do fix: with real (tie-free) values the interior
+    // vertices can only be in finite cells of cases 7, 10, 12, 13 (6.1.2
+    // needs a tie), and every off-grid golden sample must lie in such a cell.
+    let vol = mc.read_volume().unwrap();
+    let (tilings, kinds) = lewiner_census(&vol, dims, Precision::F32);
+    let capable = kinds[2] + kinds[3] + kinds[4];
+    println!(
+        "Lewiner on the signs: processed cells plain / interior / empty {tilings:?}; finite cells per kind (plain, case 6, 7, 10+12, 13, 4) {kinds:?}: at most {capable} interior vertices possible, the golden has {missing} more vertices than our edge set"
+    );
+    assert_eq!(tilings[1], n_interior);
+    assert!(capable as f64 >= missing);
+    let d = dims.map(|v| v as usize);
+    let lt = tables::lewiner_table();
+    let (mut in_capable, mut off) = (0, 0);
+    for v in sv.chunks(3) {
+        let a: Vec<f64> = (0..3)
+            .map(|k| (f64::from(v[k]) - f64::from(origin[k])) / 0.04)
+            .collect();
+        if (0..3)
+            .filter(|&k| (a[k] - a[k].round()).abs() > 2e-3)
+            .count()
+            < 2
+        {
+            continue;
+        }
+        off += 1;
+        let c: Vec<usize> = a.iter().map(|x| x.floor() as usize).collect();
+        let (mut case, mut fin) = (0usize, 0u32);
+        for k in 0..8 {
+            let o = tables::corner_offset(k);
+            let t = vol[((c[0] + o[0] as usize) * d[1] + c[1] + o[1] as usize) * d[2]
+                + c[2]
+                + o[2] as usize];
+            if t < 0.0 {
+                case |= 1 << k;
+            }
+            if !t.is_nan() {
+                fin |= 1 << k;
+            }
+        }
+        let kind = lt[case].kind as usize;
+        if fin == 255 && (2..=4).contains(&kind) {
+            in_capable += 1;
+        }
+    }
+    println!(
+        "golden sample: {in_capable} of its {off} off-grid vertices lie in finite case 7/10/12/13 cells; estimated interior share {:.3} % (sample) vs {:.3} % (counts)",
+        100.0 * off as f64 / (sv.len() / 3) as f64,
+        100.0 * missing / gv
+    );
+    assert_eq!(in_capable, off);
 }
