@@ -110,6 +110,7 @@ pub fn run(
             }
         }
     }
+    cost_volume_and_rccv(ctx, &scene, &model, &golden, &keyframes, &mut rows)?;
     let modes: &[Mode] = match mode {
         Mode::Both => &[Mode::Teacher, Mode::Free],
         Mode::Teacher => &[Mode::Teacher],
@@ -143,6 +144,118 @@ pub fn run(
         }
     }
     Ok(all_pass)
+}
+
+/// `cost_volume.kf*` from the engine's matching features of the golden
+/// sources, and `rccv.*.kf0` from the engine's own kf0 cost volume and 2D
+/// features (the whole engine chain, as the pipeline runs it).
+fn cost_volume_and_rccv(
+    ctx: &Arc<Context>,
+    scene: &Scene,
+    model: &cvrecon_engine::model::HostModel,
+    golden: &Golden,
+    keyframes: &[usize],
+    rows: &mut Vec<Row>,
+) -> Result<()> {
+    use cvrecon_engine::cost_volume::{
+        depth_planes, CostVolume, CostVolumeConfig, CvParams, CvWeights, SLOTS,
+    };
+    use cvrecon_engine::rccv::RccvStage;
+    use cvrecon_engine::vk::{Binding, Graph, Tensor};
+    let kfs: Vec<usize> = (0..keyframes.len())
+        .filter(|i| golden.has(&format!("cost_volume.kf{i}")))
+        .collect();
+    if kfs.is_empty() {
+        return Ok(());
+    }
+    let src = golden.int("sources")?.data;
+    let sources = |kf: usize| -> [usize; 7] { std::array::from_fn(|j| src[kf * 7 + j] as usize) };
+    let mut frames: Vec<usize> = Vec::new();
+    for &kf in &kfs {
+        frames.push(keyframes[kf]);
+        frames.extend(sources(kf));
+    }
+    frames.sort_unstable();
+    frames.dedup();
+    let (h, w) = (scene.height as usize, scene.width as usize);
+    let mut enc = MatchingEncoder::new(ctx, model, h, w, frames.len())?;
+    for (slot, &f) in frames.iter().enumerate() {
+        enc.encode(&scene.load_rgb(f)?, slot as u32)?;
+    }
+    let slot = |f: usize| frames.iter().position(|&x| x == f).unwrap_or(0) as u32;
+    let cfg = model.config();
+    let (d, c) = (cfg.depth_planes, cfg.cv_channels);
+    let (ch, cw) = (h / 8, w / 8);
+    let cv = CostVolume::new(
+        ctx,
+        CostVolumeConfig {
+            h: ch,
+            w: cw,
+            depth_planes: d,
+            frames: frames.len(),
+        },
+        &CvWeights::from_model(model)?,
+    )?;
+    let out = Tensor::activation(ctx, "parity.cv", &[c, d, ch, cw])?;
+    let mut g = Graph::new("parity.cost_volume");
+    cv.record(&mut g, enc.output(), Binding::from(&out))?;
+    let mut cvg = g.compile(ctx)?;
+    let depths = depth_planes(d, cfg.depth_range[0], cfg.depth_range[1]);
+    let sizes = [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)];
+    for &kf in &kfs {
+        let frame = keyframes[kf];
+        let srcs = sources(kf);
+        let kp = cvrecon_engine::scene::keyframe_params(scene, frame, Some(&srcs))?;
+        let mut slots = [slot(frame); SLOTS];
+        for (i, s) in srcs.iter().enumerate() {
+            slots[i + 1] = slot(*s);
+        }
+        cv.set_params(&CvParams::from_keyframe(&kp, slots, &depths)?)?;
+        cvg.run()?;
+        let name = format!("cost_volume.kf{kf}");
+        rows.push(row(&name, &out.read_f32()?, &golden.f32(&name)?.data));
+        if kf != 0 || !golden.has("rccv.coarse.ray.kf0") {
+            continue;
+        }
+        let mut pyr = FeaturePyramid::new(ctx, model, h, w)?;
+        pyr.run(
+            &scene.load_rgb(frame)?,
+            &scene.frames[frame].pose,
+            &scene.intrinsics_f64(),
+        )?;
+        let stage = RccvStage::new(ctx, model, 1, (ch, cw), sizes)?;
+        stage.set_slot(0)?;
+        let mut g = Graph::new("parity.rccv");
+        stage.record(
+            &mut g,
+            &out,
+            [
+                pyr.features(Level::Coarse),
+                pyr.features(Level::Medium),
+                pyr.features(Level::Fine),
+            ],
+        )?;
+        g.compile(ctx)?.run()?;
+        for (l, (lh, lw)) in Level::ALL.into_iter().zip(sizes) {
+            let hw = lh * lw;
+            // engine ray [h][w][D] → golden [D, h, w]
+            let ray = stage.ray(l).read_f32()?;
+            let got: Vec<f32> = (0..d * hw).map(|i| ray[(i % hw) * d + i / hw]).collect();
+            let name = format!("rccv.{}.ray.kf0", l.name());
+            rows.push(row(&name, &got, &golden.f32(&name)?.data));
+            // engine ctx [D][h][w][C] → golden [C, D, h, w]
+            let cx = stage.ctx(l).read_f32()?;
+            let got: Vec<f32> = (0..c * d * hw)
+                .map(|i| {
+                    let (q, r) = (i / (d * hw), i % (d * hw));
+                    cx[r * c + q]
+                })
+                .collect();
+            let name = format!("rccv.{}.ctx.kf0", l.name());
+            rows.push(row(&name, &got, &golden.f32(&name)?.data));
+        }
+    }
+    Ok(())
 }
 
 /// How the voxel levels are run against the golden.
