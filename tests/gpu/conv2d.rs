@@ -20,6 +20,10 @@ struct Case {
 }
 
 fn run(storage: StorageMode, c: &Case, seed: u64) {
+    run_with(storage, c, seed, conv2d::Kernel::Auto)
+}
+
+fn run_with(storage: StorageMode, c: &Case, seed: u64, kernel: conv2d::Kernel) {
     let gpu = Gpu::with_storage(storage);
     let ctx = &gpu.ctx;
     let mut r = rng(seed);
@@ -67,7 +71,7 @@ fn run(storage: StorageMode, c: &Case, seed: u64) {
     let tres = Tensor::from_f32(ctx, "res", &[s.cout, oh, ow], dt, &res).unwrap();
     let tout = Tensor::activation(ctx, "out", &[out_tot, oh, ow]).unwrap();
     let mut g = Graph::new(c.name);
-    conv2d::record(
+    conv2d::record_with(
         &mut g,
         ctx,
         c.name,
@@ -77,6 +81,7 @@ fn run(storage: StorageMode, c: &Case, seed: u64) {
         pro.as_ref(),
         c.residual.then(|| Slice::all(&tres).unwrap()),
         Slice::channels(&tout, out_off, s.cout).unwrap(),
+        kernel,
     )
     .unwrap();
     g.compile(ctx).unwrap().run().unwrap();
@@ -87,7 +92,7 @@ fn run(storage: StorageMode, c: &Case, seed: u64) {
         StorageMode::F32 => conv2d::TOLERANCE_F32,
     };
     check_close(
-        &format!("conv2d[{storage:?}] {}", c.name),
+        &format!("conv2d[{storage:?}, {kernel:?}] {}", c.name),
         got,
         &want,
         mx,
@@ -211,6 +216,86 @@ fn conv2d_fp32_matches_cpu_twin() {
     }
 }
 
+/// Shapes for the fast kernel: sizes that are not multiples of its 64-pixel
+/// × 64-channel tile or its 32-row K stage, every padding mode, strides 1
+/// and 2, groups, prologue, residual and channel slices.
+fn fast_cases() -> Vec<Case> {
+    vec![
+        Case {
+            name: "fast 3x3 s1 70->83 leaky (global encoder like)",
+            s: Conv2dShape::same(70, 83, 3, 1).act(Act::Leaky(0.2)),
+            h: 13,
+            w: 19,
+            bias: true,
+            residual: false,
+            prologue: None,
+            slices: None,
+        },
+        Case {
+            name: "fast 3x3 s2 reflect 33->17 prologue relu residual",
+            s: Conv2dShape::same(33, 17, 3, 2).padding(Padding::Reflect),
+            h: 21,
+            w: 26,
+            bias: true,
+            residual: true,
+            prologue: Some(Act::Relu),
+            slices: None,
+        },
+        Case {
+            name: "fast 5x5 s1 replicate asym 6->65 prologue leaky",
+            s: Conv2dShape::same(6, 65, 5, 1)
+                .padding(Padding::Replicate)
+                .pad([1, 2, 3, 0]),
+            h: 11,
+            w: 14,
+            bias: false,
+            residual: false,
+            prologue: Some(Act::Leaky(0.1)),
+            slices: None,
+        },
+        Case {
+            name: "fast 1x1 slices 45->30",
+            s: Conv2dShape::same(45, 30, 1, 1).act(Act::Relu),
+            h: 9,
+            w: 15,
+            bias: true,
+            residual: true,
+            prologue: None,
+            slices: Some((50, 4, 37, 6)),
+        },
+        Case {
+            name: "fast 3x3 groups=3 cout_g 18",
+            s: Conv2dShape::same(21, 54, 3, 1).groups(3),
+            h: 10,
+            w: 11,
+            bias: true,
+            residual: false,
+            prologue: None,
+            slices: None,
+        },
+    ]
+}
+
+#[test]
+fn conv2d_fast_fp16_matches_cpu_twin() {
+    for (i, c) in fast_cases().iter().chain(cases().iter()).enumerate() {
+        if c.s.groups == c.s.cin && c.s.groups > 1 {
+            continue; // depthwise: dwconv2d.comp
+        }
+        run_with(StorageMode::F16, c, 300 + i as u64, conv2d::Kernel::Fast);
+    }
+}
+
+#[test]
+fn conv2d_fast_fp32_matches_cpu_twin() {
+    for (i, c) in fast_cases().iter().chain(cases().iter()).enumerate() {
+        if c.s.groups == c.s.cin && c.s.groups > 1 {
+            continue;
+        }
+        run_with(StorageMode::F32, c, 400 + i as u64, conv2d::Kernel::Fast);
+    }
+}
+
 #[test]
 fn conv2d_rejects_bad_shapes() {
     let gpu = Gpu::new();
@@ -239,20 +324,75 @@ fn conv2d_rejects_bad_shapes() {
     assert!(e.to_string().contains("conv produces [8, 8, 8]"), "{e}");
 }
 
-/// One conv of the matching encoder (64→64 3×3 at 120×160), timed on the GPU
-/// (`cargo test --test gpu conv2d_bench -- --ignored --nocapture`;
-/// CVRECON_CONV_TC picks the channel tile).
+/// The dense convs that dominate the 2D stages, generic vs fast kernel in
+/// the same run, against the FMA peak measured before and after
+/// (`cargo test --profile dev --test gpu conv2d_bench -- --ignored --nocapture`;
+/// CVRECON_CONV_TC picks the generic kernel's depthwise channel tile).
 #[test]
 #[ignore]
 fn conv2d_bench() {
     use cvrecon_engine::vk::{Context, ContextOptions};
     let ctx = Context::new(&ContextOptions::from_env()).unwrap();
-    let (h, w) = (120, 160);
-    for (name, s) in [
-        ("3x3 64->64", Conv2dShape::same(64, 64, 3, 1).act(Act::Relu)),
-        ("1x1 64->128", Conv2dShape::same(64, 128, 1, 1)),
-        ("dw 5x5 120", Conv2dShape::same(120, 120, 5, 1).groups(120)),
+    let peak = || cvrecon_engine::ops::peak::measure(&ctx, 256, 2000).unwrap();
+    println!(
+        "device storage {:?}, FMA peak before: {:.1?} GFLOP/s",
+        ctx.storage(),
+        peak()
+    );
+    let only = std::env::var("CVRECON_CONV_BENCH").ok();
+    for (name, s, h, w) in [
+        (
+            "3x3 64->64 120x160",
+            Conv2dShape::same(64, 64, 3, 1).act(Act::Relu),
+            120,
+            160,
+        ),
+        (
+            "rccv coarse 3x3 112->112 30x40",
+            Conv2dShape::same(112, 112, 3, 1).act(Act::Leaky(0.2)),
+            30,
+            40,
+        ),
+        (
+            "rccv medium 3x3 72->72 60x80",
+            Conv2dShape::same(72, 72, 3, 1).act(Act::Leaky(0.2)),
+            60,
+            80,
+        ),
+        (
+            "rccv fine 3x3 56->56 120x160",
+            Conv2dShape::same(56, 56, 3, 1).act(Act::Leaky(0.2)),
+            120,
+            160,
+        ),
+        (
+            "1x1 64->128 120x160",
+            Conv2dShape::same(64, 128, 1, 1),
+            120,
+            160,
+        ),
+        (
+            "stem 7x7 s2 3->64 480x640",
+            Conv2dShape::same(3, 64, 7, 2).act(Act::Relu),
+            480,
+            640,
+        ),
+        (
+            "3x3 s2 128->80 60x80",
+            Conv2dShape::same(128, 80, 3, 2).padding(Padding::Replicate),
+            60,
+            80,
+        ),
+        (
+            "dw 5x5 120 120x160",
+            Conv2dShape::same(120, 120, 5, 1).groups(120),
+            120,
+            160,
+        ),
     ] {
+        if only.as_deref().is_some_and(|o| !name.contains(o)) {
+            continue;
+        }
         let x = Tensor::activation(&ctx, "x", &[s.cin, h, w]).unwrap();
         let (oh, ow) = s.out_size(h, w);
         let y = Tensor::activation(&ctx, "y", &[s.cout, oh, ow]).unwrap();
@@ -260,33 +400,38 @@ fn conv2d_bench() {
             weight: Tensor::activation(&ctx, "w", &[s.k_rows(), s.cout]).unwrap(),
             bias: None,
         };
-        let mut g = Graph::new("bench");
-        for i in 0..3 {
-            conv2d::record(
-                &mut g,
-                &ctx,
-                &format!("conv{i}"),
-                &s,
-                &wts,
-                Slice::all(&x).unwrap(),
-                None,
-                None,
-                Slice::all(&y).unwrap(),
-            )
-            .unwrap();
+        let kernels: &[conv2d::Kernel] = if s.groups == s.cin && s.groups > 1 {
+            &[conv2d::Kernel::Auto]
+        } else {
+            &[conv2d::Kernel::Generic, conv2d::Kernel::Fast]
+        };
+        for &kernel in kernels {
+            let mut g = Graph::new("bench");
+            for i in 0..3 {
+                conv2d::record_with(
+                    &mut g,
+                    &ctx,
+                    &format!("conv{i}"),
+                    &s,
+                    &wts,
+                    Slice::all(&x).unwrap(),
+                    None,
+                    None,
+                    Slice::all(&y).unwrap(),
+                    kernel,
+                )
+                .unwrap();
+            }
+            let mut cg = g.compile(&ctx).unwrap();
+            cg.run().unwrap();
+            cg.run().unwrap();
+            let t = cg.timings().unwrap().unwrap();
+            let best = t.iter().map(|n| n.nanos).fold(f64::INFINITY, f64::min);
+            let gf = s.flops(h, w) as f64 / best;
+            println!("{name} [{kernel:?}]: {:.2} ms, {gf:.2} GFLOP/s", best / 1e6);
         }
-        let mut cg = g.compile(&ctx).unwrap();
-        cg.run().unwrap();
-        cg.run().unwrap();
-        let t = cg.timings().unwrap().unwrap();
-        let best = t.iter().map(|n| n.nanos).fold(f64::INFINITY, f64::min);
-        let gf = s.flops(h, w) as f64 / best;
-        println!(
-            "{name}: {:.2} ms, {gf:.2} GFLOP/s (TC env {:?})",
-            best / 1e6,
-            std::env::var("CVRECON_CONV_TC").ok()
-        );
     }
+    println!("FMA peak after: {:.1?} GFLOP/s", peak());
 }
 
 #[test]

@@ -12,7 +12,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Context, DType, Dispatch, Graph, SpecValue, Tensor};
+use crate::vk::{Access, Context, DType, Dispatch, Feature, Graph, SpecValue, Tensor};
 use std::sync::Arc;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -218,6 +218,16 @@ const ACCESS: [Access; 6] = [
     Access::Read,
     Access::Write,
 ];
+/// conv2d_fast.comp: [`ACCESS`] plus the weights again as 64-bit words.
+const ACCESS_FAST: [Access; 7] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Read,
+];
 const F_BIAS: u32 = 1;
 const F_RESIDUAL: u32 = 2;
 const F_PROLOGUE: u32 = 4;
@@ -235,7 +245,33 @@ fn tile_channels(default: u32) -> u32 {
         .unwrap_or(default)
 }
 
-/// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`.
+/// Which kernel runs a dense or grouped (not depthwise) convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// conv2d_fast.comp where it pays ([`Kernel::Fast`]'s conditions and at
+    /// least [`FAST_MIN_COUT`] output channels per group), unless
+    /// `CVRECON_NO_FAST_CONV=1`; conv2d.comp otherwise.
+    Auto,
+    /// conv2d.comp, the generic kernel.
+    Generic,
+    /// conv2d_fast.comp (any kernel size, stride, padding, groups; needs
+    /// shaderInt64, else [`record_with`] fails).
+    Fast,
+}
+
+/// Output channels per group below which [`Kernel::Auto`] keeps the generic
+/// kernel (the fast kernel's 64-channel tile would be mostly idle).
+pub const FAST_MIN_COUT: usize = 16;
+/// Output pixels × channels per workgroup of conv2d_fast.comp.
+const FAST_TILE: (u64, usize) = (32, 64);
+
+/// `CVRECON_NO_FAST_CONV=1` turns the fast path of [`Kernel::Auto`] off.
+fn fast_conv_disabled() -> bool {
+    std::env::var("CVRECON_NO_FAST_CONV").is_ok_and(|v| !v.is_empty() && v != "0")
+}
+
+/// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`
+/// with [`Kernel::Auto`].
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     g: &mut Graph,
@@ -247,6 +283,34 @@ pub fn record(
     prologue: Option<&Prologue>,
     residual: Option<Slice<'_>>,
     output: Slice<'_>,
+) -> Result<()> {
+    record_with(
+        g,
+        ctx,
+        label,
+        s,
+        weights,
+        input,
+        prologue,
+        residual,
+        output,
+        Kernel::Auto,
+    )
+}
+
+/// [`record`] with an explicit kernel choice (tests and benchmarks).
+#[allow(clippy::too_many_arguments)]
+pub fn record_with(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    s: &Conv2dShape,
+    weights: &Conv2dWeights,
+    input: Slice<'_>,
+    prologue: Option<&Prologue>,
+    residual: Option<Slice<'_>>,
+    output: Slice<'_>,
+    kernel: Kernel,
 ) -> Result<()> {
     let bad = |what: &str, reason: String| Error::Graph {
         graph: "conv2d".into(),
@@ -373,6 +437,33 @@ pub fn record(
         let gx = pixels.div_ceil(wg) as u32;
         let gy = s.cout.div_ceil(tc as usize) as u32;
         g.dispatch(label, &p, &bindings, &push, Dispatch::Fixed([gx, gy, 1]))?;
+    } else if use_fast(ctx, s, kernel).map_err(|r| bad("kernel", r))? {
+        // Weight columns aligned to 64-bit words: conv2d_fast.comp reads them
+        // through binding 6 (the same tensor) with a quarter (FP16) or half
+        // (FP32) of the loads.
+        let vpu = match weights.weight.dtype() {
+            DType::F32 => 2,
+            _ => 4,
+        };
+        let cout_g = s.cout / s.groups;
+        let wvec = s.cout % vpu == 0 && cout_g % vpu == 0;
+        let spec = [
+            (1, pad_spec),
+            (2, pro_spec),
+            (3, SpecValue::U32(u32::from(wvec))),
+        ];
+        let p = pipeline::<ConvPush>(ctx, &registry::CONV2D_FAST, &ACCESS_FAST, &spec)?;
+        let mut fast_bindings = bindings.to_vec();
+        fast_bindings.push((&weights.weight).into());
+        let gx = pixels.div_ceil(FAST_TILE.0) as u32;
+        let gy = cout_g.div_ceil(FAST_TILE.1) as u32;
+        g.dispatch(
+            label,
+            &p,
+            &fast_bindings,
+            &push,
+            Dispatch::Fixed([gx, gy, s.groups as u32]),
+        )?;
     } else {
         // conv2d.comp computes 8 output channels per workgroup.
         let tc = 8u32;
@@ -403,6 +494,20 @@ pub fn record(
         )?;
     }
     Ok(())
+}
+
+/// Whether a dense / grouped convolution runs conv2d_fast.comp.
+fn use_fast(ctx: &Context, s: &Conv2dShape, kernel: Kernel) -> std::result::Result<bool, String> {
+    let able = ctx.info().has(Feature::ShaderInt64) && ctx.info().subgroup_size >= 8;
+    match kernel {
+        Kernel::Generic => Ok(false),
+        Kernel::Fast if !able => Err(format!(
+            "the fast conv kernel needs shaderInt64 and subgroups of at least 8 lanes (device: {})",
+            ctx.info().subgroup_size
+        )),
+        Kernel::Fast => Ok(true),
+        Kernel::Auto => Ok(able && s.cout / s.groups >= FAST_MIN_COUT && !fast_conv_disabled()),
+    }
 }
 
 /// Host-side weights for the CPU twin.

@@ -68,6 +68,7 @@ register! {
     SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";
     SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp";
     CONV2D => "../shaders/conv2d.comp";
+    CONV2D_FAST => "../shaders/conv2d_fast.comp";
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";
     CHANNEL_STATS => "../shaders/channel_stats.comp";

@@ -1,0 +1,178 @@
+#version 450
+// Dense / grouped 2D convolution, fast path (engine/src/ops/conv2d.rs has the
+// design notes and measurements): an implicit GEMM over M = output pixels,
+// N = output channels of a group, K = cin_g*kh*kw, K in PyTorch (ci, ky, kx)
+// order, weights [K][cout] (the converter's layout).
+//
+// On llvmpipe every buffer or shared-memory load costs a per-lane loop per
+// component (~10 cycles per lane, even at a uniform address), a subgroup
+// broadcast a few cycles and an FMA on registers ~0.5 cycles for 8 lanes.
+// So the kernel uses no shared memory and makes every load fetch distinct
+// data for every lane:
+//  * a workgroup is one subgroup of 8 lanes and owns 32 output pixels x 64
+//    output channels; lane l owns channels 8l .. 8l+7 for all 32 pixels
+//    (64 vec4 accumulators, textually unrolled so that only constant indices
+//    reach them and they stay in registers);
+//  * per K element lane l gathers the input of pixels 4l .. 4l+3 (stride,
+//    padding mode and prologue resolved here) and its own 8 weights (two
+//    64-bit loads in FP16, four in FP32, when the weight columns are
+//    aligned), then 8 subgroup broadcasts hand every lane all 32 inputs:
+//    6 (FP16) or 8 (FP32) per-lane loads feed 256 FMAs per lane.
+// f32 accumulation; fused prologue / epilogue as in conv2d.comp.
+#include "common.glsl"
+#include "conv_common.glsl"
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+
+layout(local_size_x = 8) in;
+
+// 1: weight columns are aligned to 64-bit words (cout_total_w and cout_g
+// multiples of VPU): the weights are read through `wq`.
+layout(constant_id = 3) const uint WVEC_SPEC = 0u;
+// The weight buffer again, as 64-bit words (VPU values each).
+layout(std430, binding = 6) readonly buffer Wq { uint64_t wq[]; };
+uint WVEC;   // WVEC_SPEC (see SPEC_LOCALS in common.glsl)
+
+#ifdef STORAGE_F32
+#define VPU 2u
+vec4 unpack_pair(uint64_t q0, uint64_t q1) {
+    return vec4(uintBitsToFloat(unpackUint2x32(q0)), uintBitsToFloat(unpackUint2x32(q1)));
+}
+#else
+#define VPU 4u
+vec4 unpack_quad(uint64_t q) {
+    uvec2 t = unpackUint2x32(q);
+    return vec4(unpackHalf2x16(t.x), unpackHalf2x16(t.y));
+}
+#endif
+
+// Pixel i (component comp of the broadcast vectors s_0..s_3) times the lane's
+// 8 channels, over the 4 K elements of an iteration.
+#define FMA_PX(i, comp) \
+    acc##i##_0 = fma(vec4(s_3.comp), b0_3, fma(vec4(s_2.comp), b0_2, fma(vec4(s_1.comp), b0_1, fma(vec4(s_0.comp), b0_0, acc##i##_0)))); \
+    acc##i##_1 = fma(vec4(s_3.comp), b1_3, fma(vec4(s_2.comp), b1_2, fma(vec4(s_1.comp), b1_1, fma(vec4(s_0.comp), b1_0, acc##i##_1))));
+// Pixels p0..p3 come from lane j.
+#define BCAST(j, p0, p1, p2, p3) { \
+    vec4 s_0 = subgroupBroadcast(a_0, j), s_1 = subgroupBroadcast(a_1, j); \
+    vec4 s_2 = subgroupBroadcast(a_2, j), s_3 = subgroupBroadcast(a_3, j); \
+    FMA_PX(p0, x) FMA_PX(p1, y) FMA_PX(p2, z) FMA_PX(p3, w) }
+#define R8(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
+#define R32(M) R8(M) M(8) M(9) M(10) M(11) M(12) M(13) M(14) M(15) M(16) M(17) M(18) M(19) \
+    M(20) M(21) M(22) M(23) M(24) M(25) M(26) M(27) M(28) M(29) M(30) M(31)
+
+struct KState {
+    uint c;       // input channel (all groups)
+    uint plane;   // its plane in the input buffer
+    int ky;
+    int kx;
+};
+
+// K element k (zero past K): the input of this lane's 4 pixels (a) and its 8
+// weights (b0, b1); advances st to element k + 1.
+void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, int ix0, int iy1, int ix1,
+              int iy2, int ix2, int iy3, int ix3, float wok0, float wok1, inout KState st,
+              out vec4 a, out vec4 b0, out vec4 b1) {
+    bool live = k < K;
+    int ky = live ? st.ky : 0;
+    int kx = live ? st.kx : 0;
+    uint plane = live ? st.plane : 0u;
+    vec4 valid;
+    uint o0 = tap_offset(iy0 + ky, ix0 + kx, valid.x);
+    uint o1 = tap_offset(iy1 + ky, ix1 + kx, valid.y);
+    uint o2 = tap_offset(iy2 + ky, ix2 + kx, valid.z);
+    uint o3 = tap_offset(iy3 + ky, ix3 + kx, valid.w);
+    a = vec4(float(x[plane + o0]), float(x[plane + o1]), float(x[plane + o2]), float(x[plane + o3]));
+    if (PROLOGUE != 0u) {
+        uint c = live ? st.c : 0u;
+        a = a * pro[c] + pro[cin + c];
+        uint pa = PROLOGUE - 1u;
+        if (pa == ACT_RELU) a = max(a, vec4(0.0));
+        if (pa == ACT_LEAKY) a = mix(a * p.pro_slope, a, greaterThanEqual(a, vec4(0.0)));
+    }
+    a *= live ? valid : vec4(0.0);
+    uint row = min(k, K - 1u) * p.cout_total_w + wcol;
+    if (WVEC != 0u) {
+        uint q = row / VPU;
+        uint q0 = wok0 > 0.0 ? q : 0u;
+        uint q1 = wok1 > 0.0 ? q + 4u / VPU : 0u;
+#ifdef STORAGE_F32
+        b0 = unpack_pair(wq[q0], wq[q0 + 1u]) * wok0;
+        b1 = unpack_pair(wq[q1], wq[q1 + 1u]) * wok1;
+#else
+        b0 = unpack_quad(wq[q0]) * wok0;
+        b1 = unpack_quad(wq[q1]) * wok1;
+#endif
+    } else {
+        uint lim = p.cout_g - min(p.cout_g, co);   // valid channels from co
+        b0 = vec4(lim > 0u ? float(w[row]) : 0.0, lim > 1u ? float(w[row + 1u]) : 0.0,
+                  lim > 2u ? float(w[row + 2u]) : 0.0, lim > 3u ? float(w[row + 3u]) : 0.0);
+        b1 = vec4(lim > 4u ? float(w[row + 4u]) : 0.0, lim > 5u ? float(w[row + 5u]) : 0.0,
+                  lim > 6u ? float(w[row + 6u]) : 0.0, lim > 7u ? float(w[row + 7u]) : 0.0);
+    }
+    st.kx += 1;
+    if (st.kx == int(p.kw)) {
+        st.kx = 0;
+        st.ky += 1;
+        if (st.ky == int(p.kh)) {
+            st.ky = 0;
+            st.c += 1u;
+            st.plane += HW;
+        }
+    }
+}
+
+void main() {
+    CONV_SPEC_INIT();
+    WVEC = WVEC_SPEC;
+    uint lane = gl_SubgroupInvocationID;
+    uint P = p.hout * p.wout;
+    uint HW = p.hin * p.win;
+    uint g = gl_WorkGroupID.z;
+    uint m0 = gl_WorkGroupID.x * 32u;
+    uint co = gl_WorkGroupID.y * 64u + lane * 8u;   // the lane's first channel in the group
+    uint taps = p.kh * p.kw;
+    uint K = p.cin_g * taps;
+    uint cin = p.cin_g * p.groups;
+
+    // Input origins of the 4 pixels this lane gathers.
+#define ORIGIN(j) int iy##j, ix##j; { uint pp = min(m0 + lane * 4u + j, P - 1u); uint oy = pp / p.wout; \
+        iy##j = int(oy * p.stride) - int(p.pad_t); ix##j = int((pp - oy * p.wout) * p.stride) - int(p.pad_l); }
+    ORIGIN(0) ORIGIN(1) ORIGIN(2) ORIGIN(3)
+
+    // Validity of the lane's weight columns co..co+3 and co+4..co+7.
+    float wok0 = co < p.cout_g ? 1.0 : 0.0;
+    float wok1 = co + 4u < p.cout_g ? 1.0 : 0.0;
+    uint wcol = g * p.cout_g + co;
+
+    // 64 accumulators as named variables (acc<pixel>_<half>): llvmpipe keeps
+    // even a constant-indexed local array in memory.
+#define ZERO2(i) vec4 acc##i##_0 = vec4(0.0), acc##i##_1 = vec4(0.0);
+    R32(ZERO2)
+
+    // Running position (c, ky, kx) of the next K element, PyTorch order.
+    KState st;
+    st.c = g * p.cin_g;
+    st.plane = (p.in_coff + st.c) * HW;
+    st.ky = 0;
+    st.kx = 0;
+    for (uint k = 0u; k < K; k += 4u) {
+        // Four K elements per iteration: each accumulator takes 4 FMAs per
+        // load/store (llvmpipe spills the 64 of them).
+        vec4 a_0, b0_0, b1_0, a_1, b0_1, b1_1, a_2, b0_2, b1_2, a_3, b0_3, b1_3;
+        load_row(k, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, wok0, wok1, st, a_0, b0_0, b1_0);
+        load_row(k + 1u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, wok0, wok1, st, a_1, b0_1, b1_1);
+        load_row(k + 2u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, wok0, wok1, st, a_2, b0_2, b1_2);
+        load_row(k + 3u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, wok0, wok1, st, a_3, b0_3, b1_3);
+        // ---- 32 x 8 outer products, the inputs broadcast from their lanes.
+        BCAST(0, 0, 1, 2, 3) BCAST(1, 4, 5, 6, 7) BCAST(2, 8, 9, 10, 11) BCAST(3, 12, 13, 14, 15)
+        BCAST(4, 16, 17, 18, 19) BCAST(5, 20, 21, 22, 23) BCAST(6, 24, 25, 26, 27) BCAST(7, 28, 29, 30, 31)
+    }
+    // ---- Epilogue: bias, residual, activation, store.
+#define EPI1(pix, ch, v) if (ch < p.cout_g) store_out(g * p.cout_g + ch, pix, v);
+#define EPI_PX(i) { uint pix = m0 + uint(i); if (pix < P) { \
+        vec4 u = acc##i##_0, v = acc##i##_1; \
+        EPI1(pix, co, u.x) EPI1(pix, co + 1u, u.y) EPI1(pix, co + 2u, u.z) EPI1(pix, co + 3u, u.w) \
+        EPI1(pix, co + 4u, v.x) EPI1(pix, co + 5u, v.y) EPI1(pix, co + 6u, v.z) EPI1(pix, co + 7u, v.w) } }
+    R32(EPI_PX)
+}
