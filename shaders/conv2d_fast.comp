@@ -27,6 +27,15 @@
 
 layout(local_size_x = 8) in;
 
+// Output channels per lane (CO4: 4, else 8) and per workgroup.
+#ifdef CO4
+#define CPL 4u
+#define TILE_N 32u
+#else
+#define CPL 8u
+#define TILE_N 64u
+#endif
+
 // 1: weight columns are aligned to 64-bit words (cout_total_w and cout_g
 // multiples of VPU): the weights are read through `wq`.
 layout(constant_id = 3) const uint WVEC_SPEC = 0u;
@@ -51,7 +60,13 @@ vec4 unpack_quad(uint64_t q) {
 // 8 channels, over the 4 K elements of an iteration.
 #define FMA_PX(i, comp) \
     acc##i##_0 = fma(vec4(s_3.comp), b0_3, fma(vec4(s_2.comp), b0_2, fma(vec4(s_1.comp), b0_1, fma(vec4(s_0.comp), b0_0, acc##i##_0)))); \
+    FMA_HI(i, comp)
+#ifdef CO4
+#define FMA_HI(i, comp)
+#else
+#define FMA_HI(i, comp) \
     acc##i##_1 = fma(vec4(s_3.comp), b1_3, fma(vec4(s_2.comp), b1_2, fma(vec4(s_1.comp), b1_1, fma(vec4(s_0.comp), b1_0, acc##i##_1))));
+#endif
 // Pixels p0..p3 come from lane j.
 #define BCAST(j, p0, p1, p2, p3) { \
     vec4 s_0 = subgroupBroadcast(a_0, j), s_1 = subgroupBroadcast(a_1, j); \
@@ -92,23 +107,30 @@ void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, in
     }
     a *= live ? valid : vec4(0.0);
     uint row = min(k, K - 1u) * p.cout_total_w + wcol;
+    b1 = vec4(0.0);
     if (WVEC != 0u) {
         uint q = row / VPU;
         uint q0 = wok0 > 0.0 ? q : 0u;
         uint q1 = wok1 > 0.0 ? q + 4u / VPU : 0u;
 #ifdef STORAGE_F32
         b0 = unpack_pair(wq[q0], wq[q0 + 1u]) * wok0;
+#ifndef CO4
         b1 = unpack_pair(wq[q1], wq[q1 + 1u]) * wok1;
+#endif
 #else
         b0 = unpack_quad(wq[q0]) * wok0;
+#ifndef CO4
         b1 = unpack_quad(wq[q1]) * wok1;
+#endif
 #endif
     } else {
         uint lim = p.cout_g - min(p.cout_g, co);   // valid channels from co
         b0 = vec4(lim > 0u ? float(w[row]) : 0.0, lim > 1u ? float(w[row + 1u]) : 0.0,
                   lim > 2u ? float(w[row + 2u]) : 0.0, lim > 3u ? float(w[row + 3u]) : 0.0);
+#ifndef CO4
         b1 = vec4(lim > 4u ? float(w[row + 4u]) : 0.0, lim > 5u ? float(w[row + 5u]) : 0.0,
                   lim > 6u ? float(w[row + 6u]) : 0.0, lim > 7u ? float(w[row + 7u]) : 0.0);
+#endif
     }
     st.kx += 1;
     if (st.kx == int(p.kw)) {
@@ -130,7 +152,7 @@ void main() {
     uint HW = p.hin * p.win;
     uint g = gl_WorkGroupID.z;
     uint m0 = gl_WorkGroupID.x * 32u;
-    uint co = gl_WorkGroupID.y * 64u + lane * 8u;   // the lane's first channel in the group
+    uint co = p.co_base + gl_WorkGroupID.y * TILE_N + lane * CPL;   // the lane's first channel in the group
     uint taps = p.kh * p.kw;
     uint K = p.cin_g * taps;
     uint cin = p.cin_g * p.groups;
@@ -142,7 +164,7 @@ void main() {
 
     // Validity of the lane's weight columns co..co+3 and co+4..co+7.
     float wok0 = co < p.cout_g ? 1.0 : 0.0;
-    float wok1 = co + 4u < p.cout_g ? 1.0 : 0.0;
+    float wok1 = CPL > 4u && co + 4u < p.cout_g ? 1.0 : 0.0;
     uint wcol = g * p.cout_g + co;
 
     // 64 accumulators as named variables (acc<pixel>_<half>): llvmpipe keeps
@@ -173,6 +195,11 @@ void main() {
 #define EPI_PX(i) { uint pix = m0 + uint(i); if (pix < P) { \
         vec4 u = acc##i##_0, v = acc##i##_1; \
         EPI1(pix, co, u.x) EPI1(pix, co + 1u, u.y) EPI1(pix, co + 2u, u.z) EPI1(pix, co + 3u, u.w) \
-        EPI1(pix, co + 4u, v.x) EPI1(pix, co + 5u, v.y) EPI1(pix, co + 6u, v.z) EPI1(pix, co + 7u, v.w) } }
+        EPI_HI(pix, v) } }
+#ifdef CO4
+#define EPI_HI(pix, v)
+#else
+#define EPI_HI(pix, v) EPI1(pix, co + 4u, v.x) EPI1(pix, co + 5u, v.y) EPI1(pix, co + 6u, v.z) EPI1(pix, co + 7u, v.w)
+#endif
     R32(EPI_PX)
 }

@@ -41,7 +41,7 @@ layout(push_constant) uniform Push {
     float slope;     // LeakyReLU slope of the epilogue
     float pro_slope; // LeakyReLU slope of the prologue
     uint cb;         // input channels per shared-memory stage (conv2d)
-    uint _pad1;
+    uint co_base;    // first output channel (in the group) of a conv2d_fast dispatch
 } p;
 
 layout(std430, binding = 0) readonly buffer In { STORE_T x[]; };

@@ -254,6 +254,16 @@ fn fast_cases() -> Vec<Case> {
             slices: None,
         },
         Case {
+            name: "fast 3x3 s1 20->72 (64 + 32 channel tiles, aligned weights)",
+            s: Conv2dShape::same(20, 72, 3, 1).act(Act::Leaky(0.2)),
+            h: 9,
+            w: 37,
+            bias: true,
+            residual: true,
+            prologue: None,
+            slices: None,
+        },
+        Case {
             name: "fast 1x1 slices 45->30",
             s: Conv2dShape::same(45, 30, 1, 1).act(Act::Relu),
             h: 9,

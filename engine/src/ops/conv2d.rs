@@ -200,7 +200,8 @@ pub struct ConvPush {
     pub pro_slope: f32,
     /// Input channels per shared-memory stage of conv2d.comp.
     pub cb: u32,
-    pub _pad: u32,
+    /// First output channel (in the group) of a conv2d_fast.comp dispatch.
+    pub co_base: u32,
 }
 const _: () = assert!(std::mem::size_of::<ConvPush>() == 96);
 
@@ -262,8 +263,45 @@ pub enum Kernel {
 /// Output channels per group below which [`Kernel::Auto`] keeps the generic
 /// kernel (the fast kernel's 64-channel tile would be mostly idle).
 pub const FAST_MIN_COUT: usize = 16;
-/// Output pixels × channels per workgroup of conv2d_fast.comp.
-const FAST_TILE: (u64, usize) = (32, 64);
+/// Output pixels per workgroup of conv2d_fast.comp.
+const FAST_PIXELS: u64 = 32;
+
+/// One dispatch of conv2d_fast.comp: `tiles` channel tiles of 64 (`wide`,
+/// CONV2D_FAST) or 32 (CONV2D_FAST_N32, `-DCO4`) from channel `co_base`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct FastPart {
+    wide: bool,
+    co_base: usize,
+    tiles: usize,
+}
+
+/// The dispatches covering `cout_g` channels: 64-channel tiles, and a
+/// 32-channel tile for a remainder of at most 32 (72 = 64 + 8 computes 96
+/// channels instead of 128).
+fn fast_plan(cout_g: usize) -> Vec<FastPart> {
+    let (full, rem) = (cout_g / 64, cout_g % 64);
+    if rem == 0 || rem > 32 {
+        return vec![FastPart {
+            wide: true,
+            co_base: 0,
+            tiles: cout_g.div_ceil(64),
+        }];
+    }
+    let mut parts = Vec::new();
+    if full > 0 {
+        parts.push(FastPart {
+            wide: true,
+            co_base: 0,
+            tiles: full,
+        });
+    }
+    parts.push(FastPart {
+        wide: false,
+        co_base: 64 * full,
+        tiles: 1,
+    });
+    parts
+}
 
 /// `CVRECON_NO_FAST_CONV=1` turns the fast path of [`Kernel::Auto`] off.
 fn fast_conv_disabled() -> bool {
@@ -409,7 +447,7 @@ pub fn record_with(
         slope,
         pro_slope,
         cb: 0,
-        _pad: 0,
+        co_base: 0,
     };
     // Unused optional bindings alias the input (read-only, never read).
     let bias = weights.bias.as_ref().unwrap_or(input.tensor);
@@ -452,18 +490,28 @@ pub fn record_with(
             (2, pro_spec),
             (3, SpecValue::U32(u32::from(wvec))),
         ];
-        let p = pipeline::<ConvPush>(ctx, &registry::CONV2D_FAST, &ACCESS_FAST, &spec)?;
         let mut fast_bindings = bindings.to_vec();
         fast_bindings.push((&weights.weight).into());
-        let gx = pixels.div_ceil(FAST_TILE.0) as u32;
-        let gy = cout_g.div_ceil(FAST_TILE.1) as u32;
-        g.dispatch(
-            label,
-            &p,
-            &fast_bindings,
-            &push,
-            Dispatch::Fixed([gx, gy, s.groups as u32]),
-        )?;
+        let gx = pixels.div_ceil(FAST_PIXELS) as u32;
+        for (i, part) in fast_plan(cout_g).into_iter().enumerate() {
+            let shader = match part.wide {
+                true => &registry::CONV2D_FAST,
+                false => &registry::CONV2D_FAST_N32,
+            };
+            let p = pipeline::<ConvPush>(ctx, shader, &ACCESS_FAST, &spec)?;
+            push.co_base = part.co_base as u32;
+            let name = match i {
+                0 => label.to_string(),
+                _ => format!("{label}.tail"),
+            };
+            g.dispatch(
+                &name,
+                &p,
+                &fast_bindings,
+                &push,
+                Dispatch::Fixed([gx, part.tiles as u32, s.groups as u32]),
+            )?;
+        }
     } else {
         // conv2d.comp computes 8 output channels per workgroup.
         let tc = 8u32;
@@ -642,5 +690,26 @@ impl Prologue {
             )?,
             act,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_plan_covers_every_channel_once() {
+        for cout_g in 1..300 {
+            let plan = fast_plan(cout_g);
+            let mut next = 0;
+            for part in &plan {
+                assert_eq!(part.co_base, next, "{cout_g}: {plan:?}");
+                next += part.tiles * if part.wide { 64 } else { 32 };
+            }
+            assert!(next >= cout_g && next < cout_g + 64, "{cout_g}: {plan:?}");
+        }
+        assert_eq!(fast_plan(72).len(), 2);
+        assert_eq!(fast_plan(56).len(), 1);
+        assert!(!fast_plan(32)[0].wide);
     }
 }

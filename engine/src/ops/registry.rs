@@ -69,6 +69,7 @@ register! {
     SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp";
     CONV2D => "../shaders/conv2d.comp";
     CONV2D_FAST => "../shaders/conv2d_fast.comp";
+    CONV2D_FAST_N32 => "../shaders/conv2d_fast.comp", define CO4;
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";
     CHANNEL_STATS => "../shaders/channel_stats.comp";
