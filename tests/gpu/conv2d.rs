@@ -376,6 +376,42 @@ fn conv2d_bench() {
             160,
         ),
         (
+            "pyr 1x1 32->16 240x320",
+            Conv2dShape::same(32, 16, 1, 1),
+            240,
+            320,
+        ),
+        (
+            "pyr 1x1 16->48 240x320",
+            Conv2dShape::same(16, 48, 1, 1).act(Act::Relu),
+            240,
+            320,
+        ),
+        (
+            "pyr 1x1 72->24 120x160",
+            Conv2dShape::same(72, 24, 1, 1),
+            120,
+            160,
+        ),
+        (
+            "pyr 1x1 24->72 120x160",
+            Conv2dShape::same(24, 72, 1, 1).act(Act::Relu),
+            120,
+            160,
+        ),
+        (
+            "pyr 1x1 120->40 60x80",
+            Conv2dShape::same(120, 40, 1, 1),
+            60,
+            80,
+        ),
+        (
+            "pyr 3x3 s2 3->32 480x640",
+            Conv2dShape::same(3, 32, 3, 2).act(Act::Relu),
+            480,
+            640,
+        ),
+        (
             "1x1 64->128 120x160",
             Conv2dShape::same(64, 128, 1, 1),
             120,
@@ -436,7 +472,16 @@ fn conv2d_bench() {
             cg.run().unwrap();
             cg.run().unwrap();
             let t = cg.timings().unwrap().unwrap();
-            let best = t.iter().map(|n| n.nanos).fold(f64::INFINITY, f64::min);
+            // A conv may be several dispatches ("conv{i}", "conv{i}.tail").
+            let best = (0..3)
+                .map(|i| {
+                    let me = format!("conv{i}");
+                    t.iter()
+                        .filter(|n| n.label == me || n.label.starts_with(&format!("{me}.")))
+                        .map(|n| n.nanos)
+                        .sum::<f64>()
+                })
+                .fold(f64::INFINITY, f64::min);
             let gf = s.flops(h, w) as f64 / best;
             println!("{name} [{kernel:?}]: {:.2} ms, {gf:.2} GFLOP/s", best / 1e6);
         }

@@ -262,7 +262,7 @@ pub enum Kernel {
 
 /// Output channels per group below which [`Kernel::Auto`] keeps the generic
 /// kernel (the fast kernel's 64-channel tile would be mostly idle).
-pub const FAST_MIN_COUT: usize = 16;
+pub const FAST_MIN_COUT: usize = 24;
 /// Output pixels per workgroup of conv2d_fast.comp.
 const FAST_PIXELS: u64 = 32;
 
