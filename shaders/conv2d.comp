@@ -28,7 +28,7 @@ void main() {
     uint HW = p.hin * p.win;
     uint base_pix = gl_WorkGroupID.x * (64u * PX) + lid;
     uint g = gl_WorkGroupID.z;
-    uint co0 = gl_WorkGroupID.y * 8u;
+    uint co0 = p.co_base + gl_WorkGroupID.y * 8u;
     uint taps = p.kh * p.kw;
     uint cbase = g * p.cin_g;
     uint CB = max(p.cb, 1u);

@@ -5,20 +5,23 @@
 // order, weights [K][cout] (the converter's layout).
 //
 // On llvmpipe every buffer or shared-memory load costs a per-lane loop per
-// component (~10 cycles per lane, even at a uniform address), a subgroup
-// broadcast a few cycles and an FMA on registers ~0.5 cycles for 8 lanes.
-// So the kernel uses no shared memory and makes every load fetch distinct
-// data for every lane:
+// component (~10 cycles per lane, even at a uniform address) and a subgroup
+// broadcast a few cycles; but the measured limit of a big register tile is
+// the FMAs themselves: the accumulators do not fit the 16 AVX registers, so
+// each FMA also loads and stores its accumulator. Hence:
 //  * a workgroup is one subgroup of 8 lanes and owns 32 output pixels x 64
-//    output channels; lane l owns channels 8l .. 8l+7 for all 32 pixels
-//    (64 vec4 accumulators, textually unrolled so that only constant indices
-//    reach them and they stay in registers);
+//    output channels (CO4: x 32); lane l owns channels 8l .. 8l+7 (CO4:
+//    4l .. 4l+3) for all 32 pixels: 64 (32) vec4 accumulators as named
+//    variables, only ever touched with constant names;
 //  * per K element lane l gathers the input of pixels 4l .. 4l+3 (stride,
 //    padding mode and prologue resolved here) and its own 8 weights (two
 //    64-bit loads in FP16, four in FP32, when the weight columns are
 //    aligned), then 8 subgroup broadcasts hand every lane all 32 inputs:
-//    6 (FP16) or 8 (FP32) per-lane loads feed 256 FMAs per lane.
-// f32 accumulation; fused prologue / epilogue as in conv2d.comp.
+//    6 (FP16) or 8 (FP32) per-lane loads feed 256 FMAs per lane;
+//  * four K elements per loop iteration, so that each accumulator takes 4
+//    chained FMAs per spill load / store (2 and 6-8 measured slower).
+// No shared memory, no barriers. f32 accumulation; fused prologue / epilogue
+// as in conv2d.comp.
 #include "common.glsl"
 #include "conv_common.glsl"
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require

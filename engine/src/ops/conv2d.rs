@@ -12,7 +12,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Context, DType, Dispatch, Feature, Graph, SpecValue, Tensor};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Feature, Graph, SpecValue, Tensor};
 use std::sync::Arc;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -266,39 +266,68 @@ pub const FAST_MIN_COUT: usize = 24;
 /// Output pixels per workgroup of conv2d_fast.comp.
 const FAST_PIXELS: u64 = 32;
 
-/// One dispatch of conv2d_fast.comp: `tiles` channel tiles of 64 (`wide`,
-/// CONV2D_FAST) or 32 (CONV2D_FAST_N32, `-DCO4`) from channel `co_base`.
+/// Which kernel runs one channel range of a fast-path convolution.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Part {
+    /// conv2d_fast.comp, 64-channel tiles.
+    Wide,
+    /// conv2d_fast.comp with `-DCO4` (CONV2D_FAST_N32), 32-channel tiles.
+    Narrow,
+    /// conv2d.comp, 8-channel tiles.
+    Generic,
+}
+
+/// One dispatch of a fast-path convolution: `tiles` channel tiles of `kind`
+/// from channel `co_base` of the group.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct FastPart {
-    wide: bool,
+    kind: Part,
     co_base: usize,
     tiles: usize,
 }
 
-/// The dispatches covering `cout_g` channels: 64-channel tiles, and a
-/// 32-channel tile for a remainder of at most 32 (72 = 64 + 8 computes 96
-/// channels instead of 128).
-fn fast_plan(cout_g: usize) -> Vec<FastPart> {
+impl FastPart {
+    #[cfg(test)]
+    fn channels(&self) -> usize {
+        self.tiles
+            * match self.kind {
+                Part::Wide => 64,
+                Part::Narrow => 32,
+                Part::Generic => 8,
+            }
+    }
+}
+
+/// The dispatches covering `cout_g` channels: 64-channel tiles, and for a
+/// remainder of at most 32 channels a 32-channel tile, or for at most 16
+/// (when `generic_ok`) the generic kernel's 8-channel tiles: the fast
+/// kernel's cost per tile hardly shrinks with its channels (72 = 64 + 8:
+/// 64 fast + 8 generic instead of 128 fast).
+fn fast_plan(cout_g: usize, generic_ok: bool) -> Vec<FastPart> {
     let (full, rem) = (cout_g / 64, cout_g % 64);
+    let wide = |tiles| FastPart {
+        kind: Part::Wide,
+        co_base: 0,
+        tiles,
+    };
     if rem == 0 || rem > 32 {
-        return vec![FastPart {
-            wide: true,
-            co_base: 0,
-            tiles: cout_g.div_ceil(64),
-        }];
+        return vec![wide(cout_g.div_ceil(64))];
     }
     let mut parts = Vec::new();
     if full > 0 {
-        parts.push(FastPart {
-            wide: true,
-            co_base: 0,
-            tiles: full,
-        });
+        parts.push(wide(full));
     }
-    parts.push(FastPart {
-        wide: false,
-        co_base: 64 * full,
-        tiles: 1,
+    parts.push(match generic_ok && rem <= 16 {
+        true => FastPart {
+            kind: Part::Generic,
+            co_base: 64 * full,
+            tiles: rem.div_ceil(8),
+        },
+        false => FastPart {
+            kind: Part::Narrow,
+            co_base: 64 * full,
+            tiles: 1,
+        },
     });
     parts
 }
@@ -493,17 +522,27 @@ pub fn record_with(
         let mut fast_bindings = bindings.to_vec();
         fast_bindings.push((&weights.weight).into());
         let gx = pixels.div_ceil(FAST_PIXELS) as u32;
-        for (i, part) in fast_plan(cout_g).into_iter().enumerate() {
-            let shader = match part.wide {
-                true => &registry::CONV2D_FAST,
-                false => &registry::CONV2D_FAST_N32,
-            };
-            let p = pipeline::<ConvPush>(ctx, shader, &ACCESS_FAST, &spec)?;
-            push.co_base = part.co_base as u32;
+        let generic_ok = s.kh * s.kw * 8 <= WS_MAX as usize;
+        for (i, part) in fast_plan(cout_g, generic_ok).into_iter().enumerate() {
             let name = match i {
                 0 => label.to_string(),
                 _ => format!("{label}.tail"),
             };
+            push.co_base = part.co_base as u32;
+            let shader = match part.kind {
+                Part::Wide => &registry::CONV2D_FAST,
+                Part::Narrow => &registry::CONV2D_FAST_N32,
+                Part::Generic => {
+                    let range = GenericRange {
+                        channels: cout_g - part.co_base,
+                        pixels,
+                    };
+                    let gspec = [(1, pad_spec), (2, pro_spec)];
+                    record_generic(g, ctx, &name, s, &bindings, push, range, gspec)?;
+                    continue;
+                }
+            };
+            let p = pipeline::<ConvPush>(ctx, shader, &ACCESS_FAST, &spec)?;
             g.dispatch(
                 &name,
                 &p,
@@ -513,34 +552,61 @@ pub fn record_with(
             )?;
         }
     } else {
-        // conv2d.comp computes 8 output channels per workgroup.
-        let tc = 8u32;
-        let taps = (s.kh * s.kw) as u32;
-        // Input channels per stage: the weight tile (cb·taps·8 floats) must fit WS_MAX.
-        if taps * tc > WS_MAX {
-            return Err(bad(
-                "shape",
-                format!(
-                    "kernel {}x{} too large for the shared weight tile",
-                    s.kh, s.kw
-                ),
-            ));
-        }
-        push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
-        let spec = [(1, pad_spec), (2, pro_spec)];
-        let p = pipeline::<ConvPush>(ctx, &registry::CONV2D, &ACCESS, &spec)?;
-        // Each invocation computes PIXELS_PER_INVOCATION pixels.
-        let wg = u64::from(p.workgroup_size()[0]) * PIXELS_PER_INVOCATION;
-        let gx = pixels.div_ceil(wg) as u32;
-        let gy = (s.cout / s.groups).div_ceil(tc as usize) as u32;
-        g.dispatch(
-            label,
-            &p,
-            &bindings,
-            &push,
-            Dispatch::Fixed([gx, gy, s.groups as u32]),
-        )?;
+        let range = GenericRange {
+            channels: s.cout / s.groups,
+            pixels,
+        };
+        let gspec = [(1, pad_spec), (2, pro_spec)];
+        record_generic(g, ctx, label, s, &bindings, push, range, gspec)?;
     }
+    Ok(())
+}
+
+/// Output channels `[push.co_base, push.co_base + channels)` of every group
+/// and the pixel count, for [`record_generic`].
+struct GenericRange {
+    channels: usize,
+    pixels: u64,
+}
+
+/// conv2d.comp over a channel range (8 output channels per workgroup).
+#[allow(clippy::too_many_arguments)]
+fn record_generic(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    s: &Conv2dShape,
+    bindings: &[Binding],
+    mut push: ConvPush,
+    range: GenericRange,
+    spec: [(u32, SpecValue); 2],
+) -> Result<()> {
+    let tc = 8u32;
+    let taps = (s.kh * s.kw) as u32;
+    // Input channels per stage: the weight tile (cb·taps·8 floats) must fit WS_MAX.
+    if taps * tc > WS_MAX {
+        return Err(Error::Graph {
+            graph: "conv2d".into(),
+            node: format!("{label} (shape)"),
+            reason: format!(
+                "kernel {}x{} too large for the shared weight tile",
+                s.kh, s.kw
+            ),
+        });
+    }
+    push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
+    let p = pipeline::<ConvPush>(ctx, &registry::CONV2D, &ACCESS, &spec)?;
+    // Each invocation computes PIXELS_PER_INVOCATION pixels.
+    let wg = u64::from(p.workgroup_size()[0]) * PIXELS_PER_INVOCATION;
+    let gx = range.pixels.div_ceil(wg) as u32;
+    let gy = range.channels.div_ceil(tc as usize) as u32;
+    g.dispatch(
+        label,
+        &p,
+        bindings,
+        &push,
+        Dispatch::Fixed([gx, gy, s.groups as u32]),
+    )?;
     Ok(())
 }
 
@@ -699,17 +765,21 @@ mod tests {
 
     #[test]
     fn fast_plan_covers_every_channel_once() {
-        for cout_g in 1..300 {
-            let plan = fast_plan(cout_g);
-            let mut next = 0;
-            for part in &plan {
-                assert_eq!(part.co_base, next, "{cout_g}: {plan:?}");
-                next += part.tiles * if part.wide { 64 } else { 32 };
+        for generic_ok in [false, true] {
+            for cout_g in 1..300 {
+                let plan = fast_plan(cout_g, generic_ok);
+                let mut next = 0;
+                for part in &plan {
+                    assert_eq!(part.co_base, next, "{cout_g}: {plan:?}");
+                    assert!(generic_ok || part.kind != Part::Generic);
+                    next += part.channels();
+                }
+                assert!(next >= cout_g && next < cout_g + 64, "{cout_g}: {plan:?}");
             }
-            assert!(next >= cout_g && next < cout_g + 64, "{cout_g}: {plan:?}");
         }
-        assert_eq!(fast_plan(72).len(), 2);
-        assert_eq!(fast_plan(56).len(), 1);
-        assert!(!fast_plan(32)[0].wide);
+        assert_eq!(fast_plan(72, true)[1].kind, Part::Generic);
+        assert_eq!(fast_plan(72, false)[1].kind, Part::Narrow);
+        assert_eq!(fast_plan(56, true).len(), 1);
+        assert_eq!(fast_plan(32, true)[0].kind, Part::Narrow);
     }
 }
