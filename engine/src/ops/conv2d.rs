@@ -9,6 +9,62 @@
 //! Inputs, outputs and residuals are `[C, H, W]` channel slices of possibly
 //! larger tensors ([`Slice`]), so a concatenation is written in place by its
 //! producers.
+//!
+//! # Kernels
+//!
+//! Dense and grouped convolutions have two kernels ([`Kernel`]):
+//! conv2d.comp (generic: 4 pixels × 8 channels per invocation, weights
+//! staged in shared memory) and conv2d_fast.comp (the fast path, any kernel
+//! size, stride, padding mode, groups, prologue / epilogue and slices; needs
+//! shaderInt64 and subgroups of ≥ 8). [`Kernel::Auto`] takes the fast path
+//! from [`FAST_MIN_COUT`] output channels per group unless
+//! `CVRECON_NO_FAST_CONV=1`. It covers a group's channels with 64-channel
+//! tiles, a remainder of 17–32 with one 32-channel tile (`-DCO4`) and a
+//! remainder of ≤ 16 with the generic kernel (`co_base` in the push block),
+//! since the fast kernel's cost per tile hardly shrinks with its channels.
+//!
+//! Why this design (lavapipe: Mesa llvmpipe, 8-lane AVX2 subgroups): every
+//! buffer or shared-memory load is a per-lane loop per component, so the
+//! first two rewrites cut the loads per FMA 4–6×: explicit im2col into
+//! shared memory with 16 × 16 register tiles and 64-bit shared accesses,
+//! then the layout below without shared memory. Both ran only ~1.4× faster
+//! than the generic kernel, and removing *all* loads and broadcasts from the
+//! second gained just 10 %: the limit was the FMAs. A 64-vec4 register tile
+//! does not fit the 16 AVX registers, so every FMA also loaded and stored
+//! its accumulator. The fast kernel therefore (1) chains 4 K elements into
+//! each accumulator per loop iteration (4 FMAs per spill; same run, fine
+//! shape: 0.50 / 0.42 / 0.48 / 0.47 of the generic kernel's time for 2 / 4 /
+//! 6 / 8), (2) has each lane load only data no other lane loads (the input
+//! of 4 of the workgroup's 32 pixels, its own 8 weights as two 64-bit words)
+//! and hands the inputs around with 8 subgroup broadcasts, and (3) uses no
+//! shared memory and no barriers. A 32-channel tile everywhere was slower
+//! (medium shape 3.5 vs 11 GFLOP/s).
+//!
+//! Measured with `cargo test --profile dev --test gpu conv2d_bench --
+//! --ignored --nocapture` (best of 3, FP16 storage unless noted; the machine
+//! is shared, so only same-run numbers compare; FLOPs by
+//! [`Conv2dShape::flops`]):
+//!
+//! | conv | generic | fast | speed-up |
+//! |---|---|---|---|
+//! | *run A: load 6.4–6.9, FMA peak 10.9 / 10.5 GFLOP/s before / after* | | | |
+//! | 3×3 64→64, 120×160 | 577 ms, 2.45 GFLOP/s (23 % of peak) | 207 ms, 6.85 GFLOP/s (64 %) | 2.8× |
+//! | RCCV coarse 3×3 112→112, 30×40 | 120 ms, 2.26 | 49.6 ms, 5.46 (51 %) | 2.4× |
+//! | RCCV medium 3×3 72→72, 60×80 | 185 ms, 2.42 | 79.3 ms, 5.65 (53 %) | 2.3× |
+//! | RCCV fine 3×3 56→56, 120×160 | 467 ms, 2.32 | 199 ms, 5.44 (51 %) | 2.3× |
+//! | 1×1 64→128, 120×160 | 162 ms, 1.94 | 76.0 ms, 4.14 | 2.1× |
+//! | stem 7×7 s2 3→64, 480×640 | 846 ms, 1.71 | 258 ms, 5.60 | 3.3× |
+//! | 3×3 s2 128→80 replicate, 60×80 | 94.8 ms, 2.33 | 42.9 ms, 5.16 | 2.2× |
+//! | 1×1 24→72 / 72→24, 120×160 | 47.7 / 31.2 ms | 28.1 / 21.1 ms | 1.7 / 1.5× |
+//! | 3×3 s2 3→32, 480×640 | 136 ms, 0.98 | 51.9 ms, 2.56 | 2.6× |
+//! | *run B: load 2.3, FMA peak 27.0 / 31.4 GFLOP/s* | | | |
+//! | RCCV coarse / fine | 40.3 / 152 ms (6.7 / 7.1 GFLOP/s) | 16.2 / 62.4 ms (16.7 / 17.4 GFLOP/s, 54–64 %) | 2.5 / 2.4× |
+//! | *run C: FP32 storage, load 5–6, FMA peak 8.6 / 8.7 GFLOP/s* | | | |
+//! | 3×3 64→64 / RCCV fine | 660 / 477 ms | 226 / 217 ms (6.3 / 5.0 GFLOP/s) | 2.9 / 2.2× |
+//!
+//! (Run C's medium shape, 2.2 GFLOP/s fast, predates the generic tail for
+//! its 8 remaining channels.) Below 24 channels per group the generic kernel
+//! stays: 1×1 32→16 at 240×320 measured 28 vs 34 ms fast.
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
@@ -261,7 +317,7 @@ pub enum Kernel {
 }
 
 /// Output channels per group below which [`Kernel::Auto`] keeps the generic
-/// kernel (the fast kernel's 64-channel tile would be mostly idle).
+/// kernel (measured: 1×1 32→16 ran slower on the fast path, 72→24 faster).
 pub const FAST_MIN_COUT: usize = 24;
 /// Output pixels per workgroup of conv2d_fast.comp.
 const FAST_PIXELS: u64 = 32;
