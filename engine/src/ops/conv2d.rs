@@ -65,6 +65,11 @@
 //! (Run C's medium shape, 2.2 GFLOP/s fast, predates the generic tail for
 //! its 8 remaining channels.) Below 24 channels per group the generic kernel
 //! stays: 1×1 32→16 at 240×320 measured 28 vs 34 ms fast.
+//!
+//! Where the fast kernel's time goes now (fine shape, same run, load 4):
+//! replacing its subgroup broadcasts by arithmetic took it from 122 to 79 ms,
+//! so the broadcasts (128 scalar ones per 1024 FMAs per lane) are the next
+//! target, e.g. broadcasting FP16 inputs packed two per 32-bit word.
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
