@@ -9,10 +9,71 @@
 //! Inputs, outputs and residuals are `[C, H, W]` channel slices of possibly
 //! larger tensors ([`Slice`]), so a concatenation is written in place by its
 //! producers.
+//!
+//! # Kernels
+//!
+//! Dense and grouped convolutions have two kernels ([`Kernel`]):
+//! conv2d.comp (generic: 4 pixels × 8 channels per invocation, weights
+//! staged in shared memory) and conv2d_fast.comp (the fast path, any kernel
+//! size, stride, padding mode, groups, prologue / epilogue and slices; needs
+//! shaderInt64 and subgroups of ≥ 8). [`Kernel::Auto`] takes the fast path
+//! from [`FAST_MIN_COUT`] output channels per group unless
+//! `CVRECON_NO_FAST_CONV=1`. It covers a group's channels with 64-channel
+//! tiles, a remainder of 17–32 with one 32-channel tile (`-DCO4`) and a
+//! remainder of ≤ 16 with the generic kernel (`co_base` in the push block),
+//! since the fast kernel's cost per tile hardly shrinks with its channels.
+//!
+//! Why this design (lavapipe: Mesa llvmpipe, 8-lane AVX2 subgroups): every
+//! buffer or shared-memory load is a per-lane loop per component, so the
+//! first two rewrites cut the loads per FMA 4–6×: explicit im2col into
+//! shared memory with 16 × 16 register tiles and 64-bit shared accesses,
+//! then the layout below without shared memory. Both ran only ~1.4× faster
+//! than the generic kernel, and removing *all* loads and broadcasts from the
+//! second gained just 10 %: the limit was the FMAs. A 64-vec4 register tile
+//! does not fit the 16 AVX registers, so every FMA also loaded and stored
+//! its accumulator. The fast kernel therefore (1) chains 4 K elements into
+//! each accumulator per loop iteration (4 FMAs per spill; same run, fine
+//! shape: 0.50 / 0.42 / 0.48 / 0.47 of the generic kernel's time for 2 / 4 /
+//! 6 / 8), (2) has each lane load only data no other lane loads (the input
+//! of 4 of the workgroup's 32 pixels, its own 8 weights as two 64-bit words)
+//! and hands the inputs around with 8 subgroup broadcasts, and (3) uses no
+//! shared memory and no barriers. A 32-channel tile everywhere was slower
+//! (medium shape 3.5 vs 11 GFLOP/s).
+//!
+//! Measured with `cargo test --profile dev --test gpu conv2d_bench --
+//! --ignored --nocapture` (best of 3, FP16 storage unless noted; the machine
+//! is shared, so only same-run numbers compare; FLOPs by
+//! [`Conv2dShape::flops`]):
+//!
+//! | conv | generic | fast | speed-up |
+//! |---|---|---|---|
+//! | *run A: load 6.4–6.9, FMA peak 10.9 / 10.5 GFLOP/s before / after* | | | |
+//! | 3×3 64→64, 120×160 | 577 ms, 2.45 GFLOP/s (23 % of peak) | 207 ms, 6.85 GFLOP/s (64 %) | 2.8× |
+//! | RCCV coarse 3×3 112→112, 30×40 | 120 ms, 2.26 | 49.6 ms, 5.46 (51 %) | 2.4× |
+//! | RCCV medium 3×3 72→72, 60×80 | 185 ms, 2.42 | 79.3 ms, 5.65 (53 %) | 2.3× |
+//! | RCCV fine 3×3 56→56, 120×160 | 467 ms, 2.32 | 199 ms, 5.44 (51 %) | 2.3× |
+//! | 1×1 64→128, 120×160 | 162 ms, 1.94 | 76.0 ms, 4.14 | 2.1× |
+//! | stem 7×7 s2 3→64, 480×640 | 846 ms, 1.71 | 258 ms, 5.60 | 3.3× |
+//! | 3×3 s2 128→80 replicate, 60×80 | 94.8 ms, 2.33 | 42.9 ms, 5.16 | 2.2× |
+//! | 1×1 24→72 / 72→24, 120×160 | 47.7 / 31.2 ms | 28.1 / 21.1 ms | 1.7 / 1.5× |
+//! | 3×3 s2 3→32, 480×640 | 136 ms, 0.98 | 51.9 ms, 2.56 | 2.6× |
+//! | *run B: load 2.3, FMA peak 27.0 / 31.4 GFLOP/s* | | | |
+//! | RCCV coarse / fine | 40.3 / 152 ms (6.7 / 7.1 GFLOP/s) | 16.2 / 62.4 ms (16.7 / 17.4 GFLOP/s, 54–64 %) | 2.5 / 2.4× |
+//! | *run C: FP32 storage, load 5–6, FMA peak 8.6 / 8.7 GFLOP/s* | | | |
+//! | 3×3 64→64 / RCCV fine | 660 / 477 ms | 226 / 217 ms (6.3 / 5.0 GFLOP/s) | 2.9 / 2.2× |
+//!
+//! (Run C's medium shape, 2.2 GFLOP/s fast, predates the generic tail for
+//! its 8 remaining channels.) Below 24 channels per group the generic kernel
+//! stays: 1×1 32→16 at 240×320 measured 28 vs 34 ms fast.
+//!
+//! Where the fast kernel's time goes now (fine shape, same run, load 4):
+//! replacing its subgroup broadcasts by arithmetic took it from 122 to 79 ms,
+//! so the broadcasts (128 scalar ones per 1024 FMAs per lane) are the next
+//! target, e.g. broadcasting FP16 inputs packed two per 32-bit word.
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Context, DType, Dispatch, Graph, SpecValue, Tensor};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Feature, Graph, SpecValue, Tensor};
 use std::sync::Arc;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -200,7 +261,8 @@ pub struct ConvPush {
     pub pro_slope: f32,
     /// Input channels per shared-memory stage of conv2d.comp.
     pub cb: u32,
-    pub _pad: u32,
+    /// First output channel (in the group) of a conv2d_fast.comp dispatch.
+    pub co_base: u32,
 }
 const _: () = assert!(std::mem::size_of::<ConvPush>() == 96);
 
@@ -217,6 +279,16 @@ const ACCESS: [Access; 6] = [
     Access::Read,
     Access::Read,
     Access::Write,
+];
+/// conv2d_fast.comp: [`ACCESS`] plus the weights again as 64-bit words.
+const ACCESS_FAST: [Access; 7] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Read,
 ];
 const F_BIAS: u32 = 1;
 const F_RESIDUAL: u32 = 2;
@@ -235,7 +307,99 @@ fn tile_channels(default: u32) -> u32 {
         .unwrap_or(default)
 }
 
-/// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`.
+/// Which kernel runs a dense or grouped (not depthwise) convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// conv2d_fast.comp where it pays ([`Kernel::Fast`]'s conditions and at
+    /// least [`FAST_MIN_COUT`] output channels per group), unless
+    /// `CVRECON_NO_FAST_CONV=1`; conv2d.comp otherwise.
+    Auto,
+    /// conv2d.comp, the generic kernel.
+    Generic,
+    /// conv2d_fast.comp (any kernel size, stride, padding, groups; needs
+    /// shaderInt64, else [`record_with`] fails).
+    Fast,
+}
+
+/// Output channels per group below which [`Kernel::Auto`] keeps the generic
+/// kernel (measured: 1×1 32→16 ran slower on the fast path, 72→24 faster).
+pub const FAST_MIN_COUT: usize = 24;
+/// Output pixels per workgroup of conv2d_fast.comp.
+const FAST_PIXELS: u64 = 32;
+
+/// Which kernel runs one channel range of a fast-path convolution.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Part {
+    /// conv2d_fast.comp, 64-channel tiles.
+    Wide,
+    /// conv2d_fast.comp with `-DCO4` (CONV2D_FAST_N32), 32-channel tiles.
+    Narrow,
+    /// conv2d.comp, 8-channel tiles.
+    Generic,
+}
+
+/// One dispatch of a fast-path convolution: `tiles` channel tiles of `kind`
+/// from channel `co_base` of the group.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct FastPart {
+    kind: Part,
+    co_base: usize,
+    tiles: usize,
+}
+
+impl FastPart {
+    #[cfg(test)]
+    fn channels(&self) -> usize {
+        self.tiles
+            * match self.kind {
+                Part::Wide => 64,
+                Part::Narrow => 32,
+                Part::Generic => 8,
+            }
+    }
+}
+
+/// The dispatches covering `cout_g` channels: 64-channel tiles, and for a
+/// remainder of at most 32 channels a 32-channel tile, or for at most 16
+/// (when `generic_ok`) the generic kernel's 8-channel tiles: the fast
+/// kernel's cost per tile hardly shrinks with its channels (72 = 64 + 8:
+/// 64 fast + 8 generic instead of 128 fast).
+fn fast_plan(cout_g: usize, generic_ok: bool) -> Vec<FastPart> {
+    let (full, rem) = (cout_g / 64, cout_g % 64);
+    let wide = |tiles| FastPart {
+        kind: Part::Wide,
+        co_base: 0,
+        tiles,
+    };
+    if rem == 0 || rem > 32 {
+        return vec![wide(cout_g.div_ceil(64))];
+    }
+    let mut parts = Vec::new();
+    if full > 0 {
+        parts.push(wide(full));
+    }
+    parts.push(match generic_ok && rem <= 16 {
+        true => FastPart {
+            kind: Part::Generic,
+            co_base: 64 * full,
+            tiles: rem.div_ceil(8),
+        },
+        false => FastPart {
+            kind: Part::Narrow,
+            co_base: 64 * full,
+            tiles: 1,
+        },
+    });
+    parts
+}
+
+/// `CVRECON_NO_FAST_CONV=1` turns the fast path of [`Kernel::Auto`] off.
+fn fast_conv_disabled() -> bool {
+    std::env::var("CVRECON_NO_FAST_CONV").is_ok_and(|v| !v.is_empty() && v != "0")
+}
+
+/// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`
+/// with [`Kernel::Auto`].
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     g: &mut Graph,
@@ -247,6 +411,34 @@ pub fn record(
     prologue: Option<&Prologue>,
     residual: Option<Slice<'_>>,
     output: Slice<'_>,
+) -> Result<()> {
+    record_with(
+        g,
+        ctx,
+        label,
+        s,
+        weights,
+        input,
+        prologue,
+        residual,
+        output,
+        Kernel::Auto,
+    )
+}
+
+/// [`record`] with an explicit kernel choice (tests and benchmarks).
+#[allow(clippy::too_many_arguments)]
+pub fn record_with(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    s: &Conv2dShape,
+    weights: &Conv2dWeights,
+    input: Slice<'_>,
+    prologue: Option<&Prologue>,
+    residual: Option<Slice<'_>>,
+    output: Slice<'_>,
+    kernel: Kernel,
 ) -> Result<()> {
     let bad = |what: &str, reason: String| Error::Graph {
         graph: "conv2d".into(),
@@ -345,7 +537,7 @@ pub fn record(
         slope,
         pro_slope,
         cb: 0,
-        _pad: 0,
+        co_base: 0,
     };
     // Unused optional bindings alias the input (read-only, never read).
     let bias = weights.bias.as_ref().unwrap_or(input.tensor);
@@ -373,36 +565,124 @@ pub fn record(
         let gx = pixels.div_ceil(wg) as u32;
         let gy = s.cout.div_ceil(tc as usize) as u32;
         g.dispatch(label, &p, &bindings, &push, Dispatch::Fixed([gx, gy, 1]))?;
-    } else {
-        // conv2d.comp computes 8 output channels per workgroup.
-        let tc = 8u32;
-        let taps = (s.kh * s.kw) as u32;
-        // Input channels per stage: the weight tile (cb·taps·8 floats) must fit WS_MAX.
-        if taps * tc > WS_MAX {
-            return Err(bad(
-                "shape",
-                format!(
-                    "kernel {}x{} too large for the shared weight tile",
-                    s.kh, s.kw
-                ),
-            ));
+    } else if use_fast(ctx, s, kernel).map_err(|r| bad("kernel", r))? {
+        // Weight columns aligned to 64-bit words: conv2d_fast.comp reads them
+        // through binding 6 (the same tensor) with a quarter (FP16) or half
+        // (FP32) of the loads.
+        let vpu = match weights.weight.dtype() {
+            DType::F32 => 2,
+            _ => 4,
+        };
+        let cout_g = s.cout / s.groups;
+        let wvec = s.cout % vpu == 0 && cout_g % vpu == 0;
+        let spec = [
+            (1, pad_spec),
+            (2, pro_spec),
+            (3, SpecValue::U32(u32::from(wvec))),
+        ];
+        let mut fast_bindings = bindings.to_vec();
+        fast_bindings.push((&weights.weight).into());
+        let gx = pixels.div_ceil(FAST_PIXELS) as u32;
+        let generic_ok = s.kh * s.kw * 8 <= WS_MAX as usize;
+        for (i, part) in fast_plan(cout_g, generic_ok).into_iter().enumerate() {
+            let name = match i {
+                0 => label.to_string(),
+                _ => format!("{label}.tail"),
+            };
+            push.co_base = part.co_base as u32;
+            let shader = match part.kind {
+                Part::Wide => &registry::CONV2D_FAST,
+                Part::Narrow => &registry::CONV2D_FAST_N32,
+                Part::Generic => {
+                    let range = GenericRange {
+                        channels: cout_g - part.co_base,
+                        pixels,
+                    };
+                    let gspec = [(1, pad_spec), (2, pro_spec)];
+                    record_generic(g, ctx, &name, s, &bindings, push, range, gspec)?;
+                    continue;
+                }
+            };
+            let p = pipeline::<ConvPush>(ctx, shader, &ACCESS_FAST, &spec)?;
+            g.dispatch(
+                &name,
+                &p,
+                &fast_bindings,
+                &push,
+                Dispatch::Fixed([gx, part.tiles as u32, s.groups as u32]),
+            )?;
         }
-        push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
-        let spec = [(1, pad_spec), (2, pro_spec)];
-        let p = pipeline::<ConvPush>(ctx, &registry::CONV2D, &ACCESS, &spec)?;
-        // Each invocation computes PIXELS_PER_INVOCATION pixels.
-        let wg = u64::from(p.workgroup_size()[0]) * PIXELS_PER_INVOCATION;
-        let gx = pixels.div_ceil(wg) as u32;
-        let gy = (s.cout / s.groups).div_ceil(tc as usize) as u32;
-        g.dispatch(
-            label,
-            &p,
-            &bindings,
-            &push,
-            Dispatch::Fixed([gx, gy, s.groups as u32]),
-        )?;
+    } else {
+        let range = GenericRange {
+            channels: s.cout / s.groups,
+            pixels,
+        };
+        let gspec = [(1, pad_spec), (2, pro_spec)];
+        record_generic(g, ctx, label, s, &bindings, push, range, gspec)?;
     }
     Ok(())
+}
+
+/// Output channels `[push.co_base, push.co_base + channels)` of every group
+/// and the pixel count, for [`record_generic`].
+struct GenericRange {
+    channels: usize,
+    pixels: u64,
+}
+
+/// conv2d.comp over a channel range (8 output channels per workgroup).
+#[allow(clippy::too_many_arguments)]
+fn record_generic(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    s: &Conv2dShape,
+    bindings: &[Binding],
+    mut push: ConvPush,
+    range: GenericRange,
+    spec: [(u32, SpecValue); 2],
+) -> Result<()> {
+    let tc = 8u32;
+    let taps = (s.kh * s.kw) as u32;
+    // Input channels per stage: the weight tile (cb·taps·8 floats) must fit WS_MAX.
+    if taps * tc > WS_MAX {
+        return Err(Error::Graph {
+            graph: "conv2d".into(),
+            node: format!("{label} (shape)"),
+            reason: format!(
+                "kernel {}x{} too large for the shared weight tile",
+                s.kh, s.kw
+            ),
+        });
+    }
+    push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
+    let p = pipeline::<ConvPush>(ctx, &registry::CONV2D, &ACCESS, &spec)?;
+    // Each invocation computes PIXELS_PER_INVOCATION pixels.
+    let wg = u64::from(p.workgroup_size()[0]) * PIXELS_PER_INVOCATION;
+    let gx = range.pixels.div_ceil(wg) as u32;
+    let gy = range.channels.div_ceil(tc as usize) as u32;
+    g.dispatch(
+        label,
+        &p,
+        bindings,
+        &push,
+        Dispatch::Fixed([gx, gy, s.groups as u32]),
+    )?;
+    Ok(())
+}
+
+/// Whether a dense / grouped convolution runs conv2d_fast.comp.
+fn use_fast(ctx: &Context, s: &Conv2dShape, kernel: Kernel) -> std::result::Result<bool, String> {
+    let able = ctx.info().has(Feature::ShaderInt64) && ctx.info().subgroup_size >= 8;
+    match kernel {
+        Kernel::Generic => Ok(false),
+        Kernel::Fast if !able => Err(format!(
+            "the fast conv kernel needs shaderInt64 and subgroups of at least 8 lanes (device: {})",
+            ctx.info().subgroup_size
+        )),
+        Kernel::Fast => Ok(true),
+        Kernel::Auto => Ok(able && s.cout / s.groups >= FAST_MIN_COUT && !fast_conv_disabled()),
+    }
 }
 
 /// Host-side weights for the CPU twin.
@@ -537,5 +817,30 @@ impl Prologue {
             )?,
             act,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_plan_covers_every_channel_once() {
+        for generic_ok in [false, true] {
+            for cout_g in 1..300 {
+                let plan = fast_plan(cout_g, generic_ok);
+                let mut next = 0;
+                for part in &plan {
+                    assert_eq!(part.co_base, next, "{cout_g}: {plan:?}");
+                    assert!(generic_ok || part.kind != Part::Generic);
+                    next += part.channels();
+                }
+                assert!(next >= cout_g && next < cout_g + 64, "{cout_g}: {plan:?}");
+            }
+        }
+        assert_eq!(fast_plan(72, true)[1].kind, Part::Generic);
+        assert_eq!(fast_plan(72, false)[1].kind, Part::Narrow);
+        assert_eq!(fast_plan(56, true).len(), 1);
+        assert_eq!(fast_plan(32, true)[0].kind, Part::Narrow);
     }
 }

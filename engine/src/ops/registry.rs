@@ -77,6 +77,8 @@ register! {
     SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp";
     SPARSE_UPSAMPLE_SEG => "../shaders/sparse_upsample.comp", define SEGMENTED;
     CONV2D => "../shaders/conv2d.comp";
+    CONV2D_FAST => "../shaders/conv2d_fast.comp";
+    CONV2D_FAST_N32 => "../shaders/conv2d_fast.comp", define CO4;
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";
     CHANNEL_STATS => "../shaders/channel_stats.comp";
