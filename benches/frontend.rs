@@ -7,7 +7,7 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use cvrecon_engine::cost_volume::{CostVolume, CostVolumeConfig, CvWeights};
 use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
-use cvrecon_engine::model::{Level, StorageDtype};
+use cvrecon_engine::model::StorageDtype;
 use cvrecon_engine::rccv::RccvStage;
 use cvrecon_engine::vk::{Binding, Context, ContextOptions, Graph, Tensor};
 
@@ -61,16 +61,8 @@ fn stages(c: &mut Criterion) {
     let rccv =
         RccvStage::new(&ctx, &model, 1, (60, 80), [(30, 40), (60, 80), (120, 160)]).expect("rccv");
     let mut gr = Graph::new("rccv");
-    rccv.record(
-        &mut gr,
-        &out,
-        [
-            pyr.features(Level::Coarse),
-            pyr.features(Level::Medium),
-            pyr.features(Level::Fine),
-        ],
-    )
-    .expect("record rccv");
+    rccv.record(&mut gr, &out, pyr.all_features())
+        .expect("record rccv");
     let mut rg = gr.compile(&ctx).expect("compile");
     g.bench_function("rccv_3_levels_32x1_per_keyframe", |b| {
         b.iter(|| rg.run().expect("rccv"))

@@ -5,7 +5,6 @@ use cvrecon_engine::cost_volume::{
     depth_planes, CostVolume, CostVolumeConfig, CvParams, CvWeights,
 };
 use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
-use cvrecon_engine::model::Level;
 use cvrecon_engine::rccv::RccvStage;
 use cvrecon_engine::vk::{Binding, Graph, Tensor};
 use cvrecon_engine::vk::{Context, NodeTiming};
@@ -268,15 +267,7 @@ pub fn run(
                         [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)],
                     )?;
                     let mut g = Graph::new("bench.rccv");
-                    rccv.record(
-                        &mut g,
-                        &out,
-                        [
-                            pyr.features(Level::Coarse),
-                            pyr.features(Level::Medium),
-                            pyr.features(Level::Fine),
-                        ],
-                    )?;
+                    rccv.record(&mut g, &out, pyr.all_features())?;
                     let mut rg = g.compile(ctx)?;
                     let gflop = rccv.flops() as f64 / 1e9;
                     time_stage(

@@ -226,15 +226,7 @@ fn cost_volume_and_rccv(
         let stage = RccvStage::new(ctx, model, 1, (ch, cw), sizes)?;
         stage.set_slot(0)?;
         let mut g = Graph::new("parity.rccv");
-        stage.record(
-            &mut g,
-            &out,
-            [
-                pyr.features(Level::Coarse),
-                pyr.features(Level::Medium),
-                pyr.features(Level::Fine),
-            ],
-        )?;
+        stage.record(&mut g, &out, pyr.all_features())?;
         g.compile(ctx)?.run()?;
         for (l, (lh, lw)) in Level::ALL.into_iter().zip(sizes) {
             let hw = lh * lw;

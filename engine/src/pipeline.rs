@@ -205,15 +205,7 @@ pub fn reconstruct(
         }
         false => None,
     };
-    rccv.record(
-        &mut g,
-        &cv_out,
-        [
-            pyr.features(Level::Coarse),
-            pyr.features(Level::Medium),
-            pyr.features(Level::Fine),
-        ],
-    )?;
+    rccv.record(&mut g, &cv_out, pyr.all_features())?;
     let mut kg = g.compile(ctx)?;
     let depths = depth_planes(cfg.depth_planes, 0.25, 5.0);
     let k = scene.intrinsics_f64();

@@ -263,6 +263,11 @@ impl FeaturePyramid {
         &self.features[level.index()]
     }
 
+    /// The three levels' features, coarse to fine (the RCCV stage's input).
+    pub fn all_features(&self) -> [&Tensor; 3] {
+        Level::ALL.map(|l| self.features(l))
+    }
+
     /// FLOPs per keyframe (2·MACs of every conv, BASELINES.md's rule).
     pub fn flops(&self) -> u64 {
         self.convs

@@ -87,7 +87,7 @@ pub enum SceneError {
     /// network needs.
     #[error(
         "{frame}: image size {width}x{height} is not a multiple of {multiple}; \
-         load with `resize: Some((w, h))` (e.g. 640x480) to resample it"
+         resample it with `--resize WxH` (e.g. 640x480; `LoadOptions::resize` in the API)"
     )]
     SizeNotMultiple {
         frame: FrameRef,
