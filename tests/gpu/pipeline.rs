@@ -184,3 +184,63 @@ fn case_a_teacher_forced_one_tile() {
         );
     }
 }
+
+/// The released 64 × 7 configuration end to end (seeded weights, the 1-tile
+/// 320×256 demo, FP16, validation on): the path `cvrecon parity` and
+/// `reconstruct` run, with D = 64 depth planes and C = 7 cost-volume
+/// channels through the cost volume, RCCV, fusion, UNet and mesh.
+#[test]
+fn demo_one_tile_released_64x7() {
+    let dir = std::env::temp_dir().join(format!("cvrecon-e2e-64x7-{}", std::process::id()));
+    let demo_scene = demo::render_scene(&DemoOptions {
+        frames: 10,
+        ..DemoOptions::with_size(320, 256)
+    })
+    .unwrap();
+    let json = demo::write_scene(&dir, &demo_scene).unwrap();
+    let scene = Scene::load(&json, &LoadOptions::default()).unwrap();
+    let mut cfg = demo::demo_config(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+    );
+    cfg.depth_planes = 64;
+    cfg.cv_channels = 7;
+    let model = demo::seeded_weights(&cfg, demo::DEFAULT_MODEL_SEED).unwrap();
+    let gpu = Gpu::new();
+    // The worst case of one tile (every voxel kept), whatever these weights keep.
+    let n_c = 24 * 24 * 12;
+    let opts = ReconstructOptions {
+        max_tiles: Some(1),
+        max_voxels: Some([n_c, 8 * n_c, 64 * n_c]),
+        ..Default::default()
+    };
+    let t = std::time::Instant::now();
+    let rec = reconstruct(&gpu.ctx, &model, &scene, &opts, &mut |_, _, _| {}).unwrap();
+    let counts: Vec<usize> = rec.levels.iter().map(|l| l.coords.len()).collect();
+    println!(
+        "e2e demo 64x7 (320x256, 1 tile): {:.1} s, voxels {counts:?}, {} vertices",
+        t.elapsed().as_secs_f64(),
+        rec.mesh.vertices.len()
+    );
+    assert_eq!(counts[0], 24 * 24 * 12, "one coarse tile");
+    for l in 0..2 {
+        let kept = rec.levels[l].logits.iter().filter(|v| **v > 0.0).count();
+        assert_eq!(counts[l + 1], 8 * kept, "level {l}: 8 children per survivor");
+    }
+    for r in &rec.levels {
+        assert!(r.logits.iter().all(|v| v.is_finite()));
+        assert!(r.fused.iter().all(|v| v.is_finite()));
+        // the fused features are a LayerNorm output: not all equal
+        let (lo, hi) = r
+            .fused
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+        assert!(hi - lo > 1e-3, "fused features are constant");
+    }
+    assert!(rec
+        .mesh
+        .vertices
+        .iter()
+        .all(|v| v.iter().all(|x| x.is_finite())));
+    let _ = std::fs::remove_dir_all(&dir);
+}
