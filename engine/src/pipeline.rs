@@ -24,6 +24,7 @@ use crate::model::{HostModel, Level};
 use crate::ops::{pipeline as op_pipeline, registry};
 use crate::rccv::RccvStage;
 use crate::scene::{self, KeyframeOptions, Scene, SceneGrid, SourceOptions, SourceTuples};
+use crate::sparse::unet::padded_width;
 use crate::sparse::{PruneSource, Pruner, SparseBudget, SparseUnet, Survivors, UpsampleDest};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
 use std::sync::Arc;
@@ -258,8 +259,8 @@ pub fn reconstruct(
     };
     let caps = opts.max_voxels.unwrap_or([
         n_c,
-        (8 * n_c).min(fit(cfg.unet_in_channels(Level::Medium))),
-        (8 * 8 * n_c / 2).min(fit(cfg.unet_in_channels(Level::Fine))),
+        (8 * n_c).min(fit(padded_width(cfg.unet_in_channels(Level::Medium)))),
+        (8 * 8 * n_c / 2).min(fit(padded_width(cfg.unet_in_channels(Level::Fine)))),
     ]);
     let caps = [caps[0].max(n_c), caps[1].max(1), caps[2].max(1)];
     let mats: Vec<Vec<[f32; 16]>> = Level::ALL
@@ -297,13 +298,15 @@ pub fn reconstruct(
         ctx,
         "coarse.input",
         caps[0],
-        cfg.unet_in_channels(Level::Coarse),
+        padded_width(cfg.unet_in_channels(Level::Coarse)),
     )?;
     let mut masks = Vec::new();
     for (li, level) in Level::ALL.into_iter().enumerate() {
         let name = level.name();
         let cha = cfg.cha(level);
-        let in_ch = cfg.unet_in_channels(level);
+        // Row width of the UNet input: padded to a multiple of 4 (zero
+        // columns) so the stem reads vec4s.
+        let in_ch = padded_width(cfg.unet_in_channels(level));
         let out_ch = cfg.unet_out_channels(level);
         let col = match level.previous() {
             Some(p) => cfg.unet_out_channels(p),
@@ -377,7 +380,7 @@ pub fn reconstruct(
                 ctx,
                 &format!("{}.input", next.name()),
                 caps[li + 1],
-                next_in,
+                padded_width(next_in),
             )?;
             let pr = Pruner::new(ctx, out_ch, caps[li], caps[li + 1])?;
             let mask = match &opts.survivors {

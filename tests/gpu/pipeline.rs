@@ -225,7 +225,11 @@ fn demo_one_tile_released_64x7() {
     assert_eq!(counts[0], 24 * 24 * 12, "one coarse tile");
     for l in 0..2 {
         let kept = rec.levels[l].logits.iter().filter(|v| **v > 0.0).count();
-        assert_eq!(counts[l + 1], 8 * kept, "level {l}: 8 children per survivor");
+        assert_eq!(
+            counts[l + 1],
+            8 * kept,
+            "level {l}: 8 children per survivor"
+        );
     }
     for r in &rec.levels {
         assert!(r.logits.iter().all(|v| v.is_finite()));

@@ -671,15 +671,25 @@ fn parity(storage: StorageMode, blocked: bool) {
         let cout = unet.out_channels();
         let ct = coords_tensor(ctx, "coords", &s.coords, cap);
         let nt = count_tensor(ctx, "n", n);
-        let it = Tensor::activation_rows(ctx, "input", cap, cin).unwrap();
+        // Unblocked runs take the input as it is ([cap, cin]: the scalar stem
+        // for 137 / 73 channels); blocked runs pad it to a multiple of 4
+        // columns, as the pipeline does (the vec4 stem with zero weight rows).
+        let width = if blocked {
+            unet::padded_width(cin)
+        } else {
+            cin
+        };
+        let it = Tensor::activation_rows(ctx, "input", cap, width).unwrap();
         assert_eq!(
             it.blocks().is_some(),
             blocked,
             "input blocks {:?}",
             it.blocks()
         );
-        let mut inp = s.input.clone();
-        inp.resize(cap * cin, 0.0);
+        let mut inp = vec![0f32; cap * width];
+        for (r, row) in s.input.chunks(cin).enumerate() {
+            inp[r * width..r * width + cin].copy_from_slice(row);
+        }
         it.write_f32(&inp).unwrap();
         let ot = Tensor::activation_rows(ctx, "features", cap, cout).unwrap();
         let lt = Tensor::activation(ctx, "logits", &[cap]).unwrap();
@@ -1013,8 +1023,20 @@ fn time_level(
     let unet = SparseUnet::with_tile(ctx, model, level, &budget, tile).unwrap();
     let ct = coords_tensor(ctx, "coords", coords, n);
     let nt = count_tensor(ctx, "n", n);
-    let it = Tensor::activation(ctx, "input", &[n, unet.in_channels()]).unwrap();
-    it.write_f32(input).unwrap();
+    // Padded to a multiple of 4 columns, as the pipeline feeds it
+    // (`CVRECON_BENCH_UNPADDED=1`: the raw width, for the scalar stem).
+    let cin = unet.in_channels();
+    let width = if std::env::var_os("CVRECON_BENCH_UNPADDED").is_some() {
+        cin
+    } else {
+        unet::padded_width(cin)
+    };
+    let it = Tensor::activation(ctx, "input", &[n, width]).unwrap();
+    let mut padded = vec![0f32; n * width];
+    for (r, row) in input.chunks(cin).enumerate() {
+        padded[r * width..r * width + cin].copy_from_slice(row);
+    }
+    it.write_f32(&padded).unwrap();
     let ot = Tensor::activation(ctx, "features", &[n, unet.out_channels()]).unwrap();
     let lt = Tensor::activation(ctx, "logits", &[n]).unwrap();
     let mut g = Graph::new("bench");

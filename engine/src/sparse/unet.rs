@@ -32,6 +32,12 @@ pub fn widths(base: usize) -> [usize; 5] {
     [base, 2 * base, 4 * base, 3 * base, 3 * base]
 }
 
+/// The row width to allocate for a UNet input of `cin` channels: a multiple
+/// of 4, so the stem reads it as vec4s (the pad columns stay zero).
+pub fn padded_width(cin: usize) -> usize {
+    cin.next_multiple_of(4)
+}
+
 /// Per-stride scratch features.
 struct Scratch {
     /// Block-internal (after net.0), shortcut (downsample.0) and two block outputs.
@@ -55,6 +61,8 @@ pub struct SparseUnet {
     cs: [usize; 5],
     tile: u32,
     convs: HashMap<String, ConvWeights>,
+    /// `stem.0` with zero rows up to [`padded_width`] (when cin % 4 ≠ 0).
+    stem_padded: Option<ConvWeights>,
     logit_w: Tensor,
     counts: Tensor,
     totals: Tensor,
@@ -106,6 +114,35 @@ impl SparseUnet {
             Ok(())
         };
         add("stem.0".into(), 27, cin, cs[0])?;
+        // The stem again for inputs padded to a multiple of 4 columns (zero
+        // weight rows for the pad), so it takes the vec4 path instead of
+        // reading 137 or 73 channels one at a time (17 % / 13 % of the
+        // medium / fine UNet time on sparse-a in the scalar path).
+        let stem_padded = if cin % 4 != 0 {
+            let name = format!("{p}.stem.0");
+            let w = model.get(
+                &format!("{name}.kernel"),
+                &crate::model::sparse_shape(27, cin, cs[0]),
+            )?;
+            let b = model.get(&format!("{name}.bias"), &[cs[0]])?;
+            let cp = padded_width(cin);
+            let mut wp = vec![0f32; 27 * cp * cs[0]];
+            for k in 0..27 {
+                let src = &w.data[k * cin * cs[0]..(k + 1) * cin * cs[0]];
+                wp[k * cp * cs[0]..k * cp * cs[0] + cin * cs[0]].copy_from_slice(src);
+            }
+            Some(ConvWeights::from_host(
+                ctx,
+                &format!("{name}.padded"),
+                &wp,
+                Some(&b.data),
+                27,
+                cp,
+                cs[0],
+            )?)
+        } else {
+            None
+        };
         let block = |add: &mut dyn FnMut(String, usize, usize, usize) -> Result<()>,
                      name: &str,
                      a: usize,
@@ -193,6 +230,7 @@ impl SparseUnet {
             cs,
             tile,
             convs,
+            stem_padded,
             logit_w,
             counts: u32t("counts", 4)?,
             totals: u32t("totals", 4)?,
@@ -263,7 +301,15 @@ impl SparseUnet {
         let cs = self.cs;
         check_coords(coords, caps[0] as usize)?;
         check_count(n_voxels)?;
-        check_rows(ctx, input, caps[0] as usize, self.cin)?;
+        // `[cap, cin]`, or `[cap, padded_width(cin)]` with zero pad columns.
+        let in_width = input.shape().get(1).copied().unwrap_or(1);
+        let padded = in_width != self.cin && in_width == padded_width(self.cin);
+        check_rows(
+            ctx,
+            input,
+            caps[0] as usize,
+            if padded { in_width } else { self.cin },
+        )?;
         check_rows(ctx, output, caps[0] as usize, cs[4])?;
         check_rows(ctx, logits, caps[0] as usize, 1)?;
         let mut r = Recorder::new(g, ctx, &self.args, self.level.name());
@@ -318,20 +364,28 @@ impl SparseUnet {
             map: &self.nbr[s],
             kvol: 27,
         };
-        self.conv(
-            r,
-            "stem.0",
-            0,
-            k3(0),
-            Slice {
-                t: input,
-                stride: self.cin,
-                col: 0,
-            },
-            None,
-            true,
-            x0,
-        )?;
+        let x_in = Slice {
+            t: input,
+            stride: in_width,
+            col: 0,
+        };
+        match (&self.stem_padded, padded) {
+            (Some(w), true) => conv::record(
+                r,
+                "conv.stem.0",
+                &self.counts,
+                0,
+                caps[0],
+                k3(0),
+                x_in,
+                w,
+                None,
+                true,
+                x0,
+                self.tile,
+            )?,
+            _ => self.conv(r, "stem.0", 0, k3(0), x_in, None, true, x0)?,
+        }
 
         // ts 1 → 2
         self.down[0].record(
