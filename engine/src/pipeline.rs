@@ -251,12 +251,7 @@ pub fn reconstruct(
     // One descriptor covers at most `binding_limit` bytes (lavapipe: 128 MiB);
     // row tensors past it are split into at most MAX_BLOCKS column blocks
     // (`Tensor::rows`), which bounds the rows of the widest (the UNet input).
-    let range = ctx.binding_limit();
-    let elem = ctx.storage().dtype().size() as u64;
-    let fit = |ch: usize| {
-        let width = ch.div_ceil(crate::vk::MAX_BLOCKS).next_multiple_of(4) as u64;
-        (range / (width * elem)).min(u64::from(u32::MAX)) as usize
-    };
+    let fit = |ch: usize| Tensor::max_rows(ctx, ch, ctx.storage().dtype());
     let caps = opts.max_voxels.unwrap_or([
         n_c,
         (8 * n_c).min(fit(padded_width(cfg.unet_in_channels(Level::Medium)))),

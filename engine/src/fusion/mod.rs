@@ -768,18 +768,18 @@ impl Fusion {
         // Create (and check) the pipeline now, not at the first record.
         let mut access = vec![Access::Read; 10];
         access.push(Access::Write);
-        f.pipeline(false, &access)?;
+        f.pipeline(&registry::FUSION_TILE, &access)?;
         Ok(f)
     }
 
-    fn pipeline(&self, segmented: bool, access: &[Access]) -> Result<Arc<crate::vk::Pipeline>> {
+    fn pipeline(
+        &self,
+        shader: &crate::ops::registry::OpShader,
+        access: &[Access],
+    ) -> Result<Arc<crate::vk::Pipeline>> {
         pipeline::<TilePush>(
             &self.ctx,
-            if segmented {
-                &registry::FUSION_TILE_SEG
-            } else {
-                &registry::FUSION_TILE
-            },
+            shader,
             access,
             &[
                 (0, SpecValue::U32(self.slots)),
@@ -887,25 +887,19 @@ impl Fusion {
             PLAN_BLOCK,
             &plan_args,
         )?;
-        let (segmented, count_bindings, count_access) = expand_bindings(&[
-            Bind::One(voxels.count, Access::Read),
-            Bind::One(voxels.coords, Access::Read),
-            Bind::Raw(params.clone(), Access::Read),
-            Bind::One(&self.biases, Access::Read),
-            Bind::One(&cnt, Access::Write),
-            Bind::One(&blocks, Access::Write),
-            Bind::Blocks(out.dst, Access::Write),
-        ]);
-        let pc = pipeline::<CountPush>(
-            ctx,
-            if segmented {
-                &registry::FUSION_COUNT_SEG
-            } else {
-                &registry::FUSION_COUNT
-            },
-            &count_access,
-            &[],
-        )?;
+        let (count_shader, count_bindings, count_access) = expand_bindings(
+            [&registry::FUSION_COUNT, &registry::FUSION_COUNT_SEG],
+            &[
+                Bind::One(voxels.count, Access::Read),
+                Bind::One(voxels.coords, Access::Read),
+                Bind::Raw(params.clone(), Access::Read),
+                Bind::One(&self.biases, Access::Read),
+                Bind::One(&cnt, Access::Write),
+                Bind::One(&blocks, Access::Write),
+                Bind::Blocks(out.dst, Access::Write),
+            ],
+        );
+        let pc = pipeline::<CountPush>(ctx, count_shader, &count_access, &[])?;
         g.dispatch(
             &format!("{label}.count"),
             &pc,
@@ -965,20 +959,23 @@ impl Fusion {
             },
             plan,
         )?;
-        let (segmented, tile_bindings, tile_access) = expand_bindings(&[
-            Bind::One(&meta, Access::Read),
-            Bind::One(&list, Access::Read),
-            Bind::One(&starts, Access::Read),
-            Bind::One(voxels.coords, Access::Read),
-            Bind::Raw(params, Access::Read),
-            Bind::One(rccv.ray, Access::Read),
-            Bind::One(rccv.ctx, Access::Read),
-            Bind::One(&self.weights, Access::Read),
-            Bind::One(&self.biases, Access::Read),
-            Bind::One(&self.program, Access::Read),
-            Bind::Blocks(out.dst, Access::Write),
-        ]);
-        let p = self.pipeline(segmented, &tile_access)?;
+        let (tile_shader, tile_bindings, tile_access) = expand_bindings(
+            [&registry::FUSION_TILE, &registry::FUSION_TILE_SEG],
+            &[
+                Bind::One(&meta, Access::Read),
+                Bind::One(&list, Access::Read),
+                Bind::One(&starts, Access::Read),
+                Bind::One(voxels.coords, Access::Read),
+                Bind::Raw(params, Access::Read),
+                Bind::One(rccv.ray, Access::Read),
+                Bind::One(rccv.ctx, Access::Read),
+                Bind::One(&self.weights, Access::Read),
+                Bind::One(&self.biases, Access::Read),
+                Bind::One(&self.program, Access::Read),
+                Bind::Blocks(out.dst, Access::Write),
+            ],
+        );
+        let p = self.pipeline(tile_shader, &tile_access)?;
         let push = TilePush {
             coord_stride,
             h: dims.h as u32,

@@ -52,9 +52,13 @@ pub(crate) enum Bind<'a> {
     Raw(Binding, Access),
 }
 
-/// Whether any `Blocks` binding holds a column-blocked tensor (then the
-/// `SEGMENTED` build must run), and the bindings and accesses for that build.
-pub(crate) fn expand_bindings(binds: &[Bind<'_>]) -> (bool, Vec<Binding>, Vec<Access>) {
+/// The build of a kernel to run (`[plain, segmented]`: the `SEGMENTED` one
+/// when any `Blocks` binding holds a column-blocked tensor), and the
+/// bindings and accesses for that build.
+pub(crate) fn expand_bindings(
+    builds: [&'static OpShader; 2],
+    binds: &[Bind<'_>],
+) -> (&'static OpShader, Vec<Binding>, Vec<Access>) {
     let segmented = binds
         .iter()
         .any(|b| matches!(b, Bind::Blocks(t, _) if t.blocks().is_some()));
@@ -80,7 +84,7 @@ pub(crate) fn expand_bindings(binds: &[Bind<'_>]) -> (bool, Vec<Binding>, Vec<Ac
             }
         }
     }
-    (segmented, bindings, access)
+    (builds[usize::from(segmented)], bindings, access)
 }
 
 /// Relative error summary of `got` against `want`: (max |d|, mean |d|) / RMS(want).

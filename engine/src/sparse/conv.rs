@@ -354,21 +354,23 @@ pub fn record(
     let x_vec4 = w.cin % 4 == 0 && x.phys_stride() % 4 == 0 && x.col % 4 == 0;
     let bias = w.bias.as_ref().unwrap_or(&w.w);
     let res_t = res.map(|s| s.t).unwrap_or(&w.w);
-    let (segmented, bindings, access) = expand_bindings(&[
-        Bind::One(count, Access::Read),
-        Bind::Blocks(map_t, Access::Read),
-        Bind::Blocks(x.t, Access::Read),
-        Bind::One(&w.w, Access::Read),
-        Bind::One(bias, Access::Read),
-        Bind::Blocks(res_t, Access::Read),
-        Bind::Blocks(out.t, Access::Write),
-    ]);
-    let shader = match (x_vec4, segmented) {
-        (true, false) => &registry::SPARSE_CONV,
-        (false, false) => &registry::SPARSE_CONV_XS,
-        (true, true) => &registry::SPARSE_CONV_SEG,
-        (false, true) => &registry::SPARSE_CONV_XS_SEG,
+    let builds = if x_vec4 {
+        [&registry::SPARSE_CONV, &registry::SPARSE_CONV_SEG]
+    } else {
+        [&registry::SPARSE_CONV_XS, &registry::SPARSE_CONV_XS_SEG]
     };
+    let (shader, bindings, access) = expand_bindings(
+        builds,
+        &[
+            Bind::One(count, Access::Read),
+            Bind::Blocks(map_t, Access::Read),
+            Bind::Blocks(x.t, Access::Read),
+            Bind::One(&w.w, Access::Read),
+            Bind::One(bias, Access::Read),
+            Bind::Blocks(res_t, Access::Read),
+            Bind::Blocks(out.t, Access::Write),
+        ],
+    );
     let spec = [(0, SpecValue::U32(tile)), (1, SpecValue::U32(tn4))];
     let p = pipeline::<ConvPush>(&ctx, shader, &access, &spec)?;
     let lanes = p.workgroup_size()[0];
@@ -425,17 +427,15 @@ pub fn record_logit(
     if w.numel() < channels {
         return Err(Error::tensor(w.name(), format!("needs {channels} weights")));
     }
-    let (segmented, bindings, access) = expand_bindings(&[
-        Bind::One(count, Access::Read),
-        Bind::Blocks(f.t, Access::Read),
-        Bind::One(w, Access::Read),
-        Bind::One(out.t, Access::Write),
-    ]);
-    let shader = if segmented {
-        &registry::SPARSE_LOGIT_SEG
-    } else {
-        &registry::SPARSE_LOGIT
-    };
+    let (shader, bindings, access) = expand_bindings(
+        [&registry::SPARSE_LOGIT, &registry::SPARSE_LOGIT_SEG],
+        &[
+            Bind::One(count, Access::Read),
+            Bind::Blocks(f.t, Access::Read),
+            Bind::One(w, Access::Read),
+            Bind::One(out.t, Access::Write),
+        ],
+    );
     if out.t.blocks().is_some() {
         return Err(Error::tensor(
             out.t.name(),

@@ -119,17 +119,15 @@ pub fn record_kmap3(
         }
         None => 27,
     };
-    let (segmented, bindings, access) = expand_bindings(&[
-        Bind::One(count, Access::Read),
-        Bind::One(coords, Access::Read),
-        Bind::One(&table.table, Access::Read),
-        Bind::Blocks(nbr, Access::Write),
-    ]);
-    let shader = if segmented {
-        &registry::SPARSE_KMAP3_SEG
-    } else {
-        &registry::SPARSE_KMAP3
-    };
+    let (shader, bindings, access) = expand_bindings(
+        [&registry::SPARSE_KMAP3, &registry::SPARSE_KMAP3_SEG],
+        &[
+            Bind::One(count, Access::Read),
+            Bind::One(coords, Access::Read),
+            Bind::One(&table.table, Access::Read),
+            Bind::Blocks(nbr, Access::Write),
+        ],
+    );
     let p = pipeline::<Kmap3Push>(&r.ctx, shader, &access, &[])?;
     let d = r.indirect(count, count_index, cap, 1, 27, p.workgroup_size()[0])?;
     let label = r.label(name);

@@ -263,21 +263,19 @@ impl Pruner {
             &self.status,
             ST_OUT,
         )?;
-        let (segmented, bindings, access) = expand_bindings(&[
-            Bind::One(&self.counts, Access::Read),
-            Bind::One(&self.flags, Access::Read),
-            Bind::One(&self.rank, Access::Read),
-            Bind::One(src.coords, Access::Read),
-            Bind::Blocks(src.features, Access::Read),
-            Bind::One(src.logits, Access::Read),
-            Bind::One(dst.coords, Access::Write),
-            Bind::Blocks(dst.features, Access::Write),
-        ]);
-        let shader = if segmented {
-            &registry::SPARSE_UPSAMPLE_SEG
-        } else {
-            &registry::SPARSE_UPSAMPLE
-        };
+        let (shader, bindings, access) = expand_bindings(
+            [&registry::SPARSE_UPSAMPLE, &registry::SPARSE_UPSAMPLE_SEG],
+            &[
+                Bind::One(&self.counts, Access::Read),
+                Bind::One(&self.flags, Access::Read),
+                Bind::One(&self.rank, Access::Read),
+                Bind::One(src.coords, Access::Read),
+                Bind::Blocks(src.features, Access::Read),
+                Bind::One(src.logits, Access::Read),
+                Bind::One(dst.coords, Access::Write),
+                Bind::Blocks(dst.features, Access::Write),
+            ],
+        );
         let phys = |t: &Tensor, logical: usize| t.blocks().map_or(logical, |b| b.width) as u32;
         let up = pipeline::<UpsamplePush>(ctx, shader, &access, &[])?;
         let d = r.indirect(&self.counts, 0, ci, 1, 8, up.workgroup_size()[0])?;

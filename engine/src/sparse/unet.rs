@@ -60,9 +60,10 @@ pub struct SparseUnet {
     cin: usize,
     cs: [usize; 5],
     tile: u32,
+    /// Every conv by its module path below `cnns3d.<level>`, plus
+    /// `stem.0.padded`: the stem with zero rows up to [`padded_width`] (when
+    /// cin % 4 ≠ 0).
     convs: HashMap<String, ConvWeights>,
-    /// `stem.0` with zero rows up to [`padded_width`] (when cin % 4 ≠ 0).
-    stem_padded: Option<ConvWeights>,
     logit_w: Tensor,
     counts: Tensor,
     totals: Tensor,
@@ -131,7 +132,7 @@ impl SparseUnet {
                 let src = &w.data[k * cin * cs[0]..(k + 1) * cin * cs[0]];
                 wp[k * cp * cs[0]..k * cp * cs[0] + cin * cs[0]].copy_from_slice(src);
             }
-            Some(ConvWeights::from_host(
+            let w = ConvWeights::from_host(
                 ctx,
                 &format!("{name}.padded"),
                 &wp,
@@ -139,7 +140,8 @@ impl SparseUnet {
                 27,
                 cp,
                 cs[0],
-            )?)
+            )?;
+            Some(w)
         } else {
             None
         };
@@ -167,6 +169,9 @@ impl SparseUnet {
         add("up2.0.net.0".into(), 8, cs[3], cs[4])?;
         block(&mut add, "up2.1.0", cs[4] + cs[0], cs[4])?;
         block(&mut add, "up2.1.1", cs[4], cs[4])?;
+        if let Some(w) = stem_padded {
+            convs.insert("stem.0.padded".to_string(), w);
+        }
         let logit_w = crate::weights::upload(
             ctx,
             model,
@@ -230,7 +235,6 @@ impl SparseUnet {
             cs,
             tile,
             convs,
-            stem_padded,
             logit_w,
             counts: u32t("counts", 4)?,
             totals: u32t("totals", 4)?,
@@ -369,23 +373,8 @@ impl SparseUnet {
             stride: in_width,
             col: 0,
         };
-        match (&self.stem_padded, padded) {
-            (Some(w), true) => conv::record(
-                r,
-                "conv.stem.0",
-                &self.counts,
-                0,
-                caps[0],
-                k3(0),
-                x_in,
-                w,
-                None,
-                true,
-                x0,
-                self.tile,
-            )?,
-            _ => self.conv(r, "stem.0", 0, k3(0), x_in, None, true, x0)?,
-        }
+        let stem = if padded { "stem.0.padded" } else { "stem.0" };
+        self.conv(r, stem, 0, k3(0), x_in, None, true, x0)?;
 
         // ts 1 → 2
         self.down[0].record(

@@ -407,16 +407,13 @@ impl Tensor {
             cols.div_ceil(width)
         };
         if count > MAX_BLOCKS {
-            // The fewest rows that would fit: MAX_BLOCKS blocks of at least
-            // ceil(cols / MAX_BLOCKS) columns (rounded up to 4).
-            let min_width = cols.div_ceil(MAX_BLOCKS).next_multiple_of(4) as u64;
             return Err(Error::Budget {
                 what: format!(
                     "rows of `{name}` ({cols} columns of {}, at most {MAX_BLOCKS} blocks of {limit} bytes)",
                     dtype.name()
                 ),
                 needed: rows as u64,
-                budget: limit / (min_width * elem),
+                budget: Self::max_rows(ctx, cols, dtype) as u64,
             });
         }
         let stride_bytes = (per_col * width as u64).next_multiple_of(256);
@@ -433,6 +430,14 @@ impl Tensor {
                 stride_bytes,
             }),
         })
+    }
+
+    /// The most rows a [`Tensor::rows`] tensor of `cols` columns can have:
+    /// [`MAX_BLOCKS`] blocks of at least ceil(cols / MAX_BLOCKS) columns
+    /// (rounded up to 4), each within one descriptor.
+    pub fn max_rows(ctx: &Context, cols: usize, dtype: DType) -> usize {
+        let width = cols.div_ceil(MAX_BLOCKS).next_multiple_of(4).max(4) as u64;
+        (ctx.binding_limit() / (width * dtype.size() as u64)).min(u64::from(u32::MAX)) as usize
     }
 
     /// [`Tensor::rows`] in the engine's activation dtype.
@@ -466,45 +471,43 @@ impl Tensor {
         }
     }
 
-    /// Byte offset of element `i` of the logical row-major layout.
-    fn element_offset(&self, i: usize) -> u64 {
-        let elem = self.dtype.size() as u64;
-        match self.blocks {
-            None => i as u64 * elem,
-            Some(b) => {
-                let cols = self.shape.get(1).copied().unwrap_or(1);
-                let (r, c) = (i / cols, i % cols);
-                let blk = c / b.width;
-                blk as u64 * b.stride_bytes + (r * b.width + c - blk * b.width) as u64 * elem
-            }
-        }
+    /// Each contiguous run of the blocked layout: (byte offset in the
+    /// logical row-major layout, byte offset in the buffer, bytes), one per
+    /// (row, block).
+    fn block_runs(&self, b: Blocks) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
+        let elem = self.dtype.size();
+        let (rows, cols) = (self.shape[0], self.shape.get(1).copied().unwrap_or(1));
+        (0..rows).flat_map(move |r| {
+            (0..b.count).map(move |blk| {
+                let c0 = blk * b.width;
+                let n = b.width.min(cols - c0);
+                let raw = blk * b.stride_bytes as usize + r * b.width * elem;
+                ((r * cols + c0) * elem, raw, n * elem)
+            })
+        })
     }
 
     /// The raw bytes of the logical layout (blocks gathered back into rows).
     fn read_logical(&self) -> Result<Vec<u8>> {
         let raw = self.buf.read_bytes(0, self.raw_bytes() as usize)?;
-        if self.blocks.is_none() {
+        let Some(b) = self.blocks else {
             return Ok(raw);
-        }
-        let elem = self.dtype.size();
-        let mut out = vec![0u8; self.numel() * elem];
-        for (i, dst) in out.chunks_exact_mut(elem).enumerate() {
-            let o = self.element_offset(i) as usize;
-            dst.copy_from_slice(&raw[o..o + elem]);
+        };
+        let mut out = vec![0u8; self.numel() * self.dtype.size()];
+        for (lo, ro, n) in self.block_runs(b) {
+            out[lo..lo + n].copy_from_slice(&raw[ro..ro + n]);
         }
         Ok(out)
     }
 
     /// Writes bytes of the logical layout (scattered into blocks).
     fn write_logical(&self, data: &[u8]) -> Result<()> {
-        if self.blocks.is_none() {
+        let Some(b) = self.blocks else {
             return self.buf.write_bytes(0, data);
-        }
-        let elem = self.dtype.size();
+        };
         let mut raw = vec![0u8; self.buf.size() as usize];
-        for (i, src) in data.chunks_exact(elem).enumerate() {
-            let o = self.element_offset(i) as usize;
-            raw[o..o + elem].copy_from_slice(src);
+        for (lo, ro, n) in self.block_runs(b) {
+            raw[ro..ro + n].copy_from_slice(&data[lo..lo + n]);
         }
         self.buf.write_bytes(0, &raw)
     }
