@@ -45,6 +45,24 @@ layout(constant_id = 3) const uint WVEC_SPEC = 0u;
 // The weight buffer again, as 64-bit words (VPU values each).
 layout(std430, binding = 6) readonly buffer Wq { uint64_t wq[]; };
 uint WVEC;   // WVEC_SPEC (see SPEC_LOCALS in common.glsl)
+// Quad accesses of 4 consecutive pixels (engine/src/ops/conv2d.rs decides):
+// bit 0 (QIN): a 1x1, stride-1, unpadded conv with hout*wout % 4 == 0 reads
+// a lane's 4 pixels of a channel with one 64-bit load (FP16; two in FP32);
+// bit 1 (QOUT): hout*wout % 4 == 0, the epilogue writes (and reads the
+// residual) 4 pixels of a channel per 64-bit access.
+layout(constant_id = 4) const uint QUAD_SPEC = 0u;
+uint QUAD;
+layout(std430, binding = 7) readonly buffer Xq { uint64_t xq[]; };
+layout(std430, binding = 8) readonly buffer ResQ { uint64_t resq[]; };
+layout(std430, binding = 9) writeonly buffer Yq { uint64_t yq[]; };
+#ifdef STORAGE_F32
+#define LOADQ(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 1u])), uintBitsToFloat(unpackUint2x32(arr[((e) >> 1u) + 1u])))
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = packUint2x32(floatBitsToUint(v_.xy)); \
+    arr[((e) >> 1u) + 1u] = packUint2x32(floatBitsToUint(v_.zw)); }
+#else
+#define LOADQ(arr, e) vec4(unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).x), unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).y))
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = packUint2x32(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
+#endif
 
 #ifdef STORAGE_F32
 #define VPU 2u
@@ -96,11 +114,18 @@ void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, in
     int kx = live ? st.kx : 0;
     uint plane = live ? st.plane : 0u;
     vec4 valid;
-    uint o0 = tap_offset(iy0 + ky, ix0 + kx, valid.x);
-    uint o1 = tap_offset(iy1 + ky, ix1 + kx, valid.y);
-    uint o2 = tap_offset(iy2 + ky, ix2 + kx, valid.z);
-    uint o3 = tap_offset(iy3 + ky, ix3 + kx, valid.w);
-    a = vec4(float(x[plane + o0]), float(x[plane + o1]), float(x[plane + o2]), float(x[plane + o3]));
+    if ((QUAD & 1u) != 0u) {
+        // 1x1 stride 1 unpadded: the lane's 4 pixels are consecutive (iy0 * win + ix0 ..).
+        uint pix = uint(iy0) * p.win + uint(ix0);
+        valid = vec4(pix + 3u < HW ? 1.0 : 0.0);
+        a = LOADQ(xq, plane + min(pix, HW - 4u));
+    } else {
+        uint o0 = tap_offset(iy0 + ky, ix0 + kx, valid.x);
+        uint o1 = tap_offset(iy1 + ky, ix1 + kx, valid.y);
+        uint o2 = tap_offset(iy2 + ky, ix2 + kx, valid.z);
+        uint o3 = tap_offset(iy3 + ky, ix3 + kx, valid.w);
+        a = vec4(float(x[plane + o0]), float(x[plane + o1]), float(x[plane + o2]), float(x[plane + o3]));
+    }
     if (PROLOGUE != 0u) {
         uint c = live ? st.c : 0u;
         a = a * pro[c] + pro[cin + c];
@@ -150,6 +175,7 @@ void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, in
 void main() {
     CONV_SPEC_INIT();
     WVEC = WVEC_SPEC;
+    QUAD = QUAD_SPEC;
     uint lane = gl_SubgroupInvocationID;
     uint P = p.hout * p.wout;
     uint HW = p.hin * p.win;
@@ -194,6 +220,28 @@ void main() {
         BCAST(4, 16, 17, 18, 19) BCAST(5, 20, 21, 22, 23) BCAST(6, 24, 25, 26, 27) BCAST(7, 28, 29, 30, 31)
     }
     // ---- Epilogue: bias, residual, activation, store.
+    if ((QUAD & 2u) != 0u) {
+        // Pixels m0 + 4j .. m0 + 4j + 3 of one channel per access (P % 4 == 0).
+#define EQ(j, a, b, c, d, ch, comp, h) if (ch < p.cout_g && m0 + 4u * j < P) { \
+            uint oc = g * p.cout_g + ch; \
+            vec4 v = vec4(acc##a##_##h.comp, acc##b##_##h.comp, acc##c##_##h.comp, acc##d##_##h.comp); \
+            if ((p.flags & F_BIAS) != 0u) v += bias[oc]; \
+            if ((p.flags & F_RESIDUAL) != 0u) v += LOADQ(resq, (p.res_coff + oc) * P + m0 + 4u * j); \
+            if (p.act == ACT_RELU) v = max(v, vec4(0.0)); \
+            if (p.act == ACT_LEAKY) v = mix(v * p.slope, v, greaterThanEqual(v, vec4(0.0))); \
+            STOREQ(yq, (p.out_coff + oc) * P + m0 + 4u * j, v); }
+#define EQ_CH(j, a, b, c, d) EQ(j, a, b, c, d, co, x, 0) EQ(j, a, b, c, d, co + 1u, y, 0) \
+        EQ(j, a, b, c, d, co + 2u, z, 0) EQ(j, a, b, c, d, co + 3u, w, 0) EQ_HI(j, a, b, c, d)
+#ifdef CO4
+#define EQ_HI(j, a, b, c, d)
+#else
+#define EQ_HI(j, a, b, c, d) EQ(j, a, b, c, d, co + 4u, x, 1) EQ(j, a, b, c, d, co + 5u, y, 1) \
+        EQ(j, a, b, c, d, co + 6u, z, 1) EQ(j, a, b, c, d, co + 7u, w, 1)
+#endif
+        EQ_CH(0u, 0, 1, 2, 3) EQ_CH(1u, 4, 5, 6, 7) EQ_CH(2u, 8, 9, 10, 11) EQ_CH(3u, 12, 13, 14, 15)
+        EQ_CH(4u, 16, 17, 18, 19) EQ_CH(5u, 20, 21, 22, 23) EQ_CH(6u, 24, 25, 26, 27) EQ_CH(7u, 28, 29, 30, 31)
+        return;
+    }
 #define EPI1(pix, ch, v) if (ch < p.cout_g) store_out(g * p.cout_g + ch, pix, v);
 #define EPI_PX(i) { uint pix = m0 + uint(i); if (pix < P) { \
         vec4 u = acc##i##_0, v = acc##i##_1; \

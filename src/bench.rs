@@ -145,7 +145,12 @@ fn time_stage(
         let (ms, mut nodes) = gpu_total(nodes);
         r.gpu_ms.push(ms);
         nodes.sort_by(|a, b| b.nanos.total_cmp(&a.nanos));
-        nodes.truncate(5);
+        // CVRECON_BENCH_NODES: how many of the slowest dispatches to list (default 5).
+        let keep = std::env::var("CVRECON_BENCH_NODES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(5);
+        nodes.truncate(keep);
         r.top_nodes = nodes;
     }
     Ok(r)

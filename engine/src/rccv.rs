@@ -3,28 +3,42 @@
 //!
 //! Per level ℓ (h, w, cha) and keyframe slot v:
 //!
-//! 1. `rccv_cat` (shaders/rccv_cat.comp): the last CV channel over the D
-//!    planes, nearest-resized (§4.1), into channels `[0, D)` of `cat`
-//!    `[D + cha, h, w]`; the 2D feature F_ℓ is copied into `[D, D + cha)`.
+//! 1. `rccv_cat` (shaders/rccv_cat.comp): the CV's C·D planes,
+//!    nearest-resized (§4.1), into channels `[0, C·D)` of `cat`
+//!    `[C·D + cha, h, w]`; the 2D feature F_ℓ is copied into
+//!    `[C·D, C·D + cha)`. Channels `[(C−1)·D, C·D + cha)` are the global
+//!    encoder's input (the last CV channel, then F_ℓ).
 //! 2. Ray compensation: `cv_global_encoder[ℓ]` = conv2d 3×3 (BN folded) +
 //!    LeakyReLU 0.2 → `G` `[D + cha, h, w]`: F_cr = G[0:D], F'_ℓ = G[D:].
 //! 3. Contextual compensation, the D-group conv of §4.3, split by linearity:
 //!    its F'_ℓ part is the same for every group, so it is one dense conv2d
 //!    `cha → D·C` over `G[D:]` (the first `cha·9` rows of the grouped weight,
 //!    which are exactly a dense conv's weight in the converter's layout);
-//!    the CV part (C inputs per group) and the bias are added by
-//!    `rccv_pack` (shaders/rccv_pack.comp), which also writes F_cr and ctx
-//!    into the compact layout at the slot read from a parameter buffer.
+//!    the CV part (C inputs per group, a depthwise 3×3 over the resized
+//!    planes) and the bias are added in the epilogue.
+//!
+//! # Kernels
+//!
+//! Both convs run as Winograd F(2×2, 3×3) ([`crate::ops::conv2d_winograd`]:
+//! input transform, 16 GEMMs on the conv2d fast path) with RCCV epilogues
+//! in shaders/rccv_wino_out.comp: the encoder's writes F_cr straight into
+//! the compact `ray` layout and F'_ℓ into `genc`; the unshared conv's adds
+//! the bias and the per-group CV taps and writes `ctx`. Nothing else
+//! touches memory. `CVRECON_NO_WINOGRAD=1` (or a device without the fast
+//! conv path) runs the direct convs and `rccv_pack` (shaders/rccv_pack.comp)
+//! instead, which adds the CV part and writes both layouts.
 //!
 //! One recording serves every keyframe: only the slot, the CV and the 2D
-//! features change between submits.
+//! features change between submits; the slot is read from a parameter
+//! buffer.
 
 use crate::error::{Error, Result};
 use crate::layout;
 use crate::model::{HostModel, Level};
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
+use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv};
 use crate::ops::{check_storage, pipeline, registry};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Tensor};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Feature, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -52,6 +66,27 @@ const PACK_ACCESS: [Access; 8] = [
     Access::Write,
 ];
 
+const WINO_RAY_ACCESS: [Access; 7] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+    Access::Write,
+];
+const WINO_CTX_ACCESS: [Access; 9] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+];
+
 /// Tolerance vs the golden (the issue's): max abs ≤ 5e-2·RMS, mean ≤ 5e-3·RMS.
 pub const TOLERANCE: (f64, f64) = (5e-2, 5e-3);
 
@@ -62,13 +97,26 @@ struct LevelStage {
     cha: usize,
     cat: Tensor,
     genc: Tensor,
-    yf: Tensor,
-    enc: (Conv2dShape, Conv2dWeights),
-    fconv: (Conv2dShape, Conv2dWeights),
+    convs: Convs,
     wcv: Tensor,
     bias: Tensor,
     ray: Tensor,
     ctx_out: Tensor,
+}
+
+/// How a level's two convs run (see the module docs).
+enum Convs {
+    /// Winograd F(2×2, 3×3) with the RCCV epilogues.
+    Winograd {
+        enc: WinogradConv,
+        fconv: WinogradConv,
+    },
+    /// Direct convs, then `rccv_pack`; `yf` holds the F'_ℓ part.
+    Direct {
+        enc: (Conv2dShape, Conv2dWeights),
+        fconv: (Conv2dShape, Conv2dWeights),
+        yf: Tensor,
+    },
 }
 
 /// The RCCV of all three levels, for up to `views` keyframe slots.
@@ -95,33 +143,59 @@ impl RccvStage {
     ) -> Result<RccvStage> {
         let cfg = model.config();
         let (d, c) = (cfg.depth_planes, cfg.cv_channels);
+        let fast = ctx.info().has(Feature::ShaderInt64) && ctx.info().subgroup_size >= 8;
+        let winograd = fast && conv2d_winograd::enabled();
         let mut levels = Vec::new();
         for (li, level) in Level::ALL.into_iter().enumerate() {
             let (h, w) = sizes[li];
             let cha = cfg.cha(level);
             let name = level.name();
             let enc_shape = Conv2dShape::same(d + cha, d + cha, 3, 1).act(Act::Leaky(0.2));
-            let enc = Conv2dWeights::load(
-                ctx,
-                model,
-                &format!("cv_global_encoder.{name}.0"),
-                &enc_shape,
-            )?;
+            let enc_prefix = format!("cv_global_encoder.{name}.0");
             // Split the grouped weight [(cha + C)·9, D·C] into its F' rows and CV rows.
             let wname = format!("unshared_conv.{name}.weight");
             let wt = model.get(&wname, &[(cha + c) * 9, d * c])?;
             let split = cha * 9 * d * c;
             let f_shape = Conv2dShape::same(cha, d * c, 3, 1);
             let storage = ctx.storage().dtype();
-            let fconv = Conv2dWeights {
-                weight: Tensor::from_f32(
+            let act = |n: &str, shape: &[usize]| {
+                Tensor::activation(ctx, &format!("rccv.{name}.{n}"), shape)
+            };
+            let convs = if winograd {
+                let enc = WinogradConv::load(ctx, model, &enc_prefix, &enc_shape, h, w)?;
+                if enc.bias().is_none() {
+                    return Err(Error::invalid(
+                        &enc_prefix,
+                        "the global encoder needs its folded BN bias".to_string(),
+                    ));
+                }
+                let fconv = WinogradConv::new(
                     ctx,
                     &format!("{wname}[F']"),
-                    &[cha * 9, d * c],
-                    storage,
+                    &f_shape,
                     &wt.data[..split],
-                )?,
-                bias: None,
+                    None,
+                    h,
+                    w,
+                )?;
+                Convs::Winograd { enc, fconv }
+            } else {
+                let enc = Conv2dWeights::load(ctx, model, &enc_prefix, &enc_shape)?;
+                let fconv = Conv2dWeights {
+                    weight: Tensor::from_f32(
+                        ctx,
+                        &format!("{wname}[F']"),
+                        &[cha * 9, d * c],
+                        storage,
+                        &wt.data[..split],
+                    )?,
+                    bias: None,
+                };
+                Convs::Direct {
+                    enc: (enc_shape, enc),
+                    fconv: (f_shape, fconv),
+                    yf: act("ctx_feature_part", &[d * c, h, w])?,
+                }
             };
             let wcv = Tensor::from_f32(
                 ctx,
@@ -136,19 +210,14 @@ impl RccvStage {
                 &format!("unshared_conv.{name}.bias"),
                 &[d * c],
             )?;
-            let act = |n: &str, shape: &[usize]| {
-                Tensor::activation(ctx, &format!("rccv.{name}.{n}"), shape)
-            };
             levels.push(LevelStage {
                 level,
                 h,
                 w,
                 cha,
-                cat: act("cat", &[d + cha, h, w])?,
+                cat: act("cat", &[c * d + cha, h, w])?,
                 genc: act("global", &[d + cha, h, w])?,
-                yf: act("ctx_feature_part", &[d * c, h, w])?,
-                enc: (enc_shape, enc),
-                fconv: (f_shape, fconv),
+                convs,
                 wcv,
                 bias,
                 ray: act("ray", &[views, h, w, d])?,
@@ -240,17 +309,18 @@ impl RccvStage {
                 cv_w: self.cv_w as u32,
                 _pad: [0; 2],
             };
-            let planes = Binding::range(l.cat.buffer(), 0, (self.d * hw) as u64 * elem);
+            let cd = self.c * self.d;
+            let planes = Binding::range(l.cat.buffer(), 0, (cd * hw) as u64 * elem);
             g.dispatch(
                 &format!("rccv.{name}.cat"),
                 &cat_p,
                 &[cv.into(), planes],
                 &push,
-                Dispatch::cover((self.d * hw) as u64, cat_p.workgroup_size()[0]),
+                Dispatch::cover((cd * hw) as u64, cat_p.workgroup_size()[0]),
             )?;
             let feat_dst = Binding::range(
                 l.cat.buffer(),
-                (self.d * hw) as u64 * elem,
+                (cd * hw) as u64 * elem,
                 (l.cha * hw) as u64 * elem,
             );
             g.copy(
@@ -258,47 +328,110 @@ impl RccvStage {
                 Binding::range(f.buffer(), 0, (l.cha * hw) as u64 * elem),
                 feat_dst,
             )?;
-            conv2d::record(
-                g,
-                ctx,
-                &format!("rccv.{name}.global_encoder"),
-                &l.enc.0,
-                &l.enc.1,
-                Slice::all(&l.cat)?,
-                None,
-                None,
-                Slice::all(&l.genc)?,
-            )?;
-            conv2d::record(
-                g,
-                ctx,
-                &format!("rccv.{name}.unshared_conv"),
-                &l.fconv.0,
-                &l.fconv.1,
-                Slice::channels(&l.genc, self.d, l.cha)?,
-                None,
-                None,
-                Slice::all(&l.yf)?,
-            )?;
+            let enc_in = Slice::channels(&l.cat, cd - self.d, self.d + l.cha)?;
+            let fconv_in = Slice::channels(&l.genc, self.d, l.cha)?;
             let slot = Binding::range(self.slot.buffer(), 0, 4);
-            let ray = Binding::from(&l.ray);
-            let ctx_b = Binding::from(&l.ctx_out);
-            g.dispatch(
-                &format!("rccv.{name}.pack"),
-                &pack_p,
-                &[
-                    (&l.genc).into(),
-                    (&l.yf).into(),
-                    cv.into(),
-                    (&l.wcv).into(),
-                    (&l.bias).into(),
-                    slot,
-                    ray,
-                    ctx_b,
-                ],
-                &push,
-                Dispatch::cover(hw as u64, pack_p.workgroup_size()[0]),
-            )?;
+            match &l.convs {
+                Convs::Winograd { enc, fconv } => {
+                    let label = format!("rccv.{name}.global_encoder");
+                    enc.record_products(g, ctx, &label, enc_in, None)?;
+                    let mut wp: WinoPush = enc.push(self.d + l.cha);
+                    (wp.act, wp.slope) = enc.shape().act.code();
+                    wp.d = self.d as u32;
+                    let ray_p = pipeline::<WinoPush>(
+                        ctx,
+                        &registry::RCCV_WINO_RAY,
+                        &WINO_RAY_ACCESS,
+                        &enc.spec(),
+                    )?;
+                    let ebias = enc.bias().ok_or_else(|| {
+                        Error::invalid(&label, "the global encoder has no bias".to_string())
+                    })?;
+                    g.dispatch(
+                        &format!("{label}.epilogue"),
+                        &ray_p,
+                        &[
+                            enc.products().into(),
+                            enc.products().into(),
+                            ebias.into(),
+                            slot.clone(),
+                            (&l.ray).into(),
+                            (&l.genc).into(),
+                            (&l.genc).into(),
+                        ],
+                        &wp,
+                        enc.dispatch(self.d + l.cha, ray_p.workgroup_size()[0]),
+                    )?;
+                    let label = format!("rccv.{name}.unshared_conv");
+                    fconv.record_products(g, ctx, &label, fconv_in, None)?;
+                    let mut wp: WinoPush = fconv.push(self.d * self.c);
+                    wp.d = self.d as u32;
+                    wp.cvc = self.c as u32;
+                    let ctx_p = pipeline::<WinoPush>(
+                        ctx,
+                        &registry::RCCV_WINO_CTX,
+                        &WINO_CTX_ACCESS,
+                        &fconv.spec(),
+                    )?;
+                    g.dispatch(
+                        &format!("{label}.epilogue"),
+                        &ctx_p,
+                        &[
+                            fconv.products().into(),
+                            fconv.products().into(),
+                            (&l.bias).into(),
+                            slot,
+                            (&l.ctx_out).into(),
+                            (&l.ctx_out).into(),
+                            (&l.cat).into(),
+                            (&l.cat).into(),
+                            (&l.wcv).into(),
+                        ],
+                        &wp,
+                        fconv.dispatch(self.d * self.c, ctx_p.workgroup_size()[0]),
+                    )?;
+                }
+                Convs::Direct { enc, fconv, yf } => {
+                    conv2d::record(
+                        g,
+                        ctx,
+                        &format!("rccv.{name}.global_encoder"),
+                        &enc.0,
+                        &enc.1,
+                        enc_in,
+                        None,
+                        None,
+                        Slice::all(&l.genc)?,
+                    )?;
+                    conv2d::record(
+                        g,
+                        ctx,
+                        &format!("rccv.{name}.unshared_conv"),
+                        &fconv.0,
+                        &fconv.1,
+                        fconv_in,
+                        None,
+                        None,
+                        Slice::all(yf)?,
+                    )?;
+                    g.dispatch(
+                        &format!("rccv.{name}.pack"),
+                        &pack_p,
+                        &[
+                            (&l.genc).into(),
+                            yf.into(),
+                            cv.into(),
+                            (&l.wcv).into(),
+                            (&l.bias).into(),
+                            slot,
+                            (&l.ray).into(),
+                            (&l.ctx_out).into(),
+                        ],
+                        &push,
+                        Dispatch::cover(hw as u64, pack_p.workgroup_size()[0]),
+                    )?;
+                }
+            }
         }
         Ok(())
     }

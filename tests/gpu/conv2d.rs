@@ -4,6 +4,7 @@ use crate::common::*;
 use cvrecon_engine::ops::conv2d::{
     self, Act, Conv2dShape, Conv2dWeights, HostConv, Padding, Prologue, Slice,
 };
+use cvrecon_engine::ops::conv2d_winograd::{self, WinogradConv};
 use cvrecon_engine::ops::round_f16;
 use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
 
@@ -20,10 +21,17 @@ struct Case {
 }
 
 fn run(storage: StorageMode, c: &Case, seed: u64) {
-    run_with(storage, c, seed, conv2d::Kernel::Auto)
+    run_with(storage, c, seed, Path::Direct(conv2d::Kernel::Auto))
 }
 
-fn run_with(storage: StorageMode, c: &Case, seed: u64, kernel: conv2d::Kernel) {
+/// Which implementation a case runs.
+#[derive(Clone, Copy, Debug)]
+enum Path {
+    Direct(conv2d::Kernel),
+    Winograd,
+}
+
+fn run_with(storage: StorageMode, c: &Case, seed: u64, path: Path) {
     let gpu = Gpu::with_storage(storage);
     let ctx = &gpu.ctx;
     let mut r = rng(seed);
@@ -71,28 +79,45 @@ fn run_with(storage: StorageMode, c: &Case, seed: u64, kernel: conv2d::Kernel) {
     let tres = Tensor::from_f32(ctx, "res", &[s.cout, oh, ow], dt, &res).unwrap();
     let tout = Tensor::activation(ctx, "out", &[out_tot, oh, ow]).unwrap();
     let mut g = Graph::new(c.name);
-    conv2d::record_with(
-        &mut g,
-        ctx,
-        c.name,
-        s,
-        &tw,
-        Slice::channels(&tin, in_off, s.cin).unwrap(),
-        pro.as_ref(),
-        c.residual.then(|| Slice::all(&tres).unwrap()),
-        Slice::channels(&tout, out_off, s.cout).unwrap(),
-        kernel,
-    )
-    .unwrap();
+    let input = Slice::channels(&tin, in_off, s.cin).unwrap();
+    let residual = c.residual.then(|| Slice::all(&tres).unwrap());
+    let output = Slice::channels(&tout, out_off, s.cout).unwrap();
+    let (mx, mn) = match path {
+        Path::Direct(kernel) => {
+            conv2d::record_with(
+                &mut g,
+                ctx,
+                c.name,
+                s,
+                &tw,
+                input,
+                pro.as_ref(),
+                residual,
+                output,
+                kernel,
+            )
+            .unwrap();
+            match storage {
+                StorageMode::F16 => conv2d::TOLERANCE_F16,
+                StorageMode::F32 => conv2d::TOLERANCE_F32,
+            }
+        }
+        Path::Winograd => {
+            let b = c.bias.then_some(&bias[..]);
+            let wc = WinogradConv::new(ctx, c.name, s, &wts, b, c.h, c.w).unwrap();
+            wc.record(&mut g, ctx, c.name, input, pro.as_ref(), residual, output)
+                .unwrap();
+            match storage {
+                StorageMode::F16 => conv2d_winograd::TOLERANCE_F16,
+                StorageMode::F32 => conv2d_winograd::TOLERANCE_F32,
+            }
+        }
+    };
     g.compile(ctx).unwrap().run().unwrap();
     let all = tout.read_f32().unwrap();
     let got = &all[out_off * oh * ow..(out_off + s.cout) * oh * ow];
-    let (mx, mn) = match storage {
-        StorageMode::F16 => conv2d::TOLERANCE_F16,
-        StorageMode::F32 => conv2d::TOLERANCE_F32,
-    };
     check_close(
-        &format!("conv2d[{storage:?}, {kernel:?}] {}", c.name),
+        &format!("conv2d[{storage:?}, {path:?}] {}", c.name),
         got,
         &want,
         mx,
@@ -292,7 +317,12 @@ fn conv2d_fast_fp16_matches_cpu_twin() {
         if c.s.groups == c.s.cin && c.s.groups > 1 {
             continue; // depthwise: dwconv2d.comp
         }
-        run_with(StorageMode::F16, c, 300 + i as u64, conv2d::Kernel::Fast);
+        run_with(
+            StorageMode::F16,
+            c,
+            300 + i as u64,
+            Path::Direct(conv2d::Kernel::Fast),
+        );
     }
 }
 
@@ -302,7 +332,111 @@ fn conv2d_fast_fp32_matches_cpu_twin() {
         if c.s.groups == c.s.cin && c.s.groups > 1 {
             continue;
         }
-        run_with(StorageMode::F32, c, 400 + i as u64, conv2d::Kernel::Fast);
+        run_with(
+            StorageMode::F32,
+            c,
+            400 + i as u64,
+            Path::Direct(conv2d::Kernel::Fast),
+        );
+    }
+}
+
+/// Winograd F(2x2, 3x3) shapes: widths with and without whole 64-bit quads
+/// of pixels (w % 4) and of tiles (ceil(w/2) % 4), odd heights and widths,
+/// channel counts off the GEMM's 64 / 32-channel tiles, every epilogue.
+fn winograd_cases() -> Vec<Case> {
+    let case = |name, cin, cout, h, w, act, bias, residual, prologue, slices| Case {
+        name,
+        s: Conv2dShape::same(cin, cout, 3, 1).act(act),
+        h,
+        w,
+        bias,
+        residual,
+        prologue,
+        slices,
+    };
+    vec![
+        case(
+            "wino 56->56 leaky, w 24 (quads)",
+            56,
+            56,
+            10,
+            24,
+            Act::Leaky(0.2),
+            true,
+            false,
+            None,
+            None,
+        ),
+        case(
+            "wino 13->37 odd 11x19 (scalar)",
+            13,
+            37,
+            11,
+            19,
+            Act::None,
+            true,
+            true,
+            None,
+            None,
+        ),
+        case(
+            "wino 24->32 w 20 (pixel quads, scalar tiles)",
+            24,
+            32,
+            7,
+            20,
+            Act::Relu,
+            false,
+            true,
+            Some(Act::Relu),
+            None,
+        ),
+        case(
+            "wino 5->70 w 4 h 1",
+            5,
+            70,
+            1,
+            4,
+            Act::Leaky(0.1),
+            true,
+            false,
+            Some(Act::Leaky(0.2)),
+            None,
+        ),
+        case(
+            "wino slices 9->20 w 30",
+            9,
+            20,
+            9,
+            30,
+            Act::Relu,
+            true,
+            true,
+            None,
+            Some((14, 3, 27, 4)),
+        ),
+        case(
+            "wino 72->72 w 40 (64 + generic tail)",
+            72,
+            72,
+            6,
+            40,
+            Act::Leaky(0.2),
+            true,
+            false,
+            None,
+            None,
+        ),
+    ]
+}
+
+#[test]
+fn conv2d_winograd_matches_cpu_twin() {
+    for storage in [StorageMode::F16, StorageMode::F32] {
+        for (i, c) in winograd_cases().iter().enumerate() {
+            run_with(storage, c, 500 + i as u64, Path::Winograd);
+        }
     }
 }
 
@@ -430,6 +564,24 @@ fn conv2d_bench() {
             80,
         ),
         (
+            "gemm 1x1 g16 56->56 60x80",
+            Conv2dShape::same(16 * 56, 16 * 56, 1, 1).groups(16),
+            60,
+            80,
+        ),
+        (
+            "gemm 1x1 g16 224->56 60x80",
+            Conv2dShape::same(16 * 224, 16 * 56, 1, 1).groups(16),
+            60,
+            80,
+        ),
+        (
+            "gemm 1x1 g4 56->56 120x160",
+            Conv2dShape::same(4 * 56, 4 * 56, 1, 1).groups(4),
+            120,
+            160,
+        ),
+        (
             "dw 5x5 120 120x160",
             Conv2dShape::same(120, 120, 5, 1).groups(120),
             120,
@@ -446,27 +598,41 @@ fn conv2d_bench() {
             weight: Tensor::activation(&ctx, "w", &[s.k_rows(), s.cout]).unwrap(),
             bias: None,
         };
-        let kernels: &[conv2d::Kernel] = if s.groups == s.cin && s.groups > 1 {
-            &[conv2d::Kernel::Auto]
+        let mut paths = if s.groups == s.cin && s.groups > 1 {
+            vec![Path::Direct(conv2d::Kernel::Auto)]
         } else {
-            &[conv2d::Kernel::Generic, conv2d::Kernel::Fast]
+            vec![
+                Path::Direct(conv2d::Kernel::Generic),
+                Path::Direct(conv2d::Kernel::Fast),
+            ]
         };
-        for &kernel in kernels {
+        if conv2d_winograd::supports(&s) {
+            paths.push(Path::Winograd);
+        }
+        let zeros = vec![0f32; s.k_rows() * s.cout];
+        for &path in &paths {
             let mut g = Graph::new("bench");
-            for i in 0..3 {
-                conv2d::record_with(
-                    &mut g,
-                    &ctx,
-                    &format!("conv{i}"),
-                    &s,
-                    &wts,
-                    Slice::all(&x).unwrap(),
-                    None,
-                    None,
-                    Slice::all(&y).unwrap(),
-                    kernel,
-                )
-                .unwrap();
+            let wino = (0..3)
+                .map(|i| {
+                    matches!(path, Path::Winograd).then(|| {
+                        WinogradConv::new(&ctx, &format!("w{i}"), &s, &zeros, None, h, w).unwrap()
+                    })
+                })
+                .collect::<Vec<_>>();
+            for (i, wc) in wino.iter().enumerate() {
+                let label = format!("conv{i}");
+                let (input, output) = (Slice::all(&x).unwrap(), Slice::all(&y).unwrap());
+                match path {
+                    Path::Direct(kernel) => conv2d::record_with(
+                        &mut g, &ctx, &label, &s, &wts, input, None, None, output, kernel,
+                    )
+                    .unwrap(),
+                    Path::Winograd => wc
+                        .as_ref()
+                        .unwrap()
+                        .record(&mut g, &ctx, &label, input, None, None, output)
+                        .unwrap(),
+                }
             }
             let mut cg = g.compile(&ctx).unwrap();
             cg.run().unwrap();
@@ -483,7 +649,15 @@ fn conv2d_bench() {
                 })
                 .fold(f64::INFINITY, f64::min);
             let gf = s.flops(h, w) as f64 / best;
-            println!("{name} [{kernel:?}]: {:.2} ms, {gf:.2} GFLOP/s", best / 1e6);
+            println!(
+                "{name} [{path:?}]: {:.2} ms, {gf:.2} GFLOP/s (direct-conv FLOPs)",
+                best / 1e6
+            );
+            if matches!(path, Path::Winograd) {
+                for n in t.iter().filter(|n| n.label.starts_with("conv2.")) {
+                    println!("    {:.2} ms  {}", n.nanos / 1e6, n.label);
+                }
+            }
         }
     }
     println!("FMA peak after: {:.1?} GFLOP/s", peak());

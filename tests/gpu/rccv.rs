@@ -4,7 +4,7 @@
 use crate::common::*;
 use cvrecon_engine::model::Level;
 use cvrecon_engine::rccv::{self, RccvStage};
-use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
+use cvrecon_engine::vk::{Graph, StorageMode, Tensor};
 
 const SIZES: [(usize, usize); 3] = [(30, 40), (60, 80), (120, 160)];
 
@@ -88,39 +88,51 @@ fn rccv_parity_fp32() {
     parity(StorageMode::F32);
 }
 
-#[test]
-fn rccv_matches_cpu_twin_on_odd_sizes() {
-    let Some(model) = case_a_model() else { return };
-    let gpu = Gpu::with_storage(StorageMode::F32);
+/// The stage against its CPU twin on one model, storage and set of level sizes.
+fn twin(
+    what: &str,
+    model: &cvrecon_engine::model::HostModel,
+    storage: StorageMode,
+    sizes: [(usize, usize); 3],
+    cv_size: (usize, usize),
+    tol: (f64, f64),
+) {
+    let gpu = Gpu::with_storage(storage);
     let ctx = &gpu.ctx;
+    let dt = storage.dtype();
     let (d, c) = (model.config().depth_planes, model.config().cv_channels);
-    let sizes = [(13, 17), (27, 37), (50, 71)];
-    let cv_size = (23, 31);
     let mut r = rng(77);
-    let cv = random_vec(&mut r, c * d * cv_size.0 * cv_size.1, -1.0, 1.0);
-    let cv_t = Tensor::from_f32(ctx, "cv", &[c, d, cv_size.0, cv_size.1], DType::F32, &cv).unwrap();
+    let q = |v: Vec<f32>| -> Vec<f32> {
+        match storage {
+            StorageMode::F16 => v.into_iter().map(cvrecon_engine::ops::round_f16).collect(),
+            StorageMode::F32 => v,
+        }
+    };
+    let cv = q(random_vec(&mut r, c * d * cv_size.0 * cv_size.1, -1.0, 1.0));
+    let cv_t = Tensor::from_f32(ctx, "cv", &[c, d, cv_size.0, cv_size.1], dt, &cv).unwrap();
     let feats: Vec<Vec<f32>> = Level::ALL
         .iter()
         .zip(sizes)
-        .map(|(l, (h, w))| random_vec(&mut r, model.config().cha(*l) * h * w, -1.0, 1.0))
+        .map(|(l, (h, w))| {
+            q(random_vec(
+                &mut r,
+                model.config().cha(*l) * h * w,
+                -1.0,
+                1.0,
+            ))
+        })
         .collect();
     let ft: Vec<Tensor> = Level::ALL
         .iter()
         .zip(sizes)
         .zip(&feats)
         .map(|((l, (h, w)), f)| {
-            Tensor::from_f32(
-                ctx,
-                l.name(),
-                &[model.config().cha(*l), h, w],
-                DType::F32,
-                f,
-            )
-            .unwrap()
+            Tensor::from_f32(ctx, l.name(), &[model.config().cha(*l), h, w], dt, f).unwrap()
         })
         .collect();
-    let stage = RccvStage::new(ctx, model, 1, cv_size, sizes).unwrap();
-    stage.set_slot(0).unwrap();
+    // Slot 1 of 2: the layouts' view offset is exercised too.
+    let stage = RccvStage::new(ctx, model, 2, cv_size, sizes).unwrap();
+    stage.set_slot(1).unwrap();
     let mut g = Graph::new("rccv-twin");
     stage
         .record(&mut g, &cv_t, [&ft[0], &ft[1], &ft[2]])
@@ -128,19 +140,77 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
     g.compile(ctx).unwrap().run().unwrap();
     for ((l, (h, w)), f) in Level::ALL.into_iter().zip(sizes).zip(&feats) {
         let (ray, cx) = rccv::reference(model, l, &cv, cv_size, f, h, w).unwrap();
+        let got_ray = stage.ray(l).read_f32().unwrap();
+        let got_ctx = stage.ctx(l).read_f32().unwrap();
         check_close(
-            &format!("rccv twin {} ray", l.name()),
-            &stage.ray(l).read_f32().unwrap(),
+            &format!("rccv twin [{what}, {storage:?}] {} ray {h}x{w}", l.name()),
+            &got_ray[ray.len()..],
             &ray,
-            1e-4,
-            1e-5,
+            tol.0,
+            tol.1,
         );
         check_close(
-            &format!("rccv twin {} ctx", l.name()),
-            &stage.ctx(l).read_f32().unwrap(),
+            &format!("rccv twin [{what}, {storage:?}] {} ctx {h}x{w}", l.name()),
+            &got_ctx[cx.len()..],
             &cx,
-            1e-4,
-            1e-5,
+            tol.0,
+            tol.1,
         );
     }
+}
+
+/// Odd sizes (the scalar accesses of the Winograd kernels), FP32 and FP16,
+/// with the case-a model (32 x 1).
+#[test]
+fn rccv_matches_cpu_twin_on_odd_sizes() {
+    let Some(model) = case_a_model() else { return };
+    let sizes = [(13, 17), (27, 37), (50, 71)];
+    twin(
+        "32x1",
+        model,
+        StorageMode::F32,
+        sizes,
+        (23, 31),
+        (1e-4, 1e-5),
+    );
+    twin(
+        "32x1",
+        model,
+        StorageMode::F16,
+        sizes,
+        (23, 31),
+        (2e-2, 3e-3),
+    );
+}
+
+/// Several cost-volume channels (C = 3, D = 16, seeded weights), on widths
+/// with and without whole quads: the multi-channel CV taps and the strided
+/// ctx stores.
+#[test]
+fn rccv_matches_cpu_twin_multichannel() {
+    use cvrecon_tools::demo;
+    let mut cfg = demo::demo_config(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+    );
+    cfg.depth_planes = 16;
+    cfg.cv_channels = 3;
+    let model = demo::seeded_weights(&cfg, demo::DEFAULT_MODEL_SEED).unwrap();
+    let sizes = [(10, 16), (19, 24), (21, 30)];
+    twin(
+        "16x3",
+        &model,
+        StorageMode::F32,
+        sizes,
+        (12, 16),
+        (1e-4, 1e-5),
+    );
+    twin(
+        "16x3",
+        &model,
+        StorageMode::F16,
+        sizes,
+        (12, 16),
+        (2e-2, 3e-3),
+    );
 }

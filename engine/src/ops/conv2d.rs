@@ -71,8 +71,9 @@
 //! so the broadcasts (128 scalar ones per 1024 FMAs per lane) are the next
 //! target, e.g. broadcasting FP16 inputs packed two per 32-bit word.
 
-use super::{check_storage, pipeline, registry};
+use super::{check_storage_in, pipeline_in, registry};
 use crate::error::{Error, Result};
+use crate::vk::StorageMode;
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Feature, Graph, SpecValue, Tensor};
 use std::sync::Arc;
 
@@ -91,7 +92,7 @@ pub enum Act {
 }
 
 impl Act {
-    fn code(self) -> (u32, f32) {
+    pub(crate) fn code(self) -> (u32, f32) {
         match self {
             Act::None => (0, 0.0),
             Act::Relu => (1, 0.0),
@@ -281,7 +282,7 @@ const ACCESS: [Access; 6] = [
     Access::Write,
 ];
 /// conv2d_fast.comp: [`ACCESS`] plus the weights again as 64-bit words.
-const ACCESS_FAST: [Access; 7] = [
+const ACCESS_FAST: [Access; 10] = [
     Access::Read,
     Access::Read,
     Access::Read,
@@ -289,6 +290,9 @@ const ACCESS_FAST: [Access; 7] = [
     Access::Read,
     Access::Write,
     Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
 ];
 const F_BIAS: u32 = 1;
 const F_RESIDUAL: u32 = 2;
@@ -398,6 +402,12 @@ fn fast_conv_disabled() -> bool {
     std::env::var("CVRECON_NO_FAST_CONV").is_ok_and(|v| !v.is_empty() && v != "0")
 }
 
+/// `CVRECON_NO_CONV_QUADS=1` turns off the fast kernel's 64-bit pixel-quad
+/// input (1×1 convs) and epilogue accesses.
+fn quad_io_disabled() -> bool {
+    std::env::var("CVRECON_NO_CONV_QUADS").is_ok_and(|v| !v.is_empty() && v != "0")
+}
+
 /// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`
 /// with [`Kernel::Auto`].
 #[allow(clippy::too_many_arguments)]
@@ -440,14 +450,51 @@ pub fn record_with(
     output: Slice<'_>,
     kernel: Kernel,
 ) -> Result<()> {
+    let mode = ctx.storage();
+    let io = Io {
+        input,
+        prologue,
+        residual,
+        output,
+    };
+    record_in(g, ctx, mode, label, s, weights, io, kernel)
+}
+
+/// A convolution's tensors.
+pub(crate) struct Io<'a> {
+    pub input: Slice<'a>,
+    pub prologue: Option<&'a Prologue>,
+    pub residual: Option<Slice<'a>>,
+    pub output: Slice<'a>,
+}
+
+/// [`record_with`] for the kernels of storage mode `mode` (whose dtype every
+/// tensor must have): an FP16 engine runs f32 intermediates this way.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn record_in(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    mode: StorageMode,
+    label: &str,
+    s: &Conv2dShape,
+    weights: &Conv2dWeights,
+    io: Io<'_>,
+    kernel: Kernel,
+) -> Result<()> {
+    let Io {
+        input,
+        prologue,
+        residual,
+        output,
+    } = io;
     let bad = |what: &str, reason: String| Error::Graph {
         graph: "conv2d".into(),
         node: format!("{label} ({what})"),
         reason,
     };
-    check_storage(ctx, input.tensor)?;
-    check_storage(ctx, output.tensor)?;
-    check_storage(ctx, &weights.weight)?;
+    check_storage_in(mode, input.tensor)?;
+    check_storage_in(mode, output.tensor)?;
+    check_storage_in(mode, &weights.weight)?;
     if s.groups == 0 || s.cin % s.groups != 0 || s.cout % s.groups != 0 || s.stride == 0 {
         return Err(bad(
             "shape",
@@ -492,7 +539,7 @@ pub fn record_with(
         }
     }
     if let Some(r) = &residual {
-        check_storage(ctx, r.tensor)?;
+        check_storage_in(mode, r.tensor)?;
         if r.channels != s.cout || r.h != oh || r.w != ow {
             return Err(bad("residual", "must match the output shape".into()));
         }
@@ -560,7 +607,7 @@ pub fn record_with(
         }
         let tc = tile_channels(8);
         let spec = [(0, SpecValue::U32(tc)), (1, pad_spec), (2, pro_spec)];
-        let p = pipeline::<ConvPush>(ctx, &registry::DWCONV2D, &ACCESS, &spec)?;
+        let p = pipeline_in::<ConvPush>(ctx, mode, &registry::DWCONV2D, &ACCESS, &spec)?;
         let wg = u64::from(p.workgroup_size()[0]);
         let gx = pixels.div_ceil(wg) as u32;
         let gy = s.cout.div_ceil(tc as usize) as u32;
@@ -569,19 +616,28 @@ pub fn record_with(
         // Weight columns aligned to 64-bit words: conv2d_fast.comp reads them
         // through binding 6 (the same tensor) with a quarter (FP16) or half
         // (FP32) of the loads.
-        let vpu = match weights.weight.dtype() {
+        let vpu = match mode.dtype() {
             DType::F32 => 2,
             _ => 4,
         };
         let cout_g = s.cout / s.groups;
         let wvec = s.cout % vpu == 0 && cout_g % vpu == 0;
+        // Quad accesses of 4 consecutive pixels (conv2d_fast.comp QUAD):
+        // bit 0 the input of a 1x1 stride-1 unpadded conv, bit 1 the epilogue.
+        let quads = !quad_io_disabled() && (oh * ow) % 4 == 0;
+        let pointwise = s.kh == 1 && s.kw == 1 && s.stride == 1 && s.pad == [0; 4];
+        let quad = u32::from(quads && pointwise) | (u32::from(quads) << 1);
         let spec = [
             (1, pad_spec),
             (2, pro_spec),
             (3, SpecValue::U32(u32::from(wvec))),
+            (4, SpecValue::U32(quad)),
         ];
         let mut fast_bindings = bindings.to_vec();
         fast_bindings.push((&weights.weight).into());
+        fast_bindings.push(input.tensor.into());
+        fast_bindings.push(res.into());
+        fast_bindings.push(output.tensor.into());
         let gx = pixels.div_ceil(FAST_PIXELS) as u32;
         let generic_ok = s.kh * s.kw * 8 <= WS_MAX as usize;
         for (i, part) in fast_plan(cout_g, generic_ok).into_iter().enumerate() {
@@ -599,11 +655,11 @@ pub fn record_with(
                         pixels,
                     };
                     let gspec = [(1, pad_spec), (2, pro_spec)];
-                    record_generic(g, ctx, &name, s, &bindings, push, range, gspec)?;
+                    record_generic(g, ctx, mode, &name, s, &bindings, push, range, gspec)?;
                     continue;
                 }
             };
-            let p = pipeline::<ConvPush>(ctx, shader, &ACCESS_FAST, &spec)?;
+            let p = pipeline_in::<ConvPush>(ctx, mode, shader, &ACCESS_FAST, &spec)?;
             g.dispatch(
                 &name,
                 &p,
@@ -618,7 +674,7 @@ pub fn record_with(
             pixels,
         };
         let gspec = [(1, pad_spec), (2, pro_spec)];
-        record_generic(g, ctx, label, s, &bindings, push, range, gspec)?;
+        record_generic(g, ctx, mode, label, s, &bindings, push, range, gspec)?;
     }
     Ok(())
 }
@@ -635,6 +691,7 @@ struct GenericRange {
 fn record_generic(
     g: &mut Graph,
     ctx: &Arc<Context>,
+    mode: StorageMode,
     label: &str,
     s: &Conv2dShape,
     bindings: &[Binding],
@@ -656,7 +713,7 @@ fn record_generic(
         });
     }
     push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
-    let p = pipeline::<ConvPush>(ctx, &registry::CONV2D, &ACCESS, &spec)?;
+    let p = pipeline_in::<ConvPush>(ctx, mode, &registry::CONV2D, &ACCESS, &spec)?;
     // Each invocation computes PIXELS_PER_INVOCATION pixels.
     let wg = u64::from(p.workgroup_size()[0]) * PIXELS_PER_INVOCATION;
     let gx = range.pixels.div_ceil(wg) as u32;

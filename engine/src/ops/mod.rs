@@ -10,6 +10,7 @@ pub mod registry;
 pub mod axpy;
 pub mod compact;
 pub mod conv2d;
+pub mod conv2d_winograd;
 pub mod copy;
 pub mod cv_argmax;
 pub mod image;
@@ -23,7 +24,7 @@ pub mod scale;
 pub mod view_encoding;
 
 use crate::error::Result;
-use crate::vk::{Access, Binding, Context, Pipeline, PipelineDesc, SpecValue, Tensor};
+use crate::vk::{Access, Binding, Context, Pipeline, PipelineDesc, SpecValue, StorageMode, Tensor};
 use registry::OpShader;
 use std::sync::Arc;
 
@@ -35,8 +36,20 @@ pub(crate) fn pipeline<P>(
     bindings: &[Access],
     spec: &[(u32, SpecValue)],
 ) -> Result<Arc<Pipeline>> {
+    pipeline_in::<P>(ctx, ctx.storage(), shader, bindings, spec)
+}
+
+/// [`pipeline`] for the build of a given storage mode (f32 intermediates
+/// of an FP16 engine).
+pub(crate) fn pipeline_in<P>(
+    ctx: &Arc<Context>,
+    mode: StorageMode,
+    shader: &OpShader,
+    bindings: &[Access],
+    spec: &[(u32, SpecValue)],
+) -> Result<Arc<Pipeline>> {
     ctx.pipeline(&PipelineDesc {
-        shader: shader.source(ctx.storage()),
+        shader: shader.source(mode),
         spec,
         push_bytes: std::mem::size_of::<P>(),
         bindings,
@@ -114,7 +127,12 @@ pub fn round_f16(v: f32) -> f32 {
 
 /// Checks that an activation tensor has the storage dtype of the context.
 pub(crate) fn check_storage(ctx: &Context, t: &crate::vk::Tensor) -> Result<()> {
-    let want = ctx.storage().dtype();
+    check_storage_in(ctx.storage(), t)
+}
+
+/// Checks that a tensor has the dtype of a storage mode.
+pub(crate) fn check_storage_in(mode: StorageMode, t: &crate::vk::Tensor) -> Result<()> {
+    let want = mode.dtype();
     if t.dtype() != want {
         return Err(crate::error::Error::tensor(
             t.name(),

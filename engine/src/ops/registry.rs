@@ -79,6 +79,8 @@ register! {
     CONV2D => "../shaders/conv2d.comp";
     CONV2D_FAST => "../shaders/conv2d_fast.comp";
     CONV2D_FAST_N32 => "../shaders/conv2d_fast.comp", define CO4;
+    CONV_WINO_IN => "../shaders/conv_wino_in.comp";
+    CONV_WINO_OUT => "../shaders/conv_wino_out.comp";
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";
     CHANNEL_STATS => "../shaders/channel_stats.comp";
@@ -89,6 +91,8 @@ register! {
     FMA_PEAK => "../shaders/fma_peak.comp";
     RCCV_CAT => "../shaders/rccv_cat.comp";
     RCCV_PACK => "../shaders/rccv_pack.comp";
+    RCCV_WINO_RAY => "../shaders/rccv_wino_out.comp";
+    RCCV_WINO_CTX => "../shaders/rccv_wino_out.comp", define CTX;
     TSDF => "../shaders/tsdf.comp";
     CV_ARGMAX => "../shaders/cv_argmax.comp";
     CV_PACK => "../shaders/cv_pack.comp";

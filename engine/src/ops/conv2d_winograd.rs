@@ -1,0 +1,496 @@
+//! Winograd F(2×2, 3×3) convolution (shaders/conv_wino_in.comp,
+//! shaders/conv_wino_out.comp, shaders/wino.glsl) for dense 3×3, stride-1,
+//! pad-1, zero-padded convolutions, with the same fused prologue and
+//! epilogue as [`super::conv2d`].
+//!
+//! A 3×3 conv costs 9 multiply-adds per (output pixel, input channel,
+//! output channel); F(2×2, 3×3) does a 2×2 output tile with 16, i.e. 4 per
+//! pixel: 2.25× fewer. The work is three dispatches:
+//!
+//! 1. input transform `V[p][c][t] = (Bᵀ d B)[p]` of every 4×4 input patch
+//!    (tile t, channel c, position p of 16), with the prologue;
+//! 2. 16 GEMMs `M[p][o][t] = Σ_c U[c][p·cout + o] · V[p][c][t]`, run by the
+//!    conv2d fast path as one grouped 1×1 convolution (groups = 16) over
+//!    the "image" V `[16·cin][th][tw]`, so every GEMM improvement there
+//!    lands here too; `U = G g Gᵀ` is transformed on the host in f32;
+//! 3. output transform `Aᵀ M A` of every tile, with bias, residual and
+//!    activation.
+//!
+//! Storage of V and M is the engine's storage dtype (accumulation is f32
+//! in every step). On llvmpipe every buffer access is a per-lane loop, so
+//! the transforms handle 4 tiles per invocation with the tiles in vec4
+//! components, and read / write 4 elements per 64-bit access where the
+//! widths allow (`w % 4 == 0`, `tw % 4 == 0`); other sizes take the scalar
+//! accesses of the same kernels.
+//!
+//! `CVRECON_NO_WINOGRAD=1` turns this path off where callers choose it
+//! ([`enabled`]); they then run the direct convolution.
+//!
+//! Measured (case-a RCCV, `cvrecon bench --stage rccv`, see the README):
+//! the three global-encoder convs and the unshared convs.
+
+use super::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Padding, Prologue, Slice};
+use super::{check_storage, pipeline, registry};
+use crate::error::{Error, Result};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, SpecValue, Tensor};
+use std::sync::Arc;
+
+/// Push block of the Winograd kernels (shaders/wino.glsl).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct WinoPush {
+    pub c: u32,
+    pub h: u32,
+    pub w: u32,
+    pub in_coff: u32,
+    pub th: u32,
+    pub tw: u32,
+    pub tq: u32,
+    pub out_coff: u32,
+    pub res_coff: u32,
+    pub flags: u32,
+    pub act: u32,
+    pub slope: f32,
+    pub pro_act: u32,
+    pub pro_slope: f32,
+    pub d: u32,
+    pub cvc: u32,
+}
+const _: () = assert!(std::mem::size_of::<WinoPush>() == 64);
+
+const WF_BIAS: u32 = 1;
+const WF_RESIDUAL: u32 = 2;
+const WF_PROLOGUE: u32 = 4;
+
+/// Tiles per transform invocation (the vec4 components).
+const TILES_PER_INVOCATION: usize = 4;
+
+const IN_ACCESS: [Access; 5] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+];
+const OUT_ACCESS: [Access; 7] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Write,
+    Access::Write,
+];
+
+/// Tolerance vs the direct CPU twin (`conv2d::reference`), relative to its
+/// RMS: FP16 stores V and M in FP16 as well, so it is looser than the
+/// direct kernel's.
+pub const TOLERANCE_F16: (f64, f64) = (2e-2, 3e-3);
+pub const TOLERANCE_F32: (f64, f64) = (1e-4, 1e-5);
+
+/// `CVRECON_NO_WINOGRAD=1` turns the Winograd path off.
+pub fn enabled() -> bool {
+    !std::env::var("CVRECON_NO_WINOGRAD").is_ok_and(|v| !v.is_empty() && v != "0")
+}
+
+/// Whether `s` is a convolution this path computes: dense 3×3, stride 1,
+/// pad 1 on every side, zero padding.
+pub fn supports(s: &Conv2dShape) -> bool {
+    s.kh == 3
+        && s.kw == 3
+        && s.stride == 1
+        && s.pad == [1, 1, 1, 1]
+        && s.groups == 1
+        && s.padding == Padding::Zeros
+}
+
+/// `U = G g Gᵀ` for every (input, output) channel: the weight `[cin·9][cout]`
+/// (PyTorch (ci, ky, kx) row order, the converter's layout) becomes
+/// `[cin][16·cout]`, column `p·cout + o` for position `p = 4a + b`.
+pub fn transform_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
+    const G: [[f32; 3]; 4] = [
+        [1.0, 0.0, 0.0],
+        [0.5, 0.5, 0.5],
+        [0.5, -0.5, 0.5],
+        [0.0, 0.0, 1.0],
+    ];
+    let mut u = vec![0f32; cin * 16 * cout];
+    for ci in 0..cin {
+        for co in 0..cout {
+            let g = |ky: usize, kx: usize| weight[(ci * 9 + ky * 3 + kx) * cout + co];
+            // Gg: 4×3
+            let mut gg = [[0f32; 3]; 4];
+            for (a, row) in gg.iter_mut().enumerate() {
+                for (kx, v) in row.iter_mut().enumerate() {
+                    *v = (0..3).map(|ky| G[a][ky] * g(ky, kx)).sum();
+                }
+            }
+            for a in 0..4 {
+                for b in 0..4 {
+                    let v: f32 = (0..3).map(|kx| gg[a][kx] * G[b][kx]).sum();
+                    u[ci * 16 * cout + (4 * a + b) * cout + co] = v;
+                }
+            }
+        }
+    }
+    u
+}
+
+/// A Winograd convolution for one input size: transformed weights and the
+/// scratch V and M it owns.
+pub struct WinogradConv {
+    shape: Conv2dShape,
+    h: usize,
+    w: usize,
+    u: Conv2dWeights,
+    bias: Option<Tensor>,
+    v: Tensor,
+    m: Tensor,
+}
+
+impl WinogradConv {
+    /// From a `[cin·9][cout]` weight and an optional bias, for `h × w` inputs.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        ctx: &Arc<Context>,
+        name: &str,
+        s: &Conv2dShape,
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        h: usize,
+        w: usize,
+    ) -> Result<WinogradConv> {
+        if !supports(s) {
+            return Err(Error::Graph {
+                graph: "conv2d_winograd".into(),
+                node: format!("{name} (shape)"),
+                reason: format!("{s:?}: needs a dense 3x3, stride 1, pad 1, zero-padded conv"),
+            });
+        }
+        if weight.len() != s.cin * 9 * s.cout {
+            return Err(Error::tensor(
+                name,
+                format!(
+                    "weight has {} values, expected [{}, {}]",
+                    weight.len(),
+                    s.cin * 9,
+                    s.cout
+                ),
+            ));
+        }
+        if h == 0 || w == 0 {
+            return Err(Error::invalid(name, format!("empty input {h}x{w}")));
+        }
+        let storage = ctx.storage().dtype();
+        let u = transform_weights(weight, s.cin, s.cout);
+        let u = Conv2dWeights {
+            weight: Tensor::from_f32(
+                ctx,
+                &format!("{name}.winograd_u"),
+                &[s.cin, 16 * s.cout],
+                storage,
+                &u,
+            )?,
+            bias: None,
+        };
+        let bias = match bias {
+            Some(b) => {
+                if b.len() != s.cout {
+                    return Err(Error::tensor(
+                        name,
+                        format!("bias has {} values, expected {}", b.len(), s.cout),
+                    ));
+                }
+                Some(Tensor::from_f32(
+                    ctx,
+                    &format!("{name}.bias"),
+                    &[s.cout],
+                    DType::F32,
+                    b,
+                )?)
+            }
+            None => None,
+        };
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        Ok(WinogradConv {
+            shape: *s,
+            h,
+            w,
+            u,
+            bias,
+            v: Tensor::activation(ctx, &format!("{name}.winograd_v"), &[16 * s.cin, th, tw])?,
+            m: Tensor::activation(ctx, &format!("{name}.winograd_m"), &[16 * s.cout, th, tw])?,
+        })
+    }
+
+    /// `<prefix>.weight` `[cin·9][cout]` and `<prefix>.bias` (if present) of a model.
+    pub fn load(
+        ctx: &Arc<Context>,
+        model: &crate::model::HostModel,
+        prefix: &str,
+        s: &Conv2dShape,
+        h: usize,
+        w: usize,
+    ) -> Result<WinogradConv> {
+        let wt = model.get(&format!("{prefix}.weight"), &[s.cin * 9, s.cout])?;
+        let bias_name = format!("{prefix}.bias");
+        let bias = match model.tensor(&bias_name) {
+            Some(_) => Some(model.get(&bias_name, &[s.cout])?),
+            None => None,
+        };
+        Self::new(
+            ctx,
+            prefix,
+            s,
+            &wt.data,
+            bias.as_ref().map(|b| &b.data[..]),
+            h,
+            w,
+        )
+    }
+
+    pub fn shape(&self) -> &Conv2dShape {
+        &self.shape
+    }
+    /// The transformed products M `[16·cout][th][tw]` (for fused epilogues).
+    pub fn products(&self) -> &Tensor {
+        &self.m
+    }
+    /// The f32 bias, if any.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+    /// Device bytes of the transformed weights and the scratch.
+    pub fn bytes(&self) -> u64 {
+        self.u.weight.bytes() + self.v.bytes() + self.m.bytes()
+    }
+
+    /// The push block for a transform over `c` channels.
+    pub fn push(&self, c: usize) -> WinoPush {
+        let (th, tw) = (self.h.div_ceil(2), self.w.div_ceil(2));
+        WinoPush {
+            c: c as u32,
+            h: self.h as u32,
+            w: self.w as u32,
+            th: th as u32,
+            tw: tw as u32,
+            tq: tw.div_ceil(TILES_PER_INVOCATION) as u32,
+            ..Default::default()
+        }
+    }
+    /// Specialisation constants of the transforms (the quad accesses).
+    pub fn spec(&self) -> [(u32, SpecValue); 2] {
+        let tw = self.w.div_ceil(2);
+        [
+            (0, SpecValue::U32(u32::from(self.w % 4 == 0))),
+            (1, SpecValue::U32(u32::from(tw % 4 == 0))),
+        ]
+    }
+    /// The transform dispatch over `channels` channels.
+    pub fn dispatch(&self, channels: usize, wg: u32) -> Dispatch {
+        let p = self.push(0);
+        let n = u64::from(p.th) * u64::from(p.tq);
+        Dispatch::Fixed([n.div_ceil(u64::from(wg)) as u32, channels as u32, 1])
+    }
+
+    fn check_slice(&self, what: &str, label: &str, sl: &Slice<'_>, c: usize) -> Result<()> {
+        if sl.channels != c || sl.h != self.h || sl.w != self.w {
+            return Err(Error::Graph {
+                graph: "conv2d_winograd".into(),
+                node: format!("{label} ({what})"),
+                reason: format!(
+                    "[{}, {}, {}] given, expected [{c}, {}, {}]",
+                    sl.channels, sl.h, sl.w, self.h, self.w
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Records steps 1 and 2 (input transform and GEMM) into [`Self::products`].
+    pub fn record_products(
+        &self,
+        g: &mut Graph,
+        ctx: &Arc<Context>,
+        label: &str,
+        input: Slice<'_>,
+        prologue: Option<&Prologue>,
+    ) -> Result<()> {
+        let s = &self.shape;
+        check_storage(ctx, input.tensor)?;
+        self.check_slice("input", label, &input, s.cin)?;
+        let mut push = self.push(s.cin);
+        push.in_coff = input.offset as u32;
+        if let Some(pr) = prologue {
+            if pr.affine.dtype() != DType::F32 || pr.affine.numel() != 2 * s.cin {
+                return Err(Error::Graph {
+                    graph: "conv2d_winograd".into(),
+                    node: format!("{label} (prologue)"),
+                    reason: format!("needs 2x{} f32 values", s.cin),
+                });
+            }
+            push.flags |= WF_PROLOGUE;
+            (push.pro_act, push.pro_slope) = pr.act.code();
+        }
+        let pin = pipeline::<WinoPush>(ctx, &registry::CONV_WINO_IN, &IN_ACCESS, &self.spec())?;
+        let pro = prologue.map(|p| &p.affine).unwrap_or(input.tensor);
+        g.dispatch(
+            &format!("{label}.winograd_in"),
+            &pin,
+            &[
+                input.tensor.into(),
+                input.tensor.into(),
+                pro.into(),
+                (&self.v).into(),
+                (&self.v).into(),
+            ],
+            &push,
+            self.dispatch(s.cin, pin.workgroup_size()[0]),
+        )?;
+        let gemm = Conv2dShape {
+            cin: 16 * s.cin,
+            cout: 16 * s.cout,
+            kh: 1,
+            kw: 1,
+            stride: 1,
+            pad: [0; 4],
+            groups: 16,
+            padding: Padding::Zeros,
+            act: Act::None,
+        };
+        conv2d::record(
+            g,
+            ctx,
+            &format!("{label}.winograd_gemm"),
+            &gemm,
+            &self.u,
+            Slice::all(&self.v)?,
+            None,
+            None,
+            Slice::all(&self.m)?,
+        )
+    }
+
+    /// Records the whole convolution `output = act(conv(prologue(input)) + bias + residual)`.
+    pub fn record(
+        &self,
+        g: &mut Graph,
+        ctx: &Arc<Context>,
+        label: &str,
+        input: Slice<'_>,
+        prologue: Option<&Prologue>,
+        residual: Option<Slice<'_>>,
+        output: Slice<'_>,
+    ) -> Result<()> {
+        let s = &self.shape;
+        check_storage(ctx, output.tensor)?;
+        self.check_slice("output", label, &output, s.cout)?;
+        self.record_products(g, ctx, label, input, prologue)?;
+        let mut push = self.push(s.cout);
+        push.out_coff = output.offset as u32;
+        (push.act, push.slope) = s.act.code();
+        if self.bias.is_some() {
+            push.flags |= WF_BIAS;
+        }
+        if let Some(r) = &residual {
+            check_storage(ctx, r.tensor)?;
+            self.check_slice("residual", label, r, s.cout)?;
+            push.flags |= WF_RESIDUAL;
+            push.res_coff = r.offset as u32;
+        }
+        let pout = pipeline::<WinoPush>(ctx, &registry::CONV_WINO_OUT, &OUT_ACCESS, &self.spec())?;
+        let bias = self.bias.as_ref().unwrap_or(&self.m);
+        let res = residual.map(|r| r.tensor).unwrap_or(&self.m);
+        let bindings: [Binding; 7] = [
+            (&self.m).into(),
+            (&self.m).into(),
+            bias.into(),
+            res.into(),
+            res.into(),
+            output.tensor.into(),
+            output.tensor.into(),
+        ];
+        g.dispatch(
+            &format!("{label}.winograd_out"),
+            &pout,
+            &bindings,
+            &push,
+            self.dispatch(s.cout, pout.workgroup_size()[0]),
+        )?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The transforms in f64 on the host reproduce a direct 3×3 conv on one
+    /// tile (checks U, Bᵀ d B and Aᵀ M A together, independent of the GPU).
+    #[test]
+    fn host_transforms_match_direct_conv() {
+        let (cin, cout) = (3, 2);
+        let wt: Vec<f32> = (0..cin * 9 * cout)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+            .collect();
+        let d: Vec<f32> = (0..cin * 16)
+            .map(|i| ((i * 53 % 29) as f32 - 14.0) / 9.0)
+            .collect();
+        let u = transform_weights(&wt, cin, cout);
+        let bt = [
+            [1.0, 0.0, -1.0, 0.0],
+            [0.0, 1.0, 1.0, 0.0],
+            [0.0, -1.0, 1.0, 0.0],
+            [0.0, 1.0, 0.0, -1.0],
+        ];
+        let at = [[1.0, 1.0, 1.0, 0.0], [0.0, 1.0, -1.0, -1.0]];
+        for co in 0..cout {
+            let mut mm = [[0f64; 4]; 4];
+            for ci in 0..cin {
+                let patch = |r: usize, c: usize| f64::from(d[ci * 16 + r * 4 + c]);
+                for a in 0..4 {
+                    for b in 0..4 {
+                        let mut v = 0.0;
+                        for r in 0..4 {
+                            for c in 0..4 {
+                                v += bt[a][r] * patch(r, c) * bt[b][c];
+                            }
+                        }
+                        mm[a][b] += v * f64::from(u[ci * 16 * cout + (4 * a + b) * cout + co]);
+                    }
+                }
+            }
+            for i in 0..2 {
+                for j in 0..2 {
+                    let mut y = 0.0;
+                    for a in 0..4 {
+                        for b in 0..4 {
+                            y += at[i][a] * mm[a][b] * at[j][b];
+                        }
+                    }
+                    let mut want = 0.0;
+                    for ci in 0..cin {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                want += f64::from(d[ci * 16 + (i + ky) * 4 + j + kx])
+                                    * f64::from(wt[(ci * 9 + ky * 3 + kx) * cout + co]);
+                            }
+                        }
+                    }
+                    assert!((y - want).abs() < 1e-4, "({co}, {i}, {j}): {y} vs {want}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn supports_only_3x3_s1_pad1_dense() {
+        assert!(supports(&Conv2dShape::same(8, 8, 3, 1)));
+        assert!(!supports(&Conv2dShape::same(8, 8, 3, 2)));
+        assert!(!supports(&Conv2dShape::same(8, 8, 1, 1)));
+        assert!(!supports(&Conv2dShape::same(8, 8, 3, 1).groups(2)));
+        assert!(!supports(
+            &Conv2dShape::same(8, 8, 3, 1).padding(Padding::Replicate)
+        ));
+    }
+}
