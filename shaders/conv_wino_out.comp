@@ -1,64 +1,60 @@
 #version 450
-// Winograd F(2x2, 3x3) output transform (wino.glsl) with the fused
+// Winograd F(4x4, 3x3) output transform (wino.glsl) with the fused
 // epilogue y = act(A^T M A + bias + residual), into the channel slice
-// [out_coff, out_coff + c) of y [C][h][w]. Invocation (x: tile quad, y:
-// output channel).
+// [out_coff, out_coff + c) of y [C][h][w]. Invocation: (output channel, tile
+// quad), flattened.
 #include "common.glsl"
 #include "wino.glsl"
 layout(local_size_x = 64) in;
-layout(std430, binding = 0) readonly buffer M { STORE_T m[]; };
-layout(std430, binding = 1) readonly buffer Mq { uint64_t mq[]; };
-layout(std430, binding = 2) readonly buffer Bias { float bias[]; };
-layout(std430, binding = 3) readonly buffer Res { STORE_T res[]; };
-layout(std430, binding = 4) readonly buffer ResQ { uint64_t resq[]; };
-layout(std430, binding = 5) writeonly buffer Y { STORE_T y[]; };
-layout(std430, binding = 6) writeonly buffer Yq { uint64_t yq[]; };
+layout(std430, binding = 0) readonly buffer Mq { uint64_t mq[]; };
+layout(std430, binding = 1) readonly buffer Bias { float bias[]; };
+layout(std430, binding = 2) readonly buffer Res { STORE_T res[]; };
+layout(std430, binding = 3) readonly buffer ResQ { uint64_t resq[]; };
+layout(std430, binding = 4) writeonly buffer Y { STORE_T y[]; };
+layout(std430, binding = 5) writeonly buffer Yq { uint64_t yq[]; };
 #define WINO_M
 #include "wino_io.glsl"
 
-float res1(uint row, uint xx) { return xx < p.w ? float(res[row + min(xx, p.w - 1u)]) : 0.0; }
-
-// Output row (image row yy) of 8 pixels from column xb: epilogue and store.
-void finish_row(uint co, uint yy, uint xb, vec4 lo, vec4 hi) {
-    if (yy >= p.h) return;
-    if ((p.flags & WF_BIAS) != 0u) {
-        float b = bias[co];
-        lo += b;
-        hi += b;
-    }
+// One quad of output row yy at column xs (a multiple of 4): epilogue, store.
+void finish(uint co, uint yy, uint xs, vec4 v) {
+    if (yy >= p.h || xs >= p.w) return;
+    if ((p.flags & WF_BIAS) != 0u) v += bias[co];
+    uint hw = p.h * p.w;
     if ((p.flags & WF_RESIDUAL) != 0u) {
-        uint row = (p.res_coff + co) * p.h * p.w + yy * p.w;
+        uint row = (p.res_coff + co) * hw + yy * p.w;
         if (VEC_X != 0u) {
-            uint W4 = p.w - 4u;
-            lo += xb < p.w ? LOADQ(resq, row + min(xb, W4)) : vec4(0.0);
-            hi += xb + 4u < p.w ? LOADQ(resq, row + min(xb + 4u, W4)) : vec4(0.0);
+            v += LOADQ(resq, row + xs);
         } else {
-            lo += vec4(res1(row, xb), res1(row, xb + 1u), res1(row, xb + 2u), res1(row, xb + 3u));
-            hi += vec4(res1(row, xb + 4u), res1(row, xb + 5u), res1(row, xb + 6u), res1(row, xb + 7u));
+            uint lim = p.w - 1u;
+            v += vec4(float(res[row + xs]), xs + 1u <= lim ? float(res[row + xs + 1u]) : 0.0,
+                      xs + 2u <= lim ? float(res[row + xs + 2u]) : 0.0,
+                      xs + 3u <= lim ? float(res[row + xs + 3u]) : 0.0);
         }
     }
-    lo = wino_act4(lo, p.act, p.slope);
-    hi = wino_act4(hi, p.act, p.slope);
-    uint row = (p.out_coff + co) * p.h * p.w + yy * p.w;
+    v = wino_act4(v, p.act, p.slope);
+    uint row = (p.out_coff + co) * hw + yy * p.w;
     if (VEC_X != 0u) {
-        if (xb < p.w) STOREQ(yq, row + xb, lo);
-        if (xb + 4u < p.w) STOREQ(yq, row + xb + 4u, hi);
+        STOREQ(yq, row + xs, v);
         return;
     }
-#define ST1(k, val) if (xb + k < p.w) y[row + xb + k] = STORE_T(val);
-    ST1(0u, lo.x) ST1(1u, lo.y) ST1(2u, lo.z) ST1(3u, lo.w)
-    ST1(4u, hi.x) ST1(5u, hi.y) ST1(6u, hi.z) ST1(7u, hi.w)
-#undef ST1
+    y[row + xs] = STORE_T(v.x);
+    if (xs + 1u < p.w) y[row + xs + 1u] = STORE_T(v.y);
+    if (xs + 2u < p.w) y[row + xs + 2u] = STORE_T(v.z);
+    if (xs + 3u < p.w) y[row + xs + 3u] = STORE_T(v.w);
 }
 
 void main() {
     WINO_SPEC_INIT();
-    uint i = gl_GlobalInvocationID.x;
-    if (i >= p.th * p.tq) return;
-    uint co = gl_GlobalInvocationID.y;
+    uint n = p.th * p.tq;
+    uint co = gl_GlobalInvocationID.x / n;   // (channel, tile quad) flattened: small levels fill the lanes
+    uint i = gl_GlobalInvocationID.x - co * n;
+    if (co >= p.c) return;
     uint ty = i / p.tq, q = i - ty * p.tq;
-    vec4 lo0, hi0, lo1, hi1;
-    wino_out_tiles(co, ty, q, lo0, hi0, lo1, hi1);
-    finish_row(co, 2u * ty, 8u * q, lo0, hi0);
-    finish_row(co, 2u * ty + 1u, 8u * q, lo1, hi1);
+    WINO_OUT_DECL;
+    WINO_OUT_CALL(co, ty, q);
+    uint y0 = 4u * ty, xb = 16u * q;
+#define FROW(r) { vec4 o0, o1, o2, o3; ROWQ(y##r##0, y##r##1, y##r##2, y##r##3, o0, o1, o2, o3); \
+        uint yy = y0 + uint(r); \
+        finish(co, yy, xb, o0); finish(co, yy, xb + 4u, o1); finish(co, yy, xb + 8u, o2); finish(co, yy, xb + 12u, o3); }
+    FROW(0) FROW(1) FROW(2) FROW(3)
 }

@@ -2,7 +2,7 @@
 // An includer declares, before including this file:
 //  * WINO_X: buffers `x` (STORE_T) and `xq` (uint64_t), the same image
 //    [C][h][w]; with WINO_PROLOGUE also `pro` (float, [scale(c) | shift(c)]);
-//  * WINO_M: buffers `m` (STORE_T) and `mq` (uint64_t), the same M [16*c][th][tw].
+//  * WINO_M: buffer `mq` (uint64_t), M [36*c][th][4 tq] in f32.
 
 #ifdef WINO_X
 float wino_pro1(float v, uint ci) {
@@ -22,52 +22,58 @@ float wino_ld1(uint row, int xx, float rv, uint ci) {
     float ok = COL_OK(xx) * rv;
     return wino_pro1(float(x[row + uint(clamp(xx, 0, int(p.w) - 1))]), ci) * ok;
 }
-// Patch row y (image row, may be outside), columns 8q-1 .. 8q+8 with xb = 8q:
-// cm1 = x[xb - 1], q0 = x[xb .. xb+3], q1 = x[xb+4 .. xb+7], c8 = x[xb + 8].
-void wino_load_row(uint plane, int y, int xb, uint ci, out float cm1, out vec4 q0, out vec4 q1, out float c8) {
-    float rv = ROW_OK(y);
-    uint row = plane + uint(clamp(y, 0, int(p.h) - 1)) * p.w;
+// The quad x[xs .. xs+3] of a row (xs a multiple of 4).
+vec4 wino_ld4(uint row, int xs, float rv, uint ci) {
     if (VEC_X != 0u) {
         // w % 4 == 0: a quad is wholly inside or outside the row.
         int W = int(p.w);
-        q0 = wino_pro4(LOADQ(xq, row + uint(min(xb, W - 4))), ci) * (xb < W ? rv : 0.0);
-        q1 = wino_pro4(LOADQ(xq, row + uint(min(xb + 4, W - 4))), ci) * (xb + 4 < W ? rv : 0.0);
-    } else {
-        q0 = vec4(wino_ld1(row, xb, rv, ci), wino_ld1(row, xb + 1, rv, ci), wino_ld1(row, xb + 2, rv, ci),
-                  wino_ld1(row, xb + 3, rv, ci));
-        q1 = vec4(wino_ld1(row, xb + 4, rv, ci), wino_ld1(row, xb + 5, rv, ci), wino_ld1(row, xb + 6, rv, ci),
-                  wino_ld1(row, xb + 7, rv, ci));
+        return wino_pro4(LOADQ(xq, row + uint(clamp(xs, 0, W - 4))), ci) * (xs < W ? rv : 0.0);
     }
+    return vec4(wino_ld1(row, xs, rv, ci), wino_ld1(row, xs + 1, rv, ci), wino_ld1(row, xs + 2, rv, ci),
+                wino_ld1(row, xs + 3, rv, ci));
+}
+// Patch row y (image row, may be outside), columns xb-1 .. xb+16 with xb = 16q:
+// cm1 = x[xb - 1], q0..q3 = x[xb .. xb+15], c16 = x[xb + 16].
+void wino_load_row(uint plane, int y, int xb, uint ci, out float cm1, out vec4 q0, out vec4 q1,
+                   out vec4 q2, out vec4 q3, out float c16) {
+    float rv = ROW_OK(y);
+    uint row = plane + uint(clamp(y, 0, int(p.h) - 1)) * p.w;
+    q0 = wino_ld4(row, xb, rv, ci);
+    q1 = wino_ld4(row, xb + 4, rv, ci);
+    q2 = wino_ld4(row, xb + 8, rv, ci);
+    q3 = wino_ld4(row, xb + 12, rv, ci);
     cm1 = wino_ld1(row, xb - 1, rv, ci);
-    c8 = wino_ld1(row, xb + 8, rv, ci);
+    c16 = wino_ld1(row, xb + 16, rv, ci);
 }
 #endif
 
 #ifdef WINO_M
-// Tiles 4q .. 4q+3 of M at element e (tiles past tw read as 0).
-vec4 wino_load_m(uint e, uint q) {
-    if (VEC_T != 0u) return LOADQ(mq, e);
-    uint last = p.tw - 1u - 4u * q;   // >= 0: the quad holds at least one tile
-    return vec4(float(m[e]), last >= 1u ? float(m[e + 1u]) : 0.0, last >= 2u ? float(m[e + 2u]) : 0.0,
-                last >= 3u ? float(m[e + 3u]) : 0.0);
-}
-// Output channel co of tile row ty, tiles 4q .. 4q+3: the 2 x 8 output
-// pixels (rows 2ty, 2ty+1; columns 8q .. 8q+7) as quads lo (8q..8q+3), hi.
-void wino_out_tiles(uint co, uint ty, uint q, out vec4 lo0, out vec4 hi0, out vec4 lo1, out vec4 hi1) {
-    uint T = p.th * p.tw;
-    uint e = co * T + ty * p.tw + 4u * q;
+// Output channel co of tile row ty, tiles 4q .. 4q+3: the 4 x 16 output
+// pixels (rows 4ty + i, columns 16q .. 16q+15) as y{i}{j} (vec4 over the
+// tiles: column 16q + 4k + j in component k).
+#define WINO_OUT_DECL vec4 y00, y01, y02, y03, y10, y11, y12, y13, y20, y21, y22, y23, y30, y31, y32, y33
+void wino_out_tiles(uint co, uint ty, uint q, out vec4 y00, out vec4 y01, out vec4 y02, out vec4 y03,
+                    out vec4 y10, out vec4 y11, out vec4 y12, out vec4 y13, out vec4 y20, out vec4 y21,
+                    out vec4 y22, out vec4 y23, out vec4 y30, out vec4 y31, out vec4 y32, out vec4 y33) {
+    uint T = p.th * 4u * p.tq;
+    uint e = co * T + (ty * p.tq + q) * 4u;
     uint ps = p.c * T;   // stride between positions
-#define MROW(a) vec4 s0_##a, s1_##a; { \
-        vec4 m0_ = wino_load_m(e + (4u * uint(a) + 0u) * ps, q), m1_ = wino_load_m(e + (4u * uint(a) + 1u) * ps, q); \
-        vec4 m2_ = wino_load_m(e + (4u * uint(a) + 2u) * ps, q), m3_ = wino_load_m(e + (4u * uint(a) + 3u) * ps, q); \
-        AT4(m0_, m1_, m2_, m3_, s0_##a, s1_##a) }
-    MROW(0) MROW(1) MROW(2) MROW(3)
+    // Horizontal A^T of each of the 6 rows a: s{j}_{a}.
+#define MROW(a) vec4 s0_##a, s1_##a, s2_##a, s3_##a; { uint r_ = e + 6u * uint(a) * ps; \
+        vec4 m0_ = LOADF(mq, r_), m1_ = LOADF(mq, r_ + ps), m2_ = LOADF(mq, r_ + 2u * ps); \
+        vec4 m3_ = LOADF(mq, r_ + 3u * ps), m4_ = LOADF(mq, r_ + 4u * ps), m5_ = LOADF(mq, r_ + 5u * ps); \
+        AT6(m0_, m1_, m2_, m3_, m4_, m5_, s0_##a, s1_##a, s2_##a, s3_##a) }
+    MROW(0) MROW(1) MROW(2) MROW(3) MROW(4) MROW(5)
 #undef MROW
-    // s{j}_{a}: column j of the horizontal transform, row a; now vertically.
-    vec4 y00, y10, y01, y11;   // y{row}{column parity}
-    AT4(s0_0, s0_1, s0_2, s0_3, y00, y10);
-    AT4(s1_0, s1_1, s1_2, s1_3, y01, y11);
-    INTERLEAVE(y00, y01, lo0, hi0);
-    INTERLEAVE(y10, y11, lo1, hi1);
+    AT6(s0_0, s0_1, s0_2, s0_3, s0_4, s0_5, y00, y10, y20, y30);
+    AT6(s1_0, s1_1, s1_2, s1_3, s1_4, s1_5, y01, y11, y21, y31);
+    AT6(s2_0, s2_1, s2_2, s2_3, s2_4, s2_5, y02, y12, y22, y32);
+    AT6(s3_0, s3_1, s3_2, s3_3, s3_4, s3_5, y03, y13, y23, y33);
 }
+#define WINO_OUT_CALL(co, ty, q) wino_out_tiles(co, ty, q, y00, y01, y02, y03, y10, y11, y12, y13, \
+    y20, y21, y22, y23, y30, y31, y32, y33)
+// Output row i as 4 quads (columns 16q + 4k .. 16q + 4k + 3).
+#define ROWQ(yi0, yi1, yi2, yi3, o0, o1, o2, o3) { \
+    o0 = vec4(yi0.x, yi1.x, yi2.x, yi3.x); o1 = vec4(yi0.y, yi1.y, yi2.y, yi3.y); \
+    o2 = vec4(yi0.z, yi1.z, yi2.z, yi3.z); o3 = vec4(yi0.w, yi1.w, yi2.w, yi3.w); }
 #endif

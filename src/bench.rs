@@ -1,6 +1,6 @@
 //! `cvrecon bench`: per-stage GPU timestamps and wall times.
 
-use crate::common::{load_model, load_scene_or_demo, SceneArgs};
+use crate::common::{load_model_of, load_scene_or_demo, SceneArgs};
 use cvrecon_engine::cost_volume::{
     depth_planes, CostVolume, CostVolumeConfig, CvParams, CvWeights,
 };
@@ -163,7 +163,7 @@ pub fn run(
     iters: usize,
     json: bool,
 ) -> Result<()> {
-    let model = load_model(args.model.as_deref())?;
+    let model = load_model_of(args)?;
     let scene = load_scene_or_demo(args)?;
     let (h, w) = (scene.height as usize, scene.width as usize);
     let frame = scene.frames.len() / 2;

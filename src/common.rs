@@ -15,6 +15,11 @@ pub struct SceneArgs {
     /// the fly). Without it, the embedded seeded (untrained) reduced model.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Without --model: the embedded seeded model with D depth planes and C
+    /// cost-volume channels, as DxC (32x1 is the reduced default, 64x7 the
+    /// released configuration).
+    #[arg(long, value_parser = parse_dxc, conflicts_with = "model")]
+    pub seeded: Option<(usize, usize)>,
     /// Resize every frame to WxH (multiples of 32), scaling the intrinsics.
     #[arg(long, value_parser = parse_size)]
     pub resize: Option<(u32, u32)>,
@@ -27,6 +32,34 @@ fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
     let w = w.parse().map_err(|_| format!("`{s}`: bad width"))?;
     let h = h.parse().map_err(|_| format!("`{s}`: bad height"))?;
     Ok((w, h))
+}
+
+fn parse_dxc(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (d, c) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("`{s}`: expected DxC, e.g. 64x7"))?;
+    let d: usize = d
+        .parse()
+        .map_err(|_| format!("`{s}`: bad depth-plane count"))?;
+    let c: usize = c.parse().map_err(|_| format!("`{s}`: bad channel count"))?;
+    if d == 0 || c == 0 {
+        return Err(format!("`{s}`: D and C must be positive"));
+    }
+    Ok((d, c))
+}
+
+/// Loads the model of the arguments (see [`load_model`]).
+pub fn load_model_of(args: &SceneArgs) -> Result<HostModel> {
+    match (args.model.as_deref(), args.seeded) {
+        (None, Some((d, c))) => {
+            let seed = cvrecon_tools::demo::DEFAULT_MODEL_SEED;
+            let mut cfg = cvrecon_tools::demo::demo_config(seed, StorageDtype::F32);
+            cfg.depth_planes = d;
+            cfg.cv_channels = c;
+            cvrecon_tools::demo::seeded_weights(&cfg, seed)
+        }
+        (path, _) => load_model(path),
+    }
 }
 
 /// Loads a model file, converting a checkpoint in memory if needed.

@@ -1,7 +1,7 @@
 //! `cvrecon parity`: runs a scene with a golden file's keyframes, sources and
 //! grid, compares every golden tensor it knows and prints a table.
 
-use crate::common::{load_model, SceneArgs};
+use crate::common::{load_model_of, SceneArgs};
 use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
 use cvrecon_engine::golden::Golden;
 use cvrecon_engine::model::Level;
@@ -59,7 +59,7 @@ pub fn run(
             ..Default::default()
         },
     )?;
-    let model = load_model(args.model.as_deref())?;
+    let model = load_model_of(args)?;
     let golden = Golden::open(golden_path)?;
     let keyframes: Vec<usize> = golden
         .int("keyframes")?

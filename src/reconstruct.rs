@@ -5,7 +5,7 @@
 //! reconstruction succeeded, each atomically (temporary file + rename), so a
 //! failed run leaves no partial file.
 
-use crate::common::{load_model, load_scene_or_demo, SceneArgs};
+use crate::common::{load_model_of, load_scene_or_demo, SceneArgs};
 use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions};
 use cvrecon_engine::mesh::{write_ply, Mesh};
 use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions, Reconstruction};
@@ -154,7 +154,7 @@ fn write_previews(dir: &Path, previews: &BTreeMap<usize, DepthArgmax>) -> Result
 pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
     check_args(a)?;
     let _budget = ctx.memory_budget_scope(a.max_device_memory.map(|m| m.saturating_mul(1 << 20)));
-    let model = load_model(args.model.as_deref())?;
+    let model = load_model_of(args)?;
     if args.model.is_none() {
         eprintln!("note: no --model given: using the embedded seeded, UNTRAINED reduced model (32 x 1). It exercises the whole pipeline and gives real latencies, not a real reconstruction.");
     }

@@ -19,7 +19,7 @@
 //!
 //! # Kernels
 //!
-//! Both convs run as Winograd F(2×2, 3×3) ([`crate::ops::conv2d_winograd`]:
+//! Both convs run as Winograd F(4×4, 3×3) ([`crate::ops::conv2d_winograd`]:
 //! input transform, 16 GEMMs on the conv2d fast path) with RCCV epilogues
 //! in shaders/rccv_wino_out.comp: the encoder's writes F_cr straight into
 //! the compact `ray` layout and F'_ℓ into `genc`; the unshared conv's adds
@@ -66,8 +66,7 @@ const PACK_ACCESS: [Access; 8] = [
     Access::Write,
 ];
 
-const WINO_RAY_ACCESS: [Access; 7] = [
-    Access::Read,
+const WINO_RAY_ACCESS: [Access; 6] = [
     Access::Read,
     Access::Read,
     Access::Read,
@@ -75,8 +74,7 @@ const WINO_RAY_ACCESS: [Access; 7] = [
     Access::Write,
     Access::Write,
 ];
-const WINO_CTX_ACCESS: [Access; 9] = [
-    Access::Read,
+const WINO_CTX_ACCESS: [Access; 8] = [
     Access::Read,
     Access::Read,
     Access::Read,
@@ -106,7 +104,7 @@ struct LevelStage {
 
 /// How a level's two convs run (see the module docs).
 enum Convs {
-    /// Winograd F(2×2, 3×3) with the RCCV epilogues.
+    /// Winograd F(4×4, 3×3) with the RCCV epilogues.
     Winograd {
         enc: WinogradConv,
         fconv: WinogradConv,
@@ -352,7 +350,6 @@ impl RccvStage {
                         &ray_p,
                         &[
                             enc.products().into(),
-                            enc.products().into(),
                             ebias.into(),
                             slot.clone(),
                             (&l.ray).into(),
@@ -377,7 +374,6 @@ impl RccvStage {
                         &format!("{label}.epilogue"),
                         &ctx_p,
                         &[
-                            fconv.products().into(),
                             fconv.products().into(),
                             (&l.bias).into(),
                             slot,

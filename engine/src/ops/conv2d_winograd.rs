@@ -1,27 +1,35 @@
-//! Winograd F(2×2, 3×3) convolution (shaders/conv_wino_in.comp,
+//! Winograd F(4×4, 3×3) convolution (shaders/conv_wino_in.comp,
 //! shaders/conv_wino_out.comp, shaders/wino.glsl) for dense 3×3, stride-1,
 //! pad-1, zero-padded convolutions, with the same fused prologue and
 //! epilogue as [`super::conv2d`].
 //!
 //! A 3×3 conv costs 9 multiply-adds per (output pixel, input channel,
-//! output channel); F(2×2, 3×3) does a 2×2 output tile with 16, i.e. 4 per
-//! pixel: 2.25× fewer. The work is three dispatches:
+//! output channel); F(4×4, 3×3) does a 4×4 output tile with 36, i.e. 2.25
+//! per pixel: 4× fewer. The work is three dispatches:
 //!
-//! 1. input transform `V[p][c][t] = (Bᵀ d B)[p]` of every 4×4 input patch
-//!    (tile t, channel c, position p of 16), with the prologue;
-//! 2. 16 GEMMs `M[p][o][t] = Σ_c U[c][p·cout + o] · V[p][c][t]`, run by the
-//!    conv2d fast path as one grouped 1×1 convolution (groups = 16) over
-//!    the "image" V `[16·cin][th][tw]`, so every GEMM improvement there
+//! 1. input transform `V[p][c][t] = (Bᵀ d B)[p]` of every 6×6 input patch
+//!    (tile t, channel c, position p of 36), with the prologue;
+//! 2. 36 GEMMs `M[p][o][t] = Σ_c U[c][p·cout + o] · V[p][c][t]`, run by the
+//!    conv2d fast path as one grouped 1×1 convolution (groups = 36) over
+//!    the "image" V `[36·cin][th][4·tq]`, so every GEMM improvement there
 //!    lands here too; `U = G g Gᵀ` is transformed on the host in f32;
 //! 3. output transform `Aᵀ M A` of every tile, with bias, residual and
 //!    activation.
 //!
-//! Storage of V and M is the engine's storage dtype (accumulation is f32
-//! in every step). On llvmpipe every buffer access is a per-lane loop, so
+//! V, M and U are f32 in both storage modes (the GEMM runs the fast
+//! kernel's FP32 build): the F(4×4) transforms scale values by up to ~100
+//! and ~400, so FP16 intermediates would lose 2–3 digits. Accumulation is
+//! f32 everywhere. On llvmpipe every buffer access is a per-lane loop, so
 //! the transforms handle 4 tiles per invocation with the tiles in vec4
-//! components, and read / write 4 elements per 64-bit access where the
-//! widths allow (`w % 4 == 0`, `tw % 4 == 0`); other sizes take the scalar
-//! accesses of the same kernels.
+//! components, tile rows are padded to whole quads of tiles, and image rows
+//! are read / written 4 elements per 64-bit access where `w % 4 == 0`
+//! (other widths take scalar accesses in the same kernels).
+//!
+//! Why F(4×4) and not F(2×2): the GEMM is ~80 % of the FMA peak in its
+//! inner loop already, so only fewer FLOPs help. Same run, case-a RCCV fine
+//! encoder (3×3 56→56 at 120×160, `conv2d_bench`): direct fast kernel
+//! 57.8 ms, F(2×2) with FP16 intermediates 40.3 ms (GEMM 32.5), F(4×4)
+//! with f32 intermediates: see the README.
 //!
 //! `CVRECON_NO_WINOGRAD=1` turns this path off where callers choose it
 //! ([`enabled`]); they then run the direct convolution.
@@ -32,7 +40,7 @@
 use super::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Padding, Prologue, Slice};
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, SpecValue, Tensor};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, SpecValue, StorageMode, Tensor};
 use std::sync::Arc;
 
 /// Push block of the Winograd kernels (shaders/wino.glsl).
@@ -65,15 +73,12 @@ const WF_PROLOGUE: u32 = 4;
 /// Tiles per transform invocation (the vec4 components).
 const TILES_PER_INVOCATION: usize = 4;
 
-const IN_ACCESS: [Access; 5] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-];
-const OUT_ACCESS: [Access; 7] = [
-    Access::Read,
+/// Tiles of a transform and positions of a transformed tile (6×6).
+const TILE: usize = 4;
+const POSITIONS: usize = 36;
+
+const IN_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
+const OUT_ACCESS: [Access; 6] = [
     Access::Read,
     Access::Read,
     Access::Read,
@@ -83,9 +88,8 @@ const OUT_ACCESS: [Access; 7] = [
 ];
 
 /// Tolerance vs the direct CPU twin (`conv2d::reference`), relative to its
-/// RMS: FP16 stores V and M in FP16 as well, so it is looser than the
-/// direct kernel's.
-pub const TOLERANCE_F16: (f64, f64) = (2e-2, 3e-3);
+/// RMS (the intermediates are f32, so FP16 is the direct kernel's bound).
+pub const TOLERANCE_F16: (f64, f64) = (1e-2, 2e-3);
 pub const TOLERANCE_F32: (f64, f64) = (1e-4, 1e-5);
 
 /// `CVRECON_NO_WINOGRAD=1` turns the Winograd path off.
@@ -104,31 +108,34 @@ pub fn supports(s: &Conv2dShape) -> bool {
         && s.padding == Padding::Zeros
 }
 
-/// `U = G g Gᵀ` for every (input, output) channel: the weight `[cin·9][cout]`
-/// (PyTorch (ci, ky, kx) row order, the converter's layout) becomes
-/// `[cin][16·cout]`, column `p·cout + o` for position `p = 4a + b`.
+/// F(4×4, 3×3) filter transform G (6×3), points 0, ±1, ±2, ∞.
+const G: [[f64; 3]; 6] = [
+    [0.25, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+
+/// `U = G g Gᵀ` for every (input, output) channel (in f64): the weight
+/// `[cin·9][cout]` (PyTorch (ci, ky, kx) row order, the converter's layout)
+/// becomes `[cin][36·cout]`, column `p·cout + o` for position `p = 6a + b`.
 pub fn transform_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
-    const G: [[f32; 3]; 4] = [
-        [1.0, 0.0, 0.0],
-        [0.5, 0.5, 0.5],
-        [0.5, -0.5, 0.5],
-        [0.0, 0.0, 1.0],
-    ];
-    let mut u = vec![0f32; cin * 16 * cout];
+    let mut u = vec![0f32; cin * POSITIONS * cout];
     for ci in 0..cin {
         for co in 0..cout {
-            let g = |ky: usize, kx: usize| weight[(ci * 9 + ky * 3 + kx) * cout + co];
-            // Gg: 4×3
-            let mut gg = [[0f32; 3]; 4];
+            let g = |ky: usize, kx: usize| f64::from(weight[(ci * 9 + ky * 3 + kx) * cout + co]);
+            let mut gg = [[0f64; 3]; 6];
             for (a, row) in gg.iter_mut().enumerate() {
                 for (kx, v) in row.iter_mut().enumerate() {
                     *v = (0..3).map(|ky| G[a][ky] * g(ky, kx)).sum();
                 }
             }
-            for a in 0..4 {
-                for b in 0..4 {
-                    let v: f32 = (0..3).map(|kx| gg[a][kx] * G[b][kx]).sum();
-                    u[ci * 16 * cout + (4 * a + b) * cout + co] = v;
+            for (a, gga) in gg.iter().enumerate() {
+                for (b, gb) in G.iter().enumerate() {
+                    let v: f64 = (0..3).map(|kx| gga[kx] * gb[kx]).sum();
+                    u[ci * POSITIONS * cout + (6 * a + b) * cout + co] = v as f32;
                 }
             }
         }
@@ -181,14 +188,13 @@ impl WinogradConv {
         if h == 0 || w == 0 {
             return Err(Error::invalid(name, format!("empty input {h}x{w}")));
         }
-        let storage = ctx.storage().dtype();
         let u = transform_weights(weight, s.cin, s.cout);
         let u = Conv2dWeights {
             weight: Tensor::from_f32(
                 ctx,
                 &format!("{name}.winograd_u"),
-                &[s.cin, 16 * s.cout],
-                storage,
+                &[s.cin, POSITIONS * s.cout],
+                DType::F32,
                 &u,
             )?,
             bias: None,
@@ -211,15 +217,24 @@ impl WinogradConv {
             }
             None => None,
         };
-        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let th = h.div_ceil(TILE);
+        let tws = w.div_ceil(TILE).div_ceil(TILES_PER_INVOCATION) * TILES_PER_INVOCATION;
+        let scratch = |what: &str, c: usize| {
+            Tensor::new(
+                ctx,
+                &format!("{name}.winograd_{what}"),
+                &[POSITIONS * c, th, tws],
+                DType::F32,
+            )
+        };
         Ok(WinogradConv {
             shape: *s,
             h,
             w,
             u,
             bias,
-            v: Tensor::activation(ctx, &format!("{name}.winograd_v"), &[16 * s.cin, th, tw])?,
-            m: Tensor::activation(ctx, &format!("{name}.winograd_m"), &[16 * s.cout, th, tw])?,
+            v: scratch("v", s.cin)?,
+            m: scratch("m", s.cout)?,
         })
     }
 
@@ -252,7 +267,7 @@ impl WinogradConv {
     pub fn shape(&self) -> &Conv2dShape {
         &self.shape
     }
-    /// The transformed products M `[16·cout][th][tw]` (for fused epilogues).
+    /// The transformed products M `[36·cout][th][4·tq]`, f32 (for fused epilogues).
     pub fn products(&self) -> &Tensor {
         &self.m
     }
@@ -267,7 +282,7 @@ impl WinogradConv {
 
     /// The push block for a transform over `c` channels.
     pub fn push(&self, c: usize) -> WinoPush {
-        let (th, tw) = (self.h.div_ceil(2), self.w.div_ceil(2));
+        let (th, tw) = (self.h.div_ceil(TILE), self.w.div_ceil(TILE));
         WinoPush {
             c: c as u32,
             h: self.h as u32,
@@ -278,19 +293,15 @@ impl WinogradConv {
             ..Default::default()
         }
     }
-    /// Specialisation constants of the transforms (the quad accesses).
-    pub fn spec(&self) -> [(u32, SpecValue); 2] {
-        let tw = self.w.div_ceil(2);
-        [
-            (0, SpecValue::U32(u32::from(self.w % 4 == 0))),
-            (1, SpecValue::U32(u32::from(tw % 4 == 0))),
-        ]
+    /// Specialisation constants of the transforms (the image quad accesses).
+    pub fn spec(&self) -> [(u32, SpecValue); 1] {
+        [(0, SpecValue::U32(u32::from(self.w % 4 == 0)))]
     }
     /// The transform dispatch over `channels` channels.
     pub fn dispatch(&self, channels: usize, wg: u32) -> Dispatch {
         let p = self.push(0);
-        let n = u64::from(p.th) * u64::from(p.tq);
-        Dispatch::Fixed([n.div_ceil(u64::from(wg)) as u32, channels as u32, 1])
+        let n = u64::from(p.th) * u64::from(p.tq) * channels as u64;
+        Dispatch::cover(n, wg)
     }
 
     fn check_slice(&self, what: &str, label: &str, sl: &Slice<'_>, c: usize) -> Result<()> {
@@ -342,32 +353,36 @@ impl WinogradConv {
                 input.tensor.into(),
                 pro.into(),
                 (&self.v).into(),
-                (&self.v).into(),
             ],
             &push,
             self.dispatch(s.cin, pin.workgroup_size()[0]),
         )?;
         let gemm = Conv2dShape {
-            cin: 16 * s.cin,
-            cout: 16 * s.cout,
+            cin: POSITIONS * s.cin,
+            cout: POSITIONS * s.cout,
             kh: 1,
             kw: 1,
             stride: 1,
             pad: [0; 4],
-            groups: 16,
+            groups: POSITIONS,
             padding: Padding::Zeros,
             act: Act::None,
         };
-        conv2d::record(
+        let io = conv2d::Io {
+            input: Slice::all(&self.v)?,
+            prologue: None,
+            residual: None,
+            output: Slice::all(&self.m)?,
+        };
+        conv2d::record_in(
             g,
             ctx,
+            StorageMode::F32,
             &format!("{label}.winograd_gemm"),
             &gemm,
             &self.u,
-            Slice::all(&self.v)?,
-            None,
-            None,
-            Slice::all(&self.m)?,
+            io,
+            conv2d::Kernel::Auto,
         )
     }
 
@@ -401,8 +416,7 @@ impl WinogradConv {
         let pout = pipeline::<WinoPush>(ctx, &registry::CONV_WINO_OUT, &OUT_ACCESS, &self.spec())?;
         let bias = self.bias.as_ref().unwrap_or(&self.m);
         let res = residual.map(|r| r.tensor).unwrap_or(&self.m);
-        let bindings: [Binding; 7] = [
-            (&self.m).into(),
+        let bindings: [Binding; 6] = [
             (&self.m).into(),
             bias.into(),
             res.into(),
@@ -426,45 +440,53 @@ mod tests {
     use super::*;
 
     /// The transforms in f64 on the host reproduce a direct 3×3 conv on one
-    /// tile (checks U, Bᵀ d B and Aᵀ M A together, independent of the GPU).
+    /// tile (checks U, Bᵀ d B and Aᵀ M A together, independent of the GPU;
+    /// the shaders spell out the same Bᵀ and Aᵀ).
     #[test]
     fn host_transforms_match_direct_conv() {
         let (cin, cout) = (3, 2);
         let wt: Vec<f32> = (0..cin * 9 * cout)
             .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
             .collect();
-        let d: Vec<f32> = (0..cin * 16)
+        let d: Vec<f32> = (0..cin * 36)
             .map(|i| ((i * 53 % 29) as f32 - 14.0) / 9.0)
             .collect();
         let u = transform_weights(&wt, cin, cout);
-        let bt = [
-            [1.0, 0.0, -1.0, 0.0],
-            [0.0, 1.0, 1.0, 0.0],
-            [0.0, -1.0, 1.0, 0.0],
-            [0.0, 1.0, 0.0, -1.0],
+        let bt: [[f64; 6]; 6] = [
+            [4.0, 0.0, -5.0, 0.0, 1.0, 0.0],
+            [0.0, -4.0, -4.0, 1.0, 1.0, 0.0],
+            [0.0, 4.0, -4.0, -1.0, 1.0, 0.0],
+            [0.0, -2.0, -1.0, 2.0, 1.0, 0.0],
+            [0.0, 2.0, -1.0, -2.0, 1.0, 0.0],
+            [0.0, 4.0, 0.0, -5.0, 0.0, 1.0],
         ];
-        let at = [[1.0, 1.0, 1.0, 0.0], [0.0, 1.0, -1.0, -1.0]];
+        let at: [[f64; 6]; 4] = [
+            [1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+            [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+            [0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
+            [0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
+        ];
         for co in 0..cout {
-            let mut mm = [[0f64; 4]; 4];
+            let mut mm = [[0f64; 6]; 6];
             for ci in 0..cin {
-                let patch = |r: usize, c: usize| f64::from(d[ci * 16 + r * 4 + c]);
-                for a in 0..4 {
-                    for b in 0..4 {
+                let patch = |r: usize, c: usize| f64::from(d[ci * 36 + r * 6 + c]);
+                for a in 0..6 {
+                    for b in 0..6 {
                         let mut v = 0.0;
-                        for r in 0..4 {
-                            for c in 0..4 {
+                        for r in 0..6 {
+                            for c in 0..6 {
                                 v += bt[a][r] * patch(r, c) * bt[b][c];
                             }
                         }
-                        mm[a][b] += v * f64::from(u[ci * 16 * cout + (4 * a + b) * cout + co]);
+                        mm[a][b] += v * f64::from(u[ci * 36 * cout + (6 * a + b) * cout + co]);
                     }
                 }
             }
-            for i in 0..2 {
-                for j in 0..2 {
+            for i in 0..4 {
+                for j in 0..4 {
                     let mut y = 0.0;
-                    for a in 0..4 {
-                        for b in 0..4 {
+                    for a in 0..6 {
+                        for b in 0..6 {
                             y += at[i][a] * mm[a][b] * at[j][b];
                         }
                     }
@@ -472,7 +494,7 @@ mod tests {
                     for ci in 0..cin {
                         for ky in 0..3 {
                             for kx in 0..3 {
-                                want += f64::from(d[ci * 16 + (i + ky) * 4 + j + kx])
+                                want += f64::from(d[ci * 36 + (i + ky) * 6 + j + kx])
                                     * f64::from(wt[(ci * 9 + ky * 3 + kx) * cout + co]);
                             }
                         }
