@@ -52,6 +52,10 @@ uint WVEC;   // WVEC_SPEC (see SPEC_LOCALS in common.glsl)
 // residual) 4 pixels of a channel per 64-bit access.
 layout(constant_id = 4) const uint QUAD_SPEC = 0u;
 uint QUAD;
+// The quad epilogue's flags, specialised so that its per-output branches
+// fold away: bit 0 bias, bit 1 residual, bits 2-3 the activation code.
+layout(constant_id = 5) const uint EPI_SPEC = 0u;
+uint EPI;
 layout(std430, binding = 7) readonly buffer Xq { uint64_t xq[]; };
 layout(std430, binding = 8) readonly buffer ResQ { uint64_t resq[]; };
 layout(std430, binding = 9) writeonly buffer Yq { uint64_t yq[]; };
@@ -176,6 +180,7 @@ void main() {
     CONV_SPEC_INIT();
     WVEC = WVEC_SPEC;
     QUAD = QUAD_SPEC;
+    EPI = EPI_SPEC;
     uint lane = gl_SubgroupInvocationID;
     uint P = p.hout * p.wout;
     uint HW = p.hin * p.win;
@@ -225,10 +230,10 @@ void main() {
 #define EQ(j, a, b, c, d, ch, comp, h) if (ch < p.cout_g && m0 + 4u * j < P) { \
             uint oc = g * p.cout_g + ch; \
             vec4 v = vec4(acc##a##_##h.comp, acc##b##_##h.comp, acc##c##_##h.comp, acc##d##_##h.comp); \
-            if ((p.flags & F_BIAS) != 0u) v += bias[oc]; \
-            if ((p.flags & F_RESIDUAL) != 0u) v += LOADQ(resq, (p.res_coff + oc) * P + m0 + 4u * j); \
-            if (p.act == ACT_RELU) v = max(v, vec4(0.0)); \
-            if (p.act == ACT_LEAKY) v = mix(v * p.slope, v, greaterThanEqual(v, vec4(0.0))); \
+            if ((EPI & 1u) != 0u) v += bias[oc]; \
+            if ((EPI & 2u) != 0u) v += LOADQ(resq, (p.res_coff + oc) * P + m0 + 4u * j); \
+            if ((EPI >> 2u) == ACT_RELU) v = max(v, vec4(0.0)); \
+            if ((EPI >> 2u) == ACT_LEAKY) v = mix(v * p.slope, v, greaterThanEqual(v, vec4(0.0))); \
             STOREQ(yq, (p.out_coff + oc) * P + m0 + 4u * j, v); }
 #define EQ_CH(j, a, b, c, d) EQ(j, a, b, c, d, co, x, 0) EQ(j, a, b, c, d, co + 1u, y, 0) \
         EQ(j, a, b, c, d, co + 2u, z, 0) EQ(j, a, b, c, d, co + 3u, w, 0) EQ_HI(j, a, b, c, d)

@@ -4,21 +4,51 @@
 // in/out), into channels [0, C*D) of `cat` [C*D + cha, h, w]. Its channels
 // [(C-1)*D, C*D + cha) are the global encoder's input (the last CV channel
 // over the D planes, then F_l, §4.2); planes q*D + g feed the per-group
-// part of the contextual compensation (§4.3).
+// part of the contextual compensation (§4.3). (A level at the CV's own
+// size is a plain buffer copy instead, engine/src/rccv.rs.)
+//
+// An invocation writes 4 consecutive pixels of a row: 4 gathered loads and,
+// where w % 4 == 0, one 64-bit store (llvmpipe runs every access as a
+// per-lane loop).
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(local_size_x = 64) in;
 layout(std430, binding = 0) readonly buffer Cv { STORE_T cv[]; };
 layout(std430, binding = 1) writeonly buffer Cat { STORE_T cat[]; };
+layout(std430, binding = 2) writeonly buffer CatQ { uint64_t catq[]; };
 layout(push_constant) uniform Push { uint d; uint c; uint h; uint w; uint cv_h; uint cv_w; uint _p0; uint _p1; } p;
+
+#ifdef STORAGE_F32
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = packUint2x32(floatBitsToUint(v_.xy)); \
+    arr[((e) >> 1u) + 1u] = packUint2x32(floatBitsToUint(v_.zw)); }
+#else
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = packUint2x32(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
+#endif
+
+uint src_x(uint x, float sw) { return min(uint(floor(float(x) * sw)), p.cv_w - 1u); }
 
 void main() {
     uint i = gl_GlobalInvocationID.x;
-    uint hw = p.h * p.w;
-    if (i >= p.c * p.d * hw) return;
-    uint plane = i / hw;
-    uint r = i - plane * hw;
-    uint y = r / p.w, x = r - y * p.w;
+    uint wq = (p.w + 3u) / 4u;
+    uint rows = p.c * p.d * p.h;
+    if (i >= rows * wq) return;
+    uint row = i / wq;            // plane * h + y
+    uint x0 = (i - row * wq) * 4u;
+    uint plane = row / p.h;
+    uint y = row - plane * p.h;
     uint sy = min(uint(floor(float(y) * (float(p.cv_h) / float(p.h)))), p.cv_h - 1u);
-    uint sx = min(uint(floor(float(x) * (float(p.cv_w) / float(p.w)))), p.cv_w - 1u);
-    cat[i] = cv[plane * p.cv_h * p.cv_w + sy * p.cv_w + sx];
+    float sw = float(p.cv_w) / float(p.w);
+    uint src = plane * p.cv_h * p.cv_w + sy * p.cv_w;
+    uint lim = p.w - 1u;
+    vec4 v = vec4(float(cv[src + src_x(x0, sw)]), float(cv[src + src_x(min(x0 + 1u, lim), sw)]),
+                  float(cv[src + src_x(min(x0 + 2u, lim), sw)]), float(cv[src + src_x(min(x0 + 3u, lim), sw)]));
+    uint dst = row * p.w + x0;
+    if (p.w % 4u == 0u) {
+        STOREQ(catq, dst, v);
+        return;
+    }
+    cat[dst] = STORE_T(v.x);
+    if (x0 + 1u < p.w) cat[dst + 1u] = STORE_T(v.y);
+    if (x0 + 2u < p.w) cat[dst + 2u] = STORE_T(v.z);
+    if (x0 + 3u < p.w) cat[dst + 3u] = STORE_T(v.w);
 }

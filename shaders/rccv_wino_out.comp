@@ -32,6 +32,10 @@ layout(std430, binding = 5) writeonly buffer GencQ { uint64_t gencq[]; };
 #include "wino_io.glsl"
 
 #ifdef CTX
+// C, specialised: the loop over the CV channels gets a constant trip count
+// and the C == 1 store path folds (llvmpipe pays for branches on push values).
+layout(constant_id = 1) const uint CVC_SPEC = 1u;
+uint CVC;
 // Adds one patch row's 3x3 taps (weights w0..w2 for kx = 0..2) to output
 // row o's quads a{o}_0..3 (columns 16q + 4k ..).
 #define TAP1(acc, L, Q, R, w0, w1, w2) acc += w0 * vec4(L, Q.x, Q.y, Q.z) + w1 * Q + w2 * vec4(Q.y, Q.z, Q.w, R);
@@ -41,7 +45,7 @@ layout(std430, binding = 5) writeonly buffer GencQ { uint64_t gencq[]; };
 // One quad of ctx at output row yy, column xs.
 void store_ctx(uint v, uint g, uint c, uint yy, uint xs, vec4 val) {
     if (yy >= p.h || xs >= p.w) return;
-    uint C = p.cvc;
+    uint C = CVC;
     uint base = ((v * p.d + g) * p.h + yy) * p.w + xs;   // pixel index in plane g
     if (C == 1u && VEC_X != 0u) {
         STOREQ(ctxq, base, val);
@@ -92,7 +96,8 @@ void main() {
 #define QUADS(r) vec4 a##r##_0, a##r##_1, a##r##_2, a##r##_3; ROWQ(y##r##0, y##r##1, y##r##2, y##r##3, a##r##_0, a##r##_1, a##r##_2, a##r##_3)
     QUADS(0) QUADS(1) QUADS(2) QUADS(3)
 #ifdef CTX
-    uint C = p.cvc, cols = p.d * p.cvc;
+    CVC = CVC_SPEC;
+    uint C = CVC, cols = p.d * CVC;
     uint g = co / C, c = co - g * C;
     float b = bias[co];
 #define ADDB(r) a##r##_0 += b; a##r##_1 += b; a##r##_2 += b; a##r##_3 += b;

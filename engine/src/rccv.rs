@@ -38,7 +38,9 @@ use crate::model::{HostModel, Level};
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
 use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv};
 use crate::ops::{check_storage, pipeline, registry};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Feature, Graph, ParamBuffer, Tensor};
+use crate::vk::{
+    Access, Binding, Context, DType, Dispatch, Feature, Graph, ParamBuffer, SpecValue, Tensor,
+};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -54,7 +56,7 @@ pub struct RccvPush {
 }
 const _: () = assert!(std::mem::size_of::<RccvPush>() == 32);
 
-const CAT_ACCESS: [Access; 2] = [Access::Read, Access::Write];
+const CAT_ACCESS: [Access; 3] = [Access::Read, Access::Write, Access::Write];
 const PACK_ACCESS: [Access; 8] = [
     Access::Read,
     Access::Read,
@@ -309,13 +311,20 @@ impl RccvStage {
             };
             let cd = self.c * self.d;
             let planes = Binding::range(l.cat.buffer(), 0, (cd * hw) as u64 * elem);
-            g.dispatch(
-                &format!("rccv.{name}.cat"),
-                &cat_p,
-                &[cv.into(), planes],
-                &push,
-                Dispatch::cover((cd * hw) as u64, cat_p.workgroup_size()[0]),
-            )?;
+            if (l.h, l.w) == (self.cv_h, self.cv_w) {
+                // §4.1 is the identity at the CV's own size.
+                let src = Binding::range(cv.buffer(), 0, (cd * hw) as u64 * elem);
+                g.copy(&format!("rccv.{name}.cat"), src, planes)?;
+            } else {
+                let quads = (cd * l.h * l.w.div_ceil(4)) as u64;
+                g.dispatch(
+                    &format!("rccv.{name}.cat"),
+                    &cat_p,
+                    &[cv.into(), planes.clone(), planes],
+                    &push,
+                    Dispatch::cover(quads, cat_p.workgroup_size()[0]),
+                )?;
+            }
             let feat_dst = Binding::range(
                 l.cat.buffer(),
                 (cd * hw) as u64 * elem,
@@ -364,11 +373,13 @@ impl RccvStage {
                     let mut wp: WinoPush = fconv.push(self.d * self.c);
                     wp.d = self.d as u32;
                     wp.cvc = self.c as u32;
+                    let [vec_x] = fconv.spec();
+                    let spec = [vec_x, (1, SpecValue::U32(self.c as u32))];
                     let ctx_p = pipeline::<WinoPush>(
                         ctx,
                         &registry::RCCV_WINO_CTX,
                         &WINO_CTX_ACCESS,
-                        &fconv.spec(),
+                        &spec,
                     )?;
                     g.dispatch(
                         &format!("{label}.epilogue"),

@@ -632,6 +632,10 @@ pub(crate) fn record_in(
             (2, pro_spec),
             (3, SpecValue::U32(u32::from(wvec))),
             (4, SpecValue::U32(quad)),
+            (
+                5,
+                SpecValue::U32((flags & (F_BIAS | F_RESIDUAL)) | (act << 2)),
+            ),
         ];
         let mut fast_bindings = bindings.to_vec();
         fast_bindings.push((&weights.weight).into());
