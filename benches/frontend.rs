@@ -1,6 +1,7 @@
-//! 2D front end and cost-volume benchmarks at 640×480 on the seeded reduced
-//! model (issues 4 and 5): matching encoder per frame, pyramid per keyframe,
-//! cost volume and RCCV per keyframe.
+//! 2D front end and cost-volume benchmarks at 640×480 on seeded models
+//! (issues 4 and 5): matching encoder per frame, pyramid per keyframe, cost
+//! volume and RCCV per keyframe in the reduced 32 × 1 and released 64 × 7
+//! configurations.
 //!
 //! `cargo bench --profile dev --bench frontend` reuses the test build.
 
@@ -37,36 +38,43 @@ fn stages(c: &mut Criterion) {
     g.bench_function("pyramid_per_keyframe", |b| {
         b.iter(|| pyr.run(&rgb, &pose, &k).expect("pyramid"))
     });
-    let cfg = model.config();
-    let cv = CostVolume::new(
-        &ctx,
-        CostVolumeConfig {
-            h: 60,
-            w: 80,
-            depth_planes: cfg.depth_planes,
-            frames: 8,
-        },
-        &CvWeights::from_model(&model).expect("cv weights"),
-    )
-    .expect("cv");
-    let out = Tensor::activation(&ctx, "cv", &[cfg.cv_channels, cfg.depth_planes, 60, 80])
-        .expect("cv out");
-    let mut gr = Graph::new("cv");
-    cv.record(&mut gr, enc.output(), Binding::from(&out))
-        .expect("record cv");
-    let mut cg = gr.compile(&ctx).expect("compile");
-    g.bench_function("cost_volume_32x1_per_keyframe", |b| {
-        b.iter(|| cg.run().expect("cv"))
-    });
-    let rccv =
-        RccvStage::new(&ctx, &model, 1, (60, 80), [(30, 40), (60, 80), (120, 160)]).expect("rccv");
-    let mut gr = Graph::new("rccv");
-    rccv.record(&mut gr, &out, pyr.all_features())
-        .expect("record rccv");
-    let mut rg = gr.compile(&ctx).expect("compile");
-    g.bench_function("rccv_3_levels_32x1_per_keyframe", |b| {
-        b.iter(|| rg.run().expect("rccv"))
-    });
+    // The cost volume and RCCV for the reduced (32 × 1) and released (64 × 7)
+    // configurations; the 2D features do not depend on D and C.
+    for (d, cvc) in [(32, 1), (64, 7)] {
+        let seed = cvrecon_tools::demo::DEFAULT_MODEL_SEED;
+        let mut mc = cvrecon_tools::demo::demo_config(seed, StorageDtype::F32);
+        mc.depth_planes = d;
+        mc.cv_channels = cvc;
+        let m = cvrecon_tools::demo::seeded_weights(&mc, seed).expect("seeded model");
+        let cv = CostVolume::new(
+            &ctx,
+            CostVolumeConfig {
+                h: 60,
+                w: 80,
+                depth_planes: d,
+                frames: 8,
+            },
+            &CvWeights::from_model(&m).expect("cv weights"),
+        )
+        .expect("cv");
+        let out = Tensor::activation(&ctx, "cv", &[cvc, d, 60, 80]).expect("cv out");
+        let mut gr = Graph::new("cv");
+        cv.record(&mut gr, enc.output(), Binding::from(&out))
+            .expect("record cv");
+        let mut cg = gr.compile(&ctx).expect("compile");
+        g.bench_function(format!("cost_volume_{d}x{cvc}_per_keyframe"), |b| {
+            b.iter(|| cg.run().expect("cv"))
+        });
+        let rccv =
+            RccvStage::new(&ctx, &m, 1, (60, 80), [(30, 40), (60, 80), (120, 160)]).expect("rccv");
+        let mut gr = Graph::new("rccv");
+        rccv.record(&mut gr, &out, pyr.all_features())
+            .expect("record rccv");
+        let mut rg = gr.compile(&ctx).expect("compile");
+        g.bench_function(format!("rccv_3_levels_{d}x{cvc}_per_keyframe"), |b| {
+            b.iter(|| rg.run().expect("rccv"))
+        });
+    }
     g.finish();
 }
 

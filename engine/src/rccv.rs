@@ -36,11 +36,9 @@ use crate::error::{Error, Result};
 use crate::layout;
 use crate::model::{HostModel, Level};
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
-use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv};
+use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
 use crate::ops::{check_storage, pipeline, registry};
-use crate::vk::{
-    Access, Binding, Context, DType, Dispatch, Feature, Graph, ParamBuffer, SpecValue, Tensor,
-};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -143,8 +141,19 @@ impl RccvStage {
     ) -> Result<RccvStage> {
         let cfg = model.config();
         let (d, c) = (cfg.depth_planes, cfg.cv_channels);
-        let fast = ctx.info().has(Feature::ShaderInt64) && ctx.info().subgroup_size >= 8;
-        let winograd = fast && conv2d_winograd::enabled();
+        let winograd = conv2d::fast_available(ctx) && conv2d_winograd::enabled();
+        // One V / M scratch for all six Winograd convs (they run in sequence).
+        let mut plan = Vec::new();
+        for (li, level) in Level::ALL.into_iter().enumerate() {
+            let (h, w) = sizes[li];
+            let cha = cfg.cha(level);
+            plan.push((Conv2dShape::same(d + cha, d + cha, 3, 1), h, w));
+            plan.push((Conv2dShape::same(cha, d * c, 3, 1), h, w));
+        }
+        let scratch = match winograd {
+            true => Some(WinogradScratch::for_convs(ctx, "rccv", &plan)?),
+            false => None,
+        };
         let mut levels = Vec::new();
         for (li, level) in Level::ALL.into_iter().enumerate() {
             let (h, w) = sizes[li];
@@ -162,14 +171,21 @@ impl RccvStage {
                 Tensor::activation(ctx, &format!("rccv.{name}.{n}"), shape)
             };
             let convs = if winograd {
-                let enc = WinogradConv::load(ctx, model, &enc_prefix, &enc_shape, h, w)?;
+                let enc = WinogradConv::load(
+                    ctx,
+                    model,
+                    &enc_prefix,
+                    &enc_shape,
+                    (h, w),
+                    scratch.as_ref(),
+                )?;
                 if enc.bias().is_none() {
                     return Err(Error::invalid(
                         &enc_prefix,
                         "the global encoder needs its folded BN bias".to_string(),
                     ));
                 }
-                let fconv = WinogradConv::new(
+                let fconv = WinogradConv::new_with(
                     ctx,
                     &format!("{wname}[F']"),
                     &f_shape,
@@ -177,6 +193,7 @@ impl RccvStage {
                     None,
                     h,
                     w,
+                    scratch.as_ref(),
                 )?;
                 Convs::Winograd { enc, fconv }
             } else {

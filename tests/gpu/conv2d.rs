@@ -4,7 +4,7 @@ use crate::common::*;
 use cvrecon_engine::ops::conv2d::{
     self, Act, Conv2dShape, Conv2dWeights, HostConv, Padding, Prologue, Slice,
 };
-use cvrecon_engine::ops::conv2d_winograd::{self, WinogradConv};
+use cvrecon_engine::ops::conv2d_winograd::{self, WinogradConv, WinogradScratch};
 use cvrecon_engine::ops::round_f16;
 use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
 
@@ -341,9 +341,10 @@ fn conv2d_fast_fp32_matches_cpu_twin() {
     }
 }
 
-/// Winograd F(2x2, 3x3) shapes: widths with and without whole 64-bit quads
-/// of pixels (w % 4) and of tiles (ceil(w/2) % 4), odd heights and widths,
-/// channel counts off the GEMM's 64 / 32-channel tiles, every epilogue.
+/// Winograd F(4x4, 3x3) shapes: widths with and without whole 64-bit quads
+/// of pixels (w % 4) and tile rows that need padding to whole tile quads,
+/// odd heights and widths, channel counts off the GEMM's 64 / 32-channel
+/// tiles, every epilogue, the prologue and channel slices.
 fn winograd_cases() -> Vec<Case> {
     let case = |name, cin, cout, h, w, act, bias, residual, prologue, slices| Case {
         name,
@@ -381,7 +382,7 @@ fn winograd_cases() -> Vec<Case> {
             None,
         ),
         case(
-            "wino 24->32 w 20 (pixel quads, scalar tiles)",
+            "wino 24->32 w 20 (pixel quads, padded tile row)",
             24,
             32,
             7,
@@ -438,6 +439,61 @@ fn conv2d_winograd_matches_cpu_twin() {
             run_with(storage, c, 500 + i as u64, Path::Winograd);
         }
     }
+}
+
+/// Two Winograd convs of different shapes sharing one scratch, the second
+/// reading the first's output in the same graph (the graph must order the
+/// scratch reuse: synchronization validation is on).
+#[test]
+fn conv2d_winograd_shared_scratch() {
+    let gpu = Gpu::with_storage(StorageMode::F32);
+    let ctx = &gpu.ctx;
+    let mut r = rng(900);
+    let (h, w) = (13, 24);
+    let sa = Conv2dShape::same(20, 33, 3, 1).act(Act::Relu);
+    let sb = Conv2dShape::same(33, 17, 3, 1);
+    let x = random_vec(&mut r, sa.cin * h * w, -1.0, 1.0);
+    let wa = random_vec(&mut r, sa.k_rows() * sa.cout, -0.2, 0.2);
+    let wb = random_vec(&mut r, sb.k_rows() * sb.cout, -0.2, 0.2);
+    let ba = random_vec(&mut r, sa.cout, -0.5, 0.5);
+    let host = |s: &Conv2dShape, wt: &[f32], b: Option<&[f32]>, input: &[f32]| {
+        let hc = HostConv {
+            weight: wt,
+            bias: b,
+            prologue: None,
+        };
+        conv2d::reference(s, &hc, input, h, w, None)
+    };
+    let ya = host(&sa, &wa, Some(&ba), &x);
+    let yb = host(&sb, &wb, None, &ya);
+    let scratch = WinogradScratch::for_convs(ctx, "shared", &[(sa, h, w), (sb, h, w)]).unwrap();
+    let ca = WinogradConv::new_with(ctx, "a", &sa, &wa, Some(&ba), h, w, Some(&scratch)).unwrap();
+    let cb = WinogradConv::new_with(ctx, "b", &sb, &wb, None, h, w, Some(&scratch)).unwrap();
+    let tx = Tensor::from_f32(ctx, "x", &[sa.cin, h, w], DType::F32, &x).unwrap();
+    let ta = Tensor::activation(ctx, "ya", &[sa.cout, h, w]).unwrap();
+    let tb = Tensor::activation(ctx, "yb", &[sb.cout, h, w]).unwrap();
+    let mut g = Graph::new("shared-scratch");
+    let all = |t| Slice::all(t).unwrap();
+    ca.record(&mut g, ctx, "a", all(&tx), None, None, all(&ta))
+        .unwrap();
+    cb.record(&mut g, ctx, "b", all(&ta), None, None, all(&tb))
+        .unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    let (mx, mn) = conv2d_winograd::TOLERANCE_F32;
+    check_close(
+        "winograd shared scratch a",
+        &ta.read_f32().unwrap(),
+        &ya,
+        mx,
+        mn,
+    );
+    check_close(
+        "winograd shared scratch b",
+        &tb.read_f32().unwrap(),
+        &yb,
+        mx,
+        mn,
+    );
 }
 
 #[test]

@@ -3,6 +3,7 @@
 use crate::error::Result;
 use crate::model::HostModel;
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Padding, Prologue, Slice};
+use crate::ops::conv2d_winograd::{self, ConvLayer, WinogradScratch};
 use crate::ops::{image, norm, pool};
 use crate::vk::{CompiledGraph, Context, DType, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
@@ -40,7 +41,8 @@ struct Tensors {
 struct Weights {
     conv0: (Conv2dShape, Conv2dWeights),
     blur: (Conv2dShape, Conv2dWeights),
-    blocks: Vec<(Conv2dShape, Conv2dWeights)>,
+    /// The BasicBlocks' 3×3 convs (Winograd where it pays, sharing one scratch).
+    blocks: Vec<ConvLayer>,
     conv5: (Conv2dShape, Conv2dWeights),
     conv8: (Conv2dShape, Conv2dWeights),
 }
@@ -70,13 +72,26 @@ impl MatchingEncoder {
         let s5 = Conv2dShape::same(64, 128, 1, 1);
         let s8 = Conv2dShape::same(128, f, 3, 2).padding(Padding::Replicate);
         let blur_w = blur_filter(64);
+        let scratch = match conv2d_winograd::use_for(ctx, &s3) {
+            true => Some(WinogradScratch::for_convs(
+                ctx,
+                "matching.blocks",
+                &[(s3, h4, w4)],
+            )?),
+            false => None,
+        };
         let mut blocks = Vec::new();
         for b in 0..2 {
             for conv in ["conv1", "conv2"] {
-                blocks.push((
-                    s3,
-                    Conv2dWeights::load(ctx, model, &format!("{P}.4.{b}.{conv}"), &s3)?,
-                ));
+                let prefix = format!("{P}.4.{b}.{conv}");
+                blocks.push(ConvLayer::load(
+                    ctx,
+                    model,
+                    &prefix,
+                    &s3,
+                    (h4, w4),
+                    scratch.as_ref(),
+                )?);
             }
         }
         let w = Weights {
@@ -140,7 +155,10 @@ impl MatchingEncoder {
         let (h2, w2, h4, w4) = (h / 2, w / 2, h / 4, w / 4);
         w_.conv0.0.flops(h, w)
             + w_.blur.0.flops(h2 - 1, w2 - 1)
-            + w_.blocks.iter().map(|(s, _)| s.flops(h4, w4)).sum::<u64>()
+            + w_.blocks
+                .iter()
+                .map(|l| l.shape().flops(h4, w4))
+                .sum::<u64>()
             + w_.conv5.0.flops(h4, w4)
             + w_.conv8.0.flops(h4, w4)
     }
@@ -176,31 +194,24 @@ impl MatchingEncoder {
             None,
             sl(&t.blur)?,
         )?;
-        // BasicBlock ×2: y = ReLU(x + BN2(conv(ReLU(BN1(conv(x)))))), BN folded.
-        let res_act = Conv2dShape {
-            act: Act::Relu,
-            ..w.blocks[1].0
-        };
+        // BasicBlock ×2: y = ReLU(x + BN2(conv(ReLU(BN1(conv(x)))))), BN folded
+        // (both convs are 3×3 64→64 + ReLU; the second adds the residual).
         let ins = [&t.blur, &t.b[1]];
         for b in 0..2 {
             let (x, mid, out) = (ins[b], &t.b[2 * b], &t.b[2 * b + 1]);
-            conv2d::record(
+            w.blocks[2 * b].record(
                 g,
                 ctx,
                 &format!("matching.block{b}.conv1"),
-                &w.blocks[2 * b].0,
-                &w.blocks[2 * b].1,
                 sl(x)?,
                 None,
                 None,
                 sl(mid)?,
             )?;
-            conv2d::record(
+            w.blocks[2 * b + 1].record(
                 g,
                 ctx,
                 &format!("matching.block{b}.conv2"),
-                &res_act,
-                &w.blocks[2 * b + 1].1,
                 sl(mid)?,
                 None,
                 Some(sl(x)?),

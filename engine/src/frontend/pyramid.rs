@@ -3,7 +3,8 @@
 
 use crate::error::Result;
 use crate::model::{HostModel, Level};
-use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Prologue, Slice};
+use crate::ops::conv2d::{Act, Conv2dShape, Prologue, Slice};
+use crate::ops::conv2d_winograd::ConvLayer;
 use crate::ops::{image, resize, view_encoding};
 use crate::vk::{CompiledGraph, Context, DType, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
@@ -14,7 +15,8 @@ const CNN: &str = "cnn2d";
 struct ConvNode {
     label: String,
     shape: Conv2dShape,
-    weights: Conv2dWeights,
+    /// Winograd where it pays (the 3×3 FPN output convs), direct otherwise.
+    layer: ConvLayer,
     prologue: Option<Prologue>,
     input: Tensor,
     residual: Option<Tensor>,
@@ -70,7 +72,7 @@ impl FeaturePyramid {
             };
             convs.push(ConvNode {
                 label: format!("pyramid.{label}"),
-                weights: Conv2dWeights::load(ctx, model, prefix, &shape)?,
+                layer: ConvLayer::load(ctx, model, prefix, &shape, (h, w), None)?,
                 shape,
                 prologue,
                 input: input.clone(),
@@ -312,12 +314,10 @@ impl FeaturePyramid {
                     cha,
                 )?;
             }
-            conv2d::record(
+            c.layer.record(
                 g,
                 ctx,
                 &c.label,
-                &c.shape,
-                &c.weights,
                 Slice::all(&c.input)?,
                 c.prologue.as_ref(),
                 c.residual.as_ref().map(Slice::all).transpose()?,

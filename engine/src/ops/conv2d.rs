@@ -66,6 +66,16 @@
 //! its 8 remaining channels.) Below 24 channels per group the generic kernel
 //! stays: 1×1 32→16 at 240×320 measured 28 vs 34 ms fast.
 //!
+//! Pixel quads (`QUAD` specialisation, `CVRECON_NO_CONV_QUADS=1` turns it
+//! off): where `hout·wout % 4 == 0` the epilogue writes (and reads the
+//! residual) 4 pixels of a channel per 64-bit access, and a 1×1 stride-1
+//! conv reads a lane's 4 pixels with one; the epilogue's bias / residual /
+//! activation choice is specialised too (`EPI`), since llvmpipe pays for
+//! branches on push-constant values. Measured: the Winograd GEMM of the
+//! RCCV fine encoder (1×1, 16 groups, K = 56, FP16) 49.2 → 32.5 ms and the
+//! direct fine 3×3 65.4 → 57.8 ms (quads, two runs a minute apart); the
+//! 64×7 fine unshared GEMM (FP32 build, K = 24) 99.0 → 80.7 ms (`EPI`).
+//!
 //! Where the fast kernel's time goes now (fine shape, same run, load 4):
 //! replacing its subgroup broadcasts by arithmetic took it from 122 to 79 ms,
 //! so the broadcasts (128 scalar ones per 1024 FMAs per lane) are the next
@@ -397,8 +407,14 @@ fn fast_plan(cout_g: usize, generic_ok: bool) -> Vec<FastPart> {
     parts
 }
 
+/// Whether the device has what conv2d_fast.comp needs (shaderInt64,
+/// subgroups of at least 8 lanes).
+pub fn fast_available(ctx: &Context) -> bool {
+    ctx.info().has(Feature::ShaderInt64) && ctx.info().subgroup_size >= 8
+}
+
 /// `CVRECON_NO_FAST_CONV=1` turns the fast path of [`Kernel::Auto`] off.
-fn fast_conv_disabled() -> bool {
+pub fn fast_conv_disabled() -> bool {
     std::env::var("CVRECON_NO_FAST_CONV").is_ok_and(|v| !v.is_empty() && v != "0")
 }
 
@@ -734,7 +750,7 @@ fn record_generic(
 
 /// Whether a dense / grouped convolution runs conv2d_fast.comp.
 fn use_fast(ctx: &Context, s: &Conv2dShape, kernel: Kernel) -> std::result::Result<bool, String> {
-    let able = ctx.info().has(Feature::ShaderInt64) && ctx.info().subgroup_size >= 8;
+    let able = fast_available(ctx);
     match kernel {
         Kernel::Generic => Ok(false),
         Kernel::Fast if !able => Err(format!(

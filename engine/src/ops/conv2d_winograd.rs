@@ -25,17 +25,29 @@
 //! are read / written 4 elements per 64-bit access where `w % 4 == 0`
 //! (other widths take scalar accesses in the same kernels).
 //!
-//! Why F(4×4) and not F(2×2): the GEMM is ~80 % of the FMA peak in its
-//! inner loop already, so only fewer FLOPs help. Same run, case-a RCCV fine
-//! encoder (3×3 56→56 at 120×160, `conv2d_bench`): direct fast kernel
-//! 57.8 ms, F(2×2) with FP16 intermediates 40.3 ms (GEMM 32.5), F(4×4)
-//! with f32 intermediates: see the README.
+//! Why F(4×4) and not F(2×2): the GEMM's inner loop already runs at ~80 %
+//! of the FMA peak (1×1 GEMM, K = 56 vs 224 in the same run: ~10 ms of
+//! fixed cost per 2400 workgroups, the rest at ~22 GFLOP/s), so only fewer
+//! FLOPs and fewer GEMM rows help. `conv2d_bench` (FP16 storage, FMA peak
+//! 28–31 GFLOP/s, direct-conv FLOPs for the GFLOP/s column):
+//!
+//! | conv | direct fast kernel | F(2×2), FP16 V/M | F(4×4), f32 V/M (in / GEMM / out) |
+//! |---|---|---|---|
+//! | RCCV fine 3×3 56→56, 120×160 | 56.4 ms (19.2 GFLOP/s) | 40.3 ms | 27.0 ms, 40.2 GFLOP/s (4.7 / 19.4 / 2.9) |
+//! | RCCV medium 3×3 72→72, 60×80 | 25.5 ms | 17.6 ms | 13.6 ms (1.9 / 6.3 + 4.1 tail / 1.5) |
+//! | RCCV coarse 3×3 112→112, 30×40 | 13.9 ms | 9.3 ms | 8.4 ms (2.3 / 5.4 / 1.2) |
+//!
+//! (F(2×2) and F(4×4) columns from two runs 10 minutes apart, the direct
+//! column from the F(4×4) run.) Errors against the f32 twin on the test
+//! shapes: FP16 storage ≤ 2.1e-3 max / 1.4e-4 mean (F(2×2) with FP16
+//! intermediates: ≤ 4.1e-3 / 3.8e-4), FP32 ≤ 3.2e-5 / 6.8e-7. FP16 M alone
+//! would give ~4.7e-2 max (a host simulation of F(4×4) on 24→64 channels),
+//! which is why M stays f32 although the M traffic bounds the 64×7 unshared
+//! conv (448 output channels, 77 MB of M per keyframe at the fine level).
 //!
 //! `CVRECON_NO_WINOGRAD=1` turns this path off where callers choose it
 //! ([`enabled`]); they then run the direct convolution.
 //!
-//! Measured (case-a RCCV, `cvrecon bench --stage rccv`, see the README):
-//! the three global-encoder convs and the unshared convs.
 
 use super::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Padding, Prologue, Slice};
 use super::{check_storage, pipeline, registry};
@@ -143,8 +155,115 @@ pub fn transform_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
     u
 }
 
+/// Tile rows and the padded tile-row stride (whole quads of tiles) of an
+/// `h × w` image.
+fn tile_grid(h: usize, w: usize) -> (usize, usize) {
+    let tws = w.div_ceil(TILE).div_ceil(TILES_PER_INVOCATION) * TILES_PER_INVOCATION;
+    (h.div_ceil(TILE), tws)
+}
+
+/// f32 scratch for V and M shared by Winograd convs that run one after
+/// another in a graph.
+#[derive(Clone)]
+pub struct WinogradScratch {
+    v: Tensor,
+    m: Tensor,
+}
+
+impl WinogradScratch {
+    /// Large enough for every `(shape, h, w)` listed.
+    pub fn for_convs(
+        ctx: &Arc<Context>,
+        name: &str,
+        convs: &[(Conv2dShape, usize, usize)],
+    ) -> Result<WinogradScratch> {
+        let (mut v, mut m) = (1, 1);
+        for (s, h, w) in convs {
+            let (th, tws) = tile_grid(*h, *w);
+            v = v.max(POSITIONS * s.cin * th * tws);
+            m = m.max(POSITIONS * s.cout * th * tws);
+        }
+        Ok(WinogradScratch {
+            v: Tensor::new(ctx, &format!("{name}.winograd_v"), &[v], DType::F32)?,
+            m: Tensor::new(ctx, &format!("{name}.winograd_m"), &[m], DType::F32)?,
+        })
+    }
+}
+
+/// Whether [`ConvLayer`] runs `s` as Winograd on this device: a supported
+/// shape with at least 16 input and output channels (below that the
+/// transforms cost more than the FLOPs saved), the fast conv path present
+/// and neither `CVRECON_NO_WINOGRAD` nor `CVRECON_NO_FAST_CONV` set.
+pub fn use_for(ctx: &Context, s: &Conv2dShape) -> bool {
+    supports(s)
+        && s.cin >= 16
+        && s.cout >= 16
+        && enabled()
+        && conv2d::fast_available(ctx)
+        && !conv2d::fast_conv_disabled()
+}
+
+/// A convolution layer of a network: Winograd where [`use_for`] says so,
+/// the direct kernels otherwise.
+pub enum ConvLayer {
+    Direct {
+        shape: Conv2dShape,
+        weights: Conv2dWeights,
+    },
+    Winograd(WinogradConv),
+}
+
+impl ConvLayer {
+    /// `<prefix>.weight` / `<prefix>.bias` of a model for `hw` inputs.
+    pub fn load(
+        ctx: &Arc<Context>,
+        model: &crate::model::HostModel,
+        prefix: &str,
+        s: &Conv2dShape,
+        hw: (usize, usize),
+        scratch: Option<&WinogradScratch>,
+    ) -> Result<ConvLayer> {
+        if use_for(ctx, s) {
+            return Ok(ConvLayer::Winograd(WinogradConv::load(
+                ctx, model, prefix, s, hw, scratch,
+            )?));
+        }
+        Ok(ConvLayer::Direct {
+            shape: *s,
+            weights: Conv2dWeights::load(ctx, model, prefix, s)?,
+        })
+    }
+
+    pub fn shape(&self) -> &Conv2dShape {
+        match self {
+            ConvLayer::Direct { shape, .. } => shape,
+            ConvLayer::Winograd(w) => w.shape(),
+        }
+    }
+
+    /// Records `output = act(conv(prologue(input)) + bias + residual)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        g: &mut Graph,
+        ctx: &Arc<Context>,
+        label: &str,
+        input: Slice<'_>,
+        prologue: Option<&Prologue>,
+        residual: Option<Slice<'_>>,
+        output: Slice<'_>,
+    ) -> Result<()> {
+        match self {
+            ConvLayer::Direct { shape, weights } => conv2d::record(
+                g, ctx, label, shape, weights, input, prologue, residual, output,
+            ),
+            ConvLayer::Winograd(w) => w.record(g, ctx, label, input, prologue, residual, output),
+        }
+    }
+}
+
 /// A Winograd convolution for one input size: transformed weights and the
-/// scratch V and M it owns.
+/// scratch V and M (its own, or views of a [`WinogradScratch`]).
 pub struct WinogradConv {
     shape: Conv2dShape,
     h: usize,
@@ -156,7 +275,8 @@ pub struct WinogradConv {
 }
 
 impl WinogradConv {
-    /// From a `[cin·9][cout]` weight and an optional bias, for `h × w` inputs.
+    /// From a `[cin·9][cout]` weight and an optional bias, for `h × w` inputs,
+    /// with scratch of its own.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         ctx: &Arc<Context>,
@@ -166,6 +286,22 @@ impl WinogradConv {
         bias: Option<&[f32]>,
         h: usize,
         w: usize,
+    ) -> Result<WinogradConv> {
+        Self::new_with(ctx, name, s, weight, bias, h, w, None)
+    }
+
+    /// [`Self::new`], with V and M in `scratch` when given (convs that run
+    /// one after another in a graph can share it: the graph orders the reuse).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_with(
+        ctx: &Arc<Context>,
+        name: &str,
+        s: &Conv2dShape,
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        h: usize,
+        w: usize,
+        scratch: Option<&WinogradScratch>,
     ) -> Result<WinogradConv> {
         if !supports(s) {
             return Err(Error::Graph {
@@ -217,15 +353,13 @@ impl WinogradConv {
             }
             None => None,
         };
-        let th = h.div_ceil(TILE);
-        let tws = w.div_ceil(TILE).div_ceil(TILES_PER_INVOCATION) * TILES_PER_INVOCATION;
-        let scratch = |what: &str, c: usize| {
-            Tensor::new(
-                ctx,
-                &format!("{name}.winograd_{what}"),
-                &[POSITIONS * c, th, tws],
-                DType::F32,
-            )
+        let (th, tws) = tile_grid(h, w);
+        let tensor = |what: &str, c: usize, shared: Option<&Tensor>| {
+            let (label, shape) = (format!("{name}.winograd_{what}"), [POSITIONS * c, th, tws]);
+            match shared {
+                Some(t) => t.view(&label, &shape),
+                None => Tensor::new(ctx, &label, &shape, DType::F32),
+            }
         };
         Ok(WinogradConv {
             shape: *s,
@@ -233,19 +367,20 @@ impl WinogradConv {
             w,
             u,
             bias,
-            v: scratch("v", s.cin)?,
-            m: scratch("m", s.cout)?,
+            v: tensor("v", s.cin, scratch.map(|sc| &sc.v))?,
+            m: tensor("m", s.cout, scratch.map(|sc| &sc.m))?,
         })
     }
 
-    /// `<prefix>.weight` `[cin·9][cout]` and `<prefix>.bias` (if present) of a model.
+    /// `<prefix>.weight` `[cin·9][cout]` and `<prefix>.bias` (if present) of a
+    /// model, with V and M in `scratch` when given.
     pub fn load(
         ctx: &Arc<Context>,
         model: &crate::model::HostModel,
         prefix: &str,
         s: &Conv2dShape,
-        h: usize,
-        w: usize,
+        (h, w): (usize, usize),
+        scratch: Option<&WinogradScratch>,
     ) -> Result<WinogradConv> {
         let wt = model.get(&format!("{prefix}.weight"), &[s.cin * 9, s.cout])?;
         let bias_name = format!("{prefix}.bias");
@@ -253,7 +388,7 @@ impl WinogradConv {
             Some(_) => Some(model.get(&bias_name, &[s.cout])?),
             None => None,
         };
-        Self::new(
+        Self::new_with(
             ctx,
             prefix,
             s,
@@ -261,6 +396,7 @@ impl WinogradConv {
             bias.as_ref().map(|b| &b.data[..]),
             h,
             w,
+            scratch,
         )
     }
 

@@ -681,6 +681,31 @@ impl Tensor {
         })
     }
 
+    /// Same buffer, its first `numel(shape)` elements in another shape (a
+    /// scratch tensor shared by ops of different sizes).
+    pub fn view(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let n = checked_numel(name, shape)?;
+        if n > self.numel() || self.blocks.is_some() {
+            return Err(Error::tensor(
+                &self.name,
+                format!(
+                    "cannot hold a view {name} {shape:?} ({n} elements; it has {}{})",
+                    self.numel(),
+                    if self.blocks.is_some() {
+                        ", column-blocked"
+                    } else {
+                        ""
+                    }
+                ),
+            ));
+        }
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            name: name.to_string(),
+            ..self.clone()
+        })
+    }
+
     pub fn is_float(&self) -> bool {
         self.dtype.is_float()
     }
