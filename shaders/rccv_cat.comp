@@ -7,6 +7,9 @@
 // part of the contextual compensation (§4.3). (A level at the CV's own
 // size is a plain buffer copy instead, engine/src/rccv.rs.)
 //
+// Planes [plane0, plane0 + planes) are written (the fine level needs only
+// the last CV channel: its contextual taps read the CV itself).
+//
 // An invocation writes 4 consecutive pixels of a row: 4 gathered loads and,
 // where w % 4 == 0, one 64-bit store (llvmpipe runs every access as a
 // per-lane loop).
@@ -16,7 +19,7 @@ layout(local_size_x = 64) in;
 layout(std430, binding = 0) readonly buffer Cv { STORE_T cv[]; };
 layout(std430, binding = 1) writeonly buffer Cat { STORE_T cat[]; };
 layout(std430, binding = 2) writeonly buffer CatQ { uint64_t catq[]; };
-layout(push_constant) uniform Push { uint d; uint c; uint h; uint w; uint cv_h; uint cv_w; uint _p0; uint _p1; } p;
+layout(push_constant) uniform Push { uint d; uint c; uint h; uint w; uint cv_h; uint cv_w; uint plane0; uint planes; } p;
 
 #ifdef STORAGE_F32
 #define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = packUint2x32(floatBitsToUint(v_.xy)); \
@@ -30,12 +33,13 @@ uint src_x(uint x, float sw) { return min(uint(floor(float(x) * sw)), p.cv_w - 1
 void main() {
     uint i = gl_GlobalInvocationID.x;
     uint wq = (p.w + 3u) / 4u;
-    uint rows = p.c * p.d * p.h;
+    uint rows = p.planes * p.h;
     if (i >= rows * wq) return;
-    uint row = i / wq;            // plane * h + y
-    uint x0 = (i - row * wq) * 4u;
-    uint plane = row / p.h;
-    uint y = row - plane * p.h;
+    uint r = i / wq;              // (plane - plane0) * h + y
+    uint x0 = (i - r * wq) * 4u;
+    uint plane = p.plane0 + r / p.h;
+    uint y = r - (r / p.h) * p.h;
+    uint row = plane * p.h + y;
     uint sy = min(uint(floor(float(y) * (float(p.cv_h) / float(p.h)))), p.cv_h - 1u);
     float sw = float(p.cv_w) / float(p.w);
     uint src = plane * p.cv_h * p.cv_w + sy * p.cv_w;

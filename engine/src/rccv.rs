@@ -50,7 +50,9 @@ pub struct RccvPush {
     pub w: u32,
     pub cv_h: u32,
     pub cv_w: u32,
-    pub _pad: [u32; 2],
+    /// rccv_cat: the planes `[plane0, plane0 + planes)` of the C·D it resizes.
+    pub plane0: u32,
+    pub planes: u32,
 }
 const _: () = assert!(std::mem::size_of::<RccvPush>() == 32);
 
@@ -74,12 +76,14 @@ const WINO_RAY_ACCESS: [Access; 6] = [
     Access::Write,
     Access::Write,
 ];
-const WINO_CTX_ACCESS: [Access; 8] = [
+const WINO_CTX_ACCESS: [Access; 10] = [
     Access::Read,
     Access::Read,
     Access::Read,
     Access::Write,
     Access::Write,
+    Access::Read,
+    Access::Read,
     Access::Read,
     Access::Read,
     Access::Read,
@@ -279,6 +283,13 @@ impl RccvStage {
             .sum()
     }
 
+    /// Whether a level is the CV nearest-upsampled exactly 2× (§4.1 at the
+    /// fine level): its contextual taps then read the CV directly
+    /// (shaders/rccv_wino_out.comp, UP2).
+    fn up2(&self, l: &LevelStage) -> bool {
+        (l.h, l.w) == (2 * self.cv_h, 2 * self.cv_w)
+    }
+
     /// Chooses the keyframe slot written by the next submit.
     pub fn set_slot(&self, v: u32) -> Result<()> {
         if v as usize >= self.views {
@@ -317,6 +328,16 @@ impl RccvStage {
             let name = l.level.name();
             let hw = l.h * l.w;
             let elem = f.dtype().size() as u64;
+            let cd = self.c * self.d;
+            let winograd = matches!(l.convs, Convs::Winograd { .. });
+            // Only the Winograd contextual epilogue of a level that is not an
+            // exact 2x upsampling of the CV reads the resized planes of every
+            // CV channel; the encoder reads the last channel's.
+            let up2 = self.up2(l);
+            let plane0 = match winograd && !up2 {
+                true => 0,
+                false => cd - self.d,
+            };
             let push = RccvPush {
                 d: self.d as u32,
                 c: self.c as u32,
@@ -324,16 +345,16 @@ impl RccvStage {
                 w: l.w as u32,
                 cv_h: self.cv_h as u32,
                 cv_w: self.cv_w as u32,
-                _pad: [0; 2],
+                plane0: plane0 as u32,
+                planes: (cd - plane0) as u32,
             };
-            let cd = self.c * self.d;
             let planes = Binding::range(l.cat.buffer(), 0, (cd * hw) as u64 * elem);
             if (l.h, l.w) == (self.cv_h, self.cv_w) {
                 // §4.1 is the identity at the CV's own size.
                 let src = Binding::range(cv.buffer(), 0, (cd * hw) as u64 * elem);
                 g.copy(&format!("rccv.{name}.cat"), src, planes)?;
             } else {
-                let quads = (cd * l.h * l.w.div_ceil(4)) as u64;
+                let quads = ((cd - plane0) * l.h * l.w.div_ceil(4)) as u64;
                 g.dispatch(
                     &format!("rccv.{name}.cat"),
                     &cat_p,
@@ -391,7 +412,16 @@ impl RccvStage {
                     wp.d = self.d as u32;
                     wp.cvc = self.c as u32;
                     let [vec_x] = fconv.spec();
-                    let spec = [vec_x, (1, SpecValue::U32(self.c as u32))];
+                    let up2_mode = match (up2, self.cv_w % 4 == 0) {
+                        (false, _) => 0,
+                        (true, false) => 1,
+                        (true, true) => 2,
+                    };
+                    let spec = [
+                        vec_x,
+                        (1, SpecValue::U32(self.c as u32)),
+                        (2, SpecValue::U32(up2_mode)),
+                    ];
                     let ctx_p = pipeline::<WinoPush>(
                         ctx,
                         &registry::RCCV_WINO_CTX,
@@ -410,6 +440,8 @@ impl RccvStage {
                             (&l.cat).into(),
                             (&l.cat).into(),
                             (&l.wcv).into(),
+                            cv.into(),
+                            cv.into(),
                         ],
                         &wp,
                         fconv.dispatch(self.d * self.c, ctx_p.workgroup_size()[0]),

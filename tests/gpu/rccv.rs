@@ -164,7 +164,19 @@ fn twin(
 #[test]
 fn rccv_matches_cpu_twin_on_odd_sizes() {
     let Some(model) = case_a_model() else { return };
+    // A fine level that is not 2x the CV: every level reads resized planes.
     let sizes = [(13, 17), (27, 37), (50, 71)];
+    twin(
+        "32x1",
+        model,
+        StorageMode::F32,
+        sizes,
+        (23, 31),
+        (1e-4, 1e-5),
+    );
+    // Fine at exactly 2x the CV: its contextual taps read the CV itself
+    // (31 columns: scalar reads).
+    let sizes = [(13, 17), (27, 37), (46, 62)];
     twin(
         "32x1",
         model,
@@ -196,7 +208,8 @@ fn rccv_matches_cpu_twin_multichannel() {
     cfg.depth_planes = 16;
     cfg.cv_channels = 3;
     let model = demo::seeded_weights(&cfg, demo::DEFAULT_MODEL_SEED).unwrap();
-    let sizes = [(10, 16), (19, 24), (21, 30)];
+    // Coarse and medium resized, fine exactly 2x the CV (16 columns: quads).
+    let sizes = [(10, 16), (19, 24), (24, 32)];
     twin(
         "16x3",
         &model,
