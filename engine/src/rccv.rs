@@ -24,7 +24,10 @@
 //! in shaders/rccv_wino_out.comp: the encoder's writes F_cr straight into
 //! the compact `ray` layout and F'_ℓ into `genc`; the unshared conv's adds
 //! the bias and the per-group CV taps and writes `ctx`. Nothing else
-//! touches memory. `CVRECON_NO_WINOGRAD=1` (or a device without the fast
+//! touches memory. At a level that is the CV's exact 2× nearest upsampling
+//! (fine) the CV taps are 2×2 taps on the CV itself with merged weights
+//! (4 instead of 9 multiply-adds), and `rccv_cat` resizes only the last
+//! channel (the encoder's); elsewhere it resizes every CV channel. `CVRECON_NO_WINOGRAD=1` (or a device without the fast
 //! conv path) runs the direct convs and `rccv_pack` (shaders/rccv_pack.comp)
 //! instead, which adds the CV part and writes both layouts.
 //!
