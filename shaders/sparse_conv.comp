@@ -34,6 +34,8 @@ layout(local_size_x = 64) in;
 // SPIR-V reflection takes no spec-constant array lengths).
 layout(constant_id = 0) const uint TM = 8;
 layout(constant_id = 1) const uint TN4 = 2;
+// The push block's flags, specialised (map mode and epilogue branches fold).
+layout(constant_id = 2) const uint FLAGS_SPEC = 0u;
 #define TM_MAX 8
 #define TN4_MAX 2
 #define B_MAP 1
@@ -117,7 +119,8 @@ void main() {
     }
     uint o40 = gl_WorkGroupID.z * TN4;
     uint cout4 = p.cout / 4u;
-    uint mode = p.flags >> 8;
+    uint flags = FLAGS_SPEC;   // (see SPEC_LOCALS in common.glsl)
+    uint mode = flags >> 8;
     vec4 acc[TM_MAX][TN4_MAX];
     for (uint m = 0u; m < TM; ++m) {
         for (uint t = 0u; t < TN4; ++t) {
@@ -198,13 +201,13 @@ void main() {
             uint j = j0 + m;
             if (j < n) {
                 vec4 v = acc[m][t];
-                if ((p.flags & F_BIAS) != 0u) {
+                if ((flags & F_BIAS) != 0u) {
                     v += bias[o4];
                 }
-                if ((p.flags & F_RES) != 0u) {
+                if ((flags & F_RES) != 0u) {
                     v += (res_ld(rbk, seg_index(j, rc, p.res_stride) / 4u));
                 }
-                if ((p.flags & F_RELU) != 0u) {
+                if ((flags & F_RELU) != 0u) {
                     v = max(v, vec4(0.0));
                 }
                 outv_st(ob, seg_index(j, oc, p.out_stride) / 4u, v);

@@ -371,7 +371,16 @@ pub fn record(
             Bind::Blocks(out.t, Access::Write),
         ],
     );
-    let spec = [(0, SpecValue::U32(tile)), (1, SpecValue::U32(tn4))];
+    // The map mode and the epilogue flags are specialised too: llvmpipe pays
+    // for branches on push-constant values in the per-offset loop (sparse-a,
+    // `sparse_bench`, same machine state: coarse / medium / fine 1250 / 359 /
+    // 253 ms -> 1235 / 347 / 223–230 ms; fine scaling at 92,933 voxels
+    // 1859 -> 1760–1806 ms).
+    let spec = [
+        (0, SpecValue::U32(tile)),
+        (1, SpecValue::U32(tn4)),
+        (2, SpecValue::U32(flags)),
+    ];
     let p = pipeline::<ConvPush>(&ctx, shader, &access, &spec)?;
     let lanes = p.workgroup_size()[0];
     let z = w.cout as u32 / (4 * tn4);
