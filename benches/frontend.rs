@@ -42,10 +42,8 @@ fn stages(c: &mut Criterion) {
     // configurations; the 2D features do not depend on D and C.
     for (d, cvc) in [(32, 1), (64, 7)] {
         let seed = cvrecon_tools::demo::DEFAULT_MODEL_SEED;
-        let mut mc = cvrecon_tools::demo::demo_config(seed, StorageDtype::F32);
-        mc.depth_planes = d;
-        mc.cv_channels = cvc;
-        let m = cvrecon_tools::demo::seeded_weights(&mc, seed).expect("seeded model");
+        let m = cvrecon_tools::demo::seeded_model_dxc(seed, StorageDtype::F32, d, cvc)
+            .expect("seeded model");
         let cv = CostVolume::new(
             &ctx,
             CostVolumeConfig {

@@ -17,7 +17,7 @@
 // X_SCALAR: inputs whose stride, column or cin is not a multiple of 4 (the
 // 137- / 73-channel UNet inputs) are read one channel at a time.
 //
-// Map modes (flags >> 8):
+// Map modes (FLAGS_SPEC >> 8):
 //   0 table:    src(j, k) = map[j * kvol + k] (SP_NONE = no input)
 //   1 identity: src(j, 0) = j (1x1 convs)
 //   2 single:   map[2j] = src, map[2j + 1] = the one offset k with an input
@@ -34,7 +34,7 @@ layout(local_size_x = 64) in;
 // SPIR-V reflection takes no spec-constant array lengths).
 layout(constant_id = 0) const uint TM = 8;
 layout(constant_id = 1) const uint TN4 = 2;
-// The push block's flags, specialised (map mode and epilogue branches fold).
+// Map mode (<< 8) and epilogue flags, specialised so their branches fold.
 layout(constant_id = 2) const uint FLAGS_SPEC = 0u;
 #define TM_MAX 8
 #define TN4_MAX 2
@@ -69,7 +69,6 @@ layout(push_constant) uniform Push {
     uint out_col;
     uint res_stride;
     uint res_col;
-    uint flags;
     uint map_stride;
 } p;
 

@@ -138,6 +138,11 @@ fn time_stage(
         gflop,
         top_nodes: vec![],
     };
+    // CVRECON_BENCH_NODES: how many of the slowest dispatches to list (default 5).
+    let keep = std::env::var("CVRECON_BENCH_NODES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5);
     for _ in 0..iters.max(1) {
         let t0 = Instant::now();
         let nodes = run()?;
@@ -145,11 +150,6 @@ fn time_stage(
         let (ms, mut nodes) = gpu_total(nodes);
         r.gpu_ms.push(ms);
         nodes.sort_by(|a, b| b.nanos.total_cmp(&a.nanos));
-        // CVRECON_BENCH_NODES: how many of the slowest dispatches to list (default 5).
-        let keep = std::env::var("CVRECON_BENCH_NODES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(5);
         nodes.truncate(keep);
         r.top_nodes = nodes;
     }

@@ -51,13 +51,12 @@ fn parse_dxc(s: &str) -> std::result::Result<(usize, usize), String> {
 /// Loads the model of the arguments (see [`load_model`]).
 pub fn load_model_of(args: &SceneArgs) -> Result<HostModel> {
     match (args.model.as_deref(), args.seeded) {
-        (None, Some((d, c))) => {
-            let seed = cvrecon_tools::demo::DEFAULT_MODEL_SEED;
-            let mut cfg = cvrecon_tools::demo::demo_config(seed, StorageDtype::F32);
-            cfg.depth_planes = d;
-            cfg.cv_channels = c;
-            cvrecon_tools::demo::seeded_weights(&cfg, seed)
-        }
+        (None, Some((d, c))) => cvrecon_tools::demo::seeded_model_dxc(
+            cvrecon_tools::demo::DEFAULT_MODEL_SEED,
+            StorageDtype::F32,
+            d,
+            c,
+        ),
         (path, _) => load_model(path),
     }
 }

@@ -114,6 +114,8 @@ enum Convs {
     /// Winograd F(4×4, 3×3) with the RCCV epilogues.
     Winograd {
         enc: WinogradConv,
+        /// The encoder's folded-BN bias (checked present at construction).
+        enc_bias: Tensor,
         fconv: WinogradConv,
     },
     /// Direct convs, then `rccv_pack`; `yf` holds the F'_ℓ part.
@@ -148,15 +150,21 @@ impl RccvStage {
     ) -> Result<RccvStage> {
         let cfg = model.config();
         let (d, c) = (cfg.depth_planes, cfg.cv_channels);
-        let winograd = conv2d::fast_available(ctx) && conv2d_winograd::enabled();
-        // One V / M scratch for all six Winograd convs (they run in sequence).
-        let mut plan = Vec::new();
-        for (li, level) in Level::ALL.into_iter().enumerate() {
-            let (h, w) = sizes[li];
+        let winograd = conv2d_winograd::available(ctx);
+        // Per level: the global encoder's and the unshared conv's F' part.
+        let shapes = Level::ALL.map(|level| {
             let cha = cfg.cha(level);
-            plan.push((Conv2dShape::same(d + cha, d + cha, 3, 1), h, w));
-            plan.push((Conv2dShape::same(cha, d * c, 3, 1), h, w));
-        }
+            (
+                Conv2dShape::same(d + cha, d + cha, 3, 1).act(Act::Leaky(0.2)),
+                Conv2dShape::same(cha, d * c, 3, 1),
+            )
+        });
+        // One V / M scratch for all six Winograd convs (they run in sequence).
+        let plan: Vec<_> = shapes
+            .iter()
+            .zip(sizes)
+            .flat_map(|(&(e, f), (h, w))| [(e, h, w), (f, h, w)])
+            .collect();
         let scratch = match winograd {
             true => Some(WinogradScratch::for_convs(ctx, "rccv", &plan)?),
             false => None,
@@ -166,13 +174,12 @@ impl RccvStage {
             let (h, w) = sizes[li];
             let cha = cfg.cha(level);
             let name = level.name();
-            let enc_shape = Conv2dShape::same(d + cha, d + cha, 3, 1).act(Act::Leaky(0.2));
+            let (enc_shape, f_shape) = shapes[li];
             let enc_prefix = format!("cv_global_encoder.{name}.0");
             // Split the grouped weight [(cha + C)·9, D·C] into its F' rows and CV rows.
             let wname = format!("unshared_conv.{name}.weight");
             let wt = model.get(&wname, &[(cha + c) * 9, d * c])?;
             let split = cha * 9 * d * c;
-            let f_shape = Conv2dShape::same(cha, d * c, 3, 1);
             let storage = ctx.storage().dtype();
             let act = |n: &str, shape: &[usize]| {
                 Tensor::activation(ctx, &format!("rccv.{name}.{n}"), shape)
@@ -186,12 +193,12 @@ impl RccvStage {
                     (h, w),
                     scratch.as_ref(),
                 )?;
-                if enc.bias().is_none() {
-                    return Err(Error::invalid(
+                let enc_bias = enc.bias().cloned().ok_or_else(|| {
+                    Error::invalid(
                         &enc_prefix,
                         "the global encoder needs its folded BN bias".to_string(),
-                    ));
-                }
+                    )
+                })?;
                 let fconv = WinogradConv::new_with(
                     ctx,
                     &format!("{wname}[F']"),
@@ -202,7 +209,11 @@ impl RccvStage {
                     w,
                     scratch.as_ref(),
                 )?;
-                Convs::Winograd { enc, fconv }
+                Convs::Winograd {
+                    enc,
+                    enc_bias,
+                    fconv,
+                }
             } else {
                 let enc = Conv2dWeights::load(ctx, model, &enc_prefix, &enc_shape)?;
                 let fconv = Conv2dWeights {
@@ -380,7 +391,11 @@ impl RccvStage {
             let fconv_in = Slice::channels(&l.genc, self.d, l.cha)?;
             let slot = Binding::range(self.slot.buffer(), 0, 4);
             match &l.convs {
-                Convs::Winograd { enc, fconv } => {
+                Convs::Winograd {
+                    enc,
+                    enc_bias,
+                    fconv,
+                } => {
                     let label = format!("rccv.{name}.global_encoder");
                     enc.record_products(g, ctx, &label, enc_in, None)?;
                     let mut wp: WinoPush = enc.push(self.d + l.cha);
@@ -392,15 +407,12 @@ impl RccvStage {
                         &WINO_RAY_ACCESS,
                         &enc.spec(),
                     )?;
-                    let ebias = enc.bias().ok_or_else(|| {
-                        Error::invalid(&label, "the global encoder has no bias".to_string())
-                    })?;
                     g.dispatch(
                         &format!("{label}.epilogue"),
                         &ray_p,
                         &[
                             enc.products().into(),
-                            ebias.into(),
+                            enc_bias.into(),
                             slot.clone(),
                             (&l.ray).into(),
                             (&l.genc).into(),

@@ -2,7 +2,7 @@
 
 use crate::common::*;
 use cvrecon_engine::ops::conv2d::{
-    self, Act, Conv2dShape, Conv2dWeights, HostConv, Padding, Prologue, Slice,
+    self, Act, Conv2dShape, Conv2dWeights, HostConv, Io, Padding, Prologue, Slice,
 };
 use cvrecon_engine::ops::conv2d_winograd::{self, WinogradConv, WinogradScratch};
 use cvrecon_engine::ops::round_f16;
@@ -105,8 +105,10 @@ fn run_with(storage: StorageMode, c: &Case, seed: u64, path: Path) {
         Path::Winograd => {
             let b = c.bias.then_some(&bias[..]);
             let wc = WinogradConv::new(ctx, c.name, s, &wts, b, c.h, c.w).unwrap();
-            wc.record(&mut g, ctx, c.name, input, pro.as_ref(), residual, output)
-                .unwrap();
+            let io = Io::new(input, output)
+                .prologue(pro.as_ref())
+                .residual(residual);
+            wc.record(&mut g, ctx, c.name, io).unwrap();
             match storage {
                 StorageMode::F16 => conv2d_winograd::TOLERANCE_F16,
                 StorageMode::F32 => conv2d_winograd::TOLERANCE_F32,
@@ -474,9 +476,9 @@ fn conv2d_winograd_shared_scratch() {
     let tb = Tensor::activation(ctx, "yb", &[sb.cout, h, w]).unwrap();
     let mut g = Graph::new("shared-scratch");
     let all = |t| Slice::all(t).unwrap();
-    ca.record(&mut g, ctx, "a", all(&tx), None, None, all(&ta))
+    ca.record(&mut g, ctx, "a", Io::new(all(&tx), all(&ta)))
         .unwrap();
-    cb.record(&mut g, ctx, "b", all(&ta), None, None, all(&tb))
+    cb.record(&mut g, ctx, "b", Io::new(all(&ta), all(&tb)))
         .unwrap();
     g.compile(ctx).unwrap().run().unwrap();
     let (mx, mn) = conv2d_winograd::TOLERANCE_F32;
@@ -686,7 +688,7 @@ fn conv2d_bench() {
                     Path::Winograd => wc
                         .as_ref()
                         .unwrap()
-                        .record(&mut g, &ctx, &label, input, None, None, output)
+                        .record(&mut g, &ctx, &label, Io::new(input, output))
                         .unwrap(),
                 }
             }

@@ -8,11 +8,11 @@ use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions, GlobalTsd
 use cvrecon_engine::mesh::Mesh;
 use cvrecon_engine::pipeline::ReconstructOptions;
 use cvrecon_engine::preview::preview_name;
-use cvrecon_engine::scene::{self, KeyframeOptions, LoadOptions, Scene, SourceOptions};
+use cvrecon_engine::scene::{self, KeyframeOptions, SourceOptions};
 use cvrecon_engine::sparse_tsdf::SparseTsdf;
 use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
-use cvrecon_tools::demo::{self, DemoOptions};
+use cvrecon_tools::demo;
 use std::collections::HashMap;
 
 #[test]
@@ -117,13 +117,7 @@ fn close_meshes(what: &str, got: &Mesh, want: &Mesh, tol: f32) {
 #[test]
 fn demo_two_fragments_one_tile() {
     let dir = std::env::temp_dir().join(format!("cvrecon-frag-{}", std::process::id()));
-    let demo_scene = demo::render_scene(&DemoOptions {
-        frames: 10,
-        ..DemoOptions::with_size(320, 256)
-    })
-    .unwrap();
-    let json = demo::write_scene(&dir, &demo_scene).unwrap();
-    let scene = Scene::load(&json, &LoadOptions::default()).unwrap();
+    let scene = demo_scene_320x256(&dir);
     let model = demo::seeded_model(
         demo::DEFAULT_MODEL_SEED,
         cvrecon_engine::model::StorageDtype::F32,

@@ -37,6 +37,20 @@ fn segments_or_loop_neighbours(poly: &[u8], a: u8, b: u8) -> bool {
     })
 }
 
+/// A tube tiling keeps each edge of every loop once, in its direction.
+fn assert_tube_keeps_loop_edges(ci: usize, tris: &[[u8; 3]], polygons: &[Vec<u8>]) {
+    for p in polygons {
+        for i in 0..p.len() {
+            let (a, b) = (p[i], p[(i + 1) % p.len()]);
+            let n = tris
+                .iter()
+                .filter(|tr| (0..3).any(|k| tr[k] == a && tr[(k + 1) % 3] == b))
+                .count();
+            assert_eq!(n, 1, "case {ci}: tube edge {a}->{b}");
+        }
+    }
+}
+
 #[test]
 fn mesh_table_properties() {
     let t = case_table();
@@ -235,17 +249,7 @@ fn mesh_table_properties() {
             );
             assert_eq!(v41.plain, t.cases[ci].triangles);
             assert_eq!(v42.plain.len(), 6);
-            for p in &t.cases[ci].polygons {
-                for i in 0..p.len() {
-                    let (a, b) = (p[i], p[(i + 1) % p.len()]);
-                    let n = v42
-                        .plain
-                        .iter()
-                        .filter(|tr| (0..3).any(|k| tr[k] == a && tr[(k + 1) % 3] == b))
-                        .count();
-                    assert_eq!(n, 1, "case {ci}: tube edge {a}->{b}");
-                }
-            }
+            assert_tube_keeps_loop_edges(ci, &v42.plain, &t.cases[ci].polygons);
             nvar += 2;
             continue;
         }
@@ -257,17 +261,7 @@ fn mesh_table_properties() {
             // 10.1.2: an 8-triangle tube keeping each loop edge once.
             let tube = &variants[first[ci] as usize + 4];
             assert_eq!(tube.plain.len(), 8);
-            for p in &t.cases[ci].polygons {
-                for i in 0..p.len() {
-                    let (a, b) = (p[i], p[(i + 1) % p.len()]);
-                    let n = tube
-                        .plain
-                        .iter()
-                        .filter(|tr| (0..3).any(|k| tr[k] == a && tr[(k + 1) % 3] == b))
-                        .count();
-                    assert_eq!(n, 1, "case {ci}: tube edge {a}->{b}");
-                }
-            }
+            assert_tube_keeps_loop_edges(ci, &tube.plain, &t.cases[ci].polygons);
             nvar += 1;
         }
         for j in 0..(1u8 << amb.count_ones()) {

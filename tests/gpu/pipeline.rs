@@ -5,18 +5,12 @@ use crate::common::*;
 use cvrecon_engine::mesh::{read_ply, write_ply};
 use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
 use cvrecon_engine::scene::{LoadOptions, Scene};
-use cvrecon_tools::demo::{self, DemoOptions};
+use cvrecon_tools::demo;
 
 #[test]
 fn demo_scene_to_mesh_one_tile() {
     let dir = std::env::temp_dir().join(format!("cvrecon-e2e-{}", std::process::id()));
-    let demo_scene = demo::render_scene(&DemoOptions {
-        frames: 10,
-        ..DemoOptions::with_size(320, 256)
-    })
-    .unwrap();
-    let json = demo::write_scene(&dir, &demo_scene).unwrap();
-    let scene = Scene::load(&json, &LoadOptions::default()).unwrap();
+    let scene = demo_scene_320x256(&dir);
     let model = demo::seeded_model(
         demo::DEFAULT_MODEL_SEED,
         cvrecon_engine::model::StorageDtype::F32,
@@ -192,20 +186,14 @@ fn case_a_teacher_forced_one_tile() {
 #[test]
 fn demo_one_tile_released_64x7() {
     let dir = std::env::temp_dir().join(format!("cvrecon-e2e-64x7-{}", std::process::id()));
-    let demo_scene = demo::render_scene(&DemoOptions {
-        frames: 10,
-        ..DemoOptions::with_size(320, 256)
-    })
-    .unwrap();
-    let json = demo::write_scene(&dir, &demo_scene).unwrap();
-    let scene = Scene::load(&json, &LoadOptions::default()).unwrap();
-    let mut cfg = demo::demo_config(
+    let scene = demo_scene_320x256(&dir);
+    let model = demo::seeded_model_dxc(
         demo::DEFAULT_MODEL_SEED,
         cvrecon_engine::model::StorageDtype::F32,
-    );
-    cfg.depth_planes = 64;
-    cfg.cv_channels = 7;
-    let model = demo::seeded_weights(&cfg, demo::DEFAULT_MODEL_SEED).unwrap();
+        64,
+        7,
+    )
+    .unwrap();
     let gpu = Gpu::new();
     // The worst case of one tile (every voxel kept), whatever these weights keep.
     let n_c = 24 * 24 * 12;

@@ -201,13 +201,13 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
 #[test]
 fn rccv_matches_cpu_twin_multichannel() {
     use cvrecon_tools::demo;
-    let mut cfg = demo::demo_config(
+    let model = demo::seeded_model_dxc(
         demo::DEFAULT_MODEL_SEED,
         cvrecon_engine::model::StorageDtype::F32,
-    );
-    cfg.depth_planes = 16;
-    cfg.cv_channels = 3;
-    let model = demo::seeded_weights(&cfg, demo::DEFAULT_MODEL_SEED).unwrap();
+        16,
+        3,
+    )
+    .unwrap();
     // Coarse and medium resized, fine exactly 2x the CV (16 columns: quads).
     let sizes = [(10, 16), (19, 24), (24, 32)];
     twin(

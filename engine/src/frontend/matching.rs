@@ -2,7 +2,7 @@
 
 use crate::error::Result;
 use crate::model::HostModel;
-use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Padding, Prologue, Slice};
+use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Io, Padding, Prologue, Slice};
 use crate::ops::conv2d_winograd::{self, ConvLayer, WinogradScratch};
 use crate::ops::{image, norm, pool};
 use crate::vk::{CompiledGraph, Context, DType, Graph, ParamBuffer, Tensor};
@@ -197,26 +197,15 @@ impl MatchingEncoder {
         // BasicBlock ×2: y = ReLU(x + BN2(conv(ReLU(BN1(conv(x)))))), BN folded
         // (both convs are 3×3 64→64 + ReLU; the second adds the residual).
         let ins = [&t.blur, &t.b[1]];
-        for b in 0..2 {
-            let (x, mid, out) = (ins[b], &t.b[2 * b], &t.b[2 * b + 1]);
-            w.blocks[2 * b].record(
-                g,
-                ctx,
-                &format!("matching.block{b}.conv1"),
-                sl(x)?,
-                None,
-                None,
-                sl(mid)?,
-            )?;
-            w.blocks[2 * b + 1].record(
-                g,
-                ctx,
-                &format!("matching.block{b}.conv2"),
-                sl(mid)?,
-                None,
-                Some(sl(x)?),
-                sl(out)?,
-            )?;
+        for (b, x) in ins.into_iter().enumerate() {
+            let (mid, out) = (&t.b[2 * b], &t.b[2 * b + 1]);
+            let (conv1, conv2) = (
+                format!("matching.block{b}.conv1"),
+                format!("matching.block{b}.conv2"),
+            );
+            w.blocks[2 * b].record(g, ctx, &conv1, Io::new(sl(x)?, sl(mid)?))?;
+            let io = Io::new(sl(mid)?, sl(out)?).residual(Some(sl(x)?));
+            w.blocks[2 * b + 1].record(g, ctx, &conv2, io)?;
         }
         conv2d::record(
             g,

@@ -3,7 +3,7 @@
 
 use crate::error::Result;
 use crate::model::{HostModel, Level};
-use crate::ops::conv2d::{Act, Conv2dShape, Prologue, Slice};
+use crate::ops::conv2d::{Act, Conv2dShape, Io, Prologue, Slice};
 use crate::ops::conv2d_winograd::ConvLayer;
 use crate::ops::{image, resize, view_encoding};
 use crate::vk::{CompiledGraph, Context, DType, Graph, ParamBuffer, Tensor};
@@ -14,7 +14,6 @@ const CNN: &str = "cnn2d";
 /// One conv node: shape, weights, input, optional residual, output.
 struct ConvNode {
     label: String,
-    shape: Conv2dShape,
     /// Winograd where it pays (the 3×3 FPN output convs), direct otherwise.
     layer: ConvLayer,
     prologue: Option<Prologue>,
@@ -73,7 +72,6 @@ impl FeaturePyramid {
             convs.push(ConvNode {
                 label: format!("pyramid.{label}"),
                 layer: ConvLayer::load(ctx, model, prefix, &shape, (h, w), None)?,
-                shape,
                 prologue,
                 input: input.clone(),
                 residual,
@@ -274,7 +272,7 @@ impl FeaturePyramid {
     pub fn flops(&self) -> u64 {
         self.convs
             .iter()
-            .map(|c| c.shape.flops(c.hw_in.0, c.hw_in.1))
+            .map(|c| c.layer.shape().flops(c.hw_in.0, c.hw_in.1))
             .sum()
     }
 
@@ -294,7 +292,7 @@ impl FeaturePyramid {
                 }
             }
             let out = match c.out_slice {
-                Some(off) => Slice::channels(&c.output, off, c.shape.cout)?,
+                Some(off) => Slice::channels(&c.output, off, c.layer.shape().cout)?,
                 None => Slice::all(&c.output)?,
             };
             if c.label.starts_with("pyramid.view_embedder") {
@@ -303,7 +301,7 @@ impl FeaturePyramid {
                     .iter()
                     .position(|t| t.buffer().raw() == c.input.buffer().raw())
                     .unwrap_or(0);
-                let cha = c.shape.cout;
+                let cha = c.layer.shape().cout;
                 view_encoding::record(
                     g,
                     ctx,
@@ -314,15 +312,10 @@ impl FeaturePyramid {
                     cha,
                 )?;
             }
-            c.layer.record(
-                g,
-                ctx,
-                &c.label,
-                Slice::all(&c.input)?,
-                c.prologue.as_ref(),
-                c.residual.as_ref().map(Slice::all).transpose()?,
-                out,
-            )?;
+            let io = Io::new(Slice::all(&c.input)?, out)
+                .prologue(c.prologue.as_ref())
+                .residual(c.residual.as_ref().map(Slice::all).transpose()?);
+            c.layer.record(g, ctx, &c.label, io)?;
         }
         Ok(())
     }

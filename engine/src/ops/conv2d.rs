@@ -476,12 +476,33 @@ pub fn record_with(
     record_in(g, ctx, mode, label, s, weights, io, kernel)
 }
 
-/// A convolution's tensors.
-pub(crate) struct Io<'a> {
+/// A convolution's tensors: `output = act(conv(prologue(input)) + bias + residual)`.
+#[derive(Clone, Copy)]
+pub struct Io<'a> {
     pub input: Slice<'a>,
     pub prologue: Option<&'a Prologue>,
     pub residual: Option<Slice<'a>>,
     pub output: Slice<'a>,
+}
+
+impl<'a> Io<'a> {
+    /// `input` → `output`, no prologue, no residual.
+    pub fn new(input: Slice<'a>, output: Slice<'a>) -> Io<'a> {
+        Io {
+            input,
+            prologue: None,
+            residual: None,
+            output,
+        }
+    }
+    pub fn prologue(mut self, p: Option<&'a Prologue>) -> Self {
+        self.prologue = p;
+        self
+    }
+    pub fn residual(mut self, r: Option<Slice<'a>>) -> Self {
+        self.residual = r;
+        self
+    }
 }
 
 /// [`record_with`] for the kernels of storage mode `mode` (whose dtype every

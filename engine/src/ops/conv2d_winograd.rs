@@ -45,11 +45,11 @@
 //! which is why M stays f32 although the M traffic bounds the 64×7 unshared
 //! conv (448 output channels, 77 MB of M per keyframe at the fine level).
 //!
-//! `CVRECON_NO_WINOGRAD=1` turns this path off where callers choose it
-//! ([`enabled`]); they then run the direct convolution.
+//! `CVRECON_NO_WINOGRAD=1` (or `CVRECON_NO_FAST_CONV=1`) turns this path
+//! off ([`available`]); callers then run the direct convolution.
 //!
 
-use super::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Padding, Prologue, Slice};
+use super::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Io, Padding, Prologue, Slice};
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, SpecValue, StorageMode, Tensor};
@@ -104,9 +104,12 @@ const OUT_ACCESS: [Access; 6] = [
 pub const TOLERANCE_F16: (f64, f64) = (1e-2, 2e-3);
 pub const TOLERANCE_F32: (f64, f64) = (1e-4, 1e-5);
 
-/// `CVRECON_NO_WINOGRAD=1` turns the Winograd path off.
-pub fn enabled() -> bool {
-    !std::env::var("CVRECON_NO_WINOGRAD").is_ok_and(|v| !v.is_empty() && v != "0")
+/// Whether the Winograd path may run on this device: its GEMM needs the
+/// fast conv kernel, and neither `CVRECON_NO_WINOGRAD=1` nor
+/// `CVRECON_NO_FAST_CONV=1` is set.
+pub fn available(ctx: &Context) -> bool {
+    let off = std::env::var("CVRECON_NO_WINOGRAD").is_ok_and(|v| !v.is_empty() && v != "0");
+    !off && conv2d::fast_available(ctx) && !conv2d::fast_conv_disabled()
 }
 
 /// Whether `s` is a convolution this path computes: dense 3×3, stride 1,
@@ -192,15 +195,9 @@ impl WinogradScratch {
 
 /// Whether [`ConvLayer`] runs `s` as Winograd on this device: a supported
 /// shape with at least 16 input and output channels (below that the
-/// transforms cost more than the FLOPs saved), the fast conv path present
-/// and neither `CVRECON_NO_WINOGRAD` nor `CVRECON_NO_FAST_CONV` set.
+/// transforms cost more than the FLOPs saved), where [`available`].
 pub fn use_for(ctx: &Context, s: &Conv2dShape) -> bool {
-    supports(s)
-        && s.cin >= 16
-        && s.cout >= 16
-        && enabled()
-        && conv2d::fast_available(ctx)
-        && !conv2d::fast_conv_disabled()
+    supports(s) && s.cin >= 16 && s.cout >= 16 && available(ctx)
 }
 
 /// A convolution layer of a network: Winograd where [`use_for`] says so,
@@ -241,23 +238,20 @@ impl ConvLayer {
         }
     }
 
-    /// Records `output = act(conv(prologue(input)) + bias + residual)`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record(
-        &self,
-        g: &mut Graph,
-        ctx: &Arc<Context>,
-        label: &str,
-        input: Slice<'_>,
-        prologue: Option<&Prologue>,
-        residual: Option<Slice<'_>>,
-        output: Slice<'_>,
-    ) -> Result<()> {
+    /// Records the convolution over `io`.
+    pub fn record(&self, g: &mut Graph, ctx: &Arc<Context>, label: &str, io: Io<'_>) -> Result<()> {
         match self {
-            ConvLayer::Direct { shape, weights } => conv2d::record(
-                g, ctx, label, shape, weights, input, prologue, residual, output,
+            ConvLayer::Direct { shape, weights } => conv2d::record_in(
+                g,
+                ctx,
+                ctx.storage(),
+                label,
+                shape,
+                weights,
+                io,
+                conv2d::Kernel::Auto,
             ),
-            ConvLayer::Winograd(w) => w.record(g, ctx, label, input, prologue, residual, output),
+            ConvLayer::Winograd(w) => w.record(g, ctx, label, io),
         }
     }
 }
@@ -418,14 +412,14 @@ impl WinogradConv {
 
     /// The push block for a transform over `c` channels.
     pub fn push(&self, c: usize) -> WinoPush {
-        let (th, tw) = (self.h.div_ceil(TILE), self.w.div_ceil(TILE));
+        let (th, tws) = tile_grid(self.h, self.w);
         WinoPush {
             c: c as u32,
             h: self.h as u32,
             w: self.w as u32,
             th: th as u32,
-            tw: tw as u32,
-            tq: tw.div_ceil(TILES_PER_INVOCATION) as u32,
+            tw: self.w.div_ceil(TILE) as u32,
+            tq: (tws / TILES_PER_INVOCATION) as u32,
             ..Default::default()
         }
     }
@@ -435,8 +429,8 @@ impl WinogradConv {
     }
     /// The transform dispatch over `channels` channels.
     pub fn dispatch(&self, channels: usize, wg: u32) -> Dispatch {
-        let p = self.push(0);
-        let n = u64::from(p.th) * u64::from(p.tq) * channels as u64;
+        let (th, tws) = tile_grid(self.h, self.w);
+        let n = (th * tws / TILES_PER_INVOCATION * channels) as u64;
         Dispatch::cover(n, wg)
     }
 
@@ -522,17 +516,14 @@ impl WinogradConv {
         )
     }
 
-    /// Records the whole convolution `output = act(conv(prologue(input)) + bias + residual)`.
-    pub fn record(
-        &self,
-        g: &mut Graph,
-        ctx: &Arc<Context>,
-        label: &str,
-        input: Slice<'_>,
-        prologue: Option<&Prologue>,
-        residual: Option<Slice<'_>>,
-        output: Slice<'_>,
-    ) -> Result<()> {
+    /// Records the whole convolution over `io`.
+    pub fn record(&self, g: &mut Graph, ctx: &Arc<Context>, label: &str, io: Io<'_>) -> Result<()> {
+        let Io {
+            input,
+            prologue,
+            residual,
+            output,
+        } = io;
         let s = &self.shape;
         check_storage(ctx, output.tensor)?;
         self.check_slice("output", label, &output, s.cout)?;

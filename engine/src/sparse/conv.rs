@@ -62,11 +62,10 @@ pub struct ConvPush {
     pub out_col: u32,
     pub res_stride: u32,
     pub res_col: u32,
-    pub flags: u32,
     /// Row stride of the kernel map (its block width when column-blocked).
     pub map_stride: u32,
 }
-const _: () = assert!(std::mem::size_of::<ConvPush>() == 48);
+const _: () = assert!(std::mem::size_of::<ConvPush>() == 44);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -407,7 +406,6 @@ pub fn record(
             out_col: out.col as u32,
             res_stride: res_stride as u32,
             res_col: res_col as u32,
-            flags,
             map_stride: map_stride as u32,
         },
         d,

@@ -667,18 +667,8 @@ impl Tensor {
 
     /// Same buffer, another shape of the same element count.
     pub fn reshaped(&self, shape: &[usize]) -> Result<Tensor> {
-        let n = checked_numel(&self.name, shape)?;
-        self.check_len(n)?;
-        if self.blocks.is_some() {
-            return Err(Error::tensor(
-                &self.name,
-                "a column-blocked tensor cannot be reshaped",
-            ));
-        }
-        Ok(Tensor {
-            shape: shape.to_vec(),
-            ..self.clone()
-        })
+        self.check_len(checked_numel(&self.name, shape)?)?;
+        self.view(&self.name, shape)
     }
 
     /// Same buffer, its first `numel(shape)` elements in another shape (a

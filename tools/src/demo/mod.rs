@@ -45,8 +45,8 @@ pub use render::{
     camera_path, intrinsics, look_pose, DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH,
 };
 pub use weights::{
-    calibrate_output_layer, calibration_offset, demo_config, seeded_model, seeded_weights,
-    DEFAULT_MODEL_SEED,
+    calibrate_output_layer, calibration_offset, demo_config, seeded_model, seeded_model_dxc,
+    seeded_weights, DEFAULT_MODEL_SEED,
 };
 
 /// Result alias of this module (the engine's error type, so the CLI can use `?` directly).

@@ -81,6 +81,20 @@ pub fn seeded_model(seed: u64, dtype: StorageDtype) -> Result<HostModel> {
     seeded_weights(&demo_config(seed, dtype), seed)
 }
 
+/// The seeded model in another D × C configuration (e.g. the released 64 × 7):
+/// [`seeded_weights`] for [`demo_config`] with `depth_planes` and `cv_channels` replaced.
+pub fn seeded_model_dxc(
+    seed: u64,
+    dtype: StorageDtype,
+    depth_planes: usize,
+    cv_channels: usize,
+) -> Result<HostModel> {
+    let mut config = demo_config(seed, dtype);
+    config.depth_planes = depth_planes;
+    config.cv_channels = cv_channels;
+    seeded_weights(&config, seed)
+}
+
 /// Fills every tensor of `config` with seeded values (see the module docs) and validates the
 /// result through [`HostModel::new`]. Works for any valid config (e.g. D = 64, C = 7).
 pub fn seeded_weights(config: &ModelConfig, seed: u64) -> Result<HostModel> {
