@@ -15,9 +15,9 @@
 //    variables, only ever touched with constant names;
 //  * per K element lane l gathers the input of pixels 4l .. 4l+3 (stride,
 //    padding mode and prologue resolved here) and its own 8 weights (two
-//    64-bit loads in FP16, four in FP32, when the weight columns are
+//    64-bit loads in FP16, two u64vec2 in FP32, when the weight columns are
 //    aligned), then 8 subgroup broadcasts hand every lane all 32 inputs:
-//    6 (FP16) or 8 (FP32) per-lane loads feed 256 FMAs per lane;
+//    6 per-lane loads (3 for a 1x1 conv's quad input) feed 256 FMAs per lane;
 //  * four K elements per loop iteration, so that each accumulator takes 4
 //    chained FMAs per spill load / store (2 and 6-8 measured slower).
 // No shared memory, no barriers. f32 accumulation; fused prologue / epilogue
@@ -39,15 +39,19 @@ layout(local_size_x = 8) in;
 #define TILE_N 64u
 #endif
 
-// 1: weight columns are aligned to 64-bit words (cout_total_w and cout_g
-// multiples of VPU): the weights are read through `wq`.
+// 1: weight columns are aligned to quads (cout_total_w and cout_g multiples
+// of 4): the weights are read through `wq`, a quad per access.
 layout(constant_id = 3) const uint WVEC_SPEC = 0u;
-// The weight buffer again, as 64-bit words (VPU values each).
+// The weight buffer again, as quads: 64-bit words (FP16), u64vec2 (FP32).
+#ifdef STORAGE_F32
+layout(std430, binding = 6) readonly buffer Wq { u64vec2 wq[]; };
+#else
 layout(std430, binding = 6) readonly buffer Wq { uint64_t wq[]; };
+#endif
 uint WVEC;   // WVEC_SPEC (see SPEC_LOCALS in common.glsl)
 // Quad accesses of 4 consecutive pixels (engine/src/ops/conv2d.rs decides):
 // bit 0 (QIN): a 1x1, stride-1, unpadded conv with hout*wout % 4 == 0 reads
-// a lane's 4 pixels of a channel with one 64-bit load (FP16; two in FP32);
+// a lane's 4 pixels of a channel with one 64-bit load (FP16; a u64vec2 in FP32);
 // bit 1 (QOUT): hout*wout % 4 == 0, the epilogue writes (and reads the
 // residual) 4 pixels of a channel per 64-bit access.
 layout(constant_id = 4) const uint QUAD_SPEC = 0u;
@@ -56,25 +60,29 @@ uint QUAD;
 // fold away: bit 0 bias, bit 1 residual, bits 2-3 the activation code.
 layout(constant_id = 5) const uint EPI_SPEC = 0u;
 uint EPI;
+#ifdef STORAGE_F32
+// A quad of f32 per u64vec2 access (llvmpipe pays per access, not per byte):
+// the Winograd GEMM's V loads and M stores.
+layout(std430, binding = 7) readonly buffer Xq { u64vec2 xq[]; };
+layout(std430, binding = 8) readonly buffer ResQ { u64vec2 resq[]; };
+layout(std430, binding = 9) writeonly buffer Yq { u64vec2 yq[]; };
+#define LOADQ(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 2u].x)), uintBitsToFloat(unpackUint2x32(arr[(e) >> 2u].y)))
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = u64vec2(packUint2x32(floatBitsToUint(v_.xy)), \
+    packUint2x32(floatBitsToUint(v_.zw))); }
+#else
 layout(std430, binding = 7) readonly buffer Xq { uint64_t xq[]; };
 layout(std430, binding = 8) readonly buffer ResQ { uint64_t resq[]; };
 layout(std430, binding = 9) writeonly buffer Yq { uint64_t yq[]; };
-#ifdef STORAGE_F32
-#define LOADQ(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 1u])), uintBitsToFloat(unpackUint2x32(arr[((e) >> 1u) + 1u])))
-#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = packUint2x32(floatBitsToUint(v_.xy)); \
-    arr[((e) >> 1u) + 1u] = packUint2x32(floatBitsToUint(v_.zw)); }
-#else
 #define LOADQ(arr, e) vec4(unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).x), unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).y))
 #define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = packUint2x32(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
 #endif
 
+#define VPU 4u
 #ifdef STORAGE_F32
-#define VPU 2u
-vec4 unpack_pair(uint64_t q0, uint64_t q1) {
-    return vec4(uintBitsToFloat(unpackUint2x32(q0)), uintBitsToFloat(unpackUint2x32(q1)));
+vec4 unpack_quad(u64vec2 q) {
+    return vec4(uintBitsToFloat(unpackUint2x32(q.x)), uintBitsToFloat(unpackUint2x32(q.y)));
 }
 #else
-#define VPU 4u
 vec4 unpack_quad(uint64_t q) {
     uvec2 t = unpackUint2x32(q);
     return vec4(unpackHalf2x16(t.x), unpackHalf2x16(t.y));
@@ -144,16 +152,9 @@ void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, in
         uint q = row / VPU;
         uint q0 = wok0 > 0.0 ? q : 0u;
         uint q1 = wok1 > 0.0 ? q + 4u / VPU : 0u;
-#ifdef STORAGE_F32
-        b0 = unpack_pair(wq[q0], wq[q0 + 1u]) * wok0;
-#ifndef CO4
-        b1 = unpack_pair(wq[q1], wq[q1 + 1u]) * wok1;
-#endif
-#else
         b0 = unpack_quad(wq[q0]) * wok0;
 #ifndef CO4
         b1 = unpack_quad(wq[q1]) * wok1;
-#endif
 #endif
     } else {
         uint lim = p.cout_g - min(p.cout_g, co);   // valid channels from co

@@ -9,7 +9,7 @@ layout(local_size_x = 64) in;
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) readonly buffer Xq { uint64_t xq[]; };
 layout(std430, binding = 2) readonly buffer Pro { float pro[]; };
-layout(std430, binding = 3) writeonly buffer Vq { uint64_t vq[]; };
+layout(std430, binding = 3) writeonly buffer Vq { u64vec2 vq[]; };
 #define WINO_X
 #define WINO_PROLOGUE
 #include "wino_io.glsl"
@@ -21,7 +21,7 @@ void main() {
     uint i = gl_GlobalInvocationID.x - ci * n;
     if (ci >= p.c) return;
     uint ty = i / p.tq, q = i - ty * p.tq;
-    int y0 = int(4u * ty) - 1, xb = int(16u * q);
+    int y0 = int(4u * (ty + p.ty0)) - 1, xb = int(16u * q);
     uint plane = (p.in_coff + ci) * p.h * p.w;
 #define PROW(r) vec4 h##r##_0, h##r##_1, h##r##_2, h##r##_3, h##r##_4, h##r##_5; { \
         float cm1, c16; vec4 q0, q1, q2, q3; \
@@ -33,8 +33,8 @@ void main() {
     uint ps = p.c * T;
 #define PCOL(b) { vec4 v0, v1, v2, v3, v4, v5; \
         BT6(h0_##b, h1_##b, h2_##b, h3_##b, h4_##b, h5_##b, v0, v1, v2, v3, v4, v5); \
-        STOREF(vq, e + (0u + uint(b)) * ps, v0); STOREF(vq, e + (6u + uint(b)) * ps, v1); \
-        STOREF(vq, e + (12u + uint(b)) * ps, v2); STOREF(vq, e + (18u + uint(b)) * ps, v3); \
-        STOREF(vq, e + (24u + uint(b)) * ps, v4); STOREF(vq, e + (30u + uint(b)) * ps, v5); }
+        STOREF2(vq, e + (0u + uint(b)) * ps, v0); STOREF2(vq, e + (6u + uint(b)) * ps, v1); \
+        STOREF2(vq, e + (12u + uint(b)) * ps, v2); STOREF2(vq, e + (18u + uint(b)) * ps, v3); \
+        STOREF2(vq, e + (24u + uint(b)) * ps, v4); STOREF2(vq, e + (30u + uint(b)) * ps, v5); }
     PCOL(0) PCOL(1) PCOL(2) PCOL(3) PCOL(4) PCOL(5)
 }

@@ -6,7 +6,7 @@
 #include "common.glsl"
 #include "wino.glsl"
 layout(local_size_x = 64) in;
-layout(std430, binding = 0) readonly buffer Mq { uint64_t mq[]; };
+layout(std430, binding = 0) readonly buffer Mq { u64vec2 mq[]; };
 layout(std430, binding = 1) readonly buffer Bias { float bias[]; };
 layout(std430, binding = 2) readonly buffer Res { STORE_T res[]; };
 layout(std430, binding = 3) readonly buffer ResQ { uint64_t resq[]; };
@@ -52,7 +52,7 @@ void main() {
     uint ty = i / p.tq, q = i - ty * p.tq;
     WINO_OUT_DECL;
     WINO_OUT_CALL(co, ty, q);
-    uint y0 = 4u * ty, xb = 16u * q;
+    uint y0 = 4u * (ty + p.ty0), xb = 16u * q;
 #define FROW(r) { vec4 o0, o1, o2, o3; ROWQ(y##r##0, y##r##1, y##r##2, y##r##3, o0, o1, o2, o3); \
         uint yy = y0 + uint(r); \
         finish(co, yy, xb, o0); finish(co, yy, xb + 4u, o1); finish(co, yy, xb + 8u, o2); finish(co, yy, xb + 12u, o3); }

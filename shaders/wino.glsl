@@ -24,7 +24,7 @@ layout(push_constant) uniform Push {
     uint h;         // image rows (input = output)
     uint w;         // image columns
     uint in_coff;   // channel offset of the input slice
-    uint th;        // tile rows  = ceil(h / 4)
+    uint th;        // tile rows in this band (of ceil(h / 4))
     uint tw;        // tile columns = ceil(w / 4)
     uint tq;        // quads of tiles per tile row = ceil(tw / 4); the row stride is 4 tq
     uint out_coff;  // channel offset of the output slice
@@ -36,6 +36,7 @@ layout(push_constant) uniform Push {
     float pro_slope;
     uint d;         // RCCV: depth planes
     uint cvc;       // RCCV: cost-volume channels C
+    uint ty0;       // first tile row of this band (V and M hold th rows from here)
 } p;
 
 #define ACT_NONE 0u
@@ -65,6 +66,10 @@ vec4 wino_act4(vec4 v, uint a, float slope) {
 #define LOADF(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 1u])), uintBitsToFloat(unpackUint2x32(arr[((e) >> 1u) + 1u])))
 #define STOREF(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = packUint2x32(floatBitsToUint(v_.xy)); \
     arr[((e) >> 1u) + 1u] = packUint2x32(floatBitsToUint(v_.zw)); }
+// A quad of f32 through a u64vec2 view (one access: llvmpipe pays per access).
+#define LOADF2(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 2u].x)), uintBitsToFloat(unpackUint2x32(arr[(e) >> 2u].y)))
+#define STOREF2(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = u64vec2(packUint2x32(floatBitsToUint(v_.xy)), \
+    packUint2x32(floatBitsToUint(v_.zw))); }
 // Quads of the storage dtype (images) through a uint64_t view.
 #ifdef STORAGE_F32
 #define LOADQ(arr, e) LOADF(arr, e)

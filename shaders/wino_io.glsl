@@ -2,7 +2,7 @@
 // An includer declares, before including this file:
 //  * WINO_X: buffers `x` (STORE_T) and `xq` (uint64_t), the same image
 //    [C][h][w]; with WINO_PROLOGUE also `pro` (float, [scale(c) | shift(c)]);
-//  * WINO_M: buffer `mq` (uint64_t), M [36*c][th][4 tq] in f32.
+//  * WINO_M: buffer `mq` (u64vec2: one 4-tile quad per access), M [36*c][th][4 tq] in f32.
 
 #ifdef WINO_X
 float wino_pro1(float v, uint ci) {
@@ -60,8 +60,8 @@ void wino_out_tiles(uint co, uint ty, uint q, out vec4 y00, out vec4 y01, out ve
     uint ps = p.c * T;   // stride between positions
     // Horizontal A^T of each of the 6 rows a: s{j}_{a}.
 #define MROW(a) vec4 s0_##a, s1_##a, s2_##a, s3_##a; { uint r_ = e + 6u * uint(a) * ps; \
-        vec4 m0_ = LOADF(mq, r_), m1_ = LOADF(mq, r_ + ps), m2_ = LOADF(mq, r_ + 2u * ps); \
-        vec4 m3_ = LOADF(mq, r_ + 3u * ps), m4_ = LOADF(mq, r_ + 4u * ps), m5_ = LOADF(mq, r_ + 5u * ps); \
+        vec4 m0_ = LOADF2(mq, r_), m1_ = LOADF2(mq, r_ + ps), m2_ = LOADF2(mq, r_ + 2u * ps); \
+        vec4 m3_ = LOADF2(mq, r_ + 3u * ps), m4_ = LOADF2(mq, r_ + 4u * ps), m5_ = LOADF2(mq, r_ + 5u * ps); \
         AT6(m0_, m1_, m2_, m3_, m4_, m5_, s0_##a, s1_##a, s2_##a, s3_##a) }
     MROW(0) MROW(1) MROW(2) MROW(3) MROW(4) MROW(5)
 #undef MROW

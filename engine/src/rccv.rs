@@ -21,7 +21,7 @@
 //!
 //! Both convs run as Winograd F(4×4, 3×3) ([`crate::ops::conv2d_winograd`]:
 //! input transform, 16 GEMMs on the conv2d fast path) with RCCV epilogues
-//! in shaders/rccv_wino_out.comp: the encoder's writes F_cr straight into
+//! (shaders/rccv_wino_ray.comp, shaders/rccv_wino_ctx.comp): the encoder's writes F_cr straight into
 //! the compact `ray` layout and F'_ℓ into `genc`; the unshared conv's adds
 //! the bias and the per-group CV taps and writes `ctx`. Nothing else
 //! touches memory. At a level that is the CV's exact 2× nearest upsampling
@@ -92,6 +92,10 @@ const WINO_CTX_ACCESS: [Access; 10] = [
     Access::Read,
 ];
 
+/// Most cost-volume channels the Winograd path's contextual epilogue
+/// (shaders/rccv_wino_ctx.comp) takes; more run the direct convs.
+const WINO_MAX_C: usize = 8;
+
 /// Tolerance vs the golden (the issue's): max abs ≤ 5e-2·RMS, mean ≤ 5e-3·RMS.
 pub const TOLERANCE: (f64, f64) = (5e-2, 5e-3);
 
@@ -148,9 +152,23 @@ impl RccvStage {
         cv_size: (usize, usize),
         sizes: [(usize, usize); 3],
     ) -> Result<RccvStage> {
+        Self::with_band_rows(ctx, model, views, cv_size, sizes, None)
+    }
+
+    /// [`Self::new`] with the Winograd convs in bands of `band_rows` tile
+    /// rows (at most their default; see `conv2d_winograd::BAND_M_BYTES`).
+    pub fn with_band_rows(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        views: usize,
+        cv_size: (usize, usize),
+        sizes: [(usize, usize); 3],
+        band_rows: Option<usize>,
+    ) -> Result<RccvStage> {
         let cfg = model.config();
         let (d, c) = (cfg.depth_planes, cfg.cv_channels);
-        let winograd = conv2d_winograd::available(ctx);
+        // The contextual epilogue holds a group's C ≤ 8 channels at once.
+        let winograd = conv2d_winograd::available(ctx) && c <= WINO_MAX_C;
         // Per level: the global encoder's and the unshared conv's F' part.
         let shapes = Level::ALL.map(|level| {
             let cha = cfg.cha(level);
@@ -185,13 +203,18 @@ impl RccvStage {
                 Tensor::activation(ctx, &format!("rccv.{name}.{n}"), shape)
             };
             let convs = if winograd {
-                let enc = WinogradConv::load(
+                // The folded BN bias is required (a missing one is an error naming it).
+                let ew = model.get(&format!("{enc_prefix}.weight"), &[(d + cha) * 9, d + cha])?;
+                let eb = model.get(&format!("{enc_prefix}.bias"), &[d + cha])?;
+                let enc = WinogradConv::new_banded(
                     ctx,
-                    model,
                     &enc_prefix,
                     &enc_shape,
+                    &ew.data,
+                    Some(&eb.data),
                     (h, w),
                     scratch.as_ref(),
+                    band_rows,
                 )?;
                 let enc_bias = enc.bias().cloned().ok_or_else(|| {
                     Error::invalid(
@@ -199,15 +222,15 @@ impl RccvStage {
                         "the global encoder needs its folded BN bias".to_string(),
                     )
                 })?;
-                let fconv = WinogradConv::new_with(
+                let fconv = WinogradConv::new_banded(
                     ctx,
                     &format!("{wname}[F']"),
                     &f_shape,
                     &wt.data[..split],
                     None,
-                    h,
-                    w,
+                    (h, w),
                     scratch.as_ref(),
+                    band_rows,
                 )?;
                 Convs::Winograd {
                     enc,
@@ -299,7 +322,7 @@ impl RccvStage {
 
     /// Whether a level is the CV nearest-upsampled exactly 2× (§4.1 at the
     /// fine level): its contextual taps then read the CV directly
-    /// (shaders/rccv_wino_out.comp, UP2).
+    /// (shaders/rccv_wino_ctx.comp, UP2).
     fn up2(&self, l: &LevelStage) -> bool {
         (l.h, l.w) == (2 * self.cv_h, 2 * self.cv_w)
     }
@@ -397,35 +420,33 @@ impl RccvStage {
                     fconv,
                 } => {
                     let label = format!("rccv.{name}.global_encoder");
-                    enc.record_products(g, ctx, &label, enc_in, None)?;
-                    let mut wp: WinoPush = enc.push(self.d + l.cha);
-                    (wp.act, wp.slope) = enc.shape().act.code();
-                    wp.d = self.d as u32;
                     let ray_p = pipeline::<WinoPush>(
                         ctx,
                         &registry::RCCV_WINO_RAY,
                         &WINO_RAY_ACCESS,
                         &enc.spec(),
                     )?;
-                    g.dispatch(
-                        &format!("{label}.epilogue"),
-                        &ray_p,
-                        &[
-                            enc.products().into(),
-                            enc_bias.into(),
-                            slot.clone(),
-                            (&l.ray).into(),
-                            (&l.genc).into(),
-                            (&l.genc).into(),
-                        ],
-                        &wp,
-                        enc.dispatch(self.d + l.cha, ray_p.workgroup_size()[0]),
-                    )?;
+                    for (b, band) in enc.bands().iter().enumerate() {
+                        enc.record_products(g, ctx, &label, b, enc_in, None)?;
+                        let mut wp: WinoPush = enc.push(band, self.d + l.cha);
+                        (wp.act, wp.slope) = enc.shape().act.code();
+                        wp.d = self.d as u32;
+                        g.dispatch(
+                            &format!("{}.epilogue", enc.band_label(&label, b)),
+                            &ray_p,
+                            &[
+                                band.products().into(),
+                                enc_bias.into(),
+                                slot.clone(),
+                                (&l.ray).into(),
+                                (&l.genc).into(),
+                                (&l.genc).into(),
+                            ],
+                            &wp,
+                            enc.dispatch(band, self.d + l.cha, ray_p.workgroup_size()[0]),
+                        )?;
+                    }
                     let label = format!("rccv.{name}.unshared_conv");
-                    fconv.record_products(g, ctx, &label, fconv_in, None)?;
-                    let mut wp: WinoPush = fconv.push(self.d * self.c);
-                    wp.d = self.d as u32;
-                    wp.cvc = self.c as u32;
                     let [vec_x] = fconv.spec();
                     let up2_mode = match (up2, self.cv_w % 4 == 0) {
                         (false, _) => 0,
@@ -443,24 +464,35 @@ impl RccvStage {
                         &WINO_CTX_ACCESS,
                         &spec,
                     )?;
-                    g.dispatch(
-                        &format!("{label}.epilogue"),
-                        &ctx_p,
-                        &[
-                            fconv.products().into(),
-                            (&l.bias).into(),
-                            slot,
-                            (&l.ctx_out).into(),
-                            (&l.ctx_out).into(),
-                            (&l.cat).into(),
-                            (&l.cat).into(),
-                            (&l.wcv).into(),
-                            cv.into(),
-                            cv.into(),
-                        ],
-                        &wp,
-                        fconv.dispatch(self.d * self.c, ctx_p.workgroup_size()[0]),
-                    )?;
+                    for (b, band) in fconv.bands().iter().enumerate() {
+                        fconv.record_products(g, ctx, &label, b, fconv_in, None)?;
+                        let mut wp: WinoPush = fconv.push(band, self.d * self.c);
+                        wp.d = self.d as u32;
+                        wp.cvc = self.c as u32;
+                        g.dispatch(
+                            &format!("{}.epilogue", fconv.band_label(&label, b)),
+                            &ctx_p,
+                            &[
+                                band.products().into(),
+                                (&l.bias).into(),
+                                slot.clone(),
+                                (&l.ctx_out).into(),
+                                (&l.ctx_out).into(),
+                                (&l.cat).into(),
+                                (&l.cat).into(),
+                                (&l.wcv).into(),
+                                cv.into(),
+                                cv.into(),
+                            ],
+                            &wp,
+                            // x: tile quads, y: groups (one per workgroup row).
+                            Dispatch::Fixed([
+                                (wp.th * wp.tq).div_ceil(ctx_p.workgroup_size()[0]),
+                                self.d as u32,
+                                1,
+                            ]),
+                        )?;
+                    }
                 }
                 Convs::Direct { enc, fconv, yf } => {
                     conv2d::record(

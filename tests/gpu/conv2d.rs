@@ -445,9 +445,10 @@ fn conv2d_winograd_matches_cpu_twin() {
 
 /// Two Winograd convs of different shapes sharing one scratch, the second
 /// reading the first's output in the same graph (the graph must order the
-/// scratch reuse: synchronization validation is on).
+/// scratch reuse: synchronization validation is on), both in bands of tile
+/// rows: 3 + 1 rows and 4 x 1 row (every band reuses the same V and M).
 #[test]
-fn conv2d_winograd_shared_scratch() {
+fn conv2d_winograd_shared_scratch_and_bands() {
     let gpu = Gpu::with_storage(StorageMode::F32);
     let ctx = &gpu.ctx;
     let mut r = rng(900);
@@ -469,8 +470,10 @@ fn conv2d_winograd_shared_scratch() {
     let ya = host(&sa, &wa, Some(&ba), &x);
     let yb = host(&sb, &wb, None, &ya);
     let scratch = WinogradScratch::for_convs(ctx, "shared", &[(sa, h, w), (sb, h, w)]).unwrap();
-    let ca = WinogradConv::new_with(ctx, "a", &sa, &wa, Some(&ba), h, w, Some(&scratch)).unwrap();
-    let cb = WinogradConv::new_with(ctx, "b", &sb, &wb, None, h, w, Some(&scratch)).unwrap();
+    let sc = Some(&scratch);
+    let ca = WinogradConv::new_banded(ctx, "a", &sa, &wa, Some(&ba), (h, w), sc, Some(3)).unwrap();
+    let cb = WinogradConv::new_banded(ctx, "b", &sb, &wb, None, (h, w), sc, Some(1)).unwrap();
+    assert_eq!((ca.bands().len(), cb.bands().len()), (2, 4));
     let tx = Tensor::from_f32(ctx, "x", &[sa.cin, h, w], DType::F32, &x).unwrap();
     let ta = Tensor::activation(ctx, "ya", &[sa.cout, h, w]).unwrap();
     let tb = Tensor::activation(ctx, "yb", &[sb.cout, h, w]).unwrap();

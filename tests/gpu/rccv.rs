@@ -97,6 +97,19 @@ fn twin(
     cv_size: (usize, usize),
     tol: (f64, f64),
 ) {
+    twin_banded(what, model, storage, sizes, cv_size, tol, None)
+}
+
+/// [`twin`] with the Winograd convs in bands of `band_rows` tile rows.
+fn twin_banded(
+    what: &str,
+    model: &cvrecon_engine::model::HostModel,
+    storage: StorageMode,
+    sizes: [(usize, usize); 3],
+    cv_size: (usize, usize),
+    tol: (f64, f64),
+    band_rows: Option<usize>,
+) {
     let gpu = Gpu::with_storage(storage);
     let ctx = &gpu.ctx;
     let dt = storage.dtype();
@@ -131,7 +144,7 @@ fn twin(
         })
         .collect();
     // Slot 1 of 2: the layouts' view offset is exercised too.
-    let stage = RccvStage::new(ctx, model, 2, cv_size, sizes).unwrap();
+    let stage = RccvStage::with_band_rows(ctx, model, 2, cv_size, sizes, band_rows).unwrap();
     stage.set_slot(1).unwrap();
     let mut g = Graph::new("rccv-twin");
     stage
@@ -143,14 +156,20 @@ fn twin(
         let got_ray = stage.ray(l).read_f32().unwrap();
         let got_ctx = stage.ctx(l).read_f32().unwrap();
         check_close(
-            &format!("rccv twin [{what}, {storage:?}] {} ray {h}x{w}", l.name()),
+            &format!(
+                "rccv twin [{what}, {storage:?}, bands {band_rows:?}] {} ray {h}x{w}",
+                l.name()
+            ),
             &got_ray[ray.len()..],
             &ray,
             tol.0,
             tol.1,
         );
         check_close(
-            &format!("rccv twin [{what}, {storage:?}] {} ctx {h}x{w}", l.name()),
+            &format!(
+                "rccv twin [{what}, {storage:?}, bands {band_rows:?}] {} ctx {h}x{w}",
+                l.name()
+            ),
             &got_ctx[cx.len()..],
             &cx,
             tol.0,
@@ -225,5 +244,46 @@ fn rccv_matches_cpu_twin_multichannel() {
         sizes,
         (12, 16),
         (2e-2, 3e-3),
+    );
+}
+
+/// The released channel count C = 7 (D = 16, seeded weights): the
+/// contextual epilogue's 7-quad ctx stores (widths of whole quads) and its
+/// scalar stores and scalar CV reads (30 columns, a 15-column CV), with the
+/// Winograd convs in bands of 2 tile rows (uneven last bands, every band's
+/// epilogue offset by its first row).
+#[test]
+fn rccv_matches_cpu_twin_c7_banded() {
+    use cvrecon_tools::demo;
+    let model = demo::seeded_model_dxc(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+        16,
+        7,
+    )
+    .unwrap();
+    let quads = ([(10, 16), (19, 24), (24, 32)], (12, 16));
+    let scalar = ([(9, 13), (19, 22), (24, 30)], (12, 15));
+    for (sizes, cv) in [quads, scalar] {
+        for band_rows in [None, Some(2)] {
+            twin_banded(
+                "16x7",
+                &model,
+                StorageMode::F32,
+                sizes,
+                cv,
+                (1e-4, 1e-5),
+                band_rows,
+            );
+        }
+    }
+    twin_banded(
+        "16x7",
+        &model,
+        StorageMode::F16,
+        quads.0,
+        quads.1,
+        (2e-2, 3e-3),
+        Some(2),
     );
 }

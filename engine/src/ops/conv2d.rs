@@ -650,15 +650,11 @@ pub(crate) fn record_in(
         let gy = s.cout.div_ceil(tc as usize) as u32;
         g.dispatch(label, &p, &bindings, &push, Dispatch::Fixed([gx, gy, 1]))?;
     } else if use_fast(ctx, s, kernel).map_err(|r| bad("kernel", r))? {
-        // Weight columns aligned to 64-bit words: conv2d_fast.comp reads them
-        // through binding 6 (the same tensor) with a quarter (FP16) or half
-        // (FP32) of the loads.
-        let vpu = match mode.dtype() {
-            DType::F32 => 2,
-            _ => 4,
-        };
+        // Weight columns aligned to quads: conv2d_fast.comp reads them
+        // through binding 6 (the same tensor), a quad per access (64-bit in
+        // FP16, u64vec2 in FP32).
         let cout_g = s.cout / s.groups;
-        let wvec = s.cout % vpu == 0 && cout_g % vpu == 0;
+        let wvec = s.cout % 4 == 0 && cout_g % 4 == 0;
         // Quad accesses of 4 consecutive pixels (conv2d_fast.comp QUAD):
         // bit 0 the input of a 1x1 stride-1 unpadded conv, bit 1 the epilogue.
         let quads = !quad_io_disabled() && (oh * ow) % 4 == 0;

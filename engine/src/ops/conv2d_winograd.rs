@@ -75,8 +75,10 @@ pub struct WinoPush {
     pub pro_slope: f32,
     pub d: u32,
     pub cvc: u32,
+    /// First tile row of the band (V and M hold `th` tile rows from it).
+    pub ty0: u32,
 }
-const _: () = assert!(std::mem::size_of::<WinoPush>() == 64);
+const _: () = assert!(std::mem::size_of::<WinoPush>() == 68);
 
 const WF_BIAS: u32 = 1;
 const WF_RESIDUAL: u32 = 2;
@@ -165,6 +167,44 @@ fn tile_grid(h: usize, w: usize) -> (usize, usize) {
     (h.div_ceil(TILE), tws)
 }
 
+/// M bytes per band: a conv whose M is larger runs in bands of tile rows,
+/// each band's input transform, GEMM and output transform in turn over a
+/// V and M of one band, so that M is read back from the cache. Measured
+/// (`cvrecon bench --seeded 64x7 --stage rccv`, RCCV fine unshared conv,
+/// 448 channels at 120×160, M = 77 MB in one piece): the epilogue's M loads
+/// cost 19 ms from DRAM and the GEMM's M stores 25 ms, while the medium
+/// level's 19 MB M costs no measurable load time.
+const BAND_M_BYTES: usize = 16 << 20;
+
+/// Tile rows per band and the number of bands for `s` over `h × w`
+/// (`rows`: a band height instead of the [`BAND_M_BYTES`] rule, clamped to
+/// the default, so a shared scratch sized by the rule still holds it).
+fn band_rows(s: &Conv2dShape, h: usize, w: usize, rows: Option<usize>) -> (usize, usize) {
+    let (th, tws) = tile_grid(h, w);
+    let m_bytes = POSITIONS * s.cout * th * tws * 4;
+    let bands = m_bytes.div_ceil(BAND_M_BYTES).clamp(1, th);
+    let default = th.div_ceil(bands);
+    let rows = rows.map_or(default, |r| r.clamp(1, default));
+    (rows, th.div_ceil(rows))
+}
+
+/// One band of tile rows `[ty0, ty0 + th)` of a Winograd conv with its V and
+/// M (views of the conv's scratch sized for the largest band).
+pub struct Band {
+    ty0: usize,
+    th: usize,
+    v: Tensor,
+    m: Tensor,
+}
+
+impl Band {
+    /// The transformed products M `[36·cout][th][4·tq]` of this band, f32
+    /// (for fused epilogues).
+    pub fn products(&self) -> &Tensor {
+        &self.m
+    }
+}
+
 /// f32 scratch for V and M shared by Winograd convs that run one after
 /// another in a graph.
 #[derive(Clone)]
@@ -182,9 +222,10 @@ impl WinogradScratch {
     ) -> Result<WinogradScratch> {
         let (mut v, mut m) = (1, 1);
         for (s, h, w) in convs {
-            let (th, tws) = tile_grid(*h, *w);
-            v = v.max(POSITIONS * s.cin * th * tws);
-            m = m.max(POSITIONS * s.cout * th * tws);
+            let (rows, _) = band_rows(s, *h, *w, None);
+            let (_, tws) = tile_grid(*h, *w);
+            v = v.max(POSITIONS * s.cin * rows * tws);
+            m = m.max(POSITIONS * s.cout * rows * tws);
         }
         Ok(WinogradScratch {
             v: Tensor::new(ctx, &format!("{name}.winograd_v"), &[v], DType::F32)?,
@@ -264,8 +305,7 @@ pub struct WinogradConv {
     w: usize,
     u: Conv2dWeights,
     bias: Option<Tensor>,
-    v: Tensor,
-    m: Tensor,
+    bands: Vec<Band>,
 }
 
 impl WinogradConv {
@@ -296,6 +336,22 @@ impl WinogradConv {
         h: usize,
         w: usize,
         scratch: Option<&WinogradScratch>,
+    ) -> Result<WinogradConv> {
+        Self::new_banded(ctx, name, s, weight, bias, (h, w), scratch, None)
+    }
+
+    /// [`Self::new_with`] with bands of `band_rows` tile rows (at most the
+    /// default of the [`BAND_M_BYTES`] rule) instead of the default.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_banded(
+        ctx: &Arc<Context>,
+        name: &str,
+        s: &Conv2dShape,
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        (h, w): (usize, usize),
+        scratch: Option<&WinogradScratch>,
+        band_rows: Option<usize>,
     ) -> Result<WinogradConv> {
         if !supports(s) {
             return Err(Error::Graph {
@@ -348,21 +404,41 @@ impl WinogradConv {
             None => None,
         };
         let (th, tws) = tile_grid(h, w);
+        let (rows, n) = self::band_rows(s, h, w, band_rows);
+        // V and M of the largest band (own or shared), viewed per band.
         let tensor = |what: &str, c: usize, shared: Option<&Tensor>| {
-            let (label, shape) = (format!("{name}.winograd_{what}"), [POSITIONS * c, th, tws]);
+            let (label, shape) = (
+                format!("{name}.winograd_{what}"),
+                [POSITIONS * c, rows, tws],
+            );
             match shared {
                 Some(t) => t.view(&label, &shape),
                 None => Tensor::new(ctx, &label, &shape, DType::F32),
             }
         };
+        let v = tensor("v", s.cin, scratch.map(|sc| &sc.v))?;
+        let m = tensor("m", s.cout, scratch.map(|sc| &sc.m))?;
+        let bands = (0..n)
+            .map(|b| {
+                let (ty0, bth) = (b * rows, rows.min(th - b * rows));
+                let view = |t: &Tensor, c: usize| {
+                    t.view(&format!("{}.band{b}", t.name()), &[POSITIONS * c, bth, tws])
+                };
+                Ok(Band {
+                    ty0,
+                    th: bth,
+                    v: view(&v, s.cin)?,
+                    m: view(&m, s.cout)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
         Ok(WinogradConv {
             shape: *s,
             h,
             w,
             u,
             bias,
-            v: tensor("v", s.cin, scratch.map(|sc| &sc.v))?,
-            m: tensor("m", s.cout, scratch.map(|sc| &sc.m))?,
+            bands,
         })
     }
 
@@ -397,9 +473,16 @@ impl WinogradConv {
     pub fn shape(&self) -> &Conv2dShape {
         &self.shape
     }
-    /// The transformed products M `[36·cout][th][4·tq]`, f32 (for fused epilogues).
-    pub fn products(&self) -> &Tensor {
-        &self.m
+    /// The bands of tile rows the conv runs in (one unless M is large).
+    pub fn bands(&self) -> &[Band] {
+        &self.bands
+    }
+    /// A node label for band `b` (`label` itself when there is one band).
+    pub fn band_label(&self, label: &str, b: usize) -> String {
+        match self.bands.len() {
+            1 => label.to_string(),
+            _ => format!("{label}.band{b}"),
+        }
     }
     /// The f32 bias, if any.
     pub fn bias(&self) -> Option<&Tensor> {
@@ -407,19 +490,21 @@ impl WinogradConv {
     }
     /// Device bytes of the transformed weights and the scratch.
     pub fn bytes(&self) -> u64 {
-        self.u.weight.bytes() + self.v.bytes() + self.m.bytes()
+        let (v, m) = (&self.bands[0].v, &self.bands[0].m);
+        self.u.weight.bytes() + v.bytes() + m.bytes()
     }
 
-    /// The push block for a transform over `c` channels.
-    pub fn push(&self, c: usize) -> WinoPush {
-        let (th, tws) = tile_grid(self.h, self.w);
+    /// The push block for a transform of `band` over `c` channels.
+    pub fn push(&self, band: &Band, c: usize) -> WinoPush {
+        let (_, tws) = tile_grid(self.h, self.w);
         WinoPush {
             c: c as u32,
             h: self.h as u32,
             w: self.w as u32,
-            th: th as u32,
+            th: band.th as u32,
             tw: self.w.div_ceil(TILE) as u32,
             tq: (tws / TILES_PER_INVOCATION) as u32,
+            ty0: band.ty0 as u32,
             ..Default::default()
         }
     }
@@ -427,10 +512,10 @@ impl WinogradConv {
     pub fn spec(&self) -> [(u32, SpecValue); 1] {
         [(0, SpecValue::U32(u32::from(self.w % 4 == 0)))]
     }
-    /// The transform dispatch over `channels` channels.
-    pub fn dispatch(&self, channels: usize, wg: u32) -> Dispatch {
-        let (th, tws) = tile_grid(self.h, self.w);
-        let n = (th * tws / TILES_PER_INVOCATION * channels) as u64;
+    /// The transform dispatch of `band` over `channels` channels.
+    pub fn dispatch(&self, band: &Band, channels: usize, wg: u32) -> Dispatch {
+        let (_, tws) = tile_grid(self.h, self.w);
+        let n = (band.th * tws / TILES_PER_INVOCATION * channels) as u64;
         Dispatch::cover(n, wg)
     }
 
@@ -448,19 +533,27 @@ impl WinogradConv {
         Ok(())
     }
 
-    /// Records steps 1 and 2 (input transform and GEMM) into [`Self::products`].
+    /// Records steps 1 and 2 (input transform and GEMM) of band `b` into
+    /// its [`Band::products`].
     pub fn record_products(
         &self,
         g: &mut Graph,
         ctx: &Arc<Context>,
         label: &str,
+        b: usize,
         input: Slice<'_>,
         prologue: Option<&Prologue>,
     ) -> Result<()> {
         let s = &self.shape;
         check_storage(ctx, input.tensor)?;
         self.check_slice("input", label, &input, s.cin)?;
-        let mut push = self.push(s.cin);
+        let band = self.bands.get(b).ok_or_else(|| Error::Graph {
+            graph: "conv2d_winograd".into(),
+            node: label.to_string(),
+            reason: format!("band {b} of {}", self.bands.len()),
+        })?;
+        let label = self.band_label(label, b);
+        let mut push = self.push(band, s.cin);
         push.in_coff = input.offset as u32;
         if let Some(pr) = prologue {
             if pr.affine.dtype() != DType::F32 || pr.affine.numel() != 2 * s.cin {
@@ -482,10 +575,10 @@ impl WinogradConv {
                 input.tensor.into(),
                 input.tensor.into(),
                 pro.into(),
-                (&self.v).into(),
+                (&band.v).into(),
             ],
             &push,
-            self.dispatch(s.cin, pin.workgroup_size()[0]),
+            self.dispatch(band, s.cin, pin.workgroup_size()[0]),
         )?;
         let gemm = Conv2dShape {
             cin: POSITIONS * s.cin,
@@ -499,10 +592,10 @@ impl WinogradConv {
             act: Act::None,
         };
         let io = conv2d::Io {
-            input: Slice::all(&self.v)?,
+            input: Slice::all(&band.v)?,
             prologue: None,
             residual: None,
-            output: Slice::all(&self.m)?,
+            output: Slice::all(&band.m)?,
         };
         conv2d::record_in(
             g,
@@ -527,8 +620,25 @@ impl WinogradConv {
         let s = &self.shape;
         check_storage(ctx, output.tensor)?;
         self.check_slice("output", label, &output, s.cout)?;
-        self.record_products(g, ctx, label, input, prologue)?;
-        let mut push = self.push(s.cout);
+        for (b, band) in self.bands.iter().enumerate() {
+            self.record_products(g, ctx, label, b, input, prologue)?;
+            self.record_out(g, ctx, &self.band_label(label, b), band, output, residual)?;
+        }
+        Ok(())
+    }
+
+    /// Step 3 of band `band`: the output transform with bias, residual, activation.
+    fn record_out(
+        &self,
+        g: &mut Graph,
+        ctx: &Arc<Context>,
+        label: &str,
+        band: &Band,
+        output: Slice<'_>,
+        residual: Option<Slice<'_>>,
+    ) -> Result<()> {
+        let s = &self.shape;
+        let mut push = self.push(band, s.cout);
         push.out_coff = output.offset as u32;
         (push.act, push.slope) = s.act.code();
         if self.bias.is_some() {
@@ -541,10 +651,10 @@ impl WinogradConv {
             push.res_coff = r.offset as u32;
         }
         let pout = pipeline::<WinoPush>(ctx, &registry::CONV_WINO_OUT, &OUT_ACCESS, &self.spec())?;
-        let bias = self.bias.as_ref().unwrap_or(&self.m);
-        let res = residual.map(|r| r.tensor).unwrap_or(&self.m);
+        let bias = self.bias.as_ref().unwrap_or(&band.m);
+        let res = residual.map(|r| r.tensor).unwrap_or(&band.m);
         let bindings: [Binding; 6] = [
-            (&self.m).into(),
+            (&band.m).into(),
             bias.into(),
             res.into(),
             res.into(),
@@ -556,7 +666,7 @@ impl WinogradConv {
             &pout,
             &bindings,
             &push,
-            self.dispatch(s.cout, pout.workgroup_size()[0]),
+            self.dispatch(band, s.cout, pout.workgroup_size()[0]),
         )?;
         Ok(())
     }

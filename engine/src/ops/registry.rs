@@ -91,8 +91,8 @@ register! {
     FMA_PEAK => "../shaders/fma_peak.comp";
     RCCV_CAT => "../shaders/rccv_cat.comp";
     RCCV_PACK => "../shaders/rccv_pack.comp";
-    RCCV_WINO_RAY => "../shaders/rccv_wino_out.comp";
-    RCCV_WINO_CTX => "../shaders/rccv_wino_out.comp", define CTX;
+    RCCV_WINO_RAY => "../shaders/rccv_wino_ray.comp";
+    RCCV_WINO_CTX => "../shaders/rccv_wino_ctx.comp";
     TSDF => "../shaders/tsdf.comp";
     CV_ARGMAX => "../shaders/cv_argmax.comp";
     CV_PACK => "../shaders/cv_pack.comp";
