@@ -183,9 +183,21 @@ fn band_rows(s: &Conv2dShape, h: usize, w: usize, rows: Option<usize>) -> (usize
     let (th, tws) = tile_grid(h, w);
     let m_bytes = POSITIONS * s.cout * th * tws * 4;
     let bands = m_bytes.div_ceil(BAND_M_BYTES).clamp(1, th);
-    let default = th.div_ceil(bands);
+    let mut default = th.div_ceil(bands);
+    // Whole GEMM blocks of 32 tiles per band where the band allows it.
+    let r0 = 32 / gcd(tws, 32);
+    if bands > 1 && default >= r0 {
+        default -= default % r0;
+    }
     let rows = rows.map_or(default, |r| r.clamp(1, default));
     (rows, th.div_ceil(rows))
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    match b {
+        0 => a,
+        _ => gcd(b, a % b),
+    }
 }
 
 /// One band of tile rows `[ty0, ty0 + th)` of a Winograd conv with its V and
