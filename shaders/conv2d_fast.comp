@@ -27,6 +27,7 @@
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_EXT_shader_subgroup_extended_types_int64 : require
 
 layout(local_size_x = 8) in;
 
@@ -100,10 +101,28 @@ vec4 unpack_quad(uint64_t q) {
 #define FMA_HI(i, comp) \
     acc##i##_1 = fma(vec4(s_3.comp), b1_3, fma(vec4(s_2.comp), b1_2, fma(vec4(s_1.comp), b1_1, fma(vec4(s_0.comp), b1_0, acc##i##_1))));
 #endif
+// A vec4 from lane j as 64-bit broadcasts: llvmpipe pays per broadcast
+// value, not per byte, and the broadcasts, not the FMAs, bounded this loop
+// (64x7 RCCV, `cvrecon bench --seeded 64x7 --stage rccv`, same machine,
+// alternating runs: 274 -> 255 ms with two 64-bit broadcasts per vec4 of
+// f32 instead of four 32-bit ones). FP16 storage without a prologue: the
+// inputs are FP16 values, exact as halves, so a vec4 is one broadcast.
+#define BC4(v, j) vec4(uintBitsToFloat(unpackUint2x32(subgroupBroadcast(packUint2x32(floatBitsToUint((v).xy)), j))), \
+    uintBitsToFloat(unpackUint2x32(subgroupBroadcast(packUint2x32(floatBitsToUint((v).zw)), j))))
+#ifdef STORAGE_F32
+#define BCAST_IN(s, v, j) s = BC4(v, j);
+#else
+vec4 unpack_h4(uint64_t t) {
+    uvec2 u = unpackUint2x32(t);
+    return vec4(unpackHalf2x16(u.x), unpackHalf2x16(u.y));
+}
+#define BC4H(v, j) unpack_h4(subgroupBroadcast(packUint2x32(uvec2(packHalf2x16((v).xy), packHalf2x16((v).zw))), j))
+#define BCAST_IN(s, v, j) if (PROLOGUE == 0u) { s = BC4H(v, j); } else { s = BC4(v, j); }
+#endif
 // Pixels p0..p3 come from lane j.
 #define BCAST(j, p0, p1, p2, p3) { \
-    vec4 s_0 = subgroupBroadcast(a_0, j), s_1 = subgroupBroadcast(a_1, j); \
-    vec4 s_2 = subgroupBroadcast(a_2, j), s_3 = subgroupBroadcast(a_3, j); \
+    vec4 s_0, s_1, s_2, s_3; \
+    BCAST_IN(s_0, a_0, j) BCAST_IN(s_1, a_1, j) BCAST_IN(s_2, a_2, j) BCAST_IN(s_3, a_3, j) \
     FMA_PX(p0, x) FMA_PX(p1, y) FMA_PX(p2, z) FMA_PX(p3, w) }
 #define R8(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
 #define R32(M) R8(M) M(8) M(9) M(10) M(11) M(12) M(13) M(14) M(15) M(16) M(17) M(18) M(19) \

@@ -10,8 +10,9 @@
 // Invocation: one group g (= workgroup y, so the whole subgroup shares it)
 // x one tile quad (4 x 16 output pixels), all C <= 8 channels of the group:
 //  * each CV tap patch is read once for the C channels;
-//  * the group's 9 C^2 tap weights cost each lane 9 C loads: lane j loads
-//    channel j's weights and subgroup broadcasts hand them to every lane;
+//  * the group's 9 C^2 tap weights cost each lane 9 loads: lane j loads
+//    channel j's weights and subgroup broadcasts (5 per channel: 4 of
+//    64-bit pairs) hand them to every lane;
 //  * with C = 7 and w % 4 == 0, 4 pixels x 7 channels (28 consecutive
 //    values of the layout) go out as 7 64-bit stores; C = 1 as one quad.
 // llvmpipe runs every buffer access as a per-lane loop, so accesses are the
@@ -27,6 +28,7 @@
 #include "wino.glsl"
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_EXT_shader_subgroup_extended_types_int64 : require
 layout(local_size_x = 8) in;
 layout(std430, binding = 0) readonly buffer Mq { u64vec2 mq[]; };
 layout(std430, binding = 1) readonly buffer Bias { float bias[]; };
@@ -167,12 +169,17 @@ void main() {
         float w0 = wcv[kb], w1 = wcv[kb + dc], w2 = wcv[kb + 2u * dc];
         float w3 = wcv[kb + 3u * dc], w4 = wcv[kb + 4u * dc], w5 = wcv[kb + 5u * dc];
         float w6 = wcv[kb + 6u * dc], w7 = wcv[kb + 7u * dc], w8 = wcv[kb + 8u * dc];
-        // Every channel's taps, from the lane that loaded them.
-#define BW(c) float KW(c, 0, 0) = subgroupBroadcast(w0, uint(c)), KW(c, 0, 1) = subgroupBroadcast(w1, uint(c)), \
-        KW(c, 0, 2) = subgroupBroadcast(w2, uint(c)), KW(c, 1, 0) = subgroupBroadcast(w3, uint(c)), \
-        KW(c, 1, 1) = subgroupBroadcast(w4, uint(c)), KW(c, 1, 2) = subgroupBroadcast(w5, uint(c)), \
-        KW(c, 2, 0) = subgroupBroadcast(w6, uint(c)), KW(c, 2, 1) = subgroupBroadcast(w7, uint(c)), \
-        KW(c, 2, 2) = subgroupBroadcast(w8, uint(c));
+        // Every channel's taps, from the lane that loaded them: pairs as
+        // 64-bit broadcasts (llvmpipe pays per broadcast value, not per byte).
+        uint64_t w01 = packUint2x32(floatBitsToUint(vec2(w0, w1))), w23 = packUint2x32(floatBitsToUint(vec2(w2, w3)));
+        uint64_t w45 = packUint2x32(floatBitsToUint(vec2(w4, w5))), w67 = packUint2x32(floatBitsToUint(vec2(w6, w7)));
+#define BW(c) vec2 t01_##c = uintBitsToFloat(unpackUint2x32(subgroupBroadcast(w01, uint(c)))); \
+        vec2 t23_##c = uintBitsToFloat(unpackUint2x32(subgroupBroadcast(w23, uint(c)))); \
+        vec2 t45_##c = uintBitsToFloat(unpackUint2x32(subgroupBroadcast(w45, uint(c)))); \
+        vec2 t67_##c = uintBitsToFloat(unpackUint2x32(subgroupBroadcast(w67, uint(c)))); \
+        float KW(c, 0, 0) = t01_##c.x, KW(c, 0, 1) = t01_##c.y, KW(c, 0, 2) = t23_##c.x, KW(c, 1, 0) = t23_##c.y; \
+        float KW(c, 1, 1) = t45_##c.x, KW(c, 1, 2) = t45_##c.y, KW(c, 2, 0) = t67_##c.x, KW(c, 2, 1) = t67_##c.y; \
+        float KW(c, 2, 2) = subgroupBroadcast(w8, uint(c));
         FOR_C(BW)
         if (UP2 != 0u) {
             // Output rows 4ty .. 4ty+3 read CV rows 2ty-1 .. 2ty+2.

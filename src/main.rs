@@ -106,6 +106,7 @@ fn device_json(d: &DeviceInfo) -> serde_json::Value {
         "int8_arithmetic": d.shader_int8,
         "int8_storage": d.storage_buffer_8bit,
         "int64": d.shader_int64,
+        "subgroup_extended_types": d.subgroup_extended_types,
         "subgroup_size": d.subgroup_size,
         "max_storage_buffer_range": d.max_storage_buffer_range,
         "max_workgroup_invocations": d.max_workgroup_invocations,
@@ -145,12 +146,13 @@ fn devices(json: bool) -> Result<(), cvrecon_engine::Error> {
             mib(d.host_visible_bytes)
         );
         println!(
-            "    fp16 storage: {}, fp16 arithmetic: {}, int8 arithmetic: {}, int8 storage: {}, int64: {}",
+            "    fp16 storage: {}, fp16 arithmetic: {}, int8 arithmetic: {}, int8 storage: {}, int64: {}, 64-bit subgroup ops: {}",
             yes(d.storage_buffer_16bit),
             yes(d.shader_float16),
             yes(d.shader_int8),
             yes(d.storage_buffer_8bit),
-            yes(d.shader_int64)
+            yes(d.shader_int64),
+            yes(d.subgroup_extended_types)
         );
         println!(
             "    subgroup size: {}, max storage buffer range: {}, workgroup: {} invocations, size {:?}, count {:?}, shared memory: {} KiB",

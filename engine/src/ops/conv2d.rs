@@ -408,9 +408,13 @@ fn fast_plan(cout_g: usize, generic_ok: bool) -> Vec<FastPart> {
 }
 
 /// Whether the device has what conv2d_fast.comp needs (shaderInt64,
-/// subgroups of at least 8 lanes).
+/// 64-bit subgroup broadcasts (shaderSubgroupExtendedTypes), subgroups of
+/// at least 8 lanes).
 pub fn fast_available(ctx: &Context) -> bool {
-    ctx.info().has(Feature::ShaderInt64) && ctx.info().subgroup_size >= 8
+    let info = ctx.info();
+    info.has(Feature::ShaderInt64)
+        && info.has(Feature::ShaderSubgroupExtendedTypes)
+        && info.subgroup_size >= 8
 }
 
 /// `CVRECON_NO_FAST_CONV=1` turns the fast path of [`Kernel::Auto`] off.

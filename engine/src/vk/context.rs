@@ -75,16 +75,19 @@ pub enum Feature {
     ShaderInt8,
     StorageBuffer8BitAccess,
     ShaderInt64,
+    /// Subgroup operations on 64-bit (and 16-bit, 8-bit) values.
+    ShaderSubgroupExtendedTypes,
     Timestamps,
 }
 
 impl Feature {
-    pub const ALL: [Feature; 6] = [
+    pub const ALL: [Feature; 7] = [
         Feature::StorageBuffer16BitAccess,
         Feature::ShaderFloat16,
         Feature::ShaderInt8,
         Feature::StorageBuffer8BitAccess,
         Feature::ShaderInt64,
+        Feature::ShaderSubgroupExtendedTypes,
         Feature::Timestamps,
     ];
 
@@ -96,6 +99,7 @@ impl Feature {
             Feature::ShaderInt8 => "shaderInt8",
             Feature::StorageBuffer8BitAccess => "storageBuffer8BitAccess",
             Feature::ShaderInt64 => "shaderInt64",
+            Feature::ShaderSubgroupExtendedTypes => "shaderSubgroupExtendedTypes",
             Feature::Timestamps => "timestampComputeAndGraphics",
         }
     }
@@ -180,6 +184,7 @@ pub struct DeviceInfo {
     pub shader_int8: bool,
     pub storage_buffer_8bit: bool,
     pub shader_int64: bool,
+    pub subgroup_extended_types: bool,
     pub subgroup_size: u32,
     pub max_storage_buffer_range: u32,
     pub max_workgroup_invocations: u32,
@@ -202,6 +207,7 @@ impl DeviceInfo {
             Feature::ShaderInt8 => self.shader_int8,
             Feature::StorageBuffer8BitAccess => self.storage_buffer_8bit,
             Feature::ShaderInt64 => self.shader_int64,
+            Feature::ShaderSubgroupExtendedTypes => self.subgroup_extended_types,
             Feature::Timestamps => self.timestamps,
         }
     }
@@ -485,6 +491,7 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
             shader_int8: has12 && f12.shader_int8 == vk::TRUE,
             storage_buffer_8bit: has12 && f12.storage_buffer8_bit_access == vk::TRUE,
             shader_int64: base.shader_int64 == vk::TRUE,
+            subgroup_extended_types: has12 && f12.shader_subgroup_extended_types == vk::TRUE,
             subgroup_size: subgroup.subgroup_size,
             max_storage_buffer_range: l.max_storage_buffer_range,
             max_workgroup_invocations: l.max_compute_work_group_invocations,
@@ -632,6 +639,7 @@ impl Context {
                 Feature::ShaderInt8 => info.shader_int8 = false,
                 Feature::StorageBuffer8BitAccess => info.storage_buffer_8bit = false,
                 Feature::ShaderInt64 => info.shader_int64 = false,
+                Feature::ShaderSubgroupExtendedTypes => info.subgroup_extended_types = false,
                 Feature::Timestamps => info.timestamps = false,
             }
         }
@@ -651,7 +659,8 @@ impl Context {
         let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
             .shader_float16(info.shader_float16)
             .shader_int8(info.shader_int8)
-            .storage_buffer8_bit_access(info.storage_buffer_8bit);
+            .storage_buffer8_bit_access(info.storage_buffer_8bit)
+            .shader_subgroup_extended_types(info.subgroup_extended_types);
         let base = vk::PhysicalDeviceFeatures::default().shader_int64(info.shader_int64);
         let mut f2 = vk::PhysicalDeviceFeatures2::default()
             .features(base)
