@@ -31,14 +31,30 @@
 
 layout(local_size_x = 8) in;
 
-// Output channels per lane (CO4: 4, else 8) and per workgroup.
-#ifdef CO4
-#define CPL 4u
-#define TILE_N 32u
+// Channel quads per lane NH (CO4: 1, default 2, CO12: 3): CPL = 4 NH
+// output channels per lane, TILE_N = 32 NH per workgroup (fast_plan in
+// engine/src/ops/conv2d.rs picks the widths from a measured cost model).
+#if defined(CO4)
+#define NH 1
+#elif defined(CO12)
+#define NH 3
 #else
-#define CPL 8u
-#define TILE_N 64u
+#define NH 2
 #endif
+#define CPL (4u * uint(NH))
+#define TILE_N (32u * uint(NH))
+// Code for channel quads 1, 2, 3 where the lane has them.
+#if NH >= 2
+#define H1(x) x
+#else
+#define H1(x)
+#endif
+#if NH >= 3
+#define H2(x) x
+#else
+#define H2(x)
+#endif
+#define H3(x)
 
 // 1: weight columns are aligned to quads (cout_total_w and cout_g multiples
 // of 4): the weights are read through `wq`, a quad per access.
@@ -93,14 +109,10 @@ vec4 unpack_quad(uint64_t q) {
 // Pixel i (component comp of the broadcast vectors s_0..s_3) times the lane's
 // 8 channels, over the 4 K elements of an iteration.
 #define FMA_PX(i, comp) \
-    acc##i##_0 = fma(vec4(s_3.comp), b0_3, fma(vec4(s_2.comp), b0_2, fma(vec4(s_1.comp), b0_1, fma(vec4(s_0.comp), b0_0, acc##i##_0)))); \
-    FMA_HI(i, comp)
-#ifdef CO4
-#define FMA_HI(i, comp)
-#else
-#define FMA_HI(i, comp) \
-    acc##i##_1 = fma(vec4(s_3.comp), b1_3, fma(vec4(s_2.comp), b1_2, fma(vec4(s_1.comp), b1_1, fma(vec4(s_0.comp), b1_0, acc##i##_1))));
-#endif
+    FMA_H(i, comp, 0) H1(FMA_H(i, comp, 1)) H2(FMA_H(i, comp, 2)) H3(FMA_H(i, comp, 3))
+#define FMA_H(i, comp, h) \
+    acc##i##_##h = fma(vec4(s_3.comp), b##h##_3, fma(vec4(s_2.comp), b##h##_2, fma(vec4(s_1.comp), b##h##_1, \
+        fma(vec4(s_0.comp), b##h##_0, acc##i##_##h))));
 // A vec4 from lane j as 64-bit broadcasts: llvmpipe pays per broadcast
 // value, not per byte, and the broadcasts, not the FMAs, bounded this loop
 // (64x7 RCCV, `cvrecon bench --seeded 64x7 --stage rccv`, same machine,
@@ -135,11 +147,23 @@ struct KState {
     int kx;
 };
 
-// K element k (zero past K): the input of this lane's 4 pixels (a) and its 8
-// weights (b0, b1); advances st to element k + 1.
+// Channel quad h of the lane's weights at row `row` (zero past cout_g).
+vec4 load_w(uint row, uint co, uint h) {
+    uint lim = p.cout_g - min(p.cout_g, co + 4u * h);   // valid channels from quad h
+    if (WVEC != 0u) {
+        // Whole quads (cout_g % 4 == 0): all valid or none.
+        return lim > 0u ? unpack_quad(wq[lim > 0u ? row / VPU + h : 0u]) : vec4(0.0);
+    }
+    uint r = row + 4u * h;
+    return vec4(lim > 0u ? float(w[r]) : 0.0, lim > 1u ? float(w[r + 1u]) : 0.0,
+                lim > 2u ? float(w[r + 2u]) : 0.0, lim > 3u ? float(w[r + 3u]) : 0.0);
+}
+
+// K element k (zero past K): the input of this lane's 4 pixels (a) and its
+// CPL weights (b0 .. b{NH-1}); advances st to element k + 1.
 void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, int ix0, int iy1, int ix1,
-              int iy2, int ix2, int iy3, int ix3, float wok0, float wok1, inout KState st,
-              out vec4 a, out vec4 b0, out vec4 b1) {
+              int iy2, int ix2, int iy3, int ix3, inout KState st,
+              out vec4 a, out vec4 b0, out vec4 b1, out vec4 b2, out vec4 b3) {
     bool live = k < K;
     int ky = live ? st.ky : 0;
     int kx = live ? st.kx : 0;
@@ -166,24 +190,13 @@ void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, in
     }
     a *= live ? valid : vec4(0.0);
     uint row = min(k, K - 1u) * p.cout_total_w + wcol;
+    b0 = load_w(row, co, 0u);
     b1 = vec4(0.0);
-    if (WVEC != 0u) {
-        uint q = row / VPU;
-        uint q0 = wok0 > 0.0 ? q : 0u;
-        uint q1 = wok1 > 0.0 ? q + 4u / VPU : 0u;
-        b0 = unpack_quad(wq[q0]) * wok0;
-#ifndef CO4
-        b1 = unpack_quad(wq[q1]) * wok1;
-#endif
-    } else {
-        uint lim = p.cout_g - min(p.cout_g, co);   // valid channels from co
-        b0 = vec4(lim > 0u ? float(w[row]) : 0.0, lim > 1u ? float(w[row + 1u]) : 0.0,
-                  lim > 2u ? float(w[row + 2u]) : 0.0, lim > 3u ? float(w[row + 3u]) : 0.0);
-#ifndef CO4
-        b1 = vec4(lim > 4u ? float(w[row + 4u]) : 0.0, lim > 5u ? float(w[row + 5u]) : 0.0,
-                  lim > 6u ? float(w[row + 6u]) : 0.0, lim > 7u ? float(w[row + 7u]) : 0.0);
-#endif
-    }
+    b2 = vec4(0.0);
+    b3 = vec4(0.0);
+    H1(b1 = load_w(row, co, 1u);)
+    H2(b2 = load_w(row, co, 2u);)
+    H3(b3 = load_w(row, co, 3u);)
     st.kx += 1;
     if (st.kx == int(p.kw)) {
         st.kx = 0;
@@ -216,14 +229,12 @@ void main() {
         iy##j = int(oy * p.stride) - int(p.pad_t); ix##j = int((pp - oy * p.wout) * p.stride) - int(p.pad_l); }
     ORIGIN(0) ORIGIN(1) ORIGIN(2) ORIGIN(3)
 
-    // Validity of the lane's weight columns co..co+3 and co+4..co+7.
-    float wok0 = co < p.cout_g ? 1.0 : 0.0;
-    float wok1 = CPL > 4u && co + 4u < p.cout_g ? 1.0 : 0.0;
     uint wcol = g * p.cout_g + co;
 
-    // 64 accumulators as named variables (acc<pixel>_<half>): llvmpipe keeps
-    // even a constant-indexed local array in memory.
-#define ZERO2(i) vec4 acc##i##_0 = vec4(0.0), acc##i##_1 = vec4(0.0);
+    // 32 NH accumulators as named variables (acc<pixel>_<quad>): llvmpipe
+    // keeps even a constant-indexed local array in memory.
+#define ZERO_H(i, h) vec4 acc##i##_##h = vec4(0.0);
+#define ZERO2(i) ZERO_H(i, 0) H1(ZERO_H(i, 1)) H2(ZERO_H(i, 2)) H3(ZERO_H(i, 3))
     R32(ZERO2)
 
     // Running position (c, ky, kx) of the next K element, PyTorch order.
@@ -235,11 +246,12 @@ void main() {
     for (uint k = 0u; k < K; k += 4u) {
         // Four K elements per iteration: each accumulator takes 4 FMAs per
         // load/store (llvmpipe spills the 64 of them).
-        vec4 a_0, b0_0, b1_0, a_1, b0_1, b1_1, a_2, b0_2, b1_2, a_3, b0_3, b1_3;
-        load_row(k, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, wok0, wok1, st, a_0, b0_0, b1_0);
-        load_row(k + 1u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, wok0, wok1, st, a_1, b0_1, b1_1);
-        load_row(k + 2u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, wok0, wok1, st, a_2, b0_2, b1_2);
-        load_row(k + 3u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, wok0, wok1, st, a_3, b0_3, b1_3);
+        vec4 a_0, b0_0, b1_0, b2_0, b3_0, a_1, b0_1, b1_1, b2_1, b3_1;
+        vec4 a_2, b0_2, b1_2, b2_2, b3_2, a_3, b0_3, b1_3, b2_3, b3_3;
+        load_row(k, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_0, b0_0, b1_0, b2_0, b3_0);
+        load_row(k + 1u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_1, b0_1, b1_1, b2_1, b3_1);
+        load_row(k + 2u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_2, b0_2, b1_2, b2_2, b3_2);
+        load_row(k + 3u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_3, b0_3, b1_3, b2_3, b3_3);
         // ---- 32 x 8 outer products, the inputs broadcast from their lanes.
         BCAST(0, 0, 1, 2, 3) BCAST(1, 4, 5, 6, 7) BCAST(2, 8, 9, 10, 11) BCAST(3, 12, 13, 14, 15)
         BCAST(4, 16, 17, 18, 19) BCAST(5, 20, 21, 22, 23) BCAST(6, 24, 25, 26, 27) BCAST(7, 28, 29, 30, 31)
@@ -255,27 +267,18 @@ void main() {
             if ((EPI >> 2u) == ACT_RELU) v = max(v, vec4(0.0)); \
             if ((EPI >> 2u) == ACT_LEAKY) v = mix(v * p.slope, v, greaterThanEqual(v, vec4(0.0))); \
             STOREQ(yq, (p.out_coff + oc) * P + m0 + 4u * j, v); }
-#define EQ_CH(j, a, b, c, d) EQ(j, a, b, c, d, co, x, 0) EQ(j, a, b, c, d, co + 1u, y, 0) \
-        EQ(j, a, b, c, d, co + 2u, z, 0) EQ(j, a, b, c, d, co + 3u, w, 0) EQ_HI(j, a, b, c, d)
-#ifdef CO4
-#define EQ_HI(j, a, b, c, d)
-#else
-#define EQ_HI(j, a, b, c, d) EQ(j, a, b, c, d, co + 4u, x, 1) EQ(j, a, b, c, d, co + 5u, y, 1) \
-        EQ(j, a, b, c, d, co + 6u, z, 1) EQ(j, a, b, c, d, co + 7u, w, 1)
-#endif
+#define EQ_Q(j, a, b, c, d, h) EQ(j, a, b, c, d, co + 4u * uint(h), x, h) EQ(j, a, b, c, d, co + 4u * uint(h) + 1u, y, h) \
+        EQ(j, a, b, c, d, co + 4u * uint(h) + 2u, z, h) EQ(j, a, b, c, d, co + 4u * uint(h) + 3u, w, h)
+#define EQ_CH(j, a, b, c, d) EQ_Q(j, a, b, c, d, 0) H1(EQ_Q(j, a, b, c, d, 1)) H2(EQ_Q(j, a, b, c, d, 2)) \
+        H3(EQ_Q(j, a, b, c, d, 3))
         EQ_CH(0u, 0, 1, 2, 3) EQ_CH(1u, 4, 5, 6, 7) EQ_CH(2u, 8, 9, 10, 11) EQ_CH(3u, 12, 13, 14, 15)
         EQ_CH(4u, 16, 17, 18, 19) EQ_CH(5u, 20, 21, 22, 23) EQ_CH(6u, 24, 25, 26, 27) EQ_CH(7u, 28, 29, 30, 31)
         return;
     }
 #define EPI1(pix, ch, v) if (ch < p.cout_g) store_out(g * p.cout_g + ch, pix, v);
+#define EPI_Q(pix, i, h) EPI1(pix, co + 4u * uint(h), acc##i##_##h.x) EPI1(pix, co + 4u * uint(h) + 1u, acc##i##_##h.y) \
+        EPI1(pix, co + 4u * uint(h) + 2u, acc##i##_##h.z) EPI1(pix, co + 4u * uint(h) + 3u, acc##i##_##h.w)
 #define EPI_PX(i) { uint pix = m0 + uint(i); if (pix < P) { \
-        vec4 u = acc##i##_0, v = acc##i##_1; \
-        EPI1(pix, co, u.x) EPI1(pix, co + 1u, u.y) EPI1(pix, co + 2u, u.z) EPI1(pix, co + 3u, u.w) \
-        EPI_HI(pix, v) } }
-#ifdef CO4
-#define EPI_HI(pix, v)
-#else
-#define EPI_HI(pix, v) EPI1(pix, co + 4u, v.x) EPI1(pix, co + 5u, v.y) EPI1(pix, co + 6u, v.z) EPI1(pix, co + 7u, v.w)
-#endif
+        EPI_Q(pix, i, 0) H1(EPI_Q(pix, i, 1)) H2(EPI_Q(pix, i, 2)) H3(EPI_Q(pix, i, 3)) } }
     R32(EPI_PX)
 }

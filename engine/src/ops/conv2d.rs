@@ -344,12 +344,36 @@ const FAST_PIXELS: u64 = 32;
 /// Which kernel runs one channel range of a fast-path convolution.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Part {
-    /// conv2d_fast.comp, 64-channel tiles.
-    Wide,
-    /// conv2d_fast.comp with `-DCO4` (CONV2D_FAST_N32), 32-channel tiles.
-    Narrow,
+    /// conv2d_fast.comp with `nh` (1–3) channel quads per lane: tiles of
+    /// 32·nh channels (CONV2D_FAST_N32, CONV2D_FAST, CONV2D_FAST_N96).
+    Fast(usize),
     /// conv2d.comp, 8-channel tiles.
     Generic,
+}
+
+impl Part {
+    fn channels(self) -> usize {
+        match self {
+            Part::Fast(nh) => 32 * nh,
+            Part::Generic => 8,
+        }
+    }
+    /// Relative cost of one tile (a 32-pixel workgroup), measured on the
+    /// 64×7 RCCV Winograd GEMMs (`cvrecon bench --seeded 64x7`, 2-core
+    /// llvmpipe): an nh = 1 tile takes 0.76 of an nh = 2 tile (the fine
+    /// encoder's 24-channel remainder next to its first 64), nh = 3 1.43
+    /// (the whole 88-channel encoder: 33 ms instead of 23 + 17.5); an nh = 4
+    /// build measured 1.93 (fine unshared conv, K = 24), no better per
+    /// channel than nh = 2, so there is none. A generic 8-channel tile is
+    /// cheap (72 = 64 + 8 runs 64 fast + 8 generic, not 96 fast).
+    fn cost(self) -> f64 {
+        match self {
+            Part::Fast(1) => 0.76,
+            Part::Fast(2) => 1.0,
+            Part::Fast(_) => 1.43,
+            Part::Generic => 0.2,
+        }
+    }
 }
 
 /// One dispatch of a fast-path convolution: `tiles` channel tiles of `kind`
@@ -361,49 +385,47 @@ struct FastPart {
     tiles: usize,
 }
 
-impl FastPart {
-    #[cfg(test)]
-    fn channels(&self) -> usize {
-        self.tiles
-            * match self.kind {
-                Part::Wide => 64,
-                Part::Narrow => 32,
-                Part::Generic => 8,
-            }
-    }
-}
-
-/// The dispatches covering `cout_g` channels: 64-channel tiles, and for a
-/// remainder of at most 32 channels a 32-channel tile, or for at most 16
-/// (when `generic_ok`) the generic kernel's 8-channel tiles: the fast
-/// kernel's cost per tile hardly shrinks with its channels (72 = 64 + 8:
-/// 64 fast + 8 generic instead of 128 fast).
+/// The cheapest dispatches (by [`Part::cost`]) covering `cout_g` channels:
+/// fast tiles of 32–96 channels, the generic kernel's 8-channel tiles
+/// only for a last remainder of at most 16 (and only when `generic_ok`).
 fn fast_plan(cout_g: usize, generic_ok: bool) -> Vec<FastPart> {
-    let (full, rem) = (cout_g / 64, cout_g % 64);
-    let wide = |tiles| FastPart {
-        kind: Part::Wide,
-        co_base: 0,
-        tiles,
-    };
-    if rem == 0 || rem > 32 {
-        return vec![wide(cout_g.div_ceil(64))];
+    // best[r]: the cheapest tiles covering r channels (the first tile chosen).
+    let mut best: Vec<(f64, Option<Part>)> = vec![(0.0, None); cout_g + 1];
+    for r in 1..=cout_g {
+        let mut pick = (f64::INFINITY, None);
+        if generic_ok && r <= 16 {
+            pick = (
+                Part::Generic.cost() * r.div_ceil(8) as f64,
+                Some(Part::Generic),
+            );
+        }
+        for nh in 1..=3 {
+            let part = Part::Fast(nh);
+            let c = part.cost() + best[r.saturating_sub(part.channels())].0;
+            if c < pick.0 - 1e-9 {
+                pick = (c, Some(part));
+            }
+        }
+        best[r] = pick;
     }
-    let mut parts = Vec::new();
-    if full > 0 {
-        parts.push(wide(full));
+    let mut parts: Vec<FastPart> = Vec::new();
+    let (mut r, mut co) = (cout_g, 0);
+    while let Some(kind) = best[r].1 {
+        let tiles = match kind {
+            Part::Generic => r.div_ceil(8),
+            Part::Fast(_) => 1,
+        };
+        match parts.last_mut() {
+            Some(last) if last.kind == kind => last.tiles += tiles,
+            _ => parts.push(FastPart {
+                kind,
+                co_base: co,
+                tiles,
+            }),
+        }
+        co += tiles * kind.channels();
+        r = r.saturating_sub(tiles * kind.channels());
     }
-    parts.push(match generic_ok && rem <= 16 {
-        true => FastPart {
-            kind: Part::Generic,
-            co_base: 64 * full,
-            tiles: rem.div_ceil(8),
-        },
-        false => FastPart {
-            kind: Part::Narrow,
-            co_base: 64 * full,
-            tiles: 1,
-        },
-    });
     parts
 }
 
@@ -688,8 +710,9 @@ pub(crate) fn record_in(
             };
             push.co_base = part.co_base as u32;
             let shader = match part.kind {
-                Part::Wide => &registry::CONV2D_FAST,
-                Part::Narrow => &registry::CONV2D_FAST_N32,
+                Part::Fast(1) => &registry::CONV2D_FAST_N32,
+                Part::Fast(3) => &registry::CONV2D_FAST_N96,
+                Part::Fast(_) => &registry::CONV2D_FAST,
                 Part::Generic => {
                     let range = GenericRange {
                         channels: cout_g - part.co_base,
@@ -931,14 +954,22 @@ mod tests {
                 for part in &plan {
                     assert_eq!(part.co_base, next, "{cout_g}: {plan:?}");
                     assert!(generic_ok || part.kind != Part::Generic);
-                    next += part.channels();
+                    next += part.tiles * part.kind.channels();
                 }
                 assert!(next >= cout_g && next < cout_g + 64, "{cout_g}: {plan:?}");
             }
         }
-        assert_eq!(fast_plan(72, true)[1].kind, Part::Generic);
-        assert_eq!(fast_plan(72, false)[1].kind, Part::Narrow);
-        assert_eq!(fast_plan(56, true).len(), 1);
-        assert_eq!(fast_plan(32, true)[0].kind, Part::Narrow);
+        let kinds = |c, g| {
+            fast_plan(c, g)
+                .iter()
+                .map(|p| (p.kind, p.tiles))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(kinds(72, true), [(Part::Fast(2), 1), (Part::Generic, 1)]);
+        assert_eq!(kinds(72, false), [(Part::Fast(3), 1)]);
+        assert_eq!(kinds(56, true), [(Part::Fast(2), 1)]);
+        assert_eq!(kinds(32, true), [(Part::Fast(1), 1)]);
+        assert_eq!(kinds(88, true), [(Part::Fast(3), 1)]);
+        assert_eq!(kinds(448, true), [(Part::Fast(2), 1), (Part::Fast(3), 4)]);
     }
 }

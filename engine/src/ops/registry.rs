@@ -79,6 +79,7 @@ register! {
     CONV2D => "../shaders/conv2d.comp";
     CONV2D_FAST => "../shaders/conv2d_fast.comp";
     CONV2D_FAST_N32 => "../shaders/conv2d_fast.comp", define CO4;
+    CONV2D_FAST_N96 => "../shaders/conv2d_fast.comp", define CO12;
     CONV_WINO_IN => "../shaders/conv_wino_in.comp";
     CONV_WINO_OUT => "../shaders/conv_wino_out.comp";
     DWCONV2D => "../shaders/dwconv2d.comp";
