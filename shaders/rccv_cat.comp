@@ -19,12 +19,19 @@ layout(local_size_x = 64) in;
 layout(std430, binding = 0) readonly buffer Cv { STORE_T cv[]; };
 layout(std430, binding = 1) writeonly buffer Cat { STORE_T cat[]; };
 layout(std430, binding = 2) writeonly buffer CatQ { uint64_t catq[]; };
+layout(std430, binding = 3) readonly buffer CvQ { uint64_t cvq[]; };
+// 1: the level is the CV's exact 2x upsampling (h = 2 cv_h, w = 2 cv_w, w % 8
+// == 0): an invocation reads one CV quad and writes the 2 x 8 level pixels
+// it covers (1 load and 4 stores instead of 16 gathered loads and 4 stores).
+layout(constant_id = 0) const uint UP2_SPEC = 0u;
 layout(push_constant) uniform Push { uint d; uint c; uint h; uint w; uint cv_h; uint cv_w; uint plane0; uint planes; } p;
 
 #ifdef STORAGE_F32
+#define LOADQ(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 1u])), uintBitsToFloat(unpackUint2x32(arr[((e) >> 1u) + 1u])))
 #define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = packUint2x32(floatBitsToUint(v_.xy)); \
     arr[((e) >> 1u) + 1u] = packUint2x32(floatBitsToUint(v_.zw)); }
 #else
+#define LOADQ(arr, e) vec4(unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).x), unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).y))
 #define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = packUint2x32(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
 #endif
 
@@ -32,6 +39,22 @@ uint src_x(uint x, float sw) { return min(uint(floor(float(x) * sw)), p.cv_w - 1
 
 void main() {
     uint i = gl_GlobalInvocationID.x;
+    uint up2 = UP2_SPEC;
+    if (up2 != 0u) {
+        uint cq = p.cv_w / 4u;
+        if (i >= p.planes * p.cv_h * cq) return;
+        uint r = i / cq;              // (plane - plane0) * cv_h + cv row
+        uint k = i - r * cq;
+        uint plane = p.plane0 + r / p.cv_h;
+        uint m = r - (r / p.cv_h) * p.cv_h;
+        vec4 q = LOADQ(cvq, (plane * p.cv_h + m) * p.cv_w + 4u * k);
+        uint dst = (plane * p.h + 2u * m) * p.w + 8u * k;
+        STOREQ(catq, dst, q.xxyy);
+        STOREQ(catq, dst + 4u, q.zzww);
+        STOREQ(catq, dst + p.w, q.xxyy);
+        STOREQ(catq, dst + p.w + 4u, q.zzww);
+        return;
+    }
     uint wq = (p.w + 3u) / 4u;
     uint rows = p.planes * p.h;
     if (i >= rows * wq) return;

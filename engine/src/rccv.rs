@@ -59,7 +59,7 @@ pub struct RccvPush {
 }
 const _: () = assert!(std::mem::size_of::<RccvPush>() == 32);
 
-const CAT_ACCESS: [Access; 3] = [Access::Read, Access::Write, Access::Write];
+const CAT_ACCESS: [Access; 4] = [Access::Read, Access::Write, Access::Write, Access::Read];
 const PACK_ACCESS: [Access; 8] = [
     Access::Read,
     Access::Read,
@@ -352,7 +352,6 @@ impl RccvStage {
                 ),
             ));
         }
-        let cat_p = pipeline::<RccvPush>(ctx, &registry::RCCV_CAT, &CAT_ACCESS, &[])?;
         let pack_p = pipeline::<RccvPush>(ctx, &registry::RCCV_PACK, &PACK_ACCESS, &[])?;
         for (l, f) in self.levels.iter().zip(features) {
             check_storage(ctx, f)?;
@@ -391,13 +390,20 @@ impl RccvStage {
                 let src = Binding::range(cv.buffer(), 0, (cd * hw) as u64 * elem);
                 g.copy(&format!("rccv.{name}.cat"), src, planes)?;
             } else {
-                let quads = ((cd - plane0) * l.h * l.w.div_ceil(4)) as u64;
+                // A 2x level of a CV with whole quads: one CV quad per invocation.
+                let up2_quads = up2 && self.cv_w % 4 == 0;
+                let spec = [(0, SpecValue::U32(u32::from(up2_quads)))];
+                let cat_p = pipeline::<RccvPush>(ctx, &registry::RCCV_CAT, &CAT_ACCESS, &spec)?;
+                let items = match up2_quads {
+                    true => (cd - plane0) * self.cv_h * (self.cv_w / 4),
+                    false => (cd - plane0) * l.h * l.w.div_ceil(4),
+                };
                 g.dispatch(
                     &format!("rccv.{name}.cat"),
                     &cat_p,
-                    &[cv.into(), planes.clone(), planes],
+                    &[cv.into(), planes.clone(), planes, cv.into()],
                     &push,
-                    Dispatch::cover(quads, cat_p.workgroup_size()[0]),
+                    Dispatch::cover(items as u64, cat_p.workgroup_size()[0]),
                 )?;
             }
             let feat_dst = Binding::range(
