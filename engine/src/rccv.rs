@@ -20,11 +20,14 @@
 //! # Kernels
 //!
 //! Both convs run as Winograd F(4×4, 3×3) ([`crate::ops::conv2d_winograd`]:
-//! input transform, 16 GEMMs on the conv2d fast path) with RCCV epilogues
-//! (shaders/rccv_wino_ray.comp, shaders/rccv_wino_ctx.comp): the encoder's writes F_cr straight into
+//! input transform, 36 GEMMs on the conv2d fast path, in bands of tile rows
+//! where M is large) with RCCV epilogues (shaders/rccv_wino_ray.comp,
+//! shaders/rccv_wino_ctx.comp): the encoder's writes F_cr straight into
 //! the compact `ray` layout and F'_ℓ into `genc`; the unshared conv's adds
-//! the bias and the per-group CV taps and writes `ctx`. Nothing else
-//! touches memory. At a level that is the CV's exact 2× nearest upsampling
+//! the bias and the per-group CV taps and writes `ctx`, one invocation per
+//! (group, 4 tiles) with all C ≤ 8 channels of the group, so that each CV
+//! patch is read once per group and C = 7 stores whole 64-bit quads of the
+//! layout (C > 8 runs the direct convs). Nothing else touches memory. At a level that is the CV's exact 2× nearest upsampling
 //! (fine) the CV taps are 2×2 taps on the CV itself with merged weights
 //! (4 instead of 9 multiply-adds), and `rccv_cat` resizes only the last
 //! channel (the encoder's); elsewhere it resizes every CV channel. `CVRECON_NO_WINOGRAD=1` (or a device without the fast

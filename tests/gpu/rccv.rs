@@ -214,19 +214,24 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
     );
 }
 
+/// The seeded model with D = 16 and C cost-volume channels, f32 weights.
+fn seeded_16(c: usize) -> cvrecon_engine::model::HostModel {
+    use cvrecon_tools::demo;
+    demo::seeded_model_dxc(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+        16,
+        c,
+    )
+    .unwrap()
+}
+
 /// Several cost-volume channels (C = 3, D = 16, seeded weights), on widths
 /// with and without whole quads: the multi-channel CV taps and the strided
 /// ctx stores.
 #[test]
 fn rccv_matches_cpu_twin_multichannel() {
-    use cvrecon_tools::demo;
-    let model = demo::seeded_model_dxc(
-        demo::DEFAULT_MODEL_SEED,
-        cvrecon_engine::model::StorageDtype::F32,
-        16,
-        3,
-    )
-    .unwrap();
+    let model = seeded_16(3);
     // Coarse and medium resized, fine exactly 2x the CV (16 columns: quads).
     let sizes = [(10, 16), (19, 24), (24, 32)];
     twin(
@@ -254,14 +259,7 @@ fn rccv_matches_cpu_twin_multichannel() {
 /// epilogue offset by its first row).
 #[test]
 fn rccv_matches_cpu_twin_c7_banded() {
-    use cvrecon_tools::demo;
-    let model = demo::seeded_model_dxc(
-        demo::DEFAULT_MODEL_SEED,
-        cvrecon_engine::model::StorageDtype::F32,
-        16,
-        7,
-    )
-    .unwrap();
+    let model = seeded_16(7);
     let quads = ([(10, 16), (19, 24), (24, 32)], (12, 16));
     let scalar = ([(9, 13), (19, 22), (24, 30)], (12, 15));
     for (sizes, cv) in [quads, scalar] {

@@ -45,6 +45,23 @@
 //! which is why M stays f32 although the M traffic bounds the 64×7 unshared
 //! conv (448 output channels, 77 MB of M per keyframe at the fine level).
 //!
+//! A conv whose M exceeds [`BAND_M_BYTES`] runs in bands of tile rows
+//! (each band's three steps in turn, over one band-sized V and M), so M is
+//! read back from the cache, and the scratch shrinks (64×7 RCCV peak
+//! device memory 378 → 287 MiB). f32 quads go through `u64vec2` views:
+//! llvmpipe pays per access, not per byte.
+//!
+//! Tried and measured slower on llvmpipe (2 cores), not kept:
+//! * one fused kernel for the RCCV unshared conv (GEMM, output transform
+//!   and cost-volume taps, M in registers: 32 tiles × 8 columns × 20
+//!   transform accumulators per lane): 138.6 ms against 133.7 ms split,
+//!   and a 5-minute pipeline compile;
+//! * F(6×6, 3×3) (8×8 positions, 4 tiles of 6×6 per invocation): fine
+//!   GEMMs a little faster, but the 24-column tiles pad the coarse level
+//!   to 64 of 40 tiles per GEMM block and the epilogues' 2.25× larger
+//!   register footprint made them slower: whole 64×7 RCCV 278 vs 290 ms
+//!   before the broadcast work below, not worth a second transform.
+//!
 //! `CVRECON_NO_WINOGRAD=1` (or `CVRECON_NO_FAST_CONV=1`) turns this path
 //! off ([`available`]); callers then run the direct convolution.
 //!
