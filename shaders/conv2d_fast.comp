@@ -9,15 +9,16 @@
 // broadcast a few cycles; but the measured limit of a big register tile is
 // the FMAs themselves: the accumulators do not fit the 16 AVX registers, so
 // each FMA also loads and stores its accumulator. Hence:
-//  * a workgroup is one subgroup of 8 lanes and owns 32 output pixels x 64
-//    output channels (CO4: x 32); lane l owns channels 8l .. 8l+7 (CO4:
-//    4l .. 4l+3) for all 32 pixels: 64 (32) vec4 accumulators as named
-//    variables, only ever touched with constant names;
+//  * a workgroup is one subgroup of 8 lanes and owns 32 output pixels x
+//    32 NH output channels (NH = 1, 2, 3 channel quads per lane, see
+//    below); lane l owns channels 4 NH l .. 4 NH l + 4 NH - 1 for all 32
+//    pixels: 32 NH vec4 accumulators as named variables, only ever touched
+//    with constant names;
 //  * per K element lane l gathers the input of pixels 4l .. 4l+3 (stride,
-//    padding mode and prologue resolved here) and its own 8 weights (two
-//    64-bit loads in FP16, two u64vec2 in FP32, when the weight columns are
-//    aligned), then 8 subgroup broadcasts hand every lane all 32 inputs:
-//    6 per-lane loads (3 for a 1x1 conv's quad input) feed 256 FMAs per lane;
+//    padding mode and prologue resolved here) and its own 4 NH weights (NH
+//    quad loads when the weight columns are aligned), then 8 subgroup
+//    broadcasts hand every lane all 32 inputs (NH = 2: 6 per-lane loads, 3
+//    for a 1x1 conv's quad input, feed 256 FMAs per lane);
 //  * four K elements per loop iteration, so that each accumulator takes 4
 //    chained FMAs per spill load / store (2 and 6-8 measured slower).
 // No shared memory, no barriers. f32 accumulation; fused prologue / epilogue
@@ -54,7 +55,6 @@ layout(local_size_x = 8) in;
 #else
 #define H2(x)
 #endif
-#define H3(x)
 
 // 1: weight columns are aligned to quads (cout_total_w and cout_g multiples
 // of 4): the weights are read through `wq`, a quad per access.
@@ -109,7 +109,7 @@ vec4 unpack_quad(uint64_t q) {
 // Pixel i (component comp of the broadcast vectors s_0..s_3) times the lane's
 // 8 channels, over the 4 K elements of an iteration.
 #define FMA_PX(i, comp) \
-    FMA_H(i, comp, 0) H1(FMA_H(i, comp, 1)) H2(FMA_H(i, comp, 2)) H3(FMA_H(i, comp, 3))
+    FMA_H(i, comp, 0) H1(FMA_H(i, comp, 1)) H2(FMA_H(i, comp, 2))
 #define FMA_H(i, comp, h) \
     acc##i##_##h = fma(vec4(s_3.comp), b##h##_3, fma(vec4(s_2.comp), b##h##_2, fma(vec4(s_1.comp), b##h##_1, \
         fma(vec4(s_0.comp), b##h##_0, acc##i##_##h))));
@@ -160,10 +160,10 @@ vec4 load_w(uint row, uint co, uint h) {
 }
 
 // K element k (zero past K): the input of this lane's 4 pixels (a) and its
-// CPL weights (b0 .. b{NH-1}); advances st to element k + 1.
+// CPL weights (b0 .. b{NH-1}, the rest zero); advances st to element k + 1.
 void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, int ix0, int iy1, int ix1,
               int iy2, int ix2, int iy3, int ix3, inout KState st,
-              out vec4 a, out vec4 b0, out vec4 b1, out vec4 b2, out vec4 b3) {
+              out vec4 a, out vec4 b0, out vec4 b1, out vec4 b2) {
     bool live = k < K;
     int ky = live ? st.ky : 0;
     int kx = live ? st.kx : 0;
@@ -193,10 +193,8 @@ void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, in
     b0 = load_w(row, co, 0u);
     b1 = vec4(0.0);
     b2 = vec4(0.0);
-    b3 = vec4(0.0);
     H1(b1 = load_w(row, co, 1u);)
     H2(b2 = load_w(row, co, 2u);)
-    H3(b3 = load_w(row, co, 3u);)
     st.kx += 1;
     if (st.kx == int(p.kw)) {
         st.kx = 0;
@@ -234,7 +232,7 @@ void main() {
     // 32 NH accumulators as named variables (acc<pixel>_<quad>): llvmpipe
     // keeps even a constant-indexed local array in memory.
 #define ZERO_H(i, h) vec4 acc##i##_##h = vec4(0.0);
-#define ZERO2(i) ZERO_H(i, 0) H1(ZERO_H(i, 1)) H2(ZERO_H(i, 2)) H3(ZERO_H(i, 3))
+#define ZERO2(i) ZERO_H(i, 0) H1(ZERO_H(i, 1)) H2(ZERO_H(i, 2))
     R32(ZERO2)
 
     // Running position (c, ky, kx) of the next K element, PyTorch order.
@@ -246,12 +244,11 @@ void main() {
     for (uint k = 0u; k < K; k += 4u) {
         // Four K elements per iteration: each accumulator takes 4 FMAs per
         // load/store (llvmpipe spills the 64 of them).
-        vec4 a_0, b0_0, b1_0, b2_0, b3_0, a_1, b0_1, b1_1, b2_1, b3_1;
-        vec4 a_2, b0_2, b1_2, b2_2, b3_2, a_3, b0_3, b1_3, b2_3, b3_3;
-        load_row(k, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_0, b0_0, b1_0, b2_0, b3_0);
-        load_row(k + 1u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_1, b0_1, b1_1, b2_1, b3_1);
-        load_row(k + 2u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_2, b0_2, b1_2, b2_2, b3_2);
-        load_row(k + 3u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_3, b0_3, b1_3, b2_3, b3_3);
+        vec4 a_0, b0_0, b1_0, b2_0, a_1, b0_1, b1_1, b2_1, a_2, b0_2, b1_2, b2_2, a_3, b0_3, b1_3, b2_3;
+        load_row(k, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_0, b0_0, b1_0, b2_0);
+        load_row(k + 1u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_1, b0_1, b1_1, b2_1);
+        load_row(k + 2u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_2, b0_2, b1_2, b2_2);
+        load_row(k + 3u, K, cin, HW, co, wcol, iy0, ix0, iy1, ix1, iy2, ix2, iy3, ix3, st, a_3, b0_3, b1_3, b2_3);
         // ---- 32 x 8 outer products, the inputs broadcast from their lanes.
         BCAST(0, 0, 1, 2, 3) BCAST(1, 4, 5, 6, 7) BCAST(2, 8, 9, 10, 11) BCAST(3, 12, 13, 14, 15)
         BCAST(4, 16, 17, 18, 19) BCAST(5, 20, 21, 22, 23) BCAST(6, 24, 25, 26, 27) BCAST(7, 28, 29, 30, 31)
@@ -269,8 +266,7 @@ void main() {
             STOREQ(yq, (p.out_coff + oc) * P + m0 + 4u * j, v); }
 #define EQ_Q(j, a, b, c, d, h) EQ(j, a, b, c, d, co + 4u * uint(h), x, h) EQ(j, a, b, c, d, co + 4u * uint(h) + 1u, y, h) \
         EQ(j, a, b, c, d, co + 4u * uint(h) + 2u, z, h) EQ(j, a, b, c, d, co + 4u * uint(h) + 3u, w, h)
-#define EQ_CH(j, a, b, c, d) EQ_Q(j, a, b, c, d, 0) H1(EQ_Q(j, a, b, c, d, 1)) H2(EQ_Q(j, a, b, c, d, 2)) \
-        H3(EQ_Q(j, a, b, c, d, 3))
+#define EQ_CH(j, a, b, c, d) EQ_Q(j, a, b, c, d, 0) H1(EQ_Q(j, a, b, c, d, 1)) H2(EQ_Q(j, a, b, c, d, 2))
         EQ_CH(0u, 0, 1, 2, 3) EQ_CH(1u, 4, 5, 6, 7) EQ_CH(2u, 8, 9, 10, 11) EQ_CH(3u, 12, 13, 14, 15)
         EQ_CH(4u, 16, 17, 18, 19) EQ_CH(5u, 20, 21, 22, 23) EQ_CH(6u, 24, 25, 26, 27) EQ_CH(7u, 28, 29, 30, 31)
         return;
@@ -279,6 +275,6 @@ void main() {
 #define EPI_Q(pix, i, h) EPI1(pix, co + 4u * uint(h), acc##i##_##h.x) EPI1(pix, co + 4u * uint(h) + 1u, acc##i##_##h.y) \
         EPI1(pix, co + 4u * uint(h) + 2u, acc##i##_##h.z) EPI1(pix, co + 4u * uint(h) + 3u, acc##i##_##h.w)
 #define EPI_PX(i) { uint pix = m0 + uint(i); if (pix < P) { \
-        EPI_Q(pix, i, 0) H1(EPI_Q(pix, i, 1)) H2(EPI_Q(pix, i, 2)) H3(EPI_Q(pix, i, 3)) } }
+        EPI_Q(pix, i, 0) H1(EPI_Q(pix, i, 1)) H2(EPI_Q(pix, i, 2)) } }
     R32(EPI_PX)
 }

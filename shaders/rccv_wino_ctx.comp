@@ -163,7 +163,6 @@ void main() {
 
     // ---- Cost-volume taps, one CV channel qq at a time.
     uint lane_c = min(gl_SubgroupInvocationID, C - 1u);   // the channel whose weights this lane loads
-    UP2 = UP2_SPEC;
     for (uint qq = 0u; qq < C; ++qq) {
         uint kb = qq * 9u * dc + g * C + lane_c;
         float w0 = wcv[kb], w1 = wcv[kb + dc], w2 = wcv[kb + 2u * dc];

@@ -206,15 +206,11 @@ impl RccvStage {
                 Tensor::activation(ctx, &format!("rccv.{name}.{n}"), shape)
             };
             let convs = if winograd {
-                // The folded BN bias is required (a missing one is an error naming it).
-                let ew = model.get(&format!("{enc_prefix}.weight"), &[(d + cha) * 9, d + cha])?;
-                let eb = model.get(&format!("{enc_prefix}.bias"), &[d + cha])?;
-                let enc = WinogradConv::new_banded(
+                let enc = WinogradConv::load(
                     ctx,
+                    model,
                     &enc_prefix,
                     &enc_shape,
-                    &ew.data,
-                    Some(&eb.data),
                     (h, w),
                     scratch.as_ref(),
                     band_rows,

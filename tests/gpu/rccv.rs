@@ -88,20 +88,9 @@ fn rccv_parity_fp32() {
     parity(StorageMode::F32);
 }
 
-/// The stage against its CPU twin on one model, storage and set of level sizes.
+/// The stage against its CPU twin on one model, storage and set of level
+/// sizes, with the Winograd convs in bands of `band_rows` tile rows if given.
 fn twin(
-    what: &str,
-    model: &cvrecon_engine::model::HostModel,
-    storage: StorageMode,
-    sizes: [(usize, usize); 3],
-    cv_size: (usize, usize),
-    tol: (f64, f64),
-) {
-    twin_banded(what, model, storage, sizes, cv_size, tol, None)
-}
-
-/// [`twin`] with the Winograd convs in bands of `band_rows` tile rows.
-fn twin_banded(
     what: &str,
     model: &cvrecon_engine::model::HostModel,
     storage: StorageMode,
@@ -192,6 +181,7 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
         sizes,
         (23, 31),
         (1e-4, 1e-5),
+        None,
     );
     // Fine at exactly 2x the CV: its contextual taps read the CV itself
     // (31 columns: scalar reads).
@@ -203,6 +193,7 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
         sizes,
         (23, 31),
         (1e-4, 1e-5),
+        None,
     );
     twin(
         "32x1",
@@ -211,6 +202,7 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
         sizes,
         (23, 31),
         (2e-2, 3e-3),
+        None,
     );
 }
 
@@ -241,6 +233,7 @@ fn rccv_matches_cpu_twin_multichannel() {
         sizes,
         (12, 16),
         (1e-4, 1e-5),
+        None,
     );
     twin(
         "16x3",
@@ -249,6 +242,7 @@ fn rccv_matches_cpu_twin_multichannel() {
         sizes,
         (12, 16),
         (2e-2, 3e-3),
+        None,
     );
 }
 
@@ -264,7 +258,7 @@ fn rccv_matches_cpu_twin_c7_banded() {
     let scalar = ([(9, 13), (19, 22), (24, 30)], (12, 15));
     for (sizes, cv) in [quads, scalar] {
         for band_rows in [None, Some(2)] {
-            twin_banded(
+            twin(
                 "16x7",
                 &model,
                 StorageMode::F32,
@@ -275,7 +269,7 @@ fn rccv_matches_cpu_twin_c7_banded() {
             );
         }
     }
-    twin_banded(
+    twin(
         "16x7",
         &model,
         StorageMode::F16,

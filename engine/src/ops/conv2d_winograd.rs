@@ -292,7 +292,7 @@ impl ConvLayer {
     ) -> Result<ConvLayer> {
         if use_for(ctx, s) {
             return Ok(ConvLayer::Winograd(WinogradConv::load(
-                ctx, model, prefix, s, hw, scratch,
+                ctx, model, prefix, s, hw, scratch, None,
             )?));
         }
         Ok(ConvLayer::Direct {
@@ -350,27 +350,13 @@ impl WinogradConv {
         h: usize,
         w: usize,
     ) -> Result<WinogradConv> {
-        Self::new_with(ctx, name, s, weight, bias, h, w, None)
+        Self::new_banded(ctx, name, s, weight, bias, (h, w), None, None)
     }
 
     /// [`Self::new`], with V and M in `scratch` when given (convs that run
-    /// one after another in a graph can share it: the graph orders the reuse).
-    #[allow(clippy::too_many_arguments)]
-    pub fn new_with(
-        ctx: &Arc<Context>,
-        name: &str,
-        s: &Conv2dShape,
-        weight: &[f32],
-        bias: Option<&[f32]>,
-        h: usize,
-        w: usize,
-        scratch: Option<&WinogradScratch>,
-    ) -> Result<WinogradConv> {
-        Self::new_banded(ctx, name, s, weight, bias, (h, w), scratch, None)
-    }
-
-    /// [`Self::new_with`] with bands of `band_rows` tile rows (at most the
-    /// default of the [`BAND_M_BYTES`] rule) instead of the default.
+    /// one after another in a graph can share it: the graph orders the
+    /// reuse), and in bands of `band_rows` tile rows (at most the default of
+    /// the [`BAND_M_BYTES`] rule) instead of the default when given.
     #[allow(clippy::too_many_arguments)]
     pub fn new_banded(
         ctx: &Arc<Context>,
@@ -472,14 +458,15 @@ impl WinogradConv {
     }
 
     /// `<prefix>.weight` `[cin·9][cout]` and `<prefix>.bias` (if present) of a
-    /// model, with V and M in `scratch` when given.
+    /// model, with scratch and bands as in [`Self::new_banded`].
     pub fn load(
         ctx: &Arc<Context>,
         model: &crate::model::HostModel,
         prefix: &str,
         s: &Conv2dShape,
-        (h, w): (usize, usize),
+        hw: (usize, usize),
         scratch: Option<&WinogradScratch>,
+        band_rows: Option<usize>,
     ) -> Result<WinogradConv> {
         let wt = model.get(&format!("{prefix}.weight"), &[s.cin * 9, s.cout])?;
         let bias_name = format!("{prefix}.bias");
@@ -487,15 +474,15 @@ impl WinogradConv {
             Some(_) => Some(model.get(&bias_name, &[s.cout])?),
             None => None,
         };
-        Self::new_with(
+        Self::new_banded(
             ctx,
             prefix,
             s,
             &wt.data,
             bias.as_ref().map(|b| &b.data[..]),
-            h,
-            w,
+            hw,
             scratch,
+            band_rows,
         )
     }
 
