@@ -57,10 +57,22 @@ layout(local_size_x = 8) in;
 #endif
 
 // 1: weight columns are aligned to quads (cout_total_w and cout_g multiples
-// of 4): the weights are read through `wq`, a quad per access.
+// of 4): the weights are read through `wq` (WEIGHTS_UBO: `wu`), a quad per
+// access.
 layout(constant_id = 3) const uint WVEC_SPEC = 0u;
 // The weight buffer again, as quads: 64-bit words (FP16), u64vec2 (FP32).
-#ifdef STORAGE_F32
+#if defined(WEIGHTS_UBO)
+// The weights as uniform-buffer blocks (engine/src/ops/conv2d.rs,
+// `UniformWeights`): wu[gl_WorkGroupID.z] is this group's `[K][blk_cols]`
+// block of the dispatch's channels from co_base. llvmpipe gathers
+// lane-varying uniform loads branch-free, while a storage-buffer load is a
+// loop over the lanes with a bounds check per component: 64x7 RCCV
+// Winograd GEMMs 155 -> 141 ms (alternating runs, same machine). A
+// descriptor holds at most maxUniformBufferRange (64 KiB) and a stage 15
+// uniform buffers, hence the blocks and 12 groups per dispatch.
+#define UBO_GROUPS 12
+layout(std140, binding = 6) uniform Wu { u64vec2 q[4096]; } wu[UBO_GROUPS];
+#elif defined(STORAGE_F32)
 layout(std430, binding = 6) readonly buffer Wq { u64vec2 wq[]; };
 #else
 layout(std430, binding = 6) readonly buffer Wq { uint64_t wq[]; };
@@ -147,12 +159,25 @@ struct KState {
     int kx;
 };
 
-// Channel quad h of the lane's weights at row `row` (zero past cout_g).
-vec4 load_w(uint row, uint co, uint h) {
+// Channel quad h of the lane's weights at row `row` (zero past cout_g;
+// WEIGHTS_UBO with WVEC: `qrow`, the quad of row k in the group's block).
+vec4 load_w(uint row, uint qrow, uint co, uint h) {
     uint lim = p.cout_g - min(p.cout_g, co + 4u * h);   // valid channels from quad h
     if (WVEC != 0u) {
         // Whole quads (cout_g % 4 == 0): all valid or none.
+#if defined(WEIGHTS_UBO)
+        // FP16 blocks hold two quads per u64vec2.
+        uint qi = lim > 0u ? qrow + h : 0u;
+#ifdef STORAGE_F32
+        u64vec2 wv = wu[gl_WorkGroupID.z].q[qi];
+#else
+        u64vec2 wq2 = wu[gl_WorkGroupID.z].q[qi >> 1u];
+        uint64_t wv = (qi & 1u) == 0u ? wq2.x : wq2.y;
+#endif
+        return lim > 0u ? unpack_quad(wv) : vec4(0.0);
+#else
         return lim > 0u ? unpack_quad(wq[lim > 0u ? row / VPU + h : 0u]) : vec4(0.0);
+#endif
     }
     uint r = row + 4u * h;
     return vec4(lim > 0u ? float(w[r]) : 0.0, lim > 1u ? float(w[r + 1u]) : 0.0,
@@ -190,11 +215,16 @@ void load_row(uint k, uint K, uint cin, uint HW, uint co, uint wcol, int iy0, in
     }
     a *= live ? valid : vec4(0.0);
     uint row = min(k, K - 1u) * p.cout_total_w + wcol;
-    b0 = load_w(row, co, 0u);
+#if defined(WEIGHTS_UBO)
+    uint qrow = (min(k, K - 1u) * p.blk_cols + co - p.co_base) / VPU;
+#else
+    uint qrow = 0u;
+#endif
+    b0 = load_w(row, qrow, co, 0u);
     b1 = vec4(0.0);
     b2 = vec4(0.0);
-    H1(b1 = load_w(row, co, 1u);)
-    H2(b2 = load_w(row, co, 2u);)
+    H1(b1 = load_w(row, qrow, co, 1u);)
+    H2(b2 = load_w(row, qrow, co, 2u);)
     st.kx += 1;
     if (st.kx == int(p.kw)) {
         st.kx = 0;
@@ -215,7 +245,7 @@ void main() {
     uint lane = gl_SubgroupInvocationID;
     uint P = p.hout * p.wout;
     uint HW = p.hin * p.win;
-    uint g = gl_WorkGroupID.z;
+    uint g = p.g0 + gl_WorkGroupID.z;
     uint m0 = gl_WorkGroupID.x * 32u;
     uint co = p.co_base + gl_WorkGroupID.y * TILE_N + lane * CPL;   // the lane's first channel in the group
     uint taps = p.kh * p.kw;

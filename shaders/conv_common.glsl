@@ -42,6 +42,8 @@ layout(push_constant) uniform Push {
     float pro_slope; // LeakyReLU slope of the prologue
     uint cb;         // input channels per shared-memory stage (conv2d)
     uint co_base;    // first output channel (in the group) of a conv2d_fast dispatch
+    uint g0;         // first group of a conv2d_fast dispatch (gl_WorkGroupID.z = g - g0)
+    uint blk_cols;   // conv2d_fast WEIGHTS_UBO: columns of a weight block
 } p;
 
 layout(std430, binding = 0) readonly buffer In { STORE_T x[]; };

@@ -1,5 +1,5 @@
 #version 450
-// Winograd F(4x4, 3x3) output transform (wino.glsl) with the fused
+// Winograd F(4x4, 3x3) (WINO6: F(6x6, 3x3)) output transform (wino.glsl) with the fused
 // epilogue y = act(A^T M A + bias + residual), into the channel slice
 // [out_coff, out_coff + c) of y [C][h][w]. Invocation: (output channel, tile
 // quad), flattened.
@@ -52,9 +52,19 @@ void main() {
     uint ty = i / p.tq, q = i - ty * p.tq;
     WINO_OUT_DECL;
     WINO_OUT_CALL(co, ty, q);
+#ifdef WINO6
+    uint y0 = 6u * (ty + p.ty0), xb = 24u * q;
+#define FROW(r) { vec4 o0, o1, o2, o3, o4, o5; \
+        ROWQ(y##r##0, y##r##1, y##r##2, y##r##3, y##r##4, y##r##5, o0, o1, o2, o3, o4, o5); \
+        uint yy = y0 + uint(r); \
+        finish(co, yy, xb, o0); finish(co, yy, xb + 4u, o1); finish(co, yy, xb + 8u, o2); \
+        finish(co, yy, xb + 12u, o3); finish(co, yy, xb + 16u, o4); finish(co, yy, xb + 20u, o5); }
+    FROW(0) FROW(1) FROW(2) FROW(3) FROW(4) FROW(5)
+#else
     uint y0 = 4u * (ty + p.ty0), xb = 16u * q;
 #define FROW(r) { vec4 o0, o1, o2, o3; ROWQ(y##r##0, y##r##1, y##r##2, y##r##3, o0, o1, o2, o3); \
         uint yy = y0 + uint(r); \
         finish(co, yy, xb, o0); finish(co, yy, xb + 4u, o1); finish(co, yy, xb + 8u, o2); finish(co, yy, xb + 12u, o3); }
     FROW(0) FROW(1) FROW(2) FROW(3)
+#endif
 }

@@ -2,7 +2,7 @@
 // RCCV ray-compensation epilogue of the Winograd global encoder (wino.glsl;
 // MODEL.md §4.2; the compact layout of engine/src/layout.rs), keyframe
 // slot v = slot[0]. Invocation: (output channel, tile quad), flattened;
-// 4 x 16 output pixels. co < D + cha: G = LeakyReLU(A^T M A + bias);
+// 4 x 16 output pixels (WINO6: 6 x 24). co < D + cha: G = LeakyReLU(A^T M A + bias);
 //   co < D:  ray[v][y][x][co] = G (F_cr), co >= D: genc[co][y][x] = G (F'_l).
 // (The contextual epilogue is rccv_wino_ctx.comp.)
 #include "common.glsl"
@@ -51,10 +51,20 @@ void main() {
     WINO_OUT_DECL;
     WINO_OUT_CALL(co, ty, q);
     uint v = slot[0];
+#ifdef WINO6
+    uint y0 = 6u * (ty + p.ty0), xb = 24u * q;
+#define SROW(r) { vec4 o0, o1, o2, o3, o4, o5; \
+        ROWQ(y##r##0, y##r##1, y##r##2, y##r##3, y##r##4, y##r##5, o0, o1, o2, o3, o4, o5); \
+        uint yy = y0 + uint(r); \
+        store_g(v, co, yy, xb, o0); store_g(v, co, yy, xb + 4u, o1); store_g(v, co, yy, xb + 8u, o2); \
+        store_g(v, co, yy, xb + 12u, o3); store_g(v, co, yy, xb + 16u, o4); store_g(v, co, yy, xb + 20u, o5); }
+    SROW(0) SROW(1) SROW(2) SROW(3) SROW(4) SROW(5)
+#else
     uint y0 = 4u * (ty + p.ty0), xb = 16u * q;
 #define QUADS(r) vec4 a##r##_0, a##r##_1, a##r##_2, a##r##_3; ROWQ(y##r##0, y##r##1, y##r##2, y##r##3, a##r##_0, a##r##_1, a##r##_2, a##r##_3)
     QUADS(0) QUADS(1) QUADS(2) QUADS(3)
 #define SROW(r) { uint yy = y0 + uint(r); store_g(v, co, yy, xb, a##r##_0); store_g(v, co, yy, xb + 4u, a##r##_1); \
         store_g(v, co, yy, xb + 8u, a##r##_2); store_g(v, co, yy, xb + 12u, a##r##_3); }
     SROW(0) SROW(1) SROW(2) SROW(3)
+#endif
 }

@@ -42,7 +42,7 @@ use crate::error::{Error, Result};
 use crate::layout;
 use crate::model::{HostModel, Level};
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
-use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
+use crate::ops::conv2d_winograd::{self, WinoPush, WinoTile, WinogradConv, WinogradScratch};
 use crate::ops::{check_storage, pipeline, registry};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
@@ -247,6 +247,7 @@ impl RccvStage {
                         &wt.data[..split],
                     )?,
                     bias: None,
+                    blocks: None,
                 };
                 Convs::Direct {
                     enc: (enc_shape, enc),
@@ -425,12 +426,12 @@ impl RccvStage {
                     fconv,
                 } => {
                     let label = format!("rccv.{name}.global_encoder");
-                    let ray_p = pipeline::<WinoPush>(
-                        ctx,
-                        &registry::RCCV_WINO_RAY,
-                        &WINO_RAY_ACCESS,
-                        &enc.spec(),
-                    )?;
+                    let (ray_shader, ctx_shader) = match enc.tile() {
+                        WinoTile::F4 => (&registry::RCCV_WINO_RAY, &registry::RCCV_WINO_CTX),
+                        WinoTile::F6 => (&registry::RCCV_WINO_RAY6, &registry::RCCV_WINO_CTX6),
+                    };
+                    let ray_p =
+                        pipeline::<WinoPush>(ctx, ray_shader, &WINO_RAY_ACCESS, &enc.spec())?;
                     for (b, band) in enc.bands().iter().enumerate() {
                         enc.record_products(g, ctx, &label, b, enc_in, None)?;
                         let mut wp: WinoPush = enc.push(band, self.d + l.cha);
@@ -463,12 +464,14 @@ impl RccvStage {
                         (1, SpecValue::U32(self.c as u32)),
                         (2, SpecValue::U32(up2_mode)),
                     ];
-                    let ctx_p = pipeline::<WinoPush>(
-                        ctx,
-                        &registry::RCCV_WINO_CTX,
-                        &WINO_CTX_ACCESS,
-                        &spec,
-                    )?;
+                    if fconv.tile() != enc.tile() {
+                        return Err(Error::Graph {
+                            graph: "rccv".into(),
+                            node: label,
+                            reason: "the level's two Winograd convs have different tiles".into(),
+                        });
+                    }
+                    let ctx_p = pipeline::<WinoPush>(ctx, ctx_shader, &WINO_CTX_ACCESS, &spec)?;
                     for (b, band) in fconv.bands().iter().enumerate() {
                         fconv.record_products(g, ctx, &label, b, fconv_in, None)?;
                         let mut wp: WinoPush = fconv.push(band, self.d * self.c);

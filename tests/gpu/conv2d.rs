@@ -2,7 +2,7 @@
 
 use crate::common::*;
 use cvrecon_engine::ops::conv2d::{
-    self, Act, Conv2dShape, Conv2dWeights, HostConv, Io, Padding, Prologue, Slice,
+    self, Act, Conv2dShape, Conv2dWeights, HostConv, Io, Padding, Prologue, Slice, UniformWeights,
 };
 use cvrecon_engine::ops::conv2d_winograd::{self, WinogradConv, WinogradScratch};
 use cvrecon_engine::ops::round_f16;
@@ -28,6 +28,8 @@ fn run(storage: StorageMode, c: &Case, seed: u64) {
 #[derive(Clone, Copy, Debug)]
 enum Path {
     Direct(conv2d::Kernel),
+    /// The fast kernel with the weights as uniform-buffer blocks.
+    FastUniform,
     Winograd,
 }
 
@@ -66,11 +68,19 @@ fn run_with(storage: StorageMode, c: &Case, seed: u64, path: Path) {
     );
     let dt = storage.dtype();
     let tin = Tensor::from_f32(ctx, "in", &[in_tot, c.h, c.w], dt, &x_all).unwrap();
+    let blocks = match path {
+        Path::FastUniform => {
+            let b = UniformWeights::build(ctx, "w", s, &wts, dt).unwrap();
+            Some(b.unwrap_or_else(|| panic!("{}: no uniform blocks", c.name)))
+        }
+        _ => None,
+    };
     let tw = Conv2dWeights {
         weight: Tensor::from_f32(ctx, "w", &[s.k_rows(), s.cout], dt, &wts).unwrap(),
         bias: c
             .bias
             .then(|| Tensor::from_f32(ctx, "b", &[s.cout], DType::F32, &bias).unwrap()),
+        blocks,
     };
     let pro = c.prologue.map(|a| Prologue {
         affine: Tensor::from_f32(ctx, "aff", &[2 * s.cin], DType::F32, &aff).unwrap(),
@@ -83,7 +93,11 @@ fn run_with(storage: StorageMode, c: &Case, seed: u64, path: Path) {
     let residual = c.residual.then(|| Slice::all(&tres).unwrap());
     let output = Slice::channels(&tout, out_off, s.cout).unwrap();
     let (mx, mn) = match path {
-        Path::Direct(kernel) => {
+        Path::Direct(_) | Path::FastUniform => {
+            let kernel = match path {
+                Path::Direct(k) => k,
+                _ => conv2d::Kernel::Fast,
+            };
             conv2d::record_with(
                 &mut g,
                 ctx,
@@ -343,6 +357,82 @@ fn conv2d_fast_fp32_matches_cpu_twin() {
     }
 }
 
+/// Uniform-buffer weight blocks: quad-aligned channels (the blocks need
+/// them), 13 groups (a second dispatch of 12-group chunks with one group),
+/// K large enough that a 96-channel tile's block fills most of a 64 KiB
+/// descriptor (runs of one tile), a generic 8-channel remainder, pixel
+/// counts off the 32-pixel workgroup.
+fn uniform_cases() -> Vec<Case> {
+    vec![
+        Case {
+            name: "uniform 1x1 groups=13 cin_g 90 cout_g 200",
+            s: Conv2dShape::same(13 * 90, 13 * 200, 1, 1).groups(13),
+            h: 5,
+            w: 9,
+            bias: true,
+            residual: true,
+            prologue: None,
+            slices: None,
+        },
+        Case {
+            name: "uniform 3x3 groups=2 cin_g 12 cout_g 100 prologue leaky",
+            s: Conv2dShape::same(24, 200, 3, 1)
+                .groups(2)
+                .act(Act::Leaky(0.2)),
+            h: 7,
+            w: 13,
+            bias: true,
+            residual: false,
+            prologue: Some(Act::Leaky(0.1)),
+            slices: None,
+        },
+        Case {
+            name: "uniform 3x3 s1 20->72 (64 + 32 channel tiles)",
+            s: Conv2dShape::same(20, 72, 3, 1).act(Act::Leaky(0.2)),
+            h: 9,
+            w: 37,
+            bias: true,
+            residual: true,
+            prologue: None,
+            slices: None,
+        },
+        Case {
+            name: "uniform 1x1 slices 44->28",
+            s: Conv2dShape::same(44, 28, 1, 1).act(Act::Relu),
+            h: 9,
+            w: 15,
+            bias: false,
+            residual: true,
+            prologue: None,
+            slices: Some((50, 4, 37, 6)),
+        },
+    ]
+}
+
+#[test]
+fn conv2d_fast_uniform_weights_match_cpu_twin() {
+    for storage in [StorageMode::F16, StorageMode::F32] {
+        for (i, c) in uniform_cases().iter().enumerate() {
+            run_with(storage, c, 800 + i as u64, Path::FastUniform);
+        }
+    }
+    // The first case's blocks: 13 groups need two 12-group dispatches per
+    // run of tiles, and with K = 90 a run holds one 96-channel tile.
+    let gpu = Gpu::with_storage(StorageMode::F32);
+    let c = &uniform_cases()[0];
+    let w = vec![0.5f32; c.s.k_rows() * c.s.cout];
+    let b = UniformWeights::build(&gpu.ctx, "w", &c.s, &w, DType::F32)
+        .unwrap()
+        .expect("blocks");
+    assert!(b.dispatch_count() >= 4, "{}", b.dispatch_count());
+    // Columns that are not whole quads get no blocks.
+    let odd = Conv2dShape::same(10, 30, 1, 1).groups(2);
+    let w = vec![0.5f32; odd.k_rows() * odd.cout];
+    assert!(UniformWeights::build(&gpu.ctx, "w", &odd, &w, DType::F32)
+        .unwrap()
+        .is_none());
+}
+
 /// Winograd F(4x4, 3x3) shapes: widths with and without whole 64-bit quads
 /// of pixels (w % 4) and tile rows that need padding to whole tile quads,
 /// odd heights and widths, channel counts off the GEMM's 64 / 32-channel
@@ -431,13 +521,46 @@ fn winograd_cases() -> Vec<Case> {
             None,
             None,
         ),
+        // Images large enough for F(6x6) (WinoTile::for_image).
+        case(
+            "wino F6 20->44 45x44 (quads, padded tile rows)",
+            20,
+            44,
+            45,
+            44,
+            Act::Leaky(0.2),
+            true,
+            true,
+            Some(Act::Relu),
+            None,
+        ),
+        case(
+            "wino F6 slices 11->26 47x45 (scalar)",
+            11,
+            26,
+            47,
+            45,
+            Act::None,
+            true,
+            false,
+            None,
+            Some((16, 2, 30, 3)),
+        ),
     ]
 }
 
 #[test]
 fn conv2d_winograd_matches_cpu_twin() {
+    use conv2d_winograd::WinoTile;
+    let cases = winograd_cases();
+    // Both tiles are covered.
+    let f6 = cases
+        .iter()
+        .filter(|c| WinoTile::for_image(c.h, c.w) == WinoTile::F6)
+        .count();
+    assert!(f6 >= 2 && f6 < cases.len(), "{f6} F(6x6) cases");
     for storage in [StorageMode::F16, StorageMode::F32] {
-        for (i, c) in winograd_cases().iter().enumerate() {
+        for (i, c) in cases.iter().enumerate() {
             run_with(storage, c, 500 + i as u64, Path::Winograd);
         }
     }
@@ -511,6 +634,7 @@ fn conv2d_rejects_bad_shapes() {
     let w = Conv2dWeights {
         weight: Tensor::activation(ctx, "w", &[36, 8]).unwrap(),
         bias: None,
+        blocks: None,
     };
     let mut g = Graph::new("bad");
     let e = conv2d::record(
@@ -658,6 +782,7 @@ fn conv2d_bench() {
         let wts = Conv2dWeights {
             weight: Tensor::activation(&ctx, "w", &[s.k_rows(), s.cout]).unwrap(),
             bias: None,
+            blocks: None,
         };
         let mut paths = if s.groups == s.cin && s.groups > 1 {
             vec![Path::Direct(conv2d::Kernel::Auto)]
@@ -688,7 +813,7 @@ fn conv2d_bench() {
                         &mut g, &ctx, &label, &s, &wts, input, None, None, output, kernel,
                     )
                     .unwrap(),
-                    Path::Winograd => wc
+                    Path::Winograd | Path::FastUniform => wc
                         .as_ref()
                         .unwrap()
                         .record(&mut g, &ctx, &label, Io::new(input, output))

@@ -308,6 +308,66 @@ fn host_shader_mismatch_is_an_error() {
 }
 
 #[test]
+fn uniform_bindings_are_reflected_and_checked() {
+    use cvrecon_engine::ops::conv2d::ConvPush;
+    use cvrecon_engine::ops::registry;
+    use cvrecon_engine::vk::{
+        Access, Binding, BindingKind, Dispatch, Graph, PipelineDesc, Reflection, Tensor,
+    };
+    let gpu = Gpu::new();
+    let src = registry::CONV2D_FAST_U.source(gpu.ctx.storage());
+    let r = Reflection::of(&src).unwrap();
+    let b6 = r
+        .bindings
+        .iter()
+        .find(|b| b.binding == 6)
+        .expect("binding 6");
+    assert_eq!(
+        (b6.kind, b6.count, b6.access),
+        (BindingKind::Uniform, 12, Access::Read)
+    );
+    assert!(r
+        .bindings
+        .iter()
+        .filter(|b| b.binding != 6)
+        .all(|b| b.kind == BindingKind::Storage && b.count == 1));
+    let mut acc = vec![Access::Read; 10];
+    acc[5] = Access::Write;
+    acc[9] = Access::Write;
+    let p = gpu
+        .ctx
+        .pipeline(&PipelineDesc {
+            shader: src,
+            spec: &[],
+            push_bytes: std::mem::size_of::<ConvPush>(),
+            bindings: &acc,
+        })
+        .unwrap();
+    assert_eq!(p.descriptor_count(), 21);
+    let t = Tensor::new(&gpu.ctx, "t", &[40000], cvrecon_engine::vk::DType::F32).unwrap();
+    let push = ConvPush::default();
+    let mut g = Graph::new("uniform");
+    // One entry per binding instead of per descriptor.
+    let few: Vec<Binding> = (0..10).map(|_| (&t).into()).collect();
+    let e = g
+        .dispatch("few", &p, &few, &push, Dispatch::Fixed([1, 1, 1]))
+        .err()
+        .expect("descriptor count");
+    assert!(e.to_string().contains("21 descriptors"), "{e}");
+    // A uniform range over maxUniformBufferRange, then one off the offset alignment.
+    let max = u64::from(gpu.ctx.info().max_uniform_buffer_range);
+    for (off, size) in [(0, max + 16), (4, 64)] {
+        let mut b: Vec<Binding> = (0..21).map(|_| (&t).into()).collect();
+        b[6] = Binding::range(t.buffer(), off, size);
+        let e = g
+            .dispatch("big", &p, &b, &push, Dispatch::Fixed([1, 1, 1]))
+            .err()
+            .expect("uniform range");
+        assert!(e.to_string().contains("maxUniformBufferRange"), "{e}");
+    }
+}
+
+#[test]
 fn every_registered_shader_reflects() {
     use cvrecon_engine::ops::registry;
     use cvrecon_engine::vk::Reflection;

@@ -279,3 +279,49 @@ fn rccv_matches_cpu_twin_c7_banded() {
         Some(2),
     );
 }
+
+/// F(6x6) Winograd at the fine level (48x48 and 50x70 choose it, the
+/// coarser levels F(4x4)): C = 7 with the contextual taps on the CV itself
+/// (fine exactly 2x the CV; 24 CV columns read as quads, 35 as scalars), in
+/// one band and in bands of 2 tile rows, FP32 and FP16.
+#[test]
+fn rccv_matches_cpu_twin_f6_fine() {
+    use cvrecon_engine::ops::conv2d_winograd::WinoTile;
+    let model = seeded_16(7);
+    let quads = ([(10, 16), (19, 24), (48, 48)], (24, 24));
+    let scalar = ([(9, 13), (19, 22), (50, 70)], (25, 35));
+    for (sizes, cv) in [quads, scalar] {
+        assert_eq!(WinoTile::for_image(sizes[2].0, sizes[2].1), WinoTile::F6);
+        assert_eq!(WinoTile::for_image(sizes[1].0, sizes[1].1), WinoTile::F4);
+        for band_rows in [None, Some(2)] {
+            twin(
+                "16x7 F6",
+                &model,
+                StorageMode::F32,
+                sizes,
+                cv,
+                (1e-4, 1e-5),
+                band_rows,
+            );
+        }
+    }
+    twin(
+        "16x7 F6",
+        &model,
+        StorageMode::F16,
+        quads.0,
+        quads.1,
+        (2e-2, 3e-3),
+        None,
+    );
+    let model = seeded_16(1);
+    twin(
+        "16x1 F6",
+        &model,
+        StorageMode::F32,
+        quads.0,
+        quads.1,
+        (1e-4, 1e-5),
+        Some(2),
+    );
+}

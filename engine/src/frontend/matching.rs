@@ -107,6 +107,7 @@ impl MatchingEncoder {
                         &blur_w,
                     )?,
                     bias: None,
+                    blocks: None,
                 },
             ),
             blocks,

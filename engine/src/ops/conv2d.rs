@@ -233,10 +233,153 @@ impl<'a> Slice<'a> {
     }
 }
 
-/// Weights on the device: `[K, cout]` in storage dtype, optional f32 bias.
+/// Weights on the device: `[K, cout]` in storage dtype, optional f32 bias,
+/// and optionally the same weights again as uniform-buffer blocks for the
+/// fast kernel ([`UniformWeights`]).
 pub struct Conv2dWeights {
     pub weight: Tensor,
     pub bias: Option<Tensor>,
+    pub blocks: Option<UniformWeights>,
+}
+
+/// Groups of one conv2d_fast.comp dispatch with uniform-buffer weights
+/// (`UBO_GROUPS` in the shader: a stage has at most 15 uniform buffers).
+const UBO_GROUPS: usize = 12;
+
+/// `CVRECON_NO_UNIFORM_WEIGHTS=1` keeps the fast kernel's weights in
+/// storage buffers ([`UniformWeights::build`] returns `None`).
+fn uniform_weights_disabled() -> bool {
+    std::env::var("CVRECON_NO_UNIFORM_WEIGHTS").is_ok_and(|v| !v.is_empty() && v != "0")
+}
+
+/// The weights of a grouped convolution as uniform-buffer blocks for
+/// conv2d_fast.comp's WEIGHTS_UBO build: for each dispatch of the fast plan
+/// (a run of channel tiles from `co_base`) and each group, the `[K][cols]`
+/// block of its columns (zero past `cout_g`), at most maxUniformBufferRange
+/// bytes, so one uniform descriptor covers what a workgroup reads.
+/// llvmpipe gathers lane-varying uniform loads branch-free, where a
+/// storage-buffer load loops over the lanes (measured in the shader's
+/// notes).
+pub struct UniformWeights {
+    tensor: Tensor,
+    dispatches: Vec<BlockDispatch>,
+}
+
+/// One run of channel tiles with its blocks.
+#[derive(Clone, Debug, PartialEq)]
+struct BlockDispatch {
+    nh: usize,
+    co_base: usize,
+    tiles: usize,
+    /// Columns of each block (`tiles · 32 nh`).
+    cols: usize,
+    /// Byte offset of each group's block in the tensor's buffer.
+    offsets: Vec<u64>,
+    bytes: u64,
+}
+
+impl UniformWeights {
+    /// Blocks of `weight` (`[K][cout]` f32, the converter's layout) for the
+    /// fast plan of `s`, in `dtype`: each fast part of the plan split into
+    /// runs of tiles whose `[K][cols]` block fits maxUniformBufferRange, one
+    /// block per (run, group). `None` where uniform weights are off
+    /// (`CVRECON_NO_UNIFORM_WEIGHTS=1`, a device without the fast path),
+    /// the weight columns are not whole quads (`cout`, `cout_g` multiples of
+    /// 4, which the kernel's quad weight loads need) or one channel tile's
+    /// block alone exceeds the range.
+    ///
+    /// Measured on the 64×7 RCCV Winograd GEMMs (`cvrecon bench --seeded
+    /// 64x7 --stage rccv`, 5 alternating runs, the fastest of each, 2-core
+    /// llvmpipe): all six GEMMs 162.3 → 150.6 ms (fine encoder, K = 88:
+    /// 34.4 → 30.6; fine unshared, K = 24: 63.0 → 60.5).
+    pub fn build(
+        ctx: &Arc<Context>,
+        name: &str,
+        s: &Conv2dShape,
+        weight: &[f32],
+        dtype: DType,
+    ) -> Result<Option<UniformWeights>> {
+        if uniform_weights_disabled() || !fast_available(ctx) || s.groups == 0 {
+            return Ok(None);
+        }
+        let (k, cout) = (s.k_rows(), s.cout);
+        if weight.len() != k * cout {
+            return Err(Error::tensor(
+                name,
+                format!("weight has {} values, expected [{k}, {cout}]", weight.len()),
+            ));
+        }
+        let cout_g = cout / s.groups;
+        if cout % 4 != 0 || cout_g % 4 != 0 {
+            return Ok(None);
+        }
+        let info = ctx.info();
+        let range = info.max_uniform_buffer_range.min(65536) as usize;
+        let align = (info.min_uniform_buffer_offset_alignment as usize).max(16);
+        let esize = dtype.size();
+        let generic_ok = s.kh * s.kw * 8 <= WS_MAX as usize;
+        let mut dispatches = Vec::new();
+        let mut next = 0usize;
+        for part in fast_plan(cout_g, generic_ok) {
+            let Part::Fast(nh) = part.kind else { continue };
+            let per = range / (k * 32 * nh * esize).next_multiple_of(16);
+            if per == 0 {
+                return Ok(None);
+            }
+            let mut t0 = 0;
+            while t0 < part.tiles {
+                let tiles = per.min(part.tiles - t0);
+                let cols = tiles * 32 * nh;
+                let bytes = (k * cols * esize).next_multiple_of(16);
+                let mut offsets = Vec::with_capacity(s.groups);
+                for _ in 0..s.groups {
+                    offsets.push(next as u64);
+                    next = (next + bytes).next_multiple_of(align);
+                }
+                dispatches.push(BlockDispatch {
+                    nh,
+                    co_base: part.co_base + t0 * 32 * nh,
+                    tiles,
+                    cols,
+                    offsets,
+                    bytes: bytes as u64,
+                });
+                t0 += tiles;
+            }
+        }
+        if dispatches.is_empty() {
+            return Ok(None);
+        }
+        let mut data = vec![0f32; next.div_ceil(esize)];
+        for d in &dispatches {
+            for (gi, off) in d.offsets.iter().enumerate() {
+                let base = *off as usize / esize;
+                for row in 0..k {
+                    for c in 0..d.cols.min(cout_g.saturating_sub(d.co_base)) {
+                        data[base + row * d.cols + c] =
+                            weight[row * cout + gi * cout_g + d.co_base + c];
+                    }
+                }
+            }
+        }
+        let tensor = Tensor::from_f32(
+            ctx,
+            &format!("{name}.uniform_blocks"),
+            &[data.len()],
+            dtype,
+            &data,
+        )?;
+        Ok(Some(UniformWeights { tensor, dispatches }))
+    }
+
+    /// Dispatches [`record_in`] runs for these blocks (runs of tiles ×
+    /// chunks of groups).
+    pub fn dispatch_count(&self) -> usize {
+        self.dispatches
+            .iter()
+            .map(|d| d.offsets.len().div_ceil(UBO_GROUPS))
+            .sum()
+    }
 }
 
 /// Per-input-channel affine `[scale(cin) | shift(cin)]` (f32) then `act`.
@@ -274,8 +417,12 @@ pub struct ConvPush {
     pub cb: u32,
     /// First output channel (in the group) of a conv2d_fast.comp dispatch.
     pub co_base: u32,
+    /// First group of a conv2d_fast.comp dispatch.
+    pub g0: u32,
+    /// conv2d_fast.comp with uniform weights: columns of a weight block.
+    pub blk_cols: u32,
 }
-const _: () = assert!(std::mem::size_of::<ConvPush>() == 96);
+const _: () = assert!(std::mem::size_of::<ConvPush>() == 104);
 
 /// FP16 storage rounds inputs, weights and the output (f32 accumulation):
 /// relative to the output RMS the error stays below ~4e-3 max / 1e-3 mean
@@ -648,6 +795,8 @@ pub(crate) fn record_in(
         pro_slope,
         cb: 0,
         co_base: 0,
+        g0: 0,
+        blk_cols: 0,
     };
     // Unused optional bindings alias the input (read-only, never read).
     let bias = weights.bias.as_ref().unwrap_or(input.tensor);
@@ -703,6 +852,29 @@ pub(crate) fn record_in(
         fast_bindings.push(output.tensor.into());
         let gx = pixels.div_ceil(FAST_PIXELS) as u32;
         let generic_ok = s.kh * s.kw * 8 <= WS_MAX as usize;
+        if let Some(blocks) = &weights.blocks {
+            let fast = FastDispatch {
+                bindings: &fast_bindings,
+                spec: &spec,
+                gx,
+                mode,
+            };
+            record_fast_uniform(g, ctx, label, s, blocks, &fast, push)?;
+            // The generic remainder, if the plan has one.
+            for part in fast_plan(cout_g, generic_ok) {
+                if part.kind == Part::Generic {
+                    push.co_base = part.co_base as u32;
+                    let range = GenericRange {
+                        channels: cout_g - part.co_base,
+                        pixels,
+                    };
+                    let gspec = [(1, pad_spec), (2, pro_spec)];
+                    let name = format!("{label}.tail");
+                    record_generic(g, ctx, mode, &name, s, &bindings, push, range, gspec)?;
+                }
+            }
+            return Ok(());
+        }
         for (i, part) in fast_plan(cout_g, generic_ok).into_iter().enumerate() {
             let name = match i {
                 0 => label.to_string(),
@@ -739,6 +911,77 @@ pub(crate) fn record_in(
         };
         let gspec = [(1, pad_spec), (2, pro_spec)];
         record_generic(g, ctx, mode, label, s, &bindings, push, range, gspec)?;
+    }
+    Ok(())
+}
+
+/// What every dispatch of a fast-path convolution shares.
+struct FastDispatch<'a> {
+    /// The storage bindings 0–9 (binding 6, the weight quads, is replaced
+    /// by the uniform blocks).
+    bindings: &'a [Binding],
+    spec: &'a [(u32, SpecValue)],
+    gx: u32,
+    mode: StorageMode,
+}
+
+/// The fast plan's dispatches with uniform-buffer weights: per run of tiles
+/// in `blocks`, groups in chunks of [`UBO_GROUPS`] (unused descriptors of a
+/// last chunk repeat its first block).
+fn record_fast_uniform(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    s: &Conv2dShape,
+    blocks: &UniformWeights,
+    fast: &FastDispatch<'_>,
+    mut push: ConvPush,
+) -> Result<()> {
+    if blocks
+        .dispatches
+        .iter()
+        .any(|d| d.offsets.len() != s.groups)
+    {
+        return Err(Error::Graph {
+            graph: "conv2d".into(),
+            node: format!("{label} (weight)"),
+            reason: format!(
+                "uniform weight blocks were built for other groups than {}",
+                s.groups
+            ),
+        });
+    }
+    let buffer = blocks.tensor.buffer();
+    let mut n = 0;
+    for d in &blocks.dispatches {
+        let shader = match d.nh {
+            1 => &registry::CONV2D_FAST_N32_U,
+            3 => &registry::CONV2D_FAST_N96_U,
+            _ => &registry::CONV2D_FAST_U,
+        };
+        let p = pipeline_in::<ConvPush>(ctx, fast.mode, shader, &ACCESS_FAST, fast.spec)?;
+        push.co_base = d.co_base as u32;
+        push.blk_cols = d.cols as u32;
+        for (c, chunk) in d.offsets.chunks(UBO_GROUPS).enumerate() {
+            push.g0 = (c * UBO_GROUPS) as u32;
+            let mut b: Vec<Binding> = fast.bindings[..6].to_vec();
+            b.extend((0..UBO_GROUPS).map(|i| {
+                Binding::range(buffer, chunk.get(i).copied().unwrap_or(chunk[0]), d.bytes)
+            }));
+            b.extend_from_slice(&fast.bindings[7..]);
+            let name = match n {
+                0 => label.to_string(),
+                _ => format!("{label}.tail{n}"),
+            };
+            n += 1;
+            g.dispatch(
+                &name,
+                &p,
+                &b,
+                &push,
+                Dispatch::Fixed([fast.gx, d.tiles as u32, chunk.len() as u32]),
+            )?;
+        }
     }
     Ok(())
 }
@@ -911,7 +1154,11 @@ impl Conv2dWeights {
             )?),
             None => None,
         };
-        Ok(Conv2dWeights { weight, bias })
+        Ok(Conv2dWeights {
+            weight,
+            bias,
+            blocks: None,
+        })
     }
 }
 

@@ -1,7 +1,9 @@
-//! Winograd F(4×4, 3×3) convolution (shaders/conv_wino_in.comp,
-//! shaders/conv_wino_out.comp, shaders/wino.glsl) for dense 3×3, stride-1,
-//! pad-1, zero-padded convolutions, with the same fused prologue and
-//! epilogue as [`super::conv2d`].
+//! Winograd F(4×4, 3×3) and F(6×6, 3×3) convolution (shaders/conv_wino_in.comp,
+//! shaders/conv_wino_out.comp, shaders/wino.glsl; F(6×6) is their `WINO6`
+//! build, chosen per image size by [`WinoTile::for_image`]) for dense 3×3,
+//! stride-1, pad-1, zero-padded convolutions, with the same fused prologue
+//! and epilogue as [`super::conv2d`]. The text below is written for
+//! F(4×4); F(6×6) has 8×8 transformed tiles (64 GEMMs) of 6×6 outputs.
 //!
 //! A 3×3 conv costs 9 multiply-adds per (output pixel, input channel,
 //! output channel); F(4×4, 3×3) does a 4×4 output tile with 36, i.e. 2.25
@@ -56,11 +58,15 @@
 //!   and cost-volume taps, M in registers: 32 tiles × 8 columns × 20
 //!   transform accumulators per lane): 138.6 ms against 133.7 ms split,
 //!   and a 5-minute pipeline compile;
-//! * F(6×6, 3×3) (8×8 positions, 4 tiles of 6×6 per invocation): fine
-//!   GEMMs a little faster, but the 24-column tiles pad the coarse level
-//!   to 64 of 40 tiles per GEMM block and the epilogues' 2.25× larger
-//!   register footprint made them slower: whole 64×7 RCCV 278 vs 290 ms
-//!   before the broadcast work below, not worth a second transform.
+//! * F(6×6, 3×3) at every size: the 24-column tiles pad the coarse level
+//!   to 64 of 40 tiles per GEMM block and its epilogues' 2.25× larger
+//!   register footprint made it slower there (whole 64×7 RCCV 278 vs 290
+//!   ms, an earlier build). It is kept where it wins, by GEMM rows
+//!   ([`WinoTile::for_image`]): the fine level only.
+//!
+//! The GEMM's weights also go to conv2d_fast.comp as uniform-buffer blocks
+//! ([`conv2d::UniformWeights`]), which llvmpipe reads without a per-lane
+//! loop.
 //!
 //! `CVRECON_NO_WINOGRAD=1` (or `CVRECON_NO_FAST_CONV=1`) turns this path
 //! off ([`available`]); callers then run the direct convolution.
@@ -104,9 +110,67 @@ const WF_PROLOGUE: u32 = 4;
 /// Tiles per transform invocation (the vec4 components).
 const TILES_PER_INVOCATION: usize = 4;
 
-/// Tiles of a transform and positions of a transformed tile (6×6).
-const TILE: usize = 4;
-const POSITIONS: usize = 36;
+/// Output tiles of a GEMM workgroup (conv2d_fast.comp's 32 pixels).
+const GEMM_TILES: usize = 32;
+
+/// The Winograd tile: F(4×4, 3×3) (6×6 transformed tiles, 36 GEMMs) or
+/// F(6×6, 3×3) (8×8, 64 GEMMs; points 0, ±1, ±2, ±1/2, ∞; the `WINO6`
+/// builds of the shaders). F(6×6) needs 64/36 = 1.78 GEMM rows per output
+/// pixel instead of 2.25, but its tiles pad an image more.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WinoTile {
+    F4,
+    F6,
+}
+
+impl WinoTile {
+    /// Output pixels per tile side.
+    pub fn tile(self) -> usize {
+        match self {
+            WinoTile::F4 => 4,
+            WinoTile::F6 => 6,
+        }
+    }
+    /// Transformed positions per tile (36 or 64).
+    pub fn positions(self) -> usize {
+        (self.tile() + 2) * (self.tile() + 2)
+    }
+    /// The filter transform G ((tile + 2) × 3).
+    fn g(self) -> &'static [[f64; 3]] {
+        match self {
+            WinoTile::F4 => &G4,
+            WinoTile::F6 => &G6,
+        }
+    }
+
+    /// The tile for a conv over `h × w`: F(6×6) where its GEMM rows, with
+    /// the tiles of each band padded to whole 32-tile GEMM workgroups, are
+    /// at most [`F6_RATIO`] of F(4×4)'s; `CVRECON_WINOGRAD_TILE=4|6`
+    /// forces one.
+    pub fn for_image(h: usize, w: usize) -> WinoTile {
+        match std::env::var("CVRECON_WINOGRAD_TILE").as_deref() {
+            Ok("4") => return WinoTile::F4,
+            Ok("6") => return WinoTile::F6,
+            _ => {}
+        }
+        let rows = |t: WinoTile| {
+            let (th, tws) = tile_grid(h, w, t);
+            (t.positions() * (th * tws).div_ceil(GEMM_TILES) * GEMM_TILES) as f64
+        };
+        if rows(WinoTile::F6) <= F6_RATIO * rows(WinoTile::F4) {
+            WinoTile::F6
+        } else {
+            WinoTile::F4
+        }
+    }
+}
+
+/// [`WinoTile::for_image`]'s threshold. The RCCV levels at 640×480 input
+/// have 0.84 (fine 120×160), 0.89 (medium 60×80) and 1.19 (coarse 30×40).
+/// Measured (`cvrecon bench --seeded 64x7 --stage rccv`, 2-core llvmpipe,
+/// alternating runs): F(6×6) at the fine level only 228–233 ms against
+/// 242–248 with F(4×4) everywhere; F(6×6) at the medium level too 234–239.
+const F6_RATIO: f64 = 0.87;
 
 const IN_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
 const OUT_ACCESS: [Access; 6] = [
@@ -143,7 +207,7 @@ pub fn supports(s: &Conv2dShape) -> bool {
 }
 
 /// F(4×4, 3×3) filter transform G (6×3), points 0, ±1, ±2, ∞.
-const G: [[f64; 3]; 6] = [
+const G4: [[f64; 3]; 6] = [
     [0.25, 0.0, 0.0],
     [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
     [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
@@ -152,24 +216,38 @@ const G: [[f64; 3]; 6] = [
     [0.0, 0.0, 1.0],
 ];
 
+/// F(6×6, 3×3) filter transform G (8×3), points 0, ±1, ±2, ±1/2, ∞ (the
+/// shaders' Bᵀ and Aᵀ in wino.glsl use the same points).
+const G6: [[f64; 3]; 8] = [
+    [1.0, 0.0, 0.0],
+    [-2.0 / 9.0, -2.0 / 9.0, -2.0 / 9.0],
+    [-2.0 / 9.0, 2.0 / 9.0, -2.0 / 9.0],
+    [1.0 / 90.0, 1.0 / 45.0, 2.0 / 45.0],
+    [1.0 / 90.0, -1.0 / 45.0, 2.0 / 45.0],
+    [32.0 / 45.0, 16.0 / 45.0, 8.0 / 45.0],
+    [32.0 / 45.0, -16.0 / 45.0, 8.0 / 45.0],
+    [0.0, 0.0, 1.0],
+];
+
 /// `U = G g Gᵀ` for every (input, output) channel (in f64): the weight
 /// `[cin·9][cout]` (PyTorch (ci, ky, kx) row order, the converter's layout)
-/// becomes `[cin][36·cout]`, column `p·cout + o` for position `p = 6a + b`.
-pub fn transform_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
-    let mut u = vec![0f32; cin * POSITIONS * cout];
+/// becomes `[cin][P·cout]` (P = 36 or 64 positions), column `p·cout + o`
+/// for position `p = (tile + 2)·a + b`.
+pub fn transform_weights(weight: &[f32], cin: usize, cout: usize, t: WinoTile) -> Vec<f32> {
+    let (gm, np) = (t.g(), t.positions());
+    let pts = gm.len();
+    let mut u = vec![0f32; cin * np * cout];
     for ci in 0..cin {
         for co in 0..cout {
             let g = |ky: usize, kx: usize| f64::from(weight[(ci * 9 + ky * 3 + kx) * cout + co]);
-            let mut gg = [[0f64; 3]; 6];
-            for (a, row) in gg.iter_mut().enumerate() {
-                for (kx, v) in row.iter_mut().enumerate() {
-                    *v = (0..3).map(|ky| G[a][ky] * g(ky, kx)).sum();
-                }
-            }
+            let gg: Vec<[f64; 3]> = gm
+                .iter()
+                .map(|ga| std::array::from_fn(|kx| (0..3).map(|ky| ga[ky] * g(ky, kx)).sum()))
+                .collect();
             for (a, gga) in gg.iter().enumerate() {
-                for (b, gb) in G.iter().enumerate() {
+                for (b, gb) in gm.iter().enumerate() {
                     let v: f64 = (0..3).map(|kx| gga[kx] * gb[kx]).sum();
-                    u[ci * POSITIONS * cout + (6 * a + b) * cout + co] = v as f32;
+                    u[ci * np * cout + (pts * a + b) * cout + co] = v as f32;
                 }
             }
         }
@@ -179,9 +257,9 @@ pub fn transform_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
 
 /// Tile rows and the padded tile-row stride (whole quads of tiles) of an
 /// `h × w` image.
-fn tile_grid(h: usize, w: usize) -> (usize, usize) {
-    let tws = w.div_ceil(TILE).div_ceil(TILES_PER_INVOCATION) * TILES_PER_INVOCATION;
-    (h.div_ceil(TILE), tws)
+fn tile_grid(h: usize, w: usize, t: WinoTile) -> (usize, usize) {
+    let tws = w.div_ceil(t.tile()).div_ceil(TILES_PER_INVOCATION) * TILES_PER_INVOCATION;
+    (h.div_ceil(t.tile()), tws)
 }
 
 /// M bytes per band: a conv whose M is larger runs in bands of tile rows,
@@ -197,14 +275,19 @@ const BAND_M_BYTES: usize = 16 << 20;
 /// (`rows`: a band height instead of the [`BAND_M_BYTES`] rule, clamped to
 /// the default, so a shared scratch sized by the rule still holds it).
 fn band_rows(s: &Conv2dShape, h: usize, w: usize, rows: Option<usize>) -> (usize, usize) {
-    let (th, tws) = tile_grid(h, w);
-    let m_bytes = POSITIONS * s.cout * th * tws * 4;
+    let t = WinoTile::for_image(h, w);
+    let (th, tws) = tile_grid(h, w, t);
+    let m_bytes = t.positions() * s.cout * th * tws * 4;
     let bands = m_bytes.div_ceil(BAND_M_BYTES).clamp(1, th);
     let mut default = th.div_ceil(bands);
-    // Whole GEMM blocks of 32 tiles per band where the band allows it.
-    let r0 = 32 / gcd(tws, 32);
+    // Whole GEMM blocks of 32 tiles per band where the band allows it (up
+    // to r0 rows, over the byte rule: F(6×6) at 120×160 has 28-tile rows,
+    // and 5-row bands would pad 140 tiles to 160).
+    let r0 = GEMM_TILES / gcd(tws, GEMM_TILES);
     if bands > 1 && default >= r0 {
         default -= default % r0;
+    } else if bands > 1 && r0 < th {
+        default = r0;
     }
     let rows = rows.map_or(default, |r| r.clamp(1, default));
     (rows, th.div_ceil(rows))
@@ -252,9 +335,10 @@ impl WinogradScratch {
         let (mut v, mut m) = (1, 1);
         for (s, h, w) in convs {
             let (rows, _) = band_rows(s, *h, *w, None);
-            let (_, tws) = tile_grid(*h, *w);
-            v = v.max(POSITIONS * s.cin * rows * tws);
-            m = m.max(POSITIONS * s.cout * rows * tws);
+            let t = WinoTile::for_image(*h, *w);
+            let (_, tws) = tile_grid(*h, *w, t);
+            v = v.max(t.positions() * s.cin * rows * tws);
+            m = m.max(t.positions() * s.cout * rows * tws);
         }
         Ok(WinogradScratch {
             v: Tensor::new(ctx, &format!("{name}.winograd_v"), &[v], DType::F32)?,
@@ -330,6 +414,7 @@ impl ConvLayer {
 /// scratch V and M (its own, or views of a [`WinogradScratch`]).
 pub struct WinogradConv {
     shape: Conv2dShape,
+    tile: WinoTile,
     h: usize,
     w: usize,
     u: Conv2dWeights,
@@ -338,6 +423,22 @@ pub struct WinogradConv {
 }
 
 impl WinogradConv {
+    /// The 36 (64) GEMMs as one grouped 1×1 convolution over V (groups =
+    /// positions).
+    fn gemm_shape(s: &Conv2dShape, t: WinoTile) -> Conv2dShape {
+        Conv2dShape {
+            cin: t.positions() * s.cin,
+            cout: t.positions() * s.cout,
+            kh: 1,
+            kw: 1,
+            stride: 1,
+            pad: [0; 4],
+            groups: t.positions(),
+            padding: Padding::Zeros,
+            act: Act::None,
+        }
+    }
+
     /// From a `[cin·9][cout]` weight and an optional bias, for `h × w` inputs,
     /// with scratch of its own.
     #[allow(clippy::too_many_arguments)]
@@ -389,16 +490,26 @@ impl WinogradConv {
         if h == 0 || w == 0 {
             return Err(Error::invalid(name, format!("empty input {h}x{w}")));
         }
-        let u = transform_weights(weight, s.cin, s.cout);
+        let tile = WinoTile::for_image(h, w);
+        let np = tile.positions();
+        let u = transform_weights(weight, s.cin, s.cout, tile);
         let u = Conv2dWeights {
             weight: Tensor::from_f32(
                 ctx,
                 &format!("{name}.winograd_u"),
-                &[s.cin, POSITIONS * s.cout],
+                &[s.cin, np * s.cout],
                 DType::F32,
                 &u,
             )?,
             bias: None,
+            // The GEMM's weights again as per-position uniform blocks.
+            blocks: conv2d::UniformWeights::build(
+                ctx,
+                &format!("{name}.winograd_u"),
+                &Self::gemm_shape(s, tile),
+                &u,
+                DType::F32,
+            )?,
         };
         let bias = match bias {
             Some(b) => {
@@ -418,14 +529,11 @@ impl WinogradConv {
             }
             None => None,
         };
-        let (th, tws) = tile_grid(h, w);
+        let (th, tws) = tile_grid(h, w, tile);
         let (rows, n) = self::band_rows(s, h, w, band_rows);
         // V and M of the largest band (own or shared), viewed per band.
         let tensor = |what: &str, c: usize, shared: Option<&Tensor>| {
-            let (label, shape) = (
-                format!("{name}.winograd_{what}"),
-                [POSITIONS * c, rows, tws],
-            );
+            let (label, shape) = (format!("{name}.winograd_{what}"), [np * c, rows, tws]);
             match shared {
                 Some(t) => t.view(&label, &shape),
                 None => Tensor::new(ctx, &label, &shape, DType::F32),
@@ -437,7 +545,7 @@ impl WinogradConv {
             .map(|b| {
                 let (ty0, bth) = (b * rows, rows.min(th - b * rows));
                 let view = |t: &Tensor, c: usize| {
-                    t.view(&format!("{}.band{b}", t.name()), &[POSITIONS * c, bth, tws])
+                    t.view(&format!("{}.band{b}", t.name()), &[np * c, bth, tws])
                 };
                 Ok(Band {
                     ty0,
@@ -449,6 +557,7 @@ impl WinogradConv {
             .collect::<Result<Vec<_>>>()?;
         Ok(WinogradConv {
             shape: *s,
+            tile,
             h,
             w,
             u,
@@ -489,6 +598,10 @@ impl WinogradConv {
     pub fn shape(&self) -> &Conv2dShape {
         &self.shape
     }
+    /// The Winograd tile ([`WinoTile::for_image`]).
+    pub fn tile(&self) -> WinoTile {
+        self.tile
+    }
     /// The bands of tile rows the conv runs in (one unless M is large).
     pub fn bands(&self) -> &[Band] {
         &self.bands
@@ -512,13 +625,13 @@ impl WinogradConv {
 
     /// The push block for a transform of `band` over `c` channels.
     pub fn push(&self, band: &Band, c: usize) -> WinoPush {
-        let (_, tws) = tile_grid(self.h, self.w);
+        let (_, tws) = tile_grid(self.h, self.w, self.tile);
         WinoPush {
             c: c as u32,
             h: self.h as u32,
             w: self.w as u32,
             th: band.th as u32,
-            tw: self.w.div_ceil(TILE) as u32,
+            tw: self.w.div_ceil(self.tile.tile()) as u32,
             tq: (tws / TILES_PER_INVOCATION) as u32,
             ty0: band.ty0 as u32,
             ..Default::default()
@@ -530,7 +643,7 @@ impl WinogradConv {
     }
     /// The transform dispatch of `band` over `channels` channels.
     pub fn dispatch(&self, band: &Band, channels: usize, wg: u32) -> Dispatch {
-        let (_, tws) = tile_grid(self.h, self.w);
+        let (_, tws) = tile_grid(self.h, self.w, self.tile);
         let n = (band.th * tws / TILES_PER_INVOCATION * channels) as u64;
         Dispatch::cover(n, wg)
     }
@@ -582,7 +695,11 @@ impl WinogradConv {
             push.flags |= WF_PROLOGUE;
             (push.pro_act, push.pro_slope) = pr.act.code();
         }
-        let pin = pipeline::<WinoPush>(ctx, &registry::CONV_WINO_IN, &IN_ACCESS, &self.spec())?;
+        let shader = match self.tile {
+            WinoTile::F4 => &registry::CONV_WINO_IN,
+            WinoTile::F6 => &registry::CONV_WINO_IN6,
+        };
+        let pin = pipeline::<WinoPush>(ctx, shader, &IN_ACCESS, &self.spec())?;
         let pro = prologue.map(|p| &p.affine).unwrap_or(input.tensor);
         g.dispatch(
             &format!("{label}.winograd_in"),
@@ -596,17 +713,7 @@ impl WinogradConv {
             &push,
             self.dispatch(band, s.cin, pin.workgroup_size()[0]),
         )?;
-        let gemm = Conv2dShape {
-            cin: POSITIONS * s.cin,
-            cout: POSITIONS * s.cout,
-            kh: 1,
-            kw: 1,
-            stride: 1,
-            pad: [0; 4],
-            groups: POSITIONS,
-            padding: Padding::Zeros,
-            act: Act::None,
-        };
+        let gemm = Self::gemm_shape(s, self.tile);
         let io = conv2d::Io {
             input: Slice::all(&band.v)?,
             prologue: None,
@@ -666,7 +773,11 @@ impl WinogradConv {
             push.flags |= WF_RESIDUAL;
             push.res_coff = r.offset as u32;
         }
-        let pout = pipeline::<WinoPush>(ctx, &registry::CONV_WINO_OUT, &OUT_ACCESS, &self.spec())?;
+        let shader = match self.tile {
+            WinoTile::F4 => &registry::CONV_WINO_OUT,
+            WinoTile::F6 => &registry::CONV_WINO_OUT6,
+        };
+        let pout = pipeline::<WinoPush>(ctx, shader, &OUT_ACCESS, &self.spec())?;
         let bias = self.bias.as_ref().unwrap_or(&band.m);
         let res = residual.map(|r| r.tensor).unwrap_or(&band.m);
         let bindings: [Binding; 6] = [
@@ -697,65 +808,98 @@ mod tests {
     /// the shaders spell out the same Bᵀ and Aᵀ).
     #[test]
     fn host_transforms_match_direct_conv() {
-        let (cin, cout) = (3, 2);
-        let wt: Vec<f32> = (0..cin * 9 * cout)
-            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
-            .collect();
-        let d: Vec<f32> = (0..cin * 36)
-            .map(|i| ((i * 53 % 29) as f32 - 14.0) / 9.0)
-            .collect();
-        let u = transform_weights(&wt, cin, cout);
-        let bt: [[f64; 6]; 6] = [
-            [4.0, 0.0, -5.0, 0.0, 1.0, 0.0],
-            [0.0, -4.0, -4.0, 1.0, 1.0, 0.0],
-            [0.0, 4.0, -4.0, -1.0, 1.0, 0.0],
-            [0.0, -2.0, -1.0, 2.0, 1.0, 0.0],
-            [0.0, 2.0, -1.0, -2.0, 1.0, 0.0],
-            [0.0, 4.0, 0.0, -5.0, 0.0, 1.0],
+        // The shaders' Bᵀ and Aᵀ (wino.glsl BT6 / AT6 and BT8 / AT8).
+        let bt4: Vec<Vec<f64>> = vec![
+            vec![4.0, 0.0, -5.0, 0.0, 1.0, 0.0],
+            vec![0.0, -4.0, -4.0, 1.0, 1.0, 0.0],
+            vec![0.0, 4.0, -4.0, -1.0, 1.0, 0.0],
+            vec![0.0, -2.0, -1.0, 2.0, 1.0, 0.0],
+            vec![0.0, 2.0, -1.0, -2.0, 1.0, 0.0],
+            vec![0.0, 4.0, 0.0, -5.0, 0.0, 1.0],
         ];
-        let at: [[f64; 6]; 4] = [
-            [1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
-            [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
-            [0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
-            [0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
+        let at4: Vec<Vec<f64>> = vec![
+            vec![1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+            vec![0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+            vec![0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
+            vec![0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
         ];
-        for co in 0..cout {
-            let mut mm = [[0f64; 6]; 6];
-            for ci in 0..cin {
-                let patch = |r: usize, c: usize| f64::from(d[ci * 36 + r * 6 + c]);
-                for a in 0..6 {
-                    for b in 0..6 {
-                        let mut v = 0.0;
-                        for r in 0..6 {
-                            for c in 0..6 {
-                                v += bt[a][r] * patch(r, c) * bt[b][c];
+        let bt6: Vec<Vec<f64>> = vec![
+            vec![1.0, 0.0, -5.25, 0.0, 5.25, 0.0, -1.0, 0.0],
+            vec![0.0, 1.0, 1.0, -4.25, -4.25, 1.0, 1.0, 0.0],
+            vec![0.0, -1.0, 1.0, 4.25, -4.25, -1.0, 1.0, 0.0],
+            vec![0.0, 0.5, 0.25, -2.5, -1.25, 2.0, 1.0, 0.0],
+            vec![0.0, -0.5, 0.25, 2.5, -1.25, -2.0, 1.0, 0.0],
+            vec![0.0, 2.0, 4.0, -2.5, -5.0, 0.5, 1.0, 0.0],
+            vec![0.0, -2.0, 4.0, 2.5, -5.0, -0.5, 1.0, 0.0],
+            vec![0.0, -1.0, 0.0, 5.25, 0.0, -5.25, 0.0, 1.0],
+        ];
+        let at6: Vec<Vec<f64>> = vec![
+            vec![1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+            vec![0.0, 1.0, -1.0, 2.0, -2.0, 0.5, -0.5, 0.0],
+            vec![0.0, 1.0, 1.0, 4.0, 4.0, 0.25, 0.25, 0.0],
+            vec![0.0, 1.0, -1.0, 8.0, -8.0, 0.125, -0.125, 0.0],
+            vec![0.0, 1.0, 1.0, 16.0, 16.0, 0.0625, 0.0625, 0.0],
+            vec![0.0, 1.0, -1.0, 32.0, -32.0, 0.03125, -0.03125, 1.0],
+        ];
+        for (t, bt, at) in [(WinoTile::F4, bt4, at4), (WinoTile::F6, bt6, at6)] {
+            let (n, np) = (t.tile() + 2, t.positions());
+            let (cin, cout) = (3, 2);
+            let wt: Vec<f32> = (0..cin * 9 * cout)
+                .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+                .collect();
+            let d: Vec<f32> = (0..cin * np)
+                .map(|i| ((i * 53 % 29) as f32 - 14.0) / 9.0)
+                .collect();
+            let u = transform_weights(&wt, cin, cout, t);
+            for co in 0..cout {
+                let mut mm = vec![vec![0f64; n]; n];
+                for ci in 0..cin {
+                    let patch = |r: usize, c: usize| f64::from(d[ci * np + r * n + c]);
+                    for a in 0..n {
+                        for b in 0..n {
+                            let mut v = 0.0;
+                            for r in 0..n {
+                                for c in 0..n {
+                                    v += bt[a][r] * patch(r, c) * bt[b][c];
+                                }
                             }
+                            mm[a][b] += v * f64::from(u[ci * np * cout + (n * a + b) * cout + co]);
                         }
-                        mm[a][b] += v * f64::from(u[ci * 36 * cout + (6 * a + b) * cout + co]);
                     }
                 }
-            }
-            for i in 0..4 {
-                for j in 0..4 {
-                    let mut y = 0.0;
-                    for a in 0..6 {
-                        for b in 0..6 {
-                            y += at[i][a] * mm[a][b] * at[j][b];
-                        }
-                    }
-                    let mut want = 0.0;
-                    for ci in 0..cin {
-                        for ky in 0..3 {
-                            for kx in 0..3 {
-                                want += f64::from(d[ci * 36 + (i + ky) * 6 + j + kx])
-                                    * f64::from(wt[(ci * 9 + ky * 3 + kx) * cout + co]);
+                for i in 0..t.tile() {
+                    for j in 0..t.tile() {
+                        let mut y = 0.0;
+                        for a in 0..n {
+                            for b in 0..n {
+                                y += at[i][a] * mm[a][b] * at[j][b];
                             }
                         }
+                        let mut want = 0.0;
+                        for ci in 0..cin {
+                            for ky in 0..3 {
+                                for kx in 0..3 {
+                                    want += f64::from(d[ci * np + (i + ky) * n + j + kx])
+                                        * f64::from(wt[(ci * 9 + ky * 3 + kx) * cout + co]);
+                                }
+                            }
+                        }
+                        assert!(
+                            (y - want).abs() < 1e-4,
+                            "{t:?} ({co}, {i}, {j}): {y} vs {want}"
+                        );
                     }
-                    assert!((y - want).abs() < 1e-4, "({co}, {i}, {j}): {y} vs {want}");
                 }
             }
         }
+    }
+
+    #[test]
+    fn tile_choice_follows_gemm_rows() {
+        // The RCCV levels at 640x480: fine F(6x6), medium and coarse F(4x4).
+        assert_eq!(WinoTile::for_image(120, 160), WinoTile::F6);
+        assert_eq!(WinoTile::for_image(60, 80), WinoTile::F4);
+        assert_eq!(WinoTile::for_image(30, 40), WinoTile::F4);
     }
 
     #[test]

@@ -80,8 +80,13 @@ register! {
     CONV2D_FAST => "../shaders/conv2d_fast.comp";
     CONV2D_FAST_N32 => "../shaders/conv2d_fast.comp", define CO4;
     CONV2D_FAST_N96 => "../shaders/conv2d_fast.comp", define CO12;
+    CONV2D_FAST_U => "../shaders/conv2d_fast.comp", define WEIGHTS_UBO;
+    CONV2D_FAST_N32_U => "../shaders/conv2d_fast.comp", define CO4, define WEIGHTS_UBO;
+    CONV2D_FAST_N96_U => "../shaders/conv2d_fast.comp", define CO12, define WEIGHTS_UBO;
     CONV_WINO_IN => "../shaders/conv_wino_in.comp";
     CONV_WINO_OUT => "../shaders/conv_wino_out.comp";
+    CONV_WINO_IN6 => "../shaders/conv_wino_in.comp", define WINO6;
+    CONV_WINO_OUT6 => "../shaders/conv_wino_out.comp", define WINO6;
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";
     CHANNEL_STATS => "../shaders/channel_stats.comp";
@@ -94,6 +99,8 @@ register! {
     RCCV_PACK => "../shaders/rccv_pack.comp";
     RCCV_WINO_RAY => "../shaders/rccv_wino_ray.comp";
     RCCV_WINO_CTX => "../shaders/rccv_wino_ctx.comp";
+    RCCV_WINO_RAY6 => "../shaders/rccv_wino_ray.comp", define WINO6;
+    RCCV_WINO_CTX6 => "../shaders/rccv_wino_ctx.comp", define WINO6;
     TSDF => "../shaders/tsdf.comp";
     CV_ARGMAX => "../shaders/cv_argmax.comp";
     CV_PACK => "../shaders/cv_pack.comp";

@@ -54,6 +54,7 @@ impl BufferUsage {
     pub const INDIRECT: BufferUsage = BufferUsage { indirect: true };
     fn flags(self) -> vk::BufferUsageFlags {
         let mut f = vk::BufferUsageFlags::STORAGE_BUFFER
+            | vk::BufferUsageFlags::UNIFORM_BUFFER
             | vk::BufferUsageFlags::TRANSFER_SRC
             | vk::BufferUsageFlags::TRANSFER_DST;
         if self.indirect {

@@ -5,6 +5,7 @@
 //! used with may return by specification; any other code is still mapped (to
 //! [`Error::Vk`]) so no code path panics on a misbehaving driver.
 
+use super::shader::BindingKind;
 use super::Access;
 use crate::error::Error;
 use ash::vk;
@@ -37,12 +38,22 @@ pub(crate) fn map_create(call: &'static str) -> impl FnOnce(vk::Result) -> Error
 
 /// Pipeline stage and access mask of a buffer access by a compute dispatch.
 pub(crate) fn shader_access(a: Access) -> (vk::PipelineStageFlags, vk::AccessFlags) {
+    // Reads include uniform-buffer reads (a read binding may be either kind).
+    let read = vk::AccessFlags::SHADER_READ | vk::AccessFlags::UNIFORM_READ;
     let access = match a {
-        Access::Read => vk::AccessFlags::SHADER_READ,
+        Access::Read => read,
         Access::Write => vk::AccessFlags::SHADER_WRITE,
-        Access::ReadWrite => vk::AccessFlags::SHADER_READ | vk::AccessFlags::SHADER_WRITE,
+        Access::ReadWrite => read | vk::AccessFlags::SHADER_WRITE,
     };
     (vk::PipelineStageFlags::COMPUTE_SHADER, access)
+}
+
+/// Descriptor type of a binding kind.
+pub(crate) fn descriptor_type(k: BindingKind) -> vk::DescriptorType {
+    match k {
+        BindingKind::Storage => vk::DescriptorType::STORAGE_BUFFER,
+        BindingKind::Uniform => vk::DescriptorType::UNIFORM_BUFFER,
+    }
 }
 
 /// Stage and access of reading indirect dispatch arguments.

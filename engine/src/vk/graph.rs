@@ -15,12 +15,23 @@ use super::buffer::{Buffer, Tensor};
 use super::context::Context;
 use super::conv::{self, map_oom};
 use super::pipeline::Pipeline;
+use super::shader::BindingKind;
 use super::Access;
 use crate::error::{Error, Result};
 use ash::vk;
 use std::sync::Arc;
 
-/// A buffer range bound to a shader binding.
+/// The kind of each descriptor of `p`'s bindings, in dispatch order.
+fn descriptor_kinds(p: &Pipeline) -> Vec<BindingKind> {
+    p.reflection()
+        .bindings
+        .iter()
+        .flat_map(|b| std::iter::repeat_n(b.kind, b.count as usize))
+        .collect()
+}
+
+/// A buffer range bound to one descriptor of a shader binding (a dispatch
+/// lists them in binding order; an array binding of N takes N in a row).
 #[derive(Clone)]
 pub struct Binding {
     pub buffer: Arc<Buffer>,
@@ -184,17 +195,19 @@ impl Graph {
         push: Vec<u8>,
         dispatch: Dispatch,
     ) -> Result<&mut Self> {
-        let want = pipeline.reflection().bindings.len();
+        // One entry per descriptor: an array binding of N takes N entries.
+        let want = pipeline.descriptor_count();
         if bindings.len() != want {
             return Err(self.err(
                 label,
                 format!(
-                    "pipeline `{}` has {want} bindings, got {}",
+                    "pipeline `{}` has {want} descriptors, got {} bindings",
                     pipeline.label(),
                     bindings.len()
                 ),
             ));
         }
+        let kinds = descriptor_kinds(pipeline);
         if push.len() != pipeline.push_bytes() as usize {
             return Err(self.err(
                 label,
@@ -207,7 +220,24 @@ impl Graph {
             ));
         }
         for (i, b) in bindings.iter().enumerate() {
-            let max = u64::from(b.buffer.context().info().max_storage_buffer_range);
+            let info = b.buffer.context().info();
+            if kinds[i] == BindingKind::Uniform {
+                let max = u64::from(info.max_uniform_buffer_range);
+                let align = info.min_uniform_buffer_offset_alignment.max(1);
+                if b.bytes() > max || b.offset % align != 0 {
+                    return Err(self.err(
+                        label,
+                        format!(
+                            "uniform binding {i} (`{}`): {} bytes at offset {}; the limits are \
+                             maxUniformBufferRange {max} and minUniformBufferOffsetAlignment {align}",
+                            b.buffer.name(),
+                            b.bytes(),
+                            b.offset,
+                        ),
+                    ));
+                }
+            }
+            let max = u64::from(info.max_storage_buffer_range);
             if b.bytes() > max {
                 return Err(self.err(
                     label,
@@ -492,19 +522,29 @@ impl CompiledGraph {
                 .iter()
                 .filter(|n| matches!(n.kind, NodeKind::Dispatch { .. }))
                 .count() as u32;
-            let n_desc: u32 = graph
-                .nodes
-                .iter()
-                .map(|n| match &n.kind {
-                    NodeKind::Dispatch { bindings, .. } => bindings.len() as u32,
-                    _ => 0,
-                })
-                .sum();
+            // Descriptors of each kind over all dispatches.
+            let (mut n_storage, mut n_uniform) = (0u32, 0u32);
+            for n in &graph.nodes {
+                if let NodeKind::Dispatch { pipeline, .. } = &n.kind {
+                    for b in &pipeline.reflection().bindings {
+                        match b.kind {
+                            BindingKind::Storage => n_storage += b.count,
+                            BindingKind::Uniform => n_uniform += b.count,
+                        }
+                    }
+                }
+            }
             if n_sets > 0 {
-                let sizes = [vk::DescriptorPoolSize {
-                    ty: vk::DescriptorType::STORAGE_BUFFER,
-                    descriptor_count: n_desc.max(1),
-                }];
+                let sizes = [
+                    vk::DescriptorPoolSize {
+                        ty: vk::DescriptorType::STORAGE_BUFFER,
+                        descriptor_count: n_storage.max(1),
+                    },
+                    vk::DescriptorPoolSize {
+                        ty: vk::DescriptorType::UNIFORM_BUFFER,
+                        descriptor_count: n_uniform.max(1),
+                    },
+                ];
                 let info = vk::DescriptorPoolCreateInfo::default()
                     .max_sets(n_sets)
                     .pool_sizes(&sizes);
@@ -606,18 +646,17 @@ impl CompiledGraph {
                             .allocate_descriptor_sets(&info)
                             .map_err(map_oom("vkAllocateDescriptorSets"))?[0];
                         ctx.name(set, &format!("{name}.{}", node.label));
-                        let infos: Vec<[vk::DescriptorBufferInfo; 1]> = bindings
+                        let infos: Vec<vk::DescriptorBufferInfo> = bindings
                             .iter()
-                            .map(|b| {
-                                [vk::DescriptorBufferInfo {
-                                    buffer: b.buffer.raw(),
-                                    offset: b.offset,
-                                    range: b.bytes(),
-                                }]
+                            .map(|b| vk::DescriptorBufferInfo {
+                                buffer: b.buffer.raw(),
+                                offset: b.offset,
+                                range: b.bytes(),
                             })
                             .collect();
+                        let kinds = descriptor_kinds(pipeline);
                         for (i, b) in bindings.iter().enumerate() {
-                            if b.offset % align != 0 {
+                            if kinds[i] == BindingKind::Storage && b.offset % align != 0 {
                                 return Err(Error::Graph {
                                     graph: name.clone(),
                                     node: node.label.clone(),
@@ -628,17 +667,20 @@ impl CompiledGraph {
                                 });
                             }
                         }
-                        let writes: Vec<vk::WriteDescriptorSet> = infos
-                            .iter()
-                            .enumerate()
-                            .map(|(i, bi)| {
+                        // One write per binding, over its descriptors' run of `infos`.
+                        let mut first = 0;
+                        let mut writes: Vec<vk::WriteDescriptorSet> = Vec::new();
+                        for rb in &pipeline.reflection().bindings {
+                            let run = &infos[first..first + rb.count as usize];
+                            first += rb.count as usize;
+                            writes.push(
                                 vk::WriteDescriptorSet::default()
                                     .dst_set(set)
-                                    .dst_binding(i as u32)
-                                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
-                                    .buffer_info(bi)
-                            })
-                            .collect();
+                                    .dst_binding(rb.binding)
+                                    .descriptor_type(conv::descriptor_type(rb.kind))
+                                    .buffer_info(run),
+                            );
+                        }
                         device.update_descriptor_sets(&writes, &[]);
                         device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, pipeline.raw);
                         device.cmd_bind_descriptor_sets(

@@ -19,7 +19,7 @@ pub use context::{
 };
 pub use graph::{Binding, CompiledGraph, Dispatch, Graph, NodeTiming};
 pub use pipeline::{Pipeline, PipelineDesc, SpecValue};
-pub use shader::{Reflection, ShaderSource};
+pub use shader::{BindingKind, Reflection, ShaderSource};
 
 /// How a graph node uses a buffer; barriers are derived from these.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -1,7 +1,7 @@
 //! Compute pipelines built from reflected shaders, cached per context.
 
 use super::context::Context;
-use super::conv::map_oom;
+use super::conv::{self, map_oom};
 use super::shader::{Reflection, ShaderSource, SpecType};
 use super::Access;
 use crate::error::{Error, Result};
@@ -76,9 +76,22 @@ impl Pipeline {
     pub fn workgroup_size(&self) -> [u32; 3] {
         self.reflection.workgroup_size
     }
-    /// Declared access of each binding, in binding order.
+    /// Declared access of each descriptor, in binding order (an array
+    /// binding repeats its access for each of its descriptors).
     pub fn accesses(&self) -> Vec<Access> {
-        self.reflection.bindings.iter().map(|b| b.access).collect()
+        self.reflection
+            .bindings
+            .iter()
+            .flat_map(|b| std::iter::repeat_n(b.access, b.count as usize))
+            .collect()
+    }
+    /// Descriptors of all bindings (what a dispatch binds, in order).
+    pub fn descriptor_count(&self) -> usize {
+        self.reflection
+            .bindings
+            .iter()
+            .map(|b| b.count as usize)
+            .sum()
     }
     pub fn push_bytes(&self) -> u32 {
         self.reflection.push_constant_bytes
@@ -184,8 +197,8 @@ impl Context {
             .map(|b| {
                 vk::DescriptorSetLayoutBinding::default()
                     .binding(b.binding)
-                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
-                    .descriptor_count(1)
+                    .descriptor_type(conv::descriptor_type(b.kind))
+                    .descriptor_count(b.count)
                     .stage_flags(vk::ShaderStageFlags::COMPUTE)
             })
             .collect();

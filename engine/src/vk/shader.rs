@@ -14,13 +14,28 @@ pub struct ShaderSource {
     pub spirv: &'static [u32],
 }
 
-/// One storage-buffer binding of set 0.
+/// What kind of buffer descriptor a binding takes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BindingKind {
+    /// A storage buffer (`buffer` block).
+    Storage,
+    /// A uniform buffer (`uniform` block): read-only, at most
+    /// maxUniformBufferRange bytes per descriptor. llvmpipe gathers
+    /// lane-varying uniform-buffer loads without a per-lane loop, which
+    /// makes them cheaper than storage-buffer loads (see conv2d_fast.comp).
+    Uniform,
+}
+
+/// One buffer binding of set 0.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ReflectedBinding {
     pub binding: u32,
     /// What the shader may do to it, from its `readonly` / `writeonly`
-    /// qualifiers.
+    /// qualifiers (uniform buffers: read).
     pub access: Access,
+    pub kind: BindingKind,
+    /// Descriptors: 1, or the length of an array of blocks.
+    pub count: u32,
 }
 
 /// Scalar type of a specialization constant.
@@ -37,7 +52,7 @@ pub enum SpecType {
 pub struct Reflection {
     pub name: &'static str,
     pub workgroup_size: [u32; 3],
-    /// Storage buffers of descriptor set 0, sorted by binding.
+    /// Storage and uniform buffers of descriptor set 0, sorted by binding.
     pub bindings: Vec<ReflectedBinding>,
     /// Size of the push-constant block in bytes (0 if none).
     pub push_constant_bytes: u32,
@@ -100,11 +115,45 @@ impl Reflection {
                     bindings.push(ReflectedBinding {
                         binding: rb.binding,
                         access,
+                        kind: BindingKind::Storage,
+                        count: 1,
                     });
                 }
-                naga::AddressSpace::Uniform | naga::AddressSpace::Handle => {
+                naga::AddressSpace::Uniform => {
+                    let Some(rb) = var.binding else {
+                        return Err(err("uniform buffer without a binding".into()));
+                    };
+                    if rb.group != 0 {
+                        return Err(err(format!(
+                            "binding {} uses descriptor set {}; only set 0 is supported",
+                            rb.binding, rb.group
+                        )));
+                    }
+                    // An array of blocks (`uniform B { .. } b[N];`) is one
+                    // binding of N descriptors.
+                    let count = match &module.types[var.ty].inner {
+                        naga::TypeInner::BindingArray { size, .. }
+                        | naga::TypeInner::Array { size, .. } => match size {
+                            naga::ArraySize::Constant(n) => n.get(),
+                            _ => {
+                                return Err(err(format!(
+                                    "uniform binding {}: arrays need a constant length",
+                                    rb.binding
+                                )))
+                            }
+                        },
+                        _ => 1,
+                    };
+                    bindings.push(ReflectedBinding {
+                        binding: rb.binding,
+                        access: Access::Read,
+                        kind: BindingKind::Uniform,
+                        count,
+                    });
+                }
+                naga::AddressSpace::Handle => {
                     return Err(err(format!(
-                        "`{}`: only storage buffers and push constants are supported",
+                        "`{}`: only storage and uniform buffers and push constants are supported",
                         var.name.as_deref().unwrap_or("?")
                     )));
                 }
