@@ -19,9 +19,10 @@
 //!
 //! # Kernels
 //!
-//! Both convs run as Winograd F(4×4, 3×3) ([`crate::ops::conv2d_winograd`]:
-//! input transform, 36 GEMMs on the conv2d fast path, in bands of tile rows
-//! where M is large) with RCCV epilogues (shaders/rccv_wino_ray.comp,
+//! Both convs run as Winograd F(4×4, 3×3), or F(6×6, 3×3) where the level
+//! is large enough ([`crate::ops::conv2d_winograd`]: input transform, 36 or
+//! 64 GEMMs on the conv2d fast path, in bands of tile rows where M is
+//! large) with RCCV epilogues (shaders/rccv_wino_ray.comp,
 //! shaders/rccv_wino_ctx.comp): the encoder's writes F_cr straight into
 //! the compact `ray` layout and F'_ℓ into `genc`; the unshared conv's adds
 //! the bias and the per-group CV taps and writes `ctx`, one invocation per
@@ -116,9 +117,12 @@ struct LevelStage {
     ctx_out: Tensor,
 }
 
-/// How a level's two convs run (see the module docs).
+/// How a level's two convs run (see the module docs). Three per stage,
+/// built once: the variants' size difference costs nothing worth a box.
+#[allow(clippy::large_enum_variant)]
 enum Convs {
-    /// Winograd F(4×4, 3×3) with the RCCV epilogues.
+    /// Winograd (F(4×4) or F(6×6), the same for both) with the RCCV
+    /// epilogues.
     Winograd {
         enc: WinogradConv,
         /// The encoder's folded-BN bias (checked present at construction).

@@ -361,9 +361,13 @@ fn conv2d_fast_fp32_matches_cpu_twin() {
 /// them), 13 groups (a second dispatch of 12-group chunks with one group),
 /// K large enough that a 96-channel tile's block fills most of a 64 KiB
 /// descriptor (runs of one tile), a generic 8-channel remainder, pixel
-/// counts off the 32-pixel workgroup.
+/// counts off the 32-pixel workgroup; and the fast-path cases whose
+/// channels are whole quads.
 fn uniform_cases() -> Vec<Case> {
-    vec![
+    let aligned = fast_cases()
+        .into_iter()
+        .filter(|c| c.s.cout % 4 == 0 && (c.s.cout / c.s.groups) % 4 == 0);
+    let mut v = vec![
         Case {
             name: "uniform 1x1 groups=13 cin_g 90 cout_g 200",
             s: Conv2dShape::same(13 * 90, 13 * 200, 1, 1).groups(13),
@@ -387,16 +391,6 @@ fn uniform_cases() -> Vec<Case> {
             slices: None,
         },
         Case {
-            name: "uniform 3x3 s1 20->72 (64 + 32 channel tiles)",
-            s: Conv2dShape::same(20, 72, 3, 1).act(Act::Leaky(0.2)),
-            h: 9,
-            w: 37,
-            bias: true,
-            residual: true,
-            prologue: None,
-            slices: None,
-        },
-        Case {
             name: "uniform 1x1 slices 44->28",
             s: Conv2dShape::same(44, 28, 1, 1).act(Act::Relu),
             h: 9,
@@ -406,7 +400,9 @@ fn uniform_cases() -> Vec<Case> {
             prologue: None,
             slices: Some((50, 4, 37, 6)),
         },
-    ]
+    ];
+    v.extend(aligned);
+    v
 }
 
 #[test]

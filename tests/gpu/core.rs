@@ -351,8 +351,8 @@ fn uniform_bindings_are_reflected_and_checked() {
     let few: Vec<Binding> = (0..10).map(|_| (&t).into()).collect();
     let e = g
         .dispatch("few", &p, &few, &push, Dispatch::Fixed([1, 1, 1]))
-        .err()
-        .expect("descriptor count");
+        .map(|_| ())
+        .expect_err("descriptor count");
     assert!(e.to_string().contains("21 descriptors"), "{e}");
     // A uniform range over maxUniformBufferRange, then one off the offset alignment.
     let max = u64::from(gpu.ctx.info().max_uniform_buffer_range);
@@ -361,8 +361,8 @@ fn uniform_bindings_are_reflected_and_checked() {
         b[6] = Binding::range(t.buffer(), off, size);
         let e = g
             .dispatch("big", &p, &b, &push, Dispatch::Fixed([1, 1, 1]))
-            .err()
-            .expect("uniform range");
+            .map(|_| ())
+            .expect_err("uniform range");
         assert!(e.to_string().contains("maxUniformBufferRange"), "{e}");
     }
 }

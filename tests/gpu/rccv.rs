@@ -256,19 +256,7 @@ fn rccv_matches_cpu_twin_c7_banded() {
     let model = seeded_16(7);
     let quads = ([(10, 16), (19, 24), (24, 32)], (12, 16));
     let scalar = ([(9, 13), (19, 22), (24, 30)], (12, 15));
-    for (sizes, cv) in [quads, scalar] {
-        for band_rows in [None, Some(2)] {
-            twin(
-                "16x7",
-                &model,
-                StorageMode::F32,
-                sizes,
-                cv,
-                (1e-4, 1e-5),
-                band_rows,
-            );
-        }
-    }
+    twin_f32_banded("16x7", &model, [quads, scalar]);
     twin(
         "16x7",
         &model,
@@ -278,6 +266,27 @@ fn rccv_matches_cpu_twin_c7_banded() {
         (2e-2, 3e-3),
         Some(2),
     );
+}
+
+/// Level sizes and the CV size of a twin run.
+type TwinSizes = ([(usize, usize); 3], (usize, usize));
+
+/// [`twin`] in FP32 on each set of sizes, in one band and in bands of 2
+/// tile rows.
+fn twin_f32_banded(what: &str, model: &cvrecon_engine::model::HostModel, runs: [TwinSizes; 2]) {
+    for (sizes, cv) in runs {
+        for band_rows in [None, Some(2)] {
+            twin(
+                what,
+                model,
+                StorageMode::F32,
+                sizes,
+                cv,
+                (1e-4, 1e-5),
+                band_rows,
+            );
+        }
+    }
 }
 
 /// F(6x6) Winograd at the fine level (48x48 and 50x70 choose it, the
@@ -290,21 +299,11 @@ fn rccv_matches_cpu_twin_f6_fine() {
     let model = seeded_16(7);
     let quads = ([(10, 16), (19, 24), (48, 48)], (24, 24));
     let scalar = ([(9, 13), (19, 22), (50, 70)], (25, 35));
-    for (sizes, cv) in [quads, scalar] {
+    for (sizes, _) in [quads, scalar] {
         assert_eq!(WinoTile::for_image(sizes[2].0, sizes[2].1), WinoTile::F6);
         assert_eq!(WinoTile::for_image(sizes[1].0, sizes[1].1), WinoTile::F4);
-        for band_rows in [None, Some(2)] {
-            twin(
-                "16x7 F6",
-                &model,
-                StorageMode::F32,
-                sizes,
-                cv,
-                (1e-4, 1e-5),
-                band_rows,
-            );
-        }
     }
+    twin_f32_banded("16x7 F6", &model, [quads, scalar]);
     twin(
         "16x7 F6",
         &model,

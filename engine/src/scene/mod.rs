@@ -632,15 +632,14 @@ pub(crate) fn parse_f64(s: &str) -> Option<f64> {
 pub(crate) mod testutil {
     //! Small synthetic scenes written to the temp dir for the tests.
 
-    use std::path::{Path, PathBuf};
+    use std::path::Path;
 
-    /// A fresh, empty temp folder for one test.
-    pub fn temp_dir(name: &str) -> PathBuf {
-        let d =
-            std::env::temp_dir().join(format!("cvrecon-scene-test-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("create {}: {e}", d.display()));
-        d
+    /// A fresh, empty temp folder for one test, removed when dropped.
+    pub fn temp_dir(name: &str) -> tempfile::TempDir {
+        tempfile::Builder::new()
+            .prefix(&format!("cvrecon-scene-test-{name}-"))
+            .tempdir()
+            .unwrap_or_else(|e| panic!("create a temp folder: {e}"))
     }
 
     /// Writes a w×h RGB PNG with a simple pattern.

@@ -15,8 +15,9 @@ const K64: [[f64; 3]; 3] = [[50.0, 0.0, 31.5], [0.0, 50.0, 31.5], [0.0, 0.0, 1.0
 fn json_scene(
     name: &str,
     edit: impl FnOnce(&Path, &mut Vec<json::FrameSpec>, &mut [[f64; 3]; 3], &mut (u32, u32)),
-) -> PathBuf {
-    let dir = temp_dir(name);
+) -> (tempfile::TempDir, PathBuf) {
+    let tmp = temp_dir(name);
+    let dir = tmp.path();
     for i in 0..2 {
         write_png(&dir.join(format!("color/{i:06}.png")), 64, 64, i as u8 * 40);
     }
@@ -34,10 +35,10 @@ fn json_scene(
     ];
     let mut k = K64;
     let mut size = (64, 64);
-    edit(&dir, &mut frames, &mut k, &mut size);
+    edit(dir, &mut frames, &mut k, &mut size);
     let file = dir.join("scene.json");
     json::write(&file, name, size, &k, &frames).unwrap_or_else(|e| panic!("{e}"));
-    file
+    (tmp, file)
 }
 
 fn load_err(path: &Path, opts: &LoadOptions) -> SceneError {
@@ -65,7 +66,7 @@ fn assert_names_frame(e: &SceneError, index: usize, path_part: &str) {
 
 #[test]
 fn valid_json_scene_loads() {
-    let file = json_scene("valid", |_, _, _, _| {});
+    let (_tmp, file) = json_scene("valid", |_, _, _, _| {});
     let s = Scene::load(&file, &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(
         (s.width, s.height, s.len(), s.format),
@@ -94,7 +95,7 @@ fn valid_json_scene_loads() {
 
 #[test]
 fn missing_frame_is_named() {
-    let file = json_scene("missing", |dir, _, _, _| {
+    let (_tmp, file) = json_scene("missing", |dir, _, _, _| {
         std::fs::remove_file(dir.join("color/000001.png")).unwrap_or_else(|e| panic!("{e}"));
     });
     let e = load_err(&file, &LoadOptions::default());
@@ -104,7 +105,7 @@ fn missing_frame_is_named() {
 
 #[test]
 fn unreadable_frame_is_named() {
-    let file = json_scene("unreadable", |dir, _, _, _| {
+    let (_tmp, file) = json_scene("unreadable", |dir, _, _, _| {
         std::fs::write(dir.join("color/000001.png"), b"not an image")
             .unwrap_or_else(|e| panic!("{e}"));
     });
@@ -115,7 +116,7 @@ fn unreadable_frame_is_named() {
 
 #[test]
 fn mixed_sizes_are_rejected() {
-    let file = json_scene("mixed", |dir, _, _, _| {
+    let (_tmp, file) = json_scene("mixed", |dir, _, _, _| {
         write_png(&dir.join("color/000001.png"), 96, 64, 1)
     });
     let e = load_err(&file, &LoadOptions::default());
@@ -132,7 +133,7 @@ fn mixed_sizes_are_rejected() {
     );
     assert_names_frame(&e, 1, "000001.png");
     // A declared size that the images do not have is caught at frame 0.
-    let file = json_scene("declared", |_, _, _, size| *size = (640, 480));
+    let (_tmp, file) = json_scene("declared", |_, _, _, size| *size = (640, 480));
     let e = load_err(&file, &LoadOptions::default());
     assert!(matches!(e, SceneError::SizeMismatch { .. }), "{e:?}");
     assert_names_frame(&e, 0, "000000.png");
@@ -140,7 +141,7 @@ fn mixed_sizes_are_rejected() {
 
 #[test]
 fn odd_size_needs_resize() {
-    let file = json_scene("odd", |dir, _, k, size| {
+    let (_tmp, file) = json_scene("odd", |dir, _, k, size| {
         for i in 0..2 {
             write_png(&dir.join(format!("color/{i:06}.png")), 100, 75, i as u8);
         }
@@ -189,7 +190,7 @@ fn odd_size_needs_resize() {
 
 #[test]
 fn nan_pose_is_named() {
-    let file = json_scene("nan", |_, frames, _, _| frames[1].2[1][3] = f64::NAN);
+    let (_tmp, file) = json_scene("nan", |_, frames, _, _| frames[1].2[1][3] = f64::NAN);
     let e = load_err(&file, &LoadOptions::default());
     assert!(
         matches!(e, SceneError::NonFinitePose { row: 1, col: 3, .. }),
@@ -230,7 +231,7 @@ fn non_rigid_poses_are_rejected() {
         ("lastrow", |p| p[3][0] = 0.5, "last row"),
     ];
     for (name, edit, check) in cases {
-        let file = json_scene(name, |_, frames, _, _| edit(&mut frames[1].2));
+        let (_tmp, file) = json_scene(name, |_, frames, _, _| edit(&mut frames[1].2));
         let e = load_err(&file, &LoadOptions::default());
         assert!(
             matches!(e, SceneError::NonRigidPose { .. }),
@@ -240,7 +241,7 @@ fn non_rigid_poses_are_rejected() {
         assert_names_frame(&e, 1, "000001.png");
     }
     // Within tolerance (6-decimal rounding like ScanNet's pose files) is fine.
-    let file = json_scene("rounded", |_, frames, _, _| {
+    let (_tmp, file) = json_scene("rounded", |_, frames, _, _| {
         for r in frames[1].2.iter_mut() {
             for v in r.iter_mut() {
                 *v = (*v * 1e6).round() / 1e6;
@@ -259,7 +260,7 @@ fn bad_intrinsics_are_rejected() {
         ("not-pinhole", |k| k[2][0] = 0.1),
     ];
     for (name, edit) in edits {
-        let file = json_scene(name, |_, _, k, _| edit(k));
+        let (_tmp, file) = json_scene(name, |_, _, k, _| edit(k));
         let e = load_err(&file, &LoadOptions::default());
         assert!(
             matches!(e, SceneError::InvalidIntrinsics { .. }),
@@ -270,7 +271,7 @@ fn bad_intrinsics_are_rejected() {
 
 #[test]
 fn single_frame_is_too_few() {
-    let file = json_scene("single", |_, frames, _, _| {
+    let (_tmp, file) = json_scene("single", |_, frames, _, _| {
         frames.truncate(1);
     });
     let e = load_err(&file, &LoadOptions::default());
@@ -289,9 +290,10 @@ fn single_frame_is_too_few() {
 
 #[test]
 fn not_a_scene() {
-    let dir = temp_dir("empty");
+    let tmp = temp_dir("empty");
+    let dir = tmp.path();
     assert!(matches!(
-        load_err(&dir, &LoadOptions::default()),
+        load_err(dir, &LoadOptions::default()),
         SceneError::NotAScene { .. }
     ));
     let file = dir.join("scene.json");
@@ -323,7 +325,8 @@ fn pose_text(p: &[[f64; 4]; 4]) -> String {
 
 #[test]
 fn scannet_folder() {
-    let dir = temp_dir("scannet");
+    let tmp = temp_dir("scannet");
+    let dir = tmp.path();
     for i in 0..3u32 {
         let img = image::RgbImage::from_pixel(96, 64, image::Rgb([10 * i as u8, 20, 30]));
         let p = dir.join(format!("color/{i}.jpg"));
@@ -346,7 +349,7 @@ fn scannet_folder() {
         &dir.join("intrinsic/intrinsic_color.txt"),
         "60 0 47.5 0\n0 60 31.5 0\n0 0 1 0\n0 0 0 1\n",
     );
-    let e = load_err(&dir, &LoadOptions::default());
+    let e = load_err(dir, &LoadOptions::default());
     assert!(matches!(e, SceneError::NonFinitePose { .. }), "{e:?}");
     assert_names_frame(&e, 3, "10.jpg");
     assert!(e.to_string().contains("10.txt"));
@@ -354,7 +357,7 @@ fn scannet_folder() {
         drop_nonfinite_poses: true,
         ..Default::default()
     };
-    let s = Scene::load(&dir, &opts).unwrap_or_else(|e| panic!("{e}"));
+    let s = Scene::load(dir, &opts).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(s.format, SceneFormat::ScanNet);
     assert_eq!(
         s.frames.iter().map(|f| f.id.as_str()).collect::<Vec<_>>(),
@@ -365,14 +368,15 @@ fn scannet_folder() {
     assert_eq!(s.load_rgb(2).map(|v| v.len()).ok(), Some(96 * 64 * 3));
     // A missing pose file names the frame and the pose file.
     std::fs::remove_file(dir.join("pose/1.txt")).unwrap_or_else(|e| panic!("{e}"));
-    let e = load_err(&dir, &opts);
+    let e = load_err(dir, &opts);
     assert!(matches!(e, SceneError::MissingFrame { .. }), "{e:?}");
     assert_names_frame(&e, 1, "1.txt");
 }
 
 #[test]
 fn ios_logger_capture() {
-    let dir = temp_dir("arkit");
+    let tmp = temp_dir("arkit");
+    let dir = tmp.path();
     // 3 frames at 30 Hz, poses at 60 Hz; Frames.txt intrinsics at 1920x1440.
     let mut frames_txt = String::new();
     for i in 0..3 {
@@ -409,7 +413,7 @@ fn ios_logger_capture() {
         );
     }
     write_text(&dir.join("ARposes.txt"), &poses_txt);
-    let sc = Scene::load(&dir, &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+    let sc = Scene::load(dir, &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(
         (sc.format, sc.len(), sc.width),
         (SceneFormat::IosLogger, 3, 64)
@@ -440,7 +444,7 @@ fn ios_logger_capture() {
             1,
         ),
     );
-    let e = load_err(&dir, &LoadOptions::default());
+    let e = load_err(dir, &LoadOptions::default());
     assert!(matches!(e, SceneError::InvalidIntrinsics { .. }), "{e:?}");
     assert_names_frame(&e, 1, "00001.png");
     write_text(&dir.join("Frames.txt"), &frames_txt);
@@ -448,7 +452,7 @@ fn ios_logger_capture() {
     // Count mismatch and the unextracted video.
     std::fs::remove_file(dir.join("frames/00002.png")).unwrap_or_else(|e| panic!("{e}"));
     assert!(matches!(
-        load_err(&dir, &LoadOptions::default()),
+        load_err(dir, &LoadOptions::default()),
         SceneError::FrameCountMismatch {
             expected: 3,
             found: 2,
@@ -457,14 +461,14 @@ fn ios_logger_capture() {
     ));
     std::fs::remove_dir_all(dir.join("frames")).unwrap_or_else(|e| panic!("{e}"));
     write_text(&dir.join("Frames.m4v"), "");
-    let e = load_err(&dir, &LoadOptions::default());
+    let e = load_err(dir, &LoadOptions::default());
     assert!(matches!(e, SceneError::VideoNotExtracted { .. }), "{e:?}");
     assert!(e.to_string().contains("ffmpeg"));
 }
 
 #[test]
 fn keyframe_params_are_consistent() {
-    let file = json_scene("params", |_, _, _, _| {});
+    let (_tmp, file) = json_scene("params", |_, _, _, _| {});
     let s = Scene::load(&file, &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
     let p = keyframe_params(&s, 1, Some(&[0; 7])).unwrap_or_else(|e| panic!("{e}"));
     check_params(&s, &p, 1, &[0; 7]);

@@ -90,20 +90,25 @@ impl Reflection {
             .update(module.to_ctx())
             .map_err(|e| err(format!("layout: {e}")))?;
 
+        // The binding of a buffer, which must be in descriptor set 0.
+        let set0 = |var: &naga::GlobalVariable, what: &str| -> Result<naga::ResourceBinding> {
+            let Some(rb) = var.binding else {
+                return Err(err(format!("{what} buffer without a binding")));
+            };
+            if rb.group != 0 {
+                return Err(err(format!(
+                    "binding {} uses descriptor set {}; only set 0 is supported",
+                    rb.binding, rb.group
+                )));
+            }
+            Ok(rb)
+        };
         let mut bindings = Vec::new();
         let mut push_constant_bytes = 0;
         for (_, var) in module.global_variables.iter() {
             match var.space {
                 naga::AddressSpace::Storage { access } => {
-                    let Some(rb) = var.binding else {
-                        return Err(err("storage buffer without a binding".into()));
-                    };
-                    if rb.group != 0 {
-                        return Err(err(format!(
-                            "binding {} uses descriptor set {}; only set 0 is supported",
-                            rb.binding, rb.group
-                        )));
-                    }
+                    let rb = set0(var, "storage")?;
                     let load = access.contains(naga::StorageAccess::LOAD);
                     let store =
                         access.intersects(naga::StorageAccess::STORE | naga::StorageAccess::ATOMIC);
@@ -120,15 +125,7 @@ impl Reflection {
                     });
                 }
                 naga::AddressSpace::Uniform => {
-                    let Some(rb) = var.binding else {
-                        return Err(err("uniform buffer without a binding".into()));
-                    };
-                    if rb.group != 0 {
-                        return Err(err(format!(
-                            "binding {} uses descriptor set {}; only set 0 is supported",
-                            rb.binding, rb.group
-                        )));
-                    }
+                    let rb = set0(var, "uniform")?;
                     // An array of blocks (`uniform B { .. } b[N];`) is one
                     // binding of N descriptors.
                     let count = match &module.types[var.ty].inner {
