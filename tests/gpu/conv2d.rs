@@ -427,6 +427,35 @@ fn conv2d_fast_uniform_weights_match_cpu_twin() {
     assert!(UniformWeights::build(&gpu.ctx, "w", &odd, &w, DType::F32)
         .unwrap()
         .is_none());
+    // Blocks built for another shape are an error naming both.
+    let ctx = &gpu.ctx;
+    let built = Conv2dShape::same(12, 64, 1, 1).groups(2);
+    let conv = Conv2dShape::same(12, 64, 1, 1).groups(4);
+    let w = vec![0.5f32; built.k_rows() * built.cout];
+    let tw = Conv2dWeights {
+        weight: Tensor::activation(ctx, "w", &[conv.k_rows(), conv.cout]).unwrap(),
+        bias: None,
+        blocks: UniformWeights::build(ctx, "w", &built, &w, DType::F32).unwrap(),
+    };
+    assert!(tw.blocks.is_some());
+    let x = Tensor::activation(ctx, "x", &[12, 6, 6]).unwrap();
+    let y = Tensor::activation(ctx, "y", &[64, 6, 6]).unwrap();
+    let mut g = Graph::new("bad-blocks");
+    let e = conv2d::record_with(
+        &mut g,
+        ctx,
+        "bad-blocks",
+        &conv,
+        &tw,
+        Slice::all(&x).unwrap(),
+        None,
+        None,
+        Slice::all(&y).unwrap(),
+        conv2d::Kernel::Fast,
+    )
+    .map(|_| ())
+    .expect_err("blocks of another shape");
+    assert!(e.to_string().contains("(K, cout, groups)"), "{e}");
 }
 
 /// Winograd F(4x4, 3x3) shapes: widths with and without whole 64-bit quads

@@ -263,6 +263,8 @@ fn uniform_weights_disabled() -> bool {
 pub struct UniformWeights {
     tensor: Tensor,
     dispatches: Vec<BlockDispatch>,
+    /// The shape the blocks were built for: (K, cout, groups).
+    built_for: (usize, usize, usize),
 }
 
 /// One run of channel tiles with its blocks.
@@ -369,7 +371,11 @@ impl UniformWeights {
             dtype,
             &data,
         )?;
-        Ok(Some(UniformWeights { tensor, dispatches }))
+        Ok(Some(UniformWeights {
+            tensor,
+            dispatches,
+            built_for: (k, cout, s.groups),
+        }))
     }
 
     /// Dispatches [`record_in`] runs for these blocks (runs of tiles ×
@@ -937,17 +943,14 @@ fn record_fast_uniform(
     fast: &FastDispatch<'_>,
     mut push: ConvPush,
 ) -> Result<()> {
-    if blocks
-        .dispatches
-        .iter()
-        .any(|d| d.offsets.len() != s.groups)
-    {
+    let want = (s.k_rows(), s.cout, s.groups);
+    if blocks.built_for != want {
         return Err(Error::Graph {
             graph: "conv2d".into(),
             node: format!("{label} (weight)"),
             reason: format!(
-                "uniform weight blocks were built for other groups than {}",
-                s.groups
+                "uniform weight blocks built for (K, cout, groups) = {:?}, the conv has {want:?}",
+                blocks.built_for
             ),
         });
     }
