@@ -384,8 +384,10 @@ pub fn reconstruct_fragments(
 mod tests {
     use super::*;
 
+    type TestResult = std::result::Result<(), Box<dyn std::error::Error>>;
+
     #[test]
-    fn running_average_of_two_overlapping_fragments() {
+    fn running_average_of_two_overlapping_fragments() -> TestResult {
         let o = [1.0, -2.0, 0.5];
         let mut g = GlobalTsdf::new(o, 0.04);
         // fragment A: three voxels; fragment B overlaps two of them
@@ -394,22 +396,20 @@ mod tests {
             &[0.5, -0.25, 1.0],
             o,
             1.0,
-        )
-        .unwrap();
+        )?;
         g.integrate(
             &[[1, 0, 0], [2, 0, 0], [3, 1, 0]],
             &[0.75, -1.0, 0.125],
             o,
             1.0,
-        )
-        .unwrap();
+        )?;
         assert_eq!(g.len(), 4);
         assert_eq!(g.get([0, 0, 0]), Some((0.5, 1.0)));
         assert_eq!(g.get([1, 0, 0]), Some((0.25, 2.0)));
         assert_eq!(g.get([2, 0, 0]), Some((0.0, 2.0)));
         assert_eq!(g.get([3, 1, 0]), Some((0.125, 1.0)));
         // a third, heavier observation: (2·0.25 + 2·1.0) / 4 = 0.625
-        g.integrate(&[[1, 0, 0]], &[1.0], o, 2.0).unwrap();
+        g.integrate(&[[1, 0, 0]], &[1.0], o, 2.0)?;
         assert_eq!(g.get([1, 0, 0]), Some((0.625, 4.0)));
         let s = g.to_sparse();
         assert_eq!(s.coords, vec![[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 1, 0]]);
@@ -422,32 +422,34 @@ mod tests {
         assert!(g.integrate(&[[9, 9, 9]], &[0.0], [0.0; 3], 1.0).is_err());
         assert!(g.integrate(&[[9, 9, 9]], &[0.0], o, 0.0).is_err());
         assert_eq!(g.len(), 4);
+        Ok(())
     }
 
     #[test]
-    fn dense_volume_over_the_bounds() {
+    fn dense_volume_over_the_bounds() -> TestResult {
         let o = [0.0; 3];
         let mut g = GlobalTsdf::new(o, 0.5);
-        g.integrate(&[[2, 3, 4], [3, 3, 5]], &[-0.5, 0.5], o, 1.0)
-            .unwrap();
-        let (vol, dims, origin) = g.dense().unwrap();
+        g.integrate(&[[2, 3, 4], [3, 3, 5]], &[-0.5, 0.5], o, 1.0)?;
+        let (vol, dims, origin) = g.dense()?;
         assert_eq!(dims, [2, 1, 2]);
         assert_eq!(origin, [1.0, 1.5, 2.0]);
         assert_eq!(vol[0], -0.5);
         assert_eq!(vol[3], 0.5);
         assert!(vol[1].is_nan() && vol[2].is_nan());
-        assert!(GlobalTsdf::new(o, 0.5).mesh_cpu().unwrap().faces.is_empty());
+        assert!(GlobalTsdf::new(o, 0.5).mesh_cpu()?.faces.is_empty());
+        Ok(())
     }
 
     #[test]
-    fn windows() {
+    fn windows() -> TestResult {
         let w = |n, every, window| fragment_windows(n, &FragmentOptions::new(every, window));
-        assert_eq!(w(5, 2, None).unwrap(), vec![0..2, 2..4, 3..5]);
-        assert_eq!(w(5, 2, Some(3)).unwrap(), vec![0..2, 1..4, 2..5]);
-        assert_eq!(w(3, 1, None).unwrap(), vec![0..2, 1..3]);
-        assert_eq!(w(4, 10, None).unwrap(), vec![0..4]);
+        assert_eq!(w(5, 2, None)?, vec![0..2, 2..4, 3..5]);
+        assert_eq!(w(5, 2, Some(3))?, vec![0..2, 1..4, 2..5]);
+        assert_eq!(w(3, 1, None)?, vec![0..2, 1..3]);
+        assert_eq!(w(4, 10, None)?, vec![0..4]);
         assert!(w(4, 0, None).is_err());
         assert!(w(4, 2, Some(1)).is_err());
         assert!(w(1, 1, None).is_err());
+        Ok(())
     }
 }

@@ -158,8 +158,10 @@ pub fn preview_name(frame: usize) -> String {
 mod tests {
     use super::*;
 
+    type TestResult = std::result::Result<(), Box<dyn std::error::Error>>;
+
     #[test]
-    fn argmax_of_a_known_cost_volume() {
+    fn argmax_of_a_known_cost_volume() -> TestResult {
         // [C = 2, D = 5, h = 3, w = 4]: channel 1 peaks at plane (x + y) % 5;
         // channel 0 peaks elsewhere and must be ignored.
         let (c, d, h, w) = (2, 5, 3, 4);
@@ -176,7 +178,7 @@ mod tests {
         // a NaN never wins; ties keep the first plane
         cv[d * h * w] = f32::NAN;
         cv[(d + 3) * h * w + 1] = 1.0;
-        let a = DepthArgmax::from_cv(7, &cv, [c, d, h, w]).unwrap();
+        let a = DepthArgmax::from_cv(7, &cv, [c, d, h, w])?;
         assert_eq!((a.h, a.w, a.planes, a.frame), (3, 4, 5, 7));
         let want: Vec<u32> = (0..h * w).map(|p| ((p % w + p / w) % 5) as u32).collect();
         let mut want0 = want.clone();
@@ -186,10 +188,11 @@ mod tests {
         let z = a.depths(&depths);
         assert!((z[5] - depths[2]).abs() < 1e-6);
         assert!(DepthArgmax::from_cv(0, &cv[1..], [c, d, h, w]).is_err());
+        Ok(())
     }
 
     #[test]
-    fn png_has_the_cv_size_and_the_colormap() {
+    fn png_has_the_cv_size_and_the_colormap() -> TestResult {
         let a = DepthArgmax {
             frame: 3,
             h: 5,
@@ -197,11 +200,11 @@ mod tests {
             planes: 8,
             index: (0..35).map(|i| (i % 8) as u32).collect(),
         };
-        let dir = std::env::temp_dir().join(format!("cvrecon-preview-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir()?;
+        let dir = tmp.path();
         let p = dir.join(preview_name(a.frame));
-        a.write_png(&p).unwrap();
-        let img = image::open(&p).unwrap().to_rgb8();
+        a.write_png(&p)?;
+        let img = image::open(&p)?.to_rgb8();
         assert_eq!(img.dimensions(), (7, 5));
         for (i, px) in img.pixels().enumerate() {
             assert_eq!(px.0, turbo((i % 8) as f32 / 7.0), "pixel {i}");
@@ -210,6 +213,6 @@ mod tests {
         let (near, far) = (turbo(0.1), turbo(0.9));
         assert!(near[2] > near[0] && far[0] > far[2]);
         assert!(a.write_png(dir.join("missing/x.png")).is_err());
-        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
     }
 }

@@ -171,9 +171,9 @@ mod tests {
     use super::*;
 
     #[test]
-    fn round_trip() {
-        let dir = std::env::temp_dir().join(format!("cvrecon-stsdf-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+    fn round_trip() -> std::result::Result<(), Box<dyn std::error::Error>> {
+        let tmp = tempfile::tempdir()?;
+        let dir = tmp.path();
         let mut t = SparseTsdf {
             coords: vec![[0, 1, 2], [3, 4, 5], [-1, 7, 9]],
             tsdf: vec![0.5, -1.05, 0.0],
@@ -182,39 +182,39 @@ mod tests {
             voxel_size: 0.04,
         };
         let p = dir.join("a.safetensors");
-        t.write(&p).unwrap();
-        assert_eq!(SparseTsdf::read(&p).unwrap(), t);
+        t.write(&p)?;
+        assert_eq!(SparseTsdf::read(&p)?, t);
         // plain safetensors readers see the documented layout
-        let bytes = std::fs::read(&p).unwrap();
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-        let meta = meta.metadata().clone().unwrap();
+        let bytes = std::fs::read(&p)?;
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)?;
+        let meta = meta.metadata().clone().ok_or("no metadata")?;
         assert_eq!(meta["format"], FORMAT);
         assert_eq!(meta["voxel_size"], "0.04");
-        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let c = st.tensor("coords").unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes)?;
+        let c = st.tensor("coords")?;
         assert_eq!(
             (c.dtype(), c.shape()),
             (safetensors::Dtype::I32, &[3, 3][..])
         );
         let c: Vec<i32> = bytemuck::pod_collect_to_vec(c.data());
         assert_eq!(c, [0, 1, 2, 3, 4, 5, -1, 7, 9]);
-        let v = st.tensor("tsdf").unwrap();
+        let v = st.tensor("tsdf")?;
         assert_eq!((v.dtype(), v.shape()), (safetensors::Dtype::F32, &[3][..]));
         assert!(st.tensor("weight").is_err());
         t.weight = Some(vec![1.0, 2.0, 3.0]);
-        t.write(&p).unwrap();
-        assert_eq!(SparseTsdf::read(&p).unwrap(), t);
+        t.write(&p)?;
+        assert_eq!(SparseTsdf::read(&p)?, t);
         let empty = SparseTsdf {
             voxel_size: 0.04,
             ..Default::default()
         };
-        empty.write(&p).unwrap();
-        assert_eq!(SparseTsdf::read(&p).unwrap(), empty);
+        empty.write(&p)?;
+        assert_eq!(SparseTsdf::read(&p)?, empty);
         t.tsdf.pop();
         assert!(t.write(dir.join("b.safetensors")).is_err());
         assert!(!dir.join("b.safetensors").exists());
         // no temporary files left behind
-        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
-        let _ = std::fs::remove_dir_all(&dir);
+        assert_eq!(std::fs::read_dir(dir)?.count(), 1);
+        Ok(())
     }
 }

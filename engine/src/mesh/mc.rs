@@ -1093,8 +1093,10 @@ mod tests {
     }
 
     fn both(vol: &[f32], dims: [u32; 3]) -> Mesh {
-        let a = marching_cubes_volume_cpu(vol, dims, [0.0; 3], 1.0).unwrap();
-        let b = marching_cubes_volume_cpu_with(vol, dims, [0.0; 3], 1.0, Precision::F64).unwrap();
+        let a = marching_cubes_volume_cpu(vol, dims, [0.0; 3], 1.0)
+            .unwrap_or_else(|e| panic!("f32 twin: {e}"));
+        let b = marching_cubes_volume_cpu_with(vol, dims, [0.0; 3], 1.0, Precision::F64)
+            .unwrap_or_else(|e| panic!("f64 twin: {e}"));
         assert_eq!(a.vertices.len(), b.vertices.len());
         assert_eq!(a.faces, b.faces);
         a
@@ -1344,31 +1346,34 @@ mod tests {
     /// counts, f32 vertices, u32 faces) from the f64 twin.
     #[test]
     #[ignore = "needs $CVRECON_MC_XCHECK"]
-    fn mesh_xcheck_dump() {
+    fn mesh_xcheck_dump() -> std::result::Result<(), Box<dyn std::error::Error>> {
         let Ok(dir) = std::env::var("CVRECON_MC_XCHECK") else {
-            return;
+            return Ok(());
         };
-        for e in std::fs::read_dir(&dir).unwrap() {
-            let p = e.unwrap().path();
+        let le4 = |c: &[u8]| [c[0], c[1], c[2], c[3]];
+        for e in std::fs::read_dir(&dir)? {
+            let p = e?.path();
             if p.extension().is_none_or(|x| x != "vol") {
                 continue;
             }
-            let b = std::fs::read(&p).unwrap();
-            let dims: [u32; 3] = std::array::from_fn(|i| {
-                u32::from_le_bytes(b[4 * i..4 * i + 4].try_into().unwrap())
-            });
-            let vol: Vec<f32> = b[12..]
-                .chunks(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            let b = std::fs::read(&p)?;
+            let d: Vec<u32> = b[..12]
+                .chunks_exact(4)
+                .map(|c| u32::from_le_bytes(le4(c)))
                 .collect();
-            let m =
-                marching_cubes_volume_cpu_with(&vol, dims, [0.0; 3], 1.0, Precision::F64).unwrap();
+            let dims = [d[0], d[1], d[2]];
+            let vol: Vec<f32> = b[12..]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(le4(c)))
+                .collect();
+            let m = marching_cubes_volume_cpu_with(&vol, dims, [0.0; 3], 1.0, Precision::F64)?;
             let mut out = Vec::new();
             out.extend((m.vertices.len() as u32).to_le_bytes());
             out.extend((m.faces.len() as u32).to_le_bytes());
             out.extend(bytemuck::cast_slice::<[f32; 3], u8>(&m.vertices));
             out.extend(bytemuck::cast_slice::<[u32; 3], u8>(&m.faces));
-            std::fs::write(p.with_extension("mesh"), out).unwrap();
+            std::fs::write(p.with_extension("mesh"), out)?;
         }
+        Ok(())
     }
 }

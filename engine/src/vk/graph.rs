@@ -924,18 +924,19 @@ mod tests {
     }
 
     #[test]
-    fn raw_war_waw_need_barriers() {
+    fn raw_war_waw_need_barriers() -> Result<(), &'static str> {
         let mut p = BarrierPlanner::default();
         assert!(p.before(&[u(1, 0, 64, true)]).is_none());
-        let b = p.before(&[u(1, 16, 32, false)]).expect("RAW");
+        let b = p.before(&[u(1, 16, 32, false)]).ok_or("RAW: no barrier")?;
         assert_eq!(b.buffers.len(), 1);
         assert_eq!((b.buffers[0].1, b.buffers[0].2), (16, 16));
         // WAR: only an execution dependency
-        let b = p.before(&[u(1, 0, 64, true)]).expect("WAR");
+        let b = p.before(&[u(1, 0, 64, true)]).ok_or("WAR: no barrier")?;
         assert!(b.buffers.is_empty());
         // WAW
-        let b = p.before(&[u(1, 0, 8, true)]).expect("WAW");
+        let b = p.before(&[u(1, 0, 8, true)]).ok_or("WAW: no barrier")?;
         assert_eq!(b.buffers.len(), 1);
+        Ok(())
     }
 
     #[test]
