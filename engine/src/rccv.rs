@@ -28,12 +28,15 @@
 //! the bias and the per-group CV taps and writes `ctx`, one invocation per
 //! (group, 4 tiles) with all C ≤ 8 channels of the group, so that each CV
 //! patch is read once per group and C = 7 stores whole 64-bit quads of the
-//! layout (C > 8 runs the direct convs). Nothing else touches memory. At a level that is the CV's exact 2× nearest upsampling
-//! (fine) the CV taps are 2×2 taps on the CV itself with merged weights
-//! (4 instead of 9 multiply-adds), and `rccv_cat` resizes only the last
-//! channel (the encoder's); elsewhere it resizes every CV channel. `CVRECON_NO_WINOGRAD=1` (or a device without the fast
-//! conv path) runs the direct convs and `rccv_pack` (shaders/rccv_pack.comp)
-//! instead, which adds the CV part and writes both layouts.
+//! layout (C > 8 runs the direct convs). Nothing else touches memory.
+//!
+//! At a level that is the CV's exact 2× nearest upsampling (fine) the CV
+//! taps are 2×2 taps on the CV itself with merged weights (4 instead of 9
+//! multiply-adds), and `rccv_cat` resizes only the last channel (the
+//! encoder's); elsewhere it resizes every CV channel.
+//! `CVRECON_NO_WINOGRAD=1` (or a device without the fast conv path) runs
+//! the direct convs and `rccv_pack` (shaders/rccv_pack.comp) instead, which
+//! adds the CV part and writes both layouts.
 //!
 //! One recording serves every keyframe: only the slot, the CV and the 2D
 //! features change between submits; the slot is read from a parameter
@@ -43,7 +46,7 @@ use crate::error::{Error, Result};
 use crate::layout;
 use crate::model::{HostModel, Level};
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
-use crate::ops::conv2d_winograd::{self, WinoPush, WinoTile, WinogradConv, WinogradScratch};
+use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
 use crate::ops::{check_storage, pipeline, registry};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
@@ -121,7 +124,7 @@ struct LevelStage {
 /// built once: the variants' size difference costs nothing worth a box.
 #[allow(clippy::large_enum_variant)]
 enum Convs {
-    /// Winograd (F(4×4) or F(6×6), the same for both) with the RCCV
+    /// Winograd (F(4×4) or F(6×6), by the level's size) with the RCCV
     /// epilogues.
     Winograd {
         enc: WinogradConv,
@@ -430,10 +433,9 @@ impl RccvStage {
                     fconv,
                 } => {
                     let label = format!("rccv.{name}.global_encoder");
-                    let (ray_shader, ctx_shader) = match enc.tile() {
-                        WinoTile::F4 => (&registry::RCCV_WINO_RAY, &registry::RCCV_WINO_CTX),
-                        WinoTile::F6 => (&registry::RCCV_WINO_RAY6, &registry::RCCV_WINO_CTX6),
-                    };
+                    let ray_shader = enc
+                        .tile()
+                        .pick(&registry::RCCV_WINO_RAY, &registry::RCCV_WINO_RAY6);
                     let ray_p =
                         pipeline::<WinoPush>(ctx, ray_shader, &WINO_RAY_ACCESS, &enc.spec())?;
                     for (b, band) in enc.bands().iter().enumerate() {
@@ -468,13 +470,9 @@ impl RccvStage {
                         (1, SpecValue::U32(self.c as u32)),
                         (2, SpecValue::U32(up2_mode)),
                     ];
-                    if fconv.tile() != enc.tile() {
-                        return Err(Error::Graph {
-                            graph: "rccv".into(),
-                            node: label,
-                            reason: "the level's two Winograd convs have different tiles".into(),
-                        });
-                    }
+                    let ctx_shader = fconv
+                        .tile()
+                        .pick(&registry::RCCV_WINO_CTX, &registry::RCCV_WINO_CTX6);
                     let ctx_p = pipeline::<WinoPush>(ctx, ctx_shader, &WINO_CTX_ACCESS, &spec)?;
                     for (b, band) in fconv.bands().iter().enumerate() {
                         fconv.record_products(g, ctx, &label, b, fconv_in, None)?;

@@ -440,22 +440,26 @@ fn conv2d_fast_uniform_weights_match_cpu_twin() {
     assert!(tw.blocks.is_some());
     let x = Tensor::activation(ctx, "x", &[12, 6, 6]).unwrap();
     let y = Tensor::activation(ctx, "y", &[64, 6, 6]).unwrap();
-    let mut g = Graph::new("bad-blocks");
-    let e = conv2d::record_with(
-        &mut g,
-        ctx,
-        "bad-blocks",
-        &conv,
-        &tw,
-        Slice::all(&x).unwrap(),
-        None,
-        None,
-        Slice::all(&y).unwrap(),
-        conv2d::Kernel::Fast,
-    )
-    .map(|_| ())
-    .expect_err("blocks of another shape");
-    assert!(e.to_string().contains("(K, cout, groups)"), "{e}");
+    let e = record_err(ctx, &conv, &tw, &x, &y, conv2d::Kernel::Fast);
+    assert!(e.contains("(K, cout, groups)"), "{e}");
+}
+
+/// The error of recording `s` over `x` into `y` (the recording must fail).
+fn record_err(
+    ctx: &std::sync::Arc<cvrecon_engine::vk::Context>,
+    s: &Conv2dShape,
+    w: &Conv2dWeights,
+    x: &Tensor,
+    y: &Tensor,
+    kernel: conv2d::Kernel,
+) -> String {
+    let mut g = Graph::new("bad");
+    let input = Slice::all(x).unwrap();
+    let output = Slice::all(y).unwrap();
+    conv2d::record_with(&mut g, ctx, "bad", s, w, input, None, None, output, kernel)
+        .map(|_| ())
+        .expect_err("the recording must fail")
+        .to_string()
 }
 
 /// Winograd F(4x4, 3x3) shapes: widths with and without whole 64-bit quads
@@ -661,21 +665,8 @@ fn conv2d_rejects_bad_shapes() {
         bias: None,
         blocks: None,
     };
-    let mut g = Graph::new("bad");
-    let e = conv2d::record(
-        &mut g,
-        ctx,
-        "bad",
-        &s,
-        &w,
-        Slice::all(&x).unwrap(),
-        None,
-        None,
-        Slice::all(&wrong).unwrap(),
-    )
-    .err()
-    .expect("shape error");
-    assert!(e.to_string().contains("conv produces [8, 8, 8]"), "{e}");
+    let e = record_err(ctx, &s, &w, &x, &wrong, conv2d::Kernel::Auto);
+    assert!(e.contains("conv produces [8, 8, 8]"), "{e}");
 }
 
 /// The dense convs that dominate the 2D stages, generic vs fast kernel in

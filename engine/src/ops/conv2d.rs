@@ -81,7 +81,8 @@
 //! so the broadcasts (128 scalar ones per 1024 FMAs per lane) are the next
 //! target, e.g. broadcasting FP16 inputs packed two per 32-bit word.
 
-use super::{check_storage_in, pipeline_in, registry};
+use super::registry::{self, OpShader};
+use super::{check_storage_in, pipeline_in};
 use crate::error::{Error, Result};
 use crate::vk::StorageMode;
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Feature, Graph, SpecValue, Tensor};
@@ -253,42 +254,40 @@ fn uniform_weights_disabled() -> bool {
 }
 
 /// The weights of a grouped convolution as uniform-buffer blocks for
-/// conv2d_fast.comp's WEIGHTS_UBO build: for each dispatch of the fast plan
-/// (a run of channel tiles from `co_base`) and each group, the `[K][cols]`
-/// block of its columns (zero past `cout_g`), at most maxUniformBufferRange
-/// bytes, so one uniform descriptor covers what a workgroup reads.
-/// llvmpipe gathers lane-varying uniform loads branch-free, where a
-/// storage-buffer load loops over the lanes (measured in the shader's
-/// notes).
+/// conv2d_fast.comp's WEIGHTS_UBO build: each fast part of the fast plan
+/// split into runs of channel tiles, and for each run and group the
+/// `[K][cols]` block of its columns (zero past `cout_g`), at most
+/// maxUniformBufferRange bytes, so one uniform descriptor covers what a
+/// workgroup reads. llvmpipe gathers lane-varying uniform loads
+/// branch-free, where a storage-buffer load loops over the lanes (measured
+/// in the shader's notes).
 pub struct UniformWeights {
     tensor: Tensor,
-    dispatches: Vec<BlockDispatch>,
-    /// The shape the blocks were built for: (K, cout, groups).
-    built_for: (usize, usize, usize),
+    /// Per part of the fast plan, its runs (none for a generic part).
+    runs: Vec<Vec<BlockRun>>,
+    /// What the blocks were built for: (K, cout, groups, kernel taps).
+    built_for: (usize, usize, usize, usize),
 }
 
-/// One run of channel tiles with its blocks.
+/// `tiles` channel tiles from channel `co_base` of every group; group g's
+/// block is `bytes` long at byte `base + g · stride` of the tensor.
 #[derive(Clone, Debug, PartialEq)]
-struct BlockDispatch {
-    nh: usize,
+struct BlockRun {
     co_base: usize,
     tiles: usize,
-    /// Columns of each block (`tiles · 32 nh`).
-    cols: usize,
-    /// Byte offset of each group's block in the tensor's buffer.
-    offsets: Vec<u64>,
+    base: u64,
+    stride: u64,
     bytes: u64,
 }
 
 impl UniformWeights {
     /// Blocks of `weight` (`[K][cout]` f32, the converter's layout) for the
-    /// fast plan of `s`, in `dtype`: each fast part of the plan split into
-    /// runs of tiles whose `[K][cols]` block fits maxUniformBufferRange, one
-    /// block per (run, group). `None` where uniform weights are off
-    /// (`CVRECON_NO_UNIFORM_WEIGHTS=1`, a device without the fast path),
-    /// the weight columns are not whole quads (`cout`, `cout_g` multiples of
-    /// 4, which the kernel's quad weight loads need) or one channel tile's
-    /// block alone exceeds the range.
+    /// fast plan of `s`, in `dtype`: each fast part split into runs of tiles
+    /// whose block fits maxUniformBufferRange. `None` where uniform weights
+    /// are off (`CVRECON_NO_UNIFORM_WEIGHTS=1`, a device without the fast
+    /// path), the weight columns are not whole quads (`cout`, `cout_g`
+    /// multiples of 4, which the kernel's quad weight loads need) or one
+    /// channel tile's block alone exceeds the range.
     ///
     /// Measured on the 64×7 RCCV Winograd GEMMs (`cvrecon bench --seeded
     /// 64x7 --stage rccv`, 5 alternating runs, the fastest of each, 2-core
@@ -316,53 +315,55 @@ impl UniformWeights {
             return Ok(None);
         }
         let info = ctx.info();
-        let range = info.max_uniform_buffer_range.min(65536) as usize;
-        let align = (info.min_uniform_buffer_offset_alignment as usize).max(16);
+        let range = info.max_uniform_buffer_range.min(65536) as u64;
+        let align = info.min_uniform_buffer_offset_alignment.max(16);
         let esize = dtype.size();
-        let generic_ok = s.kh * s.kw * 8 <= WS_MAX as usize;
-        let mut dispatches = Vec::new();
-        let mut next = 0usize;
-        for part in fast_plan(cout_g, generic_ok) {
-            let Part::Fast(nh) = part.kind else { continue };
-            let per = range / (k * 32 * nh * esize).next_multiple_of(16);
-            if per == 0 {
-                return Ok(None);
-            }
-            let mut t0 = 0;
-            while t0 < part.tiles {
-                let tiles = per.min(part.tiles - t0);
-                let cols = tiles * 32 * nh;
-                let bytes = (k * cols * esize).next_multiple_of(16);
-                let mut offsets = Vec::with_capacity(s.groups);
-                for _ in 0..s.groups {
-                    offsets.push(next as u64);
-                    next = (next + bytes).next_multiple_of(align);
+        let block_bytes = |cols: usize| ((k * cols * esize) as u64).next_multiple_of(16);
+        let plan = fast_plan(cout_g, generic_ok(s));
+        let mut runs = Vec::new();
+        let mut next = 0u64;
+        for part in &plan {
+            let mut part_runs = Vec::new();
+            if let Part::Fast(_) = part.kind {
+                let tile = part.kind.channels();
+                let per = (range / block_bytes(tile)) as usize;
+                if per == 0 {
+                    return Ok(None);
                 }
-                dispatches.push(BlockDispatch {
-                    nh,
-                    co_base: part.co_base + t0 * 32 * nh,
-                    tiles,
-                    cols,
-                    offsets,
-                    bytes: bytes as u64,
-                });
-                t0 += tiles;
+                for t0 in (0..part.tiles).step_by(per) {
+                    let tiles = per.min(part.tiles - t0);
+                    let bytes = block_bytes(tiles * tile);
+                    let stride = bytes.next_multiple_of(align);
+                    part_runs.push(BlockRun {
+                        co_base: part.co_base + t0 * tile,
+                        tiles,
+                        base: next,
+                        stride,
+                        bytes,
+                    });
+                    next += stride * s.groups as u64;
+                }
             }
+            runs.push(part_runs);
         }
-        if dispatches.is_empty() {
-            return Ok(None);
-        }
-        let mut data = vec![0f32; next.div_ceil(esize)];
-        for d in &dispatches {
-            for (gi, off) in d.offsets.iter().enumerate() {
-                let base = *off as usize / esize;
-                for row in 0..k {
-                    for c in 0..d.cols.min(cout_g.saturating_sub(d.co_base)) {
-                        data[base + row * d.cols + c] =
-                            weight[row * cout + gi * cout_g + d.co_base + c];
+        let mut data = vec![0f32; next as usize / esize];
+        for (part, part_runs) in plan.iter().zip(&runs) {
+            let tile = part.kind.channels();
+            for r in part_runs {
+                let cols = r.tiles * tile;
+                for gi in 0..s.groups {
+                    let base = (r.base + gi as u64 * r.stride) as usize / esize;
+                    for row in 0..k {
+                        for c in 0..cols.min(cout_g.saturating_sub(r.co_base)) {
+                            data[base + row * cols + c] =
+                                weight[row * cout + gi * cout_g + r.co_base + c];
+                        }
                     }
                 }
             }
+        }
+        if data.is_empty() {
+            return Ok(None);
         }
         let tensor = Tensor::from_f32(
             ctx,
@@ -373,18 +374,40 @@ impl UniformWeights {
         )?;
         Ok(Some(UniformWeights {
             tensor,
-            dispatches,
-            built_for: (k, cout, s.groups),
+            runs,
+            built_for: (k, cout, s.groups, s.kh * s.kw),
         }))
+    }
+
+    /// Device bytes of the blocks.
+    pub fn bytes(&self) -> u64 {
+        self.tensor.bytes()
     }
 
     /// Dispatches [`record_in`] runs for these blocks (runs of tiles ×
     /// chunks of groups).
     pub fn dispatch_count(&self) -> usize {
-        self.dispatches
-            .iter()
-            .map(|d| d.offsets.len().div_ceil(UBO_GROUPS))
-            .sum()
+        let groups = self.built_for.2;
+        self.runs.iter().map(Vec::len).sum::<usize>() * groups.div_ceil(UBO_GROUPS)
+    }
+
+    /// An error unless these blocks were built for `s`.
+    fn check(&self, label: &str, s: &Conv2dShape) -> Result<()> {
+        let (k, cout, groups, taps) = self.built_for;
+        let want = (s.k_rows(), s.cout, s.groups);
+        if (k, cout, groups) != want || taps != s.kh * s.kw {
+            return Err(Error::Graph {
+                graph: "conv2d".into(),
+                node: format!("{label} (weight)"),
+                reason: format!(
+                    "uniform weight blocks built for (K, cout, groups) = {:?} and {taps} taps, \
+                     the conv has {want:?} and {} taps",
+                    (k, cout, groups),
+                    s.kh * s.kw
+                ),
+            });
+        }
+        Ok(())
     }
 }
 
@@ -857,58 +880,81 @@ pub(crate) fn record_in(
         fast_bindings.push(res.into());
         fast_bindings.push(output.tensor.into());
         let gx = pixels.div_ceil(FAST_PIXELS) as u32;
-        let generic_ok = s.kh * s.kw * 8 <= WS_MAX as usize;
         if let Some(blocks) = &weights.blocks {
-            let fast = FastDispatch {
-                bindings: &fast_bindings,
-                spec: &spec,
-                gx,
-                mode,
-            };
-            record_fast_uniform(g, ctx, label, s, blocks, &fast, push)?;
-            // The generic remainder, if the plan has one.
-            for part in fast_plan(cout_g, generic_ok) {
-                if part.kind == Part::Generic {
-                    push.co_base = part.co_base as u32;
-                    let range = GenericRange {
-                        channels: cout_g - part.co_base,
-                        pixels,
-                    };
-                    let gspec = [(1, pad_spec), (2, pro_spec)];
-                    let name = format!("{label}.tail");
-                    record_generic(g, ctx, mode, &name, s, &bindings, push, range, gspec)?;
-                }
-            }
-            return Ok(());
+            blocks.check(label, s)?;
         }
-        for (i, part) in fast_plan(cout_g, generic_ok).into_iter().enumerate() {
-            let name = match i {
-                0 => label.to_string(),
-                _ => format!("{label}.tail"),
-            };
+        // Node names: the first dispatch `label`, then `label.tail`, `label.tail2`, ...
+        let mut n = 0;
+        let mut name = || {
+            n += 1;
+            match n {
+                1 => label.to_string(),
+                2 => format!("{label}.tail"),
+                _ => format!("{label}.tail{}", n - 1),
+            }
+        };
+        for (i, part) in fast_plan(cout_g, generic_ok(s)).into_iter().enumerate() {
             push.co_base = part.co_base as u32;
-            let shader = match part.kind {
-                Part::Fast(1) => &registry::CONV2D_FAST_N32,
-                Part::Fast(3) => &registry::CONV2D_FAST_N96,
-                Part::Fast(_) => &registry::CONV2D_FAST,
+            let nh = match part.kind {
+                Part::Fast(nh) => nh,
                 Part::Generic => {
                     let range = GenericRange {
                         channels: cout_g - part.co_base,
                         pixels,
                     };
                     let gspec = [(1, pad_spec), (2, pro_spec)];
-                    record_generic(g, ctx, mode, &name, s, &bindings, push, range, gspec)?;
+                    record_generic(g, ctx, mode, &name(), s, &bindings, push, range, gspec)?;
                     continue;
                 }
             };
-            let p = pipeline_in::<ConvPush>(ctx, mode, shader, &ACCESS_FAST, &spec)?;
-            g.dispatch(
-                &name,
-                &p,
-                &fast_bindings,
-                &push,
-                Dispatch::Fixed([gx, part.tiles as u32, s.groups as u32]),
-            )?;
+            let Some(blocks) = &weights.blocks else {
+                let p = pipeline_in::<ConvPush>(
+                    ctx,
+                    mode,
+                    fast_shader(nh, false),
+                    &ACCESS_FAST,
+                    &spec,
+                )?;
+                g.dispatch(
+                    &name(),
+                    &p,
+                    &fast_bindings,
+                    &push,
+                    Dispatch::Fixed([gx, part.tiles as u32, s.groups as u32]),
+                )?;
+                continue;
+            };
+            // Uniform weights: per run of tiles, groups in chunks of
+            // UBO_GROUPS (unused descriptors of a last chunk repeat its
+            // first block); binding 6 becomes the chunk's blocks.
+            let p = pipeline_in::<ConvPush>(ctx, mode, fast_shader(nh, true), &ACCESS_FAST, &spec)?;
+            let buffer = blocks.tensor.buffer();
+            let runs = blocks.runs.get(i).ok_or_else(|| Error::Graph {
+                graph: "conv2d".into(),
+                node: format!("{label} (weight)"),
+                reason: format!("uniform weight blocks have no part {i} of the fast plan"),
+            })?;
+            for r in runs {
+                push.co_base = r.co_base as u32;
+                push.blk_cols = (r.tiles * part.kind.channels()) as u32;
+                for g0 in (0..s.groups).step_by(UBO_GROUPS) {
+                    let chunk = UBO_GROUPS.min(s.groups - g0);
+                    push.g0 = g0 as u32;
+                    let mut b: Vec<Binding> = fast_bindings[..6].to_vec();
+                    b.extend((0..UBO_GROUPS).map(|j| {
+                        let gi = g0 + if j < chunk { j } else { 0 };
+                        Binding::range(buffer, r.base + gi as u64 * r.stride, r.bytes)
+                    }));
+                    b.extend_from_slice(&fast_bindings[7..]);
+                    g.dispatch(
+                        &name(),
+                        &p,
+                        &b,
+                        &push,
+                        Dispatch::Fixed([gx, r.tiles as u32, chunk as u32]),
+                    )?;
+                }
+            }
         }
     } else {
         let range = GenericRange {
@@ -921,72 +967,23 @@ pub(crate) fn record_in(
     Ok(())
 }
 
-/// What every dispatch of a fast-path convolution shares.
-struct FastDispatch<'a> {
-    /// The storage bindings 0–9 (binding 6, the weight quads, is replaced
-    /// by the uniform blocks).
-    bindings: &'a [Binding],
-    spec: &'a [(u32, SpecValue)],
-    gx: u32,
-    mode: StorageMode,
+/// conv2d_fast.comp's build for `nh` channel quads per lane, with the
+/// weights in storage buffers or (`uniform`) in uniform-buffer blocks.
+fn fast_shader(nh: usize, uniform: bool) -> &'static OpShader {
+    match (nh, uniform) {
+        (1, false) => &registry::CONV2D_FAST_N32,
+        (3, false) => &registry::CONV2D_FAST_N96,
+        (_, false) => &registry::CONV2D_FAST,
+        (1, true) => &registry::CONV2D_FAST_N32_U,
+        (3, true) => &registry::CONV2D_FAST_N96_U,
+        (_, true) => &registry::CONV2D_FAST_U,
+    }
 }
 
-/// The fast plan's dispatches with uniform-buffer weights: per run of tiles
-/// in `blocks`, groups in chunks of [`UBO_GROUPS`] (unused descriptors of a
-/// last chunk repeat its first block).
-fn record_fast_uniform(
-    g: &mut Graph,
-    ctx: &Arc<Context>,
-    label: &str,
-    s: &Conv2dShape,
-    blocks: &UniformWeights,
-    fast: &FastDispatch<'_>,
-    mut push: ConvPush,
-) -> Result<()> {
-    let want = (s.k_rows(), s.cout, s.groups);
-    if blocks.built_for != want {
-        return Err(Error::Graph {
-            graph: "conv2d".into(),
-            node: format!("{label} (weight)"),
-            reason: format!(
-                "uniform weight blocks built for (K, cout, groups) = {:?}, the conv has {want:?}",
-                blocks.built_for
-            ),
-        });
-    }
-    let buffer = blocks.tensor.buffer();
-    let mut n = 0;
-    for d in &blocks.dispatches {
-        let shader = match d.nh {
-            1 => &registry::CONV2D_FAST_N32_U,
-            3 => &registry::CONV2D_FAST_N96_U,
-            _ => &registry::CONV2D_FAST_U,
-        };
-        let p = pipeline_in::<ConvPush>(ctx, fast.mode, shader, &ACCESS_FAST, fast.spec)?;
-        push.co_base = d.co_base as u32;
-        push.blk_cols = d.cols as u32;
-        for (c, chunk) in d.offsets.chunks(UBO_GROUPS).enumerate() {
-            push.g0 = (c * UBO_GROUPS) as u32;
-            let mut b: Vec<Binding> = fast.bindings[..6].to_vec();
-            b.extend((0..UBO_GROUPS).map(|i| {
-                Binding::range(buffer, chunk.get(i).copied().unwrap_or(chunk[0]), d.bytes)
-            }));
-            b.extend_from_slice(&fast.bindings[7..]);
-            let name = match n {
-                0 => label.to_string(),
-                _ => format!("{label}.tail{n}"),
-            };
-            n += 1;
-            g.dispatch(
-                &name,
-                &p,
-                &b,
-                &push,
-                Dispatch::Fixed([fast.gx, d.tiles as u32, chunk.len() as u32]),
-            )?;
-        }
-    }
-    Ok(())
+/// Whether the fast plan of `s` may end in the generic kernel's 8-channel
+/// tiles (their weight tile must fit conv2d.comp's shared memory).
+fn generic_ok(s: &Conv2dShape) -> bool {
+    s.kh * s.kw * 8 <= WS_MAX as usize
 }
 
 /// Output channels `[push.co_base, push.co_base + channels)` of every group

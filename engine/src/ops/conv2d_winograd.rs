@@ -73,7 +73,8 @@
 //!
 
 use super::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Io, Padding, Prologue, Slice};
-use super::{check_storage, pipeline, registry};
+use super::registry::{self, OpShader};
+use super::{check_storage, pipeline};
 use crate::error::{Error, Result};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, SpecValue, StorageMode, Tensor};
 use std::sync::Arc;
@@ -134,6 +135,13 @@ impl WinoTile {
     /// Transformed positions per tile (36 or 64).
     pub fn positions(self) -> usize {
         (self.tile() + 2) * (self.tile() + 2)
+    }
+    /// `f4` or `f6`: the build of a kernel for this tile.
+    pub fn pick<'a>(self, f4: &'a OpShader, f6: &'a OpShader) -> &'a OpShader {
+        match self {
+            WinoTile::F4 => f4,
+            WinoTile::F6 => f6,
+        }
     }
     /// The filter transform G ((tile + 2) × 3).
     fn g(self) -> &'static [[f64; 3]] {
@@ -271,11 +279,16 @@ fn tile_grid(h: usize, w: usize, t: WinoTile) -> (usize, usize) {
 /// level's 19 MB M costs no measurable load time.
 const BAND_M_BYTES: usize = 16 << 20;
 
-/// Tile rows per band and the number of bands for `s` over `h × w`
-/// (`rows`: a band height instead of the [`BAND_M_BYTES`] rule, clamped to
-/// the default, so a shared scratch sized by the rule still holds it).
-fn band_rows(s: &Conv2dShape, h: usize, w: usize, rows: Option<usize>) -> (usize, usize) {
-    let t = WinoTile::for_image(h, w);
+/// Tile rows per band and the number of bands for `s` over `h × w` in
+/// tiles `t` (`rows`: a band height instead of the [`BAND_M_BYTES`] rule,
+/// clamped to the default, so a shared scratch sized by the rule still
+/// holds it).
+fn band_rows(
+    s: &Conv2dShape,
+    (h, w): (usize, usize),
+    t: WinoTile,
+    rows: Option<usize>,
+) -> (usize, usize) {
     let (th, tws) = tile_grid(h, w, t);
     let m_bytes = t.positions() * s.cout * th * tws * 4;
     let bands = m_bytes.div_ceil(BAND_M_BYTES).clamp(1, th);
@@ -310,8 +323,8 @@ pub struct Band {
 }
 
 impl Band {
-    /// The transformed products M `[36·cout][th][4·tq]` of this band, f32
-    /// (for fused epilogues).
+    /// The transformed products M `[P·cout][th][4·tq]` of this band (P = 36
+    /// or 64 positions), f32 (for fused epilogues).
     pub fn products(&self) -> &Tensor {
         &self.m
     }
@@ -334,8 +347,8 @@ impl WinogradScratch {
     ) -> Result<WinogradScratch> {
         let (mut v, mut m) = (1, 1);
         for (s, h, w) in convs {
-            let (rows, _) = band_rows(s, *h, *w, None);
             let t = WinoTile::for_image(*h, *w);
+            let (rows, _) = band_rows(s, (*h, *w), t, None);
             let (_, tws) = tile_grid(*h, *w, t);
             v = v.max(t.positions() * s.cin * rows * tws);
             m = m.max(t.positions() * s.cout * rows * tws);
@@ -530,7 +543,7 @@ impl WinogradConv {
             None => None,
         };
         let (th, tws) = tile_grid(h, w, tile);
-        let (rows, n) = self::band_rows(s, h, w, band_rows);
+        let (rows, n) = self::band_rows(s, (h, w), tile, band_rows);
         // V and M of the largest band (own or shared), viewed per band.
         let tensor = |what: &str, c: usize, shared: Option<&Tensor>| {
             let (label, shape) = (format!("{name}.winograd_{what}"), [np * c, rows, tws]);
@@ -620,7 +633,8 @@ impl WinogradConv {
     /// Device bytes of the transformed weights and the scratch.
     pub fn bytes(&self) -> u64 {
         let (v, m) = (&self.bands[0].v, &self.bands[0].m);
-        self.u.weight.bytes() + v.bytes() + m.bytes()
+        let blocks = self.u.blocks.as_ref().map_or(0, |b| b.bytes());
+        self.u.weight.bytes() + blocks + v.bytes() + m.bytes()
     }
 
     /// The push block for a transform of `band` over `c` channels.
@@ -695,10 +709,9 @@ impl WinogradConv {
             push.flags |= WF_PROLOGUE;
             (push.pro_act, push.pro_slope) = pr.act.code();
         }
-        let shader = match self.tile {
-            WinoTile::F4 => &registry::CONV_WINO_IN,
-            WinoTile::F6 => &registry::CONV_WINO_IN6,
-        };
+        let shader = self
+            .tile
+            .pick(&registry::CONV_WINO_IN, &registry::CONV_WINO_IN6);
         let pin = pipeline::<WinoPush>(ctx, shader, &IN_ACCESS, &self.spec())?;
         let pro = prologue.map(|p| &p.affine).unwrap_or(input.tensor);
         g.dispatch(
@@ -773,10 +786,9 @@ impl WinogradConv {
             push.flags |= WF_RESIDUAL;
             push.res_coff = r.offset as u32;
         }
-        let shader = match self.tile {
-            WinoTile::F4 => &registry::CONV_WINO_OUT,
-            WinoTile::F6 => &registry::CONV_WINO_OUT6,
-        };
+        let shader = self
+            .tile
+            .pick(&registry::CONV_WINO_OUT, &registry::CONV_WINO_OUT6);
         let pout = pipeline::<WinoPush>(ctx, shader, &OUT_ACCESS, &self.spec())?;
         let bias = self.bias.as_ref().unwrap_or(&band.m);
         let res = residual.map(|r| r.tensor).unwrap_or(&band.m);

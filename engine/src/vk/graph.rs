@@ -21,15 +21,6 @@ use crate::error::{Error, Result};
 use ash::vk;
 use std::sync::Arc;
 
-/// The kind of each descriptor of `p`'s bindings, in dispatch order.
-fn descriptor_kinds(p: &Pipeline) -> Vec<BindingKind> {
-    p.reflection()
-        .bindings
-        .iter()
-        .flat_map(|b| std::iter::repeat_n(b.kind, b.count as usize))
-        .collect()
-}
-
 /// A buffer range bound to one descriptor of a shader binding (a dispatch
 /// lists them in binding order; an array binding of N takes N in a row).
 #[derive(Clone)]
@@ -207,7 +198,6 @@ impl Graph {
                 ),
             ));
         }
-        let kinds = descriptor_kinds(pipeline);
         if push.len() != pipeline.push_bytes() as usize {
             return Err(self.err(
                 label,
@@ -219,9 +209,19 @@ impl Graph {
                 ),
             ));
         }
-        for (i, b) in bindings.iter().enumerate() {
+        for (i, (b, kind)) in bindings.iter().zip(pipeline.descriptor_kinds()).enumerate() {
             let info = b.buffer.context().info();
-            if kinds[i] == BindingKind::Uniform {
+            let align = info.min_storage_buffer_offset_alignment.max(1);
+            if kind == BindingKind::Storage && b.offset % align != 0 {
+                return Err(self.err(
+                    label,
+                    format!(
+                        "binding {i} offset {} is not a multiple of minStorageBufferOffsetAlignment ({align})",
+                        b.offset
+                    ),
+                ));
+            }
+            if kind == BindingKind::Uniform {
                 let max = u64::from(info.max_uniform_buffer_range);
                 let align = info.min_uniform_buffer_offset_alignment.max(1);
                 if b.bytes() > max || b.offset % align != 0 {
@@ -492,7 +492,6 @@ impl CompiledGraph {
             _keep_pipelines: Vec::new(),
         };
         let name = &graph.name;
-        let align = ctx.info().min_storage_buffer_offset_alignment.max(1);
         // SAFETY: all handles are created on `device` and owned by `g`, whose
         // Drop destroys them (also on the error paths below).
         unsafe {
@@ -654,19 +653,6 @@ impl CompiledGraph {
                                 range: b.bytes(),
                             })
                             .collect();
-                        let kinds = descriptor_kinds(pipeline);
-                        for (i, b) in bindings.iter().enumerate() {
-                            if kinds[i] == BindingKind::Storage && b.offset % align != 0 {
-                                return Err(Error::Graph {
-                                    graph: name.clone(),
-                                    node: node.label.clone(),
-                                    reason: format!(
-                                        "binding {i} offset {} is not a multiple of minStorageBufferOffsetAlignment ({align})",
-                                        b.offset
-                                    ),
-                                });
-                            }
-                        }
                         // One write per binding, over its descriptors' run of `infos`.
                         let mut first = 0;
                         let mut writes: Vec<vk::WriteDescriptorSet> = Vec::new();

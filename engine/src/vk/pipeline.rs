@@ -2,7 +2,7 @@
 
 use super::context::Context;
 use super::conv::{self, map_oom};
-use super::shader::{Reflection, ShaderSource, SpecType};
+use super::shader::{BindingKind, Reflection, ShaderSource, SpecType};
 use super::Access;
 use crate::error::{Error, Result};
 use ash::vk;
@@ -83,6 +83,14 @@ impl Pipeline {
             .bindings
             .iter()
             .flat_map(|b| std::iter::repeat_n(b.access, b.count as usize))
+            .collect()
+    }
+    /// The kind of each descriptor, in binding order.
+    pub fn descriptor_kinds(&self) -> Vec<BindingKind> {
+        self.reflection
+            .bindings
+            .iter()
+            .flat_map(|b| std::iter::repeat_n(b.kind, b.count as usize))
             .collect()
     }
     /// Descriptors of all bindings (what a dispatch binds, in order).
