@@ -19,6 +19,8 @@ layout(push_constant) uniform Push {
     uint cap;
     uint nb;
     uint tile_rows;
+    uint chunk_tiles;  // tiles per dispatch of fusion_tile (one command per chunk)
+    uint chunks;
 } p;
 
 shared uint s_rows[256];
@@ -51,9 +53,15 @@ void main() {
         meta[0] = av;
         meta[1] = ar;
         meta[2] = tiles;
-        args[0] = max(tiles, 1u);
-        args[1] = 1u;
-        args[2] = 1u;
+        // Chunk c runs tiles [c * chunk_tiles, (c + 1) * chunk_tiles); the
+        // first chunk always gets a workgroup, empty later ones none.
+        for (uint c = 0u; c < p.chunks; ++c) {
+            uint t0 = c * p.chunk_tiles;
+            uint nt = min(tiles - min(tiles, t0), p.chunk_tiles);
+            args[3u * c] = c == 0u ? max(nt, 1u) : nt;
+            args[3u * c + 1u] = 1u;
+            args[3u * c + 2u] = 1u;
+        }
         starts[av] = ar; // sentinel: the end of the last voxel's rows
     }
     barrier();

@@ -85,6 +85,7 @@ layout(push_constant) uniform Push {
     uint ln;         // float offset of the final LayerNorm gamma, then beta, in Bias
     uint max_views;
     uint tile_rows;
+    uint tile0;      // first tile of this dispatch (one chunk of the tiles)
 } p;
 
 #include "fusion_common.glsl"
@@ -347,7 +348,7 @@ void pool_and_store(uint nvox) {
 
 void main() {
     uint lane = gl_SubgroupInvocationID;
-    uint t = gl_WorkGroupID.x;
+    uint t = p.tile0 + gl_WorkGroupID.x;
     if (t >= meta[2]) return;
     uint listed = meta[0];
     // Listed voxels whose first row lies in [lo, hi): two lower bounds.

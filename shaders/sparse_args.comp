@@ -3,6 +3,10 @@
 // workgroups (at least one), n = min(count[count_index], cap), times
 // groups_z along z. Counts above 65535 workgroups are split into x * y;
 // shaders use the linear index SP_WG.
+//
+// Chunked (chunks > 1): one command per chunk c, `slot_words` words apart,
+// for the items of rows [c * chunk_len, (c + 1) * chunk_len) of the n; an
+// empty chunk after the first gets zero workgroups (a no-op dispatch).
 layout(local_size_x = 1) in;
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) writeonly buffer A { uint args[]; };
@@ -13,15 +17,26 @@ layout(push_constant) uniform Push {
     uint mul;
     uint per_group;
     uint groups_z;
+    uint chunks;
+    uint chunk_len;
+    uint slot_words;
 } p;
 
 void main() {
-    uint n = min(count[p.count_index], p.cap);
-    uint items = ((n + p.div - 1u) / p.div) * p.mul;
-    uint groups = max(1u, (items + p.per_group - 1u) / p.per_group);
-    uint gy = (groups + 65534u) / 65535u;
-    uint gx = (groups + gy - 1u) / gy;
-    args[0] = gx;
-    args[1] = gy;
-    args[2] = max(1u, p.groups_z);
+    uint total = min(count[p.count_index], p.cap);
+    for (uint c = 0u; c < max(p.chunks, 1u); ++c) {
+        uint base = c * p.chunk_len;
+        uint n = min(total - min(total, base), p.chunk_len);
+        uint items = ((n + p.div - 1u) / p.div) * p.mul;
+        uint groups = (items + p.per_group - 1u) / p.per_group;
+        if (c == 0u) {
+            groups = max(groups, 1u);
+        }
+        uint gy = max((groups + 65534u) / 65535u, 1u);
+        uint gx = (groups + gy - 1u) / gy;
+        uint o = c * p.slot_words;
+        args[o] = gx;
+        args[o + 1u] = groups == 0u ? 0u : gy;
+        args[o + 2u] = max(1u, p.groups_z);
+    }
 }

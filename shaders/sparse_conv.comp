@@ -70,6 +70,10 @@ layout(push_constant) uniform Push {
     uint res_stride;
     uint res_col;
     uint map_stride;
+    // Row chunk of this dispatch: rows [row0, row_end) (one dispatch of a
+    // conv split to bound its time, engine/src/sparse/conv.rs).
+    uint row0;
+    uint row_end;
 } p;
 
 #define F_RELU 1u
@@ -111,8 +115,8 @@ layout(push_constant) uniform Push {
 #endif
 
 void main() {
-    uint n = count[p.count_index];
-    uint j0 = (SP_WG * 64u + gl_LocalInvocationID.x) * TM;
+    uint n = min(count[p.count_index], p.row_end);
+    uint j0 = p.row0 + (SP_WG * 64u + gl_LocalInvocationID.x) * TM;
     if (j0 >= n) {
         return; // no barriers in this shader
     }

@@ -6,7 +6,7 @@ mod parity;
 mod reconstruct;
 
 use clap::{Parser, Subcommand};
-use cvrecon_engine::vk::{enumerate_devices, Context, ContextOptions, DeviceInfo};
+use cvrecon_engine::vk::{enumerate_devices, Context, ContextOptions, DeviceInfo, SubmitPolicy};
 use std::process::ExitCode;
 
 #[derive(Parser)]
@@ -25,6 +25,14 @@ struct Cli {
     /// FP32 storage for the whole engine (FP16 is the default).
     #[arg(long, global = true)]
     fp32: bool,
+    /// Target GPU time of one submission in ms (default: the device policy,
+    /// 200 ms on a GPU; overrides CVRECON_SUBMIT_BUDGET_MS).
+    #[arg(long, global = true, value_name = "MS", value_parser = positive_ms)]
+    submit_budget_ms: Option<f64>,
+    /// Longest wait for one submission in ms before a timeout error
+    /// (default: the device policy; overrides CVRECON_FENCE_TIMEOUT_MS).
+    #[arg(long, global = true, value_name = "MS", value_parser = positive_ms)]
+    fence_timeout_ms: Option<f64>,
     #[command(subcommand)]
     command: Command,
 }
@@ -80,6 +88,13 @@ enum Command {
     },
 }
 
+fn positive_ms(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a positive number of milliseconds")),
+    }
+}
+
 fn mib(b: u64) -> String {
     format!("{:.0} MiB", b as f64 / (1 << 20) as f64)
 }
@@ -116,6 +131,10 @@ fn device_json(d: &DeviceInfo) -> serde_json::Value {
         "max_push_constants": d.max_push_constants,
         "timestamps": d.timestamps,
         "timestamp_period_ns": d.timestamp_period_ns,
+        "submit_policy": {
+            "budget_ms": SubmitPolicy::for_device(d).budget.as_secs_f64() * 1e3,
+            "fence_timeout_ms": SubmitPolicy::for_device(d).fence_timeout.as_secs_f64() * 1e3,
+        },
     })
 }
 
@@ -169,6 +188,12 @@ fn devices(json: bool) -> Result<(), cvrecon_engine::Error> {
             d.timestamp_period_ns,
             d.max_push_constants
         );
+        let p = SubmitPolicy::for_device(d);
+        println!(
+            "    submissions: budget {} ms, fence timeout {} s",
+            p.budget.as_millis(),
+            p.fence_timeout.as_secs()
+        );
     }
     Ok(())
 }
@@ -182,6 +207,9 @@ fn context(cli: &Cli) -> cvrecon_engine::Result<std::sync::Arc<Context>> {
     if cli.fp32 {
         o.storage = cvrecon_engine::vk::StorageMode::F32;
     }
+    let ms = |v: f64| std::time::Duration::from_secs_f64(v / 1e3);
+    o.submit_budget = cli.submit_budget_ms.map(ms).or(o.submit_budget);
+    o.fence_timeout = cli.fence_timeout_ms.map(ms).or(o.fence_timeout);
     Context::new(&o)
 }
 

@@ -116,14 +116,29 @@ pub fn run(
         Mode::Teacher => &[Mode::Teacher],
         Mode::Free => &[Mode::Free],
     };
+    let mut submissions = Vec::new();
     for &m in modes {
         levels(
-            ctx, &scene, &model, &golden, &keyframes, tiles, m, &mut rows,
+            ctx,
+            &scene,
+            &model,
+            &golden,
+            &keyframes,
+            tiles,
+            m,
+            &mut rows,
+            &mut submissions,
         )?;
     }
     let all_pass = rows.iter().all(|r| r.pass);
     if json {
-        let v = serde_json::json!({ "device": ctx.info().name, "storage": format!("{:?}", ctx.storage()), "rows": rows, "pass": all_pass });
+        let v = serde_json::json!({
+            "device": ctx.info().name,
+            "storage": format!("{:?}", ctx.storage()),
+            "rows": rows,
+            "level_submissions": submissions,
+            "pass": all_pass,
+        });
         println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
     } else {
         println!("parity on {} ({:?} storage), tolerance max {MAX_TOL:.0e} / mean {MEAN_TOL:.0e} of the golden RMS", ctx.info().name, ctx.storage());
@@ -339,6 +354,29 @@ impl GoldenLevels {
     }
 }
 
+/// The level graph's submissions of one mode, for the JSON report.
+fn submissions_json(
+    ctx: &Context,
+    tag: &str,
+    batches: &[cvrecon_engine::vk::BatchStat],
+) -> serde_json::Value {
+    let list: Vec<_> = batches
+        .iter()
+        .map(|b| {
+            serde_json::json!({
+                "nodes": b.nodes.len(),
+                "gpu_ms": b.gpu_ns.map(|n| n / 1e6),
+                "wall_ms": b.wall_ns / 1e6,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "mode": tag,
+        "budget_ms": ctx.submit_policy().budget.as_secs_f64() * 1e3,
+        "batches": list,
+    })
+}
+
 /// The voxel levels (fused samples, coordinates, voxel sets, logits, fine
 /// TSDF signs, mesh) in `mode`, on the golden keyframes and sources.
 #[allow(clippy::too_many_arguments)]
@@ -351,6 +389,7 @@ fn levels(
     tiles: Option<usize>,
     mode: Mode,
     rows: &mut Vec<Row>,
+    submissions: &mut Vec<serde_json::Value>,
 ) -> Result<()> {
     use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
     use std::collections::HashMap;
@@ -394,6 +433,7 @@ fn levels(
         t0.elapsed().as_secs_f64(),
         rec.peak_device_bytes as f64 / (1 << 20) as f64
     );
+    submissions.push(submissions_json(ctx, tag, &rec.level_batches));
     let mut sets_differ = [false; 3];
     for (li, level) in ["coarse", "medium", "fine"].into_iter().enumerate() {
         let r = &rec.levels[li];

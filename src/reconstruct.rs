@@ -167,7 +167,7 @@ pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
             bar.set_prefix(stage.to_string());
             bar.set_length(total as u64);
         }
-        bar.set_position(done as u64 + 1);
+        bar.set_position((done as u64 + 1).min(total as u64));
     };
     // The embedded default (demo scene, seeded weights) keeps most voxels at
     // every level (untrained logits), so its full grid would exceed lavapipe's
@@ -223,6 +223,26 @@ fn print_mesh(mesh: &Mesh, output: &Path) {
     );
 }
 
+/// The level graph's submissions against the device's budget.
+fn print_submissions(ctx: &Context, rec: &Reconstruction) {
+    let b = &rec.level_batches;
+    let longest = b
+        .iter()
+        .map(|s| s.gpu_ns.unwrap_or(s.wall_ns))
+        .fold(0.0f64, f64::max);
+    println!(
+        "levels: {} submissions, longest {:.1} ms (budget {} ms)",
+        b.len(),
+        longest / 1e6,
+        ctx.submit_policy().budget.as_millis()
+    );
+    let mut nodes: Vec<_> = rec.level_nodes.iter().collect();
+    nodes.sort_by(|a, b| b.nanos.total_cmp(&a.nanos));
+    for n in nodes.iter().take(5) {
+        println!("{:>10.1} ms  node {}", n.nanos / 1e6, n.label);
+    }
+}
+
 fn print_levels(rec: &Reconstruction) {
     for (l, r) in ["coarse", "medium", "fine"].iter().zip(&rec.levels) {
         let kept = r.logits.iter().filter(|v| **v > 0.0).count();
@@ -274,6 +294,7 @@ fn single(
     for (s, ms) in &rec.stage_ms {
         println!("{:>10.1} ms  {s}", ms);
     }
+    print_submissions(ctx, &rec);
     println!(
         "peak device memory: {:.1} MiB",
         rec.peak_device_bytes as f64 / 1048576.0

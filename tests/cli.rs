@@ -220,3 +220,24 @@ fn reconstruct_writes_mesh_tsdf_and_previews() {
     );
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// A fence timeout far below any real submission: the run stops with the
+/// timeout error (naming what it waited for and the time waited), exits
+/// non-zero without a panic or a crash (teardown waits for the device before
+/// it frees anything), and leaves no output file.
+#[test]
+fn fence_timeout_is_a_clean_error() {
+    let d = temp_dir("timeout");
+    let out = d.join("out.ply");
+    let (ok, err) = reconstruct(&[
+        "--tiles",
+        "1",
+        "-o",
+        out.to_str().unwrap(),
+        "--fence-timeout-ms",
+        "1",
+    ]);
+    assert_clean_failure(ok, &err, &["timed out after", "fence timeout 1 ms"]);
+    assert_eq!(files_in(&d), Vec::<String>::new(), "no output file");
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -27,8 +27,16 @@ pub enum Error {
     #[error("{call}: the Vulkan device was lost")]
     DeviceLost { call: &'static str },
 
-    #[error("{call}: timed out after {millis} ms")]
-    Timeout { call: &'static str, millis: u64 },
+    #[error(
+        "{what}: {call} timed out after {millis} ms (fence timeout {limit_ms} ms; \
+         raise it with CVRECON_FENCE_TIMEOUT_MS)"
+    )]
+    Timeout {
+        what: String,
+        call: &'static str,
+        millis: u64,
+        limit_ms: u64,
+    },
 
     #[error("no usable Vulkan device: {reason}")]
     NoDevice { reason: String },
@@ -40,6 +48,15 @@ pub enum Error {
     MissingFeature {
         device: String,
         feature: &'static str,
+    },
+
+    #[error("{what} needs {limit} = {needed}, device `{device}` allows {max}")]
+    DeviceLimit {
+        device: String,
+        what: String,
+        limit: &'static str,
+        needed: u64,
+        max: u64,
     },
 
     #[error("device `{device}` has no queue family with compute support")]

@@ -26,7 +26,7 @@ use crate::rccv::RccvStage;
 use crate::scene::{self, KeyframeOptions, Scene, SceneGrid, SourceOptions, SourceTuples};
 use crate::sparse::unet::padded_width;
 use crate::sparse::{PruneSource, Pruner, SparseBudget, SparseUnet, Survivors, UpsampleDest};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
+use crate::vk::{Access, BatchStat, Binding, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -76,6 +76,9 @@ pub struct Reconstruction {
     pub stage_ms: Vec<(String, f64)>,
     /// GPU time of the level graph per node label prefix.
     pub level_nodes: Vec<NodeTiming>,
+    /// The level graph's submissions (node batches within the context's
+    /// submission budget), with their GPU times.
+    pub level_batches: Vec<BatchStat>,
     pub grid_origin: [f32; 3],
     pub peak_device_bytes: u64,
     /// The fine TSDF (`1.05·tanh(logit)`, as the GPU stored it), one value
@@ -208,7 +211,7 @@ pub fn reconstruct(
     };
     rccv.record(&mut g, &cv_out, pyr.all_features())?;
     let mut kg = g.compile(ctx)?;
-    let depths = depth_planes(cfg.depth_planes, 0.25, 5.0);
+    let depths = depth_planes(cfg.depth_planes, cfg.depth_range[0], cfg.depth_range[1]);
     let k = scene.intrinsics_f64();
     for (v, &f) in keyframes.iter().enumerate() {
         progress("keyframes", v, n_kf);
@@ -273,7 +276,7 @@ pub fn reconstruct(
         })
         .collect::<Result<_>>()?;
     let origin = grid.origin_f32();
-    let voxel = [0.16f32, 0.08, 0.04];
+    let voxel = cfg.voxel_sizes;
     let mut g = Graph::new("levels");
     let mut keep: Vec<Tensor> = Vec::new();
     let mut level_t = Vec::new();
@@ -448,9 +451,10 @@ pub fn reconstruct(
     let (mv, mf) = opts.max_mesh.unwrap_or((caps[2], 2 * caps[2]));
     let mut mc = MarchingCubes::new(ctx, MeshBudget::for_dims(dims_f, mv, mf))?;
     mc.record(&mut g, &fcoords, &tsdf, &fcount, dims_f, origin, 0.04)?;
-    progress("levels", 0, 1);
     let mut lg = g.compile(ctx)?;
-    lg.run()?;
+    progress("levels", 0, lg.node_count());
+    lg.run_with(&mut |done, total| progress("levels", done, total))?;
+    out.level_batches = lg.batches().to_vec();
     for u in &unets {
         u.check()?;
     }

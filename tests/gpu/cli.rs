@@ -63,12 +63,52 @@ fn parity(extra: &[&str], mode: &str) {
             "no `{stage}` row"
         );
     }
+    check_submissions(&v);
     assert!(
         out.status.success(),
         "cvrecon parity exited with {}",
         out.status
     );
     assert_eq!(v["pass"].as_bool(), Some(true), "a parity row failed");
+}
+
+/// The level graph ran as several submissions, each within the device
+/// policy's budget. A batch of one node cannot be split further and is only
+/// reported; a batch of several is held to twice the budget (its nodes were
+/// predicted from measurements taken earlier in the same run, and the
+/// machine's speed drifts).
+fn check_submissions(v: &serde_json::Value) {
+    let subs = v["level_submissions"]
+        .as_array()
+        .expect("level_submissions");
+    assert!(!subs.is_empty(), "no level submissions reported");
+    for s in subs {
+        let budget = s["budget_ms"].as_f64().expect("budget_ms");
+        let batches = s["batches"].as_array().expect("batches");
+        let ms = |b: &serde_json::Value| b["gpu_ms"].as_f64().or(b["wall_ms"].as_f64());
+        let longest = batches.iter().filter_map(ms).fold(0.0, f64::max);
+        let single = batches
+            .iter()
+            .filter(|b| b["nodes"].as_u64() == Some(1))
+            .filter_map(ms)
+            .fold(0.0, f64::max);
+        println!(
+            "levels [{}]: {} submissions, longest {longest:.0} ms, longest single node {single:.0} ms, budget {budget:.0} ms",
+            s["mode"],
+            batches.len()
+        );
+        assert!(batches.len() > 1, "the levels ran as one submission");
+        for b in batches {
+            let t = ms(b).expect("batch time");
+            if b["nodes"].as_u64() != Some(1) {
+                assert!(
+                    t <= 2.0 * budget,
+                    "batch of {} nodes took {t:.0} ms, budget {budget:.0} ms",
+                    b["nodes"]
+                );
+            }
+        }
+    }
 }
 
 /// Free-running in FP32 storage: the engine prunes by its own logits.

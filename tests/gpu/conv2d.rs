@@ -585,7 +585,7 @@ fn conv2d_winograd_matches_cpu_twin() {
     // Both tiles are covered.
     let f6 = cases
         .iter()
-        .filter(|c| WinoTile::for_image(c.h, c.w) == WinoTile::F6)
+        .filter(|c| WinoTile::by_size(c.h, c.w) == WinoTile::F6)
         .count();
     assert!(f6 >= 2 && f6 < cases.len(), "{f6} F(6x6) cases");
     for storage in [StorageMode::F16, StorageMode::F32] {

@@ -363,6 +363,9 @@ struct FusedCase {
     cha: [usize; 3],
     /// Use these weights instead of a random model of (d, c, cha).
     model: Option<&'static HostModel>,
+    /// A submission budget so small that the tiles run as chunks of one
+    /// tile per dispatch.
+    chunked: bool,
 }
 
 fn fused_vs_twin(fc: FusedCase) {
@@ -377,8 +380,13 @@ fn fused_vs_twin(fc: FusedCase) {
         c,
         cha,
         model: fixed,
+        chunked,
     } = fc;
-    let gpu = Gpu::with_storage(storage);
+    let mut o = options(storage);
+    if chunked {
+        o.submit_budget = Some(std::time::Duration::from_micros(10));
+    }
+    let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
     let model = fixed
         .cloned()
@@ -426,6 +434,11 @@ fn fused_vs_twin(fc: FusedCase) {
     )
     .unwrap();
     let mut cg = g.compile(ctx).unwrap();
+    if chunked {
+        // plan args, count, scan, place, then one node per tile chunk
+        let tile_rows = 8 * slots as usize - nv;
+        assert_eq!(cg.node_count(), 4 + (n * nv).div_ceil(tile_rows));
+    }
     let t = std::time::Instant::now();
     cg.run().unwrap();
     println!(
@@ -490,6 +503,7 @@ fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
         c: 3,
         cha: [24, 16, 24],
         model: None,
+        chunked: false,
     }
 }
 
@@ -501,6 +515,15 @@ fn fusion_fused_fp32() {
 #[test]
 fn fusion_fused_fp16() {
     fused_vs_twin(small(StorageMode::F16, 4));
+}
+
+/// The tiles as one dispatch per tile (chunks at every tile boundary).
+#[test]
+fn fusion_fused_in_tile_chunks_fp16() {
+    fused_vs_twin(FusedCase {
+        chunked: true,
+        ..small(StorageMode::F16, 4)
+    });
 }
 
 /// The production tile (16 slots) with 20 views, cha = 80 and several
@@ -518,6 +541,7 @@ fn fusion_fused_wide_fp16() {
         c: 1,
         cha: [80, 40, 24],
         model: None,
+        chunked: false,
     });
 }
 
@@ -540,6 +564,7 @@ fn fusion_fused_case_a_weights() {
         c: 1,
         cha: [80, 40, 24],
         model: Some(model),
+        chunked: false,
     });
 }
 

@@ -14,3 +14,4 @@ mod mesh;
 mod pipeline;
 mod rccv;
 mod sparse;
+mod submit;

@@ -300,8 +300,8 @@ fn rccv_matches_cpu_twin_f6_fine() {
     let quads = ([(10, 16), (19, 24), (48, 48)], (24, 24));
     let scalar = ([(9, 13), (19, 22), (50, 70)], (25, 35));
     for (sizes, _) in [quads, scalar] {
-        assert_eq!(WinoTile::for_image(sizes[2].0, sizes[2].1), WinoTile::F6);
-        assert_eq!(WinoTile::for_image(sizes[1].0, sizes[1].1), WinoTile::F4);
+        assert_eq!(WinoTile::by_size(sizes[2].0, sizes[2].1), WinoTile::F6);
+        assert_eq!(WinoTile::by_size(sizes[1].0, sizes[1].1), WinoTile::F4);
     }
     twin_f32_banded("16x7 F6", &model, [quads, scalar]);
     twin(

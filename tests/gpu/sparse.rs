@@ -263,8 +263,15 @@ struct ConvCase {
     slices: (usize, usize, usize, usize),
 }
 
-fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64) {
-    let gpu = Gpu::with_storage(storage);
+/// One conv case against the CPU twin. `chunked`: a context whose submission
+/// budget is so small that the conv runs as row chunks of one workgroup's
+/// rows each (checked through the node count).
+fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool) {
+    let mut o = options(storage);
+    if chunked {
+        o.submit_budget = Some(std::time::Duration::from_micros(10));
+    }
+    let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
     let mut r = rng(seed);
     let coords = shell(&mut r, 9.7, 2.5, [12.0, 11.0, 12.5]);
@@ -349,7 +356,13 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64) {
             )
             .unwrap();
         }
-        g.compile(ctx).unwrap().run().unwrap();
+        let mut cg = g.compile(ctx).unwrap();
+        cg.run().unwrap();
+        let rows_per_wg = 64 * tile as usize;
+        if chunked {
+            // One args node, then a conv node per chunk of rows.
+            assert_eq!(cg.node_count(), 1 + cap.div_ceil(rows_per_wg), "{}", c.name);
+        }
         let hmap = match c.mode {
             0 => HostMap::Table {
                 map: &nbr,
@@ -380,8 +393,11 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64) {
             .collect();
         check_close(
             &format!(
-                "sparse conv {} [{storage:?}] tile {tile} ({n_out} rows, {}→{})",
-                c.name, c.cin, c.cout
+                "sparse conv {} [{storage:?}] tile {tile} ({n_out} rows, {}→{}{})",
+                c.name,
+                c.cin,
+                c.cout,
+                if chunked { ", row chunks" } else { "" }
             ),
             &got,
             &want,
@@ -427,14 +443,23 @@ const CONV_CASES: [ConvCase; 3] = [
 #[test]
 fn sparse_conv_matches_twin_fp16() {
     for (i, c) in CONV_CASES.iter().enumerate() {
-        conv_case(StorageMode::F16, c, 100 + i as u64);
+        conv_case(StorageMode::F16, c, 100 + i as u64, false);
+    }
+}
+
+/// A conv split into row chunks (one dispatch per 64·TM rows) computes what
+/// the CPU twin does: the chunks cover every row once.
+#[test]
+fn sparse_conv_in_row_chunks_matches_twin() {
+    for (i, c) in CONV_CASES.iter().enumerate() {
+        conv_case(StorageMode::F16, c, 300 + i as u64, true);
     }
 }
 
 #[test]
 fn sparse_conv_matches_twin_fp32() {
     for (i, c) in CONV_CASES.iter().enumerate() {
-        conv_case(StorageMode::F32, c, 200 + i as u64);
+        conv_case(StorageMode::F32, c, 200 + i as u64, false);
     }
 }
 

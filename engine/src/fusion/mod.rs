@@ -276,8 +276,11 @@ pub struct ScanPush {
     pub cap: u32,
     pub nb: u32,
     pub tile_rows: u32,
+    /// Tiles per fusion_tile dispatch, and the number of dispatches.
+    pub chunk_tiles: u32,
+    pub chunks: u32,
 }
-const _: () = assert!(std::mem::size_of::<ScanPush>() == 16);
+const _: () = assert!(std::mem::size_of::<ScanPush>() == 24);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -304,8 +307,10 @@ pub struct TilePush {
     pub ln: u32,
     pub max_views: u32,
     pub tile_rows: u32,
+    /// First tile of the dispatch (a chunk of the tiles).
+    pub tile0: u32,
 }
-const _: () = assert!(std::mem::size_of::<TilePush>() == 52);
+const _: () = assert!(std::mem::size_of::<TilePush>() == 56);
 
 const SAMPLE_ACCESS: [Access; 8] = [
     Access::Read,
@@ -661,6 +666,7 @@ pub struct Fusion {
     nin: u32,
     n_steps: u32,
     ln: u32,
+    attn_layers: usize,
     weights: Tensor,
     biases: Tensor,
     program: Tensor,
@@ -761,6 +767,7 @@ impl Fusion {
             nin: pk.nin as u32,
             n_steps: pk.n_steps,
             ln: pk.ln,
+            attn_layers: cfg.attn_layers,
             weights,
             biases,
             program,
@@ -798,6 +805,29 @@ impl Fusion {
     }
     pub fn max_views(&self) -> usize {
         self.max_views
+    }
+
+    /// Estimated FLOPs of one (voxel, view) row through the tile kernel:
+    /// the depth MLP and, per attention layer, the Q/K/V/out projections and
+    /// the 2·cha MLP (8·cha² multiply-adds). Only sizes dispatch chunks.
+    fn flops_per_row(&self) -> f64 {
+        let cha = self.cha as f64;
+        2.0 * (f64::from(self.nin) * cha + self.attn_layers as f64 * 8.0 * cha * cha)
+    }
+
+    /// Tiles per fusion_tile dispatch and the number of dispatches for
+    /// `cap` voxels (the policy's dispatch budget; at most 65535 tiles).
+    fn tile_chunks(&self, cap: u32, tile_rows: u32) -> (u32, u32) {
+        let max_tiles = (u64::from(cap) * self.max_views as u64)
+            .div_ceil(u64::from(tile_rows.max(1)))
+            .max(1);
+        let per = self
+            .ctx
+            .policy()
+            .rows_per_dispatch(self.flops_per_row() * f64::from(tile_rows), 1)
+            .min(65535);
+        let chunks = max_tiles.div_ceil(u64::from(per)).min(u64::from(u32::MAX));
+        (per, chunks as u32)
     }
 
     /// Records the fusion of the voxels into `out`. `views` must have been
@@ -872,10 +902,16 @@ impl Fusion {
         let meta = u32t("meta", 4)?;
         let list = u32t("list", cap as usize)?;
         let starts = u32t("starts", cap as usize + 1)?;
-        let tile_args = indirect::args_buffer(ctx, &format!("{label}.tile_args"))?;
         let plan_args = indirect::args_buffer(ctx, &format!("{label}.plan_args"))?;
         let max_views = views.max_views() as u32;
         let tile_rows = 8 * self.slots - max_views;
+        let (chunk_tiles, chunks) = self.tile_chunks(cap, tile_rows);
+        let tile_args = Arc::new(crate::vk::Buffer::new(
+            ctx,
+            &format!("{label}.tile_args"),
+            12 * u64::from(chunks),
+            crate::vk::BufferUsage::INDIRECT,
+        )?);
 
         let params = Binding::whole(views.buffer().buffer());
         let plan = indirect::record(
@@ -930,7 +966,7 @@ impl Fusion {
                 (&blocks).into(),
                 (&offsets).into(),
                 (&meta).into(),
-                Binding::range(&tile_args, 0, 12),
+                Binding::whole(&tile_args),
                 (&starts).into(),
             ],
             &ScanPush {
@@ -938,6 +974,8 @@ impl Fusion {
                 cap,
                 nb,
                 tile_rows,
+                chunk_tiles,
+                chunks,
             },
             Dispatch::Fixed([1, 1, 1]),
         )?;
@@ -990,17 +1028,23 @@ impl Fusion {
             ln: self.ln,
             max_views,
             tile_rows,
+            tile0: 0,
         };
-        g.dispatch(
-            &format!("{label}.tiles"),
-            &p,
-            &tile_bindings,
-            &push,
-            Dispatch::Indirect {
-                buffer: tile_args,
-                offset: 0,
-            },
-        )?;
+        for c in 0..chunks {
+            let label = match chunks {
+                1 => format!("{label}.tiles"),
+                _ => format!("{label}.tiles[{c}/{chunks}]"),
+            };
+            let push = TilePush {
+                tile0: c * chunk_tiles,
+                ..push
+            };
+            let d = Dispatch::Indirect {
+                buffer: tile_args.clone(),
+                offset: 12 * u64::from(c),
+            };
+            g.dispatch(&label, &p, &tile_bindings, &push, d)?;
+        }
         Ok(())
     }
 }

@@ -85,7 +85,7 @@ use super::registry::{self, OpShader};
 use super::{check_storage_in, pipeline_in};
 use crate::error::{Error, Result};
 use crate::vk::StorageMode;
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Feature, Graph, SpecValue, Tensor};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, SpecValue, Tensor};
 use std::sync::Arc;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -247,12 +247,6 @@ pub struct Conv2dWeights {
 /// (`UBO_GROUPS` in the shader: a stage has at most 15 uniform buffers).
 const UBO_GROUPS: usize = 12;
 
-/// `CVRECON_NO_UNIFORM_WEIGHTS=1` keeps the fast kernel's weights in
-/// storage buffers ([`UniformWeights::build`] returns `None`).
-fn uniform_weights_disabled() -> bool {
-    std::env::var("CVRECON_NO_UNIFORM_WEIGHTS").is_ok_and(|v| !v.is_empty() && v != "0")
-}
-
 /// The weights of a grouped convolution as uniform-buffer blocks for
 /// conv2d_fast.comp's WEIGHTS_UBO build: each fast part of the fast plan
 /// split into runs of channel tiles, and for each run and group the
@@ -300,7 +294,7 @@ impl UniformWeights {
         weight: &[f32],
         dtype: DType,
     ) -> Result<Option<UniformWeights>> {
-        if uniform_weights_disabled() || !fast_available(ctx) || s.groups == 0 {
+        if !ctx.policy().uniform_weights.on || s.groups == 0 {
             return Ok(None);
         }
         let (k, cout) = (s.k_rows(), s.cout);
@@ -488,13 +482,10 @@ const WS_MAX: u32 = 6144;
 /// Output pixels per invocation of conv2d.comp (pix + 64·j, j < 4).
 const PIXELS_PER_INVOCATION: u64 = 4;
 
-/// Output channels per workgroup (spec constant 0); `CVRECON_CONV_TC` overrides (tuning).
-fn tile_channels(default: u32) -> u32 {
-    std::env::var("CVRECON_CONV_TC")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .filter(|v| (1..=16).contains(v))
-        .unwrap_or(default)
+/// Output channels per workgroup (spec constant 0), unless the policy
+/// forces a value (`CVRECON_CONV_TC`, tuning).
+fn tile_channels(ctx: &Context, default: u32) -> u32 {
+    ctx.policy().conv_tile_channels.unwrap_or(default)
 }
 
 /// Which kernel runs a dense or grouped (not depthwise) convolution.
@@ -605,25 +596,12 @@ fn fast_plan(cout_g: usize, generic_ok: bool) -> Vec<FastPart> {
     parts
 }
 
-/// Whether the device has what conv2d_fast.comp needs (shaderInt64,
-/// 64-bit subgroup broadcasts (shaderSubgroupExtendedTypes), subgroups of
-/// at least 8 lanes).
+/// Whether the device can run conv2d_fast.comp (the policy's
+/// `fast_conv_supported`: shaderInt64, 64-bit subgroup broadcasts, 8-lane
+/// subgroups with ballot, not MoltenVK). [`Kernel::Auto`] also follows the
+/// policy's `fast_conv` switch.
 pub fn fast_available(ctx: &Context) -> bool {
-    let info = ctx.info();
-    info.has(Feature::ShaderInt64)
-        && info.has(Feature::ShaderSubgroupExtendedTypes)
-        && info.subgroup_size >= 8
-}
-
-/// `CVRECON_NO_FAST_CONV=1` turns the fast path of [`Kernel::Auto`] off.
-pub fn fast_conv_disabled() -> bool {
-    std::env::var("CVRECON_NO_FAST_CONV").is_ok_and(|v| !v.is_empty() && v != "0")
-}
-
-/// `CVRECON_NO_CONV_QUADS=1` turns off the fast kernel's 64-bit pixel-quad
-/// input (1×1 convs) and epilogue accesses.
-fn quad_io_disabled() -> bool {
-    std::env::var("CVRECON_NO_CONV_QUADS").is_ok_and(|v| !v.is_empty() && v != "0")
+    ctx.policy().fast_conv_supported
 }
 
 /// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`
@@ -846,7 +824,7 @@ pub(crate) fn record_in(
         if s.kh * s.kw > 49 {
             return Err(bad("shape", "depthwise kernels are limited to 7×7".into()));
         }
-        let tc = tile_channels(8);
+        let tc = tile_channels(ctx, 8);
         let spec = [(0, SpecValue::U32(tc)), (1, pad_spec), (2, pro_spec)];
         let p = pipeline_in::<ConvPush>(ctx, mode, &registry::DWCONV2D, &ACCESS, &spec)?;
         let wg = u64::from(p.workgroup_size()[0]);
@@ -861,7 +839,7 @@ pub(crate) fn record_in(
         let wvec = s.cout % 4 == 0 && cout_g % 4 == 0;
         // Quad accesses of 4 consecutive pixels (conv2d_fast.comp QUAD):
         // bit 0 the input of a 1x1 stride-1 unpadded conv, bit 1 the epilogue.
-        let quads = !quad_io_disabled() && (oh * ow) % 4 == 0;
+        let quads = ctx.policy().conv_quads && (oh * ow) % 4 == 0;
         let pointwise = s.kh == 1 && s.kw == 1 && s.stride == 1 && s.pad == [0; 4];
         let quad = u32::from(quads && pointwise) | (u32::from(quads) << 1);
         let spec = [
@@ -1041,11 +1019,11 @@ fn use_fast(ctx: &Context, s: &Conv2dShape, kernel: Kernel) -> std::result::Resu
     match kernel {
         Kernel::Generic => Ok(false),
         Kernel::Fast if !able => Err(format!(
-            "the fast conv kernel needs shaderInt64 and subgroups of at least 8 lanes (device: {})",
-            ctx.info().subgroup_size
+            "the fast conv kernel cannot run on this device: {}",
+            ctx.policy().fast_conv.why
         )),
         Kernel::Fast => Ok(true),
-        Kernel::Auto => Ok(able && s.cout / s.groups >= FAST_MIN_COUT && !fast_conv_disabled()),
+        Kernel::Auto => Ok(ctx.policy().fast_conv.on && s.cout / s.groups >= FAST_MIN_COUT),
     }
 }
 

@@ -153,14 +153,18 @@ impl WinoTile {
 
     /// The tile for a conv over `h × w`: F(6×6) where its GEMM rows, with
     /// the tiles of each band padded to whole 32-tile GEMM workgroups, are
-    /// at most [`F6_RATIO`] of F(4×4)'s; `CVRECON_WINOGRAD_TILE=4|6`
-    /// forces one.
-    pub fn for_image(h: usize, w: usize) -> WinoTile {
-        match std::env::var("CVRECON_WINOGRAD_TILE").as_deref() {
-            Ok("4") => return WinoTile::F4,
-            Ok("6") => return WinoTile::F6,
-            _ => {}
+    /// at most [`F6_RATIO`] of F(4×4)'s, unless the policy forces one
+    /// (`CVRECON_WINOGRAD_TILE=4|6`).
+    pub fn for_image(ctx: &Context, h: usize, w: usize) -> WinoTile {
+        match ctx.policy().winograd_tile {
+            Some(4) => WinoTile::F4,
+            Some(6) => WinoTile::F6,
+            _ => Self::by_size(h, w),
         }
+    }
+
+    /// [`WinoTile::for_image`] without the policy's forced tile.
+    pub fn by_size(h: usize, w: usize) -> WinoTile {
         let rows = |t: WinoTile| {
             let (th, tws) = tile_grid(h, w, t);
             (t.positions() * (th * tws).div_ceil(GEMM_TILES) * GEMM_TILES) as f64
@@ -195,12 +199,11 @@ const OUT_ACCESS: [Access; 6] = [
 pub const TOLERANCE_F16: (f64, f64) = (1e-2, 2e-3);
 pub const TOLERANCE_F32: (f64, f64) = (1e-4, 1e-5);
 
-/// Whether the Winograd path may run on this device: its GEMM needs the
-/// fast conv kernel, and neither `CVRECON_NO_WINOGRAD=1` nor
-/// `CVRECON_NO_FAST_CONV=1` is set.
+/// Whether the Winograd path runs on this device: the policy's `winograd`
+/// (its GEMM needs the fast conv kernel; `CVRECON_NO_WINOGRAD=1` and
+/// `CVRECON_NO_FAST_CONV=1` switch it off).
 pub fn available(ctx: &Context) -> bool {
-    let off = std::env::var("CVRECON_NO_WINOGRAD").is_ok_and(|v| !v.is_empty() && v != "0");
-    !off && conv2d::fast_available(ctx) && !conv2d::fast_conv_disabled()
+    ctx.policy().winograd.on
 }
 
 /// Whether `s` is a convolution this path computes: dense 3×3, stride 1,
@@ -347,7 +350,7 @@ impl WinogradScratch {
     ) -> Result<WinogradScratch> {
         let (mut v, mut m) = (1, 1);
         for (s, h, w) in convs {
-            let t = WinoTile::for_image(*h, *w);
+            let t = WinoTile::for_image(ctx, *h, *w);
             let (rows, _) = band_rows(s, (*h, *w), t, None);
             let (_, tws) = tile_grid(*h, *w, t);
             v = v.max(t.positions() * s.cin * rows * tws);
@@ -503,7 +506,7 @@ impl WinogradConv {
         if h == 0 || w == 0 {
             return Err(Error::invalid(name, format!("empty input {h}x{w}")));
         }
-        let tile = WinoTile::for_image(h, w);
+        let tile = WinoTile::for_image(ctx, h, w);
         let np = tile.positions();
         let u = transform_weights(weight, s.cin, s.cout, tile);
         let u = Conv2dWeights {
@@ -909,9 +912,9 @@ mod tests {
     #[test]
     fn tile_choice_follows_gemm_rows() {
         // The RCCV levels at 640x480: fine F(6x6), medium and coarse F(4x4).
-        assert_eq!(WinoTile::for_image(120, 160), WinoTile::F6);
-        assert_eq!(WinoTile::for_image(60, 80), WinoTile::F4);
-        assert_eq!(WinoTile::for_image(30, 40), WinoTile::F4);
+        assert_eq!(WinoTile::by_size(120, 160), WinoTile::F6);
+        assert_eq!(WinoTile::by_size(60, 80), WinoTile::F4);
+        assert_eq!(WinoTile::by_size(30, 40), WinoTile::F4);
     }
 
     #[test]

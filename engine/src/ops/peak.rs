@@ -2,8 +2,8 @@
 //! arithmetic ceiling, against which the dense kernels are reported.
 
 use super::{pipeline, registry};
-use crate::error::Result;
-use crate::vk::{Access, Context, DType, Dispatch, Graph, Tensor};
+use crate::error::{Error, Result};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -16,25 +16,49 @@ pub struct PeakPush {
 }
 const _: () = assert!(std::mem::size_of::<PeakPush>() == 16);
 
-/// Measures sustained f32 FMA throughput in GFLOP/s (2 FLOP per FMA).
-pub fn measure(ctx: &Arc<Context>, groups: u32, iters: u32) -> Result<Option<f64>> {
+/// Records one FMA-peak dispatch of `groups` workgroups, each invocation
+/// running `iters` × 16 FMA chains and writing one f32 into `out` (which
+/// must hold one per invocation). Also a long-running node for the tests of
+/// the submission and timeout paths.
+pub fn record(
+    g: &mut Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    out: Binding,
+    groups: u32,
+    iters: u32,
+) -> Result<()> {
     let p = pipeline::<PeakPush>(ctx, &registry::FMA_PEAK, &[Access::Write], &[])?;
-    let wg = p.workgroup_size()[0];
-    let out = Tensor::new(ctx, "peak.out", &[(groups * wg) as usize], DType::F32)?;
-    let mut g = Graph::new("fma_peak");
+    let need = u64::from(groups) * u64::from(p.workgroup_size()[0]) * 4;
+    let have = out
+        .size
+        .unwrap_or_else(|| out.buffer.size().saturating_sub(out.offset));
+    if have < need {
+        return Err(Error::invalid(
+            label,
+            format!(
+                "output `{}` has {have} bytes, {groups} workgroups write {need}",
+                out.buffer.name()
+            ),
+        ));
+    }
     let push = PeakPush {
         iters,
         a: 0.999,
         b: 0.001,
         _pad: 0,
     };
-    g.dispatch(
-        "fma_peak",
-        &p,
-        &[(&out).into()],
-        &push,
-        Dispatch::Fixed([groups, 1, 1]),
-    )?;
+    g.dispatch(label, &p, &[out], &push, Dispatch::Fixed([groups, 1, 1]))?;
+    Ok(())
+}
+
+/// Measures sustained f32 FMA throughput in GFLOP/s (2 FLOP per FMA).
+pub fn measure(ctx: &Arc<Context>, groups: u32, iters: u32) -> Result<Option<f64>> {
+    let wg =
+        pipeline::<PeakPush>(ctx, &registry::FMA_PEAK, &[Access::Write], &[])?.workgroup_size()[0];
+    let out = Tensor::new(ctx, "peak.out", &[(groups * wg) as usize], DType::F32)?;
+    let mut g = Graph::new("fma_peak");
+    record(&mut g, ctx, "fma_peak", (&out).into(), groups, iters)?;
     let mut cg = g.compile(ctx)?;
     cg.run()?;
     cg.run()?;

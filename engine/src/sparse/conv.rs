@@ -64,8 +64,11 @@ pub struct ConvPush {
     pub res_col: u32,
     /// Row stride of the kernel map (its block width when column-blocked).
     pub map_stride: u32,
+    /// Rows `[row0, row_end)` of this dispatch (a row chunk of the conv).
+    pub row0: u32,
+    pub row_end: u32,
 }
-const _: () = assert!(std::mem::size_of::<ConvPush>() == 44);
+const _: () = assert!(std::mem::size_of::<ConvPush>() == 52);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -383,7 +386,11 @@ pub fn record(
     let p = pipeline::<ConvPush>(&ctx, shader, &access, &spec)?;
     let lanes = p.workgroup_size()[0];
     let z = w.cout as u32 / (4 * tn4);
-    let d = r.indirect_z(count, count_index, cap, lanes * tile, 1, 1, z)?;
+    // Row chunks bound each dispatch's work (the policy's dispatch budget,
+    // counted in multiply-adds of every offset).
+    let per_row = 2.0 * (kvol * w.cin * w.cout) as f64;
+    let chunk = ctx.policy().rows_per_dispatch(per_row, lanes * tile);
+    let ds = r.chunked_z(count, count_index, cap, lanes * tile, chunk, z)?;
     let label = r.label(name);
     // Without a residual the res binding is a stand-in that is never read
     // (F_RES off); its stride only has to be non-zero.
@@ -391,25 +398,34 @@ pub fn record(
         Some(s) => (s.phys_stride(), s.col),
         None => (1, 0),
     };
-    r.g.dispatch(
-        &label,
-        &p,
-        &bindings,
-        &ConvPush {
-            count_index,
-            kvol: kvol as u32,
-            cin: w.cin as u32,
-            cout: w.cout as u32,
-            x_stride: x.phys_stride() as u32,
-            x_col: x.col as u32,
-            out_stride: out.phys_stride() as u32,
-            out_col: out.col as u32,
-            res_stride: res_stride as u32,
-            res_col: res_col as u32,
-            map_stride: map_stride as u32,
-        },
-        d,
-    )?;
+    let push = ConvPush {
+        count_index,
+        kvol: kvol as u32,
+        cin: w.cin as u32,
+        cout: w.cout as u32,
+        x_stride: x.phys_stride() as u32,
+        x_col: x.col as u32,
+        out_stride: out.phys_stride() as u32,
+        out_col: out.col as u32,
+        res_stride: res_stride as u32,
+        res_col: res_col as u32,
+        map_stride: map_stride as u32,
+        row0: 0,
+        row_end: 0,
+    };
+    let n = ds.len();
+    for (c, (d, rows)) in ds.into_iter().enumerate() {
+        let push = ConvPush {
+            row0: rows.start,
+            row_end: rows.end,
+            ..push
+        };
+        let label = match n {
+            1 => label.clone(),
+            _ => format!("{label}[{c}/{n}]"),
+        };
+        r.g.dispatch(&label, &p, &bindings, &push, d)?;
+    }
     Ok(())
 }
 

@@ -213,8 +213,14 @@ pub struct ArgsPush {
     pub mul: u32,
     pub per_group: u32,
     pub groups_z: u32,
+    /// Commands written (one per row chunk; 1 = unchunked).
+    pub chunks: u32,
+    /// Rows per chunk (`u32::MAX` when unchunked).
+    pub chunk_len: u32,
+    /// Words between consecutive commands.
+    pub slot_words: u32,
 }
-const _: () = assert!(std::mem::size_of::<ArgsPush>() == 24);
+const _: () = assert!(std::mem::size_of::<ArgsPush>() == 36);
 const ARGS_ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
 #[repr(C)]
@@ -238,6 +244,8 @@ struct ArgsKey {
     mul: u32,
     per_group: u32,
     groups_z: u32,
+    chunks: u32,
+    chunk_len: u32,
 }
 
 /// Records sparse nodes into a [`Graph`]: labels get a prefix, and indirect
@@ -247,6 +255,8 @@ pub struct Recorder<'g> {
     pub ctx: Arc<Context>,
     pool: &'g IndirectPool,
     used: Vec<(ArgsKey, u32)>,
+    /// Chunked argument sets: each has a buffer of its own (one slot per chunk).
+    chunked: Vec<(ArgsKey, Arc<Buffer>)>,
     prefix: String,
 }
 
@@ -262,6 +272,7 @@ impl<'g> Recorder<'g> {
             ctx: ctx.clone(),
             pool,
             used: Vec::new(),
+            chunked: Vec::new(),
             prefix: prefix.to_string(),
         }
     }
@@ -317,6 +328,8 @@ impl<'g> Recorder<'g> {
             mul: mul.max(1),
             per_group: per_group.max(1),
             groups_z: groups_z.max(1),
+            chunks: 1,
+            chunk_len: u32::MAX,
         };
         if let Some((_, slot)) = self.used.iter().find(|(k, _)| *k == key) {
             return Ok(self.slot_dispatch(*slot));
@@ -352,11 +365,105 @@ impl<'g> Recorder<'g> {
                 mul: key.mul,
                 per_group: key.per_group,
                 groups_z: key.groups_z,
+                chunks: 1,
+                chunk_len: u32::MAX,
+                slot_words: (self.pool.stride / 4) as u32,
             },
             Dispatch::Fixed([1, 1, 1]),
         )?;
         self.used.push((key, slot));
         Ok(self.slot_dispatch(slot))
+    }
+
+    /// As [`Recorder::indirect_z`] for `div` = rows per workgroup, split
+    /// into row chunks of `chunk_len` rows (a multiple of `div`): one
+    /// dispatch per chunk, chunk c over rows `[c·chunk_len, (c+1)·chunk_len)`
+    /// of the `min(count[index], cap)`, returned with its row range. One GPU
+    /// node writes every chunk's arguments (once per distinct request);
+    /// chunks past the count get no workgroups. With one chunk (rows
+    /// `0..u32::MAX`) this is [`Recorder::indirect_z`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn chunked_z(
+        &mut self,
+        count: &Tensor,
+        index: u32,
+        cap: u32,
+        div: u32,
+        chunk_len: u32,
+        groups_z: u32,
+    ) -> Result<Vec<(Dispatch, std::ops::Range<u32>)>> {
+        let div = div.max(1);
+        let chunk_len = chunk_len.max(div).next_multiple_of(div);
+        let chunks = cap.div_ceil(chunk_len).max(1);
+        if chunks == 1 {
+            let d = self.indirect_z(count, index, cap, div, 1, 1, groups_z)?;
+            return Ok(vec![(d, 0..u32::MAX)]);
+        }
+        if count.dtype() != DType::U32 || count.numel() <= index as usize {
+            return Err(Error::tensor(
+                count.name(),
+                format!("needs a u32 count at index {index}"),
+            ));
+        }
+        let key = ArgsKey {
+            count: Arc::as_ptr(count.buffer()) as usize,
+            index,
+            cap,
+            div,
+            mul: 1,
+            per_group: 1,
+            groups_z: groups_z.max(1),
+            chunks,
+            chunk_len,
+        };
+        let stride = self.pool.stride;
+        let dispatches = |buf: &Arc<Buffer>| -> Vec<(Dispatch, std::ops::Range<u32>)> {
+            (0..chunks)
+                .map(|c| {
+                    let d = Dispatch::Indirect {
+                        buffer: buf.clone(),
+                        offset: u64::from(c) * stride,
+                    };
+                    let row0 = c * chunk_len;
+                    (d, row0..row0.saturating_add(chunk_len))
+                })
+                .collect()
+        };
+        if let Some((_, buf)) = self.chunked.iter().find(|(k, _)| *k == key) {
+            return Ok(dispatches(buf));
+        }
+        let name = self.label(&format!(
+            "args.{}[{index}]/{div}/{chunks}x{chunk_len}x{}",
+            count.name(),
+            key.groups_z
+        ));
+        let buf = Arc::new(Buffer::new(
+            &self.ctx,
+            &name,
+            stride * u64::from(chunks),
+            BufferUsage::INDIRECT,
+        )?);
+        let p = pipeline::<ArgsPush>(&self.ctx, &registry::SPARSE_ARGS, &ARGS_ACCESS, &[])?;
+        self.g.dispatch(
+            &name,
+            &p,
+            &[count.into(), Binding::whole(&buf)],
+            &ArgsPush {
+                count_index: index,
+                cap,
+                div,
+                mul: 1,
+                per_group: 1,
+                groups_z: key.groups_z,
+                chunks,
+                chunk_len,
+                slot_words: (stride / 4) as u32,
+            },
+            Dispatch::Fixed([1, 1, 1]),
+        )?;
+        let out = dispatches(&buf);
+        self.chunked.push((key, buf));
+        Ok(out)
     }
 
     fn slot_dispatch(&self, slot: u32) -> Dispatch {

@@ -7,6 +7,7 @@ use ash::vk;
 use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme};
 use gpu_allocator::MemoryLocation;
 use half::f16;
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
 
 /// Element type of a tensor.
@@ -206,6 +207,8 @@ pub struct Buffer {
     inner: Option<RawBuffer>,
     host_visible: bool,
     usage: BufferUsage,
+    /// Runs of recorded graphs that use the buffer and have not completed.
+    in_flight: AtomicU32,
 }
 
 impl Buffer {
@@ -218,6 +221,7 @@ impl Buffer {
             inner: Some(inner),
             host_visible: false,
             usage,
+            in_flight: AtomicU32::new(0),
         })
     }
 
@@ -229,6 +233,7 @@ impl Buffer {
             inner: Some(inner),
             host_visible: true,
             usage,
+            in_flight: AtomicU32::new(0),
         })
     }
 
@@ -257,6 +262,37 @@ impl Buffer {
         &self.ctx
     }
 
+    /// Counts a graph run that uses the buffer in or out (`CompiledGraph`).
+    pub(crate) fn mark_in_flight(&self, busy: bool) {
+        if busy {
+            self.in_flight.fetch_add(1, Ordering::AcqRel);
+        } else {
+            let _ = self
+                .in_flight
+                .fetch_update(Ordering::AcqRel, Ordering::Acquire, |v| v.checked_sub(1));
+        }
+    }
+
+    /// Whether a graph run that uses the buffer has not completed.
+    pub fn in_flight(&self) -> bool {
+        self.in_flight.load(Ordering::Acquire) > 0
+    }
+
+    /// Mapped memory is read and written by the host directly: not while a
+    /// submission that uses it may still run (after a timed-out wait).
+    fn check_idle(&self, verb: &str) -> Result<()> {
+        match self.host_visible && self.in_flight() {
+            true => Err(Error::tensor(
+                self.name(),
+                format!(
+                    "cannot {verb} it: a submission that uses it has not completed \
+                     (an earlier wait failed); run or drop that graph first"
+                ),
+            )),
+            false => Ok(()),
+        }
+    }
+
     /// Writes bytes at `offset` (through staging unless host-visible).
     pub fn write_bytes(&self, offset: u64, data: &[u8]) -> Result<()> {
         if offset + data.len() as u64 > self.size() {
@@ -270,6 +306,7 @@ impl Buffer {
             ));
         }
         if self.host_visible {
+            self.check_idle("write")?;
             return self.inner().write(offset as usize, data);
         }
         self.ctx
@@ -289,6 +326,7 @@ impl Buffer {
             ));
         }
         if self.host_visible {
+            self.check_idle("read")?;
             let mut out = vec![0u8; len];
             self.inner().read(offset as usize, &mut out)?;
             return Ok(out);
@@ -722,9 +760,10 @@ impl ParamBuffer {
         })
     }
 
-    /// Writes a POD value (or slice) at `offset`. The caller must not write
-    /// while a submission that reads this buffer is in flight; graphs wait for
-    /// their previous submission before returning from `submit`/`run`.
+    /// Writes a POD value (or slice) at `offset`. A write while a graph run
+    /// that uses this buffer has not completed (after a failed wait) is an
+    /// error naming the buffer; `CompiledGraph::run` returns only after its
+    /// last submission completed.
     pub fn write<T: bytemuck::Pod>(&self, offset: u64, value: &[T]) -> Result<()> {
         self.buf.write_bytes(offset, bytemuck::cast_slice(value))
     }

@@ -4,6 +4,7 @@
 use super::buffer::RawBuffer;
 use super::conv::{self, map_create, map_oom, map_oom_lost};
 use super::pipeline::{Pipeline, PipelineKey};
+use super::policy::{KernelOverrides, KernelPolicy, SubmitPolicy};
 use crate::error::{Error, Result};
 use ash::vk;
 use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
@@ -12,14 +13,13 @@ use std::collections::HashMap;
 use std::ffi::{c_void, CStr, CString};
 use std::mem::ManuallyDrop;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
 /// Staging chunks never exceed this; larger transfers are split.
 const STAGING_MAX: u64 = 64 << 20;
-/// How long a blocking wait on a fence may take before it is reported.
-pub(crate) const FENCE_TIMEOUT_NS: u64 = 600_000_000_000;
 
 /// Which device to use: an index into [`enumerate_devices`] or a substring of its name.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -131,12 +131,22 @@ pub struct ContextOptions {
     /// path of [`crate::vk::Tensor::rows`] runs on small inputs (tests,
     /// `CVRECON_BINDING_LIMIT=<bytes>`).
     pub binding_limit: Option<u64>,
+    /// Target GPU time of one submission, instead of the device policy's
+    /// ([`SubmitPolicy::for_device`]; `CVRECON_SUBMIT_BUDGET_MS`).
+    pub submit_budget: Option<Duration>,
+    /// Longest wait on one submission's fence before [`Error::Timeout`],
+    /// instead of the device policy's (`CVRECON_FENCE_TIMEOUT_MS`; tests set
+    /// a few milliseconds to force the timeout path).
+    pub fence_timeout: Option<Duration>,
+    /// Kernel switches applied over the device's plan ([`KernelPolicy`]).
+    pub kernels: KernelOverrides,
 }
 
 impl ContextOptions {
     /// `CVRECON_VALIDATION=1|sync`, `CVRECON_DEVICE=<index|name>`,
     /// `CVRECON_FP32=1`, `CVRECON_NO_FP16_ARITH=1`, `CVRECON_PIPELINE_CACHE=<file>`,
-    /// `CVRECON_BINDING_LIMIT=<bytes>`.
+    /// `CVRECON_BINDING_LIMIT=<bytes>`, `CVRECON_SUBMIT_BUDGET_MS=<ms>`,
+    /// `CVRECON_FENCE_TIMEOUT_MS=<ms>`.
     pub fn from_env() -> Self {
         let flag = |k: &str| {
             std::env::var(k)
@@ -160,13 +170,37 @@ impl ContextOptions {
             binding_limit: std::env::var("CVRECON_BINDING_LIMIT")
                 .ok()
                 .and_then(|s| s.parse().ok()),
+            submit_budget: env_millis("CVRECON_SUBMIT_BUDGET_MS"),
+            fence_timeout: env_millis("CVRECON_FENCE_TIMEOUT_MS"),
             ..Default::default()
         };
         if flag("CVRECON_NO_FP16_ARITH") {
             o.mask.push(Feature::ShaderFloat16);
         }
+        let num = |k: &str| {
+            std::env::var(k)
+                .ok()
+                .and_then(|v| v.trim().parse::<u32>().ok())
+        };
+        o.kernels = KernelOverrides {
+            no_fast_conv: flag("CVRECON_NO_FAST_CONV"),
+            no_winograd: flag("CVRECON_NO_WINOGRAD"),
+            winograd_tile: num("CVRECON_WINOGRAD_TILE"),
+            no_uniform_weights: flag("CVRECON_NO_UNIFORM_WEIGHTS"),
+            no_conv_quads: flag("CVRECON_NO_CONV_QUADS"),
+            conv_tile_channels: num("CVRECON_CONV_TC"),
+        };
         o
     }
+}
+
+/// A duration in milliseconds from the environment (fractions allowed).
+fn env_millis(key: &str) -> Option<Duration> {
+    std::env::var(key)
+        .ok()
+        .and_then(|s| s.trim().parse::<f64>().ok())
+        .filter(|ms| ms.is_finite() && *ms > 0.0)
+        .map(|ms| Duration::from_secs_f64(ms / 1e3))
 }
 
 /// What a physical device offers, as `cvrecon devices` prints it.
@@ -186,7 +220,14 @@ pub struct DeviceInfo {
     pub shader_int64: bool,
     pub subgroup_extended_types: bool,
     pub subgroup_size: u32,
+    /// Subgroup operations usable in compute shaders (`supportedOperations`,
+    /// empty where `supportedStages` lacks COMPUTE).
+    pub subgroup_ops: vk::SubgroupFeatureFlags,
+    /// The driver is MoltenVK (Vulkan on Metal).
+    pub moltenvk: bool,
     pub max_storage_buffer_range: u32,
+    pub max_per_stage_storage_buffers: u32,
+    pub max_per_stage_uniform_buffers: u32,
     pub max_workgroup_invocations: u32,
     pub max_workgroup_size: [u32; 3],
     pub max_workgroup_count: [u32; 3],
@@ -202,6 +243,16 @@ pub struct DeviceInfo {
 }
 
 impl DeviceInfo {
+    /// Whether the device is a CPU implementation (lavapipe, SwiftShader).
+    pub fn is_cpu(&self) -> bool {
+        self.device_type == conv::device_type(vk::PhysicalDeviceType::CPU).0
+    }
+
+    /// Whether compute shaders may use these subgroup operations.
+    pub fn has_subgroup_ops(&self, ops: vk::SubgroupFeatureFlags) -> bool {
+        self.subgroup_ops.contains(ops)
+    }
+
     pub fn has(&self, f: Feature) -> bool {
         match f {
             Feature::StorageBuffer16BitAccess => self.storage_buffer_16bit,
@@ -495,7 +546,18 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
             shader_int64: base.shader_int64 == vk::TRUE,
             subgroup_extended_types: has12 && f12.shader_subgroup_extended_types == vk::TRUE,
             subgroup_size: subgroup.subgroup_size,
+            subgroup_ops: if subgroup
+                .supported_stages
+                .contains(vk::ShaderStageFlags::COMPUTE)
+            {
+                subgroup.supported_operations
+            } else {
+                vk::SubgroupFeatureFlags::empty()
+            },
+            moltenvk: driver.driver_id == vk::DriverId::MOLTENVK,
             max_storage_buffer_range: l.max_storage_buffer_range,
+            max_per_stage_storage_buffers: l.max_per_stage_descriptor_storage_buffers,
+            max_per_stage_uniform_buffers: l.max_per_stage_descriptor_uniform_buffers,
             max_workgroup_invocations: l.max_compute_work_group_invocations,
             max_workgroup_size: l.max_compute_work_group_size,
             max_workgroup_count: l.max_compute_work_group_count,
@@ -577,6 +639,10 @@ struct Transfer {
     pool: vk::CommandPool,
     cmd: vk::CommandBuffer,
     fence: vk::Fence,
+    /// When the transfer in flight was submitted: set until its fence has
+    /// been seen signalled (a timed-out copy stays pending, and nothing
+    /// resets the command buffer or frees staging under it).
+    pending: Option<Instant>,
     upload: Option<RawBuffer>,
     download: Option<RawBuffer>,
 }
@@ -600,6 +666,9 @@ pub struct Context {
     binding_limit: Option<u64>,
     fp16_arith: bool,
     timestamps: bool,
+    policy: KernelPolicy,
+    /// Latched when any call returns `VK_ERROR_DEVICE_LOST`.
+    lost: AtomicBool,
 }
 
 impl Context {
@@ -719,6 +788,8 @@ impl Context {
             .unwrap_or_default();
         let fp16_arith = info.shader_float16;
         let timestamps = info.timestamps;
+        let submit = SubmitPolicy::resolve(&info, opts.submit_budget, opts.fence_timeout);
+        let policy = KernelPolicy::resolve(&info, submit, &opts.kernels);
         let mut ctx = Context {
             inst: ManuallyDrop::new(bits),
             debug_device,
@@ -732,6 +803,7 @@ impl Context {
                 pool: vk::CommandPool::null(),
                 cmd: vk::CommandBuffer::null(),
                 fence: vk::Fence::null(),
+                pending: None,
                 upload: None,
                 download: None,
             }),
@@ -743,6 +815,8 @@ impl Context {
             binding_limit: opts.binding_limit,
             fp16_arith,
             timestamps,
+            policy,
+            lost: AtomicBool::new(false),
         };
         // From here on `Drop for Context` cleans up whatever was created.
         if let Err(e) = ctx.init_objects(&cache_data) {
@@ -821,6 +895,19 @@ impl Context {
     }
     pub fn timestamps(&self) -> bool {
         self.timestamps
+    }
+    /// How graphs are cut into submissions and how long a wait may take.
+    pub fn submit_policy(&self) -> SubmitPolicy {
+        self.policy.submit
+    }
+    /// The kernel plan for this device (resolved once at creation).
+    pub fn policy(&self) -> &KernelPolicy {
+        &self.policy
+    }
+    /// Whether a call has returned `VK_ERROR_DEVICE_LOST`; every later
+    /// submit and wait then fails with [`Error::DeviceLost`].
+    pub fn is_lost(&self) -> bool {
+        self.lost.load(Ordering::Relaxed)
     }
     /// Messages collected from the validation layer so far.
     pub fn validation_log(&self) -> Arc<ValidationLog> {
@@ -906,6 +993,7 @@ impl Context {
     /// leak check sees only the caller's allocations.
     pub fn release_staging(&self) -> Result<()> {
         let mut t = self.transfer.lock().unwrap_or_else(|p| p.into_inner());
+        self.settle_transfer(&mut t)?;
         if let Some(b) = t.upload.take() {
             b.destroy(self);
         }
@@ -931,7 +1019,7 @@ impl Context {
                 dst_offset: offset + done as u64,
                 size: chunk as u64,
             };
-            self.one_shot(&t, |cmd| {
+            self.one_shot(&mut t, |cmd| {
                 // SAFETY: recording into the transfer command buffer.
                 unsafe { self.device.cmd_copy_buffer(cmd, src, dst, &[region]) }
             })?;
@@ -953,7 +1041,7 @@ impl Context {
                 dst_offset: 0,
                 size: chunk as u64,
             };
-            self.one_shot(&t, |cmd| {
+            self.one_shot(&mut t, |cmd| {
                 // SAFETY: recording into the transfer command buffer.
                 unsafe { self.device.cmd_copy_buffer(cmd, src, dst, &[region]) }
             })?;
@@ -965,6 +1053,8 @@ impl Context {
     }
 
     fn staging<'t>(&self, t: &'t mut Transfer, upload: bool, bytes: u64) -> Result<&'t RawBuffer> {
+        // The staging buffers are rewritten or freed below: nothing may use them.
+        self.settle_transfer(t)?;
         let slot = if upload {
             &mut t.upload
         } else {
@@ -999,7 +1089,8 @@ impl Context {
 
     /// Records `f` between full memory barriers (so transfers are ordered
     /// against all other queue work), submits and waits.
-    fn one_shot(&self, t: &Transfer, f: impl FnOnce(vk::CommandBuffer)) -> Result<()> {
+    fn one_shot(&self, t: &mut Transfer, f: impl FnOnce(vk::CommandBuffer)) -> Result<()> {
+        self.settle_transfer(t)?;
         let cmd = t.cmd;
         let full = vk::MemoryBarrier::default()
             .src_access_mask(vk::AccessFlags::MEMORY_WRITE)
@@ -1050,50 +1141,78 @@ impl Context {
                 .end_command_buffer(cmd)
                 .map_err(map_oom("vkEndCommandBuffer"))?;
         }
-        self.submit_and_wait(cmd, t.fence, "transfer")
+        self.submit_many(&[cmd], t.fence)?;
+        t.pending = Some(Instant::now());
+        self.settle_transfer(t)
     }
 
-    /// Submits one command buffer and blocks on `fence`.
-    pub(crate) fn submit_and_wait(
-        &self,
-        cmd: vk::CommandBuffer,
-        fence: vk::Fence,
-        what: &str,
-    ) -> Result<()> {
-        self.submit(cmd, fence)?;
-        self.wait(fence, what)
-    }
-
-    pub(crate) fn submit(&self, cmd: vk::CommandBuffer, fence: vk::Fence) -> Result<()> {
-        let cmds = [cmd];
-        let submit = vk::SubmitInfo::default().command_buffers(&cmds);
-        let queue = self.queue();
-        // SAFETY: the fence is unsignalled and the command buffer is executable
-        // and not pending (callers wait before resubmitting).
-        unsafe { self.device.queue_submit(*queue, &[submit], fence) }
-            .map_err(map_oom_lost("vkQueueSubmit"))
-    }
-
-    pub(crate) fn wait(&self, fence: vk::Fence, _what: &str) -> Result<()> {
-        // SAFETY: the fence belongs to this device.
-        unsafe {
-            match self
-                .device
-                .wait_for_fences(&[fence], true, FENCE_TIMEOUT_NS)
-            {
-                Ok(()) => {}
-                Err(vk::Result::TIMEOUT) => {
-                    return Err(Error::Timeout {
-                        call: "vkWaitForFences",
-                        millis: FENCE_TIMEOUT_NS / 1_000_000,
-                    })
-                }
-                Err(e) => return Err(map_oom_lost("vkWaitForFences")(e)),
-            }
-            self.device
-                .reset_fences(&[fence])
-                .map_err(map_oom("vkResetFences"))
+    /// Waits for the transfer in flight, if any; it stays pending when the
+    /// wait fails.
+    fn settle_transfer(&self, t: &mut Transfer) -> Result<()> {
+        if let Some(since) = t.pending {
+            self.wait(t.fence, "transfer (staging copy)", since)?;
+            t.pending = None;
         }
+        Ok(())
+    }
+
+    /// Submits command buffers in one batch, signalling `fence`.
+    pub(crate) fn submit_many(&self, cmds: &[vk::CommandBuffer], fence: vk::Fence) -> Result<()> {
+        self.check_lost("vkQueueSubmit")?;
+        let submit = vk::SubmitInfo::default().command_buffers(cmds);
+        let queue = self.queue();
+        // SAFETY: the fence is unsignalled and the command buffers are
+        // executable and not pending (callers settle before resubmitting).
+        let r = unsafe { self.device.queue_submit(*queue, &[submit], fence) };
+        r.map_err(|e| self.latch(map_oom_lost("vkQueueSubmit")(e)))
+    }
+
+    /// Waits for `fence` (submitted at `since`) at most the policy's fence
+    /// timeout, then resets it. A timeout names `what` and the time waited.
+    pub(crate) fn wait(&self, fence: vk::Fence, what: &str, since: Instant) -> Result<()> {
+        self.check_lost("vkWaitForFences")?;
+        let limit = self.policy.submit.fence_timeout;
+        let nanos = u64::try_from(limit.as_nanos()).unwrap_or(u64::MAX);
+        // SAFETY: the fence belongs to this device.
+        let r = unsafe { self.device.wait_for_fences(&[fence], true, nanos) };
+        match r {
+            Ok(()) => {}
+            Err(vk::Result::TIMEOUT) => {
+                return Err(Error::Timeout {
+                    what: what.to_string(),
+                    call: "vkWaitForFences",
+                    millis: since.elapsed().as_millis() as u64,
+                    limit_ms: limit.as_millis() as u64,
+                })
+            }
+            Err(e) => return Err(self.latch(map_oom_lost("vkWaitForFences")(e))),
+        }
+        // SAFETY: the fence has signalled and nothing waits on it.
+        unsafe { self.device.reset_fences(&[fence]) }.map_err(map_oom("vkResetFences"))
+    }
+
+    /// Waits (without a bound) until the device is idle.
+    pub(crate) fn wait_idle(&self) -> Result<()> {
+        // SAFETY: valid device; queue access is externally synchronised by
+        // the queue lock.
+        let _queue = self.queue();
+        let r = unsafe { self.device.device_wait_idle() };
+        r.map_err(|e| self.latch(map_oom_lost("vkDeviceWaitIdle")(e)))
+    }
+
+    fn check_lost(&self, call: &'static str) -> Result<()> {
+        match self.is_lost() {
+            true => Err(Error::DeviceLost { call }),
+            false => Ok(()),
+        }
+    }
+
+    /// Latches a device-lost error.
+    fn latch(&self, e: Error) -> Error {
+        if matches!(e, Error::DeviceLost { .. }) {
+            self.lost.store(true, Ordering::Relaxed);
+        }
+        e
     }
 }
 
@@ -1183,7 +1302,16 @@ impl Drop for Context {
         // other wrapper holds an Arc<Context>, so none is alive. Objects are
         // destroyed children-first, the device before the instance.
         unsafe {
-            let _ = self.device.device_wait_idle();
+            match self.device.device_wait_idle() {
+                Ok(()) | Err(vk::Result::ERROR_DEVICE_LOST) => {}
+                Err(e) => {
+                    // Freeing under running work could crash the driver: leak.
+                    log::error!(
+                        "vkDeviceWaitIdle at context teardown: {e:?}; the device and its memory are leaked"
+                    );
+                    return;
+                }
+            }
             for (_, p) in self
                 .pipelines
                 .get_mut()

@@ -15,11 +15,13 @@ use super::buffer::{Buffer, Tensor};
 use super::context::Context;
 use super::conv::{self, map_oom};
 use super::pipeline::Pipeline;
+use super::policy::BatchPlanner;
 use super::shader::BindingKind;
 use super::Access;
 use crate::error::{Error, Result};
 use ash::vk;
 use std::sync::Arc;
+use std::time::Instant;
 
 /// A buffer range bound to one descriptor of a shader binding (a dispatch
 /// lists them in binding order; an array binding of N takes N in a row).
@@ -165,17 +167,6 @@ impl Graph {
     ) -> Result<&mut Self> {
         let push = bytemuck::bytes_of(push).to_vec();
         self.dispatch_bytes(label, pipeline, bindings, push, dispatch)
-    }
-
-    /// As [`Graph::dispatch`] for a shader without push constants.
-    pub fn dispatch_np(
-        &mut self,
-        label: &str,
-        pipeline: &Arc<Pipeline>,
-        bindings: &[Binding],
-        dispatch: Dispatch,
-    ) -> Result<&mut Self> {
-        self.dispatch_bytes(label, pipeline, bindings, Vec::new(), dispatch)
     }
 
     fn dispatch_bytes(
@@ -456,304 +447,323 @@ impl BarrierPlanner {
     }
 }
 
-/// A recorded graph. Submit it any number of times; between submits only
-/// buffer contents (inputs, parameter buffers) change.
+/// One submission of a run: a batch of consecutive nodes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BatchStat {
+    /// The nodes it ran (indices into the graph's node list).
+    pub nodes: std::ops::Range<usize>,
+    /// GPU time from its first node's start to its last node's end
+    /// (timestamps); `None` on a device without timestamps.
+    pub gpu_ns: Option<f64>,
+    /// Host time from the submit to the fence.
+    pub wall_ns: f64,
+}
+
+/// The batch in flight.
+#[derive(Clone, Copy, Debug)]
+struct InFlight {
+    start: usize,
+    end: usize,
+    since: Instant,
+}
+
+/// A recorded graph. Run it any number of times; between runs only buffer
+/// contents (inputs, parameter buffers) change.
+///
+/// Each node is recorded into a command buffer of its own, so a run is
+/// submitted as consecutive batches of nodes, each predicted to stay within
+/// the context's [`crate::vk::SubmitPolicy`] budget (planned from the node
+/// times measured so far, `vk::policy::BatchPlanner`). Splitting at node boundaries keeps the
+/// derived barriers valid: a barrier orders against all earlier work in
+/// submission order, whichever command buffer it came from.
 pub struct CompiledGraph {
     ctx: Arc<Context>,
     name: String,
     pool: vk::CommandPool,
-    cmd: vk::CommandBuffer,
+    /// One per node (one for an empty graph).
+    cmds: Vec<vk::CommandBuffer>,
     fence: vk::Fence,
     desc_pool: vk::DescriptorPool,
+    /// Two timestamps per node: its start and its end.
     query_pool: vk::QueryPool,
     labels: Vec<String>,
     barriers: usize,
-    pending: bool,
+    /// The submitted batch whose fence has not been seen signalled.
+    in_flight: Option<InFlight>,
+    /// The kept buffers are marked in use from the start of a run until its
+    /// last batch completes.
+    marked: bool,
+    planner: BatchPlanner,
+    /// GPU time per node of the last complete run.
+    node_ns: Option<Vec<f64>>,
+    batches: Vec<BatchStat>,
     /// Everything the recording references, kept alive until the graph is dropped.
     _keep_buffers: Vec<Arc<Buffer>>,
     _keep_pipelines: Vec<Arc<Pipeline>>,
 }
 
+/// What a node's command buffer records around the node itself.
+struct Frame {
+    first: bool,
+    last: bool,
+    query: Option<u32>,
+}
+
 impl CompiledGraph {
     fn record(ctx: &Arc<Context>, graph: Graph) -> Result<CompiledGraph> {
-        let device = &ctx.device;
         let mut g = CompiledGraph {
             ctx: ctx.clone(),
             name: graph.name.clone(),
             pool: vk::CommandPool::null(),
-            cmd: vk::CommandBuffer::null(),
+            cmds: Vec::new(),
             fence: vk::Fence::null(),
             desc_pool: vk::DescriptorPool::null(),
             query_pool: vk::QueryPool::null(),
             labels: graph.nodes.iter().map(|n| n.label.clone()).collect(),
             barriers: 0,
-            pending: false,
+            in_flight: None,
+            marked: false,
+            planner: BatchPlanner::new(node_classes(&graph.nodes)),
+            node_ns: None,
+            batches: Vec::new(),
             _keep_buffers: Vec::new(),
             _keep_pipelines: Vec::new(),
         };
+        // Drop destroys whatever was created, also on the error paths below.
+        g.create_objects(&graph)?;
+        let mut planner = BarrierPlanner::default();
+        let n = graph.nodes.len();
+        for i in 0..g.cmds.len() {
+            let frame = Frame {
+                first: i == 0,
+                last: i + 1 == g.cmds.len(),
+                query: (g.query_pool != vk::QueryPool::null()).then_some(2 * i as u32),
+            };
+            let node = graph.nodes.get(i);
+            let barrier = node
+                .map(|nd| planner.before(&node_uses(nd)))
+                .and_then(|b| b.filter(|_| !graph.skip_barriers));
+            g.barriers += usize::from(barrier.is_some());
+            g.record_cmd(g.cmds[i], &frame, barrier.as_ref(), node)?;
+        }
+        debug_assert!(n == 0 || g.cmds.len() == n);
+        g._keep_buffers.sort_by_key(|b| b.raw());
+        g._keep_buffers.dedup_by_key(|b| b.raw());
+        Ok(g)
+    }
+
+    /// The command pool and buffers, fence, descriptor pool and query pool.
+    fn create_objects(&mut self, graph: &Graph) -> Result<()> {
+        let ctx = self.ctx.clone();
+        let device = &ctx.device;
         let name = &graph.name;
-        // SAFETY: all handles are created on `device` and owned by `g`, whose
-        // Drop destroys them (also on the error paths below).
+        let n_cmds = graph.nodes.len().max(1) as u32;
+        // SAFETY: all handles are created on `device` and owned by `self`,
+        // whose Drop destroys them.
         unsafe {
             let pool_info =
                 vk::CommandPoolCreateInfo::default().queue_family_index(ctx.queue_family);
-            g.pool = device
+            self.pool = device
                 .create_command_pool(&pool_info, None)
                 .map_err(map_oom("vkCreateCommandPool"))?;
             ctx.track(1);
-            ctx.name(g.pool, &format!("{name}.pool"));
+            ctx.name(self.pool, &format!("{name}.pool"));
             let alloc = vk::CommandBufferAllocateInfo::default()
-                .command_pool(g.pool)
-                .command_buffer_count(1)
+                .command_pool(self.pool)
+                .command_buffer_count(n_cmds)
                 .level(vk::CommandBufferLevel::PRIMARY);
-            g.cmd = device
+            self.cmds = device
                 .allocate_command_buffers(&alloc)
-                .map_err(map_oom("vkAllocateCommandBuffers"))?[0];
-            ctx.name(g.cmd, &format!("{name}.cmd"));
-            g.fence = device
+                .map_err(map_oom("vkAllocateCommandBuffers"))?;
+            for (i, c) in self.cmds.iter().enumerate() {
+                let label = graph.nodes.get(i).map_or("empty", |n| n.label.as_str());
+                ctx.name(*c, &format!("{name}.cmd.{i}.{label}"));
+            }
+            self.fence = device
                 .create_fence(&vk::FenceCreateInfo::default(), None)
                 .map_err(map_oom("vkCreateFence"))?;
             ctx.track(1);
-            ctx.name(g.fence, &format!("{name}.fence"));
-
-            let n_sets = graph
-                .nodes
-                .iter()
-                .filter(|n| matches!(n.kind, NodeKind::Dispatch { .. }))
-                .count() as u32;
-            // Descriptors of each kind over all dispatches.
-            let (mut n_storage, mut n_uniform) = (0u32, 0u32);
-            for n in &graph.nodes {
-                if let NodeKind::Dispatch { pipeline, .. } = &n.kind {
-                    for b in &pipeline.reflection().bindings {
-                        match b.kind {
-                            BindingKind::Storage => n_storage += b.count,
-                            BindingKind::Uniform => n_uniform += b.count,
-                        }
-                    }
-                }
-            }
-            if n_sets > 0 {
-                let sizes = [
-                    vk::DescriptorPoolSize {
-                        ty: vk::DescriptorType::STORAGE_BUFFER,
-                        descriptor_count: n_storage.max(1),
-                    },
-                    vk::DescriptorPoolSize {
-                        ty: vk::DescriptorType::UNIFORM_BUFFER,
-                        descriptor_count: n_uniform.max(1),
-                    },
-                ];
-                let info = vk::DescriptorPoolCreateInfo::default()
-                    .max_sets(n_sets)
-                    .pool_sizes(&sizes);
-                g.desc_pool = device
-                    .create_descriptor_pool(&info, None)
-                    .map_err(map_oom("vkCreateDescriptorPool"))?;
-                ctx.track(1);
-                ctx.name(g.desc_pool, &format!("{name}.descriptors"));
-            }
-            if ctx.timestamps() {
+            ctx.name(self.fence, &format!("{name}.fence"));
+            self.desc_pool = create_descriptor_pool(&ctx, graph)?;
+            if ctx.timestamps() && !graph.nodes.is_empty() {
                 let info = vk::QueryPoolCreateInfo::default()
                     .query_type(vk::QueryType::TIMESTAMP)
-                    .query_count(graph.nodes.len() as u32 + 1);
-                g.query_pool = device
+                    .query_count(2 * graph.nodes.len() as u32);
+                self.query_pool = device
                     .create_query_pool(&info, None)
                     .map_err(map_oom("vkCreateQueryPool"))?;
                 ctx.track(1);
-                ctx.name(g.query_pool, &format!("{name}.timestamps"));
+                ctx.name(self.query_pool, &format!("{name}.timestamps"));
             }
+        }
+        Ok(())
+    }
 
-            let cmd = g.cmd;
+    /// Records one node's command buffer: its timestamps, the barrier the
+    /// planner derived before it, the node, and for the first and last node
+    /// the full barriers against the work before and after the graph.
+    fn record_cmd(
+        &mut self,
+        cmd: vk::CommandBuffer,
+        frame: &Frame,
+        barrier: Option<&PlannedBarrier>,
+        node: Option<&Node>,
+    ) -> Result<()> {
+        let ctx = self.ctx.clone();
+        let device = &ctx.device;
+        // SAFETY: `cmd` was allocated from this graph's pool and is recorded
+        // once, here; every handle recorded is kept alive by `self`.
+        unsafe {
             device
                 .begin_command_buffer(cmd, &vk::CommandBufferBeginInfo::default())
                 .map_err(map_oom("vkBeginCommandBuffer"))?;
-            if g.query_pool != vk::QueryPool::null() {
-                device.cmd_reset_query_pool(cmd, g.query_pool, 0, graph.nodes.len() as u32 + 1);
+            if let Some(q) = frame.query {
+                device.cmd_reset_query_pool(cmd, self.query_pool, q, 2);
             }
-            // Order against whatever ran before on the queue (earlier submits
-            // of this graph, uploads): submission order alone is no dependency.
-            let full = vk::MemoryBarrier::default()
-                .src_access_mask(vk::AccessFlags::MEMORY_WRITE)
-                .dst_access_mask(vk::AccessFlags::MEMORY_READ | vk::AccessFlags::MEMORY_WRITE);
-            device.cmd_pipeline_barrier(
-                cmd,
-                vk::PipelineStageFlags::ALL_COMMANDS,
-                vk::PipelineStageFlags::ALL_COMMANDS,
-                vk::DependencyFlags::empty(),
-                &[full],
-                &[],
-                &[],
-            );
-            if g.query_pool != vk::QueryPool::null() {
-                device.cmd_write_timestamp(
-                    cmd,
-                    vk::PipelineStageFlags::BOTTOM_OF_PIPE,
-                    g.query_pool,
-                    0,
-                );
+            if frame.first {
+                // Order against whatever ran before on the queue (earlier
+                // runs of this graph, uploads): submission order alone is no
+                // dependency.
+                full_barrier(device, cmd, vk::PipelineStageFlags::ALL_COMMANDS, false);
             }
-
-            let mut planner = BarrierPlanner::default();
-            for (ni, node) in graph.nodes.iter().enumerate() {
-                let uses = node_uses(node);
-                let planned = planner.before(&uses).filter(|_| !graph.skip_barriers);
-                if let Some(b) = planned {
-                    let bufs: Vec<vk::BufferMemoryBarrier> = b
-                        .buffers
-                        .iter()
-                        .map(|(buf, off, size, src, dst)| {
-                            vk::BufferMemoryBarrier::default()
-                                .buffer(*buf)
-                                .offset(*off)
-                                .size(*size)
-                                .src_access_mask(*src)
-                                .dst_access_mask(*dst)
-                                .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-                                .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-                        })
-                        .collect();
-                    device.cmd_pipeline_barrier(
-                        cmd,
-                        b.src_stage,
-                        b.dst_stage,
-                        vk::DependencyFlags::empty(),
-                        &[],
-                        &bufs,
-                        &[],
-                    );
-                    g.barriers += 1;
-                }
-                let label =
-                    std::ffi::CString::new(node.label.replace('\0', " ")).unwrap_or_default();
-                if let Some(d) = ctx.debug_device() {
-                    let l = vk::DebugUtilsLabelEXT::default().label_name(&label);
-                    d.cmd_begin_debug_utils_label(cmd, &l);
-                }
-                match &node.kind {
-                    NodeKind::Dispatch {
-                        pipeline,
-                        bindings,
-                        push,
-                        dispatch,
-                    } => {
-                        let layouts = [pipeline.set_layout];
-                        let info = vk::DescriptorSetAllocateInfo::default()
-                            .descriptor_pool(g.desc_pool)
-                            .set_layouts(&layouts);
-                        let set = device
-                            .allocate_descriptor_sets(&info)
-                            .map_err(map_oom("vkAllocateDescriptorSets"))?[0];
-                        ctx.name(set, &format!("{name}.{}", node.label));
-                        let infos: Vec<vk::DescriptorBufferInfo> = bindings
-                            .iter()
-                            .map(|b| vk::DescriptorBufferInfo {
-                                buffer: b.buffer.raw(),
-                                offset: b.offset,
-                                range: b.bytes(),
-                            })
-                            .collect();
-                        // One write per binding, over its descriptors' run of `infos`.
-                        let mut first = 0;
-                        let mut writes: Vec<vk::WriteDescriptorSet> = Vec::new();
-                        for rb in &pipeline.reflection().bindings {
-                            let run = &infos[first..first + rb.count as usize];
-                            first += rb.count as usize;
-                            writes.push(
-                                vk::WriteDescriptorSet::default()
-                                    .dst_set(set)
-                                    .dst_binding(rb.binding)
-                                    .descriptor_type(conv::descriptor_type(rb.kind))
-                                    .buffer_info(run),
-                            );
-                        }
-                        device.update_descriptor_sets(&writes, &[]);
-                        device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, pipeline.raw);
-                        device.cmd_bind_descriptor_sets(
-                            cmd,
-                            vk::PipelineBindPoint::COMPUTE,
-                            pipeline.layout,
-                            0,
-                            &[set],
-                            &[],
-                        );
-                        if !push.is_empty() {
-                            device.cmd_push_constants(
-                                cmd,
-                                pipeline.layout,
-                                vk::ShaderStageFlags::COMPUTE,
-                                0,
-                                push,
-                            );
-                        }
-                        match dispatch {
-                            Dispatch::Fixed([x, y, z]) => device.cmd_dispatch(cmd, *x, *y, *z),
-                            Dispatch::Indirect { buffer, offset } => {
-                                device.cmd_dispatch_indirect(cmd, buffer.raw(), *offset);
-                                g._keep_buffers.push(buffer.clone());
-                            }
-                        }
-                        g._keep_buffers
-                            .extend(bindings.iter().map(|b| b.buffer.clone()));
-                        g._keep_pipelines.push(pipeline.clone());
-                    }
-                    NodeKind::Fill { target, value } => {
-                        device.cmd_fill_buffer(
-                            cmd,
-                            target.buffer.raw(),
-                            target.offset,
-                            target.bytes(),
-                            *value,
-                        );
-                        g._keep_buffers.push(target.buffer.clone());
-                    }
-                    NodeKind::Copy { src, dst } => {
-                        let region = vk::BufferCopy {
-                            src_offset: src.offset,
-                            dst_offset: dst.offset,
-                            size: src.bytes(),
-                        };
-                        device.cmd_copy_buffer(cmd, src.buffer.raw(), dst.buffer.raw(), &[region]);
-                        g._keep_buffers.push(src.buffer.clone());
-                        g._keep_buffers.push(dst.buffer.clone());
-                    }
-                }
-                if let Some(d) = ctx.debug_device() {
-                    d.cmd_end_debug_utils_label(cmd);
-                }
-                if g.query_pool != vk::QueryPool::null() {
-                    device.cmd_write_timestamp(
-                        cmd,
-                        vk::PipelineStageFlags::BOTTOM_OF_PIPE,
-                        g.query_pool,
-                        ni as u32 + 1,
-                    );
-                }
+            if let Some(q) = frame.query {
+                let stage = vk::PipelineStageFlags::BOTTOM_OF_PIPE;
+                device.cmd_write_timestamp(cmd, stage, self.query_pool, q);
             }
-            // Make every write of the graph available to the host and to the
-            // next submission.
-            device.cmd_pipeline_barrier(
-                cmd,
-                vk::PipelineStageFlags::ALL_COMMANDS,
-                vk::PipelineStageFlags::ALL_COMMANDS | vk::PipelineStageFlags::HOST,
-                vk::DependencyFlags::empty(),
-                &[vk::MemoryBarrier::default()
-                    .src_access_mask(vk::AccessFlags::MEMORY_WRITE)
-                    .dst_access_mask(
-                        vk::AccessFlags::MEMORY_READ
-                            | vk::AccessFlags::MEMORY_WRITE
-                            | vk::AccessFlags::HOST_READ,
-                    )],
-                &[],
-                &[],
-            );
+            if let Some(b) = barrier {
+                record_barrier(device, cmd, b);
+            }
+            if let Some(node) = node {
+                self.record_node(cmd, node)?;
+            }
+            if let Some(q) = frame.query {
+                let stage = vk::PipelineStageFlags::BOTTOM_OF_PIPE;
+                device.cmd_write_timestamp(cmd, stage, self.query_pool, q + 1);
+            }
+            if frame.last {
+                // Make every write of the graph available to the host and to
+                // the next submission.
+                let dst = vk::PipelineStageFlags::ALL_COMMANDS | vk::PipelineStageFlags::HOST;
+                full_barrier(device, cmd, dst, true);
+            }
             device
                 .end_command_buffer(cmd)
                 .map_err(map_oom("vkEndCommandBuffer"))?;
         }
-        g._keep_buffers.sort_by_key(|b| b.raw());
-        g._keep_buffers.dedup_by_key(|b| b.raw());
-        Ok(g)
+        Ok(())
+    }
+
+    /// Records the node itself (between debug labels).
+    fn record_node(&mut self, cmd: vk::CommandBuffer, node: &Node) -> Result<()> {
+        let ctx = self.ctx.clone();
+        let device = &ctx.device;
+        let label = std::ffi::CString::new(node.label.replace('\0', " ")).unwrap_or_default();
+        // SAFETY: recording into a command buffer in the recording state;
+        // every buffer and pipeline recorded is kept in `self`.
+        unsafe {
+            if let Some(d) = ctx.debug_device() {
+                let l = vk::DebugUtilsLabelEXT::default().label_name(&label);
+                d.cmd_begin_debug_utils_label(cmd, &l);
+            }
+            match &node.kind {
+                NodeKind::Dispatch {
+                    pipeline,
+                    bindings,
+                    push,
+                    dispatch,
+                } => {
+                    let set = self.descriptor_set(node, pipeline, bindings)?;
+                    device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, pipeline.raw);
+                    device.cmd_bind_descriptor_sets(
+                        cmd,
+                        vk::PipelineBindPoint::COMPUTE,
+                        pipeline.layout,
+                        0,
+                        &[set],
+                        &[],
+                    );
+                    if !push.is_empty() {
+                        let stages = vk::ShaderStageFlags::COMPUTE;
+                        device.cmd_push_constants(cmd, pipeline.layout, stages, 0, push);
+                    }
+                    match dispatch {
+                        Dispatch::Fixed([x, y, z]) => device.cmd_dispatch(cmd, *x, *y, *z),
+                        Dispatch::Indirect { buffer, offset } => {
+                            device.cmd_dispatch_indirect(cmd, buffer.raw(), *offset);
+                            self._keep_buffers.push(buffer.clone());
+                        }
+                    }
+                    self._keep_buffers
+                        .extend(bindings.iter().map(|b| b.buffer.clone()));
+                    self._keep_pipelines.push(pipeline.clone());
+                }
+                NodeKind::Fill { target, value } => {
+                    let t = target;
+                    device.cmd_fill_buffer(cmd, t.buffer.raw(), t.offset, t.bytes(), *value);
+                    self._keep_buffers.push(target.buffer.clone());
+                }
+                NodeKind::Copy { src, dst } => {
+                    let region = vk::BufferCopy {
+                        src_offset: src.offset,
+                        dst_offset: dst.offset,
+                        size: src.bytes(),
+                    };
+                    device.cmd_copy_buffer(cmd, src.buffer.raw(), dst.buffer.raw(), &[region]);
+                    self._keep_buffers.push(src.buffer.clone());
+                    self._keep_buffers.push(dst.buffer.clone());
+                }
+            }
+            if let Some(d) = ctx.debug_device() {
+                d.cmd_end_debug_utils_label(cmd);
+            }
+        }
+        Ok(())
+    }
+
+    /// Allocates and writes the descriptor set of a dispatch.
+    fn descriptor_set(
+        &self,
+        node: &Node,
+        pipeline: &Pipeline,
+        bindings: &[Binding],
+    ) -> Result<vk::DescriptorSet> {
+        let device = &self.ctx.device;
+        let layouts = [pipeline.set_layout];
+        let info = vk::DescriptorSetAllocateInfo::default()
+            .descriptor_pool(self.desc_pool)
+            .set_layouts(&layouts);
+        // SAFETY: the pool was sized for every dispatch of the graph and the
+        // buffers written are kept alive by the graph.
+        unsafe {
+            let set = device
+                .allocate_descriptor_sets(&info)
+                .map_err(map_oom("vkAllocateDescriptorSets"))?[0];
+            self.ctx.name(set, &format!("{}.{}", self.name, node.label));
+            let infos: Vec<vk::DescriptorBufferInfo> = bindings
+                .iter()
+                .map(|b| vk::DescriptorBufferInfo {
+                    buffer: b.buffer.raw(),
+                    offset: b.offset,
+                    range: b.bytes(),
+                })
+                .collect();
+            // One write per binding, over its descriptors' run of `infos`.
+            let mut first = 0;
+            let mut writes: Vec<vk::WriteDescriptorSet> = Vec::new();
+            for rb in &pipeline.reflection().bindings {
+                let run = &infos[first..first + rb.count as usize];
+                first += rb.count as usize;
+                writes.push(
+                    vk::WriteDescriptorSet::default()
+                        .dst_set(set)
+                        .dst_binding(rb.binding)
+                        .descriptor_type(conv::descriptor_type(rb.kind))
+                        .buffer_info(run),
+                );
+            }
+            device.update_descriptor_sets(&writes, &[]);
+            Ok(set)
+        }
     }
 
     pub fn name(&self) -> &str {
@@ -767,100 +777,321 @@ impl CompiledGraph {
         self.labels.len()
     }
 
-    /// Submits the recording. Waits for a previous submission first, so
-    /// parameter buffers may be rewritten between calls.
-    pub fn submit(&mut self) -> Result<Submission<'_>> {
-        self.wait_pending()?;
-        self.ctx.submit(self.cmd, self.fence)?;
-        self.pending = true;
-        Ok(Submission { graph: Some(self) })
-    }
-
-    /// Submits and waits.
+    /// Runs the graph: submits its nodes as batches within the context's
+    /// submission budget and waits for each. On an error (a timeout, a lost
+    /// device) the batch in flight stays pending: the next run or the
+    /// graph's teardown waits for it first.
     pub fn run(&mut self) -> Result<()> {
-        self.submit()?.wait()
+        self.run_with(&mut |_, _| {})
     }
 
-    fn wait_pending(&mut self) -> Result<()> {
-        if self.pending {
-            self.pending = false;
-            self.ctx.wait(self.fence, &self.name)?;
+    /// As [`CompiledGraph::run`], calling `progress(nodes done, nodes)`
+    /// after each batch.
+    pub fn run_with(&mut self, progress: &mut dyn FnMut(usize, usize)) -> Result<()> {
+        self.settle()?;
+        let policy = self.ctx.submit_policy();
+        let budget_ns = policy.budget.as_nanos() as f64;
+        let n = self.cmds.len();
+        self.batches.clear();
+        self.node_ns = None;
+        self.mark(true);
+        let mut node_ns = vec![0.0; self.labels.len()];
+        let mut start = 0;
+        while start < n {
+            let end = self.planner.next_end(start, budget_ns).clamp(start + 1, n);
+            self.ctx.submit_many(&self.cmds[start..end], self.fence)?;
+            let since = Instant::now();
+            self.in_flight = Some(InFlight { start, end, since });
+            self.settle()?;
+            let wall_ns = since.elapsed().as_nanos() as f64;
+            let stamps = self.raw_stamps(start, end)?;
+            let period = f64::from(self.ctx.info().timestamp_period_ns);
+            let per_node: Vec<f64> = match &stamps {
+                Some(d) => d
+                    .chunks(2)
+                    .map(|p| p[1].saturating_sub(p[0]) as f64 * period)
+                    .collect(),
+                None => vec![wall_ns / (end - start) as f64; end - start],
+            };
+            if !self.labels.is_empty() {
+                node_ns[start..end].copy_from_slice(&per_node);
+            }
+            self.planner.record(start, &per_node);
+            let gpu_ns = stamps.as_ref().and_then(|d| {
+                let (a, b) = (d.first()?, d.last()?);
+                Some(b.saturating_sub(*a) as f64 * period)
+            });
+            self.batches.push(BatchStat {
+                nodes: start..end,
+                gpu_ns,
+                wall_ns,
+            });
+            progress(end.min(self.labels.len()), self.labels.len());
+            start = end;
         }
+        self.mark(false);
+        self.node_ns = Some(node_ns);
         Ok(())
     }
 
-    /// GPU time per node of the last completed submission (None when the
-    /// device has no timestamps or nothing has completed).
-    pub fn timings(&self) -> Result<Option<Vec<NodeTiming>>> {
-        if self.query_pool == vk::QueryPool::null() || self.pending {
+    /// Waits for the batch in flight, if any (bounded by the fence timeout).
+    /// It stays in flight when the wait fails.
+    fn settle(&mut self) -> Result<()> {
+        let Some(f) = self.in_flight else {
+            return Ok(());
+        };
+        let what = format!(
+            "graph `{}`, nodes {}..{} (`{}`…)",
+            self.name,
+            f.start,
+            f.end,
+            self.labels.get(f.start).map_or("", |s| s.as_str())
+        );
+        self.ctx.wait(self.fence, &what, f.since)?;
+        self.in_flight = None;
+        Ok(())
+    }
+
+    /// Waits for a submission left pending by a failed run (a timeout), so
+    /// its buffers may be touched by the host again. A no-op otherwise.
+    pub fn wait(&mut self) -> Result<()> {
+        self.settle()?;
+        self.mark(false);
+        Ok(())
+    }
+
+    /// Marks (or unmarks) every kept buffer as in use by a submission, so a
+    /// host write into a mapped buffer the GPU may still read is an error.
+    fn mark(&mut self, busy: bool) {
+        if self.marked == busy {
+            return;
+        }
+        for b in &self._keep_buffers {
+            b.mark_in_flight(busy);
+        }
+        self.marked = busy;
+    }
+
+    /// Raw timestamps of nodes `start..end` (two per node), if timestamps are on.
+    fn raw_stamps(&self, start: usize, end: usize) -> Result<Option<Vec<u64>>> {
+        if self.query_pool == vk::QueryPool::null() || end > self.labels.len() {
             return Ok(None);
         }
-        let n = self.labels.len() + 1;
-        let mut data = vec![0u64; n];
-        // SAFETY: all queries were written by the completed submission.
+        let mut data = vec![0u64; 2 * (end - start)];
+        // SAFETY: the queries were reset and written by the batch that just
+        // completed (its fence signalled).
         let r = unsafe {
             self.ctx.device.get_query_pool_results(
                 self.query_pool,
-                0,
+                2 * start as u32,
                 &mut data,
                 vk::QueryResultFlags::TYPE_64,
             )
         };
         match r {
-            Ok(()) => {}
-            Err(vk::Result::NOT_READY) => return Ok(None),
-            Err(e) => return Err(map_oom("vkGetQueryPoolResults")(e)),
+            Ok(()) => Ok(Some(data)),
+            Err(vk::Result::NOT_READY) => Ok(None),
+            Err(e) => Err(map_oom("vkGetQueryPoolResults")(e)),
         }
-        let period = f64::from(self.ctx.info().timestamp_period_ns);
-        Ok(Some(
+    }
+
+    /// The submissions of the last run, in order.
+    pub fn batches(&self) -> &[BatchStat] {
+        &self.batches
+    }
+
+    /// GPU time per node of the last complete run (None when the device has
+    /// no timestamps or no run has completed).
+    pub fn timings(&self) -> Result<Option<Vec<NodeTiming>>> {
+        if self.query_pool == vk::QueryPool::null() {
+            return Ok(None);
+        }
+        Ok(self.node_ns.as_ref().map(|ns| {
             self.labels
                 .iter()
-                .enumerate()
-                .map(|(i, l)| NodeTiming {
+                .zip(ns)
+                .map(|(l, &nanos)| NodeTiming {
                     label: l.clone(),
-                    nanos: data[i + 1].saturating_sub(data[i]) as f64 * period,
+                    nanos,
                 })
-                .collect(),
-        ))
+                .collect()
+        }))
     }
-}
 
-/// An in-flight submission; it borrows the graph, so nothing the recording
-/// references can be dropped or resubmitted until the fence has signalled.
-/// Dropping it without `wait` waits.
-pub struct Submission<'g> {
-    graph: Option<&'g mut CompiledGraph>,
-}
-
-impl Submission<'_> {
-    pub fn wait(mut self) -> Result<()> {
-        match self.graph.take() {
-            Some(g) => g.wait_pending(),
-            None => Ok(()),
+    /// Before teardown: waits for the batch in flight; if that fails, waits
+    /// for the whole device. Returns whether the objects may be freed (false
+    /// only when the device could not be made idle and is not lost).
+    fn settle_for_teardown(&mut self) -> bool {
+        if let Err(e) = self.settle() {
+            log::error!("waiting for graph `{}` before teardown: {e}", self.name);
+            if let Err(e) = self.ctx.wait_idle() {
+                if !matches!(e, Error::DeviceLost { .. }) {
+                    log::error!(
+                        "graph `{}`: the device could not be made idle ({e}); its memory is \
+                         leaked rather than freed under a running shader",
+                        self.name
+                    );
+                    return false;
+                }
+            }
         }
+        self.in_flight = None;
+        self.mark(false);
+        true
     }
 }
 
-impl Drop for Submission<'_> {
-    fn drop(&mut self) {
-        if let Some(g) = self.graph.take() {
-            if let Err(e) = g.wait_pending() {
-                log::error!("waiting for graph `{}`: {e}", g.name);
+/// Node classes for the batch planner: one per (pipeline or transfer kind,
+/// label prefix before the first '.'), so a level's convs share a class.
+fn node_classes(nodes: &[Node]) -> Vec<usize> {
+    let mut keys: Vec<(u64, &str)> = Vec::new();
+    let mut classes: Vec<usize> = nodes
+        .iter()
+        .map(|n| {
+            let kind = match &n.kind {
+                NodeKind::Dispatch { pipeline, .. } => {
+                    ash::vk::Handle::as_raw(pipeline.raw).wrapping_add(2)
+                }
+                NodeKind::Fill { .. } => 0,
+                NodeKind::Copy { .. } => 1,
+            };
+            let prefix = n.label.split('.').next().unwrap_or("");
+            let key = (kind, prefix);
+            match keys.iter().position(|k| *k == key) {
+                Some(i) => i,
+                None => {
+                    keys.push(key);
+                    keys.len() - 1
+                }
+            }
+        })
+        .collect();
+    if classes.is_empty() {
+        // An empty graph still records one command buffer.
+        classes.push(0);
+    }
+    classes
+}
+
+/// A descriptor pool sized for every dispatch of `graph` (null when it has none).
+fn create_descriptor_pool(ctx: &Context, graph: &Graph) -> Result<vk::DescriptorPool> {
+    let n_sets = graph
+        .nodes
+        .iter()
+        .filter(|n| matches!(n.kind, NodeKind::Dispatch { .. }))
+        .count() as u32;
+    if n_sets == 0 {
+        return Ok(vk::DescriptorPool::null());
+    }
+    // Descriptors of each kind over all dispatches.
+    let (mut n_storage, mut n_uniform) = (0u32, 0u32);
+    for n in &graph.nodes {
+        if let NodeKind::Dispatch { pipeline, .. } = &n.kind {
+            for b in &pipeline.reflection().bindings {
+                match b.kind {
+                    BindingKind::Storage => n_storage += b.count,
+                    BindingKind::Uniform => n_uniform += b.count,
+                }
             }
         }
     }
+    let sizes = [
+        vk::DescriptorPoolSize {
+            ty: vk::DescriptorType::STORAGE_BUFFER,
+            descriptor_count: n_storage.max(1),
+        },
+        vk::DescriptorPoolSize {
+            ty: vk::DescriptorType::UNIFORM_BUFFER,
+            descriptor_count: n_uniform.max(1),
+        },
+    ];
+    let info = vk::DescriptorPoolCreateInfo::default()
+        .max_sets(n_sets)
+        .pool_sizes(&sizes);
+    // SAFETY: valid device; the caller owns and destroys the pool.
+    let pool = unsafe { ctx.device.create_descriptor_pool(&info, None) }
+        .map_err(map_oom("vkCreateDescriptorPool"))?;
+    ctx.track(1);
+    ctx.name(pool, &format!("{}.descriptors", graph.name));
+    Ok(pool)
+}
+
+/// A full memory barrier from every earlier command to `dst` (with
+/// host-read access when `to_host`).
+///
+/// # Safety
+/// `cmd` must be in the recording state.
+unsafe fn full_barrier(
+    device: &ash::Device,
+    cmd: vk::CommandBuffer,
+    dst: vk::PipelineStageFlags,
+    to_host: bool,
+) {
+    let mut dst_access = vk::AccessFlags::MEMORY_READ | vk::AccessFlags::MEMORY_WRITE;
+    if to_host {
+        dst_access |= vk::AccessFlags::HOST_READ;
+    }
+    let full = vk::MemoryBarrier::default()
+        .src_access_mask(vk::AccessFlags::MEMORY_WRITE)
+        .dst_access_mask(dst_access);
+    // SAFETY: per the function's contract.
+    unsafe {
+        device.cmd_pipeline_barrier(
+            cmd,
+            vk::PipelineStageFlags::ALL_COMMANDS,
+            dst,
+            vk::DependencyFlags::empty(),
+            &[full],
+            &[],
+            &[],
+        )
+    };
+}
+
+/// Records a planned barrier.
+///
+/// # Safety
+/// `cmd` must be in the recording state and the barrier's buffers alive.
+unsafe fn record_barrier(device: &ash::Device, cmd: vk::CommandBuffer, b: &PlannedBarrier) {
+    let bufs: Vec<vk::BufferMemoryBarrier> = b
+        .buffers
+        .iter()
+        .map(|(buf, off, size, src, dst)| {
+            vk::BufferMemoryBarrier::default()
+                .buffer(*buf)
+                .offset(*off)
+                .size(*size)
+                .src_access_mask(*src)
+                .dst_access_mask(*dst)
+                .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+                .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+        })
+        .collect();
+    // SAFETY: per the function's contract.
+    unsafe {
+        device.cmd_pipeline_barrier(
+            cmd,
+            b.src_stage,
+            b.dst_stage,
+            vk::DependencyFlags::empty(),
+            &[],
+            &bufs,
+            &[],
+        )
+    };
 }
 
 impl Drop for CompiledGraph {
     fn drop(&mut self) {
-        if let Err(e) = self.wait_pending() {
-            log::error!("waiting for graph `{}` before teardown: {e}", self.name);
-            // SAFETY: the device must be idle before the recording's objects go.
-            let _ = unsafe { self.ctx.device.device_wait_idle() };
+        if !self.settle_for_teardown() {
+            // Leak: the objects may still be in use by the device.
+            std::mem::forget(std::mem::take(&mut self._keep_buffers));
+            std::mem::forget(std::mem::take(&mut self._keep_pipelines));
+            return;
         }
         let d = &self.ctx.device;
-        // SAFETY: the recording is not pending (waited above); the objects
-        // were created by `record` on this device and are destroyed once.
+        // SAFETY: nothing of the recording is pending (settled above); the
+        // objects were created by `record` on this device and are destroyed once.
         unsafe {
             if self.query_pool != vk::QueryPool::null() {
                 d.destroy_query_pool(self.query_pool, None);

@@ -10,6 +10,7 @@ pub mod context;
 pub(crate) mod conv;
 pub mod graph;
 pub mod pipeline;
+pub mod policy;
 pub mod shader;
 
 pub use buffer::{Blocks, Buffer, BufferUsage, DType, ParamBuffer, Tensor, MAX_BLOCKS};
@@ -17,8 +18,9 @@ pub use context::{
     enumerate_devices, Context, ContextOptions, DeviceInfo, DeviceSelector, Feature,
     MemoryBudgetScope, StorageMode, ValidationLog,
 };
-pub use graph::{Binding, CompiledGraph, Dispatch, Graph, NodeTiming};
+pub use graph::{BatchStat, Binding, CompiledGraph, Dispatch, Graph, NodeTiming};
 pub use pipeline::{Pipeline, PipelineDesc, SpecValue};
+pub use policy::{Choice, KernelOverrides, KernelPolicy, SubmitPolicy};
 pub use shader::{BindingKind, Reflection, ShaderSource};
 
 /// How a graph node uses a buffer; barriers are derived from these.

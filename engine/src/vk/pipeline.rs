@@ -1,6 +1,6 @@
 //! Compute pipelines built from reflected shaders, cached per context.
 
-use super::context::Context;
+use super::context::{Context, DeviceInfo};
 use super::conv::{self, map_oom};
 use super::shader::{BindingKind, Reflection, ShaderSource, SpecType};
 use super::Access;
@@ -118,6 +118,74 @@ impl Pipeline {
     }
 }
 
+/// Checks a shader against the device limits it depends on: descriptors per
+/// stage of each kind, workgroup size and invocations, shared memory and
+/// push constants. A shader over one is [`Error::DeviceLimit`].
+pub(crate) fn check_limits(info: &DeviceInfo, r: &Reflection, label: &str) -> Result<()> {
+    let over = |limit: &'static str, needed: u64, max: u64| Error::DeviceLimit {
+        device: info.name.clone(),
+        what: format!("pipeline `{label}`"),
+        limit,
+        needed,
+        max,
+    };
+    let count = |k: BindingKind| -> u64 {
+        r.bindings
+            .iter()
+            .filter(|b| b.kind == k)
+            .map(|b| u64::from(b.count))
+            .sum()
+    };
+    let checks = [
+        (
+            "maxPerStageDescriptorStorageBuffers",
+            count(BindingKind::Storage),
+            u64::from(info.max_per_stage_storage_buffers),
+        ),
+        (
+            "maxPerStageDescriptorUniformBuffers",
+            count(BindingKind::Uniform),
+            u64::from(info.max_per_stage_uniform_buffers),
+        ),
+        (
+            "maxComputeWorkGroupInvocations",
+            r.workgroup_size.iter().map(|&v| u64::from(v)).product(),
+            u64::from(info.max_workgroup_invocations),
+        ),
+        (
+            "maxComputeSharedMemorySize",
+            u64::from(r.shared_bytes),
+            u64::from(info.max_shared_memory),
+        ),
+        (
+            "maxPushConstantsSize",
+            u64::from(r.push_constant_bytes),
+            u64::from(info.max_push_constants),
+        ),
+    ];
+    for (limit, needed, max) in checks {
+        if needed > max {
+            return Err(over(limit, needed, max));
+        }
+    }
+    for (axis, (&n, &m)) in r
+        .workgroup_size
+        .iter()
+        .zip(&info.max_workgroup_size)
+        .enumerate()
+    {
+        if n > m {
+            let limit = [
+                "maxComputeWorkGroupSize.x",
+                "maxComputeWorkGroupSize.y",
+                "maxComputeWorkGroupSize.z",
+            ][axis];
+            return Err(over(limit, u64::from(n), u64::from(m)));
+        }
+    }
+    Ok(())
+}
+
 fn check_interface(desc: &PipelineDesc<'_>, r: &Reflection, label: &str) -> Result<()> {
     let mismatch = |reason: String| Error::InterfaceMismatch {
         pipeline: label.to_string(),
@@ -198,6 +266,7 @@ impl Context {
             format!("{}[{}]", desc.shader.name, s.join(","))
         };
         check_interface(desc, &reflection, &label)?;
+        check_limits(self.info(), &reflection, &label)?;
         let device = &self.device;
         let bindings: Vec<vk::DescriptorSetLayoutBinding> = reflection
             .bindings

@@ -58,6 +58,9 @@ pub struct Reflection {
     pub push_constant_bytes: u32,
     /// Specialization constants: (constant id, type).
     pub spec_constants: Vec<(u32, SpecType)>,
+    /// Bytes of workgroup (shared) memory the shader declares, for the
+    /// check against maxComputeSharedMemorySize.
+    pub shared_bytes: u32,
 }
 
 impl Reflection {
@@ -105,6 +108,7 @@ impl Reflection {
         };
         let mut bindings = Vec::new();
         let mut push_constant_bytes = 0;
+        let mut shared_bytes = 0u32;
         for (_, var) in module.global_variables.iter() {
             match var.space {
                 naga::AddressSpace::Storage { access } => {
@@ -154,6 +158,9 @@ impl Reflection {
                         var.name.as_deref().unwrap_or("?")
                     )));
                 }
+                naga::AddressSpace::WorkGroup => {
+                    shared_bytes = shared_bytes.saturating_add(layouter[var.ty].size);
+                }
                 naga::AddressSpace::Immediate => {
                     push_constant_bytes = match &module.types[var.ty].inner {
                         naga::TypeInner::Struct { span, .. } => *span,
@@ -195,6 +202,7 @@ impl Reflection {
             bindings,
             push_constant_bytes,
             spec_constants,
+            shared_bytes,
         })
     }
 }

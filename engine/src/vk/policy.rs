@@ -1,0 +1,378 @@
+//! Per-device submission policy: how long one submission may run and how
+//! long the host waits on one fence before it reports a timeout.
+//!
+//! Resolved once per device from its type ([`SubmitPolicy::for_device`]);
+//! [`crate::vk::ContextOptions`] may override either value (the CLI and the
+//! `CVRECON_SUBMIT_BUDGET_MS` / `CVRECON_FENCE_TIMEOUT_MS` switches go
+//! there). A [`crate::vk::CompiledGraph`] runs as consecutive submissions of
+//! node batches, each predicted to stay within the budget (see
+//! `docs/design.md`, "Bounded submissions").
+
+use super::context::{DeviceInfo, Feature};
+use std::time::Duration;
+
+/// Budget of one submission on a GPU. Desktop drivers reset a queue that runs
+/// for about 2 s (Windows TDR) and Android drivers have job watchdogs of a
+/// similar order, so a tenth of that leaves room for a slow frame.
+pub const GPU_SUBMIT_BUDGET: Duration = Duration::from_millis(200);
+/// Budget of one submission on a CPU device (lavapipe). No watchdog kills
+/// it; the budget keeps the progress moving and every submission far from
+/// the fence timeout. The heaviest single node of case-a's level graph
+/// (the fine level's fusion) is the floor a submission cannot go under;
+/// `docs/perf-log.md` has the measurement this value comes from.
+pub const CPU_SUBMIT_BUDGET: Duration = Duration::from_secs(4);
+/// Fence timeout on a GPU: a submission of the budget above that has not
+/// finished after this long is hung.
+pub const GPU_FENCE_TIMEOUT: Duration = Duration::from_secs(20);
+/// Fence timeout on a CPU device, whose one node can take minutes on a
+/// loaded machine.
+pub const CPU_FENCE_TIMEOUT: Duration = Duration::from_secs(600);
+
+/// How a graph's work is cut into submissions, and how long a wait may take.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SubmitPolicy {
+    /// Target GPU time of one submission.
+    pub budget: Duration,
+    /// Longest blocking wait on one submission's fence before
+    /// [`crate::Error::Timeout`].
+    pub fence_timeout: Duration,
+}
+
+impl SubmitPolicy {
+    /// The policy for a device: CPU devices get the larger measured budget
+    /// and timeout, every GPU the watchdog-safe ones.
+    pub fn for_device(info: &DeviceInfo) -> SubmitPolicy {
+        if info.is_cpu() {
+            SubmitPolicy {
+                budget: CPU_SUBMIT_BUDGET,
+                fence_timeout: CPU_FENCE_TIMEOUT,
+            }
+        } else {
+            SubmitPolicy {
+                budget: GPU_SUBMIT_BUDGET,
+                fence_timeout: GPU_FENCE_TIMEOUT,
+            }
+        }
+    }
+
+    /// The device's policy with the caller's overrides applied.
+    pub fn resolve(
+        info: &DeviceInfo,
+        budget: Option<Duration>,
+        fence_timeout: Option<Duration>,
+    ) -> SubmitPolicy {
+        let d = SubmitPolicy::for_device(info);
+        SubmitPolicy {
+            budget: budget.unwrap_or(d.budget).max(Duration::from_micros(1)),
+            fence_timeout: fence_timeout
+                .unwrap_or(d.fence_timeout)
+                .max(Duration::from_micros(1)),
+        }
+    }
+}
+
+/// Kernel switches the caller sets instead of the device plan: the
+/// environment switches and the CLI flags are parsed into this in one place
+/// ([`crate::vk::ContextOptions::from_env`] and the CLI); no op reads the
+/// environment.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct KernelOverrides {
+    /// Dense convs always on the generic kernel (`CVRECON_NO_FAST_CONV`).
+    pub no_fast_conv: bool,
+    /// 3×3 convs direct instead of Winograd (`CVRECON_NO_WINOGRAD`).
+    pub no_winograd: bool,
+    /// Force F(4×4) or F(6×6) Winograd tiles (`CVRECON_WINOGRAD_TILE=4|6`).
+    pub winograd_tile: Option<u32>,
+    /// GEMM weights from storage instead of uniform buffers (`CVRECON_NO_UNIFORM_WEIGHTS`).
+    pub no_uniform_weights: bool,
+    /// One pixel per fast-conv access instead of quads (`CVRECON_NO_CONV_QUADS`).
+    pub no_conv_quads: bool,
+    /// Output channels per workgroup of the generic conv (`CVRECON_CONV_TC`, 1–16; tuning).
+    pub conv_tile_channels: Option<u32>,
+}
+
+/// One decision of the plan and why it was taken (shown by `cvrecon devices`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Choice {
+    pub on: bool,
+    pub why: String,
+}
+
+impl Choice {
+    fn on(why: impl Into<String>) -> Choice {
+        Choice {
+            on: true,
+            why: why.into(),
+        }
+    }
+    fn off(why: impl Into<String>) -> Choice {
+        Choice {
+            on: false,
+            why: why.into(),
+        }
+    }
+}
+
+/// The engine's kernel plan for one device, resolved once from its
+/// features, limits, subgroup properties and driver, with the caller's
+/// [`KernelOverrides`] applied. Every op takes its choices from here
+/// ([`crate::vk::Context::policy`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct KernelPolicy {
+    pub submit: SubmitPolicy,
+    /// conv2d_fast.comp (subgroup-broadcast GEMM) for dense and grouped convs.
+    pub fast_conv: Choice,
+    /// Whether the device can run the fast kernel at all (tests force it
+    /// where the plan switched it off).
+    pub fast_conv_supported: bool,
+    /// Winograd F(m×m, 3×3) for dense 3×3 convs (its GEMM is the fast kernel).
+    pub winograd: Choice,
+    /// A forced Winograd tile (4 or 6); `None`: chosen per image size.
+    pub winograd_tile: Option<u32>,
+    /// The fast kernel's GEMM weights from uniform-buffer blocks.
+    pub uniform_weights: Choice,
+    /// The fast kernel's 64-bit pixel-quad accesses.
+    pub conv_quads: bool,
+    /// Output channels per workgroup of the generic conv, if forced.
+    pub conv_tile_channels: Option<u32>,
+    /// The subgroup size kernels are planned for.
+    pub subgroup_size: u32,
+    /// Most (estimated) FLOPs one dispatch may take: ops that scale with the
+    /// data (sparse convs, the fusion tiles) split larger work into chunks
+    /// of this size, so no single node approaches the submission budget.
+    pub dispatch_flops: f64,
+}
+
+/// The fast conv's workgroup is one subgroup of this many lanes (its tiles
+/// and broadcasts are built for it). It is planned only on devices whose
+/// subgroups have exactly this width: narrower ones cannot run it, and on
+/// wider ones (16–128 lanes on real GPUs) most lanes would idle, so the
+/// generic kernel runs there until a wide-subgroup variant exists.
+pub const FAST_CONV_SUBGROUP: u32 = 8;
+/// Uniform buffers one fast-conv dispatch binds (its `WEIGHTS_UBO` build).
+pub const FAST_CONV_UBOS: u32 = 12;
+
+impl KernelPolicy {
+    /// Resolves the plan for `info` (already clamped by a profile, if any).
+    pub fn resolve(info: &DeviceInfo, submit: SubmitPolicy, o: &KernelOverrides) -> KernelPolicy {
+        let supported = fast_conv_support(info);
+        let fast_conv = match (&supported, o.no_fast_conv) {
+            (Err(why), _) => Choice::off(why.clone()),
+            (Ok(_), true) => Choice::off("switched off (CVRECON_NO_FAST_CONV)"),
+            (Ok(why), false) => Choice::on(why.clone()),
+        };
+        let winograd = match (fast_conv.on, o.no_winograd) {
+            (false, _) => Choice::off("needs the fast conv kernel for its GEMM"),
+            (true, true) => Choice::off("switched off (CVRECON_NO_WINOGRAD)"),
+            (true, false) => Choice::on("3x3 stride-1 convs where it pays"),
+        };
+        let uniform_weights = if !fast_conv.on {
+            Choice::off("needs the fast conv kernel")
+        } else if o.no_uniform_weights {
+            Choice::off("switched off (CVRECON_NO_UNIFORM_WEIGHTS)")
+        } else if info.max_per_stage_uniform_buffers < FAST_CONV_UBOS {
+            Choice::off(format!(
+                "maxPerStageDescriptorUniformBuffers {} < {FAST_CONV_UBOS}",
+                info.max_per_stage_uniform_buffers
+            ))
+        } else {
+            Choice::on("GEMM weights as uniform-buffer blocks")
+        };
+        KernelPolicy {
+            submit,
+            fast_conv,
+            fast_conv_supported: supported.is_ok(),
+            winograd,
+            winograd_tile: o.winograd_tile.filter(|t| matches!(t, 4 | 6)),
+            uniform_weights,
+            conv_quads: !o.no_conv_quads,
+            conv_tile_channels: o.conv_tile_channels.filter(|v| (1..=16).contains(v)),
+            subgroup_size: info.subgroup_size,
+            dispatch_flops: 0.5 * submit.budget.as_secs_f64() * sustained_flops(info),
+        }
+    }
+
+    /// Rows of `flops_per_row` each that fit one dispatch, in whole
+    /// multiples of `granule` (at least one).
+    pub fn rows_per_dispatch(&self, flops_per_row: f64, granule: u32) -> u32 {
+        let g = granule.max(1);
+        let rows = (self.dispatch_flops / flops_per_row.max(1.0)).min(f64::from(u32::MAX));
+        ((rows as u32) / g).max(1).saturating_mul(g)
+    }
+}
+
+/// A conservative estimate of the FLOP/s the data-sized kernels sustain,
+/// used only to size dispatch chunks: lavapipe's sparse conv ran at 3–10
+/// GFLOP/s on 2 shared cores; a mobile GPU's at a few hundred.
+fn sustained_flops(info: &DeviceInfo) -> f64 {
+    if info.is_cpu() {
+        4e9
+    } else {
+        200e9
+    }
+}
+
+/// Whether the device can run the fast conv kernel: why, or why not.
+fn fast_conv_support(info: &DeviceInfo) -> std::result::Result<String, String> {
+    use ash::vk::SubgroupFeatureFlags as Ops;
+    let needed = Ops::BASIC | Ops::BALLOT;
+    if !info.has(Feature::ShaderInt64) {
+        Err("no shaderInt64".into())
+    } else if !info.has(Feature::ShaderSubgroupExtendedTypes) {
+        Err("no shaderSubgroupExtendedTypes (64-bit subgroup broadcasts)".into())
+    } else if info.moltenvk {
+        Err("MoltenVK cannot compile 64-bit subgroup operations".into())
+    } else if !info.has_subgroup_ops(needed) {
+        Err("compute subgroups lack basic + ballot (broadcast) operations".into())
+    } else if info.subgroup_size != FAST_CONV_SUBGROUP {
+        Err(format!(
+            "{}-lane subgroups (the kernel is built for {FAST_CONV_SUBGROUP})",
+            info.subgroup_size
+        ))
+    } else {
+        Ok(format!(
+            "64-bit subgroup broadcasts, {}-lane subgroups",
+            info.subgroup_size
+        ))
+    }
+}
+
+/// Plans the node batches of one run of a graph: a batch takes nodes while
+/// their predicted GPU time stays within the budget (always at least one
+/// node). Pure, so it is tested without a device.
+///
+/// Nodes fall into classes (the graph uses one per pipeline and label
+/// prefix, so the convs of one level share a class). A node's prediction is
+/// its own time in the last run that measured it, else the longest time
+/// measured in its class. A node of a class with no measurement yet is
+/// predicted at the longest time measured so far, and a batch takes at most
+/// one such node: on a first run every new kind of work is measured before
+/// more of it is put in one submission.
+#[derive(Clone, Debug)]
+pub(crate) struct BatchPlanner {
+    /// Per node: its measured GPU time (ns), if any.
+    node_ns: Vec<Option<f64>>,
+    /// Per node: its class.
+    class: Vec<usize>,
+    /// Per class: the longest measured node time (ns).
+    class_ns: Vec<Option<f64>>,
+    /// Longest time measured for any node (ns).
+    max_ns: Option<f64>,
+}
+
+impl BatchPlanner {
+    /// `class[i]` is node i's class (small integers).
+    pub(crate) fn new(class: Vec<usize>) -> BatchPlanner {
+        let n_class = class.iter().copied().max().map_or(0, |m| m + 1);
+        BatchPlanner {
+            node_ns: vec![None; class.len()],
+            class,
+            class_ns: vec![None; n_class],
+            max_ns: None,
+        }
+    }
+
+    /// The end (exclusive) of the batch that starts at node `start`.
+    pub(crate) fn next_end(&self, start: usize, budget_ns: f64) -> usize {
+        let n = self.node_ns.len();
+        let mut sum = 0.0;
+        let mut new_class = false;
+        let mut end = start;
+        while end < n {
+            let known = self.node_ns[end].or(self.class_ns[self.class[end]]);
+            let p = known.or(self.max_ns).unwrap_or(0.0);
+            if end > start && ((known.is_none() && new_class) || sum + p > budget_ns) {
+                break;
+            }
+            new_class |= known.is_none();
+            sum += p;
+            end += 1;
+        }
+        end
+    }
+
+    /// Records the measured GPU times of nodes `start..start + ns.len()`.
+    pub(crate) fn record(&mut self, start: usize, ns: &[f64]) {
+        for (k, &t) in ns.iter().enumerate() {
+            let i = start + k;
+            self.node_ns[i] = Some(t);
+            let c = &mut self.class_ns[self.class[i]];
+            *c = Some(c.map_or(t, |v| v.max(t)));
+            self.max_ns = Some(self.max_ns.map_or(t, |v| v.max(t)));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Runs a whole plan against true node times; returns the batches.
+    fn plan(p: &mut BatchPlanner, truth: &[f64], budget: f64) -> Vec<(usize, usize, f64)> {
+        let mut out = Vec::new();
+        let mut s = 0;
+        while s < truth.len() {
+            let e = p.next_end(s, budget);
+            assert!(e > s && e <= truth.len());
+            p.record(s, &truth[s..e]);
+            out.push((s, e, truth[s..e].iter().sum()));
+            s = e;
+        }
+        out
+    }
+
+    #[test]
+    fn batches_cover_every_node_once_and_respect_the_budget_when_measured() {
+        // 40 nodes: cheap fills (class 0) and heavy convs (class 1) mixed.
+        let truth: Vec<f64> = (0..40)
+            .map(|i| if i % 4 == 3 { 90.0 } else { 1.0 })
+            .collect();
+        let class: Vec<usize> = (0..40).map(|i| usize::from(i % 4 == 3)).collect();
+        let mut p = BatchPlanner::new(class);
+        let first = plan(&mut p, &truth, 200.0);
+        assert_eq!(
+            first.first().map(|b| (b.0, b.1)),
+            Some((0, 1)),
+            "first batch is one node"
+        );
+        assert!(first.iter().all(|b| b.2 <= 200.0), "{first:?}");
+        let covered: usize = first.iter().map(|b| b.1 - b.0).sum();
+        assert_eq!(covered, 40);
+        // Second run: every node is measured, so every batch fits, and each
+        // is as long as the budget allows: the next node would not fit.
+        let second = plan(&mut p, &truth, 200.0);
+        assert!(second.iter().all(|b| b.2 <= 200.0), "{second:?}");
+        for w in second.windows(2) {
+            assert!(w[0].2 + truth[w[1].0] > 200.0, "{w:?}");
+        }
+    }
+
+    #[test]
+    fn a_node_over_the_budget_runs_alone() {
+        let truth = [1.0, 500.0, 1.0, 1.0];
+        let mut p = BatchPlanner::new(vec![0, 1, 0, 0]);
+        plan(&mut p, &truth, 100.0);
+        let second = plan(&mut p, &truth, 100.0);
+        assert!(second.contains(&(1, 2, 500.0)), "{second:?}");
+    }
+
+    #[test]
+    fn a_new_class_is_measured_before_more_of_it_is_batched() {
+        // 8 cheap nodes, then 8 heavy ones of a second class: the first heavy
+        // node shares a batch with no other unmeasured-class node, and its
+        // time then predicts the rest of its class.
+        let truth: Vec<f64> = (0..16).map(|i| if i < 8 { 1.0 } else { 60.0 }).collect();
+        let class: Vec<usize> = (0..16).map(|i| usize::from(i >= 8)).collect();
+        let mut p = BatchPlanner::new(class);
+        let b = plan(&mut p, &truth, 100.0);
+        assert!(b.iter().all(|b| b.2 <= 100.0), "{b:?}");
+        // Node 8 joins the cheap batch before it; every later heavy node runs alone.
+        assert_eq!(b.iter().filter(|b| b.0 >= 9).count(), 7, "{b:?}");
+    }
+
+    #[test]
+    fn an_empty_graph_plans_nothing() {
+        let p = BatchPlanner::new(Vec::new());
+        assert_eq!(p.next_end(0, 1.0), 0);
+    }
+}
