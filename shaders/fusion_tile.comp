@@ -110,6 +110,13 @@ float rsd[RB_MAX];
 // broadcast it: every loaded weight feeds 8 slots. (On lavapipe each memory
 // load and each broadcast costs about as much as 10-30 FMAs; this blocking
 // measured fastest among the variants that compile in seconds.)
+// Every lane's x (lane l into v[l]) with literal lane ids: SPIR-V 1.3
+// (Vulkan 1.1) needs a constant id in OpGroupNonUniformBroadcast.
+#define BCAST8(x, v) v[0] = subgroupBroadcast(x, 0u); v[1] = subgroupBroadcast(x, 1u); \
+    v[2] = subgroupBroadcast(x, 2u); v[3] = subgroupBroadcast(x, 3u);                \
+    v[4] = subgroupBroadcast(x, 4u); v[5] = subgroupBroadcast(x, 5u);                \
+    v[6] = subgroupBroadcast(x, 6u); v[7] = subgroupBroadcast(x, 7u);
+
 #define LINEAR_FN(NAME, IN)                                                      \
 void NAME(uint s) {                                                              \
     uint src = prog[s + 1u];                                                     \
@@ -135,8 +142,10 @@ void NAME(uint s) {                                                             
             uint wr = wo + o * IN + lane;                                        \
             [[unroll]] for (uint i0 = 0u; i0 < IN; i0 += 8u) {                   \
                 float wl = float(wt[wr + i0]);                                   \
+                float wl8[8];                                                    \
+                BCAST8(wl, wl8)                                                  \
                 [[unroll]] for (uint k = 0u; k < 8u; k++) {                      \
-                    float wb = subgroupBroadcast(wl, k);                         \
+                    float wb = wl8[k];                                           \
                     [[unroll]] for (uint j = 0u; j < 8u; j++)                    \
                         a[j] += xa[j][i0 + k] * wb;                              \
                 }                                                                \
@@ -205,7 +214,9 @@ void attention_step(uint nrows, uint nslots) {
                     [[unroll]] for (uint q = 0u; q < 4u; q++) {
                         float qc = R[b * RS + qo + c4 + q];
                         float kc = R[kb * RS + ko + c4 + q];
-                        [[unroll]] for (uint l = 0u; l < 8u; l++) sc[l] += qc * subgroupBroadcast(kc, l);
+                        float kc8[8];
+                        BCAST8(kc, kc8)
+                        [[unroll]] for (uint l = 0u; l < 8u; l++) sc[l] += qc * kc8[l];
                     }
                 }
                 [[unroll]] for (uint l = 0u; l < 8u; l++) {
@@ -234,7 +245,9 @@ void attention_step(uint nrows, uint nslots) {
                     [[unroll]] for (uint q = 0u; q < 4u; q++) {
                         float vc = R[kb * RS + vo + c4 + q];
                         float a = 0.0;
-                        [[unroll]] for (uint l = 0u; l < 8u; l++) a += pw[l] * subgroupBroadcast(vc, l);
+                        float vc8[8];
+                        BCAST8(vc, vc8)
+                        [[unroll]] for (uint l = 0u; l < 8u; l++) a += pw[l] * vc8[l];
                         R[b * RS + OFF_X + c4 + q] += a;
                     }
                 }

@@ -6,7 +6,7 @@ mod parity;
 mod reconstruct;
 
 use clap::{Parser, Subcommand};
-use cvrecon_engine::vk::{enumerate_devices, Context, ContextOptions, DeviceInfo, SubmitPolicy};
+use cvrecon_engine::vk::{enumerate_devices, Choice, Context, ContextOptions, DeviceInfo, DevicePlan};
 use std::process::ExitCode;
 
 #[derive(Parser)]
@@ -33,6 +33,10 @@ struct Cli {
     /// (default: the device policy; overrides CVRECON_FENCE_TIMEOUT_MS).
     #[arg(long, global = true, value_name = "MS", value_parser = positive_ms)]
     fence_timeout_ms: Option<f64>,
+    /// Clamp the device to a profile (android-baseline, no-subgroups,
+    /// desktop); overrides CVRECON_PROFILE.
+    #[arg(long, global = true, value_name = "NAME")]
+    profile: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -131,24 +135,67 @@ fn device_json(d: &DeviceInfo) -> serde_json::Value {
         "max_push_constants": d.max_push_constants,
         "timestamps": d.timestamps,
         "timestamp_period_ns": d.timestamp_period_ns,
-        "submit_policy": {
-            "budget_ms": SubmitPolicy::for_device(d).budget.as_secs_f64() * 1e3,
-            "fence_timeout_ms": SubmitPolicy::for_device(d).fence_timeout.as_secs_f64() * 1e3,
-        },
+        "subgroup_ops": format!("{:?}", d.subgroup_ops),
+        "max_per_stage_storage_buffers": d.max_per_stage_storage_buffers,
+        "max_per_stage_uniform_buffers": d.max_per_stage_uniform_buffers,
     })
 }
 
-fn devices(json: bool) -> Result<(), cvrecon_engine::Error> {
+/// The engine's plan for a device, as JSON.
+fn plan_json(p: &DevicePlan) -> serde_json::Value {
+    let k = &p.policy;
+    let choice = |c: &Choice| serde_json::json!({ "on": c.on, "why": c.why });
+    serde_json::json!({
+        "dense_conv_kernel": if k.fast_conv.on { "conv2d_fast (8-lane subgroup GEMM)" } else { "conv2d (shared-memory tiles)" },
+        "fast_conv": choice(&k.fast_conv),
+        "winograd": choice(&k.winograd),
+        "winograd_tiles": match k.winograd_tile { Some(t) => format!("F({t}x{t}) forced"), None => "F(4x4) / F(6x6) by image size".into() },
+        "gemm_weights": if k.uniform_weights.on { "uniform-buffer blocks" } else { "storage buffers" },
+        "uniform_weights": choice(&k.uniform_weights),
+        "sparse_conv_kernel": "sparse_conv (implicit GEMM, 64 lanes x TM rows)",
+        "broadcasts_64bit": k.fast_conv.on,
+        "conv_quads": k.conv_quads,
+        "storage": format!("{:?}", p.storage),
+        "notes": p.notes,
+        "binding_limit_bytes": p.info.max_storage_buffer_range,
+        "subgroup_size": k.subgroup_size,
+        "dispatch_gflop": k.dispatch_flops / 1e9,
+        "submit_budget_ms": k.submit.budget.as_secs_f64() * 1e3,
+        "fence_timeout_ms": k.submit.fence_timeout.as_secs_f64() * 1e3,
+        "api_version": format!("{}.{}", p.info.api_version.0, p.info.api_version.1),
+        "max_workgroup_invocations": p.info.max_workgroup_invocations,
+        "max_shared_memory": p.info.max_shared_memory,
+    })
+}
+
+fn devices(cli: &Cli, json: bool) -> Result<(), cvrecon_engine::Error> {
     let list = enumerate_devices()?;
+    let opts = options(cli);
+    let plans: Vec<_> = list.iter().map(|d| DevicePlan::new(d, &opts)).collect();
+    if let Some(Err(e)) = plans.iter().find(|p| matches!(p, Err(cvrecon_engine::Error::Invalid { .. }))) {
+        return Err(cvrecon_engine::Error::invalid("--profile", e.to_string()));
+    }
     if json {
-        let v: Vec<_> = list.iter().map(device_json).collect();
+        let v: Vec<_> = list
+            .iter()
+            .zip(&plans)
+            .map(|(d, p)| {
+                let mut j = device_json(d);
+                j["plan"] = match p {
+                    Ok(p) => plan_json(p),
+                    Err(e) => serde_json::json!({ "unusable": e.to_string() }),
+                };
+                j["profile"] = serde_json::json!(opts.profile);
+                j
+            })
+            .collect();
         println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
         return Ok(());
     }
     if list.is_empty() {
         println!("no Vulkan devices (install mesa-vulkan-drivers for lavapipe)");
     }
-    for d in &list {
+    for (d, plan) in list.iter().zip(&plans) {
         println!(
             "#{} {} ({}), Vulkan {}.{}.{}, {}",
             d.index,
@@ -188,17 +235,50 @@ fn devices(json: bool) -> Result<(), cvrecon_engine::Error> {
             d.timestamp_period_ns,
             d.max_push_constants
         );
-        let p = SubmitPolicy::for_device(d);
-        println!(
-            "    submissions: budget {} ms, fence timeout {} s",
-            p.budget.as_millis(),
-            p.fence_timeout.as_secs()
-        );
+        match plan {
+            Ok(p) => print_plan(p, opts.profile.as_deref()),
+            Err(e) => println!("    unusable: {e}"),
+        }
     }
     Ok(())
 }
 
-fn context(cli: &Cli) -> cvrecon_engine::Result<std::sync::Arc<Context>> {
+/// The plan lines of `cvrecon devices`.
+fn print_plan(p: &DevicePlan, profile: Option<&str>) {
+    let k = &p.policy;
+    let on = |c: &Choice| format!("{} ({})", if c.on { "yes" } else { "no" }, c.why);
+    if let Some(name) = profile {
+        println!(
+            "    profile {name}: Vulkan {}.{}, subgroups {} lanes, workgroups <= {} invocations, shared memory {} KiB",
+            p.info.api_version.0,
+            p.info.api_version.1,
+            p.info.subgroup_size,
+            p.info.max_workgroup_invocations,
+            p.info.max_shared_memory / 1024
+        );
+    }
+    println!("    plan: storage {:?}; fast conv {}", p.storage, on(&k.fast_conv));
+    println!(
+        "          winograd {} tiles {}; GEMM weights from uniform blocks {}; conv quads {}",
+        on(&k.winograd),
+        k.winograd_tile.map_or("by image size".into(), |t| format!("F({t}x{t})")),
+        on(&k.uniform_weights),
+        yes(k.conv_quads)
+    );
+    println!(
+        "          sparse conv: implicit GEMM; dispatch chunks of {:.1} GFLOP; submissions of {} ms, fence timeout {} s; descriptors up to {}",
+        k.dispatch_flops / 1e9,
+        k.submit.budget.as_millis(),
+        k.submit.fence_timeout.as_secs(),
+        mib(u64::from(p.info.max_storage_buffer_range))
+    );
+    for n in &p.notes {
+        println!("    note: {n}");
+    }
+}
+
+/// Context options from the environment and the global flags.
+fn options(cli: &Cli) -> ContextOptions {
     let mut o = ContextOptions::from_env();
     if let Some(d) = &cli.device {
         o.device = d.parse().ok();
@@ -210,7 +290,16 @@ fn context(cli: &Cli) -> cvrecon_engine::Result<std::sync::Arc<Context>> {
     let ms = |v: f64| std::time::Duration::from_secs_f64(v / 1e3);
     o.submit_budget = cli.submit_budget_ms.map(ms).or(o.submit_budget);
     o.fence_timeout = cli.fence_timeout_ms.map(ms).or(o.fence_timeout);
-    Context::new(&o)
+    o.profile = cli.profile.clone().or(o.profile);
+    o
+}
+
+fn context(cli: &Cli) -> cvrecon_engine::Result<std::sync::Arc<Context>> {
+    let ctx = Context::new(&options(cli))?;
+    for n in ctx.notes() {
+        eprintln!("note: {n}");
+    }
+    Ok(ctx)
 }
 
 /// Runs `f` on a new context; with the validation layer on, any message it
@@ -237,7 +326,7 @@ fn with_context<T>(
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
-        Command::Devices { json } => devices(*json),
+        Command::Devices { json } => devices(&cli, *json),
         Command::Reconstruct { scene, args } => {
             with_context(&cli, |ctx| reconstruct::run(ctx, scene, args))
         }

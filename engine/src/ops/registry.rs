@@ -1,5 +1,6 @@
 //! The one place that registers shaders. Every shader is compiled at build
-//! time (vk-shader-macros, shaderc built from source) twice: FP16 storage and
+//! time (vk-shader-macros, shaderc built from source; SPIR-V 1.3 for Vulkan
+//! 1.1 devices) twice: FP16 storage and
 //! FP32 storage (`-DSTORAGE_F32`). Debug info is stripped: naga's SPIR-V
 //! front end (used for reflection) rejects `OpLine` between type declarations.
 
@@ -30,8 +31,8 @@ macro_rules! register {
         $(
             pub const $id: OpShader = OpShader {
                 name: stringify!($id),
-                f16: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_2 $(, define: $def "1")*),
-                f32: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_2, define: STORAGE_F32 "1" $(, define: $def "1")*),
+                f16: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_1 $(, define: $def "1")*),
+                f32: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_1, define: STORAGE_F32 "1" $(, define: $def "1")*),
             };
         )*
         /// Every registered shader (used by tests that reflect them all).

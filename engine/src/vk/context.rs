@@ -5,6 +5,7 @@ use super::buffer::RawBuffer;
 use super::conv::{self, map_create, map_oom, map_oom_lost};
 use super::pipeline::{Pipeline, PipelineKey};
 use super::policy::{KernelOverrides, KernelPolicy, SubmitPolicy};
+use super::profile::DeviceProfile;
 use crate::error::{Error, Result};
 use ash::vk;
 use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
@@ -140,6 +141,9 @@ pub struct ContextOptions {
     pub fence_timeout: Option<Duration>,
     /// Kernel switches applied over the device's plan ([`KernelPolicy`]).
     pub kernels: KernelOverrides,
+    /// A device profile to clamp the device to ([`DeviceProfile`] names;
+    /// `CVRECON_PROFILE`).
+    pub profile: Option<String>,
 }
 
 impl ContextOptions {
@@ -171,6 +175,7 @@ impl ContextOptions {
                 .ok()
                 .and_then(|s| s.parse().ok()),
             submit_budget: env_millis("CVRECON_SUBMIT_BUDGET_MS"),
+            profile: std::env::var("CVRECON_PROFILE").ok().filter(|s| !s.is_empty()),
             fence_timeout: env_millis("CVRECON_FENCE_TIMEOUT_MS"),
             ..Default::default()
         };
@@ -240,6 +245,8 @@ pub struct DeviceInfo {
     pub timestamps: bool,
     pub compute_queue_family: Option<u32>,
     rank: u32,
+    /// Extensions a 1.1 device offers for what 1.2 has in core.
+    ext: DeviceExts,
 }
 
 impl DeviceInfo {
@@ -471,30 +478,155 @@ fn destroy_instance(bits: InstanceBits) {
     drop(bits.entry);
 }
 
-fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> DeviceInfo {
-    // SAFETY: `pd` was enumerated from `instance`; the query structs are
-    // default-initialised and chained correctly.
-    unsafe {
-        let props = instance.get_physical_device_properties(pd);
-        let mut subgroup = vk::PhysicalDeviceSubgroupProperties::default();
-        let mut driver = vk::PhysicalDeviceDriverProperties::default();
-        let mut props2 = vk::PhysicalDeviceProperties2::default()
-            .push_next(&mut subgroup)
-            .push_next(&mut driver);
-        let api = props.api_version;
-        let has12 = vk::api_version_major(api) > 1 || vk::api_version_minor(api) >= 2;
-        if has12 {
-            instance.get_physical_device_properties2(pd, &mut props2);
+/// The features the engine enables, as queried (Vulkan 1.2 structs, or on
+/// a 1.1 device the extension structs of the extensions it has).
+#[derive(Clone, Copy, Debug, Default)]
+struct Queried {
+    storage16: bool,
+    float16: bool,
+    int8: bool,
+    storage8: bool,
+    subgroup_ext: bool,
+}
+
+/// Device extensions a Vulkan 1.1 device needs for what 1.2 has in core.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub(crate) struct DeviceExts {
+    float16_int8: bool,
+    storage_8bit: bool,
+    subgroup_extended_types: bool,
+    driver_properties: bool,
+}
+
+impl DeviceExts {
+    /// Which of them `pd` has.
+    ///
+    /// # Safety
+    /// `pd` must come from `instance`.
+    unsafe fn of(instance: &ash::Instance, pd: vk::PhysicalDevice) -> DeviceExts {
+        // SAFETY: per the function's contract.
+        let list = unsafe { instance.enumerate_device_extension_properties(pd) }.unwrap_or_default();
+        let has = |n: &CStr| {
+            list.iter()
+                .any(|e| cstr_field(&e.extension_name) == n.to_string_lossy())
+        };
+        DeviceExts {
+            float16_int8: has(ash::khr::shader_float16_int8::NAME),
+            storage_8bit: has(ash::khr::_8bit_storage::NAME),
+            subgroup_extended_types: has(ash::khr::shader_subgroup_extended_types::NAME),
+            driver_properties: has(ash::khr::driver_properties::NAME),
         }
-        let mut f11 = vk::PhysicalDeviceVulkan11Features::default();
-        let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
+    }
+
+    /// The extension names to enable on a 1.1 device for the features used.
+    fn enabled(&self, info: &DeviceInfo) -> Vec<*const std::ffi::c_char> {
+        let mut v = Vec::new();
+        if self.float16_int8 && (info.shader_float16 || info.shader_int8) {
+            v.push(ash::khr::shader_float16_int8::NAME.as_ptr());
+        }
+        if self.storage_8bit && info.storage_buffer_8bit {
+            v.push(ash::khr::_8bit_storage::NAME.as_ptr());
+        }
+        if self.subgroup_extended_types && info.subgroup_extended_types {
+            v.push(ash::khr::shader_subgroup_extended_types::NAME.as_ptr());
+        }
+        v
+    }
+}
+
+/// Queries the features of a 1.2+ device through the core structs.
+///
+/// # Safety
+/// `pd` must come from `instance`, which supports Vulkan 1.2 on it.
+unsafe fn query_12(instance: &ash::Instance, pd: vk::PhysicalDevice) -> (vk::PhysicalDeviceFeatures, Queried) {
+    let mut f11 = vk::PhysicalDeviceVulkan11Features::default();
+    let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
+    let base = {
         let mut f2 = vk::PhysicalDeviceFeatures2::default()
             .push_next(&mut f11)
             .push_next(&mut f12);
-        if has12 {
-            instance.get_physical_device_features2(pd, &mut f2);
+        // SAFETY: per the function's contract.
+        unsafe { instance.get_physical_device_features2(pd, &mut f2) };
+        f2.features
+    };
+    let q = Queried {
+        storage16: f11.storage_buffer16_bit_access == vk::TRUE,
+        float16: f12.shader_float16 == vk::TRUE,
+        int8: f12.shader_int8 == vk::TRUE,
+        storage8: f12.storage_buffer8_bit_access == vk::TRUE,
+        subgroup_ext: f12.shader_subgroup_extended_types == vk::TRUE,
+    };
+    (base, q)
+}
+
+/// Queries the features of a 1.1 device through the extension structs of
+/// the extensions it has.
+///
+/// # Safety
+/// `pd` must come from `instance`; `ext` must be what it supports.
+unsafe fn query_11(
+    instance: &ash::Instance,
+    pd: vk::PhysicalDevice,
+    ext: DeviceExts,
+) -> (vk::PhysicalDeviceFeatures, Queried) {
+    let mut s16 = vk::PhysicalDevice16BitStorageFeatures::default();
+    let mut f16 = vk::PhysicalDeviceShaderFloat16Int8Features::default();
+    let mut s8 = vk::PhysicalDevice8BitStorageFeatures::default();
+    let mut sg = vk::PhysicalDeviceShaderSubgroupExtendedTypesFeatures::default();
+    let base = {
+        let mut f2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut s16);
+        if ext.float16_int8 {
+            f2 = f2.push_next(&mut f16);
         }
-        let base = f2.features;
+        if ext.storage_8bit {
+            f2 = f2.push_next(&mut s8);
+        }
+        if ext.subgroup_extended_types {
+            f2 = f2.push_next(&mut sg);
+        }
+        // SAFETY: per the function's contract: only supported structs are chained.
+        unsafe { instance.get_physical_device_features2(pd, &mut f2) };
+        f2.features
+    };
+    let q = Queried {
+        storage16: s16.storage_buffer16_bit_access == vk::TRUE,
+        float16: f16.shader_float16 == vk::TRUE,
+        int8: f16.shader_int8 == vk::TRUE,
+        storage8: s8.storage_buffer8_bit_access == vk::TRUE,
+        subgroup_ext: sg.shader_subgroup_extended_types == vk::TRUE,
+    };
+    (base, q)
+}
+
+fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> DeviceInfo {
+    // SAFETY: `pd` was enumerated from `instance`; the query structs are
+    // default-initialised and chained only where the device supports them.
+    unsafe {
+        let props = instance.get_physical_device_properties(pd);
+        let api = props.api_version;
+        let (major, minor) = (vk::api_version_major(api), vk::api_version_minor(api));
+        let has11 = major > 1 || minor >= 1;
+        let has12 = major > 1 || minor >= 2;
+        let ext = if has12 {
+            DeviceExts::default()
+        } else {
+            DeviceExts::of(instance, pd)
+        };
+        let mut subgroup = vk::PhysicalDeviceSubgroupProperties::default();
+        let mut driver = vk::PhysicalDeviceDriverProperties::default();
+        let mut props2 = vk::PhysicalDeviceProperties2::default().push_next(&mut subgroup);
+        if has12 || ext.driver_properties {
+            props2 = props2.push_next(&mut driver);
+        }
+        if has11 {
+            instance.get_physical_device_properties2(pd, &mut props2);
+        }
+        let (base, q) = match (has12, has11) {
+            (true, _) => query_12(instance, pd),
+            (false, true) => query_11(instance, pd, ext),
+            _ => (instance.get_physical_device_features(pd), Queried::default()),
+        };
+
         let mem = instance.get_physical_device_memory_properties(pd);
         let mut device_local = 0;
         let mut host_visible = 0;
@@ -539,12 +671,12 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
             .to_string(),
             device_local_bytes: device_local,
             host_visible_bytes: host_visible,
-            storage_buffer_16bit: has12 && f11.storage_buffer16_bit_access == vk::TRUE,
-            shader_float16: has12 && f12.shader_float16 == vk::TRUE,
-            shader_int8: has12 && f12.shader_int8 == vk::TRUE,
-            storage_buffer_8bit: has12 && f12.storage_buffer8_bit_access == vk::TRUE,
+            storage_buffer_16bit: q.storage16,
+            shader_float16: q.float16,
+            shader_int8: q.int8,
+            storage_buffer_8bit: q.storage8,
             shader_int64: base.shader_int64 == vk::TRUE,
-            subgroup_extended_types: has12 && f12.shader_subgroup_extended_types == vk::TRUE,
+            subgroup_extended_types: q.subgroup_ext,
             subgroup_size: subgroup.subgroup_size,
             subgroup_ops: if subgroup
                 .supported_stages
@@ -569,7 +701,8 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
             timestamp_period_ns: l.timestamp_period,
             timestamps: ts_bits > 0 && l.timestamp_compute_and_graphics == vk::TRUE,
             compute_queue_family: compute,
-            rank: if has12 { rank } else { rank + 100 },
+            rank: if has11 { rank } else { rank + 100 },
+            ext,
         }
     }
 }
@@ -663,6 +796,8 @@ pub struct Context {
     live_objects: AtomicI64,
     info: DeviceInfo,
     storage: StorageMode,
+    /// Fallbacks taken at creation (e.g. FP32 storage for want of FP16).
+    notes: Vec<String>,
     binding_limit: Option<u64>,
     fp16_arith: bool,
     timestamps: bool,
@@ -704,48 +839,26 @@ impl Context {
             Ok(i) => i,
             Err(e) => return Err((Some(bits), e)),
         };
-        let mut info = infos[chosen].clone();
-        for m in &opts.mask {
-            match m {
-                Feature::StorageBuffer16BitAccess => info.storage_buffer_16bit = false,
-                Feature::ShaderFloat16 => info.shader_float16 = false,
-                Feature::ShaderInt8 => info.shader_int8 = false,
-                Feature::StorageBuffer8BitAccess => info.storage_buffer_8bit = false,
-                Feature::ShaderInt64 => info.shader_int64 = false,
-                Feature::ShaderSubgroupExtendedTypes => info.subgroup_extended_types = false,
-                Feature::Timestamps => info.timestamps = false,
-            }
-        }
-        if let Err(e) = check_required(&info, opts) {
-            return Err((Some(bits), e));
-        }
+        let real_api = infos[chosen].api_version;
+        let DevicePlan {
+            info,
+            storage,
+            notes,
+            policy,
+        } = match DevicePlan::new(&infos[chosen], opts) {
+            Ok(p) => p,
+            Err(e) => return Err((Some(bits), e)),
+        };
         let pd = pds[chosen];
         let Some(family) = info.compute_queue_family else {
             return Err((Some(bits), Error::NoComputeQueue { device: info.name }));
         };
-        let prio = [1.0f32];
-        let qinfo = [vk::DeviceQueueCreateInfo::default()
-            .queue_family_index(family)
-            .queue_priorities(&prio)];
-        let mut f11 =
-            vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(true);
-        let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
-            .shader_float16(info.shader_float16)
-            .shader_int8(info.shader_int8)
-            .storage_buffer8_bit_access(info.storage_buffer_8bit)
-            .shader_subgroup_extended_types(info.subgroup_extended_types);
-        let base = vk::PhysicalDeviceFeatures::default().shader_int64(info.shader_int64);
-        let mut f2 = vk::PhysicalDeviceFeatures2::default()
-            .features(base)
-            .push_next(&mut f11)
-            .push_next(&mut f12);
-        let dinfo = vk::DeviceCreateInfo::default()
-            .queue_create_infos(&qinfo)
-            .push_next(&mut f2);
-        // SAFETY: `pd` belongs to this instance; the create info is valid.
-        let device = match unsafe { bits.instance.create_device(pd, &dinfo, None) } {
+        let has12 = real_api >= (1, 2, 0);
+        // SAFETY: `pd` belongs to this instance; the features requested are
+        // ones `describe` found on it (or fewer, after masks and profile).
+        let device = match unsafe { create_device(&bits.instance, pd, &info, family, has12, storage) } {
             Ok(d) => d,
-            Err(e) => return Err((Some(bits), map_create("vkCreateDevice")(e))),
+            Err(e) => return Err((Some(bits), e)),
         };
         // SAFETY: family/index 0 were requested above.
         let queue = unsafe { device.get_device_queue(family, 0) };
@@ -788,8 +901,6 @@ impl Context {
             .unwrap_or_default();
         let fp16_arith = info.shader_float16;
         let timestamps = info.timestamps;
-        let submit = SubmitPolicy::resolve(&info, opts.submit_budget, opts.fence_timeout);
-        let policy = KernelPolicy::resolve(&info, submit, &opts.kernels);
         let mut ctx = Context {
             inst: ManuallyDrop::new(bits),
             debug_device,
@@ -811,7 +922,8 @@ impl Context {
             mem: MemStats::default(),
             live_objects: AtomicI64::new(0),
             info,
-            storage: opts.storage,
+            storage,
+            notes,
             binding_limit: opts.binding_limit,
             fp16_arith,
             timestamps,
@@ -881,6 +993,10 @@ impl Context {
     }
     pub fn storage(&self) -> StorageMode {
         self.storage
+    }
+    /// Fallbacks the context took at creation, one line each.
+    pub fn notes(&self) -> &[String] {
+        &self.notes
     }
     /// The largest range one storage-buffer descriptor may cover: the
     /// device's maxStorageBufferRange, or less when
@@ -1216,6 +1332,128 @@ impl Context {
     }
 }
 
+/// What the engine makes of a device under the options: its view of the
+/// device (masks and profile applied), the storage mode (FP32 where FP16
+/// storage is absent), the notes on fallbacks and the kernel policy. Pure:
+/// `cvrecon devices` prints it for every device without creating one.
+#[derive(Clone, Debug)]
+pub struct DevicePlan {
+    pub info: DeviceInfo,
+    pub storage: StorageMode,
+    pub notes: Vec<String>,
+    pub policy: KernelPolicy,
+}
+
+impl DevicePlan {
+    pub fn new(device: &DeviceInfo, opts: &ContextOptions) -> Result<DevicePlan> {
+        let profile = match opts.profile.as_deref() {
+            None => None,
+            Some(n) => Some(DeviceProfile::by_name(n).ok_or_else(|| {
+                Error::invalid(
+                    "device profile",
+                    format!("unknown profile `{n}`; known: {}", DeviceProfile::names()),
+                )
+            })?),
+        };
+        let mut info = device.clone();
+        for m in &opts.mask {
+            match m {
+                Feature::StorageBuffer16BitAccess => info.storage_buffer_16bit = false,
+                Feature::ShaderFloat16 => info.shader_float16 = false,
+                Feature::ShaderInt8 => info.shader_int8 = false,
+                Feature::StorageBuffer8BitAccess => info.storage_buffer_8bit = false,
+                Feature::ShaderInt64 => info.shader_int64 = false,
+                Feature::ShaderSubgroupExtendedTypes => info.subgroup_extended_types = false,
+                Feature::Timestamps => info.timestamps = false,
+            }
+        }
+        if let Some(p) = &profile {
+            p.clamp(&mut info);
+        }
+        // FP16 storage is optional: without it the engine stores FP32.
+        let mut storage = opts.storage;
+        let mut notes = Vec::new();
+        if storage == StorageMode::F16 && !info.storage_buffer_16bit {
+            storage = StorageMode::F32;
+            notes.push(format!(
+                "`{}` has no storageBuffer16BitAccess{}: FP32 storage instead of FP16",
+                info.name,
+                profile.map_or(String::new(), |p| format!(" under profile `{}`", p.name))
+            ));
+        }
+        check_required(&info, opts)?;
+        let submit = SubmitPolicy::resolve(&info, opts.submit_budget, opts.fence_timeout);
+        let policy = KernelPolicy::resolve(&info, submit, &opts.kernels);
+        Ok(DevicePlan {
+            info,
+            storage,
+            notes,
+            policy,
+        })
+    }
+}
+
+/// Creates the logical device with the features the engine uses: through
+/// the Vulkan 1.1/1.2 core structs on a 1.2+ device, through the extension
+/// structs (and their extensions) on a 1.1 device.
+///
+/// # Safety
+/// `pd` must come from `instance`; `info` must describe it (features only
+/// ever cleared relative to what it reported).
+unsafe fn create_device(
+    instance: &ash::Instance,
+    pd: vk::PhysicalDevice,
+    info: &DeviceInfo,
+    family: u32,
+    has12: bool,
+    storage: StorageMode,
+) -> Result<ash::Device> {
+    let prio = [1.0f32];
+    let qinfo = [vk::DeviceQueueCreateInfo::default()
+        .queue_family_index(family)
+        .queue_priorities(&prio)];
+    let s16 = storage == StorageMode::F16 && info.storage_buffer_16bit;
+    let base = vk::PhysicalDeviceFeatures::default().shader_int64(info.shader_int64);
+    let mut f11 = vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(s16);
+    let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
+        .shader_float16(info.shader_float16)
+        .shader_int8(info.shader_int8)
+        .storage_buffer8_bit_access(info.storage_buffer_8bit)
+        .shader_subgroup_extended_types(info.subgroup_extended_types);
+    let mut e16 = vk::PhysicalDevice16BitStorageFeatures::default().storage_buffer16_bit_access(s16);
+    let mut ef16 = vk::PhysicalDeviceShaderFloat16Int8Features::default()
+        .shader_float16(info.shader_float16)
+        .shader_int8(info.shader_int8);
+    let mut e8 =
+        vk::PhysicalDevice8BitStorageFeatures::default().storage_buffer8_bit_access(info.storage_buffer_8bit);
+    let mut esg = vk::PhysicalDeviceShaderSubgroupExtendedTypesFeatures::default()
+        .shader_subgroup_extended_types(info.subgroup_extended_types);
+    let mut f2 = vk::PhysicalDeviceFeatures2::default().features(base);
+    let exts = if has12 {
+        f2 = f2.push_next(&mut f11).push_next(&mut f12);
+        Vec::new()
+    } else {
+        f2 = f2.push_next(&mut e16);
+        let x = info.ext;
+        if x.float16_int8 {
+            f2 = f2.push_next(&mut ef16);
+        }
+        if x.storage_8bit {
+            f2 = f2.push_next(&mut e8);
+        }
+        if x.subgroup_extended_types {
+            f2 = f2.push_next(&mut esg);
+        }
+        x.enabled(info)
+    };
+    let dinfo = vk::DeviceCreateInfo::default()
+        .queue_create_infos(&qinfo)
+        .enabled_extension_names(&exts)
+        .push_next(&mut f2);
+    // SAFETY: per the function's contract.
+    unsafe { instance.create_device(pd, &dinfo, None) }.map_err(map_create("vkCreateDevice"))
+}
+
 fn choose_device(infos: &[DeviceInfo], opts: &ContextOptions) -> Result<usize> {
     let available = || {
         infos
@@ -1269,10 +1507,10 @@ fn choose_device(infos: &[DeviceInfo], opts: &ContextOptions) -> Result<usize> {
 }
 
 fn check_required(info: &DeviceInfo, opts: &ContextOptions) -> Result<()> {
-    if info.api_version.0 == 1 && info.api_version.1 < 2 {
+    if info.api_version.0 == 1 && info.api_version.1 < 1 {
         return Err(Error::NoDevice {
             reason: format!(
-                "`{}` supports Vulkan {}.{}, the engine needs 1.2",
+                "`{}` supports Vulkan {}.{}, the engine needs 1.1",
                 info.name, info.api_version.0, info.api_version.1
             ),
         });
@@ -1283,9 +1521,7 @@ fn check_required(info: &DeviceInfo, opts: &ContextOptions) -> Result<()> {
         });
     }
     let masked = |f: Feature| opts.mask.contains(&f);
-    let required =
-        std::iter::once(Feature::StorageBuffer16BitAccess).chain(opts.require.iter().copied());
-    for f in required {
+    for f in opts.require.iter().copied() {
         if !info.has(f) || masked(f) {
             return Err(Error::MissingFeature {
                 device: info.name.clone(),

@@ -11,16 +11,18 @@ pub(crate) mod conv;
 pub mod graph;
 pub mod pipeline;
 pub mod policy;
+pub mod profile;
 pub mod shader;
 
 pub use buffer::{Blocks, Buffer, BufferUsage, DType, ParamBuffer, Tensor, MAX_BLOCKS};
 pub use context::{
-    enumerate_devices, Context, ContextOptions, DeviceInfo, DeviceSelector, Feature,
+    enumerate_devices, Context, ContextOptions, DeviceInfo, DevicePlan, DeviceSelector, Feature,
     MemoryBudgetScope, StorageMode, ValidationLog,
 };
 pub use graph::{BatchStat, Binding, CompiledGraph, Dispatch, Graph, NodeTiming};
 pub use pipeline::{Pipeline, PipelineDesc, SpecValue};
 pub use policy::{Choice, KernelOverrides, KernelPolicy, SubmitPolicy};
+pub use profile::DeviceProfile;
 pub use shader::{BindingKind, Reflection, ShaderSource};
 
 /// How a graph node uses a buffer; barriers are derived from these.

@@ -1,0 +1,214 @@
+//! Device profiles: a named clamp on the engine's view of a device (API
+//! version, features, limits, subgroup operations), so that a run on
+//! lavapipe plans and executes within what a class of real devices offers.
+//! Chosen with [`crate::vk::ContextOptions::profile`] (`--profile NAME`,
+//! `CVRECON_PROFILE=NAME`); applied once, before the device is created and
+//! the kernel policy resolved, so everything downstream sees the clamped
+//! device. A profile never raises a value above what the device has.
+
+use super::context::DeviceInfo;
+use ash::vk;
+
+/// Features a profile may take away (`false` = absent under the profile).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ProfileFeatures {
+    pub storage_buffer_16bit: bool,
+    pub shader_float16: bool,
+    pub shader_int8: bool,
+    pub storage_buffer_8bit: bool,
+    pub shader_int64: bool,
+    pub subgroup_extended_types: bool,
+    pub timestamps: bool,
+}
+
+/// Limits of a profile: maxima are clamped down to them, alignments up.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ProfileLimits {
+    pub max_storage_buffer_range: u32,
+    pub max_uniform_buffer_range: u32,
+    pub max_push_constants: u32,
+    pub max_per_stage_storage_buffers: u32,
+    pub max_per_stage_uniform_buffers: u32,
+    pub max_shared_memory: u32,
+    pub max_workgroup_invocations: u32,
+    pub max_workgroup_size: [u32; 3],
+    pub max_workgroup_count: [u32; 3],
+    pub min_storage_buffer_offset_alignment: u64,
+    pub min_uniform_buffer_offset_alignment: u64,
+}
+
+/// What a profile leaves of the device's subgroups.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ProfileSubgroups {
+    /// The device's own.
+    Device,
+    /// Only these operations in compute shaders (size unchanged).
+    Ops(vk::SubgroupFeatureFlags),
+    /// None: subgroups of one lane with basic operations only.
+    None,
+}
+
+/// A named device profile.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DeviceProfile {
+    pub name: &'static str,
+    /// Where the values come from.
+    pub source: &'static str,
+    /// Highest API version reported (major, minor).
+    pub api: (u32, u32),
+    pub features: ProfileFeatures,
+    /// `None`: the device's limits.
+    pub limits: Option<ProfileLimits>,
+    pub subgroups: ProfileSubgroups,
+}
+
+const ALL_FEATURES: ProfileFeatures = ProfileFeatures {
+    storage_buffer_16bit: true,
+    shader_float16: true,
+    shader_int8: true,
+    storage_buffer_8bit: true,
+    shader_int64: true,
+    subgroup_extended_types: true,
+    timestamps: true,
+};
+
+/// The profiles, by name.
+pub const PROFILES: [DeviceProfile; 3] = [
+    // VP_ANDROID_baseline_2022 (Khronos Vulkan-Profiles,
+    // profiles/VP_ANDROID_baseline_2022.json, "Android Vulkan 1.0 baseline
+    // 2022"): its VkPhysicalDeviceLimits. It lists none of the 16-bit or
+    // 8-bit storage, float16/int8, int64 or subgroup-extended-type features.
+    // The profile's API version is 1.0.68; devices that run the engine have
+    // at least Vulkan 1.1 (Android 10 and later require it), whose only
+    // subgroup guarantee is basic operations in compute shaders.
+    DeviceProfile {
+        name: "android-baseline",
+        source: "Khronos Vulkan-Profiles VP_ANDROID_baseline_2022 (limits and features), Vulkan 1.1 core subgroup minimum",
+        api: (1, 1),
+        features: ProfileFeatures {
+            storage_buffer_16bit: false,
+            shader_float16: false,
+            shader_int8: false,
+            storage_buffer_8bit: false,
+            shader_int64: false,
+            subgroup_extended_types: false,
+            timestamps: true,
+        },
+        limits: Some(ProfileLimits {
+            max_storage_buffer_range: 268_435_456,
+            max_uniform_buffer_range: 65_536,
+            max_push_constants: 128,
+            max_per_stage_storage_buffers: 35,
+            max_per_stage_uniform_buffers: 12,
+            max_shared_memory: 32_768,
+            max_workgroup_invocations: 128,
+            max_workgroup_size: [128, 128, 128],
+            max_workgroup_count: [65_535, 65_535, 65_535],
+            min_storage_buffer_offset_alignment: 256,
+            min_uniform_buffer_offset_alignment: 64,
+        }),
+        subgroups: ProfileSubgroups::Ops(vk::SubgroupFeatureFlags::BASIC),
+    },
+    // The device's features and limits, without any subgroup operation.
+    DeviceProfile {
+        name: "no-subgroups",
+        source: "the device, with subgroups reduced to one lane",
+        api: (1, 3),
+        features: ProfileFeatures {
+            subgroup_extended_types: false,
+            ..ALL_FEATURES
+        },
+        limits: None,
+        subgroups: ProfileSubgroups::None,
+    },
+    // VP_LUNARG_desktop_baseline_2022 (Khronos Vulkan-Profiles,
+    // profiles/VP_LUNARG_desktop_baseline_2022.json): its limits. It lists
+    // VK_KHR_16bit_storage and VK_KHR_shader_float16_int8 but no
+    // shaderInt64.
+    DeviceProfile {
+        name: "desktop",
+        source: "Khronos Vulkan-Profiles VP_LUNARG_desktop_baseline_2022 (limits, shaderInt64 absent)",
+        api: (1, 3),
+        features: ProfileFeatures {
+            shader_int64: false,
+            ..ALL_FEATURES
+        },
+        limits: Some(ProfileLimits {
+            max_storage_buffer_range: 1_073_741_824,
+            max_uniform_buffer_range: 65_536,
+            max_push_constants: 128,
+            max_per_stage_storage_buffers: 31,
+            max_per_stage_uniform_buffers: 15,
+            max_shared_memory: 32_768,
+            max_workgroup_invocations: 1024,
+            max_workgroup_size: [1024, 1024, 64],
+            max_workgroup_count: [65_535, 65_535, 65_535],
+            min_storage_buffer_offset_alignment: 64,
+            min_uniform_buffer_offset_alignment: 256,
+        }),
+        subgroups: ProfileSubgroups::Device,
+    },
+];
+
+impl DeviceProfile {
+    /// The profile called `name`.
+    pub fn by_name(name: &str) -> Option<DeviceProfile> {
+        PROFILES.iter().copied().find(|p| p.name == name)
+    }
+
+    /// The names, for error messages.
+    pub fn names() -> String {
+        PROFILES.map(|p| p.name).join(", ")
+    }
+
+    /// Clamps `info` to the profile (never raising a value).
+    pub fn clamp(&self, info: &mut DeviceInfo) {
+        let (maj, min, patch) = info.api_version;
+        if (maj, min) > self.api {
+            info.api_version = (self.api.0, self.api.1, patch);
+        }
+        let f = &self.features;
+        info.storage_buffer_16bit &= f.storage_buffer_16bit;
+        info.shader_float16 &= f.shader_float16;
+        info.shader_int8 &= f.shader_int8;
+        info.storage_buffer_8bit &= f.storage_buffer_8bit;
+        info.shader_int64 &= f.shader_int64;
+        info.subgroup_extended_types &= f.subgroup_extended_types;
+        info.timestamps &= f.timestamps;
+        if let Some(l) = &self.limits {
+            clamp_limits(info, l);
+        }
+        match self.subgroups {
+            ProfileSubgroups::Device => {}
+            ProfileSubgroups::Ops(ops) => info.subgroup_ops &= ops,
+            ProfileSubgroups::None => {
+                info.subgroup_ops = vk::SubgroupFeatureFlags::empty();
+                info.subgroup_size = 1;
+            }
+        }
+    }
+}
+
+fn clamp_limits(info: &mut DeviceInfo, l: &ProfileLimits) {
+    let down = |v: &mut u32, m: u32| *v = (*v).min(m);
+    down(&mut info.max_storage_buffer_range, l.max_storage_buffer_range);
+    down(&mut info.max_uniform_buffer_range, l.max_uniform_buffer_range);
+    down(&mut info.max_push_constants, l.max_push_constants);
+    down(&mut info.max_per_stage_storage_buffers, l.max_per_stage_storage_buffers);
+    down(&mut info.max_per_stage_uniform_buffers, l.max_per_stage_uniform_buffers);
+    down(&mut info.max_shared_memory, l.max_shared_memory);
+    down(&mut info.max_workgroup_invocations, l.max_workgroup_invocations);
+    for a in 0..3 {
+        down(&mut info.max_workgroup_size[a], l.max_workgroup_size[a]);
+        down(&mut info.max_workgroup_count[a], l.max_workgroup_count[a]);
+    }
+    let up = |v: &mut u64, m: u64| *v = (*v).max(m);
+    up(
+        &mut info.min_storage_buffer_offset_alignment,
+        l.min_storage_buffer_offset_alignment,
+    );
+    up(
+        &mut info.min_uniform_buffer_offset_alignment,
+        l.min_uniform_buffer_offset_alignment,
+    );
+}
