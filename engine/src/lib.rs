@@ -7,6 +7,7 @@
 
 pub mod cost_volume;
 pub mod error;
+pub mod eval;
 pub mod fragment;
 pub mod frontend;
 pub mod fusion;
