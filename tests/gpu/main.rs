@@ -7,6 +7,7 @@ mod conv2d;
 mod core;
 mod cost_volume;
 mod dense_ops;
+mod eval;
 mod fragment;
 mod frontend;
 mod fusion;

@@ -227,13 +227,14 @@ fn to_u32(what: &str, v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::invalid(what, format!("{v} does not fit in 32 bits")))
 }
 
-/// A 2D grid of `groups` workgroups (the shaders linearise it).
-fn grid(groups: u64) -> Result<Dispatch> {
+/// A 2D grid of `groups` workgroups (the shaders linearise it: group
+/// (x, y) is number `y · gl_NumWorkGroups.x + x`).
+pub(crate) fn grid(groups: u64) -> Result<Dispatch> {
     let groups = groups.max(1);
     let gy = groups.div_ceil(65535);
     if gy > 65535 {
         return Err(Error::invalid(
-            "marching cubes dispatch",
+            "2D dispatch",
             format!("{groups} workgroups exceed 65535²"),
         ));
     }
@@ -356,38 +357,10 @@ impl MarchingCubes {
                 "the voxel count must be a u32 tensor",
             ));
         }
-        if dims.contains(&0) {
-            return Err(Error::invalid(
-                "marching cubes dims",
-                format!("{dims:?} has a zero extent"),
-            ));
-        }
-        let points: u64 = dims.iter().map(|&d| u64::from(d)).product();
-        if points > self.budget.max_points as u64 {
-            return Err(Error::Budget {
-                what: format!("marching-cubes volume points (dims {dims:?})"),
-                needed: points,
-                budget: self.budget.max_points as u64,
-            });
-        }
-        if !(voxel_size.is_finite() && voxel_size > 0.0) || origin.iter().any(|o| !o.is_finite()) {
-            return Err(Error::invalid(
-                "marching cubes",
-                format!("origin {origin:?} / voxel size {voxel_size} must be finite, size > 0"),
-            ));
-        }
-        let n = points as u32;
+        let points = self.check_volume(dims, origin, voxel_size)?;
         let cap32 = to_u32("marching-cubes voxel capacity", cap)?;
         let [nx, ny, nz] = dims;
-        let vol_bytes = points * 4;
-        let block = self.p.reduce.workgroup_size()[0] * SCAN_ITEMS;
-        let n_blocks = n.div_ceil(block).max(1);
-        let blk_bytes = u64::from(n_blocks) * 16;
-        let max_active = self.budget.max_active() as u32;
-        let max_verts = self.budget.max_vertices as u32;
-        let max_faces = self.budget.max_faces as u32;
-        let vol = Binding::range(self.volume.buffer(), 0, vol_bytes);
-        let code = Binding::range(self.code.buffer(), 0, vol_bytes);
+        let vol = Binding::range(self.volume.buffer(), 0, points * 4);
         let args_at = |i: usize| Binding::whole(&self.args[i]);
         let indirect = |i: usize| Dispatch::Indirect {
             buffer: self.args[i].clone(),
@@ -429,6 +402,86 @@ impl MarchingCubes {
             },
             indirect(0),
         )?;
+        self.record_stages(g, dims, origin, voxel_size)?;
+        self.recorded = Some(Recorded { dims, cap: cap32 });
+        Ok(())
+    }
+
+    /// Records marching cubes on a dense volume the caller wrote into
+    /// [`MarchingCubes::volume`] (f32, `[nx, ny, nz]` with x slowest, NaN
+    /// where undefined) by earlier nodes of `g` (e.g. TSDF fusion). Same
+    /// output as [`MarchingCubes::record`].
+    pub fn record_dense(
+        &mut self,
+        g: &mut Graph,
+        dims: [u32; 3],
+        origin: [f32; 3],
+        voxel_size: f32,
+    ) -> Result<()> {
+        self.check_volume(dims, origin, voxel_size)?;
+        g.fill("mc.zero_status", (&self.status).into(), 0)?;
+        g.fill("mc.zero_lewiner_count", (&self.lewiner_count).into(), 0)?;
+        self.record_stages(g, dims, origin, voxel_size)?;
+        self.recorded = Some(Recorded { dims, cap: 0 });
+        Ok(())
+    }
+
+    /// The dense volume buffer (f32, `max_points` values), for
+    /// [`MarchingCubes::record_dense`].
+    pub fn volume(&self) -> &Tensor {
+        &self.volume
+    }
+
+    /// Checks the dims against the budget and the world mapping.
+    fn check_volume(&self, dims: [u32; 3], origin: [f32; 3], voxel_size: f32) -> Result<u64> {
+        if dims.contains(&0) {
+            return Err(Error::invalid(
+                "marching cubes dims",
+                format!("{dims:?} has a zero extent"),
+            ));
+        }
+        let points: u64 = dims.iter().map(|&d| u64::from(d)).product();
+        if points > self.budget.max_points as u64 {
+            return Err(Error::Budget {
+                what: format!("marching-cubes volume points (dims {dims:?})"),
+                needed: points,
+                budget: self.budget.max_points as u64,
+            });
+        }
+        if !(voxel_size.is_finite() && voxel_size > 0.0) || origin.iter().any(|o| !o.is_finite()) {
+            return Err(Error::invalid(
+                "marching cubes",
+                format!("origin {origin:?} / voxel size {voxel_size} must be finite, size > 0"),
+            ));
+        }
+        Ok(points)
+    }
+
+    /// Classification, scans, compaction and emission on the dense volume.
+    fn record_stages(
+        &mut self,
+        g: &mut Graph,
+        dims: [u32; 3],
+        origin: [f32; 3],
+        voxel_size: f32,
+    ) -> Result<()> {
+        let points: u64 = dims.iter().map(|&d| u64::from(d)).product();
+        let n = points as u32;
+        let [nx, ny, nz] = dims;
+        let vol_bytes = points * 4;
+        let block = self.p.reduce.workgroup_size()[0] * SCAN_ITEMS;
+        let n_blocks = n.div_ceil(block).max(1);
+        let blk_bytes = u64::from(n_blocks) * 16;
+        let max_active = self.budget.max_active() as u32;
+        let max_verts = self.budget.max_vertices as u32;
+        let max_faces = self.budget.max_faces as u32;
+        let vol = Binding::range(self.volume.buffer(), 0, vol_bytes);
+        let code = Binding::range(self.code.buffer(), 0, vol_bytes);
+        let args_at = |i: usize| Binding::whole(&self.args[i]);
+        let indirect = |i: usize| Dispatch::Indirect {
+            buffer: self.args[i].clone(),
+            offset: 0,
+        };
         let wg_classify = self.p.classify[0].workgroup_size()[0];
         let classify_push = ClassifyPush {
             nx,
@@ -589,7 +642,6 @@ impl MarchingCubes {
             },
             indirect(2),
         )?;
-        self.recorded = Some(Recorded { dims, cap: cap32 });
         Ok(())
     }
 

@@ -115,4 +115,5 @@ register! {
     MC_COMPACT => "../shaders/mc_compact.comp";
     MC_EMIT_VERTS => "../shaders/mc_emit_verts.comp";
     MC_EMIT_FACES => "../shaders/mc_emit_faces.comp";
+    DEPTH_RENDER => "../shaders/depth_render.comp";
 }
