@@ -130,3 +130,71 @@ fn depth_render_of_a_plane_is_exact() {
     println!("plane depth: max |z - 1.5| = {max_err:.2e}");
     assert!(max_err < 1e-5, "{max_err}");
 }
+
+#[test]
+fn tsdf_fusion_matches_cpu_twin() {
+    use cvrecon_engine::eval::fuse::{self, FusionGrid, TsdfFusion};
+    use cvrecon_engine::vk::{DType, Tensor};
+    let gpu = Gpu::new();
+    let mut r = rng(23);
+    let (w, h) = (29u32, 23u32);
+    // 10 frames: one full chunk and a padded one; depth a tilted plane with
+    // noise and holes (0) and a few values past max_depth.
+    let frames: Vec<(Camera, Vec<f32>)> = (0..10)
+        .map(|i| {
+            let a = i as f64 * 0.4;
+            let centre = [1.5 * a.cos(), 1.5 * a.sin(), 0.3];
+            let cam = Camera::new(&k_for(w, h, 25.0), &look_at(centre, [0.0; 3]), w, h).unwrap();
+            let depth = (0..w * h)
+                .map(|p| {
+                    let (u, v) = ((p % w) as f32, (p / w) as f32);
+                    match r.random_range(0..20) {
+                        0 => 0.0,
+                        1 => 9.0,
+                        _ => 1.4 + 0.01 * u - 0.004 * v + r.random_range(-0.02f32..0.02),
+                    }
+                })
+                .collect();
+            (cam, depth)
+        })
+        .collect();
+    let grid = FusionGrid {
+        origin: [-0.61, -0.53, -0.37],
+        dims: [13, 17, 11],
+        voxel_size: 0.09,
+        trunc: 0.2,
+        max_depth: 5.0,
+    };
+    let target = Tensor::new(&gpu.ctx, "fused", &[grid.points() as usize + 5], DType::F32).unwrap();
+    let mut f = TsdfFusion::new(&gpu.ctx, grid, w, h, &target).unwrap();
+    let refs: Vec<(Camera, &[f32])> = frames.iter().map(|(c, d)| (*c, d.as_slice())).collect();
+    f.integrate(&refs[..3]).unwrap();
+    f.integrate(&refs[3..]).unwrap();
+    let (t, wt) = f.read().unwrap();
+    let (t_cpu, w_cpu) = fuse::fuse_cpu(&grid, &refs).unwrap();
+    let observed = w_cpu.iter().filter(|v| **v > 0.0).count();
+    assert!(observed > t.len() / 4, "{observed} of {} observed", t.len());
+    let mut off = 0usize;
+    let mut max = 0f64;
+    for i in 0..t.len() {
+        let same_nan = t[i].is_nan() == t_cpu[i].is_nan();
+        let d = if t[i].is_nan() && t_cpu[i].is_nan() {
+            0.0
+        } else {
+            f64::from((t[i] - t_cpu[i]).abs()) + f64::from((wt[i] - w_cpu[i]).abs())
+        };
+        if !same_nan || !(d <= fuse::TOLERANCE) {
+            off += 1;
+        } else {
+            max = max.max(d);
+        }
+    }
+    println!(
+        "tsdf_fuse {:?}: {observed} observed voxels, {off} beyond tolerance, max |d| {max:.2e} elsewhere",
+        grid.dims
+    );
+    assert!(
+        off as f64 <= fuse::TIE_SHARE * t.len() as f64,
+        "{off} voxels differ"
+    );
+}

@@ -116,4 +116,5 @@ register! {
     MC_EMIT_VERTS => "../shaders/mc_emit_verts.comp";
     MC_EMIT_FACES => "../shaders/mc_emit_faces.comp";
     DEPTH_RENDER => "../shaders/depth_render.comp";
+    TSDF_FUSE => "../shaders/tsdf_fuse.comp";
 }
