@@ -198,3 +198,100 @@ fn tsdf_fusion_matches_cpu_twin() {
         "{off} voxels differ"
     );
 }
+
+/// The npm package and version of the Khronos glTF validator.
+const VALIDATOR: &str = "gltf-validator@2.0.0-dev.3.10";
+
+/// Runs the Khronos glTF validator on `glb`: installed on first use with
+/// `npm install --prefix` into a cache folder outside the repository
+/// (`$CVRECON_NPM_CACHE`, else `$CARGO_TARGET_DIR/npm`, else
+/// `$HOME/.cache/cvrecon/npm`). `None` (the caller prints SKIPPED) only when
+/// node or npm is absent; an install or validation failure panics.
+pub fn khronos_validate(glb: &std::path::Path) -> Option<serde_json::Value> {
+    use std::process::Command;
+    let has = |tool: &str| {
+        Command::new(tool)
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if !has("node") || !has("npm") {
+        return None;
+    }
+    let prefix = std::env::var_os("CVRECON_NPM_CACHE")
+        .map(std::path::PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("CARGO_TARGET_DIR").map(|d| std::path::PathBuf::from(d).join("npm"))
+        })
+        .or_else(|| {
+            std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache/cvrecon/npm"))
+        })
+        .expect("a cache folder for the glTF validator (HOME unset)");
+    let module = prefix.join("node_modules/gltf-validator");
+    if !module.join("package.json").is_file() {
+        std::fs::create_dir_all(&prefix).unwrap();
+        let out = Command::new("npm")
+            .args(["install", "--no-audit", "--no-fund", "--prefix"])
+            .arg(&prefix)
+            .arg(VALIDATOR)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "npm install {VALIDATOR} failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let script = "const v = require(process.argv[1]); const fs = require('fs');\
+        v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])))\
+        .then(r => console.log(JSON.stringify(r)), e => { console.error(String(e)); process.exit(2); });";
+    let out = Command::new("node")
+        .arg("-e")
+        .arg(script)
+        .arg(&module)
+        .arg(glb)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "validator: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Some(serde_json::from_slice(&out.stdout).expect("validator JSON report"))
+}
+
+/// Asserts a validator report has no errors and prints its summary.
+pub fn assert_valid_gltf(what: &str, glb: &std::path::Path) {
+    let Some(report) = khronos_validate(glb) else {
+        println!("SKIPPED: {what}: node/npm absent, the Khronos glTF validator cannot run");
+        return;
+    };
+    let issues = &report["issues"];
+    println!(
+        "{what}: Khronos glTF validator: {} errors, {} warnings, {} infos, {} hints; messages {}",
+        issues["numErrors"],
+        issues["numWarnings"],
+        issues["numInfos"],
+        issues["numHints"],
+        issues["messages"]
+    );
+    assert_eq!(issues["numErrors"].as_u64(), Some(0), "{what}: {report}");
+}
+
+#[test]
+fn glb_passes_khronos_validator() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut m = cvrecon_engine::eval::shapes::sphere(1.0, 24);
+    // An isolated vertex (no faces: zero area-weighted normal) must still
+    // give a unit normal.
+    m.vertices.push([2.0, 0.0, 0.0]);
+    let colors: Vec<[u8; 3]> = (0..m.vertices.len())
+        .map(|i| [(i * 7) as u8, 128, 255])
+        .collect();
+    let p = dir.path().join("sphere.glb");
+    cvrecon_engine::mesh::write_glb(&p, &m, Some(&colors)).unwrap();
+    assert_valid_gltf("sphere.glb", &p);
+    let back = cvrecon_engine::mesh::read_glb(&p).unwrap();
+    assert_eq!(back.mesh.faces.len(), m.faces.len());
+    assert_eq!(back.mesh.vertices.len(), m.vertices.len());
+}

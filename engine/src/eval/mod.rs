@@ -9,8 +9,10 @@
 
 pub mod fuse;
 pub mod metrics;
+pub mod protocol;
 pub mod render;
 pub mod shapes;
+pub mod views;
 
 /// How a distance is compared with the F-score threshold: Atlas and its
 /// descendants count `d < t`, TransformerFusion counts `d <= t`.

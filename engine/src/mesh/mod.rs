@@ -104,15 +104,19 @@
 //! TSDF volume (with NaN) as safetensors (`tsdf` f32 `[nx, ny, nz]`, `origin`
 //! f32 `[3]`, `voxel_size` f32 `[1]`), for a `--tsdf` option.
 
+pub mod glb;
 pub mod mc;
 pub mod ply;
 pub mod tables;
 
+pub use glb::{read_glb, write_glb, GlbMesh};
 pub use mc::{
     lewiner_census, marching_cubes_cpu, marching_cubes_volume_cpu, marching_cubes_volume_cpu_with,
     MarchingCubes, MeshBudget, Precision,
 };
-pub use ply::{read_ply, vertex_normals, write_ply, write_tsdf};
+pub use ply::{
+    read_ply, read_ply_data, vertex_normals, write_ply, write_ply_with, write_tsdf, PlyData,
+};
 
 /// A triangle mesh: world-space vertices and vertex-index triangles.
 #[derive(Clone, Debug, Default, PartialEq)]

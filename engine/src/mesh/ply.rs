@@ -92,6 +92,17 @@ pub fn vertex_normals(mesh: &Mesh) -> Vec<[f32; 3]> {
 /// x, y, z (and nx, ny, nz from [`vertex_normals`] if `normals`), `element
 /// face` with `list uchar int vertex_indices`.
 pub fn write_ply(path: impl AsRef<Path>, mesh: &Mesh, normals: bool) -> Result<()> {
+    write_ply_with(path, mesh, normals, None)
+}
+
+/// [`write_ply`] with optional per-vertex colours (`uchar red, green,
+/// blue` after the float properties).
+pub fn write_ply_with(
+    path: impl AsRef<Path>,
+    mesh: &Mesh,
+    normals: bool,
+    colors: Option<&[[u8; 3]]>,
+) -> Result<()> {
     let path = path.as_ref();
     let nv = mesh.vertices.len();
     if nv > i32::MAX as usize {
@@ -110,6 +121,12 @@ pub fn write_ply(path: impl AsRef<Path>, mesh: &Mesh, normals: bool) -> Result<(
             format!("face {f:?} indexes past the {nv} vertices"),
         ));
     }
+    if let Some(c) = colors.filter(|c| c.len() != nv) {
+        return Err(Error::invalid(
+            path.display().to_string(),
+            format!("{} colours for {nv} vertices", c.len()),
+        ));
+    }
     let nrm = if normals {
         Some(vertex_normals(mesh))
     } else {
@@ -122,6 +139,9 @@ pub fn write_ply(path: impl AsRef<Path>, mesh: &Mesh, normals: bool) -> Result<(
     if normals {
         header.push_str("property float nx\nproperty float ny\nproperty float nz\n");
     }
+    if colors.is_some() {
+        header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
+    }
     header.push_str(&format!(
         "element face {}\nproperty list uchar int vertex_indices\nend_header\n",
         mesh.faces.len()
@@ -132,6 +152,9 @@ pub fn write_ply(path: impl AsRef<Path>, mesh: &Mesh, normals: bool) -> Result<(
             w.write_all(bytemuck::cast_slice(v))?;
             if let Some(n) = &nrm {
                 w.write_all(bytemuck::cast_slice(&n[i]))?;
+            }
+            if let Some(c) = colors {
+                w.write_all(&c[i])?;
             }
         }
         for f in &mesh.faces {
@@ -144,11 +167,25 @@ pub fn write_ply(path: impl AsRef<Path>, mesh: &Mesh, normals: bool) -> Result<(
     })
 }
 
-/// Reads a binary little-endian PLY of the layout [`write_ply`] writes
-/// (vertex properties all float, x y z first; faces as a list of 3 int or
-/// uint indices with a uchar count). Returns the mesh and the normals if the
-/// file has nx, ny, nz.
+/// A PLY read back: the mesh, and the normals and colours if it has them.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlyData {
+    pub mesh: Mesh,
+    pub normals: Option<Vec<[f32; 3]>>,
+    pub colors: Option<Vec<[u8; 3]>>,
+}
+
+/// Reads a binary little-endian PLY of the layout [`write_ply`] writes.
+/// Returns the mesh and the normals if the file has nx, ny, nz.
 pub fn read_ply(path: impl AsRef<Path>) -> Result<(Mesh, Option<Vec<[f32; 3]>>)> {
+    let d = read_ply_data(path)?;
+    Ok((d.mesh, d.normals))
+}
+
+/// Reads a binary little-endian PLY: vertex properties float or uchar, x y
+/// z (float) among them, optional float nx ny nz and uchar red green blue;
+/// faces as a list of 3 int or uint indices with a uchar count.
+pub fn read_ply_data(path: impl AsRef<Path>) -> Result<PlyData> {
     let path = path.as_ref();
     let bad = |reason: String| Error::invalid(path.display().to_string(), reason);
     let f = File::open(path).map_err(|e| io_err(path, e))?;
@@ -156,7 +193,9 @@ pub fn read_ply(path: impl AsRef<Path>) -> Result<(Mesh, Option<Vec<[f32; 3]>>)>
     let mut line = String::new();
     let mut nv = 0usize;
     let mut nf = 0usize;
-    let mut props: Vec<String> = Vec::new();
+    // (name, byte offset, is float)
+    let mut props: Vec<(String, usize, bool)> = Vec::new();
+    let mut stride = 0usize;
     let mut element = String::new();
     let mut format_ok = false;
     loop {
@@ -166,7 +205,7 @@ pub fn read_ply(path: impl AsRef<Path>) -> Result<(Mesh, Option<Vec<[f32; 3]>>)>
         }
         let t: Vec<&str> = line.split_whitespace().collect();
         match t.as_slice() {
-            ["ply"] | ["comment", ..] | [] => {}
+            ["ply"] | ["comment", ..] | ["obj_info", ..] | [] => {}
             ["format", "binary_little_endian", "1.0"] => format_ok = true,
             ["format", ..] => return Err(bad(format!("unsupported {}", line.trim()))),
             ["element", name, n] => {
@@ -180,40 +219,58 @@ pub fn read_ply(path: impl AsRef<Path>) -> Result<(Mesh, Option<Vec<[f32; 3]>>)>
                     _ => return Err(bad(format!("unsupported element `{name}`"))),
                 }
             }
-            ["property", "float", name] if element == "vertex" => props.push(name.to_string()),
-            ["property", "list", "uchar", "int" | "uint", _] if element == "face" => {}
+            ["property", ty @ ("float" | "float32" | "uchar" | "uint8"), name]
+                if element == "vertex" =>
+            {
+                let float = ty.starts_with("float");
+                props.push((name.to_string(), stride, float));
+                stride += if float { 4 } else { 1 };
+            }
+            ["property", "list", "uchar" | "uint8", "int" | "uint" | "int32" | "uint32", _]
+                if element == "face" => {}
             ["end_header"] => break,
             _ => return Err(bad(format!("unsupported header line `{}`", line.trim()))),
         }
     }
-    if !format_ok || props.len() < 3 || props[..3] != ["x", "y", "z"] {
-        return Err(bad(
-            "needs binary_little_endian with float x, y, z first".into()
-        ));
-    }
-    let normal_at: HashMap<&str, usize> = props
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (p.as_str(), i))
-        .collect();
-    let nidx = match (
-        normal_at.get("nx"),
-        normal_at.get("ny"),
-        normal_at.get("nz"),
-    ) {
-        (Some(&a), Some(&b), Some(&c)) => Some([a, b, c]),
-        _ => None,
+    let at = |name: &str, float: bool| {
+        props
+            .iter()
+            .find(|p| p.0 == name && p.2 == float)
+            .map(|p| p.1)
     };
-    let np = props.len();
-    let mut buf = vec![0u8; nv * np * 4];
+    let (Some(x), Some(y), Some(z), true) =
+        (at("x", true), at("y", true), at("z", true), format_ok)
+    else {
+        return Err(bad("needs binary_little_endian with float x, y, z".into()));
+    };
+    let all3 =
+        |a: &str, b: &str, c: &str, float: bool| match (at(a, float), at(b, float), at(c, float)) {
+            (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+            _ => None,
+        };
+    let nidx = all3("nx", "ny", "nz", true);
+    let cidx = all3("red", "green", "blue", false);
+    let bytes = nv
+        .checked_mul(stride)
+        .ok_or_else(|| bad(format!("{nv} vertices overflow")))?;
+    let mut buf = vec![0u8; bytes];
     r.read_exact(&mut buf).map_err(|e| io_err(path, e))?;
-    let vals: Vec<f32> = bytemuck::pod_collect_to_vec(&buf);
-    let mut mesh = Mesh::default();
-    let mut normals = nidx.map(|_| Vec::with_capacity(nv));
-    for row in vals.chunks_exact(np) {
-        mesh.vertices.push([row[0], row[1], row[2]]);
-        if let (Some(n), Some(ix)) = (normals.as_mut(), nidx) {
-            n.push(ix.map(|i| row[i]));
+    let f32_at =
+        |row: &[u8], o: usize| f32::from_le_bytes([row[o], row[o + 1], row[o + 2], row[o + 3]]);
+    let mut out = PlyData {
+        normals: nidx.map(|_| Vec::with_capacity(nv)),
+        colors: cidx.map(|_| Vec::with_capacity(nv)),
+        ..Default::default()
+    };
+    for row in buf.chunks_exact(stride.max(1)).take(nv) {
+        out.mesh
+            .vertices
+            .push([f32_at(row, x), f32_at(row, y), f32_at(row, z)]);
+        if let (Some(n), Some(ix)) = (out.normals.as_mut(), nidx) {
+            n.push(ix.map(|o| f32_at(row, o)));
+        }
+        if let (Some(c), Some(ix)) = (out.colors.as_mut(), cidx) {
+            c.push(ix.map(|o| row[o]));
         }
     }
     let mut fb = [0u8; 13];
@@ -230,9 +287,9 @@ pub fn read_ply(path: impl AsRef<Path>) -> Result<(Mesh, Option<Vec<[f32; 3]>>)>
         if f.iter().any(|&i| i < 0 || i as usize >= nv) {
             return Err(bad(format!("face {f:?} indexes past the {nv} vertices")));
         }
-        mesh.faces.push(f.map(|i| i as u32));
+        out.mesh.faces.push(f.map(|i| i as u32));
     }
-    Ok((mesh, normals))
+    Ok(out)
 }
 
 /// Writes the dense TSDF volume as safetensors: `tsdf` f32 `[nx, ny, nz]`
