@@ -2,6 +2,7 @@
 
 mod bench;
 mod common;
+mod eval;
 mod parity;
 mod reconstruct;
 
@@ -43,6 +44,12 @@ enum Command {
         scene: common::SceneArgs,
         #[command(flatten)]
         args: reconstruct::Args,
+    },
+    /// Score a predicted mesh against a GT mesh (Atlas / TransformerFusion
+    /// protocols, 2D depth metrics); see docs/eval.md.
+    Eval {
+        #[command(flatten)]
+        args: eval::Args,
     },
     /// Per-stage latency: GPU timestamps and wall times (median, p90).
     Bench {
@@ -213,6 +220,7 @@ fn main() -> ExitCode {
         Command::Reconstruct { scene, args } => {
             with_context(&cli, |ctx| reconstruct::run(ctx, scene, args))
         }
+        Command::Eval { args } => with_context(&cli, |ctx| eval::run(ctx, args)),
         Command::Bench {
             scene,
             stage,

@@ -59,7 +59,7 @@ pub struct Args {
 }
 
 /// An output file must go into an existing folder and must not be a folder.
-fn check_output_file(flag: &str, p: &Path) -> Result<()> {
+pub(crate) fn check_output_file(flag: &str, p: &Path) -> Result<()> {
     let what = format!("{flag} {}", p.display());
     if p.as_os_str().is_empty() {
         return Err(Error::invalid(what, "empty path"));

@@ -295,3 +295,127 @@ fn glb_passes_khronos_validator() {
     assert_eq!(back.mesh.faces.len(), m.faces.len());
     assert_eq!(back.mesh.vertices.len(), m.vertices.len());
 }
+
+/// The demo room's GT mesh fused from its depth maps (2 cm voxels,
+/// truncation 6 cm), with the scene it came from.
+fn demo_gt(gpu: &Gpu, dir: &std::path::Path) -> (cvrecon_engine::scene::Scene, Mesh, f32) {
+    use cvrecon_engine::eval::fuse::{mesh_from_depth, FusionGrid};
+    use cvrecon_engine::eval::protocol::Views;
+    use cvrecon_engine::eval::views::{depth_bounds, SceneViews};
+    let scene = demo_scene_320x256(dir);
+    let voxel = 0.02;
+    let gt = {
+        let views = SceneViews::new(&scene).unwrap();
+        let (lo, hi) = depth_bounds(&views, 7, 10.0).unwrap();
+        let grid = FusionGrid::around(lo, hi, voxel, 3.0 * voxel, 10.0).unwrap();
+        let t = std::time::Instant::now();
+        let m = mesh_from_depth(&gpu.ctx, grid, views.len(), views.size(), &mut |i| {
+            Ok((views.camera(i)?, views.depth(i)?))
+        })
+        .unwrap();
+        println!(
+            "GT from depth: {} frames into {:?} voxels: {} vertices, {} faces in {:.1} s",
+            views.len(),
+            grid.dims,
+            m.vertices.len(),
+            m.faces.len(),
+            t.elapsed().as_secs_f64()
+        );
+        m
+    };
+    (scene, gt, voxel)
+}
+
+#[test]
+fn demo_room_gt_from_depth_geometry_depth_and_colour() {
+    use cvrecon_engine::eval::color::{vertex_colors, ColorOptions, ColorView};
+    use cvrecon_engine::eval::protocol::evaluate_depth;
+    use cvrecon_engine::eval::views::{color_camera, SceneViews};
+    use cvrecon_tools::demo::geometry::Caster;
+    let gpu = Gpu::new();
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, gt, voxel) = demo_gt(&gpu, dir.path());
+    assert!(gt.faces.len() > 10_000);
+    // Against the analytic room: the exact distance of every vertex to the
+    // nearest surface.
+    let mut d: Vec<f64> = gt
+        .vertices
+        .iter()
+        .map(|v| Caster::clearance(v.map(f64::from)).abs())
+        .collect();
+    d.sort_by(f64::total_cmp);
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    let p99 = d[d.len() * 99 / 100];
+    println!(
+        "GT-from-depth vs analytic room: mean {:.2} mm, median {:.2} mm, p99 {:.2} mm, max {:.2} mm (voxel {} mm)",
+        mean * 1e3,
+        d[d.len() / 2] * 1e3,
+        p99 * 1e3,
+        d[d.len() - 1] * 1e3,
+        voxel * 1e3
+    );
+    assert!(
+        mean < f64::from(voxel) / 4.0 && p99 < f64::from(voxel),
+        "mean {mean}, p99 {p99}"
+    );
+    // 2D: the GT mesh rendered into every frame reproduces the depth maps.
+    let views = SceneViews::new(&scene).unwrap();
+    let all: Vec<usize> = (0..views.frames.len()).collect();
+    let m = evaluate_depth(&gpu.ctx, &gt, &views, &all, 10.0)
+        .unwrap()
+        .unwrap();
+    println!("GT mesh rendered vs GT depth: {m:?}");
+    assert!(
+        m.abs_rel < 0.01 && m.delta[0] > 0.99 && m.complete > 0.95,
+        "{m:?}"
+    );
+    // Colour: blended vertex colours against the demo's own shading of the
+    // surface point each vertex stands for.
+    let images: Vec<Vec<u8>> = (0..scene.len())
+        .map(|f| scene.load_rgb(f).unwrap())
+        .collect();
+    let cviews: Vec<ColorView> = images
+        .iter()
+        .enumerate()
+        .map(|(f, rgb)| ColorView {
+            cam: color_camera(&scene, f).unwrap(),
+            rgb,
+        })
+        .collect();
+    let (colors, unseen) = vertex_colors(&gpu.ctx, &gt, &cviews, &ColorOptions::default()).unwrap();
+    let caster = Caster::new();
+    let (mut sum, mut n) = (0f64, 0usize);
+    for (v, c) in gt.vertices.iter().zip(&colors) {
+        let p = v.map(f64::from);
+        // The first camera whose ray through the vertex hits within 1 cm.
+        let hit = cviews.iter().find_map(|cv| {
+            let e = cv.cam.centre().map(f64::from);
+            let dir = [0, 1, 2].map(|k| p[k] - e[k]);
+            let h = caster.cast(e, dir)?;
+            let off = (0..3)
+                .map(|k| (h.point[k] - p[k]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            (off < 0.01).then_some(h)
+        });
+        if let Some(h) = hit {
+            let want = cvrecon_tools::demo::render::shade(
+                &caster,
+                &h,
+                cvrecon_tools::demo::DEFAULT_SCENE_SEED,
+            );
+            for k in 0..3 {
+                sum += (f64::from(c[k]) - (want[k] * 255.0).round().clamp(0.0, 255.0)).abs();
+            }
+            n += 3;
+        }
+    }
+    let mae = sum / n.max(1) as f64;
+    println!(
+        "vertex colours vs demo shading: MAE {mae:.2}/255 over {} vertices ({unseen} of {} unseen)",
+        n / 3,
+        gt.vertices.len()
+    );
+    assert!(n / 3 > gt.vertices.len() * 9 / 10, "{} compared", n / 3);
+    assert!(mae < 10.0, "{mae}");
+}

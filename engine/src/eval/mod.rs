@@ -7,6 +7,7 @@
 //!   formulas;
 //! * [`shapes`]: analytic meshes for tests.
 
+pub mod color;
 pub mod fuse;
 pub mod metrics;
 pub mod protocol;

@@ -110,3 +110,50 @@ impl Views for SceneViews<'_> {
             .collect())
     }
 }
+
+/// The camera of scene frame `frame` at the scene's image size (for its
+/// colour image).
+pub fn color_camera(scene: &Scene, frame: usize) -> Result<Camera> {
+    let f = scene.frame(frame)?;
+    Camera::new(&scene.intrinsics_f64(), &f.pose, scene.width, scene.height)
+}
+
+/// World-space bounds of the valid depth of every view (every `step`-th
+/// pixel back-projected), for a fusion grid.
+pub fn depth_bounds(
+    views: &dyn Views,
+    step: usize,
+    max_depth: f32,
+) -> Result<([f32; 3], [f32; 3])> {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for i in 0..views.len() {
+        let cam = views.camera(i)?;
+        let d = views.depth(i)?;
+        let m = &cam.world_to_cam;
+        let t = cam.centre();
+        for (p, &z) in d.iter().enumerate().step_by(step.max(1)) {
+            if !(z > 0.0 && z < max_depth) {
+                continue;
+            }
+            let (u, v) = (
+                (p % cam.width as usize) as f32,
+                (p / cam.width as usize) as f32,
+            );
+            let c = [(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z];
+            for k in 0..3 {
+                // world = Rᵀ c + centre
+                let w = m[0][k] * c[0] + m[1][k] * c[1] + m[2][k] * c[2] + t[k];
+                lo[k] = lo[k].min(w);
+                hi[k] = hi[k].max(w);
+            }
+        }
+    }
+    if !(lo[0] <= hi[0]) {
+        return Err(Error::invalid(
+            "GT depth",
+            "no valid depth pixel in any frame",
+        ));
+    }
+    Ok((lo, hi))
+}

@@ -156,7 +156,7 @@ pub fn render_frame(
 }
 
 /// Shaded colour (0..1) of a hit.
-fn shade(caster: &Caster, hit: &super::geometry::Hit, seed: u64) -> [f64; 3] {
+pub fn shade(caster: &Caster, hit: &super::geometry::Hit, seed: u64) -> [f64; 3] {
     let (s, t) = match hit.surface {
         Surface::Room(face) => texture::room_coords(face, hit.point),
         Surface::Furniture { face, .. } => texture::box_coords(face, hit.local),
