@@ -24,6 +24,8 @@ pub struct Row {
     pub rms: f64,
     pub pass: bool,
     pub note: String,
+    /// Expected but not in the golden (not compared, does not fail).
+    pub skipped: bool,
 }
 
 fn row(stage: &str, got: &[f32], want: &[f32]) -> Row {
@@ -37,7 +39,75 @@ fn row(stage: &str, got: &[f32], want: &[f32]) -> Row {
         rms,
         pass: max <= MAX_TOL && mean <= MEAN_TOL,
         note: String::new(),
+        skipped: false,
     }
+}
+
+/// Per-keyframe dense tensors parity expects for keyframes 0 and 1 (the
+/// fixtures' layout; a compact golden may omit any of them beyond kf0).
+const EXPECTED_KF: usize = 2;
+
+/// A `skipped` row: `name` was expected but the golden has neither it nor
+/// its pixel sample.
+fn skipped(name: &str, reason: &str) -> Row {
+    Row {
+        stage: name.into(),
+        max_abs_rel: 0.0,
+        mean_abs_rel: 0.0,
+        rms: 0.0,
+        pass: true,
+        note: format!("skipped: {reason}"),
+        skipped: true,
+    }
+}
+
+/// Whether the golden has `name` in full or as a pixel sample
+/// (`NAME.sample` at the flat pixel indices `NAME.sample_pix`,
+/// fixtures README "Compact goldens").
+fn has_any(golden: &Golden, name: &str) -> bool {
+    golden.has(name)
+        || (golden.has(&format!("{name}.sample")) && golden.has(&format!("{name}.sample_pix")))
+}
+
+/// Compares the engine's `got` (in the golden's layout `[..., h, w]`,
+/// `hw` = h·w) with the golden's `name`: in full, at its pixel sample, or
+/// a skipped row when it has neither.
+fn compare(golden: &Golden, name: &str, got: &[f32], hw: usize) -> Result<Row> {
+    if golden.has(name) {
+        return Ok(row(name, got, &golden.f32(name)?.data));
+    }
+    if !has_any(golden, name) {
+        return Ok(skipped(
+            name,
+            "not in the golden (neither the tensor nor its .sample)",
+        ));
+    }
+    let want = golden.f32(&format!("{name}.sample"))?.data;
+    let pix = golden.int(&format!("{name}.sample_pix"))?.data;
+    let s = pix.len();
+    let lead = got.len() / hw.max(1);
+    if s == 0 || want.len() != lead * s || got.len() != lead * hw {
+        return Err(Error::invalid(
+            format!("golden `{name}.sample`"),
+            format!(
+                "{} values for {lead} × {s} samples of a {} × {hw} tensor",
+                want.len(),
+                lead
+            ),
+        ));
+    }
+    if let Some(p) = pix.iter().find(|&&p| p < 0 || p as usize >= hw) {
+        return Err(Error::invalid(
+            format!("golden `{name}.sample_pix`"),
+            format!("pixel {p} outside 0..{hw}"),
+        ));
+    }
+    let picked: Vec<f32> = (0..lead)
+        .flat_map(|l| pix.iter().map(move |&p| got[l * hw + p as usize]))
+        .collect();
+    let mut r = row(name, &picked, &want);
+    r.note = format!("{s} of {hw} pixels (sample)");
+    Ok(r)
 }
 
 pub fn run(
@@ -71,8 +141,9 @@ pub fn run(
     let mut rows = Vec::new();
 
     // Matching features of the keyframes that the golden stores.
-    let stored: Vec<usize> = (0..keyframes.len())
-        .filter(|i| golden.has(&format!("matching_feats.kf{i}")))
+    let expected = EXPECTED_KF.min(keyframes.len());
+    let stored: Vec<usize> = (0..expected)
+        .filter(|i| has_any(&golden, &format!("matching_feats.kf{i}")))
         .collect();
     if !stored.is_empty() {
         let mut enc = MatchingEncoder::new(ctx, &model, h, w, stored.len())?;
@@ -83,15 +154,16 @@ pub fn run(
         let n = all.len() / stored.len();
         for (slot, &i) in stored.iter().enumerate() {
             let name = format!("matching_feats.kf{i}");
-            rows.push(row(
-                &name,
-                &all[slot * n..(slot + 1) * n],
-                &golden.f32(&name)?.data,
-            ));
+            let got = &all[slot * n..(slot + 1) * n];
+            rows.push(compare(&golden, &name, got, (h / 8) * (w / 8))?);
         }
     }
+    for i in (0..expected).filter(|i| !stored.contains(i)) {
+        rows.push(compare(&golden, &format!("matching_feats.kf{i}"), &[], 1)?);
+    }
     // 2D features of keyframe 0.
-    if golden.has("feats2d.coarse.kf0") {
+    let f2d = |l: Level| format!("feats2d.{}.kf0", l.name());
+    if Level::ALL.into_iter().any(|l| has_any(&golden, &f2d(l))) {
         let mut pyr = FeaturePyramid::new(ctx, &model, h, w)?;
         let f = keyframes[0];
         pyr.run(
@@ -99,16 +171,16 @@ pub fn run(
             &scene.frames[f].pose,
             &scene.intrinsics_f64(),
         )?;
-        for level in Level::ALL {
-            let name = format!("feats2d.{}.kf0", level.name());
-            if golden.has(&name) {
-                rows.push(row(
-                    &name,
-                    &pyr.features(level).read_f32()?,
-                    &golden.f32(&name)?.data,
-                ));
-            }
+        for (level, div) in Level::ALL.into_iter().zip([16, 8, 4]) {
+            let got = pyr.features(level).read_f32()?;
+            rows.push(compare(&golden, &f2d(level), &got, (h / div) * (w / div))?);
         }
+    } else {
+        rows.extend(
+            Level::ALL
+                .into_iter()
+                .map(|l| skipped(&f2d(l), "not in the golden")),
+        );
     }
     cost_volume_and_rccv(ctx, &scene, &model, &golden, &keyframes, &mut rows)?;
     let modes: &[Mode] = match mode {
@@ -116,12 +188,18 @@ pub fn run(
         Mode::Teacher => &[Mode::Teacher],
         Mode::Free => &[Mode::Free],
     };
+    if !golden.has("coarse.logit_pos_bits") {
+        rows.push(skipped(
+            "voxel levels",
+            "the golden has no coarse.logit_pos_bits (no level tensors)",
+        ));
+    }
     for &m in modes {
         levels(
             ctx, &scene, &model, &golden, &keyframes, tiles, m, &mut rows,
         )?;
     }
-    let all_pass = rows.iter().all(|r| r.pass);
+    let all_pass = rows.iter().all(|r| r.pass || r.skipped);
     if json {
         let v = serde_json::json!({ "device": ctx.info().name, "storage": format!("{:?}", ctx.storage()), "rows": rows, "pass": all_pass });
         println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
@@ -138,7 +216,13 @@ pub fn run(
                 r.max_abs_rel,
                 r.mean_abs_rel,
                 r.rms,
-                if r.pass { "pass" } else { "FAIL" },
+                if r.skipped {
+                    "skip"
+                } else if r.pass {
+                    "pass"
+                } else {
+                    "FAIL"
+                },
                 r.note
             );
         }
@@ -162,9 +246,29 @@ fn cost_volume_and_rccv(
     };
     use cvrecon_engine::rccv::RccvStage;
     use cvrecon_engine::vk::{Binding, Graph, Tensor};
-    let kfs: Vec<usize> = (0..keyframes.len())
-        .filter(|i| golden.has(&format!("cost_volume.kf{i}")))
+    let expected = EXPECTED_KF.min(keyframes.len());
+    let kfs: Vec<usize> = (0..expected)
+        .filter(|i| has_any(golden, &format!("cost_volume.kf{i}")))
         .collect();
+    for i in (0..expected).filter(|i| !kfs.contains(i)) {
+        rows.push(compare(golden, &format!("cost_volume.kf{i}"), &[], 1)?);
+    }
+    let rccv_names = |l: Level| {
+        [
+            format!("rccv.{}.ray.kf0", l.name()),
+            format!("rccv.{}.ctx.kf0", l.name()),
+        ]
+    };
+    if !kfs.contains(&0) {
+        for l in Level::ALL {
+            for n in rccv_names(l) {
+                rows.push(skipped(
+                    &n,
+                    "needs the engine's kf0 cost volume, which the golden does not check",
+                ));
+            }
+        }
+    }
     if kfs.is_empty() {
         return Ok(());
     }
@@ -213,8 +317,21 @@ fn cost_volume_and_rccv(
         cv.set_params(&CvParams::from_keyframe(&kp, slots, &depths)?)?;
         cvg.run()?;
         let name = format!("cost_volume.kf{kf}");
-        rows.push(row(&name, &out.read_f32()?, &golden.f32(&name)?.data));
-        if kf != 0 || !golden.has("rccv.coarse.ray.kf0") {
+        rows.push(compare(golden, &name, &out.read_f32()?, ch * cw)?);
+        if kf != 0 {
+            continue;
+        }
+        if !Level::ALL
+            .into_iter()
+            .any(|l| rccv_names(l).iter().any(|n| has_any(golden, n)))
+        {
+            for l in Level::ALL {
+                rows.extend(
+                    rccv_names(l)
+                        .iter()
+                        .map(|n| skipped(n, "not in the golden")),
+                );
+            }
             continue;
         }
         let mut pyr = FeaturePyramid::new(ctx, model, h, w)?;
@@ -233,8 +350,8 @@ fn cost_volume_and_rccv(
             // engine ray [h][w][D] → golden [D, h, w]
             let ray = stage.ray(l).read_f32()?;
             let got: Vec<f32> = (0..d * hw).map(|i| ray[(i % hw) * d + i / hw]).collect();
-            let name = format!("rccv.{}.ray.kf0", l.name());
-            rows.push(row(&name, &got, &golden.f32(&name)?.data));
+            let [ray_name, ctx_name] = rccv_names(l);
+            rows.push(compare(golden, &ray_name, &got, hw)?);
             // engine ctx [D][h][w][C] → golden [C, D, h, w]
             let cx = stage.ctx(l).read_f32()?;
             let got: Vec<f32> = (0..c * d * hw)
@@ -243,8 +360,7 @@ fn cost_volume_and_rccv(
                     cx[r * c + q]
                 })
                 .collect();
-            let name = format!("rccv.{}.ctx.kf0", l.name());
-            rows.push(row(&name, &got, &golden.f32(&name)?.data));
+            rows.push(compare(golden, &ctx_name, &got, hw)?);
         }
     }
     Ok(())
@@ -452,6 +568,7 @@ fn levels(
                         "{differ} of {} sampled voxels in another order; {bad} golden samples off the rebuilt set",
                         idx.len()
                     ),
+                    skipped: false,
                 });
             }
         }
@@ -475,6 +592,7 @@ fn levels(
                 gcoords.len(),
                 100.0 * frac
             ),
+            skipped: false,
         });
         // Logits (full golden for coarse and medium) on the intersection.
         if li < 2 {
@@ -539,6 +657,7 @@ fn levels(
             "signs agree on {agree} of {common} common voxels ({:.3} %)",
             100.0 * share
         ),
+        skipped: false,
     });
     let idx = golden.int("fused.fine.sample_idx")?.data;
     let want_t = golden.f32("fine.sample_tsdf")?.data;
@@ -607,5 +726,6 @@ fn mesh_row(golden: &Golden, mine: &[[f32; 3]], tag: &str) -> Result<Row> {
             mine.len(),
             n_golden
         ),
+        skipped: false,
     })
 }

@@ -7,7 +7,7 @@
 
 use crate::common::{load_model_of, load_scene_or_demo, SceneArgs};
 use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions};
-use cvrecon_engine::mesh::{write_ply, Mesh};
+use cvrecon_engine::mesh::{write_glb, write_ply, write_ply_with, Mesh};
 use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions, Reconstruction};
 use cvrecon_engine::preview::{preview_name, DepthArgmax};
 use cvrecon_engine::sparse_tsdf::SparseTsdf;
@@ -24,9 +24,16 @@ pub const DEMO_TILES: usize = 2;
 /// `reconstruct`'s own options.
 #[derive(clap::Args, Debug, Clone)]
 pub struct Args {
-    /// Output mesh (binary PLY).
+    /// Output mesh: binary PLY, or glTF 2.0 binary when it ends in .glb.
     #[arg(short, long, default_value = "cvrecon.ply")]
     pub output: PathBuf,
+    /// Output format, overriding the extension of --output.
+    #[arg(long, value_enum)]
+    pub format: Option<MeshFormat>,
+    /// Colour the vertices from the keyframes (visible views blended by
+    /// viewing angle): PLY red/green/blue, glTF COLOR_0.
+    #[arg(long)]
+    pub color: bool,
     /// Reconstruct only the first N coarse tiles (3.84 x 3.84 x 1.92 m each).
     #[arg(long)]
     pub tiles: Option<usize>,
@@ -56,6 +63,66 @@ pub struct Args {
     /// tensor before any allocation that would exceed it.
     #[arg(long, value_name = "MIB")]
     pub max_device_memory: Option<u64>,
+}
+
+/// Mesh file formats of --output.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum MeshFormat {
+    Ply,
+    Glb,
+}
+
+impl Args {
+    /// The format of --output: --format, else by extension (.glb), else PLY.
+    pub fn mesh_format(&self) -> MeshFormat {
+        let glb = self
+            .output
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("glb"));
+        self.format.unwrap_or(if glb {
+            MeshFormat::Glb
+        } else {
+            MeshFormat::Ply
+        })
+    }
+}
+
+/// Writes the output mesh in its format, coloured from `keyframes` of
+/// `scene` with --color.
+fn write_output(
+    ctx: &Arc<Context>,
+    scene: &cvrecon_engine::scene::Scene,
+    keyframes: &[usize],
+    mesh: &Mesh,
+    a: &Args,
+) -> Result<()> {
+    use cvrecon_engine::eval::color::{vertex_colors, ColorOptions, ColorView};
+    let colors = if a.color && !mesh.vertices.is_empty() {
+        let images = keyframes
+            .iter()
+            .map(|&f| Ok(scene.load_rgb(f)?))
+            .collect::<Result<Vec<_>>>()?;
+        let mut views = Vec::with_capacity(images.len());
+        for (f, rgb) in keyframes.iter().zip(&images) {
+            views.push(ColorView {
+                cam: cvrecon_engine::eval::views::color_camera(scene, *f)?,
+                rgb,
+            });
+        }
+        let (c, unseen) = vertex_colors(ctx, mesh, &views, &ColorOptions::default())?;
+        println!(
+            "colour: {} keyframes, {unseen} of {} vertices seen by none (grey)",
+            views.len(),
+            mesh.vertices.len()
+        );
+        Some(c)
+    } else {
+        None
+    };
+    match a.mesh_format() {
+        MeshFormat::Ply => write_ply_with(&a.output, mesh, true, colors.as_deref()),
+        MeshFormat::Glb => write_glb(&a.output, mesh, colors.as_deref()),
+    }
 }
 
 /// An output file must go into an existing folder and must not be a folder.
@@ -241,7 +308,7 @@ fn single(
 ) -> Result<()> {
     let rec = reconstruct(ctx, model, scene, opts, progress)?;
     bar.finish_and_clear();
-    write_ply(&a.output, &rec.mesh, true)?;
+    write_output(ctx, scene, &rec.keyframes, &rec.mesh, a)?;
     println!("device: {}", ctx.info().name);
     println!("keyframes: {} {:?}", rec.keyframes.len(), rec.keyframes);
     print_levels(&rec);
@@ -343,7 +410,7 @@ fn fragments(
     let mesh = run.global.mesh(ctx)?;
     let mesh_ms = t.elapsed().as_secs_f64() * 1e3;
     bar.finish_and_clear();
-    write_ply(&a.output, &mesh, true)?;
+    write_output(ctx, scene, &run.keyframes, &mesh, a)?;
     println!("device: {}", ctx.info().name);
     println!(
         "keyframes: {} {:?}; {} fragments (every {} keyframes, window {})",

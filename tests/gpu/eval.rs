@@ -419,3 +419,258 @@ fn demo_room_gt_from_depth_geometry_depth_and_colour() {
     assert!(n / 3 > gt.vertices.len() * 9 / 10, "{} compared", n / 3);
     assert!(mae < 10.0, "{mae}");
 }
+
+// ---------------------------------------------------------------------------
+// Parity on compact goldens (fixtures README "Compact goldens"), built here
+// from case-a's golden.
+// ---------------------------------------------------------------------------
+
+/// How a compact golden keeps a tensor of case-a's.
+enum Keep {
+    Full,
+    /// `NAME.sample` at `n` seeded pixels (`NAME.sample_pix`), f16 if set,
+    /// values scaled by the factor (1 = faithful).
+    Sample {
+        n: usize,
+        f16: bool,
+        scale: f32,
+    },
+}
+
+/// Writes a compact golden with `keep` (name, how) from case-a's, plus the
+/// frame tensors; returns its path.
+fn compact_golden(
+    dir: &std::path::Path,
+    file: &str,
+    keep: &[(&str, Keep)],
+) -> Option<std::path::PathBuf> {
+    use safetensors::{tensor::TensorView, Dtype, SafeTensors};
+    let src = shared()?.join("fixtures/case-a/golden.safetensors");
+    let bytes = std::fs::read(&src).ok()?;
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let mut out: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for name in ["keyframes", "sources", "cv_invalid_mask"] {
+        let t = st.tensor(name).unwrap();
+        out.push((
+            name.into(),
+            t.dtype(),
+            t.shape().to_vec(),
+            t.data().to_vec(),
+        ));
+    }
+    let mut r = rng(7);
+    for (name, how) in keep {
+        let t = st.tensor(name).unwrap();
+        match how {
+            Keep::Full => out.push((
+                name.to_string(),
+                t.dtype(),
+                t.shape().to_vec(),
+                t.data().to_vec(),
+            )),
+            Keep::Sample { n, f16, scale } => {
+                let shape = t.shape();
+                let hw = shape[shape.len() - 2] * shape[shape.len() - 1];
+                let lead = shape[..shape.len() - 2].to_vec();
+                let vals: Vec<f32> = bytemuck::pod_collect_to_vec(t.data());
+                let mut pix: Vec<i64> = (0..*n).map(|_| r.random_range(0..hw as i64)).collect();
+                pix.sort_unstable();
+                pix.dedup();
+                let l: usize = lead.iter().product();
+                let mut sample = Vec::with_capacity(l * pix.len());
+                for k in 0..l {
+                    sample.extend(pix.iter().map(|&p| vals[k * hw + p as usize] * scale));
+                }
+                let mut sshape = lead.clone();
+                sshape.push(pix.len());
+                let (dt, data) = if *f16 {
+                    let h: Vec<half::f16> =
+                        sample.iter().map(|v| half::f16::from_f32(*v)).collect();
+                    (Dtype::F16, bytemuck::cast_slice(&h).to_vec())
+                } else {
+                    (Dtype::F32, bytemuck::cast_slice(&sample).to_vec())
+                };
+                out.push((format!("{name}.sample"), dt, sshape, data));
+                out.push((
+                    format!("{name}.sample_pix"),
+                    Dtype::I64,
+                    vec![pix.len()],
+                    bytemuck::cast_slice(&pix).to_vec(),
+                ));
+            }
+        }
+    }
+    let views: Vec<(String, TensorView)> = out
+        .iter()
+        .map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+        .collect();
+    let meta = st_metadata(&bytes);
+    let p = dir.join(file);
+    std::fs::write(&p, safetensors::serialize(views, Some(meta)).unwrap()).unwrap();
+    Some(p)
+}
+
+fn st_metadata(bytes: &[u8]) -> std::collections::HashMap<String, String> {
+    let (_, m) = safetensors::SafeTensors::read_metadata(bytes).unwrap();
+    m.metadata().clone().unwrap_or_default()
+}
+
+/// `cvrecon --validation parity` on case-a with `golden`: (exit ok, rows).
+fn run_parity(golden: &std::path::Path) -> (bool, Vec<serde_json::Value>) {
+    let case = shared().unwrap().join("fixtures/case-a");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cvrecon"))
+        .args(["--validation", "parity", "--scene"])
+        .arg(&case)
+        .arg("--model")
+        .arg(case.join("model.ckpt"))
+        .arg("--golden")
+        .arg(golden)
+        .arg("--json")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("parity JSON: {e}\n{stderr}"));
+    let rows = v["rows"].as_array().cloned().unwrap_or_default();
+    for r in &rows {
+        println!(
+            "  {} pass={} skipped={} max={} note={}",
+            r["stage"], r["pass"], r["skipped"], r["max_abs_rel"], r["note"]
+        );
+    }
+    (out.status.success(), rows)
+}
+
+fn find<'a>(rows: &'a [serde_json::Value], stage: &str) -> &'a serde_json::Value {
+    rows.iter()
+        .find(|r| r["stage"] == stage)
+        .unwrap_or_else(|| panic!("no row `{stage}`"))
+}
+
+#[test]
+fn parity_on_compact_goldens() {
+    if shared().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    // 1: tensors removed (everything but matching_feats.kf0), and one whose
+    // sample is wrong (must fail).
+    let omitted = compact_golden(
+        dir.path(),
+        "omitted.safetensors",
+        &[("matching_feats.kf0", Keep::Full)],
+    )
+    .unwrap();
+    let (ok, rows) = run_parity(&omitted);
+    assert!(ok, "only compared rows can fail");
+    assert_eq!(find(&rows, "matching_feats.kf0")["skipped"], false);
+    for s in [
+        "matching_feats.kf1",
+        "feats2d.coarse.kf0",
+        "feats2d.fine.kf0",
+        "cost_volume.kf0",
+        "cost_volume.kf1",
+        "rccv.medium.ctx.kf0",
+        "voxel levels",
+    ] {
+        let r = find(&rows, s);
+        assert_eq!(r["skipped"], true, "{s}");
+        assert!(
+            r["note"].as_str().unwrap_or("").starts_with("skipped:"),
+            "{s}"
+        );
+    }
+    let wrong = compact_golden(
+        dir.path(),
+        "wrong.safetensors",
+        &[(
+            "matching_feats.kf0",
+            Keep::Sample {
+                n: 300,
+                f16: false,
+                scale: 1.5,
+            },
+        )],
+    )
+    .unwrap();
+    let (ok, rows) = run_parity(&wrong);
+    assert!(!ok, "a wrong sample must fail");
+    assert_eq!(find(&rows, "matching_feats.kf0")["pass"], false);
+    // 2: large tensors as pixel samples (one in f16), one cost volume removed.
+    let sampled = compact_golden(
+        dir.path(),
+        "sampled.safetensors",
+        &[
+            ("matching_feats.kf0", Keep::Full),
+            (
+                "matching_feats.kf1",
+                Keep::Sample {
+                    n: 400,
+                    f16: true,
+                    scale: 1.0,
+                },
+            ),
+            ("feats2d.coarse.kf0", Keep::Full),
+            ("feats2d.medium.kf0", Keep::Full),
+            (
+                "feats2d.fine.kf0",
+                Keep::Sample {
+                    n: 500,
+                    f16: false,
+                    scale: 1.0,
+                },
+            ),
+            (
+                "cost_volume.kf0",
+                Keep::Sample {
+                    n: 600,
+                    f16: false,
+                    scale: 1.0,
+                },
+            ),
+            ("rccv.coarse.ray.kf0", Keep::Full),
+            ("rccv.coarse.ctx.kf0", Keep::Full),
+            (
+                "rccv.fine.ray.kf0",
+                Keep::Sample {
+                    n: 500,
+                    f16: false,
+                    scale: 1.0,
+                },
+            ),
+            (
+                "rccv.fine.ctx.kf0",
+                Keep::Sample {
+                    n: 500,
+                    f16: false,
+                    scale: 1.0,
+                },
+            ),
+        ],
+    )
+    .unwrap();
+    let (ok, rows) = run_parity(&sampled);
+    assert!(ok, "every compared row within tolerance");
+    for s in [
+        "matching_feats.kf1",
+        "feats2d.fine.kf0",
+        "cost_volume.kf0",
+        "rccv.fine.ctx.kf0",
+    ] {
+        let r = find(&rows, s);
+        assert_eq!(r["skipped"], false, "{s}");
+        assert!(
+            r["note"].as_str().unwrap_or("").contains("(sample)"),
+            "{s}: {r}"
+        );
+    }
+    for s in [
+        "cost_volume.kf1",
+        "rccv.medium.ray.kf0",
+        "rccv.medium.ctx.kf0",
+        "voxel levels",
+    ] {
+        assert_eq!(find(&rows, s)["skipped"], true, "{s}");
+    }
+}
