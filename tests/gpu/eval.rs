@@ -674,3 +674,207 @@ fn parity_on_compact_goldens() {
         assert_eq!(find(&rows, s)["skipped"], true, "{s}");
     }
 }
+
+// ---------------------------------------------------------------------------
+// The binary: reconstruct --color to .glb, eval of its output, bad input.
+// ---------------------------------------------------------------------------
+
+/// Runs `cvrecon --validation ARGS`: (exit ok, stdout, stderr).
+fn cvrecon(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cvrecon"))
+        .arg("--validation")
+        .args(args)
+        .output()
+        .unwrap();
+    let (o, e) = (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
+    println!("cvrecon {:?}\n{o}{e}", args);
+    (out.status.success(), o, e)
+}
+
+fn os<S: AsRef<std::ffi::OsStr> + ?Sized>(s: &S) -> &std::ffi::OsStr {
+    s.as_ref()
+}
+
+#[test]
+fn reconstruct_colour_glb_then_eval_untrained_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene_dir = dir.path().join("scene");
+    demo_scene_320x256(&scene_dir);
+    let glb = dir.path().join("room.glb");
+    let (ok, out, err) = cvrecon(&[
+        os("reconstruct"),
+        scene_dir.as_os_str(),
+        os("--tiles"),
+        os("1"),
+        os("--color"),
+        os("-o"),
+        glb.as_os_str(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("colour:"), "{out}");
+    assert_valid_gltf("reconstruct -o room.glb --color", &glb);
+    let back = cvrecon_engine::mesh::read_glb(&glb).unwrap();
+    let line = out.lines().find(|l| l.starts_with("mesh:")).unwrap();
+    assert!(
+        line.contains(&format!(
+            "{} vertices, {} triangles",
+            back.mesh.vertices.len(),
+            back.mesh.faces.len()
+        )),
+        "{line}"
+    );
+    let colors = back.colors.expect("COLOR_0");
+    assert_eq!(colors.len(), back.mesh.vertices.len());
+    for k in 0..3 {
+        let lo = back
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| v[k])
+            .fold(f32::INFINITY, f32::min);
+        let hi = back
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| v[k])
+            .fold(f32::NEG_INFINITY, f32::max);
+        assert!((lo - back.bounds.0[k]).abs() < 1e-6 && (hi - back.bounds.1[k]).abs() < 1e-6);
+    }
+    // The untrained model's mesh, scored against the GT fused from depth.
+    let pred = dir.path().join("room.ply");
+    cvrecon_engine::mesh::write_ply(&pred, &back.mesh, false).unwrap();
+    let (err_ply, gt_ply) = (dir.path().join("err.ply"), dir.path().join("gt.ply"));
+    let (ok, out, err) = cvrecon(&[
+        os("eval"),
+        pred.as_os_str(),
+        os("--scene"),
+        scene_dir.as_os_str(),
+        os("--gt-from-depth"),
+        os("--samples"),
+        os("50000"),
+        os("--error-mesh"),
+        err_ply.as_os_str(),
+        os("--save-gt"),
+        gt_ply.as_os_str(),
+        os("--json"),
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["protocols"].as_array().map(|a| a.len()), Some(2));
+    for p in v["protocols"].as_array().unwrap() {
+        let m = &p["metrics"];
+        for k in [
+            "accuracy",
+            "completeness",
+            "chamfer",
+            "precision",
+            "recall",
+            "fscore",
+        ] {
+            assert!(m[k].as_f64().is_some_and(f64::is_finite), "{k}: {m}");
+        }
+    }
+    assert!(
+        v["depth"]["abs_rel"].as_f64().is_some_and(f64::is_finite),
+        "{}",
+        v["depth"]
+    );
+    let e = cvrecon_engine::mesh::read_ply_data(&err_ply).unwrap();
+    assert_eq!(e.colors.map(|c| c.len()), Some(back.mesh.vertices.len()));
+    assert!(
+        cvrecon_engine::mesh::read_ply(&gt_ply)
+            .unwrap()
+            .0
+            .faces
+            .len()
+            > 10_000
+    );
+}
+
+#[test]
+fn eval_bad_input_named_errors_no_files() {
+    use cvrecon_engine::eval::shapes::sphere;
+    use cvrecon_engine::mesh::write_ply;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let good = d.join("good.ply");
+    write_ply(&good, &sphere(1.0, 16), false).unwrap();
+    let no_faces = d.join("nofaces.ply");
+    write_ply(
+        &no_faces,
+        &Mesh {
+            vertices: sphere(1.0, 16).vertices,
+            faces: vec![],
+        },
+        false,
+    )
+    .unwrap();
+    let empty = d.join("empty.ply");
+    write_ply(&empty, &Mesh::default(), false).unwrap();
+    let mm = d.join("millimetres.ply");
+    write_ply(&mm, &sphere(1000.0, 16), false).unwrap();
+    let nan = d.join("nan.ply");
+    let mut m = sphere(1.0, 16);
+    m.vertices[5][2] = f32::INFINITY;
+    write_ply(&nan, &m, false).unwrap();
+    let scene_dir = d.join("scene");
+    demo_scene_320x256(&scene_dir);
+    std::fs::remove_dir_all(scene_dir.join("depth")).unwrap();
+    let out = d.join("err.ply");
+    let cases: [(&std::path::Path, Vec<&std::ffi::OsStr>, &[&str]); 5] = [
+        (
+            &no_faces,
+            vec![os("--gt"), good.as_os_str()],
+            &["prediction", "nofaces.ply", "no faces"],
+        ),
+        (
+            &good,
+            vec![os("--gt"), mm.as_os_str()],
+            &["mismatched units"],
+        ),
+        (
+            &good,
+            vec![os("--gt"), empty.as_os_str()],
+            &["GT mesh", "empty.ply", "no faces"],
+        ),
+        (
+            &nan,
+            vec![os("--gt"), good.as_os_str()],
+            &["nan.ply", "vertex 5", "not finite"],
+        ),
+        (
+            &good,
+            vec![os("--gt-from-depth"), os("--scene"), scene_dir.as_os_str()],
+            &["depth"],
+        ),
+    ];
+    for (pred, extra, names) in cases {
+        let mut args = vec![
+            os("eval"),
+            pred.as_os_str(),
+            os("--error-mesh"),
+            out.as_os_str(),
+        ];
+        args.extend(extra);
+        let (ok, _, err) = cvrecon(&args);
+        assert!(!ok, "must fail");
+        assert!(!err.contains("panicked"), "{err}");
+        let line = err
+            .lines()
+            .find(|l| l.starts_with("cvrecon: error:"))
+            .unwrap_or_else(|| panic!("{err}"));
+        for n in names {
+            assert!(line.contains(n), "`{line}` should name `{n}`");
+        }
+        assert!(!out.exists(), "no output file after an error");
+        let leftovers: Vec<_> = std::fs::read_dir(d)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().contains(".tmp-"))
+            .collect();
+        assert!(leftovers.is_empty(), "no temporary files");
+    }
+}
