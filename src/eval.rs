@@ -117,7 +117,7 @@ fn check_args(a: &Args) -> Result<()> {
     for (flag, p) in [("--save-gt", &a.save_gt), ("--error-mesh", &a.error_mesh)] {
         if let Some(p) = p {
             check_output_file(flag, p)?;
-            if inputs.iter().any(|i| *i == p.as_path()) {
+            if inputs.contains(&p.as_path()) {
                 return Err(Error::invalid(
                     format!("{flag} {}", p.display()),
                     "would overwrite an input",

@@ -183,7 +183,7 @@ fn tsdf_fusion_matches_cpu_twin() {
         } else {
             f64::from((t[i] - t_cpu[i]).abs()) + f64::from((wt[i] - w_cpu[i]).abs())
         };
-        if !same_nan || !(d <= fuse::TOLERANCE) {
+        if !same_nan || d.is_nan() || d > fuse::TOLERANCE {
             off += 1;
         } else {
             max = max.max(d);

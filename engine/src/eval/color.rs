@@ -80,7 +80,7 @@ pub fn vertex_colors(
         let eye = view.cam.centre();
         for (i, p) in mesh.vertices.iter().enumerate() {
             let c = view.cam.to_cam(*p);
-            if !(c[2] > 0.0) {
+            if c[2].is_nan() || c[2] <= 0.0 {
                 continue;
             }
             let [u, v] = view.cam.to_pixel(c);
@@ -96,7 +96,7 @@ pub fn vertex_colors(
             let nr = normals[i];
             // |cos|: marching-cubes normals point into the solid.
             let cos = ((nr[0] * ray[0] + nr[1] * ray[1] + nr[2] * ray[2]) / len).abs();
-            if !(cos >= opts.min_cos) {
+            if cos.is_nan() || cos < opts.min_cos {
                 continue;
             }
             let wgt = f64::from(cos * cos);

@@ -335,7 +335,7 @@ pub fn fuse_cpu(grid: &FusionGrid, frames: &[(Camera, &[f32])]) -> Result<(Vec<f
                 c[4 * r] * x[0] + c[4 * r + 1] * x[1] + c[4 * r + 2] * x[2] + c[4 * r + 3]
             };
             let cz = row(2);
-            if !(cz > 0.0) {
+            if cz.is_nan() || cz <= 0.0 {
                 continue;
             }
             let (cx, cy) = (row(0), row(1));
@@ -359,7 +359,7 @@ pub fn fuse_cpu(grid: &FusionGrid, frames: &[(Camera, &[f32])]) -> Result<(Vec<f
         }
     }
     for (v, w) in t.iter_mut().zip(&wt) {
-        if !(*w > 0.0) {
+        if w.is_nan() || *w <= 0.0 {
             *v = f32::NAN;
         }
     }

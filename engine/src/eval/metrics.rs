@@ -37,18 +37,11 @@ pub fn check_mesh(what: &str, mesh: &Mesh) -> Result<()> {
     Ok(())
 }
 
-/// Twice the area of triangle `f` (|(b − a) × (c − a)|), in f64.
+/// Twice the area of triangle `f` (|(b − a) × (c − a)|), in f64; 0 for a
+/// face past the vertices (rejected by [`check_mesh`] first).
 fn double_area(mesh: &Mesh, f: &[u32; 3]) -> f64 {
-    let p = |i: u32| mesh.vertices[i as usize].map(f64::from);
-    let (a, b, c) = (p(f[0]), p(f[1]), p(f[2]));
-    let d1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-    let d2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-    let n = [
-        d1[1] * d2[2] - d1[2] * d2[1],
-        d1[2] * d2[0] - d1[0] * d2[2],
-        d1[0] * d2[1] - d1[1] * d2[0],
-    ];
-    (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
+    crate::mesh::ply::face_cross(mesh, f)
+        .map_or(0.0, |n| (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt())
 }
 
 /// Surface area of a mesh (m²).
@@ -101,14 +94,14 @@ pub fn sample_surface(what: &str, mesh: &Mesh, count: usize, seed: u64) -> Resul
 /// replaced by the mean of its points. Output order: by cube index (x, y, z
 /// lexicographic), so it does not depend on the input order.
 pub fn voxel_down_sample(points: &[[f32; 3]], size: f32) -> Vec<[f32; 3]> {
-    if points.is_empty() || !(size > 0.0) {
+    if points.is_empty() || size.is_nan() || size <= 0.0 {
         return points.to_vec();
     }
     let size = f64::from(size);
     let mut lo = [f64::INFINITY; 3];
     for p in points {
-        for k in 0..3 {
-            lo[k] = lo[k].min(f64::from(p[k]));
+        for (l, v) in lo.iter_mut().zip(p) {
+            *l = l.min(f64::from(*v));
         }
     }
     let anchor = lo.map(|v| v - size * 0.5);
@@ -116,8 +109,8 @@ pub fn voxel_down_sample(points: &[[f32; 3]], size: f32) -> Vec<[f32; 3]> {
     for p in points {
         let key = std::array::from_fn(|k| ((f64::from(p[k]) - anchor[k]) / size).floor() as i64);
         let e = cells.entry(key).or_insert(([0.0; 3], 0));
-        for k in 0..3 {
-            e.0[k] += f64::from(p[k]);
+        for (acc, v) in e.0.iter_mut().zip(p) {
+            *acc += f64::from(*v);
         }
         e.1 += 1;
     }

@@ -134,6 +134,28 @@ pub fn evaluate(
     }
 }
 
+/// The metrics of predicted points `p` against GT points `g`, accuracy and
+/// precision over `counted` (a subset of `p`), completeness and recall over
+/// `g` against all of `p`.
+fn score(
+    p: &[[f32; 3]],
+    g: &[[f32; 3]],
+    counted: &[[f32; 3]],
+    threshold: f32,
+    cmp: Comparison,
+    max_dist: f32,
+) -> Result<MeshMetrics> {
+    let ip = NearestIndex::new("prediction", p)?;
+    let ig = NearestIndex::new("GT mesh", g)?;
+    Ok(mesh_metrics(
+        &ig.distances(counted),
+        &ip.distances(g),
+        threshold,
+        cmp,
+        max_dist,
+    ))
+}
+
 /// Bounding-box diagonals further apart than this factor are taken for
 /// meshes in different units (millimetres against metres is 1000).
 pub const UNIT_RATIO: f64 = 20.0;
@@ -150,7 +172,7 @@ pub fn check_units(pred: &Mesh, gt: &Mesh) -> Result<()> {
     };
     let (a, b) = (diag(pred), diag(gt));
     let r = (a / b).max(b / a);
-    if !(r <= UNIT_RATIO) {
+    if r.is_nan() || r > UNIT_RATIO {
         return Err(Error::invalid(
             "prediction and GT mesh",
             format!("bounding-box diagonals {a:.4} and {b:.4} differ by x{r:.1}: mismatched units (both must be metres)?"),
@@ -183,7 +205,7 @@ fn trim(
             let mut d = rp.render(&cam)?;
             let g = rg.render(&cam)?;
             for (d, g) in d.iter_mut().zip(&g) {
-                if !(*g > 0.0) {
+                if g.is_nan() || *g <= 0.0 {
                     *d = 0.0;
                 }
             }
@@ -232,19 +254,9 @@ fn atlas(
         p.len(),
         g.len()
     ));
-    let (ip, ig) = (
-        NearestIndex::new("prediction", &p)?,
-        NearestIndex::new("GT mesh", &g)?,
-    );
     Ok(ProtocolResult {
         protocol: Protocol::Atlas,
-        metrics: mesh_metrics(
-            &ig.distances(&p),
-            &ip.distances(&g),
-            opts.threshold,
-            Comparison::Less,
-            f32::INFINITY,
-        ),
+        metrics: score(&p, &g, &p, opts.threshold, Comparison::Less, f32::INFINITY)?,
         notes,
     })
 }
@@ -360,19 +372,16 @@ fn transformer_fusion(
             p.clone()
         }
     };
-    let (ip, ig) = (
-        NearestIndex::new("prediction", &p)?,
-        NearestIndex::new("GT mesh", &g)?,
-    );
     Ok(ProtocolResult {
         protocol: Protocol::TransformerFusion,
-        metrics: mesh_metrics(
-            &ig.distances(&visible),
-            &ip.distances(&g),
+        metrics: score(
+            &p,
+            &g,
+            &visible,
             opts.threshold,
             Comparison::LessEqual,
             opts.max_dist,
-        ),
+        )?,
         notes,
     })
 }

@@ -162,7 +162,7 @@ fn raster(p: &RenderPush, t: [[f32; 3]; 3], depth: &mut [f32]) {
     let pr = |a: [f32; 3]| [p.k[0] * a[0] / a[2] + p.k[2], p.k[1] * a[1] / a[2] + p.k[3]];
     let (pa, pb, pc) = (pr(t[0]), pr(t[1]), pr(t[2]));
     let area = edge(pa, pb, pc);
-    if !(area.abs() > 0.0) {
+    if area.is_nan() || area == 0.0 {
         return;
     }
     let s = if area > 0.0 { 1.0 } else { -1.0 };

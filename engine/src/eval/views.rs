@@ -79,10 +79,8 @@ impl Views for SceneViews<'_> {
         let mut k = self.scene.intrinsics_f64();
         let sx = f64::from(self.size.0) / f64::from(self.scene.width);
         let sy = f64::from(self.size.1) / f64::from(self.scene.height);
-        for c in 0..3 {
-            k[0][c] *= sx;
-            k[1][c] *= sy;
-        }
+        k[0] = k[0].map(|v| v * sx);
+        k[1] = k[1].map(|v| v * sy);
         Camera::new(&k, &f.pose, self.size.0, self.size.1)
     }
 
@@ -149,7 +147,7 @@ pub fn depth_bounds(
             }
         }
     }
-    if !(lo[0] <= hi[0]) {
+    if lo[0].is_nan() || lo[0] > hi[0] {
         return Err(Error::invalid(
             "GT depth",
             "no valid depth pixel in any frame",

@@ -367,8 +367,7 @@ impl MarchingCubes {
             offset: 0,
         };
 
-        g.fill("mc.zero_status", (&self.status).into(), 0)?;
-        g.fill("mc.zero_lewiner_count", (&self.lewiner_count).into(), 0)?;
+        self.record_zero_counts(g)?;
         g.fill("mc.fill_nan", vol.clone(), NAN_BITS)?;
 
         let wg_scatter = self.p.scatter.workgroup_size()[0];
@@ -419,10 +418,16 @@ impl MarchingCubes {
         voxel_size: f32,
     ) -> Result<()> {
         self.check_volume(dims, origin, voxel_size)?;
-        g.fill("mc.zero_status", (&self.status).into(), 0)?;
-        g.fill("mc.zero_lewiner_count", (&self.lewiner_count).into(), 0)?;
+        self.record_zero_counts(g)?;
         self.record_stages(g, dims, origin, voxel_size)?;
         self.recorded = Some(Recorded { dims, cap: 0 });
+        Ok(())
+    }
+
+    /// Zeroes the status words and the Lewiner cell count.
+    fn record_zero_counts(&self, g: &mut Graph) -> Result<()> {
+        g.fill("mc.zero_status", (&self.status).into(), 0)?;
+        g.fill("mc.zero_lewiner_count", (&self.lewiner_count).into(), 0)?;
         Ok(())
     }
 

@@ -53,23 +53,29 @@ pub fn write_atomic(
     }
 }
 
+/// `(b − a) × (c − a)` of face `f` in f64 (twice its area as length), or
+/// `None` if it indexes past the vertices.
+pub(crate) fn face_cross(mesh: &Mesh, f: &[u32; 3]) -> Option<[f64; 3]> {
+    let v = |i: u32| mesh.vertices.get(i as usize).map(|p| p.map(f64::from));
+    let (a, b, c) = (v(f[0])?, v(f[1])?, v(f[2])?);
+    let d1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+    let d2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+    Some([
+        d1[1] * d2[2] - d1[2] * d2[1],
+        d1[2] * d2[0] - d1[0] * d2[2],
+        d1[0] * d2[1] - d1[1] * d2[0],
+    ])
+}
+
 /// Per-vertex normals: the sum of the adjacent faces' `(b − a) × (c − a)`
 /// (area-weighted, as Open3D's `compute_vertex_normals`), normalised; zero
 /// for a vertex without faces of non-zero area.
 pub fn vertex_normals(mesh: &Mesh) -> Vec<[f32; 3]> {
     let mut acc = vec![[0f64; 3]; mesh.vertices.len()];
-    let v = |i: u32| mesh.vertices.get(i as usize).map(|p| p.map(f64::from));
     for f in &mesh.faces {
-        let (Some(a), Some(b), Some(c)) = (v(f[0]), v(f[1]), v(f[2])) else {
+        let Some(n) = face_cross(mesh, f) else {
             continue;
         };
-        let d1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-        let d2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-        let n = [
-            d1[1] * d2[2] - d1[2] * d2[1],
-            d1[2] * d2[0] - d1[0] * d2[2],
-            d1[0] * d2[1] - d1[1] * d2[0],
-        ];
         for &i in f {
             for k in 0..3 {
                 acc[i as usize][k] += n[k];
