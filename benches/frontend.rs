@@ -17,7 +17,7 @@ fn stages(c: &mut Criterion) {
         Ok(c) => c,
         Err(e) => panic!("no Vulkan device: {e}"),
     };
-    let model = cvrecon_tools::demo::seeded_model(0, StorageDtype::F32).expect("seeded model");
+    let model = cvrecon_demo::seeded_model(0, StorageDtype::F32).expect("seeded model");
     let (h, w) = (480, 640);
     let rgb: Vec<u8> = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
     let mut g = c.benchmark_group("frontend_640x480");
@@ -41,9 +41,9 @@ fn stages(c: &mut Criterion) {
     // The cost volume and RCCV for the reduced (32 × 1) and released (64 × 7)
     // configurations; the 2D features do not depend on D and C.
     for (d, cvc) in [(32, 1), (64, 7)] {
-        let seed = cvrecon_tools::demo::DEFAULT_MODEL_SEED;
-        let m = cvrecon_tools::demo::seeded_model_dxc(seed, StorageDtype::F32, d, cvc)
-            .expect("seeded model");
+        let seed = cvrecon_demo::DEFAULT_MODEL_SEED;
+        let m =
+            cvrecon_demo::seeded_model_dxc(seed, StorageDtype::F32, d, cvc).expect("seeded model");
         let cv = CostVolume::new(
             &ctx,
             CostVolumeConfig {

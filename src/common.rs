@@ -51,12 +51,12 @@ fn parse_dxc(s: &str) -> std::result::Result<(usize, usize), String> {
 /// Loads the model of the arguments (see [`load_model`]).
 pub fn load_model_of(args: &SceneArgs) -> Result<HostModel> {
     match (args.model.as_deref(), args.seeded) {
-        (None, Some((d, c))) => cvrecon_tools::demo::seeded_model_dxc(
-            cvrecon_tools::demo::DEFAULT_MODEL_SEED,
+        (None, Some((d, c))) => Ok(cvrecon_demo::seeded_model_dxc(
+            cvrecon_demo::DEFAULT_MODEL_SEED,
             StorageDtype::F32,
             d,
             c,
-        ),
+        )?),
         (path, _) => load_model(path),
     }
 }
@@ -64,10 +64,10 @@ pub fn load_model_of(args: &SceneArgs) -> Result<HostModel> {
 /// Loads a model file, converting a checkpoint in memory if needed.
 pub fn load_model(path: Option<&Path>) -> Result<HostModel> {
     let Some(path) = path else {
-        return cvrecon_tools::demo::seeded_model(
-            cvrecon_tools::demo::DEFAULT_MODEL_SEED,
+        return Ok(cvrecon_demo::seeded_model(
+            cvrecon_demo::DEFAULT_MODEL_SEED,
             StorageDtype::F32,
-        );
+        )?);
     };
     let bytes = std::fs::read(path).map_err(|source| Error::Io {
         path: path.display().to_string(),
@@ -96,12 +96,12 @@ pub fn load_scene_or_demo(args: &SceneArgs) -> Result<Scene> {
             let dir = std::env::temp_dir().join(format!(
                 "cvrecon-demo-{}-{}",
                 env!("CARGO_PKG_VERSION"),
-                cvrecon_tools::demo::DEFAULT_SCENE_SEED
+                cvrecon_demo::DEFAULT_SCENE_SEED
             ));
             let json = dir.join("scene.json");
             if !json.is_file() {
-                let demo = cvrecon_tools::demo::render_scene(&Default::default())?;
-                cvrecon_tools::demo::write_scene(&dir, &demo)?;
+                let demo = cvrecon_demo::render_scene(&Default::default())?;
+                cvrecon_demo::write_scene(&dir, &demo)?;
             }
             Ok(Scene::load(&json, &opts)?)
         }

@@ -112,7 +112,7 @@ pub fn case_a_model() -> Option<&'static cvrecon_engine::model::HostModel> {
 /// The embedded demo room, 10 frames at 320×256 (1 tile's worth), written
 /// into `dir` and loaded back as a scene (the end-to-end tests' input).
 pub fn demo_scene_320x256(dir: &std::path::Path) -> cvrecon_engine::scene::Scene {
-    use cvrecon_tools::demo::{self, DemoOptions};
+    use cvrecon_demo::{self as demo, DemoOptions};
     let demo_scene = demo::render_scene(&DemoOptions {
         frames: 10,
         ..DemoOptions::with_size(320, 256)

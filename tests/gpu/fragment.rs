@@ -4,6 +4,7 @@
 //! argmax previews, meshing a global TSDF).
 
 use crate::common::*;
+use cvrecon_demo as demo;
 use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions, GlobalTsdf};
 use cvrecon_engine::mesh::Mesh;
 use cvrecon_engine::pipeline::ReconstructOptions;
@@ -12,7 +13,6 @@ use cvrecon_engine::scene::{self, KeyframeOptions, SourceOptions};
 use cvrecon_engine::sparse_tsdf::SparseTsdf;
 use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
-use cvrecon_tools::demo;
 use std::collections::HashMap;
 
 #[test]

@@ -2,10 +2,10 @@
 //! coarse tile), with validation on: scene → mesh, and the level bookkeeping.
 
 use crate::common::*;
+use cvrecon_demo as demo;
 use cvrecon_engine::mesh::{read_ply, write_ply};
 use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
 use cvrecon_engine::scene::{LoadOptions, Scene};
-use cvrecon_tools::demo;
 
 #[test]
 fn demo_scene_to_mesh_one_tile() {

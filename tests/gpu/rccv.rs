@@ -208,7 +208,7 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
 
 /// The seeded model with D = 16 and C cost-volume channels, f32 weights.
 fn seeded_16(c: usize) -> cvrecon_engine::model::HostModel {
-    use cvrecon_tools::demo;
+    use cvrecon_demo as demo;
     demo::seeded_model_dxc(
         demo::DEFAULT_MODEL_SEED,
         cvrecon_engine::model::StorageDtype::F32,

@@ -18,7 +18,6 @@ use std::path::{Path, PathBuf};
 
 use safetensors::{Dtype, SafeTensors};
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 use zip::ZipArchive;
 
 use crate::pickle::{Id, Pickle, Value};
@@ -246,13 +245,7 @@ pub struct Checkpoint {
     pub sha256: String,
 }
 
-/// Lower-case hex SHA-256 of `bytes`.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
+pub use cvrecon_model::model::sha256_hex;
 
 /// Reads a whole file.
 pub fn read_file(path: &Path) -> Result<Vec<u8>, ConvertError> {

@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
 
-use cvrecon_engine::model::{
+use cvrecon_model::model::{
     layer_tensors, layers, Derived, DerivedValues, HostModel, HostTensor, Layer, LayerOp, Level,
     ModelConfig, Provenance, StorageDtype, BN_EPS, VIEW_ENCODING_CHANNELS,
 };

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use cvrecon_engine::model::ModelError;
+use cvrecon_model::model::ModelError;
 
 /// A conversion error. Every variant names the file, archive member or state-dict entry at fault.
 #[derive(Debug, thiserror::Error)]

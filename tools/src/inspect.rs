@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use cvrecon_engine::model::{expected_tensors, is_model_file, HostModel, ModelConfig};
+use cvrecon_model::model::{expected_tensors, is_model_file, HostModel, ModelConfig};
 use serde::Serialize;
 
 use crate::checkpoint::{read_file, sha256_hex, Checkpoint};
@@ -31,7 +31,7 @@ pub struct TensorReport {
     pub shape: Vec<usize>,
     /// Shape of the state-dict entry it was made from (before transposing).
     pub source_shape: Vec<usize>,
-    pub kind: cvrecon_engine::model::TensorKind,
+    pub kind: cvrecon_model::model::TensorKind,
 }
 
 /// Element and entry counts.
@@ -124,7 +124,7 @@ pub fn inspect(path: &Path) -> Result<Report, ConvertError> {
             file,
             format: format!(
                 "cvrecon model file ({})",
-                cvrecon_engine::model::FORMAT_VERSION
+                cvrecon_model::model::FORMAT_VERSION
             ),
             file_bytes,
             sha256,

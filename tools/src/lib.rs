@@ -1,5 +1,5 @@
 //! `cvrecon-tools`: converts the authors' PyTorch Lightning checkpoints into the engine's model
-//! file (`cvrecon-model/1`, see [`cvrecon_engine::model`]).
+//! file (`cvrecon-model/1`, see [`cvrecon_model::model`]).
 //!
 //! Pipeline ([`convert_file`]):
 //!
@@ -13,14 +13,13 @@
 //! 3. [`convert`] checks every entry of the [`plan`] (the state-dict view of the engine's layer
 //!    table) for presence, dtype and shape, refuses unknown entries, verifies derived buffers
 //!    against their formulas, transposes conv/linear weights, folds BatchNorms and builds a
-//!    validated [`HostModel`](cvrecon_engine::model::HostModel). Every entry ends up
+//!    validated [`HostModel`](cvrecon_model::model::HostModel). Every entry ends up
 //!    [`Disposition::Used`], `Folded`, `Derived` or `Ignored`.
 //! 4. [`write_atomic`] writes the model file through a temporary file in the output directory
 //!    and a rename, so a failed conversion never leaves a (partial) output file.
 
 pub mod checkpoint;
 pub mod convert;
-pub mod demo;
 mod error;
 pub mod inspect;
 pub mod pickle;

@@ -1,7 +1,7 @@
 //! The state-dict side of the layer table: which entries a config expects, with which shapes,
 //! and what becomes of each (used, folded, derived or ignored).
 
-use cvrecon_engine::model::{layer_tensors, layers, Layer, LayerOp, ModelConfig};
+use cvrecon_model::model::{layer_tensors, layers, Layer, LayerOp, ModelConfig};
 use serde::Serialize;
 
 /// The four BN parameters that a fold or a scale/shift consumes.
@@ -187,7 +187,7 @@ pub fn layer_entries(config: &ModelConfig, layer: &Layer) -> Vec<PlannedEntry> {
             let k = format!("{n}.kernel");
             vec![used(
                 k.clone(),
-                cvrecon_engine::model::sparse_shape(volume, cin, cout),
+                cvrecon_model::model::sparse_shape(volume, cin, cout),
                 &k,
             )]
         }

@@ -4,7 +4,7 @@ mod common;
 
 use std::collections::BTreeSet;
 
-use cvrecon_engine::model::{HostModel, StorageDtype, TensorKind};
+use cvrecon_model::model::{HostModel, StorageDtype, TensorKind};
 use cvrecon_tools::plan::Disposition;
 use cvrecon_tools::{convert, convert_file, Checkpoint, SourceFormat};
 use rand::rngs::StdRng;

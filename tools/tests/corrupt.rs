@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::Command;
 
 use common::{zip_bytes, zip_members};
-use cvrecon_engine::model::StorageDtype;
+use cvrecon_model::model::StorageDtype;
 use cvrecon_tools::{convert, Checkpoint, ConvertError};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use common::{config, safetensors_bytes, synthetic_state_dict, torch_zip_bytes, TorchZip};
-use cvrecon_engine::model::{HostModel, ModelError, StorageDtype};
+use cvrecon_model::model::{HostModel, ModelError, StorageDtype};
 use cvrecon_tools::plan::Disposition;
 use cvrecon_tools::{
     convert, convert_file, Checkpoint, ConvertError, SourceFormat, SourceTensor, TensorData,

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use cvrecon_engine::model::StorageDtype;
+use cvrecon_model::model::StorageDtype;
 use cvrecon_tools::{convert_file, inspect, ConvertError, Disposition};
 
 #[derive(Parser)]

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::io::{Cursor, Read, Write};
 use std::path::{Path, PathBuf};
 
-use cvrecon_engine::model::{Derived, DerivedValues, ModelConfig, Provenance, StorageDtype};
+use cvrecon_model::model::{Derived, DerivedValues, ModelConfig, Provenance, StorageDtype};
 use cvrecon_tools::plan::{plan, Disposition, ElementClass};
 use cvrecon_tools::{SourceDtype, SourceTensor, TensorData};
 use rand::rngs::StdRng;

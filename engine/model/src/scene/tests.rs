@@ -88,9 +88,6 @@ fn valid_json_scene_loads() {
         s.load_rgb(2),
         Err(SceneError::FrameIndex { index: 2, count: 2 })
     ));
-    // Conversion into the engine error.
-    let e: crate::Error = SceneError::FrameIndex { index: 2, count: 2 }.into();
-    assert!(matches!(e, crate::Error::Scene(_)));
 }
 
 #[test]
@@ -591,7 +588,8 @@ struct CaseA {
 }
 
 fn case_a() -> Option<CaseA> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent()?;
+    // This crate lives in `engine/model`; the repository root is two levels up.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent()?.parent()?;
     let Some(shared) = crate::golden::shared_dir(root) else {
         println!("SKIPPED: shared fixtures not found (set CVRECON_SHARED)");
         return None;

@@ -22,11 +22,11 @@
 //!
 //! [`write_scene`] writes `color/*.png` (RGB8), `depth/*.png` (16-bit millimetres) and a
 //! `scene.json` in the fixtures' format (`cvrecon-scene/1`, `depth_scale` 1000) that
-//! [`cvrecon_engine::scene::Scene::load`] reads.
+//! [`cvrecon_model::scene::Scene::load`] reads.
 //!
 //! # Weights ([`seeded_model`])
 //!
-//! See [`weights`]: every tensor of [`cvrecon_engine::model::expected_tensors`] filled from a
+//! See [`weights`]: every tensor of [`cvrecon_model::model::expected_tensors`] filled from a
 //! per-tensor SplitMix64 stream, at kaiming-uniform-like scale. The output layers have no bias, so
 //! whether the pruning (logit > 0) keeps a sensible share of voxels can only be decided by running
 //! the network: the end-to-end owner calibrates them with [`calibrate_output_layer`] (the fixtures'
@@ -39,7 +39,7 @@ pub mod weights;
 
 use std::path::{Path, PathBuf};
 
-use cvrecon_engine::Error;
+use cvrecon_model::HostError;
 
 pub use render::{
     camera_path, intrinsics, look_pose, DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH,
@@ -49,8 +49,8 @@ pub use weights::{
     seeded_weights, DEFAULT_MODEL_SEED,
 };
 
-/// Result alias of this module (the engine's error type, so the CLI can use `?` directly).
-pub type Result<T> = std::result::Result<T, Error>;
+/// Result alias of this crate ([`HostError`] converts into the engine's error, so the CLI can use `?`).
+pub type Result<T> = std::result::Result<T, HostError>;
 
 /// Depth PNG units per metre (millimetres), as in the fixtures.
 pub const DEPTH_SCALE: f64 = 1000.0;
@@ -130,17 +130,17 @@ impl DemoScene {
 
 /// Renders the demo room along its camera path.
 pub fn render_scene(opts: &DemoOptions) -> Result<DemoScene> {
-    let multiple = cvrecon_engine::scene::SIZE_MULTIPLE;
+    let multiple = cvrecon_model::scene::SIZE_MULTIPLE;
     for (what, v) in [("width", opts.width), ("height", opts.height)] {
         if v == 0 || v % multiple != 0 || v > 8192 {
-            return Err(Error::invalid(
+            return Err(HostError::invalid(
                 format!("demo scene {what}"),
                 format!("{v} is not a positive multiple of {multiple} up to 8192"),
             ));
         }
     }
     if !(2..=10_000).contains(&opts.frames) {
-        return Err(Error::invalid(
+        return Err(HostError::invalid(
             "demo scene frames",
             format!("{} is outside 2..=10000", opts.frames),
         ));
@@ -160,7 +160,7 @@ pub fn render_scene(opts: &DemoOptions) -> Result<DemoScene> {
         opts.supersample,
         threads,
     )
-    .ok_or_else(|| Error::invalid("demo scene", "a render thread panicked"))?;
+    .ok_or_else(|| HostError::invalid("demo scene", "a render thread panicked"))?;
     let (images, depths) = frames.into_iter().map(|f| (f.rgb, f.depth)).unzip();
     Ok(DemoScene {
         images,
@@ -180,7 +180,7 @@ pub fn write_scene(dir: &Path, scene: &DemoScene) -> Result<PathBuf> {
     let pixels = w as usize * h as usize;
     let n = scene.images.len();
     if scene.depths.len() != n || scene.poses.len() != n {
-        return Err(Error::invalid(
+        return Err(HostError::invalid(
             "demo scene",
             format!(
                 "{n} images, {} depth maps and {} poses",
@@ -202,7 +202,7 @@ pub fn write_scene(dir: &Path, scene: &DemoScene) -> Result<PathBuf> {
         .enumerate()
     {
         if rgb.len() != pixels * 3 || depth.len() != pixels {
-            return Err(Error::invalid(
+            return Err(HostError::invalid(
                 format!("demo scene frame {i}"),
                 format!(
                     "{} colour bytes and {} depth values for {w}x{h}",
@@ -226,7 +226,7 @@ pub fn write_scene(dir: &Path, scene: &DemoScene) -> Result<PathBuf> {
         let depth_path = dir.join(&depth_rel);
         let mm: Vec<u16> = depth.iter().map(|&d| depth_to_png(d)).collect();
         let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w, h, mm)
-            .ok_or_else(|| Error::invalid(depth_path.display().to_string(), "buffer size"))?;
+            .ok_or_else(|| HostError::invalid(depth_path.display().to_string(), "buffer size"))?;
         img.save_with_format(&depth_path, image::ImageFormat::Png)
             .map_err(|e| image_err(&depth_path, e))?;
         frames.push(serde_json::json!({
@@ -237,7 +237,7 @@ pub fn write_scene(dir: &Path, scene: &DemoScene) -> Result<PathBuf> {
     }
     let k = &scene.k;
     let doc = serde_json::json!({
-        "format": cvrecon_engine::scene::json::FORMAT,
+        "format": cvrecon_model::scene::json::FORMAT,
         "name": SCENE_NAME,
         "width": w,
         "height": h,
@@ -250,7 +250,7 @@ pub fn write_scene(dir: &Path, scene: &DemoScene) -> Result<PathBuf> {
     });
     let file = dir.join("scene.json");
     let text = serde_json::to_string_pretty(&doc)
-        .map_err(|e| Error::invalid(file.display().to_string(), e.to_string()))?;
+        .map_err(|e| HostError::invalid(file.display().to_string(), e.to_string()))?;
     std::fs::write(&file, text + "\n").map_err(|e| io_err(&file, e))?;
     Ok(file)
 }
@@ -264,16 +264,16 @@ pub fn depth_to_png(d: f32) -> u16 {
     (f64::from(d) * DEPTH_SCALE).round().clamp(1.0, 65535.0) as u16
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> Error {
-    Error::Io {
+fn io_err(path: &Path, source: std::io::Error) -> HostError {
+    HostError::Io {
         path: path.display().to_string(),
         source,
     }
 }
 
-fn image_err(path: &Path, e: image::ImageError) -> Error {
+fn image_err(path: &Path, e: image::ImageError) -> HostError {
     match e {
         image::ImageError::IoError(source) => io_err(path, source),
-        other => Error::invalid(path.display().to_string(), other.to_string()),
+        other => HostError::invalid(path.display().to_string(), other.to_string()),
     }
 }

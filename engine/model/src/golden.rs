@@ -1,7 +1,7 @@
 //! Reading reference tensors (the fixtures' `golden.safetensors`,
 //! `sparse-a.safetensors`) for parity checks, in tests and `cvrecon parity`.
 
-use crate::error::{Error, Result};
+use crate::error::{HostError, HostResult};
 use safetensors::{Dtype, SafeTensors};
 use std::path::{Path, PathBuf};
 
@@ -19,38 +19,38 @@ pub struct GoldenTensor<T> {
 }
 
 impl Golden {
-    pub fn open(path: impl AsRef<Path>) -> Result<Golden> {
+    pub fn open(path: impl AsRef<Path>) -> HostResult<Golden> {
         let path = path.as_ref().to_path_buf();
-        let bytes = std::fs::read(&path).map_err(|source| Error::Io {
+        let bytes = std::fs::read(&path).map_err(|source| HostError::Io {
             path: path.display().to_string(),
             source,
         })?;
         SafeTensors::deserialize(&bytes)
-            .map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
+            .map_err(|e| HostError::invalid(path.display().to_string(), e.to_string()))?;
         Ok(Golden { path, bytes })
     }
 
-    fn st(&self) -> Result<SafeTensors<'_>> {
+    fn st(&self) -> HostResult<SafeTensors<'_>> {
         SafeTensors::deserialize(&self.bytes)
-            .map_err(|e| Error::invalid(self.path.display().to_string(), e.to_string()))
+            .map_err(|e| HostError::invalid(self.path.display().to_string(), e.to_string()))
     }
 
     /// The named tensor, or an error naming the file and the tensor.
-    fn view(&self, name: &str) -> Result<safetensors::tensor::TensorView<'_>> {
+    fn view(&self, name: &str) -> HostResult<safetensors::tensor::TensorView<'_>> {
         self.st()?
             .tensor(name)
             .map_err(|_| self.missing(name, "no such tensor"))
     }
 
-    fn missing(&self, name: &str, reason: &str) -> Error {
-        Error::invalid(
+    fn missing(&self, name: &str, reason: &str) -> HostError {
+        HostError::invalid(
             format!("{}: `{name}`", self.path.display()),
             reason.to_string(),
         )
     }
 
     /// Tensor names, sorted.
-    pub fn names(&self) -> Result<Vec<String>> {
+    pub fn names(&self) -> HostResult<Vec<String>> {
         let mut v: Vec<String> = self
             .st()?
             .names()
@@ -72,7 +72,7 @@ impl Golden {
     }
 
     /// A float tensor (F32, F16 or F64) as f32.
-    pub fn f32(&self, name: &str) -> Result<GoldenTensor<f32>> {
+    pub fn f32(&self, name: &str) -> HostResult<GoldenTensor<f32>> {
         let t = self.view(name)?;
         let b = t.data();
         let data = match t.dtype() {
@@ -94,7 +94,7 @@ impl Golden {
     }
 
     /// A float tensor as f64 (for checksums stored in F64).
-    pub fn f64(&self, name: &str) -> Result<GoldenTensor<f64>> {
+    pub fn f64(&self, name: &str) -> HostResult<GoldenTensor<f64>> {
         let t = self.view(name)?;
         let data = match t.dtype() {
             Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(t.data()),
@@ -111,7 +111,7 @@ impl Golden {
     }
 
     /// An integer tensor (I32, I64, U8) as i64.
-    pub fn int(&self, name: &str) -> Result<GoldenTensor<i64>> {
+    pub fn int(&self, name: &str) -> HostResult<GoldenTensor<i64>> {
         let t = self.view(name)?;
         let b = t.data();
         let data = match t.dtype() {
@@ -130,7 +130,7 @@ impl Golden {
     }
 
     /// Unpacks a `np.packbits(..., bitorder='little')` tensor into `n` booleans.
-    pub fn bits(&self, name: &str, n: usize) -> Result<Vec<bool>> {
+    pub fn bits(&self, name: &str, n: usize) -> HostResult<Vec<bool>> {
         let packed = self.int(name)?.data;
         if packed.len() * 8 < n {
             return Err(self.missing(name, &format!("holds {} bits, need {n}", packed.len() * 8)));

@@ -114,6 +114,15 @@ pub struct Provenance {
     pub converter: String,
 }
 
+/// Lower-case hex SHA-256 of `bytes` (the form of [`Provenance::source_sha256`]).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
 /// The hyper-parameters of a CVRecon network, stored as JSON in a model file's metadata.
 ///
 /// Symbols follow MODEL.md: D = [`depth_planes`](Self::depth_planes), C =

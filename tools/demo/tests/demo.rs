@@ -1,17 +1,15 @@
 //! The embedded demo: renderer, scene files and seeded weights (pure host code).
 
-mod common;
-
 use std::path::Path;
 
-use cvrecon_engine::model::{HostModel, Level, StorageDtype, TensorKind};
-use cvrecon_engine::scene::{
+use cvrecon_demo::geometry::{Caster, FURNITURE, ROOM_MAX};
+use cvrecon_demo::render::{render_frame, LIGHT};
+use cvrecon_demo::{self as demo, DemoOptions, DemoScene};
+use cvrecon_model::model::{HostModel, Level, StorageDtype, TensorKind};
+use cvrecon_model::scene::{
     remove_redundant, select_keyframes, KeyframeOptions, LoadOptions, Scene, SceneFormat,
     SourceOptions, SourceTuples,
 };
-use cvrecon_tools::demo::geometry::{Caster, FURNITURE, ROOM_MAX};
-use cvrecon_tools::demo::render::{render_frame, LIGHT};
-use cvrecon_tools::demo::{self, DemoOptions, DemoScene};
 
 fn small(width: u32, height: u32, frames: usize) -> DemoOptions {
     DemoOptions {
@@ -402,7 +400,7 @@ fn keyframe_selection_is_robust_on_the_demo_path() {
         frames: poses
             .iter()
             .enumerate()
-            .map(|(i, p)| cvrecon_engine::scene::Frame {
+            .map(|(i, p)| cvrecon_model::scene::Frame {
                 index: i,
                 id: i.to_string(),
                 color_path: Default::default(),
@@ -429,21 +427,9 @@ fn seeded_model_is_deterministic_and_validates() {
 
     let config = a.config();
     assert_eq!((config.depth_planes, config.cv_channels), (32, 1));
-    // MODEL.md §0.4: 6,899,036 float parameters in the state dict (BNs as weight + bias).
-    let float_params: usize = cvrecon_tools::plan::plan(config)
-        .iter()
-        .filter(|e| e.role == cvrecon_tools::plan::EntryRole::Parameter)
-        .filter(|e| e.element == cvrecon_tools::plan::ElementClass::Float)
-        .map(|e| e.numel())
-        .sum();
-    assert_eq!(float_params, 6_899_036);
-    println!(
-        "state-dict float parameters {float_params}, stored elements (BNs folded) {}",
-        a.parameter_count()
-    );
     assert_eq!(
         a.tensors().len(),
-        cvrecon_engine::model::expected_tensors(config).len()
+        cvrecon_model::model::expected_tensors(config).len()
     );
 
     // Scales by kind.
@@ -486,17 +472,6 @@ fn seeded_model_is_deterministic_and_validates() {
     let bytes = m32.to_bytes().unwrap_or_else(|e| panic!("{e}"));
     let back = HostModel::from_bytes(&bytes).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(back, m32);
-}
-
-#[test]
-fn demo_config_matches_the_case_a_checkpoint() {
-    let path = require_case_a!();
-    let ckpt = cvrecon_tools::Checkpoint::open(&path).unwrap_or_else(|e| panic!("{e}"));
-    let inferred =
-        cvrecon_tools::infer_config(&ckpt, StorageDtype::F16).unwrap_or_else(|e| panic!("{e}"));
-    let mut ours = demo::demo_config(0, StorageDtype::F16);
-    ours.provenance = inferred.provenance.clone();
-    assert_eq!(ours, inferred);
 }
 
 #[test]

@@ -30,11 +30,11 @@
 use std::collections::BTreeMap;
 use std::ops::RangeInclusive;
 
-use cvrecon_engine::model::{
+use cvrecon_model::model::{
     expected_tensors, HostModel, HostTensor, Level, ModelConfig, Provenance, StorageDtype,
     TensorKind,
 };
-use cvrecon_engine::Error;
+use cvrecon_model::HostError;
 
 use super::texture::mix64;
 use super::Result;
@@ -70,7 +70,7 @@ pub fn demo_config(seed: u64, dtype: StorageDtype) -> ModelConfig {
         dtype,
         provenance: Provenance {
             source_file: format!("seeded-demo-{seed}"),
-            source_sha256: crate::checkpoint::sha256_hex(tag.as_bytes()),
+            source_sha256: cvrecon_model::model::sha256_hex(tag.as_bytes()),
             converter: concat!("cvrecon-tools demo ", env!("CARGO_PKG_VERSION")).to_string(),
         },
     }
@@ -175,7 +175,7 @@ pub fn calibrate_output_layer(
     delta: f32,
 ) -> Result<()> {
     if !(a.is_finite() && delta.is_finite()) {
-        return Err(Error::invalid(
+        return Err(HostError::invalid(
             format!("output-layer calibration of {level}"),
             format!("a = {a} and δ = {delta} must be finite"),
         ));
@@ -184,7 +184,7 @@ pub fn calibrate_output_layer(
     let mut tensors = model.tensors().clone();
     let t = tensors
         .get_mut(&name)
-        .ok_or(cvrecon_engine::model::ModelError::MissingTensor { name })?;
+        .ok_or(cvrecon_model::model::ModelError::MissingTensor { name })?;
     for w in t.data.iter_mut() {
         *w = a * *w + delta;
     }
