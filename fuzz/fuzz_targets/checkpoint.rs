@@ -9,7 +9,7 @@
 use std::io::{Cursor, Write};
 use std::path::Path;
 
-use cvrecon_engine::model::StorageDtype;
+use cvrecon_model::model::StorageDtype;
 use cvrecon_tools::{convert, Checkpoint};
 use libfuzzer_sys::fuzz_target;
 
@@ -48,5 +48,5 @@ fuzz_target!(|data: &[u8]| {
         let _ = convert(&ckpt, StorageDtype::F16);
     }
     // The model-file reader must be just as robust.
-    let _ = cvrecon_engine::model::HostModel::from_bytes(rest);
+    let _ = cvrecon_model::model::HostModel::from_bytes(rest);
 });
