@@ -61,8 +61,9 @@
 //!   lane and component, even at a uniform address) and a subgroup
 //!   broadcast costs ~12 cycles, against ~0.5 per FMA: the linear layers
 //!   run at ~16 GFLOP per CPU-second. Uniform buffers (scalar loads at
-//!   uniform offsets in gallivm) would remove most of it, but the core's
-//!   reflection does not accept them yet.
+//!   uniform offsets in gallivm; the reflection accepts them, see
+//!   [`crate::vk::BindingKind::Uniform`]) would remove most of it; the
+//!   fusion kernels do not use them yet.
 //! * The JIT of `fusion_tile` takes 5–15 s per (storage mode, RB, D+C, cha).
 //! * maxStorageBufferRange is 128 MiB: the ctx RCCV of D=64, C=7 at the
 //!   fine level is 18.8 MiB per keyframe, so one binding holds at most 7.

@@ -138,11 +138,6 @@ impl SparseBudget {
         (2 * keys.max(1)).next_power_of_two().max(64)
     }
 
-    /// Grid extent at tensor stride `ts` (cells of `ts` voxels).
-    pub fn grid_at(&self, ts: u32) -> [u32; 3] {
-        self.grid_dims.map(|d| d.div_ceil(ts.max(1)))
-    }
-
     /// Checks the budget (also done by the constructors that take one).
     pub fn validate(&self) -> Result<()> {
         let vol = self

@@ -666,12 +666,6 @@ impl Tensor {
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
 
-    /// Same buffer, another shape of the same element count.
-    pub fn reshaped(&self, shape: &[usize]) -> Result<Tensor> {
-        self.check_len(checked_numel(&self.name, shape)?)?;
-        self.view(&self.name, shape)
-    }
-
     /// Same buffer, its first `numel(shape)` elements in another shape (a
     /// scratch tensor shared by ops of different sizes).
     pub fn view(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
