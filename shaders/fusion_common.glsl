@@ -6,7 +6,9 @@
 //   buffer Params { uint params[]; };   header + per-view 4x4 matrices (FP_* below)
 //   buffer Ray    { STORE_T ray[]; };   [V][h][w][D]  (engine/src/layout.rs)
 //   buffer Ctx    { STORE_T cvx[]; };   [V][D][h][w][C]
-// and the push-constant fields used here: p.h, p.w, p.depth, p.cvc.
+// and the push-constant fields used here: p.h, p.w, p.depth, p.cvc and
+// p.ln_near, p.ln_range (ln near and ln far - ln near of the model's depth
+// range; engine/src/fusion/mod.rs LogDepth).
 
 // Parameter-buffer layout (u32 words; floats stored as bits).
 #define FP_ORIGIN 0u      // origin x, y, z (f32)
@@ -14,9 +16,6 @@
 #define FP_VIEWS 4u       // number of views (u32)
 #define FP_MATS 8u        // V x 16 f32, row-major P = K4_s * T_w2c
 
-// Log-depth normalisation: g_z = 2 (ln z - ln 0.25) / ln 20 - 1 (§5.4).
-#define LN_NEAR -1.3862943611198906    // ln 0.25
-#define LN_RANGE 2.995732273553991     // ln 20 = ln 5 - ln 0.25
 #define NEG_FLT_MAX -3.4028234663852886e38
 
 float fp_f(uint i) { return uintBitsToFloat(params[i]); }
@@ -42,7 +41,8 @@ bool project(vec3 pos, uint v, out vec4 g) {
     if (isinf(gy)) gy = -2.0;
     float gz;
     if (zt > 0.0) {
-        gz = 2.0 * (log(zt) - float(LN_NEAR)) / float(LN_RANGE) - 1.0;
+        // Log-depth normalisation (§5.4): g_z = 2 (ln z - ln near) / ln(far / near) - 1.
+        gz = 2.0 * (log(zt) - p.ln_near) / p.ln_range - 1.0;
     } else if (zt == 0.0) {
         gz = float(NEG_FLT_MAX);
     } else {

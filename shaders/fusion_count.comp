@@ -33,6 +33,8 @@ layout(push_constant) uniform Push {
     uint dst_stride;
     uint dst_col;
     uint nb;         // block count of the capacity (offset of the voxel sums)
+    float ln_near;   // log-depth normalisation (fusion_common.glsl)
+    float ln_range;
 } p;
 
 #include "fusion_common.glsl"

@@ -28,6 +28,8 @@ layout(push_constant) uniform Push {
     uint cvc;
     uint want_pairs;
     uint view_stride; // views per voxel in geo / phi
+    float ln_near;    // log-depth normalisation (fusion_common.glsl)
+    float ln_range;
 } p;
 
 #include "fusion_common.glsl"

@@ -85,6 +85,8 @@ layout(push_constant) uniform Push {
     uint ln;         // float offset of the final LayerNorm gamma, then beta, in Bias
     uint max_views;
     uint tile_rows;
+    float ln_near;   // log-depth normalisation (fusion_common.glsl)
+    float ln_range;
 } p;
 
 #include "fusion_common.glsl"

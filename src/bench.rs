@@ -239,7 +239,7 @@ pub fn run(
                 cv.set_params(&CvParams::from_keyframe(
                     &kp,
                     std::array::from_fn(|j| j as u32),
-                    &depth_planes(cfg.depth_planes, 0.25, 5.0),
+                    &depth_planes(cfg.depth_planes, cfg.depth_range[0], cfg.depth_range[1]),
                 )?)?;
                 let out = Tensor::activation(
                     ctx,

@@ -22,7 +22,7 @@
 
 use crate::error::{Error, Result};
 use crate::mesh::{marching_cubes_volume_cpu, MarchingCubes, Mesh, MeshBudget};
-use crate::model::HostModel;
+use crate::model::{HostModel, Level};
 use crate::pipeline::{reconstruct, Progress, ReconstructOptions, Reconstruction};
 use crate::preview::DepthArgmax;
 use crate::scene::{self, KeyframeOptions, Scene, SourceOptions, SourceTuples};
@@ -329,8 +329,9 @@ pub fn reconstruct_fragments(
         },
     )?;
     let windows = fragment_windows(keyframes.len(), frag)?;
-    let grid = scene::SceneGrid::new(scene);
-    let mut global = GlobalTsdf::new(grid.origin_f32(), 0.04);
+    let cfg = model.config();
+    let grid = scene::SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine));
+    let mut global = GlobalTsdf::new(grid.origin_f32(), cfg.voxel_sizes[Level::Fine.index()]);
     let mut reports = Vec::with_capacity(windows.len());
     let mut last = Reconstruction::default();
     let mut depth_argmax = BTreeMap::new();

@@ -145,10 +145,10 @@ pub fn reconstruct(
             ),
         ));
     }
-    let grid = SceneGrid::new(scene);
+    let grid = SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine));
     let (mut coarse, _) = scene::coarse_voxels(&grid);
     if let Some(t) = opts.max_tiles {
-        coarse.truncate(t.max(1) * 24 * 24 * 12);
+        coarse.truncate(t.max(1) * scene::grid::TILE_VOXELS);
     }
     out.keyframes = keyframes.clone();
     out.grid_origin = grid.origin_f32();
@@ -208,7 +208,7 @@ pub fn reconstruct(
     };
     rccv.record(&mut g, &cv_out, pyr.all_features())?;
     let mut kg = g.compile(ctx)?;
-    let depths = depth_planes(cfg.depth_planes, 0.25, 5.0);
+    let depths = depth_planes(cfg.depth_planes, cfg.depth_range[0], cfg.depth_range[1]);
     let k = scene.intrinsics_f64();
     for (v, &f) in keyframes.iter().enumerate() {
         progress("keyframes", v, n_kf);
@@ -273,7 +273,7 @@ pub fn reconstruct(
         })
         .collect::<Result<_>>()?;
     let origin = grid.origin_f32();
-    let voxel = [0.16f32, 0.08, 0.04];
+    let voxel = cfg.voxel_sizes;
     let mut g = Graph::new("levels");
     let mut keep: Vec<Tensor> = Vec::new();
     let mut level_t = Vec::new();
@@ -447,7 +447,7 @@ pub fn reconstruct(
     let dims_f = [dims_c[0] << 2, dims_c[1] << 2, dims_c[2] << 2];
     let (mv, mf) = opts.max_mesh.unwrap_or((caps[2], 2 * caps[2]));
     let mut mc = MarchingCubes::new(ctx, MeshBudget::for_dims(dims_f, mv, mf))?;
-    mc.record(&mut g, &fcoords, &tsdf, &fcount, dims_f, origin, 0.04)?;
+    mc.record(&mut g, &fcoords, &tsdf, &fcount, dims_f, origin, voxel[2])?;
     progress("levels", 0, 1);
     let mut lg = g.compile(ctx)?;
     lg.run()?;

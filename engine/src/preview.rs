@@ -184,7 +184,8 @@ mod tests {
         let mut want0 = want.clone();
         want0[0] = 1; // plane 0 is NaN: the next best (-1.0) is plane 1
         assert_eq!(a.index, want0);
-        let depths = crate::cost_volume::depth_planes(d, 0.25, 5.0);
+        let [near, far] = crate::model::ModelConfig::DEPTH_RANGE;
+        let depths = crate::cost_volume::depth_planes(d, near, far);
         let z = a.depths(&depths);
         assert!((z[5] - depths[2]).abs() < 1e-6);
         assert!(DepthArgmax::from_cv(0, &cv[1..], [c, d, h, w]).is_err());

@@ -28,7 +28,12 @@ fn maxpool_upsample_image() {
     let mut g = Graph::new("small-ops");
     pool::record_max2(&mut g, ctx, "maxpool", &x, &mp).unwrap();
     resize::record_up2(&mut g, ctx, "up2", &x, &up).unwrap();
-    image::record(&mut g, ctx, "normalize", &packed, &img).unwrap();
+    // Not the released model's statistics: the push constants must carry them.
+    let norm = image::PixelNorm {
+        mean: [90.5, 130.25, 60.0],
+        std: [40.0, 95.5, 20.25],
+    };
+    image::record(&mut g, ctx, "normalize", &packed, &img, &norm).unwrap();
     g.compile(ctx).unwrap().run().unwrap();
     check_close(
         "maxpool2",
@@ -48,7 +53,7 @@ fn maxpool_upsample_image() {
     check_close(
         "normalize_image",
         &img.read_f32().unwrap(),
-        &image::reference(&rgb, ih, iw),
+        &image::reference(&rgb, ih, iw, &norm),
         2e-3,
         5e-4,
     );

@@ -5,7 +5,8 @@
 
 use crate::common::*;
 use cvrecon_engine::fusion::{
-    self, reference, FusionWeights, Rccv, RccvDims, SamplePairs, UnetSlot, ViewParams, Voxels,
+    self, reference, FusionWeights, LogDepth, Rccv, RccvDims, SamplePairs, UnetSlot, ViewParams,
+    Voxels,
 };
 use cvrecon_engine::model::{
     expected_tensors, HostModel, HostTensor, Level, ModelConfig, Provenance, StorageDtype,
@@ -54,7 +55,8 @@ fn config(d: usize, c: usize, cha: [usize; 3]) -> ModelConfig {
         attn_layers: 2,
         feature_channels: cha,
         unet_base: [8, 8, 8],
-        depth_range: ModelConfig::DEPTH_RANGE,
+        // Not the released range: the fused kernels must take it from the model.
+        depth_range: [0.3, 4.5],
         pixel_mean: ModelConfig::PIXEL_MEAN,
         pixel_std: ModelConfig::PIXEL_STD,
         voxel_sizes: ModelConfig::VOXEL_SIZES,
@@ -241,6 +243,8 @@ fn sample_pieces(storage: StorageMode) {
     let vis = Tensor::new(ctx, "vis", &[n], DType::U32).unwrap();
     let geo = Tensor::new(ctx, "geo", &[n, nv, 5], DType::F32).unwrap();
     let phi = Tensor::new(ctx, "phi", &[n, nv, nc], DType::F32).unwrap();
+    // Not the released depth range: the push constants must carry it.
+    let sample_log_depth = LogDepth::new([0.35, 6.0]);
     let mut g = Graph::new("fusion.sample");
     fusion::record_sample(
         &mut g,
@@ -256,6 +260,7 @@ fn sample_pieces(storage: StorageMode) {
             ray: &ds.ray,
             ctx: &ds.ctx,
         },
+        sample_log_depth,
         &vis,
         Some(&SamplePairs {
             geo: &geo,
@@ -275,7 +280,7 @@ fn sample_pieces(storage: StorageMode) {
         let pos = reference::voxel_position(*c, s.voxel_size, s.origin);
         let mut seen = 0;
         for v in 0..nv {
-            let pr = reference::project(pos, &s.mats[v], dims.h, dims.w);
+            let pr = reference::project(pos, &s.mats[v], dims.h, dims.w, sample_log_depth);
             let pair = i * nv + v;
             let gv = &geo_gpu[pair * 5..pair * 5 + 5];
             if pr.z <= 0.0 {
@@ -443,6 +448,7 @@ fn fused_vs_twin(fc: FusedCase) {
         &ds.ray_host,
         &ds.ctx_host,
         dims,
+        LogDepth::of(model.config()),
     );
     let mut got = Vec::with_capacity(n * cha);
     for i in 0..n {
@@ -706,6 +712,7 @@ fn fusion_visible_counts_case_a() {
                 ray: &ray,
                 ctx: &cvx,
             },
+            LogDepth::new(ModelConfig::DEPTH_RANGE),
             &vis,
             None,
         )
@@ -821,7 +828,9 @@ fn fusion_bench() {
             let cpu = process_cpu_seconds().zip(cpu0).map(|(b, a)| (b - a) / 3.0);
             // Visible share of the pairs (from the sampling kernel).
             let mut gv = Graph::new("fusion.bench.vis");
-            fusion::record_sample(&mut gv, ctx, "vis", &vox, &ds.views, &rccv, &vis, None).unwrap();
+            let ld = LogDepth::of(model.config());
+            fusion::record_sample(&mut gv, ctx, "vis", &vox, &ds.views, &rccv, ld, &vis, None)
+                .unwrap();
             gv.compile(ctx).unwrap().run().unwrap();
             let visible: u64 = vis
                 .read_pod::<u32>()

@@ -236,3 +236,219 @@ fn demo_one_tile_released_64x7() {
         .all(|v| v.iter().all(|x| x.is_finite())));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The seeded demo model with a depth range and voxel sizes that are not the
+/// released ones, written to its file format and loaded back.
+fn model_with_other_geometry() -> cvrecon_engine::model::HostModel {
+    use cvrecon_engine::model::{HostModel, StorageDtype};
+    let seed = demo::DEFAULT_MODEL_SEED;
+    let mut cfg = demo::demo_config(seed, StorageDtype::F32);
+    cfg.depth_range = [0.4, 3.2];
+    cfg.voxel_sizes = [0.2, 0.1, 0.05];
+    let bytes = demo::seeded_weights(&cfg, seed)
+        .unwrap()
+        .to_bytes()
+        .unwrap();
+    let model = HostModel::from_bytes(&bytes).unwrap();
+    assert_eq!(model.config(), &cfg);
+    model
+}
+
+/// A model whose depth range and voxel sizes differ from the defaults: the
+/// cost volume runs on the planes of its range (GPU against the CPU twin,
+/// which the default planes do not match), and the pipeline's level grids
+/// follow its voxel sizes: the coarse tile and its voxel positions (the
+/// voxels that the CPU twin's projection says no keyframe sees are exactly
+/// the rows the fusion finished with the LayerNorm bias), and the fine grid
+/// the mesh vertices lie on.
+#[test]
+fn model_geometry_drives_planes_and_level_grids() {
+    use cvrecon_engine::cost_volume::reference::{reference, TwinInputs};
+    use cvrecon_engine::cost_volume::{
+        depth_planes, CostVolumeConfig, CvParams, CvWeights, SLOTS, TOLERANCE_F16, TOLERANCE_F32,
+    };
+    use cvrecon_engine::fusion::{reference as fusion_ref, FusionWeights, LogDepth};
+    use cvrecon_engine::model::Level;
+    use cvrecon_engine::scene::{coarse_voxels, grid::TILE_VOXELS, keyframe_params, SceneGrid};
+    use cvrecon_engine::vk::StorageMode;
+
+    let dir = std::env::temp_dir().join(format!("cvrecon-e2e-geometry-{}", std::process::id()));
+    let scene = demo_scene_320x256(&dir);
+    let model = model_with_other_geometry();
+    let cfg = model.config().clone();
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+
+    // 1. Cost volume planes: D planes from 0.4 to 3.2 m, in geometric progression.
+    let [near, far] = cfg.depth_range;
+    let planes = depth_planes(cfg.depth_planes, near, far);
+    let d = planes.len();
+    assert_eq!(d, cfg.depth_planes);
+    for (i, z) in planes.iter().enumerate() {
+        let want =
+            f64::from(near) * (f64::from(far) / f64::from(near)).powf(i as f64 / (d - 1) as f64);
+        assert!(
+            (f64::from(*z) / want - 1.0).abs() < 1e-5,
+            "plane {i}: {z} vs {want}"
+        );
+    }
+    // Keyframe 7 with sources 0..7 (every frame the demo path has nearby).
+    let (h, w) = (scene.height as usize, scene.width as usize);
+    let (ch, cw) = (h / 8, w / 8);
+    let frames: Vec<usize> = (0..SLOTS).collect();
+    let mut enc =
+        cvrecon_engine::frontend::MatchingEncoder::new(ctx, &model, h, w, frames.len()).unwrap();
+    for &f in &frames {
+        enc.encode(&scene.load_rgb(f).unwrap(), f as u32).unwrap();
+    }
+    let (kf, sources) = (7, [0, 1, 2, 3, 4, 5, 6]);
+    let mut slots = [kf as u32; SLOTS];
+    for (j, s) in sources.iter().enumerate() {
+        slots[j + 1] = *s as u32;
+    }
+    let kp = keyframe_params(&scene, kf, Some(&sources)).unwrap();
+    let wts = CvWeights::from_model(&model).unwrap();
+    let ccfg = CostVolumeConfig {
+        h: ch,
+        w: cw,
+        depth_planes: d,
+        frames: frames.len(),
+    };
+    let params = CvParams::from_keyframe(&kp, slots, &planes).unwrap();
+    let got = crate::cost_volume::run_gpu(ctx, ccfg, &wts, enc.output(), &params);
+    let stored = enc.output().read_f32().unwrap();
+    let n = 16 * ch * cw;
+    let twin = |depths: &[f32]| {
+        let feats: [&[f32]; SLOTS] = std::array::from_fn(|i| {
+            let s = slots[i] as usize;
+            &stored[s * n..(s + 1) * n]
+        });
+        let poses = std::array::from_fn(|i| {
+            let f = if i == 0 { kf } else { sources[i - 1] };
+            scene.frames[f].pose
+        });
+        reference(
+            &wts,
+            &TwinInputs {
+                h: ch,
+                w: cw,
+                features: feats,
+                poses,
+                intrinsics: scene.intrinsics,
+                depths,
+                invalid: false,
+            },
+        )
+    };
+    let (mx, mn) = match ctx.storage() {
+        StorageMode::F16 => TOLERANCE_F16,
+        StorageMode::F32 => TOLERANCE_F32,
+    };
+    check_close(
+        &format!("cost volume on the planes of [{near}, {far}] m vs twin"),
+        &got,
+        &twin(&planes),
+        mx,
+        mn,
+    );
+    let [n0, f0] = cvrecon_engine::model::ModelConfig::DEPTH_RANGE;
+    let (dmax, _) = cvrecon_engine::ops::rel_error(&got, &twin(&depth_planes(d, n0, f0)));
+    println!("against the twin on the default planes: max abs / rms = {dmax:.3e}");
+    assert!(dmax > 10.0 * mx, "the default planes give the same volume");
+
+    // 2. Level grids: one coarse tile of 0.2 m voxels, fine voxels of 0.05 m.
+    let opts = ReconstructOptions {
+        max_tiles: Some(1),
+        ..Default::default()
+    };
+    let t = std::time::Instant::now();
+    let rec = reconstruct(ctx, &model, &scene, &opts, &mut |_, _, _| {}).unwrap();
+    let counts: Vec<usize> = rec.levels.iter().map(|l| l.coords.len()).collect();
+    println!(
+        "e2e demo, voxels {:?} m (320x256, 1 tile): {:.1} s, voxels {counts:?}, {} vertices",
+        cfg.voxel_sizes,
+        t.elapsed().as_secs_f64(),
+        rec.mesh.vertices.len()
+    );
+    assert_eq!(rec.fine_voxel_size.to_bits(), 0.05f32.to_bits());
+    let grid = SceneGrid::new(&scene, cfg.voxel_size_f64(Level::Fine));
+    assert_eq!(rec.grid_origin, grid.origin_f32());
+    let (coarse, _) = coarse_voxels(&grid);
+    assert_eq!(rec.levels[0].coords, coarse[..TILE_VOXELS]);
+
+    // The twin's visibility of every coarse voxel at a given voxel size.
+    let (lh, lw) = (h / 16, w / 16);
+    let mats: Vec<[f32; 16]> = rec
+        .keyframes
+        .iter()
+        .map(|&f| {
+            let pose = scene.frames[f].pose_f32().map(|r| r.map(|v| v as f32));
+            fusion_ref::view_matrix(scene.intrinsics, pose, Level::Coarse).unwrap()
+        })
+        .collect();
+    let ld = LogDepth::of(&cfg);
+    let unseen_at = |voxel: f32| -> Vec<bool> {
+        rec.levels[0]
+            .coords
+            .iter()
+            .map(|c| {
+                let pos = fusion_ref::voxel_position(*c, voxel, rec.grid_origin);
+                !mats
+                    .iter()
+                    .any(|m| fusion_ref::project(pos, m, lh, lw, ld).visible)
+            })
+            .collect()
+    };
+    let unseen = unseen_at(cfg.voxel_sizes[0]);
+    let beta = FusionWeights::from_model(&model, Level::Coarse)
+        .unwrap()
+        .norm
+        .1;
+    let r = &rec.levels[0];
+    let is_beta: Vec<bool> = (0..r.coords.len())
+        .map(|i| {
+            r.fused[i * r.cha..(i + 1) * r.cha]
+                .iter()
+                .zip(&beta)
+                .all(|(f, b)| (f - b).abs() <= 1e-3 * b.abs().max(1.0))
+        })
+        .collect();
+    let n_unseen = unseen.iter().filter(|u| **u).count();
+    let mismatched = unseen.iter().zip(&is_beta).filter(|(u, b)| u != b).count();
+    let with_default = unseen_at(cvrecon_engine::model::ModelConfig::VOXEL_SIZES[0]);
+    let differ = unseen
+        .iter()
+        .zip(&with_default)
+        .filter(|(a, b)| a != b)
+        .count();
+    println!(
+        "coarse: {n_unseen} of {} voxels seen by no keyframe; {mismatched} differ from the \
+         fused rows; at 0.16 m voxels {differ} would change",
+        r.coords.len()
+    );
+    assert!(n_unseen > 0 && n_unseen < r.coords.len());
+    assert!(differ > 100, "the voxel size must matter to this check");
+    // Only projections exactly on an image border may flip.
+    assert!(
+        mismatched <= r.coords.len() / 1000,
+        "{mismatched} voxels disagree"
+    );
+
+    // Marching-cubes vertices lie on edges of the 0.05 m fine grid: at least
+    // two coordinates on grid planes.
+    assert!(
+        !rec.mesh.vertices.is_empty(),
+        "no mesh to check the fine grid on"
+    );
+    let r_f = f64::from(cfg.voxel_sizes[2]);
+    for v in &rec.mesh.vertices {
+        let on_plane = (0..3)
+            .filter(|&a| {
+                let q = (f64::from(v[a]) - f64::from(rec.grid_origin[a])) / r_f;
+                (q - q.round()).abs() < 1e-3
+            })
+            .count();
+        assert!(on_plane >= 2, "vertex {v:?} is not on the 0.05 m grid");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

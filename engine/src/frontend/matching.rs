@@ -4,7 +4,8 @@ use crate::error::Result;
 use crate::model::HostModel;
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Io, Padding, Prologue, Slice};
 use crate::ops::conv2d_winograd::{self, ConvLayer, WinogradScratch};
-use crate::ops::{image, norm, pool};
+use crate::ops::image::{self, PixelNorm};
+use crate::ops::{norm, pool};
 use crate::vk::{CompiledGraph, Context, DType, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
 
@@ -19,6 +20,7 @@ pub struct MatchingEncoder {
     height: usize,
     width: usize,
     rgba: Tensor,
+    norm: PixelNorm,
     slot: ParamBuffer,
     output: Tensor,
     t: Tensors,
@@ -135,6 +137,7 @@ impl MatchingEncoder {
             height,
             width,
             rgba: Tensor::new(ctx, "matching.rgba", &[height * width], DType::U32)?,
+            norm: PixelNorm::of(model.config()),
             slot: ParamBuffer::new(ctx, "matching.slot", 16)?,
             output: act("features", &[slots.max(1), f, height / 8, width / 8])?,
             t,
@@ -171,7 +174,7 @@ impl MatchingEncoder {
         let t = &self.t;
         let w = &self.w;
         let sl = Slice::all;
-        image::record(g, ctx, "matching.normalize", &self.rgba, &t.img)?;
+        image::record(g, ctx, "matching.normalize", &self.rgba, &t.img, &self.norm)?;
         conv2d::record(
             g,
             ctx,

@@ -5,7 +5,8 @@ use crate::error::Result;
 use crate::model::{HostModel, Level};
 use crate::ops::conv2d::{Act, Conv2dShape, Io, Prologue, Slice};
 use crate::ops::conv2d_winograd::ConvLayer;
-use crate::ops::{image, resize, view_encoding};
+use crate::ops::image::{self, PixelNorm};
+use crate::ops::{resize, view_encoding};
 use crate::vk::{CompiledGraph, Context, DType, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
 
@@ -31,6 +32,7 @@ pub struct FeaturePyramid {
     height: usize,
     width: usize,
     rgba: Tensor,
+    norm: PixelNorm,
     img: Tensor,
     convs: Vec<ConvNode>,
     /// up2(c2) → u1 and up2(t1) → u2, recorded before the convs that read them.
@@ -248,6 +250,7 @@ impl FeaturePyramid {
             height,
             width,
             rgba: Tensor::new(ctx, "pyramid.rgba", &[height * width], DType::U32)?,
+            norm: PixelNorm::of(cfg),
             img,
             convs,
             ups: [(c2, u1), (t1, u2)],
@@ -280,7 +283,14 @@ impl FeaturePyramid {
     /// view rays from [`FeaturePyramid::set_pose`]).
     pub fn record(&self, g: &mut Graph) -> Result<()> {
         let ctx = &self.ctx;
-        image::record(g, ctx, "pyramid.normalize", &self.rgba, &self.img)?;
+        image::record(
+            g,
+            ctx,
+            "pyramid.normalize",
+            &self.rgba,
+            &self.img,
+            &self.norm,
+        )?;
         for c in &self.convs {
             // The upsampled tensor a conv adds must exist before it.
             for (src, dst) in &self.ups {

@@ -93,7 +93,7 @@
 pub mod reference;
 
 use crate::error::{Error, Result};
-use crate::model::{HostModel, Level};
+use crate::model::{decimal_f64, HostModel, Level, ModelConfig};
 use crate::ops::{check_storage, expand_bindings, indirect, pipeline, registry, Bind};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
@@ -135,6 +135,33 @@ pub struct RccvDims {
     pub w: usize,
     pub depth: usize,
     pub cv_channels: usize,
+}
+
+/// The log-depth normalisation of §5.4, `g_z = 2·(ln z − ln near) / ln(far / near) − 1`, for
+/// the model's depth range (`ModelConfig::depth_range`). The shaders get both values as push
+/// constants; the reference computes them in float64 from its decimal constants.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LogDepth {
+    /// ln near.
+    pub ln_near: f32,
+    /// ln far − ln near.
+    pub ln_range: f32,
+}
+
+impl LogDepth {
+    /// For a depth range `[near, far]` in metres.
+    pub fn new(depth_range: [f32; 2]) -> LogDepth {
+        let [near, far] = depth_range.map(decimal_f64);
+        LogDepth {
+            ln_near: near.ln() as f32,
+            ln_range: (far.ln() - near.ln()) as f32,
+        }
+    }
+
+    /// The model's.
+    pub fn of(cfg: &ModelConfig) -> LogDepth {
+        LogDepth::new(cfg.depth_range)
+    }
 }
 
 /// Words of the [`ViewParams`] header before the matrices.
@@ -248,8 +275,10 @@ pub struct SamplePush {
     pub cvc: u32,
     pub want_pairs: u32,
     pub view_stride: u32,
+    pub ln_near: f32,
+    pub ln_range: f32,
 }
-const _: () = assert!(std::mem::size_of::<SamplePush>() == 36);
+const _: () = assert!(std::mem::size_of::<SamplePush>() == 44);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -267,8 +296,10 @@ pub struct CountPush {
     pub dst_stride: u32,
     pub dst_col: u32,
     pub nb: u32,
+    pub ln_near: f32,
+    pub ln_range: f32,
 }
-const _: () = assert!(std::mem::size_of::<CountPush>() == 52);
+const _: () = assert!(std::mem::size_of::<CountPush>() == 60);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -305,8 +336,10 @@ pub struct TilePush {
     pub ln: u32,
     pub max_views: u32,
     pub tile_rows: u32,
+    pub ln_near: f32,
+    pub ln_range: f32,
 }
-const _: () = assert!(std::mem::size_of::<TilePush>() == 52);
+const _: () = assert!(std::mem::size_of::<TilePush>() == 60);
 
 const SAMPLE_ACCESS: [Access; 8] = [
     Access::Read,
@@ -389,8 +422,8 @@ fn check_rccv(ctx: &Context, r: &Rccv<'_>) -> Result<(RccvDims, usize)> {
 
 /// Records the projection / visibility / sampling pieces (`fusion_sample.comp`):
 /// `vis_count` (`U32 [cap]`) receives each voxel's visible-view count and, with
-/// `pairs`, every (voxel, view)'s projection and φ. Views beyond the RCCV slot
-/// count are not read.
+/// `pairs`, every (voxel, view)'s projection and φ (g_z with `log_depth`). Views
+/// beyond the RCCV slot count are not read.
 #[allow(clippy::too_many_arguments)]
 pub fn record_sample(
     g: &mut Graph,
@@ -399,6 +432,7 @@ pub fn record_sample(
     voxels: &Voxels<'_>,
     views: &ViewParams,
     rccv: &Rccv<'_>,
+    log_depth: LogDepth,
     vis_count: &Tensor,
     pairs: Option<&SamplePairs<'_>>,
 ) -> Result<()> {
@@ -454,6 +488,8 @@ pub fn record_sample(
         cvc: dims.cv_channels as u32,
         want_pairs: u32::from(pairs.is_some()),
         view_stride,
+        ln_near: log_depth.ln_near,
+        ln_range: log_depth.ln_range,
     };
     let bindings = [
         voxels.count.into(),
@@ -658,6 +694,7 @@ pub struct Fusion {
     depth: usize,
     cv_channels: usize,
     max_views: usize,
+    log_depth: LogDepth,
     slots: u32,
     nin: u32,
     n_steps: u32,
@@ -758,6 +795,7 @@ impl Fusion {
             depth: d,
             cv_channels: c,
             max_views,
+            log_depth: LogDepth::of(cfg),
             slots,
             nin: pk.nin as u32,
             n_steps: pk.n_steps,
@@ -919,6 +957,8 @@ impl Fusion {
                 dst_stride,
                 dst_col: out.col_offset,
                 nb,
+                ln_near: self.log_depth.ln_near,
+                ln_range: self.log_depth.ln_range,
             },
             plan.clone(),
         )?;
@@ -991,6 +1031,8 @@ impl Fusion {
             ln: self.ln,
             max_views,
             tile_rows,
+            ln_near: self.log_depth.ln_near,
+            ln_range: self.log_depth.ln_range,
         };
         g.dispatch(
             &format!("{label}.tiles"),

@@ -4,13 +4,9 @@
 //! pooling weights exactly as the reference code, from the unfolded model
 //! weights.
 
-use super::{level_scale, RccvDims};
+use super::{level_scale, LogDepth, RccvDims};
 use crate::error::{Error, Result};
 use crate::model::{HostModel, Level};
-
-/// ln 0.25 and ln 20 (= ln 5 − ln 0.25), the log-depth normalisation of §5.4.
-const LN_NEAR: f32 = -1.386_294_4;
-const LN_RANGE: f32 = 2.995_732_3;
 
 /// Where a voxel projects in one view (§5.2–5.4).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -30,8 +26,8 @@ pub fn voxel_position(idx: [i32; 3], voxel_size: f32, origin: [f32; 3]) -> [f32;
 }
 
 /// Projects `pos` with the row-major 4×4 `m` (P = K4_s·T_w2c) at a feature
-/// map of `h`×`w` (§5.2–5.4).
-pub fn project(pos: [f32; 3], m: &[f32; 16], h: usize, w: usize) -> Projection {
+/// map of `h`×`w` (§5.2–5.4), g_z normalised with `ld`.
+pub fn project(pos: [f32; 3], m: &[f32; 16], h: usize, w: usize, ld: LogDepth) -> Projection {
     let row =
         |r: usize| m[4 * r] * pos[0] + m[4 * r + 1] * pos[1] + m[4 * r + 2] * pos[2] + m[4 * r + 3];
     let (xt, yt, zt) = (row(0), row(1), row(2));
@@ -46,7 +42,7 @@ pub fn project(pos: [f32; 3], m: &[f32; 16], h: usize, w: usize) -> Projection {
     let gx = norm(xt, w);
     let gy = norm(yt, h);
     let gz = if zt > 0.0 {
-        2.0 * (zt.ln() - LN_NEAR) / LN_RANGE - 1.0
+        2.0 * (zt.ln() - ld.ln_near) / ld.ln_range - 1.0
     } else if zt == 0.0 {
         f32::MIN
     } else {
@@ -344,6 +340,7 @@ pub fn fuse(
     ray: &[f32],
     ctx: &[f32],
     dims: RccvDims,
+    ld: LogDepth,
 ) -> (Vec<u32>, Vec<f32>) {
     let mut counts = Vec::with_capacity(coords.len());
     let mut out = Vec::with_capacity(coords.len() * wts.cha);
@@ -351,7 +348,7 @@ pub fn fuse(
         let pos = voxel_position(*idx, voxel_size, origin);
         let pr: Vec<Projection> = mats
             .iter()
-            .map(|m| project(pos, m, dims.h, dims.w))
+            .map(|m| project(pos, m, dims.h, dims.w, ld))
             .collect();
         let phi: Vec<Vec<f32>> = pr
             .iter()

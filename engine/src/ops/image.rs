@@ -3,6 +3,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
+use crate::model::ModelConfig;
 use crate::vk::{Access, Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
@@ -16,9 +17,22 @@ pub struct NormPush {
 }
 const _: () = assert!(std::mem::size_of::<NormPush>() == 32);
 
-/// ScanNet statistics in 0–255 units (MODEL.md §0.3).
-pub const MEAN: [f32; 3] = [127.71, 114.66, 99.32];
-pub const STD: [f32; 3] = [75.31, 73.53, 71.66];
+/// Per-channel image statistics in 0–255 units: `y = (v − mean) / std` (MODEL.md §0.3).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PixelNorm {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl PixelNorm {
+    /// The model's normalisation (`pixel_mean`, `pixel_std`; ScanNet's in the released model).
+    pub fn of(cfg: &ModelConfig) -> PixelNorm {
+        PixelNorm {
+            mean: cfg.pixel_mean,
+            std: cfg.pixel_std,
+        }
+    }
+}
 
 const ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
@@ -29,13 +43,14 @@ pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
         .collect()
 }
 
-/// `rgba` u32 `[H·W]` → `y` `[3, H, W]`.
+/// `rgba` u32 `[H·W]` → `y` `[3, H, W]`, normalised with `norm`.
 pub fn record(
     g: &mut Graph,
     ctx: &Arc<Context>,
     label: &str,
     rgba: &Tensor,
     y: &Tensor,
+    norm: &PixelNorm,
 ) -> Result<()> {
     check_storage(ctx, y)?;
     let [3, h, w] = *y.shape() else {
@@ -50,8 +65,8 @@ pub fn record(
     let p = pipeline::<NormPush>(ctx, &registry::NORMALIZE_IMAGE, &ACCESS, &[])?;
     let push = NormPush {
         hw: (h * w) as u32,
-        mean: MEAN,
-        std: STD,
+        mean: norm.mean,
+        std: norm.std,
         _pad: 0,
     };
     g.dispatch(
@@ -65,11 +80,11 @@ pub fn record(
 }
 
 /// CPU twin.
-pub fn reference(rgb: &[u8], h: usize, w: usize) -> Vec<f32> {
+pub fn reference(rgb: &[u8], h: usize, w: usize, norm: &PixelNorm) -> Vec<f32> {
     let mut out = vec![0f32; 3 * h * w];
     for i in 0..h * w {
         for c in 0..3 {
-            out[c * h * w + i] = (f32::from(rgb[3 * i + c]) - MEAN[c]) / STD[c];
+            out[c * h * w + i] = (f32::from(rgb[3 * i + c]) - norm.mean[c]) / norm.std[c];
         }
     }
     out

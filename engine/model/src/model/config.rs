@@ -13,11 +13,11 @@ pub const MAX_DIM: usize = 4096;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Level {
-    /// 1/16 image scale, 0.16 m voxels.
+    /// 1/16 image scale, 0.16 m voxels in the released model.
     Coarse,
-    /// 1/8 image scale, 0.08 m voxels.
+    /// 1/8 image scale, 0.08 m voxels in the released model.
     Medium,
-    /// 1/4 image scale, 0.04 m voxels.
+    /// 1/4 image scale, 0.04 m voxels in the released model.
     Fine,
 }
 
@@ -114,6 +114,14 @@ pub struct Provenance {
     pub converter: String,
 }
 
+/// `v` widened to the float64 of its shortest decimal spelling (0.04f32 → 0.04, not
+/// 0.03999999910593033). The config stores lengths as f32, but the reference computes the scene
+/// grid in float64 from decimal constants; widening the f32 bits instead moves coarse voxel
+/// positions off the goldens by an ulp.
+pub fn decimal_f64(v: f32) -> f64 {
+    v.to_string().parse().unwrap_or(f64::from(v))
+}
+
 /// Lower-case hex SHA-256 of `bytes` (the form of [`Provenance::source_sha256`]).
 pub fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::{Digest, Sha256};
@@ -191,6 +199,13 @@ impl ModelConfig {
         f + 4 + (f + 10) * k
     }
 
+    /// The voxel size of `level` in float64, as the decimal the config spells (see
+    /// [`decimal_f64`]): the scene geometry (bounds, tiles, coarse positions) is computed in
+    /// float64 from it, as the reference does from its decimal constants.
+    pub fn voxel_size_f64(&self, level: Level) -> f64 {
+        decimal_f64(self.voxel_sizes[level.index()])
+    }
+
     /// SPVCNN output width of `level` (3·b_ℓ).
     pub fn unet_out_channels(&self, level: Level) -> usize {
         3 * self.base(level)
@@ -259,6 +274,21 @@ impl ModelConfig {
             };
         positive("pixel_std", &self.pixel_std)?;
         positive("voxel_sizes", &self.voxel_sizes)?;
+        // Each level upsamples the previous one by 2 per axis (8 children per voxel at
+        // 2·index + offset), so the voxel size halves from level to level.
+        for l in 1..3 {
+            let (prev, size) = (self.voxel_sizes[l - 1], self.voxel_sizes[l]);
+            if ((prev / size) - 2.0).abs() > 1e-5 {
+                return Err(bad(
+                    "voxel_sizes",
+                    format!(
+                        "{:?}: each level's voxel size must be half the previous one's \
+                         ({prev} → {size})",
+                        self.voxel_sizes
+                    ),
+                ));
+            }
+        }
         if let Some(v) = self.pixel_mean.iter().find(|v| !v.is_finite()) {
             return Err(bad("pixel_mean", format!("{v} is not finite")));
         }
@@ -270,5 +300,65 @@ impl ModelConfig {
             ));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config() -> ModelConfig {
+        ModelConfig {
+            depth_planes: 32,
+            cv_channels: 1,
+            source_views: 7,
+            matching_channels: 16,
+            attn_heads: ModelConfig::DEFAULT_ATTN_HEADS,
+            attn_layers: 2,
+            feature_channels: [80, 40, 24],
+            unet_base: [32, 16, 8],
+            depth_range: ModelConfig::DEPTH_RANGE,
+            pixel_mean: ModelConfig::PIXEL_MEAN,
+            pixel_std: ModelConfig::PIXEL_STD,
+            voxel_sizes: ModelConfig::VOXEL_SIZES,
+            dtype: StorageDtype::F16,
+            provenance: Provenance {
+                source_file: "test".into(),
+                source_sha256: sha256_hex(b"test"),
+                converter: "test".into(),
+            },
+        }
+    }
+
+    #[test]
+    fn voxel_sizes_halve_per_level() -> Result<(), ModelError> {
+        let mut c = config();
+        c.validate()?;
+        c.voxel_sizes = [0.3, 0.15, 0.075];
+        c.validate()?;
+        c.voxel_sizes = [0.16, 0.08, 0.05];
+        let e = c
+            .validate()
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(e.contains("voxel_sizes") && e.contains("half"), "{e}");
+        Ok(())
+    }
+
+    #[test]
+    fn voxel_sizes_widen_to_their_decimal() {
+        // Bit identities: the grid must reproduce the reference's float64 values exactly.
+        let bits = |v: f64| v.to_bits();
+        let c = config();
+        assert_eq!(bits(c.voxel_size_f64(Level::Fine)), bits(0.04));
+        assert_eq!(bits(c.voxel_size_f64(Level::Coarse)), bits(0.16));
+        // The f32 bits widened are not the decimal: the reason for decimal_f64.
+        assert_ne!(bits(f64::from(0.04f32)), bits(0.04));
+        assert_eq!(bits(decimal_f64(0.075)), bits(0.075));
+        // Narrowing back gives the config's f32 again.
+        for v in [0.04f32, 0.3, 1e-7, 123.456, f32::MAX] {
+            assert_eq!((decimal_f64(v) as f32).to_bits(), v.to_bits(), "{v}");
+        }
     }
 }

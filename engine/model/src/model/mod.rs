@@ -43,7 +43,7 @@ mod error;
 mod file;
 mod layers;
 
-pub use config::{sha256_hex, Level, ModelConfig, Provenance, StorageDtype, MAX_DIM};
+pub use config::{decimal_f64, sha256_hex, Level, ModelConfig, Provenance, StorageDtype, MAX_DIM};
 pub use error::ModelError;
 pub use file::{
     is_model_file, HostModel, HostTensor, ModelPath, CONFIG_KEY, FILE_EXTENSION, FORMAT_KEY,

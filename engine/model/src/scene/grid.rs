@@ -6,32 +6,33 @@
 //!   As in the reference, K⁻¹ is computed in float32 (LAPACK order: a
 //!   division per entry) and the f32 poses are widened to f64; this gives
 //!   the golden float64 origin bit for bit.
-//! * Tiles: 96×96×48 fine voxels = 24×24×12 coarse voxels; n_a = ⌈(M_a −
-//!   o_a) / crop_a⌉ with crop = (96, 96, 48)·0.04 m; tiles enumerated x
-//!   slowest, z fastest; tile (tx, ty, tz) starts at coarse index (24tx,
-//!   24ty, 12tz).
+//! * Tiles: [`CROP_FINE`] = 96×96×48 fine voxels = [`TILE_COARSE`] =
+//!   24×24×12 coarse voxels; n_a = ⌈(M_a − o_a) / crop_a⌉ with crop =
+//!   (96, 96, 48)·r_fine (r_fine: the model's fine voxel size, 0.04 m in the
+//!   released model); tiles enumerated x slowest, z fastest; tile (tx, ty, tz)
+//!   starts at coarse index (24tx, 24ty, 12tz).
 //! * [`coarse_voxels`]: the dense coarse grid tile-major, inside a tile x
-//!   slowest and z fastest, at `float32(l·0.16 + (t·0.16 + o))` (float64,
-//!   t = the tile's origin index, l = local index; fixtures/README.md §3).
+//!   slowest and z fastest, at `float32(l·r_c + (t·r_c + o))` (float64,
+//!   r_c = 4·r_fine, t = the tile's origin index, l = local index;
+//!   fixtures/README.md §3).
 
 use super::poses::{mat4_from_rows, w2c_f32};
 use super::{Scene, SceneResult};
 
-/// Fine voxel size (m).
-pub const VOXEL_SIZE_FINE: f64 = 0.04;
+/// Fine voxels per coarse voxel along an axis (two 2× upsamplings).
+pub const FINE_PER_COARSE: u32 = 4;
 /// Crop (tile) size in fine voxels.
 pub const CROP_FINE: [u32; 3] = [96, 96, 48];
 /// Tile size in coarse voxels.
-pub const TILE_COARSE: [i32; 3] = [24, 24, 12];
+pub const TILE_COARSE: [i32; 3] = [
+    (CROP_FINE[0] / FINE_PER_COARSE) as i32,
+    (CROP_FINE[1] / FINE_PER_COARSE) as i32,
+    (CROP_FINE[2] / FINE_PER_COARSE) as i32,
+];
 /// Coarse voxels per tile.
-pub const TILE_VOXELS: usize = 24 * 24 * 12;
+pub const TILE_VOXELS: usize = (TILE_COARSE[0] * TILE_COARSE[1] * TILE_COARSE[2]) as usize;
 /// Depth of the frustum corners that bound the scene (m).
 pub const FRUSTUM_DEPTH: f64 = 4.0;
-
-/// The coarse voxel size as the reference computes it (4 · 0.04, a double).
-pub fn voxel_size_coarse() -> f64 {
-    VOXEL_SIZE_FINE * 4.0
-}
 
 /// Scene bounds and tiles.
 #[derive(Clone, Debug, PartialEq)]
@@ -46,6 +47,9 @@ pub struct SceneGrid {
     pub tiles: Vec<[i32; 3]>,
     /// Coarse grid size n·(24, 24, 12).
     pub coarse_dims: [i32; 3],
+    /// Fine voxel size r_fine (m, float64; the model's, see
+    /// `ModelConfig::voxel_size_f64`).
+    pub fine_voxel_size: f64,
 }
 
 /// K⁻¹ in float32 as LAPACK's `sgesv` computes it for an upper-triangular K
@@ -99,17 +103,18 @@ pub fn scene_bounds(scene: &Scene) -> ([f64; 3], [f64; 3]) {
 }
 
 impl SceneGrid {
-    /// Bounds and tiles of `scene` (§7.2, §7.3).
-    pub fn new(scene: &Scene) -> SceneGrid {
+    /// Bounds and tiles of `scene` (§7.2, §7.3) for fine voxels of
+    /// `fine_voxel_size` metres.
+    pub fn new(scene: &Scene, fine_voxel_size: f64) -> SceneGrid {
         let (o, m) = scene_bounds(scene);
-        SceneGrid::from_bounds(o, m)
+        SceneGrid::from_bounds(o, m, fine_voxel_size)
     }
 
     /// Tiles for given bounds.
-    pub fn from_bounds(origin: [f64; 3], maxbound: [f64; 3]) -> SceneGrid {
+    pub fn from_bounds(origin: [f64; 3], maxbound: [f64; 3], fine_voxel_size: f64) -> SceneGrid {
         let mut n_tiles = [0usize; 3];
         for a in 0..3 {
-            let crop = f64::from(CROP_FINE[a]) * VOXEL_SIZE_FINE;
+            let crop = f64::from(CROP_FINE[a]) * fine_voxel_size;
             n_tiles[a] = ((maxbound[a] - origin[a]) / crop).ceil().max(0.0) as usize;
         }
         let mut tiles = Vec::with_capacity(n_tiles.iter().product());
@@ -127,7 +132,13 @@ impl SceneGrid {
             n_tiles,
             tiles,
             coarse_dims,
+            fine_voxel_size,
         }
+    }
+
+    /// The coarse voxel size as the reference computes it (4 · r_fine, a double).
+    pub fn coarse_voxel_size(&self) -> f64 {
+        self.fine_voxel_size * f64::from(FINE_PER_COARSE)
     }
 
     /// The origin as float32 (golden `grid.origin`; the medium/fine position base).
@@ -155,7 +166,7 @@ pub fn coarse_voxels(grid: &SceneGrid) -> (Vec<[i32; 3]>, Vec<[f32; 3]>) {
     let n = grid.n_coarse();
     let mut idx = Vec::with_capacity(n);
     let mut pos = Vec::with_capacity(n);
-    let r = voxel_size_coarse();
+    let r = grid.coarse_voxel_size();
     for t in &grid.tiles {
         let base = [0, 1, 2].map(|a| f64::from(t[a]) * r + grid.origin[a]);
         for i in 0..TILE_COARSE[0] {
@@ -234,4 +245,31 @@ pub fn tile_views(
         })
         .collect();
     Ok(views)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tiles_and_positions_follow_the_voxel_size() {
+        let (o, m) = ([-1.0, 0.5, -0.25], [4.0, 6.0, 2.0]);
+        // 0.04 m: crops of 3.84 × 3.84 × 1.92 m → 2 × 2 × 2 tiles.
+        let g = SceneGrid::from_bounds(o, m, 0.04);
+        assert_eq!(g.n_tiles, [2, 2, 2]);
+        // 0.06 m: crops of 5.76 × 5.76 × 2.88 m → 1 × 1 × 1 tile.
+        let g = SceneGrid::from_bounds(o, m, 0.06);
+        assert_eq!(g.n_tiles, [1, 1, 1]);
+        assert_eq!(g.coarse_dims, TILE_COARSE);
+        assert!((g.coarse_voxel_size() - 0.24).abs() < 1e-15);
+        let (idx, pos) = coarse_voxels(&g);
+        assert_eq!((idx.len(), pos.len()), (TILE_VOXELS, TILE_VOXELS));
+        // Last voxel of the tile: local index (23, 23, 11).
+        let last = TILE_VOXELS - 1;
+        assert_eq!(idx[last], [23, 23, 11]);
+        let want = [23.0, 23.0, 11.0].map(|l: f64| l * 0.24);
+        for a in 0..3 {
+            assert!((f64::from(pos[last][a]) - (want[a] + o[a])).abs() < 1e-6);
+        }
+    }
 }

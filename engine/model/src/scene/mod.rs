@@ -28,7 +28,8 @@
 //! 4. [`select_keyframes`]: the 15°/0.1 m redundancy filter, then only frames
 //!    with a tuple (§7.4); or the caller's list.
 //! 5. [`SceneGrid::new`]: scene bounds from the 4 m frustum corners (float64,
-//!    origin not snapped), tiles of 24×24×12 coarse voxels (§7.2, §7.3);
+//!    origin not snapped), tiles of 24×24×12 coarse voxels of the model's
+//!    coarse voxel size (§7.2, §7.3);
 //!    [`coarse_voxels`] enumerates the dense coarse grid in the reference's
 //!    tile-major order with the exact float positions.
 //! 6. [`keyframe_params`]: per-keyframe pose data for the cost volume and the

@@ -690,7 +690,8 @@ fn case_a_keyframes_and_sources() {
 #[test]
 fn case_a_grid_and_coarse_voxels() {
     let Some(c) = case_a() else { return };
-    let g = SceneGrid::new(&c.scene);
+    let fine = crate::model::decimal_f64(crate::model::ModelConfig::VOXEL_SIZES[2]);
+    let g = SceneGrid::new(&c.scene, fine);
     // The float64 minimum of fixtures/README.md §3, bit for bit.
     assert_eq!(
         g.origin,
