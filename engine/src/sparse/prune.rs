@@ -1,4 +1,4 @@
-//! Pruning and 8-child upsampling between levels (MODEL.md §6.7)
+//! Pruning and 8-child upsampling between levels (docs/design.md §6.7)
 //! (shaders/sparse_prune_flags.comp, shaders/sparse_upsample.comp).
 //!
 //! Survivors are the rows with logit > 0, or (teacher forcing) the rows a
@@ -18,17 +18,9 @@ use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Access, Context, DType, Graph, Tensor};
 use std::sync::Arc;
 
-/// Children of a voxel, in the upsampler's order.
-pub const CHILDREN: [Coord; 8] = [
-    [0, 0, 0],
-    [1, 0, 0],
-    [0, 1, 0],
-    [0, 0, 1],
-    [1, 1, 0],
-    [0, 1, 1],
-    [1, 0, 1],
-    [1, 1, 1],
-];
+/// Children of a voxel, in the upsampler's order (the model's derived
+/// `upsampler.upsample_offsets`).
+pub const CHILDREN: [Coord; 8] = crate::model::UPSAMPLE_OFFSETS;
 
 /// Copies and integer ops: exact.
 pub const TOLERANCE: f64 = 0.0;
@@ -308,7 +300,7 @@ impl Pruner {
 
     /// After the submit: a parent count over `cap_in` or a child count over
     /// `cap_out` is [`Error::Budget`]; no survivor at all is
-    /// [`Error::Invalid`] (the reference stops there, MODEL.md Appendix A.25).
+    /// [`Error::Invalid`] (the reference stops there, docs/design.md §6.7).
     pub fn check(&self) -> Result<()> {
         let st: Vec<u32> = self.status.read_pod()?;
         if st[ST_IN as usize] as usize > self.cap_in {

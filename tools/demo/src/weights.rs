@@ -54,26 +54,12 @@ const PROVENANCE_TAG: &str = "cvrecon-demo-weights/1";
 /// SHA-256 of `cvrecon-demo-weights/1 seed=<seed>`).
 pub fn demo_config(seed: u64, dtype: StorageDtype) -> ModelConfig {
     let tag = format!("{PROVENANCE_TAG} seed={seed}");
-    ModelConfig {
-        depth_planes: 32,
-        cv_channels: 1,
-        source_views: 7,
-        matching_channels: 16,
-        attn_heads: ModelConfig::DEFAULT_ATTN_HEADS,
-        attn_layers: 2,
-        feature_channels: [80, 40, 24],
-        unet_base: [32, 16, 8],
-        depth_range: ModelConfig::DEPTH_RANGE,
-        pixel_mean: ModelConfig::PIXEL_MEAN,
-        pixel_std: ModelConfig::PIXEL_STD,
-        voxel_sizes: ModelConfig::VOXEL_SIZES,
-        dtype,
-        provenance: Provenance {
-            source_file: format!("seeded-demo-{seed}"),
-            source_sha256: cvrecon_model::model::sha256_hex(tag.as_bytes()),
-            converter: concat!("cvrecon-tools demo ", env!("CARGO_PKG_VERSION")).to_string(),
-        },
-    }
+    let provenance = Provenance {
+        source_file: format!("seeded-demo-{seed}"),
+        source_sha256: cvrecon_model::model::sha256_hex(tag.as_bytes()),
+        converter: concat!("cvrecon-tools demo ", env!("CARGO_PKG_VERSION")).to_string(),
+    };
+    ModelConfig::released(32, 1, dtype, provenance)
 }
 
 /// The seeded reduced model: [`seeded_weights`] for [`demo_config`]`(seed, dtype)`.

@@ -50,26 +50,12 @@ macro_rules! require_case_a {
 
 /// A config with the released architecture and the given D and C.
 pub fn config(d: usize, c: usize) -> ModelConfig {
-    ModelConfig {
-        depth_planes: d,
-        cv_channels: c,
-        source_views: 7,
-        matching_channels: 16,
-        attn_heads: 2,
-        attn_layers: 2,
-        feature_channels: [80, 40, 24],
-        unet_base: [32, 16, 8],
-        depth_range: ModelConfig::DEPTH_RANGE,
-        pixel_mean: ModelConfig::PIXEL_MEAN,
-        pixel_std: ModelConfig::PIXEL_STD,
-        voxel_sizes: ModelConfig::VOXEL_SIZES,
-        dtype: StorageDtype::F16,
-        provenance: Provenance {
-            source_file: "synthetic".into(),
-            source_sha256: "0".repeat(64),
-            converter: "test".into(),
-        },
-    }
+    let provenance = Provenance {
+        source_file: "synthetic".into(),
+        source_sha256: "0".repeat(64),
+        converter: "test".into(),
+    };
+    ModelConfig::released(d, c, StorageDtype::F16, provenance)
 }
 
 pub fn float(shape: Vec<usize>, data: Vec<f32>) -> SourceTensor {

@@ -133,8 +133,8 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 /// The hyper-parameters of a CVRecon network, stored as JSON in a model file's metadata.
 ///
-/// Symbols follow MODEL.md: D = [`depth_planes`](Self::depth_planes), C =
-/// [`cv_channels`](Self::cv_channels), K (S in MODEL.md) = [`source_views`](Self::source_views),
+/// Symbols follow docs/design.md: D = [`depth_planes`](Self::depth_planes), C =
+/// [`cv_channels`](Self::cv_channels), K = [`source_views`](Self::source_views),
 /// F = [`matching_channels`](Self::matching_channels), cha_ℓ =
 /// [`feature_channels`](Self::feature_channels), b_ℓ = [`unet_base`](Self::unet_base).
 /// Per-level arrays are indexed by [`Level::index`] (coarse, medium, fine).
@@ -182,6 +182,33 @@ impl ModelConfig {
     pub const VOXEL_SIZES: [f32; 3] = [0.16, 0.08, 0.04];
     /// Attention heads used when a checkpoint does not record them.
     pub const DEFAULT_ATTN_HEADS: usize = 2;
+
+    /// The released architecture (K = 7, F = 16, 2 heads, 2 layers, cha 80/40/24, UNet bases
+    /// 32/16/8, the released depth range, normalisation and voxel sizes) with `depth_planes` D
+    /// and `cv_channels` C: 32 × 1 is the reduced model, 64 × 7 the released one.
+    pub fn released(
+        depth_planes: usize,
+        cv_channels: usize,
+        dtype: StorageDtype,
+        provenance: Provenance,
+    ) -> ModelConfig {
+        ModelConfig {
+            depth_planes,
+            cv_channels,
+            source_views: 7,
+            matching_channels: 16,
+            attn_heads: Self::DEFAULT_ATTN_HEADS,
+            attn_layers: 2,
+            feature_channels: [80, 40, 24],
+            unet_base: [32, 16, 8],
+            depth_range: Self::DEPTH_RANGE,
+            pixel_mean: Self::PIXEL_MEAN,
+            pixel_std: Self::PIXEL_STD,
+            voxel_sizes: Self::VOXEL_SIZES,
+            dtype,
+            provenance,
+        }
+    }
 
     /// cha_ℓ, the 2D feature width of `level`.
     pub fn cha(&self, level: Level) -> usize {
@@ -308,26 +335,12 @@ mod tests {
     use super::*;
 
     fn config() -> ModelConfig {
-        ModelConfig {
-            depth_planes: 32,
-            cv_channels: 1,
-            source_views: 7,
-            matching_channels: 16,
-            attn_heads: ModelConfig::DEFAULT_ATTN_HEADS,
-            attn_layers: 2,
-            feature_channels: [80, 40, 24],
-            unet_base: [32, 16, 8],
-            depth_range: ModelConfig::DEPTH_RANGE,
-            pixel_mean: ModelConfig::PIXEL_MEAN,
-            pixel_std: ModelConfig::PIXEL_STD,
-            voxel_sizes: ModelConfig::VOXEL_SIZES,
-            dtype: StorageDtype::F16,
-            provenance: Provenance {
-                source_file: "test".into(),
-                source_sha256: sha256_hex(b"test"),
-                converter: "test".into(),
-            },
-        }
+        let provenance = Provenance {
+            source_file: "test".into(),
+            source_sha256: sha256_hex(b"test"),
+            converter: "test".into(),
+        };
+        ModelConfig::released(32, 1, StorageDtype::F16, provenance)
     }
 
     #[test]
