@@ -2,7 +2,7 @@
 // Cost-volume prologue: the per-pixel part of the MLP's first layer,
 // base[n][o] = Σ_j pix_in[n][j]·Wb[j][o] over the 48 per-pixel inputs of
 // cv_pack.comp (f0, a0, 1, pose distances); row "1" holds b1 plus the mask
-// rows (the mask channels are identically 1, MODEL.md §2).
+// rows (the mask channels are identically 1, docs/design.md §2).
 //
 // Invocation l = outputs 16l..16l+15 (weights in registers, as cv_mlp.comp);
 // one workgroup loops over `pixels_per_group` pixels.

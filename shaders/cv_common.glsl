@@ -41,7 +41,7 @@ struct CvParams {
                             packHalf2x16(vec2(a[(o) + 4], a[(o) + 5])), packHalf2x16(vec2(a[(o) + 6], a[(o) + 7])))
 #endif
 
-// Matching-feature channels (F) and the MLP widths (MODEL.md §2).
+// Matching-feature channels (F) and the MLP widths (docs/design.md §2).
 #define CV_F 16
 #define CV_HIDDEN 128
 // Per-row MLP inputs after the per-pixel terms are folded into the base (see cost_volume/mod.rs).

@@ -1,5 +1,5 @@
 #version 450
-// Fused cost volume (MODEL.md §2): warping, MLP inputs and the 3-layer MLP
+// Fused cost volume (docs/design.md §2): warping, MLP inputs and the 3-layer MLP
 // for blocks of 8 planes × 1 pixel. The 160-wide row input and the 128-wide
 // hidden layers live in shared memory and registers only.
 //

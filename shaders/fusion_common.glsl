@@ -1,10 +1,10 @@
-// Voxel projection and RCCV sampling of MODEL.md §5.1–5.5, shared by
+// Voxel projection and RCCV sampling of docs/design.md §5.1–5.5, shared by
 // fusion_sample.comp (the per-pair debug/test kernel) and fusion_tile.comp
 // (the fused per-tile kernel). CPU twins: engine/src/fusion/reference.rs.
 //
 // The including shader declares, before including this file:
 //   buffer Params { uint params[]; };   header + per-view 4x4 matrices (FP_* below)
-//   buffer Ray    { STORE_T ray[]; };   [V][h][w][D]  (engine/src/layout.rs)
+//   buffer Ray    { STORE_T ray[]; };   [V][h][w][D]  (engine/model/src/layout.rs)
 //   buffer Ctx    { STORE_T cvx[]; };   [V][D][h][w][C]
 // and the push-constant fields used here: p.h, p.w, p.depth, p.cvc and
 // p.ln_near, p.ln_range (ln near and ln far - ln near of the model's depth
@@ -79,7 +79,7 @@ uint ctx_at(uint v, int z, int y, int x) {
 }
 
 // The 8 trilinear corners of a sampling position: lower indices and the
-// per-axis weights (0 for corners outside the volume, MODEL.md §5.5).
+// per-axis weights (0 for corners outside the volume, docs/design.md §5.5).
 struct Taps {
     int x0; int y0; int z0;
     float wx0; float wx1; float wy0; float wy1; float wz0; float wz1;

@@ -1,6 +1,6 @@
 #version 450
 // Fusion planning, pass 1 of 3 (see engine/src/fusion/mod.rs): per voxel
-// the number of views that see it (MODEL.md §5.3), per 256-voxel block the
+// the number of views that see it (docs/design.md §5.3), per 256-voxel block the
 // sums of rows (visible pairs) and of voxels with at least one row. A voxel
 // no view sees gets its fused feature right here: pooling gives 0, and the
 // level LayerNorm of 0 is its bias beta (§5.9).

@@ -1,5 +1,5 @@
 #version 450
-// Voxel projection, visibility and RCCV sampling (MODEL.md §5.1–5.5), one
+// Voxel projection, visibility and RCCV sampling (docs/design.md §5.1–5.5), one
 // invocation per voxel over all views. Always writes the visible-view count;
 // with p.want_pairs it also writes, per (voxel, view), the projection
 // (g_x, g_y, g_z, z, visible) and the sampled vector phi [D + C].

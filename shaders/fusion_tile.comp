@@ -1,5 +1,5 @@
 #version 450
-// Multi-view fusion of MODEL.md §5 in one kernel: voxel projection and
+// Multi-view fusion of docs/design.md §5 in one kernel: voxel projection and
 // visibility, RCCV sampling, depth MLP, the pre-norm transformer encoder
 // layers, softmax pooling and the level's LayerNorm, written straight into
 // the UNet input slot. The (voxel, view) sequence never leaves registers.

@@ -1,6 +1,6 @@
 #version 450
 // RGB8 (one packed RGBA8 u32 per pixel, R in the low byte) -> normalised
-// [3, H, W]: (v - mean[c]) / std[c] in 0..255 units (MODEL.md §0.3).
+// [3, H, W]: (v - mean[c]) / std[c] in 0..255 units (docs/design.md §0.3).
 #include "common.glsl"
 layout(local_size_x = 256) in;
 layout(std430, binding = 0) readonly buffer X { uint rgba[]; };

@@ -1,5 +1,5 @@
 #version 450
-// RCCV step 1 (MODEL.md §4.1): the cost volume [C][D] planes nearest-resized
+// RCCV step 1 (docs/design.md §4.1): the cost volume [C][D] planes nearest-resized
 // from the CV's (cv_h, cv_w) to the level's (h, w) with src = floor(dst *
 // in/out), into channels [0, C*D) of `cat` [C*D + cha, h, w]. Its channels
 // [(C-1)*D, C*D + cha) are the global encoder's input (the last CV channel

@@ -1,6 +1,6 @@
 #version 450
-// RCCV step 3 (MODEL.md §4.3-4.4) and the engine's compact layout
-// (engine/src/layout.rs), for keyframe slot v = slot[0]:
+// RCCV step 3 (docs/design.md §4.3-4.4) and the engine's compact layout
+// (engine/model/src/layout.rs), for keyframe slot v = slot[0]:
 //   ray[v][y][x][d]    = G[d][y][x]                        (F_cr, d < D)
 //   ctx[v][g][y][x][c] = Yf[g*C + c][y][x] + bias[g*C + c]
 //                        + sum_{q < C, taps} Wcv[q*9 + t][g*C + c] * CV_l[q][g][y + dy][x + dx]

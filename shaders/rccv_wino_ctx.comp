@@ -1,6 +1,6 @@
 #version 450
 // RCCV contextual-compensation epilogue of the Winograd unshared conv
-// (wino.glsl; MODEL.md §4.3; the compact layout of engine/src/layout.rs),
+// (wino.glsl; docs/design.md §4.3; the compact layout of engine/model/src/layout.rs),
 // keyframe slot v = slot[0]:
 //   ctx[v][g][y][x][c] = A^T M A + bias + sum_{q < C, 3x3} Wcv * CV_l[q][g]
 // where M is the F'_l part of the grouped conv (a dense conv shared by all

@@ -1,6 +1,6 @@
 #version 450
 // RCCV ray-compensation epilogue of the Winograd global encoder (wino.glsl;
-// MODEL.md §4.2; the compact layout of engine/src/layout.rs), keyframe
+// docs/design.md §4.2; the compact layout of engine/model/src/layout.rs), keyframe
 // slot v = slot[0]. Invocation: (output channel, tile quad), flattened;
 // 4 x 16 output pixels (WINO6: 6 x 24). co < D + cha: G = LeakyReLU(A^T M A + bias);
 //   co < D:  ray[v][y][x][co] = G (F_cr), co >= D: genc[co][y][x] = G (F'_l).

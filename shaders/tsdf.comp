@@ -1,5 +1,5 @@
 #version 450
-// Fine TSDF = 1.05 * tanh(logit) (MODEL.md §7.8) for the first count[0] voxels.
+// Fine TSDF = 1.05 * tanh(logit) (docs/design.md §7.8) for the first count[0] voxels.
 #include "common.glsl"
 layout(local_size_x = 256) in;
 layout(std430, binding = 0) readonly buffer C { uint count[]; };

@@ -1,5 +1,5 @@
 #version 450
-// View-direction encoding (MODEL.md §3.4) written into channels
+// View-direction encoding (docs/design.md §3.4) written into channels
 // [coff, coff + 27) of a [Ctot, h, w] tensor: e = normalise(M (u, v, 1)) with
 // M = R_c2w K_s^-1 (per keyframe and level, from a parameter buffer, rows as
 // vec4), then [e, sin(2^i pi e), cos(2^i pi e) for i = 0..3].

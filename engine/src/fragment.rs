@@ -171,7 +171,7 @@ impl GlobalTsdf {
         Ok((vol, dims, s.origin))
     }
 
-    /// Meshes the current TSDF with the GPU marching cubes (MODEL.md §7.8
+    /// Meshes the current TSDF with the GPU marching cubes (docs/design.md §7.8
     /// semantics; world vertices). An empty TSDF gives an empty mesh.
     pub fn mesh(&self, ctx: &Arc<Context>) -> Result<Mesh> {
         let Some((s, dims)) = self.shifted() else {

@@ -5,6 +5,9 @@
 //! * [`model`], [`scene`], [`layout`], [`golden`]: the host-side data (model file, scene
 //!   formats, device layouts, reference tensors), from the Vulkan-free crate `cvrecon-model`,
 //!   re-exported here under the same names.
+//!
+//! Section marks (§) in comments refer to `docs/design.md` (how the engine runs the network)
+//! unless they name another document.
 
 pub mod cost_volume;
 pub mod error;

@@ -1,4 +1,4 @@
-//! End to end (MODEL.md §0.1, §7): posed frames in, TSDF and mesh out.
+//! End to end (docs/design.md §0.1, §7): posed frames in, TSDF and mesh out.
 //!
 //! 1. Keyframes, sources and the coarse grid from the scene (or the caller).
 //! 2. Matching features of every frame a keyframe uses, each encoded once

@@ -1,7 +1,7 @@
 //! Depth preview per keyframe: the argmax over the D depth planes of the
 //! keyframe's cost volume, colour-mapped (turbo) and written as a PNG.
 //!
-//! The cost volume `CV[C, D, h, w]` (MODEL.md §2, `h, w` = 1/8 of the input;
+//! The cost volume `CV[C, D, h, w]` (docs/design.md §2, `h, w` = 1/8 of the input;
 //! plane i at depth `d_i = 0.25 · 20^{i/(D−1)}` m, near → far) is scored by
 //! its last channel `C − 1`, the channel the RCCV ray compensation reads
 //! (§4.2; the only channel of the C = 1 configurations). Per pixel the plane

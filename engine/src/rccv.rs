@@ -1,4 +1,4 @@
-//! Ray-contextual compensated cost volume (MODEL.md §4) per level, written
+//! Ray-contextual compensated cost volume (docs/design.md §4) per level, written
 //! into the scene-wide compact layout of [`crate::layout`].
 //!
 //! Per level ℓ (h, w, cha) and keyframe slot v:

@@ -1,4 +1,4 @@
-//! Cost volume (MODEL.md §2): the fused GPU path against its CPU twin on
+//! Cost volume (docs/design.md §2): the fused GPU path against its CPU twin on
 //! synthetic inputs (awkward sizes, random weights, features and poses,
 //! degenerate poses), parity with the case-a goldens, and the benchmark.
 

@@ -1,5 +1,5 @@
 //! Parity of the 2D front end with the goldens of fixtures/case-a
-//! (MODEL.md §1, §3): matching features of keyframes 0 and 1, the three
+//! (docs/design.md §1, §3): matching features of keyframes 0 and 1, the three
 //! pyramid levels of keyframe 0.
 
 use crate::common::*;

@@ -1,4 +1,4 @@
-//! Voxel projection, RCCV sampling and multi-view fusion (MODEL.md §5):
+//! Voxel projection, RCCV sampling and multi-view fusion (docs/design.md §5):
 //! GPU kernels against their CPU twins on random data, visibility counts
 //! against the case-a goldens, the (ignored) case-a fusion parity and the
 //! (ignored) benchmark.
@@ -605,7 +605,7 @@ fn case_a(gold: &cvrecon_engine::golden::Golden) -> Option<CaseA> {
     })
 }
 
-/// The 8 children of every kept voxel, parent-major (MODEL.md §6.7).
+/// The 8 children of every kept voxel, parent-major (docs/design.md §6.7).
 fn children(parents: &[[i32; 3]], kept: &[bool]) -> Vec<[i32; 3]> {
     const OFF: [[i32; 3]; 8] = [
         [0, 0, 0],

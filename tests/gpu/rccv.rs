@@ -1,4 +1,4 @@
-//! RCCV (MODEL.md §4): parity with the case-a goldens of keyframe 0 from the
+//! RCCV (docs/design.md §4): parity with the case-a goldens of keyframe 0 from the
 //! golden cost volume and 2D features, and the CPU twin on odd sizes.
 
 use crate::common::*;

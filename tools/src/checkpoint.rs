@@ -1,7 +1,7 @@
 //! Reading a state dict out of a Lightning checkpoint, a `torch.save` state dict or a
 //! safetensors file.
 //!
-//! * **torch zip** (`.ckpt`, `.pth`; MODEL.md §8.1): a zip with one top-level folder holding
+//! * **torch zip** (`.ckpt`, `.pth`; docs/design.md §8.1): a zip with one top-level folder holding
 //!   `data.pkl`, `data/<key>` storages and optionally `byteorder`. `data.pkl` is read with the
 //!   non-executing [`crate::pickle`] reader. If the root dict has a `state_dict` key (Lightning)
 //!   that is the state dict, otherwise the root itself is. Everything else (optimizer state,

@@ -75,7 +75,7 @@ pub enum ConvertError {
         second: String,
         second_value: usize,
     },
-    /// A derived buffer does not match its formula (MODEL.md §8.3a).
+    /// A derived buffer does not match its formula (docs/design.md §8.3a).
     #[error("derived entry {name} does not match its formula: {reason}")]
     DerivedMismatch { name: String, reason: String },
     /// A weight holds NaN or infinity (or folding made one).

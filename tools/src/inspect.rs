@@ -39,7 +39,7 @@ pub struct TensorReport {
 pub struct Counts {
     /// State-dict entries per disposition.
     pub entries: BTreeMap<Disposition, usize>,
-    /// Float elements of learned parameters (MODEL.md §0.4 "total float parameters").
+    /// Float elements of learned parameters (docs/design.md §0.4 "total float parameters").
     pub float_parameters: usize,
     /// Integer elements of parameters (the upsampler constants).
     pub int_parameters: usize,

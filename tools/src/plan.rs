@@ -49,7 +49,7 @@ pub enum ElementClass {
     Int,
 }
 
-/// Whether an entry is a learned parameter or a buffer (MODEL.md §0.4 counts them apart).
+/// Whether an entry is a learned parameter or a buffer (docs/design.md §0.4 counts them apart).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EntryRole {

@@ -67,7 +67,7 @@ fn every_state_dict_entry_is_accounted_for() {
         assert!(by[&Disposition::Folded].contains(&folded), "{folded}");
     }
 
-    // MODEL.md §0.4 parameter counts.
+    // docs/design.md §0.4 parameter counts.
     let float_params: usize = conversion
         .entries
         .iter()

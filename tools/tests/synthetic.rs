@@ -80,7 +80,7 @@ fn released_64x7_config_is_inferred() {
         .expect("depth mlp");
     model.get("cost_volume.mlp.net.4.bias", &[7]).expect("mlp");
 
-    // MODEL.md §0.4: 7,695,554 float parameters for D64C7.
+    // docs/design.md §0.4: 7,695,554 float parameters for D64C7.
     let conversion = convert_bytes(&safetensors_bytes(&sd, "")).expect("unprefixed");
     let params: usize = conversion
         .entries

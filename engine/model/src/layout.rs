@@ -2,7 +2,7 @@
 //!
 //! # RCCV (per level, all keyframes of a scene in one buffer each)
 //!
-//! The RCCV of MODEL.md §4 is `[D+C, D, h, w]` per keyframe, but its first D
+//! The RCCV of docs/design.md §4 is `[D+C, D, h, w]` per keyframe, but its first D
 //! channels (the ray feature F_cr) are constant along the plane axis, so the
 //! engine stores it compactly (§4.4, "compact form"):
 //!

@@ -8,6 +8,8 @@
 //! The engine (`cvrecon-engine`) re-exports these modules under the same names, so
 //! `cvrecon_engine::model::…` and `cvrecon_model::model::…` are the same items. The converter
 //! (`cvrecon-tools`) and the fuzzer depend on this crate alone and build no shader compiler.
+//!
+//! Section marks (§) in comments refer to `docs/design.md` unless they name another document.
 
 mod error;
 pub mod golden;

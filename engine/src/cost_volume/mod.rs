@@ -1,4 +1,4 @@
-//! The cost volume (MODEL.md §2) on Vulkan: per keyframe, warp the 7
+//! The cost volume (docs/design.md §2) on Vulkan: per keyframe, warp the 7
 //! sources' matching features onto D log-spaced planes, build the 202 MLP
 //! inputs per (plane, pixel) and run the 3-layer MLP, fused.
 //!

@@ -3,7 +3,7 @@
 use crate::error::{Error, Result};
 use crate::scene::poses::KeyframeParams;
 
-/// Source views per keyframe (K, MODEL.md §2).
+/// Source views per keyframe (K, docs/design.md §2).
 pub const SOURCES: usize = 7;
 /// Feature slots per keyframe: the keyframe and its sources.
 pub const SLOTS: usize = SOURCES + 1;

@@ -1,4 +1,4 @@
-//! CPU f32 twin of the cost volume, written from MODEL.md §2 literally: it
+//! CPU f32 twin of the cost volume, written from docs/design.md §2 literally: it
 //! derives the geometry from the raw poses itself, builds all 202 MLP inputs
 //! in the model's channel order and runs the full first layer (none of the
 //! GPU path's algebra), so it checks the GPU path's regrouping too.

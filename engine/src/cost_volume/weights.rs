@@ -3,7 +3,7 @@
 use crate::error::{Error, Result};
 use crate::model::HostModel;
 
-/// MLP input width for K = 7 sources, F = 16 (MODEL.md §2).
+/// MLP input width for K = 7 sources, F = 16 (docs/design.md §2).
 pub const MLP_IN: usize = 202;
 /// Hidden width.
 pub const HIDDEN: usize = 128;

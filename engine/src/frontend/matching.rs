@@ -1,4 +1,4 @@
-//! Matching encoder (MODEL.md §1): antialiased ResNet-18 stem → `[16, H/8, W/8]`.
+//! Matching encoder (docs/design.md §1): antialiased ResNet-18 stem → `[16, H/8, W/8]`.
 
 use crate::error::Result;
 use crate::model::HostModel;

@@ -1,4 +1,4 @@
-//! The dense 2D front end (MODEL.md §1 and §3): the matching encoder and the
+//! The dense 2D front end (docs/design.md §1 and §3): the matching encoder and the
 //! MnasNet feature pyramid with the view-direction encoding.
 //!
 //! Each stage owns its weights and intermediate tensors and can append its

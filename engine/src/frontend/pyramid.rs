@@ -1,4 +1,4 @@
-//! MnasNet-1.0 layers 0..10 + FPN + view-direction encoding (MODEL.md §3):
+//! MnasNet-1.0 layers 0..10 + FPN + view-direction encoding (docs/design.md §3):
 //! per keyframe the 2D features F_ℓ `[cha_ℓ, h_ℓ, w_ℓ]` at 1/16, 1/8, 1/4.
 
 use crate::error::Result;

@@ -1,4 +1,4 @@
-//! Voxel sampling and multi-view fusion (MODEL.md §5): joins the per-keyframe
+//! Voxel sampling and multi-view fusion (docs/design.md §5): joins the per-keyframe
 //! RCCVs to the sparse UNet.
 //!
 //! # Data
@@ -51,20 +51,20 @@
 //!   broadcasts it, so every load feeds 8 slots. Attention runs per voxel
 //!   across lanes with subgroup broadcasts; pooling uses subgroup sums.
 //!
-//! # Lavapipe (Mesa 22.3) notes, measured
+//! # Lavapipe (Mesa 22.3) notes
 //!
 //! * gallivm ends *all* loops of an invocation once they have run 65535
 //!   iterations together, silently (the results are then garbage). Hence
 //!   one bounded tile per workgroup (planned on the GPU) and inner loops
 //!   unrolled by 4 or 8; the worst case stays near 55k iterations.
-//! * Every SSBO or shared-memory load is a per-lane loop (~10 cycles per
-//!   lane and component, even at a uniform address) and a subgroup
-//!   broadcast costs ~12 cycles, against ~0.5 per FMA: the linear layers
-//!   run at ~16 GFLOP per CPU-second. Uniform buffers (scalar loads at
-//!   uniform offsets in gallivm; the reflection accepts them, see
+//! * Every SSBO or shared-memory load is a per-lane loop (even at a uniform
+//!   address) and a subgroup broadcast is a loop too, both far dearer than
+//!   an FMA, so the linear layers are load-bound (docs/perf-log.md,
+//!   "Fusion"). Uniform buffers (scalar loads at uniform offsets in
+//!   gallivm; the reflection accepts them, see
 //!   [`crate::vk::BindingKind::Uniform`]) would remove most of it; the
 //!   fusion kernels do not use them yet.
-//! * The JIT of `fusion_tile` takes 5–15 s per (storage mode, RB, D+C, cha).
+//! * The JIT of `fusion_tile` runs once per (storage mode, RB, D+C, cha).
 //! * maxStorageBufferRange is 128 MiB: the ctx RCCV of D=64, C=7 at the
 //!   fine level is 18.8 MiB per keyframe, so one binding holds at most 7.
 
@@ -240,7 +240,7 @@ pub struct Voxels<'a> {
     pub count_index: u32,
 }
 
-/// One level's RCCVs of all keyframe slots (engine/src/layout.rs).
+/// One level's RCCVs of all keyframe slots (engine/model/src/layout.rs).
 pub struct Rccv<'a> {
     /// `[V, h, w, D]`, storage dtype.
     pub ray: &'a Tensor,

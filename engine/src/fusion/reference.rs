@@ -1,4 +1,4 @@
-//! CPU f32 twins of the fusion stage (MODEL.md §5), written from the spec
+//! CPU f32 twins of the fusion stage (docs/design.md §5), written from the spec
 //! and independent of the GPU kernels' shortcuts: the fusion twin runs every
 //! view of a voxel (visible or not) with the attention mask and the −9000
 //! pooling weights exactly as the reference code, from the unfolded model
@@ -74,7 +74,7 @@ fn axis(t: f32, n: usize) -> (i64, f32, f32) {
 }
 
 /// Trilinear sample φ [D + C] of view `v` of the compact RCCV (§5.5) at `g`:
-/// `ray` is `[V][h][w][D]`, `ctx` `[V][D][h][w][C]` (engine/src/layout.rs).
+/// `ray` is `[V][h][w][D]`, `ctx` `[V][D][h][w][C]` (engine/model/src/layout.rs).
 /// The ray part uses the plane-constant shortcut φ\[0:D\] = bilinear(F_cr)·W_z.
 pub fn sample(ray: &[f32], ctx: &[f32], v: usize, g: [f32; 3], dims: RccvDims) -> Vec<f32> {
     let RccvDims {
@@ -135,7 +135,7 @@ pub struct LayerWeights {
     pub fc2: (Vec<f32>, Vec<f32>),
 }
 
-/// The fusion weights of one level (MODEL.md §8.3b), unmodified.
+/// The fusion weights of one level (docs/design.md §8.3b), unmodified.
 #[derive(Clone, Debug)]
 pub struct FusionWeights {
     pub level: Level,
@@ -211,11 +211,11 @@ impl FusionWeights {
     }
 }
 
-/// The error for attention-free models (MODEL.md §5.10), which this engine omits.
+/// The error for attention-free models (docs/design.md §5.10), which this engine omits.
 pub(crate) fn mean_mode_error() -> Error {
     Error::invalid(
         "fusion",
-        "attn_heads = 0 selects the masked-mean fusion of MODEL.md §5.10, which is not \
+        "attn_heads = 0 selects the masked-mean fusion of docs/design.md §5.10, which is not \
          implemented: with the RCCV it yields D + C channels where the UNet input slot expects \
          cha, so the released code cannot run it either",
     )

@@ -1,4 +1,4 @@
-//! TSDF → triangle mesh (MODEL.md §7.8, fixtures/README.md §3 "Mesh"): GPU
+//! TSDF → triangle mesh (docs/design.md §7.8, fixtures/README.md §3 "Mesh"): GPU
 //! marching cubes with GPU compaction and indirect dispatch, its CPU twin,
 //! and the output files (binary PLY, TSDF volume dump).
 //!

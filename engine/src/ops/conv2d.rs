@@ -24,62 +24,27 @@
 //! since the fast kernel's cost per tile hardly shrinks with its channels.
 //!
 //! Why this design (lavapipe: Mesa llvmpipe, 8-lane AVX2 subgroups): every
-//! buffer or shared-memory load is a per-lane loop per component, so the
-//! first two rewrites cut the loads per FMA 4–6×: explicit im2col into
-//! shared memory with 16 × 16 register tiles and 64-bit shared accesses,
-//! then the layout below without shared memory. Both ran only ~1.4× faster
-//! than the generic kernel, and removing *all* loads and broadcasts from the
-//! second gained just 10 %: the limit was the FMAs. A 64-vec4 register tile
-//! does not fit the 16 AVX registers, so every FMA also loaded and stored
-//! its accumulator. The fast kernel therefore (1) chains 4 K elements into
-//! each accumulator per loop iteration (4 FMAs per spill; same run, fine
-//! shape: 0.50 / 0.42 / 0.48 / 0.47 of the generic kernel's time for 2 / 4 /
-//! 6 / 8), (2) has each lane load only data no other lane loads (the input
-//! of 4 of the workgroup's 32 pixels, its own 8 weights as two 64-bit words)
-//! and hands the inputs around with 8 subgroup broadcasts, and (3) uses no
-//! shared memory and no barriers. A 32-channel tile everywhere was slower
-//! (medium shape 3.5 vs 11 GFLOP/s).
-//!
-//! Measured with `cargo test --profile dev --test gpu conv2d_bench --
-//! --ignored --nocapture` (best of 3, FP16 storage unless noted; the machine
-//! is shared, so only same-run numbers compare; FLOPs by
-//! [`Conv2dShape::flops`]):
-//!
-//! | conv | generic | fast | speed-up |
-//! |---|---|---|---|
-//! | *run A: load 6.4–6.9, FMA peak 10.9 / 10.5 GFLOP/s before / after* | | | |
-//! | 3×3 64→64, 120×160 | 577 ms, 2.45 GFLOP/s (23 % of peak) | 207 ms, 6.85 GFLOP/s (64 %) | 2.8× |
-//! | RCCV coarse 3×3 112→112, 30×40 | 120 ms, 2.26 | 49.6 ms, 5.46 (51 %) | 2.4× |
-//! | RCCV medium 3×3 72→72, 60×80 | 185 ms, 2.42 | 79.3 ms, 5.65 (53 %) | 2.3× |
-//! | RCCV fine 3×3 56→56, 120×160 | 467 ms, 2.32 | 199 ms, 5.44 (51 %) | 2.3× |
-//! | 1×1 64→128, 120×160 | 162 ms, 1.94 | 76.0 ms, 4.14 | 2.1× |
-//! | stem 7×7 s2 3→64, 480×640 | 846 ms, 1.71 | 258 ms, 5.60 | 3.3× |
-//! | 3×3 s2 128→80 replicate, 60×80 | 94.8 ms, 2.33 | 42.9 ms, 5.16 | 2.2× |
-//! | 1×1 24→72 / 72→24, 120×160 | 47.7 / 31.2 ms | 28.1 / 21.1 ms | 1.7 / 1.5× |
-//! | 3×3 s2 3→32, 480×640 | 136 ms, 0.98 | 51.9 ms, 2.56 | 2.6× |
-//! | *run B: load 2.3, FMA peak 27.0 / 31.4 GFLOP/s* | | | |
-//! | RCCV coarse / fine | 40.3 / 152 ms (6.7 / 7.1 GFLOP/s) | 16.2 / 62.4 ms (16.7 / 17.4 GFLOP/s, 54–64 %) | 2.5 / 2.4× |
-//! | *run C: FP32 storage, load 5–6, FMA peak 8.6 / 8.7 GFLOP/s* | | | |
-//! | 3×3 64→64 / RCCV fine | 660 / 477 ms | 226 / 217 ms (6.3 / 5.0 GFLOP/s) | 2.9 / 2.2× |
-//!
-//! (Run C's medium shape, 2.2 GFLOP/s fast, predates the generic tail for
-//! its 8 remaining channels.) Below 24 channels per group the generic kernel
-//! stays: 1×1 32→16 at 240×320 measured 28 vs 34 ms fast.
+//! buffer or shared-memory load is a per-lane loop per component, and once
+//! loads were cut the limit was the FMAs: a 64-vec4 register tile does not
+//! fit the 16 AVX registers, so every FMA also loaded and stored its
+//! accumulator. The fast kernel therefore (1) chains 4 K elements into each
+//! accumulator per loop iteration (4 FMAs per spill), (2) has each lane load
+//! only data no other lane loads (the input of 4 of the workgroup's 32
+//! pixels, its own 8 weights as two 64-bit words) and hands the inputs
+//! around with 8 subgroup broadcasts, and (3) uses no shared memory and no
+//! barriers. It runs the RCCV and matching-encoder shapes 2.2–3.3× faster
+//! than the generic kernel; below 24 channels per group the generic kernel
+//! is faster and stays. Measurements, and the designs tried and dropped
+//! (shared-memory im2col, 32-channel tiles): docs/perf-log.md, "Dense
+//! convolution kernels".
 //!
 //! Pixel quads (`QUAD` specialisation, `CVRECON_NO_CONV_QUADS=1` turns it
 //! off): where `hout·wout % 4 == 0` the epilogue writes (and reads the
 //! residual) 4 pixels of a channel per 64-bit access, and a 1×1 stride-1
 //! conv reads a lane's 4 pixels with one; the epilogue's bias / residual /
 //! activation choice is specialised too (`EPI`), since llvmpipe pays for
-//! branches on push-constant values. Measured: the Winograd GEMM of the
-//! RCCV fine encoder (1×1, 16 groups, K = 56, FP16) 49.2 → 32.5 ms and the
-//! direct fine 3×3 65.4 → 57.8 ms (quads, two runs a minute apart); the
-//! 64×7 fine unshared GEMM (FP32 build, K = 24) 99.0 → 80.7 ms (`EPI`).
-//!
-//! Where the fast kernel's time goes now (fine shape, same run, load 4):
-//! replacing its subgroup broadcasts by arithmetic took it from 122 to 79 ms,
-//! so the broadcasts (128 scalar ones per 1024 FMAs per lane) are the next
-//! target, e.g. broadcasting FP16 inputs packed two per 32-bit word.
+//! branches on push-constant values (both measured faster, same log).
+//! The subgroup broadcasts are the kernel's largest remaining cost.
 
 use super::registry::{self, OpShader};
 use super::{check_storage_in, pipeline_in};

@@ -27,42 +27,19 @@
 //! are read / written 4 elements per 64-bit access where `w % 4 == 0`
 //! (other widths take scalar accesses in the same kernels).
 //!
-//! Why F(4×4) and not F(2×2): the GEMM's inner loop already runs at ~80 %
-//! of the FMA peak (1×1 GEMM, K = 56 vs 224 in the same run: ~10 ms of
-//! fixed cost per 2400 workgroups, the rest at ~22 GFLOP/s), so only fewer
-//! FLOPs and fewer GEMM rows help. `conv2d_bench` (FP16 storage, FMA peak
-//! 28–31 GFLOP/s, direct-conv FLOPs for the GFLOP/s column):
-//!
-//! | conv | direct fast kernel | F(2×2), FP16 V/M | F(4×4), f32 V/M (in / GEMM / out) |
-//! |---|---|---|---|
-//! | RCCV fine 3×3 56→56, 120×160 | 56.4 ms (19.2 GFLOP/s) | 40.3 ms | 27.0 ms, 40.2 GFLOP/s (4.7 / 19.4 / 2.9) |
-//! | RCCV medium 3×3 72→72, 60×80 | 25.5 ms | 17.6 ms | 13.6 ms (1.9 / 6.3 + 4.1 tail / 1.5) |
-//! | RCCV coarse 3×3 112→112, 30×40 | 13.9 ms | 9.3 ms | 8.4 ms (2.3 / 5.4 / 1.2) |
-//!
-//! (F(2×2) and F(4×4) columns from two runs 10 minutes apart, the direct
-//! column from the F(4×4) run.) Errors against the f32 twin on the test
-//! shapes: FP16 storage ≤ 2.1e-3 max / 1.4e-4 mean (F(2×2) with FP16
-//! intermediates: ≤ 4.1e-3 / 3.8e-4), FP32 ≤ 3.2e-5 / 6.8e-7. FP16 M alone
-//! would give ~4.7e-2 max (a host simulation of F(4×4) on 24→64 channels),
-//! which is why M stays f32 although the M traffic bounds the 64×7 unshared
-//! conv (448 output channels, 77 MB of M per keyframe at the fine level).
-//!
-//! A conv whose M exceeds [`BAND_M_BYTES`] runs in bands of tile rows
-//! (each band's three steps in turn, over one band-sized V and M), so M is
-//! read back from the cache, and the scratch shrinks (64×7 RCCV peak
-//! device memory 378 → 287 MiB). f32 quads go through `u64vec2` views:
-//! llvmpipe pays per access, not per byte.
-//!
-//! Tried and measured slower on llvmpipe (2 cores), not kept:
-//! * one fused kernel for the RCCV unshared conv (GEMM, output transform
-//!   and cost-volume taps, M in registers: 32 tiles × 8 columns × 20
-//!   transform accumulators per lane): 138.6 ms against 133.7 ms split,
-//!   and a 5-minute pipeline compile;
-//! * F(6×6, 3×3) at every size: the 24-column tiles pad the coarse level
-//!   to 64 of 40 tiles per GEMM block and its epilogues' 2.25× larger
-//!   register footprint made it slower there (whole 64×7 RCCV 278 vs 290
-//!   ms, an earlier build). It is kept where it wins, by GEMM rows
-//!   ([`WinoTile::for_image`]): the fine level only.
+//! Why F(4×4) and not F(2×2): the GEMM's inner loop already runs near the
+//! FMA peak, so only fewer FLOPs and fewer GEMM rows help; F(4×4) with f32
+//! intermediates beat both the direct fast kernel and F(2×2) with FP16
+//! intermediates at every RCCV level, and FP16 M would lose ~4.7e-2 of the
+//! RMS, which is why M stays f32 although its traffic bounds the 64×7
+//! unshared conv. A conv whose M exceeds [`BAND_M_BYTES`] runs in bands of
+//! tile rows (each band's three steps in turn, over one band-sized V and M),
+//! so M is read back from the cache and the scratch shrinks. f32 quads go
+//! through `u64vec2` views: llvmpipe pays per access, not per byte.
+//! F(6×6) is used only where it wins by GEMM rows ([`WinoTile::for_image`]:
+//! the fine level); a fused GEMM + output-transform kernel and F(6×6)
+//! everywhere were measured slower. Numbers: docs/perf-log.md, "Winograd
+//! convolutions" and "Tried and dropped".
 //!
 //! The GEMM's weights also go to conv2d_fast.comp as uniform-buffer blocks
 //! ([`conv2d::UniformWeights`]), which llvmpipe reads without a per-lane

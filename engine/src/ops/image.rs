@@ -17,7 +17,7 @@ pub struct NormPush {
 }
 const _: () = assert!(std::mem::size_of::<NormPush>() == 32);
 
-/// Per-channel image statistics in 0–255 units: `y = (v − mean) / std` (MODEL.md §0.3).
+/// Per-channel image statistics in 0–255 units: `y = (v − mean) / std` (docs/design.md §0.3).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PixelNorm {
     pub mean: [f32; 3],

@@ -37,7 +37,7 @@ const _: () = assert!(std::mem::size_of::<AffinePush>() == 32);
 /// normalised output differs from the twin by the output rounding only.
 pub const TOLERANCE_F16: (f64, f64) = (4e-3, 1e-3);
 
-/// InstanceNorm eps (MODEL.md §1).
+/// InstanceNorm eps (docs/design.md §1).
 pub const EPS: f32 = 1e-5;
 
 const STATS_ACCESS: [Access; 2] = [Access::Read, Access::Write];

@@ -21,7 +21,7 @@ pub fn record_up2(
     })
 }
 
-/// CPU twin (MODEL.md §3.3 formula).
+/// CPU twin (docs/design.md §3.3 formula).
 pub fn reference_up2(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
     let idx = |o: usize, n: usize| {
         let s = ((o as f32 + 0.5) * 0.5 - 0.5).max(0.0);

@@ -1,4 +1,4 @@
-//! View-direction encoding (MODEL.md §3.4; shaders/view_encoding.comp),
+//! View-direction encoding (docs/design.md §3.4; shaders/view_encoding.comp),
 //! written into channels `[coff, coff + 27)` of the view embedder's input.
 
 use super::{check_storage, pipeline, registry};

@@ -17,17 +17,10 @@
 //! input rows, a dense GEMM with W[k], scatter-add into f32 accumulators)
 //! over compacted per-offset pair lists.
 //!
-//! Measured on the most expensive conv of the coarse UNet (`up2.1.0.net.0`,
-//! k3 at stride 1, 128 → 96 channels, the 5551 sparse-a coarse voxels,
-//! 118 089 map pairs = 21.3 of 27 offsets per voxel, 2.90 GFLOP useful), FP16
-//! storage, best of 3; two runs, each next to a register-only FMA kernel
-//! (the machine is shared, so only same-run numbers compare):
-//!
-//! | variant | run A (FMA peak 54 GFLOP/s) | run B (peak 27 GFLOP/s) |
-//! |---|---|---|
-//! | implicit GEMM, 8 rows × 8 channels per invocation (chosen) | 277 ms, 10.5 GFLOP/s | 502 ms, 5.8 GFLOP/s |
-//! | gather-GEMM-scatter, 27 × 3 dispatches, pair lists given for free | 302 ms (gather 30, GEMM 248, scatter 25) | 524 ms (48 + 435 + 41) |
-//! | implicit GEMM, lanes across channels, 8 rows per workgroup (first version) | — | 859 ms, 3.4 GFLOP/s |
+//! On the most expensive conv of the coarse UNet (k3, 128 → 96 channels,
+//! sparse-a) the implicit GEMM took 277 ms against 302 ms for
+//! gather-GEMM-scatter with its pair lists given for free (same run; table
+//! in docs/perf-log.md, "Sparse convolution").
 //!
 //! On lavapipe every buffer load inside a loop is a per-lane loop costing
 //! ~10–40 FMAs, so the kernel is load-bound and the register tile is what

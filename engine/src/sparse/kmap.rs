@@ -1,4 +1,4 @@
-//! Kernel maps (MODEL.md §6.2, §6.3) and stride-2 down-sampling.
+//! Kernel maps (docs/design.md §6.2, §6.3) and stride-2 down-sampling.
 //!
 //! * k3, stride 1 at tensor stride ts (submanifold): `nbr[j·27 + k]` = row
 //!   of `coord_j + ts·(dx, dy, dz)`, k = 9(dz+1) + 3(dy+1) + (dx+1), or

@@ -1,4 +1,4 @@
-//! The sparse 3D engine: the SPVCNN UNet of MODEL.md §6 (torchsparse v1.4
+//! The sparse 3D engine: the SPVCNN UNet of docs/design.md §6 (torchsparse v1.4
 //! semantics), its 1×1 output layer and the logit > 0 pruning with 8-child
 //! upsampling of §6.7, entirely on the GPU.
 //!

@@ -1,4 +1,4 @@
-//! The SPVCNN UNet of one level (MODEL.md §6.6) and its 1×1 output layer
+//! The SPVCNN UNet of one level (docs/design.md §6.6) and its 1×1 output layer
 //! (§6.7), recorded into a graph with every count on the GPU.
 //!
 //! Per level: three tensor strides (1, 2, 4), one hash table and one k3 map

@@ -1,6 +1,6 @@
 //! The layer table: every parameterised module of the network, computed from a [`ModelConfig`].
 //!
-//! [`layers`] lists the modules in state-dict order (MODEL.md §8.3); [`expected_tensors`] turns
+//! [`layers`] lists the modules in state-dict order (docs/design.md §8.3); [`expected_tensors`] turns
 //! that list into the tensors a model file must hold. The converter walks the same list to map
 //! state-dict entries, so the two can never disagree.
 
@@ -23,7 +23,7 @@ pub const CV_SIZE: (usize, usize) = (60, 80);
 /// Channels of the view-direction encoding appended to each FPN level.
 pub const VIEW_ENCODING_CHANNELS: usize = 27;
 
-/// Child offsets of the 8-way upsampling (MODEL.md §6.7), in order.
+/// Child offsets of the 8-way upsampling (docs/design.md §6.7), in order.
 pub const UPSAMPLE_OFFSETS: [[i32; 3]; 8] = [
     [0, 0, 0],
     [1, 0, 0],
@@ -93,7 +93,7 @@ impl Layer {
     }
 }
 
-/// A derived buffer of the state dict (MODEL.md §8.3a, §8.4).
+/// A derived buffer of the state dict (docs/design.md §8.3a, §8.4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Derived {
@@ -487,7 +487,7 @@ impl Table {
         self.sparse_bn(format!("{p}.net.0"), format!("{p}.net.1"), 8, cin, cout);
     }
 
-    /// One SPVCNN (MODEL.md §6.6).
+    /// One SPVCNN (docs/design.md §6.6).
     fn spvcnn(&mut self, p: &str, cin: usize, b: usize) {
         let cs = [b, 2 * b, 4 * b, 3 * b, 3 * b];
         self.sparse_bn(format!("{p}.stem.0"), format!("{p}.stem.1"), 27, cin, cs[0]);
@@ -526,7 +526,7 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
     let [c0, c1, c2] = MNAS_STAGE_CHANNELS;
     let (d, c) = (config.depth_planes, config.cv_channels);
 
-    // MnasNet-1.0 layers 0..10 (MODEL.md §3.2, §8.3c).
+    // MnasNet-1.0 layers 0..10 (docs/design.md §3.2, §8.3c).
     let stem = [
         (0, Conv::dense(32, 3, 3)),
         (3, Conv::depthwise(32, 3)),
@@ -552,7 +552,7 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
         }
     }
 
-    // FPN, pre-activation BN → ReLU → conv (MODEL.md §3.3): these BNs cannot be folded.
+    // FPN, pre-activation BN → ReLU → conv (docs/design.md §3.3): these BNs cannot be folded.
     let fpn = [
         ("cnn2d.inner1", c1, c2, 1),
         ("cnn2d.inner2", c0, c2, 1),
@@ -568,7 +568,7 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
     t.derived(Derived::UpsampleOffsets);
     t.derived(Derived::UpsampleMul);
 
-    // Matching encoder (MODEL.md §1).
+    // Matching encoder (docs/design.md §1).
     let me = "matching_encoder.net";
     t.conv_bn(format!("{me}.0"), format!("{me}.1"), Conv::dense(64, 3, 7));
     t.derived(Derived::BlurFilter);
@@ -589,7 +589,7 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
     let f = config.matching_channels;
     t.conv(format!("{me}.8"), Conv::dense(f, 128, 3).with_bias(), None);
 
-    // Cost volume (MODEL.md §2).
+    // Cost volume (docs/design.md §2).
     t.derived(Derived::LinearRamp);
     t.derived(Derived::PixCoords);
     t.derived(Derived::ProjectorEps);
@@ -598,7 +598,7 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
     t.linear(format!("{mlp}.2"), CV_MLP_HIDDEN, CV_MLP_HIDDEN);
     t.linear(format!("{mlp}.4"), c, CV_MLP_HIDDEN);
 
-    // Per-level 2D → 3D modules (MODEL.md §3.4, §4, §5).
+    // Per-level 2D → 3D modules (docs/design.md §3.4, §4, §5).
     for level in Level::ALL {
         let (l, cha) = (level.name(), config.cha(level));
         let conv = Conv::dense(cha, cha + VIEW_ENCODING_CHANNELS, 1);
@@ -643,7 +643,7 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
         t.layer_norm(format!("layer_norms.{level}"), config.cha(level));
     }
 
-    // Sparse 3D UNets and output layers (MODEL.md §6).
+    // Sparse 3D UNets and output layers (docs/design.md §6).
     for level in Level::ALL {
         let cin = config.unet_out_channels(level);
         let op = LayerOp::Sparse {

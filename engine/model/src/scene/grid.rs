@@ -1,4 +1,4 @@
-//! Scene bounds, the coarse grid and its tiles (MODEL.md §7.2, §7.3, §7.5).
+//! Scene bounds, the coarse grid and its tiles (docs/design.md §7.2, §7.3, §7.5).
 //!
 //! * Bounds: for every frame, the image corners (0,0), (W,0), (W,H), (0,H)
 //!   back-projected to depth [`FRUSTUM_DEPTH`] and moved to world; origin o =

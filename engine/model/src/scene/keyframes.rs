@@ -1,4 +1,4 @@
-//! Keyframe selection (MODEL.md §7.4) and source-frame tuples (§7.6).
+//! Keyframe selection (docs/design.md §7.4) and source-frame tuples (§7.6).
 //!
 //! * [`remove_redundant`]: the reference's 15° / 0.1 m redundancy filter
 //!   (CVRecon `utils.remove_redundant`, float32 like the reference).

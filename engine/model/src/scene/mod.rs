@@ -1,4 +1,4 @@
-//! Scene input and the host side of scene-level inference (MODEL.md §7, §2 poses).
+//! Scene input and the host side of scene-level inference (docs/design.md §7, §2 poses).
 //!
 //! Pure host code, no Vulkan. The pieces, in pipeline order:
 //!

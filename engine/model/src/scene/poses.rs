@@ -1,4 +1,4 @@
-//! Per-keyframe pose data for the cost volume (MODEL.md §2) and the
+//! Per-keyframe pose data for the cost volume (docs/design.md §2) and the
 //! per-level projections (§3.4, §5.2), packed for a GPU params buffer.
 //!
 //! Precision follows the reference: poses and K are float32; inverses are
