@@ -1,5 +1,5 @@
 #version 450
-// Multi-view fusion of MODEL.md §5 in one kernel: voxel projection and
+// Multi-view fusion of docs/design.md §5 in one kernel: voxel projection and
 // visibility, RCCV sampling, depth MLP, the pre-norm transformer encoder
 // layers, softmax pooling and the level's LayerNorm, written straight into
 // the UNet input slot. The (voxel, view) sequence never leaves registers.
@@ -85,6 +85,8 @@ layout(push_constant) uniform Push {
     uint ln;         // float offset of the final LayerNorm gamma, then beta, in Bias
     uint max_views;
     uint tile_rows;
+    float ln_near;   // log-depth normalisation (fusion_common.glsl)
+    float ln_range;
     uint tile0;      // first tile of this dispatch (one chunk of the tiles)
 } p;
 

@@ -7,7 +7,9 @@ mod parity;
 mod reconstruct;
 
 use clap::{Parser, Subcommand};
-use cvrecon_engine::vk::{enumerate_devices, Choice, Context, ContextOptions, DeviceInfo, DevicePlan};
+use cvrecon_engine::vk::{
+    enumerate_devices, Choice, Context, ContextOptions, DeviceInfo, DevicePlan,
+};
 use std::process::ExitCode;
 
 #[derive(Parser)]
@@ -179,7 +181,10 @@ fn devices(cli: &Cli, json: bool) -> Result<(), cvrecon_engine::Error> {
     let list = enumerate_devices()?;
     let opts = options(cli);
     let plans: Vec<_> = list.iter().map(|d| DevicePlan::new(d, &opts)).collect();
-    if let Some(Err(e)) = plans.iter().find(|p| matches!(p, Err(cvrecon_engine::Error::Invalid { .. }))) {
+    if let Some(Err(e)) = plans
+        .iter()
+        .find(|p| matches!(p, Err(cvrecon_engine::Error::Invalid { .. })))
+    {
         return Err(cvrecon_engine::Error::invalid("--profile", e.to_string()));
     }
     if json {
@@ -264,11 +269,16 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
             p.info.max_shared_memory / 1024
         );
     }
-    println!("    plan: storage {:?}; fast conv {}", p.storage, on(&k.fast_conv));
+    println!(
+        "    plan: storage {:?}; fast conv {}",
+        p.storage,
+        on(&k.fast_conv)
+    );
     println!(
         "          winograd {} tiles {}; GEMM weights from uniform blocks {}; conv quads {}",
         on(&k.winograd),
-        k.winograd_tile.map_or("by image size".into(), |t| format!("F({t}x{t})")),
+        k.winograd_tile
+            .map_or("by image size".into(), |t| format!("F({t}x{t})")),
         on(&k.uniform_weights),
         yes(k.conv_quads)
     );

@@ -1,4 +1,4 @@
-//! End to end (MODEL.md §0.1, §7): posed frames in, TSDF and mesh out.
+//! End to end (docs/design.md §0.1, §7): posed frames in, TSDF and mesh out.
 //!
 //! 1. Keyframes, sources and the coarse grid from the scene (or the caller).
 //! 2. Matching features of every frame a keyframe uses, each encoded once
@@ -148,10 +148,10 @@ pub fn reconstruct(
             ),
         ));
     }
-    let grid = SceneGrid::new(scene);
+    let grid = SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine));
     let (mut coarse, _) = scene::coarse_voxels(&grid);
     if let Some(t) = opts.max_tiles {
-        coarse.truncate(t.max(1) * 24 * 24 * 12);
+        coarse.truncate(t.max(1) * scene::grid::TILE_VOXELS);
     }
     out.keyframes = keyframes.clone();
     out.grid_origin = grid.origin_f32();
@@ -450,7 +450,7 @@ pub fn reconstruct(
     let dims_f = [dims_c[0] << 2, dims_c[1] << 2, dims_c[2] << 2];
     let (mv, mf) = opts.max_mesh.unwrap_or((caps[2], 2 * caps[2]));
     let mut mc = MarchingCubes::new(ctx, MeshBudget::for_dims(dims_f, mv, mf))?;
-    mc.record(&mut g, &fcoords, &tsdf, &fcount, dims_f, origin, 0.04)?;
+    mc.record(&mut g, &fcoords, &tsdf, &fcount, dims_f, origin, voxel[2])?;
     let mut lg = g.compile(ctx)?;
     progress("levels", 0, lg.node_count());
     lg.run_with(&mut |done, total| progress("levels", done, total))?;

@@ -1,7 +1,7 @@
 //! Depth preview per keyframe: the argmax over the D depth planes of the
 //! keyframe's cost volume, colour-mapped (turbo) and written as a PNG.
 //!
-//! The cost volume `CV[C, D, h, w]` (MODEL.md §2, `h, w` = 1/8 of the input;
+//! The cost volume `CV[C, D, h, w]` (docs/design.md §2, `h, w` = 1/8 of the input;
 //! plane i at depth `d_i = 0.25 · 20^{i/(D−1)}` m, near → far) is scored by
 //! its last channel `C − 1`, the channel the RCCV ray compensation reads
 //! (§4.2; the only channel of the C = 1 configurations). Per pixel the plane
@@ -184,7 +184,8 @@ mod tests {
         let mut want0 = want.clone();
         want0[0] = 1; // plane 0 is NaN: the next best (-1.0) is plane 1
         assert_eq!(a.index, want0);
-        let depths = crate::cost_volume::depth_planes(d, 0.25, 5.0);
+        let [near, far] = crate::model::ModelConfig::DEPTH_RANGE;
+        let depths = crate::cost_volume::depth_planes(d, near, far);
         let z = a.depths(&depths);
         assert!((z[5] - depths[2]).abs() < 1e-6);
         assert!(DepthArgmax::from_cv(0, &cv[1..], [c, d, h, w]).is_err());

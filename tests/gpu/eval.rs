@@ -328,10 +328,10 @@ fn demo_gt(gpu: &Gpu, dir: &std::path::Path) -> (cvrecon_engine::scene::Scene, M
 
 #[test]
 fn demo_room_gt_from_depth_geometry_depth_and_colour() {
+    use cvrecon_demo::geometry::Caster;
     use cvrecon_engine::eval::color::{vertex_colors, ColorOptions, ColorView};
     use cvrecon_engine::eval::protocol::evaluate_depth;
     use cvrecon_engine::eval::views::{color_camera, SceneViews};
-    use cvrecon_tools::demo::geometry::Caster;
     let gpu = Gpu::new();
     let dir = tempfile::tempdir().unwrap();
     let (scene, gt, voxel) = demo_gt(&gpu, dir.path());
@@ -399,11 +399,7 @@ fn demo_room_gt_from_depth_geometry_depth_and_colour() {
             (off < 0.01).then_some(h)
         });
         if let Some(h) = hit {
-            let want = cvrecon_tools::demo::render::shade(
-                &caster,
-                &h,
-                cvrecon_tools::demo::DEFAULT_SCENE_SEED,
-            );
+            let want = cvrecon_demo::render::shade(&caster, &h, cvrecon_demo::DEFAULT_SCENE_SEED);
             for k in 0..3 {
                 sum += (f64::from(c[k]) - (want[k] * 255.0).round().clamp(0.0, 255.0)).abs();
             }

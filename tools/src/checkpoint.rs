@@ -1,7 +1,7 @@
 //! Reading a state dict out of a Lightning checkpoint, a `torch.save` state dict or a
 //! safetensors file.
 //!
-//! * **torch zip** (`.ckpt`, `.pth`; MODEL.md §8.1): a zip with one top-level folder holding
+//! * **torch zip** (`.ckpt`, `.pth`; docs/design.md §8.1): a zip with one top-level folder holding
 //!   `data.pkl`, `data/<key>` storages and optionally `byteorder`. `data.pkl` is read with the
 //!   non-executing [`crate::pickle`] reader. If the root dict has a `state_dict` key (Lightning)
 //!   that is the state dict, otherwise the root itself is. Everything else (optimizer state,
@@ -18,7 +18,6 @@ use std::path::{Path, PathBuf};
 
 use safetensors::{Dtype, SafeTensors};
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 use zip::ZipArchive;
 
 use crate::pickle::{Id, Pickle, Value};
@@ -246,13 +245,7 @@ pub struct Checkpoint {
     pub sha256: String,
 }
 
-/// Lower-case hex SHA-256 of `bytes`.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
+pub use cvrecon_model::model::sha256_hex;
 
 /// Reads a whole file.
 pub fn read_file(path: &Path) -> Result<Vec<u8>, ConvertError> {

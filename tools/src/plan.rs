@@ -1,7 +1,7 @@
 //! The state-dict side of the layer table: which entries a config expects, with which shapes,
 //! and what becomes of each (used, folded, derived or ignored).
 
-use cvrecon_engine::model::{layer_tensors, layers, Layer, LayerOp, ModelConfig};
+use cvrecon_model::model::{layer_tensors, layers, Layer, LayerOp, ModelConfig};
 use serde::Serialize;
 
 /// The four BN parameters that a fold or a scale/shift consumes.
@@ -49,7 +49,7 @@ pub enum ElementClass {
     Int,
 }
 
-/// Whether an entry is a learned parameter or a buffer (MODEL.md §0.4 counts them apart).
+/// Whether an entry is a learned parameter or a buffer (docs/design.md §0.4 counts them apart).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EntryRole {
@@ -187,7 +187,7 @@ pub fn layer_entries(config: &ModelConfig, layer: &Layer) -> Vec<PlannedEntry> {
             let k = format!("{n}.kernel");
             vec![used(
                 k.clone(),
-                cvrecon_engine::model::sparse_shape(volume, cin, cout),
+                cvrecon_model::model::sparse_shape(volume, cin, cout),
                 &k,
             )]
         }

@@ -4,7 +4,7 @@ mod common;
 
 use std::collections::BTreeSet;
 
-use cvrecon_engine::model::{HostModel, StorageDtype, TensorKind};
+use cvrecon_model::model::{HostModel, StorageDtype, TensorKind};
 use cvrecon_tools::plan::Disposition;
 use cvrecon_tools::{convert, convert_file, Checkpoint, SourceFormat};
 use rand::rngs::StdRng;
@@ -67,7 +67,7 @@ fn every_state_dict_entry_is_accounted_for() {
         assert!(by[&Disposition::Folded].contains(&folded), "{folded}");
     }
 
-    // MODEL.md §0.4 parameter counts.
+    // docs/design.md §0.4 parameter counts.
     let float_params: usize = conversion
         .entries
         .iter()

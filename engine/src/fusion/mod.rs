@@ -1,4 +1,4 @@
-//! Voxel sampling and multi-view fusion (MODEL.md §5): joins the per-keyframe
+//! Voxel sampling and multi-view fusion (docs/design.md §5): joins the per-keyframe
 //! RCCVs to the sparse UNet.
 //!
 //! # Data
@@ -51,19 +51,20 @@
 //!   broadcasts it, so every load feeds 8 slots. Attention runs per voxel
 //!   across lanes with subgroup broadcasts; pooling uses subgroup sums.
 //!
-//! # Lavapipe (Mesa 22.3) notes, measured
+//! # Lavapipe (Mesa 22.3) notes
 //!
 //! * gallivm ends *all* loops of an invocation once they have run 65535
 //!   iterations together, silently (the results are then garbage). Hence
 //!   one bounded tile per workgroup (planned on the GPU) and inner loops
 //!   unrolled by 4 or 8; the worst case stays near 55k iterations.
-//! * Every SSBO or shared-memory load is a per-lane loop (~10 cycles per
-//!   lane and component, even at a uniform address) and a subgroup
-//!   broadcast costs ~12 cycles, against ~0.5 per FMA: the linear layers
-//!   run at ~16 GFLOP per CPU-second. Uniform buffers (scalar loads at
-//!   uniform offsets in gallivm) would remove most of it, but the core's
-//!   reflection does not accept them yet.
-//! * The JIT of `fusion_tile` takes 5–15 s per (storage mode, RB, D+C, cha).
+//! * Every SSBO or shared-memory load is a per-lane loop (even at a uniform
+//!   address) and a subgroup broadcast is a loop too, both far dearer than
+//!   an FMA, so the linear layers are load-bound (docs/perf-log.md,
+//!   "Fusion"). Uniform buffers (scalar loads at uniform offsets in
+//!   gallivm; the reflection accepts them, see
+//!   [`crate::vk::BindingKind::Uniform`]) would remove most of it; the
+//!   fusion kernels do not use them yet.
+//! * The JIT of `fusion_tile` runs once per (storage mode, RB, D+C, cha).
 //! * maxStorageBufferRange is 128 MiB: the ctx RCCV of D=64, C=7 at the
 //!   fine level is 18.8 MiB per keyframe, so one binding holds at most 7.
 
@@ -92,7 +93,7 @@
 pub mod reference;
 
 use crate::error::{Error, Result};
-use crate::model::{HostModel, Level};
+use crate::model::{decimal_f64, HostModel, Level, ModelConfig};
 use crate::ops::{check_storage, expand_bindings, indirect, pipeline, registry, Bind};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
@@ -134,6 +135,33 @@ pub struct RccvDims {
     pub w: usize,
     pub depth: usize,
     pub cv_channels: usize,
+}
+
+/// The log-depth normalisation of §5.4, `g_z = 2·(ln z − ln near) / ln(far / near) − 1`, for
+/// the model's depth range (`ModelConfig::depth_range`). The shaders get both values as push
+/// constants; the reference computes them in float64 from its decimal constants.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LogDepth {
+    /// ln near.
+    pub ln_near: f32,
+    /// ln far − ln near.
+    pub ln_range: f32,
+}
+
+impl LogDepth {
+    /// For a depth range `[near, far]` in metres.
+    pub fn new(depth_range: [f32; 2]) -> LogDepth {
+        let [near, far] = depth_range.map(decimal_f64);
+        LogDepth {
+            ln_near: near.ln() as f32,
+            ln_range: (far.ln() - near.ln()) as f32,
+        }
+    }
+
+    /// The model's.
+    pub fn of(cfg: &ModelConfig) -> LogDepth {
+        LogDepth::new(cfg.depth_range)
+    }
 }
 
 /// Words of the [`ViewParams`] header before the matrices.
@@ -212,7 +240,7 @@ pub struct Voxels<'a> {
     pub count_index: u32,
 }
 
-/// One level's RCCVs of all keyframe slots (engine/src/layout.rs).
+/// One level's RCCVs of all keyframe slots (engine/model/src/layout.rs).
 pub struct Rccv<'a> {
     /// `[V, h, w, D]`, storage dtype.
     pub ray: &'a Tensor,
@@ -247,8 +275,10 @@ pub struct SamplePush {
     pub cvc: u32,
     pub want_pairs: u32,
     pub view_stride: u32,
+    pub ln_near: f32,
+    pub ln_range: f32,
 }
-const _: () = assert!(std::mem::size_of::<SamplePush>() == 36);
+const _: () = assert!(std::mem::size_of::<SamplePush>() == 44);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -266,8 +296,10 @@ pub struct CountPush {
     pub dst_stride: u32,
     pub dst_col: u32,
     pub nb: u32,
+    pub ln_near: f32,
+    pub ln_range: f32,
 }
-const _: () = assert!(std::mem::size_of::<CountPush>() == 52);
+const _: () = assert!(std::mem::size_of::<CountPush>() == 60);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -307,10 +339,12 @@ pub struct TilePush {
     pub ln: u32,
     pub max_views: u32,
     pub tile_rows: u32,
+    pub ln_near: f32,
+    pub ln_range: f32,
     /// First tile of the dispatch (a chunk of the tiles).
     pub tile0: u32,
 }
-const _: () = assert!(std::mem::size_of::<TilePush>() == 56);
+const _: () = assert!(std::mem::size_of::<TilePush>() == 64);
 
 const SAMPLE_ACCESS: [Access; 8] = [
     Access::Read,
@@ -393,8 +427,8 @@ fn check_rccv(ctx: &Context, r: &Rccv<'_>) -> Result<(RccvDims, usize)> {
 
 /// Records the projection / visibility / sampling pieces (`fusion_sample.comp`):
 /// `vis_count` (`U32 [cap]`) receives each voxel's visible-view count and, with
-/// `pairs`, every (voxel, view)'s projection and φ. Views beyond the RCCV slot
-/// count are not read.
+/// `pairs`, every (voxel, view)'s projection and φ (g_z with `log_depth`). Views
+/// beyond the RCCV slot count are not read.
 #[allow(clippy::too_many_arguments)]
 pub fn record_sample(
     g: &mut Graph,
@@ -403,6 +437,7 @@ pub fn record_sample(
     voxels: &Voxels<'_>,
     views: &ViewParams,
     rccv: &Rccv<'_>,
+    log_depth: LogDepth,
     vis_count: &Tensor,
     pairs: Option<&SamplePairs<'_>>,
 ) -> Result<()> {
@@ -458,6 +493,8 @@ pub fn record_sample(
         cvc: dims.cv_channels as u32,
         want_pairs: u32::from(pairs.is_some()),
         view_stride,
+        ln_near: log_depth.ln_near,
+        ln_range: log_depth.ln_range,
     };
     let bindings = [
         voxels.count.into(),
@@ -662,6 +699,7 @@ pub struct Fusion {
     depth: usize,
     cv_channels: usize,
     max_views: usize,
+    log_depth: LogDepth,
     slots: u32,
     nin: u32,
     n_steps: u32,
@@ -763,6 +801,7 @@ impl Fusion {
             depth: d,
             cv_channels: c,
             max_views,
+            log_depth: LogDepth::of(cfg),
             slots,
             nin: pk.nin as u32,
             n_steps: pk.n_steps,
@@ -954,6 +993,8 @@ impl Fusion {
                 dst_stride,
                 dst_col: out.col_offset,
                 nb,
+                ln_near: self.log_depth.ln_near,
+                ln_range: self.log_depth.ln_range,
             },
             plan.clone(),
         )?;
@@ -1028,6 +1069,8 @@ impl Fusion {
             ln: self.ln,
             max_views,
             tile_rows,
+            ln_near: self.log_depth.ln_near,
+            ln_range: self.log_depth.ln_range,
             tile0: 0,
         };
         for c in 0..chunks {

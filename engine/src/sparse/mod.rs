@@ -1,4 +1,4 @@
-//! The sparse 3D engine: the SPVCNN UNet of MODEL.md §6 (torchsparse v1.4
+//! The sparse 3D engine: the SPVCNN UNet of docs/design.md §6 (torchsparse v1.4
 //! semantics), its 1×1 output layer and the logit > 0 pruning with 8-child
 //! upsampling of §6.7, entirely on the GPU.
 //!
@@ -136,11 +136,6 @@ impl SparseBudget {
     /// Hash slots for `keys` keys: load factor at most 0.5, a power of two.
     pub fn slots_for(keys: usize) -> usize {
         (2 * keys.max(1)).next_power_of_two().max(64)
-    }
-
-    /// Grid extent at tensor stride `ts` (cells of `ts` voxels).
-    pub fn grid_at(&self, ts: u32) -> [u32; 3] {
-        self.grid_dims.map(|d| d.div_ceil(ts.max(1)))
     }
 
     /// Checks the budget (also done by the constructors that take one).

@@ -175,7 +175,9 @@ impl ContextOptions {
                 .ok()
                 .and_then(|s| s.parse().ok()),
             submit_budget: env_millis("CVRECON_SUBMIT_BUDGET_MS"),
-            profile: std::env::var("CVRECON_PROFILE").ok().filter(|s| !s.is_empty()),
+            profile: std::env::var("CVRECON_PROFILE")
+                .ok()
+                .filter(|s| !s.is_empty()),
             fence_timeout: env_millis("CVRECON_FENCE_TIMEOUT_MS"),
             ..Default::default()
         };
@@ -505,7 +507,8 @@ impl DeviceExts {
     /// `pd` must come from `instance`.
     unsafe fn of(instance: &ash::Instance, pd: vk::PhysicalDevice) -> DeviceExts {
         // SAFETY: per the function's contract.
-        let list = unsafe { instance.enumerate_device_extension_properties(pd) }.unwrap_or_default();
+        let list =
+            unsafe { instance.enumerate_device_extension_properties(pd) }.unwrap_or_default();
         let has = |n: &CStr| {
             list.iter()
                 .any(|e| cstr_field(&e.extension_name) == n.to_string_lossy())
@@ -538,7 +541,10 @@ impl DeviceExts {
 ///
 /// # Safety
 /// `pd` must come from `instance`, which supports Vulkan 1.2 on it.
-unsafe fn query_12(instance: &ash::Instance, pd: vk::PhysicalDevice) -> (vk::PhysicalDeviceFeatures, Queried) {
+unsafe fn query_12(
+    instance: &ash::Instance,
+    pd: vk::PhysicalDevice,
+) -> (vk::PhysicalDeviceFeatures, Queried) {
     let mut f11 = vk::PhysicalDeviceVulkan11Features::default();
     let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
     let base = {
@@ -624,7 +630,10 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
         let (base, q) = match (has12, has11) {
             (true, _) => query_12(instance, pd),
             (false, true) => query_11(instance, pd, ext),
-            _ => (instance.get_physical_device_features(pd), Queried::default()),
+            _ => (
+                instance.get_physical_device_features(pd),
+                Queried::default(),
+            ),
         };
 
         let mem = instance.get_physical_device_memory_properties(pd);
@@ -856,10 +865,11 @@ impl Context {
         let has12 = real_api >= (1, 2, 0);
         // SAFETY: `pd` belongs to this instance; the features requested are
         // ones `describe` found on it (or fewer, after masks and profile).
-        let device = match unsafe { create_device(&bits.instance, pd, &info, family, has12, storage) } {
-            Ok(d) => d,
-            Err(e) => return Err((Some(bits), e)),
-        };
+        let device =
+            match unsafe { create_device(&bits.instance, pd, &info, family, has12, storage) } {
+                Ok(d) => d,
+                Err(e) => return Err((Some(bits), e)),
+            };
         // SAFETY: family/index 0 were requested above.
         let queue = unsafe { device.get_device_queue(family, 0) };
         let debug_device = bits
@@ -1420,12 +1430,13 @@ unsafe fn create_device(
         .shader_int8(info.shader_int8)
         .storage_buffer8_bit_access(info.storage_buffer_8bit)
         .shader_subgroup_extended_types(info.subgroup_extended_types);
-    let mut e16 = vk::PhysicalDevice16BitStorageFeatures::default().storage_buffer16_bit_access(s16);
+    let mut e16 =
+        vk::PhysicalDevice16BitStorageFeatures::default().storage_buffer16_bit_access(s16);
     let mut ef16 = vk::PhysicalDeviceShaderFloat16Int8Features::default()
         .shader_float16(info.shader_float16)
         .shader_int8(info.shader_int8);
-    let mut e8 =
-        vk::PhysicalDevice8BitStorageFeatures::default().storage_buffer8_bit_access(info.storage_buffer_8bit);
+    let mut e8 = vk::PhysicalDevice8BitStorageFeatures::default()
+        .storage_buffer8_bit_access(info.storage_buffer_8bit);
     let mut esg = vk::PhysicalDeviceShaderSubgroupExtendedTypesFeatures::default()
         .shader_subgroup_extended_types(info.subgroup_extended_types);
     let mut f2 = vk::PhysicalDeviceFeatures2::default().features(base);

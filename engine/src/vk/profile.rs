@@ -191,13 +191,28 @@ impl DeviceProfile {
 
 fn clamp_limits(info: &mut DeviceInfo, l: &ProfileLimits) {
     let down = |v: &mut u32, m: u32| *v = (*v).min(m);
-    down(&mut info.max_storage_buffer_range, l.max_storage_buffer_range);
-    down(&mut info.max_uniform_buffer_range, l.max_uniform_buffer_range);
+    down(
+        &mut info.max_storage_buffer_range,
+        l.max_storage_buffer_range,
+    );
+    down(
+        &mut info.max_uniform_buffer_range,
+        l.max_uniform_buffer_range,
+    );
     down(&mut info.max_push_constants, l.max_push_constants);
-    down(&mut info.max_per_stage_storage_buffers, l.max_per_stage_storage_buffers);
-    down(&mut info.max_per_stage_uniform_buffers, l.max_per_stage_uniform_buffers);
+    down(
+        &mut info.max_per_stage_storage_buffers,
+        l.max_per_stage_storage_buffers,
+    );
+    down(
+        &mut info.max_per_stage_uniform_buffers,
+        l.max_per_stage_uniform_buffers,
+    );
     down(&mut info.max_shared_memory, l.max_shared_memory);
-    down(&mut info.max_workgroup_invocations, l.max_workgroup_invocations);
+    down(
+        &mut info.max_workgroup_invocations,
+        l.max_workgroup_invocations,
+    );
     for a in 0..3 {
         down(&mut info.max_workgroup_size[a], l.max_workgroup_size[a]);
         down(&mut info.max_workgroup_count[a], l.max_workgroup_count[a]);
