@@ -132,7 +132,8 @@ impl Graph {
         }
     }
 
-    /// Records no derived barriers. Only for the test proving that
+    /// Records no derived barriers, and runs as one submission (so no fence
+    /// wait between nodes hides a hazard). Only for the test proving that
     /// synchronization validation catches the hazards the derivation removes.
     #[doc(hidden)]
     pub fn without_derived_barriers(mut self) -> Self {
@@ -494,6 +495,8 @@ pub struct CompiledGraph {
     /// last batch completes.
     marked: bool,
     planner: BatchPlanner,
+    /// Submit every node in one batch ([`Graph::without_derived_barriers`]).
+    one_batch: bool,
     /// GPU time per node of the last complete run.
     node_ns: Option<Vec<f64>>,
     batches: Vec<BatchStat>,
@@ -524,6 +527,7 @@ impl CompiledGraph {
             in_flight: None,
             marked: false,
             planner: BatchPlanner::new(node_classes(&graph.nodes)),
+            one_batch: graph.skip_barriers,
             node_ns: None,
             batches: Vec::new(),
             _keep_buffers: Vec::new(),
@@ -798,7 +802,10 @@ impl CompiledGraph {
         let mut node_ns = vec![0.0; self.labels.len()];
         let mut start = 0;
         while start < n {
-            let end = self.planner.next_end(start, budget_ns).clamp(start + 1, n);
+            let end = match self.one_batch {
+                true => n,
+                false => self.planner.next_end(start, budget_ns).clamp(start + 1, n),
+            };
             self.ctx.submit_many(&self.cmds[start..end], self.fence)?;
             let since = Instant::now();
             self.in_flight = Some(InFlight { start, end, since });
