@@ -223,7 +223,8 @@ pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
     let _budget = ctx.memory_budget_scope(a.max_device_memory.map(|m| m.saturating_mul(1 << 20)));
     let model = load_model_of(args)?;
     if args.model.is_none() {
-        eprintln!("note: no --model given: using the embedded seeded, UNTRAINED reduced model (32 x 1). It exercises the whole pipeline and gives real latencies, not a real reconstruction.");
+        let (d, c) = args.seeded.unwrap_or((32, 1));
+        eprintln!("note: no --model given: using embedded seeded, UNTRAINED weights ({d} x {c}). They exercise the whole pipeline and give real latencies, not a real reconstruction.");
     }
     let scene = load_scene_or_demo(args)?;
     let bar = progress_bar();

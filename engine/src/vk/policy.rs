@@ -188,7 +188,7 @@ impl KernelPolicy {
             conv_quads: !o.no_conv_quads,
             conv_tile_channels: o.conv_tile_channels.filter(|v| (1..=16).contains(v)),
             subgroup_size: info.subgroup_size,
-            dispatch_flops: 0.5 * submit.budget.as_secs_f64() * sustained_flops(info),
+            dispatch_flops: 0.25 * submit.budget.as_secs_f64() * sustained_flops(info),
         }
     }
 
