@@ -253,8 +253,23 @@ fn missing_feature_is_a_readable_error() {
         text.contains("lacks required feature `shaderFloat16`"),
         "{text}"
     );
-    // the required storage feature itself
+    // FP16 storage is optional: without it the context stores FP32 and
+    // says so in a note ...
     let mut o = options(StorageMode::F16);
+    o.mask = vec![Feature::StorageBuffer16BitAccess];
+    let ctx = Context::new(&o).expect("FP32 storage fallback");
+    assert_eq!(ctx.storage(), StorageMode::F32);
+    assert!(
+        ctx.notes()
+            .iter()
+            .any(|n| n.contains("storageBuffer16BitAccess") && n.contains("FP32")),
+        "{:?}",
+        ctx.notes()
+    );
+    drop(ctx);
+    // ... unless the caller requires it
+    let mut o = options(StorageMode::F16);
+    o.require = vec![Feature::StorageBuffer16BitAccess];
     o.mask = vec![Feature::StorageBuffer16BitAccess];
     let err = Context::new(&o).err().expect("must fail");
     assert!(

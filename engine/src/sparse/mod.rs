@@ -243,6 +243,18 @@ struct ArgsKey {
     chunk_len: u32,
 }
 
+/// The identity of a u32 count element, for argument deduplication (an
+/// error when `count` holds no u32 at `index`).
+fn count_key(count: &Tensor, index: u32) -> Result<usize> {
+    if count.dtype() != DType::U32 || count.numel() <= index as usize {
+        return Err(Error::tensor(
+            count.name(),
+            format!("needs a u32 count at index {index}"),
+        ));
+    }
+    Ok(Arc::as_ptr(count.buffer()) as usize)
+}
+
 /// Records sparse nodes into a [`Graph`]: labels get a prefix, and indirect
 /// arguments are written once per (count, shape) and reused.
 pub struct Recorder<'g> {
@@ -309,14 +321,8 @@ impl<'g> Recorder<'g> {
         per_group: u32,
         groups_z: u32,
     ) -> Result<Dispatch> {
-        if count.dtype() != DType::U32 || count.numel() <= index as usize {
-            return Err(Error::tensor(
-                count.name(),
-                format!("needs a u32 count at index {index}"),
-            ));
-        }
         let key = ArgsKey {
-            count: Arc::as_ptr(count.buffer()) as usize,
+            count: count_key(count, index)?,
             index,
             cap,
             div: div.max(1),
@@ -394,14 +400,8 @@ impl<'g> Recorder<'g> {
             let d = self.indirect_z(count, index, cap, div, 1, 1, groups_z)?;
             return Ok(vec![(d, 0..u32::MAX)]);
         }
-        if count.dtype() != DType::U32 || count.numel() <= index as usize {
-            return Err(Error::tensor(
-                count.name(),
-                format!("needs a u32 count at index {index}"),
-            ));
-        }
         let key = ArgsKey {
-            count: Arc::as_ptr(count.buffer()) as usize,
+            count: count_key(count, index)?,
             index,
             cap,
             div,
