@@ -4,8 +4,8 @@
 //
 // The including shader declares, before including this file:
 //   buffer Params { uint params[]; };   header + per-view 4x4 matrices (FP_* below)
-//   buffer Ray    { STORE_T ray[]; };   [V][h][w][D]  (engine/model/src/layout.rs)
-//   buffer Ctx    { STORE_T cvx[]; };   [V][D][h][w][C]
+//   the RCCV stores Ray [V][h][w][D] and Ctx [V][D][h][w][C] (engine/model/src/layout.rs),
+//   read by the includer (fusion_tile: per view block, shaders/seg.glsl)
 // and the push-constant fields used here: p.h, p.w, p.depth, p.cvc and
 // p.ln_near, p.ln_range (ln near and ln far - ln near of the model's depth
 // range; engine/src/fusion/mod.rs LogDepth).

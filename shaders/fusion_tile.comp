@@ -60,15 +60,23 @@ layout(std430, binding = 1) readonly buffer List { uint list[]; };      // voxel
 layout(std430, binding = 2) readonly buffer Starts { uint starts[]; };  // first row per listed voxel
 layout(std430, binding = 3) readonly buffer Coords { int coords[]; };
 layout(std430, binding = 4) readonly buffer Params { uint params[]; };
-layout(std430, binding = 5) readonly buffer Ray { STORE_T4 ray4[]; };
-layout(std430, binding = 6) readonly buffer Ctx { STORE_T cvx[]; };
-layout(std430, binding = 7) readonly buffer Weights { STORE_T wt[]; };
-layout(std430, binding = 8) readonly buffer Bias { float bias[]; };
-layout(std430, binding = 9) readonly buffer Prog { uint prog[]; };
 // -DSEGMENTED: the UNet input may be column-blocked (shaders/seg.glsl;
-// dst_stride is then the block width).
+// dst_stride is then the block width), and the RCCV stores may be kept as
+// blocks of views_per_block whole views (engine/src/vk/buffer.rs,
+// Tensor::views): view v is view v % views_per_block of block
+// v / views_per_block in both. Bindings then shift by the extra blocks.
 #include "seg.glsl"
-SEG_BUFFER(writeonly, STORE_T, dst, 10)
+#define B_RAY 5
+#define B_CTX (B_RAY + SEG_N)
+#define B_W (B_CTX + SEG_N)
+SEG_BUFFER(readonly, STORE_T4, ray4, B_RAY)
+SEG_LOADER(vec4, ray4)
+SEG_BUFFER(readonly, STORE_T, cvx, B_CTX)
+SEG_LOADER(float, cvx)
+layout(std430, binding = B_W) readonly buffer Weights { STORE_T wt[]; };
+layout(std430, binding = B_W + 1) readonly buffer Bias { float bias[]; };
+layout(std430, binding = B_W + 2) readonly buffer Prog { uint prog[]; };
+SEG_BUFFER(writeonly, STORE_T, dst, B_W + 3)
 SEG_STORER(STORE_T, float, dst)
 
 layout(push_constant) uniform Push {
@@ -88,6 +96,7 @@ layout(push_constant) uniform Push {
     float ln_near;   // log-depth normalisation (fusion_common.glsl)
     float ln_range;
     uint tile0;      // first tile of this dispatch (one chunk of the tiles)
+    uint views_per_block; // RCCV store blocking (>= max_views when unblocked)
 } p;
 
 #include "fusion_common.glsl"
@@ -260,7 +269,8 @@ void attention_step(uint nrows, uint nslots) {
 
 // Samples row r's RCCV into section X of slot b (§5.5–5.6).
 void sample_row(uint b, uint r) {
-    uint v = sh_row_view[r];
+    uint blk = sh_row_view[r] / p.views_per_block;
+    uint v = sh_row_view[r] - blk * p.views_per_block; // view inside its block
     vec4 g = sh_row_geo[r];
     Taps k = make_taps(g);
     float wz = k.wz0 + k.wz1;
@@ -274,7 +284,7 @@ void sample_row(uint b, uint r) {
                 int x = k.x0 + e;
                 float wx = e == 0 ? k.wx0 : k.wx1;
                 if (y >= 0 && y < int(p.h) && x >= 0 && x < int(p.w))
-                    acc += (wy * wx) * vec4(ray4[ray_at(v, y, x) / 4u + d4]);
+                    acc += (wy * wx) * ray4_ld(blk, ray_at(v, y, x) / 4u + d4);
             }
         }
         acc *= wz;
@@ -295,7 +305,7 @@ void sample_row(uint b, uint r) {
                     int x = k.x0 + f;
                     float wx = f == 0 ? k.wx0 : k.wx1;
                     if (z >= 0 && z < int(p.depth) && y >= 0 && y < int(p.h) && x >= 0 && x < int(p.w))
-                        acc += wzz * wy * wx * float(cvx[ctx_at(v, z, y, x) + c]);
+                        acc += wzz * wy * wx * cvx_ld(blk, ctx_at(v, z, y, x) + c);
                 }
             }
         }

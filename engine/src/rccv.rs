@@ -47,7 +47,7 @@ use crate::layout;
 use crate::model::{HostModel, Level};
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
 use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
-use crate::ops::{check_storage, pipeline, registry};
+use crate::ops::{check_storage, pipeline, registry, view_store};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
 
@@ -116,8 +116,13 @@ struct LevelStage {
     convs: Convs,
     wcv: Tensor,
     bias: Tensor,
+    /// The stores of all keyframe slots, in blocks of whole views when one
+    /// descriptor cannot cover them ([`Tensor::views`]).
     ray: Tensor,
     ctx_out: Tensor,
+    /// Blocked stores only: the keyframe's (ray, ctx), written at slot 0 and
+    /// then copied into its slot (crate::ops::view_store).
+    scratch: Option<(Tensor, Tensor)>,
 }
 
 /// How a level's two convs run (see the module docs). Three per stage,
@@ -149,6 +154,8 @@ pub struct RccvStage {
     cv_w: usize,
     views: usize,
     slot: ParamBuffer,
+    /// Always 0: the slot of the one-view scratch of blocked stores.
+    slot0: ParamBuffer,
     levels: Vec<LevelStage>,
 }
 
@@ -275,6 +282,19 @@ impl RccvStage {
                 &format!("unshared_conv.{name}.bias"),
                 &[d * c],
             )?;
+            // One views-per-block for both stores: the reader addresses a
+            // view's ray and ctx through the same block index.
+            let (ray_b, ctx_b) = layout::rccv_bytes(h, w, d, c, storage.size());
+            let per_block = Tensor::views_per_block(ctx, ray_b.max(ctx_b) as u64);
+            let store = |n: &str, shape: &[usize]| {
+                Tensor::views(ctx, &format!("rccv.{name}.{n}"), shape, storage, per_block)
+            };
+            let ray = store("ray", &[views, h, w, d])?;
+            let ctx_out = store("ctx", &[views, d, h, w, c])?;
+            let scratch = match ray.blocks().is_some() || ctx_out.blocks().is_some() {
+                true => Some((act("ray.keyframe", &[h, w, d])?, act("ctx.keyframe", &[d, h, w, c])?)),
+                false => None,
+            };
             levels.push(LevelStage {
                 level,
                 h,
@@ -285,10 +305,13 @@ impl RccvStage {
                 convs,
                 wcv,
                 bias,
-                ray: act("ray", &[views, h, w, d])?,
-                ctx_out: act("ctx", &[views, d, h, w, c])?,
+                ray,
+                ctx_out,
+                scratch,
             });
         }
+        let slot0 = ParamBuffer::new(ctx, "rccv.slot0", 16)?;
+        slot0.write(0, &[0u32])?;
         Ok(RccvStage {
             ctx: ctx.clone(),
             d,
@@ -297,6 +320,7 @@ impl RccvStage {
             cv_w: cv_size.1,
             views,
             slot: ParamBuffer::new(ctx, "rccv.slot", 16)?,
+            slot0,
             levels,
         })
     }
@@ -426,6 +450,11 @@ impl RccvStage {
             let enc_in = Slice::channels(&l.cat, cd - self.d, self.d + l.cha)?;
             let fconv_in = Slice::channels(&l.genc, self.d, l.cha)?;
             let slot = Binding::range(self.slot.buffer(), 0, 4);
+            // A blocked store is written through the one-view scratch.
+            let (ray_t, ctx_t, wslot) = match &l.scratch {
+                Some((r, c)) => (r, c, Binding::range(self.slot0.buffer(), 0, 4)),
+                None => (&l.ray, &l.ctx_out, slot.clone()),
+            };
             match &l.convs {
                 Convs::Winograd {
                     enc,
@@ -449,8 +478,8 @@ impl RccvStage {
                             &[
                                 band.products().into(),
                                 enc_bias.into(),
-                                slot.clone(),
-                                (&l.ray).into(),
+                                wslot.clone(),
+                                ray_t.into(),
                                 (&l.genc).into(),
                                 (&l.genc).into(),
                             ],
@@ -485,9 +514,9 @@ impl RccvStage {
                             &[
                                 band.products().into(),
                                 (&l.bias).into(),
-                                slot.clone(),
-                                (&l.ctx_out).into(),
-                                (&l.ctx_out).into(),
+                                wslot.clone(),
+                                ctx_t.into(),
+                                ctx_t.into(),
                                 (&l.cat).into(),
                                 (&l.cat).into(),
                                 (&l.wcv).into(),
@@ -536,13 +565,19 @@ impl RccvStage {
                             cv.into(),
                             (&l.wcv).into(),
                             (&l.bias).into(),
-                            slot,
-                            (&l.ray).into(),
-                            (&l.ctx_out).into(),
+                            wslot,
+                            ray_t.into(),
+                            ctx_t.into(),
                         ],
                         &push,
                         Dispatch::cover(hw as u64, pack_p.workgroup_size()[0]),
                     )?;
+                }
+            }
+            if l.scratch.is_some() {
+                for (n, src, store) in [("ray", ray_t, &l.ray), ("ctx", ctx_t, &l.ctx_out)] {
+                    let label = format!("rccv.{name}.{n}.store");
+                    view_store::record(g, ctx, &label, slot.clone(), src, store)?;
                 }
             }
         }

@@ -143,3 +143,63 @@ fn view_encoding_matches_twin() {
         .sum();
     assert_eq!(outside, 0.0);
 }
+
+/// One view into its slot of a view store, blocked (4 blocks of 2 views)
+/// and ordinary, against the twin; slots written out of order with one
+/// recorded graph; a store past MAX_BLOCKS blocks is a named budget error.
+#[test]
+fn view_store_matches_twin() {
+    use cvrecon_engine::ops::view_store;
+    use cvrecon_engine::vk::{StorageMode, MAX_BLOCKS};
+    // 7 views of [3, 5, 12] = 180 elements (360 bytes in FP16).
+    let (views, shape) = (7usize, [3usize, 5, 12]);
+    let per_view: usize = shape.iter().product();
+    let gpu = Gpu::with_binding_limit(StorageMode::F16, 2 * 360 + 100);
+    let ctx = &gpu.ctx;
+    let per_block = Tensor::views_per_block(ctx, 360);
+    assert_eq!(per_block, 2);
+    let full: Vec<usize> = [views].iter().chain(&shape).copied().collect();
+    let mut r = rng(21);
+    for per_block in [per_block, views] {
+        let store = Tensor::views(ctx, "store", &full, DType::F16, per_block).unwrap();
+        let blocks = store.blocks().map(|b| b.count);
+        assert_eq!(blocks, (per_block < views).then_some(4));
+        let src = Tensor::activation(ctx, "src", &shape).unwrap();
+        let slot = ParamBuffer::new(ctx, "slot", 16).unwrap();
+        let mut g = Graph::new("view_store");
+        let sb = cvrecon_engine::vk::Binding::range(slot.buffer(), 0, 4);
+        view_store::record(&mut g, ctx, "store", sb, &src, &store).unwrap();
+        let mut cg = g.compile(ctx).unwrap();
+        let mut want = q(random_vec(&mut r, views * per_view, -1.0, 1.0));
+        store.write_f32(&want).unwrap();
+        for v in [5usize, 0, 6, 3, 1] {
+            let data = q(random_vec(&mut r, per_view, -3.0, 3.0));
+            src.write_f32(&data).unwrap();
+            slot.write(0, &[v as u32]).unwrap();
+            cg.run().unwrap();
+            view_store::reference(&mut want, &data, v);
+        }
+        let got = store.read_f32().unwrap();
+        check_close(
+            &format!("view_store, {per_block} views per block"),
+            &got,
+            &want,
+            view_store::TOLERANCE,
+            view_store::TOLERANCE,
+        );
+    }
+    // one view per block: 7 blocks > MAX_BLOCKS
+    let err = Tensor::views(ctx, "too_many", &full, DType::F16, 1).err().expect("budget");
+    let text = err.to_string();
+    assert!(text.contains("too_many") && text.contains(&MAX_BLOCKS.to_string()), "{text}");
+    // a view that no descriptor covers
+    let err = Tensor::views(ctx, "too_big", &[2, 4096], DType::F16, 1).err().expect("range");
+    assert!(err.to_string().contains("too_big"), "{err}");
+    // a source that is not one view
+    let store = Tensor::views(ctx, "s", &full, DType::F16, 2).unwrap();
+    let src = Tensor::activation(ctx, "wrong_src", &[per_view]).unwrap();
+    let slot = ParamBuffer::new(ctx, "slot", 16).unwrap();
+    let sb = cvrecon_engine::vk::Binding::range(slot.buffer(), 0, 4);
+    let err = view_store::record(&mut Graph::new("g"), ctx, "x", sb, &src, &store).err().expect("shape");
+    assert!(err.to_string().contains("wrong_src"), "{err}");
+}

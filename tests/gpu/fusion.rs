@@ -371,6 +371,9 @@ struct FusedCase {
     /// A submission budget so small that the tiles run as chunks of one
     /// tile per dispatch.
     chunked: bool,
+    /// Keep the RCCV stores as blocks of this many views (`Tensor::views`,
+    /// with a binding limit of that many ctx views).
+    view_blocks: Option<usize>,
 }
 
 fn fused_vs_twin(fc: FusedCase) {
@@ -386,24 +389,43 @@ fn fused_vs_twin(fc: FusedCase) {
         cha,
         model: fixed,
         chunked,
+        view_blocks,
     } = fc;
     let mut o = options(storage);
     if chunked {
         o.submit_budget = Some(std::time::Duration::from_micros(10));
     }
-    let gpu = Gpu::with_options(&o);
-    let ctx = &gpu.ctx;
-    let model = fixed
-        .cloned()
-        .unwrap_or_else(|| random_model(config(d, c, cha), 5));
     let dims = RccvDims {
         h: 11,
         w: 15,
         depth: d,
         cv_channels: c,
     };
+    let elem = storage_dtype(storage).size() as u64;
+    let ctx_view = (d * dims.h * dims.w * c) as u64 * elem;
+    if let Some(b) = view_blocks {
+        o.binding_limit = Some(b as u64 * ctx_view);
+    }
+    let gpu = Gpu::with_options(&o);
+    let ctx = &gpu.ctx;
+    let model = fixed
+        .cloned()
+        .unwrap_or_else(|| random_model(config(d, c, cha), 5));
     let s = random_scene(12, n, nv, dims);
-    let ds = upload(ctx, &s, coord_cols);
+    let mut ds = upload(ctx, &s, coord_cols);
+    if let Some(b) = view_blocks {
+        let st = storage_dtype(storage);
+        let per_block = Tensor::views_per_block(ctx, ctx_view);
+        assert_eq!(per_block, b);
+        let store = |name: &str, shape: &[usize], data: &[f32]| {
+            let t = Tensor::views(ctx, name, shape, st, per_block).unwrap();
+            t.write_f32(data).unwrap();
+            assert_eq!(t.blocks().map(|b| b.count), Some(nv.div_ceil(per_block)));
+            t
+        };
+        ds.ray = store("ray", &[nv, dims.h, dims.w, d], &ds.ray_host);
+        ds.ctx = store("ctx", &[nv, d, dims.h, dims.w, c], &ds.ctx_host);
+    }
     let f = fusion::Fusion::with_slots(ctx, &model, level, nv, slots).unwrap();
     let cha = f.channels();
     // UNet-input-like destination: rows of cha + 13, the fused slot at column 9.
@@ -510,6 +532,7 @@ fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
         cha: [24, 16, 24],
         model: None,
         chunked: false,
+        view_blocks: None,
     }
 }
 
@@ -532,6 +555,17 @@ fn fusion_fused_in_tile_chunks_fp16() {
     });
 }
 
+/// RCCV stores in blocks of 2 views (5 views: 3 blocks), FP16 and FP32.
+#[test]
+fn fusion_fused_view_blocked_stores() {
+    for storage in [StorageMode::F16, StorageMode::F32] {
+        fused_vs_twin(FusedCase {
+            view_blocks: Some(2),
+            ..small(storage, 4)
+        });
+    }
+}
+
 /// The production tile (16 slots) with 20 views, cha = 80 and several
 /// voxels per tile, D=32, C=1.
 #[test]
@@ -548,6 +582,7 @@ fn fusion_fused_wide_fp16() {
         cha: [80, 40, 24],
         model: None,
         chunked: false,
+        view_blocks: None,
     });
 }
 
@@ -571,6 +606,7 @@ fn fusion_fused_case_a_weights() {
         cha: [80, 40, 24],
         model: Some(model),
         chunked: false,
+        view_blocks: None,
     });
 }
 

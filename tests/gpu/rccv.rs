@@ -8,11 +8,15 @@ use cvrecon_engine::vk::{Graph, StorageMode, Tensor};
 
 const SIZES: [(usize, usize); 3] = [(30, 40), (60, 80), (120, 160)];
 
-fn parity(storage: StorageMode) {
+/// `binding_limit`: descriptors that cover less, so the stores of the larger
+/// levels are kept as blocks of views (`Tensor::views`).
+fn parity(storage: StorageMode, binding_limit: Option<u64>) {
     let (Some(golden), Some(model)) = (case_a_golden(), case_a_model()) else {
         return;
     };
-    let gpu = Gpu::with_storage(storage);
+    let mut o = options(storage);
+    o.binding_limit = binding_limit;
+    let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
     let (d, c) = (model.config().depth_planes, model.config().cv_channels);
     let dt = storage.dtype();
@@ -31,6 +35,15 @@ fn parity(storage: StorageMode) {
         .collect();
     let stage = RccvStage::new(ctx, model, 3, (60, 80), SIZES).unwrap();
     stage.set_slot(1).unwrap();
+    if binding_limit.is_some() {
+        let blocks = |l: Level| stage.ctx(l).blocks().map(|b| b.count);
+        assert_eq!(
+            Level::ALL.map(blocks),
+            [None, None, Some(3)],
+            "view blocks per level"
+        );
+        assert_eq!(Level::ALL.map(|l| stage.ray(l).blocks().map(|b| b.count)), Level::ALL.map(blocks));
+    }
     let mut g = Graph::new("rccv");
     stage
         .record(&mut g, &cv_t, [&feats[0], &feats[1], &feats[2]])
@@ -80,12 +93,20 @@ fn parity(storage: StorageMode) {
 
 #[test]
 fn rccv_parity_fp16() {
-    parity(StorageMode::F16);
+    parity(StorageMode::F16, None);
 }
 
 #[test]
 fn rccv_parity_fp32() {
-    parity(StorageMode::F32);
+    parity(StorageMode::F32, None);
+}
+
+/// Stores in blocks of views: at the fine level (D=32, C=1, 120x160, 1.23 MB
+/// of ctx per view in FP16) one view per block; the other levels fit one
+/// descriptor. The slot still lands where the reader looks.
+#[test]
+fn rccv_parity_view_blocked_fp16() {
+    parity(StorageMode::F16, Some(1_300_000));
 }
 
 /// The stage against its CPU twin on one model, storage and set of level

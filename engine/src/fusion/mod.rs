@@ -94,7 +94,7 @@ pub mod reference;
 
 use crate::error::{Error, Result};
 use crate::model::{decimal_f64, HostModel, Level, ModelConfig};
-use crate::ops::{check_storage, expand_bindings, indirect, pipeline, registry, Bind};
+use crate::ops::{check_storage, expand_bindings, indirect, pipeline, registry, view_store, Bind};
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
 
@@ -343,8 +343,10 @@ pub struct TilePush {
     pub ln_range: f32,
     /// First tile of the dispatch (a chunk of the tiles).
     pub tile0: u32,
+    /// Views per block of the RCCV stores (their slot count when unblocked).
+    pub views_per_block: u32,
 }
-const _: () = assert!(std::mem::size_of::<TilePush>() == 64);
+const _: () = assert!(std::mem::size_of::<TilePush>() == 68);
 
 const SAMPLE_ACCESS: [Access; 8] = [
     Access::Read,
@@ -425,6 +427,23 @@ fn check_rccv(ctx: &Context, r: &Rccv<'_>) -> Result<(RccvDims, usize)> {
     Ok((dims, rs[0]))
 }
 
+/// Views per block of a level's RCCV stores (`Tensor::views`): ray and ctx
+/// must agree, since the kernel addresses a view of both by one block index.
+fn views_per_block(r: &Rccv<'_>) -> Result<u32> {
+    let (a, b) = (view_store::views_per_block(r.ray), view_store::views_per_block(r.ctx));
+    let blocked = r.ray.blocks().is_some() || r.ctx.blocks().is_some();
+    if blocked && a != b {
+        return Err(Error::tensor(
+            r.ctx.name(),
+            format!(
+                "RCCV stores in blocks of {b} views, but `{}` in blocks of {a}",
+                r.ray.name()
+            ),
+        ));
+    }
+    Ok(b.min(a) as u32)
+}
+
 /// Records the projection / visibility / sampling pieces (`fusion_sample.comp`):
 /// `vis_count` (`U32 [cap]`) receives each voxel's visible-view count and, with
 /// `pairs`, every (voxel, view)'s projection and φ (g_z with `log_depth`). Views
@@ -443,6 +462,12 @@ pub fn record_sample(
 ) -> Result<()> {
     let (cap, coord_stride) = check_voxels(voxels)?;
     let (dims, slots) = check_rccv(ctx, rccv)?;
+    if let Some(t) = [rccv.ray, rccv.ctx].into_iter().find(|t| t.blocks().is_some()) {
+        return Err(Error::tensor(
+            t.name(),
+            "the per-pair sampler takes RCCV stores of one block only (the fused kernel takes blocked ones)",
+        ));
+    }
     let view_stride = views.max_views().min(slots) as u32;
     if vis_count.dtype() != DType::U32 || vis_count.numel() < cap as usize {
         return Err(Error::tensor(
@@ -1046,8 +1071,8 @@ impl Fusion {
                 Bind::One(&starts, Access::Read),
                 Bind::One(voxels.coords, Access::Read),
                 Bind::Raw(params, Access::Read),
-                Bind::One(rccv.ray, Access::Read),
-                Bind::One(rccv.ctx, Access::Read),
+                Bind::Blocks(rccv.ray, Access::Read),
+                Bind::Blocks(rccv.ctx, Access::Read),
                 Bind::One(&self.weights, Access::Read),
                 Bind::One(&self.biases, Access::Read),
                 Bind::One(&self.program, Access::Read),
@@ -1072,6 +1097,7 @@ impl Fusion {
             ln_near: self.log_depth.ln_near,
             ln_range: self.log_depth.ln_range,
             tile0: 0,
+            views_per_block: views_per_block(rccv)?,
         };
         for c in 0..chunks {
             let label = match chunks {

@@ -22,6 +22,7 @@ pub mod reduce;
 pub mod resize;
 pub mod scale;
 pub mod view_encoding;
+pub mod view_store;
 
 use crate::error::Result;
 use crate::vk::{Access, Binding, Context, Pipeline, PipelineDesc, SpecValue, StorageMode, Tensor};

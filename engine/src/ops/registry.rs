@@ -49,6 +49,7 @@ register! {
     INDIRECT_ARGS => "../shaders/indirect_args.comp";
     GATHER_SCALE => "../shaders/gather_scale.comp";
     COPY_VEC4 => "../shaders/copy_vec4.comp";
+    VIEW_STORE => "../shaders/view_store.comp", define SEGMENTED;
     FUSION_SAMPLE => "../shaders/fusion_sample.comp";
     FUSION_COUNT => "../shaders/fusion_count.comp";
     FUSION_COUNT_SEG => "../shaders/fusion_count.comp", define SEGMENTED;

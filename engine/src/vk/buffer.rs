@@ -371,6 +371,10 @@ pub struct Blocks {
     pub count: usize,
     /// Bytes from one block to the next (a multiple of 256).
     pub stride_bytes: u64,
+    /// The blocked matrix: `[rows, cols]`. A [`Tensor::rows`] tensor is its
+    /// own shape; a [`Tensor::views`] store is one row of all its elements.
+    pub rows: usize,
+    pub cols: usize,
 }
 
 /// A named, shaped, typed view of a device buffer.
@@ -467,6 +471,76 @@ impl Tensor {
                 width,
                 count,
                 stride_bytes,
+                rows,
+                cols,
+            }),
+        })
+    }
+
+    /// How many views of `view_bytes` one descriptor covers
+    /// ([`Context::binding_limit`]); at least 1 (a single view larger than
+    /// a descriptor is refused by [`Tensor::views`]).
+    pub fn views_per_block(ctx: &Context, view_bytes: u64) -> usize {
+        (ctx.binding_limit() / view_bytes.max(1)).clamp(1, u64::from(u32::MAX)) as usize
+    }
+
+    /// A zeroed per-view store `[V, ...]` (`shape[0]` = V views, each view
+    /// contiguous) kept as blocks of `per_block` whole views, each block its
+    /// own descriptor (view v in block v / per_block, at view v % per_block).
+    /// With `per_block >= V` it is an ordinary tensor. Block-aware shaders
+    /// address it as one row (shaders/seg.glsl); the RCCV stores use it
+    /// (docs/design.md, "RCCV stores").
+    pub fn views(
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        per_block: usize,
+    ) -> Result<Tensor> {
+        let views = shape.first().copied().unwrap_or(0);
+        let numel = checked_numel(name, shape)?;
+        let per_view = numel / views.max(1);
+        let per_block = per_block.max(1);
+        if per_block >= views {
+            return Self::new(ctx, name, shape, dtype);
+        }
+        let width = per_block * per_view;
+        let view_bytes = (per_view * dtype.size()) as u64;
+        let block_bytes = width as u64 * dtype.size() as u64;
+        let limit = ctx.binding_limit();
+        if block_bytes > limit || width % 4 != 0 {
+            return Err(Error::tensor(
+                name,
+                format!(
+                    "{per_block} views of {view_bytes} bytes per block do not fit one descriptor \
+                     ({limit} bytes) in whole vec4s"
+                ),
+            ));
+        }
+        let count = views.div_ceil(per_block);
+        if count > MAX_BLOCKS {
+            return Err(Error::Budget {
+                what: format!(
+                    "views of `{name}` ({view_bytes} bytes each, at most {MAX_BLOCKS} blocks of {limit} bytes)"
+                ),
+                needed: views as u64,
+                budget: (MAX_BLOCKS * Self::views_per_block(ctx, view_bytes)) as u64,
+            });
+        }
+        let stride_bytes = block_bytes.next_multiple_of(256);
+        let buf = Buffer::new(ctx, name, stride_bytes * count as u64, BufferUsage::STORAGE)?;
+        buf.fill_u32(0)?;
+        Ok(Tensor {
+            buf: Arc::new(buf),
+            shape: shape.to_vec(),
+            dtype,
+            name: name.to_string(),
+            blocks: Some(Blocks {
+                width,
+                count,
+                stride_bytes,
+                rows: 1,
+                cols: numel,
             }),
         })
     }
@@ -500,8 +574,8 @@ impl Tensor {
         match self.blocks {
             None => std::array::from_fn(|_| self.into()),
             Some(b) => {
-                let rows = self.shape.first().copied().unwrap_or(1) as u64;
-                let len = (rows * b.width as u64 * self.dtype.size() as u64).next_multiple_of(4);
+                let len =
+                    (b.rows as u64 * b.width as u64 * self.dtype.size() as u64).next_multiple_of(4);
                 std::array::from_fn(|i| {
                     let i = i.min(b.count - 1) as u64;
                     super::Binding::range(&self.buf, i * b.stride_bytes, len)
@@ -515,7 +589,7 @@ impl Tensor {
     /// (row, block).
     fn block_runs(&self, b: Blocks) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
         let elem = self.dtype.size();
-        let (rows, cols) = (self.shape[0], self.shape.get(1).copied().unwrap_or(1));
+        let (rows, cols) = (b.rows, b.cols);
         (0..rows).flat_map(move |r| {
             (0..b.count).map(move |blk| {
                 let c0 = blk * b.width;
