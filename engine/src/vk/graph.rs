@@ -505,12 +505,9 @@ pub struct CompiledGraph {
     _keep_pipelines: Vec<Arc<Pipeline>>,
 }
 
-/// What a node's command buffer records around the node itself.
-struct Frame {
-    first: bool,
-    last: bool,
-    query: Option<u32>,
-}
+/// One node as a command buffer records it: its timestamp query pair, the
+/// barrier planned before it, and the node (none for an empty graph).
+type Part<'a> = (Option<u32>, Option<PlannedBarrier>, Option<&'a Node>);
 
 impl CompiledGraph {
     fn record(ctx: &Arc<Context>, graph: Graph) -> Result<CompiledGraph> {
@@ -537,20 +534,30 @@ impl CompiledGraph {
         g.create_objects(&graph)?;
         let mut planner = BarrierPlanner::default();
         let n = graph.nodes.len();
-        for i in 0..g.cmds.len() {
-            let frame = Frame {
-                first: i == 0,
-                last: i + 1 == g.cmds.len(),
-                query: (g.query_pool != vk::QueryPool::null()).then_some(2 * i as u32),
-            };
-            let node = graph.nodes.get(i);
-            let barrier = node
-                .map(|nd| planner.before(&node_uses(nd)))
-                .and_then(|b| b.filter(|_| !graph.skip_barriers));
-            g.barriers += usize::from(barrier.is_some());
-            g.record_cmd(g.cmds[i], &frame, barrier.as_ref(), node)?;
+        let timed = g.query_pool != vk::QueryPool::null();
+        let mut parts: Vec<Part<'_>> = (0..n.max(1))
+            .map(|i| {
+                let node = graph.nodes.get(i);
+                let barrier = node
+                    .map(|nd| planner.before(&node_uses(nd)))
+                    .and_then(|b| b.filter(|_| !graph.skip_barriers));
+                (timed.then_some(2 * i as u32), barrier, node)
+            })
+            .collect();
+        g.barriers = parts.iter().filter(|p| p.1.is_some()).count();
+        if g.one_batch {
+            // One command buffer for the whole graph (the hazard test:
+            // synchronization validation sees hazards inside one).
+            let cmd = g.cmds[0];
+            g.record_cmd(cmd, true, true, &parts)?;
+        } else {
+            let last = parts.len() - 1;
+            for (i, part) in parts.drain(..).enumerate() {
+                let cmd = g.cmds[i];
+                g.record_cmd(cmd, i == 0, i == last, std::slice::from_ref(&part))?;
+            }
         }
-        debug_assert!(n == 0 || g.cmds.len() == n);
+        debug_assert!(n == 0 || g.one_batch || g.cmds.len() == n);
         g._keep_buffers.sort_by_key(|b| b.raw());
         g._keep_buffers.dedup_by_key(|b| b.raw());
         Ok(g)
@@ -561,7 +568,10 @@ impl CompiledGraph {
         let ctx = self.ctx.clone();
         let device = &ctx.device;
         let name = &graph.name;
-        let n_cmds = graph.nodes.len().max(1) as u32;
+        let n_cmds = match self.one_batch {
+            true => 1,
+            false => graph.nodes.len().max(1) as u32,
+        };
         // SAFETY: all handles are created on `device` and owned by `self`,
         // whose Drop destroys them.
         unsafe {
@@ -603,15 +613,16 @@ impl CompiledGraph {
         Ok(())
     }
 
-    /// Records one node's command buffer: its timestamps, the barrier the
-    /// planner derived before it, the node, and for the first and last node
-    /// the full barriers against the work before and after the graph.
+    /// Records a command buffer of nodes (one, or all of a one-batch graph):
+    /// per node its timestamps, the barrier the planner derived before it and
+    /// the node; for the first and last command buffer the full barriers
+    /// against the work before and after the graph.
     fn record_cmd(
         &mut self,
         cmd: vk::CommandBuffer,
-        frame: &Frame,
-        barrier: Option<&PlannedBarrier>,
-        node: Option<&Node>,
+        first: bool,
+        last: bool,
+        parts: &[Part<'_>],
     ) -> Result<()> {
         let ctx = self.ctx.clone();
         let device = &ctx.device;
@@ -621,30 +632,33 @@ impl CompiledGraph {
             device
                 .begin_command_buffer(cmd, &vk::CommandBufferBeginInfo::default())
                 .map_err(map_oom("vkBeginCommandBuffer"))?;
-            if let Some(q) = frame.query {
-                device.cmd_reset_query_pool(cmd, self.query_pool, q, 2);
+            for (q, _, _) in parts {
+                if let Some(q) = q {
+                    device.cmd_reset_query_pool(cmd, self.query_pool, *q, 2);
+                }
             }
-            if frame.first {
+            if first {
                 // Order against whatever ran before on the queue (earlier
                 // runs of this graph, uploads): submission order alone is no
                 // dependency.
                 full_barrier(device, cmd, vk::PipelineStageFlags::ALL_COMMANDS, false);
             }
-            if let Some(q) = frame.query {
+            for (q, barrier, node) in parts {
                 let stage = vk::PipelineStageFlags::BOTTOM_OF_PIPE;
-                device.cmd_write_timestamp(cmd, stage, self.query_pool, q);
+                if let Some(q) = q {
+                    device.cmd_write_timestamp(cmd, stage, self.query_pool, *q);
+                }
+                if let Some(b) = barrier {
+                    record_barrier(device, cmd, b);
+                }
+                if let Some(node) = node {
+                    self.record_node(cmd, node)?;
+                }
+                if let Some(q) = q {
+                    device.cmd_write_timestamp(cmd, stage, self.query_pool, *q + 1);
+                }
             }
-            if let Some(b) = barrier {
-                record_barrier(device, cmd, b);
-            }
-            if let Some(node) = node {
-                self.record_node(cmd, node)?;
-            }
-            if let Some(q) = frame.query {
-                let stage = vk::PipelineStageFlags::BOTTOM_OF_PIPE;
-                device.cmd_write_timestamp(cmd, stage, self.query_pool, q + 1);
-            }
-            if frame.last {
+            if last {
                 // Make every write of the graph available to the host and to
                 // the next submission.
                 let dst = vk::PipelineStageFlags::ALL_COMMANDS | vk::PipelineStageFlags::HOST;
@@ -795,7 +809,10 @@ impl CompiledGraph {
         self.settle()?;
         let policy = self.ctx.submit_policy();
         let budget_ns = policy.budget.as_nanos() as f64;
-        let n = self.cmds.len();
+        let n = match self.one_batch {
+            true => self.labels.len().max(1),
+            false => self.cmds.len(),
+        };
         self.batches.clear();
         self.node_ns = None;
         self.mark(true);
@@ -806,7 +823,11 @@ impl CompiledGraph {
                 true => n,
                 false => self.planner.next_end(start, budget_ns).clamp(start + 1, n),
             };
-            self.ctx.submit_many(&self.cmds[start..end], self.fence)?;
+            let cmds = match self.one_batch {
+                true => &self.cmds[..],
+                false => &self.cmds[start..end],
+            };
+            self.ctx.submit_many(cmds, self.fence)?;
             let since = Instant::now();
             self.in_flight = Some(InFlight { start, end, since });
             self.settle()?;

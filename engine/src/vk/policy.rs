@@ -25,8 +25,10 @@ pub const CPU_SUBMIT_BUDGET: Duration = Duration::from_secs(4);
 /// finished after this long is hung.
 pub const GPU_FENCE_TIMEOUT: Duration = Duration::from_secs(20);
 /// Fence timeout on a CPU device, whose one node can take minutes on a
-/// loaded machine.
-pub const CPU_FENCE_TIMEOUT: Duration = Duration::from_secs(600);
+/// loaded machine: lavapipe compiles a kernel on its first dispatch, and the
+/// cost-volume kernel's first dispatch passed 600 s at a load of 9 on 2
+/// cores (docs/perf-log.md, 2026-12-23).
+pub const CPU_FENCE_TIMEOUT: Duration = Duration::from_secs(1800);
 
 /// How a graph's work is cut into submissions, and how long a wait may take.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
