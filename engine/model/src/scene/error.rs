@@ -17,7 +17,11 @@ pub struct FrameRef {
 
 impl fmt::Display for FrameRef {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "frame {} (`{}`)", self.index, self.path.display())
+        match self.path.as_os_str().is_empty() {
+            // in-memory frames have no file
+            true => write!(f, "frame {}", self.index),
+            false => write!(f, "frame {} (`{}`)", self.index, self.path.display()),
+        }
     }
 }
 

@@ -115,30 +115,36 @@ pub struct SourceTuples {
 }
 
 /// The redundancy filter of §7.4 step 1 (float32 as the reference): keep
-/// frame 0; keep frame f iff ‖t_f − t_last‖ > `tmin` or z_f·z_last <
-/// cos(`rmin_deg`), with last = the last kept frame.
+/// frame 0; keep frame f iff [`is_new_view`] against the last kept frame.
 pub fn remove_redundant(scene: &Scene, rmin_deg: f64, tmin: f64) -> Vec<usize> {
-    let cos_max = (rmin_deg * std::f64::consts::PI / 180.0).cos();
     let p32: Vec<[[f32; 4]; 4]> = scene
         .frames
         .iter()
         .map(|f| f.pose.map(|row| row.map(|v| v as f32)))
         .collect();
-    let mut kept = Vec::new();
+    let mut kept: Vec<usize> = Vec::new();
     for (i, p) in p32.iter().enumerate() {
-        let Some(&last) = kept.last() else {
-            kept.push(i);
-            continue;
-        };
-        let q: &[[f32; 4]; 4] = &p32[last];
-        let cos_t = q[0][2] * p[0][2] + q[1][2] * p[1][2] + q[2][2] * p[2][2];
-        let d = [q[0][3] - p[0][3], q[1][3] - p[1][3], q[2][3] - p[2][3]];
-        let tdist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        if f64::from(tdist) > tmin || f64::from(cos_t) < cos_max {
+        if kept
+            .last()
+            .is_none_or(|&last| is_new_view(&p32[last], p, rmin_deg, tmin))
+        {
             kept.push(i);
         }
     }
     kept
+}
+
+/// One step of the §7.4 redundancy filter (float32 as the reference): does
+/// `pose` keep a frame after the last kept frame's `last`, i.e. is
+/// ‖t − t_last‖ > `tmin` or z·z_last < cos(`rmin_deg`)? Poses are
+/// camera-to-world, row-major. A live session applies it frame by frame.
+pub fn is_new_view(last: &[[f32; 4]; 4], pose: &[[f32; 4]; 4], rmin_deg: f64, tmin: f64) -> bool {
+    let cos_max = (rmin_deg * std::f64::consts::PI / 180.0).cos();
+    let (q, p) = (last, pose);
+    let cos_t = q[0][2] * p[0][2] + q[1][2] * p[1][2] + q[2][2] * p[2][2];
+    let d = [q[0][3] - p[0][3], q[1][3] - p[1][3], q[2][3] - p[2][3]];
+    let tdist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    f64::from(tdist) > tmin || f64::from(cos_t) < cos_max
 }
 
 /// §7.4: the redundancy-filtered frames that have a tuple, or the caller's
@@ -209,95 +215,15 @@ fn to_dmat(p: &[[f64; 4]; 4]) -> DMat4 {
 }
 
 impl SourceTuples {
-    /// Tuples for every frame by the dense DVMVS rule (see the module docs).
+    /// Tuples for every frame by the dense DVMVS rule (see the module docs):
+    /// [`TupleBuilder`] fed the scene's frames in order.
     pub fn generate(scene: &Scene, opts: &SourceOptions) -> SourceTuples {
-        let poses: Vec<DMat4> = scene
+        let mut b = TupleBuilder::new(opts);
+        let tuples = scene
             .frames
             .iter()
-            .map(|f| to_dmat(&f.pose_f32()))
+            .map(|f| b.push(&f.pose_f32()).tuple)
             .collect();
-        let inv: Vec<DMat4> = poses.iter().map(DMat4::inverse).collect();
-        let penalty = |t: f64, r: f64| {
-            let rp = (r - opts.optimal_r).abs().powi(2);
-            let d = t - opts.optimal_t;
-            rp + if d < 0.0 { 5.0 * d * d } else { d * d }
-        };
-        let mut rng = match opts.padding {
-            SourcePadding::PythonRandom { seed } => Some(PyRandom::new(seed)),
-            SourcePadding::Recent => None,
-        };
-        let cap = opts.buffer_size.max(1);
-        let mut tuples = Vec::with_capacity(poses.len());
-        for i in 0..poses.len() {
-            let mut buffer = std::collections::VecDeque::with_capacity(cap);
-            buffer.push_back(i);
-            let mut added = 0;
-            for j in (0..i).rev() {
-                let accept = buffer
-                    .iter()
-                    .all(|&b| pose_distance(&inv[j], &poses[b]).0 >= opts.keyframe_pose_distance);
-                if accept {
-                    if buffer.len() == cap {
-                        buffer.pop_front();
-                    }
-                    buffer.push_back(j);
-                    added += 1;
-                }
-                if added >= cap {
-                    break;
-                }
-            }
-            let cands: Vec<usize> = buffer.iter().skip(1).copied().collect();
-            let mut selected = Vec::new();
-            if let Some(&reference) = cands.first() {
-                let n = NUM_SOURCES.min(cands.len() - 1);
-                let mut scored: Vec<(f64, usize)> = cands
-                    .iter()
-                    .enumerate()
-                    .map(|(pos, &c)| {
-                        let (_, r, t) = pose_distance(&inv[reference], &poses[c]);
-                        (penalty(t, r), pos)
-                    })
-                    .collect();
-                scored.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                selected = scored[..n].iter().map(|&(_, pos)| cands[pos]).collect();
-            }
-            if i == 0 && selected.is_empty() {
-                tuples.push(None);
-                continue;
-            }
-            let n_selected = selected.len();
-            let mut sampled = vec![i];
-            sampled.extend(selected);
-            if sampled.len() != NUM_SOURCES + 1 {
-                let available: Vec<usize> = (0..i).filter(|f| !sampled.contains(f)).collect();
-                let diff = (NUM_SOURCES + 1 - sampled.len()).min(available.len());
-                let back = available.len().min(30);
-                let recent = &available[available.len() - back..];
-                match rng.as_mut() {
-                    Some(r) => sampled.extend(r.sample(recent, diff)),
-                    None => sampled.extend(recent.iter().rev().take(diff)),
-                }
-                if sampled.len() != NUM_SOURCES + 1 {
-                    let need = NUM_SOURCES + 1 - sampled.len();
-                    let pool: Vec<usize> = if sampled.len() > 1 {
-                        sampled[1..].to_vec()
-                    } else {
-                        vec![i]
-                    };
-                    match rng.as_mut() {
-                        Some(r) => sampled.extend(r.choices(&pool, need)),
-                        None => sampled.extend(pool.iter().cycle().take(need)),
-                    }
-                }
-            }
-            let mut sources = [0usize; NUM_SOURCES];
-            sources.copy_from_slice(&sampled[1..]);
-            tuples.push(Some(SourceTuple {
-                sources,
-                n_selected,
-            }));
-        }
         SourceTuples { tuples }
     }
 
@@ -403,6 +329,193 @@ impl SourceTuples {
     }
 }
 
+/// Earlier frames the padding draws from (`random.sample` over the last 30
+/// frames not yet in the tuple).
+const PADDING_POOL: usize = 30;
+
+/// The tuple of one frame pushed into a [`TupleBuilder`], with the reach of
+/// its walk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PushedTuple {
+    pub tuple: Option<SourceTuple>,
+    /// The oldest frame the backward walk looked at.
+    pub walk_start: usize,
+    /// The walk stopped at the builder's horizon with free buffer slots:
+    /// without the horizon it would have looked further back, so the tuple
+    /// may differ from [`SourceTuples::generate`]'s.
+    pub truncated: bool,
+}
+
+/// The §7.6 rule one frame at a time, as a live session needs it: frame i's
+/// tuple depends only on frames 0..=i (the walk goes backwards), and the
+/// padding's random stream is consumed frame by frame, so pushing a scene's
+/// frames in order gives [`SourceTuples::generate`]'s tuples exactly.
+///
+/// To bound memory a caller may raise a *horizon*: frames below it are never
+/// looked at again (neither by the walk nor by the padding). Pushed results
+/// say when the horizon cut a walk short ([`PushedTuple::truncated`]).
+#[derive(Clone)]
+pub struct TupleBuilder {
+    opts: SourceOptions,
+    poses: Vec<DMat4>,
+    inv: Vec<DMat4>,
+    rng: Option<PyRandom>,
+    horizon: usize,
+}
+
+impl TupleBuilder {
+    pub fn new(opts: &SourceOptions) -> TupleBuilder {
+        TupleBuilder {
+            opts: opts.clone(),
+            poses: Vec::new(),
+            inv: Vec::new(),
+            rng: match opts.padding {
+                SourcePadding::PythonRandom { seed } => Some(PyRandom::new(seed)),
+                SourcePadding::Recent => None,
+            },
+            horizon: 0,
+        }
+    }
+
+    /// Frames pushed so far.
+    pub fn len(&self) -> usize {
+        self.poses.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.poses.is_empty()
+    }
+
+    /// Frames older than this are never looked at again.
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    /// Raises the horizon (it never goes down, nor past the next frame).
+    pub fn raise_horizon(&mut self, frame: usize) {
+        self.horizon = self.horizon.max(frame.min(self.poses.len()));
+    }
+
+    /// How many of the most recent frames the padding of the next frame may
+    /// draw from: a horizon at most `len() − padding_reach()` keeps the
+    /// padding as without one.
+    pub fn padding_reach() -> usize {
+        PADDING_POOL + NUM_SOURCES
+    }
+
+    /// Appends the next frame (camera-to-world, f32-rounded as the reference
+    /// holds it) and returns its tuple.
+    pub fn push(&mut self, pose: &[[f64; 4]; 4]) -> PushedTuple {
+        let i = self.poses.len();
+        let p = to_dmat(pose);
+        self.inv.push(p.inverse());
+        self.poses.push(p);
+        let (cands, walk_start, truncated) = self.walk(i);
+        let selected = self.select(&cands);
+        if i == 0 && selected.is_empty() {
+            return PushedTuple {
+                tuple: None,
+                walk_start,
+                truncated,
+            };
+        }
+        let n_selected = selected.len();
+        let mut sampled = vec![i];
+        sampled.extend(selected);
+        self.pad(i, &mut sampled);
+        let mut sources = [0usize; NUM_SOURCES];
+        sources.copy_from_slice(&sampled[1..]);
+        PushedTuple {
+            tuple: Some(SourceTuple {
+                sources,
+                n_selected,
+            }),
+            walk_start,
+            truncated,
+        }
+    }
+
+    /// The backward walk from frame i: the candidates (the buffer minus its
+    /// first entry), the oldest frame looked at, and whether the horizon cut
+    /// it short.
+    fn walk(&self, i: usize) -> (Vec<usize>, usize, bool) {
+        let cap = self.opts.buffer_size.max(1);
+        let mut buffer = std::collections::VecDeque::with_capacity(cap);
+        buffer.push_back(i);
+        let mut added = 0;
+        let mut start = i;
+        for j in (self.horizon..i).rev() {
+            start = j;
+            let accept = buffer.iter().all(|&b| {
+                pose_distance(&self.inv[j], &self.poses[b]).0 >= self.opts.keyframe_pose_distance
+            });
+            if accept {
+                if buffer.len() == cap {
+                    buffer.pop_front();
+                }
+                buffer.push_back(j);
+                added += 1;
+            }
+            if added >= cap {
+                break;
+            }
+        }
+        let truncated = added < cap && self.horizon > 0 && start == self.horizon;
+        (buffer.iter().skip(1).copied().collect(), start, truncated)
+    }
+
+    /// The lowest-penalty candidates, measured against the first one.
+    fn select(&self, cands: &[usize]) -> Vec<usize> {
+        let Some(&reference) = cands.first() else {
+            return Vec::new();
+        };
+        let o = &self.opts;
+        let penalty = |t: f64, r: f64| {
+            let rp = (r - o.optimal_r).abs().powi(2);
+            let d = t - o.optimal_t;
+            rp + if d < 0.0 { 5.0 * d * d } else { d * d }
+        };
+        let n = NUM_SOURCES.min(cands.len() - 1);
+        let mut scored: Vec<(f64, usize)> = cands
+            .iter()
+            .enumerate()
+            .map(|(pos, &c)| {
+                let (_, r, t) = pose_distance(&self.inv[reference], &self.poses[c]);
+                (penalty(t, r), pos)
+            })
+            .collect();
+        scored.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        scored[..n].iter().map(|&(_, pos)| cands[pos]).collect()
+    }
+
+    /// Pads a short tuple (`sampled` = frame i and its selected sources).
+    fn pad(&mut self, i: usize, sampled: &mut Vec<usize>) {
+        if sampled.len() == NUM_SOURCES + 1 {
+            return;
+        }
+        let available: Vec<usize> = (self.horizon..i).filter(|f| !sampled.contains(f)).collect();
+        let diff = (NUM_SOURCES + 1 - sampled.len()).min(available.len());
+        let back = available.len().min(PADDING_POOL);
+        let recent = &available[available.len() - back..];
+        match self.rng.as_mut() {
+            Some(r) => sampled.extend(r.sample(recent, diff)),
+            None => sampled.extend(recent.iter().rev().take(diff)),
+        }
+        if sampled.len() != NUM_SOURCES + 1 {
+            let need = NUM_SOURCES + 1 - sampled.len();
+            let pool: Vec<usize> = if sampled.len() > 1 {
+                sampled[1..].to_vec()
+            } else {
+                vec![i]
+            };
+            match self.rng.as_mut() {
+                Some(r) => sampled.extend(r.choices(&pool, need)),
+                None => sampled.extend(pool.iter().cycle().take(need)),
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -496,6 +609,51 @@ mod tests {
         let tu = t.get(11).copied().unwrap_or_else(|| panic!("no tuple"));
         assert_eq!(tu.n_selected, 4);
         assert_eq!(tu.sources, [7, 5, 3, 1, 10, 9, 8]);
+    }
+
+    #[test]
+    fn builder_with_a_horizon_matches_generate() {
+        // 2 cm steps: every 5th earlier frame is accepted, a full walk spans 150 frames.
+        let s = synthetic(
+            (0..220)
+                .map(|i| pose([0.02 * i as f64, 0.0, 1.5], 0.0))
+                .collect(),
+        );
+        let opts = SourceOptions::default();
+        let full = SourceTuples::generate(&s, &opts);
+        let mut b = TupleBuilder::new(&opts);
+        let mut tight = TupleBuilder::new(&opts);
+        let mut truncated = 0;
+        for (i, f) in s.frames.iter().enumerate() {
+            let p = b.push(&f.pose_f32());
+            assert!(!p.truncated, "frame {i}");
+            assert_eq!(p.tuple, full.get(i).copied(), "frame {i}");
+            b.raise_horizon(p.walk_start.saturating_sub(TupleBuilder::padding_reach()));
+            // A horizon 60 frames back cuts the long walks short, and says so.
+            truncated += usize::from(tight.push(&f.pose_f32()).truncated);
+            tight.raise_horizon((i + 1).saturating_sub(60));
+        }
+        assert!(b.horizon() > 0);
+        assert!(truncated > 100, "{truncated}");
+    }
+
+    #[test]
+    fn new_view_test_matches_the_filter() {
+        let poses: Vec<_> = (0..10)
+            .map(|i| pose([0.04 * i as f64, 0.0, 1.5], 2.0 * i as f64))
+            .collect();
+        let s = synthetic(poses.clone());
+        let p32: Vec<[[f32; 4]; 4]> = poses
+            .iter()
+            .map(|p| p.map(|r| r.map(|v| v as f32)))
+            .collect();
+        let mut kept = vec![0];
+        for i in 1..p32.len() {
+            if is_new_view(&p32[kept[kept.len() - 1]], &p32[i], 15.0, 0.1) {
+                kept.push(i);
+            }
+        }
+        assert_eq!(kept, remove_redundant(&s, 15.0, 0.1));
     }
 
     #[test]

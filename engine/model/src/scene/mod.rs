@@ -26,7 +26,10 @@
 //!    exactly as in the goldens; [`SourceTuples::from_lists`] takes tuples
 //!    from the caller instead.
 //! 4. [`select_keyframes`]: the 15°/0.1 m redundancy filter, then only frames
-//!    with a tuple (§7.4); or the caller's list.
+//!    with a tuple (§7.4); or the caller's list. A live session applies both
+//!    rules frame by frame ([`is_new_view`], [`TupleBuilder`]) and builds its
+//!    scene from the poses it holds ([`Scene::from_poses`], colour from a
+//!    [`FrameSource`]).
 //! 5. [`SceneGrid::new`]: scene bounds from the 4 m frustum corners (float64,
 //!    origin not snapped), tiles of 24×24×12 coarse voxels of the model's
 //!    coarse voxel size (§7.2, §7.3);
@@ -56,8 +59,8 @@ mod tests;
 pub use error::{FrameRef, SceneError};
 pub use grid::{coarse_voxels, SceneGrid};
 pub use keyframes::{
-    remove_redundant, select_keyframes, select_sources, KeyframeOptions, SourceOptions,
-    SourcePadding, SourceTuple, SourceTuples,
+    is_new_view, remove_redundant, select_keyframes, select_sources, KeyframeOptions, PushedTuple,
+    SourceOptions, SourcePadding, SourceTuple, SourceTuples, TupleBuilder,
 };
 pub use poses::{keyframe_params, KeyframeParams};
 
@@ -88,6 +91,9 @@ pub enum SceneFormat {
     ScanNet,
     /// ios_logger ARKit capture.
     IosLogger,
+    /// Frames handed over by the caller ([`Scene::from_poses`]): poses only,
+    /// no files; the colour comes from a [`FrameSource`] of the caller's.
+    InMemory,
 }
 
 /// Options of [`Scene::load`].
@@ -216,8 +222,64 @@ impl Scene {
             }
             SceneFormat::ScanNet => scannet::read(path)?,
             SceneFormat::IosLogger => arkit::read(path, opts)?,
+            SceneFormat::InMemory => {
+                return Err(SceneError::NotAScene {
+                    path: path.to_path_buf(),
+                    reason: "an in-memory scene is built with Scene::from_poses, not loaded".into(),
+                })
+            }
         };
         validate(path, raw, opts)
+    }
+
+    /// A scene of frames held by the caller (a live session): `poses[i]` is
+    /// frame i's camera-to-world pose, all frames are `width`×`height` with
+    /// intrinsics `k`. Validated like a loaded scene (size, K, rigid poses);
+    /// frames have no files, so their colour comes from a [`FrameSource`].
+    pub fn from_poses(
+        name: &str,
+        width: u32,
+        height: u32,
+        k: [[f32; 3]; 3],
+        poses: Vec<[[f64; 4]; 4]>,
+    ) -> SceneResult<Scene> {
+        let frames: Vec<Frame> = poses
+            .into_iter()
+            .enumerate()
+            .map(|(index, pose)| Frame {
+                index,
+                id: index.to_string(),
+                color_path: PathBuf::new(),
+                depth_path: None,
+                pose,
+            })
+            .collect();
+        for f in &frames {
+            check_pose(&f.pose, &f.frame_ref(), "the caller")?;
+        }
+        if width % SIZE_MULTIPLE != 0 || height % SIZE_MULTIPLE != 0 || width == 0 || height == 0 {
+            return Err(SceneError::SizeNotMultiple {
+                frame: FrameRef {
+                    index: 0,
+                    path: PathBuf::new(),
+                },
+                width,
+                height,
+                multiple: SIZE_MULTIPLE,
+            });
+        }
+        check_intrinsics(&k.map(|r| r.map(f64::from)), width, height, None)?;
+        Ok(Scene {
+            name: name.to_string(),
+            root: PathBuf::new(),
+            format: SceneFormat::InMemory,
+            width,
+            height,
+            source_size: (width, height),
+            intrinsics: k,
+            depth_scale: None,
+            frames,
+        })
     }
 
     /// Number of frames.
@@ -295,6 +357,19 @@ impl Scene {
     }
 }
 
+/// Where the pipeline gets a frame's colour: RGB8, row-major
+/// `[height][width][3]`. A [`Scene`] decodes its files ([`Scene::load_rgb`]);
+/// a live session hands over the bytes it holds.
+pub trait FrameSource {
+    fn rgb(&self, index: usize) -> SceneResult<std::borrow::Cow<'_, [u8]>>;
+}
+
+impl FrameSource for Scene {
+    fn rgb(&self, index: usize) -> SceneResult<std::borrow::Cow<'_, [u8]>> {
+        self.load_rgb(index).map(std::borrow::Cow::Owned)
+    }
+}
+
 /// Picks the format of `path` from what it contains.
 pub fn detect_format(path: &Path) -> SceneResult<SceneFormat> {
     if path.is_file() {
@@ -347,34 +422,65 @@ fn image_size(fr: &FrameRef) -> SceneResult<(u32, u32)> {
         .map_err(|e| unreadable(e.to_string()))
 }
 
-/// Checks a pose: finite, rotation orthonormal with det +1, last row 0 0 0 1.
-pub(crate) fn check_pose(pose: &[[f64; 4]; 4], fr: &FrameRef, source: &str) -> SceneResult<()> {
-    for (r, row) in pose.iter().enumerate() {
-        for (c, v) in row.iter().enumerate() {
-            if !v.is_finite() {
-                return Err(SceneError::NonFinitePose {
-                    frame: fr.clone(),
-                    source_desc: source.to_string(),
-                    row: r,
-                    col: c,
-                    value: *v,
-                });
+/// What is wrong with a pose ([`pose_defect`]); the scene errors and the
+/// engine's per-frame errors are made from it.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PoseDefect {
+    /// A NaN or infinite entry.
+    NonFinite { row: usize, col: usize, value: f64 },
+    /// A rigidity check failed: `check` is `R^T R = I` (rotation not
+    /// orthonormal), `det R = +1` or `last row = 0 0 0 1`.
+    NonRigid {
+        check: &'static str,
+        error: f64,
+        tolerance: f64,
+    },
+}
+
+impl std::fmt::Display for PoseDefect {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PoseDefect::NonFinite { row, col, value } => {
+                write!(
+                    f,
+                    "has a non-finite entry at row {row}, column {col} ({value})"
+                )
+            }
+            PoseDefect::NonRigid {
+                check,
+                error,
+                tolerance,
+            } => write!(
+                f,
+                "is not rigid: {check} is off by {error:.3e} (tolerance {tolerance:.0e})"
+            ),
+        }
+    }
+}
+
+/// Checks a camera-to-world pose: finite, rotation orthonormal with det +1,
+/// last row 0 0 0 1 (tolerances [`POSE_TOLERANCE`], [`LAST_ROW_TOLERANCE`]).
+pub fn pose_defect(pose: &[[f64; 4]; 4]) -> Option<PoseDefect> {
+    for (row, r) in pose.iter().enumerate() {
+        for (col, &value) in r.iter().enumerate() {
+            if !value.is_finite() {
+                return Some(PoseDefect::NonFinite { row, col, value });
             }
         }
     }
-    let rigid = |check: &'static str, error: f64, tolerance: f64| SceneError::NonRigidPose {
-        frame: fr.clone(),
-        source_desc: source.to_string(),
-        check,
-        error,
-        tolerance,
+    let rigid = |check: &'static str, error: f64, tolerance: f64| {
+        Some(PoseDefect::NonRigid {
+            check,
+            error,
+            tolerance,
+        })
     };
     let last = [0.0, 0.0, 0.0, 1.0];
     let last_err = (0..4)
         .map(|c| (pose[3][c] - last[c]).abs())
         .fold(0.0, f64::max);
     if last_err > LAST_ROW_TOLERANCE {
-        return Err(rigid("last row = 0 0 0 1", last_err, LAST_ROW_TOLERANCE));
+        return rigid("last row = 0 0 0 1", last_err, LAST_ROW_TOLERANCE);
     }
     let mut ortho = 0.0f64;
     for i in 0..3 {
@@ -385,49 +491,84 @@ pub(crate) fn check_pose(pose: &[[f64; 4]; 4], fr: &FrameRef, source: &str) -> S
         }
     }
     if ortho > POSE_TOLERANCE {
-        return Err(rigid("R^T R = I", ortho, POSE_TOLERANCE));
+        return rigid("R^T R = I", ortho, POSE_TOLERANCE);
     }
     let m = pose;
     let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
         - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
         + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
     if (det - 1.0).abs() > POSE_TOLERANCE {
-        return Err(rigid("det R = +1", (det - 1.0).abs(), POSE_TOLERANCE));
+        return rigid("det R = +1", (det - 1.0).abs(), POSE_TOLERANCE);
     }
-    Ok(())
+    None
 }
 
-/// Checks that `k` is a pinhole camera matrix that fits `width`×`height`.
+/// Checks a pose (see [`pose_defect`]); the error names the frame.
+pub(crate) fn check_pose(pose: &[[f64; 4]; 4], fr: &FrameRef, source: &str) -> SceneResult<()> {
+    match pose_defect(pose) {
+        None => Ok(()),
+        Some(PoseDefect::NonFinite { row, col, value }) => Err(SceneError::NonFinitePose {
+            frame: fr.clone(),
+            source_desc: source.to_string(),
+            row,
+            col,
+            value,
+        }),
+        Some(PoseDefect::NonRigid {
+            check,
+            error,
+            tolerance,
+        }) => Err(SceneError::NonRigidPose {
+            frame: fr.clone(),
+            source_desc: source.to_string(),
+            check,
+            error,
+            tolerance,
+        }),
+    }
+}
+
+/// Checks that `k` is a pinhole camera matrix `[[fx, s, cx], [0, fy, cy],
+/// [0, 0, 1]]` with positive focal lengths and the principal point inside a
+/// `width`×`height` image; returns what is wrong.
+pub fn intrinsics_defect(k: &[[f64; 3]; 3], width: u32, height: u32) -> Option<&'static str> {
+    let (fx, fy, cx, cy) = (k[0][0], k[1][1], k[0][2], k[1][2]);
+    let bad = Some;
+    if k.iter().flatten().any(|v| !v.is_finite()) {
+        return bad("non-finite entry");
+    }
+    if k[1][0] != 0.0 || k[2][0] != 0.0 || k[2][1] != 0.0 || k[2][2] != 1.0 {
+        return bad("not of the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]]");
+    }
+    if fx <= 0.0 || fy <= 0.0 {
+        return bad("focal lengths must be positive");
+    }
+    if !(0.0..=f64::from(width)).contains(&cx) || !(0.0..=f64::from(height)).contains(&cy) {
+        return bad("principal point lies outside the image");
+    }
+    None
+}
+
+/// Checks `k` against the image size (see [`intrinsics_defect`]).
 pub(crate) fn check_intrinsics(
     k: &[[f64; 3]; 3],
     width: u32,
     height: u32,
     frame: Option<FrameRef>,
 ) -> SceneResult<()> {
-    let (fx, fy, cx, cy) = (k[0][0], k[1][1], k[0][2], k[1][2]);
-    let bad = |reason: &str| SceneError::InvalidIntrinsics {
-        frame: frame.clone(),
-        fx,
-        fy,
-        cx,
-        cy,
-        width,
-        height,
-        reason: reason.to_string(),
-    };
-    if k.iter().flatten().any(|v| !v.is_finite()) {
-        return Err(bad("non-finite entry"));
+    match intrinsics_defect(k, width, height) {
+        None => Ok(()),
+        Some(reason) => Err(SceneError::InvalidIntrinsics {
+            frame,
+            fx: k[0][0],
+            fy: k[1][1],
+            cx: k[0][2],
+            cy: k[1][2],
+            width,
+            height,
+            reason: reason.to_string(),
+        }),
     }
-    if k[1][0] != 0.0 || k[2][0] != 0.0 || k[2][1] != 0.0 || k[2][2] != 1.0 {
-        return Err(bad("not of the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"));
-    }
-    if fx <= 0.0 || fy <= 0.0 {
-        return Err(bad("focal lengths must be positive"));
-    }
-    if !(0.0..=f64::from(width)).contains(&cx) || !(0.0..=f64::from(height)).contains(&cy) {
-        return Err(bad("principal point lies outside the image"));
-    }
-    Ok(())
 }
 
 /// Scales rows 0 and 1 of K by (sx, sy).

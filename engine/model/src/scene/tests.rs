@@ -764,3 +764,30 @@ fn case_a_keyframe_params_and_rgb() {
         .to_rgb8();
     assert_eq!(rgb, img.into_raw());
 }
+
+#[test]
+fn in_memory_scene_from_poses() {
+    let k = [[50.0, 0.0, 32.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]];
+    let poses = vec![pose([0.0, 0.0, 1.5], 0.0), pose([0.2, 0.0, 1.5], 0.0)];
+    let s = Scene::from_poses("live", 64, 32, k, poses.clone()).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        (s.len(), s.format, s.width, s.height),
+        (2, SceneFormat::InMemory, 64, 32)
+    );
+    assert_eq!(s.frames[1].pose, poses[1]);
+    // No files: the colour comes from a FrameSource; the error names the frame without a path.
+    let e = s
+        .load_rgb(1)
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(e.starts_with("frame 1: "), "{e}");
+    let mut bad = poses.clone();
+    bad[1][0][1] = 0.3;
+    let e = Scene::from_poses("live", 64, 32, k, bad).err();
+    assert!(matches!(e, Some(SceneError::NonRigidPose { .. })), "{e:?}");
+    assert!(Scene::from_poses("live", 60, 32, k, poses.clone()).is_err());
+    let mut k_out = k;
+    k_out[1][2] = 40.0;
+    assert!(Scene::from_poses("live", 64, 32, k_out, poses).is_err());
+}
