@@ -69,18 +69,14 @@ pub fn load_model(path: Option<&Path>) -> Result<HostModel> {
             StorageDtype::F32,
         )?);
     };
-    let bytes = std::fs::read(path).map_err(|source| Error::Io {
-        path: path.display().to_string(),
-        source,
-    })?;
-    if cvrecon_engine::model::is_model_file(&bytes) {
-        return Ok(HostModel::from_bytes(&bytes)?);
-    }
-    let ckpt = cvrecon_tools::Checkpoint::from_bytes(path, &bytes)
-        .map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
-    let conv = cvrecon_tools::convert(&ckpt, StorageDtype::F32)
-        .map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
-    Ok(conv.model)
+    cvrecon_tools::load_model(path).map_err(|e| match e {
+        cvrecon_tools::ConvertError::Io { path, source } => Error::Io {
+            path: path.display().to_string(),
+            source,
+        },
+        cvrecon_tools::ConvertError::Model(m) => Error::Model(m),
+        e => Error::invalid(path.display().to_string(), e.to_string()),
+    })
 }
 
 /// Loads the scene, or renders the embedded demo room into a cache folder.

@@ -59,6 +59,11 @@ pub struct Args {
     /// write it to DIR/fragment_NNN.ply (created if needed), with its latency.
     #[arg(long, value_name = "DIR", requires = "fragment")]
     pub fragment_meshes: Option<PathBuf>,
+    /// Live mode: feed the scene's frames one at a time to a session (as an
+    /// app pushing camera frames would; keyframes and sources are decided
+    /// online), then flush it; prints the per-frame keyframe decisions.
+    #[arg(long, conflicts_with_all = ["fragment", "depth_preview"])]
+    pub online: bool,
     /// Device-memory budget in MiB: the run fails with an error naming the
     /// tensor before any allocation that would exceed it.
     #[arg(long, value_name = "MIB")]
@@ -252,6 +257,7 @@ pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
         ..Default::default()
     };
     let result = match a.fragment {
+        None if a.online => online(ctx, model, &scene, max_tiles, a, &mut progress, &bar),
         None => single(ctx, &model, &scene, &opts, a, &mut progress, &bar),
         Some(n) => fragments(ctx, &model, &scene, &opts, a, n, &mut progress, &bar),
     };
@@ -329,6 +335,63 @@ fn single(
 ) -> Result<()> {
     let rec = reconstruct(ctx, model, scene, opts, progress)?;
     bar.finish_and_clear();
+    summary(ctx, scene, &rec, a)
+}
+
+/// `--online`: the scene's frames pushed one by one into a session.
+fn online(
+    ctx: &Arc<Context>,
+    model: cvrecon_engine::model::HostModel,
+    scene: &cvrecon_engine::scene::Scene,
+    max_tiles: Option<usize>,
+    a: &Args,
+    progress: &mut dyn FnMut(&str, usize, usize),
+    bar: &ProgressBar,
+) -> Result<()> {
+    use cvrecon_engine::session::{Reconstructor, SessionOptions};
+    let opts = SessionOptions {
+        name: scene.name.clone(),
+        max_tiles,
+        ..Default::default()
+    };
+    let mut session = Reconstructor::new(ctx.clone(), Arc::new(model), opts)?;
+    let mut new_views = 0;
+    for f in 0..scene.len() {
+        progress("frames (online)", f, scene.len());
+        // Loaded one at a time, as a live app receives them.
+        let rgb = scene.load_rgb(f)?;
+        let pose = scene.frames[f].pose.map(|r| r.map(|v| v as f32));
+        let ev = session.add_frame(&rgb, scene.width, scene.height, pose, scene.intrinsics)?;
+        new_views += usize::from(ev.new_view);
+        if let Some(s) = ev.sources {
+            bar.suspend(|| println!("frame {f:>5}: keyframe {} (sources {s:?})", ev.keyframes));
+        }
+    }
+    let st = session.stats();
+    bar.suspend(|| {
+        println!(
+            "online: {} frames, {new_views} new views, {} keyframes; {} truncated source walks; \
+             colour of {} frames held ({:.1} MiB); add_frame {:.1} ms in all",
+            st.frames,
+            st.keyframes,
+            st.truncated_walks,
+            st.held_frames,
+            st.held_bytes as f64 / 1048576.0,
+            st.add_frame_ms
+        )
+    });
+    let rec = session.flush_with(progress)?;
+    bar.finish_and_clear();
+    summary(ctx, scene, rec, a)
+}
+
+/// Writes the outputs of a finished run and prints its summary.
+fn summary(
+    ctx: &Arc<Context>,
+    scene: &cvrecon_engine::scene::Scene,
+    rec: &Reconstruction,
+    a: &Args,
+) -> Result<()> {
     write_output(ctx, scene, &rec.keyframes, &rec.mesh, a)?;
     println!("device: {}", ctx.info().name);
     println!("keyframes: {} {:?}", rec.keyframes.len(), rec.keyframes);

@@ -100,6 +100,16 @@ pub enum Error {
     #[error("{what}: {reason}")]
     Invalid { what: String, reason: String },
 
+    /// A frame handed to a live session (`crate::session`) is unusable;
+    /// `field` names the argument at fault (`rgb`, `image size`, `pose`,
+    /// `intrinsics`).
+    #[error("frame {frame}: {field} {reason}")]
+    BadFrame {
+        frame: usize,
+        field: &'static str,
+        reason: String,
+    },
+
     #[error("I/O on `{path}`: {source}")]
     Io {
         path: String,

@@ -20,6 +20,7 @@ pub mod ops;
 pub mod pipeline;
 pub mod preview;
 pub mod rccv;
+pub mod session;
 pub mod sparse;
 pub mod sparse_tsdf;
 pub mod vk;

@@ -23,7 +23,9 @@ use crate::mesh::{MarchingCubes, Mesh, MeshBudget};
 use crate::model::{HostModel, Level};
 use crate::ops::{pipeline as op_pipeline, registry};
 use crate::rccv::RccvStage;
-use crate::scene::{self, KeyframeOptions, Scene, SceneGrid, SourceOptions, SourceTuples};
+use crate::scene::{
+    self, FrameSource, KeyframeOptions, Scene, SceneGrid, SourceOptions, SourceTuples,
+};
 use crate::sparse::unet::padded_width;
 use crate::sparse::{PruneSource, Pruner, SparseBudget, SparseUnet, Survivors, UpsampleDest};
 use crate::vk::{Access, BatchStat, Binding, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
@@ -110,6 +112,19 @@ pub fn reconstruct(
     opts: &ReconstructOptions,
     progress: Progress<'_>,
 ) -> Result<Reconstruction> {
+    reconstruct_frames(ctx, model, scene, scene, opts, progress)
+}
+
+/// [`reconstruct`] with the frames' colour from `images` instead of the
+/// scene's files (a live session's frames in memory, `crate::session`).
+pub fn reconstruct_frames(
+    ctx: &Arc<Context>,
+    model: &HostModel,
+    scene: &Scene,
+    images: &dyn FrameSource,
+    opts: &ReconstructOptions,
+    progress: Progress<'_>,
+) -> Result<Reconstruction> {
     let cfg = model.config().clone();
     let mut out = Reconstruction::default();
     let (h, w) = (scene.height as usize, scene.width as usize);
@@ -170,7 +185,7 @@ pub fn reconstruct(
     let mut enc = MatchingEncoder::new(ctx, model, h, w, frames.len())?;
     for (i, &f) in frames.iter().enumerate() {
         progress("matching features", i, frames.len());
-        enc.encode(&scene.load_rgb(f)?, i as u32)?;
+        enc.encode(&images.rgb(f)?, i as u32)?;
     }
     out.stage_ms
         .push(("matching encoder".into(), t.elapsed().as_secs_f64() * 1e3));
@@ -223,7 +238,7 @@ pub fn reconstruct(
             }
         }
         cv.set_params(&CvParams::from_keyframe(&kp, slots, &depths)?)?;
-        pyr.set_image(&scene.load_rgb(f)?)?;
+        pyr.set_image(&images.rgb(f)?)?;
         pyr.set_pose(&scene.frames[f].pose, &k)?;
         rccv.set_slot(v as u32)?;
         kg.run()?;

@@ -14,5 +14,6 @@ mod fusion;
 mod mesh;
 mod pipeline;
 mod rccv;
+mod session;
 mod sparse;
 mod submit;

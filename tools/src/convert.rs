@@ -569,3 +569,18 @@ pub fn convert_file(
     write_atomic(output, &bytes)?;
     Ok(conversion)
 }
+
+/// Loads a model for inference: an engine model file as it is, anything
+/// else ([`Checkpoint::from_bytes`] formats) converted in memory with its
+/// values kept in f32 (the engine rounds to its storage dtype at upload).
+pub fn load_model(path: &Path) -> Result<cvrecon_model::model::HostModel, ConvertError> {
+    let bytes = std::fs::read(path).map_err(|source| ConvertError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    if cvrecon_model::model::is_model_file(&bytes) {
+        return Ok(cvrecon_model::model::HostModel::from_bytes(&bytes)?);
+    }
+    let ckpt = Checkpoint::from_bytes(path, &bytes)?;
+    Ok(convert(&ckpt, StorageDtype::F32)?.model)
+}

@@ -26,7 +26,9 @@ pub mod pickle;
 pub mod plan;
 
 pub use checkpoint::{Checkpoint, SourceDtype, SourceFormat, SourceTensor, TensorData};
-pub use convert::{convert, convert_file, infer_config, write_atomic, Conversion, CONVERTER};
+pub use convert::{
+    convert, convert_file, infer_config, load_model, write_atomic, Conversion, CONVERTER,
+};
 pub use error::ConvertError;
 pub use inspect::{inspect, Report};
 pub use plan::{plan, Disposition, PlannedEntry};
