@@ -1,0 +1,85 @@
+//! Compiles `tests/c/smoke.c` with the system C compiler (`$CC`, else `cc`
+//! or `gcc` on the PATH) against the built shared library and runs it.
+//! Prints SKIPPED when there is no compiler or no built library.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn compiler() -> Option<String> {
+    let candidates = std::env::var("CC")
+        .ok()
+        .into_iter()
+        .chain(["cc".to_string(), "gcc".to_string()]);
+    candidates.filter(|c| !c.is_empty()).find(|c| {
+        Command::new(c)
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success())
+    })
+}
+
+/// The folder holding `libcvrecon_capi.so` (cargo builds the cdylib next to
+/// the test binary's `deps/` folder).
+fn library_dir() -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let deps = exe.parent()?.to_path_buf();
+    let up = deps.parent()?.to_path_buf();
+    [deps, up]
+        .into_iter()
+        .find(|d| d.join("libcvrecon_capi.so").is_file())
+}
+
+/// The case-a checkpoint of the shared fixtures, if present.
+fn fixture_model() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let shared = cvrecon_engine::golden::shared_dir(&root)?;
+    Some(shared.join("fixtures/case-a/model.ckpt")).filter(|p| p.is_file())
+}
+
+#[test]
+fn c_smoke_test() {
+    let Some(cc) = compiler() else {
+        println!("SKIPPED: no C compiler ($CC, cc, gcc)");
+        return;
+    };
+    let Some(lib) = library_dir() else {
+        println!("SKIPPED: libcvrecon_capi.so not found beside the test binary");
+        return;
+    };
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let exe = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cvrecon-smoke");
+    let out = Command::new(&cc)
+        .args(["-std=c99", "-Wall", "-Wextra", "-Werror", "-o"])
+        .arg(&exe)
+        .arg(here.join("tests/c/smoke.c"))
+        .arg("-I")
+        .arg(here.join("include"))
+        .arg("-L")
+        .arg(&lib)
+        .arg(format!("-Wl,-rpath,{}", lib.display()))
+        .args(["-lcvrecon_capi", "-lm"])
+        .output()
+        .unwrap_or_else(|e| panic!("running {cc}: {e}"));
+    assert!(
+        out.status.success(),
+        "{cc} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let model = fixture_model();
+    let arg = model
+        .as_ref()
+        .map_or("-".to_string(), |p| p.display().to_string());
+    let t = std::time::Instant::now();
+    let run = Command::new(&exe)
+        .arg(&arg)
+        .output()
+        .unwrap_or_else(|e| panic!("running the smoke test: {e}"));
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    println!("{stdout}({:.1} s)", t.elapsed().as_secs_f64());
+    assert!(
+        run.status.success() && stdout.contains("PASSED"),
+        "smoke.c failed ({:?}):\n{stdout}\n{}",
+        run.status,
+        String::from_utf8_lossy(&run.stderr)
+    );
+}
