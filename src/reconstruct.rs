@@ -395,7 +395,7 @@ fn summary(
     write_output(ctx, scene, &rec.keyframes, &rec.mesh, a)?;
     println!("device: {}", ctx.info().name);
     println!("keyframes: {} {:?}", rec.keyframes.len(), rec.keyframes);
-    print_levels(&rec);
+    print_levels(rec);
     print_mesh(&rec.mesh, &a.output);
     if let Some(p) = &a.tsdf {
         let fine = rec
@@ -425,7 +425,7 @@ fn summary(
     for (s, ms) in &rec.stage_ms {
         println!("{:>10.1} ms  {s}", ms);
     }
-    print_submissions(ctx, &rec);
+    print_submissions(ctx, rec);
     println!(
         "peak device memory: {:.1} MiB",
         rec.peak_device_bytes as f64 / 1048576.0

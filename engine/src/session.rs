@@ -118,13 +118,16 @@ impl FrameSource for Held<'_> {
     }
 }
 
+/// Image size (width, height) and intrinsics of a session's frames.
+type Camera = ((u32, u32), [[f32; 3]; 3]);
+
 /// A live reconstruction session (see the module docs).
 pub struct Reconstructor {
     ctx: Arc<Context>,
     model: Arc<HostModel>,
     opts: SessionOptions,
     /// (width, height) and K of the first frame.
-    camera: Option<((u32, u32), [[f32; 3]; 3])>,
+    camera: Option<Camera>,
     poses: Vec<[[f64; 4]; 4]>,
     rgb: Vec<Option<Vec<u8>>>,
     /// Colour that must stay: keyframes and their sources.

@@ -314,3 +314,72 @@ fn compare_meshes(a: &cvrecon_engine::mesh::Mesh, b: &cvrecon_engine::mesh::Mesh
     );
     assert!(max <= 1e-4, "mesh vertices differ by {max} m");
 }
+
+/// A long sequence (300 frames, 2 cm apart: a full source walk spans 150
+/// frames): the colour history stays bounded; with room for the walks the
+/// online keyframes and sources are the offline ones, with less the cut
+/// walks are counted.
+#[test]
+fn session_history_is_bounded() {
+    let gpu = Gpu::new();
+    let model = Arc::new(
+        cvrecon_demo::seeded_model(cvrecon_demo::DEFAULT_MODEL_SEED, StorageDtype::F32)
+            .expect("seeded model"),
+    );
+    let (w, h) = (64u32, 32u32);
+    let k = [[50.0, 0.0, 32.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]];
+    let rgb = vec![7u8; (w * h * 3) as usize];
+    let poses: Vec<[[f32; 4]; 4]> = (0..300).map(|i| identity_pose(0.02 * i as f32)).collect();
+    let scene = Scene::from_poses(
+        "line",
+        w,
+        h,
+        k,
+        poses.iter().map(|p| p.map(|r| r.map(f64::from))).collect(),
+    )
+    .expect("scene");
+    let tuples = SourceTuples::generate(&scene, &SourceOptions::default());
+    let offline_kf =
+        select_keyframes(&scene, &tuples, &KeyframeOptions::default()).expect("keyframes");
+    let offline_src: Vec<[usize; 7]> = tuples
+        .for_keyframes(&offline_kf)
+        .into_iter()
+        .map(|t| t.expect("sources"))
+        .collect();
+    for (history, exact) in [(200, true), (120, false)] {
+        let opts = SessionOptions {
+            max_history: history,
+            ..Default::default()
+        };
+        let mut s = Reconstructor::new(gpu.ctx.clone(), model.clone(), opts).expect("session");
+        let mut held_max = 0;
+        for p in &poses {
+            s.add_frame(&rgb, w, h, *p, k).expect("add_frame");
+            held_max = held_max.max(s.stats().held_frames);
+        }
+        let st = s.stats();
+        let pinned: HashSet<usize> = s
+            .keyframes()
+            .iter()
+            .chain(s.sources().iter().flatten())
+            .copied()
+            .collect();
+        println!(
+            "max_history {history}: {} keyframes, colour held for at most {held_max} frames \
+             ({} at the end, {} pinned), {} truncated walks",
+            st.keyframes,
+            st.held_frames,
+            pinned.len(),
+            st.truncated_walks
+        );
+        assert!(held_max <= history + pinned.len(), "{held_max}");
+        assert!(st.held_frames < poses.len());
+        assert_eq!(s.keyframes(), offline_kf.as_slice(), "keyframes");
+        if exact {
+            assert_eq!(st.truncated_walks, 0);
+            assert_eq!(s.sources(), offline_src.as_slice());
+        } else {
+            assert!(st.truncated_walks > 0);
+        }
+    }
+}
