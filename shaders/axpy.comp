@@ -1,7 +1,7 @@
 #version 450
 // z = a * x + y, elementwise.
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) readonly buffer Y { STORE_T y[]; };
 layout(std430, binding = 2) writeonly buffer Z { STORE_T z[]; };

@@ -3,7 +3,7 @@
 // slot[slot_index] * slot_stride of the output (a per-submit slot from a
 // parameter buffer, so one recording serves every frame of a scene).
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) readonly buffer A { float aff[]; };
 layout(std430, binding = 2) readonly buffer S { uint slot[]; };

@@ -5,18 +5,18 @@
 // prologue (or channel_affine). Two passes over the channel (mean, then
 // centred variance) for accuracy; one workgroup per channel.
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) writeonly buffer O { float o[]; };
 layout(push_constant) uniform Push { uint c; uint hw; float eps; uint _pad; } p;
 
-shared float red[256];
+shared float red[WG_MAX];
 
 float block_sum(float v) {
     uint lid = gl_LocalInvocationID.x;
     red[lid] = v;
     barrier();
-    for (uint s = 128u; s > 0u; s >>= 1) {
+    for (uint s = wg_size() / 2u; s > 0u; s >>= 1) {
         if (lid < s) red[lid] += red[lid + s];
         barrier();
     }
@@ -29,11 +29,12 @@ void main() {
     uint c = gl_WorkGroupID.x;
     uint lid = gl_LocalInvocationID.x;
     uint base = c * p.hw;
+    uint wg = wg_size();
     float s = 0.0;
-    for (uint i = lid; i < p.hw; i += 256u) s += float(x[base + i]);
+    for (uint i = lid; i < p.hw; i += wg) s += float(x[base + i]);
     float mean = block_sum(s) / float(p.hw);
     float q = 0.0;
-    for (uint i = lid; i < p.hw; i += 256u) {
+    for (uint i = lid; i < p.hw; i += wg) {
         float d = float(x[base + i]) - mean;
         q += d * d;
     }

@@ -2,7 +2,7 @@
 // Unordered stream compaction: indices of elements > 0, and their count.
 // count[0] must be zeroed by an earlier node.
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) buffer C { uint count[]; };
 layout(std430, binding = 2) writeonly buffer I { uint idx[]; };

@@ -4,7 +4,7 @@
 // idx[px] = argmax_i cv[base + i * pixels + px]; the first plane on ties, NaN
 // never wins (0 when every plane is NaN), as preview::argmax_planes.
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer V { STORE_T cv[]; };
 layout(std430, binding = 1) writeonly buffer A { uint idx[]; };
 layout(push_constant) uniform Push { uint planes; uint pixels; uint base; uint _p0; } p;

@@ -1,12 +1,13 @@
 #version 450
 // Fusion planning, pass 1 of 3 (see engine/src/fusion/mod.rs): per voxel
 // the number of views that see it (docs/design.md §5.3), per 256-voxel block the
-// sums of rows (visible pairs) and of voxels with at least one row. A voxel
+// sums of rows (visible pairs) and of voxels with at least one row (each
+// invocation takes 256 / wg_size() voxels of the block, strided). A voxel
 // no view sees gets its fused feature right here: pooling gives 0, and the
 // level LayerNorm of 0 is its bias beta (§5.9).
 #include "common.glsl"
 
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
 layout(std430, binding = 1) readonly buffer Coords { int coords[]; };
@@ -39,13 +40,11 @@ layout(push_constant) uniform Push {
 
 #include "fusion_common.glsl"
 
-shared uint s_rows[256];
-shared uint s_vox[256];
+shared uint s_rows[WG_MAX];
+shared uint s_vox[WG_MAX];
 
-void main() {
-    uint i = gl_GlobalInvocationID.x;
-    uint l = gl_LocalInvocationID.x;
-    uint n = min(count[p.count_index], p.cap);
+// Counts voxel i's views and writes the unseen voxel's feature; returns the count.
+uint count_voxel(uint i, uint n) {
     uint seen = 0u;
     if (i < n) {
         ivec3 idx = ivec3(coords[i * p.coord_stride], coords[i * p.coord_stride + 1u],
@@ -65,10 +64,23 @@ void main() {
             }
         }
     }
-    s_rows[l] = seen;
-    s_vox[l] = seen > 0u ? 1u : 0u;
+    return seen;
+}
+
+void main() {
+    uint l = gl_LocalInvocationID.x;
+    uint wg = wg_size();
+    uint n = min(count[p.count_index], p.cap);
+    uint rows = 0u, vox = 0u;
+    for (uint k = l; k < 256u; k += wg) {
+        uint seen = count_voxel(gl_WorkGroupID.x * 256u + k, n);
+        rows += seen;
+        vox += seen > 0u ? 1u : 0u;
+    }
+    s_rows[l] = rows;
+    s_vox[l] = vox;
     barrier();
-    for (uint s = 128u; s > 0u; s >>= 1) {
+    for (uint s = wg / 2u; s > 0u; s >>= 1) {
         if (l < s) {
             s_rows[l] += s_rows[l + s];
             s_vox[l] += s_vox[l + s];

@@ -1,9 +1,10 @@
 #version 450
 // Fusion planning, pass 3 of 3: every voxel with at least one visible view
 // gets its place in voxel order: list[k] = voxel index, starts[k] = its
-// first row (k and the row start are exclusive prefix sums).
+// first row (k and the row start are exclusive prefix sums). Each
+// invocation takes a contiguous run of 256 / wg_size() voxels of the block.
 
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
 layout(std430, binding = 1) readonly buffer Cnt { uint cnt[]; };
@@ -17,19 +18,28 @@ layout(push_constant) uniform Push {
     uint nb;
 } p;
 
-shared uint s_rows[256];
-shared uint s_vox[256];
+shared uint s_rows[WG_MAX];
+shared uint s_vox[WG_MAX];
 
 void main() {
-    uint i = gl_GlobalInvocationID.x;
     uint l = gl_LocalInvocationID.x;
+    uint wg = wg_size();
+    uint per = 256u / wg;
+    uint i0 = gl_WorkGroupID.x * 256u + l * per;
     uint n = min(count[p.count_index], p.cap);
-    uint c = i < n ? cnt[i] : 0u;
-    s_rows[l] = c;
-    s_vox[l] = c > 0u ? 1u : 0u;
+    uint c[WG_SPAN];
+    uint rows = 0u, vox = 0u;
+    for (uint k = 0u; k < per; k++) {
+        uint i = i0 + k;
+        c[k] = i < n ? cnt[i] : 0u;
+        rows += c[k];
+        vox += c[k] > 0u ? 1u : 0u;
+    }
+    s_rows[l] = rows;
+    s_vox[l] = vox;
     barrier();
-    // Inclusive Hillis-Steele scan over the block.
-    for (uint s = 1u; s < 256u; s <<= 1) {
+    // Inclusive Hillis-Steele scan over the invocations' runs.
+    for (uint s = 1u; s < wg; s <<= 1) {
         uint ar = l >= s ? s_rows[l - s] : 0u;
         uint av = l >= s ? s_vox[l - s] : 0u;
         barrier();
@@ -37,10 +47,15 @@ void main() {
         s_vox[l] += av;
         barrier();
     }
-    if (c > 0u) {
-        uint wg = gl_WorkGroupID.x;
-        uint k = offsets[p.nb + wg] + s_vox[l] - 1u;
-        list[k] = i;
-        starts[k] = offsets[wg] + s_rows[l] - c;
+    uint g = gl_WorkGroupID.x;
+    uint r = offsets[g] + s_rows[l] - rows;
+    uint v = offsets[p.nb + g] + s_vox[l] - vox;
+    for (uint k = 0u; k < per; k++) {
+        if (c[k] > 0u) {
+            list[v] = i0 + k;
+            starts[v] = r;
+            v += 1u;
+            r += c[k];
+        }
     }
 }

@@ -5,7 +5,7 @@
 // [t * tile_rows, (t + 1) * tile_rows); tile_rows = 8 * RB - max_views, so a
 // tile never holds more than 8 * RB rows.
 
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
 layout(std430, binding = 1) readonly buffer Blocks { uint blocks[]; };
@@ -23,14 +23,15 @@ layout(push_constant) uniform Push {
     uint chunks;
 } p;
 
-shared uint s_rows[256];
-shared uint s_vox[256];
+shared uint s_rows[WG_MAX];
+shared uint s_vox[WG_MAX];
 
 void main() {
     uint l = gl_LocalInvocationID.x;
     uint n = min(count[p.count_index], p.cap);
-    uint nblocks = (n + 255u) / 256u;
-    uint per = (nblocks + 255u) / 256u;
+    uint wg = wg_size();
+    uint nblocks = (n + 255u) / 256u; // the planning blocks of 256 voxels
+    uint per = (nblocks + wg - 1u) / wg;
     uint b0 = min(l * per, nblocks), b1 = min(b0 + per, nblocks);
     uint r = 0u, v = 0u;
     for (uint b = b0; b < b1; b++) {
@@ -42,7 +43,7 @@ void main() {
     barrier();
     if (l == 0u) {
         uint ar = 0u, av = 0u;
-        for (uint k = 0u; k < 256u; k++) {
+        for (uint k = 0u; k < wg; k++) {
             uint tr = s_rows[k], tv = s_vox[k];
             s_rows[k] = ar;
             s_vox[k] = av;

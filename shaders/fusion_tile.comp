@@ -21,9 +21,14 @@
 //   accumulation.
 // * The step list (program buffer) sequences linear / LayerNorm-statistics /
 //   attention steps so each piece of code exists once.
+// * -DNO_SUBGROUPS: the lanes exchange values through shared memory
+//   (see LANE below), for devices whose subgroups lack these operations or
+//   are narrower than the tile's 8 lanes (KernelPolicy::fusion_subgroups).
+#ifndef NO_SUBGROUPS
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_arithmetic : require
+#endif
 #extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
@@ -112,12 +117,55 @@ float rsd[RB_MAX];
 // broadcast it: every loaded weight feeds 8 slots. (On lavapipe each memory
 // load and each broadcast costs about as much as 10-30 FMAs; this blocking
 // measured fastest among the variants that compile in seconds.)
-// Every lane's x (lane l into v[l]) with literal lane ids: SPIR-V 1.3
-// (Vulkan 1.1) needs a constant id in OpGroupNonUniformBroadcast.
+// Lane exchange: BCAST8 puts every lane's x into v (lane l into v[l]);
+// lanes_* reduce over the 8 lanes, lanes_ballot is the bit mask of the
+// lanes whose b holds. All are called in uniform control flow.
+#ifndef NO_SUBGROUPS
+#define LANE gl_SubgroupInvocationID
+// Literal lane ids: SPIR-V 1.3 (Vulkan 1.1) needs a constant id in
+// OpGroupNonUniformBroadcast.
 #define BCAST8(x, v) v[0] = subgroupBroadcast(x, 0u); v[1] = subgroupBroadcast(x, 1u); \
     v[2] = subgroupBroadcast(x, 2u); v[3] = subgroupBroadcast(x, 3u);                \
     v[4] = subgroupBroadcast(x, 4u); v[5] = subgroupBroadcast(x, 5u);                \
     v[6] = subgroupBroadcast(x, 6u); v[7] = subgroupBroadcast(x, 7u);
+float lanes_max(float x) { return subgroupMax(x); }
+float lanes_add(float x) { return subgroupAdd(x); }
+uint lanes_min_u(uint x) { return subgroupMin(x); }
+uint lanes_max_u(uint x) { return subgroupMax(x); }
+uint lanes_ballot(bool b) { return subgroupBallot(b).x; }
+#else
+// Through shared memory: a barrier before each write (earlier reads are
+// done) and one after it (the writes are visible).
+#define LANE gl_LocalInvocationID.x
+shared float sh_lane_f[8];
+shared uint sh_lane_u[8];
+#define BCAST8(x, v) barrier(); sh_lane_f[LANE] = (x); barrier();                  \
+    [[unroll]] for (uint bq = 0u; bq < 8u; bq++) v[bq] = sh_lane_f[bq];
+float lanes_f(float x, bool is_max) {
+    barrier();
+    sh_lane_f[LANE] = x;
+    barrier();
+    float r = sh_lane_f[0];
+    [[unroll]] for (uint q = 1u; q < 8u; q++) r = is_max ? max(r, sh_lane_f[q]) : r + sh_lane_f[q];
+    return r;
+}
+uint lanes_u(uint x, uint op) { // 0 min, 1 max, 2 or
+    barrier();
+    sh_lane_u[LANE] = x;
+    barrier();
+    uint r = sh_lane_u[0];
+    [[unroll]] for (uint q = 1u; q < 8u; q++) {
+        uint y = sh_lane_u[q];
+        r = op == 0u ? min(r, y) : (op == 1u ? max(r, y) : (r | y));
+    }
+    return r;
+}
+float lanes_max(float x) { return lanes_f(x, true); }
+float lanes_add(float x) { return lanes_f(x, false); }
+uint lanes_min_u(uint x) { return lanes_u(x, 0u); }
+uint lanes_max_u(uint x) { return lanes_u(x, 1u); }
+uint lanes_ballot(bool b) { return lanes_u(b ? 1u << LANE : 0u, 2u); }
+#endif
 
 #define LINEAR_FN(NAME, IN)                                                      \
 void NAME(uint s) {                                                              \
@@ -128,7 +176,7 @@ void NAME(uint s) {                                                             
     uint bo = prog[s + 7u];                                                      \
     uint dsto = prog[s + 8u];                                                    \
     uint mode = prog[s + 9u];                                                    \
-    uint lane = gl_SubgroupInvocationID;                                         \
+    uint lane = LANE;                                                            \
     for (uint g = 0u; g < used_slots; g += 8u) {                                 \
         float xa[8][MAX_IN];                                                     \
         [[unroll]] for (uint j = 0u; j < 8u; j++) {                              \
@@ -195,7 +243,7 @@ void stats_step() {
 // Masked multi-head attention within each voxel (§5.7). Q is pre-scaled by
 // 1/sqrt(head dim) (folded into the weights). Output -> section O.
 void attention_step(uint nrows, uint nslots) {
-    uint lane = gl_SubgroupInvocationID;
+    uint lane = LANE;
     uint cha = p.cha;
     uint dh = cha / p.heads;
     uint qo = OFF_T, ko = OFF_T + cha, vo = OFF_T + 2u * cha;
@@ -204,8 +252,8 @@ void attention_step(uint nrows, uint nslots) {
         bool valid = b * 8u + lane < nrows;
         uint vs = valid ? rvs[b] : 0u;
         uint ve = valid ? rve[b] : 0u;
-        uint kb0 = subgroupMin(valid ? vs / 8u : 0xffffffffu);
-        uint kb1 = subgroupMax(valid ? (ve + 7u) / 8u : 0u);
+        uint kb0 = lanes_min_u(valid ? vs / 8u : 0xffffffffu);
+        uint kb1 = lanes_max_u(valid ? (ve + 7u) / 8u : 0u);
         for (uint hd = 0u; hd < p.heads; hd++) {
             uint c0 = hd * dh, c1 = c0 + dh;
             float m = NEG_FLT_MAX;
@@ -307,7 +355,7 @@ void sample_row(uint b, uint r) {
 // Softmax pooling with the extra zero slot (§5.8), the level LayerNorm
 // (§5.9), and the store into the UNet input row (§5.11).
 void pool_and_store(uint nvox) {
-    uint lane = gl_SubgroupInvocationID;
+    uint lane = LANE;
     uint cha = p.cha;
     float A[17];
     float P[96];
@@ -318,7 +366,7 @@ void pool_and_store(uint nvox) {
         for (uint kb = kb0; kb < kb1; kb++) {
             uint j = kb * 8u + lane;
             bool ok = j >= vs && j < ve;
-            m = max(m, subgroupMax(ok ? R[kb * RS + OFF_T] : NEG_FLT_MAX));
+            m = max(m, lanes_max(ok ? R[kb * RS + OFF_T] : NEG_FLT_MAX));
         }
         float sum = exp(-m);
         for (uint kb = kb0; kb < kb1; kb++) {
@@ -326,7 +374,7 @@ void pool_and_store(uint nvox) {
             bool ok = j >= vs && j < ve;
             float e = ok ? exp(R[kb * RS + OFF_T] - m) : 0.0;
             A[kb - kb0] = e;
-            sum += subgroupAdd(e);
+            sum += lanes_add(e);
         }
         float inv = 1.0 / sum;
         float mean = 0.0;
@@ -336,7 +384,7 @@ void pool_and_store(uint nvox) {
                 [[unroll]] for (uint q = 0u; q < 4u; q++) a[q] += A[kb - kb0] * R[kb * RS + OFF_H + c4 + q];
             }
             [[unroll]] for (uint q = 0u; q < 4u; q++) {
-                float pc = subgroupAdd(a[q]) * inv;
+                float pc = lanes_add(a[q]) * inv;
                 P[c4 + q] = pc;
                 mean += pc;
             }
@@ -362,7 +410,7 @@ void pool_and_store(uint nvox) {
 }
 
 void main() {
-    uint lane = gl_SubgroupInvocationID;
+    uint lane = LANE;
     uint t = p.tile0 + gl_WorkGroupID.x;
     if (t >= meta[2]) return;
     uint listed = meta[0];
@@ -392,14 +440,14 @@ void main() {
         for (uint vg = 0u; vg < views; vg += 8u) {
             vec4 g;
             bool vis = vg + lane < views && project(pos, vg + lane, g);
-            uvec4 bal = subgroupBallot(vis);
+            uint bal = lanes_ballot(vis);
             if (vis) {
-                uint r = base + bitCount(bal.x & ((1u << lane) - 1u));
+                uint r = base + bitCount(bal & ((1u << lane) - 1u));
                 sh_row_view[r] = vg + lane;
                 sh_row_geo[r] = g;
                 sh_row_vox[r] = nvox;
             }
-            base += bitCount(bal.x);
+            base += bitCount(bal);
         }
         if (lane == 0u) {
             sh_vox_start[nvox] = nrows;

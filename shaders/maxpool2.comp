@@ -1,7 +1,7 @@
 #version 450
 // MaxPool2d(kernel 2, stride 1, no padding): [C, H, W] -> [C, H-1, W-1].
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) writeonly buffer Y { STORE_T y[]; };
 layout(push_constant) uniform Push { uint c; uint h; uint w; uint _pad; } p;

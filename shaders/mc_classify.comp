@@ -23,7 +23,7 @@
 // emitted iff its 3 edges have finite corners (the reference drops faces
 // with NaN vertices).
 #include "mc_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(constant_id = 0) const uint MODE = 0u;
 layout(std430, binding = 0) readonly buffer V { float vol[]; };
 layout(std430, binding = 1) readonly buffer Tab { uint tab[]; };
@@ -217,14 +217,14 @@ void fix_edges(uint lin) {
 void main() {
     uint mode = MODE;
     if (mode == 0u) {
-        uint lin = mc_group() * gl_WorkGroupSize.x + gl_LocalInvocationID.x;
+        uint lin = mc_group() * wg_size() + gl_LocalInvocationID.x;
         if (lin < p.n) {
             classify(lin);
         }
         return;
     }
     uint n = min(lcount[0], p.cap);
-    uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
+    uint step = gl_NumWorkGroups.x * wg_size();
     for (uint i = gl_GlobalInvocationID.x; i < n; i += step) {
         if (mode == 1u) {
             decide(list[i]);

@@ -4,7 +4,7 @@
 // Writes act[rank] = (point, first triangle) (order-preserving compaction)
 // and vbase[point] = first vertex (dense, only at active points).
 #include "mc_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(constant_id = 0) const uint ITEMS = 4u;
 layout(std430, binding = 0) readonly buffer Code { uint code[]; };
 layout(std430, binding = 1) readonly buffer O { uint offs[]; };
@@ -16,7 +16,7 @@ layout(push_constant) uniform Push {
     uint max_active;
 } p;
 
-shared uvec3 sc[256];
+shared uvec3 sc[WG_MAX];
 
 void main() {
     uint b = mc_group();
@@ -25,7 +25,8 @@ void main() {
     }
     uint items = ITEMS;
     uint lid = gl_LocalInvocationID.x;
-    uint i0 = (b * 256u + lid) * items;
+    uint wg = wg_size();
+    uint i0 = (b * wg + lid) * items;
     uvec3 mine = uvec3(0u);
     for (uint k = 0u; k < items; k++) {
         uint i = i0 + k;
@@ -36,7 +37,7 @@ void main() {
     }
     sc[lid] = mine;
     barrier();
-    for (uint off = 1u; off < 256u; off <<= 1) {
+    for (uint off = 1u; off < wg; off <<= 1) {
         uvec3 t = lid >= off ? sc[lid - off] : uvec3(0u);
         barrier();
         sc[lid] += t;

@@ -4,7 +4,7 @@
 // on edge e of the cell at point P is owned by P + offset(low corner of e);
 // its index is vbase[owner] + the number of lower axes the owner emits.
 #include "mc_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer T { uint totals[]; };
 layout(std430, binding = 1) readonly buffer A { uvec2 act[]; };
 layout(std430, binding = 2) readonly buffer Code { uint code[]; };
@@ -33,7 +33,7 @@ uvec2 mc_triangles(uint cs, uint c) {
 
 void main() {
     uint n = min(totals[0], p.max_active);
-    uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
+    uint step = gl_NumWorkGroups.x * wg_size();
     uvec3 strides = uvec3(p.ny * p.nz, p.nz, 1u);
     for (uint i = gl_GlobalInvocationID.x; i < n; i += step) {
         uvec2 e = act[i];

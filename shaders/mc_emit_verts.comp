@@ -14,7 +14,7 @@
 // points / list length) at element 0, binding 1 the items (active points as
 // (point, first triangle) pairs / listed points).
 #include "mc_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(constant_id = 0) const uint MODE = 0u;
 layout(std430, binding = 0) readonly buffer T { uint totals[]; };
 layout(std430, binding = 1) readonly buffer A { uint items[]; };
@@ -46,7 +46,7 @@ void put(uint vb, vec3 q) {
 void main() {
     uint mode = MODE;
     uint n = min(totals[0], p.max_active);
-    uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
+    uint step = gl_NumWorkGroups.x * wg_size();
     uvec3 strides = uvec3(p.ny * p.nz, p.nz, 1u);
     for (uint i = gl_GlobalInvocationID.x; i < n; i += step) {
         uint lin = mode == 0u ? items[2u * i] : items[i];

@@ -6,7 +6,7 @@
 //   points > max_active. Emitters clamp to the budgets, so an overflow never
 //   writes out of bounds; the host turns the flags into Error::Budget.
 #include "mc_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer B { uint blocks[]; };
 layout(std430, binding = 1) writeonly buffer O { uint offs[]; };
 layout(std430, binding = 2) writeonly buffer T { uint totals[]; };
@@ -17,11 +17,12 @@ layout(push_constant) uniform Push {
     uint max_active;
 } p;
 
-shared uvec3 sc[256];
+shared uvec3 sc[WG_MAX];
 
 void main() {
     uint lid = gl_LocalInvocationID.x;
-    uint per = DIV_UP(p.n_blocks, 256u);
+    uint wg = wg_size();
+    uint per = DIV_UP(p.n_blocks, wg);
     uint b0 = min(lid * per, p.n_blocks);
     uint b1 = min(b0 + per, p.n_blocks);
     uvec3 mine = uvec3(0u);
@@ -30,7 +31,7 @@ void main() {
     }
     sc[lid] = mine;
     barrier();
-    for (uint off = 1u; off < 256u; off <<= 1) {
+    for (uint off = 1u; off < wg; off <<= 1) {
         uvec3 t = lid >= off ? sc[lid - off] : uvec3(0u);
         barrier();
         sc[lid] += t;
@@ -44,8 +45,8 @@ void main() {
         offs[4u * b + 3u] = 0u;
         e += uvec3(blocks[4u * b], blocks[4u * b + 1u], blocks[4u * b + 2u]);
     }
-    if (lid == 255u) {
-        uvec3 tot = sc[255];
+    if (lid == wg - 1u) {
+        uvec3 tot = sc[wg - 1u];
         uint flags = 0u;
         if (tot.y > p.max_verts) { flags |= 1u; }
         if (tot.z > p.max_faces) { flags |= 2u; }

@@ -1,8 +1,8 @@
 #version 450
 // Prefix sums over the point codes, pass 1 of 3: per block of
-// 256 * ITEMS points, the number of active points, vertices and triangles.
+// wg_size() * ITEMS points (the host reads the workgroup size), the number of active points, vertices and triangles.
 #include "mc_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(constant_id = 0) const uint ITEMS = 4u;
 layout(std430, binding = 0) readonly buffer Code { uint code[]; };
 layout(std430, binding = 1) writeonly buffer B { uint blocks[]; };
@@ -11,7 +11,7 @@ layout(push_constant) uniform Push {
     uint n_blocks;
 } p;
 
-shared uvec3 red[256];
+shared uvec3 red[WG_MAX];
 
 void main() {
     uint b = mc_group();
@@ -20,7 +20,8 @@ void main() {
     }
     uint items = ITEMS;
     uint lid = gl_LocalInvocationID.x;
-    uint i0 = (b * 256u + lid) * items;
+    uint wg = wg_size();
+    uint i0 = (b * wg + lid) * items;
     uvec3 s = uvec3(0u);
     for (uint k = 0u; k < items; k++) {
         uint i = i0 + k;
@@ -31,7 +32,7 @@ void main() {
     }
     red[lid] = s;
     barrier();
-    for (uint h = 128u; h > 0u; h >>= 1) {
+    for (uint h = wg / 2u; h > 0u; h >>= 1) {
         if (lid < h) {
             red[lid] += red[lid + h];
         }

@@ -5,7 +5,7 @@
 //   st[0] |= 1 (beyond dims; st[1 + axis] = max coordinate + 1 of those),
 //   st[0] |= 2 (negative), st[0] |= 4 (count > cap; st[4] = count).
 #include "mc_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) readonly buffer X { int coords[]; };
 layout(std430, binding = 2) readonly buffer S { STORE_T tsdf[]; };
@@ -27,7 +27,7 @@ void main() {
         atomicOr(st[0], 4u);
         st[4] = raw;
     }
-    uint step = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
+    uint step = gl_NumWorkGroups.x * wg_size();
     for (uint i = gid; i < n; i += step) {
         int x = coords[i * p.stride];
         int y = coords[i * p.stride + 1u];

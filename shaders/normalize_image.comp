@@ -2,7 +2,7 @@
 // RGB8 (one packed RGBA8 u32 per pixel, R in the low byte) -> normalised
 // [3, H, W]: (v - mean[c]) / std[c] in 0..255 units (docs/design.md §0.3).
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer X { uint rgba[]; };
 layout(std430, binding = 1) writeonly buffer Y { STORE_T y[]; };
 layout(push_constant) uniform Push { uint hw; float m0; float m1; float m2; float s0; float s1; float s2; uint _pad; } p;

@@ -3,7 +3,7 @@
 // to out[g]. Run once over the data, then once with one workgroup over the
 // partials (INPUT_F32) to get the total in out[0].
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 #ifdef INPUT_F32
 layout(std430, binding = 0) readonly buffer X { float x[]; };
 #else
@@ -12,18 +12,19 @@ layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) writeonly buffer O { float o[]; };
 layout(push_constant) uniform Push { uint n; } p;
 
-shared float partial[256];
+shared float partial[WG_MAX];
 
 void main() {
     uint lid = gl_LocalInvocationID.x;
-    uint stride = gl_NumWorkGroups.x * 256u;
+    uint wg = wg_size();
+    uint stride = gl_NumWorkGroups.x * wg;
     float acc = 0.0;
     for (uint i = gl_GlobalInvocationID.x; i < p.n; i += stride) {
         acc += float(x[i]);
     }
     partial[lid] = acc;
     barrier();
-    for (uint s = 128u; s > 0u; s >>= 1) {
+    for (uint s = wg / 2u; s > 0u; s >>= 1) {
         if (lid < s) {
             partial[lid] += partial[lid + s];
         }

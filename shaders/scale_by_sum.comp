@@ -1,7 +1,7 @@
 #version 450
 // y = x * (s / total[0]): normalisation by a GPU-computed sum.
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) readonly buffer T { float total[]; };
 layout(std430, binding = 2) writeonly buffer Y { STORE_T y[]; };

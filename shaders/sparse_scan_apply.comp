@@ -1,10 +1,11 @@
 #version 450
 // Order-preserving exclusive prefix sum, pass 2 of 2: block b adds the sums
-// of blocks 0..b-1 (read from pass 1) to the scan of its own 1024 items and
+// of blocks 0..b-1 (read from pass 1) to the scan of its own 1024 items
+// (a contiguous run of 1024 / wg_size() per invocation) and
 // writes out[i] for i < n; the last block writes the total to
 // totals[total_index]. Same n and POPCOUNT rules as pass 1.
 #include "sparse_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(constant_id = 0) const bool POPCOUNT = false;
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) readonly buffer D { uint data[]; };
@@ -18,8 +19,8 @@ layout(push_constant) uniform Push {
     uint total_index;
 } p;
 
-shared uint red[256];
-shared uint scan[256];
+shared uint red[WG_MAX];
+shared uint scan[WG_MAX];
 
 uint item(uint i, uint n) {
     if (i >= n) {
@@ -37,14 +38,16 @@ void main() {
         return; // the whole workgroup leaves: barriers stay in uniform control flow
     }
     uint lid = gl_LocalInvocationID.x;
+    uint wg = wg_size();
+    uint per = 1024u / wg;
 
     uint pre = 0u;
-    for (uint q = lid; q < b; q += 256u) {
+    for (uint q = lid; q < b; q += wg) {
         pre += sums[q];
     }
     red[lid] = pre;
     barrier();
-    for (uint s = 128u; s > 0u; s >>= 1) {
+    for (uint s = wg / 2u; s > 0u; s >>= 1) {
         if (lid < s) {
             red[lid] += red[lid + s];
         }
@@ -52,30 +55,27 @@ void main() {
     }
     uint block_base = red[0];
 
-    uint i0 = b * 1024u + 4u * lid;
-    uint v0 = item(i0, n);
-    uint v1 = item(i0 + 1u, n);
-    uint v2 = item(i0 + 2u, n);
-    uint v3 = item(i0 + 3u, n);
-    uint mine = v0 + v1 + v2 + v3;
+    uint i0 = b * 1024u + per * lid;
+    uint v[1024 / WG_MIN];
+    uint mine = 0u;
+    for (uint k = 0u; k < per; k++) {
+        v[k] = item(i0 + k, n);
+        mine += v[k];
+    }
     scan[lid] = mine;
     barrier();
-    for (uint off = 1u; off < 256u; off <<= 1) {
+    for (uint off = 1u; off < wg; off <<= 1) {
         uint t = lid >= off ? scan[lid - off] : 0u;
         barrier();
         scan[lid] += t;
         barrier();
     }
     uint e = block_base + scan[lid] - mine;
-    if (i0 < n) { outv[i0] = e; }
-    e += v0;
-    if (i0 + 1u < n) { outv[i0 + 1u] = e; }
-    e += v1;
-    if (i0 + 2u < n) { outv[i0 + 2u] = e; }
-    e += v2;
-    if (i0 + 3u < n) { outv[i0 + 3u] = e; }
-    e += v3;
-    if (b == blocks - 1u && lid == 255u) {
+    for (uint k = 0u; k < per; k++) {
+        if (i0 + k < n) { outv[i0 + k] = e; }
+        e += v[k];
+    }
+    if (b == blocks - 1u && lid == wg - 1u) {
         totals[p.total_index] = e;
     }
 }

@@ -4,7 +4,7 @@
 // cap) when count_index != SP_NONE, else n_fixed. POPCOUNT sums the set bits
 // of each item (occupancy bitmaps) instead of the items.
 #include "sparse_common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(constant_id = 0) const bool POPCOUNT = false;
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) readonly buffer D { uint data[]; };
@@ -15,7 +15,7 @@ layout(push_constant) uniform Push {
     uint cap;
 } p;
 
-shared uint red[256];
+shared uint red[WG_MAX];
 
 uint item(uint i, uint n) {
     if (i >= n) {
@@ -29,10 +29,18 @@ void main() {
     uint n = p.count_index == SP_NONE ? p.n_fixed : min(count[p.count_index], p.cap);
     uint b = SP_WG;
     uint lid = gl_LocalInvocationID.x;
-    uint base = b * 1024u + 4u * lid;
-    red[lid] = item(base, n) + item(base + 1u, n) + item(base + 2u, n) + item(base + 3u, n);
+    // Each invocation sums a contiguous run of the block's 1024 items (4 at
+    // 256 invocations, 8 at 128).
+    uint wg = wg_size();
+    uint per = 1024u / wg;
+    uint base = b * 1024u + per * lid;
+    uint sum = 0u;
+    for (uint k = 0u; k < per; k++) {
+        sum += item(base + k, n);
+    }
+    red[lid] = sum;
     barrier();
-    for (uint s = 128u; s > 0u; s >>= 1) {
+    for (uint s = wg / 2u; s > 0u; s >>= 1) {
         if (lid < s) {
             red[lid] += red[lid + s];
         }

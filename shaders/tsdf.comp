@@ -1,7 +1,7 @@
 #version 450
 // Fine TSDF = 1.05 * tanh(logit) (docs/design.md §7.8) for the first count[0] voxels.
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) readonly buffer L { STORE_T logit[]; };
 layout(std430, binding = 2) writeonly buffer T { STORE_T tsdf[]; };

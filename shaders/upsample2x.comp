@@ -2,7 +2,7 @@
 // Bilinear x2 upsampling, align_corners = False: [C, H, W] -> [C, 2H, 2W].
 // src = max(0, (o + 0.5) / 2 - 0.5), i1 = min(i0 + 1, n - 1), separable.
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) writeonly buffer Y { STORE_T y[]; };
 layout(push_constant) uniform Push { uint c; uint h; uint w; uint _pad; } p;

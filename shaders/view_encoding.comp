@@ -4,7 +4,7 @@
 // M = R_c2w K_s^-1 (per keyframe and level, from a parameter buffer, rows as
 // vec4), then [e, sin(2^i pi e), cos(2^i pi e) for i = 0..3].
 #include "common.glsl"
-layout(local_size_x = 256) in;
+#include "wg.glsl"
 layout(std430, binding = 0) readonly buffer M { vec4 rows[]; };
 layout(std430, binding = 1) writeonly buffer Y { STORE_T y[]; };
 layout(push_constant) uniform Push { uint h; uint w; uint coff; uint mat_index; } p;

@@ -162,6 +162,10 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "gemm_weights": if k.uniform_weights.on { "uniform-buffer blocks" } else { "storage buffers" },
         "uniform_weights": choice(&k.uniform_weights),
         "sparse_conv_kernel": "sparse_conv (implicit GEMM, 64 lanes x TM rows)",
+        "workgroup": k.workgroup,
+        "workgroup_why": k.workgroup_why,
+        "fusion_lanes": if k.fusion_subgroups.on { "subgroup operations" } else { "shared memory (NO_SUBGROUPS build)" },
+        "fusion_subgroups": choice(&k.fusion_subgroups),
         "broadcasts_64bit": k.fast_conv.on,
         "conv_quads": k.conv_quads,
         "storage": format!("{:?}", p.storage),
@@ -281,6 +285,12 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
             .map_or("by image size".into(), |t| format!("F({t}x{t})")),
         on(&k.uniform_weights),
         yes(k.conv_quads)
+    );
+    println!(
+        "          1-D kernels in workgroups of {} ({}); fusion tile lanes exchange through subgroups {}",
+        k.workgroup,
+        k.workgroup_why,
+        on(&k.fusion_subgroups)
     );
     println!(
         "          sparse conv: implicit GEMM; dispatch chunks of {:.1} GFLOP; submissions of {} ms, fence timeout {} s; descriptors up to {}",

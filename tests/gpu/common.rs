@@ -36,6 +36,21 @@ impl Gpu {
         Self::with_options(&o)
     }
 
+    /// A context whose 1-D kernels run in workgroups of 128 invocations
+    /// (the size the plan takes on devices with smaller workgroups).
+    pub fn with_workgroup_128(storage: StorageMode) -> Gpu {
+        let mut o = options(storage);
+        o.kernels.workgroup = Some(128);
+        Self::with_options(&o)
+    }
+
+    /// A context under a device profile (`android-baseline`, `no-subgroups`).
+    pub fn with_profile(storage: StorageMode, profile: &str) -> Gpu {
+        let mut o = options(storage);
+        o.profile = Some(profile.into());
+        Self::with_options(&o)
+    }
+
     pub fn with_options(o: &ContextOptions) -> Gpu {
         let ctx = match Context::new(o) {
             Ok(c) => c,

@@ -8,7 +8,10 @@ use cvrecon_engine::vk::{
 use cvrecon_engine::Error;
 
 fn chain(storage: StorageMode) {
-    let gpu = Gpu::with_storage(storage);
+    chain_on(Gpu::with_storage(storage), storage);
+}
+
+fn chain_on(gpu: Gpu, storage: StorageMode) {
     let ctx = &gpu.ctx;
     let n = 10_007; // not a multiple of the workgroup size
     let mut r = rng(1);
@@ -78,6 +81,53 @@ fn graph_of_dependent_dispatches_fp16() {
 #[test]
 fn graph_of_dependent_dispatches_fp32() {
     chain(StorageMode::F32);
+}
+
+/// axpy, the two-pass reduction and scale_by_sum in 128-invocation
+/// workgroups (10 007 elements: not a multiple of either size).
+#[test]
+fn graph_of_dependent_dispatches_workgroup_128() {
+    chain_on(Gpu::with_workgroup_128(StorageMode::F16), StorageMode::F16);
+}
+
+/// The workgroup size of the 1-D kernels follows the plan: specialized at
+/// pipeline creation, reported by the pipeline (every dispatch is sized
+/// from it), and within the device's limit under android-baseline.
+#[test]
+fn workgroup_size_follows_the_plan() {
+    use cvrecon_engine::ops::registry;
+    use cvrecon_engine::vk::{Access, PipelineDesc, WORKGROUP_SIZE_SPEC};
+    for (gpu, want) in [
+        (Gpu::new(), None),
+        (Gpu::with_workgroup_128(StorageMode::F16), Some(128)),
+        (
+            Gpu::with_profile(StorageMode::F32, "android-baseline"),
+            Some(128),
+        ),
+    ] {
+        let ctx = &gpu.ctx;
+        let wg = ctx.policy().workgroup;
+        if let Some(w) = want {
+            assert_eq!(wg, w, "{}", ctx.policy().workgroup_why);
+        }
+        assert!(wg <= ctx.info().max_workgroup_invocations);
+        let s = registry::AXPY.source(ctx.storage());
+        let r = cvrecon_engine::vk::Reflection::of(&s).unwrap();
+        assert!(r
+            .spec_constants
+            .iter()
+            .any(|(id, _)| *id == WORKGROUP_SIZE_SPEC));
+        let p = ctx
+            .pipeline(&PipelineDesc {
+                shader: s,
+                spec: &[],
+                push_bytes: 8,
+                bindings: &[Access::Read, Access::Read, Access::Write],
+            })
+            .unwrap();
+        assert_eq!(p.workgroup_size(), [wg, 1, 1]);
+        println!("axpy workgroup {wg} ({})", ctx.policy().workgroup_why);
+    }
 }
 
 #[test]
@@ -418,8 +468,12 @@ fn validation_messages_are_caught() {
 
 #[test]
 fn specialization_constants_and_bandwidth_kernel() {
+    copy_on(Gpu::new());
+    copy_on(Gpu::with_workgroup_128(StorageMode::F16));
+}
+
+fn copy_on(gpu: Gpu) {
     use cvrecon_engine::ops::copy;
-    let gpu = Gpu::new();
     let ctx = &gpu.ctx;
     let n = 4 * 3001;
     let v = random_vec(&mut rng(5), n, -4.0, 4.0);
@@ -481,4 +535,34 @@ fn sync_validation_sees_missing_barriers() {
         msgs.iter().any(|m| m.contains("SYNC-HAZARD")),
         "expected a sync hazard, got {msgs:?}"
     );
+}
+
+/// The kernel plan under each profile and on a 4-lane device (the plan is
+/// pure: no context is created).
+#[test]
+fn plans_choose_kernels_that_fit_the_device() {
+    use cvrecon_engine::vk::{enumerate_devices, DevicePlan};
+    let devices = enumerate_devices().unwrap();
+    let dev = &devices[0];
+    let plan = |info: &cvrecon_engine::vk::DeviceInfo, profile: Option<&str>| {
+        let mut o = ContextOptions::from_env();
+        o.profile = profile.map(String::from);
+        DevicePlan::new(info, &o).unwrap().policy
+    };
+    let a = plan(dev, Some("android-baseline"));
+    assert_eq!(a.workgroup, 128, "{}", a.workgroup_why);
+    assert!(!a.fusion_subgroups.on && !a.fast_conv.on && !a.winograd.on);
+    let n = plan(dev, Some("no-subgroups"));
+    assert!(!n.fusion_subgroups.on && !n.fast_conv.on, "{}", n.fusion_subgroups.why);
+    assert_eq!(n.workgroup, plan(dev, None).workgroup);
+    let mut four = dev.clone();
+    four.subgroup_size = 4;
+    let f = plan(&four, None);
+    assert!(!f.fusion_subgroups.on && !f.fast_conv.on, "{}", f.fusion_subgroups.why);
+    for (name, k) in [("android-baseline", &a), ("no-subgroups", &n), ("4 lanes", &f)] {
+        println!(
+            "{name}: workgroup {} ({}); fusion lanes: {}",
+            k.workgroup, k.workgroup_why, k.fusion_subgroups.why
+        );
+    }
 }

@@ -3,7 +3,7 @@
 use crate::common::*;
 use cvrecon_engine::ops::conv2d::Act;
 use cvrecon_engine::ops::{image, norm, pool, resize, round_f16, view_encoding};
-use cvrecon_engine::vk::{DType, Graph, ParamBuffer, Tensor};
+use cvrecon_engine::vk::{DType, Graph, ParamBuffer, StorageMode, Tensor};
 
 fn q(v: Vec<f32>) -> Vec<f32> {
     v.into_iter().map(round_f16).collect()
@@ -11,7 +11,16 @@ fn q(v: Vec<f32>) -> Vec<f32> {
 
 #[test]
 fn maxpool_upsample_image() {
-    let gpu = Gpu::new();
+    maxpool_upsample_image_on(Gpu::new());
+}
+
+/// The same elementwise maps in workgroups of 128.
+#[test]
+fn maxpool_upsample_image_workgroup_128() {
+    maxpool_upsample_image_on(Gpu::with_workgroup_128(StorageMode::F16));
+}
+
+fn maxpool_upsample_image_on(gpu: Gpu) {
     let ctx = &gpu.ctx;
     let mut r = rng(11);
     let (c, h, w) = (5, 13, 21);
@@ -61,7 +70,16 @@ fn maxpool_upsample_image() {
 
 #[test]
 fn instance_norm_stats_and_affine() {
-    let gpu = Gpu::new();
+    instance_norm_on(Gpu::new());
+}
+
+/// channel_stats' per-channel reductions over 128 invocations.
+#[test]
+fn instance_norm_stats_and_affine_workgroup_128() {
+    instance_norm_on(Gpu::with_workgroup_128(StorageMode::F16));
+}
+
+fn instance_norm_on(gpu: Gpu) {
     let ctx = &gpu.ctx;
     let mut r = rng(12);
     let (c, h, w) = (7, 19, 23);

@@ -371,6 +371,10 @@ struct FusedCase {
     /// A submission budget so small that the tiles run as chunks of one
     /// tile per dispatch.
     chunked: bool,
+    /// A device profile for the context (its plan picks the kernels).
+    profile: Option<&'static str>,
+    /// The planning passes in workgroups of 128.
+    workgroup_128: bool,
 }
 
 fn fused_vs_twin(fc: FusedCase) {
@@ -386,13 +390,30 @@ fn fused_vs_twin(fc: FusedCase) {
         cha,
         model: fixed,
         chunked,
+        profile,
+        workgroup_128,
     } = fc;
     let mut o = options(storage);
     if chunked {
         o.submit_budget = Some(std::time::Duration::from_micros(10));
     }
+    o.profile = profile.map(String::from);
+    if workgroup_128 {
+        o.kernels.workgroup = Some(128);
+    }
     let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
+    let plan = ctx.policy();
+    println!(
+        "fused[{profile:?}]: workgroups of {}, tile lanes through subgroups: {}",
+        plan.workgroup, plan.fusion_subgroups.on
+    );
+    if profile.is_some() {
+        assert!(!plan.fusion_subgroups.on, "{}", plan.fusion_subgroups.why);
+    }
+    if workgroup_128 || profile == Some("android-baseline") {
+        assert_eq!(plan.workgroup, 128, "{}", plan.workgroup_why);
+    }
     let model = fixed
         .cloned()
         .unwrap_or_else(|| random_model(config(d, c, cha), 5));
@@ -510,6 +531,8 @@ fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
         cha: [24, 16, 24],
         model: None,
         chunked: false,
+        profile: None,
+        workgroup_128: false,
     }
 }
 
@@ -532,11 +555,53 @@ fn fusion_fused_in_tile_chunks_fp16() {
     });
 }
 
+/// The shared-memory lane exchange (NO_SUBGROUPS build) under the
+/// no-subgroups profile.
+#[test]
+fn fusion_fused_no_subgroups_fp16() {
+    fused_vs_twin(FusedCase {
+        profile: Some("no-subgroups"),
+        ..small(StorageMode::F16, 4)
+    });
+}
+
+/// Under android-baseline: FP32 storage, planning passes in workgroups of
+/// 128, the shared-memory lane exchange.
+#[test]
+fn fusion_fused_android_baseline_fp32() {
+    fused_vs_twin(FusedCase {
+        profile: Some("android-baseline"),
+        ..small(StorageMode::F32, 3)
+    });
+}
+
+/// The subgroup tile with the planning passes in workgroups of 128.
+#[test]
+fn fusion_fused_workgroup_128_fp16() {
+    fused_vs_twin(FusedCase {
+        workgroup_128: true,
+        ..small(StorageMode::F16, 3)
+    });
+}
+
+/// The production tile (16 slots, 20 views, cha 80) through shared memory.
+#[test]
+fn fusion_fused_wide_no_subgroups_fp16() {
+    fused_vs_twin(FusedCase {
+        profile: Some("no-subgroups"),
+        ..wide()
+    });
+}
+
 /// The production tile (16 slots) with 20 views, cha = 80 and several
 /// voxels per tile, D=32, C=1.
 #[test]
 fn fusion_fused_wide_fp16() {
-    fused_vs_twin(FusedCase {
+    fused_vs_twin(wide());
+}
+
+fn wide() -> FusedCase {
+    FusedCase {
         storage: StorageMode::F16,
         slots: fusion::DEFAULT_SLOTS,
         level: Level::Coarse,
@@ -548,7 +613,9 @@ fn fusion_fused_wide_fp16() {
         cha: [80, 40, 24],
         model: None,
         chunked: false,
-    });
+        profile: None,
+        workgroup_128: false,
+    }
 }
 
 /// The case-a checkpoint's medium weights (D=32, C=1, cha 40) on random
@@ -571,6 +638,8 @@ fn fusion_fused_case_a_weights() {
         cha: [80, 40, 24],
         model: Some(model),
         chunked: false,
+        profile: None,
+        workgroup_128: false,
     });
 }
 

@@ -477,7 +477,10 @@ fn assert_closed(what: &str, m: &Mesh) {
 }
 
 fn run_storage(storage: StorageMode) {
-    let gpu = Gpu::with_storage(storage);
+    run_on(Gpu::with_storage(storage), storage);
+}
+
+fn run_on(gpu: Gpu, storage: StorageMode) {
     let ctx = &gpu.ctx;
     let dims = [37u32, 23, 29];
     let origin = [-1.25f32, 0.5, -0.75];
@@ -551,6 +554,12 @@ fn mesh_gpu_matches_cpu_f16() {
 #[test]
 fn mesh_gpu_matches_cpu_f32() {
     run_storage(StorageMode::F32);
+}
+
+/// The classification, scans, compaction and emitters in workgroups of 128.
+#[test]
+fn mesh_gpu_matches_cpu_workgroup_128() {
+    run_on(Gpu::with_workgroup_128(StorageMode::F16), StorageMode::F16);
 }
 
 /// Vertices with two or more non-integer coordinates (index units): not on

@@ -452,3 +452,147 @@ fn model_geometry_drives_planes_and_level_grids() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The case-a crop (1 tile, the golden keyframes and sources, FP32 storage)
+/// free-running on a context under `profile`, or the default plan.
+fn case_a_crop(profile: Option<&str>) -> Option<(cvrecon_engine::pipeline::Reconstruction, f64)> {
+    use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
+    let (Some(shared), Some(golden), Some(model)) = (shared(), case_a_golden(), case_a_model())
+    else {
+        return None;
+    };
+    let scene = Scene::load(
+        &shared.join("fixtures/case-a/scene.json"),
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let keyframes: Vec<usize> = golden
+        .int("keyframes")
+        .unwrap()
+        .data
+        .iter()
+        .map(|v| *v as usize)
+        .collect();
+    let sources: Vec<[usize; 7]> = golden
+        .int("sources")
+        .unwrap()
+        .data
+        .chunks(7)
+        .map(|c| std::array::from_fn(|i| c[i] as usize))
+        .collect();
+    let mut o = options(cvrecon_engine::vk::StorageMode::F32);
+    o.profile = profile.map(String::from);
+    let gpu = Gpu::with_options(&o);
+    let k = gpu.ctx.policy();
+    println!(
+        "case-a crop [{profile:?}]: fast conv {}, winograd {}, workgroups {}, fusion lanes via subgroups {}",
+        k.fast_conv.on, k.winograd.on, k.workgroup, k.fusion_subgroups.on
+    );
+    let opts = ReconstructOptions {
+        keyframes: Some(keyframes),
+        sources: Some(sources),
+        max_tiles: Some(1),
+        ..Default::default()
+    };
+    let t = std::time::Instant::now();
+    let rec = reconstruct(&gpu.ctx, model, &scene, &opts, &mut |_, _, _| {}).unwrap();
+    Some((rec, t.elapsed().as_secs_f64()))
+}
+
+/// The default plan's case-a crop, run once per test binary.
+fn default_case_a_crop() -> Option<&'static (cvrecon_engine::pipeline::Reconstruction, f64)> {
+    static R: std::sync::OnceLock<Option<(cvrecon_engine::pipeline::Reconstruction, f64)>> =
+        std::sync::OnceLock::new();
+    R.get_or_init(|| case_a_crop(None)).as_ref()
+}
+
+/// Profile runs against the default plan, both FP32: the kernels differ
+/// (generic instead of fast / Winograd convs, other workgroup sizes and
+/// reduction orders, the shared-memory fusion lanes), so logits agree to
+/// accumulation-order noise amplified through the network, bounded
+/// relative to the RMS of the default run's logits.
+const PROFILE_LOGIT_TOL: (f64, f64) = (2e-2, 2e-3);
+/// A voxel may keep its parent on one run and not the other only where the
+/// parent's logit is this close to the threshold 0 (relative to the RMS).
+const PROFILE_FLIP_BAND: f64 = 2e-2;
+
+fn profile_parity(profile: &str) {
+    let (Some((want, t_default)), Some((got, t_profile))) =
+        (default_case_a_crop(), case_a_crop(Some(profile)))
+    else {
+        return;
+    };
+    println!("case-a crop: default {t_default:.1} s, {profile} {t_profile:.1} s");
+    let mut flipped_parents = 0usize;
+    for (li, level) in ["coarse", "medium", "fine"].into_iter().enumerate() {
+        let (g, w) = (&got.levels[li], &want.levels[li]);
+        let at: std::collections::HashMap<[i32; 3], usize> =
+            w.coords.iter().enumerate().map(|(i, c)| (*c, i)).collect();
+        let (mut gl, mut wl) = (Vec::new(), Vec::new());
+        // Voxels of one run only that it keeps: their children are in that run only.
+        let mut kept_alone = 0usize;
+        let mut matched = std::collections::HashSet::new();
+        for (c, l) in g.coords.iter().zip(&g.logits) {
+            if let Some(&i) = at.get(c) {
+                gl.push(*l);
+                wl.push(w.logits[i]);
+                matched.insert(i);
+            } else if *l > 0.0 {
+                kept_alone += 1;
+            }
+        }
+        kept_alone += (0..w.coords.len())
+            .filter(|i| !matched.contains(i) && w.logits[*i] > 0.0)
+            .count();
+        let unmatched = g.coords.len() + w.coords.len() - 2 * gl.len();
+        println!(
+            "{profile} {level}: {} vs {} voxels, {} shared, {unmatched} in one run only ({flipped_parents} parents flipped)",
+            g.coords.len(),
+            w.coords.len(),
+            gl.len()
+        );
+        assert_eq!(
+            unmatched,
+            8 * flipped_parents,
+            "{level}: voxel sets differ beyond flips"
+        );
+        assert!(!gl.is_empty(), "{level}: no shared voxels");
+        check_close(
+            &format!("{profile} vs default, {level} logits"),
+            &gl,
+            &wl,
+            PROFILE_LOGIT_TOL.0,
+            PROFILE_LOGIT_TOL.1,
+        );
+        let rms = (wl.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>() / wl.len() as f64).sqrt();
+        let flips: Vec<f32> = gl
+            .iter()
+            .zip(&wl)
+            .filter(|(a, b)| (**a > 0.0) != (**b > 0.0))
+            .map(|(_, b)| *b)
+            .collect();
+        let widest = flips
+            .iter()
+            .map(|v| f64::from(v.abs()) / rms)
+            .fold(0.0, f64::max);
+        println!(
+            "{profile} {level}: {} sign flips, widest |logit| {widest:.2e} x RMS",
+            flips.len()
+        );
+        assert!(
+            widest <= PROFILE_FLIP_BAND,
+            "{level}: a flip far from the threshold"
+        );
+        flipped_parents = flips.len() + kept_alone;
+    }
+}
+
+#[test]
+fn case_a_crop_android_baseline_matches_default() {
+    profile_parity("android-baseline");
+}
+
+#[test]
+fn case_a_crop_no_subgroups_matches_default() {
+    profile_parity("no-subgroups");
+}

@@ -88,7 +88,16 @@ fn q(storage: StorageMode, v: Vec<f32>) -> Vec<f32> {
 
 #[test]
 fn sparse_scan_matches_twin() {
-    let gpu = Gpu::new();
+    scan_on(Gpu::new());
+}
+
+/// The scan's 1024-item blocks as 8 items per invocation of 128.
+#[test]
+fn sparse_scan_matches_twin_workgroup_128() {
+    scan_on(Gpu::with_workgroup_128(StorageMode::F16));
+}
+
+fn scan_on(gpu: Gpu) {
     let ctx = &gpu.ctx;
     let mut r = rng(11);
     let cap = 10_007usize;

@@ -814,7 +814,7 @@ impl Fusion {
         // Create (and check) the pipeline now, not at the first record.
         let mut access = vec![Access::Read; 10];
         access.push(Access::Write);
-        f.pipeline(&registry::FUSION_TILE, &access)?;
+        f.pipeline(tile_builds(&f.ctx)[0], &access)?;
         Ok(f)
     }
 
@@ -1039,7 +1039,7 @@ impl Fusion {
             plan,
         )?;
         let (tile_shader, tile_bindings, tile_access) = expand_bindings(
-            [&registry::FUSION_TILE, &registry::FUSION_TILE_SEG],
+            tile_builds(&self.ctx),
             &[
                 Bind::One(&meta, Access::Read),
                 Bind::One(&list, Access::Read),
@@ -1089,5 +1089,16 @@ impl Fusion {
             g.dispatch(&label, &p, &tile_bindings, &push, d)?;
         }
         Ok(())
+    }
+}
+
+/// The builds of fusion_tile.comp for the device, `[plain, segmented]`:
+/// subgroup lane exchange, or shared memory where the policy says so
+/// ([`crate::vk::KernelPolicy::fusion_subgroups`]).
+fn tile_builds(ctx: &Context) -> [&'static crate::ops::registry::OpShader; 2] {
+    if ctx.policy().fusion_subgroups.on {
+        [&registry::FUSION_TILE, &registry::FUSION_TILE_SEG]
+    } else {
+        [&registry::FUSION_TILE_NS, &registry::FUSION_TILE_SEG_NS]
     }
 }

@@ -3,6 +3,10 @@
 //! 1.1 devices) twice: FP16 storage and
 //! FP32 storage (`-DSTORAGE_F32`). Debug info is stripped: naga's SPIR-V
 //! front end (used for reflection) rejects `OpLine` between type declarations.
+//!
+//! The 1-D kernels that include `shaders/wg.glsl` take their workgroup size
+//! from the device ([`crate::vk::KernelPolicy::workgroup`]): the pipeline
+//! layer specializes it, so one build serves every device.
 
 use crate::vk::{ShaderSource, StorageMode};
 
@@ -56,6 +60,9 @@ register! {
     FUSION_PLACE => "../shaders/fusion_place.comp";
     FUSION_TILE => "../shaders/fusion_tile.comp";
     FUSION_TILE_SEG => "../shaders/fusion_tile.comp", define SEGMENTED;
+    // Lanes exchange through shared memory (KernelPolicy::fusion_subgroups off).
+    FUSION_TILE_NS => "../shaders/fusion_tile.comp", define NO_SUBGROUPS;
+    FUSION_TILE_SEG_NS => "../shaders/fusion_tile.comp", define SEGMENTED, define NO_SUBGROUPS;
     SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
     SPARSE_ARGS => "../shaders/sparse_args.comp";
     SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";

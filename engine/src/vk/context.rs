@@ -196,6 +196,7 @@ impl ContextOptions {
             no_uniform_weights: flag("CVRECON_NO_UNIFORM_WEIGHTS"),
             no_conv_quads: flag("CVRECON_NO_CONV_QUADS"),
             conv_tile_channels: num("CVRECON_CONV_TC"),
+            workgroup: num("CVRECON_WORKGROUP"),
         };
         o
     }

@@ -20,7 +20,7 @@ pub use context::{
     MemoryBudgetScope, StorageMode, ValidationLog,
 };
 pub use graph::{BatchStat, Binding, CompiledGraph, Dispatch, Graph, NodeTiming};
-pub use pipeline::{Pipeline, PipelineDesc, SpecValue};
+pub use pipeline::{Pipeline, PipelineDesc, SpecValue, WORKGROUP_CODE_SPEC, WORKGROUP_SIZE_SPEC};
 pub use policy::{Choice, KernelOverrides, KernelPolicy, SubmitPolicy};
 pub use profile::DeviceProfile;
 pub use shader::{BindingKind, Reflection, ShaderSource};

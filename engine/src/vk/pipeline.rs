@@ -36,6 +36,40 @@ impl SpecValue {
     }
 }
 
+/// Specialization constant that sizes the workgroup of the kernels built on
+/// `shaders/wg.glsl` (`local_size_x_id`).
+pub const WORKGROUP_SIZE_SPEC: u32 = 100;
+/// The same value for their code (`WG_SPEC`).
+pub const WORKGROUP_CODE_SPEC: u32 = 101;
+
+/// `spec` plus the workgroup-size constants a shader built on
+/// `shaders/wg.glsl` declares, at `wg` unless `spec` sets them; the
+/// reflection's workgroup size becomes the specialized one.
+fn with_workgroup(spec: &[(u32, SpecValue)], r: &mut Reflection, wg: u32) -> Vec<(u32, SpecValue)> {
+    let mut out = spec.to_vec();
+    for id in [WORKGROUP_SIZE_SPEC, WORKGROUP_CODE_SPEC] {
+        let declared = r.spec_constants.iter().find(|(i, _)| *i == id);
+        if let Some((_, ty)) = declared {
+            if !out.iter().any(|(i, _)| *i == id) {
+                let v = match ty {
+                    SpecType::I32 => SpecValue::I32(wg as i32),
+                    _ => SpecValue::U32(wg),
+                };
+                out.push((id, v));
+            }
+        }
+    }
+    if let Some((_, v)) = out.iter().find(|(i, _)| *i == WORKGROUP_SIZE_SPEC) {
+        if r.spec_constants
+            .iter()
+            .any(|(i, _)| *i == WORKGROUP_SIZE_SPEC)
+        {
+            r.workgroup_size[0] = v.bits();
+        }
+    }
+    out
+}
+
 /// What the host side declares about a pipeline; checked against the
 /// shader's reflection at creation.
 #[derive(Clone, Debug)]
@@ -254,7 +288,7 @@ impl Context {
     }
 
     fn create_pipeline(&self, desc: &PipelineDesc<'_>) -> Result<Pipeline> {
-        let reflection = Reflection::of(&desc.shader)?;
+        let mut reflection = Reflection::of(&desc.shader)?;
         let label = if desc.spec.is_empty() {
             desc.shader.name.to_string()
         } else {
@@ -266,6 +300,7 @@ impl Context {
             format!("{}[{}]", desc.shader.name, s.join(","))
         };
         check_interface(desc, &reflection, &label)?;
+        let spec = with_workgroup(desc.spec, &mut reflection, self.policy().workgroup);
         check_limits(self.info(), &reflection, &label)?;
         let device = &self.device;
         let bindings: Vec<vk::DescriptorSetLayoutBinding> = reflection
@@ -314,8 +349,7 @@ impl Context {
                 }
             };
             self.name(module, &format!("{label}.module"));
-            let entries: Vec<vk::SpecializationMapEntry> = desc
-                .spec
+            let entries: Vec<vk::SpecializationMapEntry> = spec
                 .iter()
                 .enumerate()
                 .map(|(i, (id, _))| vk::SpecializationMapEntry {
@@ -324,7 +358,7 @@ impl Context {
                     size: 4,
                 })
                 .collect();
-            let data: Vec<u32> = desc.spec.iter().map(|(_, v)| v.bits()).collect();
+            let data: Vec<u32> = spec.iter().map(|(_, v)| v.bits()).collect();
             let spec_info = vk::SpecializationInfo::default()
                 .map_entries(&entries)
                 .data(bytemuck::cast_slice(&data));
@@ -332,7 +366,7 @@ impl Context {
                 .stage(vk::ShaderStageFlags::COMPUTE)
                 .module(module)
                 .name(c"main");
-            if !desc.spec.is_empty() {
+            if !spec.is_empty() {
                 stage = stage.specialization_info(&spec_info);
             }
             let info = [vk::ComputePipelineCreateInfo::default()

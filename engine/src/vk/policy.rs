@@ -89,6 +89,9 @@ pub struct KernelOverrides {
     pub no_conv_quads: bool,
     /// Output channels per workgroup of the generic conv (`CVRECON_CONV_TC`, 1–16; tuning).
     pub conv_tile_channels: Option<u32>,
+    /// Workgroup size of the 1-D kernels, 128 or 256, at most the device's
+    /// (tests run the 128-invocation builds on any device with it).
+    pub workgroup: Option<u32>,
 }
 
 /// One decision of the plan and why it was taken (shown by `cvrecon devices`).
@@ -137,6 +140,17 @@ pub struct KernelPolicy {
     pub conv_tile_channels: Option<u32>,
     /// The subgroup size kernels are planned for.
     pub subgroup_size: u32,
+    /// Invocations per workgroup of the 1-D kernels (`shaders/wg.glsl`):
+    /// [`WORKGROUP_MAX`], or [`WORKGROUP_MIN`] where the device's workgroups
+    /// are smaller. The pipeline layer specializes every such shader with it,
+    /// so `Pipeline::workgroup_size` and every dispatch follow.
+    pub workgroup: u32,
+    /// Why that size.
+    pub workgroup_why: String,
+    /// fusion_tile.comp's subgroup build (its 8-lane tile is one subgroup:
+    /// broadcasts, ballots, subgroup min/max/add); off: the `NO_SUBGROUPS`
+    /// build, whose lanes exchange through shared memory.
+    pub fusion_subgroups: Choice,
     /// Most (estimated) FLOPs one dispatch may take: ops that scale with the
     /// data (sparse convs, the fusion tiles) split larger work into chunks
     /// of this size, so no single node approaches the submission budget.
@@ -151,6 +165,14 @@ pub struct KernelPolicy {
 pub const FAST_CONV_SUBGROUP: u32 = 8;
 /// Uniform buffers one fast-conv dispatch binds (its `WEIGHTS_UBO` build).
 pub const FAST_CONV_UBOS: u32 = 12;
+/// Workgroup size of the 1-D kernels where the device allows it (the size
+/// their shared arrays are declared for, `WG_MAX` in shaders/wg.glsl).
+pub const WORKGROUP_MAX: u32 = 256;
+/// Their size on devices with smaller workgroups: every Vulkan device
+/// offers 128 invocations (`WG_MIN` in shaders/wg.glsl).
+pub const WORKGROUP_MIN: u32 = 128;
+/// Lanes of one fusion tile (`local_size_x` of fusion_tile.comp).
+pub const FUSION_TILE_LANES: u32 = 8;
 
 impl KernelPolicy {
     /// Resolves the plan for `info` (already clamped by a profile, if any).
@@ -178,6 +200,13 @@ impl KernelPolicy {
         } else {
             Choice::on("GEMM weights as uniform-buffer blocks")
         };
+        let (mut workgroup, mut workgroup_why) = workgroup_size(info);
+        if let Some(w) = o.workgroup {
+            if (w == WORKGROUP_MIN || w == WORKGROUP_MAX) && w <= workgroup {
+                workgroup = w;
+                workgroup_why = "forced by the caller".into();
+            }
+        }
         KernelPolicy {
             submit,
             fast_conv,
@@ -188,6 +217,9 @@ impl KernelPolicy {
             conv_quads: !o.no_conv_quads,
             conv_tile_channels: o.conv_tile_channels.filter(|v| (1..=16).contains(v)),
             subgroup_size: info.subgroup_size,
+            workgroup,
+            workgroup_why,
+            fusion_subgroups: fusion_subgroups(info),
             dispatch_flops: 0.25 * submit.budget.as_secs_f64() * sustained_flops(info),
         }
     }
@@ -209,6 +241,40 @@ fn sustained_flops(info: &DeviceInfo) -> f64 {
         4e9
     } else {
         200e9
+    }
+}
+
+/// The 1-D kernels' workgroup size on `info`, and why.
+fn workgroup_size(info: &DeviceInfo) -> (u32, String) {
+    let inv = info.max_workgroup_invocations;
+    let x = info.max_workgroup_size[0];
+    if inv >= WORKGROUP_MAX && x >= WORKGROUP_MAX {
+        (WORKGROUP_MAX, "the device allows it".into())
+    } else {
+        (
+            WORKGROUP_MIN,
+            format!("maxComputeWorkGroupInvocations {inv}, maxComputeWorkGroupSize.x {x}"),
+        )
+    }
+}
+
+/// Whether fusion_tile.comp's 8 lanes can exchange through subgroup
+/// operations: they must sit in one subgroup that offers broadcasts,
+/// ballots and arithmetic. Otherwise its `NO_SUBGROUPS` build runs.
+fn fusion_subgroups(info: &DeviceInfo) -> Choice {
+    use ash::vk::SubgroupFeatureFlags as Ops;
+    let needed = Ops::BASIC | Ops::BALLOT | Ops::ARITHMETIC;
+    if !info.has_subgroup_ops(needed) {
+        Choice::off("compute subgroups lack basic + ballot + arithmetic operations: lanes exchange through shared memory")
+    } else if info.subgroup_size < FUSION_TILE_LANES {
+        Choice::off(format!(
+            "{}-lane subgroups are narrower than the {FUSION_TILE_LANES}-lane tile: lanes exchange through shared memory",
+            info.subgroup_size
+        ))
+    } else {
+        Choice::on(format!(
+            "the {FUSION_TILE_LANES}-lane tile is one subgroup: broadcasts, ballots, subgroup reductions"
+        ))
     }
 }
 

@@ -51,6 +51,8 @@ pub enum SpecType {
 #[derive(Clone, Debug)]
 pub struct Reflection {
     pub name: &'static str,
+    /// The literal `local_size`; for a kernel built on `shaders/wg.glsl`
+    /// its default, which a pipeline replaces with the specialized size.
     pub workgroup_size: [u32; 3],
     /// Storage and uniform buffers of descriptor set 0, sorted by binding.
     pub bindings: Vec<ReflectedBinding>,
