@@ -36,8 +36,9 @@
 //!      Tile t takes the seen voxels whose first row lies in
 //!      `[t·T, (t+1)·T)`, T = 8·RB − max_views, so it never exceeds 8·RB rows.
 //!
-//!   A tile workgroup is one subgroup of 8 lanes (the device must have
-//!   subgroups of ≥ 8 with basic, ballot and arithmetic operations). It packs
+//!   A tile workgroup is 8 lanes, one subgroup where the device has
+//!   subgroups of ≥ 8 with basic, ballot and arithmetic operations (else the
+//!   `NO_SUBGROUPS` build exchanges through shared memory). It packs
 //!   the *visible* (voxel, view) rows of whole voxels into up to 8·RB rows
 //!   held in registers: invisible views can attend only to themselves and get
 //!   pooling weight e^(−9000) = 0, so neither the output nor any visible row
@@ -760,12 +761,6 @@ impl Fusion {
         if !(slots == 8 || slots == 16) || (8 * slots as usize) <= max_views {
             return bad(format!(
                 "{slots} row slots per tile: need 8 or 16, and 8·slots > {max_views} keyframes"
-            ));
-        }
-        if ctx.info().subgroup_size < 8 {
-            return bad(format!(
-                "the fused kernel needs subgroups of at least 8 lanes; device has {}",
-                ctx.info().subgroup_size
             ));
         }
         let pk = pack(&wts);
