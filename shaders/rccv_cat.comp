@@ -12,27 +12,40 @@
 //
 // An invocation writes 4 consecutive pixels of a row: 4 gathered loads and,
 // where w % 4 == 0, one 64-bit store (llvmpipe runs every access as a
-// per-lane loop).
+// per-lane loop). -DNO_INT64 (devices without shaderInt64): the same
+// 8-byte accesses through uvec2 views.
 #include "common.glsl"
+#ifndef NO_INT64
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#define WORD64 uint64_t
+#else
+#define WORD64 uvec2
+#endif
 layout(local_size_x = 64) in;
 layout(std430, binding = 0) readonly buffer Cv { STORE_T cv[]; };
 layout(std430, binding = 1) writeonly buffer Cat { STORE_T cat[]; };
-layout(std430, binding = 2) writeonly buffer CatQ { uint64_t catq[]; };
-layout(std430, binding = 3) readonly buffer CvQ { uint64_t cvq[]; };
+layout(std430, binding = 2) writeonly buffer CatQ { WORD64 catq[]; };
+layout(std430, binding = 3) readonly buffer CvQ { WORD64 cvq[]; };
 // 1: the level is the CV's exact 2x upsampling (h = 2 cv_h, w = 2 cv_w, w % 8
 // == 0): an invocation reads one CV quad and writes the 2 x 8 level pixels
 // it covers (1 load and 4 stores instead of 16 gathered loads and 4 stores).
 layout(constant_id = 0) const uint UP2_SPEC = 0u;
 layout(push_constant) uniform Push { uint d; uint c; uint h; uint w; uint cv_h; uint cv_w; uint plane0; uint planes; } p;
 
-#ifdef STORAGE_F32
-#define LOADQ(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 1u])), uintBitsToFloat(unpackUint2x32(arr[((e) >> 1u) + 1u])))
-#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = packUint2x32(floatBitsToUint(v_.xy)); \
-    arr[((e) >> 1u) + 1u] = packUint2x32(floatBitsToUint(v_.zw)); }
+#ifdef NO_INT64
+#define TO2(w) (w)
+#define FROM2(u) (u)
 #else
-#define LOADQ(arr, e) vec4(unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).x), unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).y))
-#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = packUint2x32(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
+#define TO2(w) unpackUint2x32(w)
+#define FROM2(u) packUint2x32(u)
+#endif
+#ifdef STORAGE_F32
+#define LOADQ(arr, e) vec4(uintBitsToFloat(TO2(arr[(e) >> 1u])), uintBitsToFloat(TO2(arr[((e) >> 1u) + 1u])))
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = FROM2(floatBitsToUint(v_.xy)); \
+    arr[((e) >> 1u) + 1u] = FROM2(floatBitsToUint(v_.zw)); }
+#else
+#define LOADQ(arr, e) vec4(unpackHalf2x16(TO2(arr[(e) >> 2u]).x), unpackHalf2x16(TO2(arr[(e) >> 2u]).y))
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = FROM2(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
 #endif
 
 uint src_x(uint x, float sw) { return min(uint(floor(float(x) * sw)), p.cv_w - 1u); }

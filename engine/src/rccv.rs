@@ -400,7 +400,11 @@ impl RccvStage {
                 // A 2x level of a CV with whole quads: one CV quad per invocation.
                 let up2_quads = up2 && self.cv_w % 4 == 0;
                 let spec = [(0, SpecValue::U32(u32::from(up2_quads)))];
-                let cat_p = pipeline::<RccvPush>(ctx, &registry::RCCV_CAT, &CAT_ACCESS, &spec)?;
+                let cat_shader = match ctx.policy().int64 {
+                    true => &registry::RCCV_CAT,
+                    false => &registry::RCCV_CAT_NO64,
+                };
+                let cat_p = pipeline::<RccvPush>(ctx, cat_shader, &CAT_ACCESS, &spec)?;
                 let items = match up2_quads {
                     true => (cd - plane0) * self.cv_h * (self.cv_w / 4),
                     false => (cd - plane0) * l.h * l.w.div_ceil(4),

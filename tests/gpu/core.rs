@@ -553,13 +553,25 @@ fn plans_choose_kernels_that_fit_the_device() {
     assert_eq!(a.workgroup, 128, "{}", a.workgroup_why);
     assert!(!a.fusion_subgroups.on && !a.fast_conv.on && !a.winograd.on);
     let n = plan(dev, Some("no-subgroups"));
-    assert!(!n.fusion_subgroups.on && !n.fast_conv.on, "{}", n.fusion_subgroups.why);
+    assert!(
+        !n.fusion_subgroups.on && !n.fast_conv.on,
+        "{}",
+        n.fusion_subgroups.why
+    );
     assert_eq!(n.workgroup, plan(dev, None).workgroup);
     let mut four = dev.clone();
     four.subgroup_size = 4;
     let f = plan(&four, None);
-    assert!(!f.fusion_subgroups.on && !f.fast_conv.on, "{}", f.fusion_subgroups.why);
-    for (name, k) in [("android-baseline", &a), ("no-subgroups", &n), ("4 lanes", &f)] {
+    assert!(
+        !f.fusion_subgroups.on && !f.fast_conv.on,
+        "{}",
+        f.fusion_subgroups.why
+    );
+    for (name, k) in [
+        ("android-baseline", &a),
+        ("no-subgroups", &n),
+        ("4 lanes", &f),
+    ] {
         println!(
             "{name}: workgroup {} ({}); fusion lanes: {}",
             k.workgroup, k.workgroup_why, k.fusion_subgroups.why

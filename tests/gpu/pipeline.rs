@@ -517,9 +517,13 @@ const PROFILE_LOGIT_TOL: (f64, f64) = (2e-2, 2e-3);
 const PROFILE_FLIP_BAND: f64 = 2e-2;
 
 fn profile_parity(profile: &str) {
-    let (Some((want, t_default)), Some((got, t_profile))) =
-        (default_case_a_crop(), case_a_crop(Some(profile)))
-    else {
+    // The two runs in parallel (each its own context).
+    let (default, run) = std::thread::scope(|s| {
+        let h = s.spawn(|| case_a_crop(Some(profile)));
+        let d = default_case_a_crop();
+        (d, h.join().expect("the profile run panicked"))
+    });
+    let (Some((want, t_default)), Some((got, t_profile))) = (default, run) else {
         return;
     };
     println!("case-a crop: default {t_default:.1} s, {profile} {t_profile:.1} s");

@@ -100,6 +100,20 @@ fn twin(
     band_rows: Option<usize>,
 ) {
     let gpu = Gpu::with_storage(storage);
+    twin_on(gpu, what, model, storage, sizes, cv_size, tol, band_rows);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn twin_on(
+    gpu: Gpu,
+    what: &str,
+    model: &cvrecon_engine::model::HostModel,
+    storage: StorageMode,
+    sizes: [(usize, usize); 3],
+    cv_size: (usize, usize),
+    tol: (f64, f64),
+    band_rows: Option<usize>,
+) {
     let ctx = &gpu.ctx;
     let dt = storage.dtype();
     let (d, c) = (model.config().depth_planes, model.config().cv_channels);
@@ -202,6 +216,28 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
         sizes,
         (23, 31),
         (2e-2, 3e-3),
+        None,
+    );
+}
+
+/// Under android-baseline (no shaderInt64: rccv_cat's NO_INT64 build, direct
+/// convs, 128-invocation workgroups): a level resized with 4-pixel rows, one
+/// with a ragged row, and a fine level at exactly 2x the CV in whole quads.
+#[test]
+fn rccv_matches_cpu_twin_android_baseline() {
+    let Some(model) = case_a_model() else { return };
+    let storage = StorageMode::F32;
+    let gpu = Gpu::with_profile(storage, "android-baseline");
+    assert!(!gpu.ctx.policy().int64);
+    let sizes = [(13, 17), (28, 36), (48, 64)];
+    twin_on(
+        gpu,
+        "32x1 android-baseline",
+        model,
+        storage,
+        sizes,
+        (24, 32),
+        (1e-4, 1e-5),
         None,
     );
 }

@@ -56,7 +56,7 @@ pub use weights::{CvWeights, FEATURES, HIDDEN, MAX_CHANNELS, MLP_IN};
 
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, pipeline, registry};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Feature, Graph, ParamBuffer, Tensor};
+use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -281,7 +281,7 @@ impl CostVolume {
             Dispatch::Fixed([hw.div_ceil(PIXELS_PER_GROUP) as u32, 1, 1]),
         )?;
         // 64-bit shared accesses halve llvmpipe's per-lane load loops.
-        let shader = if ctx.info().has(Feature::ShaderInt64) {
+        let shader = if ctx.policy().int64 {
             &registry::CV_MLP
         } else {
             &registry::CV_MLP_NO64

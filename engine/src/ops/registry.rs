@@ -104,6 +104,7 @@ register! {
     VIEW_ENCODING => "../shaders/view_encoding.comp";
     FMA_PEAK => "../shaders/fma_peak.comp";
     RCCV_CAT => "../shaders/rccv_cat.comp";
+    RCCV_CAT_NO64 => "../shaders/rccv_cat.comp", define NO_INT64;
     RCCV_PACK => "../shaders/rccv_pack.comp";
     RCCV_WINO_RAY => "../shaders/rccv_wino_ray.comp";
     RCCV_WINO_CTX => "../shaders/rccv_wino_ctx.comp";

@@ -147,6 +147,10 @@ pub struct KernelPolicy {
     pub workgroup: u32,
     /// Why that size.
     pub workgroup_why: String,
+    /// 64-bit words in shaders (shaderInt64): cv_mlp.comp and rccv_cat.comp
+    /// access memory through them; without, their `NO_INT64` builds use
+    /// 32-bit pairs.
+    pub int64: bool,
     /// fusion_tile.comp's subgroup build (its 8-lane tile is one subgroup:
     /// broadcasts, ballots, subgroup min/max/add); off: the `NO_SUBGROUPS`
     /// build, whose lanes exchange through shared memory.
@@ -219,6 +223,7 @@ impl KernelPolicy {
             subgroup_size: info.subgroup_size,
             workgroup,
             workgroup_why,
+            int64: info.has(Feature::ShaderInt64),
             fusion_subgroups: fusion_subgroups(info),
             dispatch_flops: 0.25 * submit.budget.as_secs_f64() * sustained_flops(info),
         }
