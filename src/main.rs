@@ -166,6 +166,7 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "workgroup_why": k.workgroup_why,
         "fusion_lanes": if k.fusion_subgroups.on { "subgroup operations" } else { "shared memory (NO_SUBGROUPS build)" },
         "fusion_subgroups": choice(&k.fusion_subgroups),
+        "int64_words": k.int64,
         "broadcasts_64bit": k.fast_conv.on,
         "conv_quads": k.conv_quads,
         "storage": format!("{:?}", p.storage),
@@ -291,6 +292,14 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         k.workgroup,
         k.workgroup_why,
         on(&k.fusion_subgroups)
+    );
+    println!(
+        "          64-bit memory words in cv_mlp / rccv_cat: {}",
+        if k.int64 {
+            "yes"
+        } else {
+            "no (shaderInt64 absent: 32-bit pair builds)"
+        }
     );
     println!(
         "          sparse conv: implicit GEMM; dispatch chunks of {:.1} GFLOP; submissions of {} ms, fence timeout {} s; descriptors up to {}",
