@@ -509,12 +509,14 @@ fn default_case_a_crop() -> Option<&'static (cvrecon_engine::pipeline::Reconstru
 /// Profile runs against the default plan, both FP32: the kernels differ
 /// (generic instead of fast / Winograd convs, other workgroup sizes and
 /// reduction orders, the shared-memory fusion lanes), so logits agree to
-/// accumulation-order noise amplified through the network, bounded
-/// relative to the RMS of the default run's logits.
-const PROFILE_LOGIT_TOL: (f64, f64) = (2e-2, 2e-3);
+/// f32 accumulation-order noise, bounded relative to the RMS of the default
+/// run's logits: the dense conv's FP32 bound (`conv2d::TOLERANCE_F32`);
+/// measured 5.6e-6 / 7.7e-7 at worst on the case-a crop.
+const PROFILE_LOGIT_TOL: (f64, f64) = (1e-4, 1e-5);
 /// A voxel may keep its parent on one run and not the other only where the
-/// parent's logit is this close to the threshold 0 (relative to the RMS).
-const PROFILE_FLIP_BAND: f64 = 2e-2;
+/// parent's logit is this close to the threshold 0 (relative to the RMS):
+/// ten times the largest logit difference allowed.
+const PROFILE_FLIP_BAND: f64 = 1e-3;
 
 fn profile_parity(profile: &str) {
     // The two runs in parallel (each its own context).

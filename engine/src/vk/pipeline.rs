@@ -43,28 +43,30 @@ pub const WORKGROUP_SIZE_SPEC: u32 = 100;
 pub const WORKGROUP_CODE_SPEC: u32 = 101;
 
 /// `spec` plus the workgroup-size constants a shader built on
-/// `shaders/wg.glsl` declares, at `wg` unless `spec` sets them; the
-/// reflection's workgroup size becomes the specialized one.
+/// `shaders/wg.glsl` declares, both at the value `spec` gives either of
+/// them, else at `wg`; the reflection's workgroup size becomes that value.
 fn with_workgroup(spec: &[(u32, SpecValue)], r: &mut Reflection, wg: u32) -> Vec<(u32, SpecValue)> {
+    let ids = [WORKGROUP_SIZE_SPEC, WORKGROUP_CODE_SPEC];
+    let wg = spec
+        .iter()
+        .find(|(i, _)| ids.contains(i))
+        .map_or(wg, |(_, v)| v.bits());
     let mut out = spec.to_vec();
-    for id in [WORKGROUP_SIZE_SPEC, WORKGROUP_CODE_SPEC] {
-        let declared = r.spec_constants.iter().find(|(i, _)| *i == id);
-        if let Some((_, ty)) = declared {
-            if !out.iter().any(|(i, _)| *i == id) {
-                let v = match ty {
-                    SpecType::I32 => SpecValue::I32(wg as i32),
-                    _ => SpecValue::U32(wg),
-                };
-                out.push((id, v));
-            }
+    for id in ids {
+        let Some((_, ty)) = r.spec_constants.iter().find(|(i, _)| *i == id) else {
+            continue;
+        };
+        if id == WORKGROUP_SIZE_SPEC {
+            r.workgroup_size[0] = wg;
         }
-    }
-    if let Some((_, v)) = out.iter().find(|(i, _)| *i == WORKGROUP_SIZE_SPEC) {
-        if r.spec_constants
-            .iter()
-            .any(|(i, _)| *i == WORKGROUP_SIZE_SPEC)
-        {
-            r.workgroup_size[0] = v.bits();
+        if !out.iter().any(|(i, _)| *i == id) {
+            out.push((
+                id,
+                match ty {
+                    SpecType::I32 => SpecValue::I32(i32::try_from(wg).unwrap_or(i32::MAX)),
+                    _ => SpecValue::U32(wg),
+                },
+            ));
         }
     }
     out
