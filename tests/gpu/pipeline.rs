@@ -598,7 +598,10 @@ fn case_a_crop_android_baseline_matches_default() {
     profile_parity("android-baseline");
 }
 
+/// Its kernels are a subset of android-baseline's (which runs in the
+/// suite); run with `--ignored` (minutes on lavapipe).
 #[test]
+#[ignore]
 fn case_a_crop_no_subgroups_matches_default() {
     profile_parity("no-subgroups");
 }
