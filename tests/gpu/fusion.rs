@@ -375,6 +375,9 @@ struct FusedCase {
     profile: Option<&'static str>,
     /// The planning passes in workgroups of 128.
     workgroup_128: bool,
+    /// Keep the RCCV stores as blocks of this many views (`Tensor::views`,
+    /// with a binding limit of that many ctx views).
+    view_blocks: Option<usize>,
 }
 
 fn fused_vs_twin(fc: FusedCase) {
@@ -392,6 +395,7 @@ fn fused_vs_twin(fc: FusedCase) {
         chunked,
         profile,
         workgroup_128,
+        view_blocks,
     } = fc;
     let mut o = options(storage);
     if chunked {
@@ -400,6 +404,17 @@ fn fused_vs_twin(fc: FusedCase) {
     o.profile = profile.map(String::from);
     if workgroup_128 {
         o.kernels.workgroup = Some(128);
+    }
+    let dims = RccvDims {
+        h: 11,
+        w: 15,
+        depth: d,
+        cv_channels: c,
+    };
+    let elem = storage_dtype(storage).size() as u64;
+    let ctx_view = (d * dims.h * dims.w * c) as u64 * elem;
+    if let Some(b) = view_blocks {
+        o.binding_limit = Some(b as u64 * ctx_view);
     }
     let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
@@ -417,14 +432,21 @@ fn fused_vs_twin(fc: FusedCase) {
     let model = fixed
         .cloned()
         .unwrap_or_else(|| random_model(config(d, c, cha), 5));
-    let dims = RccvDims {
-        h: 11,
-        w: 15,
-        depth: d,
-        cv_channels: c,
-    };
     let s = random_scene(12, n, nv, dims);
-    let ds = upload(ctx, &s, coord_cols);
+    let mut ds = upload(ctx, &s, coord_cols);
+    if let Some(b) = view_blocks {
+        let st = storage_dtype(storage);
+        let per_block = Tensor::views_per_block(ctx, ctx_view);
+        assert_eq!(per_block, b);
+        let store = |name: &str, shape: &[usize], data: &[f32]| {
+            let t = Tensor::views(ctx, name, shape, st, per_block).unwrap();
+            t.write_f32(data).unwrap();
+            assert_eq!(t.blocks().map(|b| b.count), Some(nv.div_ceil(per_block)));
+            t
+        };
+        ds.ray = store("ray", &[nv, dims.h, dims.w, d], &ds.ray_host);
+        ds.ctx = store("ctx", &[nv, d, dims.h, dims.w, c], &ds.ctx_host);
+    }
     let f = fusion::Fusion::with_slots(ctx, &model, level, nv, slots).unwrap();
     let cha = f.channels();
     // UNet-input-like destination: rows of cha + 13, the fused slot at column 9.
@@ -533,6 +555,7 @@ fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
         chunked: false,
         profile: None,
         workgroup_128: false,
+        view_blocks: None,
     }
 }
 
@@ -593,6 +616,17 @@ fn fusion_fused_wide_no_subgroups_fp16() {
     });
 }
 
+/// RCCV stores in blocks of 2 views (5 views: 3 blocks), FP16 and FP32.
+#[test]
+fn fusion_fused_view_blocked_stores() {
+    for storage in [StorageMode::F16, StorageMode::F32] {
+        fused_vs_twin(FusedCase {
+            view_blocks: Some(2),
+            ..small(storage, 4)
+        });
+    }
+}
+
 /// The production tile (16 slots) with 20 views, cha = 80 and several
 /// voxels per tile, D=32, C=1.
 #[test]
@@ -615,6 +649,7 @@ fn wide() -> FusedCase {
         chunked: false,
         profile: None,
         workgroup_128: false,
+        view_blocks: None,
     }
 }
 
@@ -640,6 +675,7 @@ fn fusion_fused_case_a_weights() {
         chunked: false,
         profile: None,
         workgroup_128: false,
+        view_blocks: None,
     });
 }
 
