@@ -207,17 +207,26 @@ fn view_store_matches_twin() {
         );
     }
     // one view per block: 7 blocks > MAX_BLOCKS
-    let err = Tensor::views(ctx, "too_many", &full, DType::F16, 1).err().expect("budget");
+    let err = Tensor::views(ctx, "too_many", &full, DType::F16, 1)
+        .err()
+        .expect("budget");
     let text = err.to_string();
-    assert!(text.contains("too_many") && text.contains(&MAX_BLOCKS.to_string()), "{text}");
+    assert!(
+        text.contains("too_many") && text.contains(&MAX_BLOCKS.to_string()),
+        "{text}"
+    );
     // a view that no descriptor covers
-    let err = Tensor::views(ctx, "too_big", &[2, 4096], DType::F16, 1).err().expect("range");
+    let err = Tensor::views(ctx, "too_big", &[2, 4096], DType::F16, 1)
+        .err()
+        .expect("range");
     assert!(err.to_string().contains("too_big"), "{err}");
     // a source that is not one view
     let store = Tensor::views(ctx, "s", &full, DType::F16, 2).unwrap();
     let src = Tensor::activation(ctx, "wrong_src", &[per_view]).unwrap();
     let slot = ParamBuffer::new(ctx, "slot", 16).unwrap();
     let sb = cvrecon_engine::vk::Binding::range(slot.buffer(), 0, 4);
-    let err = view_store::record(&mut Graph::new("g"), ctx, "x", sb, &src, &store).err().expect("shape");
+    let err = view_store::record(&mut Graph::new("g"), ctx, "x", sb, &src, &store)
+        .err()
+        .expect("shape");
     assert!(err.to_string().contains("wrong_src"), "{err}");
 }

@@ -87,17 +87,11 @@ fn demo_scene_to_mesh_one_tile() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// case-a, teacher-forced (golden keyframes, sources and survivor sets), the
-/// first coarse tile: the engine's own matching features, cost volume, RCCV
-/// and fusion reproduce the golden fused samples at all three levels (the
-/// crop keeps a prefix of the golden voxel orders; UNet outputs near the
-/// crop border differ, so logits are compared by `cvrecon parity` on the full grid).
-#[test]
-fn case_a_teacher_forced_one_tile() {
-    use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
-    let (Some(shared), Some(golden), Some(model)) = (shared(), case_a_golden(), case_a_model())
-    else {
-        return;
+/// case-a's scene with the golden keyframe list and source tuples, or None
+/// without the shared fixtures.
+fn case_a_scene_and_lists() -> Option<(Scene, Vec<usize>, Vec<[usize; 7]>)> {
+    let (Some(shared), Some(golden)) = (shared(), case_a_golden()) else {
+        return None;
     };
     let scene = Scene::load(
         &shared.join("fixtures/case-a/scene.json"),
@@ -111,11 +105,29 @@ fn case_a_teacher_forced_one_tile() {
         .iter()
         .map(|v| *v as usize)
         .collect();
-    let src = golden.int("sources").unwrap().data;
-    let sources: Vec<[usize; 7]> = src
+    let sources: Vec<[usize; 7]> = golden
+        .int("sources")
+        .unwrap()
+        .data
         .chunks(7)
         .map(|c| std::array::from_fn(|i| c[i] as usize))
         .collect();
+    Some((scene, keyframes, sources))
+}
+
+/// case-a, teacher-forced (golden keyframes, sources and survivor sets), the
+/// first coarse tile: the engine's own matching features, cost volume, RCCV
+/// and fusion reproduce the golden fused samples at all three levels (the
+/// crop keeps a prefix of the golden voxel orders; UNet outputs near the
+/// crop border differ, so logits are compared by `cvrecon parity` on the full grid).
+#[test]
+fn case_a_teacher_forced_one_tile() {
+    use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
+    let (Some((scene, keyframes, sources)), Some(golden), Some(model)) =
+        (case_a_scene_and_lists(), case_a_golden(), case_a_model())
+    else {
+        return;
+    };
     let n = |name: &str| golden.int(name).unwrap().data[0] as usize;
     let survivors = [
         golden
@@ -457,29 +469,11 @@ fn model_geometry_drives_planes_and_level_grids() {
 /// free-running on a context under `profile`, or the default plan.
 fn case_a_crop(profile: Option<&str>) -> Option<(cvrecon_engine::pipeline::Reconstruction, f64)> {
     use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
-    let (Some(shared), Some(golden), Some(model)) = (shared(), case_a_golden(), case_a_model())
+    let (Some((scene, keyframes, sources)), Some(model)) =
+        (case_a_scene_and_lists(), case_a_model())
     else {
         return None;
     };
-    let scene = Scene::load(
-        &shared.join("fixtures/case-a/scene.json"),
-        &LoadOptions::default(),
-    )
-    .unwrap();
-    let keyframes: Vec<usize> = golden
-        .int("keyframes")
-        .unwrap()
-        .data
-        .iter()
-        .map(|v| *v as usize)
-        .collect();
-    let sources: Vec<[usize; 7]> = golden
-        .int("sources")
-        .unwrap()
-        .data
-        .chunks(7)
-        .map(|c| std::array::from_fn(|i| c[i] as usize))
-        .collect();
     let mut o = options(cvrecon_engine::vk::StorageMode::F32);
     o.profile = profile.map(String::from);
     let gpu = Gpu::with_options(&o);

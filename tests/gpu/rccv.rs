@@ -42,7 +42,10 @@ fn parity(storage: StorageMode, binding_limit: Option<u64>) {
             [None, None, Some(3)],
             "view blocks per level"
         );
-        assert_eq!(Level::ALL.map(|l| stage.ray(l).blocks().map(|b| b.count)), Level::ALL.map(blocks));
+        assert_eq!(
+            Level::ALL.map(|l| stage.ray(l).blocks().map(|b| b.count)),
+            Level::ALL.map(blocks)
+        );
     }
     let mut g = Graph::new("rccv");
     stage
