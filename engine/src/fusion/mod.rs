@@ -36,8 +36,9 @@
 //!      Tile t takes the seen voxels whose first row lies in
 //!      `[t·T, (t+1)·T)`, T = 8·RB − max_views, so it never exceeds 8·RB rows.
 //!
-//!   A tile workgroup is one subgroup of 8 lanes (the device must have
-//!   subgroups of ≥ 8 with basic, ballot and arithmetic operations). It packs
+//!   A tile workgroup is 8 lanes, one subgroup where the device has
+//!   subgroups of ≥ 8 with basic, ballot and arithmetic operations (else the
+//!   `NO_SUBGROUPS` build exchanges through shared memory). It packs
 //!   the *visible* (voxel, view) rows of whole voxels into up to 8·RB rows
 //!   held in registers: invisible views can attend only to themselves and get
 //!   pooling weight e^(−9000) = 0, so neither the output nor any visible row
@@ -787,12 +788,6 @@ impl Fusion {
                 "{slots} row slots per tile: need 8 or 16, and 8·slots > {max_views} keyframes"
             ));
         }
-        if ctx.info().subgroup_size < 8 {
-            return bad(format!(
-                "the fused kernel needs subgroups of at least 8 lanes; device has {}",
-                ctx.info().subgroup_size
-            ));
-        }
         let pk = pack(&wts);
         let storage = match ctx.storage() {
             crate::vk::StorageMode::F16 => DType::F16,
@@ -839,7 +834,7 @@ impl Fusion {
         // Create (and check) the pipeline now, not at the first record.
         let mut access = vec![Access::Read; 10];
         access.push(Access::Write);
-        f.pipeline(&registry::FUSION_TILE, &access)?;
+        f.pipeline(tile_builds(&f.ctx)[0], &access)?;
         Ok(f)
     }
 
@@ -1064,7 +1059,7 @@ impl Fusion {
             plan,
         )?;
         let (tile_shader, tile_bindings, tile_access) = expand_bindings(
-            [&registry::FUSION_TILE, &registry::FUSION_TILE_SEG],
+            tile_builds(&self.ctx),
             &[
                 Bind::One(&meta, Access::Read),
                 Bind::One(&list, Access::Read),
@@ -1115,5 +1110,16 @@ impl Fusion {
             g.dispatch(&label, &p, &tile_bindings, &push, d)?;
         }
         Ok(())
+    }
+}
+
+/// The builds of fusion_tile.comp for the device, `[plain, segmented]`:
+/// subgroup lane exchange, or shared memory where the policy says so
+/// ([`crate::vk::KernelPolicy::fusion_subgroups`]).
+fn tile_builds(ctx: &Context) -> [&'static crate::ops::registry::OpShader; 2] {
+    if ctx.policy().fusion_subgroups.on {
+        [&registry::FUSION_TILE, &registry::FUSION_TILE_SEG]
+    } else {
+        [&registry::FUSION_TILE_NS, &registry::FUSION_TILE_SEG_NS]
     }
 }

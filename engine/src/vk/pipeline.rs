@@ -36,6 +36,42 @@ impl SpecValue {
     }
 }
 
+/// Specialization constant that sizes the workgroup of the kernels built on
+/// `shaders/wg.glsl` (`local_size_x_id`).
+pub const WORKGROUP_SIZE_SPEC: u32 = 100;
+/// The same value for their code (`WG_SPEC`).
+pub const WORKGROUP_CODE_SPEC: u32 = 101;
+
+/// `spec` plus the workgroup-size constants a shader built on
+/// `shaders/wg.glsl` declares, both at the value `spec` gives either of
+/// them, else at `wg`; the reflection's workgroup size becomes that value.
+fn with_workgroup(spec: &[(u32, SpecValue)], r: &mut Reflection, wg: u32) -> Vec<(u32, SpecValue)> {
+    let ids = [WORKGROUP_SIZE_SPEC, WORKGROUP_CODE_SPEC];
+    let wg = spec
+        .iter()
+        .find(|(i, _)| ids.contains(i))
+        .map_or(wg, |(_, v)| v.bits());
+    let mut out = spec.to_vec();
+    for id in ids {
+        let Some((_, ty)) = r.spec_constants.iter().find(|(i, _)| *i == id) else {
+            continue;
+        };
+        if id == WORKGROUP_SIZE_SPEC {
+            r.workgroup_size[0] = wg;
+        }
+        if !out.iter().any(|(i, _)| *i == id) {
+            out.push((
+                id,
+                match ty {
+                    SpecType::I32 => SpecValue::I32(i32::try_from(wg).unwrap_or(i32::MAX)),
+                    _ => SpecValue::U32(wg),
+                },
+            ));
+        }
+    }
+    out
+}
+
 /// What the host side declares about a pipeline; checked against the
 /// shader's reflection at creation.
 #[derive(Clone, Debug)]
@@ -254,7 +290,7 @@ impl Context {
     }
 
     fn create_pipeline(&self, desc: &PipelineDesc<'_>) -> Result<Pipeline> {
-        let reflection = Reflection::of(&desc.shader)?;
+        let mut reflection = Reflection::of(&desc.shader)?;
         let label = if desc.spec.is_empty() {
             desc.shader.name.to_string()
         } else {
@@ -266,6 +302,7 @@ impl Context {
             format!("{}[{}]", desc.shader.name, s.join(","))
         };
         check_interface(desc, &reflection, &label)?;
+        let spec = with_workgroup(desc.spec, &mut reflection, self.policy().workgroup);
         check_limits(self.info(), &reflection, &label)?;
         let device = &self.device;
         let bindings: Vec<vk::DescriptorSetLayoutBinding> = reflection
@@ -314,8 +351,7 @@ impl Context {
                 }
             };
             self.name(module, &format!("{label}.module"));
-            let entries: Vec<vk::SpecializationMapEntry> = desc
-                .spec
+            let entries: Vec<vk::SpecializationMapEntry> = spec
                 .iter()
                 .enumerate()
                 .map(|(i, (id, _))| vk::SpecializationMapEntry {
@@ -324,7 +360,7 @@ impl Context {
                     size: 4,
                 })
                 .collect();
-            let data: Vec<u32> = desc.spec.iter().map(|(_, v)| v.bits()).collect();
+            let data: Vec<u32> = spec.iter().map(|(_, v)| v.bits()).collect();
             let spec_info = vk::SpecializationInfo::default()
                 .map_entries(&entries)
                 .data(bytemuck::cast_slice(&data));
@@ -332,7 +368,7 @@ impl Context {
                 .stage(vk::ShaderStageFlags::COMPUTE)
                 .module(module)
                 .name(c"main");
-            if !desc.spec.is_empty() {
+            if !spec.is_empty() {
                 stage = stage.specialization_info(&spec_info);
             }
             let info = [vk::ComputePipelineCreateInfo::default()
