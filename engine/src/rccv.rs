@@ -292,7 +292,10 @@ impl RccvStage {
             let ray = store("ray", &[views, h, w, d])?;
             let ctx_out = store("ctx", &[views, d, h, w, c])?;
             let scratch = match ray.blocks().is_some() || ctx_out.blocks().is_some() {
-                true => Some((act("ray.keyframe", &[h, w, d])?, act("ctx.keyframe", &[d, h, w, c])?)),
+                true => Some((
+                    act("ray.keyframe", &[h, w, d])?,
+                    act("ctx.keyframe", &[d, h, w, c])?,
+                )),
                 false => None,
             };
             levels.push(LevelStage {

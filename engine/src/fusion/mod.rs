@@ -431,7 +431,10 @@ fn check_rccv(ctx: &Context, r: &Rccv<'_>) -> Result<(RccvDims, usize)> {
 /// Views per block of a level's RCCV stores (`Tensor::views`): ray and ctx
 /// must agree, since the kernel addresses a view of both by one block index.
 fn views_per_block(r: &Rccv<'_>) -> Result<u32> {
-    let (a, b) = (view_store::views_per_block(r.ray), view_store::views_per_block(r.ctx));
+    let (a, b) = (
+        view_store::views_per_block(r.ray),
+        view_store::views_per_block(r.ctx),
+    );
     let blocked = r.ray.blocks().is_some() || r.ctx.blocks().is_some();
     if blocked && a != b {
         return Err(Error::tensor(
@@ -463,7 +466,10 @@ pub fn record_sample(
 ) -> Result<()> {
     let (cap, coord_stride) = check_voxels(voxels)?;
     let (dims, slots) = check_rccv(ctx, rccv)?;
-    if let Some(t) = [rccv.ray, rccv.ctx].into_iter().find(|t| t.blocks().is_some()) {
+    if let Some(t) = [rccv.ray, rccv.ctx]
+        .into_iter()
+        .find(|t| t.blocks().is_some())
+    {
         return Err(Error::tensor(
             t.name(),
             "the per-pair sampler takes RCCV stores of one block only (the fused kernel takes blocked ones)",
