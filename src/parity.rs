@@ -483,12 +483,14 @@ fn submissions_json(
                 "nodes": b.nodes.len(),
                 "gpu_ms": b.gpu_ns.map(|n| n / 1e6),
                 "wall_ms": b.wall_ns / 1e6,
+                "predicted_ms": b.predicted_ns.map(|n| n / 1e6),
             })
         })
         .collect();
     serde_json::json!({
         "mode": tag,
         "budget_ms": ctx.submit_policy().budget.as_secs_f64() * 1e3,
+        "fence_timeout_ms": ctx.submit_policy().fence_timeout.as_secs_f64() * 1e3,
         "batches": list,
     })
 }

@@ -72,11 +72,15 @@ fn parity(extra: &[&str], mode: &str) {
     assert_eq!(v["pass"].as_bool(), Some(true), "a parity row failed");
 }
 
-/// The level graph ran as several submissions, each within the device
-/// policy's budget. A batch of one node cannot be split further and is only
-/// reported; a batch of several is held to twice the budget (its nodes were
-/// predicted from measurements taken earlier in the same run, and the
-/// machine's speed drifts).
+/// The level graph ran as several submissions planned within the device
+/// policy's budget, and none came near the fence timeout (the crash of
+/// issue 20: one long submission killed the run).
+///
+/// Measured times are reported, not held to the budget: a batch's
+/// prediction comes from nodes measured earlier in the run, and on a shared
+/// machine the same work takes several times longer under load. What is
+/// asserted is the plan (every batch of several nodes was predicted within
+/// the budget) and the margin to the timeout (a tenth of it).
 fn check_submissions(v: &serde_json::Value) {
     let subs = v["level_submissions"]
         .as_array()
@@ -84,30 +88,33 @@ fn check_submissions(v: &serde_json::Value) {
     assert!(!subs.is_empty(), "no level submissions reported");
     for s in subs {
         let budget = s["budget_ms"].as_f64().expect("budget_ms");
+        let timeout = s["fence_timeout_ms"].as_f64().expect("fence_timeout_ms");
         let batches = s["batches"].as_array().expect("batches");
         let ms = |b: &serde_json::Value| b["gpu_ms"].as_f64().or(b["wall_ms"].as_f64());
         let longest = batches.iter().filter_map(ms).fold(0.0, f64::max);
-        let single = batches
+        let ratio = batches
             .iter()
-            .filter(|b| b["nodes"].as_u64() == Some(1))
-            .filter_map(ms)
+            .filter_map(|b| Some(ms(b)? / b["predicted_ms"].as_f64()?.max(1e-3)))
             .fold(0.0, f64::max);
         println!(
-            "levels [{}]: {} submissions, longest {longest:.0} ms, longest single node {single:.0} ms, budget {budget:.0} ms",
+            "levels [{}]: {} submissions, longest {longest:.0} ms, worst measured / predicted {ratio:.2}, budget {budget:.0} ms, fence timeout {timeout:.0} ms",
             s["mode"],
             batches.len()
         );
         assert!(batches.len() > 1, "the levels ran as one submission");
         for b in batches {
-            let t = ms(b).expect("batch time");
-            if b["nodes"].as_u64() != Some(1) {
-                assert!(
-                    t <= 2.0 * budget,
-                    "batch of {} nodes took {t:.0} ms, budget {budget:.0} ms",
-                    b["nodes"]
-                );
+            let n = b["nodes"].as_u64().expect("nodes");
+            match b["predicted_ms"].as_f64() {
+                Some(p) if n > 1 => assert!(p <= budget, "{n} nodes planned at {p:.0} ms"),
+                None if n > 1 => panic!("a batch of {n} nodes had no prediction"),
+                _ => {}
             }
         }
+        assert!(
+            longest <= timeout / 10.0,
+            "a submission took {longest:.0} ms, a tenth of the fence timeout is {:.0} ms",
+            timeout / 10.0
+        );
     }
 }
 

@@ -458,6 +458,10 @@ pub struct BatchStat {
     pub gpu_ns: Option<f64>,
     /// Host time from the submit to the fence.
     pub wall_ns: f64,
+    /// The GPU time the planner predicted for it from earlier measurements;
+    /// `None` for a node measured for the first time (it ran alone) and for
+    /// a one-batch graph.
+    pub predicted_ns: Option<f64>,
 }
 
 /// The batch in flight.
@@ -823,6 +827,10 @@ impl CompiledGraph {
                 true => n,
                 false => self.planner.next_end(start, budget_ns).clamp(start + 1, n),
             };
+            let predicted_ns = match self.one_batch {
+                true => None,
+                false => self.planner.predicted(start, end),
+            };
             let cmds = match self.one_batch {
                 true => &self.cmds[..],
                 false => &self.cmds[start..end],
@@ -853,6 +861,7 @@ impl CompiledGraph {
                 nodes: start..end,
                 gpu_ns,
                 wall_ns,
+                predicted_ns,
             });
             progress(end.min(self.labels.len()), self.labels.len());
             start = end;

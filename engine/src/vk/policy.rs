@@ -317,10 +317,9 @@ fn fast_conv_support(info: &DeviceInfo) -> std::result::Result<String, String> {
 /// Nodes fall into classes (the graph uses one per pipeline and label
 /// prefix, so the convs of one level share a class). A node's prediction is
 /// its own time in the last run that measured it, else the longest time
-/// measured in its class. A node of a class with no measurement yet is
-/// predicted at the longest time measured so far, and a batch takes at most
-/// one such node: on a first run every new kind of work is measured before
-/// more of it is put in one submission.
+/// measured in its class. A node with no prediction (the first of its class
+/// on a first run) runs alone: every batch of several nodes is fully
+/// predicted, and new kinds of work are measured before they are batched.
 #[derive(Clone, Debug)]
 pub(crate) struct BatchPlanner {
     /// Per node: its measured GPU time (ns), if any.
@@ -329,8 +328,6 @@ pub(crate) struct BatchPlanner {
     class: Vec<usize>,
     /// Per class: the longest measured node time (ns).
     class_ns: Vec<Option<f64>>,
-    /// Longest time measured for any node (ns).
-    max_ns: Option<f64>,
 }
 
 impl BatchPlanner {
@@ -341,23 +338,34 @@ impl BatchPlanner {
             node_ns: vec![None; class.len()],
             class,
             class_ns: vec![None; n_class],
-            max_ns: None,
         }
+    }
+
+    /// Node `i`'s predicted GPU time (ns), if it has one.
+    fn predict(&self, i: usize) -> Option<f64> {
+        self.node_ns[i].or(self.class_ns[self.class[i]])
+    }
+
+    /// The predicted GPU time (ns) of nodes `start..end`; `None` when a node
+    /// has no prediction.
+    pub(crate) fn predicted(&self, start: usize, end: usize) -> Option<f64> {
+        (start..end.min(self.node_ns.len())).map(|i| self.predict(i)).sum()
     }
 
     /// The end (exclusive) of the batch that starts at node `start`.
     pub(crate) fn next_end(&self, start: usize, budget_ns: f64) -> usize {
         let n = self.node_ns.len();
-        let mut sum = 0.0;
-        let mut new_class = false;
-        let mut end = start;
-        while end < n {
-            let known = self.node_ns[end].or(self.class_ns[self.class[end]]);
-            let p = known.or(self.max_ns).unwrap_or(0.0);
-            if end > start && ((known.is_none() && new_class) || sum + p > budget_ns) {
+        if start >= n {
+            return start;
+        }
+        let Some(mut sum) = self.predict(start) else {
+            return start + 1;
+        };
+        let mut end = start + 1;
+        while let Some(p) = (end < n).then(|| self.predict(end)).flatten() {
+            if sum + p > budget_ns {
                 break;
             }
-            new_class |= known.is_none();
             sum += p;
             end += 1;
         }
@@ -371,7 +379,6 @@ impl BatchPlanner {
             self.node_ns[i] = Some(t);
             let c = &mut self.class_ns[self.class[i]];
             *c = Some(c.map_or(t, |v| v.max(t)));
-            self.max_ns = Some(self.max_ns.map_or(t, |v| v.max(t)));
         }
     }
 }
@@ -431,16 +438,43 @@ mod tests {
 
     #[test]
     fn a_new_class_is_measured_before_more_of_it_is_batched() {
-        // 8 cheap nodes, then 8 heavy ones of a second class: the first heavy
-        // node shares a batch with no other unmeasured-class node, and its
-        // time then predicts the rest of its class.
+        // 8 cheap nodes, then 8 heavy ones of a second class: the first node
+        // of each class runs alone (it has no prediction), and its time then
+        // predicts the rest of its class.
         let truth: Vec<f64> = (0..16).map(|i| if i < 8 { 1.0 } else { 60.0 }).collect();
         let class: Vec<usize> = (0..16).map(|i| usize::from(i >= 8)).collect();
         let mut p = BatchPlanner::new(class);
         let b = plan(&mut p, &truth, 100.0);
         assert!(b.iter().all(|b| b.2 <= 100.0), "{b:?}");
-        // Node 8 joins the cheap batch before it; every later heavy node runs alone.
+        assert_eq!(b[0], (0, 1, 1.0), "{b:?}");
+        assert_eq!(b[1], (1, 8, 7.0), "{b:?}");
+        assert!(b.contains(&(8, 9, 60.0)), "{b:?}");
+        // Every later heavy node runs alone: two would pass the budget.
         assert_eq!(b.iter().filter(|b| b.0 >= 9).count(), 7, "{b:?}");
+    }
+
+    #[test]
+    fn a_batch_of_several_nodes_is_fully_predicted() {
+        // Classes 0..4 interleaved; on the first run every multi-node batch
+        // has a prediction, within the budget, and equal to its true time
+        // here (every class has one time).
+        let class: Vec<usize> = (0..30).map(|i| (i * 7) % 5).collect();
+        let truth: Vec<f64> = class.iter().map(|&c| 1.0 + 10.0 * c as f64).collect();
+        let mut p = BatchPlanner::new(class);
+        let mut s = 0;
+        while s < truth.len() {
+            let e = p.next_end(s, 50.0);
+            if e - s > 1 {
+                let pred = p.predicted(s, e);
+                assert!(pred.is_some_and(|v| v <= 50.0), "{s}..{e}: {pred:?}");
+                let t: f64 = truth[s..e].iter().sum();
+                assert!(pred.is_some_and(|v| (v - t).abs() < 1e-9), "{s}..{e}");
+            }
+            p.record(s, &truth[s..e]);
+            s = e;
+        }
+        assert!(p.predicted(0, 1).is_some_and(|v| (v - 1.0).abs() < 1e-9));
+        assert_eq!(BatchPlanner::new(vec![0, 1]).predicted(0, 2), None);
     }
 
     #[test]
