@@ -112,32 +112,41 @@ fn rccv_parity_view_blocked_fp16() {
     parity(StorageMode::F16, Some(1_300_000));
 }
 
-/// The stage against its CPU twin on one model, storage and set of level
-/// sizes, with the Winograd convs in bands of `band_rows` tile rows if given.
+/// Level sizes and the CV size of a twin run.
+type TwinSizes = ([(usize, usize); 3], (usize, usize));
+
+/// The stage's declared tolerance against its CPU twin (max-abs, mean-abs,
+/// relative to the twin's RMS), per storage.
+fn twin_tolerance(storage: StorageMode) -> (f64, f64) {
+    match storage {
+        StorageMode::F32 => (1e-4, 1e-5),
+        StorageMode::F16 => (2e-2, 3e-3),
+    }
+}
+
+/// The stage against its CPU twin on a default context of `storage`.
 fn twin(
     what: &str,
     model: &cvrecon_engine::model::HostModel,
     storage: StorageMode,
-    sizes: [(usize, usize); 3],
-    cv_size: (usize, usize),
-    tol: (f64, f64),
+    sizes: TwinSizes,
     band_rows: Option<usize>,
 ) {
-    let gpu = Gpu::with_storage(storage);
-    twin_on(gpu, what, model, storage, sizes, cv_size, tol, band_rows);
+    twin_on(Gpu::with_storage(storage), what, model, sizes, band_rows);
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The stage against its CPU twin on `gpu` (its storage mode) for one model
+/// and set of level sizes, with the Winograd convs in bands of `band_rows`
+/// tile rows if given.
 fn twin_on(
     gpu: Gpu,
     what: &str,
     model: &cvrecon_engine::model::HostModel,
-    storage: StorageMode,
-    sizes: [(usize, usize); 3],
-    cv_size: (usize, usize),
-    tol: (f64, f64),
+    (sizes, cv_size): TwinSizes,
     band_rows: Option<usize>,
 ) {
+    let storage = gpu.ctx.storage();
+    let tol = twin_tolerance(storage);
     let ctx = &gpu.ctx;
     let dt = storage.dtype();
     let (d, c) = (model.config().depth_planes, model.config().cv_channels);
@@ -212,36 +221,12 @@ fn rccv_matches_cpu_twin_on_odd_sizes() {
     let Some(model) = case_a_model() else { return };
     // A fine level that is not 2x the CV: every level reads resized planes.
     let sizes = [(13, 17), (27, 37), (50, 71)];
-    twin(
-        "32x1",
-        model,
-        StorageMode::F32,
-        sizes,
-        (23, 31),
-        (1e-4, 1e-5),
-        None,
-    );
+    twin("32x1", model, StorageMode::F32, (sizes, (23, 31)), None);
     // Fine at exactly 2x the CV: its contextual taps read the CV itself
     // (31 columns: scalar reads).
     let sizes = [(13, 17), (27, 37), (46, 62)];
-    twin(
-        "32x1",
-        model,
-        StorageMode::F32,
-        sizes,
-        (23, 31),
-        (1e-4, 1e-5),
-        None,
-    );
-    twin(
-        "32x1",
-        model,
-        StorageMode::F16,
-        sizes,
-        (23, 31),
-        (2e-2, 3e-3),
-        None,
-    );
+    twin("32x1", model, StorageMode::F32, (sizes, (23, 31)), None);
+    twin("32x1", model, StorageMode::F16, (sizes, (23, 31)), None);
 }
 
 /// Under android-baseline (no shaderInt64: rccv_cat's NO_INT64 build, direct
@@ -254,16 +239,7 @@ fn rccv_matches_cpu_twin_android_baseline() {
     let gpu = Gpu::with_profile(storage, "android-baseline");
     assert!(!gpu.ctx.policy().int64);
     let sizes = [(13, 17), (28, 36), (48, 64)];
-    twin_on(
-        gpu,
-        "32x1 android-baseline",
-        model,
-        storage,
-        sizes,
-        (24, 32),
-        (1e-4, 1e-5),
-        None,
-    );
+    twin_on(gpu, "32x1 android-baseline", model, (sizes, (24, 32)), None);
 }
 
 /// The seeded model with D = 16 and C cost-volume channels, f32 weights.
@@ -286,24 +262,8 @@ fn rccv_matches_cpu_twin_multichannel() {
     let model = seeded_16(3);
     // Coarse and medium resized, fine exactly 2x the CV (16 columns: quads).
     let sizes = [(10, 16), (19, 24), (24, 32)];
-    twin(
-        "16x3",
-        &model,
-        StorageMode::F32,
-        sizes,
-        (12, 16),
-        (1e-4, 1e-5),
-        None,
-    );
-    twin(
-        "16x3",
-        &model,
-        StorageMode::F16,
-        sizes,
-        (12, 16),
-        (2e-2, 3e-3),
-        None,
-    );
+    twin("16x3", &model, StorageMode::F32, (sizes, (12, 16)), None);
+    twin("16x3", &model, StorageMode::F16, (sizes, (12, 16)), None);
 }
 
 /// The released channel count C = 7 (D = 16, seeded weights): the
@@ -317,34 +277,15 @@ fn rccv_matches_cpu_twin_c7_banded() {
     let quads = ([(10, 16), (19, 24), (24, 32)], (12, 16));
     let scalar = ([(9, 13), (19, 22), (24, 30)], (12, 15));
     twin_f32_banded("16x7", &model, [quads, scalar]);
-    twin(
-        "16x7",
-        &model,
-        StorageMode::F16,
-        quads.0,
-        quads.1,
-        (2e-2, 3e-3),
-        Some(2),
-    );
+    twin("16x7", &model, StorageMode::F16, quads, Some(2));
 }
-
-/// Level sizes and the CV size of a twin run.
-type TwinSizes = ([(usize, usize); 3], (usize, usize));
 
 /// [`twin`] in FP32 on each set of sizes, in one band and in bands of 2
 /// tile rows.
 fn twin_f32_banded(what: &str, model: &cvrecon_engine::model::HostModel, runs: [TwinSizes; 2]) {
-    for (sizes, cv) in runs {
+    for sizes in runs {
         for band_rows in [None, Some(2)] {
-            twin(
-                what,
-                model,
-                StorageMode::F32,
-                sizes,
-                cv,
-                (1e-4, 1e-5),
-                band_rows,
-            );
+            twin(what, model, StorageMode::F32, sizes, band_rows);
         }
     }
 }
@@ -364,23 +305,7 @@ fn rccv_matches_cpu_twin_f6_fine() {
         assert_eq!(WinoTile::by_size(sizes[1].0, sizes[1].1), WinoTile::F4);
     }
     twin_f32_banded("16x7 F6", &model, [quads, scalar]);
-    twin(
-        "16x7 F6",
-        &model,
-        StorageMode::F16,
-        quads.0,
-        quads.1,
-        (2e-2, 3e-3),
-        None,
-    );
+    twin("16x7 F6", &model, StorageMode::F16, quads, None);
     let model = seeded_16(1);
-    twin(
-        "16x1 F6",
-        &model,
-        StorageMode::F32,
-        quads.0,
-        quads.1,
-        (1e-4, 1e-5),
-        Some(2),
-    );
+    twin("16x1 F6", &model, StorageMode::F32, quads, Some(2));
 }

@@ -377,6 +377,21 @@ pub struct Blocks {
     pub cols: usize,
 }
 
+impl Blocks {
+    /// `count` blocks of `width` columns taking `block_bytes` each, placed
+    /// 256 bytes aligned (the largest minStorageBufferOffsetAlignment Vulkan
+    /// allows), of a `[rows, cols]` matrix.
+    fn new(width: usize, count: usize, block_bytes: u64, rows: usize, cols: usize) -> Blocks {
+        Blocks {
+            width,
+            count,
+            stride_bytes: block_bytes.next_multiple_of(256),
+            rows,
+            cols,
+        }
+    }
+}
+
 /// A named, shaped, typed view of a device buffer.
 #[derive(Clone)]
 pub struct Tensor {
@@ -400,10 +415,7 @@ impl Tensor {
         dtype: DType,
         usage: BufferUsage,
     ) -> Result<Tensor> {
-        let numel = checked_numel(name, shape)?;
-        let bytes = (numel as u64)
-            .checked_mul(dtype.size() as u64)
-            .ok_or_else(|| Error::tensor(name, "size overflows"))?;
+        let bytes = checked_bytes(name, checked_numel(name, shape)?, 1, dtype)?;
         let max = ctx.info().max_storage_buffer_range as u64;
         if bytes > max {
             return Err(Error::tensor(
@@ -436,10 +448,7 @@ impl Tensor {
         let rows = rows.max(1);
         let elem = dtype.size() as u64;
         let limit = ctx.binding_limit();
-        let bytes = (rows as u64)
-            .checked_mul(cols as u64 * elem)
-            .ok_or_else(|| Error::tensor(name, "size overflows"))?;
-        if bytes <= limit {
+        if checked_bytes(name, rows, cols, dtype)? <= limit {
             return Self::new(ctx, name, &[rows, cols], dtype);
         }
         let per_col = rows as u64 * elem;
@@ -459,21 +468,28 @@ impl Tensor {
                 budget: Self::max_rows(ctx, cols, dtype) as u64,
             });
         }
-        let stride_bytes = (per_col * width as u64).next_multiple_of(256);
-        let buf = Buffer::new(ctx, name, stride_bytes * count as u64, BufferUsage::STORAGE)?;
+        let blocks = Blocks::new(width, count, per_col * width as u64, rows, cols);
+        Self::from_blocks(ctx, name, vec![rows, cols], dtype, blocks)
+    }
+
+    /// A zeroed blocked tensor: `blocks.count` blocks `blocks.stride_bytes`
+    /// apart in one buffer.
+    fn from_blocks(
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: Vec<usize>,
+        dtype: DType,
+        blocks: Blocks,
+    ) -> Result<Tensor> {
+        let bytes = blocks.stride_bytes * blocks.count as u64;
+        let buf = Buffer::new(ctx, name, bytes, BufferUsage::STORAGE)?;
         buf.fill_u32(0)?;
         Ok(Tensor {
             buf: Arc::new(buf),
-            shape: vec![rows, cols],
+            shape,
             dtype,
             name: name.to_string(),
-            blocks: Some(Blocks {
-                width,
-                count,
-                stride_bytes,
-                rows,
-                cols,
-            }),
+            blocks: Some(blocks),
         })
     }
 
@@ -527,22 +543,8 @@ impl Tensor {
                 budget: (MAX_BLOCKS * Self::views_per_block(ctx, view_bytes)) as u64,
             });
         }
-        let stride_bytes = block_bytes.next_multiple_of(256);
-        let buf = Buffer::new(ctx, name, stride_bytes * count as u64, BufferUsage::STORAGE)?;
-        buf.fill_u32(0)?;
-        Ok(Tensor {
-            buf: Arc::new(buf),
-            shape: shape.to_vec(),
-            dtype,
-            name: name.to_string(),
-            blocks: Some(Blocks {
-                width,
-                count,
-                stride_bytes,
-                rows: 1,
-                cols: numel,
-            }),
-        })
+        let blocks = Blocks::new(width, count, block_bytes, 1, numel);
+        Self::from_blocks(ctx, name, shape.to_vec(), dtype, blocks)
     }
 
     /// The most rows a [`Tensor::rows`] tensor of `cols` columns can have:
@@ -806,6 +808,15 @@ impl Tensor {
     pub fn is_float(&self) -> bool {
         self.dtype.is_float()
     }
+}
+
+/// The bytes of `rows × cols` elements of `dtype`, or a named error when
+/// the size overflows.
+fn checked_bytes(name: &str, rows: usize, cols: usize, dtype: DType) -> Result<u64> {
+    (rows as u64)
+        .checked_mul(cols as u64)
+        .and_then(|n| n.checked_mul(dtype.size() as u64))
+        .ok_or_else(|| Error::tensor(name, "size overflows"))
 }
 
 fn checked_numel(name: &str, shape: &[usize]) -> Result<usize> {

@@ -349,7 +349,9 @@ impl BatchPlanner {
     /// The predicted GPU time (ns) of nodes `start..end`; `None` when a node
     /// has no prediction.
     pub(crate) fn predicted(&self, start: usize, end: usize) -> Option<f64> {
-        (start..end.min(self.node_ns.len())).map(|i| self.predict(i)).sum()
+        (start..end.min(self.node_ns.len()))
+            .map(|i| self.predict(i))
+            .sum()
     }
 
     /// The end (exclusive) of the batch that starts at node `start`.
