@@ -253,6 +253,98 @@ impl ConvWeights {
     }
 }
 
+/// A conv's kernel map as the shader reads it.
+struct ConvMap<'a> {
+    /// Map mode of the shader: 0 table, 1 identity, 2 single.
+    mode: u32,
+    /// The map tensor (the weights as a stand-in for an identity map).
+    t: &'a Tensor,
+    kvol: usize,
+    /// Row stride the shader indexes the map with.
+    stride: usize,
+}
+
+impl<'a> ConvMap<'a> {
+    /// Checks `map` against weights `w` and `rows` output rows of conv
+    /// `name`, and resolves how the shader reads it.
+    fn resolve(
+        name: &str,
+        map: MapRef<'a>,
+        w: &'a ConvWeights,
+        rows: usize,
+    ) -> Result<ConvMap<'a>> {
+        let (mode, map_t, kvol) = match map {
+            MapRef::Table { map, kvol } => {
+                if map.numel() < rows * kvol {
+                    return Err(Error::tensor(
+                        map.name(),
+                        format!("needs ≥ {} entries", rows * kvol),
+                    ));
+                }
+                if map.blocks().is_some() && map.shape()[1] != kvol {
+                    return Err(Error::tensor(
+                        map.name(),
+                        format!("a column-blocked map must be [rows, {kvol}]"),
+                    ));
+                }
+                (0u32, map, kvol)
+            }
+            MapRef::Identity => (1, &w.w, 1),
+            MapRef::Single(map) => {
+                if map.numel() < rows * 2 {
+                    return Err(Error::tensor(
+                        map.name(),
+                        format!("needs ≥ {} entries", rows * 2),
+                    ));
+                }
+                (2, map, w.kvol)
+            }
+        };
+        if kvol != w.kvol {
+            return Err(Error::invalid(
+                name,
+                format!("map has {kvol} offsets, weights {}", w.kvol),
+            ));
+        }
+        if mode != 1 && map_t.dtype() != DType::U32 {
+            return Err(Error::tensor(map_t.name(), "kernel maps are u32"));
+        }
+        let map_stride = match (mode, map_t.blocks()) {
+            (0, Some(b)) => b.width,
+            (0, None) => kvol,
+            (_, Some(_)) => {
+                return Err(Error::tensor(
+                    map_t.name(),
+                    "only a k-offset table map may be column-blocked",
+                ))
+            }
+            _ => 1,
+        };
+        Ok(ConvMap {
+            mode,
+            t: map_t,
+            kvol,
+            stride: map_stride,
+        })
+    }
+}
+
+/// The specialised epilogue flags: the map mode in bits 8.., then ReLU,
+/// residual and bias.
+fn epilogue_flags(mode: u32, relu: bool, res: bool, bias: bool) -> u32 {
+    let mut flags = mode << 8;
+    if relu {
+        flags |= F_RELU;
+    }
+    if res {
+        flags |= F_RES;
+    }
+    if bias {
+        flags |= F_BIAS;
+    }
+    flags
+}
+
 /// Records one conv over rows `j < min(count[count_index], cap)`.
 #[allow(clippy::too_many_arguments)]
 pub fn record(
@@ -286,63 +378,8 @@ pub fn record(
     if let Some(res) = &res {
         res.check(&ctx, "residual", rows, w.cout, true)?;
     }
-    let (mode, map_t, kvol) = match map {
-        MapRef::Table { map, kvol } => {
-            if map.numel() < rows * kvol {
-                return Err(Error::tensor(
-                    map.name(),
-                    format!("needs ≥ {} entries", rows * kvol),
-                ));
-            }
-            if map.blocks().is_some() && map.shape()[1] != kvol {
-                return Err(Error::tensor(
-                    map.name(),
-                    format!("a column-blocked map must be [rows, {kvol}]"),
-                ));
-            }
-            (0u32, map, kvol)
-        }
-        MapRef::Identity => (1, &w.w, 1),
-        MapRef::Single(map) => {
-            if map.numel() < rows * 2 {
-                return Err(Error::tensor(
-                    map.name(),
-                    format!("needs ≥ {} entries", rows * 2),
-                ));
-            }
-            (2, map, w.kvol)
-        }
-    };
-    if kvol != w.kvol {
-        return Err(Error::invalid(
-            name,
-            format!("map has {kvol} offsets, weights {}", w.kvol),
-        ));
-    }
-    if mode != 1 && map_t.dtype() != DType::U32 {
-        return Err(Error::tensor(map_t.name(), "kernel maps are u32"));
-    }
-    let mut flags = mode << 8;
-    if relu {
-        flags |= F_RELU;
-    }
-    if res.is_some() {
-        flags |= F_RES;
-    }
-    if w.bias.is_some() {
-        flags |= F_BIAS;
-    }
-    let map_stride = match (mode, map_t.blocks()) {
-        (0, Some(b)) => b.width,
-        (0, None) => kvol,
-        (_, Some(_)) => {
-            return Err(Error::tensor(
-                map_t.name(),
-                "only a k-offset table map may be column-blocked",
-            ))
-        }
-        _ => 1,
-    };
+    let m = ConvMap::resolve(name, map, w, rows)?;
+    let flags = epilogue_flags(m.mode, relu, res.is_some(), w.bias.is_some());
     let tile = tile.clamp(1, MAX_TILE);
     // Four output channels per vec4; two vec4s per invocation when they fit.
     let tn4: u32 = if w.cout % 8 == 0 { 2 } else { 1 };
@@ -358,7 +395,7 @@ pub fn record(
         builds,
         &[
             Bind::One(count, Access::Read),
-            Bind::Blocks(map_t, Access::Read),
+            Bind::Blocks(m.t, Access::Read),
             Bind::Blocks(x.t, Access::Read),
             Bind::One(&w.w, Access::Read),
             Bind::One(bias, Access::Read),
@@ -381,7 +418,7 @@ pub fn record(
     let z = w.cout as u32 / (4 * tn4);
     // Row chunks bound each dispatch's work (the policy's dispatch budget,
     // counted in multiply-adds of every offset).
-    let per_row = 2.0 * (kvol * w.cin * w.cout) as f64;
+    let per_row = 2.0 * (m.kvol * w.cin * w.cout) as f64;
     let chunk = ctx.policy().rows_per_dispatch(per_row, lanes * tile);
     let ds = r.chunked_z(count, count_index, cap, lanes * tile, chunk, z)?;
     let label = r.label(name);
@@ -393,7 +430,7 @@ pub fn record(
     };
     let push = ConvPush {
         count_index,
-        kvol: kvol as u32,
+        kvol: m.kvol as u32,
         cin: w.cin as u32,
         cout: w.cout as u32,
         x_stride: x.phys_stride() as u32,
@@ -402,7 +439,7 @@ pub fn record(
         out_col: out.col as u32,
         res_stride: res_stride as u32,
         res_col: res_col as u32,
-        map_stride: map_stride as u32,
+        map_stride: m.stride as u32,
         row0: 0,
         row_end: 0,
     };
