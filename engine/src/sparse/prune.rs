@@ -88,6 +88,16 @@ pub enum Survivors<'a> {
     Mask(&'a Tensor),
 }
 
+/// Logical row widths of the tensors one [`Pruner::record`] reads and writes.
+struct RowWidths {
+    /// Of the source features.
+    features: usize,
+    /// Of the source logits.
+    logits: usize,
+    /// Of the destination features.
+    dest: usize,
+}
+
 /// Pruning + upsampling scratch for one level transition.
 pub struct Pruner {
     ctx: Arc<Context>,
@@ -138,14 +148,41 @@ impl Pruner {
         survivors: Survivors<'_>,
         dst: &UpsampleDest<'_>,
     ) -> Result<()> {
-        let ctx = &self.ctx;
-        let (ci, co) = (self.cap_in as u32, self.cap_out as u32);
+        let widths = self.check_operands(label, src, dst)?;
+        let (mask, use_mask) = self.survivor_mask(survivors)?;
+        let mut r = Recorder::new(g, &self.ctx, &self.args, label);
+        let r = &mut r;
+        r.fill("status.clear", &self.status, 0)?;
+        r.clamp(
+            "count",
+            src.n_voxels,
+            0,
+            &self.counts,
+            0,
+            1,
+            self.cap_in as u32,
+            &self.status,
+            ST_IN,
+        )?;
+        self.record_flags(r, src.logits, widths.logits, mask, use_mask)?;
+        self.record_rank(r, dst.n_voxels)?;
+        self.record_upsample(r, src, dst, &widths)
+    }
+
+    /// Checks the source and destination tensors against the capacities;
+    /// returns their logical row widths.
+    fn check_operands(
+        &self,
+        label: &str,
+        src: &PruneSource<'_>,
+        dst: &UpsampleDest<'_>,
+    ) -> Result<RowWidths> {
         check_coords(src.coords, self.cap_in)?;
         check_coords(dst.coords, self.cap_out)?;
         check_count(src.n_voxels)?;
         check_count(dst.n_voxels)?;
         for t in [src.features, src.logits, dst.features] {
-            check_storage(ctx, t)?;
+            check_storage(&self.ctx, t)?;
         }
         let fs = src.features.shape().get(1).copied().unwrap_or(1);
         let ls = src.logits.shape().get(1).copied().unwrap_or(1);
@@ -172,8 +209,18 @@ impl Pruner {
                 ),
             ));
         }
-        let (mask, use_mask) = match survivors {
-            Survivors::Logits => (&self.rank, 0),
+        Ok(RowWidths {
+            features: fs,
+            logits: ls,
+            dest: os,
+        })
+    }
+
+    /// The flags shader's mask binding and its `use_mask` push value (for
+    /// [`Survivors::Logits`] the binding is a stand-in that is never read).
+    fn survivor_mask<'a>(&'a self, survivors: Survivors<'a>) -> Result<(&'a Tensor, u32)> {
+        match survivors {
+            Survivors::Logits => Ok((&self.rank, 0)),
             Survivors::Mask(m) => {
                 if m.dtype() != DType::U32 || m.numel() < self.cap_in {
                     return Err(Error::tensor(
@@ -181,24 +228,23 @@ impl Pruner {
                         format!("a survivor mask is u32 [≥ {}]", self.cap_in),
                     ));
                 }
-                (m, 1)
+                Ok((m, 1))
             }
-        };
-        let mut r = Recorder::new(g, ctx, &self.args, label);
-        let r = &mut r;
-        r.fill("status.clear", &self.status, 0)?;
-        r.clamp(
-            "count",
-            src.n_voxels,
-            0,
-            &self.counts,
-            0,
-            1,
-            ci,
-            &self.status,
-            ST_IN,
-        )?;
-        let fp = pipeline::<FlagsPush>(ctx, &registry::SPARSE_PRUNE_FLAGS, &FLAGS_ACCESS, &[])?;
+        }
+    }
+
+    /// Records the survivor flags of the clamped input rows.
+    fn record_flags(
+        &self,
+        r: &mut Recorder<'_>,
+        logits: &Tensor,
+        l_stride: usize,
+        mask: &Tensor,
+        use_mask: u32,
+    ) -> Result<()> {
+        let ci = self.cap_in as u32;
+        let fp =
+            pipeline::<FlagsPush>(&self.ctx, &registry::SPARSE_PRUNE_FLAGS, &FLAGS_ACCESS, &[])?;
         let d = r.indirect(&self.counts, 0, ci, 1, 1, fp.workgroup_size()[0])?;
         let l = r.label("flags");
         r.g.dispatch(
@@ -206,18 +252,25 @@ impl Pruner {
             &fp,
             &[
                 (&self.counts).into(),
-                src.logits.into(),
+                logits.into(),
                 mask.into(),
                 (&self.flags).into(),
             ],
             &FlagsPush {
                 count_index: 0,
-                l_stride: ls as u32,
+                l_stride: l_stride as u32,
                 l_col: 0,
                 use_mask,
             },
             d,
         )?;
+        Ok(())
+    }
+
+    /// Records the survivor ranks (prefix sum of the flags), the clamped
+    /// survivor count and the next level's clamped child count `8·S`.
+    fn record_rank(&self, r: &mut Recorder<'_>, child_count: &Tensor) -> Result<()> {
+        let ci = self.cap_in as u32;
         scan::record(
             r,
             "rank",
@@ -248,13 +301,23 @@ impl Pruner {
             "children",
             &self.totals,
             0,
-            dst.n_voxels,
+            child_count,
             0,
             8,
-            co,
+            self.cap_out as u32,
             &self.status,
             ST_OUT,
-        )?;
+        )
+    }
+
+    /// Records the 8-child upsampling of the survivors into `dst`.
+    fn record_upsample(
+        &self,
+        r: &mut Recorder<'_>,
+        src: &PruneSource<'_>,
+        dst: &UpsampleDest<'_>,
+        widths: &RowWidths,
+    ) -> Result<()> {
         let (shader, bindings, access) = expand_bindings(
             [&registry::SPARSE_UPSAMPLE, &registry::SPARSE_UPSAMPLE_SEG],
             &[
@@ -269,8 +332,15 @@ impl Pruner {
             ],
         );
         let phys = |t: &Tensor, logical: usize| t.blocks().map_or(logical, |b| b.width) as u32;
-        let up = pipeline::<UpsamplePush>(ctx, shader, &access, &[])?;
-        let d = r.indirect(&self.counts, 0, ci, 1, 8, up.workgroup_size()[0])?;
+        let up = pipeline::<UpsamplePush>(&self.ctx, shader, &access, &[])?;
+        let d = r.indirect(
+            &self.counts,
+            0,
+            self.cap_in as u32,
+            1,
+            8,
+            up.workgroup_size()[0],
+        )?;
         let l = r.label("upsample");
         r.g.dispatch(
             &l,
@@ -278,13 +348,13 @@ impl Pruner {
             &bindings,
             &UpsamplePush {
                 count_index: 0,
-                cap_out: co,
+                cap_out: self.cap_out as u32,
                 channels: self.channels as u32,
-                f_stride: phys(src.features, fs),
+                f_stride: phys(src.features, widths.features),
                 f_col: 0,
-                l_stride: ls as u32,
+                l_stride: widths.logits as u32,
                 l_col: 0,
-                o_stride: phys(dst.features, os),
+                o_stride: phys(dst.features, widths.dest),
                 o_fcol: dst.feature_col as u32,
                 o_lcol: dst.logit_col as u32,
             },
