@@ -51,6 +51,13 @@ struct Scratch {
     width: usize,
 }
 
+/// The stem's input: the input rows at their width and the stem conv that
+/// reads them.
+struct StemInput<'a> {
+    x: Slice<'a>,
+    conv: &'static str,
+}
+
 /// The UNet of one level on the device (weights, maps and scratch sized by
 /// a [`SparseBudget`]). Record it once into a graph and resubmit.
 pub struct SparseUnet {
@@ -107,71 +114,7 @@ impl SparseUnet {
         let cs = widths(cfg.base(level));
         let lv = level.name();
         let caps = budget.max_voxels;
-        let mut convs = HashMap::new();
-        let p = format!("cnns3d.{lv}");
-        let mut add = |name: String, kvol: usize, a: usize, b: usize| -> Result<()> {
-            let w = ConvWeights::upload(ctx, model, &format!("{p}.{name}"), kvol, a, b, true)?;
-            convs.insert(name, w);
-            Ok(())
-        };
-        add("stem.0".into(), 27, cin, cs[0])?;
-        // The stem again for inputs padded to a multiple of 4 columns (zero
-        // weight rows for the pad), so it takes the vec4 path instead of
-        // reading 137 or 73 channels one at a time (17 % / 13 % of the
-        // medium / fine UNet time on sparse-a in the scalar path).
-        let stem_padded = if cin % 4 != 0 {
-            let name = format!("{p}.stem.0");
-            let w = model.get(
-                &format!("{name}.kernel"),
-                &crate::model::sparse_shape(27, cin, cs[0]),
-            )?;
-            let b = model.get(&format!("{name}.bias"), &[cs[0]])?;
-            let cp = padded_width(cin);
-            let mut wp = vec![0f32; 27 * cp * cs[0]];
-            for k in 0..27 {
-                let src = &w.data[k * cin * cs[0]..(k + 1) * cin * cs[0]];
-                wp[k * cp * cs[0]..k * cp * cs[0] + cin * cs[0]].copy_from_slice(src);
-            }
-            let w = ConvWeights::from_host(
-                ctx,
-                &format!("{name}.padded"),
-                &wp,
-                Some(&b.data),
-                27,
-                cp,
-                cs[0],
-            )?;
-            Some(w)
-        } else {
-            None
-        };
-        let block = |add: &mut dyn FnMut(String, usize, usize, usize) -> Result<()>,
-                     name: &str,
-                     a: usize,
-                     b: usize|
-         -> Result<()> {
-            add(format!("{name}.net.0"), 27, a, b)?;
-            add(format!("{name}.net.3"), 27, b, b)?;
-            if a != b {
-                add(format!("{name}.downsample.0"), 1, a, b)?;
-            }
-            Ok(())
-        };
-        add("stage1.0.net.0".into(), 8, cs[0], cs[0])?;
-        block(&mut add, "stage1.1", cs[0], cs[1])?;
-        block(&mut add, "stage1.2", cs[1], cs[1])?;
-        add("stage2.0.net.0".into(), 8, cs[1], cs[1])?;
-        block(&mut add, "stage2.1", cs[1], cs[2])?;
-        block(&mut add, "stage2.2", cs[2], cs[2])?;
-        add("up1.0.net.0".into(), 8, cs[2], cs[3])?;
-        block(&mut add, "up1.1.0", cs[3] + cs[1], cs[3])?;
-        block(&mut add, "up1.1.1", cs[3], cs[3])?;
-        add("up2.0.net.0".into(), 8, cs[3], cs[4])?;
-        block(&mut add, "up2.1.0", cs[4] + cs[0], cs[4])?;
-        block(&mut add, "up2.1.1", cs[4], cs[4])?;
-        if let Some(w) = stem_padded {
-            convs.insert("stem.0.padded".to_string(), w);
-        }
+        let convs = upload_convs(ctx, model, level, cin, cs)?;
         let logit_w = crate::weights::upload(
             ctx,
             model,
@@ -300,8 +243,35 @@ impl SparseUnet {
         output: &Tensor,
         logits: &Tensor,
     ) -> Result<()> {
+        let stem = self.check_operands(coords, n_voxels, input, output, logits)?;
+        let mut r = Recorder::new(g, &self.ctx, &self.args, self.level.name());
+        let r = &mut r;
+        self.record_ts1_maps(r, coords, n_voxels)?;
+        let x0 = self.record_stem(r, stem)?;
+        let x1 = self.record_stage1(r, coords, x0)?;
+        let x2 = self.record_stage2(r, x1)?;
+        let y3 = self.record_up1(r, x2)?;
+        let out = self.record_up2(r, y3, output)?;
+        self.record_logit(r, out, logits)
+    }
+
+    /// The voxel capacities at tensor strides 1, 2, 4 as shader counts.
+    fn caps(&self) -> [u32; 3] {
+        self.budget.max_voxels.map(|c| c as u32)
+    }
+
+    /// Checks the operands of [`SparseUnet::record`]; returns how the stem
+    /// reads `input`.
+    fn check_operands<'a>(
+        &self,
+        coords: &Tensor,
+        n_voxels: &Tensor,
+        input: &'a Tensor,
+        output: &Tensor,
+        logits: &Tensor,
+    ) -> Result<StemInput<'a>> {
         let ctx = &self.ctx;
-        let caps = self.budget.max_voxels.map(|c| c as u32);
+        let caps = self.caps();
         let cs = self.cs;
         check_coords(coords, caps[0] as usize)?;
         check_count(n_voxels)?;
@@ -316,8 +286,25 @@ impl SparseUnet {
         )?;
         check_rows(ctx, output, caps[0] as usize, cs[4])?;
         check_rows(ctx, logits, caps[0] as usize, 1)?;
-        let mut r = Recorder::new(g, ctx, &self.args, self.level.name());
-        let r = &mut r;
+        Ok(StemInput {
+            x: Slice {
+                t: input,
+                stride: in_width,
+                col: 0,
+            },
+            conv: if padded { "stem.0.padded" } else { "stem.0" },
+        })
+    }
+
+    /// Records the ts-1 maps: the clamped voxel count, the hash table of
+    /// `coords` and its k3 map (after clearing the status words).
+    fn record_ts1_maps(
+        &self,
+        r: &mut Recorder<'_>,
+        coords: &Tensor,
+        n_voxels: &Tensor,
+    ) -> Result<()> {
+        let caps = self.caps();
         let counts = &self.counts;
         r.fill("map.status.clear", &self.status, 0)?;
         r.clamp(
@@ -346,70 +333,83 @@ impl SparseUnet {
                 duplicate: ST_DUPLICATE,
             },
         )?;
+        self.record_k3(r, 0, coords)
+    }
+
+    /// Records the k3 map at stride index `s` of `coords` (the voxels at
+    /// that stride).
+    fn record_k3(&self, r: &mut Recorder<'_>, s: usize, coords: &Tensor) -> Result<()> {
         kmap::record_kmap3(
             r,
-            "map.ts1.k3",
+            &format!("map.ts{}.k3", STRIDES[s]),
             coords,
-            counts,
-            0,
-            caps[0],
-            1,
-            &self.tables[0],
-            &self.nbr[0],
-        )?;
+            &self.counts,
+            s as u32,
+            self.caps()[s],
+            STRIDES[s],
+            &self.tables[s],
+            &self.nbr[s],
+        )
+    }
 
-        // stem → x0 in cat0[:, cs4..]
+    /// Records the stride step from index `s` to `s + 1`: the downsampled
+    /// voxels of `coords` (those at `s`), their count, hash table, k2 map and
+    /// parents, then their k3 map.
+    fn record_down(&self, r: &mut Recorder<'_>, s: usize, coords: &Tensor) -> Result<()> {
+        let caps = self.caps();
+        let next = [&self.coords2, &self.coords4][s];
+        let si = s as u32;
+        self.down[s].record(
+            r,
+            &format!("map.ts{}to{}", STRIDES[s], STRIDES[s + 1]),
+            coords,
+            &self.counts,
+            si,
+            caps[s],
+            &DownOutput {
+                coords: next,
+                count: &self.counts,
+                count_index: si + 1,
+                cap: caps[s + 1],
+                table: &self.tables[s + 1],
+                dmap: &self.dmap[s],
+                parent: &self.parent[s],
+                totals: &self.totals,
+                total_index: si,
+                status: &self.status,
+                st_count: ST_COUNT + si + 1,
+                st_overflow: ST_OVERFLOW + si + 1,
+            },
+        )?;
+        self.record_k3(r, s + 1, next)
+    }
+
+    /// Records the stem: x0 in cat0[:, cs4..].
+    fn record_stem(&self, r: &mut Recorder<'_>, stem: StemInput<'_>) -> Result<Slice<'_>> {
+        let cs = self.cs;
         let x0 = Slice {
             t: &self.cat0,
             stride: cs[4] + cs[0],
             col: cs[4],
         };
-        let k3 = |s: usize| MapRef::Table {
-            map: &self.nbr[s],
+        let k3 = MapRef::Table {
+            map: &self.nbr[0],
             kvol: 27,
         };
-        let x_in = Slice {
-            t: input,
-            stride: in_width,
-            col: 0,
-        };
-        let stem = if padded { "stem.0.padded" } else { "stem.0" };
-        self.conv(r, stem, 0, k3(0), x_in, None, true, x0)?;
+        self.conv(r, stem.conv, 0, k3, stem.x, None, true, x0)?;
+        Ok(x0)
+    }
 
-        // ts 1 → 2
-        self.down[0].record(
-            r,
-            "map.ts1to2",
-            coords,
-            counts,
-            0,
-            caps[0],
-            &DownOutput {
-                coords: &self.coords2,
-                count: counts,
-                count_index: 1,
-                cap: caps[1],
-                table: &self.tables[1],
-                dmap: &self.dmap[0],
-                parent: &self.parent[0],
-                totals: &self.totals,
-                total_index: 0,
-                status: &self.status,
-                st_count: ST_COUNT + 1,
-                st_overflow: ST_OVERFLOW + 1,
-            },
-        )?;
-        kmap::record_kmap3(
-            r,
-            "map.ts2.k3",
-            &self.coords2,
-            counts,
-            1,
-            caps[1],
-            2,
-            &self.tables[1],
-            &self.nbr[1],
-        )?;
+    /// Records stage 1 (ts 1 → 2: the maps, a k2 s2 conv and two blocks)
+    /// from `x0`: x1 in cat1[:, cs3..].
+    fn record_stage1(
+        &self,
+        r: &mut Recorder<'_>,
+        coords: &Tensor,
+        x0: Slice<'_>,
+    ) -> Result<Slice<'_>> {
+        let cs = self.cs;
+        self.record_down(r, 0, coords)?;
         let s2 = &self.scratch[1];
         let a2 =
             s2.a.as_ref()
@@ -440,41 +440,14 @@ impl SparseUnet {
             col: cs[3],
         };
         self.block(r, "stage1.2", 1, ra2, cs[1], cs[1], x1)?;
+        Ok(x1)
+    }
 
-        // ts 2 → 4
-        self.down[1].record(
-            r,
-            "map.ts2to4",
-            &self.coords2,
-            counts,
-            1,
-            caps[1],
-            &DownOutput {
-                coords: &self.coords4,
-                count: counts,
-                count_index: 2,
-                cap: caps[2],
-                table: &self.tables[2],
-                dmap: &self.dmap[1],
-                parent: &self.parent[1],
-                totals: &self.totals,
-                total_index: 1,
-                status: &self.status,
-                st_count: ST_COUNT + 2,
-                st_overflow: ST_OVERFLOW + 2,
-            },
-        )?;
-        kmap::record_kmap3(
-            r,
-            "map.ts4.k3",
-            &self.coords4,
-            counts,
-            2,
-            caps[2],
-            4,
-            &self.tables[2],
-            &self.nbr[2],
-        )?;
+    /// Records stage 2 (ts 2 → 4: the maps, a k2 s2 conv and two blocks)
+    /// from `x1`: x2 in the ts-4 scratch.
+    fn record_stage2(&self, r: &mut Recorder<'_>, x1: Slice<'_>) -> Result<Slice<'_>> {
+        let cs = self.cs;
+        self.record_down(r, 1, &self.coords2)?;
         let s4 = &self.scratch[2];
         let a4 =
             s4.a.as_ref()
@@ -501,8 +474,14 @@ impl SparseUnet {
             .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
         self.block(r, "stage2.1", 2, a4, cs[1], cs[2], ra4)?;
         self.block(r, "stage2.2", 2, ra4, cs[2], cs[2], rb4)?;
+        Ok(rb4)
+    }
 
-        // up1: transposed ts 4 → 2 into cat1[:, ..cs3], then two blocks
+    /// Records up1 from `x2`: transposed ts 4 → 2 into cat1[:, ..cs3], then
+    /// two blocks into the ts-2 scratch.
+    fn record_up1(&self, r: &mut Recorder<'_>, x2: Slice<'_>) -> Result<Slice<'_>> {
+        let cs = self.cs;
+        let s2 = &self.scratch[1];
         let y3 = Slice {
             t: &self.cat1,
             stride: cs[3] + cs[1],
@@ -513,7 +492,7 @@ impl SparseUnet {
             "up1.0.net.0",
             1,
             MapRef::Single(&self.parent[1]),
-            rb4,
+            x2,
             None,
             true,
             y3,
@@ -539,8 +518,18 @@ impl SparseUnet {
             .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
         self.block(r, "up1.1.0", 1, cat1, cs[3] + cs[1], cs[3], ra2)?;
         self.block(r, "up1.1.1", 1, ra2, cs[3], cs[3], rb2)?;
+        Ok(rb2)
+    }
 
-        // up2: transposed ts 2 → 1 into cat0[:, ..cs4], then two blocks
+    /// Records up2 from the up1 output `y`: transposed ts 2 → 1 into
+    /// cat0[:, ..cs4], then two blocks, the last into `output`.
+    fn record_up2<'a>(
+        &'a self,
+        r: &mut Recorder<'_>,
+        y: Slice<'_>,
+        output: &'a Tensor,
+    ) -> Result<Slice<'a>> {
+        let cs = self.cs;
         let y4 = Slice {
             t: &self.cat0,
             stride: cs[4] + cs[0],
@@ -551,7 +540,7 @@ impl SparseUnet {
             "up2.0.net.0",
             0,
             MapRef::Single(&self.parent[0]),
-            rb2,
+            y,
             None,
             true,
             y4,
@@ -569,24 +558,27 @@ impl SparseUnet {
             col: 0,
         };
         self.block(r, "up2.1.1", 0, ra1, cs[4], cs[4], out)?;
+        Ok(out)
+    }
 
+    /// Records the output layer: `logits` from the UNet output `out`.
+    fn record_logit(&self, r: &mut Recorder<'_>, out: Slice<'_>, logits: &Tensor) -> Result<()> {
         let lstride = logits.shape().get(1).copied().unwrap_or(1);
         conv::record_logit(
             r,
             "logit",
-            counts,
+            &self.counts,
             0,
-            caps[0],
+            self.caps()[0],
             out,
-            cs[4],
+            self.cs[4],
             &self.logit_w,
             Slice {
                 t: logits,
                 stride: lstride,
                 col: 0,
             },
-        )?;
-        Ok(())
+        )
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -739,6 +731,99 @@ impl SparseUnet {
     }
 }
 
+/// Uploads every conv of `cnns3d.<level>` by its module path, plus
+/// `stem.0.padded` when cin % 4 ≠ 0 (the keys of `SparseUnet::convs`).
+fn upload_convs(
+    ctx: &Arc<Context>,
+    model: &HostModel,
+    level: Level,
+    cin: usize,
+    cs: [usize; 5],
+) -> Result<HashMap<String, ConvWeights>> {
+    let mut convs = HashMap::new();
+    let p = format!("cnns3d.{}", level.name());
+    let mut add = |name: String, kvol: usize, a: usize, b: usize| -> Result<()> {
+        let w = ConvWeights::upload(ctx, model, &format!("{p}.{name}"), kvol, a, b, true)?;
+        convs.insert(name, w);
+        Ok(())
+    };
+    add("stem.0".into(), 27, cin, cs[0])?;
+    // The stem again for inputs padded to a multiple of 4 columns (zero
+    // weight rows for the pad), so it takes the vec4 path instead of
+    // reading 137 or 73 channels one at a time (17 % / 13 % of the
+    // medium / fine UNet time on sparse-a in the scalar path).
+    let stem_padded = if cin % 4 != 0 {
+        Some(upload_padded_stem(
+            ctx,
+            model,
+            &format!("{p}.stem.0"),
+            cin,
+            cs[0],
+        )?)
+    } else {
+        None
+    };
+    let block = |add: &mut dyn FnMut(String, usize, usize, usize) -> Result<()>,
+                 name: &str,
+                 a: usize,
+                 b: usize|
+     -> Result<()> {
+        add(format!("{name}.net.0"), 27, a, b)?;
+        add(format!("{name}.net.3"), 27, b, b)?;
+        if a != b {
+            add(format!("{name}.downsample.0"), 1, a, b)?;
+        }
+        Ok(())
+    };
+    add("stage1.0.net.0".into(), 8, cs[0], cs[0])?;
+    block(&mut add, "stage1.1", cs[0], cs[1])?;
+    block(&mut add, "stage1.2", cs[1], cs[1])?;
+    add("stage2.0.net.0".into(), 8, cs[1], cs[1])?;
+    block(&mut add, "stage2.1", cs[1], cs[2])?;
+    block(&mut add, "stage2.2", cs[2], cs[2])?;
+    add("up1.0.net.0".into(), 8, cs[2], cs[3])?;
+    block(&mut add, "up1.1.0", cs[3] + cs[1], cs[3])?;
+    block(&mut add, "up1.1.1", cs[3], cs[3])?;
+    add("up2.0.net.0".into(), 8, cs[3], cs[4])?;
+    block(&mut add, "up2.1.0", cs[4] + cs[0], cs[4])?;
+    block(&mut add, "up2.1.1", cs[4], cs[4])?;
+    if let Some(w) = stem_padded {
+        convs.insert("stem.0.padded".to_string(), w);
+    }
+    Ok(convs)
+}
+
+/// Uploads the stem `name` (k3, `cin` → `cout`) as `<name>.padded`: its
+/// weight rows padded with zeros to [`padded_width`]`(cin)` per offset.
+fn upload_padded_stem(
+    ctx: &Arc<Context>,
+    model: &HostModel,
+    name: &str,
+    cin: usize,
+    cout: usize,
+) -> Result<ConvWeights> {
+    let w = model.get(
+        &format!("{name}.kernel"),
+        &crate::model::sparse_shape(27, cin, cout),
+    )?;
+    let b = model.get(&format!("{name}.bias"), &[cout])?;
+    let cp = padded_width(cin);
+    let mut wp = vec![0f32; 27 * cp * cout];
+    for k in 0..27 {
+        let src = &w.data[k * cin * cout..(k + 1) * cin * cout];
+        wp[k * cp * cout..k * cp * cout + cin * cout].copy_from_slice(src);
+    }
+    ConvWeights::from_host(
+        ctx,
+        &format!("{name}.padded"),
+        &wp,
+        Some(&b.data),
+        27,
+        cp,
+        cout,
+    )
+}
+
 /// Output of the CPU twin.
 pub struct Reference {
     /// `[n, 3b]`.
@@ -747,6 +832,158 @@ pub struct Reference {
     pub logits: Vec<f32>,
     /// Voxels at tensor strides 1, 2, 4.
     pub counts: [usize; 3],
+}
+
+/// The weights of one level's CPU twin and its storage rounding.
+struct Twin<'a> {
+    model: &'a HostModel,
+    lv: &'a str,
+    round: Option<fn(f32) -> f32>,
+}
+
+/// One conv of the CPU twin: `kvol` offsets of `map` over `x`, `cin` →
+/// `cout` channels, an optional residual and ReLU.
+struct TwinConv<'a> {
+    map: HostMap<'a>,
+    x: HostSlice<'a>,
+    kvol: usize,
+    cin: usize,
+    cout: usize,
+    res: Option<HostSlice<'a>>,
+    relu: bool,
+}
+
+impl Twin<'_> {
+    /// `v` with every value rounded by `round` (if any).
+    fn rnd(&self, mut v: Vec<f32>) -> Vec<f32> {
+        if let Some(f) = self.round {
+            v.iter_mut().for_each(|x| *x = f(*x));
+        }
+        v
+    }
+
+    /// The kernel (rounded) and bias of conv `cnns3d.<level>.<name>`.
+    fn weights(
+        &self,
+        name: &str,
+        kvol: usize,
+        cin: usize,
+        cout: usize,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let p = format!("cnns3d.{}.{name}", self.lv);
+        let w = self.model.get(
+            &format!("{p}.kernel"),
+            &crate::model::sparse_shape(kvol, cin, cout),
+        )?;
+        let bias = self.model.get(&format!("{p}.bias"), &[cout])?;
+        let w = self.rnd(w.data.clone());
+        Ok((w, bias.data.clone()))
+    }
+
+    /// Conv `name` for `n_out` output rows, output rounded.
+    fn conv(&self, name: &str, n_out: usize, c: TwinConv<'_>) -> Result<Vec<f32>> {
+        let (w, bias) = self.weights(name, c.kvol, c.cin, c.cout)?;
+        Ok(self.rnd(conv::reference(
+            n_out,
+            c.map,
+            c.x,
+            &w,
+            c.kvol,
+            c.cin,
+            c.cout,
+            Some(&bias),
+            c.res,
+            c.relu,
+        )))
+    }
+
+    /// ResBlock(a → b) `name` over the k3 map `nbr` of `n_out` rows (see
+    /// [`SparseUnet`]'s blocks).
+    fn block(
+        &self,
+        name: &str,
+        n_out: usize,
+        nbr: &[u32],
+        x: &[f32],
+        a: usize,
+        b: usize,
+    ) -> Result<Vec<f32>> {
+        let k3 = HostMap::Table { map: nbr, kvol: 27 };
+        let xs = HostSlice::whole(x, a);
+        let h = self.conv(
+            &format!("{name}.net.0"),
+            n_out,
+            TwinConv {
+                map: k3,
+                x: xs,
+                kvol: 27,
+                cin: a,
+                cout: b,
+                res: None,
+                relu: true,
+            },
+        )?;
+        let ds;
+        let shortcut = if a != b {
+            ds = self.conv(
+                &format!("{name}.downsample.0"),
+                n_out,
+                TwinConv {
+                    map: HostMap::Identity,
+                    x: xs,
+                    kvol: 1,
+                    cin: a,
+                    cout: b,
+                    res: None,
+                    relu: false,
+                },
+            )?;
+            HostSlice::whole(&ds, b)
+        } else {
+            xs
+        };
+        self.conv(
+            &format!("{name}.net.3"),
+            n_out,
+            TwinConv {
+                map: k3,
+                x: HostSlice::whole(&h, b),
+                kvol: 27,
+                cin: b,
+                cout: b,
+                res: Some(shortcut),
+                relu: true,
+            },
+        )
+    }
+
+    /// The output layer over `n` rows of `features` (`[n, channels]`),
+    /// weights and logits rounded.
+    fn logits(&self, features: &[f32], n: usize, channels: usize) -> Result<Vec<f32>> {
+        let lw = self.rnd(
+            self.model
+                .get(&format!("output_layers.{}.kernel", self.lv), &[channels, 1])?
+                .data
+                .clone(),
+        );
+        Ok(self.rnd(conv::reference_logit(
+            HostSlice::whole(features, channels),
+            n,
+            channels,
+            &lw,
+        )))
+    }
+}
+
+/// Rows of `a` (`ca` wide) followed by rows of `b` (`cb` wide): the column
+/// concat of `rows` rows (`torchsparse.cat`).
+fn cat(a: &[f32], ca: usize, b: &[f32], cb: usize, rows: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(rows * (ca + cb));
+    for r in 0..rows {
+        v.extend_from_slice(&a[r * ca..(r + 1) * ca]);
+        v.extend_from_slice(&b[r * cb..(r + 1) * cb]);
+    }
+    v
 }
 
 /// CPU twin of [`SparseUnet`] (f32, torchsparse 1.4 CPU semantics). With
@@ -761,7 +998,6 @@ pub fn reference(
     let cfg = model.config();
     let cin = cfg.unet_in_channels(level);
     let cs = widths(cfg.base(level));
-    let lv = level.name();
     let n = coords.len();
     if input.len() != n * cin {
         return Err(Error::invalid(
@@ -769,195 +1005,104 @@ pub fn reference(
             format!("input has {} values, expected {n}·{cin}", input.len()),
         ));
     }
-    let rnd = |mut v: Vec<f32>| {
-        if let Some(f) = round {
-            v.iter_mut().for_each(|x| *x = f(*x));
-        }
-        v
+    let t = Twin {
+        model,
+        lv: level.name(),
+        round,
     };
-    let wt = |name: &str, kvol: usize, a: usize, b: usize| -> Result<(Vec<f32>, Vec<f32>)> {
-        let p = format!("cnns3d.{lv}.{name}");
-        let w = model.get(
-            &format!("{p}.kernel"),
-            &crate::model::sparse_shape(kvol, a, b),
-        )?;
-        let bias = model.get(&format!("{p}.bias"), &[b])?;
-        let w = rnd(w.data.clone());
-        Ok((w, bias.data.clone()))
-    };
-    let conv = |name: &str,
-                n_out: usize,
-                map: HostMap<'_>,
-                x: HostSlice<'_>,
-                kvol: usize,
-                a: usize,
-                b: usize,
-                res: Option<HostSlice<'_>>,
-                relu: bool|
-     -> Result<Vec<f32>> {
-        let (w, bias) = wt(name, kvol, a, b)?;
-        Ok(rnd(conv::reference(
-            n_out,
-            map,
-            x,
-            &w,
-            kvol,
-            a,
-            b,
-            Some(&bias),
-            res,
-            relu,
-        )))
-    };
-    let block = |name: &str,
-                 n_out: usize,
-                 nbr: &[u32],
-                 x: &[f32],
-                 a: usize,
-                 b: usize|
-     -> Result<Vec<f32>> {
-        let k3 = HostMap::Table { map: nbr, kvol: 27 };
-        let xs = HostSlice::whole(x, a);
-        let h = conv(
-            &format!("{name}.net.0"),
-            n_out,
-            k3,
-            xs,
-            27,
-            a,
-            b,
-            None,
-            true,
-        )?;
-        let ds;
-        let shortcut = if a != b {
-            ds = conv(
-                &format!("{name}.downsample.0"),
-                n_out,
-                HostMap::Identity,
-                xs,
-                1,
-                a,
-                b,
-                None,
-                false,
-            )?;
-            HostSlice::whole(&ds, b)
-        } else {
-            xs
-        };
-        conv(
-            &format!("{name}.net.3"),
-            n_out,
-            k3,
-            HostSlice::whole(&h, b),
-            27,
-            b,
-            b,
-            Some(shortcut),
-            true,
-        )
-    };
-    let cat = |a: &[f32], ca: usize, b: &[f32], cb: usize, rows: usize| -> Vec<f32> {
-        let mut v = Vec::with_capacity(rows * (ca + cb));
-        for r in 0..rows {
-            v.extend_from_slice(&a[r * ca..(r + 1) * ca]);
-            v.extend_from_slice(&b[r * cb..(r + 1) * cb]);
-        }
-        v
-    };
-    let input = rnd(input.to_vec());
+    let input = t.rnd(input.to_vec());
     let nbr1 = kmap::reference_kmap3(coords, 1);
-    let x0 = conv(
+    let x0 = t.conv(
         "stem.0",
         n,
-        HostMap::Table {
-            map: &nbr1,
+        TwinConv {
+            map: HostMap::Table {
+                map: &nbr1,
+                kvol: 27,
+            },
+            x: HostSlice::whole(&input, cin),
             kvol: 27,
+            cin,
+            cout: cs[0],
+            res: None,
+            relu: true,
         },
-        HostSlice::whole(&input, cin),
-        27,
-        cin,
-        cs[0],
-        None,
-        true,
     )?;
     let d1 = kmap::reference_down(coords, 1);
     let n2 = d1.coords.len();
     let nbr2 = kmap::reference_kmap3(&d1.coords, 2);
-    let a2 = conv(
+    let a2 = t.conv(
         "stage1.0.net.0",
         n2,
-        HostMap::Table {
-            map: &d1.dmap,
+        TwinConv {
+            map: HostMap::Table {
+                map: &d1.dmap,
+                kvol: 8,
+            },
+            x: HostSlice::whole(&x0, cs[0]),
             kvol: 8,
+            cin: cs[0],
+            cout: cs[0],
+            res: None,
+            relu: true,
         },
-        HostSlice::whole(&x0, cs[0]),
-        8,
-        cs[0],
-        cs[0],
-        None,
-        true,
     )?;
-    let b11 = block("stage1.1", n2, &nbr2, &a2, cs[0], cs[1])?;
-    let x1 = block("stage1.2", n2, &nbr2, &b11, cs[1], cs[1])?;
+    let b11 = t.block("stage1.1", n2, &nbr2, &a2, cs[0], cs[1])?;
+    let x1 = t.block("stage1.2", n2, &nbr2, &b11, cs[1], cs[1])?;
     let d2 = kmap::reference_down(&d1.coords, 2);
     let n4 = d2.coords.len();
     let nbr4 = kmap::reference_kmap3(&d2.coords, 4);
-    let a4 = conv(
+    let a4 = t.conv(
         "stage2.0.net.0",
         n4,
-        HostMap::Table {
-            map: &d2.dmap,
+        TwinConv {
+            map: HostMap::Table {
+                map: &d2.dmap,
+                kvol: 8,
+            },
+            x: HostSlice::whole(&x1, cs[1]),
             kvol: 8,
+            cin: cs[1],
+            cout: cs[1],
+            res: None,
+            relu: true,
         },
-        HostSlice::whole(&x1, cs[1]),
-        8,
-        cs[1],
-        cs[1],
-        None,
-        true,
     )?;
-    let b21 = block("stage2.1", n4, &nbr4, &a4, cs[1], cs[2])?;
-    let x2 = block("stage2.2", n4, &nbr4, &b21, cs[2], cs[2])?;
-    let y3 = conv(
+    let b21 = t.block("stage2.1", n4, &nbr4, &a4, cs[1], cs[2])?;
+    let x2 = t.block("stage2.2", n4, &nbr4, &b21, cs[2], cs[2])?;
+    let y3 = t.conv(
         "up1.0.net.0",
         n2,
-        HostMap::Single(&d2.parent),
-        HostSlice::whole(&x2, cs[2]),
-        8,
-        cs[2],
-        cs[3],
-        None,
-        true,
+        TwinConv {
+            map: HostMap::Single(&d2.parent),
+            x: HostSlice::whole(&x2, cs[2]),
+            kvol: 8,
+            cin: cs[2],
+            cout: cs[3],
+            res: None,
+            relu: true,
+        },
     )?;
     let c1 = cat(&y3, cs[3], &x1, cs[1], n2);
-    let u10 = block("up1.1.0", n2, &nbr2, &c1, cs[3] + cs[1], cs[3])?;
-    let u11 = block("up1.1.1", n2, &nbr2, &u10, cs[3], cs[3])?;
-    let y4 = conv(
+    let u10 = t.block("up1.1.0", n2, &nbr2, &c1, cs[3] + cs[1], cs[3])?;
+    let u11 = t.block("up1.1.1", n2, &nbr2, &u10, cs[3], cs[3])?;
+    let y4 = t.conv(
         "up2.0.net.0",
         n,
-        HostMap::Single(&d1.parent),
-        HostSlice::whole(&u11, cs[3]),
-        8,
-        cs[3],
-        cs[4],
-        None,
-        true,
+        TwinConv {
+            map: HostMap::Single(&d1.parent),
+            x: HostSlice::whole(&u11, cs[3]),
+            kvol: 8,
+            cin: cs[3],
+            cout: cs[4],
+            res: None,
+            relu: true,
+        },
     )?;
     let c0 = cat(&y4, cs[4], &x0, cs[0], n);
-    let u20 = block("up2.1.0", n, &nbr1, &c0, cs[4] + cs[0], cs[4])?;
-    let features = block("up2.1.1", n, &nbr1, &u20, cs[4], cs[4])?;
-    let lw = rnd(model
-        .get(&format!("output_layers.{lv}.kernel"), &[cs[4], 1])?
-        .data
-        .clone());
-    let logits = rnd(conv::reference_logit(
-        HostSlice::whole(&features, cs[4]),
-        n,
-        cs[4],
-        &lw,
-    ));
+    let u20 = t.block("up2.1.0", n, &nbr1, &c0, cs[4] + cs[0], cs[4])?;
+    let features = t.block("up2.1.1", n, &nbr1, &u20, cs[4], cs[4])?;
+    let logits = t.logits(&features, n, cs[4])?;
     Ok(Reference {
         features,
         logits,
