@@ -907,6 +907,24 @@ impl Fusion {
         rccv: &Rccv<'_>,
         out: &UnetSlot<'_>,
     ) -> Result<()> {
+        let job = self.check_record(label, voxels, views, rccv, out)?;
+        let bufs = self.plan_buffers(&job)?;
+        let plan = self.record_count(g, &job, &bufs)?;
+        self.record_scan(g, &job, &bufs)?;
+        self.record_place(g, &job, &bufs, plan)?;
+        self.record_tiles(g, &job, &bufs)
+    }
+
+    /// Checks the inputs of [`Fusion::record`] against the model and each
+    /// other; returns them with their sizes.
+    fn check_record<'a>(
+        &self,
+        label: &'a str,
+        voxels: &'a Voxels<'a>,
+        views: &'a ViewParams,
+        rccv: &'a Rccv<'a>,
+        out: &'a UnetSlot<'a>,
+    ) -> Result<Job<'a>> {
         let ctx = &self.ctx;
         let (cap, coord_stride) = check_voxels(voxels)?;
         let (dims, slots) = check_rccv(ctx, rccv)?;
@@ -929,7 +947,24 @@ impl Fusion {
                 ),
             ));
         }
-        check_storage(ctx, out.dst)?;
+        let dst_stride = self.check_slot(out, cap)?;
+        Ok(Job {
+            label,
+            voxels,
+            views,
+            rccv,
+            out,
+            cap,
+            coord_stride,
+            dims,
+            dst_stride,
+        })
+    }
+
+    /// Checks that the UNet input slot holds `cap` rows of the fused
+    /// features; returns the row stride the kernels address it by.
+    fn check_slot(&self, out: &UnetSlot<'_>, cap: u32) -> Result<u32> {
+        check_storage(&self.ctx, out.dst)?;
         let stride = out.row_stride as usize;
         // A column-blocked input is addressed by block width (shaders/seg.glsl).
         let dst_stride = match out.dst.blocks() {
@@ -957,6 +992,12 @@ impl Fusion {
                 ),
             ));
         }
+        Ok(dst_stride)
+    }
+
+    /// Creates the planning buffers of one recording and sizes its tiles.
+    fn plan_buffers(&self, job: &Job<'_>) -> Result<PlanBuffers> {
+        let (ctx, label, cap) = (&self.ctx, job.label, job.cap);
         let nb = cap.div_ceil(PLAN_BLOCK).max(1);
         let u32t = |name: &str, n: usize| {
             Tensor::new(ctx, &format!("{label}.{name}"), &[n.max(1)], DType::U32)
@@ -968,7 +1009,7 @@ impl Fusion {
         let list = u32t("list", cap as usize)?;
         let starts = u32t("starts", cap as usize + 1)?;
         let plan_args = indirect::args_buffer(ctx, &format!("{label}.plan_args"))?;
-        let max_views = views.max_views() as u32;
+        let max_views = job.views.max_views() as u32;
         let tile_rows = 8 * self.slots - max_views;
         let (chunk_tiles, chunks) = self.tile_chunks(cap, tile_rows);
         let tile_args = Arc::new(crate::vk::Buffer::new(
@@ -977,8 +1018,27 @@ impl Fusion {
             12 * u64::from(chunks),
             crate::vk::BufferUsage::INDIRECT,
         )?);
+        Ok(PlanBuffers {
+            nb,
+            cnt,
+            blocks,
+            offsets,
+            meta,
+            list,
+            starts,
+            plan_args,
+            tile_args,
+            max_views,
+            tile_rows,
+            chunk_tiles,
+            chunks,
+        })
+    }
 
-        let params = Binding::whole(views.buffer().buffer());
+    /// Records the planning passes' indirect arguments and `fusion_count`
+    /// (step 1 of the module docs); returns the planning passes' dispatch.
+    fn record_count(&self, g: &mut Graph, job: &Job<'_>, bufs: &PlanBuffers) -> Result<Dispatch> {
+        let (ctx, label, voxels, out) = (&self.ctx, job.label, job.voxels, job.out);
         let plan = indirect::record(
             g,
             ctx,
@@ -986,17 +1046,17 @@ impl Fusion {
             voxels.count,
             voxels.count_index,
             PLAN_BLOCK,
-            &plan_args,
+            &bufs.plan_args,
         )?;
         let (count_shader, count_bindings, count_access) = expand_bindings(
             [&registry::FUSION_COUNT, &registry::FUSION_COUNT_SEG],
             &[
                 Bind::One(voxels.count, Access::Read),
                 Bind::One(voxels.coords, Access::Read),
-                Bind::Raw(params.clone(), Access::Read),
+                Bind::Raw(job.params(), Access::Read),
                 Bind::One(&self.biases, Access::Read),
-                Bind::One(&cnt, Access::Write),
-                Bind::One(&blocks, Access::Write),
+                Bind::One(&bufs.cnt, Access::Write),
+                Bind::One(&bufs.blocks, Access::Write),
                 Bind::Blocks(out.dst, Access::Write),
             ],
         );
@@ -1007,71 +1067,95 @@ impl Fusion {
             &count_bindings,
             &CountPush {
                 count_index: voxels.count_index,
-                coord_stride,
-                cap,
-                h: dims.h as u32,
-                w: dims.w as u32,
-                depth: dims.depth as u32,
-                cvc: dims.cv_channels as u32,
-                max_views,
+                coord_stride: job.coord_stride,
+                cap: job.cap,
+                h: job.dims.h as u32,
+                w: job.dims.w as u32,
+                depth: job.dims.depth as u32,
+                cvc: job.dims.cv_channels as u32,
+                max_views: bufs.max_views,
                 cha: self.cha as u32,
                 beta: self.ln + self.cha as u32,
-                dst_stride,
+                dst_stride: job.dst_stride,
                 dst_col: out.col_offset,
-                nb,
+                nb: bufs.nb,
                 ln_near: self.log_depth.ln_near,
                 ln_range: self.log_depth.ln_range,
             },
             plan.clone(),
         )?;
-        let ps = pipeline::<ScanPush>(ctx, &registry::FUSION_SCAN, &SCAN_ACCESS, &[])?;
+        Ok(plan)
+    }
+
+    /// Records `fusion_scan` (step 2): block offsets, totals and the tiles'
+    /// indirect arguments.
+    fn record_scan(&self, g: &mut Graph, job: &Job<'_>, bufs: &PlanBuffers) -> Result<()> {
+        let ps = pipeline::<ScanPush>(&self.ctx, &registry::FUSION_SCAN, &SCAN_ACCESS, &[])?;
         g.dispatch(
-            &format!("{label}.scan"),
+            &format!("{}.scan", job.label),
             &ps,
             &[
-                voxels.count.into(),
-                (&blocks).into(),
-                (&offsets).into(),
-                (&meta).into(),
-                Binding::whole(&tile_args),
-                (&starts).into(),
+                job.voxels.count.into(),
+                (&bufs.blocks).into(),
+                (&bufs.offsets).into(),
+                (&bufs.meta).into(),
+                Binding::whole(&bufs.tile_args),
+                (&bufs.starts).into(),
             ],
             &ScanPush {
-                count_index: voxels.count_index,
-                cap,
-                nb,
-                tile_rows,
-                chunk_tiles,
-                chunks,
+                count_index: job.voxels.count_index,
+                cap: job.cap,
+                nb: bufs.nb,
+                tile_rows: bufs.tile_rows,
+                chunk_tiles: bufs.chunk_tiles,
+                chunks: bufs.chunks,
             },
             Dispatch::Fixed([1, 1, 1]),
         )?;
-        let pp = pipeline::<PlacePush>(ctx, &registry::FUSION_PLACE, &PLACE_ACCESS, &[])?;
+        Ok(())
+    }
+
+    /// Records `fusion_place` (step 3) with the planning passes' dispatch:
+    /// the seen voxels in order and their first rows.
+    fn record_place(
+        &self,
+        g: &mut Graph,
+        job: &Job<'_>,
+        bufs: &PlanBuffers,
+        plan: Dispatch,
+    ) -> Result<()> {
+        let pp = pipeline::<PlacePush>(&self.ctx, &registry::FUSION_PLACE, &PLACE_ACCESS, &[])?;
         g.dispatch(
-            &format!("{label}.place"),
+            &format!("{}.place", job.label),
             &pp,
             &[
-                voxels.count.into(),
-                (&cnt).into(),
-                (&offsets).into(),
-                (&list).into(),
-                (&starts).into(),
+                job.voxels.count.into(),
+                (&bufs.cnt).into(),
+                (&bufs.offsets).into(),
+                (&bufs.list).into(),
+                (&bufs.starts).into(),
             ],
             &PlacePush {
-                count_index: voxels.count_index,
-                cap,
-                nb,
+                count_index: job.voxels.count_index,
+                cap: job.cap,
+                nb: bufs.nb,
             },
             plan,
         )?;
+        Ok(())
+    }
+
+    /// Records `fusion_tile` (step 4), one dispatch per chunk of the tiles.
+    fn record_tiles(&self, g: &mut Graph, job: &Job<'_>, bufs: &PlanBuffers) -> Result<()> {
+        let (label, rccv, out) = (job.label, job.rccv, job.out);
         let (tile_shader, tile_bindings, tile_access) = expand_bindings(
             tile_builds(&self.ctx),
             &[
-                Bind::One(&meta, Access::Read),
-                Bind::One(&list, Access::Read),
-                Bind::One(&starts, Access::Read),
-                Bind::One(voxels.coords, Access::Read),
-                Bind::Raw(params, Access::Read),
+                Bind::One(&bufs.meta, Access::Read),
+                Bind::One(&bufs.list, Access::Read),
+                Bind::One(&bufs.starts, Access::Read),
+                Bind::One(job.voxels.coords, Access::Read),
+                Bind::Raw(job.params(), Access::Read),
                 Bind::Blocks(rccv.ray, Access::Read),
                 Bind::Blocks(rccv.ctx, Access::Read),
                 Bind::One(&self.weights, Access::Read),
@@ -1082,24 +1166,25 @@ impl Fusion {
         );
         let p = self.pipeline(tile_shader, &tile_access)?;
         let push = TilePush {
-            coord_stride,
-            h: dims.h as u32,
-            w: dims.w as u32,
-            depth: dims.depth as u32,
-            cvc: dims.cv_channels as u32,
+            coord_stride: job.coord_stride,
+            h: job.dims.h as u32,
+            w: job.dims.w as u32,
+            depth: job.dims.depth as u32,
+            cvc: job.dims.cv_channels as u32,
             cha: self.cha as u32,
             heads: self.heads as u32,
             n_steps: self.n_steps,
-            dst_stride,
+            dst_stride: job.dst_stride,
             dst_col: out.col_offset,
             ln: self.ln,
-            max_views,
-            tile_rows,
+            max_views: bufs.max_views,
+            tile_rows: bufs.tile_rows,
             ln_near: self.log_depth.ln_near,
             ln_range: self.log_depth.ln_range,
             tile0: 0,
             views_per_block: views_per_block(rccv)?,
         };
+        let (chunk_tiles, chunks) = (bufs.chunk_tiles, bufs.chunks);
         for c in 0..chunks {
             let label = match chunks {
                 1 => format!("{label}.tiles"),
@@ -1110,13 +1195,55 @@ impl Fusion {
                 ..push
             };
             let d = Dispatch::Indirect {
-                buffer: tile_args.clone(),
+                buffer: bufs.tile_args.clone(),
                 offset: 12 * u64::from(c),
             };
             g.dispatch(&label, &p, &tile_bindings, &push, d)?;
         }
         Ok(())
     }
+}
+
+/// The checked inputs of one [`Fusion::record`] and their sizes.
+struct Job<'a> {
+    label: &'a str,
+    voxels: &'a Voxels<'a>,
+    views: &'a ViewParams,
+    rccv: &'a Rccv<'a>,
+    out: &'a UnetSlot<'a>,
+    cap: u32,
+    coord_stride: u32,
+    dims: RccvDims,
+    /// Row stride of `out` as the kernels address it.
+    dst_stride: u32,
+}
+
+impl Job<'_> {
+    /// The views' parameter buffer, bound whole.
+    fn params(&self) -> Binding {
+        Binding::whole(self.views.buffer().buffer())
+    }
+}
+
+/// The planning buffers of one [`Fusion::record`] (steps 1–3 of the module
+/// docs write them, the tiles read them) and the tile sizes.
+struct PlanBuffers {
+    /// Planning blocks of [`PLAN_BLOCK`] voxels.
+    nb: u32,
+    /// Visible views per voxel.
+    cnt: Tensor,
+    blocks: Tensor,
+    offsets: Tensor,
+    meta: Tensor,
+    list: Tensor,
+    starts: Tensor,
+    plan_args: Arc<crate::vk::Buffer>,
+    /// One `VkDispatchIndirectCommand` per chunk of the tiles.
+    tile_args: Arc<crate::vk::Buffer>,
+    max_views: u32,
+    tile_rows: u32,
+    chunk_tiles: u32,
+    chunks: u32,
 }
 
 /// The builds of fusion_tile.comp for the device, `[plain, segmented]`:
