@@ -48,7 +48,9 @@ use crate::model::{HostModel, Level};
 use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
 use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
 use crate::ops::{check_storage, pipeline, registry, view_store};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
+use crate::vk::{
+    Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Pipeline, SpecValue, Tensor,
+};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -204,114 +206,29 @@ impl RccvStage {
             true => Some(WinogradScratch::for_convs(ctx, "rccv", &plan)?),
             false => None,
         };
+        let build = StageBuild {
+            ctx,
+            model,
+            views,
+            d,
+            c,
+            storage: ctx.storage().dtype(),
+            winograd,
+            scratch: scratch.as_ref(),
+            band_rows,
+        };
         let mut levels = Vec::new();
         for (li, level) in Level::ALL.into_iter().enumerate() {
             let (h, w) = sizes[li];
-            let cha = cfg.cha(level);
-            let name = level.name();
             let (enc_shape, f_shape) = shapes[li];
-            let enc_prefix = format!("cv_global_encoder.{name}.0");
-            // Split the grouped weight [(cha + C)·9, D·C] into its F' rows and CV rows.
-            let wname = format!("unshared_conv.{name}.weight");
-            let wt = model.get(&wname, &[(cha + c) * 9, d * c])?;
-            let split = cha * 9 * d * c;
-            let storage = ctx.storage().dtype();
-            let act = |n: &str, shape: &[usize]| {
-                Tensor::activation(ctx, &format!("rccv.{name}.{n}"), shape)
-            };
-            let convs = if winograd {
-                let enc = WinogradConv::load(
-                    ctx,
-                    model,
-                    &enc_prefix,
-                    &enc_shape,
-                    (h, w),
-                    scratch.as_ref(),
-                    band_rows,
-                )?;
-                let enc_bias = enc.bias().cloned().ok_or_else(|| {
-                    Error::invalid(
-                        &enc_prefix,
-                        "the global encoder needs its folded BN bias".to_string(),
-                    )
-                })?;
-                let fconv = WinogradConv::new_banded(
-                    ctx,
-                    &format!("{wname}[F']"),
-                    &f_shape,
-                    &wt.data[..split],
-                    None,
-                    (h, w),
-                    scratch.as_ref(),
-                    band_rows,
-                )?;
-                Convs::Winograd {
-                    enc,
-                    enc_bias,
-                    fconv,
-                }
-            } else {
-                let enc = Conv2dWeights::load(ctx, model, &enc_prefix, &enc_shape)?;
-                let fconv = Conv2dWeights {
-                    weight: Tensor::from_f32(
-                        ctx,
-                        &format!("{wname}[F']"),
-                        &[cha * 9, d * c],
-                        storage,
-                        &wt.data[..split],
-                    )?,
-                    bias: None,
-                    blocks: None,
-                };
-                Convs::Direct {
-                    enc: (enc_shape, enc),
-                    fconv: (f_shape, fconv),
-                    yf: act("ctx_feature_part", &[d * c, h, w])?,
-                }
-            };
-            let wcv = Tensor::from_f32(
-                ctx,
-                &format!("{wname}[CV]"),
-                &[c * 9, d * c],
-                DType::F32,
-                &wt.data[split..],
-            )?;
-            let bias = crate::weights::upload_f32(
-                ctx,
-                model,
-                &format!("unshared_conv.{name}.bias"),
-                &[d * c],
-            )?;
-            // One views-per-block for both stores: the reader addresses a
-            // view's ray and ctx through the same block index.
-            let (ray_b, ctx_b) = layout::rccv_bytes(h, w, d, c, storage.size());
-            let per_block = Tensor::views_per_block(ctx, ray_b.max(ctx_b) as u64);
-            let store = |n: &str, shape: &[usize]| {
-                Tensor::views(ctx, &format!("rccv.{name}.{n}"), shape, storage, per_block)
-            };
-            let ray = store("ray", &[views, h, w, d])?;
-            let ctx_out = store("ctx", &[views, d, h, w, c])?;
-            let scratch = match ray.blocks().is_some() || ctx_out.blocks().is_some() {
-                true => Some((
-                    act("ray.keyframe", &[h, w, d])?,
-                    act("ctx.keyframe", &[d, h, w, c])?,
-                )),
-                false => None,
-            };
-            levels.push(LevelStage {
+            levels.push(build.level(&LevelSpec {
                 level,
                 h,
                 w,
-                cha,
-                cat: act("cat", &[c * d + cha, h, w])?,
-                genc: act("global", &[d + cha, h, w])?,
-                convs,
-                wcv,
-                bias,
-                ray,
-                ctx_out,
-                scratch,
-            });
+                cha: cfg.cha(level),
+                enc_shape,
+                f_shape,
+            })?);
         }
         let slot0 = ParamBuffer::new(ctx, "rccv.slot0", 16)?;
         slot0.write(0, &[0u32])?;
@@ -388,207 +305,467 @@ impl RccvStage {
         }
         let pack_p = pipeline::<RccvPush>(ctx, &registry::RCCV_PACK, &PACK_ACCESS, &[])?;
         for (l, f) in self.levels.iter().zip(features) {
-            check_storage(ctx, f)?;
-            if f.shape() != [l.cha, l.h, l.w] {
-                return Err(Error::tensor(
-                    f.name(),
-                    format!("expected [{}, {}, {}]", l.cha, l.h, l.w),
-                ));
+            self.record_level(g, &pack_p, l, cv, f)?;
+        }
+        Ok(())
+    }
+
+    /// C·D: the CV's planes, the first channels of a level's `cat`.
+    fn cv_planes(&self) -> usize {
+        self.c * self.d
+    }
+
+    /// Appends one level (`pack_p`: the `rccv_pack` pipeline of the direct
+    /// convs): `cat`, the two convs, and for blocked stores the copies of
+    /// the keyframe into its slot.
+    fn record_level(
+        &self,
+        g: &mut Graph,
+        pack_p: &Arc<Pipeline>,
+        l: &LevelStage,
+        cv: &Tensor,
+        f: &Tensor,
+    ) -> Result<()> {
+        let ctx = &self.ctx;
+        check_storage(ctx, f)?;
+        if f.shape() != [l.cha, l.h, l.w] {
+            return Err(Error::tensor(
+                f.name(),
+                format!("expected [{}, {}, {}]", l.cha, l.h, l.w),
+            ));
+        }
+        let name = l.level.name();
+        let push = self.record_cat(g, l, cv, f)?;
+        let enc_in = Slice::channels(&l.cat, self.cv_planes() - self.d, self.d + l.cha)?;
+        let fconv_in = Slice::channels(&l.genc, self.d, l.cha)?;
+        let slot = Binding::range(self.slot.buffer(), 0, 4);
+        // A blocked store is written through the one-view scratch.
+        let (ray_t, ctx_t, wslot) = match &l.scratch {
+            Some((r, c)) => (r, c, Binding::range(self.slot0.buffer(), 0, 4)),
+            None => (&l.ray, &l.ctx_out, slot.clone()),
+        };
+        let r = LevelRecord {
+            l,
+            name,
+            cv,
+            push,
+            enc_in,
+            fconv_in,
+            ray: ray_t,
+            ctx: ctx_t,
+            slot: wslot,
+        };
+        match &l.convs {
+            Convs::Winograd {
+                enc,
+                enc_bias,
+                fconv,
+            } => {
+                self.record_wino_ray(g, &r, enc, enc_bias)?;
+                self.record_wino_ctx(g, &r, fconv)?;
             }
-            let name = l.level.name();
-            let hw = l.h * l.w;
-            let elem = f.dtype().size() as u64;
-            let cd = self.c * self.d;
-            let winograd = matches!(l.convs, Convs::Winograd { .. });
-            // Only the Winograd contextual epilogue of a level that is not an
-            // exact 2x upsampling of the CV reads the resized planes of every
-            // CV channel; the encoder reads the last channel's.
-            let up2 = self.up2(l);
-            let plane0 = match winograd && !up2 {
-                true => 0,
-                false => cd - self.d,
-            };
-            let push = RccvPush {
-                d: self.d as u32,
-                c: self.c as u32,
-                h: l.h as u32,
-                w: l.w as u32,
-                cv_h: self.cv_h as u32,
-                cv_w: self.cv_w as u32,
-                plane0: plane0 as u32,
-                planes: (cd - plane0) as u32,
-            };
-            let planes = Binding::range(l.cat.buffer(), 0, (cd * hw) as u64 * elem);
-            if (l.h, l.w) == (self.cv_h, self.cv_w) {
-                // §4.1 is the identity at the CV's own size.
-                let src = Binding::range(cv.buffer(), 0, (cd * hw) as u64 * elem);
-                g.copy(&format!("rccv.{name}.cat"), src, planes)?;
-            } else {
-                // A 2x level of a CV with whole quads: one CV quad per invocation.
-                let up2_quads = up2 && self.cv_w % 4 == 0;
-                let spec = [(0, SpecValue::U32(u32::from(up2_quads)))];
-                let cat_shader = match ctx.policy().int64 {
-                    true => &registry::RCCV_CAT,
-                    false => &registry::RCCV_CAT_NO64,
-                };
-                let cat_p = pipeline::<RccvPush>(ctx, cat_shader, &CAT_ACCESS, &spec)?;
-                let items = match up2_quads {
-                    true => (cd - plane0) * self.cv_h * (self.cv_w / 4),
-                    false => (cd - plane0) * l.h * l.w.div_ceil(4),
-                };
-                g.dispatch(
-                    &format!("rccv.{name}.cat"),
-                    &cat_p,
-                    &[cv.into(), planes.clone(), planes, cv.into()],
-                    &push,
-                    Dispatch::cover(items as u64, cat_p.workgroup_size()[0]),
-                )?;
+            Convs::Direct { enc, fconv, yf } => {
+                self.record_direct(g, &r, pack_p, enc, fconv, yf)?
             }
-            let feat_dst = Binding::range(
-                l.cat.buffer(),
-                (cd * hw) as u64 * elem,
-                (l.cha * hw) as u64 * elem,
-            );
-            g.copy(
-                &format!("rccv.{name}.feature"),
-                Binding::range(f.buffer(), 0, (l.cha * hw) as u64 * elem),
-                feat_dst,
-            )?;
-            let enc_in = Slice::channels(&l.cat, cd - self.d, self.d + l.cha)?;
-            let fconv_in = Slice::channels(&l.genc, self.d, l.cha)?;
-            let slot = Binding::range(self.slot.buffer(), 0, 4);
-            // A blocked store is written through the one-view scratch.
-            let (ray_t, ctx_t, wslot) = match &l.scratch {
-                Some((r, c)) => (r, c, Binding::range(self.slot0.buffer(), 0, 4)),
-                None => (&l.ray, &l.ctx_out, slot.clone()),
-            };
-            match &l.convs {
-                Convs::Winograd {
-                    enc,
-                    enc_bias,
-                    fconv,
-                } => {
-                    let label = format!("rccv.{name}.global_encoder");
-                    let ray_shader = enc
-                        .tile()
-                        .pick(&registry::RCCV_WINO_RAY, &registry::RCCV_WINO_RAY6);
-                    let ray_p =
-                        pipeline::<WinoPush>(ctx, ray_shader, &WINO_RAY_ACCESS, &enc.spec())?;
-                    for (b, band) in enc.bands().iter().enumerate() {
-                        enc.record_products(g, ctx, &label, b, enc_in, None)?;
-                        let mut wp: WinoPush = enc.push(band, self.d + l.cha);
-                        (wp.act, wp.slope) = enc.shape().act.code();
-                        wp.d = self.d as u32;
-                        g.dispatch(
-                            &format!("{}.epilogue", enc.band_label(&label, b)),
-                            &ray_p,
-                            &[
-                                band.products().into(),
-                                enc_bias.into(),
-                                wslot.clone(),
-                                ray_t.into(),
-                                (&l.genc).into(),
-                                (&l.genc).into(),
-                            ],
-                            &wp,
-                            enc.dispatch(band, self.d + l.cha, ray_p.workgroup_size()[0]),
-                        )?;
-                    }
-                    let label = format!("rccv.{name}.unshared_conv");
-                    let [vec_x] = fconv.spec();
-                    let up2_mode = match (up2, self.cv_w % 4 == 0) {
-                        (false, _) => 0,
-                        (true, false) => 1,
-                        (true, true) => 2,
-                    };
-                    let spec = [
-                        vec_x,
-                        (1, SpecValue::U32(self.c as u32)),
-                        (2, SpecValue::U32(up2_mode)),
-                    ];
-                    let ctx_shader = fconv
-                        .tile()
-                        .pick(&registry::RCCV_WINO_CTX, &registry::RCCV_WINO_CTX6);
-                    let ctx_p = pipeline::<WinoPush>(ctx, ctx_shader, &WINO_CTX_ACCESS, &spec)?;
-                    for (b, band) in fconv.bands().iter().enumerate() {
-                        fconv.record_products(g, ctx, &label, b, fconv_in, None)?;
-                        let mut wp: WinoPush = fconv.push(band, self.d * self.c);
-                        wp.d = self.d as u32;
-                        wp.cvc = self.c as u32;
-                        g.dispatch(
-                            &format!("{}.epilogue", fconv.band_label(&label, b)),
-                            &ctx_p,
-                            &[
-                                band.products().into(),
-                                (&l.bias).into(),
-                                wslot.clone(),
-                                ctx_t.into(),
-                                ctx_t.into(),
-                                (&l.cat).into(),
-                                (&l.cat).into(),
-                                (&l.wcv).into(),
-                                cv.into(),
-                                cv.into(),
-                            ],
-                            &wp,
-                            // x: tile quads, y: groups (one per workgroup row).
-                            Dispatch::Fixed([
-                                (wp.th * wp.tq).div_ceil(ctx_p.workgroup_size()[0]),
-                                self.d as u32,
-                                1,
-                            ]),
-                        )?;
-                    }
-                }
-                Convs::Direct { enc, fconv, yf } => {
-                    conv2d::record(
-                        g,
-                        ctx,
-                        &format!("rccv.{name}.global_encoder"),
-                        &enc.0,
-                        &enc.1,
-                        enc_in,
-                        None,
-                        None,
-                        Slice::all(&l.genc)?,
-                    )?;
-                    conv2d::record(
-                        g,
-                        ctx,
-                        &format!("rccv.{name}.unshared_conv"),
-                        &fconv.0,
-                        &fconv.1,
-                        fconv_in,
-                        None,
-                        None,
-                        Slice::all(yf)?,
-                    )?;
-                    g.dispatch(
-                        &format!("rccv.{name}.pack"),
-                        &pack_p,
-                        &[
-                            (&l.genc).into(),
-                            yf.into(),
-                            cv.into(),
-                            (&l.wcv).into(),
-                            (&l.bias).into(),
-                            wslot,
-                            ray_t.into(),
-                            ctx_t.into(),
-                        ],
-                        &push,
-                        Dispatch::cover(hw as u64, pack_p.workgroup_size()[0]),
-                    )?;
-                }
-            }
-            if l.scratch.is_some() {
-                for (n, src, store) in [("ray", ray_t, &l.ray), ("ctx", ctx_t, &l.ctx_out)] {
-                    let label = format!("rccv.{name}.{n}.store");
-                    view_store::record(g, ctx, &label, slot.clone(), src, store)?;
-                }
+        }
+        if l.scratch.is_some() {
+            for (n, src, store) in [("ray", ray_t, &l.ray), ("ctx", ctx_t, &l.ctx_out)] {
+                let label = format!("rccv.{name}.{n}.store");
+                view_store::record(g, ctx, &label, slot.clone(), src, store)?;
             }
         }
         Ok(())
+    }
+
+    /// Fills a level's `cat` (step 1 of the module docs): the resized CV
+    /// planes the convs read, then F_ℓ. Returns the push constants of
+    /// `rccv_cat`, which `rccv_pack` takes too.
+    fn record_cat(
+        &self,
+        g: &mut Graph,
+        l: &LevelStage,
+        cv: &Tensor,
+        f: &Tensor,
+    ) -> Result<RccvPush> {
+        let ctx = &self.ctx;
+        let name = l.level.name();
+        let hw = l.h * l.w;
+        let elem = f.dtype().size() as u64;
+        let cd = self.cv_planes();
+        let winograd = matches!(l.convs, Convs::Winograd { .. });
+        // Only the Winograd contextual epilogue of a level that is not an
+        // exact 2x upsampling of the CV reads the resized planes of every
+        // CV channel; the encoder reads the last channel's.
+        let up2 = self.up2(l);
+        let plane0 = match winograd && !up2 {
+            true => 0,
+            false => cd - self.d,
+        };
+        let push = RccvPush {
+            d: self.d as u32,
+            c: self.c as u32,
+            h: l.h as u32,
+            w: l.w as u32,
+            cv_h: self.cv_h as u32,
+            cv_w: self.cv_w as u32,
+            plane0: plane0 as u32,
+            planes: (cd - plane0) as u32,
+        };
+        let planes = Binding::range(l.cat.buffer(), 0, (cd * hw) as u64 * elem);
+        if (l.h, l.w) == (self.cv_h, self.cv_w) {
+            // §4.1 is the identity at the CV's own size.
+            let src = Binding::range(cv.buffer(), 0, (cd * hw) as u64 * elem);
+            g.copy(&format!("rccv.{name}.cat"), src, planes)?;
+        } else {
+            // A 2x level of a CV with whole quads: one CV quad per invocation.
+            let up2_quads = up2 && self.cv_w % 4 == 0;
+            let spec = [(0, SpecValue::U32(u32::from(up2_quads)))];
+            let cat_shader = match ctx.policy().int64 {
+                true => &registry::RCCV_CAT,
+                false => &registry::RCCV_CAT_NO64,
+            };
+            let cat_p = pipeline::<RccvPush>(ctx, cat_shader, &CAT_ACCESS, &spec)?;
+            let items = match up2_quads {
+                true => (cd - plane0) * self.cv_h * (self.cv_w / 4),
+                false => (cd - plane0) * l.h * l.w.div_ceil(4),
+            };
+            g.dispatch(
+                &format!("rccv.{name}.cat"),
+                &cat_p,
+                &[cv.into(), planes.clone(), planes, cv.into()],
+                &push,
+                Dispatch::cover(items as u64, cat_p.workgroup_size()[0]),
+            )?;
+        }
+        let feat_dst = Binding::range(
+            l.cat.buffer(),
+            (cd * hw) as u64 * elem,
+            (l.cha * hw) as u64 * elem,
+        );
+        g.copy(
+            &format!("rccv.{name}.feature"),
+            Binding::range(f.buffer(), 0, (l.cha * hw) as u64 * elem),
+            feat_dst,
+        )?;
+        Ok(push)
+    }
+
+    /// The Winograd global encoder (step 2), per band: its products and the
+    /// `rccv_wino_ray` epilogue, which writes F_cr to the ray store and F'_ℓ
+    /// to `genc`.
+    fn record_wino_ray(
+        &self,
+        g: &mut Graph,
+        r: &LevelRecord<'_>,
+        enc: &WinogradConv,
+        enc_bias: &Tensor,
+    ) -> Result<()> {
+        let (ctx, l) = (&self.ctx, r.l);
+        let label = format!("rccv.{}.global_encoder", r.name);
+        let ray_shader = enc
+            .tile()
+            .pick(&registry::RCCV_WINO_RAY, &registry::RCCV_WINO_RAY6);
+        let ray_p = pipeline::<WinoPush>(ctx, ray_shader, &WINO_RAY_ACCESS, &enc.spec())?;
+        for (b, band) in enc.bands().iter().enumerate() {
+            enc.record_products(g, ctx, &label, b, r.enc_in, None)?;
+            let mut wp: WinoPush = enc.push(band, self.d + l.cha);
+            (wp.act, wp.slope) = enc.shape().act.code();
+            wp.d = self.d as u32;
+            g.dispatch(
+                &format!("{}.epilogue", enc.band_label(&label, b)),
+                &ray_p,
+                &[
+                    band.products().into(),
+                    enc_bias.into(),
+                    r.slot.clone(),
+                    r.ray.into(),
+                    (&l.genc).into(),
+                    (&l.genc).into(),
+                ],
+                &wp,
+                enc.dispatch(band, self.d + l.cha, ray_p.workgroup_size()[0]),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The Winograd unshared conv (step 3), per band: its products and the
+    /// `rccv_wino_ctx` epilogue, which adds the bias and the CV taps and
+    /// writes the ctx store.
+    fn record_wino_ctx(
+        &self,
+        g: &mut Graph,
+        r: &LevelRecord<'_>,
+        fconv: &WinogradConv,
+    ) -> Result<()> {
+        let (ctx, l, cv) = (&self.ctx, r.l, r.cv);
+        let label = format!("rccv.{}.unshared_conv", r.name);
+        let [vec_x] = fconv.spec();
+        let up2_mode = match (self.up2(l), self.cv_w % 4 == 0) {
+            (false, _) => 0,
+            (true, false) => 1,
+            (true, true) => 2,
+        };
+        let spec = [
+            vec_x,
+            (1, SpecValue::U32(self.c as u32)),
+            (2, SpecValue::U32(up2_mode)),
+        ];
+        let ctx_shader = fconv
+            .tile()
+            .pick(&registry::RCCV_WINO_CTX, &registry::RCCV_WINO_CTX6);
+        let ctx_p = pipeline::<WinoPush>(ctx, ctx_shader, &WINO_CTX_ACCESS, &spec)?;
+        for (b, band) in fconv.bands().iter().enumerate() {
+            fconv.record_products(g, ctx, &label, b, r.fconv_in, None)?;
+            let mut wp: WinoPush = fconv.push(band, self.d * self.c);
+            wp.d = self.d as u32;
+            wp.cvc = self.c as u32;
+            g.dispatch(
+                &format!("{}.epilogue", fconv.band_label(&label, b)),
+                &ctx_p,
+                &[
+                    band.products().into(),
+                    (&l.bias).into(),
+                    r.slot.clone(),
+                    r.ctx.into(),
+                    r.ctx.into(),
+                    (&l.cat).into(),
+                    (&l.cat).into(),
+                    (&l.wcv).into(),
+                    cv.into(),
+                    cv.into(),
+                ],
+                &wp,
+                // x: tile quads, y: groups (one per workgroup row).
+                Dispatch::Fixed([
+                    (wp.th * wp.tq).div_ceil(ctx_p.workgroup_size()[0]),
+                    self.d as u32,
+                    1,
+                ]),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The direct convs: the global encoder into `genc`, the unshared conv's
+    /// F' part into `yf`, then `rccv_pack` (`pack_p`), which adds the CV part
+    /// and writes both stores.
+    fn record_direct(
+        &self,
+        g: &mut Graph,
+        r: &LevelRecord<'_>,
+        pack_p: &Arc<Pipeline>,
+        enc: &(Conv2dShape, Conv2dWeights),
+        fconv: &(Conv2dShape, Conv2dWeights),
+        yf: &Tensor,
+    ) -> Result<()> {
+        let (ctx, l, name) = (&self.ctx, r.l, r.name);
+        conv2d::record(
+            g,
+            ctx,
+            &format!("rccv.{name}.global_encoder"),
+            &enc.0,
+            &enc.1,
+            r.enc_in,
+            None,
+            None,
+            Slice::all(&l.genc)?,
+        )?;
+        conv2d::record(
+            g,
+            ctx,
+            &format!("rccv.{name}.unshared_conv"),
+            &fconv.0,
+            &fconv.1,
+            r.fconv_in,
+            None,
+            None,
+            Slice::all(yf)?,
+        )?;
+        g.dispatch(
+            &format!("rccv.{name}.pack"),
+            pack_p,
+            &[
+                (&l.genc).into(),
+                yf.into(),
+                r.cv.into(),
+                (&l.wcv).into(),
+                (&l.bias).into(),
+                r.slot.clone(),
+                r.ray.into(),
+                r.ctx.into(),
+            ],
+            &r.push,
+            Dispatch::cover((l.h * l.w) as u64, pack_p.workgroup_size()[0]),
+        )?;
+        Ok(())
+    }
+}
+
+/// One level's recording in [`RccvStage::record`] once its `cat` is filled:
+/// the stage, the keyframe's CV, the convs' inputs and where they write.
+struct LevelRecord<'a> {
+    l: &'a LevelStage,
+    name: &'a str,
+    cv: &'a Tensor,
+    /// The push constants of `rccv_cat` and `rccv_pack`.
+    push: RccvPush,
+    /// The global encoder's input (the last CV channel's planes, then F_ℓ).
+    enc_in: Slice<'a>,
+    /// The unshared conv's F' input (F'_ℓ of `genc`).
+    fconv_in: Slice<'a>,
+    /// The stores the convs write and the slot they write at: for blocked
+    /// stores, the one-view scratch at slot 0.
+    ray: &'a Tensor,
+    ctx: &'a Tensor,
+    slot: Binding,
+}
+
+/// What [`RccvStage::with_band_rows`] builds every level from.
+struct StageBuild<'a> {
+    ctx: &'a Arc<Context>,
+    model: &'a HostModel,
+    /// Keyframe slots of the stores.
+    views: usize,
+    d: usize,
+    c: usize,
+    /// The device's storage dtype.
+    storage: DType,
+    /// Whether the convs run as Winograd (with `scratch`) or direct.
+    winograd: bool,
+    scratch: Option<&'a WinogradScratch>,
+    band_rows: Option<usize>,
+}
+
+/// One level's sizes and conv shapes while its [`LevelStage`] is built.
+struct LevelSpec {
+    level: Level,
+    h: usize,
+    w: usize,
+    cha: usize,
+    /// The global encoder's shape.
+    enc_shape: Conv2dShape,
+    /// The unshared conv's F' part.
+    f_shape: Conv2dShape,
+}
+
+impl StageBuild<'_> {
+    /// Uploads one level's weights and creates its tensors and stores.
+    fn level(&self, l: &LevelSpec) -> Result<LevelStage> {
+        let (ctx, d, c, storage) = (self.ctx, self.d, self.c, self.storage);
+        let (h, w, cha) = (l.h, l.w, l.cha);
+        let name = l.level.name();
+        // Split the grouped weight [(cha + C)·9, D·C] into its F' rows and CV rows.
+        let wname = format!("unshared_conv.{name}.weight");
+        let wt = self.model.get(&wname, &[(cha + c) * 9, d * c])?;
+        let split = cha * 9 * d * c;
+        let convs = self.convs(l, &wname, &wt.data[..split])?;
+        let wcv = Tensor::from_f32(
+            ctx,
+            &format!("{wname}[CV]"),
+            &[c * 9, d * c],
+            DType::F32,
+            &wt.data[split..],
+        )?;
+        let bias = crate::weights::upload_f32(
+            ctx,
+            self.model,
+            &format!("unshared_conv.{name}.bias"),
+            &[d * c],
+        )?;
+        // One views-per-block for both stores: the reader addresses a
+        // view's ray and ctx through the same block index.
+        let (ray_b, ctx_b) = layout::rccv_bytes(h, w, d, c, storage.size());
+        let per_block = Tensor::views_per_block(ctx, ray_b.max(ctx_b) as u64);
+        let store = |n: &str, shape: &[usize]| {
+            Tensor::views(ctx, &format!("rccv.{name}.{n}"), shape, storage, per_block)
+        };
+        let ray = store("ray", &[self.views, h, w, d])?;
+        let ctx_out = store("ctx", &[self.views, d, h, w, c])?;
+        let scratch = match ray.blocks().is_some() || ctx_out.blocks().is_some() {
+            true => Some((
+                self.activation(name, "ray.keyframe", &[h, w, d])?,
+                self.activation(name, "ctx.keyframe", &[d, h, w, c])?,
+            )),
+            false => None,
+        };
+        Ok(LevelStage {
+            level: l.level,
+            h,
+            w,
+            cha,
+            cat: self.activation(name, "cat", &[c * d + cha, h, w])?,
+            genc: self.activation(name, "global", &[d + cha, h, w])?,
+            convs,
+            wcv,
+            bias,
+            ray,
+            ctx_out,
+            scratch,
+        })
+    }
+
+    /// Builds a level's global encoder and the F' part of its unshared conv
+    /// (weights `wf` of `wname`), Winograd or direct.
+    fn convs(&self, l: &LevelSpec, wname: &str, wf: &[f32]) -> Result<Convs> {
+        let (ctx, d, c, hw) = (self.ctx, self.d, self.c, (l.h, l.w));
+        let name = l.level.name();
+        let enc_prefix = format!("cv_global_encoder.{name}.0");
+        if self.winograd {
+            let enc = WinogradConv::load(
+                ctx,
+                self.model,
+                &enc_prefix,
+                &l.enc_shape,
+                hw,
+                self.scratch,
+                self.band_rows,
+            )?;
+            let enc_bias = enc.bias().cloned().ok_or_else(|| {
+                Error::invalid(
+                    &enc_prefix,
+                    "the global encoder needs its folded BN bias".to_string(),
+                )
+            })?;
+            let fconv = WinogradConv::new_banded(
+                ctx,
+                &format!("{wname}[F']"),
+                &l.f_shape,
+                wf,
+                None,
+                hw,
+                self.scratch,
+                self.band_rows,
+            )?;
+            Ok(Convs::Winograd {
+                enc,
+                enc_bias,
+                fconv,
+            })
+        } else {
+            let enc = Conv2dWeights::load(ctx, self.model, &enc_prefix, &l.enc_shape)?;
+            let fconv = Conv2dWeights {
+                weight: Tensor::from_f32(
+                    ctx,
+                    &format!("{wname}[F']"),
+                    &[l.cha * 9, d * c],
+                    self.storage,
+                    wf,
+                )?,
+                bias: None,
+                blocks: None,
+            };
+            Ok(Convs::Direct {
+                enc: (l.enc_shape, enc),
+                fconv: (l.f_shape, fconv),
+                yf: self.activation(name, "ctx_feature_part", &[d * c, l.h, l.w])?,
+            })
+        }
+    }
+
+    /// An activation tensor `rccv.{level}.{n}` of level `name`.
+    fn activation(&self, name: &str, n: &str, shape: &[usize]) -> Result<Tensor> {
+        Tensor::activation(self.ctx, &format!("rccv.{name}.{n}"), shape)
     }
 }
 
