@@ -352,6 +352,13 @@ impl Machine<'_> {
         }
     }
 
+    /// The error for an opcode this reader does not implement.
+    fn unsupported<T>(&self, op: u8) -> Result<T, PickleError> {
+        self.err(format!("unsupported opcode 0x{op:02x}"))
+    }
+
+    /// The interpreter loop: reads one opcode at a time and hands it to the helper of its
+    /// family, until `STOP` returns the root.
     fn run(&mut self) -> Result<Id, PickleError> {
         loop {
             self.op_pos = self.pos;
@@ -367,231 +374,306 @@ impl Machine<'_> {
                     self.u64()?; // FRAME: a length hint only
                 }
                 b'.' => return self.pop(),
-                b'(' => self.stack.push(Slot::Mark),
-                b')' => self.push(Value::Tuple(Vec::new())),
-                b']' => self.push(Value::List(Vec::new())),
-                b'}' => self.push(Value::Dict(Vec::new())),
-                0x8f => self.push(Value::Set(Vec::new())),
-                b't' => {
-                    let items = self.pop_mark()?;
-                    self.push(Value::Tuple(items));
+                b')' | b']' | b'}' | 0x8f | b't' | 0x85..=0x87 | b'l' | b'd' | 0x91 => {
+                    self.build_container(op)?
                 }
-                0x85..=0x87 => {
-                    let n = usize::from(op - 0x84);
-                    let mut items = (0..n).map(|_| self.pop()).collect::<Result<Vec<_>, _>>()?;
-                    items.reverse();
-                    self.push(Value::Tuple(items));
+                b'a' | b'e' | 0x90 | b's' | b'u' => self.extend_container(op)?,
+                b'N' | 0x88 | 0x89 | b'K' | b'M' | b'J' | 0x8a | 0x8b | b'G' => {
+                    self.push_scalar(op)?
                 }
-                b'l' => {
-                    let items = self.pop_mark()?;
-                    self.push(Value::List(items));
+                b'X' | 0x8c | 0x8d | b'T' | b'U' | b'B' | b'C' | 0x8e | 0x96 => {
+                    self.push_text(op)?
                 }
-                b'd' => {
-                    let flat = self.pop_mark()?;
-                    let pairs = self.pairs(flat)?;
-                    self.push(Value::Dict(pairs));
-                }
-                0x91 => {
-                    let items = self.pop_mark()?;
-                    self.push(Value::Set(items));
-                }
-                b'a' => {
-                    let v = self.pop()?;
-                    let list = self.top()?;
-                    self.append(list, vec![v])?;
-                }
-                b'e' | 0x90 => {
-                    let items = self.pop_mark()?;
-                    let list = self.top()?;
-                    self.append(list, items)?;
-                }
-                b's' => {
-                    let v = self.pop()?;
-                    let k = self.pop()?;
-                    let dict = self.top()?;
-                    self.set_items(dict, vec![(k, v)])?;
-                }
-                b'u' => {
-                    let flat = self.pop_mark()?;
-                    let pairs = self.pairs(flat)?;
-                    let dict = self.top()?;
-                    self.set_items(dict, pairs)?;
-                }
-                b'N' => self.push(Value::None),
-                0x88 => self.push(Value::Bool(true)),
-                0x89 => self.push(Value::Bool(false)),
-                b'K' => {
-                    let v = self.u8()?;
-                    self.push(Value::Int(i64::from(v)));
-                }
-                b'M' => {
-                    let v = u16::from_le_bytes(self.array()?);
-                    self.push(Value::Int(i64::from(v)));
-                }
-                b'J' => {
-                    let v = i32::from_le_bytes(self.array()?);
-                    self.push(Value::Int(i64::from(v)));
-                }
-                0x8a | 0x8b => {
-                    let n = if op == 0x8a {
-                        u64::from(self.u8()?)
-                    } else {
-                        u64::from(self.u32()?)
-                    };
-                    let n = self.len(n)?;
-                    let bytes = self.take(n)?;
-                    let v = match bytes.len() {
-                        0 => Value::Int(0),
-                        1..=8 => {
-                            // Little-endian two's complement, sign-extended.
-                            let fill = if bytes[bytes.len() - 1] & 0x80 != 0 {
-                                0xff
-                            } else {
-                                0
-                            };
-                            let mut full = [fill; 8];
-                            full[..bytes.len()].copy_from_slice(bytes);
-                            Value::Int(i64::from_le_bytes(full))
-                        }
-                        n => Value::BigInt(n),
-                    };
-                    self.push(v);
-                }
-                b'G' => {
-                    let v = f64::from_be_bytes(self.array()?);
-                    self.push(Value::Float(v));
-                }
-                b'X' => {
-                    let n = u64::from(self.u32()?);
-                    let n = self.len(n)?;
-                    let v = self.utf8(n)?;
-                    self.push(v);
-                }
-                0x8c => {
-                    let n = usize::from(self.u8()?);
-                    let v = self.utf8(n)?;
-                    self.push(v);
-                }
-                0x8d => {
-                    let n = self.u64()?;
-                    let n = self.len(n)?;
-                    let v = self.utf8(n)?;
-                    self.push(v);
-                }
-                b'T' | b'U' => {
-                    // Python 2 byte strings: decoded leniently.
-                    let n = if op == b'T' {
-                        u64::from(self.u32()?)
-                    } else {
-                        u64::from(self.u8()?)
-                    };
-                    let n = self.len(n)?;
-                    let s = String::from_utf8_lossy(self.take(n)?).into_owned();
-                    self.push(Value::Str(s));
-                }
-                b'B' | b'C' | 0x8e | 0x96 => {
-                    let n = match op {
-                        b'B' => u64::from(self.u32()?),
-                        b'C' => u64::from(self.u8()?),
-                        _ => self.u64()?,
-                    };
-                    let n = self.len(n)?;
-                    let bytes = self.take(n)?.to_vec();
-                    self.push(Value::Bytes(bytes));
-                }
-                b'c' => {
-                    let module = self.line()?;
-                    let name = self.line()?;
-                    self.push(Value::Global { module, name });
-                }
-                0x93 => {
-                    let name = self.pop()?;
-                    let module = self.pop()?;
-                    let (Some(Value::Str(module)), Some(Value::Str(name))) =
-                        (self.values.get(module), self.values.get(name))
-                    else {
-                        return self.err("STACK_GLOBAL needs two strings");
-                    };
-                    let v = Value::Global {
-                        module: module.clone(),
-                        name: name.clone(),
-                    };
-                    self.push(v);
-                }
-                b'R' | 0x81 => {
-                    let args = self.pop()?;
-                    let callable = self.pop()?;
-                    let v = self.call(callable, args);
-                    self.push(v);
-                }
-                0x92 => {
-                    let _kwargs = self.pop()?;
-                    let args = self.pop()?;
-                    let callable = self.pop()?;
-                    let v = self.call(callable, args);
-                    self.push(v);
-                }
-                b'b' => {
-                    let state = self.pop()?;
-                    let target = self.top()?;
-                    if let Some(Value::Object { state: slot, .. }) = self.values.get_mut(target) {
-                        *slot = Some(state);
-                    }
-                    // BUILD on anything else (an OrderedDict's `_metadata`) is ignored.
-                }
-                b'Q' => {
-                    let pid = self.pop()?;
-                    self.push(Value::PersistentId(pid));
-                }
-                b'P' => {
-                    let s = self.line()?;
-                    let pid = self.alloc(Value::Str(s));
-                    self.push(Value::PersistentId(pid));
-                }
-                b'q' => {
-                    let k = self.u8()?;
-                    self.memo_put(u64::from(k))?;
-                }
-                b'r' => {
-                    let k = self.u32()?;
-                    self.memo_put(u64::from(k))?;
-                }
-                0x94 => {
-                    let k = self.memo.len() as u64;
-                    self.memo_put(k)?;
-                }
-                b'p' | b'g' => {
-                    let line = self.line()?;
-                    let Ok(k) = line.trim().parse::<u64>() else {
-                        return self.err(format!("bad memo key {line:?}"));
-                    };
-                    if op == b'p' {
-                        self.memo_put(k)?;
-                    } else {
-                        self.memo_get(k)?;
-                    }
-                }
-                b'h' => {
-                    let k = self.u8()?;
-                    self.memo_get(u64::from(k))?;
-                }
-                b'j' => {
-                    let k = self.u32()?;
-                    self.memo_get(u64::from(k))?;
-                }
-                b'0' => {
-                    self.stack.pop();
-                }
-                b'1' => {
-                    self.pop_mark()?;
-                }
-                b'2' => {
-                    let id = self.top()?;
-                    self.stack.push(Slot::Val(id));
-                }
-                other => return self.err(format!("unsupported opcode 0x{other:02x}")),
+                b'c' | 0x93 | b'R' | 0x81 | 0x92 | b'b' | b'Q' | b'P' => self.object_op(op)?,
+                b'q' | b'r' | 0x94 | b'p' | b'g' | b'h' | b'j' => self.memo_op(op)?,
+                b'(' | b'0' | b'1' | b'2' => self.stack_op(op)?,
+                other => return self.unsupported(other),
             }
         }
+    }
+
+    /// `EMPTY_TUPLE`, `EMPTY_LIST`, `EMPTY_DICT`, `EMPTY_SET`, `TUPLE`, `TUPLE1`–`TUPLE3`,
+    /// `LIST`, `DICT`, `FROZENSET`: pushes a new container.
+    fn build_container(&mut self, op: u8) -> Result<(), PickleError> {
+        match op {
+            b')' => self.push(Value::Tuple(Vec::new())),
+            b']' => self.push(Value::List(Vec::new())),
+            b'}' => self.push(Value::Dict(Vec::new())),
+            0x8f => self.push(Value::Set(Vec::new())),
+            b't' => {
+                let items = self.pop_mark()?;
+                self.push(Value::Tuple(items));
+            }
+            0x85..=0x87 => {
+                let n = usize::from(op - 0x84);
+                let mut items = (0..n).map(|_| self.pop()).collect::<Result<Vec<_>, _>>()?;
+                items.reverse();
+                self.push(Value::Tuple(items));
+            }
+            b'l' => {
+                let items = self.pop_mark()?;
+                self.push(Value::List(items));
+            }
+            b'd' => {
+                let flat = self.pop_mark()?;
+                let pairs = self.pairs(flat)?;
+                self.push(Value::Dict(pairs));
+            }
+            0x91 => {
+                let items = self.pop_mark()?;
+                self.push(Value::Set(items));
+            }
+            other => return self.unsupported(other),
+        }
+        Ok(())
+    }
+
+    /// `APPEND`, `APPENDS`, `ADDITEMS`, `SETITEM`, `SETITEMS`: adds to the container below the
+    /// operands.
+    fn extend_container(&mut self, op: u8) -> Result<(), PickleError> {
+        match op {
+            b'a' => {
+                let v = self.pop()?;
+                let list = self.top()?;
+                self.append(list, vec![v])?;
+            }
+            b'e' | 0x90 => {
+                let items = self.pop_mark()?;
+                let list = self.top()?;
+                self.append(list, items)?;
+            }
+            b's' => {
+                let v = self.pop()?;
+                let k = self.pop()?;
+                let dict = self.top()?;
+                self.set_items(dict, vec![(k, v)])?;
+            }
+            b'u' => {
+                let flat = self.pop_mark()?;
+                let pairs = self.pairs(flat)?;
+                let dict = self.top()?;
+                self.set_items(dict, pairs)?;
+            }
+            other => return self.unsupported(other),
+        }
+        Ok(())
+    }
+
+    /// `NONE`, `NEWTRUE`, `NEWFALSE`, `BININT1`, `BININT2`, `BININT`, `LONG1`, `LONG4`,
+    /// `BINFLOAT`: pushes a scalar.
+    fn push_scalar(&mut self, op: u8) -> Result<(), PickleError> {
+        match op {
+            b'N' => self.push(Value::None),
+            0x88 => self.push(Value::Bool(true)),
+            0x89 => self.push(Value::Bool(false)),
+            b'K' => {
+                let v = self.u8()?;
+                self.push(Value::Int(i64::from(v)));
+            }
+            b'M' => {
+                let v = u16::from_le_bytes(self.array()?);
+                self.push(Value::Int(i64::from(v)));
+            }
+            b'J' => {
+                let v = i32::from_le_bytes(self.array()?);
+                self.push(Value::Int(i64::from(v)));
+            }
+            0x8a | 0x8b => {
+                let n = if op == 0x8a {
+                    u64::from(self.u8()?)
+                } else {
+                    u64::from(self.u32()?)
+                };
+                let n = self.len(n)?;
+                let bytes = self.take(n)?;
+                let v = match bytes.len() {
+                    0 => Value::Int(0),
+                    1..=8 => {
+                        // Little-endian two's complement, sign-extended.
+                        let fill = if bytes[bytes.len() - 1] & 0x80 != 0 {
+                            0xff
+                        } else {
+                            0
+                        };
+                        let mut full = [fill; 8];
+                        full[..bytes.len()].copy_from_slice(bytes);
+                        Value::Int(i64::from_le_bytes(full))
+                    }
+                    n => Value::BigInt(n),
+                };
+                self.push(v);
+            }
+            b'G' => {
+                let v = f64::from_be_bytes(self.array()?);
+                self.push(Value::Float(v));
+            }
+            other => return self.unsupported(other),
+        }
+        Ok(())
+    }
+
+    /// `BINUNICODE`, `SHORT_BINUNICODE`, `BINUNICODE8`, `BINSTRING`, `SHORT_BINSTRING`,
+    /// `BINBYTES`, `SHORT_BINBYTES`, `BINBYTES8`, `BYTEARRAY8`: pushes a string or bytes.
+    fn push_text(&mut self, op: u8) -> Result<(), PickleError> {
+        match op {
+            b'X' => {
+                let n = u64::from(self.u32()?);
+                let n = self.len(n)?;
+                let v = self.utf8(n)?;
+                self.push(v);
+            }
+            0x8c => {
+                let n = usize::from(self.u8()?);
+                let v = self.utf8(n)?;
+                self.push(v);
+            }
+            0x8d => {
+                let n = self.u64()?;
+                let n = self.len(n)?;
+                let v = self.utf8(n)?;
+                self.push(v);
+            }
+            b'T' | b'U' => {
+                // Python 2 byte strings: decoded leniently.
+                let n = if op == b'T' {
+                    u64::from(self.u32()?)
+                } else {
+                    u64::from(self.u8()?)
+                };
+                let n = self.len(n)?;
+                let s = String::from_utf8_lossy(self.take(n)?).into_owned();
+                self.push(Value::Str(s));
+            }
+            b'B' | b'C' | 0x8e | 0x96 => {
+                let n = match op {
+                    b'B' => u64::from(self.u32()?),
+                    b'C' => u64::from(self.u8()?),
+                    _ => self.u64()?,
+                };
+                let n = self.len(n)?;
+                let bytes = self.take(n)?.to_vec();
+                self.push(Value::Bytes(bytes));
+            }
+            other => return self.unsupported(other),
+        }
+        Ok(())
+    }
+
+    /// `GLOBAL`, `STACK_GLOBAL`, `REDUCE`, `NEWOBJ`, `NEWOBJ_EX`, `BUILD`, `BINPERSID`,
+    /// `PERSID`: records globals, objects and persistent ids (never calling anything).
+    fn object_op(&mut self, op: u8) -> Result<(), PickleError> {
+        match op {
+            b'c' => {
+                let module = self.line()?;
+                let name = self.line()?;
+                self.push(Value::Global { module, name });
+            }
+            0x93 => {
+                let name = self.pop()?;
+                let module = self.pop()?;
+                let (Some(Value::Str(module)), Some(Value::Str(name))) =
+                    (self.values.get(module), self.values.get(name))
+                else {
+                    return self.err("STACK_GLOBAL needs two strings");
+                };
+                let v = Value::Global {
+                    module: module.clone(),
+                    name: name.clone(),
+                };
+                self.push(v);
+            }
+            b'R' | 0x81 => {
+                let args = self.pop()?;
+                let callable = self.pop()?;
+                let v = self.call(callable, args);
+                self.push(v);
+            }
+            0x92 => {
+                let _kwargs = self.pop()?;
+                let args = self.pop()?;
+                let callable = self.pop()?;
+                let v = self.call(callable, args);
+                self.push(v);
+            }
+            b'b' => {
+                let state = self.pop()?;
+                let target = self.top()?;
+                if let Some(Value::Object { state: slot, .. }) = self.values.get_mut(target) {
+                    *slot = Some(state);
+                }
+                // BUILD on anything else (an OrderedDict's `_metadata`) is ignored.
+            }
+            b'Q' => {
+                let pid = self.pop()?;
+                self.push(Value::PersistentId(pid));
+            }
+            b'P' => {
+                let s = self.line()?;
+                let pid = self.alloc(Value::Str(s));
+                self.push(Value::PersistentId(pid));
+            }
+            other => return self.unsupported(other),
+        }
+        Ok(())
+    }
+
+    /// `BINPUT`, `LONG_BINPUT`, `MEMOIZE`, `PUT`, `GET`, `BINGET`, `LONG_BINGET`: stores the top
+    /// of the stack in the memo or pushes a memoised value.
+    fn memo_op(&mut self, op: u8) -> Result<(), PickleError> {
+        match op {
+            b'q' => {
+                let k = self.u8()?;
+                self.memo_put(u64::from(k))?;
+            }
+            b'r' => {
+                let k = self.u32()?;
+                self.memo_put(u64::from(k))?;
+            }
+            0x94 => {
+                let k = self.memo.len() as u64;
+                self.memo_put(k)?;
+            }
+            b'p' | b'g' => {
+                let line = self.line()?;
+                let Ok(k) = line.trim().parse::<u64>() else {
+                    return self.err(format!("bad memo key {line:?}"));
+                };
+                if op == b'p' {
+                    self.memo_put(k)?;
+                } else {
+                    self.memo_get(k)?;
+                }
+            }
+            b'h' => {
+                let k = self.u8()?;
+                self.memo_get(u64::from(k))?;
+            }
+            b'j' => {
+                let k = self.u32()?;
+                self.memo_get(u64::from(k))?;
+            }
+            other => return self.unsupported(other),
+        }
+        Ok(())
+    }
+
+    /// `MARK`, `POP`, `POP_MARK`, `DUP`: stack manipulation.
+    fn stack_op(&mut self, op: u8) -> Result<(), PickleError> {
+        match op {
+            b'(' => self.stack.push(Slot::Mark),
+            b'0' => {
+                self.stack.pop();
+            }
+            b'1' => {
+                self.pop_mark()?;
+            }
+            b'2' => {
+                let id = self.top()?;
+                self.stack.push(Slot::Val(id));
+            }
+            other => return self.unsupported(other),
+        }
+        Ok(())
     }
 }
 

@@ -44,74 +44,101 @@ pub struct FeaturePyramid {
     graph: Option<CompiledGraph>,
 }
 
-impl FeaturePyramid {
-    pub fn new(
-        ctx: &Arc<Context>,
-        model: &HostModel,
-        height: usize,
-        width: usize,
-    ) -> Result<FeaturePyramid> {
-        super::check_size(height, width)?;
-        let cfg = model.config();
-        let act = |name: &str, shape: &[usize]| {
-            Tensor::activation(ctx, &format!("pyramid.{name}"), shape)
+/// What a conv node reads besides its input, and where it writes.
+#[derive(Default)]
+struct Extra {
+    /// A fused pre-activation BN → ReLU.
+    prologue: Option<Prologue>,
+    /// A tensor added to the conv's output.
+    residual: Option<Tensor>,
+    /// A concat tensor the output is written into at a channel offset,
+    /// instead of a tensor of its own.
+    out: Option<(Tensor, usize)>,
+}
+
+/// Collects the pyramid's conv nodes in recording order.
+struct Builder<'a> {
+    ctx: &'a Arc<Context>,
+    model: &'a HostModel,
+    convs: Vec<ConvNode>,
+}
+
+impl Builder<'_> {
+    /// The activation tensor `pyramid.{name}`.
+    fn act(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        Tensor::activation(self.ctx, &format!("pyramid.{name}"), shape)
+    }
+
+    /// The pre-activation BN `{CNN}.{name}.0` of `c` channels, then ReLU, as
+    /// a conv prologue.
+    fn bn(&self, name: &str, c: usize) -> Result<Prologue> {
+        Prologue::from_bn(
+            self.ctx,
+            self.model,
+            &format!("{CNN}.{name}.0"),
+            c,
+            Act::Relu,
+        )
+    }
+
+    /// Appends conv `pyramid.{label}` with the weights at `prefix` over
+    /// `input`; returns its output.
+    fn add(
+        &mut self,
+        label: String,
+        shape: Conv2dShape,
+        prefix: &str,
+        input: &Tensor,
+        extra: Extra,
+    ) -> Result<Tensor> {
+        let (_, h, w) = crate::ops::chw(input)?;
+        let (oh, ow) = shape.out_size(h, w);
+        let (output, out_slice) = match extra.out {
+            Some((t, off)) => (t, Some(off)),
+            None => (self.act(&label, &[shape.cout, oh, ow])?, None),
         };
-        let mut convs: Vec<ConvNode> = Vec::new();
-        let mut add = |label: String,
-                       shape: Conv2dShape,
-                       prefix: &str,
-                       prologue: Option<Prologue>,
-                       input: &Tensor,
-                       residual: Option<Tensor>,
-                       out: Option<(Tensor, usize)>|
-         -> Result<Tensor> {
-            let (_, h, w) = crate::ops::chw(input)?;
-            let (oh, ow) = shape.out_size(h, w);
-            let (output, out_slice) = match out {
-                Some((t, off)) => (t, Some(off)),
-                None => (act(&label, &[shape.cout, oh, ow])?, None),
-            };
-            convs.push(ConvNode {
-                label: format!("pyramid.{label}"),
-                layer: ConvLayer::load(ctx, model, prefix, &shape, (h, w), None)?,
-                prologue,
-                input: input.clone(),
-                residual,
-                output: output.clone(),
-                out_slice,
-                hw_in: (h, w),
-            });
-            Ok(output)
-        };
-        let img = act("image", &[3, height, width])?;
-        // Stem: conv3×3 s2 + BN + ReLU, depthwise 3×3 + BN + ReLU, 1×1 + BN.
-        let x = add(
+        self.convs.push(ConvNode {
+            label: format!("pyramid.{label}"),
+            layer: ConvLayer::load(self.ctx, self.model, prefix, &shape, (h, w), None)?,
+            prologue: extra.prologue,
+            input: input.clone(),
+            residual: extra.residual,
+            output: output.clone(),
+            out_slice,
+            hw_in: (h, w),
+        });
+        Ok(output)
+    }
+
+    /// Stem: conv3×3 s2 + BN + ReLU, depthwise 3×3 + BN + ReLU, 1×1 + BN.
+    fn stem(&mut self, img: &Tensor) -> Result<Tensor> {
+        let x = self.add(
             "conv0.0".into(),
             Conv2dShape::same(3, 32, 3, 2).act(Act::Relu),
             &format!("{CNN}.conv0.0"),
-            None,
-            &img,
-            None,
-            None,
+            img,
+            Extra::default(),
         )?;
-        let x = add(
+        let x = self.add(
             "conv0.3".into(),
             Conv2dShape::same(32, 32, 3, 1).groups(32).act(Act::Relu),
             &format!("{CNN}.conv0.3"),
-            None,
             &x,
-            None,
-            None,
+            Extra::default(),
         )?;
-        let mut x = add(
+        self.add(
             "conv0.6".into(),
             Conv2dShape::same(32, 16, 1, 1),
             &format!("{CNN}.conv0.6"),
-            None,
             &x,
-            None,
-            None,
-        )?;
+            Extra::default(),
+        )
+    }
+
+    /// The three stacks of inverted residual blocks (1×1 expand + ReLU,
+    /// depthwise k×k + ReLU, 1×1 project, a residual where the shape
+    /// allows); returns each stack's output (1/4, 1/8, 1/16).
+    fn inverted_residuals(&mut self, mut x: Tensor) -> Result<[Tensor; 3]> {
         let stacks = [
             ("conv0.8", 16usize, 24usize, 3usize, 3usize),
             ("conv1", 24, 40, 5, 3),
@@ -125,44 +152,158 @@ impl FeaturePyramid {
                 let mid = cin * e;
                 let p = format!("{CNN}.{stack}.{b}.layers");
                 let l = format!("{stack}.{b}");
-                let m1 = add(
+                let m1 = self.add(
                     format!("{l}.expand"),
                     Conv2dShape::same(cin, mid, 1, 1).act(Act::Relu),
                     &format!("{p}.0"),
-                    None,
                     &x,
-                    None,
-                    None,
+                    Extra::default(),
                 )?;
-                let m2 = add(
+                let m2 = self.add(
                     format!("{l}.dw"),
                     Conv2dShape::same(mid, mid, k, stride)
                         .groups(mid)
                         .act(Act::Relu),
                     &format!("{p}.3"),
-                    None,
                     &m1,
-                    None,
-                    None,
+                    Extra::default(),
                 )?;
                 let res = (cin == out && stride == 1).then(|| x.clone());
-                x = add(
+                x = self.add(
                     format!("{l}.project"),
                     Conv2dShape::same(mid, out, 1, 1),
                     &format!("{p}.6"),
-                    None,
                     &m2,
-                    res,
-                    None,
+                    Extra {
+                        residual: res,
+                        ..Extra::default()
+                    },
                 )?;
             }
             stage_out.push(x.clone());
         }
-        let (c0, c1, c2) = (
+        Ok([
             stage_out[0].clone(),
             stage_out[1].clone(),
             stage_out[2].clone(),
-        );
+        ])
+    }
+
+    /// FPN (pre-activation BN → ReLU → conv, the BN applied in the prologue)
+    /// over the stack outputs `[c0, c1, c2]`, writing level i's `cha[i]`
+    /// channels into `cats[i]` (level sizes `sizes`); returns the upsampling
+    /// pairs (up2(c2) → u1, up2(t1) → u2).
+    fn fpn(
+        &mut self,
+        [c0, c1, c2]: [Tensor; 3],
+        cats: &[Tensor; 3],
+        cha: [usize; 3],
+        sizes: &[(usize, usize); 3],
+    ) -> Result<[(Tensor, Tensor); 2]> {
+        self.add(
+            "out1".into(),
+            Conv2dShape::same(80, cha[0], 1, 1),
+            &format!("{CNN}.out1.2"),
+            &c2,
+            Extra {
+                prologue: Some(self.bn("out1", 80)?),
+                out: Some((cats[0].clone(), 0)),
+                ..Extra::default()
+            },
+        )?;
+        let u1 = self.act("up1", &[80, sizes[1].0, sizes[1].1])?;
+        let t1 = self.add(
+            "inner1".into(),
+            Conv2dShape::same(40, 80, 1, 1),
+            &format!("{CNN}.inner1.2"),
+            &c1,
+            Extra {
+                prologue: Some(self.bn("inner1", 40)?),
+                residual: Some(u1.clone()),
+                ..Extra::default()
+            },
+        )?;
+        self.add(
+            "out2".into(),
+            Conv2dShape::same(80, cha[1], 3, 1),
+            &format!("{CNN}.out2.2"),
+            &t1,
+            Extra {
+                prologue: Some(self.bn("out2", 80)?),
+                out: Some((cats[1].clone(), 0)),
+                ..Extra::default()
+            },
+        )?;
+        let u2 = self.act("up2", &[80, sizes[2].0, sizes[2].1])?;
+        let t2 = self.add(
+            "inner2".into(),
+            Conv2dShape::same(24, 80, 1, 1),
+            &format!("{CNN}.inner2.2"),
+            &c0,
+            Extra {
+                prologue: Some(self.bn("inner2", 24)?),
+                residual: Some(u2.clone()),
+                ..Extra::default()
+            },
+        )?;
+        self.add(
+            "out3".into(),
+            Conv2dShape::same(80, cha[2], 3, 1),
+            &format!("{CNN}.out3.2"),
+            &t2,
+            Extra {
+                prologue: Some(self.bn("out3", 80)?),
+                out: Some((cats[2].clone(), 0)),
+                ..Extra::default()
+            },
+        )?;
+        Ok([(c2, u1), (t1, u2)])
+    }
+
+    /// View embedders: 1×1 over [FPN feature, encoding] (no bias) per level;
+    /// returns the features F_ℓ, coarse to fine.
+    fn view_embedders(
+        &mut self,
+        levels: &[Level; 3],
+        cats: &[Tensor; 3],
+        cha: [usize; 3],
+    ) -> Result<[Tensor; 3]> {
+        let enc = view_encoding::CHANNELS;
+        let mut features = Vec::new();
+        for (i, l) in levels.iter().enumerate() {
+            let name = l.name();
+            let f = self.add(
+                format!("view_embedder.{name}"),
+                Conv2dShape::same(cha[i] + enc, cha[i], 1, 1),
+                &format!("view_embedders.{name}.conv.0"),
+                &cats[i],
+                Extra::default(),
+            )?;
+            features.push(f);
+        }
+        features
+            .try_into()
+            .map_err(|_| crate::Error::invalid("pyramid", "three levels"))
+    }
+}
+
+impl FeaturePyramid {
+    pub fn new(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        height: usize,
+        width: usize,
+    ) -> Result<FeaturePyramid> {
+        super::check_size(height, width)?;
+        let cfg = model.config();
+        let mut b = Builder {
+            ctx,
+            model,
+            convs: Vec::new(),
+        };
+        let img = b.act("image", &[3, height, width])?;
+        let x = b.stem(&img)?;
+        let stage_out = b.inverted_residuals(x)?;
         let levels = [Level::Coarse, Level::Medium, Level::Fine];
         let cha = levels.map(|l| cfg.cha(l));
         let sizes = [
@@ -172,79 +313,12 @@ impl FeaturePyramid {
         ];
         let enc = view_encoding::CHANNELS;
         let cats = [
-            act("cat.coarse", &[cha[0] + enc, sizes[0].0, sizes[0].1])?,
-            act("cat.medium", &[cha[1] + enc, sizes[1].0, sizes[1].1])?,
-            act("cat.fine", &[cha[2] + enc, sizes[2].0, sizes[2].1])?,
+            b.act("cat.coarse", &[cha[0] + enc, sizes[0].0, sizes[0].1])?,
+            b.act("cat.medium", &[cha[1] + enc, sizes[1].0, sizes[1].1])?,
+            b.act("cat.fine", &[cha[2] + enc, sizes[2].0, sizes[2].1])?,
         ];
-        let bn = |name: &str, c: usize| {
-            Prologue::from_bn(ctx, model, &format!("{CNN}.{name}.0"), c, Act::Relu)
-        };
-        // FPN (pre-activation BN → ReLU → conv, the BN applied in the prologue).
-        add(
-            "out1".into(),
-            Conv2dShape::same(80, cha[0], 1, 1),
-            &format!("{CNN}.out1.2"),
-            Some(bn("out1", 80)?),
-            &c2,
-            None,
-            Some((cats[0].clone(), 0)),
-        )?;
-        let u1 = act("up1", &[80, sizes[1].0, sizes[1].1])?;
-        let t1 = add(
-            "inner1".into(),
-            Conv2dShape::same(40, 80, 1, 1),
-            &format!("{CNN}.inner1.2"),
-            Some(bn("inner1", 40)?),
-            &c1,
-            Some(u1.clone()),
-            None,
-        )?;
-        add(
-            "out2".into(),
-            Conv2dShape::same(80, cha[1], 3, 1),
-            &format!("{CNN}.out2.2"),
-            Some(bn("out2", 80)?),
-            &t1,
-            None,
-            Some((cats[1].clone(), 0)),
-        )?;
-        let u2 = act("up2", &[80, sizes[2].0, sizes[2].1])?;
-        let t2 = add(
-            "inner2".into(),
-            Conv2dShape::same(24, 80, 1, 1),
-            &format!("{CNN}.inner2.2"),
-            Some(bn("inner2", 24)?),
-            &c0,
-            Some(u2.clone()),
-            None,
-        )?;
-        add(
-            "out3".into(),
-            Conv2dShape::same(80, cha[2], 3, 1),
-            &format!("{CNN}.out3.2"),
-            Some(bn("out3", 80)?),
-            &t2,
-            None,
-            Some((cats[2].clone(), 0)),
-        )?;
-        // View embedders: 1×1 over [FPN feature, encoding] (no bias).
-        let mut features = Vec::new();
-        for (i, l) in levels.iter().enumerate() {
-            let name = l.name();
-            let f = add(
-                format!("view_embedder.{name}"),
-                Conv2dShape::same(cha[i] + enc, cha[i], 1, 1),
-                &format!("view_embedders.{name}.conv.0"),
-                None,
-                &cats[i],
-                None,
-                None,
-            )?;
-            features.push(f);
-        }
-        let [fc, fm, ff]: [Tensor; 3] = features
-            .try_into()
-            .map_err(|_| crate::Error::invalid("pyramid", "three levels"))?;
+        let ups = b.fpn(stage_out, &cats, cha, &sizes)?;
+        let features = b.view_embedders(&levels, &cats, cha)?;
         Ok(FeaturePyramid {
             ctx: ctx.clone(),
             height,
@@ -252,11 +326,11 @@ impl FeaturePyramid {
             rgba: Tensor::new(ctx, "pyramid.rgba", &[height * width], DType::U32)?,
             norm: PixelNorm::of(cfg),
             img,
-            convs,
-            ups: [(c2, u1), (t1, u2)],
+            convs: b.convs,
+            ups,
             cats,
             mats: ParamBuffer::new(ctx, "pyramid.view_rays", 3 * 48)?,
-            features: [fc, fm, ff],
+            features,
             graph: None,
         })
     }

@@ -181,6 +181,25 @@ const STATUS: usize = 8;
 /// The canonical f32 NaN the volume is filled with.
 const NAN_BITS: u32 = 0x7fc0_0000;
 
+/// What the stages of one recording share: the sizes of its dense volume
+/// and scan, the budget's capacities, and the bindings of the per-point
+/// buffers.
+struct StageShared {
+    dims: [u32; 3],
+    /// Grid points.
+    n: u32,
+    /// Scan blocks, and their bytes (16 per block).
+    n_blocks: u32,
+    blk_bytes: u64,
+    max_active: u32,
+    max_verts: u32,
+    max_faces: u32,
+    vol: Binding,
+    code: Binding,
+    /// Per grid point, its first vertex (the compaction's output).
+    vbase: Binding,
+}
+
 struct Recorded {
     dims: [u32; 3],
     cap: u32,
@@ -361,11 +380,6 @@ impl MarchingCubes {
         let cap32 = to_u32("marching-cubes voxel capacity", cap)?;
         let [nx, ny, nz] = dims;
         let vol = Binding::range(self.volume.buffer(), 0, points * 4);
-        let args_at = |i: usize| Binding::whole(&self.args[i]);
-        let indirect = |i: usize| Dispatch::Indirect {
-            buffer: self.args[i].clone(),
-            offset: 0,
-        };
 
         self.record_zero_counts(g)?;
         g.fill("mc.fill_nan", vol.clone(), NAN_BITS)?;
@@ -374,7 +388,7 @@ impl MarchingCubes {
         g.dispatch(
             "mc.scatter_args",
             &self.p.args,
-            &[count.into(), args_at(0)],
+            &[count.into(), self.args_at(0)],
             &ArgsPush {
                 per_group: wg_scatter,
                 count_index: 0,
@@ -399,7 +413,7 @@ impl MarchingCubes {
                 cap: cap32,
                 stride: s[1] as u32,
             },
-            indirect(0),
+            self.indirect_at(0),
         )?;
         self.record_stages(g, dims, origin, voxel_size)?;
         self.recorded = Some(Recorded { dims, cap: cap32 });
@@ -462,6 +476,19 @@ impl MarchingCubes {
         Ok(points)
     }
 
+    /// Args buffer `i` as a binding.
+    fn args_at(&self, i: usize) -> Binding {
+        Binding::whole(&self.args[i])
+    }
+
+    /// An indirect dispatch with the workgroup counts of args buffer `i`.
+    fn indirect_at(&self, i: usize) -> Dispatch {
+        Dispatch::Indirect {
+            buffer: self.args[i].clone(),
+            offset: 0,
+        }
+    }
+
     /// Classification, scans, compaction and emission on the dense volume.
     fn record_stages(
         &mut self,
@@ -470,35 +497,49 @@ impl MarchingCubes {
         origin: [f32; 3],
         voxel_size: f32,
     ) -> Result<()> {
+        let st = self.stage_shared(dims);
+        self.record_classify(g, &st)?;
+        self.record_scan(g, &st)?;
+        self.record_emit(g, &st, origin, voxel_size)
+    }
+
+    /// The sizes and bindings the stages of a `dims` volume share.
+    fn stage_shared(&self, dims: [u32; 3]) -> StageShared {
         let points: u64 = dims.iter().map(|&d| u64::from(d)).product();
         let n = points as u32;
-        let [nx, ny, nz] = dims;
         let vol_bytes = points * 4;
         let block = self.p.reduce.workgroup_size()[0] * SCAN_ITEMS;
         let n_blocks = n.div_ceil(block).max(1);
-        let blk_bytes = u64::from(n_blocks) * 16;
-        let max_active = self.budget.max_active() as u32;
-        let max_verts = self.budget.max_vertices as u32;
-        let max_faces = self.budget.max_faces as u32;
-        let vol = Binding::range(self.volume.buffer(), 0, vol_bytes);
-        let code = Binding::range(self.code.buffer(), 0, vol_bytes);
-        let args_at = |i: usize| Binding::whole(&self.args[i]);
-        let indirect = |i: usize| Dispatch::Indirect {
-            buffer: self.args[i].clone(),
-            offset: 0,
-        };
+        StageShared {
+            dims,
+            n,
+            n_blocks,
+            blk_bytes: u64::from(n_blocks) * 16,
+            max_active: self.budget.max_active() as u32,
+            max_verts: self.budget.max_vertices as u32,
+            max_faces: self.budget.max_faces as u32,
+            vol: Binding::range(self.volume.buffer(), 0, vol_bytes),
+            code: Binding::range(self.code.buffer(), 0, vol_bytes),
+            vbase: Binding::range(self.vbase.buffer(), 0, vol_bytes),
+        }
+    }
+
+    /// Classifies every cell (case codes, the cells needing Lewiner's
+    /// tests), then runs those tests and the empty-edge pass on them.
+    fn record_classify(&self, g: &mut Graph, st: &StageShared) -> Result<()> {
+        let [nx, ny, nz] = st.dims;
         let wg_classify = self.p.classify[0].workgroup_size()[0];
         let classify_push = ClassifyPush {
             nx,
             ny,
             nz,
-            n,
-            cap: max_active,
+            n: st.n,
+            cap: st.max_active,
         };
         let classify_bind = [
-            vol.clone(),
+            st.vol.clone(),
             (&self.table).into(),
-            code.clone(),
+            st.code.clone(),
             (&self.lewiner_cells).into(),
             (&self.lewiner_count).into(),
         ];
@@ -507,16 +548,16 @@ impl MarchingCubes {
             &self.p.classify[0],
             &classify_bind,
             &classify_push,
-            grid(u64::from(n.div_ceil(wg_classify)))?,
+            grid(u64::from(st.n.div_ceil(wg_classify)))?,
         )?;
         g.dispatch(
             "mc.lewiner_args",
             &self.p.args,
-            &[(&self.lewiner_count).into(), args_at(3)],
+            &[(&self.lewiner_count).into(), self.args_at(3)],
             &ArgsPush {
                 per_group: wg_classify,
                 count_index: 0,
-                cap: max_active,
+                cap: st.max_active,
             },
             Dispatch::Fixed([1, 1, 1]),
         )?;
@@ -526,14 +567,21 @@ impl MarchingCubes {
                 &self.p.classify[m],
                 &classify_bind,
                 &classify_push,
-                indirect(3),
+                self.indirect_at(3),
             )?;
         }
+        Ok(())
+    }
+
+    /// The block scan of the case codes (per-block sums, block offsets and
+    /// totals) and the compaction of the active points.
+    fn record_scan(&self, g: &mut Graph, st: &StageShared) -> Result<()> {
+        let (n, n_blocks, blk_bytes) = (st.n, st.n_blocks, st.blk_bytes);
         g.dispatch(
             "mc.scan_reduce",
             &self.p.reduce,
             &[
-                code.clone(),
+                st.code.clone(),
                 Binding::range(self.blocks.buffer(), 0, blk_bytes),
             ],
             &ReducePush { n, n_blocks },
@@ -549,9 +597,9 @@ impl MarchingCubes {
             ],
             &BlocksPush {
                 n_blocks,
-                max_verts,
-                max_faces,
-                max_active,
+                max_verts: st.max_verts,
+                max_faces: st.max_faces,
+                max_active: st.max_active,
             },
             Dispatch::Fixed([1, 1, 1]),
         )?;
@@ -559,18 +607,32 @@ impl MarchingCubes {
             "mc.compact",
             &self.p.compact,
             &[
-                code.clone(),
+                st.code.clone(),
                 Binding::range(self.offs.buffer(), 0, blk_bytes),
                 (&self.active).into(),
-                Binding::range(self.vbase.buffer(), 0, vol_bytes),
+                st.vbase.clone(),
             ],
             &CompactPush {
                 n,
                 n_blocks,
-                max_active,
+                max_active: st.max_active,
             },
             grid(u64::from(n_blocks))?,
         )?;
+        Ok(())
+    }
+
+    /// The indirect arguments of the emission passes, then the edge
+    /// vertices, the interior vertices and the faces.
+    fn record_emit(
+        &self,
+        g: &mut Graph,
+        st: &StageShared,
+        origin: [f32; 3],
+        voxel_size: f32,
+    ) -> Result<()> {
+        let [nx, ny, nz] = st.dims;
+        let (max_active, max_verts, max_faces) = (st.max_active, st.max_verts, st.max_faces);
         let totals = Binding::from(&self.counters);
         let wg_verts = self.p.verts[0].workgroup_size()[0];
         let wg_faces = self.p.faces.workgroup_size()[0];
@@ -581,7 +643,7 @@ impl MarchingCubes {
             g.dispatch(
                 label,
                 &self.p.args,
-                &[totals.clone(), args_at(i)],
+                &[totals.clone(), self.args_at(i)],
                 &ArgsPush {
                     per_group: wg,
                     count_index: 0,
@@ -605,13 +667,13 @@ impl MarchingCubes {
             &[
                 totals.clone(),
                 (&self.active).into(),
-                code.clone(),
-                Binding::range(self.vbase.buffer(), 0, vol_bytes),
-                vol.clone(),
+                st.code.clone(),
+                st.vbase.clone(),
+                st.vol.clone(),
                 (&self.vertices).into(),
             ],
             &verts_push,
-            indirect(1),
+            self.indirect_at(1),
         )?;
         g.dispatch(
             "mc.emit_interior_verts",
@@ -619,13 +681,13 @@ impl MarchingCubes {
             &[
                 (&self.lewiner_count).into(),
                 (&self.lewiner_cells).into(),
-                code.clone(),
-                Binding::range(self.vbase.buffer(), 0, vol_bytes),
-                vol,
+                st.code.clone(),
+                st.vbase.clone(),
+                st.vol.clone(),
                 (&self.vertices).into(),
             ],
             &verts_push,
-            indirect(3),
+            self.indirect_at(3),
         )?;
         g.dispatch(
             "mc.emit_faces",
@@ -633,8 +695,8 @@ impl MarchingCubes {
             &[
                 totals,
                 (&self.active).into(),
-                code,
-                Binding::range(self.vbase.buffer(), 0, vol_bytes),
+                st.code.clone(),
+                st.vbase.clone(),
                 (&self.table).into(),
                 (&self.faces).into(),
             ],
@@ -645,7 +707,7 @@ impl MarchingCubes {
                 max_active,
                 max_faces,
             },
-            indirect(2),
+            self.indirect_at(2),
         )?;
         Ok(())
     }

@@ -648,6 +648,28 @@ impl<'a> Io<'a> {
         self.residual = r;
         self
     }
+    /// The residual's tensor, or the input where there is none.
+    fn residual_tensor(&self) -> &'a Tensor {
+        self.residual.map(|r| r.tensor).unwrap_or(self.input.tensor)
+    }
+    /// The bindings of [`ACCESS`]: input, weight, bias, prologue, residual,
+    /// output. Unused optional bindings alias the input (read-only, never
+    /// read).
+    fn bindings(&self, weights: &Conv2dWeights) -> [Binding; 6] {
+        let bias = weights.bias.as_ref().unwrap_or(self.input.tensor);
+        let pro = self
+            .prologue
+            .map(|p| &p.affine)
+            .unwrap_or(self.input.tensor);
+        [
+            self.input.tensor.into(),
+            (&weights.weight).into(),
+            bias.into(),
+            pro.into(),
+            self.residual_tensor().into(),
+            self.output.tensor.into(),
+        ]
+    }
 }
 
 /// [`record_with`] for the kernels of storage mode `mode` (whose dtype every
@@ -663,17 +685,52 @@ pub(crate) fn record_in(
     io: Io<'_>,
     kernel: Kernel,
 ) -> Result<()> {
+    let out = check_io(mode, label, s, weights, &io)?;
+    let rec = Recording {
+        ctx,
+        mode,
+        label,
+        s,
+        weights,
+        io,
+        push: conv_push(s, weights, &io, out),
+        bindings: io.bindings(weights),
+        pixels: (out.0 * out.1) as u64,
+    };
+    if s.depthwise() {
+        rec.record_depthwise(g)
+    } else if use_fast(ctx, s, kernel).map_err(|r| node_error(label, "kernel", r))? {
+        rec.record_fast(g)
+    } else {
+        rec.record_generic_from(g, label, rec.push, 0)
+    }
+}
+
+/// The error of convolution `label` about its `what` (shape, input, ...).
+fn node_error(label: &str, what: &str, reason: String) -> Error {
+    Error::Graph {
+        graph: "conv2d".into(),
+        node: format!("{label} ({what})"),
+        reason,
+    }
+}
+
+/// Checks the tensors of `io` and `weights` against `s` and storage mode
+/// `mode`; returns the output size (H, W).
+fn check_io(
+    mode: StorageMode,
+    label: &str,
+    s: &Conv2dShape,
+    weights: &Conv2dWeights,
+    io: &Io<'_>,
+) -> Result<(usize, usize)> {
     let Io {
         input,
         prologue,
         residual,
         output,
-    } = io;
-    let bad = |what: &str, reason: String| Error::Graph {
-        graph: "conv2d".into(),
-        node: format!("{label} ({what})"),
-        reason,
-    };
+    } = *io;
+    let bad = |what: &str, reason: String| node_error(label, what, reason);
     check_storage_in(mode, input.tensor)?;
     check_storage_in(mode, output.tensor)?;
     check_storage_in(mode, &weights.weight)?;
@@ -726,6 +783,24 @@ pub(crate) fn record_in(
             return Err(bad("residual", "must match the output shape".into()));
         }
     }
+    Ok((oh, ow))
+}
+
+/// The push constants of convolution `s` over `io` with output size
+/// `(oh, ow)`; the per-dispatch fields (`cb`, `co_base`, `g0`, `blk_cols`)
+/// start at 0.
+fn conv_push(
+    s: &Conv2dShape,
+    weights: &Conv2dWeights,
+    io: &Io<'_>,
+    (oh, ow): (usize, usize),
+) -> ConvPush {
+    let Io {
+        input,
+        prologue,
+        residual,
+        output,
+    } = *io;
     let (act, slope) = s.act.code();
     let (pro_act, pro_slope) = prologue.map(|p| p.act.code()).unwrap_or((0, 0.0));
     let mut flags = 0;
@@ -738,7 +813,7 @@ pub(crate) fn record_in(
     if prologue.is_some() {
         flags |= F_PROLOGUE;
     }
-    let mut push = ConvPush {
+    ConvPush {
         cin_g: (s.cin / s.groups) as u32,
         hin: input.h as u32,
         win: input.w as u32,
@@ -769,145 +844,292 @@ pub(crate) fn record_in(
         co_base: 0,
         g0: 0,
         blk_cols: 0,
-    };
-    // Unused optional bindings alias the input (read-only, never read).
-    let bias = weights.bias.as_ref().unwrap_or(input.tensor);
-    let pro = prologue.map(|p| &p.affine).unwrap_or(input.tensor);
-    let res = residual.map(|r| r.tensor).unwrap_or(input.tensor);
-    let bindings = [
-        input.tensor.into(),
-        (&weights.weight).into(),
-        bias.into(),
-        pro.into(),
-        res.into(),
-        output.tensor.into(),
-    ];
-    let pixels = (oh * ow) as u64;
-    let pad_spec = SpecValue::U32(push.pad_mode);
-    let pro_spec = SpecValue::U32(if prologue.is_some() { 1 + pro_act } else { 0 });
-    if s.depthwise() {
+    }
+}
+
+/// One checked convolution being recorded: what the dispatches of every
+/// kernel share.
+struct Recording<'a> {
+    ctx: &'a Arc<Context>,
+    mode: StorageMode,
+    label: &'a str,
+    s: &'a Conv2dShape,
+    weights: &'a Conv2dWeights,
+    io: Io<'a>,
+    /// The push constants with the per-dispatch fields at 0.
+    push: ConvPush,
+    /// [`Io::bindings`].
+    bindings: [Binding; 6],
+    /// Output pixels (hout · wout).
+    pixels: u64,
+}
+
+impl Recording<'_> {
+    /// Output channels per group.
+    fn cout_g(&self) -> usize {
+        self.s.cout / self.s.groups
+    }
+
+    /// Spec constant 1: the padding mode.
+    fn pad_spec(&self) -> SpecValue {
+        SpecValue::U32(self.push.pad_mode)
+    }
+
+    /// Spec constant 2: 1 + the prologue's activation, 0 without a prologue.
+    fn pro_spec(&self) -> SpecValue {
+        SpecValue::U32(if self.io.prologue.is_some() {
+            1 + self.push.pro_act
+        } else {
+            0
+        })
+    }
+
+    /// dwconv2d.comp (kernels up to 7×7).
+    fn record_depthwise(&self, g: &mut Graph) -> Result<()> {
+        let s = self.s;
         if s.kh * s.kw > 49 {
-            return Err(bad("shape", "depthwise kernels are limited to 7×7".into()));
+            return Err(node_error(
+                self.label,
+                "shape",
+                "depthwise kernels are limited to 7×7".into(),
+            ));
         }
-        let tc = tile_channels(ctx, 8);
-        let spec = [(0, SpecValue::U32(tc)), (1, pad_spec), (2, pro_spec)];
-        let p = pipeline_in::<ConvPush>(ctx, mode, &registry::DWCONV2D, &ACCESS, &spec)?;
+        let tc = tile_channels(self.ctx, 8);
+        let spec = [
+            (0, SpecValue::U32(tc)),
+            (1, self.pad_spec()),
+            (2, self.pro_spec()),
+        ];
+        let p = pipeline_in::<ConvPush>(self.ctx, self.mode, &registry::DWCONV2D, &ACCESS, &spec)?;
         let wg = u64::from(p.workgroup_size()[0]);
-        let gx = pixels.div_ceil(wg) as u32;
+        let gx = self.pixels.div_ceil(wg) as u32;
         let gy = s.cout.div_ceil(tc as usize) as u32;
-        g.dispatch(label, &p, &bindings, &push, Dispatch::Fixed([gx, gy, 1]))?;
-    } else if use_fast(ctx, s, kernel).map_err(|r| bad("kernel", r))? {
+        g.dispatch(
+            self.label,
+            &p,
+            &self.bindings,
+            &self.push,
+            Dispatch::Fixed([gx, gy, 1]),
+        )?;
+        Ok(())
+    }
+
+    /// conv2d.comp as node `name` over output channels `[co_base, cout_g)`
+    /// of every group (`push.co_base` must be `co_base`).
+    fn record_generic_from(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        push: ConvPush,
+        co_base: usize,
+    ) -> Result<()> {
+        let range = GenericRange {
+            channels: self.cout_g() - co_base,
+            pixels: self.pixels,
+        };
+        let gspec = [(1, self.pad_spec()), (2, self.pro_spec())];
+        record_generic(
+            g,
+            self.ctx,
+            self.mode,
+            name,
+            self.s,
+            &self.bindings,
+            push,
+            range,
+            gspec,
+        )
+    }
+
+    /// conv2d_fast.comp over the fast plan of each group's channels (fast
+    /// tiles with storage-buffer or uniform-block weights, the generic
+    /// kernel for a last remainder).
+    fn record_fast(&self, g: &mut Graph) -> Result<()> {
+        let mut pass = FastPass {
+            rec: self,
+            spec: self.fast_spec(),
+            bindings: self.fast_bindings(),
+            gx: self.pixels.div_ceil(FAST_PIXELS) as u32,
+            push: self.push,
+            names: NodeNames {
+                label: self.label,
+                n: 0,
+            },
+        };
+        if let Some(blocks) = &self.weights.blocks {
+            blocks.check(self.label, self.s)?;
+        }
+        for (i, part) in fast_plan(self.cout_g(), generic_ok(self.s))
+            .into_iter()
+            .enumerate()
+        {
+            pass.record_part(g, i, part)?;
+        }
+        Ok(())
+    }
+
+    /// Spec constants 1–5 of conv2d_fast.comp: padding, prologue, quad
+    /// weight columns, quad pixel accesses and the epilogue.
+    fn fast_spec(&self) -> [(u32, SpecValue); 5] {
+        let s = self.s;
         // Weight columns aligned to quads: conv2d_fast.comp reads them
         // through binding 6 (the same tensor), a quad per access (64-bit in
         // FP16, u64vec2 in FP32).
-        let cout_g = s.cout / s.groups;
-        let wvec = s.cout % 4 == 0 && cout_g % 4 == 0;
+        let wvec = s.cout % 4 == 0 && self.cout_g() % 4 == 0;
         // Quad accesses of 4 consecutive pixels (conv2d_fast.comp QUAD):
         // bit 0 the input of a 1x1 stride-1 unpadded conv, bit 1 the epilogue.
-        let quads = ctx.policy().conv_quads && (oh * ow) % 4 == 0;
+        let quads = self.ctx.policy().conv_quads && self.pixels % 4 == 0;
         let pointwise = s.kh == 1 && s.kw == 1 && s.stride == 1 && s.pad == [0; 4];
         let quad = u32::from(quads && pointwise) | (u32::from(quads) << 1);
-        let spec = [
-            (1, pad_spec),
-            (2, pro_spec),
+        [
+            (1, self.pad_spec()),
+            (2, self.pro_spec()),
             (3, SpecValue::U32(u32::from(wvec))),
             (4, SpecValue::U32(quad)),
             (
                 5,
-                SpecValue::U32((flags & (F_BIAS | F_RESIDUAL)) | (act << 2)),
+                SpecValue::U32((self.push.flags & (F_BIAS | F_RESIDUAL)) | (self.push.act << 2)),
             ),
-        ];
-        let mut fast_bindings = bindings.to_vec();
-        fast_bindings.push((&weights.weight).into());
-        fast_bindings.push(input.tensor.into());
-        fast_bindings.push(res.into());
-        fast_bindings.push(output.tensor.into());
-        let gx = pixels.div_ceil(FAST_PIXELS) as u32;
-        if let Some(blocks) = &weights.blocks {
-            blocks.check(label, s)?;
-        }
-        // Node names: the first dispatch `label`, then `label.tail`, `label.tail2`, ...
-        let mut n = 0;
-        let mut name = || {
-            n += 1;
-            match n {
-                1 => label.to_string(),
-                2 => format!("{label}.tail"),
-                _ => format!("{label}.tail{}", n - 1),
-            }
-        };
-        for (i, part) in fast_plan(cout_g, generic_ok(s)).into_iter().enumerate() {
-            push.co_base = part.co_base as u32;
-            let nh = match part.kind {
-                Part::Fast(nh) => nh,
-                Part::Generic => {
-                    let range = GenericRange {
-                        channels: cout_g - part.co_base,
-                        pixels,
-                    };
-                    let gspec = [(1, pad_spec), (2, pro_spec)];
-                    record_generic(g, ctx, mode, &name(), s, &bindings, push, range, gspec)?;
-                    continue;
-                }
-            };
-            let Some(blocks) = &weights.blocks else {
-                let p = pipeline_in::<ConvPush>(
-                    ctx,
-                    mode,
-                    fast_shader(nh, false),
-                    &ACCESS_FAST,
-                    &spec,
-                )?;
-                g.dispatch(
-                    &name(),
-                    &p,
-                    &fast_bindings,
-                    &push,
-                    Dispatch::Fixed([gx, part.tiles as u32, s.groups as u32]),
-                )?;
-                continue;
-            };
-            // Uniform weights: per run of tiles, groups in chunks of
-            // UBO_GROUPS (unused descriptors of a last chunk repeat its
-            // first block); binding 6 becomes the chunk's blocks.
-            let p = pipeline_in::<ConvPush>(ctx, mode, fast_shader(nh, true), &ACCESS_FAST, &spec)?;
-            let buffer = blocks.tensor.buffer();
-            let runs = blocks.runs.get(i).ok_or_else(|| Error::Graph {
-                graph: "conv2d".into(),
-                node: format!("{label} (weight)"),
-                reason: format!("uniform weight blocks have no part {i} of the fast plan"),
-            })?;
-            for r in runs {
-                push.co_base = r.co_base as u32;
-                push.blk_cols = (r.tiles * part.kind.channels()) as u32;
-                for g0 in (0..s.groups).step_by(UBO_GROUPS) {
-                    let chunk = UBO_GROUPS.min(s.groups - g0);
-                    push.g0 = g0 as u32;
-                    let mut b: Vec<Binding> = fast_bindings[..6].to_vec();
-                    b.extend((0..UBO_GROUPS).map(|j| {
-                        let gi = g0 + if j < chunk { j } else { 0 };
-                        Binding::range(buffer, r.base + gi as u64 * r.stride, r.bytes)
-                    }));
-                    b.extend_from_slice(&fast_bindings[7..]);
-                    g.dispatch(
-                        &name(),
-                        &p,
-                        &b,
-                        &push,
-                        Dispatch::Fixed([gx, r.tiles as u32, chunk as u32]),
-                    )?;
-                }
-            }
-        }
-    } else {
-        let range = GenericRange {
-            channels: s.cout / s.groups,
-            pixels,
-        };
-        let gspec = [(1, pad_spec), (2, pro_spec)];
-        record_generic(g, ctx, mode, label, s, &bindings, push, range, gspec)?;
+        ]
     }
-    Ok(())
+
+    /// The bindings of conv2d_fast.comp ([`ACCESS_FAST`]): [`Io::bindings`],
+    /// then the weights, input, residual and output again.
+    fn fast_bindings(&self) -> Vec<Binding> {
+        let mut b = self.bindings.to_vec();
+        b.push((&self.weights.weight).into());
+        b.push(self.io.input.tensor.into());
+        b.push(self.io.residual_tensor().into());
+        b.push(self.io.output.tensor.into());
+        b
+    }
+}
+
+/// Node names of a convolution's dispatches: the first dispatch `label`,
+/// then `label.tail`, `label.tail2`, ...
+struct NodeNames<'a> {
+    label: &'a str,
+    /// Names handed out so far.
+    n: usize,
+}
+
+impl NodeNames<'_> {
+    /// The name of the next dispatch.
+    fn next_name(&mut self) -> String {
+        let label = self.label;
+        self.n += 1;
+        match self.n {
+            1 => label.to_string(),
+            2 => format!("{label}.tail"),
+            _ => format!("{label}.tail{}", self.n - 1),
+        }
+    }
+}
+
+/// A fast-path recording in progress: what its parts share, and the push
+/// constants whose per-dispatch fields carry over from one dispatch to the
+/// next.
+struct FastPass<'r, 'a> {
+    rec: &'r Recording<'a>,
+    /// [`Recording::fast_spec`].
+    spec: [(u32, SpecValue); 5],
+    /// [`Recording::fast_bindings`].
+    bindings: Vec<Binding>,
+    /// Workgroups along x (FAST_PIXELS pixels each).
+    gx: u32,
+    push: ConvPush,
+    names: NodeNames<'a>,
+}
+
+impl FastPass<'_, '_> {
+    /// Part `i` of the fast plan.
+    fn record_part(&mut self, g: &mut Graph, i: usize, part: FastPart) -> Result<()> {
+        self.push.co_base = part.co_base as u32;
+        let nh = match part.kind {
+            Part::Fast(nh) => nh,
+            Part::Generic => {
+                let name = self.names.next_name();
+                return self
+                    .rec
+                    .record_generic_from(g, &name, self.push, part.co_base);
+            }
+        };
+        let weights = self.rec.weights;
+        match &weights.blocks {
+            None => self.record_storage_weights(g, part, nh),
+            Some(blocks) => self.record_uniform_weights(g, i, part, nh, blocks),
+        }
+    }
+
+    /// A fast part in one dispatch, the weights read from storage buffers.
+    fn record_storage_weights(&mut self, g: &mut Graph, part: FastPart, nh: usize) -> Result<()> {
+        let rec = self.rec;
+        let p = pipeline_in::<ConvPush>(
+            rec.ctx,
+            rec.mode,
+            fast_shader(nh, false),
+            &ACCESS_FAST,
+            &self.spec,
+        )?;
+        g.dispatch(
+            &self.names.next_name(),
+            &p,
+            &self.bindings,
+            &self.push,
+            Dispatch::Fixed([self.gx, part.tiles as u32, rec.s.groups as u32]),
+        )?;
+        Ok(())
+    }
+
+    /// Fast part `i` with uniform weights: per run of tiles, groups in chunks
+    /// of UBO_GROUPS (unused descriptors of a last chunk repeat its first
+    /// block); binding 6 becomes the chunk's blocks.
+    fn record_uniform_weights(
+        &mut self,
+        g: &mut Graph,
+        i: usize,
+        part: FastPart,
+        nh: usize,
+        blocks: &UniformWeights,
+    ) -> Result<()> {
+        let rec = self.rec;
+        let s = rec.s;
+        let p = pipeline_in::<ConvPush>(
+            rec.ctx,
+            rec.mode,
+            fast_shader(nh, true),
+            &ACCESS_FAST,
+            &self.spec,
+        )?;
+        let buffer = blocks.tensor.buffer();
+        let runs = blocks.runs.get(i).ok_or_else(|| Error::Graph {
+            graph: "conv2d".into(),
+            node: format!("{} (weight)", rec.label),
+            reason: format!("uniform weight blocks have no part {i} of the fast plan"),
+        })?;
+        for r in runs {
+            self.push.co_base = r.co_base as u32;
+            self.push.blk_cols = (r.tiles * part.kind.channels()) as u32;
+            for g0 in (0..s.groups).step_by(UBO_GROUPS) {
+                let chunk = UBO_GROUPS.min(s.groups - g0);
+                self.push.g0 = g0 as u32;
+                let mut b: Vec<Binding> = self.bindings[..6].to_vec();
+                b.extend((0..UBO_GROUPS).map(|j| {
+                    let gi = g0 + if j < chunk { j } else { 0 };
+                    Binding::range(buffer, r.base + gi as u64 * r.stride, r.bytes)
+                }));
+                b.extend_from_slice(&self.bindings[7..]);
+                g.dispatch(
+                    &self.names.next_name(),
+                    &p,
+                    &b,
+                    &self.push,
+                    Dispatch::Fixed([self.gx, r.tiles as u32, chunk as u32]),
+                )?;
+            }
+        }
+        Ok(())
+    }
 }
 
 /// conv2d_fast.comp's build for `nh` channel quads per lane, with the
