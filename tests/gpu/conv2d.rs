@@ -669,23 +669,17 @@ fn conv2d_rejects_bad_shapes() {
     assert!(e.contains("conv produces [8, 8, 8]"), "{e}");
 }
 
-/// The dense convs that dominate the 2D stages, generic vs fast kernel in
-/// the same run, against the FMA peak measured before and after
-/// (`cargo test --profile dev --test gpu conv2d_bench -- --ignored --nocapture`;
-/// CVRECON_CONV_TC picks the generic kernel's depthwise channel tile).
-#[test]
-#[ignore]
-fn conv2d_bench() {
-    use cvrecon_engine::vk::{Context, ContextOptions};
-    let ctx = Context::new(&ContextOptions::from_env()).unwrap();
-    let peak = || cvrecon_engine::ops::peak::measure(&ctx, 256, 2000).unwrap();
-    println!(
-        "device storage {:?}, FMA peak before: {:.1?} GFLOP/s",
-        ctx.storage(),
-        peak()
-    );
-    let only = std::env::var("CVRECON_CONV_BENCH").ok();
-    for (name, s, h, w) in [
+/// One dense conv of the bench: its label, its shape and its input size.
+struct BenchConv {
+    name: &'static str,
+    s: Conv2dShape,
+    h: usize,
+    w: usize,
+}
+
+/// The convs that dominate the 2D stages, in the order the bench reports them.
+fn bench_convs() -> Vec<BenchConv> {
+    [
         (
             "3x3 64->64 120x160",
             Conv2dShape::same(64, 64, 3, 1).act(Act::Relu),
@@ -788,79 +782,133 @@ fn conv2d_bench() {
             120,
             160,
         ),
-    ] {
-        if only.as_deref().is_some_and(|o| !name.contains(o)) {
+    ]
+    .into_iter()
+    .map(|(name, s, h, w)| BenchConv { name, s, h, w })
+    .collect()
+}
+
+/// The implementations a bench conv is timed on: the direct kernel alone for
+/// a depthwise conv, else generic and fast; Winograd too where it applies.
+fn bench_paths(s: &Conv2dShape) -> Vec<Path> {
+    let mut paths = if s.groups == s.cin && s.groups > 1 {
+        vec![Path::Direct(conv2d::Kernel::Auto)]
+    } else {
+        vec![
+            Path::Direct(conv2d::Kernel::Generic),
+            Path::Direct(conv2d::Kernel::Fast),
+        ]
+    };
+    if conv2d_winograd::supports(s) {
+        paths.push(Path::Winograd);
+    }
+    paths
+}
+
+/// The tensors every path of one bench conv reads and writes.
+struct BenchIo {
+    x: Tensor,
+    y: Tensor,
+    wts: Conv2dWeights,
+}
+
+/// Times one bench conv on each of its paths.
+fn bench_conv(ctx: &std::sync::Arc<cvrecon_engine::vk::Context>, c: &BenchConv) {
+    let s = &c.s;
+    let x = Tensor::activation(ctx, "x", &[s.cin, c.h, c.w]).unwrap();
+    let (oh, ow) = s.out_size(c.h, c.w);
+    let y = Tensor::activation(ctx, "y", &[s.cout, oh, ow]).unwrap();
+    let wts = Conv2dWeights {
+        weight: Tensor::activation(ctx, "w", &[s.k_rows(), s.cout]).unwrap(),
+        bias: None,
+        blocks: None,
+    };
+    let io = BenchIo { x, y, wts };
+    for path in bench_paths(s) {
+        bench_path(ctx, c, &io, path);
+    }
+}
+
+/// Records the conv three times on one path, runs the graph twice and prints
+/// the best of the three (all of a conv's dispatches summed), with the
+/// Winograd stages of the last one.
+fn bench_path(
+    ctx: &std::sync::Arc<cvrecon_engine::vk::Context>,
+    c: &BenchConv,
+    io: &BenchIo,
+    path: Path,
+) {
+    let (name, s, h, w) = (c.name, &c.s, c.h, c.w);
+    let zeros = vec![0f32; s.k_rows() * s.cout];
+    let mut g = Graph::new("bench");
+    let wino = (0..3)
+        .map(|i| {
+            matches!(path, Path::Winograd)
+                .then(|| WinogradConv::new(ctx, &format!("w{i}"), s, &zeros, None, h, w).unwrap())
+        })
+        .collect::<Vec<_>>();
+    for (i, wc) in wino.iter().enumerate() {
+        let label = format!("conv{i}");
+        let (input, output) = (Slice::all(&io.x).unwrap(), Slice::all(&io.y).unwrap());
+        match path {
+            Path::Direct(kernel) => conv2d::record_with(
+                &mut g, ctx, &label, s, &io.wts, input, None, None, output, kernel,
+            )
+            .unwrap(),
+            Path::Winograd | Path::FastUniform => wc
+                .as_ref()
+                .unwrap()
+                .record(&mut g, ctx, &label, Io::new(input, output))
+                .unwrap(),
+        }
+    }
+    let mut cg = g.compile(ctx).unwrap();
+    cg.run().unwrap();
+    cg.run().unwrap();
+    let t = cg.timings().unwrap().unwrap();
+    // A conv may be several dispatches ("conv{i}", "conv{i}.tail").
+    let best = (0..3)
+        .map(|i| {
+            let me = format!("conv{i}");
+            t.iter()
+                .filter(|n| n.label == me || n.label.starts_with(&format!("{me}.")))
+                .map(|n| n.nanos)
+                .sum::<f64>()
+        })
+        .fold(f64::INFINITY, f64::min);
+    let gf = s.flops(h, w) as f64 / best;
+    println!(
+        "{name} [{path:?}]: {:.2} ms, {gf:.2} GFLOP/s (direct-conv FLOPs)",
+        best / 1e6
+    );
+    if matches!(path, Path::Winograd) {
+        for n in t.iter().filter(|n| n.label.starts_with("conv2.")) {
+            println!("    {:.2} ms  {}", n.nanos / 1e6, n.label);
+        }
+    }
+}
+
+/// The dense convs that dominate the 2D stages, generic vs fast kernel in
+/// the same run, against the FMA peak measured before and after
+/// (`cargo test --profile dev --test gpu conv2d_bench -- --ignored --nocapture`;
+/// CVRECON_CONV_TC picks the generic kernel's depthwise channel tile).
+#[test]
+#[ignore]
+fn conv2d_bench() {
+    use cvrecon_engine::vk::{Context, ContextOptions};
+    let ctx = Context::new(&ContextOptions::from_env()).unwrap();
+    let peak = || cvrecon_engine::ops::peak::measure(&ctx, 256, 2000).unwrap();
+    println!(
+        "device storage {:?}, FMA peak before: {:.1?} GFLOP/s",
+        ctx.storage(),
+        peak()
+    );
+    let only = std::env::var("CVRECON_CONV_BENCH").ok();
+    for c in bench_convs() {
+        if only.as_deref().is_some_and(|o| !c.name.contains(o)) {
             continue;
         }
-        let x = Tensor::activation(&ctx, "x", &[s.cin, h, w]).unwrap();
-        let (oh, ow) = s.out_size(h, w);
-        let y = Tensor::activation(&ctx, "y", &[s.cout, oh, ow]).unwrap();
-        let wts = Conv2dWeights {
-            weight: Tensor::activation(&ctx, "w", &[s.k_rows(), s.cout]).unwrap(),
-            bias: None,
-            blocks: None,
-        };
-        let mut paths = if s.groups == s.cin && s.groups > 1 {
-            vec![Path::Direct(conv2d::Kernel::Auto)]
-        } else {
-            vec![
-                Path::Direct(conv2d::Kernel::Generic),
-                Path::Direct(conv2d::Kernel::Fast),
-            ]
-        };
-        if conv2d_winograd::supports(&s) {
-            paths.push(Path::Winograd);
-        }
-        let zeros = vec![0f32; s.k_rows() * s.cout];
-        for &path in &paths {
-            let mut g = Graph::new("bench");
-            let wino = (0..3)
-                .map(|i| {
-                    matches!(path, Path::Winograd).then(|| {
-                        WinogradConv::new(&ctx, &format!("w{i}"), &s, &zeros, None, h, w).unwrap()
-                    })
-                })
-                .collect::<Vec<_>>();
-            for (i, wc) in wino.iter().enumerate() {
-                let label = format!("conv{i}");
-                let (input, output) = (Slice::all(&x).unwrap(), Slice::all(&y).unwrap());
-                match path {
-                    Path::Direct(kernel) => conv2d::record_with(
-                        &mut g, &ctx, &label, &s, &wts, input, None, None, output, kernel,
-                    )
-                    .unwrap(),
-                    Path::Winograd | Path::FastUniform => wc
-                        .as_ref()
-                        .unwrap()
-                        .record(&mut g, &ctx, &label, Io::new(input, output))
-                        .unwrap(),
-                }
-            }
-            let mut cg = g.compile(&ctx).unwrap();
-            cg.run().unwrap();
-            cg.run().unwrap();
-            let t = cg.timings().unwrap().unwrap();
-            // A conv may be several dispatches ("conv{i}", "conv{i}.tail").
-            let best = (0..3)
-                .map(|i| {
-                    let me = format!("conv{i}");
-                    t.iter()
-                        .filter(|n| n.label == me || n.label.starts_with(&format!("{me}.")))
-                        .map(|n| n.nanos)
-                        .sum::<f64>()
-                })
-                .fold(f64::INFINITY, f64::min);
-            let gf = s.flops(h, w) as f64 / best;
-            println!(
-                "{name} [{path:?}]: {:.2} ms, {gf:.2} GFLOP/s (direct-conv FLOPs)",
-                best / 1e6
-            );
-            if matches!(path, Path::Winograd) {
-                for n in t.iter().filter(|n| n.label.starts_with("conv2.")) {
-                    println!("    {:.2} ms  {}", n.nanos / 1e6, n.label);
-                }
-            }
-        }
+        bench_conv(&ctx, &c);
     }
     println!("FMA peak after: {:.1?} GFLOP/s", peak());
 }

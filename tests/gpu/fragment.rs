@@ -5,15 +5,17 @@
 
 use crate::common::*;
 use cvrecon_demo as demo;
-use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions, GlobalTsdf};
+use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions, FragmentRun, GlobalTsdf};
 use cvrecon_engine::mesh::Mesh;
-use cvrecon_engine::pipeline::ReconstructOptions;
+use cvrecon_engine::model::HostModel;
+use cvrecon_engine::pipeline::{ReconstructOptions, Reconstruction};
 use cvrecon_engine::preview::preview_name;
-use cvrecon_engine::scene::{self, KeyframeOptions, SourceOptions};
+use cvrecon_engine::scene::{self, KeyframeOptions, Scene, SourceOptions};
 use cvrecon_engine::sparse_tsdf::SparseTsdf;
-use cvrecon_engine::vk::{DType, Graph, StorageMode, Tensor};
+use cvrecon_engine::vk::{Context, DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
 use std::collections::HashMap;
+use std::sync::Arc;
 
 #[test]
 fn memory_budget_names_the_tensor_before_allocating() {
@@ -114,22 +116,15 @@ fn close_meshes(what: &str, got: &Mesh, want: &Mesh, tol: f32) {
     assert!(worst <= tol, "{what}: vertex difference {worst}");
 }
 
-#[test]
-fn demo_two_fragments_one_tile() {
-    let dir = std::env::temp_dir().join(format!("cvrecon-frag-{}", std::process::id()));
-    let scene = demo_scene_320x256(&dir);
-    let model = demo::seeded_model(
-        demo::DEFAULT_MODEL_SEED,
-        cvrecon_engine::model::StorageDtype::F32,
-    )
-    .unwrap();
-    let tuples = scene::SourceTuples::generate(&scene, &SourceOptions::default());
-    let kfs = scene::select_keyframes(&scene, &tuples, &KeyframeOptions::default()).unwrap();
-    assert!(kfs.len() >= 3, "keyframes {kfs:?}: too few for 2 fragments");
-    // two fragments: every ceil(K/2) new keyframes
-    let frag = FragmentOptions::new(kfs.len().div_ceil(2), None);
-    let gpu = Gpu::new();
-    let ctx = &gpu.ctx;
+/// Reconstructs the scene fragment by fragment, printing each fragment's
+/// figures; after fragment 1 it meshes the global TSDF (GPU marching cubes
+/// against the CPU twin) and keeps a copy of it, returned with the run.
+fn run_fragments(
+    ctx: &Arc<Context>,
+    model: &HostModel,
+    scene: &Scene,
+    frag: &FragmentOptions,
+) -> (FragmentRun, Option<GlobalTsdf>) {
     let base = ReconstructOptions {
         max_tiles: Some(1),
         depth_argmax: true,
@@ -164,32 +159,37 @@ fn demo_two_fragments_one_tile() {
     };
     let run = reconstruct_fragments(
         ctx,
-        &model,
-        &scene,
+        model,
+        scene,
         &base,
-        &frag,
+        frag,
         &mut |_, _, _| {},
         &mut on_fragment,
     )
     .unwrap();
-    assert_eq!(run.reports.len(), 2);
-    assert_eq!(run.keyframes, kfs);
-    let first = first.unwrap();
-    let last = &run.last;
+    (run, first)
+}
+
+/// The last fragment's fine TSDF is 1.05·tanh(logit) of its fine level.
+fn check_fine_tsdf(last: &Reconstruction) {
     let fine = &last.levels[2];
     assert_eq!(last.fine_tsdf.len(), fine.coords.len());
     // the fine TSDF is 1.05·tanh(logit) (FP16 storage)
     let want: Vec<f32> = fine.logits.iter().map(|l| 1.05 * l.tanh()).collect();
     check_close("fine TSDF", &last.fine_tsdf, &want, 5e-3, 1e-3);
+}
 
-    // Running average, voxel by voxel: fragment 1 (weight 1 each) + the last.
+/// Running average, voxel by voxel: the global TSDF `s` is fragment 1
+/// (weight 1 each) + the last fragment, and the two overlap.
+fn check_running_average(run: &FragmentRun, first: &GlobalTsdf, s: &SparseTsdf) {
+    let last = &run.last;
+    let fine = &last.levels[2];
     let last_t: HashMap<[i32; 3], f32> = fine
         .coords
         .iter()
         .copied()
         .zip(last.fine_tsdf.iter().copied())
         .collect();
-    let s = run.global.to_sparse();
     let weights = s.weight.clone().unwrap();
     let mut both = 0;
     for ((c, &t), &w) in s.coords.iter().zip(&s.tsdf).zip(&weights) {
@@ -213,8 +213,12 @@ fn demo_two_fragments_one_tile() {
         "global: {} voxels, {both} in both fragments",
         run.global.len()
     );
+}
 
-    // --tsdf: the sparse file reads back with the reconstruction's values.
+/// --tsdf: the last fragment's sparse file reads back with the
+/// reconstruction's values, and the global TSDF `s` round-trips too.
+fn check_tsdf_files(dir: &std::path::Path, last: &Reconstruction, s: &SparseTsdf) {
+    let fine = &last.levels[2];
     let p = dir.join("fine.safetensors");
     SparseTsdf {
         coords: fine.coords.clone(),
@@ -232,9 +236,14 @@ fn demo_two_fragments_one_tile() {
     assert!((back.voxel_size - 0.04).abs() < 1e-7);
     let pg = dir.join("global.safetensors");
     s.write(&pg).unwrap();
-    assert_eq!(SparseTsdf::read(&pg).unwrap(), s);
+    assert_eq!(SparseTsdf::read(&pg).unwrap(), *s);
+}
 
-    // One fragment's TSDF meshed through the global path = the pipeline's mesh.
+/// One fragment's TSDF meshed through the global path = the pipeline's mesh;
+/// the final global mesh has finite vertices.
+fn check_global_meshes(ctx: &Arc<Context>, run: &FragmentRun) {
+    let last = &run.last;
+    let fine = &last.levels[2];
     let mut one = GlobalTsdf::new(last.grid_origin, last.fine_voxel_size);
     one.integrate(&fine.coords, &last.fine_tsdf, last.grid_origin, 1.0)
         .unwrap();
@@ -251,8 +260,16 @@ fn demo_two_fragments_one_tile() {
         m.vertices.len(),
         m.faces.len()
     );
+}
 
-    // Depth previews: one per keyframe, at the cost volume's size.
+/// Depth previews: one per keyframe, at the cost volume's size, written as
+/// PNGs of that size.
+fn check_depth_previews(
+    dir: &std::path::Path,
+    run: &FragmentRun,
+    kfs: &[usize],
+    model: &HostModel,
+) {
     let cfg = model.config();
     assert_eq!(
         run.depth_argmax.keys().copied().collect::<Vec<_>>(),
@@ -274,5 +291,33 @@ fn demo_two_fragments_one_tile() {
         a.frame,
         distinct.len()
     );
+}
+
+#[test]
+fn demo_two_fragments_one_tile() {
+    let dir = std::env::temp_dir().join(format!("cvrecon-frag-{}", std::process::id()));
+    let scene = demo_scene_320x256(&dir);
+    let model = demo::seeded_model(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+    )
+    .unwrap();
+    let tuples = scene::SourceTuples::generate(&scene, &SourceOptions::default());
+    let kfs = scene::select_keyframes(&scene, &tuples, &KeyframeOptions::default()).unwrap();
+    assert!(kfs.len() >= 3, "keyframes {kfs:?}: too few for 2 fragments");
+    // two fragments: every ceil(K/2) new keyframes
+    let frag = FragmentOptions::new(kfs.len().div_ceil(2), None);
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let (run, first) = run_fragments(ctx, &model, &scene, &frag);
+    assert_eq!(run.reports.len(), 2);
+    assert_eq!(run.keyframes, kfs);
+    let first = first.unwrap();
+    check_fine_tsdf(&run.last);
+    let s = run.global.to_sparse();
+    check_running_average(&run, &first, &s);
+    check_tsdf_files(&dir, &run.last, &s);
+    check_global_meshes(ctx, &run);
+    check_depth_previews(&dir, &run, &kfs, &model);
     let _ = std::fs::remove_dir_all(&dir);
 }

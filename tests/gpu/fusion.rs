@@ -380,22 +380,17 @@ struct FusedCase {
     view_blocks: Option<usize>,
 }
 
-fn fused_vs_twin(fc: FusedCase) {
-    let FusedCase {
+/// A context for the case (submission budget, device profile, workgroup,
+/// a binding limit of `view_blocks` ctx views of `ctx_view` bytes each);
+/// prints its plan and checks the choices the case forces on it.
+fn fused_gpu(fc: &FusedCase, ctx_view: u64) -> Gpu {
+    let &FusedCase {
         storage,
-        slots,
-        level,
-        coord_cols,
-        n,
-        views: nv,
-        d,
-        c,
-        cha,
-        model: fixed,
         chunked,
         profile,
         workgroup_128,
         view_blocks,
+        ..
     } = fc;
     let mut o = options(storage);
     if chunked {
@@ -405,20 +400,11 @@ fn fused_vs_twin(fc: FusedCase) {
     if workgroup_128 {
         o.kernels.workgroup = Some(128);
     }
-    let dims = RccvDims {
-        h: 11,
-        w: 15,
-        depth: d,
-        cv_channels: c,
-    };
-    let elem = storage_dtype(storage).size() as u64;
-    let ctx_view = (d * dims.h * dims.w * c) as u64 * elem;
     if let Some(b) = view_blocks {
         o.binding_limit = Some(b as u64 * ctx_view);
     }
     let gpu = Gpu::with_options(&o);
-    let ctx = &gpu.ctx;
-    let plan = ctx.policy();
+    let plan = gpu.ctx.policy();
     println!(
         "fused[{profile:?}]: workgroups of {}, tile lanes through subgroups: {}",
         plan.workgroup, plan.fusion_subgroups.on
@@ -429,6 +415,37 @@ fn fused_vs_twin(fc: FusedCase) {
     if workgroup_128 || profile == Some("android-baseline") {
         assert_eq!(plan.workgroup, 128, "{}", plan.workgroup_why);
     }
+    gpu
+}
+
+/// What a fused case runs on: the model, the random scene and its device
+/// copies.
+struct FusedInputs {
+    model: HostModel,
+    s: Scene,
+    ds: DeviceScene,
+}
+
+/// The case's model (fixed or random), scene and device copies, with the
+/// RCCV stores as blocks of views when the case asks for them.
+fn fused_inputs(
+    ctx: &Arc<cvrecon_engine::vk::Context>,
+    fc: &FusedCase,
+    dims: RccvDims,
+    ctx_view: u64,
+) -> FusedInputs {
+    let &FusedCase {
+        storage,
+        coord_cols,
+        n,
+        views: nv,
+        d,
+        c,
+        cha,
+        model: fixed,
+        view_blocks,
+        ..
+    } = fc;
     let model = fixed
         .cloned()
         .unwrap_or_else(|| random_model(config(d, c, cha), 5));
@@ -447,11 +464,48 @@ fn fused_vs_twin(fc: FusedCase) {
         ds.ray = store("ray", &[nv, dims.h, dims.w, d], &ds.ray_host);
         ds.ctx = store("ctx", &[nv, d, dims.h, dims.w, c], &ds.ctx_host);
     }
-    let f = fusion::Fusion::with_slots(ctx, &model, level, nv, slots).unwrap();
-    let cha = f.channels();
-    // UNet-input-like destination: rows of cha + 13, the fused slot at column 9.
-    let (stride, col) = (cha + 13, 9usize);
-    let sentinel = 7.25f32;
+    FusedInputs { model, s, ds }
+}
+
+/// UNet-input-like destination: rows of cha + 13, the fused slot at column
+/// 9, every other column a sentinel the kernel must not touch.
+struct FusedSlot {
+    cha: usize,
+    stride: usize,
+    col: usize,
+    sentinel: f32,
+}
+
+impl FusedSlot {
+    fn new(cha: usize) -> Self {
+        FusedSlot {
+            cha,
+            stride: cha + 13,
+            col: 9,
+            sentinel: 7.25,
+        }
+    }
+}
+
+/// Records the fused kernel into the destination, checks the node count of
+/// a chunked graph, runs it once (timed, with JIT) and reads the rows back.
+fn run_fused(
+    ctx: &Arc<cvrecon_engine::vk::Context>,
+    fc: &FusedCase,
+    f: &fusion::Fusion,
+    ds: &DeviceScene,
+    slot: &FusedSlot,
+) -> Vec<f32> {
+    let &FusedCase {
+        storage,
+        slots,
+        level,
+        n,
+        views: nv,
+        chunked,
+        ..
+    } = fc;
+    let (stride, col, sentinel) = (slot.stride, slot.col, slot.sentinel);
     let dst = Tensor::from_f32(
         ctx,
         "dst",
@@ -493,8 +547,23 @@ fn fused_vs_twin(fc: FusedCase) {
         "fused[{storage:?}, {level}, RB={slots}]: first run (with JIT) {:.1} s",
         t.elapsed().as_secs_f64()
     );
-    let out = dst.read_f32().unwrap();
-    let wts = FusionWeights::from_model(&model, level).unwrap();
+    dst.read_f32().unwrap()
+}
+
+/// The read-back rows against the CPU twin: nothing outside the slot
+/// written, both unseen and fully seen voxels present, the slot within the
+/// storage's tolerance.
+fn check_fused(fc: &FusedCase, inp: &FusedInputs, slot: &FusedSlot, out: &[f32]) {
+    let &FusedCase {
+        storage,
+        level,
+        n,
+        views: nv,
+        ..
+    } = fc;
+    let FusedInputs { model, s, ds } = inp;
+    let (cha, stride, col, sentinel) = (slot.cha, slot.stride, slot.col, slot.sentinel);
+    let wts = FusionWeights::from_model(model, level).unwrap();
     let (counts, want) = reference::fuse(
         &wts,
         &s.coords,
@@ -503,7 +572,7 @@ fn fused_vs_twin(fc: FusedCase) {
         &s.mats,
         &ds.ray_host,
         &ds.ctx_host,
-        dims,
+        s.dims,
         LogDepth::of(model.config()),
     );
     let mut got = Vec::with_capacity(n * cha);
@@ -537,6 +606,25 @@ fn fused_vs_twin(fc: FusedCase) {
         tol.0,
         tol.1,
     );
+}
+
+/// Runs one fused case: context, inputs, the fused kernel, the twin check.
+fn fused_vs_twin(fc: FusedCase) {
+    let dims = RccvDims {
+        h: 11,
+        w: 15,
+        depth: fc.d,
+        cv_channels: fc.c,
+    };
+    let elem = storage_dtype(fc.storage).size() as u64;
+    let ctx_view = (fc.d * dims.h * dims.w * fc.c) as u64 * elem;
+    let gpu = fused_gpu(&fc, ctx_view);
+    let ctx = &gpu.ctx;
+    let inp = fused_inputs(ctx, &fc, dims, ctx_view);
+    let f = fusion::Fusion::with_slots(ctx, &inp.model, fc.level, fc.views, fc.slots).unwrap();
+    let slot = FusedSlot::new(f.channels());
+    let out = run_fused(ctx, &fc, &f, &inp.ds, &slot);
+    check_fused(&fc, &inp, &slot, &out);
 }
 
 /// 1000 voxels x 5 views, D=8, C=3, cha=24, tiles of 8 slots.

@@ -51,134 +51,140 @@ fn assert_tube_keeps_loop_edges(ci: usize, tris: &[[u8; 3]], polygons: &[Vec<u8>
     }
 }
 
-#[test]
-fn mesh_table_properties() {
-    let t = case_table();
-    assert_eq!(t.cases.len(), 256);
-    let mut max_tris = 0;
-    let mut max_poly = 0;
-    let mut folded = 0;
-    for (ci, case) in t.cases.iter().enumerate() {
-        // Intersected edges = sign-changing edges; complement has the same.
-        let want: u16 = (0..12)
-            .filter(|&e| {
-                let (a, b) = edge_corners(e);
-                (ci >> a) & 1 != (ci >> b) & 1
-            })
-            .fold(0, |m, e| m | (1 << e));
-        assert_eq!(case.edges, want, "case {ci}: intersected edges");
-        assert_eq!(
-            case.edges,
-            t.cases[255 - ci].edges,
-            "case {ci}: complement edges"
-        );
-        max_tris = max_tris.max(case.triangles.len());
-        max_poly = max_poly.max(case.polygons.iter().map(|p| p.len()).max().unwrap_or(0));
+/// Case `ci`'s intersected edges are its sign-changing edges, the same as
+/// its complement's.
+fn check_case_edges(t: &tables::CaseTable, ci: usize, case: &tables::Case) {
+    // Intersected edges = sign-changing edges; complement has the same.
+    let want: u16 = (0..12)
+        .filter(|&e| {
+            let (a, b) = edge_corners(e);
+            (ci >> a) & 1 != (ci >> b) & 1
+        })
+        .fold(0, |m, e| m | (1 << e));
+    assert_eq!(case.edges, want, "case {ci}: intersected edges");
+    assert_eq!(
+        case.edges,
+        t.cases[255 - ci].edges,
+        "case {ci}: complement edges"
+    );
+}
 
-        // Every triangle vertex is an intersected edge; every such edge is used.
-        let mut used = 0u16;
-        for tri in &case.triangles {
-            for &e in tri {
-                assert!(
-                    case.edges & (1 << e) != 0,
-                    "case {ci}: triangle {tri:?} uses edge {e}"
-                );
-                used |= 1 << e;
-            }
+/// Every triangle vertex of case `ci` is an intersected edge and every such
+/// edge is used; no triangle is degenerate; the polygons cover each
+/// intersected edge once and have at least 3 vertices.
+fn check_case_triangles(ci: usize, case: &tables::Case) {
+    // Every triangle vertex is an intersected edge; every such edge is used.
+    let mut used = 0u16;
+    for tri in &case.triangles {
+        for &e in tri {
             assert!(
-                tri[0] != tri[1] && tri[1] != tri[2] && tri[0] != tri[2],
-                "case {ci}: degenerate {tri:?}"
+                case.edges & (1 << e) != 0,
+                "case {ci}: triangle {tri:?} uses edge {e}"
             );
+            used |= 1 << e;
         }
-        assert_eq!(used, case.edges, "case {ci}: unused intersected edges");
-        let total_poly: usize = case.polygons.iter().map(|p| p.len()).sum();
-        assert_eq!(
-            total_poly,
-            case.edges.count_ones() as usize,
-            "case {ci}: polygons cover each edge once"
-        );
         assert!(
-            case.polygons.iter().all(|p| p.len() >= 3),
-            "case {ci}: polygon shorter than 3"
+            tri[0] != tri[1] && tri[1] != tri[2] && tri[0] != tri[2],
+            "case {ci}: degenerate {tri:?}"
         );
+    }
+    assert_eq!(used, case.edges, "case {ci}: unused intersected edges");
+    let total_poly: usize = case.polygons.iter().map(|p| p.len()).sum();
+    assert_eq!(
+        total_poly,
+        case.edges.count_ones() as usize,
+        "case {ci}: polygons cover each edge once"
+    );
+    assert!(
+        case.polygons.iter().all(|p| p.len() >= 3),
+        "case {ci}: polygon shorter than 3"
+    );
+}
 
-        // Closed on the cube boundary with a consistent orientation: interior
-        // pairs appear twice in opposite directions, boundary pairs once, and
-        // the directed boundary is exactly the face segments.
-        let mut directed: HashMap<(u8, u8), i32> = HashMap::new();
-        for tri in &case.triangles {
-            for k in 0..3 {
-                *directed.entry((tri[k], tri[(k + 1) % 3])).or_default() += 1;
-            }
-        }
-        let mut boundary: HashSet<(u8, u8)> = HashSet::new();
-        for (&(a, b), &n) in &directed {
-            assert_eq!(n, 1, "case {ci}: directed edge {a}->{b} used {n} times");
-            if !directed.contains_key(&(b, a)) {
-                boundary.insert((a, b));
-            }
-        }
-        let segments: HashSet<(u8, u8)> = (0..6).flat_map(|f| face_segments(ci, f)).collect();
-        assert_eq!(
-            boundary, segments,
-            "case {ci}: triangle boundary vs face segments"
-        );
-        let mut deg = [0u32; 12];
-        for &(a, b) in &boundary {
-            deg[a as usize] += 1;
-            deg[b as usize] += 1;
-        }
-        for (e, &d) in deg.iter().enumerate() {
-            let want = if case.edges & (1 << e) != 0 { 2 } else { 0 };
-            assert_eq!(d, want, "case {ci}: boundary degree of edge {e}");
-        }
-
-        // Orientation: every polygon's normal (Newell, on edge midpoints)
-        // points to the inside corners (increasing −T), i.e. "descent"; no
-        // fan triangle folds against it, and no fan diagonal lies in a face.
-        for poly in &case.polygons {
-            let n = tables::polygon_normal(poly);
-            let mut grad = [0f64; 3];
-            for &e in poly {
-                let (_, hi) = edge_corners(e as usize);
-                grad[tables::edge_axis(e as usize)] += if (ci >> hi) & 1 == 1 { 1.0 } else { -1.0 };
-            }
-            let dot: f64 = (0..3).map(|i| n[i] * grad[i]).sum();
-            assert!(
-                dot > 0.0,
-                "case {ci}: polygon {poly:?} faces away from the inside"
-            );
-        }
-        for tri in &case.triangles {
-            let poly = case.polygons.iter().find(|p| p.contains(&tri[0])).unwrap();
-            let n = tables::polygon_normal(poly);
-            let p = tri.map(|e| edge_mid(e as usize));
-            let d1 = [0, 1, 2].map(|i| p[1][i] - p[0][i]);
-            let d2 = [0, 1, 2].map(|i| p[2][i] - p[0][i]);
-            let tn = [
-                d1[1] * d2[2] - d1[2] * d2[1],
-                d1[2] * d2[0] - d1[0] * d2[2],
-                d1[0] * d2[1] - d1[1] * d2[0],
-            ];
-            let dot: f64 = (0..3).map(|i| n[i] * tn[i]).sum();
-            if dot <= 0.0 {
-                folded += 1;
-            }
-            for k in 0..3 {
-                let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                let adjacent = segments_or_loop_neighbours(poly, a, b);
-                assert!(
-                    adjacent || !tables::share_face(a as usize, b as usize),
-                    "case {ci}: fan diagonal {a}-{b} lies in a cube face"
-                );
-            }
+/// Case `ci`'s triangles are closed on the cube boundary with a consistent
+/// orientation.
+fn check_case_boundary(ci: usize, case: &tables::Case) {
+    // Closed on the cube boundary with a consistent orientation: interior
+    // pairs appear twice in opposite directions, boundary pairs once, and
+    // the directed boundary is exactly the face segments.
+    let mut directed: HashMap<(u8, u8), i32> = HashMap::new();
+    for tri in &case.triangles {
+        for k in 0..3 {
+            *directed.entry((tri[k], tri[(k + 1) % 3])).or_default() += 1;
         }
     }
-    assert_eq!(t.cases[0].triangles.len() + t.cases[255].triangles.len(), 0);
-    assert!(max_tris <= tables::GPU_MAX_TRIANGLES);
-    println!("case table: at most {max_tris} triangles and {max_poly}-gons per case; {folded} fan triangles fold against their polygon (on edge midpoints)");
+    let mut boundary: HashSet<(u8, u8)> = HashSet::new();
+    for (&(a, b), &n) in &directed {
+        assert_eq!(n, 1, "case {ci}: directed edge {a}->{b} used {n} times");
+        if !directed.contains_key(&(b, a)) {
+            boundary.insert((a, b));
+        }
+    }
+    let segments: HashSet<(u8, u8)> = (0..6).flat_map(|f| face_segments(ci, f)).collect();
+    assert_eq!(
+        boundary, segments,
+        "case {ci}: triangle boundary vs face segments"
+    );
+    let mut deg = [0u32; 12];
+    for &(a, b) in &boundary {
+        deg[a as usize] += 1;
+        deg[b as usize] += 1;
+    }
+    for (e, &d) in deg.iter().enumerate() {
+        let want = if case.edges & (1 << e) != 0 { 2 } else { 0 };
+        assert_eq!(d, want, "case {ci}: boundary degree of edge {e}");
+    }
+}
 
-    // Two cells sharing a face cut it with the same segments, reversed.
+/// Case `ci`'s polygons face the inside corners and no fan diagonal lies in
+/// a cube face; returns how many fan triangles fold against their polygon.
+fn check_case_orientation(ci: usize, case: &tables::Case) -> usize {
+    // Orientation: every polygon's normal (Newell, on edge midpoints)
+    // points to the inside corners (increasing −T), i.e. "descent"; no
+    // fan triangle folds against it, and no fan diagonal lies in a face.
+    let mut folded = 0;
+    for poly in &case.polygons {
+        let n = tables::polygon_normal(poly);
+        let mut grad = [0f64; 3];
+        for &e in poly {
+            let (_, hi) = edge_corners(e as usize);
+            grad[tables::edge_axis(e as usize)] += if (ci >> hi) & 1 == 1 { 1.0 } else { -1.0 };
+        }
+        let dot: f64 = (0..3).map(|i| n[i] * grad[i]).sum();
+        assert!(
+            dot > 0.0,
+            "case {ci}: polygon {poly:?} faces away from the inside"
+        );
+    }
+    for tri in &case.triangles {
+        let poly = case.polygons.iter().find(|p| p.contains(&tri[0])).unwrap();
+        let n = tables::polygon_normal(poly);
+        let p = tri.map(|e| edge_mid(e as usize));
+        let d1 = [0, 1, 2].map(|i| p[1][i] - p[0][i]);
+        let d2 = [0, 1, 2].map(|i| p[2][i] - p[0][i]);
+        let tn = [
+            d1[1] * d2[2] - d1[2] * d2[1],
+            d1[2] * d2[0] - d1[0] * d2[2],
+            d1[0] * d2[1] - d1[1] * d2[0],
+        ];
+        let dot: f64 = (0..3).map(|i| n[i] * tn[i]).sum();
+        if dot <= 0.0 {
+            folded += 1;
+        }
+        for k in 0..3 {
+            let (a, b) = (tri[k], tri[(k + 1) % 3]);
+            let adjacent = segments_or_loop_neighbours(poly, a, b);
+            assert!(
+                adjacent || !tables::share_face(a as usize, b as usize),
+                "case {ci}: fan diagonal {a}-{b} lies in a cube face"
+            );
+        }
+    }
+    folded
+}
+
+/// Two cells sharing a face cut it with the same segments, reversed.
+fn check_shared_faces() {
     for ci in 0..256usize {
         for axis in 0..3 {
             let fa = 2 * axis + 1; // face (axis, 1) of cell A = face (axis, 0) of cell B
@@ -200,16 +206,12 @@ fn mesh_table_properties() {
             assert_eq!(a, b, "case {ci}: face {fa} vs the neighbour's");
         }
     }
-    // The CCW face orders are really counter-clockwise seen from outside.
-    for f in 0..6 {
-        let q = face_corners_ccw(f);
-        let (axis, side) = tables::FACES[f];
-        assert!(q.iter().all(|&c| (c >> axis) & 1 == side));
-    }
-    // Lewiner variants: with either decision on an ambiguous face, two
-    // cells sharing it still cut it with the same segments, reversed (the
-    // decision depends only on the face's values); every variant uses each
-    // intersected edge once and fans its loops.
+}
+
+/// Lewiner variants: with either decision on an ambiguous face, two cells
+/// sharing it still cut it with the same segments, reversed (the decision
+/// depends only on the face's values).
+fn check_shared_joined_faces() {
     for ci in 0..256usize {
         for axis in 0..3 {
             let fa = 2 * axis + 1;
@@ -236,6 +238,12 @@ fn mesh_table_properties() {
             assert_eq!(a, b, "case {ci}: joined face {fa} vs the neighbour's");
         }
     }
+}
+
+/// Every Lewiner variant uses each intersected edge once and fans its
+/// loops (case 4's two variants and case 10's tube as described); returns
+/// how many variants it checked, which must be all of them.
+fn check_variants(t: &tables::CaseTable) -> usize {
     let (first, variants) = tables::variant_table();
     let mut nvar = 0;
     for ci in 0..256usize {
@@ -286,6 +294,37 @@ fn mesh_table_properties() {
         }
     }
     assert_eq!(nvar, variants.len());
+    nvar
+}
+
+#[test]
+fn mesh_table_properties() {
+    let t = case_table();
+    assert_eq!(t.cases.len(), 256);
+    let mut max_tris = 0;
+    let mut max_poly = 0;
+    let mut folded = 0;
+    for (ci, case) in t.cases.iter().enumerate() {
+        check_case_edges(t, ci, case);
+        max_tris = max_tris.max(case.triangles.len());
+        max_poly = max_poly.max(case.polygons.iter().map(|p| p.len()).max().unwrap_or(0));
+        check_case_triangles(ci, case);
+        check_case_boundary(ci, case);
+        folded += check_case_orientation(ci, case);
+    }
+    assert_eq!(t.cases[0].triangles.len() + t.cases[255].triangles.len(), 0);
+    assert!(max_tris <= tables::GPU_MAX_TRIANGLES);
+    println!("case table: at most {max_tris} triangles and {max_poly}-gons per case; {folded} fan triangles fold against their polygon (on edge midpoints)");
+
+    check_shared_faces();
+    // The CCW face orders are really counter-clockwise seen from outside.
+    for f in 0..6 {
+        let q = face_corners_ccw(f);
+        let (axis, side) = tables::FACES[f];
+        assert!(q.iter().all(|&c| (c >> axis) & 1 == side));
+    }
+    check_shared_joined_faces();
+    let nvar = check_variants(t);
     println!("Lewiner variants: {nvar}");
     let words = t.gpu_words();
     assert_eq!(
@@ -1032,38 +1071,50 @@ fn case_a_fine(g: &cvrecon_engine::golden::Golden) -> (Vec<[i32; 3]>, Vec<bool>)
     (level, pos)
 }
 
-#[test]
-#[ignore = "case-a sized (1.57e6 voxels, 7.7e6 grid points): structure check and timings"]
-fn mesh_case_a_structure_and_timing() {
-    let Some(golden) = common::case_a_golden() else {
-        println!("SKIPPED: no case-a golden");
-        return;
-    };
-    let (coords, pos) = case_a_fine(golden);
-    assert_eq!(
-        coords.len() as i64,
-        golden.int("fine.n_voxels").unwrap().data[0]
-    );
-    // Only the TSDF signs are in the golden: ±0.5 puts every vertex at an
-    // edge midpoint, which keeps the vertex *set* (edges) of the reference.
-    let tsdf: Vec<f32> = pos.iter().map(|&p| if p { 0.5 } else { -0.5 }).collect();
-    let dims = bounding_dims(&coords);
-    let o = golden.f32("grid.origin").unwrap().data;
-    let origin = [o[0], o[1], o[2]];
-    let gpu = Gpu::new();
-    let ctx = &gpu.ctx;
-    let budget = MeshBudget::for_dims(dims, 1_500_000, 2_000_000);
+/// Case-a's fine level as a sign-only TSDF on its bounding grid.
+struct CaseAVolume {
+    coords: Vec<[i32; 3]>,
+    tsdf: Vec<f32>,
+    dims: [u32; 3],
+    origin: [f32; 3],
+}
+
+/// The GPU mesh of case-a, the marching cubes that made it (its volume is
+/// read later) and its times in seconds.
+struct CaseAMesh {
+    mc: MarchingCubes,
+    mesh: Mesh,
+    /// Best of 3 graph runs.
+    best: f64,
+    /// The mesh readback.
+    t_read: f64,
+}
+
+/// What the counts of the sign-only mesh say against the golden mesh.
+struct CaseACounts {
+    /// Our interior (cell-centre) vertices.
+    n_interior: usize,
+    /// The golden's vertex count, and how many more it has than our
+    /// grid-edge vertices.
+    gv: f64,
+    missing: f64,
+}
+
+/// Meshes case-a on the GPU (best of 3 runs), reads the mesh back and
+/// prints the per-node timings.
+fn run_case_a_gpu(ctx: &Arc<Context>, v: &CaseAVolume) -> CaseAMesh {
+    let budget = MeshBudget::for_dims(v.dims, 1_500_000, 2_000_000);
     let mut mc = MarchingCubes::new(ctx, budget).unwrap();
-    let inp = Inputs::new(ctx, coords.len(), 3);
-    inp.write(&coords, &tsdf);
+    let inp = Inputs::new(ctx, v.coords.len(), 3);
+    inp.write(&v.coords, &v.tsdf);
     let mut g = Graph::new("mesh");
     mc.record(
         &mut g,
         &inp.coords,
         &inp.tsdf,
         &inp.count,
-        dims,
-        origin,
+        v.dims,
+        v.origin,
         0.04,
     )
     .unwrap();
@@ -1082,8 +1133,20 @@ fn mesh_case_a_structure_and_timing() {
             println!("  {:<18} {:>9.3} ms", n.label, n.nanos / 1e6);
         }
     }
+    CaseAMesh {
+        mc,
+        mesh,
+        best,
+        t_read,
+    }
+}
+
+/// The CPU twin on case-a (timed): the summary line, and the same vertex
+/// count and faces as the GPU mesh.
+fn check_case_a_cpu_twin(ctx: &Arc<Context>, v: &CaseAVolume, m: &CaseAMesh) {
+    let (coords, dims, mesh) = (&v.coords, v.dims, &m.mesh);
     let t0 = std::time::Instant::now();
-    let cpu = marching_cubes_cpu(&coords, &tsdf, dims, origin, 0.04).unwrap();
+    let cpu = marching_cubes_cpu(coords, &v.tsdf, dims, v.origin, 0.04).unwrap();
     let t_cpu = t0.elapsed().as_secs_f64();
     println!(
         "case-a: {} voxels, dims {dims:?} ({} points): {} vertices, {} faces; GPU graph {:.1} ms (best of 3), readback {:.1} ms, CPU twin {:.1} ms ({})",
@@ -1091,14 +1154,22 @@ fn mesh_case_a_structure_and_timing() {
         dims.iter().map(|&d| d as u64).product::<u64>(),
         mesh.vertices.len(),
         mesh.faces.len(),
-        best * 1e3,
-        t_read * 1e3,
+        m.best * 1e3,
+        m.t_read * 1e3,
         t_cpu * 1e3,
         ctx.info().name
     );
     assert_eq!(cpu.vertices.len(), mesh.vertices.len());
     assert!(cpu.faces == mesh.faces);
+}
 
+/// The sign-only mesh's vertex counts: scikit-image's on the same volume,
+/// and all but its interior vertices of the golden (real-TSDF) mesh.
+fn check_case_a_counts(
+    golden: &cvrecon_engine::golden::Golden,
+    mesh: &Mesh,
+    origin: [f32; 3],
+) -> CaseACounts {
     // The sign-only volume (±0.5) is a tie everywhere: its ambiguous faces
     // are degenerate, and in case 6 with 5 inside corners scikit-image's ε
     // turns the interior test into 6.1.2 (an interior vertex at the cell
@@ -1106,7 +1177,7 @@ fn mesh_case_a_structure_and_timing() {
     // mask = ¬isnan T), NaN vertices dropped; computed offline) gives
     // 1042697 vertices, 13622 of them interior: the whole vertex set must
     // match, interior vertices included.
-    let n_interior = interior_count(&mesh, origin, 0.04);
+    let n_interior = interior_count(mesh, origin, 0.04);
     println!(
         "sign-only volume: {} vertices ({n_interior} interior, {} on grid edges); scikit-image on it: 1042697 (13622 interior)",
         mesh.vertices.len(),
@@ -1122,7 +1193,20 @@ fn mesh_case_a_structure_and_timing() {
         100.0 * missing / gv
     );
     assert!(missing >= 0.0 && missing < 0.01 * gv);
+    CaseACounts {
+        n_interior,
+        gv,
+        missing,
+    }
+}
 
+/// Every sampled golden vertex that lies on a grid edge lies on one of
+/// ours; prints how the matched samples' vertex order compares.
+fn check_case_a_sample_vertices(
+    golden: &cvrecon_engine::golden::Golden,
+    mesh: &Mesh,
+    origin: [f32; 3],
+) {
     // Every sampled golden vertex that lies on a grid edge lies on one of ours.
     let ours: HashMap<[i64; 3], usize> = mesh
         .vertices
@@ -1181,7 +1265,23 @@ fn mesh_case_a_structure_and_timing() {
         diffs.get(diffs.len() / 2).copied().unwrap_or(0),
         diffs.last().copied().unwrap_or(0)
     );
+}
 
+/// The Lewiner census of the signs allows the golden's interior vertices,
+/// and every off-grid golden sample lies in a finite cell able to hold one.
+fn check_case_a_interior_cells(
+    golden: &cvrecon_engine::golden::Golden,
+    v: &CaseAVolume,
+    mc: &MarchingCubes,
+    counts: &CaseACounts,
+) {
+    let (dims, origin) = (v.dims, v.origin);
+    let CaseACounts {
+        n_interior,
+        gv,
+        missing,
+    } = *counts;
+    let sv = golden.f32("mesh.sample_verts").unwrap().data;
     // The real decisions need the TSDF values, which the golden does not
     // have. What the signs do fix: with real (tie-free) values the interior
     // vertices can only be in finite cells of cases 7, 10, 12, 13 (6.1.2
@@ -1234,4 +1334,37 @@ fn mesh_case_a_structure_and_timing() {
         100.0 * missing / gv
     );
     assert_eq!(in_capable, off);
+}
+
+#[test]
+#[ignore = "case-a sized (1.57e6 voxels, 7.7e6 grid points): structure check and timings"]
+fn mesh_case_a_structure_and_timing() {
+    let Some(golden) = common::case_a_golden() else {
+        println!("SKIPPED: no case-a golden");
+        return;
+    };
+    let (coords, pos) = case_a_fine(golden);
+    assert_eq!(
+        coords.len() as i64,
+        golden.int("fine.n_voxels").unwrap().data[0]
+    );
+    // Only the TSDF signs are in the golden: ±0.5 puts every vertex at an
+    // edge midpoint, which keeps the vertex *set* (edges) of the reference.
+    let tsdf: Vec<f32> = pos.iter().map(|&p| if p { 0.5 } else { -0.5 }).collect();
+    let dims = bounding_dims(&coords);
+    let o = golden.f32("grid.origin").unwrap().data;
+    let origin = [o[0], o[1], o[2]];
+    let v = CaseAVolume {
+        coords,
+        tsdf,
+        dims,
+        origin,
+    };
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let m = run_case_a_gpu(ctx, &v);
+    check_case_a_cpu_twin(ctx, &v, &m);
+    let counts = check_case_a_counts(golden, &m.mesh, origin);
+    check_case_a_sample_vertices(golden, &m.mesh, origin);
+    check_case_a_interior_cells(golden, &v, &m.mc, &counts);
 }

@@ -266,31 +266,10 @@ fn model_with_other_geometry() -> cvrecon_engine::model::HostModel {
     model
 }
 
-/// A model whose depth range and voxel sizes differ from the defaults: the
-/// cost volume runs on the planes of its range (GPU against the CPU twin,
-/// which the default planes do not match), and the pipeline's level grids
-/// follow its voxel sizes: the coarse tile and its voxel positions (the
-/// voxels that the CPU twin's projection says no keyframe sees are exactly
-/// the rows the fusion finished with the LayerNorm bias), and the fine grid
-/// the mesh vertices lie on.
-#[test]
-fn model_geometry_drives_planes_and_level_grids() {
-    use cvrecon_engine::cost_volume::reference::{reference, TwinInputs};
-    use cvrecon_engine::cost_volume::{
-        depth_planes, CostVolumeConfig, CvParams, CvWeights, SLOTS, TOLERANCE_F16, TOLERANCE_F32,
-    };
-    use cvrecon_engine::fusion::{reference as fusion_ref, FusionWeights, LogDepth};
-    use cvrecon_engine::model::Level;
-    use cvrecon_engine::scene::{coarse_voxels, grid::TILE_VOXELS, keyframe_params, SceneGrid};
-    use cvrecon_engine::vk::StorageMode;
-
-    let dir = std::env::temp_dir().join(format!("cvrecon-e2e-geometry-{}", std::process::id()));
-    let scene = demo_scene_320x256(&dir);
-    let model = model_with_other_geometry();
-    let cfg = model.config().clone();
-    let gpu = Gpu::new();
-    let ctx = &gpu.ctx;
-
+/// The cost volume's planes for the model: D planes from its near to its
+/// far depth, in geometric progression.
+fn check_plane_progression(cfg: &cvrecon_engine::model::ModelConfig) -> Vec<f32> {
+    use cvrecon_engine::cost_volume::depth_planes;
     // 1. Cost volume planes: D planes from 0.4 to 3.2 m, in geometric progression.
     let [near, far] = cfg.depth_range;
     let planes = depth_planes(cfg.depth_planes, near, far);
@@ -304,12 +283,32 @@ fn model_geometry_drives_planes_and_level_grids() {
             "plane {i}: {z} vs {want}"
         );
     }
+    planes
+}
+
+/// The GPU cost volume of keyframe 7 on `planes` matches the CPU twin on
+/// the same planes, and not the twin on the default planes.
+fn check_cost_volume_on_planes(
+    ctx: &std::sync::Arc<cvrecon_engine::vk::Context>,
+    scene: &Scene,
+    model: &cvrecon_engine::model::HostModel,
+    planes: &[f32],
+) {
+    use cvrecon_engine::cost_volume::reference::{reference, TwinInputs};
+    use cvrecon_engine::cost_volume::{
+        depth_planes, CostVolumeConfig, CvParams, CvWeights, SLOTS, TOLERANCE_F16, TOLERANCE_F32,
+    };
+    use cvrecon_engine::scene::keyframe_params;
+    use cvrecon_engine::vk::StorageMode;
+
+    let [near, far] = model.config().depth_range;
+    let d = planes.len();
     // Keyframe 7 with sources 0..7 (every frame the demo path has nearby).
     let (h, w) = (scene.height as usize, scene.width as usize);
     let (ch, cw) = (h / 8, w / 8);
     let frames: Vec<usize> = (0..SLOTS).collect();
     let mut enc =
-        cvrecon_engine::frontend::MatchingEncoder::new(ctx, &model, h, w, frames.len()).unwrap();
+        cvrecon_engine::frontend::MatchingEncoder::new(ctx, model, h, w, frames.len()).unwrap();
     for &f in &frames {
         enc.encode(&scene.load_rgb(f).unwrap(), f as u32).unwrap();
     }
@@ -318,15 +317,15 @@ fn model_geometry_drives_planes_and_level_grids() {
     for (j, s) in sources.iter().enumerate() {
         slots[j + 1] = *s as u32;
     }
-    let kp = keyframe_params(&scene, kf, Some(&sources)).unwrap();
-    let wts = CvWeights::from_model(&model).unwrap();
+    let kp = keyframe_params(scene, kf, Some(&sources)).unwrap();
+    let wts = CvWeights::from_model(model).unwrap();
     let ccfg = CostVolumeConfig {
         h: ch,
         w: cw,
         depth_planes: d,
         frames: frames.len(),
     };
-    let params = CvParams::from_keyframe(&kp, slots, &planes).unwrap();
+    let params = CvParams::from_keyframe(&kp, slots, planes).unwrap();
     let got = crate::cost_volume::run_gpu(ctx, ccfg, &wts, enc.output(), &params);
     let stored = enc.output().read_f32().unwrap();
     let n = 16 * ch * cw;
@@ -359,7 +358,7 @@ fn model_geometry_drives_planes_and_level_grids() {
     check_close(
         &format!("cost volume on the planes of [{near}, {far}] m vs twin"),
         &got,
-        &twin(&planes),
+        &twin(planes),
         mx,
         mn,
     );
@@ -367,27 +366,36 @@ fn model_geometry_drives_planes_and_level_grids() {
     let (dmax, _) = cvrecon_engine::ops::rel_error(&got, &twin(&depth_planes(d, n0, f0)));
     println!("against the twin on the default planes: max abs / rms = {dmax:.3e}");
     assert!(dmax > 10.0 * mx, "the default planes give the same volume");
+}
 
-    // 2. Level grids: one coarse tile of 0.2 m voxels, fine voxels of 0.05 m.
-    let opts = ReconstructOptions {
-        max_tiles: Some(1),
-        ..Default::default()
-    };
-    let t = std::time::Instant::now();
-    let rec = reconstruct(ctx, &model, &scene, &opts, &mut |_, _, _| {}).unwrap();
-    let counts: Vec<usize> = rec.levels.iter().map(|l| l.coords.len()).collect();
-    println!(
-        "e2e demo, voxels {:?} m (320x256, 1 tile): {:.1} s, voxels {counts:?}, {} vertices",
-        cfg.voxel_sizes,
-        t.elapsed().as_secs_f64(),
-        rec.mesh.vertices.len()
-    );
+/// The reconstruction's grids follow the model's voxel sizes: fine voxels
+/// of 0.05 m, the scene grid's origin, and the first coarse tile's voxels.
+fn check_level_grids(
+    scene: &Scene,
+    cfg: &cvrecon_engine::model::ModelConfig,
+    rec: &cvrecon_engine::pipeline::Reconstruction,
+) {
+    use cvrecon_engine::model::Level;
+    use cvrecon_engine::scene::{coarse_voxels, grid::TILE_VOXELS, SceneGrid};
     assert_eq!(rec.fine_voxel_size.to_bits(), 0.05f32.to_bits());
-    let grid = SceneGrid::new(&scene, cfg.voxel_size_f64(Level::Fine));
+    let grid = SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine));
     assert_eq!(rec.grid_origin, grid.origin_f32());
     let (coarse, _) = coarse_voxels(&grid);
     assert_eq!(rec.levels[0].coords, coarse[..TILE_VOXELS]);
+}
 
+/// The coarse voxels that the CPU twin's projection (at the model's coarse
+/// voxel size) says no keyframe sees are the rows the fusion finished with
+/// the LayerNorm bias, and the default voxel size would change that set.
+fn check_coarse_visibility(
+    scene: &Scene,
+    model: &cvrecon_engine::model::HostModel,
+    rec: &cvrecon_engine::pipeline::Reconstruction,
+) {
+    use cvrecon_engine::fusion::{reference as fusion_ref, FusionWeights, LogDepth};
+    use cvrecon_engine::model::Level;
+    let cfg = model.config();
+    let (h, w) = (scene.height as usize, scene.width as usize);
     // The twin's visibility of every coarse voxel at a given voxel size.
     let (lh, lw) = (h / 16, w / 16);
     let mats: Vec<[f32; 16]> = rec
@@ -398,7 +406,7 @@ fn model_geometry_drives_planes_and_level_grids() {
             fusion_ref::view_matrix(scene.intrinsics, pose, Level::Coarse).unwrap()
         })
         .collect();
-    let ld = LogDepth::of(&cfg);
+    let ld = LogDepth::of(cfg);
     let unseen_at = |voxel: f32| -> Vec<bool> {
         rec.levels[0]
             .coords
@@ -412,7 +420,7 @@ fn model_geometry_drives_planes_and_level_grids() {
             .collect()
     };
     let unseen = unseen_at(cfg.voxel_sizes[0]);
-    let beta = FusionWeights::from_model(&model, Level::Coarse)
+    let beta = FusionWeights::from_model(model, Level::Coarse)
         .unwrap()
         .norm
         .1;
@@ -445,9 +453,14 @@ fn model_geometry_drives_planes_and_level_grids() {
         mismatched <= r.coords.len() / 1000,
         "{mismatched} voxels disagree"
     );
+}
 
-    // Marching-cubes vertices lie on edges of the 0.05 m fine grid: at least
-    // two coordinates on grid planes.
+/// Marching-cubes vertices lie on edges of the 0.05 m fine grid: at least
+/// two coordinates on grid planes.
+fn check_mesh_on_fine_grid(
+    cfg: &cvrecon_engine::model::ModelConfig,
+    rec: &cvrecon_engine::pipeline::Reconstruction,
+) {
     assert!(
         !rec.mesh.vertices.is_empty(),
         "no mesh to check the fine grid on"
@@ -462,6 +475,44 @@ fn model_geometry_drives_planes_and_level_grids() {
             .count();
         assert!(on_plane >= 2, "vertex {v:?} is not on the 0.05 m grid");
     }
+}
+
+/// A model whose depth range and voxel sizes differ from the defaults: the
+/// cost volume runs on the planes of its range (GPU against the CPU twin,
+/// which the default planes do not match), and the pipeline's level grids
+/// follow its voxel sizes: the coarse tile and its voxel positions (the
+/// voxels that the CPU twin's projection says no keyframe sees are exactly
+/// the rows the fusion finished with the LayerNorm bias), and the fine grid
+/// the mesh vertices lie on.
+#[test]
+fn model_geometry_drives_planes_and_level_grids() {
+    let dir = std::env::temp_dir().join(format!("cvrecon-e2e-geometry-{}", std::process::id()));
+    let scene = demo_scene_320x256(&dir);
+    let model = model_with_other_geometry();
+    let cfg = model.config().clone();
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+
+    let planes = check_plane_progression(&cfg);
+    check_cost_volume_on_planes(ctx, &scene, &model, &planes);
+
+    // 2. Level grids: one coarse tile of 0.2 m voxels, fine voxels of 0.05 m.
+    let opts = ReconstructOptions {
+        max_tiles: Some(1),
+        ..Default::default()
+    };
+    let t = std::time::Instant::now();
+    let rec = reconstruct(ctx, &model, &scene, &opts, &mut |_, _, _| {}).unwrap();
+    let counts: Vec<usize> = rec.levels.iter().map(|l| l.coords.len()).collect();
+    println!(
+        "e2e demo, voxels {:?} m (320x256, 1 tile): {:.1} s, voxels {counts:?}, {} vertices",
+        cfg.voxel_sizes,
+        t.elapsed().as_secs_f64(),
+        rec.mesh.vertices.len()
+    );
+    check_level_grids(&scene, &cfg, &rec);
+    check_coarse_visibility(&scene, &model, &rec);
+    check_mesh_on_fine_grid(&cfg, &rec);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

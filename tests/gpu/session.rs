@@ -33,24 +33,10 @@ type Case = (
     &'static str,
 );
 
-/// Every bad argument is a `BadFrame` naming the field, and changes nothing.
-#[test]
-fn session_rejects_bad_frames_without_changing_state() {
-    let gpu = Gpu::new();
-    let model = cvrecon_demo::seeded_model(cvrecon_demo::DEFAULT_MODEL_SEED, StorageDtype::F32)
-        .expect("seeded model");
-    let mut s = Reconstructor::new(gpu.ctx.clone(), Arc::new(model), SessionOptions::default())
-        .expect("session");
-    let (w, h) = (64u32, 32u32);
-    let k = [[50.0, 0.0, 32.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]];
-    let rgb = vec![128u8; (w * h * 3) as usize];
-    let ev = s
-        .add_frame(&rgb, w, h, identity_pose(0.0), k)
-        .expect("frame 0");
-    assert!(
-        ev.new_view && !ev.keyframe,
-        "frame 0 has no sources: {ev:?}"
-    );
+/// The bad variants of a good frame 1 (`rgb`, `w` x `h`, K `k`, pose
+/// `identity_pose(0.5)`): one wrong field each, with the message part it
+/// must give.
+fn bad_frame_cases(rgb: &[u8], w: u32, h: u32, k: [[f32; 3]; 3]) -> Vec<Case> {
     let mut skew = identity_pose(0.5);
     skew[0][1] = 0.1;
     let mut mirror = identity_pose(0.5);
@@ -66,7 +52,7 @@ fn session_rejects_bad_frames_without_changing_state() {
     let mut k_moved = k;
     k_moved[0][0] = 52.0;
     let good = identity_pose(0.5);
-    let cases: Vec<Case> = vec![
+    vec![
         (
             "short rgb",
             rgb[1..].to_vec(),
@@ -87,7 +73,7 @@ fn session_rejects_bad_frames_without_changing_state() {
         ),
         (
             "skewed rotation",
-            rgb.clone(),
+            rgb.to_vec(),
             w,
             h,
             skew,
@@ -96,7 +82,7 @@ fn session_rejects_bad_frames_without_changing_state() {
         ),
         (
             "mirror",
-            rgb.clone(),
+            rgb.to_vec(),
             w,
             h,
             mirror,
@@ -105,7 +91,7 @@ fn session_rejects_bad_frames_without_changing_state() {
         ),
         (
             "last row",
-            rgb.clone(),
+            rgb.to_vec(),
             w,
             h,
             last_row,
@@ -114,7 +100,7 @@ fn session_rejects_bad_frames_without_changing_state() {
         ),
         (
             "NaN pose",
-            rgb.clone(),
+            rgb.to_vec(),
             w,
             h,
             nan,
@@ -123,7 +109,7 @@ fn session_rejects_bad_frames_without_changing_state() {
         ),
         (
             "fy < 0",
-            rgb.clone(),
+            rgb.to_vec(),
             w,
             h,
             good,
@@ -132,7 +118,7 @@ fn session_rejects_bad_frames_without_changing_state() {
         ),
         (
             "cx outside",
-            rgb.clone(),
+            rgb.to_vec(),
             w,
             h,
             good,
@@ -141,14 +127,19 @@ fn session_rejects_bad_frames_without_changing_state() {
         ),
         (
             "other K",
-            rgb.clone(),
+            rgb.to_vec(),
             w,
             h,
             good,
             k_moved,
             "intrinsics differ from frame 0's",
         ),
-    ];
+    ]
+}
+
+/// Each bad frame is a `BadFrame` for frame 1 whose message names the
+/// field, and leaves the session at its one held frame.
+fn check_bad_frames_rejected(s: &mut Reconstructor, cases: Vec<Case>) {
     for (what, rgb, w, h, pose, k, msg) in cases {
         let e = s.add_frame(&rgb, w, h, pose, k).expect_err(what);
         assert!(
@@ -163,7 +154,11 @@ fn session_rejects_bad_frames_without_changing_state() {
         assert_eq!(s.frame_count(), 1, "{what}");
         assert_eq!(s.stats().held_frames, 1, "{what}");
     }
-    // A first frame of a size the network cannot take.
+}
+
+/// A first frame of a size the network cannot take is rejected by a fresh
+/// session, which stays empty.
+fn check_bad_first_frame_size(gpu: &Gpu, good: [[f32; 4]; 4], k: [[f32; 3]; 3]) {
     let mut fresh = Reconstructor::new(
         gpu.ctx.clone(),
         Arc::new(
@@ -178,6 +173,29 @@ fn session_rejects_bad_frames_without_changing_state() {
         .expect_err("40x32");
     assert!(e.to_string().contains("frame 0: image size 40x32"), "{e}");
     assert_eq!(fresh.frame_count(), 0);
+}
+
+/// Every bad argument is a `BadFrame` naming the field, and changes nothing.
+#[test]
+fn session_rejects_bad_frames_without_changing_state() {
+    let gpu = Gpu::new();
+    let model = cvrecon_demo::seeded_model(cvrecon_demo::DEFAULT_MODEL_SEED, StorageDtype::F32)
+        .expect("seeded model");
+    let mut s = Reconstructor::new(gpu.ctx.clone(), Arc::new(model), SessionOptions::default())
+        .expect("session");
+    let (w, h) = (64u32, 32u32);
+    let k = [[50.0, 0.0, 32.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]];
+    let rgb = vec![128u8; (w * h * 3) as usize];
+    let ev = s
+        .add_frame(&rgb, w, h, identity_pose(0.0), k)
+        .expect("frame 0");
+    assert!(
+        ev.new_view && !ev.keyframe,
+        "frame 0 has no sources: {ev:?}"
+    );
+    let good = identity_pose(0.5);
+    check_bad_frames_rejected(&mut s, bad_frame_cases(&rgb, w, h, k));
+    check_bad_first_frame_size(&gpu, good, k);
     // The good frame goes in; one keyframe is too few to flush, and that changes nothing.
     let ev = s.add_frame(&rgb, w, h, good, k).expect("frame 1");
     assert!(ev.keyframe && ev.keyframes == 1, "{ev:?}");

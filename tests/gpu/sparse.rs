@@ -6,7 +6,7 @@
 
 use crate::common::*;
 use cvrecon_engine::golden::Golden;
-use cvrecon_engine::model::Level;
+use cvrecon_engine::model::{HostModel, Level};
 use cvrecon_engine::ops::round_f16;
 use cvrecon_engine::sparse::conv::{self, ConvWeights, HostMap, HostSlice, MapRef};
 use cvrecon_engine::sparse::hash::{self, CpuTable, HashTable, InsertStatus};
@@ -16,7 +16,7 @@ use cvrecon_engine::sparse::{
     prune, unet, Coord, IndirectPool, PruneSource, Pruner, Recorder, Slice, SparseBudget,
     SparseUnet, Survivors, UpsampleDest, NONE,
 };
-use cvrecon_engine::vk::{Context, DType, Graph, StorageMode, Tensor};
+use cvrecon_engine::vk::{CompiledGraph, Context, DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
 use rand::seq::SliceRandom;
 use rand::Rng;
@@ -842,28 +842,21 @@ fn sparse_budget_errors_are_reported() {
     }
 }
 
-/// Coarse → prune → medium → prune → fine in ONE recorded graph, one submit,
-/// no host readback between levels: the coarse→medium survivors are the
-/// GPU's own logit > 0 decision, medium→fine is teacher-forced with the CPU
-/// twin's survivor set. Checked level by level against the CPU twin chain
-/// (FP32 storage, fused columns left at zero).
-#[test]
-fn sparse_three_levels_in_one_graph() {
-    let Some(model) = case_a_model() else {
-        println!("SKIPPED: case-a model missing");
-        return;
-    };
-    let gpu = Gpu::with_storage(StorageMode::F32);
-    let ctx = &gpu.ctx;
-    let cfg = model.config();
-    let mut r = rng(77);
-    let coords_c = shell(&mut r, 7.3, 2.2, [11.0, 10.0, 9.0]);
-    let nc = coords_c.len();
-    let input_c = random_vec(&mut r, nc * cfg.unet_in_channels(Level::Coarse), -1.5, 1.5);
+/// The CPU twin chain of the three levels: per level the coordinates, the
+/// UNet input and the UNet output (medium and fine on the pruned survivors).
+struct CpuLevels {
+    coords: Vec<Vec<Coord>>,
+    input: Vec<Vec<f32>>,
+    out: Vec<unet::Reference>,
+}
 
-    // CPU chain
-    let mut cpu_coords = vec![coords_c.clone()];
-    let mut cpu_in = vec![input_c.clone()];
+/// Coarse → prune → medium → prune → fine on the CPU twins; each pruned
+/// level's input is the survivors' features with the logit in the last
+/// column (fused columns left at zero).
+fn cpu_three_levels(model: &HostModel, coords_c: &[Coord], input_c: &[f32]) -> CpuLevels {
+    let cfg = model.config();
+    let mut cpu_coords = vec![coords_c.to_vec()];
+    let mut cpu_in = vec![input_c.to_vec()];
     let mut cpu_out = Vec::new();
     for (li, level) in Level::ALL.into_iter().enumerate() {
         let o = unet::reference(model, level, &cpu_coords[li], &cpu_in[li], None).unwrap();
@@ -882,13 +875,36 @@ fn sparse_three_levels_in_one_graph() {
         }
         cpu_out.push(o);
     }
-    let counts: Vec<usize> = cpu_coords.iter().map(|c| c.len()).collect();
-    println!("three levels: voxels {counts:?}");
+    CpuLevels {
+        coords: cpu_coords,
+        input: cpu_in,
+        out: cpu_out,
+    }
+}
 
-    // GPU: budgets with slack, grids doubling per level
-    let g0 = grid_of(&coords_c, 2);
-    let grids = [g0, g0.map(|d| 2 * d), g0.map(|d| 4 * d)];
-    let caps = [nc + 3, counts[1] + 40, counts[2] + 80];
+/// The three levels on the GPU: per level its UNet and its coordinates,
+/// count, input, output and logit tensors.
+struct GpuLevels {
+    unets: Vec<SparseUnet>,
+    coords_t: Vec<Tensor>,
+    n_t: Vec<Tensor>,
+    in_t: Vec<Tensor>,
+    out_t: Vec<Tensor>,
+    logit_t: Vec<Tensor>,
+}
+
+/// The UNets and tensors of the three levels at capacities `caps` on grids
+/// `grids`; only the coarse level's coordinates, count and input are
+/// uploaded (the CPU chain's), the others are the graph's to write.
+fn gpu_three_levels(
+    ctx: &Arc<Context>,
+    model: &HostModel,
+    cpu: &CpuLevels,
+    caps: &[usize; 3],
+    grids: &[[u32; 3]; 3],
+) -> GpuLevels {
+    let (coords_c, input_c) = (&cpu.coords[0], &cpu.input[0]);
+    let nc = coords_c.len();
     let mut unets = Vec::new();
     let mut coords_t = Vec::new();
     let mut n_t = Vec::new();
@@ -900,7 +916,7 @@ fn sparse_three_levels_in_one_graph() {
         let u = SparseUnet::new(ctx, model, level, &budget).unwrap();
         let name = level.name();
         coords_t.push(if li == 0 {
-            coords_tensor(ctx, "coords.coarse", &coords_c, caps[0])
+            coords_tensor(ctx, "coords.coarse", coords_c, caps[0])
         } else {
             Tensor::new(ctx, &format!("coords.{name}"), &[caps[li], 4], DType::I32).unwrap()
         });
@@ -923,17 +939,33 @@ fn sparse_three_levels_in_one_graph() {
         logit_t.push(Tensor::activation(ctx, &format!("logit.{name}"), &[caps[li]]).unwrap());
         unets.push(u);
     }
-    let mut keep_m: Vec<u32> = cpu_out[1]
-        .logits
-        .iter()
-        .map(|l| u32::from(*l > 0.0))
-        .collect();
-    keep_m.resize(caps[1], 0);
-    let mask_m = Tensor::from_u32(ctx, "keep.medium", &[caps[1]], &keep_m).unwrap();
-    let pruners = [
-        Pruner::new(ctx, unets[0].out_channels(), caps[0], caps[1]).unwrap(),
-        Pruner::new(ctx, unets[1].out_channels(), caps[1], caps[2]).unwrap(),
-    ];
+    GpuLevels {
+        unets,
+        coords_t,
+        n_t,
+        in_t,
+        out_t,
+        logit_t,
+    }
+}
+
+/// Records the three UNets and the two prunes between them into ONE graph
+/// (coarse→medium on the GPU's own logits, medium→fine on `mask_m`),
+/// compiles it and prints its size.
+fn record_three_levels(
+    ctx: &Arc<Context>,
+    gl: &GpuLevels,
+    pruners: &[Pruner; 2],
+    mask_m: &Tensor,
+) -> CompiledGraph {
+    let GpuLevels {
+        unets,
+        coords_t,
+        n_t,
+        in_t,
+        out_t,
+        logit_t,
+    } = gl;
     let mut g = Graph::new("three levels");
     for li in 0..3 {
         unets[li]
@@ -950,7 +982,7 @@ fn sparse_three_levels_in_one_graph() {
             let surv = if li == 0 {
                 Survivors::Logits
             } else {
-                Survivors::Mask(&mask_m)
+                Survivors::Mask(mask_m)
             };
             pruners[li]
                 .record(
@@ -974,48 +1006,98 @@ fn sparse_three_levels_in_one_graph() {
                 .unwrap();
         }
     }
-    let mut cg = g.compile(ctx).unwrap();
+    let cg = g.compile(ctx).unwrap();
     println!(
         "three levels: one graph of {} nodes, {} barriers",
         cg.node_count(),
         cg.barrier_count()
     );
-    cg.run().unwrap();
+    cg
+}
+
+/// After the run, level by level: no UNet or prune error, and the voxel
+/// count, coordinates, features and logits of the CPU chain.
+fn check_three_levels(gl: &GpuLevels, pruners: &[Pruner; 2], cpu: &CpuLevels, counts: &[usize]) {
     for li in 0..3 {
-        unets[li].check().unwrap();
+        gl.unets[li].check().unwrap();
         if li < 2 {
             pruners[li].check().unwrap();
         }
         let n = counts[li];
         let name = Level::ALL[li].name();
         assert_eq!(
-            n_t[li].read_pod::<u32>().unwrap()[0] as usize,
+            gl.n_t[li].read_pod::<u32>().unwrap()[0] as usize,
             n,
             "{name} voxel count"
         );
         assert_eq!(
-            read_coords(&coords_t[li], n),
-            cpu_coords[li],
+            read_coords(&gl.coords_t[li], n),
+            cpu.coords[li],
             "{name} coordinates"
         );
-        let ch = unets[li].out_channels();
-        let f = out_t[li].read_f32().unwrap();
-        let l = logit_t[li].read_f32().unwrap();
+        let ch = gl.unets[li].out_channels();
+        let f = gl.out_t[li].read_f32().unwrap();
+        let l = gl.logit_t[li].read_f32().unwrap();
         check_close(
             &format!("three levels {name} features"),
             &f[..n * ch],
-            &cpu_out[li].features,
+            &cpu.out[li].features,
             1e-4,
             1e-5,
         );
         check_close(
             &format!("three levels {name} logits"),
             &l[..n],
-            &cpu_out[li].logits,
+            &cpu.out[li].logits,
             1e-4,
             1e-5,
         );
     }
+}
+
+/// Coarse → prune → medium → prune → fine in ONE recorded graph, one submit,
+/// no host readback between levels: the coarse→medium survivors are the
+/// GPU's own logit > 0 decision, medium→fine is teacher-forced with the CPU
+/// twin's survivor set. Checked level by level against the CPU twin chain
+/// (FP32 storage, fused columns left at zero).
+#[test]
+fn sparse_three_levels_in_one_graph() {
+    let Some(model) = case_a_model() else {
+        println!("SKIPPED: case-a model missing");
+        return;
+    };
+    let gpu = Gpu::with_storage(StorageMode::F32);
+    let ctx = &gpu.ctx;
+    let cfg = model.config();
+    let mut r = rng(77);
+    let coords_c = shell(&mut r, 7.3, 2.2, [11.0, 10.0, 9.0]);
+    let nc = coords_c.len();
+    let input_c = random_vec(&mut r, nc * cfg.unet_in_channels(Level::Coarse), -1.5, 1.5);
+
+    // CPU chain
+    let cpu = cpu_three_levels(model, &coords_c, &input_c);
+    let counts: Vec<usize> = cpu.coords.iter().map(|c| c.len()).collect();
+    println!("three levels: voxels {counts:?}");
+
+    // GPU: budgets with slack, grids doubling per level
+    let g0 = grid_of(&coords_c, 2);
+    let grids = [g0, g0.map(|d| 2 * d), g0.map(|d| 4 * d)];
+    let caps = [nc + 3, counts[1] + 40, counts[2] + 80];
+    let gl = gpu_three_levels(ctx, model, &cpu, &caps, &grids);
+    let mut keep_m: Vec<u32> = cpu.out[1]
+        .logits
+        .iter()
+        .map(|l| u32::from(*l > 0.0))
+        .collect();
+    keep_m.resize(caps[1], 0);
+    let mask_m = Tensor::from_u32(ctx, "keep.medium", &[caps[1]], &keep_m).unwrap();
+    let pruners = [
+        Pruner::new(ctx, gl.unets[0].out_channels(), caps[0], caps[1]).unwrap(),
+        Pruner::new(ctx, gl.unets[1].out_channels(), caps[1], caps[2]).unwrap(),
+    ];
+    let mut cg = record_three_levels(ctx, &gl, &pruners, &mask_m);
+    cg.run().unwrap();
+    check_three_levels(&gl, &pruners, &cpu, &counts);
     if let Some(t) = cg.timings().unwrap() {
         for lv in Level::ALL {
             let (m, c, o) = cvrecon_engine::sparse::timing_split(&t, lv.name());
