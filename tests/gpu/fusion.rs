@@ -477,6 +477,7 @@ struct FusedSlot {
 }
 
 impl FusedSlot {
+    /// The destination layout for a fused slot of `cha` channels.
     fn new(cha: usize) -> Self {
         FusedSlot {
             cha,
