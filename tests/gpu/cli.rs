@@ -1,13 +1,20 @@
-//! The `cvrecon` binary end to end on the full case-a grid: `cvrecon parity`
-//! with the validation layer on must pass every stage (issue 8's
-//! acceptance: medium and fine voxel sets within 0.5 %, fine TSDF signs
-//! ≥ 99.9 % on the intersection, 99 % of the sampled mesh vertices within
-//! 2 mm; dense stages within their tolerances).
+//! The `cvrecon` binary end to end on case-a: `cvrecon parity` with the
+//! validation layer on must pass every stage.
+//!
+//! - On one coarse tile (in CI): every dense stage within its tolerance and
+//!   the fused samples of the tile, with the level graph in bounded
+//!   submissions.
+//! - On the full grid (an acceptance run, about 21 min on lavapipe:
+//!   `cargo test --test gpu -- --ignored cli::`): issue 8's acceptance,
+//!   medium and fine voxel sets within 0.5 %, fine TSDF signs ≥ 99.9 % on
+//!   the intersection, 99 % of the sampled mesh vertices within 2 mm.
 
 use crate::common::shared;
 use std::process::Command;
 
-fn parity(extra: &[&str], mode: &str) {
+/// Runs `cvrecon parity` with `extra` options in `mode`; every row must
+/// pass and the rows starting with each of `stages` must be there.
+fn parity(extra: &[&str], mode: &str, stages: &[&str]) {
     let Some(shared) = shared() else {
         println!("SKIPPED: ../shared missing");
         return;
@@ -18,7 +25,7 @@ fn parity(extra: &[&str], mode: &str) {
         return;
     }
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_cvrecon"));
-    cmd.arg("--validation").args(extra).arg("parity");
+    cmd.arg("--validation").arg("parity").args(extra);
     cmd.arg("--scene").arg(&case);
     cmd.arg("--model").arg(case.join("model.ckpt"));
     cmd.arg("--golden").arg(case.join("golden.safetensors"));
@@ -51,12 +58,7 @@ fn parity(extra: &[&str], mode: &str) {
             r["note"].as_str().unwrap_or("")
         );
     }
-    for stage in [
-        "medium.voxels",
-        "fine.voxels",
-        "fine.tsdf_sign",
-        "mesh.verts",
-    ] {
+    for stage in stages {
         assert!(
             rows.iter()
                 .any(|r| r["stage"].as_str().is_some_and(|s| s.starts_with(stage))),
@@ -118,8 +120,38 @@ fn check_submissions(v: &serde_json::Value) {
     }
 }
 
-/// Free-running in FP32 storage: the engine prunes by its own logits.
+/// Free-running in FP32 storage on the full grid: the engine prunes by its
+/// own logits.
 #[test]
+#[ignore = "acceptance run: about 21 min on lavapipe"]
 fn case_a_parity_full_grid_free_running_fp32() {
-    parity(&["--fp32"], "free");
+    parity(
+        &["--fp32"],
+        "free",
+        &[
+            "medium.voxels",
+            "fine.voxels",
+            "fine.tsdf_sign",
+            "mesh.verts",
+        ],
+    );
+}
+
+/// Free-running in FP32 storage on the first coarse tile: the dense stages
+/// of every keyframe and the tile's fused samples at each level.
+#[test]
+fn case_a_parity_one_tile_free_running_fp32() {
+    parity(
+        &["--fp32", "--tiles", "1"],
+        "free",
+        &[
+            "matching_feats",
+            "feats2d",
+            "cost_volume",
+            "rccv.",
+            "fused.coarse.sample",
+            "fused.medium.sample",
+            "fused.fine.sample",
+        ],
+    );
 }

@@ -317,12 +317,7 @@ fn mesh_table_properties() {
     println!("case table: at most {max_tris} triangles and {max_poly}-gons per case; {folded} fan triangles fold against their polygon (on edge midpoints)");
 
     check_shared_faces();
-    // The CCW face orders are really counter-clockwise seen from outside.
-    for f in 0..6 {
-        let q = face_corners_ccw(f);
-        let (axis, side) = tables::FACES[f];
-        assert!(q.iter().all(|&c| (c >> axis) & 1 == side));
-    }
+    check_face_orders_ccw();
     check_shared_joined_faces();
     let nvar = check_variants(t);
     println!("Lewiner variants: {nvar}");
@@ -331,6 +326,34 @@ fn mesh_table_properties() {
         words.len(),
         256 * tables::GPU_WORDS_PER_CASE + nvar * tables::GPU_WORDS_PER_VARIANT
     );
+}
+
+/// The CCW face orders are really counter-clockwise seen from outside: four
+/// distinct corners on the face, and the quad's Newell normal (the sum over
+/// its edges, independent of which corner starts) points out of the cube
+/// along the face's axis.
+fn check_face_orders_ccw() {
+    for f in 0..6 {
+        let q = face_corners_ccw(f);
+        let (axis, side) = tables::FACES[f];
+        assert!(q.iter().all(|&c| (c >> axis) & 1 == side));
+        let mut sorted = q;
+        sorted.sort_unstable();
+        assert!(sorted.windows(2).all(|w| w[0] != w[1]), "face {f}: {q:?}");
+        let p = |c: usize| [0, 1, 2].map(|a| ((c >> a) & 1) as i32);
+        let mut n = [0i32; 3];
+        for k in 0..4 {
+            let (a, b) = (p(q[k]), p(q[(k + 1) % 4]));
+            n[0] += (a[1] - b[1]) * (a[2] + b[2]);
+            n[1] += (a[2] - b[2]) * (a[0] + b[0]);
+            n[2] += (a[0] - b[0]) * (a[1] + b[1]);
+        }
+        let out = if side == 1 { 1 } else { -1 };
+        for a in 0..3 {
+            let want = if a == axis { 2 * out } else { 0 };
+            assert_eq!(n[a], want, "face {f} ({q:?}): Newell normal {n:?}");
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------
