@@ -165,11 +165,7 @@ pub fn run(
 ) -> Result<()> {
     let model = load_model_of(args)?;
     let scene = load_scene_or_demo(args)?;
-    let (h, w) = (scene.height as usize, scene.width as usize);
-    let frame = scene.frames.len() / 2;
-    let rgb = scene.load_rgb(frame)?;
-    let pose = scene.frames[frame].pose;
-    let k = scene.intrinsics_f64();
+    let input = BenchFrame::middle(&scene)?;
     let wanted: Vec<&str> = if stages.is_empty() {
         STAGES.to_vec()
     } else {
@@ -188,103 +184,10 @@ pub fn run(
                 scene_rows = Some(scene_stage(ctx, &model, &scene, tiles)?);
                 continue;
             }
-            "matching" => {
-                let mut enc = MatchingEncoder::new(ctx, &model, h, w, 1)?;
-                let gflop = enc.flops() as f64 / 1e9;
-                time_stage(
-                    stage,
-                    iters,
-                    || {
-                        enc.encode(&rgb, 0)?;
-                        enc.timings()
-                    },
-                    gflop,
-                )?
-            }
-            "pyramid" => {
-                let mut pyr = FeaturePyramid::new(ctx, &model, h, w)?;
-                let gflop = pyr.flops() as f64 / 1e9;
-                time_stage(
-                    stage,
-                    iters,
-                    || {
-                        pyr.run(&rgb, &pose, &k)?;
-                        pyr.timings()
-                    },
-                    gflop,
-                )?
-            }
+            "matching" => matching_stage(ctx, &model, &input, stage, iters)?,
+            "pyramid" => pyramid_stage(ctx, &model, &input, stage, iters)?,
             "cost_volume" | "rccv" => {
-                // The keyframe and the 7 frames before it (wrapping) as sources.
-                let n = scene.frames.len();
-                let mut enc = MatchingEncoder::new(ctx, &model, h, w, 8)?;
-                let ids: Vec<usize> = (0..8).map(|j| (frame + n - j) % n).collect();
-                for (slot, &f) in ids.iter().enumerate() {
-                    enc.encode(&scene.load_rgb(f)?, slot as u32)?;
-                }
-                let cfg = model.config();
-                let srcs: [usize; 7] = std::array::from_fn(|j| ids[j + 1]);
-                let kp = cvrecon_engine::scene::keyframe_params(&scene, frame, Some(&srcs))?;
-                let (ch, cw) = (h / 8, w / 8);
-                let cv = CostVolume::new(
-                    ctx,
-                    CostVolumeConfig {
-                        h: ch,
-                        w: cw,
-                        depth_planes: cfg.depth_planes,
-                        frames: 8,
-                    },
-                    &CvWeights::from_model(&model)?,
-                )?;
-                cv.set_params(&CvParams::from_keyframe(
-                    &kp,
-                    std::array::from_fn(|j| j as u32),
-                    &depth_planes(cfg.depth_planes, cfg.depth_range[0], cfg.depth_range[1]),
-                )?)?;
-                let out = Tensor::activation(
-                    ctx,
-                    "bench.cv",
-                    &[cfg.cv_channels, cfg.depth_planes, ch, cw],
-                )?;
-                let mut g = Graph::new("bench.cost_volume");
-                cv.record(&mut g, enc.output(), Binding::from(&out))?;
-                let mut cvg = g.compile(ctx)?;
-                if stage == "cost_volume" {
-                    let gflop = cv.flops() as f64 / 1e9;
-                    time_stage(
-                        stage,
-                        iters,
-                        || {
-                            cvg.run()?;
-                            cvg.timings()
-                        },
-                        gflop,
-                    )?
-                } else {
-                    cvg.run()?;
-                    let mut pyr = FeaturePyramid::new(ctx, &model, h, w)?;
-                    pyr.run(&rgb, &pose, &k)?;
-                    let rccv = RccvStage::new(
-                        ctx,
-                        &model,
-                        1,
-                        (ch, cw),
-                        [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)],
-                    )?;
-                    let mut g = Graph::new("bench.rccv");
-                    rccv.record(&mut g, &out, pyr.all_features())?;
-                    let mut rg = g.compile(ctx)?;
-                    let gflop = rccv.flops() as f64 / 1e9;
-                    time_stage(
-                        stage,
-                        iters,
-                        || {
-                            rg.run()?;
-                            rg.timings()
-                        },
-                        gflop,
-                    )?
-                }
+                cost_volume_or_rccv(ctx, &model, &scene, &input, stage, iters)?
             }
             other => {
                 return Err(Error::invalid(
@@ -295,11 +198,217 @@ pub fn run(
         };
         results.push(r);
     }
-    let released = model.config().depth_planes == 64;
     let (live, peak) = ctx.memory_bytes();
-    let dev = ctx.info().name.clone();
+    let report = Report {
+        released: model.config().depth_planes == 64,
+        live,
+        peak,
+        dev: ctx.info().name.clone(),
+        size: (input.w, input.h),
+        iters,
+        results,
+        scene_rows,
+    };
     if json {
-        let v: Vec<serde_json::Value> = results
+        report.print_json();
+        return Ok(());
+    }
+    report.print_table();
+    Ok(())
+}
+
+/// The frame the dense stages are timed on: the scene's middle one.
+struct BenchFrame {
+    frame: usize,
+    h: usize,
+    w: usize,
+    rgb: Vec<u8>,
+    pose: [[f64; 4]; 4],
+    k: [[f64; 3]; 3],
+}
+
+impl BenchFrame {
+    /// Loads the middle frame of `scene`.
+    fn middle(scene: &cvrecon_engine::scene::Scene) -> Result<BenchFrame> {
+        let (h, w) = (scene.height as usize, scene.width as usize);
+        let frame = scene.frames.len() / 2;
+        let rgb = scene.load_rgb(frame)?;
+        let pose = scene.frames[frame].pose;
+        let k = scene.intrinsics_f64();
+        Ok(BenchFrame {
+            frame,
+            h,
+            w,
+            rgb,
+            pose,
+            k,
+        })
+    }
+}
+
+/// `--stage matching`: the matching encoder on one frame.
+fn matching_stage(
+    ctx: &Arc<Context>,
+    model: &cvrecon_engine::model::HostModel,
+    input: &BenchFrame,
+    stage: &str,
+    iters: usize,
+) -> Result<StageResult> {
+    let mut enc = MatchingEncoder::new(ctx, model, input.h, input.w, 1)?;
+    let gflop = enc.flops() as f64 / 1e9;
+    time_stage(
+        stage,
+        iters,
+        || {
+            enc.encode(&input.rgb, 0)?;
+            enc.timings()
+        },
+        gflop,
+    )
+}
+
+/// `--stage pyramid`: the feature pyramid on one frame.
+fn pyramid_stage(
+    ctx: &Arc<Context>,
+    model: &cvrecon_engine::model::HostModel,
+    input: &BenchFrame,
+    stage: &str,
+    iters: usize,
+) -> Result<StageResult> {
+    let mut pyr = FeaturePyramid::new(ctx, model, input.h, input.w)?;
+    let gflop = pyr.flops() as f64 / 1e9;
+    time_stage(
+        stage,
+        iters,
+        || {
+            pyr.run(&input.rgb, &input.pose, &input.k)?;
+            pyr.timings()
+        },
+        gflop,
+    )
+}
+
+/// `--stage cost_volume` or `--stage rccv`: the cost volume of the frame
+/// against the 7 before it, timed itself or as the RCCV's input.
+fn cost_volume_or_rccv(
+    ctx: &Arc<Context>,
+    model: &cvrecon_engine::model::HostModel,
+    scene: &cvrecon_engine::scene::Scene,
+    input: &BenchFrame,
+    stage: &str,
+    iters: usize,
+) -> Result<StageResult> {
+    let (h, w, frame) = (input.h, input.w, input.frame);
+    // The keyframe and the 7 frames before it (wrapping) as sources.
+    let n = scene.frames.len();
+    let mut enc = MatchingEncoder::new(ctx, model, h, w, 8)?;
+    let ids: Vec<usize> = (0..8).map(|j| (frame + n - j) % n).collect();
+    for (slot, &f) in ids.iter().enumerate() {
+        enc.encode(&scene.load_rgb(f)?, slot as u32)?;
+    }
+    let cfg = model.config();
+    let srcs: [usize; 7] = std::array::from_fn(|j| ids[j + 1]);
+    let kp = cvrecon_engine::scene::keyframe_params(scene, frame, Some(&srcs))?;
+    let (ch, cw) = (h / 8, w / 8);
+    let cv = CostVolume::new(
+        ctx,
+        CostVolumeConfig {
+            h: ch,
+            w: cw,
+            depth_planes: cfg.depth_planes,
+            frames: 8,
+        },
+        &CvWeights::from_model(model)?,
+    )?;
+    cv.set_params(&CvParams::from_keyframe(
+        &kp,
+        std::array::from_fn(|j| j as u32),
+        &depth_planes(cfg.depth_planes, cfg.depth_range[0], cfg.depth_range[1]),
+    )?)?;
+    let out = Tensor::activation(
+        ctx,
+        "bench.cv",
+        &[cfg.cv_channels, cfg.depth_planes, ch, cw],
+    )?;
+    let mut g = Graph::new("bench.cost_volume");
+    cv.record(&mut g, enc.output(), Binding::from(&out))?;
+    let mut cvg = g.compile(ctx)?;
+    if stage == "cost_volume" {
+        let gflop = cv.flops() as f64 / 1e9;
+        time_stage(
+            stage,
+            iters,
+            || {
+                cvg.run()?;
+                cvg.timings()
+            },
+            gflop,
+        )
+    } else {
+        cvg.run()?;
+        rccv_stage(ctx, model, input, &out, stage, iters)
+    }
+}
+
+/// `--stage rccv`: the RCCV of one keyframe on the cost volume `cv` and the
+/// frame's feature pyramid.
+fn rccv_stage(
+    ctx: &Arc<Context>,
+    model: &cvrecon_engine::model::HostModel,
+    input: &BenchFrame,
+    cv: &Tensor,
+    stage: &str,
+    iters: usize,
+) -> Result<StageResult> {
+    let (h, w) = (input.h, input.w);
+    let mut pyr = FeaturePyramid::new(ctx, model, h, w)?;
+    pyr.run(&input.rgb, &input.pose, &input.k)?;
+    let rccv = RccvStage::new(
+        ctx,
+        model,
+        1,
+        (h / 8, w / 8),
+        [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)],
+    )?;
+    let mut g = Graph::new("bench.rccv");
+    rccv.record(&mut g, cv, pyr.all_features())?;
+    let mut rg = g.compile(ctx)?;
+    let gflop = rccv.flops() as f64 / 1e9;
+    time_stage(
+        stage,
+        iters,
+        || {
+            rg.run()?;
+            rg.timings()
+        },
+        gflop,
+    )
+}
+
+/// What `cvrecon bench` prints, as a table or JSON.
+struct Report {
+    /// Whether the model is the released configuration (D = 64), for the
+    /// PyTorch baselines.
+    released: bool,
+    /// Device memory (live, peak) after the stages.
+    live: u64,
+    peak: u64,
+    dev: String,
+    /// Image size (w, h).
+    size: (usize, usize),
+    iters: usize,
+    results: Vec<StageResult>,
+    scene_rows: Option<Vec<(String, f64)>>,
+}
+
+impl Report {
+    /// Prints the report as pretty JSON.
+    fn print_json(&self) {
+        let (w, h) = self.size;
+        let (dev, iters, live, peak) = (&self.dev, self.iters, self.live, self.peak);
+        let released = self.released;
+        let v: Vec<serde_json::Value> = self
+            .results
             .iter()
             .map(|r| {
                 let gpu_med = quantile(&r.gpu_ms, 0.5);
@@ -316,64 +425,69 @@ pub fn run(
                 })
             })
             .collect();
-        let scene_v: Vec<serde_json::Value> = scene_rows
+        let scene_v: Vec<serde_json::Value> = self
+            .scene_rows
             .iter()
             .flatten()
             .map(|(k, s)| serde_json::json!({ "part": k, "seconds": s }))
             .collect();
         let out = serde_json::json!({ "device": dev, "image": [w, h], "iters": iters, "stages": v, "scene": scene_v, "scene_pytorch_cpu_s": SCENE_BASELINE_S.iter().map(|(k, s)| serde_json::json!({"part": k, "seconds": s})).collect::<Vec<_>>(), "device_memory_live_bytes": live, "device_memory_peak_bytes": peak });
         println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
-        return Ok(());
     }
-    println!("device: {dev}; image {w}x{h}; {iters} timed iterations after 1 warm-up");
-    println!(
-        "{:<12} {:>10} {:>10} {:>10} {:>10} {:>8} {:>9} {:>11} {:>8}",
-        "stage",
-        "wall med",
-        "wall p90",
-        "gpu med",
-        "gpu p90",
-        "GFLOP",
-        "GFLOP/s",
-        "PyTorch CPU",
-        "ratio"
-    );
-    for r in &results {
-        let gpu_med = quantile(&r.gpu_ms, 0.5);
-        let wall = quantile(&r.wall_ms, 0.5);
-        let base = baseline_ms(&r.stage, released);
+
+    /// Prints the report as a table: the stages, then the whole scene.
+    fn print_table(&self) {
+        let (w, h) = self.size;
+        let (dev, iters) = (&self.dev, self.iters);
+        println!("device: {dev}; image {w}x{h}; {iters} timed iterations after 1 warm-up");
         println!(
-            "{:<12} {:>8.1}ms {:>8.1}ms {:>8.1}ms {:>8.1}ms {:>8.2} {:>9.2} {:>11} {:>8}",
-            r.stage,
-            wall,
-            quantile(&r.wall_ms, 0.9),
-            gpu_med,
-            quantile(&r.gpu_ms, 0.9),
-            r.gflop,
-            r.gflop / (gpu_med / 1e3),
-            base.map(|b| format!("{b:.1}ms"))
-                .unwrap_or_else(|| "-".into()),
-            base.map(|b| format!("{:.2}x", b / wall))
-                .unwrap_or_else(|| "-".into()),
+            "{:<12} {:>10} {:>10} {:>10} {:>10} {:>8} {:>9} {:>11} {:>8}",
+            "stage",
+            "wall med",
+            "wall p90",
+            "gpu med",
+            "gpu p90",
+            "GFLOP",
+            "GFLOP/s",
+            "PyTorch CPU",
+            "ratio"
         );
-        for n in &r.top_nodes {
-            println!("    {:>9.2} ms  {}", n.nanos / 1e6, n.label);
+        for r in &self.results {
+            let gpu_med = quantile(&r.gpu_ms, 0.5);
+            let wall = quantile(&r.wall_ms, 0.5);
+            let base = baseline_ms(&r.stage, self.released);
+            println!(
+                "{:<12} {:>8.1}ms {:>8.1}ms {:>8.1}ms {:>8.1}ms {:>8.2} {:>9.2} {:>11} {:>8}",
+                r.stage,
+                wall,
+                quantile(&r.wall_ms, 0.9),
+                gpu_med,
+                quantile(&r.gpu_ms, 0.9),
+                r.gflop,
+                r.gflop / (gpu_med / 1e3),
+                base.map(|b| format!("{b:.1}ms"))
+                    .unwrap_or_else(|| "-".into()),
+                base.map(|b| format!("{:.2}x", b / wall))
+                    .unwrap_or_else(|| "-".into()),
+            );
+            for n in &r.top_nodes {
+                println!("    {:>9.2} ms  {}", n.nanos / 1e6, n.label);
+            }
         }
+        if let Some(rows) = &self.scene_rows {
+            println!("whole scene, one run (seconds):");
+            for (k, v) in rows {
+                println!("    {v:>9.2} s  {k}");
+            }
+            println!("PyTorch CPU, whole case-a (BASELINES.md §7, seconds):");
+            for (k, v) in SCENE_BASELINE_S {
+                println!("    {v:>9.2} s  {k}");
+            }
+        }
+        println!(
+            "device memory: {:.1} MiB live, {:.1} MiB peak",
+            self.live as f64 / 1048576.0,
+            self.peak as f64 / 1048576.0
+        );
     }
-    if let Some(rows) = &scene_rows {
-        println!("whole scene, one run (seconds):");
-        for (k, v) in rows {
-            println!("    {v:>9.2} s  {k}");
-        }
-        println!("PyTorch CPU, whole case-a (BASELINES.md §7, seconds):");
-        for (k, v) in SCENE_BASELINE_S {
-            println!("    {v:>9.2} s  {k}");
-        }
-    }
-    println!(
-        "device memory: {:.1} MiB live, {:.1} MiB peak",
-        live as f64 / 1048576.0,
-        peak as f64 / 1048576.0
-    );
-    Ok(())
 }

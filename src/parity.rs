@@ -509,19 +509,54 @@ fn levels(
     rows: &mut Vec<Row>,
     submissions: &mut Vec<serde_json::Value>,
 ) -> Result<()> {
-    use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
-    use std::collections::HashMap;
+    use cvrecon_engine::pipeline::reconstruct;
     if !golden.has("coarse.logit_pos_bits") {
         return Ok(());
     }
     let gl = GoldenLevels::load(golden)?;
+    let teacher = mode == Mode::Teacher;
+    let tag = if teacher { "tf" } else { "free" };
+    let (opts, cropped) = level_options(golden, &gl, keyframes, tiles, teacher)?;
+    let t0 = std::time::Instant::now();
+    let rec = reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {})?;
+    eprintln!(
+        "parity [{tag}]: reconstruction took {:.1} s, peak device memory {:.0} MiB",
+        t0.elapsed().as_secs_f64(),
+        rec.peak_device_bytes as f64 / (1 << 20) as f64
+    );
+    submissions.push(submissions_json(ctx, tag, &rec.level_batches));
+    let check = LevelCheck {
+        golden,
+        gl: &gl,
+        rec: &rec,
+        tag,
+        teacher,
+        cropped,
+    };
+    let mut sets_differ = [false; 3];
+    for (li, level) in ["coarse", "medium", "fine"].into_iter().enumerate() {
+        sets_differ[li] = check.level_rows(li, level, rows)?;
+    }
+    if cropped {
+        return Ok(());
+    }
+    check.fine_rows(sets_differ[2], rows)
+}
+
+/// The reconstruction options of one mode on the golden's keyframes and
+/// sources, and whether `tiles` crops the golden's grid.
+fn level_options(
+    golden: &Golden,
+    gl: &GoldenLevels,
+    keyframes: &[usize],
+    tiles: Option<usize>,
+    teacher: bool,
+) -> Result<(cvrecon_engine::pipeline::ReconstructOptions, bool)> {
     let src = golden.int("sources")?.data;
     let sources: Vec<[usize; 7]> = src
         .chunks(7)
         .map(|c| std::array::from_fn(|i| c[i] as usize))
         .collect();
-    let teacher = mode == Mode::Teacher;
-    let tag = if teacher { "tf" } else { "free" };
     let n_tiles = golden.int("tiles.origin_ind")?.shape[0];
     let cropped = tiles.is_some_and(|t| t < n_tiles);
     // Capacities from the golden counts (exact when teacher-forced, 3 % + 256
@@ -536,7 +571,7 @@ fn levels(
             slack(gl.coords[2].len()),
         ])
     };
-    let opts = ReconstructOptions {
+    let opts = cvrecon_engine::pipeline::ReconstructOptions {
         keyframes: Some(keyframes.to_vec()),
         sources: Some(sources),
         max_tiles: tiles,
@@ -544,30 +579,74 @@ fn levels(
         max_voxels: caps,
         ..Default::default()
     };
-    let t0 = std::time::Instant::now();
-    let rec = reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {})?;
-    eprintln!(
-        "parity [{tag}]: reconstruction took {:.1} s, peak device memory {:.0} MiB",
-        t0.elapsed().as_secs_f64(),
-        rec.peak_device_bytes as f64 / (1 << 20) as f64
-    );
-    submissions.push(submissions_json(ctx, tag, &rec.level_batches));
-    let mut sets_differ = [false; 3];
-    for (li, level) in ["coarse", "medium", "fine"].into_iter().enumerate() {
-        let r = &rec.levels[li];
-        let cha = r.cha;
+    Ok((opts, cropped))
+}
+
+/// One mode's reconstruction against the golden levels.
+struct LevelCheck<'a> {
+    golden: &'a Golden,
+    gl: &'a GoldenLevels,
+    rec: &'a cvrecon_engine::pipeline::Reconstruction,
+    /// The mode's tag in the row names.
+    tag: &'a str,
+    teacher: bool,
+    /// Whether the grid is cropped (only the sampled rows then).
+    cropped: bool,
+}
+
+/// One level of the engine's result and the golden's voxels of that level.
+struct LevelView<'a> {
+    r: &'a cvrecon_engine::pipeline::LevelResult,
+    /// Engine row of each voxel.
+    index: std::collections::HashMap<[i32; 3], usize>,
+    gcoords: &'a [[i32; 3]],
+}
+
+impl<'a> LevelCheck<'a> {
+    /// Level `li` of the engine and of the golden.
+    fn view(&self, li: usize) -> LevelView<'a> {
+        let r = &self.rec.levels[li];
+        LevelView {
+            r,
+            index: r.coords.iter().enumerate().map(|(i, c)| (*c, i)).collect(),
+            gcoords: &self.gl.coords[li],
+        }
+    }
+
+    /// The rows of level `li` (`level` its name): fused samples, sampled
+    /// coordinates, and uncropped the voxel set and logits. Returns whether
+    /// the voxel sets differ.
+    fn level_rows(&self, li: usize, level: &str, rows: &mut Vec<Row>) -> Result<bool> {
         // Engine row of each golden voxel (orders differ when free-running).
-        let index: HashMap<[i32; 3], usize> =
-            r.coords.iter().enumerate().map(|(i, c)| (*c, i)).collect();
-        let gcoords = &gl.coords[li];
-        let idx = golden.int(&format!("fused.{level}.sample_idx"))?.data;
-        let want_all = golden.f32(&format!("fused.{level}.sample"))?.data;
+        let v = self.view(li);
+        let idx = self.golden.int(&format!("fused.{level}.sample_idx"))?.data;
+        rows.push(self.fused_row(level, &v, &idx)?);
+        if li > 0 {
+            rows.extend(self.coords_row(level, &v, &idx)?);
+        }
+        if self.cropped {
+            return Ok(false);
+        }
+        let (rw, differ) = self.voxels_row(level, &v);
+        rows.push(rw);
+        // Logits (full golden for coarse and medium) on the intersection.
+        if li < 2 {
+            rows.push(self.logits_row(level, &v, differ)?);
+        }
+        Ok(differ)
+    }
+
+    /// The fused features at the golden's samples `idx` of the level.
+    fn fused_row(&self, level: &str, v: &LevelView<'_>, idx: &[i64]) -> Result<Row> {
+        let (r, tag) = (v.r, self.tag);
+        let cha = r.cha;
+        let want_all = self.golden.f32(&format!("fused.{level}.sample"))?.data;
         let (mut got, mut want) = (Vec::new(), Vec::new());
         for (j, &i) in idx.iter().enumerate() {
-            let Some(gc) = gcoords.get(i as usize) else {
+            let Some(gc) = v.gcoords.get(i as usize) else {
                 continue;
             };
-            if let Some(&e) = index.get(gc) {
+            if let Some(&e) = v.index.get(gc) {
                 got.extend_from_slice(&r.fused[e * cha..(e + 1) * cha]);
                 want.extend_from_slice(&want_all[j * cha..(j + 1) * cha]);
             }
@@ -577,52 +656,59 @@ fn levels(
             "{} of {} samples{}",
             got.len() / cha.max(1),
             idx.len(),
-            if cropped { " (cropped)" } else { "" }
+            if self.cropped { " (cropped)" } else { "" }
         );
-        rows.push(rw);
-        if li > 0 {
-            // The golden's sampled coordinates against the rebuilt sets.
-            let sc = golden.int(&format!("{level}.sample_coords"))?.data;
-            let bad = idx
-                .iter()
-                .enumerate()
-                .filter(|(j, &i)| {
-                    gcoords
-                        .get(i as usize)
-                        .is_none_or(|c| (0..3).any(|a| i64::from(c[a]) != sc[3 * j + a]))
-                })
-                .count();
-            if teacher {
-                let differ = idx
-                    .iter()
-                    .filter(|&&i| {
-                        let i = i as usize;
-                        i < r.coords.len() && gcoords.get(i) != Some(&r.coords[i])
-                    })
-                    .count();
-                rows.push(Row {
-                    stage: format!("{level}.coords [{tag}]"),
-                    max_abs_rel: differ as f64,
-                    mean_abs_rel: 0.0,
-                    rms: 0.0,
-                    pass: differ == 0 && bad == 0,
-                    note: format!(
-                        "{differ} of {} sampled voxels in another order; {bad} golden samples off the rebuilt set",
-                        idx.len()
-                    ),
-                    skipped: false,
-                });
-            }
+        Ok(rw)
+    }
+
+    /// Medium and fine: the golden's sampled coordinates against the rebuilt
+    /// sets, and (teacher-forced) against the engine's order; a row only when
+    /// teacher-forced.
+    fn coords_row(&self, level: &str, v: &LevelView<'_>, idx: &[i64]) -> Result<Option<Row>> {
+        let (r, gcoords, tag) = (v.r, v.gcoords, self.tag);
+        // The golden's sampled coordinates against the rebuilt sets.
+        let sc = self.golden.int(&format!("{level}.sample_coords"))?.data;
+        let bad = idx
+            .iter()
+            .enumerate()
+            .filter(|(j, &i)| {
+                gcoords
+                    .get(i as usize)
+                    .is_none_or(|c| (0..3).any(|a| i64::from(c[a]) != sc[3 * j + a]))
+            })
+            .count();
+        if !self.teacher {
+            return Ok(None);
         }
-        if cropped {
-            continue;
-        }
+        let differ = idx
+            .iter()
+            .filter(|&&i| {
+                let i = i as usize;
+                i < r.coords.len() && gcoords.get(i) != Some(&r.coords[i])
+            })
+            .count();
+        Ok(Some(Row {
+            stage: format!("{level}.coords [{tag}]"),
+            max_abs_rel: differ as f64,
+            mean_abs_rel: 0.0,
+            rms: 0.0,
+            pass: differ == 0 && bad == 0,
+            note: format!(
+                "{differ} of {} sampled voxels in another order; {bad} golden samples off the rebuilt set",
+                idx.len()
+            ),
+            skipped: false,
+        }))
+    }
+
+    /// The engine's voxel set against the golden's; and whether they differ.
+    fn voxels_row(&self, level: &str, v: &LevelView<'_>) -> (Row, bool) {
+        let (r, gcoords, tag) = (v.r, v.gcoords, self.tag);
         // Voxel sets.
-        let common = gcoords.iter().filter(|c| index.contains_key(*c)).count();
+        let common = gcoords.iter().filter(|c| v.index.contains_key(*c)).count();
         let sym = (gcoords.len() - common) + (r.coords.len() - common);
-        sets_differ[li] = sym > 0;
         let frac = sym as f64 / gcoords.len().max(1) as f64;
-        rows.push(Row {
+        let rw = Row {
             stage: format!("{level}.voxels [{tag}]"),
             max_abs_rel: frac,
             mean_abs_rel: 0.0,
@@ -635,90 +721,110 @@ fn levels(
                 100.0 * frac
             ),
             skipped: false,
-        });
-        // Logits (full golden for coarse and medium) on the intersection.
-        if li < 2 {
-            let want_l = golden.f32(&format!("{level}.logits"))?.data;
-            let (mut g, mut w) = (Vec::new(), Vec::new());
-            for (gi, c) in gcoords.iter().enumerate() {
-                if let Some(&e) = index.get(c) {
-                    g.push(r.logits[e]);
-                    w.push(want_l[gi]);
-                }
+        };
+        (rw, sym > 0)
+    }
+
+    /// The logits on the voxels both sets have, with their sign flips
+    /// classified (informational when the sets differ).
+    fn logits_row(&self, level: &str, v: &LevelView<'_>, sets_differ: bool) -> Result<Row> {
+        let (r, tag) = (v.r, self.tag);
+        let want_l = self.golden.f32(&format!("{level}.logits"))?.data;
+        let (mut g, mut w) = (Vec::new(), Vec::new());
+        for (gi, c) in v.gcoords.iter().enumerate() {
+            if let Some(&e) = v.index.get(c) {
+                g.push(r.logits[e]);
+                w.push(want_l[gi]);
             }
-            let mut rw = row(&format!("{level}.logits [{tag}]"), &g, &w);
-            let rms = rw.rms;
-            let (flips, bins) = flip_bins(g.iter().copied().zip(w.iter().copied()));
-            let big = g
-                .iter()
-                .zip(&w)
-                .filter(|(a, b)| (**a > 0.0) != (**b > 0.0) && f64::from(b.abs()) > 1e-2 * rms)
-                .count();
-            rw.note = format!(
-                "{flips} sign flips on {} voxels: |golden| < 1e-5: {}, < 1e-4: {}, < 1e-3: {}, ≥ 1e-3: {}; {big} above 1e-2·RMS",
-                g.len(),
-                bins[0],
-                bins[1],
-                bins[2],
-                bins[3]
-            );
-            if sets_differ[li] {
-                // Where the UNet's input set differs, its neighbourhoods (and
-                // so its outputs near the differences) do too: the sets are
-                // the check then, the logits are reported only.
-                rw.note += "; informational: the voxel sets differ";
-                rw.pass = true;
-            } else {
-                rw.pass &= big == 0;
+        }
+        let mut rw = row(&format!("{level}.logits [{tag}]"), &g, &w);
+        let rms = rw.rms;
+        let (flips, bins) = flip_bins(g.iter().copied().zip(w.iter().copied()));
+        let big = g
+            .iter()
+            .zip(&w)
+            .filter(|(a, b)| (**a > 0.0) != (**b > 0.0) && f64::from(b.abs()) > 1e-2 * rms)
+            .count();
+        rw.note = format!(
+            "{flips} sign flips on {} voxels: |golden| < 1e-5: {}, < 1e-4: {}, < 1e-3: {}, ≥ 1e-3: {}; {big} above 1e-2·RMS",
+            g.len(),
+            bins[0],
+            bins[1],
+            bins[2],
+            bins[3]
+        );
+        if sets_differ {
+            // Where the UNet's input set differs, its neighbourhoods (and
+            // so its outputs near the differences) do too: the sets are
+            // the check then, the logits are reported only.
+            rw.note += "; informational: the voxel sets differ";
+            rw.pass = true;
+        } else {
+            rw.pass &= big == 0;
+        }
+        Ok(rw)
+    }
+
+    /// The fine TSDF and mesh rows (uncropped only); `sets_differ`: whether
+    /// the fine voxel sets differ.
+    fn fine_rows(&self, sets_differ: bool, rows: &mut Vec<Row>) -> Result<()> {
+        // Fine TSDF: signs on the whole intersection (pos bits), values on the samples.
+        let v = self.view(2);
+        rows.push(self.tsdf_sign_row(&v));
+        rows.push(self.sample_tsdf_row(&v, sets_differ)?);
+        rows.push(mesh_row(self.golden, &self.rec.mesh.vertices, self.tag)?);
+        Ok(())
+    }
+
+    /// The fine TSDF signs against the golden pos bits on the common voxels.
+    fn tsdf_sign_row(&self, v: &LevelView<'_>) -> Row {
+        let (r, tag) = (v.r, self.tag);
+        let (mut common, mut agree) = (0usize, 0usize);
+        for (c, &p) in self.gl.coords[2].iter().zip(&self.gl.pos[2]) {
+            if let Some(&e) = v.index.get(c) {
+                common += 1;
+                agree += usize::from((r.logits[e] > 0.0) == p);
             }
-            rows.push(rw);
+        }
+        let share = agree as f64 / common.max(1) as f64;
+        Row {
+            stage: format!("fine.tsdf_sign [{tag}]"),
+            max_abs_rel: 1.0 - share,
+            mean_abs_rel: 0.0,
+            rms: 0.0,
+            pass: share >= 0.999,
+            note: format!(
+                "signs agree on {agree} of {common} common voxels ({:.3} %)",
+                100.0 * share
+            ),
+            skipped: false,
         }
     }
-    if cropped {
-        return Ok(());
-    }
-    // Fine TSDF: signs on the whole intersection (pos bits), values on the samples.
-    let r = &rec.levels[2];
-    let index: HashMap<[i32; 3], usize> =
-        r.coords.iter().enumerate().map(|(i, c)| (*c, i)).collect();
-    let (mut common, mut agree) = (0usize, 0usize);
-    for (c, &p) in gl.coords[2].iter().zip(&gl.pos[2]) {
-        if let Some(&e) = index.get(c) {
-            common += 1;
-            agree += usize::from((r.logits[e] > 0.0) == p);
+
+    /// The fine TSDF values at the golden's samples (informational when the
+    /// sets differ).
+    fn sample_tsdf_row(&self, v: &LevelView<'_>, sets_differ: bool) -> Result<Row> {
+        let (r, tag) = (v.r, self.tag);
+        let idx = self.golden.int("fused.fine.sample_idx")?.data;
+        let want_t = self.golden.f32("fine.sample_tsdf")?.data;
+        let (mut got, mut want) = (Vec::new(), Vec::new());
+        for (j, &i) in idx.iter().enumerate() {
+            if let Some(&e) = self.gl.coords[2]
+                .get(i as usize)
+                .and_then(|c| v.index.get(c))
+            {
+                got.push(1.05 * r.logits[e].tanh());
+                want.push(want_t[j]);
+            }
         }
-    }
-    let share = agree as f64 / common.max(1) as f64;
-    rows.push(Row {
-        stage: format!("fine.tsdf_sign [{tag}]"),
-        max_abs_rel: 1.0 - share,
-        mean_abs_rel: 0.0,
-        rms: 0.0,
-        pass: share >= 0.999,
-        note: format!(
-            "signs agree on {agree} of {common} common voxels ({:.3} %)",
-            100.0 * share
-        ),
-        skipped: false,
-    });
-    let idx = golden.int("fused.fine.sample_idx")?.data;
-    let want_t = golden.f32("fine.sample_tsdf")?.data;
-    let (mut got, mut want) = (Vec::new(), Vec::new());
-    for (j, &i) in idx.iter().enumerate() {
-        if let Some(&e) = gl.coords[2].get(i as usize).and_then(|c| index.get(c)) {
-            got.push(1.05 * r.logits[e].tanh());
-            want.push(want_t[j]);
+        let mut rw = row(&format!("fine.sample_tsdf [{tag}]"), &got, &want);
+        rw.note = format!("{} of {} samples", got.len(), idx.len());
+        if sets_differ {
+            rw.note += "; informational: the voxel sets differ (the signs above are the check)";
+            rw.pass = true;
         }
+        Ok(rw)
     }
-    let mut rw = row(&format!("fine.sample_tsdf [{tag}]"), &got, &want);
-    rw.note = format!("{} of {} samples", got.len(), idx.len());
-    if sets_differ[2] {
-        rw.note += "; informational: the voxel sets differ (the signs above are the check)";
-        rw.pass = true;
-    }
-    rows.push(rw);
-    rows.push(mesh_row(golden, &rec.mesh.vertices, tag)?);
-    Ok(())
 }
 
 /// Share of the golden's sampled mesh vertices within 2 mm of an engine vertex.

@@ -20,7 +20,7 @@ use crate::error::{Error, Result};
 use crate::frontend::{FeaturePyramid, MatchingEncoder};
 use crate::fusion::{self, Fusion, Rccv, UnetSlot, ViewParams, Voxels};
 use crate::mesh::{MarchingCubes, Mesh, MeshBudget};
-use crate::model::{HostModel, Level};
+use crate::model::{HostModel, Level, ModelConfig};
 use crate::ops::{pipeline as op_pipeline, registry};
 use crate::rccv::RccvStage;
 use crate::scene::{
@@ -28,7 +28,9 @@ use crate::scene::{
 };
 use crate::sparse::unet::padded_width;
 use crate::sparse::{PruneSource, Pruner, SparseBudget, SparseUnet, Survivors, UpsampleDest};
-use crate::vk::{Access, BatchStat, Binding, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
+use crate::vk::{
+    Access, BatchStat, Binding, CompiledGraph, Context, DType, Dispatch, Graph, NodeTiming, Tensor,
+};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -133,126 +135,22 @@ pub fn reconstruct_frames(
     let _budget = ctx.memory_budget_scope(opts.max_device_bytes);
 
     // 1. Keyframes, sources, grid.
-    let (keyframes, sources): (Vec<usize>, Vec<Option<[usize; 7]>>) =
-        match (&opts.keyframes, &opts.sources) {
-            (Some(k), Some(s)) => {
-                let tuples = SourceTuples::from_lists(scene, k, s)?;
-                (k.clone(), tuples.for_keyframes(k))
-            }
-            (k, _) => {
-                let tuples = SourceTuples::generate(scene, &SourceOptions::default());
-                let kfs = scene::select_keyframes(
-                    scene,
-                    &tuples,
-                    &KeyframeOptions {
-                        keyframes: k.clone(),
-                        ..Default::default()
-                    },
-                )?;
-                let src = tuples.for_keyframes(&kfs);
-                (kfs, src)
-            }
-        };
-    let n_kf = keyframes.len();
-    if n_kf > fusion::MAX_VIEWS {
-        return Err(Error::invalid(
-            "keyframes",
-            format!(
-                "{n_kf} keyframes; the fusion takes at most {}",
-                fusion::MAX_VIEWS
-            ),
-        ));
-    }
-    let grid = SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine));
-    let (mut coarse, _) = scene::coarse_voxels(&grid);
-    if let Some(t) = opts.max_tiles {
-        coarse.truncate(t.max(1) * scene::grid::TILE_VOXELS);
-    }
-    out.keyframes = keyframes.clone();
-    out.grid_origin = grid.origin_f32();
+    let plan = ScenePlan::new(scene, &cfg, opts)?;
+    out.keyframes = plan.keyframes.clone();
+    out.grid_origin = plan.grid.origin_f32();
     out.stage_ms
         .push(("scene".into(), t0.elapsed().as_secs_f64() * 1e3));
 
     // 2. Matching features, each frame once.
     let t = Instant::now();
-    let mut frames: Vec<usize> = keyframes.clone();
-    for s in sources.iter().flatten() {
-        frames.extend_from_slice(s);
-    }
-    frames.sort_unstable();
-    frames.dedup();
-    let slot_of = |f: usize| frames.binary_search(&f).map(|i| i as u32).unwrap_or(0);
-    let mut enc = MatchingEncoder::new(ctx, model, h, w, frames.len())?;
-    for (i, &f) in frames.iter().enumerate() {
-        progress("matching features", i, frames.len());
-        enc.encode(&images.rgb(f)?, i as u32)?;
-    }
+    let matching = MatchingCache::encode(ctx, model, images, &plan, (h, w), progress)?;
     out.stage_ms
         .push(("matching encoder".into(), t.elapsed().as_secs_f64() * 1e3));
 
     // 3. Per keyframe: pyramid → cost volume → RCCV into slot v.
     let t = Instant::now();
-    let (ch, cw) = (h / 8, w / 8);
-    let sizes = [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)];
-    let pyr = FeaturePyramid::new(ctx, model, h, w)?;
-    let cvw = CvWeights::from_model(model)?;
-    let cv = CostVolume::new(
-        ctx,
-        CostVolumeConfig {
-            h: ch,
-            w: cw,
-            depth_planes: cfg.depth_planes,
-            frames: frames.len(),
-        },
-        &cvw,
-    )?;
-    let cv_out = Tensor::activation(
-        ctx,
-        "pipeline.cost_volume",
-        &[cfg.cv_channels, cfg.depth_planes, ch, cw],
-    )?;
-    let rccv = RccvStage::new(ctx, model, n_kf, (ch, cw), sizes)?;
-    let mut g = Graph::new("keyframe");
-    pyr.record(&mut g)?;
-    cv.record(&mut g, enc.output(), Binding::from(&cv_out))?;
-    // Depth preview: the argmax over the planes on the GPU (crate::preview).
-    let argmax = match opts.depth_argmax {
-        true => {
-            let t = Tensor::new(ctx, "pipeline.depth_argmax", &[ch, cw], DType::U32)?;
-            crate::ops::cv_argmax::record(&mut g, ctx, "keyframe.depth_argmax", &cv_out, &t)?;
-            Some(t)
-        }
-        false => None,
-    };
-    rccv.record(&mut g, &cv_out, pyr.all_features())?;
-    let mut kg = g.compile(ctx)?;
-    let depths = depth_planes(cfg.depth_planes, cfg.depth_range[0], cfg.depth_range[1]);
-    let k = scene.intrinsics_f64();
-    for (v, &f) in keyframes.iter().enumerate() {
-        progress("keyframes", v, n_kf);
-        let kp = scene::keyframe_params(scene, f, sources[v].as_ref())?;
-        let mut slots = [slot_of(f); 8];
-        if let Some(s) = &sources[v] {
-            for (j, &sf) in s.iter().enumerate() {
-                slots[1 + j] = slot_of(sf);
-            }
-        }
-        cv.set_params(&CvParams::from_keyframe(&kp, slots, &depths)?)?;
-        pyr.set_image(&images.rgb(f)?)?;
-        pyr.set_pose(&scene.frames[f].pose, &k)?;
-        rccv.set_slot(v as u32)?;
-        kg.run()?;
-        if let Some(t) = &argmax {
-            out.depth_argmax.push(crate::preview::DepthArgmax {
-                frame: f,
-                h: ch,
-                w: cw,
-                planes: cfg.depth_planes,
-                index: t.read_pod()?,
-            });
-        }
-    }
-    drop(kg);
+    let (keyframe, kg) = KeyframeStage::new(ctx, model, (h, w), &matching, &plan, opts)?;
+    out.depth_argmax = keyframe.run(kg, scene, images, &plan, &matching, progress)?;
     out.stage_ms.push((
         "pyramid + cost volume + rccv".into(),
         t.elapsed().as_secs_f64() * 1e3,
@@ -260,12 +158,333 @@ pub fn reconstruct_frames(
 
     // 4. Levels.
     let t = Instant::now();
-    let dims_c = [
-        grid.coarse_dims[0] as u32,
-        grid.coarse_dims[1] as u32,
-        grid.coarse_dims[2] as u32,
-    ];
-    let n_c = coarse.len();
+    let inputs = LevelInputs::new(ctx, model, &cfg, scene, &plan, &keyframe.rccv, opts)?;
+    let mut g = Graph::new("levels");
+    let mut levels = LevelGraph::new(&inputs)?;
+    for (li, level) in Level::ALL.into_iter().enumerate() {
+        levels.record_level(&mut g, &inputs, li, level)?;
+    }
+    // 5. Fine TSDF and marching cubes.
+    let caps = inputs.caps;
+    let fine = &levels.outputs[2];
+    let tsdf = record_tsdf(ctx, &mut g, fine, caps[2])?;
+    let mc = record_mesh(&mut g, &inputs, fine, &tsdf)?;
+    let mut lg = g.compile(ctx)?;
+    progress("levels", 0, lg.node_count());
+    lg.run_with(&mut |done, total| progress("levels", done, total))?;
+    out.level_batches = lg.batches().to_vec();
+    levels.check()?;
+    out.level_nodes = lg.timings()?.unwrap_or_default();
+    out.stage_ms.push((
+        "levels (fusion, UNet, pruning, TSDF, marching cubes)".into(),
+        t.elapsed().as_secs_f64() * 1e3,
+    ));
+
+    // Read back.
+    for lt in &levels.outputs {
+        out.levels.push(lt.read()?);
+    }
+    out.mesh = mc.read_mesh()?;
+    let n_fine = out.levels.get(2).map_or(0, |l| l.coords.len());
+    out.fine_tsdf = tsdf.read_f32()?;
+    out.fine_tsdf.truncate(n_fine);
+    out.fine_voxel_size = cfg.voxel_sizes[2];
+    out.peak_device_bytes = ctx.memory_bytes().1;
+    drop(levels);
+    Ok(out)
+}
+
+/// Step 1: the keyframes, their sources and the coarse voxels of the grid.
+struct ScenePlan {
+    keyframes: Vec<usize>,
+    /// Per keyframe its sources (in keyframe order).
+    sources: Vec<Option<[usize; 7]>>,
+    grid: SceneGrid,
+    /// The coarse voxels, cropped to [`ReconstructOptions::max_tiles`].
+    coarse: Vec<[i32; 3]>,
+}
+
+impl ScenePlan {
+    /// The caller's keyframes and sources (or the engine's choice), checked
+    /// against [`fusion::MAX_VIEWS`], and the scene's coarse voxels.
+    fn new(scene: &Scene, cfg: &ModelConfig, opts: &ReconstructOptions) -> Result<ScenePlan> {
+        let (keyframes, sources) = keyframes_and_sources(scene, opts)?;
+        let n_kf = keyframes.len();
+        if n_kf > fusion::MAX_VIEWS {
+            return Err(Error::invalid(
+                "keyframes",
+                format!(
+                    "{n_kf} keyframes; the fusion takes at most {}",
+                    fusion::MAX_VIEWS
+                ),
+            ));
+        }
+        let grid = SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine));
+        let (mut coarse, _) = scene::coarse_voxels(&grid);
+        if let Some(t) = opts.max_tiles {
+            coarse.truncate(t.max(1) * scene::grid::TILE_VOXELS);
+        }
+        Ok(ScenePlan {
+            keyframes,
+            sources,
+            grid,
+            coarse,
+        })
+    }
+}
+
+/// Keyframes and their sources: the caller's when it gives both, else the
+/// §7.4 selection (of the caller's keyframes, if any) with the §7.6 sources.
+fn keyframes_and_sources(
+    scene: &Scene,
+    opts: &ReconstructOptions,
+) -> Result<(Vec<usize>, Vec<Option<[usize; 7]>>)> {
+    match (&opts.keyframes, &opts.sources) {
+        (Some(k), Some(s)) => {
+            let tuples = SourceTuples::from_lists(scene, k, s)?;
+            Ok((k.clone(), tuples.for_keyframes(k)))
+        }
+        (k, _) => {
+            let tuples = SourceTuples::generate(scene, &SourceOptions::default());
+            let kfs = scene::select_keyframes(
+                scene,
+                &tuples,
+                &KeyframeOptions {
+                    keyframes: k.clone(),
+                    ..Default::default()
+                },
+            )?;
+            let src = tuples.for_keyframes(&kfs);
+            Ok((kfs, src))
+        }
+    }
+}
+
+/// Step 2: the scene-wide cache of matching features, one slot per frame
+/// that a keyframe uses.
+struct MatchingCache {
+    /// The cached frames, ascending: slot i holds frame `frames[i]`.
+    frames: Vec<usize>,
+    enc: MatchingEncoder,
+}
+
+impl MatchingCache {
+    /// Encodes every keyframe and source of `plan` once.
+    fn encode(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        images: &dyn FrameSource,
+        plan: &ScenePlan,
+        (h, w): (usize, usize),
+        progress: Progress<'_>,
+    ) -> Result<MatchingCache> {
+        let mut frames: Vec<usize> = plan.keyframes.clone();
+        for s in plan.sources.iter().flatten() {
+            frames.extend_from_slice(s);
+        }
+        frames.sort_unstable();
+        frames.dedup();
+        let mut enc = MatchingEncoder::new(ctx, model, h, w, frames.len())?;
+        for (i, &f) in frames.iter().enumerate() {
+            progress("matching features", i, frames.len());
+            enc.encode(&images.rgb(f)?, i as u32)?;
+        }
+        Ok(MatchingCache { frames, enc })
+    }
+
+    /// The slot of frame `f` (0 when it is not cached).
+    fn slot_of(&self, f: usize) -> u32 {
+        self.frames.binary_search(&f).map(|i| i as u32).unwrap_or(0)
+    }
+}
+
+/// Step 3: feature pyramid → cost volume → RCCV of the three levels, one
+/// recorded graph resubmitted per keyframe. Lives until the end of the run
+/// (the levels read the RCCV outputs).
+struct KeyframeStage {
+    pyr: FeaturePyramid,
+    cv: CostVolume,
+    rccv: RccvStage,
+    /// The cost volume, `[cv_channels, depth_planes, h/8, w/8]`.
+    _cv_out: Tensor,
+    /// The depth preview's argmax, when [`ReconstructOptions::depth_argmax`]
+    /// asks for it.
+    argmax: Option<Tensor>,
+    /// The cost volume's size (h/8, w/8).
+    size: (usize, usize),
+    depth_planes: usize,
+    /// The depth of each plane.
+    depths: Vec<f32>,
+}
+
+impl KeyframeStage {
+    /// Creates the stages and records and compiles their graph.
+    fn new(
+        ctx: &Arc<Context>,
+        model: &HostModel,
+        (h, w): (usize, usize),
+        matching: &MatchingCache,
+        plan: &ScenePlan,
+        opts: &ReconstructOptions,
+    ) -> Result<(KeyframeStage, CompiledGraph)> {
+        let cfg = model.config();
+        let (ch, cw) = (h / 8, w / 8);
+        let sizes = [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)];
+        let pyr = FeaturePyramid::new(ctx, model, h, w)?;
+        let cvw = CvWeights::from_model(model)?;
+        let cv = CostVolume::new(
+            ctx,
+            CostVolumeConfig {
+                h: ch,
+                w: cw,
+                depth_planes: cfg.depth_planes,
+                frames: matching.frames.len(),
+            },
+            &cvw,
+        )?;
+        let cv_out = Tensor::activation(
+            ctx,
+            "pipeline.cost_volume",
+            &[cfg.cv_channels, cfg.depth_planes, ch, cw],
+        )?;
+        let rccv = RccvStage::new(ctx, model, plan.keyframes.len(), (ch, cw), sizes)?;
+        let mut g = Graph::new("keyframe");
+        pyr.record(&mut g)?;
+        cv.record(&mut g, matching.enc.output(), Binding::from(&cv_out))?;
+        // Depth preview: the argmax over the planes on the GPU (crate::preview).
+        let argmax = match opts.depth_argmax {
+            true => {
+                let t = Tensor::new(ctx, "pipeline.depth_argmax", &[ch, cw], DType::U32)?;
+                crate::ops::cv_argmax::record(&mut g, ctx, "keyframe.depth_argmax", &cv_out, &t)?;
+                Some(t)
+            }
+            false => None,
+        };
+        rccv.record(&mut g, &cv_out, pyr.all_features())?;
+        let kg = g.compile(ctx)?;
+        let depths = depth_planes(cfg.depth_planes, cfg.depth_range[0], cfg.depth_range[1]);
+        let stage = KeyframeStage {
+            pyr,
+            cv,
+            rccv,
+            _cv_out: cv_out,
+            argmax,
+            size: (ch, cw),
+            depth_planes: cfg.depth_planes,
+            depths,
+        };
+        Ok((stage, kg))
+    }
+
+    /// Runs `kg` once per keyframe v (its image, pose and cost-volume
+    /// parameters, RCCV into slot v); returns the depth previews, if asked
+    /// for. `kg` is released when all keyframes are done.
+    fn run(
+        &self,
+        mut kg: CompiledGraph,
+        scene: &Scene,
+        images: &dyn FrameSource,
+        plan: &ScenePlan,
+        matching: &MatchingCache,
+        progress: Progress<'_>,
+    ) -> Result<Vec<crate::preview::DepthArgmax>> {
+        let (ch, cw) = self.size;
+        let n_kf = plan.keyframes.len();
+        let k = scene.intrinsics_f64();
+        let mut previews = Vec::new();
+        for (v, &f) in plan.keyframes.iter().enumerate() {
+            progress("keyframes", v, n_kf);
+            let kp = scene::keyframe_params(scene, f, plan.sources[v].as_ref())?;
+            let mut slots = [matching.slot_of(f); 8];
+            if let Some(s) = &plan.sources[v] {
+                for (j, &sf) in s.iter().enumerate() {
+                    slots[1 + j] = matching.slot_of(sf);
+                }
+            }
+            self.cv
+                .set_params(&CvParams::from_keyframe(&kp, slots, &self.depths)?)?;
+            self.pyr.set_image(&images.rgb(f)?)?;
+            self.pyr.set_pose(&scene.frames[f].pose, &k)?;
+            self.rccv.set_slot(v as u32)?;
+            kg.run()?;
+            if let Some(t) = &self.argmax {
+                previews.push(crate::preview::DepthArgmax {
+                    frame: f,
+                    h: ch,
+                    w: cw,
+                    planes: self.depth_planes,
+                    index: t.read_pod()?,
+                });
+            }
+        }
+        drop(kg);
+        Ok(previews)
+    }
+}
+
+/// What every level of step 4 reads: the run's inputs and the level
+/// capacities.
+struct LevelInputs<'a> {
+    ctx: &'a Arc<Context>,
+    model: &'a HostModel,
+    cfg: &'a ModelConfig,
+    opts: &'a ReconstructOptions,
+    rccv: &'a RccvStage,
+    coarse: &'a [[i32; 3]],
+    n_kf: usize,
+    /// Voxel capacity per level.
+    caps: [usize; 3],
+    /// Per level, per keyframe its fusion view matrix.
+    mats: Vec<Vec<[f32; 16]>>,
+    origin: [f32; 3],
+    /// The coarse grid's dimensions.
+    dims_c: [u32; 3],
+}
+
+impl<'a> LevelInputs<'a> {
+    /// The level capacities and the view matrices of `plan`.
+    fn new(
+        ctx: &'a Arc<Context>,
+        model: &'a HostModel,
+        cfg: &'a ModelConfig,
+        scene: &Scene,
+        plan: &'a ScenePlan,
+        rccv: &'a RccvStage,
+        opts: &'a ReconstructOptions,
+    ) -> Result<LevelInputs<'a>> {
+        let grid = &plan.grid;
+        let dims_c = [
+            grid.coarse_dims[0] as u32,
+            grid.coarse_dims[1] as u32,
+            grid.coarse_dims[2] as u32,
+        ];
+        let caps = level_caps(ctx, cfg, plan.coarse.len(), opts);
+        let mats = view_matrices(scene, &plan.keyframes)?;
+        Ok(LevelInputs {
+            ctx,
+            model,
+            cfg,
+            opts,
+            rccv,
+            coarse: &plan.coarse,
+            n_kf: plan.keyframes.len(),
+            caps,
+            mats,
+            origin: grid.origin_f32(),
+            dims_c,
+        })
+    }
+}
+
+/// Voxel capacity per level: the caller's [`ReconstructOptions::max_voxels`]
+/// or 8× the previous level's (the fine level's halved), capped by the
+/// binding limit; at least the `n_c` coarse voxels.
+fn level_caps(
+    ctx: &Arc<Context>,
+    cfg: &ModelConfig,
+    n_c: usize,
+    opts: &ReconstructOptions,
+) -> [usize; 3] {
     // One descriptor covers at most `binding_limit` bytes (lavapipe: 128 MiB);
     // row tensors past it are split into at most MAX_BLOCKS column blocks
     // (`Tensor::rows`), which bounds the rows of the widest (the UNet input).
@@ -275,8 +494,12 @@ pub fn reconstruct_frames(
         (8 * n_c).min(fit(padded_width(cfg.unet_in_channels(Level::Medium)))),
         (8 * 8 * n_c / 2).min(fit(padded_width(cfg.unet_in_channels(Level::Fine)))),
     ]);
-    let caps = [caps[0].max(n_c), caps[1].max(1), caps[2].max(1)];
-    let mats: Vec<Vec<[f32; 16]>> = Level::ALL
+    [caps[0].max(n_c), caps[1].max(1), caps[2].max(1)]
+}
+
+/// Per level, per keyframe the fusion's view matrix.
+fn view_matrices(scene: &Scene, keyframes: &[usize]) -> Result<Vec<Vec<[f32; 16]>>> {
+    Level::ALL
         .iter()
         .map(|&l| {
             keyframes
@@ -289,32 +512,105 @@ pub fn reconstruct_frames(
                 })
                 .collect::<Result<Vec<_>>>()
         })
-        .collect::<Result<_>>()?;
-    let origin = grid.origin_f32();
-    let voxel = cfg.voxel_sizes;
-    let mut g = Graph::new("levels");
-    let mut keep: Vec<Tensor> = Vec::new();
-    let mut level_t = Vec::new();
-    // coarse coords and count are known on the host
-    let mut coords_rows: Vec<i32> = Vec::with_capacity(caps[0] * 4);
-    for c in &coarse {
-        coords_rows.extend_from_slice(&[c[0], c[1], c[2], 0]);
+        .collect::<Result<_>>()
+}
+
+/// One level's tensors and UNet input layout, read back after the submit.
+struct LevelOutput {
+    coords: Tensor,
+    count: Tensor,
+    input: Tensor,
+    logits: Tensor,
+    /// Channels of the fused feature.
+    cha: usize,
+    /// Its first column in the UNet input row.
+    col: usize,
+    /// The UNet input's row width.
+    in_ch: usize,
+}
+
+impl LevelOutput {
+    /// Reads the level's voxels, logits and fused features.
+    fn read(&self) -> Result<LevelResult> {
+        let (cha, col, in_ch) = (self.cha, self.col, self.in_ch);
+        let n = (self.count.read_pod::<u32>()?[0] as usize).min(self.coords.shape()[0]);
+        let c: Vec<i32> = self.coords.read_pod()?;
+        let l = self.logits.read_f32()?;
+        let inp = self.input.read_f32()?;
+        let mut fused = Vec::with_capacity(n * cha);
+        for r in 0..n {
+            fused.extend_from_slice(&inp[r * in_ch + col..r * in_ch + col + cha]);
+        }
+        Ok(LevelResult {
+            coords: (0..n)
+                .map(|i| [c[4 * i], c[4 * i + 1], c[4 * i + 2]])
+                .collect(),
+            logits: l[..n].to_vec(),
+            fused,
+            cha,
+        })
     }
-    coords_rows.resize(caps[0] * 4, 0);
-    let mut coords = Tensor::from_i32(ctx, "coarse.coords", &[caps[0], 4], &coords_rows)?;
-    let mut count = Tensor::from_u32(ctx, "coarse.count", &[1], &[n_c as u32])?;
-    let mut unets = Vec::new();
-    let mut pruners = Vec::new();
-    let mut fusions = Vec::new();
-    let mut views = Vec::new();
-    let mut input = Tensor::activation_rows(
-        ctx,
-        "coarse.input",
-        caps[0],
-        padded_width(cfg.unet_in_channels(Level::Coarse)),
-    )?;
-    let mut masks = Vec::new();
-    for (li, level) in Level::ALL.into_iter().enumerate() {
+}
+
+/// Step 4's objects, kept alive until the results are read back.
+struct LevelGraph {
+    /// The next level's voxels, count and UNet input (the coarse ones from
+    /// the host, then each pruner's output).
+    coords: Tensor,
+    count: Tensor,
+    input: Tensor,
+    outputs: Vec<LevelOutput>,
+    features: Vec<Tensor>,
+    unets: Vec<SparseUnet>,
+    pruners: Vec<Pruner>,
+    fusions: Vec<Fusion>,
+    views: Vec<ViewParams>,
+    masks: Vec<Tensor>,
+}
+
+impl LevelGraph {
+    /// Uploads the coarse voxels (known on the host) and their count.
+    fn new(inp: &LevelInputs<'_>) -> Result<LevelGraph> {
+        let (ctx, caps) = (inp.ctx, inp.caps);
+        let n_c = inp.coarse.len();
+        // coarse coords and count are known on the host
+        let mut coords_rows: Vec<i32> = Vec::with_capacity(caps[0] * 4);
+        for c in inp.coarse {
+            coords_rows.extend_from_slice(&[c[0], c[1], c[2], 0]);
+        }
+        coords_rows.resize(caps[0] * 4, 0);
+        let coords = Tensor::from_i32(ctx, "coarse.coords", &[caps[0], 4], &coords_rows)?;
+        let count = Tensor::from_u32(ctx, "coarse.count", &[1], &[n_c as u32])?;
+        let input = Tensor::activation_rows(
+            ctx,
+            "coarse.input",
+            caps[0],
+            padded_width(inp.cfg.unet_in_channels(Level::Coarse)),
+        )?;
+        Ok(LevelGraph {
+            coords,
+            count,
+            input,
+            outputs: Vec::new(),
+            features: Vec::new(),
+            unets: Vec::new(),
+            pruners: Vec::new(),
+            fusions: Vec::new(),
+            views: Vec::new(),
+            masks: Vec::new(),
+        })
+    }
+
+    /// Records level `li`: fusion → sparse UNet, then (coarse and medium)
+    /// pruning and upsampling into the next level.
+    fn record_level(
+        &mut self,
+        g: &mut Graph,
+        inp: &LevelInputs<'_>,
+        li: usize,
+        level: Level,
+    ) -> Result<()> {
+        let (ctx, cfg, caps) = (inp.ctx, inp.cfg, inp.caps);
         let name = level.name();
         let cha = cfg.cha(level);
         // Row width of the UNet input: padded to a multiple of 4 (zero
@@ -325,127 +621,195 @@ pub fn reconstruct_frames(
             Some(p) => cfg.unet_out_channels(p),
             None => 0,
         };
-        let vp = ViewParams::new(ctx, &format!("{name}.views"), n_kf)?;
-        vp.write(origin, voxel[li], &mats[li])?;
-        let fu = Fusion::new(ctx, model, level, n_kf)?;
+        let (vp, fu) = self.record_fusion(g, inp, li, level, in_ch, col)?;
+        let budget = sparse_budget(inp, li);
+        let unet = SparseUnet::new(ctx, inp.model, level, &budget)?;
+        let feats = Tensor::activation_rows(ctx, &format!("{name}.features"), caps[li], out_ch)?;
+        let logits = Tensor::activation(ctx, &format!("{name}.logits"), &[caps[li]])?;
+        unet.record(g, &self.coords, &self.count, &self.input, &feats, &logits)?;
+        self.outputs.push(LevelOutput {
+            coords: self.coords.clone(),
+            count: self.count.clone(),
+            input: self.input.clone(),
+            logits: logits.clone(),
+            cha,
+            col,
+            in_ch,
+        });
+        if li < 2 {
+            self.record_prune(g, inp, li, out_ch, &feats, &logits)?;
+        }
+        self.features.push(feats);
+        self.unets.push(unet);
+        self.fusions.push(fu);
+        self.views.push(vp);
+        Ok(())
+    }
+
+    /// Records level `li`'s fusion of the keyframes' RCCV outputs into its
+    /// UNet input, columns `col..` of rows `in_ch` wide.
+    fn record_fusion(
+        &self,
+        g: &mut Graph,
+        inp: &LevelInputs<'_>,
+        li: usize,
+        level: Level,
+        in_ch: usize,
+        col: usize,
+    ) -> Result<(ViewParams, Fusion)> {
+        let ctx = inp.ctx;
+        let name = level.name();
+        let vp = ViewParams::new(ctx, &format!("{name}.views"), inp.n_kf)?;
+        vp.write(inp.origin, inp.cfg.voxel_sizes[li], &inp.mats[li])?;
+        let fu = Fusion::new(ctx, inp.model, level, inp.n_kf)?;
         fu.record(
-            &mut g,
+            g,
             &format!("{name}.fusion"),
             &Voxels {
-                coords: &coords,
-                count: &count,
+                coords: &self.coords,
+                count: &self.count,
                 count_index: 0,
             },
             &vp,
             &Rccv {
-                ray: rccv.ray(level),
-                ctx: rccv.ctx(level),
+                ray: inp.rccv.ray(level),
+                ctx: inp.rccv.ctx(level),
             },
             &UnetSlot {
-                dst: &input,
+                dst: &self.input,
                 row_stride: in_ch as u32,
                 col_offset: col as u32,
             },
         )?;
-        let dims = [dims_c[0] << li, dims_c[1] << li, dims_c[2] << li];
-        // Medium and fine voxels come in 2×2×2 blocks of children, so their
-        // stride-2 (and stride-4) counts are exactly 1/8 (at most 1/8) of
-        // the level's; the coarse voxels are on the host and counted exactly.
-        let budget = if li == 0 {
-            // The coarse voxels are known here: count their stride-2 and
-            // stride-4 cells exactly.
-            let cells = |s: i32| {
-                coarse
-                    .iter()
-                    .map(|c| [c[0].div_euclid(s), c[1].div_euclid(s), c[2].div_euclid(s)])
-                    .collect::<std::collections::HashSet<_>>()
-                    .len()
-            };
-            SparseBudget::with_strides([caps[0], cells(2), cells(4)], dims)
-        } else {
-            let c8 = caps[li].div_ceil(8);
-            SparseBudget::with_strides([caps[li], c8, c8], dims)
-        };
-        let unet = SparseUnet::new(ctx, model, level, &budget)?;
-        let feats = Tensor::activation_rows(ctx, &format!("{name}.features"), caps[li], out_ch)?;
-        let logits = Tensor::activation(ctx, &format!("{name}.logits"), &[caps[li]])?;
-        unet.record(&mut g, &coords, &count, &input, &feats, &logits)?;
-        level_t.push((
-            coords.clone(),
-            count.clone(),
-            input.clone(),
-            logits.clone(),
-            cha,
-            col,
-            in_ch,
-        ));
-        if li < 2 {
-            let next = Level::ALL[li + 1];
-            let next_in = cfg.unet_in_channels(next);
-            let ncoords = Tensor::new(
-                ctx,
-                &format!("{}.coords", next.name()),
-                &[caps[li + 1], 4],
-                DType::I32,
-            )?;
-            let ncount = Tensor::new(ctx, &format!("{}.count", next.name()), &[1], DType::U32)?;
-            let ninput = Tensor::activation_rows(
-                ctx,
-                &format!("{}.input", next.name()),
-                caps[li + 1],
-                padded_width(next_in),
-            )?;
-            let pr = Pruner::new(ctx, out_ch, caps[li], caps[li + 1])?;
-            let mask = match &opts.survivors {
-                Some(s) => {
-                    let m = &s[li];
-                    let mut v: Vec<u32> = m.iter().map(|&b| u32::from(b)).collect();
-                    v.resize(caps[li], 0);
-                    Some(Tensor::from_u32(
-                        ctx,
-                        &format!("{name}.survivors"),
-                        &[caps[li]],
-                        &v,
-                    )?)
-                }
-                None => None,
-            };
-            let surv = match &mask {
-                Some(m) => Survivors::Mask(m),
-                None => Survivors::Logits,
-            };
-            pr.record(
-                &mut g,
-                &format!("{name}.prune"),
-                &PruneSource {
-                    coords: &coords,
-                    n_voxels: &count,
-                    features: &feats,
-                    logits: &logits,
-                },
-                surv,
-                &UpsampleDest {
-                    coords: &ncoords,
-                    n_voxels: &ncount,
-                    features: &ninput,
-                    feature_col: 0,
-                    logit_col: next_in - 1,
-                },
-            )?;
-            masks.extend(mask);
-            pruners.push(pr);
-            coords = ncoords;
-            count = ncount;
-            input = ninput;
-        }
-        keep.push(feats);
-        unets.push(unet);
-        fusions.push(fu);
-        views.push(vp);
+        Ok((vp, fu))
     }
-    // 5. Fine TSDF and marching cubes.
-    let (fcoords, fcount, _, flogits, ..) = level_t[2].clone();
-    let tsdf = Tensor::activation(ctx, "fine.tsdf", &[caps[2]])?;
+
+    /// Records the pruning of level `li` (by its logits or the caller's
+    /// survivors) and the upsampling of the survivors into the next level,
+    /// whose voxels, count and input become the current ones.
+    fn record_prune(
+        &mut self,
+        g: &mut Graph,
+        inp: &LevelInputs<'_>,
+        li: usize,
+        out_ch: usize,
+        feats: &Tensor,
+        logits: &Tensor,
+    ) -> Result<()> {
+        let (ctx, caps) = (inp.ctx, inp.caps);
+        let name = Level::ALL[li].name();
+        let next = Level::ALL[li + 1];
+        let next_in = inp.cfg.unet_in_channels(next);
+        let ncoords = Tensor::new(
+            ctx,
+            &format!("{}.coords", next.name()),
+            &[caps[li + 1], 4],
+            DType::I32,
+        )?;
+        let ncount = Tensor::new(ctx, &format!("{}.count", next.name()), &[1], DType::U32)?;
+        let ninput = Tensor::activation_rows(
+            ctx,
+            &format!("{}.input", next.name()),
+            caps[li + 1],
+            padded_width(next_in),
+        )?;
+        let pr = Pruner::new(ctx, out_ch, caps[li], caps[li + 1])?;
+        let mask = survivor_mask(inp, li, name)?;
+        let surv = match &mask {
+            Some(m) => Survivors::Mask(m),
+            None => Survivors::Logits,
+        };
+        pr.record(
+            g,
+            &format!("{name}.prune"),
+            &PruneSource {
+                coords: &self.coords,
+                n_voxels: &self.count,
+                features: feats,
+                logits,
+            },
+            surv,
+            &UpsampleDest {
+                coords: &ncoords,
+                n_voxels: &ncount,
+                features: &ninput,
+                feature_col: 0,
+                logit_col: next_in - 1,
+            },
+        )?;
+        self.masks.extend(mask);
+        self.pruners.push(pr);
+        self.coords = ncoords;
+        self.count = ncount;
+        self.input = ninput;
+        Ok(())
+    }
+
+    /// Checks the UNets' and pruners' overflow counters after the submit.
+    fn check(&self) -> Result<()> {
+        for u in &self.unets {
+            u.check()?;
+        }
+        for p in &self.pruners {
+            p.check()?;
+        }
+        Ok(())
+    }
+}
+
+/// The sparse UNet's budget of level `li` at strides 1, 2 and 4.
+fn sparse_budget(inp: &LevelInputs<'_>, li: usize) -> SparseBudget {
+    let (caps, dims_c) = (inp.caps, inp.dims_c);
+    let dims = [dims_c[0] << li, dims_c[1] << li, dims_c[2] << li];
+    // Medium and fine voxels come in 2×2×2 blocks of children, so their
+    // stride-2 (and stride-4) counts are exactly 1/8 (at most 1/8) of
+    // the level's; the coarse voxels are on the host and counted exactly.
+    if li == 0 {
+        // The coarse voxels are known here: count their stride-2 and
+        // stride-4 cells exactly.
+        let cells = |s: i32| {
+            inp.coarse
+                .iter()
+                .map(|c| [c[0].div_euclid(s), c[1].div_euclid(s), c[2].div_euclid(s)])
+                .collect::<std::collections::HashSet<_>>()
+                .len()
+        };
+        SparseBudget::with_strides([caps[0], cells(2), cells(4)], dims)
+    } else {
+        let c8 = caps[li].div_ceil(8);
+        SparseBudget::with_strides([caps[li], c8, c8], dims)
+    }
+}
+
+/// Teacher forcing: the caller's survivors of level `li` as a mask tensor
+/// (`None`: the pruner keeps `logit > 0`).
+fn survivor_mask(inp: &LevelInputs<'_>, li: usize, name: &str) -> Result<Option<Tensor>> {
+    let cap = inp.caps[li];
+    match &inp.opts.survivors {
+        Some(s) => {
+            let m = &s[li];
+            let mut v: Vec<u32> = m.iter().map(|&b| u32::from(b)).collect();
+            v.resize(cap, 0);
+            Ok(Some(Tensor::from_u32(
+                inp.ctx,
+                &format!("{name}.survivors"),
+                &[cap],
+                &v,
+            )?))
+        }
+        None => Ok(None),
+    }
+}
+
+/// Records the fine TSDF (`1.05·tanh(logit)`) of the fine voxels, `cap` of
+/// them at most.
+fn record_tsdf(
+    ctx: &Arc<Context>,
+    g: &mut Graph,
+    fine: &LevelOutput,
+    cap: usize,
+) -> Result<Tensor> {
+    let tsdf = Tensor::activation(ctx, "fine.tsdf", &[cap])?;
     let tp = op_pipeline::<TsdfPush>(
         ctx,
         &registry::TSDF,
@@ -455,58 +819,36 @@ pub fn reconstruct_frames(
     g.dispatch(
         "fine.tsdf",
         &tp,
-        &[(&fcount).into(), (&flogits).into(), (&tsdf).into()],
+        &[(&fine.count).into(), (&fine.logits).into(), (&tsdf).into()],
         &TsdfPush {
-            cap: caps[2] as u32,
+            cap: cap as u32,
             _pad: [0; 3],
         },
-        Dispatch::cover(caps[2] as u64, tp.workgroup_size()[0]),
+        Dispatch::cover(cap as u64, tp.workgroup_size()[0]),
     )?;
-    let dims_f = [dims_c[0] << 2, dims_c[1] << 2, dims_c[2] << 2];
-    let (mv, mf) = opts.max_mesh.unwrap_or((caps[2], 2 * caps[2]));
-    let mut mc = MarchingCubes::new(ctx, MeshBudget::for_dims(dims_f, mv, mf))?;
-    mc.record(&mut g, &fcoords, &tsdf, &fcount, dims_f, origin, voxel[2])?;
-    let mut lg = g.compile(ctx)?;
-    progress("levels", 0, lg.node_count());
-    lg.run_with(&mut |done, total| progress("levels", done, total))?;
-    out.level_batches = lg.batches().to_vec();
-    for u in &unets {
-        u.check()?;
-    }
-    for p in &pruners {
-        p.check()?;
-    }
-    out.level_nodes = lg.timings()?.unwrap_or_default();
-    out.stage_ms.push((
-        "levels (fusion, UNet, pruning, TSDF, marching cubes)".into(),
-        t.elapsed().as_secs_f64() * 1e3,
-    ));
+    Ok(tsdf)
+}
 
-    // Read back.
-    for (coords, count, input, logits, cha, col, in_ch) in &level_t {
-        let n = (count.read_pod::<u32>()?[0] as usize).min(coords.shape()[0]);
-        let c: Vec<i32> = coords.read_pod()?;
-        let l = logits.read_f32()?;
-        let inp = input.read_f32()?;
-        let mut fused = Vec::with_capacity(n * cha);
-        for r in 0..n {
-            fused.extend_from_slice(&inp[r * in_ch + col..r * in_ch + col + cha]);
-        }
-        out.levels.push(LevelResult {
-            coords: (0..n)
-                .map(|i| [c[4 * i], c[4 * i + 1], c[4 * i + 2]])
-                .collect(),
-            logits: l[..n].to_vec(),
-            fused,
-            cha: *cha,
-        });
-    }
-    out.mesh = mc.read_mesh()?;
-    let n_fine = out.levels.get(2).map_or(0, |l| l.coords.len());
-    out.fine_tsdf = tsdf.read_f32()?;
-    out.fine_tsdf.truncate(n_fine);
-    out.fine_voxel_size = voxel[2];
-    out.peak_device_bytes = ctx.memory_bytes().1;
-    drop(keep);
-    Ok(out)
+/// Records marching cubes on the fine TSDF, within
+/// [`ReconstructOptions::max_mesh`].
+fn record_mesh(
+    g: &mut Graph,
+    inp: &LevelInputs<'_>,
+    fine: &LevelOutput,
+    tsdf: &Tensor,
+) -> Result<MarchingCubes> {
+    let (caps, dims_c) = (inp.caps, inp.dims_c);
+    let dims_f = [dims_c[0] << 2, dims_c[1] << 2, dims_c[2] << 2];
+    let (mv, mf) = inp.opts.max_mesh.unwrap_or((caps[2], 2 * caps[2]));
+    let mut mc = MarchingCubes::new(inp.ctx, MeshBudget::for_dims(dims_f, mv, mf))?;
+    mc.record(
+        g,
+        &fine.coords,
+        tsdf,
+        &fine.count,
+        dims_f,
+        inp.origin,
+        inp.cfg.voxel_sizes[2],
+    )?;
+    Ok(mc)
 }
