@@ -2,9 +2,10 @@
 
 use crate::common::{load_model_of, load_scene_or_demo, SceneArgs};
 use cvrecon_engine::cost_volume::{
-    depth_planes, CostVolume, CostVolumeConfig, CvParams, CvWeights,
+    cv_size, depth_planes, CostVolume, CostVolumeConfig, CvParams, CvWeights,
 };
 use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
+use cvrecon_engine::model::Level;
 use cvrecon_engine::rccv::RccvStage;
 use cvrecon_engine::vk::{Binding, Graph, Tensor};
 use cvrecon_engine::vk::{Context, NodeTiming};
@@ -309,17 +310,9 @@ fn cost_volume_or_rccv(
     let cfg = model.config();
     let srcs: [usize; 7] = std::array::from_fn(|j| ids[j + 1]);
     let kp = cvrecon_engine::scene::keyframe_params(scene, frame, Some(&srcs))?;
-    let (ch, cw) = (h / 8, w / 8);
-    let cv = CostVolume::new(
-        ctx,
-        CostVolumeConfig {
-            h: ch,
-            w: cw,
-            depth_planes: cfg.depth_planes,
-            frames: 8,
-        },
-        &CvWeights::from_model(model)?,
-    )?;
+    let ccfg = CostVolumeConfig::for_image(h, w, cfg.depth_planes, 8);
+    let (ch, cw) = ccfg.size();
+    let cv = CostVolume::new(ctx, ccfg, &CvWeights::from_model(model)?)?;
     cv.set_params(&CvParams::from_keyframe(
         &kp,
         std::array::from_fn(|j| j as u32),
@@ -363,13 +356,7 @@ fn rccv_stage(
     let (h, w) = (input.h, input.w);
     let mut pyr = FeaturePyramid::new(ctx, model, h, w)?;
     pyr.run(&input.rgb, &input.pose, &input.k)?;
-    let rccv = RccvStage::new(
-        ctx,
-        model,
-        1,
-        (h / 8, w / 8),
-        [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)],
-    )?;
+    let rccv = RccvStage::new(ctx, model, 1, cv_size(h, w), Level::feature_sizes(h, w))?;
     let mut g = Graph::new("bench.rccv");
     rccv.record(&mut g, cv, pyr.all_features())?;
     let mut rg = g.compile(ctx)?;

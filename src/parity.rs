@@ -2,6 +2,7 @@
 //! grid, compares every golden tensor it knows and prints a table.
 
 use crate::common::{load_model_of, SceneArgs};
+use cvrecon_engine::cost_volume::cv_size;
 use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
 use cvrecon_engine::golden::Golden;
 use cvrecon_engine::model::Level;
@@ -155,7 +156,8 @@ pub fn run(
         for (slot, &i) in stored.iter().enumerate() {
             let name = format!("matching_feats.kf{i}");
             let got = &all[slot * n..(slot + 1) * n];
-            rows.push(compare(&golden, &name, got, (h / 8) * (w / 8))?);
+            let (ch, cw) = cv_size(h, w);
+            rows.push(compare(&golden, &name, got, ch * cw)?);
         }
     }
     for i in (0..expected).filter(|i| !stored.contains(i)) {
@@ -171,9 +173,10 @@ pub fn run(
             &scene.frames[f].pose,
             &scene.intrinsics_f64(),
         )?;
-        for (level, div) in Level::ALL.into_iter().zip([16, 8, 4]) {
+        for level in Level::ALL {
             let got = pyr.features(level).read_f32()?;
-            rows.push(compare(&golden, &f2d(level), &got, (h / div) * (w / div))?);
+            let (lh, lw) = level.feature_size(h, w);
+            rows.push(compare(&golden, &f2d(level), &got, lh * lw)?);
         }
     } else {
         rows.extend(
@@ -304,23 +307,15 @@ fn cost_volume_and_rccv(
     let slot = |f: usize| frames.iter().position(|&x| x == f).unwrap_or(0) as u32;
     let cfg = model.config();
     let (d, c) = (cfg.depth_planes, cfg.cv_channels);
-    let (ch, cw) = (h / 8, w / 8);
-    let cv = CostVolume::new(
-        ctx,
-        CostVolumeConfig {
-            h: ch,
-            w: cw,
-            depth_planes: d,
-            frames: frames.len(),
-        },
-        &CvWeights::from_model(model)?,
-    )?;
+    let ccfg = CostVolumeConfig::for_image(h, w, d, frames.len());
+    let (ch, cw) = ccfg.size();
+    let cv = CostVolume::new(ctx, ccfg, &CvWeights::from_model(model)?)?;
     let out = Tensor::activation(ctx, "parity.cv", &[c, d, ch, cw])?;
     let mut g = Graph::new("parity.cost_volume");
     cv.record(&mut g, enc.output(), Binding::from(&out))?;
     let mut cvg = g.compile(ctx)?;
     let depths = depth_planes(d, cfg.depth_range[0], cfg.depth_range[1]);
-    let sizes = [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)];
+    let sizes = Level::feature_sizes(h, w);
     for &kf in &kfs {
         let frame = keyframes[kf];
         let srcs = sources(kf);

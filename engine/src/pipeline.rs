@@ -328,20 +328,12 @@ impl KeyframeStage {
         opts: &ReconstructOptions,
     ) -> Result<(KeyframeStage, CompiledGraph)> {
         let cfg = model.config();
-        let (ch, cw) = (h / 8, w / 8);
-        let sizes = [(h / 16, w / 16), (h / 8, w / 8), (h / 4, w / 4)];
+        let ccfg = CostVolumeConfig::for_image(h, w, cfg.depth_planes, matching.frames.len());
+        let (ch, cw) = ccfg.size();
+        let sizes = Level::feature_sizes(h, w);
         let pyr = FeaturePyramid::new(ctx, model, h, w)?;
         let cvw = CvWeights::from_model(model)?;
-        let cv = CostVolume::new(
-            ctx,
-            CostVolumeConfig {
-                h: ch,
-                w: cw,
-                depth_planes: cfg.depth_planes,
-                frames: matching.frames.len(),
-            },
-            &cvw,
-        )?;
+        let cv = CostVolume::new(ctx, ccfg, &cvw)?;
         let cv_out = Tensor::activation(
             ctx,
             "pipeline.cost_volume",

@@ -294,6 +294,7 @@ fn check_depth_previews(
 }
 
 #[test]
+#[ignore = "acceptance run: about 135 s on lavapipe"]
 fn demo_two_fragments_one_tile() {
     let dir = std::env::temp_dir().join(format!("cvrecon-frag-{}", std::process::id()));
     let scene = demo_scene_320x256(&dir);

@@ -121,6 +121,7 @@ fn case_a_scene_and_lists() -> Option<(Scene, Vec<usize>, Vec<[usize; 7]>)> {
 /// crop keeps a prefix of the golden voxel orders; UNet outputs near the
 /// crop border differ, so logits are compared by `cvrecon parity` on the full grid).
 #[test]
+#[ignore = "acceptance run: about 270 s on lavapipe"]
 fn case_a_teacher_forced_one_tile() {
     use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
     let (Some((scene, keyframes, sources)), Some(golden), Some(model)) =
@@ -196,6 +197,7 @@ fn case_a_teacher_forced_one_tile() {
 /// `reconstruct` run, with D = 64 depth planes and C = 7 cost-volume
 /// channels through the cost volume, RCCV, fusion, UNet and mesh.
 #[test]
+#[ignore = "acceptance run: about 120 s on lavapipe"]
 fn demo_one_tile_released_64x7() {
     let dir = std::env::temp_dir().join(format!("cvrecon-e2e-64x7-{}", std::process::id()));
     let scene = demo_scene_320x256(&dir);
@@ -305,7 +307,6 @@ fn check_cost_volume_on_planes(
     let d = planes.len();
     // Keyframe 7 with sources 0..7 (every frame the demo path has nearby).
     let (h, w) = (scene.height as usize, scene.width as usize);
-    let (ch, cw) = (h / 8, w / 8);
     let frames: Vec<usize> = (0..SLOTS).collect();
     let mut enc =
         cvrecon_engine::frontend::MatchingEncoder::new(ctx, model, h, w, frames.len()).unwrap();
@@ -319,12 +320,8 @@ fn check_cost_volume_on_planes(
     }
     let kp = keyframe_params(scene, kf, Some(&sources)).unwrap();
     let wts = CvWeights::from_model(model).unwrap();
-    let ccfg = CostVolumeConfig {
-        h: ch,
-        w: cw,
-        depth_planes: d,
-        frames: frames.len(),
-    };
+    let ccfg = CostVolumeConfig::for_image(h, w, d, frames.len());
+    let (ch, cw) = ccfg.size();
     let params = CvParams::from_keyframe(&kp, slots, planes).unwrap();
     let got = crate::cost_volume::run_gpu(ctx, ccfg, &wts, enc.output(), &params);
     let stored = enc.output().read_f32().unwrap();
@@ -639,6 +636,7 @@ fn profile_parity(profile: &str) {
 }
 
 #[test]
+#[ignore = "acceptance run: about 790 s on lavapipe"]
 fn case_a_crop_android_baseline_matches_default() {
     profile_parity("android-baseline");
 }

@@ -209,6 +209,7 @@ fn session_rejects_bad_frames_without_changing_state() {
 /// sources are the offline rules' (§7.4 steps 1–2, §7.6), and the flush
 /// gives the same voxels, logits and mesh as `reconstruct` on them.
 #[test]
+#[ignore = "acceptance run: about 270 s on lavapipe"]
 fn session_matches_offline_on_case_a_one_tile() {
     let (Some(shared), Some(model)) = (shared(), case_a_model()) else {
         return;

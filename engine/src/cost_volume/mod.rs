@@ -56,6 +56,7 @@ pub use weights::{CvWeights, FEATURES, HIDDEN, MAX_CHANNELS, MLP_IN};
 
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, pipeline, registry};
+use crate::scene::poses::CV_STRIDE;
 use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
 
@@ -108,6 +109,12 @@ const BLOCKS_PER_GROUP: usize = 64;
 /// Pixels per workgroup of cv_base.
 const PIXELS_PER_GROUP: usize = 64;
 
+/// The cost volume's (and the matching features') size `(h, w)` for an
+/// `h × w` image.
+pub fn cv_size(h: usize, w: usize) -> (usize, usize) {
+    (h / CV_STRIDE, w / CV_STRIDE)
+}
+
 /// Sizes of one cost volume.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct CostVolumeConfig {
@@ -118,6 +125,25 @@ pub struct CostVolumeConfig {
     pub depth_planes: usize,
     /// Frames the feature buffer `[frames, 16, h, w]` holds.
     pub frames: usize,
+}
+
+impl CostVolumeConfig {
+    /// The cost volume of an `h × w` image (at the matching features'
+    /// stride, [`CV_STRIDE`]) over `frames` feature slots.
+    pub fn for_image(h: usize, w: usize, depth_planes: usize, frames: usize) -> CostVolumeConfig {
+        let (h, w) = cv_size(h, w);
+        CostVolumeConfig {
+            h,
+            w,
+            depth_planes,
+            frames,
+        }
+    }
+
+    /// The feature-map size `(h, w)`.
+    pub fn size(&self) -> (usize, usize) {
+        (self.h, self.w)
+    }
 }
 
 /// The cost-volume stage: weights, scratch, params buffer and pipelines.

@@ -6,6 +6,7 @@ use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Io, Padding, Pro
 use crate::ops::conv2d_winograd::{self, ConvLayer, WinogradScratch};
 use crate::ops::image::{self, PixelNorm};
 use crate::ops::{norm, pool};
+use crate::scene::poses::CV_STRIDE;
 use crate::vk::{CompiledGraph, Context, DType, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
 
@@ -129,7 +130,7 @@ impl MatchingEncoder {
             ],
             c5: act("conv5", &[128, h4, w4])?,
             in1: Tensor::new(ctx, "matching.instnorm1", &[256], DType::F32)?,
-            c8: act("conv8", &[f, height / 8, width / 8])?,
+            c8: act("conv8", &[f, height / CV_STRIDE, width / CV_STRIDE])?,
             in2: Tensor::new(ctx, "matching.instnorm2", &[2 * f], DType::F32)?,
         };
         let enc = MatchingEncoder {
@@ -139,7 +140,10 @@ impl MatchingEncoder {
             rgba: Tensor::new(ctx, "matching.rgba", &[height * width], DType::U32)?,
             norm: PixelNorm::of(model.config()),
             slot: ParamBuffer::new(ctx, "matching.slot", 16)?,
-            output: act("features", &[slots.max(1), f, height / 8, width / 8])?,
+            output: act(
+                "features",
+                &[slots.max(1), f, height / CV_STRIDE, width / CV_STRIDE],
+            )?,
             t,
             w,
             graph: None,

@@ -306,11 +306,7 @@ impl FeaturePyramid {
         let stage_out = b.inverted_residuals(x)?;
         let levels = [Level::Coarse, Level::Medium, Level::Fine];
         let cha = levels.map(|l| cfg.cha(l));
-        let sizes = [
-            (height / 16, width / 16),
-            (height / 8, width / 8),
-            (height / 4, width / 4),
-        ];
+        let sizes = Level::feature_sizes(height, width);
         let enc = view_encoding::CHANNELS;
         let cats = [
             b.act("cat.coarse", &[cha[0] + enc, sizes[0].0, sizes[0].1])?,

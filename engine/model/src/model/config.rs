@@ -39,6 +39,25 @@ impl Level {
         self as usize
     }
 
+    /// The image downsampling of this level's 2D features (16 / 8 / 4).
+    pub const fn image_stride(self) -> usize {
+        match self {
+            Level::Coarse => 16,
+            Level::Medium => 8,
+            Level::Fine => 4,
+        }
+    }
+
+    /// This level's feature-map size `(h, w)` for an `h × w` image.
+    pub const fn feature_size(self, h: usize, w: usize) -> (usize, usize) {
+        (h / self.image_stride(), w / self.image_stride())
+    }
+
+    /// [`Level::feature_size`] of every level, in [`Level::ALL`] order.
+    pub fn feature_sizes(h: usize, w: usize) -> [(usize, usize); 3] {
+        Level::ALL.map(|l| l.feature_size(h, w))
+    }
+
     /// The level before this one, whose UNet output and logit feed this level's UNet.
     pub fn previous(self) -> Option<Level> {
         match self {

@@ -8,12 +8,21 @@
 
 use super::keyframes::NUM_SOURCES;
 use super::{Scene, SceneResult};
+use crate::model::Level;
 use glam::{DMat4, Mat4};
 
 /// Feature scales of the three levels: coarse, medium, fine.
-pub const LEVEL_SCALES: [f32; 3] = [1.0 / 16.0, 1.0 / 8.0, 1.0 / 4.0];
+pub const LEVEL_SCALES: [f32; 3] = [
+    1.0 / Level::Coarse.image_stride() as f32,
+    1.0 / Level::Medium.image_stride() as f32,
+    1.0 / Level::Fine.image_stride() as f32,
+];
+/// The image stride of the matching features and of the cost volume built
+/// on them (1/8).
+pub const CV_STRIDE: usize = 8;
+
 /// The cost volume's intrinsics scale (K8 = K4 at 1/8).
-pub const CV_SCALE: f32 = 0.125;
+pub const CV_SCALE: f32 = 1.0 / CV_STRIDE as f32;
 
 /// A row-major 4×4 as four `[f32; 4]` rows.
 pub type Rows4 = [[f32; 4]; 4];
