@@ -49,7 +49,8 @@ use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
 use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
 use crate::ops::{check_storage, pipeline, registry, view_store};
 use crate::vk::{
-    Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Pipeline, SpecValue, Tensor,
+    Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Pipeline, SpecValue,
+    StorageMode, Tensor,
 };
 use std::sync::Arc;
 
@@ -107,6 +108,16 @@ const WINO_MAX_C: usize = 8;
 
 /// Tolerance vs the golden (the issue's): max abs ≤ 5e-2·RMS, mean ≤ 5e-3·RMS.
 pub const TOLERANCE: (f64, f64) = (5e-2, 5e-3);
+
+/// Tolerance vs the CPU twin ([`reference`]) on the same inputs, as (max
+/// abs, mean abs) ÷ the twin's RMS: f32 rounding only in FP32 storage; in
+/// FP16 storage the stored intermediates' rounding.
+pub fn twin_tolerance(storage: StorageMode) -> (f64, f64) {
+    match storage {
+        StorageMode::F32 => (1e-4, 1e-5),
+        StorageMode::F16 => (2e-2, 3e-3),
+    }
+}
 
 struct LevelStage {
     level: Level,

@@ -115,15 +115,6 @@ fn rccv_parity_view_blocked_fp16() {
 /// Level sizes and the CV size of a twin run.
 type TwinSizes = ([(usize, usize); 3], (usize, usize));
 
-/// The stage's declared tolerance against its CPU twin (max-abs, mean-abs,
-/// relative to the twin's RMS), per storage.
-fn twin_tolerance(storage: StorageMode) -> (f64, f64) {
-    match storage {
-        StorageMode::F32 => (1e-4, 1e-5),
-        StorageMode::F16 => (2e-2, 3e-3),
-    }
-}
-
 /// The stage against its CPU twin on a default context of `storage`.
 fn twin(
     what: &str,
@@ -146,7 +137,7 @@ fn twin_on(
     band_rows: Option<usize>,
 ) {
     let storage = gpu.ctx.storage();
-    let tol = twin_tolerance(storage);
+    let tol = rccv::twin_tolerance(storage);
     let ctx = &gpu.ctx;
     let dt = storage.dtype();
     let (d, c) = (model.config().depth_planes, model.config().cv_channels);
