@@ -94,14 +94,20 @@ fn check_submissions(v: &serde_json::Value) {
         let batches = s["batches"].as_array().expect("batches");
         let ms = |b: &serde_json::Value| b["gpu_ms"].as_f64().or(b["wall_ms"].as_f64());
         let longest = batches.iter().filter_map(ms).fold(0.0, f64::max);
+        // Measured over predicted, for batches predicted at a tenth of the
+        // budget or more (tiny predictions make the ratio noise).
         let ratio = batches
             .iter()
-            .filter_map(|b| Some(ms(b)? / b["predicted_ms"].as_f64()?.max(1e-3)))
+            .filter_map(|b| {
+                let p = b["predicted_ms"].as_f64().filter(|&p| p >= budget / 10.0)?;
+                Some(ms(b)? / p)
+            })
             .fold(0.0, f64::max);
         println!(
-            "levels [{}]: {} submissions, longest {longest:.0} ms, worst measured / predicted {ratio:.2}, budget {budget:.0} ms, fence timeout {timeout:.0} ms",
+            "levels [{}]: {} submissions, longest {longest:.0} ms, worst measured / predicted {ratio:.2} (batches predicted ≥ {:.0} ms), budget {budget:.0} ms, fence timeout {timeout:.0} ms",
             s["mode"],
-            batches.len()
+            batches.len(),
+            budget / 10.0
         );
         assert!(batches.len() > 1, "the levels ran as one submission");
         for b in batches {
