@@ -71,7 +71,7 @@ layout(constant_id = 3) const uint WVEC_SPEC = 0u;
 // descriptor holds at most maxUniformBufferRange (64 KiB) and a stage 15
 // uniform buffers, hence the blocks and 12 groups per dispatch.
 #define UBO_GROUPS 12
-layout(std140, binding = 6) uniform Wu { u64vec2 q[4096]; } wu[UBO_GROUPS];
+layout(std140, binding = 6) uniform Wq { u64vec2 q[4096]; } wu[UBO_GROUPS];
 #elif defined(STORAGE_F32)
 layout(std430, binding = 6) readonly buffer Wq { u64vec2 wq[]; };
 #else

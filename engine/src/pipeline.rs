@@ -29,7 +29,7 @@ use crate::scene::{
 use crate::sparse::unet::padded_width;
 use crate::sparse::{PruneSource, Pruner, SparseBudget, SparseUnet, Survivors, UpsampleDest};
 use crate::vk::{
-    Access, BatchStat, Binding, CompiledGraph, Context, DType, Dispatch, Graph, NodeTiming, Tensor,
+    BatchStat, Binding, CompiledGraph, Context, DType, Dispatch, Graph, NodeTiming, Tensor,
 };
 use std::sync::Arc;
 use std::time::Instant;
@@ -802,16 +802,15 @@ fn record_tsdf(
     cap: usize,
 ) -> Result<Tensor> {
     let tsdf = Tensor::activation(ctx, "fine.tsdf", &[cap])?;
-    let tp = op_pipeline::<TsdfPush>(
-        ctx,
-        &registry::TSDF,
-        &[Access::Read, Access::Read, Access::Write],
-        &[],
-    )?;
+    let tp = op_pipeline::<TsdfPush>(ctx, &registry::TSDF, &[])?;
     g.dispatch(
         "fine.tsdf",
         &tp,
-        &[(&fine.count).into(), (&fine.logits).into(), (&tsdf).into()],
+        &[
+            ("C", (&fine.count).into()),
+            ("L", (&fine.logits).into()),
+            ("T", (&tsdf).into()),
+        ],
         &TsdfPush {
             cap: cap as u32,
             _pad: [0; 3],

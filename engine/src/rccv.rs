@@ -49,8 +49,7 @@ use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
 use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
 use crate::ops::{check_storage, pipeline, registry, view_store};
 use crate::vk::{
-    Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Pipeline, SpecValue,
-    StorageMode, Tensor,
+    Binding, Context, DType, Dispatch, Graph, ParamBuffer, Pipeline, SpecValue, StorageMode, Tensor,
 };
 use std::sync::Arc;
 
@@ -68,39 +67,6 @@ pub struct RccvPush {
     pub planes: u32,
 }
 const _: () = assert!(std::mem::size_of::<RccvPush>() == 32);
-
-const CAT_ACCESS: [Access; 4] = [Access::Read, Access::Write, Access::Write, Access::Read];
-const PACK_ACCESS: [Access; 8] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-];
-
-const WINO_RAY_ACCESS: [Access; 6] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-    Access::Write,
-];
-const WINO_CTX_ACCESS: [Access; 10] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-];
 
 /// Most cost-volume channels the Winograd path's contextual epilogue
 /// (shaders/rccv_wino_ctx.comp) takes; more run the direct convs.
@@ -314,7 +280,7 @@ impl RccvStage {
                 ),
             ));
         }
-        let pack_p = pipeline::<RccvPush>(ctx, &registry::RCCV_PACK, &PACK_ACCESS, &[])?;
+        let pack_p = pipeline::<RccvPush>(ctx, &registry::RCCV_PACK, &[])?;
         for (l, f) in self.levels.iter().zip(features) {
             self.record_level(g, &pack_p, l, cv, f)?;
         }
@@ -435,7 +401,7 @@ impl RccvStage {
                 true => &registry::RCCV_CAT,
                 false => &registry::RCCV_CAT_NO64,
             };
-            let cat_p = pipeline::<RccvPush>(ctx, cat_shader, &CAT_ACCESS, &spec)?;
+            let cat_p = pipeline::<RccvPush>(ctx, cat_shader, &spec)?;
             let items = match up2_quads {
                 true => (cd - plane0) * self.cv_h * (self.cv_w / 4),
                 false => (cd - plane0) * l.h * l.w.div_ceil(4),
@@ -443,7 +409,12 @@ impl RccvStage {
             g.dispatch(
                 &format!("rccv.{name}.cat"),
                 &cat_p,
-                &[cv.into(), planes.clone(), planes, cv.into()],
+                &[
+                    ("Cv", cv.into()),
+                    ("Cat", planes.clone().into()),
+                    ("CatQ", planes.into()),
+                    ("CvQ", cv.into()),
+                ],
                 &push,
                 Dispatch::cover(items as u64, cat_p.workgroup_size()[0]),
             )?;
@@ -476,7 +447,7 @@ impl RccvStage {
         let ray_shader = enc
             .tile()
             .pick(&registry::RCCV_WINO_RAY, &registry::RCCV_WINO_RAY6);
-        let ray_p = pipeline::<WinoPush>(ctx, ray_shader, &WINO_RAY_ACCESS, &enc.spec())?;
+        let ray_p = pipeline::<WinoPush>(ctx, ray_shader, &enc.spec())?;
         for (b, band) in enc.bands().iter().enumerate() {
             enc.record_products(g, ctx, &label, b, r.enc_in, None)?;
             let mut wp: WinoPush = enc.push(band, self.d + l.cha);
@@ -486,12 +457,12 @@ impl RccvStage {
                 &format!("{}.epilogue", enc.band_label(&label, b)),
                 &ray_p,
                 &[
-                    band.products().into(),
-                    enc_bias.into(),
-                    r.slot.clone(),
-                    r.ray.into(),
-                    (&l.genc).into(),
-                    (&l.genc).into(),
+                    ("Mq", band.products().into()),
+                    ("Bias", enc_bias.into()),
+                    ("Slot", r.slot.clone().into()),
+                    ("Ray", r.ray.into()),
+                    ("Genc", (&l.genc).into()),
+                    ("GencQ", (&l.genc).into()),
                 ],
                 &wp,
                 enc.dispatch(band, self.d + l.cha, ray_p.workgroup_size()[0]),
@@ -525,7 +496,7 @@ impl RccvStage {
         let ctx_shader = fconv
             .tile()
             .pick(&registry::RCCV_WINO_CTX, &registry::RCCV_WINO_CTX6);
-        let ctx_p = pipeline::<WinoPush>(ctx, ctx_shader, &WINO_CTX_ACCESS, &spec)?;
+        let ctx_p = pipeline::<WinoPush>(ctx, ctx_shader, &spec)?;
         for (b, band) in fconv.bands().iter().enumerate() {
             fconv.record_products(g, ctx, &label, b, r.fconv_in, None)?;
             let mut wp: WinoPush = fconv.push(band, self.d * self.c);
@@ -535,16 +506,16 @@ impl RccvStage {
                 &format!("{}.epilogue", fconv.band_label(&label, b)),
                 &ctx_p,
                 &[
-                    band.products().into(),
-                    (&l.bias).into(),
-                    r.slot.clone(),
-                    r.ctx.into(),
-                    r.ctx.into(),
-                    (&l.cat).into(),
-                    (&l.cat).into(),
-                    (&l.wcv).into(),
-                    cv.into(),
-                    cv.into(),
+                    ("Mq", band.products().into()),
+                    ("Bias", (&l.bias).into()),
+                    ("Slot", r.slot.clone().into()),
+                    ("Ctx", r.ctx.into()),
+                    ("CtxQ", r.ctx.into()),
+                    ("Cvr", (&l.cat).into()),
+                    ("CvrQ", (&l.cat).into()),
+                    ("Wcv", (&l.wcv).into()),
+                    ("Cv", cv.into()),
+                    ("CvQ", cv.into()),
                 ],
                 &wp,
                 // x: tile quads, y: groups (one per workgroup row).
@@ -597,14 +568,14 @@ impl RccvStage {
             &format!("rccv.{name}.pack"),
             pack_p,
             &[
-                (&l.genc).into(),
-                yf.into(),
-                r.cv.into(),
-                (&l.wcv).into(),
-                (&l.bias).into(),
-                r.slot.clone(),
-                r.ray.into(),
-                r.ctx.into(),
+                ("G", (&l.genc).into()),
+                ("Yf", yf.into()),
+                ("Cv", r.cv.into()),
+                ("Wcv", (&l.wcv).into()),
+                ("Bias", (&l.bias).into()),
+                ("Slot", r.slot.clone().into()),
+                ("Ray", r.ray.into()),
+                ("Ctx", r.ctx.into()),
             ],
             &r.push,
             Dispatch::cover((l.h * l.w) as u64, pack_p.workgroup_size()[0]),

@@ -96,7 +96,7 @@ fn graph_of_dependent_dispatches_workgroup_128() {
 #[test]
 fn workgroup_size_follows_the_plan() {
     use cvrecon_engine::ops::registry;
-    use cvrecon_engine::vk::{Access, PipelineDesc, WORKGROUP_SIZE_SPEC};
+    use cvrecon_engine::vk::{PipelineDesc, WORKGROUP_SIZE_SPEC};
     for (gpu, want) in [
         (Gpu::new(), None),
         (Gpu::with_workgroup_128(StorageMode::F16), Some(128)),
@@ -122,7 +122,6 @@ fn workgroup_size_follows_the_plan() {
                 shader: s,
                 spec: &[],
                 push_bytes: 8,
-                bindings: &[Access::Read, Access::Read, Access::Write],
             })
             .unwrap();
         assert_eq!(p.workgroup_size(), [wg, 1, 1]);
@@ -336,40 +335,92 @@ fn missing_feature_is_a_readable_error() {
 #[test]
 fn host_shader_mismatch_is_an_error() {
     use cvrecon_engine::ops::registry;
-    use cvrecon_engine::vk::{Access, PipelineDesc};
+    use cvrecon_engine::vk::{PipelineDesc, SpecValue};
     let gpu = Gpu::new();
     let src = registry::AXPY.source(gpu.ctx.storage());
     let bad_push = PipelineDesc {
         shader: src,
         spec: &[],
         push_bytes: 12,
-        bindings: &[Access::Read, Access::Read, Access::Write],
     };
     let e = gpu
         .ctx
         .pipeline(&bad_push)
         .err()
         .expect("push size mismatch");
+    assert!(matches!(e, Error::InterfaceMismatch { .. }), "{e}");
     assert!(e.to_string().contains("push constants"), "{e}");
-    let bad_access = PipelineDesc {
+    let bad_spec = PipelineDesc {
         shader: src,
-        spec: &[],
+        spec: &[(42, SpecValue::U32(1))],
         push_bytes: 8,
-        bindings: &[Access::Read, Access::Write, Access::Write],
     };
-    let e = gpu
-        .ctx
-        .pipeline(&bad_access)
-        .err()
-        .expect("access mismatch");
-    assert!(e.to_string().contains("binding 1"), "{e}");
-    let bad_count = PipelineDesc {
-        shader: src,
-        spec: &[],
-        push_bytes: 8,
-        bindings: &[Access::Read],
-    };
-    assert!(gpu.ctx.pipeline(&bad_count).is_err());
+    let e = gpu.ctx.pipeline(&bad_spec).err().expect("spec mismatch");
+    assert!(e.to_string().contains("specialization constant 42"), "{e}");
+}
+
+/// A dispatch binds every binding of the shader by its block name, once:
+/// an unknown, a missing and a repeated name are interface errors naming
+/// the pipeline and the binding.
+#[test]
+fn dispatch_binds_by_name() {
+    use cvrecon_engine::ops::registry;
+    use cvrecon_engine::vk::{Bound, Dispatch, PipelineDesc};
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let p = ctx
+        .pipeline(&PipelineDesc {
+            shader: registry::AXPY.source(ctx.storage()),
+            spec: &[],
+            push_bytes: 8,
+        })
+        .unwrap();
+    let t: Vec<Tensor> = (0..3)
+        .map(|i| Tensor::activation(ctx, &format!("t{i}"), &[64]).unwrap())
+        .collect();
+    let push = [64u32, 0];
+    let d = || Dispatch::Fixed([1, 1, 1]);
+    let mut g = Graph::new("named");
+    let cases = [
+        (
+            vec![("X", &t[0]), ("Y", &t[1]), ("Q", &t[2])],
+            "no binding `Q`",
+        ),
+        (vec![("X", &t[0]), ("Z", &t[2])], "binding `Y` is not bound"),
+        (
+            vec![("X", &t[0]), ("Y", &t[1]), ("X", &t[1]), ("Z", &t[2])],
+            "binding `X` is bound twice",
+        ),
+    ];
+    for (binds, want) in cases {
+        let named: Vec<(&str, Bound)> = binds.iter().map(|(n, t)| (*n, (*t).into())).collect();
+        let e = g
+            .dispatch("bad", &p, &named, &push, d())
+            .map(|_| ())
+            .expect_err(want);
+        assert!(
+            matches!(&e, Error::InterfaceMismatch { pipeline, .. } if pipeline == p.label()),
+            "{e}"
+        );
+        assert!(e.to_string().contains(want), "{e}");
+    }
+    // In any order.
+    let named = [
+        ("Z", (&t[2]).into()),
+        ("X", (&t[0]).into()),
+        ("Y", (&t[1]).into()),
+    ];
+    g.dispatch("good", &p, &named, &push, d()).unwrap();
+    assert_eq!(g.len(), 1);
+    t[0].write_f32(&[1.0; 64]).unwrap();
+    t[1].write_f32(&[2.0; 64]).unwrap();
+    g.compile(ctx).unwrap().run().unwrap();
+    // push a = 0 (bits of 0u32): z = y
+    assert!(t[2]
+        .read_f32()
+        .unwrap()
+        .iter()
+        .all(|v| (v - 2.0).abs() < 1e-3));
 }
 
 #[test]
@@ -377,55 +428,60 @@ fn uniform_bindings_are_reflected_and_checked() {
     use cvrecon_engine::ops::conv2d::ConvPush;
     use cvrecon_engine::ops::registry;
     use cvrecon_engine::vk::{
-        Access, Binding, BindingKind, Dispatch, Graph, PipelineDesc, Reflection, Tensor,
+        Access, Binding, BindingKind, Bound, Dispatch, Graph, PipelineDesc, Reflection, Tensor,
     };
     let gpu = Gpu::new();
     let src = registry::CONV2D_FAST_U.source(gpu.ctx.storage());
     let r = Reflection::of(&src).unwrap();
-    let b6 = r
-        .bindings
-        .iter()
-        .find(|b| b.binding == 6)
-        .expect("binding 6");
+    let wq = r.bindings.iter().find(|b| b.name == "Wq").expect("Wq");
     assert_eq!(
-        (b6.kind, b6.count, b6.access),
-        (BindingKind::Uniform, 12, Access::Read)
+        (wq.binding, wq.kind, wq.count, wq.access),
+        (6, BindingKind::Uniform, 12, Access::Read)
     );
     assert!(r
         .bindings
         .iter()
-        .filter(|b| b.binding != 6)
+        .filter(|b| b.name != "Wq")
         .all(|b| b.kind == BindingKind::Storage && b.count == 1));
-    let mut acc = vec![Access::Read; 10];
-    acc[5] = Access::Write;
-    acc[9] = Access::Write;
     let p = gpu
         .ctx
         .pipeline(&PipelineDesc {
             shader: src,
             spec: &[],
             push_bytes: std::mem::size_of::<ConvPush>(),
-            bindings: &acc,
         })
         .unwrap();
     assert_eq!(p.descriptor_count(), 21);
     let t = Tensor::new(&gpu.ctx, "t", &[40000], cvrecon_engine::vk::DType::F32).unwrap();
     let push = ConvPush::default();
     let mut g = Graph::new("uniform");
-    // One entry per binding instead of per descriptor.
-    let few: Vec<Binding> = (0..10).map(|_| (&t).into()).collect();
+    let named = |wq: Vec<Binding>| -> Vec<(&str, Bound)> {
+        let mut v: Vec<(&str, Bound)> =
+            ["In", "Wt", "Bias", "Pro", "Res", "Out", "Xq", "ResQ", "Yq"]
+                .into_iter()
+                .map(|n| (n, (&t).into()))
+                .collect();
+        v.push(("Wq", wq.into()));
+        v
+    };
+    // One descriptor too few for the array binding.
+    let few = named((0..11).map(|_| (&t).into()).collect());
     let e = g
         .dispatch("few", &p, &few, &push, Dispatch::Fixed([1, 1, 1]))
         .map(|_| ())
         .expect_err("descriptor count");
-    assert!(e.to_string().contains("21 descriptors"), "{e}");
+    assert!(matches!(e, Error::InterfaceMismatch { .. }), "{e}");
+    assert!(
+        e.to_string().contains("`Wq` takes 12 descriptors, got 11"),
+        "{e}"
+    );
     // A uniform range over maxUniformBufferRange, then one off the offset alignment.
     let max = u64::from(gpu.ctx.info().max_uniform_buffer_range);
     for (off, size) in [(0, max + 16), (4, 64)] {
-        let mut b: Vec<Binding> = (0..21).map(|_| (&t).into()).collect();
-        b[6] = Binding::range(t.buffer(), off, size);
+        let mut wq: Vec<Binding> = (0..12).map(|_| (&t).into()).collect();
+        wq[0] = Binding::range(t.buffer(), off, size);
         let e = g
-            .dispatch("big", &p, &b, &push, Dispatch::Fixed([1, 1, 1]))
+            .dispatch("big", &p, &named(wq), &push, Dispatch::Fixed([1, 1, 1]))
             .map(|_| ())
             .expect_err("uniform range");
         assert!(e.to_string().contains("maxUniformBufferRange"), "{e}");
@@ -441,7 +497,45 @@ fn every_registered_shader_reflects() {
             let r = Reflection::of(&s.source(mode)).unwrap_or_else(|e| panic!("{}: {e}", s.name));
             assert!(r.workgroup_size.iter().all(|&w| w > 0), "{}", s.name);
             assert!(!r.bindings.is_empty(), "{}", s.name);
+            // What binding by name relies on: unique names, and Vulkan
+            // bindings 0, 1, 2, ... without gaps.
+            let mut next = 0;
+            for (i, b) in r.bindings.iter().enumerate() {
+                assert!(!b.name.is_empty(), "{}: binding {}", s.name, b.binding);
+                assert!(
+                    r.bindings[..i].iter().all(|o| o.name != b.name),
+                    "{}: `{}` twice",
+                    s.name,
+                    b.name
+                );
+                for (n, _) in b.vk_bindings() {
+                    assert_eq!(n, next, "{}: `{}`", s.name, b.name);
+                    next += 1;
+                }
+            }
         }
+    }
+}
+
+/// The column blocks `NAME_b0 ..` of a `SEGMENTED` build (shaders/seg.glsl)
+/// are one binding `NAME` of MAX_BLOCKS consecutive bindings; the plain
+/// build has `NAME` as one binding.
+#[test]
+fn column_blocks_reflect_as_one_binding() {
+    use cvrecon_engine::ops::registry;
+    use cvrecon_engine::vk::{Reflection, MAX_BLOCKS};
+    let names = ["C", "map", "x", "W", "B", "res", "outv"];
+    for (shader, blocks) in [
+        (registry::SPARSE_CONV, 1),
+        (registry::SPARSE_CONV_SEG, MAX_BLOCKS),
+    ] {
+        let r = Reflection::of(&shader.source(StorageMode::F16)).unwrap();
+        let got: Vec<&str> = r.bindings.iter().map(|b| b.name.as_str()).collect();
+        assert_eq!(got, names, "{}", shader.name);
+        let x = &r.bindings[2];
+        assert_eq!((x.binding, x.count as usize), (1 + blocks as u32, blocks));
+        assert_eq!(x.vk_bindings().count(), blocks);
+        assert!(x.vk_bindings().all(|(_, n)| n == 1));
     }
 }
 

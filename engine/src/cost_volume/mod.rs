@@ -57,7 +57,7 @@ pub use weights::{CvWeights, FEATURES, HIDDEN, MAX_CHANNELS, MLP_IN};
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, pipeline, registry};
 use crate::scene::poses::CV_STRIDE;
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, Tensor};
+use crate::vk::{Binding, Context, DType, Dispatch, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -95,15 +95,6 @@ pub const TOLERANCE_F16: (f64, f64) = (3e-2, 3e-3);
 /// FP32 storage: only the summation order and the regrouped first layer differ.
 pub const TOLERANCE_F32: (f64, f64) = (1e-3, 1e-4);
 
-const PACK_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Write, Access::Write];
-const BASE_ACCESS: [Access; 3] = [Access::Read, Access::Read, Access::Write];
-const MLP_ACCESS: [Access; 5] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-];
 /// Plane blocks per workgroup of cv_mlp (amortises the per-workgroup weight load).
 const BLOCKS_PER_GROUP: usize = 64;
 /// Pixels per workgroup of cv_base.
@@ -274,16 +265,16 @@ impl CostVolume {
             ));
         }
         let params = Binding::whole(self.params.buffer());
-        let p = pipeline::<CvPackPush>(ctx, &registry::CV_PACK, &PACK_ACCESS, &[])?;
+        let p = pipeline::<CvPackPush>(ctx, &registry::CV_PACK, &[])?;
         let wg = p.workgroup_size()[0];
         g.dispatch(
             "cost_volume.pack",
             &p,
             &[
-                params.clone(),
-                features.into(),
-                (&self.packed).into(),
-                (&self.pix_in).into(),
+                ("Params", params.clone().into()),
+                ("Src", features.into()),
+                ("Feat", (&self.packed).into()),
+                ("PixIn", (&self.pix_in).into()),
             ],
             &CvPackPush {
                 h: h as u32,
@@ -291,14 +282,14 @@ impl CostVolume {
             },
             Dispatch::cover(hw as u64, wg),
         )?;
-        let p = pipeline::<CvBasePush>(ctx, &registry::CV_BASE, &BASE_ACCESS, &[])?;
+        let p = pipeline::<CvBasePush>(ctx, &registry::CV_BASE, &[])?;
         g.dispatch(
             "cost_volume.base",
             &p,
             &[
-                (&self.pix_in).into(),
-                (&self.base_w).into(),
-                (&self.base).into(),
+                ("PixIn", (&self.pix_in).into()),
+                ("Wts", (&self.base_w).into()),
+                ("Base", (&self.base).into()),
             ],
             &CvBasePush {
                 hw: hw as u32,
@@ -312,7 +303,7 @@ impl CostVolume {
         } else {
             &registry::CV_MLP_NO64
         };
-        let p = pipeline::<CvMlpPush>(ctx, shader, &MLP_ACCESS, &[])?;
+        let p = pipeline::<CvMlpPush>(ctx, shader, &[])?;
         let n_blocks = hw * d / 8;
         let out = Binding {
             size: Some(need.next_multiple_of(4)),
@@ -322,11 +313,11 @@ impl CostVolume {
             "cost_volume.mlp",
             &p,
             &[
-                params,
-                (&self.packed).into(),
-                (&self.base).into(),
-                (&self.mlp_w).into(),
-                out,
+                ("Params", params.into()),
+                ("Feat", (&self.packed).into()),
+                ("Base", (&self.base).into()),
+                ("Wts", (&self.mlp_w).into()),
+                ("Out", out.into()),
             ],
             &CvMlpPush {
                 h: h as u32,

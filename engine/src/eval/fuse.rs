@@ -17,9 +17,7 @@ use super::Camera;
 use crate::error::{Error, Result};
 use crate::mesh::{MarchingCubes, Mesh, MeshBudget};
 use crate::ops::{pipeline, registry};
-use crate::vk::{
-    Access, Binding, CompiledGraph, Context, DType, Graph, Pipeline, SpecValue, Tensor,
-};
+use crate::vk::{Binding, CompiledGraph, Context, DType, Graph, Pipeline, SpecValue, Tensor};
 use std::sync::Arc;
 
 /// GPU vs CPU twin: the same f32 operations (with `precise`); a voxel whose
@@ -121,13 +119,6 @@ pub struct FusePush {
 }
 const _: () = assert!(std::mem::size_of::<FusePush>() == 48);
 
-const ACCESS: [Access; 4] = [
-    Access::Read,
-    Access::Read,
-    Access::ReadWrite,
-    Access::ReadWrite,
-];
-
 fn cam_floats(c: &Camera) -> [f32; CAM_FLOATS] {
     let m = &c.world_to_cam;
     let mut out = [0f32; CAM_FLOATS];
@@ -206,8 +197,8 @@ impl TsdfFusion {
         let weight = Tensor::new(ctx, "fusion.weight", &[points], DType::F32)?;
         let target = Binding::range(target.buffer(), 0, points as u64 * 4);
         let spec = |m: u32| [(0, SpecValue::U32(m))];
-        let integrate = pipeline::<FusePush>(ctx, &registry::TSDF_FUSE, &ACCESS, &spec(0))?;
-        let finalize = pipeline::<FusePush>(ctx, &registry::TSDF_FUSE, &ACCESS, &spec(1))?;
+        let integrate = pipeline::<FusePush>(ctx, &registry::TSDF_FUSE, &spec(0))?;
+        let finalize = pipeline::<FusePush>(ctx, &registry::TSDF_FUSE, &spec(1))?;
         let push = FusePush {
             dims: grid.dims,
             frames: chunk as u32,
@@ -220,10 +211,10 @@ impl TsdfFusion {
         };
         let dispatch = crate::mesh::mc::grid((points as u64).div_ceil(u64::from(WG)))?;
         let binds = [
-            (&depth).into(),
-            (&cams).into(),
-            target.clone(),
-            (&weight).into(),
+            ("D", (&depth).into()),
+            ("C", (&cams).into()),
+            ("T", target.clone().into()),
+            ("W", (&weight).into()),
         ];
         let mut reset = Graph::new("fusion.reset");
         reset.fill("fusion.zero_tsdf", target.clone(), 0)?;
@@ -295,10 +286,10 @@ impl TsdfFusion {
             "fusion.finalize",
             &self.finalize,
             &[
-                (&self.depth).into(),
-                (&self.cams).into(),
-                self.target.clone(),
-                (&self.weight).into(),
+                ("D", (&self.depth).into()),
+                ("C", (&self.cams).into()),
+                ("T", self.target.clone().into()),
+                ("W", (&self.weight).into()),
             ],
             &push,
             crate::mesh::mc::grid(self.grid.points().div_ceil(u64::from(WG)))?,

@@ -18,7 +18,7 @@ use super::Camera;
 use crate::error::{Error, Result};
 use crate::mesh::Mesh;
 use crate::ops::{pipeline, registry};
-use crate::vk::{Access, Context, DType, Graph, Pipeline, Tensor};
+use crate::vk::{Context, DType, Graph, Pipeline, Tensor};
 use std::sync::Arc;
 
 /// Near clipping plane (metres).
@@ -55,8 +55,6 @@ pub struct RenderPush {
 }
 const _: () = assert!(std::mem::size_of::<RenderPush>() == 80);
 
-const ACCESS: [Access; 3] = [Access::Read, Access::Read, Access::ReadWrite];
-
 fn push(cam: &Camera, n_faces: u32) -> RenderPush {
     RenderPush {
         rows: cam.world_to_cam,
@@ -90,7 +88,7 @@ impl DepthRenderer {
         let faces = Tensor::new(ctx, "render.faces", &[fflat.len().max(3)], DType::U32)?;
         faces.write_pod(&fflat)?;
         Ok(DepthRenderer {
-            pipeline: pipeline::<RenderPush>(ctx, &registry::DEPTH_RENDER, &ACCESS, &[])?,
+            pipeline: pipeline::<RenderPush>(ctx, &registry::DEPTH_RENDER, &[])?,
             ctx: ctx.clone(),
             vertices,
             faces,
@@ -122,7 +120,11 @@ impl DepthRenderer {
             g.dispatch(
                 "render.depth",
                 &self.pipeline,
-                &[(&self.vertices).into(), (&self.faces).into(), (&t).into()],
+                &[
+                    ("V", (&self.vertices).into()),
+                    ("F", (&self.faces).into()),
+                    ("D", (&t).into()),
+                ],
                 &push(cam, self.n_faces),
                 crate::mesh::mc::grid(u64::from(self.n_faces).div_ceil(u64::from(WG)))?,
             )?;

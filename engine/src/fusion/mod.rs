@@ -96,7 +96,7 @@ pub mod reference;
 use crate::error::{Error, Result};
 use crate::model::{decimal_f64, HostModel, Level, ModelConfig};
 use crate::ops::{check_storage, expand_bindings, indirect, pipeline, registry, view_store, Bind};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
+use crate::vk::{Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
 use std::sync::Arc;
 
 pub use reference::{view_matrix, FusionWeights, Projection};
@@ -349,31 +349,6 @@ pub struct TilePush {
 }
 const _: () = assert!(std::mem::size_of::<TilePush>() == 68);
 
-const SAMPLE_ACCESS: [Access; 8] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-    Access::Write,
-];
-const SCAN_ACCESS: [Access; 6] = [
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-    Access::Write,
-    Access::Write,
-];
-const PLACE_ACCESS: [Access; 5] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-];
 /// Voxels per workgroup of the planning passes (fusion_count / fusion_place).
 const PLAN_BLOCK: u32 = 256;
 
@@ -503,7 +478,7 @@ pub fn record_sample(
         // Never written when want_pairs = 0, but every binding needs a buffer.
         None => (Binding::from(vis_count), Binding::from(vis_count)),
     };
-    let p = pipeline::<SamplePush>(ctx, &registry::FUSION_SAMPLE, &SAMPLE_ACCESS, &[])?;
+    let p = pipeline::<SamplePush>(ctx, &registry::FUSION_SAMPLE, &[])?;
     let wg = p.workgroup_size()[0];
     let args = indirect::args_buffer(ctx, &format!("{label}.args"))?;
     let d = indirect::record(
@@ -529,14 +504,14 @@ pub fn record_sample(
         ln_range: log_depth.ln_range,
     };
     let bindings = [
-        voxels.count.into(),
-        voxels.coords.into(),
-        Binding::whole(views.buffer().buffer()),
-        rccv.ray.into(),
-        rccv.ctx.into(),
-        vis_count.into(),
-        geo,
-        phi,
+        ("Count", voxels.count.into()),
+        ("Coords", voxels.coords.into()),
+        ("Params", Binding::whole(views.buffer().buffer()).into()),
+        ("Ray", rccv.ray.into()),
+        ("Ctx", rccv.ctx.into()),
+        ("VisCount", vis_count.into()),
+        ("Geo", geo.into()),
+        ("Phi", phi.into()),
     ];
     g.dispatch(label, &p, &bindings, &push, d)?;
     Ok(())
@@ -838,21 +813,17 @@ impl Fusion {
             program,
         };
         // Create (and check) the pipeline now, not at the first record.
-        let mut access = vec![Access::Read; 10];
-        access.push(Access::Write);
-        f.pipeline(tile_builds(&f.ctx)[0], &access)?;
+        f.pipeline(tile_builds(&f.ctx)[0])?;
         Ok(f)
     }
 
     fn pipeline(
         &self,
         shader: &crate::ops::registry::OpShader,
-        access: &[Access],
     ) -> Result<Arc<crate::vk::Pipeline>> {
         pipeline::<TilePush>(
             &self.ctx,
             shader,
-            access,
             &[
                 (0, SpecValue::U32(self.slots)),
                 (1, SpecValue::U32(self.nin)),
@@ -1048,19 +1019,19 @@ impl Fusion {
             PLAN_BLOCK,
             &bufs.plan_args,
         )?;
-        let (count_shader, count_bindings, count_access) = expand_bindings(
+        let (count_shader, count_bindings) = expand_bindings(
             [&registry::FUSION_COUNT, &registry::FUSION_COUNT_SEG],
             &[
-                Bind::One(voxels.count, Access::Read),
-                Bind::One(voxels.coords, Access::Read),
-                Bind::Raw(job.params(), Access::Read),
-                Bind::One(&self.biases, Access::Read),
-                Bind::One(&bufs.cnt, Access::Write),
-                Bind::One(&bufs.blocks, Access::Write),
-                Bind::Blocks(out.dst, Access::Write),
+                ("Count", Bind::One(voxels.count)),
+                ("Coords", Bind::One(voxels.coords)),
+                ("Params", Bind::Raw(job.params())),
+                ("Bias", Bind::One(&self.biases)),
+                ("Cnt", Bind::One(&bufs.cnt)),
+                ("Blocks", Bind::One(&bufs.blocks)),
+                ("dst", Bind::Blocks(out.dst)),
             ],
         );
-        let pc = pipeline::<CountPush>(ctx, count_shader, &count_access, &[])?;
+        let pc = pipeline::<CountPush>(ctx, count_shader, &[])?;
         g.dispatch(
             &format!("{label}.count"),
             &pc,
@@ -1090,17 +1061,17 @@ impl Fusion {
     /// Records `fusion_scan` (step 2): block offsets, totals and the tiles'
     /// indirect arguments.
     fn record_scan(&self, g: &mut Graph, job: &Job<'_>, bufs: &PlanBuffers) -> Result<()> {
-        let ps = pipeline::<ScanPush>(&self.ctx, &registry::FUSION_SCAN, &SCAN_ACCESS, &[])?;
+        let ps = pipeline::<ScanPush>(&self.ctx, &registry::FUSION_SCAN, &[])?;
         g.dispatch(
             &format!("{}.scan", job.label),
             &ps,
             &[
-                job.voxels.count.into(),
-                (&bufs.blocks).into(),
-                (&bufs.offsets).into(),
-                (&bufs.meta).into(),
-                Binding::whole(&bufs.tile_args),
-                (&bufs.starts).into(),
+                ("Count", job.voxels.count.into()),
+                ("Blocks", (&bufs.blocks).into()),
+                ("Offsets", (&bufs.offsets).into()),
+                ("Meta", (&bufs.meta).into()),
+                ("Args", Binding::whole(&bufs.tile_args).into()),
+                ("Starts", (&bufs.starts).into()),
             ],
             &ScanPush {
                 count_index: job.voxels.count_index,
@@ -1124,16 +1095,16 @@ impl Fusion {
         bufs: &PlanBuffers,
         plan: Dispatch,
     ) -> Result<()> {
-        let pp = pipeline::<PlacePush>(&self.ctx, &registry::FUSION_PLACE, &PLACE_ACCESS, &[])?;
+        let pp = pipeline::<PlacePush>(&self.ctx, &registry::FUSION_PLACE, &[])?;
         g.dispatch(
             &format!("{}.place", job.label),
             &pp,
             &[
-                job.voxels.count.into(),
-                (&bufs.cnt).into(),
-                (&bufs.offsets).into(),
-                (&bufs.list).into(),
-                (&bufs.starts).into(),
+                ("Count", job.voxels.count.into()),
+                ("Cnt", (&bufs.cnt).into()),
+                ("Offsets", (&bufs.offsets).into()),
+                ("List", (&bufs.list).into()),
+                ("Starts", (&bufs.starts).into()),
             ],
             &PlacePush {
                 count_index: job.voxels.count_index,
@@ -1148,23 +1119,23 @@ impl Fusion {
     /// Records `fusion_tile` (step 4), one dispatch per chunk of the tiles.
     fn record_tiles(&self, g: &mut Graph, job: &Job<'_>, bufs: &PlanBuffers) -> Result<()> {
         let (label, rccv, out) = (job.label, job.rccv, job.out);
-        let (tile_shader, tile_bindings, tile_access) = expand_bindings(
+        let (tile_shader, tile_bindings) = expand_bindings(
             tile_builds(&self.ctx),
             &[
-                Bind::One(&bufs.meta, Access::Read),
-                Bind::One(&bufs.list, Access::Read),
-                Bind::One(&bufs.starts, Access::Read),
-                Bind::One(job.voxels.coords, Access::Read),
-                Bind::Raw(job.params(), Access::Read),
-                Bind::Blocks(rccv.ray, Access::Read),
-                Bind::Blocks(rccv.ctx, Access::Read),
-                Bind::One(&self.weights, Access::Read),
-                Bind::One(&self.biases, Access::Read),
-                Bind::One(&self.program, Access::Read),
-                Bind::Blocks(out.dst, Access::Write),
+                ("Meta", Bind::One(&bufs.meta)),
+                ("List", Bind::One(&bufs.list)),
+                ("Starts", Bind::One(&bufs.starts)),
+                ("Coords", Bind::One(job.voxels.coords)),
+                ("Params", Bind::Raw(job.params())),
+                ("ray4", Bind::Blocks(rccv.ray)),
+                ("cvx", Bind::Blocks(rccv.ctx)),
+                ("Weights", Bind::One(&self.weights)),
+                ("Bias", Bind::One(&self.biases)),
+                ("Prog", Bind::One(&self.program)),
+                ("dst", Bind::Blocks(out.dst)),
             ],
         );
-        let p = self.pipeline(tile_shader, &tile_access)?;
+        let p = self.pipeline(tile_shader)?;
         let push = TilePush {
             coord_stride: job.coord_stride,
             h: job.dims.h as u32,

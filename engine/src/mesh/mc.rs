@@ -8,9 +8,7 @@ use super::tables::{
 use super::Mesh;
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, indirect, pipeline, registry};
-use crate::vk::{
-    Access, Binding, Buffer, Context, DType, Dispatch, Graph, Pipeline, SpecValue, Tensor,
-};
+use crate::vk::{Binding, Buffer, Context, DType, Dispatch, Graph, Pipeline, SpecValue, Tensor};
 use std::sync::Arc;
 
 /// Buffer sizes of a [`MarchingCubes`].
@@ -131,43 +129,6 @@ const _: () = assert!(std::mem::size_of::<FacesPush>() == 20);
 /// bound is on max |gpu − cpu| relative to the RMS of the coordinates).
 pub const TOLERANCE: f64 = 2e-6;
 
-const ARGS_ACCESS: [Access; 2] = [Access::Read, Access::Write];
-const SCATTER_ACCESS: [Access; 5] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::ReadWrite,
-];
-/// mc_classify (every MODE: 0 classify, 1 Lewiner tests, 2 edges of empty
-/// cells): volume, table, codes, Lewiner list, list count.
-const CLASSIFY_ACCESS: [Access; 5] = [
-    Access::Read,
-    Access::Read,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::ReadWrite,
-];
-const REDUCE_ACCESS: [Access; 2] = [Access::Read, Access::Write];
-const BLOCKS_ACCESS: [Access; 3] = [Access::Read, Access::Write, Access::Write];
-const COMPACT_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Write, Access::Write];
-const VERTS_ACCESS: [Access; 6] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-];
-const FACES_ACCESS: [Access; 6] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-];
-
 /// Items per thread of the scan passes (specialization constant 0).
 const SCAN_ITEMS: u32 = 4;
 
@@ -264,20 +225,17 @@ impl MarchingCubes {
     pub fn new(ctx: &Arc<Context>, budget: MeshBudget) -> Result<MarchingCubes> {
         let items = [(0, SpecValue::U32(SCAN_ITEMS))];
         let mode = |m: u32| [(0, SpecValue::U32(m))];
-        let classify = |m: u32| {
-            pipeline::<ClassifyPush>(ctx, &registry::MC_CLASSIFY, &CLASSIFY_ACCESS, &mode(m))
-        };
-        let verts =
-            |m: u32| pipeline::<VertsPush>(ctx, &registry::MC_EMIT_VERTS, &VERTS_ACCESS, &mode(m));
+        let classify = |m: u32| pipeline::<ClassifyPush>(ctx, &registry::MC_CLASSIFY, &mode(m));
+        let verts = |m: u32| pipeline::<VertsPush>(ctx, &registry::MC_EMIT_VERTS, &mode(m));
         let p = Pipelines {
-            args: pipeline::<ArgsPush>(ctx, &registry::MC_ARGS, &ARGS_ACCESS, &[])?,
-            scatter: pipeline::<ScatterPush>(ctx, &registry::MC_SCATTER, &SCATTER_ACCESS, &[])?,
+            args: pipeline::<ArgsPush>(ctx, &registry::MC_ARGS, &[])?,
+            scatter: pipeline::<ScatterPush>(ctx, &registry::MC_SCATTER, &[])?,
             classify: [classify(0)?, classify(1)?, classify(2)?],
-            reduce: pipeline::<ReducePush>(ctx, &registry::MC_SCAN_REDUCE, &REDUCE_ACCESS, &items)?,
-            blocks: pipeline::<BlocksPush>(ctx, &registry::MC_SCAN_BLOCKS, &BLOCKS_ACCESS, &[])?,
-            compact: pipeline::<CompactPush>(ctx, &registry::MC_COMPACT, &COMPACT_ACCESS, &items)?,
+            reduce: pipeline::<ReducePush>(ctx, &registry::MC_SCAN_REDUCE, &items)?,
+            blocks: pipeline::<BlocksPush>(ctx, &registry::MC_SCAN_BLOCKS, &[])?,
+            compact: pipeline::<CompactPush>(ctx, &registry::MC_COMPACT, &items)?,
             verts: [verts(0)?, verts(1)?],
-            faces: pipeline::<FacesPush>(ctx, &registry::MC_EMIT_FACES, &FACES_ACCESS, &[])?,
+            faces: pipeline::<FacesPush>(ctx, &registry::MC_EMIT_FACES, &[])?,
         };
         let points = budget.max_points.max(1);
         to_u32("mesh budget max_points", points)?;
@@ -388,7 +346,7 @@ impl MarchingCubes {
         g.dispatch(
             "mc.scatter_args",
             &self.p.args,
-            &[count.into(), self.args_at(0)],
+            &[("C", count.into()), ("A", self.args_at(0).into())],
             &ArgsPush {
                 per_group: wg_scatter,
                 count_index: 0,
@@ -400,11 +358,11 @@ impl MarchingCubes {
             "mc.scatter",
             &self.p.scatter,
             &[
-                count.into(),
-                coords.into(),
-                tsdf.into(),
-                vol.clone(),
-                (&self.status).into(),
+                ("C", count.into()),
+                ("X", coords.into()),
+                ("S", tsdf.into()),
+                ("V", vol.clone().into()),
+                ("St", (&self.status).into()),
             ],
             &ScatterPush {
                 nx,
@@ -537,11 +495,11 @@ impl MarchingCubes {
             cap: st.max_active,
         };
         let classify_bind = [
-            st.vol.clone(),
-            (&self.table).into(),
-            st.code.clone(),
-            (&self.lewiner_cells).into(),
-            (&self.lewiner_count).into(),
+            ("V", st.vol.clone().into()),
+            ("Tab", (&self.table).into()),
+            ("Code", st.code.clone().into()),
+            ("L", (&self.lewiner_cells).into()),
+            ("LC", (&self.lewiner_count).into()),
         ];
         g.dispatch(
             "mc.classify",
@@ -553,7 +511,10 @@ impl MarchingCubes {
         g.dispatch(
             "mc.lewiner_args",
             &self.p.args,
-            &[(&self.lewiner_count).into(), self.args_at(3)],
+            &[
+                ("C", (&self.lewiner_count).into()),
+                ("A", self.args_at(3).into()),
+            ],
             &ArgsPush {
                 per_group: wg_classify,
                 count_index: 0,
@@ -581,8 +542,11 @@ impl MarchingCubes {
             "mc.scan_reduce",
             &self.p.reduce,
             &[
-                st.code.clone(),
-                Binding::range(self.blocks.buffer(), 0, blk_bytes),
+                ("Code", st.code.clone().into()),
+                (
+                    "B",
+                    Binding::range(self.blocks.buffer(), 0, blk_bytes).into(),
+                ),
             ],
             &ReducePush { n, n_blocks },
             grid(u64::from(n_blocks))?,
@@ -591,9 +555,12 @@ impl MarchingCubes {
             "mc.scan_blocks",
             &self.p.blocks,
             &[
-                Binding::range(self.blocks.buffer(), 0, blk_bytes),
-                Binding::range(self.offs.buffer(), 0, blk_bytes),
-                (&self.counters).into(),
+                (
+                    "B",
+                    Binding::range(self.blocks.buffer(), 0, blk_bytes).into(),
+                ),
+                ("O", Binding::range(self.offs.buffer(), 0, blk_bytes).into()),
+                ("T", (&self.counters).into()),
             ],
             &BlocksPush {
                 n_blocks,
@@ -607,10 +574,10 @@ impl MarchingCubes {
             "mc.compact",
             &self.p.compact,
             &[
-                st.code.clone(),
-                Binding::range(self.offs.buffer(), 0, blk_bytes),
-                (&self.active).into(),
-                st.vbase.clone(),
+                ("Code", st.code.clone().into()),
+                ("O", Binding::range(self.offs.buffer(), 0, blk_bytes).into()),
+                ("A", (&self.active).into()),
+                ("VB", st.vbase.clone().into()),
             ],
             &CompactPush {
                 n,
@@ -643,7 +610,7 @@ impl MarchingCubes {
             g.dispatch(
                 label,
                 &self.p.args,
-                &[totals.clone(), self.args_at(i)],
+                &[("C", totals.clone().into()), ("A", self.args_at(i).into())],
                 &ArgsPush {
                     per_group: wg,
                     count_index: 0,
@@ -665,12 +632,12 @@ impl MarchingCubes {
             "mc.emit_verts",
             &self.p.verts[0],
             &[
-                totals.clone(),
-                (&self.active).into(),
-                st.code.clone(),
-                st.vbase.clone(),
-                st.vol.clone(),
-                (&self.vertices).into(),
+                ("T", totals.clone().into()),
+                ("A", (&self.active).into()),
+                ("Code", st.code.clone().into()),
+                ("VB", st.vbase.clone().into()),
+                ("V", st.vol.clone().into()),
+                ("Out", (&self.vertices).into()),
             ],
             &verts_push,
             self.indirect_at(1),
@@ -679,12 +646,12 @@ impl MarchingCubes {
             "mc.emit_interior_verts",
             &self.p.verts[1],
             &[
-                (&self.lewiner_count).into(),
-                (&self.lewiner_cells).into(),
-                st.code.clone(),
-                st.vbase.clone(),
-                st.vol.clone(),
-                (&self.vertices).into(),
+                ("T", (&self.lewiner_count).into()),
+                ("A", (&self.lewiner_cells).into()),
+                ("Code", st.code.clone().into()),
+                ("VB", st.vbase.clone().into()),
+                ("V", st.vol.clone().into()),
+                ("Out", (&self.vertices).into()),
             ],
             &verts_push,
             self.indirect_at(3),
@@ -693,12 +660,12 @@ impl MarchingCubes {
             "mc.emit_faces",
             &self.p.faces,
             &[
-                totals,
-                (&self.active).into(),
-                st.code.clone(),
-                st.vbase.clone(),
-                (&self.table).into(),
-                (&self.faces).into(),
+                ("T", totals.into()),
+                ("A", (&self.active).into()),
+                ("Code", st.code.clone().into()),
+                ("VB", st.vbase.clone().into()),
+                ("Tab", (&self.table).into()),
+                ("Out", (&self.faces).into()),
             ],
             &FacesPush {
                 nx,

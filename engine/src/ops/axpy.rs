@@ -2,7 +2,7 @@
 
 use super::{check_numel, check_storage, pipeline, registry};
 use crate::error::Result;
-use crate::vk::{Access, Context, Dispatch, Graph, Tensor};
+use crate::vk::{Context, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 /// Host mirror of the shader's push block.
@@ -18,8 +18,6 @@ const _: () = assert!(std::mem::size_of::<AxpyPush>() == 8);
 /// that is below 4e-3 for any non-degenerate input.
 pub const TOLERANCE: f64 = 4e-3;
 
-const ACCESS: [Access; 3] = [Access::Read, Access::Read, Access::Write];
-
 pub fn record(
     g: &mut Graph,
     ctx: &Arc<Context>,
@@ -34,12 +32,12 @@ pub fn record(
         check_storage(ctx, t)?;
         check_numel(t, n)?;
     }
-    let p = pipeline::<AxpyPush>(ctx, &registry::AXPY, &ACCESS, &[])?;
+    let p = pipeline::<AxpyPush>(ctx, &registry::AXPY, &[])?;
     let wg = p.workgroup_size()[0];
     g.dispatch(
         label,
         &p,
-        &[x.into(), y.into(), z.into()],
+        &[("X", x.into()), ("Y", y.into()), ("Z", z.into())],
         &AxpyPush { n: n as u32, a },
         Dispatch::cover(n as u64, wg),
     )?;

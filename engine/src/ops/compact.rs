@@ -3,7 +3,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -23,15 +23,6 @@ const _: () = assert!(std::mem::size_of::<GatherPush>() == 4);
 /// Gather is exact up to one FP16 rounding of s·x.
 pub const TOLERANCE: f64 = 4e-3;
 
-const COMPACT_ACCESS: [Access; 3] = [Access::Read, Access::ReadWrite, Access::Write];
-const GATHER_ACCESS: [Access; 5] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-];
-
 /// Records: zero `count`, then write the indices of `x > 0` to `idx` (any
 /// order) and their number to `count[0]`.
 pub fn record_compact(
@@ -49,13 +40,13 @@ pub fn record_compact(
             "count and idx must be u32; idx as long as x",
         ));
     }
-    let p = pipeline::<CompactPush>(ctx, &registry::COMPACT_POSITIVE, &COMPACT_ACCESS, &[])?;
+    let p = pipeline::<CompactPush>(ctx, &registry::COMPACT_POSITIVE, &[])?;
     let wg = p.workgroup_size()[0];
     g.fill(&format!("{label}.zero"), Binding::from(count), 0)?;
     g.dispatch(
         label,
         &p,
-        &[x.into(), count.into(), idx.into()],
+        &[("X", x.into()), ("C", count.into()), ("I", idx.into())],
         &CompactPush {
             n: x.numel() as u32,
         },
@@ -66,10 +57,7 @@ pub fn record_compact(
 
 /// Workgroup size of the gather (what its indirect arguments must be sized for).
 pub fn gather_group_size(ctx: &Arc<Context>) -> Result<u32> {
-    Ok(
-        pipeline::<GatherPush>(ctx, &registry::GATHER_SCALE, &GATHER_ACCESS, &[])?.workgroup_size()
-            [0],
-    )
+    Ok(pipeline::<GatherPush>(ctx, &registry::GATHER_SCALE, &[])?.workgroup_size()[0])
 }
 
 /// Records `y[i] = s·x[idx[i]]` for `i < count[0]`, with the given (indirect) size.
@@ -89,11 +77,17 @@ pub fn record_gather(
 ) -> Result<()> {
     check_storage(ctx, x)?;
     check_storage(ctx, y)?;
-    let p = pipeline::<GatherPush>(ctx, &registry::GATHER_SCALE, &GATHER_ACCESS, &[])?;
+    let p = pipeline::<GatherPush>(ctx, &registry::GATHER_SCALE, &[])?;
     g.dispatch(
         label,
         &p,
-        &[count.into(), idx.into(), x.into(), y.into(), groups.into()],
+        &[
+            ("C", count.into()),
+            ("I", idx.into()),
+            ("X", x.into()),
+            ("Y", y.into()),
+            ("G", groups.into()),
+        ],
         &GatherPush { s },
         dispatch,
     )?;

@@ -50,7 +50,7 @@ use super::registry::{self, OpShader};
 use super::{check_storage_in, pipeline_in};
 use crate::error::{Error, Result};
 use crate::vk::StorageMode;
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, SpecValue, Tensor};
+use crate::vk::{Binding, Bound, Context, DType, Dispatch, Graph, Named, SpecValue, Tensor};
 use std::sync::Arc;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -418,27 +418,6 @@ const _: () = assert!(std::mem::size_of::<ConvPush>() == 104);
 pub const TOLERANCE_F16: (f64, f64) = (1e-2, 2e-3);
 pub const TOLERANCE_F32: (f64, f64) = (1e-4, 1e-5);
 
-const ACCESS: [Access; 6] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-];
-/// conv2d_fast.comp: [`ACCESS`] plus the weights again as 64-bit words.
-const ACCESS_FAST: [Access; 10] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-];
 const F_BIAS: u32 = 1;
 const F_RESIDUAL: u32 = 2;
 const F_PROLOGUE: u32 = 4;
@@ -652,22 +631,21 @@ impl<'a> Io<'a> {
     fn residual_tensor(&self) -> &'a Tensor {
         self.residual.map(|r| r.tensor).unwrap_or(self.input.tensor)
     }
-    /// The bindings of [`ACCESS`]: input, weight, bias, prologue, residual,
-    /// output. Unused optional bindings alias the input (read-only, never
-    /// read).
-    fn bindings(&self, weights: &Conv2dWeights) -> [Binding; 6] {
+    /// The bindings of conv2d.comp and dwconv2d.comp (shaders/conv_common.glsl).
+    /// Unused optional bindings alias the input (read-only, never read).
+    fn bindings(&self, weights: &Conv2dWeights) -> [(&'static str, Bound); 6] {
         let bias = weights.bias.as_ref().unwrap_or(self.input.tensor);
         let pro = self
             .prologue
             .map(|p| &p.affine)
             .unwrap_or(self.input.tensor);
         [
-            self.input.tensor.into(),
-            (&weights.weight).into(),
-            bias.into(),
-            pro.into(),
-            self.residual_tensor().into(),
-            self.output.tensor.into(),
+            ("In", self.input.tensor.into()),
+            ("Wt", (&weights.weight).into()),
+            ("Bias", bias.into()),
+            ("Pro", pro.into()),
+            ("Res", self.residual_tensor().into()),
+            ("Out", self.output.tensor.into()),
         ]
     }
 }
@@ -859,7 +837,7 @@ struct Recording<'a> {
     /// The push constants with the per-dispatch fields at 0.
     push: ConvPush,
     /// [`Io::bindings`].
-    bindings: [Binding; 6],
+    bindings: [(&'static str, Bound); 6],
     /// Output pixels (hout · wout).
     pixels: u64,
 }
@@ -900,7 +878,7 @@ impl Recording<'_> {
             (1, self.pad_spec()),
             (2, self.pro_spec()),
         ];
-        let p = pipeline_in::<ConvPush>(self.ctx, self.mode, &registry::DWCONV2D, &ACCESS, &spec)?;
+        let p = pipeline_in::<ConvPush>(self.ctx, self.mode, &registry::DWCONV2D, &spec)?;
         let wg = u64::from(p.workgroup_size()[0]);
         let gx = self.pixels.div_ceil(wg) as u32;
         let gy = s.cout.div_ceil(tc as usize) as u32;
@@ -948,7 +926,6 @@ impl Recording<'_> {
         let mut pass = FastPass {
             rec: self,
             spec: self.fast_spec(),
-            bindings: self.fast_bindings(),
             gx: self.pixels.div_ceil(FAST_PIXELS) as u32,
             push: self.push,
             names: NodeNames {
@@ -973,7 +950,7 @@ impl Recording<'_> {
     fn fast_spec(&self) -> [(u32, SpecValue); 5] {
         let s = self.s;
         // Weight columns aligned to quads: conv2d_fast.comp reads them
-        // through binding 6 (the same tensor), a quad per access (64-bit in
+        // through binding `Wq` (the same tensor), a quad per access (64-bit in
         // FP16, u64vec2 in FP32).
         let wvec = s.cout % 4 == 0 && self.cout_g() % 4 == 0;
         // Quad accesses of 4 consecutive pixels (conv2d_fast.comp QUAD):
@@ -993,14 +970,15 @@ impl Recording<'_> {
         ]
     }
 
-    /// The bindings of conv2d_fast.comp ([`ACCESS_FAST`]): [`Io::bindings`],
-    /// then the weights, input, residual and output again.
-    fn fast_bindings(&self) -> Vec<Binding> {
+    /// The bindings of conv2d_fast.comp: [`Io::bindings`], the weights
+    /// as quads `wq` (the weight tensor, or its uniform blocks), then the
+    /// input, residual and output again.
+    fn fast_bindings(&self, wq: Bound) -> Vec<(&'static str, Bound)> {
         let mut b = self.bindings.to_vec();
-        b.push((&self.weights.weight).into());
-        b.push(self.io.input.tensor.into());
-        b.push(self.io.residual_tensor().into());
-        b.push(self.io.output.tensor.into());
+        b.push(("Wq", wq));
+        b.push(("Xq", self.io.input.tensor.into()));
+        b.push(("ResQ", self.io.residual_tensor().into()));
+        b.push(("Yq", self.io.output.tensor.into()));
         b
     }
 }
@@ -1033,8 +1011,6 @@ struct FastPass<'r, 'a> {
     rec: &'r Recording<'a>,
     /// [`Recording::fast_spec`].
     spec: [(u32, SpecValue); 5],
-    /// [`Recording::fast_bindings`].
-    bindings: Vec<Binding>,
     /// Workgroups along x (FAST_PIXELS pixels each).
     gx: u32,
     push: ConvPush,
@@ -1064,17 +1040,11 @@ impl FastPass<'_, '_> {
     /// A fast part in one dispatch, the weights read from storage buffers.
     fn record_storage_weights(&mut self, g: &mut Graph, part: FastPart, nh: usize) -> Result<()> {
         let rec = self.rec;
-        let p = pipeline_in::<ConvPush>(
-            rec.ctx,
-            rec.mode,
-            fast_shader(nh, false),
-            &ACCESS_FAST,
-            &self.spec,
-        )?;
+        let p = pipeline_in::<ConvPush>(rec.ctx, rec.mode, fast_shader(nh, false), &self.spec)?;
         g.dispatch(
             &self.names.next_name(),
             &p,
-            &self.bindings,
+            &rec.fast_bindings((&rec.weights.weight).into()),
             &self.push,
             Dispatch::Fixed([self.gx, part.tiles as u32, rec.s.groups as u32]),
         )?;
@@ -1083,7 +1053,7 @@ impl FastPass<'_, '_> {
 
     /// Fast part `i` with uniform weights: per run of tiles, groups in chunks
     /// of UBO_GROUPS (unused descriptors of a last chunk repeat its first
-    /// block); binding 6 becomes the chunk's blocks.
+    /// block); binding `Wq` takes the chunk's blocks.
     fn record_uniform_weights(
         &mut self,
         g: &mut Graph,
@@ -1094,13 +1064,7 @@ impl FastPass<'_, '_> {
     ) -> Result<()> {
         let rec = self.rec;
         let s = rec.s;
-        let p = pipeline_in::<ConvPush>(
-            rec.ctx,
-            rec.mode,
-            fast_shader(nh, true),
-            &ACCESS_FAST,
-            &self.spec,
-        )?;
+        let p = pipeline_in::<ConvPush>(rec.ctx, rec.mode, fast_shader(nh, true), &self.spec)?;
         let buffer = blocks.tensor.buffer();
         let runs = blocks.runs.get(i).ok_or_else(|| Error::Graph {
             graph: "conv2d".into(),
@@ -1113,12 +1077,11 @@ impl FastPass<'_, '_> {
             for g0 in (0..s.groups).step_by(UBO_GROUPS) {
                 let chunk = UBO_GROUPS.min(s.groups - g0);
                 self.push.g0 = g0 as u32;
-                let mut b: Vec<Binding> = self.bindings[..6].to_vec();
-                b.extend((0..UBO_GROUPS).map(|j| {
+                let wq = (0..UBO_GROUPS).map(|j| {
                     let gi = g0 + if j < chunk { j } else { 0 };
                     Binding::range(buffer, r.base + gi as u64 * r.stride, r.bytes)
-                }));
-                b.extend_from_slice(&self.bindings[7..]);
+                });
+                let b = rec.fast_bindings(Bound::Each(wq.collect()));
                 g.dispatch(
                     &self.names.next_name(),
                     &p,
@@ -1166,7 +1129,7 @@ fn record_generic(
     mode: StorageMode,
     label: &str,
     s: &Conv2dShape,
-    bindings: &[Binding],
+    bindings: &Named<'_>,
     mut push: ConvPush,
     range: GenericRange,
     spec: [(u32, SpecValue); 2],
@@ -1185,7 +1148,7 @@ fn record_generic(
         });
     }
     push.cb = (WS_MAX / (taps * tc)).clamp(1, push.cin_g.max(1));
-    let p = pipeline_in::<ConvPush>(ctx, mode, &registry::CONV2D, &ACCESS, &spec)?;
+    let p = pipeline_in::<ConvPush>(ctx, mode, &registry::CONV2D, &spec)?;
     // Each invocation computes PIXELS_PER_INVOCATION pixels.
     let wg = u64::from(p.workgroup_size()[0]) * PIXELS_PER_INVOCATION;
     let gx = range.pixels.div_ceil(wg) as u32;

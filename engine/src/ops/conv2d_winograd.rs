@@ -53,7 +53,7 @@ use super::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Io, Padding, Prologue
 use super::registry::{self, OpShader};
 use super::{check_storage, pipeline};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, SpecValue, StorageMode, Tensor};
+use crate::vk::{Context, DType, Dispatch, Graph, SpecValue, StorageMode, Tensor};
 use std::sync::Arc;
 
 /// Push block of the Winograd kernels (shaders/wino.glsl).
@@ -160,16 +160,6 @@ impl WinoTile {
 /// alternating runs): F(6×6) at the fine level only 228–233 ms against
 /// 242–248 with F(4×4) everywhere; F(6×6) at the medium level too 234–239.
 const F6_RATIO: f64 = 0.87;
-
-const IN_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
-const OUT_ACCESS: [Access; 6] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-];
 
 /// Tolerance vs the direct CPU twin (`conv2d::reference`), relative to its
 /// RMS (the intermediates are f32, so FP16 is the direct kernel's bound).
@@ -692,16 +682,16 @@ impl WinogradConv {
         let shader = self
             .tile
             .pick(&registry::CONV_WINO_IN, &registry::CONV_WINO_IN6);
-        let pin = pipeline::<WinoPush>(ctx, shader, &IN_ACCESS, &self.spec())?;
+        let pin = pipeline::<WinoPush>(ctx, shader, &self.spec())?;
         let pro = prologue.map(|p| &p.affine).unwrap_or(input.tensor);
         g.dispatch(
             &format!("{label}.winograd_in"),
             &pin,
             &[
-                input.tensor.into(),
-                input.tensor.into(),
-                pro.into(),
-                (&band.v).into(),
+                ("X", input.tensor.into()),
+                ("Xq", input.tensor.into()),
+                ("Pro", pro.into()),
+                ("Vq", (&band.v).into()),
             ],
             &push,
             self.dispatch(band, s.cin, pin.workgroup_size()[0]),
@@ -769,21 +759,20 @@ impl WinogradConv {
         let shader = self
             .tile
             .pick(&registry::CONV_WINO_OUT, &registry::CONV_WINO_OUT6);
-        let pout = pipeline::<WinoPush>(ctx, shader, &OUT_ACCESS, &self.spec())?;
+        let pout = pipeline::<WinoPush>(ctx, shader, &self.spec())?;
         let bias = self.bias.as_ref().unwrap_or(&band.m);
         let res = residual.map(|r| r.tensor).unwrap_or(&band.m);
-        let bindings: [Binding; 6] = [
-            (&band.m).into(),
-            bias.into(),
-            res.into(),
-            res.into(),
-            output.tensor.into(),
-            output.tensor.into(),
-        ];
         g.dispatch(
             &format!("{label}.winograd_out"),
             &pout,
-            &bindings,
+            &[
+                ("Mq", (&band.m).into()),
+                ("Bias", bias.into()),
+                ("Res", res.into()),
+                ("ResQ", res.into()),
+                ("Y", output.tensor.into()),
+                ("Yq", output.tensor.into()),
+            ],
             &push,
             self.dispatch(band, s.cout, pout.workgroup_size()[0]),
         )?;

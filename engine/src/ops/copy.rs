@@ -2,7 +2,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Context, Dispatch, Graph, SpecValue, Tensor};
+use crate::vk::{Context, Dispatch, Graph, SpecValue, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -14,8 +14,6 @@ const _: () = assert!(std::mem::size_of::<CopyPush>() == 4);
 
 /// A copy is exact.
 pub const TOLERANCE: f64 = 0.0;
-
-const ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
 /// Copies `x` to `y`; both hold a multiple of 4 elements. `items` vectors per
 /// thread and loop trip (specialization constant 0).
@@ -36,18 +34,13 @@ pub fn record(
         ));
     }
     let items = items.max(1);
-    let p = pipeline::<CopyPush>(
-        ctx,
-        &registry::COPY_VEC4,
-        &ACCESS,
-        &[(0, SpecValue::U32(items))],
-    )?;
+    let p = pipeline::<CopyPush>(ctx, &registry::COPY_VEC4, &[(0, SpecValue::U32(items))])?;
     let n4 = (x.numel() / 4) as u64;
     let groups = n4.div_ceil(256 * u64::from(items)).min(4096);
     g.dispatch(
         label,
         &p,
-        &[x.into(), y.into()],
+        &[("X", x.into()), ("Y", y.into())],
         &CopyPush { n4: n4 as u32 },
         Dispatch::Fixed([groups.max(1) as u32, 1, 1]),
     )?;

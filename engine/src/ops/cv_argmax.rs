@@ -5,7 +5,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -18,8 +18,6 @@ pub struct ArgmaxPush {
     pub _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<ArgmaxPush>() == 16);
-
-const ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
 /// Records `out[y·w + x] = argmax_i cv[C − 1, i, y, x]`: `cv` a `[C, D, h, w]`
 /// storage-dtype tensor, `out` a U32 tensor of `h·w` elements.
@@ -58,12 +56,12 @@ pub fn record(
         base: u32::try_from((c - 1) * d * h * w).map_err(too_big)?,
         _pad: 0,
     };
-    let p = pipeline::<ArgmaxPush>(ctx, &registry::CV_ARGMAX, &ACCESS, &[])?;
+    let p = pipeline::<ArgmaxPush>(ctx, &registry::CV_ARGMAX, &[])?;
     let wg = p.workgroup_size()[0];
     g.dispatch(
         label,
         &p,
-        &[cv.into(), out.into()],
+        &[("V", cv.into()), ("A", out.into())],
         &push,
         Dispatch::cover((h * w) as u64, wg),
     )?;

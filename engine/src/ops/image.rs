@@ -4,7 +4,7 @@
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
 use crate::model::ModelConfig;
-use crate::vk::{Access, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -34,8 +34,6 @@ impl PixelNorm {
     }
 }
 
-const ACCESS: [Access; 2] = [Access::Read, Access::Write];
-
 /// Packs RGB8 bytes into one u32 per pixel for upload.
 pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
     rgb.chunks_exact(3)
@@ -62,7 +60,7 @@ pub fn record(
             format!("needs {} packed u32 pixels", h * w),
         ));
     }
-    let p = pipeline::<NormPush>(ctx, &registry::NORMALIZE_IMAGE, &ACCESS, &[])?;
+    let p = pipeline::<NormPush>(ctx, &registry::NORMALIZE_IMAGE, &[])?;
     let push = NormPush {
         hw: (h * w) as u32,
         mean: norm.mean,
@@ -72,7 +70,7 @@ pub fn record(
     g.dispatch(
         label,
         &p,
-        &[rgba.into(), y.into()],
+        &[("X", rgba.into()), ("Y", y.into())],
         &push,
         Dispatch::cover((h * w) as u64, p.workgroup_size()[0]),
     )?;

@@ -4,7 +4,7 @@
 
 use super::{pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Binding, Buffer, BufferUsage, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Buffer, BufferUsage, Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -14,8 +14,6 @@ pub struct IndirectPush {
     pub count_index: u32,
 }
 const _: () = assert!(std::mem::size_of::<IndirectPush>() == 8);
-
-const ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
 /// A buffer for one `VkDispatchIndirectCommand`.
 pub fn args_buffer(ctx: &Arc<Context>, name: &str) -> Result<Arc<Buffer>> {
@@ -38,11 +36,14 @@ pub fn record(
             format!("needs a u32 at index {count_index}"),
         ));
     }
-    let p = pipeline::<IndirectPush>(ctx, &registry::INDIRECT_ARGS, &ACCESS, &[])?;
+    let p = pipeline::<IndirectPush>(ctx, &registry::INDIRECT_ARGS, &[])?;
     g.dispatch(
         label,
         &p,
-        &[count.into(), Binding::range(args, 0, 12)],
+        &[
+            ("C", count.into()),
+            ("A", Binding::range(args, 0, 12).into()),
+        ],
         &IndirectPush {
             per_group: per_group.max(1),
             count_index,

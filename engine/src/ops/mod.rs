@@ -25,19 +25,18 @@ pub mod view_encoding;
 pub mod view_store;
 
 use crate::error::Result;
-use crate::vk::{Access, Binding, Context, Pipeline, PipelineDesc, SpecValue, StorageMode, Tensor};
+use crate::vk::{Binding, Bound, Context, Pipeline, PipelineDesc, SpecValue, StorageMode, Tensor};
 use registry::OpShader;
 use std::sync::Arc;
 
-/// The pipeline of `shader` for the context's storage mode, with host-side
-/// declarations checked against the shader's reflection.
+/// The pipeline of `shader` for the context's storage mode, with the push
+/// block `P` and `spec` checked against the shader's reflection.
 pub(crate) fn pipeline<P>(
     ctx: &Arc<Context>,
     shader: &OpShader,
-    bindings: &[Access],
     spec: &[(u32, SpecValue)],
 ) -> Result<Arc<Pipeline>> {
-    pipeline_in::<P>(ctx, ctx.storage(), shader, bindings, spec)
+    pipeline_in::<P>(ctx, ctx.storage(), shader, spec)
 }
 
 /// [`pipeline`] for the build of a given storage mode (f32 intermediates
@@ -46,59 +45,46 @@ pub(crate) fn pipeline_in<P>(
     ctx: &Arc<Context>,
     mode: StorageMode,
     shader: &OpShader,
-    bindings: &[Access],
     spec: &[(u32, SpecValue)],
 ) -> Result<Arc<Pipeline>> {
     ctx.pipeline(&PipelineDesc {
         shader: shader.source(mode),
         spec,
         push_bytes: std::mem::size_of::<P>(),
-        bindings,
     })
 }
 
-/// One shader binding of a kernel with a `SEGMENTED` build
-/// (shaders/seg.glsl): `Blocks` tensors take [`crate::vk::MAX_BLOCKS`]
-/// bindings there and one in the plain build.
+/// What a kernel with a `SEGMENTED` build (shaders/seg.glsl) binds to one
+/// named binding: `Blocks` tensors take their [`crate::vk::MAX_BLOCKS`]
+/// column blocks there and one range in the plain build.
 pub(crate) enum Bind<'a> {
-    One(&'a Tensor, Access),
-    Blocks(&'a Tensor, Access),
-    Raw(Binding, Access),
+    One(&'a Tensor),
+    Blocks(&'a Tensor),
+    Raw(Binding),
 }
 
 /// The build of a kernel to run (`[plain, segmented]`: the `SEGMENTED` one
-/// when any `Blocks` binding holds a column-blocked tensor), and the
-/// bindings and accesses for that build.
-pub(crate) fn expand_bindings(
+/// when any `Blocks` binding holds a column-blocked tensor), and the named
+/// bindings for that build.
+pub(crate) fn expand_bindings<'n>(
     builds: [&'static OpShader; 2],
-    binds: &[Bind<'_>],
-) -> (&'static OpShader, Vec<Binding>, Vec<Access>) {
+    binds: &[(&'n str, Bind<'_>)],
+) -> (&'static OpShader, Vec<(&'n str, Bound)>) {
     let segmented = binds
         .iter()
-        .any(|b| matches!(b, Bind::Blocks(t, _) if t.blocks().is_some()));
-    let mut bindings = Vec::new();
-    let mut access = Vec::new();
-    for b in binds {
-        match b {
-            Bind::Raw(b, a) => {
-                bindings.push(b.clone());
-                access.push(*a);
-            }
-            Bind::One(t, a) => {
-                bindings.push((*t).into());
-                access.push(*a);
-            }
-            Bind::Blocks(t, a) if segmented => {
-                bindings.extend(t.block_bindings());
-                access.extend([*a; crate::vk::MAX_BLOCKS]);
-            }
-            Bind::Blocks(t, a) => {
-                bindings.push((*t).into());
-                access.push(*a);
-            }
-        }
-    }
-    (builds[usize::from(segmented)], bindings, access)
+        .any(|(_, b)| matches!(b, Bind::Blocks(t) if t.blocks().is_some()));
+    let bindings = binds
+        .iter()
+        .map(|(name, b)| {
+            let bound: Bound = match b {
+                Bind::Raw(b) => b.clone().into(),
+                Bind::Blocks(t) if segmented => Bound::Each(t.block_bindings().to_vec()),
+                Bind::One(t) | Bind::Blocks(t) => (*t).into(),
+            };
+            (*name, bound)
+        })
+        .collect();
+    (builds[usize::from(segmented)], bindings)
 }
 
 /// Relative error summary of `got` against `want`: (max |d|, mean |d|) / RMS(want).
@@ -206,7 +192,7 @@ pub(crate) fn record_chw_map(
             format!("expected {want:?}, got {:?}", y.shape()),
         ));
     }
-    let p = pipeline::<ChwPush>(ctx, shader, &[Access::Read, Access::Write], &[])?;
+    let p = pipeline::<ChwPush>(ctx, shader, &[])?;
     let push = ChwPush {
         c: c as u32,
         h: h as u32,
@@ -217,7 +203,7 @@ pub(crate) fn record_chw_map(
     g.dispatch(
         label,
         &p,
-        &[x.into(), y.into()],
+        &[("X", x.into()), ("Y", y.into())],
         &push,
         crate::vk::Dispatch::cover(y.numel() as u64, wg),
     )?;

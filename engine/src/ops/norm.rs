@@ -7,7 +7,7 @@
 use super::conv2d::Act;
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Binding, Buffer, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Buffer, Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -40,9 +40,6 @@ pub const TOLERANCE_F16: (f64, f64) = (4e-3, 1e-3);
 /// InstanceNorm eps (docs/design.md §1).
 pub const EPS: f32 = 1e-5;
 
-const STATS_ACCESS: [Access; 2] = [Access::Read, Access::Write];
-const AFFINE_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
-
 /// Records `affine = [1/σ | −μ/σ]` per channel of `x` `[C, H, W]` (f32 `[2C]`).
 pub fn record_stats(
     g: &mut Graph,
@@ -59,7 +56,7 @@ pub fn record_stats(
             format!("needs 2×{c} f32 values"),
         ));
     }
-    let p = pipeline::<StatsPush>(ctx, &registry::CHANNEL_STATS, &STATS_ACCESS, &[])?;
+    let p = pipeline::<StatsPush>(ctx, &registry::CHANNEL_STATS, &[])?;
     let push = StatsPush {
         c: c as u32,
         hw: (h * w) as u32,
@@ -69,7 +66,7 @@ pub fn record_stats(
     g.dispatch(
         label,
         &p,
-        &[x.into(), affine.into()],
+        &[("X", x.into()), ("O", affine.into())],
         &push,
         Dispatch::Fixed([c as u32, 1, 1]),
     )?;
@@ -104,7 +101,7 @@ pub fn record_affine(
         Act::Relu => (1, 0.0),
         Act::Leaky(s) => (2, s),
     };
-    let p = pipeline::<AffinePush>(ctx, &registry::CHANNEL_AFFINE, &AFFINE_ACCESS, &[])?;
+    let p = pipeline::<AffinePush>(ctx, &registry::CHANNEL_AFFINE, &[])?;
     let push = AffinePush {
         c: c as u32,
         hw: (h * w) as u32,
@@ -118,7 +115,12 @@ pub fn record_affine(
     g.dispatch(
         label,
         &p,
-        &[x.into(), affine.into(), slot_binding, y.into()],
+        &[
+            ("X", x.into()),
+            ("A", affine.into()),
+            ("S", slot_binding.into()),
+            ("Y", y.into()),
+        ],
         &push,
         Dispatch::cover(x.numel() as u64, p.workgroup_size()[0]),
     )?;

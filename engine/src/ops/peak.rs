@@ -3,7 +3,7 @@
 
 use super::{pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Binding, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -28,7 +28,7 @@ pub fn record(
     groups: u32,
     iters: u32,
 ) -> Result<()> {
-    let p = pipeline::<PeakPush>(ctx, &registry::FMA_PEAK, &[Access::Write], &[])?;
+    let p = pipeline::<PeakPush>(ctx, &registry::FMA_PEAK, &[])?;
     let need = u64::from(groups) * u64::from(p.workgroup_size()[0]) * 4;
     let have = out
         .size
@@ -48,14 +48,19 @@ pub fn record(
         b: 0.001,
         _pad: 0,
     };
-    g.dispatch(label, &p, &[out], &push, Dispatch::Fixed([groups, 1, 1]))?;
+    g.dispatch(
+        label,
+        &p,
+        &[("O", out.into())],
+        &push,
+        Dispatch::Fixed([groups, 1, 1]),
+    )?;
     Ok(())
 }
 
 /// Measures sustained f32 FMA throughput in GFLOP/s (2 FLOP per FMA).
 pub fn measure(ctx: &Arc<Context>, groups: u32, iters: u32) -> Result<Option<f64>> {
-    let wg =
-        pipeline::<PeakPush>(ctx, &registry::FMA_PEAK, &[Access::Write], &[])?.workgroup_size()[0];
+    let wg = pipeline::<PeakPush>(ctx, &registry::FMA_PEAK, &[])?.workgroup_size()[0];
     let out = Tensor::new(ctx, "peak.out", &[(groups * wg) as usize], DType::F32)?;
     let mut g = Graph::new("fma_peak");
     record(&mut g, ctx, "fma_peak", (&out).into(), groups, iters)?;

@@ -2,7 +2,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -18,8 +18,6 @@ pub const TOLERANCE: f64 = 1e-4;
 
 /// Partial-sum workgroups used by the first pass (the size of `partials`).
 pub const MAX_PARTIALS: usize = 256;
-
-const ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
 /// Number of first-pass workgroups for `n` elements.
 pub fn partials_for(n: usize) -> usize {
@@ -48,19 +46,19 @@ pub fn record(
     if total.dtype() != DType::F32 || total.numel() < 1 {
         return Err(Error::tensor(total.name(), "needs 1 f32 element"));
     }
-    let p1 = pipeline::<ReducePush>(ctx, &registry::REDUCE_SUM, &ACCESS, &[])?;
-    let p2 = pipeline::<ReducePush>(ctx, &registry::REDUCE_SUM_F32, &ACCESS, &[])?;
+    let p1 = pipeline::<ReducePush>(ctx, &registry::REDUCE_SUM, &[])?;
+    let p2 = pipeline::<ReducePush>(ctx, &registry::REDUCE_SUM_F32, &[])?;
     g.dispatch(
         &format!("{label}.partial"),
         &p1,
-        &[x.into(), partials.into()],
+        &[("X", x.into()), ("O", partials.into())],
         &ReducePush { n: n as u32 },
         Dispatch::Fixed([groups as u32, 1, 1]),
     )?;
     g.dispatch(
         &format!("{label}.final"),
         &p2,
-        &[partials.into(), total.into()],
+        &[("X", partials.into()), ("O", total.into())],
         &ReducePush { n: groups as u32 },
         Dispatch::Fixed([1, 1, 1]),
     )?;

@@ -1,8 +1,9 @@
 //! The one place that registers shaders. Every shader is compiled at build
 //! time (vk-shader-macros, shaderc built from source; SPIR-V 1.3 for Vulkan
 //! 1.1 devices) twice: FP16 storage and
-//! FP32 storage (`-DSTORAGE_F32`). Debug info is stripped: naga's SPIR-V
-//! front end (used for reflection) rejects `OpLine` between type declarations.
+//! FP32 storage (`-DSTORAGE_F32`). With debug info: the block names
+//! (`OpName`) name the bindings ([`crate::vk::ShaderSource::code`] drops the
+//! rest of it).
 //!
 //! The 1-D kernels that include `shaders/wg.glsl` take their workgroup size
 //! from the device ([`crate::vk::KernelPolicy::workgroup`]): the pipeline
@@ -35,8 +36,8 @@ macro_rules! register {
         $(
             pub const $id: OpShader = OpShader {
                 name: stringify!($id),
-                f16: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_1 $(, define: $def "1")*),
-                f32: vk_shader_macros::include_glsl!($path, strip, target: vulkan1_1, define: STORAGE_F32 "1" $(, define: $def "1")*),
+                f16: vk_shader_macros::include_glsl!($path, debug, target: vulkan1_1 $(, define: $def "1")*),
+                f32: vk_shader_macros::include_glsl!($path, debug, target: vulkan1_1, define: STORAGE_F32 "1" $(, define: $def "1")*),
             };
         )*
         /// Every registered shader (used by tests that reflect them all).

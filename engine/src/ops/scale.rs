@@ -2,7 +2,7 @@
 
 use super::{check_numel, check_storage, pipeline, registry};
 use crate::error::Result;
-use crate::vk::{Access, Context, Dispatch, Graph, Tensor};
+use crate::vk::{Context, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -15,8 +15,6 @@ const _: () = assert!(std::mem::size_of::<ScalePush>() == 8);
 
 /// One FP16 rounding of the output (see axpy).
 pub const TOLERANCE: f64 = 4e-3;
-
-const ACCESS: [Access; 3] = [Access::Read, Access::Read, Access::Write];
 
 pub fn record(
     g: &mut Graph,
@@ -31,12 +29,12 @@ pub fn record(
     check_storage(ctx, x)?;
     check_storage(ctx, y)?;
     check_numel(y, n)?;
-    let p = pipeline::<ScalePush>(ctx, &registry::SCALE_BY_SUM, &ACCESS, &[])?;
+    let p = pipeline::<ScalePush>(ctx, &registry::SCALE_BY_SUM, &[])?;
     let wg = p.workgroup_size()[0];
     g.dispatch(
         label,
         &p,
-        &[x.into(), total.into(), y.into()],
+        &[("X", x.into()), ("T", total.into()), ("Y", y.into())],
         &ScalePush { n: n as u32, s },
         Dispatch::cover(n as u64, wg),
     )?;

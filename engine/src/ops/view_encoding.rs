@@ -3,7 +3,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Binding, Buffer, Context, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Buffer, Context, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 /// Channels of the encoding.
@@ -21,8 +21,6 @@ const _: () = assert!(std::mem::size_of::<ViewPush>() == 16);
 
 /// sin/cos of arguments up to 8π in f32 plus one FP16 rounding.
 pub const TOLERANCE_F16: (f64, f64) = (4e-3, 1e-3);
-
-const ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
 /// `M = R_c2w · K_s⁻¹` as three `[f32; 4]` rows (what the shader reads).
 pub fn ray_matrix(pose_c2w: &[[f64; 4]; 4], k: &[[f64; 3]; 3], scale: f64) -> [[f32; 4]; 3] {
@@ -66,7 +64,7 @@ pub fn record(
             format!("no room for 27 channels at {coff}"),
         ));
     }
-    let p = pipeline::<ViewPush>(ctx, &registry::VIEW_ENCODING, &ACCESS, &[])?;
+    let p = pipeline::<ViewPush>(ctx, &registry::VIEW_ENCODING, &[])?;
     let push = ViewPush {
         h: h as u32,
         w: w as u32,
@@ -89,7 +87,10 @@ pub fn record(
     g.dispatch(
         label,
         &p,
-        &[Binding::range(matrices, 0, bytes), out],
+        &[
+            ("M", Binding::range(matrices, 0, bytes).into()),
+            ("Y", out.into()),
+        ],
         &push,
         Dispatch::cover((h * w) as u64, p.workgroup_size()[0]),
     )?;

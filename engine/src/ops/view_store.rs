@@ -5,7 +5,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Access, Binding, Context, Dispatch, Graph, Tensor, MAX_BLOCKS};
+use crate::vk::{Binding, Bound, Context, Dispatch, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -57,11 +57,12 @@ pub fn record(
     }
     // Built SEGMENTED only: an ordinary store is bound at every block
     // binding (views_per_block = V keeps block 0).
-    let mut bindings = vec![slot, src.into()];
-    bindings.extend(store.block_bindings());
-    let mut access = vec![Access::Read, Access::Read];
-    access.extend([Access::Write; MAX_BLOCKS]);
-    let p = pipeline::<ViewStorePush>(ctx, &registry::VIEW_STORE, &access, &[])?;
+    let bindings = [
+        ("Slot", slot.into()),
+        ("Src", src.into()),
+        ("dst", Bound::Each(store.block_bindings().to_vec())),
+    ];
+    let p = pipeline::<ViewStorePush>(ctx, &registry::VIEW_STORE, &[])?;
     let n4 = (src.numel() / 4) as u64;
     g.dispatch(
         label,

@@ -33,7 +33,7 @@ use super::{Recorder, NONE};
 use crate::error::{Error, Result};
 use crate::model::HostModel;
 use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
-use crate::vk::{Access, Context, DType, SpecValue, Tensor};
+use crate::vk::{Context, DType, SpecValue, Tensor};
 use std::sync::Arc;
 
 /// Output rows per invocation (the `TM` specialization constant; see the module docs).
@@ -391,16 +391,16 @@ pub fn record(
     } else {
         [&registry::SPARSE_CONV_XS, &registry::SPARSE_CONV_XS_SEG]
     };
-    let (shader, bindings, access) = expand_bindings(
+    let (shader, bindings) = expand_bindings(
         builds,
         &[
-            Bind::One(count, Access::Read),
-            Bind::Blocks(m.t, Access::Read),
-            Bind::Blocks(x.t, Access::Read),
-            Bind::One(&w.w, Access::Read),
-            Bind::One(bias, Access::Read),
-            Bind::Blocks(res_t, Access::Read),
-            Bind::Blocks(out.t, Access::Write),
+            ("C", Bind::One(count)),
+            ("map", Bind::Blocks(m.t)),
+            ("x", Bind::Blocks(x.t)),
+            ("W", Bind::One(&w.w)),
+            ("B", Bind::One(bias)),
+            ("res", Bind::Blocks(res_t)),
+            ("outv", Bind::Blocks(out.t)),
         ],
     );
     // The map mode and the epilogue flags are specialised too: llvmpipe pays
@@ -413,7 +413,7 @@ pub fn record(
         (1, SpecValue::U32(tn4)),
         (2, SpecValue::U32(flags)),
     ];
-    let p = pipeline::<ConvPush>(&ctx, shader, &access, &spec)?;
+    let p = pipeline::<ConvPush>(&ctx, shader, &spec)?;
     let lanes = p.workgroup_size()[0];
     let z = w.cout as u32 / (4 * tn4);
     // Row chunks bound each dispatch's work (the policy's dispatch budget,
@@ -480,13 +480,13 @@ pub fn record_logit(
     if w.numel() < channels {
         return Err(Error::tensor(w.name(), format!("needs {channels} weights")));
     }
-    let (shader, bindings, access) = expand_bindings(
+    let (shader, bindings) = expand_bindings(
         [&registry::SPARSE_LOGIT, &registry::SPARSE_LOGIT_SEG],
         &[
-            Bind::One(count, Access::Read),
-            Bind::Blocks(f.t, Access::Read),
-            Bind::One(w, Access::Read),
-            Bind::One(out.t, Access::Write),
+            ("C", Bind::One(count)),
+            ("f", Bind::Blocks(f.t)),
+            ("W", Bind::One(w)),
+            ("O", Bind::One(out.t)),
         ],
     );
     if out.t.blocks().is_some() {
@@ -495,7 +495,7 @@ pub fn record_logit(
             "logits cannot be column-blocked",
         ));
     }
-    let p = pipeline::<LogitPush>(&ctx, shader, &access, &[])?;
+    let p = pipeline::<LogitPush>(&ctx, shader, &[])?;
     let d = r.indirect(count, count_index, cap, 1, 1, p.workgroup_size()[0])?;
     let label = r.label(name);
     r.g.dispatch(

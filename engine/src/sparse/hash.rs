@@ -12,7 +12,7 @@
 use super::{check_coords, Coord, Recorder, NONE};
 use crate::error::{Error, Result};
 use crate::ops::{pipeline, registry};
-use crate::vk::{Access, Context, DType, Tensor};
+use crate::vk::{Context, DType, Tensor};
 use std::sync::Arc;
 
 /// Longest probe sequence (mirrors `SP_MAX_PROBES`).
@@ -35,13 +35,6 @@ const _: () = assert!(std::mem::size_of::<InsertPush>() == 32);
 
 /// Integer op: exact.
 pub const TOLERANCE: f64 = 0.0;
-
-const INSERT_ACCESS: [Access; 4] = [
-    Access::Read,
-    Access::Read,
-    Access::ReadWrite,
-    Access::ReadWrite,
-];
 
 /// Where an insert reports its problems (indices into a u32 status tensor).
 #[derive(Clone, Copy, Debug)]
@@ -94,17 +87,17 @@ impl HashTable {
         st: InsertStatus,
     ) -> Result<()> {
         check_coords(coords, cap as usize)?;
-        let p = pipeline::<InsertPush>(&r.ctx, &registry::SPARSE_HASH_INSERT, &INSERT_ACCESS, &[])?;
+        let p = pipeline::<InsertPush>(&r.ctx, &registry::SPARSE_HASH_INSERT, &[])?;
         let d = r.indirect(count, count_index, cap, 1, 1, p.workgroup_size()[0])?;
         let label = r.label(name);
         r.g.dispatch(
             &label,
             &p,
             &[
-                count.into(),
-                coords.into(),
-                (&self.table).into(),
-                status.into(),
+                ("C", count.into()),
+                ("P", coords.into()),
+                ("T", (&self.table).into()),
+                ("S", status.into()),
             ],
             &InsertPush {
                 dims: self.dims,

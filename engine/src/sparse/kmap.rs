@@ -21,7 +21,7 @@ use super::scan::{self, ScanLen};
 use super::{check_coords, fixed_groups, Coord, Recorder, NONE};
 use crate::error::{Error, Result};
 use crate::ops::{expand_bindings, pipeline, registry, Bind};
-use crate::vk::{Access, Context, DType, Tensor};
+use crate::vk::{Context, DType, Tensor};
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -48,7 +48,6 @@ pub struct MarkPush {
     pub cdims: [u32; 3],
 }
 const _: () = assert!(std::mem::size_of::<MarkPush>() == 20);
-const MARK_ACCESS: [Access; 3] = [Access::Read, Access::Read, Access::ReadWrite];
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -62,13 +61,6 @@ pub struct CoordsPush {
     pub st_overflow: u32,
 }
 const _: () = assert!(std::mem::size_of::<CoordsPush>() == 44);
-const COORDS_ACCESS: [Access; 5] = [
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::ReadWrite,
-    Access::ReadWrite,
-];
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -79,14 +71,6 @@ pub struct DownMapPush {
     pub cap2: u32,
 }
 const _: () = assert!(std::mem::size_of::<DownMapPush>() == 24);
-const DOWN_MAP_ACCESS: [Access; 6] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-];
 
 /// Records the k3 map of rows `j < min(count[count_index], cap)` of
 /// `coords` at tensor stride `ts` into `nbr` (`[≥ cap·27]` u32).
@@ -119,16 +103,16 @@ pub fn record_kmap3(
         }
         None => 27,
     };
-    let (shader, bindings, access) = expand_bindings(
+    let (shader, bindings) = expand_bindings(
         [&registry::SPARSE_KMAP3, &registry::SPARSE_KMAP3_SEG],
         &[
-            Bind::One(count, Access::Read),
-            Bind::One(coords, Access::Read),
-            Bind::One(&table.table, Access::Read),
-            Bind::Blocks(nbr, Access::Write),
+            ("C", Bind::One(count)),
+            ("P", Bind::One(coords)),
+            ("T", Bind::One(&table.table)),
+            ("nbr", Bind::Blocks(nbr)),
         ],
     );
-    let p = pipeline::<Kmap3Push>(&r.ctx, shader, &access, &[])?;
+    let p = pipeline::<Kmap3Push>(&r.ctx, shader, &[])?;
     let d = r.indirect(count, count_index, cap, 1, 27, p.workgroup_size()[0])?;
     let label = r.label(name);
     r.g.dispatch(
@@ -237,13 +221,17 @@ impl Downsample {
         }
         let ctx = r.ctx.clone();
         r.fill(&format!("{name}.clear"), &self.bitmap, 0)?;
-        let mark = pipeline::<MarkPush>(&ctx, &registry::SPARSE_DOWN_MARK, &MARK_ACCESS, &[])?;
+        let mark = pipeline::<MarkPush>(&ctx, &registry::SPARSE_DOWN_MARK, &[])?;
         let d = r.indirect(count, count_index, cap_in, 1, 1, mark.workgroup_size()[0])?;
         let label = r.label(&format!("{name}.mark"));
         r.g.dispatch(
             &label,
             &mark,
-            &[count.into(), coords.into(), (&self.bitmap).into()],
+            &[
+                ("C", count.into()),
+                ("P", coords.into()),
+                ("B", (&self.bitmap).into()),
+            ],
             &MarkPush {
                 count_index,
                 ts: self.ts,
@@ -274,19 +262,18 @@ impl Downsample {
             out.st_count,
         )?;
         out.table.record_clear(r, &format!("{name}.table.clear"))?;
-        let emit =
-            pipeline::<CoordsPush>(&ctx, &registry::SPARSE_DOWN_COORDS, &COORDS_ACCESS, &[])?;
+        let emit = pipeline::<CoordsPush>(&ctx, &registry::SPARSE_DOWN_COORDS, &[])?;
         let groups = u64::from(self.words).div_ceil(u64::from(emit.workgroup_size()[0]));
         let label = r.label(&format!("{name}.coords"));
         r.g.dispatch(
             &label,
             &emit,
             &[
-                (&self.bitmap).into(),
-                (&self.prefix).into(),
-                out.coords.into(),
-                (&out.table.table).into(),
-                out.status.into(),
+                ("B", (&self.bitmap).into()),
+                ("X", (&self.prefix).into()),
+                ("P", out.coords.into()),
+                ("T", (&out.table.table).into()),
+                ("S", out.status.into()),
             ],
             &CoordsPush {
                 n_words: self.words,
@@ -300,19 +287,19 @@ impl Downsample {
             fixed_groups(groups)?,
         )?;
         r.fill(&format!("{name}.dmap.clear"), out.dmap, NONE)?;
-        let map = pipeline::<DownMapPush>(&ctx, &registry::SPARSE_DOWN_MAP, &DOWN_MAP_ACCESS, &[])?;
+        let map = pipeline::<DownMapPush>(&ctx, &registry::SPARSE_DOWN_MAP, &[])?;
         let d = r.indirect(count, count_index, cap_in, 1, 1, map.workgroup_size()[0])?;
         let label = r.label(&format!("{name}.dmap"));
         r.g.dispatch(
             &label,
             &map,
             &[
-                count.into(),
-                coords.into(),
-                (&self.bitmap).into(),
-                (&self.prefix).into(),
-                out.dmap.into(),
-                out.parent.into(),
+                ("C", count.into()),
+                ("P", coords.into()),
+                ("B", (&self.bitmap).into()),
+                ("X", (&self.prefix).into()),
+                ("D", out.dmap.into()),
+                ("U", out.parent.into()),
             ],
             &DownMapPush {
                 count_index,

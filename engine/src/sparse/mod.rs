@@ -84,7 +84,7 @@ pub use unet::SparseUnet;
 use crate::error::{Error, Result};
 use crate::ops::{pipeline, registry};
 use crate::vk::{
-    Access, Binding, Buffer, BufferUsage, Context, DType, Dispatch, Graph, NodeTiming, Tensor,
+    Binding, Buffer, BufferUsage, Context, DType, Dispatch, Graph, NodeTiming, Tensor,
 };
 use std::sync::Arc;
 
@@ -216,7 +216,6 @@ pub struct ArgsPush {
     pub slot_words: u32,
 }
 const _: () = assert!(std::mem::size_of::<ArgsPush>() == 36);
-const ARGS_ACCESS: [Access; 2] = [Access::Read, Access::Write];
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -228,7 +227,6 @@ pub struct ClampPush {
     pub status_index: u32,
 }
 const _: () = assert!(std::mem::size_of::<ClampPush>() == 20);
-const CLAMP_ACCESS: [Access; 3] = [Access::Read, Access::Write, Access::Write];
 
 #[derive(Clone, Copy, PartialEq, Eq)]
 struct ArgsKey {
@@ -343,7 +341,7 @@ impl<'g> Recorder<'g> {
                 reason: format!("more than {} indirect argument slots", self.pool.slots),
             });
         }
-        let p = pipeline::<ArgsPush>(&self.ctx, &registry::SPARSE_ARGS, &ARGS_ACCESS, &[])?;
+        let p = pipeline::<ArgsPush>(&self.ctx, &registry::SPARSE_ARGS, &[])?;
         let label = self.label(&format!(
             "args.{}[{index}]/{}x{}/{}x{}",
             count.name(),
@@ -356,8 +354,11 @@ impl<'g> Recorder<'g> {
             &label,
             &p,
             &[
-                count.into(),
-                Binding::range(&self.pool.buf, u64::from(slot) * self.pool.stride, 12),
+                ("C", count.into()),
+                (
+                    "A",
+                    Binding::range(&self.pool.buf, u64::from(slot) * self.pool.stride, 12).into(),
+                ),
             ],
             &ArgsPush {
                 count_index: index,
@@ -438,11 +439,11 @@ impl<'g> Recorder<'g> {
             stride * u64::from(chunks),
             BufferUsage::INDIRECT,
         )?);
-        let p = pipeline::<ArgsPush>(&self.ctx, &registry::SPARSE_ARGS, &ARGS_ACCESS, &[])?;
+        let p = pipeline::<ArgsPush>(&self.ctx, &registry::SPARSE_ARGS, &[])?;
         self.g.dispatch(
             &name,
             &p,
-            &[count.into(), Binding::whole(&buf)],
+            &[("C", count.into()), ("A", Binding::whole(&buf).into())],
             &ArgsPush {
                 count_index: index,
                 cap,
@@ -497,12 +498,16 @@ impl<'g> Recorder<'g> {
                 return Err(Error::tensor(t.name(), format!("needs a u32 at index {i}")));
             }
         }
-        let p = pipeline::<ClampPush>(&self.ctx, &registry::SPARSE_CLAMP, &CLAMP_ACCESS, &[])?;
+        let p = pipeline::<ClampPush>(&self.ctx, &registry::SPARSE_CLAMP, &[])?;
         let label = self.label(name);
         self.g.dispatch(
             &label,
             &p,
-            &[src.into(), dst.into(), status.into()],
+            &[
+                ("Src", src.into()),
+                ("Dst", dst.into()),
+                ("Status", status.into()),
+            ],
             &ClampPush {
                 src_index,
                 dst_index,

@@ -15,7 +15,7 @@ use super::scan::{self, ScanLen};
 use super::{check_coords, check_count, Coord, IndirectPool, Recorder};
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
-use crate::vk::{Access, Context, DType, Graph, Tensor};
+use crate::vk::{Context, DType, Graph, Tensor};
 use std::sync::Arc;
 
 /// Children of a voxel, in the upsampler's order (the model's derived
@@ -34,7 +34,6 @@ pub struct FlagsPush {
     pub use_mask: u32,
 }
 const _: () = assert!(std::mem::size_of::<FlagsPush>() == 16);
-const FLAGS_ACCESS: [Access; 4] = [Access::Read, Access::Read, Access::Read, Access::Write];
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -243,18 +242,17 @@ impl Pruner {
         use_mask: u32,
     ) -> Result<()> {
         let ci = self.cap_in as u32;
-        let fp =
-            pipeline::<FlagsPush>(&self.ctx, &registry::SPARSE_PRUNE_FLAGS, &FLAGS_ACCESS, &[])?;
+        let fp = pipeline::<FlagsPush>(&self.ctx, &registry::SPARSE_PRUNE_FLAGS, &[])?;
         let d = r.indirect(&self.counts, 0, ci, 1, 1, fp.workgroup_size()[0])?;
         let l = r.label("flags");
         r.g.dispatch(
             &l,
             &fp,
             &[
-                (&self.counts).into(),
-                logits.into(),
-                mask.into(),
-                (&self.flags).into(),
+                ("C", (&self.counts).into()),
+                ("L", logits.into()),
+                ("M", mask.into()),
+                ("F", (&self.flags).into()),
             ],
             &FlagsPush {
                 count_index: 0,
@@ -318,21 +316,21 @@ impl Pruner {
         dst: &UpsampleDest<'_>,
         widths: &RowWidths,
     ) -> Result<()> {
-        let (shader, bindings, access) = expand_bindings(
+        let (shader, bindings) = expand_bindings(
             [&registry::SPARSE_UPSAMPLE, &registry::SPARSE_UPSAMPLE_SEG],
             &[
-                Bind::One(&self.counts, Access::Read),
-                Bind::One(&self.flags, Access::Read),
-                Bind::One(&self.rank, Access::Read),
-                Bind::One(src.coords, Access::Read),
-                Bind::Blocks(src.features, Access::Read),
-                Bind::One(src.logits, Access::Read),
-                Bind::One(dst.coords, Access::Write),
-                Bind::Blocks(dst.features, Access::Write),
+                ("C", Bind::One(&self.counts)),
+                ("F", Bind::One(&self.flags)),
+                ("K", Bind::One(&self.rank)),
+                ("P", Bind::One(src.coords)),
+                ("f_in", Bind::Blocks(src.features)),
+                ("LI", Bind::One(src.logits)),
+                ("PO", Bind::One(dst.coords)),
+                ("f_out", Bind::Blocks(dst.features)),
             ],
         );
         let phys = |t: &Tensor, logical: usize| t.blocks().map_or(logical, |b| b.width) as u32;
-        let up = pipeline::<UpsamplePush>(&self.ctx, shader, &access, &[])?;
+        let up = pipeline::<UpsamplePush>(&self.ctx, shader, &[])?;
         let d = r.indirect(
             &self.counts,
             0,

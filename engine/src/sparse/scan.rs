@@ -10,7 +10,7 @@
 use super::{fixed_groups, Recorder, NONE};
 use crate::error::{Error, Result};
 use crate::ops::{pipeline, registry};
-use crate::vk::{Access, DType, SpecValue, Tensor};
+use crate::vk::{DType, SpecValue, Tensor};
 
 /// Items per workgroup (256 threads × 4).
 pub const BLOCK: usize = 1024;
@@ -36,15 +36,6 @@ const _: () = assert!(std::mem::size_of::<ApplyPush>() == 16);
 
 /// Integer scan: exact.
 pub const TOLERANCE: f64 = 0.0;
-
-const REDUCE_ACCESS: [Access; 3] = [Access::Read, Access::Read, Access::Write];
-const APPLY_ACCESS: [Access; 5] = [
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Write,
-    Access::Write,
-];
 
 /// How many items a scan covers.
 #[derive(Clone, Copy)]
@@ -100,9 +91,8 @@ pub fn record(
         }
     }
     let spec = [(0, SpecValue::Bool(popcount))];
-    let reduce =
-        pipeline::<ReducePush>(&r.ctx, &registry::SPARSE_SCAN_REDUCE, &REDUCE_ACCESS, &spec)?;
-    let apply = pipeline::<ApplyPush>(&r.ctx, &registry::SPARSE_SCAN_APPLY, &APPLY_ACCESS, &spec)?;
+    let reduce = pipeline::<ReducePush>(&r.ctx, &registry::SPARSE_SCAN_REDUCE, &spec)?;
+    let apply = pipeline::<ApplyPush>(&r.ctx, &registry::SPARSE_SCAN_APPLY, &spec)?;
     let dispatch = match len {
         ScanLen::Fixed(n) => fixed_groups(sums_len(n as usize) as u64)?,
         ScanLen::Gpu { count, index, cap } => r.indirect(count, index, cap, BLOCK as u32, 1, 1)?,
@@ -111,7 +101,7 @@ pub fn record(
     r.g.dispatch(
         &label,
         &reduce,
-        &[count.into(), data.into(), sums.into()],
+        &[("C", count.into()), ("D", data.into()), ("S", sums.into())],
         &ReducePush {
             n_fixed,
             count_index,
@@ -124,11 +114,11 @@ pub fn record(
         &label,
         &apply,
         &[
-            count.into(),
-            data.into(),
-            sums.into(),
-            out.into(),
-            totals.into(),
+            ("C", count.into()),
+            ("D", data.into()),
+            ("S", sums.into()),
+            ("O", out.into()),
+            ("T", totals.into()),
         ],
         &ApplyPush {
             n_fixed,

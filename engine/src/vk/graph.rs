@@ -1,10 +1,10 @@
 //! Command graphs: plain data, compiled once into a recorded command buffer
 //! that is submitted many times.
 //!
-//! A node is a dispatch (pipeline, bindings, push constants, fixed or
-//! indirect size, label) or a transfer (fill, copy). Every buffer access is
-//! declared by the node (a dispatch's binding accesses come from its
-//! pipeline, which were checked against the shader), and the barriers are
+//! A node is a dispatch (pipeline, bindings by name, push constants, fixed
+//! or indirect size, label) or a transfer (fill, copy). Every buffer access
+//! is declared by the node (a dispatch's binding accesses are its shader's
+//! qualifiers, from the pipeline's reflection), and the barriers are
 //! derived from those declarations at compile time: a barrier is recorded only
 //! before a node that reads what an earlier node wrote (RAW), writes what an
 //! earlier node wrote (WAW) or overwrites what an earlier node still reads
@@ -23,8 +23,7 @@ use ash::vk;
 use std::sync::Arc;
 use std::time::Instant;
 
-/// A buffer range bound to one descriptor of a shader binding (a dispatch
-/// lists them in binding order; an array binding of N takes N in a row).
+/// A buffer range bound to one descriptor of a shader binding.
 #[derive(Clone)]
 pub struct Binding {
     pub buffer: Arc<Buffer>,
@@ -68,6 +67,48 @@ impl From<&Tensor> for Binding {
         }
     }
 }
+
+/// What a dispatch binds to one named shader binding: a buffer range for
+/// each of its descriptors.
+#[derive(Clone)]
+pub enum Bound {
+    One(Binding),
+    /// One range per descriptor of an array of blocks or a column-blocked
+    /// binding (shaders/seg.glsl).
+    Each(Vec<Binding>),
+}
+
+impl Bound {
+    fn descriptors(&self) -> &[Binding] {
+        match self {
+            Bound::One(b) => std::slice::from_ref(b),
+            Bound::Each(v) => v,
+        }
+    }
+}
+
+impl From<Binding> for Bound {
+    fn from(b: Binding) -> Bound {
+        Bound::One(b)
+    }
+}
+
+impl From<&Tensor> for Bound {
+    fn from(t: &Tensor) -> Bound {
+        Bound::One(t.into())
+    }
+}
+
+impl From<Vec<Binding>> for Bound {
+    fn from(v: Vec<Binding>) -> Bound {
+        Bound::Each(v)
+    }
+}
+
+/// The bindings of a dispatch by shader binding name (the block name of
+/// the GLSL declaration, see [`super::shader::ReflectedBinding::name`]),
+/// in any order: `&[("X", x.into()), ("Y", y.into())]`.
+pub type Named<'a> = [(&'a str, Bound)];
 
 /// How many workgroups a dispatch runs.
 #[derive(Clone)]
@@ -156,40 +197,72 @@ impl Graph {
         }
     }
 
-    /// Adds a dispatch. `push` must be the host mirror of the shader's push
-    /// block (its size was checked when the pipeline was created).
+    /// Adds a dispatch. Every binding of the shader is bound by name, once;
+    /// an unknown, missing or repeated name, or the wrong number of
+    /// descriptors, is [`Error::InterfaceMismatch`]. `push` must be the host
+    /// mirror of the shader's push block (its size was checked when the
+    /// pipeline was created).
     pub fn dispatch<P: bytemuck::Pod>(
         &mut self,
         label: &str,
         pipeline: &Arc<Pipeline>,
-        bindings: &[Binding],
+        bindings: &Named<'_>,
         push: &P,
         dispatch: Dispatch,
     ) -> Result<&mut Self> {
+        let bindings = self.resolve(label, pipeline, bindings)?;
         let push = bytemuck::bytes_of(push).to_vec();
         self.dispatch_bytes(label, pipeline, bindings, push, dispatch)
     }
 
+    /// The descriptors of `named` in the order of the pipeline's bindings.
+    fn resolve(&self, label: &str, pipeline: &Pipeline, named: &Named<'_>) -> Result<Vec<Binding>> {
+        let r = pipeline.reflection();
+        let mismatch = |reason: String| Error::InterfaceMismatch {
+            pipeline: pipeline.label().to_string(),
+            reason: format!("graph `{}`, node `{label}`: {reason}", self.name),
+        };
+        for (i, (name, _)) in named.iter().enumerate() {
+            if !r.bindings.iter().any(|b| b.name == *name) {
+                let known: Vec<&str> = r.bindings.iter().map(|b| b.name.as_str()).collect();
+                return Err(mismatch(format!(
+                    "the shader has no binding `{name}` (it has {})",
+                    known.join(", ")
+                )));
+            }
+            if named[..i].iter().any(|(n, _)| n == name) {
+                return Err(mismatch(format!("binding `{name}` is bound twice")));
+            }
+        }
+        let mut out = Vec::with_capacity(pipeline.descriptor_count());
+        for b in &r.bindings {
+            let Some((_, bound)) = named.iter().find(|(n, _)| *n == b.name) else {
+                return Err(mismatch(format!("binding `{}` is not bound", b.name)));
+            };
+            let d = bound.descriptors();
+            if d.len() != b.count as usize {
+                return Err(mismatch(format!(
+                    "binding `{}` takes {} descriptors, got {}",
+                    b.name,
+                    b.count,
+                    d.len()
+                )));
+            }
+            out.extend_from_slice(d);
+        }
+        Ok(out)
+    }
+
+    /// A dispatch of `bindings` ([`Graph::resolve`]: one per descriptor,
+    /// in binding order).
     fn dispatch_bytes(
         &mut self,
         label: &str,
         pipeline: &Arc<Pipeline>,
-        bindings: &[Binding],
+        bindings: Vec<Binding>,
         push: Vec<u8>,
         dispatch: Dispatch,
     ) -> Result<&mut Self> {
-        // One entry per descriptor: an array binding of N takes N entries.
-        let want = pipeline.descriptor_count();
-        if bindings.len() != want {
-            return Err(self.err(
-                label,
-                format!(
-                    "pipeline `{}` has {want} descriptors, got {} bindings",
-                    pipeline.label(),
-                    bindings.len()
-                ),
-            ));
-        }
         if push.len() != pipeline.push_bytes() as usize {
             return Err(self.err(
                 label,
@@ -201,14 +274,17 @@ impl Graph {
                 ),
             ));
         }
-        for (i, (b, kind)) in bindings.iter().zip(pipeline.descriptor_kinds()).enumerate() {
+        let descriptors = (pipeline.reflection().bindings.iter())
+            .flat_map(|rb| std::iter::repeat_n(rb, rb.count as usize));
+        for (b, rb) in bindings.iter().zip(descriptors) {
+            let (i, kind) = (&rb.name, rb.kind);
             let info = b.buffer.context().info();
             let align = info.min_storage_buffer_offset_alignment.max(1);
             if kind == BindingKind::Storage && b.offset % align != 0 {
                 return Err(self.err(
                     label,
                     format!(
-                        "binding {i} offset {} is not a multiple of minStorageBufferOffsetAlignment ({align})",
+                        "binding `{i}` offset {} is not a multiple of minStorageBufferOffsetAlignment ({align})",
                         b.offset
                     ),
                 ));
@@ -220,7 +296,7 @@ impl Graph {
                     return Err(self.err(
                         label,
                         format!(
-                            "uniform binding {i} (`{}`): {} bytes at offset {}; the limits are \
+                            "uniform binding `{i}` (`{}`): {} bytes at offset {}; the limits are \
                              maxUniformBufferRange {max} and minUniformBufferOffsetAlignment {align}",
                             b.buffer.name(),
                             b.bytes(),
@@ -234,7 +310,7 @@ impl Graph {
                 return Err(self.err(
                     label,
                     format!(
-                        "binding {i} (`{}`): {} bytes exceed maxStorageBufferRange ({max}); \
+                        "binding `{i}` (`{}`): {} bytes exceed maxStorageBufferRange ({max}); \
                          a column-blocked tensor needs a block-aware shader",
                         b.buffer.name(),
                         b.bytes(),
@@ -245,7 +321,7 @@ impl Graph {
                 return Err(self.err(
                     label,
                     format!(
-                        "binding {i} (`{}`): range {}+{} outside buffer of {} bytes",
+                        "binding `{i}` (`{}`): range {}+{} outside buffer of {} bytes",
                         b.buffer.name(),
                         b.offset,
                         b.bytes(),
@@ -281,7 +357,7 @@ impl Graph {
             label: label.to_string(),
             kind: NodeKind::Dispatch {
                 pipeline: pipeline.clone(),
-                bindings: bindings.to_vec(),
+                bindings,
                 push,
                 dispatch,
             },
@@ -769,19 +845,21 @@ impl CompiledGraph {
                     range: b.bytes(),
                 })
                 .collect();
-            // One write per binding, over its descriptors' run of `infos`.
+            // One write per Vulkan binding, over its descriptors' run of `infos`.
             let mut first = 0;
             let mut writes: Vec<vk::WriteDescriptorSet> = Vec::new();
             for rb in &pipeline.reflection().bindings {
-                let run = &infos[first..first + rb.count as usize];
-                first += rb.count as usize;
-                writes.push(
-                    vk::WriteDescriptorSet::default()
-                        .dst_set(set)
-                        .dst_binding(rb.binding)
-                        .descriptor_type(conv::descriptor_type(rb.kind))
-                        .buffer_info(run),
-                );
+                for (n, count) in rb.vk_bindings() {
+                    let run = &infos[first..first + count as usize];
+                    first += count as usize;
+                    writes.push(
+                        vk::WriteDescriptorSet::default()
+                            .dst_set(set)
+                            .dst_binding(n)
+                            .descriptor_type(conv::descriptor_type(rb.kind))
+                            .buffer_info(run),
+                    );
+                }
             }
             device.update_descriptor_sets(&writes, &[]);
             Ok(set)

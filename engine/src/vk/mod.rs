@@ -19,11 +19,11 @@ pub use context::{
     enumerate_devices, Context, ContextOptions, DeviceInfo, DevicePlan, DeviceSelector, Feature,
     MemoryBudgetScope, StorageMode, ValidationLog,
 };
-pub use graph::{BatchStat, Binding, CompiledGraph, Dispatch, Graph, NodeTiming};
+pub use graph::{BatchStat, Binding, Bound, CompiledGraph, Dispatch, Graph, Named, NodeTiming};
 pub use pipeline::{Pipeline, PipelineDesc, SpecValue, WORKGROUP_CODE_SPEC, WORKGROUP_SIZE_SPEC};
 pub use policy::{Choice, KernelOverrides, KernelPolicy, SubmitPolicy};
 pub use profile::DeviceProfile;
-pub use shader::{BindingKind, Reflection, ShaderSource};
+pub use shader::{BindingKind, ReflectedBinding, Reflection, ShaderSource};
 
 /// How a graph node uses a buffer; barriers are derived from these.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -81,8 +81,6 @@ pub struct PipelineDesc<'a> {
     pub spec: &'a [(u32, SpecValue)],
     /// `size_of` the host push-constant struct (0 if none).
     pub push_bytes: usize,
-    /// The access of bindings 0, 1, 2, ... in order.
-    pub bindings: &'a [Access],
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
@@ -119,14 +117,6 @@ impl Pipeline {
             .bindings
             .iter()
             .flat_map(|b| std::iter::repeat_n(b.access, b.count as usize))
-            .collect()
-    }
-    /// The kind of each descriptor, in binding order.
-    pub fn descriptor_kinds(&self) -> Vec<BindingKind> {
-        self.reflection
-            .bindings
-            .iter()
-            .flat_map(|b| std::iter::repeat_n(b.kind, b.count as usize))
             .collect()
     }
     /// Descriptors of all bindings (what a dispatch binds, in order).
@@ -222,6 +212,29 @@ pub(crate) fn check_limits(info: &DeviceInfo, r: &Reflection, label: &str) -> Re
     Ok(())
 }
 
+/// Checks that the binding names of `r` are unique and its Vulkan bindings
+/// contiguous from 0 (what binding by name relies on).
+pub(crate) fn check_bindings(r: &Reflection) -> std::result::Result<(), String> {
+    let mut next = 0;
+    for (i, b) in r.bindings.iter().enumerate() {
+        if r.bindings[..i].iter().any(|o| o.name == b.name) {
+            return Err(format!("binding name `{}` is declared twice", b.name));
+        }
+        for (n, _) in b.vk_bindings() {
+            if n != next {
+                return Err(format!(
+                    "bindings must be contiguous from 0: `{}` is at binding {n}, expected {next}",
+                    b.name
+                ));
+            }
+            next += 1;
+        }
+    }
+    Ok(())
+}
+
+/// Checks the host's push-constant size and specialization constants
+/// against the shader, and the shader's bindings ([`check_bindings`]).
 fn check_interface(desc: &PipelineDesc<'_>, r: &Reflection, label: &str) -> Result<()> {
     let mismatch = |reason: String| Error::InterfaceMismatch {
         pipeline: label.to_string(),
@@ -233,28 +246,7 @@ fn check_interface(desc: &PipelineDesc<'_>, r: &Reflection, label: &str) -> Resu
             desc.push_bytes, r.push_constant_bytes
         )));
     }
-    if desc.bindings.len() != r.bindings.len() {
-        return Err(mismatch(format!(
-            "host declares {} bindings, shader has {}",
-            desc.bindings.len(),
-            r.bindings.len()
-        )));
-    }
-    for (i, (host, shader)) in desc.bindings.iter().zip(&r.bindings).enumerate() {
-        if shader.binding != i as u32 {
-            return Err(mismatch(format!(
-                "shader bindings must be 0..{}; found binding {}",
-                r.bindings.len(),
-                shader.binding
-            )));
-        }
-        if *host != shader.access {
-            return Err(mismatch(format!(
-                "binding {i}: host declares {host:?}, shader qualifiers say {:?}",
-                shader.access
-            )));
-        }
-    }
+    check_bindings(r).map_err(mismatch)?;
     for (id, v) in desc.spec {
         match r.spec_constants.iter().find(|(sid, _)| sid == id) {
             None => {
@@ -290,6 +282,7 @@ impl Context {
     }
 
     fn create_pipeline(&self, desc: &PipelineDesc<'_>) -> Result<Pipeline> {
+        let code = desc.shader.code()?;
         let mut reflection = Reflection::of(&desc.shader)?;
         let label = if desc.spec.is_empty() {
             desc.shader.name.to_string()
@@ -308,11 +301,12 @@ impl Context {
         let bindings: Vec<vk::DescriptorSetLayoutBinding> = reflection
             .bindings
             .iter()
-            .map(|b| {
+            .flat_map(|b| b.vk_bindings().map(move |(n, count)| (b.kind, n, count)))
+            .map(|(kind, n, count)| {
                 vk::DescriptorSetLayoutBinding::default()
-                    .binding(b.binding)
-                    .descriptor_type(conv::descriptor_type(b.kind))
-                    .descriptor_count(b.count)
+                    .binding(n)
+                    .descriptor_type(conv::descriptor_type(kind))
+                    .descriptor_count(count)
                     .stage_flags(vk::ShaderStageFlags::COMPUTE)
             })
             .collect();
@@ -341,7 +335,7 @@ impl Context {
                 }
             };
             self.name(layout, &format!("{label}.layout"));
-            let module_info = vk::ShaderModuleCreateInfo::default().code(desc.shader.spirv);
+            let module_info = vk::ShaderModuleCreateInfo::default().code(&code);
             let module = match device.create_shader_module(&module_info, None) {
                 Ok(m) => m,
                 Err(e) => {
@@ -393,5 +387,52 @@ impl Context {
                 label,
             })
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vk::shader::ReflectedBinding;
+
+    fn binding(name: &str, binding: u32, count: u32, blocks: bool) -> ReflectedBinding {
+        ReflectedBinding {
+            name: name.into(),
+            binding,
+            access: Access::Read,
+            kind: BindingKind::Storage,
+            count,
+            blocks,
+        }
+    }
+
+    fn reflection(bindings: Vec<ReflectedBinding>) -> Reflection {
+        Reflection {
+            name: "test",
+            workgroup_size: [64, 1, 1],
+            bindings,
+            push_constant_bytes: 0,
+            spec_constants: Vec::new(),
+            shared_bytes: 0,
+        }
+    }
+
+    #[test]
+    fn binding_names_are_unique_and_bindings_contiguous() {
+        let ok = reflection(vec![
+            binding("X", 0, 1, false),
+            binding("x", 1, 4, true),
+            binding("W", 5, 12, false),
+            binding("Y", 6, 1, false),
+        ]);
+        assert_eq!(check_bindings(&ok), Ok(()));
+        let twice = reflection(vec![binding("X", 0, 1, false), binding("X", 1, 1, false)]);
+        let e = check_bindings(&twice).expect_err("duplicate");
+        assert!(e.contains("`X` is declared twice"), "{e}");
+        let gap = reflection(vec![binding("X", 0, 1, false), binding("Y", 2, 1, false)]);
+        let e = check_bindings(&gap).expect_err("gap");
+        assert!(e.contains("`Y` is at binding 2, expected 1"), "{e}");
+        let late = reflection(vec![binding("x", 1, 4, true)]);
+        assert!(check_bindings(&late).is_err());
     }
 }

@@ -1,8 +1,9 @@
 //! Compiled shaders and their reflection.
 //!
 //! SPIR-V comes from `vk_shader_macros::include_glsl!` at build time; the
-//! descriptor layout, push-constant size, workgroup size and specialization
-//! constants are read back from the SPIR-V with naga, never written by hand.
+//! descriptor layout with the bindings' names and accesses, push-constant
+//! size, workgroup size and specialization constants are read back from the
+//! SPIR-V with naga, never written by hand.
 
 use super::Access;
 use crate::error::{Error, Result};
@@ -12,6 +13,35 @@ use crate::error::{Error, Result};
 pub struct ShaderSource {
     pub name: &'static str,
     pub spirv: &'static [u32],
+}
+
+impl ShaderSource {
+    /// The SPIR-V without its source text and line instructions, which the
+    /// registry's debug build adds and naga's front end rejects (`OpLine`
+    /// between type declarations); the names (`OpName`), which name the
+    /// bindings, stay. What reflection reads and pipelines are created from.
+    pub fn code(&self) -> Result<Vec<u32>> {
+        const HEADER: usize = 5;
+        // OpSourceContinued, OpSource, OpSourceExtension, OpString, OpLine,
+        // OpNoLine, OpModuleProcessed.
+        const DEBUG: [u32; 7] = [2, 3, 4, 7, 8, 317, 330];
+        let words = self.spirv;
+        let bad = || Error::Shader {
+            shader: self.name.to_string(),
+            reason: "malformed SPIR-V".into(),
+        };
+        let mut out = words.get(..HEADER).ok_or_else(bad)?.to_vec();
+        let mut i = HEADER;
+        while i < words.len() {
+            let n = (words[i] >> 16) as usize;
+            let inst = words.get(i..i + n).filter(|_| n > 0).ok_or_else(bad)?;
+            if !DEBUG.contains(&(words[i] & 0xffff)) {
+                out.extend_from_slice(inst);
+            }
+            i += n;
+        }
+        Ok(out)
+    }
 }
 
 /// What kind of buffer descriptor a binding takes.
@@ -26,16 +56,90 @@ pub enum BindingKind {
     Uniform,
 }
 
-/// One buffer binding of set 0.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// One named buffer binding of set 0: what a dispatch binds by name.
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct ReflectedBinding {
+    /// The block's type name (`buffer X { .. };` is `X`). The column blocks
+    /// `NAME_b0 .. NAME_b3` of a column-blocked tensor (shaders/seg.glsl)
+    /// are one binding `NAME`.
+    pub name: String,
+    /// Its (first) Vulkan binding number.
     pub binding: u32,
     /// What the shader may do to it, from its `readonly` / `writeonly`
     /// qualifiers (uniform buffers: read).
     pub access: Access,
     pub kind: BindingKind,
-    /// Descriptors: 1, or the length of an array of blocks.
+    /// Descriptors: 1, the length of an array of blocks, or the number of
+    /// column blocks.
     pub count: u32,
+    /// The descriptors are `count` consecutive Vulkan bindings of one
+    /// descriptor each (column blocks), not one binding of `count`.
+    pub blocks: bool,
+}
+
+impl ReflectedBinding {
+    /// The Vulkan bindings it covers: (binding number, descriptors).
+    pub fn vk_bindings(&self) -> impl Iterator<Item = (u32, u32)> + '_ {
+        let (n, each) = match self.blocks {
+            true => (self.count, 1),
+            false => (1, self.count),
+        };
+        (0..n).map(move |i| (self.binding + i, each))
+    }
+}
+
+/// The name a binding has: its block type's (the element type's for an
+/// array of blocks), else the variable's.
+fn block_name(module: &naga::Module, var: &naga::GlobalVariable) -> Option<String> {
+    let ty = match &module.types[var.ty].inner {
+        naga::TypeInner::BindingArray { base, .. } | naga::TypeInner::Array { base, .. } => *base,
+        _ => var.ty,
+    };
+    let non_empty = |n: &Option<String>| n.clone().filter(|n| !n.is_empty());
+    non_empty(&module.types[ty].name).or_else(|| non_empty(&var.name))
+}
+
+/// Column block `k` of binding `NAME` for a block named `NAME_b<k>`.
+fn column_block(name: &str) -> Option<(&str, u32)> {
+    let (base, k) = name.rsplit_once("_b")?;
+    let k = k.parse().ok()?;
+    (!base.is_empty()).then_some((base, k))
+}
+
+/// Merges the column blocks `NAME_b0 ..` at consecutive bindings into one
+/// binding `NAME` (`raw` sorted by binding, one descriptor each).
+fn merge_column_blocks(
+    raw: Vec<ReflectedBinding>,
+) -> std::result::Result<Vec<ReflectedBinding>, String> {
+    let mut out: Vec<ReflectedBinding> = Vec::with_capacity(raw.len());
+    for b in raw {
+        let Some((base, k)) = column_block(&b.name).filter(|_| b.count == 1) else {
+            out.push(b);
+            continue;
+        };
+        if k == 0 {
+            out.push(ReflectedBinding {
+                name: base.to_string(),
+                blocks: true,
+                ..b
+            });
+            continue;
+        }
+        let prev = out
+            .last_mut()
+            .filter(|p| p.blocks && p.name == base && p.count == k)
+            .filter(|p| p.binding + k == b.binding && (p.access, p.kind) == (b.access, b.kind));
+        match prev {
+            Some(p) => p.count += 1,
+            None => {
+                return Err(format!(
+                    "binding {} (`{}`) does not continue the column blocks of `{base}`",
+                    b.binding, b.name
+                ))
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// Scalar type of a specialization constant.
@@ -54,7 +158,8 @@ pub struct Reflection {
     /// The literal `local_size`; for a kernel built on `shaders/wg.glsl`
     /// its default, which a pipeline replaces with the specialized size.
     pub workgroup_size: [u32; 3],
-    /// Storage and uniform buffers of descriptor set 0, sorted by binding.
+    /// Storage and uniform buffers of descriptor set 0, sorted by binding;
+    /// what a dispatch binds by name.
     pub bindings: Vec<ReflectedBinding>,
     /// Size of the push-constant block in bytes (0 if none).
     pub push_constant_bytes: u32,
@@ -72,7 +177,8 @@ impl Reflection {
             shader: src.name.to_string(),
             reason,
         };
-        let bytes: &[u8] = bytemuck::cast_slice(src.spirv);
+        let code = src.code()?;
+        let bytes: &[u8] = bytemuck::cast_slice(&code);
         let options = naga::front::spv::Options {
             adjust_coordinate_space: false,
             strict_capabilities: false,
@@ -108,6 +214,10 @@ impl Reflection {
             }
             Ok(rb)
         };
+        let named = |var: &naga::GlobalVariable, binding: u32| {
+            block_name(&module, var)
+                .ok_or_else(|| err(format!("binding {binding} has no block name")))
+        };
         let mut bindings = Vec::new();
         let mut push_constant_bytes = 0;
         let mut shared_bytes = 0u32;
@@ -124,10 +234,12 @@ impl Reflection {
                         _ => Access::ReadWrite,
                     };
                     bindings.push(ReflectedBinding {
+                        name: named(var, rb.binding)?,
                         binding: rb.binding,
                         access,
                         kind: BindingKind::Storage,
                         count: 1,
+                        blocks: false,
                     });
                 }
                 naga::AddressSpace::Uniform => {
@@ -148,10 +260,12 @@ impl Reflection {
                         _ => 1,
                     };
                     bindings.push(ReflectedBinding {
+                        name: named(var, rb.binding)?,
                         binding: rb.binding,
                         access: Access::Read,
                         kind: BindingKind::Uniform,
                         count,
+                        blocks: false,
                     });
                 }
                 naga::AddressSpace::Handle => {
@@ -176,27 +290,9 @@ impl Reflection {
         if let Some(w) = bindings.windows(2).find(|w| w[0].binding == w[1].binding) {
             return Err(err(format!("binding {} declared twice", w[0].binding)));
         }
+        let bindings = merge_column_blocks(bindings).map_err(err)?;
 
-        let mut spec_constants = Vec::new();
-        for (_, o) in module.overrides.iter() {
-            let Some(id) = o.id else { continue };
-            let ty = match module.types[o.ty].inner {
-                naga::TypeInner::Scalar(s) => match (s.kind, s.width) {
-                    (naga::ScalarKind::Uint, 4) => SpecType::U32,
-                    (naga::ScalarKind::Sint, 4) => SpecType::I32,
-                    (naga::ScalarKind::Float, 4) => SpecType::F32,
-                    (naga::ScalarKind::Bool, _) => SpecType::Bool,
-                    _ => {
-                        return Err(err(format!(
-                            "specialization constant {id}: unsupported type"
-                        )))
-                    }
-                },
-                _ => return Err(err(format!("specialization constant {id}: not a scalar"))),
-            };
-            spec_constants.push((u32::from(id), ty));
-        }
-        spec_constants.sort_by_key(|s| s.0);
+        let spec_constants = spec_constants(&module).map_err(err)?;
 
         Ok(Reflection {
             name: src.name,
@@ -207,4 +303,25 @@ impl Reflection {
             shared_bytes,
         })
     }
+}
+
+/// The specialization constants of `module`: (constant id, type), sorted.
+fn spec_constants(module: &naga::Module) -> std::result::Result<Vec<(u32, SpecType)>, String> {
+    let mut spec_constants = Vec::new();
+    for (_, o) in module.overrides.iter() {
+        let Some(id) = o.id else { continue };
+        let ty = match module.types[o.ty].inner {
+            naga::TypeInner::Scalar(s) => match (s.kind, s.width) {
+                (naga::ScalarKind::Uint, 4) => SpecType::U32,
+                (naga::ScalarKind::Sint, 4) => SpecType::I32,
+                (naga::ScalarKind::Float, 4) => SpecType::F32,
+                (naga::ScalarKind::Bool, _) => SpecType::Bool,
+                _ => return Err(format!("specialization constant {id}: unsupported type")),
+            },
+            _ => return Err(format!("specialization constant {id}: not a scalar")),
+        };
+        spec_constants.push((u32::from(id), ty));
+    }
+    spec_constants.sort_by_key(|s| s.0);
+    Ok(spec_constants)
 }
