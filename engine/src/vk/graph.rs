@@ -274,9 +274,7 @@ impl Graph {
                 ),
             ));
         }
-        let descriptors = (pipeline.reflection().bindings.iter())
-            .flat_map(|rb| std::iter::repeat_n(rb, rb.count as usize));
-        for (b, rb) in bindings.iter().zip(descriptors) {
+        for (b, rb) in bindings.iter().zip(pipeline.descriptors()) {
             let (i, kind) = (&rb.name, rb.kind);
             let info = b.buffer.context().info();
             let align = info.min_storage_buffer_offset_alignment.max(1);

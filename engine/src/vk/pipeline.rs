@@ -2,7 +2,7 @@
 
 use super::context::{Context, DeviceInfo};
 use super::conv::{self, map_oom};
-use super::shader::{BindingKind, Reflection, ShaderSource, SpecType};
+use super::shader::{BindingKind, ReflectedBinding, Reflection, ShaderSource, SpecType};
 use super::Access;
 use crate::error::{Error, Result};
 use ash::vk;
@@ -110,22 +110,21 @@ impl Pipeline {
     pub fn workgroup_size(&self) -> [u32; 3] {
         self.reflection.workgroup_size
     }
-    /// Declared access of each descriptor, in binding order (an array
-    /// binding repeats its access for each of its descriptors).
-    pub fn accesses(&self) -> Vec<Access> {
+    /// The binding of each descriptor, in binding order (a binding of N
+    /// descriptors appears N times in a row).
+    pub fn descriptors(&self) -> impl Iterator<Item = &ReflectedBinding> + '_ {
         self.reflection
             .bindings
             .iter()
-            .flat_map(|b| std::iter::repeat_n(b.access, b.count as usize))
-            .collect()
+            .flat_map(|b| std::iter::repeat_n(b, b.count as usize))
+    }
+    /// Declared access of each descriptor, in binding order.
+    pub fn accesses(&self) -> Vec<Access> {
+        self.descriptors().map(|b| b.access).collect()
     }
     /// Descriptors of all bindings (what a dispatch binds, in order).
     pub fn descriptor_count(&self) -> usize {
-        self.reflection
-            .bindings
-            .iter()
-            .map(|b| b.count as usize)
-            .sum()
+        self.descriptors().count()
     }
     pub fn push_bytes(&self) -> u32 {
         self.reflection.push_constant_bytes
@@ -283,7 +282,7 @@ impl Context {
 
     fn create_pipeline(&self, desc: &PipelineDesc<'_>) -> Result<Pipeline> {
         let code = desc.shader.code()?;
-        let mut reflection = Reflection::of(&desc.shader)?;
+        let mut reflection = Reflection::of_code(desc.shader.name, &code)?;
         let label = if desc.spec.is_empty() {
             desc.shader.name.to_string()
         } else {

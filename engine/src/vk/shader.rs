@@ -173,12 +173,17 @@ pub struct Reflection {
 impl Reflection {
     /// Reflects `src` with naga's SPIR-V front end.
     pub fn of(src: &ShaderSource) -> Result<Reflection> {
+        Self::of_code(src.name, &src.code()?)
+    }
+
+    /// Reflects the filtered SPIR-V `code` ([`ShaderSource::code`]) of the
+    /// shader `name`.
+    pub fn of_code(name: &'static str, code: &[u32]) -> Result<Reflection> {
         let err = |reason: String| Error::Shader {
-            shader: src.name.to_string(),
+            shader: name.to_string(),
             reason,
         };
-        let code = src.code()?;
-        let bytes: &[u8] = bytemuck::cast_slice(&code);
+        let bytes: &[u8] = bytemuck::cast_slice(code);
         let options = naga::front::spv::Options {
             adjust_coordinate_space: false,
             strict_capabilities: false,
@@ -295,7 +300,7 @@ impl Reflection {
         let spec_constants = spec_constants(&module).map_err(err)?;
 
         Ok(Reflection {
-            name: src.name,
+            name,
             workgroup_size: entry.workgroup_size,
             bindings,
             push_constant_bytes,
