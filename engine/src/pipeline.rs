@@ -6,10 +6,12 @@
 //! 3. Per keyframe one recorded graph: feature pyramid → cost volume → RCCV
 //!    of the three levels into keyframe slot v (resubmitted with new image,
 //!    pose, parameters and slot).
-//! 4. One recorded graph for the three levels: fusion → sparse UNet →
-//!    pruning/upsampling (or the caller's survivor masks: teacher forcing)
-//!    → … → fine TSDF → marching cubes. All counts stay on the GPU; the host
-//!    reads results only after the submit.
+//! 4. Per level one recorded graph: fusion → sparse UNet → survivor
+//!    selection (or the caller's survivor masks: teacher forcing); the host
+//!    reads the next level's voxel count, allocates that level at it and
+//!    upsamples into it, and frees the level once its results are read
+//!    (docs/design.md §7.7).
+//! 5. Fine TSDF → marching cubes, after the fine UNet is freed.
 //!
 //! The engine fuses every keyframe into every voxel (the reference does so
 //! whenever a scene has at most `--n-imgs` keyframes, as case-a does); at
@@ -43,8 +45,10 @@ pub struct ReconstructOptions {
     pub sources: Option<Vec<[usize; 7]>>,
     /// Only the first N coarse tiles (a crop, for quick runs and tests).
     pub max_tiles: Option<usize>,
-    /// Voxel budget per level (coarse, medium, fine); default: 8× the
-    /// previous level's, capped by the device's buffer range.
+    /// The most voxels per level (coarse, medium, fine): a level with more
+    /// fails the run with [`Error::Budget`]; default: as many as the
+    /// device's buffer range allows. Each level is allocated at its real
+    /// voxel count, once the level before it has run.
     pub max_voxels: Option<[usize; 3]>,
     /// Teacher forcing: keep these coarse / medium voxels (in level order)
     /// instead of the model's `logit > 0`.
@@ -78,9 +82,9 @@ pub struct Reconstruction {
     pub mesh: Mesh,
     /// Wall time per stage (ms), in order.
     pub stage_ms: Vec<(String, f64)>,
-    /// GPU time of the level graph per node label prefix.
+    /// GPU time of the level graphs per node, in run order.
     pub level_nodes: Vec<NodeTiming>,
-    /// The level graph's submissions (node batches within the context's
+    /// The level graphs' submissions (node batches within the context's
     /// submission budget), with their GPU times.
     pub level_batches: Vec<BatchStat>,
     pub grid_origin: [f32; 3],
@@ -156,41 +160,40 @@ pub fn reconstruct_frames(
         t.elapsed().as_secs_f64() * 1e3,
     ));
 
-    // 4. Levels.
+    // Only the RCCV outputs are read from here on: the matching cache, the
+    // pyramid and the cost volume are freed.
+    drop(matching);
+    let rccv = keyframe.into_rccv();
+
+    // 4. Levels, one after another: each is allocated at the voxel count the
+    // previous level's pruner produced, and freed once its results are read.
     let t = Instant::now();
-    let inputs = LevelInputs::new(ctx, model, &cfg, scene, &plan, &keyframe.rccv, opts)?;
-    let mut g = Graph::new("levels");
-    let mut levels = LevelGraph::new(&inputs)?;
+    let inputs = LevelInputs::new(ctx, model, &cfg, scene, &plan, &rccv, opts)?;
+    let mut runs = LevelRuns::default();
+    let mut voxels = Some(LevelVoxels::coarse(&inputs)?);
+    let mut fine = None;
     for (li, level) in Level::ALL.into_iter().enumerate() {
-        levels.record_level(&mut g, &inputs, li, level)?;
+        let Some(v) = voxels.take() else { break };
+        let (result, after) = run_level(&inputs, li, level, v, &mut runs, progress)?;
+        out.levels.push(result);
+        match after {
+            AfterLevel::Pruned(p) => voxels = Some(upsample(&inputs, li, p, &mut runs, progress)?),
+            AfterLevel::Fine(f) => fine = Some(f),
+        }
     }
+    let fine = fine.ok_or_else(|| Error::invalid("levels", "the fine level did not run"))?;
     // 5. Fine TSDF and marching cubes.
-    let caps = inputs.caps;
-    let fine = &levels.outputs[2];
-    let tsdf = record_tsdf(ctx, &mut g, fine, caps[2])?;
-    let mc = record_mesh(&mut g, &inputs, fine, &tsdf)?;
-    let mut lg = g.compile(ctx)?;
-    progress("levels", 0, lg.node_count());
-    lg.run_with(&mut |done, total| progress("levels", done, total))?;
-    out.level_batches = lg.batches().to_vec();
-    levels.check()?;
-    out.level_nodes = lg.timings()?.unwrap_or_default();
+    let (mesh, fine_tsdf) = run_mesh(&inputs, &fine, &mut runs, progress)?;
+    out.mesh = mesh;
+    out.fine_tsdf = fine_tsdf;
+    out.level_batches = runs.batches;
+    out.level_nodes = runs.nodes;
     out.stage_ms.push((
         "levels (fusion, UNet, pruning, TSDF, marching cubes)".into(),
         t.elapsed().as_secs_f64() * 1e3,
     ));
-
-    // Read back.
-    for lt in &levels.outputs {
-        out.levels.push(lt.read()?);
-    }
-    out.mesh = mc.read_mesh()?;
-    let n_fine = out.levels.get(2).map_or(0, |l| l.coords.len());
-    out.fine_tsdf = tsdf.read_f32()?;
-    out.fine_tsdf.truncate(n_fine);
     out.fine_voxel_size = cfg.voxel_sizes[2];
     out.peak_device_bytes = ctx.memory_bytes().1;
-    drop(levels);
     Ok(out)
 }
 
@@ -299,8 +302,8 @@ impl MatchingCache {
 }
 
 /// Step 3: feature pyramid → cost volume → RCCV of the three levels, one
-/// recorded graph resubmitted per keyframe. Lives until the end of the run
-/// (the levels read the RCCV outputs).
+/// recorded graph resubmitted per keyframe. Only its RCCV outputs outlive
+/// the keyframes ([`KeyframeStage::into_rccv`]).
 struct KeyframeStage {
     pyr: FeaturePyramid,
     cv: CostVolume,
@@ -368,6 +371,11 @@ impl KeyframeStage {
         Ok((stage, kg))
     }
 
+    /// The RCCV stage (whose outputs the levels read); the rest is freed.
+    fn into_rccv(self) -> RccvStage {
+        self.rccv
+    }
+
     /// Runs `kg` once per keyframe v (its image, pose and cost-volume
     /// parameters, RCCV into slot v); returns the depth previews, if asked
     /// for. `kg` is released when all keyframes are done.
@@ -414,8 +422,8 @@ impl KeyframeStage {
     }
 }
 
-/// What every level of step 4 reads: the run's inputs and the level
-/// capacities.
+/// What every level of step 4 reads: the run's inputs and the most voxels
+/// each level may have.
 struct LevelInputs<'a> {
     ctx: &'a Arc<Context>,
     model: &'a HostModel,
@@ -424,8 +432,9 @@ struct LevelInputs<'a> {
     rccv: &'a RccvStage,
     coarse: &'a [[i32; 3]],
     n_kf: usize,
-    /// Voxel capacity per level.
-    caps: [usize; 3],
+    /// The most voxels per level ([`level_bounds`]); each is allocated at
+    /// its real count.
+    bounds: [usize; 3],
     /// Per level, per keyframe its fusion view matrix.
     mats: Vec<Vec<[f32; 16]>>,
     origin: [f32; 3],
@@ -434,7 +443,7 @@ struct LevelInputs<'a> {
 }
 
 impl<'a> LevelInputs<'a> {
-    /// The level capacities and the view matrices of `plan`.
+    /// The level bounds and the view matrices of `plan`.
     fn new(
         ctx: &'a Arc<Context>,
         model: &'a HostModel,
@@ -450,7 +459,7 @@ impl<'a> LevelInputs<'a> {
             grid.coarse_dims[1] as u32,
             grid.coarse_dims[2] as u32,
         ];
-        let caps = level_caps(ctx, cfg, plan.coarse.len(), opts);
+        let bounds = level_bounds(ctx, cfg, plan.coarse.len(), opts);
         let mats = view_matrices(scene, &plan.keyframes)?;
         Ok(LevelInputs {
             ctx,
@@ -460,7 +469,7 @@ impl<'a> LevelInputs<'a> {
             rccv,
             coarse: &plan.coarse,
             n_kf: plan.keyframes.len(),
-            caps,
+            bounds,
             mats,
             origin: grid.origin_f32(),
             dims_c,
@@ -468,10 +477,11 @@ impl<'a> LevelInputs<'a> {
     }
 }
 
-/// Voxel capacity per level: the caller's [`ReconstructOptions::max_voxels`]
-/// or 8× the previous level's (the fine level's halved), capped by the
-/// binding limit; at least the `n_c` coarse voxels.
-fn level_caps(
+/// The most voxels per level: the caller's [`ReconstructOptions::max_voxels`]
+/// (at least the `n_c` coarse voxels), or the most rows the level's UNet
+/// input can hold on this device. A level past its bound fails the run
+/// (`Pruner::check`); below it, each level is allocated at its real count.
+fn level_bounds(
     ctx: &Arc<Context>,
     cfg: &ModelConfig,
     n_c: usize,
@@ -480,13 +490,14 @@ fn level_caps(
     // One descriptor covers at most `binding_limit` bytes (lavapipe: 128 MiB);
     // row tensors past it are split into at most MAX_BLOCKS column blocks
     // (`Tensor::rows`), which bounds the rows of the widest (the UNet input).
-    let fit = |ch: usize| Tensor::max_rows(ctx, ch, ctx.storage().dtype());
-    let caps = opts.max_voxels.unwrap_or([
-        n_c,
-        (8 * n_c).min(fit(padded_width(cfg.unet_in_channels(Level::Medium)))),
-        (8 * 8 * n_c / 2).min(fit(padded_width(cfg.unet_in_channels(Level::Fine)))),
-    ]);
-    [caps[0].max(n_c), caps[1].max(1), caps[2].max(1)]
+    let fit = |l: Level| {
+        let ch = padded_width(cfg.unet_in_channels(l));
+        Tensor::max_rows(ctx, ch, ctx.storage().dtype())
+    };
+    let b = opts
+        .max_voxels
+        .unwrap_or([n_c, fit(Level::Medium), fit(Level::Fine)]);
+    [b[0].max(n_c), b[1].max(1), b[2].max(1)]
 }
 
 /// Per level, per keyframe the fusion's view matrix.
@@ -507,27 +518,48 @@ fn view_matrices(scene: &Scene, keyframes: &[usize]) -> Result<Vec<Vec<[f32; 16]
         .collect::<Result<_>>()
 }
 
-/// One level's tensors and UNet input layout, read back after the submit.
-struct LevelOutput {
+/// The voxels of one level before its fusion: coordinates, count and UNet
+/// input (the previous level's features and logit already in their columns),
+/// `rows` of each.
+struct LevelVoxels {
     coords: Tensor,
     count: Tensor,
     input: Tensor,
-    logits: Tensor,
-    /// Channels of the fused feature.
-    cha: usize,
-    /// Its first column in the UNet input row.
-    col: usize,
-    /// The UNet input's row width.
-    in_ch: usize,
+    rows: usize,
 }
 
-impl LevelOutput {
-    /// Reads the level's voxels, logits and fused features.
-    fn read(&self) -> Result<LevelResult> {
-        let (cha, col, in_ch) = (self.cha, self.col, self.in_ch);
-        let n = (self.count.read_pod::<u32>()?[0] as usize).min(self.coords.shape()[0]);
+impl LevelVoxels {
+    /// Uploads the coarse voxels (known on the host) and their count.
+    fn coarse(inp: &LevelInputs<'_>) -> Result<LevelVoxels> {
+        let ctx = inp.ctx;
+        let rows = inp.coarse.len().max(1);
+        let mut coords_rows: Vec<i32> = Vec::with_capacity(rows * 4);
+        for c in inp.coarse {
+            coords_rows.extend_from_slice(&[c[0], c[1], c[2], 0]);
+        }
+        coords_rows.resize(rows * 4, 0);
+        let coords = Tensor::from_i32(ctx, "coarse.coords", &[rows, 4], &coords_rows)?;
+        let count = Tensor::from_u32(ctx, "coarse.count", &[1], &[inp.coarse.len() as u32])?;
+        let input = Tensor::activation_rows(
+            ctx,
+            "coarse.input",
+            rows,
+            padded_width(inp.cfg.unet_in_channels(Level::Coarse)),
+        )?;
+        Ok(LevelVoxels {
+            coords,
+            count,
+            input,
+            rows,
+        })
+    }
+
+    /// Reads the level's voxels, logits and the fused features (`cha`
+    /// columns from `col` of the `in_ch`-wide input rows).
+    fn read(&self, logits: &Tensor, cha: usize, col: usize, in_ch: usize) -> Result<LevelResult> {
+        let n = (self.count.read_pod::<u32>()?[0] as usize).min(self.rows);
         let c: Vec<i32> = self.coords.read_pod()?;
-        let l = self.logits.read_f32()?;
+        let l = logits.read_f32()?;
         let inp = self.input.read_f32()?;
         let mut fused = Vec::with_capacity(n * cha);
         for r in 0..n {
@@ -544,214 +576,261 @@ impl LevelOutput {
     }
 }
 
-/// Step 4's objects, kept alive until the results are read back.
-struct LevelGraph {
-    /// The next level's voxels, count and UNet input (the coarse ones from
-    /// the host, then each pruner's output).
+/// What a pruned level leaves for the upsampling into the next: its voxels,
+/// UNet features and logits, the pruner that selected the survivors (and
+/// the caller's mask it read) and the next level's voxel count.
+struct Pruned {
     coords: Tensor,
     count: Tensor,
-    input: Tensor,
-    outputs: Vec<LevelOutput>,
-    features: Vec<Tensor>,
-    unets: Vec<SparseUnet>,
-    pruners: Vec<Pruner>,
-    fusions: Vec<Fusion>,
-    views: Vec<ViewParams>,
-    masks: Vec<Tensor>,
+    features: Tensor,
+    logits: Tensor,
+    pruner: Pruner,
+    _mask: Option<Tensor>,
+    next_count: Tensor,
 }
 
-impl LevelGraph {
-    /// Uploads the coarse voxels (known on the host) and their count.
-    fn new(inp: &LevelInputs<'_>) -> Result<LevelGraph> {
-        let (ctx, caps) = (inp.ctx, inp.caps);
-        let n_c = inp.coarse.len();
-        // coarse coords and count are known on the host
-        let mut coords_rows: Vec<i32> = Vec::with_capacity(caps[0] * 4);
-        for c in inp.coarse {
-            coords_rows.extend_from_slice(&[c[0], c[1], c[2], 0]);
-        }
-        coords_rows.resize(caps[0] * 4, 0);
-        let coords = Tensor::from_i32(ctx, "coarse.coords", &[caps[0], 4], &coords_rows)?;
-        let count = Tensor::from_u32(ctx, "coarse.count", &[1], &[n_c as u32])?;
-        let input = Tensor::activation_rows(
-            ctx,
-            "coarse.input",
-            caps[0],
-            padded_width(inp.cfg.unet_in_channels(Level::Coarse)),
-        )?;
-        Ok(LevelGraph {
-            coords,
-            count,
-            input,
-            outputs: Vec::new(),
-            features: Vec::new(),
-            unets: Vec::new(),
-            pruners: Vec::new(),
-            fusions: Vec::new(),
-            views: Vec::new(),
-            masks: Vec::new(),
-        })
-    }
+/// What the fine level leaves for the TSDF and the mesh.
+struct FineVoxels {
+    coords: Tensor,
+    count: Tensor,
+    logits: Tensor,
+    rows: usize,
+}
 
-    /// Records level `li`: fusion → sparse UNet, then (coarse and medium)
-    /// pruning and upsampling into the next level.
-    fn record_level(
+/// After a level: the pruned voxels (coarse, medium) or the fine ones.
+enum AfterLevel {
+    Pruned(Pruned),
+    Fine(FineVoxels),
+}
+
+/// The level graphs' node times and submissions, in run order.
+#[derive(Default)]
+struct LevelRuns {
+    nodes: Vec<NodeTiming>,
+    batches: Vec<BatchStat>,
+}
+
+impl LevelRuns {
+    /// Compiles and runs `g`, keeps its timings and drops it: once this
+    /// returns, no submission of `g` is pending and the buffers only it
+    /// held are freed.
+    fn run(
         &mut self,
-        g: &mut Graph,
-        inp: &LevelInputs<'_>,
-        li: usize,
-        level: Level,
+        ctx: &Arc<Context>,
+        g: Graph,
+        name: &str,
+        progress: Progress<'_>,
     ) -> Result<()> {
-        let (ctx, cfg, caps) = (inp.ctx, inp.cfg, inp.caps);
-        let name = level.name();
-        let cha = cfg.cha(level);
-        // Row width of the UNet input: padded to a multiple of 4 (zero
-        // columns) so the stem reads vec4s.
-        let in_ch = padded_width(cfg.unet_in_channels(level));
-        let out_ch = cfg.unet_out_channels(level);
-        let col = match level.previous() {
-            Some(p) => cfg.unet_out_channels(p),
-            None => 0,
-        };
-        let (vp, fu) = self.record_fusion(g, inp, li, level, in_ch, col)?;
-        let budget = sparse_budget(inp, li);
-        let unet = SparseUnet::new(ctx, inp.model, level, &budget)?;
-        let feats = Tensor::activation_rows(ctx, &format!("{name}.features"), caps[li], out_ch)?;
-        let logits = Tensor::activation(ctx, &format!("{name}.logits"), &[caps[li]])?;
-        unet.record(g, &self.coords, &self.count, &self.input, &feats, &logits)?;
-        self.outputs.push(LevelOutput {
-            coords: self.coords.clone(),
-            count: self.count.clone(),
-            input: self.input.clone(),
-            logits: logits.clone(),
-            cha,
-            col,
-            in_ch,
-        });
-        if li < 2 {
-            self.record_prune(g, inp, li, out_ch, &feats, &logits)?;
-        }
-        self.features.push(feats);
-        self.unets.push(unet);
-        self.fusions.push(fu);
-        self.views.push(vp);
-        Ok(())
-    }
-
-    /// Records level `li`'s fusion of the keyframes' RCCV outputs into its
-    /// UNet input, columns `col..` of rows `in_ch` wide.
-    fn record_fusion(
-        &self,
-        g: &mut Graph,
-        inp: &LevelInputs<'_>,
-        li: usize,
-        level: Level,
-        in_ch: usize,
-        col: usize,
-    ) -> Result<(ViewParams, Fusion)> {
-        let ctx = inp.ctx;
-        let name = level.name();
-        let vp = ViewParams::new(ctx, &format!("{name}.views"), inp.n_kf)?;
-        vp.write(inp.origin, inp.cfg.voxel_sizes[li], &inp.mats[li])?;
-        let fu = Fusion::new(ctx, inp.model, level, inp.n_kf)?;
-        fu.record(
-            g,
-            &format!("{name}.fusion"),
-            &Voxels {
-                coords: &self.coords,
-                count: &self.count,
-                count_index: 0,
-            },
-            &vp,
-            &Rccv {
-                ray: inp.rccv.ray(level),
-                ctx: inp.rccv.ctx(level),
-            },
-            &UnetSlot {
-                dst: &self.input,
-                row_stride: in_ch as u32,
-                col_offset: col as u32,
-            },
-        )?;
-        Ok((vp, fu))
-    }
-
-    /// Records the pruning of level `li` (by its logits or the caller's
-    /// survivors) and the upsampling of the survivors into the next level,
-    /// whose voxels, count and input become the current ones.
-    fn record_prune(
-        &mut self,
-        g: &mut Graph,
-        inp: &LevelInputs<'_>,
-        li: usize,
-        out_ch: usize,
-        feats: &Tensor,
-        logits: &Tensor,
-    ) -> Result<()> {
-        let (ctx, caps) = (inp.ctx, inp.caps);
-        let name = Level::ALL[li].name();
-        let next = Level::ALL[li + 1];
-        let next_in = inp.cfg.unet_in_channels(next);
-        let ncoords = Tensor::new(
-            ctx,
-            &format!("{}.coords", next.name()),
-            &[caps[li + 1], 4],
-            DType::I32,
-        )?;
-        let ncount = Tensor::new(ctx, &format!("{}.count", next.name()), &[1], DType::U32)?;
-        let ninput = Tensor::activation_rows(
-            ctx,
-            &format!("{}.input", next.name()),
-            caps[li + 1],
-            padded_width(next_in),
-        )?;
-        let pr = Pruner::new(ctx, out_ch, caps[li], caps[li + 1])?;
-        let mask = survivor_mask(inp, li, name)?;
-        let surv = match &mask {
-            Some(m) => Survivors::Mask(m),
-            None => Survivors::Logits,
-        };
-        pr.record(
-            g,
-            &format!("{name}.prune"),
-            &PruneSource {
-                coords: &self.coords,
-                n_voxels: &self.count,
-                features: feats,
-                logits,
-            },
-            surv,
-            &UpsampleDest {
-                coords: &ncoords,
-                n_voxels: &ncount,
-                features: &ninput,
-                feature_col: 0,
-                logit_col: next_in - 1,
-            },
-        )?;
-        self.masks.extend(mask);
-        self.pruners.push(pr);
-        self.coords = ncoords;
-        self.count = ncount;
-        self.input = ninput;
-        Ok(())
-    }
-
-    /// Checks the UNets' and pruners' overflow counters after the submit.
-    fn check(&self) -> Result<()> {
-        for u in &self.unets {
-            u.check()?;
-        }
-        for p in &self.pruners {
-            p.check()?;
-        }
+        let stage = format!("levels ({name})");
+        let mut cg = g.compile(ctx)?;
+        progress(&stage, 0, cg.node_count());
+        cg.run_with(&mut |done, total| progress(&stage, done, total))?;
+        let first = self.nodes.len();
+        self.batches.extend(cg.batches().iter().map(|b| BatchStat {
+            nodes: first + b.nodes.start..first + b.nodes.end,
+            ..b.clone()
+        }));
+        self.nodes.extend(cg.timings()?.unwrap_or_default());
         Ok(())
     }
 }
 
-/// The sparse UNet's budget of level `li` at strides 1, 2 and 4.
-fn sparse_budget(inp: &LevelInputs<'_>, li: usize) -> SparseBudget {
-    let (caps, dims_c) = (inp.caps, inp.dims_c);
+/// Runs level `li` on `vox`: fusion → sparse UNet, then (coarse and medium)
+/// the pruner's survivor selection, in one graph; reads the level's results
+/// back and frees its fusion, UNet and input.
+fn run_level(
+    inp: &LevelInputs<'_>,
+    li: usize,
+    level: Level,
+    vox: LevelVoxels,
+    runs: &mut LevelRuns,
+    progress: Progress<'_>,
+) -> Result<(LevelResult, AfterLevel)> {
+    let (ctx, cfg) = (inp.ctx, inp.cfg);
+    let name = level.name();
+    let rows = vox.rows;
+    // Row width of the UNet input: padded to a multiple of 4 (zero
+    // columns) so the stem reads vec4s.
+    let in_ch = padded_width(cfg.unet_in_channels(level));
+    let out_ch = cfg.unet_out_channels(level);
+    let col = match level.previous() {
+        Some(p) => cfg.unet_out_channels(p),
+        None => 0,
+    };
+    let mut g = Graph::new(name);
+    let (_vp, _fu) = record_fusion(&mut g, inp, li, level, &vox, in_ch, col)?;
+    let unet = SparseUnet::new(ctx, inp.model, level, &sparse_budget(inp, li, rows))?;
+    let feats = Tensor::activation_rows(ctx, &format!("{name}.features"), rows, out_ch)?;
+    let logits = Tensor::activation(ctx, &format!("{name}.logits"), &[rows])?;
+    unet.record(&mut g, &vox.coords, &vox.count, &vox.input, &feats, &logits)?;
+    let select = match li < 2 {
+        true => Some(record_select(&mut g, inp, li, out_ch, &vox, &feats, &logits)?),
+        false => None,
+    };
+    runs.run(ctx, g, name, progress)?;
+    unet.check()?;
+    if let Some((pr, _, _)) = &select {
+        pr.check()?;
+    }
+    let result = vox.read(&logits, cfg.cha(level), col, in_ch)?;
+    let after = match select {
+        Some((pruner, mask, next_count)) => AfterLevel::Pruned(Pruned {
+            coords: vox.coords,
+            count: vox.count,
+            features: feats,
+            logits,
+            pruner,
+            _mask: mask,
+            next_count,
+        }),
+        None => AfterLevel::Fine(FineVoxels {
+            coords: vox.coords,
+            count: vox.count,
+            logits,
+            rows,
+        }),
+    };
+    Ok((result, after))
+}
+
+/// Records level `li`'s fusion of the keyframes' RCCV outputs into its
+/// UNet input, columns `col..` of rows `in_ch` wide.
+fn record_fusion(
+    g: &mut Graph,
+    inp: &LevelInputs<'_>,
+    li: usize,
+    level: Level,
+    vox: &LevelVoxels,
+    in_ch: usize,
+    col: usize,
+) -> Result<(ViewParams, Fusion)> {
+    let ctx = inp.ctx;
+    let name = level.name();
+    let vp = ViewParams::new(ctx, &format!("{name}.views"), inp.n_kf)?;
+    vp.write(inp.origin, inp.cfg.voxel_sizes[li], &inp.mats[li])?;
+    let fu = Fusion::new(ctx, inp.model, level, inp.n_kf)?;
+    fu.record(
+        g,
+        &format!("{name}.fusion"),
+        &Voxels {
+            coords: &vox.coords,
+            count: &vox.count,
+            count_index: 0,
+        },
+        &vp,
+        &Rccv {
+            ray: inp.rccv.ray(level),
+            ctx: inp.rccv.ctx(level),
+        },
+        &UnetSlot {
+            dst: &vox.input,
+            row_stride: in_ch as u32,
+            col_offset: col as u32,
+        },
+    )?;
+    Ok((vp, fu))
+}
+
+/// Records the survivor selection of level `li` (by its logits or the
+/// caller's survivors) and the next level's voxel count (8 per survivor, at
+/// most the next level's bound); returns the pruner, the caller's mask and
+/// that count.
+fn record_select(
+    g: &mut Graph,
+    inp: &LevelInputs<'_>,
+    li: usize,
+    out_ch: usize,
+    vox: &LevelVoxels,
+    feats: &Tensor,
+    logits: &Tensor,
+) -> Result<(Pruner, Option<Tensor>, Tensor)> {
+    let ctx = inp.ctx;
+    let name = Level::ALL[li].name();
+    let next = Level::ALL[li + 1];
+    let ncount = Tensor::new(ctx, &format!("{}.count", next.name()), &[1], DType::U32)?;
+    let pr = Pruner::new(ctx, out_ch, vox.rows, inp.bounds[li + 1])?;
+    let mask = survivor_mask(inp, li, vox.rows, name)?;
+    let surv = match &mask {
+        Some(m) => Survivors::Mask(m),
+        None => Survivors::Logits,
+    };
+    pr.record_select(
+        g,
+        &format!("{name}.prune"),
+        &PruneSource {
+            coords: &vox.coords,
+            n_voxels: &vox.count,
+            features: feats,
+            logits,
+        },
+        surv,
+        &ncount,
+    )?;
+    Ok((pr, mask, ncount))
+}
+
+/// Allocates the next level at the child count the pruner of level `li`
+/// produced and upsamples the survivors into it (one graph); frees what was
+/// left of level `li`.
+fn upsample(
+    inp: &LevelInputs<'_>,
+    li: usize,
+    p: Pruned,
+    runs: &mut LevelRuns,
+    progress: Progress<'_>,
+) -> Result<LevelVoxels> {
+    let ctx = inp.ctx;
+    let name = Level::ALL[li].name();
+    let next = Level::ALL[li + 1];
+    let next_in = inp.cfg.unet_in_channels(next);
+    // `Pruner::check` passed: the count is 8·S ≤ the next level's bound.
+    let n = p.next_count.read_pod::<u32>()?[0] as usize;
+    let rows = n.max(1);
+    let coords = Tensor::new(
+        ctx,
+        &format!("{}.coords", next.name()),
+        &[rows, 4],
+        DType::I32,
+    )?;
+    let input = Tensor::activation_rows(
+        ctx,
+        &format!("{}.input", next.name()),
+        rows,
+        padded_width(next_in),
+    )?;
+    let label = format!("{name}.upsample");
+    let mut g = Graph::new(&label);
+    p.pruner.record_upsample_into(
+        &mut g,
+        &format!("{name}.prune"),
+        &PruneSource {
+            coords: &p.coords,
+            n_voxels: &p.count,
+            features: &p.features,
+            logits: &p.logits,
+        },
+        &UpsampleDest {
+            coords: &coords,
+            n_voxels: &p.next_count,
+            features: &input,
+            feature_col: 0,
+            logit_col: next_in - 1,
+        },
+        rows,
+    )?;
+    runs.run(ctx, g, &label, progress)?;
+    Ok(LevelVoxels {
+        coords,
+        count: p.next_count,
+        input,
+        rows,
+    })
+}
+
+/// The sparse UNet's budget of level `li` (`rows` voxels) at strides 1, 2
+/// and 4.
+fn sparse_budget(inp: &LevelInputs<'_>, li: usize, rows: usize) -> SparseBudget {
+    let dims_c = inp.dims_c;
     let dims = [dims_c[0] << li, dims_c[1] << li, dims_c[2] << li];
     // Medium and fine voxels come in 2×2×2 blocks of children, so their
     // stride-2 (and stride-4) counts are exactly 1/8 (at most 1/8) of
@@ -766,17 +845,21 @@ fn sparse_budget(inp: &LevelInputs<'_>, li: usize) -> SparseBudget {
                 .collect::<std::collections::HashSet<_>>()
                 .len()
         };
-        SparseBudget::with_strides([caps[0], cells(2), cells(4)], dims)
+        SparseBudget::with_strides([rows, cells(2), cells(4)], dims)
     } else {
-        let c8 = caps[li].div_ceil(8);
-        SparseBudget::with_strides([caps[li], c8, c8], dims)
+        let c8 = rows.div_ceil(8);
+        SparseBudget::with_strides([rows, c8, c8], dims)
     }
 }
 
-/// Teacher forcing: the caller's survivors of level `li` as a mask tensor
-/// (`None`: the pruner keeps `logit > 0`).
-fn survivor_mask(inp: &LevelInputs<'_>, li: usize, name: &str) -> Result<Option<Tensor>> {
-    let cap = inp.caps[li];
+/// Teacher forcing: the caller's survivors of level `li` (`cap` voxels) as
+/// a mask tensor (`None`: the pruner keeps `logit > 0`).
+fn survivor_mask(
+    inp: &LevelInputs<'_>,
+    li: usize,
+    cap: usize,
+    name: &str,
+) -> Result<Option<Tensor>> {
     match &inp.opts.survivors {
         Some(s) => {
             let m = &s[li];
@@ -793,14 +876,29 @@ fn survivor_mask(inp: &LevelInputs<'_>, li: usize, name: &str) -> Result<Option<
     }
 }
 
-/// Records the fine TSDF (`1.05·tanh(logit)`) of the fine voxels, `cap` of
-/// them at most.
-fn record_tsdf(
-    ctx: &Arc<Context>,
-    g: &mut Graph,
-    fine: &LevelOutput,
-    cap: usize,
-) -> Result<Tensor> {
+/// Step 5: the fine TSDF (`1.05·tanh(logit)`) of the fine voxels and
+/// marching cubes on it, in one graph (after the fine UNet is freed);
+/// returns the mesh and the TSDF of each fine voxel.
+fn run_mesh(
+    inp: &LevelInputs<'_>,
+    fine: &FineVoxels,
+    runs: &mut LevelRuns,
+    progress: Progress<'_>,
+) -> Result<(Mesh, Vec<f32>)> {
+    let mut g = Graph::new("mesh");
+    let tsdf = record_tsdf(inp.ctx, &mut g, fine)?;
+    let mc = record_mesh(&mut g, inp, fine, &tsdf)?;
+    runs.run(inp.ctx, g, "mesh", progress)?;
+    let mesh = mc.read_mesh()?;
+    let n = (fine.count.read_pod::<u32>()?[0] as usize).min(fine.rows);
+    let mut t = tsdf.read_f32()?;
+    t.truncate(n);
+    Ok((mesh, t))
+}
+
+/// Records the fine TSDF (`1.05·tanh(logit)`) of the fine voxels.
+fn record_tsdf(ctx: &Arc<Context>, g: &mut Graph, fine: &FineVoxels) -> Result<Tensor> {
+    let cap = fine.rows;
     let tsdf = Tensor::activation(ctx, "fine.tsdf", &[cap])?;
     let tp = op_pipeline::<TsdfPush>(
         ctx,
@@ -822,16 +920,18 @@ fn record_tsdf(
 }
 
 /// Records marching cubes on the fine TSDF, within
-/// [`ReconstructOptions::max_mesh`].
+/// [`ReconstructOptions::max_mesh`] (default: 2 vertices and 4 faces per
+/// fine voxel).
 fn record_mesh(
     g: &mut Graph,
     inp: &LevelInputs<'_>,
-    fine: &LevelOutput,
+    fine: &FineVoxels,
     tsdf: &Tensor,
 ) -> Result<MarchingCubes> {
-    let (caps, dims_c) = (inp.caps, inp.dims_c);
+    let dims_c = inp.dims_c;
     let dims_f = [dims_c[0] << 2, dims_c[1] << 2, dims_c[2] << 2];
-    let (mv, mf) = inp.opts.max_mesh.unwrap_or((caps[2], 2 * caps[2]));
+    let n = fine.rows;
+    let (mv, mf) = inp.opts.max_mesh.unwrap_or((2 * n, 4 * n));
     let mut mc = MarchingCubes::new(inp.ctx, MeshBudget::for_dims(dims_f, mv, mf))?;
     mc.record(
         g,

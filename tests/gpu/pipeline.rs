@@ -87,6 +87,78 @@ fn demo_scene_to_mesh_one_tile() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The levels run one after another (docs/design.md §7.7): when a level's
+/// graph starts, nothing of the levels before it is allocated any more (nor
+/// a pruner, at the fine level; nor the fine UNet, at the mesh), and its UNet
+/// input holds exactly its voxels (8 per survivor of the level before), not
+/// a default capacity.
+#[test]
+fn levels_are_sized_from_survivors_and_freed_in_turn() {
+    use cvrecon_engine::model::Level;
+    use cvrecon_engine::sparse::unet::padded_width;
+    let dir = std::env::temp_dir().join(format!("cvrecon-levels-{}", std::process::id()));
+    let scene = demo_scene_320x256(&dir);
+    let model = demo::seeded_model(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+    )
+    .unwrap();
+    let gpu = Gpu::new();
+    let ctx = gpu.ctx.clone();
+    let opts = ReconstructOptions {
+        max_tiles: Some(1),
+        ..Default::default()
+    };
+    // The live allocations (name, bytes) when each level graph starts.
+    let mut live: Vec<(String, Vec<(String, u64)>)> = Vec::new();
+    let rec = reconstruct(&gpu.ctx, &model, &scene, &opts, &mut |stage, done, _| {
+        if done == 0 && stage.starts_with("levels (") && !live.iter().any(|(s, _)| s == stage) {
+            let report = ctx.allocator_report();
+            let allocs = report.allocations.iter().map(|a| (a.name.clone(), a.size));
+            live.push((stage.to_string(), allocs.collect()));
+        }
+    })
+    .unwrap();
+    let at = |stage: &str| -> &Vec<(String, u64)> {
+        let found = live.iter().find(|(s, _)| s == &format!("levels ({stage})"));
+        &found.unwrap_or_else(|| panic!("no level graph `{stage}` ran")).1
+    };
+    let held = |allocs: &Vec<(String, u64)>, prefix: &str| -> Vec<String> {
+        let names = allocs.iter().map(|(n, _)| n);
+        names.filter(|n| n.starts_with(prefix)).cloned().collect()
+    };
+    let elem = gpu.ctx.storage().dtype().size() as u64;
+    for (li, level) in Level::ALL.into_iter().enumerate() {
+        let allocs = at(level.name());
+        for earlier in &Level::ALL[..li] {
+            let left = held(allocs, &format!("{}.", earlier.name()));
+            assert!(left.is_empty(), "{level:?} level runs beside {left:?}");
+        }
+        if li == 2 {
+            let pruners = held(allocs, "prune.");
+            assert!(pruners.is_empty(), "fine level runs beside {pruners:?}");
+        }
+        let n = rec.levels[li].coords.len() as u64;
+        let width = padded_width(model.config().unet_in_channels(level)) as u64;
+        let input = allocs.iter().find(|(a, _)| *a == format!("{}.input", level.name()));
+        let bytes = input.map_or(0, |(_, b)| *b);
+        println!("{level:?}: {n} voxels, UNet input {bytes} bytes");
+        assert!(
+            (n * width * elem..n * width * elem + 4096).contains(&bytes),
+            "{level:?} UNet input of {bytes} bytes for {n} voxels of {width} columns"
+        );
+    }
+    let mesh = at("mesh");
+    let fine_unet = held(mesh, "fine.hash");
+    assert!(fine_unet.is_empty(), "the mesh runs beside {fine_unet:?}");
+    assert!(held(mesh, "fine.input").is_empty());
+    println!(
+        "peak device memory {:.1} MiB",
+        rec.peak_device_bytes as f64 / 1048576.0
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// case-a's scene with the golden keyframe list and source tuples, or None
 /// without the shared fixtures.
 fn case_a_scene_and_lists() -> Option<(Scene, Vec<usize>, Vec<[usize; 7]>)> {

@@ -148,10 +148,65 @@ impl Pruner {
         survivors: Survivors<'_>,
         dst: &UpsampleDest<'_>,
     ) -> Result<()> {
-        let widths = self.check_operands(label, src, dst)?;
-        let (mask, use_mask) = self.survivor_mask(survivors)?;
+        let widths = self.check_operands(label, src, dst, self.cap_out)?;
         let mut r = Recorder::new(g, &self.ctx, &self.args, label);
-        let r = &mut r;
+        self.record_survivors(&mut r, src, survivors, widths.logits, dst.n_voxels)?;
+        self.record_upsample(&mut r, src, dst, &widths, self.cap_out)
+    }
+
+    /// Records only the selection half of [`Pruner::record`]: the survivors
+    /// and the next level's child count `8·S` into `child_count` (clamped to
+    /// `cap_out`). Once it has run, [`Pruner::check`] holds and
+    /// `child_count` gives the size of the next level's tensors, which
+    /// [`Pruner::record_upsample_into`] then fills (in a later graph).
+    pub fn record_select(
+        &self,
+        g: &mut Graph,
+        label: &str,
+        src: &PruneSource<'_>,
+        survivors: Survivors<'_>,
+        child_count: &Tensor,
+    ) -> Result<()> {
+        check_count(child_count)?;
+        let ls = self.check_source(label, src)?;
+        let mut r = Recorder::new(g, &self.ctx, &self.args, label);
+        self.record_survivors(&mut r, src, survivors, ls, child_count)
+    }
+
+    /// Records the upsampling half of [`Pruner::record`] into `dst`, which
+    /// holds `cap_out ≤` the pruner's capacity rows, after the
+    /// [`Pruner::record_select`] of the same `src` has run (the flags,
+    /// ranks and counts it left are read here).
+    pub fn record_upsample_into(
+        &self,
+        g: &mut Graph,
+        label: &str,
+        src: &PruneSource<'_>,
+        dst: &UpsampleDest<'_>,
+        cap_out: usize,
+    ) -> Result<()> {
+        if cap_out > self.cap_out {
+            return Err(Error::invalid(
+                label,
+                format!("{cap_out} children exceed the pruner's {}", self.cap_out),
+            ));
+        }
+        let widths = self.check_operands(label, src, dst, cap_out)?;
+        let mut r = Recorder::new(g, &self.ctx, &self.args, label);
+        self.record_upsample(&mut r, src, dst, &widths, cap_out)
+    }
+
+    /// Records the status reset, the clamped input count, the survivor
+    /// flags and ranks and the child count.
+    fn record_survivors(
+        &self,
+        r: &mut Recorder<'_>,
+        src: &PruneSource<'_>,
+        survivors: Survivors<'_>,
+        l_stride: usize,
+        child_count: &Tensor,
+    ) -> Result<()> {
+        let (mask, use_mask) = self.survivor_mask(survivors)?;
         r.fill("status.clear", &self.status, 0)?;
         r.clamp(
             "count",
@@ -164,35 +219,52 @@ impl Pruner {
             &self.status,
             ST_IN,
         )?;
-        self.record_flags(r, src.logits, widths.logits, mask, use_mask)?;
-        self.record_rank(r, dst.n_voxels)?;
-        self.record_upsample(r, src, dst, &widths)
+        self.record_flags(r, src.logits, l_stride, mask, use_mask)?;
+        self.record_rank(r, child_count)
     }
 
-    /// Checks the source and destination tensors against the capacities;
-    /// returns their logical row widths.
+    /// Checks the source tensors against the input capacity; returns the
+    /// logits' logical row width.
+    fn check_source(&self, label: &str, src: &PruneSource<'_>) -> Result<usize> {
+        check_coords(src.coords, self.cap_in)?;
+        check_count(src.n_voxels)?;
+        for t in [src.features, src.logits] {
+            check_storage(&self.ctx, t)?;
+        }
+        let ls = src.logits.shape().get(1).copied().unwrap_or(1);
+        if src.logits.numel() < self.cap_in * ls {
+            return Err(Error::invalid(
+                label,
+                format!(
+                    "logits {:?} do not fit the capacity {}",
+                    src.logits.shape(),
+                    self.cap_in
+                ),
+            ));
+        }
+        Ok(ls)
+    }
+
+    /// Checks the source and destination tensors against the capacities
+    /// (`cap_out` children); returns their logical row widths.
     fn check_operands(
         &self,
         label: &str,
         src: &PruneSource<'_>,
         dst: &UpsampleDest<'_>,
+        cap_out: usize,
     ) -> Result<RowWidths> {
-        check_coords(src.coords, self.cap_in)?;
-        check_coords(dst.coords, self.cap_out)?;
-        check_count(src.n_voxels)?;
+        let ls = self.check_source(label, src)?;
+        check_coords(dst.coords, cap_out)?;
         check_count(dst.n_voxels)?;
-        for t in [src.features, src.logits, dst.features] {
-            check_storage(&self.ctx, t)?;
-        }
+        check_storage(&self.ctx, dst.features)?;
         let fs = src.features.shape().get(1).copied().unwrap_or(1);
-        let ls = src.logits.shape().get(1).copied().unwrap_or(1);
         let os = dst.features.shape().get(1).copied().unwrap_or(1);
         if fs < self.channels
             || src.features.numel() < self.cap_in * fs
-            || src.logits.numel() < self.cap_in * ls
             || dst.feature_col + self.channels > os
             || dst.logit_col >= os
-            || dst.features.numel() < self.cap_out * os
+            || dst.features.numel() < cap_out * os
         {
             return Err(Error::invalid(
                 label,
@@ -205,7 +277,7 @@ impl Pruner {
                     self.channels,
                     dst.logit_col,
                     self.cap_in,
-                    self.cap_out
+                    cap_out
                 ),
             ));
         }
@@ -317,6 +389,7 @@ impl Pruner {
         src: &PruneSource<'_>,
         dst: &UpsampleDest<'_>,
         widths: &RowWidths,
+        cap_out: usize,
     ) -> Result<()> {
         let (shader, bindings, access) = expand_bindings(
             [&registry::SPARSE_UPSAMPLE, &registry::SPARSE_UPSAMPLE_SEG],
@@ -348,7 +421,7 @@ impl Pruner {
             &bindings,
             &UpsamplePush {
                 count_index: 0,
-                cap_out: self.cap_out as u32,
+                cap_out: cap_out as u32,
                 channels: self.channels as u32,
                 f_stride: phys(src.features, widths.features),
                 f_col: 0,
