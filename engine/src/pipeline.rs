@@ -664,7 +664,9 @@ fn run_level(
     let logits = Tensor::activation(ctx, &format!("{name}.logits"), &[rows])?;
     unet.record(&mut g, &vox.coords, &vox.count, &vox.input, &feats, &logits)?;
     let select = match li < 2 {
-        true => Some(record_select(&mut g, inp, li, out_ch, &vox, &feats, &logits)?),
+        true => Some(record_select(
+            &mut g, inp, li, out_ch, &vox, &feats, &logits,
+        )?),
         false => None,
     };
     runs.run(ctx, g, name, progress)?;

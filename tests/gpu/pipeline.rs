@@ -121,7 +121,9 @@ fn levels_are_sized_from_survivors_and_freed_in_turn() {
     .unwrap();
     let at = |stage: &str| -> &Vec<(String, u64)> {
         let found = live.iter().find(|(s, _)| s == &format!("levels ({stage})"));
-        &found.unwrap_or_else(|| panic!("no level graph `{stage}` ran")).1
+        &found
+            .unwrap_or_else(|| panic!("no level graph `{stage}` ran"))
+            .1
     };
     let held = |allocs: &Vec<(String, u64)>, prefix: &str| -> Vec<String> {
         let names = allocs.iter().map(|(n, _)| n);
@@ -140,7 +142,9 @@ fn levels_are_sized_from_survivors_and_freed_in_turn() {
         }
         let n = rec.levels[li].coords.len() as u64;
         let width = padded_width(model.config().unet_in_channels(level)) as u64;
-        let input = allocs.iter().find(|(a, _)| *a == format!("{}.input", level.name()));
+        let input = allocs
+            .iter()
+            .find(|(a, _)| *a == format!("{}.input", level.name()));
         let bytes = input.map_or(0, |(_, b)| *b);
         println!("{level:?}: {n} voxels, UNet input {bytes} bytes");
         assert!(
