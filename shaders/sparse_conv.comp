@@ -39,14 +39,14 @@ layout(constant_id = 2) const uint FLAGS_SPEC = 0u;
 #define TM_MAX 8
 #define TN4_MAX 2
 #define B_MAP 1
-#define B_X (B_MAP + SEG_N)
+#define B_X (B_MAP + SEG_N_NARROW)
 #define B_W (B_X + SEG_N)
 #define B_BIAS (B_W + 1)
 #define B_RES (B_BIAS + 1)
 #define B_OUT (B_RES + SEG_N)
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
-SEG_BUFFER(readonly, uint, map, B_MAP)
-SEG_LOADER(uint, map)
+SEG_BUFFER_NARROW(readonly, uint, map, B_MAP)
+SEG_LOADER_NARROW(uint, map)
 #ifdef X_SCALAR
 SEG_BUFFER(readonly, STORE_T, x, B_X)
 #else
@@ -178,9 +178,23 @@ void main() {
                 X_BLOCK(x1)
             } else if (xb == 2u) {
                 X_BLOCK(x2)
+#ifdef SEG8
+            } else if (xb == 3u) {
+                X_BLOCK(x3)
+            } else if (xb == 4u) {
+                X_BLOCK(x4)
+            } else if (xb == 5u) {
+                X_BLOCK(x5)
+            } else if (xb == 6u) {
+                X_BLOCK(x6)
+            } else {
+                X_BLOCK(x7)
+            }
+#else
             } else {
                 X_BLOCK(x3)
             }
+#endif
 #else
             X_BLOCK(x0)
 #endif

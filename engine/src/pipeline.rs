@@ -459,7 +459,7 @@ impl<'a> LevelInputs<'a> {
             grid.coarse_dims[1] as u32,
             grid.coarse_dims[2] as u32,
         ];
-        let bounds = level_bounds(ctx, cfg, plan.coarse.len(), opts);
+        let bounds = level_bounds(ctx, cfg, plan.coarse.len(), opts)?;
         let mats = view_matrices(scene, &plan.keyframes)?;
         Ok(LevelInputs {
             ctx,
@@ -479,25 +479,33 @@ impl<'a> LevelInputs<'a> {
 
 /// The most voxels per level: the caller's [`ReconstructOptions::max_voxels`]
 /// (at least the `n_c` coarse voxels), or the most rows the level's UNet
-/// input can hold on this device. A level past its bound fails the run
-/// (`Pruner::check`); below it, each level is allocated at its real count.
+/// input and kernel maps can hold on this device. A level past its bound
+/// fails the run (`Pruner::check`); below it, each level is allocated at its
+/// real count.
 fn level_bounds(
     ctx: &Arc<Context>,
     cfg: &ModelConfig,
     n_c: usize,
     opts: &ReconstructOptions,
-) -> [usize; 3] {
+) -> Result<[usize; 3]> {
     // One descriptor covers at most `binding_limit` bytes (lavapipe: 128 MiB);
-    // row tensors past it are split into at most MAX_BLOCKS column blocks
-    // (`Tensor::rows`), which bounds the rows of the widest (the UNet input).
+    // row tensors past it are split into at most MAX_BLOCKS (8) column blocks
+    // (`Tensor::rows`), which bounds the rows of the widest (the UNet input),
+    // and the sparse conv binds at most `map_blocks` blocks of a kernel map.
+    let map_rows = Tensor::max_rows_in(
+        ctx,
+        crate::sparse::kmap::K3_VOL,
+        DType::U32,
+        crate::sparse::conv::map_blocks()?,
+    );
     let fit = |l: Level| {
         let ch = padded_width(cfg.unet_in_channels(l));
-        Tensor::max_rows(ctx, ch, ctx.storage().dtype())
+        Tensor::max_rows(ctx, ch, ctx.storage().dtype()).min(map_rows)
     };
     let b = opts
         .max_voxels
         .unwrap_or([n_c, fit(Level::Medium), fit(Level::Fine)]);
-    [b[0].max(n_c), b[1].max(1), b[2].max(1)]
+    Ok([b[0].max(n_c), b[1].max(1), b[2].max(1)])
 }
 
 /// Per level, per keyframe the fusion's view matrix.

@@ -518,24 +518,41 @@ fn every_registered_shader_reflects() {
 }
 
 /// The column blocks `NAME_b0 ..` of a `SEGMENTED` build (shaders/seg.glsl)
-/// are one binding `NAME` of MAX_BLOCKS consecutive bindings; the plain
-/// build has `NAME` as one binding.
+/// are one binding `NAME` of 4 consecutive bindings, 8 in the `SEG8` build
+/// (vk::SEG_BUILDS) but for the kernel map, 4 in both; the plain build has
+/// `NAME` as one binding. The `SEG8` conv fits 31 storage descriptors (the
+/// desktop baseline's per-stage limit).
 #[test]
 fn column_blocks_reflect_as_one_binding() {
     use cvrecon_engine::ops::registry;
-    use cvrecon_engine::vk::{Reflection, MAX_BLOCKS};
+    use cvrecon_engine::vk::{Reflection, SEG_BUILDS};
     let names = ["C", "map", "x", "W", "B", "res", "outv"];
-    for (shader, blocks) in [
-        (registry::SPARSE_CONV, 1),
-        (registry::SPARSE_CONV_SEG, MAX_BLOCKS),
+    for (shader, map, blocks) in [
+        (registry::SPARSE_CONV, 1, 1),
+        (registry::SPARSE_CONV_SEG, SEG_BUILDS[0], SEG_BUILDS[0]),
+        (registry::SPARSE_CONV_SEG8, SEG_BUILDS[0], SEG_BUILDS[1]),
     ] {
         let r = Reflection::of(&shader.source(StorageMode::F16)).unwrap();
         let got: Vec<&str> = r.bindings.iter().map(|b| b.name.as_str()).collect();
         assert_eq!(got, names, "{}", shader.name);
+        assert_eq!(r.bindings[1].count as usize, map, "{} map", shader.name);
         let x = &r.bindings[2];
-        assert_eq!((x.binding, x.count as usize), (1 + blocks as u32, blocks));
+        assert_eq!((x.binding, x.count as usize), (1 + map as u32, blocks));
         assert_eq!(x.vk_bindings().count(), blocks);
         assert!(x.vk_bindings().all(|(_, n)| n == 1));
+        for b in [5, 6] {
+            assert_eq!(
+                r.bindings[b].count as usize, blocks,
+                "{}",
+                r.bindings[b].name
+            );
+        }
+        let storage: u32 = r.bindings.iter().map(|b| b.count).sum();
+        assert!(
+            storage <= 31,
+            "{}: {storage} storage descriptors",
+            shader.name
+        );
     }
 }
 

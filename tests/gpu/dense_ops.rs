@@ -162,9 +162,10 @@ fn view_encoding_matches_twin() {
     assert_eq!(outside, 0.0);
 }
 
-/// One view into its slot of a view store, blocked (4 blocks of 2 views)
-/// and ordinary, against the twin; slots written out of order with one
-/// recorded graph; a store past MAX_BLOCKS blocks is a named budget error.
+/// One view into its slot of a view store, blocked (4 blocks of 2 views:
+/// the 4-binding build; 7 blocks of 1 view: the 8-binding one) and
+/// ordinary, against the twin; slots written out of order with one recorded
+/// graph; a store past MAX_BLOCKS blocks is a named budget error.
 #[test]
 fn view_store_matches_twin() {
     use cvrecon_engine::ops::view_store;
@@ -178,10 +179,10 @@ fn view_store_matches_twin() {
     assert_eq!(per_block, 2);
     let full: Vec<usize> = [views].iter().chain(&shape).copied().collect();
     let mut r = rng(21);
-    for per_block in [per_block, views] {
+    for (per_block, want_blocks) in [(per_block, Some(4)), (1, Some(7)), (views, None)] {
         let store = Tensor::views(ctx, "store", &full, DType::F16, per_block).unwrap();
         let blocks = store.blocks().map(|b| b.count);
-        assert_eq!(blocks, (per_block < views).then_some(4));
+        assert_eq!(blocks, want_blocks);
         let src = Tensor::activation(ctx, "src", &shape).unwrap();
         let slot = ParamBuffer::new(ctx, "slot", 16).unwrap();
         let mut g = Graph::new("view_store");
@@ -206,8 +207,9 @@ fn view_store_matches_twin() {
             view_store::TOLERANCE,
         );
     }
-    // one view per block: 7 blocks > MAX_BLOCKS
-    let err = Tensor::views(ctx, "too_many", &full, DType::F16, 1)
+    // one view per block of MAX_BLOCKS + 1 views
+    let over: Vec<usize> = [MAX_BLOCKS + 1].iter().chain(&shape).copied().collect();
+    let err = Tensor::views(ctx, "too_many", &over, DType::F16, 1)
         .err()
         .expect("budget");
     let text = err.to_string();

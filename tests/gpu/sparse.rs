@@ -10,7 +10,7 @@ use cvrecon_engine::model::{HostModel, Level};
 use cvrecon_engine::ops::round_f16;
 use cvrecon_engine::sparse::conv::{self, ConvWeights, HostMap, HostSlice, MapRef};
 use cvrecon_engine::sparse::hash::{self, CpuTable, HashTable, InsertStatus};
-use cvrecon_engine::sparse::kmap::{self, DownOutput, Downsample};
+use cvrecon_engine::sparse::kmap::{self, DownOutput, Downsample, K3_VOL};
 use cvrecon_engine::sparse::scan::{self, ScanLen};
 use cvrecon_engine::sparse::{
     prune, unet, Coord, IndirectPool, PruneSource, Pruner, Recorder, Slice, SparseBudget,
@@ -674,11 +674,16 @@ fn sparse_cpu_twin_matches_torchsparse() {
     }
 }
 
-/// `blocked`: every row tensor wider than ¼ of the widest (the UNet input or
-/// the stride-2 concat, 5b) is column-blocked, so the `SEGMENTED` shader
-/// builds run (2–4 blocks per tensor, block widths that cut the 8-channel
-/// output tiles and the 73/137-channel scalar inputs at awkward places).
-fn parity(storage: StorageMode, blocked: bool) {
+/// `blocks`: with `Some(n)` every row tensor wider than 1/n of the widest
+/// (the UNet input or the stride-2 concat, 5b) is column-blocked, so the
+/// `SEGMENTED` shader builds run: with n = 4 the 4-binding builds (2–4
+/// blocks per tensor), with n = 8 the 8-binding `SEG8` builds (5–8 blocks on
+/// the widest); block widths that cut the 8-channel output tiles and the
+/// 73/137-channel scalar inputs at awkward places.
+fn parity(storage: StorageMode, blocks: Option<usize>) {
+    let blocked = blocks.is_some();
+    // most blocks of any level's input: past 4 the SEG8 builds ran
+    let mut most = 0;
     let (Some(g), Some(model)) = (sparse_a(), case_a_model()) else {
         println!("SKIPPED: sparse-a fixture or case-a model missing");
         return;
@@ -690,13 +695,9 @@ fn parity(storage: StorageMode, blocked: bool) {
         let cfg = model.config();
         let elem = storage.dtype().size() as u64;
         let widest = cfg.unet_in_channels(level).max(5 * cfg.base(level));
-        let width = widest
-            .div_ceil(cvrecon_engine::vk::MAX_BLOCKS)
-            .next_multiple_of(4) as u64;
-        let gpu = if blocked {
-            Gpu::with_binding_limit(storage, cap as u64 * elem * width)
-        } else {
-            Gpu::with_storage(storage)
+        let gpu = match blocks {
+            Some(b) => Gpu::with_binding_limit(storage, blocked_limit(cap, elem, widest, b)),
+            None => Gpu::with_storage(storage),
         };
         let ctx = &gpu.ctx;
         let budget = SparseBudget::new(cap, grid_of(&s.coords, 5));
@@ -714,12 +715,12 @@ fn parity(storage: StorageMode, blocked: bool) {
             cin
         };
         let it = Tensor::activation_rows(ctx, "input", cap, width).unwrap();
-        assert_eq!(
-            it.blocks().is_some(),
-            blocked,
-            "input blocks {:?}",
-            it.blocks()
-        );
+        let got = it.blocks().map(|b| b.count);
+        match blocks {
+            None => assert_eq!(got, None),
+            Some(b) => assert!(got.is_some_and(|n| n <= b), "input blocks {got:?} for {b}"),
+        }
+        most = most.max(got.unwrap_or(0));
         let mut inp = vec![0f32; cap * width];
         for (r, row) in s.input.chunks(cin).enumerate() {
             inp[r * width..r * width + cin].copy_from_slice(row);
@@ -757,26 +758,95 @@ fn parity(storage: StorageMode, blocked: bool) {
         check_close(&format!("{name} logits"), &l[..n], &s.logits, 5e-2, 5e-3);
         check_signs(&name, &l[..n], &s.logits);
     }
+    if blocks == Some(8) {
+        assert!(
+            most > 4,
+            "no input past 4 blocks: the SEG8 builds did not run"
+        );
+    }
+}
+
+/// A binding limit that splits a `widest`-column tensor of `cap` rows into
+/// at most `blocks` column blocks while each kernel map (27 u32 columns)
+/// keeps the 4 blocks the sparse conv binds (blocks of at least 8 columns).
+fn blocked_limit(cap: usize, elem: u64, widest: usize, blocks: usize) -> u64 {
+    let width = widest.div_ceil(blocks).next_multiple_of(4) as u64;
+    let map = K3_VOL.div_ceil(4).next_multiple_of(4) as u64 * 4;
+    cap as u64 * (elem * width).max(map)
+}
+
+/// A kernel map with more column blocks than the sparse conv binds (4) is a
+/// named budget error at record time, not a wrong result: the fine level of
+/// sparse-a in FP16 with a binding limit of 12 columns per block of the
+/// widest (the map then takes 7 blocks).
+#[test]
+fn kernel_map_past_its_blocks_is_a_named_error() {
+    let (Some(g), Some(model)) = (sparse_a(), case_a_model()) else {
+        println!("SKIPPED: sparse-a fixture or case-a model missing");
+        return;
+    };
+    let level = Level::Fine;
+    let s = level_set(&g, level);
+    let cap = s.coords.len() + 17;
+    let cfg = model.config();
+    let widest = cfg.unet_in_channels(level).max(5 * cfg.base(level));
+    let width = widest.div_ceil(8).next_multiple_of(4);
+    // u32 map columns per block of 2-byte rows `width` wide, in whole vec4s
+    let map_width = width * 2 / 4 / 4 * 4;
+    assert!(
+        map_width * 4 < K3_VOL,
+        "the map would fit: {map_width} columns per block"
+    );
+    let gpu = Gpu::with_binding_limit(StorageMode::F16, (cap * 2 * width) as u64);
+    let ctx = &gpu.ctx;
+    let budget = SparseBudget::new(cap, grid_of(&s.coords, 5));
+    let unet = SparseUnet::new(ctx, model, level, &budget).unwrap();
+    let ct = coords_tensor(ctx, "coords", &s.coords, cap);
+    let nt = count_tensor(ctx, "n", s.coords.len());
+    let cin = unet::padded_width(unet.in_channels());
+    let it = Tensor::activation_rows(ctx, "input", cap, cin).unwrap();
+    let ot = Tensor::activation_rows(ctx, "features", cap, unet.out_channels()).unwrap();
+    let lt = Tensor::activation(ctx, "logits", &[cap]).unwrap();
+    let mut gr = Graph::new("unet.fine");
+    let err = unet
+        .record(&mut gr, &ct, &nt, &it, &ot, &lt)
+        .err()
+        .expect("a map in 7 blocks");
+    let text = err.to_string();
+    assert!(
+        text.contains("fine.k3.ts1") && text.contains("`map`") && text.contains("SPARSE_CONV"),
+        "{text}"
+    );
 }
 
 #[test]
 fn sparse_unet_parity_fp16() {
-    parity(StorageMode::F16, false);
+    parity(StorageMode::F16, None);
 }
 
 #[test]
 fn sparse_unet_parity_fp32() {
-    parity(StorageMode::F32, false);
+    parity(StorageMode::F32, None);
 }
 
 #[test]
 fn sparse_unet_parity_column_blocked_fp16() {
-    parity(StorageMode::F16, true);
+    parity(StorageMode::F16, Some(4));
 }
 
 #[test]
 fn sparse_unet_parity_column_blocked_fp32() {
-    parity(StorageMode::F32, true);
+    parity(StorageMode::F32, Some(4));
+}
+
+#[test]
+fn sparse_unet_parity_eight_column_blocks_fp16() {
+    parity(StorageMode::F16, Some(8));
+}
+
+#[test]
+fn sparse_unet_parity_eight_column_blocks_fp32() {
+    parity(StorageMode::F32, Some(8));
 }
 
 /// Budget overruns, a too-small hash table and bad coordinates are clear

@@ -1020,7 +1020,11 @@ impl Fusion {
             &bufs.plan_args,
         )?;
         let (count_shader, count_bindings) = expand_bindings(
-            [&registry::FUSION_COUNT, &registry::FUSION_COUNT_SEG],
+            [
+                &registry::FUSION_COUNT,
+                &registry::FUSION_COUNT_SEG,
+                &registry::FUSION_COUNT_SEG8,
+            ],
             &[
                 ("Count", Bind::One(voxels.count)),
                 ("Coords", Bind::One(voxels.coords)),
@@ -1030,7 +1034,7 @@ impl Fusion {
                 ("Blocks", Bind::One(&bufs.blocks)),
                 ("dst", Bind::Blocks(out.dst)),
             ],
-        );
+        )?;
         let pc = pipeline::<CountPush>(ctx, count_shader, &[])?;
         g.dispatch(
             &format!("{label}.count"),
@@ -1134,7 +1138,7 @@ impl Fusion {
                 ("Prog", Bind::One(&self.program)),
                 ("dst", Bind::Blocks(out.dst)),
             ],
-        );
+        )?;
         let p = self.pipeline(tile_shader)?;
         let push = TilePush {
             coord_stride: job.coord_stride,
@@ -1217,13 +1221,21 @@ struct PlanBuffers {
     chunks: u32,
 }
 
-/// The builds of fusion_tile.comp for the device, `[plain, segmented]`:
+/// The builds of fusion_tile.comp for the device ([`crate::ops::Builds`]):
 /// subgroup lane exchange, or shared memory where the policy says so
 /// ([`crate::vk::KernelPolicy::fusion_subgroups`]).
-fn tile_builds(ctx: &Context) -> [&'static crate::ops::registry::OpShader; 2] {
+fn tile_builds(ctx: &Context) -> crate::ops::Builds {
     if ctx.policy().fusion_subgroups.on {
-        [&registry::FUSION_TILE, &registry::FUSION_TILE_SEG]
+        [
+            &registry::FUSION_TILE,
+            &registry::FUSION_TILE_SEG,
+            &registry::FUSION_TILE_SEG8,
+        ]
     } else {
-        [&registry::FUSION_TILE_NS, &registry::FUSION_TILE_SEG_NS]
+        [
+            &registry::FUSION_TILE_NS,
+            &registry::FUSION_TILE_SEG_NS,
+            &registry::FUSION_TILE_SEG8_NS,
+        ]
     }
 }

@@ -24,8 +24,10 @@ pub mod scale;
 pub mod view_encoding;
 pub mod view_store;
 
-use crate::error::Result;
-use crate::vk::{Binding, Bound, Context, Pipeline, PipelineDesc, SpecValue, StorageMode, Tensor};
+use crate::error::{Error, Result};
+use crate::vk::{
+    Binding, Bound, Context, Pipeline, PipelineDesc, Reflection, SpecValue, StorageMode, Tensor,
+};
 use registry::OpShader;
 use std::sync::Arc;
 
@@ -55,36 +57,89 @@ pub(crate) fn pipeline_in<P>(
 }
 
 /// What a kernel with a `SEGMENTED` build (shaders/seg.glsl) binds to one
-/// named binding: `Blocks` tensors take their [`crate::vk::MAX_BLOCKS`]
-/// column blocks there and one range in the plain build.
+/// named binding: `Blocks` tensors take their column blocks there (as many
+/// bindings as the build has, [`crate::vk::SEG_BUILDS`]) and one range in
+/// the plain build.
 pub(crate) enum Bind<'a> {
     One(&'a Tensor),
     Blocks(&'a Tensor),
     Raw(Binding),
 }
 
-/// The build of a kernel to run (`[plain, segmented]`: the `SEGMENTED` one
-/// when any `Blocks` binding holds a column-blocked tensor), and the named
-/// bindings for that build.
+/// The builds of a block-aware kernel: `[plain, SEGMENTED, SEGMENTED + SEG8]`
+/// (shaders/seg.glsl; [`crate::vk::SEG_BUILDS`] bindings per blocked tensor).
+pub(crate) type Builds = [&'static OpShader; 1 + crate::vk::SEG_BUILDS.len()];
+
+/// The build of a kernel to run and the named bindings for it: the plain
+/// build when no `Blocks` binding holds a column-blocked tensor, else the
+/// narrowest segmented build whose reflected bindings hold every bound
+/// tensor's blocks (the 8-binding builds need more descriptors per stage
+/// than some devices have, so they are only created where 4 do not
+/// suffice; the sparse conv's kernel map keeps 4 bindings in every build).
+/// A tensor with more blocks than every build takes is [`Error::Budget`]
+/// naming it and the binding.
 pub(crate) fn expand_bindings<'n>(
-    builds: [&'static OpShader; 2],
+    builds: Builds,
     binds: &[(&'n str, Bind<'_>)],
-) -> (&'static OpShader, Vec<(&'n str, Bound)>) {
-    let segmented = binds
+) -> Result<(&'static OpShader, Vec<(&'n str, Bound)>)> {
+    let blocks = |b: &Bind<'_>| match b {
+        Bind::Blocks(t) => t.blocks().map(|b| b.count),
+        _ => None,
+    };
+    let plain = |b: &Bind<'_>| -> Bound {
+        match b {
+            Bind::Raw(b) => b.clone().into(),
+            Bind::One(t) | Bind::Blocks(t) => (*t).into(),
+        }
+    };
+    if binds.iter().all(|(_, b)| blocks(b).is_none()) {
+        let bound = binds.iter().map(|(n, b)| (*n, plain(b))).collect();
+        return Ok((builds[0], bound));
+    }
+    let mut widest = (0, "");
+    for &shader in &builds[1..] {
+        // Binding widths are the same in both storage builds.
+        let r = Reflection::of(&shader.source(StorageMode::F16))?;
+        let width = |name: &str| {
+            r.bindings
+                .iter()
+                .find(|x| x.name == name)
+                .map_or(1, |x| x.count as usize)
+        };
+        let short = binds
+            .iter()
+            .find(|(name, b)| blocks(b).is_some_and(|n| n > width(name)));
+        match short {
+            Some((name, _)) => widest = (width(name), name),
+            None => {
+                let bound = binds
+                    .iter()
+                    .map(|(name, b)| match b {
+                        Bind::Blocks(t) => (*name, Bound::Each(t.block_bindings(width(name)))),
+                        _ => (*name, plain(b)),
+                    })
+                    .collect();
+                return Ok((shader, bound));
+            }
+        }
+    }
+    let (width, name) = widest;
+    let (tensor, count) = binds
         .iter()
-        .any(|(_, b)| matches!(b, Bind::Blocks(t) if t.blocks().is_some()));
-    let bindings = binds
-        .iter()
-        .map(|(name, b)| {
-            let bound: Bound = match b {
-                Bind::Raw(b) => b.clone().into(),
-                Bind::Blocks(t) if segmented => Bound::Each(t.block_bindings().to_vec()),
-                Bind::One(t) | Bind::Blocks(t) => (*t).into(),
-            };
-            (*name, bound)
+        .find(|(n, _)| *n == name)
+        .and_then(|(_, b)| match b {
+            Bind::Blocks(t) => Some((t.name().to_string(), blocks(b).unwrap_or(0))),
+            _ => None,
         })
-        .collect();
-    (builds[usize::from(segmented)], bindings)
+        .unwrap_or_default();
+    Err(Error::Budget {
+        what: format!(
+            "column blocks of `{tensor}` at binding `{name}` of {} (its widest build takes {width})",
+            builds[0].name
+        ),
+        needed: count as u64,
+        budget: width as u64,
+    })
 }
 
 /// Relative error summary of `got` against `want`: (max |d|, mean |d|) / RMS(want).

@@ -55,16 +55,20 @@ register! {
     GATHER_SCALE => "../shaders/gather_scale.comp";
     COPY_VEC4 => "../shaders/copy_vec4.comp";
     VIEW_STORE => "../shaders/view_store.comp", define SEGMENTED;
+    VIEW_STORE8 => "../shaders/view_store.comp", define SEGMENTED, define SEG8;
     FUSION_SAMPLE => "../shaders/fusion_sample.comp";
     FUSION_COUNT => "../shaders/fusion_count.comp";
     FUSION_COUNT_SEG => "../shaders/fusion_count.comp", define SEGMENTED;
+    FUSION_COUNT_SEG8 => "../shaders/fusion_count.comp", define SEGMENTED, define SEG8;
     FUSION_SCAN => "../shaders/fusion_scan.comp";
     FUSION_PLACE => "../shaders/fusion_place.comp";
     FUSION_TILE => "../shaders/fusion_tile.comp";
     FUSION_TILE_SEG => "../shaders/fusion_tile.comp", define SEGMENTED;
+    FUSION_TILE_SEG8 => "../shaders/fusion_tile.comp", define SEGMENTED, define SEG8;
     // Lanes exchange through shared memory (KernelPolicy::fusion_subgroups off).
     FUSION_TILE_NS => "../shaders/fusion_tile.comp", define NO_SUBGROUPS;
     FUSION_TILE_SEG_NS => "../shaders/fusion_tile.comp", define SEGMENTED, define NO_SUBGROUPS;
+    FUSION_TILE_SEG8_NS => "../shaders/fusion_tile.comp", define SEGMENTED, define SEG8, define NO_SUBGROUPS;
     SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
     SPARSE_ARGS => "../shaders/sparse_args.comp";
     SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";
@@ -73,19 +77,25 @@ register! {
     SPARSE_DOWN_MAP => "../shaders/sparse_down_map.comp";
     SPARSE_KMAP3 => "../shaders/sparse_kmap3.comp";
     SPARSE_KMAP3_SEG => "../shaders/sparse_kmap3.comp", define SEGMENTED;
+    SPARSE_KMAP3_SEG8 => "../shaders/sparse_kmap3.comp", define SEGMENTED, define SEG8;
     SPARSE_SCAN_REDUCE => "../shaders/sparse_scan_reduce.comp";
     SPARSE_SCAN_APPLY => "../shaders/sparse_scan_apply.comp";
     SPARSE_CONV => "../shaders/sparse_conv.comp";
     SPARSE_CONV_XS => "../shaders/sparse_conv.comp", define X_SCALAR;
     // Column-blocked variants (shaders/seg.glsl) for tensors larger than one
-    // descriptor; chosen per dispatch only when a bound tensor has blocks.
+    // descriptor, 4 and (SEG8) 8 bindings per tensor (vk::SEG_BUILDS); chosen
+    // per dispatch only when a bound tensor has blocks, SEG8 past 4 blocks.
     SPARSE_CONV_SEG => "../shaders/sparse_conv.comp", define SEGMENTED;
+    SPARSE_CONV_SEG8 => "../shaders/sparse_conv.comp", define SEGMENTED, define SEG8;
     SPARSE_CONV_XS_SEG => "../shaders/sparse_conv.comp", define X_SCALAR, define SEGMENTED;
+    SPARSE_CONV_XS_SEG8 => "../shaders/sparse_conv.comp", define X_SCALAR, define SEGMENTED, define SEG8;
     SPARSE_LOGIT => "../shaders/sparse_logit.comp";
     SPARSE_LOGIT_SEG => "../shaders/sparse_logit.comp", define SEGMENTED;
+    SPARSE_LOGIT_SEG8 => "../shaders/sparse_logit.comp", define SEGMENTED, define SEG8;
     SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";
     SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp";
     SPARSE_UPSAMPLE_SEG => "../shaders/sparse_upsample.comp", define SEGMENTED;
+    SPARSE_UPSAMPLE_SEG8 => "../shaders/sparse_upsample.comp", define SEGMENTED, define SEG8;
     CONV2D => "../shaders/conv2d.comp";
     CONV2D_FAST => "../shaders/conv2d_fast.comp";
     CONV2D_FAST_N32 => "../shaders/conv2d_fast.comp", define CO4;

@@ -5,7 +5,7 @@
 
 use super::{check_storage, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Binding, Bound, Context, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Bound, Context, Dispatch, Graph, Tensor, SEG_BUILDS};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -55,14 +55,21 @@ pub fn record(
             ),
         ));
     }
-    // Built SEGMENTED only: an ordinary store is bound at every block
-    // binding (views_per_block = V keeps block 0).
+    // Built SEGMENTED only (4 and 8 bindings, vk::SEG_BUILDS): an ordinary
+    // store is bound at every block binding (views_per_block = V keeps
+    // block 0).
+    let blocks = store.blocks().map_or(1, |b| b.count);
+    let (shader, n) = if blocks <= SEG_BUILDS[0] {
+        (&registry::VIEW_STORE, SEG_BUILDS[0])
+    } else {
+        (&registry::VIEW_STORE8, SEG_BUILDS[1])
+    };
     let bindings = [
         ("Slot", slot.into()),
         ("Src", src.into()),
-        ("dst", Bound::Each(store.block_bindings().to_vec())),
+        ("dst", Bound::Each(store.block_bindings(n))),
     ];
-    let p = pipeline::<ViewStorePush>(ctx, &registry::VIEW_STORE, &[])?;
+    let p = pipeline::<ViewStorePush>(ctx, shader, &[])?;
     let n4 = (src.numel() / 4) as u64;
     g.dispatch(
         label,

@@ -33,8 +33,24 @@ use super::{Recorder, NONE};
 use crate::error::{Error, Result};
 use crate::model::HostModel;
 use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
-use crate::vk::{Context, DType, SpecValue, Tensor};
+use crate::vk::{Context, DType, Reflection, SpecValue, StorageMode, Tensor};
 use std::sync::Arc;
+
+/// Most column blocks of a kernel map the sparse conv binds: its widest
+/// build's `map` binding (shaders/seg.glsl `SEG_BUFFER_NARROW`, 4 in every
+/// segmented build). A level whose maps need more cannot run.
+pub(crate) fn map_blocks() -> Result<usize> {
+    let shader = registry::SPARSE_CONV_SEG8;
+    let r = Reflection::of(&shader.source(StorageMode::F16))?;
+    r.bindings
+        .iter()
+        .find(|b| b.name == "map")
+        .map(|b| b.count as usize)
+        .ok_or_else(|| Error::InterfaceMismatch {
+            pipeline: shader.name.to_string(),
+            reason: "no `map` binding".into(),
+        })
+}
 
 /// Output rows per invocation (the `TM` specialization constant; see the module docs).
 pub const DEFAULT_TILE: u32 = 8;
@@ -387,9 +403,17 @@ pub fn record(
     let bias = w.bias.as_ref().unwrap_or(&w.w);
     let res_t = res.map(|s| s.t).unwrap_or(&w.w);
     let builds = if x_vec4 {
-        [&registry::SPARSE_CONV, &registry::SPARSE_CONV_SEG]
+        [
+            &registry::SPARSE_CONV,
+            &registry::SPARSE_CONV_SEG,
+            &registry::SPARSE_CONV_SEG8,
+        ]
     } else {
-        [&registry::SPARSE_CONV_XS, &registry::SPARSE_CONV_XS_SEG]
+        [
+            &registry::SPARSE_CONV_XS,
+            &registry::SPARSE_CONV_XS_SEG,
+            &registry::SPARSE_CONV_XS_SEG8,
+        ]
     };
     let (shader, bindings) = expand_bindings(
         builds,
@@ -402,7 +426,7 @@ pub fn record(
             ("res", Bind::Blocks(res_t)),
             ("outv", Bind::Blocks(out.t)),
         ],
-    );
+    )?;
     // The map mode and the epilogue flags are specialised too: llvmpipe pays
     // for branches on push-constant values in the per-offset loop (sparse-a,
     // `sparse_bench`, same machine state: coarse / medium / fine 1250 / 359 /
@@ -481,14 +505,18 @@ pub fn record_logit(
         return Err(Error::tensor(w.name(), format!("needs {channels} weights")));
     }
     let (shader, bindings) = expand_bindings(
-        [&registry::SPARSE_LOGIT, &registry::SPARSE_LOGIT_SEG],
+        [
+            &registry::SPARSE_LOGIT,
+            &registry::SPARSE_LOGIT_SEG,
+            &registry::SPARSE_LOGIT_SEG8,
+        ],
         &[
             ("C", Bind::One(count)),
             ("f", Bind::Blocks(f.t)),
             ("W", Bind::One(w)),
             ("O", Bind::One(out.t)),
         ],
-    );
+    )?;
     if out.t.blocks().is_some() {
         return Err(Error::tensor(
             out.t.name(),

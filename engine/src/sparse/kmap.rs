@@ -28,6 +28,9 @@ use std::sync::Arc;
 /// Integer maps: exact.
 pub const TOLERANCE: f64 = 0.0;
 
+/// Offsets of a 3×3×3 kernel: the columns of a k3 map.
+pub const K3_VOL: usize = 27;
+
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Kmap3Push {
@@ -87,33 +90,44 @@ pub fn record_kmap3(
     nbr: &Tensor,
 ) -> Result<()> {
     check_coords(coords, cap as usize)?;
-    if nbr.dtype() != DType::U32 || nbr.numel() < cap as usize * 27 {
+    if nbr.dtype() != DType::U32 || nbr.numel() < cap as usize * K3_VOL {
         return Err(Error::tensor(
             nbr.name(),
-            format!("needs ≥ {} u32", cap as usize * 27),
+            format!("needs ≥ {} u32", cap as usize * K3_VOL),
         ));
     }
     let nbr_stride = match nbr.blocks() {
-        Some(b) if nbr.shape()[1] == 27 => b.width,
+        Some(b) if nbr.shape()[1] == K3_VOL => b.width,
         Some(_) => {
             return Err(Error::tensor(
                 nbr.name(),
-                "a column-blocked kernel map must be [rows, 27]",
+                format!("a column-blocked kernel map must be [rows, {K3_VOL}]"),
             ))
         }
-        None => 27,
+        None => K3_VOL,
     };
     let (shader, bindings) = expand_bindings(
-        [&registry::SPARSE_KMAP3, &registry::SPARSE_KMAP3_SEG],
+        [
+            &registry::SPARSE_KMAP3,
+            &registry::SPARSE_KMAP3_SEG,
+            &registry::SPARSE_KMAP3_SEG8,
+        ],
         &[
             ("C", Bind::One(count)),
             ("P", Bind::One(coords)),
             ("T", Bind::One(&table.table)),
             ("nbr", Bind::Blocks(nbr)),
         ],
-    );
+    )?;
     let p = pipeline::<Kmap3Push>(&r.ctx, shader, &[])?;
-    let d = r.indirect(count, count_index, cap, 1, 27, p.workgroup_size()[0])?;
+    let d = r.indirect(
+        count,
+        count_index,
+        cap,
+        1,
+        K3_VOL as u32,
+        p.workgroup_size()[0],
+    )?;
     let label = r.label(name);
     r.g.dispatch(
         &label,
@@ -334,9 +348,9 @@ pub fn reference_kmap3(coords: &[Coord], ts: i32) -> Vec<u32> {
         .enumerate()
         .map(|(i, c)| (*c, i as u32))
         .collect();
-    let mut nbr = Vec::with_capacity(coords.len() * 27);
+    let mut nbr = Vec::with_capacity(coords.len() * K3_VOL);
     for c in coords {
-        for k in 0..27 {
+        for k in 0..K3_VOL {
             let d = offset3(k);
             let q = [c[0] + ts * d[0], c[1] + ts * d[1], c[2] + ts * d[2]];
             nbr.push(index.get(&q).copied().unwrap_or(NONE));

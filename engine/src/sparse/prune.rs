@@ -390,7 +390,11 @@ impl Pruner {
         cap_out: usize,
     ) -> Result<()> {
         let (shader, bindings) = expand_bindings(
-            [&registry::SPARSE_UPSAMPLE, &registry::SPARSE_UPSAMPLE_SEG],
+            [
+                &registry::SPARSE_UPSAMPLE,
+                &registry::SPARSE_UPSAMPLE_SEG,
+                &registry::SPARSE_UPSAMPLE_SEG8,
+            ],
             &[
                 ("C", Bind::One(&self.counts)),
                 ("F", Bind::One(&self.flags)),
@@ -401,7 +405,7 @@ impl Pruner {
                 ("PO", Bind::One(dst.coords)),
                 ("f_out", Bind::Blocks(dst.features)),
             ],
-        );
+        )?;
         let phys = |t: &Tensor, logical: usize| t.blocks().map_or(logical, |b| b.width) as u32;
         let up = pipeline::<UpsamplePush>(&self.ctx, shader, &[])?;
         let d = r.indirect(

@@ -147,7 +147,7 @@ impl SparseUnet {
                 ctx,
                 &format!("{lv}.k3.ts{}", STRIDES[s]),
                 caps[s],
-                27,
+                super::kmap::K3_VOL,
                 DType::U32,
             )
         });

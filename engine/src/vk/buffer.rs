@@ -352,10 +352,20 @@ impl Drop for Buffer {
     }
 }
 
-/// Most column blocks a [`Tensor::rows`] tensor may have: the block-aware
-/// shaders (`SEGMENTED` variants, shaders/seg.glsl) take this many bindings
-/// per such tensor.
-pub const MAX_BLOCKS: usize = 4;
+/// Bindings per blocked tensor of the block-aware shader builds
+/// (shaders/seg.glsl), narrowest first: `SEGMENTED` takes 4, `SEGMENTED` +
+/// `SEG8` takes 8. A dispatch runs the narrowest build that holds its
+/// tensors' blocks ([`crate::ops`]`::expand_bindings`): the 8-binding builds
+/// need more descriptors per stage (35 for the sparse conv) than the
+/// desktop baseline profile guarantees (31), so they are only created where
+/// a tensor has more than 4 blocks, which takes a device with a small
+/// maxStorageBufferRange (lavapipe: 128 MiB; the 64×7 FP32 fine UNet input
+/// of case-a's full grid needs 5 blocks there).
+pub const SEG_BUILDS: [usize; 2] = [4, 8];
+
+/// Most column blocks a [`Tensor::rows`] tensor may have: the widest
+/// block-aware build's bindings per tensor.
+pub const MAX_BLOCKS: usize = SEG_BUILDS[SEG_BUILDS.len() - 1];
 
 /// The column blocks of a `[rows, cols]` tensor that is larger than one
 /// storage-buffer descriptor may cover (lavapipe's maxStorageBufferRange is
@@ -551,7 +561,13 @@ impl Tensor {
     /// [`MAX_BLOCKS`] blocks of at least ceil(cols / MAX_BLOCKS) columns
     /// (rounded up to 4), each within one descriptor.
     pub fn max_rows(ctx: &Context, cols: usize, dtype: DType) -> usize {
-        let width = cols.div_ceil(MAX_BLOCKS).next_multiple_of(4).max(4) as u64;
+        Self::max_rows_in(ctx, cols, dtype, MAX_BLOCKS)
+    }
+
+    /// [`Tensor::max_rows`] for a shader binding that takes at most
+    /// `blocks` column blocks.
+    pub fn max_rows_in(ctx: &Context, cols: usize, dtype: DType, blocks: usize) -> usize {
+        let width = cols.div_ceil(blocks.max(1)).next_multiple_of(4).max(4) as u64;
         (ctx.binding_limit() / (width * dtype.size() as u64)).min(u64::from(u32::MAX)) as usize
     }
 
@@ -570,18 +586,21 @@ impl Tensor {
         self.blocks
     }
 
-    /// [`MAX_BLOCKS`] bindings for a block-aware shader: the blocks in order,
-    /// the last repeated; an ordinary tensor is bound whole every time.
-    pub fn block_bindings(&self) -> [super::Binding; MAX_BLOCKS] {
+    /// `n` bindings (a [`SEG_BUILDS`] width, at least the block count) for a
+    /// block-aware shader: the blocks in order, the last repeated; an
+    /// ordinary tensor is bound whole every time.
+    pub fn block_bindings(&self, n: usize) -> Vec<super::Binding> {
         match self.blocks {
-            None => std::array::from_fn(|_| self.into()),
+            None => (0..n).map(|_| self.into()).collect(),
             Some(b) => {
                 let len =
                     (b.rows as u64 * b.width as u64 * self.dtype.size() as u64).next_multiple_of(4);
-                std::array::from_fn(|i| {
-                    let i = i.min(b.count - 1) as u64;
-                    super::Binding::range(&self.buf, i * b.stride_bytes, len)
-                })
+                (0..n)
+                    .map(|i| {
+                        let i = i.min(b.count - 1) as u64;
+                        super::Binding::range(&self.buf, i * b.stride_bytes, len)
+                    })
+                    .collect()
             }
         }
     }

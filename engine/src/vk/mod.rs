@@ -14,7 +14,7 @@ pub mod policy;
 pub mod profile;
 pub mod shader;
 
-pub use buffer::{Blocks, Buffer, BufferUsage, DType, ParamBuffer, Tensor, MAX_BLOCKS};
+pub use buffer::{Blocks, Buffer, BufferUsage, DType, ParamBuffer, Tensor, MAX_BLOCKS, SEG_BUILDS};
 pub use context::{
     enumerate_devices, Context, ContextOptions, DeviceInfo, DevicePlan, DeviceSelector, Feature,
     MemoryBudgetScope, StorageMode, ValidationLog,
