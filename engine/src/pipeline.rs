@@ -519,7 +519,7 @@ fn view_matrices(scene: &Scene, keyframes: &[usize]) -> Result<Vec<Vec<[f32; 16]
                     let kf32 = scene.intrinsics;
                     let pose = scene.frames[f].pose_f32();
                     let p32 = pose.map(|r| r.map(|v| v as f32));
-                    fusion::reference::view_matrix(kf32, p32, l)
+                    fusion::view_matrix(kf32, p32, l)
                 })
                 .collect::<Result<Vec<_>>>()
         })

@@ -136,7 +136,8 @@ fn random_scene(seed: u64, n: usize, views: usize, dims: RccvDims) -> Scene {
             r.random_range(-0.3..0.3),
             r.random_range(-0.3..0.3),
         ];
-        let m = reference::view_matrix(k, look_at(eye, target), Level::Fine).expect("pose");
+        let m = cvrecon_engine::fusion::view_matrix(k, look_at(eye, target), Level::Fine)
+            .expect("pose");
         mats.push(m);
     }
     let coords = (0..n)
@@ -905,7 +906,7 @@ fn fusion_visible_counts_case_a() {
         let mats: Vec<[f32; 16]> = scene
             .poses
             .iter()
-            .map(|p| reference::view_matrix(scene.k, *p, level).unwrap())
+            .map(|p| cvrecon_engine::fusion::view_matrix(scene.k, *p, level).unwrap())
             .collect();
         let views = ViewParams::new(ctx, "views", nv).unwrap();
         let voxel = ModelConfig::VOXEL_SIZES[level.index()];
@@ -1098,7 +1099,8 @@ fn bench_scene(n: usize, views: usize, dims: RccvDims) -> Scene {
         .map(|v| {
             let a = -0.6 + 1.2 * v as f64 / (views - 1) as f64;
             let eye = [2.6 * a.cos(), 2.6 * a.sin(), 0.3];
-            reference::view_matrix(k, look_at(eye, [0.0, 0.0, 0.0]), Level::Fine).unwrap()
+            cvrecon_engine::fusion::view_matrix(k, look_at(eye, [0.0, 0.0, 0.0]), Level::Fine)
+                .unwrap()
         })
         .collect();
     let coords = (0..n)

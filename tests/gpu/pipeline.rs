@@ -476,7 +476,7 @@ fn check_coarse_visibility(
         .iter()
         .map(|&f| {
             let pose = scene.frames[f].pose_f32().map(|r| r.map(|v| v as f32));
-            fusion_ref::view_matrix(scene.intrinsics, pose, Level::Coarse).unwrap()
+            cvrecon_engine::fusion::view_matrix(scene.intrinsics, pose, Level::Coarse).unwrap()
         })
         .collect();
     let ld = LogDepth::of(cfg);

@@ -1,6 +1,11 @@
 //! Voxel sampling and multi-view fusion (docs/design.md §5): joins the per-keyframe
 //! RCCVs to the sparse UNet.
 //!
+//! Split like `cost_volume/`: this file is the stage (checks and recording),
+//! [`params`] the per-submit parameters, geometry and push constants,
+//! [`weights`] the weights as stored and as packed for the kernel, and
+//! [`reference`] the CPU twins only.
+//!
 //! # Data
 //!
 //! * Voxels: an `I32` coordinate tensor `[cap, 3]` or `[cap, 4]` (x, y, z[,
@@ -91,15 +96,24 @@
 //!     &UnetSlot { dst: &input_m, row_stride: 137, col_offset: 96 })?;
 //! ```
 
+pub mod params;
 pub mod reference;
+pub mod weights;
 
 use crate::error::{Error, Result};
-use crate::model::{decimal_f64, HostModel, Level, ModelConfig};
+use crate::model::{HostModel, Level};
 use crate::ops::{check_storage, expand_bindings, indirect, pipeline, registry, view_store, Bind};
-use crate::vk::{Binding, Context, DType, Dispatch, Graph, ParamBuffer, SpecValue, Tensor};
+use crate::vk::{Binding, Context, DType, Dispatch, Graph, SpecValue, Tensor};
 use std::sync::Arc;
 
-pub use reference::{view_matrix, FusionWeights, Projection};
+use params::check_views;
+pub use params::{
+    level_scale, view_matrix, CountPush, LogDepth, PlacePush, RccvDims, SamplePush, ScanPush,
+    TilePush, ViewParams,
+};
+pub use reference::Projection;
+use weights::pack;
+pub use weights::FusionWeights;
 
 /// Most keyframes a scene may use (tile rows hold a whole voxel).
 pub const MAX_VIEWS: usize = 64;
@@ -119,118 +133,6 @@ pub const TOLERANCE_F16: (f64, f64) = (5e-2, 5e-3);
 pub const TOLERANCE_F32: (f64, f64) = (2e-3, 2e-4);
 /// Sampled φ against [`reference::sample`] on the same (rounded) RCCV values.
 pub const SAMPLE_TOLERANCE: f64 = 1e-4;
-
-/// Feature-map scale of a level (1/16, 1/8, 1/4).
-pub fn level_scale(level: Level) -> f32 {
-    match level {
-        Level::Coarse => 1.0 / 16.0,
-        Level::Medium => 1.0 / 8.0,
-        Level::Fine => 1.0 / 4.0,
-    }
-}
-
-/// Sizes of one level's RCCV.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct RccvDims {
-    pub h: usize,
-    pub w: usize,
-    pub depth: usize,
-    pub cv_channels: usize,
-}
-
-/// The log-depth normalisation of §5.4, `g_z = 2·(ln z − ln near) / ln(far / near) − 1`, for
-/// the model's depth range (`ModelConfig::depth_range`). The shaders get both values as push
-/// constants; the reference computes them in float64 from its decimal constants.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct LogDepth {
-    /// ln near.
-    pub ln_near: f32,
-    /// ln far − ln near.
-    pub ln_range: f32,
-}
-
-impl LogDepth {
-    /// For a depth range `[near, far]` in metres.
-    pub fn new(depth_range: [f32; 2]) -> LogDepth {
-        let [near, far] = depth_range.map(decimal_f64);
-        LogDepth {
-            ln_near: near.ln() as f32,
-            ln_range: (far.ln() - near.ln()) as f32,
-        }
-    }
-
-    /// The model's.
-    pub fn of(cfg: &ModelConfig) -> LogDepth {
-        LogDepth::new(cfg.depth_range)
-    }
-}
-
-/// Words of the [`ViewParams`] header before the matrices.
-const HEADER_WORDS: usize = 8;
-
-/// Per-submit scene parameters of one level: origin, voxel size and one P
-/// matrix per keyframe slot (the slot order of the RCCV tensors).
-///
-/// Layout (u32 words, floats as bits): `[0..3)` origin, `[3]` voxel size,
-/// `[4]` view count, `[8 + 16v .. 8 + 16v + 16)` row-major P of view v.
-pub struct ViewParams {
-    buf: ParamBuffer,
-    max_views: usize,
-}
-
-impl ViewParams {
-    pub fn new(ctx: &Arc<Context>, name: &str, max_views: usize) -> Result<ViewParams> {
-        check_views(max_views)?;
-        let words = HEADER_WORDS + 16 * max_views;
-        Ok(ViewParams {
-            buf: ParamBuffer::new(ctx, name, (words * 4) as u64)?,
-            max_views,
-        })
-    }
-
-    /// Writes the values the next submit reads. At most `max_views` matrices.
-    pub fn write(&self, origin: [f32; 3], voxel_size: f32, mats: &[[f32; 16]]) -> Result<()> {
-        if mats.len() > self.max_views {
-            return Err(Error::invalid(
-                "fusion views",
-                format!(
-                    "{} keyframes exceed the {} this ViewParams was made for (at most {MAX_VIEWS})",
-                    mats.len(),
-                    self.max_views
-                ),
-            ));
-        }
-        let mut words = vec![0u32; HEADER_WORDS + 16 * mats.len()];
-        for a in 0..3 {
-            words[a] = origin[a].to_bits();
-        }
-        words[3] = voxel_size.to_bits();
-        words[4] = mats.len() as u32;
-        for (v, m) in mats.iter().enumerate() {
-            for (i, x) in m.iter().enumerate() {
-                words[HEADER_WORDS + 16 * v + i] = x.to_bits();
-            }
-        }
-        self.buf.write(0, &words)
-    }
-
-    pub fn max_views(&self) -> usize {
-        self.max_views
-    }
-    pub fn buffer(&self) -> &ParamBuffer {
-        &self.buf
-    }
-}
-
-fn check_views(n: usize) -> Result<()> {
-    if n == 0 || n > MAX_VIEWS {
-        return Err(Error::invalid(
-            "fusion",
-            format!("{n} keyframes per scene: the fusion supports 1..={MAX_VIEWS}"),
-        ));
-    }
-    Ok(())
-}
 
 /// The voxels of a level: coordinates and their GPU-side count.
 pub struct Voxels<'a> {
@@ -263,91 +165,6 @@ pub struct SamplePairs<'a> {
     pub geo: &'a Tensor,
     pub phi: &'a Tensor,
 }
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct SamplePush {
-    pub count_index: u32,
-    pub coord_stride: u32,
-    pub cap: u32,
-    pub h: u32,
-    pub w: u32,
-    pub depth: u32,
-    pub cvc: u32,
-    pub want_pairs: u32,
-    pub view_stride: u32,
-    pub ln_near: f32,
-    pub ln_range: f32,
-}
-const _: () = assert!(std::mem::size_of::<SamplePush>() == 44);
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct CountPush {
-    pub count_index: u32,
-    pub coord_stride: u32,
-    pub cap: u32,
-    pub h: u32,
-    pub w: u32,
-    pub depth: u32,
-    pub cvc: u32,
-    pub max_views: u32,
-    pub cha: u32,
-    pub beta: u32,
-    pub dst_stride: u32,
-    pub dst_col: u32,
-    pub nb: u32,
-    pub ln_near: f32,
-    pub ln_range: f32,
-}
-const _: () = assert!(std::mem::size_of::<CountPush>() == 60);
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct ScanPush {
-    pub count_index: u32,
-    pub cap: u32,
-    pub nb: u32,
-    pub tile_rows: u32,
-    /// Tiles per fusion_tile dispatch, and the number of dispatches.
-    pub chunk_tiles: u32,
-    pub chunks: u32,
-}
-const _: () = assert!(std::mem::size_of::<ScanPush>() == 24);
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct PlacePush {
-    pub count_index: u32,
-    pub cap: u32,
-    pub nb: u32,
-}
-const _: () = assert!(std::mem::size_of::<PlacePush>() == 12);
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct TilePush {
-    pub coord_stride: u32,
-    pub h: u32,
-    pub w: u32,
-    pub depth: u32,
-    pub cvc: u32,
-    pub cha: u32,
-    pub heads: u32,
-    pub n_steps: u32,
-    pub dst_stride: u32,
-    pub dst_col: u32,
-    pub ln: u32,
-    pub max_views: u32,
-    pub tile_rows: u32,
-    pub ln_near: f32,
-    pub ln_range: f32,
-    /// First tile of the dispatch (a chunk of the tiles).
-    pub tile0: u32,
-    /// Views per block of the RCCV stores (their slot count when unblocked).
-    pub views_per_block: u32,
-}
-const _: () = assert!(std::mem::size_of::<TilePush>() == 68);
 
 /// Voxels per workgroup of the planning passes (fusion_count / fusion_place).
 const PLAN_BLOCK: u32 = 256;
@@ -517,186 +334,6 @@ pub fn record_sample(
     Ok(())
 }
 
-/// Packed device form of one level's fusion weights.
-struct Packed {
-    /// Linear weights `[out][width]` per step, storage dtype on upload.
-    weights: Vec<f32>,
-    /// Biases `[out]` per step, then the level LayerNorm γ, β (f32).
-    biases: Vec<f32>,
-    program: Vec<u32>,
-    n_steps: u32,
-    /// Float offset of the level LayerNorm γ (then β) in `biases`.
-    ln: u32,
-    /// Depth-MLP input width D + C + 1, padded to a multiple of 8.
-    nin: usize,
-    cha: usize,
-}
-
-const STEP_WORDS: usize = 12;
-const STEP_LINEAR: u32 = 0;
-const STEP_STATS: u32 = 1;
-const STEP_ATTN: u32 = 2;
-const MODE_STORE: u32 = 0;
-const MODE_ACC: u32 = 1;
-const MODE_RELU: u32 = 2;
-/// Register sections of fusion_tile.comp (floats within a row slot).
-const OFF_X: u32 = 0;
-const OFF_H: u32 = 96;
-const OFF_T: u32 = 192;
-
-impl Packed {
-    /// A linear step (`w` is `[inp, out]`, as stored in the model). `class`
-    /// selects the kernel's compile-time input width (0: [`Packed::nin`],
-    /// 1: cha) that `inp` is padded to; the kernel reads W transposed,
-    /// `[out][width]`, padded with zeros (their inputs are finite registers).
-    #[allow(clippy::too_many_arguments)]
-    fn linear(
-        &mut self,
-        w: &[f32],
-        b: &[f32],
-        inp: usize,
-        out: usize,
-        class: u32,
-        src: u32,
-        norm: bool,
-        dst: u32,
-        mode: u32,
-    ) {
-        let width = if class == 0 { self.nin } else { self.cha };
-        let w_off = self.weights.len() as u32;
-        for o in 0..out {
-            for i in 0..width {
-                self.weights
-                    .push(if i < inp { w[i * out + o] } else { 0.0 });
-            }
-        }
-        let b_off = self.biases.len() as u32;
-        self.biases.extend_from_slice(&b[..out]);
-        let step = [
-            STEP_LINEAR,
-            src,
-            u32::from(norm),
-            width as u32,
-            w_off,
-            0,
-            out as u32,
-            b_off,
-            dst,
-            mode,
-            class,
-            0,
-        ];
-        self.program.extend_from_slice(&step);
-        self.n_steps += 1;
-    }
-
-    fn step(&mut self, kind: u32) {
-        let mut s = [0u32; STEP_WORDS];
-        s[0] = kind;
-        self.program.extend_from_slice(&s);
-        self.n_steps += 1;
-    }
-}
-
-/// Folds a preceding LayerNorm's affine (γ, β) into a linear layer:
-/// W' = diag(γ)·W, b' = b + β·W (both `[in, out]`).
-fn fold_norm(w: &[f32], b: &[f32], gamma: &[f32], beta: &[f32]) -> (Vec<f32>, Vec<f32>) {
-    let out = b.len();
-    let mut w2 = w.to_vec();
-    let mut b2: Vec<f64> = b.iter().map(|v| f64::from(*v)).collect();
-    for (i, (gi, bi)) in gamma.iter().zip(beta).enumerate() {
-        for o in 0..out {
-            w2[i * out + o] = w[i * out + o] * gi;
-            b2[o] += f64::from(*bi) * f64::from(w[i * out + o]);
-        }
-    }
-    (w2, b2.into_iter().map(|v| v as f32).collect())
-}
-
-fn pack(wts: &FusionWeights) -> Packed {
-    let cha = wts.cha;
-    let mut pk = Packed {
-        weights: Vec::new(),
-        biases: Vec::new(),
-        program: Vec::new(),
-        n_steps: 0,
-        ln: 0,
-        nin: (wts.sample_width + 1).div_ceil(8) * 8,
-        cha,
-    };
-    let nin = wts.sample_width + 1;
-    pk.linear(
-        &wts.depth_mlp.0,
-        &wts.depth_mlp.1,
-        nin,
-        cha,
-        0,
-        OFF_X,
-        false,
-        OFF_H,
-        MODE_STORE,
-    );
-    let scale = 1.0 / ((cha / wts.heads) as f32).sqrt();
-    for l in &wts.layers {
-        pk.step(STEP_STATS);
-        let (mut w, mut b) = fold_norm(&l.in_proj.0, &l.in_proj.1, &l.norm1.0, &l.norm1.1);
-        // Q columns [0, cha) carry the attention scale.
-        for i in 0..cha {
-            for o in 0..cha {
-                w[i * 3 * cha + o] *= scale;
-            }
-        }
-        for v in b.iter_mut().take(cha) {
-            *v *= scale;
-        }
-        pk.linear(&w, &b, cha, 3 * cha, 1, OFF_H, true, OFF_T, MODE_STORE);
-        pk.step(STEP_ATTN);
-        pk.linear(
-            &l.out_proj.0,
-            &l.out_proj.1,
-            cha,
-            cha,
-            1,
-            OFF_X,
-            false,
-            OFF_H,
-            MODE_ACC,
-        );
-        pk.step(STEP_STATS);
-        let (w, b) = fold_norm(&l.fc1.0, &l.fc1.1, &l.norm2.0, &l.norm2.1);
-        pk.linear(&w, &b, cha, 2 * cha, 1, OFF_H, true, OFF_T, MODE_RELU);
-        // fc2 (2·cha inputs) as two cha halves accumulating into H.
-        let (lo, hi) = l.fc2.0.split_at(cha * cha);
-        pk.linear(lo, &l.fc2.1, cha, cha, 1, OFF_T, false, OFF_H, MODE_ACC);
-        pk.linear(
-            hi,
-            &vec![0.0; cha],
-            cha,
-            cha,
-            1,
-            OFF_T + cha as u32,
-            false,
-            OFF_H,
-            MODE_ACC,
-        );
-    }
-    pk.linear(
-        &wts.proj_tsdf.0,
-        &wts.proj_tsdf.1,
-        cha,
-        1,
-        1,
-        OFF_H,
-        false,
-        OFF_T,
-        MODE_STORE,
-    );
-    pk.ln = pk.biases.len() as u32;
-    pk.biases.extend_from_slice(&wts.norm.0);
-    pk.biases.extend_from_slice(&wts.norm.1);
-    pk
-}
-
 /// The fusion stage of one level: weights on the device and the fused kernel.
 pub struct Fusion {
     ctx: Arc<Context>,
@@ -743,7 +380,7 @@ impl Fusion {
         check_views(max_views)?;
         let cfg = model.config();
         if cfg.attn_heads == 0 {
-            return Err(reference::mean_mode_error());
+            return Err(weights::mean_mode_error());
         }
         let wts = FusionWeights::from_model(model, level)?;
         let (cha, d, c) = (wts.cha, cfg.depth_planes, cfg.cv_channels);

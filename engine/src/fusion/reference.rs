@@ -4,9 +4,7 @@
 //! pooling weights exactly as the reference code, from the unfolded model
 //! weights.
 
-use super::{level_scale, LogDepth, RccvDims};
-use crate::error::{Error, Result};
-use crate::model::{HostModel, Level};
+use super::{FusionWeights, LogDepth, RccvDims};
 
 /// Where a voxel projects in one view (§5.2–5.4).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -122,103 +120,6 @@ pub fn sample(ray: &[f32], ctx: &[f32], v: usize, g: [f32; 3], dims: RccvDims) -
         out[depth + c] = acc;
     }
     out
-}
-
-/// One pre-norm encoder layer's weights, as stored (`[in, out]`).
-#[derive(Clone, Debug)]
-pub struct LayerWeights {
-    pub norm1: (Vec<f32>, Vec<f32>),
-    pub norm2: (Vec<f32>, Vec<f32>),
-    pub in_proj: (Vec<f32>, Vec<f32>),
-    pub out_proj: (Vec<f32>, Vec<f32>),
-    pub fc1: (Vec<f32>, Vec<f32>),
-    pub fc2: (Vec<f32>, Vec<f32>),
-}
-
-/// The fusion weights of one level (docs/design.md §8.3b), unmodified.
-#[derive(Clone, Debug)]
-pub struct FusionWeights {
-    pub level: Level,
-    pub cha: usize,
-    pub heads: usize,
-    /// D + C (the sampled vector); the depth MLP takes one more input.
-    pub sample_width: usize,
-    pub depth_mlp: (Vec<f32>, Vec<f32>),
-    pub proj_tsdf: (Vec<f32>, Vec<f32>),
-    pub layers: Vec<LayerWeights>,
-    pub norm: (Vec<f32>, Vec<f32>),
-}
-
-impl FusionWeights {
-    /// Reads `mv_fusion.{level}.*` and `layer_norms.{level}.*`.
-    pub fn from_model(model: &HostModel, level: Level) -> Result<FusionWeights> {
-        let cfg = model.config();
-        let cha = cfg.cha(level);
-        let heads = cfg.attn_heads;
-        if heads == 0 {
-            return Err(mean_mode_error());
-        }
-        let nin = cfg.depth_planes + cfg.cv_channels + 1;
-        let get = |name: String, shape: &[usize]| -> Result<Vec<f32>> {
-            Ok(model.get(&name, shape)?.data.clone())
-        };
-        let p = format!("mv_fusion.{level}");
-        let pair = |prefix: &str,
-                    wname: &str,
-                    bname: &str,
-                    inp: usize,
-                    out: usize|
-         -> Result<(Vec<f32>, Vec<f32>)> {
-            Ok((
-                get(format!("{prefix}.{wname}"), &[inp, out])?,
-                get(format!("{prefix}.{bname}"), &[out])?,
-            ))
-        };
-        let ln = |prefix: String| -> Result<(Vec<f32>, Vec<f32>)> {
-            Ok((
-                get(format!("{prefix}.weight"), &[cha])?,
-                get(format!("{prefix}.bias"), &[cha])?,
-            ))
-        };
-        let mut layers = Vec::new();
-        for i in 0..cfg.attn_layers {
-            let q = format!("{p}.transformer.encoder_layers.{i}");
-            layers.push(LayerWeights {
-                norm1: ln(format!("{q}.norm1"))?,
-                norm2: ln(format!("{q}.norm2"))?,
-                in_proj: pair(
-                    &format!("{q}.attn"),
-                    "in_proj_weight",
-                    "in_proj_bias",
-                    cha,
-                    3 * cha,
-                )?,
-                out_proj: pair(&format!("{q}.attn.out_proj"), "weight", "bias", cha, cha)?,
-                fc1: pair(&format!("{q}.mlp.fc1"), "weight", "bias", cha, 2 * cha)?,
-                fc2: pair(&format!("{q}.mlp.fc2"), "weight", "bias", 2 * cha, cha)?,
-            });
-        }
-        Ok(FusionWeights {
-            level,
-            cha,
-            heads,
-            sample_width: nin - 1,
-            depth_mlp: pair(&format!("{p}.depth_mlp"), "weight", "bias", nin, cha)?,
-            proj_tsdf: pair(&format!("{p}.proj_tsdf_mlp"), "weight", "bias", cha, 1)?,
-            layers,
-            norm: ln(format!("layer_norms.{level}"))?,
-        })
-    }
-}
-
-/// The error for attention-free models (docs/design.md §5.10), which this engine omits.
-pub(crate) fn mean_mode_error() -> Error {
-    Error::invalid(
-        "fusion",
-        "attn_heads = 0 selects the masked-mean fusion of docs/design.md §5.10, which is not \
-         implemented: with the RCCV it yields D + C channels where the UNet input slot expects \
-         cha, so the released code cannot run it either",
-    )
 }
 
 /// `x·W + b` for a row-major `[n, inp]` input and `[inp, out]` weight.
@@ -361,75 +262,4 @@ pub fn fuse(
         out.extend(fuse_voxel(wts, &phi, &z, &vis));
     }
     (counts, out)
-}
-
-/// The level's projection matrix P = K4_s·T_w2c (§0.3, §5.2) as the
-/// reference builds it: T_w2c = T_c2w⁻¹ inverted in f64 and stored f32,
-/// K (3×3) scaled in rows 0 and 1 by the level's 1/16, 1/8 or 1/4, then the
-/// product in f32. `pose_c2w` is row-major 4×4 (camera-to-world).
-pub fn view_matrix(k: [[f32; 3]; 3], pose_c2w: [[f32; 4]; 4], level: Level) -> Result<[f32; 16]> {
-    let inv = invert4(pose_c2w.map(|r| r.map(f64::from)))
-        .ok_or_else(|| Error::invalid("fusion view matrix", "camera pose is singular"))?;
-    let t = inv.map(|r| r.map(|v| v as f32));
-    let s = level_scale(level);
-    let mut k4 = [[0f32; 4]; 4];
-    for (r, row) in k4.iter_mut().enumerate() {
-        for (c, v) in row.iter_mut().enumerate() {
-            *v = if r < 3 && c < 3 {
-                k[r][c]
-            } else if r == c {
-                1.0
-            } else {
-                0.0
-            };
-            if r < 2 {
-                *v *= s;
-            }
-        }
-    }
-    let mut m = [0f32; 16];
-    for r in 0..4 {
-        for c in 0..4 {
-            let mut acc = 0f32;
-            for (j, krow) in k4[r].iter().enumerate() {
-                acc += krow * t[j][c];
-            }
-            m[4 * r + c] = acc;
-        }
-    }
-    Ok(m)
-}
-
-/// 4×4 inverse by Gauss–Jordan elimination with partial pivoting.
-fn invert4(a: [[f64; 4]; 4]) -> Option<[[f64; 4]; 4]> {
-    let mut m = a;
-    let mut inv = [[0f64; 4]; 4];
-    for (i, row) in inv.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    for col in 0..4 {
-        let piv = (col..4).max_by(|&x, &y| m[x][col].abs().total_cmp(&m[y][col].abs()))?;
-        if m[piv][col].abs() < 1e-300 {
-            return None;
-        }
-        m.swap(col, piv);
-        inv.swap(col, piv);
-        let d = m[col][col];
-        for c in 0..4 {
-            m[col][c] /= d;
-            inv[col][c] /= d;
-        }
-        for r in 0..4 {
-            if r != col {
-                let f = m[r][col];
-                if f != 0.0 {
-                    for c in 0..4 {
-                        m[r][c] -= f * m[col][c];
-                        inv[r][c] -= f * inv[col][c];
-                    }
-                }
-            }
-        }
-    }
-    Some(inv)
 }

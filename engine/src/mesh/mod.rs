@@ -106,16 +106,21 @@
 
 pub mod glb;
 pub mod mc;
+mod params;
 pub mod ply;
+pub mod reference;
 pub mod tables;
+#[cfg(test)]
+mod tests;
 
 pub use glb::{read_glb, write_glb, GlbMesh};
-pub use mc::{
-    lewiner_census, marching_cubes_cpu, marching_cubes_volume_cpu, marching_cubes_volume_cpu_with,
-    MarchingCubes, MeshBudget, Precision,
-};
+pub use mc::{MarchingCubes, MeshBudget};
 pub use ply::{
     read_ply, read_ply_data, vertex_normals, write_ply, write_ply_with, write_tsdf, PlyData,
+};
+pub use reference::{
+    lewiner_census, marching_cubes_cpu, marching_cubes_volume_cpu, marching_cubes_volume_cpu_with,
+    Precision,
 };
 
 /// A triangle mesh: world-space vertices and vertex-index triangles.

@@ -41,6 +41,19 @@
 //! One recording serves every keyframe: only the slot, the CV and the 2D
 //! features change between submits; the slot is read from a parameter
 //! buffer.
+//!
+//! Split like `cost_volume/`: this file is the stage (checks and
+//! recording), `params` the push constants, `weights` the weight upload and
+//! the convs and stores built on it, and [`reference`] the CPU twin only.
+
+mod params;
+pub mod reference;
+mod weights;
+
+pub use params::RccvPush;
+use params::WINO_MAX_C;
+pub use reference::reference;
+use weights::{Convs, LevelSpec, StageBuild};
 
 use crate::error::{Error, Result};
 use crate::layout;
@@ -49,28 +62,9 @@ use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
 use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
 use crate::ops::{check_storage, pipeline, registry, view_store};
 use crate::vk::{
-    Binding, Context, DType, Dispatch, Graph, ParamBuffer, Pipeline, SpecValue, StorageMode, Tensor,
+    Binding, Context, Dispatch, Graph, ParamBuffer, Pipeline, SpecValue, StorageMode, Tensor,
 };
 use std::sync::Arc;
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct RccvPush {
-    pub d: u32,
-    pub c: u32,
-    pub h: u32,
-    pub w: u32,
-    pub cv_h: u32,
-    pub cv_w: u32,
-    /// rccv_cat: the planes `[plane0, plane0 + planes)` of the C·D it resizes.
-    pub plane0: u32,
-    pub planes: u32,
-}
-const _: () = assert!(std::mem::size_of::<RccvPush>() == 32);
-
-/// Most cost-volume channels the Winograd path's contextual epilogue
-/// (shaders/rccv_wino_ctx.comp) takes; more run the direct convs.
-const WINO_MAX_C: usize = 8;
 
 /// Tolerance vs the golden (the issue's): max abs ≤ 5e-2·RMS, mean ≤ 5e-3·RMS.
 pub const TOLERANCE: (f64, f64) = (5e-2, 5e-3);
@@ -102,26 +96,6 @@ struct LevelStage {
     /// Blocked stores only: the keyframe's (ray, ctx), written at slot 0 and
     /// then copied into its slot (crate::ops::view_store).
     scratch: Option<(Tensor, Tensor)>,
-}
-
-/// How a level's two convs run (see the module docs). Three per stage,
-/// built once: the variants' size difference costs nothing worth a box.
-#[allow(clippy::large_enum_variant)]
-enum Convs {
-    /// Winograd (F(4×4) or F(6×6), by the level's size) with the RCCV
-    /// epilogues.
-    Winograd {
-        enc: WinogradConv,
-        /// The encoder's folded-BN bias (checked present at construction).
-        enc_bias: Tensor,
-        fconv: WinogradConv,
-    },
-    /// Direct convs, then `rccv_pack`; `yf` holds the F'_ℓ part.
-    Direct {
-        enc: (Conv2dShape, Conv2dWeights),
-        fconv: (Conv2dShape, Conv2dWeights),
-        yf: Tensor,
-    },
 }
 
 /// The RCCV of all three levels, for up to `views` keyframe slots.
@@ -601,247 +575,4 @@ struct LevelRecord<'a> {
     ray: &'a Tensor,
     ctx: &'a Tensor,
     slot: Binding,
-}
-
-/// What [`RccvStage::with_band_rows`] builds every level from.
-struct StageBuild<'a> {
-    ctx: &'a Arc<Context>,
-    model: &'a HostModel,
-    /// Keyframe slots of the stores.
-    views: usize,
-    d: usize,
-    c: usize,
-    /// The device's storage dtype.
-    storage: DType,
-    /// Whether the convs run as Winograd (with `scratch`) or direct.
-    winograd: bool,
-    scratch: Option<&'a WinogradScratch>,
-    band_rows: Option<usize>,
-}
-
-/// One level's sizes and conv shapes while its [`LevelStage`] is built.
-struct LevelSpec {
-    level: Level,
-    h: usize,
-    w: usize,
-    cha: usize,
-    /// The global encoder's shape.
-    enc_shape: Conv2dShape,
-    /// The unshared conv's F' part.
-    f_shape: Conv2dShape,
-}
-
-impl StageBuild<'_> {
-    /// Uploads one level's weights and creates its tensors and stores.
-    fn level(&self, l: &LevelSpec) -> Result<LevelStage> {
-        let (ctx, d, c, storage) = (self.ctx, self.d, self.c, self.storage);
-        let (h, w, cha) = (l.h, l.w, l.cha);
-        let name = l.level.name();
-        // Split the grouped weight [(cha + C)·9, D·C] into its F' rows and CV rows.
-        let wname = format!("unshared_conv.{name}.weight");
-        let wt = self.model.get(&wname, &[(cha + c) * 9, d * c])?;
-        let split = cha * 9 * d * c;
-        let convs = self.convs(l, &wname, &wt.data[..split])?;
-        let wcv = Tensor::from_f32(
-            ctx,
-            &format!("{wname}[CV]"),
-            &[c * 9, d * c],
-            DType::F32,
-            &wt.data[split..],
-        )?;
-        let bias = crate::weights::upload_f32(
-            ctx,
-            self.model,
-            &format!("unshared_conv.{name}.bias"),
-            &[d * c],
-        )?;
-        // One views-per-block for both stores: the reader addresses a
-        // view's ray and ctx through the same block index.
-        let (ray_b, ctx_b) = layout::rccv_bytes(h, w, d, c, storage.size());
-        let per_block = Tensor::views_per_block(ctx, ray_b.max(ctx_b) as u64);
-        let store = |n: &str, shape: &[usize]| {
-            Tensor::views(ctx, &format!("rccv.{name}.{n}"), shape, storage, per_block)
-        };
-        let ray = store("ray", &[self.views, h, w, d])?;
-        let ctx_out = store("ctx", &[self.views, d, h, w, c])?;
-        let scratch = match ray.blocks().is_some() || ctx_out.blocks().is_some() {
-            true => Some((
-                self.activation(name, "ray.keyframe", &[h, w, d])?,
-                self.activation(name, "ctx.keyframe", &[d, h, w, c])?,
-            )),
-            false => None,
-        };
-        Ok(LevelStage {
-            level: l.level,
-            h,
-            w,
-            cha,
-            cat: self.activation(name, "cat", &[c * d + cha, h, w])?,
-            genc: self.activation(name, "global", &[d + cha, h, w])?,
-            convs,
-            wcv,
-            bias,
-            ray,
-            ctx_out,
-            scratch,
-        })
-    }
-
-    /// Builds a level's global encoder and the F' part of its unshared conv
-    /// (weights `wf` of `wname`), Winograd or direct.
-    fn convs(&self, l: &LevelSpec, wname: &str, wf: &[f32]) -> Result<Convs> {
-        let (ctx, d, c, hw) = (self.ctx, self.d, self.c, (l.h, l.w));
-        let name = l.level.name();
-        let enc_prefix = format!("cv_global_encoder.{name}.0");
-        if self.winograd {
-            let enc = WinogradConv::load(
-                ctx,
-                self.model,
-                &enc_prefix,
-                &l.enc_shape,
-                hw,
-                self.scratch,
-                self.band_rows,
-            )?;
-            let enc_bias = enc.bias().cloned().ok_or_else(|| {
-                Error::invalid(
-                    &enc_prefix,
-                    "the global encoder needs its folded BN bias".to_string(),
-                )
-            })?;
-            let fconv = WinogradConv::new_banded(
-                ctx,
-                &format!("{wname}[F']"),
-                &l.f_shape,
-                wf,
-                None,
-                hw,
-                self.scratch,
-                self.band_rows,
-            )?;
-            Ok(Convs::Winograd {
-                enc,
-                enc_bias,
-                fconv,
-            })
-        } else {
-            let enc = Conv2dWeights::load(ctx, self.model, &enc_prefix, &l.enc_shape)?;
-            let fconv = Conv2dWeights {
-                weight: Tensor::from_f32(
-                    ctx,
-                    &format!("{wname}[F']"),
-                    &[l.cha * 9, d * c],
-                    self.storage,
-                    wf,
-                )?,
-                bias: None,
-                blocks: None,
-            };
-            Ok(Convs::Direct {
-                enc: (l.enc_shape, enc),
-                fconv: (l.f_shape, fconv),
-                yf: self.activation(name, "ctx_feature_part", &[d * c, l.h, l.w])?,
-            })
-        }
-    }
-
-    /// An activation tensor `rccv.{level}.{n}` of level `name`.
-    fn activation(&self, name: &str, n: &str, shape: &[usize]) -> Result<Tensor> {
-        Tensor::activation(self.ctx, &format!("rccv.{name}.{n}"), shape)
-    }
-}
-
-/// CPU twin of one level (f32): the resize, both convs and the layout, for
-/// tests. `cv` `[C, D, cv_h, cv_w]`, `feat` `[cha, h, w]`; returns
-/// (F_cr as `[h][w][D]`, ctx as `[D][h][w][C]`).
-#[allow(clippy::too_many_arguments)]
-pub fn reference(
-    model: &HostModel,
-    level: Level,
-    cv: &[f32],
-    cv_size: (usize, usize),
-    feat: &[f32],
-    h: usize,
-    w: usize,
-) -> Result<(Vec<f32>, Vec<f32>)> {
-    let cfg = model.config();
-    let (d, c, cha) = (cfg.depth_planes, cfg.cv_channels, cfg.cha(level));
-    let name = level.name();
-    let (ch, cw) = cv_size;
-    let hw = h * w;
-    let sy = |y: usize| ((y as f32 * (ch as f32 / h as f32)).floor() as usize).min(ch - 1);
-    let sx = |x: usize| ((x as f32 * (cw as f32 / w as f32)).floor() as usize).min(cw - 1);
-    // resized CV [C, D, h, w]
-    let mut cvr = vec![0f32; c * d * hw];
-    for q in 0..c * d {
-        for y in 0..h {
-            for x in 0..w {
-                cvr[q * hw + y * w + x] = cv[q * ch * cw + sy(y) * cw + sx(x)];
-            }
-        }
-    }
-    let mut cat = cvr[(c - 1) * d * hw..c * d * hw].to_vec();
-    cat.extend_from_slice(feat);
-    let enc_shape = Conv2dShape::same(d + cha, d + cha, 3, 1).act(Act::Leaky(0.2));
-    let ew = model.get(
-        &format!("cv_global_encoder.{name}.0.weight"),
-        &[(d + cha) * 9, d + cha],
-    )?;
-    let eb = model.get(&format!("cv_global_encoder.{name}.0.bias"), &[d + cha])?;
-    let genc = conv2d::reference(
-        &enc_shape,
-        &conv2d::HostConv {
-            weight: &ew.data,
-            bias: Some(&eb.data),
-            prologue: None,
-        },
-        &cat,
-        h,
-        w,
-        None,
-    );
-    // grouped conv input per group g: [F' (cha), CV_l[:, g] (C)]
-    let uw = model.get(
-        &format!("unshared_conv.{name}.weight"),
-        &[(cha + c) * 9, d * c],
-    )?;
-    let ub = model.get(&format!("unshared_conv.{name}.bias"), &[d * c])?;
-    let mut xin = vec![0f32; d * (cha + c) * hw];
-    for g in 0..d {
-        let base = g * (cha + c) * hw;
-        xin[base..base + cha * hw].copy_from_slice(&genc[d * hw..(d + cha) * hw]);
-        for q in 0..c {
-            let src = (q * d + g) * hw;
-            xin[base + (cha + q) * hw..base + (cha + q + 1) * hw]
-                .copy_from_slice(&cvr[src..src + hw]);
-        }
-    }
-    let gshape = Conv2dShape::same(d * (cha + c), d * c, 3, 1).groups(d);
-    let y = conv2d::reference(
-        &gshape,
-        &conv2d::HostConv {
-            weight: &uw.data,
-            bias: Some(&ub.data),
-            prologue: None,
-        },
-        &xin,
-        h,
-        w,
-        None,
-    );
-    let mut ray = vec![0f32; hw * d];
-    let mut ctx = vec![0f32; d * hw * c];
-    for p in 0..hw {
-        for dd in 0..d {
-            ray[p * d + dd] = genc[dd * hw + p];
-        }
-    }
-    for g in 0..d {
-        for p in 0..hw {
-            for cc in 0..c {
-                ctx[(g * hw + p) * c + cc] = y[(g * c + cc) * hw + p];
-            }
-        }
-    }
-    Ok((ray, ctx))
 }
