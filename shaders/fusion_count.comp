@@ -8,6 +8,7 @@
 #include "common.glsl"
 
 #include "wg.glsl"
+#include "dispatch.glsl"
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
 layout(std430, binding = 1) readonly buffer Coords { int coords[]; };
@@ -73,7 +74,7 @@ void main() {
     uint n = min(count[p.count_index], p.cap);
     uint rows = 0u, vox = 0u;
     for (uint k = l; k < 256u; k += wg) {
-        uint seen = count_voxel(gl_WorkGroupID.x * 256u + k, n);
+        uint seen = count_voxel(WG_LINEAR * 256u + k, n);
         rows += seen;
         vox += seen > 0u ? 1u : 0u;
     }
@@ -87,8 +88,8 @@ void main() {
         }
         barrier();
     }
-    if (l == 0u && gl_WorkGroupID.x < p.nb) {
-        blocks[gl_WorkGroupID.x] = s_rows[0];
-        blocks[p.nb + gl_WorkGroupID.x] = s_vox[0];
+    if (l == 0u && WG_LINEAR < p.nb) {
+        blocks[WG_LINEAR] = s_rows[0];
+        blocks[p.nb + WG_LINEAR] = s_vox[0];
     }
 }

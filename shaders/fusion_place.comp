@@ -5,6 +5,7 @@
 // invocation takes a contiguous run of 256 / wg_size() voxels of the block.
 
 #include "wg.glsl"
+#include "dispatch.glsl"
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
 layout(std430, binding = 1) readonly buffer Cnt { uint cnt[]; };
@@ -25,7 +26,7 @@ void main() {
     uint l = gl_LocalInvocationID.x;
     uint wg = wg_size();
     uint per = 256u / wg;
-    uint i0 = gl_WorkGroupID.x * 256u + l * per;
+    uint i0 = WG_LINEAR * 256u + l * per;
     uint n = min(count[p.count_index], p.cap);
     uint c[WG_SPAN];
     uint rows = 0u, vox = 0u;
@@ -47,7 +48,7 @@ void main() {
         s_vox[l] += av;
         barrier();
     }
-    uint g = gl_WorkGroupID.x;
+    uint g = WG_LINEAR;
     uint r = offsets[g] + s_rows[l] - rows;
     uint v = offsets[p.nb + g] + s_vox[l] - vox;
     for (uint k = 0u; k < per; k++) {

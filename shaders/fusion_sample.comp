@@ -6,8 +6,10 @@
 // The fused kernel (fusion_tile.comp) uses the same functions; this one is
 // the testable, per-pair view of them.
 #include "common.glsl"
+#include "dispatch.glsl"
 
-layout(local_size_x = 64) in;
+#define LOCAL_X 64
+layout(local_size_x = LOCAL_X) in;
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
 layout(std430, binding = 1) readonly buffer Coords { int coords[]; };
@@ -35,7 +37,7 @@ layout(push_constant) uniform Push {
 #include "fusion_common.glsl"
 
 void main() {
-    uint i = gl_GlobalInvocationID.x;
+    uint i = WG_LINEAR * uint(LOCAL_X) + gl_LocalInvocationID.x;
     uint n = min(count[p.count_index], p.cap);
     if (i >= n) return;
     ivec3 idx = ivec3(coords[i * p.coord_stride], coords[i * p.coord_stride + 1u],

@@ -7,10 +7,11 @@
 //
 // Dispatches may be two-dimensional (indirect arguments split counts above
 // 65535 workgroups into x * y); SP_WG is the linear workgroup index.
+#include "dispatch.glsl"
 
 #define SP_NONE 0xFFFFFFFFu
 #define SP_EMPTY 0xFFFFFFFFu
-#define SP_WG (gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x)
+#define SP_WG WG_LINEAR
 
 bool sp_inside(ivec3 c, uvec3 dims) {
     return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(uvec3(c), dims));

@@ -191,6 +191,86 @@ fn round_trips() {
     assert!(matches!(t.read_pod::<u16>(), Err(Error::Tensor { .. })));
 }
 
+/// The one indirect-argument builder against its twin: counts around the
+/// 65,535-workgroup split, capped, `div`/`mul` item counts, z, grid-stride
+/// clamping and row chunks (with empty chunks past the count); a repeated
+/// request reuses its slot; more requests than slots is a named error.
+#[test]
+fn dispatch_args_match_twin() {
+    use indirect::{ArgsPool, IndirectArgs, Request};
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let counts = [0u32, 1, 65_535, 65_536, 200_003, 9_999_999];
+    let count = Tensor::new(ctx, "counts", &[counts.len()], DType::U32).unwrap();
+    count.write_pod(&counts).unwrap();
+    let reqs = |i: u32| {
+        [
+            Request::new(i, 1),
+            Request::new(i, 64).cap(150_000),
+            Request::new(i, 3).items(7, 27).z(5),
+            Request::new(i, 1).grid_stride(),
+            Request::new(i, 256).cap(4_000_000).grid_stride(),
+        ]
+    };
+    let slot = |d: &cvrecon_engine::vk::Dispatch| match d {
+        cvrecon_engine::vk::Dispatch::Indirect { offset, .. } => *offset,
+        cvrecon_engine::vk::Dispatch::Fixed(_) => u64::MAX,
+    };
+    let n_req = counts.len() * reqs(0).len();
+    let pool = ArgsPool::new(ctx, "pool", n_req as u32).unwrap();
+    let mut args = IndirectArgs::new(&pool);
+    let mut g = Graph::new("dispatch_args");
+    let mut plain = Vec::new();
+    for i in 0..counts.len() as u32 {
+        for req in reqs(i) {
+            let d = args.dispatch(&mut g, ctx, "args", &count, req).unwrap();
+            let again = args.dispatch(&mut g, ctx, "args", &count, req).unwrap();
+            assert_eq!(slot(&d), slot(&again), "one slot per request");
+            plain.push((i, req, d));
+        }
+    }
+    let (cap, len) = (300_000u32, 70_000u32);
+    let chunk_req = Request::new(4, 1).cap(cap).items(2, 1);
+    let chunks = args
+        .chunked(&mut g, ctx, "chunks", &count, chunk_req, len)
+        .unwrap();
+    assert_eq!(chunks.len() as u32, cap.div_ceil(len));
+    let mut cg = g.compile(ctx).unwrap();
+    cg.run().unwrap();
+    let read = |d: &cvrecon_engine::vk::Dispatch| -> [u32; 3] {
+        let cvrecon_engine::vk::Dispatch::Indirect { buffer, offset } = d else {
+            panic!("not an indirect dispatch")
+        };
+        let b = buffer.read_bytes(*offset, 12).unwrap();
+        let w: &[u32] = bytemuck::cast_slice(&b);
+        [w[0], w[1], w[2]]
+    };
+    for (i, req, d) in &plain {
+        let want = indirect::reference(counts[*i as usize], req, None);
+        assert_eq!(read(d), want, "count {} {req:?}", counts[*i as usize]);
+        assert!(want[0] <= indirect::MAX_GROUPS && want[1] <= indirect::MAX_GROUPS);
+    }
+    for (c, (d, rows)) in chunks.iter().enumerate() {
+        let want = indirect::reference(counts[4], &chunk_req, Some((c as u32, len)));
+        assert_eq!(read(d), want, "chunk {c} rows {rows:?}");
+        assert_eq!(rows.start, c as u32 * len);
+    }
+    // 200,003 rows capped at 300,000 in chunks of 70,000: chunk 2 is
+    // partial, chunks 3 and 4 are empty
+    assert!(read(&chunks[2].0)[0] > 0);
+    assert_eq!(read(&chunks[3].0)[..2], [0, 0]);
+    let small = ArgsPool::new(ctx, "small", 1).unwrap();
+    let mut one = IndirectArgs::new(&small);
+    let mut g = Graph::new("too_many");
+    one.dispatch(&mut g, ctx, "a", &count, Request::new(0, 1))
+        .unwrap();
+    let err = one
+        .dispatch(&mut g, ctx, "b", &count, Request::new(1, 1))
+        .err()
+        .expect("out of slots");
+    assert!(err.to_string().contains("too_many"), "{err}");
+}
+
 #[test]
 fn indirect_dispatch_sized_by_gpu() {
     let gpu = Gpu::new();
@@ -206,7 +286,8 @@ fn indirect_dispatch_sized_by_gpu() {
     let wg = compact::gather_group_size(ctx).unwrap();
     let mut g = Graph::new("indirect");
     compact::record_compact(&mut g, ctx, "compact", &x, &count, &idx).unwrap();
-    let d = indirect::record(&mut g, ctx, "args", &count, 0, wg, &args).unwrap();
+    let req = indirect::Request::new(0, wg);
+    let d = indirect::record(&mut g, ctx, "args", &count, req, &args).unwrap();
     compact::record_gather(&mut g, ctx, "gather", &count, &idx, &x, 3.0, &y, &groups, d).unwrap();
     let mut cg = g.compile(ctx).unwrap();
     for (submit, frac) in [0.5f32, 0.05, 0.95].into_iter().enumerate() {
@@ -228,7 +309,7 @@ fn indirect_dispatch_sized_by_gpu() {
         let gr = groups.read_pod::<u32>().unwrap()[0];
         assert_eq!(
             gr,
-            indirect::reference(c as u32, wg)[0],
+            indirect::reference(c as u32, &req, None)[0],
             "indirect workgroup count #{submit}"
         );
         let mut got = y.read_f32().unwrap()[..c].to_vec();

@@ -13,8 +13,8 @@ use cvrecon_engine::sparse::hash::{self, CpuTable, HashTable, InsertStatus};
 use cvrecon_engine::sparse::kmap::{self, DownOutput, Downsample, K3_VOL};
 use cvrecon_engine::sparse::scan::{self, ScanLen};
 use cvrecon_engine::sparse::{
-    prune, unet, Coord, IndirectPool, PruneSource, Pruner, Recorder, Slice, SparseBudget,
-    SparseUnet, Survivors, UpsampleDest, NONE,
+    prune, unet, ArgsPool, Coord, PruneSource, Pruner, Recorder, Slice, SparseBudget, SparseUnet,
+    Survivors, UpsampleDest, NONE,
 };
 use cvrecon_engine::vk::{CompiledGraph, Context, DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
@@ -101,7 +101,7 @@ fn scan_on(gpu: Gpu) {
     let ctx = &gpu.ctx;
     let mut r = rng(11);
     let cap = 10_007usize;
-    let pool = IndirectPool::new(ctx, "pool", 8).unwrap();
+    let pool = ArgsPool::new(ctx, "pool", 8).unwrap();
     let data: Vec<u32> = (0..cap).map(|_| r.random_range(0..5u32)).collect();
     let words: Vec<u32> = (0..3001).map(|_| r.random::<u32>()).collect();
     let d = Tensor::from_u32(ctx, "data", &[cap], &data).unwrap();
@@ -179,7 +179,7 @@ fn sparse_hash_kmap_downsample_match_twins() {
     let dmap = Tensor::new(ctx, "dmap", &[cap * 8], DType::U32).unwrap();
     let parent = Tensor::new(ctx, "parent", &[cap * 2], DType::U32).unwrap();
     let down = Downsample::new(ctx, "down", dims, 1).unwrap();
-    let pool = IndirectPool::new(ctx, "pool", 16).unwrap();
+    let pool = ArgsPool::new(ctx, "pool", 16).unwrap();
     let mut g = Graph::new("kmap");
     {
         let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
@@ -331,7 +331,7 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool) {
     )
     .unwrap();
     let count = count_tensor(ctx, "n", n_out);
-    let pool = IndirectPool::new(ctx, "pool", 4).unwrap();
+    let pool = ArgsPool::new(ctx, "pool", 4).unwrap();
     let map = match c.mode {
         0 => MapRef::Table { map: &mt, kvol: 27 },
         1 => MapRef::Identity,

@@ -209,7 +209,7 @@ impl TsdfFusion {
             w: width,
             h: height,
         };
-        let dispatch = crate::mesh::mc::grid((points as u64).div_ceil(u64::from(WG)))?;
+        let dispatch = crate::ops::indirect::grid((points as u64).div_ceil(u64::from(WG)))?;
         let binds = [
             ("D", (&depth).into()),
             ("C", (&cams).into()),
@@ -292,7 +292,7 @@ impl TsdfFusion {
                 ("W", (&self.weight).into()),
             ],
             &push,
-            crate::mesh::mc::grid(self.grid.points().div_ceil(u64::from(WG)))?,
+            crate::ops::indirect::grid(self.grid.points().div_ceil(u64::from(WG)))?,
         )?;
         Ok(())
     }

@@ -126,7 +126,7 @@ impl DepthRenderer {
                     ("D", (&t).into()),
                 ],
                 &push(cam, self.n_faces),
-                crate::mesh::mc::grid(u64::from(self.n_faces).div_ceil(u64::from(WG)))?,
+                crate::ops::indirect::grid(u64::from(self.n_faces).div_ceil(u64::from(WG)))?,
             )?;
         }
         Ok(t)

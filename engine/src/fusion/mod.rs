@@ -298,15 +298,8 @@ pub fn record_sample(
     let p = pipeline::<SamplePush>(ctx, &registry::FUSION_SAMPLE, &[])?;
     let wg = p.workgroup_size()[0];
     let args = indirect::args_buffer(ctx, &format!("{label}.args"))?;
-    let d = indirect::record(
-        g,
-        ctx,
-        &format!("{label}.args"),
-        voxels.count,
-        voxels.count_index,
-        wg,
-        &args,
-    )?;
+    let req = indirect::Request::new(voxels.count_index, wg).cap(cap);
+    let d = indirect::record(g, ctx, &format!("{label}.args"), voxels.count, req, &args)?;
     let push = SamplePush {
         count_index: voxels.count_index,
         coord_stride,
@@ -647,13 +640,13 @@ impl Fusion {
     /// (step 1 of the module docs); returns the planning passes' dispatch.
     fn record_count(&self, g: &mut Graph, job: &Job<'_>, bufs: &PlanBuffers) -> Result<Dispatch> {
         let (ctx, label, voxels, out) = (&self.ctx, job.label, job.voxels, job.out);
+        let req = indirect::Request::new(voxels.count_index, PLAN_BLOCK).cap(job.cap);
         let plan = indirect::record(
             g,
             ctx,
             &format!("{label}.plan_args"),
             voxels.count,
-            voxels.count_index,
-            PLAN_BLOCK,
+            req,
             &bufs.plan_args,
         )?;
         let (count_shader, count_bindings) = expand_bindings(

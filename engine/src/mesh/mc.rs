@@ -3,7 +3,7 @@
 //! are in `mesh::params` and the CPU twin in [`crate::mesh::reference`].
 
 pub use super::params::{
-    ArgsPush, BlocksPush, ClassifyPush, CompactPush, FacesPush, ReducePush, ScatterPush, VertsPush,
+    BlocksPush, ClassifyPush, CompactPush, FacesPush, ReducePush, ScatterPush, VertsPush,
 };
 pub use super::reference::{bounding_dims, dense_volume};
 use super::tables::case_table;
@@ -86,7 +86,6 @@ struct Recorded {
 }
 
 struct Pipelines {
-    args: Arc<Pipeline>,
     scatter: Arc<Pipeline>,
     /// mc_classify specialized per MODE.
     classify: [Arc<Pipeline>; 3],
@@ -147,7 +146,6 @@ impl MarchingCubes {
         let classify = |m: u32| pipeline::<ClassifyPush>(ctx, &registry::MC_CLASSIFY, &mode(m));
         let verts = |m: u32| pipeline::<VertsPush>(ctx, &registry::MC_EMIT_VERTS, &mode(m));
         let p = Pipelines {
-            args: pipeline::<ArgsPush>(ctx, &registry::MC_ARGS, &[])?,
             scatter: pipeline::<ScatterPush>(ctx, &registry::MC_SCATTER, &[])?,
             classify: [classify(0)?, classify(1)?, classify(2)?],
             reduce: pipeline::<ReducePush>(ctx, &registry::MC_SCAN_REDUCE, &items)?,
@@ -262,17 +260,7 @@ impl MarchingCubes {
         g.fill("mc.fill_nan", vol.clone(), NAN_BITS)?;
 
         let wg_scatter = self.p.scatter.workgroup_size()[0];
-        g.dispatch(
-            "mc.scatter_args",
-            &self.p.args,
-            &[("C", count.into()), ("A", self.args_at(0).into())],
-            &ArgsPush {
-                per_group: wg_scatter,
-                count_index: 0,
-                cap: cap32,
-            },
-            Dispatch::Fixed([1, 1, 1]),
-        )?;
+        self.record_args(g, 0, "mc.scatter_args", count, wg_scatter, cap32)?;
         g.dispatch(
             "mc.scatter",
             &self.p.scatter,
@@ -353,9 +341,21 @@ impl MarchingCubes {
         Ok(points)
     }
 
-    /// Args buffer `i` as a binding.
-    fn args_at(&self, i: usize) -> Binding {
-        Binding::whole(&self.args[i])
+    /// Records the node writing args buffer `i`: a grid-stride loop over
+    /// `min(count[0], cap)` items, `per_group` per workgroup (the mc kernels
+    /// loop, so the workgroups are clamped, not split).
+    fn record_args(
+        &self,
+        g: &mut Graph,
+        i: usize,
+        label: &str,
+        count: &Tensor,
+        per_group: u32,
+        cap: u32,
+    ) -> Result<()> {
+        let req = indirect::Request::new(0, per_group).cap(cap).grid_stride();
+        indirect::record(g, &self.ctx, label, count, req, &self.args[i])?;
+        Ok(())
     }
 
     /// An indirect dispatch with the workgroup counts of args buffer `i`.
@@ -427,20 +427,8 @@ impl MarchingCubes {
             &classify_push,
             grid(u64::from(st.n.div_ceil(wg_classify)))?,
         )?;
-        g.dispatch(
-            "mc.lewiner_args",
-            &self.p.args,
-            &[
-                ("C", (&self.lewiner_count).into()),
-                ("A", self.args_at(3).into()),
-            ],
-            &ArgsPush {
-                per_group: wg_classify,
-                count_index: 0,
-                cap: st.max_active,
-            },
-            Dispatch::Fixed([1, 1, 1]),
-        )?;
+        let lc = &self.lewiner_count;
+        self.record_args(g, 3, "mc.lewiner_args", lc, wg_classify, st.max_active)?;
         for (m, label) in [(1, "mc.lewiner_tests"), (2, "mc.lewiner_empty_edges")] {
             g.dispatch(
                 label,
@@ -526,17 +514,7 @@ impl MarchingCubes {
             (1, ("mc.verts_args", wg_verts)),
             (2, ("mc.faces_args", wg_faces)),
         ] {
-            g.dispatch(
-                label,
-                &self.p.args,
-                &[("C", totals.clone().into()), ("A", self.args_at(i).into())],
-                &ArgsPush {
-                    per_group: wg,
-                    count_index: 0,
-                    cap: max_active,
-                },
-                Dispatch::Fixed([1, 1, 1]),
-            )?;
+            self.record_args(g, i, label, &self.counters, wg, max_active)?;
         }
         let verts_push = VertsPush {
             nx,

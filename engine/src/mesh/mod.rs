@@ -75,7 +75,7 @@
 //!    active points in order; `mc_scan_blocks` also writes the totals and the
 //!    budget-overflow flags;
 //! 4. `mc_emit_verts` and `mc_emit_faces` over the active points, dispatched
-//!    indirectly with arguments written by the GPU (`mc_args`); the interior
+//!    indirectly with arguments written by the GPU (`ops::indirect`); the interior
 //!    vertices by `mc_emit_verts` over the Lewiner list.
 //!
 //! The output order is deterministic (points in order lin = (x·ny + y)·nz + z,

@@ -3,15 +3,6 @@
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct ArgsPush {
-    pub per_group: u32,
-    pub count_index: u32,
-    pub cap: u32,
-}
-const _: () = assert!(std::mem::size_of::<ArgsPush>() == 12);
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct ScatterPush {
     pub nx: u32,
     pub ny: u32,

@@ -51,7 +51,8 @@ register! {
     REDUCE_SUM_F32 => "../shaders/reduce_sum.comp", define INPUT_F32;
     SCALE_BY_SUM => "../shaders/scale_by_sum.comp";
     COMPACT_POSITIVE => "../shaders/compact_positive.comp";
-    INDIRECT_ARGS => "../shaders/indirect_args.comp";
+    // The one indirect-argument builder (ops::indirect).
+    DISPATCH_ARGS => "../shaders/dispatch_args.comp";
     GATHER_SCALE => "../shaders/gather_scale.comp";
     COPY_VEC4 => "../shaders/copy_vec4.comp";
     VIEW_STORE => "../shaders/view_store.comp", define SEGMENTED;
@@ -70,7 +71,6 @@ register! {
     FUSION_TILE_SEG_NS => "../shaders/fusion_tile.comp", define SEGMENTED, define NO_SUBGROUPS;
     FUSION_TILE_SEG8_NS => "../shaders/fusion_tile.comp", define SEGMENTED, define SEG8, define NO_SUBGROUPS;
     SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
-    SPARSE_ARGS => "../shaders/sparse_args.comp";
     SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";
     SPARSE_DOWN_MARK => "../shaders/sparse_down_mark.comp";
     SPARSE_DOWN_COORDS => "../shaders/sparse_down_coords.comp";
@@ -128,7 +128,6 @@ register! {
     CV_BASE => "../shaders/cv_base.comp";
     CV_MLP => "../shaders/cv_mlp.comp";
     CV_MLP_NO64 => "../shaders/cv_mlp.comp", define NO_INT64;
-    MC_ARGS => "../shaders/mc_args.comp";
     MC_SCATTER => "../shaders/mc_scatter.comp";
     MC_CLASSIFY => "../shaders/mc_classify.comp";
     MC_SCAN_REDUCE => "../shaders/mc_scan_reduce.comp";

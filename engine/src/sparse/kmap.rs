@@ -18,8 +18,9 @@
 
 use super::hash::HashTable;
 use super::scan::{self, ScanLen};
-use super::{check_coords, fixed_groups, Coord, Recorder, NONE};
+use super::{check_coords, Coord, Recorder, NONE};
 use crate::error::{Error, Result};
+use crate::ops::indirect::grid;
 use crate::ops::{expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Context, DType, Tensor};
 use std::collections::HashMap;
@@ -298,7 +299,7 @@ impl Downsample {
                 mask: out.table.mask(),
                 st_overflow: out.st_overflow,
             },
-            fixed_groups(groups)?,
+            grid(groups)?,
         )?;
         r.fill(&format!("{name}.dmap.clear"), out.dmap, NONE)?;
         let map = pipeline::<DownMapPush>(&ctx, &registry::SPARSE_DOWN_MAP, &[])?;

@@ -82,10 +82,10 @@ pub use prune::{PruneSource, Pruner, Survivors, UpsampleDest};
 pub use unet::SparseUnet;
 
 use crate::error::{Error, Result};
+pub use crate::ops::indirect::ArgsPool;
+use crate::ops::indirect::{IndirectArgs, Request};
 use crate::ops::{pipeline, registry};
-use crate::vk::{
-    Binding, Buffer, BufferUsage, Context, DType, Dispatch, Graph, NodeTiming, Tensor,
-};
+use crate::vk::{Binding, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
 use std::sync::Arc;
 
 /// "No row" in kernel maps and lookups.
@@ -178,45 +178,6 @@ impl SparseBudget {
     }
 }
 
-/// A buffer of indirect-dispatch argument slots, one per (count, shape).
-pub struct IndirectPool {
-    buf: Arc<Buffer>,
-    stride: u64,
-    slots: u32,
-}
-
-impl IndirectPool {
-    pub fn new(ctx: &Arc<Context>, name: &str, slots: u32) -> Result<IndirectPool> {
-        // Each slot is bound on its own, so its offset must meet the
-        // device's storage-buffer offset alignment.
-        let stride = ctx.info().min_storage_buffer_offset_alignment.max(16);
-        let buf = Buffer::new(ctx, name, stride * u64::from(slots), BufferUsage::INDIRECT)?;
-        Ok(IndirectPool {
-            buf: Arc::new(buf),
-            stride,
-            slots,
-        })
-    }
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct ArgsPush {
-    pub count_index: u32,
-    pub cap: u32,
-    pub div: u32,
-    pub mul: u32,
-    pub per_group: u32,
-    pub groups_z: u32,
-    /// Commands written (one per row chunk; 1 = unchunked).
-    pub chunks: u32,
-    /// Rows per chunk (`u32::MAX` when unchunked).
-    pub chunk_len: u32,
-    /// Words between consecutive commands.
-    pub slot_words: u32,
-}
-const _: () = assert!(std::mem::size_of::<ArgsPush>() == 36);
-
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct ClampPush {
@@ -228,40 +189,13 @@ pub struct ClampPush {
 }
 const _: () = assert!(std::mem::size_of::<ClampPush>() == 20);
 
-#[derive(Clone, Copy, PartialEq, Eq)]
-struct ArgsKey {
-    count: usize,
-    index: u32,
-    cap: u32,
-    div: u32,
-    mul: u32,
-    per_group: u32,
-    groups_z: u32,
-    chunks: u32,
-    chunk_len: u32,
-}
-
-/// The identity of a u32 count element, for argument deduplication (an
-/// error when `count` holds no u32 at `index`).
-fn count_key(count: &Tensor, index: u32) -> Result<usize> {
-    if count.dtype() != DType::U32 || count.numel() <= index as usize {
-        return Err(Error::tensor(
-            count.name(),
-            format!("needs a u32 count at index {index}"),
-        ));
-    }
-    Ok(Arc::as_ptr(count.buffer()) as usize)
-}
-
 /// Records sparse nodes into a [`Graph`]: labels get a prefix, and indirect
-/// arguments are written once per (count, shape) and reused.
+/// arguments are written once per (count, shape) and reused
+/// ([`IndirectArgs`]).
 pub struct Recorder<'g> {
     pub g: &'g mut Graph,
     pub ctx: Arc<Context>,
-    pool: &'g IndirectPool,
-    used: Vec<(ArgsKey, u32)>,
-    /// Chunked argument sets: each has a buffer of its own (one slot per chunk).
-    chunked: Vec<(ArgsKey, Arc<Buffer>)>,
+    args: IndirectArgs<'g>,
     prefix: String,
 }
 
@@ -269,15 +203,13 @@ impl<'g> Recorder<'g> {
     pub fn new(
         g: &'g mut Graph,
         ctx: &Arc<Context>,
-        pool: &'g IndirectPool,
+        pool: &'g ArgsPool,
         prefix: &str,
     ) -> Recorder<'g> {
         Recorder {
             g,
             ctx: ctx.clone(),
-            pool,
-            used: Vec::new(),
-            chunked: Vec::new(),
+            args: IndirectArgs::new(pool),
             prefix: prefix.to_string(),
         }
     }
@@ -319,71 +251,23 @@ impl<'g> Recorder<'g> {
         per_group: u32,
         groups_z: u32,
     ) -> Result<Dispatch> {
-        let key = ArgsKey {
-            count: count_key(count, index)?,
-            index,
-            cap,
-            div: div.max(1),
-            mul: mul.max(1),
-            per_group: per_group.max(1),
-            groups_z: groups_z.max(1),
-            chunks: 1,
-            chunk_len: u32::MAX,
-        };
-        if let Some((_, slot)) = self.used.iter().find(|(k, _)| *k == key) {
-            return Ok(self.slot_dispatch(*slot));
-        }
-        let slot = self.used.len() as u32;
-        if slot >= self.pool.slots {
-            return Err(Error::Graph {
-                graph: self.prefix.clone(),
-                node: "indirect arguments".into(),
-                reason: format!("more than {} indirect argument slots", self.pool.slots),
-            });
-        }
-        let p = pipeline::<ArgsPush>(&self.ctx, &registry::SPARSE_ARGS, &[])?;
+        let req = Request::new(index, per_group)
+            .cap(cap)
+            .items(div, mul)
+            .z(groups_z);
         let label = self.label(&format!(
             "args.{}[{index}]/{}x{}/{}x{}",
             count.name(),
-            key.div,
-            key.mul,
-            key.per_group,
-            key.groups_z
+            req.div,
+            req.mul,
+            req.per_group,
+            req.groups_z
         ));
-        self.g.dispatch(
-            &label,
-            &p,
-            &[
-                ("C", count.into()),
-                (
-                    "A",
-                    Binding::range(&self.pool.buf, u64::from(slot) * self.pool.stride, 12).into(),
-                ),
-            ],
-            &ArgsPush {
-                count_index: index,
-                cap,
-                div: key.div,
-                mul: key.mul,
-                per_group: key.per_group,
-                groups_z: key.groups_z,
-                chunks: 1,
-                chunk_len: u32::MAX,
-                slot_words: (self.pool.stride / 4) as u32,
-            },
-            Dispatch::Fixed([1, 1, 1]),
-        )?;
-        self.used.push((key, slot));
-        Ok(self.slot_dispatch(slot))
+        self.args.dispatch(self.g, &self.ctx, &label, count, req)
     }
 
     /// As [`Recorder::indirect_z`] for `div` = rows per workgroup, split
-    /// into row chunks of `chunk_len` rows (a multiple of `div`): one
-    /// dispatch per chunk, chunk c over rows `[c·chunk_len, (c+1)·chunk_len)`
-    /// of the `min(count[index], cap)`, returned with its row range. One GPU
-    /// node writes every chunk's arguments (once per distinct request);
-    /// chunks past the count get no workgroups. With one chunk (rows
-    /// `0..u32::MAX`) this is [`Recorder::indirect_z`].
+    /// into row chunks of `chunk_len` rows ([`IndirectArgs::chunked`]).
     #[allow(clippy::too_many_arguments)]
     pub fn chunked_z(
         &mut self,
@@ -394,79 +278,15 @@ impl<'g> Recorder<'g> {
         chunk_len: u32,
         groups_z: u32,
     ) -> Result<Vec<(Dispatch, std::ops::Range<u32>)>> {
-        let div = div.max(1);
-        let chunk_len = chunk_len.max(div).next_multiple_of(div);
-        let chunks = cap.div_ceil(chunk_len).max(1);
-        if chunks == 1 {
-            let d = self.indirect_z(count, index, cap, div, 1, 1, groups_z)?;
-            return Ok(vec![(d, 0..u32::MAX)]);
-        }
-        let key = ArgsKey {
-            count: count_key(count, index)?,
-            index,
-            cap,
-            div,
-            mul: 1,
-            per_group: 1,
-            groups_z: groups_z.max(1),
-            chunks,
-            chunk_len,
-        };
-        let stride = self.pool.stride;
-        let dispatches = |buf: &Arc<Buffer>| -> Vec<(Dispatch, std::ops::Range<u32>)> {
-            (0..chunks)
-                .map(|c| {
-                    let d = Dispatch::Indirect {
-                        buffer: buf.clone(),
-                        offset: u64::from(c) * stride,
-                    };
-                    let row0 = c * chunk_len;
-                    (d, row0..row0.saturating_add(chunk_len))
-                })
-                .collect()
-        };
-        if let Some((_, buf)) = self.chunked.iter().find(|(k, _)| *k == key) {
-            return Ok(dispatches(buf));
-        }
-        let name = self.label(&format!(
-            "args.{}[{index}]/{div}/{chunks}x{chunk_len}x{}",
+        let req = Request::new(index, 1).cap(cap).items(div, 1).z(groups_z);
+        let label = self.label(&format!(
+            "args.{}[{index}]/{}/chunks of {chunk_len}x{}",
             count.name(),
-            key.groups_z
+            req.div,
+            req.groups_z
         ));
-        let buf = Arc::new(Buffer::new(
-            &self.ctx,
-            &name,
-            stride * u64::from(chunks),
-            BufferUsage::INDIRECT,
-        )?);
-        let p = pipeline::<ArgsPush>(&self.ctx, &registry::SPARSE_ARGS, &[])?;
-        self.g.dispatch(
-            &name,
-            &p,
-            &[("C", count.into()), ("A", Binding::whole(&buf).into())],
-            &ArgsPush {
-                count_index: index,
-                cap,
-                div,
-                mul: 1,
-                per_group: 1,
-                groups_z: key.groups_z,
-                chunks,
-                chunk_len,
-                slot_words: (stride / 4) as u32,
-            },
-            Dispatch::Fixed([1, 1, 1]),
-        )?;
-        let out = dispatches(&buf);
-        self.chunked.push((key, buf));
-        Ok(out)
-    }
-
-    fn slot_dispatch(&self, slot: u32) -> Dispatch {
-        Dispatch::Indirect {
-            buffer: self.pool.buf.clone(),
-            offset: u64::from(slot) * self.pool.stride,
-        }
+        self.args
+            .chunked(self.g, &self.ctx, &label, count, req, chunk_len)
     }
 
     /// Fills a whole tensor with a 32-bit value.
@@ -519,21 +339,6 @@ impl<'g> Recorder<'g> {
         )?;
         Ok(())
     }
-}
-
-/// Workgroup grid for `groups` workgroups on a host-known size (split into
-/// x · y above 65535, like the GPU-written arguments).
-pub(crate) fn fixed_groups(groups: u64) -> Result<Dispatch> {
-    let groups = groups.max(1);
-    let gy = groups.div_ceil(65535);
-    if gy > 65535 {
-        return Err(Error::invalid(
-            "sparse dispatch",
-            format!("{groups} workgroups exceed 65535²"),
-        ));
-    }
-    let gx = groups.div_ceil(gy);
-    Ok(Dispatch::Fixed([gx as u32, gy as u32, 1]))
 }
 
 /// Checks that `t` is a u32/i32 coordinate tensor `[≥ rows, 4]`.

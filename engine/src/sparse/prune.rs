@@ -12,7 +12,7 @@
 //! is reported by [`Pruner::check`]).
 
 use super::scan::{self, ScanLen};
-use super::{check_coords, check_count, Coord, IndirectPool, Recorder};
+use super::{check_coords, check_count, ArgsPool, Coord, Recorder};
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Context, DType, Graph, Tensor};
@@ -109,7 +109,7 @@ pub struct Pruner {
     sums: Tensor,
     totals: Tensor,
     status: Tensor,
-    args: IndirectPool,
+    args: ArgsPool,
 }
 
 impl Pruner {
@@ -134,7 +134,7 @@ impl Pruner {
             sums: u("sums", scan::sums_len(cap_in))?,
             totals: u("totals", 4)?,
             status: u("status", 4)?,
-            args: IndirectPool::new(ctx, "prune.indirect", 8)?,
+            args: ArgsPool::new(ctx, "prune.indirect", 8)?,
         })
     }
 

@@ -7,8 +7,9 @@
 //! host-known ([`ScanLen::Fixed`]) or read from a GPU count
 //! ([`ScanLen::Gpu`], dispatched indirectly).
 
-use super::{fixed_groups, Recorder, NONE};
+use super::{Recorder, NONE};
 use crate::error::{Error, Result};
+use crate::ops::indirect::grid;
 use crate::ops::{pipeline, registry};
 use crate::vk::{DType, SpecValue, Tensor};
 
@@ -94,7 +95,7 @@ pub fn record(
     let reduce = pipeline::<ReducePush>(&r.ctx, &registry::SPARSE_SCAN_REDUCE, &spec)?;
     let apply = pipeline::<ApplyPush>(&r.ctx, &registry::SPARSE_SCAN_APPLY, &spec)?;
     let dispatch = match len {
-        ScanLen::Fixed(n) => fixed_groups(sums_len(n as usize) as u64)?,
+        ScanLen::Fixed(n) => grid(sums_len(n as usize) as u64)?,
         ScanLen::Gpu { count, index, cap } => r.indirect(count, index, cap, BLOCK as u32, 1, 1)?,
     };
     let label = r.label(&format!("{name}.reduce"));

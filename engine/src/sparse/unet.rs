@@ -12,7 +12,7 @@ use super::conv::{self, ConvWeights, HostMap, HostSlice, MapRef, Slice};
 use super::hash::{HashTable, InsertStatus};
 use super::kmap::{self, DownOutput, Downsample};
 use super::{
-    check_coords, check_count, check_rows, Coord, IndirectPool, Recorder, SparseBudget, STRIDES,
+    check_coords, check_count, check_rows, ArgsPool, Coord, Recorder, SparseBudget, STRIDES,
 };
 use crate::error::{Error, Result};
 use crate::model::{HostModel, Level};
@@ -75,7 +75,7 @@ pub struct SparseUnet {
     counts: Tensor,
     totals: Tensor,
     status: Tensor,
-    args: IndirectPool,
+    args: ArgsPool,
     tables: [HashTable; 3],
     nbr: [Tensor; 3],
     coords2: Tensor,
@@ -182,7 +182,7 @@ impl SparseUnet {
             counts: u32t("counts", 4)?,
             totals: u32t("totals", 4)?,
             status: u32t("status", STATUS_LEN)?,
-            args: IndirectPool::new(ctx, &format!("{lv}.indirect"), 48)?,
+            args: ArgsPool::new(ctx, &format!("{lv}.indirect"), 48)?,
             tables: [t0?, t1?, t2?],
             nbr: [n0?, n1?, n2?],
             coords2: coords_t("coords.ts2", caps[1])?,

@@ -202,6 +202,11 @@ impl Graph {
     /// descriptors, is [`Error::InterfaceMismatch`]. `push` must be the host
     /// mirror of the shader's push block (its size was checked when the
     /// pipeline was created).
+    /// The graph's name (its command buffer's label).
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
     pub fn dispatch<P: bytemuck::Pod>(
         &mut self,
         label: &str,

@@ -1,8 +1,10 @@
 #version 450
+// The one indirect-argument builder (engine/src/ops/indirect.rs):
 // VkDispatchIndirectCommand for ceil(ceil(n / div) * mul / per_group)
 // workgroups (at least one), n = min(count[count_index], cap), times
-// groups_z along z. Counts above 65535 workgroups are split into x * y;
-// shaders use the linear index SP_WG.
+// groups_z along z. Counts above 65535 workgroups are split into x * y
+// (shaders use the linear index WG_LINEAR, shaders/dispatch.glsl), or with
+// grid_stride clamped to 65535 along x (shaders loop over the items).
 //
 // Chunked (chunks > 1): one command per chunk c, `slot_words` words apart,
 // for the items of rows [c * chunk_len, (c + 1) * chunk_len) of the n; an
@@ -20,6 +22,7 @@ layout(push_constant) uniform Push {
     uint chunks;
     uint chunk_len;
     uint slot_words;
+    uint grid_stride;
 } p;
 
 void main() {
@@ -32,8 +35,8 @@ void main() {
         if (c == 0u) {
             groups = max(groups, 1u);
         }
-        uint gy = max((groups + 65534u) / 65535u, 1u);
-        uint gx = (groups + gy - 1u) / gy;
+        uint gy = p.grid_stride != 0u ? 1u : max((groups + 65534u) / 65535u, 1u);
+        uint gx = p.grid_stride != 0u ? min(groups, 65535u) : (groups + gy - 1u) / gy;
         uint o = c * p.slot_words;
         args[o] = gx;
         args[o + 1u] = groups == 0u ? 0u : gy;
