@@ -17,6 +17,57 @@ const ITERS: u32 = 16_384;
 /// Bytes an FMA-peak node of `GROUPS` writes (64-wide workgroups, with room).
 const OUT_BYTES: u64 = GROUPS as u64 * 1024 * 4;
 
+/// A staging copy whose wait times out keeps running on the device, and
+/// its raw handles keep nothing alive: dropping the buffer it copies into
+/// must wait for the device before the memory is freed (else lavapipe's
+/// queue thread faults in the copy, which `cvrecon reconstruct
+/// --fence-timeout-ms 1` did in 3 of 13 runs at load 4), and the transfer
+/// path must work again afterwards. The validation layer reports memory
+/// freed while in use.
+#[test]
+fn timed_out_staging_copy_is_settled_before_its_buffer_is_freed() {
+    let mut o = options(StorageMode::F16);
+    o.fence_timeout = Some(Duration::from_micros(1));
+    let gpu = Gpu::with_options(&o);
+    let ctx = gpu.ctx.clone();
+    let baseline = ctx.live_objects();
+    let bytes = 32 << 20;
+    let data = vec![0x5au8; bytes];
+    let mut timed_out = 0;
+    for i in 0..4 {
+        let b = Buffer::new(
+            &ctx,
+            &format!("upload{i}"),
+            bytes as u64,
+            BufferUsage::STORAGE,
+        )
+        .unwrap();
+        match b.write_bytes(0, &data) {
+            Err(Error::Timeout { .. }) => timed_out += 1,
+            Err(e) => panic!("{e}"),
+            Ok(()) => {}
+        }
+        drop(b);
+    }
+    assert!(timed_out > 0, "no 32 MiB copy outlasted a 1 µs fence wait");
+    // The drop settled the pending copy: releasing the staging area waits
+    // for nothing (with a copy still pending it would time out again).
+    ctx.release_staging().unwrap();
+    assert_eq!(ctx.live_objects(), baseline, "wrapper objects left alive");
+    assert!(
+        ctx.allocator_report().allocations.is_empty(),
+        "allocations left"
+    );
+    drop(gpu);
+    drop(ctx);
+    // A round trip in the same process, with the device's own policy.
+    let gpu = Gpu::new();
+    let b = Buffer::new(&gpu.ctx, "after", 256, BufferUsage::STORAGE).unwrap();
+    let want: Vec<u8> = (0..=255u8).collect();
+    b.write_bytes(0, &want).unwrap();
+    assert_eq!(b.read_bytes(0, 256).unwrap(), want);
+}
+
 #[test]
 fn forced_fence_timeout_is_an_error_and_teardown_waits_for_the_device() {
     let mut o = options(StorageMode::F16);

@@ -346,6 +346,13 @@ impl Buffer {
 impl Drop for Buffer {
     fn drop(&mut self) {
         if let Some(b) = self.inner.take() {
+            // A staging copy into or out of this buffer may still run after
+            // a failed wait (a graph's submissions keep their buffers alive
+            // themselves): wait for the device first, or leak the memory.
+            if !self.ctx.settle_transfer_before_free() {
+                std::mem::forget(b);
+                return;
+            }
             b.destroy(&self.ctx);
             self.ctx.track(-1);
         }

@@ -1318,6 +1318,31 @@ impl Context {
         unsafe { self.device.reset_fences(&[fence]) }.map_err(map_oom("vkResetFences"))
     }
 
+    /// Called before device memory is freed: a staging copy whose wait
+    /// failed (timed out) may still read or write it, through raw handles
+    /// that keep nothing alive. Then this waits (without a bound) for the
+    /// device to go idle and clears the pending copy, so that the transfer
+    /// path works again. False when the device cannot be made idle: the
+    /// caller leaks the memory rather than free it under the copy.
+    pub(crate) fn settle_transfer_before_free(&self) -> bool {
+        let mut t = self.transfer.lock().unwrap_or_else(|p| p.into_inner());
+        if t.pending.is_none() {
+            return true;
+        }
+        if let Err(e) = self.wait_idle() {
+            log::error!("{e} while a staging copy was pending: its memory is leaked");
+            return false;
+        }
+        // SAFETY: the device is idle, so the transfer fence has signalled
+        // and nothing waits on it.
+        if let Err(e) = unsafe { self.device.reset_fences(&[t.fence]) } {
+            log::error!("vkResetFences after a pending staging copy: {e:?}; memory is leaked");
+            return false;
+        }
+        t.pending = None;
+        true
+    }
+
     /// Waits (without a bound) until the device is idle.
     pub(crate) fn wait_idle(&self) -> Result<()> {
         // SAFETY: valid device; queue access is externally synchronised by
