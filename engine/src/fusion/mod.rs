@@ -650,11 +650,7 @@ impl Fusion {
             &bufs.plan_args,
         )?;
         let (count_shader, count_bindings) = expand_bindings(
-            [
-                &registry::FUSION_COUNT,
-                &registry::FUSION_COUNT_SEG,
-                &registry::FUSION_COUNT_SEG8,
-            ],
+            registry::FUSION_COUNT_BUILDS,
             &[
                 ("Count", Bind::One(voxels.count)),
                 ("Coords", Bind::One(voxels.coords)),
@@ -856,16 +852,8 @@ struct PlanBuffers {
 /// ([`crate::vk::KernelPolicy::fusion_subgroups`]).
 fn tile_builds(ctx: &Context) -> crate::ops::Builds {
     if ctx.policy().fusion_subgroups.on {
-        [
-            &registry::FUSION_TILE,
-            &registry::FUSION_TILE_SEG,
-            &registry::FUSION_TILE_SEG8,
-        ]
+        registry::FUSION_TILE_BUILDS
     } else {
-        [
-            &registry::FUSION_TILE_NS,
-            &registry::FUSION_TILE_SEG_NS,
-            &registry::FUSION_TILE_SEG8_NS,
-        ]
+        registry::FUSION_TILE_NS_BUILDS
     }
 }

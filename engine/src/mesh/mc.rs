@@ -525,34 +525,33 @@ impl MarchingCubes {
             origin,
             voxel_size,
         };
-        g.dispatch(
-            "mc.emit_verts",
-            &self.p.verts[0],
-            &[
-                ("T", totals.clone().into()),
-                ("A", (&self.active).into()),
-                ("Code", st.code.clone().into()),
-                ("VB", st.vbase.clone().into()),
-                ("V", st.vol.clone().into()),
-                ("Out", (&self.vertices).into()),
-            ],
-            &verts_push,
-            self.indirect_at(1),
-        )?;
-        g.dispatch(
-            "mc.emit_interior_verts",
-            &self.p.verts[1],
-            &[
-                ("T", (&self.lewiner_count).into()),
-                ("A", (&self.lewiner_cells).into()),
-                ("Code", st.code.clone().into()),
-                ("VB", st.vbase.clone().into()),
-                ("V", st.vol.clone().into()),
-                ("Out", (&self.vertices).into()),
-            ],
-            &verts_push,
-            self.indirect_at(3),
-        )?;
+        // Edge vertices of the active points, then Lewiner's interior ones
+        // of the listed cells.
+        let emits = [
+            ("mc.emit_verts", totals.clone(), (&self.active).into(), 1),
+            (
+                "mc.emit_interior_verts",
+                (&self.lewiner_count).into(),
+                (&self.lewiner_cells).into(),
+                3,
+            ),
+        ];
+        for (m, (label, t, a, args)) in emits.into_iter().enumerate() {
+            g.dispatch(
+                label,
+                &self.p.verts[m],
+                &[
+                    ("T", t.into()),
+                    ("A", Binding::into(a)),
+                    ("Code", st.code.clone().into()),
+                    ("VB", st.vbase.clone().into()),
+                    ("V", st.vol.clone().into()),
+                    ("Out", (&self.vertices).into()),
+                ],
+                &verts_push,
+                self.indirect_at(args),
+            )?;
+        }
         g.dispatch(
             "mc.emit_faces",
             &self.p.faces,

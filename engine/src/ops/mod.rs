@@ -68,7 +68,7 @@ pub(crate) enum Bind<'a> {
 
 /// The builds of a block-aware kernel: `[plain, SEGMENTED, SEGMENTED + SEG8]`
 /// (shaders/seg.glsl; [`crate::vk::SEG_BUILDS`] bindings per blocked tensor).
-pub(crate) type Builds = [&'static OpShader; 1 + crate::vk::SEG_BUILDS.len()];
+pub type Builds = [&'static OpShader; 1 + crate::vk::SEG_BUILDS.len()];
 
 /// The build of a kernel to run and the named bindings for it: the plain
 /// build when no `Blocks` binding holds a column-blocked tensor, else the

@@ -31,17 +31,38 @@ impl OpShader {
     }
 }
 
+/// One shader in both storage variants.
+macro_rules! shader {
+    ($id:ident, $path:tt $(, $def:tt)*) => {
+        pub const $id: OpShader = OpShader {
+            name: stringify!($id),
+            f16: vk_shader_macros::include_glsl!($path, debug, target: vulkan1_1 $(, define: $def "1")*),
+            f32: vk_shader_macros::include_glsl!($path, debug, target: vulkan1_1, define: STORAGE_F32 "1" $(, define: $def "1")*),
+        };
+    };
+}
+
+/// The registry: `ID => path, define X, ...;` builds one shader;
+/// `..., segmented(ID_SEG, ID_SEG8) as ID_BUILDS;` also builds its column-
+/// blocked builds (shaders/seg.glsl: `SEGMENTED`, and `SEG8` on top) and
+/// names the three as one [`super::Builds`].
 macro_rules! register {
-    ($( $id:ident => $path:tt $(, define $def:tt)* ;)*) => {
+    (@one $id:ident, $path:tt, [$($def:tt)*], []) => {
+        shader!($id, $path $(, $def)*);
+    };
+    (@one $id:ident, $path:tt, [$($def:tt)*], [$seg:ident, $seg8:ident, $builds:ident]) => {
+        shader!($id, $path $(, $def)*);
+        shader!($seg, $path $(, $def)*, SEGMENTED);
+        shader!($seg8, $path $(, $def)*, SEGMENTED, SEG8);
+        /// `[plain, SEGMENTED, SEGMENTED + SEG8]` ([`super::Builds`]).
+        pub const $builds: super::Builds = [&$id, &$seg, &$seg8];
+    };
+    ($( $id:ident => $path:tt $(, define $def:tt)* $(, segmented($seg:ident, $seg8:ident) as $builds:ident)? ;)*) => {
         $(
-            pub const $id: OpShader = OpShader {
-                name: stringify!($id),
-                f16: vk_shader_macros::include_glsl!($path, debug, target: vulkan1_1 $(, define: $def "1")*),
-                f32: vk_shader_macros::include_glsl!($path, debug, target: vulkan1_1, define: STORAGE_F32 "1" $(, define: $def "1")*),
-            };
+            register!(@one $id, $path, [$($def)*], [$($seg, $seg8, $builds)?]);
         )*
         /// Every registered shader (used by tests that reflect them all).
-        pub const ALL: &[OpShader] = &[$($id),*];
+        pub const ALL: &[OpShader] = &[$($id, $($seg, $seg8,)?)*];
     };
 }
 
@@ -58,44 +79,28 @@ register! {
     VIEW_STORE => "../shaders/view_store.comp", define SEGMENTED;
     VIEW_STORE8 => "../shaders/view_store.comp", define SEGMENTED, define SEG8;
     FUSION_SAMPLE => "../shaders/fusion_sample.comp";
-    FUSION_COUNT => "../shaders/fusion_count.comp";
-    FUSION_COUNT_SEG => "../shaders/fusion_count.comp", define SEGMENTED;
-    FUSION_COUNT_SEG8 => "../shaders/fusion_count.comp", define SEGMENTED, define SEG8;
+    // `segmented`: column-blocked variants (shaders/seg.glsl) for tensors larger than one
+    // descriptor, 4 and (SEG8) 8 bindings per tensor (vk::SEG_BUILDS); chosen
+    // per dispatch only when a bound tensor has blocks, SEG8 past 4 blocks.
+    FUSION_COUNT => "../shaders/fusion_count.comp", segmented(FUSION_COUNT_SEG, FUSION_COUNT_SEG8) as FUSION_COUNT_BUILDS;
     FUSION_SCAN => "../shaders/fusion_scan.comp";
     FUSION_PLACE => "../shaders/fusion_place.comp";
-    FUSION_TILE => "../shaders/fusion_tile.comp";
-    FUSION_TILE_SEG => "../shaders/fusion_tile.comp", define SEGMENTED;
-    FUSION_TILE_SEG8 => "../shaders/fusion_tile.comp", define SEGMENTED, define SEG8;
+    FUSION_TILE => "../shaders/fusion_tile.comp", segmented(FUSION_TILE_SEG, FUSION_TILE_SEG8) as FUSION_TILE_BUILDS;
     // Lanes exchange through shared memory (KernelPolicy::fusion_subgroups off).
-    FUSION_TILE_NS => "../shaders/fusion_tile.comp", define NO_SUBGROUPS;
-    FUSION_TILE_SEG_NS => "../shaders/fusion_tile.comp", define SEGMENTED, define NO_SUBGROUPS;
-    FUSION_TILE_SEG8_NS => "../shaders/fusion_tile.comp", define SEGMENTED, define SEG8, define NO_SUBGROUPS;
+    FUSION_TILE_NS => "../shaders/fusion_tile.comp", define NO_SUBGROUPS, segmented(FUSION_TILE_SEG_NS, FUSION_TILE_SEG8_NS) as FUSION_TILE_NS_BUILDS;
     SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
     SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";
     SPARSE_DOWN_MARK => "../shaders/sparse_down_mark.comp";
     SPARSE_DOWN_COORDS => "../shaders/sparse_down_coords.comp";
     SPARSE_DOWN_MAP => "../shaders/sparse_down_map.comp";
-    SPARSE_KMAP3 => "../shaders/sparse_kmap3.comp";
-    SPARSE_KMAP3_SEG => "../shaders/sparse_kmap3.comp", define SEGMENTED;
-    SPARSE_KMAP3_SEG8 => "../shaders/sparse_kmap3.comp", define SEGMENTED, define SEG8;
+    SPARSE_KMAP3 => "../shaders/sparse_kmap3.comp", segmented(SPARSE_KMAP3_SEG, SPARSE_KMAP3_SEG8) as SPARSE_KMAP3_BUILDS;
     SPARSE_SCAN_REDUCE => "../shaders/sparse_scan_reduce.comp";
     SPARSE_SCAN_APPLY => "../shaders/sparse_scan_apply.comp";
-    SPARSE_CONV => "../shaders/sparse_conv.comp";
-    SPARSE_CONV_XS => "../shaders/sparse_conv.comp", define X_SCALAR;
-    // Column-blocked variants (shaders/seg.glsl) for tensors larger than one
-    // descriptor, 4 and (SEG8) 8 bindings per tensor (vk::SEG_BUILDS); chosen
-    // per dispatch only when a bound tensor has blocks, SEG8 past 4 blocks.
-    SPARSE_CONV_SEG => "../shaders/sparse_conv.comp", define SEGMENTED;
-    SPARSE_CONV_SEG8 => "../shaders/sparse_conv.comp", define SEGMENTED, define SEG8;
-    SPARSE_CONV_XS_SEG => "../shaders/sparse_conv.comp", define X_SCALAR, define SEGMENTED;
-    SPARSE_CONV_XS_SEG8 => "../shaders/sparse_conv.comp", define X_SCALAR, define SEGMENTED, define SEG8;
-    SPARSE_LOGIT => "../shaders/sparse_logit.comp";
-    SPARSE_LOGIT_SEG => "../shaders/sparse_logit.comp", define SEGMENTED;
-    SPARSE_LOGIT_SEG8 => "../shaders/sparse_logit.comp", define SEGMENTED, define SEG8;
+    SPARSE_CONV => "../shaders/sparse_conv.comp", segmented(SPARSE_CONV_SEG, SPARSE_CONV_SEG8) as SPARSE_CONV_BUILDS;
+    SPARSE_CONV_XS => "../shaders/sparse_conv.comp", define X_SCALAR, segmented(SPARSE_CONV_XS_SEG, SPARSE_CONV_XS_SEG8) as SPARSE_CONV_XS_BUILDS;
+    SPARSE_LOGIT => "../shaders/sparse_logit.comp", segmented(SPARSE_LOGIT_SEG, SPARSE_LOGIT_SEG8) as SPARSE_LOGIT_BUILDS;
     SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";
-    SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp";
-    SPARSE_UPSAMPLE_SEG => "../shaders/sparse_upsample.comp", define SEGMENTED;
-    SPARSE_UPSAMPLE_SEG8 => "../shaders/sparse_upsample.comp", define SEGMENTED, define SEG8;
+    SPARSE_UPSAMPLE => "../shaders/sparse_upsample.comp", segmented(SPARSE_UPSAMPLE_SEG, SPARSE_UPSAMPLE_SEG8) as SPARSE_UPSAMPLE_BUILDS;
     CONV2D => "../shaders/conv2d.comp";
     CONV2D_FAST => "../shaders/conv2d_fast.comp";
     CONV2D_FAST_N32 => "../shaders/conv2d_fast.comp", define CO4;

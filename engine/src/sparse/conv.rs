@@ -403,17 +403,9 @@ pub fn record(
     let bias = w.bias.as_ref().unwrap_or(&w.w);
     let res_t = res.map(|s| s.t).unwrap_or(&w.w);
     let builds = if x_vec4 {
-        [
-            &registry::SPARSE_CONV,
-            &registry::SPARSE_CONV_SEG,
-            &registry::SPARSE_CONV_SEG8,
-        ]
+        registry::SPARSE_CONV_BUILDS
     } else {
-        [
-            &registry::SPARSE_CONV_XS,
-            &registry::SPARSE_CONV_XS_SEG,
-            &registry::SPARSE_CONV_XS_SEG8,
-        ]
+        registry::SPARSE_CONV_XS_BUILDS
     };
     let (shader, bindings) = expand_bindings(
         builds,
@@ -505,11 +497,7 @@ pub fn record_logit(
         return Err(Error::tensor(w.name(), format!("needs {channels} weights")));
     }
     let (shader, bindings) = expand_bindings(
-        [
-            &registry::SPARSE_LOGIT,
-            &registry::SPARSE_LOGIT_SEG,
-            &registry::SPARSE_LOGIT_SEG8,
-        ],
+        registry::SPARSE_LOGIT_BUILDS,
         &[
             ("C", Bind::One(count)),
             ("f", Bind::Blocks(f.t)),

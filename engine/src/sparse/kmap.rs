@@ -108,11 +108,7 @@ pub fn record_kmap3(
         None => K3_VOL,
     };
     let (shader, bindings) = expand_bindings(
-        [
-            &registry::SPARSE_KMAP3,
-            &registry::SPARSE_KMAP3_SEG,
-            &registry::SPARSE_KMAP3_SEG8,
-        ],
+        registry::SPARSE_KMAP3_BUILDS,
         &[
             ("C", Bind::One(count)),
             ("P", Bind::One(coords)),

@@ -390,11 +390,7 @@ impl Pruner {
         cap_out: usize,
     ) -> Result<()> {
         let (shader, bindings) = expand_bindings(
-            [
-                &registry::SPARSE_UPSAMPLE,
-                &registry::SPARSE_UPSAMPLE_SEG,
-                &registry::SPARSE_UPSAMPLE_SEG8,
-            ],
+            registry::SPARSE_UPSAMPLE_BUILDS,
             &[
                 ("C", Bind::One(&self.counts)),
                 ("F", Bind::One(&self.flags)),

@@ -685,9 +685,7 @@ impl Tensor {
         shape: &[usize],
         data: &[u32],
     ) -> Result<Tensor> {
-        let t = Self::new(ctx, name, shape, DType::U32)?;
-        t.write_pod(data)?;
-        Ok(t)
+        Self::from_pod(ctx, name, shape, DType::U32, data)
     }
 
     pub fn from_i32(
@@ -696,7 +694,18 @@ impl Tensor {
         shape: &[usize],
         data: &[i32],
     ) -> Result<Tensor> {
-        let t = Self::new(ctx, name, shape, DType::I32)?;
+        Self::from_pod(ctx, name, shape, DType::I32, data)
+    }
+
+    /// A new `dtype` tensor holding `data` (elements of `dtype`'s size).
+    fn from_pod<T: bytemuck::Pod>(
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        data: &[T],
+    ) -> Result<Tensor> {
+        let t = Self::new(ctx, name, shape, dtype)?;
         t.write_pod(data)?;
         Ok(t)
     }
