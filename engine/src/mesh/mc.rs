@@ -5,8 +5,8 @@
 pub use super::params::{
     BlocksPush, ClassifyPush, CompactPush, FacesPush, ReducePush, ScatterPush, VertsPush,
 };
-pub use super::reference::{bounding_dims, dense_volume};
 use super::tables::case_table;
+pub use super::volume::{bounding_dims, dense_volume};
 use super::Mesh;
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, indirect, pipeline, registry};

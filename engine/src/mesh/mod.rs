@@ -112,6 +112,7 @@ pub mod reference;
 pub mod tables;
 #[cfg(test)]
 mod tests;
+pub mod volume;
 
 pub use glb::{read_glb, write_glb, GlbMesh};
 pub use mc::{MarchingCubes, MeshBudget};

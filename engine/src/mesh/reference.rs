@@ -5,6 +5,7 @@ use super::tables::{
     self, case_table, edge_axis, edge_corners, interior_vertex, lewiner_table, lewiner_tiling,
     Real, Tiling,
 };
+use super::volume::dense_volume;
 use super::Mesh;
 use crate::error::{Error, Result};
 
@@ -185,7 +186,7 @@ fn valid_triangles(
 /// Arithmetic of the CPU twin's Lewiner tests and vertex positions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Precision {
-    /// f32, as the GPU (the twin of [`MarchingCubes`]).
+    /// f32, as the GPU (the twin of [`super::MarchingCubes`]).
     #[default]
     F32,
     /// f64, as scikit-image (which reads the f32 volume into doubles).
@@ -193,7 +194,7 @@ pub enum Precision {
 }
 
 /// CPU twin on a dense volume T (`[nx, ny, nz]`, x slowest, NaN = undefined).
-/// Same output (order included) as [`MarchingCubes`].
+/// Same output (order included) as [`super::MarchingCubes`].
 pub fn marching_cubes_volume_cpu(
     volume: &[f32],
     dims: [u32; 3],
@@ -330,44 +331,7 @@ pub fn lewiner_census(
     (tilings, kinds)
 }
 
-/// Scatters sparse voxels into the dense volume T (NaN elsewhere), with the
-/// GPU's coordinate checks.
-pub fn dense_volume(coords: &[[i32; 3]], tsdf: &[f32], dims: [u32; 3]) -> Result<Vec<f32>> {
-    if coords.len() != tsdf.len() {
-        return Err(Error::invalid(
-            "marching cubes voxels",
-            format!(
-                "{} coordinates for {} TSDF values",
-                coords.len(),
-                tsdf.len()
-            ),
-        ));
-    }
-    let d = dims.map(|v| v as usize);
-    let mut vol = vec![f32::NAN; d.iter().product()];
-    for (c, &t) in coords.iter().zip(tsdf) {
-        if c.iter().any(|&v| v < 0) {
-            return Err(Error::invalid(
-                "marching-cubes voxels",
-                "a voxel coordinate is negative",
-            ));
-        }
-        for (axis, name) in ["x", "y", "z"].iter().enumerate() {
-            if c[axis] as u32 >= dims[axis] {
-                let needed = coords.iter().map(|c| c[axis] as i64 + 1).max().unwrap_or(0);
-                return Err(Error::Budget {
-                    what: format!("marching-cubes volume extent along {name}"),
-                    needed: needed as u64,
-                    budget: u64::from(dims[axis]),
-                });
-            }
-        }
-        vol[(c[0] as usize * d[1] + c[1] as usize) * d[2] + c[2] as usize] = t;
-    }
-    Ok(vol)
-}
-
-/// CPU twin of [`MarchingCubes`] on sparse voxels.
+/// CPU twin of [`super::MarchingCubes`] on sparse voxels.
 pub fn marching_cubes_cpu(
     coords: &[[i32; 3]],
     tsdf: &[f32],
@@ -377,15 +341,4 @@ pub fn marching_cubes_cpu(
 ) -> Result<Mesh> {
     let vol = dense_volume(coords, tsdf, dims)?;
     marching_cubes_volume_cpu(&vol, dims, origin, voxel_size)
-}
-
-/// Dims of the reference's dense volume: max coordinate + 1 per axis.
-pub fn bounding_dims(coords: &[[i32; 3]]) -> [u32; 3] {
-    let mut d = [0u32; 3];
-    for c in coords {
-        for a in 0..3 {
-            d[a] = d[a].max(c[a].max(-1).wrapping_add(1) as u32);
-        }
-    }
-    d
 }
