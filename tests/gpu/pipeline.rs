@@ -7,15 +7,20 @@ use cvrecon_engine::mesh::{read_ply, write_ply};
 use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
 use cvrecon_engine::scene::{LoadOptions, Scene};
 
+/// The demo's seeded 32 × 1 model (FP32 weights).
+fn seeded_demo_model() -> cvrecon_engine::model::HostModel {
+    demo::seeded_model(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+    )
+    .unwrap()
+}
+
 #[test]
 fn demo_scene_to_mesh_one_tile() {
     let dir = std::env::temp_dir().join(format!("cvrecon-e2e-{}", std::process::id()));
     let scene = demo_scene_320x256(&dir);
-    let model = demo::seeded_model(
-        demo::DEFAULT_MODEL_SEED,
-        cvrecon_engine::model::StorageDtype::F32,
-    )
-    .unwrap();
+    let model = seeded_demo_model();
     let gpu = Gpu::new();
     let opts = ReconstructOptions {
         max_tiles: Some(1),
@@ -98,11 +103,7 @@ fn levels_are_sized_from_survivors_and_freed_in_turn() {
     use cvrecon_engine::sparse::unet::padded_width;
     let dir = std::env::temp_dir().join(format!("cvrecon-levels-{}", std::process::id()));
     let scene = demo_scene_320x256(&dir);
-    let model = demo::seeded_model(
-        demo::DEFAULT_MODEL_SEED,
-        cvrecon_engine::model::StorageDtype::F32,
-    )
-    .unwrap();
+    let model = seeded_demo_model();
     let gpu = Gpu::new();
     let ctx = gpu.ctx.clone();
     let opts = ReconstructOptions {

@@ -17,6 +17,19 @@ const ITERS: u32 = 16_384;
 /// Bytes an FMA-peak node of `GROUPS` writes (64-wide workgroups, with room).
 const OUT_BYTES: u64 = GROUPS as u64 * 1024 * 4;
 
+/// After a forced timeout: the staging area releases without waiting,
+/// every wrapper object and allocation is gone, and the context drops.
+fn assert_torn_down(gpu: Gpu, ctx: Arc<cvrecon_engine::vk::Context>, baseline: i64) {
+    ctx.release_staging().unwrap();
+    assert_eq!(ctx.live_objects(), baseline, "wrapper objects left alive");
+    assert!(
+        ctx.allocator_report().allocations.is_empty(),
+        "allocations left"
+    );
+    drop(gpu);
+    drop(ctx);
+}
+
 /// A staging copy whose wait times out keeps running on the device, and
 /// its raw handles keep nothing alive: dropping the buffer it copies into
 /// must wait for the device before the memory is freed (else lavapipe's
@@ -52,14 +65,7 @@ fn timed_out_staging_copy_is_settled_before_its_buffer_is_freed() {
     assert!(timed_out > 0, "no 32 MiB copy outlasted a 1 µs fence wait");
     // The drop settled the pending copy: releasing the staging area waits
     // for nothing (with a copy still pending it would time out again).
-    ctx.release_staging().unwrap();
-    assert_eq!(ctx.live_objects(), baseline, "wrapper objects left alive");
-    assert!(
-        ctx.allocator_report().allocations.is_empty(),
-        "allocations left"
-    );
-    drop(gpu);
-    drop(ctx);
+    assert_torn_down(gpu, ctx, baseline);
     // A round trip in the same process, with the device's own policy.
     let gpu = Gpu::new();
     let b = Buffer::new(&gpu.ctx, "after", 256, BufferUsage::STORAGE).unwrap();
@@ -109,14 +115,7 @@ fn forced_fence_timeout_is_an_error_and_teardown_waits_for_the_device() {
         assert!(!out.buffer().in_flight(), "settled at teardown");
         out.write(0, &[1.0f32]).unwrap();
     }
-    ctx.release_staging().unwrap();
-    assert_eq!(ctx.live_objects(), baseline, "wrapper objects left alive");
-    assert!(
-        ctx.allocator_report().allocations.is_empty(),
-        "allocations left"
-    );
-    drop(gpu);
-    drop(ctx);
+    assert_torn_down(gpu, ctx, baseline);
 
     // A second run in the same process, with the device's own policy.
     let gpu = Gpu::new();
