@@ -29,7 +29,8 @@ use crate::vk::{
     Binding, Bound, Context, Pipeline, PipelineDesc, Reflection, SpecValue, StorageMode, Tensor,
 };
 use registry::OpShader;
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// The pipeline of `shader` for the context's storage mode, with the push
 /// block `P` and `spec` checked against the shader's reflection.
@@ -82,64 +83,76 @@ pub(crate) fn expand_bindings<'n>(
     builds: Builds,
     binds: &[(&'n str, Bind<'_>)],
 ) -> Result<(&'static OpShader, Vec<(&'n str, Bound)>)> {
-    let blocks = |b: &Bind<'_>| match b {
-        Bind::Blocks(t) => t.blocks().map(|b| b.count),
-        _ => None,
-    };
+    let blocked: Vec<(&str, &Tensor, usize)> = binds
+        .iter()
+        .filter_map(|(name, b)| match b {
+            Bind::Blocks(t) => t.blocks().map(|bl| (*name, *t, bl.count)),
+            _ => None,
+        })
+        .collect();
     let plain = |b: &Bind<'_>| -> Bound {
         match b {
             Bind::Raw(b) => b.clone().into(),
             Bind::One(t) | Bind::Blocks(t) => (*t).into(),
         }
     };
-    if binds.iter().all(|(_, b)| blocks(b).is_none()) {
+    if blocked.is_empty() {
         let bound = binds.iter().map(|(n, b)| (*n, plain(b))).collect();
         return Ok((builds[0], bound));
     }
-    let mut widest = (0, "");
+    let mut short = None;
     for &shader in &builds[1..] {
-        // Binding widths are the same in both storage builds.
-        let r = Reflection::of(&shader.source(StorageMode::F16))?;
-        let width = |name: &str| {
-            r.bindings
+        let widths = binding_widths(shader)?;
+        let width = |name: &str| widths.iter().find(|(n, _)| n == name).map_or(1, |w| w.1);
+        short = blocked.iter().find(|(name, _, n)| *n > width(name));
+        if short.is_none() {
+            let bound = binds
                 .iter()
-                .find(|x| x.name == name)
-                .map_or(1, |x| x.count as usize)
-        };
-        let short = binds
-            .iter()
-            .find(|(name, b)| blocks(b).is_some_and(|n| n > width(name)));
-        match short {
-            Some((name, _)) => widest = (width(name), name),
-            None => {
-                let bound = binds
-                    .iter()
-                    .map(|(name, b)| match b {
-                        Bind::Blocks(t) => (*name, Bound::Each(t.block_bindings(width(name)))),
-                        _ => (*name, plain(b)),
-                    })
-                    .collect();
-                return Ok((shader, bound));
-            }
+                .map(|(name, b)| match b {
+                    Bind::Blocks(t) => (*name, Bound::Each(t.block_bindings(width(name)))),
+                    _ => (*name, plain(b)),
+                })
+                .collect();
+            return Ok((shader, bound));
         }
     }
-    let (width, name) = widest;
-    let (tensor, count) = binds
-        .iter()
-        .find(|(n, _)| *n == name)
-        .and_then(|(_, b)| match b {
-            Bind::Blocks(t) => Some((t.name().to_string(), blocks(b).unwrap_or(0))),
-            _ => None,
-        })
-        .unwrap_or_default();
+    let (name, tensor, count) = short.copied().unwrap_or(blocked[0]);
+    let widths = binding_widths(builds[builds.len() - 1])?;
+    let width = widths.iter().find(|(n, _)| n == name).map_or(1, |w| w.1);
     Err(Error::Budget {
         what: format!(
-            "column blocks of `{tensor}` at binding `{name}` of {} (its widest build takes {width})",
+            "column blocks of `{}` at binding `{name}` of {} (its widest build takes {width})",
+            tensor.name(),
             builds[0].name
         ),
         needed: count as u64,
         budget: width as u64,
     })
+}
+
+/// The descriptor count of each named binding of a shader, as reflected
+/// (the same in both storage builds); reflected once per shader and kept,
+/// since recordings ask for it on every blocked dispatch.
+pub(crate) fn binding_widths(shader: &'static OpShader) -> Result<Arc<Vec<(String, usize)>>> {
+    type Cache = Mutex<HashMap<&'static str, Arc<Vec<(String, usize)>>>>;
+    static CACHE: OnceLock<Cache> = OnceLock::new();
+    let cache = CACHE.get_or_init(Cache::default);
+    if let Some(w) = cache
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .get(shader.name)
+    {
+        return Ok(w.clone());
+    }
+    let r = Reflection::of(&shader.source(StorageMode::F16))?;
+    let widths: Arc<Vec<(String, usize)>> = Arc::new(
+        r.bindings
+            .iter()
+            .map(|b| (b.name.clone(), b.count as usize))
+            .collect(),
+    );
+    let mut c = cache.lock().unwrap_or_else(|p| p.into_inner());
+    Ok(c.entry(shader.name).or_insert(widths).clone())
 }
 
 /// Relative error summary of `got` against `want`: (max |d|, mean |d|) / RMS(want).

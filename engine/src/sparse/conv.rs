@@ -33,19 +33,19 @@ use super::{Recorder, NONE};
 use crate::error::{Error, Result};
 use crate::model::HostModel;
 use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
-use crate::vk::{Context, DType, Reflection, SpecValue, StorageMode, Tensor};
+use crate::vk::{Context, DType, SpecValue, Tensor};
 use std::sync::Arc;
 
 /// Most column blocks of a kernel map the sparse conv binds: its widest
 /// build's `map` binding (shaders/seg.glsl `SEG_BUFFER_NARROW`, 4 in every
 /// segmented build). A level whose maps need more cannot run.
 pub(crate) fn map_blocks() -> Result<usize> {
-    let shader = registry::SPARSE_CONV_SEG8;
-    let r = Reflection::of(&shader.source(StorageMode::F16))?;
-    r.bindings
+    let shader = &registry::SPARSE_CONV_SEG8;
+    let widths = crate::ops::binding_widths(shader)?;
+    widths
         .iter()
-        .find(|b| b.name == "map")
-        .map(|b| b.count as usize)
+        .find(|(n, _)| n == "map")
+        .map(|w| w.1)
         .ok_or_else(|| Error::InterfaceMismatch {
             pipeline: shader.name.to_string(),
             reason: "no `map` binding".into(),
