@@ -7,6 +7,7 @@ use cvrecon_engine::cost_volume::{
 use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
 use cvrecon_engine::model::Level;
 use cvrecon_engine::rccv::RccvStage;
+use cvrecon_engine::sparse::unet;
 use cvrecon_engine::vk::{Binding, Graph, Tensor};
 use cvrecon_engine::vk::{Context, NodeTiming};
 use cvrecon_engine::{Error, Result};
@@ -27,22 +28,59 @@ const SCENE_BASELINE_S: &[(&str, f64)] = &[
     ("total", 229.5),
 ];
 
+/// One part of the whole-scene report: its time and, where the engine
+/// counts them, its useful FLOPs (the sparse UNets).
+struct SceneRow {
+    part: String,
+    seconds: f64,
+    useful_gflop: Option<f64>,
+}
+
+/// The whole-scene report with the FMA peak measured in the same run.
+struct SceneReport {
+    rows: Vec<SceneRow>,
+    /// `ops::peak` before and after the scene, GFLOP/s (their mean is the
+    /// peak the rows are compared with).
+    fma_peak_gflops: [Option<f64>; 2],
+}
+
+impl SceneReport {
+    fn peak(&self) -> Option<f64> {
+        let v: Vec<f64> = self.fma_peak_gflops.iter().flatten().copied().collect();
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    }
+
+    /// (useful GFLOP/s, % of the FMA peak) of a row that counts its FLOPs.
+    fn rate(&self, r: &SceneRow) -> Option<(f64, Option<f64>)> {
+        let g = r.useful_gflop? / r.seconds.max(1e-9);
+        Some((g, self.peak().map(|p| 100.0 * g / p)))
+    }
+}
+
+/// The FMA peak of `ops::peak` now, GFLOP/s (`None` without timestamps).
+fn fma_peak(ctx: &Arc<Context>) -> Result<Option<f64>> {
+    cvrecon_engine::ops::peak::measure(ctx, 256, 2000)
+}
+
 /// The whole scene once (as BASELINES.md §7 times it: a single run), with
-/// the voxel levels split by the GPU timestamps of their nodes.
+/// the voxel levels split by the GPU timestamps of their nodes, the useful
+/// FLOPs of the UNets and the FMA peak before and after.
 fn scene_stage(
     ctx: &Arc<Context>,
     model: &cvrecon_engine::model::HostModel,
     scene: &cvrecon_engine::scene::Scene,
     max_tiles: Option<usize>,
-) -> Result<Vec<(String, f64)>> {
+) -> Result<SceneReport> {
     use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
     let opts = ReconstructOptions {
         max_tiles,
         ..Default::default()
     };
+    let peak_before = fma_peak(ctx)?;
     let t0 = Instant::now();
     let rec = reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {})?;
     let total = t0.elapsed().as_secs_f64();
+    let peak_after = fma_peak(ctx)?;
     let mut rows: Vec<(String, f64)> = Vec::new();
     for (name, ms) in &rec.stage_ms {
         if !name.starts_with("levels") {
@@ -85,7 +123,27 @@ fn scene_stage(
         ),
         total,
     ));
-    Ok(rows)
+    // Useful FLOPs of each level's UNet on the voxels it ran on.
+    let unet_gflop: Vec<(String, f64)> = Level::ALL
+        .iter()
+        .zip(&rec.levels)
+        .map(|(level, l)| {
+            let macs = unet::useful_macs(model.config(), *level, &l.coords);
+            (format!("gpu: {} UNet", level.name()), 2.0 * macs / 1e9)
+        })
+        .collect();
+    let rows = rows
+        .into_iter()
+        .map(|(part, seconds)| SceneRow {
+            useful_gflop: unet_gflop.iter().find(|(k, _)| *k == part).map(|g| g.1),
+            part,
+            seconds,
+        })
+        .collect();
+    Ok(SceneReport {
+        rows,
+        fma_peak_gflops: [peak_before, peak_after],
+    })
 }
 
 /// PyTorch CPU reference (BASELINES.md, 2 threads, 640×480), ms.
@@ -385,7 +443,7 @@ struct Report {
     size: (usize, usize),
     iters: usize,
     results: Vec<StageResult>,
-    scene_rows: Option<Vec<(String, f64)>>,
+    scene_rows: Option<SceneReport>,
 }
 
 impl Report {
@@ -415,10 +473,20 @@ impl Report {
         let scene_v: Vec<serde_json::Value> = self
             .scene_rows
             .iter()
-            .flatten()
-            .map(|(k, s)| serde_json::json!({ "part": k, "seconds": s }))
+            .flat_map(|s| s.rows.iter().map(move |r| (s, r)))
+            .map(|(s, r)| {
+                let rate = s.rate(r);
+                serde_json::json!({
+                    "part": r.part,
+                    "seconds": r.seconds,
+                    "useful_gflop": r.useful_gflop,
+                    "useful_gflop_per_s": rate.map(|x| x.0),
+                    "percent_of_fma_peak": rate.and_then(|x| x.1),
+                })
+            })
             .collect();
-        let out = serde_json::json!({ "device": dev, "image": [w, h], "iters": iters, "stages": v, "scene": scene_v, "scene_pytorch_cpu_s": SCENE_BASELINE_S.iter().map(|(k, s)| serde_json::json!({"part": k, "seconds": s})).collect::<Vec<_>>(), "device_memory_live_bytes": live, "device_memory_peak_bytes": peak });
+        let scene_peak = self.scene_rows.as_ref().map(|s| s.fma_peak_gflops);
+        let out = serde_json::json!({ "device": dev, "image": [w, h], "iters": iters, "stages": v, "scene": scene_v, "scene_fma_peak_gflop_per_s_before_after": scene_peak, "scene_pytorch_cpu_s": SCENE_BASELINE_S.iter().map(|(k, s)| serde_json::json!({"part": k, "seconds": s})).collect::<Vec<_>>(), "device_memory_live_bytes": live, "device_memory_peak_bytes": peak });
         println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
     }
 
@@ -461,10 +529,22 @@ impl Report {
                 println!("    {:>9.2} ms  {}", n.nanos / 1e6, n.label);
             }
         }
-        if let Some(rows) = &self.scene_rows {
-            println!("whole scene, one run (seconds):");
-            for (k, v) in rows {
-                println!("    {v:>9.2} s  {k}");
+        if let Some(scene) = &self.scene_rows {
+            let peak = |p: Option<f64>| p.map_or("-".into(), |g| format!("{g:.1}"));
+            println!(
+                "whole scene, one run (seconds; FMA peak before / after {} / {} GFLOP/s):",
+                peak(scene.fma_peak_gflops[0]),
+                peak(scene.fma_peak_gflops[1])
+            );
+            for r in &scene.rows {
+                let flops = match (r.useful_gflop, scene.rate(r)) {
+                    (Some(g), Some((rate, pct))) => format!(
+                        "  ({g:.1} GFLOP useful, {rate:.2} GFLOP/s, {} of the FMA peak)",
+                        pct.map_or("-".into(), |p| format!("{p:.1} %"))
+                    ),
+                    _ => String::new(),
+                };
+                println!("    {:>9.2} s  {}{flops}", r.seconds, r.part);
             }
             println!("PyTorch CPU, whole case-a (BASELINES.md §7, seconds):");
             for (k, v) in SCENE_BASELINE_S {

@@ -161,7 +161,8 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "winograd_tiles": match k.winograd_tile { Some(t) => format!("F({t}x{t}) forced"), None => "F(4x4) / F(6x6) by image size".into() },
         "gemm_weights": if k.uniform_weights.on { "uniform-buffer blocks" } else { "storage buffers" },
         "uniform_weights": choice(&k.uniform_weights),
-        "sparse_conv_kernel": "sparse_conv (implicit GEMM, 64 lanes x TM rows)",
+        "sparse_conv_kernel": if k.sparse_fast.on { "sparse_conv_fast / sparse_conv_rows (8-lane subgroup broadcasts); sparse_conv for unaligned inputs" } else { "sparse_conv (implicit GEMM, 64 lanes x TM rows)" },
+        "sparse_fast": choice(&k.sparse_fast),
         "workgroup": k.workgroup,
         "workgroup_why": k.workgroup_why,
         "fusion_lanes": if k.fusion_subgroups.on { "subgroup operations" } else { "shared memory (NO_SUBGROUPS build)" },
@@ -294,6 +295,10 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         on(&k.fusion_subgroups)
     );
     println!(
+        "          sparse convs on the 8-lane subgroup kernels {}",
+        on(&k.sparse_fast)
+    );
+    println!(
         "          64-bit memory words in cv_mlp / rccv_cat: {}",
         if k.int64 {
             "yes"
@@ -302,7 +307,7 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         }
     );
     println!(
-        "          sparse conv: implicit GEMM; dispatch chunks of {:.1} GFLOP; submissions of {} ms, fence timeout {} s; descriptors up to {}",
+        "          sparse conv dispatch chunks of {:.1} GFLOP; submissions of {} ms, fence timeout {} s; descriptors up to {}",
         k.dispatch_flops / 1e9,
         k.submit.budget.as_millis(),
         k.submit.fence_timeout.as_secs(),

@@ -260,8 +260,30 @@ fn sparse_hash_kmap_downsample_match_twins() {
     }
 }
 
+/// Voxel sets of the conv cases.
+#[derive(Clone, Copy)]
+enum Voxels {
+    /// A shuffled noisy shell (holes, every offset count).
+    Shell,
+    /// One voxel: every offset but the centre is empty.
+    Single,
+    /// A dense 5×6×7 block in order: interior rows have all 27 offsets.
+    Dense,
+}
+
+fn conv_voxels(r: &mut impl Rng, v: Voxels) -> Vec<Coord> {
+    match v {
+        Voxels::Shell => shell(r, 9.7, 2.5, [12.0, 11.0, 12.5]),
+        Voxels::Single => vec![[3, 4, 5]],
+        Voxels::Dense => (0..5)
+            .flat_map(|x| (0..6).flat_map(move |y| (0..7).map(move |z| [x + 2, y + 2, z + 2])))
+            .collect(),
+    }
+}
+
 struct ConvCase {
     name: &'static str,
+    voxels: Voxels,
     mode: u8, // 0 table (k3), 1 identity, 2 single (transposed)
     cin: usize,
     cout: usize,
@@ -270,20 +292,25 @@ struct ConvCase {
     relu: bool,
     /// (input stride, input col, output stride, output col)
     slices: (usize, usize, usize, usize),
+    /// Widest output of the lanes-own-rows kernel, if not the device plan's.
+    rows_max: Option<u32>,
 }
 
-/// One conv case against the CPU twin. `chunked`: a context whose submission
-/// budget is so small that the conv runs as row chunks of one workgroup's
-/// rows each (checked through the node count).
-fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool) {
+/// One conv case against the CPU twin, on the generic kernel when `generic`
+/// (else the device's choice). `chunked`: a context whose submission budget
+/// is so small that the conv runs as row chunks of one workgroup's rows each
+/// (checked through the node count).
+fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, generic: bool) {
     let mut o = options(storage);
     if chunked {
         o.submit_budget = Some(std::time::Duration::from_micros(10));
     }
+    o.kernels.no_fast_sparse = generic;
+    o.kernels.sparse_rows_max_cout = c.rows_max;
     let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
     let mut r = rng(seed);
-    let coords = shell(&mut r, 9.7, 2.5, [12.0, 11.0, 12.5]);
+    let coords = conv_voxels(&mut r, c.voxels);
     let d = kmap::reference_down(&coords, 1);
     let (n_out, n_in) = match c.mode {
         2 => (coords.len(), d.coords.len()),
@@ -337,7 +364,22 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool) {
         1 => MapRef::Identity,
         _ => MapRef::Single(&mt),
     };
-    for tile in [conv::DEFAULT_TILE, 3] {
+    let x_vec4 = c.cin % 4 == 0 && xs % 4 == 0 && xc % 4 == 0;
+    let tiles: &[u32] = match generic {
+        true => &[conv::DEFAULT_TILE, 3],
+        false => &[conv::DEFAULT_TILE],
+    };
+    for &tile in tiles {
+        let chosen = conv::Kernel::choose(ctx.policy(), x_vec4, c.cout, tile);
+        if generic {
+            assert!(matches!(chosen, conv::Kernel::Generic { .. }), "{}", c.name);
+        } else if ctx.policy().sparse_fast_supported && x_vec4 {
+            assert!(
+                !matches!(chosen, conv::Kernel::Generic { .. }),
+                "{}",
+                c.name
+            );
+        }
         let mut g = Graph::new("conv");
         {
             let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
@@ -367,7 +409,11 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool) {
         }
         let mut cg = g.compile(ctx).unwrap();
         cg.run().unwrap();
-        let rows_per_wg = 64 * tile as usize;
+        let rows_per_wg = match chosen {
+            conv::Kernel::Fast { .. } => conv::FAST_ROWS as usize,
+            conv::Kernel::Rows { .. } => conv::ROWS_ROWS as usize,
+            conv::Kernel::Generic { tile, .. } => 64 * tile as usize,
+        };
         if chunked {
             // One args node, then a conv node per chunk of rows.
             assert_eq!(cg.node_count(), 1 + cap.div_ceil(rows_per_wg), "{}", c.name);
@@ -402,7 +448,7 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool) {
             .collect();
         check_close(
             &format!(
-                "sparse conv {} [{storage:?}] tile {tile} ({n_out} rows, {}→{}{})",
+                "sparse conv {} [{storage:?}] {chosen:?} ({n_out} rows, {}→{}{})",
                 c.name,
                 c.cin,
                 c.cout,
@@ -419,6 +465,7 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool) {
 const CONV_CASES: [ConvCase; 3] = [
     ConvCase {
         name: "k3_bias_res_relu_slices",
+        voxels: Voxels::Shell,
         mode: 0,
         cin: 13,
         cout: 20,
@@ -426,9 +473,11 @@ const CONV_CASES: [ConvCase; 3] = [
         res: true,
         relu: true,
         slices: (17, 3, 28, 8),
+        rows_max: None,
     },
     ConvCase {
         name: "k1_identity",
+        voxels: Voxels::Shell,
         mode: 1,
         cin: 37,
         cout: 8,
@@ -436,9 +485,11 @@ const CONV_CASES: [ConvCase; 3] = [
         res: false,
         relu: false,
         slices: (37, 0, 8, 0),
+        rows_max: None,
     },
     ConvCase {
         name: "k2_transposed_relu",
+        voxels: Voxels::Shell,
         mode: 2,
         cin: 24,
         cout: 12,
@@ -446,29 +497,240 @@ const CONV_CASES: [ConvCase; 3] = [
         res: false,
         relu: true,
         slices: (29, 5, 16, 4),
+        rows_max: None,
+    },
+];
+
+/// Quad-aligned inputs, which the fast kernel takes: every map mode, output
+/// widths that leave lanes and channel quads of a tile empty (36, 100, 24, 8),
+/// one of each channel-quad count (nh 1–3), one voxel, a dense block.
+const FAST_CONV_CASES: [ConvCase; 13] = [
+    ConvCase {
+        name: "fast_k3_bias_res_relu_slices",
+        voxels: Voxels::Shell,
+        mode: 0,
+        cin: 20,
+        cout: 36,
+        bias: true,
+        res: true,
+        relu: true,
+        slices: (28, 4, 44, 8),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "fast_k1_identity_wide",
+        voxels: Voxels::Shell,
+        mode: 1,
+        cin: 16,
+        cout: 100,
+        bias: true,
+        res: false,
+        relu: false,
+        slices: (16, 0, 100, 0),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "fast_k2_transposed_relu",
+        voxels: Voxels::Shell,
+        mode: 2,
+        cin: 8,
+        cout: 24,
+        bias: false,
+        res: false,
+        relu: true,
+        slices: (12, 4, 28, 4),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "fast_k3_dense_block_96",
+        voxels: Voxels::Dense,
+        mode: 0,
+        cin: 4,
+        cout: 96,
+        bias: true,
+        res: true,
+        relu: false,
+        slices: (4, 0, 96, 0),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "fast_k3_one_voxel",
+        voxels: Voxels::Single,
+        mode: 0,
+        cin: 12,
+        cout: 8,
+        bias: false,
+        res: true,
+        relu: true,
+        slices: (12, 0, 8, 0),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "rows_k3_res_12",
+        voxels: Voxels::Shell,
+        mode: 0,
+        cin: 8,
+        cout: 12,
+        bias: true,
+        res: true,
+        relu: true,
+        slices: (16, 8, 20, 4),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "rows_k1_identity_16",
+        voxels: Voxels::Shell,
+        mode: 1,
+        cin: 28,
+        cout: 16,
+        bias: false,
+        res: false,
+        relu: true,
+        slices: (28, 0, 16, 0),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "rows_k2_transposed_4",
+        voxels: Voxels::Shell,
+        mode: 2,
+        cin: 40,
+        cout: 4,
+        bias: true,
+        res: true,
+        relu: false,
+        slices: (40, 0, 4, 0),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "rows_k3_dense_block_16",
+        voxels: Voxels::Dense,
+        mode: 0,
+        cin: 16,
+        cout: 16,
+        bias: true,
+        res: false,
+        relu: true,
+        slices: (16, 0, 16, 0),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "rows_k3_24",
+        voxels: Voxels::Shell,
+        mode: 0,
+        cin: 32,
+        cout: 24,
+        bias: true,
+        res: true,
+        relu: true,
+        slices: (40, 8, 24, 0),
+        rows_max: None,
+    },
+    ConvCase {
+        name: "rows_k3_28_seven_quads",
+        voxels: Voxels::Shell,
+        mode: 0,
+        cin: 12,
+        cout: 28,
+        bias: false,
+        res: true,
+        relu: false,
+        slices: (12, 0, 32, 4),
+        rows_max: Some(32),
+    },
+    ConvCase {
+        name: "rows_k2_transposed_32_eight_quads",
+        voxels: Voxels::Shell,
+        mode: 2,
+        cin: 16,
+        cout: 32,
+        bias: true,
+        res: false,
+        relu: true,
+        slices: (16, 0, 32, 0),
+        rows_max: Some(32),
+    },
+    ConvCase {
+        name: "fast_k3_dense_block_sliced_input",
+        voxels: Voxels::Dense,
+        mode: 0,
+        cin: 32,
+        cout: 64,
+        bias: false,
+        res: false,
+        relu: false,
+        slices: (40, 8, 64, 0),
+        rows_max: None,
     },
 ];
 
 #[test]
 fn sparse_conv_matches_twin_fp16() {
-    for (i, c) in CONV_CASES.iter().enumerate() {
-        conv_case(StorageMode::F16, c, 100 + i as u64, false);
+    for (i, c) in CONV_CASES.iter().chain(&FAST_CONV_CASES).enumerate() {
+        conv_case(StorageMode::F16, c, 100 + i as u64, false, true);
     }
 }
 
-/// A conv split into row chunks (one dispatch per 64·TM rows) computes what
-/// the CPU twin does: the chunks cover every row once.
+/// A conv split into row chunks (one dispatch per workgroup's rows) computes
+/// what the CPU twin does: the chunks cover every row once.
 #[test]
 fn sparse_conv_in_row_chunks_matches_twin() {
-    for (i, c) in CONV_CASES.iter().enumerate() {
-        conv_case(StorageMode::F16, c, 300 + i as u64, true);
+    for (i, c) in CONV_CASES.iter().chain(&FAST_CONV_CASES).enumerate() {
+        conv_case(StorageMode::F16, c, 300 + i as u64, true, true);
     }
 }
 
 #[test]
 fn sparse_conv_matches_twin_fp32() {
-    for (i, c) in CONV_CASES.iter().enumerate() {
-        conv_case(StorageMode::F32, c, 200 + i as u64, false);
+    for (i, c) in CONV_CASES.iter().chain(&FAST_CONV_CASES).enumerate() {
+        conv_case(StorageMode::F32, c, 200 + i as u64, false, true);
+    }
+}
+
+/// The subgroup kernels (wide and lanes-own-rows) against the CPU twin:
+/// FP16 and FP32, whole and in row chunks; unaligned inputs fall back to the
+/// generic kernel.
+#[test]
+fn sparse_conv_fast_matches_twin() {
+    let gpu = Gpu::new();
+    let plan = gpu.ctx.policy().clone();
+    drop(gpu);
+    println!(
+        "sparse subgroup kernels: {} ({})",
+        plan.sparse_fast.on, plan.sparse_fast.why
+    );
+    if plan.subgroup_size != 8 {
+        assert!(
+            !plan.sparse_fast_supported,
+            "{}-lane subgroups",
+            plan.subgroup_size
+        );
+    }
+    for (i, c) in FAST_CONV_CASES.iter().chain(&CONV_CASES).enumerate() {
+        let seed = 400 + i as u64;
+        conv_case(StorageMode::F16, c, seed, false, false);
+        conv_case(StorageMode::F32, c, seed, false, false);
+        conv_case(StorageMode::F16, c, seed, true, false);
+    }
+}
+
+/// The channel quads per lane: the fewest padded channels, the wider tile
+/// on a tie; and the rule's choice.
+#[test]
+fn sparse_conv_fast_tiles() {
+    let want = [
+        (4, 1),
+        (8, 1),
+        (24, 1),
+        (32, 1),
+        (36, 2),
+        (64, 2),
+        (96, 3),
+        (100, 2),
+        (128, 2),
+        (192, 3),
+    ];
+    for (cout, nh) in want {
+        assert_eq!(conv::fast_quads(cout), nh, "cout {cout}");
     }
 }
 
@@ -1245,7 +1507,12 @@ fn time_level(
         .map(|n| (n.label.clone(), n.nanos * 1e-6))
         .collect();
     top.sort_by(|a, b| b.1.total_cmp(&a.1));
-    top.truncate(6);
+    // `SPARSE_TOP=<n>`: how many of the slowest nodes to list (default 6).
+    let n_top = std::env::var("SPARSE_TOP")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(6);
+    top.truncate(n_top);
     Timed {
         ms: ms[ms.len() / 2],
         map_ms,
@@ -1256,44 +1523,6 @@ fn time_level(
 }
 
 /// Useful multiply-adds of one level (valid map pairs × cin × cout), from the CPU maps.
-fn level_macs(cfg: &cvrecon_engine::model::ModelConfig, level: Level, coords: &[Coord]) -> f64 {
-    let cs = unet::widths(cfg.base(level));
-    let cin = cfg.unet_in_channels(level) as f64;
-    let pairs3 = |c: &[Coord], ts: i32| {
-        kmap::reference_kmap3(c, ts)
-            .iter()
-            .filter(|v| **v != NONE)
-            .count() as f64
-    };
-    let d1 = kmap::reference_down(coords, 1);
-    let d2 = kmap::reference_down(&d1.coords, 2);
-    let (n1, n2) = (coords.len() as f64, d1.coords.len() as f64);
-    let (p1, p2, p4) = (
-        pairs3(coords, 1),
-        pairs3(&d1.coords, 2),
-        pairs3(&d2.coords, 4),
-    );
-    let c = |v: usize| v as f64;
-    let block = |p: f64, n: f64, a: f64, b: f64| {
-        p * a * b + p * b * b + if a != b { n * a * b } else { 0.0 }
-    };
-    p1 * cin * c(cs[0])
-        + n1 * c(cs[0]) * c(cs[0])
-        + block(p2, n2, c(cs[0]), c(cs[1]))
-        + block(p2, n2, c(cs[1]), c(cs[1]))
-        + n2 * c(cs[1]) * c(cs[1])
-        + block(p4, 0.0, c(cs[1]), c(cs[2]))
-        + d2.coords.len() as f64 * c(cs[1]) * c(cs[2])
-        + block(p4, 0.0, c(cs[2]), c(cs[2]))
-        + n2 * c(cs[2]) * c(cs[3])
-        + block(p2, n2, c(cs[3] + cs[1]), c(cs[3]))
-        + block(p2, n2, c(cs[3]), c(cs[3]))
-        + n1 * c(cs[3]) * c(cs[4])
-        + block(p1, n1, c(cs[4] + cs[0]), c(cs[4]))
-        + block(p1, n1, c(cs[4]), c(cs[4]))
-        + n1 * c(cs[4])
-}
-
 #[test]
 #[ignore]
 fn sparse_bench() {
@@ -1322,7 +1551,7 @@ fn sparse_bench() {
     for (li, level) in Level::ALL.into_iter().enumerate() {
         let s = level_set(&g, level);
         let n = s.coords.len();
-        let macs = level_macs(cfg, level, &s.coords);
+        let macs = unet::useful_macs(cfg, level, &s.coords);
         for &tile in &tiles {
             let t = time_level(&ctx, model, level, &s.coords, &s.input, tile, 5);
             let (bn, bms) = BASELINE_MS[li];
@@ -1374,7 +1603,7 @@ fn sparse_bench() {
             conv::DEFAULT_TILE,
             runs,
         );
-        let macs = level_macs(cfg, level, &coords);
+        let macs = unet::useful_macs(cfg, level, &coords);
         println!(
             "scaling {}: {n} voxels: {:.1} ms = {:.3e} vox/s; GPU maps {:.1} ms, convs {:.1} ms, other {:.1} ms; {:.2} GFLOP/s in convs; FMA peak now {:.1} GFLOP/s",
             level.name(),

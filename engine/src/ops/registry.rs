@@ -97,6 +97,8 @@ register! {
     SPARSE_SCAN_REDUCE => "../shaders/sparse_scan_reduce.comp";
     SPARSE_SCAN_APPLY => "../shaders/sparse_scan_apply.comp";
     SPARSE_CONV => "../shaders/sparse_conv.comp", segmented(SPARSE_CONV_SEG, SPARSE_CONV_SEG8) as SPARSE_CONV_BUILDS;
+    SPARSE_CONV_FAST => "../shaders/sparse_conv_fast.comp", segmented(SPARSE_CONV_FAST_SEG, SPARSE_CONV_FAST_SEG8) as SPARSE_CONV_FAST_BUILDS;
+    SPARSE_CONV_ROWS => "../shaders/sparse_conv_rows.comp", segmented(SPARSE_CONV_ROWS_SEG, SPARSE_CONV_ROWS_SEG8) as SPARSE_CONV_ROWS_BUILDS;
     SPARSE_CONV_XS => "../shaders/sparse_conv.comp", define X_SCALAR, segmented(SPARSE_CONV_XS_SEG, SPARSE_CONV_XS_SEG8) as SPARSE_CONV_XS_BUILDS;
     SPARSE_LOGIT => "../shaders/sparse_logit.comp", segmented(SPARSE_LOGIT_SEG, SPARSE_LOGIT_SEG8) as SPARSE_LOGIT_BUILDS;
     SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";

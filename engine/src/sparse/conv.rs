@@ -28,6 +28,29 @@
 //! their loads when a neighbouring row of the tile has one) is smaller than
 //! gather-GEMM-scatter's extra passes over memory, before even counting the
 //! per-offset pair compaction and the f32 epilogue pass it also needs.
+//!
+//! # Three kernels, one binding list ([`Kernel`])
+//!
+//! Where the device plan allows them (`KernelPolicy::sparse_fast`: 64-bit
+//! words and broadcasts in 8-lane subgroups, as for the dense fast conv) and
+//! the input is quad-aligned, a conv runs on one of two subgroup kernels that
+//! share the generic kernel's bindings and push constants
+//! (shaders/sparse_conv_sg.glsl):
+//! * [`Kernel::Fast`] (shaders/sparse_conv_fast.comp), wider outputs: a workgroup of 8 lanes owns 32 rows × 32·nh channels; each
+//!   lane gathers 4 rows' 4-channel quads with one 64-bit load each and the
+//!   subgroup broadcasts them, so every gathered row feeds all of the tile's
+//!   channels (the generic kernel re-gathers it once per 8-channel slice);
+//! * [`Kernel::Rows`] (shaders/sparse_conv_rows.comp), outputs up to
+//!   `vk::policy::SPARSE_ROWS_MAX_COUT` channels: each lane owns 8 rows and
+//!   every channel, gathers its own rows and gets the weights by broadcast
+//!   (a 32-channel tile would be 25–75 % padding at 24–8 channels).
+//!
+//! Both keep the generic kernel's order (offsets in index order, each
+//! offset's product summed on its own, f32). The generic kernel runs
+//! elsewhere (`CVRECON_NO_FAST_SPARSE=1` forces it). On sparse-a, per conv
+//! and level, the subgroup kernels measured 1.5–5.7× faster than the generic
+//! one, and the lanes-own-rows kernel 1.5–3.9× faster than the wide one at
+//! 8 and 16 channels (docs/perf-log.md, "Sparse convolution", 2026-12-24).
 
 use super::{Recorder, NONE};
 use crate::error::{Error, Result};
@@ -361,6 +384,102 @@ fn epilogue_flags(mode: u32, relu: bool, res: bool, bias: bool) -> u32 {
     flags
 }
 
+/// Which kernel runs one conv, and its tile.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// shaders/sparse_conv.comp: `tile` rows × 4·`tn4` channels per invocation.
+    Generic { tile: u32, tn4: u32 },
+    /// shaders/sparse_conv_fast.comp: 32 rows × 32·`nh` channels per 8-lane
+    /// workgroup (`nh` channel quads per lane).
+    Fast { nh: u32 },
+    /// shaders/sparse_conv_rows.comp: 64 rows × all `cq` (≤ 8) channel quads
+    /// per 8-lane workgroup (narrow outputs).
+    Rows { cq: u32 },
+}
+
+/// Rows one fast-kernel workgroup owns (`32` in shaders/sparse_conv_fast.comp:
+/// 8 lanes gather 4 rows each).
+pub const FAST_ROWS: u32 = 32;
+/// Most channel quads per lane of the fast kernel (its `NH`).
+pub const FAST_MAX_NH: u32 = 3;
+/// Rows one lanes-own-rows workgroup owns (`64` in
+/// shaders/sparse_conv_rows.comp: 8 rows per lane).
+pub const ROWS_ROWS: u32 = 64;
+
+impl Kernel {
+    /// The kernel for a conv with `cout` output channels: a subgroup kernel
+    /// where the device runs them and the input is quad-aligned (the
+    /// lanes-own-rows one up to `KernelPolicy::sparse_rows_max_cout`
+    /// channels), else the
+    /// generic one with row tile `tile`. Measured per conv in
+    /// docs/perf-log.md ("Sparse convolution").
+    pub fn choose(
+        policy: &crate::vk::KernelPolicy,
+        x_vec4: bool,
+        cout: usize,
+        tile: u32,
+    ) -> Kernel {
+        if policy.sparse_fast.on && x_vec4 {
+            if cout <= policy.sparse_rows_max_cout as usize {
+                return Kernel::Rows {
+                    cq: (cout / 4) as u32,
+                };
+            }
+            return Kernel::Fast {
+                nh: fast_quads(cout),
+            };
+        }
+        Kernel::Generic {
+            tile: tile.clamp(1, MAX_TILE),
+            // Four output channels per vec4; two vec4s per invocation when they fit.
+            tn4: if cout % 8 == 0 { 2 } else { 1 },
+        }
+    }
+
+    /// Output rows each invocation owns (a workgroup owns this many times
+    /// its size).
+    pub fn rows_per_invocation(&self) -> u32 {
+        match *self {
+            Kernel::Generic { tile, .. } => tile,
+            Kernel::Fast { .. } => FAST_ROWS / crate::vk::policy::FAST_CONV_SUBGROUP,
+            Kernel::Rows { .. } => ROWS_ROWS / crate::vk::policy::FAST_CONV_SUBGROUP,
+        }
+    }
+
+    /// The specialization constants and the channel-tile count (z) of a
+    /// dispatch with epilogue `flags` and `cout` output channels.
+    fn spec(&self, flags: u32, cout: u32) -> (Vec<(u32, SpecValue)>, u32) {
+        match *self {
+            Kernel::Generic { tile, tn4 } => (
+                vec![
+                    (0, SpecValue::U32(tile)),
+                    (1, SpecValue::U32(tn4)),
+                    (2, SpecValue::U32(flags)),
+                ],
+                cout / (4 * tn4),
+            ),
+            Kernel::Fast { nh } => (
+                vec![(0, SpecValue::U32(nh)), (2, SpecValue::U32(flags))],
+                cout.div_ceil(32 * nh),
+            ),
+            Kernel::Rows { cq } => (vec![(0, SpecValue::U32(cq)), (2, SpecValue::U32(flags))], 1),
+        }
+    }
+}
+
+/// The fast kernel's channel quads per lane for `cout` channels: the fewest
+/// padded channels (`32·nh` per workgroup), the wider tile on a tie.
+pub fn fast_quads(cout: usize) -> u32 {
+    (1..=FAST_MAX_NH)
+        .min_by_key(|&nh| {
+            (
+                cout.div_ceil(32 * nh as usize) * 32 * nh as usize,
+                FAST_MAX_NH - nh,
+            )
+        })
+        .unwrap_or(1)
+}
+
 /// Records one conv over rows `j < min(count[count_index], cap)`.
 #[allow(clippy::too_many_arguments)]
 pub fn record(
@@ -396,16 +515,15 @@ pub fn record(
     }
     let m = ConvMap::resolve(name, map, w, rows)?;
     let flags = epilogue_flags(m.mode, relu, res.is_some(), w.bias.is_some());
-    let tile = tile.clamp(1, MAX_TILE);
-    // Four output channels per vec4; two vec4s per invocation when they fit.
-    let tn4: u32 = if w.cout % 8 == 0 { 2 } else { 1 };
     let x_vec4 = w.cin % 4 == 0 && x.phys_stride() % 4 == 0 && x.col % 4 == 0;
+    let kernel = Kernel::choose(ctx.policy(), x_vec4, w.cout, tile);
     let bias = w.bias.as_ref().unwrap_or(&w.w);
     let res_t = res.map(|s| s.t).unwrap_or(&w.w);
-    let builds = if x_vec4 {
-        registry::SPARSE_CONV_BUILDS
-    } else {
-        registry::SPARSE_CONV_XS_BUILDS
+    let builds = match kernel {
+        Kernel::Fast { .. } => registry::SPARSE_CONV_FAST_BUILDS,
+        Kernel::Rows { .. } => registry::SPARSE_CONV_ROWS_BUILDS,
+        Kernel::Generic { .. } if x_vec4 => registry::SPARSE_CONV_BUILDS,
+        Kernel::Generic { .. } => registry::SPARSE_CONV_XS_BUILDS,
     };
     let (shader, bindings) = expand_bindings(
         builds,
@@ -424,19 +542,14 @@ pub fn record(
     // `sparse_bench`, same machine state: coarse / medium / fine 1250 / 359 /
     // 253 ms -> 1235 / 347 / 223–230 ms; fine scaling at 92,933 voxels
     // 1859 -> 1760–1806 ms).
-    let spec = [
-        (0, SpecValue::U32(tile)),
-        (1, SpecValue::U32(tn4)),
-        (2, SpecValue::U32(flags)),
-    ];
+    let (spec, z) = kernel.spec(flags, w.cout as u32);
     let p = pipeline::<ConvPush>(&ctx, shader, &spec)?;
-    let lanes = p.workgroup_size()[0];
-    let z = w.cout as u32 / (4 * tn4);
+    let wg_rows = kernel.rows_per_invocation() * p.workgroup_size()[0];
     // Row chunks bound each dispatch's work (the policy's dispatch budget,
     // counted in multiply-adds of every offset).
     let per_row = 2.0 * (m.kvol * w.cin * w.cout) as f64;
-    let chunk = ctx.policy().rows_per_dispatch(per_row, lanes * tile);
-    let ds = r.chunked_z(count, count_index, cap, lanes * tile, chunk, z)?;
+    let chunk = ctx.policy().rows_per_dispatch(per_row, wg_rows);
+    let ds = r.chunked_z(count, count_index, cap, wg_rows, chunk, z)?;
     let label = r.label(name);
     // Without a residual the res binding is a stand-in that is never read
     // (F_RES off); its stride only has to be non-zero.

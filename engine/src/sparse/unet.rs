@@ -32,6 +32,55 @@ pub fn widths(base: usize) -> [usize; 5] {
     [base, 2 * base, 4 * base, 3 * base, 3 * base]
 }
 
+/// The useful multiply-adds of one level's UNet and output layer on the
+/// voxels `coords` (`cvrecon bench`, `sparse_bench`): every conv over the
+/// map pairs that exist (k3: the neighbours present; k2 down: one pair per
+/// input row; transposed: one per output row; 1×1 shortcuts: one per row),
+/// without padding columns or the offsets a kernel tile computes for
+/// nothing. CPU work: the reference kernel maps of the three strides.
+pub fn useful_macs(cfg: &crate::model::ModelConfig, level: Level, coords: &[Coord]) -> f64 {
+    let cs = widths(cfg.base(level)).map(|v| v as f64);
+    let cin = cfg.unet_in_channels(level) as f64;
+    let pairs3 = |c: &[Coord], ts: i32| {
+        kmap::reference_kmap3(c, ts)
+            .iter()
+            .filter(|v| **v != super::NONE)
+            .count() as f64
+    };
+    let d1 = kmap::reference_down(coords, 1);
+    let d2 = kmap::reference_down(&d1.coords, 2);
+    let (n1, n2, n4) = (
+        coords.len() as f64,
+        d1.coords.len() as f64,
+        d2.coords.len() as f64,
+    );
+    let (p1, p2, p4) = (
+        pairs3(coords, 1),
+        pairs3(&d1.coords, 2),
+        pairs3(&d2.coords, 4),
+    );
+    // A residual block a → b over p pairs of n rows: two k3 convs and, when
+    // the width changes, a 1×1 shortcut.
+    let block = |p: f64, n: f64, a: f64, b: f64| {
+        p * a * b + p * b * b + if a != b { n * a * b } else { 0.0 }
+    };
+    p1 * cin * cs[0]
+        + n1 * cs[0] * cs[0]
+        + block(p2, n2, cs[0], cs[1])
+        + block(p2, n2, cs[1], cs[1])
+        + n2 * cs[1] * cs[1]
+        + block(p4, 0.0, cs[1], cs[2])
+        + n4 * cs[1] * cs[2]
+        + block(p4, 0.0, cs[2], cs[2])
+        + n2 * cs[2] * cs[3]
+        + block(p2, n2, cs[3] + cs[1], cs[3])
+        + block(p2, n2, cs[3], cs[3])
+        + n1 * cs[3] * cs[4]
+        + block(p1, n1, cs[4] + cs[0], cs[4])
+        + block(p1, n1, cs[4], cs[4])
+        + n1 * cs[4]
+}
+
 /// The row width to allocate for a UNet input of `cin` channels: a multiple
 /// of 4, so the stem reads it as vec4s (the pad columns stay zero).
 pub fn padded_width(cin: usize) -> usize {

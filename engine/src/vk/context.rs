@@ -197,6 +197,8 @@ impl ContextOptions {
             no_conv_quads: flag("CVRECON_NO_CONV_QUADS"),
             conv_tile_channels: num("CVRECON_CONV_TC"),
             workgroup: num("CVRECON_WORKGROUP"),
+            no_fast_sparse: flag("CVRECON_NO_FAST_SPARSE"),
+            sparse_rows_max_cout: num("CVRECON_SPARSE_ROWS_MAX"),
         };
         o
     }

@@ -94,6 +94,12 @@ pub struct KernelOverrides {
     /// Workgroup size of the 1-D kernels, 128 or 256, at most the device's
     /// (tests run the 128-invocation builds on any device with it).
     pub workgroup: Option<u32>,
+    /// Sparse convs always on the generic kernel (`CVRECON_NO_FAST_SPARSE`).
+    pub no_fast_sparse: bool,
+    /// Widest output of the lanes-own-rows sparse kernel instead of
+    /// [`SPARSE_ROWS_MAX_COUT`] (`CVRECON_SPARSE_ROWS_MAX`, 0 or a multiple
+    /// of 4 up to [`SPARSE_ROWS_LIMIT`]; tuning).
+    pub sparse_rows_max_cout: Option<u32>,
 }
 
 /// One decision of the plan and why it was taken (shown by `cvrecon devices`).
@@ -136,6 +142,15 @@ pub struct KernelPolicy {
     pub winograd_tile: Option<u32>,
     /// The fast kernel's GEMM weights from uniform-buffer blocks.
     pub uniform_weights: Choice,
+    /// The subgroup sparse conv kernels (shaders/sparse_conv_fast.comp and
+    /// sparse_conv_rows.comp, `sparse::conv::Kernel`) for every conv with
+    /// quad-aligned inputs; off: the generic kernel for all.
+    pub sparse_fast: Choice,
+    /// Whether the device can run them at all.
+    pub sparse_fast_supported: bool,
+    /// Outputs up to this many channels take the lanes-own-rows kernel,
+    /// wider ones the wide kernel.
+    pub sparse_rows_max_cout: u32,
     /// The fast kernel's 64-bit pixel-quad accesses.
     pub conv_quads: bool,
     /// Output channels per workgroup of the generic conv, if forced.
@@ -169,6 +184,12 @@ pub struct KernelPolicy {
 /// wider ones (16–128 lanes on real GPUs) most lanes would idle, so the
 /// generic kernel runs there until a wide-subgroup variant exists.
 pub const FAST_CONV_SUBGROUP: u32 = 8;
+/// The sparse convs' lanes-own-rows kernel takes outputs up to this many
+/// channels (engine/src/sparse/conv.rs has the measurements).
+pub const SPARSE_ROWS_MAX_COUT: u32 = 24;
+/// The most it can take: 8 channel quads, one per lane
+/// (shaders/sparse_conv_rows.comp).
+pub const SPARSE_ROWS_LIMIT: u32 = 32;
 /// Uniform buffers one fast-conv dispatch binds (its `WEIGHTS_UBO` build).
 pub const FAST_CONV_UBOS: u32 = 12;
 /// Workgroup size of the 1-D kernels where the device allows it (the size
@@ -206,6 +227,13 @@ impl KernelPolicy {
         } else {
             Choice::on("GEMM weights as uniform-buffer blocks")
         };
+        // The sparse kernel has the fast conv's needs: 64-bit words and
+        // broadcasts in one 8-lane subgroup.
+        let sparse_fast = match (&supported, o.no_fast_sparse) {
+            (Err(why), _) => Choice::off(why.clone()),
+            (Ok(_), true) => Choice::off("switched off (CVRECON_NO_FAST_SPARSE)"),
+            (Ok(why), false) => Choice::on(why.clone()),
+        };
         let (mut workgroup, mut workgroup_why) = workgroup_size(info);
         if let Some(w) = o.workgroup {
             if (w == WORKGROUP_MIN || w == WORKGROUP_MAX) && w <= workgroup {
@@ -220,6 +248,12 @@ impl KernelPolicy {
             winograd,
             winograd_tile: o.winograd_tile.filter(|t| matches!(t, 4 | 6)),
             uniform_weights,
+            sparse_fast_supported: supported.is_ok(),
+            sparse_fast,
+            sparse_rows_max_cout: o
+                .sparse_rows_max_cout
+                .filter(|c| c % 4 == 0 && *c <= SPARSE_ROWS_LIMIT)
+                .unwrap_or(SPARSE_ROWS_MAX_COUT),
             conv_quads: !o.no_conv_quads,
             conv_tile_channels: o.conv_tile_channels.filter(|v| (1..=16).contains(v)),
             subgroup_size: info.subgroup_size,

@@ -1,0 +1,78 @@
+// Shared interface of the subgroup sparse conv kernels
+// (sparse_conv_fast.comp, sparse_conv_rows.comp): the bindings and push
+// constants of sparse_conv.comp (sparse::conv::ConvPush, one binding list
+// for the host), quad accesses and the kernel-map lookup.
+#include "common.glsl"
+#include "sparse_common.glsl"
+#include "seg.glsl"
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_EXT_shader_subgroup_extended_types_int64 : require
+// Map mode (<< 8) and epilogue flags, as in sparse_conv.comp.
+layout(constant_id = 2) const uint FLAGS_SPEC = 0u;
+#define B_MAP 1
+#define B_X (B_MAP + SEG_N_NARROW)
+#define B_W (B_X + SEG_N)
+#define B_BIAS (B_W + 1)
+#define B_RES (B_BIAS + 1)
+#define B_OUT (B_RES + SEG_N)
+// A quad of 4 channels per access: 4 halves in a 64-bit word (FP16), 4
+// floats in two (FP32); llvmpipe pays per access and component, not per byte.
+#ifdef STORAGE_F32
+#define QUAD_T u64vec2
+#define UNQ(v) vec4(uintBitsToFloat(unpackUint2x32((v).x)), uintBitsToFloat(unpackUint2x32((v).y)))
+#else
+#define QUAD_T uint64_t
+vec4 unq_h(uint64_t v) {
+    uvec2 u = unpackUint2x32(v);
+    return vec4(unpackHalf2x16(u.x), unpackHalf2x16(u.y));
+}
+#define UNQ(v) unq_h(v)
+#endif
+layout(std430, binding = 0) readonly buffer C { uint count[]; };
+SEG_BUFFER_NARROW(readonly, uint, map, B_MAP)
+SEG_LOADER_NARROW(uint, map)
+SEG_BUFFER(readonly, QUAD_T, x, B_X)
+SEG_LOADER(QUAD_T, x)
+layout(std430, binding = B_W) readonly buffer W { QUAD_T wq[]; };
+layout(std430, binding = B_BIAS) readonly buffer B { vec4 bias[]; };
+SEG_BUFFER(readonly, STORE_T4, res, B_RES)
+SEG_LOADER(vec4, res)
+SEG_BUFFER(writeonly, STORE_T4, outv, B_OUT)
+SEG_STORER(STORE_T4, vec4, outv)
+// The generic kernel's push constants (sparse::conv::ConvPush).
+layout(push_constant) uniform Push {
+    uint count_index;
+    uint kvol;
+    uint cin;
+    uint cout;
+    uint x_stride;
+    uint x_col;
+    uint out_stride;
+    uint out_col;
+    uint res_stride;
+    uint res_col;
+    uint map_stride;
+    uint row0;
+    uint row_end;
+} p;
+
+#define F_RELU 1u
+#define F_RES 2u
+#define F_BIAS 4u
+
+// The source of output row j at offset k (SP_NONE: none).
+uint source(uint j, uint k, uint n, uint mode, uint mb) {
+    if (j >= n) {
+        return SP_NONE;
+    }
+    if (mode == 0u) {
+        return map_ld(mb, seg_index(j, k, p.map_stride));
+    }
+    if (mode == 1u) {
+        return k == 0u ? j : SP_NONE;
+    }
+    return map_ld(0u, 2u * j + 1u) == k ? map_ld(0u, 2u * j) : SP_NONE;
+}
+
