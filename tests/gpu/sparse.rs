@@ -1531,6 +1531,13 @@ fn sparse_bench() {
         return;
     };
     let ctx = Context::new(&cvrecon_engine::vk::ContextOptions::from_env()).unwrap();
+    // `SPARSE_AB=1`: every level also on the generic kernel, in alternating
+    // runs with the device's choice (same-run pairs).
+    let generic = std::env::var_os("SPARSE_AB").map(|_| {
+        let mut o = cvrecon_engine::vk::ContextOptions::from_env();
+        o.kernels.no_fast_sparse = true;
+        Context::new(&o).unwrap()
+    });
     let cfg = model.config();
     let peak = || {
         cvrecon_engine::ops::peak::measure(&ctx, 256, 2000)
@@ -1552,12 +1559,20 @@ fn sparse_bench() {
         let s = level_set(&g, level);
         let n = s.coords.len();
         let macs = unet::useful_macs(cfg, level, &s.coords);
-        for &tile in &tiles {
-            let t = time_level(&ctx, model, level, &s.coords, &s.input, tile, 5);
+        let runs: Vec<(&Arc<Context>, u32, &str)> = match &generic {
+            Some(gc) => [(gc, "generic kernel"), (&ctx, "device's kernels")]
+                .repeat(2)
+                .into_iter()
+                .map(|(c, k)| (c, conv::DEFAULT_TILE, k))
+                .collect(),
+            None => tiles.iter().map(|&t| (&ctx, t, "device's kernels")).collect(),
+        };
+        for (run_ctx, tile, which) in runs {
+            let t = time_level(run_ctx, model, level, &s.coords, &s.input, tile, 5);
             let (bn, bms) = BASELINE_MS[li];
             assert_eq!(bn, n);
             println!(
-                "sparse-a {:6}: {n} voxels, tile {tile}: {:.1} ms = {:.3e} vox/s (torchsparse CPU {bms} ms = {:.3e} vox/s, {:.2}x); GPU time: maps {:.1} ms, convs {:.1} ms, other {:.1} ms; {:.2} GMAC useful, {:.2} GFLOP/s in convs",
+                "sparse-a {:6}: {n} voxels, {which}, generic tile {tile}: {:.1} ms = {:.3e} vox/s (torchsparse CPU {bms} ms = {:.3e} vox/s, {:.2}x); GPU time: maps {:.1} ms, convs {:.1} ms, other {:.1} ms; {:.2} GMAC useful, {:.2} GFLOP/s in convs",
                 level.name(),
                 t.ms,
                 n as f64 / t.ms * 1e3,
