@@ -744,7 +744,10 @@ fn plans_choose_kernels_that_fit_the_device() {
     let a = plan(dev, Some("android-baseline"));
     assert_eq!(a.workgroup, 128, "{}", a.workgroup_why);
     assert!(!a.fusion_subgroups.on && !a.fast_conv.on && !a.winograd.on);
+    // The subgroup sparse kernels follow the dense fast conv's needs.
+    assert!(!a.sparse_fast.on, "{}", a.sparse_fast.why);
     let n = plan(dev, Some("no-subgroups"));
+    assert!(!n.sparse_fast.on, "{}", n.sparse_fast.why);
     assert!(
         !n.fusion_subgroups.on && !n.fast_conv.on,
         "{}",
@@ -754,6 +757,17 @@ fn plans_choose_kernels_that_fit_the_device() {
     let mut four = dev.clone();
     four.subgroup_size = 4;
     let f = plan(&four, None);
+    assert!(
+        !f.sparse_fast.on && !f.sparse_fast_supported,
+        "{}",
+        f.sparse_fast.why
+    );
+    let d = plan(dev, None);
+    assert_eq!(
+        d.sparse_fast.on, d.fast_conv_supported,
+        "{}",
+        d.sparse_fast.why
+    );
     assert!(
         !f.fusion_subgroups.on && !f.fast_conv.on,
         "{}",

@@ -296,6 +296,33 @@ struct ConvCase {
     rows_max: Option<u32>,
 }
 
+/// The kernel a conv case runs on (checked against what the test asked
+/// for) and the rows one of its workgroups owns.
+fn expected_kernel(
+    ctx: &Arc<Context>,
+    c: &ConvCase,
+    x_vec4: bool,
+    tile: u32,
+    generic: bool,
+) -> (conv::Kernel, usize) {
+    let chosen = conv::Kernel::choose(ctx.policy(), x_vec4, c.cout, tile);
+    if generic {
+        assert!(matches!(chosen, conv::Kernel::Generic { .. }), "{}", c.name);
+    } else if ctx.policy().sparse_fast_supported && x_vec4 {
+        assert!(
+            !matches!(chosen, conv::Kernel::Generic { .. }),
+            "{}",
+            c.name
+        );
+    }
+    let rows = match chosen {
+        conv::Kernel::Fast { .. } => conv::FAST_ROWS as usize,
+        conv::Kernel::Rows { .. } => conv::ROWS_ROWS as usize,
+        conv::Kernel::Generic { tile, .. } => 64 * tile as usize,
+    };
+    (chosen, rows)
+}
+
 /// One conv case against the CPU twin, on the generic kernel when `generic`
 /// (else the device's choice). `chunked`: a context whose submission budget
 /// is so small that the conv runs as row chunks of one workgroup's rows each
@@ -364,22 +391,31 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, gener
         1 => MapRef::Identity,
         _ => MapRef::Single(&mt),
     };
+    let hmap = match c.mode {
+        0 => HostMap::Table {
+            map: &nbr,
+            kvol: 27,
+        },
+        1 => HostMap::Identity,
+        _ => HostMap::Single(&d.parent),
+    };
+    let x_host = HostSlice {
+        data: &x_all,
+        stride: xs,
+        col: xc,
+    };
+    let res_host = c.res.then_some(HostSlice::whole(&res, c.cout));
+    let bias_host = c.bias.then_some(&bias[..]);
+    let want = conv::reference(
+        n_out, hmap, x_host, &w, kvol, c.cin, c.cout, bias_host, res_host, c.relu,
+    );
     let x_vec4 = c.cin % 4 == 0 && xs % 4 == 0 && xc % 4 == 0;
     let tiles: &[u32] = match generic {
         true => &[conv::DEFAULT_TILE, 3],
         false => &[conv::DEFAULT_TILE],
     };
     for &tile in tiles {
-        let chosen = conv::Kernel::choose(ctx.policy(), x_vec4, c.cout, tile);
-        if generic {
-            assert!(matches!(chosen, conv::Kernel::Generic { .. }), "{}", c.name);
-        } else if ctx.policy().sparse_fast_supported && x_vec4 {
-            assert!(
-                !matches!(chosen, conv::Kernel::Generic { .. }),
-                "{}",
-                c.name
-            );
-        }
+        let (chosen, rows_per_wg) = expected_kernel(ctx, c, x_vec4, tile, generic);
         let mut g = Graph::new("conv");
         {
             let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
@@ -409,39 +445,10 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, gener
         }
         let mut cg = g.compile(ctx).unwrap();
         cg.run().unwrap();
-        let rows_per_wg = match chosen {
-            conv::Kernel::Fast { .. } => conv::FAST_ROWS as usize,
-            conv::Kernel::Rows { .. } => conv::ROWS_ROWS as usize,
-            conv::Kernel::Generic { tile, .. } => 64 * tile as usize,
-        };
         if chunked {
             // One args node, then a conv node per chunk of rows.
             assert_eq!(cg.node_count(), 1 + cap.div_ceil(rows_per_wg), "{}", c.name);
         }
-        let hmap = match c.mode {
-            0 => HostMap::Table {
-                map: &nbr,
-                kvol: 27,
-            },
-            1 => HostMap::Identity,
-            _ => HostMap::Single(&d.parent),
-        };
-        let want = conv::reference(
-            n_out,
-            hmap,
-            HostSlice {
-                data: &x_all,
-                stride: xs,
-                col: xc,
-            },
-            &w,
-            kvol,
-            c.cin,
-            c.cout,
-            c.bias.then_some(&bias[..]),
-            c.res.then_some(HostSlice::whole(&res, c.cout)),
-            c.relu,
-        );
         let got_all = ot.read_f32().unwrap();
         let got: Vec<f32> = (0..n_out)
             .flat_map(|j| got_all[j * os + oc..j * os + oc + c.cout].to_vec())
@@ -1565,7 +1572,10 @@ fn sparse_bench() {
                 .into_iter()
                 .map(|(c, k)| (c, conv::DEFAULT_TILE, k))
                 .collect(),
-            None => tiles.iter().map(|&t| (&ctx, t, "device's kernels")).collect(),
+            None => tiles
+                .iter()
+                .map(|&t| (&ctx, t, "device's kernels"))
+                .collect(),
         };
         for (run_ctx, tile, which) in runs {
             let t = time_level(run_ctx, model, level, &s.coords, &s.input, tile, 5);
