@@ -36,10 +36,11 @@
 //! the input is quad-aligned, a conv runs on one of two subgroup kernels that
 //! share the generic kernel's bindings and push constants
 //! (shaders/sparse_conv_sg.glsl):
-//! * [`Kernel::Fast`] (shaders/sparse_conv_fast.comp), wider outputs: a workgroup of 8 lanes owns 32 rows × 32·nh channels; each
-//!   lane gathers 4 rows' 4-channel quads with one 64-bit load each and the
-//!   subgroup broadcasts them, so every gathered row feeds all of the tile's
-//!   channels (the generic kernel re-gathers it once per 8-channel slice);
+//! * [`Kernel::Fast`] (shaders/sparse_conv_fast.comp), wider outputs: a
+//!   workgroup of 8 lanes owns 32 rows × 32·nh channels; each lane gathers 4
+//!   rows' 4-channel quads with one 64-bit load each and the subgroup
+//!   broadcasts them, so every gathered row feeds all of the tile's channels
+//!   (the generic kernel re-gathers it once per 8-channel slice);
 //! * [`Kernel::Rows`] (shaders/sparse_conv_rows.comp), outputs up to
 //!   `vk::policy::SPARSE_ROWS_MAX_COUT` channels: each lane owns 8 rows and
 //!   every channel, gathers its own rows and gets the weights by broadcast
@@ -400,6 +401,9 @@ pub enum Kernel {
 /// Rows one fast-kernel workgroup owns (`32` in shaders/sparse_conv_fast.comp:
 /// 8 lanes gather 4 rows each).
 pub const FAST_ROWS: u32 = 32;
+/// Output channels of a fast-kernel tile per channel quad of a lane (8
+/// lanes × 4 channels): a tile has `FAST_QUAD_CHANNELS · nh` channels.
+pub const FAST_QUAD_CHANNELS: u32 = 4 * crate::vk::policy::FAST_CONV_SUBGROUP;
 /// Most channel quads per lane of the fast kernel (its `NH`).
 pub const FAST_MAX_NH: u32 = 3;
 /// Rows one lanes-own-rows workgroup owns (`64` in
@@ -410,9 +414,8 @@ impl Kernel {
     /// The kernel for a conv with `cout` output channels: a subgroup kernel
     /// where the device runs them and the input is quad-aligned (the
     /// lanes-own-rows one up to `KernelPolicy::sparse_rows_max_cout`
-    /// channels), else the
-    /// generic one with row tile `tile`. Measured per conv in
-    /// docs/perf-log.md ("Sparse convolution").
+    /// channels), else the generic one with row tile `tile`. Measured per
+    /// conv in docs/perf-log.md ("Sparse convolution").
     pub fn choose(
         policy: &crate::vk::KernelPolicy,
         x_vec4: bool,
@@ -460,7 +463,7 @@ impl Kernel {
             ),
             Kernel::Fast { nh } => (
                 vec![(0, SpecValue::U32(nh)), (2, SpecValue::U32(flags))],
-                cout.div_ceil(32 * nh),
+                cout.div_ceil(FAST_QUAD_CHANNELS * nh),
             ),
             Kernel::Rows { cq } => (vec![(0, SpecValue::U32(cq)), (2, SpecValue::U32(flags))], 1),
         }
@@ -468,14 +471,13 @@ impl Kernel {
 }
 
 /// The fast kernel's channel quads per lane for `cout` channels: the fewest
-/// padded channels (`32·nh` per workgroup), the wider tile on a tie.
+/// padded channels (`FAST_QUAD_CHANNELS · nh` per workgroup), the wider
+/// tile on a tie.
 pub fn fast_quads(cout: usize) -> u32 {
     (1..=FAST_MAX_NH)
         .min_by_key(|&nh| {
-            (
-                cout.div_ceil(32 * nh as usize) * 32 * nh as usize,
-                FAST_MAX_NH - nh,
-            )
+            let tile = (FAST_QUAD_CHANNELS * nh) as usize;
+            (cout.div_ceil(tile) * tile, FAST_MAX_NH - nh)
         })
         .unwrap_or(1)
 }
