@@ -23,9 +23,6 @@ layout(local_size_x = 8) in;
 // Channel quads per lane (1, 2 or 3): 32 NH output channels per workgroup.
 layout(constant_id = 0) const uint NH_SPEC = 2u;
 
-#define R8(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
-#define R32(M) R8(M) M(8) M(9) M(10) M(11) M(12) M(13) M(14) M(15) M(16) M(17) M(18) M(19) \
-    M(20) M(21) M(22) M(23) M(24) M(25) M(26) M(27) M(28) M(29) M(30) M(31)
 // Code for channel quads 1 and 2 where the lane has them (NH folds after
 // specialization).
 #define H1(x) if (NH >= 2u) { x }

@@ -16,7 +16,6 @@ layout(local_size_x = 8) in;
 // Channel quads of the output (1 .. 8).
 layout(constant_id = 0) const uint CQ_SPEC = 2u;
 
-#define R8(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
 // Code for channel quads 1..7 where the output has them (CQ folds after
 // specialization).
 #define QH(h, x) if (CQ > uint(h)) { x }

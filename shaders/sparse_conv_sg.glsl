@@ -58,6 +58,11 @@ layout(push_constant) uniform Push {
     uint row_end;
 } p;
 
+// Unrolled rows: M(0) .. M(7) and M(0) .. M(31) (named accumulators).
+#define R8(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
+#define R32(M) R8(M) M(8) M(9) M(10) M(11) M(12) M(13) M(14) M(15) M(16) M(17) M(18) M(19) \
+    M(20) M(21) M(22) M(23) M(24) M(25) M(26) M(27) M(28) M(29) M(30) M(31)
+
 #define F_RELU 1u
 #define F_RES 2u
 #define F_BIAS 4u

@@ -57,6 +57,12 @@ impl SceneReport {
     }
 }
 
+/// The scene report's part for a level's UNet (its GPU time, and the
+/// useful FLOPs matched to it).
+fn unet_part(level: &str) -> String {
+    format!("gpu: {level} UNet")
+}
+
 /// The FMA peak of `ops::peak` now, GFLOP/s (`None` without timestamps).
 fn fma_peak(ctx: &Arc<Context>) -> Result<Option<f64>> {
     cvrecon_engine::ops::peak::measure(ctx, 256, 2000)
@@ -97,7 +103,7 @@ fn scene_stage(
             ("coarse" | "medium" | "fine", "fusion") => format!("gpu: {first} fusion"),
             ("coarse" | "medium" | "fine", "prune") => format!("gpu: {first} pruning + upsampling"),
             ("fine", "tsdf") => "gpu: fine TSDF".to_string(),
-            ("coarse" | "medium" | "fine", _) => format!("gpu: {first} UNet"),
+            ("coarse" | "medium" | "fine", _) => unet_part(first),
             _ => "gpu: marching cubes".to_string(),
         };
         match parts.iter_mut().find(|(k, _)| *k == key) {
@@ -129,7 +135,7 @@ fn scene_stage(
         .zip(&rec.levels)
         .map(|(level, l)| {
             let macs = unet::useful_macs(model.config(), *level, &l.coords);
-            (format!("gpu: {} UNet", level.name()), 2.0 * macs / 1e9)
+            (unet_part(level.name()), 2.0 * macs / 1e9)
         })
         .collect();
     let rows = rows

@@ -103,7 +103,7 @@ pub(crate) fn expand_bindings<'n>(
     let mut short = None;
     for &shader in &builds[1..] {
         let widths = binding_widths(shader)?;
-        let width = |name: &str| widths.iter().find(|(n, _)| n == name).map_or(1, |w| w.1);
+        let width = |name: &str| binding_width(&widths, name).unwrap_or(1);
         short = blocked.iter().find(|(name, _, n)| *n > width(name));
         if short.is_none() {
             let bound = binds
@@ -117,8 +117,7 @@ pub(crate) fn expand_bindings<'n>(
         }
     }
     let (name, tensor, count) = short.copied().unwrap_or(blocked[0]);
-    let widths = binding_widths(builds[builds.len() - 1])?;
-    let width = widths.iter().find(|(n, _)| n == name).map_or(1, |w| w.1);
+    let width = binding_width(&binding_widths(builds[builds.len() - 1])?, name).unwrap_or(1);
     Err(Error::Budget {
         what: format!(
             "column blocks of `{}` at binding `{name}` of {} (its widest build takes {width})",
@@ -153,6 +152,11 @@ pub(crate) fn binding_widths(shader: &'static OpShader) -> Result<Arc<Vec<(Strin
     );
     let mut c = cache.lock().unwrap_or_else(|p| p.into_inner());
     Ok(c.entry(shader.name).or_insert(widths).clone())
+}
+
+/// The descriptor count of binding `name` in `widths` ([`binding_widths`]).
+pub(crate) fn binding_width(widths: &[(String, usize)], name: &str) -> Option<usize> {
+    widths.iter().find(|(n, _)| n == name).map(|w| w.1)
 }
 
 /// Relative error summary of `got` against `want`: (max |d|, mean |d|) / RMS(want).

@@ -65,15 +65,12 @@ use std::sync::Arc;
 /// segmented build). A level whose maps need more cannot run.
 pub(crate) fn map_blocks() -> Result<usize> {
     let shader = &registry::SPARSE_CONV_SEG8;
-    let widths = crate::ops::binding_widths(shader)?;
-    widths
-        .iter()
-        .find(|(n, _)| n == "map")
-        .map(|w| w.1)
-        .ok_or_else(|| Error::InterfaceMismatch {
+    crate::ops::binding_width(&crate::ops::binding_widths(shader)?, "map").ok_or_else(|| {
+        Error::InterfaceMismatch {
             pipeline: shader.name.to_string(),
             reason: "no `map` binding".into(),
-        })
+        }
+    })
 }
 
 /// Output rows per invocation (the `TM` specialization constant; see the module docs).

@@ -122,6 +122,15 @@ impl Choice {
             why: why.into(),
         }
     }
+    /// On where the device `support`s it (why, or why not), unless the
+    /// caller's `switch` turned it off.
+    fn supported(support: &std::result::Result<String, String>, off: bool, switch: &str) -> Choice {
+        match (support, off) {
+            (Err(why), _) => Choice::off(why.clone()),
+            (Ok(_), true) => Choice::off(format!("switched off ({switch})")),
+            (Ok(why), false) => Choice::on(why.clone()),
+        }
+    }
 }
 
 /// The engine's kernel plan for one device, resolved once from its
@@ -205,11 +214,7 @@ impl KernelPolicy {
     /// Resolves the plan for `info` (already clamped by a profile, if any).
     pub fn resolve(info: &DeviceInfo, submit: SubmitPolicy, o: &KernelOverrides) -> KernelPolicy {
         let supported = fast_conv_support(info);
-        let fast_conv = match (&supported, o.no_fast_conv) {
-            (Err(why), _) => Choice::off(why.clone()),
-            (Ok(_), true) => Choice::off("switched off (CVRECON_NO_FAST_CONV)"),
-            (Ok(why), false) => Choice::on(why.clone()),
-        };
+        let fast_conv = Choice::supported(&supported, o.no_fast_conv, "CVRECON_NO_FAST_CONV");
         let winograd = match (fast_conv.on, o.no_winograd) {
             (false, _) => Choice::off("needs the fast conv kernel for its GEMM"),
             (true, true) => Choice::off("switched off (CVRECON_NO_WINOGRAD)"),
@@ -229,11 +234,7 @@ impl KernelPolicy {
         };
         // The sparse kernel has the fast conv's needs: 64-bit words and
         // broadcasts in one 8-lane subgroup.
-        let sparse_fast = match (&supported, o.no_fast_sparse) {
-            (Err(why), _) => Choice::off(why.clone()),
-            (Ok(_), true) => Choice::off("switched off (CVRECON_NO_FAST_SPARSE)"),
-            (Ok(why), false) => Choice::on(why.clone()),
-        };
+        let sparse_fast = Choice::supported(&supported, o.no_fast_sparse, "CVRECON_NO_FAST_SPARSE");
         let (mut workgroup, mut workgroup_why) = workgroup_size(info);
         if let Some(w) = o.workgroup {
             if (w == WORKGROUP_MIN || w == WORKGROUP_MAX) && w <= workgroup {
