@@ -78,7 +78,35 @@ SEG_BUFFER(readonly, STORE_T4, ray4, B_RAY)
 SEG_LOADER(vec4, ray4)
 SEG_BUFFER(readonly, STORE_T, cvx, B_CTX)
 SEG_LOADER(float, cvx)
+#ifdef WEIGHTS_UBO
+// -DWEIGHTS_UBO: the linear weights as uniform-buffer windows
+// (engine/src/fusion/weights.rs, `Windows`): step s reads window
+// prog[s + 5] from its uvec4 prog[s + 11] on, 8 FP16 or 4 f32 weights per
+// uvec4. Every lane reads the same weights at a uniform offset, which
+// llvmpipe turns into one scalar load; the storage build loads one weight
+// per lane (a per-lane loop) and broadcasts it 8 times.
+#define UNIFORM_WINDOWS 12 // vk::UNIFORM_WINDOWS
+layout(std140, binding = B_W) uniform Weights { uvec4 q[4096]; } wu[UNIFORM_WINDOWS];
+#ifdef STORAGE_F32
+#define WQ_PER 4u
+#define WLOAD8(win, i, v) { uvec4 q0 = wu[win].q[i]; uvec4 q1 = wu[win].q[(i) + 1u];              \
+    v[0] = uintBitsToFloat(q0.x); v[1] = uintBitsToFloat(q0.y); v[2] = uintBitsToFloat(q0.z);    \
+    v[3] = uintBitsToFloat(q0.w); v[4] = uintBitsToFloat(q1.x); v[5] = uintBitsToFloat(q1.y);    \
+    v[6] = uintBitsToFloat(q1.z); v[7] = uintBitsToFloat(q1.w); }
+#else
+#define WQ_PER 8u
+#define WLOAD8(win, i, v) { uvec4 q0 = wu[win].q[i];                                               \
+    vec2 h0 = unpackHalf2x16(q0.x), h1 = unpackHalf2x16(q0.y);                                  \
+    vec2 h2 = unpackHalf2x16(q0.z), h3 = unpackHalf2x16(q0.w);                                  \
+    v[0] = h0.x; v[1] = h0.y; v[2] = h1.x; v[3] = h1.y; v[4] = h2.x; v[5] = h2.y; v[6] = h3.x; v[7] = h3.y; }
+#endif
+// The 8 weights of output o, inputs i0 .. i0 + 7, into v.
+#define WEIGHTS8(o, i0, IN, v) WLOAD8(win, wq + ((o) * (IN) + (i0)) / WQ_PER, v)
+#else
 layout(std430, binding = B_W) readonly buffer Weights { STORE_T wt[]; };
+// Lane l loads weight i0 + l of output o; the broadcasts give every lane all 8.
+#define WEIGHTS8(o, i0, IN, v) { float wl = float(wt[wo + (o) * (IN) + lane + (i0)]); BCAST8(wl, v) }
+#endif
 layout(std430, binding = B_W + 1) readonly buffer Bias { float bias[]; };
 layout(std430, binding = B_W + 2) readonly buffer Prog { uint prog[]; };
 SEG_BUFFER(writeonly, STORE_T, dst, B_W + 3)
@@ -123,7 +151,8 @@ float rsd[RB_MAX];
 // transposed, [out][IN]; IN is a compile-time input width, so the input loop
 // unrolls, the 8 slots' inputs and the 8 accumulators stay in registers.
 // Per 8 inputs the lanes load one weight each (row o, inputs i0 + lane) and
-// broadcast it: every loaded weight feeds 8 slots. (On lavapipe each memory
+// broadcast it: every loaded weight feeds 8 slots (WEIGHTS_UBO: every lane
+// reads the 8 weights from the uniform window, see WEIGHTS8). (On lavapipe each memory
 // load and each broadcast costs about as much as 10-30 FMAs; this blocking
 // measured fastest among the variants that compile in seconds.)
 // Lane exchange: BCAST8 puts every lane's x into v (lane l into v[l]);
@@ -186,6 +215,8 @@ void NAME(uint s) {                                                             
     uint dsto = prog[s + 8u];                                                    \
     uint mode = prog[s + 9u];                                                    \
     uint lane = LANE;                                                            \
+    uint win = prog[s + 5u];                                                     \
+    uint wq = prog[s + 11u];                                                     \
     for (uint g = 0u; g < used_slots; g += 8u) {                                 \
         float xa[8][MAX_IN];                                                     \
         [[unroll]] for (uint j = 0u; j < 8u; j++) {                              \
@@ -198,11 +229,9 @@ void NAME(uint s) {                                                             
         for (uint o = 0u; o < out_n; o++) {                                      \
             float a[8];                                                          \
             [[unroll]] for (uint j = 0u; j < 8u; j++) a[j] = 0.0;                \
-            uint wr = wo + o * IN + lane;                                        \
             [[unroll]] for (uint i0 = 0u; i0 < IN; i0 += 8u) {                   \
-                float wl = float(wt[wr + i0]);                                   \
                 float wl8[8];                                                    \
-                BCAST8(wl, wl8)                                                  \
+                WEIGHTS8(o, i0, IN, wl8)                                         \
                 [[unroll]] for (uint k = 0u; k < 8u; k++) {                      \
                     float wb = wl8[k];                                           \
                     [[unroll]] for (uint j = 0u; j < 8u; j++)                    \

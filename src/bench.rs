@@ -29,7 +29,7 @@ const SCENE_BASELINE_S: &[(&str, f64)] = &[
 ];
 
 /// One part of the whole-scene report: its time and, where the engine
-/// counts them, its useful FLOPs (the sparse UNets).
+/// counts them, its useful FLOPs (the fusions and the sparse UNets).
 struct SceneRow {
     part: String,
     seconds: f64,
@@ -63,6 +63,11 @@ fn unet_part(level: &str) -> String {
     format!("gpu: {level} UNet")
 }
 
+/// The scene report's part for a level's fusion.
+fn fusion_part(level: &str) -> String {
+    format!("gpu: {level} fusion")
+}
+
 /// The FMA peak of `ops::peak` now, GFLOP/s (`None` without timestamps).
 fn fma_peak(ctx: &Arc<Context>) -> Result<Option<f64>> {
     cvrecon_engine::ops::peak::measure(ctx, 256, 2000)
@@ -70,7 +75,7 @@ fn fma_peak(ctx: &Arc<Context>) -> Result<Option<f64>> {
 
 /// The whole scene once (as BASELINES.md §7 times it: a single run), with
 /// the voxel levels split by the GPU timestamps of their nodes, the useful
-/// FLOPs of the UNets and the FMA peak before and after.
+/// FLOPs of the fusions and UNets and the FMA peak before and after.
 fn scene_stage(
     ctx: &Arc<Context>,
     model: &cvrecon_engine::model::HostModel,
@@ -100,7 +105,7 @@ fn scene_stage(
         let first = it.next().unwrap_or("");
         let second = it.next().unwrap_or("");
         let key = match (first, second) {
-            ("coarse" | "medium" | "fine", "fusion") => format!("gpu: {first} fusion"),
+            ("coarse" | "medium" | "fine", "fusion") => fusion_part(first),
             ("coarse" | "medium" | "fine", "prune") => format!("gpu: {first} pruning + upsampling"),
             ("fine", "tsdf") => "gpu: fine TSDF".to_string(),
             ("coarse" | "medium" | "fine", _) => unet_part(first),
@@ -129,19 +134,24 @@ fn scene_stage(
         ),
         total,
     ));
-    // Useful FLOPs of each level's UNet on the voxels it ran on.
-    let unet_gflop: Vec<(String, f64)> = Level::ALL
+    // Useful FLOPs of each level's fusion and UNet on the voxels they ran on.
+    let cfg = model.config();
+    let useful_gflop: Vec<(String, f64)> = Level::ALL
         .iter()
         .zip(&rec.levels)
-        .map(|(level, l)| {
-            let macs = unet::useful_macs(model.config(), *level, &l.coords);
-            (unet_part(level.name()), 2.0 * macs / 1e9)
+        .flat_map(|(level, l)| {
+            let unet = unet::useful_macs(cfg, *level, &l.coords);
+            let fused = cvrecon_engine::fusion::useful_macs(cfg, *level, &l.visible);
+            [
+                (fusion_part(level.name()), 2.0 * fused / 1e9),
+                (unet_part(level.name()), 2.0 * unet / 1e9),
+            ]
         })
         .collect();
     let rows = rows
         .into_iter()
         .map(|(part, seconds)| SceneRow {
-            useful_gflop: unet_gflop.iter().find(|(k, _)| *k == part).map(|g| g.1),
+            useful_gflop: useful_gflop.iter().find(|(k, _)| *k == part).map(|g| g.1),
             part,
             seconds,
         })

@@ -167,6 +167,8 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "workgroup_why": k.workgroup_why,
         "fusion_lanes": if k.fusion_subgroups.on { "subgroup operations" } else { "shared memory (NO_SUBGROUPS build)" },
         "fusion_subgroups": choice(&k.fusion_subgroups),
+        "fusion_weights": if k.uniform_windows.on { "uniform-buffer windows" } else { "storage buffer" },
+        "uniform_windows": choice(&k.uniform_windows),
         "int64_words": k.int64,
         "broadcasts_64bit": k.fast_conv.on,
         "conv_quads": k.conv_quads,
@@ -289,10 +291,12 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         yes(k.conv_quads)
     );
     println!(
-        "          1-D kernels in workgroups of {} ({}); fusion tile lanes exchange through subgroups {}",
+        "          1-D kernels in workgroups of {} ({}); fusion tile lanes exchange through subgroups {}; \
+         fusion weights from uniform windows {}",
         k.workgroup,
         k.workgroup_why,
-        on(&k.fusion_subgroups)
+        on(&k.fusion_subgroups),
+        on(&k.uniform_windows)
     );
     println!(
         "          sparse convs on the 8-lane subgroup kernels {}",

@@ -72,6 +72,8 @@ pub struct LevelResult {
     /// The fused feature (the UNet input slot), `[N, cha]`.
     pub fused: Vec<f32>,
     pub cha: usize,
+    /// Keyframes that see each voxel (the fusion's rows per voxel).
+    pub visible: Vec<u32>,
 }
 
 /// What `reconstruct` returns.
@@ -564,8 +566,17 @@ impl LevelVoxels {
 
     /// Reads the level's voxels, logits and the fused features (`cha`
     /// columns from `col` of the `in_ch`-wide input rows).
-    fn read(&self, logits: &Tensor, cha: usize, col: usize, in_ch: usize) -> Result<LevelResult> {
+    fn read(
+        &self,
+        logits: &Tensor,
+        visible: &Tensor,
+        cha: usize,
+        col: usize,
+        in_ch: usize,
+    ) -> Result<LevelResult> {
         let n = (self.count.read_pod::<u32>()?[0] as usize).min(self.rows);
+        let mut visible: Vec<u32> = visible.read_pod()?;
+        visible.truncate(n);
         let c: Vec<i32> = self.coords.read_pod()?;
         let l = logits.read_f32()?;
         let inp = self.input.read_f32()?;
@@ -580,6 +591,7 @@ impl LevelVoxels {
             logits: l[..n].to_vec(),
             fused,
             cha,
+            visible,
         })
     }
 }
@@ -666,7 +678,7 @@ fn run_level(
         None => 0,
     };
     let mut g = Graph::new(name);
-    let (_vp, _fu) = record_fusion(&mut g, inp, li, level, &vox, in_ch, col)?;
+    let (_vp, _fu, visible) = record_fusion(&mut g, inp, li, level, &vox, in_ch, col)?;
     let unet = SparseUnet::new(ctx, inp.model, level, &sparse_budget(inp, li, rows))?;
     let feats = Tensor::activation_rows(ctx, &format!("{name}.features"), rows, out_ch)?;
     let logits = Tensor::activation(ctx, &format!("{name}.logits"), &[rows])?;
@@ -682,7 +694,7 @@ fn run_level(
     if let Some((pr, _, _)) = &select {
         pr.check()?;
     }
-    let result = vox.read(&logits, cfg.cha(level), col, in_ch)?;
+    let result = vox.read(&logits, &visible, cfg.cha(level), col, in_ch)?;
     let after = match select {
         Some((pruner, mask, next_count)) => AfterLevel::Pruned(Pruned {
             coords: vox.coords,
@@ -704,7 +716,8 @@ fn run_level(
 }
 
 /// Records level `li`'s fusion of the keyframes' RCCV outputs into its
-/// UNet input, columns `col..` of rows `in_ch` wide.
+/// UNet input, columns `col..` of rows `in_ch` wide; returns the views, the
+/// stage and its per-voxel visible-view counts.
 fn record_fusion(
     g: &mut Graph,
     inp: &LevelInputs<'_>,
@@ -713,13 +726,13 @@ fn record_fusion(
     vox: &LevelVoxels,
     in_ch: usize,
     col: usize,
-) -> Result<(ViewParams, Fusion)> {
+) -> Result<(ViewParams, Fusion, Tensor)> {
     let ctx = inp.ctx;
     let name = level.name();
     let vp = ViewParams::new(ctx, &format!("{name}.views"), inp.n_kf)?;
     vp.write(inp.origin, inp.cfg.voxel_sizes[li], &inp.mats[li])?;
     let fu = Fusion::new(ctx, inp.model, level, inp.n_kf)?;
-    fu.record(
+    let visible = fu.record(
         g,
         &format!("{name}.fusion"),
         &Voxels {
@@ -738,7 +751,7 @@ fn record_fusion(
             col_offset: col as u32,
         },
     )?;
-    Ok((vp, fu))
+    Ok((vp, fu, visible))
 }
 
 /// Records the survivor selection of level `li` (by its logits or the

@@ -773,6 +773,26 @@ fn plans_choose_kernels_that_fit_the_device() {
         "{}",
         f.fusion_subgroups.why
     );
+    // Fusion weights from uniform windows: on wherever a stage takes the
+    // windows (Vulkan's 12 uniform buffers, android-baseline included), off
+    // when switched off or on a device with fewer.
+    assert!(
+        d.uniform_windows.on && a.uniform_windows.on,
+        "{}",
+        a.uniform_windows.why
+    );
+    let mut few = dev.clone();
+    few.max_per_stage_uniform_buffers = 8;
+    let w = plan(&few, None);
+    assert!(
+        !w.uniform_windows.on && w.uniform_windows.why.contains("8 <"),
+        "{}",
+        w.uniform_windows.why
+    );
+    let mut o = ContextOptions::from_env();
+    o.kernels.no_uniform_windows = true;
+    let off = DevicePlan::new(dev, &o).unwrap().policy;
+    assert!(!off.uniform_windows.on, "{}", off.uniform_windows.why);
     for (name, k) in [
         ("android-baseline", &a),
         ("no-subgroups", &n),

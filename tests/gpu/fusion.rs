@@ -379,6 +379,9 @@ struct FusedCase {
     /// Keep the RCCV stores as blocks of this many views (`Tensor::views`,
     /// with a binding limit of that many ctx views).
     view_blocks: Option<usize>,
+    /// The linear weights from the storage buffer instead of uniform
+    /// windows (`KernelOverrides::no_uniform_windows`).
+    storage_weights: bool,
 }
 
 /// A context for the case (submission budget, device profile, workgroup,
@@ -391,9 +394,11 @@ fn fused_gpu(fc: &FusedCase, ctx_view: u64) -> Gpu {
         profile,
         workgroup_128,
         view_blocks,
+        storage_weights,
         ..
     } = fc;
     let mut o = options(storage);
+    o.kernels.no_uniform_windows = storage_weights;
     if chunked {
         o.submit_budget = Some(std::time::Duration::from_micros(10));
     }
@@ -624,6 +629,14 @@ fn fused_vs_twin(fc: FusedCase) {
     let ctx = &gpu.ctx;
     let inp = fused_inputs(ctx, &fc, dims, ctx_view);
     let f = fusion::Fusion::with_slots(ctx, &inp.model, fc.level, fc.views, fc.slots).unwrap();
+    let weights_in = f.weights_in();
+    println!("fused: weights from {weights_in}");
+    let want = if fc.storage_weights {
+        "storage"
+    } else {
+        "uniform"
+    };
+    assert!(weights_in.contains(want), "{weights_in}");
     let slot = FusedSlot::new(f.channels());
     let out = run_fused(ctx, &fc, &f, &inp.ds, &slot);
     check_fused(&fc, &inp, &slot, &out);
@@ -646,6 +659,7 @@ fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
         profile: None,
         workgroup_128: false,
         view_blocks: None,
+        storage_weights: false,
     }
 }
 
@@ -657,6 +671,27 @@ fn fusion_fused_fp32() {
 #[test]
 fn fusion_fused_fp16() {
     fused_vs_twin(small(StorageMode::F16, 4));
+}
+
+/// The linear weights from the storage buffer (one weight per lane and 8
+/// broadcasts) instead of uniform windows.
+#[test]
+fn fusion_fused_storage_weights_fp16() {
+    fused_vs_twin(FusedCase {
+        storage_weights: true,
+        ..small(StorageMode::F16, 4)
+    });
+}
+
+/// The production tile in FP32: the Q/K/V weights (240 outputs × 80
+/// inputs, 75 KiB) are wider than one 64 KiB uniform window, so that step
+/// runs as two runs of its outputs in two windows.
+#[test]
+fn fusion_fused_wide_fp32() {
+    fused_vs_twin(FusedCase {
+        storage: StorageMode::F32,
+        ..wide()
+    });
 }
 
 /// The tiles as one dispatch per tile (chunks at every tile boundary).
@@ -740,6 +775,7 @@ fn wide() -> FusedCase {
         profile: None,
         workgroup_128: false,
         view_blocks: None,
+        storage_weights: false,
     }
 }
 
@@ -766,6 +802,7 @@ fn fusion_fused_case_a_weights() {
         profile: None,
         workgroup_128: false,
         view_blocks: None,
+        storage_weights: false,
     });
 }
 
@@ -981,6 +1018,12 @@ fn fusion_bench() {
     };
     let gpu = Gpu::new();
     let ctx = &gpu.ctx;
+    let peak = cvrecon_engine::ops::peak::measure(ctx, 256, 2000).unwrap();
+    println!(
+        "fusion_bench: weights from uniform windows {}, FMA peak {}",
+        ctx.policy().uniform_windows.on,
+        peak.map_or("?".into(), |p| format!("{p:.1} GFLOP/s"))
+    );
     let (n, nv) = (8192usize, 20usize);
     for (d, c) in [(32usize, 1usize), (64, 7)] {
         let model = match (d, case_a_model()) {
@@ -1052,20 +1095,18 @@ fn fusion_bench() {
             fusion::record_sample(&mut gv, ctx, "vis", &vox, &ds.views, &rccv, ld, &vis, None)
                 .unwrap();
             gv.compile(ctx).unwrap().run().unwrap();
-            let visible: u64 = vis
-                .read_pod::<u32>()
-                .unwrap()
-                .iter()
-                .map(|v| u64::from(*v))
-                .sum();
+            let counts = vis.read_pod::<u32>().unwrap();
+            let visible: u64 = counts.iter().map(|v| u64::from(*v)).sum();
+            let gflops = 2.0 * fusion::useful_macs(model.config(), level, &counts) / best / 1e9;
             let pairs = (n * nv) as f64;
             let rate = pairs / best;
             println!(
                 "fusion_bench D={d} C={c} {level} (cha {cha}): {n} voxels x {nv} views, {:.0} % visible: \
-                 {:.1} ms, {rate:.3e} pairs/s ({:.3e} visible pairs/s), {:.2}x the PyTorch CPU total {:.3e} \
-                 (first run incl. JIT {first:.1} s; {} CPU per run)",
+                 {:.1} ms, {gflops:.2} useful GFLOP/s ({} of the FMA peak), {rate:.3e} pairs/s ({:.3e} visible \
+                 pairs/s), {:.2}x the PyTorch CPU total {:.3e} (first run incl. JIT {first:.1} s; {} CPU per run)",
                 100.0 * visible as f64 / pairs,
                 best * 1e3,
+                peak.map_or("?".into(), |p| format!("{:.0} %", 100.0 * gflops / p)),
                 visible as f64 / best,
                 rate / baseline(d, level),
                 baseline(d, level),

@@ -54,7 +54,8 @@
 //!   register-blocked microkernel: 8 row slots × 1 output column per lane,
 //!   the input loop unrolled (compile-time widths D+C+1 padded to 8, and
 //!   cha); per 8 inputs each lane loads one weight and the subgroup
-//!   broadcasts it, so every load feeds 8 slots. Attention runs per voxel
+//!   broadcasts it, so every load feeds 8 slots (or, with uniform-buffer
+//!   weights, every lane reads the same 8 weights at once). Attention runs per voxel
 //!   across lanes with subgroup broadcasts; pooling uses subgroup sums.
 //!
 //! # Lavapipe (Mesa 22.3) notes
@@ -65,11 +66,13 @@
 //!   unrolled by 4 or 8; the worst case stays near 55k iterations.
 //! * Every SSBO or shared-memory load is a per-lane loop (even at a uniform
 //!   address) and a subgroup broadcast is a loop too, both far dearer than
-//!   an FMA, so the linear layers are load-bound (docs/perf-log.md,
-//!   "Fusion"). Uniform buffers (scalar loads at uniform offsets in
-//!   gallivm; the reflection accepts them, see
-//!   [`crate::vk::BindingKind::Uniform`]) would remove most of it; the
-//!   fusion kernels do not use them yet.
+//!   an FMA, so the linear layers of the storage build are load-bound
+//!   (docs/perf-log.md, "Fusion"). The `WEIGHTS_UBO` build
+//!   ([`crate::vk::KernelPolicy::uniform_windows`]) reads the
+//!   weights from up to [`crate::vk::UNIFORM_WINDOWS`] uniform-buffer windows
+//!   at offsets uniform across the lanes, a scalar load in gallivm, with no
+//!   broadcasts; a level whose weights need more windows keeps the storage
+//!   build ([`Fusion::weights_in`] says which).
 //! * The JIT of `fusion_tile` runs once per (storage mode, RB, D+C, cha).
 //! * maxStorageBufferRange is 128 MiB: the ctx RCCV of D=64, C=7 at the
 //!   fine level is 18.8 MiB per keyframe, so one binding holds at most 7.
@@ -343,8 +346,46 @@ pub struct Fusion {
     ln: u32,
     attn_layers: usize,
     weights: Tensor,
+    /// Where the linear weights are read from.
+    layout: WeightLayout<Vec<(u64, u64)>>,
     biases: Tensor,
     program: Tensor,
+}
+
+/// Where fusion_tile.comp reads the linear weights: uniform-buffer windows
+/// (`U`: their layout, then their byte ranges in the weight tensor) or the
+/// storage buffer (why not uniform windows).
+enum WeightLayout<U> {
+    Uniform(U),
+    Storage(String),
+}
+
+impl WeightLayout<weights::Windows> {
+    /// Uniform windows where the policy has them on and the level's
+    /// weights fit the kernel's windows, else the storage buffer.
+    fn for_device(ctx: &Context, pk: &weights::Packed, esize: usize) -> Self {
+        let choice = &ctx.policy().uniform_windows;
+        if !choice.on {
+            return WeightLayout::Storage(choice.why.clone());
+        }
+        let info = ctx.info();
+        match pk.windows(
+            esize,
+            u64::from(info.max_uniform_buffer_range),
+            info.min_uniform_buffer_offset_alignment,
+            crate::vk::UNIFORM_WINDOWS as usize,
+        ) {
+            Ok(w) => WeightLayout::Uniform(w),
+            Err(why) => WeightLayout::Storage(why),
+        }
+    }
+
+    fn ranges(self) -> WeightLayout<Vec<(u64, u64)>> {
+        match self {
+            WeightLayout::Uniform(w) => WeightLayout::Uniform(w.ranges),
+            WeightLayout::Storage(why) => WeightLayout::Storage(why),
+        }
+    }
 }
 
 impl Fusion {
@@ -404,12 +445,17 @@ impl Fusion {
             crate::vk::StorageMode::F16 => DType::F16,
             crate::vk::StorageMode::F32 => DType::F32,
         };
+        let layout = WeightLayout::for_device(ctx, &pk, storage.size());
+        let (data, program, n_steps) = match &layout {
+            WeightLayout::Uniform(w) => (&w.data, &w.program, w.n_steps),
+            WeightLayout::Storage(_) => (&pk.weights, &pk.program, pk.n_steps),
+        };
         let weights = Tensor::from_f32(
             ctx,
             &format!("fusion.{level}.weights"),
-            &[pk.weights.len()],
+            &[data.len()],
             storage,
-            &pk.weights,
+            data,
         )?;
         let biases = Tensor::from_f32(
             ctx,
@@ -421,8 +467,8 @@ impl Fusion {
         let program = Tensor::from_u32(
             ctx,
             &format!("fusion.{level}.program"),
-            &[pk.program.len()],
-            &pk.program,
+            &[program.len()],
+            program,
         )?;
         let f = Fusion {
             ctx: ctx.clone(),
@@ -435,15 +481,16 @@ impl Fusion {
             log_depth: LogDepth::of(cfg),
             slots,
             nin: pk.nin as u32,
-            n_steps: pk.n_steps,
+            n_steps,
             ln: pk.ln,
             attn_layers: cfg.attn_layers,
             weights,
+            layout: layout.ranges(),
             biases,
             program,
         };
         // Create (and check) the pipeline now, not at the first record.
-        f.pipeline(tile_builds(&f.ctx)[0])?;
+        f.pipeline(f.tile_builds()[0])?;
         Ok(f)
     }
 
@@ -472,13 +519,50 @@ impl Fusion {
     pub fn max_views(&self) -> usize {
         self.max_views
     }
+    /// Where the tile kernel reads the linear weights, and why.
+    pub fn weights_in(&self) -> String {
+        match &self.layout {
+            WeightLayout::Uniform(r) => format!("{} uniform-buffer windows", r.len()),
+            WeightLayout::Storage(why) => format!("storage buffer ({why})"),
+        }
+    }
+
+    /// The builds of fusion_tile.comp for this level on the device
+    /// ([`crate::ops::Builds`]): subgroup lane exchange, or shared memory
+    /// where the policy says so ([`crate::vk::KernelPolicy::fusion_subgroups`]);
+    /// weights from uniform windows or the storage buffer.
+    fn tile_builds(&self) -> crate::ops::Builds {
+        let uniform = matches!(self.layout, WeightLayout::Uniform(_));
+        match (self.ctx.policy().fusion_subgroups.on, uniform) {
+            (true, false) => registry::FUSION_TILE_BUILDS,
+            (false, false) => registry::FUSION_TILE_NS_BUILDS,
+            (true, true) => registry::FUSION_TILE_U_BUILDS,
+            (false, true) => registry::FUSION_TILE_NS_U_BUILDS,
+        }
+    }
+
+    /// What binding `Weights` takes: the tensor, or its uniform windows
+    /// (the first again for the descriptors no window needs).
+    fn weight_binding(&self) -> Bind<'_> {
+        match &self.layout {
+            WeightLayout::Storage(_) => Bind::One(&self.weights),
+            WeightLayout::Uniform(r) => {
+                let buffer = self.weights.buffer();
+                let at = |&(offset, bytes): &(u64, u64)| Binding::range(buffer, offset, bytes);
+                let first = r.first().map(at);
+                let each = (0..crate::vk::UNIFORM_WINDOWS as usize)
+                    .filter_map(|i| r.get(i).map(at).or_else(|| first.clone()))
+                    .collect();
+                Bind::Each(each)
+            }
+        }
+    }
 
     /// Estimated FLOPs of one (voxel, view) row through the tile kernel:
     /// the depth MLP and, per attention layer, the Q/K/V/out projections and
     /// the 2·cha MLP (8·cha² multiply-adds). Only sizes dispatch chunks.
     fn flops_per_row(&self) -> f64 {
-        let cha = self.cha as f64;
-        2.0 * (f64::from(self.nin) * cha + self.attn_layers as f64 * 8.0 * cha * cha)
+        2.0 * linear_macs_per_row(self.cha, self.attn_layers, f64::from(self.nin))
     }
 
     /// Tiles per fusion_tile dispatch and the number of dispatches for
@@ -498,7 +582,9 @@ impl Fusion {
 
     /// Records the fusion of the voxels into `out`. `views` must have been
     /// made for at most `max_views` keyframes; `rccv` holds at least as many
-    /// keyframe slots as `views` will announce.
+    /// keyframe slots as `views` will announce. Returns the visible-view
+    /// count of each voxel (`U32 [cap]`, rows ≥ N unwritten), which the
+    /// graph writes: read it after the graph has run.
     pub fn record(
         &self,
         g: &mut Graph,
@@ -507,13 +593,14 @@ impl Fusion {
         views: &ViewParams,
         rccv: &Rccv<'_>,
         out: &UnetSlot<'_>,
-    ) -> Result<()> {
+    ) -> Result<Tensor> {
         let job = self.check_record(label, voxels, views, rccv, out)?;
         let bufs = self.plan_buffers(&job)?;
         let plan = self.record_count(g, &job, &bufs)?;
         self.record_scan(g, &job, &bufs)?;
         self.record_place(g, &job, &bufs, plan)?;
-        self.record_tiles(g, &job, &bufs)
+        self.record_tiles(g, &job, &bufs)?;
+        Ok(bufs.cnt)
     }
 
     /// Checks the inputs of [`Fusion::record`] against the model and each
@@ -750,7 +837,7 @@ impl Fusion {
     fn record_tiles(&self, g: &mut Graph, job: &Job<'_>, bufs: &PlanBuffers) -> Result<()> {
         let (label, rccv, out) = (job.label, job.rccv, job.out);
         let (tile_shader, tile_bindings) = expand_bindings(
-            tile_builds(&self.ctx),
+            self.tile_builds(),
             &[
                 ("Meta", Bind::One(&bufs.meta)),
                 ("List", Bind::One(&bufs.list)),
@@ -759,7 +846,7 @@ impl Fusion {
                 ("Params", Bind::Raw(job.params())),
                 ("ray4", Bind::Blocks(rccv.ray)),
                 ("cvx", Bind::Blocks(rccv.ctx)),
-                ("Weights", Bind::One(&self.weights)),
+                ("Weights", self.weight_binding()),
                 ("Bias", Bind::One(&self.biases)),
                 ("Prog", Bind::One(&self.program)),
                 ("dst", Bind::Blocks(out.dst)),
@@ -805,6 +892,33 @@ impl Fusion {
     }
 }
 
+/// Multiply-adds of one row's linear layers for a depth-MLP input of `nin`:
+/// the depth MLP, then per attention layer Q/K/V (3·cha²), the output
+/// projection (cha²) and the 2·cha MLP (4·cha²).
+fn linear_macs_per_row(cha: usize, layers: usize, nin: f64) -> f64 {
+    let cha = cha as f64;
+    nin * cha + layers as f64 * 8.0 * cha * cha
+}
+
+/// The useful multiply-adds of fusing a level's voxels seen by
+/// `visible[i]` views each (unpadded layer widths; invisible views cost
+/// nothing): per visible row the linear layers, the pooling logit and the
+/// pooled sum (2·cha), and per attention layer each row's scores and
+/// weighted sum over its voxel's k rows (2·cha·k).
+pub fn useful_macs(cfg: &crate::model::ModelConfig, level: Level, visible: &[u32]) -> f64 {
+    let cha = cfg.cha(level);
+    let nin = (cfg.depth_planes + cfg.cv_channels + 1) as f64;
+    let row = linear_macs_per_row(cha, cfg.attn_layers, nin) + 2.0 * cha as f64;
+    let attn = cfg.attn_layers as f64 * 2.0 * cha as f64;
+    visible
+        .iter()
+        .map(|&k| {
+            let k = f64::from(k);
+            k * row + k * k * attn
+        })
+        .sum()
+}
+
 /// The checked inputs of one [`Fusion::record`] and their sizes.
 struct Job<'a> {
     label: &'a str,
@@ -845,15 +959,4 @@ struct PlanBuffers {
     tile_rows: u32,
     chunk_tiles: u32,
     chunks: u32,
-}
-
-/// The builds of fusion_tile.comp for the device ([`crate::ops::Builds`]):
-/// subgroup lane exchange, or shared memory where the policy says so
-/// ([`crate::vk::KernelPolicy::fusion_subgroups`]).
-fn tile_builds(ctx: &Context) -> crate::ops::Builds {
-    if ctx.policy().fusion_subgroups.on {
-        registry::FUSION_TILE_BUILDS
-    } else {
-        registry::FUSION_TILE_NS_BUILDS
-    }
 }

@@ -183,6 +183,97 @@ impl Packed {
     }
 }
 
+/// The linear weights as uniform-buffer windows for fusion_tile.comp's
+/// `WEIGHTS_UBO` build, and the program that reads them.
+pub(super) struct Windows {
+    /// The step program with every linear step inside one window: a step
+    /// wider than a window is split into runs of its outputs (each output is
+    /// computed as before, so the results do not change). Word 5 of a
+    /// linear step is its window, word 11 its first uvec4 in the window.
+    pub(super) program: Vec<u32>,
+    pub(super) n_steps: u32,
+    /// The windows back to back, each from a multiple of the offset
+    /// alignment (values in f32; uploaded in the storage dtype).
+    pub(super) data: Vec<f32>,
+    /// Byte offset and size of each window in `data`.
+    pub(super) ranges: Vec<(u64, u64)>,
+}
+
+/// Bytes of one uvec4 of the uniform windows.
+const UVEC4: usize = 16;
+
+impl Packed {
+    /// The weights as at most `max_windows` uniform windows of at most
+    /// `range` bytes (and the shader's 64 KiB), starting at multiples of
+    /// `align` bytes, for weights of `esize` bytes; why not where they do
+    /// not fit.
+    pub(super) fn windows(
+        &self,
+        esize: usize,
+        range: u64,
+        align: u64,
+        max_windows: usize,
+    ) -> std::result::Result<Windows, String> {
+        let cap = (range.min(65_536) as usize) / esize;
+        let align = (align.max(UVEC4 as u64) as usize).div_ceil(esize);
+        let mut w = Windows {
+            program: Vec::with_capacity(self.program.len()),
+            n_steps: 0,
+            data: Vec::new(),
+            ranges: Vec::new(),
+        };
+        let mut start = 0usize;
+        for step in self.program.chunks(STEP_WORDS) {
+            if step[0] != STEP_LINEAR {
+                w.program.extend_from_slice(step);
+                w.n_steps += 1;
+                continue;
+            }
+            let (width, out) = (step[3] as usize, step[6] as usize);
+            let per = cap / width;
+            if per == 0 {
+                return Err(format!(
+                    "one output's {width} weights exceed a uniform window of {cap}"
+                ));
+            }
+            for o0 in (0..out).step_by(per) {
+                let n = per.min(out - o0);
+                let len = n * width;
+                if w.data.len() - start + len > cap {
+                    w.ranges.push(window_range(start, w.data.len(), esize));
+                    w.data.resize(w.data.len().next_multiple_of(align), 0.0);
+                    start = w.data.len();
+                }
+                let from = step[4] as usize + o0 * width;
+                let mut s = [0u32; STEP_WORDS];
+                s.copy_from_slice(step);
+                s[5] = w.ranges.len() as u32;
+                s[6] = n as u32;
+                s[7] += o0 as u32;
+                s[8] += o0 as u32;
+                s[11] = ((w.data.len() - start) * esize / UVEC4) as u32;
+                w.data.extend_from_slice(&self.weights[from..from + len]);
+                w.program.extend_from_slice(&s);
+                w.n_steps += 1;
+            }
+        }
+        w.ranges.push(window_range(start, w.data.len(), esize));
+        if w.ranges.len() > max_windows {
+            return Err(format!(
+                "the weights need {} uniform windows of {} bytes, the kernel binds {max_windows}",
+                w.ranges.len(),
+                cap * esize
+            ));
+        }
+        Ok(w)
+    }
+}
+
+/// The byte range of the window of elements `[start, end)`.
+fn window_range(start: usize, end: usize, esize: usize) -> (u64, u64) {
+    ((start * esize) as u64, ((end - start) * esize) as u64)
+}
+
 /// Folds a preceding LayerNorm's affine (γ, β) into a linear layer:
 /// W' = diag(γ)·W, b' = b + β·W (both `[in, out]`).
 fn fold_norm(w: &[f32], b: &[f32], gamma: &[f32], beta: &[f32]) -> (Vec<f32>, Vec<f32>) {
@@ -280,4 +371,121 @@ pub(super) fn pack(wts: &FusionWeights) -> Packed {
     pk.biases.extend_from_slice(&wts.norm.0);
     pk.biases.extend_from_slice(&wts.norm.1);
     pk
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Distinct values (their index), so a misplaced weight is seen.
+    fn seq(n: usize, from: &mut f32) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                *from += 1.0;
+                *from
+            })
+            .collect()
+    }
+
+    fn weights(cha: usize, sample_width: usize, layers: usize) -> FusionWeights {
+        let mut k = 0.0;
+        let mut pair = |i: usize, o: usize| (seq(i * o, &mut k), seq(o, &mut k));
+        let nin = sample_width + 1;
+        let depth_mlp = pair(nin, cha);
+        let proj_tsdf = pair(cha, 1);
+        let norm = pair(1, cha);
+        let layers = (0..layers)
+            .map(|_| LayerWeights {
+                norm1: pair(1, cha),
+                norm2: pair(1, cha),
+                in_proj: pair(cha, 3 * cha),
+                out_proj: pair(cha, cha),
+                fc1: pair(cha, 2 * cha),
+                fc2: pair(2 * cha, cha),
+            })
+            .collect();
+        FusionWeights {
+            level: Level::Coarse,
+            cha,
+            heads: 2,
+            sample_width,
+            depth_mlp,
+            proj_tsdf,
+            layers,
+            norm,
+        }
+    }
+
+    /// Every output of every linear step lands in exactly one window run,
+    /// with its weights, bias and destination; windows stay within the
+    /// range and start aligned.
+    #[test]
+    fn windows_hold_every_output_once() {
+        let pk = pack(&weights(24, 9, 2));
+        for (esize, range, align) in [(2usize, 1024u64, 64u64), (4, 1024, 256), (2, 65_536, 16)] {
+            let w = pk.windows(esize, range, align, 99).unwrap();
+            assert_eq!(w.program.len(), w.n_steps as usize * STEP_WORDS);
+            for &(off, bytes) in &w.ranges {
+                assert!(
+                    bytes > 0 && bytes <= range && off % align == 0,
+                    "{off} {bytes}"
+                );
+            }
+            let mut lin = w.program.chunks(STEP_WORDS).filter(|s| s[0] == STEP_LINEAR);
+            let mut runs = 0;
+            for step in pk
+                .program
+                .chunks(STEP_WORDS)
+                .filter(|s| s[0] == STEP_LINEAR)
+            {
+                let width = step[3] as usize;
+                let mut next = 0u32;
+                while next < step[6] {
+                    let r = lin.next().expect("a run for every output");
+                    runs += 1;
+                    assert_eq!(
+                        (r[1], r[2], r[3], r[9], r[10]),
+                        (step[1], step[2], step[3], step[9], step[10])
+                    );
+                    assert_eq!((r[7], r[8]), (step[7] + next, step[8] + next));
+                    let (off, bytes) = w.ranges[r[5] as usize];
+                    let at = (off as usize + r[11] as usize * UVEC4) / esize;
+                    let len = r[6] as usize * width;
+                    assert!((r[11] as usize * UVEC4 + len * esize) as u64 <= bytes);
+                    let from = step[4] as usize + next as usize * width;
+                    assert_eq!(w.data[at..at + len], pk.weights[from..from + len]);
+                    next += r[6];
+                }
+                assert_eq!(next, step[6]);
+            }
+            assert!(lin.next().is_none());
+            let other = pk
+                .program
+                .chunks(STEP_WORDS)
+                .filter(|s| s[0] != STEP_LINEAR)
+                .count();
+            assert_eq!(w.n_steps as usize, other + runs);
+            if range == 1024 {
+                assert!(w.ranges.len() > 1, "1 KiB windows split the weights");
+            }
+        }
+    }
+
+    #[test]
+    fn windows_refuse_what_does_not_fit() {
+        let pk = pack(&weights(24, 9, 2));
+        let e = pk
+            .windows(2, 1024, 64, 2)
+            .err()
+            .expect("two windows are too few");
+        assert!(
+            e.contains("uniform windows") && e.contains("binds 2"),
+            "{e}"
+        );
+        let e = pk
+            .windows(4, 64, 16, 99)
+            .err()
+            .expect("a row wider than a window");
+        assert!(e.contains("exceed a uniform window"), "{e}");
+    }
 }

@@ -65,6 +65,8 @@ pub(crate) enum Bind<'a> {
     One(&'a Tensor),
     Blocks(&'a Tensor),
     Raw(Binding),
+    /// One range per descriptor of an array binding.
+    Each(Vec<Binding>),
 }
 
 /// The builds of a block-aware kernel: `[plain, SEGMENTED, SEGMENTED + SEG8]`
@@ -93,6 +95,7 @@ pub(crate) fn expand_bindings<'n>(
     let plain = |b: &Bind<'_>| -> Bound {
         match b {
             Bind::Raw(b) => b.clone().into(),
+            Bind::Each(v) => Bound::Each(v.clone()),
             Bind::One(t) | Bind::Blocks(t) => (*t).into(),
         }
     };

@@ -88,6 +88,9 @@ register! {
     FUSION_TILE => "../shaders/fusion_tile.comp", segmented(FUSION_TILE_SEG, FUSION_TILE_SEG8) as FUSION_TILE_BUILDS;
     // Lanes exchange through shared memory (KernelPolicy::fusion_subgroups off).
     FUSION_TILE_NS => "../shaders/fusion_tile.comp", define NO_SUBGROUPS, segmented(FUSION_TILE_SEG_NS, FUSION_TILE_SEG8_NS) as FUSION_TILE_NS_BUILDS;
+    // Linear weights from uniform-buffer windows (KernelPolicy::uniform_windows).
+    FUSION_TILE_U => "../shaders/fusion_tile.comp", define WEIGHTS_UBO, segmented(FUSION_TILE_SEG_U, FUSION_TILE_SEG8_U) as FUSION_TILE_U_BUILDS;
+    FUSION_TILE_NS_U => "../shaders/fusion_tile.comp", define NO_SUBGROUPS, define WEIGHTS_UBO, segmented(FUSION_TILE_SEG_NS_U, FUSION_TILE_SEG8_NS_U) as FUSION_TILE_NS_U_BUILDS;
     SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
     SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";
     SPARSE_DOWN_MARK => "../shaders/sparse_down_mark.comp";

@@ -199,6 +199,7 @@ impl ContextOptions {
             workgroup: num("CVRECON_WORKGROUP"),
             no_fast_sparse: flag("CVRECON_NO_FAST_SPARSE"),
             sparse_rows_max_cout: num("CVRECON_SPARSE_ROWS_MAX"),
+            no_uniform_windows: flag("CVRECON_NO_UNIFORM_WINDOWS"),
         };
         o
     }

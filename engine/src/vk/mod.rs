@@ -21,7 +21,7 @@ pub use context::{
 };
 pub use graph::{BatchStat, Binding, Bound, CompiledGraph, Dispatch, Graph, Named, NodeTiming};
 pub use pipeline::{Pipeline, PipelineDesc, SpecValue, WORKGROUP_CODE_SPEC, WORKGROUP_SIZE_SPEC};
-pub use policy::{Choice, KernelOverrides, KernelPolicy, SubmitPolicy};
+pub use policy::{Choice, KernelOverrides, KernelPolicy, SubmitPolicy, UNIFORM_WINDOWS};
 pub use profile::DeviceProfile;
 pub use shader::{BindingKind, ReflectedBinding, Reflection, ShaderSource};
 

@@ -100,6 +100,9 @@ pub struct KernelOverrides {
     /// [`SPARSE_ROWS_MAX_COUT`] (`CVRECON_SPARSE_ROWS_MAX`, 0 or a multiple
     /// of 4 up to [`SPARSE_ROWS_LIMIT`]; tuning).
     pub sparse_rows_max_cout: Option<u32>,
+    /// Fusion weights from storage instead of uniform-buffer windows
+    /// (`CVRECON_NO_UNIFORM_WINDOWS`).
+    pub no_uniform_windows: bool,
 }
 
 /// One decision of the plan and why it was taken (shown by `cvrecon devices`).
@@ -181,6 +184,12 @@ pub struct KernelPolicy {
     /// broadcasts, ballots, subgroup min/max/add); off: the `NO_SUBGROUPS`
     /// build, whose lanes exchange through shared memory.
     pub fusion_subgroups: Choice,
+    /// fusion_tile.comp's `WEIGHTS_UBO` build: every lane reads the same
+    /// linear-layer weights from uniform-buffer windows at uniform offsets,
+    /// instead of one weight per lane from a storage buffer and 8
+    /// broadcasts. A level whose weights need more than [`UNIFORM_WINDOWS`]
+    /// windows keeps the storage build.
+    pub uniform_windows: Choice,
     /// Most (estimated) FLOPs one dispatch may take: ops that scale with the
     /// data (sparse convs, the fusion tiles) split larger work into chunks
     /// of this size, so no single node approaches the submission budget.
@@ -201,6 +210,10 @@ pub const SPARSE_ROWS_MAX_COUT: u32 = 24;
 pub const SPARSE_ROWS_LIMIT: u32 = 32;
 /// Uniform buffers one fast-conv dispatch binds (its `WEIGHTS_UBO` build).
 pub const FAST_CONV_UBOS: u32 = 12;
+/// Uniform-buffer windows fusion_tile.comp's `WEIGHTS_UBO` build binds
+/// (`UNIFORM_WINDOWS` in the shader; Vulkan guarantees 12 uniform buffers
+/// per stage).
+pub const UNIFORM_WINDOWS: u32 = 12;
 /// Workgroup size of the 1-D kernels where the device allows it (the size
 /// their shared arrays are declared for, `WG_MAX` in shaders/wg.glsl).
 pub const WORKGROUP_MAX: u32 = 256;
@@ -262,6 +275,7 @@ impl KernelPolicy {
             workgroup_why,
             int64: info.has(Feature::ShaderInt64),
             fusion_subgroups: fusion_subgroups(info),
+            uniform_windows: uniform_windows(info, o),
             dispatch_flops: 0.25 * submit.budget.as_secs_f64() * sustained_flops(info),
         }
     }
@@ -316,6 +330,21 @@ fn fusion_subgroups(info: &DeviceInfo) -> Choice {
     } else {
         Choice::on(format!(
             "the {FUSION_TILE_LANES}-lane tile is one subgroup: broadcasts, ballots, subgroup reductions"
+        ))
+    }
+}
+
+fn uniform_windows(info: &DeviceInfo, o: &KernelOverrides) -> Choice {
+    if o.no_uniform_windows {
+        Choice::off("switched off (CVRECON_NO_UNIFORM_WINDOWS)")
+    } else if info.max_per_stage_uniform_buffers < UNIFORM_WINDOWS {
+        Choice::off(format!(
+            "maxPerStageDescriptorUniformBuffers {} < {UNIFORM_WINDOWS}",
+            info.max_per_stage_uniform_buffers
+        ))
+    } else {
+        Choice::on(format!(
+            "fusion weights as up to {UNIFORM_WINDOWS} uniform-buffer windows, read at uniform offsets"
         ))
     }
 }
