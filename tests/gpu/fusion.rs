@@ -1050,7 +1050,12 @@ fn fusion_bench() {
             }
             let s = bench_scene(n, nv, dims);
             let ds = upload(ctx, &s, 4);
-            let f = fusion::Fusion::new(ctx, &model, level, nv).unwrap();
+            // `FUSION_SLOTS=8|16`: row slots per tile (tuning).
+            let slots = std::env::var("FUSION_SLOTS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(fusion::DEFAULT_SLOTS);
+            let f = fusion::Fusion::with_slots(ctx, &model, level, nv, slots).unwrap();
             let cha = f.channels();
             let dst = Tensor::activation(ctx, "dst", &[n, cha]).unwrap();
             let vis = Tensor::new(ctx, "vis", &[n], DType::U32).unwrap();
