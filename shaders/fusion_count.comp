@@ -8,6 +8,7 @@
 #include "common.glsl"
 
 #include "wg.glsl"
+#include "scan.glsl"
 #include "dispatch.glsl"
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
@@ -41,8 +42,8 @@ layout(push_constant) uniform Push {
 
 #include "fusion_common.glsl"
 
-shared uint s_rows[WG_MAX];
-shared uint s_vox[WG_MAX];
+// Per invocation (rows, voxels with rows).
+WG_SCAN(uvec2, uvec2(0u), red)
 
 // Counts voxel i's views and writes the unseen voxel's feature; returns the count.
 uint count_voxel(uint i, uint n) {
@@ -78,18 +79,9 @@ void main() {
         rows += seen;
         vox += seen > 0u ? 1u : 0u;
     }
-    s_rows[l] = rows;
-    s_vox[l] = vox;
-    barrier();
-    for (uint s = wg / 2u; s > 0u; s >>= 1) {
-        if (l < s) {
-            s_rows[l] += s_rows[l + s];
-            s_vox[l] += s_vox[l + s];
-        }
-        barrier();
-    }
+    uvec2 t = red_sum(uvec2(rows, vox));
     if (l == 0u && WG_LINEAR < p.nb) {
-        blocks[WG_LINEAR] = s_rows[0];
-        blocks[p.nb + WG_LINEAR] = s_vox[0];
+        blocks[WG_LINEAR] = t.x;
+        blocks[p.nb + WG_LINEAR] = t.y;
     }
 }

@@ -5,6 +5,7 @@
 // invocation takes a contiguous run of 256 / wg_size() voxels of the block.
 
 #include "wg.glsl"
+#include "scan.glsl"
 #include "dispatch.glsl"
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
@@ -19,8 +20,8 @@ layout(push_constant) uniform Push {
     uint nb;
 } p;
 
-shared uint s_rows[WG_MAX];
-shared uint s_vox[WG_MAX];
+// Per invocation (rows, voxels with rows).
+WG_SCAN(uvec2, uvec2(0u), red)
 
 void main() {
     uint l = gl_LocalInvocationID.x;
@@ -36,21 +37,10 @@ void main() {
         rows += c[k];
         vox += c[k] > 0u ? 1u : 0u;
     }
-    s_rows[l] = rows;
-    s_vox[l] = vox;
-    barrier();
-    // Inclusive Hillis-Steele scan over the invocations' runs.
-    for (uint s = 1u; s < wg; s <<= 1) {
-        uint ar = l >= s ? s_rows[l - s] : 0u;
-        uint av = l >= s ? s_vox[l - s] : 0u;
-        barrier();
-        s_rows[l] += ar;
-        s_vox[l] += av;
-        barrier();
-    }
+    uvec2 incl = red_inclusive(uvec2(rows, vox));
     uint g = WG_LINEAR;
-    uint r = offsets[g] + s_rows[l] - rows;
-    uint v = offsets[p.nb + g] + s_vox[l] - vox;
+    uint r = offsets[g] + incl.x - rows;
+    uint v = offsets[p.nb + g] + incl.y - vox;
     for (uint k = 0u; k < per; k++) {
         if (c[k] > 0u) {
             list[v] = i0 + k;

@@ -6,6 +6,7 @@
 // tile never holds more than 8 * RB rows.
 
 #include "wg.glsl"
+#include "scan.glsl"
 
 layout(std430, binding = 0) readonly buffer Count { uint count[]; };
 layout(std430, binding = 1) readonly buffer Blocks { uint blocks[]; };
@@ -23,8 +24,8 @@ layout(push_constant) uniform Push {
     uint chunks;
 } p;
 
-shared uint s_rows[WG_MAX];
-shared uint s_vox[WG_MAX];
+// Per invocation (rows, voxels with rows) of its run of blocks.
+WG_SCAN(uvec2, uvec2(0u), red)
 
 void main() {
     uint l = gl_LocalInvocationID.x;
@@ -38,18 +39,10 @@ void main() {
         r += blocks[b];
         v += blocks[p.nb + b];
     }
-    s_rows[l] = r;
-    s_vox[l] = v;
-    barrier();
-    if (l == 0u) {
-        uint ar = 0u, av = 0u;
-        for (uint k = 0u; k < wg; k++) {
-            uint tr = s_rows[k], tv = s_vox[k];
-            s_rows[k] = ar;
-            s_vox[k] = av;
-            ar += tr;
-            av += tv;
-        }
+    uvec2 incl = red_inclusive(uvec2(r, v));
+    if (l == wg - 1u) {
+        // The last invocation's inclusive sums are the totals.
+        uint ar = incl.x, av = incl.y;
         uint tiles = (ar + p.tile_rows - 1u) / p.tile_rows;
         meta[0] = av;
         meta[1] = ar;
@@ -65,9 +58,9 @@ void main() {
         }
         starts[av] = ar; // sentinel: the end of the last voxel's rows
     }
-    barrier();
-    r = s_rows[l];
-    v = s_vox[l];
+    uvec2 excl = incl - uvec2(r, v);
+    r = excl.x;
+    v = excl.y;
     for (uint b = b0; b < b1; b++) {
         offsets[b] = r;
         offsets[p.nb + b] = v;

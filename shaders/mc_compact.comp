@@ -5,6 +5,7 @@
 // and vbase[point] = first vertex (dense, only at active points).
 #include "mc_common.glsl"
 #include "wg.glsl"
+#include "scan.glsl"
 layout(constant_id = 0) const uint ITEMS = 4u;
 layout(std430, binding = 0) readonly buffer Code { uint code[]; };
 layout(std430, binding = 1) readonly buffer O { uint offs[]; };
@@ -16,7 +17,7 @@ layout(push_constant) uniform Push {
     uint max_active;
 } p;
 
-shared uvec3 sc[WG_MAX];
+WG_SCAN(uvec3, uvec3(0u), sc)
 
 void main() {
     uint b = mc_group();
@@ -35,15 +36,7 @@ void main() {
             mine += uvec3(mc_active(c), mc_nverts(c), mc_ntris(c));
         }
     }
-    sc[lid] = mine;
-    barrier();
-    for (uint off = 1u; off < wg; off <<= 1) {
-        uvec3 t = lid >= off ? sc[lid - off] : uvec3(0u);
-        barrier();
-        sc[lid] += t;
-        barrier();
-    }
-    uvec3 e = uvec3(offs[4u * b], offs[4u * b + 1u], offs[4u * b + 2u]) + sc[lid] - mine;
+    uvec3 e = uvec3(offs[4u * b], offs[4u * b + 1u], offs[4u * b + 2u]) + sc_inclusive(mine) - mine;
     for (uint k = 0u; k < items; k++) {
         uint i = i0 + k;
         if (i >= p.n) {

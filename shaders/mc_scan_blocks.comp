@@ -7,6 +7,7 @@
 //   writes out of bounds; the host turns the flags into Error::Budget.
 #include "mc_common.glsl"
 #include "wg.glsl"
+#include "scan.glsl"
 layout(std430, binding = 0) readonly buffer B { uint blocks[]; };
 layout(std430, binding = 1) writeonly buffer O { uint offs[]; };
 layout(std430, binding = 2) writeonly buffer T { uint totals[]; };
@@ -17,7 +18,7 @@ layout(push_constant) uniform Push {
     uint max_active;
 } p;
 
-shared uvec3 sc[WG_MAX];
+WG_SCAN(uvec3, uvec3(0u), sc)
 
 void main() {
     uint lid = gl_LocalInvocationID.x;
@@ -29,15 +30,8 @@ void main() {
     for (uint b = b0; b < b1; b++) {
         mine += uvec3(blocks[4u * b], blocks[4u * b + 1u], blocks[4u * b + 2u]);
     }
-    sc[lid] = mine;
-    barrier();
-    for (uint off = 1u; off < wg; off <<= 1) {
-        uvec3 t = lid >= off ? sc[lid - off] : uvec3(0u);
-        barrier();
-        sc[lid] += t;
-        barrier();
-    }
-    uvec3 e = sc[lid] - mine;
+    uvec3 incl = sc_inclusive(mine);
+    uvec3 e = incl - mine;
     for (uint b = b0; b < b1; b++) {
         offs[4u * b] = e.x;
         offs[4u * b + 1u] = e.y;
@@ -46,7 +40,7 @@ void main() {
         e += uvec3(blocks[4u * b], blocks[4u * b + 1u], blocks[4u * b + 2u]);
     }
     if (lid == wg - 1u) {
-        uvec3 tot = sc[wg - 1u];
+        uvec3 tot = incl; // the last invocation's inclusive sum: the total
         uint flags = 0u;
         if (tot.y > p.max_verts) { flags |= 1u; }
         if (tot.z > p.max_faces) { flags |= 2u; }

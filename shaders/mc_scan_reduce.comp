@@ -3,6 +3,7 @@
 // wg_size() * ITEMS points (the host reads the workgroup size), the number of active points, vertices and triangles.
 #include "mc_common.glsl"
 #include "wg.glsl"
+#include "scan.glsl"
 layout(constant_id = 0) const uint ITEMS = 4u;
 layout(std430, binding = 0) readonly buffer Code { uint code[]; };
 layout(std430, binding = 1) writeonly buffer B { uint blocks[]; };
@@ -11,7 +12,7 @@ layout(push_constant) uniform Push {
     uint n_blocks;
 } p;
 
-shared uvec3 red[WG_MAX];
+WG_SCAN(uvec3, uvec3(0u), red)
 
 void main() {
     uint b = mc_group();
@@ -30,18 +31,11 @@ void main() {
             s += uvec3(mc_active(c), mc_nverts(c), mc_ntris(c));
         }
     }
-    red[lid] = s;
-    barrier();
-    for (uint h = wg / 2u; h > 0u; h >>= 1) {
-        if (lid < h) {
-            red[lid] += red[lid + h];
-        }
-        barrier();
-    }
+    uvec3 t = red_sum(s);
     if (lid == 0u) {
-        blocks[4u * b] = red[0].x;
-        blocks[4u * b + 1u] = red[0].y;
-        blocks[4u * b + 2u] = red[0].z;
+        blocks[4u * b] = t.x;
+        blocks[4u * b + 1u] = t.y;
+        blocks[4u * b + 2u] = t.z;
         blocks[4u * b + 3u] = 0u;
     }
 }

@@ -4,6 +4,7 @@
 // partials (INPUT_F32) to get the total in out[0].
 #include "common.glsl"
 #include "wg.glsl"
+#include "scan.glsl"
 #ifdef INPUT_F32
 layout(std430, binding = 0) readonly buffer X { float x[]; };
 #else
@@ -12,7 +13,7 @@ layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
 layout(std430, binding = 1) writeonly buffer O { float o[]; };
 layout(push_constant) uniform Push { uint n; } p;
 
-shared float partial[WG_MAX];
+WG_SCAN(float, 0.0, partial)
 
 void main() {
     uint lid = gl_LocalInvocationID.x;
@@ -22,15 +23,8 @@ void main() {
     for (uint i = gl_GlobalInvocationID.x; i < p.n; i += stride) {
         acc += float(x[i]);
     }
-    partial[lid] = acc;
-    barrier();
-    for (uint s = wg / 2u; s > 0u; s >>= 1) {
-        if (lid < s) {
-            partial[lid] += partial[lid + s];
-        }
-        barrier();
-    }
+    float total = partial_sum(acc);
     if (lid == 0u) {
-        o[gl_WorkGroupID.x] = partial[0];
+        o[gl_WorkGroupID.x] = total;
     }
 }

@@ -6,6 +6,7 @@
 // totals[total_index]. Same n and POPCOUNT rules as pass 1.
 #include "sparse_common.glsl"
 #include "wg.glsl"
+#include "scan.glsl"
 layout(constant_id = 0) const bool POPCOUNT = false;
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) readonly buffer D { uint data[]; };
@@ -19,8 +20,7 @@ layout(push_constant) uniform Push {
     uint total_index;
 } p;
 
-shared uint red[WG_MAX];
-shared uint scan[WG_MAX];
+WG_SCAN(uint, 0u, red)
 
 uint item(uint i, uint n) {
     if (i >= n) {
@@ -45,15 +45,7 @@ void main() {
     for (uint q = lid; q < b; q += wg) {
         pre += sums[q];
     }
-    red[lid] = pre;
-    barrier();
-    for (uint s = wg / 2u; s > 0u; s >>= 1) {
-        if (lid < s) {
-            red[lid] += red[lid + s];
-        }
-        barrier();
-    }
-    uint block_base = red[0];
+    uint block_base = red_sum(pre);
 
     uint i0 = b * 1024u + per * lid;
     uint v[1024 / WG_MIN];
@@ -62,15 +54,7 @@ void main() {
         v[k] = item(i0 + k, n);
         mine += v[k];
     }
-    scan[lid] = mine;
-    barrier();
-    for (uint off = 1u; off < wg; off <<= 1) {
-        uint t = lid >= off ? scan[lid - off] : 0u;
-        barrier();
-        scan[lid] += t;
-        barrier();
-    }
-    uint e = block_base + scan[lid] - mine;
+    uint e = block_base + red_inclusive(mine) - mine;
     for (uint k = 0u; k < per; k++) {
         if (i0 + k < n) { outv[i0 + k] = e; }
         e += v[k];

@@ -5,6 +5,7 @@
 // of each item (occupancy bitmaps) instead of the items.
 #include "sparse_common.glsl"
 #include "wg.glsl"
+#include "scan.glsl"
 layout(constant_id = 0) const bool POPCOUNT = false;
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) readonly buffer D { uint data[]; };
@@ -15,7 +16,7 @@ layout(push_constant) uniform Push {
     uint cap;
 } p;
 
-shared uint red[WG_MAX];
+WG_SCAN(uint, 0u, red)
 
 uint item(uint i, uint n) {
     if (i >= n) {
@@ -38,15 +39,8 @@ void main() {
     for (uint k = 0u; k < per; k++) {
         sum += item(base + k, n);
     }
-    red[lid] = sum;
-    barrier();
-    for (uint s = wg / 2u; s > 0u; s >>= 1) {
-        if (lid < s) {
-            red[lid] += red[lid + s];
-        }
-        barrier();
-    }
+    uint total = red_sum(sum);
     if (lid == 0u && b * 1024u < max(n, 1u)) {
-        sums[b] = red[0];
+        sums[b] = total;
     }
 }
