@@ -100,11 +100,15 @@ layout(std140, binding = B_W) uniform Weights { uvec4 q[4096]; } wu[UNIFORM_WIND
     vec2 h2 = unpackHalf2x16(q0.z), h3 = unpackHalf2x16(q0.w);                                  \
     v[0] = h0.x; v[1] = h0.y; v[2] = h1.x; v[3] = h1.y; v[4] = h2.x; v[5] = h2.y; v[6] = h3.x; v[7] = h3.y; }
 #endif
-// The 8 weights of output o, inputs i0 .. i0 + 7, into v.
+// Step s's window and its first uvec4 there; the 8 weights of output o,
+// inputs i0 .. i0 + 7, into v.
+#define WEIGHT_WORDS(s) uint win = prog[(s) + 5u]; uint wq = prog[(s) + 11u];
 #define WEIGHTS8(o, i0, IN, v) WLOAD8(win, wq + ((o) * (IN) + (i0)) / WQ_PER, v)
 #else
 layout(std430, binding = B_W) readonly buffer Weights { STORE_T wt[]; };
-// Lane l loads weight i0 + l of output o; the broadcasts give every lane all 8.
+// Step s's first weight; lane l loads weight i0 + l of output o, and the
+// broadcasts give every lane all 8.
+#define WEIGHT_WORDS(s) uint wo = prog[(s) + 4u];
 #define WEIGHTS8(o, i0, IN, v) { float wl = float(wt[wo + (o) * (IN) + lane + (i0)]); BCAST8(wl, v) }
 #endif
 layout(std430, binding = B_W + 1) readonly buffer Bias { float bias[]; };
@@ -209,14 +213,12 @@ uint lanes_ballot(bool b) { return lanes_u(b ? 1u << LANE : 0u, 2u); }
 void NAME(uint s) {                                                              \
     uint src = prog[s + 1u];                                                     \
     bool norm = prog[s + 2u] != 0u;                                              \
-    uint wo = prog[s + 4u];                                                      \
     uint out_n = prog[s + 6u];                                                   \
     uint bo = prog[s + 7u];                                                      \
     uint dsto = prog[s + 8u];                                                    \
     uint mode = prog[s + 9u];                                                    \
     uint lane = LANE;                                                            \
-    uint win = prog[s + 5u];                                                     \
-    uint wq = prog[s + 11u];                                                     \
+    WEIGHT_WORDS(s)                                                              \
     for (uint g = 0u; g < used_slots; g += 8u) {                                 \
         float xa[8][MAX_IN];                                                     \
         [[unroll]] for (uint j = 0u; j < 8u; j++) {                              \

@@ -68,11 +68,6 @@ fn fusion_part(level: &str) -> String {
     format!("gpu: {level} fusion")
 }
 
-/// The FMA peak of `ops::peak` now, GFLOP/s (`None` without timestamps).
-fn fma_peak(ctx: &Arc<Context>) -> Result<Option<f64>> {
-    cvrecon_engine::ops::peak::measure(ctx, 256, 2000)
-}
-
 /// The whole scene once (as BASELINES.md §7 times it: a single run), with
 /// the voxel levels split by the GPU timestamps of their nodes, the useful
 /// FLOPs of the fusions and UNets and the FMA peak before and after.
@@ -87,11 +82,11 @@ fn scene_stage(
         max_tiles,
         ..Default::default()
     };
-    let peak_before = fma_peak(ctx)?;
+    let peak_before = cvrecon_engine::ops::peak::measure_standard(ctx)?;
     let t0 = Instant::now();
     let rec = reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {})?;
     let total = t0.elapsed().as_secs_f64();
-    let peak_after = fma_peak(ctx)?;
+    let peak_after = cvrecon_engine::ops::peak::measure_standard(ctx)?;
     let mut rows: Vec<(String, f64)> = Vec::new();
     for (name, ms) in &rec.stage_ms {
         if !name.starts_with("levels") {

@@ -897,7 +897,7 @@ fn bench_path(
 fn conv2d_bench() {
     use cvrecon_engine::vk::{Context, ContextOptions};
     let ctx = Context::new(&ContextOptions::from_env()).unwrap();
-    let peak = || cvrecon_engine::ops::peak::measure(&ctx, 256, 2000).unwrap();
+    let peak = || cvrecon_engine::ops::peak::measure_standard(&ctx).unwrap();
     println!(
         "device storage {:?}, FMA peak before: {:.1?} GFLOP/s",
         ctx.storage(),
@@ -918,6 +918,6 @@ fn conv2d_bench() {
 fn fma_peak_bench() {
     use cvrecon_engine::vk::{Context, ContextOptions};
     let ctx = Context::new(&ContextOptions::from_env()).unwrap();
-    let gf = cvrecon_engine::ops::peak::measure(&ctx, 256, 2000).unwrap();
+    let gf = cvrecon_engine::ops::peak::measure_standard(&ctx).unwrap();
     println!("FMA peak: {gf:?} GFLOP/s");
 }

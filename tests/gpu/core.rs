@@ -758,7 +758,7 @@ fn plans_choose_kernels_that_fit_the_device() {
     four.subgroup_size = 4;
     let f = plan(&four, None);
     assert!(
-        !f.sparse_fast.on && !f.sparse_fast_supported,
+        !f.sparse_fast.on && !f.sparse_fast_supported(),
         "{}",
         f.sparse_fast.why
     );

@@ -1018,7 +1018,7 @@ fn fusion_bench() {
     };
     let gpu = Gpu::new();
     let ctx = &gpu.ctx;
-    let peak = cvrecon_engine::ops::peak::measure(ctx, 256, 2000).unwrap();
+    let peak = cvrecon_engine::ops::peak::measure_standard(ctx).unwrap();
     println!(
         "fusion_bench: weights from uniform windows {}, FMA peak {}",
         ctx.policy().uniform_windows.on,

@@ -308,7 +308,7 @@ fn expected_kernel(
     let chosen = conv::Kernel::choose(ctx.policy(), x_vec4, c.cout, tile);
     if generic {
         assert!(matches!(chosen, conv::Kernel::Generic { .. }), "{}", c.name);
-    } else if ctx.policy().sparse_fast_supported && x_vec4 {
+    } else if ctx.policy().sparse_fast_supported() && x_vec4 {
         assert!(
             !matches!(chosen, conv::Kernel::Generic { .. }),
             "{}",
@@ -707,7 +707,7 @@ fn sparse_conv_fast_matches_twin() {
     );
     if plan.subgroup_size != 8 {
         assert!(
-            !plan.sparse_fast_supported,
+            !plan.sparse_fast_supported(),
             "{}-lane subgroups",
             plan.subgroup_size
         );
@@ -1547,7 +1547,7 @@ fn sparse_bench() {
     });
     let cfg = model.config();
     let peak = || {
-        cvrecon_engine::ops::peak::measure(&ctx, 256, 2000)
+        cvrecon_engine::ops::peak::measure_standard(&ctx)
             .unwrap()
             .unwrap_or(f64::NAN)
     };

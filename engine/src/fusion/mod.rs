@@ -347,45 +347,37 @@ pub struct Fusion {
     attn_layers: usize,
     weights: Tensor,
     /// Where the linear weights are read from.
-    layout: WeightLayout<Vec<(u64, u64)>>,
+    layout: WeightLayout,
     biases: Tensor,
     program: Tensor,
 }
 
 /// Where fusion_tile.comp reads the linear weights: uniform-buffer windows
-/// (`U`: their layout, then their byte ranges in the weight tensor) or the
-/// storage buffer (why not uniform windows).
-enum WeightLayout<U> {
-    Uniform(U),
+/// (their byte ranges in the weight tensor) or the storage buffer (why not
+/// uniform windows).
+enum WeightLayout {
+    Uniform(Vec<(u64, u64)>),
     Storage(String),
 }
 
-impl WeightLayout<weights::Windows> {
-    /// Uniform windows where the policy has them on and the level's
-    /// weights fit the kernel's windows, else the storage buffer.
-    fn for_device(ctx: &Context, pk: &weights::Packed, esize: usize) -> Self {
-        let choice = &ctx.policy().uniform_windows;
-        if !choice.on {
-            return WeightLayout::Storage(choice.why.clone());
-        }
-        let info = ctx.info();
-        match pk.windows(
-            esize,
-            u64::from(info.max_uniform_buffer_range),
-            info.min_uniform_buffer_offset_alignment,
-            crate::vk::UNIFORM_WINDOWS as usize,
-        ) {
-            Ok(w) => WeightLayout::Uniform(w),
-            Err(why) => WeightLayout::Storage(why),
-        }
+/// The weights of `pk` as uniform windows where the policy has them on and
+/// they fit the kernel's windows; why not otherwise.
+fn uniform_windows(
+    ctx: &Context,
+    pk: &weights::Packed,
+    esize: usize,
+) -> std::result::Result<weights::Windows, String> {
+    let choice = &ctx.policy().uniform_windows;
+    if !choice.on {
+        return Err(choice.why.clone());
     }
-
-    fn ranges(self) -> WeightLayout<Vec<(u64, u64)>> {
-        match self {
-            WeightLayout::Uniform(w) => WeightLayout::Uniform(w.ranges),
-            WeightLayout::Storage(why) => WeightLayout::Storage(why),
-        }
-    }
+    let info = ctx.info();
+    pk.windows(
+        esize,
+        u64::from(info.max_uniform_buffer_range),
+        info.min_uniform_buffer_offset_alignment,
+        crate::vk::UNIFORM_WINDOWS as usize,
+    )
 }
 
 impl Fusion {
@@ -445,10 +437,10 @@ impl Fusion {
             crate::vk::StorageMode::F16 => DType::F16,
             crate::vk::StorageMode::F32 => DType::F32,
         };
-        let layout = WeightLayout::for_device(ctx, &pk, storage.size());
-        let (data, program, n_steps) = match &layout {
-            WeightLayout::Uniform(w) => (&w.data, &w.program, w.n_steps),
-            WeightLayout::Storage(_) => (&pk.weights, &pk.program, pk.n_steps),
+        let windows = uniform_windows(ctx, &pk, storage.size());
+        let (data, program, n_steps) = match &windows {
+            Ok(w) => (&w.data, &w.program, w.n_steps),
+            Err(_) => (&pk.weights, &pk.program, pk.n_steps),
         };
         let weights = Tensor::from_f32(
             ctx,
@@ -485,7 +477,10 @@ impl Fusion {
             ln: pk.ln,
             attn_layers: cfg.attn_layers,
             weights,
-            layout: layout.ranges(),
+            layout: match windows {
+                Ok(w) => WeightLayout::Uniform(w.ranges),
+                Err(why) => WeightLayout::Storage(why),
+            },
             biases,
             program,
         };

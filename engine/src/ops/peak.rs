@@ -58,6 +58,12 @@ pub fn record(
     Ok(())
 }
 
+/// [`measure`] at the size every report compares with: 256 workgroups of
+/// 2000 iterations.
+pub fn measure_standard(ctx: &Arc<Context>) -> Result<Option<f64>> {
+    measure(ctx, 256, 2000)
+}
+
 /// Measures sustained f32 FMA throughput in GFLOP/s (2 FLOP per FMA).
 pub fn measure(ctx: &Arc<Context>, groups: u32, iters: u32) -> Result<Option<f64>> {
     let wg = pipeline::<PeakPush>(ctx, &registry::FMA_PEAK, &[])?.workgroup_size()[0];

@@ -158,8 +158,6 @@ pub struct KernelPolicy {
     /// sparse_conv_rows.comp, `sparse::conv::Kernel`) for every conv with
     /// quad-aligned inputs; off: the generic kernel for all.
     pub sparse_fast: Choice,
-    /// Whether the device can run them at all.
-    pub sparse_fast_supported: bool,
     /// Outputs up to this many channels take the lanes-own-rows kernel,
     /// wider ones the wide kernel.
     pub sparse_rows_max_cout: u32,
@@ -235,15 +233,14 @@ impl KernelPolicy {
         };
         let uniform_weights = if !fast_conv.on {
             Choice::off("needs the fast conv kernel")
-        } else if o.no_uniform_weights {
-            Choice::off("switched off (CVRECON_NO_UNIFORM_WEIGHTS)")
-        } else if info.max_per_stage_uniform_buffers < FAST_CONV_UBOS {
-            Choice::off(format!(
-                "maxPerStageDescriptorUniformBuffers {} < {FAST_CONV_UBOS}",
-                info.max_per_stage_uniform_buffers
-            ))
         } else {
-            Choice::on("GEMM weights as uniform-buffer blocks")
+            uniform_buffers(
+                info,
+                FAST_CONV_UBOS,
+                o.no_uniform_weights,
+                "CVRECON_NO_UNIFORM_WEIGHTS",
+                "GEMM weights as uniform-buffer blocks".into(),
+            )
         };
         // The sparse kernel has the fast conv's needs: 64-bit words and
         // broadcasts in one 8-lane subgroup.
@@ -262,7 +259,6 @@ impl KernelPolicy {
             winograd,
             winograd_tile: o.winograd_tile.filter(|t| matches!(t, 4 | 6)),
             uniform_weights,
-            sparse_fast_supported: supported.is_ok(),
             sparse_fast,
             sparse_rows_max_cout: o
                 .sparse_rows_max_cout
@@ -275,13 +271,27 @@ impl KernelPolicy {
             workgroup_why,
             int64: info.has(Feature::ShaderInt64),
             fusion_subgroups: fusion_subgroups(info),
-            uniform_windows: uniform_windows(info, o),
+            uniform_windows: uniform_buffers(
+                info,
+                UNIFORM_WINDOWS,
+                o.no_uniform_windows,
+                "CVRECON_NO_UNIFORM_WINDOWS",
+                format!(
+                    "fusion weights as up to {UNIFORM_WINDOWS} uniform-buffer windows, read at uniform offsets"
+                ),
+            ),
             dispatch_flops: 0.25 * submit.budget.as_secs_f64() * sustained_flops(info),
         }
     }
 
     /// Rows of `flops_per_row` each that fit one dispatch, in whole
     /// multiples of `granule` (at least one).
+    /// Whether the device can run the subgroup sparse conv kernels at all:
+    /// they have the dense fast conv's needs.
+    pub fn sparse_fast_supported(&self) -> bool {
+        self.fast_conv_supported
+    }
+
     pub fn rows_per_dispatch(&self, flops_per_row: f64, granule: u32) -> u32 {
         let g = granule.max(1);
         let rows = (self.dispatch_flops / flops_per_row.max(1.0)).min(f64::from(u32::MAX));
@@ -334,18 +344,18 @@ fn fusion_subgroups(info: &DeviceInfo) -> Choice {
     }
 }
 
-fn uniform_windows(info: &DeviceInfo, o: &KernelOverrides) -> Choice {
-    if o.no_uniform_windows {
-        Choice::off("switched off (CVRECON_NO_UNIFORM_WINDOWS)")
-    } else if info.max_per_stage_uniform_buffers < UNIFORM_WINDOWS {
+/// A kernel build that binds `needed` uniform buffers per stage: on (`why`)
+/// where the device has them, unless the caller's `switch` turned it off.
+fn uniform_buffers(info: &DeviceInfo, needed: u32, off: bool, switch: &str, why: String) -> Choice {
+    if off {
+        Choice::off(format!("switched off ({switch})"))
+    } else if info.max_per_stage_uniform_buffers < needed {
         Choice::off(format!(
-            "maxPerStageDescriptorUniformBuffers {} < {UNIFORM_WINDOWS}",
+            "maxPerStageDescriptorUniformBuffers {} < {needed}",
             info.max_per_stage_uniform_buffers
         ))
     } else {
-        Choice::on(format!(
-            "fusion weights as up to {UNIFORM_WINDOWS} uniform-buffer windows, read at uniform offsets"
-        ))
+        Choice::on(why)
     }
 }
 
