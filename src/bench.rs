@@ -77,14 +77,20 @@ fn scene_stage(
     scene: &cvrecon_engine::scene::Scene,
     max_tiles: Option<usize>,
 ) -> Result<SceneReport> {
-    use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
+    use cvrecon_engine::pipeline::ReconstructOptions;
+    use cvrecon_engine::session::{Reconstructor, SessionOptions};
     let opts = ReconstructOptions {
         max_tiles,
         ..Default::default()
     };
+    let mut session = Reconstructor::new(
+        ctx.clone(),
+        Arc::new(model.clone()),
+        SessionOptions::default(),
+    )?;
     let peak_before = cvrecon_engine::ops::peak::measure_standard(ctx)?;
     let t0 = Instant::now();
-    let rec = reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {})?;
+    let rec = session.offline(scene, &opts, &mut |_, _, _| {})?;
     let total = t0.elapsed().as_secs_f64();
     let peak_after = cvrecon_engine::ops::peak::measure_standard(ctx)?;
     let mut rows: Vec<(String, f64)> = Vec::new();
@@ -131,7 +137,7 @@ fn scene_stage(
     ));
     // Useful FLOPs of each level's fusion and UNet on the voxels they ran on.
     let cfg = model.config();
-    let useful_gflop: Vec<(String, f64)> = Level::ALL
+    let mut useful_gflop: Vec<(String, f64)> = Level::ALL
         .iter()
         .zip(&rec.levels)
         .flat_map(|(level, l)| {
@@ -143,6 +149,11 @@ fn scene_stage(
             ]
         })
         .collect();
+    // The front end's stages (their wall times: uploads included).
+    let names = cvrecon_engine::pipeline::FRONT_STAGES;
+    for (name, flops) in names.iter().zip(rec.front_flops) {
+        useful_gflop.push((format!("wall: {name}"), flops / 1e9));
+    }
     let rows = rows
         .into_iter()
         .map(|(part, seconds)| SceneRow {

@@ -504,7 +504,7 @@ fn levels(
     rows: &mut Vec<Row>,
     submissions: &mut Vec<serde_json::Value>,
 ) -> Result<()> {
-    use cvrecon_engine::pipeline::reconstruct;
+    use cvrecon_engine::session::{Reconstructor, SessionOptions};
     if !golden.has("coarse.logit_pos_bits") {
         return Ok(());
     }
@@ -513,7 +513,12 @@ fn levels(
     let tag = if teacher { "tf" } else { "free" };
     let (opts, cropped) = level_options(golden, &gl, keyframes, tiles, teacher)?;
     let t0 = std::time::Instant::now();
-    let rec = reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {})?;
+    let mut session = Reconstructor::new(
+        ctx.clone(),
+        Arc::new(model.clone()),
+        SessionOptions::default(),
+    )?;
+    let rec = session.offline(scene, &opts, &mut |_, _, _| {})?;
     eprintln!(
         "parity [{tag}]: reconstruction took {:.1} s, peak device memory {:.0} MiB",
         t0.elapsed().as_secs_f64(),
@@ -523,7 +528,7 @@ fn levels(
     let check = LevelCheck {
         golden,
         gl: &gl,
-        rec: &rec,
+        rec,
         tag,
         teacher,
         cropped,

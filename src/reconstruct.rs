@@ -6,10 +6,11 @@
 //! failed run leaves no partial file.
 
 use crate::common::{load_model_of, load_scene_or_demo, SceneArgs};
-use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions};
+use cvrecon_engine::fragment::{FragmentOptions, FragmentReport};
 use cvrecon_engine::mesh::{write_glb, write_ply, write_ply_with, Mesh};
-use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions, Reconstruction};
+use cvrecon_engine::pipeline::{ReconstructOptions, Reconstruction};
 use cvrecon_engine::preview::{preview_name, DepthArgmax};
+use cvrecon_engine::session::{Reconstructor, SessionOptions, SessionStats};
 use cvrecon_engine::sparse_tsdf::SparseTsdf;
 use cvrecon_engine::vk::Context;
 use cvrecon_engine::{Error, Result};
@@ -46,10 +47,12 @@ pub struct Args {
     /// turbo colours (blue near, red far), at the cost volume's size (1/8).
     #[arg(long, value_name = "DIR")]
     pub depth_preview: Option<PathBuf>,
-    /// Incremental (AR) mode: reconstruct a fragment every N new keyframes
-    /// from the window of recent keyframes, integrate its fine TSDF into a
-    /// global TSDF (weighted running average) and mesh that at the end;
-    /// prints the latency of each fragment.
+    /// Streaming (AR) mode: the frames are fed one at a time to a session
+    /// that runs each keyframe's front end when it arrives and, every N new
+    /// keyframes (and at the end), a fragment over the window of recent
+    /// keyframes, folding its fine TSDF into a global TSDF (weighted running
+    /// average) that is meshed at the end; prints each keyframe's and each
+    /// fragment's latency and the running peak device memory.
     #[arg(long, value_name = "N")]
     pub fragment: Option<usize>,
     /// Keyframes per fragment with --fragment (default: N, at least 2).
@@ -62,8 +65,13 @@ pub struct Args {
     /// Live mode: feed the scene's frames one at a time to a session (as an
     /// app pushing camera frames would; keyframes and sources are decided
     /// online), then flush it; prints the per-frame keyframe decisions.
-    #[arg(long, conflicts_with_all = ["fragment", "depth_preview"])]
+    /// With --fragment the session streams (see there).
+    #[arg(long)]
     pub online: bool,
+    /// Write a JSON report: per-keyframe and per-fragment timings,
+    /// peak_device_bytes and the global TSDF's voxels and bytes.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
     /// Device-memory budget in MiB: the run fails with an error naming the
     /// tensor before any allocation that would exceed it.
     #[arg(long, value_name = "MIB")]
@@ -192,6 +200,21 @@ fn check_args(a: &Args) -> Result<()> {
         // the same checks the engine makes, before the scene is loaded
         FragmentOptions::new(n, a.window).validate()?;
     }
+    if a.online && a.fragment.is_none() && a.depth_preview.is_some() {
+        return Err(Error::invalid(
+            "--depth-preview",
+            "needs --fragment with --online (the whole-mode session keeps no previews)",
+        ));
+    }
+    if let Some(j) = &a.json {
+        check_output_file("--json", j)?;
+        if j == &a.output {
+            return Err(Error::invalid(
+                format!("--json {}", j.display()),
+                "is the same file as --output",
+            ));
+        }
+    }
     Ok(())
 }
 
@@ -256,10 +279,18 @@ pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
         depth_argmax: a.depth_preview.is_some(),
         ..Default::default()
     };
-    let result = match a.fragment {
-        None if a.online => online(ctx, model, &scene, max_tiles, a, &mut progress, &bar),
-        None => single(ctx, &model, &scene, &opts, a, &mut progress, &bar),
-        Some(n) => fragments(ctx, &model, &scene, &opts, a, n, &mut progress, &bar),
+    let session_opts = SessionOptions {
+        name: scene.name.clone(),
+        max_tiles,
+        fragments: a.fragment.map(|n| FragmentOptions::new(n, a.window)),
+        depth_argmax: a.depth_preview.is_some(),
+        ..Default::default()
+    };
+    let session = Reconstructor::new(ctx.clone(), Arc::new(model), session_opts)?;
+    let result = match (a.fragment, a.online) {
+        (None, false) => single(session, &scene, &opts, a, &mut progress, &bar),
+        (None, true) => online(session, &scene, a, &mut progress, &bar),
+        (Some(_), _) => stream(session, &scene, a, &bar),
     };
     bar.finish_and_clear();
     // Name the flag in a budget error of ours.
@@ -324,49 +355,62 @@ fn print_levels(rec: &Reconstruction) {
     }
 }
 
+/// The offline case: the scene from its files, one run over its bounds.
 fn single(
-    ctx: &Arc<Context>,
-    model: &cvrecon_engine::model::HostModel,
+    mut session: Reconstructor,
     scene: &cvrecon_engine::scene::Scene,
     opts: &ReconstructOptions,
     a: &Args,
     progress: &mut dyn FnMut(&str, usize, usize),
     bar: &ProgressBar,
 ) -> Result<()> {
-    let rec = reconstruct(ctx, model, scene, opts, progress)?;
+    session.offline(scene, opts, progress)?;
     bar.finish_and_clear();
-    summary(ctx, scene, &rec, a)
+    finish_whole(&session, scene, a)
 }
 
-/// `--online`: the scene's frames pushed one by one into a session.
-fn online(
-    ctx: &Arc<Context>,
-    model: cvrecon_engine::model::HostModel,
+/// Feeds the scene's frames one at a time, as an app pushing camera frames
+/// would; `on_event` sees each decision.
+fn feed(
+    session: &mut Reconstructor,
     scene: &cvrecon_engine::scene::Scene,
-    max_tiles: Option<usize>,
-    a: &Args,
-    progress: &mut dyn FnMut(&str, usize, usize),
     bar: &ProgressBar,
+    on_event: &mut dyn FnMut(&Reconstructor, &cvrecon_engine::session::FrameEvent) -> Result<()>,
 ) -> Result<()> {
-    use cvrecon_engine::session::{Reconstructor, SessionOptions};
-    let opts = SessionOptions {
-        name: scene.name.clone(),
-        max_tiles,
-        ..Default::default()
-    };
-    let mut session = Reconstructor::new(ctx.clone(), Arc::new(model), opts)?;
-    let mut new_views = 0;
+    bar.set_prefix("frames");
+    bar.set_length(scene.len() as u64);
     for f in 0..scene.len() {
-        progress("frames (online)", f, scene.len());
+        bar.set_position(f as u64 + 1);
         // Loaded one at a time, as a live app receives them.
         let rgb = scene.load_rgb(f)?;
         let pose = scene.frames[f].pose.map(|r| r.map(|v| v as f32));
         let ev = session.add_frame(&rgb, scene.width, scene.height, pose, scene.intrinsics)?;
+        on_event(session, &ev)?;
+    }
+    Ok(())
+}
+
+/// `--online`: the frames pushed one by one into a whole-mode session.
+fn online(
+    mut session: Reconstructor,
+    scene: &cvrecon_engine::scene::Scene,
+    a: &Args,
+    progress: &mut dyn FnMut(&str, usize, usize),
+    bar: &ProgressBar,
+) -> Result<()> {
+    let mut new_views = 0;
+    feed(&mut session, scene, bar, &mut |_, ev| {
         new_views += usize::from(ev.new_view);
         if let Some(s) = ev.sources {
-            bar.suspend(|| println!("frame {f:>5}: keyframe {} (sources {s:?})", ev.keyframes));
+            bar.suspend(|| {
+                println!(
+                    "frame {:>5}: keyframe {} (sources {s:?})",
+                    ev.index, ev.keyframes
+                )
+            });
         }
-    }
+        Ok(())
+    })?;
     let st = session.stats();
     bar.suspend(|| {
         println!(
@@ -380,9 +424,25 @@ fn online(
             st.add_frame_ms
         )
     });
-    let rec = session.flush_with(progress)?;
+    session.flush_with(progress)?;
     bar.finish_and_clear();
-    summary(ctx, scene, rec, a)
+    finish_whole(&session, scene, a)
+}
+
+/// The summary and outputs of a whole-mode session's result.
+fn finish_whole(
+    session: &Reconstructor,
+    scene: &cvrecon_engine::scene::Scene,
+    a: &Args,
+) -> Result<()> {
+    let rec = session
+        .reconstruction()
+        .ok_or_else(|| Error::invalid("reconstruction", "the session kept no result"))?;
+    summary(session.context(), scene, rec, a)?;
+    if let Some(j) = &a.json {
+        write_json(j, &report_json(session, &[]))?;
+    }
+    Ok(())
 }
 
 /// Writes the outputs of a finished run and prints its summary.
@@ -433,101 +493,192 @@ fn summary(
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn fragments(
-    ctx: &Arc<Context>,
-    model: &cvrecon_engine::model::HostModel,
-    scene: &cvrecon_engine::scene::Scene,
-    opts: &ReconstructOptions,
-    a: &Args,
-    every: usize,
-    progress: &mut dyn FnMut(&str, usize, usize),
+/// One fragment's line and its stage times.
+fn print_fragment(r: &FragmentReport, peak: u64) {
+    println!(
+        "fragment {}: keyframes {:?}: {} fine voxels, global {}; {:.0} ms (pipeline {:.0} ms + \
+         integrate {:.1} ms), peak device memory {:.1} MiB (session {:.1} MiB)",
+        r.index + 1,
+        r.keyframes,
+        r.fine_voxels,
+        r.global_voxels,
+        r.total_ms,
+        r.pipeline_ms,
+        r.integrate_ms,
+        r.peak_device_bytes as f64 / 1048576.0,
+        peak as f64 / 1048576.0
+    );
+    let stages: Vec<String> = r
+        .stage_ms
+        .iter()
+        .map(|(s, ms)| format!("{s} {ms:.0} ms"))
+        .collect();
+    println!("    {}", stages.join(", "));
+}
+
+/// --fragment-meshes: the global TSDF after fragment `index`, meshed and
+/// written atomically (a later failure keeps the earlier fragments' meshes,
+/// as an AR client would).
+fn write_fragment_mesh(
+    session: &Reconstructor,
+    d: &Path,
+    index: usize,
     bar: &ProgressBar,
 ) -> Result<()> {
-    let fo = FragmentOptions::new(every, a.window);
-    let mut on_fragment = |r: &cvrecon_engine::fragment::FragmentReport,
-                           g: &cvrecon_engine::fragment::GlobalTsdf| {
-        bar.suspend(|| {
-            println!(
-                "fragment {}/{}: keyframes {:?}: {} fine voxels, global {}; {:.0} ms (pipeline {:.0} ms + integrate {:.1} ms), peak device memory {:.1} MiB",
-                r.index + 1,
-                r.count,
-                r.keyframes,
-                r.fine_voxels,
-                r.global_voxels,
-                r.total_ms,
-                r.pipeline_ms,
-                r.integrate_ms,
-                r.peak_device_bytes as f64 / 1048576.0
-            );
-            let stages: Vec<String> = r
-                .stage_ms
-                .iter()
-                .map(|(s, ms)| format!("{s} {ms:.0} ms"))
-                .collect();
-            println!("    {}", stages.join(", "));
-        });
-        if let Some(d) = &a.fragment_meshes {
-            // Each file is complete (atomic); a later failure keeps the
-            // earlier fragments' meshes, as an AR client would.
-            std::fs::create_dir_all(d).map_err(|source| Error::Io {
-                path: d.display().to_string(),
-                source,
-            })?;
-            let t = std::time::Instant::now();
-            let mesh = g.mesh(ctx)?;
-            let ms = t.elapsed().as_secs_f64() * 1e3;
-            let p = d.join(format!("fragment_{:03}.ply", r.index + 1));
-            write_ply(&p, &mesh, true)?;
+    let Some(g) = session.global_tsdf() else {
+        return Ok(());
+    };
+    std::fs::create_dir_all(d).map_err(|source| Error::Io {
+        path: d.display().to_string(),
+        source,
+    })?;
+    let t = std::time::Instant::now();
+    let mesh = g.mesh(session.context())?;
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let p = d.join(format!("fragment_{:03}.ply", index + 1));
+    write_ply(&p, &mesh, true)?;
+    bar.suspend(|| {
+        println!(
+            "    global mesh: {} vertices, {} triangles in {ms:.0} ms -> {}",
+            mesh.vertices.len(),
+            mesh.faces.len(),
+            p.display()
+        )
+    });
+    Ok(())
+}
+
+/// `--fragment N`: the frames streamed through a session (see the flag).
+fn stream(
+    mut session: Reconstructor,
+    scene: &cvrecon_engine::scene::Scene,
+    a: &Args,
+    bar: &ProgressBar,
+) -> Result<()> {
+    feed(&mut session, scene, bar, &mut |s, ev| {
+        let st = s.stats();
+        if let (true, Some(&(f, ms))) = (ev.keyframe, st.keyframe_ms.last()) {
             bar.suspend(|| {
                 println!(
-                    "    global mesh: {} vertices, {} triangles in {ms:.0} ms -> {}",
-                    mesh.vertices.len(),
-                    mesh.faces.len(),
-                    p.display()
+                    "frame {f:>5}: keyframe {}: front end {ms:.0} ms ({} frames encoded so far)",
+                    ev.keyframes, st.encoded_frames
                 )
             });
         }
+        if let Some(r) = ev.fragment.and_then(|i| s.fragments().get(i)) {
+            bar.suspend(|| print_fragment(r, st.peak_device_bytes));
+            if let Some(d) = &a.fragment_meshes {
+                write_fragment_mesh(s, d, r.index, bar)?;
+            }
+        }
         Ok(())
-    };
-    let run = reconstruct_fragments(ctx, model, scene, opts, &fo, progress, &mut on_fragment)?;
+    })?;
+    let before = session.fragments().len();
     let t = std::time::Instant::now();
-    let mesh = run.global.mesh(ctx)?;
-    let mesh_ms = t.elapsed().as_secs_f64() * 1e3;
+    session.flush()?;
+    let flush_ms = t.elapsed().as_secs_f64() * 1e3;
     bar.finish_and_clear();
-    write_output(ctx, scene, &run.keyframes, &mesh, a)?;
-    println!("device: {}", ctx.info().name);
+    let st = session.stats();
+    for r in &session.fragments()[before..] {
+        print_fragment(r, st.peak_device_bytes);
+    }
+    let mesh = session
+        .mesh()
+        .ok_or_else(|| Error::invalid("flush", "the session has no mesh"))?;
+    write_output(session.context(), scene, session.keyframes(), mesh, a)?;
+    let fo = FragmentOptions::new(a.fragment.unwrap_or(1), a.window);
+    println!("device: {}", session.context().info().name);
     println!(
         "keyframes: {} {:?}; {} fragments (every {} keyframes, window {})",
-        run.keyframes.len(),
-        run.keyframes,
-        run.reports.len(),
+        st.keyframes,
+        session.keyframes(),
+        session.fragments().len(),
         fo.every,
         fo.window
     );
-    println!("global TSDF: {} fine voxels", run.global.len());
-    print_mesh(&mesh, &a.output);
-    println!("{mesh_ms:>10.1} ms  global mesh (densify + marching cubes)");
-    let lat: Vec<f64> = run.reports.iter().map(|r| r.total_ms).collect();
-    let mean = lat.iter().sum::<f64>() / lat.len().max(1) as f64;
-    let max = lat.iter().copied().fold(0.0, f64::max);
-    println!("per-fragment latency: mean {mean:.0} ms, max {max:.0} ms");
+    println!(
+        "global TSDF: {} fine voxels ({:.1} MiB on the host)",
+        st.global_voxels,
+        st.global_bytes as f64 / 1048576.0
+    );
+    print_mesh(mesh, &a.output);
+    println!("{flush_ms:>10.1} ms  flush (last fragment, global mesh)");
+    print_latencies(&st, session.fragments());
     if let Some(p) = &a.tsdf {
-        run.global.to_sparse().write(p)?;
-        println!("global TSDF -> {}", p.display());
+        if let Some(g) = session.global_tsdf() {
+            g.to_sparse().write(p)?;
+            println!("global TSDF -> {}", p.display());
+        }
     }
     if let Some(d) = &a.depth_preview {
-        write_previews(d, &run.depth_argmax)?;
+        write_previews(d, session.depth_previews())?;
     }
     println!(
         "peak device memory: {:.1} MiB",
-        run.reports
-            .iter()
-            .map(|r| r.peak_device_bytes)
-            .max()
-            .unwrap_or(0)
-            .max(ctx.memory_bytes().1) as f64
-            / 1048576.0
+        st.peak_device_bytes as f64 / 1048576.0
     );
+    if let Some(j) = &a.json {
+        write_json(j, &report_json(&session, session.fragments()))?;
+    }
     Ok(())
+}
+
+/// Mean and maximum of the keyframe front ends and of the fragments.
+fn print_latencies(st: &SessionStats, frags: &[FragmentReport]) {
+    let stat = |v: &[f64]| {
+        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        (mean, v.iter().copied().fold(0.0, f64::max))
+    };
+    let kf: Vec<f64> = st.keyframe_ms.iter().map(|k| k.1).collect();
+    let fr: Vec<f64> = frags.iter().map(|r| r.total_ms).collect();
+    let (km, kx) = stat(&kf);
+    let (fm, fx) = stat(&fr);
+    println!(
+        "per-keyframe front end: mean {km:.0} ms, max {kx:.0} ms ({} keyframes)",
+        kf.len()
+    );
+    println!(
+        "per-fragment latency: mean {fm:.0} ms, max {fx:.0} ms ({} fragments)",
+        fr.len()
+    );
+}
+
+/// The `--json` report of a session.
+fn report_json(session: &Reconstructor, frags: &[FragmentReport]) -> serde_json::Value {
+    let st = session.stats();
+    let stages = |v: &[(String, f64)]| -> serde_json::Value {
+        v.iter()
+            .map(|(s, ms)| serde_json::json!({ "stage": s, "ms": ms }))
+            .collect()
+    };
+    serde_json::json!({
+        "device": session.context().info().name,
+        "frames": st.frames,
+        "keyframes": session.keyframes(),
+        "keyframe_front_end_ms": st.keyframe_ms.iter()
+            .map(|(f, ms)| serde_json::json!({ "frame": f, "ms": ms }))
+            .collect::<Vec<_>>(),
+        "fragments": frags.iter().map(|r| serde_json::json!({
+            "index": r.index,
+            "keyframes": r.keyframes,
+            "fine_voxels": r.fine_voxels,
+            "global_voxels": r.global_voxels,
+            "total_ms": r.total_ms,
+            "pipeline_ms": r.pipeline_ms,
+            "integrate_ms": r.integrate_ms,
+            "peak_device_bytes": r.peak_device_bytes,
+            "stages": stages(&r.stage_ms),
+        })).collect::<Vec<_>>(),
+        "encoded_frames": st.encoded_frames,
+        "stages": stages(&st.stage_ms),
+        "peak_device_bytes": st.peak_device_bytes,
+        "global_tsdf": { "voxels": st.global_voxels, "host_bytes": st.global_bytes },
+        "add_frame_ms": st.add_frame_ms,
+    })
+}
+
+/// Writes a JSON file atomically.
+fn write_json(p: &Path, v: &serde_json::Value) -> Result<()> {
+    let text = serde_json::to_vec_pretty(v).map_err(|e| Error::invalid("--json", e.to_string()))?;
+    cvrecon_engine::mesh::ply::write_atomic(p, |w| std::io::Write::write_all(w, &text))
 }

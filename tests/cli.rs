@@ -153,6 +153,25 @@ fn bad_inputs_are_named() {
             vec![
                 "-o".into(),
                 o.into(),
+                "--json".into(),
+                d.join("nope/report.json").display().to_string(),
+            ],
+            vec!["--json".into(), "nope".into()],
+        ),
+        (
+            vec![
+                "-o".into(),
+                o.into(),
+                "--online".into(),
+                "--depth-preview".into(),
+                d.join("previews").display().to_string(),
+            ],
+            vec!["--depth-preview".into(), "--fragment".into()],
+        ),
+        (
+            vec![
+                "-o".into(),
+                o.into(),
                 "--max-device-memory".into(),
                 "0".into(),
             ],
@@ -239,5 +258,47 @@ fn fence_timeout_is_a_clean_error() {
     ]);
     assert_clean_failure(ok, &err, &["timed out after", "fence timeout 1 ms"]);
     assert_eq!(files_in(&d), Vec::<String>::new(), "no output file");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `--fragment`: the demo (320x256, one tile) streamed through a session,
+/// with the JSON report of its keyframes and fragments.
+#[test]
+#[ignore = "acceptance run: about 2 min on lavapipe"]
+fn reconstruct_streams_fragments_with_a_json_report() {
+    let d = temp_dir("stream");
+    let out = d.join("room.ply");
+    let json = d.join("report.json");
+    let res = Command::new(env!("CARGO_BIN_EXE_cvrecon"))
+        .args([
+            "reconstruct",
+            "--resize",
+            "320x256",
+            "--tiles",
+            "1",
+            "--fragment",
+            "3",
+            "-o",
+        ])
+        .arg(&out)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .expect("running cvrecon");
+    let stdout = String::from_utf8_lossy(&res.stdout).into_owned();
+    println!("{stdout}{}", String::from_utf8_lossy(&res.stderr));
+    assert!(res.status.success());
+    let (mesh, _) = cvrecon_engine::mesh::read_ply(&out).unwrap();
+    assert!(!mesh.faces.is_empty(), "a mesh");
+    assert!(stdout.contains("front end"), "per-keyframe latency");
+    assert!(stdout.contains("fragment 1:"), "per-fragment latency");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let kfs = r["keyframes"].as_array().unwrap().len();
+    assert_eq!(r["keyframe_front_end_ms"].as_array().unwrap().len(), kfs);
+    let frags = r["fragments"].as_array().unwrap();
+    assert_eq!(frags.len(), kfs.div_ceil(3));
+    assert!(r["peak_device_bytes"].as_u64().unwrap() > 0);
+    assert!(r["global_tsdf"]["voxels"].as_u64().unwrap() > 0);
+    assert!(r["encoded_frames"].as_u64().unwrap() >= kfs as u64);
     let _ = std::fs::remove_dir_all(&d);
 }

@@ -1,16 +1,18 @@
-//! Incremental reconstruction for AR (`cvrecon reconstruct --fragment N`).
+//! Incremental reconstruction for AR (`cvrecon reconstruct --fragment N`,
+//! run by a streaming [`crate::session::Reconstructor`]).
 //!
-//! The scene's keyframes (§7.4) arrive in order; every `every` new keyframes
-//! the pipeline reconstructs a *fragment* from the window of the `window`
-//! most recent keyframes, and the fragment's fine TSDF is integrated into a
-//! global sparse TSDF by weighted running average:
+//! Keyframes arrive in order; every `every` new keyframes the session
+//! reconstructs a *fragment* from the window of the `window` most recent
+//! keyframes ([`fragment_windows`] is the schedule), and the fragment's fine
+//! TSDF is integrated into a global sparse TSDF by weighted running average:
 //!
 //! `T(x) ← (W(x)·T(x) + w·t(x)) / (W(x) + w)`, `W(x) ← W(x) + w`
 //!
 //! for every fine voxel x of the fragment (value t, weight w = 1 here), kept
 //! as a sum and a weight in f64 so the average is order-independent up to
-//! rounding. Voxels share the scene grid ([`crate::scene::SceneGrid`] is
-//! computed from the whole scene, so every fragment's fine indices agree).
+//! rounding. Every fragment's grid is on one world-anchored lattice
+//! ([`crate::scene::SceneGrid::anchored`]), so its fine indices are the
+//! global ones shifted by a whole number of voxels.
 //! The global TSDF can be meshed at any time ([`GlobalTsdf::mesh`]): it is
 //! densified over its bounding box (NaN where unknown) and run through the
 //! GPU marching cubes the pipeline uses.
@@ -22,16 +24,11 @@
 
 use crate::error::{Error, Result};
 use crate::mesh::{marching_cubes_volume_cpu, MarchingCubes, Mesh, MeshBudget};
-use crate::model::{HostModel, Level};
-use crate::pipeline::{reconstruct, Progress, ReconstructOptions, Reconstruction};
-use crate::preview::DepthArgmax;
-use crate::scene::{self, KeyframeOptions, Scene, SourceOptions, SourceTuples};
 use crate::sparse_tsdf::SparseTsdf;
 use crate::vk::{Context, Graph, Tensor};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::ops::Range;
 use std::sync::Arc;
-use std::time::Instant;
 
 /// The global sparse TSDF: fine voxel → (weighted sum, weight).
 #[derive(Clone, Debug)]
@@ -58,6 +55,12 @@ impl GlobalTsdf {
     pub fn voxel_size(&self) -> f32 {
         self.voxel_size
     }
+    /// Host bytes of the map's entries (key and value; the hash table's
+    /// own overhead is not counted).
+    pub fn host_bytes(&self) -> u64 {
+        (self.map.len() * std::mem::size_of::<([i32; 3], (f64, f64))>()) as u64
+    }
+
     /// Voxels observed so far.
     pub fn len(&self) -> usize {
         self.map.len()
@@ -66,9 +69,10 @@ impl GlobalTsdf {
         self.map.is_empty()
     }
 
-    /// Integrates one fragment (its voxels on the grid with `origin`) with
-    /// weight `weight` per voxel. Fails, changing nothing, on mismatched
-    /// lengths, another grid, a non-finite value or a non-positive weight.
+    /// Integrates one fragment (its voxels on the grid with `origin`, whole
+    /// voxels from the global origin) with weight `weight` per voxel. Fails,
+    /// changing nothing, on mismatched lengths, an origin off the lattice, a
+    /// non-finite value or a non-positive weight.
     pub fn integrate(
         &mut self,
         coords: &[[i32; 3]],
@@ -83,15 +87,16 @@ impl GlobalTsdf {
                 format!("{} coordinates for {} values", coords.len(), tsdf.len()),
             ));
         }
-        if (0..3).any(|a| (origin[a] - self.origin[a]).abs() > 1e-5) {
+        let Some(offset) = self.offset_of(origin) else {
             return Err(Error::invalid(
                 what,
                 format!(
-                    "grid origin {origin:?} differs from the global TSDF's {:?}",
-                    self.origin
+                    "grid origin {origin:?} is not a whole number of {} m voxels from the \
+                     global TSDF's {:?}",
+                    self.voxel_size, self.origin
                 ),
             ));
-        }
+        };
         if !(weight.is_finite() && weight > 0.0) {
             return Err(Error::invalid(what, format!("weight {weight} is not > 0")));
         }
@@ -103,11 +108,22 @@ impl GlobalTsdf {
         }
         let w = f64::from(weight);
         for (c, &t) in coords.iter().zip(tsdf) {
-            let e = self.map.entry(*c).or_insert((0.0, 0.0));
+            let g = [0, 1, 2].map(|a| c[a] + offset[a]);
+            let e = self.map.entry(g).or_insert((0.0, 0.0));
             e.0 += w * f64::from(t);
             e.1 += w;
         }
         Ok(())
+    }
+
+    /// Whole voxels from the global origin to `origin` (within 1e-3 of a
+    /// voxel), None when `origin` is off the global lattice.
+    fn offset_of(&self, origin: [f32; 3]) -> Option<[i32; 3]> {
+        let r = f64::from(self.voxel_size);
+        let d = [0, 1, 2].map(|a| (f64::from(origin[a]) - f64::from(self.origin[a])) / r);
+        d.iter()
+            .all(|v| v.is_finite() && (v - v.round()).abs() <= 1e-3)
+            .then(|| d.map(|v| v.round() as i32))
     }
 
     /// The running average and weight at a voxel.
@@ -231,11 +247,14 @@ impl FragmentOptions {
     /// `every` ≥ 1 and `window` ≥ 2.
     pub fn validate(&self) -> Result<()> {
         if self.every == 0 {
-            return Err(Error::invalid("--fragment", "must be at least 1 keyframe"));
+            return Err(Error::invalid(
+                "fragment every (--fragment)",
+                "must be at least 1 keyframe",
+            ));
         }
         if self.window < 2 {
             return Err(Error::invalid(
-                "--window",
+                "fragment window (--window)",
                 format!("{} keyframe(s); a fragment needs at least 2", self.window),
             ));
         }
@@ -287,98 +306,6 @@ pub struct FragmentReport {
     /// Peak device memory during this fragment ([`Context::reset_peak`]
     /// before each one).
     pub peak_device_bytes: u64,
-}
-
-/// What [`reconstruct_fragments`] returns.
-#[derive(Debug)]
-pub struct FragmentRun {
-    pub global: GlobalTsdf,
-    /// The scene's keyframes (all fragments).
-    pub keyframes: Vec<usize>,
-    pub reports: Vec<FragmentReport>,
-    /// The last fragment's reconstruction.
-    pub last: Reconstruction,
-    /// Per keyframe the depth argmax of the newest fragment that had it
-    /// (when [`ReconstructOptions::depth_argmax`] asks for it).
-    pub depth_argmax: BTreeMap<usize, DepthArgmax>,
-}
-
-/// Callback after each fragment's integration (the global TSDF may be meshed
-/// there); an error stops the run.
-pub type OnFragment<'a> = &'a mut dyn FnMut(&FragmentReport, &GlobalTsdf) -> Result<()>;
-
-/// Reconstructs `scene` fragment by fragment (see the module docs). `base`
-/// supplies every option but the keyframes and sources (its `keyframes`, if
-/// any, replace the §7.4 selection of the scene's keyframes).
-pub fn reconstruct_fragments(
-    ctx: &Arc<Context>,
-    model: &HostModel,
-    scene: &Scene,
-    base: &ReconstructOptions,
-    frag: &FragmentOptions,
-    progress: Progress<'_>,
-    on_fragment: OnFragment<'_>,
-) -> Result<FragmentRun> {
-    let tuples = SourceTuples::generate(scene, &SourceOptions::default());
-    let keyframes = scene::select_keyframes(
-        scene,
-        &tuples,
-        &KeyframeOptions {
-            keyframes: base.keyframes.clone(),
-            ..Default::default()
-        },
-    )?;
-    let windows = fragment_windows(keyframes.len(), frag)?;
-    let cfg = model.config();
-    let grid = scene::SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine));
-    let mut global = GlobalTsdf::new(grid.origin_f32(), cfg.voxel_sizes[Level::Fine.index()]);
-    let mut reports = Vec::with_capacity(windows.len());
-    let mut last = Reconstruction::default();
-    let mut depth_argmax = BTreeMap::new();
-    for (i, r) in windows.iter().enumerate() {
-        // per-fragment peak (the caller's overall peak is the max of them)
-        ctx.reset_peak();
-        let t = Instant::now();
-        let opts = ReconstructOptions {
-            keyframes: Some(keyframes[r.clone()].to_vec()),
-            sources: None,
-            ..base.clone()
-        };
-        let rec = reconstruct(ctx, model, scene, &opts, &mut *progress)?;
-        let pipeline_ms = t.elapsed().as_secs_f64() * 1e3;
-        let ti = Instant::now();
-        let fine = rec
-            .levels
-            .get(2)
-            .ok_or_else(|| Error::invalid("fragment", "the pipeline returned no fine level"))?;
-        global.integrate(&fine.coords, &rec.fine_tsdf, rec.grid_origin, 1.0)?;
-        let integrate_ms = ti.elapsed().as_secs_f64() * 1e3;
-        let report = FragmentReport {
-            index: i,
-            count: windows.len(),
-            keyframes: rec.keyframes.clone(),
-            fine_voxels: fine.coords.len(),
-            global_voxels: global.len(),
-            pipeline_ms,
-            integrate_ms,
-            total_ms: t.elapsed().as_secs_f64() * 1e3,
-            stage_ms: rec.stage_ms.clone(),
-            peak_device_bytes: rec.peak_device_bytes,
-        };
-        on_fragment(&report, &global)?;
-        reports.push(report);
-        for a in &rec.depth_argmax {
-            depth_argmax.insert(a.frame, a.clone());
-        }
-        last = rec;
-    }
-    Ok(FragmentRun {
-        global,
-        keyframes,
-        reports,
-        last,
-        depth_argmax,
-    })
 }
 
 #[cfg(test)]

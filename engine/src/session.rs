@@ -8,22 +8,42 @@
 //! frame at a time, [`TupleBuilder`]). [`Reconstructor::flush`] runs the
 //! three-level pipeline on the keyframes with those sources.
 //!
-//! Frames are held in memory: every pose (for the scene bounds), and the
-//! colour of keyframes, of their sources and of the recent frames that a
-//! later keyframe may still take as a source; older colour is dropped (see
-//! [`SessionOptions::max_history`]).
+//! Two modes:
+//! * **Whole** (the default): [`Reconstructor::flush`] runs the three levels
+//!   on all keyframes, over the bounds of all frames. The colour of
+//!   keyframes, of their sources and of the recent frames that a later
+//!   keyframe may still take as a source is held; older colour is dropped
+//!   (see [`SessionOptions::max_history`]). [`Reconstructor::offline`] is the
+//!   same run on a scene's files with a given keyframe list and sources: the
+//!   offline case of the session.
+//! * **Streaming** ([`SessionOptions::fragments`]): each keyframe's front end
+//!   (matching features, pyramid, cost volume, RCCV) runs in `add_frame`,
+//!   when it becomes a keyframe, into a fixed set of device slots: the
+//!   matching features of `feature_slots` frames (each frame is encoded once
+//!   while it stays cached) and the RCCV of the `window` most recent
+//!   keyframes. Every `every` keyframes (and at `flush`) a fragment runs the
+//!   three levels on the region the window's keyframes see (their frusta, on
+//!   the world-anchored lattice, [`SceneGrid::anchored`]) and folds its fine
+//!   TSDF into the global TSDF ([`GlobalTsdf`]). Device memory is the fixed
+//!   slots plus one fragment's levels, whatever the sequence's length; only
+//!   colour within the source rule's horizon is held.
 
 use crate::error::{Error, Result};
+use crate::fragment::{FragmentOptions, FragmentReport, GlobalTsdf};
 use crate::mesh::Mesh;
-use crate::model::HostModel;
-use crate::pipeline::{reconstruct_frames, Progress, ReconstructOptions, Reconstruction};
+use crate::model::{HostModel, Level};
+use crate::pipeline::{
+    reconstruct_frames, reconstruct_views, FrontEnd, Progress, ReconstructOptions, Reconstruction,
+};
+use crate::preview::DepthArgmax;
 use crate::scene::keyframes::NUM_SOURCES;
 use crate::scene::{
-    self, FrameRef, FrameSource, KeyframeOptions, Scene, SceneError, SceneResult, SourceOptions,
-    TupleBuilder,
+    self, FrameRef, FrameSource, KeyframeOptions, Scene, SceneError, SceneGrid, SceneResult,
+    SourceOptions, TupleBuilder,
 };
 use crate::vk::Context;
 use std::borrow::Cow;
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -50,6 +70,15 @@ pub struct SessionOptions {
     /// sources of a later keyframe (keyframes and their sources are always
     /// kept). At least [`TupleBuilder::padding_reach`] + 1.
     pub max_history: usize,
+    /// Streaming: a fragment every `every` keyframes over the `window` most
+    /// recent ones (see the module docs); None: one run at `flush`.
+    pub fragments: Option<FragmentOptions>,
+    /// Streaming: matching features cached on the device (frames), at least
+    /// 1 + [`NUM_SOURCES`].
+    pub feature_slots: usize,
+    /// Streaming: read each keyframe's depth argmax back (depth previews,
+    /// [`Reconstructor::depth_previews`]).
+    pub depth_argmax: bool,
 }
 
 impl Default for SessionOptions {
@@ -61,6 +90,9 @@ impl Default for SessionOptions {
             keyframes: KeyframeOptions::default(),
             sources: SourceOptions::default(),
             max_history: 120,
+            fragments: None,
+            feature_slots: 32,
+            depth_argmax: false,
         }
     }
 }
@@ -80,6 +112,9 @@ pub struct FrameEvent {
     pub sources: Option<[usize; NUM_SOURCES]>,
     /// Keyframes so far.
     pub keyframes: usize,
+    /// Streaming: the number (0, 1, …) of the fragment this frame
+    /// completed, if any ([`Reconstructor::fragments`] has its report).
+    pub fragment: Option<usize>,
 }
 
 /// Counters of a session.
@@ -97,16 +132,32 @@ pub struct SessionStats {
     pub peak_device_bytes: u64,
     /// The last flush's wall time per stage (ms), then the whole flush.
     pub stage_ms: Vec<(String, f64)>,
-    /// Time spent in `add_frame` (validation and the online rules), ms.
+    /// Time spent in `add_frame` (validation, the online rules and, when
+    /// streaming, the keyframes' front ends and the fragments), ms.
     pub add_frame_ms: f64,
+    /// Streaming: per keyframe (frame index) its front end's wall time, ms.
+    pub keyframe_ms: Vec<(usize, f64)>,
+    /// Streaming: matching-encoder submissions (frames encoded).
+    pub encoded_frames: usize,
+    /// Streaming: voxels of the global TSDF and their host bytes.
+    pub global_voxels: usize,
+    pub global_bytes: u64,
 }
 
-/// The colour held for each frame (`None`: dropped).
-struct Held<'a>(&'a [Option<Vec<u8>>]);
+/// The colour held for each frame (`None`: dropped), and a frame not yet
+/// added (`pending`: its index and colour).
+struct Held<'a> {
+    rgb: &'a [Option<Vec<u8>>],
+    pending: Option<(usize, &'a [u8])>,
+}
 
 impl FrameSource for Held<'_> {
     fn rgb(&self, index: usize) -> SceneResult<Cow<'_, [u8]>> {
-        match self.0.get(index) {
+        if let Some((i, rgb)) = self.pending.filter(|(i, _)| *i == index) {
+            debug_assert_eq!(i, index);
+            return Ok(Cow::Borrowed(rgb));
+        }
+        match self.rgb.get(index) {
             Some(Some(rgb)) => Ok(Cow::Borrowed(rgb.as_slice())),
             _ => Err(SceneError::MissingFrame {
                 frame: FrameRef {
@@ -116,6 +167,25 @@ impl FrameSource for Held<'_> {
             }),
         }
     }
+}
+
+/// A streaming session's device state and global TSDF.
+struct Stream {
+    opts: FragmentOptions,
+    front: FrontEnd,
+    /// The keyframe (frame index) in each RCCV slot; keyframe k goes to
+    /// slot `k mod window`.
+    slot_frame: Vec<Option<usize>>,
+    global: GlobalTsdf,
+    /// Keyframes since the last fragment.
+    since_fragment: usize,
+    reports: Vec<FragmentReport>,
+    /// The last fragment's reconstruction, and the global mesh of the last
+    /// flush.
+    last: Option<Reconstruction>,
+    mesh: Option<Mesh>,
+    /// Per keyframe its depth argmax, when asked for.
+    previews: BTreeMap<usize, DepthArgmax>,
 }
 
 /// Image size (width, height) and intrinsics of a session's frames.
@@ -137,6 +207,7 @@ pub struct Reconstructor {
     keyframes: Vec<usize>,
     sources: Vec<[usize; NUM_SOURCES]>,
     result: Option<Reconstruction>,
+    stream: Option<Stream>,
     stats: SessionStats,
 }
 
@@ -160,6 +231,29 @@ impl Reconstructor {
         if options.max_tiles == Some(0) {
             return Err(Error::invalid("session max_tiles", "must be at least 1"));
         }
+        if let Some(f) = &options.fragments {
+            f.validate()?;
+            if f.window > crate::fusion::MAX_VIEWS {
+                return Err(Error::invalid(
+                    "fragment window (--window)",
+                    format!(
+                        "{} keyframes; the fusion takes at most {}",
+                        f.window,
+                        crate::fusion::MAX_VIEWS
+                    ),
+                ));
+            }
+            if options.feature_slots < 1 + NUM_SOURCES {
+                return Err(Error::invalid(
+                    "session feature_slots",
+                    format!(
+                        "{}; a keyframe needs {} at once",
+                        options.feature_slots,
+                        1 + NUM_SOURCES
+                    ),
+                ));
+            }
+        }
         Ok(Reconstructor {
             ctx,
             model,
@@ -173,6 +267,7 @@ impl Reconstructor {
             keyframes: Vec::new(),
             sources: Vec::new(),
             result: None,
+            stream: None,
             stats: SessionStats::default(),
         })
     }
@@ -181,6 +276,11 @@ impl Reconstructor {
     /// bytes; the pose is camera-to-world (row-major, metres, OpenCV
     /// camera); `intrinsics` is K for this image size. A rejected frame
     /// ([`Error::BadFrame`], naming the field) changes nothing.
+    ///
+    /// Streaming, a new keyframe's front end runs here before anything is
+    /// kept (a failure changes nothing either); a fragment that falls due
+    /// runs after the frame is kept: if it fails the frame stays added
+    /// ([`Self::frame_count`]) and the fragment stays due.
     pub fn add_frame(
         &mut self,
         rgb: &[u8],
@@ -193,32 +293,56 @@ impl Reconstructor {
         let index = self.poses.len();
         let pose = pose_cam_to_world.map(|r| r.map(f64::from));
         self.check_frame(index, rgb, (width, height), &pose, &intrinsics)?;
-        // Accepted: from here on nothing fails.
+        let ko = &self.opts.keyframes;
+        let new_view = self.last_view.is_none_or(|last| {
+            let l32 = self.poses[last].map(|r| r.map(|v| v as f32));
+            scene::is_new_view(&l32, &pose_cam_to_world, ko.rmin_deg, ko.tmin)
+        });
+        let streaming = self.opts.fragments.is_some();
+        // Streaming runs the keyframe's front end before anything is kept:
+        // the source rule's state is restored when it fails.
+        let saved = streaming.then(|| self.tuples.clone());
+        let pushed = self.tuples.push(&pose);
+        let sources = pushed.tuple.filter(|_| new_view).map(|t| t.sources);
+        if let (Some(s), Some(saved)) = (&sources, saved) {
+            let camera = ((width, height), intrinsics);
+            match self.keyframe_front(index, rgb, pose, s, camera) {
+                Ok(ms) => self.stats.keyframe_ms.push((index, ms)),
+                Err(e) => {
+                    self.tuples = saved;
+                    return Err(e);
+                }
+            }
+        }
+        // Accepted: from here on nothing fails but a due fragment.
         if self.camera.is_none() {
             self.camera = Some(((width, height), intrinsics));
         }
         self.poses.push(pose);
         self.rgb.push(Some(rgb.to_vec()));
         self.pinned.push(false);
-        let ko = &self.opts.keyframes;
-        let new_view = self.last_view.is_none_or(|last| {
-            let l32 = self.poses[last].map(|r| r.map(|v| v as f32));
-            scene::is_new_view(&l32, &pose_cam_to_world, ko.rmin_deg, ko.tmin)
-        });
-        let pushed = self.tuples.push(&pose);
         self.stats.truncated_walks += usize::from(pushed.truncated);
-        let sources = pushed.tuple.filter(|_| new_view).map(|t| t.sources);
         if new_view {
             self.last_view = Some(index);
         }
         if let Some(s) = sources {
             self.keyframes.push(index);
             self.sources.push(s);
-            for f in std::iter::once(index).chain(s) {
+            // The whole run reads keyframes and sources at the flush; a
+            // streaming session has already read them.
+            for f in std::iter::once(index).chain(s).filter(|_| !streaming) {
                 self.pinned[f] = true;
             }
         }
         self.forget_old(index, pushed.walk_start);
+        let due = match &mut self.stream {
+            Some(st) if sources.is_some() => {
+                st.since_fragment += 1;
+                st.since_fragment >= st.opts.every && self.keyframes.len() >= 2
+            }
+            _ => false,
+        };
+        let fragment = due.then(|| self.run_fragment(&mut |_, _, _| {}));
         self.stats.add_frame_ms += t.elapsed().as_secs_f64() * 1e3;
         Ok(FrameEvent {
             index,
@@ -226,7 +350,147 @@ impl Reconstructor {
             keyframe: sources.is_some(),
             sources,
             keyframes: self.keyframes.len(),
+            fragment: fragment.transpose()?,
         })
+    }
+
+    /// Streaming: runs the front end of keyframe `index` (not yet added)
+    /// into its RCCV slot; returns its wall time (ms).
+    fn keyframe_front(
+        &mut self,
+        index: usize,
+        rgb: &[u8],
+        pose: [[f64; 4]; 4],
+        sources: &[usize; NUM_SOURCES],
+        ((w, h), k): Camera,
+    ) -> Result<f64> {
+        let t = Instant::now();
+        let mut poses = self.poses.clone();
+        poses.push(pose);
+        let scene = Scene::from_poses(&self.opts.name, w, h, k, poses)?;
+        let stream = match &mut self.stream {
+            Some(s) => s,
+            None => {
+                let fo = self
+                    .opts
+                    .fragments
+                    .ok_or_else(|| Error::invalid("session", "is not streaming"))?;
+                let front = FrontEnd::new(
+                    &self.ctx,
+                    &self.model,
+                    (h as usize, w as usize),
+                    self.opts.feature_slots,
+                    fo.window,
+                    self.opts.depth_argmax,
+                )?;
+                let fine = self.model.config().voxel_sizes[Level::Fine.index()];
+                self.stream.insert(Stream {
+                    opts: fo,
+                    front,
+                    slot_frame: vec![None; fo.window],
+                    global: GlobalTsdf::new([0.0; 3], fine),
+                    since_fragment: 0,
+                    reports: Vec::new(),
+                    last: None,
+                    mesh: None,
+                    previews: BTreeMap::new(),
+                })
+            }
+        };
+        let slot = self.keyframes.len() % stream.opts.window;
+        let held = Held {
+            rgb: &self.rgb,
+            pending: Some((index, rgb)),
+        };
+        // The slot is overwritten: until it holds the new keyframe it holds
+        // none.
+        stream.slot_frame[slot] = None;
+        let front = &mut stream.front;
+        let preview =
+            front.keyframe(&scene, &held, index, Some(sources), slot, &mut |_, _, _| {})?;
+        stream.slot_frame[slot] = Some(index);
+        if let Some(p) = preview {
+            stream.previews.insert(index, p);
+        }
+        self.stats.encoded_frames = front.encoded_frames();
+        Ok(t.elapsed().as_secs_f64() * 1e3)
+    }
+
+    /// Streaming: runs a fragment on the window of the most recent
+    /// keyframes and folds its fine TSDF into the global TSDF; returns its
+    /// number. On error the fragment stays due.
+    fn run_fragment(&mut self, progress: Progress<'_>) -> Result<usize> {
+        let t = Instant::now();
+        let Some(((w, h), k)) = self.camera else {
+            return Err(Error::invalid("fragment", "the session has no frames"));
+        };
+        let stream = self
+            .stream
+            .as_mut()
+            .ok_or_else(|| Error::invalid("fragment", "the session is not streaming"))?;
+        let n = stream.opts.window.min(self.keyframes.len());
+        let slot_frames: Vec<usize> = stream.slot_frame[..n]
+            .iter()
+            .enumerate()
+            .map(|(s, f)| {
+                f.ok_or_else(|| {
+                    Error::invalid("fragment", format!("RCCV slot {s} holds no keyframe"))
+                })
+            })
+            .collect::<Result<_>>()?;
+        let window = self.keyframes[self.keyframes.len() - n..].to_vec();
+        let scene = Scene::from_poses(&self.opts.name, w, h, k, self.poses.clone())?;
+        let fine = self.model.config().voxel_size_f64(Level::Fine);
+        let grid = SceneGrid::anchored(&scene, &window, fine)
+            .ok_or_else(|| Error::invalid("fragment", "its keyframes see no region"))?;
+        let opts = ReconstructOptions {
+            max_tiles: self.opts.max_tiles,
+            max_device_bytes: self.opts.max_device_bytes,
+            grid: Some(grid),
+            ..Default::default()
+        };
+        // The peak so far (the front ends) is kept; the fragment's is its own.
+        let s = &mut self.stats;
+        s.peak_device_bytes = s.peak_device_bytes.max(self.ctx.memory_bytes().1);
+        self.ctx.reset_peak();
+        let ctx = &self.ctx;
+        let rec = reconstruct_views(
+            ctx,
+            &self.model,
+            &scene,
+            &stream.front,
+            &slot_frames,
+            &opts,
+            progress,
+        )?;
+        let pipeline_ms = t.elapsed().as_secs_f64() * 1e3;
+        let ti = Instant::now();
+        let fine_level = rec
+            .levels
+            .get(2)
+            .ok_or_else(|| Error::invalid("fragment", "the pipeline returned no fine level"))?;
+        stream
+            .global
+            .integrate(&fine_level.coords, &rec.fine_tsdf, rec.grid_origin, 1.0)?;
+        let index = stream.reports.len();
+        stream.reports.push(FragmentReport {
+            index,
+            count: index + 1,
+            keyframes: window,
+            fine_voxels: fine_level.coords.len(),
+            global_voxels: stream.global.len(),
+            pipeline_ms,
+            integrate_ms: ti.elapsed().as_secs_f64() * 1e3,
+            total_ms: t.elapsed().as_secs_f64() * 1e3,
+            stage_ms: rec.stage_ms.clone(),
+            peak_device_bytes: rec.peak_device_bytes,
+        });
+        s.peak_device_bytes = s.peak_device_bytes.max(rec.peak_device_bytes);
+        s.global_voxels = stream.global.len();
+        s.global_bytes = stream.global.host_bytes();
+        stream.since_fragment = 0;
+        stream.last = Some(rec);
+        Ok(index)
     }
 
     /// Every check of [`Self::add_frame`], before any state changes.
@@ -320,10 +584,12 @@ impl Reconstructor {
         self.flush_with(&mut |_, _, _| {})
     }
 
-    /// Runs the three-level pipeline on the session's keyframes with their
-    /// online sources and keeps the result (mesh, levels, stats). Frames
-    /// may be added afterwards and flushed again (the whole run repeats).
-    /// On error the previous result stays.
+    /// Whole mode: runs the three-level pipeline on the session's keyframes
+    /// with their online sources and keeps the result (mesh, levels,
+    /// stats). Streaming: runs the due fragment (keyframes added since the
+    /// last one) and meshes the global TSDF; returns the last fragment's
+    /// result. Frames may be added afterwards and flushed again. On error
+    /// the previous result stays.
     pub fn flush_with(&mut self, progress: Progress<'_>) -> Result<&Reconstruction> {
         let t = Instant::now();
         let need = self.opts.keyframes.min_keyframes;
@@ -335,6 +601,9 @@ impl Reconstructor {
             }
             .into());
         };
+        if self.opts.fragments.is_some() {
+            return self.flush_stream(t, progress);
+        }
         let scene = Scene::from_poses(&self.opts.name, w, h, k, self.poses.clone())?;
         let opts = ReconstructOptions {
             keyframes: Some(self.keyframes.clone()),
@@ -343,24 +612,97 @@ impl Reconstructor {
             max_device_bytes: self.opts.max_device_bytes,
             ..Default::default()
         };
-        let held = Held(&self.rgb);
+        let held = Held {
+            rgb: &self.rgb,
+            pending: None,
+        };
         let rec = reconstruct_frames(&self.ctx, &self.model, &scene, &held, &opts, progress)?;
+        Ok(self.keep(rec, t))
+    }
+
+    /// Streaming flush: the due fragment, then the global mesh.
+    fn flush_stream(&mut self, t: Instant, progress: Progress<'_>) -> Result<&Reconstruction> {
+        let enough = self.keyframes.len() >= 2;
+        if enough && self.stream.as_ref().is_some_and(|s| s.since_fragment > 0) {
+            self.run_fragment(progress)?;
+        }
+        let stream = self
+            .stream
+            .as_mut()
+            .ok_or_else(|| Error::invalid("flush", "no keyframe has run"))?;
+        let mesh = stream.global.mesh(&self.ctx)?;
+        stream.mesh = Some(mesh);
+        self.stats.stage_ms = vec![("flush".into(), t.elapsed().as_secs_f64() * 1e3)];
+        stream
+            .last
+            .as_ref()
+            .ok_or_else(|| Error::invalid("flush", "no fragment has run"))
+    }
+
+    /// Keeps a whole run's result and its figures.
+    fn keep(&mut self, rec: Reconstruction, t: Instant) -> &Reconstruction {
         let s = &mut self.stats;
         s.peak_device_bytes = s.peak_device_bytes.max(rec.peak_device_bytes);
         s.stage_ms = rec.stage_ms.clone();
         s.stage_ms
             .push(("flush".into(), t.elapsed().as_secs_f64() * 1e3));
-        Ok(self.result.insert(rec))
+        self.result.insert(rec)
     }
 
-    /// The last flush's mesh.
+    /// The offline case of a session: runs `scene` from its files with
+    /// `opts` (its keyframes and sources, or the offline rules' choice, on
+    /// the scene's bounds: one fragment covering everything) and keeps the
+    /// result as a flush does. Only on a whole-mode session without frames.
+    pub fn offline(
+        &mut self,
+        scene: &Scene,
+        opts: &ReconstructOptions,
+        progress: Progress<'_>,
+    ) -> Result<&Reconstruction> {
+        if !self.poses.is_empty() || self.opts.fragments.is_some() {
+            return Err(Error::invalid(
+                "offline run",
+                "needs a whole-mode session without frames",
+            ));
+        }
+        let t = Instant::now();
+        let rec = crate::pipeline::reconstruct(&self.ctx, &self.model, scene, opts, progress)?;
+        self.stats.keyframes = rec.keyframes.len();
+        Ok(self.keep(rec, t))
+    }
+
+    /// The mesh: the last flush's (whole mode) or the global TSDF's as of
+    /// the last flush (streaming).
     pub fn mesh(&self) -> Option<&Mesh> {
-        self.result.as_ref().map(|r| &r.mesh)
+        match &self.stream {
+            Some(s) => s.mesh.as_ref(),
+            None => self.result.as_ref().map(|r| &r.mesh),
+        }
     }
 
-    /// The last flush's whole result.
+    /// The last flush's whole result (whole mode), or the last fragment's.
     pub fn reconstruction(&self) -> Option<&Reconstruction> {
-        self.result.as_ref()
+        match &self.stream {
+            Some(s) => s.last.as_ref(),
+            None => self.result.as_ref(),
+        }
+    }
+
+    /// Streaming: the global TSDF.
+    pub fn global_tsdf(&self) -> Option<&GlobalTsdf> {
+        self.stream.as_ref().map(|s| &s.global)
+    }
+
+    /// Streaming: each keyframe's depth argmax, when
+    /// [`SessionOptions::depth_argmax`] asks for them.
+    pub fn depth_previews(&self) -> &BTreeMap<usize, DepthArgmax> {
+        static EMPTY: BTreeMap<usize, DepthArgmax> = BTreeMap::new();
+        self.stream.as_ref().map_or(&EMPTY, |s| &s.previews)
+    }
+
+    /// Streaming: the reports of the fragments so far.
+    pub fn fragments(&self) -> &[FragmentReport] {
+        self.stream.as_ref().map_or(&[], |s| &s.reports)
     }
 
     /// Keyframes so far (frame indices, ascending).
@@ -387,7 +729,7 @@ impl Reconstructor {
         let held = self.rgb.iter().flatten();
         SessionStats {
             frames: self.poses.len(),
-            keyframes: self.keyframes.len(),
+            keyframes: self.keyframes.len().max(self.stats.keyframes),
             held_frames: held.clone().count(),
             held_bytes: held.map(|v| v.len() as u64).sum(),
             ..self.stats.clone()

@@ -5,15 +5,17 @@
 
 use crate::common::*;
 use cvrecon_demo as demo;
-use cvrecon_engine::fragment::{reconstruct_fragments, FragmentOptions, FragmentRun, GlobalTsdf};
+use cvrecon_engine::fragment::{FragmentOptions, FragmentReport, GlobalTsdf};
 use cvrecon_engine::mesh::Mesh;
 use cvrecon_engine::model::HostModel;
 use cvrecon_engine::pipeline::{ReconstructOptions, Reconstruction};
-use cvrecon_engine::preview::preview_name;
-use cvrecon_engine::scene::{self, KeyframeOptions, Scene, SourceOptions};
+use cvrecon_engine::preview::{preview_name, DepthArgmax};
+use cvrecon_engine::scene::{self, KeyframeOptions, Scene, SceneGrid, SourceOptions};
+use cvrecon_engine::session::{Reconstructor, SessionOptions};
 use cvrecon_engine::sparse_tsdf::SparseTsdf;
 use cvrecon_engine::vk::{Context, DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
+use std::collections::BTreeMap;
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -116,58 +118,89 @@ fn close_meshes(what: &str, got: &Mesh, want: &Mesh, tol: f32) {
     assert!(worst <= tol, "{what}: vertex difference {worst}");
 }
 
-/// Reconstructs the scene fragment by fragment, printing each fragment's
-/// figures; after fragment 1 it meshes the global TSDF (GPU marching cubes
-/// against the CPU twin) and keeps a copy of it, returned with the run.
-fn run_fragments(
+/// What a streamed run leaves.
+pub struct FragmentRun {
+    pub global: GlobalTsdf,
+    pub keyframes: Vec<usize>,
+    pub reports: Vec<FragmentReport>,
+    pub last: Reconstruction,
+    pub depth_argmax: BTreeMap<usize, DepthArgmax>,
+    /// The session's matching-encoder submissions.
+    pub encoded_frames: usize,
+}
+
+/// Streams `frames` of the scene (indices, in order; frames may repeat) into
+/// a session with `frag`, printing each fragment's figures; after fragment 1
+/// it meshes the global TSDF (GPU marching cubes against the CPU twin) and
+/// keeps a copy of it, returned with the run.
+pub fn stream_frames(
     ctx: &Arc<Context>,
     model: &HostModel,
     scene: &Scene,
+    frames: &[usize],
     frag: &FragmentOptions,
-) -> (FragmentRun, Option<GlobalTsdf>) {
-    let base = ReconstructOptions {
+) -> (FragmentRun, Option<GlobalTsdf>, Reconstructor) {
+    let opts = SessionOptions {
         max_tiles: Some(1),
+        fragments: Some(*frag),
         depth_argmax: true,
         ..Default::default()
     };
+    let mut s = Reconstructor::new(ctx.clone(), Arc::new(model.clone()), opts).unwrap();
     let mut first: Option<GlobalTsdf> = None;
-    let mut on_fragment = |r: &cvrecon_engine::fragment::FragmentReport, g: &GlobalTsdf| {
+    for &f in frames {
+        let rgb = scene.load_rgb(f).unwrap();
+        let pose = scene.frames[f].pose.map(|r| r.map(|v| v as f32));
+        let ev = s
+            .add_frame(&rgb, scene.width, scene.height, pose, scene.intrinsics)
+            .unwrap();
+        let Some(i) = ev.fragment else { continue };
+        let r = &s.fragments()[i];
         println!(
-            "fragment {}/{}: keyframes {:?}, {} fine voxels, global {}: {:.0} ms (pipeline {:.0} ms, integrate {:.1} ms)",
+            "fragment {}: keyframes {:?}, {} fine voxels, global {}: {:.0} ms (pipeline {:.0} ms, integrate {:.1} ms), peak {:.0} MiB",
             r.index + 1,
-            r.count,
             r.keyframes,
             r.fine_voxels,
             r.global_voxels,
             r.total_ms,
             r.pipeline_ms,
-            r.integrate_ms
+            r.integrate_ms,
+            r.peak_device_bytes as f64 / 1048576.0
         );
-        if r.index == 0 {
+        if i == 0 {
             // meshed at any time: GPU marching cubes = CPU twin
+            let g = s.global_tsdf().unwrap();
             let t = std::time::Instant::now();
-            let m = g.mesh(ctx)?;
+            let m = g.mesh(ctx).unwrap();
             println!(
                 "    global mesh after fragment 1: {:.0} ms",
                 t.elapsed().as_secs_f64() * 1e3
             );
             // FP16 storage rounds the averaged TSDF on the GPU
-            close_meshes("mesh after fragment 1", &m, &g.mesh_cpu()?, 2e-3);
+            close_meshes("mesh after fragment 1", &m, &g.mesh_cpu().unwrap(), 2e-3);
             first = Some(g.clone());
         }
-        Ok(())
+    }
+    let last = s.flush().unwrap();
+    let last = Reconstruction {
+        keyframes: last.keyframes.clone(),
+        levels: last.levels.clone(),
+        mesh: last.mesh.clone(),
+        grid_origin: last.grid_origin,
+        peak_device_bytes: last.peak_device_bytes,
+        fine_tsdf: last.fine_tsdf.clone(),
+        fine_voxel_size: last.fine_voxel_size,
+        ..Default::default()
     };
-    let run = reconstruct_fragments(
-        ctx,
-        model,
-        scene,
-        &base,
-        frag,
-        &mut |_, _, _| {},
-        &mut on_fragment,
-    )
-    .unwrap();
-    (run, first)
+    let run = FragmentRun {
+        global: s.global_tsdf().unwrap().clone(),
+        keyframes: s.keyframes().to_vec(),
+        reports: s.fragments().to_vec(),
+        last,
+        depth_argmax: s.depth_previews().clone(),
+        encoded_frames: s.stats().encoded_frames,
+    };
+    (run, first, s)
 }
 
 /// The last fragment's fine TSDF is 1.05·tanh(logit) of its fine level.
@@ -184,10 +217,17 @@ fn check_fine_tsdf(last: &Reconstruction) {
 fn check_running_average(run: &FragmentRun, first: &GlobalTsdf, s: &SparseTsdf) {
     let last = &run.last;
     let fine = &last.levels[2];
+    // The fragment's grid is whole voxels from the global origin.
+    let r = f64::from(run.global.voxel_size());
+    let off = [0, 1, 2].map(|a| {
+        let d = f64::from(last.grid_origin[a] - run.global.origin()[a]) / r;
+        assert!((d - d.round()).abs() < 1e-3, "origin off the lattice: {d}");
+        d.round() as i32
+    });
     let last_t: HashMap<[i32; 3], f32> = fine
         .coords
         .iter()
-        .copied()
+        .map(|c| [0, 1, 2].map(|a| c[a] + off[a]))
         .zip(last.fine_tsdf.iter().copied())
         .collect();
     let weights = s.weight.clone().unwrap();
@@ -294,8 +334,8 @@ fn check_depth_previews(
 }
 
 #[test]
-#[ignore = "acceptance run: about 135 s on lavapipe"]
-fn demo_two_fragments_one_tile() {
+#[ignore = "acceptance run: about 150 s on lavapipe"]
+fn demo_streams_two_fragments_one_tile() {
     let dir = std::env::temp_dir().join(format!("cvrecon-frag-{}", std::process::id()));
     let scene = demo_scene_320x256(&dir);
     let model = demo::seeded_model(
@@ -310,9 +350,28 @@ fn demo_two_fragments_one_tile() {
     let frag = FragmentOptions::new(kfs.len().div_ceil(2), None);
     let gpu = Gpu::new();
     let ctx = &gpu.ctx;
-    let (run, first) = run_fragments(ctx, &model, &scene, &frag);
+    let frames: Vec<usize> = (0..scene.len()).collect();
+    let (run, first, _session) = stream_frames(ctx, &model, &scene, &frames, &frag);
     assert_eq!(run.reports.len(), 2);
     assert_eq!(run.keyframes, kfs);
+    // the schedule is fragment_windows' (fragments after every N keyframes
+    // and at the flush, over the last `window`)
+    let want = cvrecon_engine::fragment::fragment_windows(kfs.len(), &frag).unwrap();
+    for (r, w) in run.reports.iter().zip(&want) {
+        assert_eq!(r.keyframes, kfs[w.clone()].to_vec());
+    }
+    // each frame a keyframe uses is encoded once
+    let mut used: Vec<usize> = kfs.clone();
+    for t in tuples.for_keyframes(&kfs).into_iter().flatten() {
+        used.extend_from_slice(&t);
+    }
+    used.sort_unstable();
+    used.dedup();
+    assert_eq!(
+        run.encoded_frames,
+        used.len(),
+        "matching encoder submissions"
+    );
     let first = first.unwrap();
     check_fine_tsdf(&run.last);
     let s = run.global.to_sparse();
@@ -320,5 +379,129 @@ fn demo_two_fragments_one_tile() {
     check_tsdf_files(&dir, &run.last, &s);
     check_global_meshes(ctx, &run);
     check_depth_previews(&dir, &run, &kfs, &model);
+    check_fragment_matches_offline(ctx, &model, &scene, &run, &tuples);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The last fragment's levels equal an offline run over its keyframes, with
+/// their sources, on the same region.
+fn check_fragment_matches_offline(
+    ctx: &Arc<Context>,
+    model: &HostModel,
+    scene: &Scene,
+    run: &FragmentRun,
+    tuples: &scene::SourceTuples,
+) {
+    let kfs = run.reports.last().unwrap().keyframes.clone();
+    let sources: Vec<[usize; 7]> = tuples
+        .for_keyframes(&kfs)
+        .into_iter()
+        .map(|t| t.unwrap())
+        .collect();
+    let fine = model
+        .config()
+        .voxel_size_f64(cvrecon_engine::model::Level::Fine);
+    let opts = ReconstructOptions {
+        keyframes: Some(kfs.clone()),
+        sources: Some(sources),
+        max_tiles: Some(1),
+        grid: SceneGrid::anchored(scene, &kfs, fine),
+        ..Default::default()
+    };
+    let off =
+        cvrecon_engine::pipeline::reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {}).unwrap();
+    assert_eq!(off.grid_origin, run.last.grid_origin);
+    let on: HashMap<[i32; 3], f32> = run.last.levels[2]
+        .coords
+        .iter()
+        .copied()
+        .zip(run.last.fine_tsdf.iter().copied())
+        .collect();
+    let mut diffs = Vec::new();
+    for (c, t) in off.levels[2].coords.iter().zip(&off.fine_tsdf) {
+        if let Some(o) = on.get(c) {
+            diffs.push((o - t).abs());
+        }
+    }
+    let shared = diffs.len();
+    diffs.sort_by(f32::total_cmp);
+    let q = |p: f64| diffs[((shared - 1) as f64 * p) as usize];
+    let mean = diffs.iter().map(|&d| f64::from(d)).sum::<f64>() / shared as f64;
+    let n_off = off.levels[2].coords.len();
+    let only = (on.len() - shared) + (n_off - shared);
+    println!(
+        "last fragment vs offline over its keyframes: {} / {n_off} fine voxels, {only} in one \
+         only; fine TSDF |diff| on the {shared} shared: mean {mean:.2e}, median {:.2e}, \
+         99.9 % {:.2e}, max {:.2e}",
+        on.len(),
+        q(0.5),
+        q(0.999),
+        q(1.0)
+    );
+    // FP16 storage and the fusion's views in RCCV-slot order: logits at the
+    // pruning threshold may flip, and the voxels beside a flipped one see
+    // other neighbours in the sparse convs
+    assert!(only * 100 <= n_off, "{only} of {n_off} fine voxels differ");
+    let far = diffs.iter().filter(|&&d| d > 1e-2).count();
+    println!("    {far} shared voxels differ by more than 1e-2");
+    assert!(mean <= 1e-3, "fine TSDF mean difference {mean}");
+    assert!(
+        far * 200 <= shared,
+        "{far} of {shared} voxels differ by > 1e-2"
+    );
+}
+
+/// The demo path walked back and forth `loops` times (frame indices).
+fn ping_pong(n: usize, loops: usize) -> Vec<usize> {
+    let there: Vec<usize> = (0..n).collect();
+    let back: Vec<usize> = (1..n - 1).rev().collect();
+    let mut out = Vec::new();
+    for _ in 0..loops {
+        out.extend_from_slice(&there);
+        out.extend_from_slice(&back);
+    }
+    out
+}
+
+/// Flat memory: streaming the demo path 5× as long keeps the session's
+/// peak device memory within 10 % of the short run's (only the global
+/// TSDF, on the host, grows).
+#[test]
+#[ignore = "acceptance run: about 10 min on lavapipe"]
+fn streaming_memory_stays_flat() {
+    let dir = std::env::temp_dir().join(format!("cvrecon-flat-{}", std::process::id()));
+    let scene = demo_scene_320x256(&dir);
+    let model = demo::seeded_model(
+        demo::DEFAULT_MODEL_SEED,
+        cvrecon_engine::model::StorageDtype::F32,
+    )
+    .unwrap();
+    let frag = FragmentOptions::new(2, Some(3));
+    let gpu = Gpu::new();
+    let mut peaks = Vec::new();
+    for loops in [1, 5] {
+        let frames = ping_pong(scene.len(), loops);
+        let t = std::time::Instant::now();
+        let (run, _, session) = stream_frames(&gpu.ctx, &model, &scene, &frames, &frag);
+        let st = session.stats();
+        println!(
+            "{loops} loop(s): {} frames, {} keyframes, {} fragments, {} frames encoded, peak \
+             device memory {:.1} MiB, global TSDF {} voxels ({:.1} MiB host), {:.0} s",
+            frames.len(),
+            run.keyframes.len(),
+            run.reports.len(),
+            run.encoded_frames,
+            st.peak_device_bytes as f64 / 1048576.0,
+            st.global_voxels,
+            st.global_bytes as f64 / 1048576.0,
+            t.elapsed().as_secs_f64()
+        );
+        assert!(st.held_frames <= SessionOptions::default().max_history + 1);
+        peaks.push(st.peak_device_bytes as f64);
+        drop(session);
+    }
+    let ratio = peaks[1] / peaks[0];
+    println!("peak device memory, 5x as long / short: {ratio:.3}");
+    assert!((0.9..=1.1).contains(&ratio), "peak grew by {ratio}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -2,7 +2,7 @@
 //! online keyframe and source rules, and offline as one case of it.
 
 use crate::common::*;
-use cvrecon_engine::model::StorageDtype;
+use cvrecon_engine::model::{HostModel, StorageDtype};
 use cvrecon_engine::pipeline::{reconstruct, ReconstructOptions};
 use cvrecon_engine::scene::{
     remove_redundant, select_keyframes, KeyframeOptions, LoadOptions, Scene, SourceOptions,
@@ -334,19 +334,22 @@ fn compare_meshes(a: &cvrecon_engine::mesh::Mesh, b: &cvrecon_engine::mesh::Mesh
     assert!(max <= 1e-4, "mesh vertices differ by {max} m");
 }
 
+/// A device, the seeded model and a tiny camera (64x32, K) for the
+/// sessions that run many frames.
+fn tiny_camera() -> (Gpu, Arc<HostModel>, (u32, u32), [[f32; 3]; 3]) {
+    let model = cvrecon_demo::seeded_model(cvrecon_demo::DEFAULT_MODEL_SEED, StorageDtype::F32)
+        .expect("seeded model");
+    let k = [[50.0, 0.0, 32.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]];
+    (Gpu::new(), Arc::new(model), (64, 32), k)
+}
+
 /// A long sequence (300 frames, 2 cm apart: a full source walk spans 150
 /// frames): the colour history stays bounded; with room for the walks the
 /// online keyframes and sources are the offline ones, with less the cut
 /// walks are counted.
 #[test]
 fn session_history_is_bounded() {
-    let gpu = Gpu::new();
-    let model = Arc::new(
-        cvrecon_demo::seeded_model(cvrecon_demo::DEFAULT_MODEL_SEED, StorageDtype::F32)
-            .expect("seeded model"),
-    );
-    let (w, h) = (64u32, 32u32);
-    let k = [[50.0, 0.0, 32.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]];
+    let (gpu, model, (w, h), k) = tiny_camera();
     let rgb = vec![7u8; (w * h * 3) as usize];
     let poses: Vec<[[f32; 4]; 4]> = (0..300).map(|i| identity_pose(0.02 * i as f32)).collect();
     let scene = Scene::from_poses(
@@ -401,4 +404,78 @@ fn session_history_is_bounded() {
             assert!(st.truncated_walks > 0);
         }
     }
+}
+
+/// Streaming: each keyframe's front end runs in `add_frame`, every frame a
+/// keyframe uses is encoded once while the feature cache has room (and
+/// re-encoded only after it was evicted when it has not), colour is held
+/// only within the source horizon, and bad streaming options are refused.
+#[test]
+fn streaming_front_ends_encode_each_frame_once() {
+    let (gpu, model, (w, h), k) = tiny_camera();
+    let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 37 % 251) as u8).collect();
+    let poses: Vec<[[f32; 4]; 4]> = (0..90).map(|i| identity_pose(0.05 * i as f32)).collect();
+    let stream = |every, window, slots| SessionOptions {
+        fragments: Some(cvrecon_engine::fragment::FragmentOptions::new(
+            every, window,
+        )),
+        feature_slots: slots,
+        ..Default::default()
+    };
+    for (opts, needle) in [
+        (stream(2, Some(1), 32), "window"),
+        (stream(0, None, 32), "every"),
+        (
+            stream(2, Some(cvrecon_engine::fusion::MAX_VIEWS + 1), 32),
+            "window",
+        ),
+        (stream(2, None, 7), "feature_slots"),
+    ] {
+        let e = Reconstructor::new(gpu.ctx.clone(), model.clone(), opts).err();
+        let msg = e.map(|e| e.to_string()).unwrap_or_default();
+        assert!(
+            msg.contains(needle),
+            "expected an error naming {needle}: {msg:?}"
+        );
+    }
+    let mut encoded = Vec::new();
+    for slots in [256, 8] {
+        // no fragment falls due: only the front ends run
+        let mut s =
+            Reconstructor::new(gpu.ctx.clone(), model.clone(), stream(1000, Some(3), slots))
+                .expect("session");
+        let mut held_max = 0;
+        for p in &poses {
+            let ev = s.add_frame(&rgb, w, h, *p, k).expect("add_frame");
+            assert_eq!(ev.fragment, None);
+            held_max = held_max.max(s.stats().held_frames);
+        }
+        let st = s.stats();
+        let mut used: Vec<usize> = s.keyframes().to_vec();
+        used.extend(s.sources().iter().flatten());
+        used.sort_unstable();
+        used.dedup();
+        let mean = st.keyframe_ms.iter().map(|x| x.1).sum::<f64>() / st.keyframe_ms.len() as f64;
+        println!(
+            "{slots} feature slots: {} keyframes, {} frames used, {} encoded; front end {mean:.0} ms \
+             per keyframe; colour held for at most {held_max} frames",
+            st.keyframes,
+            used.len(),
+            st.encoded_frames
+        );
+        assert!(st.keyframes >= 3, "{} keyframes", st.keyframes);
+        assert_eq!(st.keyframe_ms.len(), st.keyframes);
+        assert_eq!(
+            st.keyframe_ms.iter().map(|x| x.0).collect::<Vec<_>>(),
+            s.keyframes()
+        );
+        assert!(
+            held_max <= SessionOptions::default().max_history + 1,
+            "{held_max}"
+        );
+        encoded.push((st.encoded_frames, used.len()));
+        assert!(s.fragments().is_empty());
+    }
+    assert_eq!(encoded[0].0, encoded[0].1, "room for all: each frame once");
+    assert!(encoded[1].0 >= encoded[1].1, "8 slots: at least once each");
 }

@@ -27,6 +27,7 @@
 #define CVRECON_H
 
 #include <stdint.h>
+#include <stddef.h>
 
 #ifdef __cplusplus
 extern "C" {
@@ -71,6 +72,10 @@ typedef struct cvr_options {
     uint32_t max_tiles;   /* reconstruct only the first N coarse tiles; 0: all */
     uint64_t max_device_bytes; /* device-memory budget of a flush; 0: none */
     int validation;       /* non-zero: Vulkan validation layer on (debugging) */
+    uint32_t fragment_every;  /* streaming: a fragment every N keyframes, folded
+                                 into a global TSDF; 0: one whole run at flush */
+    uint32_t fragment_window; /* streaming: keyframes per fragment; 0: fragment_every
+                                 (at least 2) */
 } cvr_options;
 
 /* Counters of a session. */
@@ -82,6 +87,9 @@ typedef struct cvr_stats {
     uint64_t truncated_walks;   /* source searches cut short by the history bound */
     uint64_t peak_device_bytes; /* peak device memory of the flushes */
     double flush_ms;            /* wall time of the last flush; 0 before one */
+    uint64_t encoded_frames;    /* streaming: matching-encoder submissions */
+    uint64_t fragments;         /* streaming: fragments run */
+    uint64_t global_voxels;     /* streaming: voxels of the global TSDF */
 } cvr_stats;
 
 /* An opaque session. */
@@ -96,12 +104,17 @@ void cvr_session_destroy(cvr_session *session);
 
 /* Adds the next frame. rgb: w * h * 3 bytes; pose: 16 floats (camera-to-world,
    row-major); K: 9 floats (row-major). *is_keyframe (if not NULL) is set to 1
-   when the frame became a keyframe, else 0. The data is copied. */
+   when the frame became a keyframe, else 0. The data is copied. A streaming
+   session (fragment_every > 0) runs a new keyframe's front end here (a failure
+   keeps nothing of the frame) and, when one falls due, a fragment (a failure
+   there keeps the frame, and the fragment is retried at the next keyframe or
+   flush). */
 cvr_status cvr_add_frame(cvr_session *session, const uint8_t *rgb, uint32_t w, uint32_t h,
                          const float pose[16], const float K[9], int *is_keyframe);
 
-/* Reconstructs the keyframes so far (blocking; seconds to minutes). On
-   failure the previous mesh stays. */
+/* Reconstructs the keyframes so far (blocking; seconds to minutes); streaming:
+   runs the due fragment and meshes the global TSDF. On failure the previous
+   mesh stays. */
 cvr_status cvr_flush(cvr_session *session);
 
 /* The last flush's mesh: *vertices = 3 * *n_vertices floats (x, y, z in
@@ -122,6 +135,28 @@ cvr_status cvr_get_stats(cvr_session *session, cvr_stats *out);
 /* How many validation-layer messages the session's device has reported (0
    unless created with validation); the latest also becomes cvr_last_error(). */
 cvr_status cvr_validation_messages(cvr_session *session, uint32_t *count);
+
+/* A recorded scene's frames, for examples and tests (apps pass their camera's
+   frames to cvr_add_frame directly). */
+typedef struct cvr_scene cvr_scene;
+
+/* Opens a scene: a scene.json or its folder, a ScanNet export or an ios_logger
+   capture. NULL on failure; *out (if out is not NULL) receives the status. */
+cvr_scene *cvr_scene_open(const char *path, cvr_status *out);
+
+/* Frame count, image size and intrinsics (K: 9 floats, row-major); each output
+   may be NULL. */
+cvr_status cvr_scene_info(const cvr_scene *scene, uint32_t *frames, uint32_t *width,
+                          uint32_t *height, float K[9]);
+
+/* Frame index: its colour (width * height * 3 bytes of RGB8 into rgb, which
+   holds rgb_bytes) and its camera-to-world pose (16 floats, row-major).
+   Nothing is written on failure. */
+cvr_status cvr_scene_frame(const cvr_scene *scene, uint32_t index, uint8_t *rgb,
+                           size_t rgb_bytes, float pose[16]);
+
+/* Destroys a scene. NULL is ignored. */
+void cvr_scene_destroy(cvr_scene *scene);
 
 /* The message of the last failed call on this thread ("" if none yet). Valid
    until the next failed call on this thread. */

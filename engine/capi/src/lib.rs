@@ -9,6 +9,7 @@
 
 #![allow(non_camel_case_types)]
 
+use cvrecon_engine::fragment::FragmentOptions;
 use cvrecon_engine::mesh::write_ply;
 use cvrecon_engine::model::{HostModel, StorageDtype};
 use cvrecon_engine::session::{Reconstructor, SessionOptions};
@@ -56,6 +57,10 @@ pub struct cvr_options {
     /// Non-zero: the Vulkan validation layer (with synchronization
     /// validation) on; see `cvr_validation_messages`.
     pub validation: c_int,
+    /// Streaming: a fragment every N keyframes (0: one whole run at flush).
+    pub fragment_every: u32,
+    /// Streaming: keyframes per fragment (0: `fragment_every`, at least 2).
+    pub fragment_window: u32,
 }
 
 /// Session counters (`cvr_stats`).
@@ -71,6 +76,11 @@ pub struct cvr_stats {
     pub peak_device_bytes: u64,
     /// Wall time of the last flush, ms (0 before one).
     pub flush_ms: f64,
+    /// Streaming: matching-encoder submissions, fragments run, voxels of
+    /// the global TSDF.
+    pub encoded_frames: u64,
+    pub fragments: u64,
+    pub global_voxels: u64,
 }
 
 /// An opaque session handle (`cvr_session`).
@@ -229,6 +239,10 @@ fn create(o: &cvr_options) -> Result<Box<cvr_session>, Failure> {
     let opts = SessionOptions {
         max_tiles: (o.max_tiles > 0).then_some(o.max_tiles as usize),
         max_device_bytes: (o.max_device_bytes > 0).then_some(o.max_device_bytes),
+        fragments: (o.fragment_every > 0).then(|| {
+            let window = (o.fragment_window > 0).then_some(o.fragment_window as usize);
+            FragmentOptions::new(o.fragment_every as usize, window)
+        }),
         ..Default::default()
     };
     let inner = Reconstructor::new(ctx, Arc::new(model), opts)?;
@@ -435,9 +449,160 @@ pub unsafe extern "C" fn cvr_get_stats(s: *mut cvr_session, out: *mut cvr_stats)
                 .iter()
                 .find(|(n, _)| n == "flush")
                 .map_or(0.0, |(_, ms)| *ms),
+            encoded_frames: st.encoded_frames as u64,
+            fragments: session.inner.fragments().len() as u64,
+            global_voxels: st.global_voxels as u64,
         };
         Ok(())
     })
+}
+
+/// An opaque scene reader (`cvr_scene`): a recorded scene's frames for
+/// examples and tests (apps pass their camera's frames directly).
+pub struct cvr_scene {
+    inner: cvrecon_engine::scene::Scene,
+}
+
+/// Opens a scene: a `scene.json` or its folder, a ScanNet export or an
+/// ios_logger capture (the CLI's formats); NULL on failure (`*out` says
+/// why when `out` is not NULL).
+///
+/// # Safety
+/// `path` is NULL or a NUL-terminated string; `out` is NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn cvr_scene_open(
+    path: *const c_char,
+    out: *mut cvr_status,
+) -> *mut cvr_scene {
+    let mut scene = std::ptr::null_mut();
+    let status = guard(|| {
+        let p = c_str(path, "path")?.ok_or_else(|| invalid("path is NULL"))?;
+        let mut p = std::path::PathBuf::from(p);
+        if p.is_dir() {
+            p = p.join("scene.json");
+        }
+        let opts = cvrecon_engine::scene::LoadOptions::default();
+        let inner = cvrecon_engine::scene::Scene::load(&p, &opts).map_err(Error::from)?;
+        scene = Box::into_raw(Box::new(cvr_scene { inner }));
+        Ok(())
+    });
+    // SAFETY: NULL or writable (this function's contract).
+    if let Some(out) = unsafe { out.as_mut() } {
+        *out = status;
+    }
+    scene
+}
+
+/// Frames, image size and intrinsics (row-major K, 9 floats) of a scene.
+///
+/// # Safety
+/// `s` is NULL or a live scene; each output is NULL or writable (`k`: 9
+/// floats).
+#[no_mangle]
+pub unsafe extern "C" fn cvr_scene_info(
+    s: *const cvr_scene,
+    frames: *mut u32,
+    width: *mut u32,
+    height: *mut u32,
+    k: *mut f32,
+) -> cvr_status {
+    guard(|| {
+        // SAFETY: NULL or a live scene (this function's contract).
+        let s = unsafe { s.as_ref() }.ok_or_else(|| invalid("scene is NULL"))?;
+        let sc = &s.inner;
+        // SAFETY: each is NULL or writable (this function's contract).
+        unsafe {
+            if let Some(o) = frames.as_mut() {
+                *o = sc.len() as u32;
+            }
+            if let Some(o) = width.as_mut() {
+                *o = sc.width;
+            }
+            if let Some(o) = height.as_mut() {
+                *o = sc.height;
+            }
+            if !k.is_null() {
+                let kk = std::slice::from_raw_parts_mut(k, 9);
+                for (i, v) in kk.iter_mut().enumerate() {
+                    *v = sc.intrinsics[i / 3][i % 3];
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Frame `index` of a scene: its colour (RGB8, `width * height * 3` bytes
+/// into `rgb`, which holds `rgb_bytes`) and camera-to-world pose
+/// (row-major, 16 floats). Nothing is written when it fails.
+///
+/// # Safety
+/// `s` is NULL or a live scene; `rgb` is NULL or `rgb_bytes` writable bytes;
+/// `pose` is NULL or 16 writable floats.
+#[no_mangle]
+pub unsafe extern "C" fn cvr_scene_frame(
+    s: *const cvr_scene,
+    index: u32,
+    rgb: *mut u8,
+    rgb_bytes: usize,
+    pose: *mut f32,
+) -> cvr_status {
+    guard(|| {
+        // SAFETY: NULL or a live scene (this function's contract).
+        let s = unsafe { s.as_ref() }.ok_or_else(|| invalid("scene is NULL"))?;
+        if rgb.is_null() || pose.is_null() {
+            return Err(invalid(if rgb.is_null() {
+                "rgb is NULL"
+            } else {
+                "pose is NULL"
+            }));
+        }
+        let sc = &s.inner;
+        let i = index as usize;
+        if i >= sc.len() {
+            return Err(invalid(format!(
+                "frame {index}: the scene has {} frames",
+                sc.len()
+            )));
+        }
+        let img = sc.load_rgb(i).map_err(Error::from)?;
+        if img.len() > rgb_bytes {
+            return Err(invalid(format!(
+                "rgb_bytes = {rgb_bytes}: frame {index} needs {} ({}x{} RGB8)",
+                img.len(),
+                sc.width,
+                sc.height
+            )));
+        }
+        let p = sc.frames[i].pose;
+        // SAFETY: `rgb` holds `rgb_bytes` >= img.len() writable bytes and
+        // `pose` 16 floats (this function's contract).
+        unsafe {
+            std::ptr::copy_nonoverlapping(img.as_ptr(), rgb, img.len());
+            let out = std::slice::from_raw_parts_mut(pose, 16);
+            for (j, v) in out.iter_mut().enumerate() {
+                *v = p[j / 4][j % 4] as f32;
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Destroys a scene (NULL is ignored).
+///
+/// # Safety
+/// `s` is NULL or a live scene, not used afterwards.
+#[no_mangle]
+pub unsafe extern "C" fn cvr_scene_destroy(s: *mut cvr_scene) {
+    if s.is_null() {
+        return;
+    }
+    let _ = guard(|| {
+        // SAFETY: a live scene from `Box::into_raw` in `cvr_scene_open`,
+        // handed back exactly once (this function's contract).
+        drop(unsafe { Box::from_raw(s) });
+        Ok(())
+    });
 }
 
 /// Validation-layer messages collected so far (0 unless the session was

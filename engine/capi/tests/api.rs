@@ -22,6 +22,8 @@ fn options(model: Option<&CString>) -> cvr_options {
         max_tiles: 1,
         max_device_bytes: 0,
         validation: 1,
+        fragment_every: 0,
+        fragment_window: 0,
     }
 }
 
@@ -276,6 +278,72 @@ fn bad_frames_change_nothing() {
         let stats = s.stats();
         assert_eq!((stats.frames, stats.keyframes), (2, 1));
     }
+}
+
+/// The scene reader: a small demo scene reads back frame by frame; bad
+/// calls fail with a named message and write nothing.
+#[test]
+fn scene_reader_checks_its_arguments() {
+    let dir = std::env::temp_dir().join(format!("cvrecon-capi-scene-{}", std::process::id()));
+    let demo = cvrecon_demo::render_scene(&cvrecon_demo::DemoOptions {
+        frames: 3,
+        ..cvrecon_demo::DemoOptions::with_size(64, 32)
+    })
+    .expect("demo scene");
+    cvrecon_demo::write_scene(&dir, &demo).expect("writing the scene");
+    let path = CString::new(dir.display().to_string()).unwrap_or_default();
+    let missing = CString::new(dir.join("nope").display().to_string()).unwrap_or_default();
+    // SAFETY: valid C strings, writable outputs of the right sizes, and
+    // handles from cvr_scene_open used until destroyed once.
+    unsafe {
+        let mut st = CVR_INTERNAL;
+        assert!(cvr_scene_open(null(), &mut st).is_null());
+        assert_eq!(st, CVR_INVALID_ARGUMENT);
+        assert!(cvr_scene_open(missing.as_ptr(), &mut st).is_null());
+        assert_eq!(st, CVR_INVALID_ARGUMENT);
+        assert!(last_error().contains("nope"), "{}", last_error());
+        let sc = cvr_scene_open(path.as_ptr(), &mut st);
+        assert_eq!(st, CVR_OK, "{}", last_error());
+        let (mut n, mut w, mut h) = (0u32, 0u32, 0u32);
+        let mut k = [0f32; 9];
+        assert_eq!(
+            cvr_scene_info(sc, &mut n, &mut w, &mut h, k.as_mut_ptr()),
+            CVR_OK
+        );
+        assert_eq!((n, w, h), (3, 64, 32));
+        assert!(k[0] > 0.0 && k[8] == 1.0);
+        assert_eq!(
+            cvr_scene_info(null(), &mut n, null_mut(), null_mut(), null_mut()),
+            CVR_INVALID_ARGUMENT
+        );
+        let mut rgb = vec![0u8; (w * h * 3) as usize];
+        let mut pose = [0f32; 16];
+        assert_eq!(
+            cvr_scene_frame(sc, 2, rgb.as_mut_ptr(), rgb.len(), pose.as_mut_ptr()),
+            CVR_OK
+        );
+        assert!(rgb.iter().any(|&b| b != 0));
+        assert!((pose[15] - 1.0).abs() < 1e-6);
+        let mut small = vec![7u8; rgb.len() - 1];
+        assert_eq!(
+            cvr_scene_frame(sc, 0, small.as_mut_ptr(), small.len(), pose.as_mut_ptr()),
+            CVR_INVALID_ARGUMENT
+        );
+        assert!(last_error().contains("rgb_bytes"), "{}", last_error());
+        assert!(small.iter().all(|&b| b == 7), "nothing written");
+        assert_eq!(
+            cvr_scene_frame(sc, 3, rgb.as_mut_ptr(), rgb.len(), pose.as_mut_ptr()),
+            CVR_INVALID_ARGUMENT
+        );
+        assert!(last_error().contains("3 frames"), "{}", last_error());
+        assert_eq!(
+            cvr_scene_frame(sc, 0, null_mut(), rgb.len(), pose.as_mut_ptr()),
+            CVR_INVALID_ARGUMENT
+        );
+        cvr_scene_destroy(sc);
+        cvr_scene_destroy(null_mut());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Every `extern "C"` function of the library is declared in the header.

@@ -1,6 +1,7 @@
-//! Compiles `tests/c/smoke.c` with the system C compiler (`$CC`, else `cc`
-//! or `gcc` on the PATH) against the built shared library and runs it.
-//! Prints SKIPPED when there is no compiler or no built library.
+//! Compiles the C programs of `tests/c` (the smoke test of the API and the
+//! streaming example) with the system C compiler (`$CC`, else `cc` or `gcc`
+//! on the PATH) against the built shared library and runs them. Prints
+//! SKIPPED when there is no compiler or no built library.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -36,22 +37,23 @@ fn fixture_model() -> Option<PathBuf> {
     Some(shared.join("fixtures/case-a/model.ckpt")).filter(|p| p.is_file())
 }
 
-#[test]
-fn c_smoke_test() {
+/// Compiles `tests/c/{name}.c` against the library; None (with SKIPPED
+/// printed) when there is no compiler or no built library.
+fn compile(name: &str) -> Option<PathBuf> {
     let Some(cc) = compiler() else {
         println!("SKIPPED: no C compiler ($CC, cc, gcc)");
-        return;
+        return None;
     };
     let Some(lib) = library_dir() else {
         println!("SKIPPED: libcvrecon_capi.so not found beside the test binary");
-        return;
+        return None;
     };
     let here = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let exe = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cvrecon-smoke");
+    let exe = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("cvrecon-{name}"));
     let out = Command::new(&cc)
         .args(["-std=c99", "-Wall", "-Wextra", "-Werror", "-o"])
         .arg(&exe)
-        .arg(here.join("tests/c/smoke.c"))
+        .arg(here.join(format!("tests/c/{name}.c")))
         .arg("-I")
         .arg(here.join("include"))
         .arg("-L")
@@ -65,6 +67,14 @@ fn c_smoke_test() {
         "{cc} failed:\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    Some(exe)
+}
+
+#[test]
+fn c_smoke_test() {
+    let Some(exe) = compile("smoke") else {
+        return;
+    };
     let model = fixture_model();
     let arg = model
         .as_ref()
@@ -82,4 +92,54 @@ fn c_smoke_test() {
         run.status,
         String::from_utf8_lossy(&run.stderr)
     );
+}
+
+/// `tests/c/stream.c` streams the demo scene (10 frames at 320x256, one
+/// tile per fragment, a fragment every 3 keyframes) and writes a mesh.
+#[test]
+#[ignore = "acceptance run: about 1 min on lavapipe"]
+fn c_stream_example_writes_a_mesh() {
+    let Some(exe) = compile("stream") else {
+        return;
+    };
+    let dir =
+        Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("c-stream-{}", std::process::id()));
+    let scene = cvrecon_demo::render_scene(&cvrecon_demo::DemoOptions {
+        frames: 10,
+        ..cvrecon_demo::DemoOptions::with_size(320, 256)
+    })
+    .expect("demo scene");
+    cvrecon_demo::write_scene(&dir, &scene).expect("writing the demo scene");
+    let ply = dir.join("stream.ply");
+    let t = std::time::Instant::now();
+    let run = Command::new(&exe)
+        .arg(&dir)
+        .arg(&ply)
+        .args(["-", "1", "3"])
+        .output()
+        .unwrap_or_else(|e| panic!("running the stream example: {e}"));
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    println!("{stdout}({:.1} s)", t.elapsed().as_secs_f64());
+    assert!(
+        run.status.success(),
+        "stream.c failed ({:?}):\n{stdout}\n{}",
+        run.status,
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let (mesh, _) = cvrecon_engine::mesh::read_ply(&ply).expect("the mesh");
+    assert!(!mesh.faces.is_empty());
+    // a fragment every 3 keyframes, the last at the flush
+    let field = |name: &str| -> usize {
+        let rest = stdout.split(&format!("{name} ")).nth(1).unwrap_or("");
+        rest.split(',')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .parse()
+            .unwrap_or(0)
+    };
+    let kfs = field("keyframes");
+    assert!(kfs >= 2, "{stdout}");
+    assert_eq!(field("fragments"), kfs.div_ceil(3), "{stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -196,6 +196,11 @@ impl RccvStage {
         })
     }
 
+    /// Keyframe slots.
+    pub fn views(&self) -> usize {
+        self.views
+    }
+
     /// Scene-wide ray feature `[V][h][w][D]` of a level.
     pub fn ray(&self, level: Level) -> &Tensor {
         &self.levels[level.index()].ray

@@ -32,8 +32,18 @@ int main(int argc, char **argv) {
 
     cvr_status st = CVR_INTERNAL;
     expect("create(NULL)", (cvr_session_create(NULL, &st), st), CVR_INVALID_ARGUMENT, "options");
+    o.fragment_every = 2;
+    o.fragment_window = 1;
+    cvr_session *bad = cvr_session_create(&o, &st);
+    expect("create(fragment_window = 1)", st, CVR_INVALID_ARGUMENT, "window");
+    if (bad) {
+        fprintf(stderr, "FAIL create(fragment_window = 1) returned a session\n");
+        failures++;
+        cvr_session_destroy(bad);
+    }
+    o.fragment_window = 0; /* streaming: a fragment every 2 keyframes, window 2 */
     cvr_session *s = cvr_session_create(&o, &st);
-    expect("create", st, CVR_OK, NULL);
+    expect("create(streaming)", st, CVR_OK, NULL);
     if (!s) return 1;
 
     enum { W = 64, H = 32 };

@@ -73,6 +73,12 @@ pub fn intrinsics_inverse_f32(k: &[[f32; 3]; 3]) -> [[f32; 3]; 3] {
 
 /// §7.2: scene bounds (o, M) in float64.
 pub fn scene_bounds(scene: &Scene) -> ([f64; 3], [f64; 3]) {
+    frusta_bounds(scene, scene.frames.iter().map(|f| f.index))
+}
+
+/// The bounds (o, M) of the frusta of `frames` of `scene`, as
+/// [`scene_bounds`] computes them for all frames.
+pub fn frusta_bounds(scene: &Scene, frames: impl Iterator<Item = usize>) -> ([f64; 3], [f64; 3]) {
     let ki = intrinsics_inverse_f32(&scene.intrinsics);
     let (w, h) = (f64::from(scene.width), f64::from(scene.height));
     let corners = [(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)];
@@ -89,7 +95,7 @@ pub fn scene_bounds(scene: &Scene) -> ([f64; 3], [f64; 3]) {
         .collect();
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
-    for f in &scene.frames {
+    for f in frames.filter_map(|i| scene.frames.get(i)) {
         let p = f.pose_f32();
         for c in &cams {
             for r in 0..3 {
@@ -108,6 +114,21 @@ impl SceneGrid {
     pub fn new(scene: &Scene, fine_voxel_size: f64) -> SceneGrid {
         let (o, m) = scene_bounds(scene);
         SceneGrid::from_bounds(o, m, fine_voxel_size)
+    }
+
+    /// The region seen by `frames` of `scene` (their frusta to
+    /// [`FRUSTUM_DEPTH`]) on the world-anchored lattice: the origin is the
+    /// bounds' minimum rounded down to a multiple of the coarse voxel size,
+    /// so the voxels of any two such regions are whole voxels apart and need
+    /// no scene bounds. None when `frames` names no frame of the scene.
+    pub fn anchored(scene: &Scene, frames: &[usize], fine_voxel_size: f64) -> Option<SceneGrid> {
+        let (o, m) = frusta_bounds(scene, frames.iter().copied());
+        if !(0..3).all(|a| o[a].is_finite() && m[a].is_finite()) {
+            return None;
+        }
+        let r = fine_voxel_size * f64::from(FINE_PER_COARSE);
+        let snapped = o.map(|v| (v / r).floor() * r);
+        Some(SceneGrid::from_bounds(snapped, m, fine_voxel_size))
     }
 
     /// Tiles for given bounds.

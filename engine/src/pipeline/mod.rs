@@ -17,24 +17,24 @@
 //! whenever a scene has at most `--n-imgs` keyframes, as case-a does); at
 //! most [`crate::fusion::MAX_VIEWS`] keyframes.
 
-use crate::cost_volume::{depth_planes, CostVolume, CostVolumeConfig, CvParams, CvWeights};
 use crate::error::{Error, Result};
-use crate::frontend::{FeaturePyramid, MatchingEncoder};
 use crate::fusion::{self, Fusion, Rccv, UnetSlot, ViewParams, Voxels};
 use crate::mesh::{MarchingCubes, Mesh, MeshBudget};
 use crate::model::{HostModel, Level, ModelConfig};
 use crate::ops::{pipeline as op_pipeline, registry};
 use crate::rccv::RccvStage;
+use crate::scene::keyframes::NUM_SOURCES;
 use crate::scene::{
     self, FrameSource, KeyframeOptions, Scene, SceneGrid, SourceOptions, SourceTuples,
 };
 use crate::sparse::unet::padded_width;
 use crate::sparse::{PruneSource, Pruner, SparseBudget, SparseUnet, Survivors, UpsampleDest};
-use crate::vk::{
-    BatchStat, Binding, CompiledGraph, Context, DType, Dispatch, Graph, NodeTiming, Tensor,
-};
+use crate::vk::{BatchStat, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
+
+mod front;
+pub use front::FrontEnd;
 
 /// What the caller may fix instead of the engine's own choices.
 #[derive(Clone, Debug, Default)]
@@ -62,6 +62,10 @@ pub struct ReconstructOptions {
     /// exceed it fails with [`Error::Budget`] naming the tensor (see
     /// [`Context::set_memory_budget`]).
     pub max_device_bytes: Option<u64>,
+    /// The region to reconstruct; default: the scene's bounds (§7.2). A
+    /// session's fragments pass their keyframes' frusta on the world-anchored
+    /// lattice ([`scene::grid::SceneGrid::anchored`]).
+    pub grid: Option<SceneGrid>,
 }
 
 /// One level's results, read back after the submit.
@@ -99,6 +103,10 @@ pub struct Reconstruction {
     /// Per keyframe (in order) its cost volume's depth argmax, when
     /// [`ReconstructOptions::depth_argmax`] asks for it.
     pub depth_argmax: Vec<crate::preview::DepthArgmax>,
+    /// Useful FLOPs (2·MACs) of the run's front end: the matching encoder,
+    /// and the keyframes' pyramid, cost volume and RCCV (0 for a fragment,
+    /// whose keyframes ran before).
+    pub front_flops: [f64; 2],
 }
 
 #[repr(C)]
@@ -108,6 +116,10 @@ struct TsdfPush {
     _pad: [u32; 3],
 }
 const _: () = assert!(std::mem::size_of::<TsdfPush>() == 16);
+
+/// The front end's two stages as [`Reconstruction::stage_ms`] names them,
+/// in the order of [`Reconstruction::front_flops`].
+pub const FRONT_STAGES: [&str; 2] = ["matching encoder", "pyramid + cost volume + rccv"];
 
 /// Progress callback: (stage, done, total).
 pub type Progress<'a> = &'a mut dyn FnMut(&str, usize, usize);
@@ -147,30 +159,121 @@ pub fn reconstruct_frames(
     out.stage_ms
         .push(("scene".into(), t0.elapsed().as_secs_f64() * 1e3));
 
-    // 2. Matching features, each frame once.
+    // 2. Matching features, each frame once; 3. per keyframe: pyramid →
+    // cost volume → RCCV into slot v.
+    let mut front = FrontEnd::new(
+        ctx,
+        model,
+        (h, w),
+        plan.frames().len().max(1 + NUM_SOURCES),
+        plan.keyframes.len().max(1),
+        opts.depth_argmax,
+    )?;
     let t = Instant::now();
-    let matching = MatchingCache::encode(ctx, model, images, &plan, (h, w), progress)?;
+    front.encode(images, &plan.frames(), progress)?;
     out.stage_ms
-        .push(("matching encoder".into(), t.elapsed().as_secs_f64() * 1e3));
-
-    // 3. Per keyframe: pyramid → cost volume → RCCV into slot v.
+        .push((FRONT_STAGES[0].into(), t.elapsed().as_secs_f64() * 1e3));
     let t = Instant::now();
-    let (keyframe, kg) = KeyframeStage::new(ctx, model, (h, w), &matching, &plan, opts)?;
-    out.depth_argmax = keyframe.run(kg, scene, images, &plan, &matching, progress)?;
-    out.stage_ms.push((
-        "pyramid + cost volume + rccv".into(),
-        t.elapsed().as_secs_f64() * 1e3,
-    ));
-
+    let n_kf = plan.keyframes.len();
+    for (v, &f) in plan.keyframes.iter().enumerate() {
+        progress("keyframes", v, n_kf);
+        let src = plan.sources[v].as_ref();
+        if let Some(a) = front.keyframe(scene, images, f, src, v, progress)? {
+            out.depth_argmax.push(a);
+        }
+    }
+    out.stage_ms
+        .push((FRONT_STAGES[1].into(), t.elapsed().as_secs_f64() * 1e3));
+    out.front_flops = front.useful_flops(n_kf);
     // Only the RCCV outputs are read from here on: the matching cache, the
     // pyramid and the cost volume are freed.
-    drop(matching);
-    let rccv = keyframe.into_rccv();
+    front.release_2d();
+    let job = Job::new(ctx, model, scene, opts);
+    run_levels(&job, &plan, front.rccv(), out, progress)
+}
 
+/// The levels of the keyframes held in `front` (slot i holds keyframe
+/// `slot_frames[i]` of `scene`) on the region `opts.grid` (default: the
+/// scene's bounds): a streaming session's fragment. `opts.keyframes`,
+/// `opts.sources` and `opts.depth_argmax` are not read.
+pub fn reconstruct_views(
+    ctx: &Arc<Context>,
+    model: &HostModel,
+    scene: &Scene,
+    front: &FrontEnd,
+    slot_frames: &[usize],
+    opts: &ReconstructOptions,
+    progress: Progress<'_>,
+) -> Result<Reconstruction> {
+    if slot_frames.is_empty() || slot_frames.len() > front.keyframe_slots() {
+        return Err(Error::invalid(
+            "fragment keyframes",
+            format!(
+                "{} keyframes for {} RCCV slots",
+                slot_frames.len(),
+                front.keyframe_slots()
+            ),
+        ));
+    }
+    let _budget = ctx.memory_budget_scope(opts.max_device_bytes);
+    let t0 = Instant::now();
+    let cfg = model.config();
+    let plan = ScenePlan::with_keyframes(scene, cfg, slot_frames.to_vec(), Vec::new(), opts)?;
+    let mut out = Reconstruction {
+        keyframes: plan.keyframes.clone(),
+        grid_origin: plan.grid.origin_f32(),
+        ..Default::default()
+    };
+    out.stage_ms
+        .push(("scene".into(), t0.elapsed().as_secs_f64() * 1e3));
+    let job = Job::new(ctx, model, scene, opts);
+    run_levels(&job, &plan, front.rccv(), out, progress)
+}
+
+/// What a run reads: the device, the model, the scene and the options.
+struct Job<'a> {
+    ctx: &'a Arc<Context>,
+    model: &'a HostModel,
+    scene: &'a Scene,
+    opts: &'a ReconstructOptions,
+}
+
+impl<'a> Job<'a> {
+    fn new(
+        ctx: &'a Arc<Context>,
+        model: &'a HostModel,
+        scene: &'a Scene,
+        opts: &'a ReconstructOptions,
+    ) -> Job<'a> {
+        Job {
+            ctx,
+            model,
+            scene,
+            opts,
+        }
+    }
+}
+
+/// Steps 4 and 5 on `plan`'s keyframes, whose RCCV `rccv` holds in slots
+/// `0..n`: the levels, the fine TSDF and the mesh, added to `out`.
+fn run_levels(
+    job: &Job<'_>,
+    plan: &ScenePlan,
+    rccv: &RccvStage,
+    mut out: Reconstruction,
+    progress: Progress<'_>,
+) -> Result<Reconstruction> {
+    let Job {
+        ctx,
+        model,
+        scene,
+        opts,
+    } = *job;
+    let cfg = model.config();
     // 4. Levels, one after another: each is allocated at the voxel count the
     // previous level's pruner produced, and freed once its results are read.
     let t = Instant::now();
-    let inputs = LevelInputs::new(ctx, model, &cfg, scene, &plan, &rccv, opts)?;
+    let inputs = LevelInputs::new(ctx, model, cfg, scene, plan, rccv, opts)?;
     let mut runs = LevelRuns::default();
     let mut voxels = Some(LevelVoxels::coarse(&inputs)?);
     let mut fine = None;
@@ -211,9 +314,21 @@ struct ScenePlan {
 
 impl ScenePlan {
     /// The caller's keyframes and sources (or the engine's choice), checked
-    /// against [`fusion::MAX_VIEWS`], and the scene's coarse voxels.
+    /// against [`fusion::MAX_VIEWS`], and the coarse voxels of the region.
     fn new(scene: &Scene, cfg: &ModelConfig, opts: &ReconstructOptions) -> Result<ScenePlan> {
         let (keyframes, sources) = keyframes_and_sources(scene, opts)?;
+        Self::with_keyframes(scene, cfg, keyframes, sources, opts)
+    }
+
+    /// The plan of given keyframes (and sources, empty when the front end
+    /// has already run) on `opts.grid` or the scene's bounds.
+    fn with_keyframes(
+        scene: &Scene,
+        cfg: &ModelConfig,
+        keyframes: Vec<usize>,
+        sources: Vec<Option<[usize; 7]>>,
+        opts: &ReconstructOptions,
+    ) -> Result<ScenePlan> {
         let n_kf = keyframes.len();
         if n_kf > fusion::MAX_VIEWS {
             return Err(Error::invalid(
@@ -224,7 +339,10 @@ impl ScenePlan {
                 ),
             ));
         }
-        let grid = SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine));
+        let grid = match &opts.grid {
+            Some(g) => g.clone(),
+            None => SceneGrid::new(scene, cfg.voxel_size_f64(Level::Fine)),
+        };
         let (mut coarse, _) = scene::coarse_voxels(&grid);
         if let Some(t) = opts.max_tiles {
             coarse.truncate(t.max(1) * scene::grid::TILE_VOXELS);
@@ -235,6 +353,17 @@ impl ScenePlan {
             grid,
             coarse,
         })
+    }
+
+    /// Every frame a keyframe uses (itself and its sources), ascending.
+    fn frames(&self) -> Vec<usize> {
+        let mut frames: Vec<usize> = self.keyframes.clone();
+        for s in self.sources.iter().flatten() {
+            frames.extend_from_slice(s);
+        }
+        frames.sort_unstable();
+        frames.dedup();
+        frames
     }
 }
 
@@ -262,165 +391,6 @@ fn keyframes_and_sources(
             let src = tuples.for_keyframes(&kfs);
             Ok((kfs, src))
         }
-    }
-}
-
-/// Step 2: the scene-wide cache of matching features, one slot per frame
-/// that a keyframe uses.
-struct MatchingCache {
-    /// The cached frames, ascending: slot i holds frame `frames[i]`.
-    frames: Vec<usize>,
-    enc: MatchingEncoder,
-}
-
-impl MatchingCache {
-    /// Encodes every keyframe and source of `plan` once.
-    fn encode(
-        ctx: &Arc<Context>,
-        model: &HostModel,
-        images: &dyn FrameSource,
-        plan: &ScenePlan,
-        (h, w): (usize, usize),
-        progress: Progress<'_>,
-    ) -> Result<MatchingCache> {
-        let mut frames: Vec<usize> = plan.keyframes.clone();
-        for s in plan.sources.iter().flatten() {
-            frames.extend_from_slice(s);
-        }
-        frames.sort_unstable();
-        frames.dedup();
-        let mut enc = MatchingEncoder::new(ctx, model, h, w, frames.len())?;
-        for (i, &f) in frames.iter().enumerate() {
-            progress("matching features", i, frames.len());
-            enc.encode(&images.rgb(f)?, i as u32)?;
-        }
-        Ok(MatchingCache { frames, enc })
-    }
-
-    /// The slot of frame `f` (0 when it is not cached).
-    fn slot_of(&self, f: usize) -> u32 {
-        self.frames.binary_search(&f).map(|i| i as u32).unwrap_or(0)
-    }
-}
-
-/// Step 3: feature pyramid → cost volume → RCCV of the three levels, one
-/// recorded graph resubmitted per keyframe. Only its RCCV outputs outlive
-/// the keyframes ([`KeyframeStage::into_rccv`]).
-struct KeyframeStage {
-    pyr: FeaturePyramid,
-    cv: CostVolume,
-    rccv: RccvStage,
-    /// The cost volume, `[cv_channels, depth_planes, h/8, w/8]`.
-    _cv_out: Tensor,
-    /// The depth preview's argmax, when [`ReconstructOptions::depth_argmax`]
-    /// asks for it.
-    argmax: Option<Tensor>,
-    /// The cost volume's size (h/8, w/8).
-    size: (usize, usize),
-    depth_planes: usize,
-    /// The depth of each plane.
-    depths: Vec<f32>,
-}
-
-impl KeyframeStage {
-    /// Creates the stages and records and compiles their graph.
-    fn new(
-        ctx: &Arc<Context>,
-        model: &HostModel,
-        (h, w): (usize, usize),
-        matching: &MatchingCache,
-        plan: &ScenePlan,
-        opts: &ReconstructOptions,
-    ) -> Result<(KeyframeStage, CompiledGraph)> {
-        let cfg = model.config();
-        let ccfg = CostVolumeConfig::for_image(h, w, cfg.depth_planes, matching.frames.len());
-        let (ch, cw) = ccfg.size();
-        let sizes = Level::feature_sizes(h, w);
-        let pyr = FeaturePyramid::new(ctx, model, h, w)?;
-        let cvw = CvWeights::from_model(model)?;
-        let cv = CostVolume::new(ctx, ccfg, &cvw)?;
-        let cv_out = Tensor::activation(
-            ctx,
-            "pipeline.cost_volume",
-            &[cfg.cv_channels, cfg.depth_planes, ch, cw],
-        )?;
-        let rccv = RccvStage::new(ctx, model, plan.keyframes.len(), (ch, cw), sizes)?;
-        let mut g = Graph::new("keyframe");
-        pyr.record(&mut g)?;
-        cv.record(&mut g, matching.enc.output(), Binding::from(&cv_out))?;
-        // Depth preview: the argmax over the planes on the GPU (crate::preview).
-        let argmax = match opts.depth_argmax {
-            true => {
-                let t = Tensor::new(ctx, "pipeline.depth_argmax", &[ch, cw], DType::U32)?;
-                crate::ops::cv_argmax::record(&mut g, ctx, "keyframe.depth_argmax", &cv_out, &t)?;
-                Some(t)
-            }
-            false => None,
-        };
-        rccv.record(&mut g, &cv_out, pyr.all_features())?;
-        let kg = g.compile(ctx)?;
-        let depths = depth_planes(cfg.depth_planes, cfg.depth_range[0], cfg.depth_range[1]);
-        let stage = KeyframeStage {
-            pyr,
-            cv,
-            rccv,
-            _cv_out: cv_out,
-            argmax,
-            size: (ch, cw),
-            depth_planes: cfg.depth_planes,
-            depths,
-        };
-        Ok((stage, kg))
-    }
-
-    /// The RCCV stage (whose outputs the levels read); the rest is freed.
-    fn into_rccv(self) -> RccvStage {
-        self.rccv
-    }
-
-    /// Runs `kg` once per keyframe v (its image, pose and cost-volume
-    /// parameters, RCCV into slot v); returns the depth previews, if asked
-    /// for. `kg` is released when all keyframes are done.
-    fn run(
-        &self,
-        mut kg: CompiledGraph,
-        scene: &Scene,
-        images: &dyn FrameSource,
-        plan: &ScenePlan,
-        matching: &MatchingCache,
-        progress: Progress<'_>,
-    ) -> Result<Vec<crate::preview::DepthArgmax>> {
-        let (ch, cw) = self.size;
-        let n_kf = plan.keyframes.len();
-        let k = scene.intrinsics_f64();
-        let mut previews = Vec::new();
-        for (v, &f) in plan.keyframes.iter().enumerate() {
-            progress("keyframes", v, n_kf);
-            let kp = scene::keyframe_params(scene, f, plan.sources[v].as_ref())?;
-            let mut slots = [matching.slot_of(f); 8];
-            if let Some(s) = &plan.sources[v] {
-                for (j, &sf) in s.iter().enumerate() {
-                    slots[1 + j] = matching.slot_of(sf);
-                }
-            }
-            self.cv
-                .set_params(&CvParams::from_keyframe(&kp, slots, &self.depths)?)?;
-            self.pyr.set_image(&images.rgb(f)?)?;
-            self.pyr.set_pose(&scene.frames[f].pose, &k)?;
-            self.rccv.set_slot(v as u32)?;
-            kg.run()?;
-            if let Some(t) = &self.argmax {
-                previews.push(crate::preview::DepthArgmax {
-                    frame: f,
-                    h: ch,
-                    w: cw,
-                    planes: self.depth_planes,
-                    index: t.read_pod()?,
-                });
-            }
-        }
-        drop(kg);
-        Ok(previews)
     }
 }
 
