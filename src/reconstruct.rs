@@ -160,16 +160,22 @@ pub(crate) fn check_output_file(flag: &str, p: &Path) -> Result<()> {
     Ok(())
 }
 
+/// An output file besides --output: usable, and not the same file.
+fn check_second_output(flag: &str, p: &Path, output: &Path) -> Result<()> {
+    check_output_file(flag, p)?;
+    if p == output {
+        return Err(Error::invalid(
+            format!("{flag} {}", p.display()),
+            "is the same file as --output",
+        ));
+    }
+    Ok(())
+}
+
 fn check_args(a: &Args) -> Result<()> {
     check_output_file("--output", &a.output)?;
     if let Some(t) = &a.tsdf {
-        check_output_file("--tsdf", t)?;
-        if t == &a.output {
-            return Err(Error::invalid(
-                format!("--tsdf {}", t.display()),
-                "is the same file as --output",
-            ));
-        }
+        check_second_output("--tsdf", t, &a.output)?;
     }
     if let Some(d) = &a.depth_preview {
         if d.exists() && !d.is_dir() {
@@ -207,13 +213,7 @@ fn check_args(a: &Args) -> Result<()> {
         ));
     }
     if let Some(j) = &a.json {
-        check_output_file("--json", j)?;
-        if j == &a.output {
-            return Err(Error::invalid(
-                format!("--json {}", j.display()),
-                "is the same file as --output",
-            ));
-        }
+        check_second_output("--json", j, &a.output)?;
     }
     Ok(())
 }

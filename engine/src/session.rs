@@ -727,11 +727,17 @@ impl Reconstructor {
 
     pub fn stats(&self) -> SessionStats {
         let held = self.rgb.iter().flatten();
+        // Streaming, the front ends since the last fragment count too.
+        let live_peak = match self.stream {
+            Some(_) => self.ctx.memory_bytes().1,
+            None => 0,
+        };
         SessionStats {
             frames: self.poses.len(),
             keyframes: self.keyframes.len().max(self.stats.keyframes),
             held_frames: held.clone().count(),
             held_bytes: held.map(|v| v.len() as u64).sum(),
+            peak_device_bytes: self.stats.peak_device_bytes.max(live_peak),
             ..self.stats.clone()
         }
     }

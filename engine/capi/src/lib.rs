@@ -283,13 +283,23 @@ pub unsafe extern "C" fn cvr_session_create(
 /// `s` is NULL or a live handle from `cvr_session_create`, not used again.
 #[no_mangle]
 pub unsafe extern "C" fn cvr_session_destroy(s: *mut cvr_session) {
-    if s.is_null() {
+    // SAFETY: NULL or a live handle handed back once (this function's contract).
+    unsafe { destroy(s) }
+}
+
+/// Frees a handle made by `Box::into_raw` (NULL is ignored), with panics
+/// caught.
+///
+/// # Safety
+/// `p` is NULL or a live handle from `Box::into_raw`, not used afterwards.
+unsafe fn destroy<T>(p: *mut T) {
+    if p.is_null() {
         return;
     }
     let _ = guard(|| {
-        // SAFETY: a live handle from `Box::into_raw` in `cvr_session_create`,
-        // handed back exactly once (this function's contract).
-        drop(unsafe { Box::from_raw(s) });
+        // SAFETY: a live handle from `Box::into_raw`, handed back exactly
+        // once (this function's contract).
+        drop(unsafe { Box::from_raw(p) });
         Ok(())
     });
 }
@@ -594,15 +604,8 @@ pub unsafe extern "C" fn cvr_scene_frame(
 /// `s` is NULL or a live scene, not used afterwards.
 #[no_mangle]
 pub unsafe extern "C" fn cvr_scene_destroy(s: *mut cvr_scene) {
-    if s.is_null() {
-        return;
-    }
-    let _ = guard(|| {
-        // SAFETY: a live scene from `Box::into_raw` in `cvr_scene_open`,
-        // handed back exactly once (this function's contract).
-        drop(unsafe { Box::from_raw(s) });
-        Ok(())
-    });
+    // SAFETY: NULL or a live scene handed back once (this function's contract).
+    unsafe { destroy(s) }
 }
 
 /// Validation-layer messages collected so far (0 unless the session was

@@ -84,12 +84,15 @@ impl MatchingCache {
                 continue;
             }
             progress("matching features", i, missing.len());
+            let rgb = images.rgb(f)?;
             let slot = self.victim(need);
-            self.enc.encode(&images.rgb(f)?, slot as u32)?;
-            self.encoded += 1;
-            if let Some(old) = self.slot_frame[slot].replace(f) {
+            // The slot holds no frame until the encode succeeds.
+            if let Some(old) = self.slot_frame[slot].take() {
                 self.frame_slot.remove(&old);
             }
+            self.enc.encode(&rgb, slot as u32)?;
+            self.encoded += 1;
+            self.slot_frame[slot] = Some(f);
             self.frame_slot.insert(f, slot as u32);
         }
         let mut slots = Vec::with_capacity(need.len());

@@ -2,10 +2,12 @@
 //!
 //! 1. Keyframes, sources and the coarse grid from the scene (or the caller).
 //! 2. Matching features of every frame a keyframe uses, each encoded once
-//!    into a scene-wide cache (one recorded graph, resubmitted per frame).
+//!    into a cache (one recorded graph, resubmitted per frame).
 //! 3. Per keyframe one recorded graph: feature pyramid → cost volume → RCCV
 //!    of the three levels into keyframe slot v (resubmitted with new image,
-//!    pose, parameters and slot).
+//!    pose, parameters and slot). Steps 2 and 3 are [`FrontEnd`]
+//!    (`front.rs`), which a streaming session keeps between fragments
+//!    ([`reconstruct_views`] runs the levels on its slots).
 //! 4. Per level one recorded graph: fusion → sparse UNet → survivor
 //!    selection (or the caller's survivor masks: teacher forcing); the host
 //!    reads the next level's voxel count, allocates that level at it and
