@@ -135,6 +135,13 @@ struct Front2d {
     argmax: Option<Tensor>,
 }
 
+/// The 2D parts, unless [`FrontEnd::release_2d`] freed them.
+fn live(front: &mut Option<Front2d>) -> Result<&mut Front2d> {
+    front
+        .as_mut()
+        .ok_or_else(|| Error::invalid("front end", "its 2D stages were released"))
+}
+
 /// The per-keyframe front end (see the module docs).
 pub struct FrontEnd {
     front: Option<Front2d>,
@@ -221,12 +228,6 @@ impl FrontEnd {
         })
     }
 
-    fn front(&mut self) -> Result<&mut Front2d> {
-        self.front
-            .as_mut()
-            .ok_or_else(|| Error::invalid("front end", "its 2D stages were released"))
-    }
-
     /// Encodes `frames` (those not cached yet) ahead of the keyframes.
     pub fn encode(
         &mut self,
@@ -234,7 +235,9 @@ impl FrontEnd {
         frames: &[usize],
         progress: Progress<'_>,
     ) -> Result<()> {
-        self.front()?.cache.ensure(images, frames, progress)?;
+        live(&mut self.front)?
+            .cache
+            .ensure(images, frames, progress)?;
         Ok(())
     }
 
@@ -265,10 +268,7 @@ impl FrontEnd {
         let planes = self.depth_planes;
         let k = scene.intrinsics_f64();
         let rccv = &self.rccv;
-        let f = self
-            .front
-            .as_mut()
-            .ok_or_else(|| Error::invalid("front end", "its 2D stages were released"))?;
+        let f = live(&mut self.front)?;
         let got = f.cache.ensure(images, &need, progress)?;
         let mut slots = [got[0]; 1 + NUM_SOURCES];
         slots[1..got.len()].copy_from_slice(&got[1..]);

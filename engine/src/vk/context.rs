@@ -111,7 +111,7 @@ impl Feature {
 }
 
 /// Options for [`Context::new`]. [`ContextOptions::from_env`] reads the
-/// environment switches documented in the README.
+/// environment switches documented in docs/devices.md.
 #[derive(Clone, Debug, Default)]
 pub struct ContextOptions {
     /// Enable `VK_LAYER_KHRONOS_validation` and collect its messages.
