@@ -15,10 +15,15 @@
 #define FP_VOXEL 3u       // voxel size (f32)
 #define FP_VIEWS 4u       // number of views (u32)
 #define FP_MATS 8u        // V x 16 f32, row-major P = K4_s * T_w2c
+                          // then V u32: the RCCV slot of each view (fp_slot)
 
 #define NEG_FLT_MAX -3.4028234663852886e38
 
 float fp_f(uint i) { return uintBitsToFloat(params[i]); }
+
+// The RCCV store slot view v reads (views come in keyframe order; a
+// streaming session's slots rotate).
+uint fp_slot(uint v) { return params[FP_MATS + 16u * params[FP_VIEWS] + v]; }
 
 // Voxel centre (§5.1): index x voxel size + origin, in f32 (mul, then add).
 vec3 voxel_position(ivec3 idx) {

@@ -2,7 +2,8 @@
 // Voxel projection, visibility and RCCV sampling (docs/design.md §5.1–5.5), one
 // invocation per voxel over all views. Always writes the visible-view count;
 // with p.want_pairs it also writes, per (voxel, view), the projection
-// (g_x, g_y, g_z, z, visible) and the sampled vector phi [D + C].
+// (g_x, g_y, g_z, z, visible) and the sampled vector phi [D + C] of the
+// view's RCCV slot (fp_slot).
 // The fused kernel (fusion_tile.comp) uses the same functions; this one is
 // the testable, per-pair view of them.
 #include "common.glsl"
@@ -59,6 +60,7 @@ void main() {
         geo[pair * 5u + 4u] = vis ? 1.0 : 0.0;
         Taps k = make_taps(g);
         float wz = k.wz0 + k.wz1;
+        uint slot = fp_slot(v);
         // Ray feature: bilinear in (x, y), times the in-range z weight (§5.5).
         for (uint d = 0u; d < p.depth; d++) {
             float acc = 0.0;
@@ -70,7 +72,7 @@ void main() {
                     float wx = b == 0 ? k.wx0 : k.wx1;
                     int x = k.x0 + b;
                     if (x < 0 || x >= int(p.w)) continue;
-                    acc += wy * wx * float(ray[ray_at(v, y, x) + d]);
+                    acc += wy * wx * float(ray[ray_at(slot, y, x) + d]);
                 }
             }
             phi[pair * nc + d] = acc * wz;
@@ -90,7 +92,7 @@ void main() {
                         float wx = b == 0 ? k.wx0 : k.wx1;
                         int x = k.x0 + b;
                         if (x < 0 || x >= int(p.w)) continue;
-                        acc += wz1 * wy * wx * float(cvx[ctx_at(v, z, y, x) + c]);
+                        acc += wz1 * wy * wx * float(cvx[ctx_at(slot, z, y, x) + c]);
                     }
                 }
             }

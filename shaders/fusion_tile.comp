@@ -68,8 +68,9 @@ layout(std430, binding = 4) readonly buffer Params { uint params[]; };
 // -DSEGMENTED: the UNet input may be column-blocked (shaders/seg.glsl;
 // dst_stride is then the block width), and the RCCV stores may be kept as
 // blocks of views_per_block whole views (engine/src/vk/buffer.rs,
-// Tensor::views): view v is view v % views_per_block of block
-// v / views_per_block in both. Bindings then shift by the extra blocks.
+// Tensor::views): slot s is view s % views_per_block of block
+// s / views_per_block in both; view v reads slot fp_slot(v). Bindings
+// then shift by the extra blocks.
 #include "seg.glsl"
 #define B_RAY 5
 #define B_CTX (B_RAY + SEG_N)
@@ -348,8 +349,9 @@ void attention_step(uint nrows, uint nslots) {
 
 // Samples row r's RCCV into section X of slot b (§5.5–5.6).
 void sample_row(uint b, uint r) {
-    uint blk = sh_row_view[r] / p.views_per_block;
-    uint v = sh_row_view[r] - blk * p.views_per_block; // view inside its block
+    uint slot = fp_slot(sh_row_view[r]);
+    uint blk = slot / p.views_per_block;
+    uint v = slot - blk * p.views_per_block; // slot inside its block
     vec4 g = sh_row_geo[r];
     Taps k = make_taps(g);
     float wz = k.wz0 + k.wz1;

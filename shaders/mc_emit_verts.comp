@@ -10,7 +10,9 @@
 //    1 / (eps + |v|), summed in Lewiner's corner order
 //    (tables::interior_vertex), at index vbase + owned edges.
 //
-// In world units origin + size * index. Binding 0 holds the count (active
+// In world units origin + size * (base + index): `base` places the volume
+// on a larger integer lattice, so that volumes meshed apart compute a
+// shared vertex bit for bit alike. Binding 0 holds the count (active
 // points / list length) at element 0, binding 1 the items (active points as
 // (point, first triangle) pairs / listed points).
 #include "mc_common.glsl"
@@ -32,6 +34,9 @@ layout(push_constant) uniform Push {
     float oy;
     float oz;
     float voxel_size;
+    int bx;
+    int by;
+    int bz;
 } p;
 
 void put(uint vb, vec3 q) {
@@ -52,7 +57,8 @@ void main() {
         uint lin = mode == 0u ? items[2u * i] : items[i];
         uint c = code[lin];
         uint vb = vbase[lin];
-        vec3 pt = vec3(uvec3(lin / (p.ny * p.nz), (lin / p.nz) % p.ny, lin % p.nz));
+        ivec3 idx3 = ivec3(uvec3(lin / (p.ny * p.nz), (lin / p.nz) % p.ny, lin % p.nz));
+        vec3 pt = vec3(idx3 + ivec3(p.bx, p.by, p.bz));
         if (mode == 0u) {
             float v0 = abs(vol[lin]);
             for (uint a = 0u; a < 3u; a++) {

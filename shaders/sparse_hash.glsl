@@ -14,13 +14,16 @@
 #define SP_OVERFLOW 2u
 
 #ifdef SP_HASH_INSERT
-uint sp_insert(uint key, uint value, uint mask) {
+// Claims a slot for key; on SP_INSERTED `slot` is the claimed slot, whose
+// value word the caller writes (readers see it after a barrier).
+uint sp_claim(uint key, uint mask, out uint slot) {
     uint s = sp_hash(key) & mask;
     uint probes = min(mask + 1u, SP_MAX_PROBES);
+    slot = 0u;
     for (uint q = 0u; q < probes; ++q) {
         uint prev = atomicCompSwap(table[2u * s], SP_EMPTY, key);
         if (prev == SP_EMPTY) {
-            table[2u * s + 1u] = value;
+            slot = s;
             return SP_INSERTED;
         }
         if (prev == key) {
@@ -29,6 +32,15 @@ uint sp_insert(uint key, uint value, uint mask) {
         s = (s + 1u) & mask;
     }
     return SP_OVERFLOW;
+}
+
+uint sp_insert(uint key, uint value, uint mask) {
+    uint s;
+    uint r = sp_claim(key, mask, s);
+    if (r == SP_INSERTED) {
+        table[2u * s + 1u] = value;
+    }
+    return r;
 }
 #else
 uint sp_lookup(uint key, uint mask) {

@@ -375,7 +375,10 @@ fn feed(
     session: &mut Reconstructor,
     scene: &cvrecon_engine::scene::Scene,
     bar: &ProgressBar,
-    on_event: &mut dyn FnMut(&Reconstructor, &cvrecon_engine::session::FrameEvent) -> Result<()>,
+    on_event: &mut dyn FnMut(
+        &mut Reconstructor,
+        &cvrecon_engine::session::FrameEvent,
+    ) -> Result<()>,
 ) -> Result<()> {
     bar.set_prefix("frames");
     bar.set_length(scene.len() as u64);
@@ -520,23 +523,20 @@ fn print_fragment(r: &FragmentReport, peak: u64) {
 /// written atomically (a later failure keeps the earlier fragments' meshes,
 /// as an AR client would).
 fn write_fragment_mesh(
-    session: &Reconstructor,
+    session: &mut Reconstructor,
     d: &Path,
     index: usize,
     bar: &ProgressBar,
 ) -> Result<()> {
-    let Some(g) = session.global_tsdf() else {
-        return Ok(());
-    };
     std::fs::create_dir_all(d).map_err(|source| Error::Io {
         path: d.display().to_string(),
         source,
     })?;
     let t = std::time::Instant::now();
-    let mesh = g.mesh(session.context())?;
+    let mesh = session.global_mesh()?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let p = d.join(format!("fragment_{:03}.ply", index + 1));
-    write_ply(&p, &mesh, true)?;
+    write_ply(&p, mesh, true)?;
     bar.suspend(|| {
         println!(
             "    global mesh: {} vertices, {} triangles in {ms:.0} ms -> {}",
@@ -567,8 +567,9 @@ fn stream(
         }
         if let Some(r) = ev.fragment.and_then(|i| s.fragments().get(i)) {
             bar.suspend(|| print_fragment(r, st.peak_device_bytes));
+            let index = r.index;
             if let Some(d) = &a.fragment_meshes {
-                write_fragment_mesh(s, d, r.index, bar)?;
+                write_fragment_mesh(s, d, index, bar)?;
             }
         }
         Ok(())
@@ -597,7 +598,7 @@ fn stream(
         fo.window
     );
     println!(
-        "global TSDF: {} fine voxels ({:.1} MiB on the host)",
+        "global TSDF: {} fine voxels ({:.1} MiB on the device)",
         st.global_voxels,
         st.global_bytes as f64 / 1048576.0
     );
@@ -606,7 +607,7 @@ fn stream(
     print_latencies(&st, session.fragments());
     if let Some(p) = &a.tsdf {
         if let Some(g) = session.global_tsdf() {
-            g.to_sparse().write(p)?;
+            g.to_sparse()?.write(p)?;
             println!("global TSDF -> {}", p.display());
         }
     }
@@ -672,7 +673,7 @@ fn report_json(session: &Reconstructor, frags: &[FragmentReport]) -> serde_json:
         "encoded_frames": st.encoded_frames,
         "stages": stages(&st.stage_ms),
         "peak_device_bytes": st.peak_device_bytes,
-        "global_tsdf": { "voxels": st.global_voxels, "host_bytes": st.global_bytes },
+        "global_tsdf": { "voxels": st.global_voxels, "device_bytes": st.global_bytes },
         "add_frame_ms": st.add_frame_ms,
     })
 }

@@ -299,6 +299,7 @@ fn reconstruct_streams_fragments_with_a_json_report() {
     assert_eq!(frags.len(), kfs.div_ceil(3));
     assert!(r["peak_device_bytes"].as_u64().unwrap() > 0);
     assert!(r["global_tsdf"]["voxels"].as_u64().unwrap() > 0);
+    assert!(r["global_tsdf"]["device_bytes"].as_u64().unwrap() > 0);
     assert!(r["encoded_frames"].as_u64().unwrap() >= kfs as u64);
     let _ = std::fs::remove_dir_all(&d);
 }

@@ -8,27 +8,21 @@
 //!
 //! `T(x) ← (W(x)·T(x) + w·t(x)) / (W(x) + w)`, `W(x) ← W(x) + w`
 //!
-//! for every fine voxel x of the fragment (value t, weight w = 1 here), kept
-//! as a sum and a weight in f64 so the average is order-independent up to
-//! rounding. Every fragment's grid is on one world-anchored lattice
+//! for every fine voxel x of the fragment (value t, weight w = 1 here).
+//! Every fragment's grid is on one world-anchored lattice
 //! ([`crate::scene::SceneGrid::anchored`]), so its fine indices are the
 //! global ones shifted by a whole number of voxels.
-//! The global TSDF can be meshed at any time ([`GlobalTsdf::mesh`]): it is
-//! densified over its bounding box (NaN where unknown) and run through the
-//! GPU marching cubes the pipeline uses.
 //!
-//! First version: the global map is a `HashMap` on the host (one entry per
-//! fine voxel, ~40 B each with the hashing overhead); integration costs
-//! milliseconds next to the seconds a fragment takes on lavapipe. A GPU
-//! hash (the sparse module's) is the next step for large scenes.
+//! The session's global TSDF lives on the GPU
+//! ([`crate::global_tsdf::GpuTsdf`]); [`GlobalTsdf`] here is its CPU twin, a
+//! host `HashMap` that keeps a sum and a weight in f64 (order-independent
+//! up to rounding), meshed on the CPU over its dense bounding box.
 
 use crate::error::{Error, Result};
-use crate::mesh::{marching_cubes_volume_cpu, MarchingCubes, Mesh, MeshBudget};
+use crate::mesh::{marching_cubes_volume_cpu, Mesh};
 use crate::sparse_tsdf::SparseTsdf;
-use crate::vk::{Context, Graph, Tensor};
 use std::collections::HashMap;
 use std::ops::Range;
-use std::sync::Arc;
 
 /// The global sparse TSDF: fine voxel → (weighted sum, weight).
 #[derive(Clone, Debug)]
@@ -49,18 +43,30 @@ impl GlobalTsdf {
         }
     }
 
+    /// A host map holding `s`'s voxels and weights (weight 1 where `s` has
+    /// none), e.g. a copy of a [`crate::global_tsdf::GpuTsdf`].
+    pub fn from_sparse(s: &SparseTsdf) -> GlobalTsdf {
+        let ones = vec![1.0; s.coords.len()];
+        let w = s.weight.as_deref().unwrap_or(&ones);
+        let map = s
+            .coords
+            .iter()
+            .zip(s.tsdf.iter().zip(w))
+            .map(|(c, (&t, &w))| (*c, (f64::from(t) * f64::from(w), f64::from(w))))
+            .collect();
+        GlobalTsdf {
+            origin: s.origin,
+            voxel_size: s.voxel_size,
+            map,
+        }
+    }
+
     pub fn origin(&self) -> [f32; 3] {
         self.origin
     }
     pub fn voxel_size(&self) -> f32 {
         self.voxel_size
     }
-    /// Host bytes of the map's entries (key and value; the hash table's
-    /// own overhead is not counted).
-    pub fn host_bytes(&self) -> u64 {
-        (self.map.len() * std::mem::size_of::<([i32; 3], (f64, f64))>()) as u64
-    }
-
     /// Voxels observed so far.
     pub fn len(&self) -> usize {
         self.map.len()
@@ -80,32 +86,7 @@ impl GlobalTsdf {
         origin: [f32; 3],
         weight: f32,
     ) -> Result<()> {
-        let what = "fragment TSDF";
-        if coords.len() != tsdf.len() {
-            return Err(Error::invalid(
-                what,
-                format!("{} coordinates for {} values", coords.len(), tsdf.len()),
-            ));
-        }
-        let Some(offset) = self.offset_of(origin) else {
-            return Err(Error::invalid(
-                what,
-                format!(
-                    "grid origin {origin:?} is not a whole number of {} m voxels from the \
-                     global TSDF's {:?}",
-                    self.voxel_size, self.origin
-                ),
-            ));
-        };
-        if !(weight.is_finite() && weight > 0.0) {
-            return Err(Error::invalid(what, format!("weight {weight} is not > 0")));
-        }
-        if let Some(i) = tsdf.iter().position(|v| !v.is_finite()) {
-            return Err(Error::invalid(
-                what,
-                format!("voxel {:?} has TSDF {}", coords[i], tsdf[i]),
-            ));
-        }
+        let offset = check_fragment((self.origin, self.voxel_size), coords, tsdf, origin, weight)?;
         let w = f64::from(weight);
         for (c, &t) in coords.iter().zip(tsdf) {
             let g = [0, 1, 2].map(|a| c[a] + offset[a]);
@@ -114,16 +95,6 @@ impl GlobalTsdf {
             e.1 += w;
         }
         Ok(())
-    }
-
-    /// Whole voxels from the global origin to `origin` (within 1e-3 of a
-    /// voxel), None when `origin` is off the global lattice.
-    fn offset_of(&self, origin: [f32; 3]) -> Option<[i32; 3]> {
-        let r = f64::from(self.voxel_size);
-        let d = [0, 1, 2].map(|a| (f64::from(origin[a]) - f64::from(self.origin[a])) / r);
-        d.iter()
-            .all(|v| v.is_finite() && (v - v.round()).abs() <= 1e-3)
-            .then(|| d.map(|v| v.round() as i32))
     }
 
     /// The running average and weight at a voxel.
@@ -187,35 +158,9 @@ impl GlobalTsdf {
         Ok((vol, dims, s.origin))
     }
 
-    /// Meshes the current TSDF with the GPU marching cubes (docs/design.md §7.8
-    /// semantics; world vertices). An empty TSDF gives an empty mesh.
-    pub fn mesh(&self, ctx: &Arc<Context>) -> Result<Mesh> {
-        let Some((s, dims)) = self.shifted() else {
-            return Ok(Mesh::default());
-        };
-        let n = s.coords.len();
-        let rows: Vec<i32> = s.coords.iter().flatten().copied().collect();
-        let coords = Tensor::from_i32(ctx, "fragment.mesh.coords", &[n, 3], &rows)?;
-        let tsdf = Tensor::from_f32(
-            ctx,
-            "fragment.mesh.tsdf",
-            &[n],
-            ctx.storage().dtype(),
-            &s.tsdf,
-        )?;
-        let count = Tensor::from_u32(ctx, "fragment.mesh.count", &[1], &[n as u32])?;
-        // Each voxel owns at most 3 edges (vertices) and its cell at most 5
-        // triangles; the pipeline's budget (n, 2n) is ample on real surfaces.
-        let mut mc = MarchingCubes::new(ctx, MeshBudget::for_dims(dims, 3 * n, 5 * n))?;
-        let mut g = Graph::new("fragment.mesh");
-        mc.record(&mut g, &coords, &tsdf, &count, dims, s.origin, s.voxel_size)?;
-        let mut cg = g.compile(ctx)?;
-        cg.run()?;
-        mc.read_mesh()
-    }
-
-    /// CPU twin of [`GlobalTsdf::mesh`] (values as the GPU stores them are
-    /// the caller's concern: FP16 storage rounds the TSDF).
+    /// CPU twin of [`crate::global_tsdf::GpuTsdf::mesh`]: marching cubes
+    /// over the dense bounding box (values as the GPU stores them are the
+    /// caller's concern: FP16 storage rounds the TSDF for meshing).
     pub fn mesh_cpu(&self) -> Result<Mesh> {
         let (vol, dims, origin) = self.dense()?;
         if vol.is_empty() {
@@ -223,6 +168,59 @@ impl GlobalTsdf {
         }
         marching_cubes_volume_cpu(&vol, dims, origin, self.voxel_size)
     }
+}
+
+/// A map's lattice: the world position of voxel 0 and the voxel size.
+pub type Lattice = ([f32; 3], f32);
+
+/// Whole voxels from the lattice's voxel 0 to `origin` (within 1e-3 of a
+/// voxel), None when `origin` is off the lattice.
+pub fn lattice_offset((map, size): Lattice, origin: [f32; 3]) -> Option<[i32; 3]> {
+    let r = f64::from(size);
+    let d = [0, 1, 2].map(|a| (f64::from(origin[a]) - f64::from(map[a])) / r);
+    d.iter()
+        .all(|v| v.is_finite() && (v - v.round()).abs() <= 1e-3 && v.abs() < 1e9)
+        .then(|| d.map(|v| v.round() as i32))
+}
+
+/// The checks every map makes of a fragment (its voxels on the grid with
+/// `origin`, values `tsdf`, weight `weight`): as many values as voxels, an
+/// origin on the map's lattice, finite values, a weight > 0. Returns the
+/// fragment's whole-voxel offset on the map.
+pub fn check_fragment(
+    map: Lattice,
+    coords: &[[i32; 3]],
+    tsdf: &[f32],
+    origin: [f32; 3],
+    weight: f32,
+) -> Result<[i32; 3]> {
+    let what = "fragment TSDF";
+    if coords.len() != tsdf.len() {
+        return Err(Error::invalid(
+            what,
+            format!("{} coordinates for {} values", coords.len(), tsdf.len()),
+        ));
+    }
+    let Some(offset) = lattice_offset(map, origin) else {
+        return Err(Error::invalid(
+            what,
+            format!(
+                "grid origin {origin:?} is not a whole number of {} m voxels from the \
+                 global TSDF's {:?}",
+                map.1, map.0
+            ),
+        ));
+    };
+    if !(weight.is_finite() && weight > 0.0) {
+        return Err(Error::invalid(what, format!("weight {weight} is not > 0")));
+    }
+    if let Some(i) = tsdf.iter().position(|v| !v.is_finite()) {
+        return Err(Error::invalid(
+            what,
+            format!("voxel {:?} has TSDF {}", coords[i], tsdf[i]),
+        ));
+    }
+    Ok(offset)
 }
 
 /// Fragment schedule.

@@ -15,6 +15,7 @@ pub mod eval;
 pub mod fragment;
 pub mod frontend;
 pub mod fusion;
+pub mod global_tsdf;
 pub mod mesh;
 pub mod ops;
 pub mod pipeline;

@@ -24,12 +24,14 @@
 //!   keyframes. Every `every` keyframes (and at `flush`) a fragment runs the
 //!   three levels on the region the window's keyframes see (their frusta, on
 //!   the world-anchored lattice, [`SceneGrid::anchored`]) and folds its fine
-//!   TSDF into the global TSDF ([`GlobalTsdf`]). Device memory is the fixed
-//!   slots plus one fragment's levels, whatever the sequence's length; only
-//!   colour within the source rule's horizon is held.
+//!   TSDF into the global TSDF, a GPU hash of voxel blocks ([`GpuTsdf`]).
+//!   Device memory is the fixed slots plus one fragment's levels, whatever
+//!   the sequence's length, plus the global TSDF, which grows with the
+//!   region seen; only colour within the source rule's horizon is held.
 
 use crate::error::{Error, Result};
-use crate::fragment::{FragmentOptions, FragmentReport, GlobalTsdf};
+use crate::fragment::{FragmentOptions, FragmentReport};
+use crate::global_tsdf::GpuTsdf;
 use crate::mesh::Mesh;
 use crate::model::{HostModel, Level};
 use crate::pipeline::{
@@ -139,7 +141,8 @@ pub struct SessionStats {
     pub keyframe_ms: Vec<(usize, f64)>,
     /// Streaming: matching-encoder submissions (frames encoded).
     pub encoded_frames: usize,
-    /// Streaming: voxels of the global TSDF and their host bytes.
+    /// Streaming: voxels of the global TSDF and its device bytes (part of
+    /// `peak_device_bytes`).
     pub global_voxels: usize,
     pub global_bytes: u64,
 }
@@ -176,7 +179,7 @@ struct Stream {
     /// The keyframe (frame index) in each RCCV slot; keyframe k goes to
     /// slot `k mod window`.
     slot_frame: Vec<Option<usize>>,
-    global: GlobalTsdf,
+    global: GpuTsdf,
     /// Keyframes since the last fragment.
     since_fragment: usize,
     reports: Vec<FragmentReport>,
@@ -388,7 +391,7 @@ impl Reconstructor {
                     opts: fo,
                     front,
                     slot_frame: vec![None; fo.window],
-                    global: GlobalTsdf::new([0.0; 3], fine),
+                    global: GpuTsdf::new(&self.ctx, [0.0; 3], fine)?,
                     since_fragment: 0,
                     reports: Vec::new(),
                     last: None,
@@ -487,7 +490,7 @@ impl Reconstructor {
         });
         s.peak_device_bytes = s.peak_device_bytes.max(rec.peak_device_bytes);
         s.global_voxels = stream.global.len();
-        s.global_bytes = stream.global.host_bytes();
+        s.global_bytes = stream.global.device_bytes();
         stream.since_fragment = 0;
         stream.last = Some(rec);
         Ok(index)
@@ -630,7 +633,7 @@ impl Reconstructor {
             .stream
             .as_mut()
             .ok_or_else(|| Error::invalid("flush", "no keyframe has run"))?;
-        let mesh = stream.global.mesh(&self.ctx)?;
+        let mesh = stream.global.mesh()?;
         stream.mesh = Some(mesh);
         self.stats.stage_ms = vec![("flush".into(), t.elapsed().as_secs_f64() * 1e3)];
         stream
@@ -689,8 +692,20 @@ impl Reconstructor {
     }
 
     /// Streaming: the global TSDF.
-    pub fn global_tsdf(&self) -> Option<&GlobalTsdf> {
+    pub fn global_tsdf(&self) -> Option<&GpuTsdf> {
         self.stream.as_ref().map(|s| &s.global)
+    }
+
+    /// Streaming: the global TSDF's mesh now (only the regions changed
+    /// since the last mesh are meshed again, [`GpuTsdf::mesh`]); it becomes
+    /// [`Self::mesh`].
+    pub fn global_mesh(&mut self) -> Result<&Mesh> {
+        let stream = self
+            .stream
+            .as_mut()
+            .ok_or_else(|| Error::invalid("global mesh", "the session is not streaming"))?;
+        let mesh = stream.global.mesh()?;
+        Ok(stream.mesh.insert(mesh))
     }
 
     /// Streaming: each keyframe's depth argmax, when

@@ -137,3 +137,76 @@ pub fn demo_scene_320x256(dir: &std::path::Path) -> cvrecon_engine::scene::Scene
     let opts = cvrecon_engine::scene::LoadOptions::default();
     cvrecon_engine::scene::Scene::load(&json, &opts).unwrap()
 }
+
+/// Vertices some face uses.
+pub fn used_vertices(m: &cvrecon_engine::mesh::Mesh) -> usize {
+    let set: std::collections::HashSet<u32> = m.faces.iter().flatten().copied().collect();
+    set.len()
+}
+
+/// The same triangles (by centroid, within `tol` m) on as many used
+/// vertices (a welded mesh keeps only those).
+pub fn same_surface(
+    what: &str,
+    got: &cvrecon_engine::mesh::Mesh,
+    want: &cvrecon_engine::mesh::Mesh,
+    tol: f32,
+) {
+    let used = used_vertices(want);
+    println!(
+        "{what}: {} / {used} used vertices, {} / {} faces",
+        got.vertices.len(),
+        got.faces.len(),
+        want.faces.len()
+    );
+    assert_eq!(got.faces.len(), want.faces.len(), "{what}: faces");
+    assert_eq!(
+        used_vertices(got),
+        got.vertices.len(),
+        "{what}: unused vertices"
+    );
+    assert_eq!(got.vertices.len(), used, "{what}: vertices");
+    let centroid = |m: &cvrecon_engine::mesh::Mesh, f: &[u32; 3]| {
+        [0, 1, 2].map(|a| f.iter().map(|&v| m.vertices[v as usize][a]).sum::<f32>() / 3.0)
+    };
+    let cell = |p: [f32; 3]| p.map(|v| (v / tol).floor() as i64);
+    let mut at: std::collections::HashMap<[i64; 3], Vec<[f32; 3]>> =
+        std::collections::HashMap::new();
+    for f in &want.faces {
+        let c = centroid(want, f);
+        at.entry(cell(c)).or_default().push(c);
+    }
+    let mut worst = 0f32;
+    for f in &got.faces {
+        let c = centroid(got, f);
+        let k = cell(c);
+        let mut best = f32::INFINITY;
+        for d in 0..27 {
+            let n = [k[0] + d % 3 - 1, k[1] + (d / 3) % 3 - 1, k[2] + d / 9 - 1];
+            for w in at.get(&n).into_iter().flatten() {
+                let e = (0..3).map(|a| (w[a] - c[a]).abs()).fold(0f32, f32::max);
+                best = best.min(e);
+            }
+        }
+        assert!(best <= tol, "{what}: no triangle near {c:?} ({best})");
+        worst = worst.max(best);
+    }
+    println!("{what}: worst centroid difference {worst:.2e} m");
+}
+
+/// The CPU twin's mesh with its values rounded as the GPU's storage mode
+/// stores them for meshing.
+pub fn twin_mesh(
+    cpu: &cvrecon_engine::fragment::GlobalTsdf,
+    storage: StorageMode,
+) -> cvrecon_engine::mesh::Mesh {
+    let mut s = cpu.to_sparse();
+    if storage == StorageMode::F16 {
+        for t in &mut s.tsdf {
+            *t = half::f16::from_f32(*t).to_f32();
+        }
+    }
+    cvrecon_engine::fragment::GlobalTsdf::from_sparse(&s)
+        .mesh_cpu()
+        .unwrap()
+}

@@ -6,6 +6,7 @@
 use crate::common::*;
 use cvrecon_demo as demo;
 use cvrecon_engine::fragment::{FragmentOptions, FragmentReport, GlobalTsdf};
+use cvrecon_engine::global_tsdf::GpuTsdf;
 use cvrecon_engine::mesh::Mesh;
 use cvrecon_engine::model::HostModel;
 use cvrecon_engine::pipeline::{ReconstructOptions, Reconstruction};
@@ -100,27 +101,11 @@ fn depth_argmax_matches_the_cpu_twin() {
     }
 }
 
-fn close_meshes(what: &str, got: &Mesh, want: &Mesh, tol: f32) {
-    assert_eq!(got.faces.len(), want.faces.len(), "{what}: faces");
-    assert_eq!(got.vertices.len(), want.vertices.len(), "{what}: vertices");
-    assert_eq!(got.faces, want.faces, "{what}: face indices");
-    let worst = got
-        .vertices
-        .iter()
-        .zip(&want.vertices)
-        .map(|(a, b)| (0..3).map(|i| (a[i] - b[i]).abs()).fold(0f32, f32::max))
-        .fold(0f32, f32::max);
-    println!(
-        "{what}: {} vertices, {} faces, max vertex difference {worst:.2e} m",
-        got.vertices.len(),
-        got.faces.len()
-    );
-    assert!(worst <= tol, "{what}: vertex difference {worst}");
-}
-
 /// What a streamed run leaves.
 pub struct FragmentRun {
+    /// A host copy of the global TSDF, and the session's final mesh.
     pub global: GlobalTsdf,
+    pub mesh: Mesh,
     pub keyframes: Vec<usize>,
     pub reports: Vec<FragmentReport>,
     pub last: Reconstruction,
@@ -169,16 +154,21 @@ pub fn stream_frames(
         );
         if i == 0 {
             // meshed at any time: GPU marching cubes = CPU twin
-            let g = s.global_tsdf().unwrap();
+            let g = GlobalTsdf::from_sparse(&s.global_tsdf().unwrap().to_sparse().unwrap());
             let t = std::time::Instant::now();
-            let m = g.mesh(ctx).unwrap();
+            let m = s.global_mesh().unwrap().clone();
             println!(
                 "    global mesh after fragment 1: {:.0} ms",
                 t.elapsed().as_secs_f64() * 1e3
             );
             // FP16 storage rounds the averaged TSDF on the GPU
-            close_meshes("mesh after fragment 1", &m, &g.mesh_cpu().unwrap(), 2e-3);
-            first = Some(g.clone());
+            same_surface(
+                "mesh after fragment 1",
+                &m,
+                &twin_mesh(&g, ctx.storage()),
+                1e-5,
+            );
+            first = Some(g);
         }
     }
     let last = s.flush().unwrap();
@@ -193,7 +183,8 @@ pub fn stream_frames(
         ..Default::default()
     };
     let run = FragmentRun {
-        global: s.global_tsdf().unwrap().clone(),
+        global: GlobalTsdf::from_sparse(&s.global_tsdf().unwrap().to_sparse().unwrap()),
+        mesh: s.mesh().unwrap().clone(),
         keyframes: s.keyframes().to_vec(),
         reports: s.fragments().to_vec(),
         last,
@@ -284,16 +275,22 @@ fn check_tsdf_files(dir: &std::path::Path, last: &Reconstruction, s: &SparseTsdf
 fn check_global_meshes(ctx: &Arc<Context>, run: &FragmentRun) {
     let last = &run.last;
     let fine = &last.levels[2];
-    let mut one = GlobalTsdf::new(last.grid_origin, last.fine_voxel_size);
+    let mut one = GpuTsdf::new(ctx, last.grid_origin, last.fine_voxel_size).unwrap();
     one.integrate(&fine.coords, &last.fine_tsdf, last.grid_origin, 1.0)
         .unwrap();
-    close_meshes(
+    same_surface(
         "global path vs pipeline mesh",
-        &one.mesh(ctx).unwrap(),
+        &one.mesh().unwrap(),
         &last.mesh,
         1e-5,
     );
-    let m = run.global.mesh(ctx).unwrap();
+    let m = &run.mesh;
+    same_surface(
+        "final global mesh vs the twin",
+        m,
+        &twin_mesh(&run.global, ctx.storage()),
+        1e-5,
+    );
     assert!(m.vertices.iter().all(|v| v.iter().all(|x| x.is_finite())));
     println!(
         "final global mesh: {} vertices, {} faces",
@@ -360,6 +357,13 @@ fn demo_streams_two_fragments_one_tile() {
     for (r, w) in run.reports.iter().zip(&want) {
         assert_eq!(r.keyframes, kfs[w.clone()].to_vec());
     }
+    // keyframe k is in RCCV slot k mod window: the last window wraps around
+    let last = want.last().unwrap();
+    assert_ne!(
+        last.start % frag.window,
+        0,
+        "the last fragment's slots rotate"
+    );
     // each frame a keyframe uses is encoded once
     let mut used: Vec<usize> = kfs.clone();
     for t in tuples.for_keyframes(&kfs).into_iter().flatten() {
@@ -384,7 +388,7 @@ fn demo_streams_two_fragments_one_tile() {
 }
 
 /// The last fragment's levels equal an offline run over its keyframes, with
-/// their sources, on the same region.
+/// their sources, on the same region (its views read rotated RCCV slots).
 fn check_fragment_matches_offline(
     ctx: &Arc<Context>,
     model: &HostModel,
@@ -401,15 +405,20 @@ fn check_fragment_matches_offline(
     let fine = model
         .config()
         .voxel_size_f64(cvrecon_engine::model::Level::Fine);
+    // the session got the poses as f32 (as add_frame takes them)
+    let mut scene = scene.clone();
+    for f in &mut scene.frames {
+        f.pose = f.pose.map(|r| r.map(|v| f64::from(v as f32)));
+    }
     let opts = ReconstructOptions {
         keyframes: Some(kfs.clone()),
         sources: Some(sources),
         max_tiles: Some(1),
-        grid: SceneGrid::anchored(scene, &kfs, fine),
+        grid: SceneGrid::anchored(&scene, &kfs, fine),
         ..Default::default()
     };
-    let off =
-        cvrecon_engine::pipeline::reconstruct(ctx, model, scene, &opts, &mut |_, _, _| {}).unwrap();
+    let off = cvrecon_engine::pipeline::reconstruct(ctx, model, &scene, &opts, &mut |_, _, _| {})
+        .unwrap();
     assert_eq!(off.grid_origin, run.last.grid_origin);
     let on: HashMap<[i32; 3], f32> = run.last.levels[2]
         .coords
@@ -438,17 +447,12 @@ fn check_fragment_matches_offline(
         q(0.999),
         q(1.0)
     );
-    // FP16 storage and the fusion's views in RCCV-slot order: logits at the
-    // pruning threshold may flip, and the voxels beside a flipped one see
-    // other neighbours in the sparse convs
-    assert!(only * 100 <= n_off, "{only} of {n_off} fine voxels differ");
-    let far = diffs.iter().filter(|&&d| d > 1e-2).count();
-    println!("    {far} shared voxels differ by more than 1e-2");
-    assert!(mean <= 1e-3, "fine TSDF mean difference {mean}");
-    assert!(
-        far * 200 <= shared,
-        "{far} of {shared} voxels differ by > 1e-2"
-    );
+    // The fragment fuses its views in keyframe order whatever their RCCV
+    // slots (rotated here: the last window wraps around the slots), so it
+    // is the offline run: the same voxels and values
+    assert_eq!(only, 0, "{only} of {n_off} fine voxels differ");
+    assert_eq!(shared, n_off);
+    assert!(q(1.0) <= 1e-6, "fine TSDF differs by up to {}", q(1.0));
 }
 
 /// The demo path walked back and forth `loops` times (frame indices).
@@ -464,8 +468,8 @@ fn ping_pong(n: usize, loops: usize) -> Vec<usize> {
 }
 
 /// Flat memory: streaming the demo path 5× as long keeps the session's
-/// peak device memory within 10 % of the short run's (only the global
-/// TSDF, on the host, grows).
+/// peak device memory, less the global TSDF (on the device, the one part
+/// that may grow), within 10 % of the short run's.
 #[test]
 #[ignore = "acceptance run: about 10 min on lavapipe"]
 fn streaming_memory_stays_flat() {
@@ -486,7 +490,7 @@ fn streaming_memory_stays_flat() {
         let st = session.stats();
         println!(
             "{loops} loop(s): {} frames, {} keyframes, {} fragments, {} frames encoded, peak \
-             device memory {:.1} MiB, global TSDF {} voxels ({:.1} MiB host), {:.0} s",
+             device memory {:.1} MiB, global TSDF {} voxels ({:.1} MiB device), {:.0} s",
             frames.len(),
             run.keyframes.len(),
             run.reports.len(),
@@ -497,11 +501,11 @@ fn streaming_memory_stays_flat() {
             t.elapsed().as_secs_f64()
         );
         assert!(st.held_frames <= SessionOptions::default().max_history + 1);
-        peaks.push(st.peak_device_bytes as f64);
+        peaks.push((st.peak_device_bytes - st.global_bytes) as f64);
         drop(session);
     }
     let ratio = peaks[1] / peaks[0];
-    println!("peak device memory, 5x as long / short: {ratio:.3}");
+    println!("peak device memory less the global TSDF, 5x as long / short: {ratio:.3}");
     assert!((0.9..=1.1).contains(&ratio), "peak grew by {ratio}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -228,7 +228,29 @@ fn upload(ctx: &Arc<cvrecon_engine::vk::Context>, s: &Scene, coord_cols: usize) 
     }
 }
 
-fn sample_pieces(storage: StorageMode) {
+/// Stores view v's RCCV in slot (v + r) mod views on the device and tells
+/// the kernels so (`ViewParams::write_slots`), as a streaming session's
+/// rotating slots do; the host copies (the twins' input) stay in view order.
+fn rotate_slots(ds: &mut DeviceScene, s: &Scene, r: usize) {
+    let nv = s.mats.len();
+    let slots: Vec<u32> = (0..nv).map(|v| ((v + r) % nv) as u32).collect();
+    let permute = |host: &[f32]| {
+        let per = host.len() / nv;
+        let mut out = vec![0.0; host.len()];
+        for (v, &sl) in slots.iter().enumerate() {
+            let sl = sl as usize;
+            out[sl * per..(sl + 1) * per].copy_from_slice(&host[v * per..(v + 1) * per]);
+        }
+        out
+    };
+    ds.ray.write_f32(&permute(&ds.ray_host)).unwrap();
+    ds.ctx.write_f32(&permute(&ds.ctx_host)).unwrap();
+    ds.views
+        .write_slots(s.origin, s.voxel_size, &s.mats, &slots)
+        .unwrap();
+}
+
+fn sample_pieces(storage: StorageMode, rotate: usize) {
     let gpu = Gpu::with_storage(storage);
     let ctx = &gpu.ctx;
     let dims = RccvDims {
@@ -239,7 +261,10 @@ fn sample_pieces(storage: StorageMode) {
     };
     let (n, nv) = (1000, 5);
     let s = random_scene(11, n, nv, dims);
-    let ds = upload(ctx, &s, 4);
+    let mut ds = upload(ctx, &s, 4);
+    if rotate > 0 {
+        rotate_slots(&mut ds, &s, rotate);
+    }
     let nc = dims.depth + dims.cv_channels;
     let vis = Tensor::new(ctx, "vis", &[n], DType::U32).unwrap();
     let geo = Tensor::new(ctx, "geo", &[n, nv, 5], DType::F32).unwrap();
@@ -348,12 +373,18 @@ fn sample_pieces(storage: StorageMode) {
 
 #[test]
 fn fusion_projection_and_sampling_fp16() {
-    sample_pieces(StorageMode::F16);
+    sample_pieces(StorageMode::F16, 0);
 }
 
 #[test]
 fn fusion_projection_and_sampling_fp32() {
-    sample_pieces(StorageMode::F32);
+    sample_pieces(StorageMode::F32, 0);
+}
+
+/// The per-pair sampler with the views reading rotated RCCV slots.
+#[test]
+fn fusion_projection_and_sampling_rotated_slots() {
+    sample_pieces(StorageMode::F32, 3);
 }
 
 /// The fused kernel against the CPU twin (every view, masks, raw weights).
@@ -382,6 +413,10 @@ struct FusedCase {
     /// The linear weights from the storage buffer instead of uniform
     /// windows (`KernelOverrides::no_uniform_windows`).
     storage_weights: bool,
+    /// Store view v's RCCV in slot (v + r) mod views and tell the kernel
+    /// so (`ViewParams::write_slots`), as a streaming session's rotating
+    /// slots do; 0 keeps view v in slot v.
+    rotate_slots: usize,
 }
 
 /// A context for the case (submission budget, device profile, workgroup,
@@ -469,6 +504,9 @@ fn fused_inputs(
         };
         ds.ray = store("ray", &[nv, dims.h, dims.w, d], &ds.ray_host);
         ds.ctx = store("ctx", &[nv, d, dims.h, dims.w, c], &ds.ctx_host);
+    }
+    if fc.rotate_slots > 0 {
+        rotate_slots(&mut ds, &s, fc.rotate_slots);
     }
     FusedInputs { model, s, ds }
 }
@@ -660,6 +698,7 @@ fn small(storage: StorageMode, coord_cols: usize) -> FusedCase {
         workgroup_128: false,
         view_blocks: None,
         storage_weights: false,
+        rotate_slots: 0,
     }
 }
 
@@ -752,6 +791,19 @@ fn fusion_fused_view_blocked_stores() {
     }
 }
 
+/// Views read rotated RCCV slots (a streaming session's), in stores of one
+/// block and of blocks of 2 views: the same fusion as views in order.
+#[test]
+fn fusion_fused_rotated_slots() {
+    for (storage, blocks) in [(StorageMode::F16, Some(2)), (StorageMode::F32, None)] {
+        fused_vs_twin(FusedCase {
+            view_blocks: blocks,
+            rotate_slots: 2,
+            ..small(storage, 4)
+        });
+    }
+}
+
 /// The production tile (16 slots) with 20 views, cha = 80 and several
 /// voxels per tile, D=32, C=1.
 #[test]
@@ -776,6 +828,7 @@ fn wide() -> FusedCase {
         workgroup_128: false,
         view_blocks: None,
         storage_weights: false,
+        rotate_slots: 0,
     }
 }
 
@@ -803,6 +856,7 @@ fn fusion_fused_case_a_weights() {
         workgroup_128: false,
         view_blocks: None,
         storage_weights: false,
+        rotate_slots: 0,
     });
 }
 
@@ -820,6 +874,12 @@ fn fusion_errors_are_typed() {
         .write([0.0; 3], 0.1, &[[0.0; 16]; 4])
         .expect_err("too many matrices");
     assert!(e.to_string().contains("4 keyframes"), "{e}");
+    for slots in [&[1u32, 1][..], &[0, 3], &[0]] {
+        let e = views
+            .write_slots([0.0; 3], 0.1, &[[0.0; 16]; 2], slots)
+            .expect_err("bad slots");
+        assert!(e.to_string().contains("slots"), "{e}");
+    }
     let e = fusion::Fusion::with_slots(ctx, &model, Level::Coarse, 20, 2)
         .err()
         .expect("slots too few");

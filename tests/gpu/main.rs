@@ -11,6 +11,7 @@ mod eval;
 mod fragment;
 mod frontend;
 mod fusion;
+mod global_tsdf;
 mod mesh;
 mod pipeline;
 mod rccv;

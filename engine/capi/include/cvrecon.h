@@ -90,6 +90,7 @@ typedef struct cvr_stats {
     uint64_t encoded_frames;    /* streaming: matching-encoder submissions */
     uint64_t fragments;         /* streaming: fragments run */
     uint64_t global_voxels;     /* streaming: voxels of the global TSDF */
+    uint64_t global_bytes;      /* streaming: its device bytes (in the peak) */
 } cvr_stats;
 
 /* An opaque session. */

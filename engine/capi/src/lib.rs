@@ -77,10 +77,11 @@ pub struct cvr_stats {
     /// Wall time of the last flush, ms (0 before one).
     pub flush_ms: f64,
     /// Streaming: matching-encoder submissions, fragments run, voxels of
-    /// the global TSDF.
+    /// the global TSDF and its device bytes.
     pub encoded_frames: u64,
     pub fragments: u64,
     pub global_voxels: u64,
+    pub global_bytes: u64,
 }
 
 /// An opaque session handle (`cvr_session`).
@@ -462,6 +463,7 @@ pub unsafe extern "C" fn cvr_get_stats(s: *mut cvr_session, out: *mut cvr_stats)
             encoded_frames: st.encoded_frames as u64,
             fragments: session.inner.fragments().len() as u64,
             global_voxels: st.global_voxels as u64,
+            global_bytes: st.global_bytes,
         };
         Ok(())
     })

@@ -223,6 +223,21 @@ fn check_rccv(ctx: &Context, r: &Rccv<'_>) -> Result<(RccvDims, usize)> {
     Ok((dims, rs[0]))
 }
 
+/// A view reads any RCCV slot below the ViewParams' `max_views`
+/// ([`ViewParams::write_slots`]): the stores must hold that many.
+fn check_view_slots(views: &ViewParams, slots: usize) -> Result<()> {
+    if views.max_views() > slots {
+        return Err(Error::invalid(
+            "fusion views",
+            format!(
+                "parameters for {} views, but the RCCV stores hold {slots} slots",
+                views.max_views()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Views per block of a level's RCCV stores (`Tensor::views`): ray and ctx
 /// must agree, since the kernel addresses a view of both by one block index.
 fn views_per_block(r: &Rccv<'_>) -> Result<u32> {
@@ -261,6 +276,7 @@ pub fn record_sample(
 ) -> Result<()> {
     let (cap, coord_stride) = check_voxels(voxels)?;
     let (dims, slots) = check_rccv(ctx, rccv)?;
+    check_view_slots(views, slots)?;
     if let Some(t) = [rccv.ray, rccv.ctx]
         .into_iter()
         .find(|t| t.blocks().is_some())
@@ -611,6 +627,7 @@ impl Fusion {
         let ctx = &self.ctx;
         let (cap, coord_stride) = check_voxels(voxels)?;
         let (dims, slots) = check_rccv(ctx, rccv)?;
+        check_view_slots(views, slots)?;
         if dims.depth != self.depth || dims.cv_channels != self.cv_channels {
             return Err(Error::tensor(
                 rccv.ray.name(),

@@ -57,11 +57,15 @@ impl LogDepth {
 /// Words of the [`ViewParams`] header before the matrices.
 const HEADER_WORDS: usize = 8;
 
-/// Per-submit scene parameters of one level: origin, voxel size and one P
-/// matrix per keyframe slot (the slot order of the RCCV tensors).
+/// Per-submit scene parameters of one level: origin, voxel size, one P
+/// matrix per view and the RCCV slot each view reads.
 ///
 /// Layout (u32 words, floats as bits): `[0..3)` origin, `[3]` voxel size,
-/// `[4]` view count, `[8 + 16v .. 8 + 16v + 16)` row-major P of view v.
+/// `[4]` view count V, `[8 + 16v .. 8 + 16v + 16)` row-major P of view v,
+/// then `[8 + 16V + v]` the RCCV store slot of view v (shaders/
+/// fusion_common.glsl `fp_slot`). Views are fused in their order, so a
+/// caller whose slots rotate (a streaming session) still fuses in keyframe
+/// order, as an offline run does.
 pub struct ViewParams {
     buf: ParamBuffer,
     max_views: usize,
@@ -70,36 +74,66 @@ pub struct ViewParams {
 impl ViewParams {
     pub fn new(ctx: &Arc<Context>, name: &str, max_views: usize) -> Result<ViewParams> {
         check_views(max_views)?;
-        let words = HEADER_WORDS + 16 * max_views;
+        let words = HEADER_WORDS + 17 * max_views;
         Ok(ViewParams {
             buf: ParamBuffer::new(ctx, name, (words * 4) as u64)?,
             max_views,
         })
     }
 
-    /// Writes the values the next submit reads. At most `max_views` matrices.
+    /// Writes the values the next submit reads: view v reads RCCV slot v.
+    /// At most `max_views` matrices.
     pub fn write(&self, origin: [f32; 3], voxel_size: f32, mats: &[[f32; 16]]) -> Result<()> {
-        if mats.len() > self.max_views {
+        let slots: Vec<u32> = (0..mats.len() as u32).collect();
+        self.write_slots(origin, voxel_size, mats, &slots)
+    }
+
+    /// [`ViewParams::write`] with view v reading RCCV slot `slots[v]`
+    /// (distinct, below `max_views`).
+    pub fn write_slots(
+        &self,
+        origin: [f32; 3],
+        voxel_size: f32,
+        mats: &[[f32; 16]],
+        slots: &[u32],
+    ) -> Result<()> {
+        let n = mats.len();
+        if n > self.max_views {
             return Err(Error::invalid(
                 "fusion views",
                 format!(
-                    "{} keyframes exceed the {} this ViewParams was made for (at most {MAX_VIEWS})",
-                    mats.len(),
+                    "{n} keyframes exceed the {} this ViewParams was made for (at most {MAX_VIEWS})",
                     self.max_views
                 ),
             ));
         }
-        let mut words = vec![0u32; HEADER_WORDS + 16 * mats.len()];
+        let mut seen = vec![false; self.max_views];
+        for &s in slots {
+            if (s as usize) >= self.max_views || std::mem::replace(&mut seen[s as usize], true) {
+                return Err(Error::invalid(
+                    "fusion view slots",
+                    format!("{slots:?}: not distinct slots below {}", self.max_views),
+                ));
+            }
+        }
+        if slots.len() != n {
+            return Err(Error::invalid(
+                "fusion view slots",
+                format!("{} slots for {n} views", slots.len()),
+            ));
+        }
+        let mut words = vec![0u32; HEADER_WORDS + 17 * n];
         for a in 0..3 {
             words[a] = origin[a].to_bits();
         }
         words[3] = voxel_size.to_bits();
-        words[4] = mats.len() as u32;
+        words[4] = n as u32;
         for (v, m) in mats.iter().enumerate() {
             for (i, x) in m.iter().enumerate() {
                 words[HEADER_WORDS + 16 * v + i] = x.to_bits();
             }
         }
+        words[HEADER_WORDS + 16 * n..].copy_from_slice(slots);
         self.buf.write(0, &words)
     }
 

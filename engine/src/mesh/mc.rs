@@ -119,6 +119,8 @@ pub struct MarchingCubes {
     lewiner_count: Tensor,
     args: [Arc<Buffer>; 4],
     recorded: Option<Recorded>,
+    /// Index base of the next recordings ([`MarchingCubes::set_index_base`]).
+    base: [i32; 3],
 }
 
 fn to_u32(what: &str, v: usize) -> Result<u32> {
@@ -196,11 +198,21 @@ impl MarchingCubes {
             budget,
             p,
             recorded: None,
+            base: [0; 3],
         })
     }
 
     pub fn budget(&self) -> MeshBudget {
         self.budget
+    }
+
+    /// Places the volumes of the next recordings at `base` on a larger
+    /// integer lattice: world vertex = `origin + voxel_size · (base +
+    /// index)`, computed in that order, so that a vertex shared by volumes
+    /// meshed apart (the global TSDF's regions) comes out bit for bit alike.
+    /// Default `[0; 3]`.
+    pub fn set_index_base(&mut self, base: [i32; 3]) {
+        self.base = base;
     }
 
     /// Records the whole pipeline into `g`.
@@ -212,7 +224,8 @@ impl MarchingCubes {
     /// * `count`: U32 tensor, element 0 = number of live rows (GPU-written);
     /// * `dims`: the dense volume (reference: max index + 1 per axis), at most
     ///   the budget's `max_points` grid points;
-    /// * world vertex = `origin + voxel_size · index`.
+    /// * world vertex = `origin + voxel_size · (base + index)`
+    ///   ([`MarchingCubes::set_index_base`], default 0).
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &mut self,
@@ -524,6 +537,7 @@ impl MarchingCubes {
             max_verts,
             origin,
             voxel_size,
+            base: self.base,
         };
         // Edge vertices of the active points, then Lewiner's interior ones
         // of the listed cells.

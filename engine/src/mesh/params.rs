@@ -61,8 +61,10 @@ pub struct VertsPush {
     pub max_verts: u32,
     pub origin: [f32; 3],
     pub voxel_size: f32,
+    /// Index base: world vertex = origin + voxel_size · (base + index).
+    pub base: [i32; 3],
 }
-const _: () = assert!(std::mem::size_of::<VertsPush>() == 36);
+const _: () = assert!(std::mem::size_of::<VertsPush>() == 48);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]

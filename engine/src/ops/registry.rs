@@ -92,6 +92,10 @@ register! {
     FUSION_TILE_U => "../shaders/fusion_tile.comp", define WEIGHTS_UBO, segmented(FUSION_TILE_SEG_U, FUSION_TILE_SEG8_U) as FUSION_TILE_U_BUILDS;
     FUSION_TILE_NS_U => "../shaders/fusion_tile.comp", define NO_SUBGROUPS, define WEIGHTS_UBO, segmented(FUSION_TILE_SEG_NS_U, FUSION_TILE_SEG8_NS_U) as FUSION_TILE_NS_U_BUILDS;
     SPARSE_CLAMP => "../shaders/sparse_clamp.comp";
+    GLOBAL_TSDF_ALLOC => "../shaders/global_tsdf_alloc.comp";
+    GLOBAL_TSDF_INTEGRATE => "../shaders/global_tsdf_integrate.comp";
+    GLOBAL_TSDF_REHASH => "../shaders/global_tsdf_rehash.comp";
+    GLOBAL_TSDF_GATHER => "../shaders/global_tsdf_gather.comp";
     SPARSE_HASH_INSERT => "../shaders/sparse_hash_insert.comp";
     SPARSE_DOWN_MARK => "../shaders/sparse_down_mark.comp";
     SPARSE_DOWN_COORDS => "../shaders/sparse_down_coords.comp";

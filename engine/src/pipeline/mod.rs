@@ -196,8 +196,10 @@ pub fn reconstruct_frames(
 
 /// The levels of the keyframes held in `front` (slot i holds keyframe
 /// `slot_frames[i]` of `scene`) on the region `opts.grid` (default: the
-/// scene's bounds): a streaming session's fragment. `opts.keyframes`,
-/// `opts.sources` and `opts.depth_argmax` are not read.
+/// scene's bounds): a streaming session's fragment. The views are fused in
+/// keyframe order whatever the slots, so the result is an offline run's
+/// over those keyframes. `opts.keyframes`, `opts.sources` and
+/// `opts.depth_argmax` are not read.
 pub fn reconstruct_views(
     ctx: &Arc<Context>,
     model: &HostModel,
@@ -220,7 +222,15 @@ pub fn reconstruct_views(
     let _budget = ctx.memory_budget_scope(opts.max_device_bytes);
     let t0 = Instant::now();
     let cfg = model.config();
-    let plan = ScenePlan::with_keyframes(scene, cfg, slot_frames.to_vec(), Vec::new(), opts)?;
+    // Fused in keyframe order (ascending frames), as an offline run over
+    // these keyframes is, each view reading its slot.
+    let mut order: Vec<(usize, u32)> = (0..slot_frames.len() as u32)
+        .map(|s| (slot_frames[s as usize], s))
+        .collect();
+    order.sort_unstable();
+    let keyframes = order.iter().map(|o| o.0).collect();
+    let mut plan = ScenePlan::with_keyframes(scene, cfg, keyframes, Vec::new(), opts)?;
+    plan.slots = order.iter().map(|o| o.1).collect();
     let mut out = Reconstruction {
         keyframes: plan.keyframes.clone(),
         grid_origin: plan.grid.origin_f32(),
@@ -307,6 +317,8 @@ fn run_levels(
 /// Step 1: the keyframes, their sources and the coarse voxels of the grid.
 struct ScenePlan {
     keyframes: Vec<usize>,
+    /// Per keyframe the RCCV slot its front end wrote (`0..n` offline).
+    slots: Vec<u32>,
     /// Per keyframe its sources (in keyframe order).
     sources: Vec<Option<[usize; 7]>>,
     grid: SceneGrid,
@@ -350,6 +362,7 @@ impl ScenePlan {
             coarse.truncate(t.max(1) * scene::grid::TILE_VOXELS);
         }
         Ok(ScenePlan {
+            slots: (0..keyframes.len() as u32).collect(),
             keyframes,
             sources,
             grid,
@@ -409,8 +422,10 @@ struct LevelInputs<'a> {
     /// The most voxels per level ([`level_bounds`]); each is allocated at
     /// its real count.
     bounds: [usize; 3],
-    /// Per level, per keyframe its fusion view matrix.
+    /// Per level, per keyframe its fusion view matrix; per keyframe its
+    /// RCCV slot.
     mats: Vec<Vec<[f32; 16]>>,
+    slots: &'a [u32],
     origin: [f32; 3],
     /// The coarse grid's dimensions.
     dims_c: [u32; 3],
@@ -445,6 +460,7 @@ impl<'a> LevelInputs<'a> {
             n_kf: plan.keyframes.len(),
             bounds,
             mats,
+            slots: &plan.slots,
             origin: grid.origin_f32(),
             dims_c,
         })
@@ -702,7 +718,12 @@ fn record_fusion(
     let ctx = inp.ctx;
     let name = level.name();
     let vp = ViewParams::new(ctx, &format!("{name}.views"), inp.n_kf)?;
-    vp.write(inp.origin, inp.cfg.voxel_sizes[li], &inp.mats[li])?;
+    vp.write_slots(
+        inp.origin,
+        inp.cfg.voxel_sizes[li],
+        &inp.mats[li],
+        inp.slots,
+    )?;
     let fu = Fusion::new(ctx, inp.model, level, inp.n_kf)?;
     let visible = fu.record(
         g,

@@ -70,12 +70,13 @@ int main(int argc, char **argv) {
     uint32_t messages = 0;
     st = cvr_validation_messages(s, &messages);
     if (st != CVR_OK) return fail("cvr_validation_messages", st);
-    printf("frames %u, keyframes %d, fragments %llu, frames encoded %llu, global voxels %llu, "
-           "peak device memory %.1f MiB, mesh %u vertices %u triangles -> %s, "
-           "validation messages %u\n",
+    printf("frames %u, keyframes %d, fragments %llu, frames encoded %llu, global voxels %llu "
+           "(%.1f MiB on the device), peak device memory %.1f MiB, mesh %u vertices %u "
+           "triangles -> %s, validation messages %u\n",
            frames, keyframes, (unsigned long long)stats.fragments,
            (unsigned long long)stats.encoded_frames, (unsigned long long)stats.global_voxels,
-           (double)stats.peak_device_bytes / 1048576.0, nv, nf, argv[2], messages);
+           (double)stats.global_bytes / 1048576.0, (double)stats.peak_device_bytes / 1048576.0,
+           nv, nf, argv[2], messages);
     cvr_session_destroy(s);
     cvr_scene_destroy(scene);
     if (messages != 0) {
