@@ -25,10 +25,30 @@
 // as in conv2d.comp.
 #include "common.glsl"
 #include "conv_common.glsl"
-#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+// 64-bit words: memory quads as 64-bit scalars and vectors and 64-bit
+// broadcasts (shaderInt64, shaderSubgroupExtendedTypes). NO_INT64 (devices
+// without them, and MoltenVK, which cannot compile 64-bit subgroup
+// operations): the same bytes as uvec2 / uvec4 and two-component 32-bit
+// broadcasts.
+#ifdef NO_INT64
+#define W64 uvec2
+#define W128 uvec4
+#define TO2(x) (x)
+#define FROM2(v) (v)
+#define LO(q) (q).xy
+#define HI(q) (q).zw
+#else
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
 #extension GL_EXT_shader_subgroup_extended_types_int64 : require
+#define W64 uint64_t
+#define W128 u64vec2
+#define TO2(x) unpackUint2x32(x)
+#define FROM2(v) packUint2x32(v)
+#define LO(q) (q).x
+#define HI(q) (q).y
+#endif
 
 layout(local_size_x = 8) in;
 
@@ -71,11 +91,11 @@ layout(constant_id = 3) const uint WVEC_SPEC = 0u;
 // descriptor holds at most maxUniformBufferRange (64 KiB) and a stage 15
 // uniform buffers, hence the blocks and 12 groups per dispatch.
 #define UBO_GROUPS 12
-layout(std140, binding = 6) uniform Wq { u64vec2 q[4096]; } wu[UBO_GROUPS];
+layout(std140, binding = 6) uniform Wq { W128 q[4096]; } wu[UBO_GROUPS];
 #elif defined(STORAGE_F32)
-layout(std430, binding = 6) readonly buffer Wq { u64vec2 wq[]; };
+layout(std430, binding = 6) readonly buffer Wq { W128 wq[]; };
 #else
-layout(std430, binding = 6) readonly buffer Wq { uint64_t wq[]; };
+layout(std430, binding = 6) readonly buffer Wq { W64 wq[]; };
 #endif
 uint WVEC;   // WVEC_SPEC (see SPEC_LOCALS in common.glsl)
 // Quad accesses of 4 consecutive pixels (engine/src/ops/conv2d.rs decides):
@@ -92,28 +112,28 @@ uint EPI;
 #ifdef STORAGE_F32
 // A quad of f32 per u64vec2 access (llvmpipe pays per access, not per byte):
 // the Winograd GEMM's V loads and M stores.
-layout(std430, binding = 7) readonly buffer Xq { u64vec2 xq[]; };
-layout(std430, binding = 8) readonly buffer ResQ { u64vec2 resq[]; };
-layout(std430, binding = 9) writeonly buffer Yq { u64vec2 yq[]; };
-#define LOADQ(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 2u].x)), uintBitsToFloat(unpackUint2x32(arr[(e) >> 2u].y)))
-#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = u64vec2(packUint2x32(floatBitsToUint(v_.xy)), \
-    packUint2x32(floatBitsToUint(v_.zw))); }
+layout(std430, binding = 7) readonly buffer Xq { W128 xq[]; };
+layout(std430, binding = 8) readonly buffer ResQ { W128 resq[]; };
+layout(std430, binding = 9) writeonly buffer Yq { W128 yq[]; };
+#define LOADQ(arr, e) vec4(uintBitsToFloat(TO2(LO(arr[(e) >> 2u]))), uintBitsToFloat(TO2(HI(arr[(e) >> 2u]))))
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = W128(FROM2(floatBitsToUint(v_.xy)), \
+    FROM2(floatBitsToUint(v_.zw))); }
 #else
-layout(std430, binding = 7) readonly buffer Xq { uint64_t xq[]; };
-layout(std430, binding = 8) readonly buffer ResQ { uint64_t resq[]; };
-layout(std430, binding = 9) writeonly buffer Yq { uint64_t yq[]; };
-#define LOADQ(arr, e) vec4(unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).x), unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).y))
-#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = packUint2x32(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
+layout(std430, binding = 7) readonly buffer Xq { W64 xq[]; };
+layout(std430, binding = 8) readonly buffer ResQ { W64 resq[]; };
+layout(std430, binding = 9) writeonly buffer Yq { W64 yq[]; };
+#define LOADQ(arr, e) vec4(unpackHalf2x16(TO2(arr[(e) >> 2u]).x), unpackHalf2x16(TO2(arr[(e) >> 2u]).y))
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = FROM2(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
 #endif
 
 #define VPU 4u
 #ifdef STORAGE_F32
-vec4 unpack_quad(u64vec2 q) {
-    return vec4(uintBitsToFloat(unpackUint2x32(q.x)), uintBitsToFloat(unpackUint2x32(q.y)));
+vec4 unpack_quad(W128 q) {
+    return vec4(uintBitsToFloat(TO2(LO(q))), uintBitsToFloat(TO2(HI(q))));
 }
 #else
-vec4 unpack_quad(uint64_t q) {
-    uvec2 t = unpackUint2x32(q);
+vec4 unpack_quad(W64 q) {
+    uvec2 t = TO2(q);
     return vec4(unpackHalf2x16(t.x), unpackHalf2x16(t.y));
 }
 #endif
@@ -131,16 +151,16 @@ vec4 unpack_quad(uint64_t q) {
 // alternating runs: 274 -> 255 ms with two 64-bit broadcasts per vec4 of
 // f32 instead of four 32-bit ones). FP16 storage without a prologue: the
 // inputs are FP16 values, exact as halves, so a vec4 is one broadcast.
-#define BC4(v, j) vec4(uintBitsToFloat(unpackUint2x32(subgroupBroadcast(packUint2x32(floatBitsToUint((v).xy)), j))), \
-    uintBitsToFloat(unpackUint2x32(subgroupBroadcast(packUint2x32(floatBitsToUint((v).zw)), j))))
+#define BC4(v, j) vec4(uintBitsToFloat(TO2(subgroupBroadcast(FROM2(floatBitsToUint((v).xy)), j))), \
+    uintBitsToFloat(TO2(subgroupBroadcast(FROM2(floatBitsToUint((v).zw)), j))))
 #ifdef STORAGE_F32
 #define BCAST_IN(s, v, j) s = BC4(v, j);
 #else
-vec4 unpack_h4(uint64_t t) {
-    uvec2 u = unpackUint2x32(t);
+vec4 unpack_h4(W64 t) {
+    uvec2 u = TO2(t);
     return vec4(unpackHalf2x16(u.x), unpackHalf2x16(u.y));
 }
-#define BC4H(v, j) unpack_h4(subgroupBroadcast(packUint2x32(uvec2(packHalf2x16((v).xy), packHalf2x16((v).zw))), j))
+#define BC4H(v, j) unpack_h4(subgroupBroadcast(FROM2(uvec2(packHalf2x16((v).xy), packHalf2x16((v).zw))), j))
 #define BCAST_IN(s, v, j) if (PROLOGUE == 0u) { s = BC4H(v, j); } else { s = BC4(v, j); }
 #endif
 // Pixels p0..p3 come from lane j.
@@ -169,10 +189,10 @@ vec4 load_w(uint row, uint qrow, uint co, uint h) {
         // FP16 blocks hold two quads per u64vec2.
         uint qi = lim > 0u ? qrow + h : 0u;
 #ifdef STORAGE_F32
-        u64vec2 wv = wu[gl_WorkGroupID.z].q[qi];
+        W128 wv = wu[gl_WorkGroupID.z].q[qi];
 #else
-        u64vec2 wq2 = wu[gl_WorkGroupID.z].q[qi >> 1u];
-        uint64_t wv = (qi & 1u) == 0u ? wq2.x : wq2.y;
+        W128 wq2 = wu[gl_WorkGroupID.z].q[qi >> 1u];
+        W64 wv = (qi & 1u) == 0u ? LO(wq2) : HI(wq2);
 #endif
         return lim > 0u ? unpack_quad(wv) : vec4(0.0);
 #else

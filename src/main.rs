@@ -170,7 +170,8 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "fusion_weights": if k.uniform_windows.on { "uniform-buffer windows" } else { "storage buffer" },
         "uniform_windows": choice(&k.uniform_windows),
         "int64_words": k.int64,
-        "broadcasts_64bit": k.fast_conv.on,
+        "conv_words64": choice(&k.conv_words64),
+        "broadcasts_64bit": k.fast_conv.on && k.conv_words64.on,
         "conv_quads": k.conv_quads,
         "storage": format!("{:?}", p.storage),
         "notes": p.notes,
@@ -278,9 +279,10 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         );
     }
     println!(
-        "    plan: storage {:?}; fast conv {}",
+        "    plan: storage {:?}; fast conv {}; its words 64-bit {}",
         p.storage,
-        on(&k.fast_conv)
+        on(&k.fast_conv),
+        on(&k.conv_words64)
     );
     println!(
         "          winograd {} tiles {}; GEMM weights from uniform blocks {}; conv quads {}",

@@ -34,8 +34,13 @@ enum Path {
 }
 
 fn run_with(storage: StorageMode, c: &Case, seed: u64, path: Path) {
-    let gpu = Gpu::with_storage(storage);
+    run_on(&Gpu::with_storage(storage), c, seed, path);
+}
+
+/// [`run_with`] on a given context (its storage mode and plan).
+fn run_on(gpu: &Gpu, c: &Case, seed: u64, path: Path) {
     let ctx = &gpu.ctx;
+    let storage = ctx.storage();
     let mut r = rng(seed);
     let s = &c.s;
     let (oh, ow) = s.out_size(c.h, c.w);
@@ -354,6 +359,32 @@ fn conv2d_fast_fp32_matches_cpu_twin() {
             400 + i as u64,
             Path::Direct(conv2d::Kernel::Fast),
         );
+    }
+}
+
+/// The fast kernel's 32-bit-pair builds (`NO_INT64`: devices without
+/// shaderInt64 or 64-bit subgroup broadcasts, and MoltenVK), planned under
+/// `KernelOverrides::no_int64`: weights from storage buffers and from
+/// uniform blocks, FP16 and FP32.
+#[test]
+fn conv2d_fast_32bit_pairs_match_cpu_twin() {
+    for storage in [StorageMode::F16, StorageMode::F32] {
+        let mut o = options(storage);
+        o.kernels.no_int64 = true;
+        let gpu = Gpu::with_options(&o);
+        let k = gpu.ctx.policy();
+        assert!(k.fast_conv.on, "{}", k.fast_conv.why);
+        assert!(!k.conv_words64.on && k.conv_words64.why.contains("CVRECON_NO_INT64"));
+        assert!(!k.winograd.on && !k.sparse_fast.on && !k.int64);
+        for (i, c) in fast_cases().iter().enumerate() {
+            if c.s.groups == c.s.cin && c.s.groups > 1 {
+                continue;
+            }
+            run_on(&gpu, c, 900 + i as u64, Path::Direct(conv2d::Kernel::Fast));
+        }
+        for (i, c) in uniform_cases().iter().enumerate() {
+            run_on(&gpu, c, 950 + i as u64, Path::FastUniform);
+        }
     }
 }
 

@@ -793,6 +793,34 @@ fn plans_choose_kernels_that_fit_the_device() {
     o.kernels.no_uniform_windows = true;
     let off = DevicePlan::new(dev, &o).unwrap().policy;
     assert!(!off.uniform_windows.on, "{}", off.uniform_windows.why);
+    // 64-bit words: on here; without shaderInt64 (the desktop profile), on
+    // MoltenVK or switched off, the fast conv keeps its 32-bit-pair builds
+    // while Winograd and the subgroup sparse kernels (64-bit only) go off.
+    assert!(d.conv_words64.on && d.int64, "{}", d.conv_words64.why);
+    let mut mvk = dev.clone();
+    mvk.moltenvk = true;
+    let mut o = ContextOptions::from_env();
+    o.kernels.no_int64 = true;
+    for (name, k, why) in [
+        ("desktop", plan(dev, Some("desktop")), "no shaderInt64"),
+        ("MoltenVK", plan(&mvk, None), "MoltenVK"),
+        (
+            "CVRECON_NO_INT64",
+            DevicePlan::new(dev, &o).unwrap().policy,
+            "CVRECON_NO_INT64",
+        ),
+    ] {
+        println!("{name}: conv words: {}", k.conv_words64.why);
+        assert!(k.fast_conv.on, "{name}: {}", k.fast_conv.why);
+        assert!(
+            !k.conv_words64.on && k.conv_words64.why.contains(why),
+            "{name}"
+        );
+        assert!(
+            !k.winograd.on && !k.sparse_fast.on && !k.sparse_fast_supported(),
+            "{name}"
+        );
+    }
     for (name, k) in [
         ("android-baseline", &a),
         ("no-subgroups", &n),

@@ -233,6 +233,22 @@ fn rccv_matches_cpu_twin_android_baseline() {
     twin_on(gpu, "32x1 android-baseline", model, (sizes, (24, 32)), None);
 }
 
+/// Under the desktop profile (no shaderInt64; lavapipe's 8-lane subgroups
+/// with ballot): the fast conv's 32-bit-pair builds, no Winograd,
+/// rccv_cat's NO_INT64 build, FP16 storage.
+#[test]
+fn rccv_matches_cpu_twin_desktop_profile() {
+    let Some(model) = case_a_model() else { return };
+    let gpu = Gpu::with_profile(StorageMode::F16, "desktop");
+    {
+        let k = gpu.ctx.policy();
+        assert!(k.fast_conv.on, "{}", k.fast_conv.why);
+        assert!(!k.conv_words64.on && !k.winograd.on && !k.int64);
+    }
+    let sizes = [(13, 17), (28, 36), (48, 64)];
+    twin_on(gpu, "32x1 desktop", model, (sizes, (24, 32)), None);
+}
+
 /// The seeded model with D = 16 and C cost-volume channels, f32 weights.
 fn seeded_16(c: usize) -> cvrecon_engine::model::HostModel {
     use cvrecon_demo as demo;

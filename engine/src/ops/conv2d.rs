@@ -541,9 +541,9 @@ fn fast_plan(cout_g: usize, generic_ok: bool) -> Vec<FastPart> {
 }
 
 /// Whether the device can run conv2d_fast.comp (the policy's
-/// `fast_conv_supported`: shaderInt64, 64-bit subgroup broadcasts, 8-lane
-/// subgroups with ballot, not MoltenVK). [`Kernel::Auto`] also follows the
-/// policy's `fast_conv` switch.
+/// `fast_conv_supported`: 8-lane subgroups with ballot; its words are
+/// 64-bit or 32-bit pairs by the policy's `conv_words64`). [`Kernel::Auto`]
+/// also follows the policy's `fast_conv` switch.
 pub fn fast_available(ctx: &Context) -> bool {
     ctx.policy().fast_conv_supported
 }
@@ -1040,7 +1040,12 @@ impl FastPass<'_, '_> {
     /// A fast part in one dispatch, the weights read from storage buffers.
     fn record_storage_weights(&mut self, g: &mut Graph, part: FastPart, nh: usize) -> Result<()> {
         let rec = self.rec;
-        let p = pipeline_in::<ConvPush>(rec.ctx, rec.mode, fast_shader(nh, false), &self.spec)?;
+        let p = pipeline_in::<ConvPush>(
+            rec.ctx,
+            rec.mode,
+            fast_shader(nh, false, rec.ctx.policy().conv_words64.on),
+            &self.spec,
+        )?;
         g.dispatch(
             &self.names.next_name(),
             &p,
@@ -1064,7 +1069,12 @@ impl FastPass<'_, '_> {
     ) -> Result<()> {
         let rec = self.rec;
         let s = rec.s;
-        let p = pipeline_in::<ConvPush>(rec.ctx, rec.mode, fast_shader(nh, true), &self.spec)?;
+        let p = pipeline_in::<ConvPush>(
+            rec.ctx,
+            rec.mode,
+            fast_shader(nh, true, rec.ctx.policy().conv_words64.on),
+            &self.spec,
+        )?;
         let buffer = blocks.tensor.buffer();
         let runs = blocks.runs.get(i).ok_or_else(|| Error::Graph {
             graph: "conv2d".into(),
@@ -1096,15 +1106,22 @@ impl FastPass<'_, '_> {
 }
 
 /// conv2d_fast.comp's build for `nh` channel quads per lane, with the
-/// weights in storage buffers or (`uniform`) in uniform-buffer blocks.
-fn fast_shader(nh: usize, uniform: bool) -> &'static OpShader {
-    match (nh, uniform) {
-        (1, false) => &registry::CONV2D_FAST_N32,
-        (3, false) => &registry::CONV2D_FAST_N96,
-        (_, false) => &registry::CONV2D_FAST,
-        (1, true) => &registry::CONV2D_FAST_N32_U,
-        (3, true) => &registry::CONV2D_FAST_N96_U,
-        (_, true) => &registry::CONV2D_FAST_U,
+/// weights in storage buffers or (`uniform`) in uniform-buffer blocks, in
+/// 64-bit words or (`words64` off) 32-bit pairs.
+fn fast_shader(nh: usize, uniform: bool, words64: bool) -> &'static OpShader {
+    match (nh, uniform, words64) {
+        (1, false, true) => &registry::CONV2D_FAST_N32,
+        (3, false, true) => &registry::CONV2D_FAST_N96,
+        (_, false, true) => &registry::CONV2D_FAST,
+        (1, true, true) => &registry::CONV2D_FAST_N32_U,
+        (3, true, true) => &registry::CONV2D_FAST_N96_U,
+        (_, true, true) => &registry::CONV2D_FAST_U,
+        (1, false, false) => &registry::CONV2D_FAST_N32_NO64,
+        (3, false, false) => &registry::CONV2D_FAST_N96_NO64,
+        (_, false, false) => &registry::CONV2D_FAST_NO64,
+        (1, true, false) => &registry::CONV2D_FAST_N32_U_NO64,
+        (3, true, false) => &registry::CONV2D_FAST_N96_U_NO64,
+        (_, true, false) => &registry::CONV2D_FAST_U_NO64,
     }
 }
 

@@ -117,6 +117,13 @@ register! {
     CONV2D_FAST_U => "../shaders/conv2d_fast.comp", define WEIGHTS_UBO;
     CONV2D_FAST_N32_U => "../shaders/conv2d_fast.comp", define CO4, define WEIGHTS_UBO;
     CONV2D_FAST_N96_U => "../shaders/conv2d_fast.comp", define CO12, define WEIGHTS_UBO;
+    // 32-bit pairs instead of 64-bit words (KernelPolicy::conv_words64 off).
+    CONV2D_FAST_NO64 => "../shaders/conv2d_fast.comp", define NO_INT64;
+    CONV2D_FAST_N32_NO64 => "../shaders/conv2d_fast.comp", define CO4, define NO_INT64;
+    CONV2D_FAST_N96_NO64 => "../shaders/conv2d_fast.comp", define CO12, define NO_INT64;
+    CONV2D_FAST_U_NO64 => "../shaders/conv2d_fast.comp", define WEIGHTS_UBO, define NO_INT64;
+    CONV2D_FAST_N32_U_NO64 => "../shaders/conv2d_fast.comp", define CO4, define WEIGHTS_UBO, define NO_INT64;
+    CONV2D_FAST_N96_U_NO64 => "../shaders/conv2d_fast.comp", define CO12, define WEIGHTS_UBO, define NO_INT64;
     CONV_WINO_IN => "../shaders/conv_wino_in.comp";
     CONV_WINO_OUT => "../shaders/conv_wino_out.comp";
     CONV_WINO_IN6 => "../shaders/conv_wino_in.comp", define WINO6;

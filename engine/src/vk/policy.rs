@@ -103,6 +103,9 @@ pub struct KernelOverrides {
     /// Fusion weights from storage instead of uniform-buffer windows
     /// (`CVRECON_NO_UNIFORM_WINDOWS`).
     pub no_uniform_windows: bool,
+    /// Plan as if the device had no shaderInt64 (`CVRECON_NO_INT64`): the
+    /// `NO_INT64` builds (32-bit pairs) everywhere, no 64-bit broadcasts.
+    pub no_int64: bool,
 }
 
 /// One decision of the plan and why it was taken (shown by `cvrecon devices`).
@@ -148,6 +151,13 @@ pub struct KernelPolicy {
     /// Whether the device can run the fast kernel at all (tests force it
     /// where the plan switched it off).
     pub fast_conv_supported: bool,
+    /// The fast conv's memory quads and broadcasts as 64-bit words
+    /// (shaderInt64, shaderSubgroupExtendedTypes, not MoltenVK); off: its
+    /// `NO_INT64` builds, 32-bit pairs and two-component broadcasts.
+    pub conv_words64: Choice,
+    /// Whether the device can run the subgroup sparse kernels at all (the
+    /// fast conv's needs plus 64-bit words and broadcasts).
+    pub sparse_fast_supported: bool,
     /// Winograd F(m×m, 3×3) for dense 3×3 convs (its GEMM is the fast kernel).
     pub winograd: Choice,
     /// A forced Winograd tile (4 or 6); `None`: chosen per image size.
@@ -226,10 +236,21 @@ impl KernelPolicy {
     pub fn resolve(info: &DeviceInfo, submit: SubmitPolicy, o: &KernelOverrides) -> KernelPolicy {
         let supported = fast_conv_support(info);
         let fast_conv = Choice::supported(&supported, o.no_fast_conv, "CVRECON_NO_FAST_CONV");
-        let winograd = match (fast_conv.on, o.no_winograd) {
-            (false, _) => Choice::off("needs the fast conv kernel for its GEMM"),
-            (true, true) => Choice::off("switched off (CVRECON_NO_WINOGRAD)"),
-            (true, false) => Choice::on("3x3 stride-1 convs where it pays"),
+        let words64 = words64_support(info, o.no_int64);
+        let conv_words64 = match &words64 {
+            Ok(why) => Choice::on(why.clone()),
+            Err(why) => Choice::off(format!("{why}: 32-bit pairs (NO_INT64 builds)")),
+        };
+        let sparse_support = supported
+            .clone()
+            .and_then(|s| words64.map(|w| format!("{s}, {w}")));
+        let winograd = match (fast_conv.on, conv_words64.on, o.no_winograd) {
+            (false, _, _) => Choice::off("needs the fast conv kernel for its GEMM"),
+            (true, false, _) => {
+                Choice::off("needs 64-bit words (its transforms have no NO_INT64 build)")
+            }
+            (true, true, true) => Choice::off("switched off (CVRECON_NO_WINOGRAD)"),
+            (true, true, false) => Choice::on("3x3 stride-1 convs where it pays"),
         };
         let uniform_weights = if !fast_conv.on {
             Choice::off("needs the fast conv kernel")
@@ -242,9 +263,10 @@ impl KernelPolicy {
                 "GEMM weights as uniform-buffer blocks".into(),
             )
         };
-        // The sparse kernel has the fast conv's needs: 64-bit words and
-        // broadcasts in one 8-lane subgroup.
-        let sparse_fast = Choice::supported(&supported, o.no_fast_sparse, "CVRECON_NO_FAST_SPARSE");
+        // The sparse kernels have the fast conv's needs and 64-bit words and
+        // broadcasts (they have no NO_INT64 build).
+        let sparse_fast =
+            Choice::supported(&sparse_support, o.no_fast_sparse, "CVRECON_NO_FAST_SPARSE");
         let (mut workgroup, mut workgroup_why) = workgroup_size(info);
         if let Some(w) = o.workgroup {
             if (w == WORKGROUP_MIN || w == WORKGROUP_MAX) && w <= workgroup {
@@ -256,6 +278,8 @@ impl KernelPolicy {
             submit,
             fast_conv,
             fast_conv_supported: supported.is_ok(),
+            conv_words64,
+            sparse_fast_supported: sparse_support.is_ok(),
             winograd,
             winograd_tile: o.winograd_tile.filter(|t| matches!(t, 4 | 6)),
             uniform_weights,
@@ -269,7 +293,7 @@ impl KernelPolicy {
             subgroup_size: info.subgroup_size,
             workgroup,
             workgroup_why,
-            int64: info.has(Feature::ShaderInt64),
+            int64: info.has(Feature::ShaderInt64) && !o.no_int64,
             fusion_subgroups: fusion_subgroups(info),
             uniform_windows: uniform_buffers(
                 info,
@@ -286,10 +310,10 @@ impl KernelPolicy {
 
     /// Rows of `flops_per_row` each that fit one dispatch, in whole
     /// multiples of `granule` (at least one).
-    /// Whether the device can run the subgroup sparse conv kernels at all:
-    /// they have the dense fast conv's needs.
+    /// Whether the device can run the subgroup sparse conv kernels at all
+    /// ([`KernelPolicy::sparse_fast_supported`], the field).
     pub fn sparse_fast_supported(&self) -> bool {
-        self.fast_conv_supported
+        self.sparse_fast_supported
     }
 
     pub fn rows_per_dispatch(&self, flops_per_row: f64, granule: u32) -> u32 {
@@ -359,17 +383,28 @@ fn uniform_buffers(info: &DeviceInfo, needed: u32, off: bool, switch: &str, why:
     }
 }
 
-/// Whether the device can run the fast conv kernel: why, or why not.
-fn fast_conv_support(info: &DeviceInfo) -> std::result::Result<String, String> {
-    use ash::vk::SubgroupFeatureFlags as Ops;
-    let needed = Ops::BASIC | Ops::BALLOT;
-    if !info.has(Feature::ShaderInt64) {
+/// Whether shaders may use 64-bit words and 64-bit subgroup broadcasts:
+/// why, or why not.
+fn words64_support(info: &DeviceInfo, off: bool) -> std::result::Result<String, String> {
+    if off {
+        Err("switched off (CVRECON_NO_INT64)".into())
+    } else if !info.has(Feature::ShaderInt64) {
         Err("no shaderInt64".into())
     } else if !info.has(Feature::ShaderSubgroupExtendedTypes) {
         Err("no shaderSubgroupExtendedTypes (64-bit subgroup broadcasts)".into())
     } else if info.moltenvk {
         Err("MoltenVK cannot compile 64-bit subgroup operations".into())
-    } else if !info.has_subgroup_ops(needed) {
+    } else {
+        Ok("64-bit words and broadcasts".into())
+    }
+}
+
+/// Whether the device can run the fast conv kernel (in one of its builds):
+/// why, or why not.
+fn fast_conv_support(info: &DeviceInfo) -> std::result::Result<String, String> {
+    use ash::vk::SubgroupFeatureFlags as Ops;
+    let needed = Ops::BASIC | Ops::BALLOT;
+    if !info.has_subgroup_ops(needed) {
         Err("compute subgroups lack basic + ballot (broadcast) operations".into())
     } else if info.subgroup_size != FAST_CONV_SUBGROUP {
         Err(format!(
@@ -378,7 +413,7 @@ fn fast_conv_support(info: &DeviceInfo) -> std::result::Result<String, String> {
         ))
     } else {
         Ok(format!(
-            "64-bit subgroup broadcasts, {}-lane subgroups",
+            "subgroup broadcasts, {}-lane subgroups",
             info.subgroup_size
         ))
     }
