@@ -443,7 +443,7 @@ fn finish_whole(
         .ok_or_else(|| Error::invalid("reconstruction", "the session kept no result"))?;
     summary(session.context(), scene, rec, a)?;
     if let Some(j) = &a.json {
-        write_json(j, &report_json(session, &[]))?;
+        write_json(j, &report_json(session))?;
     }
     Ok(())
 }
@@ -498,19 +498,7 @@ fn summary(
 
 /// One fragment's line and its stage times.
 fn print_fragment(r: &FragmentReport, peak: u64) {
-    println!(
-        "fragment {}: keyframes {:?}: {} fine voxels, global {}; {:.0} ms (pipeline {:.0} ms + \
-         integrate {:.1} ms), peak device memory {:.1} MiB (session {:.1} MiB)",
-        r.index + 1,
-        r.keyframes,
-        r.fine_voxels,
-        r.global_voxels,
-        r.total_ms,
-        r.pipeline_ms,
-        r.integrate_ms,
-        r.peak_device_bytes as f64 / 1048576.0,
-        peak as f64 / 1048576.0
-    );
+    println!("{r} (session {:.1} MiB)", peak as f64 / 1048576.0);
     let stages: Vec<String> = r
         .stage_ms
         .iter()
@@ -587,16 +575,17 @@ fn stream(
         .mesh()
         .ok_or_else(|| Error::invalid("flush", "the session has no mesh"))?;
     write_output(session.context(), scene, session.keyframes(), mesh, a)?;
-    let fo = FragmentOptions::new(a.fragment.unwrap_or(1), a.window);
     println!("device: {}", session.context().info().name);
-    println!(
-        "keyframes: {} {:?}; {} fragments (every {} keyframes, window {})",
-        st.keyframes,
-        session.keyframes(),
-        session.fragments().len(),
-        fo.every,
-        fo.window
-    );
+    if let Some(fo) = &session.options().fragments {
+        println!(
+            "keyframes: {} {:?}; {} fragments (every {} keyframes, window {})",
+            st.keyframes,
+            session.keyframes(),
+            session.fragments().len(),
+            fo.every,
+            fo.window
+        );
+    }
     println!(
         "global TSDF: {} fine voxels ({:.1} MiB on the device)",
         st.global_voxels,
@@ -619,7 +608,7 @@ fn stream(
         st.peak_device_bytes as f64 / 1048576.0
     );
     if let Some(j) = &a.json {
-        write_json(j, &report_json(&session, session.fragments()))?;
+        write_json(j, &report_json(&session))?;
     }
     Ok(())
 }
@@ -645,8 +634,9 @@ fn print_latencies(st: &SessionStats, frags: &[FragmentReport]) {
 }
 
 /// The `--json` report of a session.
-fn report_json(session: &Reconstructor, frags: &[FragmentReport]) -> serde_json::Value {
+fn report_json(session: &Reconstructor) -> serde_json::Value {
     let st = session.stats();
+    let frags = session.fragments();
     let stages = |v: &[(String, f64)]| -> serde_json::Value {
         v.iter()
             .map(|(s, ms)| serde_json::json!({ "stage": s, "ms": ms }))

@@ -287,9 +287,8 @@ pub fn fragment_windows(n: usize, o: &FragmentOptions) -> Result<Vec<Range<usize
 /// One fragment's figures.
 #[derive(Clone, Debug, Default)]
 pub struct FragmentReport {
-    /// 0-based fragment number, and how many there are.
+    /// 0-based fragment number.
     pub index: usize,
-    pub count: usize,
     /// The window's keyframes (frame indices).
     pub keyframes: Vec<usize>,
     /// Fine voxels of this fragment, voxels of the global TSDF after it.
@@ -304,6 +303,25 @@ pub struct FragmentReport {
     /// Peak device memory during this fragment ([`Context::reset_peak`]
     /// before each one).
     pub peak_device_bytes: u64,
+}
+
+/// The fragment's line: its keyframes, voxels, times and peak memory.
+impl std::fmt::Display for FragmentReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "fragment {}: keyframes {:?}: {} fine voxels, global {}; {:.0} ms (pipeline {:.0} ms \
+             + integrate {:.1} ms), peak device memory {:.1} MiB",
+            self.index + 1,
+            self.keyframes,
+            self.fine_voxels,
+            self.global_voxels,
+            self.total_ms,
+            self.pipeline_ms,
+            self.integrate_ms,
+            self.peak_device_bytes as f64 / 1048576.0
+        )
+    }
 }
 
 #[cfg(test)]

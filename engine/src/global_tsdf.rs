@@ -480,23 +480,6 @@ impl GpuTsdf {
         })
     }
 
-    /// Bounding box of the allocated blocks in voxels: (minimum, dims);
-    /// None when empty.
-    pub fn block_bounds(&self) -> Option<([i32; 3], [u32; 3])> {
-        let first = *self.blocks.first()?;
-        let (mut lo, mut hi) = (first, first);
-        for b in &self.blocks {
-            for a in 0..3 {
-                lo[a] = lo[a].min(b[a]);
-                hi[a] = hi[a].max(b[a]);
-            }
-        }
-        Some((
-            lo.map(|v| v * BLOCK),
-            [0, 1, 2].map(|a| ((hi[a] - lo[a] + 1) * BLOCK) as u32),
-        ))
-    }
-
     /// The blocks a region's meshing reads: its own and the first voxel
     /// layer of its upper neighbours; None when the region has no block.
     fn region_blocks(&self, r: [i32; 3]) -> Option<Vec<u32>> {

@@ -35,7 +35,8 @@ use crate::global_tsdf::GpuTsdf;
 use crate::mesh::Mesh;
 use crate::model::{HostModel, Level};
 use crate::pipeline::{
-    reconstruct_frames, reconstruct_views, FrontEnd, Progress, ReconstructOptions, Reconstruction,
+    check_feature_slots, reconstruct_frames, reconstruct_views, FrontEnd, Progress,
+    ReconstructOptions, Reconstruction,
 };
 use crate::preview::DepthArgmax;
 use crate::scene::keyframes::NUM_SOURCES;
@@ -246,16 +247,7 @@ impl Reconstructor {
                     ),
                 ));
             }
-            if options.feature_slots < 1 + NUM_SOURCES {
-                return Err(Error::invalid(
-                    "session feature_slots",
-                    format!(
-                        "{}; a keyframe needs {} at once",
-                        options.feature_slots,
-                        1 + NUM_SOURCES
-                    ),
-                ));
-            }
+            check_feature_slots(options.feature_slots)?;
         }
         Ok(Reconstructor {
             ctx,
@@ -415,7 +407,6 @@ impl Reconstructor {
         if let Some(p) = preview {
             stream.previews.insert(index, p);
         }
-        self.stats.encoded_frames = front.encoded_frames();
         Ok(t.elapsed().as_secs_f64() * 1e3)
     }
 
@@ -478,7 +469,6 @@ impl Reconstructor {
         let index = stream.reports.len();
         stream.reports.push(FragmentReport {
             index,
-            count: index + 1,
             keyframes: window,
             fine_voxels: fine_level.coords.len(),
             global_voxels: stream.global.len(),
@@ -489,8 +479,6 @@ impl Reconstructor {
             peak_device_bytes: rec.peak_device_bytes,
         });
         s.peak_device_bytes = s.peak_device_bytes.max(rec.peak_device_bytes);
-        s.global_voxels = stream.global.len();
-        s.global_bytes = stream.global.device_bytes();
         stream.since_fragment = 0;
         stream.last = Some(rec);
         Ok(index)
@@ -629,16 +617,12 @@ impl Reconstructor {
         if enough && self.stream.as_ref().is_some_and(|s| s.since_fragment > 0) {
             self.run_fragment(progress)?;
         }
-        let stream = self
-            .stream
-            .as_mut()
-            .ok_or_else(|| Error::invalid("flush", "no keyframe has run"))?;
-        let mesh = stream.global.mesh()?;
-        stream.mesh = Some(mesh);
+        if self.stream.is_none() {
+            return Err(Error::invalid("flush", "no keyframe has run"));
+        }
+        self.global_mesh()?;
         self.stats.stage_ms = vec![("flush".into(), t.elapsed().as_secs_f64() * 1e3)];
-        stream
-            .last
-            .as_ref()
+        self.reconstruction()
             .ok_or_else(|| Error::invalid("flush", "no fragment has run"))
     }
 
@@ -735,6 +719,11 @@ impl Reconstructor {
         self.poses.len()
     }
 
+    /// The options the session was made with.
+    pub fn options(&self) -> &SessionOptions {
+        &self.opts
+    }
+
     /// The device context the session runs on.
     pub fn context(&self) -> &Arc<Context> {
         &self.ctx
@@ -747,12 +736,16 @@ impl Reconstructor {
             Some(_) => self.ctx.memory_bytes().1,
             None => 0,
         };
+        let stream = self.stream.as_ref();
         SessionStats {
             frames: self.poses.len(),
             keyframes: self.keyframes.len().max(self.stats.keyframes),
             held_frames: held.clone().count(),
             held_bytes: held.map(|v| v.len() as u64).sum(),
             peak_device_bytes: self.stats.peak_device_bytes.max(live_peak),
+            encoded_frames: stream.map_or(0, |s| s.front.encoded_frames()),
+            global_voxels: stream.map_or(0, |s| s.global.len()),
+            global_bytes: stream.map_or(0, |s| s.global.device_bytes()),
             ..self.stats.clone()
         }
     }

@@ -140,18 +140,7 @@ pub fn stream_frames(
             .add_frame(&rgb, scene.width, scene.height, pose, scene.intrinsics)
             .unwrap();
         let Some(i) = ev.fragment else { continue };
-        let r = &s.fragments()[i];
-        println!(
-            "fragment {}: keyframes {:?}, {} fine voxels, global {}: {:.0} ms (pipeline {:.0} ms, integrate {:.1} ms), peak {:.0} MiB",
-            r.index + 1,
-            r.keyframes,
-            r.fine_voxels,
-            r.global_voxels,
-            r.total_ms,
-            r.pipeline_ms,
-            r.integrate_ms,
-            r.peak_device_bytes as f64 / 1048576.0
-        );
+        println!("{}", s.fragments()[i]);
         if i == 0 {
             // meshed at any time: GPU marching cubes = CPU twin
             let g = GlobalTsdf::from_sparse(&s.global_tsdf().unwrap().to_sparse().unwrap());

@@ -1018,6 +1018,13 @@ struct FastPass<'r, 'a> {
 }
 
 impl FastPass<'_, '_> {
+    /// The pipeline of [`fast_shader`]'s build for the device's word width.
+    fn pipeline(&self, nh: usize, uniform: bool) -> Result<Arc<crate::vk::Pipeline>> {
+        let rec = self.rec;
+        let shader = fast_shader(nh, uniform, rec.ctx.policy().conv_words64.on);
+        pipeline_in::<ConvPush>(rec.ctx, rec.mode, shader, &self.spec)
+    }
+
     /// Part `i` of the fast plan.
     fn record_part(&mut self, g: &mut Graph, i: usize, part: FastPart) -> Result<()> {
         self.push.co_base = part.co_base as u32;
@@ -1040,12 +1047,7 @@ impl FastPass<'_, '_> {
     /// A fast part in one dispatch, the weights read from storage buffers.
     fn record_storage_weights(&mut self, g: &mut Graph, part: FastPart, nh: usize) -> Result<()> {
         let rec = self.rec;
-        let p = pipeline_in::<ConvPush>(
-            rec.ctx,
-            rec.mode,
-            fast_shader(nh, false, rec.ctx.policy().conv_words64.on),
-            &self.spec,
-        )?;
+        let p = self.pipeline(nh, false)?;
         g.dispatch(
             &self.names.next_name(),
             &p,
@@ -1069,12 +1071,7 @@ impl FastPass<'_, '_> {
     ) -> Result<()> {
         let rec = self.rec;
         let s = rec.s;
-        let p = pipeline_in::<ConvPush>(
-            rec.ctx,
-            rec.mode,
-            fast_shader(nh, true, rec.ctx.policy().conv_words64.on),
-            &self.spec,
-        )?;
+        let p = self.pipeline(nh, true)?;
         let buffer = blocks.tensor.buffer();
         let runs = blocks.runs.get(i).ok_or_else(|| Error::Graph {
             graph: "conv2d".into(),

@@ -70,19 +70,13 @@ impl MatchingCache {
             ));
         }
         self.clock += 1;
-        let missing: Vec<usize> = {
-            let mut m: Vec<usize> = need
-                .iter()
-                .copied()
-                .filter(|f| !self.frame_slot.contains_key(f))
-                .collect();
-            m.dedup();
-            m
-        };
-        for (i, &f) in missing.iter().enumerate() {
-            if self.frame_slot.contains_key(&f) {
-                continue;
+        let mut missing: Vec<usize> = Vec::new();
+        for &f in need {
+            if !self.frame_slot.contains_key(&f) && !missing.contains(&f) {
+                missing.push(f);
             }
+        }
+        for (i, &f) in missing.iter().enumerate() {
             progress("matching features", i, missing.len());
             let rgb = images.rgb(f)?;
             let slot = self.victim(need);
@@ -142,6 +136,18 @@ fn live(front: &mut Option<Front2d>) -> Result<&mut Front2d> {
         .ok_or_else(|| Error::invalid("front end", "its 2D stages were released"))
 }
 
+/// A matching-feature cache of `n` slots holds a keyframe and its sources
+/// at once (at least 1 + [`NUM_SOURCES`]).
+pub fn check_feature_slots(n: usize) -> Result<()> {
+    if n < 1 + NUM_SOURCES {
+        return Err(Error::invalid(
+            "matching feature slots (SessionOptions::feature_slots)",
+            format!("{n}; a keyframe needs {} at once", 1 + NUM_SOURCES),
+        ));
+    }
+    Ok(())
+}
+
 /// The per-keyframe front end (see the module docs).
 pub struct FrontEnd {
     front: Option<Front2d>,
@@ -170,15 +176,7 @@ impl FrontEnd {
         keyframe_slots: usize,
         depth_argmax: bool,
     ) -> Result<FrontEnd> {
-        if feature_slots < 1 + NUM_SOURCES {
-            return Err(Error::invalid(
-                "matching feature slots",
-                format!(
-                    "{feature_slots}; a keyframe needs {} at once",
-                    1 + NUM_SOURCES
-                ),
-            ));
-        }
+        check_feature_slots(feature_slots)?;
         if keyframe_slots == 0 {
             return Err(Error::invalid("keyframe slots", "must be at least 1"));
         }

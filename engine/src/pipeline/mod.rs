@@ -36,7 +36,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 mod front;
-pub use front::FrontEnd;
+pub use front::{check_feature_slots, FrontEnd};
 
 /// What the caller may fix instead of the engine's own choices.
 #[derive(Clone, Debug, Default)]
