@@ -50,8 +50,8 @@ fn unet_levels(c: &mut Criterion) {
         }
         let budget = SparseBudget::new(n, grid);
         let unet = SparseUnet::new(&ctx, &model, level, &budget).expect("unet");
-        let ct = Tensor::from_i32(&ctx, "coords", &[n, 4], &c4).expect("coords");
-        let nt = Tensor::from_u32(&ctx, "n", &[1], &[n as u32]).expect("count");
+        let ct = Tensor::from_ints(&ctx, "coords", &[n, 4], &c4).expect("coords");
+        let nt = Tensor::from_ints(&ctx, "n", &[1], &[n as u32]).expect("count");
         let it = Tensor::activation(&ctx, "input", &[n, unet.in_channels()]).expect("input");
         it.write_f32(&input.data).expect("write");
         let ot = Tensor::activation(&ctx, "out", &[n, unet.out_channels()]).expect("out");

@@ -129,24 +129,24 @@ fn device_json(d: &DeviceInfo) -> serde_json::Value {
         "driver": d.driver,
         "device_local_bytes": d.device_local_bytes,
         "host_visible_bytes": d.host_visible_bytes,
-        "fp16_storage": d.storage_buffer_16bit,
-        "fp16_arithmetic": d.shader_float16,
-        "int8_arithmetic": d.shader_int8,
-        "int8_storage": d.storage_buffer_8bit,
-        "int64": d.shader_int64,
-        "subgroup_extended_types": d.subgroup_extended_types,
+        "fp16_storage": d.features.storage_buffer_16bit,
+        "fp16_arithmetic": d.features.shader_float16,
+        "int8_arithmetic": d.features.shader_int8,
+        "int8_storage": d.features.storage_buffer_8bit,
+        "int64": d.features.shader_int64,
+        "subgroup_extended_types": d.features.subgroup_extended_types,
         "subgroup_size": d.subgroup_size,
-        "max_storage_buffer_range": d.max_storage_buffer_range,
-        "max_workgroup_invocations": d.max_workgroup_invocations,
-        "max_workgroup_size": d.max_workgroup_size,
-        "max_workgroup_count": d.max_workgroup_count,
-        "max_shared_memory": d.max_shared_memory,
-        "max_push_constants": d.max_push_constants,
-        "timestamps": d.timestamps,
+        "max_storage_buffer_range": d.limits.max_storage_buffer_range,
+        "max_workgroup_invocations": d.limits.max_workgroup_invocations,
+        "max_workgroup_size": d.limits.max_workgroup_size,
+        "max_workgroup_count": d.limits.max_workgroup_count,
+        "max_shared_memory": d.limits.max_shared_memory,
+        "max_push_constants": d.limits.max_push_constants,
+        "timestamps": d.features.timestamps,
         "timestamp_period_ns": d.timestamp_period_ns,
         "subgroup_ops": format!("{:?}", d.subgroup_ops),
-        "max_per_stage_storage_buffers": d.max_per_stage_storage_buffers,
-        "max_per_stage_uniform_buffers": d.max_per_stage_uniform_buffers,
+        "max_per_stage_storage_buffers": d.limits.max_per_stage_storage_buffers,
+        "max_per_stage_uniform_buffers": d.limits.max_per_stage_uniform_buffers,
     })
 }
 
@@ -175,14 +175,14 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "conv_quads": k.conv_quads,
         "storage": format!("{:?}", p.storage),
         "notes": p.notes,
-        "binding_limit_bytes": p.info.max_storage_buffer_range,
+        "binding_limit_bytes": p.info.limits.max_storage_buffer_range,
         "subgroup_size": k.subgroup_size,
         "dispatch_gflop": k.dispatch_flops / 1e9,
         "submit_budget_ms": k.submit.budget.as_secs_f64() * 1e3,
         "fence_timeout_ms": k.submit.fence_timeout.as_secs_f64() * 1e3,
         "api_version": format!("{}.{}", p.info.api_version.0, p.info.api_version.1),
-        "max_workgroup_invocations": p.info.max_workgroup_invocations,
-        "max_shared_memory": p.info.max_shared_memory,
+        "max_workgroup_invocations": p.info.limits.max_workgroup_invocations,
+        "max_shared_memory": p.info.limits.max_shared_memory,
     })
 }
 
@@ -234,27 +234,27 @@ fn devices(cli: &Cli, json: bool) -> Result<(), cvrecon_engine::Error> {
         );
         println!(
             "    fp16 storage: {}, fp16 arithmetic: {}, int8 arithmetic: {}, int8 storage: {}, int64: {}, 64-bit subgroup ops: {}",
-            yes(d.storage_buffer_16bit),
-            yes(d.shader_float16),
-            yes(d.shader_int8),
-            yes(d.storage_buffer_8bit),
-            yes(d.shader_int64),
-            yes(d.subgroup_extended_types)
+            yes(d.features.storage_buffer_16bit),
+            yes(d.features.shader_float16),
+            yes(d.features.shader_int8),
+            yes(d.features.storage_buffer_8bit),
+            yes(d.features.shader_int64),
+            yes(d.features.subgroup_extended_types)
         );
         println!(
             "    subgroup size: {}, max storage buffer range: {}, workgroup: {} invocations, size {:?}, count {:?}, shared memory: {} KiB",
             d.subgroup_size,
-            mib(u64::from(d.max_storage_buffer_range)),
-            d.max_workgroup_invocations,
-            d.max_workgroup_size,
-            d.max_workgroup_count,
-            d.max_shared_memory / 1024
+            mib(u64::from(d.limits.max_storage_buffer_range)),
+            d.limits.max_workgroup_invocations,
+            d.limits.max_workgroup_size,
+            d.limits.max_workgroup_count,
+            d.limits.max_shared_memory / 1024
         );
         println!(
             "    timestamps: {} (period {} ns), push constants: {} bytes",
-            yes(d.timestamps),
+            yes(d.features.timestamps),
             d.timestamp_period_ns,
-            d.max_push_constants
+            d.limits.max_push_constants
         );
         match plan {
             Ok(p) => print_plan(p, opts.profile.as_deref()),
@@ -274,8 +274,8 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
             p.info.api_version.0,
             p.info.api_version.1,
             p.info.subgroup_size,
-            p.info.max_workgroup_invocations,
-            p.info.max_shared_memory / 1024
+            p.info.limits.max_workgroup_invocations,
+            p.info.limits.max_shared_memory / 1024
         );
     }
     println!(
@@ -317,7 +317,7 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         k.dispatch_flops / 1e9,
         k.submit.budget.as_millis(),
         k.submit.fence_timeout.as_secs(),
-        mib(u64::from(p.info.max_storage_buffer_range))
+        mib(u64::from(p.info.limits.max_storage_buffer_range))
     );
     for n in &p.notes {
         println!("    note: {n}");

@@ -69,11 +69,13 @@ pub struct Args {
     #[arg(long)]
     pub online: bool,
     /// Write a JSON report: per-keyframe and per-fragment timings,
-    /// peak_device_bytes and the global TSDF's voxels and bytes.
+    /// peak_device_bytes (and per fragment the largest buffers at its peak),
+    /// the budget and the global TSDF's voxels and bytes.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
     /// Device-memory budget in MiB: the run fails with an error naming the
-    /// tensor before any allocation that would exceed it.
+    /// tensor before any allocation that would exceed it (default: 1024
+    /// with --fragment, none otherwise).
     #[arg(long, value_name = "MIB")]
     pub max_device_memory: Option<u64>,
 }
@@ -282,6 +284,7 @@ pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
     let session_opts = SessionOptions {
         name: scene.name.clone(),
         max_tiles,
+        max_device_bytes: a.max_device_memory.map(|m| m.saturating_mul(1 << 20)),
         fragments: a.fragment.map(|n| FragmentOptions::new(n, a.window)),
         depth_argmax: a.depth_preview.is_some(),
         ..Default::default()
@@ -658,14 +661,32 @@ fn report_json(session: &Reconstructor) -> serde_json::Value {
             "pipeline_ms": r.pipeline_ms,
             "integrate_ms": r.integrate_ms,
             "peak_device_bytes": r.peak_device_bytes,
+            "peak_breakdown": breakdown_json(&r.peak_breakdown),
             "stages": stages(&r.stage_ms),
         })).collect::<Vec<_>>(),
         "encoded_frames": st.encoded_frames,
         "stages": stages(&st.stage_ms),
         "peak_device_bytes": st.peak_device_bytes,
+        "device_budget_bytes": session.options().budget(),
         "global_tsdf": { "voxels": st.global_voxels, "device_bytes": st.global_bytes },
         "add_frame_ms": st.add_frame_ms,
     })
+}
+
+/// The largest buffers live at a peak (the rest summed into one row).
+fn breakdown_json(v: &[(String, u64)]) -> serde_json::Value {
+    const ROWS: usize = 24;
+    let mut rows: Vec<_> = v
+        .iter()
+        .take(ROWS)
+        .map(|(name, bytes)| serde_json::json!({ "buffer": name, "bytes": bytes }))
+        .collect();
+    if v.len() > ROWS {
+        let rest: u64 = v[ROWS..].iter().map(|(_, b)| b).sum();
+        let others = format!("{} others", v.len() - ROWS);
+        rows.push(serde_json::json!({ "buffer": others, "bytes": rest }));
+    }
+    rows.into()
 }
 
 /// Writes a JSON file atomically.

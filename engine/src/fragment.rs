@@ -303,6 +303,8 @@ pub struct FragmentReport {
     /// Peak device memory during this fragment ([`Context::reset_peak`]
     /// before each one).
     pub peak_device_bytes: u64,
+    /// The buffers live at that peak, by name, largest first.
+    pub peak_breakdown: Vec<(String, u64)>,
 }
 
 /// The fragment's line: its keyframes, voxels, times and peak memory.

@@ -164,7 +164,7 @@ impl GpuTsdf {
             ));
         }
         let buf = Self::buffers(ctx, INITIAL_BLOCKS, 4 * INITIAL_BLOCKS)?;
-        let status = Tensor::from_u32(ctx, "global_tsdf.status", &[st::LEN], &[0; st::LEN])?;
+        let status = Tensor::from_ints(ctx, "global_tsdf.status", &[st::LEN], &[0; st::LEN])?;
         let mut g = Graph::new("global_tsdf.init");
         g.fill("global_tsdf.clear_table", (&buf.table).into(), EMPTY)?;
         g.fill("global_tsdf.clear_pool", (&buf.pool).into(), 0)?;
@@ -185,7 +185,7 @@ impl GpuTsdf {
 
     /// Most blocks one pool buffer holds on this device.
     pub fn max_blocks(ctx: &Context) -> usize {
-        ctx.info().max_storage_buffer_range as usize / (BLOCK_VOXELS * 8)
+        ctx.info().limits.max_storage_buffer_range as usize / (BLOCK_VOXELS * 8)
     }
 
     fn buffers(ctx: &Arc<Context>, cap: usize, slots: usize) -> Result<Buffers> {
@@ -298,7 +298,7 @@ impl GpuTsdf {
         let ctx = self.ctx.clone();
         let n = coords.len();
         let rows: Vec<i32> = coords.iter().flatten().copied().collect();
-        let ct = Tensor::from_i32(&ctx, "global_tsdf.fragment_coords", &[n, 3], &rows)?;
+        let ct = Tensor::from_ints(&ctx, "global_tsdf.fragment_coords", &[n, 3], &rows)?;
         let vt = Tensor::from_f32(&ctx, "global_tsdf.fragment_tsdf", &[n], DType::F32, tsdf)?;
         let b = &self.buf;
         let (mask, cap) = (to_u32("hash slots", b.slots - 1)?, to_u32("blocks", b.cap)?);
@@ -554,7 +554,7 @@ impl GpuTsdf {
                 continue;
             };
             let lo = r.map(|v| v * REGION_BLOCKS * BLOCK);
-            let lt = Tensor::from_u32(ctx, "global_tsdf.mesh_blocks", &[list.len()], list)?;
+            let lt = Tensor::from_ints(ctx, "global_tsdf.mesh_blocks", &[list.len()], list)?;
             let mut g = Graph::new("global_tsdf.mesh");
             g.fill("global_tsdf.zero_count", (&count).into(), 0)?;
             g.dispatch(

@@ -61,7 +61,11 @@ pub struct SessionOptions {
     pub name: String,
     /// Only the first N coarse tiles (a crop, as [`ReconstructOptions::max_tiles`]).
     pub max_tiles: Option<usize>,
-    /// Device-memory budget of a flush ([`ReconstructOptions::max_device_bytes`]).
+    /// Device-memory budget of the session in bytes: every engine buffer
+    /// on its context, the front ends', the fragments' and the global
+    /// TSDF's included, while a frame is added or a flush runs
+    /// ([`Context::set_memory_budget`]). `None`: the default
+    /// ([`SessionOptions::budget`]); `Some(u64::MAX)`: no budget.
     pub max_device_bytes: Option<u64>,
     /// The redundancy filter's thresholds (`rmin_deg`, `tmin`) and the
     /// fewest keyframes a flush needs (`min_keyframes`); `keyframes` is
@@ -97,6 +101,39 @@ impl Default for SessionOptions {
             feature_slots: 32,
             depth_argmax: false,
         }
+    }
+}
+
+/// The device-memory budget of a streaming session unless
+/// [`SessionOptions::max_device_bytes`] says otherwise (a whole run has none
+/// by default: its peak grows with the scene).
+pub const DEFAULT_STREAM_BUDGET: u64 = 1 << 30;
+
+impl SessionOptions {
+    /// The budget in force: [`SessionOptions::max_device_bytes`], else
+    /// [`DEFAULT_STREAM_BUDGET`] when streaming, else none.
+    pub fn budget(&self) -> Option<u64> {
+        let default = self.fragments.is_some().then_some(DEFAULT_STREAM_BUDGET);
+        self.max_device_bytes.or(default)
+    }
+}
+
+/// A device-memory budget error under the streaming default says so.
+fn name_budget(e: Error, default: bool) -> Error {
+    match e {
+        Error::Budget {
+            what,
+            needed,
+            budget,
+        } if default && what.starts_with("device memory") => Error::Budget {
+            what: format!(
+                "{what}; the streaming session's default budget \
+                 (SessionOptions::max_device_bytes, --max-device-memory)"
+            ),
+            needed,
+            budget,
+        },
+        e => e,
     }
 }
 
@@ -235,6 +272,12 @@ impl Reconstructor {
         if options.max_tiles == Some(0) {
             return Err(Error::invalid("session max_tiles", "must be at least 1"));
         }
+        if options.max_device_bytes == Some(0) {
+            return Err(Error::invalid(
+                "session max_device_bytes",
+                "must be at least 1 byte (None: the default budget)",
+            ));
+        }
         if let Some(f) = &options.fragments {
             f.validate()?;
             if f.window > crate::fusion::MAX_VIEWS {
@@ -276,11 +319,33 @@ impl Reconstructor {
     /// kept (a failure changes nothing either); a fragment that falls due
     /// runs after the frame is kept: if it fails the frame stays added
     /// ([`Self::frame_count`]) and the fragment stays due.
+    ///
+    /// The session's budget ([`SessionOptions::budget`]) holds meanwhile.
     pub fn add_frame(
         &mut self,
         rgb: &[u8],
         width: u32,
         height: u32,
+        pose_cam_to_world: [[f32; 4]; 4],
+        intrinsics: [[f32; 3]; 3],
+    ) -> Result<FrameEvent> {
+        let ctx = self.ctx.clone();
+        let _budget = ctx.memory_budget_scope(self.opts.budget());
+        let size = (width, height);
+        let default = self.default_budget();
+        self.add_frame_in(rgb, size, pose_cam_to_world, intrinsics)
+            .map_err(|e| name_budget(e, default))
+    }
+
+    /// Whether the budget in force is the streaming default.
+    fn default_budget(&self) -> bool {
+        self.opts.max_device_bytes.is_none() && self.opts.fragments.is_some()
+    }
+
+    fn add_frame_in(
+        &mut self,
+        rgb: &[u8],
+        (width, height): (u32, u32),
         pose_cam_to_world: [[f32; 4]; 4],
         intrinsics: [[f32; 3]; 3],
     ) -> Result<FrameEvent> {
@@ -439,7 +504,7 @@ impl Reconstructor {
             .ok_or_else(|| Error::invalid("fragment", "its keyframes see no region"))?;
         let opts = ReconstructOptions {
             max_tiles: self.opts.max_tiles,
-            max_device_bytes: self.opts.max_device_bytes,
+            max_device_bytes: self.opts.budget(),
             grid: Some(grid),
             ..Default::default()
         };
@@ -477,6 +542,7 @@ impl Reconstructor {
             total_ms: t.elapsed().as_secs_f64() * 1e3,
             stage_ms: rec.stage_ms.clone(),
             peak_device_bytes: rec.peak_device_bytes,
+            peak_breakdown: rec.peak_breakdown.clone(),
         });
         s.peak_device_bytes = s.peak_device_bytes.max(rec.peak_device_bytes);
         stream.since_fragment = 0;
@@ -581,7 +647,16 @@ impl Reconstructor {
     /// last one) and meshes the global TSDF; returns the last fragment's
     /// result. Frames may be added afterwards and flushed again. On error
     /// the previous result stays.
+    ///
+    /// The session's budget ([`SessionOptions::budget`]) holds meanwhile.
     pub fn flush_with(&mut self, progress: Progress<'_>) -> Result<&Reconstruction> {
+        let ctx = self.ctx.clone();
+        let _budget = ctx.memory_budget_scope(self.opts.budget());
+        let default = self.default_budget();
+        self.flush_in(progress).map_err(|e| name_budget(e, default))
+    }
+
+    fn flush_in(&mut self, progress: Progress<'_>) -> Result<&Reconstruction> {
         let t = Instant::now();
         let need = self.opts.keyframes.min_keyframes;
         let Some(((w, h), k)) = self.camera.filter(|_| self.keyframes.len() >= need) else {
@@ -600,7 +675,7 @@ impl Reconstructor {
             keyframes: Some(self.keyframes.clone()),
             sources: Some(self.sources.clone()),
             max_tiles: self.opts.max_tiles,
-            max_device_bytes: self.opts.max_device_bytes,
+            max_device_bytes: self.opts.budget(),
             ..Default::default()
         };
         let held = Held {

@@ -103,16 +103,15 @@ fn run_on(gpu: &Gpu, c: &Case, seed: u64, path: Path) {
                 Path::Direct(k) => k,
                 _ => conv2d::Kernel::Fast,
             };
-            conv2d::record_with(
+            conv2d::record(
                 &mut g,
                 ctx,
                 c.name,
                 s,
                 &tw,
-                input,
-                pro.as_ref(),
-                residual,
-                output,
+                Io::new(input, output)
+                    .prologue(pro.as_ref())
+                    .residual(residual),
                 kernel,
             )
             .unwrap();
@@ -487,7 +486,7 @@ fn record_err(
     let mut g = Graph::new("bad");
     let input = Slice::all(x).unwrap();
     let output = Slice::all(y).unwrap();
-    conv2d::record_with(&mut g, ctx, "bad", s, w, input, None, None, output, kernel)
+    conv2d::record(&mut g, ctx, "bad", s, w, Io::new(input, output), kernel)
         .map(|_| ())
         .expect_err("the recording must fail")
         .to_string()
@@ -882,8 +881,14 @@ fn bench_path(
         let label = format!("conv{i}");
         let (input, output) = (Slice::all(&io.x).unwrap(), Slice::all(&io.y).unwrap());
         match path {
-            Path::Direct(kernel) => conv2d::record_with(
-                &mut g, ctx, &label, s, &io.wts, input, None, None, output, kernel,
+            Path::Direct(kernel) => conv2d::record(
+                &mut g,
+                ctx,
+                &label,
+                s,
+                &io.wts,
+                Io::new(input, output),
+                kernel,
             )
             .unwrap(),
             Path::Winograd | Path::FastUniform => wc

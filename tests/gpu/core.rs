@@ -3,7 +3,8 @@
 use crate::common::*;
 use cvrecon_engine::ops::{self, axpy, compact, indirect, reduce, scale};
 use cvrecon_engine::vk::{
-    Context, ContextOptions, DType, Feature, Graph, ParamBuffer, StorageMode, Tensor,
+    Buffer, BufferUsage, Context, ContextOptions, DType, Feature, Graph, ParamBuffer, StorageMode,
+    Tensor,
 };
 use cvrecon_engine::Error;
 
@@ -110,7 +111,7 @@ fn workgroup_size_follows_the_plan() {
         if let Some(w) = want {
             assert_eq!(wg, w, "{}", ctx.policy().workgroup_why);
         }
-        assert!(wg <= ctx.info().max_workgroup_invocations);
+        assert!(wg <= ctx.info().limits.max_workgroup_invocations);
         let s = registry::AXPY.source(ctx.storage());
         let r = cvrecon_engine::vk::Reflection::of(&s).unwrap();
         assert!(r
@@ -178,7 +179,7 @@ fn round_trips() {
             .fold(0f32, f32::max);
         assert!(worst <= 1.0 / 1024.0, "f16 relative error {worst}");
         let iv: Vec<i32> = (0..n as i32).map(|i| i * 7 - 3).collect();
-        let ti = Tensor::from_i32(ctx, "rti", &[n], &iv).unwrap();
+        let ti = Tensor::from_ints(ctx, "rti", &[n], &iv).unwrap();
         assert_eq!(ti.read_pod::<i32>().unwrap(), iv);
     }
     // parameter buffers are host-visible and written directly
@@ -363,6 +364,84 @@ fn teardown_leaks_nothing() {
 }
 
 use std::sync::Arc;
+
+/// Column blocks of a row tensor larger than a descriptor: the fewest
+/// blocks that fit, the columns spread evenly over them (each block pads
+/// less than one vec4), and values round-trip through every block.
+#[test]
+fn row_blocks_spread_columns_evenly() {
+    let mut rng = rng(29);
+    for (rows, cols, limit) in [
+        (37, 27, 37 * 4 * 8),
+        (64, 21, 64 * 2 * 20),
+        (101, 53, 101 * 2 * 20),
+        (300, 10, 300 * 4 * 4),
+    ] {
+        let gpu = Gpu::with_binding_limit(StorageMode::F16, limit as u64);
+        let ctx = &gpu.ctx;
+        for dtype in [DType::F16, DType::U32] {
+            let t = Tensor::rows(ctx, "blocked", rows, cols, dtype).unwrap();
+            let b = t.blocks().expect("larger than the limit: blocked");
+            let widest = (ctx.binding_limit() as usize / (rows * dtype.size())) / 4 * 4;
+            assert_eq!(
+                b.count,
+                cols.div_ceil(widest),
+                "{rows}x{cols} {dtype:?}: fewest blocks"
+            );
+            assert!(b.width % 4 == 0 && b.width <= widest, "{b:?}");
+            assert!(
+                b.count * b.width < cols + 4 * b.count,
+                "{b:?}: pads a vec4 or more"
+            );
+            let n = rows * cols;
+            if dtype == DType::U32 {
+                let want: Vec<u32> = (0..n as u32).map(|i| i * 7 + 1).collect();
+                t.write_pod(&want).unwrap();
+                assert_eq!(t.read_pod::<u32>().unwrap(), want);
+            } else {
+                let want = random_vec(&mut rng, n, -2.0, 2.0);
+                t.write_f32(&want).unwrap();
+                check_close("blocked rows", &t.read_f32().unwrap(), &want, 1e-3, 1e-3);
+            }
+        }
+    }
+}
+
+#[test]
+fn peak_breakdown_names_the_buffers_live_at_the_peak() {
+    let gpu = Gpu::new();
+    let ctx = gpu.ctx.clone();
+    let mib = 1u64 << 20;
+    ctx.reset_peak();
+    let base = ctx.memory_bytes().0;
+    let a = Buffer::new(&ctx, "pb.a", 6 * mib, BufferUsage::STORAGE).unwrap();
+    let b1 = Buffer::new(&ctx, "pb.b", 3 * mib, BufferUsage::STORAGE).unwrap();
+    let b2 = Buffer::new(&ctx, "pb.b", 2 * mib, BufferUsage::STORAGE).unwrap();
+    drop(a);
+    // Live again below the peak: not part of it.
+    let c = Buffer::new(&ctx, "pb.c", 4 * mib, BufferUsage::STORAGE).unwrap();
+    let (_, peak) = ctx.memory_bytes();
+    let rows = ctx.peak_breakdown();
+    let bytes = |n: &str| rows.iter().find(|(k, _)| k == n).map(|(_, b)| *b);
+    assert!(bytes("pb.a").is_some_and(|b| b >= 6 * mib), "{rows:?}");
+    assert!(
+        bytes("pb.b").is_some_and(|b| b >= 5 * mib),
+        "same names sum: {rows:?}"
+    );
+    assert_eq!(bytes("pb.c"), None, "{rows:?}");
+    assert_eq!(rows[0].0, "pb.a", "largest first: {rows:?}");
+    let sum: u64 = rows.iter().map(|(_, b)| b).sum();
+    assert!(
+        sum <= peak && sum + mib >= peak,
+        "sum {sum}, peak {peak} (base {base})"
+    );
+    // A reset starts a new peak from what is live now.
+    drop((b1, b2));
+    ctx.reset_peak();
+    let rows = ctx.peak_breakdown();
+    assert!(rows.iter().any(|(k, _)| k == "pb.c") && !rows.iter().any(|(k, _)| k == "pb.a"));
+    drop(c);
+}
 
 #[test]
 fn missing_feature_is_a_readable_error() {
@@ -557,7 +636,7 @@ fn uniform_bindings_are_reflected_and_checked() {
         "{e}"
     );
     // A uniform range over maxUniformBufferRange, then one off the offset alignment.
-    let max = u64::from(gpu.ctx.info().max_uniform_buffer_range);
+    let max = u64::from(gpu.ctx.info().limits.max_uniform_buffer_range);
     for (off, size) in [(0, max + 16), (4, 64)] {
         let mut wq: Vec<Binding> = (0..12).map(|_| (&t).into()).collect();
         wq[0] = Binding::range(t.buffer(), off, size);
@@ -782,7 +861,7 @@ fn plans_choose_kernels_that_fit_the_device() {
         a.uniform_windows.why
     );
     let mut few = dev.clone();
-    few.max_per_stage_uniform_buffers = 8;
+    few.limits.max_per_stage_uniform_buffers = 8;
     let w = plan(&few, None);
     assert!(
         !w.uniform_windows.on && w.uniform_windows.why.contains("8 <"),

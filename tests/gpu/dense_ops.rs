@@ -32,7 +32,7 @@ fn maxpool_upsample_image_on(gpu: Gpu) {
     let rgb: Vec<u8> = (0..ih * iw * 3)
         .map(|_| rand::Rng::random::<u8>(&mut r))
         .collect();
-    let packed = Tensor::from_u32(ctx, "rgba", &[ih * iw], &image::pack_rgb(&rgb)).unwrap();
+    let packed = Tensor::from_ints(ctx, "rgba", &[ih * iw], &image::pack_rgb(&rgb)).unwrap();
     let img = Tensor::activation(ctx, "img", &[3, ih, iw]).unwrap();
     let mut g = Graph::new("small-ops");
     pool::record_max2(&mut g, ctx, "maxpool", &x, &mp).unwrap();

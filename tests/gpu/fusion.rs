@@ -201,8 +201,8 @@ fn upload(ctx: &Arc<cvrecon_engine::vk::Context>, s: &Scene, coord_cols: usize) 
             row
         })
         .collect();
-    let coords = Tensor::from_i32(ctx, "coords", &[n, coord_cols], &flat).unwrap();
-    let count = Tensor::from_u32(ctx, "count", &[2], &[7, n as u32]).unwrap();
+    let coords = Tensor::from_ints(ctx, "coords", &[n, coord_cols], &flat).unwrap();
+    let count = Tensor::from_ints(ctx, "count", &[2], &[7, n as u32]).unwrap();
     let views = ViewParams::new(ctx, "views", v).unwrap();
     views.write(s.origin, s.voxel_size, &s.mats).unwrap();
     let st = storage_dtype(ctx.storage());
@@ -976,7 +976,7 @@ fn level_hw(level: Level) -> (usize, usize) {
 
 fn coords_tensor(ctx: &Arc<cvrecon_engine::vk::Context>, c: &[[i32; 3]]) -> Tensor {
     let flat: Vec<i32> = c.iter().flat_map(|v| v.to_vec()).collect();
-    Tensor::from_i32(ctx, "coords", &[c.len(), 3], &flat).unwrap()
+    Tensor::from_ints(ctx, "coords", &[c.len(), 3], &flat).unwrap()
 }
 
 /// Visibility depends only on geometry: compare the GPU's per-voxel visible
@@ -1012,7 +1012,7 @@ fn fusion_visible_counts_case_a() {
         let ray = Tensor::activation(ctx, "ray", &[nv, h, w, 4]).unwrap();
         let cvx = Tensor::activation(ctx, "ctx", &[nv, 4, h, w, 1]).unwrap();
         let ct = coords_tensor(ctx, &coords);
-        let count = Tensor::from_u32(ctx, "count", &[1], &[n as u32]).unwrap();
+        let count = Tensor::from_ints(ctx, "count", &[1], &[n as u32]).unwrap();
         let vis = Tensor::new(ctx, "vis", &[n], DType::U32).unwrap();
         let mut g = Graph::new("fusion.visibility");
         fusion::record_sample(
@@ -1099,12 +1099,12 @@ fn fusion_bench() {
                 cv_channels: c,
             };
             let ctx_bytes = nv * d * h * w * c * storage_dtype(ctx.storage()).size();
-            if ctx_bytes as u64 > u64::from(ctx.info().max_storage_buffer_range) {
+            if ctx_bytes as u64 > u64::from(ctx.info().limits.max_storage_buffer_range) {
                 println!(
                     "fusion_bench D={d} C={c} {level}: SKIPPED: the ctx RCCV of {nv} keyframes is {} MiB, more than \
                      one storage binding may hold on this device ({} MiB)",
                     ctx_bytes >> 20,
-                    ctx.info().max_storage_buffer_range >> 20
+                    ctx.info().limits.max_storage_buffer_range >> 20
                 );
                 continue;
             }

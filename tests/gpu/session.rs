@@ -479,3 +479,61 @@ fn streaming_front_ends_encode_each_frame_once() {
     assert_eq!(encoded[0].0, encoded[0].1, "room for all: each frame once");
     assert!(encoded[1].0 >= encoded[1].1, "8 slots: at least once each");
 }
+
+/// The budget: none for a whole run by default, 1 GiB streaming, an
+/// explicit one honoured; a streaming front end past it fails with an error
+/// naming the tensor, adds nothing and leaves the context's budget as it was.
+#[test]
+fn streaming_session_keeps_to_its_budget() {
+    use cvrecon_engine::fragment::FragmentOptions;
+    use cvrecon_engine::session::DEFAULT_STREAM_BUDGET;
+    let stream = Some(FragmentOptions::new(1000, Some(3)));
+    let whole = SessionOptions::default();
+    let streaming = SessionOptions {
+        fragments: stream,
+        ..Default::default()
+    };
+    assert_eq!(whole.budget(), None);
+    assert_eq!(streaming.budget(), Some(DEFAULT_STREAM_BUDGET));
+    assert_eq!(DEFAULT_STREAM_BUDGET, 1 << 30);
+    let (gpu, model, (w, h), k) = tiny_camera();
+    let zero = SessionOptions {
+        max_device_bytes: Some(0),
+        ..streaming.clone()
+    };
+    let e = Reconstructor::new(gpu.ctx.clone(), model.clone(), zero).err();
+    assert!(e.is_some_and(|e| e.to_string().contains("max_device_bytes")));
+    let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 37 % 251) as u8).collect();
+    let poses: Vec<[[f32; 4]; 4]> = (0..40).map(|i| identity_pose(0.05 * i as f32)).collect();
+    let live = gpu.ctx.memory_bytes().0;
+    let tight = SessionOptions {
+        max_device_bytes: Some(live + (64 << 10)),
+        ..streaming
+    };
+    let mut s = Reconstructor::new(gpu.ctx.clone(), model, tight).expect("session");
+    let mut failed = None;
+    for (i, p) in poses.iter().enumerate() {
+        match s.add_frame(&rgb, w, h, *p, k) {
+            Ok(_) => {}
+            Err(e) => {
+                failed = Some((i, e));
+                break;
+            }
+        }
+    }
+    let (i, e) = failed.expect("a front end past a budget of 64 KiB fails");
+    match &e {
+        Error::Budget { what, budget, .. } => {
+            assert!(what.contains("tensor"), "{what}");
+            assert_eq!(*budget, live + (64 << 10));
+        }
+        other => panic!("expected a budget error, got {other}"),
+    }
+    println!("frame {i}: {e}");
+    assert_eq!(s.frame_count(), i, "the failed frame was not added");
+    assert_eq!(
+        gpu.ctx.memory_budget(),
+        None,
+        "the context's budget is restored"
+    );
+}

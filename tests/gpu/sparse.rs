@@ -13,8 +13,8 @@ use cvrecon_engine::sparse::hash::{self, CpuTable, HashTable, InsertStatus};
 use cvrecon_engine::sparse::kmap::{self, DownOutput, Downsample, K3_VOL};
 use cvrecon_engine::sparse::scan::{self, ScanLen};
 use cvrecon_engine::sparse::{
-    prune, unet, ArgsPool, Coord, PruneSource, Pruner, Recorder, Slice, SparseBudget, SparseUnet,
-    Survivors, UpsampleDest, NONE,
+    prune, unet, ArgsPool, Coord, PruneSource, Pruner, Recorder, Rows, Slice, SparseBudget,
+    SparseUnet, Survivors, UpsampleDest, NONE,
 };
 use cvrecon_engine::vk::{CompiledGraph, Context, DType, Graph, StorageMode, Tensor};
 use cvrecon_engine::Error;
@@ -65,11 +65,11 @@ fn coords_tensor(ctx: &Arc<Context>, name: &str, coords: &[Coord], cap: usize) -
     for (i, c) in coords.iter().enumerate() {
         v[4 * i..4 * i + 3].copy_from_slice(c);
     }
-    Tensor::from_i32(ctx, name, &[cap, 4], &v).unwrap()
+    Tensor::from_ints(ctx, name, &[cap, 4], &v).unwrap()
 }
 
 fn count_tensor(ctx: &Arc<Context>, name: &str, n: usize) -> Tensor {
-    Tensor::from_u32(ctx, name, &[1], &[n as u32]).unwrap()
+    Tensor::from_ints(ctx, name, &[1], &[n as u32]).unwrap()
 }
 
 fn read_coords(t: &Tensor, n: usize) -> Vec<Coord> {
@@ -104,8 +104,8 @@ fn scan_on(gpu: Gpu) {
     let pool = ArgsPool::new(ctx, "pool", 8).unwrap();
     let data: Vec<u32> = (0..cap).map(|_| r.random_range(0..5u32)).collect();
     let words: Vec<u32> = (0..3001).map(|_| r.random::<u32>()).collect();
-    let d = Tensor::from_u32(ctx, "data", &[cap], &data).unwrap();
-    let w = Tensor::from_u32(ctx, "words", &[words.len()], &words).unwrap();
+    let d = Tensor::from_ints(ctx, "data", &[cap], &data).unwrap();
+    let w = Tensor::from_ints(ctx, "words", &[words.len()], &words).unwrap();
     let out = Tensor::new(ctx, "out", &[cap], DType::U32).unwrap();
     let wout = Tensor::new(ctx, "wout", &[words.len()], DType::U32).unwrap();
     let sums = Tensor::new(ctx, "sums", &[scan::sums_len(cap)], DType::U32).unwrap();
@@ -192,8 +192,15 @@ fn sparse_hash_kmap_downsample_match_twins() {
             invalid: 6,
             duplicate: 7,
         };
-        t1.record_insert(&mut rec, "insert", &ct, &counts, 0, c, &status, st)
-            .unwrap();
+        t1.record_insert(
+            &mut rec,
+            "insert",
+            &ct,
+            Rows::new(&counts, 0, c),
+            &status,
+            st,
+        )
+        .unwrap();
         kmap::record_kmap3(&mut rec, "k3.ts1", &ct, &counts, 0, c, 1, &t1, &nbr1).unwrap();
         let out = DownOutput {
             coords: &c2,
@@ -209,7 +216,7 @@ fn sparse_hash_kmap_downsample_match_twins() {
             st_count: 1,
             st_overflow: 4,
         };
-        down.record(&mut rec, "down", &ct, &counts, 0, c, &out)
+        down.record(&mut rec, "down", &ct, Rows::new(&counts, 0, c), &out)
             .unwrap();
         kmap::record_kmap3(&mut rec, "k3.ts2", &c2, &counts, 1, c, 2, &t2, &nbr2).unwrap();
     }
@@ -371,8 +378,8 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, gener
     let mut parent_cap = parent.clone();
     parent_cap.resize(cap * 2, NONE);
     let mt = match c.mode {
-        0 => Tensor::from_u32(ctx, "map", &[nbr_cap.len()], &nbr_cap).unwrap(),
-        _ => Tensor::from_u32(ctx, "map", &[parent_cap.len()], &parent_cap).unwrap(),
+        0 => Tensor::from_ints(ctx, "map", &[nbr_cap.len()], &nbr_cap).unwrap(),
+        _ => Tensor::from_ints(ctx, "map", &[parent_cap.len()], &parent_cap).unwrap(),
     };
     let wt = ConvWeights::from_host(
         ctx,
@@ -422,9 +429,7 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, gener
             conv::record(
                 &mut rec,
                 c.name,
-                &count,
-                0,
-                cap as u32,
+                Rows::new(&count, 0, cap as u32),
                 map,
                 Slice {
                     t: &xt,
@@ -771,7 +776,7 @@ fn sparse_prune_upsample_matches_twin() {
     ft.write_f32(&feats).unwrap();
     let lt = Tensor::activation(ctx, "l", &[cap_in]).unwrap();
     lt.write_f32(&logits).unwrap();
-    let mt = Tensor::from_u32(ctx, "mask", &[cap_in], &mask).unwrap();
+    let mt = Tensor::from_ints(ctx, "mask", &[cap_in], &mask).unwrap();
     for (forced, cap_out) in [(false, 8 * n), (true, 8 * n + 3), (false, 64)] {
         let c2 = Tensor::new(ctx, "c2", &[cap_out, 4], DType::I32).unwrap();
         let n2 = Tensor::new(ctx, "n2", &[1], DType::U32).unwrap();
@@ -1429,7 +1434,7 @@ fn sparse_three_levels_in_one_graph() {
         .map(|l| u32::from(*l > 0.0))
         .collect();
     keep_m.resize(caps[1], 0);
-    let mask_m = Tensor::from_u32(ctx, "keep.medium", &[caps[1]], &keep_m).unwrap();
+    let mask_m = Tensor::from_ints(ctx, "keep.medium", &[caps[1]], &keep_m).unwrap();
     let pruners = [
         Pruner::new(ctx, gl.unets[0].out_channels(), caps[0], caps[1]).unwrap(),
         Pruner::new(ctx, gl.unets[1].out_channels(), caps[1], caps[2]).unwrap(),

@@ -70,7 +70,8 @@ typedef struct cvr_options {
     int storage;          /* a cvr_storage value */
     int device_index;     /* Vulkan device index (cvrecon devices), or -1: the best */
     uint32_t max_tiles;   /* reconstruct only the first N coarse tiles; 0: all */
-    uint64_t max_device_bytes; /* device-memory budget of a flush; 0: none */
+    uint64_t max_device_bytes; /* device-memory budget of the session (frames and flushes);
+                                  0: the default, 1 GiB streaming, none for a whole run */
     int validation;       /* non-zero: Vulkan validation layer on (debugging) */
     uint32_t fragment_every;  /* streaming: a fragment every N keyframes, folded
                                  into a global TSDF; 0: one whole run at flush */

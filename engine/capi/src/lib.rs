@@ -52,7 +52,8 @@ pub struct cvr_options {
     pub device_index: c_int,
     /// Reconstruct only the first N coarse tiles; 0 for all.
     pub max_tiles: u32,
-    /// Device-memory budget of a flush in bytes; 0 for none.
+    /// Device-memory budget of the session in bytes (frames and flushes);
+    /// 0: the default (`DEFAULT_STREAM_BUDGET` streaming, none for a whole run).
     pub max_device_bytes: u64,
     /// Non-zero: the Vulkan validation layer (with synchronization
     /// validation) on; see `cvr_validation_messages`.

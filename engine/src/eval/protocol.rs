@@ -128,10 +128,27 @@ pub fn evaluate(
         return Err(Error::invalid("prediction", "has no faces"));
     }
     check_units(pred, gt)?;
+    let job = Job {
+        ctx,
+        pred,
+        gt,
+        opts,
+        views,
+    };
     match protocol {
-        Protocol::Atlas => atlas(ctx, pred, gt, opts, views),
-        Protocol::TransformerFusion => transformer_fusion(ctx, pred, gt, opts, views),
+        Protocol::Atlas => atlas(job),
+        Protocol::TransformerFusion => transformer_fusion(job),
     }
+}
+
+/// What a protocol runs on ([`evaluate`]'s arguments).
+#[derive(Clone, Copy)]
+struct Job<'a> {
+    ctx: &'a Arc<Context>,
+    pred: &'a Mesh,
+    gt: &'a Mesh,
+    opts: &'a EvalOptions,
+    views: Option<&'a dyn Views>,
 }
 
 /// The metrics of predicted points `p` against GT points `g`, accuracy and
@@ -214,13 +231,8 @@ fn trim(
     )
 }
 
-fn atlas(
-    ctx: &Arc<Context>,
-    pred: &Mesh,
-    gt: &Mesh,
-    opts: &EvalOptions,
-    views: Option<&dyn Views>,
-) -> Result<ProtocolResult> {
+fn atlas(job: Job<'_>) -> Result<ProtocolResult> {
+    let (ctx, pred, gt, opts, views) = (job.ctx, job.pred, job.gt, job.opts, job.views);
     let mut notes = Vec::new();
     let trimmed;
     let pred = match views.filter(|v| !v.is_empty()) {
@@ -333,13 +345,8 @@ impl Visibility {
     }
 }
 
-fn transformer_fusion(
-    ctx: &Arc<Context>,
-    pred: &Mesh,
-    gt: &Mesh,
-    opts: &EvalOptions,
-    views: Option<&dyn Views>,
-) -> Result<ProtocolResult> {
+fn transformer_fusion(job: Job<'_>) -> Result<ProtocolResult> {
+    let (ctx, pred, gt, opts, views) = (job.ctx, job.pred, job.gt, job.opts, job.views);
     let mut notes = Vec::new();
     let p = sample_surface("prediction", pred, opts.samples, opts.seed)?;
     let g = sample_surface("GT mesh", gt, opts.samples, opts.seed.wrapping_add(1))?;

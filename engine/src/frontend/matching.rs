@@ -2,7 +2,9 @@
 
 use crate::error::Result;
 use crate::model::HostModel;
-use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Io, Padding, Prologue, Slice};
+use crate::ops::conv2d::{
+    self, Act, Conv2dShape, Conv2dWeights, Io, Kernel, Padding, Prologue, Slice,
+};
 use crate::ops::conv2d_winograd::{self, ConvLayer, WinogradScratch};
 use crate::ops::image::{self, PixelNorm};
 use crate::ops::{norm, pool};
@@ -185,10 +187,8 @@ impl MatchingEncoder {
             "matching.conv0",
             &w.conv0.0,
             &w.conv0.1,
-            sl(&t.img)?,
-            None,
-            None,
-            sl(&t.c0)?,
+            Io::new(sl(&t.img)?, sl(&t.c0)?),
+            Kernel::Auto,
         )?;
         pool::record_max2(g, ctx, "matching.maxpool", &t.c0, &t.mp)?;
         conv2d::record(
@@ -197,10 +197,8 @@ impl MatchingEncoder {
             "matching.blurpool",
             &w.blur.0,
             &w.blur.1,
-            sl(&t.mp)?,
-            None,
-            None,
-            sl(&t.blur)?,
+            Io::new(sl(&t.mp)?, sl(&t.blur)?),
+            Kernel::Auto,
         )?;
         // BasicBlock ×2: y = ReLU(x + BN2(conv(ReLU(BN1(conv(x)))))), BN folded
         // (both convs are 3×3 64→64 + ReLU; the second adds the residual).
@@ -221,10 +219,8 @@ impl MatchingEncoder {
             "matching.conv5",
             &w.conv5.0,
             &w.conv5.1,
-            sl(&t.b[3])?,
-            None,
-            None,
-            sl(&t.c5)?,
+            Io::new(sl(&t.b[3])?, sl(&t.c5)?),
+            Kernel::Auto,
         )?;
         norm::record_stats(g, ctx, "matching.instnorm1", &t.c5, &t.in1)?;
         // InstanceNorm + LeakyReLU(0.2) fused into conv8's prologue.
@@ -238,10 +234,8 @@ impl MatchingEncoder {
             "matching.conv8",
             &w.conv8.0,
             &w.conv8.1,
-            sl(&t.c5)?,
-            Some(&pro),
-            None,
-            sl(&t.c8)?,
+            Io::new(sl(&t.c5)?, sl(&t.c8)?).prologue(Some(&pro)),
+            Kernel::Auto,
         )?;
         norm::record_stats(g, ctx, "matching.instnorm2", &t.c8, &t.in2)?;
         norm::record_affine(

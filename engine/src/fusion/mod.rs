@@ -390,8 +390,8 @@ fn uniform_windows(
     let info = ctx.info();
     pk.windows(
         esize,
-        u64::from(info.max_uniform_buffer_range),
-        info.min_uniform_buffer_offset_alignment,
+        u64::from(info.limits.max_uniform_buffer_range),
+        info.limits.min_uniform_buffer_offset_alignment,
         crate::vk::UNIFORM_WINDOWS as usize,
     )
 }
@@ -472,7 +472,7 @@ impl Fusion {
             DType::F32,
             &pk.biases,
         )?;
-        let program = Tensor::from_u32(
+        let program = Tensor::from_ints(
             ctx,
             &format!("fusion.{level}.program"),
             &[program.len()],

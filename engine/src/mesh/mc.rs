@@ -163,7 +163,7 @@ impl MarchingCubes {
         let block = p.reduce.workgroup_size()[0] as usize * SCAN_ITEMS as usize;
         let n_blocks = points.div_ceil(block);
         let table_words = case_table().gpu_words();
-        let table = Tensor::from_u32(ctx, "mc.table", &[table_words.len()], &table_words)?;
+        let table = Tensor::from_ints(ctx, "mc.table", &[table_words.len()], &table_words)?;
         Ok(MarchingCubes {
             volume: Tensor::new(ctx, "mc.volume", &[points], DType::F32)?,
             code: Tensor::new(ctx, "mc.code", &[points], DType::U32)?,

@@ -274,8 +274,8 @@ impl UniformWeights {
             return Ok(None);
         }
         let info = ctx.info();
-        let range = info.max_uniform_buffer_range.min(65536) as u64;
-        let align = info.min_uniform_buffer_offset_alignment.max(16);
+        let range = info.limits.max_uniform_buffer_range.min(65536) as u64;
+        let align = info.limits.min_uniform_buffer_offset_alignment.max(16);
         let esize = dtype.size();
         let block_bytes = |cols: usize| ((k * cols * esize) as u64).next_multiple_of(16);
         let plan = fast_plan(cout_g, generic_ok(s));
@@ -442,7 +442,7 @@ pub enum Kernel {
     /// conv2d.comp, the generic kernel.
     Generic,
     /// conv2d_fast.comp (any kernel size, stride, padding, groups; needs
-    /// shaderInt64, else [`record_with`] fails).
+    /// shaderInt64, else [`record`] fails).
     Fast,
 }
 
@@ -549,54 +549,17 @@ pub fn fast_available(ctx: &Context) -> bool {
 }
 
 /// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`
-/// with [`Kernel::Auto`].
-#[allow(clippy::too_many_arguments)]
+/// with `kernel` ([`Kernel::Auto`]: the device policy's choice).
 pub fn record(
     g: &mut Graph,
     ctx: &Arc<Context>,
     label: &str,
     s: &Conv2dShape,
     weights: &Conv2dWeights,
-    input: Slice<'_>,
-    prologue: Option<&Prologue>,
-    residual: Option<Slice<'_>>,
-    output: Slice<'_>,
-) -> Result<()> {
-    record_with(
-        g,
-        ctx,
-        label,
-        s,
-        weights,
-        input,
-        prologue,
-        residual,
-        output,
-        Kernel::Auto,
-    )
-}
-
-/// [`record`] with an explicit kernel choice (tests and benchmarks).
-#[allow(clippy::too_many_arguments)]
-pub fn record_with(
-    g: &mut Graph,
-    ctx: &Arc<Context>,
-    label: &str,
-    s: &Conv2dShape,
-    weights: &Conv2dWeights,
-    input: Slice<'_>,
-    prologue: Option<&Prologue>,
-    residual: Option<Slice<'_>>,
-    output: Slice<'_>,
+    io: Io<'_>,
     kernel: Kernel,
 ) -> Result<()> {
     let mode = ctx.storage();
-    let io = Io {
-        input,
-        prologue,
-        residual,
-        output,
-    };
     record_in(g, ctx, mode, label, s, weights, io, kernel)
 }
 
@@ -650,7 +613,7 @@ impl<'a> Io<'a> {
     }
 }
 
-/// [`record_with`] for the kernels of storage mode `mode` (whose dtype every
+/// [`record`] for the kernels of storage mode `mode` (whose dtype every
 /// tensor must have): an FP16 engine runs f32 intermediates this way.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn record_in(
@@ -1285,14 +1248,16 @@ impl Conv2dWeights {
             model,
             &format!("{prefix}.weight"),
             &[s.k_rows(), s.cout],
+            ctx.storage().dtype(),
         )?;
         let bias_name = format!("{prefix}.bias");
         let bias = match model.tensor(&bias_name) {
-            Some(_) => Some(crate::weights::upload_f32(
+            Some(_) => Some(crate::weights::upload(
                 ctx,
                 model,
                 &bias_name,
                 &[s.cout],
+                crate::vk::DType::F32,
             )?),
             None => None,
         };

@@ -222,7 +222,11 @@ pub struct ArgsPool {
 
 impl ArgsPool {
     pub fn new(ctx: &Arc<Context>, name: &str, slots: u32) -> Result<ArgsPool> {
-        let stride = ctx.info().min_storage_buffer_offset_alignment.max(16);
+        let stride = ctx
+            .info()
+            .limits
+            .min_storage_buffer_offset_alignment
+            .max(16);
         let buf = Buffer::new(ctx, name, stride * u64::from(slots), BufferUsage::INDIRECT)?;
         Ok(ArgsPool {
             buf: Arc::new(buf),

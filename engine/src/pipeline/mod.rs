@@ -97,6 +97,9 @@ pub struct Reconstruction {
     pub level_batches: Vec<BatchStat>,
     pub grid_origin: [f32; 3],
     pub peak_device_bytes: u64,
+    /// The buffers live at the peak, by name, largest first
+    /// ([`Context::peak_breakdown`]).
+    pub peak_breakdown: Vec<(String, u64)>,
     /// The fine TSDF (`1.05·tanh(logit)`, as the GPU stored it), one value
     /// per `levels[2].coords` voxel.
     pub fine_tsdf: Vec<f32>,
@@ -311,6 +314,7 @@ fn run_levels(
     ));
     out.fine_voxel_size = cfg.voxel_sizes[2];
     out.peak_device_bytes = ctx.memory_bytes().1;
+    out.peak_breakdown = ctx.peak_breakdown();
     Ok(out)
 }
 
@@ -536,8 +540,8 @@ impl LevelVoxels {
             coords_rows.extend_from_slice(&[c[0], c[1], c[2], 0]);
         }
         coords_rows.resize(rows * 4, 0);
-        let coords = Tensor::from_i32(ctx, "coarse.coords", &[rows, 4], &coords_rows)?;
-        let count = Tensor::from_u32(ctx, "coarse.count", &[1], &[inp.coarse.len() as u32])?;
+        let coords = Tensor::from_ints(ctx, "coarse.coords", &[rows, 4], &coords_rows)?;
+        let count = Tensor::from_ints(ctx, "coarse.count", &[1], &[inp.coarse.len() as u32])?;
         let input = Tensor::activation_rows(
             ctx,
             "coarse.input",
@@ -881,7 +885,7 @@ fn survivor_mask(
             let m = &s[li];
             let mut v: Vec<u32> = m.iter().map(|&b| u32::from(b)).collect();
             v.resize(cap, 0);
-            Ok(Some(Tensor::from_u32(
+            Ok(Some(Tensor::from_ints(
                 inp.ctx,
                 &format!("{name}.survivors"),
                 &[cap],

@@ -58,7 +58,7 @@ use weights::{Convs, LevelSpec, StageBuild};
 use crate::error::{Error, Result};
 use crate::layout;
 use crate::model::{HostModel, Level};
-use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Slice};
+use crate::ops::conv2d::{self, Act, Conv2dShape, Conv2dWeights, Io, Kernel, Slice};
 use crate::ops::conv2d_winograd::{self, WinoPush, WinogradConv, WinogradScratch};
 use crate::ops::{check_storage, pipeline, registry, view_store};
 use crate::vk::{
@@ -527,10 +527,8 @@ impl RccvStage {
             &format!("rccv.{name}.global_encoder"),
             &enc.0,
             &enc.1,
-            r.enc_in,
-            None,
-            None,
-            Slice::all(&l.genc)?,
+            Io::new(r.enc_in, Slice::all(&l.genc)?),
+            Kernel::Auto,
         )?;
         conv2d::record(
             g,
@@ -538,10 +536,8 @@ impl RccvStage {
             &format!("rccv.{name}.unshared_conv"),
             &fconv.0,
             &fconv.1,
-            r.fconv_in,
-            None,
-            None,
-            Slice::all(yf)?,
+            Io::new(r.fconv_in, Slice::all(yf)?),
+            Kernel::Auto,
         )?;
         g.dispatch(
             &format!("rccv.{name}.pack"),

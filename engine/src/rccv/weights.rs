@@ -77,11 +77,12 @@ impl StageBuild<'_> {
             DType::F32,
             &wt.data[split..],
         )?;
-        let bias = crate::weights::upload_f32(
+        let bias = crate::weights::upload(
             ctx,
             self.model,
             &format!("unshared_conv.{name}.bias"),
             &[d * c],
+            crate::vk::DType::F32,
         )?;
         // One views-per-block for both stores: the reader addresses a
         // view's ray and ctx through the same block index.

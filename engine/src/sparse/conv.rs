@@ -53,7 +53,7 @@
 //! one, and the lanes-own-rows kernel 1.5–3.9× faster than the wide one at
 //! 8 and 16 channels (docs/perf-log.md, "Sparse convolution", 2026-12-24).
 
-use super::{Recorder, NONE};
+use super::{Recorder, Rows, NONE};
 use crate::error::{Error, Result};
 use crate::model::HostModel;
 use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
@@ -235,13 +235,20 @@ impl ConvWeights {
         bias: bool,
     ) -> Result<ConvWeights> {
         let shape = crate::model::sparse_shape(kvol, cin, cout);
-        let w = crate::weights::upload(ctx, model, &format!("{name}.kernel"), &shape)?;
+        let w = crate::weights::upload(
+            ctx,
+            model,
+            &format!("{name}.kernel"),
+            &shape,
+            ctx.storage().dtype(),
+        )?;
         let bias = if bias {
-            Some(crate::weights::upload_f32(
+            Some(crate::weights::upload(
                 ctx,
                 model,
                 &format!("{name}.bias"),
                 &[cout],
+                crate::vk::DType::F32,
             )?)
         } else {
             None
@@ -479,14 +486,12 @@ pub fn fast_quads(cout: usize) -> u32 {
         .unwrap_or(1)
 }
 
-/// Records one conv over rows `j < min(count[count_index], cap)`.
+/// Records one conv over the `counted` rows.
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     r: &mut Recorder<'_>,
     name: &str,
-    count: &Tensor,
-    count_index: u32,
-    cap: u32,
+    counted: Rows<'_>,
     map: MapRef<'_>,
     x: Slice<'_>,
     w: &ConvWeights,
@@ -496,6 +501,7 @@ pub fn record(
     tile: u32,
 ) -> Result<()> {
     let ctx = r.ctx.clone();
+    let (count, count_index, cap) = (counted.count, counted.index, counted.cap);
     if w.cout % 4 != 0 || w.cin == 0 {
         return Err(Error::invalid(
             name,
@@ -548,7 +554,7 @@ pub fn record(
     // counted in multiply-adds of every offset).
     let per_row = 2.0 * (m.kvol * w.cin * w.cout) as f64;
     let chunk = ctx.policy().rows_per_dispatch(per_row, wg_rows);
-    let ds = r.chunked_z(count, count_index, cap, wg_rows, chunk, z)?;
+    let ds = r.chunked_z(counted, wg_rows, chunk, z)?;
     let label = r.label(name);
     // Without a residual the res binding is a stand-in that is never read
     // (F_RES off); its stride only has to be non-zero.
@@ -587,21 +593,19 @@ pub fn record(
     Ok(())
 }
 
-/// Records `out[j] = f[j] · w` (one output channel, no bias) for
-/// `j < min(count[count_index], cap)`; `w` holds `channels` values.
-#[allow(clippy::too_many_arguments)]
+/// Records `out[j] = f[j] · w` (one output channel, no bias) for `rows`;
+/// `w` holds `channels` values.
 pub fn record_logit(
     r: &mut Recorder<'_>,
     name: &str,
-    count: &Tensor,
-    count_index: u32,
-    cap: u32,
+    rows: Rows<'_>,
     f: Slice<'_>,
     channels: usize,
     w: &Tensor,
     out: Slice<'_>,
 ) -> Result<()> {
     let ctx = r.ctx.clone();
+    let (count, count_index, cap) = (rows.count, rows.index, rows.cap);
     f.check(&ctx, "features", cap as usize, channels, false)?;
     out.check(&ctx, "logits", cap as usize, 1, false)?;
     check_storage(&ctx, w)?;
@@ -624,11 +628,10 @@ pub fn record_logit(
         ));
     }
     let p = pipeline::<LogitPush>(&ctx, shader, &[])?;
-    let d = r.indirect(count, count_index, cap, 1, 1, p.workgroup_size()[0])?;
-    let label = r.label(name);
-    r.g.dispatch(
-        &label,
+    r.dispatch_rows(
+        name,
         &p,
+        rows,
         &bindings,
         &LogitPush {
             count_index,
@@ -638,7 +641,6 @@ pub fn record_logit(
             out_stride: out.stride as u32,
             out_col: out.col as u32,
         },
-        d,
     )?;
     Ok(())
 }

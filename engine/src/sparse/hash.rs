@@ -9,7 +9,7 @@
 //! increments an overflow counter that the owner reports as
 //! [`crate::Error::Budget`] after the submit: a key is never dropped silently.
 
-use super::{check_coords, Coord, Recorder, NONE};
+use super::{check_coords, Coord, Recorder, Rows, NONE};
 use crate::error::{Error, Result};
 use crate::ops::{pipeline, registry};
 use crate::vk::{Context, DType, Tensor};
@@ -72,27 +72,24 @@ impl HashTable {
         r.fill(name, &self.table, EMPTY)
     }
 
-    /// Records the insertion of rows `i < min(count[count_index], cap)` of
-    /// `coords` (`[≥ cap, 4]` i32), validating them against the grid.
-    #[allow(clippy::too_many_arguments)]
+    /// Records the insertion of `rows` of `coords` (`[≥ cap, 4]` i32),
+    /// validating them against the grid.
     pub fn record_insert(
         &self,
         r: &mut Recorder<'_>,
         name: &str,
         coords: &Tensor,
-        count: &Tensor,
-        count_index: u32,
-        cap: u32,
+        rows: Rows<'_>,
         status: &Tensor,
         st: InsertStatus,
     ) -> Result<()> {
-        check_coords(coords, cap as usize)?;
+        let (count, count_index) = (rows.count, rows.index);
+        check_coords(coords, rows.cap as usize)?;
         let p = pipeline::<InsertPush>(&r.ctx, &registry::SPARSE_HASH_INSERT, &[])?;
-        let d = r.indirect(count, count_index, cap, 1, 1, p.workgroup_size()[0])?;
-        let label = r.label(name);
-        r.g.dispatch(
-            &label,
+        r.dispatch_rows(
+            name,
             &p,
+            rows,
             &[
                 ("C", count.into()),
                 ("P", coords.into()),
@@ -107,7 +104,6 @@ impl HashTable {
                 st_invalid: st.invalid,
                 st_duplicate: st.duplicate,
             },
-            d,
         )?;
         Ok(())
     }

@@ -18,7 +18,7 @@
 
 use super::hash::HashTable;
 use super::scan::{self, ScanLen};
-use super::{check_coords, Coord, Recorder, NONE};
+use super::{check_coords, Coord, Recorder, Rows, NONE};
 use crate::error::{Error, Result};
 use crate::ops::indirect::grid;
 use crate::ops::{expand_bindings, pipeline, registry, Bind};
@@ -117,18 +117,10 @@ pub fn record_kmap3(
         ],
     )?;
     let p = pipeline::<Kmap3Push>(&r.ctx, shader, &[])?;
-    let d = r.indirect(
-        count,
-        count_index,
-        cap,
-        1,
-        K3_VOL as u32,
-        p.workgroup_size()[0],
-    )?;
-    let label = r.label(name);
-    r.g.dispatch(
-        &label,
+    r.dispatch_rows(
+        name,
         &p,
+        Rows::new(count, count_index, cap).per_row(K3_VOL as u32),
         &bindings,
         &Kmap3Push {
             count_index,
@@ -137,7 +129,6 @@ pub fn record_kmap3(
             mask: table.mask(),
             nbr_stride: nbr_stride as u32,
         },
-        d,
     )?;
     Ok(())
 }
@@ -208,18 +199,16 @@ impl Downsample {
         })
     }
 
-    /// Records the step for rows `i < min(count[count_index], cap_in)` of `coords`.
-    #[allow(clippy::too_many_arguments)]
+    /// Records the step for `rows` of `coords`.
     pub fn record(
         &self,
         r: &mut Recorder<'_>,
         name: &str,
         coords: &Tensor,
-        count: &Tensor,
-        count_index: u32,
-        cap_in: u32,
+        rows: Rows<'_>,
         out: &DownOutput<'_>,
     ) -> Result<()> {
+        let (count, count_index, cap_in) = (rows.count, rows.index, rows.cap);
         check_coords(coords, cap_in as usize)?;
         check_coords(out.coords, out.cap as usize)?;
         for (t, n) in [
@@ -233,11 +222,10 @@ impl Downsample {
         let ctx = r.ctx.clone();
         r.fill(&format!("{name}.clear"), &self.bitmap, 0)?;
         let mark = pipeline::<MarkPush>(&ctx, &registry::SPARSE_DOWN_MARK, &[])?;
-        let d = r.indirect(count, count_index, cap_in, 1, 1, mark.workgroup_size()[0])?;
-        let label = r.label(&format!("{name}.mark"));
-        r.g.dispatch(
-            &label,
+        r.dispatch_rows(
+            &format!("{name}.mark"),
             &mark,
+            rows,
             &[
                 ("C", count.into()),
                 ("P", coords.into()),
@@ -248,7 +236,6 @@ impl Downsample {
                 ts: self.ts,
                 cdims: self.cdims,
             },
-            d,
         )?;
         scan::record(
             r,
@@ -299,11 +286,10 @@ impl Downsample {
         )?;
         r.fill(&format!("{name}.dmap.clear"), out.dmap, NONE)?;
         let map = pipeline::<DownMapPush>(&ctx, &registry::SPARSE_DOWN_MAP, &[])?;
-        let d = r.indirect(count, count_index, cap_in, 1, 1, map.workgroup_size()[0])?;
-        let label = r.label(&format!("{name}.dmap"));
-        r.g.dispatch(
-            &label,
+        r.dispatch_rows(
+            &format!("{name}.dmap"),
             &map,
+            rows,
             &[
                 ("C", count.into()),
                 ("P", coords.into()),
@@ -318,7 +304,6 @@ impl Downsample {
                 cdims: self.cdims,
                 cap2: out.cap,
             },
-            d,
         )?;
         Ok(())
     }

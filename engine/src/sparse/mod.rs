@@ -85,7 +85,7 @@ use crate::error::{Error, Result};
 pub use crate::ops::indirect::ArgsPool;
 use crate::ops::indirect::{IndirectArgs, Request};
 use crate::ops::{pipeline, registry};
-use crate::vk::{Binding, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
+use crate::vk::{Binding, Context, DType, Dispatch, Graph, Named, NodeTiming, Pipeline, Tensor};
 use std::sync::Arc;
 
 /// "No row" in kernel maps and lookups.
@@ -189,6 +189,32 @@ pub struct ClampPush {
 }
 const _: () = assert!(std::mem::size_of::<ClampPush>() == 20);
 
+/// The rows a dispatch covers: `min(count[index], cap)`, with `per_row`
+/// invocations each ([`Recorder::dispatch_rows`]).
+#[derive(Clone, Copy)]
+pub struct Rows<'a> {
+    pub count: &'a Tensor,
+    pub index: u32,
+    pub cap: u32,
+    pub per_row: u32,
+}
+
+impl<'a> Rows<'a> {
+    /// One invocation per row.
+    pub fn new(count: &'a Tensor, index: u32, cap: u32) -> Rows<'a> {
+        Rows {
+            count,
+            index,
+            cap,
+            per_row: 1,
+        }
+    }
+    /// `n` invocations per row.
+    pub fn per_row(self, n: u32) -> Rows<'a> {
+        Rows { per_row: n, ..self }
+    }
+}
+
 /// Records sparse nodes into a [`Graph`]: labels get a prefix, and indirect
 /// arguments are written once per (count, shape) and reused
 /// ([`IndirectArgs`]).
@@ -224,37 +250,15 @@ impl<'g> Recorder<'g> {
     }
 
     /// An indirect dispatch of `ceil(ceil(n / div) * mul / per_group)`
-    /// workgroups, `n = min(count[index], cap)`, with its arguments written
-    /// by a GPU node recorded here (once per distinct request). The count
-    /// must not change between this call and the dispatch that uses it.
-    pub fn indirect(
-        &mut self,
-        count: &Tensor,
-        index: u32,
-        cap: u32,
-        div: u32,
-        mul: u32,
-        per_group: u32,
-    ) -> Result<Dispatch> {
-        self.indirect_z(count, index, cap, div, mul, per_group, 1)
-    }
-
-    /// As [`Recorder::indirect`] with `groups_z` workgroups along z.
-    #[allow(clippy::too_many_arguments)]
-    pub fn indirect_z(
-        &mut self,
-        count: &Tensor,
-        index: u32,
-        cap: u32,
-        div: u32,
-        mul: u32,
-        per_group: u32,
-        groups_z: u32,
-    ) -> Result<Dispatch> {
+    /// workgroups, `n = min(count[index], cap)` and `mul = per_row` of
+    /// `rows`, with its arguments written by a GPU node recorded here (once
+    /// per distinct request). The count must not change between this call
+    /// and the dispatch that uses it.
+    pub fn indirect(&mut self, rows: Rows<'_>, div: u32, per_group: u32) -> Result<Dispatch> {
+        let (count, index) = (rows.count, rows.index);
         let req = Request::new(index, per_group)
-            .cap(cap)
-            .items(div, mul)
-            .z(groups_z);
+            .cap(rows.cap)
+            .items(div, rows.per_row);
         let label = self.label(&format!(
             "args.{}[{index}]/{}x{}/{}x{}",
             count.name(),
@@ -266,19 +270,38 @@ impl<'g> Recorder<'g> {
         self.args.dispatch(self.g, &self.ctx, &label, count, req)
     }
 
-    /// As [`Recorder::indirect_z`] for `div` = rows per workgroup, split
-    /// into row chunks of `chunk_len` rows ([`IndirectArgs::chunked`]).
-    #[allow(clippy::too_many_arguments)]
+    /// Dispatches `p` labelled `<prefix>.<name>` over the rows counted in
+    /// `rows` (one invocation per row, or `rows.per_row`), with its
+    /// arguments from [`Recorder::indirect`].
+    pub fn dispatch_rows<P: bytemuck::Pod>(
+        &mut self,
+        name: &str,
+        p: &Arc<Pipeline>,
+        rows: Rows<'_>,
+        bindings: &Named<'_>,
+        push: &P,
+    ) -> Result<()> {
+        let d = self.indirect(rows, 1, p.workgroup_size()[0])?;
+        let label = self.label(name);
+        self.g.dispatch(&label, p, bindings, push, d)?;
+        Ok(())
+    }
+
+    /// As [`Recorder::indirect`] for `div` = rows per workgroup and
+    /// `groups_z` workgroups along z, split into row chunks of `chunk_len`
+    /// rows ([`IndirectArgs::chunked`]).
     pub fn chunked_z(
         &mut self,
-        count: &Tensor,
-        index: u32,
-        cap: u32,
+        rows: Rows<'_>,
         div: u32,
         chunk_len: u32,
         groups_z: u32,
     ) -> Result<Vec<(Dispatch, std::ops::Range<u32>)>> {
-        let req = Request::new(index, 1).cap(cap).items(div, 1).z(groups_z);
+        let (count, index) = (rows.count, rows.index);
+        let req = Request::new(index, 1)
+            .cap(rows.cap)
+            .items(div, 1)
+            .z(groups_z);
         let label = self.label(&format!(
             "args.{}[{index}]/{}/chunks of {chunk_len}x{}",
             count.name(),

@@ -12,7 +12,7 @@
 //! is reported by [`Pruner::check`]).
 
 use super::scan::{self, ScanLen};
-use super::{check_coords, check_count, ArgsPool, Coord, Recorder};
+use super::{check_coords, check_count, ArgsPool, Coord, Recorder, Rows};
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Context, DType, Graph, Tensor};
@@ -315,11 +315,10 @@ impl Pruner {
     ) -> Result<()> {
         let ci = self.cap_in as u32;
         let fp = pipeline::<FlagsPush>(&self.ctx, &registry::SPARSE_PRUNE_FLAGS, &[])?;
-        let d = r.indirect(&self.counts, 0, ci, 1, 1, fp.workgroup_size()[0])?;
-        let l = r.label("flags");
-        r.g.dispatch(
-            &l,
+        r.dispatch_rows(
+            "flags",
             &fp,
+            Rows::new(&self.counts, 0, ci),
             &[
                 ("C", (&self.counts).into()),
                 ("L", logits.into()),
@@ -332,7 +331,6 @@ impl Pruner {
                 l_col: 0,
                 use_mask,
             },
-            d,
         )?;
         Ok(())
     }
@@ -404,18 +402,10 @@ impl Pruner {
         )?;
         let phys = |t: &Tensor, logical: usize| t.blocks().map_or(logical, |b| b.width) as u32;
         let up = pipeline::<UpsamplePush>(&self.ctx, shader, &[])?;
-        let d = r.indirect(
-            &self.counts,
-            0,
-            self.cap_in as u32,
-            1,
-            8,
-            up.workgroup_size()[0],
-        )?;
-        let l = r.label("upsample");
-        r.g.dispatch(
-            &l,
+        r.dispatch_rows(
+            "upsample",
             &up,
+            Rows::new(&self.counts, 0, self.cap_in as u32).per_row(8),
             &bindings,
             &UpsamplePush {
                 count_index: 0,
@@ -429,7 +419,6 @@ impl Pruner {
                 o_fcol: dst.feature_col as u32,
                 o_lcol: dst.logit_col as u32,
             },
-            d,
         )?;
         Ok(())
     }

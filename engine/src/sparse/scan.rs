@@ -7,7 +7,7 @@
 //! host-known ([`ScanLen::Fixed`]) or read from a GPU count
 //! ([`ScanLen::Gpu`], dispatched indirectly).
 
-use super::{Recorder, NONE};
+use super::{Recorder, Rows, NONE};
 use crate::error::{Error, Result};
 use crate::ops::indirect::grid;
 use crate::ops::{pipeline, registry};
@@ -96,7 +96,9 @@ pub fn record(
     let apply = pipeline::<ApplyPush>(&r.ctx, &registry::SPARSE_SCAN_APPLY, &spec)?;
     let dispatch = match len {
         ScanLen::Fixed(n) => grid(sums_len(n as usize) as u64)?,
-        ScanLen::Gpu { count, index, cap } => r.indirect(count, index, cap, BLOCK as u32, 1, 1)?,
+        ScanLen::Gpu { count, index, cap } => {
+            r.indirect(Rows::new(count, index, cap), BLOCK as u32, 1)?
+        }
     };
     let label = r.label(&format!("{name}.reduce"));
     r.g.dispatch(

@@ -12,7 +12,7 @@ use super::conv::{self, ConvWeights, HostMap, HostSlice, MapRef, Slice};
 use super::hash::{HashTable, InsertStatus};
 use super::kmap::{self, DownOutput, Downsample};
 use super::{
-    check_coords, check_count, check_rows, ArgsPool, Coord, Recorder, SparseBudget, STRIDES,
+    check_coords, check_count, check_rows, ArgsPool, Coord, Recorder, Rows, SparseBudget, STRIDES,
 };
 use crate::error::{Error, Result};
 use crate::model::{HostModel, Level};
@@ -169,6 +169,7 @@ impl SparseUnet {
             model,
             &format!("output_layers.{lv}.kernel"),
             &[cs[4], 1],
+            ctx.storage().dtype(),
         )?;
 
         let u32t = |name: &str, n: usize| {
@@ -372,9 +373,7 @@ impl SparseUnet {
             r,
             "map.ts1.hash.insert",
             coords,
-            counts,
-            0,
-            caps[0],
+            Rows::new(counts, 0, caps[0]),
             &self.status,
             InsertStatus {
                 overflow: ST_OVERFLOW,
@@ -412,9 +411,7 @@ impl SparseUnet {
             r,
             &format!("map.ts{}to{}", STRIDES[s], STRIDES[s + 1]),
             coords,
-            &self.counts,
-            si,
-            caps[s],
+            Rows::new(&self.counts, si, caps[s]),
             &DownOutput {
                 coords: next,
                 count: &self.counts,
@@ -616,9 +613,7 @@ impl SparseUnet {
         conv::record_logit(
             r,
             "logit",
-            &self.counts,
-            0,
-            self.caps()[0],
+            Rows::new(&self.counts, 0, self.caps()[0]),
             out,
             self.cs[4],
             &self.logit_w,
@@ -647,9 +642,7 @@ impl SparseUnet {
         conv::record(
             r,
             &format!("conv.{name}"),
-            &self.counts,
-            s as u32,
-            cap,
+            Rows::new(&self.counts, s as u32, cap),
             map,
             x,
             w,

@@ -3,7 +3,7 @@
 use super::context::Context;
 use super::conv::map_oom;
 use crate::error::{Error, Result};
-use ash::vk;
+use ash::vk::{self, Handle};
 use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme};
 use gpu_allocator::MemoryLocation;
 use half::f16;
@@ -125,7 +125,7 @@ impl RawBuffer {
             return Err(map_oom("vkBindBufferMemory")(e));
         }
         ctx.name(raw, name);
-        ctx.mem.add(allocation.size());
+        ctx.mem.add(raw.as_raw(), name, allocation.size());
         Ok(RawBuffer {
             raw,
             size,
@@ -138,7 +138,7 @@ impl RawBuffer {
         // SAFETY: callers guarantee no pending GPU work uses the buffer.
         unsafe { ctx.device.destroy_buffer(self.raw, None) };
         if let Some(a) = self.allocation.take() {
-            ctx.mem.sub(a.size());
+            ctx.mem.sub(self.raw.as_raw(), a.size());
             if let Err(e) = ctx.allocator().free(a) {
                 log::error!("freeing `{}`: {e}", self.name);
             }
@@ -409,6 +409,17 @@ impl Blocks {
     }
 }
 
+/// Integer element types a tensor holds ([`Tensor::from_ints`]).
+pub trait IntElement: bytemuck::Pod {
+    const DTYPE: DType;
+}
+impl IntElement for u32 {
+    const DTYPE: DType = DType::U32;
+}
+impl IntElement for i32 {
+    const DTYPE: DType = DType::I32;
+}
+
 /// A named, shaped, typed view of a device buffer.
 #[derive(Clone)]
 pub struct Tensor {
@@ -433,7 +444,7 @@ impl Tensor {
         usage: BufferUsage,
     ) -> Result<Tensor> {
         let bytes = checked_bytes(name, checked_numel(name, shape)?, 1, dtype)?;
-        let max = ctx.info().max_storage_buffer_range as u64;
+        let max = ctx.info().limits.max_storage_buffer_range as u64;
         if bytes > max {
             return Err(Error::tensor(
                 name,
@@ -469,12 +480,16 @@ impl Tensor {
             return Self::new(ctx, name, &[rows, cols], dtype);
         }
         let per_col = rows as u64 * elem;
-        let width = ((limit / per_col) as usize) / 4 * 4;
-        let count = if width == 0 {
+        // The fewest blocks of whole vec4 columns that fit a descriptor,
+        // then the columns spread evenly over them (the last block pads
+        // less than 4 columns instead of up to a block's width).
+        let widest = ((limit / per_col) as usize) / 4 * 4;
+        let count = if widest == 0 {
             usize::MAX
         } else {
-            cols.div_ceil(width)
+            cols.div_ceil(widest)
         };
+        let width = cols.div_ceil(count.max(1)).next_multiple_of(4);
         if count > MAX_BLOCKS {
             return Err(Error::Budget {
                 what: format!(
@@ -679,33 +694,14 @@ impl Tensor {
         Ok(t)
     }
 
-    pub fn from_u32(
+    /// A new tensor of `T`'s dtype holding `data` (u32 or i32 elements).
+    pub fn from_ints<T: IntElement>(
         ctx: &Arc<Context>,
         name: &str,
         shape: &[usize],
-        data: &[u32],
-    ) -> Result<Tensor> {
-        Self::from_pod(ctx, name, shape, DType::U32, data)
-    }
-
-    pub fn from_i32(
-        ctx: &Arc<Context>,
-        name: &str,
-        shape: &[usize],
-        data: &[i32],
-    ) -> Result<Tensor> {
-        Self::from_pod(ctx, name, shape, DType::I32, data)
-    }
-
-    /// A new `dtype` tensor holding `data` (elements of `dtype`'s size).
-    fn from_pod<T: bytemuck::Pod>(
-        ctx: &Arc<Context>,
-        name: &str,
-        shape: &[usize],
-        dtype: DType,
         data: &[T],
     ) -> Result<Tensor> {
-        let t = Self::new(ctx, name, shape, dtype)?;
+        let t = Self::new(ctx, name, shape, T::DTYPE)?;
         t.write_pod(data)?;
         Ok(t)
     }
@@ -783,34 +779,26 @@ impl Tensor {
         }
     }
 
+    /// `T` has the size of the tensor's elements.
+    fn check_element<T>(&self) -> Result<()> {
+        let n = std::mem::size_of::<T>();
+        if n != self.dtype.size() {
+            let why = format!("element size {n} does not match {}", self.dtype.name());
+            return Err(Error::tensor(&self.name, why));
+        }
+        Ok(())
+    }
+
     /// Writes raw elements of the tensor's own type.
     pub fn write_pod<T: bytemuck::Pod>(&self, data: &[T]) -> Result<()> {
-        if std::mem::size_of::<T>() != self.dtype.size() {
-            return Err(Error::tensor(
-                &self.name,
-                format!(
-                    "element size {} does not match {}",
-                    std::mem::size_of::<T>(),
-                    self.dtype.name()
-                ),
-            ));
-        }
+        self.check_element::<T>()?;
         self.check_len(data.len())?;
         self.write_logical(bytemuck::cast_slice(data))
     }
 
     /// Reads raw elements of the tensor's own type.
     pub fn read_pod<T: bytemuck::Pod>(&self) -> Result<Vec<T>> {
-        if std::mem::size_of::<T>() != self.dtype.size() {
-            return Err(Error::tensor(
-                &self.name,
-                format!(
-                    "element size {} does not match {}",
-                    std::mem::size_of::<T>(),
-                    self.dtype.name()
-                ),
-            ));
-        }
+        self.check_element::<T>()?;
         let bytes = self.read_logical()?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
 /// Staging chunks never exceed this; larger transfers are split.
-const STAGING_MAX: u64 = 64 << 20;
+const STAGING_MAX: u64 = 16 << 20;
 
 /// Which device to use: an index into [`enumerate_devices`] or a substring of its name.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -215,6 +215,118 @@ fn env_millis(key: &str) -> Option<Duration> {
         .map(|ms| Duration::from_secs_f64(ms / 1e3))
 }
 
+/// The optional device features the engine uses; a profile's features have
+/// the same form (`false`: absent under the profile, [`DeviceFeatures::clamp_to`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DeviceFeatures {
+    pub storage_buffer_16bit: bool,
+    pub shader_float16: bool,
+    pub shader_int8: bool,
+    pub storage_buffer_8bit: bool,
+    pub shader_int64: bool,
+    pub subgroup_extended_types: bool,
+    /// Timestamp queries on the compute queue.
+    pub timestamps: bool,
+}
+
+impl DeviceFeatures {
+    /// The flag of feature `f`.
+    pub fn flag(&mut self, f: Feature) -> &mut bool {
+        match f {
+            Feature::StorageBuffer16BitAccess => &mut self.storage_buffer_16bit,
+            Feature::ShaderFloat16 => &mut self.shader_float16,
+            Feature::ShaderInt8 => &mut self.shader_int8,
+            Feature::StorageBuffer8BitAccess => &mut self.storage_buffer_8bit,
+            Feature::ShaderInt64 => &mut self.shader_int64,
+            Feature::ShaderSubgroupExtendedTypes => &mut self.subgroup_extended_types,
+            Feature::Timestamps => &mut self.timestamps,
+        }
+    }
+    /// Keeps only what `p` has too.
+    pub fn clamp_to(&mut self, p: &DeviceFeatures) {
+        self.storage_buffer_16bit &= p.storage_buffer_16bit;
+        self.shader_float16 &= p.shader_float16;
+        self.shader_int8 &= p.shader_int8;
+        self.storage_buffer_8bit &= p.storage_buffer_8bit;
+        self.shader_int64 &= p.shader_int64;
+        self.subgroup_extended_types &= p.subgroup_extended_types;
+        self.timestamps &= p.timestamps;
+    }
+}
+
+/// The limits of a device that the engine checks before use. A profile's
+/// limits have the same form: maxima clamp down, alignments up
+/// ([`DeviceLimits::clamp_to`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DeviceLimits {
+    pub max_storage_buffer_range: u32,
+    pub max_uniform_buffer_range: u32,
+    pub max_push_constants: u32,
+    pub max_per_stage_storage_buffers: u32,
+    pub max_per_stage_uniform_buffers: u32,
+    pub max_shared_memory: u32,
+    pub max_workgroup_invocations: u32,
+    pub max_workgroup_size: [u32; 3],
+    pub max_workgroup_count: [u32; 3],
+    pub min_storage_buffer_offset_alignment: u64,
+    pub min_uniform_buffer_offset_alignment: u64,
+}
+
+impl DeviceLimits {
+    fn of(l: &vk::PhysicalDeviceLimits) -> DeviceLimits {
+        DeviceLimits {
+            max_storage_buffer_range: l.max_storage_buffer_range,
+            max_uniform_buffer_range: l.max_uniform_buffer_range,
+            max_push_constants: l.max_push_constants_size,
+            max_per_stage_storage_buffers: l.max_per_stage_descriptor_storage_buffers,
+            max_per_stage_uniform_buffers: l.max_per_stage_descriptor_uniform_buffers,
+            max_shared_memory: l.max_compute_shared_memory_size,
+            max_workgroup_invocations: l.max_compute_work_group_invocations,
+            max_workgroup_size: l.max_compute_work_group_size,
+            max_workgroup_count: l.max_compute_work_group_count,
+            min_storage_buffer_offset_alignment: l.min_storage_buffer_offset_alignment,
+            min_uniform_buffer_offset_alignment: l.min_uniform_buffer_offset_alignment,
+        }
+    }
+
+    /// Clamps to `p`: each maximum down to `p`'s, each alignment up to
+    /// `p`'s (never raising what the device offers).
+    pub fn clamp_to(&mut self, p: &DeviceLimits) {
+        let down = |v: &mut u32, m: u32| *v = (*v).min(m);
+        down(
+            &mut self.max_storage_buffer_range,
+            p.max_storage_buffer_range,
+        );
+        down(
+            &mut self.max_uniform_buffer_range,
+            p.max_uniform_buffer_range,
+        );
+        down(&mut self.max_push_constants, p.max_push_constants);
+        down(
+            &mut self.max_per_stage_storage_buffers,
+            p.max_per_stage_storage_buffers,
+        );
+        down(
+            &mut self.max_per_stage_uniform_buffers,
+            p.max_per_stage_uniform_buffers,
+        );
+        down(&mut self.max_shared_memory, p.max_shared_memory);
+        down(
+            &mut self.max_workgroup_invocations,
+            p.max_workgroup_invocations,
+        );
+        for a in 0..3 {
+            down(&mut self.max_workgroup_size[a], p.max_workgroup_size[a]);
+            down(&mut self.max_workgroup_count[a], p.max_workgroup_count[a]);
+        }
+        let up = |v: &mut u64, m: u64| *v = (*v).max(m);
+        let a = &mut self.min_storage_buffer_offset_alignment;
+        up(a, p.min_storage_buffer_offset_alignment);
+        let a = &mut self.min_uniform_buffer_offset_alignment;
+        up(a, p.min_uniform_buffer_offset_alignment);
+    }
+}
+
 /// What a physical device offers, as `cvrecon devices` prints it.
 #[derive(Clone, Debug)]
 pub struct DeviceInfo {
@@ -225,31 +337,17 @@ pub struct DeviceInfo {
     pub driver: String,
     pub device_local_bytes: u64,
     pub host_visible_bytes: u64,
-    pub storage_buffer_16bit: bool,
-    pub shader_float16: bool,
-    pub shader_int8: bool,
-    pub storage_buffer_8bit: bool,
-    pub shader_int64: bool,
-    pub subgroup_extended_types: bool,
+    /// The optional features the engine uses (a profile may take them away).
+    pub features: DeviceFeatures,
     pub subgroup_size: u32,
     /// Subgroup operations usable in compute shaders (`supportedOperations`,
     /// empty where `supportedStages` lacks COMPUTE).
     pub subgroup_ops: vk::SubgroupFeatureFlags,
     /// The driver is MoltenVK (Vulkan on Metal).
     pub moltenvk: bool,
-    pub max_storage_buffer_range: u32,
-    pub max_per_stage_storage_buffers: u32,
-    pub max_per_stage_uniform_buffers: u32,
-    pub max_workgroup_invocations: u32,
-    pub max_workgroup_size: [u32; 3],
-    pub max_workgroup_count: [u32; 3],
-    pub max_shared_memory: u32,
-    pub max_push_constants: u32,
-    pub min_storage_buffer_offset_alignment: u64,
-    pub max_uniform_buffer_range: u32,
-    pub min_uniform_buffer_offset_alignment: u64,
+    /// The limits the engine plans within (a profile may clamp them).
+    pub limits: DeviceLimits,
     pub timestamp_period_ns: f32,
-    pub timestamps: bool,
     pub compute_queue_family: Option<u32>,
     rank: u32,
     /// Extensions a 1.1 device offers for what 1.2 has in core.
@@ -268,15 +366,8 @@ impl DeviceInfo {
     }
 
     pub fn has(&self, f: Feature) -> bool {
-        match f {
-            Feature::StorageBuffer16BitAccess => self.storage_buffer_16bit,
-            Feature::ShaderFloat16 => self.shader_float16,
-            Feature::ShaderInt8 => self.shader_int8,
-            Feature::StorageBuffer8BitAccess => self.storage_buffer_8bit,
-            Feature::ShaderInt64 => self.shader_int64,
-            Feature::ShaderSubgroupExtendedTypes => self.subgroup_extended_types,
-            Feature::Timestamps => self.timestamps,
-        }
+        let mut f2 = self.features;
+        *f2.flag(f)
     }
 }
 
@@ -529,13 +620,13 @@ impl DeviceExts {
     /// The extension names to enable on a 1.1 device for the features used.
     fn enabled(&self, info: &DeviceInfo) -> Vec<*const std::ffi::c_char> {
         let mut v = Vec::new();
-        if self.float16_int8 && (info.shader_float16 || info.shader_int8) {
+        if self.float16_int8 && (info.features.shader_float16 || info.features.shader_int8) {
             v.push(ash::khr::shader_float16_int8::NAME.as_ptr());
         }
-        if self.storage_8bit && info.storage_buffer_8bit {
+        if self.storage_8bit && info.features.storage_buffer_8bit {
             v.push(ash::khr::_8bit_storage::NAME.as_ptr());
         }
-        if self.subgroup_extended_types && info.subgroup_extended_types {
+        if self.subgroup_extended_types && info.features.subgroup_extended_types {
             v.push(ash::khr::shader_subgroup_extended_types::NAME.as_ptr());
         }
         v
@@ -685,12 +776,15 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
             .to_string(),
             device_local_bytes: device_local,
             host_visible_bytes: host_visible,
-            storage_buffer_16bit: q.storage16,
-            shader_float16: q.float16,
-            shader_int8: q.int8,
-            storage_buffer_8bit: q.storage8,
-            shader_int64: base.shader_int64 == vk::TRUE,
-            subgroup_extended_types: q.subgroup_ext,
+            features: DeviceFeatures {
+                storage_buffer_16bit: q.storage16,
+                shader_float16: q.float16,
+                shader_int8: q.int8,
+                storage_buffer_8bit: q.storage8,
+                shader_int64: base.shader_int64 == vk::TRUE,
+                subgroup_extended_types: q.subgroup_ext,
+                timestamps: ts_bits > 0 && l.timestamp_compute_and_graphics == vk::TRUE,
+            },
             subgroup_size: subgroup.subgroup_size,
             subgroup_ops: if subgroup
                 .supported_stages
@@ -701,19 +795,8 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
                 vk::SubgroupFeatureFlags::empty()
             },
             moltenvk: driver.driver_id == vk::DriverId::MOLTENVK,
-            max_storage_buffer_range: l.max_storage_buffer_range,
-            max_per_stage_storage_buffers: l.max_per_stage_descriptor_storage_buffers,
-            max_per_stage_uniform_buffers: l.max_per_stage_descriptor_uniform_buffers,
-            max_workgroup_invocations: l.max_compute_work_group_invocations,
-            max_workgroup_size: l.max_compute_work_group_size,
-            max_workgroup_count: l.max_compute_work_group_count,
-            max_shared_memory: l.max_compute_shared_memory_size,
-            max_push_constants: l.max_push_constants_size,
-            min_storage_buffer_offset_alignment: l.min_storage_buffer_offset_alignment,
-            max_uniform_buffer_range: l.max_uniform_buffer_range,
-            min_uniform_buffer_offset_alignment: l.min_uniform_buffer_offset_alignment,
+            limits: DeviceLimits::of(&l),
             timestamp_period_ns: l.timestamp_period,
-            timestamps: ts_bits > 0 && l.timestamp_compute_and_graphics == vk::TRUE,
             compute_queue_family: compute,
             rank: if has11 { rank } else { rank + 100 },
             ext,
@@ -743,6 +826,26 @@ pub(crate) struct MemStats {
     pub peak: AtomicU64,
     /// Budget on `live` in bytes (0 = none); see [`Context::set_memory_budget`].
     pub budget: AtomicU64,
+    /// The live buffers by name, and the set that was live at the peak.
+    ledger: Mutex<Ledger>,
+}
+
+/// Which buffers hold the memory: the live ones by Vulkan handle, and a copy
+/// taken whenever the live figure passes the last copy's by more than
+/// [`Ledger::STEP`] (so a growing phase copies the set rarely).
+#[derive(Debug, Default)]
+struct Ledger {
+    live: HashMap<u64, (String, u64)>,
+    at_peak: Vec<(String, u64)>,
+    peak: u64,
+}
+
+impl Ledger {
+    const STEP: u64 = 1 << 20;
+    fn snapshot(&mut self, now: u64) {
+        self.peak = now;
+        self.at_peak = self.live.values().cloned().collect();
+    }
 }
 
 impl MemStats {
@@ -760,12 +863,38 @@ impl MemStats {
         }
         Ok(())
     }
-    pub fn add(&self, bytes: u64) {
+    fn ledger(&self) -> MutexGuard<'_, Ledger> {
+        self.ledger.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    /// Records buffer `handle` (`name`, `bytes`) as live.
+    pub fn add(&self, handle: u64, name: &str, bytes: u64) {
         let now = self.live.fetch_add(bytes, Ordering::Relaxed) + bytes;
         self.peak.fetch_max(now, Ordering::Relaxed);
+        let mut l = self.ledger();
+        l.live.insert(handle, (name.to_string(), bytes));
+        if now > l.peak.saturating_add(Ledger::STEP) {
+            l.snapshot(now);
+        }
     }
-    pub fn sub(&self, bytes: u64) {
+    pub fn sub(&self, handle: u64, bytes: u64) {
         self.live.fetch_sub(bytes, Ordering::Relaxed);
+        self.ledger().live.remove(&handle);
+    }
+    fn reset_peak(&self) {
+        let now = self.live.load(Ordering::Relaxed);
+        self.peak.store(now, Ordering::Relaxed);
+        self.ledger().snapshot(now);
+    }
+    /// The buffers live at the last copy near the peak, summed by name,
+    /// largest first.
+    fn peak_breakdown(&self) -> Vec<(String, u64)> {
+        let mut by_name: HashMap<String, u64> = HashMap::new();
+        for (name, bytes) in &self.ledger().at_peak {
+            *by_name.entry(name.clone()).or_default() += bytes;
+        }
+        let mut v: Vec<_> = by_name.into_iter().collect();
+        v.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
+        v
     }
 }
 
@@ -914,8 +1043,8 @@ impl Context {
             .as_ref()
             .and_then(|p| std::fs::read(p).ok())
             .unwrap_or_default();
-        let fp16_arith = info.shader_float16;
-        let timestamps = info.timestamps;
+        let fp16_arith = info.features.shader_float16;
+        let timestamps = info.features.timestamps;
         let mut ctx = Context {
             inst: ManuallyDrop::new(bits),
             debug_device,
@@ -1017,7 +1146,7 @@ impl Context {
     /// device's maxStorageBufferRange, or less when
     /// [`ContextOptions::binding_limit`] says so.
     pub fn binding_limit(&self) -> u64 {
-        let dev = u64::from(self.info.max_storage_buffer_range);
+        let dev = u64::from(self.info.limits.max_storage_buffer_range);
         self.binding_limit.map_or(dev, |l| l.clamp(256, dev))
     }
     /// Whether FP16 arithmetic (shaderFloat16) is enabled and not switched off.
@@ -1078,9 +1207,13 @@ impl Context {
     }
     /// Resets the peak to the current live figure.
     pub fn reset_peak(&self) {
-        self.mem
-            .peak
-            .store(self.mem.live.load(Ordering::Relaxed), Ordering::Relaxed);
+        self.mem.reset_peak();
+    }
+    /// The engine buffers that were live at the peak since the last
+    /// [`Context::reset_peak`] (to within 1 MiB), summed by buffer name,
+    /// largest first: which tensors a memory budget has to make room for.
+    pub fn peak_breakdown(&self) -> Vec<(String, u64)> {
+        self.mem.peak_breakdown()
     }
     /// Vulkan objects created by engine wrappers and not yet destroyed
     /// (excluding the context's own).
@@ -1396,16 +1529,8 @@ impl DevicePlan {
             })?),
         };
         let mut info = device.clone();
-        for m in &opts.mask {
-            match m {
-                Feature::StorageBuffer16BitAccess => info.storage_buffer_16bit = false,
-                Feature::ShaderFloat16 => info.shader_float16 = false,
-                Feature::ShaderInt8 => info.shader_int8 = false,
-                Feature::StorageBuffer8BitAccess => info.storage_buffer_8bit = false,
-                Feature::ShaderInt64 => info.shader_int64 = false,
-                Feature::ShaderSubgroupExtendedTypes => info.subgroup_extended_types = false,
-                Feature::Timestamps => info.timestamps = false,
-            }
+        for &m in &opts.mask {
+            *info.features.flag(m) = false;
         }
         if let Some(p) = &profile {
             p.clamp(&mut info);
@@ -1413,7 +1538,7 @@ impl DevicePlan {
         // FP16 storage is optional: without it the engine stores FP32.
         let mut storage = opts.storage;
         let mut notes = Vec::new();
-        if storage == StorageMode::F16 && !info.storage_buffer_16bit {
+        if storage == StorageMode::F16 && !info.features.storage_buffer_16bit {
             storage = StorageMode::F32;
             notes.push(format!(
                 "`{}` has no storageBuffer16BitAccess{}: FP32 storage instead of FP16",
@@ -1452,23 +1577,23 @@ unsafe fn create_device(
     let qinfo = [vk::DeviceQueueCreateInfo::default()
         .queue_family_index(family)
         .queue_priorities(&prio)];
-    let s16 = storage == StorageMode::F16 && info.storage_buffer_16bit;
-    let base = vk::PhysicalDeviceFeatures::default().shader_int64(info.shader_int64);
+    let s16 = storage == StorageMode::F16 && info.features.storage_buffer_16bit;
+    let base = vk::PhysicalDeviceFeatures::default().shader_int64(info.features.shader_int64);
     let mut f11 = vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(s16);
     let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
-        .shader_float16(info.shader_float16)
-        .shader_int8(info.shader_int8)
-        .storage_buffer8_bit_access(info.storage_buffer_8bit)
-        .shader_subgroup_extended_types(info.subgroup_extended_types);
+        .shader_float16(info.features.shader_float16)
+        .shader_int8(info.features.shader_int8)
+        .storage_buffer8_bit_access(info.features.storage_buffer_8bit)
+        .shader_subgroup_extended_types(info.features.subgroup_extended_types);
     let mut e16 =
         vk::PhysicalDevice16BitStorageFeatures::default().storage_buffer16_bit_access(s16);
     let mut ef16 = vk::PhysicalDeviceShaderFloat16Int8Features::default()
-        .shader_float16(info.shader_float16)
-        .shader_int8(info.shader_int8);
+        .shader_float16(info.features.shader_float16)
+        .shader_int8(info.features.shader_int8);
     let mut e8 = vk::PhysicalDevice8BitStorageFeatures::default()
-        .storage_buffer8_bit_access(info.storage_buffer_8bit);
+        .storage_buffer8_bit_access(info.features.storage_buffer_8bit);
     let mut esg = vk::PhysicalDeviceShaderSubgroupExtendedTypesFeatures::default()
-        .shader_subgroup_extended_types(info.subgroup_extended_types);
+        .shader_subgroup_extended_types(info.features.subgroup_extended_types);
     let mut f2 = vk::PhysicalDeviceFeatures2::default().features(base);
     let exts = if has12 {
         f2 = f2.push_next(&mut f11).push_next(&mut f12);

@@ -282,7 +282,7 @@ impl Graph {
         for (b, rb) in bindings.iter().zip(pipeline.descriptors()) {
             let (i, kind) = (&rb.name, rb.kind);
             let info = b.buffer.context().info();
-            let align = info.min_storage_buffer_offset_alignment.max(1);
+            let align = info.limits.min_storage_buffer_offset_alignment.max(1);
             if kind == BindingKind::Storage && b.offset % align != 0 {
                 return Err(self.err(
                     label,
@@ -293,8 +293,8 @@ impl Graph {
                 ));
             }
             if kind == BindingKind::Uniform {
-                let max = u64::from(info.max_uniform_buffer_range);
-                let align = info.min_uniform_buffer_offset_alignment.max(1);
+                let max = u64::from(info.limits.max_uniform_buffer_range);
+                let align = info.limits.min_uniform_buffer_offset_alignment.max(1);
                 if b.bytes() > max || b.offset % align != 0 {
                     return Err(self.err(
                         label,
@@ -308,7 +308,7 @@ impl Graph {
                     ));
                 }
             }
-            let max = u64::from(info.max_storage_buffer_range);
+            let max = u64::from(info.limits.max_storage_buffer_range);
             if b.bytes() > max {
                 return Err(self.err(
                     label,

@@ -14,10 +14,12 @@ pub mod policy;
 pub mod profile;
 pub mod shader;
 
-pub use buffer::{Blocks, Buffer, BufferUsage, DType, ParamBuffer, Tensor, MAX_BLOCKS, SEG_BUILDS};
+pub use buffer::{
+    Blocks, Buffer, BufferUsage, DType, IntElement, ParamBuffer, Tensor, MAX_BLOCKS, SEG_BUILDS,
+};
 pub use context::{
-    enumerate_devices, Context, ContextOptions, DeviceInfo, DevicePlan, DeviceSelector, Feature,
-    MemoryBudgetScope, StorageMode, ValidationLog,
+    enumerate_devices, Context, ContextOptions, DeviceFeatures, DeviceInfo, DeviceLimits,
+    DevicePlan, DeviceSelector, Feature, MemoryBudgetScope, StorageMode, ValidationLog,
 };
 pub use graph::{BatchStat, Binding, Bound, CompiledGraph, Dispatch, Graph, Named, NodeTiming};
 pub use pipeline::{Pipeline, PipelineDesc, SpecValue, WORKGROUP_CODE_SPEC, WORKGROUP_SIZE_SPEC};

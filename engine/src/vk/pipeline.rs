@@ -165,27 +165,27 @@ pub(crate) fn check_limits(info: &DeviceInfo, r: &Reflection, label: &str) -> Re
         (
             "maxPerStageDescriptorStorageBuffers",
             count(BindingKind::Storage),
-            u64::from(info.max_per_stage_storage_buffers),
+            u64::from(info.limits.max_per_stage_storage_buffers),
         ),
         (
             "maxPerStageDescriptorUniformBuffers",
             count(BindingKind::Uniform),
-            u64::from(info.max_per_stage_uniform_buffers),
+            u64::from(info.limits.max_per_stage_uniform_buffers),
         ),
         (
             "maxComputeWorkGroupInvocations",
             r.workgroup_size.iter().map(|&v| u64::from(v)).product(),
-            u64::from(info.max_workgroup_invocations),
+            u64::from(info.limits.max_workgroup_invocations),
         ),
         (
             "maxComputeSharedMemorySize",
             u64::from(r.shared_bytes),
-            u64::from(info.max_shared_memory),
+            u64::from(info.limits.max_shared_memory),
         ),
         (
             "maxPushConstantsSize",
             u64::from(r.push_constant_bytes),
-            u64::from(info.max_push_constants),
+            u64::from(info.limits.max_push_constants),
         ),
     ];
     for (limit, needed, max) in checks {
@@ -196,7 +196,7 @@ pub(crate) fn check_limits(info: &DeviceInfo, r: &Reflection, label: &str) -> Re
     for (axis, (&n, &m)) in r
         .workgroup_size
         .iter()
-        .zip(&info.max_workgroup_size)
+        .zip(&info.limits.max_workgroup_size)
         .enumerate()
     {
         if n > m {

@@ -336,8 +336,8 @@ fn sustained_flops(info: &DeviceInfo) -> f64 {
 
 /// The 1-D kernels' workgroup size on `info`, and why.
 fn workgroup_size(info: &DeviceInfo) -> (u32, String) {
-    let inv = info.max_workgroup_invocations;
-    let x = info.max_workgroup_size[0];
+    let inv = info.limits.max_workgroup_invocations;
+    let x = info.limits.max_workgroup_size[0];
     if inv >= WORKGROUP_MAX && x >= WORKGROUP_MAX {
         (WORKGROUP_MAX, "the device allows it".into())
     } else {
@@ -373,10 +373,10 @@ fn fusion_subgroups(info: &DeviceInfo) -> Choice {
 fn uniform_buffers(info: &DeviceInfo, needed: u32, off: bool, switch: &str, why: String) -> Choice {
     if off {
         Choice::off(format!("switched off ({switch})"))
-    } else if info.max_per_stage_uniform_buffers < needed {
+    } else if info.limits.max_per_stage_uniform_buffers < needed {
         Choice::off(format!(
             "maxPerStageDescriptorUniformBuffers {} < {needed}",
-            info.max_per_stage_uniform_buffers
+            info.limits.max_per_stage_uniform_buffers
         ))
     } else {
         Choice::on(why)

@@ -6,36 +6,8 @@
 //! the kernel policy resolved, so everything downstream sees the clamped
 //! device. A profile never raises a value above what the device has.
 
-use super::context::DeviceInfo;
+use super::context::{DeviceFeatures, DeviceInfo, DeviceLimits};
 use ash::vk;
-
-/// Features a profile may take away (`false` = absent under the profile).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ProfileFeatures {
-    pub storage_buffer_16bit: bool,
-    pub shader_float16: bool,
-    pub shader_int8: bool,
-    pub storage_buffer_8bit: bool,
-    pub shader_int64: bool,
-    pub subgroup_extended_types: bool,
-    pub timestamps: bool,
-}
-
-/// Limits of a profile: maxima are clamped down to them, alignments up.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ProfileLimits {
-    pub max_storage_buffer_range: u32,
-    pub max_uniform_buffer_range: u32,
-    pub max_push_constants: u32,
-    pub max_per_stage_storage_buffers: u32,
-    pub max_per_stage_uniform_buffers: u32,
-    pub max_shared_memory: u32,
-    pub max_workgroup_invocations: u32,
-    pub max_workgroup_size: [u32; 3],
-    pub max_workgroup_count: [u32; 3],
-    pub min_storage_buffer_offset_alignment: u64,
-    pub min_uniform_buffer_offset_alignment: u64,
-}
 
 /// What a profile leaves of the device's subgroups.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -56,13 +28,13 @@ pub struct DeviceProfile {
     pub source: &'static str,
     /// Highest API version reported (major, minor).
     pub api: (u32, u32),
-    pub features: ProfileFeatures,
+    pub features: DeviceFeatures,
     /// `None`: the device's limits.
-    pub limits: Option<ProfileLimits>,
+    pub limits: Option<DeviceLimits>,
     pub subgroups: ProfileSubgroups,
 }
 
-const ALL_FEATURES: ProfileFeatures = ProfileFeatures {
+const ALL_FEATURES: DeviceFeatures = DeviceFeatures {
     storage_buffer_16bit: true,
     shader_float16: true,
     shader_int8: true,
@@ -85,7 +57,7 @@ pub const PROFILES: [DeviceProfile; 3] = [
         name: "android-baseline",
         source: "Khronos Vulkan-Profiles VP_ANDROID_baseline_2022 (limits and features), Vulkan 1.1 core subgroup minimum",
         api: (1, 1),
-        features: ProfileFeatures {
+        features: DeviceFeatures {
             storage_buffer_16bit: false,
             shader_float16: false,
             shader_int8: false,
@@ -94,7 +66,7 @@ pub const PROFILES: [DeviceProfile; 3] = [
             subgroup_extended_types: false,
             timestamps: true,
         },
-        limits: Some(ProfileLimits {
+        limits: Some(DeviceLimits {
             max_storage_buffer_range: 268_435_456,
             max_uniform_buffer_range: 65_536,
             max_push_constants: 128,
@@ -114,7 +86,7 @@ pub const PROFILES: [DeviceProfile; 3] = [
         name: "no-subgroups",
         source: "the device, with subgroups reduced to one lane",
         api: (1, 3),
-        features: ProfileFeatures {
+        features: DeviceFeatures {
             subgroup_extended_types: false,
             ..ALL_FEATURES
         },
@@ -129,11 +101,11 @@ pub const PROFILES: [DeviceProfile; 3] = [
         name: "desktop",
         source: "Khronos Vulkan-Profiles VP_LUNARG_desktop_baseline_2022 (limits, shaderInt64 absent)",
         api: (1, 3),
-        features: ProfileFeatures {
+        features: DeviceFeatures {
             shader_int64: false,
             ..ALL_FEATURES
         },
-        limits: Some(ProfileLimits {
+        limits: Some(DeviceLimits {
             max_storage_buffer_range: 1_073_741_824,
             max_uniform_buffer_range: 65_536,
             max_push_constants: 128,
@@ -167,16 +139,9 @@ impl DeviceProfile {
         if (maj, min) > self.api {
             info.api_version = (self.api.0, self.api.1, patch);
         }
-        let f = &self.features;
-        info.storage_buffer_16bit &= f.storage_buffer_16bit;
-        info.shader_float16 &= f.shader_float16;
-        info.shader_int8 &= f.shader_int8;
-        info.storage_buffer_8bit &= f.storage_buffer_8bit;
-        info.shader_int64 &= f.shader_int64;
-        info.subgroup_extended_types &= f.subgroup_extended_types;
-        info.timestamps &= f.timestamps;
+        info.features.clamp_to(&self.features);
         if let Some(l) = &self.limits {
-            clamp_limits(info, l);
+            info.limits.clamp_to(l);
         }
         match self.subgroups {
             ProfileSubgroups::Device => {}
@@ -187,43 +152,4 @@ impl DeviceProfile {
             }
         }
     }
-}
-
-fn clamp_limits(info: &mut DeviceInfo, l: &ProfileLimits) {
-    let down = |v: &mut u32, m: u32| *v = (*v).min(m);
-    down(
-        &mut info.max_storage_buffer_range,
-        l.max_storage_buffer_range,
-    );
-    down(
-        &mut info.max_uniform_buffer_range,
-        l.max_uniform_buffer_range,
-    );
-    down(&mut info.max_push_constants, l.max_push_constants);
-    down(
-        &mut info.max_per_stage_storage_buffers,
-        l.max_per_stage_storage_buffers,
-    );
-    down(
-        &mut info.max_per_stage_uniform_buffers,
-        l.max_per_stage_uniform_buffers,
-    );
-    down(&mut info.max_shared_memory, l.max_shared_memory);
-    down(
-        &mut info.max_workgroup_invocations,
-        l.max_workgroup_invocations,
-    );
-    for a in 0..3 {
-        down(&mut info.max_workgroup_size[a], l.max_workgroup_size[a]);
-        down(&mut info.max_workgroup_count[a], l.max_workgroup_count[a]);
-    }
-    let up = |v: &mut u64, m: u64| *v = (*v).max(m);
-    up(
-        &mut info.min_storage_buffer_offset_alignment,
-        l.min_storage_buffer_offset_alignment,
-    );
-    up(
-        &mut info.min_uniform_buffer_offset_alignment,
-        l.min_uniform_buffer_offset_alignment,
-    );
 }
