@@ -173,6 +173,13 @@ impl MatchingEncoder {
             + w_.conv8.0.flops(h4, w4)
     }
 
+    /// Records and compiles the stage's own graph (on first use).
+    fn compile(&self, name: &str) -> Result<CompiledGraph> {
+        let mut g = Graph::new(name);
+        self.record(&mut g)?;
+        g.compile(&self.ctx)
+    }
+
     /// Appends the encoder to `g`: reads the image uploaded with
     /// [`MatchingEncoder::set_image`], writes slot [`MatchingEncoder::set_slot`].
     pub fn record(&self, g: &mut Graph) -> Result<()> {
@@ -277,25 +284,18 @@ impl MatchingEncoder {
 
     /// Encodes one image into `slot` with the encoder's own recorded graph.
     pub fn encode(&mut self, rgb: &[u8], slot: u32) -> Result<()> {
-        if self.graph.is_none() {
-            let mut g = Graph::new("matching_encoder");
-            self.record(&mut g)?;
-            self.graph = Some(g.compile(&self.ctx)?);
-        }
         self.set_image(rgb)?;
         self.set_slot(slot)?;
-        match &mut self.graph {
-            Some(g) => g.run(),
-            None => Ok(()),
-        }
+        let graph = match self.graph.take() {
+            Some(g) => g,
+            None => self.compile("matching_encoder")?,
+        };
+        self.graph.insert(graph).run()
     }
 
     /// Per-node GPU times of the last `encode`.
     pub fn timings(&self) -> Result<Option<Vec<crate::vk::NodeTiming>>> {
-        match &self.graph {
-            Some(g) => g.timings(),
-            None => Ok(None),
-        }
+        self.graph.as_ref().map_or(Ok(None), |g| g.timings())
     }
 }
 

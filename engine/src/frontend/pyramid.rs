@@ -349,6 +349,13 @@ impl FeaturePyramid {
             .sum()
     }
 
+    /// Records and compiles the stage's own graph (on first use).
+    fn compile(&self, name: &str) -> Result<CompiledGraph> {
+        let mut g = Graph::new(name);
+        self.record(&mut g)?;
+        g.compile(&self.ctx)
+    }
+
     /// Appends the pyramid to `g` (image from [`FeaturePyramid::set_image`],
     /// view rays from [`FeaturePyramid::set_pose`]).
     pub fn record(&self, g: &mut Graph) -> Result<()> {
@@ -416,23 +423,16 @@ impl FeaturePyramid {
 
     /// Runs the pyramid once with its own recorded graph.
     pub fn run(&mut self, rgb: &[u8], pose_c2w: &[[f64; 4]; 4], k: &[[f64; 3]; 3]) -> Result<()> {
-        if self.graph.is_none() {
-            let mut g = Graph::new("feature_pyramid");
-            self.record(&mut g)?;
-            self.graph = Some(g.compile(&self.ctx)?);
-        }
         self.set_image(rgb)?;
         self.set_pose(pose_c2w, k)?;
-        match &mut self.graph {
-            Some(g) => g.run(),
-            None => Ok(()),
-        }
+        let graph = match self.graph.take() {
+            Some(g) => g,
+            None => self.compile("feature_pyramid")?,
+        };
+        self.graph.insert(graph).run()
     }
 
     pub fn timings(&self) -> Result<Option<Vec<crate::vk::NodeTiming>>> {
-        match &self.graph {
-            Some(g) => g.timings(),
-            None => Ok(None),
-        }
+        self.graph.as_ref().map_or(Ok(None), |g| g.timings())
     }
 }
