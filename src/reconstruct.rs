@@ -297,20 +297,15 @@ pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
     };
     bar.finish_and_clear();
     // Name the flag in a budget error of ours.
-    match (result, a.max_device_memory) {
-        (
-            Err(Error::Budget {
-                what,
-                needed,
-                budget,
-            }),
-            Some(m),
-        ) if what.starts_with("device memory") => Err(Error::Budget {
-            what: format!("{what}; --max-device-memory {m} MiB"),
-            needed,
-            budget,
-        }),
-        (Err(Error::Invalid { what, reason }), _)
+    let result = result.map_err(|e| match a.max_device_memory {
+        Some(m) => e.budget_note(
+            |w| w.starts_with("device memory"),
+            &format!("; --max-device-memory {m} MiB"),
+        ),
+        None => e,
+    });
+    match result {
+        Err(Error::Invalid { what, reason })
             if what == "keyframes" && a.fragment.is_none() && reason.contains("at most") =>
         {
             Err(Error::Invalid {
@@ -318,7 +313,7 @@ pub fn run(ctx: &Arc<Context>, args: &SceneArgs, a: &Args) -> Result<()> {
                 reason: format!("{reason} (--fragment N reconstructs it in windows)"),
             })
         }
-        (r, _) => r,
+        r => r,
     }
 }
 

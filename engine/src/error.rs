@@ -140,3 +140,23 @@ impl Error {
         }
     }
 }
+
+impl Error {
+    /// A budget error whose `what` passes `applies` gets `note` appended to
+    /// it (where the budget came from, what it was for); any other error is
+    /// returned as it is.
+    pub fn budget_note(self, applies: impl FnOnce(&str) -> bool, note: &str) -> Error {
+        match self {
+            Error::Budget {
+                what,
+                needed,
+                budget,
+            } if applies(&what) => Error::Budget {
+                what: format!("{what}{note}"),
+                needed,
+                budget,
+            },
+            e => e,
+        }
+    }
+}

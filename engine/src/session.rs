@@ -120,21 +120,14 @@ impl SessionOptions {
 
 /// A device-memory budget error under the streaming default says so.
 fn name_budget(e: Error, default: bool) -> Error {
-    match e {
-        Error::Budget {
-            what,
-            needed,
-            budget,
-        } if default && what.starts_with("device memory") => Error::Budget {
-            what: format!(
-                "{what}; the streaming session's default budget \
-                 (SessionOptions::max_device_bytes, --max-device-memory)"
-            ),
-            needed,
-            budget,
-        },
-        e => e,
+    if !default {
+        return e;
     }
+    e.budget_note(
+        |w| w.starts_with("device memory"),
+        "; the streaming session's default budget \
+         (SessionOptions::max_device_bytes, --max-device-memory)",
+    )
 }
 
 /// What [`Reconstructor::add_frame`] decided about a frame.
@@ -337,9 +330,9 @@ impl Reconstructor {
             .map_err(|e| name_budget(e, default))
     }
 
-    /// Whether the budget in force is the streaming default.
+    /// Whether the budget in force is the default one.
     fn default_budget(&self) -> bool {
-        self.opts.max_device_bytes.is_none() && self.opts.fragments.is_some()
+        self.opts.max_device_bytes.is_none() && self.opts.budget().is_some()
     }
 
     fn add_frame_in(

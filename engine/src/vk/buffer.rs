@@ -187,18 +187,10 @@ impl RawBuffer {
 
 /// A budget error of a staging buffer names the tensor it was for.
 fn staging_for(e: Error, verb: &str, name: &str) -> Error {
-    match e {
-        Error::Budget {
-            what,
-            needed,
-            budget,
-        } if what.contains("cvrecon.staging.") => Error::Budget {
-            what: format!("{what}, {verb} {name}"),
-            needed,
-            budget,
-        },
-        e => e,
-    }
+    e.budget_note(
+        |w| w.contains("cvrecon.staging."),
+        &format!(", {verb} {name}"),
+    )
 }
 
 /// A device buffer owned by the engine. Destroyed on drop.

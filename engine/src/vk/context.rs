@@ -244,13 +244,15 @@ impl DeviceFeatures {
     }
     /// Keeps only what `p` has too.
     pub fn clamp_to(&mut self, p: &DeviceFeatures) {
-        self.storage_buffer_16bit &= p.storage_buffer_16bit;
-        self.shader_float16 &= p.shader_float16;
-        self.shader_int8 &= p.shader_int8;
-        self.storage_buffer_8bit &= p.storage_buffer_8bit;
-        self.shader_int64 &= p.shader_int64;
-        self.subgroup_extended_types &= p.subgroup_extended_types;
-        self.timestamps &= p.timestamps;
+        for f in Feature::ALL {
+            *self.flag(f) &= p.has(f);
+        }
+    }
+
+    /// Whether feature `f` is present.
+    pub fn has(&self, f: Feature) -> bool {
+        let mut copy = *self;
+        *copy.flag(f)
     }
 }
 
@@ -366,8 +368,7 @@ impl DeviceInfo {
     }
 
     pub fn has(&self, f: Feature) -> bool {
-        let mut f2 = self.features;
-        *f2.flag(f)
+        self.features.has(f)
     }
 }
 
