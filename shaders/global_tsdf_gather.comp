@@ -1,6 +1,7 @@
 #version 450
-// Global TSDF: the observed voxels (W > 0) of the listed blocks that fall in
-// the box [lo, lo + dims), as rows of an i32 [cap, 3] coordinate buffer
+// Global TSDF: the observed voxels (W > 0) of the listed blocks (entries
+// [list_lo, list_lo + n_list), all in the pool page whose first block is
+// page_lo) that fall in the box [lo, lo + dims), as rows of an i32 [cap, 3] coordinate buffer
 // relative to lo and their T in storage precision, in any order; their
 // number goes to count[0] (zeroed by the host), rows past cap are dropped
 // (the host sizes cap from the list). One invocation per (block, voxel).
@@ -22,6 +23,8 @@ layout(push_constant) uniform Push {
     uint dz;
     uint n_list;
     uint cap;
+    uint page_lo;
+    uint list_lo;
 } p;
 
 void main() {
@@ -31,8 +34,8 @@ void main() {
         return;
     }
     uint v = t % GT_VOXELS;
-    uint block = list[j];
-    vec2 tw = pool[block * GT_VOXELS + v];
+    uint block = list[p.list_lo + j];
+    vec2 tw = pool[(block - p.page_lo) * GT_VOXELS + v];
     if (tw.y <= 0.0) {
         return;
     }

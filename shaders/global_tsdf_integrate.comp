@@ -1,8 +1,9 @@
 #version 450
-// Global TSDF, pass 2 of an integration: folds voxel i < n of a fragment
-// (global voxel = coords row i + offset, value vals[i]) into its block with
-// weight w: W' = W + w, T' = T + w (t - T) / W'. The fragment's voxels are
-// distinct (the host checks), so no two invocations share a pool element.
+// Global TSDF, pass 2 of an integration, one pass per pool page: folds
+// voxel i < n of a fragment (global voxel = coords row i + offset, value
+// vals[i]) whose block lies in this page (blocks [lo, lo + cap)) into it
+// with weight w: W' = W + w, T' = T + w (t - T) / W'. The fragment's voxels
+// are distinct (the host checks), so no two invocations share an element.
 #include "global_tsdf_common.glsl"
 #include "wg.glsl"
 layout(std430, binding = 0) readonly buffer C { int coords[]; };
@@ -16,6 +17,7 @@ layout(push_constant) uniform Push {
     int oz;
     uint n;
     uint mask;
+    uint lo;
     uint cap;
     float weight;
 } p;
@@ -32,10 +34,10 @@ void main() {
         return;
     }
     uint block = sp_lookup(gt_key(b), p.mask);
-    if (block >= p.cap) {
+    if (block < p.lo || block - p.lo >= p.cap) {
         return;
     }
-    uint s = block * GT_VOXELS + gt_local(g);
+    uint s = (block - p.lo) * GT_VOXELS + gt_local(g);
     vec2 tw = pool[s];
     if (tw.y <= 0.0) {
         atomicAdd(status[GT_ST_VOXELS], 1u);

@@ -10,12 +10,16 @@
 //! the weighted running average of [`crate::fragment::GlobalTsdf`], its CPU
 //! twin (which keeps f64 sums). Integration is two passes over a
 //! fragment's voxels: allocate the missing blocks, then fold the values in.
-//! The pool of blocks and the table grow as the map does (the host sizes
-//! them before each integration, from the fragment's blocks, and copies the
-//! old contents on the GPU); one buffer holds the pool, so a map holds at
-//! most `maxStorageBufferRange / 4 KiB` blocks (32768 blocks, 16.7 M voxels,
-//! on a 128 MiB device), and block coordinates lie within ±[`KEY_RANGE`]
-//! blocks of the origin (±164 m at 4 cm voxels).
+//! The pool of blocks is paged: pages of at most [`GpuTsdf::page_blocks`]
+//! blocks (one descriptor's range, at most [`MAX_PAGE_BYTES`]), each its own
+//! buffer; block `b` lives in page `b / page_blocks`. Only the last page
+//! grows (×2, copied on the GPU) until it is full, then a new page starts,
+//! so growth never copies more than one page, and the pool is bounded by
+//! device memory (the session's budget), not by one buffer. The block keys
+//! (4 B per block) and the hash table (kept at most half full, 8 B per slot)
+//! are one buffer each, so a map holds at most [`GpuTsdf::max_blocks`]
+//! blocks (4 M blocks, 2.1 G voxels, on a 128 MiB device). Block coordinates
+//! lie within ±[`KEY_RANGE`] blocks of the origin (±164 m at 4 cm voxels).
 //!
 //! Meshing is incremental: space is cut into regions of [`REGION_BLOCKS`]³
 //! blocks, each meshed on its own (its voxels plus one voxel of its upper
@@ -36,7 +40,7 @@ use crate::mesh::{MarchingCubes, Mesh, MeshBudget};
 use crate::ops::{pipeline, registry};
 use crate::sparse::hash::EMPTY;
 use crate::sparse_tsdf::SparseTsdf;
-use crate::vk::{Binding, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Context, DType, Dispatch, Graph, Pipeline, Tensor};
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::sync::Arc;
 
@@ -63,8 +67,16 @@ mod st {
     pub const LEN: usize = 5;
 }
 
-/// Initial block capacity and hash slots.
+/// Initial block capacity (of the first page and of the keys) and hash
+/// slots.
 const INITIAL_BLOCKS: usize = 64;
+
+/// Most bytes of one pool page (also bounded by one descriptor's range):
+/// 128 MiB, 32768 blocks.
+pub const MAX_PAGE_BYTES: u64 = 128 << 20;
+
+/// Bytes of one block in the pool: 512 voxels of (T, W) in f32.
+const BLOCK_BYTES: usize = BLOCK_VOXELS * 8;
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -82,10 +94,12 @@ pub struct IntegratePush {
     pub offset: [i32; 3],
     pub n: u32,
     pub mask: u32,
+    /// The page holds blocks `[lo, lo + cap)`.
+    pub lo: u32,
     pub cap: u32,
     pub weight: f32,
 }
-const _: () = assert!(std::mem::size_of::<IntegratePush>() == 28);
+const _: () = assert!(std::mem::size_of::<IntegratePush>() == 32);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -102,8 +116,19 @@ pub struct GatherPush {
     pub dims: [u32; 3],
     pub n_list: u32,
     pub cap: u32,
+    /// First block of the page the listed blocks are in.
+    pub page_lo: u32,
+    /// First list entry of this pass.
+    pub list_lo: u32,
 }
-const _: () = assert!(std::mem::size_of::<GatherPush>() == 32);
+const _: () = assert!(std::mem::size_of::<GatherPush>() == 40);
+
+/// Where a region's gathered voxels go.
+struct Gathered<'a> {
+    coords: &'a Tensor,
+    vals: &'a Tensor,
+    count: &'a Tensor,
+}
 
 /// The block holding global voxel `g` (floor division).
 pub fn block_of(g: [i32; 3]) -> [i32; 3] {
@@ -115,16 +140,22 @@ pub fn region_of(b: [i32; 3]) -> [i32; 3] {
     b.map(|v| v.div_euclid(REGION_BLOCKS))
 }
 
-/// The device buffers of the map at one capacity.
-struct Buffers {
+/// The hash table and the block keys at one capacity.
+struct Index {
     /// 2 words per slot (key, block index).
     table: Tensor,
     slots: usize,
     /// Block index → packed key.
     keys: Tensor,
-    /// Block index · 512 + local → (T, W), f32.
+    /// Block capacity of `keys`.
+    cap: usize,
+}
+
+/// One page of the pool: blocks `[lo, lo + cap)`, voxel `(b − lo)·512 +
+/// local` → (T, W), f32.
+struct Page {
     pool: Tensor,
-    /// Block capacity of `keys` and `pool`.
+    lo: usize,
     cap: usize,
 }
 
@@ -133,7 +164,10 @@ pub struct GpuTsdf {
     ctx: Arc<Context>,
     origin: [f32; 3],
     voxel_size: f32,
-    buf: Buffers,
+    idx: Index,
+    pages: Vec<Page>,
+    /// Blocks per full page.
+    page_blocks: usize,
     status: Tensor,
     /// Host mirror: block index → block coordinate, and back.
     blocks: Vec<[i32; 3]>,
@@ -148,6 +182,12 @@ fn to_u32(what: &str, v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::invalid(what, format!("{v} does not fit in 32 bits")))
 }
 
+/// Most slots of the hash table (8 B each, a power of two) in one
+/// descriptor's range.
+fn max_slots(ctx: &Context) -> usize {
+    1usize << (ctx.binding_limit() as usize / 8).max(1).ilog2()
+}
+
 /// A grid of workgroups covering `n` items.
 fn cover(n: usize, wg: u32) -> Result<Dispatch> {
     grid((n as u64).div_ceil(u64::from(wg)))
@@ -155,25 +195,45 @@ fn cover(n: usize, wg: u32) -> Result<Dispatch> {
 
 impl GpuTsdf {
     /// An empty map on the grid with `origin` (world position of voxel 0)
-    /// and `voxel_size`.
+    /// and `voxel_size`, with pool pages as large as the device allows.
     pub fn new(ctx: &Arc<Context>, origin: [f32; 3], voxel_size: f32) -> Result<GpuTsdf> {
+        Self::with_page_blocks(ctx, origin, voxel_size, Self::max_page_blocks(ctx))
+    }
+
+    /// As [`GpuTsdf::new`] with pages of `page_blocks` blocks (≥ 1, at most
+    /// [`GpuTsdf::max_page_blocks`]); small pages exercise the paging.
+    pub fn with_page_blocks(
+        ctx: &Arc<Context>,
+        origin: [f32; 3],
+        voxel_size: f32,
+        page_blocks: usize,
+    ) -> Result<GpuTsdf> {
         if !(voxel_size.is_finite() && voxel_size > 0.0) || origin.iter().any(|o| !o.is_finite()) {
             return Err(Error::invalid(
                 "global TSDF",
                 format!("origin {origin:?} / voxel size {voxel_size} must be finite, size > 0"),
             ));
         }
-        let buf = Self::buffers(ctx, INITIAL_BLOCKS, 4 * INITIAL_BLOCKS)?;
+        let most = Self::max_page_blocks(ctx);
+        if page_blocks == 0 || page_blocks > most {
+            return Err(Error::invalid(
+                "global TSDF page",
+                format!("{page_blocks} blocks per page is not in 1..={most} (this device)"),
+            ));
+        }
+        let idx = Self::index(ctx, INITIAL_BLOCKS, 4 * INITIAL_BLOCKS)?;
+        let first = Self::page(ctx, 0, INITIAL_BLOCKS.min(page_blocks))?;
         let status = Tensor::from_ints(ctx, "global_tsdf.status", &[st::LEN], &[0; st::LEN])?;
         let mut g = Graph::new("global_tsdf.init");
-        g.fill("global_tsdf.clear_table", (&buf.table).into(), EMPTY)?;
-        g.fill("global_tsdf.clear_pool", (&buf.pool).into(), 0)?;
+        g.fill("global_tsdf.clear_table", (&idx.table).into(), EMPTY)?;
         g.compile(ctx)?.run()?;
         Ok(GpuTsdf {
             ctx: ctx.clone(),
             origin,
             voxel_size,
-            buf,
+            idx,
+            pages: vec![first],
+            page_blocks,
             status,
             blocks: Vec::new(),
             index: HashMap::new(),
@@ -183,36 +243,66 @@ impl GpuTsdf {
         })
     }
 
-    /// Most blocks one pool buffer holds on this device.
-    pub fn max_blocks(ctx: &Context) -> usize {
-        ctx.info().limits.max_storage_buffer_range as usize / (BLOCK_VOXELS * 8)
+    /// Most blocks one pool page holds on this device: one descriptor's
+    /// range, at most [`MAX_PAGE_BYTES`].
+    pub fn max_page_blocks(ctx: &Context) -> usize {
+        (ctx.binding_limit().min(MAX_PAGE_BYTES) as usize / BLOCK_BYTES).max(1)
     }
 
-    fn buffers(ctx: &Arc<Context>, cap: usize, slots: usize) -> Result<Buffers> {
+    /// Most blocks a map holds on this device: its block keys (4 B each)
+    /// and its hash table (8 B per slot, 2 slots per block, a power of two)
+    /// are one buffer each. The pool's pages are bounded by memory alone.
+    pub fn max_blocks(ctx: &Context) -> usize {
+        (ctx.binding_limit() as usize / 4).min(max_slots(ctx) / 2)
+    }
+
+    /// Blocks per full pool page of this map.
+    pub fn page_blocks(&self) -> usize {
+        self.page_blocks
+    }
+
+    /// Pool pages allocated so far.
+    pub fn page_count(&self) -> usize {
+        self.pages.len()
+    }
+
+    /// Keys for `cap` blocks and a table of `slots` slots (at most
+    /// [`max_slots`]).
+    fn index(ctx: &Arc<Context>, cap: usize, slots: usize) -> Result<Index> {
         let max = Self::max_blocks(ctx);
         if cap > max {
             return Err(Error::Budget {
-                what: "global TSDF blocks (one pool buffer of the device's \
-                       maxStorageBufferRange)"
+                what: "global TSDF blocks (its block keys and hash table are one buffer each, \
+                       within the device's maxStorageBufferRange)"
                     .into(),
                 needed: cap as u64,
                 budget: max as u64,
             });
         }
-        Ok(Buffers {
+        Ok(Index {
             table: Tensor::new(ctx, "global_tsdf.table", &[2 * slots], DType::U32)?,
             slots,
             keys: Tensor::new(ctx, "global_tsdf.keys", &[cap], DType::U32)?,
-            pool: Tensor::new(
-                ctx,
-                "global_tsdf.pool",
-                &[cap * BLOCK_VOXELS * 2],
-                DType::F32,
-            )?,
             cap,
         })
     }
 
+    /// A zeroed page for blocks `[lo, lo + cap)`.
+    fn page(ctx: &Arc<Context>, lo: usize, cap: usize) -> Result<Page> {
+        let name = format!("global_tsdf.pool.{}", lo);
+        let pool = Tensor::new(ctx, &name, &[cap * BLOCK_VOXELS * 2], DType::F32)?;
+        Ok(Page { pool, lo, cap })
+    }
+
+    /// The page holding block `b`.
+    fn page_of(&self, b: usize) -> usize {
+        b / self.page_blocks
+    }
+
+    /// Blocks the pool holds without growing.
+    fn pool_cap(&self) -> usize {
+        self.pages.last().map_or(0, |p| p.lo + p.cap)
+    }
     pub fn origin(&self) -> [f32; 3] {
         self.origin
     }
@@ -230,10 +320,10 @@ impl GpuTsdf {
     pub fn block_count(&self) -> usize {
         self.blocks.len()
     }
-    /// Device bytes of the map (table, keys, pool, status).
+    /// Device bytes of the map (table, keys, pool pages, status).
     pub fn device_bytes(&self) -> u64 {
-        let b = &self.buf;
-        b.table.bytes() + b.keys.bytes() + b.pool.bytes() + self.status.bytes()
+        let pool: u64 = self.pages.iter().map(|p| p.pool.bytes()).sum();
+        self.idx.table.bytes() + self.idx.keys.bytes() + pool + self.status.bytes()
     }
     /// Regions whose mesh [`GpuTsdf::mesh`] will redo.
     pub fn dirty_regions(&self) -> usize {
@@ -300,8 +390,11 @@ impl GpuTsdf {
         let rows: Vec<i32> = coords.iter().flatten().copied().collect();
         let ct = Tensor::from_ints(&ctx, "global_tsdf.fragment_coords", &[n, 3], &rows)?;
         let vt = Tensor::from_f32(&ctx, "global_tsdf.fragment_tsdf", &[n], DType::F32, tsdf)?;
-        let b = &self.buf;
-        let (mask, cap) = (to_u32("hash slots", b.slots - 1)?, to_u32("blocks", b.cap)?);
+        let ix = &self.idx;
+        let (mask, cap) = (
+            to_u32("hash slots", ix.slots - 1)?,
+            to_u32("blocks", ix.cap)?,
+        );
         let n32 = to_u32("fragment voxels", n)?;
         let alloc = pipeline::<AllocPush>(&ctx, &registry::GLOBAL_TSDF_ALLOC, &[])?;
         let fold = pipeline::<IntegratePush>(&ctx, &registry::GLOBAL_TSDF_INTEGRATE, &[])?;
@@ -311,8 +404,8 @@ impl GpuTsdf {
             &alloc,
             &[
                 ("C", (&ct).into()),
-                ("T", (&b.table).into()),
-                ("K", (&b.keys).into()),
+                ("T", (&ix.table).into()),
+                ("K", (&ix.keys).into()),
                 ("S", (&self.status).into()),
             ],
             &AllocPush {
@@ -323,25 +416,31 @@ impl GpuTsdf {
             },
             cover(n, alloc.workgroup_size()[0])?,
         )?;
-        g.dispatch(
-            "global_tsdf.fold",
-            &fold,
-            &[
-                ("C", (&ct).into()),
-                ("V", (&vt).into()),
-                ("T", (&b.table).into()),
-                ("B", (&b.pool).into()),
-                ("S", (&self.status).into()),
-            ],
-            &IntegratePush {
-                offset,
-                n: n32,
-                mask,
-                cap,
-                weight,
-            },
-            cover(n, fold.workgroup_size()[0])?,
-        )?;
+        // One pass per page: the GPU decides which page a new block lands
+        // in, so every page is visited; a pass skips the voxels of other
+        // pages after one hash lookup (pages are few: 128 MiB each).
+        for page in &self.pages {
+            g.dispatch(
+                &format!("global_tsdf.fold.{}", page.lo),
+                &fold,
+                &[
+                    ("C", (&ct).into()),
+                    ("V", (&vt).into()),
+                    ("T", (&ix.table).into()),
+                    ("B", (&page.pool).into()),
+                    ("S", (&self.status).into()),
+                ],
+                &IntegratePush {
+                    offset,
+                    n: n32,
+                    mask,
+                    lo: to_u32("page", page.lo)?,
+                    cap: to_u32("page blocks", page.cap)?,
+                    weight,
+                },
+                cover(n, fold.workgroup_size()[0])?,
+            )?;
+        }
         g.compile(&ctx)?.run()?;
         self.after_integrate(&touched)
     }
@@ -365,7 +464,7 @@ impl GpuTsdf {
         let (old, new) = (self.blocks.len(), s[st::BLOCKS] as usize);
         if new > old {
             let bytes = self
-                .buf
+                .idx
                 .keys
                 .buffer()
                 .read_bytes(4 * old as u64, 4 * (new - old))?;
@@ -387,46 +486,69 @@ impl GpuTsdf {
         Ok(())
     }
 
-    /// Grows the pool (and the table, keeping it at most half full) to hold
-    /// `blocks` blocks, copying the contents on the GPU.
+    /// Grows the keys, the hash table (kept at most half full) and the pool
+    /// to hold `blocks` blocks, copying on the GPU. Everything new is
+    /// allocated before anything is replaced, so a failure (the device's
+    /// limits, the memory budget) leaves the map as it was.
     fn reserve(&mut self, blocks: usize) -> Result<()> {
-        let b = &self.buf;
-        let grow_pool = blocks > b.cap;
-        let grow_table = 2 * blocks > b.slots;
-        if !grow_pool && !grow_table {
+        let ctx = self.ctx.clone();
+        let mut g = Graph::new("global_tsdf.grow");
+        let idx = self.grow_index(&mut g, blocks)?;
+        let (last, extra) = self.grow_pages(&mut g, blocks)?;
+        if idx.is_none() && last.is_none() && extra.is_empty() {
             return Ok(());
         }
-        let max = Self::max_blocks(&self.ctx);
-        let cap = if grow_pool {
-            blocks.max(2 * b.cap).min(max.max(blocks))
-        } else {
-            b.cap
+        g.compile(&ctx)?.run()?;
+        if let Some(idx) = idx {
+            self.idx = idx;
+        }
+        if let (Some(page), Some(old)) = (last, self.pages.last_mut()) {
+            *old = page;
+        }
+        self.pages.extend(extra);
+        Ok(())
+    }
+
+    /// New keys and table for `blocks` blocks (None when they fit), their
+    /// copy and rehash recorded into `g`.
+    fn grow_index(&self, g: &mut Graph, blocks: usize) -> Result<Option<Index>> {
+        let ix = &self.idx;
+        let grow_keys = blocks > ix.cap;
+        let grow_table = 2 * blocks > ix.slots;
+        if !grow_keys && !grow_table {
+            return Ok(None);
+        }
+        let ctx = &self.ctx;
+        let cap = match grow_keys {
+            true => blocks
+                .max(2 * ix.cap)
+                .min(Self::max_blocks(ctx).max(blocks)),
+            false => ix.cap,
         };
-        let slots = if grow_table {
-            (4 * blocks).next_power_of_two()
-        } else {
-            b.slots
+        let slots = match grow_table {
+            true => (4 * blocks).next_power_of_two().min(max_slots(ctx)),
+            false => ix.slots,
         };
-        let ctx = self.ctx.clone();
-        let new = Self::buffers(&ctx, cap, slots)?;
-        let mut g = Graph::new("global_tsdf.grow");
+        if 2 * blocks > slots {
+            return Err(Error::Budget {
+                what: "global TSDF blocks (its hash table is one buffer within the device's \
+                       maxStorageBufferRange)"
+                    .into(),
+                needed: blocks as u64,
+                budget: (slots / 2) as u64,
+            });
+        }
+        let new = Self::index(ctx, cap, slots)?;
         let used = self.blocks.len() as u64;
-        g.fill("global_tsdf.clear_pool", (&new.pool).into(), 0)?;
         if used > 0 {
-            let pool = (used * BLOCK_VOXELS as u64 * 8).min(b.pool.bytes());
             g.copy(
                 "global_tsdf.copy_keys",
-                Binding::range(b.keys.buffer(), 0, 4 * used),
+                Binding::range(ix.keys.buffer(), 0, 4 * used),
                 Binding::range(new.keys.buffer(), 0, 4 * used),
-            )?;
-            g.copy(
-                "global_tsdf.copy_pool",
-                Binding::range(b.pool.buffer(), 0, pool),
-                Binding::range(new.pool.buffer(), 0, pool),
             )?;
         }
         if grow_table {
-            let p = pipeline::<RehashPush>(&ctx, &registry::GLOBAL_TSDF_REHASH, &[])?;
+            let p = pipeline::<RehashPush>(ctx, &registry::GLOBAL_TSDF_REHASH, &[])?;
             g.fill("global_tsdf.clear_table", (&new.table).into(), EMPTY)?;
             g.dispatch(
                 "global_tsdf.rehash",
@@ -445,28 +567,65 @@ impl GpuTsdf {
         } else {
             g.copy(
                 "global_tsdf.copy_table",
-                (&b.table).into(),
+                (&ix.table).into(),
                 (&new.table).into(),
             )?;
         }
-        g.compile(&ctx)?.run()?;
-        self.buf = new;
-        Ok(())
+        Ok(Some(new))
+    }
+
+    /// The pool pages that make room for `blocks` blocks: a larger last
+    /// page (its used blocks copied in `g`) while it is not full, then new
+    /// pages, each full but the last.
+    fn grow_pages(&self, g: &mut Graph, blocks: usize) -> Result<(Option<Page>, Vec<Page>)> {
+        let (ctx, per) = (&self.ctx, self.page_blocks);
+        let mut have = self.pool_cap();
+        let mut last = None;
+        if blocks <= have {
+            return Ok((None, Vec::new()));
+        }
+        if let Some(old) = self.pages.last().filter(|p| p.cap < per) {
+            let cap = (blocks - old.lo).max(2 * old.cap).min(per);
+            let page = Self::page(ctx, old.lo, cap)?;
+            let used = self.blocks.len().saturating_sub(old.lo).min(old.cap) as u64;
+            if used > 0 {
+                let bytes = used * BLOCK_BYTES as u64;
+                g.copy(
+                    "global_tsdf.copy_page",
+                    Binding::range(old.pool.buffer(), 0, bytes),
+                    Binding::range(page.pool.buffer(), 0, bytes),
+                )?;
+            }
+            have = old.lo + cap;
+            last = Some(page);
+        }
+        let mut extra = Vec::new();
+        while have < blocks {
+            let cap = (blocks - have)
+                .max(INITIAL_BLOCKS)
+                .next_power_of_two()
+                .min(per);
+            extra.push(Self::page(ctx, have, cap)?);
+            have += cap;
+        }
+        Ok((last, extra))
     }
 
     /// All observed voxels in coordinate order (x, then y, then z), with
     /// their weights (downloads the pool).
     pub fn to_sparse(&self) -> Result<SparseTsdf> {
-        let n = self.blocks.len();
-        let bytes = self.buf.pool.buffer().read_bytes(0, n * BLOCK_VOXELS * 8)?;
-        let pool: Vec<[f32; 2]> = bytemuck::pod_collect_to_vec(&bytes);
         let mut rows: Vec<([i32; 3], f32, f32)> = Vec::with_capacity(self.voxels);
-        for (i, b) in self.blocks.iter().enumerate() {
-            for v in 0..BLOCK_VOXELS {
-                let [t, w] = pool[i * BLOCK_VOXELS + v];
-                if w > 0.0 {
-                    let l = [v >> 6, (v >> 3) & 7, v & 7].map(|x| x as i32);
-                    rows.push(([0, 1, 2].map(|a| b[a] * BLOCK + l[a]), t, w));
+        for page in &self.pages {
+            let n = self.blocks.len().saturating_sub(page.lo).min(page.cap);
+            let bytes = page.pool.buffer().read_bytes(0, n * BLOCK_BYTES)?;
+            let pool: Vec<[f32; 2]> = bytemuck::pod_collect_to_vec(&bytes);
+            for (i, b) in self.blocks[page.lo..page.lo + n].iter().enumerate() {
+                for v in 0..BLOCK_VOXELS {
+                    let [t, w] = pool[i * BLOCK_VOXELS + v];
+                    if w > 0.0 {
+                        let l = [v >> 6, (v >> 3) & 7, v & 7].map(|x| x as i32);
+                        rows.push(([0, 1, 2].map(|a| b[a] * BLOCK + l[a]), t, w));
+                    }
                 }
             }
         }
@@ -524,6 +683,52 @@ impl GpuTsdf {
         Ok(weld(self.regions.values()))
     }
 
+    /// Records the gather of a region's voxels (box `lo`, `dims`) from its
+    /// blocks `list` (sorted, so each page's blocks are one run; uploaded
+    /// as `lt`): one pass per page the blocks are in.
+    #[allow(clippy::too_many_arguments)]
+    fn record_gather(
+        &self,
+        g: &mut Graph,
+        gather: &Arc<Pipeline>,
+        list: &[u32],
+        lt: &Tensor,
+        lo: [i32; 3],
+        dims: [u32; 3],
+        out: &Gathered<'_>,
+    ) -> Result<()> {
+        let cap = to_u32("region voxels", out.coords.shape()[0])?;
+        let mut first = 0;
+        while first < list.len() {
+            let page = &self.pages[self.page_of(list[first] as usize)];
+            let end = (page.lo + page.cap) as u32;
+            let n = list[first..].iter().take_while(|&&b| b < end).count();
+            g.dispatch(
+                &format!("global_tsdf.gather.{}", page.lo),
+                gather,
+                &[
+                    ("L", lt.into()),
+                    ("K", (&self.idx.keys).into()),
+                    ("B", (&page.pool).into()),
+                    ("N", out.count.into()),
+                    ("C", out.coords.into()),
+                    ("V", out.vals.into()),
+                ],
+                &GatherPush {
+                    lo,
+                    dims,
+                    n_list: to_u32("region blocks", n)?,
+                    cap,
+                    page_lo: to_u32("page", page.lo)?,
+                    list_lo: to_u32("region blocks", first)?,
+                },
+                cover(n * BLOCK_VOXELS, gather.workgroup_size()[0])?,
+            )?;
+            first += n;
+        }
+        Ok(())
+    }
+
     /// Meshes each listed region (None: it has no block) with one marching
     /// cubes sized for the largest.
     fn mesh_regions(
@@ -554,28 +759,17 @@ impl GpuTsdf {
                 continue;
             };
             let lo = r.map(|v| v * REGION_BLOCKS * BLOCK);
-            let lt = Tensor::from_ints(ctx, "global_tsdf.mesh_blocks", &[list.len()], list)?;
+            let mut list = list.clone();
+            list.sort_unstable();
+            let lt = Tensor::from_ints(ctx, "global_tsdf.mesh_blocks", &[list.len()], &list)?;
             let mut g = Graph::new("global_tsdf.mesh");
             g.fill("global_tsdf.zero_count", (&count).into(), 0)?;
-            g.dispatch(
-                "global_tsdf.gather",
-                &gather,
-                &[
-                    ("L", (&lt).into()),
-                    ("K", (&self.buf.keys).into()),
-                    ("B", (&self.buf.pool).into()),
-                    ("N", (&count).into()),
-                    ("C", (&coords).into()),
-                    ("V", (&vals).into()),
-                ],
-                &GatherPush {
-                    lo,
-                    dims,
-                    n_list: to_u32("region blocks", list.len())?,
-                    cap: to_u32("region voxels", rows)?,
-                },
-                cover(list.len() * BLOCK_VOXELS, gather.workgroup_size()[0])?,
-            )?;
+            let gathered = Gathered {
+                coords: &coords,
+                vals: &vals,
+                count: &count,
+            };
+            self.record_gather(&mut g, &gather, &list, &lt, lo, dims, &gathered)?;
             mc.set_index_base(lo);
             mc.record(
                 &mut g,

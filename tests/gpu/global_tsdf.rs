@@ -136,8 +136,8 @@ fn global_tsdf_matches_the_cpu_twin() {
 }
 
 /// Bad fragments are refused with an error that names the problem, and the
-/// map is unchanged; a fragment with more blocks than one pool buffer holds
-/// is a budget error.
+/// map is unchanged; so is a fragment whose new page the memory budget has
+/// no room for; bad page sizes are refused.
 #[test]
 fn global_tsdf_refuses_bad_fragments() {
     let gpu = Gpu::new();
@@ -172,30 +172,103 @@ fn global_tsdf_refuses_bad_fragments() {
         println!("refused: {e}");
         assert!(e.contains(want), "{e}");
     }
-    // one voxel in each of more blocks than the pool can hold
-    let max = GpuTsdf::max_blocks(ctx);
-    let side = (max as f64).cbrt().ceil() as i32 + 1;
+    // past the memory budget: a new page cannot be allocated, the map is
+    // unchanged
+    let (c2, t2) = sphere_fragment(4, [600, 0, 0], [48, 48, 48], [624.0, 24.0, 24.0], 18.0, 1.0);
+    {
+        let live = ctx.memory_bytes().0;
+        let _scope = ctx.memory_budget_scope(Some(live + 1024));
+        match map.integrate(&c2, &t2, o, 1.0) {
+            Err(Error::Budget { what, .. }) => {
+                println!("refused under the budget: {what}");
+                assert!(what.contains("global_tsdf"), "{what}");
+            }
+            other => panic!("expected a budget error, got {:?}", other.map(|_| ())),
+        }
+    }
+    assert_eq!(map.to_sparse().unwrap(), before, "the map is unchanged");
+    assert_eq!(map.len(), before.coords.len());
+    let e = GpuTsdf::with_page_blocks(ctx, o, VOXEL, 0)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("blocks per page"), "{e}");
+    let most = GpuTsdf::max_page_blocks(ctx);
+    let e = GpuTsdf::with_page_blocks(ctx, o, VOXEL, most + 1)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("blocks per page"), "{e}");
+}
+
+/// One voxel in each of more blocks than one pool page (one descriptor's
+/// range) holds: the pool takes a second page, and the map still equals its
+/// twin. Before paging this was a budget error.
+#[test]
+fn global_tsdf_grows_past_one_buffer() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let o = [0.0; 3];
+    let mut map = GpuTsdf::new(ctx, o, VOXEL).unwrap();
+    let mut cpu = GlobalTsdf::new(o, VOXEL);
+    let per = GpuTsdf::max_page_blocks(ctx);
+    let side = (per as f64).cbrt().ceil() as i32 + 1;
     let mut spread = Vec::new();
     for x in 0..side {
         for y in 0..side {
             for z in 0..side {
-                spread.push([8 * x, 8 * y, 8 * z]);
+                spread.push([8 * x - 40, 8 * y + 3, 8 * z - 7]);
             }
         }
     }
-    let vals = vec![0.5; spread.len()];
-    match map.integrate(&spread, &vals, o, 1.0) {
-        Err(Error::Budget {
-            what,
-            needed,
-            budget,
-        }) => {
-            println!("refused: {what}: {needed} > {budget}");
-            assert!(what.contains("maxStorageBufferRange"), "{what}");
-            assert_eq!(budget as usize, max);
+    let vals: Vec<f32> = (0..spread.len())
+        .map(|i| (i % 19) as f32 / 19.0 - 0.5)
+        .collect();
+    map.integrate(&spread, &vals, o, 1.0).unwrap();
+    cpu.integrate(&spread, &vals, o, 1.0).unwrap();
+    println!(
+        "{} blocks in {} pages of {per} blocks, {:.1} MiB",
+        map.block_count(),
+        map.page_count(),
+        map.device_bytes() as f64 / 1048576.0
+    );
+    assert!(map.block_count() > per, "more blocks than one page");
+    assert_eq!(map.page_count(), 2);
+    same_voxels("spread", &map, &cpu);
+}
+
+/// Small pages (96 blocks, so the sphere's 541 blocks take six, the last
+/// grown in place): the same voxels as the twin after each fragment, and
+/// the same mesh as a map in one page, face for face.
+#[test]
+fn global_tsdf_small_pages_match_one_page() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let o = [0.3, -1.0, 0.52];
+    let mut paged = GpuTsdf::with_page_blocks(ctx, o, VOXEL, 96).unwrap();
+    let mut one = GpuTsdf::new(ctx, o, VOXEL).unwrap();
+    let mut cpu = GlobalTsdf::new(o, VOXEL);
+    let centre = [-3.5, 10.25, 60.75];
+    let (oa, ob) = ([-50, -31, 17], [-9, -27, 21]);
+    let a = sphere_fragment(1, oa, [83, 77, 85], centre, 37.0, 0.93);
+    let b = sphere_fragment(2, ob, [45, 40, 30], centre, 37.0, 0.97);
+    for (what, f, org, w) in [("A", &a, oa, 1.0), ("B", &b, ob, 2.0)] {
+        for m in [&mut paged, &mut one] {
+            m.integrate(&f.0, &f.1, world(o, org), w).unwrap();
         }
-        other => panic!("expected a budget error, got {:?}", other.map(|_| ())),
+        cpu.integrate(&f.0, &f.1, world(o, org), w).unwrap();
+        same_voxels(&format!("paged, after {what}"), &paged, &cpu);
+        println!(
+            "after {what}: {} blocks in {} pages",
+            paged.block_count(),
+            paged.page_count()
+        );
+        let (mp, mo) = (paged.mesh().unwrap(), one.mesh().unwrap());
+        assert_eq!(mp.faces, mo.faces, "after {what}: faces");
+        assert_eq!(mp.vertices, mo.vertices, "after {what}: vertices");
+        assert!(!mp.faces.is_empty());
     }
-    assert_eq!(map.to_sparse().unwrap(), before, "the map is unchanged");
-    assert_eq!(map.len(), before.coords.len());
+    assert_eq!(paged.page_count(), paged.block_count().div_ceil(96));
+    assert!(paged.page_count() >= 5, "{} pages", paged.page_count());
+    assert_eq!(one.page_count(), 1);
 }
