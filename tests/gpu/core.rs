@@ -911,3 +911,64 @@ fn plans_choose_kernels_that_fit_the_device() {
         );
     }
 }
+
+/// Graph transients (vk/graph.rs, "Transients"): in the chain
+/// x → t0 → t1 → t2 → t3 → y each transient dies two nodes after it is
+/// born, so t2 reuses t0's bytes and t3 reuses t1's: the arena holds two of
+/// the four. `t0 = x + t0` reads t0 before writing it, so the zero fill
+/// before its first use is what makes each run equal the CPU twin (over
+/// memory that t2 and t3 left dirty in the first run). The host cannot read
+/// a transient, and another graph cannot use it.
+#[test]
+fn transients_share_memory_by_lifetime() {
+    let gpu = Gpu::with_storage(StorageMode::F32);
+    let ctx = &gpu.ctx;
+    let n = 1003;
+    let xs = random_vec(&mut rng(7), n, -1.0, 1.0);
+    let x = Tensor::from_f32(ctx, "x", &[n], DType::F32, &xs).unwrap();
+    let y = Tensor::activation(ctx, "y", &[n]).unwrap();
+    y.read_f32().unwrap(); // the staging buffers, before the arena is counted
+    let mut g = Graph::new("transients");
+    let t: Vec<Tensor> = (0..4)
+        .map(|i| g.transient_rows(ctx, &format!("t{i}"), n, 1).unwrap())
+        .collect();
+    axpy::record(&mut g, ctx, "t0 = x + t0", 1.0, &x, &t[0], &t[0]).unwrap();
+    axpy::record(&mut g, ctx, "t1 = 2 t0 + x", 2.0, &t[0], &x, &t[1]).unwrap();
+    axpy::record(&mut g, ctx, "t2 = t1 + t1", 1.0, &t[1], &t[1], &t[2]).unwrap();
+    axpy::record(&mut g, ctx, "t3 = t2 / 2 + x", 0.5, &t[2], &x, &t[3]).unwrap();
+    axpy::record(&mut g, ctx, "y = t3 + t2", 1.0, &t[3], &t[2], &y).unwrap();
+    let e = t[0].read_f32().unwrap_err().to_string();
+    assert!(e.contains("graph transient"), "{e}");
+    let before = ctx.memory_bytes().0;
+    let mut cg = g.compile(ctx).unwrap();
+    let arena = ctx.memory_bytes().0 - before;
+    let one = t[0].bytes();
+    println!("arena {arena} bytes for 4 transients of {one} bytes");
+    assert!(
+        arena >= 2 * one && arena < 3 * one,
+        "arena {arena}, tensor {one}"
+    );
+    // t0 = x, t1 = 3x, t2 = 6x, t3 = 4x, y = 10x
+    let want: Vec<f32> = xs.iter().map(|v| 10.0 * v).collect();
+    for run in 0..2 {
+        cg.run().unwrap();
+        check_close(
+            &format!("run {run}"),
+            &y.read_f32().unwrap(),
+            &want,
+            1e-6,
+            1e-6,
+        );
+    }
+    let mut other = Graph::new("other");
+    axpy::record(&mut other, ctx, "borrow", 1.0, &x, &t[1], &y).unwrap();
+    let e = other.compile(ctx).err().unwrap().to_string();
+    assert!(e.contains("transient of another graph"), "{e}");
+    drop(cg);
+    drop(t);
+    assert_eq!(
+        ctx.memory_bytes().0,
+        before,
+        "the arena is freed with its transients"
+    );
+}

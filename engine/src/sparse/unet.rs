@@ -132,6 +132,13 @@ pub struct SparseUnet {
     down: [Downsample; 2],
     dmap: [Tensor; 2],
     parent: [Tensor; 2],
+}
+
+/// What one recording's convs write between the input and the output:
+/// graph transients ([`Graph::transient_rows`]), so tensors of strides
+/// and stages that do not live at once share memory (the ts-1 scratch of
+/// the last stage reuses the ts-2 and ts-4 scratch).
+struct Work {
     cat0: Tensor,
     cat1: Tensor,
     scratch: [Scratch; 3],
@@ -175,11 +182,6 @@ impl SparseUnet {
         let u32t = |name: &str, n: usize| {
             Tensor::new(ctx, &format!("{lv}.{name}"), &[n.max(1)], DType::U32)
         };
-        // Row tensors may exceed one descriptor at the fine level
-        // (column-blocked, see `Tensor::rows`).
-        let act = |name: &str, rows: usize, cols: usize| {
-            Tensor::activation_rows(ctx, &format!("{lv}.{name}"), rows, cols)
-        };
         let coords_t = |name: &str, rows: usize| {
             Tensor::new(ctx, &format!("{lv}.{name}"), &[rows, 4], DType::I32)
         };
@@ -202,24 +204,6 @@ impl SparseUnet {
             )
         });
         let [n0, n1, n2] = nbr;
-        let scratch = |s: usize, width: usize, rb: bool, a: Option<usize>| -> Result<Scratch> {
-            let ts = STRIDES[s];
-            Ok(Scratch {
-                h: act(&format!("h.ts{ts}"), caps[s], width)?,
-                ds: act(&format!("ds.ts{ts}"), caps[s], width)?,
-                ra: act(&format!("ra.ts{ts}"), caps[s], width)?,
-                rb: if rb {
-                    Some(act(&format!("rb.ts{ts}"), caps[s], width)?)
-                } else {
-                    None
-                },
-                a: match a {
-                    Some(c) => Some(act(&format!("a.ts{ts}"), caps[s], c)?),
-                    None => None,
-                },
-                width,
-            })
-        };
         Ok(SparseUnet {
             ctx: ctx.clone(),
             level,
@@ -245,13 +229,6 @@ impl SparseUnet {
             parent: [
                 u32t("parent.ts1", caps[0] * 2)?,
                 u32t("parent.ts2", caps[1] * 2)?,
-            ],
-            cat0: act("cat.ts1", caps[0], cs[4] + cs[0])?,
-            cat1: act("cat.ts2", caps[1], cs[3] + cs[1])?,
-            scratch: [
-                scratch(0, cs[4], false, None)?,
-                scratch(1, cs[1].max(cs[3]), true, Some(cs[0]))?,
-                scratch(2, cs[2], true, Some(cs[1]))?,
             ],
         })
     }
@@ -294,15 +271,54 @@ impl SparseUnet {
         logits: &Tensor,
     ) -> Result<()> {
         let stem = self.check_operands(coords, n_voxels, input, output, logits)?;
+        let w = &self.work(g)?;
         let mut r = Recorder::new(g, &self.ctx, &self.args, self.level.name());
         let r = &mut r;
         self.record_ts1_maps(r, coords, n_voxels)?;
-        let x0 = self.record_stem(r, stem)?;
-        let x1 = self.record_stage1(r, coords, x0)?;
-        let x2 = self.record_stage2(r, x1)?;
-        let y3 = self.record_up1(r, x2)?;
-        let out = self.record_up2(r, y3, output)?;
+        let x0 = self.record_stem(r, w, stem)?;
+        let x1 = self.record_stage1(r, w, coords, x0)?;
+        let x2 = self.record_stage2(r, w, x1)?;
+        let y3 = self.record_up1(r, w, x2)?;
+        let out = self.record_up2(r, w, y3, output)?;
         self.record_logit(r, out, logits)
+    }
+
+    /// The recording's transients: the skip-connection concatenations and
+    /// the per-stride scratch (row tensors, column-blocked past one
+    /// descriptor at the fine level, see `Tensor::rows`).
+    fn work(&self, g: &mut Graph) -> Result<Work> {
+        let (ctx, cs, caps) = (&self.ctx, self.cs, self.budget.max_voxels);
+        let lv = self.level.name();
+        let mut act = |name: &str, rows: usize, cols: usize| {
+            g.transient_rows(ctx, &format!("{lv}.{name}"), rows, cols)
+        };
+        let mut scratch = |s: usize, width: usize, rb: bool, a: Option<usize>| -> Result<Scratch> {
+            let ts = STRIDES[s];
+            Ok(Scratch {
+                h: act(&format!("h.ts{ts}"), caps[s], width)?,
+                ds: act(&format!("ds.ts{ts}"), caps[s], width)?,
+                ra: act(&format!("ra.ts{ts}"), caps[s], width)?,
+                rb: match rb {
+                    true => Some(act(&format!("rb.ts{ts}"), caps[s], width)?),
+                    false => None,
+                },
+                a: match a {
+                    Some(c) => Some(act(&format!("a.ts{ts}"), caps[s], c)?),
+                    None => None,
+                },
+                width,
+            })
+        };
+        let sc = [
+            scratch(0, cs[4], false, None)?,
+            scratch(1, cs[1].max(cs[3]), true, Some(cs[0]))?,
+            scratch(2, cs[2], true, Some(cs[1]))?,
+        ];
+        Ok(Work {
+            cat0: g.transient_rows(ctx, &format!("{lv}.cat.ts1"), caps[0], cs[4] + cs[0])?,
+            cat1: g.transient_rows(ctx, &format!("{lv}.cat.ts2"), caps[1], cs[3] + cs[1])?,
+            scratch: sc,
+        })
     }
 
     /// The voxel capacities at tensor strides 1, 2, 4 as shader counts.
@@ -431,10 +447,15 @@ impl SparseUnet {
     }
 
     /// Records the stem: x0 in cat0[:, cs4..].
-    fn record_stem(&self, r: &mut Recorder<'_>, stem: StemInput<'_>) -> Result<Slice<'_>> {
+    fn record_stem<'a>(
+        &self,
+        r: &mut Recorder<'_>,
+        w: &'a Work,
+        stem: StemInput<'_>,
+    ) -> Result<Slice<'a>> {
         let cs = self.cs;
         let x0 = Slice {
-            t: &self.cat0,
+            t: &w.cat0,
             stride: cs[4] + cs[0],
             col: cs[4],
         };
@@ -448,15 +469,16 @@ impl SparseUnet {
 
     /// Records stage 1 (ts 1 → 2: the maps, a k2 s2 conv and two blocks)
     /// from `x0`: x1 in cat1[:, cs3..].
-    fn record_stage1(
+    fn record_stage1<'a>(
         &self,
         r: &mut Recorder<'_>,
+        w: &'a Work,
         coords: &Tensor,
         x0: Slice<'_>,
-    ) -> Result<Slice<'_>> {
+    ) -> Result<Slice<'a>> {
         let cs = self.cs;
         self.record_down(r, 0, coords)?;
-        let s2 = &self.scratch[1];
+        let s2 = &w.scratch[1];
         let a2 =
             s2.a.as_ref()
                 .map(Slice::whole)
@@ -479,22 +501,27 @@ impl SparseUnet {
             stride: s2.width,
             col: 0,
         };
-        self.block(r, "stage1.1", 1, a2, cs[0], cs[1], ra2)?;
+        self.block(r, w, "stage1.1", 1, a2, cs[0], cs[1], ra2)?;
         let x1 = Slice {
-            t: &self.cat1,
+            t: &w.cat1,
             stride: cs[3] + cs[1],
             col: cs[3],
         };
-        self.block(r, "stage1.2", 1, ra2, cs[1], cs[1], x1)?;
+        self.block(r, w, "stage1.2", 1, ra2, cs[1], cs[1], x1)?;
         Ok(x1)
     }
 
     /// Records stage 2 (ts 2 → 4: the maps, a k2 s2 conv and two blocks)
     /// from `x1`: x2 in the ts-4 scratch.
-    fn record_stage2(&self, r: &mut Recorder<'_>, x1: Slice<'_>) -> Result<Slice<'_>> {
+    fn record_stage2<'a>(
+        &self,
+        r: &mut Recorder<'_>,
+        w: &'a Work,
+        x1: Slice<'_>,
+    ) -> Result<Slice<'a>> {
         let cs = self.cs;
         self.record_down(r, 1, &self.coords2)?;
-        let s4 = &self.scratch[2];
+        let s4 = &w.scratch[2];
         let a4 =
             s4.a.as_ref()
                 .map(Slice::whole)
@@ -518,18 +545,23 @@ impl SparseUnet {
             .as_ref()
             .map(Slice::whole)
             .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
-        self.block(r, "stage2.1", 2, a4, cs[1], cs[2], ra4)?;
-        self.block(r, "stage2.2", 2, ra4, cs[2], cs[2], rb4)?;
+        self.block(r, w, "stage2.1", 2, a4, cs[1], cs[2], ra4)?;
+        self.block(r, w, "stage2.2", 2, ra4, cs[2], cs[2], rb4)?;
         Ok(rb4)
     }
 
     /// Records up1 from `x2`: transposed ts 4 → 2 into cat1[:, ..cs3], then
     /// two blocks into the ts-2 scratch.
-    fn record_up1(&self, r: &mut Recorder<'_>, x2: Slice<'_>) -> Result<Slice<'_>> {
+    fn record_up1<'a>(
+        &self,
+        r: &mut Recorder<'_>,
+        w: &'a Work,
+        x2: Slice<'_>,
+    ) -> Result<Slice<'a>> {
         let cs = self.cs;
-        let s2 = &self.scratch[1];
+        let s2 = &w.scratch[1];
         let y3 = Slice {
-            t: &self.cat1,
+            t: &w.cat1,
             stride: cs[3] + cs[1],
             col: 0,
         };
@@ -544,7 +576,7 @@ impl SparseUnet {
             y3,
         )?;
         let cat1 = Slice {
-            t: &self.cat1,
+            t: &w.cat1,
             stride: cs[3] + cs[1],
             col: 0,
         };
@@ -562,22 +594,23 @@ impl SparseUnet {
                 col: 0,
             })
             .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
-        self.block(r, "up1.1.0", 1, cat1, cs[3] + cs[1], cs[3], ra2)?;
-        self.block(r, "up1.1.1", 1, ra2, cs[3], cs[3], rb2)?;
+        self.block(r, w, "up1.1.0", 1, cat1, cs[3] + cs[1], cs[3], ra2)?;
+        self.block(r, w, "up1.1.1", 1, ra2, cs[3], cs[3], rb2)?;
         Ok(rb2)
     }
 
     /// Records up2 from the up1 output `y`: transposed ts 2 → 1 into
     /// cat0[:, ..cs4], then two blocks, the last into `output`.
     fn record_up2<'a>(
-        &'a self,
+        &self,
         r: &mut Recorder<'_>,
+        w: &'a Work,
         y: Slice<'_>,
         output: &'a Tensor,
     ) -> Result<Slice<'a>> {
         let cs = self.cs;
         let y4 = Slice {
-            t: &self.cat0,
+            t: &w.cat0,
             stride: cs[4] + cs[0],
             col: 0,
         };
@@ -592,18 +625,18 @@ impl SparseUnet {
             y4,
         )?;
         let cat0 = Slice {
-            t: &self.cat0,
+            t: &w.cat0,
             stride: cs[4] + cs[0],
             col: 0,
         };
-        let ra1 = Slice::whole(&self.scratch[0].ra);
-        self.block(r, "up2.1.0", 0, cat0, cs[4] + cs[0], cs[4], ra1)?;
+        let ra1 = Slice::whole(&w.scratch[0].ra);
+        self.block(r, w, "up2.1.0", 0, cat0, cs[4] + cs[0], cs[4], ra1)?;
         let out = Slice {
             t: output,
             stride: cs[4],
             col: 0,
         };
-        self.block(r, "up2.1.1", 0, ra1, cs[4], cs[4], out)?;
+        self.block(r, w, "up2.1.1", 0, ra1, cs[4], cs[4], out)?;
         Ok(out)
     }
 
@@ -658,6 +691,7 @@ impl SparseUnet {
     fn block(
         &self,
         r: &mut Recorder<'_>,
+        w: &Work,
         name: &str,
         s: usize,
         x: Slice<'_>,
@@ -665,7 +699,7 @@ impl SparseUnet {
         b: usize,
         out: Slice<'_>,
     ) -> Result<()> {
-        let sc = &self.scratch[s];
+        let sc = &w.scratch[s];
         if b > sc.width {
             return Err(Error::invalid(name, "scratch too narrow"));
         }

@@ -7,8 +7,8 @@ use ash::vk::{self, Handle};
 use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme};
 use gpu_allocator::MemoryLocation;
 use half::f16;
-use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// Element type of a tensor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -134,6 +134,34 @@ impl RawBuffer {
         })
     }
 
+    /// A buffer with no memory bound (a graph transient: its graph binds
+    /// it into its arena at compile time); returns its memory requirements.
+    fn unbound(
+        ctx: &Context,
+        name: &str,
+        size: u64,
+        usage: vk::BufferUsageFlags,
+    ) -> Result<(RawBuffer, vk::MemoryRequirements)> {
+        let size = size.max(4).next_multiple_of(4);
+        let info = vk::BufferCreateInfo::default()
+            .size(size)
+            .usage(usage)
+            .sharing_mode(vk::SharingMode::EXCLUSIVE);
+        // SAFETY: valid device and create info.
+        let raw =
+            unsafe { ctx.device.create_buffer(&info, None) }.map_err(map_oom("vkCreateBuffer"))?;
+        // SAFETY: `raw` was just created on this device.
+        let requirements = unsafe { ctx.device.get_buffer_memory_requirements(raw) };
+        ctx.name(raw, name);
+        let b = RawBuffer {
+            raw,
+            size,
+            allocation: None,
+            name: name.to_string(),
+        };
+        Ok((b, requirements))
+    }
+
     pub fn destroy(mut self, ctx: &Context) {
         // SAFETY: callers guarantee no pending GPU work uses the buffer.
         unsafe { ctx.device.destroy_buffer(self.raw, None) };
@@ -201,6 +229,112 @@ pub struct Buffer {
     usage: BufferUsage,
     /// Runs of recorded graphs that use the buffer and have not completed.
     in_flight: AtomicU32,
+    /// Set for a graph transient ([`Buffer::transient`]).
+    transient: Option<Transient>,
+}
+
+/// A graph transient's memory: none until its graph is compiled, then a
+/// range of the graph's arena, which buffers whose lifetimes in the graph
+/// do not overlap share (`super::graph`, "Transients").
+pub(crate) struct Transient {
+    /// The graph that owns it ([`super::Graph`]'s id).
+    pub owner: u64,
+    pub requirements: vk::MemoryRequirements,
+    /// The arena and the byte offset in it, once bound.
+    pub bound: OnceLock<(Arc<Arena>, u64)>,
+}
+
+/// Device memory shared by the transients of one compiled graph; freed
+/// when the last of them is dropped.
+pub(crate) struct Arena {
+    ctx: Arc<Context>,
+    allocation: Mutex<Option<Allocation>>,
+    /// Its key in the memory ledger and the barrier planner: a value with
+    /// the top bit set, so no buffer handle (a user-space address or a
+    /// small index) equals it.
+    pub key: u64,
+}
+
+static NEXT_ARENA: AtomicU64 = AtomicU64::new(1);
+
+impl Arena {
+    /// Allocates `bytes` of device memory for `requirements` (their
+    /// alignment and memory types), counted under `name`.
+    pub(crate) fn new(
+        ctx: &Arc<Context>,
+        name: &str,
+        bytes: u64,
+        requirements: vk::MemoryRequirements,
+    ) -> Result<Arc<Arena>> {
+        ctx.mem.check(name, bytes)?;
+        let req = vk::MemoryRequirements {
+            size: bytes,
+            ..requirements
+        };
+        let allocation = ctx
+            .allocator()
+            .allocate(&AllocationCreateDesc {
+                name,
+                requirements: req,
+                location: MemoryLocation::GpuOnly,
+                linear: true,
+                allocation_scheme: AllocationScheme::GpuAllocatorManaged,
+            })
+            .map_err(|e| Error::Alloc {
+                name: name.to_string(),
+                bytes,
+                reason: e.to_string(),
+            })?;
+        let key = (1 << 63) | NEXT_ARENA.fetch_add(1, Ordering::Relaxed);
+        ctx.mem.add(key, name, allocation.size());
+        Ok(Arc::new(Arena {
+            ctx: ctx.clone(),
+            allocation: Mutex::new(Some(allocation)),
+            key,
+        }))
+    }
+
+    /// Binds `buffer` (a transient) at byte `offset` of the arena.
+    pub(crate) fn bind(self: &Arc<Arena>, buffer: &Buffer, offset: u64) -> Result<()> {
+        let t = buffer.transient.as_ref().ok_or_else(|| {
+            Error::tensor(
+                buffer.name(),
+                "is not a graph transient; it has its own memory",
+            )
+        })?;
+        let guard = self
+            .allocation
+            .lock()
+            .map_err(|_| Error::tensor(buffer.name(), "arena lock poisoned"))?;
+        let a = guard
+            .as_ref()
+            .ok_or_else(|| Error::tensor(buffer.name(), "the arena was freed"))?;
+        // SAFETY: the buffer has no memory bound yet (`bound` is unset); the
+        // range lies in the allocation and meets the buffer's alignment
+        // (the graph's packing aligns every offset, the allocation is
+        // aligned to the largest requirement).
+        unsafe {
+            self.ctx
+                .device
+                .bind_buffer_memory(buffer.raw(), a.memory(), a.offset() + offset)
+        }
+        .map_err(map_oom("vkBindBufferMemory"))?;
+        t.bound
+            .set((self.clone(), offset))
+            .map_err(|_| Error::tensor(buffer.name(), "a transient is bound only once"))
+    }
+}
+
+impl Drop for Arena {
+    fn drop(&mut self) {
+        let taken = self.allocation.get_mut().ok().and_then(|a| a.take());
+        if let Some(a) = taken {
+            self.ctx.mem.sub(self.key, a.size());
+            if let Err(e) = self.ctx.allocator().free(a) {
+                log::error!("freeing a graph arena: {e}");
+            }
+        }
+    }
 }
 
 impl Buffer {
@@ -214,7 +348,60 @@ impl Buffer {
             host_visible: false,
             usage,
             in_flight: AtomicU32::new(0),
+            transient: None,
         })
+    }
+
+    /// A device-local buffer with no memory of its own: a graph transient
+    /// of graph `owner` ([`super::Graph::transient`]). The host cannot read
+    /// or write it.
+    pub(crate) fn transient(
+        ctx: &Arc<Context>,
+        name: &str,
+        bytes: u64,
+        usage: BufferUsage,
+        owner: u64,
+    ) -> Result<Buffer> {
+        let (inner, requirements) = RawBuffer::unbound(ctx, name, bytes, usage.flags())?;
+        ctx.track(1);
+        Ok(Buffer {
+            ctx: ctx.clone(),
+            inner: Some(inner),
+            host_visible: false,
+            usage,
+            in_flight: AtomicU32::new(0),
+            transient: Some(Transient {
+                owner,
+                requirements,
+                bound: OnceLock::new(),
+            }),
+        })
+    }
+
+    /// Its transient state, for a graph transient.
+    pub(crate) fn transient_state(&self) -> Option<&Transient> {
+        self.transient.as_ref()
+    }
+
+    /// Where a bound transient's memory is: (arena key, offset).
+    pub(crate) fn alias(&self) -> Option<(u64, u64)> {
+        let t = self.transient.as_ref()?;
+        t.bound.get().map(|(a, off)| (a.key, *off))
+    }
+
+    /// A graph transient's memory is shared with others by lifetime: the
+    /// host has no access to it.
+    fn check_host_access(&self, verb: &str) -> Result<()> {
+        match self.transient {
+            Some(_) => Err(Error::tensor(
+                self.name(),
+                format!(
+                    "cannot {verb} it: it is a graph transient, whose memory other \
+                     transients of its graph reuse outside its lifetime"
+                ),
+            )),
+            None => Ok(()),
+        }
     }
 
     fn host(ctx: &Arc<Context>, name: &str, bytes: u64, usage: BufferUsage) -> Result<Buffer> {
@@ -226,6 +413,7 @@ impl Buffer {
             host_visible: true,
             usage,
             in_flight: AtomicU32::new(0),
+            transient: None,
         })
     }
 
@@ -287,6 +475,7 @@ impl Buffer {
 
     /// Writes bytes at `offset` (through staging unless host-visible).
     pub fn write_bytes(&self, offset: u64, data: &[u8]) -> Result<()> {
+        self.check_host_access("write")?;
         if offset + data.len() as u64 > self.size() {
             return Err(Error::tensor(
                 self.name(),
@@ -308,6 +497,7 @@ impl Buffer {
 
     /// Reads `len` bytes at `offset`.
     pub fn read_bytes(&self, offset: u64, len: usize) -> Result<Vec<u8>> {
+        self.check_host_access("read")?;
         if offset + len as u64 > self.size() {
             return Err(Error::tensor(
                 self.name(),
@@ -466,10 +656,25 @@ impl Tensor {
         dtype: DType,
     ) -> Result<Tensor> {
         let rows = rows.max(1);
+        match Self::row_blocks(ctx, name, rows, cols, dtype)? {
+            None => Self::new(ctx, name, &[rows, cols], dtype),
+            Some(blocks) => Self::from_blocks(ctx, name, vec![rows, cols], dtype, blocks),
+        }
+    }
+
+    /// The column blocks of a `[rows, cols]` tensor ([`Tensor::rows`]);
+    /// None when it fits one descriptor.
+    fn row_blocks(
+        ctx: &Context,
+        name: &str,
+        rows: usize,
+        cols: usize,
+        dtype: DType,
+    ) -> Result<Option<Blocks>> {
         let elem = dtype.size() as u64;
         let limit = ctx.binding_limit();
         if checked_bytes(name, rows, cols, dtype)? <= limit {
-            return Self::new(ctx, name, &[rows, cols], dtype);
+            return Ok(None);
         }
         let per_col = rows as u64 * elem;
         // The fewest blocks of whole vec4 columns that fit a descriptor,
@@ -492,8 +697,41 @@ impl Tensor {
                 budget: Self::max_rows(ctx, cols, dtype) as u64,
             });
         }
-        let blocks = Blocks::new(width, count, per_col * width as u64, rows, cols);
-        Self::from_blocks(ctx, name, vec![rows, cols], dtype, blocks)
+        Ok(Some(Blocks::new(
+            width,
+            count,
+            per_col * width as u64,
+            rows,
+            cols,
+        )))
+    }
+
+    /// A graph transient of graph `owner` laid out as [`Tensor::rows`]
+    /// lays out an activation (`[rows, cols]` in storage precision,
+    /// column-blocked past one descriptor), with no memory until the graph
+    /// is compiled ([`super::Graph::transient_rows`]).
+    pub(crate) fn transient_rows(
+        ctx: &Arc<Context>,
+        name: &str,
+        rows: usize,
+        cols: usize,
+        owner: u64,
+    ) -> Result<Tensor> {
+        let rows = rows.max(1);
+        let dtype = ctx.storage().dtype();
+        let blocks = Self::row_blocks(ctx, name, rows, cols, dtype)?;
+        let bytes = match blocks {
+            Some(b) => b.stride_bytes * b.count as u64,
+            None => checked_bytes(name, rows, cols, dtype)?,
+        };
+        let buf = Buffer::transient(ctx, name, bytes, BufferUsage::STORAGE, owner)?;
+        Ok(Tensor {
+            buf: Arc::new(buf),
+            shape: vec![rows, cols],
+            dtype,
+            name: name.to_string(),
+            blocks,
+        })
     }
 
     /// A zeroed blocked tensor: `blocks.count` blocks `blocks.stride_bytes`

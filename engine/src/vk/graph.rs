@@ -10,8 +10,18 @@
 //! earlier node wrote (WAW) or overwrites what an earlier node still reads
 //! (WAR), restricted to the overlapping byte ranges. Independent nodes run
 //! back to back without barriers.
+//!
+//! Transients: a tensor made by [`Graph::transient_rows`] belongs to the
+//! graph and has no memory of its own. At compile time its lifetime is the
+//! span of nodes from its first use to its last; the graph packs all its
+//! transients into one arena so that two whose lifetimes overlap never
+//! share a byte ([`pack`]), binds each at its offset, and zero-fills each
+//! right before its first use (so a run sees it as a fresh zeroed tensor).
+//! The planner keys a transient's accesses by the arena's memory, so a
+//! transient that reuses another's bytes waits for the other's last
+//! access (a global memory barrier, as aliased resources need).
 
-use super::buffer::{Buffer, Tensor};
+use super::buffer::{Arena, Buffer, Tensor};
 use super::context::Context;
 use super::conv::{self, map_oom};
 use super::pipeline::Pipeline;
@@ -19,7 +29,8 @@ use super::policy::BatchPlanner;
 use super::shader::BindingKind;
 use super::Access;
 use crate::error::{Error, Result};
-use ash::vk;
+use ash::vk::{self, Handle};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -155,7 +166,13 @@ pub struct Graph {
     name: String,
     nodes: Vec<Node>,
     skip_barriers: bool,
+    /// Tells its transients from other graphs'.
+    id: u64,
+    /// Its transients ([`Graph::transient_rows`]), in creation order.
+    transients: Vec<Arc<Buffer>>,
 }
+
+static NEXT_GRAPH: AtomicU64 = AtomicU64::new(1);
 
 /// Per-node GPU time from timestamp queries.
 #[derive(Clone, Debug)]
@@ -170,7 +187,26 @@ impl Graph {
             name: name.to_string(),
             nodes: Vec::new(),
             skip_barriers: false,
+            id: NEXT_GRAPH.fetch_add(1, Ordering::Relaxed),
+            transients: Vec::new(),
         }
+    }
+
+    /// A `[rows, cols]` activation tensor (storage precision, laid out as
+    /// [`Tensor::activation_rows`]) that belongs to this graph: its memory
+    /// is shared by lifetime with the graph's other transients, it reads as
+    /// zeros at its first use in each run, and the host cannot read or
+    /// write it; only this graph may use it (see the module docs).
+    pub fn transient_rows(
+        &mut self,
+        ctx: &Arc<Context>,
+        name: &str,
+        rows: usize,
+        cols: usize,
+    ) -> Result<Tensor> {
+        let t = Tensor::transient_rows(ctx, name, rows, cols, self.id)?;
+        self.transients.push(t.buffer().clone());
+        Ok(t)
     }
 
     /// Records no derived barriers, and runs as one submission (so no fence
@@ -398,16 +434,170 @@ impl Graph {
         Ok(self)
     }
 
-    /// Derives the barriers and records the command buffer.
-    pub fn compile(self, ctx: &Arc<Context>) -> Result<CompiledGraph> {
+    /// Derives the barriers and records the command buffer (after placing
+    /// the transients).
+    pub fn compile(mut self, ctx: &Arc<Context>) -> Result<CompiledGraph> {
+        self.place_transients(ctx)?;
         CompiledGraph::record(ctx, self)
     }
+
+    /// Every buffer access of node `i`.
+    fn node_buffers(node: &Node) -> Vec<&Arc<Buffer>> {
+        match &node.kind {
+            NodeKind::Dispatch {
+                bindings, dispatch, ..
+            } => {
+                let mut v: Vec<&Arc<Buffer>> = bindings.iter().map(|b| &b.buffer).collect();
+                if let Dispatch::Indirect { buffer, .. } = dispatch {
+                    v.push(buffer);
+                }
+                v
+            }
+            NodeKind::Fill { target, .. } => vec![&target.buffer],
+            NodeKind::Copy { src, dst } => vec![&src.buffer, &dst.buffer],
+        }
+    }
+
+    /// The node span of each of the graph's transients that a node uses
+    /// (index into `transients`, first node, last node); a transient of
+    /// another graph is an error.
+    fn transient_spans(&self) -> Result<Vec<(usize, usize, usize)>> {
+        let mut span: Vec<Option<(usize, usize)>> = vec![None; self.transients.len()];
+        for (i, node) in self.nodes.iter().enumerate() {
+            for b in Self::node_buffers(node) {
+                let Some(t) = b.transient_state() else {
+                    continue;
+                };
+                let mine = self.transients.iter().position(|x| Arc::ptr_eq(x, b));
+                let Some(k) = mine.filter(|_| t.owner == self.id) else {
+                    return Err(self.err(
+                        &node.label,
+                        format!("`{}` is a transient of another graph", b.name()),
+                    ));
+                };
+                let s = span[k].get_or_insert((i, i));
+                s.1 = i;
+            }
+        }
+        Ok(span
+            .iter()
+            .enumerate()
+            .filter_map(|(k, s)| s.map(|(a, b)| (k, a, b)))
+            .collect())
+    }
+
+    /// Zero-fills each used transient right before its first use, packs
+    /// them into one arena by lifetime and binds each at its offset.
+    fn place_transients(&mut self, ctx: &Arc<Context>) -> Result<()> {
+        let spans = self.transient_spans()?;
+        if spans.is_empty() {
+            return Ok(());
+        }
+        // The fills: the nodes shift, so the spans are taken again after.
+        let mut fills: Vec<(usize, usize)> = spans.iter().map(|&(k, a, _)| (a, k)).collect();
+        fills.sort_unstable();
+        let old = std::mem::take(&mut self.nodes);
+        let mut next = fills.iter().peekable();
+        for (i, node) in old.into_iter().enumerate() {
+            while let Some(&&(_, k)) = next.peek().filter(|f| f.0 == i) {
+                let b = &self.transients[k];
+                self.nodes.push(Node {
+                    label: format!("{}.zero", b.name()),
+                    kind: NodeKind::Fill {
+                        target: Binding::whole(b),
+                        value: 0,
+                    },
+                });
+                next.next();
+            }
+            self.nodes.push(node);
+        }
+        let spans = self.transient_spans()?;
+        let reqs: Vec<vk::MemoryRequirements> = spans
+            .iter()
+            .map(|&(k, _, _)| {
+                let t = self.transients[k].transient_state();
+                t.map(|t| t.requirements).unwrap_or_default()
+            })
+            .collect();
+        let items: Vec<PackItem> = spans
+            .iter()
+            .zip(&reqs)
+            .map(|(&(_, first, last), r)| PackItem {
+                bytes: r.size,
+                align: r.alignment.max(1),
+                first,
+                last,
+            })
+            .collect();
+        let (offsets, total) = pack(&items);
+        let types = reqs.iter().fold(u32::MAX, |m, r| m & r.memory_type_bits);
+        if types == 0 {
+            return Err(self.err("transients", "no memory type suits every transient"));
+        }
+        let req = vk::MemoryRequirements {
+            size: total,
+            alignment: items.iter().map(|i| i.align).max().unwrap_or(1),
+            memory_type_bits: types,
+        };
+        let arena = Arena::new(ctx, &format!("{}.transients", self.name), total, req)?;
+        for (&(k, _, _), off) in spans.iter().zip(offsets) {
+            arena.bind(&self.transients[k], off)?;
+        }
+        Ok(())
+    }
+}
+
+/// A transient to place: its size and alignment, and the span of nodes it
+/// lives over.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PackItem {
+    pub bytes: u64,
+    pub align: u64,
+    pub first: usize,
+    pub last: usize,
+}
+
+/// Byte offsets for `items` in one arena such that two items whose node
+/// spans overlap never share a byte, and the arena's size: largest first,
+/// each at the lowest aligned offset clear of the items already placed
+/// that live at the same time (greedy first fit).
+pub(crate) fn pack(items: &[PackItem]) -> (Vec<u64>, u64) {
+    let mut order: Vec<usize> = (0..items.len()).collect();
+    order.sort_by_key(|&i| (std::cmp::Reverse(items[i].bytes), items[i].first));
+    let mut offsets = vec![0u64; items.len()];
+    let mut placed: Vec<usize> = Vec::with_capacity(items.len());
+    let mut total = 0u64;
+    for i in order {
+        let it = items[i];
+        let mut busy: Vec<(u64, u64)> = placed
+            .iter()
+            .filter(|&&j| items[j].first <= it.last && it.first <= items[j].last)
+            .map(|&j| (offsets[j], offsets[j] + items[j].bytes))
+            .collect();
+        busy.sort_unstable();
+        let mut off = 0u64;
+        for (start, end) in busy {
+            if off + it.bytes <= start {
+                break;
+            }
+            off = off.max(end.next_multiple_of(it.align));
+        }
+        offsets[i] = off;
+        total = total.max(off + it.bytes);
+        placed.push(i);
+    }
+    (offsets, total)
 }
 
 /// One declared access of a node.
 #[derive(Clone, Copy)]
 struct Use {
     buffer: vk::Buffer,
+    /// The memory it touches: the buffer's handle, or for a transient its
+    /// graph's arena ([`Arena::key`]), with `start..end` in that memory.
+    key: u64,
+    aliased: bool,
     start: u64,
     end: u64,
     write: bool,
@@ -416,20 +606,27 @@ struct Use {
 }
 
 fn overlaps(a: &Use, b: &Use) -> bool {
-    a.buffer == b.buffer && a.start < b.end && b.start < a.end
+    a.key == b.key && a.start < b.end && b.start < a.end
 }
 
 fn node_uses(node: &Node) -> Vec<Use> {
-    let mk = |b: &Binding,
-              write: bool,
-              (stage, access): (vk::PipelineStageFlags, vk::AccessFlags)| Use {
-        buffer: b.buffer.raw(),
-        start: b.offset,
-        end: b.offset + b.bytes(),
-        write,
-        stage,
-        access,
-    };
+    let mk =
+        |b: &Binding, write: bool, (stage, access): (vk::PipelineStageFlags, vk::AccessFlags)| {
+            let (key, base, aliased) = match b.buffer.alias() {
+                Some((key, off)) => (key, off, true),
+                None => (b.buffer.raw().as_raw(), 0, false),
+            };
+            Use {
+                buffer: b.buffer.raw(),
+                key,
+                aliased,
+                start: base + b.offset,
+                end: base + b.offset + b.bytes(),
+                write,
+                stage,
+                access,
+            }
+        };
     match &node.kind {
         NodeKind::Dispatch {
             pipeline,
@@ -482,6 +679,10 @@ struct PlannedBarrier {
     src_stage: vk::PipelineStageFlags,
     dst_stage: vk::PipelineStageFlags,
     buffers: Vec<(vk::Buffer, u64, u64, vk::AccessFlags, vk::AccessFlags)>,
+    /// A global memory barrier (source and destination accesses) for
+    /// writes to transients' shared memory, which a buffer barrier on one
+    /// of the aliases does not cover.
+    memory: Option<(vk::AccessFlags, vk::AccessFlags)>,
 }
 
 impl BarrierPlanner {
@@ -490,6 +691,7 @@ impl BarrierPlanner {
         let mut hazard = vec![false; self.pending.len()];
         let mut dst_stage = vk::PipelineStageFlags::empty();
         let mut buffers = Vec::new();
+        let mut memory: Option<(vk::AccessFlags, vk::AccessFlags)> = None;
         for u in uses {
             for (i, p) in self.pending.iter().enumerate() {
                 if !overlaps(u, p) || !(u.write || p.write) {
@@ -497,7 +699,10 @@ impl BarrierPlanner {
                 }
                 hazard[i] = true;
                 dst_stage |= u.stage;
-                if p.write {
+                if p.write && p.aliased {
+                    let (src, dst) = memory.unwrap_or_default();
+                    memory = Some((src | p.access, dst | u.access));
+                } else if p.write {
                     // RAW / WAW: make the earlier write visible to this access.
                     let start = u.start.max(p.start);
                     let end = u.end.min(p.end);
@@ -523,6 +728,7 @@ impl BarrierPlanner {
             src_stage,
             dst_stage,
             buffers,
+            memory,
         })
     }
 }
@@ -1185,6 +1391,15 @@ unsafe fn record_barrier(device: &ash::Device, cmd: vk::CommandBuffer, b: &Plann
                 .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
         })
         .collect();
+    let mem: Vec<vk::MemoryBarrier> = b
+        .memory
+        .iter()
+        .map(|(src, dst)| {
+            vk::MemoryBarrier::default()
+                .src_access_mask(*src)
+                .dst_access_mask(*dst)
+        })
+        .collect();
     // SAFETY: per the function's contract.
     unsafe {
         device.cmd_pipeline_barrier(
@@ -1192,7 +1407,7 @@ unsafe fn record_barrier(device: &ash::Device, cmd: vk::CommandBuffer, b: &Plann
             b.src_stage,
             b.dst_stage,
             vk::DependencyFlags::empty(),
-            &[],
+            &mem,
             &bufs,
             &[],
         )
@@ -1240,11 +1455,117 @@ mod tests {
         let (stage, access) = conv::shader_access(if write { Access::Write } else { Access::Read });
         Use {
             buffer: vk::Buffer::from_raw(buf),
+            key: buf,
+            aliased: false,
             start,
             end,
             write,
             stage,
             access,
+        }
+    }
+
+    /// A use of transient `buf` bound at `base` of arena `arena`.
+    fn t(arena: u64, buf: u64, base: u64, start: u64, end: u64, write: bool) -> Use {
+        Use {
+            key: arena,
+            aliased: true,
+            start: base + start,
+            end: base + end,
+            ..u(buf, start, end, write)
+        }
+    }
+
+    #[test]
+    fn aliased_transients_need_a_memory_barrier() -> Result<(), &'static str> {
+        let arena = 1 << 63;
+        let mut p = BarrierPlanner::default();
+        // transient 1 at [0, 64) of the arena, written then read
+        assert!(p.before(&[t(arena, 1, 0, 0, 64, true)]).is_none());
+        assert!(p.before(&[t(arena, 1, 0, 0, 64, false)]).is_some());
+        // transient 2 at [64, 128): other bytes, no hazard
+        assert!(p.before(&[t(arena, 2, 64, 0, 64, true)]).is_none());
+        // transient 3 reuses transient 1's bytes: WAR after its read
+        let b = p
+            .before(&[t(arena, 3, 0, 0, 32, true)])
+            .ok_or("WAR: no barrier")?;
+        assert!(b.memory.is_none() && b.buffers.is_empty());
+        // reading transient 3 after its write: a global memory barrier,
+        // not a buffer barrier
+        let b = p
+            .before(&[t(arena, 4, 16, 0, 8, false)])
+            .ok_or("RAW: no barrier")?;
+        assert!(b.buffers.is_empty());
+        assert!(b.memory.is_some());
+        // a plain buffer whose handle equals a transient's is other memory
+        assert!(p.before(&[u(3, 0, 32, true)]).is_none());
+        Ok(())
+    }
+
+    /// Checks a packing: no two items that live at once share a byte, every
+    /// offset is aligned, the arena holds them all.
+    fn check_pack(items: &[PackItem]) -> u64 {
+        let (off, total) = pack(items);
+        for (i, a) in items.iter().enumerate() {
+            assert_eq!(off[i] % a.align, 0, "item {i} aligned");
+            assert!(off[i] + a.bytes <= total);
+            for (j, b) in items.iter().enumerate().skip(i + 1) {
+                let live = a.first <= b.last && b.first <= a.last;
+                let share = off[i] < off[j] + b.bytes && off[j] < off[i] + a.bytes;
+                assert!(
+                    !(live && share),
+                    "items {i} and {j} share bytes: {items:?} {off:?}"
+                );
+            }
+        }
+        total
+    }
+
+    #[test]
+    fn packing_shares_bytes_only_between_lifetimes() {
+        let it = |bytes, align, first, last| PackItem {
+            bytes,
+            align,
+            first,
+            last,
+        };
+        // a chain of disjoint lifetimes packs into the largest
+        assert_eq!(
+            check_pack(&[it(100, 4, 0, 1), it(300, 4, 2, 3), it(200, 4, 4, 9)]),
+            300
+        );
+        // all alive at once: the sum, each start aligned (0, 128, 192)
+        assert_eq!(
+            check_pack(&[it(100, 64, 0, 5), it(10, 64, 1, 2), it(50, 64, 2, 3)]),
+            202
+        );
+        // one node apart still overlaps when the spans touch
+        assert_eq!(check_pack(&[it(8, 4, 0, 3), it(8, 4, 3, 4)]), 16);
+        assert_eq!(pack(&[]), (Vec::new(), 0));
+        // random items: awkward sizes and alignments
+        let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
+        let mut next = |m: u64| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x % m
+        };
+        for _ in 0..200 {
+            let n = 1 + next(24) as usize;
+            let items: Vec<PackItem> = (0..n)
+                .map(|_| {
+                    let first = next(40) as usize;
+                    it(
+                        1 + next(5000),
+                        1 << next(9),
+                        first,
+                        first + next(12) as usize,
+                    )
+                })
+                .collect();
+            let total = check_pack(&items);
+            let sum: u64 = items.iter().map(|i| i.bytes + i.align).sum();
+            assert!(total <= sum, "{total} > {sum}");
         }
     }
 
