@@ -930,7 +930,10 @@ fn transients_share_memory_by_lifetime() {
     y.read_f32().unwrap(); // the staging buffers, before the arena is counted
     let mut g = Graph::new("transients");
     let t: Vec<Tensor> = (0..4)
-        .map(|i| g.transient_rows(ctx, &format!("t{i}"), n, 1).unwrap())
+        .map(|i| {
+            g.transient(ctx, &format!("t{i}"), &[n], DType::F32)
+                .unwrap()
+        })
         .collect();
     axpy::record(&mut g, ctx, "t0 = x + t0", 1.0, &x, &t[0], &t[0]).unwrap();
     axpy::record(&mut g, ctx, "t1 = 2 t0 + x", 2.0, &t[0], &x, &t[1]).unwrap();

@@ -126,12 +126,7 @@ pub struct SparseUnet {
     status: Tensor,
     args: ArgsPool,
     tables: [HashTable; 3],
-    nbr: [Tensor; 3],
-    coords2: Tensor,
-    coords4: Tensor,
     down: [Downsample; 2],
-    dmap: [Tensor; 2],
-    parent: [Tensor; 2],
 }
 
 /// What one recording's convs write between the input and the output:
@@ -142,6 +137,14 @@ struct Work {
     cat0: Tensor,
     cat1: Tensor,
     scratch: [Scratch; 3],
+    /// The k3 maps at strides 1, 2, 4.
+    nbr: [Tensor; 3],
+    /// The voxels at strides 2 and 4.
+    coords2: Tensor,
+    coords4: Tensor,
+    /// The k2 maps and the parents of the stride steps 1 → 2 and 2 → 4.
+    dmap: [Tensor; 2],
+    parent: [Tensor; 2],
 }
 
 impl SparseUnet {
@@ -169,7 +172,6 @@ impl SparseUnet {
         let cin = cfg.unet_in_channels(level);
         let cs = widths(cfg.base(level));
         let lv = level.name();
-        let caps = budget.max_voxels;
         let convs = upload_convs(ctx, model, level, cin, cs)?;
         let logit_w = crate::weights::upload(
             ctx,
@@ -182,9 +184,6 @@ impl SparseUnet {
         let u32t = |name: &str, n: usize| {
             Tensor::new(ctx, &format!("{lv}.{name}"), &[n.max(1)], DType::U32)
         };
-        let coords_t = |name: &str, rows: usize| {
-            Tensor::new(ctx, &format!("{lv}.{name}"), &[rows, 4], DType::I32)
-        };
         let tables = [0, 1, 2].map(|s| {
             HashTable::new(
                 ctx,
@@ -194,16 +193,6 @@ impl SparseUnet {
             )
         });
         let [t0, t1, t2] = tables;
-        let nbr = [0, 1, 2].map(|s| {
-            Tensor::rows(
-                ctx,
-                &format!("{lv}.k3.ts{}", STRIDES[s]),
-                caps[s],
-                super::kmap::K3_VOL,
-                DType::U32,
-            )
-        });
-        let [n0, n1, n2] = nbr;
         Ok(SparseUnet {
             ctx: ctx.clone(),
             level,
@@ -218,17 +207,9 @@ impl SparseUnet {
             status: u32t("status", STATUS_LEN)?,
             args: ArgsPool::new(ctx, &format!("{lv}.indirect"), 48)?,
             tables: [t0?, t1?, t2?],
-            nbr: [n0?, n1?, n2?],
-            coords2: coords_t("coords.ts2", caps[1])?,
-            coords4: coords_t("coords.ts4", caps[2])?,
             down: [
                 Downsample::new(ctx, &format!("{lv}.down.ts1"), budget.grid_dims, 1)?,
                 Downsample::new(ctx, &format!("{lv}.down.ts2"), budget.grid_dims, 2)?,
-            ],
-            dmap: [u32t("k2.ts1", caps[1] * 8)?, u32t("k2.ts2", caps[2] * 8)?],
-            parent: [
-                u32t("parent.ts1", caps[0] * 2)?,
-                u32t("parent.ts2", caps[1] * 2)?,
             ],
         })
     }
@@ -274,7 +255,7 @@ impl SparseUnet {
         let w = &self.work(g)?;
         let mut r = Recorder::new(g, &self.ctx, &self.args, self.level.name());
         let r = &mut r;
-        self.record_ts1_maps(r, coords, n_voxels)?;
+        self.record_ts1_maps(r, w, coords, n_voxels)?;
         let x0 = self.record_stem(r, w, stem)?;
         let x1 = self.record_stage1(r, w, coords, x0)?;
         let x2 = self.record_stage2(r, w, x1)?;
@@ -289,21 +270,22 @@ impl SparseUnet {
     fn work(&self, g: &mut Graph) -> Result<Work> {
         let (ctx, cs, caps) = (&self.ctx, self.cs, self.budget.max_voxels);
         let lv = self.level.name();
-        let mut act = |name: &str, rows: usize, cols: usize| {
-            g.transient_rows(ctx, &format!("{lv}.{name}"), rows, cols)
+        let act = ctx.storage().dtype();
+        let mut scr = |name: &str, rows: usize, cols: usize| {
+            g.transient_rows(ctx, &format!("{lv}.{name}"), rows, cols, act)
         };
         let mut scratch = |s: usize, width: usize, rb: bool, a: Option<usize>| -> Result<Scratch> {
             let ts = STRIDES[s];
             Ok(Scratch {
-                h: act(&format!("h.ts{ts}"), caps[s], width)?,
-                ds: act(&format!("ds.ts{ts}"), caps[s], width)?,
-                ra: act(&format!("ra.ts{ts}"), caps[s], width)?,
+                h: scr(&format!("h.ts{ts}"), caps[s], width)?,
+                ds: scr(&format!("ds.ts{ts}"), caps[s], width)?,
+                ra: scr(&format!("ra.ts{ts}"), caps[s], width)?,
                 rb: match rb {
-                    true => Some(act(&format!("rb.ts{ts}"), caps[s], width)?),
+                    true => Some(scr(&format!("rb.ts{ts}"), caps[s], width)?),
                     false => None,
                 },
                 a: match a {
-                    Some(c) => Some(act(&format!("a.ts{ts}"), caps[s], c)?),
+                    Some(c) => Some(scr(&format!("a.ts{ts}"), caps[s], c)?),
                     None => None,
                 },
                 width,
@@ -314,10 +296,31 @@ impl SparseUnet {
             scratch(1, cs[1].max(cs[3]), true, Some(cs[0]))?,
             scratch(2, cs[2], true, Some(cs[1]))?,
         ];
+        let (u32, i32) = (DType::U32, DType::I32);
+        let mut one =
+            |name: &str, n: usize| g.transient(ctx, &format!("{lv}.{name}"), &[n.max(1)], u32);
+        let dmap = [one("k2.ts1", caps[1] * 8)?, one("k2.ts2", caps[2] * 8)?];
+        let parent = [
+            one("parent.ts1", caps[0] * 2)?,
+            one("parent.ts2", caps[1] * 2)?,
+        ];
+        let mut rows = |name: &str, rows: usize, cols: usize, d: DType| {
+            g.transient_rows(ctx, &format!("{lv}.{name}"), rows, cols, d)
+        };
+        let nbr = [
+            rows("k3.ts1", caps[0], kmap::K3_VOL, u32)?,
+            rows("k3.ts2", caps[1], kmap::K3_VOL, u32)?,
+            rows("k3.ts4", caps[2], kmap::K3_VOL, u32)?,
+        ];
         Ok(Work {
-            cat0: g.transient_rows(ctx, &format!("{lv}.cat.ts1"), caps[0], cs[4] + cs[0])?,
-            cat1: g.transient_rows(ctx, &format!("{lv}.cat.ts2"), caps[1], cs[3] + cs[1])?,
+            cat0: rows("cat.ts1", caps[0], cs[4] + cs[0], act)?,
+            cat1: rows("cat.ts2", caps[1], cs[3] + cs[1], act)?,
             scratch: sc,
+            nbr,
+            coords2: g.transient(ctx, &format!("{lv}.coords.ts2"), &[caps[1], 4], i32)?,
+            coords4: g.transient(ctx, &format!("{lv}.coords.ts4"), &[caps[2], 4], i32)?,
+            dmap,
+            parent,
         })
     }
 
@@ -367,6 +370,7 @@ impl SparseUnet {
     fn record_ts1_maps(
         &self,
         r: &mut Recorder<'_>,
+        w: &Work,
         coords: &Tensor,
         n_voxels: &Tensor,
     ) -> Result<()> {
@@ -397,12 +401,12 @@ impl SparseUnet {
                 duplicate: ST_DUPLICATE,
             },
         )?;
-        self.record_k3(r, 0, coords)
+        self.record_k3(r, w, 0, coords)
     }
 
     /// Records the k3 map at stride index `s` of `coords` (the voxels at
     /// that stride).
-    fn record_k3(&self, r: &mut Recorder<'_>, s: usize, coords: &Tensor) -> Result<()> {
+    fn record_k3(&self, r: &mut Recorder<'_>, w: &Work, s: usize, coords: &Tensor) -> Result<()> {
         kmap::record_kmap3(
             r,
             &format!("map.ts{}.k3", STRIDES[s]),
@@ -412,16 +416,16 @@ impl SparseUnet {
             self.caps()[s],
             STRIDES[s],
             &self.tables[s],
-            &self.nbr[s],
+            &w.nbr[s],
         )
     }
 
     /// Records the stride step from index `s` to `s + 1`: the downsampled
     /// voxels of `coords` (those at `s`), their count, hash table, k2 map and
     /// parents, then their k3 map.
-    fn record_down(&self, r: &mut Recorder<'_>, s: usize, coords: &Tensor) -> Result<()> {
+    fn record_down(&self, r: &mut Recorder<'_>, w: &Work, s: usize, coords: &Tensor) -> Result<()> {
         let caps = self.caps();
-        let next = [&self.coords2, &self.coords4][s];
+        let next = [&w.coords2, &w.coords4][s];
         let si = s as u32;
         self.down[s].record(
             r,
@@ -434,8 +438,8 @@ impl SparseUnet {
                 count_index: si + 1,
                 cap: caps[s + 1],
                 table: &self.tables[s + 1],
-                dmap: &self.dmap[s],
-                parent: &self.parent[s],
+                dmap: &w.dmap[s],
+                parent: &w.parent[s],
                 totals: &self.totals,
                 total_index: si,
                 status: &self.status,
@@ -443,7 +447,7 @@ impl SparseUnet {
                 st_overflow: ST_OVERFLOW + si + 1,
             },
         )?;
-        self.record_k3(r, s + 1, next)
+        self.record_k3(r, w, s + 1, next)
     }
 
     /// Records the stem: x0 in cat0[:, cs4..].
@@ -460,7 +464,7 @@ impl SparseUnet {
             col: cs[4],
         };
         let k3 = MapRef::Table {
-            map: &self.nbr[0],
+            map: &w.nbr[0],
             kvol: 27,
         };
         self.conv(r, stem.conv, 0, k3, stem.x, None, true, x0)?;
@@ -477,7 +481,7 @@ impl SparseUnet {
         x0: Slice<'_>,
     ) -> Result<Slice<'a>> {
         let cs = self.cs;
-        self.record_down(r, 0, coords)?;
+        self.record_down(r, w, 0, coords)?;
         let s2 = &w.scratch[1];
         let a2 =
             s2.a.as_ref()
@@ -488,7 +492,7 @@ impl SparseUnet {
             "stage1.0.net.0",
             1,
             MapRef::Table {
-                map: &self.dmap[0],
+                map: &w.dmap[0],
                 kvol: 8,
             },
             x0,
@@ -520,7 +524,7 @@ impl SparseUnet {
         x1: Slice<'_>,
     ) -> Result<Slice<'a>> {
         let cs = self.cs;
-        self.record_down(r, 1, &self.coords2)?;
+        self.record_down(r, w, 1, &w.coords2)?;
         let s4 = &w.scratch[2];
         let a4 =
             s4.a.as_ref()
@@ -531,7 +535,7 @@ impl SparseUnet {
             "stage2.0.net.0",
             2,
             MapRef::Table {
-                map: &self.dmap[1],
+                map: &w.dmap[1],
                 kvol: 8,
             },
             x1,
@@ -569,7 +573,7 @@ impl SparseUnet {
             r,
             "up1.0.net.0",
             1,
-            MapRef::Single(&self.parent[1]),
+            MapRef::Single(&w.parent[1]),
             x2,
             None,
             true,
@@ -618,7 +622,7 @@ impl SparseUnet {
             r,
             "up2.0.net.0",
             0,
-            MapRef::Single(&self.parent[0]),
+            MapRef::Single(&w.parent[0]),
             y,
             None,
             true,
@@ -704,7 +708,7 @@ impl SparseUnet {
             return Err(Error::invalid(name, "scratch too narrow"));
         }
         let k3 = MapRef::Table {
-            map: &self.nbr[s],
+            map: &w.nbr[s],
             kvol: 27,
         };
         // Scratch rows are `width` wide; this block uses the first b columns.

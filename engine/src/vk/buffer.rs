@@ -706,19 +706,19 @@ impl Tensor {
         )))
     }
 
-    /// A graph transient of graph `owner` laid out as [`Tensor::rows`]
-    /// lays out an activation (`[rows, cols]` in storage precision,
-    /// column-blocked past one descriptor), with no memory until the graph
-    /// is compiled ([`super::Graph::transient_rows`]).
+    /// A graph transient of graph `owner`: a `[rows, cols]` tensor laid
+    /// out as [`Tensor::rows`] lays it out (column-blocked past one
+    /// descriptor), with no memory until the graph is compiled
+    /// ([`super::Graph::transient_rows`]).
     pub(crate) fn transient_rows(
         ctx: &Arc<Context>,
         name: &str,
         rows: usize,
         cols: usize,
+        dtype: DType,
         owner: u64,
     ) -> Result<Tensor> {
         let rows = rows.max(1);
-        let dtype = ctx.storage().dtype();
         let blocks = Self::row_blocks(ctx, name, rows, cols, dtype)?;
         let bytes = match blocks {
             Some(b) => b.stride_bytes * b.count as u64,
@@ -731,6 +731,33 @@ impl Tensor {
             dtype,
             name: name.to_string(),
             blocks,
+        })
+    }
+
+    /// A graph transient of graph `owner` of any shape within the device's
+    /// maxStorageBufferRange ([`super::Graph::transient`]).
+    pub(crate) fn transient(
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+        owner: u64,
+    ) -> Result<Tensor> {
+        let bytes = checked_bytes(name, checked_numel(name, shape)?, 1, dtype)?;
+        let max = ctx.info().limits.max_storage_buffer_range as u64;
+        if bytes > max {
+            return Err(Error::tensor(
+                name,
+                format!("{bytes} bytes exceed the device's maxStorageBufferRange ({max})"),
+            ));
+        }
+        let buf = Buffer::transient(ctx, name, bytes, BufferUsage::STORAGE, owner)?;
+        Ok(Tensor {
+            buf: Arc::new(buf),
+            shape: shape.to_vec(),
+            dtype,
+            name: name.to_string(),
+            blocks: None,
         })
     }
 

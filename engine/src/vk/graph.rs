@@ -21,7 +21,7 @@
 //! transient that reuses another's bytes waits for the other's last
 //! access (a global memory barrier, as aliased resources need).
 
-use super::buffer::{Arena, Buffer, Tensor};
+use super::buffer::{Arena, Buffer, DType, Tensor};
 use super::context::Context;
 use super::conv::{self, map_oom};
 use super::pipeline::Pipeline;
@@ -192,19 +192,35 @@ impl Graph {
         }
     }
 
-    /// A `[rows, cols]` activation tensor (storage precision, laid out as
-    /// [`Tensor::activation_rows`]) that belongs to this graph: its memory
-    /// is shared by lifetime with the graph's other transients, it reads as
-    /// zeros at its first use in each run, and the host cannot read or
-    /// write it; only this graph may use it (see the module docs).
+    /// A `[rows, cols]` tensor of `dtype` laid out as [`Tensor::rows`]
+    /// lays it out (column-blocked past one descriptor) that belongs to
+    /// this graph: its memory is shared by lifetime with the graph's other
+    /// transients, it reads as zeros at its first use in each run, the host
+    /// cannot read or write it, and only this graph may use it (see the
+    /// module docs).
     pub fn transient_rows(
         &mut self,
         ctx: &Arc<Context>,
         name: &str,
         rows: usize,
         cols: usize,
+        dtype: DType,
     ) -> Result<Tensor> {
-        let t = Tensor::transient_rows(ctx, name, rows, cols, self.id)?;
+        let t = Tensor::transient_rows(ctx, name, rows, cols, dtype, self.id)?;
+        self.transients.push(t.buffer().clone());
+        Ok(t)
+    }
+
+    /// A transient ([`Graph::transient_rows`]) of any shape within the
+    /// device's maxStorageBufferRange (not column-blocked).
+    pub fn transient(
+        &mut self,
+        ctx: &Arc<Context>,
+        name: &str,
+        shape: &[usize],
+        dtype: DType,
+    ) -> Result<Tensor> {
+        let t = Tensor::transient(ctx, name, shape, dtype, self.id)?;
         self.transients.push(t.buffer().clone());
         Ok(t)
     }
