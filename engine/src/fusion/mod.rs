@@ -606,7 +606,7 @@ impl Fusion {
         out: &UnetSlot<'_>,
     ) -> Result<Tensor> {
         let job = self.check_record(label, voxels, views, rccv, out)?;
-        let bufs = self.plan_buffers(&job)?;
+        let bufs = self.plan_buffers(g, &job)?;
         let plan = self.record_count(g, &job, &bufs)?;
         self.record_scan(g, &job, &bufs)?;
         self.record_place(g, &job, &bufs, plan)?;
@@ -695,8 +695,10 @@ impl Fusion {
         Ok(dst_stride)
     }
 
-    /// Creates the planning buffers of one recording and sizes its tiles.
-    fn plan_buffers(&self, job: &Job<'_>) -> Result<PlanBuffers> {
+    /// Creates the planning buffers of one recording and sizes its tiles;
+    /// the per-voxel row list and starts are transients of `g` (they die
+    /// with the fusion, before the UNet's transients are born).
+    fn plan_buffers(&self, g: &mut Graph, job: &Job<'_>) -> Result<PlanBuffers> {
         let (ctx, label, cap) = (&self.ctx, job.label, job.cap);
         let nb = cap.div_ceil(PLAN_BLOCK).max(1);
         let u32t = |name: &str, n: usize| {
@@ -706,8 +708,11 @@ impl Fusion {
         let blocks = u32t("blocks", 2 * nb as usize)?;
         let offsets = u32t("offsets", 2 * nb as usize)?;
         let meta = u32t("meta", 4)?;
-        let list = u32t("list", cap as usize)?;
-        let starts = u32t("starts", cap as usize + 1)?;
+        let mut plan_t = |name: &str, n: usize| {
+            g.transient(ctx, &format!("{label}.{name}"), &[n.max(1)], DType::U32)
+        };
+        let list = plan_t("list", cap as usize)?;
+        let starts = plan_t("starts", cap as usize + 1)?;
         let plan_args = indirect::args_buffer(ctx, &format!("{label}.plan_args"))?;
         let max_views = job.views.max_views() as u32;
         let tile_rows = 8 * self.slots - max_views;
