@@ -582,9 +582,10 @@ fn run_fused(
     .unwrap();
     let mut cg = g.compile(ctx).unwrap();
     if chunked {
-        // plan args, count, scan, place, then one node per tile chunk
+        // plan args, count, scan, place, the zero fills of the two
+        // transients (row list and starts), then one node per tile chunk
         let tile_rows = 8 * slots as usize - nv;
-        assert_eq!(cg.node_count(), 4 + (n * nv).div_ceil(tile_rows));
+        assert_eq!(cg.node_count(), 6 + (n * nv).div_ceil(tile_rows));
     }
     let t = std::time::Instant::now();
     cg.run().unwrap();
