@@ -625,14 +625,7 @@ impl Tensor {
         dtype: DType,
         usage: BufferUsage,
     ) -> Result<Tensor> {
-        let bytes = checked_bytes(name, checked_numel(name, shape)?, 1, dtype)?;
-        let max = ctx.info().limits.max_storage_buffer_range as u64;
-        if bytes > max {
-            return Err(Error::tensor(
-                name,
-                format!("{bytes} bytes exceed the device's maxStorageBufferRange ({max})"),
-            ));
-        }
+        let bytes = plain_bytes(ctx, name, shape, dtype)?;
         let buf = Buffer::new(ctx, name, bytes, usage)?;
         buf.fill_u32(0)?;
         Ok(Tensor {
@@ -743,14 +736,7 @@ impl Tensor {
         dtype: DType,
         owner: u64,
     ) -> Result<Tensor> {
-        let bytes = checked_bytes(name, checked_numel(name, shape)?, 1, dtype)?;
-        let max = ctx.info().limits.max_storage_buffer_range as u64;
-        if bytes > max {
-            return Err(Error::tensor(
-                name,
-                format!("{bytes} bytes exceed the device's maxStorageBufferRange ({max})"),
-            ));
-        }
+        let bytes = plain_bytes(ctx, name, shape, dtype)?;
         let buf = Buffer::transient(ctx, name, bytes, BufferUsage::STORAGE, owner)?;
         Ok(Tensor {
             buf: Arc::new(buf),
@@ -1088,6 +1074,20 @@ impl Tensor {
     pub fn is_float(&self) -> bool {
         self.dtype.is_float()
     }
+}
+
+/// The bytes of an ordinary (not column-blocked) tensor: within the
+/// device's maxStorageBufferRange, else a named error.
+fn plain_bytes(ctx: &Context, name: &str, shape: &[usize], dtype: DType) -> Result<u64> {
+    let bytes = checked_bytes(name, checked_numel(name, shape)?, 1, dtype)?;
+    let max = ctx.info().limits.max_storage_buffer_range as u64;
+    if bytes > max {
+        return Err(Error::tensor(
+            name,
+            format!("{bytes} bytes exceed the device's maxStorageBufferRange ({max})"),
+        ));
+    }
+    Ok(bytes)
 }
 
 /// The bytes of `rows × cols` elements of `dtype`, or a named error when
