@@ -18,7 +18,7 @@
 //! device memory (the session's budget), not by one buffer. The block keys
 //! (4 B per block) and the hash table (kept at most half full, 8 B per slot)
 //! are one buffer each, so a map holds at most [`GpuTsdf::max_blocks`]
-//! blocks (4 M blocks, 2.1 G voxels, on a 128 MiB device). Block coordinates
+//! blocks (8 M blocks, 4.3 G voxels, on a 128 MiB device). Block coordinates
 //! lie within ±[`KEY_RANGE`] blocks of the origin (±164 m at 4 cm voxels).
 //!
 //! Meshing is incremental: space is cut into regions of [`REGION_BLOCKS`]³
