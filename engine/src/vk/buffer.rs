@@ -85,15 +85,8 @@ impl RawBuffer {
         // Zero-sized buffers are invalid in Vulkan; round up so empty tensors work.
         let size = size.max(4).next_multiple_of(4);
         ctx.mem.check(name, size)?;
-        let info = vk::BufferCreateInfo::default()
-            .size(size)
-            .usage(usage)
-            .sharing_mode(vk::SharingMode::EXCLUSIVE);
-        // SAFETY: valid device and create info.
-        let raw =
-            unsafe { ctx.device.create_buffer(&info, None) }.map_err(map_oom("vkCreateBuffer"))?;
-        // SAFETY: `raw` was just created on this device.
-        let requirements = unsafe { ctx.device.get_buffer_memory_requirements(raw) };
+        let (mut b, requirements) = Self::unbound(ctx, name, size, usage)?;
+        let raw = b.raw;
         let alloc = ctx.allocator().allocate(&AllocationCreateDesc {
             name,
             requirements,
@@ -124,18 +117,15 @@ impl RawBuffer {
             let _ = ctx.allocator().free(allocation);
             return Err(map_oom("vkBindBufferMemory")(e));
         }
-        ctx.name(raw, name);
         ctx.mem.add(raw.as_raw(), name, allocation.size());
-        Ok(RawBuffer {
-            raw,
-            size,
-            allocation: Some(allocation),
-            name: name.to_string(),
-        })
+        b.allocation = Some(allocation);
+        Ok(b)
     }
 
-    /// A buffer with no memory bound (a graph transient: its graph binds
-    /// it into its arena at compile time); returns its memory requirements.
+    /// A labelled buffer of `size` bytes (rounded up to a word) with no
+    /// memory bound: the first step of [`RawBuffer::new`], and on its own a
+    /// graph transient, which its graph binds into its arena at compile
+    /// time. Returns its memory requirements.
     fn unbound(
         ctx: &Context,
         name: &str,

@@ -457,7 +457,7 @@ impl Graph {
         CompiledGraph::record(ctx, self)
     }
 
-    /// Every buffer access of node `i`.
+    /// Every buffer a node accesses.
     fn node_buffers(node: &Node) -> Vec<&Arc<Buffer>> {
         match &node.kind {
             NodeKind::Dispatch {
@@ -509,14 +509,18 @@ impl Graph {
         if spans.is_empty() {
             return Ok(());
         }
-        // The fills: the nodes shift, so the spans are taken again after.
+        // The fills shift the nodes: each span now starts at its fill and
+        // ends where its last node moved.
         let mut fills: Vec<(usize, usize)> = spans.iter().map(|&(k, a, _)| (a, k)).collect();
         fills.sort_unstable();
         let old = std::mem::take(&mut self.nodes);
+        let mut moved = Vec::with_capacity(old.len());
+        let mut fill_at = vec![0; self.transients.len()];
         let mut next = fills.iter().peekable();
         for (i, node) in old.into_iter().enumerate() {
             while let Some(&&(_, k)) = next.peek().filter(|f| f.0 == i) {
                 let b = &self.transients[k];
+                fill_at[k] = self.nodes.len();
                 self.nodes.push(Node {
                     label: format!("{}.zero", b.name()),
                     kind: NodeKind::Fill {
@@ -526,9 +530,13 @@ impl Graph {
                 });
                 next.next();
             }
+            moved.push(self.nodes.len());
             self.nodes.push(node);
         }
-        let spans = self.transient_spans()?;
+        let spans: Vec<(usize, usize, usize)> = spans
+            .iter()
+            .map(|&(k, _, last)| (k, fill_at[k], moved[last]))
+            .collect();
         let reqs: Vec<vk::MemoryRequirements> = spans
             .iter()
             .map(|&(k, _, _)| {
