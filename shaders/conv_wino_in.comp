@@ -7,9 +7,9 @@
 #include "wino.glsl"
 layout(local_size_x = 64) in;
 layout(std430, binding = 0) readonly buffer X { STORE_T x[]; };
-layout(std430, binding = 1) readonly buffer Xq { uint64_t xq[]; };
+layout(std430, binding = 1) readonly buffer Xq { W64 xq[]; };
 layout(std430, binding = 2) readonly buffer Pro { float pro[]; };
-layout(std430, binding = 3) writeonly buffer Vq { u64vec2 vq[]; };
+layout(std430, binding = 3) writeonly buffer Vq { W128 vq[]; };
 #define WINO_X
 #define WINO_PROLOGUE
 #include "wino_io.glsl"

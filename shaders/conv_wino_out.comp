@@ -6,12 +6,12 @@
 #include "common.glsl"
 #include "wino.glsl"
 layout(local_size_x = 64) in;
-layout(std430, binding = 0) readonly buffer Mq { u64vec2 mq[]; };
+layout(std430, binding = 0) readonly buffer Mq { W128 mq[]; };
 layout(std430, binding = 1) readonly buffer Bias { float bias[]; };
 layout(std430, binding = 2) readonly buffer Res { STORE_T res[]; };
-layout(std430, binding = 3) readonly buffer ResQ { uint64_t resq[]; };
+layout(std430, binding = 3) readonly buffer ResQ { W64 resq[]; };
 layout(std430, binding = 4) writeonly buffer Y { STORE_T y[]; };
-layout(std430, binding = 5) writeonly buffer Yq { uint64_t yq[]; };
+layout(std430, binding = 5) writeonly buffer Yq { W64 yq[]; };
 #define WINO_M
 #include "wino_io.glsl"
 

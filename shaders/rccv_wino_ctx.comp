@@ -28,19 +28,21 @@
 #include "wino.glsl"
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#ifndef NO_INT64
 #extension GL_EXT_shader_subgroup_extended_types_int64 : require
+#endif
 layout(local_size_x = 8) in;
-layout(std430, binding = 0) readonly buffer Mq { u64vec2 mq[]; };
+layout(std430, binding = 0) readonly buffer Mq { W128 mq[]; };
 layout(std430, binding = 1) readonly buffer Bias { float bias[]; };
 layout(std430, binding = 2) readonly buffer Slot { uint slot[]; };
 layout(std430, binding = 3) writeonly buffer Ctx { STORE_T ctxo[]; };
-layout(std430, binding = 4) writeonly buffer CtxQ { uint64_t ctxq[]; };
+layout(std430, binding = 4) writeonly buffer CtxQ { W64 ctxq[]; };
 layout(std430, binding = 5) readonly buffer Cvr { STORE_T x[]; };
-layout(std430, binding = 6) readonly buffer CvrQ { uint64_t xq[]; };
+layout(std430, binding = 6) readonly buffer CvrQ { W64 xq[]; };
 layout(std430, binding = 7) readonly buffer Wcv { float wcv[]; };
 // UP2: the cost volume itself [C][D][h/2][w/2].
 layout(std430, binding = 8) readonly buffer Cv { STORE_T cvb[]; };
-layout(std430, binding = 9) readonly buffer CvQ { uint64_t cvbq[]; };
+layout(std430, binding = 9) readonly buffer CvQ { W64 cvbq[]; };
 #define WINO_M
 #define WINO_X
 #include "wino_io.glsl"
@@ -232,13 +234,14 @@ void main() {
         float w3 = wcv[kb + 3u * dc], w4 = wcv[kb + 4u * dc], w5 = wcv[kb + 5u * dc];
         float w6 = wcv[kb + 6u * dc], w7 = wcv[kb + 7u * dc], w8 = wcv[kb + 8u * dc];
         // Every channel's taps, from the lane that loaded them: pairs as
-        // 64-bit broadcasts (llvmpipe pays per broadcast value, not per byte).
-        uint64_t w01 = packUint2x32(floatBitsToUint(vec2(w0, w1))), w23 = packUint2x32(floatBitsToUint(vec2(w2, w3)));
-        uint64_t w45 = packUint2x32(floatBitsToUint(vec2(w4, w5))), w67 = packUint2x32(floatBitsToUint(vec2(w6, w7)));
-#define BW(c) vec2 t01_##c = uintBitsToFloat(unpackUint2x32(subgroupBroadcast(w01, uint(c)))); \
-        vec2 t23_##c = uintBitsToFloat(unpackUint2x32(subgroupBroadcast(w23, uint(c)))); \
-        vec2 t45_##c = uintBitsToFloat(unpackUint2x32(subgroupBroadcast(w45, uint(c)))); \
-        vec2 t67_##c = uintBitsToFloat(unpackUint2x32(subgroupBroadcast(w67, uint(c)))); \
+        // 64-bit broadcasts (llvmpipe pays per broadcast value, not per byte;
+        // NO_INT64: two-component 32-bit broadcasts).
+        W64 w01 = PK2(floatBitsToUint(vec2(w0, w1))), w23 = PK2(floatBitsToUint(vec2(w2, w3)));
+        W64 w45 = PK2(floatBitsToUint(vec2(w4, w5))), w67 = PK2(floatBitsToUint(vec2(w6, w7)));
+#define BW(c) vec2 t01_##c = uintBitsToFloat(UPK2(subgroupBroadcast(w01, uint(c)))); \
+        vec2 t23_##c = uintBitsToFloat(UPK2(subgroupBroadcast(w23, uint(c)))); \
+        vec2 t45_##c = uintBitsToFloat(UPK2(subgroupBroadcast(w45, uint(c)))); \
+        vec2 t67_##c = uintBitsToFloat(UPK2(subgroupBroadcast(w67, uint(c)))); \
         float KW(c, 0, 0) = t01_##c.x, KW(c, 0, 1) = t01_##c.y, KW(c, 0, 2) = t23_##c.x, KW(c, 1, 0) = t23_##c.y; \
         float KW(c, 1, 1) = t45_##c.x, KW(c, 1, 2) = t45_##c.y, KW(c, 2, 0) = t67_##c.x, KW(c, 2, 1) = t67_##c.y; \
         float KW(c, 2, 2) = subgroupBroadcast(w8, uint(c));

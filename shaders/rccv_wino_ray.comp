@@ -8,12 +8,12 @@
 #include "common.glsl"
 #include "wino.glsl"
 layout(local_size_x = 64) in;
-layout(std430, binding = 0) readonly buffer Mq { u64vec2 mq[]; };
+layout(std430, binding = 0) readonly buffer Mq { W128 mq[]; };
 layout(std430, binding = 1) readonly buffer Bias { float bias[]; };
 layout(std430, binding = 2) readonly buffer Slot { uint slot[]; };
 layout(std430, binding = 3) writeonly buffer Ray { STORE_T ray[]; };
 layout(std430, binding = 4) writeonly buffer Genc { STORE_T genc[]; };
-layout(std430, binding = 5) writeonly buffer GencQ { uint64_t gencq[]; };
+layout(std430, binding = 5) writeonly buffer GencQ { W64 gencq[]; };
 #define WINO_M
 #include "wino_io.glsl"
 

@@ -5,10 +5,8 @@
 #include "common.glsl"
 #include "sparse_common.glsl"
 #include "seg.glsl"
-#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
-#extension GL_EXT_shader_subgroup_extended_types_int64 : require
 // Map mode (<< 8) and epilogue flags, as in sparse_conv.comp.
 layout(constant_id = 2) const uint FLAGS_SPEC = 0u;
 #define B_MAP 1
@@ -19,6 +17,20 @@ layout(constant_id = 2) const uint FLAGS_SPEC = 0u;
 #define B_OUT (B_RES + SEG_N)
 // A quad of 4 channels per access: 4 halves in a 64-bit word (FP16), 4
 // floats in two (FP32); llvmpipe pays per access and component, not per byte.
+// NO_INT64 (devices without shaderInt64 or 64-bit subgroup broadcasts, and
+// MoltenVK, which cannot compile them): the same bytes as uvec2 / uvec4,
+// loaded and broadcast as 32-bit components. Same values, same order.
+#ifdef NO_INT64
+#ifdef STORAGE_F32
+#define QUAD_T uvec4
+#define UNQ(v) uintBitsToFloat(v)
+#else
+#define QUAD_T uvec2
+#define UNQ(v) vec4(unpackHalf2x16((v).x), unpackHalf2x16((v).y))
+#endif
+#else
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#extension GL_EXT_shader_subgroup_extended_types_int64 : require
 #ifdef STORAGE_F32
 #define QUAD_T u64vec2
 #define UNQ(v) vec4(uintBitsToFloat(unpackUint2x32((v).x)), uintBitsToFloat(unpackUint2x32((v).y)))
@@ -29,6 +41,7 @@ vec4 unq_h(uint64_t v) {
     return vec4(unpackHalf2x16(u.x), unpackHalf2x16(u.y));
 }
 #define UNQ(v) unq_h(v)
+#endif
 #endif
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 SEG_BUFFER_NARROW(readonly, uint, map, B_MAP)

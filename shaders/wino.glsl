@@ -20,7 +20,27 @@
 // load each (FP16; a u64vec2 in FP32) where the row width allows (VEC_X,
 // w % 4 == 0). llvmpipe runs every buffer access as a per-lane loop, so
 // accesses are what the transforms cost.
+//
+// 64-bit words: W64 (a quad of halves, or two floats) and W128 (a quad of
+// floats) are uint64_t / u64vec2 (shaderInt64). NO_INT64 (devices without
+// it, and MoltenVK, which cannot compile 64-bit subgroup operations): the
+// same bytes as uvec2 / uvec4, one access each all the same.
+#ifdef NO_INT64
+#define W64 uvec2
+#define W128 uvec4
+#define PK2(v) (v)
+#define UPK2(w) (w)
+#define LO128(q) (q).xy
+#define HI128(q) (q).zw
+#else
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#define W64 uint64_t
+#define W128 u64vec2
+#define PK2(v) packUint2x32(v)
+#define UPK2(w) unpackUint2x32(w)
+#define LO128(q) (q).x
+#define HI128(q) (q).y
+#endif
 
 layout(push_constant) uniform Push {
     uint c;         // channels transformed here (input: cin of the conv; output: cout)
@@ -65,21 +85,21 @@ vec4 wino_act4(vec4 v, uint a, float slope) {
     return v;
 }
 
-// Quads of f32 (V, M) through a uint64_t view; e is an element index, a multiple of 4.
-#define LOADF(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 1u])), uintBitsToFloat(unpackUint2x32(arr[((e) >> 1u) + 1u])))
-#define STOREF(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = packUint2x32(floatBitsToUint(v_.xy)); \
-    arr[((e) >> 1u) + 1u] = packUint2x32(floatBitsToUint(v_.zw)); }
-// A quad of f32 through a u64vec2 view (one access: llvmpipe pays per access).
-#define LOADF2(arr, e) vec4(uintBitsToFloat(unpackUint2x32(arr[(e) >> 2u].x)), uintBitsToFloat(unpackUint2x32(arr[(e) >> 2u].y)))
-#define STOREF2(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = u64vec2(packUint2x32(floatBitsToUint(v_.xy)), \
-    packUint2x32(floatBitsToUint(v_.zw))); }
-// Quads of the storage dtype (images) through a uint64_t view.
+// Quads of f32 (V, M) through a W64 view; e is an element index, a multiple of 4.
+#define LOADF(arr, e) vec4(uintBitsToFloat(UPK2(arr[(e) >> 1u])), uintBitsToFloat(UPK2(arr[((e) >> 1u) + 1u])))
+#define STOREF(arr, e, v) { vec4 v_ = (v); arr[(e) >> 1u] = PK2(floatBitsToUint(v_.xy)); \
+    arr[((e) >> 1u) + 1u] = PK2(floatBitsToUint(v_.zw)); }
+// A quad of f32 through a W128 view (one access: llvmpipe pays per access).
+#define LOADF2(arr, e) vec4(uintBitsToFloat(UPK2(LO128(arr[(e) >> 2u]))), uintBitsToFloat(UPK2(HI128(arr[(e) >> 2u]))))
+#define STOREF2(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = W128(PK2(floatBitsToUint(v_.xy)), \
+    PK2(floatBitsToUint(v_.zw))); }
+// Quads of the storage dtype (images) through a W64 view.
 #ifdef STORAGE_F32
 #define LOADQ(arr, e) LOADF(arr, e)
 #define STOREQ(arr, e, v) STOREF(arr, e, v)
 #else
-#define LOADQ(arr, e) vec4(unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).x), unpackHalf2x16(unpackUint2x32(arr[(e) >> 2u]).y))
-#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = packUint2x32(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
+#define LOADQ(arr, e) vec4(unpackHalf2x16(UPK2(arr[(e) >> 2u]).x), unpackHalf2x16(UPK2(arr[(e) >> 2u]).y))
+#define STOREQ(arr, e, v) { vec4 v_ = (v); arr[(e) >> 2u] = PK2(uvec2(packHalf2x16(v_.xy), packHalf2x16(v_.zw))); }
 #endif
 
 #ifdef WINO6

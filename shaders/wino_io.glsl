@@ -1,8 +1,8 @@
 // Patch reads and the output transform of the Winograd kernels (wino.glsl).
 // An includer declares, before including this file:
-//  * WINO_X: buffers `x` (STORE_T) and `xq` (uint64_t), the same image
+//  * WINO_X: buffers `x` (STORE_T) and `xq` (W64), the same image
 //    [C][h][w]; with WINO_PROLOGUE also `pro` (float, [scale(c) | shift(c)]);
-//  * WINO_M: buffer `mq` (u64vec2: one 4-tile quad per access), M [36*c (64*c)][th][4 tq] in f32.
+//  * WINO_M: buffer `mq` (W128: one 4-tile quad per access), M [36*c (64*c)][th][4 tq] in f32.
 
 #ifdef WINO_X
 float wino_pro1(float v, uint ci) {

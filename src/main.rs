@@ -136,6 +136,8 @@ fn device_json(d: &DeviceInfo) -> serde_json::Value {
         "int64": d.features.shader_int64,
         "subgroup_extended_types": d.features.subgroup_extended_types,
         "subgroup_size": d.subgroup_size,
+        "subgroup_size_control": d.features.subgroup_size_control,
+        "required_subgroup_sizes": d.features.subgroup_size_control.then_some([d.subgroup_sizes.0, d.subgroup_sizes.1]),
         "max_storage_buffer_range": d.limits.max_storage_buffer_range,
         "max_workgroup_invocations": d.limits.max_workgroup_invocations,
         "max_workgroup_size": d.limits.max_workgroup_size,
@@ -177,6 +179,8 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "notes": p.notes,
         "binding_limit_bytes": p.info.limits.max_storage_buffer_range,
         "subgroup_size": k.subgroup_size,
+        "required_subgroup_size": k.required_subgroup_size,
+        "subgroup_size_control": choice(&k.subgroup_size_control),
         "dispatch_gflop": k.dispatch_flops / 1e9,
         "submit_budget_ms": k.submit.budget.as_secs_f64() * 1e3,
         "fence_timeout_ms": k.submit.fence_timeout.as_secs_f64() * 1e3,
@@ -242,8 +246,13 @@ fn devices(cli: &Cli, json: bool) -> Result<(), cvrecon_engine::Error> {
             yes(d.features.subgroup_extended_types)
         );
         println!(
-            "    subgroup size: {}, max storage buffer range: {}, workgroup: {} invocations, size {:?}, count {:?}, shared memory: {} KiB",
+            "    subgroup size: {}{}, max storage buffer range: {}, workgroup: {} invocations, size {:?}, count {:?}, shared memory: {} KiB",
             d.subgroup_size,
+            if d.features.subgroup_size_control {
+                format!(" (pipelines may require {}..{})", d.subgroup_sizes.0, d.subgroup_sizes.1)
+            } else {
+                String::new()
+            },
             mib(u64::from(d.limits.max_storage_buffer_range)),
             d.limits.max_workgroup_invocations,
             d.limits.max_workgroup_size,
@@ -303,6 +312,10 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
     println!(
         "          sparse convs on the 8-lane subgroup kernels {}",
         on(&k.sparse_fast)
+    );
+    println!(
+        "          required subgroup size {}",
+        on(&k.subgroup_size_control)
     );
     println!(
         "          64-bit memory words in cv_mlp / rccv_cat: {}",

@@ -361,10 +361,10 @@ fn conv2d_fast_fp32_matches_cpu_twin() {
     }
 }
 
-/// The fast kernel's 32-bit-pair builds (`NO_INT64`: devices without
-/// shaderInt64 or 64-bit subgroup broadcasts, and MoltenVK), planned under
-/// `KernelOverrides::no_int64`: weights from storage buffers and from
-/// uniform blocks, FP16 and FP32.
+/// The fast kernel's and Winograd's 32-bit-pair builds (`NO_INT64`: devices
+/// without shaderInt64 or 64-bit subgroup broadcasts, and MoltenVK), planned
+/// under `KernelOverrides::no_int64`: weights from storage buffers and from
+/// uniform blocks, both Winograd tiles, FP16 and FP32.
 #[test]
 fn conv2d_fast_32bit_pairs_match_cpu_twin() {
     for storage in [StorageMode::F16, StorageMode::F32] {
@@ -374,7 +374,8 @@ fn conv2d_fast_32bit_pairs_match_cpu_twin() {
         let k = gpu.ctx.policy();
         assert!(k.fast_conv.on, "{}", k.fast_conv.why);
         assert!(!k.conv_words64.on && k.conv_words64.why.contains("CVRECON_NO_INT64"));
-        assert!(!k.winograd.on && !k.sparse_fast.on && !k.int64);
+        assert!(k.winograd.on && k.winograd.why.contains("32-bit-pair"));
+        assert!(k.sparse_fast.on && !k.int64);
         for (i, c) in fast_cases().iter().enumerate() {
             if c.s.groups == c.s.cin && c.s.groups > 1 {
                 continue;
@@ -383,6 +384,9 @@ fn conv2d_fast_32bit_pairs_match_cpu_twin() {
         }
         for (i, c) in uniform_cases().iter().enumerate() {
             run_on(&gpu, c, 950 + i as u64, Path::FastUniform);
+        }
+        for (i, c) in winograd_cases().iter().enumerate() {
+            run_on(&gpu, c, 980 + i as u64, Path::Winograd);
         }
     }
 }

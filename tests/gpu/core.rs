@@ -814,7 +814,12 @@ fn sync_validation_sees_missing_barriers() {
 fn plans_choose_kernels_that_fit_the_device() {
     use cvrecon_engine::vk::{enumerate_devices, DevicePlan};
     let devices = enumerate_devices().unwrap();
-    let dev = &devices[0];
+    // The device's features and limits with 8-lane subgroups (lavapipe's),
+    // so the plans below do not depend on the lane count the run has.
+    let mut eight = devices[0].clone();
+    eight.subgroup_size = 8;
+    eight.subgroup_sizes = (8, 8);
+    let dev = &eight;
     let plan = |info: &cvrecon_engine::vk::DeviceInfo, profile: Option<&str>| {
         let mut o = ContextOptions::from_env();
         o.profile = profile.map(String::from);
@@ -835,6 +840,7 @@ fn plans_choose_kernels_that_fit_the_device() {
     assert_eq!(n.workgroup, plan(dev, None).workgroup);
     let mut four = dev.clone();
     four.subgroup_size = 4;
+    four.subgroup_sizes = (4, 4);
     let f = plan(&four, None);
     assert!(
         !f.sparse_fast.on && !f.sparse_fast_supported(),
@@ -873,8 +879,8 @@ fn plans_choose_kernels_that_fit_the_device() {
     let off = DevicePlan::new(dev, &o).unwrap().policy;
     assert!(!off.uniform_windows.on, "{}", off.uniform_windows.why);
     // 64-bit words: on here; without shaderInt64 (the desktop profile), on
-    // MoltenVK or switched off, the fast conv keeps its 32-bit-pair builds
-    // while Winograd and the subgroup sparse kernels (64-bit only) go off.
+    // MoltenVK or switched off, the fast conv, Winograd and the subgroup
+    // sparse kernels take their 32-bit-pair builds.
     assert!(d.conv_words64.on && d.int64, "{}", d.conv_words64.why);
     let mut mvk = dev.clone();
     mvk.moltenvk = true;
@@ -896,8 +902,16 @@ fn plans_choose_kernels_that_fit_the_device() {
             "{name}"
         );
         assert!(
-            !k.winograd.on && !k.sparse_fast.on && !k.sparse_fast_supported(),
-            "{name}"
+            k.winograd.on && k.winograd.why.contains("32-bit-pair"),
+            "{name}: {}",
+            k.winograd.why
+        );
+        assert!(
+            k.sparse_fast.on
+                && k.sparse_fast_supported()
+                && k.sparse_fast.why.contains("32-bit pairs"),
+            "{name}: {}",
+            k.sparse_fast.why
         );
     }
     for (name, k) in [
@@ -909,6 +923,127 @@ fn plans_choose_kernels_that_fit_the_device() {
             "{name}: workgroup {} ({}); fusion lanes: {}",
             k.workgroup, k.workgroup_why, k.fusion_subgroups.why
         );
+    }
+}
+
+/// Required subgroup sizes in the plan (pure): a device whose default
+/// subgroups are wider than the 8-lane kernels but that can require 8 runs
+/// them on required 8-lane subgroups; one that cannot, or cannot go down to
+/// 8, keeps the generic kernels; without subgroupSizeControl an 8-lane
+/// default is relied on as it is.
+#[test]
+fn plans_require_the_subgroup_size_their_kernels_need() {
+    use cvrecon_engine::vk::{enumerate_devices, DeviceInfo, DevicePlan};
+    let devices = enumerate_devices().unwrap();
+    let plan = |info: &DeviceInfo| {
+        DevicePlan::new(info, &ContextOptions::from_env())
+            .unwrap()
+            .policy
+    };
+    let device = |default: u32, sizes: (u32, u32), control: bool| {
+        let mut d = devices[0].clone();
+        d.subgroup_size = default;
+        d.subgroup_sizes = sizes;
+        d.features.subgroup_size_control = control;
+        d
+    };
+    // An Intel-like device: 32 by default, 8..32 on request.
+    let wide = plan(&device(32, (8, 32), true));
+    assert_eq!(
+        wide.required_subgroup_size,
+        Some(8),
+        "{}",
+        wide.subgroup_size_control.why
+    );
+    assert_eq!(wide.subgroup_size, 8);
+    assert!(
+        wide.fast_conv.on && wide.sparse_fast.on,
+        "{}",
+        wide.fast_conv.why
+    );
+    assert!(
+        wide.fast_conv.why.contains("required"),
+        "{}",
+        wide.fast_conv.why
+    );
+    // The same device without the feature, and one whose sizes start at 16.
+    for (name, d) in [
+        ("no control", device(32, (8, 32), false)),
+        ("16..64", device(64, (16, 64), true)),
+    ] {
+        let k = plan(&d);
+        assert_eq!(k.required_subgroup_size, None, "{name}");
+        assert!(
+            !k.subgroup_size_control.on,
+            "{name}: {}",
+            k.subgroup_size_control.why
+        );
+        assert!(
+            !k.fast_conv.on && !k.sparse_fast.on,
+            "{name}: {}",
+            k.fast_conv.why
+        );
+        assert!(
+            k.fast_conv.why.contains("cannot be required"),
+            "{name}: {}",
+            k.fast_conv.why
+        );
+    }
+    // 8 lanes by default without the feature: as before, nothing required.
+    let eight = plan(&device(8, (0, 0), false));
+    assert_eq!(eight.required_subgroup_size, None);
+    assert!(eight.fast_conv.on, "{}", eight.fast_conv.why);
+    // The profiles that take the feature away.
+    for profile in ["android-baseline", "no-subgroups"] {
+        let mut o = ContextOptions::from_env();
+        o.profile = Some(profile.into());
+        let k = DevicePlan::new(&devices[0], &o).unwrap().policy;
+        assert_eq!(k.required_subgroup_size, None, "{profile}");
+    }
+}
+
+/// On the device: the subgroup kernels' pipelines require the plan's
+/// subgroup size (lavapipe takes 8..8), other pipelines none; with
+/// subgroupSizeControl masked, none does. The validation layer checks the
+/// create infos, and every subgroup kernel of the suite runs on them.
+#[test]
+fn subgroup_kernel_pipelines_require_their_size() {
+    use cvrecon_engine::ops::registry;
+    use cvrecon_engine::sparse::conv::ConvPush;
+    use cvrecon_engine::vk::PipelineDesc;
+    for masked in [false, true] {
+        let mut o = options(StorageMode::F16);
+        if masked {
+            o.mask.push(Feature::SubgroupSizeControl);
+        }
+        let gpu = Gpu::with_options(&o);
+        let ctx = &gpu.ctx;
+        let want = (!masked && ctx.info().can_require_subgroup_size(8)).then_some(8);
+        let k = ctx.policy();
+        assert_eq!(
+            k.required_subgroup_size, want,
+            "{}",
+            k.subgroup_size_control.why
+        );
+        println!(
+            "masked {masked}: required size {want:?} ({})",
+            k.subgroup_size_control.why
+        );
+        let make = |s: &registry::OpShader| {
+            ctx.pipeline(&PipelineDesc {
+                shader: s.source(ctx.storage()),
+                spec: &[],
+                push_bytes: std::mem::size_of::<ConvPush>(),
+            })
+            .unwrap()
+        };
+        for s in [&registry::SPARSE_CONV_FAST, &registry::SPARSE_CONV_ROWS] {
+            assert!(make(s).reflection().subgroup_ops, "{}", s.name);
+            assert_eq!(make(s).required_subgroup_size(), want, "{}", s.name);
+        }
+        let generic = make(&registry::SPARSE_CONV);
+        assert!(!generic.reflection().subgroup_ops);
+        assert_eq!(generic.required_subgroup_size(), None);
     }
 }
 
@@ -974,4 +1109,53 @@ fn transients_share_memory_by_lifetime() {
         before,
         "the arena is freed with its transients"
     );
+}
+
+/// #17's 4-lane subset: lavapipe with `LP_NATIVE_VECTOR_WIDTH=128` is a real
+/// device with 4-lane subgroups. The variable must be set before the driver
+/// loads, so this test runs the test binary itself on a parity subset (the
+/// front end, RCCV and sparse UNet against their goldens, the fusion and
+/// the mesh against their twins), and checks from the
+/// children's output that they saw 4-lane subgroups and fell back to the
+/// kernels such a device gets. Skipped on other drivers.
+#[test]
+fn four_lane_lavapipe_passes_the_parity_subset() {
+    let gpu = Gpu::new();
+    if !gpu.ctx.info().driver.contains("llvmpipe") {
+        println!("SKIPPED: not lavapipe ({})", gpu.ctx.info().driver);
+        return;
+    }
+    drop(gpu);
+    let subset = [
+        "frontend::frontend_parity_fp16",
+        "rccv::rccv_parity_fp16",
+        "fusion::fusion_fused_fp16",
+        "fusion::fusion_fused_case_a_weights",
+        "sparse::sparse_unet_parity_fp16",
+        "sparse::sparse_conv_fast_matches_twin",
+        "mesh::mesh_gpu_matches_cpu_f16",
+    ];
+    let exe = std::env::current_exe().unwrap();
+    let out = std::process::Command::new(exe)
+        .args(subset)
+        .args(["--exact", "--nocapture", "--test-threads", "1"])
+        .env("LP_NATIVE_VECTOR_WIDTH", "128")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let passed = format!("test result: ok. {} passed", subset.len());
+    assert!(
+        out.status.success() && stdout.contains(&passed),
+        "4-lane subset failed ({}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    // The children planned for 4-lane subgroups: no 8-lane kernels.
+    assert!(
+        stdout.contains("sparse subgroup kernels: false (4-lane subgroups"),
+        "the children did not see 4-lane subgroups:\n{stdout}"
+    );
+    for line in stdout.lines().filter(|l| l.starts_with("test ")) {
+        println!("4 lanes: {line}");
+    }
 }

@@ -16,18 +16,31 @@ fn seeded_demo_model() -> cvrecon_engine::model::HostModel {
     .unwrap()
 }
 
+/// One reconstruction of the demo room (1 tile), checked twice: the scene
+/// → mesh path, and the level bookkeeping (one run serves both: it is most
+/// of this test's time).
 #[test]
 fn demo_scene_to_mesh_one_tile() {
     let dir = std::env::temp_dir().join(format!("cvrecon-e2e-{}", std::process::id()));
     let scene = demo_scene_320x256(&dir);
     let model = seeded_demo_model();
     let gpu = Gpu::new();
+    let ctx = gpu.ctx.clone();
     let opts = ReconstructOptions {
         max_tiles: Some(1),
         ..Default::default()
     };
+    // The live allocations (name, bytes) when each level graph starts.
+    let mut live: Live = Vec::new();
     let t = std::time::Instant::now();
-    let rec = reconstruct(&gpu.ctx, &model, &scene, &opts, &mut |_, _, _| {}).unwrap();
+    let rec = reconstruct(&gpu.ctx, &model, &scene, &opts, &mut |stage, done, _| {
+        if done == 0 && stage.starts_with("levels (") && !live.iter().any(|(s, _)| s == stage) {
+            let report = ctx.allocator_report();
+            let allocs = report.allocations.iter().map(|a| (a.name.clone(), a.size));
+            live.push((stage.to_string(), allocs.collect()));
+        }
+    })
+    .unwrap();
     println!(
         "e2e demo (320x256, 1 tile): {:.1} s, keyframes {:?}",
         t.elapsed().as_secs_f64(),
@@ -36,6 +49,22 @@ fn demo_scene_to_mesh_one_tile() {
     for (s, ms) in &rec.stage_ms {
         println!("    {ms:>9.1} ms  {s}");
     }
+    check_scene_to_mesh(&rec, &dir);
+    check_levels_sized_and_freed_in_turn(
+        &rec,
+        &live,
+        &model,
+        gpu.ctx.storage().dtype().size() as u64,
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Live allocations (name, bytes) at the start of each named stage.
+type Live = Vec<(String, Vec<(String, u64)>)>;
+
+/// Three levels, 8 children per survivor, finite values, and a mesh that
+/// survives a PLY round trip.
+fn check_scene_to_mesh(rec: &cvrecon_engine::pipeline::Reconstruction, dir: &std::path::Path) {
     assert!(rec.keyframes.len() >= 2);
     assert_eq!(rec.levels.len(), 3);
     assert_eq!(rec.levels[0].coords.len(), 24 * 24 * 12, "one coarse tile");
@@ -89,37 +118,21 @@ fn demo_scene_to_mesh_one_tile() {
         rec.mesh.faces.len(),
         rec.peak_device_bytes as f64 / 1048576.0
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The levels run one after another (docs/design.md §7.7): when a level's
 /// graph starts, nothing of the levels before it is allocated any more (nor
 /// a pruner, at the fine level; nor the fine UNet, at the mesh), and its UNet
 /// input holds exactly its voxels (8 per survivor of the level before), not
-/// a default capacity.
-#[test]
-fn levels_are_sized_from_survivors_and_freed_in_turn() {
+/// a default capacity. `elem`: bytes per stored value.
+fn check_levels_sized_and_freed_in_turn(
+    rec: &cvrecon_engine::pipeline::Reconstruction,
+    live: &Live,
+    model: &cvrecon_engine::model::HostModel,
+    elem: u64,
+) {
     use cvrecon_engine::model::Level;
     use cvrecon_engine::sparse::unet::padded_width;
-    let dir = std::env::temp_dir().join(format!("cvrecon-levels-{}", std::process::id()));
-    let scene = demo_scene_320x256(&dir);
-    let model = seeded_demo_model();
-    let gpu = Gpu::new();
-    let ctx = gpu.ctx.clone();
-    let opts = ReconstructOptions {
-        max_tiles: Some(1),
-        ..Default::default()
-    };
-    // The live allocations (name, bytes) when each level graph starts.
-    let mut live: Vec<(String, Vec<(String, u64)>)> = Vec::new();
-    let rec = reconstruct(&gpu.ctx, &model, &scene, &opts, &mut |stage, done, _| {
-        if done == 0 && stage.starts_with("levels (") && !live.iter().any(|(s, _)| s == stage) {
-            let report = ctx.allocator_report();
-            let allocs = report.allocations.iter().map(|a| (a.name.clone(), a.size));
-            live.push((stage.to_string(), allocs.collect()));
-        }
-    })
-    .unwrap();
     let at = |stage: &str| -> &Vec<(String, u64)> {
         let found = live.iter().find(|(s, _)| s == &format!("levels ({stage})"));
         &found
@@ -130,7 +143,6 @@ fn levels_are_sized_from_survivors_and_freed_in_turn() {
         let names = allocs.iter().map(|(n, _)| n);
         names.filter(|n| n.starts_with(prefix)).cloned().collect()
     };
-    let elem = gpu.ctx.storage().dtype().size() as u64;
     for (li, level) in Level::ALL.into_iter().enumerate() {
         let allocs = at(level.name());
         for earlier in &Level::ALL[..li] {
@@ -157,11 +169,6 @@ fn levels_are_sized_from_survivors_and_freed_in_turn() {
     let fine_unet = held(mesh, "fine.hash");
     assert!(fine_unet.is_empty(), "the mesh runs beside {fine_unet:?}");
     assert!(held(mesh, "fine.input").is_empty());
-    println!(
-        "peak device memory {:.1} MiB",
-        rec.peak_device_bytes as f64 / 1048576.0
-    );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// case-a's scene with the golden keyframe list and source tuples, or None

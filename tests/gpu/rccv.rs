@@ -234,8 +234,8 @@ fn rccv_matches_cpu_twin_android_baseline() {
 }
 
 /// Under the desktop profile (no shaderInt64; lavapipe's 8-lane subgroups
-/// with ballot): the fast conv's 32-bit-pair builds, no Winograd,
-/// rccv_cat's NO_INT64 build, FP16 storage.
+/// with ballot): the 32-bit-pair builds of the fast conv, of Winograd and
+/// its RCCV epilogues, and of rccv_cat; FP16 storage.
 #[test]
 fn rccv_matches_cpu_twin_desktop_profile() {
     let Some(model) = case_a_model() else { return };
@@ -243,7 +243,7 @@ fn rccv_matches_cpu_twin_desktop_profile() {
     {
         let k = gpu.ctx.policy();
         assert!(k.fast_conv.on, "{}", k.fast_conv.why);
-        assert!(!k.conv_words64.on && !k.winograd.on && !k.int64);
+        assert!(!k.conv_words64.on && k.winograd.on && !k.int64);
     }
     let sizes = [(13, 17), (28, 36), (48, 64)];
     twin_on(gpu, "32x1 desktop", model, (sizes, (24, 32)), None);

@@ -305,15 +305,25 @@ struct ConvCase {
 
 /// The kernel a conv case runs on (checked against what the test asked
 /// for) and the rows one of its workgroups owns.
+/// Which kernels a conv case plans: the generic one, the device's choice,
+/// or the device's choice with the subgroup kernels' `NO_INT64` builds
+/// (32-bit pairs, `KernelOverrides::no_int64`).
+#[derive(Clone, Copy, PartialEq)]
+enum Kernels {
+    Generic,
+    Device,
+    Pairs,
+}
+
 fn expected_kernel(
     ctx: &Arc<Context>,
     c: &ConvCase,
     x_vec4: bool,
     tile: u32,
-    generic: bool,
+    kernels: Kernels,
 ) -> (conv::Kernel, usize) {
     let chosen = conv::Kernel::choose(ctx.policy(), x_vec4, c.cout, tile);
-    if generic {
+    if kernels == Kernels::Generic {
         assert!(matches!(chosen, conv::Kernel::Generic { .. }), "{}", c.name);
     } else if ctx.policy().sparse_fast_supported() && x_vec4 {
         assert!(
@@ -321,6 +331,11 @@ fn expected_kernel(
             "{}",
             c.name
         );
+        // The build the plan's word size names, read back from the kernel.
+        let build = chosen.builds(ctx.policy(), x_vec4)[0].name;
+        let pairs = !ctx.policy().conv_words64.on;
+        assert!(pairs || kernels != Kernels::Pairs, "{}", c.name);
+        assert_eq!(build.ends_with("_NO64"), pairs, "{}: {build}", c.name);
     }
     let rows = match chosen {
         conv::Kernel::Fast { .. } => conv::FAST_ROWS as usize,
@@ -330,16 +345,17 @@ fn expected_kernel(
     (chosen, rows)
 }
 
-/// One conv case against the CPU twin, on the generic kernel when `generic`
-/// (else the device's choice). `chunked`: a context whose submission budget
+/// One conv case against the CPU twin, on the kernels `kernels` names. `chunked`: a context whose submission budget
 /// is so small that the conv runs as row chunks of one workgroup's rows each
 /// (checked through the node count).
-fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, generic: bool) {
+fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, kernels: Kernels) {
     let mut o = options(storage);
     if chunked {
         o.submit_budget = Some(std::time::Duration::from_micros(10));
     }
+    let generic = kernels == Kernels::Generic;
     o.kernels.no_fast_sparse = generic;
+    o.kernels.no_int64 = kernels == Kernels::Pairs;
     o.kernels.sparse_rows_max_cout = c.rows_max;
     let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
@@ -422,7 +438,7 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, gener
         false => &[conv::DEFAULT_TILE],
     };
     for &tile in tiles {
-        let (chosen, rows_per_wg) = expected_kernel(ctx, c, x_vec4, tile, generic);
+        let (chosen, rows_per_wg) = expected_kernel(ctx, c, x_vec4, tile, kernels);
         let mut g = Graph::new("conv");
         {
             let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
@@ -678,7 +694,7 @@ const FAST_CONV_CASES: [ConvCase; 13] = [
 #[test]
 fn sparse_conv_matches_twin_fp16() {
     for (i, c) in CONV_CASES.iter().chain(&FAST_CONV_CASES).enumerate() {
-        conv_case(StorageMode::F16, c, 100 + i as u64, false, true);
+        conv_case(StorageMode::F16, c, 100 + i as u64, false, Kernels::Generic);
     }
 }
 
@@ -687,14 +703,14 @@ fn sparse_conv_matches_twin_fp16() {
 #[test]
 fn sparse_conv_in_row_chunks_matches_twin() {
     for (i, c) in CONV_CASES.iter().chain(&FAST_CONV_CASES).enumerate() {
-        conv_case(StorageMode::F16, c, 300 + i as u64, true, true);
+        conv_case(StorageMode::F16, c, 300 + i as u64, true, Kernels::Generic);
     }
 }
 
 #[test]
 fn sparse_conv_matches_twin_fp32() {
     for (i, c) in CONV_CASES.iter().chain(&FAST_CONV_CASES).enumerate() {
-        conv_case(StorageMode::F32, c, 200 + i as u64, false, true);
+        conv_case(StorageMode::F32, c, 200 + i as u64, false, Kernels::Generic);
     }
 }
 
@@ -719,9 +735,38 @@ fn sparse_conv_fast_matches_twin() {
     }
     for (i, c) in FAST_CONV_CASES.iter().chain(&CONV_CASES).enumerate() {
         let seed = 400 + i as u64;
-        conv_case(StorageMode::F16, c, seed, false, false);
-        conv_case(StorageMode::F32, c, seed, false, false);
-        conv_case(StorageMode::F16, c, seed, true, false);
+        conv_case(StorageMode::F16, c, seed, false, Kernels::Device);
+        conv_case(StorageMode::F32, c, seed, false, Kernels::Device);
+        conv_case(StorageMode::F16, c, seed, true, Kernels::Device);
+    }
+}
+
+/// The subgroup kernels' `NO_INT64` builds (32-bit pairs and two- or
+/// four-component broadcasts: devices without shaderInt64 or 64-bit
+/// broadcasts, and MoltenVK) against the CPU twin, planned under
+/// `KernelOverrides::no_int64`: FP16 and FP32, whole and in row chunks.
+#[test]
+fn sparse_conv_fast_32bit_pairs_match_twin() {
+    let mut o = options(StorageMode::F16);
+    o.kernels.no_int64 = true;
+    let plan = Gpu::with_options(&o).ctx.policy().clone();
+    println!(
+        "sparse subgroup kernels without int64: {} ({})",
+        plan.sparse_fast.on, plan.sparse_fast.why
+    );
+    assert!(!plan.conv_words64.on, "{}", plan.conv_words64.why);
+    if plan.subgroup_size == 8 {
+        assert!(
+            plan.sparse_fast.on && plan.sparse_fast.why.contains("32-bit pairs"),
+            "{}",
+            plan.sparse_fast.why
+        );
+    }
+    for (i, c) in FAST_CONV_CASES.iter().chain(&CONV_CASES).enumerate() {
+        let seed = 500 + i as u64;
+        conv_case(StorageMode::F16, c, seed, false, Kernels::Pairs);
+        conv_case(StorageMode::F32, c, seed, false, Kernels::Pairs);
+        conv_case(StorageMode::F16, c, seed, true, Kernels::Pairs);
     }
 }
 
@@ -954,7 +999,16 @@ fn sparse_cpu_twin_matches_torchsparse() {
 /// blocks per tensor), with n = 8 the 8-binding `SEG8` builds (5–8 blocks on
 /// the widest); block widths that cut the 8-channel output tiles and the
 /// 73/137-channel scalar inputs at awkward places.
-fn parity(storage: StorageMode, blocks: Option<usize>) {
+/// The plan a parity run takes besides its blocks: the device's, the
+/// subgroup kernels' 32-bit-pair builds (`no_int64`), or a device profile's.
+#[derive(Clone, Copy, PartialEq)]
+enum Plan {
+    Device,
+    Pairs,
+    Profile(&'static str),
+}
+
+fn parity(storage: StorageMode, blocks: Option<usize>, plan: Plan) {
     let blocked = blocks.is_some();
     // most blocks of any level's input: past 4 the SEG8 builds ran
     let mut most = 0;
@@ -969,11 +1023,18 @@ fn parity(storage: StorageMode, blocks: Option<usize>) {
         let cfg = model.config();
         let elem = storage.dtype().size() as u64;
         let widest = cfg.unet_in_channels(level).max(5 * cfg.base(level));
-        let gpu = match blocks {
-            Some(b) => Gpu::with_binding_limit(storage, blocked_limit(cap, elem, widest, b)),
-            None => Gpu::with_storage(storage),
-        };
+        let mut o = options(storage);
+        match plan {
+            Plan::Device => {}
+            Plan::Pairs => o.kernels.no_int64 = true,
+            Plan::Profile(p) => o.profile = Some(p.into()),
+        }
+        if let Some(b) = blocks {
+            o.binding_limit = Some(blocked_limit(cap, elem, widest, b));
+        }
+        let gpu = Gpu::with_options(&o);
         let ctx = &gpu.ctx;
+        assert!(plan != Plan::Pairs || !ctx.policy().conv_words64.on);
         let budget = SparseBudget::new(cap, grid_of(&s.coords, 5));
         let unet = SparseUnet::new(ctx, model, level, &budget).unwrap();
         let cin = unet.in_channels();
@@ -1095,32 +1156,46 @@ fn kernel_map_past_its_blocks_is_a_named_error() {
 
 #[test]
 fn sparse_unet_parity_fp16() {
-    parity(StorageMode::F16, None);
+    parity(StorageMode::F16, None, Plan::Device);
 }
 
 #[test]
 fn sparse_unet_parity_fp32() {
-    parity(StorageMode::F32, None);
+    parity(StorageMode::F32, None, Plan::Device);
+}
+
+/// The subgroup kernels' 32-bit-pair builds within the same bounds.
+#[test]
+fn sparse_unet_parity_32bit_pairs_fp16() {
+    parity(StorageMode::F16, None, Plan::Pairs);
+}
+
+/// Under android-baseline (#17's CI parity subset): the generic kernel,
+/// 128-invocation workgroups, FP32 storage (the profile has no 16-bit
+/// storage).
+#[test]
+fn sparse_unet_parity_android_baseline() {
+    parity(StorageMode::F32, None, Plan::Profile("android-baseline"));
 }
 
 #[test]
 fn sparse_unet_parity_column_blocked_fp16() {
-    parity(StorageMode::F16, Some(4));
+    parity(StorageMode::F16, Some(4), Plan::Device);
 }
 
 #[test]
 fn sparse_unet_parity_column_blocked_fp32() {
-    parity(StorageMode::F32, Some(4));
+    parity(StorageMode::F32, Some(4), Plan::Device);
 }
 
 #[test]
 fn sparse_unet_parity_eight_column_blocks_fp16() {
-    parity(StorageMode::F16, Some(8));
+    parity(StorageMode::F16, Some(8), Plan::Device);
 }
 
 #[test]
 fn sparse_unet_parity_eight_column_blocks_fp32() {
-    parity(StorageMode::F32, Some(8));
+    parity(StorageMode::F32, Some(8), Plan::Device);
 }
 
 /// Budget overruns, a too-small hash table and bad coordinates are clear

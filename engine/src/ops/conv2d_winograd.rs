@@ -113,11 +113,13 @@ impl WinoTile {
     pub fn positions(self) -> usize {
         (self.tile() + 2) * (self.tile() + 2)
     }
-    /// `f4` or `f6`: the build of a kernel for this tile.
-    pub fn pick<'a>(self, f4: &'a OpShader, f6: &'a OpShader) -> &'a OpShader {
+    /// The build of a kernel for this tile, with 64-bit words where the
+    /// plan's `conv_words64` allows them, else its `NO_INT64` build.
+    pub fn pick(self, ctx: &Context, builds: &registry::WinoBuilds) -> &'static OpShader {
+        let pairs = if ctx.policy().conv_words64.on { 0 } else { 2 };
         match self {
-            WinoTile::F4 => f4,
-            WinoTile::F6 => f6,
+            WinoTile::F4 => builds[pairs],
+            WinoTile::F6 => builds[pairs + 1],
         }
     }
     /// The filter transform G ((tile + 2) × 3).
@@ -679,9 +681,7 @@ impl WinogradConv {
             push.flags |= WF_PROLOGUE;
             (push.pro_act, push.pro_slope) = pr.act.code();
         }
-        let shader = self
-            .tile
-            .pick(&registry::CONV_WINO_IN, &registry::CONV_WINO_IN6);
+        let shader = self.tile.pick(ctx, &registry::CONV_WINO_IN_BUILDS);
         let pin = pipeline::<WinoPush>(ctx, shader, &self.spec())?;
         let pro = prologue.map(|p| &p.affine).unwrap_or(input.tensor);
         g.dispatch(
@@ -756,9 +756,7 @@ impl WinogradConv {
             push.flags |= WF_RESIDUAL;
             push.res_coff = r.offset as u32;
         }
-        let shader = self
-            .tile
-            .pick(&registry::CONV_WINO_OUT, &registry::CONV_WINO_OUT6);
+        let shader = self.tile.pick(ctx, &registry::CONV_WINO_OUT_BUILDS);
         let pout = pipeline::<WinoPush>(ctx, shader, &self.spec())?;
         let bias = self.bias.as_ref().unwrap_or(&band.m);
         let res = residual.map(|r| r.tensor).unwrap_or(&band.m);

@@ -106,6 +106,8 @@ register! {
     SPARSE_CONV => "../shaders/sparse_conv.comp", segmented(SPARSE_CONV_SEG, SPARSE_CONV_SEG8) as SPARSE_CONV_BUILDS;
     SPARSE_CONV_FAST => "../shaders/sparse_conv_fast.comp", segmented(SPARSE_CONV_FAST_SEG, SPARSE_CONV_FAST_SEG8) as SPARSE_CONV_FAST_BUILDS;
     SPARSE_CONV_ROWS => "../shaders/sparse_conv_rows.comp", segmented(SPARSE_CONV_ROWS_SEG, SPARSE_CONV_ROWS_SEG8) as SPARSE_CONV_ROWS_BUILDS;
+    SPARSE_CONV_FAST_NO64 => "../shaders/sparse_conv_fast.comp", define NO_INT64, segmented(SPARSE_CONV_FAST_NO64_SEG, SPARSE_CONV_FAST_NO64_SEG8) as SPARSE_CONV_FAST_NO64_BUILDS;
+    SPARSE_CONV_ROWS_NO64 => "../shaders/sparse_conv_rows.comp", define NO_INT64, segmented(SPARSE_CONV_ROWS_NO64_SEG, SPARSE_CONV_ROWS_NO64_SEG8) as SPARSE_CONV_ROWS_NO64_BUILDS;
     SPARSE_CONV_XS => "../shaders/sparse_conv.comp", define X_SCALAR, segmented(SPARSE_CONV_XS_SEG, SPARSE_CONV_XS_SEG8) as SPARSE_CONV_XS_BUILDS;
     SPARSE_LOGIT => "../shaders/sparse_logit.comp", segmented(SPARSE_LOGIT_SEG, SPARSE_LOGIT_SEG8) as SPARSE_LOGIT_BUILDS;
     SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";
@@ -128,6 +130,10 @@ register! {
     CONV_WINO_OUT => "../shaders/conv_wino_out.comp";
     CONV_WINO_IN6 => "../shaders/conv_wino_in.comp", define WINO6;
     CONV_WINO_OUT6 => "../shaders/conv_wino_out.comp", define WINO6;
+    CONV_WINO_IN_NO64 => "../shaders/conv_wino_in.comp", define NO_INT64;
+    CONV_WINO_OUT_NO64 => "../shaders/conv_wino_out.comp", define NO_INT64;
+    CONV_WINO_IN6_NO64 => "../shaders/conv_wino_in.comp", define WINO6, define NO_INT64;
+    CONV_WINO_OUT6_NO64 => "../shaders/conv_wino_out.comp", define WINO6, define NO_INT64;
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";
     CHANNEL_STATS => "../shaders/channel_stats.comp";
@@ -143,6 +149,10 @@ register! {
     RCCV_WINO_CTX => "../shaders/rccv_wino_ctx.comp";
     RCCV_WINO_RAY6 => "../shaders/rccv_wino_ray.comp", define WINO6;
     RCCV_WINO_CTX6 => "../shaders/rccv_wino_ctx.comp", define WINO6;
+    RCCV_WINO_RAY_NO64 => "../shaders/rccv_wino_ray.comp", define NO_INT64;
+    RCCV_WINO_CTX_NO64 => "../shaders/rccv_wino_ctx.comp", define NO_INT64;
+    RCCV_WINO_RAY6_NO64 => "../shaders/rccv_wino_ray.comp", define WINO6, define NO_INT64;
+    RCCV_WINO_CTX6_NO64 => "../shaders/rccv_wino_ctx.comp", define WINO6, define NO_INT64;
     TSDF => "../shaders/tsdf.comp";
     CV_ARGMAX => "../shaders/cv_argmax.comp";
     CV_PACK => "../shaders/cv_pack.comp";
@@ -159,3 +169,31 @@ register! {
     DEPTH_RENDER => "../shaders/depth_render.comp";
     TSDF_FUSE => "../shaders/tsdf_fuse.comp";
 }
+
+/// A Winograd kernel's builds: `[F(4×4), F(6×6), F(4×4) NO_INT64, F(6×6)
+/// NO_INT64]` (`conv2d_winograd::WinoTile::pick`).
+pub type WinoBuilds = [&'static OpShader; 4];
+pub const CONV_WINO_IN_BUILDS: WinoBuilds = [
+    &CONV_WINO_IN,
+    &CONV_WINO_IN6,
+    &CONV_WINO_IN_NO64,
+    &CONV_WINO_IN6_NO64,
+];
+pub const CONV_WINO_OUT_BUILDS: WinoBuilds = [
+    &CONV_WINO_OUT,
+    &CONV_WINO_OUT6,
+    &CONV_WINO_OUT_NO64,
+    &CONV_WINO_OUT6_NO64,
+];
+pub const RCCV_WINO_RAY_BUILDS: WinoBuilds = [
+    &RCCV_WINO_RAY,
+    &RCCV_WINO_RAY6,
+    &RCCV_WINO_RAY_NO64,
+    &RCCV_WINO_RAY6_NO64,
+];
+pub const RCCV_WINO_CTX_BUILDS: WinoBuilds = [
+    &RCCV_WINO_CTX,
+    &RCCV_WINO_CTX6,
+    &RCCV_WINO_CTX_NO64,
+    &RCCV_WINO_CTX6_NO64,
+];

@@ -423,9 +423,7 @@ impl RccvStage {
     ) -> Result<()> {
         let (ctx, l) = (&self.ctx, r.l);
         let label = format!("rccv.{}.global_encoder", r.name);
-        let ray_shader = enc
-            .tile()
-            .pick(&registry::RCCV_WINO_RAY, &registry::RCCV_WINO_RAY6);
+        let ray_shader = enc.tile().pick(ctx, &registry::RCCV_WINO_RAY_BUILDS);
         let ray_p = pipeline::<WinoPush>(ctx, ray_shader, &enc.spec())?;
         for (b, band) in enc.bands().iter().enumerate() {
             enc.record_products(g, ctx, &label, b, r.enc_in, None)?;
@@ -472,9 +470,7 @@ impl RccvStage {
             (1, SpecValue::U32(self.c as u32)),
             (2, SpecValue::U32(up2_mode)),
         ];
-        let ctx_shader = fconv
-            .tile()
-            .pick(&registry::RCCV_WINO_CTX, &registry::RCCV_WINO_CTX6);
+        let ctx_shader = fconv.tile().pick(ctx, &registry::RCCV_WINO_CTX_BUILDS);
         let ctx_p = pipeline::<WinoPush>(ctx, ctx_shader, &spec)?;
         for (b, band) in fconv.bands().iter().enumerate() {
             fconv.record_products(g, ctx, &label, b, r.fconv_in, None)?;

@@ -31,11 +31,13 @@
 //!
 //! # Three kernels, one binding list ([`Kernel`])
 //!
-//! Where the device plan allows them (`KernelPolicy::sparse_fast`: 64-bit
-//! words and broadcasts in 8-lane subgroups, as for the dense fast conv) and
-//! the input is quad-aligned, a conv runs on one of two subgroup kernels that
-//! share the generic kernel's bindings and push constants
-//! (shaders/sparse_conv_sg.glsl):
+//! Where the device plan allows them (`KernelPolicy::sparse_fast`: 8-lane
+//! subgroups with broadcasts, as for the dense fast conv) and the input is
+//! quad-aligned, a conv runs on one of two subgroup kernels that share the
+//! generic kernel's bindings and push constants (shaders/sparse_conv_sg.glsl).
+//! Each has a 64-bit-word build and a `NO_INT64` one (32-bit pairs, for
+//! devices without shaderInt64 or 64-bit broadcasts, and MoltenVK), picked by
+//! `KernelPolicy::conv_words64`:
 //! * [`Kernel::Fast`] (shaders/sparse_conv_fast.comp), wider outputs: a
 //!   workgroup of 8 lanes owns 32 rows × 32·nh channels; each lane gathers 4
 //!   rows' 4-channel quads with one 64-bit load each and the subgroup
@@ -443,6 +445,21 @@ impl Kernel {
         }
     }
 
+    /// The shader builds this kernel runs (plain and column-blocked): the
+    /// subgroup kernels' 64-bit-word or `NO_INT64` builds as the plan's
+    /// `conv_words64` says; the generic kernel's vec4 or scalar-input build.
+    pub fn builds(&self, policy: &crate::vk::KernelPolicy, x_vec4: bool) -> crate::ops::Builds {
+        let words64 = policy.conv_words64.on;
+        match self {
+            Kernel::Fast { .. } if words64 => registry::SPARSE_CONV_FAST_BUILDS,
+            Kernel::Fast { .. } => registry::SPARSE_CONV_FAST_NO64_BUILDS,
+            Kernel::Rows { .. } if words64 => registry::SPARSE_CONV_ROWS_BUILDS,
+            Kernel::Rows { .. } => registry::SPARSE_CONV_ROWS_NO64_BUILDS,
+            Kernel::Generic { .. } if x_vec4 => registry::SPARSE_CONV_BUILDS,
+            Kernel::Generic { .. } => registry::SPARSE_CONV_XS_BUILDS,
+        }
+    }
+
     /// Output rows each invocation owns (a workgroup owns this many times
     /// its size).
     pub fn rows_per_invocation(&self) -> u32 {
@@ -524,14 +541,8 @@ pub fn record(
     let kernel = Kernel::choose(ctx.policy(), x_vec4, w.cout, tile);
     let bias = w.bias.as_ref().unwrap_or(&w.w);
     let res_t = res.map(|s| s.t).unwrap_or(&w.w);
-    let builds = match kernel {
-        Kernel::Fast { .. } => registry::SPARSE_CONV_FAST_BUILDS,
-        Kernel::Rows { .. } => registry::SPARSE_CONV_ROWS_BUILDS,
-        Kernel::Generic { .. } if x_vec4 => registry::SPARSE_CONV_BUILDS,
-        Kernel::Generic { .. } => registry::SPARSE_CONV_XS_BUILDS,
-    };
     let (shader, bindings) = expand_bindings(
-        builds,
+        kernel.builds(ctx.policy(), x_vec4),
         &[
             ("C", Bind::One(count)),
             ("map", Bind::Blocks(m.t)),

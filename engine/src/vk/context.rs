@@ -78,17 +78,22 @@ pub enum Feature {
     ShaderInt64,
     /// Subgroup operations on 64-bit (and 16-bit, 8-bit) values.
     ShaderSubgroupExtendedTypes,
+    /// A pipeline may require a subgroup size (VK_EXT_subgroup_size_control:
+    /// the engine's instance is Vulkan 1.2, where it is an extension), with
+    /// compute among the stages that take one.
+    SubgroupSizeControl,
     Timestamps,
 }
 
 impl Feature {
-    pub const ALL: [Feature; 7] = [
+    pub const ALL: [Feature; 8] = [
         Feature::StorageBuffer16BitAccess,
         Feature::ShaderFloat16,
         Feature::ShaderInt8,
         Feature::StorageBuffer8BitAccess,
         Feature::ShaderInt64,
         Feature::ShaderSubgroupExtendedTypes,
+        Feature::SubgroupSizeControl,
         Feature::Timestamps,
     ];
 
@@ -101,6 +106,7 @@ impl Feature {
             Feature::StorageBuffer8BitAccess => "storageBuffer8BitAccess",
             Feature::ShaderInt64 => "shaderInt64",
             Feature::ShaderSubgroupExtendedTypes => "shaderSubgroupExtendedTypes",
+            Feature::SubgroupSizeControl => "subgroupSizeControl",
             Feature::Timestamps => "timestampComputeAndGraphics",
         }
     }
@@ -225,6 +231,9 @@ pub struct DeviceFeatures {
     pub storage_buffer_8bit: bool,
     pub shader_int64: bool,
     pub subgroup_extended_types: bool,
+    /// Required subgroup sizes in compute pipelines
+    /// ([`DeviceInfo::subgroup_sizes`]).
+    pub subgroup_size_control: bool,
     /// Timestamp queries on the compute queue.
     pub timestamps: bool,
 }
@@ -239,6 +248,7 @@ impl DeviceFeatures {
             Feature::StorageBuffer8BitAccess => &mut self.storage_buffer_8bit,
             Feature::ShaderInt64 => &mut self.shader_int64,
             Feature::ShaderSubgroupExtendedTypes => &mut self.subgroup_extended_types,
+            Feature::SubgroupSizeControl => &mut self.subgroup_size_control,
             Feature::Timestamps => &mut self.timestamps,
         }
     }
@@ -341,7 +351,12 @@ pub struct DeviceInfo {
     pub host_visible_bytes: u64,
     /// The optional features the engine uses (a profile may take them away).
     pub features: DeviceFeatures,
+    /// The default subgroup size (`subgroupSize`). A dispatch may get
+    /// another one in `subgroup_sizes` unless its pipeline requires one.
     pub subgroup_size: u32,
+    /// The subgroup sizes a compute pipeline may require (min, max), where
+    /// the `SubgroupSizeControl` feature is present.
+    pub subgroup_sizes: (u32, u32),
     /// Subgroup operations usable in compute shaders (`supportedOperations`,
     /// empty where `supportedStages` lacks COMPUTE).
     pub subgroup_ops: vk::SubgroupFeatureFlags,
@@ -369,6 +384,12 @@ impl DeviceInfo {
 
     pub fn has(&self, f: Feature) -> bool {
         self.features.has(f)
+    }
+
+    /// Whether a compute pipeline may require `lanes`-lane subgroups.
+    pub fn can_require_subgroup_size(&self, lanes: u32) -> bool {
+        let (lo, hi) = self.subgroup_sizes;
+        self.has(Feature::SubgroupSizeControl) && (lo..=hi).contains(&lanes)
     }
 }
 
@@ -595,6 +616,10 @@ pub(crate) struct DeviceExts {
     storage_8bit: bool,
     subgroup_extended_types: bool,
     driver_properties: bool,
+    /// VK_EXT_subgroup_size_control, enabled with the feature. The instance
+    /// asks for Vulkan 1.2, so it is an extension on every device (core 1.3
+    /// features are not in reach of a 1.2 instance).
+    subgroup_size_control: bool,
 }
 
 impl DeviceExts {
@@ -615,6 +640,7 @@ impl DeviceExts {
             storage_8bit: has(ash::khr::_8bit_storage::NAME),
             subgroup_extended_types: has(ash::khr::shader_subgroup_extended_types::NAME),
             driver_properties: has(ash::khr::driver_properties::NAME),
+            subgroup_size_control: has(ash::ext::subgroup_size_control::NAME),
         }
     }
 
@@ -710,16 +736,24 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
         let (major, minor) = (vk::api_version_major(api), vk::api_version_minor(api));
         let has11 = major > 1 || minor >= 1;
         let has12 = major > 1 || minor >= 2;
-        let ext = if has12 {
+        let mut ext = if has12 {
             DeviceExts::default()
         } else {
             DeviceExts::of(instance, pd)
         };
+        if has12 {
+            ext.subgroup_size_control = DeviceExts::of(instance, pd).subgroup_size_control;
+        }
+        let size_control = ext.subgroup_size_control;
         let mut subgroup = vk::PhysicalDeviceSubgroupProperties::default();
         let mut driver = vk::PhysicalDeviceDriverProperties::default();
+        let mut sizes = vk::PhysicalDeviceSubgroupSizeControlProperties::default();
         let mut props2 = vk::PhysicalDeviceProperties2::default().push_next(&mut subgroup);
         if has12 || ext.driver_properties {
             props2 = props2.push_next(&mut driver);
+        }
+        if size_control {
+            props2 = props2.push_next(&mut sizes);
         }
         if has11 {
             instance.get_physical_device_properties2(pd, &mut props2);
@@ -732,6 +766,18 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
                 Queried::default(),
             ),
         };
+
+        // Required subgroup sizes: the feature, with compute among the stages.
+        let size_control = size_control
+            && sizes
+                .required_subgroup_size_stages
+                .contains(vk::ShaderStageFlags::COMPUTE)
+            && {
+                let mut f = vk::PhysicalDeviceSubgroupSizeControlFeatures::default();
+                let mut f2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut f);
+                instance.get_physical_device_features2(pd, &mut f2);
+                f.subgroup_size_control == vk::TRUE
+            };
 
         let mem = instance.get_physical_device_memory_properties(pd);
         let mut device_local = 0;
@@ -784,9 +830,15 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
                 storage_buffer_8bit: q.storage8,
                 shader_int64: base.shader_int64 == vk::TRUE,
                 subgroup_extended_types: q.subgroup_ext,
+                subgroup_size_control: size_control,
                 timestamps: ts_bits > 0 && l.timestamp_compute_and_graphics == vk::TRUE,
             },
             subgroup_size: subgroup.subgroup_size,
+            subgroup_sizes: if size_control {
+                (sizes.min_subgroup_size, sizes.max_subgroup_size)
+            } else {
+                (0, 0)
+            },
             subgroup_ops: if subgroup
                 .supported_stages
                 .contains(vk::ShaderStageFlags::COMPUTE)
@@ -1595,8 +1647,13 @@ unsafe fn create_device(
         .storage_buffer8_bit_access(info.features.storage_buffer_8bit);
     let mut esg = vk::PhysicalDeviceShaderSubgroupExtendedTypesFeatures::default()
         .shader_subgroup_extended_types(info.features.subgroup_extended_types);
+    let mut size_control =
+        vk::PhysicalDeviceSubgroupSizeControlFeatures::default().subgroup_size_control(true);
     let mut f2 = vk::PhysicalDeviceFeatures2::default().features(base);
-    let exts = if has12 {
+    if info.features.subgroup_size_control {
+        f2 = f2.push_next(&mut size_control);
+    }
+    let mut exts = if has12 {
         f2 = f2.push_next(&mut f11).push_next(&mut f12);
         Vec::new()
     } else {
@@ -1613,6 +1670,9 @@ unsafe fn create_device(
         }
         x.enabled(info)
     };
+    if info.features.subgroup_size_control && info.ext.subgroup_size_control {
+        exts.push(ash::ext::subgroup_size_control::NAME.as_ptr());
+    }
     let dinfo = vk::DeviceCreateInfo::default()
         .queue_create_infos(&qinfo)
         .enabled_extension_names(&exts)

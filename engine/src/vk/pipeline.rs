@@ -72,6 +72,16 @@ fn with_workgroup(spec: &[(u32, SpecValue)], r: &mut Reflection, wg: u32) -> Vec
     out
 }
 
+/// The subgroup size a pipeline must require: the plan's
+/// (`KernelPolicy::required_subgroup_size`) for a shader that uses subgroup
+/// operations in workgroups of exactly one such subgroup (the 8-lane
+/// kernels: their tiles and broadcasts are built for it). Other shaders
+/// take the device's default.
+fn required_subgroup_size(policy: &super::KernelPolicy, r: &Reflection) -> Option<u32> {
+    let n = policy.required_subgroup_size?;
+    (r.subgroup_ops && r.workgroup_size == [n, 1, 1]).then_some(n)
+}
+
 /// What the host side declares about a pipeline; checked against the
 /// shader's reflection at creation.
 #[derive(Clone, Debug)]
@@ -98,9 +108,16 @@ pub struct Pipeline {
     pub(crate) set_layout: vk::DescriptorSetLayout,
     reflection: Reflection,
     label: String,
+    /// The subgroup size this pipeline requires ([`required_subgroup_size`]).
+    required_subgroup_size: Option<u32>,
 }
 
 impl Pipeline {
+    /// The subgroup size every dispatch of this pipeline gets, where it was
+    /// required at creation.
+    pub fn required_subgroup_size(&self) -> Option<u32> {
+        self.required_subgroup_size
+    }
     pub fn reflection(&self) -> &Reflection {
         &self.reflection
     }
@@ -364,6 +381,12 @@ impl Context {
             if !spec.is_empty() {
                 stage = stage.specialization_info(&spec_info);
             }
+            let required = required_subgroup_size(self.policy(), &reflection);
+            let mut size_info = vk::PipelineShaderStageRequiredSubgroupSizeCreateInfo::default()
+                .required_subgroup_size(required.unwrap_or(0));
+            if required.is_some() {
+                stage = stage.push_next(&mut size_info);
+            }
             let info = [vk::ComputePipelineCreateInfo::default()
                 .stage(stage)
                 .layout(layout)];
@@ -384,6 +407,7 @@ impl Context {
                 set_layout,
                 reflection,
                 label,
+                required_subgroup_size: required,
             })
         }
     }
@@ -413,6 +437,7 @@ mod tests {
             push_constant_bytes: 0,
             spec_constants: Vec::new(),
             shared_bytes: 0,
+            subgroup_ops: false,
         }
     }
 

@@ -151,12 +151,13 @@ pub struct KernelPolicy {
     /// Whether the device can run the fast kernel at all (tests force it
     /// where the plan switched it off).
     pub fast_conv_supported: bool,
-    /// The fast conv's memory quads and broadcasts as 64-bit words
-    /// (shaderInt64, shaderSubgroupExtendedTypes, not MoltenVK); off: its
-    /// `NO_INT64` builds, 32-bit pairs and two-component broadcasts.
+    /// The subgroup kernels' memory quads and broadcasts as 64-bit words
+    /// (shaderInt64, shaderSubgroupExtendedTypes, not MoltenVK): the fast
+    /// conv, Winograd's transforms and the subgroup sparse convs. Off: their
+    /// `NO_INT64` builds, 32-bit pairs and two- or four-component broadcasts.
     pub conv_words64: Choice,
     /// Whether the device can run the subgroup sparse kernels at all (the
-    /// fast conv's needs plus 64-bit words and broadcasts).
+    /// fast conv's needs; 64-bit words where `conv_words64`, else pairs).
     pub sparse_fast_supported: bool,
     /// Winograd F(m×m, 3×3) for dense 3×3 convs (its GEMM is the fast kernel).
     pub winograd: Choice,
@@ -175,8 +176,16 @@ pub struct KernelPolicy {
     pub conv_quads: bool,
     /// Output channels per workgroup of the generic conv, if forced.
     pub conv_tile_channels: Option<u32>,
-    /// The subgroup size kernels are planned for.
+    /// The subgroup size the subgroup kernels are planned for: the required
+    /// size where the device takes one, else its default `subgroupSize`.
     pub subgroup_size: u32,
+    /// The subgroup size the 8-lane subgroup kernels' pipelines require
+    /// (VK_EXT_subgroup_size_control), so that a dispatch gets
+    /// exactly the subgroup its tiles and broadcasts are built for; `None`
+    /// where the device cannot require it (the default `subgroupSize` is
+    /// then what the plan relies on). `subgroup_size_control` says why.
+    pub required_subgroup_size: Option<u32>,
+    pub subgroup_size_control: Choice,
     /// Invocations per workgroup of the 1-D kernels (`shaders/wg.glsl`):
     /// [`WORKGROUP_MAX`], or [`WORKGROUP_MIN`] where the device's workgroups
     /// are smaller. The pipeline layer specializes every such shader with it,
@@ -235,22 +244,38 @@ impl KernelPolicy {
     /// Resolves the plan for `info` (already clamped by a profile, if any).
     pub fn resolve(info: &DeviceInfo, submit: SubmitPolicy, o: &KernelOverrides) -> KernelPolicy {
         let supported = fast_conv_support(info);
+        let subgroup_size_control = if info.can_require_subgroup_size(FAST_CONV_SUBGROUP) {
+            let (lo, hi) = info.subgroup_sizes;
+            Choice::on(format!(
+                "the {FAST_CONV_SUBGROUP}-lane kernels require {FAST_CONV_SUBGROUP}-lane subgroups (the device takes {lo}..{hi})"
+            ))
+        } else if info.has(Feature::SubgroupSizeControl) {
+            let (lo, hi) = info.subgroup_sizes;
+            Choice::off(format!(
+                "required sizes are {lo}..{hi}, not {FAST_CONV_SUBGROUP}: the default subgroup size applies"
+            ))
+        } else {
+            Choice::off("no subgroupSizeControl: the default subgroup size applies")
+        };
         let fast_conv = Choice::supported(&supported, o.no_fast_conv, "CVRECON_NO_FAST_CONV");
         let words64 = words64_support(info, o.no_int64);
         let conv_words64 = match &words64 {
             Ok(why) => Choice::on(why.clone()),
             Err(why) => Choice::off(format!("{why}: 32-bit pairs (NO_INT64 builds)")),
         };
-        let sparse_support = supported
-            .clone()
-            .and_then(|s| words64.map(|w| format!("{s}, {w}")));
-        let winograd = match (fast_conv.on, conv_words64.on, o.no_winograd) {
-            (false, _, _) => Choice::off("needs the fast conv kernel for its GEMM"),
-            (true, false, _) => {
-                Choice::off("needs 64-bit words (its transforms have no NO_INT64 build)")
-            }
-            (true, true, true) => Choice::off("switched off (CVRECON_NO_WINOGRAD)"),
-            (true, true, false) => Choice::on("3x3 stride-1 convs where it pays"),
+        let sparse_support = supported.clone().map(|s| match &words64 {
+            Ok(w) => format!("{s}, {w}"),
+            Err(_) => format!("{s}, 32-bit pairs (NO_INT64 builds)"),
+        });
+        // Its transforms and GEMM have 64-bit-word and NO_INT64 builds alike.
+        let winograd = match (fast_conv.on, o.no_winograd) {
+            (false, _) => Choice::off("needs the fast conv kernel for its GEMM"),
+            (true, true) => Choice::off("switched off (CVRECON_NO_WINOGRAD)"),
+            (true, false) => Choice::on(if conv_words64.on {
+                "3x3 stride-1 convs where it pays"
+            } else {
+                "3x3 stride-1 convs where it pays (32-bit-pair builds)"
+            }),
         };
         let uniform_weights = if !fast_conv.on {
             Choice::off("needs the fast conv kernel")
@@ -263,8 +288,7 @@ impl KernelPolicy {
                 "GEMM weights as uniform-buffer blocks".into(),
             )
         };
-        // The sparse kernels have the fast conv's needs and 64-bit words and
-        // broadcasts (they have no NO_INT64 build).
+        // The sparse kernels have the fast conv's needs (and its word size).
         let sparse_fast =
             Choice::supported(&sparse_support, o.no_fast_sparse, "CVRECON_NO_FAST_SPARSE");
         let (mut workgroup, mut workgroup_why) = workgroup_size(info);
@@ -290,7 +314,13 @@ impl KernelPolicy {
                 .unwrap_or(SPARSE_ROWS_MAX_COUT),
             conv_quads: !o.no_conv_quads,
             conv_tile_channels: o.conv_tile_channels.filter(|v| (1..=16).contains(v)),
-            subgroup_size: info.subgroup_size,
+            subgroup_size: if subgroup_size_control.on {
+                FAST_CONV_SUBGROUP
+            } else {
+                info.subgroup_size
+            },
+            required_subgroup_size: subgroup_size_control.on.then_some(FAST_CONV_SUBGROUP),
+            subgroup_size_control,
             workgroup,
             workgroup_why,
             int64: info.has(Feature::ShaderInt64) && !o.no_int64,
@@ -308,14 +338,14 @@ impl KernelPolicy {
         }
     }
 
-    /// Rows of `flops_per_row` each that fit one dispatch, in whole
-    /// multiples of `granule` (at least one).
     /// Whether the device can run the subgroup sparse conv kernels at all
     /// ([`KernelPolicy::sparse_fast_supported`], the field).
     pub fn sparse_fast_supported(&self) -> bool {
         self.sparse_fast_supported
     }
 
+    /// Rows of `flops_per_row` each that fit one dispatch, in whole
+    /// multiples of `granule` (at least one).
     pub fn rows_per_dispatch(&self, flops_per_row: f64, granule: u32) -> u32 {
         let g = granule.max(1);
         let rows = (self.dispatch_flops / flops_per_row.max(1.0)).min(f64::from(u32::MAX));
@@ -356,7 +386,9 @@ fn fusion_subgroups(info: &DeviceInfo) -> Choice {
     let needed = Ops::BASIC | Ops::BALLOT | Ops::ARITHMETIC;
     if !info.has_subgroup_ops(needed) {
         Choice::off("compute subgroups lack basic + ballot + arithmetic operations: lanes exchange through shared memory")
-    } else if info.subgroup_size < FUSION_TILE_LANES {
+    } else if info.subgroup_size < FUSION_TILE_LANES
+        && !info.can_require_subgroup_size(FUSION_TILE_LANES)
+    {
         Choice::off(format!(
             "{}-lane subgroups are narrower than the {FUSION_TILE_LANES}-lane tile: lanes exchange through shared memory",
             info.subgroup_size
@@ -406,9 +438,13 @@ fn fast_conv_support(info: &DeviceInfo) -> std::result::Result<String, String> {
     let needed = Ops::BASIC | Ops::BALLOT;
     if !info.has_subgroup_ops(needed) {
         Err("compute subgroups lack basic + ballot (broadcast) operations".into())
+    } else if info.can_require_subgroup_size(FAST_CONV_SUBGROUP) {
+        Ok(format!(
+            "subgroup broadcasts, {FAST_CONV_SUBGROUP}-lane subgroups (required)"
+        ))
     } else if info.subgroup_size != FAST_CONV_SUBGROUP {
         Err(format!(
-            "{}-lane subgroups (the kernel is built for {FAST_CONV_SUBGROUP})",
+            "{}-lane subgroups that cannot be required to be {FAST_CONV_SUBGROUP} (the kernel is built for {FAST_CONV_SUBGROUP})",
             info.subgroup_size
         ))
     } else {

@@ -41,6 +41,7 @@ const ALL_FEATURES: DeviceFeatures = DeviceFeatures {
     storage_buffer_8bit: true,
     shader_int64: true,
     subgroup_extended_types: true,
+    subgroup_size_control: true,
     timestamps: true,
 };
 
@@ -49,7 +50,8 @@ pub const PROFILES: [DeviceProfile; 3] = [
     // VP_ANDROID_baseline_2022 (Khronos Vulkan-Profiles,
     // profiles/VP_ANDROID_baseline_2022.json, "Android Vulkan 1.0 baseline
     // 2022"): its VkPhysicalDeviceLimits. It lists none of the 16-bit or
-    // 8-bit storage, float16/int8, int64 or subgroup-extended-type features.
+    // 8-bit storage, float16/int8, int64 or subgroup-extended-type features,
+    // nor VK_EXT_subgroup_size_control.
     // The profile's API version is 1.0.68; devices that run the engine have
     // at least Vulkan 1.1 (Android 10 and later require it), whose only
     // subgroup guarantee is basic operations in compute shaders.
@@ -64,6 +66,7 @@ pub const PROFILES: [DeviceProfile; 3] = [
             storage_buffer_8bit: false,
             shader_int64: false,
             subgroup_extended_types: false,
+            subgroup_size_control: false,
             timestamps: true,
         },
         limits: Some(DeviceLimits {
@@ -88,6 +91,7 @@ pub const PROFILES: [DeviceProfile; 3] = [
         api: (1, 3),
         features: DeviceFeatures {
             subgroup_extended_types: false,
+            subgroup_size_control: false,
             ..ALL_FEATURES
         },
         limits: None,
@@ -96,7 +100,8 @@ pub const PROFILES: [DeviceProfile; 3] = [
     // VP_LUNARG_desktop_baseline_2022 (Khronos Vulkan-Profiles,
     // profiles/VP_LUNARG_desktop_baseline_2022.json): its limits. It lists
     // VK_KHR_16bit_storage and VK_KHR_shader_float16_int8 but no
-    // shaderInt64.
+    // shaderInt64. Required subgroup sizes stay the device's (desktop
+    // drivers of Vulkan 1.3, where the feature is core and mandatory).
     DeviceProfile {
         name: "desktop",
         source: "Khronos Vulkan-Profiles VP_LUNARG_desktop_baseline_2022 (limits, shaderInt64 absent)",

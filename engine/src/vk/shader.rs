@@ -168,6 +168,9 @@ pub struct Reflection {
     /// Bytes of workgroup (shared) memory the shader declares, for the
     /// check against maxComputeSharedMemorySize.
     pub shared_bytes: u32,
+    /// The module declares a `GroupNonUniform*` capability: its code uses
+    /// subgroup operations (the plan's required subgroup size applies).
+    pub subgroup_ops: bool,
 }
 
 impl Reflection {
@@ -306,8 +309,30 @@ impl Reflection {
             push_constant_bytes,
             spec_constants,
             shared_bytes,
+            subgroup_ops: declares_subgroup_ops(code),
         })
     }
+}
+
+/// Whether SPIR-V `code` declares one of the `GroupNonUniform*`
+/// capabilities (61..=68: basic, vote, arithmetic, ballot, shuffle,
+/// relative shuffle, clustered, quad). naga's module does not keep the
+/// capabilities, so the `OpCapability` instructions (opcode 17, which come
+/// first after the 5-word header) are read directly.
+fn declares_subgroup_ops(code: &[u32]) -> bool {
+    const OP_CAPABILITY: u32 = 17;
+    let mut i = 5;
+    while let Some(&word) = code.get(i) {
+        let (count, op) = ((word >> 16) as usize, word & 0xffff);
+        if op != OP_CAPABILITY || count < 2 {
+            return false;
+        }
+        if code.get(i + 1).is_some_and(|c| (61..=68).contains(c)) {
+            return true;
+        }
+        i += count;
+    }
+    false
 }
 
 /// The specialization constants of `module`: (constant id, type), sorted.
