@@ -744,7 +744,8 @@ fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> D
         if has12 {
             ext.subgroup_size_control = DeviceExts::of(instance, pd).subgroup_size_control;
         }
-        let size_control = ext.subgroup_size_control;
+        // The extension needs Vulkan 1.1's properties2 / features2 queries.
+        let size_control = has11 && ext.subgroup_size_control;
         let mut subgroup = vk::PhysicalDeviceSubgroupProperties::default();
         let mut driver = vk::PhysicalDeviceDriverProperties::default();
         let mut sizes = vk::PhysicalDeviceSubgroupSizeControlProperties::default();
