@@ -1,6 +1,6 @@
 // Shared interface of the subgroup sparse conv kernels
 // (sparse_conv_fast.comp, sparse_conv_rows.comp): the bindings and push
-// constants of sparse_conv.comp (sparse::conv::ConvPush, one binding list
+// constants of sparse_conv.comp (sparse::conv::SparseConvPush, one binding list
 // for the host), quad accesses and the kernel-map lookup.
 #include "common.glsl"
 #include "sparse_common.glsl"
@@ -54,7 +54,7 @@ SEG_BUFFER(readonly, STORE_T4, res, B_RES)
 SEG_LOADER(vec4, res)
 SEG_BUFFER(writeonly, STORE_T4, outv, B_OUT)
 SEG_STORER(STORE_T4, vec4, outv)
-// The generic kernel's push constants (sparse::conv::ConvPush).
+// The generic kernel's push constants (sparse::conv::SparseConvPush).
 layout(push_constant) uniform Push {
     uint count_index;
     uint kvol;

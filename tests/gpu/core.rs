@@ -1009,7 +1009,7 @@ fn plans_require_the_subgroup_size_their_kernels_need() {
 #[test]
 fn subgroup_kernel_pipelines_require_their_size() {
     use cvrecon_engine::ops::registry;
-    use cvrecon_engine::sparse::conv::ConvPush;
+    use cvrecon_engine::sparse::conv::SparseConvPush;
     use cvrecon_engine::vk::PipelineDesc;
     for masked in [false, true] {
         let mut o = options(StorageMode::F16);
@@ -1033,7 +1033,7 @@ fn subgroup_kernel_pipelines_require_their_size() {
             ctx.pipeline(&PipelineDesc {
                 shader: s.source(ctx.storage()),
                 spec: &[],
-                push_bytes: std::mem::size_of::<ConvPush>(),
+                push_bytes: std::mem::size_of::<SparseConvPush>(),
             })
             .unwrap()
         };

@@ -13,7 +13,7 @@ use cvrecon_engine::sparse::hash::{self, CpuTable, HashTable, InsertStatus};
 use cvrecon_engine::sparse::kmap::{self, DownOutput, Downsample, K3_VOL};
 use cvrecon_engine::sparse::scan::{self, ScanLen};
 use cvrecon_engine::sparse::{
-    prune, unet, ArgsPool, Coord, PruneSource, Pruner, Recorder, Rows, Slice, SparseBudget,
+    prune, unet, ArgsPool, Cols, Coord, PruneSource, Pruner, Recorder, Rows, SparseBudget,
     SparseUnet, Survivors, UpsampleDest, NONE,
 };
 use cvrecon_engine::vk::{CompiledGraph, Context, DType, Graph, StorageMode, Tensor};
@@ -447,15 +447,15 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, kerne
                 c.name,
                 Rows::new(&count, 0, cap as u32),
                 map,
-                Slice {
+                Cols {
                     t: &xt,
                     stride: xs,
                     col: xc,
                 },
                 &wt,
-                c.res.then_some(Slice::whole(&rt)),
+                c.res.then_some(Cols::whole(&rt)),
                 c.relu,
-                Slice {
+                Cols {
                     t: &ot,
                     stride: os,
                     col: oc,

@@ -5,7 +5,7 @@
 //! (torchsparse layout, no transpose), the folded-BN shift as `bias` (f32),
 //! an optional residual slice and ReLU, FP16 or FP32 storage and f32
 //! accumulation. Inputs, outputs and residuals are column slices
-//! ([`Slice`]), so `torchsparse.cat` is two producers writing disjoint
+//! ([`Cols`]), so `torchsparse.cat` is two producers writing disjoint
 //! columns of one buffer (no copy pass).
 //!
 //! # Why implicit GEMM (measured on lavapipe: Mesa 22.3 llvmpipe, 2 shared cores)
@@ -83,7 +83,7 @@ pub const MAX_TILE: u32 = 8;
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct ConvPush {
+pub struct SparseConvPush {
     pub count_index: u32,
     pub kvol: u32,
     pub cin: u32,
@@ -100,7 +100,7 @@ pub struct ConvPush {
     pub row0: u32,
     pub row_end: u32,
 }
-const _: () = assert!(std::mem::size_of::<ConvPush>() == 52);
+const _: () = assert!(std::mem::size_of::<SparseConvPush>() == 52);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -124,20 +124,20 @@ const F_BIAS: u32 = 4;
 
 /// Columns `[col, col + channels)` of every row of a row-major `[rows, stride]` tensor.
 #[derive(Clone, Copy)]
-pub struct Slice<'a> {
+pub struct Cols<'a> {
     pub t: &'a Tensor,
     pub stride: usize,
     pub col: usize,
 }
 
-impl<'a> Slice<'a> {
+impl<'a> Cols<'a> {
     /// The whole rows of a `[rows, C]` tensor.
-    pub fn whole(t: &'a Tensor) -> Slice<'a> {
+    pub fn whole(t: &'a Tensor) -> Cols<'a> {
         let stride = t.shape().get(1).copied().unwrap_or(1);
-        Slice { t, stride, col: 0 }
+        Cols { t, stride, col: 0 }
     }
-    pub fn cols(t: &'a Tensor, col: usize) -> Slice<'a> {
-        Slice {
+    pub fn cols(t: &'a Tensor, col: usize) -> Cols<'a> {
+        Cols {
             col,
             ..Self::whole(t)
         }
@@ -510,11 +510,11 @@ pub fn record(
     name: &str,
     counted: Rows<'_>,
     map: MapRef<'_>,
-    x: Slice<'_>,
+    x: Cols<'_>,
     w: &ConvWeights,
-    res: Option<Slice<'_>>,
+    res: Option<Cols<'_>>,
     relu: bool,
-    out: Slice<'_>,
+    out: Cols<'_>,
     tile: u32,
 ) -> Result<()> {
     let ctx = r.ctx.clone();
@@ -559,7 +559,7 @@ pub fn record(
     // 253 ms -> 1235 / 347 / 223–230 ms; fine scaling at 92,933 voxels
     // 1859 -> 1760–1806 ms).
     let (spec, z) = kernel.spec(flags, w.cout as u32);
-    let p = pipeline::<ConvPush>(&ctx, shader, &spec)?;
+    let p = pipeline::<SparseConvPush>(&ctx, shader, &spec)?;
     let wg_rows = kernel.rows_per_invocation() * p.workgroup_size()[0];
     // Row chunks bound each dispatch's work (the policy's dispatch budget,
     // counted in multiply-adds of every offset).
@@ -573,7 +573,7 @@ pub fn record(
         Some(s) => (s.phys_stride(), s.col),
         None => (1, 0),
     };
-    let push = ConvPush {
+    let push = SparseConvPush {
         count_index,
         kvol: m.kvol as u32,
         cin: w.cin as u32,
@@ -590,7 +590,7 @@ pub fn record(
     };
     let n = ds.len();
     for (c, (d, rows)) in ds.into_iter().enumerate() {
-        let push = ConvPush {
+        let push = SparseConvPush {
             row0: rows.start,
             row_end: rows.end,
             ..push
@@ -610,10 +610,10 @@ pub fn record_logit(
     r: &mut Recorder<'_>,
     name: &str,
     rows: Rows<'_>,
-    f: Slice<'_>,
+    f: Cols<'_>,
     channels: usize,
     w: &Tensor,
-    out: Slice<'_>,
+    out: Cols<'_>,
 ) -> Result<()> {
     let ctx = r.ctx.clone();
     let (count, count_index, cap) = (rows.count, rows.index, rows.cap);

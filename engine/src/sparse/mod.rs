@@ -13,7 +13,7 @@
 //!   to know it. Rows `>= N` of every tensor are ignored.
 //! * Features: activation tensors (storage dtype, F16 by default) `[cap, C]`,
 //!   row-major. Channel concatenation is by column offsets: a producer writes
-//!   into columns `[col, col + C)` of a wider row ([`conv::Slice`]).
+//!   into columns `[col, col + C)` of a wider row ([`conv::Cols`]).
 //!
 //! # Pieces (each with a CPU twin in its module)
 //!
@@ -77,7 +77,7 @@ pub mod prune;
 pub mod scan;
 pub mod unet;
 
-pub use conv::Slice;
+pub use conv::Cols;
 pub use prune::{PruneSource, Pruner, Survivors, UpsampleDest};
 pub use unet::SparseUnet;
 

@@ -8,7 +8,7 @@
 //! `[cs4, cs4 + cs0)` of the ts-1 concat buffer and `up2.0` writes y4 into
 //! columns `[0, cs4)`; likewise x1 / y3 at ts 2.
 
-use super::conv::{self, ConvWeights, HostMap, HostSlice, MapRef, Slice};
+use super::conv::{self, Cols, ConvWeights, HostMap, HostSlice, MapRef};
 use super::hash::{HashTable, InsertStatus};
 use super::kmap::{self, DownOutput, Downsample};
 use super::{
@@ -103,7 +103,7 @@ struct Scratch {
 /// The stem's input: the input rows at their width and the stem conv that
 /// reads them.
 struct StemInput<'a> {
-    x: Slice<'a>,
+    x: Cols<'a>,
     conv: &'static str,
 }
 
@@ -356,7 +356,7 @@ impl SparseUnet {
         check_rows(ctx, output, caps[0] as usize, cs[4])?;
         check_rows(ctx, logits, caps[0] as usize, 1)?;
         Ok(StemInput {
-            x: Slice {
+            x: Cols {
                 t: input,
                 stride: in_width,
                 col: 0,
@@ -456,9 +456,9 @@ impl SparseUnet {
         r: &mut Recorder<'_>,
         w: &'a Work,
         stem: StemInput<'_>,
-    ) -> Result<Slice<'a>> {
+    ) -> Result<Cols<'a>> {
         let cs = self.cs;
-        let x0 = Slice {
+        let x0 = Cols {
             t: &w.cat0,
             stride: cs[4] + cs[0],
             col: cs[4],
@@ -478,14 +478,14 @@ impl SparseUnet {
         r: &mut Recorder<'_>,
         w: &'a Work,
         coords: &Tensor,
-        x0: Slice<'_>,
-    ) -> Result<Slice<'a>> {
+        x0: Cols<'_>,
+    ) -> Result<Cols<'a>> {
         let cs = self.cs;
         self.record_down(r, w, 0, coords)?;
         let s2 = &w.scratch[1];
         let a2 =
             s2.a.as_ref()
-                .map(Slice::whole)
+                .map(Cols::whole)
                 .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
         self.conv(
             r,
@@ -500,13 +500,13 @@ impl SparseUnet {
             true,
             a2,
         )?;
-        let ra2 = Slice {
+        let ra2 = Cols {
             t: &s2.ra,
             stride: s2.width,
             col: 0,
         };
         self.block(r, w, "stage1.1", 1, a2, cs[0], cs[1], ra2)?;
-        let x1 = Slice {
+        let x1 = Cols {
             t: &w.cat1,
             stride: cs[3] + cs[1],
             col: cs[3],
@@ -521,14 +521,14 @@ impl SparseUnet {
         &self,
         r: &mut Recorder<'_>,
         w: &'a Work,
-        x1: Slice<'_>,
-    ) -> Result<Slice<'a>> {
+        x1: Cols<'_>,
+    ) -> Result<Cols<'a>> {
         let cs = self.cs;
         self.record_down(r, w, 1, &w.coords2)?;
         let s4 = &w.scratch[2];
         let a4 =
             s4.a.as_ref()
-                .map(Slice::whole)
+                .map(Cols::whole)
                 .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
         self.conv(
             r,
@@ -543,11 +543,11 @@ impl SparseUnet {
             true,
             a4,
         )?;
-        let ra4 = Slice::whole(&s4.ra);
+        let ra4 = Cols::whole(&s4.ra);
         let rb4 = s4
             .rb
             .as_ref()
-            .map(Slice::whole)
+            .map(Cols::whole)
             .ok_or_else(|| Error::invalid("sparse", "scratch"))?;
         self.block(r, w, "stage2.1", 2, a4, cs[1], cs[2], ra4)?;
         self.block(r, w, "stage2.2", 2, ra4, cs[2], cs[2], rb4)?;
@@ -556,15 +556,10 @@ impl SparseUnet {
 
     /// Records up1 from `x2`: transposed ts 4 → 2 into cat1[:, ..cs3], then
     /// two blocks into the ts-2 scratch.
-    fn record_up1<'a>(
-        &self,
-        r: &mut Recorder<'_>,
-        w: &'a Work,
-        x2: Slice<'_>,
-    ) -> Result<Slice<'a>> {
+    fn record_up1<'a>(&self, r: &mut Recorder<'_>, w: &'a Work, x2: Cols<'_>) -> Result<Cols<'a>> {
         let cs = self.cs;
         let s2 = &w.scratch[1];
-        let y3 = Slice {
+        let y3 = Cols {
             t: &w.cat1,
             stride: cs[3] + cs[1],
             col: 0,
@@ -579,12 +574,12 @@ impl SparseUnet {
             true,
             y3,
         )?;
-        let cat1 = Slice {
+        let cat1 = Cols {
             t: &w.cat1,
             stride: cs[3] + cs[1],
             col: 0,
         };
-        let ra2 = Slice {
+        let ra2 = Cols {
             t: &s2.ra,
             stride: s2.width,
             col: 0,
@@ -592,7 +587,7 @@ impl SparseUnet {
         let rb2 = s2
             .rb
             .as_ref()
-            .map(|t| Slice {
+            .map(|t| Cols {
                 t,
                 stride: s2.width,
                 col: 0,
@@ -609,11 +604,11 @@ impl SparseUnet {
         &self,
         r: &mut Recorder<'_>,
         w: &'a Work,
-        y: Slice<'_>,
+        y: Cols<'_>,
         output: &'a Tensor,
-    ) -> Result<Slice<'a>> {
+    ) -> Result<Cols<'a>> {
         let cs = self.cs;
-        let y4 = Slice {
+        let y4 = Cols {
             t: &w.cat0,
             stride: cs[4] + cs[0],
             col: 0,
@@ -628,14 +623,14 @@ impl SparseUnet {
             true,
             y4,
         )?;
-        let cat0 = Slice {
+        let cat0 = Cols {
             t: &w.cat0,
             stride: cs[4] + cs[0],
             col: 0,
         };
-        let ra1 = Slice::whole(&w.scratch[0].ra);
+        let ra1 = Cols::whole(&w.scratch[0].ra);
         self.block(r, w, "up2.1.0", 0, cat0, cs[4] + cs[0], cs[4], ra1)?;
-        let out = Slice {
+        let out = Cols {
             t: output,
             stride: cs[4],
             col: 0,
@@ -645,7 +640,7 @@ impl SparseUnet {
     }
 
     /// Records the output layer: `logits` from the UNet output `out`.
-    fn record_logit(&self, r: &mut Recorder<'_>, out: Slice<'_>, logits: &Tensor) -> Result<()> {
+    fn record_logit(&self, r: &mut Recorder<'_>, out: Cols<'_>, logits: &Tensor) -> Result<()> {
         let lstride = logits.shape().get(1).copied().unwrap_or(1);
         conv::record_logit(
             r,
@@ -654,7 +649,7 @@ impl SparseUnet {
             out,
             self.cs[4],
             &self.logit_w,
-            Slice {
+            Cols {
                 t: logits,
                 stride: lstride,
                 col: 0,
@@ -669,10 +664,10 @@ impl SparseUnet {
         name: &str,
         s: usize,
         map: MapRef<'_>,
-        x: Slice<'_>,
-        res: Option<Slice<'_>>,
+        x: Cols<'_>,
+        res: Option<Cols<'_>>,
         relu: bool,
-        out: Slice<'_>,
+        out: Cols<'_>,
     ) -> Result<()> {
         let w = self.w(name)?;
         let cap = self.budget.max_voxels[s] as u32;
@@ -698,10 +693,10 @@ impl SparseUnet {
         w: &Work,
         name: &str,
         s: usize,
-        x: Slice<'_>,
+        x: Cols<'_>,
         a: usize,
         b: usize,
-        out: Slice<'_>,
+        out: Cols<'_>,
     ) -> Result<()> {
         let sc = &w.scratch[s];
         if b > sc.width {
@@ -712,14 +707,14 @@ impl SparseUnet {
             kvol: 27,
         };
         // Scratch rows are `width` wide; this block uses the first b columns.
-        let h = Slice {
+        let h = Cols {
             t: &sc.h,
             stride: sc.width,
             col: 0,
         };
         self.conv(r, &format!("{name}.net.0"), s, k3, x, None, true, h)?;
         let shortcut = if a != b {
-            let ds = Slice {
+            let ds = Cols {
                 t: &sc.ds,
                 stride: sc.width,
                 col: 0,
