@@ -179,7 +179,7 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "notes": p.notes,
         "binding_limit_bytes": p.info.limits.max_storage_buffer_range,
         "subgroup_size": k.subgroup_size,
-        "required_subgroup_size": k.required_subgroup_size,
+        "required_subgroup_size": k.required_subgroup_size(),
         "subgroup_size_control": choice(&k.subgroup_size_control),
         "dispatch_gflop": k.dispatch_flops / 1e9,
         "submit_budget_ms": k.submit.budget.as_secs_f64() * 1e3,

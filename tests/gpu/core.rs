@@ -950,7 +950,7 @@ fn plans_require_the_subgroup_size_their_kernels_need() {
     // An Intel-like device: 32 by default, 8..32 on request.
     let wide = plan(&device(32, (8, 32), true));
     assert_eq!(
-        wide.required_subgroup_size,
+        wide.required_subgroup_size(),
         Some(8),
         "{}",
         wide.subgroup_size_control.why
@@ -972,7 +972,7 @@ fn plans_require_the_subgroup_size_their_kernels_need() {
         ("16..64", device(64, (16, 64), true)),
     ] {
         let k = plan(&d);
-        assert_eq!(k.required_subgroup_size, None, "{name}");
+        assert_eq!(k.required_subgroup_size(), None, "{name}");
         assert!(
             !k.subgroup_size_control.on,
             "{name}: {}",
@@ -991,14 +991,14 @@ fn plans_require_the_subgroup_size_their_kernels_need() {
     }
     // 8 lanes by default without the feature: as before, nothing required.
     let eight = plan(&device(8, (0, 0), false));
-    assert_eq!(eight.required_subgroup_size, None);
+    assert_eq!(eight.required_subgroup_size(), None);
     assert!(eight.fast_conv.on, "{}", eight.fast_conv.why);
     // The profiles that take the feature away.
     for profile in ["android-baseline", "no-subgroups"] {
         let mut o = ContextOptions::from_env();
         o.profile = Some(profile.into());
         let k = DevicePlan::new(&devices[0], &o).unwrap().policy;
-        assert_eq!(k.required_subgroup_size, None, "{profile}");
+        assert_eq!(k.required_subgroup_size(), None, "{profile}");
     }
 }
 
@@ -1021,7 +1021,8 @@ fn subgroup_kernel_pipelines_require_their_size() {
         let want = (!masked && ctx.info().can_require_subgroup_size(8)).then_some(8);
         let k = ctx.policy();
         assert_eq!(
-            k.required_subgroup_size, want,
+            k.required_subgroup_size(),
+            want,
             "{}",
             k.subgroup_size_control.why
         );

@@ -73,12 +73,12 @@ fn with_workgroup(spec: &[(u32, SpecValue)], r: &mut Reflection, wg: u32) -> Vec
 }
 
 /// The subgroup size a pipeline must require: the plan's
-/// (`KernelPolicy::required_subgroup_size`) for a shader that uses subgroup
+/// (`KernelPolicy::required_subgroup_size()`) for a shader that uses subgroup
 /// operations in workgroups of exactly one such subgroup (the 8-lane
 /// kernels: their tiles and broadcasts are built for it). Other shaders
 /// take the device's default.
 fn required_subgroup_size(policy: &super::KernelPolicy, r: &Reflection) -> Option<u32> {
-    let n = policy.required_subgroup_size?;
+    let n = policy.required_subgroup_size()?;
     (r.subgroup_ops && r.workgroup_size == [n, 1, 1]).then_some(n)
 }
 

@@ -179,12 +179,9 @@ pub struct KernelPolicy {
     /// The subgroup size the subgroup kernels are planned for: the required
     /// size where the device takes one, else its default `subgroupSize`.
     pub subgroup_size: u32,
-    /// The subgroup size the 8-lane subgroup kernels' pipelines require
-    /// (VK_EXT_subgroup_size_control), so that a dispatch gets
-    /// exactly the subgroup its tiles and broadcasts are built for; `None`
-    /// where the device cannot require it (the default `subgroupSize` is
-    /// then what the plan relies on). `subgroup_size_control` says why.
-    pub required_subgroup_size: Option<u32>,
+    /// Whether the 8-lane subgroup kernels' pipelines require 8-lane
+    /// subgroups (VK_EXT_subgroup_size_control), and why
+    /// ([`KernelPolicy::required_subgroup_size`]).
     pub subgroup_size_control: Choice,
     /// Invocations per workgroup of the 1-D kernels (`shaders/wg.glsl`):
     /// [`WORKGROUP_MAX`], or [`WORKGROUP_MIN`] where the device's workgroups
@@ -319,7 +316,6 @@ impl KernelPolicy {
             } else {
                 info.subgroup_size
             },
-            required_subgroup_size: subgroup_size_control.on.then_some(FAST_CONV_SUBGROUP),
             subgroup_size_control,
             workgroup,
             workgroup_why,
@@ -336,6 +332,14 @@ impl KernelPolicy {
             ),
             dispatch_flops: 0.25 * submit.budget.as_secs_f64() * sustained_flops(info),
         }
+    }
+
+    /// The subgroup size the 8-lane subgroup kernels' pipelines require, so
+    /// that a dispatch gets exactly the subgroup their tiles and broadcasts
+    /// are built for; `None` where the device cannot require it (the plan
+    /// then relies on the default `subgroupSize`).
+    pub fn required_subgroup_size(&self) -> Option<u32> {
+        self.subgroup_size_control.on.then_some(FAST_CONV_SUBGROUP)
     }
 
     /// Whether the device can run the subgroup sparse conv kernels at all
