@@ -74,6 +74,7 @@ layout(push_constant) uniform Push {
     // conv split to bound its time, engine/src/sparse/conv.rs).
     uint row0;
     uint row_end;
+    uint pass;      // z-plane pass of a PLANES build (sparse::planes), else 0
 } p;
 
 #define F_RELU 1u

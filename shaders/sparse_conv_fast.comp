@@ -17,7 +17,9 @@
 // 128 NH vec4 FMAs per lane (the generic kernel: 16 four-component loads
 // for 64 vec4 FMAs). An offset that no row of the tile has is skipped
 // (a ballot, so the branch is uniform). The inputs need 4-aligned columns
-// (the generic kernel's X_SCALAR build takes the rest).
+// (the generic kernel's X_SCALAR build takes the rest). The PLANES build
+// runs the offsets as three z-plane passes over permuted rows
+// (sparse_conv_sg.glsl, engine/src/sparse/planes.rs).
 #include "sparse_conv_sg.glsl"
 layout(local_size_x = 8) in;
 // Channel quads per lane (1, 2 or 3): 32 NH output channels per workgroup.
@@ -50,7 +52,9 @@ void main() {
     uint NH = NH_SPEC;         // (see SPEC_LOCALS in common.glsl)
     uint flags = FLAGS_SPEC;
     uint mode = flags >> 8;
-    uint n = min(count[p.count_index], p.row_end);
+    uint pass = p.pass;
+    uint nall = count[p.count_index];        // rows
+    uint n = min(nall, p.row_end);           // positions this dispatch covers
     uint j0 = p.row0 + SP_WG * 32u;
     if (j0 >= n) {
         return; // uniform: the whole workgroup leaves (no barriers here)
@@ -58,18 +62,28 @@ void main() {
     uint lane = gl_SubgroupInvocationID;
     uint cout4 = p.cout / 4u;
     uint co4 = gl_WorkGroupID.z * 8u * NH + NH * lane;   // the lane's first channel quad
-    uint jl = j0 + 4u * lane;                            // the lane's first gathered row
+    uint jl = j0 + 4u * lane;                            // the lane's first gathered position
 
 #define ZERO_ACC(r) vec4 acc##r##_0 = vec4(0.0), acc##r##_1 = vec4(0.0), acc##r##_2 = vec4(0.0); \
     vec4 part##r##_0, part##r##_1, part##r##_2;
     R32(ZERO_ACC)
+    // A later plane pass starts from the previous passes' sums.
+#define LOAD_H(r, h) if (co4 + uint(h) < cout4) { acc##r##_##h = sums_ld(j, co4 + uint(h), cout4); }
+#define LOAD_ROW(r) { uint j = row_at(j0 + uint(r), n, pass); \
+        if (j < nall) { LOAD_H(r, 0) H1(LOAD_H(r, 1)) H2(LOAD_H(r, 2)) } }
+    if (sums_in(pass)) {
+        R32(LOAD_ROW)
+    }
+    // The rows (output rows) of the lane's 4 gathered positions.
+    uint g0 = row_at(jl, n, pass), g1 = row_at(jl + 1u, n, pass);
+    uint g2 = row_at(jl + 2u, n, pass), g3 = row_at(jl + 3u, n, pass);
 
-    for (uint k = 0u; k < p.kvol; ++k) {
+    for (uint k = k_begin(pass); k < k_end(pass); ++k) {
         uint mb = seg_block(k, p.map_stride);
-        uint s0 = source(jl, k, n, mode, mb);
-        uint s1 = source(jl + 1u, k, n, mode, mb);
-        uint s2 = source(jl + 2u, k, n, mode, mb);
-        uint s3 = source(jl + 3u, k, n, mode, mb);
+        uint s0 = source(g0, k, nall, mode, mb);
+        uint s1 = source(g1, k, nall, mode, mb);
+        uint s2 = source(g2, k, nall, mode, mb);
+        uint s3 = source(g3, k, nall, mode, mb);
         bool mine = s0 != SP_NONE || s1 != SP_NONE || s2 != SP_NONE || s3 != SP_NONE;
         if (subgroupBallot(mine).x == 0u) {
             continue; // no row of the tile has this offset
@@ -107,16 +121,19 @@ void main() {
 #define ADD_PART(r) acc##r##_0 += part##r##_0; H1(acc##r##_1 += part##r##_1;) H2(acc##r##_2 += part##r##_2;)
         R32(ADD_PART)
     }
-    // Epilogue: bias, residual, ReLU, store (row j0 + r, the lane's quads).
+    // Epilogue: bias, residual, ReLU, store (the row at position j0 + r, the
+    // lane's quads); the raw sums instead where a later plane pass follows.
 #define EPI_H(r, h) if (co4 + uint(h) < cout4) { \
         uint o4 = co4 + uint(h); \
         vec4 v = acc##r##_##h; \
+        if (sums_out(pass)) { sums_st(j, o4, cout4, v); } else { \
         if ((flags & F_BIAS) != 0u) v += bias[o4]; \
         uint rc = p.res_col + 4u * o4; \
         if ((flags & F_RES) != 0u) v += res_ld(seg_block(rc, p.res_stride), seg_index(j, rc, p.res_stride) / 4u); \
         if ((flags & F_RELU) != 0u) v = max(v, vec4(0.0)); \
         uint oc = p.out_col + 4u * o4; \
-        outv_st(seg_block(oc, p.out_stride), seg_index(j, oc, p.out_stride) / 4u, v); }
-#define EPI_ROW(r) { uint j = j0 + uint(r); if (j < n) { EPI_H(r, 0) H1(EPI_H(r, 1)) H2(EPI_H(r, 2)) } }
+        outv_st(seg_block(oc, p.out_stride), seg_index(j, oc, p.out_stride) / 4u, v); } }
+#define EPI_ROW(r) { uint j = row_at(j0 + uint(r), n, pass); \
+        if (j < nall) { EPI_H(r, 0) H1(EPI_H(r, 1)) H2(EPI_H(r, 2)) } }
     R32(EPI_ROW)
 }

@@ -10,7 +10,9 @@
 // broadcasts) and loads the 4 weight quads of output quad l (lanes past CQ
 // load none); 4 CQ broadcasts give every lane all of them, for 32 CQ vec4
 // FMAs. The 32-channel tile of sparse_conv_fast.comp would leave 25-75 % of
-// its FMAs on padding at 24, 16 and 8 channels.
+// its FMAs on padding at 24, 16 and 8 channels. The PLANES build runs the
+// offsets as three z-plane passes over permuted rows (sparse_conv_sg.glsl,
+// engine/src/sparse/planes.rs).
 #include "sparse_conv_sg.glsl"
 layout(local_size_x = 8) in;
 // Channel quads of the output (1 .. 8).
@@ -39,24 +41,35 @@ void main() {
     uint CQ = CQ_SPEC;         // (see SPEC_LOCALS in common.glsl)
     uint flags = FLAGS_SPEC;
     uint mode = flags >> 8;
-    uint n = min(count[p.count_index], p.row_end);
+    uint pass = p.pass;
+    uint nall = count[p.count_index];        // rows
+    uint n = min(nall, p.row_end);           // positions this dispatch covers
     uint j0 = p.row0 + SP_WG * 64u;
     if (j0 >= n) {
         return; // uniform: the whole workgroup leaves (no barriers here)
     }
     uint lane = gl_SubgroupInvocationID;
     uint cout4 = p.cout / 4u;
-    uint jl = j0 + 8u * lane;  // the lane's first row
+    uint jl = j0 + 8u * lane;  // the lane's first position
 
 #define ZERO_ACC(r) vec4 acc##r##_0 = vec4(0.0), acc##r##_1 = vec4(0.0), acc##r##_2 = vec4(0.0), \
     acc##r##_3 = vec4(0.0), acc##r##_4 = vec4(0.0), acc##r##_5 = vec4(0.0), acc##r##_6 = vec4(0.0), \
     acc##r##_7 = vec4(0.0); vec4 part##r##_0, part##r##_1, part##r##_2, part##r##_3, part##r##_4, \
     part##r##_5, part##r##_6, part##r##_7;
     R8(ZERO_ACC)
+    // The lane's rows (output rows of its 8 positions).
+#define ROW(r) uint g##r = row_at(jl + uint(r), n, pass);
+    R8(ROW)
+    // A later plane pass starts from the previous passes' sums.
+#define LOAD_H(r, h) acc##r##_##h = sums_ld(g##r, uint(h), cout4);
+#define LOAD_ROW(r) if (g##r < nall) { QALL(LOAD_H, r) }
+    if (sums_in(pass)) {
+        R8(LOAD_ROW)
+    }
 
-    for (uint k = 0u; k < p.kvol; ++k) {
+    for (uint k = k_begin(pass); k < k_end(pass); ++k) {
         uint mb = seg_block(k, p.map_stride);
-#define SRC(r) uint src##r = source(jl + uint(r), k, n, mode, mb);
+#define SRC(r) uint src##r = source(g##r, k, nall, mode, mb);
         R8(SRC)
         bool mine = src0 != SP_NONE || src1 != SP_NONE || src2 != SP_NONE || src3 != SP_NONE ||
             src4 != SP_NONE || src5 != SP_NONE || src6 != SP_NONE || src7 != SP_NONE;
@@ -94,8 +107,9 @@ void main() {
 #define ADD_PART(r) QALL(ADD_H, r)
         R8(ADD_PART)
     }
-    // Epilogue: bias, residual, ReLU, store (the lane's rows, every quad).
-#define EPI_H(r, h) { \
+    // Epilogue: bias, residual, ReLU, store (the lane's rows, every quad);
+    // the raw sums instead where a later plane pass follows.
+#define EPI_H(r, h) if (sums_out(pass)) { sums_st(j, uint(h), cout4, acc##r##_##h); } else { \
         vec4 v = acc##r##_##h; \
         if ((flags & F_BIAS) != 0u) v += bias[h]; \
         uint rc = p.res_col + 4u * uint(h); \
@@ -103,6 +117,6 @@ void main() {
         if ((flags & F_RELU) != 0u) v = max(v, vec4(0.0)); \
         uint oc = p.out_col + 4u * uint(h); \
         outv_st(seg_block(oc, p.out_stride), seg_index(j, oc, p.out_stride) / 4u, v); }
-#define EPI_ROW(r) { uint j = jl + uint(r); if (j < n) { QALL(EPI_H, r) } }
+#define EPI_ROW(r) { uint j = g##r; if (j < nall) { QALL(EPI_H, r) } }
     R8(EPI_ROW)
 }

@@ -54,6 +54,17 @@ SEG_BUFFER(readonly, STORE_T4, res, B_RES)
 SEG_LOADER(vec4, res)
 SEG_BUFFER(writeonly, STORE_T4, outv, B_OUT)
 SEG_STORER(STORE_T4, vec4, outv)
+#ifdef PLANES
+// Plane passes (engine/src/sparse/planes.rs): a dispatch walks one z plane
+// of the 27 offsets (pass P: offsets 9P .. 9P + 8) over its tiles in the
+// pass's row order, `perm[3 t + P]` = the row at position t (each plane's
+// rows sorted by their 9-bit offset mask, so a tile's rows share offsets).
+// Passes 0 and 1 leave their f32 sums in `accb` (row-major [rows, cout]);
+// passes 1 and 2 start from them, pass 2 runs the epilogue. The sums and
+// their order are those of one pass over the 27 offsets.
+layout(std430, binding = B_OUT + SEG_N) readonly buffer Perm { uint perm[]; };
+layout(std430, binding = B_OUT + SEG_N + 1) buffer Acc { vec4 accb[]; };
+#endif
 // The generic kernel's push constants (sparse::conv::SparseConvPush).
 layout(push_constant) uniform Push {
     uint count_index;
@@ -69,6 +80,7 @@ layout(push_constant) uniform Push {
     uint map_stride;
     uint row0;
     uint row_end;
+    uint pass;      // z-plane pass of a PLANES build (sparse::planes), else 0
 } p;
 
 // Unrolled rows: M(0) .. M(7) and M(0) .. M(31) (named accumulators).
@@ -79,6 +91,68 @@ layout(push_constant) uniform Push {
 #define F_RELU 1u
 #define F_RES 2u
 #define F_BIAS 4u
+
+#define PLANE_OFFSETS 9u
+#define LAST_PASS 2u
+
+// The output row at tile position t of a dispatch that covers positions
+// below n: t itself, or in a PLANES build the pass's permutation; SP_NONE
+// past n.
+uint row_at(uint t, uint n, uint pass) {
+    if (t >= n) {
+        return SP_NONE;
+    }
+#ifdef PLANES
+    return perm[3u * t + pass];
+#else
+    return t;
+#endif
+}
+
+// The offsets a dispatch walks: all of them, or the pass's plane.
+uint k_begin(uint pass) {
+#ifdef PLANES
+    return PLANE_OFFSETS * pass;
+#else
+    return 0u;
+#endif
+}
+uint k_end(uint pass) {
+#ifdef PLANES
+    return PLANE_OFFSETS * pass + PLANE_OFFSETS;
+#else
+    return p.kvol;
+#endif
+}
+
+// Whether this dispatch stores raw sums for the next pass instead of
+// running the epilogue, and whether it starts from the previous pass's.
+bool sums_out(uint pass) {
+#ifdef PLANES
+    return pass != LAST_PASS;
+#else
+    return false;
+#endif
+}
+bool sums_in(uint pass) {
+#ifdef PLANES
+    return pass != 0u;
+#else
+    return false;
+#endif
+}
+vec4 sums_ld(uint j, uint o4, uint cout4) {
+#ifdef PLANES
+    return accb[j * cout4 + o4];
+#else
+    return vec4(0.0);
+#endif
+}
+void sums_st(uint j, uint o4, uint cout4, vec4 v) {
+#ifdef PLANES
+    accb[j * cout4 + o4] = v;
+#endif
+}
 
 // The source of output row j at offset k (SP_NONE: none).
 uint source(uint j, uint k, uint n, uint mode, uint mb) {

@@ -165,6 +165,7 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "uniform_weights": choice(&k.uniform_weights),
         "sparse_conv_kernel": if k.sparse_fast.on { "sparse_conv_fast / sparse_conv_rows (8-lane subgroup broadcasts); sparse_conv for unaligned inputs" } else { "sparse_conv (implicit GEMM, 64 lanes x TM rows)" },
         "sparse_fast": choice(&k.sparse_fast),
+        "sparse_planes": choice(&k.sparse_planes),
         "workgroup": k.workgroup,
         "workgroup_why": k.workgroup_why,
         "fusion_lanes": if k.fusion_subgroups.on { "subgroup operations" } else { "shared memory (NO_SUBGROUPS build)" },
@@ -310,8 +311,9 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         on(&k.uniform_windows)
     );
     println!(
-        "          sparse convs on the 8-lane subgroup kernels {}",
-        on(&k.sparse_fast)
+        "          sparse convs on the 8-lane subgroup kernels {}; k3 convs in z-plane passes {}",
+        on(&k.sparse_fast),
+        on(&k.sparse_planes)
     );
     println!(
         "          required subgroup size {}",

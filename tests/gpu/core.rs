@@ -878,6 +878,26 @@ fn plans_choose_kernels_that_fit_the_device() {
     o.kernels.no_uniform_windows = true;
     let off = DevicePlan::new(dev, &o).unwrap().policy;
     assert!(!off.uniform_windows.on, "{}", off.uniform_windows.why);
+    // Plane passes: with the subgroup sparse kernels, off when switched off
+    // or without them.
+    assert_eq!(
+        d.sparse_planes.on, d.sparse_fast.on,
+        "{}",
+        d.sparse_planes.why
+    );
+    assert!(
+        !n.sparse_planes.on && !f.sparse_planes.on,
+        "{}",
+        n.sparse_planes.why
+    );
+    let mut o = ContextOptions::from_env();
+    o.kernels.no_sparse_planes = true;
+    let off = DevicePlan::new(dev, &o).unwrap().policy;
+    assert!(
+        !off.sparse_planes.on && off.sparse_planes.why.contains("CVRECON_NO_SPARSE_PLANES"),
+        "{}",
+        off.sparse_planes.why
+    );
     // 64-bit words: on here; without shaderInt64 (the desktop profile), on
     // MoltenVK or switched off, the fast conv, Winograd and the subgroup
     // sparse kernels take their 32-bit-pair builds.

@@ -11,6 +11,7 @@ use cvrecon_engine::ops::round_f16;
 use cvrecon_engine::sparse::conv::{self, ConvWeights, HostMap, HostSlice, MapRef};
 use cvrecon_engine::sparse::hash::{self, CpuTable, HashTable, InsertStatus};
 use cvrecon_engine::sparse::kmap::{self, DownOutput, Downsample, K3_VOL};
+use cvrecon_engine::sparse::planes;
 use cvrecon_engine::sparse::scan::{self, ScanLen};
 use cvrecon_engine::sparse::{
     prune, unet, ArgsPool, Cols, Coord, PruneSource, Pruner, Recorder, Rows, SparseBudget,
@@ -313,6 +314,9 @@ enum Kernels {
     Generic,
     Device,
     Pairs,
+    /// The device's choice with the k3 map's plane orders (random
+    /// permutations: a conv's result must not depend on them).
+    Planes,
 }
 
 fn expected_kernel(
@@ -375,6 +379,18 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, kerne
     let parent: Vec<u32> = d.parent.iter().flatten().copied().collect();
     let (xs, xc, os, oc) = c.slices;
     let cap = n_out + 5;
+    // Plane orders: one random permutation of the rows per plane; the
+    // positions past the rows are never read.
+    let mut perm = vec![0u32; planes::PLANES * cap];
+    for plane in 0..planes::PLANES {
+        let mut order: Vec<u32> = (0..n_out as u32).collect();
+        order.shuffle(&mut r);
+        for (t, j) in order.into_iter().enumerate() {
+            perm[planes::PLANES * t + plane] = j;
+        }
+    }
+    let perm_t = Tensor::from_ints(ctx, "perm", &[perm.len()], &perm).unwrap();
+    let acc_t = Tensor::new(ctx, "sums", &[cap * c.cout], DType::F32).unwrap();
     let x_all = q(storage, random_vec(&mut r, n_in.max(cap) * xs, -1.0, 1.0));
     let scale = (1.0 / (kvol * c.cin) as f32).sqrt() * 1.7;
     let w = q(
@@ -410,6 +426,11 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, kerne
     let count = count_tensor(ctx, "n", n_out);
     let pool = ArgsPool::new(ctx, "pool", 4).unwrap();
     let map = match c.mode {
+        0 if kernels == Kernels::Planes => MapRef::Planes(planes::Planes {
+            map: &mt,
+            perm: &perm_t,
+            acc: &acc_t,
+        }),
         0 => MapRef::Table { map: &mt, kvol: 27 },
         1 => MapRef::Identity,
         _ => MapRef::Single(&mt),
@@ -464,11 +485,30 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, kerne
             )
             .unwrap();
         }
+        // Plane passes run where asked for on a subgroup kernel's k3 conv.
+        let passes = g.labels().filter(|l| l.contains(".z2")).count();
+        let planes_ran = kernels == Kernels::Planes
+            && c.mode == 0
+            && !matches!(chosen, conv::Kernel::Generic { .. })
+            && ctx.policy().sparse_planes.on;
+        assert_eq!(
+            passes > 0,
+            planes_ran,
+            "{}: {:?}",
+            c.name,
+            g.labels().collect::<Vec<_>>()
+        );
         let mut cg = g.compile(ctx).unwrap();
         cg.run().unwrap();
         if chunked {
-            // One args node, then a conv node per chunk of rows.
-            assert_eq!(cg.node_count(), 1 + cap.div_ceil(rows_per_wg), "{}", c.name);
+            // One args node, then a conv node per chunk of rows (and plane).
+            let per_pass = cap.div_ceil(rows_per_wg);
+            let convs = if planes_ran {
+                planes::PLANES * per_pass
+            } else {
+                per_pass
+            };
+            assert_eq!(cg.node_count(), 1 + convs, "{}", c.name);
         }
         let got_all = ot.read_f32().unwrap();
         let got: Vec<f32> = (0..n_out)
@@ -767,6 +807,118 @@ fn sparse_conv_fast_32bit_pairs_match_twin() {
         conv_case(StorageMode::F16, c, seed, false, Kernels::Pairs);
         conv_case(StorageMode::F32, c, seed, false, Kernels::Pairs);
         conv_case(StorageMode::F16, c, seed, true, Kernels::Pairs);
+    }
+}
+
+/// The k3 convs as z-plane passes (sparse::planes) over random row orders,
+/// on the subgroup kernels (wide and lanes-own-rows, 64-bit words and
+/// 32-bit pairs) against the CPU twin: FP16 and FP32, whole and in row
+/// chunks (the chunks of one pass cover positions, not rows). Another map
+/// mode and the generic kernel ignore the orders.
+#[test]
+fn sparse_conv_plane_passes_match_twin() {
+    let plan = Gpu::new().ctx.policy().clone();
+    println!(
+        "plane passes: {} ({})",
+        plan.sparse_planes.on, plan.sparse_planes.why
+    );
+    assert_eq!(
+        plan.sparse_planes.on, plan.sparse_fast.on,
+        "{}",
+        plan.sparse_planes.why
+    );
+    // The k3 cases, and one of another map mode (it runs its map in one pass).
+    let cases = FAST_CONV_CASES.iter().chain(&CONV_CASES);
+    let k3 = cases.clone().filter(|c| c.mode == 0);
+    for (i, c) in k3.chain(cases.filter(|c| c.mode == 1).take(1)).enumerate() {
+        let seed = 600 + i as u64;
+        conv_case(StorageMode::F16, c, seed, false, Kernels::Planes);
+        conv_case(StorageMode::F32, c, seed, false, Kernels::Planes);
+        conv_case(StorageMode::F16, c, seed, true, Kernels::Planes);
+    }
+}
+
+/// The GPU's plane orders against the twin's on maps of several windows
+/// (a shell of 5,000-odd rows: windows of 4096 and a partial one), one
+/// voxel, a dense block and empty planes: within each window and plane a
+/// permutation of its rows, masks non-decreasing, and the twin's stable
+/// order once each run of equal masks is sorted (the GPU's order inside a
+/// run is the shared atomics'). On the shuffled shell they also cut the
+/// executed pairs.
+#[test]
+fn sparse_plane_orders_match_twin() {
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    let mut r = rng(77);
+    let sets: Vec<(&str, Vec<Coord>)> = vec![
+        ("shell", shell(&mut r, 17.0, 3.0, [20.0, 20.0, 20.0])),
+        ("single", vec![[3, 4, 5]]),
+        ("dense", conv_voxels(&mut r, Voxels::Dense)),
+        // one z layer: planes 0 and 2 have no offsets
+        (
+            "flat",
+            (0..40)
+                .flat_map(|x| (0..9).map(move |y| [x, y, 2]))
+                .collect(),
+        ),
+    ];
+    for (name, coords) in sets {
+        let n = coords.len();
+        let cap = n + 3;
+        let mut nbr = kmap::reference_kmap3(&coords, 1);
+        nbr.resize(cap * K3_VOL, NONE);
+        let mt = Tensor::from_ints(ctx, "map", &[nbr.len()], &nbr).unwrap();
+        let pt = Tensor::new(ctx, "perm", &[planes::PLANES * cap], DType::U32).unwrap();
+        let count = count_tensor(ctx, "n", n);
+        let pool = ArgsPool::new(ctx, "pool", 4).unwrap();
+        let mut g = Graph::new("planes");
+        {
+            let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
+            planes::record_perm(&mut rec, "perm", Rows::new(&count, 0, cap as u32), &mt, &pt)
+                .unwrap();
+        }
+        g.compile(ctx).unwrap().run().unwrap();
+        let got: Vec<u32> = pt.read_pod().unwrap();
+        let want = planes::reference_perm(&nbr, n);
+        let w = planes::PLANE_WINDOW as usize;
+        for plane in 0..planes::PLANES {
+            let col =
+                |p: &[u32]| -> Vec<u32> { (0..n).map(|t| p[planes::PLANES * t + plane]).collect() };
+            let (mut g_col, w_col) = (col(&got), col(&want));
+            for base in (0..n).step_by(w) {
+                let win = &mut g_col[base..n.min(base + w)];
+                let masks: Vec<u32> = win
+                    .iter()
+                    .map(|&j| planes::mask(&nbr, j as usize, plane))
+                    .collect();
+                assert!(
+                    masks.windows(2).all(|m| m[0] <= m[1]),
+                    "{name} plane {plane}: masks not sorted"
+                );
+                // runs of equal masks in row order: the stable order
+                let mut i = 0;
+                while i < win.len() {
+                    let e = (i..win.len())
+                        .find(|&e| masks[e] != masks[i])
+                        .unwrap_or(win.len());
+                    win[i..e].sort_unstable();
+                    i = e;
+                }
+            }
+            assert_eq!(g_col, w_col, "{name} plane {plane}");
+        }
+        let useful = planes::useful_pairs(&nbr, n);
+        let before = planes::executed_pairs(&nbr, n, None, conv::FAST_ROWS as usize);
+        let after = planes::executed_pairs(&nbr, n, Some(&want), conv::FAST_ROWS as usize);
+        println!(
+            "{name}: {n} rows, executed / useful pairs {:.3} in row order, {:.3} with plane orders",
+            before as f64 / useful.max(1) as f64,
+            after as f64 / useful.max(1) as f64
+        );
+        // the shuffled shell is where the caller's order wastes most
+        if name == "shell" {
+            assert!(after < before, "{name}: {after} ≥ {before}");
+        }
     }
 }
 
@@ -1618,12 +1770,19 @@ fn sparse_bench() {
         return;
     };
     let ctx = Context::new(&cvrecon_engine::vk::ContextOptions::from_env()).unwrap();
-    // `SPARSE_AB=1`: every level also on the generic kernel, in alternating
-    // runs with the device's choice (same-run pairs).
-    let generic = std::env::var_os("SPARSE_AB").map(|_| {
+    // `SPARSE_AB=1`: every level also on the generic kernel, `SPARSE_AB=planes`:
+    // also in one pass instead of z-plane passes, in alternating runs with
+    // the device's choice (same-run pairs).
+    let generic = std::env::var("SPARSE_AB").ok().map(|v| {
         let mut o = cvrecon_engine::vk::ContextOptions::from_env();
-        o.kernels.no_fast_sparse = true;
-        Context::new(&o).unwrap()
+        let which = if v == "planes" {
+            o.kernels.no_sparse_planes = true;
+            "one pass (no plane passes)"
+        } else {
+            o.kernels.no_fast_sparse = true;
+            "generic kernel"
+        };
+        (Context::new(&o).unwrap(), which)
     });
     let cfg = model.config();
     let peak = || {
@@ -1646,8 +1805,18 @@ fn sparse_bench() {
         let s = level_set(&g, level);
         let n = s.coords.len();
         let macs = unet::useful_macs(cfg, level, &s.coords);
+        let nbr = kmap::reference_kmap3(&s.coords, 1);
+        let useful = planes::useful_pairs(&nbr, n).max(1) as f64;
+        let tile = conv::FAST_ROWS as usize;
+        let perm = planes::reference_perm(&nbr, n);
+        println!(
+            "sparse-a {}: executed / useful (row, offset) pairs at stride 1 in {tile}-row tiles: {:.3} in row order, {:.3} with plane orders",
+            level.name(),
+            planes::executed_pairs(&nbr, n, None, tile) as f64 / useful,
+            planes::executed_pairs(&nbr, n, Some(&perm), tile) as f64 / useful,
+        );
         let runs: Vec<(&Arc<Context>, u32, &str)> = match &generic {
-            Some(gc) => [(gc, "generic kernel"), (&ctx, "device's kernels")]
+            Some((gc, which)) => [(gc, *which), (&ctx, "device's kernels")]
                 .repeat(2)
                 .into_iter()
                 .map(|(c, k)| (c, conv::DEFAULT_TILE, k))

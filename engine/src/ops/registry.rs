@@ -108,6 +108,12 @@ register! {
     SPARSE_CONV_ROWS => "../shaders/sparse_conv_rows.comp", segmented(SPARSE_CONV_ROWS_SEG, SPARSE_CONV_ROWS_SEG8) as SPARSE_CONV_ROWS_BUILDS;
     SPARSE_CONV_FAST_NO64 => "../shaders/sparse_conv_fast.comp", define NO_INT64, segmented(SPARSE_CONV_FAST_NO64_SEG, SPARSE_CONV_FAST_NO64_SEG8) as SPARSE_CONV_FAST_NO64_BUILDS;
     SPARSE_CONV_ROWS_NO64 => "../shaders/sparse_conv_rows.comp", define NO_INT64, segmented(SPARSE_CONV_ROWS_NO64_SEG, SPARSE_CONV_ROWS_NO64_SEG8) as SPARSE_CONV_ROWS_NO64_BUILDS;
+    // Z-plane passes over permuted rows (sparse::planes; plain tensors only).
+    SPARSE_PLANE_PERM => "../shaders/sparse_plane_perm.comp";
+    SPARSE_CONV_FAST_PLANES => "../shaders/sparse_conv_fast.comp", define PLANES;
+    SPARSE_CONV_ROWS_PLANES => "../shaders/sparse_conv_rows.comp", define PLANES;
+    SPARSE_CONV_FAST_PLANES_NO64 => "../shaders/sparse_conv_fast.comp", define PLANES, define NO_INT64;
+    SPARSE_CONV_ROWS_PLANES_NO64 => "../shaders/sparse_conv_rows.comp", define PLANES, define NO_INT64;
     SPARSE_CONV_XS => "../shaders/sparse_conv.comp", define X_SCALAR, segmented(SPARSE_CONV_XS_SEG, SPARSE_CONV_XS_SEG8) as SPARSE_CONV_XS_BUILDS;
     SPARSE_LOGIT => "../shaders/sparse_logit.comp", segmented(SPARSE_LOGIT_SEG, SPARSE_LOGIT_SEG8) as SPARSE_LOGIT_BUILDS;
     SPARSE_PRUNE_FLAGS => "../shaders/sparse_prune_flags.comp";

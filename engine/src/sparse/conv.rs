@@ -55,6 +55,7 @@
 //! one, and the lanes-own-rows kernel 1.5–3.9× faster than the wide one at
 //! 8 and 16 channels (docs/perf-log.md, "Sparse convolution", 2026-12-24).
 
+use super::planes::{self, Planes};
 use super::{Recorder, Rows, NONE};
 use crate::error::{Error, Result};
 use crate::model::HostModel;
@@ -99,8 +100,10 @@ pub struct SparseConvPush {
     /// Rows `[row0, row_end)` of this dispatch (a row chunk of the conv).
     pub row0: u32,
     pub row_end: u32,
+    /// The z-plane pass of a `PLANES` build ([`super::planes`]), else 0.
+    pub pass: u32,
 }
-const _: () = assert!(std::mem::size_of::<SparseConvPush>() == 52);
+const _: () = assert!(std::mem::size_of::<SparseConvPush>() == 56);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -213,6 +216,10 @@ pub enum MapRef<'a> {
     Identity,
     /// `map[2j]` at the one offset `map[2j + 1]` (transposed k2 s2 conv).
     Single(&'a Tensor),
+    /// A k3 table (27 offsets) with its plane orders: the subgroup kernels
+    /// run it as three z-plane passes where the plan has them
+    /// ([`super::planes`]), every other kernel as the table.
+    Planes(Planes<'a>),
 }
 
 /// A conv's weights on the device: W `[kvol, cin, cout]` in storage dtype,
@@ -319,6 +326,13 @@ impl<'a> ConvMap<'a> {
         w: &'a ConvWeights,
         rows: usize,
     ) -> Result<ConvMap<'a>> {
+        let map = match map {
+            MapRef::Planes(pl) => MapRef::Table {
+                map: pl.map,
+                kvol: super::kmap::K3_VOL,
+            },
+            m => m,
+        };
         let (mode, map_t, kvol) = match map {
             MapRef::Table { map, kvol } => {
                 if map.numel() < rows * kvol {
@@ -336,6 +350,8 @@ impl<'a> ConvMap<'a> {
                 (0u32, map, kvol)
             }
             MapRef::Identity => (1, &w.w, 1),
+            // (converted to its table above)
+            MapRef::Planes(_) => return Err(Error::invalid(name, "plane map not resolved")),
             MapRef::Single(map) => {
                 if map.numel() < rows * 2 {
                     return Err(Error::tensor(
@@ -460,6 +476,22 @@ impl Kernel {
         }
     }
 
+    /// The `PLANES` build of a subgroup kernel (plain tensors only), in the
+    /// plan's word size; `None` for the generic kernel.
+    pub fn plane_build(
+        &self,
+        policy: &crate::vk::KernelPolicy,
+    ) -> Option<&'static crate::ops::registry::OpShader> {
+        let words64 = policy.conv_words64.on;
+        match self {
+            Kernel::Fast { .. } if words64 => Some(&registry::SPARSE_CONV_FAST_PLANES),
+            Kernel::Fast { .. } => Some(&registry::SPARSE_CONV_FAST_PLANES_NO64),
+            Kernel::Rows { .. } if words64 => Some(&registry::SPARSE_CONV_ROWS_PLANES),
+            Kernel::Rows { .. } => Some(&registry::SPARSE_CONV_ROWS_PLANES_NO64),
+            Kernel::Generic { .. } => None,
+        }
+    }
+
     /// Output rows each invocation owns (a workgroup owns this many times
     /// its size).
     pub fn rows_per_invocation(&self) -> u32 {
@@ -503,7 +535,9 @@ pub fn fast_quads(cout: usize) -> u32 {
         .unwrap_or(1)
 }
 
-/// Records one conv over the `counted` rows.
+/// Records one conv over the `counted` rows: one dispatch per row chunk,
+/// or per chunk and z plane where the map has plane orders and the plan
+/// runs them ([`plane_passes`]).
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     r: &mut Recorder<'_>,
@@ -541,7 +575,7 @@ pub fn record(
     let kernel = Kernel::choose(ctx.policy(), x_vec4, w.cout, tile);
     let bias = w.bias.as_ref().unwrap_or(&w.w);
     let res_t = res.map(|s| s.t).unwrap_or(&w.w);
-    let (shader, bindings) = expand_bindings(
+    let (shader, mut bindings) = expand_bindings(
         kernel.builds(ctx.policy(), x_vec4),
         &[
             ("C", Bind::One(count)),
@@ -553,20 +587,18 @@ pub fn record(
             ("outv", Bind::Blocks(out.t)),
         ],
     )?;
-    // The map mode and the epilogue flags are specialised too: llvmpipe pays
-    // for branches on push-constant values in the per-offset loop (sparse-a,
-    // `sparse_bench`, same machine state: coarse / medium / fine 1250 / 359 /
-    // 253 ms -> 1235 / 347 / 223–230 ms; fine scaling at 92,933 voxels
-    // 1859 -> 1760–1806 ms).
-    let (spec, z) = kernel.spec(flags, w.cout as u32);
-    let p = pipeline::<SparseConvPush>(&ctx, shader, &spec)?;
-    let wg_rows = kernel.rows_per_invocation() * p.workgroup_size()[0];
-    // Row chunks bound each dispatch's work (the policy's dispatch budget,
-    // counted in multiply-adds of every offset).
-    let per_row = 2.0 * (m.kvol * w.cin * w.cout) as f64;
-    let chunk = ctx.policy().rows_per_dispatch(per_row, wg_rows);
-    let ds = r.chunked_z(counted, wg_rows, chunk, z)?;
-    let label = r.label(name);
+    let planes = match map {
+        MapRef::Planes(pl) => plane_passes(&ctx, kernel, pl, &[x.t, res_t, out.t], rows, w.cout)?,
+        _ => None,
+    };
+    let (shader, passes) = match (planes, kernel.plane_build(ctx.policy())) {
+        (Some(pl), Some(build)) => {
+            bindings.push(("Perm", pl.perm.into()));
+            bindings.push(("Acc", pl.acc.into()));
+            (build, planes::PLANES as u32)
+        }
+        _ => (shader, 1),
+    };
     // Without a residual the res binding is a stand-in that is never read
     // (F_RES off); its stride only has to be non-zero.
     let (res_stride, res_col) = match res {
@@ -587,21 +619,77 @@ pub fn record(
         map_stride: m.stride as u32,
         row0: 0,
         row_end: 0,
+        pass: 0,
     };
-    let n = ds.len();
-    for (c, (d, rows)) in ds.into_iter().enumerate() {
-        let push = SparseConvPush {
-            row0: rows.start,
-            row_end: rows.end,
-            ..push
-        };
-        let label = match n {
-            1 => label.clone(),
-            _ => format!("{label}[{c}/{n}]"),
-        };
-        r.g.dispatch(&label, &p, &bindings, &push, d)?;
+    // Row chunks bound each dispatch's work (the policy's dispatch budget,
+    // counted in multiply-adds of every offset the dispatch walks).
+    let per_row = 2.0 * (m.kvol * w.cin * w.cout) as f64 / f64::from(passes);
+    let label = r.label(name);
+    // The map mode and the epilogue flags are specialised too: llvmpipe pays
+    // for branches on push-constant values in the per-offset loop (sparse-a,
+    // `sparse_bench`, same machine state: coarse / medium / fine 1250 / 359 /
+    // 253 ms -> 1235 / 347 / 223–230 ms). The plane pass is a push constant:
+    // it only bounds that loop and picks the prologue and epilogue, and one
+    // pipeline serves the three passes (lavapipe compiles each pipeline).
+    let (spec, z) = kernel.spec(flags, w.cout as u32);
+    let p = pipeline::<SparseConvPush>(&ctx, shader, &spec)?;
+    let wg_rows = kernel.rows_per_invocation() * p.workgroup_size()[0];
+    let chunk = ctx.policy().rows_per_dispatch(per_row, wg_rows);
+    for pass in 0..passes {
+        let ds = r.chunked_z(counted, wg_rows, chunk, z)?;
+        let n = ds.len();
+        for (c, (d, rows)) in ds.into_iter().enumerate() {
+            let push = SparseConvPush {
+                row0: rows.start,
+                row_end: rows.end,
+                pass,
+                ..push
+            };
+            let label = match (passes, n) {
+                (1, 1) => label.clone(),
+                (1, _) => format!("{label}[{c}/{n}]"),
+                (_, 1) => format!("{label}.z{pass}"),
+                _ => format!("{label}.z{pass}[{c}/{n}]"),
+            };
+            r.g.dispatch(&label, &p, &bindings, &push, d)?;
+        }
     }
     Ok(())
+}
+
+/// The plane orders a conv runs with: `Some` where the plan has plane
+/// passes, `kernel` is a subgroup kernel and every bound tensor is plain
+/// (the `PLANES` builds have no column-blocked variant: such a conv runs
+/// its table in one pass); the caller's orders and scratch are checked.
+fn plane_passes<'a>(
+    ctx: &Context,
+    kernel: Kernel,
+    pl: Planes<'a>,
+    tensors: &[&Tensor],
+    rows: usize,
+    cout: usize,
+) -> Result<Option<Planes<'a>>> {
+    if !ctx.policy().sparse_planes.on || matches!(kernel, Kernel::Generic { .. }) {
+        return Ok(None);
+    }
+    if tensors
+        .iter()
+        .chain([&pl.map])
+        .any(|t| t.blocks().is_some())
+    {
+        return Ok(None);
+    }
+    planes::check_perm(pl.perm, rows)?;
+    if pl.acc.dtype() != DType::F32 || pl.acc.numel() < rows * cout || pl.acc.blocks().is_some() {
+        return Err(Error::tensor(
+            pl.acc.name(),
+            format!(
+                "plane sums need a plain f32 tensor of ≥ {} elements",
+                rows * cout
+            ),
+        ));
+    }
+    Ok(Some(pl))
 }
 
 /// Records `out[j] = f[j] · w` (one output channel, no bias) for `rows`;

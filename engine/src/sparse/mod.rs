@@ -73,6 +73,7 @@
 pub mod conv;
 pub mod hash;
 pub mod kmap;
+pub mod planes;
 pub mod prune;
 pub mod scan;
 pub mod unet;

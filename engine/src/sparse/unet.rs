@@ -11,6 +11,7 @@
 use super::conv::{self, Cols, ConvWeights, HostMap, HostSlice, MapRef};
 use super::hash::{HashTable, InsertStatus};
 use super::kmap::{self, DownOutput, Downsample};
+use super::planes;
 use super::{
     check_coords, check_count, check_rows, ArgsPool, Coord, Recorder, Rows, SparseBudget, STRIDES,
 };
@@ -139,12 +140,33 @@ struct Work {
     scratch: [Scratch; 3],
     /// The k3 maps at strides 1, 2, 4.
     nbr: [Tensor; 3],
+    /// Their plane orders where the k3 convs at that stride run as z-plane
+    /// passes ([`super::planes`]), and the f32 sums between the passes.
+    perm: [Option<Tensor>; 3],
+    acc: Option<Tensor>,
     /// The voxels at strides 2 and 4.
     coords2: Tensor,
     coords4: Tensor,
     /// The k2 maps and the parents of the stride steps 1 → 2 and 2 → 4.
     dmap: [Tensor; 2],
     parent: [Tensor; 2],
+}
+
+impl Work {
+    /// The k3 map at stride index `s`, with its plane orders where it has them.
+    fn k3(&self, s: usize) -> MapRef<'_> {
+        match (&self.perm[s], &self.acc) {
+            (Some(perm), Some(acc)) => MapRef::Planes(planes::Planes {
+                map: &self.nbr[s],
+                perm,
+                acc,
+            }),
+            _ => MapRef::Table {
+                map: &self.nbr[s],
+                kvol: kmap::K3_VOL,
+            },
+        }
+    }
 }
 
 impl SparseUnet {
@@ -312,9 +334,14 @@ impl SparseUnet {
             rows("k3.ts2", caps[1], kmap::K3_VOL, u32)?,
             rows("k3.ts4", caps[2], kmap::K3_VOL, u32)?,
         ];
+        let cat0 = rows("cat.ts1", caps[0], cs[4] + cs[0], act)?;
+        let cat1 = rows("cat.ts2", caps[1], cs[3] + cs[1], act)?;
+        let (perm, acc) = self.plane_work(g, &nbr)?;
         Ok(Work {
-            cat0: rows("cat.ts1", caps[0], cs[4] + cs[0], act)?,
-            cat1: rows("cat.ts2", caps[1], cs[3] + cs[1], act)?,
+            perm,
+            acc,
+            cat0,
+            cat1,
             scratch: sc,
             nbr,
             coords2: g.transient(ctx, &format!("{lv}.coords.ts2"), &[caps[1], 4], i32)?,
@@ -322,6 +349,41 @@ impl SparseUnet {
             dmap,
             parent,
         })
+    }
+
+    /// The plane orders per stride and the sums scratch: strides whose map
+    /// is plain and whose scratch fits one descriptor get them where the
+    /// plan has plane passes (the rest run their table in one pass).
+    #[allow(clippy::type_complexity)]
+    fn plane_work(
+        &self,
+        g: &mut Graph,
+        nbr: &[Tensor; 3],
+    ) -> Result<([Option<Tensor>; 3], Option<Tensor>)> {
+        let ctx = &self.ctx;
+        let caps = self.budget.max_voxels;
+        let widest = self.cs.iter().copied().max().unwrap_or(0);
+        let range = ctx.info().limits.max_storage_buffer_range as usize;
+        let mut perm: [Option<Tensor>; 3] = [None, None, None];
+        let mut acc_len = 0;
+        for s in 0..STRIDES.len() {
+            let fits = caps[s] * widest.max(planes::PLANES) * 4 <= range;
+            if ctx.policy().sparse_planes.on && nbr[s].blocks().is_none() && fits {
+                let name = format!("{}.k3.ts{}.planes", self.level.name(), STRIDES[s]);
+                perm[s] = Some(g.transient(ctx, &name, &[planes::PLANES * caps[s]], DType::U32)?);
+                acc_len = acc_len.max(caps[s] * widest);
+            }
+        }
+        let acc = match acc_len {
+            0 => None,
+            n => Some(g.transient(
+                ctx,
+                &format!("{}.planes.sums", self.level.name()),
+                &[n],
+                DType::F32,
+            )?),
+        };
+        Ok((perm, acc))
     }
 
     /// The voxel capacities at tensor strides 1, 2, 4 as shader counts.
@@ -407,6 +469,7 @@ impl SparseUnet {
     /// Records the k3 map at stride index `s` of `coords` (the voxels at
     /// that stride).
     fn record_k3(&self, r: &mut Recorder<'_>, w: &Work, s: usize, coords: &Tensor) -> Result<()> {
+        let rows = Rows::new(&self.counts, s as u32, self.caps()[s]);
         kmap::record_kmap3(
             r,
             &format!("map.ts{}.k3", STRIDES[s]),
@@ -417,7 +480,17 @@ impl SparseUnet {
             STRIDES[s],
             &self.tables[s],
             &w.nbr[s],
-        )
+        )?;
+        match &w.perm[s] {
+            Some(perm) => planes::record_perm(
+                r,
+                &format!("map.ts{}.planes", STRIDES[s]),
+                rows,
+                &w.nbr[s],
+                perm,
+            ),
+            None => Ok(()),
+        }
     }
 
     /// Records the stride step from index `s` to `s + 1`: the downsampled
@@ -463,10 +536,7 @@ impl SparseUnet {
             stride: cs[4] + cs[0],
             col: cs[4],
         };
-        let k3 = MapRef::Table {
-            map: &w.nbr[0],
-            kvol: 27,
-        };
+        let k3 = w.k3(0);
         self.conv(r, stem.conv, 0, k3, stem.x, None, true, x0)?;
         Ok(x0)
     }
@@ -702,10 +772,7 @@ impl SparseUnet {
         if b > sc.width {
             return Err(Error::invalid(name, "scratch too narrow"));
         }
-        let k3 = MapRef::Table {
-            map: &w.nbr[s],
-            kvol: 27,
-        };
+        let k3 = w.k3(s);
         // Scratch rows are `width` wide; this block uses the first b columns.
         let h = Cols {
             t: &sc.h,

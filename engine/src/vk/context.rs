@@ -205,6 +205,7 @@ impl ContextOptions {
             workgroup: num("CVRECON_WORKGROUP"),
             no_fast_sparse: flag("CVRECON_NO_FAST_SPARSE"),
             sparse_rows_max_cout: num("CVRECON_SPARSE_ROWS_MAX"),
+            no_sparse_planes: flag("CVRECON_NO_SPARSE_PLANES"),
             no_uniform_windows: flag("CVRECON_NO_UNIFORM_WINDOWS"),
             no_int64: flag("CVRECON_NO_INT64"),
         };

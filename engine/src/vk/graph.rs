@@ -240,6 +240,10 @@ impl Graph {
     pub fn is_empty(&self) -> bool {
         self.nodes.is_empty()
     }
+    /// The nodes' labels in recording order (what a plan recorded).
+    pub fn labels(&self) -> impl Iterator<Item = &str> {
+        self.nodes.iter().map(|n| n.label.as_str())
+    }
 
     fn err(&self, node: &str, reason: impl Into<String>) -> Error {
         Error::Graph {

@@ -100,6 +100,9 @@ pub struct KernelOverrides {
     /// [`SPARSE_ROWS_MAX_COUT`] (`CVRECON_SPARSE_ROWS_MAX`, 0 or a multiple
     /// of 4 up to [`SPARSE_ROWS_LIMIT`]; tuning).
     pub sparse_rows_max_cout: Option<u32>,
+    /// Sparse k3 convs in one pass over the caller's row order instead of
+    /// z-plane passes over sorted rows (`CVRECON_NO_SPARSE_PLANES`).
+    pub no_sparse_planes: bool,
     /// Fusion weights from storage instead of uniform-buffer windows
     /// (`CVRECON_NO_UNIFORM_WINDOWS`).
     pub no_uniform_windows: bool,
@@ -172,6 +175,10 @@ pub struct KernelPolicy {
     /// Outputs up to this many channels take the lanes-own-rows kernel,
     /// wider ones the wide kernel.
     pub sparse_rows_max_cout: u32,
+    /// The subgroup sparse kernels run k3 convs as three z-plane passes,
+    /// each over the rows sorted by their offsets in that plane
+    /// (`sparse::planes`); off: one pass in the caller's row order.
+    pub sparse_planes: Choice,
     /// The fast kernel's 64-bit pixel-quad accesses.
     pub conv_quads: bool,
     /// Output channels per workgroup of the generic conv, if forced.
@@ -288,6 +295,13 @@ impl KernelPolicy {
         // The sparse kernels have the fast conv's needs (and its word size).
         let sparse_fast =
             Choice::supported(&sparse_support, o.no_fast_sparse, "CVRECON_NO_FAST_SPARSE");
+        let sparse_planes = match (sparse_fast.on, o.no_sparse_planes) {
+            (false, _) => Choice::off("needs the subgroup sparse kernels"),
+            (true, true) => Choice::off("switched off (CVRECON_NO_SPARSE_PLANES)"),
+            (true, false) => Choice::on(
+                "k3 convs as 3 z-plane passes over rows sorted by their offsets (f32 sums between passes)",
+            ),
+        };
         let (mut workgroup, mut workgroup_why) = workgroup_size(info);
         if let Some(w) = o.workgroup {
             if (w == WORKGROUP_MIN || w == WORKGROUP_MAX) && w <= workgroup {
@@ -309,6 +323,7 @@ impl KernelPolicy {
                 .sparse_rows_max_cout
                 .filter(|c| c % 4 == 0 && *c <= SPARSE_ROWS_LIMIT)
                 .unwrap_or(SPARSE_ROWS_MAX_COUT),
+            sparse_planes,
             conv_quads: !o.no_conv_quads,
             conv_tile_channels: o.conv_tile_channels.filter(|v| (1..=16).contains(v)),
             subgroup_size: if subgroup_size_control.on {
