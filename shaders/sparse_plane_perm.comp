@@ -10,8 +10,9 @@
 #include "common.glsl"
 #include "sparse_common.glsl"
 layout(local_size_x = 128) in;
-// Rows per window (sparse::planes::PLANE_WINDOW).
-layout(constant_id = 0) const uint WINDOW_SPEC = 4096u;
+// Rows per window (KernelPolicy::plane_window; a placeholder here, the
+// host always specializes it).
+layout(constant_id = 0) const uint WINDOW_SPEC = 1u;
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
 layout(std430, binding = 1) readonly buffer M { uint nbr[]; };
 layout(std430, binding = 2) writeonly buffer Perm { uint perm[]; };

@@ -166,6 +166,7 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "sparse_conv_kernel": if k.sparse_fast.on { "sparse_conv_fast / sparse_conv_rows (8-lane subgroup broadcasts); sparse_conv for unaligned inputs" } else { "sparse_conv (implicit GEMM, 64 lanes x TM rows)" },
         "sparse_fast": choice(&k.sparse_fast),
         "sparse_planes": choice(&k.sparse_planes),
+        "plane_window": k.plane_window,
         "workgroup": k.workgroup,
         "workgroup_why": k.workgroup_why,
         "fusion_lanes": if k.fusion_subgroups.on { "subgroup operations" } else { "shared memory (NO_SUBGROUPS build)" },
@@ -311,9 +312,10 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         on(&k.uniform_windows)
     );
     println!(
-        "          sparse convs on the 8-lane subgroup kernels {}; k3 convs in z-plane passes {}",
+        "          sparse convs on the 8-lane subgroup kernels {}; k3 convs in z-plane passes {} (windows of {} rows)",
         on(&k.sparse_fast),
-        on(&k.sparse_planes)
+        on(&k.sparse_planes),
+        k.plane_window
     );
     println!(
         "          required subgroup size {}",

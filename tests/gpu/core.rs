@@ -878,23 +878,43 @@ fn plans_choose_kernels_that_fit_the_device() {
     o.kernels.no_uniform_windows = true;
     let off = DevicePlan::new(dev, &o).unwrap().policy;
     assert!(!off.uniform_windows.on, "{}", off.uniform_windows.why);
-    // Plane passes: with the subgroup sparse kernels, off when switched off
-    // or without them.
-    assert_eq!(
-        d.sparse_planes.on, d.sparse_fast.on,
-        "{}",
-        d.sparse_planes.why
-    );
+    // Plane passes: on GPUs with the subgroup sparse kernels, off on CPU
+    // devices and without those kernels; the switch forces either way.
+    let planes = |info: &cvrecon_engine::vk::DeviceInfo, force: Option<bool>| {
+        let mut o = ContextOptions::from_env();
+        o.kernels.sparse_planes = force;
+        DevicePlan::new(info, &o).unwrap().policy
+    };
     assert!(
         !n.sparse_planes.on && !f.sparse_planes.on,
         "{}",
         n.sparse_planes.why
     );
-    let mut o = ContextOptions::from_env();
-    o.kernels.no_sparse_planes = true;
-    let off = DevicePlan::new(dev, &o).unwrap().policy;
+    let own = planes(dev, None);
+    assert_eq!(
+        own.sparse_planes.on,
+        own.sparse_fast.on && !dev.is_cpu(),
+        "{}",
+        own.sparse_planes.why
+    );
+    // the same device reported as an integrated GPU
+    let mut igpu = dev.clone();
+    igpu.device_type = "integrated GPU";
+    let g = planes(&igpu, None);
     assert!(
-        !off.sparse_planes.on && off.sparse_planes.why.contains("CVRECON_NO_SPARSE_PLANES"),
+        g.sparse_fast.on && g.sparse_planes.on,
+        "{}",
+        g.sparse_planes.why
+    );
+    let on = planes(dev, Some(true));
+    assert_eq!(
+        on.sparse_planes.on, on.sparse_fast.on,
+        "{}",
+        on.sparse_planes.why
+    );
+    let off = planes(dev, Some(false));
+    assert!(
+        !off.sparse_planes.on && off.sparse_planes.why.contains("CVRECON_SPARSE_PLANES=0"),
         "{}",
         off.sparse_planes.why
     );

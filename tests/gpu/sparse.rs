@@ -361,6 +361,9 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, kerne
     o.kernels.no_fast_sparse = generic;
     o.kernels.no_int64 = kernels == Kernels::Pairs;
     o.kernels.sparse_rows_max_cout = c.rows_max;
+    if kernels == Kernels::Planes {
+        o.kernels.sparse_planes = Some(true);
+    }
     let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
     let mut r = rng(seed);
@@ -817,7 +820,9 @@ fn sparse_conv_fast_32bit_pairs_match_twin() {
 /// mode and the generic kernel ignore the orders.
 #[test]
 fn sparse_conv_plane_passes_match_twin() {
-    let plan = Gpu::new().ctx.policy().clone();
+    let mut o = options(StorageMode::F16);
+    o.kernels.sparse_planes = Some(true);
+    let plan = Gpu::with_options(&o).ctx.policy().clone();
     println!(
         "plane passes: {} ({})",
         plan.sparse_planes.on, plan.sparse_planes.why
@@ -839,16 +844,26 @@ fn sparse_conv_plane_passes_match_twin() {
 }
 
 /// The GPU's plane orders against the twin's on maps of several windows
-/// (a shell of 5,000-odd rows: windows of 4096 and a partial one), one
-/// voxel, a dense block and empty planes: within each window and plane a
+/// (a shell of 8,721 rows: the plan's windows of 4096 and a partial one,
+/// and 137 windows of 64), one voxel, a dense block and empty planes,
+/// under the plan's window and a forced one of 64: within each window and plane a
 /// permutation of its rows, masks non-decreasing, and the twin's stable
 /// order once each run of equal masks is sorted (the GPU's order inside a
 /// run is the shared atomics'). On the shuffled shell they also cut the
 /// executed pairs.
 #[test]
 fn sparse_plane_orders_match_twin() {
-    let gpu = Gpu::new();
-    let ctx = &gpu.ctx;
+    for window in [None, Some(64)] {
+        let mut o = options(StorageMode::F16);
+        o.kernels.plane_window = window;
+        let gpu = Gpu::with_options(&o);
+        let want = window.unwrap_or(cvrecon_engine::vk::policy::PLANE_WINDOW);
+        assert_eq!(gpu.ctx.policy().plane_window, want);
+        plane_orders_case(&gpu.ctx);
+    }
+}
+
+fn plane_orders_case(ctx: &Arc<Context>) {
     let mut r = rng(77);
     let sets: Vec<(&str, Vec<Coord>)> = vec![
         ("shell", shell(&mut r, 17.0, 3.0, [20.0, 20.0, 20.0])),
@@ -879,8 +894,9 @@ fn sparse_plane_orders_match_twin() {
         }
         g.compile(ctx).unwrap().run().unwrap();
         let got: Vec<u32> = pt.read_pod().unwrap();
-        let want = planes::reference_perm(&nbr, n);
-        let w = planes::PLANE_WINDOW as usize;
+        let window = ctx.policy().plane_window;
+        let want = planes::reference_perm(&nbr, n, window);
+        let w = window as usize;
         for plane in 0..planes::PLANES {
             let col =
                 |p: &[u32]| -> Vec<u32> { (0..n).map(|t| p[planes::PLANES * t + plane]).collect() };
@@ -1158,6 +1174,8 @@ enum Plan {
     Device,
     Pairs,
     Profile(&'static str),
+    /// The device's plan with plane passes forced on.
+    Planes,
 }
 
 fn parity(storage: StorageMode, blocks: Option<usize>, plan: Plan) {
@@ -1180,6 +1198,7 @@ fn parity(storage: StorageMode, blocks: Option<usize>, plan: Plan) {
             Plan::Device => {}
             Plan::Pairs => o.kernels.no_int64 = true,
             Plan::Profile(p) => o.profile = Some(p.into()),
+            Plan::Planes => o.kernels.sparse_planes = Some(true),
         }
         if let Some(b) = blocks {
             o.binding_limit = Some(blocked_limit(cap, elem, widest, b));
@@ -1217,6 +1236,15 @@ fn parity(storage: StorageMode, blocks: Option<usize>, plan: Plan) {
         let lt = Tensor::activation(ctx, "logits", &[cap]).unwrap();
         let mut gr = Graph::new(&format!("unet.{}", level.name()));
         unet.record(&mut gr, &ct, &nt, &it, &ot, &lt).unwrap();
+        // Plane passes ran (a k3 conv's last pass) exactly where planned.
+        let planes_ran = gr.labels().any(|l| l.contains(".z2"));
+        assert_eq!(
+            planes_ran,
+            ctx.policy().sparse_planes.on,
+            "{}",
+            ctx.policy().sparse_planes.why
+        );
+        assert!(plan != Plan::Planes || planes_ran || !ctx.policy().sparse_fast.on);
         let mut cg = gr.compile(ctx).unwrap();
         cg.run().unwrap();
         unet.check().unwrap();
@@ -1314,6 +1342,13 @@ fn sparse_unet_parity_fp16() {
 #[test]
 fn sparse_unet_parity_fp32() {
     parity(StorageMode::F32, None, Plan::Device);
+}
+
+/// With the k3 convs as z-plane passes (`sparse::planes`, forced on: the
+/// plan keeps them off on CPU devices), within the same bounds.
+#[test]
+fn sparse_unet_parity_plane_passes_fp16() {
+    parity(StorageMode::F16, None, Plan::Planes);
 }
 
 /// The subgroup kernels' 32-bit-pair builds within the same bounds.
@@ -1776,7 +1811,8 @@ fn sparse_bench() {
     let generic = std::env::var("SPARSE_AB").ok().map(|v| {
         let mut o = cvrecon_engine::vk::ContextOptions::from_env();
         let which = if v == "planes" {
-            o.kernels.no_sparse_planes = true;
+            // the device's kernels then run with plane passes
+            o.kernels.sparse_planes = Some(false);
             "one pass (no plane passes)"
         } else {
             o.kernels.no_fast_sparse = true;
@@ -1808,7 +1844,7 @@ fn sparse_bench() {
         let nbr = kmap::reference_kmap3(&s.coords, 1);
         let useful = planes::useful_pairs(&nbr, n).max(1) as f64;
         let tile = conv::FAST_ROWS as usize;
-        let perm = planes::reference_perm(&nbr, n);
+        let perm = planes::reference_perm(&nbr, n, ctx.policy().plane_window);
         println!(
             "sparse-a {}: executed / useful (row, offset) pairs at stride 1 in {tile}-row tiles: {:.3} in row order, {:.3} with plane orders",
             level.name(),

@@ -4,8 +4,8 @@
 //! it, so a tile of rows in the caller's order computes every (row, offset)
 //! pair any of its rows needs. Split the 27 offsets into their three z
 //! planes (offsets `9P .. 9P + 8`, [`super::kmap`]'s order) and give each
-//! plane its own row order, the rows of each window of [`PLANE_WINDOW`]
-//! rows sorted by their 9-bit mask of present offsets: the rows of a tile
+//! plane its own row order, the rows of each window of
+//! `KernelPolicy::plane_window` rows sorted by their 9-bit mask of present offsets: the rows of a tile
 //! then share their offsets, and the skip does the rest.
 //!
 //! * [`record_perm`] builds the three orders of a map once per tensor
@@ -19,10 +19,11 @@
 //!   in the same order (offsets in index order, f32), so the result does not
 //!   depend on the permutation.
 //!
-//! Executed / useful multiply-adds on sparse-a with 32-row tiles: 1.27 /
-//! 1.32 / 1.47 (coarse / medium / fine) in the caller's order, 1.10 with
-//! plane passes over windows of 4096 rows (1.29 at 256 rows, 1.05 over the
-//! whole set; docs/perf-log.md, "Plane passes").
+//! Executed / useful (row, offset) pairs on sparse-a at stride 1 with 32-row
+//! tiles: 1.273 / 1.324 / 1.469 (coarse / medium / fine) in the caller's
+//! order, 1.089 / 1.093 / 1.103 with plane orders over windows of 4096 rows.
+//! The plan runs the passes on GPUs only (`KernelPolicy::sparse_planes`):
+//! on lavapipe they measured no gain (docs/perf-log.md, "Plane passes").
 
 use super::{Recorder, Rows, NONE};
 use crate::error::{Error, Result};
@@ -33,9 +34,6 @@ use crate::vk::{DType, SpecValue, Tensor};
 pub const PLANES: usize = 3;
 /// Offsets per plane (a 3×3 square of x, y).
 pub const PLANE_OFFSETS: usize = 9;
-/// Rows whose order one workgroup sorts. Larger windows group more rows of
-/// equal masks; smaller ones keep a tile's gathers closer together.
-pub const PLANE_WINDOW: u32 = 4096;
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -91,13 +89,14 @@ pub fn record_perm(
         ));
     }
     check_perm(perm, cap)?;
+    let window = r.ctx.policy().plane_window;
     let p = pipeline::<PlanePermPush>(
         &r.ctx,
         &registry::SPARSE_PLANE_PERM,
-        &[(0, SpecValue::U32(PLANE_WINDOW))],
+        &[(0, SpecValue::U32(window))],
     )?;
     // One workgroup per (window, plane).
-    let d = r.indirect(rows.per_row(PLANES as u32), PLANE_WINDOW, 1)?;
+    let d = r.indirect(rows.per_row(PLANES as u32), window, 1)?;
     let label = r.label(name);
     r.g.dispatch(
         &label,
@@ -123,11 +122,12 @@ pub fn mask(nbr: &[u32], j: usize, plane: usize) -> u32 {
     (0..PLANE_OFFSETS).fold(0, |m, i| m | (u32::from(nbr[b + i] != NONE) << i))
 }
 
-/// CPU twin of [`record_perm`]: `perm[3t + P]` for `n` rows, each window's
-/// rows stably sorted by mask (the GPU's order of equal masks may differ).
-pub fn reference_perm(nbr: &[u32], n: usize) -> Vec<u32> {
+/// CPU twin of [`record_perm`]: `perm[3t + P]` for `n` rows, each window of
+/// `window` rows stably sorted by mask (the GPU's order of equal masks may
+/// differ).
+pub fn reference_perm(nbr: &[u32], n: usize, window: u32) -> Vec<u32> {
     let mut perm = vec![0u32; PLANES * n];
-    let w = PLANE_WINDOW as usize;
+    let w = window.max(1) as usize;
     for base in (0..n).step_by(w) {
         let end = n.min(base + w);
         for plane in 0..PLANES {

@@ -205,7 +205,11 @@ impl ContextOptions {
             workgroup: num("CVRECON_WORKGROUP"),
             no_fast_sparse: flag("CVRECON_NO_FAST_SPARSE"),
             sparse_rows_max_cout: num("CVRECON_SPARSE_ROWS_MAX"),
-            no_sparse_planes: flag("CVRECON_NO_SPARSE_PLANES"),
+            sparse_planes: std::env::var("CVRECON_SPARSE_PLANES")
+                .ok()
+                .filter(|v| !v.is_empty())
+                .map(|v| v != "0"),
+            plane_window: num("CVRECON_PLANE_WINDOW"),
             no_uniform_windows: flag("CVRECON_NO_UNIFORM_WINDOWS"),
             no_int64: flag("CVRECON_NO_INT64"),
         };

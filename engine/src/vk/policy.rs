@@ -100,9 +100,14 @@ pub struct KernelOverrides {
     /// [`SPARSE_ROWS_MAX_COUT`] (`CVRECON_SPARSE_ROWS_MAX`, 0 or a multiple
     /// of 4 up to [`SPARSE_ROWS_LIMIT`]; tuning).
     pub sparse_rows_max_cout: Option<u32>,
-    /// Sparse k3 convs in one pass over the caller's row order instead of
-    /// z-plane passes over sorted rows (`CVRECON_NO_SPARSE_PLANES`).
-    pub no_sparse_planes: bool,
+    /// Sparse k3 convs as z-plane passes over sorted rows (`Some(true)`) or
+    /// in one pass over the caller's row order (`Some(false)`) instead of
+    /// the device's plan (`CVRECON_SPARSE_PLANES=1|0`).
+    pub sparse_planes: Option<bool>,
+    /// Rows per sorting window of the plane orders instead of
+    /// [`PLANE_WINDOW`] (`CVRECON_PLANE_WINDOW`, a power of two in
+    /// [`PLANE_WINDOWS`]; tuning).
+    pub plane_window: Option<u32>,
     /// Fusion weights from storage instead of uniform-buffer windows
     /// (`CVRECON_NO_UNIFORM_WINDOWS`).
     pub no_uniform_windows: bool,
@@ -179,6 +184,8 @@ pub struct KernelPolicy {
     /// each over the rows sorted by their offsets in that plane
     /// (`sparse::planes`); off: one pass in the caller's row order.
     pub sparse_planes: Choice,
+    /// Rows per window the plane orders sort (`sparse::planes`).
+    pub plane_window: u32,
     /// The fast kernel's 64-bit pixel-quad accesses.
     pub conv_quads: bool,
     /// Output channels per workgroup of the generic conv, if forced.
@@ -229,6 +236,31 @@ pub const SPARSE_ROWS_MAX_COUT: u32 = 24;
 /// The most it can take: 8 channel quads, one per lane
 /// (shaders/sparse_conv_rows.comp).
 pub const SPARSE_ROWS_LIMIT: u32 = 32;
+/// Rows per window of the plane orders (`sparse::planes`): larger windows
+/// group more rows of equal offsets, smaller ones keep a tile's gathers
+/// closer together (docs/perf-log.md, "Plane passes").
+pub const PLANE_WINDOW: u32 = 4096;
+/// The windows an override may pick (powers of two).
+pub const PLANE_WINDOWS: std::ops::RangeInclusive<u32> = 32..=65536;
+/// Whether the subgroup sparse kernels (`fast`) run k3 convs as z-plane
+/// passes: on GPUs, whose lanes pay for every offset a tile executes, so
+/// executing 1.09–1.10 instead of 1.27–1.47 times the useful pairs (sparse-a)
+/// is the gain; not on CPU devices, where a masked-off lane skips its
+/// gathers already and the passes measured no gain on lavapipe
+/// (docs/perf-log.md, "Plane passes"); `force` overrides.
+fn sparse_planes(info: &DeviceInfo, fast: bool, force: Option<bool>) -> Choice {
+    const WHAT: &str = "k3 convs as 3 z-plane passes over rows sorted by their offsets";
+    match (fast, force) {
+        (false, _) => Choice::off("needs the subgroup sparse kernels"),
+        (true, Some(false)) => Choice::off("switched off (CVRECON_SPARSE_PLANES=0)"),
+        (true, Some(true)) => Choice::on(format!("{WHAT} (forced: CVRECON_SPARSE_PLANES=1)")),
+        (true, None) if info.is_cpu() => Choice::off(
+            "a CPU device: masked-off lanes skip their gathers already (no gain measured on lavapipe)",
+        ),
+        (true, None) => Choice::on(format!("{WHAT}: a GPU's lanes pay for every offset a tile executes")),
+    }
+}
+
 /// Uniform buffers one fast-conv dispatch binds (its `WEIGHTS_UBO` build).
 pub const FAST_CONV_UBOS: u32 = 12;
 /// Uniform-buffer windows fusion_tile.comp's `WEIGHTS_UBO` build binds
@@ -295,13 +327,7 @@ impl KernelPolicy {
         // The sparse kernels have the fast conv's needs (and its word size).
         let sparse_fast =
             Choice::supported(&sparse_support, o.no_fast_sparse, "CVRECON_NO_FAST_SPARSE");
-        let sparse_planes = match (sparse_fast.on, o.no_sparse_planes) {
-            (false, _) => Choice::off("needs the subgroup sparse kernels"),
-            (true, true) => Choice::off("switched off (CVRECON_NO_SPARSE_PLANES)"),
-            (true, false) => Choice::on(
-                "k3 convs as 3 z-plane passes over rows sorted by their offsets (f32 sums between passes)",
-            ),
-        };
+        let sparse_planes = sparse_planes(info, sparse_fast.on, o.sparse_planes);
         let (mut workgroup, mut workgroup_why) = workgroup_size(info);
         if let Some(w) = o.workgroup {
             if (w == WORKGROUP_MIN || w == WORKGROUP_MAX) && w <= workgroup {
@@ -324,6 +350,10 @@ impl KernelPolicy {
                 .filter(|c| c % 4 == 0 && *c <= SPARSE_ROWS_LIMIT)
                 .unwrap_or(SPARSE_ROWS_MAX_COUT),
             sparse_planes,
+            plane_window: o
+                .plane_window
+                .filter(|w| w.is_power_of_two() && PLANE_WINDOWS.contains(w))
+                .unwrap_or(PLANE_WINDOW),
             conv_quads: !o.no_conv_quads,
             conv_tile_channels: o.conv_tile_channels.filter(|v| (1..=16).contains(v)),
             subgroup_size: if subgroup_size_control.on {
