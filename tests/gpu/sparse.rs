@@ -349,6 +349,13 @@ fn expected_kernel(
     (chosen, rows)
 }
 
+/// [`conv_case`] in FP16 and FP32, and in FP16 as row chunks.
+fn conv_storages(c: &ConvCase, seed: u64, kernels: Kernels) {
+    conv_case(StorageMode::F16, c, seed, false, kernels);
+    conv_case(StorageMode::F32, c, seed, false, kernels);
+    conv_case(StorageMode::F16, c, seed, true, kernels);
+}
+
 /// One conv case against the CPU twin, on the kernels `kernels` names. `chunked`: a context whose submission budget
 /// is so small that the conv runs as row chunks of one workgroup's rows each
 /// (checked through the node count).
@@ -777,10 +784,7 @@ fn sparse_conv_fast_matches_twin() {
         );
     }
     for (i, c) in FAST_CONV_CASES.iter().chain(&CONV_CASES).enumerate() {
-        let seed = 400 + i as u64;
-        conv_case(StorageMode::F16, c, seed, false, Kernels::Device);
-        conv_case(StorageMode::F32, c, seed, false, Kernels::Device);
-        conv_case(StorageMode::F16, c, seed, true, Kernels::Device);
+        conv_storages(c, 400 + i as u64, Kernels::Device);
     }
 }
 
@@ -806,10 +810,7 @@ fn sparse_conv_fast_32bit_pairs_match_twin() {
         );
     }
     for (i, c) in FAST_CONV_CASES.iter().chain(&CONV_CASES).enumerate() {
-        let seed = 500 + i as u64;
-        conv_case(StorageMode::F16, c, seed, false, Kernels::Pairs);
-        conv_case(StorageMode::F32, c, seed, false, Kernels::Pairs);
-        conv_case(StorageMode::F16, c, seed, true, Kernels::Pairs);
+        conv_storages(c, 500 + i as u64, Kernels::Pairs);
     }
 }
 
@@ -836,10 +837,7 @@ fn sparse_conv_plane_passes_match_twin() {
     let cases = FAST_CONV_CASES.iter().chain(&CONV_CASES);
     let k3 = cases.clone().filter(|c| c.mode == 0);
     for (i, c) in k3.chain(cases.filter(|c| c.mode == 1).take(1)).enumerate() {
-        let seed = 600 + i as u64;
-        conv_case(StorageMode::F16, c, seed, false, Kernels::Planes);
-        conv_case(StorageMode::F32, c, seed, false, Kernels::Planes);
-        conv_case(StorageMode::F16, c, seed, true, Kernels::Planes);
+        conv_storages(c, 600 + i as u64, Kernels::Planes);
     }
 }
 

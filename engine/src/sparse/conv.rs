@@ -679,16 +679,8 @@ fn plane_passes<'a>(
     {
         return Ok(None);
     }
-    planes::check_perm(pl.perm, rows)?;
-    if pl.acc.dtype() != DType::F32 || pl.acc.numel() < rows * cout || pl.acc.blocks().is_some() {
-        return Err(Error::tensor(
-            pl.acc.name(),
-            format!(
-                "plane sums need a plain f32 tensor of ≥ {} elements",
-                rows * cout
-            ),
-        ));
-    }
+    planes::check_plain(pl.perm, DType::U32, planes::PLANES * rows, "plane orders")?;
+    planes::check_plain(pl.acc, DType::F32, rows * cout, "plane sums")?;
     Ok(Some(pl))
 }
 

@@ -54,14 +54,15 @@ pub struct Planes<'a> {
     pub acc: &'a Tensor,
 }
 
-/// Checks the orders tensor of `rows` rows.
-pub(crate) fn check_perm(perm: &Tensor, rows: usize) -> Result<()> {
-    if perm.dtype() != DType::U32 || perm.numel() < PLANES * rows || perm.blocks().is_some() {
+/// Checks that `t` is a plain (not column-blocked) `dtype` tensor of at
+/// least `min` elements, for `what`.
+pub(crate) fn check_plain(t: &Tensor, dtype: DType, min: usize, what: &str) -> Result<()> {
+    if t.dtype() != dtype || t.numel() < min || t.blocks().is_some() {
         return Err(Error::tensor(
-            perm.name(),
+            t.name(),
             format!(
-                "plane orders must be a plain u32 tensor of ≥ {} entries",
-                PLANES * rows
+                "{what} must be a plain {} tensor of ≥ {min} elements",
+                dtype.name()
             ),
         ));
     }
@@ -79,16 +80,8 @@ pub fn record_perm(
 ) -> Result<()> {
     let cap = rows.cap as usize;
     let kvol = PLANES * PLANE_OFFSETS;
-    if nbr.dtype() != DType::U32 || nbr.numel() < cap * kvol || nbr.blocks().is_some() {
-        return Err(Error::tensor(
-            nbr.name(),
-            format!(
-                "plane orders need a plain u32 k3 map of ≥ {} entries",
-                cap * kvol
-            ),
-        ));
-    }
-    check_perm(perm, cap)?;
+    check_plain(nbr, DType::U32, cap * kvol, "the k3 map of plane orders")?;
+    check_plain(perm, DType::U32, PLANES * cap, "plane orders")?;
     let window = r.ctx.policy().plane_window;
     let p = pipeline::<PlanePermPush>(
         &r.ctx,
