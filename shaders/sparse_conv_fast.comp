@@ -69,21 +69,20 @@ void main() {
     R32(ZERO_ACC)
     // A later plane pass starts from the previous passes' sums.
 #define LOAD_H(r, h) if (co4 + uint(h) < cout4) { acc##r##_##h = sums_ld(j, co4 + uint(h), cout4); }
-#define LOAD_ROW(r) { uint j = row_at(j0 + uint(r), n, pass); \
-        if (j < nall) { LOAD_H(r, 0) H1(LOAD_H(r, 1)) H2(LOAD_H(r, 2)) } }
+#define LOAD_ROW(r) { uint j = ROW_AT(j0 + uint(r)); \
+        if (j < ROWS_END) { LOAD_H(r, 0) H1(LOAD_H(r, 1)) H2(LOAD_H(r, 2)) } }
     if (sums_in(pass)) {
         R32(LOAD_ROW)
     }
     // The rows (output rows) of the lane's 4 gathered positions.
-    uint g0 = row_at(jl, n, pass), g1 = row_at(jl + 1u, n, pass);
-    uint g2 = row_at(jl + 2u, n, pass), g3 = row_at(jl + 3u, n, pass);
+    uint g0 = ROW_AT(jl), g1 = ROW_AT(jl + 1u), g2 = ROW_AT(jl + 2u), g3 = ROW_AT(jl + 3u);
 
     for (uint k = k_begin(pass); k < k_end(pass); ++k) {
         uint mb = seg_block(k, p.map_stride);
-        uint s0 = source(g0, k, nall, mode, mb);
-        uint s1 = source(g1, k, nall, mode, mb);
-        uint s2 = source(g2, k, nall, mode, mb);
-        uint s3 = source(g3, k, nall, mode, mb);
+        uint s0 = source(g0, k, ROWS_END, mode, mb);
+        uint s1 = source(g1, k, ROWS_END, mode, mb);
+        uint s2 = source(g2, k, ROWS_END, mode, mb);
+        uint s3 = source(g3, k, ROWS_END, mode, mb);
         bool mine = s0 != SP_NONE || s1 != SP_NONE || s2 != SP_NONE || s3 != SP_NONE;
         if (subgroupBallot(mine).x == 0u) {
             continue; // no row of the tile has this offset
@@ -133,7 +132,7 @@ void main() {
         if ((flags & F_RELU) != 0u) v = max(v, vec4(0.0)); \
         uint oc = p.out_col + 4u * o4; \
         outv_st(seg_block(oc, p.out_stride), seg_index(j, oc, p.out_stride) / 4u, v); } }
-#define EPI_ROW(r) { uint j = row_at(j0 + uint(r), n, pass); \
-        if (j < nall) { EPI_H(r, 0) H1(EPI_H(r, 1)) H2(EPI_H(r, 2)) } }
+#define EPI_ROW(r) { uint j = ROW_AT(j0 + uint(r)); \
+        if (j < ROWS_END) { EPI_H(r, 0) H1(EPI_H(r, 1)) H2(EPI_H(r, 2)) } }
     R32(EPI_ROW)
 }

@@ -58,18 +58,23 @@ void main() {
     part##r##_5, part##r##_6, part##r##_7;
     R8(ZERO_ACC)
     // The lane's rows (output rows of its 8 positions).
-#define ROW(r) uint g##r = row_at(jl + uint(r), n, pass);
+#ifdef PLANES
+#define ROW(r) uint g##r = ROW_AT(jl + uint(r));
+#define G(r) g##r
     R8(ROW)
+#else
+#define G(r) (jl + uint(r))
+#endif
     // A later plane pass starts from the previous passes' sums.
-#define LOAD_H(r, h) acc##r##_##h = sums_ld(g##r, uint(h), cout4);
-#define LOAD_ROW(r) if (g##r < nall) { QALL(LOAD_H, r) }
+#define LOAD_H(r, h) acc##r##_##h = sums_ld(G(r), uint(h), cout4);
+#define LOAD_ROW(r) if (G(r) < ROWS_END) { QALL(LOAD_H, r) }
     if (sums_in(pass)) {
         R8(LOAD_ROW)
     }
 
     for (uint k = k_begin(pass); k < k_end(pass); ++k) {
         uint mb = seg_block(k, p.map_stride);
-#define SRC(r) uint src##r = source(g##r, k, nall, mode, mb);
+#define SRC(r) uint src##r = source(G(r), k, ROWS_END, mode, mb);
         R8(SRC)
         bool mine = src0 != SP_NONE || src1 != SP_NONE || src2 != SP_NONE || src3 != SP_NONE ||
             src4 != SP_NONE || src5 != SP_NONE || src6 != SP_NONE || src7 != SP_NONE;
@@ -117,6 +122,6 @@ void main() {
         if ((flags & F_RELU) != 0u) v = max(v, vec4(0.0)); \
         uint oc = p.out_col + 4u * uint(h); \
         outv_st(seg_block(oc, p.out_stride), seg_index(j, oc, p.out_stride) / 4u, v); }
-#define EPI_ROW(r) { uint j = g##r; if (j < nall) { QALL(EPI_H, r) } }
+#define EPI_ROW(r) { uint j = G(r); if (j < ROWS_END) { QALL(EPI_H, r) } }
     R8(EPI_ROW)
 }

@@ -109,6 +109,19 @@ uint row_at(uint t, uint n, uint pass) {
 #endif
 }
 
+// Position t's row and the bound rows are checked against. Without PLANES
+// they are the position itself and the dispatch's bound n, so those builds
+// hold no row index across the offset loop (a build that held them ran
+// sparse-a's medium and fine levels 12-14 % slower on lavapipe, whose
+// kernels spill every extra live value).
+#ifdef PLANES
+#define ROW_AT(t) row_at(t, n, pass)
+#define ROWS_END nall
+#else
+#define ROW_AT(t) (t)
+#define ROWS_END n
+#endif
+
 // The offsets a dispatch walks: all of them, or the pass's plane.
 uint k_begin(uint pass) {
 #ifdef PLANES
