@@ -326,15 +326,14 @@ impl<'a> ConvMap<'a> {
         w: &'a ConvWeights,
         rows: usize,
     ) -> Result<ConvMap<'a>> {
-        let map = match map {
-            MapRef::Planes(pl) => MapRef::Table {
-                map: pl.map,
-                kvol: super::kmap::K3_VOL,
-            },
-            m => m,
+        // A plane map reads its table like a table map.
+        let table = match map {
+            MapRef::Table { map, kvol } => Some((map, kvol)),
+            MapRef::Planes(pl) => Some((pl.map, super::kmap::K3_VOL)),
+            MapRef::Identity | MapRef::Single(_) => None,
         };
-        let (mode, map_t, kvol) = match map {
-            MapRef::Table { map, kvol } => {
+        let (mode, map_t, kvol) = match (table, map) {
+            (Some((map, kvol)), _) => {
                 if map.numel() < rows * kvol {
                     return Err(Error::tensor(
                         map.name(),
@@ -349,10 +348,7 @@ impl<'a> ConvMap<'a> {
                 }
                 (0u32, map, kvol)
             }
-            MapRef::Identity => (1, &w.w, 1),
-            // (converted to its table above)
-            MapRef::Planes(_) => return Err(Error::invalid(name, "plane map not resolved")),
-            MapRef::Single(map) => {
+            (None, MapRef::Single(map)) => {
                 if map.numel() < rows * 2 {
                     return Err(Error::tensor(
                         map.name(),
@@ -361,6 +357,7 @@ impl<'a> ConvMap<'a> {
                 }
                 (2, map, w.kvol)
             }
+            (None, _) => (1, &w.w, 1),
         };
         if kvol != w.kvol {
             return Err(Error::invalid(
@@ -591,8 +588,8 @@ pub fn record(
         MapRef::Planes(pl) => plane_passes(&ctx, kernel, pl, &[x.t, res_t, out.t], rows, w.cout)?,
         _ => None,
     };
-    let (shader, passes) = match (planes, kernel.plane_build(ctx.policy())) {
-        (Some(pl), Some(build)) => {
+    let (shader, passes) = match planes {
+        Some((pl, build)) => {
             bindings.push(("Perm", pl.perm.into()));
             bindings.push(("Acc", pl.acc.into()));
             (build, planes::PLANES as u32)
@@ -635,10 +632,11 @@ pub fn record(
     let p = pipeline::<SparseConvPush>(&ctx, shader, &spec)?;
     let wg_rows = kernel.rows_per_invocation() * p.workgroup_size()[0];
     let chunk = ctx.policy().rows_per_dispatch(per_row, wg_rows);
+    // Every pass covers the same positions, so the same chunks.
+    let ds = r.chunked_z(counted, wg_rows, chunk, z)?;
+    let n = ds.len();
     for pass in 0..passes {
-        let ds = r.chunked_z(counted, wg_rows, chunk, z)?;
-        let n = ds.len();
-        for (c, (d, rows)) in ds.into_iter().enumerate() {
+        for (c, (d, rows)) in ds.iter().cloned().enumerate() {
             let push = SparseConvPush {
                 row0: rows.start,
                 row_end: rows.end,
@@ -657,10 +655,11 @@ pub fn record(
     Ok(())
 }
 
-/// The plane orders a conv runs with: `Some` where the plan has plane
-/// passes, `kernel` is a subgroup kernel and every bound tensor is plain
-/// (the `PLANES` builds have no column-blocked variant: such a conv runs
-/// its table in one pass); the caller's orders and scratch are checked.
+/// The plane orders a conv runs with and `kernel`'s `PLANES` build: `Some`
+/// where the plan has plane passes, `kernel` is a subgroup kernel and every
+/// bound tensor is plain (the `PLANES` builds have no column-blocked
+/// variant: such a conv runs its table in one pass); the caller's orders
+/// and scratch are checked.
 fn plane_passes<'a>(
     ctx: &Context,
     kernel: Kernel,
@@ -668,10 +667,13 @@ fn plane_passes<'a>(
     tensors: &[&Tensor],
     rows: usize,
     cout: usize,
-) -> Result<Option<Planes<'a>>> {
-    if !ctx.policy().sparse_planes.on || matches!(kernel, Kernel::Generic { .. }) {
+) -> Result<Option<(Planes<'a>, &'static crate::ops::registry::OpShader)>> {
+    let Some(build) = kernel
+        .plane_build(ctx.policy())
+        .filter(|_| ctx.policy().sparse_planes.on)
+    else {
         return Ok(None);
-    }
+    };
     if tensors
         .iter()
         .chain([&pl.map])
@@ -681,7 +683,7 @@ fn plane_passes<'a>(
     }
     planes::check_plain(pl.perm, DType::U32, planes::PLANES * rows, "plane orders")?;
     planes::check_plain(pl.acc, DType::F32, rows * cout, "plane sums")?;
-    Ok(Some(pl))
+    Ok(Some((pl, build)))
 }
 
 /// Records `out[j] = f[j] · w` (one output channel, no bias) for `rows`;
