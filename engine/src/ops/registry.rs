@@ -45,7 +45,10 @@ macro_rules! shader {
 /// The registry: `ID => path, define X, ...;` builds one shader;
 /// `..., segmented(ID_SEG, ID_SEG8) as ID_BUILDS;` also builds its column-
 /// blocked builds (shaders/seg.glsl: `SEGMENTED`, and `SEG8` on top) and
-/// names the three as one [`super::Builds`].
+/// names the three as one [`super::Builds`]; `..., wino(ID6, ID_NO64,
+/// ID6_NO64) as ID_BUILDS;` also builds a Winograd kernel's F(6×6)
+/// (`WINO6`), 32-bit-pair (`NO_INT64`) and both builds and names the four
+/// as one [`WinoBuilds`].
 macro_rules! register {
     (@one $id:ident, $path:tt, [$($def:tt)*], []) => {
         shader!($id, $path $(, $def)*);
@@ -57,12 +60,23 @@ macro_rules! register {
         /// `[plain, SEGMENTED, SEGMENTED + SEG8]` ([`super::Builds`]).
         pub const $builds: super::Builds = [&$id, &$seg, &$seg8];
     };
-    ($( $id:ident => $path:tt $(, define $def:tt)* $(, segmented($seg:ident, $seg8:ident) as $builds:ident)? ;)*) => {
+    (@wino $id:ident, $path:tt, [$($def:tt)*], []) => {};
+    (@wino $id:ident, $path:tt, [$($def:tt)*], [$w6:ident, $wn:ident, $w6n:ident, $builds:ident]) => {
+        shader!($w6, $path $(, $def)*, WINO6);
+        shader!($wn, $path $(, $def)*, NO_INT64);
+        shader!($w6n, $path $(, $def)*, WINO6, NO_INT64);
+        /// `[plain, WINO6, NO_INT64, WINO6 + NO_INT64]` ([`WinoBuilds`]).
+        pub const $builds: WinoBuilds = [&$id, &$w6, &$wn, &$w6n];
+    };
+    ($( $id:ident => $path:tt $(, define $def:tt)*
+        $(, segmented($seg:ident, $seg8:ident) as $builds:ident)?
+        $(, wino($w6:ident, $wn:ident, $w6n:ident) as $wbuilds:ident)? ;)*) => {
         $(
             register!(@one $id, $path, [$($def)*], [$($seg, $seg8, $builds)?]);
+            register!(@wino $id, $path, [$($def)*], [$($w6, $wn, $w6n, $wbuilds)?]);
         )*
         /// Every registered shader (used by tests that reflect them all).
-        pub const ALL: &[OpShader] = &[$($id, $($seg, $seg8,)?)*];
+        pub const ALL: &[OpShader] = &[$($id, $($seg, $seg8,)? $($w6, $wn, $w6n,)?)*];
     };
 }
 
@@ -132,14 +146,8 @@ register! {
     CONV2D_FAST_U_NO64 => "../shaders/conv2d_fast.comp", define WEIGHTS_UBO, define NO_INT64;
     CONV2D_FAST_N32_U_NO64 => "../shaders/conv2d_fast.comp", define CO4, define WEIGHTS_UBO, define NO_INT64;
     CONV2D_FAST_N96_U_NO64 => "../shaders/conv2d_fast.comp", define CO12, define WEIGHTS_UBO, define NO_INT64;
-    CONV_WINO_IN => "../shaders/conv_wino_in.comp";
-    CONV_WINO_OUT => "../shaders/conv_wino_out.comp";
-    CONV_WINO_IN6 => "../shaders/conv_wino_in.comp", define WINO6;
-    CONV_WINO_OUT6 => "../shaders/conv_wino_out.comp", define WINO6;
-    CONV_WINO_IN_NO64 => "../shaders/conv_wino_in.comp", define NO_INT64;
-    CONV_WINO_OUT_NO64 => "../shaders/conv_wino_out.comp", define NO_INT64;
-    CONV_WINO_IN6_NO64 => "../shaders/conv_wino_in.comp", define WINO6, define NO_INT64;
-    CONV_WINO_OUT6_NO64 => "../shaders/conv_wino_out.comp", define WINO6, define NO_INT64;
+    CONV_WINO_IN => "../shaders/conv_wino_in.comp", wino(CONV_WINO_IN6, CONV_WINO_IN_NO64, CONV_WINO_IN6_NO64) as CONV_WINO_IN_BUILDS;
+    CONV_WINO_OUT => "../shaders/conv_wino_out.comp", wino(CONV_WINO_OUT6, CONV_WINO_OUT_NO64, CONV_WINO_OUT6_NO64) as CONV_WINO_OUT_BUILDS;
     DWCONV2D => "../shaders/dwconv2d.comp";
     MAXPOOL2 => "../shaders/maxpool2.comp";
     CHANNEL_STATS => "../shaders/channel_stats.comp";
@@ -151,14 +159,8 @@ register! {
     RCCV_CAT => "../shaders/rccv_cat.comp";
     RCCV_CAT_NO64 => "../shaders/rccv_cat.comp", define NO_INT64;
     RCCV_PACK => "../shaders/rccv_pack.comp";
-    RCCV_WINO_RAY => "../shaders/rccv_wino_ray.comp";
-    RCCV_WINO_CTX => "../shaders/rccv_wino_ctx.comp";
-    RCCV_WINO_RAY6 => "../shaders/rccv_wino_ray.comp", define WINO6;
-    RCCV_WINO_CTX6 => "../shaders/rccv_wino_ctx.comp", define WINO6;
-    RCCV_WINO_RAY_NO64 => "../shaders/rccv_wino_ray.comp", define NO_INT64;
-    RCCV_WINO_CTX_NO64 => "../shaders/rccv_wino_ctx.comp", define NO_INT64;
-    RCCV_WINO_RAY6_NO64 => "../shaders/rccv_wino_ray.comp", define WINO6, define NO_INT64;
-    RCCV_WINO_CTX6_NO64 => "../shaders/rccv_wino_ctx.comp", define WINO6, define NO_INT64;
+    RCCV_WINO_RAY => "../shaders/rccv_wino_ray.comp", wino(RCCV_WINO_RAY6, RCCV_WINO_RAY_NO64, RCCV_WINO_RAY6_NO64) as RCCV_WINO_RAY_BUILDS;
+    RCCV_WINO_CTX => "../shaders/rccv_wino_ctx.comp", wino(RCCV_WINO_CTX6, RCCV_WINO_CTX_NO64, RCCV_WINO_CTX6_NO64) as RCCV_WINO_CTX_BUILDS;
     TSDF => "../shaders/tsdf.comp";
     CV_ARGMAX => "../shaders/cv_argmax.comp";
     CV_PACK => "../shaders/cv_pack.comp";
@@ -179,27 +181,3 @@ register! {
 /// A Winograd kernel's builds: `[F(4×4), F(6×6), F(4×4) NO_INT64, F(6×6)
 /// NO_INT64]` (`conv2d_winograd::WinoTile::pick`).
 pub type WinoBuilds = [&'static OpShader; 4];
-pub const CONV_WINO_IN_BUILDS: WinoBuilds = [
-    &CONV_WINO_IN,
-    &CONV_WINO_IN6,
-    &CONV_WINO_IN_NO64,
-    &CONV_WINO_IN6_NO64,
-];
-pub const CONV_WINO_OUT_BUILDS: WinoBuilds = [
-    &CONV_WINO_OUT,
-    &CONV_WINO_OUT6,
-    &CONV_WINO_OUT_NO64,
-    &CONV_WINO_OUT6_NO64,
-];
-pub const RCCV_WINO_RAY_BUILDS: WinoBuilds = [
-    &RCCV_WINO_RAY,
-    &RCCV_WINO_RAY6,
-    &RCCV_WINO_RAY_NO64,
-    &RCCV_WINO_RAY6_NO64,
-];
-pub const RCCV_WINO_CTX_BUILDS: WinoBuilds = [
-    &RCCV_WINO_CTX,
-    &RCCV_WINO_CTX6,
-    &RCCV_WINO_CTX_NO64,
-    &RCCV_WINO_CTX6_NO64,
-];
