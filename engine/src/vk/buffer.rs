@@ -331,41 +331,45 @@ impl Buffer {
     /// A device-local storage buffer of `bytes` bytes.
     pub fn new(ctx: &Arc<Context>, name: &str, bytes: u64, usage: BufferUsage) -> Result<Buffer> {
         let inner = RawBuffer::new(ctx, name, bytes, usage.flags(), MemoryLocation::GpuOnly)?;
-        ctx.track(1);
-        Ok(Buffer {
-            ctx: ctx.clone(),
-            inner: Some(inner),
-            host_visible: false,
-            usage,
-            in_flight: AtomicU32::new(0),
-            transient: None,
-        })
+        Ok(Self::wrap(ctx, inner, false, usage, None))
     }
 
-    /// A device-local buffer with no memory of its own: a graph transient
-    /// of graph `owner` ([`super::Graph::transient`]). The host cannot read
-    /// or write it.
+    /// `inner` as a tracked buffer of `ctx`.
+    fn wrap(
+        ctx: &Arc<Context>,
+        inner: RawBuffer,
+        host_visible: bool,
+        usage: BufferUsage,
+        transient: Option<Transient>,
+    ) -> Buffer {
+        ctx.track(1);
+        Buffer {
+            ctx: ctx.clone(),
+            inner: Some(inner),
+            host_visible,
+            usage,
+            in_flight: AtomicU32::new(0),
+            transient,
+        }
+    }
+
+    /// A device-local storage buffer with no memory of its own: a graph
+    /// transient of graph `owner` ([`super::Graph::transient`]). The host
+    /// cannot read or write it.
     pub(crate) fn transient(
         ctx: &Arc<Context>,
         name: &str,
         bytes: u64,
-        usage: BufferUsage,
         owner: u64,
     ) -> Result<Buffer> {
+        let usage = BufferUsage::STORAGE;
         let (inner, requirements) = RawBuffer::unbound(ctx, name, bytes, usage.flags())?;
-        ctx.track(1);
-        Ok(Buffer {
-            ctx: ctx.clone(),
-            inner: Some(inner),
-            host_visible: false,
-            usage,
-            in_flight: AtomicU32::new(0),
-            transient: Some(Transient {
-                owner,
-                requirements,
-                bound: OnceLock::new(),
-            }),
-        })
+        let transient = Transient {
+            owner,
+            requirements,
+            bound: OnceLock::new(),
+        };
+        Ok(Self::wrap(ctx, inner, false, usage, Some(transient)))
     }
 
     /// Its transient state, for a graph transient.
@@ -396,15 +400,7 @@ impl Buffer {
 
     fn host(ctx: &Arc<Context>, name: &str, bytes: u64, usage: BufferUsage) -> Result<Buffer> {
         let inner = RawBuffer::new(ctx, name, bytes, usage.flags(), MemoryLocation::CpuToGpu)?;
-        ctx.track(1);
-        Ok(Buffer {
-            ctx: ctx.clone(),
-            inner: Some(inner),
-            host_visible: true,
-            usage,
-            in_flight: AtomicU32::new(0),
-            transient: None,
-        })
+        Ok(Self::wrap(ctx, inner, true, usage, None))
     }
 
     fn inner(&self) -> &RawBuffer {
@@ -618,13 +614,24 @@ impl Tensor {
         let bytes = plain_bytes(ctx, name, shape, dtype)?;
         let buf = Buffer::new(ctx, name, bytes, usage)?;
         buf.fill_u32(0)?;
-        Ok(Tensor {
+        Ok(Self::wrap(buf, shape.to_vec(), dtype, name, None))
+    }
+
+    /// `buf` as tensor `name`.
+    fn wrap(
+        buf: Buffer,
+        shape: Vec<usize>,
+        dtype: DType,
+        name: &str,
+        blocks: Option<Blocks>,
+    ) -> Tensor {
+        Tensor {
             buf: Arc::new(buf),
-            shape: shape.to_vec(),
+            shape,
             dtype,
             name: name.to_string(),
-            blocks: None,
-        })
+            blocks,
+        }
     }
 
     /// A zeroed `[rows, cols]` tensor that may exceed one descriptor's range
@@ -707,14 +714,8 @@ impl Tensor {
             Some(b) => b.stride_bytes * b.count as u64,
             None => checked_bytes(name, rows, cols, dtype)?,
         };
-        let buf = Buffer::transient(ctx, name, bytes, BufferUsage::STORAGE, owner)?;
-        Ok(Tensor {
-            buf: Arc::new(buf),
-            shape: vec![rows, cols],
-            dtype,
-            name: name.to_string(),
-            blocks,
-        })
+        let buf = Buffer::transient(ctx, name, bytes, owner)?;
+        Ok(Self::wrap(buf, vec![rows, cols], dtype, name, blocks))
     }
 
     /// A graph transient of graph `owner` of any shape within the device's
@@ -727,14 +728,8 @@ impl Tensor {
         owner: u64,
     ) -> Result<Tensor> {
         let bytes = plain_bytes(ctx, name, shape, dtype)?;
-        let buf = Buffer::transient(ctx, name, bytes, BufferUsage::STORAGE, owner)?;
-        Ok(Tensor {
-            buf: Arc::new(buf),
-            shape: shape.to_vec(),
-            dtype,
-            name: name.to_string(),
-            blocks: None,
-        })
+        let buf = Buffer::transient(ctx, name, bytes, owner)?;
+        Ok(Self::wrap(buf, shape.to_vec(), dtype, name, None))
     }
 
     /// A zeroed blocked tensor: `blocks.count` blocks `blocks.stride_bytes`
@@ -749,13 +744,7 @@ impl Tensor {
         let bytes = blocks.stride_bytes * blocks.count as u64;
         let buf = Buffer::new(ctx, name, bytes, BufferUsage::STORAGE)?;
         buf.fill_u32(0)?;
-        Ok(Tensor {
-            buf: Arc::new(buf),
-            shape,
-            dtype,
-            name: name.to_string(),
-            blocks: Some(blocks),
-        })
+        Ok(Self::wrap(buf, shape, dtype, name, Some(blocks)))
     }
 
     /// How many views of `view_bytes` one descriptor covers

@@ -207,8 +207,7 @@ impl Graph {
         dtype: DType,
     ) -> Result<Tensor> {
         let t = Tensor::transient_rows(ctx, name, rows, cols, dtype, self.id)?;
-        self.transients.push(t.buffer().clone());
-        Ok(t)
+        Ok(self.own(t))
     }
 
     /// A transient ([`Graph::transient_rows`]) of any shape within the
@@ -221,8 +220,13 @@ impl Graph {
         dtype: DType,
     ) -> Result<Tensor> {
         let t = Tensor::transient(ctx, name, shape, dtype, self.id)?;
+        Ok(self.own(t))
+    }
+
+    /// `t`, listed among the graph's transients.
+    fn own(&mut self, t: Tensor) -> Tensor {
         self.transients.push(t.buffer().clone());
-        Ok(t)
+        t
     }
 
     /// Records no derived barriers, and runs as one submission (so no fence
