@@ -343,7 +343,7 @@ impl UniformWeights {
         self.tensor.bytes()
     }
 
-    /// Dispatches [`record_in`] runs for these blocks (runs of tiles ×
+    /// Dispatches [`record`] runs for these blocks (runs of tiles ×
     /// chunks of groups).
     pub fn dispatch_count(&self) -> usize {
         let groups = self.built_for.2;
@@ -548,21 +548,6 @@ pub fn fast_available(ctx: &Context) -> bool {
     ctx.policy().fast_conv_supported
 }
 
-/// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`
-/// with `kernel` ([`Kernel::Auto`]: the device policy's choice).
-pub fn record(
-    g: &mut Graph,
-    ctx: &Arc<Context>,
-    label: &str,
-    s: &Conv2dShape,
-    weights: &Conv2dWeights,
-    io: Io<'_>,
-    kernel: Kernel,
-) -> Result<()> {
-    let mode = ctx.storage();
-    record_in(g, ctx, mode, label, s, weights, io, kernel)
-}
-
 /// A convolution's tensors: `output = act(conv(prologue(input)) + bias + residual)`.
 #[derive(Clone, Copy)]
 pub struct Io<'a> {
@@ -570,6 +555,10 @@ pub struct Io<'a> {
     pub prologue: Option<&'a Prologue>,
     pub residual: Option<Slice<'a>>,
     pub output: Slice<'a>,
+    /// The storage mode whose dtype every tensor must have; None: the
+    /// engine's ([`Context::storage`]). An FP16 engine runs f32
+    /// intermediates with `Some(StorageMode::F32)` ([`Io::in_storage`]).
+    storage: Option<StorageMode>,
 }
 
 impl<'a> Io<'a> {
@@ -580,7 +569,13 @@ impl<'a> Io<'a> {
             prologue: None,
             residual: None,
             output,
+            storage: None,
         }
+    }
+    /// The tensors in storage mode `mode` instead of the engine's.
+    pub(crate) fn in_storage(mut self, mode: StorageMode) -> Self {
+        self.storage = Some(mode);
+        self
     }
     pub fn prologue(mut self, p: Option<&'a Prologue>) -> Self {
         self.prologue = p;
@@ -613,19 +608,19 @@ impl<'a> Io<'a> {
     }
 }
 
-/// [`record`] for the kernels of storage mode `mode` (whose dtype every
-/// tensor must have): an FP16 engine runs f32 intermediates this way.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn record_in(
+/// Records the convolution `output = act(conv(prologue(input)) + bias + residual)`
+/// with `kernel` ([`Kernel::Auto`]: the device policy's choice), on the
+/// kernels of the tensors' storage mode ([`Io::in_storage`]).
+pub fn record(
     g: &mut Graph,
     ctx: &Arc<Context>,
-    mode: StorageMode,
     label: &str,
     s: &Conv2dShape,
     weights: &Conv2dWeights,
     io: Io<'_>,
     kernel: Kernel,
 ) -> Result<()> {
+    let mode = io.storage.unwrap_or(ctx.storage());
     let out = check_io(mode, label, s, weights, &io)?;
     let rec = Recording {
         ctx,
@@ -665,12 +660,7 @@ fn check_io(
     weights: &Conv2dWeights,
     io: &Io<'_>,
 ) -> Result<(usize, usize)> {
-    let Io {
-        input,
-        prologue,
-        residual,
-        output,
-    } = *io;
+    let (input, output) = (io.input, io.output);
     let bad = |what: &str, reason: String| node_error(label, what, reason);
     check_storage_in(mode, input.tensor)?;
     check_storage_in(mode, output.tensor)?;
@@ -713,12 +703,12 @@ fn check_io(
             return Err(bad("bias", format!("needs {} f32 values", s.cout)));
         }
     }
-    if let Some(pr) = prologue {
+    if let Some(pr) = io.prologue {
         if pr.affine.dtype() != DType::F32 || pr.affine.numel() != 2 * s.cin {
             return Err(bad("prologue", format!("needs 2×{} f32 values", s.cin)));
         }
     }
-    if let Some(r) = &residual {
+    if let Some(r) = &io.residual {
         check_storage_in(mode, r.tensor)?;
         if r.channels != s.cout || r.h != oh || r.w != ow {
             return Err(bad("residual", "must match the output shape".into()));
@@ -736,12 +726,7 @@ fn conv_push(
     io: &Io<'_>,
     (oh, ow): (usize, usize),
 ) -> ConvPush {
-    let Io {
-        input,
-        prologue,
-        residual,
-        output,
-    } = *io;
+    let (input, output, prologue, residual) = (io.input, io.output, io.prologue, io.residual);
     let (act, slope) = s.act.code();
     let (pro_act, pro_slope) = prologue.map(|p| p.act.code()).unwrap_or((0, 0.0));
     let mut flags = 0;

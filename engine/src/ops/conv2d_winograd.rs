@@ -380,16 +380,9 @@ impl ConvLayer {
     /// Records the convolution over `io`.
     pub fn record(&self, g: &mut Graph, ctx: &Arc<Context>, label: &str, io: Io<'_>) -> Result<()> {
         match self {
-            ConvLayer::Direct { shape, weights } => conv2d::record_in(
-                g,
-                ctx,
-                ctx.storage(),
-                label,
-                shape,
-                weights,
-                io,
-                conv2d::Kernel::Auto,
-            ),
+            ConvLayer::Direct { shape, weights } => {
+                conv2d::record(g, ctx, label, shape, weights, io, conv2d::Kernel::Auto)
+            }
             ConvLayer::Winograd(w) => w.record(g, ctx, label, io),
         }
     }
@@ -697,16 +690,11 @@ impl WinogradConv {
             self.dispatch(band, s.cin, pin.workgroup_size()[0]),
         )?;
         let gemm = Self::gemm_shape(s, self.tile);
-        let io = conv2d::Io {
-            input: Slice::all(&band.v)?,
-            prologue: None,
-            residual: None,
-            output: Slice::all(&band.m)?,
-        };
-        conv2d::record_in(
+        let io = conv2d::Io::new(Slice::all(&band.v)?, Slice::all(&band.m)?)
+            .in_storage(StorageMode::F32);
+        conv2d::record(
             g,
             ctx,
-            StorageMode::F32,
             &format!("{label}.winograd_gemm"),
             &gemm,
             &self.u,
@@ -722,6 +710,7 @@ impl WinogradConv {
             prologue,
             residual,
             output,
+            ..
         } = io;
         let s = &self.shape;
         check_storage(ctx, output.tensor)?;
