@@ -35,8 +35,8 @@ fn maxpool_upsample_image_on(gpu: Gpu) {
     let packed = Tensor::from_ints(ctx, "rgba", &[ih * iw], &image::pack_rgb(&rgb)).unwrap();
     let img = Tensor::activation(ctx, "img", &[3, ih, iw]).unwrap();
     let mut g = Graph::new("small-ops");
-    pool::record_max2(&mut g, ctx, "maxpool", &x, &mp).unwrap();
-    resize::record_up2(&mut g, ctx, "up2", &x, &up).unwrap();
+    pool::MAX2.record(&mut g, ctx, "maxpool", &x, &mp).unwrap();
+    resize::UP2.record(&mut g, ctx, "up2", &x, &up).unwrap();
     // Not the released model's statistics: the push constants must carry them.
     let norm = image::PixelNorm {
         mean: [90.5, 130.25, 60.0],

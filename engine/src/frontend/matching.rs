@@ -197,7 +197,7 @@ impl MatchingEncoder {
             Io::new(sl(&t.img)?, sl(&t.c0)?),
             Kernel::Auto,
         )?;
-        pool::record_max2(g, ctx, "matching.maxpool", &t.c0, &t.mp)?;
+        pool::MAX2.record(g, ctx, "matching.maxpool", &t.c0, &t.mp)?;
         conv2d::record(
             g,
             ctx,

@@ -375,7 +375,7 @@ impl FeaturePyramid {
                     .as_ref()
                     .is_some_and(|r| r.buffer().raw() == dst.buffer().raw())
                 {
-                    resize::record_up2(g, ctx, &format!("{}.up2", c.label), src, dst)?;
+                    resize::UP2.record(g, ctx, &format!("{}.up2", c.label), src, dst)?;
                 }
             }
             let out = match c.out_slice {

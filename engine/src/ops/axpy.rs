@@ -1,8 +1,8 @@
 //! `z = a·x + y` (shaders/axpy.comp).
 
-use super::{check_numel, check_storage, pipeline, registry};
+use super::{check_numel, check_storage, record_cover, registry};
 use crate::error::Result;
-use crate::vk::{Context, Dispatch, Graph, Tensor};
+use crate::vk::{Context, Graph, Tensor};
 use std::sync::Arc;
 
 /// Host mirror of the shader's push block.
@@ -32,16 +32,9 @@ pub fn record(
         check_storage(ctx, t)?;
         check_numel(t, n)?;
     }
-    let p = pipeline::<AxpyPush>(ctx, &registry::AXPY, &[])?;
-    let wg = p.workgroup_size()[0];
-    g.dispatch(
-        label,
-        &p,
-        &[("X", x.into()), ("Y", y.into()), ("Z", z.into())],
-        &AxpyPush { n: n as u32, a },
-        Dispatch::cover(n as u64, wg),
-    )?;
-    Ok(())
+    let bindings = [("X", x.into()), ("Y", y.into()), ("Z", z.into())];
+    let push = AxpyPush { n: n as u32, a };
+    record_cover(g, ctx, label, &registry::AXPY, &bindings, &push, n as u64)
 }
 
 /// CPU f32 twin.

@@ -3,9 +3,9 @@
 //! twin is [`crate::preview::argmax_planes`]. Only the `[h, w]` plane
 //! indices are read back per keyframe, not the whole `[C, D, h, w]` volume.
 
-use super::{check_storage, pipeline, registry};
+use super::{check_storage, record_cover, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Context, DType, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -56,14 +56,14 @@ pub fn record(
         base: u32::try_from((c - 1) * d * h * w).map_err(too_big)?,
         _pad: 0,
     };
-    let p = pipeline::<ArgmaxPush>(ctx, &registry::CV_ARGMAX, &[])?;
-    let wg = p.workgroup_size()[0];
-    g.dispatch(
+    let bindings = [("V", cv.into()), ("A", out.into())];
+    record_cover(
+        g,
+        ctx,
         label,
-        &p,
-        &[("V", cv.into()), ("A", out.into())],
+        &registry::CV_ARGMAX,
+        &bindings,
         &push,
-        Dispatch::cover((h * w) as u64, wg),
-    )?;
-    Ok(())
+        (h * w) as u64,
+    )
 }

@@ -1,10 +1,10 @@
 //! Image upload with normalisation on the GPU (shaders/normalize_image.comp):
 //! RGB8 (packed RGBA8 words) → `[3, H, W]` of `(v − mean) / std`.
 
-use super::{check_storage, pipeline, registry};
+use super::{check_storage, record_cover, registry};
 use crate::error::{Error, Result};
 use crate::model::ModelConfig;
-use crate::vk::{Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Context, DType, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -60,21 +60,15 @@ pub fn record(
             format!("needs {} packed u32 pixels", h * w),
         ));
     }
-    let p = pipeline::<NormPush>(ctx, &registry::NORMALIZE_IMAGE, &[])?;
     let push = NormPush {
         hw: (h * w) as u32,
         mean: norm.mean,
         std: norm.std,
         _pad: 0,
     };
-    g.dispatch(
-        label,
-        &p,
-        &[("X", rgba.into()), ("Y", y.into())],
-        &push,
-        Dispatch::cover((h * w) as u64, p.workgroup_size()[0]),
-    )?;
-    Ok(())
+    let bindings = [("X", rgba.into()), ("Y", y.into())];
+    let shader = &registry::NORMALIZE_IMAGE;
+    record_cover(g, ctx, label, shader, &bindings, &push, (h * w) as u64)
 }
 
 /// CPU twin.

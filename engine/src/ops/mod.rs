@@ -32,6 +32,23 @@ use registry::OpShader;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
+/// Records one dispatch of `shader` (no specialization constants) with one
+/// invocation per item of `n`.
+pub(crate) fn record_cover<P: bytemuck::Pod>(
+    g: &mut crate::vk::Graph,
+    ctx: &Arc<Context>,
+    label: &str,
+    shader: &OpShader,
+    bindings: &crate::vk::Named<'_>,
+    push: &P,
+    n: u64,
+) -> Result<()> {
+    let p = pipeline::<P>(ctx, shader, &[])?;
+    let wg = p.workgroup_size()[0];
+    g.dispatch(label, &p, bindings, push, crate::vk::Dispatch::cover(n, wg))?;
+    Ok(())
+}
+
 /// The pipeline of `shader` for the context's storage mode, with the push
 /// block `P` and `spec` checked against the shader's reflection.
 pub(crate) fn pipeline<P>(
@@ -241,46 +258,55 @@ pub struct ChwPush {
 }
 const _: () = assert!(std::mem::size_of::<ChwPush>() == 16);
 
-/// Records an elementwise map from `x` `[C, H, W]` to `y` of shape
-/// `out(C, H, W)` (checked), one invocation per output element.
-pub(crate) fn record_chw_map(
-    g: &mut crate::vk::Graph,
-    ctx: &Arc<Context>,
-    label: &str,
-    shader: &OpShader,
-    x: &crate::vk::Tensor,
-    y: &crate::vk::Tensor,
-    out: impl Fn(usize, usize, usize) -> Option<[usize; 3]>,
-) -> Result<()> {
-    check_storage(ctx, x)?;
-    check_storage(ctx, y)?;
-    let (c, h, w) = chw(x)?;
-    let want = out(c, h, w).ok_or_else(|| {
-        crate::error::Error::tensor(
-            x.name(),
-            format!("[{c}, {h}, {w}] is too small for {label}"),
+/// A per-element map from `[C, H, W]` to `[C, H', W']`
+/// ([`ChwPush`]): its shader and its output shape (None: the input is too
+/// small).
+pub struct ChwMap {
+    pub shader: &'static OpShader,
+    pub out: fn(usize, usize, usize) -> Option<[usize; 3]>,
+}
+
+impl ChwMap {
+    /// Records the map from `x` `[C, H, W]` to `y` (its shape checked), one
+    /// invocation per output element.
+    pub fn record(
+        &self,
+        g: &mut crate::vk::Graph,
+        ctx: &Arc<Context>,
+        label: &str,
+        x: &crate::vk::Tensor,
+        y: &crate::vk::Tensor,
+    ) -> Result<()> {
+        check_storage(ctx, x)?;
+        check_storage(ctx, y)?;
+        let (c, h, w) = chw(x)?;
+        let want = (self.out)(c, h, w).ok_or_else(|| {
+            crate::error::Error::tensor(
+                x.name(),
+                format!("[{c}, {h}, {w}] is too small for {label}"),
+            )
+        })?;
+        if y.shape() != want {
+            return Err(crate::error::Error::tensor(
+                y.name(),
+                format!("expected {want:?}, got {:?}", y.shape()),
+            ));
+        }
+        let push = ChwPush {
+            c: c as u32,
+            h: h as u32,
+            w: w as u32,
+            _pad: 0,
+        };
+        let bindings = [("X", x.into()), ("Y", y.into())];
+        record_cover(
+            g,
+            ctx,
+            label,
+            self.shader,
+            &bindings,
+            &push,
+            y.numel() as u64,
         )
-    })?;
-    if y.shape() != want {
-        return Err(crate::error::Error::tensor(
-            y.name(),
-            format!("expected {want:?}, got {:?}", y.shape()),
-        ));
     }
-    let p = pipeline::<ChwPush>(ctx, shader, &[])?;
-    let push = ChwPush {
-        c: c as u32,
-        h: h as u32,
-        w: w as u32,
-        _pad: 0,
-    };
-    let wg = p.workgroup_size()[0];
-    g.dispatch(
-        label,
-        &p,
-        &[("X", x.into()), ("Y", y.into())],
-        &push,
-        crate::vk::Dispatch::cover(y.numel() as u64, wg),
-    )?;
-    Ok(())
 }

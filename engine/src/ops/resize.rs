@@ -1,25 +1,15 @@
 //! Bilinear ×2 upsampling, align_corners = False (shaders/upsample2x.comp).
 
-use super::{record_chw_map, registry};
-use crate::error::Result;
-use crate::vk::{Context, Graph, Tensor};
-use std::sync::Arc;
+use super::{registry, ChwMap};
 
 /// Interpolation weights are exact; one FP16 output rounding.
 pub const TOLERANCE_F16: (f64, f64) = (2e-3, 5e-4);
 
-/// `x` `[C, H, W]` → `y` `[C, 2H, 2W]`.
-pub fn record_up2(
-    g: &mut Graph,
-    ctx: &Arc<Context>,
-    label: &str,
-    x: &Tensor,
-    y: &Tensor,
-) -> Result<()> {
-    record_chw_map(g, ctx, label, &registry::UPSAMPLE2X, x, y, |c, h, w| {
-        Some([c, 2 * h, 2 * w])
-    })
-}
+/// `x` `[C, H, W]` → `y` `[C, 2H, 2W]` ([`ChwMap::record`]).
+pub const UP2: ChwMap = ChwMap {
+    shader: &registry::UPSAMPLE2X,
+    out: |c, h, w| Some([c, 2 * h, 2 * w]),
+};
 
 /// CPU twin (docs/design.md §3.3 formula).
 pub fn reference_up2(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {

@@ -1,8 +1,8 @@
 //! `y = x · s / total[0]` with `total` computed on the GPU (shaders/scale_by_sum.comp).
 
-use super::{check_numel, check_storage, pipeline, registry};
+use super::{check_numel, check_storage, record_cover, registry};
 use crate::error::Result;
-use crate::vk::{Context, Dispatch, Graph, Tensor};
+use crate::vk::{Context, Graph, Tensor};
 use std::sync::Arc;
 
 #[repr(C)]
@@ -29,16 +29,17 @@ pub fn record(
     check_storage(ctx, x)?;
     check_storage(ctx, y)?;
     check_numel(y, n)?;
-    let p = pipeline::<ScalePush>(ctx, &registry::SCALE_BY_SUM, &[])?;
-    let wg = p.workgroup_size()[0];
-    g.dispatch(
+    let bindings = [("X", x.into()), ("T", total.into()), ("Y", y.into())];
+    let push = ScalePush { n: n as u32, s };
+    record_cover(
+        g,
+        ctx,
         label,
-        &p,
-        &[("X", x.into()), ("T", total.into()), ("Y", y.into())],
-        &ScalePush { n: n as u32, s },
-        Dispatch::cover(n as u64, wg),
-    )?;
-    Ok(())
+        &registry::SCALE_BY_SUM,
+        &bindings,
+        &push,
+        n as u64,
+    )
 }
 
 /// CPU twin.
