@@ -173,13 +173,6 @@ impl MatchingEncoder {
             + w_.conv8.0.flops(h4, w4)
     }
 
-    /// Records and compiles the stage's own graph (on first use).
-    fn compile(&self, name: &str) -> Result<CompiledGraph> {
-        let mut g = Graph::new(name);
-        self.record(&mut g)?;
-        g.compile(&self.ctx)
-    }
-
     /// Appends the encoder to `g`: reads the image uploaded with
     /// [`MatchingEncoder::set_image`], writes slot [`MatchingEncoder::set_slot`].
     pub fn record(&self, g: &mut Graph) -> Result<()> {
@@ -288,7 +281,7 @@ impl MatchingEncoder {
         self.set_slot(slot)?;
         let graph = match self.graph.take() {
             Some(g) => g,
-            None => self.compile("matching_encoder")?,
+            None => Graph::recorded(&self.ctx, "matching_encoder", |g| self.record(g))?,
         };
         self.graph.insert(graph).run()
     }

@@ -349,13 +349,6 @@ impl FeaturePyramid {
             .sum()
     }
 
-    /// Records and compiles the stage's own graph (on first use).
-    fn compile(&self, name: &str) -> Result<CompiledGraph> {
-        let mut g = Graph::new(name);
-        self.record(&mut g)?;
-        g.compile(&self.ctx)
-    }
-
     /// Appends the pyramid to `g` (image from [`FeaturePyramid::set_image`],
     /// view rays from [`FeaturePyramid::set_pose`]).
     pub fn record(&self, g: &mut Graph) -> Result<()> {
@@ -427,7 +420,7 @@ impl FeaturePyramid {
         self.set_pose(pose_c2w, k)?;
         let graph = match self.graph.take() {
             Some(g) => g,
-            None => self.compile("feature_pyramid")?,
+            None => Graph::recorded(&self.ctx, "feature_pyramid", |g| self.record(g))?,
         };
         self.graph.insert(graph).run()
     }

@@ -458,6 +458,17 @@ impl Graph {
         Ok(self)
     }
 
+    /// Graph `name` as `record` records it, compiled: a stage's own graph.
+    pub fn recorded(
+        ctx: &Arc<Context>,
+        name: &str,
+        record: impl FnOnce(&mut Graph) -> Result<()>,
+    ) -> Result<CompiledGraph> {
+        let mut g = Graph::new(name);
+        record(&mut g)?;
+        g.compile(ctx)
+    }
+
     /// Derives the barriers and records the command buffer (after placing
     /// the transients).
     pub fn compile(mut self, ctx: &Arc<Context>) -> Result<CompiledGraph> {
