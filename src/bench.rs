@@ -8,7 +8,7 @@ use cvrecon_engine::frontend::{FeaturePyramid, MatchingEncoder};
 use cvrecon_engine::model::Level;
 use cvrecon_engine::rccv::RccvStage;
 use cvrecon_engine::sparse::unet;
-use cvrecon_engine::vk::{Binding, Graph, Tensor};
+use cvrecon_engine::vk::{Binding, CompiledGraph, Graph, Tensor};
 use cvrecon_engine::vk::{Context, NodeTiming};
 use cvrecon_engine::{Error, Result};
 use std::sync::Arc;
@@ -204,11 +204,13 @@ fn gpu_total(t: Option<Vec<NodeTiming>>) -> (f64, Vec<NodeTiming>) {
     (t.iter().map(|n| n.nanos).sum::<f64>() / 1e6, t)
 }
 
+/// Times `run` (returning its node timings) `iters` times after one
+/// warm-up, as `stage` of `flops` FLOPs.
 fn time_stage(
     stage: &str,
     iters: usize,
+    flops: u64,
     mut run: impl FnMut() -> Result<Option<Vec<NodeTiming>>>,
-    gflop: f64,
 ) -> Result<StageResult> {
     // one warm-up (pipeline creation, first-touch of memory)
     run()?;
@@ -216,7 +218,7 @@ fn time_stage(
         stage: stage.into(),
         wall_ms: vec![],
         gpu_ms: vec![],
-        gflop,
+        gflop: flops as f64 / 1e9,
         top_nodes: vec![],
     };
     // CVRECON_BENCH_NODES: how many of the slowest dispatches to list (default 5).
@@ -265,8 +267,20 @@ pub fn run(
                 scene_rows = Some(scene_stage(ctx, &model, &scene, tiles)?);
                 continue;
             }
-            "matching" => matching_stage(ctx, &model, &input, stage, iters)?,
-            "pyramid" => pyramid_stage(ctx, &model, &input, stage, iters)?,
+            "matching" => {
+                let mut enc = MatchingEncoder::new(ctx, &model, input.h, input.w, 1)?;
+                time_stage(stage, iters, enc.flops(), || {
+                    enc.encode(&input.rgb, 0)?;
+                    enc.timings()
+                })?
+            }
+            "pyramid" => {
+                let mut pyr = FeaturePyramid::new(ctx, &model, input.h, input.w)?;
+                time_stage(stage, iters, pyr.flops(), || {
+                    pyr.run(&input.rgb, &input.pose, &input.k)?;
+                    pyr.timings()
+                })?
+            }
             "cost_volume" | "rccv" => {
                 cost_volume_or_rccv(ctx, &model, &scene, &input, stage, iters)?
             }
@@ -327,48 +341,6 @@ impl BenchFrame {
     }
 }
 
-/// `--stage matching`: the matching encoder on one frame.
-fn matching_stage(
-    ctx: &Arc<Context>,
-    model: &cvrecon_engine::model::HostModel,
-    input: &BenchFrame,
-    stage: &str,
-    iters: usize,
-) -> Result<StageResult> {
-    let mut enc = MatchingEncoder::new(ctx, model, input.h, input.w, 1)?;
-    let gflop = enc.flops() as f64 / 1e9;
-    time_stage(
-        stage,
-        iters,
-        || {
-            enc.encode(&input.rgb, 0)?;
-            enc.timings()
-        },
-        gflop,
-    )
-}
-
-/// `--stage pyramid`: the feature pyramid on one frame.
-fn pyramid_stage(
-    ctx: &Arc<Context>,
-    model: &cvrecon_engine::model::HostModel,
-    input: &BenchFrame,
-    stage: &str,
-    iters: usize,
-) -> Result<StageResult> {
-    let mut pyr = FeaturePyramid::new(ctx, model, input.h, input.w)?;
-    let gflop = pyr.flops() as f64 / 1e9;
-    time_stage(
-        stage,
-        iters,
-        || {
-            pyr.run(&input.rgb, &input.pose, &input.k)?;
-            pyr.timings()
-        },
-        gflop,
-    )
-}
-
 /// `--stage cost_volume` or `--stage rccv`: the cost volume of the frame
 /// against the 7 before it, timed itself or as the RCCV's input.
 fn cost_volume_or_rccv(
@@ -407,16 +379,7 @@ fn cost_volume_or_rccv(
     cv.record(&mut g, enc.output(), Binding::from(&out))?;
     let mut cvg = g.compile(ctx)?;
     if stage == "cost_volume" {
-        let gflop = cv.flops() as f64 / 1e9;
-        time_stage(
-            stage,
-            iters,
-            || {
-                cvg.run()?;
-                cvg.timings()
-            },
-            gflop,
-        )
+        time_graph(stage, iters, cv.flops(), &mut cvg)
     } else {
         cvg.run()?;
         rccv_stage(ctx, model, input, &out, stage, iters)
@@ -440,16 +403,15 @@ fn rccv_stage(
     let mut g = Graph::new("bench.rccv");
     rccv.record(&mut g, cv, pyr.all_features())?;
     let mut rg = g.compile(ctx)?;
-    let gflop = rccv.flops() as f64 / 1e9;
-    time_stage(
-        stage,
-        iters,
-        || {
-            rg.run()?;
-            rg.timings()
-        },
-        gflop,
-    )
+    time_graph(stage, iters, rccv.flops(), &mut rg)
+}
+
+/// [`time_stage`] of running compiled graph `g`.
+fn time_graph(stage: &str, iters: usize, flops: u64, g: &mut CompiledGraph) -> Result<StageResult> {
+    time_stage(stage, iters, flops, || {
+        g.run()?;
+        g.timings()
+    })
 }
 
 /// What `cvrecon bench` prints, as a table or JSON.
