@@ -155,16 +155,34 @@ pub(super) fn check_views(n: usize) -> Result<()> {
     Ok(())
 }
 
+/// [`RccvDims`] as the sampling kernels' push constants take them.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct GridPush {
+    pub h: u32,
+    pub w: u32,
+    pub depth: u32,
+    pub cvc: u32,
+}
+
+impl RccvDims {
+    pub fn push(&self) -> GridPush {
+        GridPush {
+            h: self.h as u32,
+            w: self.w as u32,
+            depth: self.depth as u32,
+            cvc: self.cv_channels as u32,
+        }
+    }
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct SamplePush {
     pub count_index: u32,
     pub coord_stride: u32,
     pub cap: u32,
-    pub h: u32,
-    pub w: u32,
-    pub depth: u32,
-    pub cvc: u32,
+    pub grid: GridPush,
     pub want_pairs: u32,
     pub view_stride: u32,
     pub ln_near: f32,
@@ -178,10 +196,7 @@ pub struct CountPush {
     pub count_index: u32,
     pub coord_stride: u32,
     pub cap: u32,
-    pub h: u32,
-    pub w: u32,
-    pub depth: u32,
-    pub cvc: u32,
+    pub grid: GridPush,
     pub max_views: u32,
     pub cha: u32,
     pub beta: u32,
@@ -219,10 +234,7 @@ const _: () = assert!(std::mem::size_of::<PlacePush>() == 12);
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct TilePush {
     pub coord_stride: u32,
-    pub h: u32,
-    pub w: u32,
-    pub depth: u32,
-    pub cvc: u32,
+    pub grid: GridPush,
     pub cha: u32,
     pub heads: u32,
     pub n_steps: u32,
