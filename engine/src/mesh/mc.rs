@@ -293,9 +293,8 @@ impl MarchingCubes {
             },
             self.indirect_at(0),
         )?;
-        self.record_stages(g, dims, origin, voxel_size)?;
-        self.recorded = Some(Recorded { dims, cap: cap32 });
-        Ok(())
+        let at = Recorded { dims, cap: cap32 };
+        self.record_stages(g, at, origin, voxel_size)
     }
 
     /// Records marching cubes on a dense volume the caller wrote into
@@ -311,9 +310,7 @@ impl MarchingCubes {
     ) -> Result<()> {
         self.check_volume(dims, origin, voxel_size)?;
         self.record_zero_counts(g)?;
-        self.record_stages(g, dims, origin, voxel_size)?;
-        self.recorded = Some(Recorded { dims, cap: 0 });
-        Ok(())
+        self.record_stages(g, Recorded { dims, cap: 0 }, origin, voxel_size)
     }
 
     /// Zeroes the status words and the Lewiner cell count.
@@ -379,18 +376,21 @@ impl MarchingCubes {
         }
     }
 
-    /// Classification, scans, compaction and emission on the dense volume.
+    /// Classification, scans, compaction and emission on the dense volume
+    /// of `at`, which the recording then is.
     fn record_stages(
         &mut self,
         g: &mut Graph,
-        dims: [u32; 3],
+        at: Recorded,
         origin: [f32; 3],
         voxel_size: f32,
     ) -> Result<()> {
-        let st = self.stage_shared(dims);
+        let st = self.stage_shared(at.dims);
         self.record_classify(g, &st)?;
         self.record_scan(g, &st)?;
-        self.record_emit(g, &st, origin, voxel_size)
+        self.record_emit(g, &st, origin, voxel_size)?;
+        self.recorded = Some(at);
+        Ok(())
     }
 
     /// The sizes and bindings the stages of a `dims` volume share.
