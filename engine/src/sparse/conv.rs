@@ -18,9 +18,9 @@
 //! over compacted per-offset pair lists.
 //!
 //! On the most expensive conv of the coarse UNet (k3, 128 → 96 channels,
-//! sparse-a) the implicit GEMM took 277 ms against 302 ms for
-//! gather-GEMM-scatter with its pair lists given for free (same run; table
-//! in docs/perf-log.md, "Sparse convolution").
+//! sparse-a) the implicit GEMM was faster than gather-GEMM-scatter even
+//! with the latter's pair lists given for free (docs/perf-log.md, "Sparse
+//! convolution").
 //!
 //! On lavapipe every buffer load inside a loop is a per-lane loop costing
 //! ~10–40 FMAs, so the kernel is load-bound and the register tile is what
