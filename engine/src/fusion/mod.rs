@@ -185,12 +185,7 @@ fn check_voxels(v: &Voxels<'_>) -> Result<(u32, u32)> {
             ),
         ));
     }
-    if v.count.dtype() != DType::U32 || v.count.numel() <= v.count_index as usize {
-        return Err(Error::tensor(
-            v.count.name(),
-            format!("voxel count must be U32 with an element {}", v.count_index),
-        ));
-    }
+    crate::ops::check_count(v.count, v.count_index)?;
     Ok((s[0] as u32, s[1] as u32))
 }
 

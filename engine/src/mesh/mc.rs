@@ -258,12 +258,7 @@ impl MarchingCubes {
                 format!("has {} values for {cap} voxels", tsdf.numel()),
             ));
         }
-        if count.dtype() != DType::U32 || count.numel() < 1 {
-            return Err(Error::tensor(
-                count.name(),
-                "the voxel count must be a u32 tensor",
-            ));
-        }
+        crate::ops::check_count(count, 0)?;
         let points = self.check_volume(dims, origin, voxel_size)?;
         let cap32 = to_u32("marching-cubes voxel capacity", cap)?;
         let [nx, ny, nz] = dims;

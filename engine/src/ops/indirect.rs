@@ -12,9 +12,9 @@
 //! (the kernel loops over the items with a grid stride). Chunked requests
 //! ([`IndirectArgs::chunked`]) write one command per row chunk.
 
-use super::{pipeline, registry};
+use super::{check_count, pipeline, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Binding, Buffer, BufferUsage, Context, DType, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Buffer, BufferUsage, Context, Dispatch, Graph, Tensor};
 use std::ops::Range;
 use std::sync::Arc;
 
@@ -123,17 +123,6 @@ impl Request {
 /// A buffer for one `VkDispatchIndirectCommand`.
 pub fn args_buffer(ctx: &Arc<Context>, name: &str) -> Result<Arc<Buffer>> {
     Ok(Arc::new(Buffer::new(ctx, name, 12, BufferUsage::INDIRECT)?))
-}
-
-/// An error unless `count` holds a u32 at `index`.
-fn check_count(count: &Tensor, index: u32) -> Result<()> {
-    if count.dtype() != DType::U32 || count.numel() <= index as usize {
-        return Err(Error::tensor(
-            count.name(),
-            format!("needs a u32 count at index {index}"),
-        ));
-    }
-    Ok(())
 }
 
 /// Records the node writing `chunks` commands of `req` into `args`,

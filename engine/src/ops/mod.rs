@@ -235,6 +235,38 @@ pub(crate) fn check_numel(t: &crate::vk::Tensor, n: usize) -> Result<()> {
     Ok(())
 }
 
+/// Checks that `t` holds a u32 count at element `index` (a count tensor
+/// written on the GPU: voxels, rows, active points).
+pub(crate) fn check_count(t: &crate::vk::Tensor, index: u32) -> Result<()> {
+    if t.dtype() != crate::vk::DType::U32 || t.numel() <= index as usize {
+        return Err(crate::error::Error::tensor(
+            t.name(),
+            format!("needs a u32 count at index {index}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Checks that `t` is a plain (not column-blocked) `dtype` tensor of at
+/// least `min` elements, for `what`.
+pub(crate) fn check_plain(
+    t: &crate::vk::Tensor,
+    dtype: crate::vk::DType,
+    min: usize,
+    what: &str,
+) -> Result<()> {
+    if t.dtype() != dtype || t.numel() < min || t.blocks().is_some() {
+        return Err(crate::error::Error::tensor(
+            t.name(),
+            format!(
+                "{what} must be a plain {} tensor of ≥ {min} elements",
+                dtype.name()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// The `(C, H, W)` of a `[C, H, W]` tensor, or an error naming it.
 pub(crate) fn chw(t: &crate::vk::Tensor) -> Result<(usize, usize, usize)> {
     match *t.shape() {

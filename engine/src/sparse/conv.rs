@@ -59,7 +59,7 @@ use super::planes::{self, Planes};
 use super::{Recorder, Rows, NONE};
 use crate::error::{Error, Result};
 use crate::model::HostModel;
-use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
+use crate::ops::{check_plain, check_storage, expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Context, DType, SpecValue, Tensor};
 use std::sync::Arc;
 
@@ -681,8 +681,8 @@ fn plane_passes<'a>(
     {
         return Ok(None);
     }
-    planes::check_plain(pl.perm, DType::U32, planes::PLANES * rows, "plane orders")?;
-    planes::check_plain(pl.acc, DType::F32, rows * cout, "plane sums")?;
+    check_plain(pl.perm, DType::U32, planes::PLANES * rows, "plane orders")?;
+    check_plain(pl.acc, DType::F32, rows * cout, "plane sums")?;
     Ok(Some((pl, build)))
 }
 

@@ -381,17 +381,6 @@ pub(crate) fn check_coords(t: &Tensor, rows: usize) -> Result<()> {
     Ok(())
 }
 
-/// Checks that `t` is a u32 count tensor.
-pub(crate) fn check_count(t: &Tensor) -> Result<()> {
-    if t.dtype() != DType::U32 || t.numel() < 1 {
-        return Err(Error::tensor(
-            t.name(),
-            "a voxel count must be a u32 tensor",
-        ));
-    }
-    Ok(())
-}
-
 /// Checks an activation tensor of `rows ≥ min_rows` rows of exactly `cols`.
 pub(crate) fn check_rows(ctx: &Context, t: &Tensor, min_rows: usize, cols: usize) -> Result<()> {
     crate::ops::check_storage(ctx, t)?;

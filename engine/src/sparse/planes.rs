@@ -26,8 +26,8 @@
 //! on lavapipe they measured no gain (docs/perf-log.md, "Plane passes").
 
 use super::{Recorder, Rows, NONE};
-use crate::error::{Error, Result};
-use crate::ops::{pipeline, registry};
+use crate::error::Result;
+use crate::ops::{check_plain, pipeline, registry};
 use crate::vk::{DType, SpecValue, Tensor};
 
 /// The z planes of a 3×3×3 kernel: one pass each.
@@ -52,21 +52,6 @@ pub struct Planes<'a> {
     pub map: &'a Tensor,
     pub perm: &'a Tensor,
     pub acc: &'a Tensor,
-}
-
-/// Checks that `t` is a plain (not column-blocked) `dtype` tensor of at
-/// least `min` elements, for `what`.
-pub(crate) fn check_plain(t: &Tensor, dtype: DType, min: usize, what: &str) -> Result<()> {
-    if t.dtype() != dtype || t.numel() < min || t.blocks().is_some() {
-        return Err(Error::tensor(
-            t.name(),
-            format!(
-                "{what} must be a plain {} tensor of ≥ {min} elements",
-                dtype.name()
-            ),
-        ));
-    }
-    Ok(())
 }
 
 /// Records the plane orders of the k3 map `nbr` (plain `[≥ cap, 27]` u32)

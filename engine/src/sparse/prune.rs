@@ -12,7 +12,7 @@
 //! is reported by [`Pruner::check`]).
 
 use super::scan::{self, ScanLen};
-use super::{check_coords, check_count, ArgsPool, Coord, Recorder, Rows};
+use super::{check_coords, ArgsPool, Coord, Recorder, Rows};
 use crate::error::{Error, Result};
 use crate::ops::{check_storage, expand_bindings, pipeline, registry, Bind};
 use crate::vk::{Context, DType, Graph, Tensor};
@@ -166,7 +166,7 @@ impl Pruner {
         survivors: Survivors<'_>,
         child_count: &Tensor,
     ) -> Result<()> {
-        check_count(child_count)?;
+        crate::ops::check_count(child_count, 0)?;
         let ls = self.check_source(label, src)?;
         let mut r = Recorder::new(g, &self.ctx, &self.args, label);
         self.record_survivors(&mut r, src, survivors, ls, child_count)
@@ -226,7 +226,7 @@ impl Pruner {
     /// logits' logical row width.
     fn check_source(&self, label: &str, src: &PruneSource<'_>) -> Result<usize> {
         check_coords(src.coords, self.cap_in)?;
-        check_count(src.n_voxels)?;
+        crate::ops::check_count(src.n_voxels, 0)?;
         for t in [src.features, src.logits] {
             check_storage(&self.ctx, t)?;
         }
@@ -255,7 +255,7 @@ impl Pruner {
     ) -> Result<RowWidths> {
         let ls = self.check_source(label, src)?;
         check_coords(dst.coords, cap_out)?;
-        check_count(dst.n_voxels)?;
+        crate::ops::check_count(dst.n_voxels, 0)?;
         check_storage(&self.ctx, dst.features)?;
         let fs = src.features.shape().get(1).copied().unwrap_or(1);
         let os = dst.features.shape().get(1).copied().unwrap_or(1);

@@ -12,9 +12,7 @@ use super::conv::{self, Cols, ConvWeights, HostMap, HostSlice, MapRef};
 use super::hash::{HashTable, InsertStatus};
 use super::kmap::{self, DownOutput, Downsample};
 use super::planes;
-use super::{
-    check_coords, check_count, check_rows, ArgsPool, Coord, Recorder, Rows, SparseBudget, STRIDES,
-};
+use super::{check_coords, check_rows, ArgsPool, Coord, Recorder, Rows, SparseBudget, STRIDES};
 use crate::error::{Error, Result};
 use crate::model::{HostModel, Level};
 use crate::vk::{Context, DType, Graph, Tensor};
@@ -405,7 +403,7 @@ impl SparseUnet {
         let caps = self.caps();
         let cs = self.cs;
         check_coords(coords, caps[0] as usize)?;
-        check_count(n_voxels)?;
+        crate::ops::check_count(n_voxels, 0)?;
         // `[cap, cin]`, or `[cap, padded_width(cin)]` with zero pad columns.
         let in_width = input.shape().get(1).copied().unwrap_or(1);
         let padded = in_width != self.cin && in_width == padded_width(self.cin);
