@@ -166,7 +166,6 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "sparse_conv_kernel": if k.sparse_fast.on { "sparse_conv_fast / sparse_conv_rows (8-lane subgroup broadcasts); sparse_conv for unaligned inputs" } else { "sparse_conv (implicit GEMM, 64 lanes x TM rows)" },
         "sparse_fast": choice(&k.sparse_fast),
         "sparse_planes": choice(&k.sparse_planes),
-        "sparse_rows_max_cout": k.sparse_rows_max_cout,
         "plane_window": k.plane_window,
         "workgroup": k.workgroup,
         "workgroup_why": k.workgroup_why,
@@ -313,10 +312,8 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         on(&k.uniform_windows)
     );
     println!(
-        "          sparse convs on the 8-lane subgroup kernels {} (lanes own rows up to {} output channels); \
-         k3 convs in z-plane passes {} (windows of {} rows)",
+        "          sparse convs on the 8-lane subgroup kernels {}; k3 convs in z-plane passes {} (windows of {} rows)",
         on(&k.sparse_fast),
-        k.sparse_rows_max_cout,
         on(&k.sparse_planes),
         k.plane_window
     );

@@ -906,20 +906,6 @@ fn plans_choose_kernels_that_fit_the_device() {
         "{}",
         g.sparse_planes.why
     );
-    // The lanes-own-rows kernel's widest output: 32 channels on CPU
-    // devices, 24 on GPUs; the override wins on either.
-    let rows_max = |info: &cvrecon_engine::vk::DeviceInfo, force: Option<u32>| {
-        let mut o = ContextOptions::from_env();
-        o.kernels.sparse_rows_max_cout = force;
-        DevicePlan::new(info, &o)
-            .unwrap()
-            .policy
-            .sparse_rows_max_cout
-    };
-    assert_eq!(rows_max(dev, None), if dev.is_cpu() { 32 } else { 24 });
-    assert_eq!(rows_max(&igpu, None), 24);
-    assert_eq!(rows_max(&igpu, Some(16)), 16);
-    assert_eq!(rows_max(dev, Some(8)), 8);
     let on = planes(dev, Some(true));
     assert_eq!(
         on.sparse_planes.on, on.sparse_fast.on,

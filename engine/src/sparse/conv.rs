@@ -44,8 +44,7 @@
 //!   broadcasts them, so every gathered row feeds all of the tile's channels
 //!   (the generic kernel re-gathers it once per 8-channel slice);
 //! * [`Kernel::Rows`] (shaders/sparse_conv_rows.comp), outputs up to
-//!   `KernelPolicy::sparse_rows_max_cout` channels (32 on CPU devices, 24 on
-//!   GPUs): each lane owns 8 rows and
+//!   `vk::policy::SPARSE_ROWS_MAX_COUT` channels: each lane owns 8 rows and
 //!   every channel, gathers its own rows and gets the weights by broadcast
 //!   (a 32-channel tile would be 25–75 % padding at 24–8 channels).
 //!

@@ -96,9 +96,8 @@ pub struct KernelOverrides {
     pub workgroup: Option<u32>,
     /// Sparse convs always on the generic kernel (`CVRECON_NO_FAST_SPARSE`).
     pub no_fast_sparse: bool,
-    /// Widest output of the lanes-own-rows sparse kernel instead of the
-    /// plan's ([`SPARSE_ROWS_MAX_COUT`], [`SPARSE_ROWS_MAX_COUT_CPU`] on CPU
-    /// devices) (`CVRECON_SPARSE_ROWS_MAX`, 0 or a multiple
+    /// Widest output of the lanes-own-rows sparse kernel instead of
+    /// [`SPARSE_ROWS_MAX_COUT`] (`CVRECON_SPARSE_ROWS_MAX`, 0 or a multiple
     /// of 4 up to [`SPARSE_ROWS_LIMIT`]; tuning).
     pub sparse_rows_max_cout: Option<u32>,
     /// Sparse k3 convs as z-plane passes over sorted rows (`Some(true)`) or
@@ -232,14 +231,8 @@ pub struct KernelPolicy {
 /// generic kernel runs there until a wide-subgroup variant exists.
 pub const FAST_CONV_SUBGROUP: u32 = 8;
 /// The sparse convs' lanes-own-rows kernel takes outputs up to this many
-/// channels on GPUs (engine/src/sparse/conv.rs has the measurements): each
-/// lane holds 8 rows × cout / 4 accumulator quads twice, which a GPU's
-/// registers hold up to 24 channels at best.
+/// channels (engine/src/sparse/conv.rs has the measurements).
 pub const SPARSE_ROWS_MAX_COUT: u32 = 24;
-/// ... and on CPU devices, where the 32-channel convs of sparse-a ran
-/// 1.13–1.31× faster on it than on the wide kernel in 4 of 4 same-run
-/// pairs (docs/perf-log.md, "Sparse convolution", 2026-12-25).
-pub const SPARSE_ROWS_MAX_COUT_CPU: u32 = 32;
 /// The most it can take: 8 channel quads, one per lane
 /// (shaders/sparse_conv_rows.comp).
 pub const SPARSE_ROWS_LIMIT: u32 = 32;
@@ -355,11 +348,7 @@ impl KernelPolicy {
             sparse_rows_max_cout: o
                 .sparse_rows_max_cout
                 .filter(|c| c % 4 == 0 && *c <= SPARSE_ROWS_LIMIT)
-                .unwrap_or(if info.is_cpu() {
-                    SPARSE_ROWS_MAX_COUT_CPU
-                } else {
-                    SPARSE_ROWS_MAX_COUT
-                }),
+                .unwrap_or(SPARSE_ROWS_MAX_COUT),
             sparse_planes,
             plane_window: o
                 .plane_window
