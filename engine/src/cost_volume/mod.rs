@@ -55,7 +55,7 @@ pub use params::{depth_planes, CvParams, MAX_DEPTH, SLOTS, SOURCES};
 pub use weights::{CvWeights, FEATURES, HIDDEN, MAX_CHANNELS, MLP_IN};
 
 use crate::error::{Error, Result};
-use crate::ops::{check_storage, pipeline, registry};
+use crate::ops::{check_storage, pipeline, record_cover, registry};
 use crate::scene::poses::CV_STRIDE;
 use crate::vk::{Binding, Context, DType, Dispatch, Graph, ParamBuffer, Tensor};
 use std::sync::Arc;
@@ -265,23 +265,18 @@ impl CostVolume {
             ));
         }
         let params = Binding::whole(self.params.buffer());
-        let p = pipeline::<CvPackPush>(ctx, &registry::CV_PACK, &[])?;
-        let wg = p.workgroup_size()[0];
-        g.dispatch(
-            "cost_volume.pack",
-            &p,
-            &[
-                ("Params", params.clone().into()),
-                ("Src", features.into()),
-                ("Feat", (&self.packed).into()),
-                ("PixIn", (&self.pix_in).into()),
-            ],
-            &CvPackPush {
-                h: h as u32,
-                w: w as u32,
-            },
-            Dispatch::cover(hw as u64, wg),
-        )?;
+        let bindings = [
+            ("Params", params.clone().into()),
+            ("Src", features.into()),
+            ("Feat", (&self.packed).into()),
+            ("PixIn", (&self.pix_in).into()),
+        ];
+        let push = CvPackPush {
+            h: h as u32,
+            w: w as u32,
+        };
+        let (label, shader) = ("cost_volume.pack", &registry::CV_PACK);
+        record_cover(g, ctx, label, shader, &bindings, &push, hw as u64)?;
         let p = pipeline::<CvBasePush>(ctx, &registry::CV_BASE, &[])?;
         g.dispatch(
             "cost_volume.base",

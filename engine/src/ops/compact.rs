@@ -1,7 +1,7 @@
 //! Unordered compaction of positive elements (shaders/compact_positive.comp)
 //! and an indirect gather over the survivors (shaders/gather_scale.comp).
 
-use super::{check_storage, pipeline, registry};
+use super::{check_storage, pipeline, record_cover, registry};
 use crate::error::{Error, Result};
 use crate::vk::{Binding, Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
@@ -40,19 +40,21 @@ pub fn record_compact(
             "count and idx must be u32; idx as long as x",
         ));
     }
-    let p = pipeline::<CompactPush>(ctx, &registry::COMPACT_POSITIVE, &[])?;
-    let wg = p.workgroup_size()[0];
     g.fill(&format!("{label}.zero"), Binding::from(count), 0)?;
-    g.dispatch(
+    let bindings = [("X", x.into()), ("C", count.into()), ("I", idx.into())];
+    let push = CompactPush {
+        n: x.numel() as u32,
+    };
+    let n = x.numel() as u64;
+    record_cover(
+        g,
+        ctx,
         label,
-        &p,
-        &[("X", x.into()), ("C", count.into()), ("I", idx.into())],
-        &CompactPush {
-            n: x.numel() as u32,
-        },
-        Dispatch::cover(x.numel() as u64, wg),
-    )?;
-    Ok(())
+        &registry::COMPACT_POSITIVE,
+        &bindings,
+        &push,
+        n,
+    )
 }
 
 /// Workgroup size of the gather (what its indirect arguments must be sized for).

@@ -5,7 +5,7 @@
 //! conv follows (`record_affine`).
 
 use super::conv2d::Act;
-use super::{check_storage, pipeline, registry};
+use super::{check_storage, pipeline, record_cover, registry};
 use crate::error::{Error, Result};
 use crate::vk::{Binding, Buffer, Context, DType, Dispatch, Graph, Tensor};
 use std::sync::Arc;
@@ -101,7 +101,6 @@ pub fn record_affine(
         Act::Relu => (1, 0.0),
         Act::Leaky(s) => (2, s),
     };
-    let p = pipeline::<AffinePush>(ctx, &registry::CHANNEL_AFFINE, &[])?;
     let push = AffinePush {
         c: c as u32,
         hw: (h * w) as u32,
@@ -112,19 +111,14 @@ pub fn record_affine(
         _pad: [0; 2],
     };
     let slot_binding = Binding::range(slots, 0, (u64::from(slot_index) + 1) * 4);
-    g.dispatch(
-        label,
-        &p,
-        &[
-            ("X", x.into()),
-            ("A", affine.into()),
-            ("S", slot_binding.into()),
-            ("Y", y.into()),
-        ],
-        &push,
-        Dispatch::cover(x.numel() as u64, p.workgroup_size()[0]),
-    )?;
-    Ok(())
+    let bindings = [
+        ("X", x.into()),
+        ("A", affine.into()),
+        ("S", slot_binding.into()),
+        ("Y", y.into()),
+    ];
+    let (shader, n) = (&registry::CHANNEL_AFFINE, x.numel() as u64);
+    record_cover(g, ctx, label, shader, &bindings, &push, n)
 }
 
 /// CPU twin of InstanceNorm (+ activation): biased variance, eps 1e-5.

@@ -1,9 +1,9 @@
 //! View-direction encoding (docs/design.md §3.4; shaders/view_encoding.comp),
 //! written into channels `[coff, coff + 27)` of the view embedder's input.
 
-use super::{check_storage, pipeline, registry};
+use super::{check_storage, record_cover, registry};
 use crate::error::{Error, Result};
-use crate::vk::{Binding, Buffer, Context, Dispatch, Graph, Tensor};
+use crate::vk::{Binding, Buffer, Context, Graph, Tensor};
 use std::sync::Arc;
 
 /// Channels of the encoding.
@@ -64,7 +64,6 @@ pub fn record(
             format!("no room for 27 channels at {coff}"),
         ));
     }
-    let p = pipeline::<ViewPush>(ctx, &registry::VIEW_ENCODING, &[])?;
     let push = ViewPush {
         h: h as u32,
         w: w as u32,
@@ -84,17 +83,12 @@ pub fn record(
         size: Some(out.offset + out.size.unwrap_or(0)),
         ..out
     };
-    g.dispatch(
-        label,
-        &p,
-        &[
-            ("M", Binding::range(matrices, 0, bytes).into()),
-            ("Y", out.into()),
-        ],
-        &push,
-        Dispatch::cover((h * w) as u64, p.workgroup_size()[0]),
-    )?;
-    Ok(())
+    let bindings = [
+        ("M", Binding::range(matrices, 0, bytes).into()),
+        ("Y", out.into()),
+    ];
+    let shader = &registry::VIEW_ENCODING;
+    record_cover(g, ctx, label, shader, &bindings, &push, (h * w) as u64)
 }
 
 /// CPU twin for one pixel.

@@ -23,7 +23,7 @@ use crate::error::{Error, Result};
 use crate::fusion::{self, Fusion, Rccv, UnetSlot, ViewParams, Voxels};
 use crate::mesh::{MarchingCubes, Mesh, MeshBudget};
 use crate::model::{HostModel, Level, ModelConfig};
-use crate::ops::{pipeline as op_pipeline, registry};
+use crate::ops::{record_cover, registry};
 use crate::rccv::RccvStage;
 use crate::scene::keyframes::NUM_SOURCES;
 use crate::scene::{
@@ -31,7 +31,7 @@ use crate::scene::{
 };
 use crate::sparse::unet::padded_width;
 use crate::sparse::{PruneSource, Pruner, SparseBudget, SparseUnet, Survivors, UpsampleDest};
-use crate::vk::{BatchStat, Context, DType, Dispatch, Graph, NodeTiming, Tensor};
+use crate::vk::{BatchStat, Context, DType, Graph, NodeTiming, Tensor};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -920,20 +920,23 @@ fn run_mesh(
 fn record_tsdf(ctx: &Arc<Context>, g: &mut Graph, fine: &FineVoxels) -> Result<Tensor> {
     let cap = fine.rows;
     let tsdf = Tensor::activation(ctx, "fine.tsdf", &[cap])?;
-    let tp = op_pipeline::<TsdfPush>(ctx, &registry::TSDF, &[])?;
-    g.dispatch(
+    let bindings = [
+        ("C", (&fine.count).into()),
+        ("L", (&fine.logits).into()),
+        ("T", (&tsdf).into()),
+    ];
+    let push = TsdfPush {
+        cap: cap as u32,
+        _pad: [0; 3],
+    };
+    record_cover(
+        g,
+        ctx,
         "fine.tsdf",
-        &tp,
-        &[
-            ("C", (&fine.count).into()),
-            ("L", (&fine.logits).into()),
-            ("T", (&tsdf).into()),
-        ],
-        &TsdfPush {
-            cap: cap as u32,
-            _pad: [0; 3],
-        },
-        Dispatch::cover(cap as u64, tp.workgroup_size()[0]),
+        &registry::TSDF,
+        &bindings,
+        &push,
+        cap as u64,
     )?;
     Ok(tsdf)
 }
