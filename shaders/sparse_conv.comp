@@ -75,6 +75,8 @@ layout(push_constant) uniform Push {
     uint row0;
     uint row_end;
     uint pass;      // z-plane pass of a PLANES build (sparse::planes), else 0
+    uint map_block; // texels from one kernel-map block to the next (TEXEL_X builds)
+    uint x_block;   // the same for the input
 } p;
 
 #define F_RELU 1u

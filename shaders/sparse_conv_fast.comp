@@ -45,7 +45,7 @@ layout(constant_id = 0) const uint NH_SPEC = 2u;
 // Weight quad h of input channel c + q at offset k (zero past cout and for
 // the quads the lane does not have).
 #define LOAD_W(h, q) vec4 b##h##_##q = vec4(0.0); \
-    if (uint(h) < NH && co4 + uint(h) < cout4) { b##h##_##q = UNQ(wq[wrow + uint(q) * cout4 + uint(h)]); }
+    if (uint(h) < NH && co4 + uint(h) < cout4) { b##h##_##q = UNQ(W_LD(wrow + uint(q) * cout4 + uint(h))); }
 #define LOAD_WQ(q) LOAD_W(0, q) LOAD_W(1, q) LOAD_W(2, q)
 
 void main() {

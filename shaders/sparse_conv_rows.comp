@@ -96,10 +96,10 @@ void main() {
                 QUAD_T z = QUAD_T(0);
                 QUAD_T w0 = z, w1 = z, w2 = z, w3 = z;
                 if (lane < cout4) {
-                    w0 = wq[wrow];
-                    w1 = wq[wrow + cout4];
-                    w2 = wq[wrow + 2u * cout4];
-                    w3 = wq[wrow + 3u * cout4];
+                    w0 = W_LD(wrow);
+                    w1 = W_LD(wrow + cout4);
+                    w2 = W_LD(wrow + 2u * cout4);
+                    w3 = W_LD(wrow + 3u * cout4);
                 }
                 BW_Q(0) BW_Q(1) BW_Q(2) BW_Q(3)
                 R8(LOAD_X)

@@ -10,8 +10,14 @@
 // Map mode (<< 8) and epilogue flags, as in sparse_conv.comp.
 layout(constant_id = 2) const uint FLAGS_SPEC = 0u;
 #define B_MAP 1
+#ifdef TEXEL_X
+// One texel view each over the whole kernel map and input, blocks and all.
+#define B_X (B_MAP + 1)
+#define B_W (B_X + 1)
+#else
 #define B_X (B_MAP + SEG_N_NARROW)
 #define B_W (B_X + SEG_N)
+#endif
 #define B_BIAS (B_W + 1)
 #define B_RES (B_BIAS + 1)
 #define B_OUT (B_RES + SEG_N)
@@ -44,11 +50,46 @@ vec4 unq_h(uint64_t v) {
 #endif
 #endif
 layout(std430, binding = 0) readonly buffer C { uint count[]; };
+#ifdef TEXEL_X
+// The kernel map, input rows and weights as storage texel buffers (a u32 or
+// one channel quad per texel: rgba16ui for FP16, rgba32ui for FP32; none
+// needs shaderStorageImageExtendedFormats): llvmpipe fetches a texel for
+// all lanes as one gather, where a storage-buffer load is a loop over the
+// lanes (vk::policy, sparse_texel). A column-blocked map or input is one
+// view over all its blocks (no texel limit is near maxStorageBufferRange),
+// block b starting p.map_block / p.x_block texels after block b - 1, so a
+// load needs no chain of per-block branches.
+#ifdef STORAGE_F32
+#define X_FMT rgba32ui
+#ifdef NO_INT64
+#define X_CONV(t) (t)
+#else
+#define X_CONV(t) u64vec2(packUint2x32((t).xy), packUint2x32((t).zw))
+#endif
+#else
+#define X_FMT rgba16ui
+#define X_PAIRS(t) uvec2((t).x | ((t).y << 16), (t).z | ((t).w << 16))
+#ifdef NO_INT64
+#define X_CONV(t) X_PAIRS(t)
+#else
+#define X_CONV(t) packUint2x32(X_PAIRS(t))
+#endif
+#endif
+layout(r32ui, binding = B_MAP) uniform readonly uimageBuffer map;
+layout(X_FMT, binding = B_X) uniform readonly uimageBuffer x;
+layout(X_FMT, binding = B_W) uniform readonly uimageBuffer W;
+#define W_LD(i) X_CONV(imageLoad(W, int(i)))
+// (Any build: the plain one runs too where only the map or input is blocked.)
+#define map_ld(b, i) imageLoad(map, int((b) * p.map_block + (i))).x
+#define x_ld(b, i) X_CONV(imageLoad(x, int((b) * p.x_block + (i))))
+#else
 SEG_BUFFER_NARROW(readonly, uint, map, B_MAP)
 SEG_LOADER_NARROW(uint, map)
 SEG_BUFFER(readonly, QUAD_T, x, B_X)
 SEG_LOADER(QUAD_T, x)
 layout(std430, binding = B_W) readonly buffer W { QUAD_T wq[]; };
+#define W_LD(i) wq[i]
+#endif
 layout(std430, binding = B_BIAS) readonly buffer B { vec4 bias[]; };
 SEG_BUFFER(readonly, STORE_T4, res, B_RES)
 SEG_LOADER(vec4, res)
@@ -81,6 +122,8 @@ layout(push_constant) uniform Push {
     uint row0;
     uint row_end;
     uint pass;      // z-plane pass of a PLANES build (sparse::planes), else 0
+    uint map_block; // texels from one kernel-map block to the next (TEXEL_X builds)
+    uint x_block;   // the same for the input
 } p;
 
 // Unrolled rows: M(0) .. M(7) and M(0) .. M(31) (named accumulators).

@@ -166,6 +166,7 @@ fn plan_json(p: &DevicePlan) -> serde_json::Value {
         "sparse_conv_kernel": if k.sparse_fast.on { "sparse_conv_fast / sparse_conv_rows (8-lane subgroup broadcasts); sparse_conv for unaligned inputs" } else { "sparse_conv (implicit GEMM, 64 lanes x TM rows)" },
         "sparse_fast": choice(&k.sparse_fast),
         "sparse_planes": choice(&k.sparse_planes),
+        "sparse_texel": choice(&k.sparse_texel),
         "plane_window": k.plane_window,
         "workgroup": k.workgroup,
         "workgroup_why": k.workgroup_why,
@@ -316,6 +317,10 @@ fn print_plan(p: &DevicePlan, profile: Option<&str>) {
         on(&k.sparse_fast),
         on(&k.sparse_planes),
         k.plane_window
+    );
+    println!(
+        "          sparse conv inputs from texel buffers {}",
+        on(&k.sparse_texel)
     );
     println!(
         "          required subgroup size {}",

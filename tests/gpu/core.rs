@@ -648,6 +648,107 @@ fn uniform_bindings_are_reflected_and_checked() {
     }
 }
 
+/// The `TEXEL_X` sparse builds reflect their kernel map, input and weights
+/// as one storage texel buffer each, in the declared formats, in every
+/// build (a column-blocked map or input is one view over its blocks); the
+/// residual and output keep their column blocks. A dispatch checks each
+/// view's texel count and offset, with a named error.
+#[test]
+fn texel_bindings_are_reflected_and_checked() {
+    use cvrecon_engine::ops::registry;
+    use cvrecon_engine::sparse::conv::SparseConvPush;
+    use cvrecon_engine::vk::{
+        Access, Binding, BindingKind, Bound, DType, Dispatch, Graph, PipelineDesc, Reflection,
+        Tensor, TexelFormat, SEG_BUILDS,
+    };
+    for (mode, quad) in [
+        (StorageMode::F16, TexelFormat::Rgba16Uint),
+        (StorageMode::F32, TexelFormat::Rgba32Uint),
+    ] {
+        for (shader, blocks) in [
+            (registry::SPARSE_CONV_ROWS_TEXEL, 1),
+            (registry::SPARSE_CONV_FAST_TEXEL_SEG, SEG_BUILDS[0]),
+            (registry::SPARSE_CONV_ROWS_TEXEL_SEG8, SEG_BUILDS[1]),
+        ] {
+            let r = Reflection::of(&shader.source(mode)).unwrap();
+            let kinds: Vec<(&str, BindingKind, usize)> = r
+                .bindings
+                .iter()
+                .map(|b| (b.name.as_str(), b.kind, b.count as usize))
+                .collect();
+            let st = BindingKind::Storage;
+            assert_eq!(
+                kinds,
+                [
+                    ("C", st, 1),
+                    ("map", BindingKind::Texel(TexelFormat::R32Uint), 1),
+                    ("x", BindingKind::Texel(quad), 1),
+                    ("W", BindingKind::Texel(quad), 1),
+                    ("B", st, 1),
+                    ("res", st, blocks),
+                    ("outv", st, blocks),
+                ],
+                "{}",
+                shader.name
+            );
+            assert!(r
+                .bindings
+                .iter()
+                .all(|b| b.access == Access::Read || b.name == "outv"));
+        }
+    }
+    // A view past maxTexelBufferElements (its range is checked before the
+    // buffer's size), then one off minTexelBufferOffsetAlignment.
+    let gpu = Gpu::new();
+    let ctx = &gpu.ctx;
+    if !ctx.policy().sparse_texel.on {
+        return; // no TEXEL_X pipelines on this device
+    }
+    let limits = ctx.info().limits;
+    let p = ctx
+        .pipeline(&PipelineDesc {
+            shader: registry::SPARSE_CONV_ROWS_TEXEL.source(ctx.storage()),
+            spec: &[],
+            push_bytes: std::mem::size_of::<SparseConvPush>(),
+        })
+        .unwrap();
+    let small = Tensor::new(ctx, "small", &[64], DType::U32).unwrap();
+    let quads = Tensor::new(ctx, "quads", &[256], DType::F32).unwrap();
+    let push = SparseConvPush::default();
+    let texel = 4 * ctx.storage().dtype().size() as u64;
+    let too_many = (u64::from(limits.max_texel_buffer_elements) + 1) * texel;
+    let mut cases = vec![(
+        "too many texels",
+        Binding::range(quads.buffer(), 0, too_many),
+    )];
+    if limits.min_texel_buffer_offset_alignment > 8 {
+        cases.push(("misaligned", Binding::range(quads.buffer(), 8, 64)));
+    }
+    for (what, x) in cases {
+        let named: Vec<(&str, Bound)> = ["C", "map", "x", "W", "B", "res", "outv"]
+            .into_iter()
+            .map(|n| match n {
+                "x" => (n, x.clone().into()),
+                _ => (n, (&small).into()),
+            })
+            .collect();
+        let e = Graph::new("texel")
+            .dispatch(what, &p, &named, &push, Dispatch::Fixed([1, 1, 1]))
+            .map(|_| ())
+            .expect_err(what);
+        let max = format!(
+            "maxTexelBufferElements {}",
+            limits.max_texel_buffer_elements
+        );
+        assert!(
+            e.to_string().contains(&max) && e.to_string().contains("`x`"),
+            "{what}: {e}"
+        );
+    }
+    let msgs = ctx.validation_log().take();
+    assert!(msgs.is_empty(), "{msgs:?}");
+}
+
 #[test]
 fn every_registered_shader_reflects() {
     use cvrecon_engine::ops::registry;
@@ -917,6 +1018,46 @@ fn plans_choose_kernels_that_fit_the_device() {
         !off.sparse_planes.on && off.sparse_planes.why.contains("CVRECON_SPARSE_PLANES=0"),
         "{}",
         off.sparse_planes.why
+    );
+    // Texel gathers: on CPU devices with the subgroup sparse kernels in
+    // 64-bit words, off on GPUs, without those kernels, in 32-bit pairs and
+    // under too few storage images; the switch forces either way.
+    let texel = |info: &cvrecon_engine::vk::DeviceInfo, force: Option<bool>, no_int64: bool| {
+        let mut o = ContextOptions::from_env();
+        o.kernels.sparse_texel = force;
+        o.kernels.no_int64 = no_int64;
+        DevicePlan::new(info, &o).unwrap().policy
+    };
+    let own = texel(dev, None, false);
+    assert_eq!(
+        own.sparse_texel.on,
+        own.sparse_fast.on && own.conv_words64.on && dev.is_cpu(),
+        "{}",
+        own.sparse_texel.why
+    );
+    assert!(!texel(&igpu, None, false).sparse_texel.on);
+    let forced = texel(&igpu, Some(true), false);
+    assert!(
+        forced.sparse_texel.on && forced.sparse_texel.why.contains("forced"),
+        "{}",
+        forced.sparse_texel.why
+    );
+    let off = texel(dev, Some(false), false);
+    assert!(
+        !off.sparse_texel.on && off.sparse_texel.why.contains("CVRECON_SPARSE_TEXEL=0"),
+        "{}",
+        off.sparse_texel.why
+    );
+    let pairs = texel(dev, Some(true), true);
+    assert!(!pairs.sparse_texel.on, "{}", pairs.sparse_texel.why);
+    assert!(!a.sparse_texel.on && !n.sparse_texel.on && !f.sparse_texel.on);
+    let mut few_images = igpu.clone();
+    few_images.limits.max_per_stage_storage_images = 2;
+    let few = texel(&few_images, Some(true), false);
+    assert!(
+        !few.sparse_texel.on && few.sparse_texel.why.contains("2 < 3"),
+        "{}",
+        few.sparse_texel.why
     );
     // 64-bit words: on here; without shaderInt64 (the desktop profile), on
     // MoltenVK or switched off, the fast conv, Winograd and the subgroup

@@ -317,6 +317,8 @@ enum Kernels {
     /// The device's choice with the k3 map's plane orders (random
     /// permutations: a conv's result must not depend on them).
     Planes,
+    /// The device's choice with storage-buffer gathers (no `TEXEL_X` builds).
+    Storage,
 }
 
 fn expected_kernel(
@@ -325,6 +327,7 @@ fn expected_kernel(
     x_vec4: bool,
     tile: u32,
     kernels: Kernels,
+    texel: bool,
 ) -> (conv::Kernel, usize) {
     let chosen = conv::Kernel::choose(ctx.policy(), x_vec4, c.cout, tile);
     if kernels == Kernels::Generic {
@@ -336,10 +339,14 @@ fn expected_kernel(
             c.name
         );
         // The build the plan's word size names, read back from the kernel.
-        let build = chosen.builds(ctx.policy(), x_vec4)[0].name;
+        let build = chosen.builds(ctx.policy(), x_vec4, texel)[0].name;
         let pairs = !ctx.policy().conv_words64.on;
         assert!(pairs || kernels != Kernels::Pairs, "{}", c.name);
         assert_eq!(build.ends_with("_NO64"), pairs, "{}: {build}", c.name);
+        // Texel gathers where the plan has them (these tensors fit a view).
+        assert_eq!(texel, ctx.policy().sparse_texel.on, "{}", c.name);
+        assert!(!texel || kernels != Kernels::Storage, "{}", c.name);
+        assert_eq!(build.ends_with("_TEXEL"), texel, "{}: {build}", c.name);
     }
     let rows = match chosen {
         conv::Kernel::Fast { .. } => conv::FAST_ROWS as usize,
@@ -370,6 +377,9 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, kerne
     o.kernels.sparse_rows_max_cout = c.rows_max;
     if kernels == Kernels::Planes {
         o.kernels.sparse_planes = Some(true);
+    }
+    if kernels == Kernels::Storage {
+        o.kernels.sparse_texel = Some(false);
     }
     let gpu = Gpu::with_options(&o);
     let ctx = &gpu.ctx;
@@ -469,7 +479,8 @@ fn conv_case(storage: StorageMode, c: &ConvCase, seed: u64, chunked: bool, kerne
         false => &[conv::DEFAULT_TILE],
     };
     for &tile in tiles {
-        let (chosen, rows_per_wg) = expected_kernel(ctx, c, x_vec4, tile, kernels);
+        let texel = conv::texel_input(ctx, &[&mt, &xt, &wt.w]);
+        let (chosen, rows_per_wg) = expected_kernel(ctx, c, x_vec4, tile, kernels, texel);
         let mut g = Graph::new("conv");
         {
             let mut rec = Recorder::new(&mut g, ctx, &pool, "t");
@@ -785,6 +796,17 @@ fn sparse_conv_fast_matches_twin() {
     }
     for (i, c) in FAST_CONV_CASES.iter().chain(&CONV_CASES).enumerate() {
         conv_storages(c, 400 + i as u64, Kernels::Device);
+    }
+}
+
+/// The subgroup kernels with storage-buffer gathers (their builds on GPUs;
+/// on CPU devices the plan takes the `TEXEL_X` builds, which
+/// [`sparse_conv_fast_matches_twin`] runs) against the CPU twin, FP16 and FP32.
+#[test]
+fn sparse_conv_fast_storage_gathers_match_twin() {
+    for (i, c) in FAST_CONV_CASES.iter().chain(&CONV_CASES).enumerate() {
+        conv_case(StorageMode::F16, c, 450 + i as u64, false, Kernels::Storage);
+        conv_case(StorageMode::F32, c, 450 + i as u64, false, Kernels::Storage);
     }
 }
 
@@ -1310,26 +1332,38 @@ fn kernel_map_past_its_blocks_is_a_named_error() {
         map_width * 4 < K3_VOL,
         "the map would fit: {map_width} columns per block"
     );
-    let gpu = Gpu::with_binding_limit(StorageMode::F16, (cap * 2 * width) as u64);
-    let ctx = &gpu.ctx;
-    let budget = SparseBudget::new(cap, grid_of(&s.coords, 5));
-    let unet = SparseUnet::new(ctx, model, level, &budget).unwrap();
-    let ct = coords_tensor(ctx, "coords", &s.coords, cap);
-    let nt = count_tensor(ctx, "n", s.coords.len());
-    let cin = unet::padded_width(unet.in_channels());
-    let it = Tensor::activation_rows(ctx, "input", cap, cin).unwrap();
-    let ot = Tensor::activation_rows(ctx, "features", cap, unet.out_channels()).unwrap();
-    let lt = Tensor::activation(ctx, "logits", &[cap]).unwrap();
-    let mut gr = Graph::new("unet.fine");
-    let err = unet
-        .record(&mut gr, &ct, &nt, &it, &ot, &lt)
-        .err()
-        .expect("a map in 7 blocks");
-    let text = err.to_string();
-    assert!(
-        text.contains("fine.k3.ts1") && text.contains("`map`") && text.contains("SPARSE_CONV"),
-        "{text}"
-    );
+    // The storage builds bind at most 4 map blocks: a named error. The
+    // TEXEL_X builds (where the plan has them) take the map as one view over
+    // all its blocks, so the same UNet records.
+    for texel in [false, true] {
+        let mut o = options(StorageMode::F16);
+        o.binding_limit = Some((cap * 2 * width) as u64);
+        o.kernels.sparse_texel = Some(texel);
+        let gpu = Gpu::with_options(&o);
+        let ctx = &gpu.ctx;
+        if texel && !ctx.policy().sparse_texel.on {
+            continue;
+        }
+        let budget = SparseBudget::new(cap, grid_of(&s.coords, 5));
+        let unet = SparseUnet::new(ctx, model, level, &budget).unwrap();
+        let ct = coords_tensor(ctx, "coords", &s.coords, cap);
+        let nt = count_tensor(ctx, "n", s.coords.len());
+        let cin = unet::padded_width(unet.in_channels());
+        let it = Tensor::activation_rows(ctx, "input", cap, cin).unwrap();
+        let ot = Tensor::activation_rows(ctx, "features", cap, unet.out_channels()).unwrap();
+        let lt = Tensor::activation(ctx, "logits", &[cap]).unwrap();
+        let mut gr = Graph::new("unet.fine");
+        let got = unet.record(&mut gr, &ct, &nt, &it, &ot, &lt);
+        if texel {
+            got.unwrap();
+            continue;
+        }
+        let text = got.err().expect("a map in 7 blocks").to_string();
+        assert!(
+            text.contains("fine.k3.ts1") && text.contains("`map`") && text.contains("SPARSE_CONV"),
+            "{text}"
+        );
+    }
 }
 
 #[test]
@@ -1804,14 +1838,19 @@ fn sparse_bench() {
     };
     let ctx = Context::new(&cvrecon_engine::vk::ContextOptions::from_env()).unwrap();
     // `SPARSE_AB=1`: every level also on the generic kernel, `SPARSE_AB=planes`:
-    // also in one pass instead of z-plane passes, in alternating runs with
-    // the device's choice (same-run pairs).
+    // also in one pass instead of z-plane passes, `SPARSE_AB=texel`: also with
+    // storage-buffer input gathers, in alternating runs with the device's
+    // choice (same-run pairs).
     let generic = std::env::var("SPARSE_AB").ok().map(|v| {
         let mut o = cvrecon_engine::vk::ContextOptions::from_env();
         let which = if v == "planes" {
             // the device's kernels then run with plane passes
             o.kernels.sparse_planes = Some(false);
             "one pass (no plane passes)"
+        } else if v == "texel" {
+            // the device's plan against storage-buffer input gathers
+            o.kernels.sparse_texel = Some(false);
+            "storage-buffer inputs (no texel gathers)"
         } else {
             o.kernels.no_fast_sparse = true;
             "generic kernel"

@@ -83,7 +83,7 @@ pub const DEFAULT_TILE: u32 = 8;
 pub const MAX_TILE: u32 = 8;
 
 #[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct SparseConvPush {
     pub count_index: u32,
     pub kvol: u32,
@@ -102,8 +102,13 @@ pub struct SparseConvPush {
     pub row_end: u32,
     /// The z-plane pass of a `PLANES` build ([`super::planes`]), else 0.
     pub pass: u32,
+    /// Texels from one kernel-map block to the next in a `TEXEL_X` build's
+    /// one view over the map (0: not column-blocked).
+    pub map_block: u32,
+    /// The same for the input.
+    pub x_block: u32,
 }
-const _: () = assert!(std::mem::size_of::<SparseConvPush>() == 56);
+const _: () = assert!(std::mem::size_of::<SparseConvPush>() == 64);
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -459,11 +464,19 @@ impl Kernel {
     }
 
     /// The shader builds this kernel runs (plain and column-blocked): the
-    /// subgroup kernels' 64-bit-word or `NO_INT64` builds as the plan's
+    /// subgroup kernels' `TEXEL_X` builds where `texel` ([`texel_input`]),
+    /// else their 64-bit-word or `NO_INT64` builds as the plan's
     /// `conv_words64` says; the generic kernel's vec4 or scalar-input build.
-    pub fn builds(&self, policy: &crate::vk::KernelPolicy, x_vec4: bool) -> crate::ops::Builds {
+    pub fn builds(
+        &self,
+        policy: &crate::vk::KernelPolicy,
+        x_vec4: bool,
+        texel: bool,
+    ) -> crate::ops::Builds {
         let words64 = policy.conv_words64.on;
         match self {
+            Kernel::Fast { .. } if texel => registry::SPARSE_CONV_FAST_TEXEL_BUILDS,
+            Kernel::Rows { .. } if texel => registry::SPARSE_CONV_ROWS_TEXEL_BUILDS,
             Kernel::Fast { .. } if words64 => registry::SPARSE_CONV_FAST_BUILDS,
             Kernel::Fast { .. } => registry::SPARSE_CONV_FAST_NO64_BUILDS,
             Kernel::Rows { .. } if words64 => registry::SPARSE_CONV_ROWS_BUILDS,
@@ -572,12 +585,19 @@ pub fn record(
     let kernel = Kernel::choose(ctx.policy(), x_vec4, w.cout, tile);
     let bias = w.bias.as_ref().unwrap_or(&w.w);
     let res_t = res.map(|s| s.t).unwrap_or(&w.w);
+    let texel = texel_input(&ctx, &[m.t, x.t, &w.w]);
+    // A texel build takes the map and the input as one view each, blocks
+    // and all (shaders/sparse_conv_sg.glsl).
+    let (map_bind, x_bind) = match texel {
+        true => (Bind::One(m.t), Bind::One(x.t)),
+        false => (Bind::Blocks(m.t), Bind::Blocks(x.t)),
+    };
     let (shader, mut bindings) = expand_bindings(
-        kernel.builds(ctx.policy(), x_vec4),
+        kernel.builds(ctx.policy(), x_vec4, texel),
         &[
             ("C", Bind::One(count)),
-            ("map", Bind::Blocks(m.t)),
-            ("x", Bind::Blocks(x.t)),
+            ("map", map_bind),
+            ("x", x_bind),
             ("W", Bind::One(&w.w)),
             ("B", Bind::One(bias)),
             ("res", Bind::Blocks(res_t)),
@@ -617,6 +637,8 @@ pub fn record(
         row0: 0,
         row_end: 0,
         pass: 0,
+        map_block: if texel { block_texels(m.t)? } else { 0 },
+        x_block: if texel { block_texels(x.t)? } else { 0 },
     };
     // Row chunks bound each dispatch's work (the policy's dispatch budget,
     // counted in multiply-adds of every offset the dispatch walks).
@@ -653,6 +675,44 @@ pub fn record(
         }
     }
     Ok(())
+}
+
+/// Whether a subgroup kernel reads its kernel map, input and weights
+/// (`tensors`) from storage texel buffers: where the plan says so and each
+/// fits one texel view over its whole buffer (a u32, or an FP16 or FP32
+/// channel quad per texel), its blocks, if any, whole texels apart; else the
+/// storage-buffer builds.
+pub fn texel_input(ctx: &Context, tensors: &[&Tensor]) -> bool {
+    let max = u64::from(ctx.info().limits.max_texel_buffer_elements);
+    let fits = |t: &Tensor| {
+        let texel = texel_bytes(t);
+        let apart = t.blocks().is_none_or(|b| b.stride_bytes % texel == 0);
+        t.buffer().size() / texel <= max && apart
+    };
+    ctx.policy().sparse_texel.on && tensors.iter().all(|t| fits(t))
+}
+
+/// Bytes of one texel of `t` in a `TEXEL_X` build: a u32 of a kernel map,
+/// else a channel quad.
+fn texel_bytes(t: &Tensor) -> u64 {
+    let elem = t.dtype().size() as u64;
+    if t.dtype() == DType::U32 {
+        elem
+    } else {
+        4 * elem
+    }
+}
+
+/// Texels from one block of `t` to the next in its one texel view (0 when
+/// it is not column-blocked).
+fn block_texels(t: &Tensor) -> Result<u32> {
+    let texels = t.blocks().map_or(0, |b| b.stride_bytes / texel_bytes(t));
+    u32::try_from(texels).map_err(|_| {
+        Error::invalid(
+            t.name(),
+            format!("{texels} texels per block do not fit the push constant"),
+        )
+    })
 }
 
 /// The plane orders a conv runs with and `kernel`'s `PLANES` build: `Some`

@@ -42,8 +42,8 @@ impl DType {
     }
 }
 
-/// What a buffer is used for (every buffer is a storage buffer and a
-/// transfer source/destination).
+/// What a buffer is used for (every buffer is a storage, uniform and
+/// storage texel buffer and a transfer source/destination).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct BufferUsage {
     /// Also usable as indirect dispatch arguments.
@@ -56,6 +56,7 @@ impl BufferUsage {
     fn flags(self) -> vk::BufferUsageFlags {
         let mut f = vk::BufferUsageFlags::STORAGE_BUFFER
             | vk::BufferUsageFlags::UNIFORM_BUFFER
+            | vk::BufferUsageFlags::STORAGE_TEXEL_BUFFER
             | vk::BufferUsageFlags::TRANSFER_SRC
             | vk::BufferUsageFlags::TRANSFER_DST;
         if self.indirect {

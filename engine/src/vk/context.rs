@@ -209,6 +209,10 @@ impl ContextOptions {
                 .ok()
                 .filter(|v| !v.is_empty())
                 .map(|v| v != "0"),
+            sparse_texel: std::env::var("CVRECON_SPARSE_TEXEL")
+                .ok()
+                .filter(|v| !v.is_empty())
+                .map(|v| v != "0"),
             plane_window: num("CVRECON_PLANE_WINDOW"),
             no_uniform_windows: flag("CVRECON_NO_UNIFORM_WINDOWS"),
             no_int64: flag("CVRECON_NO_INT64"),
@@ -287,6 +291,10 @@ pub struct DeviceLimits {
     pub max_workgroup_count: [u32; 3],
     pub min_storage_buffer_offset_alignment: u64,
     pub min_uniform_buffer_offset_alignment: u64,
+    /// Storage texel buffers count against the storage images of a stage.
+    pub max_per_stage_storage_images: u32,
+    pub max_texel_buffer_elements: u32,
+    pub min_texel_buffer_offset_alignment: u64,
 }
 
 impl DeviceLimits {
@@ -303,6 +311,9 @@ impl DeviceLimits {
             max_workgroup_count: l.max_compute_work_group_count,
             min_storage_buffer_offset_alignment: l.min_storage_buffer_offset_alignment,
             min_uniform_buffer_offset_alignment: l.min_uniform_buffer_offset_alignment,
+            max_per_stage_storage_images: l.max_per_stage_descriptor_storage_images,
+            max_texel_buffer_elements: l.max_texel_buffer_elements,
+            min_texel_buffer_offset_alignment: l.min_texel_buffer_offset_alignment,
         }
     }
 
@@ -329,6 +340,14 @@ impl DeviceLimits {
         );
         down(&mut self.max_shared_memory, p.max_shared_memory);
         down(
+            &mut self.max_per_stage_storage_images,
+            p.max_per_stage_storage_images,
+        );
+        down(
+            &mut self.max_texel_buffer_elements,
+            p.max_texel_buffer_elements,
+        );
+        down(
             &mut self.max_workgroup_invocations,
             p.max_workgroup_invocations,
         );
@@ -341,6 +360,8 @@ impl DeviceLimits {
         up(a, p.min_storage_buffer_offset_alignment);
         let a = &mut self.min_uniform_buffer_offset_alignment;
         up(a, p.min_uniform_buffer_offset_alignment);
+        let a = &mut self.min_texel_buffer_offset_alignment;
+        up(a, p.min_texel_buffer_offset_alignment);
     }
 }
 

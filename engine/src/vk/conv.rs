@@ -5,7 +5,7 @@
 //! used with may return by specification; any other code is still mapped (to
 //! [`Error::Vk`]) so no code path panics on a misbehaving driver.
 
-use super::shader::BindingKind;
+use super::shader::{BindingKind, TexelFormat};
 use super::Access;
 use crate::error::Error;
 use ash::vk;
@@ -53,6 +53,16 @@ pub(crate) fn descriptor_type(k: BindingKind) -> vk::DescriptorType {
     match k {
         BindingKind::Storage => vk::DescriptorType::STORAGE_BUFFER,
         BindingKind::Uniform => vk::DescriptorType::UNIFORM_BUFFER,
+        BindingKind::Texel(_) => vk::DescriptorType::STORAGE_TEXEL_BUFFER,
+    }
+}
+
+/// The Vulkan format of a texel binding's buffer views.
+pub(crate) fn texel_format(f: TexelFormat) -> vk::Format {
+    match f {
+        TexelFormat::R32Uint => vk::Format::R32_UINT,
+        TexelFormat::Rgba16Uint => vk::Format::R16G16B16A16_UINT,
+        TexelFormat::Rgba32Uint => vk::Format::R32G32B32A32_UINT,
     }
 }
 

@@ -26,7 +26,7 @@ use super::context::Context;
 use super::conv::{self, map_oom};
 use super::pipeline::Pipeline;
 use super::policy::BatchPlanner;
-use super::shader::BindingKind;
+use super::shader::{BindingKind, TexelFormat};
 use super::Access;
 use crate::error::{Error, Result};
 use ash::vk::{self, Handle};
@@ -368,8 +368,26 @@ impl Graph {
                     ));
                 }
             }
+            if let BindingKind::Texel(f) = kind {
+                let max = u64::from(info.limits.max_texel_buffer_elements);
+                let align = info.limits.min_texel_buffer_offset_alignment.max(1);
+                if b.bytes() / f.bytes() > max || b.offset % align != 0 {
+                    return Err(self.err(
+                        label,
+                        format!(
+                            "texel binding `{i}` (`{}`): {} texels of {} bytes at offset {}; the \
+                             limits are maxTexelBufferElements {max} and \
+                             minTexelBufferOffsetAlignment {align}",
+                            b.buffer.name(),
+                            b.bytes() / f.bytes(),
+                            f.bytes(),
+                            b.offset,
+                        ),
+                    ));
+                }
+            }
             let max = u64::from(info.limits.max_storage_buffer_range);
-            if b.bytes() > max {
+            if !matches!(kind, BindingKind::Texel(_)) && b.bytes() > max {
                 return Err(self.err(
                     label,
                     format!(
@@ -835,6 +853,8 @@ pub struct CompiledGraph {
     /// Everything the recording references, kept alive until the graph is dropped.
     _keep_buffers: Vec<Arc<Buffer>>,
     _keep_pipelines: Vec<Arc<Pipeline>>,
+    /// The texel descriptors' buffer views.
+    views: Vec<vk::BufferView>,
 }
 
 /// One node as a command buffer records it: its timestamp query pair, the
@@ -861,6 +881,7 @@ impl CompiledGraph {
             batches: Vec::new(),
             _keep_buffers: Vec::new(),
             _keep_pipelines: Vec::new(),
+            views: Vec::new(),
         };
         // Drop destroys whatever was created, also on the error paths below.
         g.create_objects(&graph)?;
@@ -1072,12 +1093,13 @@ impl CompiledGraph {
 
     /// Allocates and writes the descriptor set of a dispatch.
     fn descriptor_set(
-        &self,
+        &mut self,
         node: &Node,
         pipeline: &Pipeline,
         bindings: &[Binding],
     ) -> Result<vk::DescriptorSet> {
-        let device = &self.ctx.device;
+        let ctx = self.ctx.clone();
+        let device = &ctx.device;
         let layouts = [pipeline.set_layout];
         let info = vk::DescriptorSetAllocateInfo::default()
             .descriptor_pool(self.desc_pool)
@@ -1088,7 +1110,7 @@ impl CompiledGraph {
             let set = device
                 .allocate_descriptor_sets(&info)
                 .map_err(map_oom("vkAllocateDescriptorSets"))?[0];
-            self.ctx.name(set, &format!("{}.{}", self.name, node.label));
+            ctx.name(set, &format!("{}.{}", self.name, node.label));
             let infos: Vec<vk::DescriptorBufferInfo> = bindings
                 .iter()
                 .map(|b| vk::DescriptorBufferInfo {
@@ -1097,25 +1119,56 @@ impl CompiledGraph {
                     range: b.bytes(),
                 })
                 .collect();
-            // One write per Vulkan binding, over its descriptors' run of `infos`.
+            // A buffer view per texel descriptor (null for the others).
+            let mut views = Vec::with_capacity(bindings.len());
+            for (b, rb) in bindings.iter().zip(pipeline.descriptors()) {
+                views.push(match rb.kind {
+                    BindingKind::Texel(f) => {
+                        self.texel_view(b, f, &format!("{}.{}.{}", self.name, node.label, rb.name))?
+                    }
+                    _ => vk::BufferView::null(),
+                });
+            }
+            // One write per Vulkan binding, over its descriptors' run of
+            // `infos` (or of `views`, for a texel binding).
             let mut first = 0;
             let mut writes: Vec<vk::WriteDescriptorSet> = Vec::new();
             for rb in &pipeline.reflection().bindings {
                 for (n, count) in rb.vk_bindings() {
-                    let run = &infos[first..first + count as usize];
+                    let run = first..first + count as usize;
                     first += count as usize;
-                    writes.push(
-                        vk::WriteDescriptorSet::default()
-                            .dst_set(set)
-                            .dst_binding(n)
-                            .descriptor_type(conv::descriptor_type(rb.kind))
-                            .buffer_info(run),
-                    );
+                    let w = vk::WriteDescriptorSet::default()
+                        .dst_set(set)
+                        .dst_binding(n)
+                        .descriptor_type(conv::descriptor_type(rb.kind));
+                    writes.push(match rb.kind {
+                        BindingKind::Texel(_) => w.texel_buffer_view(&views[run]),
+                        _ => w.buffer_info(&infos[run]),
+                    });
                 }
             }
             device.update_descriptor_sets(&writes, &[]);
             Ok(set)
         }
+    }
+
+    /// A buffer view of format `f` over binding `b`'s range (whole texels),
+    /// destroyed with the graph.
+    fn texel_view(&mut self, b: &Binding, f: TexelFormat, label: &str) -> Result<vk::BufferView> {
+        let info = vk::BufferViewCreateInfo::default()
+            .buffer(b.buffer.raw())
+            .format(conv::texel_format(f))
+            .offset(b.offset)
+            .range(b.bytes() / f.bytes() * f.bytes());
+        // SAFETY: the buffer was created with STORAGE_TEXEL_BUFFER usage and
+        // is kept alive by the graph; the range was checked against the
+        // texel limits when the dispatch was added; `views` is destroyed in Drop.
+        let view = unsafe { self.ctx.device.create_buffer_view(&info, None) }
+            .map_err(map_oom("vkCreateBufferView"))?;
+        self.ctx.track(1);
+        self.ctx.name(view, label);
+        self.views.push(view);
+        Ok(view)
     }
 
     pub fn name(&self) -> &str {
@@ -1351,18 +1404,23 @@ fn create_descriptor_pool(ctx: &Context, graph: &Graph) -> Result<vk::Descriptor
         return Ok(vk::DescriptorPool::null());
     }
     // Descriptors of each kind over all dispatches.
-    let (mut n_storage, mut n_uniform) = (0u32, 0u32);
+    let (mut n_storage, mut n_uniform, mut n_texel) = (0u32, 0u32, 0u32);
     for n in &graph.nodes {
         if let NodeKind::Dispatch { pipeline, .. } = &n.kind {
             for b in &pipeline.reflection().bindings {
                 match b.kind {
                     BindingKind::Storage => n_storage += b.count,
                     BindingKind::Uniform => n_uniform += b.count,
+                    BindingKind::Texel(_) => n_texel += b.count,
                 }
             }
         }
     }
     let sizes = [
+        vk::DescriptorPoolSize {
+            ty: vk::DescriptorType::STORAGE_TEXEL_BUFFER,
+            descriptor_count: n_texel.max(1),
+        },
         vk::DescriptorPoolSize {
             ty: vk::DescriptorType::STORAGE_BUFFER,
             descriptor_count: n_storage.max(1),
@@ -1471,6 +1529,10 @@ impl Drop for CompiledGraph {
         unsafe {
             if self.query_pool != vk::QueryPool::null() {
                 d.destroy_query_pool(self.query_pool, None);
+                self.ctx.track(-1);
+            }
+            for v in self.views.drain(..) {
+                d.destroy_buffer_view(v, None);
                 self.ctx.track(-1);
             }
             if self.desc_pool != vk::DescriptorPool::null() {

@@ -25,7 +25,7 @@ pub use graph::{BatchStat, Binding, Bound, CompiledGraph, Dispatch, Graph, Named
 pub use pipeline::{Pipeline, PipelineDesc, SpecValue, WORKGROUP_CODE_SPEC, WORKGROUP_SIZE_SPEC};
 pub use policy::{Choice, KernelOverrides, KernelPolicy, SubmitPolicy, UNIFORM_WINDOWS};
 pub use profile::DeviceProfile;
-pub use shader::{BindingKind, ReflectedBinding, Reflection, ShaderSource};
+pub use shader::{BindingKind, ReflectedBinding, Reflection, ShaderSource, TexelFormat};
 
 /// How a graph node uses a buffer; barriers are derived from these.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -171,23 +171,28 @@ pub(crate) fn check_limits(info: &DeviceInfo, r: &Reflection, label: &str) -> Re
         needed,
         max,
     };
-    let count = |k: BindingKind| -> u64 {
+    let count = |f: fn(BindingKind) -> bool| -> u64 {
         r.bindings
             .iter()
-            .filter(|b| b.kind == k)
+            .filter(|b| f(b.kind))
             .map(|b| u64::from(b.count))
             .sum()
     };
     let checks = [
         (
             "maxPerStageDescriptorStorageBuffers",
-            count(BindingKind::Storage),
+            count(|k| k == BindingKind::Storage),
             u64::from(info.limits.max_per_stage_storage_buffers),
         ),
         (
             "maxPerStageDescriptorUniformBuffers",
-            count(BindingKind::Uniform),
+            count(|k| k == BindingKind::Uniform),
             u64::from(info.limits.max_per_stage_uniform_buffers),
+        ),
+        (
+            "maxPerStageDescriptorStorageImages",
+            count(|k| matches!(k, BindingKind::Texel(_))),
+            u64::from(info.limits.max_per_stage_storage_images),
         ),
         (
             "maxComputeWorkGroupInvocations",

@@ -104,6 +104,10 @@ pub struct KernelOverrides {
     /// in one pass over the caller's row order (`Some(false)`) instead of
     /// the device's plan (`CVRECON_SPARSE_PLANES=1|0`).
     pub sparse_planes: Option<bool>,
+    /// Sparse conv inputs from storage texel buffers (`Some(true)`) or
+    /// storage buffers (`Some(false)`) instead of the device's plan
+    /// (`CVRECON_SPARSE_TEXEL=1|0`).
+    pub sparse_texel: Option<bool>,
     /// Rows per sorting window of the plane orders instead of
     /// [`PLANE_WINDOW`] (`CVRECON_PLANE_WINDOW`, a power of two in
     /// [`PLANE_WINDOWS`]; tuning).
@@ -186,6 +190,10 @@ pub struct KernelPolicy {
     pub sparse_planes: Choice,
     /// Rows per window the plane orders sort (`sparse::planes`).
     pub plane_window: u32,
+    /// The subgroup sparse kernels read their kernel map, input rows and
+    /// weights from storage texel buffers (their `TEXEL_X` builds, a u32 or
+    /// one channel quad per texel) instead of storage buffers ([`sparse_texel`]).
+    pub sparse_texel: Choice,
     /// The fast kernel's 64-bit pixel-quad accesses.
     pub conv_quads: bool,
     /// Output channels per workgroup of the generic conv, if forced.
@@ -261,6 +269,37 @@ fn sparse_planes(info: &DeviceInfo, fast: bool, force: Option<bool>) -> Choice {
     }
 }
 
+/// Storage texel buffers the `TEXEL_X` sparse builds bind per stage: one
+/// view each over the kernel map, the input and the weights.
+pub const SPARSE_TEXEL_BINDINGS: u32 = 3;
+/// Whether the subgroup sparse kernels (`fast`, in 64-bit words: the only
+/// `TEXEL_X` builds) read their kernel map, input rows and weights from
+/// storage texel buffers: on CPU
+/// devices, where llvmpipe fetches a texel as one gather but loads from a
+/// storage buffer in a loop over the lanes (docs/perf-log.md, "Texel
+/// gathers"); not on GPUs, where it is unmeasured; `force` overrides where
+/// the device can.
+fn sparse_texel(info: &DeviceInfo, fast: bool, words64: bool, force: Option<bool>) -> Choice {
+    const WHAT: &str = "input rows from storage texel buffers (TEXEL_X builds)";
+    let images = info.limits.max_per_stage_storage_images;
+    if !fast || !words64 {
+        return Choice::off("needs the subgroup sparse kernels in 64-bit words");
+    }
+    if images < SPARSE_TEXEL_BINDINGS {
+        return Choice::off(format!(
+            "maxPerStageDescriptorStorageImages {images} < {SPARSE_TEXEL_BINDINGS}"
+        ));
+    }
+    match force {
+        Some(false) => Choice::off("switched off (CVRECON_SPARSE_TEXEL=0)"),
+        Some(true) => Choice::on(format!("{WHAT} (forced: CVRECON_SPARSE_TEXEL=1)")),
+        None if info.is_cpu() => Choice::on(format!(
+            "{WHAT}: a CPU device fetches a texel as one gather, a storage-buffer load lane by lane"
+        )),
+        None => Choice::off("a GPU: storage-buffer gathers (texel gathers unmeasured there)"),
+    }
+}
+
 /// Uniform buffers one fast-conv dispatch binds (its `WEIGHTS_UBO` build).
 pub const FAST_CONV_UBOS: u32 = 12;
 /// Uniform-buffer windows fusion_tile.comp's `WEIGHTS_UBO` build binds
@@ -328,6 +367,7 @@ impl KernelPolicy {
         let sparse_fast =
             Choice::supported(&sparse_support, o.no_fast_sparse, "CVRECON_NO_FAST_SPARSE");
         let sparse_planes = sparse_planes(info, sparse_fast.on, o.sparse_planes);
+        let sparse_texel = sparse_texel(info, sparse_fast.on, conv_words64.on, o.sparse_texel);
         let (mut workgroup, mut workgroup_why) = workgroup_size(info);
         if let Some(w) = o.workgroup {
             if (w == WORKGROUP_MIN || w == WORKGROUP_MAX) && w <= workgroup {
@@ -350,6 +390,7 @@ impl KernelPolicy {
                 .filter(|c| c % 4 == 0 && *c <= SPARSE_ROWS_LIMIT)
                 .unwrap_or(SPARSE_ROWS_MAX_COUT),
             sparse_planes,
+            sparse_texel,
             plane_window: o
                 .plane_window
                 .filter(|w| w.is_power_of_two() && PLANE_WINDOWS.contains(w))

@@ -54,6 +54,40 @@ pub enum BindingKind {
     /// lane-varying uniform-buffer loads without a per-lane loop, which
     /// makes them cheaper than storage-buffer loads (see conv2d_fast.comp).
     Uniform,
+    /// A read-only storage texel buffer (`layout(FMT) uniform readonly
+    /// uimageBuffer`) in the declared format; the graph makes a buffer view
+    /// per descriptor. llvmpipe fetches texels as a gather without its
+    /// per-lane storage-buffer loop (the `TEXEL` sparse builds).
+    Texel(TexelFormat),
+}
+
+/// The formats a texel binding may declare: a u32, an FP16 channel quad (4
+/// 16-bit words) or an FP32 channel quad (4 32-bit words). All three are
+/// storage formats without `shaderStorageImageExtendedFormats`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TexelFormat {
+    R32Uint,
+    Rgba16Uint,
+    Rgba32Uint,
+}
+
+impl TexelFormat {
+    /// Bytes per texel.
+    pub fn bytes(self) -> u64 {
+        match self {
+            TexelFormat::R32Uint => 4,
+            TexelFormat::Rgba16Uint => 8,
+            TexelFormat::Rgba32Uint => 16,
+        }
+    }
+    fn of(f: naga::StorageFormat) -> Option<TexelFormat> {
+        match f {
+            naga::StorageFormat::R32Uint => Some(TexelFormat::R32Uint),
+            naga::StorageFormat::Rgba16Uint => Some(TexelFormat::Rgba16Uint),
+            naga::StorageFormat::Rgba32Uint => Some(TexelFormat::Rgba32Uint),
+            _ => None,
+        }
+    }
 }
 
 /// One named buffer binding of set 0: what a dispatch binds by name.
@@ -186,6 +220,7 @@ impl Reflection {
             shader: name.to_string(),
             reason,
         };
+        let code = &buffer_images_as_1d(code);
         let bytes: &[u8] = bytemuck::cast_slice(code);
         let options = naga::front::spv::Options {
             adjust_coordinate_space: false,
@@ -277,10 +312,23 @@ impl Reflection {
                     });
                 }
                 naga::AddressSpace::Handle => {
-                    return Err(err(format!(
-                        "`{}`: only storage and uniform buffers and push constants are supported",
-                        var.name.as_deref().unwrap_or("?")
-                    )));
+                    let rb = set0(var, "texel")?;
+                    let (format, access) = texel_binding(&module.types[var.ty].inner)
+                        .ok_or_else(|| {
+                            err(format!(
+                                "`{}`: only storage and uniform buffers, read-only r32ui / rgba16ui / \
+                                 rgba32ui texel buffers and push constants are supported",
+                                var.name.as_deref().unwrap_or("?")
+                            ))
+                        })?;
+                    bindings.push(ReflectedBinding {
+                        name: named(var, rb.binding)?,
+                        binding: rb.binding,
+                        access,
+                        kind: BindingKind::Texel(format),
+                        count: 1,
+                        blocks: false,
+                    });
                 }
                 naga::AddressSpace::WorkGroup => {
                     shared_bytes = shared_bytes.saturating_add(layouter[var.ty].size);
@@ -312,6 +360,46 @@ impl Reflection {
             subgroup_ops: declares_subgroup_ops(code),
         })
     }
+}
+
+/// `code` with every buffer image (`OpTypeImage` of `Dim Buffer`) declared
+/// 1-D instead, for naga, which has no buffer images. Our shaders declare
+/// no 1-D images, so reflection reads every 1-D image as a texel buffer;
+/// pipelines are created from the unchanged code.
+fn buffer_images_as_1d(code: &[u32]) -> Vec<u32> {
+    const OP_TYPE_IMAGE: u32 = 25;
+    const DIM_1D: u32 = 0;
+    const DIM_BUFFER: u32 = 5;
+    let mut out = code.to_vec();
+    let mut i = 5;
+    while let Some(&word) = out.get(i) {
+        let (count, op) = ((word >> 16) as usize, word & 0xffff);
+        if count == 0 {
+            break;
+        }
+        if op == OP_TYPE_IMAGE && count > 3 && out[i + 3] == DIM_BUFFER {
+            out[i + 3] = DIM_1D;
+        }
+        i += count;
+    }
+    out
+}
+
+/// The format and access of a read-only texel buffer binding of type `ty`
+/// (a 1-D storage image after [`buffer_images_as_1d`]); `None` for any
+/// other handle.
+fn texel_binding(ty: &naga::TypeInner) -> Option<(TexelFormat, Access)> {
+    let naga::TypeInner::Image {
+        dim: naga::ImageDimension::D1,
+        arrayed: false,
+        class: naga::ImageClass::Storage { format, access },
+    } = *ty
+    else {
+        return None;
+    };
+    let read_only = access.contains(naga::StorageAccess::LOAD)
+        && !access.intersects(naga::StorageAccess::STORE | naga::StorageAccess::ATOMIC);
+    Some((TexelFormat::of(format)?, Access::Read)).filter(|_| read_only)
 }
 
 /// Whether SPIR-V `code` declares one of the `GroupNonUniform*`
