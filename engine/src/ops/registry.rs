@@ -121,7 +121,7 @@ register! {
     SPARSE_CONV_FAST => "../shaders/sparse_conv_fast.comp", segmented(SPARSE_CONV_FAST_SEG, SPARSE_CONV_FAST_SEG8) as SPARSE_CONV_FAST_BUILDS;
     SPARSE_CONV_ROWS => "../shaders/sparse_conv_rows.comp", segmented(SPARSE_CONV_ROWS_SEG, SPARSE_CONV_ROWS_SEG8) as SPARSE_CONV_ROWS_BUILDS;
     SPARSE_CONV_FAST_NO64 => "../shaders/sparse_conv_fast.comp", define NO_INT64, segmented(SPARSE_CONV_FAST_NO64_SEG, SPARSE_CONV_FAST_NO64_SEG8) as SPARSE_CONV_FAST_NO64_BUILDS;
-    // Input rows from storage texel buffers (`TEXEL_X`; KernelPolicy::sparse_texel).
+    // Kernel map, input rows and weights from storage texel buffers (`TEXEL_X`; KernelPolicy::sparse_texel).
     SPARSE_CONV_ROWS_TEXEL => "../shaders/sparse_conv_rows.comp", define TEXEL_X, segmented(SPARSE_CONV_ROWS_TEXEL_SEG, SPARSE_CONV_ROWS_TEXEL_SEG8) as SPARSE_CONV_ROWS_TEXEL_BUILDS;
     SPARSE_CONV_FAST_TEXEL => "../shaders/sparse_conv_fast.comp", define TEXEL_X, segmented(SPARSE_CONV_FAST_TEXEL_SEG, SPARSE_CONV_FAST_TEXEL_SEG8) as SPARSE_CONV_FAST_TEXEL_BUILDS;
     SPARSE_CONV_ROWS_NO64 => "../shaders/sparse_conv_rows.comp", define NO_INT64, segmented(SPARSE_CONV_ROWS_NO64_SEG, SPARSE_CONV_ROWS_NO64_SEG8) as SPARSE_CONV_ROWS_NO64_BUILDS;

@@ -637,8 +637,8 @@ pub fn record(
         row0: 0,
         row_end: 0,
         pass: 0,
-        map_block: if texel { block_texels(m.t)? } else { 0 },
-        x_block: if texel { block_texels(x.t)? } else { 0 },
+        map_block: block_texels(m.t),
+        x_block: block_texels(x.t),
     };
     // Row chunks bound each dispatch's work (the policy's dispatch budget,
     // counted in multiply-adds of every offset the dispatch walks).
@@ -680,16 +680,14 @@ pub fn record(
 /// Whether a subgroup kernel reads its kernel map, input and weights
 /// (`tensors`) from storage texel buffers: where the plan says so and each
 /// fits one texel view over its whole buffer (a u32, or an FP16 or FP32
-/// channel quad per texel), its blocks, if any, whole texels apart; else the
-/// storage-buffer builds.
+/// channel quad per texel); else the storage-buffer builds. (Column blocks
+/// start 256 bytes apart, so whole texels apart.)
 pub fn texel_input(ctx: &Context, tensors: &[&Tensor]) -> bool {
     let max = u64::from(ctx.info().limits.max_texel_buffer_elements);
-    let fits = |t: &Tensor| {
-        let texel = texel_bytes(t);
-        let apart = t.blocks().is_none_or(|b| b.stride_bytes % texel == 0);
-        t.buffer().size() / texel <= max && apart
-    };
-    ctx.policy().sparse_texel.on && tensors.iter().all(|t| fits(t))
+    ctx.policy().sparse_texel.on
+        && tensors
+            .iter()
+            .all(|t| t.buffer().size() / texel_bytes(t) <= max)
 }
 
 /// Bytes of one texel of `t` in a `TEXEL_X` build: a u32 of a kernel map,
@@ -703,16 +701,12 @@ fn texel_bytes(t: &Tensor) -> u64 {
     }
 }
 
-/// Texels from one block of `t` to the next in its one texel view (0 when
-/// it is not column-blocked).
-fn block_texels(t: &Tensor) -> Result<u32> {
-    let texels = t.blocks().map_or(0, |b| b.stride_bytes / texel_bytes(t));
-    u32::try_from(texels).map_err(|_| {
-        Error::invalid(
-            t.name(),
-            format!("{texels} texels per block do not fit the push constant"),
-        )
-    })
+/// Texels from one block of `t` to the next in a `TEXEL_X` build's one view
+/// over it (0 when it is not column-blocked). Where that build runs, the
+/// whole buffer is within maxTexelBufferElements, a u32 ([`texel_input`]).
+fn block_texels(t: &Tensor) -> u32 {
+    t.blocks()
+        .map_or(0, |b| (b.stride_bytes / texel_bytes(t)) as u32)
 }
 
 /// The plane orders a conv runs with and `kernel`'s `PLANES` build: `Some`

@@ -190,6 +190,13 @@ impl ContextOptions {
         if flag("CVRECON_NO_FP16_ARITH") {
             o.mask.push(Feature::ShaderFloat16);
         }
+        // `1` / `0` forces a choice on or off; unset or empty leaves the plan's.
+        let switch = |k: &str| {
+            std::env::var(k)
+                .ok()
+                .filter(|v| !v.is_empty())
+                .map(|v| v != "0")
+        };
         let num = |k: &str| {
             std::env::var(k)
                 .ok()
@@ -205,14 +212,8 @@ impl ContextOptions {
             workgroup: num("CVRECON_WORKGROUP"),
             no_fast_sparse: flag("CVRECON_NO_FAST_SPARSE"),
             sparse_rows_max_cout: num("CVRECON_SPARSE_ROWS_MAX"),
-            sparse_planes: std::env::var("CVRECON_SPARSE_PLANES")
-                .ok()
-                .filter(|v| !v.is_empty())
-                .map(|v| v != "0"),
-            sparse_texel: std::env::var("CVRECON_SPARSE_TEXEL")
-                .ok()
-                .filter(|v| !v.is_empty())
-                .map(|v| v != "0"),
+            sparse_planes: switch("CVRECON_SPARSE_PLANES"),
+            sparse_texel: switch("CVRECON_SPARSE_TEXEL"),
             plane_window: num("CVRECON_PLANE_WINDOW"),
             no_uniform_windows: flag("CVRECON_NO_UNIFORM_WINDOWS"),
             no_int64: flag("CVRECON_NO_INT64"),

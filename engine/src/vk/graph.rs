@@ -30,6 +30,7 @@ use super::shader::{BindingKind, TexelFormat};
 use super::Access;
 use crate::error::{Error, Result};
 use ash::vk::{self, Handle};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
@@ -853,8 +854,8 @@ pub struct CompiledGraph {
     /// Everything the recording references, kept alive until the graph is dropped.
     _keep_buffers: Vec<Arc<Buffer>>,
     _keep_pipelines: Vec<Arc<Pipeline>>,
-    /// The texel descriptors' buffer views.
-    views: Vec<vk::BufferView>,
+    /// The texel descriptors' buffer views, by (buffer, offset, range, format).
+    views: HashMap<(vk::Buffer, u64, u64, TexelFormat), vk::BufferView>,
 }
 
 /// One node as a command buffer records it: its timestamp query pair, the
@@ -881,7 +882,7 @@ impl CompiledGraph {
             batches: Vec::new(),
             _keep_buffers: Vec::new(),
             _keep_pipelines: Vec::new(),
-            views: Vec::new(),
+            views: HashMap::new(),
         };
         // Drop destroys whatever was created, also on the error paths below.
         g.create_objects(&graph)?;
@@ -1152,14 +1153,21 @@ impl CompiledGraph {
         }
     }
 
-    /// A buffer view of format `f` over binding `b`'s range (whole texels),
-    /// destroyed with the graph.
+    /// The buffer view of format `f` over binding `b`'s range (whole
+    /// texels): one per distinct range and format in the graph (a conv's
+    /// row chunks and plane passes share theirs), named after its first
+    /// user, destroyed with the graph.
     fn texel_view(&mut self, b: &Binding, f: TexelFormat, label: &str) -> Result<vk::BufferView> {
+        let range = b.bytes() / f.bytes() * f.bytes();
+        let key = (b.buffer.raw(), b.offset, range, f);
+        if let Some(&view) = self.views.get(&key) {
+            return Ok(view);
+        }
         let info = vk::BufferViewCreateInfo::default()
             .buffer(b.buffer.raw())
             .format(conv::texel_format(f))
             .offset(b.offset)
-            .range(b.bytes() / f.bytes() * f.bytes());
+            .range(range);
         // SAFETY: the buffer was created with STORAGE_TEXEL_BUFFER usage and
         // is kept alive by the graph; the range was checked against the
         // texel limits when the dispatch was added; `views` is destroyed in Drop.
@@ -1167,7 +1175,7 @@ impl CompiledGraph {
             .map_err(map_oom("vkCreateBufferView"))?;
         self.ctx.track(1);
         self.ctx.name(view, label);
-        self.views.push(view);
+        self.views.insert(key, view);
         Ok(view)
     }
 
@@ -1531,7 +1539,7 @@ impl Drop for CompiledGraph {
                 d.destroy_query_pool(self.query_pool, None);
                 self.ctx.track(-1);
             }
-            for v in self.views.drain(..) {
+            for (_, v) in self.views.drain() {
                 d.destroy_buffer_view(v, None);
                 self.ctx.track(-1);
             }

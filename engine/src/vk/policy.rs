@@ -274,13 +274,13 @@ fn sparse_planes(info: &DeviceInfo, fast: bool, force: Option<bool>) -> Choice {
 pub const SPARSE_TEXEL_BINDINGS: u32 = 3;
 /// Whether the subgroup sparse kernels (`fast`, in 64-bit words: the only
 /// `TEXEL_X` builds) read their kernel map, input rows and weights from
-/// storage texel buffers: on CPU
-/// devices, where llvmpipe fetches a texel as one gather but loads from a
+/// storage texel buffers: on CPU devices, where llvmpipe fetches a texel as one gather but loads from a
 /// storage buffer in a loop over the lanes (docs/perf-log.md, "Texel
 /// gathers"); not on GPUs, where it is unmeasured; `force` overrides where
 /// the device can.
 fn sparse_texel(info: &DeviceInfo, fast: bool, words64: bool, force: Option<bool>) -> Choice {
-    const WHAT: &str = "input rows from storage texel buffers (TEXEL_X builds)";
+    const WHAT: &str =
+        "kernel map, input rows and weights from storage texel buffers (TEXEL_X builds)";
     let images = info.limits.max_per_stage_storage_images;
     if !fast || !words64 {
         return Choice::off("needs the subgroup sparse kernels in 64-bit words");

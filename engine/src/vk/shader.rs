@@ -21,7 +21,6 @@ impl ShaderSource {
     /// between type declarations); the names (`OpName`), which name the
     /// bindings, stay. What reflection reads and pipelines are created from.
     pub fn code(&self) -> Result<Vec<u32>> {
-        const HEADER: usize = 5;
         // OpSourceContinued, OpSource, OpSourceExtension, OpString, OpLine,
         // OpNoLine, OpModuleProcessed.
         const DEBUG: [u32; 7] = [2, 3, 4, 7, 8, 317, 330];
@@ -31,17 +30,38 @@ impl ShaderSource {
             reason: "malformed SPIR-V".into(),
         };
         let mut out = words.get(..HEADER).ok_or_else(bad)?.to_vec();
-        let mut i = HEADER;
-        while i < words.len() {
-            let n = (words[i] >> 16) as usize;
-            let inst = words.get(i..i + n).filter(|_| n > 0).ok_or_else(bad)?;
-            if !DEBUG.contains(&(words[i] & 0xffff)) {
-                out.extend_from_slice(inst);
+        let mut end = HEADER;
+        for (at, op, n) in instructions(words) {
+            if !DEBUG.contains(&op) {
+                out.extend_from_slice(&words[at..at + n]);
             }
-            i += n;
+            end = at + n;
+        }
+        if end != words.len() {
+            return Err(bad());
         }
         Ok(out)
     }
+}
+
+/// Words of the SPIR-V header.
+const HEADER: usize = 5;
+
+/// The instructions of SPIR-V `words` after the header, as (offset, opcode,
+/// word count); the walk stops at a malformed one (zero words, or past the
+/// end).
+fn instructions(words: &[u32]) -> impl Iterator<Item = (usize, u32, usize)> + '_ {
+    let mut i = HEADER;
+    std::iter::from_fn(move || {
+        let word = *words.get(i)?;
+        let n = (word >> 16) as usize;
+        if n == 0 || i + n > words.len() {
+            return None;
+        }
+        let at = i;
+        i += n;
+        Some((at, word & 0xffff, n))
+    })
 }
 
 /// What kind of buffer descriptor a binding takes.
@@ -64,7 +84,7 @@ pub enum BindingKind {
 /// The formats a texel binding may declare: a u32, an FP16 channel quad (4
 /// 16-bit words) or an FP32 channel quad (4 32-bit words). All three are
 /// storage formats without `shaderStorageImageExtendedFormats`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum TexelFormat {
     R32Uint,
     Rgba16Uint,
@@ -371,16 +391,10 @@ fn buffer_images_as_1d(code: &[u32]) -> Vec<u32> {
     const DIM_1D: u32 = 0;
     const DIM_BUFFER: u32 = 5;
     let mut out = code.to_vec();
-    let mut i = 5;
-    while let Some(&word) = out.get(i) {
-        let (count, op) = ((word >> 16) as usize, word & 0xffff);
-        if count == 0 {
-            break;
+    for (at, op, n) in instructions(code) {
+        if op == OP_TYPE_IMAGE && n > 3 && out[at + 3] == DIM_BUFFER {
+            out[at + 3] = DIM_1D;
         }
-        if op == OP_TYPE_IMAGE && count > 3 && out[i + 3] == DIM_BUFFER {
-            out[i + 3] = DIM_1D;
-        }
-        i += count;
     }
     out
 }
@@ -409,18 +423,9 @@ fn texel_binding(ty: &naga::TypeInner) -> Option<(TexelFormat, Access)> {
 /// first after the 5-word header) are read directly.
 fn declares_subgroup_ops(code: &[u32]) -> bool {
     const OP_CAPABILITY: u32 = 17;
-    let mut i = 5;
-    while let Some(&word) = code.get(i) {
-        let (count, op) = ((word >> 16) as usize, word & 0xffff);
-        if op != OP_CAPABILITY || count < 2 {
-            return false;
-        }
-        if code.get(i + 1).is_some_and(|c| (61..=68).contains(c)) {
-            return true;
-        }
-        i += count;
-    }
-    false
+    instructions(code)
+        .take_while(|&(_, op, n)| op == OP_CAPABILITY && n >= 2)
+        .any(|(at, _, _)| (61..=68).contains(&code[at + 1]))
 }
 
 /// The specialization constants of `module`: (constant id, type), sorted.
