@@ -59,21 +59,17 @@ layout(std430, binding = 0) readonly buffer C { uint count[]; };
 // view over all its blocks (no texel limit is near maxStorageBufferRange),
 // block b starting p.map_block / p.x_block texels after block b - 1, so a
 // load needs no chain of per-block branches.
+// The texel builds are 64-bit-word builds only (KernelPolicy::sparse_texel).
+#ifdef NO_INT64
+#error "TEXEL_X builds take 64-bit words"
+#endif
 #ifdef STORAGE_F32
 #define X_FMT rgba32ui
-#ifdef NO_INT64
-#define X_CONV(t) (t)
-#else
 #define X_CONV(t) u64vec2(packUint2x32((t).xy), packUint2x32((t).zw))
-#endif
 #else
 #define X_FMT rgba16ui
 #define X_PAIRS(t) uvec2((t).x | ((t).y << 16), (t).z | ((t).w << 16))
-#ifdef NO_INT64
-#define X_CONV(t) X_PAIRS(t)
-#else
 #define X_CONV(t) packUint2x32(X_PAIRS(t))
-#endif
 #endif
 layout(r32ui, binding = B_MAP) uniform readonly uimageBuffer map;
 layout(X_FMT, binding = B_X) uniform readonly uimageBuffer x;
